@@ -1,0 +1,4 @@
+//! `gousm-sink` (in progress).
+fn main() -> anyhow::Result<()> {
+    anyhow::bail!("gousm-sink is not implemented yet")
+}

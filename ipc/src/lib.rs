@@ -1,0 +1,1 @@
+//! gousm-ipc: iceoryx2 services for stereo frames and disparity (zero-copy shared memory).

@@ -1,0 +1,40 @@
+//! Typed errors of the model crate. Every variant names the file or value at fault.
+
+use std::path::PathBuf;
+
+pub type Result<T, E = ModelError> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: not a readable image ({msg})", path.display())]
+    Image { path: PathBuf, msg: String },
+    #[error("{}: {msg}", path.display())]
+    Format { path: PathBuf, msg: String },
+    #[error("size mismatch: {0}")]
+    Shape(String),
+    #[error("invalid value: {0}")]
+    Invalid(String),
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+impl ModelError {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
+        Self::Format {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+}

@@ -1,0 +1,8 @@
+//! `gousm goapp` (in progress).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`gousm goapp` is not implemented yet")
+}

@@ -1,0 +1,8 @@
+//! `gousm infer` (in progress).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`gousm infer` is not implemented yet")
+}

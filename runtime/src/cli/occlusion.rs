@@ -1,0 +1,8 @@
+//! `gousm occlusion` (in progress).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`gousm occlusion` is not implemented yet")
+}

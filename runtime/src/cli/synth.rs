@@ -1,0 +1,8 @@
+//! `gousm synth` (in progress).
+
+#[derive(clap::Args)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`gousm synth` is not implemented yet")
+}
