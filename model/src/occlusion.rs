@@ -1,1 +1,268 @@
-//! (in progress)
+//! Occlusion and left-exclusive regions from the left disparity map alone (paper Sec 3.1, Eq 7-8).
+//!
+//! A left pixel `p1 = (u1, v)` with disparity `d1` is *occluded* when another pixel `p2 = (u2, v)` of
+//! the same row lands on the same right-image position, `u1 - d1 = u2 - d2`, and is nearer,
+//! `Δu = Δd > 0` (Eq 7). It is *left-exclusive* when `d1 - u1 > 0`, i.e. it projects left of the
+//! right image (Eq 8).
+//!
+//! # Discretisation: a forward z-buffer per row
+//! Eq 7 asks for an exact equality between real numbers; with discrete pixels it becomes a
+//! z-buffer over the right-view row. Each left pixel covers the interval `[u - 1/2, u + 1/2]`, which
+//! (disparity taken constant over the pixel) lands on `[x - 1/2, x + 1/2]` with `x = u - d` in the
+//! right view. The right-view row is divided into `S` sub-cells per pixel
+//! ([`OcclusionParams::subcells`]); a pixel's footprint is the `S` sub-cells whose centres lie inside
+//! its interval, and each sub-cell keeps the largest disparity (the nearest surface) splatted into it.
+//! A pixel is occluded when the sub-cell holding its own centre `x` is covered by a disparity larger
+//! than its own by more than [`OcclusionParams::margin`].
+//!
+//! Only pixels to the right (`u2 > u1`) can satisfy `Δu = Δd > 0`, so one right-to-left pass per row
+//! suffices: query a pixel's cell, then splat its own footprint. O(W·S) per row, no allocation per
+//! call ([`OcclusionDetector`] owns the one-row z-buffer).
+//!
+//! Why not the running minimum of `u - d` from the right: that marks a pixel whenever *any* pixel to
+//! its right projects at or left of it, treating every depth edge as a wall. Left of a thin pole it
+//! marks a band as wide as the disparity jump, where only a band as wide as the pole is hidden.
+//! The z-buffer marks only what the pole's footprint covers.
+//!
+//! # Choices, measured against the exact ray-cast mask of [`crate::synth`]
+//! - `subcells = 2`: half-pixel footprints. With `S = 1` an occluder edge is placed to ±0.5 px, with
+//!   `S = 2` to ±0.25 px; more sub-cells gave no measurable F1 gain (see the closing note of issue 2
+//!   and `tests/tests/occlusion_vs_raycast.rs`).
+//! - `margin = 0.5` px: a slanted surface compresses in the right view, so neighbours on the same
+//!   surface share sub-cells with disparities differing by up to about one sub-cell's worth of
+//!   slope; the margin keeps them from occluding each other, and true occluders (a depth jump of at
+//!   least one pixel at a visible edge) exceed it.
+//! - Pixels with no value (`d <= 0` or non-finite) are never marked and never occlude.
+//! - Left-exclusive is `u - d < 0` with pixel centres at integer `u`, as Eq 8 is written.
+//!
+//! Departure from the paper: none in the definition; the paper does not say how to discretise Eq 7.
+
+use crate::plane::{DisparityMap, Mask};
+
+/// Mask value for occluded or left-exclusive pixels (files store 255).
+pub const OCCLUDED: u8 = 1;
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OcclusionParams {
+    /// Sub-cells per pixel in the right-view z-buffer (footprint resolution), >= 1.
+    pub subcells: usize,
+    /// Disparity (px) by which the covering surface must be nearer to count as an occluder.
+    pub margin: f32,
+}
+
+impl Default for OcclusionParams {
+    fn default() -> Self {
+        Self {
+            subcells: 2,
+            margin: 0.5,
+        }
+    }
+}
+
+/// Per-row z-buffer owned by the caller: build once per image width, reuse for every frame.
+#[derive(Clone, Debug)]
+pub struct OcclusionDetector {
+    params: OcclusionParams,
+    zbuf: Vec<f32>,
+}
+
+impl OcclusionDetector {
+    pub fn new(width: usize, params: OcclusionParams) -> Self {
+        let params = OcclusionParams {
+            subcells: params.subcells.max(1),
+            ..params
+        };
+        Self {
+            params,
+            zbuf: vec![0.0; width * params.subcells],
+        }
+    }
+
+    pub fn params(&self) -> OcclusionParams {
+        self.params
+    }
+
+    /// Mask of one row: `out[u] = 1` when pixel `u` is occluded or left-exclusive.
+    /// `disp` and `out` must have the width given to [`OcclusionDetector::new`] (or less).
+    pub fn detect_row(&mut self, disp: &[f32], out: &mut [u8]) {
+        let w = disp.len().min(out.len());
+        let s = self.params.subcells;
+        let sf = s as f32;
+        let cells = w * s;
+        if self.zbuf.len() < cells {
+            // Only when called with a wider row than promised; the steady state never gets here.
+            self.zbuf.resize(cells, 0.0);
+        }
+        let zbuf = &mut self.zbuf[..cells];
+        zbuf.fill(0.0);
+        let margin = self.params.margin;
+        for u in (0..w).rev() {
+            let d = disp[u];
+            if !(d.is_finite() && d > 0.0) {
+                out[u] = 0;
+                continue;
+            }
+            let x = u as f32 - d;
+            if x < 0.0 {
+                out[u] = OCCLUDED;
+                continue;
+            }
+            // Right-view position in sub-cell units; sub-cell c has its centre at (c + 0.5) / s - 0.5.
+            let xs = (x + 0.5) * sf;
+            let own = (xs as usize).min(cells - 1);
+            out[u] = u8::from(zbuf[own] > d + margin);
+            // Footprint [x - 0.5, x + 0.5]: the s sub-cells whose centres lie inside it.
+            let first = (xs - sf * 0.5).round().max(0.0) as usize;
+            let last = (first + s).min(cells);
+            for z in &mut zbuf[first.min(last)..last] {
+                *z = z.max(d);
+            }
+        }
+    }
+
+    /// Mask of a whole image into the caller's buffer (resized only if its size is wrong).
+    pub fn detect(&mut self, disp: &DisparityMap, mask: &mut Mask) {
+        if !mask.same_size(disp) {
+            *mask = Mask::new(disp.width, disp.height);
+        }
+        for y in 0..disp.height {
+            let row = &disp.data[y * disp.width..(y + 1) * disp.width];
+            self.detect_row(row, mask.row_mut(y));
+        }
+    }
+}
+
+/// Convenience for offline use (allocates a detector); the runtime keeps an [`OcclusionDetector`].
+pub fn occlusion_mask(disp: &DisparityMap, params: &OcclusionParams, mask: &mut Mask) {
+    OcclusionDetector::new(disp.width, *params).detect(disp, mask);
+}
+
+/// Share of pixels marked in a mask.
+pub fn occluded_fraction(mask: &Mask) -> f64 {
+    if mask.data.is_empty() {
+        return 0.0;
+    }
+    mask.data.iter().filter(|&&m| m != 0).count() as f64 / mask.data.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    /// Brute force of the same discretisation: for every pixel, every pixel to its right whose
+    /// footprint covers its centre's sub-cell with a larger disparity (by the margin).
+    fn brute_force_row(disp: &[f32], p: OcclusionParams) -> Vec<u8> {
+        let w = disp.len();
+        let s = p.subcells as f32;
+        let cells = w * p.subcells;
+        let valid = |d: f32| d.is_finite() && d > 0.0;
+        (0..w)
+            .map(|u| {
+                let d = disp[u];
+                if !valid(d) {
+                    return 0;
+                }
+                let x = u as f32 - d;
+                if x < 0.0 {
+                    return 1;
+                }
+                let own = (((x + 0.5) * s) as usize).min(cells - 1);
+                let hidden = (u + 1..w).any(|u2| {
+                    let d2 = disp[u2];
+                    if !valid(d2) || (u2 as f32 - d2) < 0.0 {
+                        return false;
+                    }
+                    let xs2 = (u2 as f32 - d2 + 0.5) * s;
+                    let first = (xs2 - s * 0.5).round().max(0.0) as usize;
+                    (first..(first + p.subcells).min(cells)).contains(&own) && d2 > d + p.margin
+                });
+                u8::from(hidden)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_brute_force_on_random_rows() {
+        let mut rng = Rng::new(3);
+        for trial in 0..300 {
+            let w = 1 + rng.below(80);
+            let params = OcclusionParams {
+                subcells: 1 + trial % 4,
+                margin: [0.0, 0.5, 1.0][trial % 3],
+            };
+            // Piecewise-constant rows with jumps (many occlusions), some holes.
+            let mut row = vec![0f32; w];
+            let mut level = rng.range(0.0, 30.0);
+            for v in row.iter_mut() {
+                if rng.bool(0.15) {
+                    level = rng.range(0.0, 30.0);
+                }
+                *v = if rng.bool(0.05) {
+                    0.0
+                } else {
+                    level + rng.range(-0.3, 0.3)
+                };
+            }
+            let mut det = OcclusionDetector::new(w, params);
+            let mut out = vec![9u8; w];
+            det.detect_row(&row, &mut out);
+            assert_eq!(out, brute_force_row(&row, params), "trial {trial} {row:?}");
+        }
+    }
+
+    #[test]
+    fn thin_pole_hides_a_band_as_wide_as_the_pole_not_the_jump() {
+        // Background at d = 10, a pole 3 px wide at d = 30 at columns 60..63.
+        let mut row = vec![10f32; 100];
+        for v in &mut row[60..63] {
+            *v = 30.0;
+        }
+        let mut out = vec![0; 100];
+        OcclusionDetector::new(100, OcclusionParams::default()).detect_row(&row, &mut out);
+        let marked: Vec<usize> = (0..100).filter(|&u| out[u] == 1).collect();
+        // Left-exclusive: u - 10 < 0 -> u < 10.
+        let exclusive: Vec<usize> = (0..10).collect();
+        // Hidden band: background u with u - 10 in the pole's right-view span [60-30-0.5, 62-30+0.5].
+        let band: Vec<usize> = (40..43).collect();
+        assert_eq!(marked, [exclusive, band].concat());
+    }
+
+    #[test]
+    fn wide_occluder_hides_a_band_as_wide_as_the_jump() {
+        let mut row = vec![5f32; 120];
+        for v in &mut row[50..100] {
+            *v = 13.0;
+        }
+        let mut out = vec![0; 120];
+        OcclusionDetector::new(120, OcclusionParams::default()).detect_row(&row, &mut out);
+        let marked: Vec<usize> = (5..120).filter(|&u| out[u] == 1).collect();
+        assert_eq!(marked, (42..50).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn slanted_plane_does_not_occlude_itself() {
+        // d rising 0.4 px per pixel: compressed in the right view but fully visible.
+        let row: Vec<f32> = (0..200).map(|u| 20.0 + 0.4 * u as f32).collect();
+        let mut out = vec![0; 200];
+        OcclusionDetector::new(200, OcclusionParams::default()).detect_row(&row, &mut out);
+        assert!(
+            out.iter()
+                .enumerate()
+                .all(|(u, &m)| m == u8::from((u as f32) < row[u]))
+        );
+    }
+
+    #[test]
+    fn whole_image_matches_rows_and_resizes_mask() {
+        let mut d = DisparityMap::filled(30, 4, 3.0);
+        d.set(20, 2, 12.0);
+        d.set(21, 2, 12.0);
+        let mut m = Mask::new(1, 1);
+        occlusion_mask(&d, &OcclusionParams::default(), &mut m);
+        assert!(m.same_size(&d));
+        assert_eq!(m.get(11, 2), 1);
+        assert_eq!(m.get(11, 1), 0);
+        assert!((occluded_fraction(&m) - (3.0 * 4.0 + 2.0) / 120.0).abs() < 1e-9);
+    }
+}

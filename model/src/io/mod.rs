@@ -1,1 +1,394 @@
-//! (in progress)
+//! File formats (ARCHITECTURE.md, "File formats"):
+//! - disparity: KITTI 16-bit grey PNG, value = round(d * 256), 0 = no value; PFM is read and written too
+//!   (non-finite PFM values and values <= 0 mean "no value" and become 0.0);
+//! - occlusion mask: 8-bit grey PNG, 255 = occluded or left-exclusive, 0 = visible in the right view
+//!   (in memory 1 / 0, see [`crate::plane::Mask`]); reading treats any value >= 128 as occluded;
+//! - images: 8-bit PNG, RGB or grey, through the `image` crate (grey is expanded to RGB);
+//! - colourised disparity: the KITTI development kit's colour map (black/blue = far, yellow/white = near).
+//!
+//! Every error names the file and what is wrong with it.
+
+pub mod datasets;
+
+use std::fs;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::Path;
+
+use image::{DynamicImage, ImageBuffer, Luma, RgbImage};
+
+use crate::error::{ModelError, Result};
+use crate::plane::{DisparityMap, Mask};
+
+/// Largest disparity a KITTI 16-bit PNG can hold.
+pub const KITTI_PNG_MAX_DISP: f32 = 65535.0 / 256.0;
+
+fn open_image(path: &Path) -> Result<DynamicImage> {
+    if !path.exists() {
+        return Err(ModelError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        ));
+    }
+    image::ImageReader::open(path)
+        .map_err(|e| ModelError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| ModelError::io(path, e))?
+        .decode()
+        .map_err(|e| ModelError::Image {
+            path: path.into(),
+            msg: e.to_string(),
+        })
+}
+
+fn color_name(img: &DynamicImage) -> String {
+    format!("{:?}", img.color())
+}
+
+/// Reads a disparity map: PFM when the file starts with `Pf`, otherwise a KITTI 16-bit grey PNG.
+pub fn read_disparity(path: impl AsRef<Path>) -> Result<DisparityMap> {
+    let path = path.as_ref();
+    let mut head = [0u8; 2];
+    let is_pfm = fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut head))
+        .map(|_| &head == b"Pf" || &head == b"PF")
+        .unwrap_or(false);
+    if is_pfm {
+        return read_pfm(path);
+    }
+    let img = open_image(path)?;
+    match img {
+        DynamicImage::ImageLuma16(buf) => {
+            let (w, h) = buf.dimensions();
+            let data = buf
+                .into_raw()
+                .into_iter()
+                .map(|v| v as f32 / 256.0)
+                .collect();
+            Ok(DisparityMap {
+                width: w as usize,
+                height: h as usize,
+                data,
+            })
+        }
+        other => Err(ModelError::format(
+            path,
+            format!(
+                "not a disparity map: expected a 16-bit grey PNG (KITTI, value = d*256) or PFM, found {}",
+                color_name(&other)
+            ),
+        )),
+    }
+}
+
+/// Writes a KITTI 16-bit PNG; non-finite or non-positive values become 0 (no value), values above
+/// [`KITTI_PNG_MAX_DISP`] saturate.
+pub fn write_disparity_png(path: impl AsRef<Path>, disp: &DisparityMap) -> Result<()> {
+    let path = path.as_ref();
+    let raw: Vec<u16> = disp
+        .data
+        .iter()
+        .map(|&d| {
+            if d.is_finite() && d > 0.0 {
+                (d * 256.0).round().clamp(1.0, 65535.0) as u16
+            } else {
+                0
+            }
+        })
+        .collect();
+    let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
+        ImageBuffer::from_raw(disp.width as u32, disp.height as u32, raw)
+            .ok_or_else(|| ModelError::Shape(format!("{}: buffer size", path.display())))?;
+    save(path, DynamicImage::ImageLuma16(buf))
+}
+
+fn save(path: &Path, img: DynamicImage) -> Result<()> {
+    img.save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| ModelError::format(path, format!("cannot write PNG: {e}")))
+}
+
+/// Reads an 8-bit grey mask PNG (255 = occluded); any value >= 128 counts as occluded.
+pub fn read_mask_png(path: impl AsRef<Path>) -> Result<Mask> {
+    let path = path.as_ref();
+    match open_image(path)? {
+        DynamicImage::ImageLuma8(buf) => {
+            let (w, h) = buf.dimensions();
+            let data = buf
+                .into_raw()
+                .into_iter()
+                .map(|v| u8::from(v >= 128))
+                .collect();
+            Ok(Mask {
+                width: w as usize,
+                height: h as usize,
+                data,
+            })
+        }
+        other => Err(ModelError::format(
+            path,
+            format!(
+                "not an occlusion mask: expected an 8-bit grey PNG (255 = occluded), found {}",
+                color_name(&other)
+            ),
+        )),
+    }
+}
+
+/// Writes a mask as 8-bit grey PNG, 255 where the mask is non-zero.
+pub fn write_mask_png(path: impl AsRef<Path>, mask: &Mask) -> Result<()> {
+    let path = path.as_ref();
+    let raw: Vec<u8> = mask
+        .data
+        .iter()
+        .map(|&m| if m != 0 { 255 } else { 0 })
+        .collect();
+    let buf: ImageBuffer<Luma<u8>, Vec<u8>> =
+        ImageBuffer::from_raw(mask.width as u32, mask.height as u32, raw)
+            .ok_or_else(|| ModelError::Shape(format!("{}: buffer size", path.display())))?;
+    save(path, DynamicImage::ImageLuma8(buf))
+}
+
+/// Reads an 8-bit RGB or grey PNG as RGB.
+pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
+    let path = path.as_ref();
+    let img = open_image(path)?;
+    match img {
+        DynamicImage::ImageRgb8(b) => Ok(b),
+        DynamicImage::ImageLuma8(_)
+        | DynamicImage::ImageRgba8(_)
+        | DynamicImage::ImageLumaA8(_) => Ok(img.to_rgb8()),
+        other => Err(ModelError::format(
+            path,
+            format!(
+                "expected an 8-bit RGB or grey image, found {}",
+                color_name(&other)
+            ),
+        )),
+    }
+}
+
+pub fn write_rgb(path: impl AsRef<Path>, img: &RgbImage) -> Result<()> {
+    let path = path.as_ref();
+    img.save_with_format(path, image::ImageFormat::Png)
+        .map_err(|e| ModelError::format(path, format!("cannot write PNG: {e}")))
+}
+
+/// Reads a single-channel PFM (`Pf`). Rows are stored bottom to top; a negative scale means little
+/// endian. Non-finite and non-positive values become 0.0 (no value).
+pub fn read_pfm(path: impl AsRef<Path>) -> Result<DisparityMap> {
+    let path = path.as_ref();
+    let file = fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+    let mut r = BufReader::new(file);
+    let bad = |msg: &str| ModelError::format(path, format!("not a valid PFM: {msg}"));
+    let mut tokens = Vec::new();
+    while tokens.len() < 4 {
+        let mut line = String::new();
+        let n = r
+            .read_line(&mut line)
+            .map_err(|e| ModelError::io(path, e))?;
+        if n == 0 {
+            return Err(bad("truncated header"));
+        }
+        tokens.extend(line.split_whitespace().map(str::to_owned));
+    }
+    match tokens[0].as_str() {
+        "Pf" => {}
+        "PF" => {
+            return Err(bad(
+                "3-channel PFM (PF), a disparity map needs one channel (Pf)",
+            ));
+        }
+        _ => return Err(bad("missing Pf magic")),
+    }
+    let width: usize = tokens[1].parse().map_err(|_| bad("bad width"))?;
+    let height: usize = tokens[2].parse().map_err(|_| bad("bad height"))?;
+    let scale: f32 = tokens[3].parse().map_err(|_| bad("bad scale"))?;
+    if width == 0 || height == 0 || width.saturating_mul(height) > (1 << 28) {
+        return Err(bad("implausible size"));
+    }
+    let mut bytes = vec![0u8; width * height * 4];
+    r.read_exact(&mut bytes)
+        .map_err(|_| bad(&format!("pixel data shorter than {width}x{height} floats")))?;
+    let little = scale < 0.0;
+    let mut data = vec![0f32; width * height];
+    for (i, c) in bytes.chunks_exact(4).enumerate() {
+        let b = [c[0], c[1], c[2], c[3]];
+        let v = if little {
+            f32::from_le_bytes(b)
+        } else {
+            f32::from_be_bytes(b)
+        };
+        let (row, col) = (i / width, i % width);
+        data[(height - 1 - row) * width + col] = if v.is_finite() && v > 0.0 { v } else { 0.0 };
+    }
+    Ok(DisparityMap {
+        width,
+        height,
+        data,
+    })
+}
+
+/// Writes a single-channel little-endian PFM.
+pub fn write_pfm(path: impl AsRef<Path>, disp: &DisparityMap) -> Result<()> {
+    let path = path.as_ref();
+    let mut out = Vec::with_capacity(disp.data.len() * 4 + 32);
+    out.extend_from_slice(format!("Pf\n{} {}\n-1\n", disp.width, disp.height).as_bytes());
+    for y in (0..disp.height).rev() {
+        for &v in disp.row(y) {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    fs::File::create(path)
+        .and_then(|mut f| f.write_all(&out))
+        .map_err(|e| ModelError::io(path, e))
+}
+
+/// The KITTI development kit's disparity colour map: (weight, r, g, b) breakpoints.
+const KITTI_MAP: [[f32; 4]; 8] = [
+    [0.0, 0.0, 0.0, 114.0],
+    [0.0, 0.0, 1.0, 185.0],
+    [1.0, 0.0, 0.0, 114.0],
+    [1.0, 0.0, 1.0, 174.0],
+    [0.0, 1.0, 0.0, 114.0],
+    [0.0, 1.0, 1.0, 185.0],
+    [1.0, 1.0, 0.0, 114.0],
+    [1.0, 1.0, 1.0, 0.0],
+];
+
+/// Colour of a normalised value `v` in [0, 1] (0 = far, black; 1 = near, white).
+pub fn kitti_color(v: f32) -> [u8; 3] {
+    let v = v.clamp(0.0, 1.0);
+    let total: f32 = KITTI_MAP[..7].iter().map(|r| r[3]).sum();
+    let mut bins = [0f32; 8];
+    let mut acc = 0.0;
+    for i in 0..7 {
+        acc += KITTI_MAP[i][3] / total;
+        bins[i + 1] = acc;
+    }
+    let mut i = 0;
+    while i < 6 && v > bins[i + 1] {
+        i += 1;
+    }
+    let w = ((v - bins[i]) / (bins[i + 1] - bins[i]).max(1e-9)).clamp(0.0, 1.0);
+    let c = |k: usize| ((1.0 - w) * KITTI_MAP[i][k] + w * KITTI_MAP[i + 1][k]) * 255.0;
+    [c(0) as u8, c(1) as u8, c(2) as u8]
+}
+
+/// Colourised disparity; pixels with no value are black.
+pub fn colorize_disparity(disp: &DisparityMap, max_disp: f32) -> RgbImage {
+    let max = if max_disp > 0.0 { max_disp } else { 1.0 };
+    let mut img = RgbImage::new(disp.width as u32, disp.height as u32);
+    for (px, &d) in img.pixels_mut().zip(&disp.data) {
+        px.0 = if d.is_finite() && d > 0.0 {
+            kitti_color(d / max)
+        } else {
+            [0, 0, 0]
+        };
+    }
+    img
+}
+
+pub fn write_color_png(path: impl AsRef<Path>, disp: &DisparityMap, max_disp: f32) -> Result<()> {
+    write_rgb(path, &colorize_disparity(disp, max_disp))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("gousm-io-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        dir.join(name)
+    }
+
+    fn sample() -> DisparityMap {
+        let mut d = DisparityMap::new(7, 5);
+        for (i, v) in d.data.iter_mut().enumerate() {
+            *v = if i % 6 == 0 { 0.0 } else { i as f32 * 1.37 };
+        }
+        d
+    }
+
+    #[test]
+    fn kitti_png_round_trip_is_exact_to_1_256() {
+        let d = sample();
+        let p = tmp("d.png");
+        write_disparity_png(&p, &d).unwrap();
+        let r = read_disparity(&p).unwrap();
+        assert!(r.same_size(&d));
+        for (a, b) in d.data.iter().zip(&r.data) {
+            assert!((a - b).abs() <= 0.5 / 256.0 + 1e-6, "{a} {b}");
+        }
+        assert_eq!(r.data[0], 0.0);
+    }
+
+    #[test]
+    fn pfm_round_trip_exact_and_row_order() {
+        let d = sample();
+        let p = tmp("d.pfm");
+        write_pfm(&p, &d).unwrap();
+        assert_eq!(read_disparity(&p).unwrap(), d);
+        // Row order: the first stored row is the image's bottom row.
+        let bytes = fs::read(&p).unwrap();
+        let header_len = "Pf\n7 5\n-1\n".len();
+        let first = f32::from_le_bytes(bytes[header_len..header_len + 4].try_into().unwrap());
+        assert_eq!(first, d.get(0, 4));
+    }
+
+    #[test]
+    fn pfm_big_endian_and_infinite_values() {
+        let p = tmp("be.pfm");
+        let mut bytes = b"Pf\n2 1\n1.0\n".to_vec();
+        bytes.extend_from_slice(&3.5f32.to_be_bytes());
+        bytes.extend_from_slice(&f32::INFINITY.to_be_bytes());
+        fs::write(&p, bytes).unwrap();
+        let d = read_pfm(&p).unwrap();
+        assert_eq!(d.data, vec![3.5, 0.0]);
+    }
+
+    #[test]
+    fn mask_round_trip() {
+        let mut m = Mask::new(4, 3);
+        m.set(1, 1, 1);
+        m.set(3, 2, 1);
+        let p = tmp("m.png");
+        write_mask_png(&p, &m).unwrap();
+        assert_eq!(read_mask_png(&p).unwrap(), m);
+    }
+
+    #[test]
+    fn rgb_where_disparity_expected_is_a_clear_error() {
+        let p = tmp("rgb.png");
+        write_rgb(&p, &RgbImage::new(4, 4)).unwrap();
+        let e = read_disparity(&p).unwrap_err().to_string();
+        assert!(e.contains("rgb.png") && e.contains("16-bit"), "{e}");
+        let e = read_mask_png(tmp("d16.png").as_path());
+        assert!(e.is_err());
+    }
+
+    #[test]
+    fn missing_and_corrupt_files_name_the_file() {
+        let e = read_disparity(tmp("nope.png")).unwrap_err().to_string();
+        assert!(e.contains("nope.png"), "{e}");
+        let p = tmp("junk.png");
+        fs::write(&p, b"this is not a png").unwrap();
+        let e = read_rgb(&p).unwrap_err().to_string();
+        assert!(e.contains("junk.png"), "{e}");
+        let p = tmp("short.pfm");
+        fs::write(&p, b"Pf\n10 10\n-1\n1234").unwrap();
+        let e = read_disparity(&p).unwrap_err().to_string();
+        assert!(e.contains("short.pfm") && e.contains("PFM"), "{e}");
+    }
+
+    #[test]
+    fn colour_map_ends_and_invalid_black() {
+        assert_eq!(kitti_color(0.0), [0, 0, 0]);
+        assert_eq!(kitti_color(114.0 / 1000.0), [0, 0, 255]);
+        assert_eq!(kitti_color(1.0), [255, 255, 255]);
+        let mut d = DisparityMap::new(2, 1);
+        d.data[1] = 10.0;
+        let c = colorize_disparity(&d, 10.0);
+        assert_eq!(c.get_pixel(0, 0).0, [0, 0, 0]);
+        assert_eq!(c.get_pixel(1, 0).0, [255, 255, 255]);
+    }
+}
