@@ -1,0 +1,463 @@
+//! The generic part of both services: a publish-subscribe service of `[u8]` payloads with a
+//! typed user header, plus an event service for wake-ups. Used by [`crate::frame`] and
+//! [`crate::disparity`]; not public.
+//!
+//! Receiving: [`Receiver::receive_latest`] drains everything queued, validates every header,
+//! keeps the newest valid sample ("latest wins") and counts the rest:
+//! - `superseded`: received but replaced by a newer sample in the same drain,
+//! - `lost`: sequence-number gaps between consecutive valid samples that are not explained by
+//!   rejected samples (overwritten in the subscriber queue by safe overflow, or sent before the
+//!   subscriber connected in between),
+//! - `rejected`: malformed headers (logged, rate-limited),
+//! - `restarts`: the sequence number went backwards (a restarted publisher).
+
+use std::fmt::Debug;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::ReceiveError;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use crate::layout::{Malformed, PAYLOAD_ALIGNMENT};
+use crate::service::{Qos, Result, service_err};
+
+/// A header type that travels in a service of this crate.
+pub(crate) trait WireHeader: Debug + Default + Copy + ZeroCopySend + 'static {
+    /// What validation extracts (geometry or layout).
+    type Valid: Copy + Debug;
+    fn check(&self, payload_len: usize) -> Result<Self::Valid, Malformed>;
+    /// Frame id (frames) or source frame id (disparity).
+    fn sequence(&self) -> u64;
+}
+
+/// How a subscriber waits for the next sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WakeMode {
+    /// Sleep on the event service's listener (the publisher notifies after every send); the
+    /// listener is always drained, and a timeout bounds every sleep (fallback if notifications
+    /// were merged or lost). Costs a process wake-up (~100+ us on a small VM).
+    #[default]
+    Event,
+    /// Spin on `receive()`: lowest latency (a few us), burns one core.
+    BusyPoll,
+}
+
+impl std::str::FromStr for WakeMode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "event" => Ok(WakeMode::Event),
+            "poll" | "busy-poll" | "busy" => Ok(WakeMode::BusyPoll),
+            other => Err(format!(
+                "unknown wake mode {other:?} (expected event or poll)"
+            )),
+        }
+    }
+}
+
+/// Counters of a subscriber (see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReceiveStats {
+    /// Valid samples handed to the caller.
+    pub delivered: u64,
+    /// Received but replaced by a newer one in the same drain.
+    pub superseded: u64,
+    /// Missing sequence numbers not explained by rejections.
+    pub lost: u64,
+    /// Malformed headers.
+    pub rejected: u64,
+    /// The sequence went backwards (publisher restarted).
+    pub restarts: u64,
+    /// Sequence number of the first valid sample seen.
+    pub first_seq: Option<u64>,
+    /// Sequence number of the newest valid sample seen.
+    pub last_seq: Option<u64>,
+    /// Times the watchdog reported a missing publisher.
+    pub watchdog_reports: u64,
+}
+
+impl ReceiveStats {
+    /// Frames the publisher sent that the caller did not get: `superseded + lost`.
+    pub fn dropped(&self) -> u64 {
+        self.superseded + self.lost
+    }
+}
+
+/// Result of a wait.
+#[derive(Debug)]
+pub enum Wait<T> {
+    /// The newest valid sample.
+    Sample(T),
+    /// Nothing valid arrived within the timeout.
+    Timeout,
+    /// Nothing arrived for longer than the watchdog deadline (reported once per outage; waiting
+    /// again continues to wait).
+    Missing { since_last: Duration },
+}
+
+pub(crate) struct Sender<H: WireHeader> {
+    pub name: ServiceName,
+    _service: PubSubFactory<ipc::Service, [u8], H>,
+    _event: EventFactory<ipc::Service>,
+    pub publisher: Publisher<ipc::Service, [u8], H>,
+    pub notifier: Notifier<ipc::Service>,
+    pub payload_bytes: usize,
+}
+
+fn open_pubsub<H: WireHeader>(
+    node: &Node<ipc::Service>,
+    name: &ServiceName,
+    qos: &Qos,
+) -> Result<PubSubFactory<ipc::Service, [u8], H>> {
+    let alignment = Alignment::new(PAYLOAD_ALIGNMENT).ok_or_else(|| {
+        service_err(
+            name,
+            "set payload alignment",
+            "alignment is not a power of two",
+        )
+    })?;
+    node.service_builder(name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<H>()
+        .payload_alignment(alignment)
+        .enable_safe_overflow(true)
+        .history_size(qos.history)
+        .subscriber_max_buffer_size(qos.subscriber_buffer)
+        .subscriber_max_borrowed_samples(qos.subscriber_borrowed)
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .max_nodes(qos.max_nodes)
+        .open_or_create()
+        .map_err(|e| service_err(name, "open or create the publish-subscribe service", e))
+}
+
+fn open_event(node: &Node<ipc::Service>, name: &ServiceName) -> Result<EventFactory<ipc::Service>> {
+    node.service_builder(name)
+        .event()
+        .open_or_create()
+        .map_err(|e| service_err(name, "open or create the event service", e))
+}
+
+impl<H: WireHeader> Sender<H> {
+    pub fn new(
+        node: &Node<ipc::Service>,
+        name: &ServiceName,
+        event_name: &ServiceName,
+        qos: &Qos,
+        payload_bytes: usize,
+    ) -> Result<Self> {
+        let service = open_pubsub::<H>(node, name, qos)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(payload_bytes)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(qos.publisher_loaned)
+            .create()
+            .map_err(|e| service_err(name, "create a publisher", e))?;
+        let event = open_event(node, event_name)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| service_err(event_name, "create a notifier", e))?;
+        Ok(Self {
+            name: *name,
+            _service: service,
+            _event: event,
+            publisher,
+            notifier,
+            payload_bytes,
+        })
+    }
+
+    /// Loans a sample of `payload_bytes`, header defaulted (invalid until filled in).
+    pub fn loan(&self) -> Result<SampleMut<ipc::Service, [u8], H>> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(self.payload_bytes)
+            .map_err(|e| service_err(&self.name, "loan a sample", e))?;
+        // SAFETY: the payload lives in a POSIX shared-memory data segment that the OS zero-fills
+        // when it is created, and that is only ever written with initialised bytes (this crate
+        // writes `u8`/`u16`/`f32` values into it). Every byte of the loaned slice therefore holds
+        // an initialised `u8`; skipping `write_from_fn` avoids touching 2.8 MB per frame twice.
+        Ok(unsafe { sample.assume_init() })
+    }
+
+    /// Sends and notifies the listeners. Returns the number of subscribers reached.
+    pub fn send(&self, sample: SampleMut<ipc::Service, [u8], H>) -> Result<usize> {
+        let n = sample
+            .send()
+            .map_err(|e| service_err(&self.name, "send a sample", e))?;
+        // A failed notification only costs the subscribers a timeout-fallback wake-up.
+        let _ = self.notifier.notify();
+        Ok(n)
+    }
+
+    pub fn subscriber_count(&self) -> usize {
+        self._service.dynamic_config().number_of_subscribers()
+    }
+}
+
+pub(crate) struct Receiver<H: WireHeader> {
+    pub name: ServiceName,
+    _service: PubSubFactory<ipc::Service, [u8], H>,
+    _event: EventFactory<ipc::Service>,
+    subscriber: Subscriber<ipc::Service, [u8], H>,
+    listener: Listener<ipc::Service>,
+    state: RecvState,
+    pub mode: WakeMode,
+    pub watchdog: Duration,
+}
+
+struct RecvState {
+    stats: ReceiveStats,
+    rejected_since_valid: u64,
+    last_valid_at: Instant,
+    watchdog_reported: bool,
+}
+
+/// Log the first 10 rejections, then every 100th.
+fn log_rejection(name: &ServiceName, count: u64, why: &Malformed) {
+    if count <= 10 || count.is_multiple_of(100) {
+        eprintln!(
+            "gousm-ipc: {}: rejected malformed sample #{count}: {why}",
+            name.as_str()
+        );
+    }
+}
+
+type SampleOf<H> = Sample<ipc::Service, [u8], H>;
+
+fn drain_latest<H: WireHeader>(
+    name: &ServiceName,
+    subscriber: &Subscriber<ipc::Service, [u8], H>,
+    state: &mut RecvState,
+) -> Result<Option<(SampleOf<H>, H::Valid)>> {
+    let mut latest: Option<(SampleOf<H>, H::Valid)> = None;
+    loop {
+        let sample = match subscriber.receive() {
+            Ok(Some(s)) => s,
+            Ok(None) => break,
+            // The caller holds too many samples: hand over what we have, retry next time.
+            Err(ReceiveError::ExceedsMaxBorrows) if latest.is_some() => break,
+            Err(e) => return Err(service_err(name, "receive", e)),
+        };
+        let header = *sample.user_header();
+        match header.check(sample.payload().len()) {
+            Err(why) => {
+                state.stats.rejected += 1;
+                state.rejected_since_valid += 1;
+                log_rejection(name, state.stats.rejected, &why);
+            }
+            Ok(valid) => {
+                let seq = header.sequence();
+                let s = &mut state.stats;
+                match s.last_seq {
+                    None => s.first_seq = Some(seq),
+                    Some(last) if seq > last => {
+                        let gap = seq - last - 1;
+                        s.lost += gap - gap.min(state.rejected_since_valid);
+                    }
+                    Some(_) => s.restarts += 1,
+                }
+                s.last_seq = Some(seq);
+                state.rejected_since_valid = 0;
+                if latest.replace((sample, valid)).is_some() {
+                    s.superseded += 1;
+                }
+            }
+        }
+    }
+    if latest.is_some() {
+        state.stats.delivered += 1;
+        state.last_valid_at = Instant::now();
+        state.watchdog_reported = false;
+    }
+    Ok(latest)
+}
+
+impl<H: WireHeader> Receiver<H> {
+    pub fn new(
+        node: &Node<ipc::Service>,
+        name: &ServiceName,
+        event_name: &ServiceName,
+        qos: &Qos,
+    ) -> Result<Self> {
+        let service = open_pubsub::<H>(node, name, qos)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(qos.subscriber_buffer)
+            .create()
+            .map_err(|e| service_err(name, "create a subscriber", e))?;
+        let event = open_event(node, event_name)?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| service_err(event_name, "create a listener", e))?;
+        Ok(Self {
+            name: *name,
+            _service: service,
+            _event: event,
+            subscriber,
+            listener,
+            state: RecvState {
+                stats: ReceiveStats::default(),
+                rejected_since_valid: 0,
+                last_valid_at: Instant::now(),
+                watchdog_reported: false,
+            },
+            mode: WakeMode::Event,
+            watchdog: Duration::from_secs(1),
+        })
+    }
+
+    pub fn stats(&self) -> ReceiveStats {
+        self.state.stats
+    }
+
+    pub fn since_last(&self) -> Duration {
+        self.state.last_valid_at.elapsed()
+    }
+
+    pub fn publisher_count(&self) -> usize {
+        self._service.dynamic_config().number_of_publishers()
+    }
+
+    fn drain_listener(&self) {
+        // Consume pending notifications so the next sleep blocks until a new one.
+        let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// Non-blocking: the newest valid sample queued now, if any.
+    pub fn receive_latest(&mut self) -> Result<Option<(SampleOf<H>, H::Valid)>> {
+        drain_latest(&self.name, &self.subscriber, &mut self.state)
+    }
+
+    fn check_watchdog(&mut self) -> Option<Duration> {
+        let since = self.state.last_valid_at.elapsed();
+        if since >= self.watchdog && !self.state.watchdog_reported {
+            self.state.watchdog_reported = true;
+            self.state.stats.watchdog_reports += 1;
+            eprintln!(
+                "gousm-ipc: {}: watchdog: no valid sample for {:.2} s (publisher missing?)",
+                self.name.as_str(),
+                since.as_secs_f64()
+            );
+            return Some(since);
+        }
+        None
+    }
+
+    /// Waits up to `timeout` for the newest valid sample in the configured [`WakeMode`].
+    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<(SampleOf<H>, H::Valid)>> {
+        let start = Instant::now();
+        loop {
+            if self.mode == WakeMode::Event {
+                self.drain_listener();
+            }
+            if let Some(s) = self.receive_latest()? {
+                if self.mode == WakeMode::BusyPoll {
+                    self.drain_listener();
+                }
+                return Ok(Wait::Sample(s));
+            }
+            if let Some(since_last) = self.check_watchdog() {
+                return Ok(Wait::Missing { since_last });
+            }
+            let elapsed = start.elapsed();
+            if elapsed >= timeout {
+                return Ok(Wait::Timeout);
+            }
+            match self.mode {
+                WakeMode::BusyPoll => std::hint::spin_loop(),
+                WakeMode::Event => {
+                    // Sleep until notified, but never past the timeout or the watchdog deadline,
+                    // and at most 50 ms (fallback for merged or lost notifications).
+                    let to_watchdog = if self.state.watchdog_reported {
+                        Duration::MAX
+                    } else {
+                        self.watchdog.saturating_sub(self.since_last())
+                    };
+                    let sleep = (timeout - elapsed)
+                        .min(to_watchdog)
+                        .min(Duration::from_millis(50))
+                        .max(Duration::from_micros(100));
+                    self.listener
+                        .timed_wait(|_| {}, sleep)
+                        .map_err(|e| service_err(&self.name, "wait on the listener", e))?;
+                }
+            }
+        }
+    }
+
+    /// Event loop on an iceoryx2 WaitSet: the listener is attached with the watchdog as its
+    /// deadline. `f` gets every newest valid sample and every watchdog report; it returns
+    /// `false` to stop. Also stops on SIGINT/SIGTERM (WaitSet termination request). Every wake-up
+    /// drains the listener and then the subscriber; a `fallback` timeout bounds each sleep.
+    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
+    where
+        F: FnMut(Wait<(SampleOf<H>, H::Valid)>, &ReceiveStats) -> bool,
+    {
+        let waitset = WaitSetBuilder::new()
+            .create::<ipc::Service>()
+            .map_err(|e| service_err(&self.name, "create a WaitSet", e))?;
+        let Self {
+            name,
+            subscriber,
+            listener,
+            state,
+            watchdog,
+            ..
+        } = self;
+        let guard = waitset
+            .attach_deadline(&*listener, *watchdog)
+            .map_err(|e| service_err(name, "attach the listener to the WaitSet", e))?;
+        loop {
+            let mut missed = false;
+            let result = waitset
+                .wait_and_process_once_with_timeout(
+                    |id| {
+                        if id.has_missed_deadline(&guard) {
+                            missed = true;
+                        }
+                        CallbackProgression::Continue
+                    },
+                    fallback,
+                )
+                .map_err(|e| service_err(name, "wait on the WaitSet", e))?;
+            let _ = listener.try_wait(|_| {});
+            let mut go_on = true;
+            if let Some(s) = drain_latest(name, subscriber, state)? {
+                go_on = f(Wait::Sample(s), &state.stats);
+            } else if missed && !state.watchdog_reported {
+                state.watchdog_reported = true;
+                state.stats.watchdog_reports += 1;
+                let since_last = state.last_valid_at.elapsed();
+                eprintln!(
+                    "gousm-ipc: {}: watchdog: no valid sample for {:.2} s (publisher missing?)",
+                    name.as_str(),
+                    since_last.as_secs_f64()
+                );
+                go_on = f(Wait::Missing { since_last }, &state.stats);
+            } else if !missed {
+                go_on = f(Wait::Timeout, &state.stats);
+            }
+            if !go_on {
+                return Ok(());
+            }
+            use iceoryx2::waitset::WaitSetRunResult;
+            if matches!(
+                result,
+                WaitSetRunResult::TerminationRequest | WaitSetRunResult::StopRequest
+            ) {
+                return Ok(());
+            }
+        }
+    }
+}

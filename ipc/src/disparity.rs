@@ -1,0 +1,367 @@
+//! The disparity service: [`DisparityPublisher`] (the runtime) and [`DisparitySubscriber`]
+//! (planner, `gousm-sink`, recorders). Payload layout in [`crate::layout`]: f16 disparity bits,
+//! u8 occlusion mask, optional f32 depth, each section 64-byte aligned, read in place.
+
+use std::time::Duration;
+
+use half::f16;
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+
+use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
+use crate::layout::{
+    DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC, DisparityHeader, DisparityLayout,
+    LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, stage,
+};
+use crate::service::{IpcError, Qos, Result, ServiceNames, monotonic_ns};
+
+impl WireHeader for DisparityHeader {
+    type Valid = DisparityLayout;
+    fn check(&self, payload_len: usize) -> Result<DisparityLayout, Malformed> {
+        self.validate(payload_len)
+    }
+    fn sequence(&self) -> u64 {
+        self.source_frame_id
+    }
+}
+
+/// Reinterprets a 64-byte aligned byte section as `T` (`u16` or `f32`: every bit pattern valid).
+fn cast<T: Copy>(bytes: &[u8]) -> Option<&[T]> {
+    // SAFETY: T is u16 or f32 (private helper), for which every bit pattern is a valid value;
+    // align_to only yields the correctly aligned middle part.
+    let (pre, mid, post) = unsafe { bytes.align_to::<T>() };
+    (pre.is_empty() && post.is_empty()).then_some(mid)
+}
+
+fn cast_mut<T: Copy>(bytes: &mut [u8]) -> Option<&mut [T]> {
+    // SAFETY: as in `cast`.
+    let (pre, mid, post) = unsafe { bytes.align_to_mut::<T>() };
+    (pre.is_empty() && post.is_empty()).then_some(mid)
+}
+
+/// Per-frame metadata of a disparity sample (everything in the header but the sizes).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DisparityMeta {
+    pub source_frame_id: u64,
+    pub capture_time_ns: u64,
+    /// CLOCK_MONOTONIC ns per stage ([`stage`] indices); `stage::PUBLISHED` is stamped by the
+    /// publisher.
+    pub stage_done_ns: [u64; MAX_STAGE_STAMPS],
+    pub anytime_stage: u32,
+    pub focal_px: f32,
+    pub baseline_m: f32,
+}
+
+/// Sections of a loaned disparity sample, all in shared memory.
+pub struct DisparitySections<'a> {
+    /// f16 bits, `width * height`.
+    pub disparity: &'a mut [u16],
+    /// 1 = occluded, `width * height`.
+    pub mask: &'a mut [u8],
+    /// Metres, present when the publisher was created with depth.
+    pub depth: Option<&'a mut [f32]>,
+}
+
+/// Publishes disparity maps of one fixed size.
+pub struct DisparityPublisher {
+    sender: Sender<DisparityHeader>,
+    width: u32,
+    height: u32,
+    layout: DisparityLayout,
+}
+
+/// A loaned, not yet published disparity sample.
+pub struct LoanedDisparity<'a> {
+    sample: SampleMut<ipc::Service, [u8], DisparityHeader>,
+    sender: &'a Sender<DisparityHeader>,
+    layout: DisparityLayout,
+}
+
+impl LoanedDisparity<'_> {
+    /// Header prefilled with magic, version, sizes and flags (mask flag clear).
+    pub fn header_mut(&mut self) -> &mut DisparityHeader {
+        self.sample.user_header_mut()
+    }
+
+    pub fn sections_mut(&mut self) -> Result<DisparitySections<'_>> {
+        let l = self.layout;
+        let payload = self.sample.payload_mut();
+        let (disp, rest) = payload.split_at_mut(l.mask_offset);
+        let (mask, rest) = rest.split_at_mut(l.pixels);
+        let disparity = cast_mut::<u16>(&mut disp[..2 * l.pixels])
+            .ok_or_else(|| IpcError::Shape("disparity section is not 2-byte aligned".into()))?;
+        let depth = match l.depth_offset {
+            Some(off) => {
+                let start = off - l.mask_offset - l.pixels;
+                Some(
+                    cast_mut::<f32>(&mut rest[start..start + 4 * l.pixels]).ok_or_else(|| {
+                        IpcError::Shape("depth section is not 4-byte aligned".into())
+                    })?,
+                )
+            }
+            None => None,
+        };
+        Ok(DisparitySections {
+            disparity,
+            mask,
+            depth,
+        })
+    }
+
+    /// Stamps `stage::PUBLISHED`, sends, notifies.
+    pub fn publish(mut self) -> Result<()> {
+        self.sample.user_header_mut().stage_done_ns[stage::PUBLISHED] = monotonic_ns();
+        self.sender.send(self.sample)?;
+        Ok(())
+    }
+}
+
+impl DisparityPublisher {
+    /// Opens (or creates) the disparity service under `names` with [`Qos::disparity`].
+    pub fn new(
+        node: &Node<ipc::Service>,
+        names: &ServiceNames,
+        width: u32,
+        height: u32,
+        with_depth: bool,
+    ) -> Result<Self> {
+        Self::with_qos(node, names, width, height, with_depth, &Qos::disparity())
+    }
+
+    pub fn with_qos(
+        node: &Node<ipc::Service>,
+        names: &ServiceNames,
+        width: u32,
+        height: u32,
+        with_depth: bool,
+        qos: &Qos,
+    ) -> Result<Self> {
+        if width == 0 || height == 0 {
+            return Err(IpcError::Shape(format!(
+                "zero-sized disparity {width}x{height}"
+            )));
+        }
+        let layout = DisparityLayout::new(width, height, with_depth);
+        let sender = Sender::new(
+            node,
+            &names.disparity,
+            &names.disparity_event,
+            qos,
+            layout.payload_bytes,
+        )?;
+        Ok(Self {
+            sender,
+            width,
+            height,
+            layout,
+        })
+    }
+
+    pub fn layout(&self) -> &DisparityLayout {
+        &self.layout
+    }
+
+    pub fn subscriber_count(&self) -> usize {
+        self.sender.subscriber_count()
+    }
+
+    /// Loans a sample; header prefilled from `meta` and the sizes.
+    pub fn loan(&mut self, meta: &DisparityMeta) -> Result<LoanedDisparity<'_>> {
+        let mut sample = self.sender.loan()?;
+        *sample.user_header_mut() = DisparityHeader {
+            magic: DISPARITY_MAGIC,
+            layout_version: LAYOUT_VERSION,
+            source_frame_id: meta.source_frame_id,
+            capture_time_ns: meta.capture_time_ns,
+            stage_done_ns: meta.stage_done_ns,
+            anytime_stage: meta.anytime_stage,
+            width: self.width,
+            height: self.height,
+            flags: if self.layout.depth_offset.is_some() {
+                DISPARITY_HAS_DEPTH
+            } else {
+                0
+            },
+            focal_px: meta.focal_px,
+            baseline_m: meta.baseline_m,
+        };
+        Ok(LoanedDisparity {
+            sample,
+            sender: &self.sender,
+            layout: self.layout,
+        })
+    }
+
+    /// Converts `disparity` (pixels, `width * height`) to f16 in place in shared memory, copies
+    /// `mask` (or zeros it when `None`), computes depth `focal * baseline / d` (0 where `d <= 0`
+    /// or not finite) when enabled, and publishes. No allocation.
+    pub fn publish(
+        &mut self,
+        meta: &DisparityMeta,
+        disparity: &[f32],
+        mask: Option<&[u8]>,
+    ) -> Result<()> {
+        let n = self.layout.pixels;
+        if disparity.len() != n || mask.is_some_and(|m| m.len() != n) {
+            return Err(IpcError::Shape(format!(
+                "disparity {} / mask {:?} values for a {}x{} publisher",
+                disparity.len(),
+                mask.map(|m| m.len()),
+                self.width,
+                self.height
+            )));
+        }
+        let fb = meta.focal_px * meta.baseline_m;
+        let mut loaned = self.loan(meta)?;
+        if mask.is_some() {
+            loaned.header_mut().flags |= DISPARITY_HAS_MASK;
+        }
+        let s = loaned.sections_mut()?;
+        s.disparity
+            .reinterpret_cast_mut::<f16>()
+            .convert_from_f32_slice(disparity);
+        match mask {
+            Some(m) => s.mask.copy_from_slice(m),
+            None => s.mask.fill(0),
+        }
+        if let Some(depth) = s.depth {
+            for (z, &d) in depth.iter_mut().zip(disparity) {
+                *z = if d > 0.0 && d.is_finite() {
+                    fb / d
+                } else {
+                    0.0
+                };
+            }
+        }
+        loaned.publish()
+    }
+}
+
+/// A received, validated disparity sample, read in place.
+pub struct DisparitySample {
+    sample: Sample<ipc::Service, [u8], DisparityHeader>,
+    layout: DisparityLayout,
+}
+
+impl DisparitySample {
+    pub fn header(&self) -> &DisparityHeader {
+        self.sample.user_header()
+    }
+    pub fn layout(&self) -> &DisparityLayout {
+        &self.layout
+    }
+    pub fn width(&self) -> usize {
+        self.header().width as usize
+    }
+    pub fn height(&self) -> usize {
+        self.header().height as usize
+    }
+    /// Disparity as f16 bits (validated alignment: empty only if the segment were misaligned,
+    /// which the service's 64-byte payload alignment rules out).
+    pub fn disparity_bits(&self) -> &[u16] {
+        let p = &self.sample.payload()[..2 * self.layout.pixels];
+        cast::<u16>(p).unwrap_or(&[])
+    }
+    pub fn disparity_f16(&self) -> &[f16] {
+        self.disparity_bits().reinterpret_cast()
+    }
+    /// Converts the disparity to f32 into `out` (`width * height`).
+    pub fn disparity_into(&self, out: &mut [f32]) -> Result<()> {
+        let src = self.disparity_f16();
+        if out.len() != src.len() {
+            return Err(IpcError::Shape(format!(
+                "output has {} values, disparity {}",
+                out.len(),
+                src.len()
+            )));
+        }
+        src.convert_to_f32_slice(out);
+        Ok(())
+    }
+    /// Occlusion mask, 1 = occluded (all zero unless `flags` has `DISPARITY_HAS_MASK`).
+    pub fn mask(&self) -> &[u8] {
+        let o = self.layout.mask_offset;
+        &self.sample.payload()[o..o + self.layout.pixels]
+    }
+    /// Depth in metres, when present.
+    pub fn depth(&self) -> Option<&[f32]> {
+        let o = self.layout.depth_offset?;
+        cast::<f32>(&self.sample.payload()[o..o + 4 * self.layout.pixels])
+    }
+    /// Whole payload bytes (for checksums and recorders).
+    pub fn payload(&self) -> &[u8] {
+        self.sample.payload()
+    }
+}
+
+/// Subscribes to disparity: latest wins, drops and malformed headers counted.
+pub struct DisparitySubscriber {
+    rx: Receiver<DisparityHeader>,
+}
+
+impl DisparitySubscriber {
+    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
+        Self::with_qos(node, names, &Qos::disparity())
+    }
+
+    pub fn with_qos(node: &Node<ipc::Service>, names: &ServiceNames, qos: &Qos) -> Result<Self> {
+        Ok(Self {
+            rx: Receiver::new(node, &names.disparity, &names.disparity_event, qos)?,
+        })
+    }
+
+    pub fn set_wake_mode(&mut self, mode: WakeMode) {
+        self.rx.mode = mode;
+    }
+
+    pub fn set_watchdog(&mut self, deadline: Duration) {
+        self.rx.watchdog = deadline;
+    }
+
+    pub fn stats(&self) -> ReceiveStats {
+        self.rx.stats()
+    }
+
+    pub fn publisher_count(&self) -> usize {
+        self.rx.publisher_count()
+    }
+
+    pub fn receive_latest(&mut self) -> Result<Option<DisparitySample>> {
+        Ok(self
+            .rx
+            .receive_latest()?
+            .map(|(sample, layout)| DisparitySample { sample, layout }))
+    }
+
+    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<DisparitySample>> {
+        Ok(match self.rx.wait_latest(timeout)? {
+            Wait::Sample((sample, layout)) => Wait::Sample(DisparitySample { sample, layout }),
+            Wait::Timeout => Wait::Timeout,
+            Wait::Missing { since_last } => Wait::Missing { since_last },
+        })
+    }
+
+    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
+    where
+        F: FnMut(Wait<DisparitySample>, &ReceiveStats) -> bool,
+    {
+        self.rx.run_waitset(fallback, |w, stats| {
+            let w = match w {
+                Wait::Sample((sample, layout)) => Wait::Sample(DisparitySample { sample, layout }),
+                Wait::Timeout => Wait::Timeout,
+                Wait::Missing { since_last } => Wait::Missing { since_last },
+            };
+            f(w, stats)
+        })
+    }
+}
+
+impl std::fmt::Debug for DisparitySample {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DisparitySample")
+            .field("header", self.header())
+            .finish_non_exhaustive()
+    }
+}

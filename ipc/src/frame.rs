@@ -1,0 +1,268 @@
+//! The stereo-frame service: [`FramePublisher`] (the camera) and [`FrameSubscriber`] (the runtime,
+//! recorders). Images are written in place into the loaned shared-memory sample and read in place
+//! by the subscribers: no frame copy between processes.
+
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+
+use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
+use crate::layout::{FrameGeometry, FrameHeader, Malformed};
+use crate::service::{Qos, Result, ServiceNames, monotonic_ns};
+
+impl WireHeader for FrameHeader {
+    type Valid = FrameGeometry;
+    fn check(&self, payload_len: usize) -> Result<FrameGeometry, Malformed> {
+        self.validate(payload_len)
+    }
+    fn sequence(&self) -> u64 {
+        self.frame_id
+    }
+}
+
+/// Publishes stereo frames of one fixed geometry.
+pub struct FramePublisher {
+    sender: Sender<FrameHeader>,
+    geometry: FrameGeometry,
+    next_id: u64,
+}
+
+/// A loaned, not yet published frame: write the images in place, adjust the header, publish.
+pub struct LoanedFrame<'a> {
+    sample: SampleMut<ipc::Service, [u8], FrameHeader>,
+    sender: &'a Sender<FrameHeader>,
+    image_bytes: usize,
+}
+
+impl LoanedFrame<'_> {
+    /// The header, prefilled from the geometry with the next frame id and the loan time as
+    /// capture time. Anything may be changed (tests write malformed headers on purpose).
+    pub fn header_mut(&mut self) -> &mut FrameHeader {
+        self.sample.user_header_mut()
+    }
+
+    pub fn header(&self) -> &FrameHeader {
+        self.sample.user_header()
+    }
+
+    /// Left and right image bytes in shared memory. Contents are whatever the previous user of
+    /// the buffer left: write every byte.
+    pub fn images_mut(&mut self) -> (&mut [u8], &mut [u8]) {
+        let n = self.image_bytes;
+        self.sample.payload_mut().split_at_mut(n)
+    }
+
+    /// Sends the frame and notifies the subscribers; returns its frame id.
+    pub fn publish(self) -> Result<u64> {
+        let id = self.sample.user_header().frame_id;
+        self.sender.send(self.sample)?;
+        Ok(id)
+    }
+}
+
+impl FramePublisher {
+    /// Opens (or creates) the stereo-frame service under `names` with [`Qos::frames`].
+    pub fn new(
+        node: &Node<ipc::Service>,
+        names: &ServiceNames,
+        geometry: FrameGeometry,
+    ) -> Result<Self> {
+        Self::with_qos(node, names, geometry, &Qos::frames())
+    }
+
+    pub fn with_qos(
+        node: &Node<ipc::Service>,
+        names: &ServiceNames,
+        geometry: FrameGeometry,
+        qos: &Qos,
+    ) -> Result<Self> {
+        geometry.check()?;
+        let sender = Sender::new(
+            node,
+            &names.stereo,
+            &names.stereo_event,
+            qos,
+            geometry.payload_bytes(),
+        )?;
+        Ok(Self {
+            sender,
+            geometry,
+            next_id: 0,
+        })
+    }
+
+    pub fn geometry(&self) -> &FrameGeometry {
+        &self.geometry
+    }
+
+    /// The id the next loaned frame gets (frame ids increase by one per loan).
+    pub fn next_frame_id(&self) -> u64 {
+        self.next_id
+    }
+
+    pub fn set_next_frame_id(&mut self, id: u64) {
+        self.next_id = id;
+    }
+
+    /// Subscribers currently connected to the service.
+    pub fn subscriber_count(&self) -> usize {
+        self.sender.subscriber_count()
+    }
+
+    /// Loans the next frame (header prefilled, capture time = now).
+    pub fn loan(&mut self) -> Result<LoanedFrame<'_>> {
+        let mut sample = self.sender.loan()?;
+        *sample.user_header_mut() = self.geometry.header(self.next_id, monotonic_ns());
+        self.next_id += 1;
+        Ok(LoanedFrame {
+            sample,
+            sender: &self.sender,
+            image_bytes: self.geometry.image_bytes(),
+        })
+    }
+
+    /// Loans a frame, lets `fill(header, left, right)` write it in place, publishes it.
+    /// Returns the frame id.
+    pub fn publish_with<F>(&mut self, fill: F) -> Result<u64>
+    where
+        F: FnOnce(&mut FrameHeader, &mut [u8], &mut [u8]),
+    {
+        let mut frame = self.loan()?;
+        // The header is 64 bytes: fill a copy (iceoryx2 lends header and payload separately).
+        let mut header = *frame.header();
+        let (left, right) = frame.images_mut();
+        fill(&mut header, left, right);
+        *frame.header_mut() = header;
+        frame.publish()
+    }
+}
+
+/// A received, validated stereo frame, read in place from shared memory. Holding it keeps the
+/// buffer borrowed (at most [`Qos::subscriber_borrowed`] at once); drop it when done.
+pub struct StereoFrame {
+    sample: Sample<ipc::Service, [u8], FrameHeader>,
+    geometry: FrameGeometry,
+}
+
+impl StereoFrame {
+    pub fn header(&self) -> &FrameHeader {
+        self.sample.user_header()
+    }
+    pub fn geometry(&self) -> &FrameGeometry {
+        &self.geometry
+    }
+    pub fn frame_id(&self) -> u64 {
+        self.header().frame_id
+    }
+    pub fn capture_time_ns(&self) -> u64 {
+        self.header().capture_time_ns
+    }
+    /// Left image bytes (rows of `row_stride` bytes).
+    pub fn left(&self) -> &[u8] {
+        &self.sample.payload()[..self.geometry.image_bytes()]
+    }
+    /// Right image bytes.
+    pub fn right(&self) -> &[u8] {
+        &self.sample.payload()[self.geometry.image_bytes()..]
+    }
+    /// Row `y` of the left image, `width * bpp` bytes (stride padding excluded).
+    pub fn left_row(&self, y: usize) -> &[u8] {
+        self.row(self.left(), y)
+    }
+    pub fn right_row(&self, y: usize) -> &[u8] {
+        self.row(self.right(), y)
+    }
+    fn row<'a>(&self, img: &'a [u8], y: usize) -> &'a [u8] {
+        let g = &self.geometry;
+        let start = y * g.row_stride as usize;
+        &img[start..start + g.width as usize * g.pixel_format.bytes_per_pixel()]
+    }
+}
+
+/// Subscribes to stereo frames: latest frame wins, drops and malformed headers counted.
+pub struct FrameSubscriber {
+    rx: Receiver<FrameHeader>,
+}
+
+impl FrameSubscriber {
+    /// Opens (or creates) the stereo-frame service under `names` with [`Qos::frames`]. The
+    /// subscriber may start before the camera and survives camera restarts.
+    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
+        Self::with_qos(node, names, &Qos::frames())
+    }
+
+    pub fn with_qos(node: &Node<ipc::Service>, names: &ServiceNames, qos: &Qos) -> Result<Self> {
+        Ok(Self {
+            rx: Receiver::new(node, &names.stereo, &names.stereo_event, qos)?,
+        })
+    }
+
+    /// Wake-up mode of [`Self::wait_latest`] (default [`WakeMode::Event`]).
+    pub fn set_wake_mode(&mut self, mode: WakeMode) {
+        self.rx.mode = mode;
+    }
+
+    /// Watchdog deadline: a wait that sees no valid frame for this long reports
+    /// [`Wait::Missing`] once per outage (default 1 s).
+    pub fn set_watchdog(&mut self, deadline: Duration) {
+        self.rx.watchdog = deadline;
+    }
+
+    pub fn stats(&self) -> ReceiveStats {
+        self.rx.stats()
+    }
+
+    /// Time since the last valid frame (or since creation).
+    pub fn since_last_frame(&self) -> Duration {
+        self.rx.since_last()
+    }
+
+    /// Cameras currently connected.
+    pub fn publisher_count(&self) -> usize {
+        self.rx.publisher_count()
+    }
+
+    /// Non-blocking: the newest valid frame queued now (older ones counted as superseded,
+    /// malformed ones rejected and logged).
+    pub fn receive_latest(&mut self) -> Result<Option<StereoFrame>> {
+        Ok(self
+            .rx
+            .receive_latest()?
+            .map(|(sample, geometry)| StereoFrame { sample, geometry }))
+    }
+
+    /// Waits up to `timeout` for the newest valid frame.
+    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<StereoFrame>> {
+        Ok(match self.rx.wait_latest(timeout)? {
+            Wait::Sample((sample, geometry)) => Wait::Sample(StereoFrame { sample, geometry }),
+            Wait::Timeout => Wait::Timeout,
+            Wait::Missing { since_last } => Wait::Missing { since_last },
+        })
+    }
+
+    /// Event loop on an iceoryx2 WaitSet with the watchdog as the listener's deadline; `f`
+    /// returns `false` to stop. See `Receiver::run_waitset`.
+    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
+    where
+        F: FnMut(Wait<StereoFrame>, &ReceiveStats) -> bool,
+    {
+        self.rx.run_waitset(fallback, |w, stats| {
+            let w = match w {
+                Wait::Sample((sample, geometry)) => Wait::Sample(StereoFrame { sample, geometry }),
+                Wait::Timeout => Wait::Timeout,
+                Wait::Missing { since_last } => Wait::Missing { since_last },
+            };
+            f(w, stats)
+        })
+    }
+}
+
+impl std::fmt::Debug for StereoFrame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StereoFrame")
+            .field("header", self.header())
+            .finish_non_exhaustive()
+    }
+}

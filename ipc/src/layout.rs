@@ -1,0 +1,410 @@
+//! Wire layouts shared by every process: the stereo-frame header, the disparity header, and the
+//! byte layout of both payloads. One definition, used by the camera, the runtime and the sinks.
+//!
+//! Both headers are `#[repr(C)]`, contain only fixed-size integers and floats (no padding holes:
+//! every field is 4 or 8 bytes wide and the 8-byte fields come first), and derive `ZeroCopySend`
+//! with a fixed `#[type_name]` so that separately built binaries agree on the type identity. The
+//! `magic` and `layout_version` fields are checked by the subscribers on every sample; a change
+//! of layout bumps [`LAYOUT_VERSION`] and the `v1` in the service names.
+//!
+//! # Stereo frame payload (`[u8]`)
+//! ```text
+//! offset 0                : left image,  height rows of row_stride bytes (row_stride >= width * bpp)
+//! offset image_bytes      : right image, same layout
+//! image_bytes = row_stride * height, payload length = 2 * image_bytes
+//! ```
+//! Pixels are interleaved 8-bit (`Rgb8`: R,G,B; `Gray8`: one byte). The payload starts on a
+//! [`PAYLOAD_ALIGNMENT`]-byte boundary.
+//!
+//! # Disparity payload (`[u8]`)
+//! With `n = width * height` and `align(x) = x rounded up to a multiple of 64`:
+//! ```text
+//! offset 0                      : disparity, n x u16 = IEEE half-float bits (half::f16), little endian,
+//!                                 left-view pixels, 0 = no value
+//! offset mask = align(2n)       : occlusion mask, n x u8, 1 = occluded or left-exclusive, 0 = visible
+//! offset depth = align(mask+n)  : only when flags has DISPARITY_HAS_DEPTH: n x f32 metres,
+//!                                 depth = focal_px * baseline_m / disparity, 0 = no value
+//! payload length = mask + n (no depth) or depth + 4n (with depth)
+//! ```
+//! The payload starts on a 64-byte boundary, so every section is aligned for its element type
+//! (and for SIMD loads). Consumers read the sections in place (see `DisparitySample`).
+
+use iceoryx2::prelude::*;
+
+/// `b"GSF1"` read as a little-endian u32: marks a stereo-frame header.
+pub const FRAME_MAGIC: u32 = u32::from_le_bytes(*b"GSF1");
+/// `b"GSD1"` read as a little-endian u32: marks a disparity header.
+pub const DISPARITY_MAGIC: u32 = u32::from_le_bytes(*b"GSD1");
+/// Version of both layouts in this file. Bump together with the `v1` in the service names.
+pub const LAYOUT_VERSION: u32 = 1;
+/// Alignment of every payload (bytes); sections inside the disparity payload are aligned to it.
+pub const PAYLOAD_ALIGNMENT: usize = 64;
+/// Number of per-stage timestamps a disparity header carries.
+pub const MAX_STAGE_STAMPS: usize = 8;
+
+/// Indices into [`DisparityHeader::stage_done_ns`] used by the runtime (a convention, not
+/// enforced; unused entries are 0).
+pub mod stage {
+    /// The frame was taken from the stereo-frame service.
+    pub const RECEIVED: usize = 0;
+    /// Preprocessing (conversion to the network's input) finished.
+    pub const PREPROCESSED: usize = 1;
+    /// The network's forward pass (up to the anytime stage used) finished.
+    pub const FORWARD: usize = 2;
+    /// Occlusion mask and GOAPP finished.
+    pub const POSTPROCESSED: usize = 3;
+    /// The disparity sample was handed to iceoryx2 (stamped by `DisparityPublisher`).
+    pub const PUBLISHED: usize = 4;
+}
+
+/// Flag in [`DisparityHeader::flags`]: the payload has the depth section.
+pub const DISPARITY_HAS_DEPTH: u32 = 1;
+/// Flag in [`DisparityHeader::flags`]: the occlusion mask section holds a computed mask (when
+/// clear, the mask section exists but is all zero).
+pub const DISPARITY_HAS_MASK: u32 = 2;
+
+/// Pixel formats of the stereo-frame payload.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum PixelFormat {
+    /// 8-bit interleaved R, G, B.
+    Rgb8 = 1,
+    /// 8-bit grey.
+    Gray8 = 2,
+}
+
+impl PixelFormat {
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelFormat::Rgb8 => 3,
+            PixelFormat::Gray8 => 1,
+        }
+    }
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            1 => Some(PixelFormat::Rgb8),
+            2 => Some(PixelFormat::Gray8),
+            _ => None,
+        }
+    }
+}
+
+/// User header of every stereo-frame sample. All times are CLOCK_MONOTONIC nanoseconds
+/// ([`crate::monotonic_ns`]), comparable across processes on one machine.
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gousm::StereoFrameHeader::v1")]
+pub struct FrameHeader {
+    /// [`FRAME_MAGIC`].
+    pub magic: u32,
+    /// [`LAYOUT_VERSION`].
+    pub layout_version: u32,
+    /// Consecutive per camera run, starting at the camera's start id (0 by default). Gaps seen by
+    /// a subscriber are frames it lost (latest frame wins).
+    pub frame_id: u64,
+    /// When the frame was captured (CLOCK_MONOTONIC ns).
+    pub capture_time_ns: u64,
+    /// Bytes of one image: `row_stride * height`. The payload holds `2 * image_bytes`.
+    pub image_bytes: u64,
+    pub width: u32,
+    pub height: u32,
+    /// [`PixelFormat`] as u32.
+    pub pixel_format: u32,
+    /// Bytes from one row to the next (`>= width * bytes_per_pixel`).
+    pub row_stride: u32,
+    /// Focal length in pixels (rectified pair).
+    pub focal_px: f32,
+    /// Stereo baseline in metres.
+    pub baseline_m: f32,
+    /// Principal point x (pixels).
+    pub cx: f32,
+    /// Principal point y (pixels).
+    pub cy: f32,
+}
+
+/// Frame geometry and intrinsics, the part of [`FrameHeader`] fixed per camera.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrameGeometry {
+    pub width: u32,
+    pub height: u32,
+    pub pixel_format: PixelFormat,
+    pub row_stride: u32,
+    pub focal_px: f32,
+    pub baseline_m: f32,
+    pub cx: f32,
+    pub cy: f32,
+}
+
+impl FrameGeometry {
+    /// RGB8, tightly packed rows, KITTI-like intrinsics (focal 721.5 px, baseline 0.54 m,
+    /// principal point at the image centre). Override the public fields as needed.
+    pub fn rgb(width: u32, height: u32) -> Self {
+        Self {
+            width,
+            height,
+            pixel_format: PixelFormat::Rgb8,
+            row_stride: width * 3,
+            focal_px: 721.5,
+            baseline_m: 0.54,
+            cx: width as f32 / 2.0,
+            cy: height as f32 / 2.0,
+        }
+    }
+
+    /// Bytes of one image (`row_stride * height`).
+    pub fn image_bytes(&self) -> usize {
+        self.row_stride as usize * self.height as usize
+    }
+
+    /// Bytes of the whole payload (left then right image).
+    pub fn payload_bytes(&self) -> usize {
+        2 * self.image_bytes()
+    }
+
+    /// A header with every field set from this geometry, frame id and capture time.
+    pub fn header(&self, frame_id: u64, capture_time_ns: u64) -> FrameHeader {
+        FrameHeader {
+            magic: FRAME_MAGIC,
+            layout_version: LAYOUT_VERSION,
+            frame_id,
+            capture_time_ns,
+            image_bytes: self.image_bytes() as u64,
+            width: self.width,
+            height: self.height,
+            pixel_format: self.pixel_format as u32,
+            row_stride: self.row_stride,
+            focal_px: self.focal_px,
+            baseline_m: self.baseline_m,
+            cx: self.cx,
+            cy: self.cy,
+        }
+    }
+
+    /// Checks the geometry itself (non-zero sizes, stride large enough).
+    pub fn check(&self) -> Result<(), Malformed> {
+        if self.width == 0 || self.height == 0 {
+            return Err(Malformed::Size(format!(
+                "zero-sized frame {}x{}",
+                self.width, self.height
+            )));
+        }
+        let min_stride = self.width as u64 * self.pixel_format.bytes_per_pixel() as u64;
+        if (self.row_stride as u64) < min_stride {
+            return Err(Malformed::Size(format!(
+                "row stride {} < width {} x {} bytes",
+                self.row_stride,
+                self.width,
+                self.pixel_format.bytes_per_pixel()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Why a received header was rejected.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum Malformed {
+    #[error("bad magic {0:#010x}")]
+    Magic(u32),
+    #[error("layout version {0}, expected {LAYOUT_VERSION}")]
+    Version(u32),
+    #[error("unknown pixel format {0}")]
+    PixelFormat(u32),
+    #[error("{0}")]
+    Size(String),
+}
+
+impl FrameHeader {
+    /// Checks magic, version, pixel format and that the sizes match a payload of `payload_len`
+    /// bytes. Returns the geometry on success.
+    pub fn validate(&self, payload_len: usize) -> Result<FrameGeometry, Malformed> {
+        if self.magic != FRAME_MAGIC {
+            return Err(Malformed::Magic(self.magic));
+        }
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(Malformed::Version(self.layout_version));
+        }
+        let pixel_format = PixelFormat::from_u32(self.pixel_format)
+            .ok_or(Malformed::PixelFormat(self.pixel_format))?;
+        let geometry = FrameGeometry {
+            width: self.width,
+            height: self.height,
+            pixel_format,
+            row_stride: self.row_stride,
+            focal_px: self.focal_px,
+            baseline_m: self.baseline_m,
+            cx: self.cx,
+            cy: self.cy,
+        };
+        geometry.check()?;
+        let image_bytes = self.row_stride as u64 * self.height as u64;
+        if self.image_bytes != image_bytes {
+            return Err(Malformed::Size(format!(
+                "image_bytes {} != row_stride {} x height {}",
+                self.image_bytes, self.row_stride, self.height
+            )));
+        }
+        if 2 * image_bytes != payload_len as u64 {
+            return Err(Malformed::Size(format!(
+                "payload {} bytes, header says 2 x {} ({}x{})",
+                payload_len, image_bytes, self.width, self.height
+            )));
+        }
+        Ok(geometry)
+    }
+}
+
+/// User header of every disparity sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("gousm::DisparityHeader::v1")]
+pub struct DisparityHeader {
+    /// [`DISPARITY_MAGIC`].
+    pub magic: u32,
+    /// [`LAYOUT_VERSION`].
+    pub layout_version: u32,
+    /// `frame_id` of the stereo frame this disparity was computed from.
+    pub source_frame_id: u64,
+    /// `capture_time_ns` of that frame (CLOCK_MONOTONIC ns).
+    pub capture_time_ns: u64,
+    /// CLOCK_MONOTONIC ns at which each processing stage finished (indices in [`stage`]);
+    /// 0 = not stamped.
+    pub stage_done_ns: [u64; MAX_STAGE_STAMPS],
+    /// Index of the anytime stage whose output this is (0: 1/8 ... 3: full resolution).
+    pub anytime_stage: u32,
+    pub width: u32,
+    pub height: u32,
+    /// Bit set of `DISPARITY_HAS_*`.
+    pub flags: u32,
+    pub focal_px: f32,
+    pub baseline_m: f32,
+}
+
+/// Byte offsets of the sections of a disparity payload (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DisparityLayout {
+    pub pixels: usize,
+    pub disparity_offset: usize,
+    pub mask_offset: usize,
+    pub depth_offset: Option<usize>,
+    pub payload_bytes: usize,
+}
+
+fn align_up(x: usize) -> usize {
+    x.div_ceil(PAYLOAD_ALIGNMENT) * PAYLOAD_ALIGNMENT
+}
+
+impl DisparityLayout {
+    pub fn new(width: u32, height: u32, with_depth: bool) -> Self {
+        let n = width as usize * height as usize;
+        let mask_offset = align_up(2 * n);
+        let (depth_offset, payload_bytes) = if with_depth {
+            let d = align_up(mask_offset + n);
+            (Some(d), d + 4 * n)
+        } else {
+            (None, mask_offset + n)
+        };
+        Self {
+            pixels: n,
+            disparity_offset: 0,
+            mask_offset,
+            depth_offset,
+            payload_bytes,
+        }
+    }
+}
+
+impl DisparityHeader {
+    /// Checks magic, version and that the sizes match a payload of `payload_len` bytes.
+    pub fn validate(&self, payload_len: usize) -> Result<DisparityLayout, Malformed> {
+        if self.magic != DISPARITY_MAGIC {
+            return Err(Malformed::Magic(self.magic));
+        }
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(Malformed::Version(self.layout_version));
+        }
+        if self.width == 0 || self.height == 0 {
+            return Err(Malformed::Size(format!(
+                "zero-sized disparity {}x{}",
+                self.width, self.height
+            )));
+        }
+        let layout = DisparityLayout::new(
+            self.width,
+            self.height,
+            self.flags & DISPARITY_HAS_DEPTH != 0,
+        );
+        if layout.payload_bytes != payload_len {
+            return Err(Malformed::Size(format!(
+                "payload {} bytes, header {}x{} (flags {:#x}) needs {}",
+                payload_len, self.width, self.height, self.flags, layout.payload_bytes
+            )));
+        }
+        Ok(layout)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_sizes_have_no_padding() {
+        // 4+4 + 8+8+8 + 4*4 + 4*4 = 64: every field accounted for, no padding.
+        assert_eq!(std::mem::size_of::<FrameHeader>(), 64);
+        // 4+4 + 8+8 + 8*8 + 4*4 + 4*2 = 112.
+        assert_eq!(std::mem::size_of::<DisparityHeader>(), 112);
+        assert_eq!(std::mem::align_of::<DisparityHeader>(), 8);
+    }
+
+    #[test]
+    fn disparity_layout_by_hand() {
+        // 10x3: n = 30; disparity 60 bytes -> mask at 64; mask ends 94 -> depth at 128, ends 248.
+        let l = DisparityLayout::new(10, 3, true);
+        assert_eq!(l.mask_offset, 64);
+        assert_eq!(l.depth_offset, Some(128));
+        assert_eq!(l.payload_bytes, 248);
+        let l = DisparityLayout::new(10, 3, false);
+        assert_eq!(l.payload_bytes, 94);
+        assert_eq!(l.depth_offset, None);
+    }
+
+    #[test]
+    fn frame_validation_rejects_each_fault() {
+        let g = FrameGeometry::rgb(8, 4);
+        let h = g.header(3, 10);
+        let n = g.payload_bytes();
+        assert_eq!(h.validate(n), Ok(g));
+        let mut b = h;
+        b.magic = 0;
+        assert!(matches!(b.validate(n), Err(Malformed::Magic(0))));
+        let mut b = h;
+        b.layout_version = 2;
+        assert!(matches!(b.validate(n), Err(Malformed::Version(2))));
+        let mut b = h;
+        b.width = 9;
+        assert!(matches!(b.validate(n), Err(Malformed::Size(_))));
+        let mut b = h;
+        b.pixel_format = 7;
+        assert!(matches!(b.validate(n), Err(Malformed::PixelFormat(7))));
+        assert!(matches!(h.validate(n - 1), Err(Malformed::Size(_))));
+        assert!(FrameHeader::default().validate(0).is_err());
+    }
+
+    #[test]
+    fn disparity_validation() {
+        let h = DisparityHeader {
+            magic: DISPARITY_MAGIC,
+            layout_version: LAYOUT_VERSION,
+            width: 10,
+            height: 3,
+            flags: DISPARITY_HAS_DEPTH,
+            ..Default::default()
+        };
+        assert!(h.validate(248).is_ok());
+        assert!(h.validate(94).is_err());
+        let mut b = h;
+        b.magic = FRAME_MAGIC;
+        assert!(b.validate(248).is_err());
+    }
+}
