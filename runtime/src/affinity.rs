@@ -1,0 +1,92 @@
+//! Pinning threads to cores (Linux `sched_setaffinity`), and the 2-core layouts.
+//!
+//! Threads inherit the affinity of the thread that creates them, so pinning the forward thread
+//! before its first candle call also places candle's worker pool (created lazily on first use).
+
+use serde::{Deserialize, Serialize};
+
+/// Where the pipeline's threads run on a 2-core machine.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+pub enum CoreLayout {
+    /// No pinning; candle gets 2 threads; the scheduler places everything.
+    Shared,
+    /// Forward (and candle's 2 workers) on cores 0-1; the light stages pinned to core 1.
+    LightOnCore1,
+    /// Forward with 1 candle thread pinned to core 0; the light stages on core 1.
+    Split,
+}
+
+impl CoreLayout {
+    /// Candle worker threads for this layout.
+    pub fn candle_threads(self) -> usize {
+        match self {
+            CoreLayout::Shared | CoreLayout::LightOnCore1 => 2,
+            CoreLayout::Split => 1,
+        }
+    }
+
+    pub fn forward_cpus(self) -> Option<&'static [usize]> {
+        match self {
+            CoreLayout::Shared => None,
+            CoreLayout::LightOnCore1 => Some(&[0, 1]),
+            CoreLayout::Split => Some(&[0]),
+        }
+    }
+
+    pub fn light_cpus(self) -> Option<&'static [usize]> {
+        match self {
+            CoreLayout::Shared => None,
+            CoreLayout::LightOnCore1 | CoreLayout::Split => Some(&[1]),
+        }
+    }
+
+    /// Sets candle's thread count through its environment variables. Call before any candle
+    /// operation and before other threads exist (the variables are read once, on first use).
+    ///
+    /// # Safety
+    /// No other thread may read or write the environment at the same time.
+    pub unsafe fn export_candle_threads(self) {
+        let n = self.candle_threads().to_string();
+        // SAFETY: the caller guarantees no concurrent environment access.
+        unsafe {
+            std::env::set_var("CANDLE_NUM_THREADS", &n);
+            std::env::set_var("RAYON_NUM_THREADS", &n);
+        }
+    }
+}
+
+/// The CPUs this process may run on, in order (read once, before any thread is pinned):
+/// "core 0" and "core 1" in the layouts are the first and second of these.
+pub fn allowed_cpus() -> &'static [usize] {
+    static CPUS: std::sync::OnceLock<Vec<usize>> = std::sync::OnceLock::new();
+    CPUS.get_or_init(|| {
+        // SAFETY: cpu_set_t is plain data; sched_getaffinity writes at most its size.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            if libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) != 0 {
+                return vec![0];
+            }
+            (0..libc::CPU_SETSIZE as usize)
+                .filter(|&c| libc::CPU_ISSET(c, &set))
+                .collect()
+        }
+    })
+}
+
+/// Pins the calling thread to the layout's cores `cores` (indices into [`allowed_cpus`];
+/// indices past the machine's CPUs are ignored). Returns false when nothing could be pinned
+/// (the kernel refused, or none of the cores exists); the thread then runs unpinned.
+pub fn pin_current_thread(cores: &[usize]) -> bool {
+    let cpus = allowed_cpus();
+    // SAFETY: cpu_set_t is plain data; CPU_ZERO/CPU_SET only write inside it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_ZERO(&mut set);
+        let mut any = false;
+        for &c in cores.iter().filter_map(|&i| cpus.get(i)) {
+            libc::CPU_SET(c, &mut set);
+            any = true;
+        }
+        any && libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    }
+}

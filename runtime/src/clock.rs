@@ -1,0 +1,58 @@
+//! One clock for every process on the machine: `CLOCK_MONOTONIC` in nanoseconds.
+//!
+//! Capture stamps written by the camera process and publish stamps written by `gousm run` are
+//! compared across processes, so they must come from the same system-wide monotonic clock
+//! (`std::time::Instant` is that clock on Linux, but its value is opaque).
+
+/// Nanoseconds of `CLOCK_MONOTONIC` (system-wide, not affected by wall-clock jumps).
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
+    }
+    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Microseconds from `from_ns` to `to_ns` (0 when `to_ns` is earlier).
+pub fn us_between(from_ns: u64, to_ns: u64) -> u64 {
+    to_ns.saturating_sub(from_ns) / 1000
+}
+
+/// Process CPU time (user + system) in seconds, all threads.
+pub fn process_cpu_seconds() -> f64 {
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `ru` is a valid, writable rusage.
+    unsafe {
+        libc::getrusage(libc::RUSAGE_SELF, &mut ru);
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(ru.ru_utime) + tv(ru.ru_stime)
+}
+
+/// Resident set size of this process in bytes (from /proc/self/statm), 0 when unreadable.
+pub fn rss_bytes() -> u64 {
+    rss_bytes_of_path("/proc/self/statm")
+}
+
+/// Resident set size of process `pid` in bytes, 0 when unreadable (gone, no permission).
+pub fn rss_bytes_of(pid: u32) -> u64 {
+    rss_bytes_of_path(&format!("/proc/{pid}/statm"))
+}
+
+fn rss_bytes_of_path(path: &str) -> u64 {
+    let Ok(s) = std::fs::read_to_string(path) else {
+        return 0;
+    };
+    let pages: u64 = s
+        .split_whitespace()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    // SAFETY: sysconf has no memory-safety preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    pages * page.max(0) as u64
+}

@@ -1,0 +1,285 @@
+//! Frame buffers that move between the pipeline's stages, and the per-pixel work on them.
+//!
+//! A [`FrameSlot`] holds every buffer one frame needs from receive to publish, sized at start for
+//! the stream's [`FrameFormat`]. Slots are created once (`Pipeline::start`), travel stage to stage
+//! by value (a `Box` moved through lock-free queues: one owner at a time, no locks, no copies of
+//! the buffers), and return to a free list after publishing. Nothing here allocates after `new`.
+
+use glam::{Vec2, Vec3};
+use half::f16;
+
+use crate::deadline::MAX_STAGES;
+
+/// Size of the stereo stream; fixed for one pipeline.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameFormat {
+    pub width: usize,
+    pub height: usize,
+}
+
+impl FrameFormat {
+    pub fn pixels(&self) -> usize {
+        self.width * self.height
+    }
+}
+
+/// Pinhole stereo rig of one frame: focal length in pixels, baseline in metres, principal point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StereoRig {
+    pub focal_px: f32,
+    pub baseline_m: f32,
+    pub principal: Vec2,
+}
+
+impl StereoRig {
+    /// Depth along the optical axis (m) of a pixel with disparity `d` (px); 0 for no value
+    /// (`d <= 0` or not finite), as in the disparity convention.
+    #[inline]
+    pub fn depth(&self, d: f32) -> f32 {
+        if d > 0.0 && d.is_finite() {
+            self.focal_px * self.baseline_m / d
+        } else {
+            0.0
+        }
+    }
+
+    /// Back-projects left pixel (u, v) with disparity `d` to camera coordinates (m):
+    /// x right, y down, z forward. `None` without a valid disparity.
+    pub fn point(&self, u: f32, v: f32, d: f32) -> Option<Vec3> {
+        let z = self.depth(d);
+        (z > 0.0).then(|| {
+            let uv = (Vec2::new(u, v) - self.principal) * (z / self.focal_px);
+            uv.extend(z)
+        })
+    }
+}
+
+/// Per-frame facts and stage stamps (all stamps `clock::now_ns`, 0 = not reached).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FrameMeta {
+    pub frame_id: u64,
+    /// Capture stamp from the camera (same monotonic clock across processes).
+    pub capture_ns: u64,
+    pub focal_px: f32,
+    pub baseline_m: f32,
+    pub t_receive_start: u64,
+    pub t_received: u64,
+    pub t_preprocessed: u64,
+    pub t_forward_start: u64,
+    pub t_forward_done: u64,
+    pub t_post_done: u64,
+    pub t_published: u64,
+    /// Anytime stage the forward pass stopped at.
+    pub stage: u8,
+    /// Size of that stage's raw output.
+    pub stage_width: u32,
+    pub stage_height: u32,
+}
+
+impl FrameMeta {
+    pub fn rig(&self, width: usize, height: usize) -> StereoRig {
+        StereoRig {
+            focal_px: self.focal_px,
+            baseline_m: self.baseline_m,
+            principal: Vec2::new(width as f32 * 0.5, height as f32 * 0.5),
+        }
+    }
+}
+
+/// Every buffer of one frame, preallocated for one [`FrameFormat`].
+#[derive(Debug)]
+pub struct FrameSlot {
+    pub format: FrameFormat,
+    pub meta: FrameMeta,
+    /// Received images, interleaved RGB8, `3 * width * height` each.
+    pub left_rgb: Vec<u8>,
+    pub right_rgb: Vec<u8>,
+    /// Network input, planar CHW f32 in [0, 1], `3 * width * height` each.
+    pub left: Vec<f32>,
+    pub right: Vec<f32>,
+    /// Raw output of the last stage run, `stage_width * stage_height` used (capacity: full size).
+    pub stage_disp: Vec<f32>,
+    /// Full-resolution disparity (px) after upsampling and GOAPP.
+    pub disparity: gousm_model::DisparityMap,
+    /// Occlusion mask of `disparity` before GOAPP (1 = occluded / left-exclusive).
+    pub mask: gousm_model::Mask,
+    /// Published forms: disparity as f16 bits, depth (m) as f32 (0 = no value).
+    pub disparity_f16: Vec<u16>,
+    pub depth: Vec<f32>,
+}
+
+impl FrameSlot {
+    pub fn new(format: FrameFormat) -> Self {
+        let n = format.pixels();
+        Self {
+            format,
+            meta: FrameMeta::default(),
+            left_rgb: vec![0; 3 * n],
+            right_rgb: vec![0; 3 * n],
+            left: vec![0.0; 3 * n],
+            right: vec![0.0; 3 * n],
+            stage_disp: vec![0.0; n],
+            disparity: gousm_model::Plane::new(format.width, format.height),
+            mask: gousm_model::Plane::new(format.width, format.height),
+            disparity_f16: vec![0; n],
+            depth: vec![0.0; n],
+        }
+    }
+
+    /// Interleaved RGB8 (HWC) to planar CHW f32 in [0, 1], both views.
+    pub fn preprocess(&mut self) {
+        rgb8_to_planar(&self.left_rgb, &mut self.left, self.format.pixels());
+        rgb8_to_planar(&self.right_rgb, &mut self.right, self.format.pixels());
+    }
+
+    /// Bilinear upsampling of `stage_disp` (stage size in `meta`) into `disparity`.
+    /// Values stay as they are: the network gives every stage in full-resolution pixels.
+    pub fn upsample(&mut self) {
+        let (sw, sh) = (
+            self.meta.stage_width as usize,
+            self.meta.stage_height as usize,
+        );
+        upsample_bilinear(
+            &self.stage_disp[..sw * sh],
+            sw,
+            sh,
+            &mut self.disparity.data,
+            self.format.width,
+            self.format.height,
+        );
+    }
+
+    /// Depth (m) and f16 disparity from `disparity` with this frame's focal length and baseline.
+    pub fn finish_outputs(&mut self) {
+        let rig = self.meta.rig(self.format.width, self.format.height);
+        for ((d, z), h) in self
+            .disparity
+            .data
+            .iter()
+            .zip(self.depth.iter_mut())
+            .zip(self.disparity_f16.iter_mut())
+        {
+            *z = rig.depth(*d);
+            *h = f16::from_f32(*d).to_bits();
+        }
+    }
+}
+
+/// Interleaved RGB8 (`3 * n`) to planar f32 (`3 * n`), scaled to [0, 1].
+pub fn rgb8_to_planar(src: &[u8], dst: &mut [f32], n: usize) {
+    let (r, gb) = dst[..3 * n].split_at_mut(n);
+    let (g, b) = gb.split_at_mut(n);
+    const S: f32 = 1.0 / 255.0;
+    for (i, px) in src[..3 * n].chunks_exact(3).enumerate() {
+        r[i] = px[0] as f32 * S;
+        g[i] = px[1] as f32 * S;
+        b[i] = px[2] as f32 * S;
+    }
+}
+
+/// Bilinear resize, half-pixel centres (`align_corners = false`), edges clamped.
+pub fn upsample_bilinear(src: &[f32], sw: usize, sh: usize, dst: &mut [f32], w: usize, h: usize) {
+    if sw == w && sh == h {
+        dst[..w * h].copy_from_slice(&src[..w * h]);
+        return;
+    }
+    let sx = sw as f32 / w as f32;
+    let sy = sh as f32 / h as f32;
+    for y in 0..h {
+        let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
+        let y0 = (fy as usize).min(sh - 1);
+        let y1 = (y0 + 1).min(sh - 1);
+        let wy = fy - y0 as f32;
+        let (r0, r1) = (&src[y0 * sw..(y0 + 1) * sw], &src[y1 * sw..(y1 + 1) * sw]);
+        let out = &mut dst[y * w..(y + 1) * w];
+        for (x, o) in out.iter_mut().enumerate() {
+            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
+            let x0 = (fx as usize).min(sw - 1);
+            let x1 = (x0 + 1).min(sw - 1);
+            let wx = fx - x0 as f32;
+            let top = r0[x0] + (r0[x1] - r0[x0]) * wx;
+            let bot = r1[x0] + (r1[x1] - r1[x0]) * wx;
+            *o = top + (bot - top) * wy;
+        }
+    }
+}
+
+/// Size of anytime stage `stage`'s output for a `w x h` input: ceil(w / 2^(3 - stage)).
+pub fn stage_size(stage: usize, w: usize, h: usize) -> (usize, usize) {
+    let f = 1usize << (MAX_STAGES - 1 - stage.min(MAX_STAGES - 1));
+    (w.div_ceil(f), h.div_ceil(f))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn planar_conversion_by_hand() {
+        let src = [0u8, 255, 51, 255, 0, 102];
+        let mut dst = [9.0f32; 6];
+        rgb8_to_planar(&src, &mut dst, 2);
+        let want = [0.0, 1.0, 1.0, 0.0, 0.2, 0.4];
+        assert!(
+            dst.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{dst:?}"
+        );
+    }
+
+    #[test]
+    fn upsample_constant_and_linear_ramp() {
+        let src = [3.0f32; 6];
+        let mut dst = [0.0f32; 24];
+        upsample_bilinear(&src, 3, 2, &mut dst, 6, 4);
+        assert!(dst.iter().all(|&v| (v - 3.0).abs() < 1e-6));
+        // A ramp 0, 2 along x, doubled: half-pixel centres give 0, 0.5, 1.5, 2.
+        let src = [0.0f32, 2.0];
+        let mut dst = [0.0f32; 4];
+        upsample_bilinear(&src, 2, 1, &mut dst, 4, 1);
+        assert_eq!(dst, [0.0, 0.5, 1.5, 2.0]);
+    }
+
+    #[test]
+    fn upsample_identity_copies() {
+        let src: Vec<f32> = (0..12).map(|v| v as f32).collect();
+        let mut dst = vec![0.0; 12];
+        upsample_bilinear(&src, 4, 3, &mut dst, 4, 3);
+        assert_eq!(src, dst);
+    }
+
+    #[test]
+    fn depth_and_backprojection() {
+        let rig = StereoRig {
+            focal_px: 720.0,
+            baseline_m: 0.54,
+            principal: Vec2::new(620.0, 187.0),
+        };
+        assert!((rig.depth(38.88) - 10.0).abs() < 1e-4);
+        assert_eq!(rig.depth(0.0), 0.0);
+        assert_eq!(rig.depth(f32::NAN), 0.0);
+        let p = rig.point(620.0 + 72.0, 187.0, 38.88).unwrap();
+        assert!((p - Vec3::new(1.0, 0.0, 10.0)).length() < 1e-3);
+        assert!(rig.point(0.0, 0.0, -1.0).is_none());
+    }
+
+    #[test]
+    fn stage_sizes() {
+        assert_eq!(stage_size(0, 1248, 384), (156, 48));
+        assert_eq!(stage_size(3, 1248, 384), (1248, 384));
+        assert_eq!(stage_size(1, 1242, 375), (311, 94));
+    }
+
+    #[test]
+    fn outputs_from_disparity() {
+        let mut s = FrameSlot::new(FrameFormat {
+            width: 2,
+            height: 1,
+        });
+        s.meta.focal_px = 100.0;
+        s.meta.baseline_m = 0.5;
+        s.disparity.data = vec![10.0, 0.0];
+        s.finish_outputs();
+        assert_eq!(s.depth, vec![5.0, 0.0]);
+        assert_eq!(f16::from_bits(s.disparity_f16[0]).to_f32(), 10.0);
+    }
+}

@@ -1,0 +1,182 @@
+//! The pipeline end to end in one process: stub model, in-process camera, recording sink.
+//! Checks that every frame is published or counted as dropped, that outputs belong to their
+//! frame, that lower stages are upsampled, and the error paths (size, watchdog).
+
+use std::time::Duration;
+
+use gousm_runtime::RuntimeError;
+use gousm_runtime::frame::FrameFormat;
+use gousm_runtime::inproc::{PacedSource, RecordingSink};
+use gousm_runtime::model::StubModel;
+use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::post::NoRefine;
+
+const F: FrameFormat = FrameFormat {
+    width: 64,
+    height: 32,
+};
+
+fn cfg() -> PipelineConfig {
+    let mut c = PipelineConfig::new(F);
+    c.poll = Duration::from_millis(5);
+    c.stats_ring = 1024;
+    c.calib_reps = 1;
+    c
+}
+
+fn wait_for(p: &Pipeline, frames: u64) {
+    for _ in 0..20_000 {
+        let c = p.counters();
+        if c.accounted() >= frames || p.stopping() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+#[test]
+fn every_frame_published_or_dropped_and_outputs_match_their_frame() {
+    let n = 40;
+    let sink = RecordingSink::new(1000, (40, 10));
+    let log = sink.log.clone();
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let p = Pipeline::start(
+        cfg(),
+        Box::new(StubModel::default()),
+        Box::new(NoRefine),
+        source,
+        sink_f,
+    )
+    .unwrap();
+    wait_for(&p, n);
+    let r = p.stop();
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let c = r.counters;
+    assert_eq!(c.received, n);
+    assert_eq!(c.accounted(), n, "{c:?}");
+    assert_eq!(c.lost_upstream, 0);
+    let log = log.lock().unwrap();
+    assert_eq!(log.len() as u64, c.published);
+    assert!(c.published > 0);
+    let mut prev = None;
+    for p in log.iter() {
+        // the stub's disparity encodes the frame id; f16 keeps 1 + k/8 exactly
+        let want = StubModel::disparity_for((p.frame_id % 256) as u8);
+        assert_eq!(p.disparity, want, "frame {}", p.frame_id);
+        assert_eq!(p.stage, 3);
+        assert!((p.depth - 720.0 * 0.54 / want).abs() < 1e-3);
+        assert!(
+            prev.is_none_or(|q| p.frame_id > q),
+            "published out of order"
+        );
+        prev = Some(p.frame_id);
+    }
+    assert_eq!(r.stats.end_to_end.count(), c.published);
+}
+
+#[test]
+fn lower_stage_is_upsampled_to_full_resolution() {
+    let n = 10;
+    let sink = RecordingSink::new(100, (63, 31));
+    let log = sink.log.clone();
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let mut c = cfg();
+    c.max_stage = 0;
+    let p = Pipeline::start(
+        c,
+        Box::new(StubModel::default()),
+        Box::new(NoRefine),
+        source,
+        sink_f,
+    )
+    .unwrap();
+    wait_for(&p, n);
+    let r = p.stop();
+    assert!(r.error.is_none(), "{:?}", r.error);
+    assert_eq!(r.counters.per_stage[0], r.counters.published);
+    for p in log.lock().unwrap().iter() {
+        assert_eq!(p.stage, 0);
+        // the last pixel of the full-resolution output exists and carries the stage-0 value
+        assert_eq!(
+            p.disparity,
+            StubModel::disparity_for((p.frame_id % 256) as u8)
+        );
+    }
+}
+
+#[test]
+fn deadline_that_nothing_meets_drops_every_frame() {
+    let n = 12;
+    let sink = RecordingSink::new(100, (0, 0));
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let mut c = cfg();
+    c.budget = Some(Duration::from_micros(1)); // a 1 us budget: not even stage 0 fits
+    let model = StubModel {
+        spin_us: [200, 400, 800, 1600],
+        min_size: 0,
+    };
+    let p = Pipeline::start(c, Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
+    wait_for(&p, n);
+    let r = p.stop();
+    let c = r.counters;
+    assert_eq!(c.published, 0);
+    assert_eq!(c.received, n);
+    assert_eq!(c.dropped_deadline + c.dropped_superseded, n, "{c:?}");
+}
+
+#[test]
+fn frame_size_the_model_cannot_take_is_a_clear_error() {
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(1))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(gousm_runtime::inproc::NullSink) as _));
+    let model = StubModel {
+        spin_us: [0; 4],
+        min_size: 100,
+    };
+    let e = Pipeline::start(cfg(), Box::new(model), Box::new(NoRefine), source, sink_f)
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            e,
+            RuntimeError::FrameSize {
+                width: 64,
+                height: 32,
+                ..
+            }
+        ),
+        "{e}"
+    );
+    assert!(e.to_string().contains("64x32"), "{e}");
+}
+
+#[test]
+fn watchdog_reports_no_camera() {
+    // a source that never delivers
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(0))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(gousm_runtime::inproc::NullSink) as _));
+    let mut c = cfg();
+    c.camera_timeout = Some(Duration::from_millis(50));
+    let p = Pipeline::start(
+        c,
+        Box::new(StubModel::default()),
+        Box::new(NoRefine),
+        source,
+        sink_f,
+    )
+    .unwrap();
+    while !p.stopping() {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let r = p.stop();
+    let e = r.error.unwrap();
+    assert!(e.contains("no camera"), "{e}");
+    assert_eq!(r.counters.received, 0);
+}
