@@ -1,2 +1,67 @@
-//! Occlusion mask and GOAPP at 1242x375, one thread (in progress).
-fn main() {}
+//! Occlusion mask (Sec 3.1) and GOAPP (Alg 2) at 1242x375 on one thread.
+//!
+//! `cargo bench -p gousm-benches --bench geometry`. GOAPP is run on two masks of very different
+//! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times.
+
+use criterion::{Criterion, black_box, criterion_group, criterion_main};
+use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
+use gousm_model::occlusion::{OcclusionDetector, OcclusionParams};
+use gousm_model::rng::Rng;
+use gousm_model::{DisparityMap, Mask};
+
+const W: usize = 1242;
+const H: usize = 375;
+
+/// A driving-like disparity: ground rising towards the bottom, boxes and poles in front.
+fn disparity() -> DisparityMap {
+    let mut rng = Rng::new(1);
+    let mut d = DisparityMap::new(W, H);
+    for y in 0..H {
+        let ground = 1.0 + 90.0 * (y as f32 / H as f32).powi(2);
+        d.row_mut(y).fill(ground);
+    }
+    for _ in 0..40 {
+        let (x0, w) = (rng.below(W - 60), 3 + rng.below(60));
+        let (y0, h) = (rng.below(H / 2), 20 + rng.below(H / 2));
+        let v = rng.range(5.0, 120.0);
+        for y in y0..(y0 + h).min(H) {
+            for x in x0..x0 + w {
+                d.set(x, y, d.get(x, y).max(v));
+            }
+        }
+    }
+    d
+}
+
+fn bench(c: &mut Criterion) {
+    let disp = disparity();
+    let mut mask = Mask::new(W, H);
+    let mut det = OcclusionDetector::new(W, OcclusionParams::default());
+    c.bench_function("occlusion_mask 1242x375", |b| {
+        b.iter(|| det.detect(black_box(&disp), &mut mask))
+    });
+    let mut g = Goapp::new(W, DEFAULT_NEIGHBOURS);
+    let mut work = disp.clone();
+    let empty = Mask::new(W, H);
+    let mut rng = Rng::new(2);
+    let dense =
+        Mask::from_vec(W, H, (0..W * H).map(|_| u8::from(rng.bool(0.4))).collect()).expect("size");
+    for (name, m) in [("no occlusion", &empty), ("40 % occluded", &dense)] {
+        c.bench_function(&format!("goapp 1242x375 {name}"), |b| {
+            b.iter(|| {
+                work.data.copy_from_slice(&disp.data);
+                g.apply(black_box(&mut work), m)
+            })
+        });
+    }
+    c.bench_function("copy only 1242x375 (subtract from goapp)", |b| {
+        b.iter(|| work.data.copy_from_slice(black_box(&disp.data)))
+    });
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(50).measurement_time(std::time::Duration::from_secs(3));
+    targets = bench
+}
+criterion_main!(benches);
