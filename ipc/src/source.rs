@@ -1,1 +1,205 @@
-//! Camera sources (in progress).
+//! Camera sources for `gousm-camera`: the synthetic drive, a folder of stereo PNGs or a KITTI raw
+//! drive (decoded ahead on a loader thread), and a test pattern generated in place.
+//!
+//! The loader thread decodes (or renders) into recycled RGB8 buffers and hands them over a
+//! bounded queue; the publishing thread copies each pair once, into the loaned shared-memory
+//! sample. Decoding therefore never holds up the publishing clock (a frame that is not ready
+//! at its tick is published late and counted).
+
+use std::path::PathBuf;
+use std::thread::JoinHandle;
+
+use crossbeam::channel::{Receiver, Sender, bounded};
+use gousm_model::io::datasets::StereoPairPaths;
+use gousm_model::synth::{Drive, SynthConfig};
+
+/// One decoded stereo pair, RGB8, tightly packed rows.
+#[derive(Clone, Debug, Default)]
+pub struct StereoImages {
+    /// Index in the source sequence.
+    pub index: u64,
+    pub width: u32,
+    pub height: u32,
+    pub left: Vec<u8>,
+    pub right: Vec<u8>,
+    /// Intrinsics when the source knows them (synthetic drive).
+    pub focal_px: Option<f32>,
+    pub baseline_m: Option<f32>,
+}
+
+/// What the loader thread produces.
+#[derive(Clone, Debug)]
+pub enum SourceKind {
+    /// `gousm_model::synth::Drive` with this config and seed (endless).
+    Synthetic { config: SynthConfig, seed: u64 },
+    /// Stereo pairs from files; each is centre-cropped to `width x height` (`None`: the first
+    /// image's size, later images must match).
+    Pairs {
+        pairs: Vec<StereoPairPaths>,
+        size: Option<(u32, u32)>,
+        repeat: bool,
+    },
+}
+
+/// Fills a deterministic test pattern for frame `frame_id` (tests recompute it to check content).
+pub fn pattern_fill(seed: u64, frame_id: u64, left: &mut [u8], right: &mut [u8]) {
+    let k = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ frame_id.wrapping_mul(0xD6E8_FEB8_6659_FD93);
+    let a = (k >> 7) as u8 | 1;
+    let b = (k >> 23) as u8;
+    for (i, p) in left.iter_mut().enumerate() {
+        *p = (i as u8).wrapping_mul(a).wrapping_add(b);
+    }
+    for (i, p) in right.iter_mut().enumerate() {
+        *p = (i as u8).wrapping_mul(a).wrapping_add(b ^ 0x5a);
+    }
+}
+
+/// Centre-crops `img` to `w x h` into `out` (RGB8); `None` if the image is smaller.
+fn crop_into(img: &image::RgbImage, w: u32, h: u32, out: &mut Vec<u8>) -> Option<()> {
+    let (iw, ih) = img.dimensions();
+    if iw < w || ih < h {
+        return None;
+    }
+    let (x0, y0) = ((iw - w) / 2, (ih - h) / 2);
+    out.clear();
+    let raw = img.as_raw();
+    for y in y0..y0 + h {
+        let start = (y as usize * iw as usize + x0 as usize) * 3;
+        out.extend_from_slice(&raw[start..start + w as usize * 3]);
+    }
+    Some(())
+}
+
+fn load_pair(
+    p: &StereoPairPaths,
+    size: &mut Option<(u32, u32)>,
+    buf: &mut StereoImages,
+) -> Result<(), String> {
+    let left = gousm_model::io::read_rgb(&p.left).map_err(|e| e.to_string())?;
+    let right = gousm_model::io::read_rgb(&p.right).map_err(|e| e.to_string())?;
+    let (w, h) = *size.get_or_insert(left.dimensions());
+    for (img, path, out) in [
+        (&left, &p.left, &mut buf.left),
+        (&right, &p.right, &mut buf.right),
+    ] {
+        crop_into(img, w, h, out).ok_or_else(|| {
+            format!(
+                "{}: image is {}x{}, smaller than the stream's {w}x{h}",
+                path.display(),
+                img.width(),
+                img.height()
+            )
+        })?;
+    }
+    buf.width = w;
+    buf.height = h;
+    Ok(())
+}
+
+/// A loader thread reading ahead `depth` pairs.
+pub struct Loader {
+    rx: Receiver<Result<StereoImages, String>>,
+    recycle: Sender<StereoImages>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Loader {
+    /// Starts the thread. `start` skips that many source frames.
+    pub fn spawn(kind: SourceKind, start: u64, depth: usize) -> Self {
+        let depth = depth.max(1);
+        let (tx, rx) = bounded::<Result<StereoImages, String>>(depth);
+        let (recycle, spare) = bounded::<StereoImages>(depth + 2);
+        let handle = std::thread::Builder::new()
+            .name("gousm-camera-loader".into())
+            .spawn(move || {
+                let drive = match &kind {
+                    SourceKind::Synthetic { config, seed } => {
+                        Some(Drive::new(config.clone(), *seed))
+                    }
+                    SourceKind::Pairs { .. } => None,
+                };
+                // Files: the first image fixes the stream's size unless one was given.
+                let mut stream_size = match &kind {
+                    SourceKind::Pairs { size, .. } => *size,
+                    SourceKind::Synthetic { .. } => None,
+                };
+                let mut index = start;
+                loop {
+                    let mut buf = spare.try_recv().unwrap_or_default();
+                    buf.index = index;
+                    let item = match (&kind, &drive) {
+                        (_, Some(drive)) => {
+                            let s = drive.frame(index);
+                            buf.width = s.left.width();
+                            buf.height = s.left.height();
+                            buf.left.clear();
+                            buf.left.extend_from_slice(s.left.as_raw());
+                            buf.right.clear();
+                            buf.right.extend_from_slice(s.right.as_raw());
+                            buf.focal_px = Some(s.focal_px);
+                            buf.baseline_m = Some(s.baseline_m);
+                            Ok(buf)
+                        }
+                        (SourceKind::Pairs { pairs, repeat, .. }, None) => {
+                            let n = pairs.len() as u64;
+                            if n == 0 || (!repeat && index >= n) {
+                                return; // end of the sequence: closing the channel says so
+                            }
+                            load_pair(&pairs[(index % n) as usize], &mut stream_size, &mut buf)
+                                .map(|()| buf)
+                        }
+                        (SourceKind::Synthetic { .. }, None) => return,
+                    };
+                    let failed = item.is_err();
+                    if tx.send(item).is_err() || failed {
+                        return;
+                    }
+                    index += 1;
+                }
+            })
+            .ok();
+        Self {
+            rx,
+            recycle,
+            handle,
+        }
+    }
+
+    /// The next pair, blocking; `None` at the end of a finite source.
+    pub fn next(&self) -> Option<Result<StereoImages, String>> {
+        self.rx.recv().ok()
+    }
+
+    /// Whether the next pair is already decoded.
+    pub fn ready(&self) -> bool {
+        !self.rx.is_empty()
+    }
+
+    /// Gives a buffer back for reuse.
+    pub fn recycle(&self, buf: StereoImages) {
+        let _ = self.recycle.try_send(buf);
+    }
+}
+
+impl Drop for Loader {
+    fn drop(&mut self) {
+        // Unblock the thread (its send fails once the receiver is gone) and let it finish.
+        let (_, dead_rx) = bounded(0);
+        self.rx = dead_rx;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Paths of the pairs in `dir`: a KITTI raw drive (`image_02/data`), a KITTI training folder or
+/// a plain `left/` + `right/` folder.
+pub fn pairs_in(dir: &std::path::Path) -> Result<Vec<StereoPairPaths>, String> {
+    gousm_model::io::datasets::detect(dir).map_err(|e| e.to_string())
+}
+
+/// `PathBuf` helper for the CLI.
+pub fn is_dir(p: &str) -> Option<PathBuf> {
+    let p = PathBuf::from(p);
+    p.is_dir().then_some(p)
+}

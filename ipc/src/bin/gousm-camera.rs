@@ -1,4 +1,277 @@
-//! `gousm-camera` (in progress).
-fn main() -> anyhow::Result<()> {
-    anyhow::bail!("gousm-camera is not implemented yet")
+//! `gousm-camera`: publishes stereo frames on the iceoryx2 stereo-frame service at a steady rate,
+//! stamping each with its capture time (CLOCK_MONOTONIC). Sources: the synthetic drive
+//! (`gousm_model::synth::Drive`), a folder of left/right PNGs, a KITTI raw drive or KITTI
+//! training folder, or a cheap test pattern. File and synthetic frames are decoded/rendered ahead
+//! on a loader thread and copied once into the loaned shared-memory sample; the pattern is
+//! written in place.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use gousm_ipc::source::{Loader, SourceKind, StereoImages, pairs_in, pattern_fill};
+use gousm_ipc::{FrameGeometry, FrameHeader, FramePublisher, ServiceNames, checksum, create_node};
+use gousm_model::synth::SynthConfig;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "gousm-camera",
+    about = "Publish stereo frames (zero-copy, iceoryx2) at a steady rate",
+    long_about = "Publishes stereo frames on the service {prefix}/gousm/v1/stereo at a steady rate.\n\
+                  SOURCE is `synthetic` (the synthetic drive), `pattern` (a cheap deterministic test \
+                  pattern), or a folder: a KITTI raw drive (image_02/data, image_03/data), a KITTI \
+                  training folder, or left/ + right/ PNGs."
+)]
+struct Args {
+    /// synthetic | pattern | DIR (KITTI raw drive, KITTI training, or left/ + right/ PNGs).
+    #[arg(long)]
+    source: String,
+    /// Frames per second (0 = as fast as possible).
+    #[arg(long, default_value_t = 10.0)]
+    rate: f64,
+    /// Stop after N frames (0 = until the source ends, or forever for synthetic/pattern).
+    #[arg(long, default_value_t = 0)]
+    frames: u64,
+    /// Prefix of the service names (use a unique one per test or deployment).
+    #[arg(long, default_value = "")]
+    service_prefix: String,
+    /// Frame width (synthetic/pattern: rendered size; folders: centre crop).
+    #[arg(long)]
+    width: Option<u32>,
+    /// Frame height (see --width).
+    #[arg(long)]
+    height: Option<u32>,
+    /// Seed of the synthetic world or the test pattern.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Focal length in pixels for folder sources (synthetic knows its own).
+    #[arg(long, default_value_t = 721.5)]
+    focal: f32,
+    /// Baseline in metres for folder sources.
+    #[arg(long, default_value_t = 0.54)]
+    baseline: f32,
+    /// Repeat a folder source from the start when it ends.
+    #[arg(long = "loop")]
+    repeat: bool,
+    /// Pairs decoded ahead by the loader thread.
+    #[arg(long, default_value_t = 4)]
+    preload: usize,
+    /// First frame id (a restarted camera may continue its numbering).
+    #[arg(long, default_value_t = 0)]
+    start_id: u64,
+    /// Before publishing, wait until this many subscribers are connected (at most --wait-timeout-s).
+    #[arg(long, default_value_t = 0)]
+    wait_subscribers: usize,
+    #[arg(long, default_value_t = 10.0)]
+    wait_timeout_s: f64,
+    /// TEST ONLY: frames with id % K == 1 get a malformed header (cycling bad magic, bad
+    /// version, width not matching the payload).
+    #[arg(long, default_value_t = 0)]
+    corrupt_every: u64,
+    /// Print one line per frame: `sent id=ID left=CHECKSUM right=CHECKSUM corrupt=0|1`.
+    #[arg(long)]
+    print_checksums: bool,
+}
+
+fn corrupt(h: &mut FrameHeader, k: u64) {
+    match k % 3 {
+        0 => h.magic ^= 0xffff,
+        1 => h.layout_version += 1,
+        _ => h.width += 1,
+    }
+}
+
+fn main() {
+    if let Err(e) = run(Args::parse()) {
+        eprintln!("gousm-camera: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(a: Args) -> anyhow::Result<()> {
+    if !(a.rate >= 0.0 && a.rate.is_finite()) {
+        bail!("--rate {}: must be a finite number >= 0", a.rate);
+    }
+    if a.width == Some(0) || a.height == Some(0) {
+        bail!("--width/--height must be positive");
+    }
+    let names = ServiceNames::new(&a.service_prefix)
+        .with_context(|| format!("--service-prefix {:?}", a.service_prefix))?;
+
+    // The source: pattern is generated in place; everything else comes from the loader thread.
+    let pattern = a.source == "pattern";
+    let loader = if pattern {
+        None
+    } else if a.source == "synthetic" {
+        let mut config = SynthConfig::default();
+        if let Some(w) = a.width {
+            config.width = w as usize;
+        }
+        if let Some(h) = a.height {
+            config.height = h as usize;
+        }
+        config
+            .validate()
+            .with_context(|| format!("synthetic source {}x{}", config.width, config.height))?;
+        Some(Loader::spawn(
+            SourceKind::Synthetic {
+                config,
+                seed: a.seed,
+            },
+            a.start_id,
+            a.preload,
+        ))
+    } else {
+        let dir = std::path::Path::new(&a.source);
+        if !dir.is_dir() {
+            bail!(
+                "--source {}: not `synthetic`, `pattern` or an existing folder",
+                a.source
+            );
+        }
+        let pairs = pairs_in(dir).map_err(anyhow::Error::msg)?;
+        let size = match (a.width, a.height) {
+            (Some(w), Some(h)) => Some((w, h)),
+            (None, None) => None,
+            _ => bail!("give both --width and --height, or neither"),
+        };
+        eprintln!(
+            "gousm-camera: {} stereo pairs in {}",
+            pairs.len(),
+            dir.display()
+        );
+        Some(Loader::spawn(
+            SourceKind::Pairs {
+                pairs,
+                size,
+                repeat: a.repeat,
+            },
+            0,
+            a.preload,
+        ))
+    };
+
+    // The first pair fixes the geometry.
+    let mut pending: Option<StereoImages> = None;
+    let geometry = match &loader {
+        None => FrameGeometry::rgb(a.width.unwrap_or(640), a.height.unwrap_or(192)),
+        Some(l) => {
+            let first = match l.next() {
+                Some(r) => r.map_err(anyhow::Error::msg)?,
+                None => bail!("--source {}: no frames", a.source),
+            };
+            let mut g = FrameGeometry::rgb(first.width, first.height);
+            g.focal_px = first.focal_px.unwrap_or(a.focal);
+            g.baseline_m = first.baseline_m.unwrap_or(a.baseline);
+            pending = Some(first);
+            g
+        }
+    };
+
+    let (node, cleaned) = create_node("gousm-camera")?;
+    if cleaned > 0 {
+        eprintln!("gousm-camera: cleaned {cleaned} stale node(s)");
+    }
+    let mut publisher = FramePublisher::new(&node, &names, geometry)?;
+    publisher.set_next_frame_id(a.start_id);
+    eprintln!(
+        "gousm-camera: publishing {}x{} on {} ({} bytes per frame)",
+        geometry.width,
+        geometry.height,
+        names.stereo.as_str(),
+        geometry.payload_bytes()
+    );
+
+    if a.wait_subscribers > 0 {
+        let t = Instant::now();
+        while publisher.subscriber_count() < a.wait_subscribers {
+            if t.elapsed().as_secs_f64() > a.wait_timeout_s {
+                bail!(
+                    "only {} of {} subscribers after {} s (--wait-subscribers)",
+                    publisher.subscriber_count(),
+                    a.wait_subscribers,
+                    a.wait_timeout_s
+                );
+            }
+            if node.wait(Duration::from_millis(5)).is_err() {
+                return Ok(());
+            }
+        }
+    }
+
+    let period = (a.rate > 0.0).then(|| Duration::from_secs_f64(1.0 / a.rate));
+    let start = Instant::now();
+    let mut next_tick = start;
+    let (mut published, mut late, mut corrupted) = (0u64, 0u64, 0u64);
+    loop {
+        if a.frames > 0 && published >= a.frames {
+            break;
+        }
+        // The pair for this tick (decoded ahead; waiting here means the loader is behind).
+        let images = match &loader {
+            None => None,
+            Some(l) => match pending.take() {
+                Some(p) => Some(p),
+                None => {
+                    if !l.ready() && published > 0 {
+                        late += 1;
+                    }
+                    match l.next() {
+                        Some(r) => Some(r.map_err(anyhow::Error::msg)?),
+                        None => break, // end of a finite source
+                    }
+                }
+            },
+        };
+        if let Some(p) = period {
+            let now = Instant::now();
+            if next_tick > now {
+                if node.wait(next_tick - now).is_err() {
+                    break; // SIGINT / SIGTERM
+                }
+            } else if now - next_tick > p {
+                next_tick = now; // far behind: restart the schedule instead of bursting
+            }
+            next_tick += p;
+        }
+        let id = publisher.next_frame_id();
+        let bad = a.corrupt_every > 0 && id % a.corrupt_every == 1;
+        let mut sums = (0, 0);
+        publisher.publish_with(|h, left, right| {
+            match &images {
+                None => pattern_fill(a.seed, h.frame_id, left, right),
+                Some(img) => {
+                    left.copy_from_slice(&img.left);
+                    right.copy_from_slice(&img.right);
+                }
+            }
+            if a.print_checksums {
+                sums = (checksum(left), checksum(right));
+            }
+            if bad {
+                corrupt(h, id / a.corrupt_every);
+            }
+        })?;
+        if let (Some(l), Some(img)) = (&loader, images) {
+            l.recycle(img);
+        }
+        published += 1;
+        corrupted += bad as u64;
+        if a.print_checksums {
+            println!(
+                "sent id={id} left={:016x} right={:016x} corrupt={}",
+                sums.0, sums.1, bad as u8
+            );
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "camera published={published} late={late} corrupted={corrupted} seconds={secs:.3} rate_hz={:.1}",
+        if secs > 0.0 {
+            published as f64 / secs
+        } else {
+            0.0
+        }
+    );
+    Ok(())
 }

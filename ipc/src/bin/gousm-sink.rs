@@ -1,4 +1,203 @@
-//! `gousm-sink` (in progress).
-fn main() -> anyhow::Result<()> {
-    anyhow::bail!("gousm-sink is not implemented yet")
+//! `gousm-sink`: subscribes to the disparity service, prints per-frame latency (capture time to
+//! receipt, both CLOCK_MONOTONIC), drops and a p50/p99/max summary, and can save colourised
+//! disparity PNGs (`gousm_model::io::write_color_png`).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use gousm_ipc::stats::summarize;
+use gousm_ipc::{
+    DisparitySample, DisparitySubscriber, ReceiveStats, ServiceNames, Wait, WakeMode, checksum,
+    create_node, monotonic_ns, stage,
+};
+use gousm_model::DisparityMap;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "gousm-sink",
+    about = "Receive disparity (zero-copy, iceoryx2): per-frame latency, drops, p50/p99/max",
+    long_about = "Subscribes to {prefix}/gousm/v1/disparity. Per frame it prints the source frame id, \
+                  the latency from the camera's capture time to receipt, the anytime stage and the \
+                  running drop count; at the end a summary with p50/p99/max latency."
+)]
+struct Args {
+    /// Stop after N disparity frames (0 = until Ctrl-C).
+    #[arg(long, default_value_t = 0)]
+    frames: u64,
+    /// Stop once a frame from this source frame id (or later) has arrived.
+    #[arg(long)]
+    until_id: Option<u64>,
+    /// Save colourised disparity PNGs here (disp_ID.png).
+    #[arg(long)]
+    save: Option<PathBuf>,
+    /// Disparity mapped to the top of the colour scale when saving.
+    #[arg(long, default_value_t = 128.0)]
+    max_disp: f32,
+    #[arg(long, default_value = "")]
+    service_prefix: String,
+    /// Exit with an error when no disparity arrives for S seconds (0 = wait forever; the
+    /// watchdog still reports a missing publisher every outage).
+    #[arg(long, default_value_t = 0.0)]
+    timeout_s: f64,
+    /// event | poll | waitset
+    #[arg(long, default_value = "event")]
+    wake: String,
+    /// Only print the summary.
+    #[arg(long)]
+    quiet: bool,
+}
+
+struct Sink {
+    args: Args,
+    latencies_ns: Vec<u64>,
+    received: u64,
+    map: DisparityMap,
+    done: bool,
+}
+
+impl Sink {
+    fn handle(&mut self, s: DisparitySample, stats: &ReceiveStats) -> anyhow::Result<()> {
+        let now = monotonic_ns();
+        let h = *s.header();
+        let latency = now.saturating_sub(h.capture_time_ns);
+        self.latencies_ns.push(latency);
+        self.received += 1;
+        if !self.args.quiet {
+            let published = h.stage_done_ns[stage::PUBLISHED];
+            let proc_ms = if published > 0 {
+                published.saturating_sub(h.capture_time_ns) as f64 / 1e6
+            } else {
+                f64::NAN
+            };
+            let payload = s.payload();
+            println!(
+                "frame {} stage {} latency_ms {:.3} to_publish_ms {:.3} dropped {} rejected {} disp={:016x}",
+                h.source_frame_id,
+                h.anytime_stage,
+                latency as f64 / 1e6,
+                proc_ms,
+                stats.dropped(),
+                stats.rejected,
+                checksum(&payload[..2 * s.layout().pixels])
+            );
+        }
+        if let Some(dir) = &self.args.save {
+            let (w, ht) = (s.width(), s.height());
+            if self.map.width != w || self.map.height != ht {
+                self.map = DisparityMap::new(w, ht);
+            }
+            s.disparity_into(&mut self.map.data)?;
+            let path = dir.join(format!("disp_{:06}.png", h.source_frame_id));
+            gousm_model::io::write_color_png(&path, &self.map, self.args.max_disp)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        if (self.args.frames > 0 && self.received >= self.args.frames)
+            || self.args.until_id.is_some_and(|u| h.source_frame_id >= u)
+        {
+            self.done = true;
+        }
+        Ok(())
+    }
+}
+
+fn main() {
+    if let Err(e) = run(Args::parse()) {
+        eprintln!("gousm-sink: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let names = ServiceNames::new(&args.service_prefix)
+        .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
+    let waitset = args.wake == "waitset";
+    let mode: WakeMode = if waitset {
+        WakeMode::Event
+    } else {
+        args.wake.parse().map_err(anyhow::Error::msg)?
+    };
+    if !(args.timeout_s >= 0.0 && args.timeout_s.is_finite()) {
+        bail!("--timeout-s {}: must be >= 0", args.timeout_s);
+    }
+    if let Some(dir) = &args.save {
+        std::fs::create_dir_all(dir).with_context(|| format!("--save {}", dir.display()))?;
+    }
+    let (node, _) = create_node("gousm-sink")?;
+    let mut sub = DisparitySubscriber::new(&node, &names)?;
+    sub.set_wake_mode(mode);
+    let timeout = (args.timeout_s > 0.0).then(|| Duration::from_secs_f64(args.timeout_s));
+    sub.set_watchdog(timeout.unwrap_or(Duration::from_secs(2)));
+    eprintln!("gousm-sink: ready on {}", names.disparity.as_str());
+    println!("ready");
+    let cap = args.frames.min(1 << 20) as usize;
+    let mut sink = Sink {
+        args,
+        latencies_ns: Vec::with_capacity(cap),
+        received: 0,
+        map: DisparityMap::new(0, 0),
+        done: false,
+    };
+    let missing = |since: Duration| {
+        anyhow::anyhow!(
+            "no disparity for {:.1} s on {} (publisher missing?)",
+            since.as_secs_f64(),
+            names.disparity.as_str()
+        )
+    };
+    let mut failure: Option<anyhow::Error> = None;
+    if waitset {
+        sub.run_waitset(Duration::from_millis(50), |w, stats| {
+            match w {
+                Wait::Sample(s) => {
+                    if let Err(e) = sink.handle(s, stats) {
+                        failure = Some(e);
+                        return false;
+                    }
+                }
+                Wait::Missing { since_last } if timeout.is_some() => {
+                    failure = Some(missing(since_last));
+                    return false;
+                }
+                _ => {}
+            }
+            !sink.done
+        })?;
+    } else {
+        while !sink.done {
+            if node.wait(Duration::ZERO).is_err() {
+                break;
+            }
+            match sub.wait_latest(Duration::from_millis(100))? {
+                Wait::Sample(s) => {
+                    let stats = sub.stats();
+                    sink.handle(s, &stats)?
+                }
+                Wait::Missing { since_last } if timeout.is_some() => {
+                    failure = Some(missing(since_last));
+                    break;
+                }
+                _ => {}
+            }
+        }
+    }
+    let st = sub.stats();
+    let sm = summarize(&mut sink.latencies_ns);
+    println!(
+        "summary frames={} dropped={} rejected={} restarts={} first={} last={} latency_ms p50={:.3} p99={:.3} max={:.3}",
+        sink.received,
+        st.dropped(),
+        st.rejected,
+        st.restarts,
+        st.first_seq.map_or(-1, |v| v as i64),
+        st.last_seq.map_or(-1, |v| v as i64),
+        sm.p50 as f64 / 1e6,
+        sm.p99 as f64 / 1e6,
+        sm.max as f64 / 1e6
+    );
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
 }
