@@ -19,9 +19,11 @@ pub mod deadline;
 pub mod error;
 pub mod frame;
 pub mod inproc;
+pub mod ipc_io;
 pub mod model;
 pub mod pipeline;
 pub mod post;
+pub mod signals;
 pub mod stats;
 
 pub use error::{Result, RuntimeError};

@@ -93,3 +93,70 @@ impl DepthModel for StubModel {
         "stub model (constant disparity, no network)".into()
     }
 }
+
+/// Which model `gousm run` / `gousm demo` use, from their flags.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ModelChoice {
+    /// [`StubModel`]: no network (plumbing tests).
+    Stub,
+    /// Trained weights (safetensors), with the config beside them.
+    Weights(std::path::PathBuf),
+    /// Random, untrained weights of a preset (timing only).
+    Random { preset: String },
+}
+
+/// Where the project's trained default weights live: `$GOUSM_WEIGHTS`, else
+/// `model/weights/edge.safetensors` in the source tree this binary was built from.
+pub fn default_weights_path() -> std::path::PathBuf {
+    match std::env::var_os("GOUSM_WEIGHTS") {
+        Some(p) => p.into(),
+        None => std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../model/weights/edge.safetensors"),
+    }
+}
+
+impl ModelChoice {
+    pub fn from_flags(
+        weights: Option<std::path::PathBuf>,
+        random: bool,
+        preset: &str,
+        stub: bool,
+    ) -> Result<Self> {
+        use crate::error::RuntimeError;
+        if stub {
+            return Ok(Self::Stub);
+        }
+        if random {
+            return Ok(Self::Random {
+                preset: preset.to_string(),
+            });
+        }
+        let (path, given) = match weights {
+            Some(w) => (w, true),
+            None => (default_weights_path(), false),
+        };
+        if !path.is_file() {
+            return Err(RuntimeError::Invalid(if given {
+                format!("--weights {}: no such file", path.display())
+            } else {
+                format!(
+                    "no trained default weights at {} (none have been trained yet): pass \
+                     --weights W.safetensors, or --random-weights to run untrained random \
+                     weights (timing and plumbing only; the disparity is noise)",
+                    path.display()
+                )
+            }));
+        }
+        Ok(Self::Weights(path))
+    }
+
+    /// Builds the model (the network loads its weights here; errors name the file).
+    pub fn load(&self, _format: crate::frame::FrameFormat) -> Result<Box<dyn DepthModel>> {
+        match self {
+            Self::Stub => Ok(Box::new(StubModel::default())),
+            Self::Weights(_) | Self::Random { .. } => Err(crate::error::RuntimeError::Model(
+                "the GOUSM network is not available in this build yet".into(),
+            )),
+        }
+    }
+}

@@ -129,6 +129,8 @@ pub struct Counters {
     pub camera_restarts: AtomicU64,
     /// Frames published per anytime stage.
     pub per_stage: [AtomicU64; MAX_STAGES],
+    /// Id of the first frame received (frames the camera sent before it are not counted).
+    pub first_frame_id: AtomicU64,
 }
 
 impl Counters {
@@ -145,6 +147,7 @@ impl Counters {
             published: l(&self.published),
             slot_waits: l(&self.slot_waits),
             camera_restarts: l(&self.camera_restarts),
+            first_frame_id: l(&self.first_frame_id),
             per_stage: [
                 l(&self.per_stage[0]),
                 l(&self.per_stage[1]),
@@ -167,6 +170,7 @@ pub struct CounterSnapshot {
     pub published: u64,
     pub slot_waits: u64,
     pub camera_restarts: u64,
+    pub first_frame_id: u64,
     pub per_stage: [u64; MAX_STAGES],
 }
 
@@ -866,13 +870,19 @@ fn receive_loop(
                 c.skipped_at_source.fetch_add(superseded, Ordering::AcqRel);
                 match last_id {
                     Some(prev) if m.frame_id <= prev => {
+                        // A restarted camera numbers from 0 again: ids below this one were
+                        // sent by the new camera before we saw any of them.
                         c.camera_restarts.fetch_add(1, Ordering::AcqRel);
+                        let gap = m.frame_id.saturating_sub(superseded);
+                        c.lost_upstream.fetch_add(gap, Ordering::AcqRel);
                     }
                     Some(prev) => {
                         let gap = (m.frame_id - prev - 1).saturating_sub(superseded);
                         c.lost_upstream.fetch_add(gap, Ordering::AcqRel);
                     }
-                    None => {}
+                    None => c
+                        .first_frame_id
+                        .store(m.frame_id.saturating_sub(superseded), Ordering::Release),
                 }
                 last_id = Some(m.frame_id);
                 cap.record_ns(m.capture_ns, now);

@@ -26,3 +26,40 @@ impl Refine for NoRefine {
         "none".into()
     }
 }
+
+/// The paper's post-processing: occlusion mask (Eq 7-8, `gousm_model::occlusion`) and GOAPP
+/// (Alg 2, `gousm_model::goapp`, `N` neighbours, default 10 as in the paper), both with their
+/// row buffers allocated here once for the stream's width.
+pub struct GousmRefine {
+    detector: gousm_model::occlusion::OcclusionDetector,
+    goapp: gousm_model::goapp::Goapp,
+}
+
+impl GousmRefine {
+    pub fn new(
+        width: usize,
+        params: gousm_model::occlusion::OcclusionParams,
+        neighbours: usize,
+    ) -> Self {
+        Self {
+            detector: gousm_model::occlusion::OcclusionDetector::new(width, params),
+            goapp: gousm_model::goapp::Goapp::new(width, neighbours),
+        }
+    }
+}
+
+impl Refine for GousmRefine {
+    fn mask(&mut self, disparity: &DisparityMap, mask: &mut Mask) {
+        self.detector.detect(disparity, mask);
+    }
+    fn fill(&mut self, disparity: &mut DisparityMap, mask: &Mask) {
+        self.goapp.apply(disparity, mask);
+    }
+    fn describe(&self) -> String {
+        format!(
+            "occlusion mask {:?} + GOAPP (N = {})",
+            self.detector.params(),
+            self.goapp.neighbours()
+        )
+    }
+}

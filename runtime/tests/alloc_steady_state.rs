@@ -1,7 +1,7 @@
 //! No allocation per frame in steady state: a counting global allocator counts every allocation
 //! in the process while the pipeline runs frames after a warm-up.
 //!
-//! The model here is the stub (it writes into the slot's preallocated output), so the count
+//! The post stage runs the real occlusion mask and GOAPP. The model here is the stub (it writes into the slot's preallocated output), so the count
 //! covers the receive, preprocess, forward-stage bookkeeping, post (upsampling, outputs), publish
 //! stages and every queue. The real network allocates candle tensors in each forward pass; that
 //! is measured and reported by the runtime bench (`allocations per frame`), not asserted here.
@@ -14,7 +14,7 @@ use gousm_runtime::frame::FrameFormat;
 use gousm_runtime::inproc::{PacedSource, RecordingSink};
 use gousm_runtime::model::StubModel;
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
-use gousm_runtime::post::NoRefine;
+use gousm_runtime::post::GousmRefine;
 
 struct Counting;
 
@@ -51,7 +51,7 @@ fn steady_state_allocates_nothing() {
     let sink = RecordingSink::new(1000, (5, 5));
     let count = sink.count.clone();
     let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(f, 0.0, Some(warm + measured + 50))) as _));
+        Box::new(move || Ok(Box::new(PacedSource::new(f, 0.0, Some(warm + measured + 1000))) as _));
     let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
     let mut cfg = PipelineConfig::new(f);
     cfg.stats_ring = 4096;
@@ -60,7 +60,7 @@ fn steady_state_allocates_nothing() {
     let p = Pipeline::start(
         cfg,
         Box::new(StubModel::default()),
-        Box::new(NoRefine),
+        Box::new(GousmRefine::new(f.width, Default::default(), 10)),
         source,
         sink_f,
     )
@@ -77,7 +77,7 @@ fn steady_state_allocates_nothing() {
     let a0 = ALLOCS.load(Ordering::SeqCst);
     let f0 = done();
     let p0 = count.load(Ordering::SeqCst);
-    wait(warm + measured);
+    wait(f0 + measured);
     let a1 = ALLOCS.load(Ordering::SeqCst);
     let f1 = done();
     let p1 = count.load(Ordering::SeqCst);

@@ -1,8 +1,518 @@
-//! `gousm demo` (in progress).
+//! `gousm demo`: camera + runtime + sink as three processes over iceoryx2, for a few seconds,
+//! then a latency table, and a few colourised disparity / occlusion PNGs beside their input
+//! frames.
+//!
+//! The demo process starts `gousm-camera` (synthetic drive), `gousm run` and `gousm-sink` (the
+//! binaries next to its own executable) on a service prefix of its own, and watches the
+//! disparity service itself as one more consumer: it measures capture-to-consumer latency and
+//! saves the snapshots (the stereo frame of a snapshot comes from its own frame subscriber).
+//! Children are stopped with SIGINT (then SIGKILL after a grace period) on every exit path,
+//! including Ctrl-C.
 
-#[derive(clap::Args)]
-pub struct Args {}
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gousm demo` is not implemented yet")
+use anyhow::{Context, bail};
+use gousm_ipc::{
+    DisparitySubscriber, FrameSubscriber, PixelFormat, ServiceNames, Wait, create_node,
+};
+use gousm_runtime::affinity::CoreLayout;
+use gousm_runtime::clock::{now_ns, us_between};
+use gousm_runtime::signals;
+use gousm_runtime::stats::{LatencyRecorder, Summary};
+
+#[derive(clap::Args, Debug, Clone)]
+#[command(
+    about = "Camera + runtime + sink as separate processes for a few seconds, then a latency table",
+    long_about = "Starts gousm-camera (synthetic drive), gousm run and gousm-sink as separate \
+processes talking over iceoryx2 shared memory, lets them run, stops them cleanly, and prints \
+per-stage p50/p99/max latency, capture-to-consumer latency, throughput and drops. Writes a few \
+colourised disparity and occlusion PNGs beside their left input frames into --out. Build all \
+binaries first: cargo build --release --bins && target/release/gousm demo"
+)]
+pub struct Args {
+    /// How long frames flow (after the runtime is up).
+    #[arg(long, default_value_t = 20.0)]
+    pub seconds: f64,
+    /// Camera frame rate (Hz).
+    #[arg(long, default_value_t = 10.0)]
+    pub rate: f64,
+    /// Frame size of the synthetic camera.
+    #[arg(long, default_value_t = 1248)]
+    pub width: u32,
+    #[arg(long, default_value_t = 384)]
+    pub height: u32,
+    /// Where the snapshots, logs and statistics go.
+    #[arg(long, default_value = "gousm-demo")]
+    pub out: PathBuf,
+    /// Snapshots to save (disparity, occlusion mask and left image each).
+    #[arg(long, default_value_t = 3)]
+    pub snapshots: usize,
+    /// Network weights (default: the trained default weights; random weights while none exist).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Latency budget for `gousm run` (ms).
+    #[arg(long)]
+    pub budget_ms: Option<f64>,
+    /// Thread layout for `gousm run`.
+    #[arg(long, value_enum, default_value = "shared")]
+    pub layout: CoreLayout,
+    /// Run the runtime with the stub model (no network): plumbing tests.
+    #[arg(long, hide = true)]
+    pub stub_model: bool,
+    /// Seconds to wait for the runtime's first output (model loading, calibration).
+    #[arg(long, default_value_t = 120.0)]
+    pub startup_timeout: f64,
+}
+
+/// Child processes, stopped (SIGINT, then SIGKILL) when dropped.
+struct Children(Vec<(String, Child)>);
+
+impl Children {
+    fn spawn(&mut self, name: &str, cmd: &mut Command, log: &Path) -> anyhow::Result<()> {
+        let f =
+            std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
+        let f2 = f.try_clone()?;
+        let child = cmd
+            .stdin(Stdio::null())
+            .stdout(Stdio::from(f))
+            .stderr(Stdio::from(f2))
+            .spawn()
+            .with_context(|| format!("starting {name}"))?;
+        self.0.push((name.to_string(), child));
+        Ok(())
+    }
+
+    /// The first child that has exited, with its status.
+    fn exited(&mut self) -> Option<(String, std::process::ExitStatus)> {
+        self.0
+            .iter_mut()
+            .find_map(|(n, c)| c.try_wait().ok().flatten().map(|s| (n.clone(), s)))
+    }
+
+    /// SIGINT to `name`, wait up to `grace`, then SIGKILL. Returns its exit status.
+    fn stop(&mut self, name: &str, grace: Duration) -> Option<std::process::ExitStatus> {
+        let i = self.0.iter().position(|(n, _)| n == name)?;
+        let (_, mut c) = self.0.remove(i);
+        stop_child(&mut c, grace)
+    }
+}
+
+fn stop_child(c: &mut Child, grace: Duration) -> Option<std::process::ExitStatus> {
+    if let Ok(Some(s)) = c.try_wait() {
+        return Some(s);
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe {
+        libc::kill(c.id() as libc::pid_t, libc::SIGINT);
+    }
+    let t = Instant::now();
+    while t.elapsed() < grace {
+        if let Ok(Some(s)) = c.try_wait() {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = c.kill();
+    c.wait().ok()
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, c) in self.0.iter_mut().rev() {
+            stop_child(c, Duration::from_secs(3));
+        }
+    }
+}
+
+fn sibling(name: &str) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe().context("locating the gousm executable")?;
+    let dir = exe
+        .parent()
+        .context("the gousm executable has no directory")?;
+    let p = dir.join(name);
+    if !p.is_file() {
+        bail!(
+            "{name} not found next to {} (build every binary first: cargo build --release --bins)",
+            exe.display()
+        );
+    }
+    Ok(p)
+}
+
+/// What the demo's own consumer saw.
+#[derive(Default)]
+struct Watch {
+    received: AtomicU64,
+    first_ns: AtomicU64,
+    last_ns: AtomicU64,
+}
+
+struct Snapshot {
+    frame_id: u64,
+    width: usize,
+    height: usize,
+    left: Vec<u8>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn watch_loop(
+    prefix: String,
+    out: PathBuf,
+    snapshots: usize,
+    snap_every: Duration,
+    stop: Arc<AtomicBool>,
+    watch: Arc<Watch>,
+    e2e: Arc<std::sync::Mutex<LatencyRecorder>>,
+    saved: Arc<std::sync::Mutex<Vec<String>>>,
+) -> anyhow::Result<()> {
+    let names = ServiceNames::new(&prefix)?;
+    let (node, _) = create_node(&format!("gousm-demo-watch-{}", std::process::id()))?;
+    let mut disp = DisparitySubscriber::new(&node, &names)?;
+    let mut frames = FrameSubscriber::new(&node, &names)?;
+    let mut pending: Option<Snapshot> = None;
+    let mut next_snap = None::<Instant>;
+    let mut done = 0usize;
+    while !stop.load(Ordering::Acquire) {
+        // Keep the frame subscriber drained; take a copy of the left image when a snapshot is due.
+        if let Some(f) = frames.receive_latest()? {
+            let due = next_snap.is_some_and(|t| Instant::now() >= t);
+            if pending.is_none() && done < snapshots && due {
+                let g = *f.geometry();
+                let (w, h) = (g.width as usize, g.height as usize);
+                let mut left = Vec::with_capacity(3 * w * h);
+                for y in 0..h {
+                    let row = f.left_row(y);
+                    match g.pixel_format {
+                        PixelFormat::Rgb8 => left.extend_from_slice(row),
+                        PixelFormat::Gray8 => {
+                            row.iter().for_each(|&v| left.extend_from_slice(&[v, v, v]))
+                        }
+                    }
+                }
+                pending = Some(Snapshot {
+                    frame_id: f.frame_id(),
+                    width: w,
+                    height: h,
+                    left,
+                });
+            }
+        }
+        match disp.wait_latest(Duration::from_millis(20))? {
+            Wait::Sample(s) => {
+                let now = now_ns();
+                let h = *s.header();
+                if watch.received.fetch_add(1, Ordering::AcqRel) == 0 {
+                    watch.first_ns.store(now, Ordering::Release);
+                    next_snap = Some(Instant::now() + snap_every / 2);
+                }
+                watch.last_ns.store(now, Ordering::Release);
+                if let Ok(mut r) = e2e.lock() {
+                    r.record_us(us_between(h.capture_time_ns, now));
+                }
+                let matches = pending
+                    .as_ref()
+                    .is_some_and(|p| p.frame_id == h.source_frame_id);
+                let stale = pending
+                    .as_ref()
+                    .is_some_and(|p| h.source_frame_id > p.frame_id);
+                if matches && let Some(p) = pending.take() {
+                    let (w, hh) = (s.width(), s.height());
+                    let mut d = vec![0.0f32; w * hh];
+                    s.disparity_into(&mut d)?;
+                    let disp_map =
+                        gousm_model::Plane::from_vec(w, hh, d).context("disparity size")?;
+                    let mask = gousm_model::Plane::from_vec(w, hh, s.mask().to_vec())
+                        .context("mask size")?;
+                    let base = out.join(format!("frame{:06}", p.frame_id));
+                    let left = image::RgbImage::from_raw(p.width as u32, p.height as u32, p.left)
+                        .context("left image size")?;
+                    let max_d = disp_map.data.iter().cloned().fold(1.0f32, f32::max);
+                    gousm_model::io::write_rgb(base.with_extension("left.png"), &left)?;
+                    gousm_model::io::write_color_png(
+                        base.with_extension("disparity.png"),
+                        &disp_map,
+                        max_d,
+                    )?;
+                    gousm_model::io::write_mask_png(base.with_extension("occlusion.png"), &mask)?;
+                    if let Ok(mut v) = saved.lock() {
+                        v.push(format!(
+                            "{}.{{left,disparity,occlusion}}.png (stage {})",
+                            base.display(),
+                            h.anytime_stage
+                        ));
+                    }
+                    done += 1;
+                    next_snap = Some(Instant::now() + snap_every);
+                } else if stale {
+                    pending = None; // the runtime dropped that frame: take the next one
+                }
+            }
+            Wait::Timeout | Wait::Missing { .. } => {}
+        }
+    }
+    Ok(())
+}
+
+fn positive(name: &str, v: f64) -> anyhow::Result<f64> {
+    if !(v.is_finite() && v > 0.0) {
+        bail!("--{name} {v}: must be a positive number");
+    }
+    Ok(v)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    signals::install();
+    let seconds = positive("seconds", args.seconds)?;
+    let rate = positive("rate", args.rate)?;
+    let startup = positive("startup-timeout", args.startup_timeout)?;
+    if args.width < 16 || args.height < 16 {
+        bail!(
+            "--width/--height {}x{}: at least 16x16",
+            args.width,
+            args.height
+        );
+    }
+    let camera = sibling("gousm-camera")?;
+    let sink = sibling("gousm-sink")?;
+    let gousm = std::env::current_exe().context("locating the gousm executable")?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let out = args.out.canonicalize().unwrap_or(args.out.clone());
+    let prefix = format!("gousm-demo-{}", std::process::id());
+
+    // Model flags for `gousm run`.
+    let mut model_flags: Vec<String> = Vec::new();
+    let mut random = false;
+    if args.stub_model {
+        model_flags.push("--stub-model".into());
+    } else if let Some(w) = &args.weights {
+        model_flags.extend(["--weights".into(), w.display().to_string()]);
+    } else if gousm_runtime::model::default_weights_path().is_file() {
+        // the runtime loads its default weights
+    } else {
+        random = true;
+        model_flags.push("--random-weights".into());
+    }
+    if random {
+        println!(
+            "gousm demo: no trained default weights yet ({}): the runtime runs RANDOM untrained \
+             weights. The latencies are real; the disparity is noise.",
+            gousm_runtime::model::default_weights_path().display()
+        );
+    }
+
+    let run_stats = out.join("run-stats.json");
+    let _ = std::fs::remove_file(&run_stats);
+    let mut kids = Children(Vec::new());
+    let mut run_cmd = Command::new(&gousm);
+    run_cmd
+        .arg("run")
+        .args(["--service-prefix", &prefix])
+        .args(["--stats-json", &run_stats.display().to_string()])
+        .args(["--camera-timeout", &format!("{}", startup.max(30.0))])
+        .args(["--layout", layout_name(args.layout)])
+        .args(&model_flags);
+    if let Some(b) = args.budget_ms {
+        run_cmd.args(["--budget-ms", &b.to_string()]);
+    }
+    kids.spawn("gousm run", &mut run_cmd, &out.join("run.log"))?;
+    kids.spawn(
+        "gousm-sink",
+        Command::new(&sink).args(["--service-prefix", &prefix]),
+        &out.join("sink.log"),
+    )?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let watch = Arc::new(Watch::default());
+    let e2e = Arc::new(std::sync::Mutex::new(LatencyRecorder::new(1 << 16)));
+    let saved = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let snap_every = Duration::from_secs_f64(seconds / (args.snapshots.max(1) as f64 + 0.5));
+    let watcher = {
+        let (p, o, st, w, e, s) = (
+            prefix.clone(),
+            out.clone(),
+            stop.clone(),
+            watch.clone(),
+            e2e.clone(),
+            saved.clone(),
+        );
+        let n = args.snapshots;
+        std::thread::spawn(move || watch_loop(p, o, n, snap_every, st, w, e, s))
+    };
+
+    kids.spawn(
+        "gousm-camera",
+        Command::new(&camera)
+            .args(["--source", "synthetic"])
+            .args(["--rate", &rate.to_string()])
+            .args([
+                "--width",
+                &args.width.to_string(),
+                "--height",
+                &args.height.to_string(),
+            ])
+            .args(["--service-prefix", &prefix]),
+        &out.join("camera.log"),
+    )?;
+    println!(
+        "gousm demo: camera {}x{} at {rate} Hz -> gousm run -> gousm-sink (prefix {prefix}); logs in {}",
+        args.width,
+        args.height,
+        out.display()
+    );
+
+    // Wait for the runtime's first output, then let it run for `seconds`.
+    let t0 = Instant::now();
+    let mut flowing_since: Option<Instant> = None;
+    let mut failure = None;
+    loop {
+        std::thread::sleep(Duration::from_millis(50));
+        signals::install();
+        if signals::requested() {
+            println!("gousm demo: interrupted, stopping the processes");
+            break;
+        }
+        if let Some((name, status)) = kids.exited() {
+            failure = Some(format!(
+                "{name} exited early ({status}); see its log in {}",
+                out.display()
+            ));
+            break;
+        }
+        if flowing_since.is_none() && watch.received.load(Ordering::Acquire) > 0 {
+            flowing_since = Some(Instant::now());
+            println!(
+                "gousm demo: disparity flowing after {:.1} s; running {seconds} s",
+                t0.elapsed().as_secs_f64()
+            );
+        }
+        match flowing_since {
+            Some(t) if t.elapsed().as_secs_f64() >= seconds => break,
+            None if t0.elapsed().as_secs_f64() > startup => {
+                failure = Some(format!(
+                    "no disparity from gousm run within {startup} s; see {}",
+                    out.join("run.log").display()
+                ));
+                break;
+            }
+            _ => {}
+        }
+    }
+    let flow_s = flowing_since.map_or(0.0, |t| t.elapsed().as_secs_f64());
+    kids.stop("gousm-camera", Duration::from_secs(3));
+    let run_status = kids.stop("gousm run", Duration::from_secs(15));
+    kids.stop("gousm-sink", Duration::from_secs(3));
+    stop.store(true, Ordering::Release);
+    if let Ok(Err(e)) = watcher.join() {
+        eprintln!("gousm demo: the demo's own consumer failed: {e:#}");
+    }
+    if let Some(f) = failure {
+        bail!("{f}");
+    }
+    if run_status.is_some_and(|s| !s.success()) && !signals::requested() {
+        eprintln!(
+            "gousm demo: gousm run exited with {run_status:?}; see {}",
+            out.join("run.log").display()
+        );
+    }
+    print_table(&run_stats, &e2e, &watch, flow_s, &saved, random)?;
+    Ok(())
+}
+
+fn layout_name(l: CoreLayout) -> &'static str {
+    match l {
+        CoreLayout::Shared => "shared",
+        CoreLayout::LightOnCore1 => "light-on-core1",
+        CoreLayout::Split => "split",
+    }
+}
+
+fn print_table(
+    run_stats: &Path,
+    e2e: &std::sync::Mutex<LatencyRecorder>,
+    watch: &Watch,
+    flow_s: f64,
+    saved: &std::sync::Mutex<Vec<String>>,
+    random: bool,
+) -> anyhow::Result<()> {
+    let s = std::fs::read_to_string(run_stats)
+        .with_context(|| format!("reading the runtime's statistics {}", run_stats.display()))?;
+    let j: serde_json::Value =
+        serde_json::from_str(&s).with_context(|| format!("parsing {}", run_stats.display()))?;
+    let mut rows: Vec<(String, Summary)> = Vec::new();
+    if let Some(stages) = j["stages"].as_object() {
+        for (k, v) in stages {
+            if let Ok(sum) = serde_json::from_value::<Summary>(v.clone())
+                && sum.n > 0
+            {
+                rows.push((k.clone(), sum));
+            }
+        }
+    }
+    let order = |k: &str| {
+        [
+            "capture->receive",
+            "receive",
+            "preprocess",
+            "queue",
+            "forward",
+            "post",
+            "occlusion",
+            "GOAPP",
+            "publish",
+            "end to end",
+        ]
+        .iter()
+        .position(|p| k.starts_with(p))
+        .unwrap_or(99)
+    };
+    rows.sort_by_key(|(k, _)| order(k));
+    let e2e = e2e.lock().map(|r| r.summary()).unwrap_or_default();
+    rows.push(("capture -> consumer (demo, another process)".into(), e2e));
+    println!("\n{}", gousm_runtime::stats::markdown_table(&rows));
+    let c = &j["counters"];
+    let n = watch.received.load(Ordering::Acquire);
+    let span = us_between(
+        watch.first_ns.load(Ordering::Acquire),
+        watch.last_ns.load(Ordering::Acquire),
+    ) as f64
+        / 1e6;
+    println!(
+        "throughput: {:.2} Hz published by gousm run ({} frames), {:.2} Hz at the demo's consumer over {:.1} s",
+        j["throughput_hz"].as_f64().unwrap_or(0.0),
+        c["published"],
+        if span > 0.0 {
+            (n.saturating_sub(1)) as f64 / span
+        } else {
+            0.0
+        },
+        flow_s
+    );
+    println!(
+        "drops: superseded {} (newest frame wins), deadline {}, skipped at source {}, lost upstream {}, errors {}",
+        c["dropped_superseded"],
+        c["dropped_deadline"],
+        c["skipped_at_source"],
+        c["lost_upstream"],
+        c["dropped_error"]
+    );
+    println!(
+        "anytime stages used: {} | runtime CPU {:.2} cores | GOAPP p99/p50 {:.2}",
+        c["per_stage"],
+        j["cpu_cores"].as_f64().unwrap_or(0.0),
+        j["goapp_p99_over_p50"].as_f64().unwrap_or(0.0)
+    );
+    if let Ok(v) = saved.lock() {
+        for s in v.iter() {
+            println!("snapshot: {s}");
+        }
+    }
+    if random {
+        println!("(random untrained weights: the disparity snapshots show noise, not depth)");
+    }
+    Ok(())
 }

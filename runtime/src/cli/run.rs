@@ -1,8 +1,236 @@
-//! `gousm run` (in progress).
+//! `gousm run`: the on-vehicle runtime. Stereo frames in over iceoryx2, disparity (f16),
+//! occlusion mask and depth out, through the staged pipeline of `gousm_runtime::pipeline`.
 
-#[derive(clap::Args)]
-pub struct Args {}
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gousm run` is not implemented yet")
+use anyhow::{Context, bail};
+use gousm_runtime::affinity::CoreLayout;
+use gousm_runtime::ipc_io::{IpcDisparitySink, IpcFrameSource};
+use gousm_runtime::model::ModelChoice;
+use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::post::{GousmRefine, NoRefine, Refine};
+use gousm_runtime::signals;
+
+#[derive(clap::Args, Debug, Clone)]
+#[command(
+    about = "The on-vehicle runtime: frames from gousm-camera in, disparity/occlusion/depth out",
+    long_about = "Subscribes to the stereo frame service, runs receive -> preprocess -> forward -> \
+occlusion mask + GOAPP -> publish as pipelined threads, and publishes f16 disparity, the occlusion \
+mask and depth in metres on the disparity service. Stops on Ctrl-C / SIGTERM, after --frames or \
+--seconds, and prints per-stage latency. Until trained default weights exist, pass --weights or \
+--random-weights (untrained: the output is noise, but the timing is real)."
+)]
+pub struct Args {
+    /// Network weights (safetensors; the config beside it names the preset). Default: the
+    /// project's trained weights.
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Run with random (untrained) weights: for timing and plumbing only.
+    #[arg(long, conflicts_with = "weights")]
+    pub random_weights: bool,
+    /// Network preset for --random-weights.
+    #[arg(long, default_value = "edge")]
+    pub preset: String,
+    /// No network at all: a constant-disparity stub (tests of the process plumbing).
+    #[arg(long, hide = true, conflicts_with_all = ["weights", "random_weights"])]
+    pub stub_model: bool,
+    /// Service name prefix (the camera and the consumers must use the same one).
+    #[arg(long, default_value = "")]
+    pub service_prefix: String,
+    /// Capture-to-publish latency budget in ms; the forward pass stops at the last anytime stage
+    /// that fits, frames that cannot make it are dropped (default: no budget, full resolution).
+    #[arg(long)]
+    pub budget_ms: Option<f64>,
+    /// Highest anytime stage (0: 1/8, 1: 1/4, 2: 1/2, 3: full resolution).
+    #[arg(long, default_value_t = 3)]
+    pub max_stage: usize,
+    /// Thread layout on the cores (see `gousm_runtime::affinity`).
+    #[arg(long, value_enum, default_value = "shared")]
+    pub layout: CoreLayout,
+    /// GOAPP neighbours N (paper default 10); 0 disables occlusion mask and GOAPP.
+    #[arg(long, default_value_t = 10)]
+    pub neighbours: usize,
+    /// Watchdog: exit with an error when no frame arrives for this many seconds.
+    #[arg(long, default_value_t = 10.0)]
+    pub camera_timeout: f64,
+    /// Stop after this many frames were published or dropped.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Stop after this many seconds.
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Wake-up mode for the frame subscriber: event (sleep) or poll (spin, burns a core).
+    #[arg(long, default_value = "event")]
+    pub wake: String,
+    /// Write the final statistics here as JSON.
+    #[arg(long)]
+    pub stats_json: Option<PathBuf>,
+    /// Print nothing but errors and the final table.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn positive(name: &str, v: f64) -> anyhow::Result<f64> {
+    if !(v.is_finite() && v > 0.0) {
+        bail!("--{name} {v}: must be a positive number");
+    }
+    Ok(v)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    // Before any other thread exists: candle reads its thread count once, on first use.
+    // SAFETY: single-threaded at this point (clap parsing only).
+    unsafe { args.layout.export_candle_threads() };
+    signals::install();
+    let camera_timeout = Duration::from_secs_f64(positive("camera-timeout", args.camera_timeout)?);
+    let budget = args
+        .budget_ms
+        .map(|b| positive("budget-ms", b).map(|b| Duration::from_secs_f64(b / 1000.0)))
+        .transpose()?;
+    let seconds = args.seconds.map(|s| positive("seconds", s)).transpose()?;
+    if args.max_stage > 3 {
+        bail!(
+            "--max-stage {}: the network has stages 0..=3",
+            args.max_stage
+        );
+    }
+    let wake: gousm_ipc::WakeMode = args
+        .wake
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("--wake: {e}"))?;
+
+    let choice = ModelChoice::from_flags(
+        args.weights.clone(),
+        args.random_weights,
+        &args.preset,
+        args.stub_model,
+    )?;
+    let log = |msg: String| {
+        if !args.quiet {
+            eprintln!("gousm run: {msg}");
+        }
+    };
+
+    // Learn the stream's size from the first frame, then size everything for it.
+    let prefix = args.service_prefix.clone();
+    let mut probe = IpcFrameSource::new(
+        &prefix,
+        &format!("gousm-run-probe-{}", std::process::id()),
+        wake,
+    )
+    .context("opening the stereo frame service")?;
+    log(format!(
+        "waiting for frames on {} ...",
+        gousm_runtime::pipeline::FrameSource::name(&probe)
+    ));
+    let mut first = None;
+    let t0 = Instant::now();
+    while first.is_none() && t0.elapsed() < camera_timeout && !signals::requested() {
+        first = probe.probe(Duration::from_millis(200))?;
+        signals::install();
+    }
+    if signals::requested() {
+        log("interrupted before the first frame".into());
+        return Ok(());
+    }
+    let Some((format, focal, baseline)) = first else {
+        bail!(
+            "no camera: no frame on {} within {:.1} s (is gousm-camera running with --service-prefix {:?}?)",
+            gousm_runtime::pipeline::FrameSource::name(&probe),
+            camera_timeout.as_secs_f64(),
+            prefix
+        );
+    };
+    drop(probe);
+    log(format!(
+        "stream {}x{} (focal {focal} px, baseline {baseline} m)",
+        format.width, format.height
+    ));
+
+    let model = choice.load(format).context("loading the network")?;
+    log(format!("model: {}", model.describe()));
+    let refine: Box<dyn Refine> = if args.neighbours == 0 {
+        Box::new(NoRefine)
+    } else {
+        Box::new(GousmRefine::new(
+            format.width,
+            Default::default(),
+            args.neighbours,
+        ))
+    };
+
+    let mut cfg = PipelineConfig::new(format);
+    cfg.budget = budget;
+    cfg.max_stage = args.max_stage;
+    cfg.layout = args.layout;
+    cfg.camera_timeout = Some(camera_timeout);
+    let (p1, p2) = (prefix.clone(), prefix.clone());
+    let pid = std::process::id();
+    let source: SourceFactory = Box::new(move || {
+        Ok(Box::new(IpcFrameSource::new(
+            &p1,
+            &format!("gousm-run-rx-{pid}"),
+            wake,
+        )?) as _)
+    });
+    let sink: SinkFactory = Box::new(move || {
+        Ok(Box::new(IpcDisparitySink::new(
+            &p2,
+            &format!("gousm-run-tx-{pid}"),
+            format,
+        )?) as _)
+    });
+    let pipeline =
+        Pipeline::start(cfg, model, refine, source, sink).context("starting the pipeline")?;
+    log(format!(
+        "running (layout {:?}, budget {}, calibrated forward ms per stage {:?})",
+        args.layout,
+        budget.map_or("none".into(), |b| format!(
+            "{:.1} ms",
+            b.as_secs_f64() * 1e3
+        )),
+        pipeline.calib_us().map(|v| (v / 100.0).round() / 10.0)
+    ));
+
+    let started = Instant::now();
+    let mut last_log = Instant::now();
+    loop {
+        std::thread::sleep(Duration::from_millis(50));
+        signals::install();
+        let c = pipeline.counters();
+        if signals::requested() || pipeline.stopping() {
+            break;
+        }
+        if args.frames.is_some_and(|n| c.accounted() >= n) {
+            break;
+        }
+        if seconds.is_some_and(|s| started.elapsed().as_secs_f64() >= s) {
+            break;
+        }
+        if last_log.elapsed() >= Duration::from_secs(5) {
+            last_log = Instant::now();
+            log(format!(
+                "published {} dropped {} (superseded {}, deadline {}) stages {:?}",
+                c.published,
+                c.dropped_total(),
+                c.dropped_superseded + c.skipped_at_source,
+                c.dropped_deadline,
+                c.per_stage
+            ));
+        }
+    }
+    let report = pipeline.stop();
+    println!("{}", report.markdown());
+    if let Some(p) = &args.stats_json {
+        let mut j = report.to_json();
+        j["format"] = serde_json::json!({"width": format.width, "height": format.height});
+        j["rss_bytes"] = serde_json::json!(gousm_runtime::clock::rss_bytes());
+        std::fs::write(p, serde_json::to_string_pretty(&j)?)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(e) = report.error {
+        bail!("{e}");
+    }
+    Ok(())
 }

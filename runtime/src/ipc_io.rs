@@ -1,0 +1,190 @@
+//! The pipeline's ends over iceoryx2 (gousm-ipc): stereo frames in, disparity out.
+//!
+//! Each end creates its own node and port inside the thread that uses it (iceoryx2 `ipc::Service`
+//! ports are not `Send`). The receive end copies the newest frame out of shared memory into the
+//! slot row by row (the sample is released at once, so the camera never waits on the network);
+//! the publish end loans a disparity sample and writes f16 disparity, mask and depth into it.
+
+use std::time::Duration;
+
+use gousm_ipc::{
+    DisparityMeta, DisparityPublisher, FrameSubscriber, PixelFormat, ServiceNames, Wait, WakeMode,
+    create_node, stage,
+};
+
+use crate::error::{Result, RuntimeError};
+use crate::frame::{FrameFormat, FrameSlot};
+use crate::pipeline::{FrameSink, FrameSource, Receive};
+
+fn ipc_err(what: &str, e: impl std::fmt::Display) -> RuntimeError {
+    RuntimeError::io(what, e)
+}
+
+/// Stereo frames from the `{prefix}/gousm/v1/stereo` service.
+pub struct IpcFrameSource {
+    _node: Box<dyn std::any::Any>,
+    sub: FrameSubscriber,
+    name: String,
+    last_superseded: u64,
+}
+
+impl IpcFrameSource {
+    pub fn new(prefix: &str, node_name: &str, wake: WakeMode) -> Result<Self> {
+        let names = ServiceNames::new(prefix).map_err(|e| ipc_err("service prefix", e))?;
+        let (node, _) = create_node(node_name).map_err(|e| ipc_err("iceoryx2 node", e))?;
+        let mut sub =
+            FrameSubscriber::new(&node, &names).map_err(|e| ipc_err("stereo frame service", e))?;
+        sub.set_wake_mode(wake);
+        // gousm-ipc logs a missing camera after this long; the pipeline's own watchdog decides
+        // when to give up.
+        sub.set_watchdog(Duration::from_secs(2));
+        Ok(Self {
+            _node: Box::new(node),
+            sub,
+            name: format!("iceoryx2 service '{}'", names.stereo.as_str()),
+            last_superseded: 0,
+        })
+    }
+
+    /// Waits up to `timeout` for the first frame and returns its format, focal length and
+    /// baseline (used to size the pipeline before it starts).
+    pub fn probe(&mut self, timeout: Duration) -> Result<Option<(FrameFormat, f32, f32)>> {
+        let t = std::time::Instant::now();
+        while t.elapsed() < timeout {
+            if let Wait::Sample(f) = self
+                .sub
+                .wait_latest(Duration::from_millis(100))
+                .map_err(|e| ipc_err(&self.name, e))?
+            {
+                let g = f.geometry();
+                return Ok(Some((
+                    FrameFormat {
+                        width: g.width as usize,
+                        height: g.height as usize,
+                    },
+                    g.focal_px,
+                    g.baseline_m,
+                )));
+            }
+        }
+        Ok(None)
+    }
+
+    pub fn stats(&self) -> gousm_ipc::ReceiveStats {
+        self.sub.stats()
+    }
+}
+
+impl FrameSource for IpcFrameSource {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+
+    fn receive(&mut self, slot: &mut FrameSlot, timeout: Duration) -> Result<Receive> {
+        let frame = match self
+            .sub
+            .wait_latest(timeout)
+            .map_err(|e| ipc_err(&self.name, e))?
+        {
+            Wait::Sample(f) => f,
+            Wait::Timeout | Wait::Missing { .. } => return Ok(Receive::Timeout),
+        };
+        slot.meta.t_receive_start = crate::clock::now_ns();
+        let st = self.sub.stats();
+        let superseded = st.superseded - self.last_superseded.min(st.superseded);
+        self.last_superseded = st.superseded;
+        let g = *frame.geometry();
+        let (w, h) = (g.width as usize, g.height as usize);
+        if w != slot.format.width || h != slot.format.height {
+            return Ok(Receive::WrongSize {
+                width: w,
+                height: h,
+            });
+        }
+        let hdr = *frame.header();
+        for y in 0..h {
+            let (l, r) = (frame.left_row(y), frame.right_row(y));
+            let dst = 3 * w * y..3 * w * (y + 1);
+            match g.pixel_format {
+                PixelFormat::Rgb8 => {
+                    slot.left_rgb[dst.clone()].copy_from_slice(l);
+                    slot.right_rgb[dst].copy_from_slice(r);
+                }
+                PixelFormat::Gray8 => {
+                    for (x, (&a, &b)) in l.iter().zip(r).enumerate() {
+                        let i = 3 * w * y + 3 * x;
+                        slot.left_rgb[i..i + 3].fill(a);
+                        slot.right_rgb[i..i + 3].fill(b);
+                    }
+                }
+            }
+        }
+        drop(frame);
+        let m = &mut slot.meta;
+        m.frame_id = hdr.frame_id;
+        m.capture_ns = hdr.capture_time_ns;
+        m.focal_px = hdr.focal_px;
+        m.baseline_m = hdr.baseline_m;
+        Ok(Receive::Frame { superseded })
+    }
+}
+
+/// Disparity, occlusion mask and depth to the `{prefix}/gousm/v1/disparity` service.
+pub struct IpcDisparitySink {
+    _node: Box<dyn std::any::Any>,
+    publisher: DisparityPublisher,
+}
+
+impl IpcDisparitySink {
+    pub fn new(prefix: &str, node_name: &str, format: FrameFormat) -> Result<Self> {
+        let names = ServiceNames::new(prefix).map_err(|e| ipc_err("service prefix", e))?;
+        let (node, _) = create_node(node_name).map_err(|e| ipc_err("iceoryx2 node", e))?;
+        let publisher = DisparityPublisher::new(
+            &node,
+            &names,
+            format.width as u32,
+            format.height as u32,
+            true,
+        )
+        .map_err(|e| ipc_err("disparity service", e))?;
+        Ok(Self {
+            _node: Box::new(node),
+            publisher,
+        })
+    }
+}
+
+impl FrameSink for IpcDisparitySink {
+    fn publish(&mut self, slot: &FrameSlot) -> Result<()> {
+        let m = &slot.meta;
+        let mut stamps = [0u64; gousm_ipc::MAX_STAGE_STAMPS];
+        stamps[stage::RECEIVED] = m.t_received;
+        stamps[stage::PREPROCESSED] = m.t_preprocessed;
+        stamps[stage::FORWARD] = m.t_forward_done;
+        stamps[stage::POSTPROCESSED] = m.t_post_done;
+        let meta = DisparityMeta {
+            source_frame_id: m.frame_id,
+            capture_time_ns: m.capture_ns,
+            stage_done_ns: stamps,
+            anytime_stage: m.stage as u32,
+            focal_px: m.focal_px,
+            baseline_m: m.baseline_m,
+        };
+        let mut loaned = self
+            .publisher
+            .loan(&meta)
+            .map_err(|e| ipc_err("disparity loan", e))?;
+        loaned.header_mut().flags |= gousm_ipc::DISPARITY_HAS_MASK;
+        let s = loaned
+            .sections_mut()
+            .map_err(|e| ipc_err("disparity sample", e))?;
+        s.disparity.copy_from_slice(&slot.disparity_f16);
+        s.mask.copy_from_slice(&slot.mask.data);
+        if let Some(depth) = s.depth {
+            depth.copy_from_slice(&slot.depth);
+        }
+        loaned
+            .publish()
+            .map_err(|e| ipc_err("disparity publish", e))
+    }
+}

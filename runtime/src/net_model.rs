@@ -1,0 +1,104 @@
+//! The GOUSM network (`gousm_model::net`, paper Sec 4.2) behind the forward stage's
+//! [`DepthModel`] trait.
+//!
+//! Allocation: candle creates the input tensors (a copy of the slot's planar images) and every
+//! intermediate tensor per call, and the output is copied out into the slot. This is the one
+//! stage that allocates per frame; the runtime bench reports how much.
+
+use candle_core::{Device, Tensor};
+use gousm_model::net::{self, Gousm, GousmConfig};
+
+use crate::error::{Result, RuntimeError};
+use crate::model::DepthModel;
+
+pub struct NetModel {
+    net: Gousm,
+    device: Device,
+    what: String,
+}
+
+impl NetModel {
+    /// Loads `weights` (safetensors) with the config beside it (`W.json`), or the `edge` preset
+    /// when there is none.
+    pub fn from_weights(weights: &std::path::Path) -> Result<Self> {
+        let cp = net::config_path(weights);
+        let cfg = if cp.exists() {
+            net::load_config(&cp)?
+        } else {
+            GousmConfig::edge()
+        };
+        let device = Device::Cpu;
+        let (net, _vm) = net::load_weights(weights, &cfg, &device)?;
+        Ok(Self {
+            net,
+            device,
+            what: format!("GOUSM '{}' from {}", cfg.name, weights.display()),
+        })
+    }
+
+    /// Random (untrained) weights of a preset, deterministic in `seed`.
+    pub fn random(preset: &str, seed: u64) -> Result<Self> {
+        let cfg = GousmConfig::preset(preset).ok_or_else(|| {
+            RuntimeError::Invalid(format!("--preset {preset}: unknown (edge, paper)"))
+        })?;
+        let device = Device::Cpu;
+        let (net, _vm) = net::build(&cfg, seed, &device)?;
+        Ok(Self {
+            net,
+            device,
+            what: format!(
+                "GOUSM '{}' with RANDOM untrained weights (timing only; the output is noise)",
+                cfg.name
+            ),
+        })
+    }
+}
+
+impl DepthModel for NetModel {
+    fn num_stages(&self) -> usize {
+        4
+    }
+
+    fn check_size(&self, w: usize, h: usize) -> Result<()> {
+        // The network pads to its stride itself; below one cell of the 1/8 grid there is nothing
+        // to match.
+        if w < 16 || h < 16 {
+            return Err(RuntimeError::FrameSize {
+                width: w,
+                height: h,
+                reason: "the network needs at least 16x16 pixels".into(),
+            });
+        }
+        Ok(())
+    }
+
+    fn forward(
+        &mut self,
+        left: &[f32],
+        right: &[f32],
+        w: usize,
+        h: usize,
+        last_stage: usize,
+        out: &mut [f32],
+    ) -> Result<(usize, usize)> {
+        let l = Tensor::from_slice(&left[..3 * w * h], (1, 3, h, w), &self.device)?;
+        let r = Tensor::from_slice(&right[..3 * w * h], (1, 3, h, w), &self.device)?;
+        let outs = self.net.forward(&l, &r, last_stage, false)?;
+        let d = outs
+            .last()
+            .ok_or_else(|| RuntimeError::Model("the network returned no stage".into()))?;
+        let (_, _, sh, sw) = d.dims4()?;
+        let v = d.flatten_all()?.to_vec1::<f32>()?;
+        if v.len() > out.len() {
+            return Err(RuntimeError::Model(format!(
+                "stage {last_stage} output {sw}x{sh} is larger than the frame {w}x{h}"
+            )));
+        }
+        out[..v.len()].copy_from_slice(&v);
+        Ok((sw, sh))
+    }
+
+    fn describe(&self) -> String {
+        self.what.clone()
+    }
+}
