@@ -9,11 +9,13 @@
 //!   rejected samples (overwritten in the subscriber queue by safe overflow, or sent before the
 //!   subscriber connected in between),
 //! - `rejected`: malformed headers (logged, rate-limited),
-//! - `restarts`: the sequence number went backwards (a restarted publisher).
+//! - `restarts`: the samples now come from a different publisher, or the sequence number went
+//!   backwards (a restarted camera): a new stream, no gap counted.
 
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
+use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::ReceiveError;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -73,7 +75,7 @@ pub struct ReceiveStats {
     pub lost: u64,
     /// Malformed headers.
     pub rejected: u64,
-    /// The sequence went backwards (publisher restarted).
+    /// A new publisher, or the sequence went backwards (camera restarted).
     pub restarts: u64,
     /// Sequence number of the first valid sample seen.
     pub first_seq: Option<u64>,
@@ -217,6 +219,7 @@ pub(crate) struct Receiver<H: WireHeader> {
 
 struct RecvState {
     stats: ReceiveStats,
+    last_origin: Option<UniquePublisherId>,
     rejected_since_valid: u64,
     last_valid_at: Instant,
     watchdog_reported: bool,
@@ -257,15 +260,19 @@ fn drain_latest<H: WireHeader>(
             }
             Ok(valid) => {
                 let seq = header.sequence();
+                let origin = sample.origin();
                 let s = &mut state.stats;
+                let same_publisher = state.last_origin.is_none_or(|o| o == origin);
                 match s.last_seq {
                     None => s.first_seq = Some(seq),
-                    Some(last) if seq > last => {
+                    Some(last) if seq > last && same_publisher => {
                         let gap = seq - last - 1;
                         s.lost += gap - gap.min(state.rejected_since_valid);
                     }
+                    // A new publisher (restarted camera) or the sequence went back: new stream.
                     Some(_) => s.restarts += 1,
                 }
+                state.last_origin = Some(origin);
                 s.last_seq = Some(seq);
                 state.rejected_since_valid = 0;
                 if latest.replace((sample, valid)).is_some() {
@@ -308,6 +315,7 @@ impl<H: WireHeader> Receiver<H> {
             listener,
             state: RecvState {
                 stats: ReceiveStats::default(),
+                last_origin: None,
                 rejected_since_valid: 0,
                 last_valid_at: Instant::now(),
                 watchdog_reported: false,

@@ -96,7 +96,7 @@ pub use layout::{
     DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DisparityHeader, DisparityLayout, FrameGeometry,
     FrameHeader, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, PixelFormat, stage,
 };
-pub use service::{IpcError, Qos, Result, ServiceNames, create_node, monotonic_ns};
+pub use service::{IpcError, Qos, Result, ServiceNames, create_node, dead_node_pids, monotonic_ns};
 
 /// FNV-1a 64-bit checksum (content checks across processes in tests and tools).
 pub fn checksum(bytes: &[u8]) -> u64 {

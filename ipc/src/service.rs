@@ -3,6 +3,7 @@
 
 use std::time::Duration;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
 /// Errors of the IPC layer. iceoryx2's many error enums are carried as their debug text, with
@@ -175,6 +176,8 @@ pub fn create_node(name: &str) -> Result<(Node<ipc::Service>, u64)> {
         name: name.to_string(),
         msg: format!("{e:?}"),
     })?;
+    // iceoryx2 removes dead nodes' resources while creating a node; count them first.
+    let dead_before = dead_node_pids().map_or(0, |v| v.len());
     let node = NodeBuilder::new()
         .name(&node_name)
         .create::<ipc::Service>()
@@ -182,14 +185,38 @@ pub fn create_node(name: &str) -> Result<(Node<ipc::Service>, u64)> {
             name: name.to_string(),
             msg: format!("{e:?}"),
         })?;
+    // Again, waiting for nodes another process is cleaning right now.
     let state = node.blocking_cleanup_dead_nodes(Duration::from_millis(100));
-    if state.failed_cleanups > 0 {
+    let dead_after = dead_node_pids().map_or(0, |v| v.len());
+    if dead_after > 0 {
         eprintln!(
-            "gousm-ipc: {} stale iceoryx2 node(s) could not be cleaned (permissions or in use)",
-            state.failed_cleanups
+            "gousm-ipc: {dead_after} stale iceoryx2 node(s) could not be cleaned (permissions or in use)"
         );
     }
-    Ok((node, state.cleanups))
+    Ok((
+        node,
+        (dead_before.saturating_sub(dead_after) as u64).max(state.cleanups),
+    ))
+}
+
+/// Process ids of nodes that died without cleaning up (their resources are still in `/dev/shm`
+/// until some process calls [`create_node`] or opens their services). Diagnostics and tests.
+pub fn dead_node_pids() -> Result<Vec<i32>> {
+    set_log_level_from_env_or(LogLevel::Error);
+    let mut pids = Vec::new();
+    Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = &state
+            && let Some(d) = view.details()
+        {
+            pids.push(d.process_id().value());
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::Node {
+        name: "(list)".into(),
+        msg: format!("{e:?}"),
+    })?;
+    Ok(pids)
 }
 
 #[cfg(test)]
