@@ -1,1 +1,75 @@
-//! (in progress)
+//! The GOUSM stereo network (paper Sec 4.2, Tables 4 and 5), in candle, with anytime outputs.
+//!
+//! ```text
+//! left, right (B,3,H,W) in [0,1] -> (x-0.5)/0.25, border-replicate pad to a multiple of 8
+//!   Siamese features (both views in one batch):
+//!     conv1 5x5/2 -> conv2 5x5/2 -> conv3 5x5/2   (conv-BN-leaky ReLU), 1/2, 1/4, 1/8
+//!     res1..resN  (x + cbr(cbr(x)), 3x3)             1/8
+//!     conv4 3x3, no BN, no activation                1/8, feat_out channels
+//!   group-wise correlation (GwcNet) over max_disp/8 levels: (B, groups, levels, H/8, W/8)
+//!   3D conv-BN-leaky ReLU x len(agg_channels), 3D conv -> 1 channel
+//!   soft-argmax over the levels, x8 (full-resolution pixels)     -> stage 0 (1/8)
+//!   3 x refinement (1/4, 1/2, full):
+//!     up = bilinear(disp); x = concat(up / max_disp, left features of that scale, left image resized)
+//!     conv_in 3x3 (cbr) -> atrous blocks (x + cbr_dilated(x)) -> conv_out 3x3 -> 1 channel
+//!     disp = relu(up + residual)                                   -> stages 1, 2, 3
+//! ```
+//! Every stage's disparity is in full-resolution pixels at its own resolution, cropped to
+//! `ceil(H/f) x ceil(W/f)` (f = 8, 4, 2, 1). [`Gousm::forward`] stops after `last_stage`.
+//!
+//! # Departures from Tables 4-5 (and why)
+//! - **Concat channels.** Table 4 gives 65 inputs to each atrous block, 35 for `concat3`, and a 32-channel
+//!   "billnear" output, which do not add up with any reading of the text (the text says the
+//!   *disparity* is upsampled and a 1-channel residual is added to it). We concatenate the
+//!   upsampled disparity (1, divided by `max_disp`), the left features of that scale
+//!   (conv2's at 1/4, conv1's at 1/2, none at full resolution) and the resized left image (3):
+//!   36 / 36 / 4 channels in the `paper` preset.
+//! - **Atrous block output.** Table 4 says `atrous1` outputs 1 channel, `atrous2/3` 32 plus a final
+//!   `conv5` 32->1; Table 5 ends in conv2 32->32 + ReLU. We end every stage the same way: a 3x3
+//!   convolution to one channel (the residual), added to the upsampled disparity, then ReLU (the
+//!   paper's `relu1`) at every stage so every anytime output is a valid, non-negative disparity.
+//!   Table 5's trailing 32->32 conv2 is dropped (it sits between the last block and the 1-channel
+//!   output with no stated purpose).
+//! - **Residual blocks.** Table 4 lists res1..res6 as single 3x3 rows; we use two 3x3 conv-BN-leaky
+//!   ReLU per block (a ResNet basic block, as StereoNet), added to the identity without a
+//!   post-activation. Table 5's atrous blocks have one dilated conv-BN-leaky ReLU each (one row per
+//!   block), also added to the identity.
+//! - **Batch norm / activations in the feature extractor** are not stated; conv1..3 and the residual
+//!   blocks use BN + leaky ReLU (slope 0.2, StereoNet's), conv4 has neither (as the text says).
+//! - **Cost volume groups.** Not stated; `paper` uses 32 groups so that the volume has the 32 channels
+//!   Table 4's 3dconv1 expects (one feature channel per group).
+//! - **Soft-argmax** (softmax over the aggregated score, GwcNet's disparity regression) rather than a
+//!   soft-argmin over a cost; the two differ only by the sign the last 3D convolution learns.
+//! - **Input normalisation** `(x - 0.5) / 0.25` inside the network; inputs stay RGB in [0, 1].
+//! - **Padding**: inputs are border-replicated to a multiple of 8 and every output cropped back.
+//!
+//! # The `edge` preset (runtime default)
+//! Same architecture, lighter: cost volume at 1/8 with `max_disp / 8 = 24` levels, features
+//! 8/16/16 channels with 2 residual blocks, 16 output features in 4 groups, two 3D layers of 8
+//! channels, refinement widths 16 / 8 / 4 with 6 / 4 / 2 atrous blocks. [`macs`] gives its cost;
+//! the benchmark table is in `benches/benches/forward.rs`' header.
+//!
+//! # Weights
+//! [`build`] (deterministic init), [`save`] (safetensors + `W.json` config beside it),
+//! [`load_weights`] (exact name/shape check against the configuration), [`trainable_vars`]
+//! (everything but BN running statistics). Tensor names are stable: `feature.conv1.weight`,
+//! `feature.conv1.bn.{weight,bias,running_mean,running_var}`, `feature.res1.conv1.*`,
+//! `feature.conv4.{weight,bias}`, `aggregation.conv1.*`, `aggregation.out.*`,
+//! `refine{1,2,3}.{conv_in,atrous1..,conv_out}.*`.
+
+mod config;
+mod convert;
+mod layers;
+mod model;
+mod weights;
+
+pub use config::{GousmConfig, RefineCfg};
+pub use convert::{rgb_to_tensor, tensor_to_disparity};
+pub use model::{Gousm, STAGES, stage_factor};
+pub use weights::{
+    MacCount, build, config_path, load_config, load_weights, macs, save, tensor_names,
+    trainable_vars,
+};
+
+#[cfg(test)]
+mod tests;

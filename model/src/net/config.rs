@@ -1,0 +1,168 @@
+//! Network configuration and presets.
+
+use serde::{Deserialize, Serialize};
+
+/// One refinement stage (paper Table 4 "atrous" rows, Table 5).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RefineCfg {
+    /// Width of the atrous block (Table 5: 32).
+    pub channels: usize,
+    /// Dilation of each atrous residual block, in order (Table 5: 1, 2, 4, 8, 1, 1).
+    pub dilations: Vec<usize>,
+}
+
+/// Hyper-parameters of the GOUSM network. Serialised beside the weights (JSON).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GousmConfig {
+    /// Preset name ("paper", "edge" or a custom label).
+    pub name: String,
+    /// Largest disparity in full-resolution pixels; the cost volume has `max_disp / 8` levels.
+    pub max_disp: usize,
+    /// Output channels of conv1, conv2, conv3 (Table 4: 32, 32, 32).
+    pub feat_channels: [usize; 3],
+    /// Kernel of conv1..conv3 (Table 4: 5).
+    pub feat_kernel: usize,
+    /// Residual blocks at 1/8 (Table 4: 6), two 3x3 convolutions each.
+    pub res_blocks: usize,
+    /// Channels of conv4, the features the cost volume correlates (Table 4: 32).
+    pub feat_out: usize,
+    /// Groups of the group-wise correlation (must divide `feat_out`).
+    pub groups: usize,
+    /// Output channels of the 3D convolutions before the last one (Table 4: 32, 32, 32, 32);
+    /// a final 3D convolution maps to one channel.
+    pub agg_channels: Vec<usize>,
+    /// Refinement stages at 1/4, 1/2 and full resolution.
+    pub refine: [RefineCfg; 3],
+    /// Negative slope of every leaky ReLU.
+    pub leaky_slope: f32,
+}
+
+impl GousmConfig {
+    /// Table 4 / Table 5 as written (departures listed in the module doc of [`crate::net`]).
+    pub fn paper() -> Self {
+        let r = RefineCfg {
+            channels: 32,
+            dilations: vec![1, 2, 4, 8, 1, 1],
+        };
+        Self {
+            name: "paper".into(),
+            max_disp: 192,
+            feat_channels: [32, 32, 32],
+            feat_kernel: 5,
+            res_blocks: 6,
+            feat_out: 32,
+            groups: 32,
+            agg_channels: vec![32, 32, 32, 32],
+            refine: [r.clone(), r.clone(), r],
+            leaky_slope: 0.2,
+        }
+    }
+
+    /// The runtime default: the same architecture, light enough for the latency budget
+    /// (see the module doc of [`crate::net`] for the choice and its cost).
+    pub fn edge() -> Self {
+        Self {
+            name: "edge".into(),
+            max_disp: 192,
+            feat_channels: [8, 16, 16],
+            feat_kernel: 5,
+            res_blocks: 2,
+            feat_out: 16,
+            groups: 4,
+            agg_channels: vec![8, 8],
+            refine: [
+                RefineCfg {
+                    channels: 16,
+                    dilations: vec![1, 2, 4, 8, 1, 1],
+                },
+                RefineCfg {
+                    channels: 8,
+                    dilations: vec![1, 2, 4, 1],
+                },
+                RefineCfg {
+                    channels: 4,
+                    dilations: vec![1, 2],
+                },
+            ],
+            leaky_slope: 0.2,
+        }
+    }
+
+    /// A very small configuration for tests.
+    pub fn tiny() -> Self {
+        Self {
+            name: "tiny".into(),
+            max_disp: 32,
+            feat_channels: [4, 4, 4],
+            feat_kernel: 3,
+            res_blocks: 1,
+            feat_out: 4,
+            groups: 2,
+            agg_channels: vec![2],
+            refine: [
+                RefineCfg {
+                    channels: 4,
+                    dilations: vec![1, 2],
+                },
+                RefineCfg {
+                    channels: 4,
+                    dilations: vec![1],
+                },
+                RefineCfg {
+                    channels: 2,
+                    dilations: vec![1],
+                },
+            ],
+            leaky_slope: 0.2,
+        }
+    }
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::paper()),
+            "edge" => Some(Self::edge()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// Disparity levels of the 1/8 cost volume.
+    pub fn levels(&self) -> usize {
+        self.max_disp.div_ceil(8).max(1)
+    }
+
+    /// Checks the values that would make the network ill-formed.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_disp < 8 {
+            return Err(format!("max_disp {} < 8", self.max_disp));
+        }
+        if self.feat_kernel.is_multiple_of(2) {
+            return Err(format!("feat_kernel {} must be odd", self.feat_kernel));
+        }
+        if self.groups == 0 || !self.feat_out.is_multiple_of(self.groups) {
+            return Err(format!(
+                "groups {} must divide feat_out {}",
+                self.groups, self.feat_out
+            ));
+        }
+        if self.feat_channels.contains(&0) || self.feat_out == 0 || self.agg_channels.contains(&0) {
+            return Err("zero channel count".into());
+        }
+        for r in &self.refine {
+            if r.channels == 0 || r.dilations.contains(&0) {
+                return Err("refinement stage with zero channels or dilation".into());
+            }
+        }
+        if !(self.leaky_slope > 0.0 && self.leaky_slope < 1.0) {
+            return Err(format!("leaky_slope {} outside (0, 1)", self.leaky_slope));
+        }
+        Ok(())
+    }
+}
+
+impl Default for GousmConfig {
+    fn default() -> Self {
+        Self::edge()
+    }
+}

@@ -1,0 +1,167 @@
+//! Building blocks: convolution + batch norm + leaky ReLU (2-D and 3-D), residual blocks.
+
+use crate::ops::{self, Act, Conv2dCfg, Conv3dCfg};
+use candle_core::{Result, Tensor};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Geometry {
+    D2(Conv2dCfg),
+    D3(Conv3dCfg),
+}
+
+/// `act(bn(conv(x)))`, or `act(conv(x) + bias)` without batch norm.
+///
+/// Training (`train = true`): the convolution, candle's `BatchNorm::forward_t` (batch statistics,
+/// running statistics updated) and the activation as separate differentiable ops. Evaluation:
+/// the batch norm (running statistics, detached) is folded into the convolution's weights and bias,
+/// and the activation fused, so the whole layer is one pass (still differentiable in the weights).
+#[derive(Clone, Debug)]
+pub(crate) struct ConvBn {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    bn: Option<BatchNorm>,
+    geom: Geometry,
+    act: Act,
+    pub(crate) out_channels: usize,
+}
+
+fn kaiming(fan_in: usize) -> Init {
+    Init::Randn {
+        mean: 0.0,
+        stdev: (2.0 / fan_in as f64).sqrt(),
+    }
+}
+
+impl ConvBn {
+    /// `k`: kernel size per axis (2 values for 2-D, 3 for 3-D).
+    pub(crate) fn new(
+        vb: VarBuilder,
+        cin: usize,
+        cout: usize,
+        k: &[usize],
+        geom: Geometry,
+        bn: bool,
+        act: Act,
+    ) -> Result<Self> {
+        let mut shape = vec![cout, cin];
+        shape.extend_from_slice(k);
+        let fan_in = cin * k.iter().product::<usize>();
+        let weight = vb.get_with_hints(shape, "weight", kaiming(fan_in))?;
+        let (bias, bn) = if bn {
+            let cfg = BatchNormConfig {
+                eps: 1e-5,
+                remove_mean: true,
+                affine: true,
+                momentum: 0.1,
+            };
+            (None, Some(candle_nn::batch_norm(cout, cfg, vb.pp("bn"))?))
+        } else {
+            (
+                Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?),
+                None,
+            )
+        };
+        Ok(Self {
+            weight,
+            bias,
+            bn,
+            geom,
+            act,
+            out_channels: cout,
+        })
+    }
+
+    fn conv(&self, x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Act) -> Result<Tensor> {
+        match self.geom {
+            Geometry::D2(c) => ops::conv2d_act(x, w, b, c, act),
+            Geometry::D3(c) => ops::conv3d_act(x, w, b, c, act),
+        }
+    }
+
+    /// Weight and bias with the batch norm's running statistics folded in.
+    pub(crate) fn folded(&self) -> Result<(Tensor, Tensor)> {
+        match &self.bn {
+            None => Ok((
+                self.weight.clone(),
+                match &self.bias {
+                    Some(b) => b.clone(),
+                    None => {
+                        Tensor::zeros(self.out_channels, self.weight.dtype(), self.weight.device())?
+                    }
+                },
+            )),
+            Some(bn) => {
+                let mean = bn.running_mean().detach();
+                let var = bn.running_var().detach();
+                let s = (var + bn.eps())?.sqrt()?.recip()?;
+                let (s, beta) = match bn.weight_and_bias() {
+                    Some((g, b)) => (s.mul(g)?, b.clone()),
+                    None => (s, mean.zeros_like()?),
+                };
+                let mut wshape = vec![self.out_channels];
+                wshape.resize(self.weight.rank(), 1);
+                let w = self.weight.broadcast_mul(&s.reshape(wshape)?)?;
+                let b = (beta - mean.mul(&s)?)?;
+                Ok((w, b))
+            }
+        }
+    }
+
+    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        match (&self.bn, train) {
+            (Some(bn), true) => {
+                let y = self.conv(x, &self.weight, None, Act::None)?;
+                let y = bn.forward_t(&y, true)?;
+                match self.act {
+                    Act::None => Ok(y),
+                    Act::Relu => y.relu(),
+                    Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64),
+                }
+            }
+            (Some(_), false) => {
+                let (w, b) = self.folded()?;
+                self.conv(x, &w, Some(&b), self.act)
+            }
+            (None, _) => self.conv(x, &self.weight, self.bias.as_ref(), self.act),
+        }
+    }
+}
+
+/// Residual block of the feature extractor: `x + cbr(cbr(x))`, 3x3 convolutions.
+#[derive(Clone, Debug)]
+pub(crate) struct ResBlock {
+    a: ConvBn,
+    b: ConvBn,
+}
+
+impl ResBlock {
+    pub(crate) fn new(vb: VarBuilder, c: usize, slope: f32) -> Result<Self> {
+        let g = Geometry::D2(Conv2dCfg::same(3, 1, 1));
+        Ok(Self {
+            a: ConvBn::new(vb.pp("conv1"), c, c, &[3, 3], g, true, Act::Leaky(slope))?,
+            b: ConvBn::new(vb.pp("conv2"), c, c, &[3, 3], g, true, Act::Leaky(slope))?,
+        })
+    }
+    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        x + self.b.forward_t(&self.a.forward_t(x, train)?, train)?
+    }
+}
+
+/// Atrous residual block of the refinement (Table 5): `x + cbr_dilated(x)`, one 3x3 convolution.
+#[derive(Clone, Debug)]
+pub(crate) struct AtrousBlock {
+    conv: ConvBn,
+}
+
+impl AtrousBlock {
+    pub(crate) fn new(vb: VarBuilder, c: usize, dilation: usize, slope: f32) -> Result<Self> {
+        let g = Geometry::D2(Conv2dCfg::same(3, 1, dilation));
+        Ok(Self {
+            conv: ConvBn::new(vb.pp("conv"), c, c, &[3, 3], g, true, Act::Leaky(slope))?,
+        })
+    }
+    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        x + self.conv.forward_t(x, train)?
+    }
+}

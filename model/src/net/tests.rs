@@ -1,0 +1,251 @@
+use super::*;
+use crate::ops::testutil::rand_tensor;
+use candle_core::{DType, Device, Tensor};
+
+fn pair(h: usize, w: usize, seed: u64) -> (Tensor, Tensor) {
+    let l = ((rand_tensor(&[1, 3, h, w], seed, DType::F32) + 1.0).unwrap() * 0.5).unwrap();
+    let r = ((rand_tensor(&[1, 3, h, w], seed + 1, DType::F32) + 1.0).unwrap() * 0.5).unwrap();
+    (l, r)
+}
+
+#[test]
+fn stages_have_the_contract_shapes_for_odd_sizes() {
+    let (net, _vm) = build(&GousmConfig::tiny(), 1, &Device::Cpu).unwrap();
+    for (h, w) in [(13, 21), (8, 16), (17, 9)] {
+        let (l, r) = pair(h, w, 3);
+        let out = net.forward(&l, &r, 3, false).unwrap();
+        assert_eq!(out.len(), 4);
+        for (s, d) in out.iter().enumerate() {
+            let f = stage_factor(s);
+            assert_eq!(
+                d.dims(),
+                &[1, 1, h.div_ceil(f), w.div_ceil(f)],
+                "stage {s} at {h}x{w}"
+            );
+            let min: f32 = d
+                .flatten_all()
+                .unwrap()
+                .min(0)
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            assert!(min >= 0.0, "negative disparity at stage {s}");
+        }
+        // Stopping early returns the same prefix.
+        for last in 0..3 {
+            let part = net.forward(&l, &r, last, false).unwrap();
+            assert_eq!(part.len(), last + 1);
+            let a: Vec<f32> = part[last].flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = out[last].flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(a, b);
+        }
+    }
+    assert!(
+        net.forward(&pair(8, 8, 1).0, &pair(8, 8, 1).1, 4, false)
+            .is_err()
+    );
+    assert!(
+        net.forward(&pair(8, 8, 1).0, &pair(8, 16, 1).1, 0, false)
+            .is_err()
+    );
+}
+
+#[test]
+fn stage0_is_within_the_disparity_range() {
+    let cfg = GousmConfig::tiny();
+    let (net, _vm) = build(&cfg, 2, &Device::Cpu).unwrap();
+    let (l, r) = pair(16, 24, 5);
+    let d0: Vec<f32> = net.forward(&l, &r, 0, false).unwrap()[0]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let top = (8 * (cfg.levels() - 1)) as f32;
+    assert!(d0.iter().all(|v| *v >= 0.0 && *v <= top + 1e-3));
+}
+
+#[test]
+fn gradients_reach_every_trainable_parameter() {
+    let (net, vm) = build(&GousmConfig::tiny(), 3, &Device::Cpu).unwrap();
+    let (l, r) = pair(16, 24, 7);
+    for train in [true, false] {
+        let out = net.forward(&l, &r, 3, train).unwrap();
+        let mut loss = out[0].mean_all().unwrap();
+        for o in &out[1..] {
+            loss = (loss + o.mean_all().unwrap()).unwrap();
+        }
+        let grads = loss.backward().unwrap();
+        let vars = trainable_vars(&vm);
+        assert!(!vars.is_empty());
+        let names = tensor_names(&GousmConfig::tiny()).unwrap();
+        let trainable: Vec<&String> = names
+            .iter()
+            .map(|(n, _)| n)
+            .filter(|n| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+            .collect();
+        assert_eq!(trainable.len(), vars.len());
+        for (v, name) in vars.iter().zip(trainable) {
+            let g = grads
+                .get(v.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name} (train {train})"));
+            let n: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+            assert!(n.is_finite(), "{name}: non-finite gradient");
+            assert!(n > 0.0, "{name}: zero gradient (train {train})");
+        }
+    }
+}
+
+#[test]
+fn save_load_round_trip_and_wrong_preset_is_refused() {
+    let dir = std::env::temp_dir().join(format!("gousm-net-test-{}", std::process::id()));
+    let path = dir.join("w.safetensors");
+    let cfg = GousmConfig::tiny();
+    let (net, vm) = build(&cfg, 4, &Device::Cpu).unwrap();
+    save(&path, &vm, &cfg).unwrap();
+    assert_eq!(load_config(&config_path(&path)).unwrap(), cfg);
+    let (net2, _) = load_weights(&path, &cfg, &Device::Cpu).unwrap();
+    let (l, r) = pair(9, 17, 9);
+    let a: Vec<f32> = net.forward(&l, &r, 3, false).unwrap()[3]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let b: Vec<f32> = net2.forward(&l, &r, 3, false).unwrap()[3]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_eq!(a, b);
+    let err = load_weights(&path, &GousmConfig::edge(), &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("do not fit the 'edge'"), "{err}");
+    assert!(load_weights(&dir.join("none.safetensors"), &cfg, &Device::Cpu).is_err());
+    std::fs::write(dir.join("junk.safetensors"), b"not a file").unwrap();
+    let err = load_weights(&dir.join("junk.safetensors"), &cfg, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("junk.safetensors"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn batch_norm_train_uses_batch_stats_and_eval_uses_running_stats() {
+    let (net, vm) = build(&GousmConfig::tiny(), 5, &Device::Cpu).unwrap();
+    let (l, r) = pair(16, 16, 11);
+    let key = "feature.conv1.bn.running_mean";
+    let get = |vm: &candle_nn::VarMap| -> Vec<f32> {
+        vm.data().lock().unwrap()[key]
+            .as_tensor()
+            .to_vec1()
+            .unwrap()
+    };
+    let before = get(&vm);
+    let e1: Vec<f32> = net.forward(&l, &r, 1, false).unwrap()[1]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_eq!(get(&vm), before, "eval must not touch running statistics");
+    let t: Vec<f32> = net.forward(&l, &r, 1, true).unwrap()[1]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_ne!(get(&vm), before, "train must update running statistics");
+    assert_ne!(
+        t, e1,
+        "train (batch statistics) and eval (running statistics) should differ"
+    );
+    let e2: Vec<f32> = net.forward(&l, &r, 1, false).unwrap()[1]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let e3: Vec<f32> = net.forward(&l, &r, 1, false).unwrap()[1]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_eq!(e2, e3, "eval is deterministic");
+}
+
+#[test]
+fn eval_fold_matches_unfolded_batch_norm() {
+    // Folding BN into the convolution must equal conv -> BN(eval) -> activation.
+    use crate::ops::{Act, Conv2dCfg, conv2d, conv2d_act};
+    use candle_nn::{ModuleT, VarBuilder, VarMap};
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let bn = candle_nn::batch_norm(3, 1e-5, vb.pp("bn")).unwrap();
+    let w = rand_tensor(&[3, 2, 3, 3], 1, DType::F32);
+    let x = rand_tensor(&[1, 2, 5, 6], 2, DType::F32);
+    // Move the running statistics away from (0, 1).
+    for _ in 0..3 {
+        bn.forward_t(
+            &conv2d(&x, &w, None, Conv2dCfg::same(3, 1, 1)).unwrap(),
+            true,
+        )
+        .unwrap();
+    }
+    let cfg = Conv2dCfg::same(3, 1, 1);
+    let want = candle_nn::ops::leaky_relu(
+        &bn.forward_t(&conv2d(&x, &w, None, cfg).unwrap(), false)
+            .unwrap(),
+        0.2,
+    )
+    .unwrap();
+    let s = (bn.running_var() + 1e-5)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .recip()
+        .unwrap();
+    let wf = w.broadcast_mul(&s.reshape((3, 1, 1, 1)).unwrap()).unwrap();
+    let bf = bn.running_mean().mul(&s).unwrap().neg().unwrap();
+    let got = conv2d_act(&x, &wf, Some(&bf), cfg, Act::Leaky(0.2)).unwrap();
+    let d: f32 = (got - want)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(d < 1e-5, "{d}");
+}
+
+#[test]
+fn mac_counts_are_consistent() {
+    let p = macs(&GousmConfig::paper(), 384, 1248);
+    let e = macs(&GousmConfig::edge(), 384, 1248);
+    assert!(e.total() < p.total() / 10);
+    // Hand value: paper correlation = 48*156 pixels * 24 levels * 32 channels.
+    assert_eq!(p.cost_volume, 48 * 156 * 24 * 32);
+    // Paper aggregation: 4 layers 32->32 and one 32->1, 27 taps.
+    assert_eq!(p.aggregation, 48 * 156 * 24 * 27 * (4 * 32 * 32 + 32));
+    assert_eq!(e.through_stage(3), e.total());
+    // Padding: 375x1242 costs the same as 376x1248.
+    assert_eq!(
+        macs(&GousmConfig::edge(), 375, 1242),
+        macs(&GousmConfig::edge(), 376, 1248)
+    );
+}
+
+#[test]
+fn presets_are_valid_and_serialise() {
+    for c in [
+        GousmConfig::paper(),
+        GousmConfig::edge(),
+        GousmConfig::tiny(),
+    ] {
+        c.validate().unwrap();
+        let s = serde_json::to_string(&c).unwrap();
+        let back: GousmConfig = serde_json::from_str(&s).unwrap();
+        assert_eq!(back, c);
+        assert_eq!(GousmConfig::preset(&c.name), Some(c.clone()));
+    }
+    assert!(GousmConfig::preset("nope").is_none());
+}

@@ -1,0 +1,214 @@
+//! Building, saving and loading the network's weights (safetensors + a JSON config beside them),
+//! and the multiply-accumulate count per configuration.
+
+use super::config::GousmConfig;
+use super::model::{Gousm, stage_factor};
+use crate::error::{ModelError, Result};
+use crate::rng::Rng;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use std::path::{Path, PathBuf};
+
+/// A network with freshly initialised weights, deterministic in `seed`: Kaiming-normal
+/// convolution weights (the residual-predicting output convolutions scaled by 0.1), zero biases,
+/// unit batch-norm scales, running statistics (0, 1).
+pub fn build(cfg: &GousmConfig, seed: u64, device: &Device) -> Result<(Gousm, VarMap)> {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, device);
+    let net = Gousm::new(cfg, vb)?;
+    let mut rng = Rng::new(seed);
+    for (name, var) in sorted_vars(&vm) {
+        let dims = var.dims().to_vec();
+        if name.ends_with(".weight") && dims.len() >= 3 {
+            let fan_in: usize = dims[1..].iter().product();
+            let mut std = (2.0 / fan_in as f64).sqrt() as f32;
+            if name.contains("conv_out") || name.starts_with("aggregation.out") {
+                std *= 0.1;
+            }
+            let v: Vec<f32> = (0..var.elem_count()).map(|_| rng.normal() * std).collect();
+            var.set(&Tensor::from_vec(v, dims, device)?)?;
+        }
+    }
+    Ok((net, vm))
+}
+
+fn sorted_vars(vm: &VarMap) -> Vec<(String, Var)> {
+    let data = vm.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// The variables an optimiser should update (everything except batch-norm running statistics).
+pub fn trainable_vars(vm: &VarMap) -> Vec<Var> {
+    sorted_vars(vm)
+        .into_iter()
+        .filter(|(n, _)| !n.ends_with("running_mean") && !n.ends_with("running_var"))
+        .map(|(_, v)| v)
+        .collect()
+}
+
+/// Names and shapes of every tensor of a configuration, sorted by name.
+pub fn tensor_names(cfg: &GousmConfig) -> Result<Vec<(String, Vec<usize>)>> {
+    let (_, vm) = build_uninit(cfg, &Device::Cpu)?;
+    Ok(sorted_vars(&vm)
+        .into_iter()
+        .map(|(n, v)| (n, v.dims().to_vec()))
+        .collect())
+}
+
+fn build_uninit(cfg: &GousmConfig, device: &Device) -> Result<(Gousm, VarMap)> {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, device);
+    let net = Gousm::new(cfg, vb)?;
+    Ok((net, vm))
+}
+
+/// Where the config of a weights file lives: `W.safetensors` -> `W.json`.
+pub fn config_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json")
+}
+
+/// Writes the weights (safetensors) and the config beside them ([`config_path`]).
+pub fn save(path: &Path, vm: &VarMap, cfg: &GousmConfig) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+    }
+    vm.save(path)
+        .map_err(|e| ModelError::format(path, format!("cannot write weights: {e}")))?;
+    let cp = config_path(path);
+    let json = serde_json::to_string_pretty(cfg)
+        .map_err(|e| ModelError::Invalid(format!("config not serialisable: {e}")))?;
+    std::fs::write(&cp, json).map_err(|e| ModelError::io(&cp, e))?;
+    Ok(())
+}
+
+/// Reads a config file (JSON, as [`save`] writes it).
+pub fn load_config(path: &Path) -> Result<GousmConfig> {
+    let s = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+    let cfg: GousmConfig = serde_json::from_str(&s)
+        .map_err(|e| ModelError::format(path, format!("not a GOUSM config: {e}")))?;
+    cfg.validate().map_err(|e| ModelError::format(path, e))?;
+    Ok(cfg)
+}
+
+/// Builds the network for `cfg` and fills it from `path`. Every tensor of the configuration must be
+/// in the file with the same shape, and the file must hold nothing else; otherwise the error names
+/// the first differences (weights of another preset fail here).
+pub fn load_weights(path: &Path, cfg: &GousmConfig, device: &Device) -> Result<(Gousm, VarMap)> {
+    if !path.exists() {
+        return Err(ModelError::io(
+            path,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "weights file not found"),
+        ));
+    }
+    let file = candle_core::safetensors::load(path, device)
+        .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
+    let (net, vm) = build_uninit(cfg, device)?;
+    let vars = sorted_vars(&vm);
+    let mut problems = Vec::new();
+    for (name, var) in &vars {
+        match file.get(name) {
+            None => problems.push(format!("missing {name}")),
+            Some(t) if t.dims() != var.dims() => problems.push(format!(
+                "{name} has shape {:?}, the config needs {:?}",
+                t.dims(),
+                var.dims()
+            )),
+            Some(_) => {}
+        }
+    }
+    let mut extra: Vec<&String> = file
+        .keys()
+        .filter(|k| !vars.iter().any(|(n, _)| n == *k))
+        .collect();
+    extra.sort();
+    for k in extra {
+        problems.push(format!("unexpected {k}"));
+    }
+    if !problems.is_empty() {
+        let n = problems.len();
+        problems.truncate(3);
+        return Err(ModelError::format(
+            path,
+            format!(
+                "weights do not fit the '{}' configuration ({n} differences: {}{})",
+                cfg.name,
+                problems.join("; "),
+                if n > 3 { "; ..." } else { "" }
+            ),
+        ));
+    }
+    for (name, var) in &vars {
+        let t = &file[name];
+        var.set(&t.to_dtype(DType::F32)?)?;
+    }
+    Ok((net, vm))
+}
+
+/// Multiply-accumulates of one forward pass (batch 1) at `h` x `w`, per part.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MacCount {
+    /// Feature extractor, both views.
+    pub features: u64,
+    /// Group-wise correlation.
+    pub cost_volume: u64,
+    /// 3D aggregation.
+    pub aggregation: u64,
+    /// Refinement at 1/4, 1/2, full resolution.
+    pub refine: [u64; 3],
+}
+
+impl MacCount {
+    pub fn total(&self) -> u64 {
+        self.features + self.cost_volume + self.aggregation + self.refine.iter().sum::<u64>()
+    }
+    /// Through the end of stage `s` (0..=3).
+    pub fn through_stage(&self, s: usize) -> u64 {
+        self.features
+            + self.cost_volume
+            + self.aggregation
+            + self.refine.iter().take(s.min(3)).sum::<u64>()
+    }
+}
+
+/// MAC count of the convolutions and the correlation of `cfg` at input size `h` x `w` (padded to a
+/// multiple of 8 as the forward pass does). Element-wise work (batch norm, activations, resizes) is
+/// not counted.
+pub fn macs(cfg: &GousmConfig, h: usize, w: usize) -> MacCount {
+    let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
+    let px = |f: usize| ((hp / f) * (wp / f)) as u64;
+    let k2 = (cfg.feat_kernel * cfg.feat_kernel) as u64;
+    let c = cfg.feat_channels.map(|v| v as u64);
+    let mut feat = px(2) * k2 * 3 * c[0] + px(4) * k2 * c[0] * c[1] + px(8) * k2 * c[1] * c[2];
+    feat += cfg.res_blocks as u64 * 2 * px(8) * 9 * c[2] * c[2];
+    feat += px(8) * 9 * c[2] * cfg.feat_out as u64;
+    let levels = cfg.levels() as u64;
+    let vox = px(8) * levels;
+    let cost = vox * cfg.feat_out as u64;
+    let mut agg = 0;
+    let mut cin = cfg.groups as u64;
+    for &co in &cfg.agg_channels {
+        agg += vox * 27 * cin * co as u64;
+        cin = co as u64;
+    }
+    agg += vox * 27 * cin;
+    let mut refine = [0u64; 3];
+    for s in 1..=3 {
+        let r = &cfg.refine[s - 1];
+        let feat_c = match s {
+            1 => c[1],
+            2 => c[0],
+            _ => 0,
+        };
+        let ch = r.channels as u64;
+        let p = px(stage_factor(s));
+        refine[s - 1] = p * 9 * ((1 + feat_c + 3) * ch + r.dilations.len() as u64 * ch * ch + ch);
+    }
+    MacCount {
+        features: 2 * feat,
+        cost_volume: cost,
+        aggregation: agg,
+        refine,
+    }
+}

@@ -1,0 +1,848 @@
+//! 2-D and 3-D convolution (stride, padding, dilation per axis) with bias and a fused activation,
+//! as one candle custom op with a backward pass.
+//!
+//! Forward, f32 on a CPU with AVX-512F: stride-1 convolutions read a zero-padded copy of the input
+//! through an offset table (implicit im2col, nothing materialised; output computed over the padded
+//! row width and compacted); strided convolutions build the im2col matrix in one parallel pass and
+//! run the same micro-kernel over it. Otherwise (f64, or no AVX-512): im2col + the `gemm` crate.
+//! Backward (any dtype): `dW = g · colsᵀ`, `dcols = Wᵀ · g`, then col2im; the activation's derivative
+//! is read off the output's sign (ReLU/leaky ReLU are monotone), so the op needs no saved state.
+//!
+//! A 2-D convolution is the 3-D one with depth 1.
+
+use super::float::{Float, SendPtr, as_f32, as_f32_mut, contiguous, to_vec};
+use super::gemm::{self, NR};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Activation fused after the bias.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub enum Act {
+    #[default]
+    None,
+    Relu,
+    /// Leaky ReLU with this negative slope (> 0).
+    Leaky(f32),
+}
+
+impl Act {
+    #[inline]
+    fn apply<T: Float>(self, v: T) -> T {
+        match self {
+            Act::None => v,
+            Act::Relu => {
+                if v > T::ZERO {
+                    v
+                } else {
+                    T::ZERO
+                }
+            }
+            Act::Leaky(s) => {
+                if v > T::ZERO {
+                    v
+                } else {
+                    v * T::of(s as f64)
+                }
+            }
+        }
+    }
+    /// Derivative, from the activation's output.
+    #[inline]
+    fn grad_from_out<T: Float>(self, y: T) -> T {
+        match self {
+            Act::None => T::ONE,
+            Act::Relu => {
+                if y > T::ZERO {
+                    T::ONE
+                } else {
+                    T::ZERO
+                }
+            }
+            Act::Leaky(s) => {
+                if y > T::ZERO {
+                    T::ONE
+                } else {
+                    T::of(s as f64)
+                }
+            }
+        }
+    }
+}
+
+/// Stride, padding and dilation of a 2-D convolution, per axis (y, x).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dCfg {
+    pub stride: (usize, usize),
+    pub padding: (usize, usize),
+    pub dilation: (usize, usize),
+}
+
+impl Default for Conv2dCfg {
+    fn default() -> Self {
+        Self {
+            stride: (1, 1),
+            padding: (0, 0),
+            dilation: (1, 1),
+        }
+    }
+}
+
+impl Conv2dCfg {
+    /// Square kernel of size `k`, "same" padding for stride 1 at this dilation.
+    pub fn same(k: usize, stride: usize, dilation: usize) -> Self {
+        let p = dilation * (k - 1) / 2;
+        Self {
+            stride: (stride, stride),
+            padding: (p, p),
+            dilation: (dilation, dilation),
+        }
+    }
+}
+
+/// Stride, padding and dilation of a 3-D convolution, per axis (d, y, x).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv3dCfg {
+    pub stride: [usize; 3],
+    pub padding: [usize; 3],
+    pub dilation: [usize; 3],
+}
+
+impl Default for Conv3dCfg {
+    fn default() -> Self {
+        Self {
+            stride: [1; 3],
+            padding: [0; 3],
+            dilation: [1; 3],
+        }
+    }
+}
+
+impl Conv3dCfg {
+    /// Cubic kernel of size `k`, stride 1, "same" padding.
+    pub fn same(k: usize) -> Self {
+        Self {
+            stride: [1; 3],
+            padding: [(k - 1) / 2; 3],
+            dilation: [1; 3],
+        }
+    }
+}
+
+/// Geometry of one convolution: input (b, c, d, h, w), weight (co, c, k0, k1, k2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeom {
+    pub b: usize,
+    pub c: usize,
+    pub co: usize,
+    pub dims: [usize; 3],
+    pub k: [usize; 3],
+    pub stride: [usize; 3],
+    pub pad: [usize; 3],
+    pub dil: [usize; 3],
+}
+
+impl ConvGeom {
+    pub fn out_dims(&self) -> [usize; 3] {
+        std::array::from_fn(|i| {
+            let span = self.dil[i] * (self.k[i] - 1) + 1;
+            (self.dims[i] + 2 * self.pad[i]).saturating_sub(span) / self.stride[i] + 1
+        })
+    }
+    pub fn taps(&self) -> usize {
+        self.k[0] * self.k[1] * self.k[2]
+    }
+    /// Rows of the im2col matrix (c * taps).
+    pub fn kdim(&self) -> usize {
+        self.c * self.taps()
+    }
+    pub fn n_in(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+    pub fn n_out(&self) -> usize {
+        let o = self.out_dims();
+        o[0] * o[1] * o[2]
+    }
+    /// Multiply-accumulates of the forward pass.
+    pub fn macs(&self) -> u64 {
+        (self.b * self.co * self.n_out() * self.kdim()) as u64
+    }
+    fn check(&self) -> Result<()> {
+        for i in 0..3 {
+            let span = self.dil[i] * (self.k[i] - 1) + 1;
+            if self.k[i] == 0 || self.stride[i] == 0 || self.dil[i] == 0 {
+                candle_core::bail!("conv: zero kernel, stride or dilation in {self:?}");
+            }
+            if self.dims[i] + 2 * self.pad[i] < span {
+                candle_core::bail!(
+                    "conv: input {:?} smaller than the kernel span in {self:?}",
+                    self.dims
+                );
+            }
+        }
+        Ok(())
+    }
+    fn stride_one(&self) -> bool {
+        self.stride == [1, 1, 1]
+    }
+}
+
+/// im2col of one batch item: `cols[k][n]`, k = (c, t0, t1, t2), n = (z, y, x) of the output.
+/// `cols` has `kdim * n_out` (+ any slack) values.
+pub(crate) fn im2col<T: Float>(x: &[T], g: &ConvGeom, cols: &mut [T]) {
+    let [od, oh, ow] = g.out_dims();
+    let n = od * oh * ow;
+    let [id, ih, iw] = g.dims;
+    let taps = g.taps();
+    cols[..g.kdim() * n]
+        .par_chunks_mut(n)
+        .enumerate()
+        .for_each(|(row, out)| {
+            let c = row / taps;
+            let t = row % taps;
+            let (t0, t1, t2) = (t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]);
+            let xc = &x[c * id * ih * iw..(c + 1) * id * ih * iw];
+            for z in 0..od {
+                let iz = (z * g.stride[0] + t0 * g.dil[0]) as isize - g.pad[0] as isize;
+                for y in 0..oh {
+                    let o = &mut out[(z * oh + y) * ow..(z * oh + y + 1) * ow];
+                    let iy = (y * g.stride[1] + t1 * g.dil[1]) as isize - g.pad[1] as isize;
+                    if iz < 0 || iz >= id as isize || iy < 0 || iy >= ih as isize {
+                        o.fill(T::ZERO);
+                        continue;
+                    }
+                    let rowp = &xc[(iz as usize * ih + iy as usize) * iw..][..iw];
+                    let x0 = (t2 * g.dil[2]) as isize - g.pad[2] as isize;
+                    let s = g.stride[2] as isize;
+                    if s == 1 {
+                        // Contiguous copy with zero borders.
+                        for (xo, v) in o.iter_mut().enumerate() {
+                            let ix = x0 + xo as isize;
+                            *v = if ix >= 0 && ix < iw as isize {
+                                rowp[ix as usize]
+                            } else {
+                                T::ZERO
+                            };
+                        }
+                    } else {
+                        for (xo, v) in o.iter_mut().enumerate() {
+                            let ix = x0 + xo as isize * s;
+                            *v = if ix >= 0 && ix < iw as isize {
+                                rowp[ix as usize]
+                            } else {
+                                T::ZERO
+                            };
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Adjoint of [`im2col`]: `dx[c][..] = sum over taps of the shifted rows of dcols`.
+pub(crate) fn col2im<T: Float>(dcols: &[T], g: &ConvGeom, dx: &mut [T]) {
+    let [od, oh, ow] = g.out_dims();
+    let n = od * oh * ow;
+    let [id, ih, iw] = g.dims;
+    let taps = g.taps();
+    dx[..g.c * id * ih * iw]
+        .par_chunks_mut(id * ih * iw)
+        .enumerate()
+        .for_each(|(c, xc)| {
+            xc.fill(T::ZERO);
+            for t in 0..taps {
+                let (t0, t1, t2) = (t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]);
+                let src = &dcols[(c * taps + t) * n..(c * taps + t + 1) * n];
+                for z in 0..od {
+                    let iz = (z * g.stride[0] + t0 * g.dil[0]) as isize - g.pad[0] as isize;
+                    if iz < 0 || iz >= id as isize {
+                        continue;
+                    }
+                    for y in 0..oh {
+                        let iy = (y * g.stride[1] + t1 * g.dil[1]) as isize - g.pad[1] as isize;
+                        if iy < 0 || iy >= ih as isize {
+                            continue;
+                        }
+                        let s = &src[(z * oh + y) * ow..(z * oh + y + 1) * ow];
+                        let rowp = &mut xc[(iz as usize * ih + iy as usize) * iw..][..iw];
+                        let x0 = (t2 * g.dil[2]) as isize - g.pad[2] as isize;
+                        for (xo, v) in s.iter().enumerate() {
+                            let ix = x0 + (xo * g.stride[2]) as isize;
+                            if ix >= 0 && ix < iw as isize {
+                                rowp[ix as usize] += *v;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// Bias + activation, in place over `(co, n)` rows.
+fn epilogue<T: Float>(out: &mut [T], n: usize, bias: &[T], act: Act) {
+    out.par_chunks_mut(n.max(1))
+        .enumerate()
+        .for_each(|(i, row)| {
+            let b = bias[i % bias.len()];
+            for v in row.iter_mut() {
+                *v = act.apply(*v + b);
+            }
+        });
+}
+
+/// Forward of one batch item through im2col + gemm (any dtype).
+fn forward_generic<T: Float>(x: &[T], w: &[T], g: &ConvGeom, out: &mut [T], cols: &mut Vec<T>) {
+    let n = g.n_out();
+    let kd = g.kdim();
+    cols.resize(kd * n, T::ZERO);
+    im2col(x, g, cols);
+    gemm::matmul(g.co, n, kd, w, kd, 1, cols, n, 1, out, false);
+}
+
+/// Forward of one batch item on the AVX-512 path. Returns false if unavailable.
+fn forward_fast(x: &[f32], w: &[f32], g: &ConvGeom, out: &mut [f32], buf: &mut Vec<f32>) -> bool {
+    if !gemm::fast_path_available() {
+        return false;
+    }
+    let [od, oh, ow] = g.out_dims();
+    let kd = g.kdim();
+    let taps = g.taps();
+    if g.stride_one() {
+        // Zero-padded copy of the input; output over the padded grid, then compacted.
+        let [id, ih, iw] = g.dims;
+        let (pd, ph, pw) = (id + 2 * g.pad[0], ih + 2 * g.pad[1], iw + 2 * g.pad[2]);
+        let plane = pd * ph * pw;
+        let nflat = (od - 1) * ph * pw + (oh - 1) * pw + ow;
+        let npad = nflat.div_ceil(NR) * NR;
+        let mut off = Vec::with_capacity(kd);
+        for c in 0..g.c {
+            for t in 0..taps {
+                let (t0, t1, t2) = (t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]);
+                off.push(c * plane + t0 * g.dil[0] * ph * pw + t1 * g.dil[1] * pw + t2 * g.dil[2]);
+            }
+        }
+        let max_off = off.iter().copied().max().unwrap_or(0);
+        let len = (g.c * plane).max(max_off + npad);
+        buf.clear();
+        buf.resize(len, 0.0);
+        {
+            let dst = SendPtr(buf.as_mut_ptr());
+            (0..g.c * id).into_par_iter().for_each(|cz| {
+                let (c, z) = (cz / id, cz % id);
+                for y in 0..ih {
+                    let s = &x[((c * id + z) * ih + y) * iw..][..iw];
+                    let o = c * plane + ((z + g.pad[0]) * ph + y + g.pad[1]) * pw + g.pad[2];
+                    // SAFETY: each (c, z) writes its own rows of the padded buffer.
+                    unsafe { std::ptr::copy_nonoverlapping(s.as_ptr(), dst.add(o), iw) };
+                }
+            });
+        }
+        let mut tmp = vec![0f32; g.co * npad];
+        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, &mut tmp) {
+            return false;
+        }
+        let n = od * oh * ow;
+        out[..g.co * n]
+            .par_chunks_mut(n)
+            .zip(tmp.par_chunks(npad))
+            .for_each(|(o, t)| {
+                for z in 0..od {
+                    for y in 0..oh {
+                        let s = (z * ph + y) * pw;
+                        o[(z * oh + y) * ow..][..ow].copy_from_slice(&t[s..s + ow]);
+                    }
+                }
+            });
+        true
+    } else {
+        let n = od * oh * ow;
+        let npad = n.div_ceil(NR) * NR;
+        buf.clear();
+        buf.resize(kd * n + NR, 0.0);
+        im2col(x, g, buf);
+        let off: Vec<usize> = (0..kd).map(|k| k * n).collect();
+        let mut tmp = vec![0f32; g.co * npad];
+        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, &mut tmp) {
+            return false;
+        }
+        out[..g.co * n]
+            .par_chunks_mut(n)
+            .zip(tmp.par_chunks(npad))
+            .for_each(|(o, t)| o.copy_from_slice(&t[..n]));
+        true
+    }
+}
+
+fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Vec<T> {
+    let n = g.n_out();
+    let nin = g.c * g.n_in();
+    let mut out = vec![T::ZERO; g.b * g.co * n];
+    let mut cols: Vec<T> = Vec::new();
+    let mut fbuf: Vec<f32> = Vec::new();
+    for b in 0..g.b {
+        let xb = &x[b * nin..(b + 1) * nin];
+        let ob = &mut out[b * g.co * n..(b + 1) * g.co * n];
+        let done = match (as_f32(xb), as_f32(w), as_f32_mut(ob)) {
+            (Some(xf), Some(wf), Some(of)) => forward_fast(xf, wf, g, of, &mut fbuf),
+            _ => false,
+        };
+        if !done {
+            forward_generic(xb, w, g, ob, &mut cols);
+        }
+    }
+    epilogue(&mut out, n, bias, act);
+    out
+}
+
+/// The custom op: (x, w, bias) -> act(conv(x, w) + bias).
+struct ConvOp {
+    g: ConvGeom,
+    act: Act,
+    /// Output shape: rank 4 for 2-D, rank 5 for 3-D.
+    out_shape: Vec<usize>,
+}
+
+impl ConvOp {
+    fn fwd_t<T: Float>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<CpuStorage> {
+        let x = contiguous::<T>(s1, l1, "conv")?;
+        let w = contiguous::<T>(s2, l2, "conv")?;
+        let b = contiguous::<T>(s3, l3, "conv")?;
+        Ok(T::storage(forward(x, w, b, &self.g, self.act)))
+    }
+
+    fn bwd_t<T: Float>(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<[Tensor; 3]> {
+        let g = &self.g;
+        let n = g.n_out();
+        let kd = g.kdim();
+        let nin = g.c * g.n_in();
+        let xv = to_vec::<T>(x)?;
+        let wv = to_vec::<T>(w)?;
+        let yv = to_vec::<T>(y)?;
+        let mut gv = to_vec::<T>(gy)?;
+        if self.act != Act::None {
+            let act = self.act;
+            gv.par_iter_mut()
+                .zip(yv.par_iter())
+                .for_each(|(gi, yi)| *gi *= act.grad_from_out(*yi));
+        }
+        let mut db = vec![T::ZERO; g.co];
+        for b in 0..g.b {
+            for (o, dbo) in db.iter_mut().enumerate() {
+                let row = &gv[(b * g.co + o) * n..(b * g.co + o + 1) * n];
+                let mut s = T::ZERO;
+                for v in row {
+                    s += *v;
+                }
+                *dbo += s;
+            }
+        }
+        let mut dw = vec![T::ZERO; g.co * kd];
+        let mut dx = vec![T::ZERO; g.b * nin];
+        let mut cols = vec![T::ZERO; kd * n];
+        let mut dcols = vec![T::ZERO; kd * n];
+        for b in 0..g.b {
+            let gb = &gv[b * g.co * n..(b + 1) * g.co * n];
+            im2col(&xv[b * nin..(b + 1) * nin], g, &mut cols);
+            // dW (co x kd) += g (co x n) · colsᵀ (n x kd)
+            gemm::matmul(g.co, kd, n, gb, n, 1, &cols, 1, n, &mut dw, b > 0);
+            // dcols (kd x n) = Wᵀ (kd x co) · g (co x n)
+            gemm::matmul(kd, n, g.co, &wv, 1, kd, gb, n, 1, &mut dcols, false);
+            col2im(&dcols, g, &mut dx[b * nin..(b + 1) * nin]);
+        }
+        let dev = x.device();
+        Ok([
+            Tensor::from_vec(dx, x.shape(), dev)?,
+            Tensor::from_vec(dw, w.shape(), dev)?,
+            Tensor::from_vec(db, g.co, dev)?,
+        ])
+    }
+}
+
+impl CustomOp3 for ConvOp {
+    fn name(&self) -> &'static str {
+        "gousm-conv"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let s = match s1 {
+            CpuStorage::F32(_) => self.fwd_t::<f32>(s1, l1, s2, l2, s3, l3)?,
+            CpuStorage::F64(_) => self.fwd_t::<f64>(s1, l1, s2, l2, s3, l3)?,
+            _ => candle_core::bail!("conv: unsupported dtype (f32, f64 only)"),
+        };
+        Ok((s, Shape::from(self.out_shape.clone())))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [dx, dw, db] = match x.dtype() {
+            candle_core::DType::F32 => self.bwd_t::<f32>(x, w, y, gy)?,
+            candle_core::DType::F64 => self.bwd_t::<f64>(x, w, y, gy)?,
+            d => candle_core::bail!("conv backward: unsupported dtype {d:?}"),
+        };
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+fn bias_or_zeros(bias: Option<&Tensor>, co: usize, like: &Tensor) -> Result<Tensor> {
+    match bias {
+        Some(b) => {
+            if b.dims() != [co] {
+                candle_core::bail!("conv: bias shape {:?}, expected [{co}]", b.dims());
+            }
+            b.contiguous()
+        }
+        None => Tensor::zeros(co, like.dtype(), like.device()),
+    }
+}
+
+/// `act(conv2d(x, w) + bias)`; x (B, C, H, W), w (Co, C, kh, kw), bias (Co).
+pub fn conv2d_act(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: Conv2dCfg,
+    act: Act,
+) -> Result<Tensor> {
+    let (b, c, h, wd) = x.dims4()?;
+    let (co, ci, kh, kw) = w.dims4()?;
+    if ci != c {
+        candle_core::bail!("conv2d: input has {c} channels, weight expects {ci}");
+    }
+    let g = ConvGeom {
+        b,
+        c,
+        co,
+        dims: [1, h, wd],
+        k: [1, kh, kw],
+        stride: [1, cfg.stride.0, cfg.stride.1],
+        pad: [0, cfg.padding.0, cfg.padding.1],
+        dil: [1, cfg.dilation.0, cfg.dilation.1],
+    };
+    g.check()?;
+    let [_, oh, ow] = g.out_dims();
+    let bias = bias_or_zeros(bias, co, x)?;
+    let op = ConvOp {
+        g,
+        act,
+        out_shape: vec![b, co, oh, ow],
+    };
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+}
+
+/// `conv2d(x, w) + bias`.
+pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv2dCfg) -> Result<Tensor> {
+    conv2d_act(x, w, bias, cfg, Act::None)
+}
+
+/// `act(conv3d(x, w) + bias)`; x (B, C, D, H, W), w (Co, C, kd, kh, kw), bias (Co).
+pub fn conv3d_act(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: Conv3dCfg,
+    act: Act,
+) -> Result<Tensor> {
+    let (b, c, d, h, wd) = x.dims5()?;
+    let (co, ci, k0, k1, k2) = w.dims5()?;
+    if ci != c {
+        candle_core::bail!("conv3d: input has {c} channels, weight expects {ci}");
+    }
+    let g = ConvGeom {
+        b,
+        c,
+        co,
+        dims: [d, h, wd],
+        k: [k0, k1, k2],
+        stride: cfg.stride,
+        pad: cfg.padding,
+        dil: cfg.dilation,
+    };
+    g.check()?;
+    let [od, oh, ow] = g.out_dims();
+    let bias = bias_or_zeros(bias, co, x)?;
+    let op = ConvOp {
+        g,
+        act,
+        out_shape: vec![b, co, od, oh, ow],
+    };
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+}
+
+/// `conv3d(x, w) + bias`.
+pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dCfg) -> Result<Tensor> {
+    conv3d_act(x, w, bias, cfg, Act::None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
+    use candle_core::{DType, Device};
+
+    /// Direct loops over the definition (reference).
+    fn naive3d(x: &[f64], w: &[f64], bias: &[f64], g: &ConvGeom) -> Vec<f64> {
+        let [od, oh, ow] = g.out_dims();
+        let [id, ih, iw] = g.dims;
+        let mut out = vec![0.0; g.b * g.co * od * oh * ow];
+        for b in 0..g.b {
+            for o in 0..g.co {
+                for z in 0..od {
+                    for y in 0..oh {
+                        for xx in 0..ow {
+                            let mut s = bias[o];
+                            for c in 0..g.c {
+                                for a in 0..g.k[0] {
+                                    for p in 0..g.k[1] {
+                                        for q in 0..g.k[2] {
+                                            let iz = (z * g.stride[0] + a * g.dil[0]) as isize
+                                                - g.pad[0] as isize;
+                                            let iy = (y * g.stride[1] + p * g.dil[1]) as isize
+                                                - g.pad[1] as isize;
+                                            let ix = (xx * g.stride[2] + q * g.dil[2]) as isize
+                                                - g.pad[2] as isize;
+                                            if iz < 0
+                                                || iy < 0
+                                                || ix < 0
+                                                || iz >= id as isize
+                                                || iy >= ih as isize
+                                                || ix >= iw as isize
+                                            {
+                                                continue;
+                                            }
+                                            let xi = (((b * g.c + c) * id + iz as usize) * ih
+                                                + iy as usize)
+                                                * iw
+                                                + ix as usize;
+                                            let wi = (((o * g.c + c) * g.k[0] + a) * g.k[1] + p)
+                                                * g.k[2]
+                                                + q;
+                                            s += x[xi] * w[wi];
+                                        }
+                                    }
+                                }
+                            }
+                            out[(((b * g.co + o) * od + z) * oh + y) * ow + xx] = s;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn cases2d() -> Vec<(usize, usize, usize, usize, usize, usize, Conv2dCfg)> {
+        // (b, c, co, h, w, k, cfg)
+        vec![
+            (1, 3, 4, 7, 9, 3, Conv2dCfg::same(3, 1, 1)),
+            (2, 2, 3, 8, 9, 5, Conv2dCfg::same(5, 2, 1)),
+            (1, 4, 2, 11, 10, 3, Conv2dCfg::same(3, 1, 2)),
+            (
+                1,
+                2,
+                9,
+                13,
+                12,
+                3,
+                Conv2dCfg {
+                    stride: (2, 1),
+                    padding: (0, 2),
+                    dilation: (1, 3),
+                },
+            ),
+            (1, 5, 17, 6, 37, 3, Conv2dCfg::same(3, 1, 1)),
+        ]
+    }
+
+    #[test]
+    fn conv2d_matches_naive_and_candle_f32_and_f64() {
+        let dev = Device::Cpu;
+        for (i, (b, c, co, h, w, k, cfg)) in cases2d().into_iter().enumerate() {
+            let x = rand_tensor(&[b, c, h, w], 10 + i as u64, DType::F64);
+            let wt = rand_tensor(&[co, c, k, k], 20 + i as u64, DType::F64);
+            let bias = rand_tensor(&[co], 30 + i as u64, DType::F64);
+            let g = ConvGeom {
+                b,
+                c,
+                co,
+                dims: [1, h, w],
+                k: [1, k, k],
+                stride: [1, cfg.stride.0, cfg.stride.1],
+                pad: [0, cfg.padding.0, cfg.padding.1],
+                dil: [1, cfg.dilation.0, cfg.dilation.1],
+            };
+            let want = naive3d(
+                &to_vec::<f64>(&x).unwrap(),
+                &to_vec::<f64>(&wt).unwrap(),
+                &to_vec::<f64>(&bias).unwrap(),
+                &g,
+            );
+            let got64 = conv2d(&x, &wt, Some(&bias), cfg).unwrap();
+            assert_close(
+                &to_vec::<f64>(&got64).unwrap(),
+                &want,
+                1e-10,
+                "conv2d f64 vs naive",
+            );
+            let (x32, w32, b32) = (
+                x.to_dtype(DType::F32).unwrap(),
+                wt.to_dtype(DType::F32).unwrap(),
+                bias.to_dtype(DType::F32).unwrap(),
+            );
+            let got32 = conv2d(&x32, &w32, Some(&b32), cfg).unwrap();
+            let got32: Vec<f64> = to_vec::<f32>(&got32)
+                .unwrap()
+                .iter()
+                .map(|v| *v as f64)
+                .collect();
+            assert_close(&got32, &want, 1e-4, "conv2d f32 vs naive");
+            // candle's own conv2d where it applies (same stride/padding/dilation on both axes).
+            if cfg.stride.0 == cfg.stride.1
+                && cfg.padding.0 == cfg.padding.1
+                && cfg.dilation.0 == cfg.dilation.1
+            {
+                let c_ref = x32
+                    .conv2d(&w32, cfg.padding.0, cfg.stride.0, cfg.dilation.0, 1)
+                    .unwrap()
+                    .broadcast_add(&b32.reshape((1, co, 1, 1)).unwrap())
+                    .unwrap();
+                let c_ref: Vec<f64> = to_vec::<f32>(&c_ref)
+                    .unwrap()
+                    .iter()
+                    .map(|v| *v as f64)
+                    .collect();
+                assert_close(&got32, &c_ref, 1e-4, "conv2d f32 vs candle");
+            }
+            let _ = &dev;
+        }
+    }
+
+    #[test]
+    fn conv3d_matches_naive() {
+        let cases = [
+            (1, 2, 3, [4, 5, 6], 3, Conv3dCfg::same(3)),
+            (
+                2,
+                3,
+                2,
+                [3, 6, 7],
+                3,
+                Conv3dCfg {
+                    stride: [2, 1, 2],
+                    padding: [1, 0, 1],
+                    dilation: [1, 2, 1],
+                },
+            ),
+            (1, 4, 1, [6, 5, 35], 3, Conv3dCfg::same(3)),
+        ];
+        for (i, (b, c, co, dims, k, cfg)) in cases.into_iter().enumerate() {
+            let x = rand_tensor(
+                &[b, c, dims[0], dims[1], dims[2]],
+                40 + i as u64,
+                DType::F64,
+            );
+            let wt = rand_tensor(&[co, c, k, k, k], 50 + i as u64, DType::F64);
+            let bias = rand_tensor(&[co], 60 + i as u64, DType::F64);
+            let g = ConvGeom {
+                b,
+                c,
+                co,
+                dims,
+                k: [k; 3],
+                stride: cfg.stride,
+                pad: cfg.padding,
+                dil: cfg.dilation,
+            };
+            let want = naive3d(
+                &to_vec::<f64>(&x).unwrap(),
+                &to_vec::<f64>(&wt).unwrap(),
+                &to_vec::<f64>(&bias).unwrap(),
+                &g,
+            );
+            let got = conv3d(&x, &wt, Some(&bias), cfg).unwrap();
+            assert_close(&to_vec::<f64>(&got).unwrap(), &want, 1e-10, "conv3d f64");
+            let got32 = conv3d(
+                &x.to_dtype(DType::F32).unwrap(),
+                &wt.to_dtype(DType::F32).unwrap(),
+                Some(&bias.to_dtype(DType::F32).unwrap()),
+                cfg,
+            )
+            .unwrap();
+            let got32: Vec<f64> = to_vec::<f32>(&got32)
+                .unwrap()
+                .iter()
+                .map(|v| *v as f64)
+                .collect();
+            assert_close(&got32, &want, 1e-4, "conv3d f32");
+        }
+    }
+
+    #[test]
+    fn conv_gradients_match_finite_differences() {
+        for (i, (b, c, co, h, w, k, cfg)) in cases2d().into_iter().take(4).enumerate() {
+            for act in [Act::None, Act::Leaky(0.2)] {
+                let x = rand_tensor(&[b, c, h, w], 70 + i as u64, DType::F64);
+                let wt = rand_tensor(&[co, c, k, k], 80 + i as u64, DType::F64);
+                let bias = rand_tensor(&[co], 90 + i as u64, DType::F64);
+                fd_check(
+                    &[x, wt, bias],
+                    |t| conv2d_act(&t[0], &t[1], Some(&t[2]), cfg, act),
+                    1e-6,
+                    "conv2d",
+                );
+            }
+        }
+        let cfg = Conv3dCfg {
+            stride: [1, 2, 1],
+            padding: [1, 1, 0],
+            dilation: [2, 1, 1],
+        };
+        let x = rand_tensor(&[2, 2, 5, 4, 5], 100, DType::F64);
+        let wt = rand_tensor(&[3, 2, 3, 3, 2], 101, DType::F64);
+        let bias = rand_tensor(&[3], 102, DType::F64);
+        fd_check(
+            &[x, wt, bias],
+            |t| conv3d_act(&t[0], &t[1], Some(&t[2]), cfg, Act::Relu),
+            1e-6,
+            "conv3d",
+        );
+    }
+
+    #[test]
+    fn conv2d_odd_stride2_backward_works() {
+        // candle's own conv2d backward fails for 8x9 at stride 2; ours must not.
+        let x = rand_tensor(&[1, 2, 8, 9], 1, DType::F32);
+        let w = rand_tensor(&[3, 2, 5, 5], 2, DType::F32);
+        let v = candle_core::Var::from_tensor(&x).unwrap();
+        let y = conv2d(v.as_tensor(), &w, None, Conv2dCfg::same(5, 2, 1)).unwrap();
+        assert_eq!(y.dims(), &[1, 3, 4, 5]);
+        let gr = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert_eq!(gr.get(v.as_tensor()).unwrap().dims(), &[1, 2, 8, 9]);
+    }
+}

@@ -1,0 +1,237 @@
+//! Matrix products for the convolutions.
+//!
+//! Two engines:
+//! - [`matmul`]: any strides, f32 or f64, through the `gemm` crate (what candle's CPU matmul uses,
+//!   called directly on our buffers so that no tensor is built per product).
+//! - [`offset_gemm_f32`]: `C[m][n] = sum_k A[m][k] * src[off[k] + n]`, an AVX-512 micro-kernel over an
+//!   offset table. With `off[k] = k * N` it is a plain product with an im2col matrix; with
+//!   `off[k]` = the tap's shift in a zero-padded input it is an *implicit* im2col (the convolution
+//!   reads the padded input directly and nothing is materialised). Chosen at run time when the CPU has
+//!   AVX-512F; otherwise callers fall back to [`matmul`].
+
+use super::float::{Float, SendPtr};
+use rayon::prelude::*;
+
+/// Columns per micro-tile (two 16-lane vectors).
+pub(crate) const NR: usize = 32;
+
+pub(crate) fn threads() -> usize {
+    rayon::current_num_threads().max(1)
+}
+
+/// `dst (m x n, row-major, contiguous) (+)= A · B` with A and B given by element strides.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[T],
+    b_rs: usize,
+    b_cs: usize,
+    dst: &mut [T],
+    accumulate: bool,
+) {
+    assert!(dst.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            dst[..m * n].fill(T::ZERO);
+        }
+        return;
+    }
+    // Bounds: the largest element each operand touches.
+    assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
+    assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
+    let par = if threads() > 1 && m * n * k > 32 * 1024 {
+        gemm::Parallelism::Rayon(threads())
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: the asserts above keep every access of gemm inside the three slices.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            T::ONE,
+            T::ONE,
+            false,
+            false,
+            false,
+            par,
+        )
+    }
+}
+
+/// Whether the AVX-512 path can run here (detected once).
+pub fn fast_path_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::sync::OnceLock;
+        static FAST: OnceLock<bool> = OnceLock::new();
+        *FAST.get_or_init(|| {
+            std::env::var_os("GOUSM_NO_AVX512").is_none()
+                && std::arch::is_x86_feature_detected!("avx512f")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `dst[i][n] = sum_k a[i][k] * src[off[k] + n]` for `i < m`, `n < npad` (`npad` a multiple of
+/// [`NR`]); `dst` is `m x npad`. `src` must hold `max(off) + npad` values. Returns false (and does
+/// nothing) when the AVX-512 path is unavailable.
+pub(crate) fn offset_gemm_f32(
+    a: &[f32],
+    m: usize,
+    k: usize,
+    src: &[f32],
+    off: &[usize],
+    npad: usize,
+    dst: &mut [f32],
+) -> bool {
+    if !fast_path_available() {
+        return false;
+    }
+    assert_eq!(npad % NR, 0);
+    assert_eq!(off.len(), k);
+    assert!(a.len() >= m * k && dst.len() >= m * npad);
+    let max_off = off.iter().copied().max().unwrap_or(0);
+    assert!(src.len() >= max_off + npad, "offset_gemm: source too short");
+    #[cfg(target_arch = "x86_64")]
+    {
+        // Pack A as tiles of 8 rows: [tile][k][8], zero rows beyond m.
+        let tiles = m.div_ceil(8);
+        let mut ap = vec![0f32; tiles * k * 8];
+        for i in 0..m {
+            let (t, r) = (i / 8, i % 8);
+            for kk in 0..k {
+                ap[(t * k + kk) * 8 + r] = a[i * k + kk];
+            }
+        }
+        // Column chunks per task: enough tasks for the threads, each a few micro-tiles wide.
+        let tiles_n = npad / NR;
+        let per = (tiles_n / (4 * threads())).clamp(1, 16);
+        let dptr = SendPtr(dst.as_mut_ptr());
+        (0..tiles_n.div_ceil(per))
+            .into_par_iter()
+            .for_each(|chunk| {
+                let t0 = chunk * per;
+                let t1 = (t0 + per).min(tiles_n);
+                for t in 0..tiles {
+                    let rows = (m - t * 8).min(8);
+                    let at = &ap[t * k * 8..(t + 1) * k * 8];
+                    for tn in t0..t1 {
+                        let n = tn * NR;
+                        // SAFETY: fast_path_available checked AVX-512F; the asserts above bound every
+                        // read (src up to max_off + npad, a within the packed tile) and each task writes
+                        // its own columns [t0*NR, t1*NR) of rows [t*8, t*8+rows).
+                        unsafe {
+                            let d = dptr.add(t * 8 * npad + n);
+                            match rows {
+                                8 => avx512::tile::<8>(at, k, src, off, n, d, npad),
+                                7 => avx512::tile::<7>(at, k, src, off, n, d, npad),
+                                6 => avx512::tile::<6>(at, k, src, off, n, d, npad),
+                                5 => avx512::tile::<5>(at, k, src, off, n, d, npad),
+                                4 => avx512::tile::<4>(at, k, src, off, n, d, npad),
+                                3 => avx512::tile::<3>(at, k, src, off, n, d, npad),
+                                2 => avx512::tile::<2>(at, k, src, off, n, d, npad),
+                                _ => avx512::tile::<1>(at, k, src, off, n, d, npad),
+                            }
+                        }
+                    }
+                }
+            });
+        true
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (a, src, dst);
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::arch::x86_64::*;
+
+    /// One micro-tile: MR rows (of the 8-wide packed A tile) x 32 columns starting at `n`.
+    ///
+    /// # Safety
+    /// AVX-512F present; `src[off[k] + n .. + 32]` readable for all k; `dst` rows `r * ld`
+    /// writable for 32 values, r < MR.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn tile<const MR: usize>(
+        a: &[f32],
+        k: usize,
+        src: &[f32],
+        off: &[usize],
+        n: usize,
+        dst: *mut f32,
+        ld: usize,
+    ) {
+        unsafe {
+            let mut acc0 = [_mm512_setzero_ps(); MR];
+            let mut acc1 = [_mm512_setzero_ps(); MR];
+            let sp = src.as_ptr().add(n);
+            let ap = a.as_ptr();
+            for kk in 0..k {
+                let p = sp.add(*off.get_unchecked(kk));
+                let b0 = _mm512_loadu_ps(p);
+                let b1 = _mm512_loadu_ps(p.add(16));
+                let ak = ap.add(kk * 8);
+                for r in 0..MR {
+                    let av = _mm512_set1_ps(*ak.add(r));
+                    acc0[r] = _mm512_fmadd_ps(av, b0, acc0[r]);
+                    acc1[r] = _mm512_fmadd_ps(av, b1, acc1[r]);
+                }
+            }
+            for r in 0..MR {
+                _mm512_storeu_ps(dst.add(r * ld), acc0[r]);
+                _mm512_storeu_ps(dst.add(r * ld + 16), acc1[r]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn offset_gemm_matches_plain_product() {
+        let (m, k, n) = (11, 13, 64);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7) % 5) as f32 - 2.0).collect();
+        // B as an im2col-style matrix k x n (row stride n) plus slack.
+        let b: Vec<f32> = (0..k * n + NR)
+            .map(|i| ((i * 3) % 7) as f32 * 0.5)
+            .collect();
+        let off: Vec<usize> = (0..k).map(|kk| kk * n).collect();
+        let mut d = vec![0f32; m * n];
+        if !offset_gemm_f32(&a, m, k, &b, &off, n, &mut d) {
+            return; // no AVX-512 on this machine: nothing to compare
+        }
+        let mut r = vec![0f32; m * n];
+        matmul(m, n, k, &a, k, 1, &b, n, 1, &mut r, false);
+        for (x, y) in d.iter().zip(&r) {
+            assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+        }
+    }
+}

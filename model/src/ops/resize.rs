@@ -1,0 +1,213 @@
+//! Differentiable bilinear resize of (B, C, H, W) tensors.
+//!
+//! Convention: `align_corners = false` (pixel centres at half-integers, as PyTorch's default and
+//! OpenCV's `INTER_LINEAR`): output pixel `o` samples input coordinate `(o + 0.5) * in / out - 0.5`,
+//! clamped to the border. Separable, two taps per axis, so a x2 upsampling costs 4 reads per output.
+//! Forward and its exact adjoint are custom ops whose backward is each other.
+
+use super::float::{Float, SendPtr, contiguous};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Interpolation taps for one axis: (i0, i1, w0, w1) per output index.
+fn taps(inp: usize, out: usize) -> Vec<(usize, usize, f64, f64)> {
+    let scale = inp as f64 / out as f64;
+    (0..out)
+        .map(|o| {
+            let s = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (inp - 1) as f64);
+            let i0 = s.floor() as usize;
+            let i1 = (i0 + 1).min(inp - 1);
+            let w1 = s - i0 as f64;
+            (i0, i1, 1.0 - w1, w1)
+        })
+        .collect()
+}
+
+#[derive(Clone, Copy)]
+struct Resize {
+    /// (H, W) of the op's input and output; `adjoint` swaps the roles.
+    small: (usize, usize),
+    large: (usize, usize),
+    adjoint: bool,
+}
+
+impl Resize {
+    fn run<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
+        let ((ih, iw), (oh, ow)) = (self.small, self.large);
+        let ty: Vec<(usize, usize, T, T)> = taps(ih, oh)
+            .into_iter()
+            .map(|(a, b, c, d)| (a, b, T::of(c), T::of(d)))
+            .collect();
+        let tx: Vec<(usize, usize, T, T)> = taps(iw, ow)
+            .into_iter()
+            .map(|(a, b, c, d)| (a, b, T::of(c), T::of(d)))
+            .collect();
+        if !self.adjoint {
+            let mut out = vec![T::ZERO; planes * oh * ow];
+            out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
+                let xp = &x[p * ih * iw..(p + 1) * ih * iw];
+                for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                    let r0 = &xp[y0 * iw..(y0 + 1) * iw];
+                    let r1 = &xp[y1 * iw..(y1 + 1) * iw];
+                    for (v, &(x0, x1, wx0, wx1)) in o[oy * ow..(oy + 1) * ow].iter_mut().zip(&tx) {
+                        *v = wy0 * (wx0 * r0[x0] + wx1 * r0[x1])
+                            + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
+                    }
+                }
+            });
+            out
+        } else {
+            // x is the gradient at the large size; scatter back to the small one.
+            let mut out = vec![T::ZERO; planes * ih * iw];
+            let optr = SendPtr(out.as_mut_ptr());
+            (0..planes).into_par_iter().for_each(|p| {
+                let gp = &x[p * oh * ow..(p + 1) * oh * ow];
+                // SAFETY: each plane p writes only its own ih*iw block.
+                let o = unsafe { std::slice::from_raw_parts_mut(optr.add(p * ih * iw), ih * iw) };
+                for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                    for (gx, &(x0, x1, wx0, wx1)) in gp[oy * ow..(oy + 1) * ow].iter().zip(&tx) {
+                        let g = *gx;
+                        o[y0 * iw + x0] += g * wy0 * wx0;
+                        o[y0 * iw + x1] += g * wy0 * wx1;
+                        o[y1 * iw + x0] += g * wy1 * wx0;
+                        o[y1 * iw + x1] += g * wy1 * wx1;
+                    }
+                }
+            });
+            out
+        }
+    }
+}
+
+impl CustomOp1 for Resize {
+    fn name(&self) -> &'static str {
+        "gousm-resize-bilinear"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = l.shape().dims4()?;
+        let (from, to) = if self.adjoint {
+            (self.large, self.small)
+        } else {
+            (self.small, self.large)
+        };
+        if (h, w) != from {
+            candle_core::bail!("resize: input {h}x{w}, expected {}x{}", from.0, from.1);
+        }
+        let st = match s {
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(self.run(contiguous::<f32>(s, l, "resize")?, b * c))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(self.run(contiguous::<f64>(s, l, "resize")?, b * c))
+            }
+            _ => candle_core::bail!("resize: unsupported dtype"),
+        };
+        Ok((st, Shape::from((b, c, to.0, to.1))))
+    }
+
+    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let mut op = *self;
+        op.adjoint = !op.adjoint;
+        Ok(Some(g.contiguous()?.apply_op1(op)?))
+    }
+}
+
+/// Bilinear resize of `x` (B, C, H, W) to (B, C, oh, ow), `align_corners = false`. Differentiable.
+pub fn resize_bilinear(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    if h == 0 || w == 0 || oh == 0 || ow == 0 {
+        candle_core::bail!("resize: empty size {h}x{w} -> {oh}x{ow}");
+    }
+    if (h, w) == (oh, ow) {
+        return Ok(x.clone());
+    }
+    x.contiguous()?.apply_op1(Resize {
+        small: (h, w),
+        large: (oh, ow),
+        adjoint: false,
+    })
+}
+
+/// Resize `x` to the spatial size of `like`.
+pub fn resize_to(x: &Tensor, like: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = like.dims4()?;
+    resize_bilinear(x, h, w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
+    use candle_core::DType;
+
+    fn naive(x: &[f64], planes: usize, ih: usize, iw: usize, oh: usize, ow: usize) -> Vec<f64> {
+        let mut out = vec![0.0; planes * oh * ow];
+        for p in 0..planes {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let sy = ((oy as f64 + 0.5) * ih as f64 / oh as f64 - 0.5)
+                        .clamp(0.0, (ih - 1) as f64);
+                    let sx = ((ox as f64 + 0.5) * iw as f64 / ow as f64 - 0.5)
+                        .clamp(0.0, (iw - 1) as f64);
+                    let (y0, x0) = (sy.floor() as usize, sx.floor() as usize);
+                    let (y1, x1) = ((y0 + 1).min(ih - 1), (x0 + 1).min(iw - 1));
+                    let (fy, fx) = (sy - y0 as f64, sx - x0 as f64);
+                    let at = |yy: usize, xx: usize| x[(p * ih + yy) * iw + xx];
+                    out[(p * oh + oy) * ow + ox] = (1.0 - fy)
+                        * ((1.0 - fx) * at(y0, x0) + fx * at(y0, x1))
+                        + fy * ((1.0 - fx) * at(y1, x0) + fx * at(y1, x1));
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn resize_matches_naive_and_candle_nearest_cases() {
+        for (ih, iw, oh, ow) in [(3, 5, 6, 10), (4, 4, 7, 3), (5, 7, 5, 14), (8, 6, 1, 1)] {
+            let x = rand_tensor(&[2, 3, ih, iw], 5, DType::F64);
+            let got = resize_bilinear(&x, oh, ow).unwrap();
+            let want = naive(
+                &x.flatten_all().unwrap().to_vec1().unwrap(),
+                6,
+                ih,
+                iw,
+                oh,
+                ow,
+            );
+            assert_close(
+                &got.flatten_all().unwrap().to_vec1::<f64>().unwrap(),
+                &want,
+                1e-12,
+                "resize",
+            );
+        }
+        // Hand value: 2 -> 4 upsampling of [0, 1]: samples at -0.25 (clamped), 0.25, 0.75, 1.25 (clamped).
+        let x = Tensor::from_vec(vec![0f32, 1.0], (1, 1, 1, 2), &candle_core::Device::Cpu).unwrap();
+        let y: Vec<f32> = resize_bilinear(&x, 1, 4)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(y, vec![0.0, 0.25, 0.75, 1.0]);
+        // A constant stays constant.
+        let c = Tensor::full(3.5f32, (1, 2, 5, 7), &candle_core::Device::Cpu).unwrap();
+        let y: Vec<f32> = resize_bilinear(&c, 11, 3)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(y.iter().all(|v| (v - 3.5).abs() < 1e-6));
+    }
+
+    #[test]
+    fn resize_gradient_matches_finite_differences() {
+        for (ih, iw, oh, ow) in [(3, 4, 6, 8), (6, 5, 3, 2), (2, 3, 5, 7)] {
+            let x = rand_tensor(&[1, 2, ih, iw], 6, DType::F64);
+            fd_check(&[x], |t| resize_bilinear(&t[0], oh, ow), 1e-7, "resize");
+        }
+    }
+}

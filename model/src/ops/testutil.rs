@@ -1,0 +1,76 @@
+//! Test helpers: deterministic random tensors, closeness, finite-difference gradient checks.
+
+use crate::rng::Rng;
+use candle_core::{DType, Device, Result, Tensor, Var};
+
+pub(crate) fn rand_tensor(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+    let mut r = Rng::new(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f64> = (0..n).map(|_| r.range(-1.0, 1.0) as f64).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap()
+}
+
+pub(crate) fn assert_close(got: &[f64], want: &[f64], tol: f64, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    for (i, (a, b)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (a - b).abs() <= tol * (1.0 + b.abs()),
+            "{what}: element {i}: {a} vs {b}"
+        );
+    }
+}
+
+/// Checks the analytic gradient of `sum(f(inputs) * r)` (r fixed random) against central
+/// differences for up to 40 elements of every input (f64 inputs).
+pub(crate) fn fd_check(
+    inputs: &[Tensor],
+    f: impl Fn(&[Tensor]) -> Result<Tensor>,
+    tol: f64,
+    what: &str,
+) {
+    let vars: Vec<Var> = inputs
+        .iter()
+        .map(|t| Var::from_tensor(t).unwrap())
+        .collect();
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let y = f(&ts).unwrap();
+    let r = rand_tensor(y.dims(), 999, y.dtype());
+    let loss = |t: &[Tensor]| -> f64 {
+        f(t).unwrap()
+            .mul(&r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    };
+    let grads = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+    let eps = 1e-5;
+    for (i, v) in vars.iter().enumerate() {
+        let g = grads
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("{what}: no gradient for input {i}"));
+        let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+        let base: Vec<f64> = inputs[i].flatten_all().unwrap().to_vec1().unwrap();
+        let n = base.len();
+        let step = (n / 40).max(1);
+        for e in (0..n).step_by(step) {
+            let probe = |d: f64| {
+                let mut b = base.clone();
+                b[e] += d;
+                let mut t = ts.clone();
+                t[i] = Tensor::from_vec(b, inputs[i].dims(), &Device::Cpu).unwrap();
+                loss(&t)
+            };
+            let num = (probe(eps) - probe(-eps)) / (2.0 * eps);
+            assert!(
+                (num - g[e]).abs() <= tol.max(1e-6) * 10.0 + 1e-4 * num.abs(),
+                "{what}: input {i} element {e}: analytic {} vs numeric {num}",
+                g[e]
+            );
+        }
+    }
+}
