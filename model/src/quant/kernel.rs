@@ -1,0 +1,834 @@
+//! int8 convolution kernels: u8 activations (per-tensor zero point) x i8 weights (symmetric, per
+//! output channel) -> i32 accumulators, for 2-D and 3-D convolutions with stride, padding and
+//! dilation (a GEMM is the 1x1x1 case).
+//!
+//! # Data layout
+//! * Activations: channels-last `N(D)HWC` u8 with the channel count padded to a multiple of 4
+//!   (`cin_pad`); the padding channels may hold anything (their weights are zero).
+//! * Weights: packed once by [`PackedWeights::pack`] as `[Cout/16][taps][cin_pad/4][16][4]` i8
+//!   (K ordered as (tap, channel)), zero padded on both ends, with the per-channel weight sums
+//!   `wsum[n]` used for the zero-point correction `acc = sum(a * w) - zp * wsum[n]`.
+//!
+//! # Implicit im2col (indirect convolution)
+//! No im2col matrix is materialised: for a tile of `MR` consecutive output positions the driver
+//! writes one pointer per (tap, row) into a small indirection table (`taps x MR` pointers), pointing
+//! at the `cin_pad` input bytes of that tap, or at a row filled with the zero point where the tap
+//! falls in the padding (so that padding is the real value 0 and the correction above stays
+//! uniform). The micro-kernel walks K = taps x cin_pad reading activations straight from the
+//! input tensor, which stays in L1/L2 because consecutive tiles touch neighbouring pixels; the
+//! packed weights of a 32-channel 3x3x3 conv (27.6 KB) stay in L1. The 3-D cost-volume convs
+//! therefore stay compute bound instead of streaming a 155 MB im2col matrix.
+//!
+//! # Paths (chosen at run time)
+//! * [`Path::Avx512Vnni`]: `vpdpbusd` on zmm, tile 8 rows x 32 columns (16 accumulators).
+//! * [`Path::AvxVnni`]: `vpdpbusd` VEX 256-bit, tile 6 rows x 16 columns.
+//! * [`Path::Avx2`]: `vpmaddubsw` saturates when two u8*i8 products add beyond i16. The activation
+//!   is split into its low 7 bits and its top bit, `a = (a & 0x7f) + (a & 0x80)`: each half-product
+//!   pair is at most 127*127*2 = 32258 resp. lies in [-32768, 32512], so neither saturates, and
+//!   both are widened with `vpmaddwd` by 1. Exact, about 6 instructions per 32 MACs.
+//! * [`Path::Scalar`]: portable, same indirection and packing.
+//!
+//! Every path yields bit-identical i32 accumulators (tested against a direct definition in
+//! [`conv_reference_i32`]).
+//!
+//! # Threads
+//! The output positions are split into `threads` contiguous ranges of whole tiles run under
+//! `std::thread::scope` (no pool dependency; spawning costs ~20-40 us per call, measured as part
+//! of the forward benchmarks). Small problems (< 64 tiles) run on the calling thread.
+
+use std::sync::OnceLock;
+
+/// Which instruction set a kernel uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Path {
+    Scalar,
+    Avx2,
+    AvxVnni,
+    Avx512Vnni,
+}
+
+impl Path {
+    pub const ALL: [Path; 4] = [Path::Scalar, Path::Avx2, Path::AvxVnni, Path::Avx512Vnni];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Path::Scalar => "scalar",
+            Path::Avx2 => "avx2",
+            Path::AvxVnni => "avx-vnni",
+            Path::Avx512Vnni => "avx512-vnni",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Path> {
+        Path::ALL.into_iter().find(|p| p.name() == s)
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn is_available(self) -> bool {
+        match self {
+            Path::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            #[cfg(target_arch = "x86_64")]
+            Path::AvxVnni => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("avxvnni")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx512Vnni => {
+                std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vnni")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Paths this CPU can run, slowest first.
+    pub fn available() -> Vec<Path> {
+        Path::ALL.into_iter().filter(|p| p.is_available()).collect()
+    }
+
+    /// The fastest available path; `GOUSM_QUANT_PATH=scalar|avx2|avx-vnni|avx512-vnni` forces one
+    /// (ignored when that path is not available).
+    pub fn best() -> Path {
+        static BEST: OnceLock<Path> = OnceLock::new();
+        *BEST.get_or_init(|| {
+            if let Some(p) = std::env::var("GOUSM_QUANT_PATH")
+                .ok()
+                .and_then(|s| Path::parse(&s))
+                .filter(|p| p.is_available())
+            {
+                return p;
+            }
+            *Path::available().last().unwrap_or(&Path::Scalar)
+        })
+    }
+
+    /// Rows of the micro-kernel tile.
+    fn mr(self) -> usize {
+        match self {
+            Path::Avx512Vnni => 8,
+            Path::AvxVnni => 6,
+            Path::Avx2 => 4,
+            Path::Scalar => 4,
+        }
+    }
+
+    /// Blocks of 16 output channels per micro-kernel call.
+    fn nb(self) -> usize {
+        match self {
+            Path::Avx512Vnni => 2,
+            _ => 1,
+        }
+    }
+}
+
+/// Largest `mr() * nb() * 16` over the paths: the accumulator tile size.
+const ACC_TILE: usize = 8 * 32;
+const ACC_LD: usize = 32;
+const MR_MAX: usize = 8;
+
+pub fn round_up4(c: usize) -> usize {
+    c.div_ceil(4) * 4
+}
+
+/// Geometry of one convolution (2-D convs have `d = 1`, `kd = 1`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvShape {
+    pub batch: usize,
+    pub cin: usize,
+    pub cout: usize,
+    /// Input (d, h, w).
+    pub input: [usize; 3],
+    /// Kernel (kd, kh, kw).
+    pub kernel: [usize; 3],
+    pub stride: [usize; 3],
+    pub pad: [usize; 3],
+    pub dilation: [usize; 3],
+}
+
+impl ConvShape {
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d(
+        batch: usize,
+        cin: usize,
+        cout: usize,
+        h: usize,
+        w: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        dilation: usize,
+    ) -> Self {
+        Self {
+            batch,
+            cin,
+            cout,
+            input: [1, h, w],
+            kernel: [1, k, k],
+            stride: [1, stride, stride],
+            pad: [0, pad, pad],
+            dilation: [1, dilation, dilation],
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv3d(
+        batch: usize,
+        cin: usize,
+        cout: usize,
+        d: usize,
+        h: usize,
+        w: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        dilation: usize,
+    ) -> Self {
+        Self {
+            batch,
+            cin,
+            cout,
+            input: [d, h, w],
+            kernel: [k, k, k],
+            stride: [stride; 3],
+            pad: [pad; 3],
+            dilation: [dilation; 3],
+        }
+    }
+
+    /// Checks that every size is positive and the output is not empty.
+    pub fn validate(&self) -> Result<(), String> {
+        let ok = self.batch > 0
+            && self.cin > 0
+            && self.cout > 0
+            && (0..3).all(|i| {
+                self.input[i] > 0
+                    && self.kernel[i] > 0
+                    && self.stride[i] > 0
+                    && self.dilation[i] > 0
+                    && self.input[i] + 2 * self.pad[i] > self.dilation[i] * (self.kernel[i] - 1)
+            });
+        if ok {
+            Ok(())
+        } else {
+            Err(format!("invalid or empty convolution {self:?}"))
+        }
+    }
+
+    /// Output (d, h, w).
+    pub fn output(&self) -> [usize; 3] {
+        let mut o = [0; 3];
+        for (i, oi) in o.iter_mut().enumerate() {
+            let span = self.dilation[i] * (self.kernel[i] - 1) + 1;
+            *oi = (self.input[i] + 2 * self.pad[i]).saturating_sub(span) / self.stride[i] + 1;
+        }
+        o
+    }
+
+    pub fn taps(&self) -> usize {
+        self.kernel.iter().product()
+    }
+    pub fn cin_pad(&self) -> usize {
+        round_up4(self.cin)
+    }
+    pub fn cout_pad(&self) -> usize {
+        round_up4(self.cout)
+    }
+    /// Output positions (GEMM M).
+    pub fn m(&self) -> usize {
+        self.batch * self.output().iter().product::<usize>()
+    }
+    /// Reduction length (GEMM K, unpadded).
+    pub fn k(&self) -> usize {
+        self.cin * self.taps()
+    }
+    /// Multiply-accumulates of the convolution.
+    pub fn macs(&self) -> usize {
+        self.m() * self.k() * self.cout
+    }
+    /// Length of the u8 input buffer (`N D H W cin_pad`).
+    pub fn input_len(&self) -> usize {
+        self.batch * self.input.iter().product::<usize>() * self.cin_pad()
+    }
+}
+
+/// i8 weights packed for the micro-kernels, with their per-output-channel sums.
+#[derive(Clone, Debug)]
+pub struct PackedWeights {
+    pub cout: usize,
+    pub cin: usize,
+    pub kernel: [usize; 3],
+    /// `[ceil(cout/16)][taps][cin_pad/4][16][4]`.
+    pub data: Vec<i8>,
+    /// Sum of each output channel's weights (length `ceil(cout/16) * 16`, zero padded).
+    pub wsum: Vec<i32>,
+}
+
+impl PackedWeights {
+    /// Packs weights given in the PyTorch/candle order `[cout][cin][kd][kh][kw]`.
+    pub fn pack(w: &[i8], cout: usize, cin: usize, kernel: [usize; 3]) -> Result<Self, String> {
+        let taps: usize = kernel.iter().product();
+        if w.len() != cout * cin * taps || cout == 0 || cin == 0 || taps == 0 {
+            return Err(format!(
+                "weights: {} values for cout {cout} x cin {cin} x kernel {kernel:?}",
+                w.len()
+            ));
+        }
+        let cg = round_up4(cin) / 4;
+        let nblk = cout.div_ceil(16);
+        let mut data = vec![0i8; nblk * taps * cg * 64];
+        let mut wsum = vec![0i32; nblk * 16];
+        for n in 0..cout {
+            let (nb, j) = (n / 16, n % 16);
+            for c in 0..cin {
+                let (g, q) = (c / 4, c % 4);
+                for t in 0..taps {
+                    let v = w[(n * cin + c) * taps + t];
+                    data[((nb * taps + t) * cg + g) * 64 + j * 4 + q] = v;
+                    wsum[n] += v as i32;
+                }
+            }
+        }
+        Ok(Self {
+            cout,
+            cin,
+            kernel,
+            data,
+            wsum,
+        })
+    }
+
+    pub fn taps(&self) -> usize {
+        self.kernel.iter().product()
+    }
+    fn groups(&self) -> usize {
+        round_up4(self.cin) / 4
+    }
+    fn panel(&self) -> usize {
+        self.taps() * self.groups() * 64
+    }
+    fn blocks(&self) -> usize {
+        self.cout.div_ceil(16)
+    }
+}
+
+/// Receives corrected i32 accumulators for a tile: rows `m0..m0 + rows` of the output positions,
+/// columns `n0..n0 + ncols` of the output channels; `acc[r * ld + j]` is (m0 + r, n0 + j).
+pub trait TileSink: Sync {
+    fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize);
+}
+
+/// Convolution by the given path: calls `sink` for every tile of the output. `input` is the
+/// `N D H W cin_pad` u8 tensor with zero point `zp`.
+pub fn conv_run(
+    path: Path,
+    shape: &ConvShape,
+    input: &[u8],
+    zp: u8,
+    w: &PackedWeights,
+    threads: usize,
+    sink: &dyn TileSink,
+) -> Result<(), String> {
+    shape.validate()?;
+    if !path.is_available() {
+        return Err(format!(
+            "kernel path {} not available on this CPU",
+            path.name()
+        ));
+    }
+    if w.cout != shape.cout || w.cin != shape.cin || w.kernel != shape.kernel {
+        return Err(format!(
+            "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
+            w.cin, w.cout, w.kernel
+        ));
+    }
+    if input.len() != shape.input_len() {
+        return Err(format!(
+            "input has {} bytes, {shape:?} needs {}",
+            input.len(),
+            shape.input_len()
+        ));
+    }
+    let mr = path.mr();
+    let m = shape.m();
+    let tiles = m.div_ceil(mr);
+    let threads = threads.clamp(1, 16).min(tiles.div_ceil(64)).max(1);
+    let ctx = Ctx::new(path, shape, input, zp, w);
+    if threads == 1 {
+        ctx.run_range(0, m, sink);
+        return Ok(());
+    }
+    let per = tiles.div_ceil(threads);
+    std::thread::scope(|s| {
+        for i in 1..threads {
+            let (b, e) = ((i * per * mr).min(m), ((i + 1) * per * mr).min(m));
+            let ctx = &ctx;
+            if b < e {
+                s.spawn(move || ctx.run_range(b, e, sink));
+            }
+        }
+        ctx.run_range(0, (per * mr).min(m), sink);
+    });
+    Ok(())
+}
+
+struct Ctx<'a> {
+    path: Path,
+    shape: ConvShape,
+    out: [usize; 3],
+    input: &'a [u8],
+    zp: u8,
+    w: &'a PackedWeights,
+    zrow: Vec<u8>,
+    /// Byte offset of each tap from the tap (0,0,0) position.
+    tap_off: Vec<isize>,
+}
+
+impl<'a> Ctx<'a> {
+    fn new(path: Path, shape: &ConvShape, input: &'a [u8], zp: u8, w: &'a PackedWeights) -> Self {
+        let cp = shape.cin_pad();
+        let [_, ih, iw] = shape.input;
+        let [kd, kh, kw] = shape.kernel;
+        let mut tap_off = Vec::with_capacity(kd * kh * kw);
+        for td in 0..kd {
+            for ty in 0..kh {
+                for tx in 0..kw {
+                    let dz = td * shape.dilation[0];
+                    let dy = ty * shape.dilation[1];
+                    let dx = tx * shape.dilation[2];
+                    tap_off.push((((dz * ih + dy) * iw + dx) * cp) as isize);
+                }
+            }
+        }
+        Self {
+            path,
+            shape: *shape,
+            out: shape.output(),
+            input,
+            zp,
+            w,
+            zrow: vec![zp; cp.max(4)],
+            tap_off,
+        }
+    }
+
+    /// Fills `ptrs[t * mr + r]` for rows `m0..m0 + rows` (rows beyond repeat row 0).
+    fn fill_ptrs(&self, m0: usize, rows: usize, mr: usize, ptrs: &mut [*const u8]) {
+        let s = &self.shape;
+        let [od, oh, ow] = self.out;
+        let [id, ih, iw] = s.input;
+        let [kd, kh, kw] = s.kernel;
+        let cp = s.cin_pad();
+        let base = self.input.as_ptr();
+        let taps = kd * kh * kw;
+        for r in 0..mr {
+            let m = m0 + if r < rows { r } else { 0 };
+            let x = m % ow;
+            let y = (m / ow) % oh;
+            let z = (m / (ow * oh)) % od;
+            let b = m / (ow * oh * od);
+            let z0 = (z * s.stride[0]) as isize - s.pad[0] as isize;
+            let y0 = (y * s.stride[1]) as isize - s.pad[1] as isize;
+            let x0 = (x * s.stride[2]) as isize - s.pad[2] as isize;
+            let span = |i: usize| (s.dilation[i] * (s.kernel[i] - 1)) as isize;
+            let interior = z0 >= 0
+                && y0 >= 0
+                && x0 >= 0
+                && z0 + span(0) < id as isize
+                && y0 + span(1) < ih as isize
+                && x0 + span(2) < iw as isize;
+            if interior {
+                let off = ((((b * id) as isize + z0) * ih as isize + y0) * iw as isize + x0)
+                    * cp as isize;
+                for t in 0..taps {
+                    // In bounds: interior check above.
+                    ptrs[t * mr + r] = base.wrapping_offset(off + self.tap_off[t]);
+                }
+            } else {
+                let mut t = 0;
+                for td in 0..kd {
+                    let iz = z0 + (td * s.dilation[0]) as isize;
+                    for ty in 0..kh {
+                        let iy = y0 + (ty * s.dilation[1]) as isize;
+                        for tx in 0..kw {
+                            let ix = x0 + (tx * s.dilation[2]) as isize;
+                            let inside = iz >= 0
+                                && iy >= 0
+                                && ix >= 0
+                                && iz < id as isize
+                                && iy < ih as isize
+                                && ix < iw as isize;
+                            ptrs[t * mr + r] = if inside {
+                                let off = (((b * id) as isize + iz) * ih as isize + iy)
+                                    * iw as isize
+                                    + ix;
+                                base.wrapping_offset(off * cp as isize)
+                            } else {
+                                self.zrow.as_ptr()
+                            };
+                            t += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn run_range(&self, mb: usize, me: usize, sink: &dyn TileSink) {
+        let mr = self.path.mr();
+        let nbmax = self.path.nb();
+        let taps = self.w.taps();
+        let cg = self.w.groups();
+        let panel = self.w.panel();
+        let nblk = self.w.blocks();
+        let mut ptrs = vec![std::ptr::null::<u8>(); taps * mr];
+        let mut acc = [0i32; ACC_TILE];
+        let zp = self.zp as i32;
+        let mut m0 = mb;
+        while m0 < me {
+            let rows = mr.min(me - m0);
+            self.fill_ptrs(m0, rows, mr, &mut ptrs);
+            let mut nb0 = 0;
+            while nb0 < nblk {
+                let nbs = nbmax.min(nblk - nb0);
+                let wp = &self.w.data[nb0 * panel..];
+                // SAFETY: every pointer in `ptrs` addresses `cin_pad` readable bytes (input or zrow),
+                // `wp` holds `nbs` panels, `acc` holds mr x 32 values; the path is available.
+                unsafe {
+                    micro(self.path, &ptrs, mr, taps, cg, wp, panel, nbs, &mut acc);
+                }
+                let n0 = nb0 * 16;
+                let ncols = (nbs * 16).min(self.w.cout - n0);
+                for r in 0..rows {
+                    for j in 0..ncols {
+                        acc[r * ACC_LD + j] -= zp * self.w.wsum[n0 + j];
+                    }
+                }
+                sink.write(m0, rows, n0, ncols, &acc, ACC_LD);
+                nb0 += nbs;
+            }
+            m0 += rows;
+        }
+    }
+}
+
+/// Dispatches one tile to the path's micro-kernel.
+///
+/// # Safety
+/// Pointers in `ptrs` (`taps * mr`) must each address `4 * cg` readable bytes; `w` must hold
+/// `nbs` panels of `panel` bytes; `path` must be available on this CPU.
+#[allow(clippy::too_many_arguments)]
+unsafe fn micro(
+    path: Path,
+    ptrs: &[*const u8],
+    mr: usize,
+    taps: usize,
+    cg: usize,
+    w: &[i8],
+    panel: usize,
+    nbs: usize,
+    acc: &mut [i32; ACC_TILE],
+) {
+    debug_assert!(mr <= MR_MAX && ptrs.len() >= taps * mr && w.len() >= nbs * panel);
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        Path::Avx512Vnni => unsafe {
+            if nbs == 2 {
+                x86::avx512::<8, 2>(ptrs.as_ptr(), taps, cg, w.as_ptr(), panel, acc.as_mut_ptr())
+            } else {
+                x86::avx512::<8, 1>(ptrs.as_ptr(), taps, cg, w.as_ptr(), panel, acc.as_mut_ptr())
+            }
+        },
+        #[cfg(target_arch = "x86_64")]
+        Path::AvxVnni => unsafe {
+            x86::avxvnni::<6>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+        },
+        #[cfg(target_arch = "x86_64")]
+        Path::Avx2 => unsafe {
+            x86::avx2::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+        },
+        _ => scalar_micro(ptrs, mr, taps, cg, w, panel, nbs, acc),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn scalar_micro(
+    ptrs: &[*const u8],
+    mr: usize,
+    taps: usize,
+    cg: usize,
+    w: &[i8],
+    panel: usize,
+    nbs: usize,
+    acc: &mut [i32; ACC_TILE],
+) {
+    for r in 0..mr {
+        for nb in 0..nbs {
+            let mut a32 = [0i32; 16];
+            for t in 0..taps {
+                // SAFETY: the caller guarantees each pointer addresses 4 * cg bytes.
+                let a = unsafe { std::slice::from_raw_parts(ptrs[t * mr + r], 4 * cg) };
+                let wt = &w[nb * panel + t * cg * 64..][..cg * 64];
+                for g in 0..cg {
+                    let a4 = &a[g * 4..g * 4 + 4];
+                    let w64 = &wt[g * 64..g * 64 + 64];
+                    for j in 0..16 {
+                        let mut s = 0i32;
+                        for q in 0..4 {
+                            s += a4[q] as i32 * w64[j * 4 + q] as i32;
+                        }
+                        a32[j] += s;
+                    }
+                }
+            }
+            acc[r * ACC_LD + nb * 16..r * ACC_LD + nb * 16 + 16].copy_from_slice(&a32);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    /// AVX-512 VNNI: `MR` rows x `NB` blocks of 16 channels, accumulators in zmm registers.
+    ///
+    /// # Safety
+    /// See [`super::micro`]; needs avx512f, avx512bw, avx512vnni.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub unsafe fn avx512<const MR: usize, const NB: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        panel: usize,
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let mut acc = [[_mm512_setzero_si512(); NB]; MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(t * MR + r);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    let w1 = if NB == 2 {
+                        _mm512_loadu_si512(wt.add(panel + g * 64) as *const __m512i)
+                    } else {
+                        w0
+                    };
+                    for r in 0..MR {
+                        let a = _mm512_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
+                        acc[r][0] = _mm512_dpbusd_epi32(acc[r][0], a, w0);
+                        if NB == 2 {
+                            acc[r][1] = _mm512_dpbusd_epi32(acc[r][1], a, w1);
+                        }
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (j, v) in row.iter().enumerate() {
+                    _mm512_storeu_si512(acc_out.add(r * 32 + j * 16) as *mut __m512i, *v);
+                }
+            }
+        }
+    }
+
+    /// AVX-VNNI (VEX, 256-bit): `MR` rows x 16 channels (two ymm per row).
+    ///
+    /// # Safety
+    /// See [`super::micro`]; needs avx2, avxvnni.
+    #[target_feature(enable = "avx2,avxvnni")]
+    pub unsafe fn avxvnni<const MR: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(t * MR + r);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
+                    let w1 = _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i);
+                    for r in 0..MR {
+                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
+                        acc[r][0] = _mm256_dpbusd_avx_epi32(acc[r][0], a, w0);
+                        acc[r][1] = _mm256_dpbusd_avx_epi32(acc[r][1], a, w1);
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (j, v) in row.iter().enumerate() {
+                    _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
+                }
+            }
+        }
+    }
+
+    /// AVX2 with `vpmaddubsw` made exact by splitting each activation byte into its low 7 bits
+    /// and its top bit (see the module doc): `MR` rows x 16 channels.
+    ///
+    /// # Safety
+    /// See [`super::micro`]; needs avx2.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn avx2<const MR: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let lo_mask = _mm256_set1_epi8(0x7f);
+            let hi_mask = _mm256_set1_epi8(0x80u8 as i8);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(t * MR + r);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
+                    let w1 = _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i);
+                    for r in 0..MR {
+                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
+                        let lo = _mm256_and_si256(a, lo_mask);
+                        let hi = _mm256_and_si256(a, hi_mask);
+                        for (h, wv) in [w0, w1].into_iter().enumerate() {
+                            let pl = _mm256_maddubs_epi16(lo, wv);
+                            let ph = _mm256_maddubs_epi16(hi, wv);
+                            let s = _mm256_add_epi32(
+                                _mm256_madd_epi16(pl, ones),
+                                _mm256_madd_epi16(ph, ones),
+                            );
+                            acc[r][h] = _mm256_add_epi32(acc[r][h], s);
+                        }
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (j, v) in row.iter().enumerate() {
+                    _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
+                }
+            }
+        }
+    }
+}
+
+/// Collects corrected accumulators into a dense `[m][cout]` i32 buffer (tests, benches).
+struct I32Sink {
+    out: SyncPtr<i32>,
+    cout: usize,
+}
+
+#[derive(Clone, Copy)]
+pub(crate) struct SyncPtr<T>(pub *mut T);
+// SAFETY: tiles write disjoint output positions; the pointer outlives the scoped threads.
+unsafe impl<T> Send for SyncPtr<T> {}
+unsafe impl<T> Sync for SyncPtr<T> {}
+
+impl TileSink for I32Sink {
+    fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
+        for r in 0..rows {
+            for j in 0..ncols {
+                // SAFETY: (m0 + r, n0 + j) lies inside the m x cout buffer; tiles are disjoint.
+                unsafe {
+                    *self.out.0.add((m0 + r) * self.cout + n0 + j) = acc[r * ld + j];
+                }
+            }
+        }
+    }
+}
+
+/// Corrected i32 accumulators `sum((a - zp) * w)` as a `[m][cout]` buffer, by the given path.
+pub fn conv_i32(
+    path: Path,
+    shape: &ConvShape,
+    input: &[u8],
+    zp: u8,
+    w: &PackedWeights,
+    threads: usize,
+) -> Result<Vec<i32>, String> {
+    let mut out = vec![0i32; shape.m() * shape.cout];
+    let sink = I32Sink {
+        out: SyncPtr(out.as_mut_ptr()),
+        cout: shape.cout,
+    };
+    conv_run(path, shape, input, zp, w, threads, &sink)?;
+    Ok(out)
+}
+
+/// Direct definition of the quantised convolution (no packing, no indirection): the reference
+/// every path is tested against. `w` in `[cout][cin][kd][kh][kw]` order; padding is the value
+/// `zp` (real zero). Returns `[m][cout]`.
+pub fn conv_reference_i32(shape: &ConvShape, input: &[u8], zp: u8, w: &[i8]) -> Vec<i32> {
+    let [od, oh, ow] = shape.output();
+    let [id, ih, iw] = shape.input;
+    let [kd, kh, kw] = shape.kernel;
+    let cp = shape.cin_pad();
+    let mut out = vec![0i32; shape.m() * shape.cout];
+    let mut m = 0;
+    for b in 0..shape.batch {
+        for z in 0..od {
+            for y in 0..oh {
+                for x in 0..ow {
+                    for n in 0..shape.cout {
+                        let mut s = 0i32;
+                        for c in 0..shape.cin {
+                            for td in 0..kd {
+                                for ty in 0..kh {
+                                    for tx in 0..kw {
+                                        let iz = (z * shape.stride[0] + td * shape.dilation[0])
+                                            as isize
+                                            - shape.pad[0] as isize;
+                                        let iy = (y * shape.stride[1] + ty * shape.dilation[1])
+                                            as isize
+                                            - shape.pad[1] as isize;
+                                        let ix = (x * shape.stride[2] + tx * shape.dilation[2])
+                                            as isize
+                                            - shape.pad[2] as isize;
+                                        let a = if iz < 0
+                                            || iy < 0
+                                            || ix < 0
+                                            || iz >= id as isize
+                                            || iy >= ih as isize
+                                            || ix >= iw as isize
+                                        {
+                                            zp
+                                        } else {
+                                            let p = (((b * id + iz as usize) * ih + iy as usize)
+                                                * iw
+                                                + ix as usize)
+                                                * cp
+                                                + c;
+                                            input[p]
+                                        };
+                                        let wv = w
+                                            [(((n * shape.cin + c) * kd + td) * kh + ty) * kw + tx];
+                                        s += (a as i32 - zp as i32) * wv as i32;
+                                    }
+                                }
+                            }
+                        }
+                        out[m * shape.cout + n] = s;
+                    }
+                    m += 1;
+                }
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,674 @@
+//! The int8 kernels as candle custom ops, so a quantised model stays a graph of candle tensors.
+//!
+//! Quantised activations travel as U8 tensors in channels-last layout, `(B, H, W, Cp)` for 2-D and
+//! `(B, D, H, W, Cp)` for 3-D, `Cp` = channels rounded up to a multiple of 4, with their
+//! per-tensor scale and zero point in a [`QAct`] beside the tensor (real = scale * (q - zp)).
+//! f32 tensors keep candle's channels-first layout, `(B, C, H, W)` / `(B, C, D, H, W)`.
+//!
+//! * [`QuantizeOp`]: f32 channels-first -> u8 channels-last.
+//! * [`DequantizeOp`]: u8 channels-last -> f32 channels-first.
+//! * [`QConv`]: the convolution. Input: a u8 tensor (already quantised with the layer's input
+//!   scale) or an f32 tensor (quantised inside the op). Output: requantised u8 (feeding the next
+//!   int8 layer) or dequantised f32 (feeding f32 code: cost volume, soft-argmin, residual sums).
+//!   The epilogue computes in f32 `post(act(acc * s_in * s_w[n] + bias[n]) + residual)`, the
+//!   residual (f32 channels-first, or u8 channels-last with its own scale) being the optional
+//!   second operand ([`QConv::forward`]): residual additions are done in f32.
+//!
+//! These ops have no backward (inference only).
+
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor};
+
+use super::kernel::{self, ConvShape, PackedWeights, Path, SyncPtr, TileSink, round_up4};
+
+fn err(msg: impl Into<String>) -> candle_core::Error {
+    candle_core::Error::Msg(msg.into())
+}
+
+fn contiguous<'a, T>(data: &'a [T], l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => Err(err(format!("{what}: input must be contiguous"))),
+    }
+}
+
+/// Element-wise activation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Act {
+    None,
+    Relu,
+    Leaky(f32),
+}
+
+impl Act {
+    #[inline(always)]
+    pub fn apply(self, v: f32) -> f32 {
+        match self {
+            Act::None => v,
+            Act::Relu => v.max(0.0),
+            Act::Leaky(a) => {
+                if v >= 0.0 {
+                    v
+                } else {
+                    v * a
+                }
+            }
+        }
+    }
+}
+
+/// Per-tensor affine u8 quantisation: real = scale * (q - zp).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct QParams {
+    pub scale: f32,
+    pub zp: u8,
+}
+
+impl QParams {
+    /// Parameters covering `[lo, hi]` (always including 0, so that padding is exact).
+    pub fn from_range(lo: f32, hi: f32) -> Self {
+        let lo = lo.min(0.0);
+        let hi = hi.max(0.0);
+        let span = (hi - lo).max(1e-8);
+        let scale = span / 255.0;
+        let zp = (-lo / scale).round().clamp(0.0, 255.0) as u8;
+        Self { scale, zp }
+    }
+
+    #[inline(always)]
+    pub fn quantize(self, v: f32) -> u8 {
+        (v / self.scale + self.zp as f32 + 0.5).clamp(0.0, 255.0) as u8
+    }
+
+    #[inline(always)]
+    pub fn dequantize(self, q: u8) -> f32 {
+        self.scale * (q as i32 - self.zp as i32) as f32
+    }
+}
+
+/// A quantised activation: U8 channels-last tensor plus its parameters and real channel count.
+#[derive(Clone, Debug)]
+pub struct QAct {
+    pub t: Tensor,
+    pub q: QParams,
+    pub c: usize,
+}
+
+/// Splits a channels-first f32 shape into (batch, channels, spatial dims).
+fn cf_dims(dims: &[usize], what: &str) -> candle_core::Result<(usize, usize, Vec<usize>)> {
+    match dims.len() {
+        4 | 5 => Ok((dims[0], dims[1], dims[2..].to_vec())),
+        _ => Err(err(format!(
+            "{what}: expected a 4-D or 5-D tensor, got {dims:?}"
+        ))),
+    }
+}
+
+/// f32 channels-first -> u8 channels-last (padding channels set to the zero point).
+pub fn quantize_cf_to_cl(x: &[f32], b: usize, c: usize, s: usize, q: QParams) -> Vec<u8> {
+    let cp = round_up4(c);
+    let mut out = vec![q.zp; b * s * cp];
+    let inv = 1.0 / q.scale;
+    let zpf = q.zp as f32 + 0.5;
+    const BLK: usize = 256;
+    for bi in 0..b {
+        let mut s0 = 0;
+        while s0 < s {
+            let s1 = (s0 + BLK).min(s);
+            for ci in 0..c {
+                let src = &x[(bi * c + ci) * s + s0..(bi * c + ci) * s + s1];
+                let dst = &mut out[(bi * s + s0) * cp..];
+                for (i, v) in src.iter().enumerate() {
+                    dst[i * cp + ci] = (v * inv + zpf).clamp(0.0, 255.0) as u8;
+                }
+            }
+            s0 = s1;
+        }
+    }
+    out
+}
+
+/// u8 channels-last (`cp` channels stored) -> f32 channels-first with `c` channels.
+pub fn dequantize_cl_to_cf(
+    x: &[u8],
+    b: usize,
+    c: usize,
+    cp: usize,
+    s: usize,
+    q: QParams,
+) -> Vec<f32> {
+    let mut out = vec![0f32; b * c * s];
+    for bi in 0..b {
+        for ci in 0..c {
+            let dst = &mut out[(bi * c + ci) * s..(bi * c + ci + 1) * s];
+            for (si, d) in dst.iter_mut().enumerate() {
+                *d = q.dequantize(x[(bi * s + si) * cp + ci]);
+            }
+        }
+    }
+    out
+}
+
+/// f32 `(B, C, [D,] H, W)` -> u8 `(B, [D,] H, W, Cp)`.
+#[derive(Clone, Copy, Debug)]
+pub struct QuantizeOp(pub QParams);
+
+impl CustomOp1 for QuantizeOp {
+    fn name(&self) -> &'static str {
+        "gousm-quantize"
+    }
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = st else {
+            return Err(err("quantize: expected f32"));
+        };
+        let x = contiguous(data, l, "quantize")?;
+        let (b, c, sp) = cf_dims(l.dims(), "quantize")?;
+        let s: usize = sp.iter().product();
+        let out = quantize_cf_to_cl(x, b, c, s, self.0);
+        let mut dims = vec![b];
+        dims.extend_from_slice(&sp);
+        dims.push(round_up4(c));
+        Ok((CpuStorage::U8(out), Shape::from(dims)))
+    }
+}
+
+/// u8 `(B, [D,] H, W, Cp)` -> f32 `(B, C, [D,] H, W)`.
+#[derive(Clone, Copy, Debug)]
+pub struct DequantizeOp {
+    pub q: QParams,
+    pub c: usize,
+}
+
+impl CustomOp1 for DequantizeOp {
+    fn name(&self) -> &'static str {
+        "gousm-dequantize"
+    }
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let CpuStorage::U8(data) = st else {
+            return Err(err("dequantize: expected u8"));
+        };
+        let x = contiguous(data, l, "dequantize")?;
+        let dims = l.dims();
+        if dims.len() < 4 || dims[dims.len() - 1] < self.c {
+            return Err(err(format!(
+                "dequantize: bad shape {dims:?} for {} channels",
+                self.c
+            )));
+        }
+        let cp = dims[dims.len() - 1];
+        let b = dims[0];
+        let sp = &dims[1..dims.len() - 1];
+        let s: usize = sp.iter().product();
+        let out = dequantize_cl_to_cf(x, b, self.c, cp, s, self.q);
+        let mut od = vec![b, self.c];
+        od.extend_from_slice(sp);
+        Ok((CpuStorage::F32(out), Shape::from(od)))
+    }
+}
+
+impl QAct {
+    /// Quantises an f32 channels-first tensor.
+    pub fn quantize(x: &Tensor, q: QParams) -> candle_core::Result<Self> {
+        let c = x.dim(1)?;
+        let t = x.contiguous()?.apply_op1_no_bwd(&QuantizeOp(q))?;
+        Ok(Self { t, q, c })
+    }
+
+    /// Back to f32 channels-first.
+    pub fn dequantize(&self) -> candle_core::Result<Tensor> {
+        self.t.apply_op1_no_bwd(&DequantizeOp {
+            q: self.q,
+            c: self.c,
+        })
+    }
+}
+
+/// What a [`QConv`] produces.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum OutKind {
+    /// f32 channels-first.
+    F32,
+    /// u8 channels-last with these parameters.
+    U8(QParams),
+}
+
+/// A quantised 2-D or 3-D convolution (weights packed once).
+#[derive(Clone, Debug)]
+pub struct QConv {
+    pub cin: usize,
+    pub cout: usize,
+    /// (kd, kh, kw); kd = 1 for a 2-D conv.
+    pub kernel: [usize; 3],
+    pub stride: [usize; 3],
+    pub pad: [usize; 3],
+    pub dilation: [usize; 3],
+    pub is3d: bool,
+    pub w: Arc<PackedWeights>,
+    /// Per-channel weight scales.
+    pub w_scale: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub input_q: QParams,
+    pub act: Act,
+    pub post_act: Act,
+    pub out: OutKind,
+    pub threads: usize,
+    pub path: Path,
+}
+
+/// Symmetric per-output-channel int8 quantisation of f32 weights `[cout][...]`:
+/// returns the i8 values and the scales.
+pub fn quantize_weights(w: &[f32], cout: usize) -> (Vec<i8>, Vec<f32>) {
+    let per = w.len() / cout.max(1);
+    let mut q = vec![0i8; w.len()];
+    let mut scales = vec![0f32; cout];
+    for n in 0..cout {
+        let row = &w[n * per..(n + 1) * per];
+        let amax = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let s = if amax > 0.0 { amax / 127.0 } else { 1.0 };
+        scales[n] = s;
+        for (d, v) in q[n * per..(n + 1) * per].iter_mut().zip(row) {
+            *d = (v / s).round().clamp(-127.0, 127.0) as i8;
+        }
+    }
+    (q, scales)
+}
+
+impl QConv {
+    /// Builds from f32 weights `(cout, cin, [kd,] kh, kw)` (BN already folded) and bias.
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_f32(
+        weight: &Tensor,
+        bias: Option<&Tensor>,
+        stride: usize,
+        pad: usize,
+        dilation: usize,
+        input_q: QParams,
+        act: Act,
+        out: OutKind,
+    ) -> candle_core::Result<Self> {
+        let dims = weight.dims().to_vec();
+        let (cout, cin, kernel, is3d) = match dims.len() {
+            4 => (dims[0], dims[1], [1, dims[2], dims[3]], false),
+            5 => (dims[0], dims[1], [dims[2], dims[3], dims[4]], true),
+            _ => return Err(err(format!("qconv: weight shape {dims:?}"))),
+        };
+        let wf: Vec<f32> = weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        let (wq, w_scale) = quantize_weights(&wf, cout);
+        let bias = match bias {
+            Some(b) => b.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
+            None => vec![0.0; cout],
+        };
+        Self::from_quantized(
+            &wq, w_scale, bias, cin, cout, kernel, is3d, stride, pad, dilation, input_q, act, out,
+        )
+    }
+
+    /// Builds from already quantised weights (e.g. loaded from safetensors).
+    #[allow(clippy::too_many_arguments)]
+    pub fn from_quantized(
+        wq: &[i8],
+        w_scale: Vec<f32>,
+        bias: Vec<f32>,
+        cin: usize,
+        cout: usize,
+        kernel: [usize; 3],
+        is3d: bool,
+        stride: usize,
+        pad: usize,
+        dilation: usize,
+        input_q: QParams,
+        act: Act,
+        out: OutKind,
+    ) -> candle_core::Result<Self> {
+        if w_scale.len() != cout || bias.len() != cout {
+            return Err(err("qconv: scale/bias length differs from cout"));
+        }
+        let w = PackedWeights::pack(wq, cout, cin, kernel).map_err(err)?;
+        let (s3, p3, d3) = if is3d {
+            ([stride; 3], [pad; 3], [dilation; 3])
+        } else {
+            ([1, stride, stride], [0, pad, pad], [1, dilation, dilation])
+        };
+        Ok(Self {
+            cin,
+            cout,
+            kernel,
+            stride: s3,
+            pad: p3,
+            dilation: d3,
+            is3d,
+            w: Arc::new(w),
+            w_scale,
+            bias,
+            input_q,
+            act,
+            post_act: Act::None,
+            out,
+            threads: default_threads(),
+            path: Path::best(),
+        })
+    }
+
+    fn shape_for(&self, batch: usize, sp: &[usize]) -> ConvShape {
+        let input = if self.is3d {
+            [sp[0], sp[1], sp[2]]
+        } else {
+            [1, sp[0], sp[1]]
+        };
+        ConvShape {
+            batch,
+            cin: self.cin,
+            cout: self.cout,
+            input,
+            kernel: self.kernel,
+            stride: self.stride,
+            pad: self.pad,
+            dilation: self.dilation,
+        }
+    }
+
+    /// Runs the conv on `x` (f32 channels-first or u8 channels-last), optionally adding `residual`
+    /// (f32 channels-first, or a [`QAct`]) before `post_act`.
+    pub fn forward(&self, x: &Tensor, residual: Option<&Residual>) -> candle_core::Result<Tensor> {
+        let x = x.contiguous()?;
+        match residual {
+            None => x.apply_op1_no_bwd(self),
+            Some(Residual::F32(r)) => {
+                let r = r.contiguous()?;
+                x.apply_op2_no_bwd(
+                    &r,
+                    &WithResidual {
+                        conv: self,
+                        rq: None,
+                    },
+                )
+            }
+            Some(Residual::U8(r)) => x.apply_op2_no_bwd(
+                &r.t.contiguous()?,
+                &WithResidual {
+                    conv: self,
+                    rq: Some(r.q),
+                },
+            ),
+        }
+    }
+
+    /// The u8 channels-last input and the conv shape, quantising an f32 input here.
+    fn input_u8<'a>(
+        &self,
+        st: &'a CpuStorage,
+        l: &Layout,
+        tmp: &'a mut Vec<u8>,
+    ) -> candle_core::Result<(&'a [u8], ConvShape)> {
+        let dims = l.dims();
+        let rank = if self.is3d { 5 } else { 4 };
+        if dims.len() != rank {
+            return Err(err(format!(
+                "qconv: input rank {} (dims {dims:?}), want {rank}",
+                dims.len()
+            )));
+        }
+        match st {
+            CpuStorage::F32(d) => {
+                let x = contiguous(d, l, "qconv")?;
+                if dims[1] != self.cin {
+                    return Err(err(format!(
+                        "qconv: {} input channels, want {}",
+                        dims[1], self.cin
+                    )));
+                }
+                let s: usize = dims[2..].iter().product();
+                *tmp = quantize_cf_to_cl(x, dims[0], self.cin, s, self.input_q);
+                Ok((tmp.as_slice(), self.shape_for(dims[0], &dims[2..])))
+            }
+            CpuStorage::U8(d) => {
+                let x = contiguous(d, l, "qconv")?;
+                if dims[rank - 1] != round_up4(self.cin) {
+                    return Err(err(format!(
+                        "qconv: {} stored input channels, want {}",
+                        dims[rank - 1],
+                        round_up4(self.cin)
+                    )));
+                }
+                Ok((x, self.shape_for(dims[0], &dims[1..rank - 1])))
+            }
+            _ => Err(err("qconv: input must be f32 or u8")),
+        }
+    }
+
+    fn run(
+        &self,
+        st: &CpuStorage,
+        l: &Layout,
+        res: Option<(ResData, Option<QParams>)>,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let mut tmp = Vec::new();
+        let (input, shape) = self.input_u8(st, l, &mut tmp)?;
+        shape.validate().map_err(err)?;
+        let o = shape.output();
+        let spatial: Vec<usize> = if self.is3d {
+            o.to_vec()
+        } else {
+            o[1..].to_vec()
+        };
+        let s: usize = spatial.iter().product();
+        let m = shape.m();
+        let mult: Vec<f32> = self
+            .w_scale
+            .iter()
+            .map(|w| w * self.input_q.scale)
+            .collect();
+        let residual = match res {
+            None => ResView::None,
+            Some((ResData::F32(r), _)) => {
+                if r.len() != m * self.cout {
+                    return Err(err("qconv: residual size differs from output"));
+                }
+                ResView::F32(r)
+            }
+            Some((ResData::U8(r), q)) => {
+                let cp = round_up4(self.cout);
+                if r.len() != m * cp {
+                    return Err(err("qconv: residual size differs from output"));
+                }
+                ResView::U8(r, cp, q.unwrap_or(QParams { scale: 1.0, zp: 0 }))
+            }
+        };
+        let epi = Epi {
+            mult: &mult,
+            bias: &self.bias,
+            act: self.act,
+            post: self.post_act,
+            residual,
+            spatial: s,
+            cout: self.cout,
+        };
+        match self.out {
+            OutKind::F32 => {
+                let mut out = vec![0f32; m * self.cout];
+                let sink = F32Sink {
+                    epi,
+                    out: SyncPtr(out.as_mut_ptr()),
+                };
+                kernel::conv_run(
+                    self.path,
+                    &shape,
+                    input,
+                    self.input_q.zp,
+                    &self.w,
+                    self.threads,
+                    &sink,
+                )
+                .map_err(err)?;
+                let mut dims = vec![shape.batch, self.cout];
+                dims.extend_from_slice(&spatial);
+                Ok((CpuStorage::F32(out), Shape::from(dims)))
+            }
+            OutKind::U8(q) => {
+                let cp = round_up4(self.cout);
+                let mut out = vec![q.zp; m * cp];
+                let sink = U8Sink {
+                    epi,
+                    out: SyncPtr(out.as_mut_ptr()),
+                    cp,
+                    q,
+                };
+                kernel::conv_run(
+                    self.path,
+                    &shape,
+                    input,
+                    self.input_q.zp,
+                    &self.w,
+                    self.threads,
+                    &sink,
+                )
+                .map_err(err)?;
+                let mut dims = vec![shape.batch];
+                dims.extend_from_slice(&spatial);
+                dims.push(cp);
+                Ok((CpuStorage::U8(out), Shape::from(dims)))
+            }
+        }
+    }
+}
+
+/// The number of threads the ops use: `GOUSM_THREADS`, else min(2, available cores).
+pub fn default_threads() -> usize {
+    std::env::var("GOUSM_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+                .min(2)
+        })
+}
+
+/// A residual operand for [`QConv::forward`].
+pub enum Residual {
+    F32(Tensor),
+    U8(QAct),
+}
+
+enum ResData<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+#[derive(Clone, Copy)]
+enum ResView<'a> {
+    None,
+    /// channels-first, `[b][cout][s]`.
+    F32(&'a [f32]),
+    /// channels-last, `[m][cp]`.
+    U8(&'a [u8], usize, QParams),
+}
+
+struct Epi<'a> {
+    mult: &'a [f32],
+    bias: &'a [f32],
+    act: Act,
+    post: Act,
+    residual: ResView<'a>,
+    spatial: usize,
+    cout: usize,
+}
+
+impl Epi<'_> {
+    #[inline(always)]
+    fn value(&self, m: usize, n: usize, acc: i32) -> f32 {
+        let mut v = self.act.apply(acc as f32 * self.mult[n] + self.bias[n]);
+        match self.residual {
+            ResView::None => {}
+            ResView::F32(r) => {
+                let (b, s) = (m / self.spatial, m % self.spatial);
+                v += r[(b * self.cout + n) * self.spatial + s];
+            }
+            ResView::U8(r, cp, q) => v += q.dequantize(r[m * cp + n]),
+        }
+        self.post.apply(v)
+    }
+}
+
+struct F32Sink<'a> {
+    epi: Epi<'a>,
+    out: SyncPtr<f32>,
+}
+
+impl TileSink for F32Sink<'_> {
+    fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
+        let e = &self.epi;
+        for r in 0..rows {
+            let m = m0 + r;
+            let (b, s) = (m / e.spatial, m % e.spatial);
+            for j in 0..ncols {
+                let n = n0 + j;
+                let v = e.value(m, n, acc[r * ld + j]);
+                // SAFETY: index inside the b x cout x s output; tiles write disjoint (m, n).
+                unsafe { *self.out.0.add((b * e.cout + n) * e.spatial + s) = v };
+            }
+        }
+    }
+}
+
+struct U8Sink<'a> {
+    epi: Epi<'a>,
+    out: SyncPtr<u8>,
+    cp: usize,
+    q: QParams,
+}
+
+impl TileSink for U8Sink<'_> {
+    fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
+        let e = &self.epi;
+        let inv = 1.0 / self.q.scale;
+        let zpf = self.q.zp as f32 + 0.5;
+        for r in 0..rows {
+            let m = m0 + r;
+            for j in 0..ncols {
+                let n = n0 + j;
+                let v = e.value(m, n, acc[r * ld + j]);
+                let q = (v * inv + zpf).clamp(0.0, 255.0) as u8;
+                // SAFETY: index inside the m x cp output; tiles write disjoint (m, n).
+                unsafe { *self.out.0.add(m * self.cp + n) = q };
+            }
+        }
+    }
+}
+
+impl CustomOp1 for QConv {
+    fn name(&self) -> &'static str {
+        "gousm-qconv"
+    }
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.run(st, l, None)
+    }
+}
+
+struct WithResidual<'a> {
+    conv: &'a QConv,
+    rq: Option<QParams>,
+}
+
+impl CustomOp2 for WithResidual<'_> {
+    fn name(&self) -> &'static str {
+        "gousm-qconv-residual"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let res = match s2 {
+            CpuStorage::F32(d) => ResData::F32(contiguous(d, l2, "qconv residual")?),
+            CpuStorage::U8(d) => ResData::U8(contiguous(d, l2, "qconv residual")?),
+            _ => return Err(err("qconv residual: f32 or u8")),
+        };
+        self.conv.run(s1, l1, Some((res, self.rq)))
+    }
+}
