@@ -1,4 +1,445 @@
-//! `gousm-train`: unsupervised GOAT training (paper Alg 1). In progress.
-fn main() -> anyhow::Result<()> {
-    anyhow::bail!("gousm-train is not implemented yet")
+//! `gousm-train`: unsupervised GOAT training (paper Alg 1, Sec 4.3 losses) and the Table 6 ablation.
+//!
+//! ```text
+//! gousm-train [--config F.toml] [--data synthetic|DIR] [--val synthetic|DIR|none] [--out RUN]
+//!             [--resume RUN|CKPT] [--epochs N] [--set loss.k=8 ...] [--export W.safetensors]
+//! gousm-train ablation [--config F.toml] [--out DIR] [--set ...]
+//! ```
+//! Settings: the TOML file (every field optional; `--print-config` shows them all), then every
+//! `--set key.path=value` (TOML values), then the dedicated flags.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use gousm_model::train::{Event, TrainConfig, Trainer, ablation, goat::MaskMode};
+use indicatif::{ProgressBar, ProgressStyle};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "gousm-train",
+    about = "Train the GOUSM stereo network without ground truth (GOAT, paper Alg 1), or run the Table 6 ablation",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    train: TrainArgs,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Table 6: Baseline, +GOAPP, +GOAT, GOAT+GOAPP on a fixed synthetic split with one budget.
+    Ablation(AblationArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct Common {
+    /// TOML training config (see --print-config for every field and its default).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override any config field: --set loss.k=8 --set optim.lr=5e-4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Training data: "synthetic" or a folder (KITTI 2012/2015 training, KITTI raw drive, left/+right/).
+    #[arg(long)]
+    data: Option<String>,
+    /// Validation data: "synthetic" (held-out scenes), a folder, or "none".
+    #[arg(long)]
+    val: Option<String>,
+    /// Network preset: edge, paper or tiny.
+    #[arg(long)]
+    preset: Option<String>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Optimiser steps per epoch (0 = one pass over the training set).
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Random crop WxH, e.g. 512x256 (0x0 = whole images).
+    #[arg(long)]
+    crop: Option<String>,
+    /// Initial learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stop (after checkpointing) once training has run this many seconds.
+    #[arg(long)]
+    time_limit: Option<u64>,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    no_progress: bool,
+}
+
+#[derive(Args, Debug, Clone)]
+struct TrainArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Run folder: checkpoint/, log.jsonl.
+    #[arg(long, default_value = "runs/train")]
+    out: PathBuf,
+    /// Continue a run from its folder or checkpoint folder (config taken from the checkpoint;
+    /// --epochs may raise the total).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Occlusion masks: none (baseline), goat (Alg 1, per epoch) or per-iteration.
+    #[arg(long)]
+    mask_mode: Option<String>,
+    /// Combined mode: add the supervised L1 where ground truth exists (paper Sec 5.5).
+    #[arg(long)]
+    supervised: bool,
+    /// After training, also write the weights (safetensors + JSON config beside) here.
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// Print the effective config as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+#[derive(Args, Debug, Clone)]
+struct AblationArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Output folder: one run per variant and ablation.md.
+    #[arg(long, default_value = "runs/ablation")]
+    out: PathBuf,
+}
+
+fn set_path(table: &mut toml::Table, key: &str, value: &str) -> Result<()> {
+    let parsed: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {value}")) {
+        Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(value.into())),
+        Err(_) => toml::Value::String(value.to_string()),
+    };
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut cur = table;
+    for p in &parts[..parts.len() - 1] {
+        let entry = cur
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = match entry {
+            toml::Value::Table(t) => t,
+            _ => bail!("--set {key}={value}: '{p}' is not a table"),
+        };
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), parsed);
+    Ok(())
+}
+
+fn load_config(c: &Common) -> Result<TrainConfig> {
+    let mut table = match &c.config {
+        Some(p) => {
+            let s = std::fs::read_to_string(p)
+                .with_context(|| format!("{}: cannot read", p.display()))?;
+            toml::from_str::<toml::Table>(&s)
+                .with_context(|| format!("{}: not valid TOML", p.display()))?
+        }
+        None => toml::Table::new(),
+    };
+    for kv in &c.set {
+        let Some((k, v)) = kv.split_once('=') else {
+            bail!("--set {kv}: expected KEY=VALUE");
+        };
+        set_path(&mut table, k.trim(), v.trim())?;
+    }
+    let origin = c
+        .config
+        .as_ref()
+        .map_or("--set values".to_string(), |p| p.display().to_string());
+    let mut cfg: TrainConfig = toml::Value::Table(table)
+        .try_into()
+        .with_context(|| format!("{origin}: not a training config"))?;
+    if let Some(d) = &c.data {
+        cfg.data.train = d.clone();
+    }
+    if let Some(v) = &c.val {
+        cfg.data.val = if v == "none" {
+            String::new()
+        } else {
+            v.clone()
+        };
+    }
+    if let Some(p) = &c.preset {
+        cfg.preset = p.clone();
+        cfg.net = None;
+    }
+    if let Some(e) = c.epochs {
+        cfg.epochs = e;
+    }
+    if let Some(s) = c.steps_per_epoch {
+        cfg.steps_per_epoch = s;
+    }
+    if let Some(b) = c.batch {
+        cfg.batch = b;
+    }
+    if let Some(cr) = &c.crop {
+        let Some((w, h)) = cr.split_once('x') else {
+            bail!("--crop {cr}: expected WxH, e.g. 512x256");
+        };
+        let w: usize = w
+            .parse()
+            .with_context(|| format!("--crop {cr}: bad width"))?;
+        let h: usize = h
+            .parse()
+            .with_context(|| format!("--crop {cr}: bad height"))?;
+        cfg.crop = [w, h];
+    }
+    if let Some(lr) = c.lr {
+        cfg.optim.lr = lr;
+    }
+    if let Some(s) = c.seed {
+        cfg.seed = s;
+    }
+    if let Some(t) = c.time_limit {
+        cfg.time_limit_s = t;
+    }
+    Ok(cfg)
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.3}"))
+}
+
+/// Progress bar + log-line sink for the training events.
+struct Reporter {
+    bar: Option<ProgressBar>,
+    log: Option<std::fs::File>,
+    t_epoch: Instant,
+    pairs: usize,
+    batch: usize,
+    loss_ema: f64,
+}
+
+impl Reporter {
+    fn new(progress: bool, log_path: Option<&Path>, batch: usize) -> Self {
+        let log = log_path.and_then(|p| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
+                .ok()
+        });
+        let _ = progress;
+        Self {
+            bar: None,
+            log,
+            t_epoch: Instant::now(),
+            pairs: 0,
+            batch,
+            loss_ema: f64::NAN,
+        }
+    }
+
+    fn line(&mut self, s: &str) {
+        match &self.bar {
+            Some(b) => b.println(s),
+            None => eprintln!("{s}"),
+        }
+        if let Some(f) = &mut self.log {
+            use std::io::Write;
+            let _ = writeln!(f, "{s}");
+        }
+    }
+
+    fn handle(&mut self, e: Event, progress: bool) {
+        match e {
+            Event::EpochStart { epoch, steps, start_step } => {
+                self.t_epoch = Instant::now();
+                self.pairs = 0;
+                if progress {
+                    let b = ProgressBar::new(steps as u64);
+                    b.set_style(
+                        ProgressStyle::with_template(
+                            "epoch {prefix} [{bar:30}] {pos}/{len} {msg} eta {eta}",
+                        )
+                        .unwrap_or_else(|_| ProgressStyle::default_bar())
+                        .progress_chars("=> "),
+                    );
+                    b.set_prefix(epoch.to_string());
+                    b.set_position(start_step as u64);
+                    self.bar = Some(b);
+                }
+                self.line(&format!("epoch {epoch}: {steps} steps (from step {start_step})"));
+            }
+            Event::MasksUpdated { epoch, samples, masked_fraction, seconds } => self.line(&format!(
+                "epoch {epoch}: GOAT masks of {samples} sample orientations updated in {seconds:.1} s, {:.1}% masked",
+                masked_fraction * 100.0
+            )),
+            Event::Step { step, parts, lr } => {
+                self.pairs += self.batch;
+                let l = parts.total as f64;
+                self.loss_ema = if self.loss_ema.is_nan() { l } else { 0.95 * self.loss_ema + 0.05 * l };
+                let rate = self.pairs as f64 / self.t_epoch.elapsed().as_secs_f64().max(1e-9);
+                if let Some(b) = &self.bar {
+                    b.set_position(step as u64 + 1);
+                    b.set_message(format!("loss {:.4} (rec {:.4} smooth {:.4}) lr {lr:.2e} {rate:.2} pairs/s", self.loss_ema, parts.reconstruction, parts.smoothness));
+                } else if (step + 1) % 50 == 0 {
+                    self.line(&format!("step {}: loss {:.4} lr {lr:.2e} {rate:.2} pairs/s", step + 1, self.loss_ema));
+                }
+            }
+            Event::Validation { epoch, plain, goapp } => self.line(&format!(
+                "epoch {epoch} validation: D1-all {:.2}% EPE all/noc/occ {:.3}/{:.3}/{:.3} px | +GOAPP D1-all {:.2}% EPE {:.3}/{:.3}/{:.3}",
+                plain.all.d1 * 100.0, plain.all.epe, plain.noc.epe, plain.occ.epe,
+                goapp.all.d1 * 100.0, goapp.all.epe, goapp.noc.epe, goapp.occ.epe
+            )),
+            Event::Checkpoint { path } => {
+                if let Some(b) = &self.bar {
+                    b.set_message(format!("checkpoint {}", path.display()));
+                }
+            }
+            Event::EpochEnd { log } => {
+                if let Some(b) = self.bar.take() {
+                    b.finish_and_clear();
+                }
+                self.line(&format!(
+                    "epoch {} done: {} steps, mean loss {:.4}, {:.0} s, val D1 {} EPE {}",
+                    log.epoch, log.steps, log.mean_loss, log.seconds,
+                    fmt_opt(log.val_d1_all.map(|v| v * 100.0)), fmt_opt(log.val_epe_all)
+                ));
+            }
+            Event::TimeLimit { seconds } => {
+                if let Some(b) = self.bar.take() {
+                    b.finish_and_clear();
+                }
+                self.line(&format!("time limit reached after {seconds:.0} s; checkpoint written"));
+            }
+        }
+    }
+}
+
+fn run_train(a: TrainArgs) -> Result<()> {
+    let progress = !a.common.no_progress;
+    let mut trainer = if let Some(r) = &a.resume {
+        let t = Trainer::resume(r, Some(&a.out), a.common.epochs)
+            .with_context(|| format!("cannot resume from {}", r.display()))?;
+        eprintln!(
+            "resumed {} at epoch {} step {} ({} epochs in total)",
+            r.display(),
+            t.state.epoch,
+            t.state.step_in_epoch,
+            t.cfg.epochs
+        );
+        t
+    } else {
+        let mut cfg = load_config(&a.common)?;
+        if let Some(m) = &a.mask_mode {
+            cfg.mask_mode = match m.as_str() {
+                "none" => MaskMode::None,
+                "goat" => MaskMode::Goat,
+                "per-iteration" => MaskMode::PerIteration,
+                _ => bail!("--mask-mode {m}: expected none, goat or per-iteration"),
+            };
+        }
+        if a.supervised {
+            cfg.supervised = true;
+        }
+        if a.print_config {
+            print!("{}", toml::to_string(&cfg).context("config not printable")?);
+            return Ok(());
+        }
+        std::fs::create_dir_all(&a.out)
+            .with_context(|| format!("{}: cannot create", a.out.display()))?;
+        let t = Trainer::new(cfg, &a.out).context("cannot start training")?;
+        let recipe = a.out.join("config.toml");
+        std::fs::write(
+            &recipe,
+            toml::to_string(&t.cfg).context("config not printable")?,
+        )
+        .with_context(|| format!("{}: cannot write", recipe.display()))?;
+        t
+    };
+    if trainer.train.is_empty() {
+        bail!("training set {} is empty", trainer.train.name);
+    }
+    eprintln!(
+        "training {} on {} ({} samples), validation {}, mask mode {:?}, out {}",
+        trainer.net_cfg.name,
+        trainer.train.name,
+        trainer.train.len(),
+        trainer
+            .val
+            .as_ref()
+            .map_or("none".to_string(), |v| v.name.clone()),
+        trainer.cfg.mask_mode,
+        a.out.display()
+    );
+    let mut rep = Reporter::new(progress, Some(&a.out.join("log.txt")), trainer.cfg.batch);
+    let result = trainer.run(&mut |e| rep.handle(e, progress));
+    if let Some(b) = rep.bar.take() {
+        b.abandon();
+    }
+    if let Err(e) = result {
+        let ck = trainer.checkpoint_dir();
+        let last = if ck.join("state.json").is_file() {
+            format!("the last good checkpoint is {}", ck.display())
+        } else {
+            "no checkpoint was written yet".to_string()
+        };
+        bail!("training stopped: {e}; {last}");
+    }
+    eprintln!(
+        "finished {} epochs in {:.0} s of training; checkpoint {}",
+        trainer.state.epoch,
+        trainer.state.train_seconds,
+        trainer.checkpoint_dir().display()
+    );
+    if let Some(x) = &a.export {
+        gousm_model::net::save(x, &trainer.varmap, &trainer.net_cfg)
+            .with_context(|| format!("{}: cannot export weights", x.display()))?;
+        eprintln!("weights exported to {}", x.display());
+    }
+    Ok(())
+}
+
+fn run_ablation(a: AblationArgs) -> Result<()> {
+    let cfg = load_config(&a.common)?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("{}: cannot create", a.out.display()))?;
+    let progress = !a.common.no_progress;
+    let table = ablation::run(&cfg, &a.out, &mut |name, e| {
+        if let Event::EpochEnd { log } = &e {
+            eprintln!(
+                "[{name}] epoch {} mean loss {:.4} val D1 {} EPE {} ({:.0} s)",
+                log.epoch,
+                log.mean_loss,
+                fmt_opt(log.val_d1_all.map(|v| v * 100.0)),
+                fmt_opt(log.val_epe_all),
+                log.seconds
+            );
+        } else if let Event::MasksUpdated {
+            masked_fraction, ..
+        } = &e
+        {
+            if progress {
+                eprintln!(
+                    "[{name}] GOAT masks updated, {:.1}% masked",
+                    masked_fraction * 100.0
+                );
+            }
+        }
+    })
+    .context("ablation failed")?;
+    let md = a.out.join("ablation.md");
+    std::fs::write(&md, &table).with_context(|| format!("{}: cannot write", md.display()))?;
+    println!("{table}");
+    eprintln!("written to {}", md.display());
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        Some(Cmd::Ablation(a)) => run_ablation(a),
+        None => run_train(cli.train),
+    };
+    match r {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("gousm-train: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
 }

@@ -1,1 +1,708 @@
-//! (in progress)
+//! Training: GOAT (paper Alg 1) with the unsupervised losses of Sec 4.3 ([`crate::loss`]), the
+//! combined supervised + GOAT mode of Sec 5.5, validation with the Sec 5.1 metrics, atomic
+//! checkpoints, and the Table 6 ablation ([`ablation`]).
+//!
+//! * [`optim`]: RMSProp (paper) / AdamW with savable state and exponential learning-rate decay.
+//! * [`goat`]: the per-epoch occlusion masks and the per-iteration comparison.
+//! * [`data`]: datasets, stereo-safe augmentation, crops.
+//! * [`Trainer`]: the loop. Deterministic by seed: the network initialisation, the sample order of
+//!   epoch `e` and the augmentation of step `s` derive from `seed` alone, so a resumed run repeats
+//!   the same steps (up to floating-point reduction order on other machines).
+//! * Checkpoints (`<out>/checkpoint/`: `weights.safetensors` + `weights.json`, `optim.safetensors`,
+//!   `masks.safetensors`, `state.json`) are written to a temporary folder and renamed into place,
+//!   so a kill during a save leaves the previous checkpoint (or `checkpoint.old`) intact.
+//! * Non-finite loss or gradient stops training with [`ModelError::NonFinite`]-style messages
+//!   (an `Invalid` error naming the epoch, step and sample) without overwriting the last good
+//!   checkpoint.
+//!
+//! Departures: the paper trains 20 epochs on 30k KITTI raw pairs at batch 1; the default recipe
+//! here is sized to the 2-core machine (see the README); epoch 1 of the per-iteration mode also
+//! trains on all pixels (warm-up, as GOAT).
+
+pub mod ablation;
+pub mod data;
+pub mod goat;
+pub mod optim;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::goapp::Goapp;
+use crate::loss::{LossConfig, LossParts, UnsupervisedLoss, rgb_to_tensor, stage_to_full};
+use crate::metrics::{Evaluator, Report};
+use crate::net::{self, Gousm, GousmConfig};
+use crate::occlusion::{OcclusionParams, occlusion_mask};
+use crate::plane::{DisparityMap, Mask};
+use crate::rng::Rng;
+use crate::synth::SynthConfig;
+use data::{AugmentConfig, Dataset, crop_plane, flip_pair};
+use goat::{MaskMode, MaskStore};
+use optim::{OptimConfig, Optimizer};
+
+/// Data section of the training config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// `"synthetic"` or a folder (KITTI training / raw drive / left+right pairs).
+    pub train: String,
+    /// `"synthetic"` (held-out scenes), a folder, or `""` for no validation.
+    pub val: String,
+    /// Scenes of the synthetic training set (fixed, so GOAT can keep one mask per scene).
+    pub synth_train: usize,
+    pub synth_val: usize,
+    /// Seed offset of the validation scenes (disjoint from the training scenes' seeds).
+    pub synth_val_seed: u64,
+    pub synth: SynthConfig,
+    /// Validate on at most this many samples (0 = all).
+    pub val_max: usize,
+    /// Keep decoded samples in memory.
+    pub cache: bool,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            train: "synthetic".into(),
+            val: "synthetic".into(),
+            synth_train: 200,
+            synth_val: 16,
+            synth_val_seed: 1_000_000,
+            synth: SynthConfig::default(),
+            val_max: 0,
+            cache: true,
+        }
+    }
+}
+
+/// The whole training recipe (TOML; every field optional).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub seed: u64,
+    /// Network preset (`edge`, `paper`, `tiny`) unless `net` is given.
+    pub preset: String,
+    pub net: Option<GousmConfig>,
+    pub epochs: usize,
+    /// Optimiser steps per epoch; 0 = one pass over the training set.
+    pub steps_per_epoch: usize,
+    pub batch: usize,
+    /// Random crop `[width, height]`; `[0, 0]` = whole images.
+    pub crop: [usize; 2],
+    /// Last anytime stage that is run and supervised (3 = full resolution).
+    pub last_stage: usize,
+    pub mask_mode: MaskMode,
+    /// Combined mode (Sec 5.5): add the supervised L1 where GT exists.
+    pub supervised: bool,
+    /// Write a checkpoint every this many steps as well as after every epoch (0 = per epoch).
+    pub checkpoint_every: usize,
+    /// GOAPP neighbours for the "+GOAPP" validation figures.
+    pub goapp_neighbours: usize,
+    /// Stop after this many seconds of training (0 = no limit), checkpointing first.
+    pub time_limit_s: u64,
+    pub data: DataConfig,
+    pub augment: AugmentConfig,
+    pub loss: LossConfig,
+    pub optim: OptimConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            preset: "edge".into(),
+            net: None,
+            epochs: 10,
+            steps_per_epoch: 0,
+            batch: 1,
+            crop: [512, 256],
+            last_stage: 3,
+            mask_mode: MaskMode::Goat,
+            supervised: false,
+            checkpoint_every: 0,
+            goapp_neighbours: 10,
+            time_limit_s: 0,
+            data: DataConfig::default(),
+            augment: AugmentConfig::default(),
+            loss: LossConfig::default(),
+            optim: OptimConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn net_config(&self) -> Result<GousmConfig> {
+        match &self.net {
+            Some(n) => Ok(n.clone()),
+            None => GousmConfig::preset(&self.preset).ok_or_else(|| {
+                ModelError::Invalid(format!(
+                    "preset = \"{}\" is not one of edge, paper, tiny",
+                    self.preset
+                ))
+            }),
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ModelError::Invalid(m));
+        if self.epochs == 0 {
+            return bad("epochs = 0: nothing to train".into());
+        }
+        if self.batch == 0 {
+            return bad("batch = 0".into());
+        }
+        if self.last_stage > 3 {
+            return bad(format!("last_stage = {} (0..=3)", self.last_stage));
+        }
+        if self.batch > 1 && (self.crop[0] == 0 || self.crop[1] == 0) {
+            return bad("batch > 1 needs a crop (images of one batch must share a size)".into());
+        }
+        if (self.crop[0] == 0) != (self.crop[1] == 0) || (self.crop[0] > 0 && self.crop[0] < 16) {
+            return bad(format!(
+                "crop = {:?} (both 0, or width >= 16 and height > 0)",
+                self.crop
+            ));
+        }
+        let n = self.net_config()?;
+        n.validate()
+            .map_err(|e| ModelError::Invalid(format!("net: {e}")))?;
+        self.loss.validate()?;
+        self.optim.validate()?;
+        Ok(())
+    }
+
+    fn crop(&self) -> Option<(usize, usize)> {
+        (self.crop[0] > 0).then_some((self.crop[0], self.crop[1]))
+    }
+}
+
+/// Summary of one epoch (kept in `state.json`).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct EpochLog {
+    pub epoch: usize,
+    pub steps: usize,
+    pub mean_loss: f64,
+    pub masked_fraction: f64,
+    pub seconds: f64,
+    pub val_d1_all: Option<f64>,
+    pub val_epe_all: Option<f64>,
+    pub val_epe_noc: Option<f64>,
+    pub val_epe_occ: Option<f64>,
+}
+
+/// Everything besides tensors that a resumed run needs.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainState {
+    pub config: TrainConfig,
+    /// Completed epochs.
+    pub epoch: usize,
+    /// Steps done in the current (incomplete) epoch.
+    pub step_in_epoch: usize,
+    pub global_step: u64,
+    pub train_seconds: f64,
+    pub history: Vec<EpochLog>,
+}
+
+/// What the loop reports to its caller (progress bar, log).
+#[derive(Debug)]
+pub enum Event<'a> {
+    EpochStart {
+        epoch: usize,
+        steps: usize,
+        start_step: usize,
+    },
+    MasksUpdated {
+        epoch: usize,
+        samples: usize,
+        masked_fraction: f64,
+        seconds: f64,
+    },
+    Step {
+        step: usize,
+        parts: &'a LossParts,
+        lr: f64,
+    },
+    Validation {
+        epoch: usize,
+        plain: &'a Report,
+        goapp: &'a Report,
+    },
+    Checkpoint {
+        path: &'a Path,
+    },
+    EpochEnd {
+        log: &'a EpochLog,
+    },
+    TimeLimit {
+        seconds: f64,
+    },
+}
+
+/// Validation result of a model on one dataset, without and with GOAPP.
+#[derive(Clone, Debug)]
+pub struct Validation {
+    pub plain: Report,
+    pub goapp: Report,
+}
+
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    pub net_cfg: GousmConfig,
+    pub net: Gousm,
+    pub varmap: VarMap,
+    pub opt: Optimizer,
+    loss: UnsupervisedLoss,
+    pub train: Dataset,
+    pub val: Option<Dataset>,
+    pub masks: MaskStore,
+    pub state: TrainState,
+    pub out: PathBuf,
+    device: Device,
+}
+
+/// Builds the datasets named by the config.
+pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
+    let d = &cfg.data;
+    let mut train = if d.train == "synthetic" {
+        Dataset::synthetic(d.synth.clone(), cfg.seed.wrapping_mul(7919), d.synth_train)?
+    } else {
+        Dataset::folder(Path::new(&d.train))?
+    };
+    train.set_cache(d.cache);
+    let val = match d.val.as_str() {
+        "" => None,
+        "synthetic" => Some(Dataset::synthetic(
+            d.synth.clone(),
+            cfg.seed.wrapping_mul(7919).wrapping_add(d.synth_val_seed),
+            d.synth_val,
+        )?),
+        p => Some(Dataset::folder(Path::new(p))?),
+    };
+    Ok((train, val))
+}
+
+fn sync_file(p: &Path) -> Result<()> {
+    std::fs::File::open(p)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| ModelError::io(p, e))
+}
+
+/// The checkpoint folder inside `path` (a run folder or a checkpoint folder), falling back to
+/// `checkpoint.old` when a save was interrupted between its two renames.
+pub fn find_checkpoint(path: &Path) -> Result<PathBuf> {
+    for c in [
+        path.to_path_buf(),
+        path.join("checkpoint"),
+        path.join("checkpoint.old"),
+    ] {
+        if c.join("state.json").is_file() {
+            return Ok(c);
+        }
+    }
+    Err(ModelError::format(
+        path,
+        "no checkpoint here (expected state.json in it or in checkpoint/)",
+    ))
+}
+
+impl Trainer {
+    /// A fresh run writing into `out`.
+    pub fn new(cfg: TrainConfig, out: &Path) -> Result<Self> {
+        cfg.validate()?;
+        let (train, val) = datasets(&cfg)?;
+        let net_cfg = cfg.net_config()?;
+        let device = Device::Cpu;
+        let (net, varmap) = net::build(&net_cfg, cfg.seed, &device)?;
+        let opt = Optimizer::new(cfg.optim.clone(), &varmap)?;
+        let loss = UnsupervisedLoss::new(cfg.loss.clone())?;
+        let state = TrainState {
+            config: cfg.clone(),
+            epoch: 0,
+            step_in_epoch: 0,
+            global_step: 0,
+            train_seconds: 0.0,
+            history: Vec::new(),
+        };
+        Ok(Self {
+            cfg,
+            net_cfg,
+            net,
+            varmap,
+            opt,
+            loss,
+            train,
+            val,
+            masks: MaskStore::default(),
+            state,
+            out: out.to_path_buf(),
+            device,
+        })
+    }
+
+    /// Continues the run whose checkpoint is in (or under) `path`. `epochs` may raise the total.
+    pub fn resume(path: &Path, out: Option<&Path>, epochs: Option<usize>) -> Result<Self> {
+        let ck = find_checkpoint(path)?;
+        let sp = ck.join("state.json");
+        let s = std::fs::read_to_string(&sp).map_err(|e| ModelError::io(&sp, e))?;
+        let mut state: TrainState = serde_json::from_str(&s)
+            .map_err(|e| ModelError::format(&sp, format!("not a training state: {e}")))?;
+        if let Some(e) = epochs {
+            state.config.epochs = e;
+        }
+        let run_dir = out
+            .map(Path::to_path_buf)
+            .or_else(|| ck.parent().map(Path::to_path_buf))
+            .unwrap_or_else(|| PathBuf::from("."));
+        let mut t = Self::new(state.config.clone(), &run_dir)?;
+        let wp = ck.join("weights.safetensors");
+        let (net, varmap) = net::load_weights(&wp, &t.net_cfg, &t.device)?;
+        t.net = net;
+        t.varmap = varmap;
+        t.opt = Optimizer::new(t.cfg.optim.clone(), &t.varmap)?;
+        t.opt.load(&ck.join("optim.safetensors"))?;
+        let mp = ck.join("masks.safetensors");
+        if mp.is_file() {
+            t.masks = MaskStore::load(&mp)?;
+        }
+        t.state = state;
+        Ok(t)
+    }
+
+    pub fn checkpoint_dir(&self) -> PathBuf {
+        self.out.join("checkpoint")
+    }
+
+    /// Atomic checkpoint: write `checkpoint.tmp`, then `checkpoint -> checkpoint.old`,
+    /// `checkpoint.tmp -> checkpoint`, remove `checkpoint.old`.
+    pub fn save_checkpoint(&self) -> Result<PathBuf> {
+        let dir = self.checkpoint_dir();
+        let tmp = self.out.join("checkpoint.tmp");
+        let old = self.out.join("checkpoint.old");
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(|e| ModelError::io(&tmp, e))?;
+        }
+        std::fs::create_dir_all(&tmp).map_err(|e| ModelError::io(&tmp, e))?;
+        let wp = tmp.join("weights.safetensors");
+        net::save(&wp, &self.varmap, &self.net_cfg)?;
+        let op = tmp.join("optim.safetensors");
+        self.opt.save(&op)?;
+        let mp = tmp.join("masks.safetensors");
+        self.masks.save(&mp)?;
+        let sp = tmp.join("state.json");
+        let json = serde_json::to_string_pretty(&self.state)
+            .map_err(|e| ModelError::Invalid(format!("state not serialisable: {e}")))?;
+        std::fs::write(&sp, json).map_err(|e| ModelError::io(&sp, e))?;
+        for p in [&wp, &net::config_path(&wp), &op, &mp, &sp] {
+            sync_file(p)?;
+        }
+        if dir.exists() {
+            if old.exists() {
+                std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+            }
+            std::fs::rename(&dir, &old).map_err(|e| ModelError::io(&dir, e))?;
+        }
+        std::fs::rename(&tmp, &dir).map_err(|e| ModelError::io(&tmp, e))?;
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
+        }
+        Ok(dir)
+    }
+
+    fn steps_per_epoch(&self) -> usize {
+        if self.cfg.steps_per_epoch > 0 {
+            self.cfg.steps_per_epoch
+        } else {
+            self.train.len().div_ceil(self.cfg.batch)
+        }
+    }
+
+    /// Sample order of epoch `e` (1-based): a seeded permutation, repeated as needed.
+    fn order(&self, epoch: usize, n_needed: usize) -> Vec<usize> {
+        let mut rng = Rng::new(self.cfg.seed).fork(0x0E90C + epoch as u64);
+        let n = self.train.len();
+        let mut out = Vec::with_capacity(n_needed);
+        while out.len() < n_needed {
+            let mut p: Vec<usize> = (0..n).collect();
+            for i in (1..n).rev() {
+                p.swap(i, rng.below(i + 1));
+            }
+            out.extend(p);
+        }
+        out.truncate(n_needed);
+        out
+    }
+
+    /// Full-size prediction of the last trained stage for a pair, as a disparity map.
+    pub fn predict(&self, left: &image::RgbImage, right: &image::RgbImage) -> Result<DisparityMap> {
+        predict(&self.net, self.cfg.last_stage, left, right, &self.device)
+    }
+
+    /// Alg 1, line 4: recompute the occlusion masks of all training samples.
+    pub fn update_masks(&mut self, epoch: usize) -> Result<(usize, f64)> {
+        let t0 = Instant::now();
+        self.masks.clear();
+        let params = OcclusionParams::default();
+        for i in 0..self.train.len() {
+            let s = self.train.get(i)?;
+            let flips: &[bool] = if self.cfg.augment.flip > 0.0 {
+                &[false, true]
+            } else {
+                &[false]
+            };
+            for &f in flips {
+                let (l, r) = if f {
+                    flip_pair(&s.left, &s.right)
+                } else {
+                    (s.left.clone(), s.right.clone())
+                };
+                let d = self.predict(&l, &r)?;
+                let mut m = Mask::new(d.width, d.height);
+                occlusion_mask(&d, &params, &mut m);
+                self.masks.insert(i, f, m);
+            }
+        }
+        self.masks.epoch = epoch;
+        Ok((self.masks.len(), t0.elapsed().as_secs_f64()))
+    }
+
+    /// One optimiser step on the samples `idx` of epoch `epoch` (1-based), step `step`.
+    fn train_step(&mut self, epoch: usize, step: usize, idx: &[usize]) -> Result<LossParts> {
+        let mut rng = Rng::new(self.cfg.seed).fork(((epoch as u64) << 32) | step as u64);
+        let mut lefts = Vec::new();
+        let mut rights = Vec::new();
+        let mut gts = Vec::new();
+        let mut masks = Vec::new();
+        let use_stored = self.cfg.mask_mode == MaskMode::Goat && epoch >= 2;
+        for &i in idx {
+            let s = self.train.get(i)?;
+            let p = data::prepare(&s, self.cfg.crop(), &self.cfg.augment, &mut rng);
+            if use_stored {
+                let m = self.masks.get(i, p.flipped).ok_or_else(|| {
+                    ModelError::Invalid(format!(
+                        "no GOAT mask for sample {i} (flipped {})",
+                        p.flipped
+                    ))
+                })?;
+                if m.width != s.left.width() as usize || m.height != s.left.height() as usize {
+                    return Err(ModelError::Shape(format!(
+                        "GOAT mask of sample {i} is {}x{}, the sample {}x{}",
+                        m.width,
+                        m.height,
+                        s.left.width(),
+                        s.left.height()
+                    )));
+                }
+                masks.push(crop_plane(m, p.window));
+            }
+            lefts.push(rgb_to_tensor(&p.left, &self.device)?);
+            rights.push(rgb_to_tensor(&p.right, &self.device)?);
+            gts.push(p.gt);
+        }
+        let left = Tensor::cat(&lefts, 0)?;
+        let right = Tensor::cat(&rights, 0)?;
+        let stages = self.net.forward(&left, &right, self.cfg.last_stage, true)?;
+        let (_, _, h, w) = left.dims4()?;
+        if self.cfg.mask_mode == MaskMode::PerIteration && epoch >= 2 {
+            let last = stage_to_full(&stages[stages.len() - 1].detach(), h, w)?;
+            let params = OcclusionParams::default();
+            for b in 0..idx.len() {
+                let d = net::tensor_to_disparity(&last.narrow(0, b, 1)?)?;
+                let mut m = Mask::new(w, h);
+                occlusion_mask(&d, &params, &mut m);
+                masks.push(m);
+            }
+        }
+        // supervised term only when every image of the batch has GT (batch 1 in the paper)
+        let gt = if self.cfg.supervised && gts.iter().all(Option::is_some) {
+            let ts: Vec<Tensor> = gts
+                .iter()
+                .flatten()
+                .map(|g| crate::loss::plane_to_tensor(g, &self.device))
+                .collect::<Result<_>>()?;
+            Some(Tensor::cat(&ts, 0)?)
+        } else {
+            None
+        };
+        let masks_opt = (!masks.is_empty()).then_some(masks.as_slice());
+        let (total, parts) = self
+            .loss
+            .compute(&left, &right, &stages, masks_opt, gt.as_ref())?;
+        if !parts.total.is_finite() {
+            return Err(ModelError::Invalid(format!(
+                "non-finite loss {} at epoch {epoch} step {step} (samples {idx:?})",
+                parts.total
+            )));
+        }
+        let grads = total.backward()?;
+        self.opt.step(&grads).map_err(|e| {
+            ModelError::Invalid(format!("{e} (epoch {epoch} step {step}, samples {idx:?})"))
+        })?;
+        Ok(parts)
+    }
+
+    /// Validation on the configured set (None without one or without GT).
+    pub fn validate(&self) -> Result<Option<Validation>> {
+        match &self.val {
+            Some(v) if v.has_gt() => Ok(Some(validate(
+                &self.net,
+                self.cfg.last_stage,
+                v,
+                self.cfg.data.val_max,
+                self.cfg.goapp_neighbours,
+                &self.device,
+            )?)),
+            _ => Ok(None),
+        }
+    }
+
+    /// Runs the remaining epochs. `on` receives progress events.
+    pub fn run(&mut self, on: &mut dyn FnMut(Event)) -> Result<()> {
+        let t_start = Instant::now();
+        let base_seconds = self.state.train_seconds;
+        let steps = self.steps_per_epoch();
+        while self.state.epoch < self.cfg.epochs {
+            let epoch = self.state.epoch + 1;
+            let t_epoch = Instant::now();
+            if self.cfg.mask_mode == MaskMode::Goat && epoch >= 2 && self.masks.epoch != epoch {
+                let (n, secs) = self.update_masks(epoch)?;
+                on(Event::MasksUpdated {
+                    epoch,
+                    samples: n,
+                    masked_fraction: self.masks.masked_fraction(),
+                    seconds: secs,
+                });
+            }
+            let order = self.order(epoch, steps * self.cfg.batch);
+            let start = self.state.step_in_epoch;
+            on(Event::EpochStart {
+                epoch,
+                steps,
+                start_step: start,
+            });
+            let mut loss_sum = 0.0f64;
+            for step in start..steps {
+                let idx = &order[step * self.cfg.batch..(step + 1) * self.cfg.batch];
+                let lr = self.opt.learning_rate();
+                let parts = self.train_step(epoch, step, idx)?;
+                loss_sum += parts.total as f64;
+                self.state.step_in_epoch = step + 1;
+                self.state.global_step += 1;
+                on(Event::Step {
+                    step,
+                    parts: &parts,
+                    lr,
+                });
+                let elapsed = base_seconds + t_start.elapsed().as_secs_f64();
+                self.state.train_seconds = elapsed;
+                let limit_hit =
+                    self.cfg.time_limit_s > 0 && elapsed >= self.cfg.time_limit_s as f64;
+                if limit_hit
+                    || (self.cfg.checkpoint_every > 0
+                        && (step + 1) % self.cfg.checkpoint_every == 0
+                        && step + 1 < steps)
+                {
+                    let p = self.save_checkpoint()?;
+                    on(Event::Checkpoint { path: &p });
+                }
+                if limit_hit {
+                    on(Event::TimeLimit { seconds: elapsed });
+                    return Ok(());
+                }
+            }
+            let val = self.validate()?;
+            if let Some(v) = &val {
+                on(Event::Validation {
+                    epoch,
+                    plain: &v.plain,
+                    goapp: &v.goapp,
+                });
+            }
+            let n = (steps - start).max(1);
+            let log = EpochLog {
+                epoch,
+                steps: steps - start,
+                mean_loss: loss_sum / n as f64,
+                masked_fraction: if self.cfg.mask_mode == MaskMode::Goat && epoch >= 2 {
+                    self.masks.masked_fraction()
+                } else {
+                    0.0
+                },
+                seconds: t_epoch.elapsed().as_secs_f64(),
+                val_d1_all: val.as_ref().map(|v| v.plain.all.d1),
+                val_epe_all: val.as_ref().map(|v| v.plain.all.epe),
+                val_epe_noc: val.as_ref().map(|v| v.plain.noc.epe),
+                val_epe_occ: val.as_ref().map(|v| v.plain.occ.epe),
+            };
+            self.state.epoch = epoch;
+            self.state.step_in_epoch = 0;
+            self.state.train_seconds = base_seconds + t_start.elapsed().as_secs_f64();
+            self.state.history.push(log.clone());
+            on(Event::EpochEnd { log: &log });
+            let p = self.save_checkpoint()?;
+            on(Event::Checkpoint { path: &p });
+        }
+        Ok(())
+    }
+}
+
+/// Full-size prediction of stage `last_stage` (inference mode).
+pub fn predict(
+    net: &Gousm,
+    last_stage: usize,
+    left: &image::RgbImage,
+    right: &image::RgbImage,
+    dev: &Device,
+) -> Result<DisparityMap> {
+    let l = rgb_to_tensor(left, dev)?;
+    let r = rgb_to_tensor(right, dev)?;
+    let (_, _, h, w) = l.dims4()?;
+    let stages = net.forward(&l, &r, last_stage, false)?;
+    let d = stage_to_full(&stages[stages.len() - 1], h, w)?.to_dtype(DType::F32)?;
+    Ok(net::tensor_to_disparity(&d)?)
+}
+
+/// D1 / EPE / depth metrics on all, non-occluded and occluded pixels, without and with GOAPP
+/// (the GOAPP mask comes from the prediction itself, as at run time).
+pub fn validate(
+    net: &Gousm,
+    last_stage: usize,
+    set: &Dataset,
+    max: usize,
+    neighbours: usize,
+    dev: &Device,
+) -> Result<Validation> {
+    let n = if max > 0 {
+        max.min(set.len())
+    } else {
+        set.len()
+    };
+    let mut plain = Evaluator::default();
+    let mut post = Evaluator::default();
+    let params = OcclusionParams::default();
+    for i in 0..n {
+        let s = set.get(i)?;
+        let Some(gt) = &s.gt else { continue };
+        let occ = match &s.occ {
+            Some(o) => o.clone(),
+            None => {
+                let mut m = Mask::new(gt.width, gt.height);
+                occlusion_mask(gt, &params, &mut m);
+                m
+            }
+        };
+        let mut d = predict(net, last_stage, &s.left, &s.right, dev)?;
+        plain.add(&d, gt, &occ, s.calib)?;
+        let mut m = Mask::new(d.width, d.height);
+        occlusion_mask(&d, &params, &mut m);
+        Goapp::new(d.width, neighbours).apply(&mut d, &m);
+        post.add(&d, gt, &occ, s.calib)?;
+    }
+    Ok(Validation {
+        plain: plain.report(),
+        goapp: post.report(),
+    })
+}

@@ -1,0 +1,468 @@
+//! Training and validation data: the synthetic world (rendered on demand, deterministic per index),
+//! KITTI 2012/2015 training folders, KITTI raw drives and plain folders of pairs
+//! ([`crate::io::datasets`]), plus stereo-safe augmentation and random crops.
+//!
+//! Stereo-safe augmentation:
+//! * photometric jitter (gamma, brightness, contrast, per-channel gain) drawn once and applied to
+//!   **both** views, so the brightness-constancy assumption of the reconstruction loss still holds;
+//! * horizontal flip only as "swap and mirror": the new left view is the mirrored right view and
+//!   vice versa, which is again a rectified pair with positive disparities (mirroring one pair alone
+//!   would turn disparities negative). The left ground truth does not describe the new left view,
+//!   so a flipped sample carries no GT (it trains unsupervised only), and GOAT keeps separate masks
+//!   for the flipped orientation;
+//! * random crops at the same window in both views (disparities unchanged).
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::io::{self, datasets::StereoPairPaths};
+use crate::plane::{DisparityMap, Mask, Plane};
+use crate::rng::Rng;
+use crate::synth::{self, SynthConfig};
+
+/// One stereo sample in memory.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    pub left: RgbImage,
+    pub right: RgbImage,
+    /// Left-view GT disparity (0 = no value), if known.
+    pub gt: Option<DisparityMap>,
+    /// Exact or GT-derived occlusion mask (1 = occluded), for the occ/noc split of the metrics.
+    pub occ: Option<Mask>,
+    /// (focal px, baseline m) for the depth metrics, if known.
+    pub calib: Option<(f32, f32)>,
+}
+
+/// Where samples come from.
+#[derive(Clone, Debug)]
+pub enum Source {
+    /// `count` scenes of the synthetic world, scene `i` rendered from seed `seed + i`.
+    Synthetic {
+        cfg: SynthConfig,
+        seed: u64,
+        count: usize,
+    },
+    /// Pairs on disk.
+    Files(Vec<StereoPairPaths>),
+}
+
+/// A list of samples with an optional in-memory cache of decoded/rendered samples.
+pub struct Dataset {
+    pub name: String,
+    source: Source,
+    cache: Vec<Mutex<Option<Sample>>>,
+    cache_enabled: bool,
+}
+
+impl Dataset {
+    pub fn synthetic(cfg: SynthConfig, seed: u64, count: usize) -> Result<Self> {
+        cfg.validate()?;
+        if count == 0 {
+            return Err(ModelError::Invalid(
+                "synthetic dataset with 0 scenes".into(),
+            ));
+        }
+        Ok(Self::with_source(
+            format!(
+                "synthetic {count} scenes {}x{} seed {seed}",
+                cfg.width, cfg.height
+            ),
+            Source::Synthetic { cfg, seed, count },
+        ))
+    }
+
+    /// Any layout [`io::datasets::detect`] understands. Empty folders are an error naming the folder.
+    pub fn folder(dir: &Path) -> Result<Self> {
+        let pairs = io::datasets::detect(dir)?;
+        if pairs.is_empty() {
+            return Err(ModelError::format(
+                dir,
+                "no stereo pairs found (expected KITTI image_2/image_3, colored_0/colored_1, \
+                 image_02/data + image_03/data, or left/ + right/)",
+            ));
+        }
+        Ok(Self::with_source(
+            format!("{} ({} pairs)", dir.display(), pairs.len()),
+            Source::Files(pairs),
+        ))
+    }
+
+    fn with_source(name: String, source: Source) -> Self {
+        let n = match &source {
+            Source::Synthetic { count, .. } => *count,
+            Source::Files(p) => p.len(),
+        };
+        Self {
+            name,
+            source,
+            cache: (0..n).map(|_| Mutex::new(None)).collect(),
+            cache_enabled: true,
+        }
+    }
+
+    /// Keep decoded samples in memory (default on; turn off for large folders).
+    pub fn set_cache(&mut self, on: bool) {
+        self.cache_enabled = on;
+    }
+
+    pub fn len(&self) -> usize {
+        self.cache.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cache.is_empty()
+    }
+
+    pub fn has_gt(&self) -> bool {
+        match &self.source {
+            Source::Synthetic { .. } => true,
+            Source::Files(p) => p.iter().any(|p| p.gt.is_some()),
+        }
+    }
+
+    /// Sample `i` (rendered or read; cached when enabled).
+    pub fn get(&self, i: usize) -> Result<Sample> {
+        if self.cache_enabled {
+            if let Ok(g) = self.cache[i].lock() {
+                if let Some(s) = g.as_ref() {
+                    return Ok(s.clone());
+                }
+            }
+        }
+        let s = self.load(i)?;
+        if self.cache_enabled {
+            if let Ok(mut g) = self.cache[i].lock() {
+                *g = Some(s.clone());
+            }
+        }
+        Ok(s)
+    }
+
+    fn load(&self, i: usize) -> Result<Sample> {
+        match &self.source {
+            Source::Synthetic { cfg, seed, .. } => {
+                let s = synth::render_pair(cfg, seed.wrapping_add(i as u64));
+                Ok(Sample {
+                    left: s.left,
+                    right: s.right,
+                    gt: Some(s.disparity),
+                    occ: Some(s.occlusion),
+                    calib: Some((s.focal_px, s.baseline_m)),
+                })
+            }
+            Source::Files(pairs) => load_pair(&pairs[i]),
+        }
+    }
+}
+
+fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
+    let left = io::read_rgb(&p.left)?;
+    let right = io::read_rgb(&p.right)?;
+    if left.dimensions() != right.dimensions() {
+        return Err(ModelError::format(
+            &p.right,
+            format!(
+                "right view is {}x{}, left view {} is {}x{}",
+                right.width(),
+                right.height(),
+                p.left.display(),
+                left.width(),
+                left.height()
+            ),
+        ));
+    }
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    let check = |d: &DisparityMap, path: &PathBuf| -> Result<()> {
+        if d.width != w || d.height != h {
+            return Err(ModelError::format(
+                path,
+                format!("disparity is {}x{}, the images {w}x{h}", d.width, d.height),
+            ));
+        }
+        Ok(())
+    };
+    let gt = match &p.gt {
+        Some(g) => {
+            let d = io::read_disparity(g)?;
+            check(&d, g)?;
+            Some(d)
+        }
+        None => None,
+    };
+    let noc = match &p.gt_noc {
+        Some(g) => {
+            let d = io::read_disparity(g)?;
+            check(&d, g)?;
+            Some(d)
+        }
+        None => None,
+    };
+    let occ = if let Some(o) = &p.occ {
+        let m = io::read_mask_png(o)?;
+        if m.width != w || m.height != h {
+            return Err(ModelError::format(
+                o,
+                format!("mask is {}x{}, the images {w}x{h}", m.width, m.height),
+            ));
+        }
+        Some(m)
+    } else if let (Some(all), Some(noc)) = (&gt, &noc) {
+        // KITTI: occluded = has a value in disp_occ but none in disp_noc
+        let data = all
+            .data
+            .iter()
+            .zip(&noc.data)
+            .map(|(a, n)| u8::from(*a > 0.0 && !(*n > 0.0)))
+            .collect();
+        Plane::from_vec(w, h, data)
+    } else {
+        gt.as_ref().map(|g| {
+            let mut m = Mask::new(w, h);
+            crate::occlusion::occlusion_mask(g, &Default::default(), &mut m);
+            m
+        })
+    };
+    let gt = gt.or(noc);
+    Ok(Sample {
+        left,
+        right,
+        gt,
+        occ,
+        calib: None,
+    })
+}
+
+/// Augmentation settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct AugmentConfig {
+    /// Probability of a swap-and-mirror flip.
+    pub flip: f32,
+    /// Apply photometric jitter (same to both views).
+    pub photometric: bool,
+    /// Gamma range (multiplicative, log-uniform around 1): [1/g, g].
+    pub gamma: f32,
+    /// Brightness shift range [-b, b] on the 0..1 scale.
+    pub brightness: f32,
+    /// Contrast factor range [1-c, 1+c].
+    pub contrast: f32,
+    /// Per-channel gain range [1-g, 1+g].
+    pub color: f32,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self {
+            flip: 0.5,
+            photometric: true,
+            gamma: 1.25,
+            brightness: 0.1,
+            contrast: 0.2,
+            color: 0.1,
+        }
+    }
+}
+
+/// A training view of one sample after augmentation: images, optional GT, crop window and flip
+/// (so GOAT can cut the matching part of a stored full-size mask).
+#[derive(Clone, Debug)]
+pub struct Prepared {
+    pub left: RgbImage,
+    pub right: RgbImage,
+    pub gt: Option<DisparityMap>,
+    pub flipped: bool,
+    /// (x0, y0, w, h) in the (possibly flipped) full image.
+    pub window: (usize, usize, usize, usize),
+}
+
+pub fn mirror(img: &RgbImage) -> RgbImage {
+    image::imageops::flip_horizontal(img)
+}
+
+/// Swap-and-mirror flip of a pair.
+pub fn flip_pair(left: &RgbImage, right: &RgbImage) -> (RgbImage, RgbImage) {
+    (mirror(right), mirror(left))
+}
+
+pub fn crop_rgb(img: &RgbImage, (x0, y0, w, h): (usize, usize, usize, usize)) -> RgbImage {
+    image::imageops::crop_imm(img, x0 as u32, y0 as u32, w as u32, h as u32).to_image()
+}
+
+pub fn crop_plane<T: Copy>(p: &Plane<T>, (x0, y0, w, h): (usize, usize, usize, usize)) -> Plane<T> {
+    let mut data = Vec::with_capacity(w * h);
+    for y in y0..y0 + h {
+        data.extend_from_slice(&p.row(y)[x0..x0 + w]);
+    }
+    Plane {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+fn jitter(img: &mut RgbImage, lut: &[[u8; 256]; 3]) {
+    for p in img.pixels_mut() {
+        for c in 0..3 {
+            p.0[c] = lut[c][p.0[c] as usize];
+        }
+    }
+}
+
+/// Augments one sample: flip (maybe), one crop of `crop` (w, h) (the whole image when it is
+/// smaller), photometric jitter identical on both views.
+pub fn prepare(
+    s: &Sample,
+    crop: Option<(usize, usize)>,
+    aug: &AugmentConfig,
+    rng: &mut Rng,
+) -> Prepared {
+    let flipped = aug.flip > 0.0 && rng.bool(aug.flip);
+    let (mut left, mut right) = if flipped {
+        flip_pair(&s.left, &s.right)
+    } else {
+        (s.left.clone(), s.right.clone())
+    };
+    let gt = if flipped { None } else { s.gt.clone() };
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    let (cw, ch) = crop.map_or((w, h), |(cw, ch)| (cw.min(w), ch.min(h)));
+    let x0 = rng.below(w - cw + 1);
+    let y0 = rng.below(h - ch + 1);
+    let window = (x0, y0, cw, ch);
+    if (cw, ch) != (w, h) {
+        left = crop_rgb(&left, window);
+        right = crop_rgb(&right, window);
+    }
+    let gt = gt.map(|g| {
+        if (cw, ch) != (w, h) {
+            crop_plane(&g, window)
+        } else {
+            g
+        }
+    });
+    if aug.photometric {
+        let gamma = (rng.range(-1.0, 1.0) * aug.gamma.max(1.0).ln()).exp();
+        let bright = rng.range(-aug.brightness, aug.brightness);
+        let contrast = 1.0 + rng.range(-aug.contrast, aug.contrast);
+        let mut lut = [[0u8; 256]; 3];
+        for (c, l) in lut.iter_mut().enumerate() {
+            let gain = 1.0 + rng.range(-aug.color, aug.color);
+            let _ = c;
+            for (v, o) in l.iter_mut().enumerate() {
+                let x = (v as f32 / 255.0).powf(gamma);
+                let x = ((x - 0.5) * contrast + 0.5 + bright) * gain;
+                *o = (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+            }
+        }
+        jitter(&mut left, &lut);
+        jitter(&mut right, &lut);
+    }
+    Prepared {
+        left,
+        right,
+        gt,
+        flipped,
+        window,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pair(w: u32, h: u32) -> Sample {
+        let left = RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 7 % 256) as u8, (y * 13 % 256) as u8, 9])
+        });
+        let right = RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 3 % 256) as u8, (y * 5 % 256) as u8, 200])
+        });
+        let gt = Plane::from_vec(
+            w as usize,
+            h as usize,
+            (0..w * h).map(|i| (i % 17) as f32).collect(),
+        );
+        Sample {
+            left,
+            right,
+            gt,
+            occ: None,
+            calib: None,
+        }
+    }
+
+    #[test]
+    fn flip_swaps_and_mirrors_and_drops_gt() {
+        let s = pair(10, 4);
+        let aug = AugmentConfig {
+            flip: 1.0,
+            photometric: false,
+            ..Default::default()
+        };
+        let p = prepare(&s, None, &aug, &mut Rng::new(1));
+        assert!(p.flipped && p.gt.is_none());
+        for y in 0..4 {
+            for x in 0..10 {
+                assert_eq!(p.left.get_pixel(x, y), s.right.get_pixel(9 - x, y));
+                assert_eq!(p.right.get_pixel(x, y), s.left.get_pixel(9 - x, y));
+            }
+        }
+    }
+
+    #[test]
+    fn crop_is_the_same_window_in_both_views_and_gt() {
+        let s = pair(20, 9);
+        let aug = AugmentConfig {
+            flip: 0.0,
+            photometric: false,
+            ..Default::default()
+        };
+        let p = prepare(&s, Some((8, 5)), &aug, &mut Rng::new(3));
+        let (x0, y0, w, h) = p.window;
+        assert_eq!((w, h), (8, 5));
+        let g = p.gt.as_ref().unwrap();
+        for y in 0..h {
+            for x in 0..w {
+                assert_eq!(
+                    p.left.get_pixel(x as u32, y as u32),
+                    s.left.get_pixel((x + x0) as u32, (y + y0) as u32)
+                );
+                assert_eq!(
+                    p.right.get_pixel(x as u32, y as u32),
+                    s.right.get_pixel((x + x0) as u32, (y + y0) as u32)
+                );
+                assert_eq!(g.get(x, y), s.gt.as_ref().unwrap().get(x + x0, y + y0));
+            }
+        }
+    }
+
+    #[test]
+    fn photometric_jitter_is_identical_on_both_views() {
+        let mut s = pair(16, 6);
+        s.right = s.left.clone();
+        let p = prepare(
+            &s,
+            None,
+            &AugmentConfig {
+                flip: 0.0,
+                ..Default::default()
+            },
+            &mut Rng::new(5),
+        );
+        assert_eq!(p.left, p.right);
+        assert_ne!(p.left, s.left);
+    }
+
+    #[test]
+    fn empty_folder_is_a_clear_error() {
+        let d = std::env::temp_dir().join(format!("gousm-train-empty-{}", std::process::id()));
+        std::fs::create_dir_all(d.join("left")).unwrap();
+        std::fs::create_dir_all(d.join("right")).unwrap();
+        let e = Dataset::folder(&d).err().unwrap().to_string();
+        assert!(e.contains(&d.display().to_string()), "{e}");
+        std::fs::remove_dir_all(&d).ok();
+    }
+}
