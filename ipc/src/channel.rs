@@ -1,4 +1,4 @@
-//! The generic part of both services: a publish-subscribe service of `[u8]` payloads with a
+//! The generic part of both services: a publish-subscribe service of byte payloads (`[Bytes64]`) with a
 //! typed user header, plus an event service for wake-ups. Used by [`crate::frame`] and
 //! [`crate::disparity`]; not public.
 //!
@@ -27,7 +27,7 @@ use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use crate::layout::{Malformed, PAYLOAD_ALIGNMENT};
+use crate::layout::{Bytes64, Malformed, as_bytes, blocks_for};
 use crate::service::{Qos, Result, service_err};
 
 /// A header type that travels in a service of this crate.
@@ -106,9 +106,9 @@ pub enum Wait<T> {
 
 pub(crate) struct Sender<H: WireHeader> {
     pub name: ServiceName,
-    _service: PubSubFactory<ipc::Service, [u8], H>,
+    _service: PubSubFactory<ipc::Service, [Bytes64], H>,
     _event: EventFactory<ipc::Service>,
-    pub publisher: Publisher<ipc::Service, [u8], H>,
+    pub publisher: Publisher<ipc::Service, [Bytes64], H>,
     pub notifier: Notifier<ipc::Service>,
     pub payload_bytes: usize,
 }
@@ -117,18 +117,10 @@ fn open_pubsub<H: WireHeader>(
     node: &Node<ipc::Service>,
     name: &ServiceName,
     qos: &Qos,
-) -> Result<PubSubFactory<ipc::Service, [u8], H>> {
-    let alignment = Alignment::new(PAYLOAD_ALIGNMENT).ok_or_else(|| {
-        service_err(
-            name,
-            "set payload alignment",
-            "alignment is not a power of two",
-        )
-    })?;
+) -> Result<PubSubFactory<ipc::Service, [Bytes64], H>> {
     node.service_builder(name)
-        .publish_subscribe::<[u8]>()
+        .publish_subscribe::<[Bytes64]>()
         .user_header::<H>()
-        .payload_alignment(alignment)
         .enable_safe_overflow(true)
         .history_size(qos.history)
         .subscriber_max_buffer_size(qos.subscriber_buffer)
@@ -158,7 +150,7 @@ impl<H: WireHeader> Sender<H> {
         let service = open_pubsub::<H>(node, name, qos)?;
         let publisher = service
             .publisher_builder()
-            .initial_max_slice_len(payload_bytes)
+            .initial_max_slice_len(blocks_for(payload_bytes))
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(qos.publisher_loaned)
             .create()
@@ -178,21 +170,22 @@ impl<H: WireHeader> Sender<H> {
         })
     }
 
-    /// Loans a sample of `payload_bytes`, header defaulted (invalid until filled in).
-    pub fn loan(&self) -> Result<SampleMut<ipc::Service, [u8], H>> {
+    /// Loans a sample of `payload_bytes` (rounded up to 64-byte blocks), header defaulted
+    /// (invalid until filled in).
+    pub fn loan(&self) -> Result<SampleMut<ipc::Service, [Bytes64], H>> {
         let sample = self
             .publisher
-            .loan_slice_uninit(self.payload_bytes)
+            .loan_slice_uninit(blocks_for(self.payload_bytes))
             .map_err(|e| service_err(&self.name, "loan a sample", e))?;
         // SAFETY: the payload lives in a POSIX shared-memory data segment that the OS zero-fills
         // when it is created, and that is only ever written with initialised bytes (this crate
         // writes `u8`/`u16`/`f32` values into it). Every byte of the loaned slice therefore holds
-        // an initialised `u8`; skipping `write_from_fn` avoids touching 2.8 MB per frame twice.
+        // an initialised byte (`Bytes64` is plain bytes); skipping `write_from_fn` avoids touching 2.8 MB per frame twice.
         Ok(unsafe { sample.assume_init() })
     }
 
     /// Sends and notifies the listeners. Returns the number of subscribers reached.
-    pub fn send(&self, sample: SampleMut<ipc::Service, [u8], H>) -> Result<usize> {
+    pub fn send(&self, sample: SampleMut<ipc::Service, [Bytes64], H>) -> Result<usize> {
         let n = sample
             .send()
             .map_err(|e| service_err(&self.name, "send a sample", e))?;
@@ -208,9 +201,9 @@ impl<H: WireHeader> Sender<H> {
 
 pub(crate) struct Receiver<H: WireHeader> {
     pub name: ServiceName,
-    _service: PubSubFactory<ipc::Service, [u8], H>,
+    _service: PubSubFactory<ipc::Service, [Bytes64], H>,
     _event: EventFactory<ipc::Service>,
-    subscriber: Subscriber<ipc::Service, [u8], H>,
+    subscriber: Subscriber<ipc::Service, [Bytes64], H>,
     listener: Listener<ipc::Service>,
     state: RecvState,
     pub mode: WakeMode,
@@ -235,11 +228,11 @@ fn log_rejection(name: &ServiceName, count: u64, why: &Malformed) {
     }
 }
 
-type SampleOf<H> = Sample<ipc::Service, [u8], H>;
+type SampleOf<H> = Sample<ipc::Service, [Bytes64], H>;
 
 fn drain_latest<H: WireHeader>(
     name: &ServiceName,
-    subscriber: &Subscriber<ipc::Service, [u8], H>,
+    subscriber: &Subscriber<ipc::Service, [Bytes64], H>,
     state: &mut RecvState,
 ) -> Result<Option<(SampleOf<H>, H::Valid)>> {
     let mut latest: Option<(SampleOf<H>, H::Valid)> = None;
@@ -252,7 +245,7 @@ fn drain_latest<H: WireHeader>(
             Err(e) => return Err(service_err(name, "receive", e)),
         };
         let header = *sample.user_header();
-        match header.check(sample.payload().len()) {
+        match header.check(as_bytes(sample.payload()).len()) {
             Err(why) => {
                 state.stats.rejected += 1;
                 state.rejected_since_valid += 1;

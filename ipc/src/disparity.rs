@@ -12,8 +12,8 @@ use iceoryx2::sample_mut::SampleMut;
 
 use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
 use crate::layout::{
-    DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC, DisparityHeader, DisparityLayout,
-    LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, stage,
+    Bytes64, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC, DisparityHeader,
+    DisparityLayout, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, as_bytes, as_bytes_mut, stage,
 };
 use crate::service::{IpcError, Qos, Result, ServiceNames, monotonic_ns};
 
@@ -74,7 +74,7 @@ pub struct DisparityPublisher {
 
 /// A loaned, not yet published disparity sample.
 pub struct LoanedDisparity<'a> {
-    sample: SampleMut<ipc::Service, [u8], DisparityHeader>,
+    sample: SampleMut<ipc::Service, [Bytes64], DisparityHeader>,
     sender: &'a Sender<DisparityHeader>,
     layout: DisparityLayout,
 }
@@ -87,7 +87,7 @@ impl LoanedDisparity<'_> {
 
     pub fn sections_mut(&mut self) -> Result<DisparitySections<'_>> {
         let l = self.layout;
-        let payload = self.sample.payload_mut();
+        let payload = as_bytes_mut(self.sample.payload_mut());
         let (disp, rest) = payload.split_at_mut(l.mask_offset);
         let (mask, rest) = rest.split_at_mut(l.pixels);
         let disparity = cast_mut::<u16>(&mut disp[..2 * l.pixels])
@@ -241,7 +241,7 @@ impl DisparityPublisher {
 
 /// A received, validated disparity sample, read in place.
 pub struct DisparitySample {
-    sample: Sample<ipc::Service, [u8], DisparityHeader>,
+    sample: Sample<ipc::Service, [Bytes64], DisparityHeader>,
     layout: DisparityLayout,
 }
 
@@ -261,7 +261,7 @@ impl DisparitySample {
     /// Disparity as f16 bits (validated alignment: empty only if the segment were misaligned,
     /// which the service's 64-byte payload alignment rules out).
     pub fn disparity_bits(&self) -> &[u16] {
-        let p = &self.sample.payload()[..2 * self.layout.pixels];
+        let p = &as_bytes(self.sample.payload())[..2 * self.layout.pixels];
         cast::<u16>(p).unwrap_or(&[])
     }
     pub fn disparity_f16(&self) -> &[f16] {
@@ -283,16 +283,16 @@ impl DisparitySample {
     /// Occlusion mask, 1 = occluded (all zero unless `flags` has `DISPARITY_HAS_MASK`).
     pub fn mask(&self) -> &[u8] {
         let o = self.layout.mask_offset;
-        &self.sample.payload()[o..o + self.layout.pixels]
+        &as_bytes(self.sample.payload())[o..o + self.layout.pixels]
     }
     /// Depth in metres, when present.
     pub fn depth(&self) -> Option<&[f32]> {
         let o = self.layout.depth_offset?;
-        cast::<f32>(&self.sample.payload()[o..o + 4 * self.layout.pixels])
+        cast::<f32>(&as_bytes(self.sample.payload())[o..o + 4 * self.layout.pixels])
     }
-    /// Whole payload bytes (for checksums and recorders).
+    /// Whole payload bytes (layout length, padding excluded; for checksums and recorders).
     pub fn payload(&self) -> &[u8] {
-        self.sample.payload()
+        &as_bytes(self.sample.payload())[..self.layout.payload_bytes]
     }
 }
 

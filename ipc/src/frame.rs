@@ -9,7 +9,7 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 
 use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
-use crate::layout::{FrameGeometry, FrameHeader, Malformed};
+use crate::layout::{Bytes64, FrameGeometry, FrameHeader, Malformed, as_bytes, as_bytes_mut};
 use crate::service::{Qos, Result, ServiceNames, monotonic_ns};
 
 impl WireHeader for FrameHeader {
@@ -31,7 +31,7 @@ pub struct FramePublisher {
 
 /// A loaned, not yet published frame: write the images in place, adjust the header, publish.
 pub struct LoanedFrame<'a> {
-    sample: SampleMut<ipc::Service, [u8], FrameHeader>,
+    sample: SampleMut<ipc::Service, [Bytes64], FrameHeader>,
     sender: &'a Sender<FrameHeader>,
     image_bytes: usize,
 }
@@ -51,7 +51,7 @@ impl LoanedFrame<'_> {
     /// the buffer left: write every byte.
     pub fn images_mut(&mut self) -> (&mut [u8], &mut [u8]) {
         let n = self.image_bytes;
-        self.sample.payload_mut().split_at_mut(n)
+        as_bytes_mut(self.sample.payload_mut())[..2 * n].split_at_mut(n)
     }
 
     /// Sends the frame and notifies the subscribers; returns its frame id.
@@ -142,7 +142,7 @@ impl FramePublisher {
 /// A received, validated stereo frame, read in place from shared memory. Holding it keeps the
 /// buffer borrowed (at most [`Qos::subscriber_borrowed`] at once); drop it when done.
 pub struct StereoFrame {
-    sample: Sample<ipc::Service, [u8], FrameHeader>,
+    sample: Sample<ipc::Service, [Bytes64], FrameHeader>,
     geometry: FrameGeometry,
 }
 
@@ -161,11 +161,12 @@ impl StereoFrame {
     }
     /// Left image bytes (rows of `row_stride` bytes).
     pub fn left(&self) -> &[u8] {
-        &self.sample.payload()[..self.geometry.image_bytes()]
+        &as_bytes(self.sample.payload())[..self.geometry.image_bytes()]
     }
     /// Right image bytes.
     pub fn right(&self) -> &[u8] {
-        &self.sample.payload()[self.geometry.image_bytes()..]
+        let n = self.geometry.image_bytes();
+        &as_bytes(self.sample.payload())[n..2 * n]
     }
     /// Row `y` of the left image, `width * bpp` bytes (stride padding excluded).
     pub fn left_row(&self, y: usize) -> &[u8] {

@@ -11,7 +11,7 @@
 //! ```text
 //! offset 0                : left image,  height rows of row_stride bytes (row_stride >= width * bpp)
 //! offset image_bytes      : right image, same layout
-//! image_bytes = row_stride * height, payload length = 2 * image_bytes
+//! image_bytes = row_stride * height, payload length = 2 * image_bytes rounded up to 64
 //! ```
 //! Pixels are interleaved 8-bit (`Rgb8`: R,G,B; `Gray8`: one byte). The payload starts on a
 //! [`PAYLOAD_ALIGNMENT`]-byte boundary.
@@ -24,7 +24,7 @@
 //! offset mask = align(2n)       : occlusion mask, n x u8, 1 = occluded or left-exclusive, 0 = visible
 //! offset depth = align(mask+n)  : only when flags has DISPARITY_HAS_DEPTH: n x f32 metres,
 //!                                 depth = focal_px * baseline_m / disparity, 0 = no value
-//! payload length = mask + n (no depth) or depth + 4n (with depth)
+//! payload length = mask + n (no depth) or depth + 4n (with depth), rounded up to 64
 //! ```
 //! The payload starts on a 64-byte boundary, so every section is aligned for its element type
 //! (and for SIMD loads). Consumers read the sections in place (see `DisparitySample`).
@@ -38,7 +38,35 @@ pub const DISPARITY_MAGIC: u32 = u32::from_le_bytes(*b"GSD1");
 /// Version of both layouts in this file. Bump together with the `v1` in the service names.
 pub const LAYOUT_VERSION: u32 = 1;
 /// Alignment of every payload (bytes); sections inside the disparity payload are aligned to it.
+/// Payloads are slices of [`Bytes64`], so their length is the layout's length rounded up to a
+/// multiple of 64 (the tail is padding).
 pub const PAYLOAD_ALIGNMENT: usize = 64;
+
+/// The payload element of both services: 64 plain bytes, 64-byte aligned. (iceoryx2 pads every
+/// slice element to the payload alignment, so a `[u8]` payload aligned to 64 would take 64 bytes
+/// per byte; 64-byte blocks give the alignment without the waste.)
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+#[repr(align(64))]
+#[type_name("gousm::Bytes64")]
+pub struct Bytes64(pub [u8; 64]);
+
+/// Number of [`Bytes64`] blocks that hold `bytes` bytes.
+pub fn blocks_for(bytes: usize) -> usize {
+    bytes.div_ceil(PAYLOAD_ALIGNMENT)
+}
+
+/// The blocks as bytes.
+pub fn as_bytes(blocks: &[Bytes64]) -> &[u8] {
+    // SAFETY: Bytes64 is repr(C) [u8; 64] (size 64, no padding); any byte is a valid u8.
+    unsafe { std::slice::from_raw_parts(blocks.as_ptr().cast::<u8>(), blocks.len() * 64) }
+}
+
+/// The blocks as mutable bytes.
+pub fn as_bytes_mut(blocks: &mut [Bytes64]) -> &mut [u8] {
+    // SAFETY: as in `as_bytes`; the borrow is exclusive.
+    unsafe { std::slice::from_raw_parts_mut(blocks.as_mut_ptr().cast::<u8>(), blocks.len() * 64) }
+}
 /// Number of per-stage timestamps a disparity header carries.
 pub const MAX_STAGE_STAMPS: usize = 8;
 
@@ -244,9 +272,9 @@ impl FrameHeader {
                 self.image_bytes, self.row_stride, self.height
             )));
         }
-        if 2 * image_bytes != payload_len as u64 {
+        if blocks_for(2 * image_bytes as usize) * PAYLOAD_ALIGNMENT != payload_len {
             return Err(Malformed::Size(format!(
-                "payload {} bytes, header says 2 x {} ({}x{})",
+                "payload {} bytes, header says 2 x {} ({}x{}) rounded up to 64",
                 payload_len, image_bytes, self.width, self.height
             )));
         }
@@ -334,7 +362,7 @@ impl DisparityHeader {
             self.height,
             self.flags & DISPARITY_HAS_DEPTH != 0,
         );
-        if layout.payload_bytes != payload_len {
+        if blocks_for(layout.payload_bytes) * PAYLOAD_ALIGNMENT != payload_len {
             return Err(Malformed::Size(format!(
                 "payload {} bytes, header {}x{} (flags {:#x}) needs {}",
                 payload_len, self.width, self.height, self.flags, layout.payload_bytes
@@ -373,7 +401,8 @@ mod tests {
     fn frame_validation_rejects_each_fault() {
         let g = FrameGeometry::rgb(8, 4);
         let h = g.header(3, 10);
-        let n = g.payload_bytes();
+        let n = blocks_for(g.payload_bytes()) * 64;
+        assert_eq!(n, 192); // 2 images x 8 px x 4 rows x 3 B, already a multiple of 64
         assert_eq!(h.validate(n), Ok(g));
         let mut b = h;
         b.magic = 0;
@@ -401,10 +430,11 @@ mod tests {
             flags: DISPARITY_HAS_DEPTH,
             ..Default::default()
         };
-        assert!(h.validate(248).is_ok());
-        assert!(h.validate(94).is_err());
+        assert!(h.validate(256).is_ok()); // 248 rounded up to 64
+        assert!(h.validate(248).is_err());
+        assert!(h.validate(128).is_err());
         let mut b = h;
         b.magic = FRAME_MAGIC;
-        assert!(b.validate(248).is_err());
+        assert!(b.validate(256).is_err());
     }
 }

@@ -89,8 +89,11 @@ impl ServiceNames {
 /// bytes  ~= samples * (payload_bytes + user header + iceoryx2 chunk header, rounded to the alignment)
 /// ```
 /// For the frame service defaults (2 subscribers, buffer 2, borrowed 2, no history, 1 loan):
-/// `9 * 2 * 1242 * 375 * 3 = 25.2 MB` for KITTI-sized RGB pairs (iceoryx2's defaults would
-/// reserve 92 MB). [`Qos::segment_bytes`] computes the estimate.
+/// `9 * 2 * 1242 * 375 * 3 = 25.2 MB` for KITTI-sized RGB pairs (measured: a 25,152,434-byte
+/// `/dev/shm/iox2_*.data` file; iceoryx2's default QoS would reserve 92 MB).
+/// [`Qos::segment_bytes`] computes the estimate. Payloads are 64-byte blocks
+/// ([`crate::layout::Bytes64`]): an over-aligned `[u8]` would make iceoryx2 reserve 64 bytes per
+/// payload byte.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Qos {
     pub max_publishers: usize,
