@@ -1,0 +1,168 @@
+//! GOAT training end to end on tiny synthetic data (issue 4): a two-epoch run updates the occlusion
+//! masks before epoch 2, writes an atomic checkpoint that resumes to the same weights as an
+//! uninterrupted run, the NaN guard keeps the last good checkpoint, and the loss falls.
+
+use std::path::PathBuf;
+
+use gousm_model::synth::SynthConfig;
+use gousm_model::train::goat::MaskMode;
+use gousm_model::train::{Event, TrainConfig, Trainer, find_checkpoint};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gousm-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn tiny_cfg() -> TrainConfig {
+    let mut c = TrainConfig::default();
+    c.preset = "tiny".into();
+    c.epochs = 2;
+    c.steps_per_epoch = 3;
+    c.crop = [48, 24];
+    c.data.synth = SynthConfig {
+        width: 64,
+        height: 32,
+        focal_px: 40.0,
+        max_disp: 16.0,
+        clutter: 3,
+        ..SynthConfig::default()
+    };
+    c.data.synth_train = 3;
+    c.data.synth_val = 2;
+    c.loss.k = 2;
+    c.mask_mode = MaskMode::Goat;
+    c
+}
+
+fn weights(t: &Trainer) -> Vec<(String, Vec<f32>)> {
+    let data = t.varmap.data().lock().unwrap();
+    let mut v: Vec<(String, Vec<f32>)> = data
+        .iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                v.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+            )
+        })
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn two_epoch_goat_run_updates_masks_checkpoints_and_resumes() {
+    let dir = tmp("goat");
+    let mut t = Trainer::new(tiny_cfg(), &dir).unwrap();
+    let mut mask_updates = Vec::new();
+    let mut losses = Vec::new();
+    let mut vals = 0;
+    t.run(&mut |e| match e {
+        Event::MasksUpdated {
+            epoch,
+            samples,
+            masked_fraction,
+            ..
+        } => mask_updates.push((epoch, samples, masked_fraction)),
+        Event::Step { parts, .. } => losses.push(parts.total),
+        Event::Validation { plain, .. } => {
+            assert!(plain.all.epe.is_finite() && plain.all.n > 0);
+            vals += 1
+        }
+        _ => {}
+    })
+    .unwrap();
+    // Alg 1: no masks for epoch 1; masks of all 3 samples x 2 orientations (flip on) before epoch 2
+    assert_eq!(mask_updates.len(), 1);
+    assert_eq!((mask_updates[0].0, mask_updates[0].1), (2, 6));
+    assert!((0.0..1.0).contains(&mask_updates[0].2));
+    assert_eq!(losses.len(), 6);
+    assert!(losses.iter().all(|l| l.is_finite()));
+    assert_eq!(vals, 2);
+    let ck = find_checkpoint(&dir).unwrap();
+    for f in [
+        "weights.safetensors",
+        "weights.json",
+        "optim.safetensors",
+        "masks.safetensors",
+        "state.json",
+    ] {
+        assert!(ck.join(f).is_file(), "{f}");
+    }
+    assert!(!dir.join("checkpoint.tmp").exists() && !dir.join("checkpoint.old").exists());
+
+    // resume from the epoch-1 state: a fresh run stopped after epoch 1 then resumed to epoch 2
+    // must end with the same weights (deterministic by seed).
+    let dir2 = tmp("goat-resume");
+    let mut c1 = tiny_cfg();
+    c1.epochs = 1;
+    let mut a = Trainer::new(c1, &dir2).unwrap();
+    a.run(&mut |_| {}).unwrap();
+    let mut b = Trainer::resume(&dir2, None, Some(2)).unwrap();
+    assert_eq!(b.state.epoch, 1);
+    b.run(&mut |_| {}).unwrap();
+    assert_eq!(b.state.epoch, 2);
+    let (wa, wb) = (weights(&t), weights(&b));
+    assert_eq!(wa.len(), wb.len());
+    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
+        assert_eq!(na, nb);
+        assert_eq!(va, vb, "{na} differs after resume");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(&dir2).ok();
+}
+
+#[test]
+fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
+    let dir = tmp("nan");
+    let mut c = tiny_cfg();
+    c.epochs = 1;
+    c.mask_mode = MaskMode::None;
+    c.data.val = String::new();
+    let mut t = Trainer::new(c, &dir).unwrap();
+    t.run(&mut |_| {}).unwrap();
+    // blow the weights up: the next loss is not finite
+    t.cfg.epochs = 3;
+    t.opt.cfg.lr = 1e38;
+    t.opt.cfg.rms_init = 1e-30;
+    let err = t.run(&mut |_| {}).unwrap_err().to_string();
+    assert!(err.contains("non-finite"), "{err}");
+    let ck = find_checkpoint(&dir).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.join("state.json")).unwrap()).unwrap();
+    assert_eq!(state["epoch"], 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn loss_decreases_on_a_fixed_pair() {
+    // 12 RMSProp steps on one scene (no augmentation): the unsupervised loss must go down.
+    let dir = tmp("fit");
+    let mut c = tiny_cfg();
+    c.epochs = 1;
+    c.steps_per_epoch = 12;
+    c.data.synth_train = 1;
+    c.data.val = String::new();
+    c.augment.flip = 0.0;
+    c.augment.photometric = false;
+    c.crop = [0, 0];
+    c.mask_mode = MaskMode::None;
+    c.optim.lr = 3e-3;
+    let mut t = Trainer::new(c, &dir).unwrap();
+    let mut losses = Vec::new();
+    t.run(&mut |e| {
+        if let Event::Step { parts, .. } = e {
+            losses.push(parts.total)
+        }
+    })
+    .unwrap();
+    let first = losses[..3].iter().sum::<f32>();
+    let last = losses[losses.len() - 3..].iter().sum::<f32>();
+    assert!(last < first, "{losses:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
