@@ -1,0 +1,89 @@
+//! The wire contract of gousm-ipc as other processes (and other languages) see it: header field
+//! offsets and sizes, service names and the disparity payload layout are pinned
+//! here, so a change of layout fails a test instead of silently breaking a peer process.
+//! Also a cross-crate round trip: a `gousm_model::DisparityMap` through the disparity service.
+
+use std::mem::{offset_of, size_of};
+
+use gousm_ipc::*;
+
+#[test]
+fn frame_header_layout_is_pinned() {
+    assert_eq!(size_of::<FrameHeader>(), 64);
+    let offsets = [
+        offset_of!(FrameHeader, magic),
+        offset_of!(FrameHeader, layout_version),
+        offset_of!(FrameHeader, frame_id),
+        offset_of!(FrameHeader, capture_time_ns),
+        offset_of!(FrameHeader, image_bytes),
+        offset_of!(FrameHeader, width),
+        offset_of!(FrameHeader, height),
+        offset_of!(FrameHeader, pixel_format),
+        offset_of!(FrameHeader, row_stride),
+        offset_of!(FrameHeader, focal_px),
+        offset_of!(FrameHeader, baseline_m),
+        offset_of!(FrameHeader, cx),
+        offset_of!(FrameHeader, cy),
+    ];
+    assert_eq!(offsets, [0, 4, 8, 16, 24, 32, 36, 40, 44, 48, 52, 56, 60]);
+    assert_eq!(gousm_ipc::layout::FRAME_MAGIC.to_le_bytes(), *b"GSF1");
+}
+
+#[test]
+fn disparity_header_layout_is_pinned() {
+    assert_eq!(size_of::<DisparityHeader>(), 112);
+    let offsets = [
+        offset_of!(DisparityHeader, magic),
+        offset_of!(DisparityHeader, layout_version),
+        offset_of!(DisparityHeader, source_frame_id),
+        offset_of!(DisparityHeader, capture_time_ns),
+        offset_of!(DisparityHeader, stage_done_ns),
+        offset_of!(DisparityHeader, anytime_stage),
+        offset_of!(DisparityHeader, width),
+        offset_of!(DisparityHeader, height),
+        offset_of!(DisparityHeader, flags),
+        offset_of!(DisparityHeader, focal_px),
+        offset_of!(DisparityHeader, baseline_m),
+    ];
+    assert_eq!(offsets, [0, 4, 8, 16, 24, 88, 92, 96, 100, 104, 108]);
+    assert_eq!(MAX_STAGE_STAMPS, 8);
+    // KITTI size: disparity 931500 B, mask at 931520 (64-aligned), depth at 1397312.
+    let l = DisparityLayout::new(1242, 375, true);
+    assert_eq!(
+        (l.mask_offset, l.depth_offset, l.payload_bytes),
+        (931_520, Some(1_397_312), 1_397_312 + 4 * 465_750)
+    );
+}
+
+#[test]
+fn service_names_are_versioned_under_the_prefix() {
+    let n = ServiceNames::new("car7").unwrap();
+    assert_eq!(n.stereo.as_str(), "car7/gousm/v1/stereo");
+    assert_eq!(n.disparity.as_str(), "car7/gousm/v1/disparity");
+    assert_eq!(LAYOUT_VERSION, 1);
+}
+
+#[test]
+fn a_model_disparity_map_crosses_the_disparity_service() {
+    let (node, _) = create_node("tests-ipc-contract").unwrap();
+    let names = ServiceNames::new(&format!("gousmtest/{}/contract", std::process::id())).unwrap();
+    let mut sub = DisparitySubscriber::new(&node, &names).unwrap();
+    let (w, h) = (12usize, 5usize);
+    let mut map = gousm_model::DisparityMap::new(w, h);
+    for (i, d) in map.data.iter_mut().enumerate() {
+        *d = (i % 7) as f32 * 0.25; // exact in f16
+    }
+    let mask = gousm_model::Mask::filled(w, h, 1);
+    let mut publ = DisparityPublisher::new(&node, &names, w as u32, h as u32, false).unwrap();
+    let meta = DisparityMeta {
+        source_frame_id: 9,
+        ..Default::default()
+    };
+    publ.publish(&meta, &map.data, Some(&mask.data)).unwrap();
+    let s = sub.receive_latest().unwrap().unwrap();
+    let mut back = gousm_model::DisparityMap::new(w, h);
+    s.disparity_into(&mut back.data).unwrap();
+    assert_eq!(back, map);
+    assert_eq!(s.mask(), &mask.data[..]);
+    assert_eq!(s.depth(), None);
+}
