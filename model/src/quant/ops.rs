@@ -368,35 +368,50 @@ impl QConv {
         }
     }
 
-    /// Runs the conv on `x` (f32 channels-first or u8 channels-last), optionally adding `residual`
-    /// (f32 channels-first, or a [`QAct`]) before `post_act`.
+    /// Runs the conv on `x`: an f32 channels-first tensor (quantised here with `input_q`) or a
+    /// u8 channels-last tensor quantised with `input_q`; optionally adds `residual` before
+    /// `post_act`.
     pub fn forward(&self, x: &Tensor, residual: Option<&Residual>) -> candle_core::Result<Tensor> {
+        self.call(x, self.input_q, residual)
+    }
+
+    /// Runs the conv on a quantised activation (its own parameters are used).
+    pub fn forward_q(&self, x: &QAct, residual: Option<&Residual>) -> candle_core::Result<Tensor> {
+        if x.c != self.cin {
+            return Err(err(format!(
+                "qconv: input has {} channels, want {}",
+                x.c, self.cin
+            )));
+        }
+        self.call(&x.t, x.q, residual)
+    }
+
+    fn call(
+        &self,
+        x: &Tensor,
+        input_q: QParams,
+        residual: Option<&Residual>,
+    ) -> candle_core::Result<Tensor> {
         let x = x.contiguous()?;
+        let mut op = ConvCall {
+            conv: self,
+            input_q,
+            rq: None,
+        };
         match residual {
-            None => x.apply_op1_no_bwd(self),
-            Some(Residual::F32(r)) => {
-                let r = r.contiguous()?;
-                x.apply_op2_no_bwd(
-                    &r,
-                    &WithResidual {
-                        conv: self,
-                        rq: None,
-                    },
-                )
+            None => x.apply_op1_no_bwd(&op),
+            Some(Residual::F32(r)) => x.apply_op2_no_bwd(&r.contiguous()?, &op),
+            Some(Residual::U8(r)) => {
+                op.rq = Some(r.q);
+                x.apply_op2_no_bwd(&r.t.contiguous()?, &op)
             }
-            Some(Residual::U8(r)) => x.apply_op2_no_bwd(
-                &r.t.contiguous()?,
-                &WithResidual {
-                    conv: self,
-                    rq: Some(r.q),
-                },
-            ),
         }
     }
 
     /// The u8 channels-last input and the conv shape, quantising an f32 input here.
     fn input_u8<'a>(
         &self,
+        input_q: QParams,
         st: &'a CpuStorage,
         l: &Layout,
         tmp: &'a mut Vec<u8>,
@@ -419,7 +434,7 @@ impl QConv {
                     )));
                 }
                 let s: usize = dims[2..].iter().product();
-                *tmp = quantize_cf_to_cl(x, dims[0], self.cin, s, self.input_q);
+                *tmp = quantize_cf_to_cl(x, dims[0], self.cin, s, input_q);
                 Ok((tmp.as_slice(), self.shape_for(dims[0], &dims[2..])))
             }
             CpuStorage::U8(d) => {
@@ -439,12 +454,13 @@ impl QConv {
 
     fn run(
         &self,
+        input_q: QParams,
         st: &CpuStorage,
         l: &Layout,
         res: Option<(ResData, Option<QParams>)>,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let mut tmp = Vec::new();
-        let (input, shape) = self.input_u8(st, l, &mut tmp)?;
+        let (input, shape) = self.input_u8(input_q, st, l, &mut tmp)?;
         shape.validate().map_err(err)?;
         let o = shape.output();
         let spatial: Vec<usize> = if self.is3d {
@@ -454,11 +470,7 @@ impl QConv {
         };
         let s: usize = spatial.iter().product();
         let m = shape.m();
-        let mult: Vec<f32> = self
-            .w_scale
-            .iter()
-            .map(|w| w * self.input_q.scale)
-            .collect();
+        let mult: Vec<f32> = self.w_scale.iter().map(|w| w * input_q.scale).collect();
         let residual = match res {
             None => ResView::None,
             Some((ResData::F32(r), _)) => {
@@ -495,7 +507,7 @@ impl QConv {
                     self.path,
                     &shape,
                     input,
-                    self.input_q.zp,
+                    input_q.zp,
                     &self.w,
                     self.threads,
                     &sink,
@@ -518,7 +530,7 @@ impl QConv {
                     self.path,
                     &shape,
                     input,
-                    self.input_q.zp,
+                    input_q.zp,
                     &self.w,
                     self.threads,
                     &sink,
@@ -639,21 +651,22 @@ impl TileSink for U8Sink<'_> {
     }
 }
 
-impl CustomOp1 for QConv {
+struct ConvCall<'a> {
+    conv: &'a QConv,
+    input_q: QParams,
+    rq: Option<QParams>,
+}
+
+impl CustomOp1 for ConvCall<'_> {
     fn name(&self) -> &'static str {
         "gousm-qconv"
     }
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        self.run(st, l, None)
+        self.conv.run(self.input_q, st, l, None)
     }
 }
 
-struct WithResidual<'a> {
-    conv: &'a QConv,
-    rq: Option<QParams>,
-}
-
-impl CustomOp2 for WithResidual<'_> {
+impl CustomOp2 for ConvCall<'_> {
     fn name(&self) -> &'static str {
         "gousm-qconv-residual"
     }
@@ -669,6 +682,6 @@ impl CustomOp2 for WithResidual<'_> {
             CpuStorage::U8(d) => ResData::U8(contiguous(d, l2, "qconv residual")?),
             _ => return Err(err("qconv residual: f32 or u8")),
         };
-        self.conv.run(s1, l1, Some((res, self.rq)))
+        self.conv.run(self.input_q, s1, l1, Some((res, self.rq)))
     }
 }

@@ -1,0 +1,1022 @@
+//! The quantised GOUSM forward pass (post-training quantisation of [`crate::net::Gousm`]).
+//!
+//! Same graph as [`crate::net`] (its module doc lists the architecture), rebuilt from the f32
+//! tensors by their stable names so that every convolution can run through [`QConv`]:
+//!
+//! * batch norm folded into each convolution (running statistics, eps 1e-5, as `Gousm` in eval);
+//! * weights symmetric int8 per output channel; activations u8 with one scale / zero point per
+//!   tensor, from min/max over a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
+//!   the graph ([`QuantGousm::forward_f32`], which equals `Gousm::forward` in eval up to float
+//!   rounding);
+//! * **what stays f32** (a choice, measured in `tests/tests/quant_model.rs` and the closing note):
+//!   the input normalisation and padding, the group-wise correlation cost volume (a sum of
+//!   products of features; its input, conv4, is dequantised), the soft-argmax and its softmax
+//!   (exponentials of the aggregated score: aggregation.out outputs f32), the bilinear resizes
+//!   and concatenations that feed each refinement stage (conv_in quantises them), and every
+//!   residual addition: `x + block(x)` is computed in f32 inside the conv epilogue
+//!   (dequantised residual + f32 conv output, then requantised once), and the disparity update
+//!   `relu(up + residual)` is fused into conv_out with an f32 output, so the disparity itself is
+//!   never quantised. Everything else (all 2-D and 3-D convolutions) runs in int8.
+//!
+//! Quantised weights are saved in one safetensors file ([`QuantGousm::save`]): per layer
+//! `NAME.weight_q` (I8, the conv's shape), `NAME.weight_scale` (F32 per output channel),
+//! `NAME.bias` (F32, BN folded), and the metadata key `gousm_quant` holding JSON with the network
+//! configuration and every activation's scale / zero point. [`QuantGousm::load`] needs nothing
+//! else.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::ops::{Act, OutKind, QAct, QConv, QParams, Residual};
+use crate::error::{ModelError, Result};
+use crate::net::{GousmConfig, STAGES, stage_factor};
+use crate::ops::{self as fops, Conv2dCfg, Conv3dCfg};
+
+const INPUT_MEAN: f64 = 0.5;
+const INPUT_STD: f64 = 0.25;
+const BN_EPS: f64 = 1e-5;
+
+/// Metadata of one layer as saved.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct LayerMeta {
+    name: String,
+    /// Activation range of an f32 input (quantised inside the op), as (scale, zp).
+    input: Option<(f32, u8)>,
+    /// Range of a u8 output, as (scale, zp); None when the layer outputs f32.
+    output: Option<(f32, u8)>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct FileMeta {
+    config: GousmConfig,
+    layers: Vec<LayerMeta>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Input {
+    /// f32 channels-first (quantised in the op with calibrated parameters).
+    F32,
+    /// u8 from the previous layer.
+    U8,
+}
+
+#[derive(Clone, Debug)]
+struct Layer {
+    name: String,
+    cin: usize,
+    cout: usize,
+    kernel: Vec<usize>,
+    stride: usize,
+    pad: usize,
+    dilation: usize,
+    act: Act,
+    post: Act,
+    input: Input,
+    /// Whether the int8 version outputs u8 (else f32).
+    out_u8: bool,
+    /// Folded f32 weight and bias (absent when loaded from a quantised file).
+    wf: Option<(Tensor, Tensor)>,
+    /// Observed ranges (min, max) of the input and of the output.
+    range_in: (f32, f32),
+    range_out: (f32, f32),
+    q: Option<QConv>,
+}
+
+impl Layer {
+    fn is3d(&self) -> bool {
+        self.kernel.len() == 3
+    }
+    fn observe(r: &mut (f32, f32), t: &Tensor) -> candle_core::Result<()> {
+        let f = t.flatten_all()?;
+        let lo = f.min(0)?.to_scalar::<f32>()?;
+        let hi = f.max(0)?.to_scalar::<f32>()?;
+        r.0 = r.0.min(lo);
+        r.1 = r.1.max(hi);
+        Ok(())
+    }
+}
+
+/// A value flowing through the graph: f32 channels-first or quantised.
+#[derive(Clone, Debug)]
+enum V {
+    F(Tensor),
+    Q(QAct),
+}
+
+impl V {
+    fn f32(&self) -> candle_core::Result<Tensor> {
+        match self {
+            V::F(t) => Ok(t.clone()),
+            V::Q(q) => q.dequantize(),
+        }
+    }
+    /// The first `b` items of the batch.
+    fn narrow_batch(&self, start: usize, b: usize) -> candle_core::Result<V> {
+        Ok(match self {
+            V::F(t) => V::F(t.narrow(0, start, b)?),
+            V::Q(q) => V::Q(QAct {
+                t: q.t.narrow(0, start, b)?,
+                q: q.q,
+                c: q.c,
+            }),
+        })
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    F32,
+    Calibrate,
+    Int8,
+}
+
+/// Layer indices of the graph, in forward order.
+#[derive(Clone, Debug)]
+struct Plan {
+    down: [usize; 3],
+    res: Vec<(usize, usize)>,
+    conv4: usize,
+    agg: Vec<usize>,
+    agg_out: usize,
+    refine: Vec<(usize, Vec<usize>, usize)>,
+}
+
+/// The quantised GOUSM network (same inputs and outputs as [`crate::net::Gousm::forward`]).
+#[derive(Clone, Debug)]
+pub struct QuantGousm {
+    cfg: GousmConfig,
+    layers: Vec<Layer>,
+    plan: Plan,
+}
+
+/// Precision of a forward pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Precision {
+    #[default]
+    F32,
+    Int8,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "int8" => Ok(Precision::Int8),
+            _ => Err(format!("precision '{s}': expected f32 or int8")),
+        }
+    }
+}
+
+/// A stereo network the runtime can run: `Gousm` (f32) or `QuantGousm` (int8).
+pub trait StereoNet: Send + Sync {
+    /// Disparities of stages `0..=last_stage` (see [`crate::net::Gousm::forward`]), inference only.
+    fn infer(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+    ) -> candle_core::Result<Vec<Tensor>>;
+}
+
+impl StereoNet for crate::net::Gousm {
+    fn infer(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+    ) -> candle_core::Result<Vec<Tensor>> {
+        self.forward(left, right, last_stage, false)
+    }
+}
+
+impl StereoNet for QuantGousm {
+    fn infer(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+    ) -> candle_core::Result<Vec<Tensor>> {
+        self.forward(left, right, last_stage, false)
+    }
+}
+
+fn get<'a>(t: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tensor> {
+    t.get(name)
+        .ok_or_else(|| ModelError::Invalid(format!("weights: missing tensor {name}")))
+}
+
+/// Folded (weight, bias) of conv `name` (with `name.bn.*` when `bn`).
+fn folded(t: &HashMap<String, Tensor>, name: &str, bn: bool) -> Result<(Tensor, Tensor)> {
+    let w = get(t, &format!("{name}.weight"))?.to_dtype(DType::F32)?;
+    let cout = w.dim(0)?;
+    if !bn {
+        let b = get(t, &format!("{name}.bias"))?.to_dtype(DType::F32)?;
+        return Ok((w, b));
+    }
+    let g = get(t, &format!("{name}.bn.weight"))?.to_dtype(DType::F32)?;
+    let beta = get(t, &format!("{name}.bn.bias"))?.to_dtype(DType::F32)?;
+    let mean = get(t, &format!("{name}.bn.running_mean"))?.to_dtype(DType::F32)?;
+    let var = get(t, &format!("{name}.bn.running_var"))?.to_dtype(DType::F32)?;
+    let s = ((var + BN_EPS)?.sqrt()?.recip()? * g)?;
+    let mut shape = vec![cout];
+    shape.resize(w.rank(), 1);
+    let wf = w.broadcast_mul(&s.reshape(shape)?)?;
+    let bf = (beta - (mean * &s)?)?;
+    Ok((wf, bf))
+}
+
+struct Builder<'a> {
+    layers: Vec<Layer>,
+    tensors: Option<&'a HashMap<String, Tensor>>,
+}
+
+impl Builder<'_> {
+    #[allow(clippy::too_many_arguments)]
+    fn add(
+        &mut self,
+        name: String,
+        cin: usize,
+        cout: usize,
+        kernel: Vec<usize>,
+        stride: usize,
+        dilation: usize,
+        bn: bool,
+        act: Act,
+        post: Act,
+        input: Input,
+        out_u8: bool,
+    ) -> Result<usize> {
+        let k = kernel[0];
+        let pad = dilation * (k - 1) / 2;
+        let wf = match self.tensors {
+            Some(t) => {
+                let (w, b) = folded(t, &name, bn)?;
+                let mut want = vec![cout, cin];
+                want.extend_from_slice(&kernel);
+                if w.dims() != want.as_slice() {
+                    return Err(ModelError::Shape(format!(
+                        "{name}.weight is {:?}, the config needs {want:?}",
+                        w.dims()
+                    )));
+                }
+                Some((w, b))
+            }
+            None => None,
+        };
+        self.layers.push(Layer {
+            name,
+            cin,
+            cout,
+            kernel,
+            stride,
+            pad,
+            dilation,
+            act,
+            post,
+            input,
+            out_u8,
+            wf,
+            range_in: (0.0, 0.0),
+            range_out: (0.0, 0.0),
+            q: None,
+        });
+        Ok(self.layers.len() - 1)
+    }
+}
+
+/// Builds the layer list of `cfg` in forward order.
+fn build_layers(
+    cfg: &GousmConfig,
+    tensors: Option<&HashMap<String, Tensor>>,
+) -> Result<(Vec<Layer>, Plan)> {
+    cfg.validate().map_err(ModelError::Invalid)?;
+    let mut b = Builder {
+        layers: Vec::new(),
+        tensors,
+    };
+    let leaky = Act::Leaky(cfg.leaky_slope);
+    let k = cfg.feat_kernel;
+    let c = cfg.feat_channels;
+    let kk = |k: usize| vec![k, k];
+    let d0 = b.add(
+        "feature.conv1".into(),
+        3,
+        c[0],
+        kk(k),
+        2,
+        1,
+        true,
+        leaky,
+        Act::None,
+        Input::F32,
+        true,
+    )?;
+    let d1 = b.add(
+        "feature.conv2".into(),
+        c[0],
+        c[1],
+        kk(k),
+        2,
+        1,
+        true,
+        leaky,
+        Act::None,
+        Input::U8,
+        true,
+    )?;
+    let d2 = b.add(
+        "feature.conv3".into(),
+        c[1],
+        c[2],
+        kk(k),
+        2,
+        1,
+        true,
+        leaky,
+        Act::None,
+        Input::U8,
+        true,
+    )?;
+    let mut res = Vec::new();
+    for i in 0..cfg.res_blocks {
+        let p = format!("feature.res{}", i + 1);
+        let a = b.add(
+            format!("{p}.conv1"),
+            c[2],
+            c[2],
+            kk(3),
+            1,
+            1,
+            true,
+            leaky,
+            Act::None,
+            Input::U8,
+            true,
+        )?;
+        let bb = b.add(
+            format!("{p}.conv2"),
+            c[2],
+            c[2],
+            kk(3),
+            1,
+            1,
+            true,
+            leaky,
+            Act::None,
+            Input::U8,
+            true,
+        )?;
+        res.push((a, bb));
+    }
+    let conv4 = b.add(
+        "feature.conv4".into(),
+        c[2],
+        cfg.feat_out,
+        kk(3),
+        1,
+        1,
+        false,
+        Act::None,
+        Act::None,
+        Input::U8,
+        false,
+    )?;
+    let mut agg = Vec::new();
+    let mut cin = cfg.groups;
+    for (i, &co) in cfg.agg_channels.iter().enumerate() {
+        let input = if i == 0 { Input::F32 } else { Input::U8 };
+        agg.push(b.add(
+            format!("aggregation.conv{}", i + 1),
+            cin,
+            co,
+            vec![3, 3, 3],
+            1,
+            1,
+            true,
+            leaky,
+            Act::None,
+            input,
+            true,
+        )?);
+        cin = co;
+    }
+    let in_agg_out = if agg.is_empty() {
+        Input::F32
+    } else {
+        Input::U8
+    };
+    let agg_out = b.add(
+        "aggregation.out".into(),
+        cin,
+        1,
+        vec![3, 3, 3],
+        1,
+        1,
+        false,
+        Act::None,
+        Act::None,
+        in_agg_out,
+        false,
+    )?;
+    let mut refine = Vec::new();
+    let rin = [1 + c[1] + 3, 1 + c[0] + 3, 1 + 3];
+    for s in 0..3 {
+        let r = &cfg.refine[s];
+        let p = format!("refine{}", s + 1);
+        let ci = b.add(
+            format!("{p}.conv_in"),
+            rin[s],
+            r.channels,
+            kk(3),
+            1,
+            1,
+            true,
+            leaky,
+            Act::None,
+            Input::F32,
+            true,
+        )?;
+        let mut blocks = Vec::new();
+        for (i, &d) in r.dilations.iter().enumerate() {
+            blocks.push(b.add(
+                format!("{p}.atrous{}.conv", i + 1),
+                r.channels,
+                r.channels,
+                kk(3),
+                1,
+                d,
+                true,
+                leaky,
+                Act::None,
+                Input::U8,
+                true,
+            )?);
+        }
+        let co = b.add(
+            format!("{p}.conv_out"),
+            r.channels,
+            1,
+            kk(3),
+            1,
+            1,
+            false,
+            Act::None,
+            Act::Relu,
+            Input::U8,
+            false,
+        )?;
+        refine.push((ci, blocks, co));
+    }
+    let plan = Plan {
+        down: [d0, d1, d2],
+        res,
+        conv4,
+        agg,
+        agg_out,
+        refine,
+    };
+    Ok((b.layers, plan))
+}
+
+impl QuantGousm {
+    /// From the f32 tensors of a [`crate::net::Gousm`] (names as `crate::net::tensor_names`).
+    /// Not usable in int8 until [`Self::calibrate`] has run.
+    pub fn from_f32(cfg: &GousmConfig, tensors: &HashMap<String, Tensor>) -> Result<Self> {
+        let (layers, plan) = build_layers(cfg, Some(tensors))?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            layers,
+            plan,
+        })
+    }
+
+    /// From the variables of a `VarMap` (as built by `crate::net::build` / `load_weights`).
+    pub fn from_varmap(cfg: &GousmConfig, vm: &candle_nn::VarMap) -> Result<Self> {
+        let data = vm.data().lock().unwrap_or_else(|e| e.into_inner());
+        let tensors: HashMap<String, Tensor> = data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        drop(data);
+        Self::from_f32(cfg, &tensors)
+    }
+
+    pub fn config(&self) -> &GousmConfig {
+        &self.cfg
+    }
+
+    /// Whether the int8 layers exist (calibrated or loaded).
+    pub fn is_quantized(&self) -> bool {
+        self.layers.iter().all(|l| l.q.is_some())
+    }
+
+    /// Observes activation ranges over `pairs` ((1 or B, 3, H, W) left/right in [0, 1]) with the
+    /// f32 graph (all stages), then quantises every layer.
+    pub fn calibrate(&mut self, pairs: &[(Tensor, Tensor)]) -> Result<()> {
+        if pairs.is_empty() {
+            return Err(ModelError::Invalid(
+                "calibration needs at least one pair".into(),
+            ));
+        }
+        if self.layers.iter().any(|l| l.wf.is_none()) {
+            return Err(ModelError::Invalid(
+                "calibration needs the f32 weights (model loaded from a quantised file)".into(),
+            ));
+        }
+        for l in &mut self.layers {
+            l.range_in = (0.0, 0.0);
+            l.range_out = (0.0, 0.0);
+        }
+        // Observation needs &mut layers; run on a clone of the plan.
+        for (left, right) in pairs {
+            self.run(left, right, STAGES - 1, Mode::Calibrate)?;
+        }
+        self.quantize_layers()
+    }
+
+    fn quantize_layers(&mut self) -> Result<()> {
+        let mut prev_out: Option<QParams> = None;
+        for l in &mut self.layers {
+            let (w, b) =
+                l.wf.as_ref()
+                    .ok_or_else(|| ModelError::Invalid(format!("{}: no f32 weights", l.name)))?;
+            let input_q = match l.input {
+                Input::F32 => QParams::from_range(l.range_in.0, l.range_in.1),
+                // Replaced per call by the producer's parameters (forward_q).
+                Input::U8 => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
+            };
+            let out = if l.out_u8 {
+                OutKind::U8(QParams::from_range(l.range_out.0, l.range_out.1))
+            } else {
+                OutKind::F32
+            };
+            let mut q =
+                QConv::from_f32(w, Some(b), l.stride, l.pad, l.dilation, input_q, l.act, out)?;
+            q.post_act = l.post;
+            prev_out = match out {
+                OutKind::U8(p) => Some(p),
+                OutKind::F32 => None,
+            };
+            l.q = Some(q);
+        }
+        Ok(())
+    }
+
+    /// The int8 forward pass; same contract as [`crate::net::Gousm::forward`] (`train` must be
+    /// false: no training through quantised ops).
+    pub fn forward(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        train: bool,
+    ) -> candle_core::Result<Vec<Tensor>> {
+        if train {
+            candle_core::bail!("QuantGousm is inference only (train = true)");
+        }
+        if !self.is_quantized() {
+            candle_core::bail!("QuantGousm: not calibrated");
+        }
+        self.run_ref(left, right, last_stage, Mode::Int8)
+    }
+
+    /// The same graph in f32 (folded BN): equals `Gousm::forward(.., train = false)`.
+    pub fn forward_f32(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+    ) -> candle_core::Result<Vec<Tensor>> {
+        if self.layers.iter().any(|l| l.wf.is_none()) {
+            candle_core::bail!(
+                "QuantGousm: f32 weights not present (loaded from a quantised file)"
+            );
+        }
+        self.run_ref(left, right, last_stage, Mode::F32)
+    }
+
+    fn run_ref(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        mode: Mode,
+    ) -> candle_core::Result<Vec<Tensor>> {
+        // Calibrate is the only mode that writes; the graph code is shared through `Graph`.
+        let mut g = Graph {
+            layers: LayersRef::Shared(&self.layers),
+            mode,
+        };
+        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage)
+    }
+
+    fn run(&mut self, left: &Tensor, right: &Tensor, last_stage: usize, mode: Mode) -> Result<()> {
+        let mut g = Graph {
+            layers: LayersRef::Mut(&mut self.layers),
+            mode,
+        };
+        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage)?;
+        Ok(())
+    }
+
+    /// Writes the quantised model (see the module doc): loadable by [`Self::load`] alone.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        use safetensors::tensor::{Dtype, TensorView};
+        let mut bufs: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        let mut metas = Vec::new();
+        for l in &self.layers {
+            let q =
+                l.q.as_ref()
+                    .ok_or_else(|| ModelError::Invalid("save: model not calibrated".into()))?;
+            let mut shape = vec![l.cout, l.cin];
+            shape.extend_from_slice(&l.kernel);
+            let wq = unpack_i8(q);
+            bufs.push((
+                format!("{}.weight_q", l.name),
+                Dtype::I8,
+                shape,
+                wq.iter().map(|&v| v as u8).collect(),
+            ));
+            bufs.push((
+                format!("{}.weight_scale", l.name),
+                Dtype::F32,
+                vec![l.cout],
+                f32_bytes(&q.w_scale),
+            ));
+            bufs.push((
+                format!("{}.bias", l.name),
+                Dtype::F32,
+                vec![l.cout],
+                f32_bytes(&q.bias),
+            ));
+            metas.push(LayerMeta {
+                name: l.name.clone(),
+                input: (l.input == Input::F32).then_some((q.input_q.scale, q.input_q.zp)),
+                output: match q.out {
+                    OutKind::U8(p) => Some((p.scale, p.zp)),
+                    OutKind::F32 => None,
+                },
+            });
+        }
+        let meta = FileMeta {
+            config: self.cfg.clone(),
+            layers: metas,
+        };
+        let meta_json = serde_json::to_string(&meta)
+            .map_err(|e| ModelError::Invalid(format!("quant metadata: {e}")))?;
+        let views: Vec<(String, TensorView)> = bufs
+            .iter()
+            .map(|(n, d, s, b)| {
+                TensorView::new(*d, s.clone(), b)
+                    .map(|v| (n.clone(), v))
+                    .map_err(|e| ModelError::Invalid(format!("{n}: {e}")))
+            })
+            .collect::<Result<_>>()?;
+        let mut md = HashMap::new();
+        md.insert("gousm_quant".to_string(), meta_json);
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| ModelError::io(dir, e))?;
+        }
+        safetensors::serialize_to_file(views, Some(md), path)
+            .map_err(|e| ModelError::format(path, format!("writing safetensors: {e}")))?;
+        Ok(())
+    }
+
+    /// Reads a file written by [`Self::save`] (no f32 weights needed).
+    pub fn load(path: &Path) -> Result<Self> {
+        use safetensors::SafeTensors;
+        use safetensors::tensor::Dtype;
+        let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+        let (_, header) = SafeTensors::read_metadata(&bytes)
+            .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
+        let meta_json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("gousm_quant"))
+            .ok_or_else(|| {
+                ModelError::format(path, "no gousm_quant metadata: not a quantised GOUSM model")
+            })?;
+        let meta: FileMeta = serde_json::from_str(meta_json)
+            .map_err(|e| ModelError::format(path, format!("gousm_quant metadata: {e}")))?;
+        let st = SafeTensors::deserialize(&bytes)
+            .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
+        let (mut layers, plan) = build_layers(&meta.config, None)?;
+        if layers.len() != meta.layers.len() {
+            return Err(ModelError::format(
+                path,
+                format!(
+                    "{} layers, the config has {}",
+                    meta.layers.len(),
+                    layers.len()
+                ),
+            ));
+        }
+        let mut prev_out: Option<QParams> = None;
+        for (l, m) in layers.iter_mut().zip(&meta.layers) {
+            if l.name != m.name {
+                return Err(ModelError::format(
+                    path,
+                    format!("layer {} where {} was expected", m.name, l.name),
+                ));
+            }
+            let tensor = |suffix: &str, dt: Dtype, len: usize| -> Result<Vec<u8>> {
+                let n = format!("{}.{suffix}", l.name);
+                let t = st
+                    .tensor(&n)
+                    .map_err(|e| ModelError::format(path, format!("{n}: {e}")))?;
+                if t.dtype() != dt || t.data().len() != len * dt.bitsize() / 8 {
+                    return Err(ModelError::format(
+                        path,
+                        format!("{n}: wrong dtype or size"),
+                    ));
+                }
+                Ok(t.data().to_vec())
+            };
+            let taps: usize = l.kernel.iter().product();
+            let wq: Vec<i8> = tensor("weight_q", Dtype::I8, l.cout * l.cin * taps)?
+                .into_iter()
+                .map(|v| v as i8)
+                .collect();
+            let ws = bytes_f32(&tensor("weight_scale", Dtype::F32, l.cout)?);
+            let bias = bytes_f32(&tensor("bias", Dtype::F32, l.cout)?);
+            let input_q = match (l.input, m.input) {
+                (Input::F32, Some((scale, zp))) => QParams { scale, zp },
+                (Input::U8, _) => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
+                (Input::F32, None) => {
+                    return Err(ModelError::format(
+                        path,
+                        format!("{}: no input range", l.name),
+                    ));
+                }
+            };
+            let out = match (l.out_u8, m.output) {
+                (true, Some((scale, zp))) => OutKind::U8(QParams { scale, zp }),
+                (false, _) => OutKind::F32,
+                (true, None) => {
+                    return Err(ModelError::format(
+                        path,
+                        format!("{}: no output range", l.name),
+                    ));
+                }
+            };
+            let kernel = if l.is3d() {
+                [l.kernel[0], l.kernel[1], l.kernel[2]]
+            } else {
+                [1, l.kernel[0], l.kernel[1]]
+            };
+            let mut q = QConv::from_quantized(
+                &wq,
+                ws,
+                bias,
+                l.cin,
+                l.cout,
+                kernel,
+                l.is3d(),
+                l.stride,
+                l.pad,
+                l.dilation,
+                input_q,
+                l.act,
+                out,
+            )?;
+            q.post_act = l.post;
+            prev_out = match out {
+                OutKind::U8(p) => Some(p),
+                OutKind::F32 => None,
+            };
+            l.q = Some(q);
+        }
+        Ok(Self {
+            cfg: meta.config,
+            layers,
+            plan,
+        })
+    }
+
+    /// Sets the worker threads of every int8 layer.
+    pub fn set_threads(&mut self, threads: usize) {
+        for l in &mut self.layers {
+            if let Some(q) = &mut l.q {
+                q.threads = threads.max(1);
+            }
+        }
+    }
+
+    /// Activation ranges observed in calibration: (layer, input (min, max), output (min, max)).
+    pub fn ranges(&self) -> Vec<(String, (f32, f32), (f32, f32))> {
+        self.layers
+            .iter()
+            .map(|l| (l.name.clone(), l.range_in, l.range_out))
+            .collect()
+    }
+}
+
+fn f32_bytes(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+fn bytes_f32(b: &[u8]) -> Vec<f32> {
+    b.chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+/// The i8 weights of a conv in `[cout][cin][taps]` order (inverse of the packing).
+fn unpack_i8(q: &QConv) -> Vec<i8> {
+    let w = &q.w;
+    let taps: usize = w.kernel.iter().product();
+    let cg = w.cin.div_ceil(4);
+    let mut out = vec![0i8; w.cout * w.cin * taps];
+    for n in 0..w.cout {
+        for c in 0..w.cin {
+            for t in 0..taps {
+                out[(n * w.cin + c) * taps + t] =
+                    w.data[((n / 16 * taps + t) * cg + c / 4) * 64 + (n % 16) * 4 + c % 4];
+            }
+        }
+    }
+    out
+}
+
+enum LayersRef<'a> {
+    Shared(&'a [Layer]),
+    Mut(&'a mut [Layer]),
+}
+
+struct Graph<'a> {
+    layers: LayersRef<'a>,
+    mode: Mode,
+}
+
+impl Graph<'_> {
+    fn layer(&self, i: usize) -> &Layer {
+        match &self.layers {
+            LayersRef::Shared(l) => &l[i],
+            LayersRef::Mut(l) => &l[i],
+        }
+    }
+
+    /// Layer `i` on `x`, adding `res` (f32 or quantised) before the layer's post activation.
+    fn conv(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        let mode = self.mode;
+        let l = self.layer(i);
+        match mode {
+            Mode::F32 | Mode::Calibrate => {
+                let (w, b) = l.wf.as_ref().ok_or_else(|| {
+                    candle_core::Error::Msg(format!("{}: no f32 weights", l.name))
+                })?;
+                let xf = x.f32()?;
+                let act = match l.act {
+                    Act::None => fops::Act::None,
+                    Act::Relu => fops::Act::Relu,
+                    Act::Leaky(s) => fops::Act::Leaky(s),
+                };
+                let mut y = if l.is3d() {
+                    let cfg = Conv3dCfg {
+                        stride: [l.stride; 3],
+                        padding: [l.pad; 3],
+                        dilation: [l.dilation; 3],
+                    };
+                    fops::conv3d_act(&xf, w, Some(b), cfg, act)?
+                } else {
+                    let cfg = Conv2dCfg {
+                        stride: (l.stride, l.stride),
+                        padding: (l.pad, l.pad),
+                        dilation: (l.dilation, l.dilation),
+                    };
+                    fops::conv2d_act(&xf, w, Some(b), cfg, act)?
+                };
+                if let Some(r) = res {
+                    y = (y + r.f32()?)?;
+                }
+                y = match l.post {
+                    Act::None => y,
+                    Act::Relu => y.relu()?,
+                    Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64)?,
+                };
+                if let LayersRef::Mut(ls) = &mut self.layers {
+                    let l = &mut ls[i];
+                    Layer::observe(&mut l.range_in, &xf)?;
+                    Layer::observe(&mut l.range_out, &y)?;
+                }
+                Ok(V::F(y))
+            }
+            Mode::Int8 => {
+                let q = l
+                    .q
+                    .as_ref()
+                    .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.name)))?;
+                let residual = match res {
+                    None => None,
+                    Some(V::F(t)) => Some(Residual::F32(t.clone())),
+                    Some(V::Q(a)) => Some(Residual::U8(a.clone())),
+                };
+                let y = match x {
+                    V::F(t) => q.forward(t, residual.as_ref())?,
+                    V::Q(a) => q.forward_q(a, residual.as_ref())?,
+                };
+                Ok(match q.out {
+                    OutKind::U8(p) => V::Q(QAct {
+                        t: y,
+                        q: p,
+                        c: l.cout,
+                    }),
+                    OutKind::F32 => V::F(y),
+                })
+            }
+        }
+    }
+}
+
+/// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode).
+fn graph_forward(
+    cfg: &GousmConfig,
+    plan: &Plan,
+    g: &mut Graph,
+    left: &Tensor,
+    right: &Tensor,
+    last_stage: usize,
+) -> candle_core::Result<Vec<Tensor>> {
+    if last_stage >= STAGES {
+        candle_core::bail!("last_stage {last_stage} > 3");
+    }
+    let (b, c, h, w) = left.dims4()?;
+    if c != 3 {
+        candle_core::bail!("left image has {c} channels, expected 3 (RGB)");
+    }
+    if right.dims() != left.dims() {
+        candle_core::bail!(
+            "left {:?} and right {:?} differ in size",
+            left.dims(),
+            right.dims()
+        );
+    }
+    if h == 0 || w == 0 {
+        candle_core::bail!("empty image {h}x{w}");
+    }
+    let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
+    let prep = |x: &Tensor| -> candle_core::Result<Tensor> {
+        let x = ((x - INPUT_MEAN)? * (1.0 / INPUT_STD))?;
+        let x = if hp > h {
+            x.pad_with_same(2, 0, hp - h)?
+        } else {
+            x
+        };
+        if wp > w {
+            x.pad_with_same(3, 0, wp - w)
+        } else {
+            Ok(x)
+        }
+    };
+    let (l, r) = (prep(left)?, prep(right)?);
+    let both = V::F(Tensor::cat(&[&l, &r], 0)?);
+    let f1 = g.conv(plan.down[0], &both, None)?;
+    let f2 = g.conv(plan.down[1], &f1, None)?;
+    let mut f = g.conv(plan.down[2], &f2, None)?;
+    for &(a, bb) in &plan.res {
+        let y = g.conv(a, &f, None)?;
+        f = g.conv(bb, &y, Some(&f))?;
+    }
+    let f = g.conv(plan.conv4, &f, None)?.f32()?;
+    let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
+    let cost = V::F(fops::gwc_volume(&fl, &fr, cfg.groups, cfg.levels())?);
+    let mut hagg = cost;
+    for &i in &plan.agg {
+        hagg = g.conv(i, &hagg, None)?;
+    }
+    let score = g.conv(plan.agg_out, &hagg, None)?.f32()?.squeeze(1)?;
+    let mut disp = fops::soft_argmax(&score, 8.0)?;
+    let crop = |d: &Tensor, s: usize| -> candle_core::Result<Tensor> {
+        let fct = stage_factor(s);
+        d.narrow(2, 0, h.div_ceil(fct))?
+            .narrow(3, 0, w.div_ceil(fct))
+    };
+    let mut out = Vec::with_capacity(last_stage + 1);
+    out.push(crop(&disp, 0)?);
+    let inv_max = 1.0 / cfg.max_disp as f64;
+    for s in 1..=last_stage {
+        let fct = stage_factor(s);
+        let (hs, ws) = (hp / fct, wp / fct);
+        let up = fops::resize_bilinear(&disp, hs, ws)?;
+        let img = fops::resize_bilinear(&l, hs, ws)?;
+        let d_in = (&up * inv_max)?;
+        let x = match s {
+            1 => Tensor::cat(&[&d_in, &f2.narrow_batch(0, b)?.f32()?, &img], 1)?,
+            2 => Tensor::cat(&[&d_in, &f1.narrow_batch(0, b)?.f32()?, &img], 1)?,
+            _ => Tensor::cat(&[&d_in, &img], 1)?,
+        };
+        let (ci, blocks, co) = &plan.refine[s - 1];
+        let mut hh = g.conv(*ci, &V::F(x), None)?;
+        for &bi in blocks {
+            hh = g.conv(bi, &hh, Some(&hh.clone()))?;
+        }
+        disp = g.conv(*co, &hh, Some(&V::F(up)))?.f32()?;
+        out.push(crop(&disp, s)?);
+    }
+    let _ = Device::Cpu;
+    Ok(out)
+}

@@ -1,0 +1,218 @@
+//! Tests of the quantised ops and model: the int8 conv against an f32 reference within its quantisation error
+//! bound, the f32 mirror graph against `Gousm::forward`, calibration, int8 forward close to f32,
+//! save/load round trip without the f32 weights.
+
+use crate::net::{GousmConfig, build, rgb_to_tensor};
+use crate::ops::{Conv2dCfg, Conv3dCfg, conv2d, conv3d};
+use crate::quant::ops::{Act, OutKind, QAct, QConv, QParams, Residual, quantize_weights};
+use crate::quant::{QuantGousm, StereoNet};
+use crate::synth::{SynthConfig, render_pair};
+use candle_core::{Device, Tensor};
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// Worst-case error of a quantised conv output against f32: per output channel
+/// `s_in/2 * sum|w| + s_w/2 * sum|x|` over its receptive field, bounded here by the whole input.
+fn error_bound(w: &Tensor, x: &Tensor, q: QParams) -> f32 {
+    let cout = w.dim(0).unwrap();
+    let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
+    let per = wv.len() / cout;
+    let (_, scales) = quantize_weights(&wv, cout);
+    let xmax = x
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    (0..cout)
+        .map(|n| {
+            let sw: f32 = wv[n * per..(n + 1) * per].iter().map(|v| v.abs()).sum();
+            q.scale / 2.0 * sw + scales[n] / 2.0 * per as f32 * xmax + 1e-4
+        })
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn qconv2d_within_quantisation_error() {
+    let dev = Device::Cpu;
+    for (cin, cout, h, w, stride, pad, dil) in [
+        (32, 32, 9, 17, 1, 1, 1),
+        (5, 7, 8, 9, 2, 1, 1),
+        (6, 20, 10, 11, 1, 2, 2),
+    ] {
+        let x = Tensor::rand(-1f32, 2.0, (1, cin, h, w), &dev).unwrap();
+        let wt = Tensor::randn(0f32, 0.1, (cout, cin, 3, 3), &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.1, cout, &dev).unwrap();
+        let cfg = Conv2dCfg {
+            stride: (stride, stride),
+            padding: (pad, pad),
+            dilation: (dil, dil),
+        };
+        let want = conv2d(&x, &wt, Some(&b), cfg).unwrap();
+        let q = QParams::from_range(-1.0, 2.0);
+        let conv =
+            QConv::from_f32(&wt, Some(&b), stride, pad, dil, q, Act::None, OutKind::F32).unwrap();
+        // f32 input quantised inside the op, and a pre-quantised u8 input: the same result.
+        let got = conv.forward(&x, None).unwrap();
+        let xq = QAct::quantize(&x, q).unwrap();
+        let got_q = conv.forward_q(&xq, None).unwrap();
+        assert_eq!(got.dims(), want.dims());
+        assert_eq!(max_abs_diff(&got, &got_q), 0.0);
+        let err = max_abs_diff(&got, &want);
+        let bound = error_bound(&wt, &x, q);
+        assert!(err <= bound, "err {err} > bound {bound}");
+        // Typical error is far below the worst case.
+        let rms = ((&got - &want).unwrap().sqr().unwrap().mean_all().unwrap())
+            .to_scalar::<f32>()
+            .unwrap()
+            .sqrt();
+        let ref_rms = want
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            .sqrt();
+        assert!(rms < 0.02 * ref_rms + 1e-3, "rms {rms} vs signal {ref_rms}");
+    }
+}
+
+#[test]
+fn qconv3d_leaky_residual_requantised() {
+    let dev = Device::Cpu;
+    let (cin, cout) = (8, 8);
+    let x = Tensor::rand(-1f32, 1.0, (1, cin, 5, 6, 7), &dev).unwrap();
+    let wt = Tensor::randn(0f32, 0.1, (cout, cin, 3, 3, 3), &dev).unwrap();
+    let cfg = Conv3dCfg::same(3);
+    let y = conv3d(&x, &wt, None, cfg).unwrap();
+    let want = (candle_nn::ops::leaky_relu(&y, 0.2).unwrap() + &x).unwrap();
+    let qi = QParams::from_range(-1.0, 1.0);
+    let lo = want
+        .flatten_all()
+        .unwrap()
+        .min(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let hi = want
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let qo = QParams::from_range(lo, hi);
+    let conv = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::Leaky(0.2), OutKind::U8(qo)).unwrap();
+    let xq = QAct::quantize(&x, qi).unwrap();
+    let out = conv
+        .forward_q(&xq, Some(&Residual::U8(xq.clone())))
+        .unwrap();
+    assert_eq!(out.dims(), &[1, 5, 6, 7, 8]);
+    let got = QAct {
+        t: out,
+        q: qo,
+        c: cout,
+    }
+    .dequantize()
+    .unwrap();
+    let err = max_abs_diff(&got, &want);
+    let bound = error_bound(&wt, &x, qi) + qi.scale / 2.0 + qo.scale / 2.0 + 1e-4;
+    assert!(err <= bound, "err {err} > bound {bound}");
+}
+
+fn pairs(n: usize, seed: u64, w: usize, h: usize) -> Vec<(Tensor, Tensor)> {
+    let cfg = SynthConfig {
+        width: w,
+        height: h,
+        max_disp: 32.0,
+        ..SynthConfig::default()
+    };
+    (0..n)
+        .map(|i| {
+            let s = render_pair(&cfg, seed + i as u64);
+            (
+                rgb_to_tensor(&s.left, &Device::Cpu).unwrap(),
+                rgb_to_tensor(&s.right, &Device::Cpu).unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn mirror_graph_equals_gousm_and_int8_is_close() {
+    let cfg = GousmConfig::tiny();
+    let (net, vm) = build(&cfg, 3, &Device::Cpu).unwrap();
+    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    let data = pairs(3, 10, 70, 37);
+    let (l, r) = &data[2];
+    let want = net.forward(l, r, 3, false).unwrap();
+    let mirror = q.forward_f32(l, r, 3).unwrap();
+    assert_eq!(want.len(), 4);
+    for (a, b) in want.iter().zip(&mirror) {
+        assert_eq!(a.dims(), b.dims());
+        assert!(max_abs_diff(a, b) < 1e-3, "{}", max_abs_diff(a, b));
+    }
+    assert!(q.forward(l, r, 3, false).is_err(), "uncalibrated must fail");
+    q.calibrate(&data[..2]).unwrap();
+    let got = q.infer(l, r, 3).unwrap();
+    for (s, (a, b)) in want.iter().zip(&got).enumerate() {
+        assert_eq!(a.dims(), b.dims());
+        let mean_err = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        // Disparities here span 0..32 px; int8 must stay within a fraction of a pixel on average.
+        assert!(mean_err < 0.5, "stage {s}: mean |int8 - f32| = {mean_err}");
+    }
+    // last_stage is honoured.
+    assert_eq!(q.infer(l, r, 1).unwrap().len(), 2);
+}
+
+#[test]
+fn save_load_round_trip_without_f32() {
+    let cfg = GousmConfig::tiny();
+    let (_, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
+    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    let data = pairs(2, 20, 48, 24);
+    q.calibrate(&data).unwrap();
+    let dir = std::env::temp_dir().join(format!("gousm-quant-{}", std::process::id()));
+    let path = dir.join("tiny.int8.safetensors");
+    q.save(&path).unwrap();
+    let loaded = QuantGousm::load(&path).unwrap();
+    assert_eq!(loaded.config(), &cfg);
+    let (l, r) = &data[0];
+    let a = q.forward(l, r, 3, false).unwrap();
+    let b = loaded.forward(l, r, 3, false).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(max_abs_diff(x, y), 0.0);
+    }
+    assert!(loaded.forward_f32(l, r, 3).is_err());
+    // An f32 weights file is refused with a message naming it.
+    let f32_path = dir.join("f32.safetensors");
+    vm.save(&f32_path).unwrap();
+    let e = QuantGousm::load(&f32_path).unwrap_err().to_string();
+    assert!(
+        e.contains("f32.safetensors") && e.contains("gousm_quant"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
