@@ -183,17 +183,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .with_context(|| format!("{}: cannot write", calib_path.display()))?;
     let drive = args.drive.then(|| Drive::new(cfg.clone(), args.seed));
     let (mut occ, mut valid) = (0u64, 0u64);
+    let mut render_ms = Vec::with_capacity(args.count);
     for i in 0..args.count as u64 {
+        let t0 = std::time::Instant::now();
         let s = match &drive {
             Some(d) => d.frame(args.first + i),
             None => synth::render_pair(&cfg, args.seed.wrapping_add(i)),
         };
+        render_ms.push(t0.elapsed().as_secs_f64() * 1e3);
         occ += s.occlusion.data.iter().filter(|&&m| m != 0).count() as u64;
         valid += s.disparity.data.iter().filter(|&&d| d > 0.0).count() as u64;
         write_sample(out, &format!("{i:06}"), &s)?;
     }
+    render_ms.sort_by(f64::total_cmp);
     println!(
-        "{}: {} {} ({}x{}, f = {} px, B = {} m), {:.1}% of GT pixels occluded or left-exclusive",
+        "{}: {} {} ({}x{}, f = {} px, B = {} m), {:.1}% of GT pixels occluded or left-exclusive, \
+         render median {:.1} ms per pair (wall clock, PNG writing excluded)",
         out.display(),
         args.count,
         if args.drive { "drive frames" } else { "pairs" },
@@ -201,7 +206,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cfg.height,
         cfg.focal_px,
         cfg.baseline_m,
-        100.0 * occ as f64 / valid.max(1) as f64
+        100.0 * occ as f64 / valid.max(1) as f64,
+        render_ms[render_ms.len() / 2]
     );
     Ok(())
 }
