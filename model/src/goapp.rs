@@ -25,29 +25,40 @@
 //! occluded pixel lies within `N` of the row's first visible pixel.
 //!
 //! # Fixed latency
-//! Each row costs the same whatever its content: the window sums are running sums (one add and one
-//! subtract per pixel), the leading run plus the rest always cover the row exactly once, and the
-//! choice between keeping and filling a pixel is a select, not a data-dependent loop. The only
-//! content-dependent quantity, `k`, moves work between the two passes without changing its total.
+//! The work per image is the same whatever its content: both passes run over every column of
+//! every row (the right-to-left pass that fills the leading run is not cut short at its end), the
+//! window means are running sums (one add and one subtract per pixel), and whether a pixel is
+//! kept or filled is a select, not a branch. A filled value depends on the previous ones, a
+//! serial chain of a division and two adds per pixel; eight rows are processed together in SIMD
+//! lanes (rows are independent) so that chain is paid once per eight pixels. The benchmark
+//! (`benches/benches/geometry.rs`) times an unoccluded and a 40 %-occluded image side by side.
 
 use crate::plane::{DisparityMap, Mask};
 
 /// Default neighbourhood size `N` (paper: 10).
 pub const DEFAULT_NEIGHBOURS: usize = 10;
 
-/// GOAPP with its scratch row preallocated; build once per width, apply to every frame.
+/// Rows processed together: independent rows run in SIMD lanes, which hides the serial
+/// dependency of a filled value on the previous ones (see "Fixed latency" above).
+const LANES: usize = 8;
+type Lanes = [f32; LANES];
+
+/// GOAPP with its scratch preallocated; build once per width, apply to every frame.
 #[derive(Clone, Debug)]
 pub struct Goapp {
     neighbours: usize,
-    /// Copy of the row being filled, so the windows read filled values in filling order.
-    row: Vec<f32>,
+    /// `LANES` rows, column-interleaved: `rows[j][r]` is column `j` of row `r` of the block.
+    rows: Vec<Lanes>,
+    /// The block's occlusion mask, interleaved the same way.
+    occluded: Vec<[bool; LANES]>,
 }
 
 impl Goapp {
     pub fn new(width: usize, neighbours: usize) -> Self {
         Self {
             neighbours: neighbours.max(1),
-            row: vec![0.0; width],
+            rows: vec![[0.0; LANES]; width],
+            occluded: vec![[false; LANES]; width],
         }
     }
 
@@ -62,61 +73,121 @@ impl Goapp {
             return false;
         }
         let w = disp.width;
-        for y in 0..disp.height {
-            let (d, m) = (&mut disp.data[y * w..(y + 1) * w], mask.row(y));
-            self.apply_row(d, m);
+        for y0 in (0..disp.height).step_by(LANES) {
+            let lanes = LANES.min(disp.height - y0);
+            let span = y0 * w..(y0 + lanes) * w;
+            self.apply_rows(&mut disp.data[span.clone()], &mask.data[span], w);
         }
         true
     }
 
-    /// One row, in place. `disp.len() == mask.len()`, at most the width given to [`Goapp::new`].
+    /// One row, in place. `disp.len() == mask.len()`.
     pub fn apply_row(&mut self, disp: &mut [f32], mask: &[u8]) {
         let w = disp.len().min(mask.len());
-        if self.row.len() < w {
-            self.row.resize(w, 0.0);
+        self.apply_rows(&mut disp[..w], &mask[..w], w);
+    }
+
+    /// Up to `LANES` consecutive rows of width `w` (`disp.len() == mask.len() == rows * w`).
+    fn apply_rows(&mut self, disp: &mut [f32], mask: &[u8], w: usize) {
+        if self.rows.len() < w {
+            // Only when called with a wider row than promised; the steady state never gets here.
+            self.rows.resize(w, [0.0; LANES]);
+            self.occluded.resize(w, [false; LANES]);
         }
-        let n = self.neighbours;
-        let row = &mut self.row[..w];
-        row.copy_from_slice(&disp[..w]);
-        // First visible pixel; w when none (row left unchanged).
-        let first_visible = mask[..w].iter().position(|&m| m == 0).unwrap_or(w);
-        if first_visible == w {
-            return;
+        let lanes = disp.len() / w.max(1);
+        let (rows, occluded) = (&mut self.rows[..w], &mut self.occluded[..w]);
+        // Interleave, and find each row's first visible pixel (w: none, the row stays as it is).
+        let mut first_visible = [w; LANES];
+        for r in 0..LANES {
+            for j in 0..w {
+                let (d, m) = if r < lanes {
+                    (disp[r * w + j], mask[r * w + j] != 0)
+                } else {
+                    (0.0, false)
+                };
+                rows[j][r] = d;
+                occluded[j][r] = m;
+                // min, not a branch: the mask is data, its pattern must not steer the cost.
+                first_visible[r] = first_visible[r].min(if m { w } else { j });
+            }
         }
-        // The rest, left to right: window = row[max(j-n, first_visible) ..= j-1].
-        // The window never reaches back into the leading run: it is not background.
-        let mut sum = 0f64;
-        let mut count = 0usize;
-        for j in first_visible..w {
-            let fill = (sum / count.max(1) as f64) as f32;
-            let v = if mask[j] != 0 && count > 0 {
+        fill_after_first_visible(rows, occluded, &first_visible, self.neighbours);
+        fill_leading_runs(rows, &first_visible, self.neighbours);
+        for r in 0..lanes {
+            for j in 0..w {
+                disp[r * w + j] = rows[j][r];
+            }
+        }
+    }
+}
+
+/// `if c { a } else { b }` as bit operations: the result always depends on both inputs, so the
+/// compiler cannot turn it into a branch whose cost would depend on the mask.
+#[inline(always)]
+fn select(c: bool, a: f32, b: f32) -> f32 {
+    let m = (c as u32).wrapping_neg();
+    f32::from_bits((a.to_bits() & m) | (b.to_bits() & !m))
+}
+
+/// Left to right: an occluded pixel after the first visible one gets the mean of the (up to) `n`
+/// pixels to its left, not reaching back before the first visible pixel. Selects, not branches:
+/// every pixel takes the same path whatever the mask says.
+fn fill_after_first_visible(
+    rows: &mut [Lanes],
+    occluded: &[[bool; LANES]],
+    first_visible: &[usize; LANES],
+    n: usize,
+) {
+    let mut sum: Lanes = [0.0; LANES];
+    let mut count: Lanes = [0.0; LANES];
+    for j in 0..rows.len() {
+        let leaving = j.checked_sub(n).map(|k| rows[k]);
+        let col = &mut rows[j];
+        for r in 0..LANES {
+            let in_window = j >= first_visible[r];
+            let fill = sum[r] / count[r].max(1.0);
+            let v = if occluded[j][r] && in_window {
                 fill
             } else {
-                row[j]
+                col[r]
             };
-            row[j] = v;
-            sum += v as f64;
-            count += 1;
-            if count > n {
-                sum -= row[j - n] as f64;
-                count = n;
+            col[r] = v;
+            sum[r] += select(in_window, v, 0.0);
+            count[r] += select(in_window, 1.0, 0.0);
+            if let Some(old) = leaving {
+                let leaves = j - n >= first_visible[r];
+                sum[r] -= select(leaves, old[r], 0.0);
+                count[r] -= select(leaves, 1.0, 0.0);
             }
         }
-        // Leading run, right to left: window = row[j+1 ..= j+n] clipped to the row.
-        let end = (first_visible + n).min(w);
-        let mut sum: f64 = row[first_visible..end].iter().map(|&v| v as f64).sum();
-        let mut count = end - first_visible;
-        for j in (0..first_visible).rev() {
-            let v = (sum / count as f64) as f32;
-            row[j] = v;
-            sum += v as f64;
-            count += 1;
-            if count > n {
-                sum -= row[j + n] as f64;
-                count = n;
+    }
+}
+
+/// Right to left: the leading run (before the first visible pixel) gets the mean of the (up to)
+/// `n` pixels to its right, which by now are visible or already filled. Runs over the whole row
+/// so its cost does not depend on the run's length.
+fn fill_leading_runs(rows: &mut [Lanes], first_visible: &[usize; LANES], n: usize) {
+    let w = rows.len();
+    let mut sum: Lanes = [0.0; LANES];
+    let mut count = 0.0f32;
+    for j in (0..w).rev() {
+        let col = rows[j];
+        let mut out = col;
+        for r in 0..LANES {
+            let in_run = j < first_visible[r] && first_visible[r] < w;
+            let fill = sum[r] / count.max(1.0);
+            out[r] = select(in_run, fill, col[r]);
+        }
+        rows[j] = out;
+        // Window for column j - 1: rows[j ..= j + n - 1].
+        let leaving = rows.get(j + n).copied();
+        for r in 0..LANES {
+            sum[r] += out[r];
+            if let Some(old) = leaving {
+                sum[r] -= old[r];
             }
         }
-        disp[..w].copy_from_slice(row);
+        count = (count + 1.0).min(n as f32);
     }
 }
 
@@ -187,6 +258,30 @@ mod tests {
                     "trial {trial}: {fast:?} vs {slow:?}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn whole_image_in_lanes_equals_reference_per_row() {
+        let mut rng = Rng::new(21);
+        let (w, h) = (45, 19); // two full blocks of 8 rows and a partial one
+        let mut disp = DisparityMap::new(w, h);
+        let mut mask = Mask::new(w, h);
+        for y in 0..h {
+            let (d, mut m) = random_case(&mut rng, w);
+            if y == 4 {
+                m.fill(1); // a row with no visible pixel stays as it is
+            }
+            disp.row_mut(y).copy_from_slice(&d);
+            mask.row_mut(y).copy_from_slice(&m);
+        }
+        let mut expected = disp.clone();
+        for y in 0..h {
+            reference_row(expected.row_mut(y), mask.row(y), 7);
+        }
+        assert!(Goapp::new(w, 7).apply(&mut disp, &mask));
+        for (a, b) in disp.data.iter().zip(&expected.data) {
+            assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
         }
     }
 

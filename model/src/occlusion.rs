@@ -87,36 +87,19 @@ impl OcclusionDetector {
     pub fn detect_row(&mut self, disp: &[f32], out: &mut [u8]) {
         let w = disp.len().min(out.len());
         let s = self.params.subcells;
-        let sf = s as f32;
-        let cells = w * s;
-        if self.zbuf.len() < cells {
+        if self.zbuf.len() < w * s {
             // Only when called with a wider row than promised; the steady state never gets here.
-            self.zbuf.resize(cells, 0.0);
+            self.zbuf.resize(w * s, 0.0);
         }
-        let zbuf = &mut self.zbuf[..cells];
+        let zbuf = &mut self.zbuf[..w * s];
         zbuf.fill(0.0);
-        let margin = self.params.margin;
-        for u in (0..w).rev() {
-            let d = disp[u];
-            if !(d.is_finite() && d > 0.0) {
-                out[u] = 0;
-                continue;
-            }
-            let x = u as f32 - d;
-            if x < 0.0 {
-                out[u] = OCCLUDED;
-                continue;
-            }
-            // Right-view position in sub-cell units; sub-cell c has its centre at (c + 0.5) / s - 0.5.
-            let xs = (x + 0.5) * sf;
-            let own = (xs as usize).min(cells - 1);
-            out[u] = u8::from(zbuf[own] > d + margin);
-            // Footprint [x - 0.5, x + 0.5]: the s sub-cells whose centres lie inside it.
-            let first = (xs - sf * 0.5).round().max(0.0) as usize;
-            let last = (first + s).min(cells);
-            for z in &mut zbuf[first.min(last)..last] {
-                *z = z.max(d);
-            }
+        let (disp, out) = (&disp[..w], &mut out[..w]);
+        // The footprint width is a constant for the common choices, so the splat loop unrolls.
+        match s {
+            1 => scan_row(zbuf, disp, out, self.params.margin, 1),
+            2 => scan_row(zbuf, disp, out, self.params.margin, 2),
+            4 => scan_row(zbuf, disp, out, self.params.margin, 4),
+            _ => scan_row(zbuf, disp, out, self.params.margin, s),
         }
     }
 
@@ -128,6 +111,42 @@ impl OcclusionDetector {
         for y in 0..disp.height {
             let row = &disp.data[y * disp.width..(y + 1) * disp.width];
             self.detect_row(row, mask.row_mut(y));
+        }
+    }
+}
+
+/// Position of a pixel in the right-view z-buffer, in sub-cell units: sub-cell `c` covers
+/// `[c/s - 1/2, (c+1)/s - 1/2)` of the right-view row. Returns (own cell, first footprint cell).
+/// Both are non-negative for `x >= 0`, so truncation is `floor` (no `round` call) and, for a
+/// row of width `w`, `first + s <= w * s`: the footprint never leaves the buffer.
+#[inline(always)]
+fn cells(x: f32, s: f32) -> (usize, usize) {
+    let xs = (x + 0.5) * s;
+    // Footprint [x - 1/2, x + 1/2]: the s sub-cells whose centres lie inside it, i.e. starting
+    // at round(xs - s/2) (round half up = floor(v + 1/2) for v >= 0).
+    (xs as usize, (xs - 0.5 * s + 0.5) as usize)
+}
+
+/// One right-to-left pass: query a pixel's own cell, then splat its footprint (see module doc).
+/// Inlined into call sites with a literal `s`, so the footprint loop unrolls.
+#[inline(always)]
+fn scan_row(zbuf: &mut [f32], disp: &[f32], out: &mut [u8], margin: f32, s: usize) {
+    let last_cell = zbuf.len().saturating_sub(1);
+    for u in (0..disp.len()).rev() {
+        let d = disp[u];
+        let x = u as f32 - d;
+        if !(d.is_finite() && d > 0.0) || x < 0.0 {
+            // No value (never marked), or left-exclusive (Eq 8, never splatted: it lies outside
+            // the right image and can only hide other pixels that are outside too).
+            out[u] = u8::from(d.is_finite() && d > 0.0);
+            continue;
+        }
+        let (own, first) = cells(x, s as f32);
+        out[u] = u8::from(zbuf[own.min(last_cell)] > d + margin);
+        if let Some(foot) = zbuf.get_mut(first..first + s) {
+            for z in foot {
+                *z = z.max(d);
+            }
         }
     }
 }
