@@ -21,6 +21,7 @@ pub mod frame;
 pub mod inproc;
 pub mod ipc_io;
 pub mod model;
+pub mod net_model;
 pub mod pipeline;
 pub mod post;
 pub mod signals;

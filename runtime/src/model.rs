@@ -154,9 +154,8 @@ impl ModelChoice {
     pub fn load(&self, _format: crate::frame::FrameFormat) -> Result<Box<dyn DepthModel>> {
         match self {
             Self::Stub => Ok(Box::new(StubModel::default())),
-            Self::Weights(_) | Self::Random { .. } => Err(crate::error::RuntimeError::Model(
-                "the GOUSM network is not available in this build yet".into(),
-            )),
+            Self::Weights(p) => Ok(Box::new(crate::net_model::NetModel::from_weights(p)?)),
+            Self::Random { preset } => Ok(Box::new(crate::net_model::NetModel::random(preset, 0)?)),
         }
     }
 }

@@ -98,6 +98,10 @@ pub struct Summary {
 }
 
 impl Summary {
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).unwrap_or_default()
+    }
+
     /// p99 / p50 (the fixed-latency figure for GOAPP); 0 when there are no samples.
     pub fn p99_over_p50(&self) -> f64 {
         if self.p50_ms > 0.0 {

@@ -173,6 +173,9 @@ fn watch_loop(
     let (node, _) = create_node(&format!("gousm-demo-watch-{}", std::process::id()))?;
     let mut disp = DisparitySubscriber::new(&node, &names)?;
     let mut frames = FrameSubscriber::new(&node, &names)?;
+    // The runtime takes a while to start; the processes' own logs report real outages.
+    disp.set_watchdog(Duration::from_secs(3600));
+    frames.set_watchdog(Duration::from_secs(3600));
     let mut pending: Option<Snapshot> = None;
     let mut next_snap = None::<Instant>;
     let mut done = 0usize;
@@ -322,7 +325,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     kids.spawn("gousm run", &mut run_cmd, &out.join("run.log"))?;
     kids.spawn(
         "gousm-sink",
-        Command::new(&sink).args(["--service-prefix", &prefix]),
+        Command::new(&sink).args(["--service-prefix", &prefix, "--quiet"]),
         &out.join("sink.log"),
     )?;
 
@@ -420,6 +423,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     print_table(&run_stats, &e2e, &watch, flow_s, &saved, random)?;
+    if let Ok(log) = std::fs::read_to_string(out.join("sink.log")) {
+        let lines: Vec<&str> = log.lines().filter(|l| !l.trim().is_empty()).collect();
+        if lines.iter().any(|l| l.contains("p50")) {
+            println!("\ngousm-sink's own summary (capture -> sink):");
+            for l in &lines[lines.len().saturating_sub(6)..] {
+                println!("  {l}");
+            }
+        }
+    }
     Ok(())
 }
 
