@@ -25,13 +25,22 @@
 //! The z-buffer marks only what the pole's footprint covers.
 //!
 //! # Choices, measured against the exact ray-cast mask of [`crate::synth`]
-//! - `subcells = 2`: half-pixel footprints. With `S = 1` an occluder edge is placed to ±0.5 px, with
-//!   `S = 2` to ±0.25 px; more sub-cells gave no measurable F1 gain (see the closing note of issue 2
-//!   and `tests/tests/occlusion_vs_raycast.rs`).
-//! - `margin = 0.5` px: a slanted surface compresses in the right view, so neighbours on the same
-//!   surface share sub-cells with disparities differing by up to about one sub-cell's worth of
-//!   slope; the margin keeps them from occluding each other, and true occluders (a depth jump of at
-//!   least one pixel at a visible edge) exceed it.
+//! F1 of the mask (derived from the exact GT disparity) against the ray-cast occlusion, 40
+//! synthetic 320x96 scenes (seeds 2000..2040; the F1 test uses other scenes), from
+//! `cargo test -p gousm-tests --test occlusion_vs_raycast -- --ignored --nocapture` (2026-12-13):
+//!
+//! | sub-cells \ margin | 0 | 0.25 | 0.5 | 1.0 | 2.0 |
+//! |---|---|---|---|---|---|
+//! | 1 | 0.891 | 0.954 | 0.962 | 0.964 | 0.961 |
+//! | 2 | 0.959 | 0.959 | 0.963 | **0.966** | 0.962 |
+//! | 4 | 0.962 | 0.962 | 0.963 | 0.967 | 0.963 |
+//!
+//! The running-minimum shortcut scores 0.911 on the same scenes.
+//! - `subcells = 2`: half-pixel footprints place an occluder edge to ±0.25 px instead of ±0.5 px;
+//!   four sub-cells gain 0.001 F1 for twice the splat work.
+//! - `margin = 1.0` px: a slanted surface compresses in the right view, so neighbours on the same
+//!   surface share sub-cells with slightly different disparities; the margin keeps them from
+//!   occluding each other, while true occluders (depth jumps of more than a pixel) exceed it.
 //! - Pixels with no value (`d <= 0` or non-finite) are never marked and never occlude.
 //! - Left-exclusive is `u - d < 0` with pixel centres at integer `u`, as Eq 8 is written.
 //!
@@ -54,7 +63,7 @@ impl Default for OcclusionParams {
     fn default() -> Self {
         Self {
             subcells: 2,
-            margin: 0.5,
+            margin: 1.0,
         }
     }
 }

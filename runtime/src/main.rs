@@ -5,7 +5,11 @@ mod cli;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "gousm", version, about = "Occlusion-aware stereo depth (GOUSM) for vehicles")]
+#[command(
+    name = "gousm",
+    version,
+    about = "Occlusion-aware stereo depth (GOUSM) for vehicles"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
