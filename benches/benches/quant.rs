@@ -10,6 +10,11 @@
 //!
 //! and the ratio int8 (best path, 2 threads) / candle f32 matmul.
 //! Peak of the VNNI units: 665 GOP/s per core at 2.6 GHz, 1.33 TOP/s for 2 cores.
+//!
+//! `cargo bench -p gousm-benches --bench quant -- forward [edge|paper] [quick]`: the whole network
+//! at 1248x384, f32 (`Gousm::forward`) vs int8 (`QuantGousm::forward`), all 4 stages, p50 latency,
+//! and accuracy on held-out synthetic pairs (D1 / EPE, all / noc / occ) of both and of int8 against
+//! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its preset) if set, else random (seed 7).
 
 use std::time::Instant;
 
@@ -91,7 +96,13 @@ fn gops(macs: usize, ms: f64) -> f64 {
 }
 
 fn main() -> candle_core::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let args: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| a != "--bench")
+        .collect();
+    if args.iter().any(|a| a == "forward") {
+        return forward(&args).map_err(|e| candle_core::Error::Msg(e.to_string()));
+    }
     let quick = args.iter().any(|a| a == "quick");
     let filter: Vec<&String> = args.iter().filter(|a| *a != "quick").collect();
     let reps = if quick { 3 } else { 7 };
@@ -101,7 +112,10 @@ fn main() -> candle_core::Result<()> {
         .into_iter()
         .filter(|p| *p != Path::Scalar)
         .collect();
-    println!("int8 kernel benchmark; candle threads: {}", candle_core::utils::get_num_threads());
+    println!(
+        "int8 kernel benchmark; candle threads: {}",
+        candle_core::utils::get_num_threads()
+    );
     let mut head = String::from("| shape | M x K x N | GMAC |");
     for p in &paths {
         head += &format!(" {} 1T | {} 2T |", p.name(), p.name());
@@ -117,9 +131,16 @@ fn main() -> candle_core::Result<()> {
         let (m, k, n) = (s.m(), s.k(), s.cout);
         let macs = s.macs();
         let input: Vec<u8> = (0..s.input_len()).map(|_| rng.below(256) as u8).collect();
-        let w: Vec<i8> = (0..n * k).map(|_| (rng.below(255) as i32 - 127) as i8).collect();
-        let packed = PackedWeights::pack(&w, n, s.cin, s.kernel).map_err(candle_core::Error::msg)?;
-        let mut row = format!("| {} | {m} x {k} x {n} | {:.2} |", case.name, macs as f64 / 1e9);
+        let w: Vec<i8> = (0..n * k)
+            .map(|_| (rng.below(255) as i32 - 127) as i8)
+            .collect();
+        let packed =
+            PackedWeights::pack(&w, n, s.cin, s.kernel).map_err(candle_core::Error::msg)?;
+        let mut row = format!(
+            "| {} | {m} x {k} x {n} | {:.2} |",
+            case.name,
+            macs as f64 / 1e9
+        );
         let mut best2 = f64::INFINITY;
         for &p in &paths {
             for threads in [1, 2] {
@@ -193,6 +214,131 @@ fn main() -> candle_core::Result<()> {
         row += &format!(" {ms_f32:.2} ms {:.0} |", gops(macs, ms_f32));
         row += &format!(" {:.1}x |", mm / best2);
         println!("{row}");
+    }
+    Ok(())
+}
+
+fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
+    use gousm_model::metrics::Evaluator;
+    use gousm_model::net::{self, GousmConfig, tensor_to_disparity};
+    use gousm_model::quant::calib::{self, CALIB_SEED};
+    use gousm_model::synth::{SynthConfig, render_pair};
+    let quick = args.iter().any(|a| a == "quick");
+    let presets: Vec<&str> = ["edge", "paper"]
+        .into_iter()
+        .filter(|p| {
+            !args.iter().any(|a| a == "edge" || a == "paper") || args.iter().any(|a| a == p)
+        })
+        .collect();
+    let (w, h) = (1248, 384);
+    let (n_calib, n_eval) = if quick { (2, 2) } else { (4, 4) };
+    let dev = Device::Cpu;
+    for preset in presets {
+        let (cfg, net, vm, src) = match std::env::var("GOUSM_WEIGHTS") {
+            Ok(p) => {
+                let p = std::path::PathBuf::from(p);
+                let cfg = net::load_config(&net::config_path(&p))?;
+                if cfg.name != preset {
+                    continue;
+                }
+                let (n, vm) = net::load_weights(&p, &cfg, &dev)?;
+                (cfg, n, vm, p.display().to_string())
+            }
+            Err(_) => {
+                let cfg = GousmConfig::preset(preset).ok_or("unknown preset")?;
+                let (n, vm) = net::build(&cfg, 7, &dev)?;
+                (
+                    cfg,
+                    n,
+                    vm,
+                    "random weights (seed 7), no trained weights".to_string(),
+                )
+            }
+        };
+        let t0 = Instant::now();
+        let q = calib::quantize_net(&cfg, &vm, n_calib, w, h)?;
+        let t_cal = t0.elapsed().as_secs_f64();
+        let pairs = calib::synthetic_pairs(1, w, h, cfg.max_disp as f32, CALIB_SEED + 999)?;
+        let (l, r) = &pairs[0];
+        let reps = if quick || preset == "paper" { 3 } else { 9 };
+        let ms_f32 = median_ms(reps, || {
+            std::hint::black_box(net.forward(l, r, 3, false).unwrap());
+        });
+        let ms_i8 = median_ms(reps, || {
+            std::hint::black_box(q.forward(l, r, 3, false).unwrap());
+        });
+        let ms_i8_s0 = median_ms(reps, || {
+            std::hint::black_box(q.forward(l, r, 0, false).unwrap());
+        });
+        let ms_f32_s0 = median_ms(reps, || {
+            std::hint::black_box(net.forward(l, r, 0, false).unwrap());
+        });
+        println!(
+            "## {preset} ({src}), {w}x{h}, candle threads {}, calibration {n_calib} pairs in {t_cal:.1} s",
+            candle_core::utils::get_num_threads()
+        );
+        println!("| precision | forward p50, stages 0-3 | stage 0 only |");
+        println!("|---|---|---|");
+        println!("| f32 | {ms_f32:.1} ms | {ms_f32_s0:.1} ms |");
+        println!("| int8 | {ms_i8:.1} ms | {ms_i8_s0:.1} ms |");
+        println!(
+            "| speed-up | {:.2}x | {:.2}x |",
+            ms_f32 / ms_i8,
+            ms_f32_s0 / ms_i8_s0
+        );
+        // Accuracy on held-out pairs (seeds disjoint from calibration).
+        let scfg = SynthConfig {
+            width: w,
+            height: h,
+            max_disp: cfg.max_disp as f32,
+            ..SynthConfig::default()
+        };
+        let (mut ef, mut ei, mut ex) = (
+            Evaluator::default(),
+            Evaluator::default(),
+            Evaluator::default(),
+        );
+        for i in 0..n_eval {
+            let s = render_pair(&scfg, 0xE7A1_0000 + i as u64);
+            let lt = net::rgb_to_tensor(&s.left, &dev)?;
+            let rt = net::rgb_to_tensor(&s.right, &dev)?;
+            let pf = tensor_to_disparity(&net.forward(&lt, &rt, 3, false)?[3])?;
+            let pi = tensor_to_disparity(&q.forward(&lt, &rt, 3, false)?[3])?;
+            let calib = Some((s.focal_px, s.baseline_m));
+            ef.add(&pf, &s.disparity, &s.occlusion, calib)?;
+            ei.add(&pi, &s.disparity, &s.occlusion, calib)?;
+            // int8 against f32 as if f32 were the ground truth (same occlusion regions).
+            let mut pf_gt = pf.clone();
+            for v in pf_gt.data.iter_mut() {
+                *v = v.max(1e-3);
+            }
+            ex.add(&pi, &pf_gt, &s.occlusion, None)?;
+        }
+        let (rf, ri, rx) = (ef.report(), ei.report(), ex.report());
+        println!(
+            "| {n_eval} held-out pairs | D1 all | D1 noc | D1 occ | EPE all | EPE noc | EPE occ |"
+        );
+        println!("|---|---|---|---|---|---|---|");
+        for (name, rep) in [("f32 vs GT", rf), ("int8 vs GT", ri), ("int8 vs f32", rx)] {
+            println!(
+                "| {name} | {:.2} % | {:.2} % | {:.2} % | {:.3} | {:.3} | {:.3} |",
+                rep.all.d1 * 100.0,
+                rep.noc.d1 * 100.0,
+                rep.occ.d1 * 100.0,
+                rep.all.epe,
+                rep.noc.epe,
+                rep.occ.epe
+            );
+        }
+        println!(
+            "| int8 - f32 | {:+.2} pt | {:+.2} pt | {:+.2} pt | {:+.3} | {:+.3} | {:+.3} |",
+            (ri.all.d1 - rf.all.d1) * 100.0,
+            (ri.noc.d1 - rf.noc.d1) * 100.0,
+            (ri.occ.d1 - rf.occ.d1) * 100.0,
+            ri.all.epe - rf.all.epe,
+            ri.noc.epe - rf.noc.epe,
+            ri.occ.epe - rf.occ.epe
+        );
     }
     Ok(())
 }

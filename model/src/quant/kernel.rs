@@ -20,7 +20,8 @@
 //! therefore stay compute bound instead of streaming a 155 MB im2col matrix.
 //!
 //! # Paths (chosen at run time)
-//! * [`Path::Avx512Vnni`]: `vpdpbusd` on zmm, tile 8 rows x 32 columns (16 accumulators).
+//! * [`Path::Avx512Vnni`]: `vpdpbusd` on zmm, tile 8 rows x 32 columns (16 accumulators); for at
+//!   most 8 output channels the ymm form (AVX-512VL), 8 rows x 8 columns, halving the padding waste.
 //! * [`Path::AvxVnni`]: `vpdpbusd` VEX 256-bit, tile 6 rows x 16 columns.
 //! * [`Path::Avx2`]: `vpmaddubsw` saturates when two u8*i8 products add beyond i16. The activation
 //!   is split into its low 7 bits and its top bit, `a = (a & 0x7f) + (a & 0x80)`: each half-product
@@ -78,6 +79,7 @@ impl Path {
             Path::Avx512Vnni => {
                 std::arch::is_x86_feature_detected!("avx512f")
                     && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
                     && std::arch::is_x86_feature_detected!("avx512vnni")
             }
             #[cfg(not(target_arch = "x86_64"))]
@@ -126,9 +128,11 @@ impl Path {
 }
 
 /// Largest `mr() * nb() * 16` over the paths: the accumulator tile size.
-const ACC_TILE: usize = 8 * 32;
+const ACC_TILE: usize = MR_MAX * 32;
 const ACC_LD: usize = 32;
 const MR_MAX: usize = 8;
+/// Output channels up to which the AVX-512 path uses its 8-column (ymm) kernel.
+const NARROW: usize = 8;
 
 pub fn round_up4(c: usize) -> usize {
     c.div_ceil(4) * 4
@@ -424,12 +428,29 @@ impl<'a> Ctx<'a> {
         let cp = s.cin_pad();
         let base = self.input.as_ptr();
         let taps = kd * kh * kw;
-        for r in 0..mr {
-            let m = m0 + if r < rows { r } else { 0 };
-            let x = m % ow;
-            let y = (m / ow) % oh;
-            let z = (m / (ow * oh)) % od;
-            let b = m / (ow * oh * od);
+        // Coordinates of row 0, then advanced row by row (no division per row).
+        let (mut x, mut y, mut z, mut b) = (
+            m0 % ow,
+            (m0 / ow) % oh,
+            (m0 / (ow * oh)) % od,
+            m0 / (ow * oh * od),
+        );
+        for r in 0..rows {
+            if r > 0 {
+                x += 1;
+                if x == ow {
+                    x = 0;
+                    y += 1;
+                    if y == oh {
+                        y = 0;
+                        z += 1;
+                        if z == od {
+                            z = 0;
+                            b += 1;
+                        }
+                    }
+                }
+            }
             let z0 = (z * s.stride[0]) as isize - s.pad[0] as isize;
             let y0 = (y * s.stride[1]) as isize - s.pad[1] as isize;
             let x0 = (x * s.stride[2]) as isize - s.pad[2] as isize;
@@ -475,6 +496,11 @@ impl<'a> Ctx<'a> {
                 }
             }
         }
+        for r in rows..mr {
+            for t in 0..taps {
+                ptrs[t * mr + r] = ptrs[t * mr];
+            }
+        }
     }
 
     fn run_range(&self, mb: usize, me: usize, sink: &dyn TileSink) {
@@ -484,6 +510,7 @@ impl<'a> Ctx<'a> {
         let cg = self.w.groups();
         let panel = self.w.panel();
         let nblk = self.w.blocks();
+        let narrow = self.w.cout <= NARROW;
         let mut ptrs = vec![std::ptr::null::<u8>(); taps * mr];
         let mut acc = [0i32; ACC_TILE];
         let zp = self.zp as i32;
@@ -498,7 +525,9 @@ impl<'a> Ctx<'a> {
                 // SAFETY: every pointer in `ptrs` addresses `cin_pad` readable bytes (input or zrow),
                 // `wp` holds `nbs` panels, `acc` holds mr x 32 values; the path is available.
                 unsafe {
-                    micro(self.path, &ptrs, mr, taps, cg, wp, panel, nbs, &mut acc);
+                    micro(
+                        self.path, &ptrs, mr, taps, cg, wp, panel, nbs, narrow, &mut acc,
+                    );
                 }
                 let n0 = nb0 * 16;
                 let ncols = (nbs * 16).min(self.w.cout - n0);
@@ -530,13 +559,16 @@ unsafe fn micro(
     w: &[i8],
     panel: usize,
     nbs: usize,
+    narrow: bool,
     acc: &mut [i32; ACC_TILE],
 ) {
     debug_assert!(mr <= MR_MAX && ptrs.len() >= taps * mr && w.len() >= nbs * panel);
     match path {
         #[cfg(target_arch = "x86_64")]
         Path::Avx512Vnni => unsafe {
-            if nbs == 2 {
+            if narrow {
+                x86::avx512_n8::<8>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+            } else if nbs == 2 {
                 x86::avx512::<8, 2>(ptrs.as_ptr(), taps, cg, w.as_ptr(), panel, acc.as_mut_ptr())
             } else {
                 x86::avx512::<8, 1>(ptrs.as_ptr(), taps, cg, w.as_ptr(), panel, acc.as_mut_ptr())
@@ -634,6 +666,41 @@ mod x86 {
                 for (j, v) in row.iter().enumerate() {
                     _mm512_storeu_si512(acc_out.add(r * 32 + j * 16) as *mut __m512i, *v);
                 }
+            }
+        }
+    }
+
+    /// AVX-512 VNNI on ymm (AVX-512VL) for at most 8 output channels: `MR` rows x 8 columns, the
+    /// first half of each packed 16-column group.
+    ///
+    /// # Safety
+    /// See [`super::micro`]; needs avx512f, avx512vl, avx512vnni.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    pub unsafe fn avx512_n8<const MR: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let mut acc = [_mm256_setzero_si256(); MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(t * MR + r);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
+                    for r in 0..MR {
+                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
+                        acc[r] = _mm256_dpbusd_epi32(acc[r], a, w0);
+                    }
+                }
+            }
+            for (r, v) in acc.iter().enumerate() {
+                _mm256_storeu_si256(acc_out.add(r * 32) as *mut __m256i, *v);
             }
         }
     }

@@ -9,6 +9,7 @@
 //!   calibration, int8 forward with the same signature, save/load of the quantised weights;
 //!   [`Precision`] and the [`StereoNet`] trait for the runtime.
 
+pub mod calib;
 pub mod kernel;
 pub mod model;
 pub mod ops;

@@ -591,12 +591,11 @@ struct Epi<'a> {
 
 impl Epi<'_> {
     #[inline(always)]
-    fn value(&self, m: usize, n: usize, acc: i32) -> f32 {
+    fn value(&self, m: usize, (b, s): (usize, usize), n: usize, acc: i32) -> f32 {
         let mut v = self.act.apply(acc as f32 * self.mult[n] + self.bias[n]);
         match self.residual {
             ResView::None => {}
             ResView::F32(r) => {
-                let (b, s) = (m / self.spatial, m % self.spatial);
                 v += r[(b * self.cout + n) * self.spatial + s];
             }
             ResView::U8(r, cp, q) => v += q.dequantize(r[m * cp + n]),
@@ -618,7 +617,7 @@ impl TileSink for F32Sink<'_> {
             let (b, s) = (m / e.spatial, m % e.spatial);
             for j in 0..ncols {
                 let n = n0 + j;
-                let v = e.value(m, n, acc[r * ld + j]);
+                let v = e.value(m, (b, s), n, acc[r * ld + j]);
                 // SAFETY: index inside the b x cout x s output; tiles write disjoint (m, n).
                 unsafe { *self.out.0.add((b * e.cout + n) * e.spatial + s) = v };
             }
@@ -640,9 +639,10 @@ impl TileSink for U8Sink<'_> {
         let zpf = self.q.zp as f32 + 0.5;
         for r in 0..rows {
             let m = m0 + r;
+            let bs = (m / e.spatial, m % e.spatial);
             for j in 0..ncols {
                 let n = n0 + j;
-                let v = e.value(m, n, acc[r * ld + j]);
+                let v = e.value(m, bs, n, acc[r * ld + j]);
                 let q = (v * inv + zpf).clamp(0.0, 255.0) as u8;
                 // SAFETY: index inside the m x cp output; tiles write disjoint (m, n).
                 unsafe { *self.out.0.add(m * self.cp + n) = q };

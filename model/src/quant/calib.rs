@@ -1,0 +1,86 @@
+//! Calibration data and the file-level quantisation step (f32 weights -> int8 weights beside them).
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+
+use super::model::QuantGousm;
+use crate::error::{ModelError, Result};
+use crate::net::{self, GousmConfig};
+use crate::synth::{SynthConfig, render_pair};
+
+/// Seeds of calibration pairs start here; evaluation pairs should use other seeds (held out).
+pub const CALIB_SEED: u64 = 0x5EED_CA11;
+
+/// `n` synthetic stereo pairs (left, right as (1, 3, H, W) in [0, 1]) from the synthetic world.
+pub fn synthetic_pairs(
+    n: usize,
+    width: usize,
+    height: usize,
+    max_disp: f32,
+    seed: u64,
+) -> Result<Vec<(Tensor, Tensor)>> {
+    let cfg = SynthConfig {
+        width,
+        height,
+        max_disp,
+        ..SynthConfig::default()
+    };
+    (0..n)
+        .map(|i| {
+            let s = render_pair(&cfg, seed.wrapping_add(i as u64));
+            Ok((
+                net::rgb_to_tensor(&s.left, &Device::Cpu)?,
+                net::rgb_to_tensor(&s.right, &Device::Cpu)?,
+            ))
+        })
+        .collect()
+}
+
+/// Where the int8 weights of `weights` live: `W.safetensors` -> `W.int8.safetensors`.
+pub fn int8_path(weights: &Path) -> PathBuf {
+    let stem = weights
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    weights.with_file_name(format!("{stem}.int8.safetensors"))
+}
+
+/// Quantises a network: calibrates on `n_pairs` synthetic pairs of `width` x `height` (the
+/// network's `max_disp` bounds their disparities).
+pub fn quantize_net(
+    cfg: &GousmConfig,
+    vm: &candle_nn::VarMap,
+    n_pairs: usize,
+    width: usize,
+    height: usize,
+) -> Result<QuantGousm> {
+    let mut q = QuantGousm::from_varmap(cfg, vm)?;
+    let pairs = synthetic_pairs(n_pairs, width, height, cfg.max_disp as f32, CALIB_SEED)?;
+    q.calibrate(&pairs)?;
+    Ok(q)
+}
+
+/// Reads f32 weights (`W.safetensors` with `W.json` beside), quantises them (calibration over
+/// `n_pairs` synthetic pairs of `width` x `height`) and writes `out` (default
+/// [`int8_path`]`(weights)`). Returns the path written.
+pub fn quantize_file(
+    weights: &Path,
+    out: Option<&Path>,
+    n_pairs: usize,
+    width: usize,
+    height: usize,
+) -> Result<PathBuf> {
+    let cfg_path = net::config_path(weights);
+    let cfg = net::load_config(&cfg_path)?;
+    let (_, vm) = net::load_weights(weights, &cfg, &Device::Cpu)?;
+    if n_pairs == 0 {
+        return Err(ModelError::Invalid("calibration pairs: 0".into()));
+    }
+    let q = quantize_net(&cfg, &vm, n_pairs, width, height)?;
+    let out = out
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| int8_path(weights));
+    q.save(&out)?;
+    Ok(out)
+}
