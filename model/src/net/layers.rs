@@ -144,7 +144,7 @@ impl ResBlock {
         })
     }
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        x + self.b.forward_t(&self.a.forward_t(x, train)?, train)?
+        ops::add(x, &self.b.forward_t(&self.a.forward_t(x, train)?, train)?)
     }
 }
 
@@ -162,6 +162,6 @@ impl AtrousBlock {
         })
     }
     pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        x + self.conv.forward_t(x, train)?
+        ops::add(x, &self.conv.forward_t(x, train)?)
     }
 }

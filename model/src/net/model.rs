@@ -275,7 +275,7 @@ impl Gousm {
                 _ => Tensor::cat(&[&d_in, &img], 1)?,
             };
             let res = self.refine[s - 1].forward_t(&x, train)?;
-            disp = (up + res)?.relu()?;
+            disp = ops::add_relu(&up, &res)?;
             out.push(crop(&disp, s)?);
         }
         Ok(out)

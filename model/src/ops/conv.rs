@@ -213,24 +213,30 @@ pub(crate) fn im2col<T: Float>(x: &[T], g: &ConvGeom, cols: &mut [T]) {
                     let rowp = &xc[(iz as usize * ih + iy as usize) * iw..][..iw];
                     let x0 = (t2 * g.dil[2]) as isize - g.pad[2] as isize;
                     let s = g.stride[2] as isize;
-                    if s == 1 {
-                        // Contiguous copy with zero borders.
-                        for (xo, v) in o.iter_mut().enumerate() {
-                            let ix = x0 + xo as isize;
-                            *v = if ix >= 0 && ix < iw as isize {
-                                rowp[ix as usize]
-                            } else {
-                                T::ZERO
-                            };
-                        }
+                    // Output columns whose input column is inside the row: [lo, hi).
+                    let lo = if x0 >= 0 {
+                        0
                     } else {
-                        for (xo, v) in o.iter_mut().enumerate() {
-                            let ix = x0 + xo as isize * s;
-                            *v = if ix >= 0 && ix < iw as isize {
-                                rowp[ix as usize]
-                            } else {
-                                T::ZERO
-                            };
+                        ((-x0 + s - 1) / s) as usize
+                    }
+                    .min(ow);
+                    let hi = if x0 >= iw as isize {
+                        0
+                    } else {
+                        ((iw as isize - 1 - x0) / s + 1) as usize
+                    }
+                    .clamp(lo, ow);
+                    o[..lo].fill(T::ZERO);
+                    o[hi..].fill(T::ZERO);
+                    if hi > lo {
+                        let first = (x0 + lo as isize * s) as usize;
+                        if s == 1 {
+                            o[lo..hi].copy_from_slice(&rowp[first..first + hi - lo]);
+                        } else {
+                            let su = s as usize;
+                            for (k, v) in o[lo..hi].iter_mut().enumerate() {
+                                *v = rowp[first + k * su];
+                            }
                         }
                     }
                 }
@@ -299,8 +305,18 @@ fn forward_generic<T: Float>(x: &[T], w: &[T], g: &ConvGeom, out: &mut [T], cols
 }
 
 /// Forward of one batch item on the AVX-512 path. Returns false if unavailable.
-fn forward_fast(x: &[f32], w: &[f32], g: &ConvGeom, out: &mut [f32], buf: &mut Vec<f32>) -> bool {
-    if !gemm::fast_path_available() {
+#[allow(clippy::too_many_arguments)]
+fn forward_fast(
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    act: Act,
+    g: &ConvGeom,
+    out: &mut [f32],
+    buf: &mut Vec<f32>,
+    tmp: &mut Vec<f32>,
+) -> bool {
+    if !gemm::fast_path_available() || bias.len() != g.co {
         return false;
     }
     let [od, oh, ow] = g.out_dims();
@@ -336,19 +352,25 @@ fn forward_fast(x: &[f32], w: &[f32], g: &ConvGeom, out: &mut [f32], buf: &mut V
                 }
             });
         }
-        let mut tmp = vec![0f32; g.co * npad];
-        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, &mut tmp) {
+        if tmp.len() < g.co * npad {
+            tmp.resize(g.co * npad, 0.0);
+        }
+        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, tmp) {
             return false;
         }
         let n = od * oh * ow;
         out[..g.co * n]
             .par_chunks_mut(n)
             .zip(tmp.par_chunks(npad))
-            .for_each(|(o, t)| {
+            .enumerate()
+            .for_each(|(i, (o, t))| {
+                let b = bias[i];
                 for z in 0..od {
                     for y in 0..oh {
                         let s = (z * ph + y) * pw;
-                        o[(z * oh + y) * ow..][..ow].copy_from_slice(&t[s..s + ow]);
+                        for (ov, tv) in o[(z * oh + y) * ow..][..ow].iter_mut().zip(&t[s..s + ow]) {
+                            *ov = act.apply(*tv + b);
+                        }
                     }
                 }
             });
@@ -356,20 +378,34 @@ fn forward_fast(x: &[f32], w: &[f32], g: &ConvGeom, out: &mut [f32], buf: &mut V
     } else {
         let n = od * oh * ow;
         let npad = n.div_ceil(NR) * NR;
-        buf.clear();
-        buf.resize(kd * n + NR, 0.0);
+        // im2col overwrites the first kd*n values; the slack only feeds discarded columns.
+        if buf.len() < kd * n + NR {
+            buf.resize(kd * n + NR, 0.0);
+        }
         im2col(x, g, buf);
         let off: Vec<usize> = (0..kd).map(|k| k * n).collect();
-        let mut tmp = vec![0f32; g.co * npad];
-        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, &mut tmp) {
+        if tmp.len() < g.co * npad {
+            tmp.resize(g.co * npad, 0.0);
+        }
+        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, tmp) {
             return false;
         }
         out[..g.co * n]
             .par_chunks_mut(n)
             .zip(tmp.par_chunks(npad))
-            .for_each(|(o, t)| o.copy_from_slice(&t[..n]));
+            .enumerate()
+            .for_each(|(i, (o, t))| {
+                let b = bias[i];
+                for (ov, tv) in o.iter_mut().zip(&t[..n]) {
+                    *ov = act.apply(*tv + b);
+                }
+            });
         true
     }
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Vec<T> {
@@ -377,19 +413,36 @@ fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Ve
     let nin = g.c * g.n_in();
     let mut out = vec![T::ZERO; g.b * g.co * n];
     let mut cols: Vec<T> = Vec::new();
-    let mut fbuf: Vec<f32> = Vec::new();
+    // Scratch of the fast path, kept per thread between calls (no page faults per layer).
+    let (mut fbuf, mut tmp) = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
+    let mut all_fast = true;
     for b in 0..g.b {
         let xb = &x[b * nin..(b + 1) * nin];
         let ob = &mut out[b * g.co * n..(b + 1) * g.co * n];
         let done = match (as_f32(xb), as_f32(w), as_f32_mut(ob)) {
-            (Some(xf), Some(wf), Some(of)) => forward_fast(xf, wf, g, of, &mut fbuf),
+            (Some(xf), Some(wf), Some(of)) => forward_fast(
+                xf,
+                wf,
+                as_f32(bias).unwrap_or(&[]),
+                act,
+                g,
+                of,
+                &mut fbuf,
+                &mut tmp,
+            ),
             _ => false,
         };
         if !done {
+            all_fast = false;
             forward_generic(xb, w, g, ob, &mut cols);
         }
     }
-    epilogue(&mut out, n, bias, act);
+    SCRATCH.with(|c| *c.borrow_mut() = (fbuf, tmp));
+    if !all_fast {
+        // The fast path applies bias and activation itself. Which path runs depends only on the
+        // CPU, the dtype and the bias length, so a batch never mixes the two.
+        epilogue(&mut out, n, bias, act);
+    }
     out
 }
 

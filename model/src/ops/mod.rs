@@ -6,11 +6,13 @@
 //!   explicit one-pass im2col otherwise, and the `gemm` crate everywhere else (f64, no AVX-512).
 //! - [`resize_bilinear`]: bilinear resize with a backward (candle's `upsample_bilinear2d` has none).
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
+//! - [`add`] / [`add_relu`]: residual sums on rayon's pool (see [`add`] for why).
 //! - [`soft_argmin`] / [`soft_argmax`]: expected disparity under a softmax over the disparity axis
 //!   (through `candle_nn::ops::softmax`, which keeps gradients).
 
 mod conv;
 mod disp;
+mod elementwise;
 mod float;
 mod gemm;
 mod gwc;
@@ -20,6 +22,7 @@ pub(crate) mod testutil;
 
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, ConvGeom, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use disp::{soft_argmax, soft_argmin};
+pub use elementwise::{add, add_relu};
 pub use gemm::fast_path_available;
 pub use gwc::gwc_volume;
 pub use resize::{resize_bilinear, resize_to};

@@ -1,0 +1,135 @@
+//! Element-wise sums for the residual connections, `a + b` and `relu(a + b)`, on rayon's pool.
+//!
+//! Why not candle's `+`: candle 0.11 runs large element-wise ops on its own spin-waiting thread
+//! pool; next to the convolutions (rayon) that is a second set of busy threads on the same two
+//! cores, and profiles of the forward pass showed a sixth of the time spent spinning in it.
+
+use super::float::{Float, contiguous, to_vec};
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+const CHUNK: usize = 16 * 1024;
+
+#[derive(Clone, Copy)]
+struct Add {
+    relu: bool,
+}
+
+impl Add {
+    fn run<T: Float>(&self, a: &[T], b: &[T]) -> Vec<T> {
+        let mut out = vec![T::ZERO; a.len()];
+        let relu = self.relu;
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+            .for_each(|(o, (x, y))| {
+                for ((o, x), y) in o.iter_mut().zip(x).zip(y) {
+                    let v = *x + *y;
+                    *o = if relu && !(v > T::ZERO) { T::ZERO } else { v };
+                }
+            });
+        out
+    }
+}
+
+impl CustomOp2 for Add {
+    fn name(&self) -> &'static str {
+        "gousm-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("add: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
+        }
+        let st = match s1 {
+            CpuStorage::F32(_) => CpuStorage::F32(self.run(
+                contiguous::<f32>(s1, l1, "add")?,
+                contiguous::<f32>(s2, l2, "add")?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(self.run(
+                contiguous::<f64>(s1, l1, "add")?,
+                contiguous::<f64>(s2, l2, "add")?,
+            )),
+            _ => candle_core::bail!("add: unsupported dtype"),
+        };
+        Ok((st, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = if self.relu {
+            match g.dtype() {
+                candle_core::DType::F32 => mask::<f32>(y, g)?,
+                candle_core::DType::F64 => mask::<f64>(y, g)?,
+                d => candle_core::bail!("add backward: unsupported dtype {d:?}"),
+            }
+        } else {
+            g.clone()
+        };
+        Ok((Some(g.clone()), Some(g)))
+    }
+}
+
+fn mask<T: Float>(y: &Tensor, g: &Tensor) -> Result<Tensor> {
+    let (yv, mut gv) = (to_vec::<T>(y)?, to_vec::<T>(g)?);
+    gv.par_iter_mut().zip(yv.par_iter()).for_each(|(g, y)| {
+        if !(*y > T::ZERO) {
+            *g = T::ZERO
+        }
+    });
+    Tensor::from_vec(gv, g.shape(), g.device())
+}
+
+/// `a + b` (same shape). Differentiable.
+pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?
+        .apply_op2(&b.contiguous()?, Add { relu: false })
+}
+
+/// `relu(a + b)` (same shape). Differentiable.
+pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?
+        .apply_op2(&b.contiguous()?, Add { relu: true })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
+    use candle_core::DType;
+
+    #[test]
+    fn add_matches_candle_and_has_gradients() {
+        let a = rand_tensor(&[2, 3, 40, 700], 1, DType::F64);
+        let b = rand_tensor(&[2, 3, 40, 700], 2, DType::F64);
+        let want: Vec<f64> = (&a + &b)
+            .unwrap()
+            .relu()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let got: Vec<f64> = add_relu(&a, &b)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_close(&got, &want, 0.0, "add_relu");
+        let a = rand_tensor(&[1, 2, 3, 4], 3, DType::F64);
+        let b = rand_tensor(&[1, 2, 3, 4], 4, DType::F64);
+        fd_check(&[a.clone(), b.clone()], |t| add(&t[0], &t[1]), 1e-8, "add");
+        fd_check(&[a, b], |t| add_relu(&t[0], &t[1]), 1e-8, "add_relu");
+    }
+}
