@@ -34,7 +34,8 @@ pub struct Args {
     /// Number of pairs (or drive frames) to render.
     #[arg(long, value_name = "N")]
     pub count: usize,
-    /// Image width in pixels [default: 640, or the --config value].
+    /// Image width in pixels [default: 640, or the --config value]. Without --config, focal
+    /// length and max disparity scale with it (unless given), keeping the KITTI-like field of view.
     #[arg(long, value_name = "W")]
     pub width: Option<usize>,
     /// Image height in pixels [default: 192].
@@ -43,13 +44,13 @@ pub struct Args {
     /// Seed of the first pair; pair i uses seed S+i (with --drive: the drive's seed).
     #[arg(long, value_name = "S", default_value_t = 0)]
     pub seed: u64,
-    /// Focal length in pixels [default: 370].
+    /// Focal length in pixels [default: 370 at width 640, scaled with --width].
     #[arg(long, allow_negative_numbers = true, value_name = "PX")]
     pub focal: Option<f32>,
     /// Baseline in metres [default: 0.54].
     #[arg(long, allow_negative_numbers = true, value_name = "M")]
     pub baseline: Option<f32>,
-    /// Largest disparity in pixels: nothing nearer than focal*baseline/max-disp is placed [default: 128].
+    /// Largest disparity in pixels: nothing nearer than focal*baseline/max-disp is placed [default: 128 at width 640, scaled with --width].
     #[arg(long, allow_negative_numbers = true, value_name = "PX")]
     pub max_disp: Option<f32>,
     /// Colour supersampling per axis, 1-8 (ground truth always from the pixel centre) [default: 1].
@@ -86,6 +87,11 @@ fn config_from(args: &Args) -> anyhow::Result<SynthConfig> {
         None => SynthConfig::default(),
     };
     if let Some(v) = args.width {
+        // Without a config file, a new width keeps the default field of view and depth range.
+        if args.config.is_none() {
+            cfg.focal_px = cfg.focal_px * v as f32 / cfg.width as f32;
+            cfg.max_disp = cfg.max_disp * v as f32 / cfg.width as f32;
+        }
         cfg.width = v;
     }
     if let Some(v) = args.height {
@@ -127,6 +133,23 @@ fn write_sample(out: &Path, name: &str, s: &StereoSample) -> anyhow::Result<()> 
     Ok(())
 }
 
+/// DIR/calib.json (f32 fields so that 0.54 stays 0.54 in the file).
+#[derive(serde::Serialize)]
+struct Calib {
+    focal_px: f32,
+    baseline_m: f32,
+    width: usize,
+    height: usize,
+    cx: f32,
+    cy: f32,
+    max_disp: f32,
+    seed: u64,
+    drive: bool,
+    first: u64,
+    count: usize,
+    config: SynthConfig,
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.count == 0 {
         bail!("--count 0: nothing to render (give at least 1)");
@@ -164,20 +187,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for sub in ["left", "right", "disp", "occ"] {
         make_dir(&out.join(sub))?;
     }
-    let calib = serde_json::json!({
-        "focal_px": cfg.focal_px,
-        "baseline_m": cfg.baseline_m,
-        "width": cfg.width,
-        "height": cfg.height,
-        "cx": (cfg.width as f64 - 1.0) / 2.0,
-        "cy": (cfg.height as f64 - 1.0) / 2.0,
-        "max_disp": cfg.max_disp,
-        "seed": args.seed,
-        "drive": args.drive,
-        "first": if args.drive { args.first } else { 0 },
-        "count": args.count,
-        "config": cfg,
-    });
+    let calib = Calib {
+        focal_px: cfg.focal_px,
+        baseline_m: cfg.baseline_m,
+        width: cfg.width,
+        height: cfg.height,
+        cx: (cfg.width as f32 - 1.0) / 2.0,
+        cy: (cfg.height as f32 - 1.0) / 2.0,
+        max_disp: cfg.max_disp,
+        seed: args.seed,
+        drive: args.drive,
+        first: if args.drive { args.first } else { 0 },
+        count: args.count,
+        config: cfg.clone(),
+    };
     let calib_path = out.join("calib.json");
     std::fs::write(&calib_path, serde_json::to_string_pretty(&calib)? + "\n")
         .with_context(|| format!("{}: cannot write", calib_path.display()))?;
@@ -259,7 +282,8 @@ mod tests {
         .unwrap();
         let calib: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(d.join("calib.json")).unwrap()).unwrap();
-        assert_eq!(calib["focal_px"].as_f64(), Some(370.0));
+        // Width 64 of 640: the default focal length scales with it (same field of view).
+        assert_eq!(calib["focal_px"].as_f64(), Some(37.0));
         assert_eq!(calib["width"].as_u64(), Some(64));
         let cfg: SynthConfig = serde_json::from_value(calib["config"].clone()).unwrap();
         for i in 0..2u64 {
@@ -310,11 +334,13 @@ mod tests {
         let mut full = vec!["--out", d.to_str().unwrap()];
         full.extend(a);
         run(parse(&full)).unwrap();
-        let cfg = SynthConfig {
-            width: 48,
-            height: 24,
-            ..SynthConfig::default().without_nuisance()
-        };
+        let calib: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("calib.json")).unwrap()).unwrap();
+        let cfg: SynthConfig = serde_json::from_value(calib["config"].clone()).unwrap();
+        assert_eq!(
+            (cfg.width, cfg.focal_px, cfg.right_noise),
+            (48, 370.0 * 48.0 / 640.0, 0.0)
+        );
         let f11 = Drive::new(cfg, 0).frame(11);
         assert_eq!(io::read_rgb(d.join("left/000001.png")).unwrap(), f11.left);
         let _ = std::fs::remove_dir_all(&d);
