@@ -185,21 +185,22 @@ impl Shape {
     pub fn intersect(&self, o: Vec3, d: Vec3) -> Option<Interval> {
         match *self {
             Shape::Sphere { centre, radius } => {
-                let oc = o - centre;
-                let a = d.dot(d);
-                let b = oc.dot(d);
-                let c = oc.dot(oc) - radius * radius;
-                let disc = b * b - a * c;
-                if disc < 0.0 {
+                // Closest-approach form: stable when the origin is far from the sphere
+                // (b^2 - a c would cancel catastrophically in f32).
+                let dl = d.length();
+                if dl == 0.0 {
                     return None;
                 }
-                let sq = disc.sqrt();
-                // Numerically stable roots.
-                let q = -(b + b.signum() * sq);
-                let (mut t0, mut t1) = if q != 0.0 { (q / a, c / q) } else { (0.0, 0.0) };
-                if t0 > t1 {
-                    std::mem::swap(&mut t0, &mut t1);
+                let dn = d / dl;
+                let oc = o - centre;
+                let tc = -oc.dot(dn);
+                let q = oc + dn * tc;
+                let h2 = radius * radius - q.dot(q);
+                if h2 < 0.0 {
+                    return None;
                 }
+                let h = h2.sqrt();
+                let (t0, t1) = ((tc - h) / dl, (tc + h) / dl);
                 let normal = (o + d * t0 - centre) / radius;
                 Some(Interval {
                     t_in: t0,
@@ -255,26 +256,23 @@ impl Shape {
                 y_bottom,
             } => {
                 let (ox, oz) = (o.x - x, o.z - z);
-                let a = d.x * d.x + d.z * d.z;
-                let b = ox * d.x + oz * d.z;
-                let c = ox * ox + oz * oz - radius * radius;
-                let (tc0, tc1) = if a < 1e-12 {
-                    if c > 0.0 {
+                let l2 = (d.x * d.x + d.z * d.z).sqrt();
+                let (tc0, tc1) = if l2 < 1e-6 {
+                    if ox * ox + oz * oz > radius * radius {
                         return None;
                     }
                     (f32::NEG_INFINITY, f32::INFINITY)
                 } else {
-                    let disc = b * b - a * c;
-                    if disc < 0.0 {
+                    // Closest approach in the xz-plane (stable for far origins, see Sphere).
+                    let (nx, nz) = (d.x / l2, d.z / l2);
+                    let tc = -(ox * nx + oz * nz);
+                    let (qx, qz) = (ox + nx * tc, oz + nz * tc);
+                    let h2 = radius * radius - (qx * qx + qz * qz);
+                    if h2 < 0.0 {
                         return None;
                     }
-                    let sq = disc.sqrt();
-                    let q = -(b + b.signum() * sq);
-                    let (mut t0, mut t1) = if q != 0.0 { (q / a, c / q) } else { (0.0, 0.0) };
-                    if t0 > t1 {
-                        std::mem::swap(&mut t0, &mut t1);
-                    }
-                    (t0, t1)
+                    let h = h2.sqrt();
+                    ((tc - h) / l2, (tc + h) / l2)
                 };
                 let (ty0, ty1) = if d.y.abs() < 1e-12 {
                     if o.y < y_top || o.y > y_bottom {

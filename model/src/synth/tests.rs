@@ -216,7 +216,7 @@ fn occlusion_mask_agrees_with_right_ray_depth_test() {
     let cfg = small();
     let mut checked = 0usize;
     let mut disagree = 0usize;
-    for seed in 0..6 {
+    for seed in 0..10 {
         let scene = scene_for_seed(&cfg, seed);
         let s = render_scene(&cfg, &scene, seed);
         let rig = Rig::new(&cfg, &scene);
@@ -237,9 +237,9 @@ fn occlusion_mask_agrees_with_right_ray_depth_test() {
             }
         }
     }
-    // Only grazing / silhouette-exact pixels may differ (f32 rounding).
-    assert!(checked > 30000);
-    assert!(disagree * 1000 <= checked, "{disagree} of {checked}");
+    assert!(checked > 50000);
+    // Measured: 0 of 83k. Only pixels whose ray grazes a silhouette within f32 rounding may differ.
+    assert!(disagree * 10000 <= checked, "{disagree} of {checked}");
 }
 
 #[test]
