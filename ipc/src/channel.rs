@@ -240,8 +240,13 @@ fn drain_latest<H: WireHeader>(
         let sample = match subscriber.receive() {
             Ok(Some(s)) => s,
             Ok(None) => break,
-            // The caller holds too many samples: hand over what we have, retry next time.
-            Err(ReceiveError::ExceedsMaxBorrows) if latest.is_some() => break,
+            // The caller still holds samples and our candidate uses the last borrow slot: a
+            // newer sample is queued, so release the candidate (superseded) and take that one.
+            Err(ReceiveError::ExceedsMaxBorrows) if latest.is_some() => {
+                latest = None;
+                state.stats.superseded += 1;
+                continue;
+            }
             Err(e) => return Err(service_err(name, "receive", e)),
         };
         let header = *sample.user_header();

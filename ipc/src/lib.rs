@@ -71,6 +71,10 @@
 //!   resources at start-up; a watchdog deadline reports a missing publisher.
 //!
 //! # Departures
+//! - Payloads are slices of 64-byte blocks ([`layout::Bytes64`]) rather than `[u8]`: iceoryx2
+//!   pads every slice element to the payload alignment, so a 64-byte aligned `[u8]` would
+//!   reserve 64 bytes of shared memory per payload byte (1.6 GB for one frame publisher). Peers
+//!   see the same bytes; payload lengths are rounded up to 64.
 //! - The payload is allocated with iceoryx2's uninitialised loan and treated as initialised
 //!   bytes (shared memory is zero-filled by the OS and only written with plain bytes); this
 //!   avoids writing every 2.8 MB frame twice. See `channel::Sender::loan`.

@@ -255,3 +255,28 @@ fn waitset_loop_delivers_and_stops() {
         .collect();
     assert_eq!(got, Some(bits));
 }
+
+#[test]
+fn holding_a_frame_while_draining_still_yields_the_newest() {
+    let (node, _) = create_node("api-holding").unwrap();
+    let n = names("holding");
+    let mut sub = FrameSubscriber::new(&node, &n).unwrap();
+    let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
+    let send = |p: &mut FramePublisher| {
+        p.publish_with(|_, l, r| {
+            l.fill(0);
+            r.fill(0);
+        })
+        .unwrap()
+    };
+    send(&mut publ);
+    let held = sub.receive_latest().unwrap().unwrap(); // one borrow held by the caller
+    send(&mut publ);
+    send(&mut publ);
+    // Draining needs a second borrow for the candidate and a third for the next: the older
+    // candidate is released so the newest frame still wins.
+    let f = sub.receive_latest().unwrap().unwrap();
+    assert_eq!((held.frame_id(), f.frame_id()), (0, 2));
+    let s = sub.stats();
+    assert_eq!((s.delivered, s.superseded, s.lost), (2, 1, 0));
+}
