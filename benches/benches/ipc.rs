@@ -9,7 +9,12 @@
 //! (the measured figure includes the process wake-up). Nearest-rank p50/p99 over
 //! `GOUSM_IPC_BENCH_N` frames (default 2000) per case, first 20 discarded as warm-up.
 //!
-//! Run: `cargo bench -p gousm-benches --bench ipc`
+//! Run: `cargo bench -p gousm-benches --bench ipc`; for figures undisturbed by other load, run
+//! the built bench binary under `chrt -f 10 <bench-binary> --bench` (both processes inherit
+//! SCHED_FIFO). A busy-polling subscriber under SCHED_FIFO is throttled by the kernel's RT
+//! limit (50 ms per second by default), which shows up as ~25 dropped frames per second; under
+//! normal scheduling on a loaded 2-core machine it loses its core to other jobs and drops more.
+//! `dropped` counts frames the subscriber never saw (latest frame wins).
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
