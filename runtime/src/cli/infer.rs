@@ -1,8 +1,131 @@
-//! `gousm infer` (in progress).
+//! `gousm infer`: run the GOUSM network (paper Sec 4.2) on one rectified stereo pair and write the
+//! full-resolution disparity as a KITTI 16-bit PNG (value = round(d * 256)), optionally a colour
+//! rendering.
+//!
+//! Configuration: `--preset` if given, else the config saved beside the weights (`W.json`), else
+//! `edge`. `--max-disp` overrides the disparity range (the cost volume's level count; the weights
+//! do not depend on it) and the colour scale. Until trained weights ship, running without
+//! `--weights` needs `--random-weights`, so nobody mistakes an untrained network's output for depth.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use candle_core::Device;
+use gousm_model::io;
+use gousm_model::net::{self, GousmConfig};
 
 #[derive(clap::Args)]
-pub struct Args {}
+pub struct Args {
+    /// Left image (8-bit PNG, RGB or grey).
+    #[arg(long)]
+    pub left: PathBuf,
+    /// Right image, same size as the left one.
+    #[arg(long)]
+    pub right: PathBuf,
+    /// Output disparity, KITTI 16-bit PNG at the input's resolution.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Trained weights (safetensors, as `gousm-train` writes them; a W.json config beside them names the preset).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Network configuration: edge (runtime default) or paper (Tables 4-5).
+    #[arg(long, value_parser = ["edge", "paper"])]
+    pub preset: Option<String>,
+    /// Also write a colour rendering of the disparity here (PNG).
+    #[arg(long)]
+    pub color: Option<PathBuf>,
+    /// Largest disparity in pixels (default: the configuration's, 192).
+    #[arg(long)]
+    pub max_disp: Option<usize>,
+    /// Run with untrained, randomly initialised weights (for testing the pipeline only).
+    #[arg(long)]
+    pub random_weights: bool,
+    /// Seed of --random-weights.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Last anytime stage to compute (0: 1/8, 1: 1/4, 2: 1/2, 3: full); coarser stages are upsampled.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(0..=3))]
+    pub stage: u8,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gousm infer` is not implemented yet")
+fn choose_config(args: &Args) -> anyhow::Result<GousmConfig> {
+    let mut cfg = match (&args.preset, &args.weights) {
+        (Some(p), _) => GousmConfig::preset(p).with_context(|| format!("unknown preset {p}"))?,
+        (None, Some(w)) if net::config_path(w).exists() => {
+            let cp = net::config_path(w);
+            net::load_config(&cp).with_context(|| {
+                format!("reading the config beside the weights {}", cp.display())
+            })?
+        }
+        _ => GousmConfig::edge(),
+    };
+    if let Some(m) = args.max_disp {
+        if !(8..=1024).contains(&m) {
+            bail!("--max-disp {m}: must be between 8 and 1024 pixels");
+        }
+        cfg.max_disp = m;
+    }
+    Ok(cfg)
+}
+
+fn read(path: &Path, what: &str) -> anyhow::Result<image::RgbImage> {
+    io::read_rgb(path).with_context(|| format!("reading the {what} image"))
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.weights.is_none() && !args.random_weights {
+        bail!(
+            "no --weights given: no trained GOUSM weights ship yet, and an untrained network's output is \
+             not depth; pass --weights W.safetensors (from gousm-train), or --random-weights to test the pipeline"
+        );
+    }
+    if args.weights.is_some() && args.random_weights {
+        bail!("--weights and --random-weights exclude each other");
+    }
+    let cfg = choose_config(&args)?;
+    let left = read(&args.left, "left")?;
+    let right = read(&args.right, "right")?;
+    if left.dimensions() != right.dimensions() {
+        bail!(
+            "{} is {}x{} but {} is {}x{}: a rectified pair must have one size",
+            args.left.display(),
+            left.width(),
+            left.height(),
+            args.right.display(),
+            right.width(),
+            right.height()
+        );
+    }
+    let dev = Device::Cpu;
+    let (model, _vm) = match &args.weights {
+        Some(w) => net::load_weights(w, &cfg, &dev)
+            .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?,
+        None => net::build(&cfg, args.seed, &dev).context("building the network")?,
+    };
+    let l = net::rgb_to_tensor(&left, &dev)?;
+    let r = net::rgb_to_tensor(&right, &dev)?;
+    let stage = args.stage as usize;
+    let t0 = std::time::Instant::now();
+    let out = model
+        .forward(&l, &r, stage, false)
+        .context("running the network")?;
+    let elapsed = t0.elapsed();
+    let last = out.last().context("the network returned no stage")?;
+    let (h, w) = (left.height() as usize, left.width() as usize);
+    // Values are already in full-resolution pixels; a coarse stage only needs resampling.
+    let full = gousm_model::ops::resize_bilinear(last, h, w)?;
+    let disp = net::tensor_to_disparity(&full)?;
+    io::write_disparity_png(&args.out, &disp)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    if let Some(c) = &args.color {
+        io::write_color_png(c, &disp, cfg.max_disp as f32)
+            .with_context(|| format!("writing {}", c.display()))?;
+    }
+    eprintln!(
+        "gousm infer: {w}x{h}, preset {}, stage {stage}, forward {:.1} ms -> {}",
+        cfg.name,
+        elapsed.as_secs_f64() * 1e3,
+        args.out.display()
+    );
+    Ok(())
 }

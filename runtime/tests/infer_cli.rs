@@ -1,0 +1,158 @@
+//! `gousm infer`: the error paths (one line, non-zero exit, no panic) and two successful runs.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gousm-infer-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn png(path: &Path, w: u32, h: u32, seed: u32) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        let v = ((x * 7 + y * 13 + seed * 31) % 251) as u8;
+        image::Rgb([v, v.wrapping_mul(3), 255 - v])
+    });
+    img.save(path).unwrap();
+}
+
+fn infer(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gousm"))
+        .arg("infer")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn fails_with(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "expected failure, stderr: {err}");
+    assert!(
+        err.contains(needle),
+        "stderr does not mention {needle:?}: {err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line expected: {err}");
+}
+
+#[test]
+fn refuses_without_weights_and_explains() {
+    let d = tmp("noweights");
+    let (l, r) = (d.join("l.png"), d.join("r.png"));
+    png(&l, 32, 16, 1);
+    png(&r, 32, 16, 2);
+    let o = d.join("o.png");
+    let out = infer(&[
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        o.to_str().unwrap(),
+    ]);
+    fails_with(&out, "--random-weights");
+    assert!(!o.exists());
+}
+
+#[test]
+fn bad_inputs_get_one_clear_line() {
+    let d = tmp("bad");
+    let (l, r, small) = (d.join("l.png"), d.join("r.png"), d.join("small.png"));
+    png(&l, 32, 16, 1);
+    png(&r, 32, 16, 2);
+    png(&small, 24, 16, 3);
+    let junk = d.join("junk.png");
+    std::fs::write(&junk, b"not a png").unwrap();
+    let o = d.join("o.png");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let base = |left: &Path, right: &Path| {
+        vec![
+            "--left".to_string(),
+            s(left),
+            "--right".into(),
+            s(right),
+            "--out".into(),
+            s(&o),
+            "--random-weights".into(),
+        ]
+    };
+    let run = |a: Vec<String>| infer(&a.iter().map(|x| x.as_str()).collect::<Vec<_>>());
+    fails_with(&run(base(&l, &small)), "small.png is 24x16");
+    fails_with(&run(base(&d.join("missing.png"), &r)), "missing.png");
+    fails_with(&run(base(&junk, &r)), "junk.png");
+    let mut a = base(&l, &r);
+    a.extend(["--max-disp".into(), "3".into()]);
+    fails_with(&run(a), "--max-disp 3");
+    // Weights of another configuration.
+    let cfg = gousm_model::net::GousmConfig::tiny();
+    let (_, vm) = gousm_model::net::build(&cfg, 1, &candle_core::Device::Cpu).unwrap();
+    let w = d.join("tiny.safetensors");
+    gousm_model::net::save(&w, &vm, &cfg).unwrap();
+    let mut a = base(&l, &r);
+    a.pop();
+    a.extend(["--weights".into(), s(&w), "--preset".into(), "edge".into()]);
+    fails_with(&run(a), "do not fit the 'edge' configuration");
+    let mut a = base(&l, &r);
+    a.pop();
+    a.extend(["--weights".into(), s(&d.join("none.safetensors"))]);
+    fails_with(&run(a), "none.safetensors");
+}
+
+#[test]
+fn writes_full_resolution_kitti_png() {
+    let d = tmp("ok");
+    let (l, r) = (d.join("l.png"), d.join("r.png"));
+    png(&l, 45, 21, 1);
+    png(&r, 45, 21, 2);
+    let (o, c) = (d.join("o.png"), d.join("c.png"));
+    let out = infer(&[
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        o.to_str().unwrap(),
+        "--color",
+        c.to_str().unwrap(),
+        "--random-weights",
+        "--max-disp",
+        "64",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let disp = gousm_model::io::read_disparity(&o).unwrap();
+    assert_eq!((disp.width, disp.height), (45, 21));
+    assert!(disp.data.iter().all(|v| v.is_finite() && *v >= 0.0));
+    let col = image::open(&c).unwrap();
+    assert_eq!((col.width(), col.height()), (45, 21));
+
+    // Weights with their config beside them: the config is taken from W.json.
+    let cfg = gousm_model::net::GousmConfig::tiny();
+    let (_, vm) = gousm_model::net::build(&cfg, 2, &candle_core::Device::Cpu).unwrap();
+    let w = d.join("tiny.safetensors");
+    gousm_model::net::save(&w, &vm, &cfg).unwrap();
+    let out = infer(&[
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        o.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+        "--stage",
+        "1",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("preset tiny"));
+    let disp = gousm_model::io::read_disparity(&o).unwrap();
+    assert_eq!((disp.width, disp.height), (45, 21));
+}
