@@ -10,7 +10,7 @@
 //!
 //! A 2-D convolution is the 3-D one with depth 1.
 
-use super::float::{Float, SendPtr, as_f32, as_f32_mut, contiguous, to_vec};
+use super::float::{Float, as_f32, as_f32_mut, contiguous, to_vec};
 use super::gemm::{self, NR};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -314,7 +314,6 @@ fn forward_fast(
     g: &ConvGeom,
     out: &mut [f32],
     buf: &mut Vec<f32>,
-    tmp: &mut Vec<f32>,
 ) -> bool {
     if !gemm::fast_path_available() || bias.len() != g.co {
         return false;
@@ -338,43 +337,40 @@ fn forward_fast(
         }
         let max_off = off.iter().copied().max().unwrap_or(0);
         let len = (g.c * plane).max(max_off + npad);
-        buf.clear();
-        buf.resize(len, 0.0);
-        {
-            let dst = SendPtr(buf.as_mut_ptr());
-            (0..g.c * id).into_par_iter().for_each(|cz| {
-                let (c, z) = (cz / id, cz % id);
-                for y in 0..ih {
-                    let s = &x[((c * id + z) * ih + y) * iw..][..iw];
-                    let o = c * plane + ((z + g.pad[0]) * ph + y + g.pad[1]) * pw + g.pad[2];
-                    // SAFETY: each (c, z) writes its own rows of the padded buffer.
-                    unsafe { std::ptr::copy_nonoverlapping(s.as_ptr(), dst.add(o), iw) };
-                }
-            });
+        if buf.len() < len {
+            buf.resize(len, 0.0);
         }
-        if tmp.len() < g.co * npad {
-            tmp.resize(g.co * npad, 0.0);
-        }
-        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, tmp) {
-            return false;
-        }
-        let n = od * oh * ow;
-        out[..g.co * n]
-            .par_chunks_mut(n)
-            .zip(tmp.par_chunks(npad))
+        // Zero only the borders (and the slack), copy the interior: one pass over the buffer.
+        buf[g.c * plane..len].fill(0.0);
+        buf[..g.c * plane]
+            .par_chunks_mut(ph * pw)
             .enumerate()
-            .for_each(|(i, (o, t))| {
-                let b = bias[i];
-                for z in 0..od {
-                    for y in 0..oh {
-                        let s = (z * ph + y) * pw;
-                        for (ov, tv) in o[(z * oh + y) * ow..][..ow].iter_mut().zip(&t[s..s + ow]) {
-                            *ov = act.apply(*tv + b);
-                        }
-                    }
+            .for_each(|(czp, slab)| {
+                let (c, zp) = (czp / pd, czp % pd);
+                if zp < g.pad[0] || zp >= id + g.pad[0] {
+                    slab.fill(0.0);
+                    return;
+                }
+                let z = zp - g.pad[0];
+                slab[..g.pad[1] * pw].fill(0.0);
+                slab[(ih + g.pad[1]) * pw..].fill(0.0);
+                for y in 0..ih {
+                    let row = &mut slab[(y + g.pad[1]) * pw..(y + g.pad[1] + 1) * pw];
+                    row[..g.pad[2]].fill(0.0);
+                    row[g.pad[2]..g.pad[2] + iw]
+                        .copy_from_slice(&x[((c * id + z) * ih + y) * iw..][..iw]);
+                    row[g.pad[2] + iw..].fill(0.0);
                 }
             });
-        true
+        let map = gemm::OutMap {
+            plane: od * oh * ow,
+            pw,
+            ph,
+            ow,
+            oh,
+            nflat,
+        };
+        gemm::offset_conv_f32(w, g.co, kd, buf, &off, npad, bias, act, map, out)
     } else {
         let n = od * oh * ow;
         let npad = n.div_ceil(NR) * NR;
@@ -384,28 +380,20 @@ fn forward_fast(
         }
         im2col(x, g, buf);
         let off: Vec<usize> = (0..kd).map(|k| k * n).collect();
-        if tmp.len() < g.co * npad {
-            tmp.resize(g.co * npad, 0.0);
-        }
-        if !gemm::offset_gemm_f32(w, g.co, kd, buf, &off, npad, tmp) {
-            return false;
-        }
-        out[..g.co * n]
-            .par_chunks_mut(n)
-            .zip(tmp.par_chunks(npad))
-            .enumerate()
-            .for_each(|(i, (o, t))| {
-                let b = bias[i];
-                for (ov, tv) in o.iter_mut().zip(&t[..n]) {
-                    *ov = act.apply(*tv + b);
-                }
-            });
-        true
+        let map = gemm::OutMap {
+            plane: n,
+            pw: n,
+            ph: 1,
+            ow: n,
+            oh: 1,
+            nflat: n,
+        };
+        gemm::offset_conv_f32(w, g.co, kd, buf, &off, npad, bias, act, map, out)
     }
 }
 
 thread_local! {
-    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Vec<T> {
@@ -414,22 +402,15 @@ fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Ve
     let mut out = vec![T::ZERO; g.b * g.co * n];
     let mut cols: Vec<T> = Vec::new();
     // Scratch of the fast path, kept per thread between calls (no page faults per layer).
-    let (mut fbuf, mut tmp) = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
+    let mut fbuf = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
     let mut all_fast = true;
     for b in 0..g.b {
         let xb = &x[b * nin..(b + 1) * nin];
         let ob = &mut out[b * g.co * n..(b + 1) * g.co * n];
         let done = match (as_f32(xb), as_f32(w), as_f32_mut(ob)) {
-            (Some(xf), Some(wf), Some(of)) => forward_fast(
-                xf,
-                wf,
-                as_f32(bias).unwrap_or(&[]),
-                act,
-                g,
-                of,
-                &mut fbuf,
-                &mut tmp,
-            ),
+            (Some(xf), Some(wf), Some(of)) => {
+                forward_fast(xf, wf, as_f32(bias).unwrap_or(&[]), act, g, of, &mut fbuf)
+            }
             _ => false,
         };
         if !done {
@@ -437,7 +418,7 @@ fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Ve
             forward_generic(xb, w, g, ob, &mut cols);
         }
     }
-    SCRATCH.with(|c| *c.borrow_mut() = (fbuf, tmp));
+    SCRATCH.with(|c| *c.borrow_mut() = fbuf);
     if !all_fast {
         // The fast path applies bias and activation itself. Which path runs depends only on the
         // CPU, the dtype and the bias length, so a batch never mixes the two.

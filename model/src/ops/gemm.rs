@@ -9,6 +9,7 @@
 //!   reads the padded input directly and nothing is materialised). Chosen at run time when the CPU has
 //!   AVX-512F; otherwise callers fall back to [`matmul`].
 
+use super::conv::Act;
 use super::float::{Float, SendPtr};
 use rayon::prelude::*;
 
@@ -95,9 +96,25 @@ pub fn fast_path_available() -> bool {
     }
 }
 
-/// `dst[i][n] = sum_k a[i][k] * src[off[k] + n]` for `i < m`, `n < npad` (`npad` a multiple of
-/// [`NR`]); `dst` is `m x npad`. `src` must hold `max(off) + npad` values. Returns false (and does
-/// nothing) when the AVX-512 path is unavailable.
+/// Where the micro-kernel's flat columns land in the output: flat column `n` is
+/// `(z, y, x) = (n / (ph * pw), n / pw % ph, n % pw)`; it is kept when `y < oh` and `x < ow` and
+/// written to `out[row * plane + (z * oh + y) * ow + x]`. A plain matrix is `ph = oh = 1`,
+/// `pw = ow = plane = n`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct OutMap {
+    pub plane: usize,
+    pub pw: usize,
+    pub ph: usize,
+    pub ow: usize,
+    pub oh: usize,
+    /// Flat columns at or beyond this are discarded.
+    pub nflat: usize,
+}
+
+/// `dst[i][n] = act(bias[i] + sum_k a[i][k] * src[off[k] + n])` for `i < m`, `n < npad`
+/// (`npad` a multiple of [`NR`]); `dst` is `m x npad`. `src` must hold `max(off) + npad` values.
+/// Returns false (and does nothing) when the AVX-512 path is unavailable.
+#[cfg(test)]
 pub(crate) fn offset_gemm_f32(
     a: &[f32],
     m: usize,
@@ -107,12 +124,41 @@ pub(crate) fn offset_gemm_f32(
     npad: usize,
     dst: &mut [f32],
 ) -> bool {
+    let map = OutMap {
+        plane: npad,
+        pw: npad,
+        ph: 1,
+        ow: npad,
+        oh: 1,
+        nflat: npad,
+    };
+    offset_conv_f32(a, m, k, src, off, npad, &vec![0.0; m], Act::None, map, dst)
+}
+
+/// The convolution form: like [`offset_gemm_f32`], with bias and activation applied in registers
+/// and the columns scattered straight into the output through `map` (no intermediate matrix).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn offset_conv_f32(
+    a: &[f32],
+    m: usize,
+    k: usize,
+    src: &[f32],
+    off: &[usize],
+    npad: usize,
+    bias: &[f32],
+    act: Act,
+    map: OutMap,
+    out: &mut [f32],
+) -> bool {
     if !fast_path_available() {
         return false;
     }
     assert_eq!(npad % NR, 0);
     assert_eq!(off.len(), k);
-    assert!(a.len() >= m * k && dst.len() >= m * npad);
+    assert!(a.len() >= m * k && bias.len() >= m);
+    assert!(out.len() >= m * map.plane);
+    assert!((map.nflat.saturating_sub(1) / (map.ph * map.pw) + 1) * map.oh * map.ow <= map.plane);
+    assert!(map.ow <= map.pw && map.oh <= map.ph);
     let max_off = off.iter().copied().max().unwrap_or(0);
     assert!(src.len() >= max_off + npad, "offset_gemm: source too short");
     #[cfg(target_arch = "x86_64")]
@@ -126,34 +172,66 @@ pub(crate) fn offset_gemm_f32(
                 ap[(t * k + kk) * 8 + r] = a[i * k + kk];
             }
         }
+        let (kind, slope) = match act {
+            Act::None => (0u8, 0f32),
+            Act::Relu => (1, 0.0),
+            Act::Leaky(s) => (2, s),
+        };
         // Column chunks per task: enough tasks for the threads, each a few micro-tiles wide.
         let tiles_n = npad / NR;
         let per = (tiles_n / (4 * threads())).clamp(1, 16);
-        let dptr = SendPtr(dst.as_mut_ptr());
+        let optr = SendPtr(out.as_mut_ptr());
         (0..tiles_n.div_ceil(per))
             .into_par_iter()
             .for_each(|chunk| {
                 let t0 = chunk * per;
                 let t1 = (t0 + per).min(tiles_n);
-                for t in 0..tiles {
-                    let rows = (m - t * 8).min(8);
-                    let at = &ap[t * k * 8..(t + 1) * k * 8];
-                    for tn in t0..t1 {
-                        let n = tn * NR;
+                let mut runs = [(0usize, 0usize, 0usize); NR];
+                for tn in t0..t1 {
+                    let n0 = tn * NR;
+                    // Runs of kept columns: (offset in the tile, output index, length).
+                    let mut nr = 0;
+                    let end = (n0 + NR).min(map.nflat);
+                    let mut n = n0;
+                    while n < end {
+                        let (z, rem) = (n / (map.ph * map.pw), n % (map.ph * map.pw));
+                        let (y, x) = (rem / map.pw, rem % map.pw);
+                        let len = (map.pw - x).min(end - n);
+                        if y < map.oh && x < map.ow {
+                            runs[nr] = (n - n0, (z * map.oh + y) * map.ow + x, len.min(map.ow - x));
+                            nr += 1;
+                        }
+                        n += len;
+                    }
+                    if nr == 0 {
+                        continue;
+                    }
+                    for t in 0..tiles {
+                        let rows = (m - t * 8).min(8);
+                        let at = &ap[t * k * 8..(t + 1) * k * 8];
+                        let bt = &bias[t * 8..t * 8 + rows];
                         // SAFETY: fast_path_available checked AVX-512F; the asserts above bound every
-                        // read (src up to max_off + npad, a within the packed tile) and each task writes
-                        // its own columns [t0*NR, t1*NR) of rows [t*8, t*8+rows).
+                        // read (src up to max_off + npad, a within the packed tile); every kept column
+                        // maps to a distinct output index below `plane`, so tasks write disjoint values.
                         unsafe {
-                            let d = dptr.add(t * 8 * npad + n);
+                            let o = optr.add(t * 8 * map.plane);
+                            let e = avx512::Epi {
+                                bias: bt,
+                                kind,
+                                slope,
+                                runs: &runs[..nr],
+                                out: o,
+                                plane: map.plane,
+                            };
                             match rows {
-                                8 => avx512::tile::<8>(at, k, src, off, n, d, npad),
-                                7 => avx512::tile::<7>(at, k, src, off, n, d, npad),
-                                6 => avx512::tile::<6>(at, k, src, off, n, d, npad),
-                                5 => avx512::tile::<5>(at, k, src, off, n, d, npad),
-                                4 => avx512::tile::<4>(at, k, src, off, n, d, npad),
-                                3 => avx512::tile::<3>(at, k, src, off, n, d, npad),
-                                2 => avx512::tile::<2>(at, k, src, off, n, d, npad),
-                                _ => avx512::tile::<1>(at, k, src, off, n, d, npad),
+                                8 => avx512::tile::<8>(at, k, src, off, n0, &e),
+                                7 => avx512::tile::<7>(at, k, src, off, n0, &e),
+                                6 => avx512::tile::<6>(at, k, src, off, n0, &e),
+                                5 => avx512::tile::<5>(at, k, src, off, n0, &e),
+                                4 => avx512::tile::<4>(at, k, src, off, n0, &e),
+                                3 => avx512::tile::<3>(at, k, src, off, n0, &e),
+                                2 => avx512::tile::<2>(at, k, src, off, n0, &e),
+                                _ => avx512::tile::<1>(at, k, src, off, n0, &e),
                             }
                         }
                     }
@@ -163,7 +241,7 @@ pub(crate) fn offset_gemm_f32(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (a, src, dst);
+        let _ = (a, src, out, bias, act, map);
         false
     }
 }
@@ -172,11 +250,22 @@ pub(crate) fn offset_gemm_f32(
 mod avx512 {
     use std::arch::x86_64::*;
 
+    /// Epilogue of a micro-tile: bias, activation (0 none, 1 ReLU, 2 leaky with `slope`), and the
+    /// runs of kept columns with their output indices.
+    pub(super) struct Epi<'a> {
+        pub bias: &'a [f32],
+        pub kind: u8,
+        pub slope: f32,
+        pub runs: &'a [(usize, usize, usize)],
+        pub out: *mut f32,
+        pub plane: usize,
+    }
+
     /// One micro-tile: MR rows (of the 8-wide packed A tile) x 32 columns starting at `n`.
     ///
     /// # Safety
-    /// AVX-512F present; `src[off[k] + n .. + 32]` readable for all k; `dst` rows `r * ld`
-    /// writable for 32 values, r < MR.
+    /// AVX-512F present; `src[off[k] + n .. + 32]` readable for all k; the epilogue's output
+    /// indices `r * plane + idx .. + len` writable for r < MR.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn tile<const MR: usize>(
         a: &[f32],
@@ -184,8 +273,7 @@ mod avx512 {
         src: &[f32],
         off: &[usize],
         n: usize,
-        dst: *mut f32,
-        ld: usize,
+        e: &Epi,
     ) {
         unsafe {
             let mut acc0 = [_mm512_setzero_ps(); MR];
@@ -203,9 +291,36 @@ mod avx512 {
                     acc1[r] = _mm512_fmadd_ps(av, b1, acc1[r]);
                 }
             }
+            let zero = _mm512_setzero_ps();
+            let sl = _mm512_set1_ps(e.slope);
+            let mut buf = [0f32; 32];
             for r in 0..MR {
-                _mm512_storeu_ps(dst.add(r * ld), acc0[r]);
-                _mm512_storeu_ps(dst.add(r * ld + 16), acc1[r]);
+                let b = _mm512_set1_ps(*e.bias.get_unchecked(r));
+                let mut v0 = _mm512_add_ps(acc0[r], b);
+                let mut v1 = _mm512_add_ps(acc1[r], b);
+                match e.kind {
+                    1 => {
+                        v0 = _mm512_max_ps(v0, zero);
+                        v1 = _mm512_max_ps(v1, zero);
+                    }
+                    2 => {
+                        v0 = _mm512_max_ps(v0, _mm512_mul_ps(v0, sl));
+                        v1 = _mm512_max_ps(v1, _mm512_mul_ps(v1, sl));
+                    }
+                    _ => {}
+                }
+                let row = e.out.add(r * e.plane);
+                if e.runs.len() == 1 && e.runs[0].0 == 0 && e.runs[0].2 == 32 {
+                    let d = row.add(e.runs[0].1);
+                    _mm512_storeu_ps(d, v0);
+                    _mm512_storeu_ps(d.add(16), v1);
+                    continue;
+                }
+                _mm512_storeu_ps(buf.as_mut_ptr(), v0);
+                _mm512_storeu_ps(buf.as_mut_ptr().add(16), v1);
+                for &(s, idx, len) in e.runs {
+                    std::ptr::copy_nonoverlapping(buf.as_ptr().add(s), row.add(idx), len);
+                }
             }
         }
     }
