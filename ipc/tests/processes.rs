@@ -140,6 +140,7 @@ fn per_id(lines: &[String], tag: &str) -> HashMap<u64, HashMap<String, String>> 
 #[test]
 fn round_trip_with_checksums_camera_echo_sink() {
     let p = prefix("roundtrip");
+    let save = temp_dir("roundtrip-save");
     let sink = Proc::spawn(
         "sink",
         SINK,
@@ -150,6 +151,8 @@ fn round_trip_with_checksums_camera_echo_sink() {
             "29",
             "--timeout-s",
             "60",
+            "--save",
+            save.to_str().unwrap(),
         ],
     );
     sink.wait_line(|l| l == "ready");
@@ -233,6 +236,15 @@ fn round_trip_with_checksums_camera_echo_sink() {
         30
     );
     assert!(num(&ss, "frames") <= num(&es, "received"));
+    // --save wrote one colourised PNG per received disparity, at the frame size.
+    let pngs: Vec<_> = std::fs::read_dir(&save)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(pngs.len() as i64, sink_frames);
+    let img = image::open(&pngs[0]).unwrap();
+    assert_eq!((img.width(), img.height()), (48, 24));
+    let _ = std::fs::remove_dir_all(&save);
 }
 
 #[test]
