@@ -32,6 +32,31 @@ use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFacto
 use gousm_runtime::post::GousmRefine;
 use gousm_runtime::stats::LatencyRecorder;
 
+/// Counts allocations (all threads) to report what the forward pass allocates per frame; the
+/// other stages allocate nothing (runtime/tests/alloc_steady_state.rs).
+struct Counting;
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+static ALLOC_BYTES: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl std::alloc::GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: std::alloc::Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        ALLOC_BYTES.fetch_add(l.size() as u64, Ordering::Relaxed);
+        unsafe { std::alloc::System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: std::alloc::Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        ALLOC_BYTES.fetch_add(n as u64, Ordering::Relaxed);
+        unsafe { std::alloc::System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
 fn env(k: &str, d: &str) -> String {
     std::env::var(k).unwrap_or_else(|_| d.to_string())
 }
@@ -185,9 +210,24 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     let refine = Box::new(GousmRefine::new(w, Default::default(), 10));
     let pipeline = Pipeline::start(cfg, model, refine, source, sink).expect("pipeline");
     let warm = 5;
+    while got.load(Ordering::Acquire) < warm && !pipeline.stopping() {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (a0, b0, f0) = (
+        ALLOCS.load(Ordering::SeqCst),
+        ALLOC_BYTES.load(Ordering::SeqCst),
+        pipeline.counters().published,
+    );
     while got.load(Ordering::Acquire) < warm + frames && !pipeline.stopping() {
         std::thread::sleep(Duration::from_millis(20));
     }
+    let (a1, b1, f1) = (
+        ALLOCS.load(Ordering::SeqCst),
+        ALLOC_BYTES.load(Ordering::SeqCst),
+        pipeline.counters().published,
+    );
+    let nf = (f1 - f0).max(1) as f64;
+    let (allocs_per_frame, mb_per_frame) = ((a1 - a0) as f64 / nf, (b1 - b0) as f64 / nf / 1e6);
     let report = pipeline.stop();
     stop.store(true, Ordering::Release);
     let sent = camera.join().unwrap();
@@ -203,7 +243,9 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     ));
     let md = format!(
         "### {w}x{h}, layout {layout:?} (candle threads {}), {}\n\ncamera {rate:.1} Hz (70 % of the forward rate), {} frames sent\n\n{}\n{}\
-         e2e (capture->consumer) p99 / forward p99 = {ratio:.3} (goal <= 1.05); capture->publish p99 / forward p99 = {:.3}\n",
+         e2e (capture->consumer) p99 / forward p99 = {ratio:.3} (goal <= 1.05); capture->publish p99 / forward p99 = {:.3}\n\
+         allocations per frame in steady state (all from the forward pass's candle tensors): \
+         {allocs_per_frame:.0} ({mb_per_frame:.1} MB)\n",
         layout.candle_threads(),
         choice_name(),
         sent,
@@ -219,6 +261,8 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     j["forward_alone"] = fa.to_json();
     j["capture_to_consumer"] = e2e_consumer.to_json();
     j["e2e_p99_over_forward_p99"] = ratio.into();
+    j["allocations_per_frame"] = allocs_per_frame.into();
+    j["allocated_mb_per_frame"] = mb_per_frame.into();
     format!("{md}\u{1}{j}")
 }
 

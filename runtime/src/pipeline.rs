@@ -260,7 +260,8 @@ pub struct StageStats {
     pub forward: LatencyRecorder,
     /// Forward pass per last stage.
     pub forward_by_stage: Vec<LatencyRecorder>,
-    /// Upsampling + occlusion mask + GOAPP + depth/f16 outputs.
+    /// Upsampling + occlusion mask + GOAPP + depth/f16 outputs (service time, without the wait
+    /// in front of the stage).
     pub post: LatencyRecorder,
     /// The occlusion mask alone, and GOAPP alone (fixed-latency figure).
     pub occlusion: LatencyRecorder,
@@ -659,6 +660,7 @@ impl Pipeline {
                     let mut goapp = LatencyRecorder::new(ring);
                     while let Some(mut slot) = inp.next(&post_park, poll) {
                         let s = &mut *slot;
+                        let start = now_ns();
                         s.upsample();
                         let t0 = now_ns();
                         refine.mask(&s.disparity, &mut s.mask);
@@ -669,7 +671,7 @@ impl Pipeline {
                         s.meta.t_post_done = now_ns();
                         occ.record_ns(t0, t1);
                         goapp.record_ns(t1, t2);
-                        post.record_ns(s.meta.t_forward_done, s.meta.t_post_done);
+                        post.record_ns(start, s.meta.t_post_done);
                         out.push(slot, &free, &shared.counters);
                     }
                     out.close();
