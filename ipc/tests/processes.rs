@@ -340,7 +340,13 @@ fn camera_killed_with_sigkill_and_restarted_is_rejoined() {
             "--print-checksums",
         ],
     );
-    echo.wait_line(|l| l.starts_with("recv id=5 "));
+    // Some frames of camera A arrived (any id >= 5: a given id may have been dropped).
+    echo.wait_line(|l| {
+        l.strip_prefix("recv id=")
+            .and_then(|r| r.split_whitespace().next())
+            .and_then(|id| id.parse::<u64>().ok())
+            .is_some_and(|id| id >= 5)
+    });
     let a_pid = a.child.id() as i32;
     let a_out = a.kill9();
     let b = Proc::spawn(
