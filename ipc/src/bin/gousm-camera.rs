@@ -213,7 +213,7 @@ fn run(a: Args) -> anyhow::Result<()> {
             Some(l) => match pending.take() {
                 Some(p) => Some(p),
                 None => {
-                    if !l.ready() && published > 0 {
+                    if period.is_some() && !l.ready() && published > 0 {
                         late += 1;
                     }
                     match l.next() {
