@@ -20,10 +20,15 @@
 //!   coordinates), band-limited by a footprint computed identically for both views, and lit by
 //!   a Lambertian sun + ambient model (view independent): both views see the same radiance.
 //!   Sky is a function of the ray direction only (points at infinity, disparity 0).
-//! * **Max disparity**: objects whose bounding box comes nearer than `f B / max_disp` are not
-//!   placed (in a drive they disappear when the rig gets that close; with the default rig that
-//!   only happens far outside the view), and ground nearer than that depth is clipped and shows
-//!   as sky (never with the default rig). So every GT disparity is `<= max_disp`.
+//! * **Max disparity**: the world is cut by the near plane `z = f B / max_disp` (shared by both
+//!   rectified cameras): an object reaching nearer is clipped and shows its cut face (normal -z,
+//!   solid texture) at exactly that depth, i.e. disparity `max_disp`, in both views and in the
+//!   occlusion test (the segment to the right camera only counts at depths beyond the plane;
+//!   the clipped solids are still convex, so the mask stays exact). [`render_pair`] places its
+//!   objects beyond `max(near_m, f B / max_disp)`; in a default drive, roadside objects leave
+//!   the view before reaching the plane (no cut face in frames 0..400 of seed 3), so cut faces
+//!   only appear with other rigs or custom scenes. Ground nearer than that depth shows as sky (never with
+//!   the default rig). So every GT disparity is `<= max_disp`.
 //! * **Nuisance** on the right view only: global gain and per-channel tint jitter, vignetting
 //!   `1 - k r^2` (r = 1 at the image corners), additive Gaussian noise (0-255 units).
 //!

@@ -63,15 +63,16 @@ impl<'a> Rig<'a> {
         let mut objs = Vec::with_capacity(scene.objects.len());
         for (index, o) in scene.objects.iter().enumerate() {
             let bb = o.shape.aabb();
-            // Objects (partly) nearer than the max-disparity depth are not placed: they would
-            // produce disparities above max_disp. Objects wholly behind are irrelevant.
-            if bb.min.z < z_clip || !bb.min.is_finite() || !bb.max.is_finite() {
+            // The world is cut at the near plane z = z_clip (max-disparity depth): objects
+            // wholly nearer are dropped, the others clipped (see `trace`).
+            if bb.max.z < z_clip || !bb.min.is_finite() || !bb.max.is_finite() {
                 continue;
             }
             let mut v = (f32::INFINITY, f32::NEG_INFINITY);
             let mut ul = v;
             let mut ur = v;
-            for c in bb.corners() {
+            for mut c in bb.corners() {
+                c.z = c.z.max(z_clip); // the clipped object lies in the clipped box
                 let iz = f / c.z;
                 let pv = cy + c.y * iz;
                 let pl = cx + c.x * iz;
@@ -84,7 +85,7 @@ impl<'a> Rig<'a> {
                 shape: o.shape.clone(),
                 anchor: o.shape.anchor(),
                 index,
-                zmin: bb.min.z,
+                zmin: bb.min.z.max(z_clip),
                 v,
                 ul,
                 ur,
@@ -144,16 +145,23 @@ impl<'a> Rig<'a> {
             if u < r.0 - 0.5 || u > r.1 + 0.5 {
                 continue;
             }
-            if let Some(iv) = ob.shape.intersect(o, d)
-                && iv.t_in > 0.0
-                && iv.t_in <= iv.t_out
-                && best.as_ref().is_none_or(|h| iv.t_in < h.t)
-            {
-                best = Some(Hit {
-                    t: iv.t_in,
-                    id: ci,
-                    normal: iv.normal,
-                });
+            let Some(iv) = ob.shape.intersect(o, d) else {
+                continue;
+            };
+            if iv.t_in > iv.t_out {
+                continue;
+            }
+            // Both cameras sit at z = 0 and the rays have d.z = 1, so t is the depth. A solid
+            // cut by the near plane shows its cut face (normal -z) at exactly z_clip.
+            let (t, normal) = if iv.t_in >= self.z_clip {
+                (iv.t_in, iv.normal)
+            } else if iv.t_out >= self.z_clip && iv.t_out > iv.t_in {
+                (self.z_clip, Vec3::NEG_Z)
+            } else {
+                continue;
+            };
+            if best.as_ref().is_none_or(|h| t < h.t) {
+                best = Some(Hit { t, id: ci, normal });
             }
         }
         best
@@ -204,6 +212,9 @@ impl<'a> Rig<'a> {
         if hit.normal.dot(seg) <= 0.0 {
             return 1;
         }
+        // Only the part of the segment at depths >= z_clip is in the (clipped) world: the
+        // segment runs from depth Z (s = 0) to 0 (s = 1).
+        let s_max = 1.0 - self.z_clip / p.z;
         // The ground cannot hide anything: both the point and the right camera are on or above it.
         for &ci in cands {
             if ci == hit.id {
@@ -219,7 +230,7 @@ impl<'a> Rig<'a> {
             if let Some(iv) = ob.shape.intersect(p, seg)
                 && iv.t_in <= iv.t_out
                 && iv.t_out > 1e-5
-                && iv.t_in < 1.0 - 1e-5
+                && iv.t_in < s_max - 1e-5
             {
                 return 1;
             }

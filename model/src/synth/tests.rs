@@ -216,8 +216,12 @@ fn occlusion_mask_agrees_with_right_ray_depth_test() {
     let cfg = small();
     let mut checked = 0usize;
     let mut disagree = 0usize;
-    for seed in 0..10 {
-        let scene = scene_for_seed(&cfg, seed);
+    let drive = Drive::new(cfg.clone(), 3);
+    let scenes = (0..10)
+        .map(|seed| scene_for_seed(&cfg, seed))
+        .chain([5, 50, 500, 5000].map(|i| drive.scene(i)));
+    for (seed, scene) in scenes.enumerate() {
+        let seed = seed as u64;
         let s = render_scene(&cfg, &scene, seed);
         let rig = Rig::new(&cfg, &scene);
         for v in 0..cfg.height {
@@ -238,7 +242,8 @@ fn occlusion_mask_agrees_with_right_ray_depth_test() {
         }
     }
     assert!(checked > 50000);
-    // Measured: 0 of 83k. Only pixels whose ray grazes a silhouette within f32 rounding may differ.
+    // Measured: 0 of 112k (10 pairs, 4 drive frames). Only pixels whose ray grazes a
+    // silhouette within f32 rounding may differ.
     assert!(disagree * 10000 <= checked, "{disagree} of {checked}");
 }
 
@@ -336,4 +341,47 @@ fn config_validation_and_serde() {
     let partial: SynthConfig = serde_json::from_str(r#"{"width": 320}"#).unwrap();
     assert_eq!(partial.width, 320);
     assert_eq!(partial.height, SynthConfig::default().height);
+}
+
+/// A box reaching nearer than the max-disparity depth is cut there: its cut face has exactly
+/// d = max_disp, and the mask still agrees with the right-ray reference everywhere.
+#[test]
+fn objects_nearer_than_max_disp_are_clipped_at_the_near_plane() {
+    let cfg = small();
+    let z_clip = cfg.min_depth_m();
+    let mut scene = scene_for_seed(&cfg, 2);
+    scene.objects.push(Object {
+        shape: Shape::aligned_box(
+            Vec3::new(-0.9, -0.3, -1.0),
+            Vec3::new(-0.2, 0.8, z_clip + 1.5),
+        ),
+        material: flat([0.3, 0.6, 0.9]),
+    });
+    let s = render_scene(&cfg, &scene, 0);
+    let rig = Rig::new(&cfg, &scene);
+    let (cx, cy, f) = (
+        (cfg.width as f32 - 1.0) / 2.0,
+        (cfg.height as f32 - 1.0) / 2.0,
+        cfg.focal_px,
+    );
+    let mut cut = 0;
+    for v in 0..cfg.height {
+        for u in 0..cfg.width {
+            let d = s.disparity.get(u, v);
+            assert!(d <= cfg.max_disp * (1.0 + 1e-6), "{d}");
+            let (x, y) = ((u as f32 - cx) / f * z_clip, (v as f32 - cy) / f * z_clip);
+            if x > -0.9 + 1e-3 && x < -0.2 - 1e-3 && y > -0.3 + 1e-3 && y < 0.8 - 1e-3 {
+                assert!((d - cfg.max_disp).abs() < 1e-3, "({u},{v}) {d}");
+                cut += 1;
+            }
+            if d > 0.0 && (u as f32) >= d {
+                assert_eq!(
+                    s.occlusion.get(u, v),
+                    occlusion_by_right_ray(&rig, u, v, d),
+                    "({u},{v})"
+                );
+            }
+        }
+    }
+    assert!(cut > 100, "{cut}");
 }
