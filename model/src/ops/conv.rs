@@ -181,9 +181,6 @@ impl ConvGeom {
         }
         Ok(())
     }
-    fn stride_one(&self) -> bool {
-        self.stride == [1, 1, 1]
-    }
 }
 
 /// im2col of one batch item: `cols[k][n]`, k = (c, t0, t1, t2), n = (z, y, x) of the output.
@@ -321,75 +318,99 @@ fn forward_fast(
     let [od, oh, ow] = g.out_dims();
     let kd = g.kdim();
     let taps = g.taps();
-    if g.stride_one() {
-        // Zero-padded copy of the input; output over the padded grid, then compacted.
-        let [id, ih, iw] = g.dims;
-        let (pd, ph, pw) = (id + 2 * g.pad[0], ih + 2 * g.pad[1], iw + 2 * g.pad[2]);
-        let plane = pd * ph * pw;
-        let nflat = (od - 1) * ph * pw + (oh - 1) * pw + ow;
-        let npad = nflat.div_ceil(NR) * NR;
-        let mut off = Vec::with_capacity(kd);
-        for c in 0..g.c {
-            for t in 0..taps {
-                let (t0, t1, t2) = (t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]);
-                off.push(c * plane + t0 * g.dil[0] * ph * pw + t1 * g.dil[1] * pw + t2 * g.dil[2]);
-            }
+    // Implicit im2col for any stride: the zero-padded input is split into stride phases per axis
+    // (space-to-depth), `buf[c][phase z][phase y][phase x][Z][Y][X] = padded[c][Z*sz+pz][Y*sy+py][X*sx+px]`,
+    // so that every tap reads a contiguous run: tap offset q = t * dil on an axis lands in phase
+    // q % s at shift q / s. For stride 1 this is just the padded input. Output flat column
+    // n = (z * PLy + y) * PLx + x; columns with y >= oh or x >= ow are computed and discarded.
+    let s = g.stride;
+    let lp: [usize; 3] = std::array::from_fn(|i| g.dims[i] + 2 * g.pad[i]);
+    let pl: [usize; 3] = std::array::from_fn(|i| lp[i].div_ceil(s[i]));
+    let phases = s[0] * s[1] * s[2];
+    let pvol = pl[0] * pl[1] * pl[2];
+    let cstride = phases * pvol;
+    let mut off = Vec::with_capacity(kd);
+    for c in 0..g.c {
+        for t in 0..taps {
+            let tt = [t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]];
+            let q: [usize; 3] = std::array::from_fn(|i| tt[i] * g.dil[i]);
+            let phase = ((q[0] % s[0]) * s[1] + q[1] % s[1]) * s[2] + q[2] % s[2];
+            let shift = ((q[0] / s[0]) * pl[1] + q[1] / s[1]) * pl[2] + q[2] / s[2];
+            off.push(c * cstride + phase * pvol + shift);
         }
-        let max_off = off.iter().copied().max().unwrap_or(0);
-        let len = (g.c * plane).max(max_off + npad);
-        if buf.len() < len {
-            buf.resize(len, 0.0);
-        }
-        // Zero only the borders (and the slack), copy the interior: one pass over the buffer.
-        buf[g.c * plane..len].fill(0.0);
-        buf[..g.c * plane]
-            .par_chunks_mut(ph * pw)
-            .enumerate()
-            .for_each(|(czp, slab)| {
-                let (c, zp) = (czp / pd, czp % pd);
-                if zp < g.pad[0] || zp >= id + g.pad[0] {
-                    slab.fill(0.0);
-                    return;
-                }
-                let z = zp - g.pad[0];
-                slab[..g.pad[1] * pw].fill(0.0);
-                slab[(ih + g.pad[1]) * pw..].fill(0.0);
-                for y in 0..ih {
-                    let row = &mut slab[(y + g.pad[1]) * pw..(y + g.pad[1] + 1) * pw];
-                    row[..g.pad[2]].fill(0.0);
-                    row[g.pad[2]..g.pad[2] + iw]
-                        .copy_from_slice(&x[((c * id + z) * ih + y) * iw..][..iw]);
-                    row[g.pad[2] + iw..].fill(0.0);
-                }
-            });
-        let map = gemm::OutMap {
-            plane: od * oh * ow,
-            pw,
-            ph,
-            ow,
-            oh,
-            nflat,
-        };
-        gemm::offset_conv_f32(w, g.co, kd, buf, &off, npad, bias, act, map, out)
-    } else {
-        let n = od * oh * ow;
-        let npad = n.div_ceil(NR) * NR;
-        // im2col overwrites the first kd*n values; the slack only feeds discarded columns.
-        if buf.len() < kd * n + NR {
-            buf.resize(kd * n + NR, 0.0);
-        }
-        im2col(x, g, buf);
-        let off: Vec<usize> = (0..kd).map(|k| k * n).collect();
-        let map = gemm::OutMap {
-            plane: n,
-            pw: n,
-            ph: 1,
-            ow: n,
-            oh: 1,
-            nflat: n,
-        };
-        gemm::offset_conv_f32(w, g.co, kd, buf, &off, npad, bias, act, map, out)
     }
+    let nflat = ((od - 1) * pl[1] + (oh - 1)) * pl[2] + ow;
+    let npad = nflat.div_ceil(NR) * NR;
+    let max_off = off.iter().copied().max().unwrap_or(0);
+    let total = g.c * cstride;
+    let len = total.max(max_off + npad);
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
+    buf[total..len].fill(0.0);
+    let [id, ih, iw] = g.dims;
+    let row_len = pl[2];
+    // One task per (c, phase, Z) slab of PLy x PLx values.
+    buf[..total]
+        .par_chunks_mut(pl[1] * pl[2])
+        .enumerate()
+        .for_each(|(slab_i, slab)| {
+            let zz = slab_i % pl[0];
+            let phase = (slab_i / pl[0]) % phases;
+            let c = slab_i / (pl[0] * phases);
+            let (pz, py, px) = (phase / (s[1] * s[2]), (phase / s[2]) % s[1], phase % s[2]);
+            let iz = (zz * s[0] + pz) as isize - g.pad[0] as isize;
+            if iz < 0 || iz >= id as isize {
+                slab.fill(0.0);
+                return;
+            }
+            let plane = &x[(c * id + iz as usize) * ih * iw..][..ih * iw];
+            for (yy, row) in slab.chunks_mut(row_len).enumerate() {
+                let iy = (yy * s[1] + py) as isize - g.pad[1] as isize;
+                if iy < 0 || iy >= ih as isize {
+                    row.fill(0.0);
+                    continue;
+                }
+                let src = &plane[iy as usize * iw..][..iw];
+                // X with 0 <= X*sx + px - pad < iw.
+                let x0 = px as isize - g.pad[2] as isize;
+                let sx = s[2] as isize;
+                let lo = if x0 >= 0 {
+                    0
+                } else {
+                    ((-x0 + sx - 1) / sx) as usize
+                }
+                .min(row_len);
+                let hi = if x0 >= iw as isize {
+                    0
+                } else {
+                    ((iw as isize - 1 - x0) / sx + 1) as usize
+                }
+                .clamp(lo, row_len);
+                row[..lo].fill(0.0);
+                row[hi..].fill(0.0);
+                if hi > lo {
+                    let first = (x0 + lo as isize * sx) as usize;
+                    if sx == 1 {
+                        row[lo..hi].copy_from_slice(&src[first..first + hi - lo]);
+                    } else {
+                        let su = s[2];
+                        for (k, v) in row[lo..hi].iter_mut().enumerate() {
+                            *v = src[first + k * su];
+                        }
+                    }
+                }
+            }
+        });
+    let map = gemm::OutMap {
+        plane: od * oh * ow,
+        pw: pl[2],
+        ph: pl[1],
+        ow,
+        oh,
+        nflat,
+    };
+    gemm::offset_conv_f32(w, g.co, kd, buf, &off, npad, bias, act, map, out)
 }
 
 thread_local! {

@@ -24,7 +24,7 @@ impl Add {
             .for_each(|(o, (x, y))| {
                 for ((o, x), y) in o.iter_mut().zip(x).zip(y) {
                     let v = *x + *y;
-                    *o = if relu && !(v > T::ZERO) { T::ZERO } else { v };
+                    *o = if relu && v <= T::ZERO { T::ZERO } else { v };
                 }
             });
         out
@@ -83,7 +83,7 @@ impl CustomOp2 for Add {
 fn mask<T: Float>(y: &Tensor, g: &Tensor) -> Result<Tensor> {
     let (yv, mut gv) = (to_vec::<T>(y)?, to_vec::<T>(g)?);
     gv.par_iter_mut().zip(yv.par_iter()).for_each(|(g, y)| {
-        if !(*y > T::ZERO) {
+        if *y <= T::ZERO {
             *g = T::ZERO
         }
     });
