@@ -7,9 +7,9 @@ use anyhow::{Context, bail};
 use gousm_model::io;
 use gousm_model::synth::{self, Drive, StereoSample, SynthConfig};
 
-const LONG_ABOUT: &str = "\
-Render synthetic driving-like stereo pairs (ray cast: road, poles, vehicles, buildings, slanted \
-planes, spheres, sky) with exact left ground truth.
+const AFTER_HELP: &str = "\
+The world: a ray-cast street (road, poles, vehicles, buildings, slanted planes, spheres, sky) \
+with exact left ground truth.
 
 Writes, for pair NNNNNN = 000000, 000001, ...:
   DIR/left/NNNNNN.png   left RGB
@@ -19,14 +19,21 @@ Writes, for pair NNNNNN = 000000, 000001, ...:
   DIR/calib.json        focal_px, baseline_m, image size, seed and the full rig config
 
 Rig: rectified, right camera at +baseline on x, principal point at the image centre. Pair i \
-is the independent scene of seed S+i; with --drive, frame S... of one drive instead.
+is the independent scene of seed S+i; with --drive, file i is frame --first + i of the drive \
+of seed S (the rig moving --speed metres per frame).
 
 With --table1, nothing is written: prints the paper's Table 1 (occluded share of the area and \
 L1 reconstruction error of the right image warped with the GT disparity, occluded vs \
-non-occluded) over --count pairs as a Markdown table.";
+non-occluded) over --count pairs as a Markdown table.
+
+Examples:
+  gousm synth --out data/synth --count 200
+  gousm synth --out data/drive --count 100 --drive --width 1242 --height 375
+  gousm synth --table1 --count 200 [--clean]";
 
 #[derive(clap::Args, Debug)]
-#[command(long_about = LONG_ABOUT)]
+// `after_help`, not `long_about`: the subcommand's doc line in main.rs replaces the about texts.
+#[command(after_help = AFTER_HELP)]
 pub struct Args {
     /// Output folder (created if missing).
     #[arg(long, value_name = "DIR", required_unless_present = "table1")]
@@ -50,7 +57,8 @@ pub struct Args {
     /// Baseline in metres [default: 0.54].
     #[arg(long, allow_negative_numbers = true, value_name = "M")]
     pub baseline: Option<f32>,
-    /// Largest disparity in pixels: nothing nearer than focal*baseline/max-disp is placed [default: 128 at width 640, scaled with --width].
+    /// Largest disparity in pixels: the world is cut at depth focal*baseline/max-disp [default:
+    /// 128 at width 640, scaled with --width].
     #[arg(long, allow_negative_numbers = true, value_name = "PX")]
     pub max_disp: Option<f32>,
     /// Colour supersampling per axis, 1-8 (ground truth always from the pixel centre) [default: 1].
