@@ -7,6 +7,7 @@
 
 use glam::{Vec2, Vec3};
 use half::f16;
+use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
 use crate::deadline::MAX_STAGES;
 
@@ -134,11 +135,16 @@ impl FrameSlot {
 
     /// Bilinear upsampling of `stage_disp` (stage size in `meta`) into `disparity`.
     /// Values stay as they are: the network gives every stage in full-resolution pixels.
+    /// A full-resolution stage costs nothing: the two buffers (same length) swap owners.
     pub fn upsample(&mut self) {
         let (sw, sh) = (
             self.meta.stage_width as usize,
             self.meta.stage_height as usize,
         );
+        if sw == self.format.width && sh == self.format.height {
+            std::mem::swap(&mut self.stage_disp, &mut self.disparity.data);
+            return;
+        }
         upsample_bilinear(
             &self.stage_disp[..sw * sh],
             sw,
@@ -151,6 +157,19 @@ impl FrameSlot {
 
     /// Depth (m) and f16 disparity from `disparity` with this frame's focal length and baseline.
     pub fn finish_outputs(&mut self) {
+        let rig = self.meta.rig(self.format.width, self.format.height);
+        // f16 in bulk (F16C / NEON when the CPU has it, detected at run time).
+        self.disparity_f16
+            .as_mut_slice()
+            .reinterpret_cast_mut::<f16>()
+            .convert_from_f32_slice(&self.disparity.data);
+        for (d, z) in self.disparity.data.iter().zip(self.depth.iter_mut()) {
+            *z = rig.depth(*d);
+        }
+    }
+
+    /// The scalar form of [`FrameSlot::finish_outputs`] (reference for its test).
+    pub fn finish_outputs_scalar(&mut self) {
         let rig = self.meta.rig(self.format.width, self.format.height);
         for ((d, z), h) in self
             .disparity
@@ -281,5 +300,20 @@ mod tests {
         s.finish_outputs();
         assert_eq!(s.depth, vec![5.0, 0.0]);
         assert_eq!(f16::from_bits(s.disparity_f16[0]).to_f32(), 10.0);
+        // bulk f16 conversion equals the scalar one, rounding included
+        let mut s = FrameSlot::new(FrameFormat {
+            width: 64,
+            height: 3,
+        });
+        s.meta.focal_px = 700.0;
+        s.meta.baseline_m = 0.5;
+        for (i, d) in s.disparity.data.iter_mut().enumerate() {
+            *d = i as f32 * 0.731 - 3.0;
+        }
+        s.finish_outputs();
+        let (f, z) = (s.disparity_f16.clone(), s.depth.clone());
+        s.finish_outputs_scalar();
+        assert_eq!(f, s.disparity_f16);
+        assert_eq!(z, s.depth);
     }
 }
