@@ -2,6 +2,36 @@
 //!
 //! Threads inherit the affinity of the thread that creates them, so pinning the forward thread
 //! before its first candle call also places candle's worker pool (created lazily on first use).
+//!
+//! # The 2-core configuration
+//! Five stage threads: receive, preprocess, forward, post (occlusion mask + GOAPP), publish. Only
+//! the forward is heavy (about 95 % of a frame's CPU time in the bench below); the other four sleep on their queues
+//! and wake for a few milliseconds per frame. So the forward gets both cores (candle and the net's
+//! rayon ops with 2 threads), and the light stages run wherever the scheduler finds room: the
+//! [`CoreLayout::Shared`] default. The alternatives, kept as `gousm run --layout`:
+//! [`CoreLayout::LightOnCore1`] pins the light stages to the second core, and
+//! [`CoreLayout::Split`] gives the forward one core and one thread.
+//!
+//! Measured with `cargo bench -p gousm-benches --bench runtime` (GOUSM_BENCH_FRAMES=100, edge
+//! preset, random weights, camera at 70 % of the forward rate, over iceoryx2), 2 cores, 2026-12-13
+//! 23:36 UTC, on the team's shared machine under a load average of about 10 (the runtime got
+//! 0.3-0.45 cores on average: absolute times are 3-5x what an idle machine gives, and p99s are
+//! dominated by other processes):
+//!
+//! | size | layout | forward p50 / p99 ms | capture->consumer p50 / p99 ms | e2e p99 / forward p99 |
+//! |---|---|---|---|---|
+//! | 1248x384 | Shared | 202 / 338 | 218 / 364 | 1.078 |
+//! | 1248x384 | LightOnCore1 | 257 / 553 | 284 / 634 | 1.146 |
+//! | 1248x384 | Split | 254 / 389 | 276 / 408 | 1.051 |
+//! | 640x192 | Shared | 36 / 120 | 39 / 123 | 1.023 |
+//! | 640x192 | LightOnCore1 | 47 / 121 | 53 / 127 | 1.048 |
+//! | 640x192 | Split | 32 / 39 | 35 / 82 | 2.090 |
+//!
+//! Shared has the lowest forward p50 at the full KITTI-like size and the lowest end-to-end p50 at
+//! both sizes but one; pinning the light stages to one core (LightOnCore1) was worse at both sizes
+//! (they then queue behind a candle worker on that core). Split's single-thread forward was as fast
+//! as two threads here only because the machine had no second core to give. Shared stays the
+//! default; the measurement should be repeated on an idle 2-core machine.
 
 use serde::{Deserialize, Serialize};
 
