@@ -21,6 +21,16 @@ fn peak_rss_mib() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// CPU time of the whole process (all threads), seconds, from /proc/self/stat (10 ms ticks).
+fn cpu_s() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = s.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
+
 fn pct(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     let i = ((v.len() as f64 - 1.0) * p).round() as usize;
@@ -37,20 +47,25 @@ fn child(preset: &str, w: usize, h: usize, iters: usize) {
     let l = Tensor::rand(0f32, 1.0, (1, 3, h, w), &dev).unwrap();
     let r = Tensor::rand(0f32, 1.0, (1, 3, h, w), &dev).unwrap();
     let mut line = Vec::new();
+    let mut cpu_full = 0.0;
     for s in 0..4 {
         model.forward(&l, &r, s, false).unwrap(); // warm-up
         let mut t = Vec::with_capacity(iters);
+        let c0 = cpu_s();
         for _ in 0..iters {
             let t0 = Instant::now();
             let out = model.forward(&l, &r, s, false).unwrap();
             std::hint::black_box(&out);
             t.push(t0.elapsed().as_secs_f64() * 1e3);
         }
+        if s == 3 {
+            cpu_full = (cpu_s() - c0) * 1e3 / iters as f64;
+        }
         line.push(format!("{:.1}/{:.1}", pct(&mut t, 0.5), pct(&mut t, 0.99)));
     }
     let m = net::macs(&cfg, h, w);
     println!(
-        "| {preset} | {w}x{h} | {} | {} | {:.2} | {:.0} |",
+        "| {preset} | {w}x{h} | {} | {} | {cpu_full:.0} | {:.2} | {:.0} |",
         std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
         line.join(" | "),
         m.total() as f64 / 1e9,
@@ -77,9 +92,9 @@ fn main() {
         .find_map(|a| a.strip_prefix("only=").map(String::from));
     let exe = std::env::current_exe().expect("exe");
     println!(
-        "| preset | input | threads | p50/p99 ms through stage 0 (1/8) | stage 1 (1/4) | stage 2 (1/2) | stage 3 (full) | GMAC | peak RSS MiB |"
+        "| preset | input | threads | p50/p99 ms through stage 0 (1/8) | stage 1 (1/4) | stage 2 (1/2) | stage 3 (full) | CPU ms per full forward (all threads) | GMAC | peak RSS MiB |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let presets: Vec<String> = match &only {
         Some(p) => vec![p.clone()],
         None => vec!["edge".into(), "paper".into()],

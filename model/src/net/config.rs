@@ -69,19 +69,19 @@ impl GousmConfig {
             res_blocks: 2,
             feat_out: 16,
             groups: 4,
-            agg_channels: vec![8, 8],
+            agg_channels: vec![8],
             refine: [
-                RefineCfg {
-                    channels: 16,
-                    dilations: vec![1, 2, 4, 8, 1, 1],
-                },
                 RefineCfg {
                     channels: 8,
                     dilations: vec![1, 2, 4, 1],
                 },
                 RefineCfg {
-                    channels: 4,
+                    channels: 8,
                     dilations: vec![1, 2],
+                },
+                RefineCfg {
+                    channels: 4,
+                    dilations: vec![1],
                 },
             ],
             leaky_slope: 0.2,

@@ -44,10 +44,21 @@
 //! - **Padding**: inputs are border-replicated to a multiple of 8 and every output cropped back.
 //!
 //! # The `edge` preset (runtime default)
-//! Same architecture, lighter: cost volume at 1/8 with `max_disp / 8 = 24` levels, features
-//! 8/16/16 channels with 2 residual blocks, 16 output features in 4 groups, two 3D layers of 8
-//! channels, refinement widths 16 / 8 / 4 with 6 / 4 / 2 atrous blocks. [`macs`] gives its cost;
-//! the benchmark table is in `benches/benches/forward.rs`' header.
+//! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms
+//! at 640x192, f32, 2 cores):
+//! - cost volume at 1/8 with `max_disp / 8 = 24` levels (as `paper`): the 3D part is what scales
+//!   with levels x pixels, so it stays at 1/8 with few channels;
+//! - features 8 / 16 / 16 channels (5x5 stride-2 convs), 2 residual blocks (paper 6), conv4 16;
+//! - 4 correlation groups (4 channels each), one 3D layer of 8 channels before the 1-channel one
+//!   (paper: four of 32);
+//! - refinement widths 8 / 8 / 4 with 4 / 2 / 1 atrous blocks (dilations 1,2,4,1 / 1,2 / 1;
+//!   paper 32 wide with 1,2,4,8,1,1 at every scale): the full-resolution stage is most of the
+//!   paper's cost (27 of 61 GMAC), so it is the thinnest.
+//!
+//! Cost from [`macs`] at 1248x384 (batch 1): `edge` 1.32 GMAC (features, both views, 0.60;
+//! 3D aggregation 0.19; refinement 0.11 / 0.25 / 0.16), `paper` 61.4 GMAC (4.29; 20.0;
+//! 1.98 / 7.90 / 27.2). At 640x192: `edge` 0.34 GMAC. Measured latencies: the table printed by
+//! `cargo bench -p gousm-benches --bench forward`.
 //!
 //! # Weights
 //! [`build`] (deterministic init), [`save`] (safetensors + `W.json` config beside it),
