@@ -7,6 +7,7 @@
 //!   with the mean of the `N` pixels to its right;
 //! - every other occluded pixel is filled left to right with the mean of the `N` pixels to its left,
 //!   the background side of an occlusion (the occluder is always to the right, Eq 7).
+//!
 //! Filled values feed the next ones in both directions, as in the paper.
 //!
 //! # How the garbled pseudo-code is read
