@@ -180,3 +180,32 @@ fn watchdog_reports_no_camera() {
     assert!(e.contains("no camera"), "{e}");
     assert_eq!(r.counters.received, 0);
 }
+
+#[test]
+fn budget_stops_the_forward_at_a_stage_that_fits() {
+    // Stage 3 costs at least 50 ms (busy work), stages 0-2 almost nothing; with a 20 ms budget
+    // the policy can never pick stage 3, whatever the machine's speed.
+    let n = 15;
+    let sink = RecordingSink::new(100, (0, 0));
+    let log = sink.log.clone();
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 200.0, Some(n))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let mut c = cfg();
+    c.budget = Some(Duration::from_millis(20));
+    let model = StubModel {
+        spin_us: [0, 0, 0, 50_000],
+        min_size: 0,
+    };
+    let p = Pipeline::start(c, Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
+    wait_for(&p, n);
+    let r = p.stop();
+    assert!(r.error.is_none(), "{:?}", r.error);
+    assert!(r.calib_us[3] >= 50_000.0, "{:?}", r.calib_us);
+    let c = r.counters;
+    assert_eq!(c.accounted(), c.received, "{c:?}");
+    assert_eq!(c.per_stage[3], 0, "{c:?}");
+    for p in log.lock().unwrap().iter() {
+        assert!(p.stage < 3, "frame {} ran stage {}", p.frame_id, p.stage);
+    }
+}

@@ -48,7 +48,7 @@ fn no_camera_is_reported() {
 
 #[test]
 fn bad_values_are_named() {
-    let (code, err) = gousm(&["run", "--stub-model", "--budget-ms", "-3"]);
+    let (code, err) = gousm(&["run", "--stub-model", "--budget-ms", "0"]);
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("--budget-ms"), "{err}");
     let (code, err) = gousm(&["run", "--stub-model", "--max-stage", "7"]);

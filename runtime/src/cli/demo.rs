@@ -414,7 +414,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("gousm demo: the demo's own consumer failed: {e:#}");
     }
     if let Some(f) = failure {
-        bail!("{f}");
+        // The runtime's last status lines usually say why (e.g. every frame dropped because not
+        // even the coarsest stage fits --budget-ms).
+        let tail = std::fs::read_to_string(out.join("run.log"))
+            .map(|l| {
+                let v: Vec<&str> = l.lines().collect();
+                v[v.len().saturating_sub(3)..].join(" | ")
+            })
+            .unwrap_or_default();
+        bail!("{f}; gousm run's last words: {tail}");
     }
     if run_status.is_some_and(|s| !s.success()) && !signals::requested() {
         eprintln!(
