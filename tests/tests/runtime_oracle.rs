@@ -1,0 +1,136 @@
+//! The runtime's post stage against the library, on a synthetic scene with exact ground truth.
+//!
+//! An oracle model (it "predicts" the ground-truth disparity) feeds the real pipeline; what the
+//! pipeline publishes must equal, bit for bit, the occlusion mask (Eq 7-8) of the ground truth,
+//! GOAPP (Alg 2) applied to it, and depth = focal * baseline / d, computed directly with the
+//! model crate. This checks the stage wiring (buffers, order of mask and fill, no mixing of
+//! frames), not the algorithms themselves (their own tests do that).
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use gousm_model::goapp::Goapp;
+use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
+use gousm_model::synth::{SynthConfig, render_pair};
+use gousm_model::{DisparityMap, Mask};
+use gousm_runtime::frame::{FrameFormat, FrameSlot};
+use gousm_runtime::inproc::PacedSource;
+use gousm_runtime::model::DepthModel;
+use gousm_runtime::pipeline::{FrameSink, Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::post::GousmRefine;
+
+struct Oracle(DisparityMap);
+
+impl DepthModel for Oracle {
+    fn num_stages(&self) -> usize {
+        4
+    }
+    fn check_size(&self, _w: usize, _h: usize) -> gousm_runtime::Result<()> {
+        Ok(())
+    }
+    fn forward(
+        &mut self,
+        _l: &[f32],
+        _r: &[f32],
+        w: usize,
+        h: usize,
+        _stage: usize,
+        out: &mut [f32],
+    ) -> gousm_runtime::Result<(usize, usize)> {
+        out[..w * h].copy_from_slice(&self.0.data);
+        Ok((w, h))
+    }
+    fn describe(&self) -> String {
+        "oracle".into()
+    }
+}
+
+type Seen = Arc<Mutex<Vec<(u64, Vec<f32>, Vec<u8>, Vec<f32>)>>>;
+
+struct Keep(Seen);
+
+impl FrameSink for Keep {
+    fn publish(&mut self, s: &FrameSlot) -> gousm_runtime::Result<()> {
+        let mut v = self.0.lock().unwrap();
+        if v.len() < 3 {
+            v.push((
+                s.meta.frame_id,
+                s.disparity.data.clone(),
+                s.mask.data.clone(),
+                s.depth.clone(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn published_outputs_equal_the_library_on_ground_truth() {
+    let cfg = SynthConfig {
+        width: 160,
+        height: 64,
+        ..Default::default()
+    };
+    let sample = render_pair(&cfg, 11);
+    let f = FrameFormat {
+        width: cfg.width,
+        height: cfg.height,
+    };
+    let gt = sample.disparity.clone();
+
+    // the reference, straight from the model crate
+    let mut mask_ref = Mask::new(f.width, f.height);
+    occlusion_mask(&gt, &OcclusionParams::default(), &mut mask_ref);
+    assert!(
+        mask_ref.data.iter().any(|&m| m == 1),
+        "the scene should have occlusions"
+    );
+    let mut disp_ref = gt.clone();
+    assert!(Goapp::new(f.width, 10).apply(&mut disp_ref, &mask_ref));
+    let fb = sample.focal_px * sample.baseline_m;
+
+    let seen: Seen = Arc::new(Mutex::new(Vec::new()));
+    let keep = Keep(seen.clone());
+    let (l, r) = (
+        sample.left.clone().into_raw(),
+        sample.right.clone().into_raw(),
+    );
+    let (focal, baseline) = (sample.focal_px, sample.baseline_m);
+    let source: SourceFactory = Box::new(move || {
+        let mut s = PacedSource::with_images(f, l, r, 0.0, Some(5));
+        s.focal_px = focal;
+        s.baseline_m = baseline;
+        Ok(Box::new(s) as _)
+    });
+    let sink: SinkFactory = Box::new(move || Ok(Box::new(keep) as _));
+    let mut pc = PipelineConfig::new(f);
+    pc.poll = Duration::from_millis(5);
+    pc.stats_ring = 256;
+    pc.calib_reps = 1;
+    let p = Pipeline::start(
+        pc,
+        Box::new(Oracle(gt)),
+        Box::new(GousmRefine::new(f.width, OcclusionParams::default(), 10)),
+        source,
+        sink,
+    )
+    .unwrap();
+    for _ in 0..10_000 {
+        if p.counters().accounted() >= 5 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let rep = p.stop();
+    assert!(rep.error.is_none(), "{:?}", rep.error);
+    let seen = seen.lock().unwrap();
+    assert!(!seen.is_empty());
+    for (id, disp, mask, depth) in seen.iter() {
+        assert_eq!(mask, &mask_ref.data, "frame {id}: mask");
+        assert_eq!(disp, &disp_ref.data, "frame {id}: GOAPP-filled disparity");
+        for (&z, &d) in depth.iter().zip(&disp_ref.data) {
+            let want = if d > 0.0 { fb / d } else { 0.0 };
+            assert_eq!(z, want, "frame {id}: depth");
+        }
+    }
+}
