@@ -82,7 +82,7 @@ fn published_outputs_equal_the_library_on_ground_truth() {
     let mut mask_ref = Mask::new(f.width, f.height);
     occlusion_mask(&gt, &OcclusionParams::default(), &mut mask_ref);
     assert!(
-        mask_ref.data.iter().any(|&m| m == 1),
+        mask_ref.data.contains(&1),
         "the scene should have occlusions"
     );
     let mut disp_ref = gt.clone();
