@@ -511,10 +511,76 @@ impl ConvOp {
         for b in 0..g.b {
             let gb = &gv[b * g.co * n..(b + 1) * g.co * n];
             im2col(&xv[b * nin..(b + 1) * nin], g, &mut cols);
-            // dW (co x kd) += g (co x n) · colsᵀ (n x kd)
-            gemm::matmul(g.co, kd, n, gb, n, 1, &cols, 1, n, &mut dw, b > 0);
-            // dcols (kd x n) = Wᵀ (kd x co) · g (co x n)
-            gemm::matmul(kd, n, g.co, &wv, 1, kd, gb, n, 1, &mut dcols, false);
+            // dW (co x kd) += g (co x n) · colsᵀ (n x kd): a long reduction over n, split over
+            // the threads by ranges of n (gemm parallelises over the tiny co x kd output only).
+            let parts = gemm::threads().min(n.div_ceil(4096)).max(1);
+            let step = n.div_ceil(parts);
+            let partial: Vec<Vec<T>> = (0..parts)
+                .into_par_iter()
+                .map(|p| {
+                    let (lo, hi) = (p * step, ((p + 1) * step).min(n));
+                    let mut d = vec![T::ZERO; g.co * kd];
+                    if hi > lo {
+                        gemm::matmul_serial(
+                            g.co,
+                            kd,
+                            hi - lo,
+                            &gb[lo..],
+                            n,
+                            1,
+                            &cols[lo..],
+                            1,
+                            n,
+                            &mut d,
+                        );
+                    }
+                    d
+                })
+                .collect();
+            for d in partial {
+                for (a, v) in dw.iter_mut().zip(d) {
+                    *a += v;
+                }
+            }
+            // dcols (kd x n) = Wᵀ (kd x co) · g (co x n): the AVX-512 kernel when it can run.
+            let fast = match (as_f32(&wv), as_f32(gb), as_f32_mut(&mut dcols)) {
+                (Some(wf), Some(gf), Some(df)) => {
+                    let mut wt = vec![0f32; kd * g.co];
+                    for o in 0..g.co {
+                        for k in 0..kd {
+                            wt[k * g.co + o] = wf[o * kd + k];
+                        }
+                    }
+                    let npad = n.div_ceil(NR) * NR;
+                    let mut gpad = vec![0f32; g.co * n + NR];
+                    gpad[..g.co * n].copy_from_slice(gf);
+                    let off: Vec<usize> = (0..g.co).map(|o| o * n).collect();
+                    let map = gemm::OutMap {
+                        plane: n,
+                        pw: n,
+                        ph: 1,
+                        ow: n,
+                        oh: 1,
+                        nflat: n,
+                    };
+                    gemm::offset_conv_f32(
+                        &wt,
+                        kd,
+                        g.co,
+                        &gpad,
+                        &off,
+                        npad,
+                        &vec![0.0; kd],
+                        Act::None,
+                        map,
+                        df,
+                    )
+                }
+                _ => false,
+            };
+            if !fast {
+                gemm::matmul(kd, n, g.co, &wv, 1, kd, gb, n, 1, &mut dcols, false);
+            }
             col2im(&dcols, g, &mut dx[b * nin..(b + 1) * nin]);
         }
         let dev = x.device();
@@ -887,6 +953,50 @@ mod tests {
             1e-6,
             "conv3d",
         );
+    }
+
+    #[test]
+    fn f32_backward_matches_f64_backward() {
+        // The f32 backward takes the AVX-512 kernel for dx where available; f64 never does.
+        for (i, (b, c, co, h, w, k, cfg)) in cases2d().into_iter().enumerate() {
+            let x = rand_tensor(&[b, c, h, w], 200 + i as u64, DType::F64);
+            let wt = rand_tensor(&[co, c, k, k], 210 + i as u64, DType::F64);
+            let r = rand_tensor(
+                &[b, co, h.div_ceil(cfg.stride.0) + 8, w + 8],
+                220,
+                DType::F64,
+            );
+            let grads = |dt: DType| -> (Vec<f64>, Vec<f64>) {
+                let xv = candle_core::Var::from_tensor(&x.to_dtype(dt).unwrap()).unwrap();
+                let wv = candle_core::Var::from_tensor(&wt.to_dtype(dt).unwrap()).unwrap();
+                let y =
+                    conv2d_act(xv.as_tensor(), wv.as_tensor(), None, cfg, Act::Leaky(0.1)).unwrap();
+                let (_, _, oh, ow) = y.dims4().unwrap();
+                let rr = r
+                    .narrow(2, 0, oh)
+                    .unwrap()
+                    .narrow(3, 0, ow)
+                    .unwrap()
+                    .to_dtype(dt)
+                    .unwrap();
+                let gr = y.mul(&rr).unwrap().sum_all().unwrap().backward().unwrap();
+                let f = |t: &Tensor| -> Vec<f64> {
+                    gr.get(t)
+                        .unwrap()
+                        .to_dtype(DType::F64)
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap()
+                };
+                (f(xv.as_tensor()), f(wv.as_tensor()))
+            };
+            let (dx64, dw64) = grads(DType::F64);
+            let (dx32, dw32) = grads(DType::F32);
+            assert_close(&dx32, &dx64, 1e-4, "dx f32 vs f64");
+            assert_close(&dw32, &dw64, 1e-4, "dw f32 vs f64");
+        }
     }
 
     #[test]
