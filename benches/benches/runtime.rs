@@ -7,9 +7,9 @@
 //! and a consumer thread measuring capture-to-consumer latency. Before the pipeline it measures
 //! the forward pass alone (same thread layout) as the reference.
 //!
-//! The camera runs at 70 % of the calibrated full-resolution forward rate: below saturation, so
-//! end-to-end latency is what the pipeline adds to one forward pass, not queueing (a camera faster
-//! than the network only makes the newest-wins policy drop frames).
+//! The camera runs closed loop (the next frame 2 ms after the previous result arrived), so
+//! end-to-end latency is what the pipeline adds to one forward pass, not queueing; with
+//! GOUSM_BENCH_PACED=1 it runs open loop at 70 % of the reference forward rate instead.
 //!
 //! Run: `cargo bench -p gousm-benches --bench runtime` (env: GOUSM_BENCH_FRAMES, default 100;
 //! GOUSM_BENCH_LAYOUTS, default `shared,light-on-core1,split`; GOUSM_BENCH_SIZES, default
@@ -162,9 +162,14 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
             rec
         })
     };
-    // Camera.
+    // Camera. Closed loop by default: the next frame is captured 2 ms after the consumer got the
+    // previous one, so every frame meets an idle pipeline and end-to-end latency is what the
+    // pipeline adds to one forward pass (an open-loop camera near the forward rate measures
+    // queueing whenever the shared machine slows the forward down). GOUSM_BENCH_PACED=1: a
+    // steady camera at 70 % of the reference forward rate instead.
+    let paced = std::env::var("GOUSM_BENCH_PACED").is_ok_and(|v| v == "1");
     let camera = {
-        let (prefix, stop) = (prefix.clone(), stop.clone());
+        let (prefix, stop, got) = (prefix.clone(), stop.clone(), got.clone());
         std::thread::spawn(move || {
             if let Some(c) = layout.light_cpus() {
                 pin_current_thread(c);
@@ -186,9 +191,20 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
                 })
                 .unwrap();
                 sent += 1;
-                next += period;
-                if let Some(d) = next.checked_duration_since(Instant::now()) {
-                    std::thread::sleep(d);
+                if paced {
+                    next += period;
+                    if let Some(d) = next.checked_duration_since(Instant::now()) {
+                        std::thread::sleep(d);
+                    }
+                } else {
+                    let t = Instant::now();
+                    while got.load(Ordering::Acquire) < sent
+                        && !stop.load(Ordering::Acquire)
+                        && t.elapsed() < Duration::from_secs(10)
+                    {
+                        std::thread::sleep(Duration::from_micros(200));
+                    }
+                    std::thread::sleep(Duration::from_millis(2));
                 }
             }
             sent
@@ -242,12 +258,17 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
         e2e_consumer,
     ));
     let md = format!(
-        "### {w}x{h}, layout {layout:?} (candle threads {}), {}\n\ncamera {rate:.1} Hz (70 % of the forward rate), {} frames sent\n\n{}\n{}\
+        "### {w}x{h}, layout {layout:?} (candle threads {}), {}\n\ncamera {}, {} frames sent\n\n{}\n{}\
          e2e (capture->consumer) p99 / forward p99 = {ratio:.3} (goal <= 1.05); capture->publish p99 / forward p99 = {:.3}\n\
          allocations per frame in steady state (all from the forward pass's candle tensors): \
          {allocs_per_frame:.0} ({mb_per_frame:.1} MB)\n",
         layout.candle_threads(),
         choice_name(),
+        if paced {
+            format!("{rate:.1} Hz (70 % of the reference forward rate)")
+        } else {
+            "closed loop (next frame 2 ms after the previous one arrived)".to_string()
+        },
         sent,
         gousm_runtime::stats::markdown_table(&rows),
         report.markdown().split("\n\n").nth(1).unwrap_or(""),
@@ -257,7 +278,7 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     j["width"] = w.into();
     j["height"] = h.into();
     j["layout"] = format!("{layout:?}").into();
-    j["camera_hz"] = rate.into();
+    j["camera_hz"] = if paced { rate } else { 0.0 }.into();
     j["forward_alone"] = fa.to_json();
     j["capture_to_consumer"] = e2e_consumer.to_json();
     j["e2e_p99_over_forward_p99"] = ratio.into();

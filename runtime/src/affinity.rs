@@ -13,24 +13,23 @@
 //! [`CoreLayout::Split`] gives the forward one core and one thread.
 //!
 //! Measured with `cargo bench -p gousm-benches --bench runtime` (GOUSM_BENCH_FRAMES=100, edge
-//! preset, random weights, camera at 70 % of the forward rate, over iceoryx2), 2 cores, 2026-12-13
-//! 23:36 UTC, on the team's shared machine under a load average of about 10 (the runtime got
-//! 0.3-0.45 cores on average: absolute times are 3-5x what an idle machine gives, and p99s are
-//! dominated by other processes):
+//! preset, random weights, closed-loop camera over iceoryx2), 2 cores, 2026-12-13 23:56 UTC, on
+//! the team's shared machine under a load average of 8-10 (the runtime process averaged 0.8-0.97
+//! cores: absolute times are inflated and p99s are dominated by other processes):
 //!
 //! | size | layout | forward p50 / p99 ms | capture->consumer p50 / p99 ms | e2e p99 / forward p99 |
 //! |---|---|---|---|---|
-//! | 1248x384 | Shared | 202 / 338 | 218 / 364 | 1.078 |
-//! | 1248x384 | LightOnCore1 | 257 / 553 | 284 / 634 | 1.146 |
-//! | 1248x384 | Split | 254 / 389 | 276 / 408 | 1.051 |
-//! | 640x192 | Shared | 36 / 120 | 39 / 123 | 1.023 |
-//! | 640x192 | LightOnCore1 | 47 / 121 | 53 / 127 | 1.048 |
-//! | 640x192 | Split | 32 / 39 | 35 / 82 | 2.090 |
+//! | 1248x384 | Shared | 86.7 / 177.8 | 97.9 / 188.4 | 1.060 |
+//! | 1248x384 | LightOnCore1 | 99.9 / 223.8 | 110.5 / 238.2 | 1.064 |
+//! | 1248x384 | Split | 74.7 / 143.2 | 86.0 / 154.4 | 1.078 |
+//! | 640x192 | Shared | 18.0 / 50.5 | 20.9 / 55.6 | 1.101 |
+//! | 640x192 | LightOnCore1 | 24.0 / 51.3 | 26.5 / 53.6 | 1.045 |
+//! | 640x192 | Split | 19.6 / 24.1 | 22.3 / 29.0 | 1.202 |
 //!
-//! Shared has the lowest forward p50 at the full KITTI-like size and the lowest end-to-end p50 at
-//! both sizes but one; pinning the light stages to one core (LightOnCore1) was worse at both sizes
-//! (they then queue behind a candle worker on that core). Split's single-thread forward was as fast
-//! as two threads here only because the machine had no second core to give. Shared stays the
+//! An earlier run (23:36 UTC, load ~14, open-loop camera) ranked them differently (Shared best
+//! at 1248x384 p50, Split best at 640x192): on this contended machine the layouts are within its
+//! noise of each other, except that pinning the light stages to one core (LightOnCore1) never won
+//! at 1248x384 (they queue behind a candle worker on that core). Shared, the simplest, stays the
 //! default; the measurement should be repeated on an idle 2-core machine.
 
 use serde::{Deserialize, Serialize};
