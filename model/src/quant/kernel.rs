@@ -419,7 +419,7 @@ impl<'a> Ctx<'a> {
         }
     }
 
-    /// Fills `ptrs[t * mr + r]` for rows `m0..m0 + rows` (rows beyond repeat row 0).
+    /// Fills `ptrs[r * taps + t]` for rows `m0..m0 + rows` (rows beyond repeat row 0).
     fn fill_ptrs(&self, m0: usize, rows: usize, mr: usize, ptrs: &mut [*const u8]) {
         let s = &self.shape;
         let [od, oh, ow] = self.out;
@@ -464,9 +464,10 @@ impl<'a> Ctx<'a> {
             if interior {
                 let off = ((((b * id) as isize + z0) * ih as isize + y0) * iw as isize + x0)
                     * cp as isize;
-                for t in 0..taps {
-                    // In bounds: interior check above.
-                    ptrs[t * mr + r] = base.wrapping_offset(off + self.tap_off[t]);
+                // In bounds: interior check above.
+                let row = &mut ptrs[r * taps..(r + 1) * taps];
+                for (p, &o) in row.iter_mut().zip(&self.tap_off) {
+                    *p = base.wrapping_offset(off + o);
                 }
             } else {
                 let mut t = 0;
@@ -482,7 +483,7 @@ impl<'a> Ctx<'a> {
                                 && iz < id as isize
                                 && iy < ih as isize
                                 && ix < iw as isize;
-                            ptrs[t * mr + r] = if inside {
+                            ptrs[r * taps + t] = if inside {
                                 let off = (((b * id) as isize + iz) * ih as isize + iy)
                                     * iw as isize
                                     + ix;
@@ -497,9 +498,7 @@ impl<'a> Ctx<'a> {
             }
         }
         for r in rows..mr {
-            for t in 0..taps {
-                ptrs[t * mr + r] = ptrs[t * mr];
-            }
+            ptrs.copy_within(0..taps, r * taps);
         }
     }
 
@@ -547,7 +546,7 @@ impl<'a> Ctx<'a> {
 /// Dispatches one tile to the path's micro-kernel.
 ///
 /// # Safety
-/// Pointers in `ptrs` (`taps * mr`) must each address `4 * cg` readable bytes; `w` must hold
+/// Pointers in `ptrs` (`mr * taps`, row-major) must each address `4 * cg` readable bytes; `w` must hold
 /// `nbs` panels of `panel` bytes; `path` must be available on this CPU.
 #[allow(clippy::too_many_arguments)]
 unsafe fn micro(
@@ -602,7 +601,7 @@ fn scalar_micro(
             let mut a32 = [0i32; 16];
             for t in 0..taps {
                 // SAFETY: the caller guarantees each pointer addresses 4 * cg bytes.
-                let a = unsafe { std::slice::from_raw_parts(ptrs[t * mr + r], 4 * cg) };
+                let a = unsafe { std::slice::from_raw_parts(ptrs[r * taps + t], 4 * cg) };
                 let wt = &w[nb * panel + t * cg * 64..][..cg * 64];
                 for g in 0..cg {
                     let a4 = &a[g * 4..g * 4 + 4];
@@ -643,7 +642,7 @@ mod x86 {
             for t in 0..taps {
                 let mut p = [std::ptr::null::<u8>(); MR];
                 for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(t * MR + r);
+                    *pr = *ptrs.add(r * taps + t);
                 }
                 let wt = w.add(t * cg * 64);
                 for g in 0..cg {
@@ -688,7 +687,7 @@ mod x86 {
             for t in 0..taps {
                 let mut p = [std::ptr::null::<u8>(); MR];
                 for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(t * MR + r);
+                    *pr = *ptrs.add(r * taps + t);
                 }
                 let wt = w.add(t * cg * 64);
                 for g in 0..cg {
@@ -722,7 +721,7 @@ mod x86 {
             for t in 0..taps {
                 let mut p = [std::ptr::null::<u8>(); MR];
                 for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(t * MR + r);
+                    *pr = *ptrs.add(r * taps + t);
                 }
                 let wt = w.add(t * cg * 64);
                 for g in 0..cg {
@@ -764,7 +763,7 @@ mod x86 {
             for t in 0..taps {
                 let mut p = [std::ptr::null::<u8>(); MR];
                 for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(t * MR + r);
+                    *pr = *ptrs.add(r * taps + t);
                 }
                 let wt = w.add(t * cg * 64);
                 for g in 0..cg {

@@ -152,6 +152,9 @@ pub struct QuantGousm {
     plan: Plan,
 }
 
+/// A layer's calibrated activation ranges: (name, input (min, max), output (min, max)).
+pub type LayerRange = (String, (f32, f32), (f32, f32));
+
 /// Precision of a forward pass.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Precision {
@@ -424,12 +427,11 @@ fn build_layers(
     )?;
     let mut refine = Vec::new();
     let rin = [1 + c[1] + 3, 1 + c[0] + 3, 1 + 3];
-    for s in 0..3 {
-        let r = &cfg.refine[s];
+    for (s, (r, &cin_r)) in cfg.refine.iter().zip(&rin).enumerate() {
         let p = format!("refine{}", s + 1);
         let ci = b.add(
             format!("{p}.conv_in"),
-            rin[s],
+            cin_r,
             r.channels,
             kk(3),
             1,
@@ -807,7 +809,7 @@ impl QuantGousm {
     }
 
     /// Activation ranges observed in calibration: (layer, input (min, max), output (min, max)).
-    pub fn ranges(&self) -> Vec<(String, (f32, f32), (f32, f32))> {
+    pub fn ranges(&self) -> Vec<LayerRange> {
         self.layers
             .iter()
             .map(|l| (l.name.clone(), l.range_in, l.range_out))

@@ -589,21 +589,6 @@ struct Epi<'a> {
     cout: usize,
 }
 
-impl Epi<'_> {
-    #[inline(always)]
-    fn value(&self, m: usize, (b, s): (usize, usize), n: usize, acc: i32) -> f32 {
-        let mut v = self.act.apply(acc as f32 * self.mult[n] + self.bias[n]);
-        match self.residual {
-            ResView::None => {}
-            ResView::F32(r) => {
-                v += r[(b * self.cout + n) * self.spatial + s];
-            }
-            ResView::U8(r, cp, q) => v += q.dequantize(r[m * cp + n]),
-        }
-        self.post.apply(v)
-    }
-}
-
 struct F32Sink<'a> {
     epi: Epi<'a>,
     out: SyncPtr<f32>,
@@ -612,14 +597,15 @@ struct F32Sink<'a> {
 impl TileSink for F32Sink<'_> {
     fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
         let e = &self.epi;
+        let mut vals = [0f32; 32];
+        let vals = &mut vals[..ncols];
         for r in 0..rows {
             let m = m0 + r;
             let (b, s) = (m / e.spatial, m % e.spatial);
-            for j in 0..ncols {
-                let n = n0 + j;
-                let v = e.value(m, (b, s), n, acc[r * ld + j]);
+            e.row(m, n0, &acc[r * ld..r * ld + ncols], vals);
+            for (j, v) in vals.iter().enumerate() {
                 // SAFETY: index inside the b x cout x s output; tiles write disjoint (m, n).
-                unsafe { *self.out.0.add((b * e.cout + n) * e.spatial + s) = v };
+                unsafe { *self.out.0.add((b * e.cout + n0 + j) * e.spatial + s) = *v };
             }
         }
     }
@@ -632,20 +618,62 @@ struct U8Sink<'a> {
     q: QParams,
 }
 
+impl Epi<'_> {
+    /// The f32 values of row `m`, columns `n0..n0 + ncols`, into `vals` (branch-free inner loops).
+    #[inline(always)]
+    fn row(&self, m: usize, n0: usize, acc: &[i32], vals: &mut [f32]) {
+        let n = vals.len();
+        let (mult, bias) = (&self.mult[n0..n0 + n], &self.bias[n0..n0 + n]);
+        for j in 0..n {
+            vals[j] = acc[j] as f32 * mult[j] + bias[j];
+        }
+        apply_act(self.act, vals);
+        match self.residual {
+            ResView::None => {}
+            ResView::F32(r) => {
+                let (b, s) = (m / self.spatial, m % self.spatial);
+                for (j, v) in vals.iter_mut().enumerate() {
+                    *v += r[(b * self.cout + n0 + j) * self.spatial + s];
+                }
+            }
+            ResView::U8(r, cp, q) => {
+                let rr = &r[m * cp + n0..m * cp + n0 + n];
+                let zp = q.zp as f32;
+                for (v, &x) in vals.iter_mut().zip(rr) {
+                    *v += q.scale * (x as f32 - zp);
+                }
+            }
+        }
+        apply_act(self.post, vals);
+    }
+}
+
+#[inline(always)]
+fn apply_act(a: Act, vals: &mut [f32]) {
+    match a {
+        Act::None => {}
+        Act::Relu => vals.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Act::Leaky(s) => vals
+            .iter_mut()
+            .for_each(|v| *v = if *v >= 0.0 { *v } else { *v * s }),
+    }
+}
+
 impl TileSink for U8Sink<'_> {
     fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
         let e = &self.epi;
         let inv = 1.0 / self.q.scale;
         let zpf = self.q.zp as f32 + 0.5;
+        let mut vals = [0f32; 32];
+        let vals = &mut vals[..ncols];
         for r in 0..rows {
             let m = m0 + r;
-            let bs = (m / e.spatial, m % e.spatial);
-            for j in 0..ncols {
-                let n = n0 + j;
-                let v = e.value(m, bs, n, acc[r * ld + j]);
-                let q = (v * inv + zpf).clamp(0.0, 255.0) as u8;
-                // SAFETY: index inside the m x cp output; tiles write disjoint (m, n).
-                unsafe { *self.out.0.add(m * self.cp + n) = q };
+            e.row(m, n0, &acc[r * ld..r * ld + ncols], vals);
+            // SAFETY: (m, n0..n0 + ncols) lies inside the m x cp output; tiles are disjoint.
+            let out =
+                unsafe { std::slice::from_raw_parts_mut(self.out.0.add(m * self.cp + n0), ncols) };
+            for (o, v) in out.iter_mut().zip(vals.iter()) {
+                *o = (v * inv + zpf).clamp(0.0, 255.0) as u8;
             }
         }
     }
