@@ -1,0 +1,63 @@
+//! The network behind the forward stage: weights saved by the model crate load through the
+//! runtime's model choice, every anytime stage has the size the contract gives, and the values
+//! equal the network's own forward pass.
+
+use candle_core::{Device, Tensor};
+use gousm_model::net::{self, GousmConfig};
+use gousm_runtime::frame::FrameFormat;
+use gousm_runtime::model::ModelChoice;
+
+#[test]
+fn saved_weights_load_and_match_the_network() {
+    let dir = std::env::temp_dir().join(format!("gousm-runtime-net-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("tiny.safetensors");
+    let cfg = GousmConfig::tiny();
+    let (reference, vm) = net::build(&cfg, 5, &Device::Cpu).unwrap();
+    net::save(&path, &vm, &cfg).unwrap();
+
+    let (w, h) = (40usize, 24usize);
+    let choice = ModelChoice::from_flags(Some(path.clone()), false, "edge", false).unwrap();
+    let mut model = choice
+        .load(FrameFormat {
+            width: w,
+            height: h,
+        })
+        .unwrap();
+    assert!(model.describe().contains("tiny"), "{}", model.describe());
+    let left: Vec<f32> = (0..3 * w * h)
+        .map(|i| ((i * 37) % 101) as f32 / 100.0)
+        .collect();
+    let right: Vec<f32> = (0..3 * w * h)
+        .map(|i| ((i * 37 + 3) % 101) as f32 / 100.0)
+        .collect();
+    let mut out = vec![0.0f32; w * h];
+    let l = Tensor::from_slice(&left, (1, 3, h, w), &Device::Cpu).unwrap();
+    let r = Tensor::from_slice(&right, (1, 3, h, w), &Device::Cpu).unwrap();
+    let want = reference.forward(&l, &r, 3, false).unwrap();
+    for (stage, f) in [(0usize, 8usize), (1, 4), (2, 2), (3, 1)] {
+        let (sw, sh) = model.forward(&left, &right, w, h, stage, &mut out).unwrap();
+        assert_eq!((sw, sh), (w.div_ceil(f), h.div_ceil(f)), "stage {stage}");
+        let v = want[stage].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(&out[..sw * sh], &v[..], "stage {stage}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn unreadable_weights_are_a_clear_error() {
+    let dir = std::env::temp_dir().join(format!("gousm-runtime-net-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("w.safetensors");
+    std::fs::write(&path, b"not safetensors").unwrap();
+    let choice = ModelChoice::from_flags(Some(path.clone()), false, "edge", false).unwrap();
+    let e = choice
+        .load(FrameFormat {
+            width: 32,
+            height: 32,
+        })
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("w.safetensors"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
