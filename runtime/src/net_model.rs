@@ -3,7 +3,10 @@
 //!
 //! Allocation: candle creates the input tensors (a copy of the slot's planar images) and every
 //! intermediate tensor per call, and the output is copied out into the slot. This is the one
-//! stage that allocates per frame; the runtime bench reports how much.
+//! stage that allocates per frame; the runtime bench reports how much: with the edge preset,
+//! about 1,440 allocations and 159 MB per frame at 1248x384, 1,450 and 41 MB at 640x192
+//! (`cargo bench -p gousm-benches --bench runtime`, 2 cores, 2026-12-13 23:56 UTC). Resident
+//! memory stays flat all the same (the soak test): the allocator reuses the same blocks.
 
 use candle_core::{Device, Tensor};
 use gousm_model::net::{self, Gousm, GousmConfig};
