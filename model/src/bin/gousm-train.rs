@@ -412,13 +412,12 @@ fn run_ablation(a: AblationArgs) -> Result<()> {
         } else if let Event::MasksUpdated {
             masked_fraction, ..
         } = &e
+            && progress
         {
-            if progress {
-                eprintln!(
-                    "[{name}] GOAT masks updated, {:.1}% masked",
-                    masked_fraction * 100.0
-                );
-            }
+            eprintln!(
+                "[{name}] GOAT masks updated, {:.1}% masked",
+                masked_fraction * 100.0
+            );
         }
     })
     .context("ablation failed")?;

@@ -30,11 +30,13 @@ use crate::plane::Plane;
 pub fn exp_neg(x: f32) -> f32 {
     // 2^t with t = -x * log2(e), split into integer n and fraction f in [-0.5, 0.5).
     let t = (-x * std::f32::consts::LOG2_E).max(-126.0);
-    let n = (t + 0.5).floor();
+    // round to nearest by the 1.5 * 2^23 trick (no libm call, vectorises without SSE4.1)
+    const MAGIC: f32 = 12_582_912.0;
+    let n = (t + MAGIC) - MAGIC;
     let f = t - n;
     // 2^f on [-0.5, 0.5): Taylor polynomial of degree 6 (truncation error < 2e-7).
     let p = 1.0
-        + f * (0.693_147_2
+        + f * (std::f32::consts::LN_2
             + f * (0.240_226_5
                 + f * (0.055_504_11
                     + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
@@ -140,8 +142,8 @@ impl AswAggregator {
 }
 
 /// `out[y][x] = sum_{dy, dx in [lo, hi]} exp(-|I[y][x] - I[y+dy][x+dx]| / gamma) * v[y+dy][x+dx]`,
-/// offsets outside the image skipped. Rows are split over the available cores (at most 2 threads
-/// on small images would not pay; threads only above 64k pixels).
+/// offsets outside the image skipped. Rows are split over the available cores (threads only above
+/// 64k pixels, at most `RAYON_NUM_THREADS` when set).
 fn window_sum(
     intensity: &Plane<f32>,
     v: &[f32],
@@ -171,6 +173,43 @@ fn window_sum(
 }
 
 fn window_rows(
+    intensity: &Plane<f32>,
+    v: &[f32],
+    lo: isize,
+    hi: isize,
+    inv_gamma: f32,
+    y0: usize,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            unsafe { window_rows_avx2(intensity, v, lo, hi, inv_gamma, y0, out) };
+            return;
+        }
+    }
+    window_rows_generic(intensity, v, lo, hi, inv_gamma, y0, out);
+}
+
+/// The same loop compiled with AVX2 + FMA (8 lanes) for CPUs that have them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn window_rows_avx2(
+    intensity: &Plane<f32>,
+    v: &[f32],
+    lo: isize,
+    hi: isize,
+    inv_gamma: f32,
+    y0: usize,
+    out: &mut [f32],
+) {
+    window_rows_generic(intensity, v, lo, hi, inv_gamma, y0, out);
+}
+
+#[inline(always)]
+fn window_rows_generic(
     intensity: &Plane<f32>,
     v: &[f32],
     lo: isize,

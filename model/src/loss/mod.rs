@@ -101,7 +101,7 @@ impl LossConfig {
         if !(0.0..=1.0).contains(&self.alpha) {
             return bad(format!("loss.alpha = {} must be in [0, 1]", self.alpha));
         }
-        if !(self.asw_gamma > 0.0) {
+        if self.asw_gamma.is_nan() || self.asw_gamma <= 0.0 {
             return bad(format!("loss.asw_gamma = {} must be > 0", self.asw_gamma));
         }
         if self.w1 < 0.0 || self.w2 < 0.0 || !self.w1.is_finite() || !self.w2.is_finite() {
@@ -324,13 +324,13 @@ impl UnsupervisedLoss {
     /// "train on all pixels" (GOAT epoch 1 and the baseline).
     fn pixel_weights(&mut self, left: &Tensor, occluded: Option<&[Mask]>) -> Result<PixelWeights> {
         let (b, _, h, w) = left.dims4()?;
-        if let Some(m) = occluded {
-            if m.len() != b || m.iter().any(|m| m.width != w || m.height != h) {
-                return Err(ModelError::Shape(format!(
-                    "{} occlusion masks for a batch of {b} images of {w}x{h}",
-                    m.len()
-                )));
-            }
+        if let Some(m) = occluded
+            && (m.len() != b || m.iter().any(|m| m.width != w || m.height != h))
+        {
+            return Err(ModelError::Shape(format!(
+                "{} occlusion masks for a batch of {b} images of {w}x{h}",
+                m.len()
+            )));
         }
         let mut g_all = Vec::with_capacity(b * h * w);
         let mut o_all = Vec::with_capacity(b * h * w);
@@ -459,7 +459,9 @@ mod tests {
     fn smooth_image(b: usize, h: usize, w: usize, seed: u64) -> Tensor {
         // band-limited texture so that finite differences see a smooth function
         let mut r = Rng::new(seed);
-        let ph: Vec<f32> = (0..9).map(|_| r.range(0.0, 6.28)).collect();
+        let ph: Vec<f32> = (0..9)
+            .map(|_| r.range(0.0, std::f32::consts::TAU))
+            .collect();
         let mut v = Vec::with_capacity(b * 3 * h * w);
         for bi in 0..b {
             for c in 0..3 {
@@ -522,17 +524,17 @@ mod tests {
         let gd = vec4(g.get(disp.as_tensor()).unwrap());
         let gi = vec4(g.get(img.as_tensor()).unwrap());
         let eps = 0.05;
-        for i in 0..h * w {
+        for (i, gdi) in gd.iter().enumerate() {
             let fd = (f(img.as_tensor(), &with_value(disp.as_tensor(), i, eps))
                 - f(img.as_tensor(), &with_value(disp.as_tensor(), i, -eps)))
                 / (2.0 * eps);
-            assert!((fd - gd[i]).abs() < 1e-3, "disp {i}: fd {fd} vs {}", gd[i]);
+            assert!((fd - gdi).abs() < 1e-3, "disp {i}: fd {fd} vs {gdi}");
         }
-        for i in 0..2 * h * w {
+        for (i, gii) in gi.iter().enumerate() {
             let fd = (f(&with_value(img.as_tensor(), i, eps), disp.as_tensor())
                 - f(&with_value(img.as_tensor(), i, -eps), disp.as_tensor()))
                 / (2.0 * eps);
-            assert!((fd - gi[i]).abs() < 1e-3, "img {i}: fd {fd} vs {}", gi[i]);
+            assert!((fd - gii).abs() < 1e-3, "img {i}: fd {fd} vs {gii}");
         }
     }
 
@@ -728,13 +730,12 @@ mod tests {
                 reconstruction_cost(&left, &warp_horizontal(&right, &disp).unwrap(), 0.8).unwrap();
             let mut agg = AswAggregator::new(k, 2.0);
             let mut expect = 0.0f64;
-            for b in 0..2 {
+            for (b, mask) in masks.iter().enumerate() {
                 let c = Plane::from_vec(w, h, vec4(&cr.get(b).unwrap())).unwrap();
                 let sup = Plane::from_vec(
                     w,
                     h,
-                    masks[b]
-                        .data
+                    mask.data
                         .iter()
                         .map(|m| if *m == 0 { 1.0 } else { 0.0 })
                         .collect(),
@@ -748,7 +749,7 @@ mod tests {
                     &mut out,
                 );
                 let (mut s, mut n) = (0.0f64, 0usize);
-                for (v, m) in out.data.iter().zip(&masks[b].data) {
+                for (v, m) in out.data.iter().zip(&mask.data) {
                     if *m == 0 {
                         s += *v as f64;
                         n += 1;

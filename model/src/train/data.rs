@@ -45,6 +45,9 @@ pub enum Source {
         cfg: SynthConfig,
         seed: u64,
         count: usize,
+        /// Vary focal length (x0.75..1.3) and baseline (x0.6..1.2) per scene, so the network does
+        /// not learn one rig's disparity distribution.
+        vary_camera: bool,
     },
     /// Pairs on disk.
     Files(Vec<StereoPairPaths>),
@@ -59,7 +62,7 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    pub fn synthetic(cfg: SynthConfig, seed: u64, count: usize) -> Result<Self> {
+    pub fn synthetic(cfg: SynthConfig, seed: u64, count: usize, vary_camera: bool) -> Result<Self> {
         cfg.validate()?;
         if count == 0 {
             return Err(ModelError::Invalid(
@@ -71,7 +74,12 @@ impl Dataset {
                 "synthetic {count} scenes {}x{} seed {seed}",
                 cfg.width, cfg.height
             ),
-            Source::Synthetic { cfg, seed, count },
+            Source::Synthetic {
+                cfg,
+                seed,
+                count,
+                vary_camera,
+            },
         ))
     }
 
@@ -126,26 +134,40 @@ impl Dataset {
 
     /// Sample `i` (rendered or read; cached when enabled).
     pub fn get(&self, i: usize) -> Result<Sample> {
-        if self.cache_enabled {
-            if let Ok(g) = self.cache[i].lock() {
-                if let Some(s) = g.as_ref() {
-                    return Ok(s.clone());
-                }
-            }
+        if self.cache_enabled
+            && let Ok(g) = self.cache[i].lock()
+            && let Some(s) = g.as_ref()
+        {
+            return Ok(s.clone());
         }
         let s = self.load(i)?;
-        if self.cache_enabled {
-            if let Ok(mut g) = self.cache[i].lock() {
-                *g = Some(s.clone());
-            }
+        if self.cache_enabled
+            && let Ok(mut g) = self.cache[i].lock()
+        {
+            *g = Some(s.clone());
         }
         Ok(s)
     }
 
     fn load(&self, i: usize) -> Result<Sample> {
         match &self.source {
-            Source::Synthetic { cfg, seed, .. } => {
-                let s = synth::render_pair(cfg, seed.wrapping_add(i as u64));
+            Source::Synthetic {
+                cfg,
+                seed,
+                vary_camera,
+                ..
+            } => {
+                let scene_seed = seed.wrapping_add(i as u64);
+                let mut c = cfg.clone();
+                if *vary_camera {
+                    let mut r = Rng::new(scene_seed).fork(0xCA3E4A);
+                    c.focal_px *= r.range(0.75, 1.3);
+                    c.baseline_m *= r.range(0.6, 1.2);
+                    if c.validate().is_err() {
+                        c = cfg.clone();
+                    }
+                }
+                let s = synth::render_pair(&c, scene_seed);
                 Ok(Sample {
                     left: s.left,
                     right: s.right,
@@ -216,7 +238,7 @@ fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
             .data
             .iter()
             .zip(&noc.data)
-            .map(|(a, n)| u8::from(*a > 0.0 && !(*n > 0.0)))
+            .map(|(a, n)| u8::from(*a > 0.0 && (n.is_nan() || *n <= 0.0)))
             .collect();
         Plane::from_vec(w, h, data)
     } else {

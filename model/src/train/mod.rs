@@ -58,6 +58,8 @@ pub struct DataConfig {
     /// Seed offset of the validation scenes (disjoint from the training scenes' seeds).
     pub synth_val_seed: u64,
     pub synth: SynthConfig,
+    /// Vary focal length and baseline per synthetic scene (see [`data::Source`]).
+    pub synth_vary_camera: bool,
     /// Validate on at most this many samples (0 = all).
     pub val_max: usize,
     /// Keep decoded samples in memory.
@@ -73,6 +75,7 @@ impl Default for DataConfig {
             synth_val: 16,
             synth_val_seed: 1_000_000,
             synth: SynthConfig::default(),
+            synth_vary_camera: true,
             val_max: 0,
             cache: true,
         }
@@ -268,7 +271,12 @@ pub struct Trainer {
 pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
     let d = &cfg.data;
     let mut train = if d.train == "synthetic" {
-        Dataset::synthetic(d.synth.clone(), cfg.seed.wrapping_mul(7919), d.synth_train)?
+        Dataset::synthetic(
+            d.synth.clone(),
+            cfg.seed.wrapping_mul(7919),
+            d.synth_train,
+            d.synth_vary_camera,
+        )?
     } else {
         Dataset::folder(Path::new(&d.train))?
     };
@@ -279,6 +287,7 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
             d.synth.clone(),
             cfg.seed.wrapping_mul(7919).wrapping_add(d.synth_val_seed),
             d.synth_val,
+            d.synth_vary_camera,
         )?),
         p => Some(Dataset::folder(Path::new(p))?),
     };
