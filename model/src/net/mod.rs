@@ -57,8 +57,16 @@
 //!
 //! Cost from [`macs`] at 1248x384 (batch 1): `edge` 1.32 GMAC (features, both views, 0.60;
 //! 3D aggregation 0.19; refinement 0.11 / 0.25 / 0.16), `paper` 61.4 GMAC (4.29; 20.0;
-//! 1.98 / 7.90 / 27.2). At 640x192: `edge` 0.34 GMAC. Measured latencies: the table printed by
-//! `cargo bench -p gousm-benches --bench forward`.
+//! 1.98 / 7.90 / 27.2). At 640x192: `edge` 0.34 GMAC.
+//!
+//! Measured (`cargo bench -p gousm-benches --bench forward`, 2-core AVX-512 machine shared with
+//! other builds, load average 8-10, 2026-12-13 23:58 UTC; p50/p99 of the full forward, random
+//! weights, eval): `edge` 1248x384 125/226 ms (2 threads), 108/209 ms (1 thread), 73-88 ms of CPU
+//! per forward; 640x192 26/40 ms (2 threads), 18 ms CPU. `paper` 1248x384 3.7 s, 640x192 0.7 s.
+//! On a loaded machine the wall times include waiting for a core; the CPU time is the better
+//! estimate of an idle machine's latency: 640x192 meets 30 ms; 1248x384 is at about 100 ms, and
+//! needs either the int8 path (model::quant) or one refinement stage less (stop after stage 2,
+//! [`Gousm::forward`]'s `last_stage`) for margin.
 //!
 //! # Weights
 //! [`build`] (deterministic init), [`save`] (safetensors + `W.json` config beside it),
