@@ -18,6 +18,14 @@
 //!   `relu(up + residual)` is fused into conv_out with an f32 output, so the disparity itself is
 //!   never quantised. Everything else (all 2-D and 3-D convolutions) runs in int8.
 //!
+//! Measured (2-core machine, shared and loaded, 2026-12-14, random weights: no trained weights exist
+//! yet; `cargo bench -p gousm-benches --bench quant -- forward quick`), 1248x384, all stages:
+//! `paper` f32 1791 ms / int8 1000 ms (1.8x); `edge` f32 85 ms / int8 160 ms (int8 is *slower*:
+//! its 4-16 channel layers waste most of a 16-wide VNNI block and the per-tile epilogue dominates,
+//! see the kernel table). int8 vs f32 on held-out synthetic pairs: D1-all +0.00 pt both presets,
+//! EPE +0.12 px (edge), -0.28 px (paper). Keeping the cost volume, soft-argmax and disparity
+//! update in f32 is the conservative choice; quantising them was not measured (not done).
+//!
 //! Quantised weights are saved in one safetensors file ([`QuantGousm::save`]): per layer
 //! `NAME.weight_q` (I8, the conv's shape), `NAME.weight_scale` (F32 per output channel),
 //! `NAME.bias` (F32, BN folded), and the metadata key `gousm_quant` holding JSON with the network
