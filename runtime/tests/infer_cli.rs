@@ -156,3 +156,54 @@ fn writes_full_resolution_kitti_png() {
     let disp = gousm_model::io::read_disparity(&o).unwrap();
     assert_eq!((disp.width, disp.height), (45, 21));
 }
+
+#[test]
+fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
+    let d = tmp("int8");
+    let (l, r) = (d.join("l.png"), d.join("r.png"));
+    png(&l, 64, 32, 3);
+    png(&r, 64, 32, 4);
+    let cfg = gousm_model::net::GousmConfig::tiny();
+    let (_, vm) = gousm_model::net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
+    let w = d.join("tiny.safetensors");
+    gousm_model::net::save(&w, &vm, &cfg).unwrap();
+    let run = |precision: &str, out: &Path| {
+        infer(&[
+            "--left",
+            l.to_str().unwrap(),
+            "--right",
+            r.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--weights",
+            w.to_str().unwrap(),
+            "--precision",
+            precision,
+        ])
+    };
+    let (of, oq) = (d.join("f32.png"), d.join("int8.png"));
+    for (p, o) in [("f32", &of), ("int8", &oq)] {
+        let out = run(p, o);
+        assert!(
+            out.status.success(),
+            "{p}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let (a, b) = (
+        gousm_model::io::read_disparity(&of).unwrap(),
+        gousm_model::io::read_disparity(&oq).unwrap(),
+    );
+    assert_eq!((b.width, b.height), (64, 32));
+    let epe: f32 = a
+        .data
+        .iter()
+        .zip(&b.data)
+        .map(|(x, y)| (x - y).abs())
+        .sum::<f32>()
+        / a.data.len() as f32;
+    assert!(epe < 1.0, "int8 vs f32 mean difference {epe} px");
+    let out = run("fp4", &d.join("x.png"));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("fp4"));
+}

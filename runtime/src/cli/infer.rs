@@ -46,6 +46,11 @@ pub struct Args {
     /// Last anytime stage to compute (0: 1/8, 1: 1/4, 2: 1/2, 3: full); coarser stages are upsampled.
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(0..=3))]
     pub stage: u8,
+    /// Arithmetic of the forward pass: f32, or int8 (post-training quantised: loads
+    /// `W.int8.safetensors` beside the weights when present, else quantises after calibrating on
+    /// synthetic pairs).
+    #[arg(long, default_value = "f32")]
+    pub precision: gousm_model::quant::Precision,
 }
 
 fn choose_config(args: &Args) -> anyhow::Result<GousmConfig> {
@@ -97,18 +102,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     let dev = Device::Cpu;
-    let (model, _vm) = match &args.weights {
-        Some(w) => net::load_weights(w, &cfg, &dev)
-            .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?,
-        None => net::build(&cfg, args.seed, &dev).context("building the network")?,
-    };
+    let (model, _what) = gousm_model::quant::calib::load_net(
+        args.precision,
+        args.weights.as_deref(),
+        &cfg,
+        args.seed,
+    )
+    .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?;
     let l = net::rgb_to_tensor(&left, &dev)?;
     let r = net::rgb_to_tensor(&right, &dev)?;
     let stage = args.stage as usize;
     let t0 = std::time::Instant::now();
-    let out = model
-        .forward(&l, &r, stage, false)
-        .context("running the network")?;
+    let out = model.infer(&l, &r, stage).context("running the network")?;
     let elapsed = t0.elapsed();
     let last = out.last().context("the network returned no stage")?;
     let (h, w) = (left.height() as usize, left.width() as usize);
@@ -122,8 +127,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", c.display()))?;
     }
     eprintln!(
-        "gousm infer: {w}x{h}, preset {}, stage {stage}, forward {:.1} ms -> {}",
+        "gousm infer: {w}x{h}, preset {}, {:?}, stage {stage}, forward {:.1} ms -> {}",
         cfg.name,
+        args.precision,
         elapsed.as_secs_f64() * 1e3,
         args.out.display()
     );
