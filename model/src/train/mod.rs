@@ -27,7 +27,9 @@ pub mod optim;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
+/// The candle device type of [`predict`] / [`validate`], re-exported for callers without candle.
+pub use candle_core::Device;
+use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 

@@ -1,0 +1,48 @@
+//! The committed default weights (model/weights/edge.*) load into the edge configuration and give
+//! finite, non-negative disparities whose error on a synthetic scene beats a constant guess.
+
+use std::path::Path;
+
+use gousm_model::metrics::evaluate;
+use gousm_model::net;
+use gousm_model::synth::{SynthConfig, render_pair};
+use gousm_model::train::predict;
+
+#[test]
+fn default_edge_weights_load_and_predict() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/weights");
+    let w = root.join("edge.safetensors");
+    let cfg = net::load_config(&root.join("edge.json")).unwrap();
+    // The weights carry their own config (trained before the `edge` preset was slimmed down on
+    // 2026-12-14; see model/weights/README.md), so load with the JSON beside them.
+    assert_eq!(cfg.name, "edge");
+    let dev = gousm_model::train::Device::Cpu;
+    let (model, _) = net::load_weights(&w, &cfg, &dev).unwrap();
+    let sc = SynthConfig {
+        width: 320,
+        height: 96,
+        focal_px: 185.0,
+        ..SynthConfig::default()
+    };
+    let s = render_pair(&sc, 424_242);
+    let d = predict(&model, 3, &s.left, &s.right, &dev).unwrap();
+    assert!(d.data.iter().all(|v| v.is_finite() && *v >= 0.0));
+    let r = evaluate(&d, &s.disparity, &s.occlusion, None).unwrap();
+    // constant prediction at the GT mean as the reference
+    let valid: Vec<f32> = s
+        .disparity
+        .data
+        .iter()
+        .copied()
+        .filter(|v| *v > 0.0)
+        .collect();
+    let mean = valid.iter().sum::<f32>() / valid.len() as f32;
+    let c = gousm_model::plane::Plane::filled(d.width, d.height, mean);
+    let rc = evaluate(&c, &s.disparity, &s.occlusion, None).unwrap();
+    assert!(
+        r.all.epe < rc.all.epe,
+        "trained EPE {} vs constant {}",
+        r.all.epe,
+        rc.all.epe
+    );
+}
