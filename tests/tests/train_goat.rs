@@ -16,11 +16,14 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn tiny_cfg() -> TrainConfig {
-    let mut c = TrainConfig::default();
-    c.preset = "tiny".into();
-    c.epochs = 2;
-    c.steps_per_epoch = 3;
-    c.crop = [48, 24];
+    let mut c = TrainConfig {
+        preset: "tiny".into(),
+        epochs: 2,
+        steps_per_epoch: 3,
+        crop: [48, 24],
+        mask_mode: MaskMode::Goat,
+        ..TrainConfig::default()
+    };
     c.data.synth = SynthConfig {
         width: 64,
         height: 32,
@@ -32,7 +35,6 @@ fn tiny_cfg() -> TrainConfig {
     c.data.synth_train = 3;
     c.data.synth_val = 2;
     c.loss.k = 2;
-    c.mask_mode = MaskMode::Goat;
     c
 }
 
