@@ -38,20 +38,27 @@ fn fails_with(out: &Output, needle: &str) {
 
 #[test]
 fn refuses_without_weights_and_explains() {
+    // No --weights and no default weights file: the error names the path and the way out.
     let d = tmp("noweights");
     let (l, r) = (d.join("l.png"), d.join("r.png"));
     png(&l, 32, 16, 1);
     png(&r, 32, 16, 2);
     let o = d.join("o.png");
-    let out = infer(&[
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        o.to_str().unwrap(),
-    ]);
+    let missing = d.join("no-such-weights.safetensors");
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm"))
+        .arg("infer")
+        .args([
+            "--left",
+            l.to_str().unwrap(),
+            "--right",
+            r.to_str().unwrap(),
+        ])
+        .args(["--out", o.to_str().unwrap()])
+        .env("GOUSM_WEIGHTS", &missing)
+        .output()
+        .unwrap();
     fails_with(&out, "--random-weights");
+    fails_with(&out, "no-such-weights.safetensors");
     assert!(!o.exists());
 }
 
@@ -206,4 +213,27 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
     let out = run("fp4", &d.join("x.png"));
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("fp4"));
+}
+
+#[test]
+fn default_trained_weights_load_without_flags() {
+    let d = tmp("default");
+    let (l, r, o) = (d.join("l.png"), d.join("r.png"), d.join("o.png"));
+    png(&l, 64, 32, 7);
+    png(&r, 64, 32, 8);
+    let out = infer(&[
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        o.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let disp = gousm_model::io::read_disparity(&o).unwrap();
+    assert_eq!((disp.width, disp.height), (64, 32));
 }

@@ -78,14 +78,22 @@ fn read(path: &Path, what: &str) -> anyhow::Result<image::RgbImage> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if args.weights.is_none() && !args.random_weights {
-        bail!(
-            "no --weights given: no trained GOUSM weights ship yet, and an untrained network's output is \
-             not depth; pass --weights W.safetensors (from gousm-train), or --random-weights to test the pipeline"
-        );
-    }
     if args.weights.is_some() && args.random_weights {
         bail!("--weights and --random-weights exclude each other");
+    }
+    let mut args = args;
+    if args.weights.is_none() && !args.random_weights {
+        // The default trained weights (or $GOUSM_WEIGHTS), as `gousm run` loads them.
+        let default = gousm_runtime::model::default_weights_path();
+        if !default.exists() {
+            bail!(
+                "no --weights given and no default weights at {}: pass --weights W.safetensors \
+                 (from gousm-train), or --random-weights to test the pipeline (an untrained \
+                 network's output is not depth)",
+                default.display()
+            );
+        }
+        args.weights = Some(default);
     }
     let cfg = choose_config(&args)?;
     let left = read(&args.left, "left")?;
