@@ -104,6 +104,17 @@ pub enum Wait<T> {
     Missing { since_last: Duration },
 }
 
+impl<T> Wait<T> {
+    /// The same outcome with the sample converted (e.g. a raw sample into a typed view).
+    pub fn map<U>(self, f: impl FnOnce(T) -> U) -> Wait<U> {
+        match self {
+            Wait::Sample(t) => Wait::Sample(f(t)),
+            Wait::Timeout => Wait::Timeout,
+            Wait::Missing { since_last } => Wait::Missing { since_last },
+        }
+    }
+}
+
 pub(crate) struct Sender<H: WireHeader> {
     pub name: ServiceName,
     _service: PubSubFactory<ipc::Service, [Bytes64], H>,

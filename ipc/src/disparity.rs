@@ -336,11 +336,10 @@ impl DisparitySubscriber {
     }
 
     pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<DisparitySample>> {
-        Ok(match self.rx.wait_latest(timeout)? {
-            Wait::Sample((sample, layout)) => Wait::Sample(DisparitySample { sample, layout }),
-            Wait::Timeout => Wait::Timeout,
-            Wait::Missing { since_last } => Wait::Missing { since_last },
-        })
+        Ok(self
+            .rx
+            .wait_latest(timeout)?
+            .map(|(sample, layout)| DisparitySample { sample, layout }))
     }
 
     pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
@@ -348,12 +347,10 @@ impl DisparitySubscriber {
         F: FnMut(Wait<DisparitySample>, &ReceiveStats) -> bool,
     {
         self.rx.run_waitset(fallback, |w, stats| {
-            let w = match w {
-                Wait::Sample((sample, layout)) => Wait::Sample(DisparitySample { sample, layout }),
-                Wait::Timeout => Wait::Timeout,
-                Wait::Missing { since_last } => Wait::Missing { since_last },
-            };
-            f(w, stats)
+            f(
+                w.map(|(sample, layout)| DisparitySample { sample, layout }),
+                stats,
+            )
         })
     }
 }

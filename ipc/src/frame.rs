@@ -236,11 +236,10 @@ impl FrameSubscriber {
 
     /// Waits up to `timeout` for the newest valid frame.
     pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<StereoFrame>> {
-        Ok(match self.rx.wait_latest(timeout)? {
-            Wait::Sample((sample, geometry)) => Wait::Sample(StereoFrame { sample, geometry }),
-            Wait::Timeout => Wait::Timeout,
-            Wait::Missing { since_last } => Wait::Missing { since_last },
-        })
+        Ok(self
+            .rx
+            .wait_latest(timeout)?
+            .map(|(sample, geometry)| StereoFrame { sample, geometry }))
     }
 
     /// Event loop on an iceoryx2 WaitSet with the watchdog as the listener's deadline; `f`
@@ -250,12 +249,10 @@ impl FrameSubscriber {
         F: FnMut(Wait<StereoFrame>, &ReceiveStats) -> bool,
     {
         self.rx.run_waitset(fallback, |w, stats| {
-            let w = match w {
-                Wait::Sample((sample, geometry)) => Wait::Sample(StereoFrame { sample, geometry }),
-                Wait::Timeout => Wait::Timeout,
-                Wait::Missing { since_last } => Wait::Missing { since_last },
-            };
-            f(w, stats)
+            f(
+                w.map(|(sample, geometry)| StereoFrame { sample, geometry }),
+                stats,
+            )
         })
     }
 }
