@@ -13,7 +13,8 @@
 //!
 //! Run: `cargo bench -p gousm-benches --bench runtime` (env: GOUSM_BENCH_FRAMES, default 100;
 //! GOUSM_BENCH_LAYOUTS, default `shared,light-on-core1,split`; GOUSM_BENCH_SIZES, default
-//! `1248x384,640x192`; GOUSM_WEIGHTS for trained weights, else random edge weights).
+//! `1248x384,640x192`; GOUSM_WEIGHTS for other trained weights, else the embedded default weights;
+//! GOUSM_BENCH_PRECISION=int8 for the quantised network).
 //! Writes `target/runtime-bench.{md,json}` and prints the markdown.
 
 use std::sync::Arc;
@@ -27,7 +28,7 @@ use gousm_runtime::affinity::{CoreLayout, pin_current_thread};
 use gousm_runtime::clock::{now_ns, us_between};
 use gousm_runtime::frame::FrameFormat;
 use gousm_runtime::ipc_io::{IpcDisparitySink, IpcFrameSource};
-use gousm_runtime::model::{DepthModel, ModelChoice, default_weights_path};
+use gousm_runtime::model::{DepthModel, ModelChoice, default_weights};
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 use gousm_runtime::stats::LatencyRecorder;
@@ -90,13 +91,17 @@ fn pattern(w: usize, h: usize) -> (Vec<u8>, Vec<u8>) {
     (l, r)
 }
 
+/// The runtime's default: $GOUSM_WEIGHTS when set, else the embedded trained weights, in the
+/// precision of $GOUSM_BENCH_PRECISION (f32 by default).
 fn model_choice() -> ModelChoice {
-    if default_weights_path().is_file() {
-        ModelChoice::Weights(default_weights_path())
-    } else {
-        ModelChoice::Random {
-            preset: "edge".into(),
-        }
+    let precision = std::env::var("GOUSM_BENCH_PRECISION")
+        .ok()
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_default();
+    ModelChoice::Net {
+        weights: default_weights(),
+        preset: "edge".into(),
+        precision,
     }
 }
 
@@ -288,10 +293,7 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
 }
 
 fn choice_name() -> String {
-    match model_choice() {
-        ModelChoice::Weights(p) => format!("weights {}", p.display()),
-        _ => "edge preset, RANDOM weights".into(),
-    }
+    model_choice().describe()
 }
 
 fn main() {

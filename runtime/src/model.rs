@@ -1,6 +1,9 @@
 //! The model behind the forward stage, as a small trait so the pipeline can be tested and
 //! benchmarked without the network (a stub), and the network plugged in unchanged.
 
+use gousm_model::net::WeightsSource;
+use gousm_model::quant::Precision;
+
 use crate::error::Result;
 use crate::frame::stage_size;
 
@@ -99,19 +102,21 @@ impl DepthModel for StubModel {
 pub enum ModelChoice {
     /// [`StubModel`]: no network (plumbing tests).
     Stub,
-    /// Trained weights (safetensors), with the config beside them.
-    Weights(std::path::PathBuf),
-    /// Random, untrained weights of a preset (timing only).
-    Random { preset: String },
+    /// The GOUSM network: its weights, the preset used when the weights carry no config
+    /// (random weights, a file without `W.json`), and the arithmetic.
+    Net {
+        weights: WeightsSource,
+        preset: String,
+        precision: Precision,
+    },
 }
 
-/// Where the project's trained default weights live: `$GOUSM_WEIGHTS`, else
-/// `model/weights/edge.safetensors` in the source tree this binary was built from.
-pub fn default_weights_path() -> std::path::PathBuf {
+/// The weights used when no `--weights` is given: the file `$GOUSM_WEIGHTS` when that is set,
+/// else the trained default weights compiled into the binary.
+pub fn default_weights() -> WeightsSource {
     match std::env::var_os("GOUSM_WEIGHTS") {
-        Some(p) => p.into(),
-        None => std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../model/weights/edge.safetensors"),
+        Some(p) if !p.is_empty() => WeightsSource::File(p.into()),
+        _ => WeightsSource::Embedded,
     }
 }
 
@@ -121,41 +126,65 @@ impl ModelChoice {
         random: bool,
         preset: &str,
         stub: bool,
+        precision: Precision,
     ) -> Result<Self> {
         use crate::error::RuntimeError;
         if stub {
             return Ok(Self::Stub);
         }
-        if random {
-            return Ok(Self::Random {
-                preset: preset.to_string(),
-            });
-        }
-        let (path, given) = match weights {
-            Some(w) => (w, true),
-            None => (default_weights_path(), false),
+        let weights = match (weights, random) {
+            (Some(_), true) => {
+                return Err(RuntimeError::Invalid(
+                    "--weights and --random-weights exclude each other".into(),
+                ));
+            }
+            (_, true) => WeightsSource::Random(0),
+            (Some(w), false) if !w.is_file() => {
+                return Err(RuntimeError::Invalid(format!(
+                    "--weights {}: no such file",
+                    w.display()
+                )));
+            }
+            (Some(w), false) => WeightsSource::File(w),
+            (None, false) => match default_weights() {
+                WeightsSource::File(w) if !w.is_file() => {
+                    return Err(RuntimeError::Invalid(format!(
+                        "$GOUSM_WEIGHTS {}: no such file (unset it to use the embedded default \
+                         weights, or pass --weights W.safetensors or --random-weights)",
+                        w.display()
+                    )));
+                }
+                w => w,
+            },
         };
-        if !path.is_file() {
-            return Err(RuntimeError::Invalid(if given {
-                format!("--weights {}: no such file", path.display())
-            } else {
-                format!(
-                    "no trained default weights at {} (none have been trained yet): pass \
-                     --weights W.safetensors, or --random-weights to run untrained random \
-                     weights (timing and plumbing only; the disparity is noise)",
-                    path.display()
-                )
-            }));
-        }
-        Ok(Self::Weights(path))
+        Ok(Self::Net {
+            weights,
+            preset: preset.to_string(),
+            precision,
+        })
     }
 
     /// Builds the model (the network loads its weights here; errors name the file).
     pub fn load(&self, _format: crate::frame::FrameFormat) -> Result<Box<dyn DepthModel>> {
         match self {
             Self::Stub => Ok(Box::new(StubModel::default())),
-            Self::Weights(p) => Ok(Box::new(crate::net_model::NetModel::from_weights(p)?)),
-            Self::Random { preset } => Ok(Box::new(crate::net_model::NetModel::random(preset, 0)?)),
+            Self::Net {
+                weights,
+                preset,
+                precision,
+            } => Ok(Box::new(crate::net_model::NetModel::new(
+                weights, preset, *precision,
+            )?)),
+        }
+    }
+
+    /// One line for logs and reports.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Stub => "stub model".into(),
+            Self::Net {
+                weights, precision, ..
+            } => format!("{} ({precision:?})", weights.describe()),
         }
     }
 }

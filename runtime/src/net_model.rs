@@ -9,50 +9,38 @@
 //! memory stays flat all the same (the soak test): the allocator reuses the same blocks.
 
 use candle_core::{Device, Tensor};
-use gousm_model::net::{self, Gousm, GousmConfig};
+use gousm_model::net::{GousmConfig, WeightsSource};
+use gousm_model::quant::{Precision, StereoNet, calib};
 
 use crate::error::{Result, RuntimeError};
 use crate::model::DepthModel;
 
 pub struct NetModel {
-    net: Gousm,
+    net: Box<dyn StereoNet>,
     device: Device,
     what: String,
 }
 
 impl NetModel {
-    /// Loads `weights` (safetensors) with the config beside it (`W.json`), or the `edge` preset
-    /// when there is none.
-    pub fn from_weights(weights: &std::path::Path) -> Result<Self> {
-        let cp = net::config_path(weights);
-        let cfg = if cp.exists() {
-            net::load_config(&cp)?
-        } else {
-            GousmConfig::edge()
+    /// The network of `weights` in `precision`. Its configuration is the one saved with the
+    /// weights (embedded, or `W.json` beside a file), else the preset `preset`.
+    pub fn new(weights: &WeightsSource, preset: &str, precision: Precision) -> Result<Self> {
+        let cfg = match weights.saved_config()? {
+            Some(c) => c,
+            None => GousmConfig::preset(preset).ok_or_else(|| {
+                RuntimeError::Invalid(format!("--preset {preset}: unknown (edge, paper, tiny)"))
+            })?,
         };
-        let device = Device::Cpu;
-        let (net, _vm) = net::load_weights(weights, &cfg, &device)?;
+        let (net, what) = calib::load_net(precision, weights, &cfg)?;
+        let warning = if weights.is_trained() {
+            ""
+        } else {
+            " (timing only; the output is noise)"
+        };
         Ok(Self {
             net,
-            device,
-            what: format!("GOUSM '{}' from {}", cfg.name, weights.display()),
-        })
-    }
-
-    /// Random (untrained) weights of a preset, deterministic in `seed`.
-    pub fn random(preset: &str, seed: u64) -> Result<Self> {
-        let cfg = GousmConfig::preset(preset).ok_or_else(|| {
-            RuntimeError::Invalid(format!("--preset {preset}: unknown (edge, paper)"))
-        })?;
-        let device = Device::Cpu;
-        let (net, _vm) = net::build(&cfg, seed, &device)?;
-        Ok(Self {
-            net,
-            device,
-            what: format!(
-                "GOUSM '{}' with RANDOM untrained weights (timing only; the output is noise)",
-                cfg.name
-            ),
+            device: Device::Cpu,
+            what: format!("GOUSM {what}{warning}"),
         })
     }
 }
@@ -86,7 +74,7 @@ impl DepthModel for NetModel {
     ) -> Result<(usize, usize)> {
         let l = Tensor::from_slice(&left[..3 * w * h], (1, 3, h, w), &self.device)?;
         let r = Tensor::from_slice(&right[..3 * w * h], (1, 3, h, w), &self.device)?;
-        let outs = self.net.forward(&l, &r, last_stage, false)?;
+        let outs = self.net.infer(&l, &r, last_stage)?;
         let d = outs
             .last()
             .ok_or_else(|| RuntimeError::Model("the network returned no stage".into()))?;

@@ -21,6 +21,7 @@ fn infer(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_gousm"))
         .arg("infer")
         .args(args)
+        .env_remove("GOUSM_WEIGHTS")
         .output()
         .unwrap()
 }
@@ -37,8 +38,8 @@ fn fails_with(out: &Output, needle: &str) {
 }
 
 #[test]
-fn refuses_without_weights_and_explains() {
-    // No --weights and no default weights file: the error names the path and the way out.
+fn a_missing_gousm_weights_file_is_named() {
+    // $GOUSM_WEIGHTS names a file that is not there: the error names it and the way out.
     let d = tmp("noweights");
     let (l, r) = (d.join("l.png"), d.join("r.png"));
     png(&l, 32, 16, 1);
@@ -57,8 +58,9 @@ fn refuses_without_weights_and_explains() {
         .env("GOUSM_WEIGHTS", &missing)
         .output()
         .unwrap();
-    fails_with(&out, "--random-weights");
+    fails_with(&out, "$GOUSM_WEIGHTS");
     fails_with(&out, "no-such-weights.safetensors");
+    fails_with(&out, "embedded default weights");
     assert!(!o.exists());
 }
 

@@ -14,13 +14,15 @@ fn gousm(args: &[&str]) -> (i32, String) {
 }
 
 #[test]
-fn missing_default_weights_say_what_to_do() {
+fn a_missing_gousm_weights_file_says_what_to_do() {
     let (code, err) = gousm(&["run", "--service-prefix", "gousm-test-cli-a"]);
     assert_eq!(code, 1, "{err}");
     assert!(
-        err.contains("no trained default weights") && err.contains("--random-weights"),
+        err.contains("$GOUSM_WEIGHTS /nonexistent/gousm-default.safetensors: no such file")
+            && err.contains("embedded default weights"),
         "{err}"
     );
+    assert_eq!(err.trim().lines().count(), 1, "one line expected: {err}");
 }
 
 #[test]

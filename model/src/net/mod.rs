@@ -80,14 +80,16 @@ mod config;
 mod convert;
 mod layers;
 mod model;
+mod source;
 mod weights;
 
 pub use config::{GousmConfig, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
 pub use model::{Gousm, STAGES, stage_factor};
+pub use source::{WeightsSource, embedded};
 pub use weights::{
-    MacCount, build, config_path, load_config, load_weights, macs, save, tensor_names,
-    trainable_vars,
+    MacCount, build, config_path, load_config, load_weights, load_weights_bytes, macs,
+    parse_config, save, tensor_names, trainable_vars,
 };
 
 #[cfg(test)]

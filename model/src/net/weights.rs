@@ -86,9 +86,14 @@ pub fn save(path: &Path, vm: &VarMap, cfg: &GousmConfig) -> Result<()> {
 /// Reads a config file (JSON, as [`save`] writes it).
 pub fn load_config(path: &Path) -> Result<GousmConfig> {
     let s = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
-    let cfg: GousmConfig = serde_json::from_str(&s)
-        .map_err(|e| ModelError::format(path, format!("not a GOUSM config: {e}")))?;
-    cfg.validate().map_err(|e| ModelError::format(path, e))?;
+    parse_config(&s, path)
+}
+
+/// A config from its JSON text (read from `origin`, which errors name).
+pub fn parse_config(json: &str, origin: &Path) -> Result<GousmConfig> {
+    let cfg: GousmConfig = serde_json::from_str(json)
+        .map_err(|e| ModelError::format(origin, format!("not a GOUSM config: {e}")))?;
+    cfg.validate().map_err(|e| ModelError::format(origin, e))?;
     Ok(cfg)
 }
 
@@ -104,6 +109,29 @@ pub fn load_weights(path: &Path, cfg: &GousmConfig, device: &Device) -> Result<(
     }
     let file = candle_core::safetensors::load(path, device)
         .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
+    fill_from(&file, path, cfg, device)
+}
+
+/// [`load_weights`] from safetensors bytes in memory; `origin` names them in errors.
+pub fn load_weights_bytes(
+    bytes: &[u8],
+    origin: &Path,
+    cfg: &GousmConfig,
+    device: &Device,
+) -> Result<(Gousm, VarMap)> {
+    let file = candle_core::safetensors::load_buffer(bytes, device)
+        .map_err(|e| ModelError::format(origin, format!("not safetensors data: {e}")))?;
+    fill_from(&file, origin, cfg, device)
+}
+
+/// Builds the network for `cfg` and sets every variable from `file` (read from `origin`), after
+/// checking that names and shapes match exactly.
+fn fill_from(
+    file: &std::collections::HashMap<String, Tensor>,
+    origin: &Path,
+    cfg: &GousmConfig,
+    device: &Device,
+) -> Result<(Gousm, VarMap)> {
     let (net, vm) = build_uninit(cfg, device)?;
     let vars = sorted_vars(&vm);
     let mut problems = Vec::new();
@@ -130,7 +158,7 @@ pub fn load_weights(path: &Path, cfg: &GousmConfig, device: &Device) -> Result<(
         let n = problems.len();
         problems.truncate(3);
         return Err(ModelError::format(
-            path,
+            origin,
             format!(
                 "weights do not fit the '{}' configuration ({n} differences: {}{})",
                 cfg.name,

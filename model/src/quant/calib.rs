@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 
 use super::model::QuantGousm;
 use crate::error::{ModelError, Result};
-use crate::net::{self, GousmConfig};
+use crate::net::{self, GousmConfig, WeightsSource};
 use crate::synth::{SynthConfig, render_pair};
 
 /// Seeds of calibration pairs start here; evaluation pairs should use other seeds (held out).
@@ -88,83 +88,58 @@ pub fn quantize_file(
 /// Calibration size used when int8 weights must be made on the fly (no `W.int8.safetensors`).
 pub const ONLINE_CALIB: (usize, usize, usize) = (4, 640, 192);
 
-/// The network for a precision, for `gousm infer` / the runtime:
-/// * `F32`: `weights` loaded (config `cfg`), or random weights from `seed` when `None`;
-/// * `Int8`: a quantised file if `weights` is one (`*.int8.safetensors`) or has one beside it
-///   ([`int8_path`]); otherwise the f32 weights (or random ones) quantised now with
-///   [`ONLINE_CALIB`] synthetic pairs (a few seconds; `quantize_file` makes the file once).
+/// The network for a precision, for `gousm infer` / the runtime (configuration `cfg`):
+/// * `F32`: the weights of `source`;
+/// * `Int8`: a quantised file if `source` is one (`*.int8.safetensors`) or has one beside it
+///   ([`int8_path`]); otherwise the f32 weights (embedded, from a file or random) quantised now
+///   with [`ONLINE_CALIB`] synthetic pairs (a few seconds; `quantize_file` makes the file once).
 ///
 /// Returns the network and a one-line description of what was loaded.
 pub fn load_net(
     precision: super::Precision,
-    weights: Option<&Path>,
+    source: &WeightsSource,
     cfg: &GousmConfig,
-    seed: u64,
 ) -> Result<(Box<dyn super::StereoNet>, String)> {
     use super::Precision;
     let dev = Device::Cpu;
-    let is_int8_file = |p: &Path| p.to_string_lossy().ends_with(".int8.safetensors");
-    match (precision, weights) {
-        (Precision::F32, Some(w)) => {
-            let (n, _) = net::load_weights(w, cfg, &dev)?;
-            Ok((
-                Box::new(n),
-                format!("'{}' f32 from {}", cfg.name, w.display()),
-            ))
-        }
-        (Precision::F32, None) => {
-            let (n, _) = net::build(cfg, seed, &dev)?;
-            Ok((
-                Box::new(n),
-                format!("'{}' f32, random weights (seed {seed})", cfg.name),
-            ))
-        }
-        (Precision::Int8, Some(w)) => {
-            let q_path = if is_int8_file(w) {
-                Some(w.to_path_buf())
-            } else {
-                Some(int8_path(w)).filter(|p| p.exists())
-            };
-            if let Some(qp) = q_path {
-                let q = QuantGousm::load(&qp)?;
-                if q.config().name != cfg.name {
-                    return Err(ModelError::format(
-                        &qp,
-                        format!(
-                            "int8 weights are for the '{}' configuration, not '{}'",
-                            q.config().name,
-                            cfg.name
-                        ),
-                    ));
-                }
-                return Ok((
-                    Box::new(q),
-                    format!("'{}' int8 from {}", cfg.name, qp.display()),
+    let what = source.describe();
+    if precision == Precision::F32 {
+        let (n, _) = source.load(cfg, &dev)?;
+        return Ok((Box::new(n), format!("'{}' f32, {what}", cfg.name)));
+    }
+    if let WeightsSource::File(w) = source {
+        let is_int8_file = w.to_string_lossy().ends_with(".int8.safetensors");
+        let q_path = if is_int8_file {
+            Some(w.to_path_buf())
+        } else {
+            Some(int8_path(w)).filter(|p| p.exists())
+        };
+        if let Some(qp) = q_path {
+            let q = QuantGousm::load(&qp)?;
+            if q.config().name != cfg.name {
+                return Err(ModelError::format(
+                    &qp,
+                    format!(
+                        "int8 weights are for the '{}' configuration, not '{}'",
+                        q.config().name,
+                        cfg.name
+                    ),
                 ));
             }
-            let (_, vm) = net::load_weights(w, cfg, &dev)?;
-            let (n, cw, ch) = ONLINE_CALIB;
-            let q = quantize_net(cfg, &vm, n, cw, ch)?;
-            Ok((
+            return Ok((
                 Box::new(q),
-                format!(
-                    "'{}' int8, quantised now from {} ({n} synthetic calibration pairs)",
-                    cfg.name,
-                    w.display()
-                ),
-            ))
-        }
-        (Precision::Int8, None) => {
-            let (_, vm) = net::build(cfg, seed, &dev)?;
-            let (n, cw, ch) = ONLINE_CALIB;
-            let q = quantize_net(cfg, &vm, n, cw, ch)?;
-            Ok((
-                Box::new(q),
-                format!(
-                    "'{}' int8, random weights (seed {seed}), calibrated now",
-                    cfg.name
-                ),
-            ))
+                format!("'{}' int8 from {}", cfg.name, qp.display()),
+            ));
         }
     }
+    let (_, vm) = source.load(cfg, &dev)?;
+    let (n, cw, ch) = ONLINE_CALIB;
+    let q = quantize_net(cfg, &vm, n, cw, ch)?;
+    Ok((
+        Box::new(q),
+        format!(
+            "'{}' int8, {what} quantised now ({n} synthetic calibration pairs)",
+            cfg.name
+        ),
+    ))
 }

@@ -51,7 +51,7 @@ pub struct Args {
     /// Snapshots to save (disparity, occlusion mask and left image each).
     #[arg(long, default_value_t = 3)]
     pub snapshots: usize,
-    /// Network weights (default: the trained default weights; random weights while none exist).
+    /// Network weights (default: the trained default weights embedded in the binary).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Latency budget for `gousm run` (ms).
@@ -287,25 +287,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let out = args.out.canonicalize().unwrap_or(args.out.clone());
     let prefix = format!("gousm-demo-{}", std::process::id());
 
-    // Model flags for `gousm run`.
+    // Model flags for `gousm run` (without any, it runs the embedded default weights).
     let mut model_flags: Vec<String> = Vec::new();
-    let mut random = false;
     if args.stub_model {
         model_flags.push("--stub-model".into());
     } else if let Some(w) = &args.weights {
         model_flags.extend(["--weights".into(), w.display().to_string()]);
-    } else if gousm_runtime::model::default_weights_path().is_file() {
-        // the runtime loads its default weights
-    } else {
-        random = true;
-        model_flags.push("--random-weights".into());
-    }
-    if random {
-        println!(
-            "gousm demo: no trained default weights yet ({}): the runtime runs RANDOM untrained \
-             weights. The latencies are real; the disparity is noise.",
-            gousm_runtime::model::default_weights_path().display()
-        );
     }
 
     let run_stats = out.join("run-stats.json");
@@ -430,7 +417,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             out.join("run.log").display()
         );
     }
-    print_table(&run_stats, &e2e, &watch, flow_s, &saved, random)?;
+    print_table(&run_stats, &e2e, &watch, flow_s, &saved)?;
     if let Ok(log) = std::fs::read_to_string(out.join("sink.log")) {
         let lines: Vec<&str> = log.lines().filter(|l| !l.trim().is_empty()).collect();
         if lines.iter().any(|l| l.contains("p50")) {
@@ -457,7 +444,6 @@ fn print_table(
     watch: &Watch,
     flow_s: f64,
     saved: &std::sync::Mutex<Vec<String>>,
-    random: bool,
 ) -> anyhow::Result<()> {
     let s = std::fs::read_to_string(run_stats)
         .with_context(|| format!("reading the runtime's statistics {}", run_stats.display()))?;
@@ -530,9 +516,6 @@ fn print_table(
         for s in v.iter() {
             println!("snapshot: {s}");
         }
-    }
-    if random {
-        println!("(random untrained weights: the disparity snapshots show noise, not depth)");
     }
     Ok(())
 }

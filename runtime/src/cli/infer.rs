@@ -2,17 +2,18 @@
 //! full-resolution disparity as a KITTI 16-bit PNG (value = round(d * 256)), optionally a colour
 //! rendering.
 //!
-//! Configuration: `--preset` if given, else the config saved beside the weights (`W.json`), else
-//! `edge`. `--max-disp` overrides the disparity range (the cost volume's level count; the weights
-//! do not depend on it) and the colour scale. Until trained weights ship, running without
-//! `--weights` needs `--random-weights`, so nobody mistakes an untrained network's output for depth.
+//! Weights: `--weights`, else the file `$GOUSM_WEIGHTS` when set, else the trained default weights
+//! embedded in the binary; `--random-weights` for an untrained network (testing only).
+//! Configuration: `--preset` if given, else the config saved with the weights (embedded, or
+//! `W.json` beside a file), else `edge`. `--max-disp` overrides the disparity range (the cost
+//! volume's level count; the weights do not depend on it) and the colour scale.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
 use gousm_model::io;
-use gousm_model::net::{self, GousmConfig};
+use gousm_model::net::{self, GousmConfig, WeightsSource};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -25,7 +26,8 @@ pub struct Args {
     /// Output disparity, KITTI 16-bit PNG at the input's resolution.
     #[arg(long)]
     pub out: PathBuf,
-    /// Trained weights (safetensors, as `gousm-train` writes them; a W.json config beside them names the preset).
+    /// Trained weights (safetensors, as `gousm-train` writes them; a W.json config beside them
+    /// names the preset). Default: $GOUSM_WEIGHTS when set, else the embedded default weights.
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Network configuration: edge (runtime default) or paper (Tables 4-5).
@@ -53,16 +55,15 @@ pub struct Args {
     pub precision: gousm_model::quant::Precision,
 }
 
-fn choose_config(args: &Args) -> anyhow::Result<GousmConfig> {
-    let mut cfg = match (&args.preset, &args.weights) {
-        (Some(p), _) => GousmConfig::preset(p).with_context(|| format!("unknown preset {p}"))?,
-        (None, Some(w)) if net::config_path(w).exists() => {
-            let cp = net::config_path(w);
-            net::load_config(&cp).with_context(|| {
-                format!("reading the config beside the weights {}", cp.display())
-            })?
-        }
-        _ => GousmConfig::edge(),
+fn choose_config(args: &Args, weights: &WeightsSource) -> anyhow::Result<GousmConfig> {
+    let saved = || {
+        weights
+            .saved_config()
+            .with_context(|| format!("reading the config of {}", weights.describe()))
+    };
+    let mut cfg = match &args.preset {
+        Some(p) => GousmConfig::preset(p).with_context(|| format!("unknown preset {p}"))?,
+        None => saved()?.unwrap_or_else(GousmConfig::edge),
     };
     if let Some(m) = args.max_disp {
         if !(8..=1024).contains(&m) {
@@ -73,29 +74,43 @@ fn choose_config(args: &Args) -> anyhow::Result<GousmConfig> {
     Ok(cfg)
 }
 
+/// `--weights`, `--random-weights`, else the runtime's default (`$GOUSM_WEIGHTS` or embedded).
+fn choose_weights(args: &Args) -> anyhow::Result<WeightsSource> {
+    let source = match (&args.weights, args.random_weights) {
+        (Some(_), true) => bail!("--weights and --random-weights exclude each other"),
+        (_, true) => WeightsSource::Random(args.seed),
+        (Some(w), false) => WeightsSource::File(w.clone()),
+        (None, false) => gousm_runtime::model::default_weights(),
+    };
+    if let WeightsSource::File(w) = &source
+        && !w.is_file()
+    {
+        let from_env = args.weights.is_none();
+        bail!(
+            "{} {}: no such file{}",
+            if from_env {
+                "$GOUSM_WEIGHTS"
+            } else {
+                "--weights"
+            },
+            w.display(),
+            if from_env {
+                " (unset it to use the embedded default weights)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(source)
+}
+
 fn read(path: &Path, what: &str) -> anyhow::Result<image::RgbImage> {
     io::read_rgb(path).with_context(|| format!("reading the {what} image"))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if args.weights.is_some() && args.random_weights {
-        bail!("--weights and --random-weights exclude each other");
-    }
-    let mut args = args;
-    if args.weights.is_none() && !args.random_weights {
-        // The default trained weights (or $GOUSM_WEIGHTS), as `gousm run` loads them.
-        let default = gousm_runtime::model::default_weights_path();
-        if !default.exists() {
-            bail!(
-                "no --weights given and no default weights at {}: pass --weights W.safetensors \
-                 (from gousm-train), or --random-weights to test the pipeline (an untrained \
-                 network's output is not depth)",
-                default.display()
-            );
-        }
-        args.weights = Some(default);
-    }
-    let cfg = choose_config(&args)?;
+    let weights = choose_weights(&args)?;
+    let cfg = choose_config(&args, &weights)?;
     let left = read(&args.left, "left")?;
     let right = read(&args.right, "right")?;
     if left.dimensions() != right.dimensions() {
@@ -110,13 +125,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     let dev = Device::Cpu;
-    let (model, _what) = gousm_model::quant::calib::load_net(
-        args.precision,
-        args.weights.as_deref(),
-        &cfg,
-        args.seed,
-    )
-    .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?;
+    let (model, _what) = gousm_model::quant::calib::load_net(args.precision, &weights, &cfg)
+        .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?;
     let l = net::rgb_to_tensor(&left, &dev)?;
     let r = net::rgb_to_tensor(&right, &dev)?;
     let stage = args.stage as usize;

@@ -18,20 +18,25 @@ use gousm_runtime::signals;
     long_about = "Subscribes to the stereo frame service, runs receive -> preprocess -> forward -> \
 occlusion mask + GOAPP -> publish as pipelined threads, and publishes f16 disparity, the occlusion \
 mask and depth in metres on the disparity service. Stops on Ctrl-C / SIGTERM, after --frames or \
---seconds, and prints per-stage latency. Until trained default weights exist, pass --weights or \
---random-weights (untrained: the output is noise, but the timing is real)."
+--seconds, and prints per-stage latency. Without --weights it runs the trained default weights \
+compiled into the binary (or the file $GOUSM_WEIGHTS)."
 )]
 pub struct Args {
     /// Network weights (safetensors; the config beside it names the preset). Default: the
-    /// project's trained weights.
+    /// trained default weights embedded in the binary, or the file $GOUSM_WEIGHTS when set.
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Run with random (untrained) weights: for timing and plumbing only.
     #[arg(long, conflicts_with = "weights")]
     pub random_weights: bool,
-    /// Network preset for --random-weights.
+    /// Network preset for --random-weights (and for weights without a config beside them).
     #[arg(long, default_value = "edge")]
     pub preset: String,
+    /// Arithmetic of the forward pass: f32, or int8 (post-training quantised; uses
+    /// `W.int8.safetensors` beside the weights when present, else calibrates on synthetic pairs
+    /// at start-up).
+    #[arg(long, default_value = "f32")]
+    pub precision: gousm_model::quant::Precision,
     /// No network at all: a constant-disparity stub (tests of the process plumbing).
     #[arg(long, hide = true, conflicts_with_all = ["weights", "random_weights"])]
     pub stub_model: bool,
@@ -105,6 +110,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.random_weights,
         &args.preset,
         args.stub_model,
+        args.precision,
     )?;
     let log = |msg: String| {
         if !args.quiet {
