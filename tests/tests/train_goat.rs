@@ -168,3 +168,40 @@ fn loss_decreases_on_a_fixed_pair() {
     assert!(last < first, "{losses:?}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn combined_mode_adds_the_supervised_term_and_fits_the_ground_truth() {
+    // Sec 5.5: with `supervised` on and a source that has GT, every step carries the L1 term,
+    // and on one fixed scene that term (the mean |d - gt| of the stages) goes down. Without it,
+    // the term is 0 on the same data.
+    let run = |supervised: bool| {
+        let dir = tmp(if supervised { "combined" } else { "goat-only" });
+        let mut c = tiny_cfg();
+        c.epochs = 1;
+        c.steps_per_epoch = 12;
+        c.data.synth_train = 1;
+        c.data.val = String::new();
+        c.augment.flip = 0.0;
+        c.augment.photometric = false;
+        c.crop = [0, 0];
+        c.mask_mode = MaskMode::None;
+        c.optim.lr = 3e-3;
+        c.supervised = supervised;
+        let mut t = Trainer::new(c, &dir).unwrap();
+        let mut sup = Vec::new();
+        t.run(&mut |e| {
+            if let Event::Step { parts, .. } = e {
+                sup.push(parts.supervised)
+            }
+        })
+        .unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        sup
+    };
+    let sup = run(true);
+    assert!(sup.iter().all(|s| s.is_finite() && *s > 0.0), "{sup:?}");
+    let first = sup[..3].iter().sum::<f32>();
+    let last = sup[sup.len() - 3..].iter().sum::<f32>();
+    assert!(last < first, "supervised L1 did not decrease: {sup:?}");
+    assert!(run(false).iter().all(|s| *s == 0.0));
+}
