@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::ReceiveError;
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -405,9 +405,14 @@ impl<H: WireHeader> Receiver<H> {
                         .min(to_watchdog)
                         .min(Duration::from_millis(50))
                         .max(Duration::from_micros(100));
-                    self.listener
-                        .timed_wait(|_| {}, sleep)
-                        .map_err(|e| service_err(&self.name, "wait on the listener", e))?;
+                    match self.listener.timed_wait(|_| {}, sleep) {
+                        Ok(_) => {}
+                        // SIGINT/SIGTERM woke the sleep: not a failure. Report a timeout so the
+                        // caller's loop sees the termination request (`Node::wait`) and stops
+                        // cleanly, with its summary.
+                        Err(ListenerWaitError::InterruptSignal) => return Ok(Wait::Timeout),
+                        Err(e) => return Err(service_err(&self.name, "wait on the listener", e)),
+                    }
                 }
             }
         }

@@ -684,3 +684,24 @@ fn sink_reports_a_missing_publisher_instead_of_waiting_silently() {
     assert!(err.contains("no disparity for"), "{err}");
     assert_eq!(num(&fields(&out, "summary"), "frames"), 0);
 }
+
+#[test]
+fn sink_stopped_with_sigint_exits_cleanly_with_its_summary() {
+    // Ctrl-C while the sink sleeps on its listener: exit 0 and the summary, not an error.
+    for wake in ["event", "waitset"] {
+        let p = prefix(&format!("sigint-{wake}"));
+        let sink = Proc::spawn(
+            "sink",
+            SINK,
+            &["--service-prefix", &p, "--frames", "5", "--wake", wake],
+        );
+        sink.wait_line(|l| l == "ready");
+        std::thread::sleep(Duration::from_millis(200));
+        // SAFETY: sending a signal to our own child process.
+        assert_eq!(unsafe { libc::kill(sink.child.id() as i32, libc::SIGINT) }, 0);
+        let (status, out, err) = sink.finish();
+        assert!(status.success(), "{wake}: {status}; stderr: {err}");
+        assert!(!err.contains("InterruptSignal"), "{wake}: {err}");
+        assert_eq!(num(&fields(&out, "summary"), "frames"), 0, "{wake}");
+    }
+}
