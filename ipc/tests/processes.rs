@@ -698,7 +698,10 @@ fn sink_stopped_with_sigint_exits_cleanly_with_its_summary() {
         sink.wait_line(|l| l == "ready");
         std::thread::sleep(Duration::from_millis(200));
         // SAFETY: sending a signal to our own child process.
-        assert_eq!(unsafe { libc::kill(sink.child.id() as i32, libc::SIGINT) }, 0);
+        assert_eq!(
+            unsafe { libc::kill(sink.child.id() as i32, libc::SIGINT) },
+            0
+        );
         let (status, out, err) = sink.finish();
         assert!(status.success(), "{wake}: {status}; stderr: {err}");
         assert!(!err.contains("InterruptSignal"), "{wake}: {err}");
