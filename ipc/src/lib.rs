@@ -89,6 +89,7 @@ pub mod layout;
 pub mod service;
 pub mod source;
 pub mod stats;
+pub mod tool;
 
 pub use channel::{ReceiveStats, Wait, WakeMode};
 pub use disparity::{

@@ -141,10 +141,8 @@ fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-#[test]
-fn loss_decreases_on_a_fixed_pair() {
-    // 12 RMSProp steps on one scene (no augmentation): the unsupervised loss must go down.
-    let dir = tmp("fit");
+/// 12 RMSProp steps on one whole scene, no augmentation, no masks, no validation.
+fn fixed_scene_cfg() -> TrainConfig {
     let mut c = tiny_cfg();
     c.epochs = 1;
     c.steps_per_epoch = 12;
@@ -155,7 +153,14 @@ fn loss_decreases_on_a_fixed_pair() {
     c.crop = [0, 0];
     c.mask_mode = MaskMode::None;
     c.optim.lr = 3e-3;
-    let mut t = Trainer::new(c, &dir).unwrap();
+    c
+}
+
+#[test]
+fn loss_decreases_on_a_fixed_pair() {
+    // 12 RMSProp steps on one scene (no augmentation): the unsupervised loss must go down.
+    let dir = tmp("fit");
+    let mut t = Trainer::new(fixed_scene_cfg(), &dir).unwrap();
     let mut losses = Vec::new();
     t.run(&mut |e| {
         if let Event::Step { parts, .. } = e {
@@ -176,16 +181,7 @@ fn combined_mode_adds_the_supervised_term_and_fits_the_ground_truth() {
     // the term is 0 on the same data.
     let run = |supervised: bool| {
         let dir = tmp(if supervised { "combined" } else { "goat-only" });
-        let mut c = tiny_cfg();
-        c.epochs = 1;
-        c.steps_per_epoch = 12;
-        c.data.synth_train = 1;
-        c.data.val = String::new();
-        c.augment.flip = 0.0;
-        c.augment.photometric = false;
-        c.crop = [0, 0];
-        c.mask_mode = MaskMode::None;
-        c.optim.lr = 3e-3;
+        let mut c = fixed_scene_cfg();
         c.supervised = supervised;
         let mut t = Trainer::new(c, &dir).unwrap();
         let mut sup = Vec::new();

@@ -3,14 +3,13 @@
 //! disparity per frame (green channel / 4 as disparity, red > 127 as the mask), so the whole
 //! camera -> frames -> disparity -> sink path runs end to end without the network.
 
-use std::time::Duration;
-
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Parser;
 use gousm_ipc::source::pattern_fill;
+use gousm_ipc::tool::{self, WaitArgs};
 use gousm_ipc::{
     DisparityMeta, DisparityPublisher, FrameSubscriber, ReceiveStats, ServiceNames, StereoFrame,
-    Wait, WakeMode, checksum, create_node, monotonic_ns, stage,
+    checksum, create_node, monotonic_ns, stage,
 };
 use half::f16;
 use half::slice::HalfFloatSliceExt;
@@ -29,13 +28,8 @@ struct Args {
     /// Stop once a frame with this id (or larger) has been received.
     #[arg(long)]
     until_id: Option<u64>,
-    /// Exit with an error when no frame arrives for S seconds (0 = wait forever; the watchdog
-    /// still reports a missing camera every outage).
-    #[arg(long, default_value_t = 0.0)]
-    timeout_s: f64,
-    /// event | poll | waitset
-    #[arg(long, default_value = "event")]
-    wake: String,
+    #[command(flatten)]
+    wait: WaitArgs,
     /// Check every frame against the camera's `--source pattern --seed SEED`.
     #[arg(long)]
     verify_pattern: Option<u64>,
@@ -183,20 +177,10 @@ fn main() {
 fn run(args: Args) -> anyhow::Result<()> {
     let names = ServiceNames::new(&args.service_prefix)
         .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
-    let waitset = args.wake == "waitset";
-    let mode: WakeMode = if waitset {
-        WakeMode::Event
-    } else {
-        args.wake.parse().map_err(anyhow::Error::msg)?
-    };
-    if !(args.timeout_s >= 0.0 && args.timeout_s.is_finite()) {
-        bail!("--timeout-s {}: must be >= 0", args.timeout_s);
-    }
+    let plan = args.wait.plan().map_err(anyhow::Error::msg)?;
     let (node, _) = create_node("gousm-echo")?;
     let mut frames = FrameSubscriber::new(&node, &names)?;
-    frames.set_wake_mode(mode);
-    let timeout = (args.timeout_s > 0.0).then(|| Duration::from_secs_f64(args.timeout_s));
-    frames.set_watchdog(timeout.unwrap_or(Duration::from_secs(2)));
+    tool::configure(&mut frames, &plan);
     eprintln!("gousm-echo: ready on {}", names.stereo.as_str());
     println!("ready");
     let mut echo = Echo {
@@ -211,50 +195,22 @@ fn run(args: Args) -> anyhow::Result<()> {
         bad_content: 0,
         done: false,
     };
-    let mut failure: Option<anyhow::Error> = None;
-    if waitset {
-        frames.run_waitset(Duration::from_millis(50), |w, _| {
-            match w {
-                Wait::Sample(f) => {
-                    if let Err(e) = echo.handle(&node, &names, f) {
-                        failure = Some(e);
-                        return false;
-                    }
-                }
-                Wait::Missing { since_last } if timeout.is_some() => {
-                    failure = Some(anyhow::anyhow!(
-                        "no stereo frame for {:.1} s on {} (camera missing?)",
-                        since_last.as_secs_f64(),
-                        names.stereo.as_str()
-                    ));
-                    return false;
-                }
-                _ => {}
-            }
-            !echo.done
-        })?;
-    } else {
-        while !echo.done {
-            if node.wait(Duration::ZERO).is_err() {
-                break;
-            }
-            match frames.wait_latest(Duration::from_millis(100))? {
-                Wait::Sample(f) => echo.handle(&node, &names, f)?,
-                Wait::Missing { since_last } if timeout.is_some() => {
-                    failure = Some(anyhow::anyhow!(
-                        "no stereo frame for {:.1} s on {} (camera missing?)",
-                        since_last.as_secs_f64(),
-                        names.stereo.as_str()
-                    ));
-                    break;
-                }
-                _ => {}
-            }
-        }
-    }
+    let result = tool::receive_loop(
+        &node,
+        &mut frames,
+        &plan,
+        |f, _| {
+            echo.handle(&node, &names, f)?;
+            Ok(!echo.done)
+        },
+        |since_last| {
+            anyhow::anyhow!(
+                "no stereo frame for {:.1} s on {} (camera missing?)",
+                since_last.as_secs_f64(),
+                names.stereo.as_str()
+            )
+        },
+    );
     summary(&frames.stats(), &echo);
-    match failure {
-        Some(e) => Err(e),
-        None => Ok(()),
-    }
+    result
 }

@@ -3,14 +3,14 @@
 //! disparity PNGs (`gousm_model::io::write_color_png`).
 
 use std::path::PathBuf;
-use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Parser;
 use gousm_ipc::stats::summarize;
+use gousm_ipc::tool::{self, WaitArgs};
 use gousm_ipc::{
-    DisparitySample, DisparitySubscriber, ReceiveStats, ServiceNames, Wait, WakeMode, checksum,
-    create_node, monotonic_ns, stage,
+    DisparitySample, DisparitySubscriber, ReceiveStats, ServiceNames, checksum, create_node,
+    monotonic_ns, stage,
 };
 use gousm_model::DisparityMap;
 
@@ -37,13 +37,8 @@ struct Args {
     max_disp: f32,
     #[arg(long, default_value = "")]
     service_prefix: String,
-    /// Exit with an error when no disparity arrives for S seconds (0 = wait forever; the
-    /// watchdog still reports a missing publisher every outage).
-    #[arg(long, default_value_t = 0.0)]
-    timeout_s: f64,
-    /// event | poll | waitset
-    #[arg(long, default_value = "event")]
-    wake: String,
+    #[command(flatten)]
+    wait: WaitArgs,
     /// Only print the summary.
     #[arg(long)]
     quiet: bool,
@@ -112,23 +107,13 @@ fn main() {
 fn run(args: Args) -> anyhow::Result<()> {
     let names = ServiceNames::new(&args.service_prefix)
         .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
-    let waitset = args.wake == "waitset";
-    let mode: WakeMode = if waitset {
-        WakeMode::Event
-    } else {
-        args.wake.parse().map_err(anyhow::Error::msg)?
-    };
-    if !(args.timeout_s >= 0.0 && args.timeout_s.is_finite()) {
-        bail!("--timeout-s {}: must be >= 0", args.timeout_s);
-    }
+    let plan = args.wait.plan().map_err(anyhow::Error::msg)?;
     if let Some(dir) = &args.save {
         std::fs::create_dir_all(dir).with_context(|| format!("--save {}", dir.display()))?;
     }
     let (node, _) = create_node("gousm-sink")?;
     let mut sub = DisparitySubscriber::new(&node, &names)?;
-    sub.set_wake_mode(mode);
-    let timeout = (args.timeout_s > 0.0).then(|| Duration::from_secs_f64(args.timeout_s));
-    sub.set_watchdog(timeout.unwrap_or(Duration::from_secs(2)));
+    tool::configure(&mut sub, &plan);
     eprintln!("gousm-sink: ready on {}", names.disparity.as_str());
     println!("ready");
     let cap = args.frames.min(1 << 20) as usize;
@@ -139,49 +124,22 @@ fn run(args: Args) -> anyhow::Result<()> {
         map: DisparityMap::new(0, 0),
         done: false,
     };
-    let missing = |since: Duration| {
-        anyhow::anyhow!(
-            "no disparity for {:.1} s on {} (publisher missing?)",
-            since.as_secs_f64(),
-            names.disparity.as_str()
-        )
-    };
-    let mut failure: Option<anyhow::Error> = None;
-    if waitset {
-        sub.run_waitset(Duration::from_millis(50), |w, stats| {
-            match w {
-                Wait::Sample(s) => {
-                    if let Err(e) = sink.handle(s, stats) {
-                        failure = Some(e);
-                        return false;
-                    }
-                }
-                Wait::Missing { since_last } if timeout.is_some() => {
-                    failure = Some(missing(since_last));
-                    return false;
-                }
-                _ => {}
-            }
-            !sink.done
-        })?;
-    } else {
-        while !sink.done {
-            if node.wait(Duration::ZERO).is_err() {
-                break;
-            }
-            match sub.wait_latest(Duration::from_millis(100))? {
-                Wait::Sample(s) => {
-                    let stats = sub.stats();
-                    sink.handle(s, &stats)?
-                }
-                Wait::Missing { since_last } if timeout.is_some() => {
-                    failure = Some(missing(since_last));
-                    break;
-                }
-                _ => {}
-            }
-        }
-    }
+    let result = tool::receive_loop(
+        &node,
+        &mut sub,
+        &plan,
+        |s, stats| {
+            sink.handle(s, stats)?;
+            Ok(!sink.done)
+        },
+        |since| {
+            anyhow::anyhow!(
+                "no disparity for {:.1} s on {} (publisher missing?)",
+                since.as_secs_f64(),
+                names.disparity.as_str()
+            )
+        },
+    );
     let st = sub.stats();
     let sm = summarize(&mut sink.latencies_ns);
     println!(
@@ -196,8 +154,5 @@ fn run(args: Args) -> anyhow::Result<()> {
         sm.p99 as f64 / 1e6,
         sm.max as f64 / 1e6
     );
-    match failure {
-        Some(e) => Err(e),
-        None => Ok(()),
-    }
+    result
 }
