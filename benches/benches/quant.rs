@@ -261,6 +261,40 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
         let pairs = calib::synthetic_pairs(1, w, h, cfg.max_disp as f32, CALIB_SEED + 999)?;
         let (l, r) = &pairs[0];
         let reps = if quick || preset == "paper" { 3 } else { 9 };
+        if args.iter().any(|a| a == "profile") {
+            let p = q.profile(l, r, reps)?;
+            println!(
+                "## {preset} per layer ({src}), {w}x{h}, medians of {reps} passes, ms per forward"
+            );
+            println!("| layer | cin->cout | kernel | dil | f32 | int8 | int8/f32 | chosen |");
+            println!("|---|---|---|---|---|---|---|---|");
+            let (mut sf, mut si) = (0.0, 0.0);
+            for t in &p.layers {
+                sf += t.f32_ms;
+                si += t.int8_ms;
+                println!(
+                    "| {} | {}->{} | {:?} | {} | {:.2} | {:.2} | {:.2} | {} |",
+                    t.name,
+                    t.cin,
+                    t.cout,
+                    t.kernel,
+                    t.dilation,
+                    t.f32_ms,
+                    t.int8_ms,
+                    t.int8_ms / t.f32_ms,
+                    if t.keep_f32 { "f32" } else { "int8" }
+                );
+            }
+            println!("| all convs | | | | {sf:.1} | {si:.1} | {:.2} | |", si / sf);
+            println!(
+                "| whole forward | | | | {:.1} | {:.1} (mixed {:.1}) | {:.2} | |",
+                p.f32_ms,
+                p.int8_all_ms,
+                p.mixed_ms,
+                p.mixed_ms / p.f32_ms
+            );
+            continue;
+        }
         let ms_f32 = median_ms(reps, || {
             std::hint::black_box(net.forward(l, r, 3, false).unwrap());
         });

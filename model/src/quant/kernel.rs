@@ -46,10 +46,19 @@ pub enum Path {
     Avx2,
     AvxVnni,
     Avx512Vnni,
+    /// AVX-512 VNNI row kernels (see the module doc); shapes they do not cover fall back to
+    /// the [`Path::Avx512Vnni`] tiles.
+    Avx512Rows,
 }
 
 impl Path {
-    pub const ALL: [Path; 4] = [Path::Scalar, Path::Avx2, Path::AvxVnni, Path::Avx512Vnni];
+    pub const ALL: [Path; 5] = [
+        Path::Scalar,
+        Path::Avx2,
+        Path::AvxVnni,
+        Path::Avx512Vnni,
+        Path::Avx512Rows,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -57,6 +66,7 @@ impl Path {
             Path::Avx2 => "avx2",
             Path::AvxVnni => "avx-vnni",
             Path::Avx512Vnni => "avx512-vnni",
+            Path::Avx512Rows => "avx512-rows",
         }
     }
 
@@ -76,7 +86,7 @@ impl Path {
                     && std::arch::is_x86_feature_detected!("avxvnni")
             }
             #[cfg(target_arch = "x86_64")]
-            Path::Avx512Vnni => {
+            Path::Avx512Vnni | Path::Avx512Rows => {
                 std::arch::is_x86_feature_detected!("avx512f")
                     && std::arch::is_x86_feature_detected!("avx512bw")
                     && std::arch::is_x86_feature_detected!("avx512vl")
@@ -111,7 +121,7 @@ impl Path {
     /// Rows of the micro-kernel tile.
     fn mr(self) -> usize {
         match self {
-            Path::Avx512Vnni => 8,
+            Path::Avx512Vnni | Path::Avx512Rows => 8,
             Path::AvxVnni => 6,
             Path::Avx2 => 4,
             Path::Scalar => 4,
@@ -121,7 +131,7 @@ impl Path {
     /// Blocks of 16 output channels per micro-kernel call.
     fn nb(self) -> usize {
         match self {
-            Path::Avx512Vnni => 2,
+            Path::Avx512Vnni | Path::Avx512Rows => 2,
             _ => 1,
         }
     }
@@ -356,6 +366,12 @@ pub fn conv_run(
             shape.input_len()
         ));
     }
+    // The row path's tile fallback.
+    let path = if path == Path::Avx512Rows {
+        Path::Avx512Vnni
+    } else {
+        path
+    };
     let mr = path.mr();
     let m = shape.m();
     let tiles = m.div_ceil(mr);
@@ -794,6 +810,675 @@ mod x86 {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Row kernels ([`Path::Avx512Rows`]): AVX-512 VNNI over a zero-point-padded copy of the input,
+// output pixels packed into the 16 lanes when there are fewer than 16 output channels, and a
+// vectorised epilogue fused into the kernel.
+
+/// Output lanes per pixel of the row kernels: one 16-lane vector holds `16 / cb` pixels.
+pub fn row_cb(cout: usize) -> usize {
+    match cout {
+        1 => 1,
+        2..=4 => 4,
+        5..=8 => 8,
+        _ => 16,
+    }
+}
+
+/// Whether [`Path::Avx512Rows`] runs `shape` with its row kernels (else with the tile kernels
+/// of [`Path::Avx512Vnni`]).
+pub fn rows_supported(shape: &ConvShape) -> bool {
+    if shape.validate().is_err() {
+        return false;
+    }
+    let cp = shape.cin_pad();
+    let cb = row_cb(shape.cout);
+    let step = shape.stride[2] * cp;
+    match cb {
+        // The P pixels' bytes of one tap must lie in one 64-byte load.
+        4 | 8 => (16 / cb - 1) * step + cp <= 64,
+        _ => true,
+    }
+}
+
+/// Residual operand of the fused epilogue.
+#[derive(Clone, Copy)]
+pub(crate) enum RowRes<'a> {
+    None,
+    /// u8 channels-last `[m][round_up4(cout)]`, real = scale * (q - zp).
+    U8 {
+        data: &'a [u8],
+        scale: f32,
+        zp: u8,
+    },
+    /// f32 channels-first `[b][cout][s]`.
+    F32(&'a [f32]),
+}
+
+/// Destination of the fused epilogue.
+#[derive(Clone, Copy)]
+pub(crate) enum RowOut {
+    /// The corrected i32 accumulators, dense `[m][cout]` (tests, benches; no epilogue).
+    I32(SyncPtr<i32>),
+    /// u8 channels-last `[m][round_up4(cout)]`, q = clamp(v / scale + zp + 0.5) truncated.
+    U8 {
+        ptr: SyncPtr<u8>,
+        scale: f32,
+        zp: u8,
+    },
+    /// f32 channels-first `[b][cout][s]`.
+    F32(SyncPtr<f32>),
+}
+
+/// The epilogue of the row kernels: `post(act(acc * mult[n] + bias[n]) + residual)`, where an
+/// activation is the slope applied to negative values (`Some(0.0)` = ReLU, `None` = identity).
+pub(crate) struct RowEpi<'a> {
+    pub mult: &'a [f32],
+    pub bias: &'a [f32],
+    pub act: Option<f32>,
+    pub post: Option<f32>,
+    pub residual: RowRes<'a>,
+    pub out: RowOut,
+    /// Output positions per batch item (`od * oh * ow`).
+    pub spatial: usize,
+}
+
+/// Zero-point-padded channels-last copy of the input (`(D + 2pd) (H + 2ph) (W + 2pw)`), with
+/// slack at the end for the over-reads of the last tile.
+struct Padded {
+    data: Vec<u8>,
+    hp: usize,
+    wp: usize,
+    dp: usize,
+}
+
+/// Bytes a tile may read past the last row (128 pixels of the widest step, plus a vector).
+fn pad_slack(shape: &ConvShape) -> usize {
+    128 * shape.stride[2] * shape.cin_pad() + 256
+}
+
+fn pad_input(shape: &ConvShape, input: &[u8], zp: u8) -> Padded {
+    let [id, ih, iw] = shape.input;
+    let [pd, ph, pw] = shape.pad;
+    let cp = shape.cin_pad();
+    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
+    let len = shape.batch * dp * hp * wp * cp;
+    let mut data = vec![zp; len + pad_slack(shape)];
+    let row = iw * cp;
+    for b in 0..shape.batch {
+        for z in 0..id {
+            for y in 0..ih {
+                let src = ((b * id + z) * ih + y) * row;
+                let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
+                data[dst..dst + row].copy_from_slice(&input[src..src + row]);
+            }
+        }
+    }
+    Padded { data, hp, wp, dp }
+}
+
+/// Weights of the row kernels: for `cout <= 8`, `[taps][cin_pad/4][16 lanes][4]` with lane
+/// `p * cb + j` holding output channel `j` (replicated over the packed pixels `p`); for more
+/// channels the tile packing itself.
+fn row_weights(w: &PackedWeights) -> Vec<i8> {
+    let cb = row_cb(w.cout);
+    if cb == 16 {
+        return Vec::new();
+    }
+    let (taps, cg) = (w.taps(), w.groups());
+    let mut r = vec![0i8; taps * cg * 64];
+    for tg in 0..taps * cg {
+        for lane in 0..16 {
+            let j = lane % cb;
+            r[tg * 64 + lane * 4..tg * 64 + lane * 4 + 4]
+                .copy_from_slice(&w.data[tg * 64 + j * 4..tg * 64 + j * 4 + 4]);
+        }
+    }
+    r
+}
+
+/// The row-kernel convolution of a u8 channels-last input (unpadded; `N D H W cin_pad`):
+/// runs the fused epilogue `epi` on every output vector. Needs [`Path::Avx512Rows`] available
+/// and [`rows_supported`].
+pub(crate) fn conv_rows(
+    shape: &ConvShape,
+    input: &[u8],
+    zp: u8,
+    w: &PackedWeights,
+    threads: usize,
+    epi: &RowEpi,
+) -> Result<(), String> {
+    shape.validate()?;
+    if !Path::Avx512Rows.is_available() {
+        return Err("kernel path avx512-rows not available on this CPU".into());
+    }
+    if !rows_supported(shape) {
+        return Err(format!("row kernels do not support {shape:?}"));
+    }
+    if w.cout != shape.cout || w.cin != shape.cin || w.kernel != shape.kernel {
+        return Err(format!(
+            "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
+            w.cin, w.cout, w.kernel
+        ));
+    }
+    if input.len() != shape.input_len() {
+        return Err(format!(
+            "input has {} bytes, {shape:?} needs {}",
+            input.len(),
+            shape.input_len()
+        ));
+    }
+    let m = shape.m();
+    let cout = shape.cout;
+    let cp_out = round_up4(cout);
+    match epi.residual {
+        RowRes::U8 { data, .. } if data.len() != m * cp_out => {
+            return Err("residual size differs from output".into());
+        }
+        RowRes::F32(d) if d.len() != m * cout => {
+            return Err("residual size differs from output".into());
+        }
+        _ => {}
+    }
+    if !matches!(epi.out, RowOut::I32(_)) && (epi.mult.len() != cout || epi.bias.len() != cout) {
+        return Err("epilogue: mult/bias length differs from cout".into());
+    }
+    if epi.spatial * shape.batch != m {
+        return Err("epilogue: spatial size differs from the output".into());
+    }
+    let padded = pad_input(shape, input, zp);
+    let rw = row_weights(w);
+    #[cfg(target_arch = "x86_64")]
+    {
+        let o = shape.output();
+        let rows = shape.batch * o[0] * o[1];
+        let threads = threads.clamp(1, 16).min(rows.div_ceil(4)).max(1);
+        let run = |r0: usize, r1: usize| {
+            // SAFETY: the path is available (checked above); the padded buffer has the slack
+            // the tiles over-read; outputs are written at disjoint positions per row.
+            unsafe { x86rows::run_rows(shape, &padded, zp, w, &rw, epi, r0, r1) }
+        };
+        if threads == 1 {
+            run(0, rows);
+        } else {
+            let per = rows.div_ceil(threads);
+            let run = &run;
+            rayon::scope(|s| {
+                for i in 1..threads {
+                    let (b, e) = ((i * per).min(rows), ((i + 1) * per).min(rows));
+                    if b < e {
+                        s.spawn(move |_| run(b, e));
+                    }
+                }
+                run(0, per.min(rows));
+            });
+        }
+        Ok(())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (padded, rw, threads, epi);
+        Err("row kernels need x86-64".into())
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86rows {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// Lane-replicated per-block epilogue constants.
+    struct Lanes {
+        zpw: Vec<[i32; 16]>,
+        mult: Vec<[f32; 16]>,
+        bias: Vec<[f32; 16]>,
+        /// Lanes whose channel is < cout (per block).
+        chmask: Vec<u16>,
+        /// Lanes whose channel is < round_up4(cout) (per block).
+        cpmask: Vec<u16>,
+    }
+
+    fn lanes(w: &PackedWeights, zp: u8, epi: &RowEpi) -> Lanes {
+        let cb = row_cb(w.cout);
+        let nblk = w.cout.div_ceil(16);
+        let cp = round_up4(w.cout);
+        let mut l = Lanes {
+            zpw: vec![[0; 16]; nblk],
+            mult: vec![[0.0; 16]; nblk],
+            bias: vec![[0.0; 16]; nblk],
+            chmask: vec![0; nblk],
+            cpmask: vec![0; nblk],
+        };
+        let has_epi = !matches!(epi.out, RowOut::I32(_));
+        for b in 0..nblk {
+            for lane in 0..16 {
+                let n = b * 16 + lane % cb;
+                if n < w.cout {
+                    l.zpw[b][lane] = zp as i32 * w.wsum[n];
+                    if has_epi {
+                        l.mult[b][lane] = epi.mult[n];
+                        l.bias[b][lane] = epi.bias[n];
+                    }
+                    l.chmask[b] |= 1 << lane;
+                }
+                if n < cp {
+                    l.cpmask[b] |= 1 << lane;
+                }
+            }
+        }
+        l
+    }
+
+    /// # Safety
+    /// AVX-512 F/BW/VL/VNNI available; `padded` made by `pad_input` for `shape`; rows
+    /// `r0..r1` of the output (row = (b, z, y)).
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    pub(super) unsafe fn run_rows(
+        shape: &ConvShape,
+        p: &Padded,
+        zp: u8,
+        w: &PackedWeights,
+        rw: &[i8],
+        epi: &RowEpi,
+        r0: usize,
+        r1: usize,
+    ) {
+        let [od, oh, ow] = shape.output();
+        let cp = shape.cin_pad();
+        let cb = row_cb(shape.cout);
+        let np = 16 / cb;
+        let step = shape.stride[2] * cp;
+        let cg = cp / 4;
+        let [kd, kh, kw] = shape.kernel;
+        let mut tap_off = Vec::with_capacity(kd * kh * kw);
+        for td in 0..kd {
+            for ty in 0..kh {
+                for tx in 0..kw {
+                    let o = ((td * shape.dilation[0] * p.hp + ty * shape.dilation[1]) * p.wp
+                        + tx * shape.dilation[2])
+                        * cp;
+                    tap_off.push(o as isize);
+                }
+            }
+        }
+        let lanes = lanes(w, zp, epi);
+        let e = Epi {
+            epi,
+            l: &lanes,
+            cout: shape.cout,
+            cb,
+        };
+        let nblk = shape.cout.div_ceil(16);
+        let panel = w.panel();
+        let base = p.data.as_ptr();
+        // Gather / permute indices.
+        let lane_px: [i32; 16] = std::array::from_fn(|l| ((l / cb) * step / 4) as i32);
+        let idx = unsafe { _mm512_loadu_si512(lane_px.as_ptr() as *const __m512i) };
+        let gidx: [i32; 16] = std::array::from_fn(|l| (l * step) as i32);
+        let gidx = unsafe { _mm512_loadu_si512(gidx.as_ptr() as *const __m512i) };
+        let mode1 = if cg == 1 && step == 4 {
+            0
+        } else if step == 8 && cg <= 2 {
+            1
+        } else {
+            2
+        };
+        for r in r0..r1 {
+            let y = r % oh;
+            let z = (r / oh) % od;
+            let b = r / (oh * od);
+            let row_off =
+                (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
+            let m_row = r * ow;
+            let mut x0 = 0;
+            const T: usize = 8;
+            while x0 < ow {
+                let big = x0 + T * np <= ow;
+                // SAFETY (all tiles): reads stay inside `p.data` thanks to the slack.
+                let a = unsafe { base.add(row_off + x0 * step) };
+                unsafe {
+                    match cb {
+                        16 => {
+                            let mut nb0 = 0;
+                            while nb0 < nblk {
+                                let wp = w.data.as_ptr().add(nb0 * panel);
+                                if nblk - nb0 >= 2 {
+                                    if big {
+                                        let acc = tile16::<T, 2>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<T, 2>(&acc, m_row + x0, nb0, ow - x0);
+                                    } else {
+                                        let acc = tile16::<1, 2>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<1, 2>(&acc, m_row + x0, nb0, 1);
+                                    }
+                                    nb0 += 2;
+                                } else {
+                                    if big {
+                                        let acc = tile16::<T, 1>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<T, 1>(&acc, m_row + x0, nb0, ow - x0);
+                                    } else {
+                                        let acc = tile16::<1, 1>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<1, 1>(&acc, m_row + x0, nb0, 1);
+                                    }
+                                    nb0 += 1;
+                                }
+                            }
+                        }
+                        1 => {
+                            let wv = rw.as_ptr();
+                            if big {
+                                let acc = match mode1 {
+                                    0 => tile1::<T, 0>(a, &tap_off, cg, step, wv, gidx),
+                                    1 => tile1::<T, 1>(a, &tap_off, cg, step, wv, gidx),
+                                    _ => tile1::<T, 2>(a, &tap_off, cg, step, wv, gidx),
+                                };
+                                e.store_packed::<T>(&acc, m_row + x0, ow - x0);
+                            } else {
+                                let acc = match mode1 {
+                                    0 => tile1::<1, 0>(a, &tap_off, cg, step, wv, gidx),
+                                    1 => tile1::<1, 1>(a, &tap_off, cg, step, wv, gidx),
+                                    _ => tile1::<1, 2>(a, &tap_off, cg, step, wv, gidx),
+                                };
+                                e.store_packed::<1>(&acc, m_row + x0, ow - x0);
+                            }
+                        }
+                        _ => {
+                            let wv = rw.as_ptr();
+                            if big {
+                                let acc = tile_perm::<T>(a, &tap_off, cg, step * np, wv, idx);
+                                e.store_packed::<T>(&acc, m_row + x0, ow - x0);
+                            } else {
+                                let acc = tile_perm::<1>(a, &tap_off, cg, step * np, wv, idx);
+                                e.store_packed::<1>(&acc, m_row + x0, ow - x0);
+                            }
+                        }
+                    }
+                }
+                x0 += if big { T * np } else { np };
+            }
+        }
+    }
+
+    /// 16 output channels per vector (`NB` blocks), one pixel per accumulator row: `T`
+    /// consecutive pixels `step` bytes apart, activations broadcast 4 bytes at a time.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile16<const T: usize, const NB: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        step: usize,
+        w: *const i8,
+        panel: usize,
+    ) -> [[__m512i; NB]; T] {
+        unsafe {
+            let mut acc = [[_mm512_setzero_si512(); NB]; T];
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    let w1 = if NB == 2 {
+                        _mm512_loadu_si512(wt.add(panel + g * 64) as *const __m512i)
+                    } else {
+                        w0
+                    };
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let v = (at.add(i * step + g * 4) as *const i32).read_unaligned();
+                        let av = _mm512_set1_epi32(v);
+                        acc_i[0] = _mm512_dpbusd_epi32(acc_i[0], av, w0);
+                        if NB == 2 {
+                            acc_i[1] = _mm512_dpbusd_epi32(acc_i[1], av, w1);
+                        }
+                    }
+                }
+            }
+            acc
+        }
+    }
+
+    /// 4 or 8 output channels: `16 / cb` pixels per vector, their bytes loaded at once and
+    /// spread over the lanes by `vpermd` (`idx`: lane -> dword of its pixel's group 0).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile_perm<const T: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        vstep: usize,
+        w: *const i8,
+        idx: __m512i,
+    ) -> [__m512i; T] {
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); T];
+            let one = _mm512_set1_epi32(1);
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                let mut ig = idx;
+                for g in 0..cg {
+                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let v = _mm512_loadu_si512(at.add(i * vstep) as *const __m512i);
+                        let av = _mm512_permutexvar_epi32(ig, v);
+                        *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
+                    }
+                    ig = _mm512_add_epi32(ig, one);
+                }
+            }
+            acc
+        }
+    }
+
+    /// One output channel: 16 pixels per vector, lane = pixel. MODE 0: 4-byte pixels (one
+    /// load); 1: 8-byte steps (two loads and `vpermt2d`); 2: gather.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile1<const T: usize, const MODE: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        step: usize,
+        w: *const i8,
+        gidx: __m512i,
+    ) -> [__m512i; T] {
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); T];
+            let even: [i32; 16] = std::array::from_fn(|l| 2 * l as i32);
+            let even = _mm512_loadu_si512(even.as_ptr() as *const __m512i);
+            let one = _mm512_set1_epi32(1);
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                let mut ig = even;
+                for g in 0..cg {
+                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let ai = at.add(i * 16 * step);
+                        let av = match MODE {
+                            0 => _mm512_loadu_si512(ai as *const __m512i),
+                            1 => {
+                                let lo = _mm512_loadu_si512(ai as *const __m512i);
+                                let hi = _mm512_loadu_si512(ai.add(64) as *const __m512i);
+                                _mm512_permutex2var_epi32(lo, ig, hi)
+                            }
+                            _ => _mm512_i32gather_epi32::<1>(gidx, ai.add(g * 4) as *const i32),
+                        };
+                        *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
+                    }
+                    ig = _mm512_add_epi32(ig, one);
+                }
+            }
+            acc
+        }
+    }
+
+    struct Epi<'a> {
+        epi: &'a RowEpi<'a>,
+        l: &'a Lanes,
+        cout: usize,
+        cb: usize,
+    }
+
+    impl Epi<'_> {
+        /// Stores `T` vectors of 16 channels (pixels m0.., blocks nb0..nb0 + NB); `avail`
+        /// pixels remain in the row (at least T).
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+        unsafe fn store16<const T: usize, const NB: usize>(
+            &self,
+            acc: &[[__m512i; NB]; T],
+            m0: usize,
+            nb0: usize,
+            avail: usize,
+        ) {
+            debug_assert!(avail >= T);
+            for (i, row) in acc.iter().enumerate() {
+                for (k, v) in row.iter().enumerate() {
+                    unsafe { self.vec(*v, m0 + i, nb0 + k, 1) };
+                }
+            }
+        }
+
+        /// Stores `T` vectors of `16 / cb` pixels each (pixels m0..), `avail` pixels left in
+        /// the row.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+        unsafe fn store_packed<const T: usize>(&self, acc: &[__m512i; T], m0: usize, avail: usize) {
+            let np = 16 / self.cb;
+            for (i, v) in acc.iter().enumerate() {
+                let px = i * np;
+                if px >= avail {
+                    break;
+                }
+                unsafe { self.vec(*v, m0 + px, 0, np.min(avail - px)) };
+            }
+        }
+
+        /// The epilogue of one vector: pixels `m..m + nv` (lane `p * cb + j`), block `blk`.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+        unsafe fn vec(&self, acc: __m512i, m: usize, blk: usize, nv: usize) {
+            unsafe {
+                let l = self.l;
+                let cb = self.cb;
+                let pix: u16 = if nv * cb >= 16 {
+                    0xffff
+                } else {
+                    ((1u32 << (nv * cb)) - 1) as u16
+                };
+                let zpw = _mm512_loadu_si512(l.zpw[blk].as_ptr() as *const __m512i);
+                let c = _mm512_sub_epi32(acc, zpw);
+                let n0 = blk * 16;
+                let e = self.epi;
+                let s_all = e.spatial;
+                let (b, s) = (m / s_all, m % s_all);
+                // Lane (p, j) -> (n0 + j) * S + p, for channels-first f32 operands.
+                let cf_idx = || {
+                    let v: [i32; 16] =
+                        std::array::from_fn(|lane| ((n0 + lane % cb) * s_all + lane / cb) as i32);
+                    _mm512_loadu_si512(v.as_ptr() as *const __m512i)
+                };
+                if let RowOut::I32(out) = e.out {
+                    let idx: [i32; 16] =
+                        std::array::from_fn(|lane| ((lane / cb) * self.cout + lane % cb) as i32);
+                    let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+                    let k = pix & l.chmask[blk];
+                    _mm512_mask_i32scatter_epi32::<4>(
+                        out.0.add(m * self.cout + n0) as *mut _,
+                        k,
+                        idx,
+                        c,
+                    );
+                    return;
+                }
+                let mut v = _mm512_cvtepi32_ps(c);
+                v = _mm512_mul_ps(v, _mm512_loadu_ps(l.mult[blk].as_ptr()));
+                v = _mm512_add_ps(v, _mm512_loadu_ps(l.bias[blk].as_ptr()));
+                let zero = _mm512_setzero_ps();
+                if let Some(sl) = e.act {
+                    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, zero);
+                    v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(sl));
+                }
+                let cp = round_up4(self.cout);
+                match e.residual {
+                    RowRes::None => {}
+                    RowRes::U8 { data, scale, zp } => {
+                        let r = if cb == 1 {
+                            let idx: [i32; 16] = std::array::from_fn(|lane| (lane * cp) as i32);
+                            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+                            let g = _mm512_mask_i32gather_epi32::<1>(
+                                _mm512_setzero_si512(),
+                                pix,
+                                idx,
+                                data.as_ptr().add(m * cp) as *const i32,
+                            );
+                            _mm512_and_si512(g, _mm512_set1_epi32(0xff))
+                        } else {
+                            let k = if cb == 16 { l.cpmask[blk] } else { pix };
+                            let bytes = _mm_maskz_loadu_epi8(
+                                k,
+                                data.as_ptr().add(m * cp + n0) as *const i8,
+                            );
+                            _mm512_cvtepu8_epi32(bytes)
+                        };
+                        let rf = _mm512_sub_ps(_mm512_cvtepi32_ps(r), _mm512_set1_ps(zp as f32));
+                        v = _mm512_add_ps(v, _mm512_mul_ps(_mm512_set1_ps(scale), rf));
+                    }
+                    RowRes::F32(data) => {
+                        let ptr = data.as_ptr().add(b * self.cout * s_all + s);
+                        let r = if cb == 1 {
+                            _mm512_maskz_loadu_ps(pix, ptr)
+                        } else {
+                            _mm512_mask_i32gather_ps::<4>(zero, pix & l.chmask[blk], cf_idx(), ptr)
+                        };
+                        v = _mm512_add_ps(v, r);
+                    }
+                }
+                if let Some(sl) = e.post {
+                    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, zero);
+                    v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(sl));
+                }
+                match e.out {
+                    RowOut::U8 { ptr, scale, zp } => {
+                        let t = _mm512_add_ps(
+                            _mm512_mul_ps(v, _mm512_set1_ps(1.0 / scale)),
+                            _mm512_set1_ps(zp as f32 + 0.5),
+                        );
+                        let t = _mm512_min_ps(_mm512_max_ps(t, zero), _mm512_set1_ps(255.0));
+                        let q = _mm512_cvttps_epi32(t);
+                        if cb == 1 {
+                            let mut tmp = [0i32; 16];
+                            _mm512_storeu_si512(tmp.as_mut_ptr() as *mut __m512i, q);
+                            for (p, &x) in tmp.iter().enumerate().take(nv) {
+                                *ptr.0.add((m + p) * cp) = x as u8;
+                            }
+                        } else {
+                            let k = if cb == 16 { l.cpmask[blk] } else { pix };
+                            let bytes = _mm512_cvtepi32_epi8(q);
+                            _mm_mask_storeu_epi8(ptr.0.add(m * cp + n0) as *mut i8, k, bytes);
+                        }
+                    }
+                    RowOut::F32(ptr) => {
+                        let base = ptr.0.add(b * self.cout * s_all + s);
+                        if cb == 1 {
+                            _mm512_mask_storeu_ps(base, pix, v);
+                        } else {
+                            _mm512_mask_i32scatter_ps::<4>(
+                                base as *mut _,
+                                pix & l.chmask[blk],
+                                cf_idx(),
+                                v,
+                            );
+                        }
+                    }
+                    RowOut::I32(_) => {}
+                }
+            }
+        }
+    }
+}
+
 /// Collects corrected accumulators into a dense `[m][cout]` i32 buffer (tests, benches).
 struct I32Sink {
     out: SyncPtr<i32>,
@@ -829,6 +1514,19 @@ pub fn conv_i32(
     threads: usize,
 ) -> Result<Vec<i32>, String> {
     let mut out = vec![0i32; shape.m() * shape.cout];
+    if path == Path::Avx512Rows && rows_supported(shape) {
+        let epi = RowEpi {
+            mult: &[],
+            bias: &[],
+            act: None,
+            post: None,
+            residual: RowRes::None,
+            out: RowOut::I32(SyncPtr(out.as_mut_ptr())),
+            spatial: shape.output().iter().product(),
+        };
+        conv_rows(shape, input, zp, w, threads, &epi)?;
+        return Ok(out);
+    }
     let sink = I32Sink {
         out: SyncPtr(out.as_mut_ptr()),
         cout: shape.cout,

@@ -15,7 +15,7 @@ pub mod model;
 pub mod ops;
 
 pub use kernel::{ConvShape, PackedWeights, Path};
-pub use model::{Precision, QuantGousm, StereoNet};
+pub use model::{LayerTiming, Precision, Profile, QuantGousm, StereoNet};
 
 #[cfg(test)]
 mod tests;

@@ -55,6 +55,9 @@ struct LayerMeta {
     input: Option<(f32, u8)>,
     /// Range of a u8 output, as (scale, zp); None when the layer outputs f32.
     output: Option<(f32, u8)>,
+    /// Kept in f32 in the int8 forward (its folded f32 weights are saved as `NAME.weight_f32`).
+    #[serde(default)]
+    f32: bool,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -91,6 +94,10 @@ struct Layer {
     range_in: (f32, f32),
     range_out: (f32, f32),
     q: Option<QConv>,
+    /// Runs in f32 inside the int8 forward (see the module doc for the measured choice).
+    keep_f32: bool,
+    /// Layers that read this layer's output (as input or residual).
+    consumers: Vec<usize>,
 }
 
 impl Layer {
@@ -150,6 +157,39 @@ struct Plan {
     agg: Vec<usize>,
     agg_out: usize,
     refine: Vec<(usize, Vec<usize>, usize)>,
+}
+
+impl Plan {
+    /// (producer, consumer) pairs of conv layers (input or residual operand), as in
+    /// [`graph_forward`].
+    fn edges(&self) -> Vec<(usize, usize)> {
+        let mut e = vec![(self.down[0], self.down[1]), (self.down[1], self.down[2])];
+        let mut f = self.down[2];
+        for &(a, b) in &self.res {
+            e.extend([(f, a), (f, b), (a, b)]);
+            f = b;
+        }
+        e.push((f, self.conv4));
+        let mut h = None;
+        for &i in &self.agg {
+            if let Some(p) = h {
+                e.push((p, i));
+            }
+            h = Some(i);
+        }
+        if let Some(p) = h {
+            e.push((p, self.agg_out));
+        }
+        for (ci, blocks, co) in &self.refine {
+            let mut h = *ci;
+            for &bi in blocks {
+                e.push((h, bi));
+                h = bi;
+            }
+            e.push((h, *co));
+        }
+        e
+    }
 }
 
 /// The quantised GOUSM network (same inputs and outputs as [`crate::net::Gousm::forward`]).
@@ -294,6 +334,8 @@ impl Builder<'_> {
             range_in: (0.0, 0.0),
             range_out: (0.0, 0.0),
             q: None,
+            keep_f32: false,
+            consumers: Vec::new(),
         });
         Ok(self.layers.len() - 1)
     }
@@ -489,7 +531,11 @@ fn build_layers(
         agg_out,
         refine,
     };
-    Ok((b.layers, plan))
+    let mut layers = b.layers;
+    for (from, to) in plan.edges() {
+        layers[from].consumers.push(to);
+    }
+    Ok((layers, plan))
 }
 
 impl QuantGousm {
@@ -549,16 +595,13 @@ impl QuantGousm {
     }
 
     fn quantize_layers(&mut self) -> Result<()> {
-        let mut prev_out: Option<QParams> = None;
         for l in &mut self.layers {
             let (w, b) =
                 l.wf.as_ref()
                     .ok_or_else(|| ModelError::Invalid(format!("{}: no f32 weights", l.name)))?;
-            let input_q = match l.input {
-                Input::F32 => QParams::from_range(l.range_in.0, l.range_in.1),
-                // Replaced per call by the producer's parameters (forward_q).
-                Input::U8 => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
-            };
+            // Quantises an f32 input (the first layers, or a producer kept in f32); a u8 input
+            // brings its producer's parameters.
+            let input_q = QParams::from_range(l.range_in.0, l.range_in.1);
             let out = if l.out_u8 {
                 OutKind::U8(QParams::from_range(l.range_out.0, l.range_out.1))
             } else {
@@ -567,12 +610,9 @@ impl QuantGousm {
             let mut q =
                 QConv::from_f32(w, Some(b), l.stride, l.pad, l.dilation, input_q, l.act, out)?;
             q.post_act = l.post;
-            prev_out = match out {
-                OutKind::U8(p) => Some(p),
-                OutKind::F32 => None,
-            };
             l.q = Some(q);
         }
+        self.apply_precision_rule();
         Ok(())
     }
 
@@ -617,18 +657,12 @@ impl QuantGousm {
         mode: Mode,
     ) -> candle_core::Result<Vec<Tensor>> {
         // Calibrate is the only mode that writes; the graph code is shared through `Graph`.
-        let mut g = Graph {
-            layers: LayersRef::Shared(&self.layers),
-            mode,
-        };
+        let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
         graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage)
     }
 
     fn run(&mut self, left: &Tensor, right: &Tensor, last_stage: usize, mode: Mode) -> Result<()> {
-        let mut g = Graph {
-            layers: LayersRef::Mut(&mut self.layers),
-            mode,
-        };
+        let mut g = Graph::new(LayersRef::Mut(&mut self.layers), mode);
         graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage)?;
         Ok(())
     }
@@ -665,12 +699,25 @@ impl QuantGousm {
             ));
             metas.push(LayerMeta {
                 name: l.name.clone(),
-                input: (l.input == Input::F32).then_some((q.input_q.scale, q.input_q.zp)),
+                input: Some((q.input_q.scale, q.input_q.zp)),
                 output: match q.out {
                     OutKind::U8(p) => Some((p.scale, p.zp)),
                     OutKind::F32 => None,
                 },
+                f32: l.keep_f32,
             });
+            if l.keep_f32 {
+                let (w, _) = l.wf.as_ref().ok_or_else(|| {
+                    ModelError::Invalid(format!("save: {} has no f32 weights", l.name))
+                })?;
+                let wv: Vec<f32> = w.flatten_all()?.to_vec1()?;
+                bufs.push((
+                    format!("{}.weight_f32", l.name),
+                    Dtype::F32,
+                    w.dims().to_vec(),
+                    f32_bytes(&wv),
+                ));
+            }
         }
         let meta = FileMeta {
             config: self.cfg.clone(),
@@ -754,8 +801,8 @@ impl QuantGousm {
             let ws = bytes_f32(&tensor("weight_scale", Dtype::F32, l.cout)?);
             let bias = bytes_f32(&tensor("bias", Dtype::F32, l.cout)?);
             let input_q = match (l.input, m.input) {
-                (Input::F32, Some((scale, zp))) => QParams { scale, zp },
-                (Input::U8, _) => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
+                (_, Some((scale, zp))) => QParams { scale, zp },
+                (Input::U8, None) => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
                 (Input::F32, None) => {
                     return Err(ModelError::format(
                         path,
@@ -794,6 +841,15 @@ impl QuantGousm {
                 out,
             )?;
             q.post_act = l.post;
+            if m.f32 {
+                let mut shape = vec![l.cout, l.cin];
+                shape.extend_from_slice(&l.kernel);
+                let wv = bytes_f32(&tensor("weight_f32", Dtype::F32, l.cout * l.cin * taps)?);
+                let w = Tensor::from_vec(wv, shape, &Device::Cpu)?;
+                let b = Tensor::from_vec(q.bias.clone(), l.cout, &Device::Cpu)?;
+                l.wf = Some((w, b));
+                l.keep_f32 = true;
+            }
             prev_out = match out {
                 OutKind::U8(p) => Some(p),
                 OutKind::F32 => None,
@@ -804,6 +860,93 @@ impl QuantGousm {
             cfg: meta.config,
             layers,
             plan,
+        })
+    }
+
+    /// Names of the layers that run in f32 inside the int8 forward.
+    pub fn f32_layers(&self) -> Vec<String> {
+        self.layers
+            .iter()
+            .filter(|l| l.keep_f32)
+            .map(|l| l.name.clone())
+            .collect()
+    }
+
+    /// Chooses which layers run in f32 in the int8 forward: exactly those named (all other
+    /// layers int8). Fails on an unknown name, or when a named layer has no f32 weights (model
+    /// loaded from a file where it was int8).
+    pub fn set_f32_layers(&mut self, names: &[&str]) -> Result<()> {
+        for n in names {
+            let l = self
+                .layers
+                .iter()
+                .find(|l| l.name == *n)
+                .ok_or_else(|| ModelError::Invalid(format!("no layer named {n}")))?;
+            if l.wf.is_none() {
+                return Err(ModelError::Invalid(format!("{n}: no f32 weights")));
+            }
+        }
+        for l in &mut self.layers {
+            l.keep_f32 = names.contains(&l.name.as_str());
+        }
+        Ok(())
+    }
+
+    /// The default per-layer precision (see the module doc): applied after calibration.
+    fn apply_precision_rule(&mut self) {
+        for l in &mut self.layers {
+            l.keep_f32 = l.wf.is_some() && keep_f32_rule(l);
+        }
+    }
+
+    /// Times every conv layer in f32 and in int8 (all layers int8, whatever the choice) over
+    /// `reps` forward passes (all stages) and returns the medians, plus the medians of the whole
+    /// forward in f32, all-int8 and the chosen mix.
+    pub fn profile(&self, left: &Tensor, right: &Tensor, reps: usize) -> Result<Profile> {
+        let reps = reps.max(1);
+        let n = self.layers.len();
+        let mut per: Vec<[Vec<f64>; 2]> = vec![[Vec::new(), Vec::new()]; n];
+        let mut totals: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+        for r in 0..=reps {
+            for (k, (mode, all)) in [(Mode::F32, false), (Mode::Int8, true), (Mode::Int8, false)]
+                .into_iter()
+                .enumerate()
+            {
+                let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
+                g.all_int8 = all;
+                g.prof = (k < 2).then(Vec::new);
+                let t0 = std::time::Instant::now();
+                graph_forward(&self.cfg, &self.plan, &mut g, left, right, STAGES - 1)?;
+                let ms = t0.elapsed().as_secs_f64() * 1e3;
+                if r == 0 {
+                    continue; // warm-up
+                }
+                totals[k].push(ms);
+                for (i, t) in g.prof.unwrap_or_default() {
+                    per[i][k].push(t);
+                }
+            }
+        }
+        let layers = self
+            .layers
+            .iter()
+            .zip(&per)
+            .map(|(l, [f, q])| LayerTiming {
+                name: l.name.clone(),
+                cin: l.cin,
+                cout: l.cout,
+                kernel: l.kernel.clone(),
+                dilation: l.dilation,
+                f32_ms: median(f),
+                int8_ms: median(q),
+                keep_f32: l.keep_f32,
+            })
+            .collect();
+        Ok(Profile {
+            layers,
+            f32_ms: median(&totals[0]),
+            int8_all_ms: median(&totals[1]),
+            mixed_ms: median(&totals[2]),
         })
     }
 
@@ -823,6 +966,45 @@ impl QuantGousm {
             .map(|l| (l.name.clone(), l.range_in, l.range_out))
             .collect()
     }
+}
+
+/// Per-layer timings of [`QuantGousm::profile`].
+#[derive(Clone, Debug)]
+pub struct LayerTiming {
+    pub name: String,
+    pub cin: usize,
+    pub cout: usize,
+    pub kernel: Vec<usize>,
+    pub dilation: usize,
+    /// Median over the passes of the layer's total time per forward (ms).
+    pub f32_ms: f64,
+    pub int8_ms: f64,
+    /// Whether the current choice runs it in f32.
+    pub keep_f32: bool,
+}
+
+/// Result of [`QuantGousm::profile`].
+#[derive(Clone, Debug)]
+pub struct Profile {
+    pub layers: Vec<LayerTiming>,
+    /// Whole forward (all stages), medians: f32, every layer int8, the chosen mix.
+    pub f32_ms: f64,
+    pub int8_all_ms: f64,
+    pub mixed_ms: f64,
+}
+
+fn median(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut v = v.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// The default precision rule (measured, see the module doc): which layers stay f32.
+fn keep_f32_rule(_l: &Layer) -> bool {
+    false
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -860,9 +1042,22 @@ enum LayersRef<'a> {
 struct Graph<'a> {
     layers: LayersRef<'a>,
     mode: Mode,
+    /// In `Mode::Int8`: ignore `keep_f32` (every layer int8; profiling).
+    all_int8: bool,
+    /// When set, (layer, milliseconds) of every conv call.
+    prof: Option<Vec<(usize, f64)>>,
 }
 
-impl Graph<'_> {
+impl<'a> Graph<'a> {
+    fn new(layers: LayersRef<'a>, mode: Mode) -> Self {
+        Self {
+            layers,
+            mode,
+            all_int8: false,
+            prof: None,
+        }
+    }
+
     fn layer(&self, i: usize) -> &Layer {
         match &self.layers {
             LayersRef::Shared(l) => &l[i],
@@ -870,75 +1065,106 @@ impl Graph<'_> {
         }
     }
 
+    /// Whether layer `i` runs int8 in this pass.
+    fn is_int8(&self, i: usize) -> bool {
+        self.mode == Mode::Int8 && (self.all_int8 || !self.layer(i).keep_f32)
+    }
+
     /// Layer `i` on `x`, adding `res` (f32 or quantised) before the layer's post activation.
     fn conv(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
-        let mode = self.mode;
-        let l = self.layer(i);
-        match mode {
-            Mode::F32 | Mode::Calibrate => {
-                let (w, b) = l.wf.as_ref().ok_or_else(|| {
-                    candle_core::Error::Msg(format!("{}: no f32 weights", l.name))
-                })?;
-                let xf = x.f32()?;
-                let act = match l.act {
-                    Act::None => fops::Act::None,
-                    Act::Relu => fops::Act::Relu,
-                    Act::Leaky(s) => fops::Act::Leaky(s),
-                };
-                let mut y = if l.is3d() {
-                    let cfg = Conv3dCfg {
-                        stride: [l.stride; 3],
-                        padding: [l.pad; 3],
-                        dilation: [l.dilation; 3],
-                    };
-                    fops::conv3d_act(&xf, w, Some(b), cfg, act)?
-                } else {
-                    let cfg = Conv2dCfg {
-                        stride: (l.stride, l.stride),
-                        padding: (l.pad, l.pad),
-                        dilation: (l.dilation, l.dilation),
-                    };
-                    fops::conv2d_act(&xf, w, Some(b), cfg, act)?
-                };
-                if let Some(r) = res {
-                    y = (y + r.f32()?)?;
-                }
-                y = match l.post {
-                    Act::None => y,
-                    Act::Relu => y.relu()?,
-                    Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64)?,
-                };
-                if let LayersRef::Mut(ls) = &mut self.layers {
-                    let l = &mut ls[i];
-                    Layer::observe(&mut l.range_in, &xf)?;
-                    Layer::observe(&mut l.range_out, &y)?;
-                }
-                Ok(V::F(y))
-            }
-            Mode::Int8 => {
-                let q = l
-                    .q
-                    .as_ref()
-                    .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.name)))?;
-                let residual = match res {
-                    None => None,
-                    Some(V::F(t)) => Some(Residual::F32(t.clone())),
-                    Some(V::Q(a)) => Some(Residual::U8(a.clone())),
-                };
-                let y = match x {
-                    V::F(t) => q.forward(t, residual.as_ref())?,
-                    V::Q(a) => q.forward_q(a, residual.as_ref())?,
-                };
-                Ok(match q.out {
-                    OutKind::U8(p) => V::Q(QAct {
-                        t: y,
-                        q: p,
-                        c: l.cout,
-                    }),
-                    OutKind::F32 => V::F(y),
-                })
-            }
+        let t0 = self.prof.is_some().then(std::time::Instant::now);
+        let y = if self.is_int8(i) {
+            self.conv_int8(i, x, res)?
+        } else {
+            self.conv_f32(i, x, res)?
+        };
+        if let (Some(t0), Some(p)) = (t0, self.prof.as_mut()) {
+            p.push((i, t0.elapsed().as_secs_f64() * 1e3));
         }
+        Ok(y)
+    }
+
+    fn conv_f32(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        let l = self.layer(i);
+        let (w, b) =
+            l.wf.as_ref()
+                .ok_or_else(|| candle_core::Error::Msg(format!("{}: no f32 weights", l.name)))?;
+        let xf = x.f32()?;
+        let act = match l.act {
+            Act::None => fops::Act::None,
+            Act::Relu => fops::Act::Relu,
+            Act::Leaky(s) => fops::Act::Leaky(s),
+        };
+        let mut y = if l.is3d() {
+            let cfg = Conv3dCfg {
+                stride: [l.stride; 3],
+                padding: [l.pad; 3],
+                dilation: [l.dilation; 3],
+            };
+            fops::conv3d_act(&xf, w, Some(b), cfg, act)?
+        } else {
+            let cfg = Conv2dCfg {
+                stride: (l.stride, l.stride),
+                padding: (l.pad, l.pad),
+                dilation: (l.dilation, l.dilation),
+            };
+            fops::conv2d_act(&xf, w, Some(b), cfg, act)?
+        };
+        let mut post = l.post;
+        if let Some(r) = res {
+            let r = r.f32()?;
+            y = if post == Act::Relu {
+                post = Act::None;
+                fops::add_relu(&y, &r)?
+            } else {
+                fops::add(&y, &r)?
+            };
+        }
+        y = match post {
+            Act::None => y,
+            Act::Relu => y.relu()?,
+            Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64)?,
+        };
+        if let LayersRef::Mut(ls) = &mut self.layers {
+            let l = &mut ls[i];
+            Layer::observe(&mut l.range_in, &xf)?;
+            Layer::observe(&mut l.range_out, &y)?;
+        }
+        Ok(V::F(y))
+    }
+
+    fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        let l = self.layer(i);
+        let q =
+            l.q.as_ref()
+                .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.name)))?;
+        let residual = match res {
+            None => None,
+            Some(V::F(t)) => Some(Residual::F32(t.clone())),
+            Some(V::Q(a)) => Some(Residual::U8(a.clone())),
+        };
+        // u8 out only when some consumer reads int8 (else straight to f32, no round trip).
+        let out = match q.out {
+            OutKind::U8(p) if l.consumers.iter().any(|&c| self.is_int8(c)) => OutKind::U8(p),
+            _ => OutKind::F32,
+        };
+        let y = match x {
+            V::F(t) => q.forward_ex(t, q.input_q, residual.as_ref(), out)?,
+            V::Q(a) => {
+                if a.c != l.cin {
+                    candle_core::bail!("{}: input has {} channels, want {}", l.name, a.c, l.cin);
+                }
+                q.forward_ex(&a.t, a.q, residual.as_ref(), out)?
+            }
+        };
+        Ok(match out {
+            OutKind::U8(p) => V::Q(QAct {
+                t: y,
+                q: p,
+                c: l.cout,
+            }),
+            OutKind::F32 => V::F(y),
+        })
     }
 }
 

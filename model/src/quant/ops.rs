@@ -372,7 +372,19 @@ impl QConv {
     /// u8 channels-last tensor quantised with `input_q`; optionally adds `residual` before
     /// `post_act`.
     pub fn forward(&self, x: &Tensor, residual: Option<&Residual>) -> candle_core::Result<Tensor> {
-        self.call(x, self.input_q, residual)
+        self.call(x, self.input_q, residual, self.out)
+    }
+
+    /// As [`Self::forward`] / [`Self::forward_q`] with the input parameters and the output kind
+    /// given here (`input_q` describes a u8 input, or quantises an f32 one).
+    pub fn forward_ex(
+        &self,
+        x: &Tensor,
+        input_q: QParams,
+        residual: Option<&Residual>,
+        out: OutKind,
+    ) -> candle_core::Result<Tensor> {
+        self.call(x, input_q, residual, out)
     }
 
     /// Runs the conv on a quantised activation (its own parameters are used).
@@ -383,7 +395,7 @@ impl QConv {
                 x.c, self.cin
             )));
         }
-        self.call(&x.t, x.q, residual)
+        self.call(&x.t, x.q, residual, self.out)
     }
 
     fn call(
@@ -391,12 +403,14 @@ impl QConv {
         x: &Tensor,
         input_q: QParams,
         residual: Option<&Residual>,
+        out: OutKind,
     ) -> candle_core::Result<Tensor> {
         let x = x.contiguous()?;
         let mut op = ConvCall {
             conv: self,
             input_q,
             rq: None,
+            out,
         };
         match residual {
             None => x.apply_op1_no_bwd(&op),
@@ -458,6 +472,7 @@ impl QConv {
         st: &CpuStorage,
         l: &Layout,
         res: Option<(ResData, Option<QParams>)>,
+        out_kind: OutKind,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let mut tmp = Vec::new();
         let (input, shape) = self.input_u8(input_q, st, l, &mut tmp)?;
@@ -487,6 +502,11 @@ impl QConv {
                 ResView::U8(r, cp, q.unwrap_or(QParams { scale: 1.0, zp: 0 }))
             }
         };
+        if self.path == Path::Avx512Rows && kernel::rows_supported(&shape) {
+            return self.run_rows(
+                &shape, input, input_q.zp, &mult, residual, out_kind, &spatial,
+            );
+        }
         let epi = Epi {
             mult: &mult,
             bias: &self.bias,
@@ -496,7 +516,7 @@ impl QConv {
             spatial: s,
             cout: self.cout,
         };
-        match self.out {
+        match out_kind {
             OutKind::F32 => {
                 let mut out = vec![0f32; m * self.cout];
                 let sink = F32Sink {
@@ -538,6 +558,71 @@ impl QConv {
                 .map_err(err)?;
                 let mut dims = vec![shape.batch];
                 dims.extend_from_slice(&spatial);
+                dims.push(cp);
+                Ok((CpuStorage::U8(out), Shape::from(dims)))
+            }
+        }
+    }
+}
+
+impl QConv {
+    /// [`Self::run`] by the row kernels with their fused epilogue.
+    #[allow(clippy::too_many_arguments)]
+    fn run_rows(
+        &self,
+        shape: &ConvShape,
+        input: &[u8],
+        zp: u8,
+        mult: &[f32],
+        residual: ResView,
+        out_kind: OutKind,
+        spatial: &[usize],
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let slope = |a: Act| match a {
+            Act::None => None,
+            Act::Relu => Some(0.0),
+            Act::Leaky(s) => Some(s),
+        };
+        let residual = match residual {
+            ResView::None => kernel::RowRes::None,
+            ResView::F32(r) => kernel::RowRes::F32(r),
+            ResView::U8(data, _, q) => kernel::RowRes::U8 {
+                data,
+                scale: q.scale,
+                zp: q.zp,
+            },
+        };
+        let m = shape.m();
+        let s: usize = spatial.iter().product();
+        let mut epi = kernel::RowEpi {
+            mult,
+            bias: &self.bias,
+            act: slope(self.act),
+            post: slope(self.post_act),
+            residual,
+            out: kernel::RowOut::I32(SyncPtr(std::ptr::null_mut())),
+            spatial: s,
+        };
+        match out_kind {
+            OutKind::F32 => {
+                let mut out = vec![0f32; m * self.cout];
+                epi.out = kernel::RowOut::F32(SyncPtr(out.as_mut_ptr()));
+                kernel::conv_rows(shape, input, zp, &self.w, self.threads, &epi).map_err(err)?;
+                let mut dims = vec![shape.batch, self.cout];
+                dims.extend_from_slice(spatial);
+                Ok((CpuStorage::F32(out), Shape::from(dims)))
+            }
+            OutKind::U8(q) => {
+                let cp = round_up4(self.cout);
+                let mut out = vec![q.zp; m * cp];
+                epi.out = kernel::RowOut::U8 {
+                    ptr: SyncPtr(out.as_mut_ptr()),
+                    scale: q.scale,
+                    zp: q.zp,
+                };
+                kernel::conv_rows(shape, input, zp, &self.w, self.threads, &epi).map_err(err)?;
+                let mut dims = vec![shape.batch];
+                dims.extend_from_slice(spatial);
                 dims.push(cp);
                 Ok((CpuStorage::U8(out), Shape::from(dims)))
             }
@@ -683,6 +768,7 @@ struct ConvCall<'a> {
     conv: &'a QConv,
     input_q: QParams,
     rq: Option<QParams>,
+    out: OutKind,
 }
 
 impl CustomOp1 for ConvCall<'_> {
@@ -690,7 +776,7 @@ impl CustomOp1 for ConvCall<'_> {
         "gousm-qconv"
     }
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        self.conv.run(self.input_q, st, l, None)
+        self.conv.run(self.input_q, st, l, None, self.out)
     }
 }
 
@@ -710,6 +796,7 @@ impl CustomOp2 for ConvCall<'_> {
             CpuStorage::U8(d) => ResData::U8(contiguous(d, l2, "qconv residual")?),
             _ => return Err(err("qconv residual: f32 or u8")),
         };
-        self.conv.run(self.input_q, s1, l1, Some((res, self.rq)))
+        self.conv
+            .run(self.input_q, s1, l1, Some((res, self.rq)), self.out)
     }
 }

@@ -216,3 +216,78 @@ fn save_load_round_trip_without_f32() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Bit patterns of a u8 or f32 tensor (-0.0 folded into 0.0).
+fn bits(t: &Tensor) -> Vec<u32> {
+    match t.dtype() {
+        candle_core::DType::U8 => t
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<u8>()
+            .unwrap()
+            .into_iter()
+            .map(u32::from)
+            .collect(),
+        _ => t
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .into_iter()
+            .map(|v| (v + 0.0).to_bits())
+            .collect(),
+    }
+}
+
+#[test]
+fn fused_epilogue_equals_scalar_epilogue() {
+    if !crate::quant::Path::Avx512Rows.is_available() {
+        return;
+    }
+    let dev = Device::Cpu;
+    let q_in = QParams::from_range(-1.0, 2.0);
+    let q_out = QParams::from_range(-0.5, 3.0);
+    for (i, (cin, cout, w, dil)) in [
+        (4, 4, 150, 1),
+        (8, 8, 75, 2),
+        (16, 16, 40, 1),
+        (8, 1, 140, 1),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let x = Tensor::rand(-1f32, 2.0, (1, cin, 5, w), &dev).unwrap();
+        let wt = Tensor::randn(0f32, 0.2, (cout, cin, 3, 3), &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.1, cout, &dev).unwrap();
+        let xq = QAct::quantize(&x, q_in).unwrap();
+        let res_f = Tensor::randn(0f32, 1.0, (1, cout, 5, w), &dev).unwrap();
+        let res_q = QAct::quantize(&res_f, q_out).unwrap();
+        for act in [Act::None, Act::Relu, Act::Leaky(0.2)] {
+            for out in [OutKind::F32, OutKind::U8(q_out)] {
+                for res in [
+                    None,
+                    Some(Residual::F32(res_f.clone())),
+                    Some(Residual::U8(res_q.clone())),
+                ] {
+                    let mut conv =
+                        QConv::from_f32(&wt, Some(&b), 1, dil, dil, q_in, act, out).unwrap();
+                    conv.post_act = if i % 2 == 0 { Act::Relu } else { Act::None };
+                    conv.path = crate::quant::Path::Scalar;
+                    let want = conv.forward_q(&xq, res.as_ref()).unwrap();
+                    conv.path = crate::quant::Path::Avx512Rows;
+                    let got = conv.forward_q(&xq, res.as_ref()).unwrap();
+                    assert_eq!(want.dims(), got.dims());
+                    let (a, g) = (bits(&want), bits(&got));
+                    if let Some(k) = (0..a.len()).find(|&k| a[k] != g[k]) {
+                        panic!(
+                            "{cin}->{cout} w {w} {act:?} {out:?} residual {}: element {k}: {} vs {}",
+                            res.is_some(),
+                            a[k],
+                            g[k]
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
