@@ -1,7 +1,8 @@
 //! Occlusion mask (Sec 3.1) and GOAPP (Alg 2) at 1242x375 on one thread.
 //!
 //! `cargo bench -p gousm-benches --bench geometry`. GOAPP is run on two masks of very different
-//! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times.
+//! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times, on its SIMD
+//! path and on its portable path.
 
 use criterion::{Criterion, black_box, criterion_group, criterion_main};
 use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
@@ -40,19 +41,23 @@ fn bench(c: &mut Criterion) {
     c.bench_function("occlusion_mask 1242x375", |b| {
         b.iter(|| det.detect(black_box(&disp), &mut mask))
     });
-    let mut g = Goapp::new(W, DEFAULT_NEIGHBOURS);
     let mut work = disp.clone();
     let empty = Mask::new(W, H);
     let mut rng = Rng::new(2);
     let dense =
         Mask::from_vec(W, H, (0..W * H).map(|_| u8::from(rng.bool(0.4))).collect()).expect("size");
-    for (name, m) in [("no occlusion", &empty), ("40 % occluded", &dense)] {
-        c.bench_function(&format!("goapp 1242x375 {name}"), |b| {
-            b.iter(|| {
-                work.data.copy_from_slice(&disp.data);
-                g.apply(black_box(&mut work), m)
-            })
-        });
+    // The SIMD path (the one the runtime gets) and the portable one, side by side.
+    let simd = Goapp::new(W, DEFAULT_NEIGHBOURS);
+    let portable = simd.clone().portable();
+    for (path, mut g) in [("", simd), (" portable", portable)] {
+        for (name, m) in [("no occlusion", &empty), ("40 % occluded", &dense)] {
+            c.bench_function(&format!("goapp{path} 1242x375 {name}"), |b| {
+                b.iter(|| {
+                    work.data.copy_from_slice(&disp.data);
+                    g.apply(black_box(&mut work), m)
+                })
+            });
+        }
     }
     c.bench_function("copy only 1242x375 (subtract from goapp)", |b| {
         b.iter(|| work.data.copy_from_slice(black_box(&disp.data)))
