@@ -68,10 +68,15 @@ impl Default for OcclusionParams {
     }
 }
 
-/// Per-row z-buffer owned by the caller: build once per image width, reuse for every frame.
+/// Rows scanned together by [`OcclusionDetector::detect`]: their z-buffers are independent, so
+/// interleaving them overlaps each row's chain of z-buffer stores and the loads that follow them.
+const ROWS: usize = 4;
+
+/// Per-row z-buffers owned by the caller: build once per image width, reuse for every frame.
 #[derive(Clone, Debug)]
 pub struct OcclusionDetector {
     params: OcclusionParams,
+    /// `ROWS` z-buffers of `width * subcells` cells, one after the other.
     zbuf: Vec<f32>,
 }
 
@@ -83,7 +88,7 @@ impl OcclusionDetector {
         };
         Self {
             params,
-            zbuf: vec![0.0; width * params.subcells],
+            zbuf: vec![0.0; ROWS * width * params.subcells],
         }
     }
 
@@ -91,34 +96,64 @@ impl OcclusionDetector {
         self.params
     }
 
+    /// Makes room for rows of width `w` (only when called with a wider row than promised; the
+    /// steady state never resizes) and clears the z-buffers of `rows` rows.
+    fn zbufs(&mut self, w: usize, rows: usize) -> &mut [f32] {
+        let cells = w * self.params.subcells;
+        if self.zbuf.len() < ROWS * cells {
+            self.zbuf.resize(ROWS * cells, 0.0);
+        }
+        let z = &mut self.zbuf[..rows * cells];
+        z.fill(0.0);
+        z
+    }
+
     /// Mask of one row: `out[u] = 1` when pixel `u` is occluded or left-exclusive.
     /// `disp` and `out` must have the width given to [`OcclusionDetector::new`] (or less).
     pub fn detect_row(&mut self, disp: &[f32], out: &mut [u8]) {
         let w = disp.len().min(out.len());
-        let s = self.params.subcells;
-        if self.zbuf.len() < w * s {
-            // Only when called with a wider row than promised; the steady state never gets here.
-            self.zbuf.resize(w * s, 0.0);
-        }
-        let zbuf = &mut self.zbuf[..w * s];
-        zbuf.fill(0.0);
+        let (s, margin) = (self.params.subcells, self.params.margin);
+        let zbuf = self.zbufs(w, 1);
         let (disp, out) = (&disp[..w], &mut out[..w]);
         // The footprint width is a constant for the common choices, so the splat loop unrolls.
         match s {
-            1 => scan_row(zbuf, disp, out, self.params.margin, 1),
-            2 => scan_row(zbuf, disp, out, self.params.margin, 2),
-            4 => scan_row(zbuf, disp, out, self.params.margin, 4),
-            _ => scan_row(zbuf, disp, out, self.params.margin, s),
+            1 => scan_rows::<1>(zbuf, [disp], [out], margin, 1),
+            2 => scan_rows::<1>(zbuf, [disp], [out], margin, 2),
+            4 => scan_rows::<1>(zbuf, [disp], [out], margin, 4),
+            _ => scan_rows::<1>(zbuf, [disp], [out], margin, s),
         }
     }
 
     /// Mask of a whole image into the caller's buffer (resized only if its size is wrong).
+    /// Rows go in groups of `ROWS` (the same result as [`Self::detect_row`] on each).
     pub fn detect(&mut self, disp: &DisparityMap, mask: &mut Mask) {
         if !mask.same_size(disp) {
             *mask = Mask::new(disp.width, disp.height);
         }
-        for y in 0..disp.height {
-            let row = &disp.data[y * disp.width..(y + 1) * disp.width];
+        let w = disp.width;
+        if w == 0 {
+            return;
+        }
+        let (s, margin) = (self.params.subcells, self.params.margin);
+        let groups = disp.height / ROWS;
+        let block = ROWS * w;
+        for (d, m) in disp
+            .data
+            .chunks_exact(block)
+            .zip(mask.data.chunks_exact_mut(block))
+            .take(groups)
+        {
+            let zbuf = self.zbufs(w, ROWS);
+            let rows: [&[f32]; ROWS] = std::array::from_fn(|r| &d[r * w..(r + 1) * w]);
+            let mut outs = m.chunks_exact_mut(w);
+            let outs: [&mut [u8]; ROWS] = std::array::from_fn(|_| outs.next().unwrap_or_default());
+            match s {
+                2 => scan_rows::<ROWS>(zbuf, rows, outs, margin, 2),
+                _ => scan_rows::<ROWS>(zbuf, rows, outs, margin, s),
+            }
+        }
+        for y in groups * ROWS..disp.height {
+            let row = &disp.data[y * w..(y + 1) * w];
             self.detect_row(row, mask.row_mut(y));
         }
     }
@@ -136,28 +171,52 @@ fn cells(x: f32, s: f32) -> (usize, usize) {
     (xs as usize, (xs - 0.5 * s + 0.5) as usize)
 }
 
-/// One right-to-left pass: query a pixel's own cell, then splat its footprint (see module doc).
-/// Inlined into call sites with a literal `s`, so the footprint loop unrolls.
+/// One right-to-left pass over `R` rows at once, each with its own z-buffer (`zbuf` holds `R`
+/// of `w * s` cells): for every pixel, query its own cell, then splat its footprint (see module
+/// doc). Inlined into call sites with a literal `s`, so the footprint loop unrolls.
 #[inline(always)]
-fn scan_row(zbuf: &mut [f32], disp: &[f32], out: &mut [u8], margin: f32, s: usize) {
-    let last_cell = zbuf.len().saturating_sub(1);
-    for u in (0..disp.len()).rev() {
-        let d = disp[u];
-        let x = u as f32 - d;
-        if !(d.is_finite() && d > 0.0) || x < 0.0 {
-            // No value (never marked), or left-exclusive (Eq 8, never splatted: it lies outside
-            // the right image and can only hide other pixels that are outside too).
-            out[u] = u8::from(d.is_finite() && d > 0.0);
-            continue;
-        }
-        let (own, first) = cells(x, s as f32);
-        out[u] = u8::from(zbuf[own.min(last_cell)] > d + margin);
-        if let Some(foot) = zbuf.get_mut(first..first + s) {
-            for z in foot {
-                *z = z.max(d);
-            }
+fn scan_rows<const R: usize>(
+    zbuf: &mut [f32],
+    disp: [&[f32]; R],
+    out: [&mut [u8]; R],
+    margin: f32,
+    s: usize,
+) {
+    let w = disp.iter().map(|d| d.len()).min().unwrap_or(0);
+    let cells_per_row = w * s;
+    if cells_per_row == 0 {
+        return;
+    }
+    let mut zb = zbuf.chunks_exact_mut(cells_per_row);
+    let zbufs: [&mut [f32]; R] = std::array::from_fn(|_| zb.next().unwrap_or_default());
+    for u in (0..w).rev() {
+        for r in 0..R {
+            out[r][u] = scan_pixel(zbufs[r], disp[r][u], u, margin, s);
         }
     }
+}
+
+/// One pixel of the pass, without branches on the data: the mask is data, its pattern must not
+/// steer the cost (the runtime's fixed-latency stage).
+/// - no value (`d <= 0` or non-finite): never marked, splats nothing (a max with 0);
+/// - left-exclusive (Eq 8, `u - d < 0`): marked, splats nothing (it lies outside the right
+///   image and can only hide other pixels that are outside too);
+/// - otherwise marked when its own cell holds a disparity larger by more than `margin`, then
+///   its footprint keeps the max of what is there and its own disparity.
+#[inline(always)]
+fn scan_pixel(zbuf: &mut [f32], d: f32, u: usize, margin: f32, s: usize) -> u8 {
+    let valid = d.is_finite() & (d > 0.0);
+    let x = u as f32 - d;
+    let exclusive = x < 0.0;
+    // max(0): invalid and exclusive pixels still compute (harmless) in-range cells.
+    let (own, first) = cells(x.max(0.0), s as f32);
+    let hidden = zbuf[own.min(zbuf.len() - 1)] > d + margin;
+    let splat = if valid & !exclusive { d } else { 0.0 };
+    let first = first.min(zbuf.len() - s);
+    for z in &mut zbuf[first..first + s] {
+        *z = z.max(splat);
+    }
+    u8::from(valid & (exclusive | hidden))
 }
 
 /// Convenience for offline use (allocates a detector); the runtime keeps an [`OcclusionDetector`].
@@ -236,6 +295,42 @@ mod tests {
             let mut out = vec![9u8; w];
             det.detect_row(&row, &mut out);
             assert_eq!(out, brute_force_row(&row, params), "trial {trial} {row:?}");
+        }
+    }
+
+    #[test]
+    fn whole_image_in_row_groups_equals_row_by_row() {
+        // `detect` scans ROWS rows at once; every row must equal `detect_row` on it alone, for
+        // heights that are and are not multiples of ROWS and every sub-cell path.
+        let mut rng = Rng::new(17);
+        for (w, h, subcells) in [(57usize, 9usize, 2usize), (33, 8, 1), (40, 7, 3), (1, 5, 2)] {
+            let params = OcclusionParams {
+                subcells,
+                margin: 1.0,
+            };
+            let mut d = DisparityMap::new(w, h);
+            let mut level = 5.0;
+            for v in d.data.iter_mut() {
+                if rng.bool(0.1) {
+                    level = rng.range(0.0, 25.0);
+                }
+                *v = match rng.below(40) {
+                    0 => 0.0,
+                    1 => f32::NAN,
+                    2 => f32::INFINITY,
+                    _ => level + rng.range(-0.3, 0.3),
+                };
+            }
+            let mut det = OcclusionDetector::new(w, params);
+            let mut m = Mask::new(w, h);
+            det.detect(&d, &mut m);
+            for y in 0..h {
+                let mut row = vec![9u8; w];
+                det.detect_row(d.row(y), &mut row);
+                assert_eq!(m.row(y), &row[..], "{w}x{h} s{subcells} row {y}");
+                let p = brute_force_row(d.row(y), params);
+                assert_eq!(row, p, "{w}x{h} s{subcells} row {y} vs brute force");
+            }
         }
     }
 
