@@ -286,6 +286,9 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
                 );
             }
             println!("| all convs | | | | {sf:.1} | {si:.1} | {:.2} | |", si / sf);
+            for (label, f, i) in &p.between {
+                println!("| {label} | | | | {f:.2} | {i:.2} | {:.2} | |", i / f);
+            }
             println!(
                 "| whole forward | | | | {:.1} | {:.1} (mixed {:.1}) | {:.2} | |",
                 p.f32_ms,

@@ -883,6 +883,166 @@ pub(crate) struct RowEpi<'a> {
     pub spatial: usize,
 }
 
+/// Input of [`conv_rows`].
+#[derive(Clone, Copy)]
+pub(crate) enum RowInput<'a> {
+    /// u8 channels-last `N D H W cin_pad`.
+    U8(&'a [u8]),
+    /// f32 channels-first `N C D H W`, quantised (scale, the call's zero point) while padding.
+    F32 { data: &'a [f32], scale: f32 },
+    /// Assembled from parts (batch items / channel ranges) while quantising and padding: no
+    /// concatenated tensor is made. Every (batch item, channel) must be covered once.
+    Parts(&'a [Src<'a>]),
+}
+
+/// Values of one [`Src`].
+#[derive(Clone, Copy)]
+pub(crate) enum SrcData<'a> {
+    /// f32 channels-first `(c, D, H, W)` of one batch item.
+    F32(&'a [f32]),
+    /// u8 channels-last `(D, H, W, cp)` of one batch item, value = q - zp.
+    U8 { data: &'a [u8], cp: usize, zp: u8 },
+}
+
+/// Channels `c0..c0 + c` of batch item `b` of a conv input: `q = clamp(x * mul + add)`
+/// truncated, `x` the f32 value (or u8 minus its zero point); `mul`, `add` include the target
+/// quantisation (`add` its zero point + 0.5).
+#[derive(Clone, Copy)]
+pub(crate) struct Src<'a> {
+    pub b: usize,
+    pub c0: usize,
+    pub c: usize,
+    pub data: SrcData<'a>,
+    pub mul: f32,
+    pub add: f32,
+}
+
+/// The padded u8 input of [`conv_rows`] from parts (see [`RowInput::Parts`]).
+fn fill_padded(shape: &ConvShape, srcs: &[Src], zp: u8) -> Result<Padded, String> {
+    let [id, ih, iw] = shape.input;
+    let [pd, ph, pw] = shape.pad;
+    let cp = shape.cin_pad();
+    let plane = id * ih * iw;
+    let mut covered = vec![0u8; shape.batch * shape.cin];
+    for s in srcs {
+        let len_ok = match s.data {
+            SrcData::F32(d) => d.len() == s.c * plane,
+            SrcData::U8 { data, cp: scp, .. } => scp >= s.c && data.len() == plane * scp,
+        };
+        if s.b >= shape.batch || s.c0 + s.c > shape.cin || !len_ok {
+            return Err("conv input part does not fit the convolution".into());
+        }
+        for ci in s.c0..s.c0 + s.c {
+            covered[s.b * shape.cin + ci] += 1;
+        }
+    }
+    if covered.iter().any(|&n| n != 1) {
+        return Err("conv input parts do not cover every channel once".into());
+    }
+    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
+    let len = shape.batch * dp * hp * wp * cp;
+    let mut data = vec![zp; len + pad_slack(shape)];
+    // One input row of every channel of a batch item, as u8, then interleaved.
+    let mut tmp = vec![0u8; cp * iw];
+    #[cfg(target_arch = "x86_64")]
+    let simd = Path::Avx512Rows.is_available();
+    for b in 0..shape.batch {
+        for z in 0..id {
+            for y in 0..ih {
+                tmp.fill(0);
+                let off = (z * ih + y) * iw;
+                for s in srcs.iter().filter(|s| s.b == b) {
+                    for k in 0..s.c {
+                        let dst = &mut tmp[(s.c0 + k) * iw..(s.c0 + k + 1) * iw];
+                        match s.data {
+                            SrcData::F32(d) => {
+                                let src = &d[k * plane + off..][..iw];
+                                #[cfg(target_arch = "x86_64")]
+                                if simd {
+                                    // SAFETY: AVX-512 available; equal lengths.
+                                    unsafe { x86rows::quantize_plain(dst, src, s.mul, s.add) };
+                                    continue;
+                                }
+                                for (q, v) in dst.iter_mut().zip(src) {
+                                    *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
+                                }
+                            }
+                            SrcData::U8 {
+                                data: u,
+                                cp: scp,
+                                zp: szp,
+                            } => {
+                                let src = &u[off * scp..(off + iw) * scp];
+                                let z0 = szp as f32;
+                                for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
+                                    let v = px[k] as f32 - z0;
+                                    *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
+                                }
+                            }
+                        }
+                    }
+                }
+                let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
+                let row = &mut data[dst..dst + iw * cp];
+                #[cfg(target_arch = "x86_64")]
+                if simd {
+                    // SAFETY: AVX-512 available; tmp is cp x iw, row iw x cp.
+                    unsafe { x86rows::interleave(row, &tmp, cp, iw) };
+                    continue;
+                }
+                for ci in 0..cp {
+                    for px in 0..iw {
+                        row[px * cp + ci] = tmp[ci * iw + px];
+                    }
+                }
+            }
+        }
+    }
+    Ok(Padded { data, hp, wp, dp })
+}
+
+/// Quantises f32 channels-first `N C D H W` into the padded u8 channels-last layout of
+/// [`pad_input`] in one pass: `q = clamp(v / scale + zp + 0.5)` truncated, as
+/// `QParams::quantize`; the padding channels hold 0.
+fn quantize_padded(shape: &ConvShape, x: &[f32], scale: f32, zp: u8) -> Padded {
+    let [id, ih, iw] = shape.input;
+    let [pd, ph, pw] = shape.pad;
+    let (c, cp) = (shape.cin, shape.cin_pad());
+    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
+    let len = shape.batch * dp * hp * wp * cp;
+    let mut data = vec![zp; len + pad_slack(shape)];
+    let inv = 1.0 / scale;
+    let zpf = zp as f32 + 0.5;
+    let plane = id * ih * iw;
+    for b in 0..shape.batch {
+        for z in 0..id {
+            for y in 0..ih {
+                let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
+                let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
+                let row = &mut data[dst..dst + iw * cp];
+                #[cfg(target_arch = "x86_64")]
+                if Path::Avx512Rows.is_available() {
+                    // SAFETY: AVX-512 available; `row` holds iw * cp bytes.
+                    unsafe { x86rows::quantize_row(row, cp, c, &src, inv, zpf) };
+                    continue;
+                }
+                for ci in 0..cp {
+                    if ci >= c {
+                        for px in 0..iw {
+                            row[px * cp + ci] = 0;
+                        }
+                        continue;
+                    }
+                    for (px, v) in src(ci).iter().enumerate() {
+                        row[px * cp + ci] = (v * inv + zpf).clamp(0.0, 255.0) as u8;
+                    }
+                }
+            }
+        }
+    }
+    Padded { data, hp, wp, dp }
+}
+
 /// Zero-point-padded channels-last copy of the input (`(D + 2pd) (H + 2ph) (W + 2pw)`), with
 /// slack at the end for the over-reads of the last tile.
 struct Padded {
@@ -942,7 +1102,7 @@ fn row_weights(w: &PackedWeights) -> Vec<i8> {
 /// and [`rows_supported`].
 pub(crate) fn conv_rows(
     shape: &ConvShape,
-    input: &[u8],
+    input: RowInput,
     zp: u8,
     w: &PackedWeights,
     threads: usize,
@@ -959,13 +1119,6 @@ pub(crate) fn conv_rows(
         return Err(format!(
             "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
             w.cin, w.cout, w.kernel
-        ));
-    }
-    if input.len() != shape.input_len() {
-        return Err(format!(
-            "input has {} bytes, {shape:?} needs {}",
-            input.len(),
-            shape.input_len()
         ));
     }
     let m = shape.m();
@@ -986,7 +1139,29 @@ pub(crate) fn conv_rows(
     if epi.spatial * shape.batch != m {
         return Err("epilogue: spatial size differs from the output".into());
     }
-    let padded = pad_input(shape, input, zp);
+    let padded = match input {
+        RowInput::U8(input) => {
+            if input.len() != shape.input_len() {
+                return Err(format!(
+                    "input has {} bytes, {shape:?} needs {}",
+                    input.len(),
+                    shape.input_len()
+                ));
+            }
+            pad_input(shape, input, zp)
+        }
+        RowInput::F32 { data, scale } => {
+            if data.len() * shape.cin_pad() != shape.input_len() * shape.cin {
+                return Err(format!(
+                    "input has {} values, {shape:?} needs {}",
+                    data.len(),
+                    shape.input_len() / shape.cin_pad() * shape.cin
+                ));
+            }
+            quantize_padded(shape, data, scale, zp)
+        }
+        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp)?,
+    };
     let rw = row_weights(w);
     #[cfg(target_arch = "x86_64")]
     {
@@ -1067,6 +1242,137 @@ mod x86rows {
             }
         }
         l
+    }
+
+    /// One row of [`super::quantize_padded`]: 16 pixels at a time, 4 channels packed into
+    /// each dword, stored with a dword scatter (`cp` bytes per pixel).
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `row.len() == src(0).len() * cp`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn quantize_row<'s>(
+        row: &mut [u8],
+        cp: usize,
+        c: usize,
+        src: &dyn Fn(usize) -> &'s [f32],
+        inv: f32,
+        zpf: f32,
+    ) {
+        let w = row.len() / cp;
+        let srcs: Vec<&[f32]> = (0..c).map(src).collect();
+        unsafe {
+            let vinv = _mm512_set1_ps(inv);
+            let vzp = _mm512_set1_ps(zpf);
+            let zero = _mm512_setzero_ps();
+            let top = _mm512_set1_ps(255.0);
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let mut x0 = 0;
+            while x0 < w {
+                let n = (w - x0).min(16);
+                let k: u16 = if n == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << n) - 1) as u16
+                };
+                for g in 0..cp / 4 {
+                    let mut d = _mm512_setzero_si512();
+                    for q in 0..4 {
+                        let ci = g * 4 + q;
+                        if ci >= c {
+                            break;
+                        }
+                        let v = _mm512_maskz_loadu_ps(k, srcs[ci].as_ptr().add(x0));
+                        let t = _mm512_add_ps(_mm512_mul_ps(v, vinv), vzp);
+                        let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                        let qv = _mm512_cvttps_epi32(t);
+                        // 0..=255: the four bytes do not overlap.
+                        d = _mm512_or_si512(
+                            d,
+                            _mm512_sll_epi32(qv, _mm_cvtsi32_si128(q as i32 * 8)),
+                        );
+                    }
+                    let base = row.as_mut_ptr().add(x0 * cp + g * 4);
+                    if cp == 4 {
+                        _mm512_mask_storeu_epi32(base as *mut i32, k, d);
+                    } else {
+                        _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
+                    }
+                }
+                x0 += 16;
+            }
+        }
+    }
+
+    /// `dst[i] = clamp(src[i] * mul + add, 0, 255)` truncated.
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32) {
+        unsafe {
+            let (vm, va) = (_mm512_set1_ps(mul), _mm512_set1_ps(add));
+            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+            let n = dst.len().min(src.len());
+            let mut i = 0;
+            while i < n {
+                let c = (n - i).min(16);
+                let k: u16 = if c == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << c) - 1) as u16
+                };
+                let v = _mm512_maskz_loadu_ps(k, src.as_ptr().add(i));
+                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
+                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
+                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, k, q);
+                i += 16;
+            }
+        }
+    }
+
+    /// `row[px * cp + ci] = tmp[ci * w + px]`, 16 pixels and 4 channels (a dword) at a time.
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `row.len() == tmp.len() == cp * w`, `cp % 4 == 0`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn interleave(row: &mut [u8], tmp: &[u8], cp: usize, w: usize) {
+        debug_assert!(row.len() == cp * w && tmp.len() == cp * w);
+        unsafe {
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let mut x0 = 0;
+            while x0 < w {
+                let n = (w - x0).min(16);
+                let k: u16 = if n == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << n) - 1) as u16
+                };
+                for g in 0..cp / 4 {
+                    let mut d = _mm512_setzero_si512();
+                    for q in 0..4 {
+                        let b = _mm_maskz_loadu_epi8(
+                            k,
+                            tmp.as_ptr().add((g * 4 + q) * w + x0) as *const i8,
+                        );
+                        let v = _mm512_cvtepu8_epi32(b);
+                        d = _mm512_or_si512(
+                            d,
+                            _mm512_sll_epi32(v, _mm_cvtsi32_si128(q as i32 * 8)),
+                        );
+                    }
+                    let base = row.as_mut_ptr().add(x0 * cp + g * 4);
+                    if cp == 4 {
+                        _mm512_mask_storeu_epi32(base as *mut i32, k, d);
+                    } else {
+                        _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
+                    }
+                }
+                x0 += 16;
+            }
+        }
     }
 
     /// # Safety
@@ -1524,7 +1830,7 @@ pub fn conv_i32(
             out: RowOut::I32(SyncPtr(out.as_mut_ptr())),
             spatial: shape.output().iter().product(),
         };
-        conv_rows(shape, input, zp, w, threads, &epi)?;
+        conv_rows(shape, RowInput::U8(input), zp, w, threads, &epi)?;
         return Ok(out);
     }
     let sink = I32Sink {

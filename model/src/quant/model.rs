@@ -38,7 +38,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::ops::{Act, OutKind, QAct, QConv, QParams, Residual};
+use super::ops::{Act, OutKind, Part, QAct, QConv, QParams, Residual};
 use crate::error::{ModelError, Result};
 use crate::net::{GousmConfig, STAGES, stage_factor};
 use crate::ops::{self as fops, Conv2dCfg, Conv3dCfg};
@@ -907,6 +907,7 @@ impl QuantGousm {
         let n = self.layers.len();
         let mut per: Vec<[Vec<f64>; 2]> = vec![[Vec::new(), Vec::new()]; n];
         let mut totals: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+        let mut segs: Vec<(&'static str, [Vec<f64>; 2])> = Vec::new();
         for r in 0..=reps {
             for (k, (mode, all)) in [(Mode::F32, false), (Mode::Int8, true), (Mode::Int8, false)]
                 .into_iter()
@@ -922,6 +923,26 @@ impl QuantGousm {
                     continue; // warm-up
                 }
                 totals[k].push(ms);
+                if k < 2 {
+                    // Sum per label over this pass.
+                    let mut sums: Vec<(&'static str, f64)> = Vec::new();
+                    for &(label, t) in &g.segs {
+                        match sums.iter_mut().find(|(l, _)| *l == label) {
+                            Some(e) => e.1 += t,
+                            None => sums.push((label, t)),
+                        }
+                    }
+                    for (label, t) in sums {
+                        match segs.iter_mut().find(|(l, _)| *l == label) {
+                            Some(e) => e.1[k].push(t),
+                            None => {
+                                let mut v = [Vec::new(), Vec::new()];
+                                v[k].push(t);
+                                segs.push((label, v));
+                            }
+                        }
+                    }
+                }
                 for (i, t) in g.prof.unwrap_or_default() {
                     per[i][k].push(t);
                 }
@@ -944,6 +965,10 @@ impl QuantGousm {
             .collect();
         Ok(Profile {
             layers,
+            between: segs
+                .into_iter()
+                .map(|(l, [f, q])| (l.to_string(), median(&f), median(&q)))
+                .collect(),
             f32_ms: median(&totals[0]),
             int8_all_ms: median(&totals[1]),
             mixed_ms: median(&totals[2]),
@@ -987,6 +1012,8 @@ pub struct LayerTiming {
 #[derive(Clone, Debug)]
 pub struct Profile {
     pub layers: Vec<LayerTiming>,
+    /// The code between the convs: (segment, f32 ms, all-int8 ms), medians.
+    pub between: Vec<(String, f64, f64)>,
     /// Whole forward (all stages), medians: f32, every layer int8, the chosen mix.
     pub f32_ms: f64,
     pub int8_all_ms: f64,
@@ -1046,6 +1073,9 @@ struct Graph<'a> {
     all_int8: bool,
     /// When set, (layer, milliseconds) of every conv call.
     prof: Option<Vec<(usize, f64)>>,
+    /// When profiling: (segment, milliseconds) of the code between convs, and its clock.
+    segs: Vec<(&'static str, f64)>,
+    clock: Option<std::time::Instant>,
 }
 
 impl<'a> Graph<'a> {
@@ -1055,6 +1085,19 @@ impl<'a> Graph<'a> {
             mode,
             all_int8: false,
             prof: None,
+            segs: Vec::new(),
+            clock: None,
+        }
+    }
+
+    /// When profiling, charges the time since the last conv or tick to `label`.
+    fn tick(&mut self, label: &'static str) {
+        if self.prof.is_some() {
+            let now = std::time::Instant::now();
+            if let Some(c) = self.clock {
+                self.segs.push((label, (now - c).as_secs_f64() * 1e3));
+            }
+            self.clock = Some(now);
         }
     }
 
@@ -1070,8 +1113,48 @@ impl<'a> Graph<'a> {
         self.mode == Mode::Int8 && (self.all_int8 || !self.layer(i).keep_f32)
     }
 
+    /// Layer `i` on the concatenation of `parts` (see [`QConv::forward_parts`]) when it runs
+    /// int8 by the row kernels; `None` otherwise (the caller concatenates and calls `conv`).
+    fn conv_parts(
+        &mut self,
+        i: usize,
+        parts: &[Part],
+        along_batch: bool,
+    ) -> candle_core::Result<Option<V>> {
+        if !self.is_int8(i) {
+            return Ok(None);
+        }
+        self.tick("between convs");
+        let t0 = self.prof.is_some().then(std::time::Instant::now);
+        let l = self.layer(i);
+        let q =
+            l.q.as_ref()
+                .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.name)))?;
+        let out = match q.out {
+            OutKind::U8(p) if l.consumers.iter().any(|&c| self.is_int8(c)) => OutKind::U8(p),
+            _ => OutKind::F32,
+        };
+        let Some(y) = q.forward_parts(parts, along_batch, out)? else {
+            return Ok(None);
+        };
+        let v = match out {
+            OutKind::U8(p) => V::Q(QAct {
+                t: y,
+                q: p,
+                c: l.cout,
+            }),
+            OutKind::F32 => V::F(y),
+        };
+        if let (Some(t0), Some(p)) = (t0, self.prof.as_mut()) {
+            p.push((i, t0.elapsed().as_secs_f64() * 1e3));
+            self.clock = Some(std::time::Instant::now());
+        }
+        Ok(Some(v))
+    }
+
     /// Layer `i` on `x`, adding `res` (f32 or quantised) before the layer's post activation.
     fn conv(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        self.tick("between convs");
         let t0 = self.prof.is_some().then(std::time::Instant::now);
         let y = if self.is_int8(i) {
             self.conv_int8(i, x, res)?
@@ -1080,6 +1163,7 @@ impl<'a> Graph<'a> {
         };
         if let (Some(t0), Some(p)) = (t0, self.prof.as_mut()) {
             p.push((i, t0.elapsed().as_secs_f64() * 1e3));
+            self.clock = Some(std::time::Instant::now());
         }
         Ok(y)
     }
@@ -1168,6 +1252,44 @@ impl<'a> Graph<'a> {
     }
 }
 
+/// `fops::soft_argmax` (expected level x `scale` under a softmax over dim 1 of `(B, D, H, W)`)
+/// in one vectorisable pass, for the int8 forward: candle's softmax over a non-last dim costs
+/// 8 ms at 1/8 of 1248x384 on this machine, this about 0.3 ms. `exp` is
+/// [`crate::loss::asw::exp_neg`] (relative error below 1e-5).
+fn soft_argmax_fused(score: &Tensor, scale: f32) -> candle_core::Result<Tensor> {
+    use crate::loss::asw::exp_neg;
+    let (b, d, h, w) = score.dims4()?;
+    let hw = h * w;
+    let v: Vec<f32> = score.contiguous()?.flatten_all()?.to_vec1()?;
+    let mut out = vec![0f32; b * hw];
+    let mut mx = vec![0f32; hw];
+    let mut sum = vec![0f32; hw];
+    for bi in 0..b {
+        let s = &v[bi * d * hw..(bi + 1) * d * hw];
+        mx.copy_from_slice(&s[..hw]);
+        for k in 1..d {
+            for (m, &x) in mx.iter_mut().zip(&s[k * hw..(k + 1) * hw]) {
+                *m = m.max(x);
+            }
+        }
+        sum.fill(0.0);
+        let o = &mut out[bi * hw..(bi + 1) * hw];
+        for k in 0..d {
+            let dk = k as f32 * scale;
+            let sk = &s[k * hw..(k + 1) * hw];
+            for ((sm, oo), (&x, &m)) in sum.iter_mut().zip(o.iter_mut()).zip(sk.iter().zip(&mx)) {
+                let e = exp_neg(m - x);
+                *sm += e;
+                *oo += e * dk;
+            }
+        }
+        for (oo, sm) in o.iter_mut().zip(&sum) {
+            *oo /= sm;
+        }
+    }
+    Tensor::from_vec(out, (b, 1, h, w), score.device())
+}
+
 /// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode).
 fn graph_forward(
     cfg: &GousmConfig,
@@ -1195,12 +1317,14 @@ fn graph_forward(
         candle_core::bail!("empty image {h}x{w}");
     }
     let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
-    let prep = |x: &Tensor| -> candle_core::Result<Tensor> {
-        let x = ((x - INPUT_MEAN)? * (1.0 / INPUT_STD))?;
+    // Replicate padding commutes with the (element-wise affine) normalisation: the int8 pass
+    // pads the raw images and folds the normalisation into the first conv's quantisation.
+    let norm = |x: &Tensor| (x - INPUT_MEAN)? * (1.0 / INPUT_STD);
+    let pad = |x: &Tensor| -> candle_core::Result<Tensor> {
         let x = if hp > h {
             x.pad_with_same(2, 0, hp - h)?
         } else {
-            x
+            x.clone()
         };
         if wp > w {
             x.pad_with_same(3, 0, wp - w)
@@ -1208,9 +1332,45 @@ fn graph_forward(
             Ok(x)
         }
     };
-    let (l, r) = (prep(left)?, prep(right)?);
-    let both = V::F(Tensor::cat(&[&l, &r], 0)?);
-    let f1 = g.conv(plan.down[0], &both, None)?;
+    g.tick("start");
+    let (nm, na) = ((1.0 / INPUT_STD) as f32, (-INPUT_MEAN / INPUT_STD) as f32);
+    let fused = g.mode == Mode::Int8;
+    let (lraw, rraw) = if fused {
+        (pad(left)?, pad(right)?)
+    } else {
+        (left.clone(), right.clone())
+    };
+    let parts = [
+        Part::F32 {
+            t: &lraw,
+            mul: nm,
+            add: na,
+        },
+        Part::F32 {
+            t: &rraw,
+            mul: nm,
+            add: na,
+        },
+    ];
+    let f1 = match g.conv_parts(plan.down[0], &parts, true)? {
+        Some(v) => v,
+        None => {
+            let (l, r) = if fused {
+                (norm(&lraw)?, norm(&rraw)?)
+            } else {
+                (pad(&norm(left)?)?, pad(&norm(right)?)?)
+            };
+            let both = V::F(Tensor::cat(&[&l, &r], 0)?);
+            g.tick("input normalisation + cat");
+            g.conv(plan.down[0], &both, None)?
+        }
+    };
+    // The normalised left image (f32 modes; the int8 pass resizes the raw one).
+    let l = if fused {
+        None
+    } else {
+        Some(pad(&norm(left)?)?)
+    };
     let f2 = g.conv(plan.down[1], &f1, None)?;
     let mut f = g.conv(plan.down[2], &f2, None)?;
     for &(a, bb) in &plan.res {
@@ -1220,12 +1380,18 @@ fn graph_forward(
     let f = g.conv(plan.conv4, &f, None)?.f32()?;
     let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
     let cost = V::F(fops::gwc_volume(&fl, &fr, cfg.groups, cfg.levels())?);
+    g.tick("cost volume");
     let mut hagg = cost;
     for &i in &plan.agg {
         hagg = g.conv(i, &hagg, None)?;
     }
     let score = g.conv(plan.agg_out, &hagg, None)?.f32()?.squeeze(1)?;
-    let mut disp = fops::soft_argmax(&score, 8.0)?;
+    let mut disp = if g.mode == Mode::Int8 {
+        soft_argmax_fused(&score, 8.0)?
+    } else {
+        fops::soft_argmax(&score, 8.0)?
+    };
+    g.tick("soft-argmax");
     let crop = |d: &Tensor, s: usize| -> candle_core::Result<Tensor> {
         let fct = stage_factor(s);
         d.narrow(2, 0, h.div_ceil(fct))?
@@ -1238,20 +1404,69 @@ fn graph_forward(
         let fct = stage_factor(s);
         let (hs, ws) = (hp / fct, wp / fct);
         let up = fops::resize_bilinear(&disp, hs, ws)?;
-        let img = fops::resize_bilinear(&l, hs, ws)?;
-        let d_in = (&up * inv_max)?;
-        let x = match s {
-            1 => Tensor::cat(&[&d_in, &f2.narrow_batch(0, b)?.f32()?, &img], 1)?,
-            2 => Tensor::cat(&[&d_in, &f1.narrow_batch(0, b)?.f32()?, &img], 1)?,
-            _ => Tensor::cat(&[&d_in, &img], 1)?,
-        };
         let (ci, blocks, co) = &plan.refine[s - 1];
-        let mut hh = g.conv(*ci, &V::F(x), None)?;
+        let feat = match s {
+            1 => Some(&f2),
+            2 => Some(&f1),
+            _ => None,
+        };
+        let hh;
+        if let Some(l) = &l {
+            let img = fops::resize_bilinear(l, hs, ws)?;
+            let d_in = (&up * inv_max)?;
+            let x = match feat {
+                Some(f) => Tensor::cat(&[&d_in, &f.narrow_batch(0, b)?.f32()?, &img], 1)?,
+                None => Tensor::cat(&[&d_in, &img], 1)?,
+            };
+            g.tick("refine inputs (resize, dequantise, cat)");
+            hh = Some(g.conv(*ci, &V::F(x), None)?);
+        } else {
+            // int8: the parts go straight into conv_in's quantisation.
+            let img = fops::resize_bilinear(&lraw.narrow(0, 0, b)?, hs, ws)?;
+            let mut parts = vec![Part::F32 {
+                t: &up,
+                mul: inv_max as f32,
+                add: 0.0,
+            }];
+            match feat {
+                Some(V::Q(a)) => parts.push(Part::U8(a)),
+                Some(V::F(t)) => parts.push(Part::F32 {
+                    t,
+                    mul: 1.0,
+                    add: 0.0,
+                }),
+                None => {}
+            }
+            parts.push(Part::F32 {
+                t: &img,
+                mul: nm,
+                add: na,
+            });
+            g.tick("refine inputs (resize, dequantise, cat)");
+            if let Some(v) = g.conv_parts(*ci, &parts, false)? {
+                hh = Some(v);
+            } else {
+                let d_in = (&up * inv_max)?;
+                let img = norm(&img)?;
+                let x = match feat {
+                    Some(f) => Tensor::cat(&[&d_in, &f.narrow_batch(0, b)?.f32()?, &img], 1)?,
+                    None => Tensor::cat(&[&d_in, &img], 1)?,
+                };
+                g.tick("refine inputs (resize, dequantise, cat)");
+                hh = Some(g.conv(*ci, &V::F(x), None)?);
+            }
+        }
+        let Some(mut hh) = hh else {
+            candle_core::bail!("refine input");
+        };
+        g.tick("refine inputs (resize, dequantise, cat)");
+
         for &bi in blocks {
             hh = g.conv(bi, &hh, Some(&hh.clone()))?;
         }
         disp = g.conv(*co, &hh, Some(&V::F(up)))?.f32()?;
         out.push(crop(&disp, s)?);
+        g.tick("crop");
     }
     let _ = Device::Cpu;
     Ok(out)

@@ -422,14 +422,12 @@ impl QConv {
         }
     }
 
-    /// The u8 channels-last input and the conv shape, quantising an f32 input here.
-    fn input_u8<'a>(
+    /// The input (u8 channels-last, or f32 channels-first) and the conv shape.
+    fn input_data<'a>(
         &self,
-        input_q: QParams,
         st: &'a CpuStorage,
         l: &Layout,
-        tmp: &'a mut Vec<u8>,
-    ) -> candle_core::Result<(&'a [u8], ConvShape)> {
+    ) -> candle_core::Result<(kernel::RowInput<'a>, ConvShape)> {
         let dims = l.dims();
         let rank = if self.is3d { 5 } else { 4 };
         if dims.len() != rank {
@@ -447,9 +445,11 @@ impl QConv {
                         dims[1], self.cin
                     )));
                 }
-                let s: usize = dims[2..].iter().product();
-                *tmp = quantize_cf_to_cl(x, dims[0], self.cin, s, input_q);
-                Ok((tmp.as_slice(), self.shape_for(dims[0], &dims[2..])))
+                let input = kernel::RowInput::F32 {
+                    data: x,
+                    scale: 0.0,
+                };
+                Ok((input, self.shape_for(dims[0], &dims[2..])))
             }
             CpuStorage::U8(d) => {
                 let x = contiguous(d, l, "qconv")?;
@@ -460,7 +460,10 @@ impl QConv {
                         round_up4(self.cin)
                     )));
                 }
-                Ok((x, self.shape_for(dims[0], &dims[1..rank - 1])))
+                Ok((
+                    kernel::RowInput::U8(x),
+                    self.shape_for(dims[0], &dims[1..rank - 1]),
+                ))
             }
             _ => Err(err("qconv: input must be f32 or u8")),
         }
@@ -474,9 +477,22 @@ impl QConv {
         res: Option<(ResData, Option<QParams>)>,
         out_kind: OutKind,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let mut tmp = Vec::new();
-        let (input, shape) = self.input_u8(input_q, st, l, &mut tmp)?;
+        let (input, shape) = self.input_data(st, l)?;
         shape.validate().map_err(err)?;
+        let rows = self.path == Path::Avx512Rows && kernel::rows_supported(&shape);
+        let tmp: Vec<u8>;
+        let input = match input {
+            kernel::RowInput::F32 { data, .. } if rows => kernel::RowInput::F32 {
+                data,
+                scale: input_q.scale,
+            },
+            kernel::RowInput::F32 { data, .. } => {
+                let s: usize = shape.input.iter().product();
+                tmp = quantize_cf_to_cl(data, shape.batch, self.cin, s, input_q);
+                kernel::RowInput::U8(&tmp)
+            }
+            u8_input => u8_input,
+        };
         let o = shape.output();
         let spatial: Vec<usize> = if self.is3d {
             o.to_vec()
@@ -502,11 +518,14 @@ impl QConv {
                 ResView::U8(r, cp, q.unwrap_or(QParams { scale: 1.0, zp: 0 }))
             }
         };
-        if self.path == Path::Avx512Rows && kernel::rows_supported(&shape) {
-            return self.run_rows(
-                &shape, input, input_q.zp, &mult, residual, out_kind, &spatial,
-            );
-        }
+        let input = match input {
+            kernel::RowInput::U8(x) if !rows => x,
+            _ => {
+                return self.run_rows(
+                    &shape, input, input_q.zp, &mult, residual, out_kind, &spatial,
+                );
+            }
+        };
         let epi = Epi {
             mult: &mult,
             bias: &self.bias,
@@ -565,13 +584,171 @@ impl QConv {
     }
 }
 
+/// One part of a conv input given without concatenating it (see [`QConv::forward_parts`]).
+pub enum Part<'a> {
+    /// f32 channels-first `(B, C, [D,] H, W)`, mapped by `v * mul + add` before quantisation.
+    F32 { t: &'a Tensor, mul: f32, add: f32 },
+    /// A quantised activation (u8 channels-last).
+    U8(&'a QAct),
+}
+
+impl Part<'_> {
+    fn tensor(&self) -> &Tensor {
+        match self {
+            Part::F32 { t, .. } => t,
+            Part::U8(a) => &a.t,
+        }
+    }
+    /// (batch, channels, spatial dims).
+    fn dims(&self) -> (usize, usize, Vec<usize>) {
+        let d = self.tensor().dims();
+        match self {
+            Part::F32 { .. } => (d[0], d[1], d[2..].to_vec()),
+            Part::U8(a) => (d[0], a.c, d[1..d.len() - 1].to_vec()),
+        }
+    }
+}
+
 impl QConv {
+    /// The conv of the concatenation of `parts`, along the batch (`along_batch`: each part
+    /// holds all input channels) or along the channels (in order; the batch is the first
+    /// part's, later parts may hold more items, the extra ones unused), quantised with
+    /// `input_q` while the row kernels pad the input: no concatenated tensor, no separate
+    /// quantisation pass. `None` when the row kernels do not cover this conv on this CPU
+    /// (the caller concatenates and calls [`Self::forward`]).
+    pub fn forward_parts(
+        &self,
+        parts: &[Part],
+        along_batch: bool,
+        out_kind: OutKind,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let Some(first) = parts.first() else {
+            return Err(err("qconv: no input parts"));
+        };
+        let (b0, _, sp) = first.dims();
+        if sp.len() != if self.is3d { 3 } else { 2 } {
+            return Err(err(format!("qconv parts: spatial dims {sp:?}")));
+        }
+        let mut batch = if along_batch { 0 } else { b0 };
+        let mut chans = 0;
+        for p in parts {
+            let (pb, pc, psp) = p.dims();
+            if psp != sp {
+                return Err(err(format!("qconv parts: spatial {psp:?} vs {sp:?}")));
+            }
+            if along_batch {
+                batch += pb;
+                if pc != self.cin {
+                    return Err(err("qconv parts: channels differ from the conv's"));
+                }
+            } else {
+                chans += pc;
+                if pb < b0 {
+                    return Err(err("qconv parts: fewer batch items than the first part"));
+                }
+            }
+        }
+        if !along_batch && chans != self.cin {
+            return Err(err(format!(
+                "qconv parts: {chans} channels, want {}",
+                self.cin
+            )));
+        }
+        let shape = self.shape_for(batch, &sp);
+        shape.validate().map_err(err)?;
+        if !(self.path == Path::Avx512Rows && kernel::rows_supported(&shape)) {
+            return Ok(None);
+        }
+        let plane: usize = sp.iter().product();
+        let conts: Vec<Tensor> = parts
+            .iter()
+            .map(|p| p.tensor().contiguous())
+            .collect::<candle_core::Result<_>>()?;
+        let guards: Vec<_> = conts.iter().map(|t| t.storage_and_layout()).collect();
+        let inv = 1.0 / self.input_q.scale;
+        let zpf = self.input_q.zp as f32 + 0.5;
+        let mut srcs = Vec::new();
+        let (mut b_at, mut c_at) = (0, 0);
+        for (p, (st, l)) in parts.iter().zip(&guards) {
+            let (pb, pc, _) = p.dims();
+            let items = if along_batch { pb } else { batch };
+            let (a, _) = l
+                .contiguous_offsets()
+                .ok_or_else(|| err("qconv parts: not contiguous"))?;
+            for bi in 0..items {
+                let (b, c0) = if along_batch {
+                    (b_at + bi, 0)
+                } else {
+                    (bi, c_at)
+                };
+                let src = match (p, &**st) {
+                    (Part::F32 { mul, add, .. }, candle_core::Storage::Cpu(CpuStorage::F32(d))) => {
+                        kernel::Src {
+                            b,
+                            c0,
+                            c: pc,
+                            data: kernel::SrcData::F32(&d[a + bi * pc * plane..][..pc * plane]),
+                            mul: mul * inv,
+                            add: add * inv + zpf,
+                        }
+                    }
+                    (Part::U8(q), candle_core::Storage::Cpu(CpuStorage::U8(d))) => {
+                        let cp = round_up4(q.c);
+                        kernel::Src {
+                            b,
+                            c0,
+                            c: pc,
+                            data: kernel::SrcData::U8 {
+                                data: &d[a + bi * plane * cp..][..plane * cp],
+                                cp,
+                                zp: q.q.zp,
+                            },
+                            mul: q.q.scale * inv,
+                            add: zpf,
+                        }
+                    }
+                    _ => return Err(err("qconv parts: f32 or u8 CPU tensors only")),
+                };
+                srcs.push(src);
+            }
+            b_at += pb;
+            c_at += pc;
+        }
+        let o = shape.output();
+        let spatial: Vec<usize> = if self.is3d {
+            o.to_vec()
+        } else {
+            o[1..].to_vec()
+        };
+        let mult: Vec<f32> = self
+            .w_scale
+            .iter()
+            .map(|w| w * self.input_q.scale)
+            .collect();
+        let (st, dims) = self.run_rows(
+            &shape,
+            kernel::RowInput::Parts(&srcs),
+            self.input_q.zp,
+            &mult,
+            ResView::None,
+            out_kind,
+            &spatial,
+        )?;
+        drop(guards);
+        let t = match st {
+            CpuStorage::F32(v) => Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?,
+            CpuStorage::U8(v) => Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?,
+            _ => return Err(err("qconv parts: unexpected output")),
+        };
+        Ok(Some(t))
+    }
+
     /// [`Self::run`] by the row kernels with their fused epilogue.
     #[allow(clippy::too_many_arguments)]
     fn run_rows(
         &self,
         shape: &ConvShape,
-        input: &[u8],
+        input: kernel::RowInput,
         zp: u8,
         mult: &[f32],
         residual: ResView,

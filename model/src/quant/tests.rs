@@ -273,9 +273,13 @@ fn fused_epilogue_equals_scalar_epilogue() {
                         QConv::from_f32(&wt, Some(&b), 1, dil, dil, q_in, act, out).unwrap();
                     conv.post_act = if i % 2 == 0 { Act::Relu } else { Act::None };
                     conv.path = crate::quant::Path::Scalar;
+                    // u8 input, and f32 input quantised inside the op.
                     let want = conv.forward_q(&xq, res.as_ref()).unwrap();
+                    let want_f = conv.forward(&x, res.as_ref()).unwrap();
                     conv.path = crate::quant::Path::Avx512Rows;
                     let got = conv.forward_q(&xq, res.as_ref()).unwrap();
+                    let got_f = conv.forward(&x, res.as_ref()).unwrap();
+                    assert_eq!(bits(&want_f), bits(&got_f), "f32 input {cin}->{cout}");
                     assert_eq!(want.dims(), got.dims());
                     let (a, g) = (bits(&want), bits(&got));
                     if let Some(k) = (0..a.len()).find(|&k| a[k] != g[k]) {
