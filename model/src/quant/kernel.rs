@@ -917,10 +917,88 @@ pub(crate) struct Src<'a> {
     pub add: f32,
 }
 
-/// The padded u8 input of [`conv_rows`] from parts (see [`RowInput::Parts`]).
-fn fill_padded(shape: &ConvShape, srcs: &[Src], zp: u8) -> Result<Padded, String> {
+/// Zero-point-padded channels-last copy of the input (`(D + 2pd) (H + 2ph) (W + 2pw)`), with
+/// slack at the end for the over-reads of the last tile.
+struct Padded {
+    data: Vec<u8>,
+    hp: usize,
+    wp: usize,
+    dp: usize,
+}
+
+/// Bytes a tile may read past the last row (128 pixels of the widest step, plus a vector).
+fn pad_slack(shape: &ConvShape) -> usize {
+    128 * shape.stride[2] * shape.cin_pad() + 256
+}
+
+thread_local! {
+    /// The buffer of the last [`Padded`] dropped on this thread.
+    static PAD_CACHE: std::cell::RefCell<Vec<u8>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl Drop for Padded {
+    fn drop(&mut self) {
+        let data = std::mem::take(&mut self.data);
+        PAD_CACHE.with(|c| {
+            let mut c = c.borrow_mut();
+            if data.capacity() > c.capacity() {
+                *c = data;
+            }
+        });
+    }
+}
+
+/// A padded buffer filled with the zero point, and `f(b, z, y, row)` run for every input row
+/// (its `W x cin_pad` bytes inside the padding), the rows split over `threads`.
+fn padded_rows(
+    shape: &ConvShape,
+    zp: u8,
+    threads: usize,
+    f: &(dyn Fn(usize, usize, usize, &mut [u8]) + Sync),
+) -> Padded {
     let [id, ih, iw] = shape.input;
     let [pd, ph, pw] = shape.pad;
+    let cp = shape.cin_pad();
+    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
+    let len = shape.batch * dp * hp * wp * cp;
+    // Reuse the last padded buffer of this thread (fresh large allocations cost page faults).
+    let mut data = PAD_CACHE.with(|c| std::mem::take(&mut *c.borrow_mut()));
+    data.clear();
+    data.resize(len + pad_slack(shape), zp);
+    let n = shape.batch * id * ih;
+    let ptr = SyncPtr(data.as_mut_ptr());
+    let run = move |r0: usize, r1: usize| {
+        let ptr = ptr;
+        for r in r0..r1 {
+            let (y, z, b) = (r % ih, (r / ih) % id, r / (ih * id));
+            let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
+            // SAFETY: each row is a disjoint range inside `data`, which outlives the threads.
+            let row = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(dst), iw * cp) };
+            f(b, z, y, row);
+        }
+    };
+    let threads = threads.clamp(1, 16).min(n.div_ceil(16)).max(1);
+    if threads == 1 {
+        run(0, n);
+    } else {
+        let per = n.div_ceil(threads);
+        let run = &run;
+        rayon::scope(|s| {
+            for i in 1..threads {
+                let (b, e) = ((i * per).min(n), ((i + 1) * per).min(n));
+                if b < e {
+                    s.spawn(move |_| run(b, e));
+                }
+            }
+            run(0, per.min(n));
+        });
+    }
+    Padded { data, hp, wp, dp }
+}
+
+/// The padded u8 input of [`conv_rows`] from parts (see [`RowInput::Parts`]).
+fn fill_padded(shape: &ConvShape, srcs: &[Src], zp: u8, threads: usize) -> Result<Padded, String> {
+    let [id, ih, iw] = shape.input;
     let cp = shape.cin_pad();
     let plane = id * ih * iw;
     let mut covered = vec![0u8; shape.batch * shape.cin];
@@ -939,142 +1017,106 @@ fn fill_padded(shape: &ConvShape, srcs: &[Src], zp: u8) -> Result<Padded, String
     if covered.iter().any(|&n| n != 1) {
         return Err("conv input parts do not cover every channel once".into());
     }
-    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
-    let len = shape.batch * dp * hp * wp * cp;
-    let mut data = vec![zp; len + pad_slack(shape)];
-    // One input row of every channel of a batch item, as u8, then interleaved.
-    let mut tmp = vec![0u8; cp * iw];
     #[cfg(target_arch = "x86_64")]
     let simd = Path::Avx512Rows.is_available();
-    for b in 0..shape.batch {
-        for z in 0..id {
-            for y in 0..ih {
-                tmp.fill(0);
-                let off = (z * ih + y) * iw;
-                for s in srcs.iter().filter(|s| s.b == b) {
-                    for k in 0..s.c {
-                        let dst = &mut tmp[(s.c0 + k) * iw..(s.c0 + k + 1) * iw];
-                        match s.data {
-                            SrcData::F32(d) => {
-                                let src = &d[k * plane + off..][..iw];
-                                #[cfg(target_arch = "x86_64")]
-                                if simd {
-                                    // SAFETY: AVX-512 available; equal lengths.
-                                    unsafe { x86rows::quantize_plain(dst, src, s.mul, s.add) };
-                                    continue;
-                                }
-                                for (q, v) in dst.iter_mut().zip(src) {
-                                    *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
-                                }
-                            }
-                            SrcData::U8 {
-                                data: u,
-                                cp: scp,
-                                zp: szp,
-                            } => {
-                                let src = &u[off * scp..(off + iw) * scp];
-                                let z0 = szp as f32;
-                                for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
-                                    let v = px[k] as f32 - z0;
-                                    *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
-                                }
-                            }
+    let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
+        // One input row of every channel, as u8, then interleaved into `row`.
+        let mut tmp = vec![0u8; cp * iw];
+        let off = (z * ih + y) * iw;
+        for s in srcs.iter().filter(|s| s.b == b) {
+            for k in 0..s.c {
+                let dst = &mut tmp[(s.c0 + k) * iw..(s.c0 + k + 1) * iw];
+                match s.data {
+                    SrcData::F32(d) => {
+                        let src = &d[k * plane + off..][..iw];
+                        #[cfg(target_arch = "x86_64")]
+                        if simd {
+                            // SAFETY: AVX-512 available; equal lengths.
+                            unsafe { x86rows::quantize_plain(dst, src, s.mul, s.add) };
+                            continue;
+                        }
+                        for (q, v) in dst.iter_mut().zip(src) {
+                            *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
                         }
                     }
-                }
-                let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
-                let row = &mut data[dst..dst + iw * cp];
-                #[cfg(target_arch = "x86_64")]
-                if simd {
-                    // SAFETY: AVX-512 available; tmp is cp x iw, row iw x cp.
-                    unsafe { x86rows::interleave(row, &tmp, cp, iw) };
-                    continue;
-                }
-                for ci in 0..cp {
-                    for px in 0..iw {
-                        row[px * cp + ci] = tmp[ci * iw + px];
+                    SrcData::U8 {
+                        data: u,
+                        cp: scp,
+                        zp: szp,
+                    } => {
+                        let src = &u[off * scp..(off + iw) * scp];
+                        let z0 = szp as f32;
+                        #[cfg(target_arch = "x86_64")]
+                        if simd {
+                            // SAFETY: AVX-512 available; src holds iw pixels of scp bytes.
+                            unsafe {
+                                x86rows::requantize_channel(dst, src, scp, k, z0, s.mul, s.add)
+                            };
+                            continue;
+                        }
+                        for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
+                            let v = px[k] as f32 - z0;
+                            *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
+                        }
                     }
                 }
             }
         }
-    }
-    Ok(Padded { data, hp, wp, dp })
+        #[cfg(target_arch = "x86_64")]
+        if simd {
+            // SAFETY: AVX-512 available; tmp is cp x iw, row iw x cp.
+            unsafe { x86rows::interleave(row, &tmp, cp, iw) };
+            return;
+        }
+        for ci in 0..cp {
+            for px in 0..iw {
+                row[px * cp + ci] = tmp[ci * iw + px];
+            }
+        }
+    };
+    Ok(padded_rows(shape, zp, threads, &fill))
 }
 
 /// Quantises f32 channels-first `N C D H W` into the padded u8 channels-last layout of
 /// [`pad_input`] in one pass: `q = clamp(v / scale + zp + 0.5)` truncated, as
 /// `QParams::quantize`; the padding channels hold 0.
-fn quantize_padded(shape: &ConvShape, x: &[f32], scale: f32, zp: u8) -> Padded {
+fn quantize_padded(shape: &ConvShape, x: &[f32], scale: f32, zp: u8, threads: usize) -> Padded {
     let [id, ih, iw] = shape.input;
-    let [pd, ph, pw] = shape.pad;
     let (c, cp) = (shape.cin, shape.cin_pad());
-    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
-    let len = shape.batch * dp * hp * wp * cp;
-    let mut data = vec![zp; len + pad_slack(shape)];
     let inv = 1.0 / scale;
     let zpf = zp as f32 + 0.5;
     let plane = id * ih * iw;
-    for b in 0..shape.batch {
-        for z in 0..id {
-            for y in 0..ih {
-                let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
-                let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
-                let row = &mut data[dst..dst + iw * cp];
-                #[cfg(target_arch = "x86_64")]
-                if Path::Avx512Rows.is_available() {
-                    // SAFETY: AVX-512 available; `row` holds iw * cp bytes.
-                    unsafe { x86rows::quantize_row(row, cp, c, &src, inv, zpf) };
-                    continue;
+    let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
+        let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
+        #[cfg(target_arch = "x86_64")]
+        if Path::Avx512Rows.is_available() {
+            // SAFETY: AVX-512 available; `row` holds iw * cp bytes.
+            unsafe { x86rows::quantize_row(row, cp, c, &src, inv, zpf) };
+            return;
+        }
+        for ci in 0..cp {
+            if ci >= c {
+                for px in 0..iw {
+                    row[px * cp + ci] = 0;
                 }
-                for ci in 0..cp {
-                    if ci >= c {
-                        for px in 0..iw {
-                            row[px * cp + ci] = 0;
-                        }
-                        continue;
-                    }
-                    for (px, v) in src(ci).iter().enumerate() {
-                        row[px * cp + ci] = (v * inv + zpf).clamp(0.0, 255.0) as u8;
-                    }
-                }
+                continue;
+            }
+            for (px, v) in src(ci).iter().enumerate() {
+                row[px * cp + ci] = (v * inv + zpf).clamp(0.0, 255.0) as u8;
             }
         }
-    }
-    Padded { data, hp, wp, dp }
+    };
+    padded_rows(shape, zp, threads, &fill)
 }
 
-/// Zero-point-padded channels-last copy of the input (`(D + 2pd) (H + 2ph) (W + 2pw)`), with
-/// slack at the end for the over-reads of the last tile.
-struct Padded {
-    data: Vec<u8>,
-    hp: usize,
-    wp: usize,
-    dp: usize,
-}
-
-/// Bytes a tile may read past the last row (128 pixels of the widest step, plus a vector).
-fn pad_slack(shape: &ConvShape) -> usize {
-    128 * shape.stride[2] * shape.cin_pad() + 256
-}
-
-fn pad_input(shape: &ConvShape, input: &[u8], zp: u8) -> Padded {
+fn pad_input(shape: &ConvShape, input: &[u8], zp: u8, threads: usize) -> Padded {
     let [id, ih, iw] = shape.input;
-    let [pd, ph, pw] = shape.pad;
-    let cp = shape.cin_pad();
-    let (dp, hp, wp) = (id + 2 * pd, ih + 2 * ph, iw + 2 * pw);
-    let len = shape.batch * dp * hp * wp * cp;
-    let mut data = vec![zp; len + pad_slack(shape)];
-    let row = iw * cp;
-    for b in 0..shape.batch {
-        for z in 0..id {
-            for y in 0..ih {
-                let src = ((b * id + z) * ih + y) * row;
-                let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
-                data[dst..dst + row].copy_from_slice(&input[src..src + row]);
-            }
-        }
-    }
-    Padded { data, hp, wp, dp }
+    let row = iw * shape.cin_pad();
+    let fill = |b: usize, z: usize, y: usize, dst: &mut [u8]| {
+        let src = ((b * id + z) * ih + y) * row;
+        dst.copy_from_slice(&input[src..src + row]);
+    };
+    padded_rows(shape, zp, threads, &fill)
 }
 
 /// Weights of the row kernels: for `cout <= 8`, `[taps][cin_pad/4][16 lanes][4]` with lane
@@ -1148,7 +1190,7 @@ pub(crate) fn conv_rows(
                     shape.input_len()
                 ));
             }
-            pad_input(shape, input, zp)
+            pad_input(shape, input, zp, threads)
         }
         RowInput::F32 { data, scale } => {
             if data.len() * shape.cin_pad() != shape.input_len() * shape.cin {
@@ -1158,9 +1200,9 @@ pub(crate) fn conv_rows(
                     shape.input_len() / shape.cin_pad() * shape.cin
                 ));
             }
-            quantize_padded(shape, data, scale, zp)
+            quantize_padded(shape, data, scale, zp, threads)
         }
-        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp)?,
+        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp, threads)?,
     };
     let rw = row_weights(w);
     #[cfg(target_arch = "x86_64")]
@@ -1327,6 +1369,55 @@ mod x86rows {
                 let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
                 let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
                 _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, k, q);
+                i += 16;
+            }
+        }
+    }
+
+    /// `dst[px] = clamp((src[px * scp + k] - z0) * mul + add)` truncated, 16 pixels at a time
+    /// (a dword gather, the byte shifted out).
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `src.len() == dst.len() * scp`, `k < scp`, `scp % 4 == 0`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(super) unsafe fn requantize_channel(
+        dst: &mut [u8],
+        src: &[u8],
+        scp: usize,
+        k: usize,
+        z0: f32,
+        mul: f32,
+        add: f32,
+    ) {
+        unsafe {
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * scp + (k & !3)) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let sh = _mm_cvtsi32_si128(8 * (k & 3) as i32);
+            let ff = _mm512_set1_epi32(0xff);
+            let (vz, vm, va) = (_mm512_set1_ps(z0), _mm512_set1_ps(mul), _mm512_set1_ps(add));
+            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+            let n = dst.len();
+            let mut i = 0;
+            while i < n {
+                let c = (n - i).min(16);
+                let km: u16 = if c == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << c) - 1) as u16
+                };
+                let g = _mm512_mask_i32gather_epi32::<1>(
+                    _mm512_setzero_si512(),
+                    km,
+                    idx,
+                    src.as_ptr().add(i * scp) as *const i32,
+                );
+                let b = _mm512_and_si512(_mm512_srl_epi32(g, sh), ff);
+                let v = _mm512_sub_ps(_mm512_cvtepi32_ps(b), vz);
+                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
+                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
+                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, km, q);
                 i += 16;
             }
         }
@@ -1678,7 +1769,8 @@ mod x86rows {
                 let n0 = blk * 16;
                 let e = self.epi;
                 let s_all = e.spatial;
-                let (b, s) = (m / s_all, m % s_all);
+                // (batch item, spatial index): only for channels-first f32 operands.
+                let bs = || (m / s_all, m % s_all);
                 // Lane (p, j) -> (n0 + j) * S + p, for channels-first f32 operands.
                 let cf_idx = || {
                     let v: [i32; 16] =
@@ -1732,6 +1824,7 @@ mod x86rows {
                         v = _mm512_add_ps(v, _mm512_mul_ps(_mm512_set1_ps(scale), rf));
                     }
                     RowRes::F32(data) => {
+                        let (b, s) = bs();
                         let ptr = data.as_ptr().add(b * self.cout * s_all + s);
                         let r = if cb == 1 {
                             _mm512_maskz_loadu_ps(pix, ptr)
@@ -1766,6 +1859,7 @@ mod x86rows {
                         }
                     }
                     RowOut::F32(ptr) => {
+                        let (b, s) = bs();
                         let base = ptr.0.add(b * self.cout * s_all + s);
                         if cb == 1 {
                             _mm512_mask_storeu_ps(base, pix, v);

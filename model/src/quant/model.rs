@@ -1256,7 +1256,7 @@ impl<'a> Graph<'a> {
 /// in one vectorisable pass, for the int8 forward: candle's softmax over a non-last dim costs
 /// 8 ms at 1/8 of 1248x384 on this machine, this about 0.3 ms. `exp` is
 /// [`crate::loss::asw::exp_neg`] (relative error below 1e-5).
-fn soft_argmax_fused(score: &Tensor, scale: f32) -> candle_core::Result<Tensor> {
+pub(crate) fn soft_argmax_fused(score: &Tensor, scale: f32) -> candle_core::Result<Tensor> {
     use crate::loss::asw::exp_neg;
     let (b, d, h, w) = score.dims4()?;
     let hw = h * w;

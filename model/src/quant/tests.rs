@@ -295,3 +295,92 @@ fn fused_epilogue_equals_scalar_epilogue() {
         }
     }
 }
+
+#[test]
+fn forward_parts_equals_forward_on_the_concatenation() {
+    use crate::quant::ops::Part;
+    if !crate::quant::Path::Avx512Rows.is_available() {
+        return;
+    }
+    let dev = Device::Cpu;
+    let q_in = QParams::from_range(-2.0, 3.0);
+    // Along the batch: identical maps, so bit-identical to quantising the cat.
+    let a = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
+    let b = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
+    let wt = Tensor::randn(0f32, 0.2, (8, 3, 5, 5), &dev).unwrap();
+    let conv = QConv::from_f32(&wt, None, 2, 2, 1, q_in, Act::Leaky(0.2), OutKind::F32).unwrap();
+    let want = conv
+        .forward(&Tensor::cat(&[&a, &b], 0).unwrap(), None)
+        .unwrap();
+    let parts = [
+        Part::F32 {
+            t: &a,
+            mul: 1.0,
+            add: 0.0,
+        },
+        Part::F32 {
+            t: &b,
+            mul: 1.0,
+            add: 0.0,
+        },
+    ];
+    let got = conv
+        .forward_parts(&parts, true, OutKind::F32)
+        .unwrap()
+        .unwrap();
+    assert_eq!(bits(&want), bits(&got));
+    // Along the channels: an affine f32 part, a u8 part with a second (unused) batch item,
+    // a plain f32 part; equal up to one quantisation step of a few inputs.
+    let x1 = Tensor::rand(0f32, 1.0, (1, 2, 6, 40), &dev).unwrap();
+    let f = Tensor::rand(-1f32, 2.0, (2, 5, 6, 40), &dev).unwrap();
+    let fq = QAct::quantize(&f, QParams::from_range(-1.0, 2.0)).unwrap();
+    let x3 = Tensor::rand(-1f32, 1.0, (1, 3, 6, 40), &dev).unwrap();
+    let wt = Tensor::randn(0f32, 0.2, (8, 10, 3, 3), &dev).unwrap();
+    let conv = QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::None, OutKind::F32).unwrap();
+    let cat = Tensor::cat(
+        &[
+            &((&x1 * 2.0).unwrap() - 1.0).unwrap(),
+            &fq.dequantize().unwrap().narrow(0, 0, 1).unwrap(),
+            &x3,
+        ],
+        1,
+    )
+    .unwrap();
+    let want = conv.forward(&cat, None).unwrap();
+    let parts = [
+        Part::F32 {
+            t: &x1,
+            mul: 2.0,
+            add: -1.0,
+        },
+        Part::U8(&fq),
+        Part::F32 {
+            t: &x3,
+            mul: 1.0,
+            add: 0.0,
+        },
+    ];
+    let got = conv
+        .forward_parts(&parts, false, OutKind::F32)
+        .unwrap()
+        .unwrap();
+    assert_eq!(want.dims(), got.dims());
+    let wmax: f32 = wt.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    // One input off by one step in up to a couple of taps.
+    let tol = 3.0 * wmax * q_in.scale;
+    assert!(
+        max_abs_diff(&want, &got) <= tol,
+        "{} > {tol}",
+        max_abs_diff(&want, &got)
+    );
+}
+
+#[test]
+fn fused_soft_argmax_matches_ops() {
+    let dev = Device::Cpu;
+    let s = Tensor::randn(0f32, 3.0, (2, 24, 5, 7), &dev).unwrap();
+    let want = crate::ops::soft_argmax(&s, 8.0).unwrap();
+    let got = super::model::soft_argmax_fused(&s, 8.0).unwrap();
+    assert_eq!(want.dims(), got.dims());
+    assert!(max_abs_diff(&want, &got) < 1e-3);
+}
