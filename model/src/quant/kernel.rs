@@ -948,14 +948,12 @@ impl Drop for Padded {
     }
 }
 
+/// Fills one input row: `(b, z, y, row)`.
+type RowFill<'a> = dyn Fn(usize, usize, usize, &mut [u8]) + Sync + 'a;
+
 /// A padded buffer filled with the zero point, and `f(b, z, y, row)` run for every input row
 /// (its `W x cin_pad` bytes inside the padding), the rows split over `threads`.
-fn padded_rows(
-    shape: &ConvShape,
-    zp: u8,
-    threads: usize,
-    f: &(dyn Fn(usize, usize, usize, &mut [u8]) + Sync),
-) -> Padded {
+fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill) -> Padded {
     let [id, ih, iw] = shape.input;
     let [pd, ph, pw] = shape.pad;
     let cp = shape.cin_pad();
