@@ -256,8 +256,75 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
             }
         };
         let t0 = Instant::now();
-        let q = calib::quantize_net(&cfg, &vm, n_calib, w, h)?;
+        #[allow(unused_mut)]
+        let mut q = calib::quantize_net(&cfg, &vm, n_calib, w, h)?;
         let t_cal = t0.elapsed().as_secs_f64();
+        if args.iter().any(|a| a == "sensitivity") {
+            // Accuracy of int8 with one layer at a time kept in f32 (held-out pairs).
+            let scfg = SynthConfig {
+                width: w,
+                height: h,
+                max_disp: cfg.max_disp as f32,
+                ..SynthConfig::default()
+            };
+            let samples: Vec<_> = (0..n_eval)
+                .map(|i| render_pair(&scfg, 0xE7A1_0000 + i as u64))
+                .collect();
+            let mut inputs = Vec::new();
+            let mut ef = Evaluator::default();
+            for s in &samples {
+                let lt = net::rgb_to_tensor(&s.left, &dev)?;
+                let rt = net::rgb_to_tensor(&s.right, &dev)?;
+                let pf = tensor_to_disparity(&net.forward(&lt, &rt, 3, false)?[3])?;
+                ef.add(
+                    &pf,
+                    &s.disparity,
+                    &s.occlusion,
+                    Some((s.focal_px, s.baseline_m)),
+                )?;
+                inputs.push((lt, rt));
+            }
+            let rf = ef.report();
+            println!("## {preset} sensitivity ({src}), {n_eval} held-out pairs, int8 - f32");
+            println!("| kept in f32 | D1 all | D1 noc | D1 occ | EPE all | EPE noc | EPE occ |");
+            println!("|---|---|---|---|---|---|---|");
+            let names: Vec<String> = q.ranges().into_iter().map(|r| r.0).collect();
+            let mut sets: Vec<Vec<String>> = vec![Vec::new()];
+            sets.extend(names.iter().map(|n| vec![n.clone()]));
+            if let Ok(extra) = std::env::var("GOUSM_F32_LAYERS") {
+                sets.push(extra.split(',').map(str::to_string).collect());
+            }
+            for set in sets {
+                let refs: Vec<&str> = set.iter().map(String::as_str).collect();
+                q.set_f32_layers(&refs)?;
+                let mut ei = Evaluator::default();
+                for (s, (lt, rt)) in samples.iter().zip(&inputs) {
+                    let pi = tensor_to_disparity(&q.forward(lt, rt, 3, false)?[3])?;
+                    ei.add(
+                        &pi,
+                        &s.disparity,
+                        &s.occlusion,
+                        Some((s.focal_px, s.baseline_m)),
+                    )?;
+                }
+                let ri = ei.report();
+                println!(
+                    "| {} | {:+.2} pt | {:+.2} pt | {:+.2} pt | {:+.3} | {:+.3} | {:+.3} |",
+                    if set.is_empty() {
+                        "none".to_string()
+                    } else {
+                        set.join(",")
+                    },
+                    (ri.all.d1 - rf.all.d1) * 100.0,
+                    (ri.noc.d1 - rf.noc.d1) * 100.0,
+                    (ri.occ.d1 - rf.occ.d1) * 100.0,
+                    ri.all.epe - rf.all.epe,
+                    ri.noc.epe - rf.noc.epe,
+                    ri.occ.epe - rf.occ.epe
+                );
+            }
+            continue;
+        }
         let pairs = calib::synthetic_pairs(1, w, h, cfg.max_disp as f32, CALIB_SEED + 999)?;
         let (l, r) = &pairs[0];
         let reps = if quick || preset == "paper" { 3 } else { 9 };

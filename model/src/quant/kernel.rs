@@ -948,6 +948,36 @@ impl Drop for Padded {
     }
 }
 
+/// Runs `f(begin, end)` over `0..n` in chunks claimed by `threads` workers (the caller and
+/// rayon's pool) from a shared counter, so that a worker slowed down by other processes on
+/// the machine takes fewer chunks instead of delaying the whole call (about 8 chunks per
+/// worker).
+fn par_chunks(n: usize, threads: usize, f: &(dyn Fn(usize, usize) + Sync)) {
+    let threads = threads.clamp(1, 16).min(n).max(1);
+    if threads == 1 {
+        f(0, n);
+        return;
+    }
+    let chunk = n.div_ceil(threads * 8).max(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let work = || {
+        loop {
+            let b = next.fetch_add(chunk, std::sync::atomic::Ordering::Relaxed);
+            if b >= n {
+                break;
+            }
+            f(b, (b + chunk).min(n));
+        }
+    };
+    let work = &work;
+    rayon::scope(|s| {
+        for _ in 1..threads {
+            s.spawn(move |_| work());
+        }
+        work();
+    });
+}
+
 /// Fills one input row: `(b, z, y, row)`.
 type RowFill<'a> = dyn Fn(usize, usize, usize, &mut [u8]) + Sync + 'a;
 
@@ -975,22 +1005,7 @@ fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill) -> Padded
             f(b, z, y, row);
         }
     };
-    let threads = threads.clamp(1, 16).min(n.div_ceil(16)).max(1);
-    if threads == 1 {
-        run(0, n);
-    } else {
-        let per = n.div_ceil(threads);
-        let run = &run;
-        rayon::scope(|s| {
-            for i in 1..threads {
-                let (b, e) = ((i * per).min(n), ((i + 1) * per).min(n));
-                if b < e {
-                    s.spawn(move |_| run(b, e));
-                }
-            }
-            run(0, per.min(n));
-        });
-    }
+    par_chunks(n, threads, &run);
     Padded { data, hp, wp, dp }
 }
 
@@ -1207,27 +1222,12 @@ pub(crate) fn conv_rows(
     {
         let o = shape.output();
         let rows = shape.batch * o[0] * o[1];
-        let threads = threads.clamp(1, 16).min(rows.div_ceil(4)).max(1);
         let run = |r0: usize, r1: usize| {
             // SAFETY: the path is available (checked above); the padded buffer has the slack
             // the tiles over-read; outputs are written at disjoint positions per row.
             unsafe { x86rows::run_rows(shape, &padded, zp, w, &rw, epi, r0, r1) }
         };
-        if threads == 1 {
-            run(0, rows);
-        } else {
-            let per = rows.div_ceil(threads);
-            let run = &run;
-            rayon::scope(|s| {
-                for i in 1..threads {
-                    let (b, e) = ((i * per).min(rows), ((i + 1) * per).min(rows));
-                    if b < e {
-                        s.spawn(move |_| run(b, e));
-                    }
-                }
-                run(0, per.min(rows));
-            });
-        }
+        par_chunks(rows, threads, &run);
         Ok(())
     }
     #[cfg(not(target_arch = "x86_64"))]
