@@ -1251,6 +1251,15 @@ mod x86rows {
         chmask: Vec<u16>,
         /// Lanes whose channel is < round_up4(cout) (per block).
         cpmask: Vec<u16>,
+        /// Lane (p, j) -> (n0 + j) * S + p (channels-first f32 operands), per block.
+        cf_idx: Vec<[i32; 16]>,
+        /// Lane (p, j) -> p * cout + j (dense i32 output).
+        i32_idx: [i32; 16],
+        /// Lane p -> p * round_up4(cout) (one-channel u8 operands).
+        u8_idx: [i32; 16],
+        /// u8 output: 1 / scale and zp + 0.5.
+        inv_out: f32,
+        zpf_out: f32,
     }
 
     fn lanes(w: &PackedWeights, zp: u8, epi: &RowEpi) -> Lanes {
@@ -1263,7 +1272,22 @@ mod x86rows {
             bias: vec![[0.0; 16]; nblk],
             chmask: vec![0; nblk],
             cpmask: vec![0; nblk],
+            cf_idx: (0..nblk)
+                .map(|b| {
+                    std::array::from_fn(|lane| {
+                        ((b * 16 + lane % cb) * epi.spatial + lane / cb) as i32
+                    })
+                })
+                .collect(),
+            i32_idx: std::array::from_fn(|lane| ((lane / cb) * w.cout + lane % cb) as i32),
+            u8_idx: std::array::from_fn(|lane| (lane * cp) as i32),
+            inv_out: 1.0,
+            zpf_out: 0.5,
         };
+        if let RowOut::U8 { scale, zp, .. } = epi.out {
+            l.inv_out = 1.0 / scale;
+            l.zpf_out = zp as f32 + 0.5;
+        }
         let has_epi = !matches!(epi.out, RowOut::I32(_));
         for b in 0..nblk {
             for lane in 0..16 {
@@ -1762,23 +1786,13 @@ mod x86rows {
                 } else {
                     ((1u32 << (nv * cb)) - 1) as u16
                 };
-                let zpw = _mm512_loadu_si512(l.zpw[blk].as_ptr() as *const __m512i);
+                let zpw = _mm512_loadu_si512(l.zpw.get_unchecked(blk).as_ptr() as *const __m512i);
                 let c = _mm512_sub_epi32(acc, zpw);
                 let n0 = blk * 16;
                 let e = self.epi;
-                let s_all = e.spatial;
-                // (batch item, spatial index): only for channels-first f32 operands.
-                let bs = || (m / s_all, m % s_all);
-                // Lane (p, j) -> (n0 + j) * S + p, for channels-first f32 operands.
-                let cf_idx = || {
-                    let v: [i32; 16] =
-                        std::array::from_fn(|lane| ((n0 + lane % cb) * s_all + lane / cb) as i32);
-                    _mm512_loadu_si512(v.as_ptr() as *const __m512i)
-                };
+                let cp = round_up4(self.cout);
                 if let RowOut::I32(out) = e.out {
-                    let idx: [i32; 16] =
-                        std::array::from_fn(|lane| ((lane / cb) * self.cout + lane % cb) as i32);
-                    let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+                    let idx = _mm512_loadu_si512(l.i32_idx.as_ptr() as *const __m512i);
                     let k = pix & l.chmask[blk];
                     _mm512_mask_i32scatter_epi32::<4>(
                         out.0.add(m * self.cout + n0) as *mut _,
@@ -1789,20 +1803,18 @@ mod x86rows {
                     return;
                 }
                 let mut v = _mm512_cvtepi32_ps(c);
-                v = _mm512_mul_ps(v, _mm512_loadu_ps(l.mult[blk].as_ptr()));
-                v = _mm512_add_ps(v, _mm512_loadu_ps(l.bias[blk].as_ptr()));
+                v = _mm512_mul_ps(v, _mm512_loadu_ps(l.mult.get_unchecked(blk).as_ptr()));
+                v = _mm512_add_ps(v, _mm512_loadu_ps(l.bias.get_unchecked(blk).as_ptr()));
                 let zero = _mm512_setzero_ps();
                 if let Some(sl) = e.act {
                     let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, zero);
                     v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(sl));
                 }
-                let cp = round_up4(self.cout);
                 match e.residual {
                     RowRes::None => {}
                     RowRes::U8 { data, scale, zp } => {
                         let r = if cb == 1 {
-                            let idx: [i32; 16] = std::array::from_fn(|lane| (lane * cp) as i32);
-                            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+                            let idx = _mm512_loadu_si512(l.u8_idx.as_ptr() as *const __m512i);
                             let g = _mm512_mask_i32gather_epi32::<1>(
                                 _mm512_setzero_si512(),
                                 pix,
@@ -1822,12 +1834,14 @@ mod x86rows {
                         v = _mm512_add_ps(v, _mm512_mul_ps(_mm512_set1_ps(scale), rf));
                     }
                     RowRes::F32(data) => {
-                        let (b, s) = bs();
-                        let ptr = data.as_ptr().add(b * self.cout * s_all + s);
+                        let (b, s) = (m / e.spatial, m % e.spatial);
+                        let ptr = data.as_ptr().add(b * self.cout * e.spatial + s);
                         let r = if cb == 1 {
                             _mm512_maskz_loadu_ps(pix, ptr)
                         } else {
-                            _mm512_mask_i32gather_ps::<4>(zero, pix & l.chmask[blk], cf_idx(), ptr)
+                            let idx = _mm512_loadu_si512(l.cf_idx[blk].as_ptr() as *const __m512i);
+                            // The block offset n0 is in the index.
+                            _mm512_mask_i32gather_ps::<4>(zero, pix & l.chmask[blk], idx, ptr)
                         };
                         v = _mm512_add_ps(v, r);
                     }
@@ -1837,19 +1851,28 @@ mod x86rows {
                     v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(sl));
                 }
                 match e.out {
-                    RowOut::U8 { ptr, scale, zp } => {
+                    RowOut::U8 { ptr, .. } => {
                         let t = _mm512_add_ps(
-                            _mm512_mul_ps(v, _mm512_set1_ps(1.0 / scale)),
-                            _mm512_set1_ps(zp as f32 + 0.5),
+                            _mm512_mul_ps(v, _mm512_set1_ps(l.inv_out)),
+                            _mm512_set1_ps(l.zpf_out),
                         );
                         let t = _mm512_min_ps(_mm512_max_ps(t, zero), _mm512_set1_ps(255.0));
                         let q = _mm512_cvttps_epi32(t);
                         if cb == 1 {
-                            let mut tmp = [0i32; 16];
-                            _mm512_storeu_si512(tmp.as_mut_ptr() as *mut __m512i, q);
-                            for (p, &x) in tmp.iter().enumerate().take(nv) {
-                                *ptr.0.add((m + p) * cp) = x as u8;
-                            }
+                            let idx = _mm512_loadu_si512(l.u8_idx.as_ptr() as *const __m512i);
+                            // Read-modify-write of the dword holding each pixel's byte 0.
+                            let base = ptr.0.add(m * cp) as *mut i32;
+                            let old = _mm512_mask_i32gather_epi32::<1>(
+                                _mm512_setzero_si512(),
+                                pix,
+                                idx,
+                                base as *const i32,
+                            );
+                            let new = _mm512_or_si512(
+                                _mm512_andnot_si512(_mm512_set1_epi32(0xff), old),
+                                q,
+                            );
+                            _mm512_mask_i32scatter_epi32::<1>(base, pix, idx, new);
                         } else {
                             let k = if cb == 16 { l.cpmask[blk] } else { pix };
                             let bytes = _mm512_cvtepi32_epi8(q);
@@ -1857,15 +1880,16 @@ mod x86rows {
                         }
                     }
                     RowOut::F32(ptr) => {
-                        let (b, s) = bs();
-                        let base = ptr.0.add(b * self.cout * s_all + s);
+                        let (b, s) = (m / e.spatial, m % e.spatial);
+                        let base = ptr.0.add(b * self.cout * e.spatial + s);
                         if cb == 1 {
                             _mm512_mask_storeu_ps(base, pix, v);
                         } else {
+                            let idx = _mm512_loadu_si512(l.cf_idx[blk].as_ptr() as *const __m512i);
                             _mm512_mask_i32scatter_ps::<4>(
                                 base as *mut _,
                                 pix & l.chmask[blk],
-                                cf_idx(),
+                                idx,
                                 v,
                             );
                         }

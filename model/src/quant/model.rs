@@ -1379,6 +1379,7 @@ fn graph_forward(
     }
     let f = g.conv(plan.conv4, &f, None)?.f32()?;
     let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
+    g.tick("features to f32");
     let cost = V::F(fops::gwc_volume(&fl, &fr, cfg.groups, cfg.levels())?);
     g.tick("cost volume");
     let mut hagg = cost;

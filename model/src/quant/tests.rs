@@ -252,6 +252,8 @@ fn fused_epilogue_equals_scalar_epilogue() {
         (8, 8, 75, 2),
         (16, 16, 40, 1),
         (8, 1, 140, 1),
+        (12, 20, 30, 1),
+        (3, 6, 33, 1),
     ]
     .into_iter()
     .enumerate()
