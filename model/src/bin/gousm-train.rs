@@ -33,6 +33,8 @@ struct Cli {
 enum Cmd {
     /// Table 6: Baseline, +GOAPP, +GOAT, GOAT+GOAPP on a fixed synthetic split with one budget.
     Ablation(AblationArgs),
+    /// Validate weights on the config's validation set (Sec 5.1 metrics, without and with GOAPP).
+    Validate(ValidateArgs),
 }
 
 #[derive(Args, Debug, Clone)]
@@ -107,6 +109,15 @@ struct AblationArgs {
     /// Output folder: one run per variant and ablation.md.
     #[arg(long, default_value = "runs/ablation")]
     out: PathBuf,
+}
+
+#[derive(Args, Debug, Clone)]
+struct ValidateArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Weights to validate (safetensors; the config beside them, `W.json`, names the network).
+    #[arg(long)]
+    weights: PathBuf,
 }
 
 fn set_path(table: &mut toml::Table, key: &str, value: &str) -> Result<()> {
@@ -428,10 +439,59 @@ fn run_ablation(a: AblationArgs) -> Result<()> {
     Ok(())
 }
 
+/// Validates `--weights` on the validation set the config names (the held-out synthetic scenes of
+/// a recipe, or a folder with ground truth) and prints the markdown table.
+fn run_validate(a: ValidateArgs) -> Result<()> {
+    use gousm_model::net;
+    let cfg = load_config(&a.common)?;
+    let (_, val) = gousm_model::train::datasets(&cfg).context("building the validation set")?;
+    let val = val.context("the config has no validation set (data.val is empty)")?;
+    if !val.has_gt() {
+        bail!("{}: no ground truth to validate against", val.name);
+    }
+    let cp = net::config_path(&a.weights);
+    let net_cfg = net::load_config(&cp)
+        .with_context(|| format!("reading the config beside the weights ({})", cp.display()))?;
+    let dev = gousm_model::train::Device::Cpu;
+    let (model, _) = net::load_weights(&a.weights, &net_cfg, &dev)
+        .with_context(|| format!("loading {}", a.weights.display()))?;
+    let v = gousm_model::train::validate(
+        &model,
+        cfg.last_stage,
+        &val,
+        cfg.data.val_max,
+        cfg.goapp_neighbours,
+        &dev,
+    )
+    .context("validation failed")?;
+    println!(
+        "{} on {} (stage {}, GOAPP N = {}):\n",
+        a.weights.display(),
+        val.name,
+        cfg.last_stage,
+        cfg.goapp_neighbours
+    );
+    print!(
+        "{}",
+        ablation::markdown(&[
+            ablation::Row {
+                name: "network",
+                report: v.plain,
+            },
+            ablation::Row {
+                name: "+ GOAPP",
+                report: v.goapp,
+            },
+        ])
+    );
+    Ok(())
+}
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Ablation(a)) => run_ablation(a),
+        Some(Cmd::Validate(a)) => run_validate(a),
         None => run_train(cli.train),
     };
     match r {
