@@ -15,6 +15,8 @@
 //! at 1248x384, f32 (`Gousm::forward`) vs int8 (`QuantGousm::forward`), all 4 stages, p50 latency,
 //! and accuracy on held-out synthetic pairs (D1 / EPE, all / noc / occ) of both and of int8 against
 //! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its preset) if set, else random (seed 7).
+//! Add `profile` for the per-layer f32 / int8 table, `sensitivity` for the int8 accuracy with
+//! one layer at a time kept in f32, `tuned-malloc` to call `quant::tune_allocator` first.
 
 use std::time::Instant;
 
@@ -224,6 +226,12 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
     use gousm_model::quant::calib::{self, CALIB_SEED};
     use gousm_model::synth::{SynthConfig, render_pair};
     let quick = args.iter().any(|a| a == "quick");
+    if args.iter().any(|a| a == "tuned-malloc") {
+        println!(
+            "allocator tuned (gousm_model::quant::tune_allocator): {}",
+            gousm_model::quant::tune_allocator()
+        );
+    }
     let presets: Vec<&str> = ["edge", "paper"]
         .into_iter()
         .filter(|p| {

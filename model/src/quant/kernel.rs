@@ -921,9 +921,6 @@ pub(crate) struct Src<'a> {
 /// slack at the end for the over-reads of the last tile.
 struct Padded {
     data: Vec<u8>,
-    hp: usize,
-    wp: usize,
-    dp: usize,
 }
 
 /// Bytes a tile may read past the last row (128 pixels of the widest step, plus a vector).
@@ -978,12 +975,83 @@ fn par_chunks(n: usize, threads: usize, f: &(dyn Fn(usize, usize) + Sync)) {
     });
 }
 
+/// [`par_chunks`] over `0..na` with `fa`, then over `0..nb` with `fb`, in one parallel region
+/// (a worker passes to `fb` once every `fa` chunk is done).
+fn par_two(
+    na: usize,
+    fa: &(dyn Fn(usize, usize) + Sync),
+    nb: usize,
+    fb: &(dyn Fn(usize, usize) + Sync),
+    threads: usize,
+) {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let threads = threads.clamp(1, 16).min(na.max(nb)).max(1);
+    if threads == 1 {
+        fa(0, na);
+        fb(0, nb);
+        return;
+    }
+    let ca = na.div_ceil(threads * 8).max(1);
+    let cb = nb.div_ceil(threads * 8).max(1);
+    let (next_a, done_a, next_b) = (
+        AtomicUsize::new(0),
+        AtomicUsize::new(0),
+        AtomicUsize::new(0),
+    );
+    let work = || {
+        loop {
+            let b = next_a.fetch_add(ca, Ordering::Relaxed);
+            if b >= na {
+                break;
+            }
+            let e = (b + ca).min(na);
+            fa(b, e);
+            done_a.fetch_add(e - b, Ordering::Release);
+        }
+        let mut spins = 0u32;
+        while done_a.load(Ordering::Acquire) < na {
+            spins += 1;
+            if spins < 2000 {
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+        loop {
+            let b = next_b.fetch_add(cb, Ordering::Relaxed);
+            if b >= nb {
+                break;
+            }
+            fb(b, (b + cb).min(nb));
+        }
+    };
+    let work = &work;
+    rayon::scope(|s| {
+        for _ in 1..threads {
+            s.spawn(move |_| work());
+        }
+        work();
+    });
+}
+
+/// Where the padded input lives, for the second phase of [`padded_rows`].
+#[derive(Clone, Copy)]
+struct PadGeom {
+    base: SyncPtr<u8>,
+    hp: usize,
+    wp: usize,
+    dp: usize,
+}
+
+/// A second parallel phase after the padded fill: (rows, `f(geom, begin, end)`).
+type Then<'a> = Option<(usize, &'a (dyn Fn(PadGeom, usize, usize) + Sync))>;
+
 /// Fills one input row: `(b, z, y, row)`.
 type RowFill<'a> = dyn Fn(usize, usize, usize, &mut [u8]) + Sync + 'a;
 
 /// A padded buffer filled with the zero point, and `f(b, z, y, row)` run for every input row
 /// (its `W x cin_pad` bytes inside the padding), the rows split over `threads`.
-fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill) -> Padded {
+fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill, then: Then) -> Padded {
     let [id, ih, iw] = shape.input;
     let [pd, ph, pw] = shape.pad;
     let cp = shape.cin_pad();
@@ -995,6 +1063,12 @@ fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill) -> Padded
     data.resize(len + pad_slack(shape), zp);
     let n = shape.batch * id * ih;
     let ptr = SyncPtr(data.as_mut_ptr());
+    let geom = PadGeom {
+        base: SyncPtr(data.as_mut_ptr()),
+        hp,
+        wp,
+        dp,
+    };
     let run = move |r0: usize, r1: usize| {
         let ptr = ptr;
         for r in r0..r1 {
@@ -1005,12 +1079,24 @@ fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill) -> Padded
             f(b, z, y, row);
         }
     };
-    par_chunks(n, threads, &run);
-    Padded { data, hp, wp, dp }
+    match then {
+        None => par_chunks(n, threads, &run),
+        Some((nb, conv)) => {
+            let conv = move |b: usize, e: usize| conv(geom, b, e);
+            par_two(n, &run, nb, &conv, threads);
+        }
+    }
+    Padded { data }
 }
 
 /// The padded u8 input of [`conv_rows`] from parts (see [`RowInput::Parts`]).
-fn fill_padded(shape: &ConvShape, srcs: &[Src], zp: u8, threads: usize) -> Result<Padded, String> {
+fn fill_padded(
+    shape: &ConvShape,
+    srcs: &[Src],
+    zp: u8,
+    threads: usize,
+    then: Then,
+) -> Result<Padded, String> {
     let [id, ih, iw] = shape.input;
     let cp = shape.cin_pad();
     let plane = id * ih * iw;
@@ -1087,13 +1173,20 @@ fn fill_padded(shape: &ConvShape, srcs: &[Src], zp: u8, threads: usize) -> Resul
             }
         }
     };
-    Ok(padded_rows(shape, zp, threads, &fill))
+    Ok(padded_rows(shape, zp, threads, &fill, then))
 }
 
 /// Quantises f32 channels-first `N C D H W` into the padded u8 channels-last layout of
 /// [`pad_input`] in one pass: `q = clamp(v / scale + zp + 0.5)` truncated, as
 /// `QParams::quantize`; the padding channels hold 0.
-fn quantize_padded(shape: &ConvShape, x: &[f32], scale: f32, zp: u8, threads: usize) -> Padded {
+fn quantize_padded(
+    shape: &ConvShape,
+    x: &[f32],
+    scale: f32,
+    zp: u8,
+    threads: usize,
+    then: Then,
+) -> Padded {
     let [id, ih, iw] = shape.input;
     let (c, cp) = (shape.cin, shape.cin_pad());
     let inv = 1.0 / scale;
@@ -1119,17 +1212,17 @@ fn quantize_padded(shape: &ConvShape, x: &[f32], scale: f32, zp: u8, threads: us
             }
         }
     };
-    padded_rows(shape, zp, threads, &fill)
+    padded_rows(shape, zp, threads, &fill, then)
 }
 
-fn pad_input(shape: &ConvShape, input: &[u8], zp: u8, threads: usize) -> Padded {
+fn pad_input(shape: &ConvShape, input: &[u8], zp: u8, threads: usize, then: Then) -> Padded {
     let [id, ih, iw] = shape.input;
     let row = iw * shape.cin_pad();
     let fill = |b: usize, z: usize, y: usize, dst: &mut [u8]| {
         let src = ((b * id + z) * ih + y) * row;
         dst.copy_from_slice(&input[src..src + row]);
     };
-    padded_rows(shape, zp, threads, &fill)
+    padded_rows(shape, zp, threads, &fill, then)
 }
 
 /// Weights of the row kernels: for `cout <= 8`, `[taps][cin_pad/4][16 lanes][4]` with lane
@@ -1194,7 +1287,20 @@ pub(crate) fn conv_rows(
     if epi.spatial * shape.batch != m {
         return Err("epilogue: spatial size differs from the output".into());
     }
-    let padded = match input {
+    let rw = row_weights(w);
+    let o = shape.output();
+    let rows = shape.batch * o[0] * o[1];
+    #[cfg(target_arch = "x86_64")]
+    let conv = |g: PadGeom, r0: usize, r1: usize| {
+        // SAFETY: the path is available (checked above); the padded buffer is filled (first
+        // phase) and has the slack the tiles over-read; outputs are written at disjoint
+        // positions per row.
+        unsafe { x86rows::run_rows(shape, g, zp, w, &rw, epi, r0, r1) }
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let conv = |_: PadGeom, _: usize, _: usize| {};
+    let then: Then = Some((rows, &conv));
+    let _padded = match input {
         RowInput::U8(input) => {
             if input.len() != shape.input_len() {
                 return Err(format!(
@@ -1203,7 +1309,7 @@ pub(crate) fn conv_rows(
                     shape.input_len()
                 ));
             }
-            pad_input(shape, input, zp, threads)
+            pad_input(shape, input, zp, threads, then)
         }
         RowInput::F32 { data, scale } => {
             if data.len() * shape.cin_pad() != shape.input_len() * shape.cin {
@@ -1213,21 +1319,12 @@ pub(crate) fn conv_rows(
                     shape.input_len() / shape.cin_pad() * shape.cin
                 ));
             }
-            quantize_padded(shape, data, scale, zp, threads)
+            quantize_padded(shape, data, scale, zp, threads, then)
         }
-        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp, threads)?,
+        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp, threads, then)?,
     };
-    let rw = row_weights(w);
     #[cfg(target_arch = "x86_64")]
     {
-        let o = shape.output();
-        let rows = shape.batch * o[0] * o[1];
-        let run = |r0: usize, r1: usize| {
-            // SAFETY: the path is available (checked above); the padded buffer has the slack
-            // the tiles over-read; outputs are written at disjoint positions per row.
-            unsafe { x86rows::run_rows(shape, &padded, zp, w, &rw, epi, r0, r1) }
-        };
-        par_chunks(rows, threads, &run);
         Ok(())
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -1495,7 +1592,7 @@ mod x86rows {
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
     pub(super) unsafe fn run_rows(
         shape: &ConvShape,
-        p: &Padded,
+        p: PadGeom,
         zp: u8,
         w: &PackedWeights,
         rw: &[i8],
@@ -1530,7 +1627,7 @@ mod x86rows {
         };
         let nblk = shape.cout.div_ceil(16);
         let panel = w.panel();
-        let base = p.data.as_ptr();
+        let base = p.base.0 as *const u8;
         // Gather / permute indices.
         let lane_px: [i32; 16] = std::array::from_fn(|l| ((l / cb) * step / 4) as i32);
         let idx = unsafe { _mm512_loadu_si512(lane_px.as_ptr() as *const __m512i) };
@@ -1554,7 +1651,7 @@ mod x86rows {
             const T: usize = 8;
             while x0 < ow {
                 let big = x0 + T * np <= ow;
-                // SAFETY (all tiles): reads stay inside `p.data` thanks to the slack.
+                // SAFETY (all tiles): reads stay inside the padded buffer thanks to the slack.
                 let a = unsafe { base.add(row_off + x0 * step) };
                 unsafe {
                     match cb {

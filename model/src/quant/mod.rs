@@ -17,5 +17,30 @@ pub mod ops;
 pub use kernel::{ConvShape, PackedWeights, Path};
 pub use model::{LayerTiming, Precision, Profile, QuantGousm, StereoNet};
 
+/// Keeps freed memory in the process instead of returning it to the kernel (glibc `mallopt`:
+/// mmap threshold 128 MiB, trim threshold 512 MiB), so that the multi-megabyte activations a
+/// forward pass allocates and frees are not page-faulted in again on every frame. Measured on
+/// the 2-core machine (see [`model`]'s doc): both the f32 and the int8 forward get faster.
+/// Process-wide: for the runtime binary to call once at start-up; the library never calls it.
+/// Returns whether the allocator accepted the settings (false off glibc).
+pub fn tune_allocator() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        // SAFETY: mallopt only changes allocator tunables; valid parameters and values.
+        unsafe {
+            mallopt(M_MMAP_THRESHOLD, 128 << 20) == 1 && mallopt(M_TRIM_THRESHOLD, 512 << 20) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
 #[cfg(test)]
 mod tests;
