@@ -66,6 +66,14 @@ fn cases() -> Vec<Case> {
         },
         // edge preset
         Case {
+            name: "edge conv1 5x5/2 3->8 2x384x1248",
+            shape: c2(2, 3, 8, 384, 1248, 5, 2, 2, 1),
+        },
+        Case {
+            name: "edge 3D 3x3x3 4->8 24x48x156",
+            shape: c3(1, 4, 8, 24, 48, 156, 3, 1, 1, 1),
+        },
+        Case {
             name: "edge 3D 3x3x3 8->8 24x48x156",
             shape: c3(1, 8, 8, 24, 48, 156, 3, 1, 1, 1),
         },
@@ -122,7 +130,7 @@ fn main() -> candle_core::Result<()> {
     for p in &paths {
         head += &format!(" {} 1T | {} 2T |", p.name(), p.name());
     }
-    head += " QConv u8->u8 2T | candle f32 matmul 2T | gousm f32 conv 2T | int8/matmul |";
+    head += " QConv u8->u8 2T | QConv f32->u8 2T | candle f32 matmul 2T | gousm f32 conv 2T | int8/matmul | QConv/matmul |";
     println!("{head}");
     println!("{}", "|---".repeat(head.matches('|').count() - 1) + "|");
     for case in cases() {
@@ -186,6 +194,23 @@ fn main() -> candle_core::Result<()> {
             std::hint::black_box(conv.forward(&xq.t, None).unwrap());
         });
         row += &format!(" {ms:.2} ms {:.0} |", gops(macs, ms));
+        // The same op on an f32 input (quantised inside, as the first layers' inputs).
+        let ms_fq = if std::env::var("QPARTS").is_ok() {
+            use gousm_model::quant::ops::Part;
+            let parts = [Part::F32 {
+                t: &xf,
+                mul: 1.0,
+                add: 0.0,
+            }];
+            median_ms(reps, || {
+                std::hint::black_box(conv.forward_parts(&parts, true, conv.out).unwrap());
+            })
+        } else {
+            median_ms(reps, || {
+                std::hint::black_box(conv.forward(&xf, None).unwrap());
+            })
+        };
+        row += &format!(" {ms_fq:.2} ms {:.0} |", gops(macs, ms_fq));
         // candle f32 matmul on the im2col GEMM shape.
         let a = Tensor::randn(0f32, 1.0, (m, k), &dev)?;
         let b = Tensor::randn(0f32, 1.0, (k, n), &dev)?;
@@ -214,7 +239,7 @@ fn main() -> candle_core::Result<()> {
             std::hint::black_box(y.unwrap());
         });
         row += &format!(" {ms_f32:.2} ms {:.0} |", gops(macs, ms_f32));
-        row += &format!(" {:.1}x |", mm / best2);
+        row += &format!(" {:.1}x | {:.1}x |", mm / best2, mm / ms);
         println!("{row}");
     }
     Ok(())

@@ -1633,6 +1633,8 @@ mod x86rows {
         let idx = unsafe { _mm512_loadu_si512(lane_px.as_ptr() as *const __m512i) };
         let gidx: [i32; 16] = std::array::from_fn(|l| (l * step) as i32);
         let gidx = unsafe { _mm512_loadu_si512(gidx.as_ptr() as *const __m512i) };
+        // Bytes of one tap that the P pixels of a vector read (pixel-packed kernels).
+        let span = (np - 1) * step + cp;
         let mode1 = if cg == 1 && step == 4 {
             0
         } else if step == 8 && cg <= 2 {
@@ -1700,11 +1702,25 @@ mod x86rows {
                         }
                         _ => {
                             let wv = rw.as_ptr();
+                            let vs = step * np;
+                            macro_rules! perm {
+                                ($t:expr, $w:expr) => {
+                                    tile_perm::<$t, $w>(a, &tap_off, cg, vs, wv, idx)
+                                };
+                            }
                             if big {
-                                let acc = tile_perm::<T>(a, &tap_off, cg, step * np, wv, idx);
+                                let acc = match span {
+                                    0..=16 => perm!(T, 16),
+                                    17..=32 => perm!(T, 32),
+                                    _ => perm!(T, 64),
+                                };
                                 e.store_packed::<T>(&acc, m_row + x0, ow - x0);
                             } else {
-                                let acc = tile_perm::<1>(a, &tap_off, cg, step * np, wv, idx);
+                                let acc = match span {
+                                    0..=16 => perm!(1, 16),
+                                    17..=32 => perm!(1, 32),
+                                    _ => perm!(1, 64),
+                                };
                                 e.store_packed::<1>(&acc, m_row + x0, ow - x0);
                             }
                         }
@@ -1757,7 +1773,7 @@ mod x86rows {
     /// spread over the lanes by `vpermd` (`idx`: lane -> dword of its pixel's group 0).
     #[inline]
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    unsafe fn tile_perm<const T: usize>(
+    unsafe fn tile_perm<const T: usize, const W: usize>(
         a: *const u8,
         tap_off: &[isize],
         cg: usize,
@@ -1775,7 +1791,13 @@ mod x86rows {
                 for g in 0..cg {
                     let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
                     for (i, acc_i) in acc.iter_mut().enumerate() {
-                        let v = _mm512_loadu_si512(at.add(i * vstep) as *const __m512i);
+                        // Only the first W bytes are indexed: a narrower load splits fewer lines.
+                        let p = at.add(i * vstep);
+                        let v = match W {
+                            16 => _mm512_zextsi128_si512(_mm_loadu_si128(p as *const __m128i)),
+                            32 => _mm512_zextsi256_si512(_mm256_loadu_si256(p as *const __m256i)),
+                            _ => _mm512_loadu_si512(p as *const __m512i),
+                        };
                         let av = _mm512_permutexvar_epi32(ig, v);
                         *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
                     }
@@ -1889,14 +1911,15 @@ mod x86rows {
                 let e = self.epi;
                 let cp = round_up4(self.cout);
                 if let RowOut::I32(out) = e.out {
-                    let idx = _mm512_loadu_si512(l.i32_idx.as_ptr() as *const __m512i);
                     let k = pix & l.chmask[blk];
-                    _mm512_mask_i32scatter_epi32::<4>(
-                        out.0.add(m * self.cout + n0) as *mut _,
-                        k,
-                        idx,
-                        c,
-                    );
+                    let dst = out.0.add(m * self.cout + n0);
+                    if cb == 16 || cb == self.cout {
+                        // Lane = offset: (p, j) -> p * cout + j with cout = cb, or j alone.
+                        _mm512_mask_storeu_epi32(dst as *mut i32, k, c);
+                    } else {
+                        let idx = _mm512_loadu_si512(l.i32_idx.as_ptr() as *const __m512i);
+                        _mm512_mask_i32scatter_epi32::<4>(dst as *mut _, k, idx, c);
+                    }
                     return;
                 }
                 let mut v = _mm512_cvtepi32_ps(c);
