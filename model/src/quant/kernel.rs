@@ -1915,7 +1915,7 @@ mod x86rows {
                     let dst = out.0.add(m * self.cout + n0);
                     if cb == 16 || cb == self.cout {
                         // Lane = offset: (p, j) -> p * cout + j with cout = cb, or j alone.
-                        _mm512_mask_storeu_epi32(dst as *mut i32, k, c);
+                        _mm512_mask_storeu_epi32(dst, k, c);
                     } else {
                         let idx = _mm512_loadu_si512(l.i32_idx.as_ptr() as *const __m512i);
                         _mm512_mask_i32scatter_epi32::<4>(dst as *mut _, k, idx, c);
