@@ -264,7 +264,14 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
         })
         .collect();
     let (w, h) = (1248, 384);
-    let (n_calib, n_eval) = if quick { (2, 2) } else { (4, 4) };
+    let (n_calib, mut n_eval) = if quick { (2, 2) } else { (4, 4) };
+    // GOUSM_EVAL_PAIRS: more held-out pairs for the accuracy comparison.
+    if let Some(n) = std::env::var("GOUSM_EVAL_PAIRS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        n_eval = n;
+    }
     let dev = Device::Cpu;
     for preset in presets {
         let (cfg, net, vm, src) = match std::env::var("GOUSM_WEIGHTS") {

@@ -104,10 +104,25 @@ impl Layer {
     fn is3d(&self) -> bool {
         self.kernel.len() == 3
     }
+    /// Widens `r` to the range of `t`, its extreme `calib_clip()` fractions on either side left
+    /// out (clipped at run time): a few outliers would otherwise coarsen the step of all values.
     fn observe(r: &mut (f32, f32), t: &Tensor) -> candle_core::Result<()> {
-        let f = t.flatten_all()?;
-        let lo = f.min(0)?.to_scalar::<f32>()?;
-        let hi = f.max(0)?.to_scalar::<f32>()?;
+        let mut v: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        if v.is_empty() {
+            return Ok(());
+        }
+        let n = v.len();
+        let k = ((n as f64 * calib_clip()) as usize).min(n / 2);
+        let (lo, hi) = if k == 0 {
+            v.iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &x| {
+                    (a.min(x), b.max(x))
+                })
+        } else {
+            let lo = *v.select_nth_unstable_by(k, f32::total_cmp).1;
+            let hi = *v.select_nth_unstable_by(n - 1 - k, f32::total_cmp).1;
+            (lo, hi)
+        };
         r.0 = r.0.min(lo);
         r.1 = r.1.max(hi);
         Ok(())
@@ -1028,6 +1043,19 @@ fn median(v: &[f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
 }
+
+/// Fraction of each activation's values left out on either side of its calibrated range:
+/// `GOUSM_CALIB_CLIP` (e.g. `0` for plain min/max), default [`CALIB_CLIP`].
+fn calib_clip() -> f64 {
+    std::env::var("GOUSM_CALIB_CLIP")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .filter(|c| (0.0..0.5).contains(c))
+        .unwrap_or(CALIB_CLIP)
+}
+
+/// Default of [`calib_clip`] (measured, see the module doc).
+pub const CALIB_CLIP: f64 = 1e-4;
 
 /// The default precision rule (measured, see the module doc): which layers stay f32.
 fn keep_f32_rule(_l: &Layer) -> bool {
