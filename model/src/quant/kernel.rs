@@ -19,7 +19,10 @@
 //! packed weights of a 32-channel 3x3x3 conv (27.6 KB) stay in L1. The 3-D cost-volume convs
 //! therefore stay compute bound instead of streaming a 155 MB im2col matrix.
 //!
-//! # Paths (chosen at run time)
+//! # Paths (chosen at run time; [`Path::best`] is the last available one)
+//! * [`Path::Avx512Rows`] (the default on AVX-512 VNNI): the row kernels below; the shapes they
+//!   do not cover (4 or 8 output channels whose pixels do not fit one 64-byte load) fall back to
+//!   the [`Path::Avx512Vnni`] tiles.
 //! * [`Path::Avx512Vnni`]: `vpdpbusd` on zmm, tile 8 rows x 32 columns (16 accumulators); for at
 //!   most 8 output channels the ymm form (AVX-512VL), 8 rows x 8 columns, halving the padding waste.
 //! * [`Path::AvxVnni`]: `vpdpbusd` VEX 256-bit, tile 6 rows x 16 columns.
@@ -30,12 +33,62 @@
 //! * [`Path::Scalar`]: portable, same indirection and packing.
 //!
 //! Every path yields bit-identical i32 accumulators (tested against a direct definition in
-//! [`conv_reference_i32`]).
+//! [`conv_reference_i32`]: `tests/tests/quant_kernels.rs` for every path, `quant_rows.rs` for the
+//! row kernels on wide rows, every packing and tail).
+//!
+//! # Row kernels ([`Path::Avx512Rows`])
+//! The tile kernels above spend, on the `edge` preset's 1-16 channel layers, more time on the
+//! per-tile indirection table and the scalar epilogue than on `vpdpbusd`, and waste most of each
+//! 16-lane block when there are 4 or 8 output channels. The row kernels instead:
+//! * copy the input once into a zero-point-padded channels-last buffer (so that every tap of every
+//!   output pixel is in bounds: no indirection, one offset per tap), built on the worker threads,
+//!   quantising an f32 input (or assembling several inputs, `RowInput::Parts`) on the way;
+//! * walk an output row `x` by `x`: pixel `x` of tap `t` sits at `base + x * stride * cin_pad +
+//!   off[t]`, so the pixels of a tile are consecutive in memory;
+//! * pack output pixels into the 16 lanes when there are few output channels: lane `p * cb + j`
+//!   is output channel `j` of pixel `p`, `cb` = 1, 4, 8 or 16 ([`row_cb`]); the activation vector
+//!   for `16 / cb` pixels is one 16/32/64-byte load spread over the lanes by `vpermd` (for one
+//!   channel: one load, `vpermt2d` over two, or a gather), the weights replicated over the pixels
+//!   at packing time; 8 vectors (8 x 16/cb pixels) per tile;
+//! * apply the epilogue on the accumulator vectors (AVX-512: zero-point correction, `* s_in *
+//!   s_w[n] + bias`, activation, residual (u8 or f32), second activation, requantisation to u8
+//!   or f32 channels-first) with masked stores, instead of a scalar per-element callback; it is
+//!   bit-identical to the scalar epilogue of `quant::ops` (tested).
 //!
 //! # Threads
-//! The output positions are split into `threads` contiguous ranges of whole tiles run under
-//! `std::thread::scope` (no pool dependency; spawning costs ~20-40 us per call, measured as part
-//! of the forward benchmarks). Small problems (< 64 tiles) run on the calling thread.
+//! Tile paths: the output positions are split into `threads` contiguous ranges of whole tiles run
+//! under `std::thread::scope`; small problems (< 64 tiles) run on the calling thread. Row
+//! kernels: the padded fill and then the output rows, in one rayon region, in chunks (about 8
+//! per worker) taken from a shared counter, so that a worker slowed by other processes on the
+//! machine takes fewer chunks instead of holding up the call.
+//!
+//! # Measured
+//! `cargo bench -p gousm-benches --bench quant -- quick`, 2-core machine (Xeon, AVX-512 VNNI),
+//! 2026-12-14 01:58 UTC, the training job paused (machine otherwise idle), medians, GOP/s with
+//! 1 MAC = 2 ops; "rows" = [`conv_i32`] by [`Path::Avx512Rows`] (dense i32 output), "QConv" =
+//! the whole candle op (u8 in, fused epilogue, u8 out), candle = `Tensor::matmul` f32 on the
+//! im2col GEMM shape (im2col not counted), all 2 threads except where marked 1T:
+//!
+//! | shape | M x K x N | tiles avx512-vnni | rows 1T | rows | QConv | candle f32 matmul | rows/matmul | QConv/matmul |
+//! |---|---|---|---|---|---|---|---|---|
+//! | paper 3D 3x3x3 32->32 24x48x156 | 179712 x 864 x 32 | 630 | 442 | 815 | 887 | 125 | 6.5x | 7.1x |
+//! | paper res 3x3 32->32 @1/8 | 7488 x 288 x 32 | 234 | 423 | 562 | 602 | 58 | 9.7x | 10.4x |
+//! | paper conv3 5x5/2 32->32 | 7488 x 800 x 32 | 573 | 481 | 326 | 371 | 68 | 8.4x (tiles) | 5.5x |
+//! | paper 3D 3x3x3 32->1 | 179712 x 864 x 1 | 57 | 46 | 76 | 41 | 5 | 14.1x | 7.6x |
+//! | paper refine1 atrous d4 32->32 @1/4 | 29952 x 288 x 32 | 365 | 416 | 329 | 543 | 103 | 3.6x | 5.3x |
+//! | paper refine3 atrous d2 32->32 @1/1 | 479232 x 288 x 32 | 233 | 182 | 284 | 456 | 92 | 3.1x | 5.0x |
+//! | edge conv1 5x5/2 3->8 2x384x1248 | 239616 x 75 x 8 | 64 | 105 | 142 | 171 | 24 | 6.0x | 7.2x |
+//! | edge 3D 3x3x3 8->8 | 179712 x 216 x 8 | 153 | 201 | 179 | 180 | 42 | 4.2x | 4.2x |
+//! | edge refine3 atrous 4->4 @1/1 | 479232 x 36 x 4 | 31 | 84 | 97 | 69 | 19 | 5.2x | 3.7x |
+//!
+//! The 3-D aggregation convs of `paper` (4 x 5 GMAC per frame) reach 815-887 GOP/s on
+//! 2 threads (target 650) and 6.5-7.1x candle's f32 matmul (target 8x: not met there; met on the
+//! small 1/8-resolution convs; the full-resolution refinement convs, 6 x 4.4 GMAC, run at
+//! 456 GOP/s, 5.0x). The dense i32 output of `conv_i32` (up to 61 MB for the full
+//! resolution 32-channel case) costs memory bandwidth the real op does not pay: "QConv" is the
+//! figure the network sees. Small problems (< 0.1 GMAC) are dominated by the fill and the
+//! thread hand-off; 2 threads sometimes lose to 1 there. Figures move by +-20 % between runs on
+//! this shared machine.
 
 use std::sync::OnceLock;
 

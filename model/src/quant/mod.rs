@@ -1,10 +1,12 @@
 //! int8 inference for GOUSM: the quantised forward pass of the network of paper Sec 4.2
 //! (Tables 4-5). Not in the paper (which runs f32 on a GPU); added for real time on 2 CPU cores.
 //!
-//! * [`kernel`]: u8 x i8 -> i32 convolution kernels (AVX-512 VNNI, AVX-VNNI, exact AVX2, scalar),
-//!   chosen at run time, with implicit im2col (indirection), split over threads.
+//! * [`kernel`]: u8 x i8 -> i32 convolution kernels (AVX-512 VNNI row kernels with output
+//!   pixels packed into the lanes and a fused vectorised epilogue, AVX-512 VNNI / AVX-VNNI / exact
+//!   AVX2 / scalar tiles with implicit im2col), chosen at run time, split over threads.
 //! * [`ops`]: the kernels as candle custom ops (quantise, dequantise, conv with fused bias,
-//!   activation, f32 residual and requantisation).
+//!   activation, f32 residual and requantisation; a conv reading several inputs without
+//!   concatenating them).
 //! * [`model`]: post-training quantisation of [`crate::net::Gousm`] ([`QuantGousm`]): BN folding,
 //!   calibration, int8 forward with the same signature, save/load of the quantised weights;
 //!   [`Precision`] and the [`StereoNet`] trait for the runtime.

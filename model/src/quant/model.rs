@@ -5,26 +5,78 @@
 //!
 //! * batch norm folded into each convolution (running statistics, eps 1e-5, as `Gousm` in eval);
 //! * weights symmetric int8 per output channel; activations u8 with one scale / zero point per
-//!   tensor, from min/max over a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
+//!   tensor, from the range of a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
 //!   the graph ([`QuantGousm::forward_f32`], which equals `Gousm::forward` in eval up to float
-//!   rounding);
-//! * **what stays f32** (a choice, measured in `tests/tests/quant_model.rs` and the closing note):
-//!   the input normalisation and padding, the group-wise correlation cost volume (a sum of
-//!   products of features; its input, conv4, is dequantised), the soft-argmax and its softmax
-//!   (exponentials of the aggregated score: aggregation.out outputs f32), the bilinear resizes
-//!   and concatenations that feed each refinement stage (conv_in quantises them), and every
-//!   residual addition: `x + block(x)` is computed in f32 inside the conv epilogue
-//!   (dequantised residual + f32 conv output, then requantised once), and the disparity update
-//!   `relu(up + residual)` is fused into conv_out with an f32 output, so the disparity itself is
-//!   never quantised. Everything else (all 2-D and 3-D convolutions) runs in int8.
+//!   rounding), leaving out the extreme [`CALIB_CLIP`] = 1e-4 of each tensor's values on either
+//!   side (clipped at run time). Measured with the current `edge` preset (checkpoint of the
+//!   running training, 01:40 UTC), 4 calibration / 16 held-out synthetic pairs at 1248x384:
+//!   int8 - f32 EPE all / noc / occ +0.090 / +0.092 / +0.067 px, D1-all +0.28 pt with plain
+//!   min/max; +0.037 / +0.042 / -0.031 px, +0.14 pt with 1e-4 (3e-5 and 3e-4 were worse on 4
+//!   pairs: +0.26 and +0.18 px, so the optimum is narrow and the figures noisy).
+//! * **what stays f32**: the input normalisation is folded into the first conv's quantisation
+//!   (the raw images are quantised straight into its padded input, no normalised copy, no cat);
+//!   the group-wise correlation cost volume (its input, conv4, outputs f32); the soft-argmax
+//!   (one fused pass, `soft_argmax_fused`: candle's softmax over a non-last dim cost 8 ms);
+//!   the bilinear resizes; every residual addition (`x + block(x)` in f32 inside the conv
+//!   epilogue, then requantised once) and the disparity update `relu(up + residual)`, fused
+//!   into conv_out with an f32 output, so the disparity is never quantised. Each refinement
+//!   stage's conv_in reads its parts (disparity / max_disp, the u8 features, the resized raw
+//!   left image) and quantises them into its padded input ([`QConv::forward_parts`]): no
+//!   dequantised copy of the features and no concatenation. Layers whose consumers all run f32
+//!   write f32 directly (no u8 round trip).
+//! * **per-layer precision**: every 2-D and 3-D convolution runs int8 by default (a measured
+//!   choice: with the row kernels of [`super::kernel`] each layer is faster in int8 than the
+//!   project's f32 conv, table below, and keeping any single layer in f32 did not bring int8
+//!   closer to f32 beyond the noise (`forward edge sensitivity`, older edge weights, min/max
+//!   calibration, 4 pairs: all-int8 EPE +0.079 px; 26 of the 30 layers kept f32 one at a time
+//!   within +-0.03 px of that, the front feature convs conv1, conv2, conv3, res1.conv2 moving it
+//!   by -0.037, -0.031, +0.057, +0.031 px, in both directions).
+//!   [`QuantGousm::set_f32_layers`] keeps named layers in f32 (saved with the model as
+//!   `NAME.weight_f32`).
 //!
-//! Measured (2-core machine, shared and loaded, 2026-12-14, random weights: no trained weights exist
-//! yet; `cargo bench -p gousm-benches --bench quant -- forward quick`), 1248x384, all stages:
-//! `paper` f32 1791 ms / int8 1000 ms (1.8x); `edge` f32 85 ms / int8 160 ms (int8 is *slower*:
-//! its 4-16 channel layers waste most of a 16-wide VNNI block and the per-tile epilogue dominates,
-//! see the kernel table). int8 vs f32 on held-out synthetic pairs: D1-all +0.00 pt both presets,
-//! EPE +0.12 px (edge), -0.28 px (paper). Keeping the cost volume, soft-argmax and disparity
-//! update in f32 is the conservative choice; quantising them was not measured (not done).
+//! # Measured
+//! 2-core machine (Xeon, AVX-512 VNNI), 2026-12-14 01:58 UTC, the lead's training paused (machine
+//! otherwise idle), 1248x384, all 4 stages, p50 of 9 passes (paper: 3), both precisions in one
+//! run: `GOUSM_WEIGHTS=W cargo bench -p gousm-benches --bench quant -- forward edge` (W absolute;
+//! `paper quick` for paper, random weights: no trained paper weights exist); "tuned malloc" adds
+//! `tuned-malloc` ([`super::tune_allocator`], for the runtime to call at start-up):
+//!
+//! | weights | f32 | int8 | speed-up | f32, tuned malloc | int8, tuned malloc |
+//! |---|---|---|---|---|---|
+//! | edge, current preset (training checkpoint `runs/edge2`, 01:40 UTC) | 66.1 ms | 19.6 ms | 3.4x | 51.2 ms | 17.2 ms |
+//! | edge, `model/weights/edge.safetensors` + `edge.json` (older, heavier edge config) | 89.7 ms | 22.8 ms | 3.9x | | |
+//! | paper, random weights | 966 ms | 247 ms | 3.9x | | |
+//!
+//! With the training running (one of the 2 cores busy) the same runs give edge int8 23-40 ms,
+//! f32 87-117 ms. Accuracy on 4 held-out synthetic pairs (seeds disjoint from calibration),
+//! int8 - f32 (the forward bench's last rows):
+//!
+//! | weights | D1 all | D1 noc | D1 occ | EPE all | EPE noc | EPE occ |
+//! |---|---|---|---|---|---|---|
+//! | edge checkpoint (f32 vs GT: D1-all 56.8 %, EPE 11.08 px) | +0.04 pt | +0.05 pt | -0.02 pt | +0.022 | +0.021 | +0.038 |
+//! | edge checkpoint, 16 pairs | +0.14 pt | +0.14 pt | +0.02 pt | +0.037 | +0.042 | -0.031 |
+//! | older edge weights (f32 vs GT: 62.4 %, 13.31 px) | +0.11 pt | +0.13 pt | -0.15 pt | +0.097 | +0.103 | +0.005 |
+//! | paper, random weights, 2 pairs | -0.00 pt | +0.02 pt | -0.32 pt | -0.278 | -0.238 | -0.822 |
+//!
+//! Per layer (`-- forward edge profile`, same conditions, checkpoint weights; ms per forward,
+//! each layer's median; "int8" includes quantising an f32 input and the fused epilogue):
+//!
+//! | layer | cin->cout | f32 | int8 | | layer | cin->cout | f32 | int8 |
+//! |---|---|---|---|---|---|---|---|---|
+//! | feature.conv1 5x5/2 | 3->8 | 9.62 | 3.33 | | refine1.conv_in | 20->8 | 0.61 | 0.50 |
+//! | feature.conv2 5x5/2 | 8->16 | 3.61 | 1.15 | | refine1.atrous1-4 | 8->8 | 0.46-0.54 | 0.19-0.23 |
+//! | feature.conv3 5x5/2 | 16->16 | 1.90 | 0.45 | | refine1.conv_out | 8->1 | 0.20 | 0.09 |
+//! | feature.res1-2 (4 convs) | 16->16 | 0.52-0.65 | 0.23-0.30 | | refine2.conv_in | 12->8 | 1.70 | 1.24 |
+//! | feature.conv4 | 16->16 | 0.54 | 0.36 | | refine2.atrous1-2 | 8->8 | 1.63-1.70 | 0.70-0.76 |
+//! | aggregation.conv1 3-D | 4->8 | 2.14 | 1.57 | | refine2.conv_out | 8->1 | 0.62 | 0.28 |
+//! | aggregation.out 3-D | 8->1 | 1.71 | 0.74 | | refine3.conv_in | 4->4 | 3.52 | 2.30 |
+//! | all convs | | 39.8 | 18.0 | | refine3.atrous1 | 4->4 | 4.47 | 1.99 |
+//! | input normalisation + cat | | 12.0 | 0 (folded) | | refine3.conv_out | 4->1 | 1.52 | 0.68 |
+//! | soft-argmax | | 1.84 | 0.45 | | refine inputs (resize, cat) | | 4.08 | 2.64 |
+//!
+//! (In that profile the cost volume line reads 0.5 ms f32 and 11 ms int8: an allocator effect of
+//! running the f32 pass just before in the same loop, fresh pages for its 2.9 MB output; 0.7-1.2
+//! ms with `tuned-malloc` or in the plain forward above.)
 //!
 //! Quantised weights are saved in one safetensors file ([`QuantGousm::save`]): per layer
 //! `NAME.weight_q` (I8, the conv's shape), `NAME.weight_scale` (F32 per output channel),
@@ -1054,7 +1106,7 @@ fn calib_clip() -> f64 {
         .unwrap_or(CALIB_CLIP)
 }
 
-/// Default of [`calib_clip`] (measured, see the module doc).
+/// Default of `calib_clip` (measured, see the module doc).
 pub const CALIB_CLIP: f64 = 1e-4;
 
 /// The default precision rule (measured, see the module doc): which layers stay f32.
