@@ -1112,8 +1112,28 @@ fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill, then: The
     let len = shape.batch * dp * hp * wp * cp;
     // Reuse the last padded buffer of this thread (fresh large allocations cost page faults).
     let mut data = PAD_CACHE.with(|c| std::mem::take(&mut *c.borrow_mut()));
-    data.clear();
-    data.resize(len + pad_slack(shape), zp);
+    // Only the padding is set here (the rows are all written by `f`): no memset of the whole
+    // buffer when it is reused.
+    let total = len + pad_slack(shape);
+    if data.len() < total {
+        data.resize(total, zp);
+    } else {
+        data.truncate(total);
+    }
+    data[len..].fill(zp);
+    let (plane, prow) = (hp * wp * cp, wp * cp);
+    for b in 0..shape.batch {
+        for z in 0..dp {
+            let p0 = (b * dp + z) * plane;
+            if z < pd || z >= pd + id {
+                data[p0..p0 + plane].fill(zp);
+                continue;
+            }
+            for y in (0..ph).chain(ph + ih..hp) {
+                data[p0 + y * prow..p0 + (y + 1) * prow].fill(zp);
+            }
+        }
+    }
     let n = shape.batch * id * ih;
     let ptr = SyncPtr(data.as_mut_ptr());
     let geom = PadGeom {
@@ -1126,9 +1146,14 @@ fn padded_rows(shape: &ConvShape, zp: u8, threads: usize, f: &RowFill, then: The
         let ptr = ptr;
         for r in r0..r1 {
             let (y, z, b) = (r % ih, (r / ih) % id, r / (ih * id));
-            let dst = (((b * dp + z + pd) * hp + y + ph) * wp + pw) * cp;
-            // SAFETY: each row is a disjoint range inside `data`, which outlives the threads.
-            let row = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(dst), iw * cp) };
+            let start = ((b * dp + z + pd) * hp + y + ph) * wp * cp;
+            // SAFETY: each padded row is a disjoint range inside `data`, which outlives the
+            // threads.
+            let full = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(start), wp * cp) };
+            let (left, rest) = full.split_at_mut(pw * cp);
+            let (row, right) = rest.split_at_mut(iw * cp);
+            left.fill(zp);
+            right.fill(zp);
             f(b, z, y, row);
         }
     };
