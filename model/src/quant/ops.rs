@@ -782,22 +782,38 @@ impl QConv {
         };
         match out_kind {
             OutKind::F32 => {
-                let mut out = vec![0f32; m * self.cout];
+                // Every (b, n < cout, s) is written by the kernels: no memset first.
+                let n = m * self.cout;
+                let mut out: Vec<f32> = Vec::with_capacity(n);
                 epi.out = kernel::RowOut::F32(SyncPtr(out.as_mut_ptr()));
                 kernel::conv_rows(shape, input, zp, &self.w, self.threads, &epi).map_err(err)?;
+                // SAFETY: conv_rows succeeded, so all n values are initialised.
+                unsafe { out.set_len(n) };
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(spatial);
                 Ok((CpuStorage::F32(out), Shape::from(dims)))
             }
             OutKind::U8(q) => {
                 let cp = round_up4(self.cout);
-                let mut out = vec![q.zp; m * cp];
+                let n = m * cp;
+                // With 4+ output channels every stored byte (padding channels included) is
+                // written by the kernels: no memset first. One channel writes byte 0 of 4.
+                let full = kernel::row_cb(self.cout) > 1;
+                let mut out: Vec<u8> = if full {
+                    Vec::with_capacity(n)
+                } else {
+                    vec![q.zp; n]
+                };
                 epi.out = kernel::RowOut::U8 {
                     ptr: SyncPtr(out.as_mut_ptr()),
                     scale: q.scale,
                     zp: q.zp,
                 };
                 kernel::conv_rows(shape, input, zp, &self.w, self.threads, &epi).map_err(err)?;
+                if full {
+                    // SAFETY: conv_rows succeeded and wrote all n bytes (see above).
+                    unsafe { out.set_len(n) };
+                }
                 let mut dims = vec![shape.batch];
                 dims.extend_from_slice(spatial);
                 dims.push(cp);
