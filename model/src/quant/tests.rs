@@ -386,3 +386,42 @@ fn fused_soft_argmax_matches_ops() {
     assert_eq!(want.dims(), got.dims());
     assert!(max_abs_diff(&want, &got) < 1e-3);
 }
+
+#[test]
+fn layers_kept_f32_are_saved_and_loaded() {
+    let cfg = GousmConfig::tiny();
+    let (_, vm) = build(&cfg, 6, &Device::Cpu).unwrap();
+    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    let data = pairs(2, 21, 48, 24);
+    q.calibrate(&data).unwrap();
+    let (l, r) = &data[0];
+    let all_int8 = q.forward(l, r, 3, false).unwrap();
+    let keep = ["feature.conv1", "aggregation.out", "refine1.atrous1.conv"];
+    q.set_f32_layers(&keep).unwrap();
+    assert_eq!(q.f32_layers(), keep.map(String::from).to_vec());
+    assert!(q.set_f32_layers(&["no.such.layer"]).is_err());
+    q.set_f32_layers(&keep).unwrap();
+    let mixed = q.forward(l, r, 3, false).unwrap();
+    // Mixed precision is a different computation, close to all-int8 and to f32.
+    let f32 = q.forward_f32(l, r, 3).unwrap();
+    let scale = f32[3]
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        + 1.0;
+    assert!(max_abs_diff(&mixed[3], &f32[3]) < 0.5 * scale);
+    assert!(max_abs_diff(&mixed[3], &all_int8[3]) > 0.0);
+    let dir = std::env::temp_dir().join(format!("gousm-quant-mixed-{}", std::process::id()));
+    let path = dir.join("tiny.int8.safetensors");
+    q.save(&path).unwrap();
+    let loaded = QuantGousm::load(&path).unwrap();
+    assert_eq!(loaded.f32_layers(), q.f32_layers());
+    let b = loaded.forward(l, r, 3, false).unwrap();
+    for (x, y) in mixed.iter().zip(&b) {
+        assert_eq!(max_abs_diff(x, y), 0.0);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
