@@ -955,6 +955,15 @@ pub(crate) enum SrcData<'a> {
     F32(&'a [f32]),
     /// u8 channels-last `(D, H, W, cp)` of one batch item, value = q - zp.
     U8 { data: &'a [u8], cp: usize, zp: u8 },
+    /// The group-wise correlation volume of left / right f32 features `(C, H, W)` of one batch
+    /// item, computed here (as `crate::ops::gwc_volume`): channel `g`, depth `d`:
+    /// `mean over the channels c of group g of left[c, y, x] * right[c, y, x - d]`, 0 for
+    /// `x < d`. The conv's depth is the number of levels.
+    Gwc {
+        left: &'a [f32],
+        right: &'a [f32],
+        channels: usize,
+    },
 }
 
 /// Channels `c0..c0 + c` of batch item `b` of a conv input: `q = clamp(x * mul + add)`
@@ -1183,6 +1192,17 @@ fn fill_padded(
         let len_ok = match s.data {
             SrcData::F32(d) => d.len() == s.c * plane,
             SrcData::U8 { data, cp: scp, .. } => scp >= s.c && data.len() == plane * scp,
+            SrcData::Gwc {
+                left,
+                right,
+                channels,
+            } => {
+                let hw = ih * iw;
+                s.c > 0
+                    && channels % s.c == 0
+                    && left.len() == channels * hw
+                    && right.len() == channels * hw
+            }
         };
         if s.b >= shape.batch || s.c0 + s.c > shape.cin || !len_ok {
             return Err("conv input part does not fit the convolution".into());
@@ -1233,6 +1253,38 @@ fn fill_padded(
                         }
                         for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
                             let v = px[k] as f32 - z0;
+                            *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
+                        }
+                    }
+                    SrcData::Gwc {
+                        left,
+                        right,
+                        channels,
+                    } => {
+                        // Level d = z, group k; same order of operations as ops::gwc_volume.
+                        let cg = channels / s.c;
+                        let inv = 1.0 / cg as f32;
+                        let (d, hw) = (z, ih * iw);
+                        let mut acc = vec![0f32; iw];
+                        if d < iw {
+                            for cc in k * cg..(k + 1) * cg {
+                                let lr = &left[cc * hw + y * iw + d..cc * hw + (y + 1) * iw];
+                                let rr = &right[cc * hw + y * iw..cc * hw + (y + 1) * iw - d];
+                                for ((o, l), r) in acc[d..].iter_mut().zip(lr).zip(rr) {
+                                    *o += *l * *r;
+                                }
+                            }
+                        }
+                        for v in acc.iter_mut() {
+                            *v *= inv;
+                        }
+                        #[cfg(target_arch = "x86_64")]
+                        if simd {
+                            // SAFETY: AVX-512 available; equal lengths.
+                            unsafe { x86rows::quantize_plain(dst, &acc, s.mul, s.add) };
+                            continue;
+                        }
+                        for (q, v) in dst.iter_mut().zip(&acc) {
                             *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
                         }
                     }

@@ -1460,13 +1460,27 @@ fn graph_forward(
     let f = g.conv(plan.conv4, &f, None)?.f32()?;
     let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
     g.tick("features to f32");
-    let cost = V::F(fops::gwc_volume(&fl, &fr, cfg.groups, cfg.levels())?);
-    g.tick("cost volume");
-    let mut hagg = cost;
-    for &i in &plan.agg {
+    // The 3-D convs; the first one (int8, row kernels) computes the correlation volume itself
+    // while quantising it, else the volume is made in f32 first.
+    let convs3d: Vec<usize> = plan.agg.iter().copied().chain([plan.agg_out]).collect();
+    let gwc = [Part::Gwc {
+        left: &fl,
+        right: &fr,
+        groups: cfg.groups,
+        levels: cfg.levels(),
+    }];
+    let mut hagg = match g.conv_parts(convs3d[0], &gwc, false)? {
+        Some(v) => v,
+        None => {
+            let cost = V::F(fops::gwc_volume(&fl, &fr, cfg.groups, cfg.levels())?);
+            g.tick("cost volume");
+            g.conv(convs3d[0], &cost, None)?
+        }
+    };
+    for &i in &convs3d[1..] {
         hagg = g.conv(i, &hagg, None)?;
     }
-    let score = g.conv(plan.agg_out, &hagg, None)?.f32()?.squeeze(1)?;
+    let score = hagg.f32()?.squeeze(1)?;
     let mut disp = if g.mode == Mode::Int8 {
         soft_argmax_fused(&score, 8.0)?
     } else {

@@ -590,6 +590,15 @@ pub enum Part<'a> {
     F32 { t: &'a Tensor, mul: f32, add: f32 },
     /// A quantised activation (u8 channels-last).
     U8(&'a QAct),
+    /// The group-wise correlation volume `(B, groups, levels, H, W)` of f32 features
+    /// `(B, C, H, W)`, computed row by row while quantising (as `crate::ops::gwc_volume`, the
+    /// same f32 values): the volume itself is never stored.
+    Gwc {
+        left: &'a Tensor,
+        right: &'a Tensor,
+        groups: usize,
+        levels: usize,
+    },
 }
 
 impl Part<'_> {
@@ -597,6 +606,7 @@ impl Part<'_> {
         match self {
             Part::F32 { t, .. } => t,
             Part::U8(a) => &a.t,
+            Part::Gwc { left, .. } => left,
         }
     }
     /// (batch, channels, spatial dims).
@@ -605,6 +615,11 @@ impl Part<'_> {
         match self {
             Part::F32 { .. } => (d[0], d[1], d[2..].to_vec()),
             Part::U8(a) => (d[0], a.c, d[1..d.len() - 1].to_vec()),
+            Part::Gwc { groups, levels, .. } => {
+                let mut sp = vec![*levels];
+                sp.extend_from_slice(&d[2..]);
+                (d[0], *groups, sp)
+            }
         }
     }
 }
@@ -660,16 +675,39 @@ impl QConv {
             return Ok(None);
         }
         let plane: usize = sp.iter().product();
+        for p in parts {
+            if let Part::Gwc { left, right, .. } = p {
+                let d = left.dims();
+                if d.len() != 4 || right.dims() != d || d[1] % self.cin != 0 {
+                    return Err(err(format!(
+                        "qconv gwc part: features {d:?} / {:?} for {} groups",
+                        right.dims(),
+                        self.cin
+                    )));
+                }
+            }
+        }
         let conts: Vec<Tensor> = parts
             .iter()
             .map(|p| p.tensor().contiguous())
             .collect::<candle_core::Result<_>>()?;
+        let conts2: Vec<Option<Tensor>> = parts
+            .iter()
+            .map(|p| match p {
+                Part::Gwc { right, .. } => right.contiguous().map(Some),
+                _ => Ok(None),
+            })
+            .collect::<candle_core::Result<_>>()?;
         let guards: Vec<_> = conts.iter().map(|t| t.storage_and_layout()).collect();
+        let guards2: Vec<_> = conts2
+            .iter()
+            .map(|t| t.as_ref().map(|t| t.storage_and_layout()))
+            .collect();
         let inv = 1.0 / self.input_q.scale;
         let zpf = self.input_q.zp as f32 + 0.5;
         let mut srcs = Vec::new();
         let (mut b_at, mut c_at) = (0, 0);
-        for (p, (st, l)) in parts.iter().zip(&guards) {
+        for ((p, (st, l)), g2) in parts.iter().zip(&guards).zip(&guards2) {
             let (pb, pc, _) = p.dims();
             let items = if along_batch { pb } else { batch };
             let (a, _) = l
@@ -707,6 +745,31 @@ impl QConv {
                             add: zpf,
                         }
                     }
+                    (Part::Gwc { left, .. }, candle_core::Storage::Cpu(CpuStorage::F32(dl))) => {
+                        let Some((st2, l2)) = g2 else {
+                            return Err(err("qconv gwc part: no right features"));
+                        };
+                        let candle_core::Storage::Cpu(CpuStorage::F32(dr)) = &**st2 else {
+                            return Err(err("qconv gwc part: f32 CPU features only"));
+                        };
+                        let (a2, _) = l2
+                            .contiguous_offsets()
+                            .ok_or_else(|| err("qconv parts: not contiguous"))?;
+                        let fd = left.dims();
+                        let n = fd[1] * fd[2] * fd[3];
+                        kernel::Src {
+                            b,
+                            c0,
+                            c: pc,
+                            data: kernel::SrcData::Gwc {
+                                left: &dl[a + bi * n..][..n],
+                                right: &dr[a2 + bi * n..][..n],
+                                channels: fd[1],
+                            },
+                            mul: inv,
+                            add: zpf,
+                        }
+                    }
                     _ => return Err(err("qconv parts: f32 or u8 CPU tensors only")),
                 };
                 srcs.push(src);
@@ -735,6 +798,7 @@ impl QConv {
             &spatial,
         )?;
         drop(guards);
+        drop(guards2);
         let t = match st {
             CpuStorage::F32(v) => Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?,
             CpuStorage::U8(v) => Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?,

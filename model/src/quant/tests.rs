@@ -425,3 +425,33 @@ fn layers_kept_f32_are_saved_and_loaded() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn gwc_part_equals_conv_of_the_f32_volume() {
+    use crate::quant::ops::Part;
+    if !crate::quant::Path::Avx512Rows.is_available() {
+        return;
+    }
+    let dev = Device::Cpu;
+    let fl = Tensor::randn(0f32, 1.0, (1, 8, 6, 23), &dev).unwrap();
+    let fr = Tensor::randn(0f32, 1.0, (1, 8, 6, 23), &dev).unwrap();
+    let (groups, levels) = (4, 5);
+    let q_in = QParams::from_range(-1.5, 2.5);
+    let wt = Tensor::randn(0f32, 0.2, (8, groups, 3, 3, 3), &dev).unwrap();
+    let conv =
+        QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::Leaky(0.2), OutKind::U8(q_in)).unwrap();
+    let vol = crate::ops::gwc_volume(&fl, &fr, groups, levels).unwrap();
+    let want = conv.forward(&vol, None).unwrap();
+    let parts = [Part::Gwc {
+        left: &fl,
+        right: &fr,
+        groups,
+        levels,
+    }];
+    let got = conv
+        .forward_parts(&parts, false, conv.out)
+        .unwrap()
+        .unwrap();
+    assert_eq!(want.dims(), got.dims());
+    assert_eq!(bits(&want), bits(&got));
+}
