@@ -85,7 +85,7 @@ struct TrainArgs {
     #[arg(long, default_value = "runs/train")]
     out: PathBuf,
     /// Continue a run from its folder or checkpoint folder (config taken from the checkpoint;
-    /// --epochs may raise the total).
+    /// --epochs may raise the total, --time-limit replaces the limit, counting all training time).
     #[arg(long)]
     resume: Option<PathBuf>,
     /// Occlusion masks: none (baseline), goat (Alg 1, per epoch) or per-iteration.
@@ -324,8 +324,12 @@ impl Reporter {
 fn run_train(a: TrainArgs) -> Result<()> {
     let progress = !a.common.no_progress;
     let mut trainer = if let Some(r) = &a.resume {
-        let t = Trainer::resume(r, Some(&a.out), a.common.epochs)
+        let mut t = Trainer::resume(r, Some(&a.out), a.common.epochs)
             .with_context(|| format!("cannot resume from {}", r.display()))?;
+        if let Some(limit) = a.common.time_limit {
+            // A run stopped by its time limit continues only with a new one (0 = none).
+            t.cfg.time_limit_s = limit;
+        }
         eprintln!(
             "resumed {} at epoch {} step {} ({} epochs in total)",
             r.display(),
