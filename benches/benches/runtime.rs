@@ -14,7 +14,7 @@
 //! Run: `cargo bench -p gousm-benches --bench runtime` (env: GOUSM_BENCH_FRAMES, default 100;
 //! GOUSM_BENCH_LAYOUTS, default `shared,light-on-core1,split`; GOUSM_BENCH_SIZES, default
 //! `1248x384,640x192`; GOUSM_WEIGHTS for other trained weights, else the embedded default weights;
-//! GOUSM_BENCH_PRECISION=int8 for the quantised network).
+//! GOUSM_BENCH_PRECISION=f32|int8, default the runtime's, int8).
 //! Writes `target/runtime-bench.{md,json}` and prints the markdown.
 
 use std::sync::Arc;
@@ -97,7 +97,7 @@ fn model_choice() -> ModelChoice {
     let precision = std::env::var("GOUSM_BENCH_PRECISION")
         .ok()
         .and_then(|p| p.parse().ok())
-        .unwrap_or_default();
+        .unwrap_or(gousm_runtime::model::DEFAULT_PRECISION);
     ModelChoice::Net {
         weights: default_weights(),
         preset: "edge".into(),
@@ -304,6 +304,8 @@ fn main() {
         let frames: u64 = parts[2].parse().unwrap();
         // SAFETY: single-threaded here.
         unsafe { layout.export_candle_threads() };
+        // As `gousm run` does at start-up.
+        gousm_model::quant::tune_allocator();
         print!(
             "{}",
             child(layout, w.parse().unwrap(), h.parse().unwrap(), frames)

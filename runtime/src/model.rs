@@ -111,6 +111,12 @@ pub enum ModelChoice {
     },
 }
 
+/// The runtime's default arithmetic: int8, because on the `edge` network it is both faster and
+/// accurate enough (issue 5's rule; figures in `gousm_model::quant::model`'s doc and the README:
+/// 1248x384 forward 19.6 ms int8 vs 66.1 ms f32 on 2 cores, int8 - f32 D1-all +0.14 points,
+/// EPE +0.037 px on 16 held-out synthetic pairs). `--precision f32` restores the f32 network.
+pub const DEFAULT_PRECISION: Precision = Precision::Int8;
+
 /// The weights used when no `--weights` is given: the file `$GOUSM_WEIGHTS` when that is set,
 /// else the trained default weights compiled into the binary.
 pub fn default_weights() -> WeightsSource {
@@ -165,7 +171,7 @@ impl ModelChoice {
     }
 
     /// Builds the model (the network loads its weights here; errors name the file).
-    pub fn load(&self, _format: crate::frame::FrameFormat) -> Result<Box<dyn DepthModel>> {
+    pub fn load(&self, format: crate::frame::FrameFormat) -> Result<Box<dyn DepthModel>> {
         match self {
             Self::Stub => Ok(Box::new(StubModel::default())),
             Self::Net {
@@ -173,7 +179,10 @@ impl ModelChoice {
                 preset,
                 precision,
             } => Ok(Box::new(crate::net_model::NetModel::new(
-                weights, preset, *precision,
+                weights,
+                preset,
+                *precision,
+                (format.width, format.height),
             )?)),
         }
     }

@@ -22,16 +22,22 @@ pub struct NetModel {
 }
 
 impl NetModel {
-    /// The network of `weights` in `precision`. Its configuration is the one saved with the
-    /// weights (embedded, or `W.json` beside a file), else the preset `preset`.
-    pub fn new(weights: &WeightsSource, preset: &str, precision: Precision) -> Result<Self> {
+    /// The network of `weights` in `precision` for frames of `size` (width, height; int8
+    /// weights made on the fly are calibrated at that size). Its configuration is the one saved
+    /// with the weights (embedded, or `W.json` beside a file), else the preset `preset`.
+    pub fn new(
+        weights: &WeightsSource,
+        preset: &str,
+        precision: Precision,
+        size: (usize, usize),
+    ) -> Result<Self> {
         let cfg = match weights.saved_config()? {
             Some(c) => c,
             None => GousmConfig::preset(preset).ok_or_else(|| {
                 RuntimeError::Invalid(format!("--preset {preset}: unknown (edge, paper, tiny)"))
             })?,
         };
-        let (net, what) = calib::load_net(precision, weights, &cfg)?;
+        let (net, what) = calib::load_net(precision, weights, &cfg, size)?;
         let warning = if weights.is_trained() {
             ""
         } else {

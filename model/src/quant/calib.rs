@@ -85,20 +85,23 @@ pub fn quantize_file(
     Ok(out)
 }
 
-/// Calibration size used when int8 weights must be made on the fly (no `W.int8.safetensors`).
-pub const ONLINE_CALIB: (usize, usize, usize) = (4, 640, 192);
+/// Calibration pairs used when int8 weights must be made on the fly (no `W.int8.safetensors`).
+pub const ONLINE_CALIB_PAIRS: usize = 4;
 
 /// The network for a precision, for `gousm infer` / the runtime (configuration `cfg`):
 /// * `F32`: the weights of `source`;
 /// * `Int8`: a quantised file if `source` is one (`*.int8.safetensors`) or has one beside it
-///   ([`int8_path`]); otherwise the f32 weights (embedded, from a file or random) quantised now
-///   with [`ONLINE_CALIB`] synthetic pairs (a few seconds; `quantize_file` makes the file once).
+///   ([`int8_path`]); otherwise the f32 weights (embedded, from a file or random) quantised now,
+///   calibrated on [`ONLINE_CALIB_PAIRS`] synthetic pairs of `calib_size` (width, height): the
+///   size the network will run at, so that the activation ranges are those it will see (under a
+///   second at 1248x384; deterministic, the pairs come from [`CALIB_SEED`]).
 ///
 /// Returns the network and a one-line description of what was loaded.
 pub fn load_net(
     precision: super::Precision,
     source: &WeightsSource,
     cfg: &GousmConfig,
+    calib_size: (usize, usize),
 ) -> Result<(Box<dyn super::StereoNet>, String)> {
     use super::Precision;
     let dev = Device::Cpu;
@@ -133,12 +136,12 @@ pub fn load_net(
         }
     }
     let (_, vm) = source.load(cfg, &dev)?;
-    let (n, cw, ch) = ONLINE_CALIB;
+    let (n, (cw, ch)) = (ONLINE_CALIB_PAIRS, calib_size);
     let q = quantize_net(cfg, &vm, n, cw, ch)?;
     Ok((
         Box::new(q),
         format!(
-            "'{}' int8, {what} quantised now ({n} synthetic calibration pairs)",
+            "'{}' int8, {what} quantised now ({n} synthetic {cw}x{ch} calibration pairs)",
             cfg.name
         ),
     ))

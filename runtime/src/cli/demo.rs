@@ -54,9 +54,9 @@ pub struct Args {
     /// Network weights (default: the trained default weights embedded in the binary).
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Arithmetic of the runtime's forward pass: f32 or int8 (see `gousm run --help`).
-    #[arg(long, default_value = "f32")]
-    pub precision: gousm_model::quant::Precision,
+    /// Arithmetic of the runtime's forward pass: int8 or f32 (default: the runtime's, int8).
+    #[arg(long)]
+    pub precision: Option<gousm_model::quant::Precision>,
     /// Latency budget for `gousm run` (ms).
     #[arg(long)]
     pub budget_ms: Option<f64>,
@@ -297,8 +297,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else if let Some(w) = &args.weights {
         model_flags.extend(["--weights".into(), w.display().to_string()]);
     }
-    if args.precision == gousm_model::quant::Precision::Int8 && !args.stub_model {
-        model_flags.extend(["--precision".into(), "int8".into()]);
+    if let Some(p) = args.precision.filter(|_| !args.stub_model) {
+        let p = match p {
+            gousm_model::quant::Precision::F32 => "f32",
+            gousm_model::quant::Precision::Int8 => "int8",
+        };
+        model_flags.extend(["--precision".into(), p.into()]);
     }
 
     let run_stats = out.join("run-stats.json");

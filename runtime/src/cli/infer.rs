@@ -125,7 +125,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     let dev = Device::Cpu;
-    let (model, _what) = gousm_model::quant::calib::load_net(args.precision, &weights, &cfg)
+    let size = (left.width() as usize, left.height() as usize);
+    let (model, _what) = gousm_model::quant::calib::load_net(args.precision, &weights, &cfg, size)
         .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?;
     let l = net::rgb_to_tensor(&left, &dev)?;
     let r = net::rgb_to_tensor(&right, &dev)?;

@@ -32,10 +32,10 @@ pub struct Args {
     /// Network preset for --random-weights (and for weights without a config beside them).
     #[arg(long, default_value = "edge")]
     pub preset: String,
-    /// Arithmetic of the forward pass: f32, or int8 (post-training quantised; uses
+    /// Arithmetic of the forward pass: int8 (post-training quantised; uses
     /// `W.int8.safetensors` beside the weights when present, else calibrates on synthetic pairs
-    /// at start-up).
-    #[arg(long, default_value = "f32")]
+    /// of the stream's size at start-up) or f32.
+    #[arg(long, default_value = "int8")]
     pub precision: gousm_model::quant::Precision,
     /// No network at all: a constant-disparity stub (tests of the process plumbing).
     #[arg(long, hide = true, conflicts_with_all = ["weights", "random_weights"])]
@@ -87,6 +87,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // Before any other thread exists: candle reads its thread count once, on first use.
     // SAFETY: single-threaded at this point (clap parsing only).
     unsafe { args.layout.export_candle_threads() };
+    // Keep the forward pass's multi-megabyte activations in the process between frames instead
+    // of page-faulting them in again every frame (measured: both precisions get faster).
+    gousm_model::quant::tune_allocator();
     signals::install();
     let camera_timeout = Duration::from_secs_f64(positive("camera-timeout", args.camera_timeout)?);
     let budget = args
