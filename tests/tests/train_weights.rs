@@ -1,5 +1,6 @@
-//! The committed default weights (model/weights/edge.*) load into the edge configuration and give
-//! finite, non-negative disparities whose error on a synthetic scene beats a constant guess.
+//! The committed default weights (model/weights/edge.*) are the current `edge` preset, load, and
+//! give finite, non-negative disparities whose error on a synthetic scene beats a constant guess
+//! by a wide margin.
 
 use std::path::Path;
 
@@ -13,9 +14,9 @@ fn default_edge_weights_load_and_predict() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/weights");
     let w = root.join("edge.safetensors");
     let cfg = net::load_config(&root.join("edge.json")).unwrap();
-    // The weights carry their own config (trained before the `edge` preset was slimmed down on
-    // 2026-12-14; see model/weights/README.md), so load with the JSON beside them.
-    assert_eq!(cfg.name, "edge");
+    // Retrain (model/weights/README.md) when the preset changes: the runtime's default weights
+    // must be the preset the rest of the code and the benchmarks mean by `edge`.
+    assert_eq!(cfg, net::GousmConfig::edge(), "default weights vs the edge preset");
     let dev = gousm_model::train::Device::Cpu;
     let (model, _) = net::load_weights(&w, &cfg, &dev).unwrap();
     let sc = SynthConfig {
@@ -39,8 +40,9 @@ fn default_edge_weights_load_and_predict() {
     let mean = valid.iter().sum::<f32>() / valid.len() as f32;
     let c = gousm_model::plane::Plane::filled(d.width, d.height, mean);
     let rc = evaluate(&c, &s.disparity, &s.occlusion, None).unwrap();
+    eprintln!("trained EPE {} vs constant {}", r.all.epe, rc.all.epe);
     assert!(
-        r.all.epe < rc.all.epe,
+        r.all.epe < 0.5 * rc.all.epe,
         "trained EPE {} vs constant {}",
         r.all.epe,
         rc.all.epe
