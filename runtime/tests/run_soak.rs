@@ -6,8 +6,8 @@
 //! and created anew to restart it, numbering frames from 0 again, as a restarted `gousm-camera`
 //! does). The small variant runs in the suite with the stub model; the 10,000-frame variant is
 //! `#[ignore]`d: `cargo test --release -p gousm-runtime --test run_soak -- --ignored --nocapture`
-//! (environment: GOUSM_SOAK_FRAMES, GOUSM_SOAK_RATE, GOUSM_SOAK_MODEL=stub|random,
-//! GOUSM_SOAK_SIZE=WxH).
+//! (environment: GOUSM_SOAK_FRAMES, GOUSM_SOAK_RATE, GOUSM_SOAK_MODEL=stub|random|default (the
+//! embedded trained weights in the runtime's default precision), GOUSM_SOAK_SIZE=WxH).
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -213,6 +213,7 @@ fn soak_10000_frames() {
     let (w, h) = size.split_once('x').unwrap();
     let model = match env("GOUSM_SOAK_MODEL", "stub").as_str() {
         "random" => vec!["--random-weights"],
+        "default" => vec![],
         _ => vec!["--stub-model"],
     };
     let s = Soak {
