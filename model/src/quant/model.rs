@@ -12,7 +12,9 @@
 //!   running training, 01:40 UTC), 4 calibration / 16 held-out synthetic pairs at 1248x384:
 //!   int8 - f32 EPE all / noc / occ +0.090 / +0.092 / +0.067 px, D1-all +0.28 pt with plain
 //!   min/max; +0.037 / +0.042 / -0.031 px, +0.14 pt with 1e-4 (3e-5 and 3e-4 were worse on 4
-//!   pairs: +0.26 and +0.18 px, so the optimum is narrow and the figures noisy).
+//!   pairs: +0.26 and +0.18 px, so the optimum is narrow and the figures noisy). With the final
+//!   default weights (02:24 UTC), 16 pairs: min/max +0.43 pt, +0.044 / +0.046 / +0.010 px;
+//!   1e-4 +0.25 pt, +0.012 / +0.017 / -0.053 px.
 //! * **what stays f32**: the input normalisation is folded into the first conv's quantisation
 //!   (the raw images are quantised straight into its padded input, no normalised copy, no cat);
 //!   the group-wise correlation cost volume (its input, conv4, outputs f32); the soft-argmax
@@ -35,31 +37,40 @@
 //!   `NAME.weight_f32`).
 //!
 //! # Measured
-//! 2-core machine (Xeon, AVX-512 VNNI), 2026-12-14 01:58 UTC, the lead's training paused (machine
-//! otherwise idle), 1248x384, all 4 stages, p50 of 9 passes (paper: 3), both precisions in one
-//! run: `GOUSM_WEIGHTS=W cargo bench -p gousm-benches --bench quant -- forward edge` (W absolute;
-//! `paper quick` for paper, random weights: no trained paper weights exist); "tuned malloc" adds
-//! `tuned-malloc` ([`super::tune_allocator`], for the runtime to call at start-up):
+//! 2-core machine (Xeon, AVX-512 VNNI), 2026-12-14, 1248x384, all 4 stages, p50 of 9 passes
+//! (paper: 3), both precisions in one run: `GOUSM_WEIGHTS=W cargo bench -p gousm-benches --bench
+//! quant -- forward edge` (W absolute; `paper quick` for paper, random weights: no trained paper
+//! weights exist); "tuned malloc" adds `tuned-malloc` ([`super::tune_allocator`], for the
+//! runtime to call at start-up). Rows of 02:30 UTC: the training had ended, each run started on
+//! an idle machine (`vmstat` idle >= 95 %; other sessions run jobs now and then), medians of 3
+//! runs (range); rows of 01:58 UTC: the training paused, one run:
 //!
 //! | weights | f32 | int8 | speed-up | f32, tuned malloc | int8, tuned malloc |
 //! |---|---|---|---|---|---|
-//! | edge, current preset (training checkpoint `runs/edge2`, 01:40 UTC) | 66.1 ms | 19.6 ms | 3.4x | 51.2 ms | 17.2 ms |
-//! | edge, `model/weights/edge.safetensors` + `edge.json` (older, heavier edge config) | 89.7 ms | 22.8 ms | 3.9x | | |
-//! | paper, random weights | 966 ms | 247 ms | 3.9x | | |
+//! | edge, default `model/weights/edge.safetensors` of 02:24 UTC (current preset), 02:30 | 69.8 ms (66.0-72.4) | 14.7 ms (14.2-15.9) | 4.7x | 56.9 ms (52.1-62.5) | 14.2 ms (13.7-15.0) |
+//! | edge, training checkpoint of 01:40 (same preset), 01:58 | 66.1 ms | 19.6 ms | 3.4x | 51.2 ms | 17.2 ms |
+//! | edge, the older default weights (heavier config, its `edge.json`), 02:32 | 94.7 ms | 19.6 ms | 4.8x | | |
+//! | paper, random weights, 02:31 | 964 ms | 181 ms | 5.3x | | |
 //!
-//! With the training running (one of the 2 cores busy) the same runs give edge int8 23-40 ms,
-//! f32 87-117 ms. Accuracy on 4 held-out synthetic pairs (seeds disjoint from calibration),
-//! int8 - f32 (the forward bench's last rows):
+//! Stage 0 only (1/8 resolution, the anytime early exit), final edge weights: f32 21-35 ms,
+//! int8 6.4-8.2 ms. When another job shares the machine the same runs give edge int8 22-25 ms
+//! and f32 79-117 ms. Accuracy on held-out synthetic pairs (4 unless marked; seeds disjoint from
+//! calibration; 16 with `GOUSM_EVAL_PAIRS=16`), int8 - f32 (the forward bench's last rows):
 //!
 //! | weights | D1 all | D1 noc | D1 occ | EPE all | EPE noc | EPE occ |
 //! |---|---|---|---|---|---|---|
+//! | default edge weights of 02:24 UTC, 16 pairs (f32 vs GT: D1-all 40.6 %, EPE 7.08 px) | +0.25 pt | +0.27 pt | +0.02 pt | +0.012 | +0.017 | -0.053 |
+//! | same, 4 pairs (f32 vs GT: 42.9 %, 7.53 px) | +0.15 pt | +0.16 pt | -0.04 pt | +0.001 | +0.018 | -0.236 |
 //! | edge checkpoint (f32 vs GT: D1-all 56.8 %, EPE 11.08 px) | +0.04 pt | +0.05 pt | -0.02 pt | +0.022 | +0.021 | +0.038 |
 //! | edge checkpoint, 16 pairs | +0.14 pt | +0.14 pt | +0.02 pt | +0.037 | +0.042 | -0.031 |
 //! | older edge weights (f32 vs GT: 62.4 %, 13.31 px) | +0.11 pt | +0.13 pt | -0.15 pt | +0.097 | +0.103 | +0.005 |
+//! | older edge weights, 16 pairs (f32 vs GT: 59.2 %, 11.59 px) | +0.07 pt | +0.08 pt | -0.05 pt | +0.020 | +0.026 | -0.062 |
 //! | paper, random weights, 2 pairs | -0.00 pt | +0.02 pt | -0.32 pt | -0.278 | -0.238 | -0.822 |
 //!
-//! Per layer (`-- forward edge profile`, same conditions, checkpoint weights; ms per forward,
-//! each layer's median; "int8" includes quantising an f32 input and the fused epilogue):
+//! Per layer (`-- forward edge profile`, 01:58 UTC, training paused, checkpoint weights, before
+//! the last three kernel commits (no full memset of the padded input and the outputs, the
+//! correlation volume computed inside aggregation.conv1); ms per forward, each layer's median;
+//! "int8" includes quantising an f32 input and the fused epilogue):
 //!
 //! | layer | cin->cout | f32 | int8 | | layer | cin->cout | f32 | int8 |
 //! |---|---|---|---|---|---|---|---|---|
