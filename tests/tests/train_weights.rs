@@ -16,7 +16,11 @@ fn default_edge_weights_load_and_predict() {
     let cfg = net::load_config(&root.join("edge.json")).unwrap();
     // Retrain (model/weights/README.md) when the preset changes: the runtime's default weights
     // must be the preset the rest of the code and the benchmarks mean by `edge`.
-    assert_eq!(cfg, net::GousmConfig::edge(), "default weights vs the edge preset");
+    assert_eq!(
+        cfg,
+        net::GousmConfig::edge(),
+        "default weights vs the edge preset"
+    );
     let dev = gousm_model::train::Device::Cpu;
     let (model, _) = net::load_weights(&w, &cfg, &dev).unwrap();
     let sc = SynthConfig {
