@@ -113,8 +113,9 @@ pub enum ModelChoice {
 
 /// The runtime's default arithmetic: int8, because on the `edge` network it is both faster and
 /// accurate enough (issue 5's rule; figures in `gousm_model::quant::model`'s doc and the README:
-/// 1248x384 forward 19.6 ms int8 vs 66.1 ms f32 on 2 cores, int8 - f32 D1-all +0.14 points,
-/// EPE +0.037 px on 16 held-out synthetic pairs). `--precision f32` restores the f32 network.
+/// 1248x384 forward 14.7 ms int8 vs 69.8 ms f32 on 2 cores with the default weights, int8 - f32
+/// D1-all +0.25 points, EPE +0.012 px on 16 held-out synthetic pairs). `--precision f32`
+/// restores the f32 network.
 pub const DEFAULT_PRECISION: Precision = Precision::Int8;
 
 /// The weights used when no `--weights` is given: the file `$GOUSM_WEIGHTS` when that is set,
