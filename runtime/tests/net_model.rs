@@ -8,6 +8,16 @@ use gousm_model::quant::Precision;
 use gousm_runtime::frame::FrameFormat;
 use gousm_runtime::model::ModelChoice;
 
+/// A deterministic planar CHW pair in [0, 1] (the right view a shifted pattern of the left).
+fn planar_pair(w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
+    let pattern = |shift: usize| -> Vec<f32> {
+        (0..3 * w * h)
+            .map(|i| ((i * 37 + shift) % 101) as f32 / 100.0)
+            .collect()
+    };
+    (pattern(0), pattern(3))
+}
+
 #[test]
 fn saved_weights_load_and_match_the_network() {
     let dir = std::env::temp_dir().join(format!("gousm-runtime-net-{}", std::process::id()));
@@ -27,12 +37,7 @@ fn saved_weights_load_and_match_the_network() {
         })
         .unwrap();
     assert!(model.describe().contains("tiny"), "{}", model.describe());
-    let left: Vec<f32> = (0..3 * w * h)
-        .map(|i| ((i * 37) % 101) as f32 / 100.0)
-        .collect();
-    let right: Vec<f32> = (0..3 * w * h)
-        .map(|i| ((i * 37 + 3) % 101) as f32 / 100.0)
-        .collect();
+    let (left, right) = planar_pair(w, h);
     let mut out = vec![0.0f32; w * h];
     let l = Tensor::from_slice(&left, (1, 3, h, w), &Device::Cpu).unwrap();
     let r = Tensor::from_slice(&right, (1, 3, h, w), &Device::Cpu).unwrap();
@@ -109,12 +114,7 @@ fn int8_precision_reaches_the_forward_stage() {
     };
     let (mut f32m, mut int8m) = (load(Precision::F32), load(Precision::Int8));
     assert!(int8m.describe().contains("int8"), "{}", int8m.describe());
-    let left: Vec<f32> = (0..3 * w * h)
-        .map(|i| ((i * 37) % 101) as f32 / 100.0)
-        .collect();
-    let right: Vec<f32> = (0..3 * w * h)
-        .map(|i| ((i * 37 + 3) % 101) as f32 / 100.0)
-        .collect();
+    let (left, right) = planar_pair(w, h);
     let (mut a, mut b) = (vec![0.0f32; w * h], vec![0.0f32; w * h]);
     for stage in 0..4 {
         let sa = f32m.forward(&left, &right, w, h, stage, &mut a).unwrap();
