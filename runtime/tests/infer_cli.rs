@@ -26,6 +26,23 @@ fn infer(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// `gousm infer --left l --right r --out o EXTRA...`, which must succeed; returns its stderr.
+fn infer_ok(l: &Path, r: &Path, o: &Path, extra: &[&str]) -> String {
+    let mut args = vec![
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        o.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let out = infer(&args);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{extra:?}: {err}");
+    err
+}
+
 fn fails_with(out: &Output, needle: &str) {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "expected failure, stderr: {err}");
@@ -115,23 +132,17 @@ fn writes_full_resolution_kitti_png() {
     png(&l, 45, 21, 1);
     png(&r, 45, 21, 2);
     let (o, c) = (d.join("o.png"), d.join("c.png"));
-    let out = infer(&[
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        o.to_str().unwrap(),
-        "--color",
-        c.to_str().unwrap(),
-        "--random-weights",
-        "--max-disp",
-        "64",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    infer_ok(
+        &l,
+        &r,
+        &o,
+        &[
+            "--color",
+            c.to_str().unwrap(),
+            "--random-weights",
+            "--max-disp",
+            "64",
+        ],
     );
     let disp = gousm_model::io::read_disparity(&o).unwrap();
     assert_eq!((disp.width, disp.height), (45, 21));
@@ -144,24 +155,13 @@ fn writes_full_resolution_kitti_png() {
     let (_, vm) = gousm_model::net::build(&cfg, 2, &candle_core::Device::Cpu).unwrap();
     let w = d.join("tiny.safetensors");
     gousm_model::net::save(&w, &vm, &cfg).unwrap();
-    let out = infer(&[
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        o.to_str().unwrap(),
-        "--weights",
-        w.to_str().unwrap(),
-        "--stage",
-        "1",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let err = infer_ok(
+        &l,
+        &r,
+        &o,
+        &["--weights", w.to_str().unwrap(), "--stage", "1"],
     );
-    assert!(String::from_utf8_lossy(&out.stderr).contains("preset tiny"));
+    assert!(err.contains("preset tiny"), "{err}");
     let disp = gousm_model::io::read_disparity(&o).unwrap();
     assert_eq!((disp.width, disp.height), (45, 21));
 }
@@ -176,27 +176,13 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
     let (_, vm) = gousm_model::net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
     let w = d.join("tiny.safetensors");
     gousm_model::net::save(&w, &vm, &cfg).unwrap();
-    let run = |precision: &str, out: &Path| {
-        infer(&[
-            "--left",
-            l.to_str().unwrap(),
-            "--right",
-            r.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--weights",
-            w.to_str().unwrap(),
-            "--precision",
-            precision,
-        ])
-    };
     let (of, oq) = (d.join("f32.png"), d.join("int8.png"));
     for (p, o) in [("f32", &of), ("int8", &oq)] {
-        let out = run(p, o);
-        assert!(
-            out.status.success(),
-            "{p}: {}",
-            String::from_utf8_lossy(&out.stderr)
+        infer_ok(
+            &l,
+            &r,
+            o,
+            &["--weights", w.to_str().unwrap(), "--precision", p],
         );
     }
     let (a, b) = (
@@ -212,7 +198,17 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
         .sum::<f32>()
         / a.data.len() as f32;
     assert!(epe < 1.0, "int8 vs f32 mean difference {epe} px");
-    let out = run("fp4", &d.join("x.png"));
+    let x = d.join("x.png");
+    let out = infer(&[
+        "--left",
+        l.to_str().unwrap(),
+        "--right",
+        r.to_str().unwrap(),
+        "--out",
+        x.to_str().unwrap(),
+        "--precision",
+        "fp4",
+    ]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("fp4"));
 }
@@ -223,19 +219,7 @@ fn default_trained_weights_load_without_flags() {
     let (l, r, o) = (d.join("l.png"), d.join("r.png"), d.join("o.png"));
     png(&l, 64, 32, 7);
     png(&r, 64, 32, 8);
-    let out = infer(&[
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        o.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    infer_ok(&l, &r, &o, &[]);
     let disp = gousm_model::io::read_disparity(&o).unwrap();
     assert_eq!((disp.width, disp.height), (64, 32));
 }
