@@ -98,3 +98,175 @@ fn validate_without_weights_is_one_line() {
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// A small training run's arguments: tiny network on 96x48 scenes, a checkpoint every 3 steps.
+fn small_run_args(out: &std::path::Path, steps: usize) -> Vec<String> {
+    let mut a: Vec<String> = [
+        "--preset",
+        "tiny",
+        "--epochs",
+        "2",
+        "--crop",
+        "64x32",
+        "--no-progress",
+        "--set",
+        "checkpoint_every=3",
+        "--set",
+        "data.synth_train=3",
+        "--set",
+        "data.synth.width=96",
+        "--set",
+        "data.synth.height=48",
+        "--set",
+        "data.synth.max_disp=16.0",
+        "--set",
+        "data.synth.focal_px=60.0",
+        "--set",
+        "data.val=\"\"",
+        "--set",
+        "loss.k=2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    a.extend(["--steps-per-epoch".into(), steps.to_string()]);
+    a.extend(["--out".into(), out.display().to_string()]);
+    a
+}
+
+fn global_step(run: &std::path::Path) -> Option<u64> {
+    let s = std::fs::read_to_string(run.join("checkpoint").join("state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&s).ok()?;
+    v["global_step"].as_u64()
+}
+
+/// Starts `cmd`, waits until the run's checkpoint is past `after` steps (or the process ends),
+/// then kills it with SIGKILL. Returns the step of the checkpoint it left.
+fn run_and_kill(mut cmd: Command, run: &std::path::Path, after: u64) -> u64 {
+    let mut child = cmd
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        if global_step(run).is_some_and(|g| g > after)
+            || t0.elapsed() > std::time::Duration::from_secs(300)
+        {
+            child.kill().unwrap();
+            child.wait().unwrap();
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    global_step(run).expect("a checkpoint was written")
+}
+
+#[test]
+fn resume_continues_the_same_run_folder_after_kills() {
+    // A run killed mid-epoch, then resumed twice by its folder alone (no --out), each resume
+    // killed again: every resume must continue from the checkpoint the previous one left, in the
+    // same folder, and the last one finishes the run. Nothing is written to ./runs/train.
+    let dir = std::env::temp_dir().join(format!("gousm-train-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let run = dir.join("run");
+    let bin = env!("CARGO_BIN_EXE_gousm-train");
+    let mut first = Command::new(bin);
+    first.current_dir(&dir).args(small_run_args(&run, 150));
+    let g1 = run_and_kill(first, &run, 0);
+    assert!(g1 >= 3, "{g1}");
+    let mut second = Command::new(bin);
+    second
+        .current_dir(&dir)
+        .args(["--resume", run.to_str().unwrap(), "--no-progress"]);
+    let g2 = run_and_kill(second, &run, g1);
+    assert!(
+        g2 > g1,
+        "the resumed run did not advance its own checkpoint: {g1} -> {g2}"
+    );
+    let out = Command::new(bin)
+        .current_dir(&dir)
+        .args(["--resume", run.to_str().unwrap(), "--no-progress"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(global_step(&run), Some(300));
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap())
+            .unwrap();
+    assert_eq!(state["epoch"], 2);
+    assert!(!dir.join("runs").exists(), "checkpoints went to ./runs");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn finetune_adapts_given_weights_on_unlabelled_pairs() {
+    let dir = std::env::temp_dir().join(format!("gousm-train-finetune-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let synth = gousm_model::synth::SynthConfig {
+        width: 96,
+        height: 48,
+        focal_px: 60.0,
+        max_disp: 16.0,
+        clutter: 3,
+        ..Default::default()
+    };
+    for i in 0..2 {
+        let s = gousm_model::synth::render_pair(&synth, 40 + i);
+        for (side, img) in [("left", &s.left), ("right", &s.right)] {
+            std::fs::create_dir_all(dir.join("pairs").join(side)).unwrap();
+            img.save(dir.join("pairs").join(side).join(format!("{i}.png")))
+                .unwrap();
+        }
+    }
+    let cfg = GousmConfig::tiny();
+    let (_, vm) = net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
+    let w = dir.join("from.safetensors");
+    net::save(&w, &vm, &cfg).unwrap();
+    let adapted = dir.join("adapted.safetensors");
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(["finetune", "--from", w.to_str().unwrap()])
+        .args(["--data", dir.join("pairs").to_str().unwrap()])
+        .args(["--out", dir.join("run").to_str().unwrap()])
+        .args(["--epochs", "2", "--steps-per-epoch", "2", "--crop", "64x32"])
+        .args(["--set", "loss.k=2", "--no-progress"])
+        .args(["--export", adapted.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("GOAT masks"),
+        "no GOAT mask update in epoch 2: {err}"
+    );
+    assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), cfg);
+    let a = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).unwrap();
+    let b = candle_core::safetensors::load(&adapted, &candle_core::Device::Cpu).unwrap();
+    let changed = a.iter().any(|(k, t)| {
+        let d = (t - &b[k]).unwrap().abs().unwrap().sum_all().unwrap();
+        d.to_scalar::<f32>().unwrap() > 0.0
+    });
+    assert!(changed, "finetuning left the weights unchanged");
+
+    // a folder without pairs is one line naming it
+    std::fs::create_dir_all(dir.join("empty/left")).unwrap();
+    std::fs::create_dir_all(dir.join("empty/right")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(["finetune", "--data", dir.join("empty").to_str().unwrap()])
+        .args(["--out", dir.join("run2").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("empty") && !err.contains("panicked"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

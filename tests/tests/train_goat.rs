@@ -201,3 +201,86 @@ fn combined_mode_adds_the_supervised_term_and_fits_the_ground_truth() {
     assert!(last < first, "supervised L1 did not decrease: {sup:?}");
     assert!(run(false).iter().all(|s| *s == 0.0));
 }
+
+#[test]
+fn supervised_pretraining_then_goat_schedule() {
+    // Two pretraining epochs (supervised term only, no photometric term, no masks), then one GOAT
+    // epoch whose masks come from the pretrained model (Alg 1 line 4 at the first GOAT epoch).
+    let dir = tmp("pretrain");
+    let mut c = tiny_cfg();
+    c.epochs = 3;
+    c.supervised_epochs = 2;
+    c.supervised = true;
+    c.loss.supervised_kind = gousm_model::loss::SupervisedKind::SmoothL1;
+    let mut t = Trainer::new(c, &dir).unwrap();
+    let mut epoch = 0;
+    let mut steps: Vec<(usize, f32, f32)> = Vec::new();
+    let mut mask_epochs = Vec::new();
+    t.run(&mut |e| match e {
+        Event::EpochStart { epoch: e, .. } => epoch = e,
+        Event::Step { parts, .. } => steps.push((epoch, parts.reconstruction, parts.supervised)),
+        Event::MasksUpdated { epoch, samples, .. } => mask_epochs.push((epoch, samples)),
+        _ => {}
+    })
+    .unwrap();
+    assert_eq!(steps.len(), 9);
+    for &(e, rec, sup) in &steps {
+        if e <= 2 {
+            assert_eq!(
+                rec, 0.0,
+                "photometric term computed in pretraining epoch {e}"
+            );
+            assert!(sup > 0.0 && sup.is_finite(), "epoch {e}: {sup}");
+        } else {
+            assert!(rec > 0.0, "no photometric term in GOAT epoch {e}");
+        }
+    }
+    // masks only before epoch 3, for the samples that epoch trains on (3 steps, both flips)
+    assert_eq!(mask_epochs.len(), 1);
+    assert_eq!(mask_epochs[0].0, 3);
+    assert!(
+        mask_epochs[0].1 >= 2 && mask_epochs[0].1 <= 6,
+        "{mask_epochs:?}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn supervised_pretraining_fits_the_ground_truth() {
+    let dir = tmp("pretrain-fit");
+    let mut c = fixed_scene_cfg();
+    c.supervised_epochs = 1;
+    let mut t = Trainer::new(c, &dir).unwrap();
+    let mut sup = Vec::new();
+    t.run(&mut |e| {
+        if let Event::Step { parts, .. } = e {
+            sup.push(parts.supervised)
+        }
+    })
+    .unwrap();
+    let first = sup[..3].iter().sum::<f32>();
+    let last = sup[sup.len() - 3..].iter().sum::<f32>();
+    assert!(last < first, "supervised term did not decrease: {sup:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn init_starts_from_the_given_weights_and_refuses_another_network() {
+    let dir = tmp("init");
+    let mut c = tiny_cfg();
+    c.epochs = 1;
+    let a = Trainer::new(c.clone(), &dir).unwrap();
+    let w = dir.join("w.safetensors");
+    gousm_model::net::save(&w, &a.varmap, &a.net_cfg).unwrap();
+    let mut c2 = c.clone();
+    c2.seed = 99; // another random init, replaced by the file
+    c2.init = Some(w.display().to_string());
+    let b = Trainer::new(c2, &dir).unwrap();
+    assert_eq!(weights(&a), weights(&b));
+    let mut c3 = c;
+    c3.preset = "edge".into();
+    c3.init = Some(w.display().to_string());
+    let e = Trainer::new(c3, &dir).err().unwrap().to_string();
+    assert!(e.contains("tiny") && e.contains("edge"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -4,6 +4,8 @@
 //! gousm-train [--config F.toml] [--data synthetic|DIR] [--val synthetic|DIR|none] [--out RUN]
 //!             [--resume RUN|CKPT] [--epochs N] [--set loss.k=8 ...] [--export W.safetensors]
 //! gousm-train ablation [--config F.toml] [--out DIR] [--set ...]
+//! gousm-train validate --weights W [--config F.toml] [--set ...]
+//! gousm-train finetune --from default|W --data DIR [--out RUN] [--epochs N] [--time-limit S]
 //! ```
 //! Settings: the TOML file (every field optional; `--print-config` shows them all), then every
 //! `--set key.path=value` (TOML values), then the dedicated flags.
@@ -35,6 +37,8 @@ enum Cmd {
     Ablation(AblationArgs),
     /// Validate weights on the config's validation set (Sec 5.1 metrics, without and with GOAPP).
     Validate(ValidateArgs),
+    /// Self-adaptation: GOAT (unsupervised) from existing weights on your own unlabelled pairs.
+    Finetune(FinetuneArgs),
 }
 
 #[derive(Args, Debug, Clone)]
@@ -51,7 +55,7 @@ struct Common {
     /// Validation data: "synthetic" (held-out scenes), a folder, or "none".
     #[arg(long)]
     val: Option<String>,
-    /// Network preset: edge, paper or tiny.
+    /// Network preset: edge, wide, paper or tiny.
     #[arg(long)]
     preset: Option<String>,
     #[arg(long)]
@@ -81,13 +85,21 @@ struct Common {
 struct TrainArgs {
     #[command(flatten)]
     common: Common,
-    /// Run folder: checkpoint/, log.jsonl.
-    #[arg(long, default_value = "runs/train")]
-    out: PathBuf,
+    /// Run folder: checkpoint/, log.txt, config.toml [default: runs/train; when resuming, the
+    /// resumed run's own folder].
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Continue a run from its folder or checkpoint folder (config taken from the checkpoint;
     /// --epochs may raise the total, --time-limit replaces the limit, counting all training time).
+    /// New checkpoints go back into that run unless --out says otherwise.
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Epochs of supervised pretraining on the samples with ground truth before GOAT.
+    #[arg(long)]
+    supervised_epochs: Option<usize>,
+    /// Start from these weights ("default" = the embedded default weights) instead of random ones.
+    #[arg(long)]
+    init: Option<String>,
     /// Occlusion masks: none (baseline), goat (Alg 1, per epoch) or per-iteration.
     #[arg(long)]
     mask_mode: Option<String>,
@@ -112,12 +124,55 @@ struct AblationArgs {
 }
 
 #[derive(Args, Debug, Clone)]
+struct FinetuneArgs {
+    /// Weights to start from: "default" (the embedded default weights) or W.safetensors.
+    #[arg(long, default_value = "default")]
+    from: String,
+    /// Folder of unlabelled pairs (left/ + right/ PNGs, or a KITTI raw drive).
+    #[arg(long)]
+    data: PathBuf,
+    /// Run folder.
+    #[arg(long, default_value = "runs/finetune")]
+    out: PathBuf,
+    /// Validation data: "synthetic", a folder with ground truth, or "none" (default).
+    #[arg(long, default_value = "none")]
+    val: String,
+    /// GOAT epochs (the first trains on all pixels, later ones on the masks of Alg 1).
+    #[arg(long, default_value_t = 4)]
+    epochs: usize,
+    /// Optimiser steps per epoch (0 = one pass over the pairs).
+    #[arg(long, default_value_t = 0)]
+    steps_per_epoch: usize,
+    /// Random crop WxH.
+    #[arg(long, default_value = "384x192")]
+    crop: String,
+    /// Learning rate (smaller than from scratch: the weights are already trained).
+    #[arg(long, default_value_t = 2e-4)]
+    lr: f64,
+    /// Stop (after checkpointing) once training has run this many seconds.
+    #[arg(long)]
+    time_limit: Option<u64>,
+    /// Override any config field (repeatable), e.g. --set augment.grey=0.5.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Write the adapted weights (safetensors + JSON) here when done.
+    #[arg(long)]
+    export: Option<PathBuf>,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    no_progress: bool,
+}
+
+#[derive(Args, Debug, Clone)]
 struct ValidateArgs {
     #[command(flatten)]
     common: Common,
     /// Weights to validate (safetensors; the config beside them, `W.json`, names the network).
     #[arg(long)]
     weights: PathBuf,
+    /// Also print one row per anytime stage (0 = 1/8 ... 3 = full resolution), without GOAPP.
+    #[arg(long)]
+    stages: bool,
 }
 
 fn set_path(table: &mut toml::Table, key: &str, value: &str) -> Result<()> {
@@ -324,7 +379,7 @@ impl Reporter {
 fn run_train(a: TrainArgs) -> Result<()> {
     let progress = !a.common.no_progress;
     let mut trainer = if let Some(r) = &a.resume {
-        let mut t = Trainer::resume(r, Some(&a.out), a.common.epochs)
+        let mut t = Trainer::resume(r, a.out.as_deref(), a.common.epochs)
             .with_context(|| format!("cannot resume from {}", r.display()))?;
         if let Some(limit) = a.common.time_limit {
             // A run stopped by its time limit continues only with a new one (0 = none).
@@ -351,21 +406,41 @@ fn run_train(a: TrainArgs) -> Result<()> {
         if a.supervised {
             cfg.supervised = true;
         }
+        if let Some(n) = a.supervised_epochs {
+            cfg.supervised_epochs = n;
+        }
+        if let Some(w) = &a.init {
+            cfg.init = Some(w.clone());
+        }
         if a.print_config {
             print!("{}", toml::to_string(&cfg).context("config not printable")?);
             return Ok(());
         }
-        std::fs::create_dir_all(&a.out)
-            .with_context(|| format!("{}: cannot create", a.out.display()))?;
-        let t = Trainer::new(cfg, &a.out).context("cannot start training")?;
-        let recipe = a.out.join("config.toml");
-        std::fs::write(
-            &recipe,
-            toml::to_string(&t.cfg).context("config not printable")?,
-        )
-        .with_context(|| format!("{}: cannot write", recipe.display()))?;
-        t
+        let out = a.out.clone().unwrap_or_else(|| PathBuf::from("runs/train"));
+        start_run(cfg, &out)?
     };
+    train_and_export(
+        trainer_run(&mut trainer, progress),
+        &trainer,
+        a.export.as_deref(),
+    )
+}
+
+/// A fresh run in `out`, with its effective config written beside the checkpoints.
+fn start_run(cfg: TrainConfig, out: &Path) -> Result<Trainer> {
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    let t = Trainer::new(cfg, out).context("cannot start training")?;
+    let recipe = out.join("config.toml");
+    std::fs::write(
+        &recipe,
+        toml::to_string(&t.cfg).context("config not printable")?,
+    )
+    .with_context(|| format!("{}: cannot write", recipe.display()))?;
+    Ok(t)
+}
+
+/// Runs the trainer's remaining epochs with progress output into its run folder.
+fn trainer_run(trainer: &mut Trainer, progress: bool) -> Result<()> {
     if trainer.train.is_empty() {
         bail!("training set {} is empty", trainer.train.name);
     }
@@ -379,9 +454,10 @@ fn run_train(a: TrainArgs) -> Result<()> {
             .as_ref()
             .map_or("none".to_string(), |v| v.name.clone()),
         trainer.cfg.mask_mode,
-        a.out.display()
+        trainer.out.display()
     );
-    let mut rep = Reporter::new(progress, Some(&a.out.join("log.txt")), trainer.cfg.batch);
+    let log = trainer.out.join("log.txt");
+    let mut rep = Reporter::new(progress, Some(&log), trainer.cfg.batch);
     let result = trainer.run(&mut |e| rep.handle(e, progress));
     if let Some(b) = rep.bar.take() {
         b.abandon();
@@ -395,18 +471,81 @@ fn run_train(a: TrainArgs) -> Result<()> {
         };
         bail!("training stopped: {e}; {last}");
     }
+    Ok(())
+}
+
+/// After a run: the summary line and the export of the weights (only once every epoch is done;
+/// a run stopped by its time limit is continued with --resume).
+fn train_and_export(run: Result<()>, trainer: &Trainer, export: Option<&Path>) -> Result<()> {
+    run?;
+    let done = trainer.state.epoch >= trainer.cfg.epochs;
     eprintln!(
-        "finished {} epochs in {:.0} s of training; checkpoint {}",
+        "{} {} of {} epochs in {:.0} s of training; checkpoint {}",
+        if done { "finished" } else { "stopped after" },
         trainer.state.epoch,
+        trainer.cfg.epochs,
         trainer.state.train_seconds,
         trainer.checkpoint_dir().display()
     );
-    if let Some(x) = &a.export {
+    if let Some(x) = export {
+        if !done {
+            eprintln!(
+                "not exporting to {}: the run is not finished (resume it with --resume {})",
+                x.display(),
+                trainer.out.display()
+            );
+            return Ok(());
+        }
         gousm_model::net::save(x, &trainer.varmap, &trainer.net_cfg)
             .with_context(|| format!("{}: cannot export weights", x.display()))?;
         eprintln!("weights exported to {}", x.display());
     }
     Ok(())
+}
+
+/// `gousm-train finetune`: GOAT from `--from` on the unlabelled pairs of `--data`, in the network
+/// of those weights.
+fn run_finetune(a: FinetuneArgs) -> Result<()> {
+    let common = Common {
+        config: None,
+        set: a.set.clone(),
+        data: Some(a.data.display().to_string()),
+        val: Some(a.val.clone()),
+        preset: None,
+        epochs: Some(a.epochs),
+        steps_per_epoch: Some(a.steps_per_epoch),
+        batch: None,
+        crop: Some(a.crop.clone()),
+        lr: Some(a.lr),
+        seed: None,
+        time_limit: a.time_limit,
+        no_progress: a.no_progress,
+    };
+    let mut cfg = load_config(&common)?;
+    let src = if a.from == "default" {
+        gousm_model::net::WeightsSource::Embedded
+    } else {
+        gousm_model::net::WeightsSource::File(PathBuf::from(&a.from))
+    };
+    let net = src
+        .saved_config()
+        .with_context(|| format!("--from {}", a.from))?
+        .with_context(|| {
+            format!(
+                "--from {}: no configuration beside the weights (W.json)",
+                a.from
+            )
+        })?;
+    cfg.net = Some(net);
+    cfg.init = Some(a.from.clone());
+    cfg.mask_mode = MaskMode::Goat;
+    cfg.supervised_epochs = 0;
+    let mut trainer = start_run(cfg, &a.out)?;
+    train_and_export(
+        trainer_run(&mut trainer, !a.no_progress),
+        &trainer,
+        a.export.as_deref(),
+    )
 }
 
 fn run_ablation(a: AblationArgs) -> Result<()> {
@@ -475,19 +614,34 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
         cfg.last_stage,
         cfg.goapp_neighbours
     );
-    print!(
-        "{}",
-        ablation::markdown(&[
-            ablation::Row {
-                name: "network",
-                report: v.plain,
-            },
-            ablation::Row {
-                name: "+ GOAPP",
-                report: v.goapp,
-            },
-        ])
-    );
+    let mut rows = vec![
+        ablation::Row {
+            name: "network".into(),
+            report: v.plain,
+        },
+        ablation::Row {
+            name: "+ GOAPP".into(),
+            report: v.goapp,
+        },
+    ];
+    if a.stages {
+        for stage in 0..=cfg.last_stage {
+            let s = gousm_model::train::validate(
+                &model,
+                stage,
+                &val,
+                cfg.data.val_max,
+                cfg.goapp_neighbours,
+                &dev,
+            )
+            .with_context(|| format!("validation of stage {stage} failed"))?;
+            rows.push(ablation::Row {
+                name: format!("stage {stage}"),
+                report: s.plain,
+            });
+        }
+    }
+    print!("{}", ablation::markdown(&rows));
     Ok(())
 }
 
@@ -496,6 +650,7 @@ fn main() -> std::process::ExitCode {
     let r = match cli.cmd {
         Some(Cmd::Ablation(a)) => run_ablation(a),
         Some(Cmd::Validate(a)) => run_validate(a),
+        Some(Cmd::Finetune(a)) => run_finetune(a),
         None => run_train(cli.train),
     };
     match r {

@@ -25,6 +25,12 @@
 //!   stage losses are summed with `stage_weights` (default all 1; the paper does not give them).
 //! * Option `mask_in_aggregation` (default off = the paper): also drop masked pixels from the
 //!   support of Eq 10, so occluded costs do not leak into the aggregated cost of kept neighbours.
+//! * Supervised term (combined mode, Sec 5.5, and the supervised pretraining of the default
+//!   recipe): L1 as in the paper, or the smooth L1 (Huber, threshold 1 px) of PSMNet / GwcNet
+//!   (`supervised_kind`), averaged over the pixels with ground truth, on every anytime stage.
+//!   [`UnsupervisedLoss::supervised_only`] computes it alone, without the photometric terms
+//!   (departure: the paper's combined mode always adds both; pretraining on exact synthetic
+//!   ground truth first is cheaper per step and converges much faster than the photometric loss).
 
 pub mod asw;
 
@@ -69,6 +75,36 @@ pub struct LossConfig {
     pub stage_weights: Vec<f32>,
     /// Weight of the supervised L1 term in the combined mode (used only where GT exists).
     pub supervised_weight: f32,
+    /// Form of the supervised term: `l1` (paper) or `smooth_l1` (Huber, 1 px).
+    pub supervised_kind: SupervisedKind,
+}
+
+/// Form of the supervised term.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SupervisedKind {
+    /// `|d - gt|` (paper Sec 5.5).
+    #[default]
+    L1,
+    /// `0.5 e^2` for `|e| < 1`, `|e| - 0.5` beyond (PSMNet, GwcNet).
+    SmoothL1,
+}
+
+impl SupervisedKind {
+    /// Per-pixel penalty of the error `e` (any shape).
+    pub fn penalty(self, e: &Tensor) -> candle_core::Result<Tensor> {
+        let a = e.abs()?;
+        match self {
+            Self::L1 => Ok(a),
+            Self::SmoothL1 => {
+                // 0.5 min(a,1)^2 + max(a-1, 0): equal to the Huber loss, differentiable everywhere
+                let m = a.minimum(1f32)?;
+                let quad = m.sqr()?.affine(0.5, 0.0)?;
+                let lin = (a - 1.0)?.relu()?;
+                quad + lin
+            }
+        }
+    }
 }
 
 impl Default for LossConfig {
@@ -83,6 +119,7 @@ impl Default for LossConfig {
             smooth_norm: SmoothNorm::Width,
             stage_weights: vec![1.0, 1.0, 1.0, 1.0],
             supervised_weight: 1.0,
+            supervised_kind: SupervisedKind::L1,
         }
     }
 }
@@ -363,6 +400,40 @@ impl UnsupervisedLoss {
         })
     }
 
+    /// The supervised term alone (pretraining): `supervised_weight` x the stage-weighted mean
+    /// penalty over the pixels with ground truth (`gt > 0`). `None` when no pixel has a value.
+    pub fn supervised_only(
+        &self,
+        stages: &[Tensor],
+        gt: &Tensor,
+    ) -> Result<Option<(Tensor, LossParts)>> {
+        let (_, _, h, w) = gt.dims4()?;
+        let valid = gt.gt(0f32)?.to_dtype(DType::F32)?;
+        let n = valid.sum_all()?.to_scalar::<f32>()?;
+        if n <= 0.0 || stages.is_empty() {
+            return Ok(None);
+        }
+        let mut sup = Tensor::zeros((), DType::F32, gt.device())?;
+        for (s, d) in stages.iter().enumerate() {
+            let lw = self.cfg.stage_weight(s) as f64;
+            if lw == 0.0 {
+                continue;
+            }
+            let d = stage_to_full(d, h, w)?;
+            let e = self.cfg.supervised_kind.penalty(&d.sub(gt)?)?;
+            let l = e.mul(&valid)?.sum_all()?;
+            sup = (sup + l.affine(lw / n as f64, 0.0)?)?;
+        }
+        let total = sup.affine(self.cfg.supervised_weight as f64, 0.0)?;
+        let parts = LossParts {
+            reconstruction: 0.0,
+            smoothness: 0.0,
+            supervised: sup.to_scalar::<f32>()?,
+            total: total.to_scalar::<f32>()?,
+        };
+        Ok(Some((total, parts)))
+    }
+
     /// Eq 9-13 summed over the anytime stages, plus (combined mode) the supervised L1 against
     /// `gt` `(B,1,H,W)` where `gt > 0` (0 = no value). Returns the scalar loss tensor and its parts.
     pub fn compute(
@@ -402,7 +473,12 @@ impl UnsupervisedLoss {
             let cs = smoothness_cost(&d, left, self.cfg.smooth_norm)?;
             smooth = (smooth + cs.mul(&pw.smooth)?.sum_all()?.affine(lw, 0.0)?)?;
             if let Some((g, valid, n)) = &gt_valid {
-                let l1 = d.sub(g)?.abs()?.mul(valid)?.sum_all()?;
+                let l1 = self
+                    .cfg
+                    .supervised_kind
+                    .penalty(&d.sub(g)?)?
+                    .mul(valid)?
+                    .sum_all()?;
                 sup = (sup + l1.affine(lw / *n as f64, 0.0)?)?;
             }
         }
@@ -447,6 +523,32 @@ pub fn plane_to_tensor(p: &Plane<f32>, dev: &Device) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn smooth_l1_is_the_huber_loss() {
+        let e = [-3.0f32, -1.0, -0.5, 0.0, 0.25, 1.0, 2.5];
+        let t = Tensor::new(&e[..], &Device::Cpu).unwrap();
+        let p = SupervisedKind::SmoothL1
+            .penalty(&t)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let l1 = SupervisedKind::L1
+            .penalty(&t)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for ((x, got), a) in e.iter().zip(p).zip(l1) {
+            let want = if x.abs() < 1.0 {
+                0.5 * x * x
+            } else {
+                x.abs() - 0.5
+            };
+            assert!((got - want).abs() < 1e-6, "{x}: {got} vs {want}");
+            assert_eq!(a, x.abs());
+        }
+    }
+
     use super::*;
     use crate::rng::Rng;
 

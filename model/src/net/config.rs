@@ -88,6 +88,22 @@ impl GousmConfig {
         }
     }
 
+    /// `edge` with wider matching features, for accuracy within 2.5x `edge`'s cost (2.97 GMAC at
+    /// 1248x384, `edge` 1.32): features 8 / 16 / 32 with 3 residual blocks and 32-channel conv4,
+    /// 8 correlation groups of 4 channels, one 16-channel 3-D layer, the 1/4 refinement 16 wide.
+    /// The full- and half-resolution stages stay as thin as `edge`'s (most pixels, least context).
+    pub fn wide() -> Self {
+        let mut c = Self::edge();
+        c.name = "wide".into();
+        c.feat_channels = [8, 16, 32];
+        c.res_blocks = 3;
+        c.feat_out = 32;
+        c.groups = 8;
+        c.agg_channels = vec![16];
+        c.refine[0].channels = 16;
+        c
+    }
+
     /// A very small configuration for tests.
     pub fn tiny() -> Self {
         Self {
@@ -122,6 +138,7 @@ impl GousmConfig {
         match name {
             "paper" => Some(Self::paper()),
             "edge" => Some(Self::edge()),
+            "wide" => Some(Self::wide()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }

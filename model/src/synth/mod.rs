@@ -91,6 +91,9 @@ pub struct SynthConfig {
     pub right_vignetting: f32,
     /// [`Drive`]: metres travelled per frame.
     pub drive_speed_m: f32,
+    /// Probability that an object's material is replaced by a natural-statistics texture
+    /// (dead leaves or multi-scale colour noise, same palette and scale); 0 = the classic world.
+    pub natural_textures: f32,
 }
 
 impl Default for SynthConfig {
@@ -111,6 +114,7 @@ impl Default for SynthConfig {
             right_noise: 1.5,
             right_vignetting: 0.15,
             drive_speed_m: 1.0,
+            natural_textures: 0.0,
         }
     }
 }
@@ -160,6 +164,12 @@ impl SynthConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(&format!("{name} (must be >= 0)"), v.to_string());
             }
+        }
+        if !(0.0..=1.0).contains(&self.natural_textures) {
+            return bad(
+                "natural_textures (probability, 0..=1)",
+                self.natural_textures.to_string(),
+            );
         }
         if !(self.right_gain.is_finite() && (0.0..0.9).contains(&self.right_gain)) {
             return bad("right_gain (0 <= g < 0.9)", self.right_gain.to_string());
@@ -225,6 +235,7 @@ pub fn scene_for_seed(cfg: &SynthConfig, seed: u64) -> Scene {
             placed += 1;
         }
     }
+    naturalise(&mut objects, cfg.natural_textures, &mut base.fork(0xAA7));
     let mut gr = base.fork(0x6A0);
     Scene {
         objects,
@@ -235,6 +246,24 @@ pub fn scene_for_seed(cfg: &SynthConfig, seed: u64) -> Scene {
         }),
         light,
         sky_seed,
+    }
+}
+
+/// Gives each object, with probability `p`, a natural-statistics pattern (dead leaves or colour
+/// noise) in place of its own, keeping its palette and scale. Uses its own random stream, so the
+/// scene's geometry is the same for every `p` (and `p = 0` is the classic world exactly).
+fn naturalise(objects: &mut [world::Object], p: f32, rng: &mut Rng) {
+    if p <= 0.0 {
+        return;
+    }
+    for o in objects {
+        if rng.bool(p) {
+            o.material.pattern = if rng.bool(0.5) {
+                texture::Pattern::DeadLeaves
+            } else {
+                texture::Pattern::ColourNoise
+            };
+        }
     }
 }
 
@@ -296,6 +325,12 @@ impl Drive {
                 self.cfg.camera_height_m,
                 Lane::KeepEgoClear,
                 &mut chunk,
+            );
+            // per chunk, so an object keeps its texture from frame to frame
+            naturalise(
+                &mut chunk,
+                self.cfg.natural_textures,
+                &mut base.fork(k as u64 ^ 0xAA70_0000_0000),
             );
             let off = Vec3::new(0.0, 0.0, (k as f64 * c - cz) as f32);
             objects.extend(chunk.drain(..).map(|o| Object {

@@ -104,6 +104,12 @@ pub enum Pattern {
     Gradient,
     /// Random-albedo cells (Voronoi-free blocks) of size `scale`: a new colour per cell.
     Cells,
+    /// Dead leaves: opaque discs of random colour at four scales (`scale` down to `scale / 8`,
+    /// finer ones on top), the occlusion model behind natural images' scale-invariant statistics.
+    DeadLeaves,
+    /// Multi-scale colour noise: luminance and per-channel fractal noise with a 1/f spectrum over
+    /// six octaves from `scale` down.
+    ColourNoise,
 }
 
 /// Surface material: albedo pattern and colours. Lighting is applied by the renderer.
@@ -138,6 +144,8 @@ impl Material {
     pub fn albedo(&self, p: Vec3, fp: f32) -> Vec3 {
         let s = self.scale;
         let t = match self.pattern {
+            Pattern::DeadLeaves => return self.dead_leaves(p, fp),
+            Pattern::ColourNoise => return self.colour_noise(p, fp),
             Pattern::Flat => 0.0,
             Pattern::Noise => fbm(p, s, 4, fp, self.seed),
             Pattern::Stripes => {
@@ -161,12 +169,69 @@ impl Material {
                 0.5 + w * (r - 0.5)
             }
         };
-        let mut c = self.c0.lerp(self.c1, t);
+        let c = self.c0.lerp(self.c1, t);
+        self.with_detail(c, p, fp)
+    }
+
+    fn with_detail(&self, c: Vec3, p: Vec3, fp: f32) -> Vec3 {
         if self.detail > 0.0 {
             let d = fbm(p, 0.25, 2, fp, self.seed ^ 0x5A5A_5A5A);
-            c *= 1.0 + self.detail * (2.0 * d - 1.0);
+            c * (1.0 + self.detail * (2.0 * d - 1.0))
+        } else {
+            c
         }
-        c
+    }
+
+    /// A colour near the material's palette from three hashes in [0, 1).
+    fn leaf_colour(&self, h: [f32; 3]) -> Vec3 {
+        let base = self.c0.lerp(self.c1, h[0]);
+        let tint = Vec3::new(0.6 + 0.8 * h[1], 0.6 + 0.8 * h[2], 0.6 + 0.8 * h[0] * h[1]);
+        (base * tint * (0.45 + 1.1 * h[2])).min(Vec3::ONE)
+    }
+
+    fn dead_leaves(&self, p: Vec3, fp: f32) -> Vec3 {
+        let mut c = self.c0.lerp(self.c1, 0.5);
+        // coarse to fine: every finer layer is painted over the coarser ones
+        for level in 0..4u32 {
+            let lambda = self.scale / (1 << level) as f32;
+            let w = band_weight(lambda, fp);
+            if w <= 0.0 {
+                break;
+            }
+            let q = p * (1.0 / lambda);
+            let (ix, iy, iz) = (ifloor(q.x), ifloor(q.y), ifloor(q.z));
+            let seed = self.seed.wrapping_add(level.wrapping_mul(0x9E37));
+            let h = |k: u32| hash3(ix, iy, iz, seed.wrapping_add(k * 0x51ED));
+            if h(0) < 0.35 {
+                continue; // an empty cell: the coarser layer shows through
+            }
+            // disc centre inside the cell, radius within it (no straight cuts at cell borders)
+            let centre = Vec3::new(0.2 + 0.6 * h(1), 0.2 + 0.6 * h(2), 0.2 + 0.6 * h(3));
+            let r_max = centre.min(Vec3::ONE - centre).min_element();
+            let radius = r_max * (0.6 + 0.4 * h(4));
+            let local = q - Vec3::new(ix as f32, iy as f32, iz as f32);
+            let dist = (local - centre).length() - radius;
+            let cover = (0.5 - dist * lambda / fp.max(1e-6)).clamp(0.0, 1.0) * w;
+            if cover > 0.0 {
+                c = c.lerp(self.leaf_colour([h(5), h(6), h(7)]), cover);
+            }
+        }
+        self.with_detail(c, p, fp)
+    }
+
+    fn colour_noise(&self, p: Vec3, fp: f32) -> Vec3 {
+        let lum = fbm(p, self.scale, 6, fp, self.seed);
+        let ch = |k: u32| {
+            fbm(
+                p,
+                self.scale,
+                6,
+                fp,
+                self.seed ^ (0x3C6E_F372u32.wrapping_mul(k)),
+            )
+        };
+        let tint = Vec3::new(ch(1), ch(2), ch(3));
+        (self.c0.lerp(self.c1, lum) * (Vec3::splat(0.55) + 0.9 * tint)).min(Vec3::ONE)
     }
 }
 
@@ -235,6 +300,45 @@ mod tests {
             assert_eq!(a, fbm(p, 1.0, 5, 0.01, 3));
             let v = value_noise(p, 9);
             assert!((0.0..=1.0).contains(&v));
+        }
+    }
+
+    #[test]
+    fn natural_patterns_are_bounded_deterministic_and_varied() {
+        for pattern in [Pattern::DeadLeaves, Pattern::ColourNoise] {
+            let m = Material {
+                pattern,
+                c0: Vec3::new(0.8, 0.3, 0.2),
+                c1: Vec3::new(0.1, 0.4, 0.9),
+                scale: 1.0,
+                dir: Vec3::X,
+                detail: 0.2,
+                seed: 4,
+            };
+            let mut seen = Vec::new();
+            for i in 0..400 {
+                let p = Vec3::new(i as f32 * 0.173, (i % 7) as f32 * 0.31, i as f32 * 0.05);
+                let a = m.albedo(p, 0.001);
+                assert!(
+                    a.min_element() >= 0.0 && a.max_element() <= 1.2,
+                    "{pattern:?} {a}"
+                );
+                assert_eq!(a, m.albedo(p, 0.001));
+                seen.push(a);
+            }
+            let spread = seen
+                .iter()
+                .map(|c| (*c - seen[0]).abs().max_element())
+                .fold(0.0f32, f32::max);
+            assert!(spread > 0.2, "{pattern:?} is nearly constant ({spread})");
+            // a footprint far above the coarsest scale leaves no structure
+            let flat: Vec<Vec3> = (0..20)
+                .map(|i| m.albedo(Vec3::new(i as f32 * 0.37, 0.0, 0.0), 100.0))
+                .collect();
+            assert!(
+                flat.iter()
+                    .all(|c| (*c - flat[0]).abs().max_element() < 1e-5)
+            );
         }
     }
 

@@ -16,7 +16,7 @@ use crate::train::{Event, TrainConfig, Trainer};
 
 /// One row of the table.
 pub struct Row {
-    pub name: &'static str,
+    pub name: String,
     pub report: Report,
 }
 
@@ -81,11 +81,11 @@ pub fn run(cfg: &TrainConfig, out: &Path, on: &mut dyn FnMut(&str, Event)) -> Re
             _ => ("Baseline+GOAT", "GOAT+GOAPP (GOUSM)"),
         };
         rows.push(Row {
-            name: plain_name,
+            name: plain_name.into(),
             report: v.plain,
         });
         rows.push(Row {
-            name: post_name,
+            name: post_name.into(),
             report: v.goapp,
         });
     }

@@ -38,7 +38,7 @@ pub struct Sample {
 }
 
 /// Where samples come from.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub enum Source {
     /// `count` scenes of the synthetic world, scene `i` rendered from seed `seed + i`.
     Synthetic {
@@ -48,12 +48,21 @@ pub enum Source {
         /// Vary focal length (x0.75..1.3) and baseline (x0.6..1.2) per scene, so the network does
         /// not learn one rig's disparity distribution.
         vary_camera: bool,
+        /// Image sizes: scene `i` is rendered at `rigs[i % n]`, focal length scaled with the
+        /// width (empty = `cfg`'s size).
+        rigs: Vec<(usize, usize)>,
     },
     /// Pairs on disk.
     Files(Vec<StereoPairPaths>),
+    /// Several datasets one after the other; `index[i]` = (part, sample of that part).
+    Concat {
+        parts: Vec<Dataset>,
+        index: Vec<(usize, usize)>,
+    },
 }
 
 /// A list of samples with an optional in-memory cache of decoded/rendered samples.
+#[derive(Debug)]
 pub struct Dataset {
     pub name: String,
     source: Source,
@@ -63,24 +72,77 @@ pub struct Dataset {
 
 impl Dataset {
     pub fn synthetic(cfg: SynthConfig, seed: u64, count: usize, vary_camera: bool) -> Result<Self> {
+        Self::synthetic_rigs(cfg, &[], seed, count, vary_camera)
+    }
+
+    /// [`Dataset::synthetic`] with scene `i` rendered at `rigs[i % rigs.len()]` (`[w, h]`) and the
+    /// focal length scaled by `w / cfg.width` (the same field of view); empty `rigs` = `cfg`'s size.
+    pub fn synthetic_rigs(
+        cfg: SynthConfig,
+        rigs: &[[usize; 2]],
+        seed: u64,
+        count: usize,
+        vary_camera: bool,
+    ) -> Result<Self> {
         cfg.validate()?;
+        for &[w, h] in rigs {
+            let c = rig(&cfg, (w, h));
+            c.validate().map_err(|e| {
+                ModelError::Invalid(format!("data.synth_rigs entry [{w}, {h}]: {e}"))
+            })?;
+        }
         if count == 0 {
             return Err(ModelError::Invalid(
                 "synthetic dataset with 0 scenes".into(),
             ));
         }
+        let sizes = if rigs.is_empty() {
+            format!("{}x{}", cfg.width, cfg.height)
+        } else {
+            rigs.iter()
+                .map(|[w, h]| format!("{w}x{h}"))
+                .collect::<Vec<_>>()
+                .join(" + ")
+        };
         Ok(Self::with_source(
-            format!(
-                "synthetic {count} scenes {}x{} seed {seed}",
-                cfg.width, cfg.height
-            ),
+            format!("synthetic {count} scenes {sizes} seed {seed}"),
             Source::Synthetic {
                 cfg,
                 seed,
                 count,
                 vary_camera,
+                rigs: rigs.iter().map(|&[w, h]| (w, h)).collect(),
             },
         ))
+    }
+
+    /// The datasets `parts` one after the other, each sample of part `k` repeated `parts[k].1`
+    /// times per pass (each repetition is its own index, so it gets its own augmentation and GOAT
+    /// mask). Samples are cached by their part.
+    pub fn concat(parts: Vec<(Dataset, usize)>) -> Self {
+        let mut index = Vec::new();
+        let mut names = Vec::new();
+        let mut datasets = Vec::new();
+        for (k, (d, repeat)) in parts.into_iter().enumerate() {
+            for _ in 0..repeat.max(1) {
+                index.extend((0..d.len()).map(|i| (k, i)));
+            }
+            names.push(if repeat > 1 {
+                format!("{} x{repeat}", d.name)
+            } else {
+                d.name.clone()
+            });
+            datasets.push(d);
+        }
+        let mut d = Self::with_source(
+            names.join(" + "),
+            Source::Concat {
+                parts: datasets,
+                index,
+            },
+        );
+        d.cache_enabled = false;
+        d
     }
 
     /// Any layout [`io::datasets::detect`] understands. Empty folders are an error naming the folder.
@@ -103,6 +165,7 @@ impl Dataset {
         let n = match &source {
             Source::Synthetic { count, .. } => *count,
             Source::Files(p) => p.len(),
+            Source::Concat { index, .. } => index.len(),
         };
         Self {
             name,
@@ -114,7 +177,11 @@ impl Dataset {
 
     /// Keep decoded samples in memory (default on; turn off for large folders).
     pub fn set_cache(&mut self, on: bool) {
-        self.cache_enabled = on;
+        match &mut self.source {
+            // the parts cache their own samples (a repeated sample is stored once)
+            Source::Concat { parts, .. } => parts.iter_mut().for_each(|p| p.set_cache(on)),
+            _ => self.cache_enabled = on,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -129,6 +196,19 @@ impl Dataset {
         match &self.source {
             Source::Synthetic { .. } => true,
             Source::Files(p) => p.iter().any(|p| p.gt.is_some()),
+            Source::Concat { parts, .. } => parts.iter().any(Dataset::has_gt),
+        }
+    }
+
+    /// Whether sample `i` comes with ground truth (known without loading it).
+    pub fn may_have_gt(&self, i: usize) -> bool {
+        match &self.source {
+            Source::Synthetic { .. } => true,
+            Source::Files(p) => p[i].gt.is_some() || p[i].gt_noc.is_some(),
+            Source::Concat { parts, index } => {
+                let (k, j) = index[i];
+                parts[k].may_have_gt(j)
+            }
         }
     }
 
@@ -155,9 +235,16 @@ impl Dataset {
                 cfg,
                 seed,
                 vary_camera,
+                rigs,
                 ..
             } => {
                 let scene_seed = seed.wrapping_add(i as u64);
+                let base = if rigs.is_empty() {
+                    cfg.clone()
+                } else {
+                    rig(cfg, rigs[i % rigs.len()])
+                };
+                let cfg = &base;
                 let mut c = cfg.clone();
                 if *vary_camera {
                     let mut r = Rng::new(scene_seed).fork(0xCA3E4A);
@@ -177,8 +264,21 @@ impl Dataset {
                 })
             }
             Source::Files(pairs) => load_pair(&pairs[i]),
+            Source::Concat { parts, index } => {
+                let (k, j) = index[i];
+                parts[k].get(j)
+            }
         }
     }
+}
+
+/// `cfg` at image size `(w, h)` with the same field of view (focal length scaled with the width).
+fn rig(cfg: &SynthConfig, (w, h): (usize, usize)) -> SynthConfig {
+    let mut c = cfg.clone();
+    c.focal_px = cfg.focal_px * w as f32 / cfg.width as f32;
+    c.width = w;
+    c.height = h;
+    c
 }
 
 fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
@@ -274,6 +374,9 @@ pub struct AugmentConfig {
     pub contrast: f32,
     /// Per-channel gain range [1-g, 1+g].
     pub color: f32,
+    /// Probability of turning both views grey (luma in all three channels): many vehicle and
+    /// robot stereo cameras are monochrome.
+    pub grey: f32,
 }
 
 impl Default for AugmentConfig {
@@ -285,6 +388,7 @@ impl Default for AugmentConfig {
             brightness: 0.1,
             contrast: 0.2,
             color: 0.1,
+            grey: 0.0,
         }
     }
 }
@@ -323,6 +427,15 @@ pub fn crop_plane<T: Copy>(p: &Plane<T>, (x0, y0, w, h): (usize, usize, usize, u
         width: w,
         height: h,
         data,
+    }
+}
+
+/// Rec. 601 luma into all three channels.
+fn to_grey(img: &mut RgbImage) {
+    for p in img.pixels_mut() {
+        let [r, g, b] = p.0.map(u32::from);
+        let y = ((299 * r + 587 * g + 114 * b + 500) / 1000) as u8;
+        p.0 = [y, y, y];
     }
 }
 
@@ -381,6 +494,11 @@ pub fn prepare(
         }
         jitter(&mut left, &lut);
         jitter(&mut right, &lut);
+    }
+    // drawn only when enabled, so recipes without it keep their random sequence
+    if aug.grey > 0.0 && rng.bool(aug.grey) {
+        to_grey(&mut left);
+        to_grey(&mut right);
     }
     Prepared {
         left,
@@ -476,6 +594,72 @@ mod tests {
         );
         assert_eq!(p.left, p.right);
         assert_ne!(p.left, s.left);
+    }
+
+    #[test]
+    fn grey_turns_both_views_into_the_same_luma() {
+        let s = pair(12, 5);
+        let aug = AugmentConfig {
+            flip: 0.0,
+            photometric: false,
+            grey: 1.0,
+            ..Default::default()
+        };
+        let p = prepare(&s, None, &aug, &mut Rng::new(2));
+        for (a, b) in [(&p.left, &s.left), (&p.right, &s.right)] {
+            for (q, o) in a.pixels().zip(b.pixels()) {
+                let [r, g, bl] = o.0.map(f64::from);
+                let y = 0.299 * r + 0.587 * g + 0.114 * bl;
+                assert!(q.0[0] == q.0[1] && q.0[1] == q.0[2]);
+                assert!((q.0[0] as f64 - y).abs() <= 0.5 + 1e-9, "{q:?} vs {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn concat_repeats_parts_and_reports_gt_per_sample() {
+        let synth = SynthConfig {
+            width: 32,
+            height: 16,
+            clutter: 1,
+            ..Default::default()
+        };
+        let a = Dataset::synthetic(synth.clone(), 5, 2, false).unwrap();
+        let d = std::env::temp_dir().join(format!("gousm-concat-{}", std::process::id()));
+        for side in ["left", "right"] {
+            std::fs::create_dir_all(d.join(side)).unwrap();
+            RgbImage::new(32, 16)
+                .save(d.join(side).join("a.png"))
+                .unwrap();
+        }
+        let b = Dataset::folder(&d).unwrap();
+        let c = Dataset::concat(vec![(a, 1), (b, 3)]);
+        assert_eq!(c.len(), 5);
+        let gt: Vec<bool> = (0..5).map(|i| c.may_have_gt(i)).collect();
+        assert_eq!(gt, [true, true, false, false, false]);
+        let direct = synth::render_pair(&synth, 6);
+        assert_eq!(c.get(1).unwrap().left, direct.left);
+        assert!(c.get(4).unwrap().gt.is_none());
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn rigs_render_each_size_with_the_same_field_of_view() {
+        let cfg = SynthConfig {
+            width: 64,
+            height: 24,
+            clutter: 2,
+            ..Default::default()
+        };
+        let d = Dataset::synthetic_rigs(cfg.clone(), &[[64, 24], [128, 48]], 9, 4, false).unwrap();
+        for i in 0..4 {
+            let s = d.get(i).unwrap();
+            let (w, h) = if i % 2 == 0 { (64, 24) } else { (128, 48) };
+            assert_eq!(s.left.dimensions(), (w, h));
+            let (f, _) = s.calib.unwrap();
+            assert!((f - cfg.focal_px * w as f32 / 64.0).abs() < 1e-3, "{f}");
+        }
+        assert!(Dataset::synthetic_rigs(cfg, &[[0, 24]], 9, 4, false).is_err());
     }
 
     #[test]

@@ -15,9 +15,18 @@
 //!   (an `Invalid` error naming the epoch, step and sample) without overwriting the last good
 //!   checkpoint.
 //!
-//! Departures: the paper trains 20 epochs on 30k KITTI raw pairs at batch 1; the default recipe
-//! here is sized to the 2-core machine (see the README); epoch 1 of the per-iteration mode also
-//! trains on all pixels (warm-up, as GOAT).
+//! Schedule: `supervised_epochs` epochs of supervised pretraining on the samples with ground truth
+//! (synthetic scenes: exact disparity), then GOAT epochs (Alg 1) with the unsupervised loss, plus
+//! the supervised term where ground truth exists when `supervised` is set (the combined mode of
+//! Sec 5.5). The GOAT masks of the first GOAT epoch come from the pretrained model. `init` starts
+//! from existing weights instead of a random network (fine-tuning, self-adaptation).
+//!
+//! Departures: the paper trains 20 epochs on 30k KITTI raw pairs at batch 1, unsupervised from
+//! scratch; the default recipe here is sized to the 2-core machine (see `model/weights/README.md`)
+//! and pretrains on synthetic ground truth first (the paper's own combined mode, Sec 5.5 / Table 8,
+//! shows ground truth helps where it exists; from scratch the photometric loss alone was far from
+//! converged after 6,000 steps); epoch 1 of the per-iteration mode also trains on all pixels
+//! (warm-up, as GOAT).
 
 pub mod ablation;
 pub mod data;
@@ -66,6 +75,16 @@ pub struct DataConfig {
     pub val_max: usize,
     /// Keep decoded samples in memory.
     pub cache: bool,
+    /// Synthetic scenes at several image sizes: scene `i` is rendered at `synth_rigs[i % n]`
+    /// (`[width, height]`), the focal length scaled with the width, so the disparities of every
+    /// rig the runtime serves are seen. Empty = `synth` alone.
+    pub synth_rigs: Vec<[usize; 2]>,
+    /// Folders of further training pairs (usually real, unlabelled: GOAT trains on them with the
+    /// unsupervised loss; supervised pretraining skips samples without ground truth).
+    pub extra_train: Vec<String>,
+    /// How often each `extra_train` sample appears per pass (a dozen real pairs among a thousand
+    /// synthetic scenes would otherwise be seen once an epoch).
+    pub extra_repeat: usize,
 }
 
 impl Default for DataConfig {
@@ -80,6 +99,9 @@ impl Default for DataConfig {
             synth_vary_camera: true,
             val_max: 0,
             cache: true,
+            synth_rigs: Vec::new(),
+            extra_train: Vec::new(),
+            extra_repeat: 1,
         }
     }
 }
@@ -103,6 +125,12 @@ pub struct TrainConfig {
     pub mask_mode: MaskMode,
     /// Combined mode (Sec 5.5): add the supervised L1 where GT exists.
     pub supervised: bool,
+    /// Epochs of supervised pretraining (no photometric loss, no flips, only samples with GT)
+    /// before the GOAT epochs; counted in `epochs`.
+    pub supervised_epochs: usize,
+    /// Start from these weights (safetensors with their JSON beside, or `"default"` for the
+    /// embedded default weights) instead of a random network.
+    pub init: Option<String>,
     /// Write a checkpoint every this many steps as well as after every epoch (0 = per epoch).
     pub checkpoint_every: usize,
     /// GOAPP neighbours for the "+GOAPP" validation figures.
@@ -128,6 +156,8 @@ impl Default for TrainConfig {
             last_stage: 3,
             mask_mode: MaskMode::Goat,
             supervised: false,
+            supervised_epochs: 0,
+            init: None,
             checkpoint_every: 0,
             goapp_neighbours: 10,
             time_limit_s: 0,
@@ -145,7 +175,7 @@ impl TrainConfig {
             Some(n) => Ok(n.clone()),
             None => GousmConfig::preset(&self.preset).ok_or_else(|| {
                 ModelError::Invalid(format!(
-                    "preset = \"{}\" is not one of edge, paper, tiny",
+                    "preset = \"{}\" is not one of edge, wide, paper, tiny",
                     self.preset
                 ))
             }),
@@ -159,6 +189,12 @@ impl TrainConfig {
         }
         if self.batch == 0 {
             return bad("batch = 0".into());
+        }
+        if self.supervised_epochs > self.epochs {
+            return bad(format!(
+                "supervised_epochs = {} exceeds epochs = {}",
+                self.supervised_epochs, self.epochs
+            ));
         }
         if self.last_stage > 3 {
             return bad(format!("last_stage = {} (0..=3)", self.last_stage));
@@ -182,6 +218,17 @@ impl TrainConfig {
 
     fn crop(&self) -> Option<(usize, usize)> {
         (self.crop[0] > 0).then_some((self.crop[0], self.crop[1]))
+    }
+
+    /// Whether epoch `epoch` (1-based) is a supervised pretraining epoch.
+    pub fn is_pretraining(&self, epoch: usize) -> bool {
+        epoch <= self.supervised_epochs
+    }
+
+    /// Whether epoch `epoch` trains on stored GOAT masks (Alg 1: from the second epoch on, and
+    /// never during pretraining, which has no photometric loss to mask).
+    fn uses_goat_masks(&self, epoch: usize) -> bool {
+        self.mask_mode == MaskMode::Goat && epoch >= 2 && !self.is_pretraining(epoch)
     }
 }
 
@@ -272,24 +319,35 @@ pub struct Trainer {
 /// Builds the datasets named by the config.
 pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
     let d = &cfg.data;
-    let mut train = if d.train == "synthetic" {
-        Dataset::synthetic(
+    let synthetic = |seed: u64, count: usize| {
+        Dataset::synthetic_rigs(
             d.synth.clone(),
-            cfg.seed.wrapping_mul(7919),
-            d.synth_train,
+            &d.synth_rigs,
+            seed,
+            count,
             d.synth_vary_camera,
-        )?
+        )
+    };
+    let main = if d.train == "synthetic" {
+        synthetic(cfg.seed.wrapping_mul(7919), d.synth_train)?
     } else {
         Dataset::folder(Path::new(&d.train))?
+    };
+    let mut train = if d.extra_train.is_empty() {
+        main
+    } else {
+        let mut parts = vec![(main, 1)];
+        for f in &d.extra_train {
+            parts.push((Dataset::folder(Path::new(f))?, d.extra_repeat.max(1)));
+        }
+        Dataset::concat(parts)
     };
     train.set_cache(d.cache);
     let val = match d.val.as_str() {
         "" => None,
-        "synthetic" => Some(Dataset::synthetic(
-            d.synth.clone(),
+        "synthetic" => Some(synthetic(
             cfg.seed.wrapping_mul(7919).wrapping_add(d.synth_val_seed),
             d.synth_val,
-            d.synth_vary_camera,
         )?),
         p => Some(Dataset::folder(Path::new(p))?),
     };
@@ -327,7 +385,10 @@ impl Trainer {
         let (train, val) = datasets(&cfg)?;
         let net_cfg = cfg.net_config()?;
         let device = Device::Cpu;
-        let (net, varmap) = net::build(&net_cfg, cfg.seed, &device)?;
+        let (net, varmap) = match &cfg.init {
+            None => net::build(&net_cfg, cfg.seed, &device)?,
+            Some(w) => load_init(w, &net_cfg, &device)?,
+        };
         let opt = Optimizer::new(cfg.optim.clone(), &varmap)?;
         let loss = UnsupervisedLoss::new(cfg.loss.clone())?;
         let state = TrainState {
@@ -354,7 +415,9 @@ impl Trainer {
         })
     }
 
-    /// Continues the run whose checkpoint is in (or under) `path`. `epochs` may raise the total.
+    /// Continues the run whose checkpoint is in (or under) `path`, writing into `out` or, without
+    /// one, back into that run's folder (the parent of its `checkpoint/`). `epochs` may raise the
+    /// total.
     pub fn resume(path: &Path, out: Option<&Path>, epochs: Option<usize>) -> Result<Self> {
         let ck = find_checkpoint(path)?;
         let sp = ck.join("state.json");
@@ -368,7 +431,11 @@ impl Trainer {
             .map(Path::to_path_buf)
             .or_else(|| ck.parent().map(Path::to_path_buf))
             .unwrap_or_else(|| PathBuf::from("."));
-        let mut t = Self::new(state.config.clone(), &run_dir)?;
+        // the checkpoint's weights replace the initial ones: do not load `init` again
+        let mut cfg = state.config.clone();
+        cfg.init = None;
+        let mut t = Self::new(cfg, &run_dir)?;
+        t.cfg.init = state.config.init.clone();
         let wp = ck.join("weights.safetensors");
         let (net, varmap) = net::load_weights(&wp, &t.net_cfg, &t.device)?;
         t.net = net;
@@ -431,20 +498,34 @@ impl Trainer {
         }
     }
 
-    /// Sample order of epoch `e` (1-based): a seeded permutation, repeated as needed.
-    fn order(&self, epoch: usize, n_needed: usize) -> Vec<usize> {
+    /// Sample order of epoch `e` (1-based): a seeded permutation, repeated as needed; during
+    /// pretraining only of the samples with ground truth.
+    fn order(&self, epoch: usize, n_needed: usize) -> Result<Vec<usize>> {
         let mut rng = Rng::new(self.cfg.seed).fork(0x0E90C + epoch as u64);
-        let n = self.train.len();
+        let pool: Vec<usize> = if self.cfg.is_pretraining(epoch) {
+            (0..self.train.len())
+                .filter(|&i| self.train.may_have_gt(i))
+                .collect()
+        } else {
+            (0..self.train.len()).collect()
+        };
+        if pool.is_empty() {
+            return Err(ModelError::Invalid(format!(
+                "supervised pretraining (epoch {epoch}): {} has no sample with ground truth",
+                self.train.name
+            )));
+        }
+        let n = pool.len();
         let mut out = Vec::with_capacity(n_needed);
         while out.len() < n_needed {
-            let mut p: Vec<usize> = (0..n).collect();
+            let mut p = pool.clone();
             for i in (1..n).rev() {
                 p.swap(i, rng.below(i + 1));
             }
             out.extend(p);
         }
         out.truncate(n_needed);
-        out
+        Ok(out)
     }
 
     /// Full-size prediction of the last trained stage for a pair, as a disparity map.
@@ -454,10 +535,20 @@ impl Trainer {
 
     /// Alg 1, line 4: recompute the occlusion masks of all training samples.
     pub fn update_masks(&mut self, epoch: usize) -> Result<(usize, f64)> {
+        let all: Vec<usize> = (0..self.train.len()).collect();
+        self.update_masks_of(epoch, &all)
+    }
+
+    /// Alg 1, line 4, for the samples `samples` that the epoch trains on (the others would be
+    /// computed and never read when an epoch is shorter than the training set).
+    pub fn update_masks_of(&mut self, epoch: usize, samples: &[usize]) -> Result<(usize, f64)> {
         let t0 = Instant::now();
         self.masks.clear();
         let params = OcclusionParams::default();
-        for i in 0..self.train.len() {
+        let mut todo = samples.to_vec();
+        todo.sort_unstable();
+        todo.dedup();
+        for i in todo {
             let s = self.train.get(i)?;
             let flips: &[bool] = if self.cfg.augment.flip > 0.0 {
                 &[false, true]
@@ -487,10 +578,20 @@ impl Trainer {
         let mut rights = Vec::new();
         let mut gts = Vec::new();
         let mut masks = Vec::new();
-        let use_stored = self.cfg.mask_mode == MaskMode::Goat && epoch >= 2;
+        let use_stored = self.cfg.uses_goat_masks(epoch);
+        let pretraining = self.cfg.is_pretraining(epoch);
+        // a flipped sample has no ground truth (see `data`): pretraining never flips
+        let augment = if pretraining {
+            AugmentConfig {
+                flip: 0.0,
+                ..self.cfg.augment.clone()
+            }
+        } else {
+            self.cfg.augment.clone()
+        };
         for &i in idx {
             let s = self.train.get(i)?;
-            let p = data::prepare(&s, self.cfg.crop(), &self.cfg.augment, &mut rng);
+            let p = data::prepare(&s, self.cfg.crop(), &augment, &mut rng);
             if use_stored {
                 let m = self.masks.get(i, p.flipped).ok_or_else(|| {
                     ModelError::Invalid(format!(
@@ -538,10 +639,31 @@ impl Trainer {
         } else {
             None
         };
-        let masks_opt = (!masks.is_empty()).then_some(masks.as_slice());
-        let (total, parts) = self
-            .loss
-            .compute(&left, &right, &stages, masks_opt, gt.as_ref())?;
+        let (total, parts) = if pretraining {
+            let g = match &gt {
+                Some(g) => g.clone(),
+                None => Tensor::cat(
+                    &gts.iter()
+                        .map(|g| match g {
+                            Some(g) => crate::loss::plane_to_tensor(g, &self.device),
+                            None => Err(ModelError::Invalid(format!(
+                                "supervised pretraining: sample of {idx:?} has no ground truth"
+                            ))),
+                        })
+                        .collect::<Result<Vec<_>>>()?,
+                    0,
+                )?,
+            };
+            match self.loss.supervised_only(&stages, &g)? {
+                Some(r) => r,
+                // no pixel with a value (all sky): nothing to learn from this step
+                None => return Ok(LossParts::default()),
+            }
+        } else {
+            let masks_opt = (!masks.is_empty()).then_some(masks.as_slice());
+            self.loss
+                .compute(&left, &right, &stages, masks_opt, gt.as_ref())?
+        };
         if !parts.total.is_finite() {
             return Err(ModelError::Invalid(format!(
                 "non-finite loss {} at epoch {epoch} step {step} (samples {idx:?})",
@@ -578,8 +700,9 @@ impl Trainer {
         while self.state.epoch < self.cfg.epochs {
             let epoch = self.state.epoch + 1;
             let t_epoch = Instant::now();
-            if self.cfg.mask_mode == MaskMode::Goat && epoch >= 2 && self.masks.epoch != epoch {
-                let (n, secs) = self.update_masks(epoch)?;
+            let order = self.order(epoch, steps * self.cfg.batch)?;
+            if self.cfg.uses_goat_masks(epoch) && self.masks.epoch != epoch {
+                let (n, secs) = self.update_masks_of(epoch, &order)?;
                 on(Event::MasksUpdated {
                     epoch,
                     samples: n,
@@ -587,7 +710,6 @@ impl Trainer {
                     seconds: secs,
                 });
             }
-            let order = self.order(epoch, steps * self.cfg.batch);
             let start = self.state.step_in_epoch;
             on(Event::EpochStart {
                 epoch,
@@ -637,7 +759,7 @@ impl Trainer {
                 epoch,
                 steps: steps - start,
                 mean_loss: loss_sum / n as f64,
-                masked_fraction: if self.cfg.mask_mode == MaskMode::Goat && epoch >= 2 {
+                masked_fraction: if self.cfg.uses_goat_masks(epoch) {
                     self.masks.masked_fraction()
                 } else {
                     0.0
@@ -658,6 +780,27 @@ impl Trainer {
         }
         Ok(())
     }
+}
+
+/// Initial weights for `init`: `"default"` (the embedded default weights) or a safetensors file;
+/// either must describe `cfg`.
+fn load_init(w: &str, cfg: &GousmConfig, dev: &Device) -> Result<(Gousm, VarMap)> {
+    let src = if w == "default" {
+        net::WeightsSource::Embedded
+    } else {
+        net::WeightsSource::File(PathBuf::from(w))
+    };
+    if let Some(c) = src.saved_config()?
+        && c != *cfg
+    {
+        return Err(ModelError::Invalid(format!(
+            "init = \"{w}\": {} holds the {} network, the run's network is {} (set preset or net to match)",
+            src.describe(),
+            c.name,
+            cfg.name
+        )));
+    }
+    src.load(cfg, dev)
 }
 
 /// Full-size prediction of stage `last_stage` (inference mode).
