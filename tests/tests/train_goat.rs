@@ -284,3 +284,40 @@ fn init_starts_from_the_given_weights_and_refuses_another_network() {
     assert!(e.contains("tiny") && e.contains("edge"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_resumed_run_can_change_its_schedule_but_not_its_data() {
+    // one pretraining epoch, then resumed to 3 epochs with pretraining lengthened to 2: epoch 2
+    // is supervised only, epoch 3 a GOAT epoch, and the new schedule is what the next checkpoint
+    // records.
+    let dir = tmp("reconfigure");
+    let mut c = tiny_cfg();
+    c.epochs = 1;
+    c.supervised_epochs = 1;
+    c.supervised = true;
+    let mut a = Trainer::new(c, &dir).unwrap();
+    a.run(&mut |_| {}).unwrap();
+    let mut b = Trainer::resume(&dir, None, Some(3)).unwrap();
+    let mut longer = b.cfg.clone();
+    longer.supervised_epochs = 2;
+    b.reconfigure(longer).unwrap();
+    let mut epoch = 0;
+    let mut rec = Vec::new();
+    b.run(&mut |e| match e {
+        Event::EpochStart { epoch: e, .. } => epoch = e,
+        Event::Step { parts, .. } => rec.push((epoch, parts.reconstruction)),
+        _ => {}
+    })
+    .unwrap();
+    assert_eq!(rec.len(), 6);
+    for (e, r) in &rec {
+        assert_eq!(*r == 0.0, *e == 2, "epoch {e}: reconstruction {r}");
+    }
+    let mut again = Trainer::resume(&dir, None, None).unwrap();
+    assert_eq!(again.cfg.supervised_epochs, 2);
+    let mut other_data = again.cfg.clone();
+    other_data.data.synth_train = 5;
+    let e = again.reconfigure(other_data).err().unwrap().to_string();
+    assert!(e.contains("data"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

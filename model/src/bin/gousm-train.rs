@@ -195,6 +195,22 @@ fn set_path(table: &mut toml::Table, key: &str, value: &str) -> Result<()> {
     Ok(())
 }
 
+/// `cfg` with `--set KEY=VALUE` overrides applied (for a resumed run).
+fn override_config(cfg: &TrainConfig, set: &[String]) -> Result<TrainConfig> {
+    let mut table: toml::Table =
+        toml::from_str(&toml::to_string(cfg).context("config not printable")?)
+            .context("config not readable")?;
+    for kv in set {
+        let Some((k, v)) = kv.split_once('=') else {
+            bail!("--set {kv}: expected KEY=VALUE");
+        };
+        set_path(&mut table, k.trim(), v.trim())?;
+    }
+    toml::Value::Table(table)
+        .try_into()
+        .context("--set values: not a training config")
+}
+
 fn load_config(c: &Common) -> Result<TrainConfig> {
     let mut table = match &c.config {
         Some(p) => {
@@ -384,6 +400,11 @@ fn run_train(a: TrainArgs) -> Result<()> {
         if let Some(limit) = a.common.time_limit {
             // A run stopped by its time limit continues only with a new one (0 = none).
             t.cfg.time_limit_s = limit;
+        }
+        if !a.common.set.is_empty() {
+            let cfg = override_config(&t.cfg, &a.common.set)?;
+            t.reconfigure(cfg)
+                .with_context(|| format!("--resume {} with --set", r.display()))?;
         }
         eprintln!(
             "resumed {} at epoch {} step {} ({} epochs in total)",

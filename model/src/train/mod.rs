@@ -450,6 +450,35 @@ impl Trainer {
         Ok(t)
     }
 
+    /// Changes the recipe of a resumed run (the schedule, the loss, the optimiser's learning rate,
+    /// the time limit...). The network, the data and the seed cannot change: the checkpoint's
+    /// weights, its GOAT masks and its sample order depend on them.
+    pub fn reconfigure(&mut self, cfg: TrainConfig) -> Result<()> {
+        cfg.validate()?;
+        let fixed = |c: &TrainConfig| {
+            (
+                c.net_config().ok(),
+                c.data.clone(),
+                c.seed,
+                c.batch,
+                c.steps_per_epoch,
+                c.optim.kind,
+            )
+        };
+        if fixed(&cfg) != fixed(&self.cfg) {
+            return Err(ModelError::Invalid(
+                "a resumed run keeps its network, data, seed, batch, steps per epoch and optimiser kind \
+                 (start a new run with init = the checkpoint's weights instead)"
+                    .into(),
+            ));
+        }
+        self.opt.cfg = cfg.optim.clone();
+        self.loss = UnsupervisedLoss::new(cfg.loss.clone())?;
+        self.state.config = cfg.clone();
+        self.cfg = cfg;
+        Ok(())
+    }
+
     pub fn checkpoint_dir(&self) -> PathBuf {
         self.out.join("checkpoint")
     }
