@@ -52,3 +52,44 @@ fn default_edge_weights_load_and_predict() {
         rc.all.epe
     );
 }
+
+#[test]
+fn shipped_int8_default_matches_the_f32_default() {
+    // The int8 default ships with its calibration (no synthetic rendering at start-up) and is
+    // within a small fraction of the f32 network's error on a scene neither was calibrated on.
+    use gousm_model::quant::{Precision, calib::load_net};
+    let src = net::WeightsSource::Embedded;
+    let cfg = src.saved_config().unwrap().unwrap();
+    let (q, what) = load_net(Precision::Int8, &src, &cfg, (320, 96)).unwrap();
+    assert!(what.contains("shipped"), "{what}");
+    let (f, _) = load_net(Precision::F32, &src, &cfg, (320, 96)).unwrap();
+    let sc = SynthConfig {
+        width: 320,
+        height: 96,
+        focal_px: 185.0,
+        ..SynthConfig::default()
+    };
+    let s = render_pair(&sc, 515_151);
+    let dev = gousm_model::train::Device::Cpu;
+    let di = predict(q.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
+    let df = predict(f.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
+    let ri = evaluate(&di, &s.disparity, &s.occlusion, None).unwrap();
+    let rf = evaluate(&df, &s.disparity, &s.occlusion, None).unwrap();
+    // int8 against f32, pixel by pixel
+    let diff = di
+        .data
+        .iter()
+        .zip(&df.data)
+        .map(|(a, b)| (a - b).abs() as f64)
+        .sum::<f64>()
+        / di.data.len() as f64;
+    eprintln!(
+        "EPE int8 {} f32 {}, mean |int8 - f32| {diff}",
+        ri.all.epe, rf.all.epe
+    );
+    assert!(
+        diff < 0.1 * rf.all.epe.max(1.0),
+        "int8 departs from f32 by {diff} px"
+    );
+    assert!((ri.all.epe - rf.all.epe).abs() < 0.1 * rf.all.epe.max(1.0));
+}

@@ -39,6 +39,25 @@ enum Cmd {
     Validate(ValidateArgs),
     /// Self-adaptation: GOAT (unsupervised) from existing weights on your own unlabelled pairs.
     Finetune(FinetuneArgs),
+    /// Post-training int8 quantisation: writes W.int8.safetensors beside W (calibration on
+    /// synthetic pairs), which `gousm run` / `gousm infer --precision int8` then load directly.
+    Quantize(QuantizeArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct QuantizeArgs {
+    /// f32 weights (safetensors with W.json beside).
+    #[arg(long)]
+    weights: PathBuf,
+    /// Output [default: W.int8.safetensors beside the weights].
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Synthetic calibration pairs.
+    #[arg(long, default_value_t = 16)]
+    pairs: usize,
+    /// Size of the calibration pairs, WxH (the size the network will mostly run at).
+    #[arg(long, default_value = "1248x384")]
+    size: String,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -173,6 +192,10 @@ struct ValidateArgs {
     /// Also print one row per anytime stage (0 = 1/8 ... 3 = full resolution), without GOAPP.
     #[arg(long)]
     stages: bool,
+    /// Arithmetic: f32, or int8 (W.int8.safetensors beside W if present, else quantised now
+    /// with a calibration at the first validation sample's size).
+    #[arg(long, default_value = "f32")]
+    precision: String,
 }
 
 fn set_path(table: &mut toml::Table, key: &str, value: &str) -> Result<()> {
@@ -617,10 +640,23 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     let net_cfg = net::load_config(&cp)
         .with_context(|| format!("reading the config beside the weights ({})", cp.display()))?;
     let dev = gousm_model::train::Device::Cpu;
-    let (model, _) = net::load_weights(&a.weights, &net_cfg, &dev)
-        .with_context(|| format!("loading {}", a.weights.display()))?;
+    let precision: gousm_model::quant::Precision = a
+        .precision
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--precision {}: {e}", a.precision))?;
+    let first = val.get(0).context("reading the first validation sample")?;
+    let size = (first.left.width() as usize, first.left.height() as usize);
+    let (model, loaded) = gousm_model::quant::calib::load_net(
+        precision,
+        &net::WeightsSource::File(a.weights.clone()),
+        &net_cfg,
+        size,
+    )
+    .with_context(|| format!("loading {}", a.weights.display()))?;
+    eprintln!("{loaded}");
+    let model = model.as_ref();
     let v = gousm_model::train::validate(
-        &model,
+        model,
         cfg.last_stage,
         &val,
         cfg.data.val_max,
@@ -648,7 +684,7 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     if a.stages {
         for stage in 0..=cfg.last_stage {
             let s = gousm_model::train::validate(
-                &model,
+                model,
                 stage,
                 &val,
                 cfg.data.val_max,
@@ -666,12 +702,31 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     Ok(())
 }
 
+fn run_quantize(a: QuantizeArgs) -> Result<()> {
+    let Some((w, h)) = a
+        .size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+    else {
+        bail!("--size {}: expected WxH, e.g. 1248x384", a.size);
+    };
+    let out = gousm_model::quant::calib::quantize_file(&a.weights, a.out.as_deref(), a.pairs, w, h)
+        .with_context(|| format!("quantising {}", a.weights.display()))?;
+    eprintln!(
+        "int8 weights written to {} ({} synthetic {w}x{h} calibration pairs)",
+        out.display(),
+        a.pairs
+    );
+    Ok(())
+}
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Some(Cmd::Ablation(a)) => run_ablation(a),
         Some(Cmd::Validate(a)) => run_validate(a),
         Some(Cmd::Finetune(a)) => run_finetune(a),
+        Some(Cmd::Quantize(a)) => run_quantize(a),
         None => run_train(cli.train),
     };
     match r {

@@ -25,6 +25,11 @@ pub mod embedded {
     pub const CONFIG_JSON: &str = include_str!("../../weights/edge.json");
     /// How errors and logs name the embedded weights.
     pub const ORIGIN: &str = "<embedded default weights model/weights/edge.safetensors>";
+    /// `model/weights/edge.int8.safetensors`: the same weights quantised, with the calibrated
+    /// activation ranges (`gousm-train quantize`), so int8 needs no calibration at start-up.
+    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/edge.int8.safetensors");
+    /// How errors and logs name the embedded int8 weights.
+    pub const INT8_ORIGIN: &str = "<embedded default weights model/weights/edge.int8.safetensors>";
 
     /// The configuration of the default weights.
     pub fn config() -> Result<GousmConfig> {

@@ -90,8 +90,8 @@ pub const ONLINE_CALIB_PAIRS: usize = 4;
 
 /// The network for a precision, for `gousm infer` / the runtime (configuration `cfg`):
 /// * `F32`: the weights of `source`;
-/// * `Int8`: a quantised file if `source` is one (`*.int8.safetensors`) or has one beside it
-///   ([`int8_path`]); otherwise the f32 weights (embedded, from a file or random) quantised now,
+/// * `Int8`: the embedded quantised default weights for [`WeightsSource::Embedded`]; a quantised
+///   file if `source` is one (`*.int8.safetensors`) or has one beside it ([`int8_path`]); otherwise the f32 weights (embedded, from a file or random) quantised now,
 ///   calibrated on [`ONLINE_CALIB_PAIRS`] synthetic pairs of `calib_size` (width, height): the
 ///   size the network will run at, so that the activation ranges are those it will see (under a
 ///   second at 1248x384; deterministic, the pairs come from [`CALIB_SEED`]).
@@ -109,6 +109,28 @@ pub fn load_net(
     if precision == Precision::F32 {
         let (n, _) = source.load(cfg, &dev)?;
         return Ok((Box::new(n), format!("'{}' f32, {what}", cfg.name)));
+    }
+    if *source == WeightsSource::Embedded {
+        use crate::net::embedded;
+        let origin = Path::new(embedded::INT8_ORIGIN);
+        let q = QuantGousm::load_bytes(embedded::INT8_SAFETENSORS, origin)?;
+        if q.config() != cfg {
+            return Err(ModelError::format(
+                origin,
+                format!(
+                    "int8 weights are for the '{}' configuration, not '{}'",
+                    q.config().name,
+                    cfg.name
+                ),
+            ));
+        }
+        return Ok((
+            Box::new(q),
+            format!(
+                "'{}' int8, {what} (calibration shipped with them)",
+                cfg.name
+            ),
+        ));
     }
     if let WeightsSource::File(w) = source {
         let is_int8_file = w.to_string_lossy().ends_with(".int8.safetensors");

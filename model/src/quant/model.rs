@@ -823,10 +823,15 @@ impl QuantGousm {
 
     /// Reads a file written by [`Self::save`] (no f32 weights needed).
     pub fn load(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
+        Self::load_bytes(&bytes, path)
+    }
+
+    /// [`Self::load`] from the bytes of such a file; `path` names them in errors.
+    pub fn load_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
         use safetensors::SafeTensors;
         use safetensors::tensor::Dtype;
-        let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
-        let (_, header) = SafeTensors::read_metadata(&bytes)
+        let (_, header) = SafeTensors::read_metadata(bytes)
             .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
         let meta_json = header
             .metadata()
@@ -837,7 +842,7 @@ impl QuantGousm {
             })?;
         let meta: FileMeta = serde_json::from_str(meta_json)
             .map_err(|e| ModelError::format(path, format!("gousm_quant metadata: {e}")))?;
-        let st = SafeTensors::deserialize(&bytes)
+        let st = SafeTensors::deserialize(bytes)
             .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
         let (mut layers, plan) = build_layers(&meta.config, None)?;
         if layers.len() != meta.layers.len() {

@@ -49,6 +49,7 @@ use crate::metrics::{Evaluator, Report};
 use crate::net::{self, Gousm, GousmConfig};
 use crate::occlusion::{OcclusionParams, occlusion_mask};
 use crate::plane::{DisparityMap, Mask};
+use crate::quant::StereoNet;
 use crate::rng::Rng;
 use crate::synth::SynthConfig;
 use data::{AugmentConfig, Dataset, crop_plane, flip_pair};
@@ -834,7 +835,7 @@ fn load_init(w: &str, cfg: &GousmConfig, dev: &Device) -> Result<(Gousm, VarMap)
 
 /// Full-size prediction of stage `last_stage` (inference mode).
 pub fn predict(
-    net: &Gousm,
+    net: &dyn StereoNet,
     last_stage: usize,
     left: &image::RgbImage,
     right: &image::RgbImage,
@@ -843,7 +844,7 @@ pub fn predict(
     let l = rgb_to_tensor(left, dev)?;
     let r = rgb_to_tensor(right, dev)?;
     let (_, _, h, w) = l.dims4()?;
-    let stages = net.forward(&l, &r, last_stage, false)?;
+    let stages = net.infer(&l, &r, last_stage)?;
     let d = stage_to_full(&stages[stages.len() - 1], h, w)?.to_dtype(DType::F32)?;
     Ok(net::tensor_to_disparity(&d)?)
 }
@@ -851,7 +852,7 @@ pub fn predict(
 /// D1 / EPE / depth metrics on all, non-occluded and occluded pixels, without and with GOAPP
 /// (the GOAPP mask comes from the prediction itself, as at run time).
 pub fn validate(
-    net: &Gousm,
+    net: &dyn StereoNet,
     last_stage: usize,
     set: &Dataset,
     max: usize,
