@@ -4,11 +4,15 @@
 //! - occlusion mask: 8-bit grey PNG, 255 = occluded or left-exclusive, 0 = visible in the right view
 //!   (in memory 1 / 0, see [`crate::plane::Mask`]); reading treats any value >= 128 as occluded;
 //! - images: 8-bit PNG, RGB or grey, through the `image` crate (grey is expanded to RGB);
-//! - colourised disparity: the KITTI development kit's colour map (black/blue = far, yellow/white = near).
+//! - colourised disparity: the KITTI development kit's colour map (black/blue = far, yellow/white = near);
+//!   readable pictures with a fixed range and a legend (magma) are in [`colormap`];
+//! - point clouds: binary little-endian PLY with colour, see [`ply`].
 //!
 //! Every error names the file and what is wrong with it.
 
+pub mod colormap;
 pub mod datasets;
+pub mod ply;
 
 use std::fs;
 use std::io::{BufRead, BufReader, Read, Write};

@@ -1,18 +1,34 @@
 //! `gousm infer`: run the GOUSM network (paper Sec 4.2) on one rectified stereo pair and write the
 //! full-resolution disparity as a KITTI 16-bit PNG (value = round(d * 256)), optionally a colour
-//! rendering.
+//! picture, an occlusion overlay and a point cloud.
 //!
 //! Weights: `--weights`, else the file `$GOUSM_WEIGHTS` when set, else the trained default weights
 //! embedded in the binary; `--random-weights` for an untrained network (testing only).
 //! Configuration: `--preset` if given, else the config saved with the weights (embedded, or
 //! `W.json` beside a file), else `edge`. `--max-disp` overrides the disparity range (the cost
-//! volume's level count; the weights do not depend on it) and the colour scale.
+//! volume's level count; the weights do not depend on it) and the top of the colour range.
+//!
+//! Outputs beside the disparity:
+//! - `--color C.png`: the magma map (dark = far, bright = near) over the fixed range
+//!   `--color-min..--color-max` (default `0..max-disp`), with a legend strip below it (the colour
+//!   bar, ticks and labels in pixels of disparity) unless `--no-legend` or the image is narrower than
+//!   160 px; pixels with no value are grey. See `gousm_model::io::colormap`.
+//! - `--overlay O.png`: the left image with the pixels that the predicted disparity marks occluded
+//!   or left-exclusive (paper Eq 7-8) tinted magenta.
+//! - `--cloud P.ply`: binary little-endian PLY, x y z in metres in the left camera frame (x right,
+//!   y down, z forward), coloured from the left image; the rig from `--rig FILE` (the JSON that
+//!   `gousm rectify` or `gousm synth` writes) and/or `--focal --baseline --cx --cy`, defaulting to
+//!   the synthetic world's rig (370 px of focal length per 640 px of width, 0.54 m, principal point
+//!   at the image centre). The network has no confidence output, so there is no `--min-confidence`;
+//!   `--max-depth` (default 100 m) drops the far points that tiny disparities give.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
 use gousm_model::io;
+use gousm_model::io::colormap::{self, DisparityRange};
+use gousm_model::io::ply::{self, StereoRig};
 use gousm_model::net::{self, GousmConfig, WeightsSource};
 
 #[derive(clap::Args)]
@@ -33,9 +49,49 @@ pub struct Args {
     /// Network configuration: edge (runtime default) or paper (Tables 4-5).
     #[arg(long, value_parser = ["edge", "paper"])]
     pub preset: Option<String>,
-    /// Also write a colour rendering of the disparity here (PNG).
+    /// Also write a colour picture of the disparity here (PNG): the magma map, dark = far,
+    /// bright = near, over the fixed range --color-min..--color-max, with a legend strip below
+    /// (colour bar, ticks, labels in px of disparity) when the image is at least 160 px wide.
+    /// Pixels with no value are grey.
     #[arg(long)]
     pub color: Option<PathBuf>,
+    /// Disparity (px) at the dark end of the --color map.
+    #[arg(long, default_value_t = 0.0)]
+    pub color_min: f32,
+    /// Disparity (px) at the bright end of the --color map [default: the largest disparity,
+    /// --max-disp or the configuration's].
+    #[arg(long)]
+    pub color_max: Option<f32>,
+    /// No legend strip under the --color picture (the picture then has the input's size).
+    #[arg(long)]
+    pub no_legend: bool,
+    /// Also write the left image with the occluded and left-exclusive pixels of the predicted
+    /// disparity (paper Eq 7-8) tinted magenta (PNG).
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
+    /// Also write a point cloud: binary little-endian PLY, x y z in metres in the left camera
+    /// frame (x right, y down, z forward), coloured from the left image.
+    #[arg(long)]
+    pub cloud: Option<PathBuf>,
+    /// Rig of --cloud from a JSON file with focal_px, baseline_m and optionally cx, cy (as
+    /// `gousm rectify` writes rig.json and `gousm synth` calib.json); the flags below override it.
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
+    /// Focal length in px for --cloud [default: the synthetic rig's, 370 px per 640 px of width].
+    #[arg(long)]
+    pub focal: Option<f32>,
+    /// Baseline in metres for --cloud [default: the synthetic rig's, 0.54].
+    #[arg(long)]
+    pub baseline: Option<f32>,
+    /// Principal point column in px for --cloud [default: the image centre, (width - 1) / 2].
+    #[arg(long)]
+    pub cx: Option<f32>,
+    /// Principal point row in px for --cloud [default: the image centre, (height - 1) / 2].
+    #[arg(long)]
+    pub cy: Option<f32>,
+    /// Points farther than this (metres) are left out of --cloud.
+    #[arg(long, default_value_t = 100.0)]
+    pub max_depth: f32,
     /// Largest disparity in pixels (default: the configuration's, 192).
     #[arg(long)]
     pub max_disp: Option<usize>,
@@ -104,6 +160,43 @@ fn choose_weights(args: &Args) -> anyhow::Result<WeightsSource> {
     Ok(source)
 }
 
+/// The --cloud rig: the synthetic default, then --rig's file, then the flags.
+fn choose_rig(args: &Args, width: usize, height: usize) -> anyhow::Result<StereoRig> {
+    let mut rig = StereoRig::synthetic(width, height);
+    if let Some(path) = &args.rig {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("--rig {}: cannot read", path.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .with_context(|| format!("--rig {}: not JSON", path.display()))?;
+        let field = |name: &str, required: bool| -> anyhow::Result<Option<f32>> {
+            match v.get(name) {
+                Some(x) => x
+                    .as_f64()
+                    .map(|x| Some(x as f32))
+                    .with_context(|| format!("--rig {}: {name} is not a number", path.display())),
+                None if required => bail!("--rig {}: {name} missing", path.display()),
+                None => Ok(None),
+            }
+        };
+        rig.focal_px = field("focal_px", true)?.unwrap_or(rig.focal_px);
+        rig.baseline_m = field("baseline_m", true)?.unwrap_or(rig.baseline_m);
+        rig.cx = field("cx", false)?.unwrap_or(rig.cx);
+        rig.cy = field("cy", false)?.unwrap_or(rig.cy);
+    }
+    rig.focal_px = args.focal.unwrap_or(rig.focal_px);
+    rig.baseline_m = args.baseline.unwrap_or(rig.baseline_m);
+    rig.cx = args.cx.unwrap_or(rig.cx);
+    rig.cy = args.cy.unwrap_or(rig.cy);
+    rig.validate().context("--focal, --baseline, --cx, --cy")?;
+    Ok(rig)
+}
+
+fn color_range(args: &Args, cfg: &GousmConfig) -> anyhow::Result<DisparityRange> {
+    let max = args.color_max.unwrap_or(cfg.max_disp as f32);
+    DisparityRange::new(args.color_min, max)
+        .with_context(|| format!("--color-min {} --color-max {max}", args.color_min))
+}
+
 fn read(path: &Path, what: &str) -> anyhow::Result<image::RgbImage> {
     io::read_rgb(path).with_context(|| format!("reading the {what} image"))
 }
@@ -124,8 +217,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             right.height()
         );
     }
+    let (h, w) = (left.height() as usize, left.width() as usize);
+    // Check every option before the forward pass.
+    let range = color_range(&args, &cfg)?;
+    let rig = if args.cloud.is_some() {
+        Some(choose_rig(&args, w, h)?)
+    } else {
+        None
+    };
+    if args.max_depth.is_nan() || args.max_depth <= 0.0 {
+        bail!("--max-depth {}: must be > 0 metres", args.max_depth);
+    }
     let dev = Device::Cpu;
-    let size = (left.width() as usize, left.height() as usize);
+    let size = (w, h);
     let (model, _what) = gousm_model::quant::calib::load_net(args.precision, &weights, &cfg, size)
         .with_context(|| format!("loading weights for the '{}' configuration", cfg.name))?;
     let l = net::rgb_to_tensor(&left, &dev)?;
@@ -135,15 +239,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let out = model.infer(&l, &r, stage).context("running the network")?;
     let elapsed = t0.elapsed();
     let last = out.last().context("the network returned no stage")?;
-    let (h, w) = (left.height() as usize, left.width() as usize);
     // Values are already in full-resolution pixels; a coarse stage only needs resampling.
     let full = gousm_model::ops::resize_bilinear(last, h, w)?;
     let disp = net::tensor_to_disparity(&full)?;
     io::write_disparity_png(&args.out, &disp)
         .with_context(|| format!("writing {}", args.out.display()))?;
     if let Some(c) = &args.color {
-        io::write_color_png(c, &disp, cfg.max_disp as f32)
-            .with_context(|| format!("writing {}", c.display()))?;
+        let picture = colormap::disparity_picture(&disp, &range, !args.no_legend);
+        io::write_rgb(c, &picture).with_context(|| format!("writing {}", c.display()))?;
+    }
+    if let Some(o) = &args.overlay {
+        let mut mask = gousm_model::Mask::new(w, h);
+        gousm_model::occlusion::occlusion_mask(&disp, &Default::default(), &mut mask);
+        let picture = colormap::occlusion_overlay(&left, &mask)?;
+        io::write_rgb(o, &picture).with_context(|| format!("writing {}", o.display()))?;
+    }
+    if let (Some(p), Some(rig)) = (&args.cloud, &rig) {
+        let points = ply::cloud(&disp, &left, rig, args.max_depth)?;
+        ply::write_ply(p, &points).with_context(|| format!("writing {}", p.display()))?;
+        eprintln!(
+            "gousm infer: {} points (focal {} px, baseline {} m, principal point ({}, {})) -> {}",
+            points.len(),
+            rig.focal_px,
+            rig.baseline_m,
+            rig.cx,
+            rig.cy,
+            p.display()
+        );
     }
     eprintln!(
         "gousm infer: {w}x{h}, preset {}, {:?}, stage {stage}, forward {:.1} ms -> {}",
