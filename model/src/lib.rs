@@ -12,7 +12,8 @@
 //!
 //! Supporting modules: [`plane`] (dense 2-D buffers), [`io`] (file formats and dataset readers),
 //! [`synth`] (synthetic stereo world with exact ground truth), [`quant`] (int8 inference),
-//! [`rng`] (deterministic random numbers).
+//! [`rng`] (deterministic random numbers), [`rectify`] (calibration files and remap tables for
+//! cameras that are not rectified yet).
 
 pub mod error;
 pub mod goapp;
@@ -24,6 +25,7 @@ pub mod occlusion;
 pub mod ops;
 pub mod plane;
 pub mod quant;
+pub mod rectify;
 pub mod rng;
 pub mod synth;
 pub mod train;

@@ -27,6 +27,8 @@ enum Command {
     Synth(cli::synth::Args),
     /// Run the network on one stereo pair.
     Infer(cli::infer::Args),
+    /// Rectify a stereo pair of a calibrated camera (KITTI or OpenCV calibration file).
+    Rectify(cli::rectify::Args),
     /// The on-vehicle runtime: camera frames in over iceoryx2, disparity/occlusion/depth out.
     Run(cli::run::Args),
     /// Camera + runtime + sink as separate processes for a few seconds, then a latency table.
@@ -41,6 +43,7 @@ fn main() {
         Command::Eval(a) => cli::eval::run(a),
         Command::Synth(a) => cli::synth::run(a),
         Command::Infer(a) => cli::infer::run(a),
+        Command::Rectify(a) => cli::rectify::run(a),
         Command::Run(a) => cli::run::run(a),
         Command::Demo(a) => cli::demo::run(a),
     };

@@ -5,5 +5,6 @@ pub mod eval;
 pub mod goapp;
 pub mod infer;
 pub mod occlusion;
+pub mod rectify;
 pub mod run;
 pub mod synth;
