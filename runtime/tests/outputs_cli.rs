@@ -120,8 +120,15 @@ fn infer_writes_picture_overlay_and_cloud() {
     assert_eq!(differ, 0);
     let overlay = image::open(&ov).unwrap().to_rgb8();
     assert_eq!(overlay.dimensions(), (200, 40));
-    // Every cloud point is the pixel it came from, at the depth of the written disparity.
+    // The overlay is the left image tinted where the disparity's occlusion mask says (the mask of
+    // the disparity read back from the PNG may differ at a few pixels).
     let left = image::open(&l).unwrap().to_rgb8();
+    let mut mask = gousm_model::Mask::new(200, 40);
+    gousm_model::occlusion::occlusion_mask(&disp, &Default::default(), &mut mask);
+    let want = gousm_model::io::colormap::occlusion_overlay(&left, &mask).unwrap();
+    let differ = want.pixels().zip(overlay.pixels()).filter(|(a, b)| a != b).count();
+    assert!(differ <= 80, "{differ} of 8000 overlay pixels differ");
+    // Every cloud point is the pixel it came from, at the depth of the written disparity.
     let (f, b, cx, cy) = (115.625f32, 0.54f32, 99.5f32, 19.5f32);
     let pts = read_ply(&p);
     assert!(!pts.is_empty());
