@@ -126,7 +126,11 @@ fn infer_writes_picture_overlay_and_cloud() {
     let mut mask = gousm_model::Mask::new(200, 40);
     gousm_model::occlusion::occlusion_mask(&disp, &Default::default(), &mut mask);
     let want = gousm_model::io::colormap::occlusion_overlay(&left, &mask).unwrap();
-    let differ = want.pixels().zip(overlay.pixels()).filter(|(a, b)| a != b).count();
+    let differ = want
+        .pixels()
+        .zip(overlay.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
     assert!(differ <= 80, "{differ} of 8000 overlay pixels differ");
     // Every cloud point is the pixel it came from, at the depth of the written disparity.
     let (f, b, cx, cy) = (115.625f32, 0.54f32, 99.5f32, 19.5f32);
@@ -365,6 +369,43 @@ fn rectify_bad_calibration_gets_one_line_naming_file_and_field() {
     let junk = d.join("junk.txt");
     std::fs::write(&junk, "hello\n").unwrap();
     fails_with(&run(&junk, &l, &r), "junk.txt: not a KITTI");
+    // OpenCV's sample splits the calibration into intrinsics and extrinsics: two --calib.
+    let text = std::fs::read_to_string(&yml).unwrap();
+    let at = text.find("R: !!opencv-matrix").unwrap();
+    let (intr, extr) = (d.join("intrinsics.yml"), d.join("extrinsics.yml"));
+    std::fs::write(&intr, &text[..at]).unwrap();
+    std::fs::write(&extr, format!("%YAML:1.0\n---\n{}", &text[at..])).unwrap();
+    let two = d.join("two");
+    ok(&gousm(&[
+        "rectify",
+        "--calib",
+        s(&intr),
+        "--calib",
+        s(&extr),
+        "--left",
+        s(&l),
+        "--right",
+        s(&r),
+        "--out",
+        s(&two),
+    ]));
+    assert!(two.join("rig.json").exists());
+    fails_with(
+        &gousm(&[
+            "rectify",
+            "--calib",
+            s(&intr),
+            "--calib",
+            s(&kitti),
+            "--left",
+            s(&l),
+            "--right",
+            s(&r),
+            "--out",
+            s(&two),
+        ]),
+        "calib_cam_to_cam.txt: not an OpenCV YAML file",
+    );
     fails_with(&run(&d.join("none.yml"), &l, &r), "none.yml");
     let out = gousm(&[
         "rectify",

@@ -19,7 +19,7 @@
 
 use std::collections::HashMap;
 use std::fmt::Write as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use glam::{DMat3, DVec3};
 
@@ -505,10 +505,48 @@ impl YamlFile<'_> {
 
 /// Parses OpenCV's stereo calibration YAML (see the module doc for the keys).
 pub fn parse_opencv(text: &str, path: &Path) -> Result<StereoCalib> {
-    let f = YamlFile {
+    from_yaml(YamlFile {
         path,
         nodes: parse_yaml(text, path)?,
-    };
+    })
+}
+
+/// Reads OpenCV YAML files that together hold one calibration, such as the `intrinsics.yml`
+/// (`M1 D1 M2 D2`) and `extrinsics.yml` (`R T R1 R2 P1 P2`) of OpenCV's stereo calibration
+/// sample. A key in two files is an error; messages name the files joined by ` + `.
+pub fn read_opencv_files(paths: &[&Path]) -> Result<StereoCalib> {
+    let joined: PathBuf = paths
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(" + ")
+        .into();
+    let mut nodes = HashMap::new();
+    for &path in paths {
+        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        if detect_format(&text) != CalibFormat::OpenCv {
+            return Err(ModelError::format(
+                path,
+                "not an OpenCV YAML file (several --calib files must all be OpenCV YAML)",
+            ));
+        }
+        for (k, v) in parse_yaml(&text, path)? {
+            if nodes.insert(k.clone(), v).is_some() {
+                return Err(ModelError::format(
+                    &joined,
+                    format!("{k}: in more than one file"),
+                ));
+            }
+        }
+    }
+    from_yaml(YamlFile {
+        path: &joined,
+        nodes,
+    })
+}
+
+fn from_yaml(f: YamlFile<'_>) -> Result<StereoCalib> {
+    let path = f.path;
     const K1: [&str; 3] = ["K1", "M1", "cameraMatrix1"];
     const K2: [&str; 3] = ["K2", "M2", "cameraMatrix2"];
     let left = camera(
@@ -764,6 +802,32 @@ imageSize: [ 640, 480 ]
         assert!(
             e(text.replace("0., 0., 1. ]\nD1", "0., 0., 2. ]\nD1"))
                 .contains("K1: not a camera matrix")
+        );
+
+        // The sample's two files: intrinsics (M1 D1 M2 D2) and extrinsics (R T ...).
+        let dir = std::env::temp_dir().join(format!("gousm-calib-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let at = text.find("R: !!opencv-matrix").unwrap();
+        let (intr, extr) = (dir.join("intrinsics.yml"), dir.join("extrinsics.yml"));
+        std::fs::write(&intr, &text[..at]).unwrap();
+        std::fs::write(&extr, format!("%YAML:1.0\n---\n{}", &text[at..])).unwrap();
+        let two = read_opencv_files(&[&intr, &extr]).unwrap();
+        assert_eq!(
+            (two.left, two.right, two.extrinsics),
+            (c.left, c.right, c.extrinsics)
+        );
+        assert_eq!(two.image_size, Some((640, 480)));
+        let e = read_opencv_files(&[&intr, &intr]).unwrap_err().to_string();
+        assert!(
+            e.contains("intrinsics.yml + ") && e.contains("M1: in more than one file"),
+            "{e}"
+        );
+        let e = read_opencv_files(&[&intr]).unwrap_err().to_string();
+        assert!(
+            e.ends_with(
+                "intrinsics.yml: R, T: missing (and no rectification R1, R2, P1, P2 either)"
+            ),
+            "{e}"
         );
     }
 }

@@ -12,7 +12,8 @@ Calibration files (detected from the content):
   KITTI calib_cam_to_cam.txt   K_0i, D_0i, R_0i, T_0i, S_0i per camera, and R_rect_0i, P_rect_0i,
                                S_rect_0i when present (then used as the rectification)
   OpenCV YAML (cv::FileStorage) K1, D1, K2, D2 (or M1, M2), R, T and/or R1, R2, P1, P2;
-                               image_width/image_height or imageSize when present
+                               image_width/image_height or imageSize when present; in one
+                               file or several (--calib intrinsics.yml --calib extrinsics.yml)
 Distortion: radial-tangential (k1, k2, p1, p2, k3). Without a rectification in the file, Bouguet's
 (OpenCV stereoRectify, zero disparity at infinity, no alpha cropping) is computed.
 
@@ -29,9 +30,10 @@ Examples:
 #[derive(clap::Args)]
 #[command(after_help = AFTER_HELP)]
 pub struct Args {
-    /// Calibration: KITTI calib_cam_to_cam.txt or OpenCV stereo calibration YAML.
-    #[arg(long, value_name = "FILE")]
-    pub calib: PathBuf,
+    /// Calibration: KITTI calib_cam_to_cam.txt or OpenCV stereo calibration YAML. Give it twice
+    /// for OpenCV files that split it, such as intrinsics.yml and extrinsics.yml.
+    #[arg(long, value_name = "FILE", required = true)]
+    pub calib: Vec<PathBuf>,
     /// Left image of the unrectified pair (8-bit PNG, RGB or grey).
     #[arg(long)]
     pub left: PathBuf,
@@ -59,7 +61,12 @@ fn parse_pair(s: &str) -> Result<(u8, u8), String> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cal = calib::read_calib(&args.calib, args.cameras)?;
+    let cal = match args.calib.as_slice() {
+        [one] => calib::read_calib(one, args.cameras)?,
+        several => {
+            calib::read_opencv_files(&several.iter().map(PathBuf::as_path).collect::<Vec<_>>())?
+        }
+    };
     let left = io::read_rgb(&args.left).context("reading the left image")?;
     let right = io::read_rgb(&args.right).context("reading the right image")?;
     if left.dimensions() != right.dimensions() {
