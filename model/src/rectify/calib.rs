@@ -513,7 +513,8 @@ pub fn parse_opencv(text: &str, path: &Path) -> Result<StereoCalib> {
 
 /// Reads OpenCV YAML files that together hold one calibration, such as the `intrinsics.yml`
 /// (`M1 D1 M2 D2`) and `extrinsics.yml` (`R T R1 R2 P1 P2`) of OpenCV's stereo calibration
-/// sample. A key in two files is an error; messages name the files joined by ` + `.
+/// sample. A key in two files is an error (the first in alphabetical order is named); messages
+/// name the files joined by ` + `.
 pub fn read_opencv_files(paths: &[&Path]) -> Result<StereoCalib> {
     let joined: PathBuf = paths
         .iter()
@@ -530,7 +531,9 @@ pub fn read_opencv_files(paths: &[&Path]) -> Result<StereoCalib> {
                 "not an OpenCV YAML file (several --calib files must all be OpenCV YAML)",
             ));
         }
-        for (k, v) in parse_yaml(&text, path)? {
+        let mut file: Vec<_> = parse_yaml(&text, path)?.into_iter().collect();
+        file.sort_by(|a, b| a.0.cmp(&b.0));
+        for (k, v) in file {
             if nodes.insert(k.clone(), v).is_some() {
                 return Err(ModelError::format(
                     &joined,
@@ -819,7 +822,7 @@ imageSize: [ 640, 480 ]
         assert_eq!(two.image_size, Some((640, 480)));
         let e = read_opencv_files(&[&intr, &intr]).unwrap_err().to_string();
         assert!(
-            e.contains("intrinsics.yml + ") && e.contains("M1: in more than one file"),
+            e.contains("intrinsics.yml + ") && e.contains("D1: in more than one file"),
             "{e}"
         );
         let e = read_opencv_files(&[&intr]).unwrap_err().to_string();
