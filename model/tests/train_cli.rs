@@ -270,3 +270,47 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn ablation_over_seeds_reports_each_seed_and_the_spread() {
+    let dir = std::env::temp_dir().join(format!("gousm-train-ablation-{}", std::process::id()));
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(["ablation", "--preset", "tiny", "--epochs", "2"])
+        .args([
+            "--steps-per-epoch",
+            "2",
+            "--crop",
+            "48x24",
+            "--seeds",
+            "4,5",
+        ])
+        .args(SMALL)
+        .args([
+            "--set",
+            "data.synth_train=2",
+            "--set",
+            "loss.k=2",
+            "--no-progress",
+        ])
+        .args(["--out", dir.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("over 2 seeds"), "{stdout}");
+    assert!(
+        stdout.contains("### Seed 4") && stdout.contains("### Seed 5"),
+        "{stdout}"
+    );
+    assert_eq!(
+        stdout.matches("| GOAT+GOAPP (GOUSM) |").count(),
+        3,
+        "{stdout}"
+    );
+    assert!(dir.join("seed-4/goat/checkpoint/state.json").is_file());
+    std::fs::remove_dir_all(&dir).ok();
+}

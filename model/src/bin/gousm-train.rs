@@ -140,6 +140,10 @@ struct AblationArgs {
     /// Output folder: one run per variant and ablation.md.
     #[arg(long, default_value = "runs/ablation")]
     out: PathBuf,
+    /// Repeat for these seeds (comma-separated) and report mean and spread; default: the
+    /// config's seed alone.
+    #[arg(long, value_delimiter = ',')]
+    seeds: Vec<u64>,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -597,7 +601,7 @@ fn run_ablation(a: AblationArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("{}: cannot create", a.out.display()))?;
     let progress = !a.common.no_progress;
-    let table = ablation::run(&cfg, &a.out, &mut |name, e| {
+    let mut on = |name: &str, e: Event| {
         if let Event::EpochEnd { log } = &e {
             eprintln!(
                 "[{name}] epoch {} mean loss {:.4} val D1 {} EPE {} ({:.0} s)",
@@ -617,7 +621,12 @@ fn run_ablation(a: AblationArgs) -> Result<()> {
                 masked_fraction * 100.0
             );
         }
-    })
+    };
+    let table = if a.seeds.is_empty() {
+        ablation::run(&cfg, &a.out, &mut on)
+    } else {
+        ablation::run_seeds(&cfg, &a.seeds, &a.out, &mut on)
+    }
     .context("ablation failed")?;
     let md = a.out.join("ablation.md");
     std::fs::write(&md, &table).with_context(|| format!("{}: cannot write", md.display()))?;
