@@ -8,7 +8,8 @@
 //! - `lost`: sequence-number gaps between consecutive valid samples that are not explained by
 //!   rejected samples (overwritten in the subscriber queue by safe overflow, or sent before the
 //!   subscriber connected in between),
-//! - `rejected`: malformed headers (logged, rate-limited),
+//! - `rejected`: malformed headers, also counted by cause (`rejected_by`); logged with their
+//!   cause, rate-limited per cause (see [`RejectLog`]),
 //! - `restarts`: the samples now come from a different publisher, or the sequence number went
 //!   backwards (a restarted camera): a new stream, no gap counted.
 
@@ -27,7 +28,7 @@ use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use crate::layout::{Bytes64, Malformed, as_bytes, blocks_for};
+use crate::layout::{Bytes64, Malformed, RejectCause, RejectCounts, as_bytes, blocks_for};
 use crate::service::{Qos, Result, service_err};
 
 /// A header type that travels in a service of this crate.
@@ -75,6 +76,8 @@ pub struct ReceiveStats {
     pub lost: u64,
     /// Malformed headers.
     pub rejected: u64,
+    /// The same, by cause.
+    pub rejected_by: RejectCounts,
     /// A new publisher, or the sequence went backwards (camera restarted).
     pub restarts: u64,
     /// Sequence number of the first valid sample seen.
@@ -227,14 +230,50 @@ struct RecvState {
     rejected_since_valid: u64,
     last_valid_at: Instant,
     watchdog_reported: bool,
+    log: RejectLog,
 }
 
-/// Log the first 10 rejections, then every 100th.
-fn log_rejection(name: &ServiceName, count: u64, why: &Malformed) {
-    if count <= 10 || count.is_multiple_of(100) {
+/// Rate limit of rejection log lines: per cause, the first rejection is logged, then at most one
+/// line per [`RejectLog::INTERVAL`], which also says how many of that cause went unlogged. A
+/// cause that keeps coming is therefore named once per interval for as long as it lasts, and a
+/// new cause is named at once.
+#[derive(Clone, Debug, Default)]
+pub struct RejectLog {
+    last_line: [Option<Instant>; RejectCause::ALL.len()],
+    unlogged: [u64; RejectCause::ALL.len()],
+}
+
+impl RejectLog {
+    pub const INTERVAL: Duration = Duration::from_secs(1);
+
+    /// Whether a rejection of `cause` at `now` gets a log line; if so, how many rejections of that
+    /// cause were not logged since its previous line.
+    pub fn admit(&mut self, cause: RejectCause, now: Instant) -> Option<u64> {
+        let k = cause as usize;
+        let due = self.last_line[k].is_none_or(|t| now.duration_since(t) >= Self::INTERVAL);
+        if due {
+            self.last_line[k] = Some(now);
+            Some(std::mem::take(&mut self.unlogged[k]))
+        } else {
+            self.unlogged[k] += 1;
+            None
+        }
+    }
+}
+
+fn log_rejection(name: &ServiceName, state: &mut RecvState, why: &Malformed) {
+    let cause = why.cause();
+    if let Some(unlogged) = state.log.admit(cause, Instant::now()) {
+        let more = if unlogged > 0 {
+            format!(" ({unlogged} more {} rejections not logged)", cause.name())
+        } else {
+            String::new()
+        };
         eprintln!(
-            "gousm-ipc: {}: rejected malformed sample #{count}: {why}",
-            name.as_str()
+            "gousm-ipc: {}: rejected malformed sample #{} ({}): {why}{more}",
+            name.as_str(),
+            state.stats.rejected,
+            cause.name()
         );
     }
 }
@@ -264,8 +303,9 @@ fn drain_latest<H: WireHeader>(
         match header.check(as_bytes(sample.payload()).len()) {
             Err(why) => {
                 state.stats.rejected += 1;
+                state.stats.rejected_by.add(why.cause());
                 state.rejected_since_valid += 1;
-                log_rejection(name, state.stats.rejected, &why);
+                log_rejection(name, state, &why);
             }
             Ok(valid) => {
                 let seq = header.sequence();
@@ -328,6 +368,7 @@ impl<H: WireHeader> Receiver<H> {
                 rejected_since_valid: 0,
                 last_valid_at: Instant::now(),
                 watchdog_reported: false,
+                log: RejectLog::default(),
             },
             mode: WakeMode::Event,
             watchdog: Duration::from_secs(1),
@@ -480,6 +521,32 @@ impl<H: WireHeader> Receiver<H> {
             ) {
                 return Ok(());
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejection_log_names_every_cause_once_per_interval() {
+        let mut log = RejectLog::default();
+        let t0 = Instant::now();
+        let ms = |m: u64| t0 + Duration::from_millis(m);
+        // First of a cause: logged, nothing unlogged before it.
+        assert_eq!(log.admit(RejectCause::Intrinsics, ms(0)), Some(0));
+        // Within the interval: counted, not logged...
+        for m in 1..=20 {
+            assert_eq!(log.admit(RejectCause::Intrinsics, ms(m)), None);
+        }
+        // ...but another cause is named at once.
+        assert_eq!(log.admit(RejectCause::Magic, ms(21)), Some(0));
+        // After the interval the cause is named again with the count it skipped, and it keeps
+        // being named (not silenced after a fixed number of lines).
+        assert_eq!(log.admit(RejectCause::Intrinsics, ms(1000)), Some(20));
+        for k in 2..50u64 {
+            assert_eq!(log.admit(RejectCause::Intrinsics, ms(1000 * k)), Some(0));
         }
     }
 }

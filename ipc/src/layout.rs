@@ -208,8 +208,15 @@ impl FrameGeometry {
         }
     }
 
-    /// Checks the geometry itself (non-zero sizes, stride large enough).
+    /// Checks the geometry itself: non-zero sizes, a stride that holds a row, and intrinsics
+    /// depth can be computed from (see [`FrameGeometry::check_intrinsics`]).
     pub fn check(&self) -> Result<(), Malformed> {
+        self.check_shape()?;
+        self.check_intrinsics()
+    }
+
+    /// Non-zero sizes and a stride that holds a row.
+    pub fn check_shape(&self) -> Result<(), Malformed> {
         if self.width == 0 || self.height == 0 {
             return Err(Malformed::Size(format!(
                 "zero-sized frame {}x{}",
@@ -218,11 +225,38 @@ impl FrameGeometry {
         }
         let min_stride = self.width as u64 * self.pixel_format.bytes_per_pixel() as u64;
         if (self.row_stride as u64) < min_stride {
-            return Err(Malformed::Size(format!(
+            return Err(Malformed::Stride(format!(
                 "row stride {} < width {} x {} bytes",
                 self.row_stride,
                 self.width,
                 self.pixel_format.bytes_per_pixel()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Focal length and baseline finite and positive (depth is `focal * baseline / disparity`:
+    /// a NaN or a negative value would be published as depth), principal point finite and inside
+    /// the image (`0 <= cx <= width`, `0 <= cy <= height`, pixel-edge coordinates).
+    pub fn check_intrinsics(&self) -> Result<(), Malformed> {
+        let positive = |v: f32| v.is_finite() && v > 0.0;
+        if !positive(self.focal_px) {
+            return Err(Malformed::Intrinsics(format!(
+                "focal length {} px (must be finite and > 0)",
+                self.focal_px
+            )));
+        }
+        if !positive(self.baseline_m) {
+            return Err(Malformed::Intrinsics(format!(
+                "baseline {} m (must be finite and > 0)",
+                self.baseline_m
+            )));
+        }
+        let inside = |v: f32, max: u32| v.is_finite() && (0.0..=max as f32).contains(&v);
+        if !inside(self.cx, self.width) || !inside(self.cy, self.height) {
+            return Err(Malformed::Intrinsics(format!(
+                "principal point ({}, {}) outside the {}x{} image",
+                self.cx, self.cy, self.width, self.height
             )));
         }
         Ok(())
@@ -238,13 +272,119 @@ pub enum Malformed {
     Version(u32),
     #[error("unknown pixel format {0}")]
     PixelFormat(u32),
+    /// Zero width or height, or `image_bytes` not `row_stride * height`.
     #[error("{0}")]
     Size(String),
+    /// A row stride shorter than a row.
+    #[error("{0}")]
+    Stride(String),
+    /// The payload is not as long as the header says (truncated or oversized sample).
+    #[error("{0}")]
+    Truncated(String),
+    /// Focal length, baseline or principal point unusable.
+    #[error("intrinsics: {0}")]
+    Intrinsics(String),
+}
+
+/// The cause of a rejection, without its details: what the rejection counters are kept by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum RejectCause {
+    Magic = 0,
+    Version = 1,
+    Size = 2,
+    Stride = 3,
+    PixelFormat = 4,
+    Truncated = 5,
+    Intrinsics = 6,
+}
+
+impl RejectCause {
+    /// Every cause, in counter order.
+    pub const ALL: [RejectCause; 7] = [
+        RejectCause::Magic,
+        RejectCause::Version,
+        RejectCause::Size,
+        RejectCause::Stride,
+        RejectCause::PixelFormat,
+        RejectCause::Truncated,
+        RejectCause::Intrinsics,
+    ];
+
+    /// Short name used in logs, summaries and JSON keys.
+    pub fn name(self) -> &'static str {
+        match self {
+            RejectCause::Magic => "magic",
+            RejectCause::Version => "version",
+            RejectCause::Size => "size",
+            RejectCause::Stride => "stride",
+            RejectCause::PixelFormat => "pixel_format",
+            RejectCause::Truncated => "truncated",
+            RejectCause::Intrinsics => "intrinsics",
+        }
+    }
+}
+
+impl Malformed {
+    pub fn cause(&self) -> RejectCause {
+        match self {
+            Malformed::Magic(_) => RejectCause::Magic,
+            Malformed::Version(_) => RejectCause::Version,
+            Malformed::PixelFormat(_) => RejectCause::PixelFormat,
+            Malformed::Size(_) => RejectCause::Size,
+            Malformed::Stride(_) => RejectCause::Stride,
+            Malformed::Truncated(_) => RejectCause::Truncated,
+            Malformed::Intrinsics(_) => RejectCause::Intrinsics,
+        }
+    }
+}
+
+/// Rejected samples counted by [`RejectCause`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RejectCounts(pub [u64; RejectCause::ALL.len()]);
+
+impl RejectCounts {
+    pub fn get(&self, cause: RejectCause) -> u64 {
+        self.0[cause as usize]
+    }
+    pub fn add(&mut self, cause: RejectCause) {
+        self.0[cause as usize] += 1;
+    }
+    pub fn total(&self) -> u64 {
+        self.0.iter().sum()
+    }
+    /// `(cause, count)` for every cause, in counter order (zeros included).
+    pub fn iter(&self) -> impl Iterator<Item = (RejectCause, u64)> + '_ {
+        RejectCause::ALL.iter().map(|&c| (c, self.get(c)))
+    }
+    /// Counts minus an earlier snapshot of the same counters (saturating).
+    pub fn since(&self, earlier: &RejectCounts) -> RejectCounts {
+        let mut d = *self;
+        for (v, e) in d.0.iter_mut().zip(earlier.0) {
+            *v = v.saturating_sub(e);
+        }
+        d
+    }
+}
+
+impl std::fmt::Display for RejectCounts {
+    /// `magic 1, intrinsics 2` (non-zero causes only; `none` when there are none).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut first = true;
+        for (c, n) in self.iter().filter(|&(_, n)| n > 0) {
+            write!(f, "{}{} {n}", if first { "" } else { ", " }, c.name())?;
+            first = false;
+        }
+        if first {
+            f.write_str("none")?;
+        }
+        Ok(())
+    }
 }
 
 impl FrameHeader {
-    /// Checks magic, version, pixel format and that the sizes match a payload of `payload_len`
-    /// bytes. Returns the geometry on success.
+    /// Checks, in this order, magic, version, pixel format, sizes and stride, that the payload is
+    /// `payload_len` bytes long as the header says, and the intrinsics. Returns the geometry on
+    /// success; the error's [`Malformed::cause`] names the first check that failed.
     pub fn validate(&self, payload_len: usize) -> Result<FrameGeometry, Malformed> {
         if self.magic != FRAME_MAGIC {
             return Err(Malformed::Magic(self.magic));
@@ -264,7 +404,7 @@ impl FrameHeader {
             cx: self.cx,
             cy: self.cy,
         };
-        geometry.check()?;
+        geometry.check_shape()?;
         let image_bytes = self.row_stride as u64 * self.height as u64;
         if self.image_bytes != image_bytes {
             return Err(Malformed::Size(format!(
@@ -273,11 +413,12 @@ impl FrameHeader {
             )));
         }
         if blocks_for(2 * image_bytes as usize) * PAYLOAD_ALIGNMENT != payload_len {
-            return Err(Malformed::Size(format!(
+            return Err(Malformed::Truncated(format!(
                 "payload {} bytes, header says 2 x {} ({}x{}) rounded up to 64",
                 payload_len, image_bytes, self.width, self.height
             )));
         }
+        geometry.check_intrinsics()?;
         Ok(geometry)
     }
 }
@@ -363,7 +504,7 @@ impl DisparityHeader {
             self.flags & DISPARITY_HAS_DEPTH != 0,
         );
         if blocks_for(layout.payload_bytes) * PAYLOAD_ALIGNMENT != payload_len {
-            return Err(Malformed::Size(format!(
+            return Err(Malformed::Truncated(format!(
                 "payload {} bytes, header {}x{} (flags {:#x}) needs {}",
                 payload_len, self.width, self.height, self.flags, layout.payload_bytes
             )));
@@ -411,13 +552,87 @@ mod tests {
         b.layout_version = 2;
         assert!(matches!(b.validate(n), Err(Malformed::Version(2))));
         let mut b = h;
-        b.width = 9;
+        b.width = 9; // 9 x 3 bytes do not fit the 24-byte stride
+        assert!(matches!(b.validate(n), Err(Malformed::Stride(_))));
+        let mut b = h;
+        b.image_bytes += 3;
+        assert!(matches!(b.validate(n), Err(Malformed::Size(_))));
+        let mut b = h;
+        b.height = 0;
         assert!(matches!(b.validate(n), Err(Malformed::Size(_))));
         let mut b = h;
         b.pixel_format = 7;
         assert!(matches!(b.validate(n), Err(Malformed::PixelFormat(7))));
-        assert!(matches!(h.validate(n - 1), Err(Malformed::Size(_))));
+        assert!(matches!(h.validate(n - 64), Err(Malformed::Truncated(_))));
+        // A header describing a taller image than the payload holds.
+        let mut b = h;
+        b.height = 5;
+        b.image_bytes = 5 * 24;
+        assert!(matches!(b.validate(n), Err(Malformed::Truncated(_))));
         assert!(FrameHeader::default().validate(0).is_err());
+    }
+
+    #[test]
+    fn intrinsics_are_validated() {
+        let g = FrameGeometry::rgb(8, 4);
+        let n = blocks_for(g.payload_bytes()) * 64;
+        let bad: [fn(&mut FrameHeader); 10] = [
+            |h| h.focal_px = f32::NAN,
+            |h| h.focal_px = f32::INFINITY,
+            |h| h.focal_px = 0.0,
+            |h| h.focal_px = -721.5,
+            |h| h.baseline_m = -0.54,
+            |h| h.baseline_m = f32::NAN,
+            |h| h.cx = -0.5,
+            |h| h.cx = 8.5,
+            |h| h.cy = 4.01,
+            |h| h.cy = f32::NAN,
+        ];
+        for (k, fault) in bad.iter().enumerate() {
+            let mut h = g.header(0, 1);
+            fault(&mut h);
+            let e = h.validate(n).expect_err(&format!("fault {k} accepted"));
+            assert_eq!(e.cause(), RejectCause::Intrinsics, "fault {k}: {e}");
+            assert!(e.to_string().starts_with("intrinsics: "), "{e}");
+        }
+        // The image's edges are inside.
+        for (cx, cy) in [(0.0, 0.0), (8.0, 4.0)] {
+            let mut h = g.header(0, 1);
+            (h.cx, h.cy) = (cx, cy);
+            assert!(h.validate(n).is_ok());
+        }
+        // A publisher cannot be created with unusable intrinsics either.
+        let mut b = g;
+        b.baseline_m = 0.0;
+        assert!(matches!(b.check(), Err(Malformed::Intrinsics(_))));
+    }
+
+    #[test]
+    fn reject_counts_by_cause() {
+        let mut c = RejectCounts::default();
+        assert_eq!(c.to_string(), "none");
+        c.add(RejectCause::Intrinsics);
+        c.add(RejectCause::Magic);
+        c.add(RejectCause::Intrinsics);
+        assert_eq!(c.total(), 3);
+        assert_eq!(c.get(RejectCause::Intrinsics), 2);
+        assert_eq!(c.to_string(), "magic 1, intrinsics 2");
+        let before = c;
+        c.add(RejectCause::Truncated);
+        assert_eq!(c.since(&before).to_string(), "truncated 1");
+        let names: Vec<&str> = RejectCause::ALL.iter().map(|c| c.name()).collect();
+        assert_eq!(
+            names,
+            [
+                "magic",
+                "version",
+                "size",
+                "stride",
+                "pixel_format",
+                "truncated",
+                "intrinsics"
+            ]
+        );
     }
 
     #[test]

@@ -61,8 +61,11 @@
 //! - **Latest wins**: subscriber queues overflow safely (oldest replaced); `receive_latest`
 //!   drains the queue and returns the newest valid sample. Frame ids let the subscriber count
 //!   what it missed ([`ReceiveStats`]: `superseded`, `lost`, `dropped()`).
-//! - **Malformed headers** (magic, version, pixel format, sizes vs payload) are rejected,
-//!   counted and logged (first 10, then every 100th); the subscriber carries on.
+//! - **Malformed headers** (magic, version, pixel format, sizes, stride, a payload shorter or
+//!   longer than the header says, unusable intrinsics: non-finite or non-positive focal length or
+//!   baseline, a principal point outside the image) are rejected, counted by cause
+//!   ([`ReceiveStats::rejected_by`]) and logged with their cause (per cause: the first at once,
+//!   then at most one line a second with the count in between); the subscriber carries on.
 //! - **Wake-up**: [`WakeMode::Event`] sleeps on the event listener (always drained; 50 ms timeout
 //!   fallback); [`WakeMode::BusyPoll`] spins. `run_waitset` runs an iceoryx2 WaitSet loop with
 //!   the watchdog attached as the listener's deadline.
@@ -91,7 +94,7 @@ pub mod source;
 pub mod stats;
 pub mod tool;
 
-pub use channel::{ReceiveStats, Wait, WakeMode};
+pub use channel::{ReceiveStats, RejectLog, Wait, WakeMode};
 pub use disparity::{
     DisparityMeta, DisparityPublisher, DisparitySample, DisparitySections, DisparitySubscriber,
     LoanedDisparity,
@@ -99,7 +102,8 @@ pub use disparity::{
 pub use frame::{FramePublisher, FrameSubscriber, LoanedFrame, StereoFrame};
 pub use layout::{
     DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DisparityHeader, DisparityLayout, FrameGeometry,
-    FrameHeader, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, PixelFormat, stage,
+    FrameHeader, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, PixelFormat, RejectCause,
+    RejectCounts, stage,
 };
 pub use service::{IpcError, Qos, Result, ServiceNames, create_node, dead_node_pids, monotonic_ns};
 

@@ -166,6 +166,9 @@ pub fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// The iceoryx2 node type of every service in this crate (inter-process, not `Send`).
+pub type IpcNode = Node<ipc::Service>;
+
 /// Creates this process's (or thread's) iceoryx2 node and removes the stale resources of dead
 /// nodes (a camera killed with `kill -9` leaves its shared memory behind until someone cleans
 /// it). Returns the node and the number of dead nodes cleaned.

@@ -99,22 +99,41 @@ fn malformed_headers_are_rejected_counted_and_skipped() {
     let n = names("malformed");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
-    let faults: [fn(&mut FrameHeader); 5] = [
-        |h| h.magic = 0xdead_beef,
-        |h| h.layout_version = 99,
-        |h| h.width += 1,
-        |h| h.pixel_format = 42,
-        |h| h.image_bytes += 3,
+    // Ten kinds of malformed frame, as a camera outside the project might send them.
+    type Fault = fn(&mut FrameHeader);
+    let faults: [(Fault, RejectCause); 10] = [
+        (|h| h.magic = 0xdead_beef, RejectCause::Magic),
+        (|h| h.layout_version = 99, RejectCause::Version),
+        (|h| h.width += 1, RejectCause::Stride),
+        (|h| h.pixel_format = 42, RejectCause::PixelFormat),
+        (|h| h.image_bytes += 3, RejectCause::Size),
+        (
+            |h| {
+                h.height += 1;
+                h.image_bytes += h.row_stride as u64;
+            },
+            RejectCause::Truncated,
+        ),
+        (|h| h.focal_px = f32::NAN, RejectCause::Intrinsics),
+        (|h| h.baseline_m = -0.54, RejectCause::Intrinsics),
+        (|h| h.cx = 4.5, RejectCause::Intrinsics),
+        (|h| h.cy = -1.0, RejectCause::Intrinsics),
     ];
-    for (k, fault) in faults.iter().enumerate() {
+    let mut expected = RejectCounts::default();
+    for (k, (fault, cause)) in faults.iter().enumerate() {
         publ.publish_with(|h, l, r| {
             fault(h);
             l.fill(0);
             r.fill(0);
         })
         .unwrap();
-        assert!(sub.receive_latest().unwrap().is_none());
+        assert!(
+            sub.receive_latest().unwrap().is_none(),
+            "fault {k} accepted"
+        );
+        expected.add(*cause);
         assert_eq!(sub.stats().rejected, k as u64 + 1);
+        assert_eq!(sub.stats().rejected_by, expected, "fault {k}");
     }
     publ.publish_with(|_, l, r| {
         l.fill(9);
@@ -125,7 +144,9 @@ fn malformed_headers_are_rejected_counted_and_skipped() {
         .receive_latest()
         .unwrap()
         .expect("valid frame after bad ones");
-    assert_eq!(f.frame_id(), 5);
+    assert_eq!(f.frame_id(), 10);
+    // The rejected frames' ids are not counted as lost.
+    assert_eq!(sub.stats().lost, 0);
     assert_eq!(f.left(), &[9u8; 24][..]);
 }
 

@@ -11,7 +11,8 @@ use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
 use crate::deadline::MAX_STAGES;
 
-/// Size of the stereo stream; fixed for one pipeline.
+/// Size of the stereo stream. The pipeline starts with one and follows the stream when it
+/// changes (see `pipeline`'s module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct FrameFormat {
     pub width: usize,
@@ -125,6 +126,19 @@ impl FrameSlot {
             disparity_f16: vec![0; n],
             depth: vec![0.0; n],
         }
+    }
+
+    /// Makes the slot hold frames of `format`: every buffer is allocated anew when the size
+    /// differs (a resolution change of the stream: the only allocation after `new`), nothing
+    /// happens when it is the same. Returns whether the size changed.
+    pub fn reformat(&mut self, format: FrameFormat) -> bool {
+        if format == self.format {
+            return false;
+        }
+        let meta = self.meta;
+        *self = FrameSlot::new(format);
+        self.meta = meta;
+        true
     }
 
     /// Interleaved RGB8 (HWC) to planar CHW f32 in [0, 1], both views.

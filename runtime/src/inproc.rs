@@ -101,12 +101,7 @@ impl FrameSource for PacedSource {
         }
         let i = self.next;
         self.next += 1;
-        if slot.format != self.format {
-            return Ok(Receive::WrongSize {
-                width: self.format.width,
-                height: self.format.height,
-            });
-        }
+        slot.reformat(self.format);
         slot.meta.t_receive_start = now_ns();
         slot.left_rgb.copy_from_slice(&self.left);
         slot.right_rgb.copy_from_slice(&self.right);

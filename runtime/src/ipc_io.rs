@@ -4,6 +4,8 @@
 //! ports are not `Send`). The receive end copies the newest frame out of shared memory into the
 //! slot row by row (the sample is released at once, so the camera never waits on the network);
 //! the publish end loans a disparity sample and writes f16 disparity, mask and depth into it.
+//! When the stream's size changes, the receive end resizes the slot to it and the publish end
+//! replaces its disparity publisher with one of the new size (subscribers see a new publisher).
 
 use std::time::Duration;
 
@@ -95,12 +97,11 @@ impl FrameSource for IpcFrameSource {
         self.last_superseded = st.superseded;
         let g = *frame.geometry();
         let (w, h) = (g.width as usize, g.height as usize);
-        if w != slot.format.width || h != slot.format.height {
-            return Ok(Receive::WrongSize {
-                width: w,
-                height: h,
-            });
-        }
+        // A new stream size: the slot follows it (the pipeline reconfigures behind it).
+        slot.reformat(FrameFormat {
+            width: w,
+            height: h,
+        });
         let hdr = *frame.header();
         for y in 0..h {
             let (l, r) = (frame.left_row(y), frame.right_row(y));
@@ -127,35 +128,61 @@ impl FrameSource for IpcFrameSource {
         m.baseline_m = hdr.baseline_m;
         Ok(Receive::Frame { superseded })
     }
+
+    fn rejected(&self) -> gousm_ipc::RejectCounts {
+        self.sub.stats().rejected_by
+    }
 }
 
 /// Disparity, occlusion mask and depth to the `{prefix}/gousm/v1/disparity` service.
 pub struct IpcDisparitySink {
-    _node: Box<dyn std::any::Any>,
-    publisher: DisparityPublisher,
+    // Declared before the node: dropped first.
+    publisher: Option<DisparityPublisher>,
+    node: gousm_ipc::service::IpcNode,
+    names: ServiceNames,
+    format: FrameFormat,
 }
 
 impl IpcDisparitySink {
     pub fn new(prefix: &str, node_name: &str, format: FrameFormat) -> Result<Self> {
         let names = ServiceNames::new(prefix).map_err(|e| ipc_err("service prefix", e))?;
         let (node, _) = create_node(node_name).map_err(|e| ipc_err("iceoryx2 node", e))?;
-        let publisher = DisparityPublisher::new(
-            &node,
-            &names,
-            format.width as u32,
-            format.height as u32,
-            true,
-        )
-        .map_err(|e| ipc_err("disparity service", e))?;
-        Ok(Self {
-            _node: Box::new(node),
-            publisher,
-        })
+        let mut sink = Self {
+            publisher: None,
+            node,
+            names,
+            format,
+        };
+        sink.open(format)?;
+        Ok(sink)
+    }
+
+    /// (Re)creates the publisher for frames of `format` (the old one is dropped first).
+    fn open(&mut self, format: FrameFormat) -> Result<()> {
+        self.publisher = None;
+        self.publisher = Some(
+            DisparityPublisher::new(
+                &self.node,
+                &self.names,
+                format.width as u32,
+                format.height as u32,
+                true,
+            )
+            .map_err(|e| ipc_err("disparity service", e))?,
+        );
+        self.format = format;
+        Ok(())
     }
 }
 
 impl FrameSink for IpcDisparitySink {
     fn publish(&mut self, slot: &FrameSlot) -> Result<()> {
+        if slot.format != self.format || self.publisher.is_none() {
+            self.open(slot.format)?;
+        }
+        let Some(publisher) = self.publisher.as_mut() else {
+            return Err(ipc_err("disparity service", "no publisher"));
+        };
         let m = &slot.meta;
         let mut stamps = [0u64; gousm_ipc::MAX_STAGE_STAMPS];
         stamps[stage::RECEIVED] = m.t_received;
@@ -170,8 +197,7 @@ impl FrameSink for IpcDisparitySink {
             focal_px: m.focal_px,
             baseline_m: m.baseline_m,
         };
-        let mut loaned = self
-            .publisher
+        let mut loaned = publisher
             .loan(&meta)
             .map_err(|e| ipc_err("disparity loan", e))?;
         loaned.header_mut().flags |= gousm_ipc::DISPARITY_HAS_MASK;

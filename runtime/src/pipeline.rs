@@ -13,6 +13,14 @@
 //! budget, or drops the frame (counted). Every frame the receive stage takes is, at the end,
 //! either published or counted in exactly one drop counter ([`Counters::accounted`]).
 //!
+//! Resolution changes: a source writes a frame of a new size into the slot after resizing it
+//! ([`FrameSlot::reformat`], which allocates the slot's buffers anew: the only allocation after
+//! start). The receive stage counts and logs the change; the forward stage checks the new size
+//! against the model, recalibrates and restarts the deadline policy for it (frames arriving
+//! meanwhile are superseded and counted); post-processing and the sink follow the slot's size.
+//! Frames already in flight at the old size finish at the old size. A size the model refuses is
+//! dropped and counted as `wrong_size`, logged once per size.
+//!
 //! Allocation: the receive, preprocess, post and publish stages and the queues allocate nothing
 //! per frame (a test counts allocations with a counting global allocator). The forward stage
 //! allocates what the model allocates: candle creates tensors per call. That is measured and
@@ -26,6 +34,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam::queue::ArrayQueue;
 use crossbeam::sync::{Parker, Unparker};
+use gousm_ipc::{RejectCause, RejectCounts};
 use serde::{Deserialize, Serialize};
 
 use crate::affinity::{CoreLayout, pin_current_thread};
@@ -55,8 +64,14 @@ pub trait FrameSource {
     fn name(&self) -> String;
     /// Waits up to `timeout` for the newest frame and writes it into the slot: `left_rgb`,
     /// `right_rgb`, and in `meta` `frame_id`, `capture_ns`, `focal_px`, `baseline_m`,
-    /// `t_receive_start` (when it saw the frame). No allocation.
+    /// `t_receive_start` (when it saw the frame). A frame of another size than the slot's is
+    /// written after [`FrameSlot::reformat`]. No allocation otherwise.
     fn receive(&mut self, slot: &mut FrameSlot, timeout: Duration) -> Result<Receive>;
+    /// Malformed frames the source rejected so far, by cause (cumulative). Sources that cannot
+    /// receive malformed frames keep the default, none.
+    fn rejected(&self) -> RejectCounts {
+        RejectCounts::default()
+    }
 }
 
 /// Where results go. Created inside the publish thread.
@@ -114,8 +129,10 @@ pub struct Counters {
     pub skipped_at_source: AtomicU64,
     /// Frame ids never seen (gaps in the camera's numbering, e.g. overflow in the IPC buffer).
     pub lost_upstream: AtomicU64,
-    /// Frames of the wrong size, dropped by the source.
+    /// Frames of a size the model cannot take (or the source cannot follow), dropped.
     pub wrong_size: AtomicU64,
+    /// Malformed frames the source rejected, by [`RejectCause`] (index `cause as usize`).
+    pub rejected: [AtomicU64; RejectCause::ALL.len()],
     /// Received frames replaced in the forward queue by a newer one (newest wins).
     pub dropped_superseded: AtomicU64,
     /// Received frames for which not even stage 0 met the budget.
@@ -127,6 +144,8 @@ pub struct Counters {
     pub slot_waits: AtomicU64,
     /// Times the camera restarted (its frame ids went back).
     pub camera_restarts: AtomicU64,
+    /// Times the stream's frame size changed (the pipeline reconfigured for the new size).
+    pub resolution_changes: AtomicU64,
     /// Frames published per anytime stage.
     pub per_stage: [AtomicU64; MAX_STAGES],
     /// Id of the first frame received (frames the camera sent before it are not counted).
@@ -141,12 +160,14 @@ impl Counters {
             skipped_at_source: l(&self.skipped_at_source),
             lost_upstream: l(&self.lost_upstream),
             wrong_size: l(&self.wrong_size),
+            rejected: Rejected::from_counts(&RejectCounts(self.rejected.each_ref().map(l))),
             dropped_superseded: l(&self.dropped_superseded),
             dropped_deadline: l(&self.dropped_deadline),
             dropped_error: l(&self.dropped_error),
             published: l(&self.published),
             slot_waits: l(&self.slot_waits),
             camera_restarts: l(&self.camera_restarts),
+            resolution_changes: l(&self.resolution_changes),
             first_frame_id: l(&self.first_frame_id),
             per_stage: [
                 l(&self.per_stage[0]),
@@ -164,12 +185,14 @@ pub struct CounterSnapshot {
     pub skipped_at_source: u64,
     pub lost_upstream: u64,
     pub wrong_size: u64,
+    pub rejected: Rejected,
     pub dropped_superseded: u64,
     pub dropped_deadline: u64,
     pub dropped_error: u64,
     pub published: u64,
     pub slot_waits: u64,
     pub camera_restarts: u64,
+    pub resolution_changes: u64,
     pub first_frame_id: u64,
     pub per_stage: [u64; MAX_STAGES],
 }
@@ -179,14 +202,59 @@ impl CounterSnapshot {
     pub fn accounted(&self) -> u64 {
         self.published + self.dropped_superseded + self.dropped_deadline + self.dropped_error
     }
-    /// All drops of frames the camera sent: at the source, in the pipeline, and never seen.
+    /// All drops of frames the camera sent: at the source, rejected, in the pipeline, and never
+    /// seen.
     pub fn dropped_total(&self) -> u64 {
         self.skipped_at_source
             + self.lost_upstream
             + self.wrong_size
+            + self.rejected.total()
             + self.dropped_superseded
             + self.dropped_deadline
             + self.dropped_error
+    }
+}
+
+/// Malformed frames rejected at the IPC boundary, by cause (the names of
+/// [`RejectCause::name`]); their frame ids are not counted as lost upstream.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+pub struct Rejected {
+    pub magic: u64,
+    pub version: u64,
+    pub size: u64,
+    pub stride: u64,
+    pub pixel_format: u64,
+    pub truncated: u64,
+    pub intrinsics: u64,
+}
+
+impl Rejected {
+    pub fn from_counts(c: &RejectCounts) -> Self {
+        Self {
+            magic: c.get(RejectCause::Magic),
+            version: c.get(RejectCause::Version),
+            size: c.get(RejectCause::Size),
+            stride: c.get(RejectCause::Stride),
+            pixel_format: c.get(RejectCause::PixelFormat),
+            truncated: c.get(RejectCause::Truncated),
+            intrinsics: c.get(RejectCause::Intrinsics),
+        }
+    }
+
+    pub fn counts(&self) -> RejectCounts {
+        RejectCounts([
+            self.magic,
+            self.version,
+            self.size,
+            self.stride,
+            self.pixel_format,
+            self.truncated,
+            self.intrinsics,
+        ])
+    }
+
+    pub fn total(&self) -> u64 {
+        self.counts().total()
     }
 }
 
@@ -374,7 +442,9 @@ impl PipelineReport {
         let mut s = crate::stats::markdown_table(&self.stats.rows());
         s.push_str(&format!(
             "\nframes: received {} published {} | dropped: superseded {} deadline {} error {} | \
-             skipped at source {} lost upstream {} wrong size {} | camera restarts {}\n\
+             skipped at source {} lost upstream {} wrong size {} | camera restarts {} \
+             resolution changes {}\n\
+             rejected malformed: {} ({})\n\
              stages used: {:?} | throughput {:.2} Hz | CPU {:.2} cores | GOAPP p99/p50 {:.2}\n",
             c.received,
             c.published,
@@ -385,6 +455,9 @@ impl PipelineReport {
             c.lost_upstream,
             c.wrong_size,
             c.camera_restarts,
+            c.resolution_changes,
+            c.rejected.total(),
+            c.rejected.counts(),
             c.per_stage,
             self.throughput_hz(),
             self.cpu_cores(),
@@ -434,12 +507,26 @@ pub fn calibrate(
     Ok(calib)
 }
 
+/// Checks that the model takes frames of `format` and calibrates the deadline policy for it;
+/// the error names the size and why not.
+fn reconfigure_forward(
+    model: &mut dyn DepthModel,
+    format: FrameFormat,
+    max_stage: usize,
+    reps: usize,
+) -> Result<[f64; MAX_STAGES]> {
+    model.check_size(format.width, format.height)?;
+    calibrate(model, format, max_stage, reps)
+}
+
 struct Shared {
     counters: Counters,
     stop: AtomicBool,
     error: Mutex<Option<RuntimeError>>,
     /// Post + publish time of the last frame (us), fed back to the deadline policy.
     post_us: AtomicU64,
+    /// Forward time per stage for the current frame size (recalibrated when it changes).
+    calib_us: Mutex<[f64; MAX_STAGES]>,
 }
 
 impl Shared {
@@ -501,11 +588,9 @@ impl Pipeline {
             .join()
             .map_err(|_| RuntimeError::Thread("calibration".into()))?
         })?;
-        let mut policy = DeadlinePolicy::new(
-            cfg.budget.map(|b| b.as_micros() as u64),
-            max_stage,
-            calib_us,
-        );
+        let budget_us = cfg.budget.map(|b| b.as_micros() as u64);
+        let calib_reps = cfg.calib_reps;
+        let mut policy = DeadlinePolicy::new(budget_us, max_stage, calib_us);
 
         let free = Arc::new(ArrayQueue::new(cfg.slots));
         for _ in 0..cfg.slots {
@@ -516,6 +601,7 @@ impl Pipeline {
             stop: AtomicBool::new(false),
             error: Mutex::new(None),
             post_us: AtomicU64::new(0),
+            calib_us: Mutex::new(calib_us),
         });
         let stats = Arc::new(Mutex::new(StageStats::new(cfg.stats_ring)));
         let (to_pre, pre_park) = Link::new(cfg.slots);
@@ -538,7 +624,7 @@ impl Pipeline {
                     let mut cap = LatencyRecorder::new(ring);
                     let mut rec = LatencyRecorder::new(ring);
                     let r = receive_loop(
-                        &shared, &free, &out, source, timeout, poll, &mut cap, &mut rec,
+                        &shared, &free, &out, source, timeout, poll, &mut cap, &mut rec, f,
                     );
                     out.close();
                     if let Ok(mut s) = stats.lock() {
@@ -595,7 +681,44 @@ impl Pipeline {
                         .collect();
                     let c = &shared.counters;
                     let mut result = Ok(());
+                    let mut current = f;
+                    let mut refused: Option<FrameFormat> = None;
                     while let Some(mut slot) = inp.next(&fwd_park, poll) {
+                        if slot.format != current {
+                            // The stream changed size: check it, recalibrate and start the
+                            // deadline policy afresh for it (the frames queued meanwhile are
+                            // superseded and counted, as always).
+                            let new = slot.format;
+                            match reconfigure_forward(model.as_mut(), new, max_stage, calib_reps) {
+                                Ok(calib) => {
+                                    policy = DeadlinePolicy::new(budget_us, max_stage, calib);
+                                    if let Ok(mut g) = shared.calib_us.lock() {
+                                        *g = calib;
+                                    }
+                                    eprintln!(
+                                        "gousm run: forward reconfigured for {}x{} (was {}x{}): \
+                                         calibrated ms per stage {:?}",
+                                        new.width,
+                                        new.height,
+                                        current.width,
+                                        current.height,
+                                        calib.map(|v| (v / 100.0).round() / 10.0)
+                                    );
+                                    current = new;
+                                    refused = None;
+                                }
+                                Err(e) => {
+                                    if refused != Some(new) {
+                                        eprintln!("gousm run: dropping frames of {e}");
+                                        refused = Some(new);
+                                    }
+                                    c.wrong_size.fetch_add(1, Ordering::AcqRel);
+                                    c.received.fetch_sub(1, Ordering::AcqRel);
+                                    let _ = free.push(slot);
+                                    continue;
+                                }
+                            }
+                        }
                         let start = now_ns();
                         slot.meta.t_forward_start = start;
                         queue.record_ns(slot.meta.t_preprocessed, start);
@@ -762,8 +885,10 @@ impl Pipeline {
         self.shared.stop.load(Ordering::Acquire)
     }
 
+    /// Forward time per stage at the current frame size (calibrated at start and after every
+    /// resolution change).
     pub fn calib_us(&self) -> [f64; MAX_STAGES] {
-        self.calib_us
+        self.shared.calib_us.lock().map_or(self.calib_us, |g| *g)
     }
 
     /// Stops receiving, lets in-flight frames finish, joins every thread and reports.
@@ -804,7 +929,7 @@ impl Pipeline {
             counters: self.shared.counters.snapshot(),
             wall_s,
             cpu_s,
-            calib_us: self.calib_us,
+            calib_us: self.shared.calib_us.lock().map_or(self.calib_us, |g| *g),
             error,
         }
     }
@@ -835,6 +960,7 @@ fn receive_loop(
     poll: Duration,
     cap: &mut LatencyRecorder,
     rec: &mut LatencyRecorder,
+    initial_format: FrameFormat,
 ) -> StageResult {
     let c = &shared.counters;
     let mut source = match source() {
@@ -846,6 +972,10 @@ fn receive_loop(
     };
     let mut last_frame = Instant::now();
     let mut last_id: Option<u64> = None;
+    // Rejections seen so far, and how many since the last frame (their ids are not lost).
+    let mut rejected = RejectCounts::default();
+    let mut rejected_since_frame = 0u64;
+    let mut format = initial_format;
     let mut slot: Option<Box<FrameSlot>> = None;
     while !shared.stop.load(Ordering::Acquire) {
         let mut s = match slot.take().or_else(|| free.pop()) {
@@ -857,7 +987,15 @@ fn receive_loop(
             }
         };
         s.meta = crate::frame::FrameMeta::default();
-        match source.receive(&mut s, poll) {
+        let received = source.receive(&mut s, poll);
+        let now_rejected = source.rejected();
+        let new = now_rejected.since(&rejected);
+        rejected = now_rejected;
+        for (cause, n) in new.iter().filter(|&(_, n)| n > 0) {
+            c.rejected[cause as usize].fetch_add(n, Ordering::AcqRel);
+        }
+        rejected_since_frame += new.total();
+        match received {
             Ok(Receive::Frame { superseded }) => {
                 let now = now_ns();
                 last_frame = Instant::now();
@@ -870,23 +1008,40 @@ fn receive_loop(
                     m.capture_ns = m.t_receive_start;
                 }
                 c.skipped_at_source.fetch_add(superseded, Ordering::AcqRel);
+                // Frame ids taken by rejected frames are not lost: they are counted as rejected.
+                let explained = superseded + std::mem::take(&mut rejected_since_frame);
                 match last_id {
                     Some(prev) if m.frame_id <= prev => {
                         // A restarted camera numbers from 0 again: ids below this one were
                         // sent by the new camera before we saw any of them.
                         c.camera_restarts.fetch_add(1, Ordering::AcqRel);
-                        let gap = m.frame_id.saturating_sub(superseded);
+                        let gap = m.frame_id.saturating_sub(explained);
                         c.lost_upstream.fetch_add(gap, Ordering::AcqRel);
                     }
                     Some(prev) => {
-                        let gap = (m.frame_id - prev - 1).saturating_sub(superseded);
+                        let gap = (m.frame_id - prev - 1).saturating_sub(explained);
                         c.lost_upstream.fetch_add(gap, Ordering::AcqRel);
                     }
                     None => c
                         .first_frame_id
-                        .store(m.frame_id.saturating_sub(superseded), Ordering::Release),
+                        .store(m.frame_id.saturating_sub(explained), Ordering::Release),
                 }
                 last_id = Some(m.frame_id);
+                if s.format != format {
+                    c.resolution_changes.fetch_add(1, Ordering::AcqRel);
+                    eprintln!(
+                        "gousm run: the stream changed size from {}x{} to {}x{} at frame {}: \
+                         reconfiguring buffers, calibration and deadline (frames in flight \
+                         finish at the old size)",
+                        format.width,
+                        format.height,
+                        s.format.width,
+                        s.format.height,
+                        s.meta.frame_id
+                    );
+                    format = s.format;
+                }
+                let m = &s.meta;
                 cap.record_ns(m.capture_ns, now);
                 rec.record_ns(m.t_receive_start, now);
                 c.received.fetch_add(1, Ordering::AcqRel);

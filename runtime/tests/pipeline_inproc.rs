@@ -1,14 +1,18 @@
 //! The pipeline end to end in one process: stub model, in-process camera, recording sink.
 //! Checks that every frame is published or counted as dropped, that outputs belong to their
-//! frame, that lower stages are upsampled, and the error paths (size, watchdog).
+//! frame, that lower stages are upsampled, that a change of frame size is followed, and the
+//! error paths (size, watchdog).
 
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use gousm_runtime::RuntimeError;
-use gousm_runtime::frame::FrameFormat;
+use gousm_runtime::frame::{FrameFormat, FrameSlot};
 use gousm_runtime::inproc::{PacedSource, RecordingSink};
 use gousm_runtime::model::StubModel;
-use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::pipeline::{
+    FrameSink, FrameSource, Pipeline, PipelineConfig, Receive, SinkFactory, SourceFactory,
+};
 use gousm_runtime::post::NoRefine;
 
 const F: FrameFormat = FrameFormat {
@@ -208,4 +212,111 @@ fn budget_stops_the_forward_at_a_stage_that_fits() {
     for p in log.lock().unwrap().iter() {
         assert!(p.stage < 3, "frame {} ran stage {}", p.frame_id, p.stage);
     }
+}
+
+/// A camera that sends `plan` frames: (count, format) runs one after the other, ids on.
+struct ResizingSource {
+    plan: Vec<(u64, FrameFormat)>,
+    next: u64,
+}
+
+impl FrameSource for ResizingSource {
+    fn name(&self) -> String {
+        "resizing test source".into()
+    }
+    fn receive(
+        &mut self,
+        slot: &mut FrameSlot,
+        timeout: Duration,
+    ) -> gousm_runtime::Result<Receive> {
+        let mut end = 0;
+        let format = self.plan.iter().find_map(|&(n, f)| {
+            end += n;
+            (self.next < end).then_some(f)
+        });
+        let Some(format) = format else {
+            std::thread::sleep(timeout);
+            return Ok(Receive::Timeout);
+        };
+        // One frame at a time, spaced so that none is superseded.
+        std::thread::sleep(Duration::from_millis(3));
+        slot.reformat(format);
+        slot.left_rgb.fill(0);
+        slot.right_rgb.fill(0);
+        slot.left_rgb[0] = (self.next % 256) as u8;
+        slot.meta.frame_id = self.next;
+        slot.meta.focal_px = 700.0;
+        slot.meta.baseline_m = 0.5;
+        self.next += 1;
+        Ok(Receive::Frame { superseded: 0 })
+    }
+}
+
+/// (frame id, width, height, disparity at (3, 3)) of a published frame.
+type Sized = (u64, usize, usize, f32);
+
+/// Records every published frame's [`Sized`].
+struct SizeSink(Arc<Mutex<Vec<Sized>>>);
+
+impl FrameSink for SizeSink {
+    fn publish(&mut self, slot: &FrameSlot) -> gousm_runtime::Result<()> {
+        let f = slot.format;
+        assert_eq!(slot.disparity_f16.len(), f.pixels());
+        assert_eq!(slot.mask.data.len(), f.pixels());
+        let d = half::f16::from_bits(slot.disparity_f16[3 * f.width + 3]).to_f32();
+        self.0
+            .lock()
+            .unwrap()
+            .push((slot.meta.frame_id, f.width, f.height, d));
+        Ok(())
+    }
+}
+
+#[test]
+fn resolution_changes_are_followed_and_refused_sizes_counted() {
+    let small = FrameFormat {
+        width: 12,
+        height: 12,
+    };
+    let other = FrameFormat {
+        width: 48,
+        height: 24,
+    };
+    // 10 frames of F, 5 the model refuses (below its 16x16), 10 of another size.
+    let plan = vec![(10, F), (5, small), (10, other)];
+    let total: u64 = plan.iter().map(|p| p.0).sum();
+    let log = Arc::new(Mutex::new(Vec::new()));
+    let sink = SizeSink(log.clone());
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(ResizingSource { plan, next: 0 }) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let model = StubModel {
+        min_size: 16,
+        ..Default::default()
+    };
+    let p = Pipeline::start(cfg(), Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
+    for _ in 0..20_000 {
+        let c = p.counters();
+        if c.accounted() + c.wrong_size >= total || p.stopping() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let r = p.stop();
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let c = r.counters;
+    assert_eq!(c.resolution_changes, 2, "{c:?}");
+    assert_eq!(c.wrong_size, 5, "{c:?}");
+    assert_eq!(c.received, 20, "{c:?}");
+    assert_eq!(c.accounted(), 20, "{c:?}");
+    let log = log.lock().unwrap();
+    assert_eq!(log.len() as u64, c.published);
+    for &(id, w, h, d) in log.iter() {
+        let want = if id < 10 { F } else { other };
+        assert!(!(10..15).contains(&id), "refused frame {id} published");
+        assert_eq!((w, h), (want.width, want.height), "frame {id}");
+        assert_eq!(d, StubModel::disparity_for((id % 256) as u8), "frame {id}");
+    }
+    // The frames of the new size are published, not only received.
+    assert!(log.iter().filter(|l| l.0 >= 15).count() >= 8, "{log:?}");
 }

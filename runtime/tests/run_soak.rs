@@ -171,6 +171,13 @@ fn check(o: &Outcome, epochs: u64) {
     );
     assert_eq!(g("camera_restarts"), epochs - 1, "{c}");
     // Every frame the camera sent from the first one the pipeline saw is received or counted.
+    let rejected: u64 = c["rejected"]
+        .as_object()
+        .expect("rejected counters")
+        .values()
+        .filter_map(|v| v.as_u64())
+        .sum();
+    assert_eq!(rejected, 0, "this camera sends no malformed frame: {c}");
     let seen = received + g("skipped_at_source") + g("lost_upstream") + g("wrong_size");
     assert_eq!(o.sent - g("first_frame_id"), seen, "sent {} {c}", o.sent);
     assert!(g("published") > 0);
