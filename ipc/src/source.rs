@@ -192,6 +192,55 @@ impl Drop for Loader {
     }
 }
 
+/// Renders frames `start .. start + n` of the synthetic drive up front, on `threads` threads at
+/// low scheduling priority (nice 10, so a runtime starting beside it keeps the CPU), into a ring
+/// the camera then publishes in a loop: after this, a synthetic camera costs what a real one
+/// costs (a copy into shared memory per frame) instead of a core of rendering.
+pub fn render_ring(
+    config: &SynthConfig,
+    seed: u64,
+    start: u64,
+    n: usize,
+    threads: usize,
+) -> Vec<StereoImages> {
+    let drive = Drive::new(config.clone(), seed);
+    let threads = threads.clamp(1, n.max(1));
+    let mut ring: Vec<StereoImages> = vec![StereoImages::default(); n];
+    std::thread::scope(|scope| {
+        for (t, part) in ring.chunks_mut(n.div_ceil(threads).max(1)).enumerate() {
+            let drive = &drive;
+            let first = t * n.div_ceil(threads).max(1);
+            scope.spawn(move || {
+                lower_thread_priority(10);
+                for (k, buf) in part.iter_mut().enumerate() {
+                    let index = start + (first + k) as u64;
+                    let s = drive.frame(index);
+                    *buf = StereoImages {
+                        index,
+                        width: s.left.width(),
+                        height: s.left.height(),
+                        left: s.left.into_raw(),
+                        right: s.right.into_raw(),
+                        focal_px: Some(s.focal_px),
+                        baseline_m: Some(s.baseline_m),
+                    };
+                }
+            });
+        }
+    });
+    ring
+}
+
+/// Sets the calling thread's nice value to `nice` (Linux: per thread). Best effort: a failure
+/// leaves the priority as it was.
+fn lower_thread_priority(nice: i32) {
+    // SAFETY: gettid has no preconditions; setpriority only reads its arguments.
+    unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid, nice);
+    }
+}
+
 /// Paths of the pairs in `dir`: a KITTI raw drive (`image_02/data`), a KITTI training folder or
 /// a plain `left/` + `right/` folder.
 pub fn pairs_in(dir: &std::path::Path) -> Result<Vec<StereoPairPaths>, String> {

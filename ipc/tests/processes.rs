@@ -708,3 +708,65 @@ fn sink_stopped_with_sigint_exits_cleanly_with_its_summary() {
         assert_eq!(num(&fields(&out, "summary"), "frames"), 0, "{wake}");
     }
 }
+
+#[test]
+fn synthetic_drive_is_rendered_once_into_a_ring_and_published_in_a_loop() {
+    let p = prefix("synthetic-ring");
+    let args = |ring: &'static str| {
+        Proc::spawn(
+            "camera",
+            CAMERA,
+            &[
+                "--source",
+                "synthetic",
+                "--width",
+                "64",
+                "--height",
+                "32",
+                "--frames",
+                "7",
+                "--rate",
+                "0",
+                "--ring",
+                ring,
+                "--print-checksums",
+                "--service-prefix",
+                &p,
+            ],
+        )
+        .finish_ok()
+    };
+    let ring = args("3");
+    let live = args("0");
+    let (r, l) = (per_id(&ring, "sent"), per_id(&live, "sent"));
+    let sums = |m: &HashMap<u64, HashMap<String, String>>, id: u64| {
+        (m[&id]["left"].clone(), m[&id]["right"].clone())
+    };
+    // The ring repeats frames 0, 1, 2 of the drive, under consecutive frame ids.
+    for id in 0..7 {
+        assert_eq!(sums(&r, id), sums(&r, id % 3), "ring frame {id}");
+    }
+    assert_ne!(sums(&r, 0), sums(&r, 1));
+    // Those are the drive's own frames (as the live renderer publishes them) ...
+    for id in 0..3 {
+        assert_eq!(sums(&r, id), sums(&l, id), "frame {id}");
+    }
+    // ... and match the drive rendered here.
+    let cfg = gousm_model::synth::SynthConfig {
+        width: 64,
+        height: 32,
+        ..Default::default()
+    };
+    let f0 = gousm_model::synth::Drive::new(cfg, 0).frame(0);
+    assert_eq!(
+        r[&0]["left"],
+        format!("{:016x}", gousm_ipc::checksum(f0.left.as_raw()))
+    );
+    // Live rendering goes on past the first three frames.
+    assert_ne!(sums(&l, 3), sums(&l, 0));
+    // The closing line reports the camera's own CPU use.
+    let c = fields(&ring, "camera");
+    assert_eq!(num(&c, "published"), 7);
+    let share: f64 = c["cpu_share"].parse().unwrap();
+    assert!(share.is_finite(), "{c:?}");
+}

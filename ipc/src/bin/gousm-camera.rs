@@ -1,15 +1,17 @@
 //! `gousm-camera`: publishes stereo frames on the iceoryx2 stereo-frame service at a steady rate,
 //! stamping each with its capture time (CLOCK_MONOTONIC). Sources: the synthetic drive
 //! (`gousm_model::synth::Drive`), a folder of left/right PNGs, a KITTI raw drive or KITTI
-//! training folder, or a cheap test pattern. File and synthetic frames are decoded/rendered ahead
-//! on a loader thread and copied once into the loaned shared-memory sample; the pattern is
-//! written in place.
+//! training folder, or a cheap test pattern. The synthetic drive is rendered once, up front, into
+//! a ring of frames published in a loop (`--ring`; 0 renders every frame on a loader thread);
+//! file frames are decoded ahead on a loader thread. Either is copied once into the loaned
+//! shared-memory sample; the pattern is written in place. The closing line reports the camera's
+//! own CPU use while publishing (`cpu_share`, in cores).
 
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use gousm_ipc::source::{Loader, SourceKind, StereoImages, pairs_in, pattern_fill};
+use gousm_ipc::source::{Loader, SourceKind, StereoImages, pairs_in, pattern_fill, render_ring};
 use gousm_ipc::{FrameGeometry, FrameHeader, FramePublisher, ServiceNames, checksum, create_node};
 use gousm_model::synth::SynthConfig;
 
@@ -53,6 +55,12 @@ struct Args {
     /// Repeat a folder source from the start when it ends.
     #[arg(long = "loop")]
     repeat: bool,
+    /// Synthetic source: render this many frames of the drive once, up front (on every core, at
+    /// low priority), then publish them in a loop, so that publishing costs a copy per frame,
+    /// as with a real camera. 0: render every frame while publishing (a new drive forever, but
+    /// about a core of rendering at 1248x384 and 10 Hz).
+    #[arg(long, default_value_t = 30)]
+    ring: usize,
     /// Pairs decoded ahead by the loader thread.
     #[arg(long, default_value_t = 4)]
     preload: usize,
@@ -98,21 +106,25 @@ fn run(a: Args) -> anyhow::Result<()> {
     let names = ServiceNames::new(&a.service_prefix)
         .with_context(|| format!("--service-prefix {:?}", a.service_prefix))?;
 
-    // The source: pattern is generated in place; everything else comes from the loader thread.
+    // The source: pattern is generated in place, the synthetic ring rendered up front; everything
+    // else comes from the loader thread.
     let pattern = a.source == "pattern";
+    let mut ring: Vec<StereoImages> = Vec::new();
     let loader = if pattern {
         None
+    } else if a.source == "synthetic" && a.ring > 0 {
+        let config = synth_config(&a)?;
+        let t = Instant::now();
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        ring = render_ring(&config, a.seed, a.start_id, a.ring, threads);
+        eprintln!(
+            "gousm-camera: rendered {} synthetic frames up front in {:.1} s; publishing them in a loop",
+            ring.len(),
+            t.elapsed().as_secs_f64()
+        );
+        None
     } else if a.source == "synthetic" {
-        let mut config = SynthConfig::default();
-        if let Some(w) = a.width {
-            config.width = w as usize;
-        }
-        if let Some(h) = a.height {
-            config.height = h as usize;
-        }
-        config
-            .validate()
-            .with_context(|| format!("synthetic source {}x{}", config.width, config.height))?;
+        let config = synth_config(&a)?;
         Some(Loader::spawn(
             SourceKind::Synthetic {
                 config,
@@ -154,6 +166,13 @@ fn run(a: Args) -> anyhow::Result<()> {
     // The first pair fixes the geometry.
     let mut pending: Option<StereoImages> = None;
     let geometry = match &loader {
+        None if !ring.is_empty() => {
+            let first = &ring[0];
+            let mut g = FrameGeometry::rgb(first.width, first.height);
+            g.focal_px = first.focal_px.unwrap_or(a.focal);
+            g.baseline_m = first.baseline_m.unwrap_or(a.baseline);
+            g
+        }
         None => FrameGeometry::rgb(a.width.unwrap_or(640), a.height.unwrap_or(192)),
         Some(l) => {
             let first = match l.next() {
@@ -201,6 +220,7 @@ fn run(a: Args) -> anyhow::Result<()> {
 
     let period = (a.rate > 0.0).then(|| Duration::from_secs_f64(1.0 / a.rate));
     let start = Instant::now();
+    let cpu_start = process_cpu_seconds();
     let mut next_tick = start;
     let (mut published, mut late, mut corrupted) = (0u64, 0u64, 0u64);
     loop {
@@ -237,8 +257,9 @@ fn run(a: Args) -> anyhow::Result<()> {
         let id = publisher.next_frame_id();
         let bad = a.corrupt_every > 0 && id % a.corrupt_every == 1;
         let mut sums = (0, 0);
+        let from_ring = (!ring.is_empty()).then(|| &ring[(published % ring.len() as u64) as usize]);
         publisher.publish_with(|h, left, right| {
-            match &images {
+            match images.as_ref().or(from_ring) {
                 None => pattern_fill(a.seed, h.frame_id, left, right),
                 Some(img) => {
                     left.copy_from_slice(&img.left);
@@ -265,13 +286,37 @@ fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     let secs = start.elapsed().as_secs_f64();
+    let cpu_s = process_cpu_seconds() - cpu_start;
+    let per_s = |v: f64| if secs > 0.0 { v / secs } else { 0.0 };
     println!(
-        "camera published={published} late={late} corrupted={corrupted} seconds={secs:.3} rate_hz={:.1}",
-        if secs > 0.0 {
-            published as f64 / secs
-        } else {
-            0.0
-        }
+        "camera published={published} late={late} corrupted={corrupted} seconds={secs:.3} rate_hz={:.1} cpu_s={cpu_s:.3} cpu_share={:.4}",
+        per_s(published as f64),
+        per_s(cpu_s)
     );
     Ok(())
+}
+
+fn synth_config(a: &Args) -> anyhow::Result<SynthConfig> {
+    let mut config = SynthConfig::default();
+    if let Some(w) = a.width {
+        config.width = w as usize;
+    }
+    if let Some(h) = a.height {
+        config.height = h as usize;
+    }
+    config
+        .validate()
+        .with_context(|| format!("synthetic source {}x{}", config.width, config.height))?;
+    Ok(config)
+}
+
+/// CPU seconds (user + system) of this process, all threads.
+fn process_cpu_seconds() -> f64 {
+    // SAFETY: `ru` is a valid, writable rusage.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe {
+        libc::getrusage(libc::RUSAGE_SELF, &mut ru);
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(ru.ru_utime) + tv(ru.ru_stime)
 }

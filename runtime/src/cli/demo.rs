@@ -2,7 +2,9 @@
 //! then a latency table, and a few colourised disparity / occlusion PNGs beside their input
 //! frames.
 //!
-//! The demo process starts `gousm-camera` (synthetic drive), `gousm run` and `gousm-sink` (the
+//! The demo process starts `gousm-camera` (synthetic drive, rendered once up front into a ring of
+//! frames published in a loop, so the camera costs about what a real one costs; its CPU share
+//! while frames flow is printed beside the table), `gousm run` and `gousm-sink` (the
 //! binaries next to its own executable) on a service prefix of its own, and watches the
 //! disparity service itself as one more consumer: it measures capture-to-consumer latency and
 //! saves the snapshots (the stereo frame of a snapshot comes from its own frame subscriber).
@@ -20,7 +22,7 @@ use gousm_ipc::{
     DisparitySubscriber, FrameSubscriber, PixelFormat, ServiceNames, Wait, create_node,
 };
 use gousm_runtime::affinity::CoreLayout;
-use gousm_runtime::clock::{now_ns, us_between};
+use gousm_runtime::clock::{cpu_seconds_of, now_ns, us_between};
 use gousm_runtime::signals;
 use gousm_runtime::stats::{LatencyRecorder, Summary};
 
@@ -94,6 +96,10 @@ impl Children {
         self.0
             .iter_mut()
             .find_map(|(n, c)| c.try_wait().ok().flatten().map(|s| (n.clone(), s)))
+    }
+
+    fn pid(&self, name: &str) -> Option<u32> {
+        self.0.iter().find(|(n, _)| n == name).map(|(_, c)| c.id())
     }
 
     /// SIGINT to `name`, wait up to `grace`, then SIGKILL. Returns its exit status.
@@ -366,6 +372,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
 
     // Wait for the runtime's first output, then let it run for `seconds`.
+    let camera_pid = kids.pid("gousm-camera");
+    let mut camera_cpu_start = None;
     let t0 = Instant::now();
     let mut flowing_since: Option<Instant> = None;
     let mut failure = None;
@@ -385,6 +393,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         if flowing_since.is_none() && watch.received.load(Ordering::Acquire) > 0 {
             flowing_since = Some(Instant::now());
+            camera_cpu_start = camera_pid.and_then(cpu_seconds_of);
             println!(
                 "gousm demo: disparity flowing after {:.1} s; running {seconds} s",
                 t0.elapsed().as_secs_f64()
@@ -403,6 +412,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     let flow_s = flowing_since.map_or(0.0, |t| t.elapsed().as_secs_f64());
+    // The camera's own CPU use while frames flowed (cores): what the runtime had to share.
+    let camera_cores = match (camera_cpu_start, camera_pid.and_then(cpu_seconds_of)) {
+        (Some(a), Some(b)) if flow_s > 0.0 => Some((b - a) / flow_s),
+        _ => None,
+    };
     kids.stop("gousm-camera", Duration::from_secs(3));
     let run_status = kids.stop("gousm run", Duration::from_secs(15));
     kids.stop("gousm-sink", Duration::from_secs(3));
@@ -428,6 +442,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     print_table(&run_stats, &e2e, &watch, flow_s, &saved)?;
+    match camera_cores {
+        Some(c) => println!(
+            "camera (gousm-camera, synthetic drive rendered up front): {:.1} % of one core while frames flowed",
+            100.0 * c
+        ),
+        None => println!("camera CPU: not measured (its /proc entry was not readable)"),
+    }
     if let Ok(log) = std::fs::read_to_string(out.join("sink.log")) {
         let lines: Vec<&str> = log.lines().filter(|l| !l.trim().is_empty()).collect();
         if lines.iter().any(|l| l.contains("p50")) {
@@ -508,13 +529,18 @@ fn print_table(
         },
         flow_s
     );
+    let rejected =
+        serde_json::from_value::<gousm_runtime::pipeline::Rejected>(c["rejected"].clone())
+            .unwrap_or_default();
     println!(
-        "drops: superseded {} (newest frame wins), deadline {}, skipped at source {}, lost upstream {}, errors {}",
+        "drops: superseded {} (newest frame wins), deadline {}, skipped at source {}, lost upstream {}, errors {}, rejected malformed {} ({})",
         c["dropped_superseded"],
         c["dropped_deadline"],
         c["skipped_at_source"],
         c["lost_upstream"],
-        c["dropped_error"]
+        c["dropped_error"],
+        rejected.total(),
+        rejected.counts()
     );
     println!(
         "anytime stages used: {} | runtime CPU {:.2} cores | GOAPP p99/p50 {:.2}",
