@@ -2,11 +2,12 @@
 //!
 //! `cargo bench -p gousm-benches --bench geometry`. GOAPP is run on two masks of very different
 //! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times, on its SIMD
-//! path and on its portable path.
+//! path and on its portable path. The occlusion mask runs on every path the CPU has (AVX-512,
+//! AVX2, scalar), and once more together with GOAPP as the runtime's post stage runs them.
 
 use criterion::{Criterion, black_box, criterion_group, criterion_main};
 use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
-use gousm_model::occlusion::{OcclusionDetector, OcclusionParams};
+use gousm_model::occlusion::{OcclusionDetector, OcclusionParams, OcclusionPath};
 use gousm_model::rng::Rng;
 use gousm_model::{DisparityMap, Mask};
 
@@ -37,10 +38,41 @@ fn disparity() -> DisparityMap {
 fn bench(c: &mut Criterion) {
     let disp = disparity();
     let mut mask = Mask::new(W, H);
-    let mut det = OcclusionDetector::new(W, OcclusionParams::default());
-    c.bench_function("occlusion_mask 1242x375", |b| {
-        b.iter(|| det.detect(black_box(&disp), &mut mask))
-    });
+    // Every occlusion path this CPU has, side by side: the scalar one is the portable fallback
+    // (and the implementation before the SIMD paths), the first one the runtime's.
+    let det = OcclusionDetector::new(W, OcclusionParams::default());
+    let runtime_path = det.path();
+    for path in [
+        OcclusionPath::Avx512,
+        OcclusionPath::Avx2,
+        OcclusionPath::Scalar,
+    ] {
+        if !path.is_available() {
+            continue;
+        }
+        let mut d = det.clone().with_path(path);
+        let tag = if path == runtime_path {
+            ", runtime's"
+        } else {
+            ""
+        };
+        c.bench_function(&format!("occlusion_mask {path:?}{tag} 1242x375"), |b| {
+            b.iter(|| d.detect(black_box(&disp), &mut mask))
+        });
+    }
+    // What the runtime's post stage pays: mask, then GOAPP on it (on a copy of the disparity).
+    {
+        let mut d = det.clone();
+        let mut g = Goapp::new(W, DEFAULT_NEIGHBOURS);
+        let mut work = disp.clone();
+        c.bench_function("occlusion_mask + goapp (runtime paths) 1242x375", |b| {
+            b.iter(|| {
+                work.data.copy_from_slice(&disp.data);
+                d.detect(black_box(&work), &mut mask);
+                g.apply(black_box(&mut work), &mask)
+            })
+        });
+    }
     let mut work = disp.clone();
     let empty = Mask::new(W, H);
     let mut rng = Rng::new(2);

@@ -72,12 +72,67 @@ impl Default for OcclusionParams {
 /// interleaving them overlaps each row's chain of z-buffer stores and the loads that follow them.
 const ROWS: usize = 4;
 
+/// Which implementation of the pass [`OcclusionDetector::detect`] uses (chosen once, at run
+/// time, from what the CPU has; every one gives the same mask bit for bit).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OcclusionPath {
+    /// 16 rows in the lanes of AVX-512 registers (gathers and scatters into an interleaved
+    /// z-buffer), two such groups in one pass.
+    Avx512,
+    /// 8 rows in the lanes of AVX2 registers (gathers; the z-buffer stores are per lane).
+    Avx2,
+    /// Portable: `ROWS` rows interleaved in scalar code.
+    Scalar,
+}
+
+impl OcclusionPath {
+    /// The fastest path this CPU runs.
+    pub fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return OcclusionPath::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return OcclusionPath::Avx2;
+            }
+        }
+        OcclusionPath::Scalar
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn is_available(self) -> bool {
+        match self {
+            OcclusionPath::Scalar => true,
+            #[cfg(target_arch = "x86_64")]
+            OcclusionPath::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            OcclusionPath::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Rows scanned together (the SIMD lane count).
+    fn lanes(self) -> usize {
+        match self {
+            OcclusionPath::Avx512 => 16 * simd::AVX512_GROUPS,
+            OcclusionPath::Avx2 => 8,
+            OcclusionPath::Scalar => ROWS,
+        }
+    }
+}
+
 /// Per-row z-buffers owned by the caller: build once per image width, reuse for every frame.
 #[derive(Clone, Debug)]
 pub struct OcclusionDetector {
     params: OcclusionParams,
-    /// `ROWS` z-buffers of `width * subcells` cells, one after the other.
+    /// `ROWS` z-buffers of `width * subcells` cells, one after the other (scalar path), or the
+    /// interleaved z-buffers of the SIMD path (cell-major: cell `c` of lane `r` at `c * L + r`).
     zbuf: Vec<f32>,
+    /// Per-column mask bits of the AVX-512 path.
+    colbits: simd::ColBits,
+    path: OcclusionPath,
 }
 
 impl OcclusionDetector {
@@ -86,10 +141,28 @@ impl OcclusionDetector {
             subcells: params.subcells.max(1),
             ..params
         };
+        let path = OcclusionPath::detect();
         Self {
             params,
-            zbuf: vec![0.0; ROWS * width * params.subcells],
+            zbuf: vec![0.0; path.lanes().max(ROWS) * width * params.subcells],
+            colbits: vec![[0; simd::AVX512_GROUPS]; width],
+            path,
         }
+    }
+
+    /// The same detector on another path (for comparing paths in tests and benches); a path
+    /// this CPU cannot run falls back to [`OcclusionPath::Scalar`].
+    pub fn with_path(mut self, path: OcclusionPath) -> Self {
+        self.path = if path.is_available() {
+            path
+        } else {
+            OcclusionPath::Scalar
+        };
+        self
+    }
+
+    pub fn path(&self) -> OcclusionPath {
+        self.path
     }
 
     pub fn params(&self) -> OcclusionParams {
@@ -135,12 +208,38 @@ impl OcclusionDetector {
             return;
         }
         let (s, margin) = (self.params.subcells, self.params.margin);
-        let groups = disp.height / ROWS;
+        // The SIMD paths take groups of their lane count; the rows left go the scalar way.
+        let lanes = self.path.lanes();
+        let simd_rows = if self.path == OcclusionPath::Scalar {
+            0
+        } else {
+            disp.height / lanes * lanes
+        };
+        if simd_rows > 0 {
+            let cells = lanes * w * s;
+            if self.zbuf.len() < cells {
+                self.zbuf.resize(cells, 0.0);
+            }
+            let zbuf = &mut self.zbuf[..cells];
+            let block = lanes * w;
+            for (d, m) in disp
+                .data
+                .chunks_exact(block)
+                .zip(mask.data.chunks_exact_mut(block))
+                .take(simd_rows / lanes)
+            {
+                zbuf.fill(0.0);
+                simd::scan(self.path, zbuf, d, m, &mut self.colbits, w, s, margin);
+            }
+        }
+        let rest = simd_rows * w;
+        let (rest_d, rest_m) = (&disp.data[rest..], &mut mask.data[rest..]);
+        let rest_h = disp.height - simd_rows;
+        let groups = rest_h / ROWS;
         let block = ROWS * w;
-        for (d, m) in disp
-            .data
+        for (d, m) in rest_d
             .chunks_exact(block)
-            .zip(mask.data.chunks_exact_mut(block))
+            .zip(rest_m.chunks_exact_mut(block))
             .take(groups)
         {
             let zbuf = self.zbufs(w, ROWS);
@@ -152,7 +251,7 @@ impl OcclusionDetector {
                 _ => scan_rows::<ROWS>(zbuf, rows, outs, margin, s),
             }
         }
-        for y in groups * ROWS..disp.height {
+        for y in simd_rows + groups * ROWS..disp.height {
             let row = &disp.data[y * w..(y + 1) * w];
             self.detect_row(row, mask.row_mut(y));
         }
@@ -217,6 +316,212 @@ fn scan_pixel(zbuf: &mut [f32], d: f32, u: usize, margin: f32, s: usize) -> u8 {
         *z = z.max(splat);
     }
     u8::from(valid & (exclusive | hidden))
+}
+
+/// The pass with rows in SIMD lanes: [`scan_pixel`], operation for operation (the same float
+/// operations in the same order, no FMA; truncating conversions and unsigned minimums that give
+/// the cell indices of `cells` and its clamps), for `L` rows at once, one per lane. Each lane
+/// has its own z-buffer, interleaved cell-major (`zbuf[c * L + r]`), so a lane's query is a
+/// gather and its footprint a read-modify-write of `s` gathered cells; the AVX-512 path stores
+/// them back with scatters, the AVX2 path (which has none) lane by lane.
+mod simd {
+    use super::OcclusionPath;
+
+    /// Masks `L` rows (`disp` and `out` hold `L * w` values) with the zeroed interleaved z-buffer
+    /// `zbuf` (`L * w * s` cells), `L` = the path's lane count. The scalar path is not for here.
+    /// Groups of 16 rows the AVX-512 path scans together.
+    pub const AVX512_GROUPS: usize = 2;
+
+    /// Mask bits per column and group, scratch of the AVX-512 path (`w` entries).
+    pub type ColBits = Vec<[u16; AVX512_GROUPS]>;
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn scan(
+        path: OcclusionPath,
+        zbuf: &mut [f32],
+        disp: &[f32],
+        out: &mut [u8],
+        colbits: &mut ColBits,
+        w: usize,
+        s: usize,
+        margin: f32,
+    ) {
+        if colbits.len() < w {
+            colbits.resize(w, [0; AVX512_GROUPS]);
+        }
+        let lanes = path.lanes();
+        assert!(disp.len() >= lanes * w && out.len() >= lanes * w && zbuf.len() >= lanes * w * s);
+        // Lane offsets and cell indices are i32 in the registers.
+        assert!(lanes * w * s < i32::MAX as usize);
+        match path {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the detector only takes this path when the CPU has AVX-512F
+            // (`OcclusionPath::is_available`); the sizes are checked above.
+            OcclusionPath::Avx512 => unsafe {
+                x86::scan16::<AVX512_GROUPS>(zbuf, disp, out, colbits, w, s, margin)
+            },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above, with AVX2.
+            OcclusionPath::Avx2 => unsafe { x86::scan8(zbuf, disp, out, w, s, margin) },
+            _ => unreachable!("the scalar path does not come here"),
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    mod x86 {
+        use std::arch::x86_64::*;
+
+        /// AVX2, 8 rows. See the module doc; callers guarantee the sizes.
+        #[target_feature(enable = "avx2")]
+        pub unsafe fn scan8(
+            zbuf: &mut [f32],
+            disp: &[f32],
+            out: &mut [u8],
+            w: usize,
+            s: usize,
+            margin: f32,
+        ) {
+            const L: usize = 8;
+            let cells = (w * s) as i32;
+            let zp = zbuf.as_mut_ptr();
+            let dp = disp.as_ptr();
+            let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+            let row_offsets = _mm256_mullo_epi32(lane, _mm256_set1_epi32(w as i32));
+            let (zero, half) = (_mm256_setzero_ps(), _mm256_set1_ps(0.5));
+            let sf = _mm256_set1_ps(s as f32);
+            let half_s = _mm256_set1_ps(0.5 * s as f32);
+            let vmargin = _mm256_set1_ps(margin);
+            let inf = _mm256_set1_ps(f32::INFINITY);
+            let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+            let last_cell = _mm256_set1_epi32(cells - 1);
+            let last_first = _mm256_set1_epi32(cells - s as i32);
+            let l8 = _mm256_set1_epi32(L as i32);
+            let mut idx = [0i32; L];
+            let mut val = [0f32; L];
+            // SAFETY: see the comment in the loop.
+            unsafe {
+                for u in (0..w).rev() {
+                    // SAFETY (all pointer reads and writes below): row offsets + u < L * w = the
+                    // length of `disp`; cell indices are clamped to [0, cells - 1] (own) and
+                    // [0, cells - s] (footprint start), so `c * L + lane < L * w * s`.
+                    let d = _mm256_i32gather_ps::<4>(dp.add(u), row_offsets);
+                    let valid = _mm256_and_ps(
+                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(d, abs_mask), inf),
+                        _mm256_cmp_ps::<_CMP_GT_OQ>(d, zero),
+                    );
+                    let x = _mm256_sub_ps(_mm256_set1_ps(u as f32), d);
+                    let exclusive = _mm256_cmp_ps::<_CMP_LT_OQ>(x, zero);
+                    // max(x, 0) with 0 for NaN, as f32::max
+                    let xm = _mm256_max_ps(x, zero);
+                    let xs = _mm256_mul_ps(_mm256_add_ps(xm, half), sf);
+                    let own = _mm256_min_epu32(_mm256_cvttps_epi32(xs), last_cell);
+                    let first = _mm256_min_epu32(
+                        _mm256_cvttps_epi32(_mm256_add_ps(_mm256_sub_ps(xs, half_s), half)),
+                        last_first,
+                    );
+                    let zown = _mm256_i32gather_ps::<4>(
+                        zp,
+                        _mm256_add_epi32(_mm256_mullo_epi32(own, l8), lane),
+                    );
+                    let hidden = _mm256_cmp_ps::<_CMP_GT_OQ>(zown, _mm256_add_ps(d, vmargin));
+                    let splat = _mm256_and_ps(_mm256_andnot_ps(exclusive, valid), d);
+                    let mut at = _mm256_add_epi32(_mm256_mullo_epi32(first, l8), lane);
+                    for _ in 0..s {
+                        let z = _mm256_max_ps(_mm256_i32gather_ps::<4>(zp, at), splat);
+                        _mm256_storeu_si256(idx.as_mut_ptr().cast(), at);
+                        _mm256_storeu_ps(val.as_mut_ptr(), z);
+                        for r in 0..L {
+                            *zp.add(idx[r] as usize) = val[r];
+                        }
+                        at = _mm256_add_epi32(at, l8);
+                    }
+                    let bits =
+                        _mm256_movemask_ps(_mm256_and_ps(valid, _mm256_or_ps(exclusive, hidden)));
+                    for r in 0..L {
+                        *out.get_unchecked_mut(r * w + u) = ((bits >> r) & 1) as u8;
+                    }
+                }
+            }
+        }
+
+        /// AVX-512F, 16 rows per group, `G` groups (`16 * G` rows) in one pass: the groups'
+        /// gathers and scatters are independent, so the core overlaps one group's z-buffer
+        /// round trips with the other's. The mask bits of a column go to `colbits` first and
+        /// are spread into the rows after the pass. See the module doc; callers guarantee the
+        /// sizes (`G` z-buffers of `16 * w * s` cells one after the other, `16 * G` rows).
+        #[target_feature(enable = "avx512f")]
+        pub unsafe fn scan16<const G: usize>(
+            zbuf: &mut [f32],
+            disp: &[f32],
+            out: &mut [u8],
+            colbits: &mut [[u16; G]],
+            w: usize,
+            s: usize,
+            margin: f32,
+        ) {
+            const L: usize = 16;
+            let cells = (w * s) as i32;
+            let lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+            let row_offsets = _mm512_mullo_epi32(lane, _mm512_set1_epi32(w as i32));
+            let (zero, half) = (_mm512_setzero_ps(), _mm512_set1_ps(0.5));
+            let sf = _mm512_set1_ps(s as f32);
+            let half_s = _mm512_set1_ps(0.5 * s as f32);
+            let vmargin = _mm512_set1_ps(margin);
+            let inf = _mm512_set1_ps(f32::INFINITY);
+            let last_cell = _mm512_set1_epi32(cells - 1);
+            let last_first = _mm512_set1_epi32(cells - s as i32);
+            let l16 = _mm512_set1_epi32(L as i32);
+            assert!(colbits.len() >= w);
+            let zps: [*mut f32; G] = std::array::from_fn(|g| zbuf[g * L * w * s..].as_mut_ptr());
+            let dps: [*const f32; G] = std::array::from_fn(|g| disp[g * L * w..].as_ptr());
+            // SAFETY: see the comment in the loop.
+            unsafe {
+                for u in (0..w).rev() {
+                    let mut bits = [0u16; G];
+                    for g in 0..G {
+                        let (zp, dp) = (zps[g], dps[g]);
+                        // SAFETY: as in `scan8`, per group.
+                        let d = _mm512_i32gather_ps::<4>(row_offsets, dp.add(u));
+                        let valid = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(_mm512_abs_ps(d), inf)
+                            & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(d, zero);
+                        let x = _mm512_sub_ps(_mm512_set1_ps(u as f32), d);
+                        let exclusive = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, zero);
+                        let xm = _mm512_max_ps(x, zero);
+                        let xs = _mm512_mul_ps(_mm512_add_ps(xm, half), sf);
+                        let own = _mm512_min_epu32(_mm512_cvttps_epi32(xs), last_cell);
+                        let first = _mm512_min_epu32(
+                            _mm512_cvttps_epi32(_mm512_add_ps(_mm512_sub_ps(xs, half_s), half)),
+                            last_first,
+                        );
+                        let zown = _mm512_i32gather_ps::<4>(
+                            _mm512_add_epi32(_mm512_mullo_epi32(own, l16), lane),
+                            zp,
+                        );
+                        let hidden =
+                            _mm512_cmp_ps_mask::<_CMP_GT_OQ>(zown, _mm512_add_ps(d, vmargin));
+                        let splat = _mm512_maskz_mov_ps(valid & !exclusive, d);
+                        let mut at = _mm512_add_epi32(_mm512_mullo_epi32(first, l16), lane);
+                        for _ in 0..s {
+                            let z = _mm512_max_ps(_mm512_i32gather_ps::<4>(at, zp), splat);
+                            _mm512_i32scatter_ps::<4>(zp, at, z);
+                            at = _mm512_add_epi32(at, l16);
+                        }
+                        bits[g] = valid & (exclusive | hidden);
+                    }
+                    *colbits.get_unchecked_mut(u) = bits;
+                }
+            }
+            // Spread the column bits into the rows (plain loops over contiguous memory).
+            for g in 0..G {
+                for r in 0..L {
+                    let row = &mut out[(g * L + r) * w..(g * L + r + 1) * w];
+                    for (o, b) in row.iter_mut().zip(colbits.iter()) {
+                        *o = ((b[g] >> r) & 1) as u8;
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// Convenience for offline use (allocates a detector); the runtime keeps an [`OcclusionDetector`].
@@ -331,6 +636,103 @@ mod tests {
                 let p = brute_force_row(d.row(y), params);
                 assert_eq!(row, p, "{w}x{h} s{subcells} row {y} vs brute force");
             }
+        }
+    }
+
+    /// A random disparity image with depth jumps, holes and every kind of non-value.
+    fn random_image(rng: &mut Rng, w: usize, h: usize) -> DisparityMap {
+        let mut d = DisparityMap::new(w, h);
+        let mut level = 5.0;
+        for v in d.data.iter_mut() {
+            if rng.bool(0.12) {
+                level = rng.range(0.0, 1.2 * w as f32);
+            }
+            *v = match rng.below(60) {
+                0 => 0.0,
+                1 => f32::NAN,
+                2 => f32::INFINITY,
+                3 => f32::NEG_INFINITY,
+                4 => -level,
+                5 => 3.0e9,  // beyond i32 cell indices
+                6 => -3.0e9, // u - d beyond them
+                7 => level.floor() + 0.5,
+                _ => level + rng.range(-0.6, 0.6),
+            };
+        }
+        d
+    }
+
+    #[test]
+    fn every_simd_path_equals_the_scalar_path_and_brute_force_bit_for_bit() {
+        let paths = [
+            OcclusionPath::Avx512,
+            OcclusionPath::Avx2,
+            OcclusionPath::Scalar,
+        ];
+        let available: Vec<_> = paths.into_iter().filter(|p| p.is_available()).collect();
+        eprintln!("occlusion paths on this CPU: {available:?}");
+        let mut rng = Rng::new(23);
+        // Heights around the rows each path scans together (4, 8, 32) and their sums, odd widths.
+        let sizes = [
+            (1, 17),
+            (2, 16),
+            (7, 8),
+            (31, 9),
+            (64, 15),
+            (97, 31),
+            (130, 32),
+            (45, 33),
+            (20, 64),
+            (3, 71),
+        ];
+        for (trial, &(w, h)) in sizes.iter().cycle().take(60).enumerate() {
+            let params = OcclusionParams {
+                subcells: 1 + trial % 4,
+                margin: [0.0, 0.5, 1.0, 2.0][trial % 4],
+            };
+            let d = random_image(&mut rng, w, h);
+            let mut masks = Vec::new();
+            for &path in &available {
+                let mut det = OcclusionDetector::new(w, params).with_path(path);
+                assert_eq!(det.path(), path);
+                let mut m = Mask::new(w, h);
+                m.data.fill(7);
+                // Twice: the z-buffers are cleared between calls.
+                det.detect(&d, &mut m);
+                det.detect(&d, &mut m);
+                masks.push((path, m));
+            }
+            let scalar = &masks.last().expect("scalar path").1;
+            for (path, m) in &masks {
+                assert_eq!(
+                    m.data, scalar.data,
+                    "{path:?} vs scalar, {w}x{h} {params:?}"
+                );
+            }
+            for y in 0..h {
+                assert_eq!(
+                    scalar.row(y),
+                    &brute_force_row(d.row(y), params)[..],
+                    "{w}x{h} {params:?} row {y} vs brute force"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_path_the_cpu_lacks_falls_back_to_scalar() {
+        let det = OcclusionDetector::new(8, OcclusionParams::default());
+        assert!(det.path().is_available());
+        for p in [OcclusionPath::Avx512, OcclusionPath::Avx2] {
+            let got = det.clone().with_path(p).path();
+            assert_eq!(
+                got,
+                if p.is_available() {
+                    p
+                } else {
+                    OcclusionPath::Scalar
+                }
+            );
         }
     }
 
