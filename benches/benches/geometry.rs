@@ -96,9 +96,67 @@ fn bench(c: &mut Criterion) {
     });
 }
 
+/// Median thread CPU time (ms) of `reps` calls of `f`: on a machine shared with other work the
+/// wall-clock figures above include time spent waiting for a core; this does not.
+fn cpu_median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    use gousm_runtime::clock::thread_cpu_ns;
+    f();
+    let mut v: Vec<u64> = (0..reps)
+        .map(|_| {
+            let t = thread_cpu_ns();
+            f();
+            thread_cpu_ns() - t
+        })
+        .collect();
+    v.sort_unstable();
+    v[v.len() / 2] as f64 / 1e6
+}
+
+/// The same figures as thread CPU time, one table, printed after criterion's.
+fn cpu_table(_: &mut Criterion) {
+    let disp = disparity();
+    let mut mask = Mask::new(W, H);
+    let det = OcclusionDetector::new(W, OcclusionParams::default());
+    println!("\n| 1242x375, thread CPU time, median of 200 | ms |\n|---|---|");
+    for path in [
+        OcclusionPath::Avx512,
+        OcclusionPath::Avx2,
+        OcclusionPath::Scalar,
+    ] {
+        if path.is_available() {
+            let mut d = det.clone().with_path(path);
+            let ms = cpu_median_ms(200, || d.detect(black_box(&disp), &mut mask));
+            println!("| occlusion mask, {path:?} | {ms:.3} |");
+        }
+    }
+    let mut d = det.clone();
+    let mut g = Goapp::new(W, DEFAULT_NEIGHBOURS);
+    let mut work = disp.clone();
+    d.detect(&disp, &mut mask);
+    let goapp = cpu_median_ms(200, || {
+        work.data.copy_from_slice(&disp.data);
+        g.apply(black_box(&mut work), &mask);
+    });
+    let copy = cpu_median_ms(200, || work.data.copy_from_slice(black_box(&disp.data)));
+    let both = cpu_median_ms(200, || {
+        work.data.copy_from_slice(&disp.data);
+        d.detect(black_box(&work), &mut mask);
+        g.apply(black_box(&mut work), &mask);
+    });
+    println!(
+        "| GOAPP on that mask (copy of the input subtracted) | {:.3} |",
+        goapp - copy
+    );
+    println!(
+        "| occlusion mask ({:?}) + GOAPP, the runtime's post stage (copy subtracted) | {:.3} |",
+        det.path(),
+        both - copy
+    );
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(50).measurement_time(std::time::Duration::from_secs(3));
-    targets = bench
+    targets = bench, cpu_table
 }
 criterion_main!(benches);

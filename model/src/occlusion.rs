@@ -210,7 +210,10 @@ impl OcclusionDetector {
         let (s, margin) = (self.params.subcells, self.params.margin);
         // The SIMD paths take groups of their lane count; the rows left go the scalar way.
         let lanes = self.path.lanes();
-        let simd_rows = if self.path == OcclusionPath::Scalar {
+        // Rows wider than 2^22 sub-cells go the scalar way: below that, every cell index of a
+        // valid pixel is computed exactly in f32, which the SIMD paths' reuse of the footprint
+        // gathers for the query relies on (see `simd`).
+        let simd_rows = if self.path == OcclusionPath::Scalar || w * s >= 1 << 22 {
             0
         } else {
             disp.height / lanes * lanes
@@ -321,9 +324,13 @@ fn scan_pixel(zbuf: &mut [f32], d: f32, u: usize, margin: f32, s: usize) -> u8 {
 /// The pass with rows in SIMD lanes: [`scan_pixel`], operation for operation (the same float
 /// operations in the same order, no FMA; truncating conversions and unsigned minimums that give
 /// the cell indices of `cells` and its clamps), for `L` rows at once, one per lane. Each lane
-/// has its own z-buffer, interleaved cell-major (`zbuf[c * L + r]`), so a lane's query is a
-/// gather and its footprint a read-modify-write of `s` gathered cells; the AVX-512 path stores
-/// them back with scatters, the AVX2 path (which has none) lane by lane.
+/// has its own z-buffer, interleaved cell-major (`zbuf[c * L + r]`), so a lane's footprint is a
+/// read-modify-write of `s` gathered cells; the AVX-512 path stores them back with scatters, the
+/// AVX2 path (which has none) lane by lane. The own cell always lies in the footprint
+/// (`own - first` is in `0..s`, clamps included: for a valid pixel `0 <= x < w`, and with
+/// `w * s < 2^22` the f32 steps of `cells` are exact), so the query takes its value from the
+/// footprint's gathers, before the splat, as the scalar pass reads it. An invalid pixel's query
+/// is not used and its splat (0) leaves every cell as it was.
 mod simd {
     use super::OcclusionPath;
 
@@ -419,15 +426,19 @@ mod simd {
                         _mm256_cvttps_epi32(_mm256_add_ps(_mm256_sub_ps(xs, half_s), half)),
                         last_first,
                     );
-                    let zown = _mm256_i32gather_ps::<4>(
-                        zp,
-                        _mm256_add_epi32(_mm256_mullo_epi32(own, l8), lane),
-                    );
-                    let hidden = _mm256_cmp_ps::<_CMP_GT_OQ>(zown, _mm256_add_ps(d, vmargin));
+                    // As in `scan16`: the own cell's value comes from the footprint's gathers.
+                    let own_k = _mm256_sub_epi32(own, first);
                     let splat = _mm256_and_ps(_mm256_andnot_ps(exclusive, valid), d);
+                    let mut zown = zero;
                     let mut at = _mm256_add_epi32(_mm256_mullo_epi32(first, l8), lane);
-                    for _ in 0..s {
-                        let z = _mm256_max_ps(_mm256_i32gather_ps::<4>(zp, at), splat);
+                    for k in 0..s {
+                        let old = _mm256_i32gather_ps::<4>(zp, at);
+                        let is_own = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+                            own_k,
+                            _mm256_set1_epi32(k as i32),
+                        ));
+                        zown = _mm256_blendv_ps(zown, old, is_own);
+                        let z = _mm256_max_ps(old, splat);
                         _mm256_storeu_si256(idx.as_mut_ptr().cast(), at);
                         _mm256_storeu_ps(val.as_mut_ptr(), z);
                         for r in 0..L {
@@ -435,6 +446,7 @@ mod simd {
                         }
                         at = _mm256_add_epi32(at, l8);
                     }
+                    let hidden = _mm256_cmp_ps::<_CMP_GT_OQ>(zown, _mm256_add_ps(d, vmargin));
                     let bits =
                         _mm256_movemask_ps(_mm256_and_ps(valid, _mm256_or_ps(exclusive, hidden)));
                     for r in 0..L {
@@ -493,19 +505,22 @@ mod simd {
                             _mm512_cvttps_epi32(_mm512_add_ps(_mm512_sub_ps(xs, half_s), half)),
                             last_first,
                         );
-                        let zown = _mm512_i32gather_ps::<4>(
-                            _mm512_add_epi32(_mm512_mullo_epi32(own, l16), lane),
-                            zp,
-                        );
-                        let hidden =
-                            _mm512_cmp_ps_mask::<_CMP_GT_OQ>(zown, _mm512_add_ps(d, vmargin));
+                        // The own cell is one of the footprint's (`own - first` in 0..s):
+                        // its value before the splat comes from the footprint's gathers.
+                        let own_k = _mm512_sub_epi32(own, first);
                         let splat = _mm512_maskz_mov_ps(valid & !exclusive, d);
+                        let mut zown = zero;
                         let mut at = _mm512_add_epi32(_mm512_mullo_epi32(first, l16), lane);
-                        for _ in 0..s {
-                            let z = _mm512_max_ps(_mm512_i32gather_ps::<4>(at, zp), splat);
-                            _mm512_i32scatter_ps::<4>(zp, at, z);
+                        for k in 0..s {
+                            let old = _mm512_i32gather_ps::<4>(at, zp);
+                            let is_own =
+                                _mm512_cmpeq_epi32_mask(own_k, _mm512_set1_epi32(k as i32));
+                            zown = _mm512_mask_mov_ps(zown, is_own, old);
+                            _mm512_i32scatter_ps::<4>(zp, at, _mm512_max_ps(old, splat));
                             at = _mm512_add_epi32(at, l16);
                         }
+                        let hidden =
+                            _mm512_cmp_ps_mask::<_CMP_GT_OQ>(zown, _mm512_add_ps(d, vmargin));
                         bits[g] = valid & (exclusive | hidden);
                     }
                     *colbits.get_unchecked_mut(u) = bits;
