@@ -1,7 +1,8 @@
 //! gousm-runtime: the on-vehicle pipeline (receive -> preprocess -> forward -> occlusion + GOAPP
 //! -> publish), joined by bounded lock-free queues with preallocated, recycled buffers.
 //!
-//! - [`pipeline`]: the stage threads, queues, drop accounting, start/stop ([`pipeline::Pipeline`]).
+//! - [`pipeline`]: the stages (one `Stage` each, run by one generic stage-thread spawner), the
+//!   queues between them, drop accounting, start/stop ([`pipeline::Pipeline`]).
 //! - [`frame`]: the per-frame buffers ([`frame::FrameSlot`]) and the per-pixel work (preprocess,
 //!   upsampling of lower anytime stages, depth from focal length and baseline with glam).
 //! - [`deadline`]: which anytime stage fits a frame's latency budget.

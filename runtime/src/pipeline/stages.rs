@@ -1,0 +1,300 @@
+//! The stages between the receive stage and the free list, each a [`Stage`]: one frame slot in,
+//! an [`Outcome`] out, its latency recorders handed to the run's statistics at the end. A stage
+//! knows only its own work; `Pipeline::start` wires them between the queues, and one generic
+//! function runs each in its thread (`spawn_stage`), in the manner of copper-rs's tasks.
+
+use std::sync::atomic::Ordering;
+use std::time::Instant;
+
+use super::{FrameSink, Shared, SinkFactory, StageStats};
+use crate::clock::{now_ns, us_between};
+use crate::deadline::{DeadlinePolicy, Decision, MAX_STAGES};
+use crate::error::{Result, RuntimeError};
+use crate::frame::{FrameFormat, FrameSlot};
+use crate::model::DepthModel;
+use crate::post::Refine;
+use crate::stats::LatencyRecorder;
+
+/// What a stage did with a slot.
+pub(super) enum Outcome {
+    /// On to the next stage.
+    Next(Box<FrameSlot>),
+    /// Finished with (published, or dropped and counted): back to the free list.
+    Done(Box<FrameSlot>),
+}
+
+/// One stage of the pipeline, run in its own thread by `spawn_stage`.
+pub(super) trait Stage {
+    /// Works on one frame slot.
+    fn process(&mut self, slot: Box<FrameSlot>, shared: &Shared) -> Outcome;
+    /// Hands the stage's recorders to the run's statistics; the stage's result.
+    fn finish(self, stats: &mut StageStats) -> Result<()>;
+}
+
+/// Interleaved RGB8 to the network's planar f32 input.
+pub(super) struct Preprocess {
+    pub rec: LatencyRecorder,
+}
+
+impl Stage for Preprocess {
+    fn process(&mut self, mut slot: Box<FrameSlot>, _: &Shared) -> Outcome {
+        slot.preprocess();
+        slot.meta.t_preprocessed = now_ns();
+        self.rec
+            .record_ns(slot.meta.t_received, slot.meta.t_preprocessed);
+        Outcome::Next(slot)
+    }
+    fn finish(self, stats: &mut StageStats) -> Result<()> {
+        stats.preprocess = self.rec;
+        Ok(())
+    }
+}
+
+/// The forward pass, up to the anytime stage the deadline policy picks; follows a change of
+/// frame size (check, recalibration, a new policy).
+pub(super) struct Forward {
+    pub model: Box<dyn DepthModel>,
+    pub policy: DeadlinePolicy,
+    pub budget_us: Option<u64>,
+    pub max_stage: usize,
+    pub calib_reps: usize,
+    pub current: FrameFormat,
+    pub refused: Option<FrameFormat>,
+    pub queue: LatencyRecorder,
+    pub fwd: LatencyRecorder,
+    pub by_stage: Vec<LatencyRecorder>,
+    pub result: Result<()>,
+}
+
+impl Forward {
+    /// The stream changed size: check it, recalibrate and start the deadline policy afresh for
+    /// it (frames queued meanwhile are superseded and counted, as always). False when the
+    /// model refuses the size (the frame is dropped as `wrong_size`, logged once per size).
+    fn follow(&mut self, new: FrameFormat, shared: &Shared) -> bool {
+        match reconfigure_forward(self.model.as_mut(), new, self.max_stage, self.calib_reps) {
+            Ok(calib) => {
+                self.policy = DeadlinePolicy::new(self.budget_us, self.max_stage, calib);
+                if let Ok(mut g) = shared.calib_us.lock() {
+                    *g = calib;
+                }
+                eprintln!(
+                    "gousm run: forward reconfigured for {}x{} (was {}x{}): calibrated ms per \
+                     stage {:?}",
+                    new.width,
+                    new.height,
+                    self.current.width,
+                    self.current.height,
+                    calib.map(|v| (v / 100.0).round() / 10.0)
+                );
+                self.current = new;
+                self.refused = None;
+                true
+            }
+            Err(e) => {
+                if self.refused != Some(new) {
+                    eprintln!("gousm run: dropping frames of {e}");
+                    self.refused = Some(new);
+                }
+                let c = &shared.counters;
+                c.wrong_size.fetch_add(1, Ordering::AcqRel);
+                c.received.fetch_sub(1, Ordering::AcqRel);
+                false
+            }
+        }
+    }
+}
+
+impl Stage for Forward {
+    fn process(&mut self, mut slot: Box<FrameSlot>, shared: &Shared) -> Outcome {
+        if slot.format != self.current && !self.follow(slot.format, shared) {
+            return Outcome::Done(slot);
+        }
+        let c = &shared.counters;
+        let start = now_ns();
+        slot.meta.t_forward_start = start;
+        self.queue.record_ns(slot.meta.t_preprocessed, start);
+        let post = shared.post_us.swap(0, Ordering::AcqRel);
+        if post > 0 {
+            self.policy.observe_post(post);
+        }
+        let stage = match self.policy.choose(us_between(slot.meta.capture_ns, start)) {
+            Decision::Run(k) => k,
+            Decision::Drop => {
+                c.dropped_deadline.fetch_add(1, Ordering::AcqRel);
+                return Outcome::Done(slot);
+            }
+        };
+        let s = &mut *slot;
+        let (w, h) = (s.format.width, s.format.height);
+        match self
+            .model
+            .forward(&s.left, &s.right, w, h, stage, &mut s.stage_disp)
+        {
+            Ok((sw, sh)) => {
+                s.meta.stage = stage as u8;
+                s.meta.stage_width = sw as u32;
+                s.meta.stage_height = sh as u32;
+                s.meta.t_forward_done = now_ns();
+                let us = us_between(start, s.meta.t_forward_done);
+                self.policy.observe_forward(stage, us);
+                self.fwd.record_us(us);
+                self.by_stage[stage].record_us(us);
+                Outcome::Next(slot)
+            }
+            Err(e) => {
+                c.dropped_error.fetch_add(1, Ordering::AcqRel);
+                shared.fail(e);
+                self.result = Err(RuntimeError::Thread("forward".into()));
+                Outcome::Done(slot)
+            }
+        }
+    }
+    fn finish(self, stats: &mut StageStats) -> Result<()> {
+        stats.queue = self.queue;
+        stats.forward = self.fwd;
+        stats.forward_by_stage = self.by_stage;
+        self.result
+    }
+}
+
+/// Upsampling, occlusion mask, GOAPP and the published forms (f16, depth).
+pub(super) struct Post {
+    pub refine: Box<dyn Refine>,
+    pub post: LatencyRecorder,
+    pub occ: LatencyRecorder,
+    pub goapp: LatencyRecorder,
+}
+
+impl Stage for Post {
+    fn process(&mut self, mut slot: Box<FrameSlot>, _: &Shared) -> Outcome {
+        let s = &mut *slot;
+        let start = now_ns();
+        s.upsample();
+        let t0 = now_ns();
+        self.refine.mask(&s.disparity, &mut s.mask);
+        let t1 = now_ns();
+        self.refine.fill(&mut s.disparity, &s.mask);
+        let t2 = now_ns();
+        s.finish_outputs();
+        s.meta.t_post_done = now_ns();
+        self.occ.record_ns(t0, t1);
+        self.goapp.record_ns(t1, t2);
+        self.post.record_ns(start, s.meta.t_post_done);
+        Outcome::Next(slot)
+    }
+    fn finish(self, stats: &mut StageStats) -> Result<()> {
+        stats.post = self.post;
+        stats.occlusion = self.occ;
+        stats.goapp = self.goapp;
+        Ok(())
+    }
+}
+
+/// Hands the outputs to the sink (created in this stage's thread); the last stage.
+pub(super) struct Publish {
+    sink: Option<Box<dyn FrameSink>>,
+    publ: LatencyRecorder,
+    e2e: LatencyRecorder,
+}
+
+impl Publish {
+    /// Creates the sink; a sink that fails to open stops the pipeline, and the frames still
+    /// in flight are counted as errors.
+    pub fn new(sink: SinkFactory, shared: &Shared, ring: usize) -> Self {
+        let sink = sink().map_err(|e| shared.fail(e)).ok();
+        Self {
+            sink,
+            publ: LatencyRecorder::new(ring),
+            e2e: LatencyRecorder::new(ring),
+        }
+    }
+}
+
+impl Stage for Publish {
+    fn process(&mut self, mut slot: Box<FrameSlot>, shared: &Shared) -> Outcome {
+        let c = &shared.counters;
+        let Some(sink) = self.sink.as_mut() else {
+            c.dropped_error.fetch_add(1, Ordering::AcqRel);
+            return Outcome::Done(slot);
+        };
+        slot.meta.t_published = now_ns();
+        match sink.publish(&slot) {
+            Ok(()) => {
+                let done = now_ns();
+                let m = slot.meta;
+                self.publ.record_ns(m.t_published, done);
+                self.e2e.record_ns(m.capture_ns, m.t_published);
+                shared
+                    .post_us
+                    .store(us_between(m.t_forward_done, done).max(1), Ordering::Release);
+                c.per_stage[m.stage as usize % MAX_STAGES].fetch_add(1, Ordering::AcqRel);
+                c.published.fetch_add(1, Ordering::AcqRel);
+            }
+            Err(e) => {
+                c.dropped_error.fetch_add(1, Ordering::AcqRel);
+                eprintln!(
+                    "gousm run: publish failed for frame {}: {e}",
+                    slot.meta.frame_id
+                );
+            }
+        }
+        Outcome::Done(slot)
+    }
+    fn finish(self, stats: &mut StageStats) -> Result<()> {
+        stats.publish = self.publ;
+        stats.end_to_end = self.e2e;
+        Ok(())
+    }
+}
+
+/// Measures forward passes ending at each stage on a blank frame (one warm-up pass first),
+/// median of `reps`. Errors (e.g. a size the model cannot take) are returned as they are.
+pub fn calibrate(
+    model: &mut dyn DepthModel,
+    format: FrameFormat,
+    max_stage: usize,
+    reps: usize,
+) -> Result<[f64; MAX_STAGES]> {
+    let n = format.pixels();
+    let img = vec![0.5f32; 3 * n];
+    let mut out = vec![0.0f32; n];
+    let mut calib = [0.0f64; MAX_STAGES];
+    let stages = max_stage
+        .min(model.num_stages().saturating_sub(1))
+        .min(MAX_STAGES - 1);
+    model
+        .forward(&img, &img, format.width, format.height, stages, &mut out)
+        .map_err(|e| match e {
+            RuntimeError::Model(m) => RuntimeError::FrameSize {
+                width: format.width,
+                height: format.height,
+                reason: format!("the model cannot take it: {m}"),
+            },
+            e => e,
+        })?;
+    for (k, c) in calib.iter_mut().enumerate().take(stages + 1) {
+        let mut t: Vec<f64> = (0..reps.max(1))
+            .map(|_| {
+                let s = Instant::now();
+                model
+                    .forward(&img, &img, format.width, format.height, k, &mut out)
+                    .map(|_| s.elapsed().as_secs_f64() * 1e6)
+            })
+            .collect::<Result<_>>()?;
+        t.sort_by(f64::total_cmp);
+        *c = t[t.len() / 2];
+    }
+    Ok(calib)
+}
+
+/// Checks that the model takes frames of `format` and calibrates the deadline policy for it;
+/// the error names the size and why not.
+pub(super) fn reconfigure_forward(
+    model: &mut dyn DepthModel,
+    format: FrameFormat,
+    max_stage: usize,
+    reps: usize,
+) -> Result<[f64; MAX_STAGES]> {
+    model.check_size(format.width, format.height)?;
+    calibrate(model, format, max_stage, reps)
+}
