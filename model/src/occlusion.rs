@@ -45,6 +45,16 @@
 //! - Left-exclusive is `u - d < 0` with pixel centres at integer `u`, as Eq 8 is written.
 //!
 //! Departure from the paper: none in the definition; the paper does not say how to discretise Eq 7.
+//!
+//! # Speed: rows in SIMD lanes
+//! The rows are independent, so [`OcclusionDetector::detect`] scans 32 rows at once in the
+//! lanes of AVX-512 registers (two groups of 16) or 8 in AVX2 registers, each lane with its own
+//! z-buffer interleaved cell-major; the path is picked at run time ([`OcclusionPath`]), the
+//! scalar pass (4 rows interleaved) is the portable fallback and the reference: every path gives
+//! the same mask bit for bit (tested). Thread CPU time at 1242x375 (`cargo bench -p gousm-benches
+//! --bench geometry`, Intel Xeon, Sapphire Rapids class, 2 cores under KVM, 2026-12-16, machine
+//! shared with a training job and builds): scalar 3.14 ms, AVX2 1.40 ms, AVX-512 1.00 ms; with
+//! GOAPP (0.78 ms) the post stage's mask + fill take 1.82 ms, short of a 1 ms goal.
 
 use crate::plane::{DisparityMap, Mask};
 
