@@ -192,30 +192,34 @@ impl Drop for Loader {
     }
 }
 
-/// Renders frames `start .. start + n` of the synthetic drive up front, on `threads` threads at
-/// low scheduling priority (nice 10, so a runtime starting beside it keeps the CPU), into a ring
-/// the camera then publishes in a loop: after this, a synthetic camera costs what a real one
-/// costs (a copy into shared memory per frame) instead of a core of rendering.
-pub fn render_ring(
-    config: &SynthConfig,
-    seed: u64,
-    start: u64,
+/// The synthetic drive rendered once into a ring of `n` frames, published in a loop: after the
+/// ring is full, a synthetic camera costs what a real one costs (a copy into shared memory per
+/// frame) instead of a core of rendering. The frames are rendered in order on a background
+/// thread at the lowest scheduling priority (nice 19, so a runtime starting beside it keeps the
+/// CPU), and the camera starts publishing with the first one: until the ring is full,
+/// [`Ring::frame`] repeats the newest rendered frame when the next one is not ready yet.
+pub struct Ring {
+    frames: Vec<StereoImages>,
     n: usize,
-    threads: usize,
-) -> Vec<StereoImages> {
-    let drive = Drive::new(config.clone(), seed);
-    let threads = threads.clamp(1, n.max(1));
-    let mut ring: Vec<StereoImages> = vec![StereoImages::default(); n];
-    std::thread::scope(|scope| {
-        for (t, part) in ring.chunks_mut(n.div_ceil(threads).max(1)).enumerate() {
-            let drive = &drive;
-            let first = t * n.div_ceil(threads).max(1);
-            scope.spawn(move || {
-                lower_thread_priority(10);
-                for (k, buf) in part.iter_mut().enumerate() {
-                    let index = start + (first + k) as u64;
+    rx: Receiver<StereoImages>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Ring {
+    /// Starts rendering frames `start .. start + n` (`n >= 1`) of the drive of `config` and
+    /// `seed`, and waits for the first.
+    pub fn render(config: &SynthConfig, seed: u64, start: u64, n: usize) -> Option<Self> {
+        let n = n.max(1);
+        let (tx, rx) = bounded::<StereoImages>(n);
+        let config = config.clone();
+        let handle = std::thread::Builder::new()
+            .name("gousm-camera-ring".into())
+            .spawn(move || {
+                lower_thread_priority(19);
+                let drive = Drive::new(config, seed);
+                for index in start..start + n as u64 {
                     let s = drive.frame(index);
-                    *buf = StereoImages {
+                    let frame = StereoImages {
                         index,
                         width: s.left.width(),
                         height: s.left.height(),
@@ -224,11 +228,70 @@ pub fn render_ring(
                         focal_px: Some(s.focal_px),
                         baseline_m: Some(s.baseline_m),
                     };
+                    if tx.send(frame).is_err() {
+                        return; // the camera stopped
+                    }
                 }
-            });
+            })
+            .ok()?;
+        let first = rx.recv().ok()?;
+        Some(Self {
+            frames: vec![first],
+            n,
+            rx,
+            handle: Some(handle),
+        })
+    }
+
+    /// The frame to publish as the `k`-th (0-based): frame `k % n` of the ring. While that one
+    /// is not rendered yet: with `wait`, waits for it (a camera without a clock to keep);
+    /// without, the newest rendered frame (a camera that keeps its rate).
+    pub fn frame(&mut self, k: u64, wait: bool) -> &StereoImages {
+        let want = (k % self.n as u64) as usize;
+        while self.frames.len() < self.n {
+            let next = if wait && want >= self.frames.len() {
+                self.rx.recv().ok()
+            } else {
+                self.rx.try_recv().ok()
+            };
+            match next {
+                Some(f) => self.frames.push(f),
+                None => break,
+            }
         }
-    });
-    ring
+        &self.frames[want.min(self.frames.len() - 1)]
+    }
+
+    /// Waits until every frame of the ring is rendered (or the renderer stopped).
+    pub fn wait_all(&mut self) {
+        while self.frames.len() < self.n {
+            match self.rx.recv() {
+                Ok(f) => self.frames.push(f),
+                Err(_) => break,
+            }
+        }
+    }
+
+    /// Frames rendered so far.
+    pub fn rendered(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn first(&self) -> &StereoImages {
+        &self.frames[0]
+    }
+}
+
+impl Drop for Ring {
+    fn drop(&mut self) {
+        // Unblock the renderer (its send fails once the receiver is gone) and let it finish
+        // the frame it is on.
+        let (_, dead_rx) = bounded(0);
+        self.rx = dead_rx;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
 }
 
 /// Sets the calling thread's nice value to `nice` (Linux: per thread). Best effort: a failure
@@ -251,4 +314,37 @@ pub fn pairs_in(dir: &std::path::Path) -> Result<Vec<StereoPairPaths>, String> {
 pub fn is_dir(p: &str) -> Option<PathBuf> {
     let p = PathBuf::from(p);
     p.is_dir().then_some(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> SynthConfig {
+        SynthConfig {
+            width: 32,
+            height: 16,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn ring_loops_over_the_drive_and_repeats_the_newest_frame_until_the_next_is_ready() {
+        let mut ring = Ring::render(&small(), 4, 10, 3).expect("renderer");
+        // Without waiting: the newest rendered frame while frame 2 is not ready yet.
+        let newest = ring.frame(2, false).index;
+        assert_eq!(newest, 10 + (ring.rendered() as u64 - 1).min(2));
+        // Waiting: exactly frame k % 3 of the drive, which is the drive's own frame.
+        let drive = Drive::new(small(), 4);
+        for k in [0u64, 1, 2, 3, 4, 8] {
+            let f = ring.frame(k, true);
+            assert_eq!(f.index, 10 + k % 3, "k = {k}");
+            assert_eq!(f.left, drive.frame(10 + k % 3).left.into_raw(), "k = {k}");
+        }
+        assert_eq!(ring.rendered(), 3);
+        assert_eq!(ring.frame(7, false).index, 11);
+        let mut all = Ring::render(&small(), 4, 0, 2).expect("renderer");
+        all.wait_all();
+        assert_eq!(all.rendered(), 2);
+    }
 }

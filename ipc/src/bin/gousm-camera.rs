@@ -1,8 +1,9 @@
 //! `gousm-camera`: publishes stereo frames on the iceoryx2 stereo-frame service at a steady rate,
 //! stamping each with its capture time (CLOCK_MONOTONIC). Sources: the synthetic drive
 //! (`gousm_model::synth::Drive`), a folder of left/right PNGs, a KITTI raw drive or KITTI
-//! training folder, or a cheap test pattern. The synthetic drive is rendered once, up front, into
-//! a ring of frames published in a loop (`--ring`; 0 renders every frame on a loader thread);
+//! training folder, or a cheap test pattern. The synthetic drive is rendered once, in the
+//! background, into a ring of frames published in a loop (`--ring`; 0 renders every frame on a
+//! loader thread);
 //! file frames are decoded ahead on a loader thread. Either is copied once into the loaned
 //! shared-memory sample; the pattern is written in place. The closing line reports the camera's
 //! own CPU use while publishing (`cpu_share`, in cores).
@@ -11,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use gousm_ipc::source::{Loader, SourceKind, StereoImages, pairs_in, pattern_fill, render_ring};
+use gousm_ipc::source::{Loader, Ring, SourceKind, StereoImages, pairs_in, pattern_fill};
 use gousm_ipc::{FrameGeometry, FrameHeader, FramePublisher, ServiceNames, checksum, create_node};
 use gousm_model::synth::SynthConfig;
 
@@ -55,12 +56,16 @@ struct Args {
     /// Repeat a folder source from the start when it ends.
     #[arg(long = "loop")]
     repeat: bool,
-    /// Synthetic source: render this many frames of the drive once, up front (on every core, at
-    /// low priority), then publish them in a loop, so that publishing costs a copy per frame,
-    /// as with a real camera. 0: render every frame while publishing (a new drive forever, but
-    /// about a core of rendering at 1248x384 and 10 Hz).
+    /// Synthetic source: render this many frames of the drive once (in the background, at the
+    /// lowest priority, publishing from the first one on), then publish them in a loop, so that
+    /// publishing costs a copy per frame, as with a real camera. 0: render every frame while
+    /// publishing (a new drive forever, but about a core of rendering at 1248x384 and 10 Hz).
     #[arg(long, default_value_t = 30)]
     ring: usize,
+    /// Synthetic source: render the whole ring before publishing the first frame (`gousm demo`
+    /// does, so that what it measures is the camera's publishing cost alone).
+    #[arg(long)]
+    render_first: bool,
     /// Pairs decoded ahead by the loader thread.
     #[arg(long, default_value_t = 4)]
     preload: usize,
@@ -106,22 +111,31 @@ fn run(a: Args) -> anyhow::Result<()> {
     let names = ServiceNames::new(&a.service_prefix)
         .with_context(|| format!("--service-prefix {:?}", a.service_prefix))?;
 
-    // The source: pattern is generated in place, the synthetic ring rendered up front; everything
-    // else comes from the loader thread.
+    // The source: pattern is generated in place, the synthetic ring rendered once in the
+    // background; everything else comes from the loader thread.
     let pattern = a.source == "pattern";
-    let mut ring: Vec<StereoImages> = Vec::new();
+    let mut ring: Option<Ring> = None;
     let loader = if pattern {
         None
     } else if a.source == "synthetic" && a.ring > 0 {
         let config = synth_config(&a)?;
         let t = Instant::now();
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        ring = render_ring(&config, a.seed, a.start_id, a.ring, threads);
-        eprintln!(
-            "gousm-camera: rendered {} synthetic frames up front in {:.1} s; publishing them in a loop",
-            ring.len(),
-            t.elapsed().as_secs_f64()
-        );
+        let mut r = Ring::render(&config, a.seed, a.start_id, a.ring)
+            .context("starting the synthetic renderer")?;
+        if a.render_first {
+            r.wait_all();
+            eprintln!(
+                "gousm-camera: rendered {} synthetic frames in {:.1} s; publishing them in a loop",
+                r.rendered(),
+                t.elapsed().as_secs_f64()
+            );
+        } else {
+            eprintln!(
+                "gousm-camera: rendering {} synthetic frames once, in the background, then publishing them in a loop",
+                a.ring
+            );
+        }
+        ring = Some(r);
         None
     } else if a.source == "synthetic" {
         let config = synth_config(&a)?;
@@ -166,8 +180,11 @@ fn run(a: Args) -> anyhow::Result<()> {
     // The first pair fixes the geometry.
     let mut pending: Option<StereoImages> = None;
     let geometry = match &loader {
-        None if !ring.is_empty() => {
-            let first = &ring[0];
+        None if ring.is_some() => {
+            let first = ring
+                .as_ref()
+                .map(Ring::first)
+                .context("the ring's first frame")?;
             let mut g = FrameGeometry::rgb(first.width, first.height);
             g.focal_px = first.focal_px.unwrap_or(a.focal);
             g.baseline_m = first.baseline_m.unwrap_or(a.baseline);
@@ -257,7 +274,7 @@ fn run(a: Args) -> anyhow::Result<()> {
         let id = publisher.next_frame_id();
         let bad = a.corrupt_every > 0 && id % a.corrupt_every == 1;
         let mut sums = (0, 0);
-        let from_ring = (!ring.is_empty()).then(|| &ring[(published % ring.len() as u64) as usize]);
+        let from_ring = ring.as_mut().map(|r| r.frame(published, period.is_none()));
         publisher.publish_with(|h, left, right| {
             match images.as_ref().or(from_ring) {
                 None => pattern_fill(a.seed, h.frame_id, left, right),
@@ -289,9 +306,10 @@ fn run(a: Args) -> anyhow::Result<()> {
     let cpu_s = process_cpu_seconds() - cpu_start;
     let per_s = |v: f64| if secs > 0.0 { v / secs } else { 0.0 };
     println!(
-        "camera published={published} late={late} corrupted={corrupted} seconds={secs:.3} rate_hz={:.1} cpu_s={cpu_s:.3} cpu_share={:.4}",
+        "camera published={published} late={late} corrupted={corrupted} seconds={secs:.3} rate_hz={:.1} cpu_s={cpu_s:.3} cpu_share={:.4} ring_rendered={}",
         per_s(published as f64),
-        per_s(cpu_s)
+        per_s(cpu_s),
+        ring.as_ref().map_or(0, Ring::rendered)
     );
     Ok(())
 }

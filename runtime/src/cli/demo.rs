@@ -2,9 +2,9 @@
 //! then a latency table, and a few colourised disparity / occlusion PNGs beside their input
 //! frames.
 //!
-//! The demo process starts `gousm-camera` (synthetic drive, rendered once up front into a ring of
-//! frames published in a loop, so the camera costs about what a real one costs; its CPU share
-//! while frames flow is printed beside the table), `gousm run` and `gousm-sink` (the
+//! The demo process starts `gousm-camera` (synthetic drive, rendered once before publishing into
+//! a ring of frames published in a loop, so the camera costs about what a real one costs; its
+//! CPU share while frames flow is printed beside the table), `gousm run` and `gousm-sink` (the
 //! binaries next to its own executable) on a service prefix of its own, and watches the
 //! disparity service itself as one more consumer: it measures capture-to-consumer latency and
 //! saves the snapshots (the stereo frame of a snapshot comes from its own frame subscriber).
@@ -353,7 +353,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     kids.spawn(
         "gousm-camera",
         Command::new(&camera)
-            .args(["--source", "synthetic"])
+            .args(["--source", "synthetic", "--render-first"])
             .args(["--rate", &rate.to_string()])
             .args([
                 "--width",
