@@ -2,13 +2,15 @@
 //! `conv2d` and with the bare candle matmul of the same im2col shape, forward and backward.
 //! Criterion's "elem/s" column is FLOP/s (2 x MACs per iteration).
 //!
-//! `cargo bench -p gousm-benches --bench ops` (RAYON_NUM_THREADS unset = all cores).
+//! `cargo bench -p gousm-benches --bench ops` (RAYON_NUM_THREADS unset = all cores). The first
+//! line printed names the CPU, the SIMD found and the f32 path; `GOUSM_F32_PATH=avx2` (or
+//! `avx512`, `portable`, `im2col`) forces the project's path (candle's matmul keeps its own).
 //! Shapes: the 1/8 residual conv of `paper` (3x3 32->32 at 156x48, the target shape) and
 //! of `edge` (16->16), edge's conv1 (5x5/2 3->8 at 1248x384), edge's full-resolution refinement
 //! (3x3 4->4 at 1248x384), a 3D aggregation layer of each preset (3x3x3 at 24x48x156).
 
 use candle_core::{DType, Device, Tensor, Var};
-use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group};
 use gousm_model::ops::{self, Conv2dCfg, Conv3dCfg};
 use std::time::Duration;
 
@@ -153,4 +155,9 @@ fn conv3d_cases(cr: &mut Criterion) {
 }
 
 criterion_group!(benches, conv2d_cases, conv3d_cases);
-criterion_main!(benches);
+
+fn main() {
+    println!("{}", gousm_benches::where_run());
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

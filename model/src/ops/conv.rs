@@ -1,17 +1,23 @@
 //! 2-D and 3-D convolution (stride, padding, dilation per axis) with bias and a fused activation,
 //! as one candle custom op with a backward pass.
 //!
-//! Forward, f32 on a CPU with AVX-512F: stride-1 convolutions read a zero-padded copy of the input
-//! through an offset table (implicit im2col, nothing materialised; output computed over the padded
-//! row width and compacted); strided convolutions build the im2col matrix in one parallel pass and
-//! run the same micro-kernel over it. Otherwise (f64, or no AVX-512): im2col + the `gemm` crate.
-//! Backward (any dtype): `dW = g · colsᵀ`, `dcols = Wᵀ · g`, then col2im; the activation's derivative
-//! is read off the output's sign (ReLU/leaky ReLU are monotone), so the op needs no saved state.
+//! Forward, f32, on a path with a micro-kernel ([`F32Path`]: AVX-512F, AVX2 + FMA, portable):
+//! implicit im2col for any stride. The zero-padded input is copied once, split into stride
+//! phases per axis, and the offset-table kernel reads it directly (nothing the size of the im2col
+//! matrix; output computed over the padded row width, kept columns scattered in the epilogue
+//! with bias and activation). Otherwise (f64, or [`F32Path::Im2col`]): im2col + the `gemm` crate.
+//!
+//! Backward: the activation's derivative is read off the output's sign (ReLU/leaky ReLU are
+//! monotone), so the op needs no saved state. Input gradient: for stride 1 with padding at most
+//! the kernel span (every "same" convolution) it is itself a forward convolution of the output
+//! gradient with the flipped, transposed weights, run on the same micro-kernel; otherwise
+//! `dcols = Wᵀ · g` (micro-kernel, plain offsets) then col2im. Weight gradient:
+//! `dW = g · colsᵀ` through `gemm`, split over the threads along the long reduction.
 //!
 //! A 2-D convolution is the 3-D one with depth 1.
 
 use super::float::{Float, as_f32, as_f32_mut, contiguous, to_vec};
-use super::gemm::{self, NR};
+use super::gemm::{self, F32Path, NR};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -301,9 +307,18 @@ fn forward_generic<T: Float>(x: &[T], w: &[T], g: &ConvGeom, out: &mut [T], cols
     gemm::matmul(g.co, n, kd, w, kd, 1, cols, n, 1, out, false);
 }
 
-/// Forward of one batch item on the AVX-512 path. Returns false if unavailable.
+/// The implicit im2col of one batch item: the micro-kernel reads `buf[off[k] + n]` for flat
+/// column `n < npad`; `map` says where the flat columns land in the output.
+struct Implicit {
+    off: Vec<usize>,
+    npad: usize,
+    map: gemm::OutMap,
+}
+
+/// Forward of one batch item on the micro-kernel of `path`. Returns false if it has none.
 #[allow(clippy::too_many_arguments)]
 fn forward_fast(
+    path: F32Path,
     x: &[f32],
     w: &[f32],
     bias: &[f32],
@@ -312,9 +327,62 @@ fn forward_fast(
     out: &mut [f32],
     buf: &mut Vec<f32>,
 ) -> bool {
-    if !gemm::fast_path_available() || bias.len() != g.co {
+    if !path.has_kernel() || !path.is_available() || bias.len() != g.co {
         return false;
     }
+    let im = implicit_input(x, g, buf);
+    gemm::offset_conv_f32(
+        path,
+        w,
+        g.co,
+        g.kdim(),
+        buf,
+        &im.off,
+        im.npad,
+        bias,
+        act,
+        im.map,
+        out,
+    )
+}
+
+/// Weight gradient of one batch item on the micro-kernel of `path` (`dw` (co x kdim) is
+/// overwritten): the output gradient `gy` (co x n_out) is spread onto the forward's flat
+/// columns (zeros where the forward discards) and reduced against the same padded input and
+/// offsets. Returns false if the path has none.
+fn dw_fast(
+    path: F32Path,
+    x: &[f32],
+    gy: &[f32],
+    g: &ConvGeom,
+    dw: &mut [f32],
+    buf: &mut Vec<f32>,
+    gflat: &mut Vec<f32>,
+) -> bool {
+    if !path.has_kernel() || !path.is_available() {
+        return false;
+    }
+    let im = implicit_input(x, g, buf);
+    let (npad, m) = (im.npad, im.map);
+    gflat.clear();
+    gflat.resize(g.co * npad, 0.0);
+    let n = g.n_out();
+    gflat
+        .par_chunks_mut(npad)
+        .zip(gy.par_chunks(n))
+        .for_each(|(dst, src)| {
+            for zy in 0..n / m.ow {
+                let (z, y) = (zy / m.oh, zy % m.oh);
+                let d = (z * m.ph + y) * m.pw;
+                dst[d..d + m.ow].copy_from_slice(&src[zy * m.ow..(zy + 1) * m.ow]);
+            }
+        });
+    gemm::offset_dw_f32(path, gflat, g.co, npad, buf, &im.off, dw)
+}
+
+/// Copies one batch item's input into `buf` in the implicit-im2col layout (below) and returns
+/// the offsets and the output map.
+fn implicit_input(x: &[f32], g: &ConvGeom, buf: &mut Vec<f32>) -> Implicit {
     let [od, oh, ow] = g.out_dims();
     let kd = g.kdim();
     let taps = g.taps();
@@ -410,14 +478,21 @@ fn forward_fast(
         oh,
         nflat,
     };
-    gemm::offset_conv_f32(w, g.co, kd, buf, &off, npad, bias, act, map, out)
+    Implicit { off, npad, map }
 }
 
 thread_local! {
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Vec<T> {
+fn forward<T: Float>(
+    path: F32Path,
+    x: &[T],
+    w: &[T],
+    bias: &[T],
+    g: &ConvGeom,
+    act: Act,
+) -> Vec<T> {
     let n = g.n_out();
     let nin = g.c * g.n_in();
     let mut out = vec![T::ZERO; g.b * g.co * n];
@@ -429,9 +504,16 @@ fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Ve
         let xb = &x[b * nin..(b + 1) * nin];
         let ob = &mut out[b * g.co * n..(b + 1) * g.co * n];
         let done = match (as_f32(xb), as_f32(w), as_f32_mut(ob)) {
-            (Some(xf), Some(wf), Some(of)) => {
-                forward_fast(xf, wf, as_f32(bias).unwrap_or(&[]), act, g, of, &mut fbuf)
-            }
+            (Some(xf), Some(wf), Some(of)) => forward_fast(
+                path,
+                xf,
+                wf,
+                as_f32(bias).unwrap_or(&[]),
+                act,
+                g,
+                of,
+                &mut fbuf,
+            ),
             _ => false,
         };
         if !done {
@@ -452,6 +534,8 @@ fn forward<T: Float>(x: &[T], w: &[T], bias: &[T], g: &ConvGeom, act: Act) -> Ve
 struct ConvOp {
     g: ConvGeom,
     act: Act,
+    /// The f32 engine (f64 always takes im2col + `gemm`).
+    path: F32Path,
     /// Output shape: rank 4 for 2-D, rank 5 for 3-D.
     out_shape: Vec<usize>,
 }
@@ -469,7 +553,73 @@ impl ConvOp {
         let x = contiguous::<T>(s1, l1, "conv")?;
         let w = contiguous::<T>(s2, l2, "conv")?;
         let b = contiguous::<T>(s3, l3, "conv")?;
-        Ok(T::storage(forward(x, w, b, &self.g, self.act)))
+        Ok(T::storage(forward(self.path, x, w, b, &self.g, self.act)))
+    }
+
+    /// `dw (co x kd) = g (co x n) · colsᵀ (n x kd)` of one batch item through im2col and `gemm`:
+    /// a long reduction over n, split over the threads by ranges of n (gemm parallelises over
+    /// the tiny co x kd output only).
+    fn dw_im2col<T: Float>(&self, x: &[T], gb: &[T], cols: &mut Vec<T>, dw: &mut [T]) {
+        let g = &self.g;
+        let (n, kd) = (g.n_out(), g.kdim());
+        cols.resize(kd * n, T::ZERO);
+        im2col(x, g, cols);
+        let parts = gemm::threads().min(n.div_ceil(4096)).max(1);
+        let step = n.div_ceil(parts);
+        let partial: Vec<Vec<T>> = (0..parts)
+            .into_par_iter()
+            .map(|p| {
+                let (lo, hi) = (p * step, ((p + 1) * step).min(n));
+                let mut d = vec![T::ZERO; g.co * kd];
+                if hi > lo {
+                    gemm::matmul_serial(
+                        g.co,
+                        kd,
+                        hi - lo,
+                        &gb[lo..],
+                        n,
+                        1,
+                        &cols[lo..],
+                        1,
+                        n,
+                        &mut d,
+                    );
+                }
+                d
+            })
+            .collect();
+        dw.fill(T::ZERO);
+        for d in partial {
+            for (a, v) in dw.iter_mut().zip(d) {
+                *a += v;
+            }
+        }
+    }
+
+    /// The input gradient as a forward convolution, for f32 on a micro-kernel path with stride 1
+    /// and padding at most the kernel span on every axis: the output gradient (co channels) is
+    /// convolved with the weights flipped on every axis and transposed (c output channels),
+    /// padded by `dil * (k - 1) - pad`. Returns that geometry (one batch item).
+    fn dx_as_conv(&self) -> Option<ConvGeom> {
+        let g = &self.g;
+        let ok = self.path.has_kernel()
+            && self.path.is_available()
+            && (0..3).all(|i| g.stride[i] == 1 && g.pad[i] <= g.dil[i] * (g.k[i] - 1));
+        if !ok {
+            return None;
+        }
+        let g2 = ConvGeom {
+            b: 1,
+            c: g.co,
+            co: g.c,
+            dims: g.out_dims(),
+            k: g.k,
+            stride: [1; 3],
+            pad: std::array::from_fn(|i| g.dil[i] * (g.k[i] - 1) - g.pad[i]),
+            dil: g.dil,
+        };
+        debug_assert_eq!(g2.out_dims(), g.dims);
+        Some(g2)
     }
 
     fn bwd_t<T: Float>(
@@ -506,45 +656,60 @@ impl ConvOp {
         }
         let mut dw = vec![T::ZERO; g.co * kd];
         let mut dx = vec![T::ZERO; g.b * nin];
-        let mut cols = vec![T::ZERO; kd * n];
-        let mut dcols = vec![T::ZERO; kd * n];
+        let mut cols = Vec::new();
+        // The input gradient as a forward convolution (see the module doc), when it applies.
+        let dx_conv = match as_f32(&wv) {
+            Some(wf) => self.dx_as_conv().map(|g2| {
+                let taps = g.taps();
+                let mut wflip = vec![0f32; wf.len()];
+                for o in 0..g.co {
+                    for c in 0..g.c {
+                        for t in 0..taps {
+                            wflip[(c * g.co + o) * taps + t] =
+                                wf[(o * g.c + c) * taps + taps - 1 - t];
+                        }
+                    }
+                }
+                (g2, wflip)
+            }),
+            None => None,
+        };
+        let mut dcols = Vec::new();
+        let mut fbuf = Vec::new();
+        let mut gflat = Vec::new();
+        let mut dwb = vec![T::ZERO; g.co * kd];
         for b in 0..g.b {
             let gb = &gv[b * g.co * n..(b + 1) * g.co * n];
-            im2col(&xv[b * nin..(b + 1) * nin], g, &mut cols);
-            // dW (co x kd) += g (co x n) · colsᵀ (n x kd): a long reduction over n, split over
-            // the threads by ranges of n (gemm parallelises over the tiny co x kd output only).
-            let parts = gemm::threads().min(n.div_ceil(4096)).max(1);
-            let step = n.div_ceil(parts);
-            let partial: Vec<Vec<T>> = (0..parts)
-                .into_par_iter()
-                .map(|p| {
-                    let (lo, hi) = (p * step, ((p + 1) * step).min(n));
-                    let mut d = vec![T::ZERO; g.co * kd];
-                    if hi > lo {
-                        gemm::matmul_serial(
-                            g.co,
-                            kd,
-                            hi - lo,
-                            &gb[lo..],
-                            n,
-                            1,
-                            &cols[lo..],
-                            1,
-                            n,
-                            &mut d,
-                        );
+            let xb = &xv[b * nin..(b + 1) * nin];
+            let dw_done = match (as_f32(xb), as_f32(gb), as_f32_mut(&mut dwb)) {
+                (Some(xf), Some(gf), Some(df)) => {
+                    dw_fast(self.path, xf, gf, g, df, &mut fbuf, &mut gflat)
+                }
+                _ => false,
+            };
+            if !dw_done {
+                self.dw_im2col(xb, gb, &mut cols, &mut dwb);
+            }
+            for (a, v) in dw.iter_mut().zip(&dwb) {
+                *a += *v;
+            }
+            let dxb = &mut dx[b * nin..(b + 1) * nin];
+            if let Some((g2, wflip)) = &dx_conv {
+                let done = match (as_f32(gb), as_f32_mut(dxb)) {
+                    (Some(gf), Some(df)) => {
+                        let zero = vec![0f32; g.c];
+                        forward_fast(self.path, gf, wflip, &zero, Act::None, g2, df, &mut fbuf)
                     }
-                    d
-                })
-                .collect();
-            for d in partial {
-                for (a, v) in dw.iter_mut().zip(d) {
-                    *a += v;
+                    _ => false,
+                };
+                if done {
+                    continue;
                 }
             }
-            // dcols (kd x n) = Wᵀ (kd x co) · g (co x n): the AVX-512 kernel when it can run.
+            dcols.resize(kd * n, T::ZERO);
+            // dcols (kd x n) = Wᵀ (kd x co) · g (co x n): the micro-kernel when it can run.
             let fast = match (as_f32(&wv), as_f32(gb), as_f32_mut(&mut dcols)) {
-                (Some(wf), Some(gf), Some(df)) => {
+                (Some(wf), Some(gf), Some(df)) if self.path.has_kernel() => {
                     let mut wt = vec![0f32; kd * g.co];
                     for o in 0..g.co {
                         for k in 0..kd {
@@ -555,15 +720,8 @@ impl ConvOp {
                     let mut gpad = vec![0f32; g.co * n + NR];
                     gpad[..g.co * n].copy_from_slice(gf);
                     let off: Vec<usize> = (0..g.co).map(|o| o * n).collect();
-                    let map = gemm::OutMap {
-                        plane: n,
-                        pw: n,
-                        ph: 1,
-                        ow: n,
-                        oh: 1,
-                        nflat: n,
-                    };
                     gemm::offset_conv_f32(
+                        self.path,
                         &wt,
                         kd,
                         g.co,
@@ -572,7 +730,7 @@ impl ConvOp {
                         npad,
                         &vec![0.0; kd],
                         Act::None,
-                        map,
+                        gemm::OutMap::matrix(n),
                         df,
                     )
                 }
@@ -581,7 +739,7 @@ impl ConvOp {
             if !fast {
                 gemm::matmul(kd, n, g.co, &wv, 1, kd, gb, n, 1, &mut dcols, false);
             }
-            col2im(&dcols, g, &mut dx[b * nin..(b + 1) * nin]);
+            col2im(&dcols, g, dxb);
         }
         let dev = x.device();
         Ok([
@@ -651,6 +809,18 @@ pub fn conv2d_act(
     cfg: Conv2dCfg,
     act: Act,
 ) -> Result<Tensor> {
+    conv2d_act_on(F32Path::selected(), x, w, bias, cfg, act)
+}
+
+/// [`conv2d_act`] on a given f32 path (tests run every path the CPU has).
+pub(crate) fn conv2d_act_on(
+    path: F32Path,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: Conv2dCfg,
+    act: Act,
+) -> Result<Tensor> {
     let (b, c, h, wd) = x.dims4()?;
     let (co, ci, kh, kw) = w.dims4()?;
     if ci != c {
@@ -672,6 +842,7 @@ pub fn conv2d_act(
     let op = ConvOp {
         g,
         act,
+        path,
         out_shape: vec![b, co, oh, ow],
     };
     x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
@@ -684,6 +855,18 @@ pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv2dCfg) -> 
 
 /// `act(conv3d(x, w) + bias)`; x (B, C, D, H, W), w (Co, C, kd, kh, kw), bias (Co).
 pub fn conv3d_act(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: Conv3dCfg,
+    act: Act,
+) -> Result<Tensor> {
+    conv3d_act_on(F32Path::selected(), x, w, bias, cfg, act)
+}
+
+/// [`conv3d_act`] on a given f32 path (tests run every path the CPU has).
+pub(crate) fn conv3d_act_on(
+    path: F32Path,
     x: &Tensor,
     w: &Tensor,
     bias: Option<&Tensor>,
@@ -711,6 +894,7 @@ pub fn conv3d_act(
     let op = ConvOp {
         g,
         act,
+        path,
         out_shape: vec![b, co, od, oh, ow],
     };
     x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
@@ -801,9 +985,17 @@ mod tests {
         ]
     }
 
+    /// Every f32 path this CPU has (the others printed as skipped).
+    fn f32_paths() -> Vec<F32Path> {
+        let p = F32Path::available_noting_skips();
+        assert!(p.contains(&F32Path::Portable) && p.contains(&F32Path::Im2col));
+        p
+    }
+
     #[test]
     fn conv2d_matches_naive_and_candle_f32_and_f64() {
         let dev = Device::Cpu;
+        let paths = f32_paths();
         for (i, (b, c, co, h, w, k, cfg)) in cases2d().into_iter().enumerate() {
             let x = rand_tensor(&[b, c, h, w], 10 + i as u64, DType::F64);
             let wt = rand_tensor(&[co, c, k, k], 20 + i as u64, DType::F64);
@@ -836,29 +1028,37 @@ mod tests {
                 wt.to_dtype(DType::F32).unwrap(),
                 bias.to_dtype(DType::F32).unwrap(),
             );
-            let got32 = conv2d(&x32, &w32, Some(&b32), cfg).unwrap();
-            let got32: Vec<f64> = to_vec::<f32>(&got32)
-                .unwrap()
-                .iter()
-                .map(|v| *v as f64)
-                .collect();
-            assert_close(&got32, &want, 1e-4, "conv2d f32 vs naive");
-            // candle's own conv2d where it applies (same stride/padding/dilation on both axes).
-            if cfg.stride.0 == cfg.stride.1
-                && cfg.padding.0 == cfg.padding.1
-                && cfg.dilation.0 == cfg.dilation.1
-            {
-                let c_ref = x32
-                    .conv2d(&w32, cfg.padding.0, cfg.stride.0, cfg.dilation.0, 1)
-                    .unwrap()
-                    .broadcast_add(&b32.reshape((1, co, 1, 1)).unwrap())
-                    .unwrap();
-                let c_ref: Vec<f64> = to_vec::<f32>(&c_ref)
-                    .unwrap()
-                    .iter()
-                    .map(|v| *v as f64)
-                    .collect();
-                assert_close(&got32, &c_ref, 1e-4, "conv2d f32 vs candle");
+            for &path in &paths {
+                for act in [Act::None, Act::Leaky(0.1)] {
+                    let got32 = conv2d_act_on(path, &x32, &w32, Some(&b32), cfg, act).unwrap();
+                    let got32: Vec<f64> = to_vec::<f32>(&got32)
+                        .unwrap()
+                        .iter()
+                        .map(|v| *v as f64)
+                        .collect();
+                    let want_act: Vec<f64> = want.iter().map(|v| act.apply(*v)).collect();
+                    let what = format!("conv2d f32 {} case {i} {act:?} vs naive", path.name());
+                    assert_close(&got32, &want_act, 1e-4, &what);
+                    // candle's own conv2d where it applies (same stride/padding/dilation on both axes).
+                    if act == Act::None
+                        && cfg.stride.0 == cfg.stride.1
+                        && cfg.padding.0 == cfg.padding.1
+                        && cfg.dilation.0 == cfg.dilation.1
+                    {
+                        let c_ref = x32
+                            .conv2d(&w32, cfg.padding.0, cfg.stride.0, cfg.dilation.0, 1)
+                            .unwrap()
+                            .broadcast_add(&b32.reshape((1, co, 1, 1)).unwrap())
+                            .unwrap();
+                        let c_ref: Vec<f64> = to_vec::<f32>(&c_ref)
+                            .unwrap()
+                            .iter()
+                            .map(|v| *v as f64)
+                            .collect();
+                        let what = format!("conv2d f32 {} case {i} vs candle", path.name());
+                        assert_close(&got32, &c_ref, 1e-4, &what);
+                    }
+                }
             }
             let _ = &dev;
         }
@@ -881,6 +1081,19 @@ mod tests {
                 },
             ),
             (1, 4, 1, [6, 5, 35], 3, Conv3dCfg::same(3)),
+            (1, 8, 8, [5, 6, 40], 3, Conv3dCfg::same(3)),
+            (
+                1,
+                5,
+                17,
+                [5, 6, 23],
+                3,
+                Conv3dCfg {
+                    stride: [1, 2, 1],
+                    padding: [2, 1, 3],
+                    dilation: [2, 1, 3],
+                },
+            ),
         ];
         for (i, (b, c, co, dims, k, cfg)) in cases.into_iter().enumerate() {
             let x = rand_tensor(
@@ -908,19 +1121,24 @@ mod tests {
             );
             let got = conv3d(&x, &wt, Some(&bias), cfg).unwrap();
             assert_close(&to_vec::<f64>(&got).unwrap(), &want, 1e-10, "conv3d f64");
-            let got32 = conv3d(
-                &x.to_dtype(DType::F32).unwrap(),
-                &wt.to_dtype(DType::F32).unwrap(),
-                Some(&bias.to_dtype(DType::F32).unwrap()),
-                cfg,
-            )
-            .unwrap();
-            let got32: Vec<f64> = to_vec::<f32>(&got32)
-                .unwrap()
-                .iter()
-                .map(|v| *v as f64)
-                .collect();
-            assert_close(&got32, &want, 1e-4, "conv3d f32");
+            for &path in &f32_paths() {
+                let got32 = conv3d_act_on(
+                    path,
+                    &x.to_dtype(DType::F32).unwrap(),
+                    &wt.to_dtype(DType::F32).unwrap(),
+                    Some(&bias.to_dtype(DType::F32).unwrap()),
+                    cfg,
+                    Act::None,
+                )
+                .unwrap();
+                let got32: Vec<f64> = to_vec::<f32>(&got32)
+                    .unwrap()
+                    .iter()
+                    .map(|v| *v as f64)
+                    .collect();
+                let what = format!("conv3d f32 {} case {i}", path.name());
+                assert_close(&got32, &want, 1e-4, &what);
+            }
         }
     }
 
@@ -955,47 +1173,112 @@ mod tests {
         );
     }
 
+    /// `(dx, dw)` of `sum(conv(x, w) * r)` in `dt` on `path`, as f64.
+    fn grads_on(
+        path: F32Path,
+        dt: DType,
+        x: &Tensor,
+        wt: &Tensor,
+        r: &Tensor,
+        conv: &dyn Fn(F32Path, &Tensor, &Tensor) -> Result<Tensor>,
+    ) -> (Vec<f64>, Vec<f64>) {
+        let xv = candle_core::Var::from_tensor(&x.to_dtype(dt).unwrap()).unwrap();
+        let wv = candle_core::Var::from_tensor(&wt.to_dtype(dt).unwrap()).unwrap();
+        let y = conv(path, xv.as_tensor(), wv.as_tensor()).unwrap();
+        let mut rr = r.clone();
+        for (d, &len) in y.dims().iter().enumerate().skip(2) {
+            rr = rr.narrow(d, 0, len).unwrap();
+        }
+        let rr = rr.to_dtype(dt).unwrap();
+        let gr = y.mul(&rr).unwrap().sum_all().unwrap().backward().unwrap();
+        let f = |t: &Tensor| -> Vec<f64> {
+            gr.get(t)
+                .unwrap()
+                .to_dtype(DType::F64)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        (f(xv.as_tensor()), f(wv.as_tensor()))
+    }
+
     #[test]
-    fn f32_backward_matches_f64_backward() {
-        // The f32 backward takes the AVX-512 kernel for dx where available; f64 never does.
-        for (i, (b, c, co, h, w, k, cfg)) in cases2d().into_iter().enumerate() {
+    fn f32_backward_matches_f64_backward_on_every_path() {
+        // f64 always takes im2col + gemm; f32 takes the micro-kernel of each path for dx (as a
+        // forward convolution at stride 1 and padding within the span, else through dcols).
+        let mut cases = cases2d();
+        cases.push((
+            1,
+            3,
+            5,
+            9,
+            10,
+            3,
+            Conv2dCfg {
+                stride: (1, 1),
+                padding: (3, 1),
+                dilation: (1, 1),
+            },
+        ));
+        cases.push((2, 7, 13, 10, 21, 3, Conv2dCfg::same(3, 1, 2)));
+        let paths = f32_paths();
+        for (i, (b, c, co, h, w, k, cfg)) in cases.into_iter().enumerate() {
             let x = rand_tensor(&[b, c, h, w], 200 + i as u64, DType::F64);
             let wt = rand_tensor(&[co, c, k, k], 210 + i as u64, DType::F64);
-            let r = rand_tensor(
-                &[b, co, h.div_ceil(cfg.stride.0) + 8, w + 8],
-                220,
-                DType::F64,
-            );
-            let grads = |dt: DType| -> (Vec<f64>, Vec<f64>) {
-                let xv = candle_core::Var::from_tensor(&x.to_dtype(dt).unwrap()).unwrap();
-                let wv = candle_core::Var::from_tensor(&wt.to_dtype(dt).unwrap()).unwrap();
-                let y =
-                    conv2d_act(xv.as_tensor(), wv.as_tensor(), None, cfg, Act::Leaky(0.1)).unwrap();
-                let (_, _, oh, ow) = y.dims4().unwrap();
-                let rr = r
-                    .narrow(2, 0, oh)
-                    .unwrap()
-                    .narrow(3, 0, ow)
-                    .unwrap()
-                    .to_dtype(dt)
-                    .unwrap();
-                let gr = y.mul(&rr).unwrap().sum_all().unwrap().backward().unwrap();
-                let f = |t: &Tensor| -> Vec<f64> {
-                    gr.get(t)
-                        .unwrap()
-                        .to_dtype(DType::F64)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1()
-                        .unwrap()
-                };
-                (f(xv.as_tensor()), f(wv.as_tensor()))
+            let r = rand_tensor(&[b, co, h + 8, w + 8], 220, DType::F64);
+            let conv = |p: F32Path, x: &Tensor, w: &Tensor| {
+                conv2d_act_on(p, x, w, None, cfg, Act::Leaky(0.1))
             };
-            let (dx64, dw64) = grads(DType::F64);
-            let (dx32, dw32) = grads(DType::F32);
-            assert_close(&dx32, &dx64, 1e-4, "dx f32 vs f64");
-            assert_close(&dw32, &dw64, 1e-4, "dw f32 vs f64");
+            let (dx64, dw64) = grads_on(F32Path::Im2col, DType::F64, &x, &wt, &r, &conv);
+            for &path in &paths {
+                let (dx32, dw32) = grads_on(path, DType::F32, &x, &wt, &r, &conv);
+                let what = format!("{} case {i}", path.name());
+                assert_close(&dx32, &dx64, 1e-4, &format!("dx f32 vs f64, {what}"));
+                assert_close(&dw32, &dw64, 1e-4, &format!("dw f32 vs f64, {what}"));
+            }
+        }
+        let cases3 = [
+            (1, 5, 6, [5, 6, 19], [3, 3, 3], Conv3dCfg::same(3)),
+            (
+                2,
+                3,
+                4,
+                [4, 7, 9],
+                [3, 2, 3],
+                Conv3dCfg {
+                    stride: [1; 3],
+                    padding: [2, 0, 1],
+                    dilation: [1, 2, 2],
+                },
+            ),
+            (
+                1,
+                4,
+                3,
+                [5, 6, 8],
+                [3, 3, 3],
+                Conv3dCfg {
+                    stride: [2, 1, 1],
+                    padding: [1, 1, 1],
+                    dilation: [1; 3],
+                },
+            ),
+        ];
+        for (i, (b, c, co, d, k, cfg)) in cases3.into_iter().enumerate() {
+            let x = rand_tensor(&[b, c, d[0], d[1], d[2]], 300 + i as u64, DType::F64);
+            let wt = rand_tensor(&[co, c, k[0], k[1], k[2]], 310 + i as u64, DType::F64);
+            let r = rand_tensor(&[b, co, d[0] + 4, d[1] + 4, d[2] + 4], 320, DType::F64);
+            let conv =
+                |p: F32Path, x: &Tensor, w: &Tensor| conv3d_act_on(p, x, w, None, cfg, Act::Relu);
+            let (dx64, dw64) = grads_on(F32Path::Im2col, DType::F64, &x, &wt, &r, &conv);
+            for &path in &paths {
+                let (dx32, dw32) = grads_on(path, DType::F32, &x, &wt, &r, &conv);
+                let what = format!("3-D {} case {i}", path.name());
+                assert_close(&dx32, &dx64, 1e-4, &format!("dx f32 vs f64, {what}"));
+                assert_close(&dw32, &dw64, 1e-4, &format!("dw f32 vs f64, {what}"));
+            }
         }
     }
 

@@ -1,9 +1,10 @@
 //! Operations the network (paper Sec 4.2, Tables 4-5) needs that candle 0.11 lacks or runs slowly
 //! on a CPU (see /work/shared/notes/candle-0.11.md), all differentiable:
 //! - [`conv2d`] / [`conv3d`] (+ fused bias and activation, [`conv2d_act`] / [`conv3d_act`]):
-//!   stride, padding and dilation per axis; one custom op with a backward pass; an AVX-512 f32
-//!   micro-kernel with implicit im2col for stride 1 (no buffer the size of the im2col matrix), an
-//!   explicit one-pass im2col otherwise, and the `gemm` crate everywhere else (f64, no AVX-512).
+//!   stride, padding and dilation per axis; one custom op with a backward pass; an f32
+//!   micro-kernel with implicit im2col (no buffer the size of the im2col matrix), one source
+//!   instantiated for AVX-512F and AVX2 + FMA ([`F32Path`]), and the `gemm` crate everywhere
+//!   else (f64, other CPUs).
 //! - [`resize_bilinear`]: bilinear resize with a backward (candle's `upsample_bilinear2d` has none).
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
 //! - [`add`] / [`add_relu`]: residual sums on rayon's pool (see [`add`] for why).
@@ -23,6 +24,6 @@ pub(crate) mod testutil;
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, ConvGeom, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use disp::{soft_argmax, soft_argmin};
 pub use elementwise::{add, add_relu};
-pub use gemm::fast_path_available;
+pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use resize::{resize_bilinear, resize_to};
