@@ -3,7 +3,8 @@
 //! `cargo bench -p gousm-benches --bench quant` (add `-- quick` for fewer repetitions, or
 //! `-- SUBSTRING` to run the shapes whose name contains it). Prints a markdown table: for every
 //! shape the median time and rate (GOP/s, 1 MAC = 2 ops) of
-//! * the int8 kernel (i32 accumulators out) per available SIMD path, 1 and 2 threads,
+//! * the int8 kernel (i32 accumulators out) per available SIMD path, 1 and 2 threads (AVX2: the
+//!   sign kernel, weights in -127..=127; and its split kernel, taken when a weight is -128),
 //! * the full int8 op (`QConv`, u8 in, requantised u8 out, 2 threads),
 //! * candle's f32 `matmul` on the same M x K x N (the im2col GEMM of the conv, 2 threads; the
 //!   im2col itself not counted), and the project's f32 conv (`gousm_model::ops`, 2 threads),
@@ -17,6 +18,11 @@
 //! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its preset) if set, else random (seed 7).
 //! Add `profile` for the per-layer f32 / int8 table, `sensitivity` for the int8 accuracy with
 //! one layer at a time kept in f32, `tuned-malloc` to call `quant::tune_allocator` first.
+//!
+//! The first line printed names the CPU, the SIMD found and the paths used;
+//! `GOUSM_QUANT_PATH=avx2|avx-vnni|avx512-vnni|avx512-rows|scalar` forces the int8 path of the
+//! network (`QConv`) and `GOUSM_F32_PATH=avx512|avx2|portable|im2col` the f32 one, so that an
+//! AVX-512 machine measures its AVX2 paths too (candle's matmul keeps its own kernels).
 
 use std::time::Instant;
 
@@ -110,6 +116,7 @@ fn main() -> candle_core::Result<()> {
         .skip(1)
         .filter(|a| a != "--bench")
         .collect();
+    println!("{}", gousm_benches::where_run());
     if args.iter().any(|a| a == "forward") {
         return forward(&args).map_err(|e| candle_core::Error::Msg(e.to_string()));
     }
@@ -129,6 +136,9 @@ fn main() -> candle_core::Result<()> {
     let mut head = String::from("| shape | M x K x N | GMAC |");
     for p in &paths {
         head += &format!(" {} 1T | {} 2T |", p.name(), p.name());
+    }
+    if Path::Avx2.is_available() {
+        head += " avx2 split kernel 2T |";
     }
     head += " QConv u8->u8 2T | QConv f32->u8 2T | candle f32 matmul 2T | gousm f32 conv 2T | int8/matmul | QConv/matmul |";
     println!("{head}");
@@ -162,6 +172,17 @@ fn main() -> candle_core::Result<()> {
                 }
                 row += &format!(" {ms:.2} ms {:.0} |", gops(macs, ms));
             }
+        }
+        // The AVX2 split kernel (weights with -128), for the sign kernel's gain.
+        if Path::Avx2.is_available() {
+            let mut wm = w.clone();
+            wm[0] = -128;
+            let pm =
+                PackedWeights::pack(&wm, n, s.cin, s.kernel).map_err(candle_core::Error::msg)?;
+            let ms = median_ms(reps, || {
+                std::hint::black_box(conv_i32(Path::Avx2, &s, &input, 77, &pm, 2).unwrap());
+            });
+            row += &format!(" {ms:.2} ms {:.0} |", gops(macs, ms));
         }
         // The candle op, u8 -> u8, best path, 2 threads.
         let is3d = s.input[0] > 1 || s.kernel[0] > 1;

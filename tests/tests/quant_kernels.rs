@@ -1,14 +1,17 @@
 //! int8 kernels: every SIMD path available on this CPU, and the scalar path always, give i32
 //! accumulators bit-identical to the direct definition, on random shapes with odd sizes and
 //! borders (channels not a multiple of 4, output channels not a multiple of 16, padding,
-//! stride, dilation, 2-D and 3-D).
+//! stride, dilation, 2-D and 3-D), each with weights in -127..=127 (what the weight quantisation
+//! produces; the AVX2 sign kernel) and with -128 among them (the AVX2 split kernel). A path this
+//! CPU lacks is named as skipped on stderr.
 
 use gousm_model::quant::kernel::{
     ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, round_up4,
 };
 use gousm_model::rng::Rng;
 
-fn random_case(rng: &mut Rng, shape: &ConvShape) -> (Vec<u8>, u8, Vec<i8>) {
+/// Input, zero point and weights; `with_min`: some weights are -128, else all in -127..=127.
+fn random_case(rng: &mut Rng, shape: &ConvShape, with_min: bool) -> (Vec<u8>, u8, Vec<i8>) {
     let cp = shape.cin_pad();
     let mut input = vec![0u8; shape.input_len()];
     for (i, v) in input.iter_mut().enumerate() {
@@ -28,27 +31,45 @@ fn random_case(rng: &mut Rng, shape: &ConvShape) -> (Vec<u8>, u8, Vec<i8>) {
     let mut w: Vec<i8> = (0..n)
         .map(|_| (rng.below(255) as i32 - 127) as i8)
         .collect();
+    let lo = if with_min { -128 } else { -127 };
     for v in w.iter_mut().step_by(5) {
-        *v = if rng.bool(0.5) { 127 } else { -128 };
+        *v = if rng.bool(0.5) { 127 } else { lo };
     }
     (input, zp, w)
 }
 
+/// The paths this CPU has; one stderr line per path it lacks.
+fn paths() -> Vec<Path> {
+    for p in Path::ALL {
+        if !p.is_available() {
+            eprintln!("int8 path {} skipped: not supported by this CPU", p.name());
+        }
+    }
+    let paths = Path::available();
+    assert!(paths.contains(&Path::Scalar));
+    paths
+}
+
 fn check(shape: ConvShape, seed: u64) {
+    for with_min in [false, true] {
+        check_weights(shape, seed, with_min);
+    }
+}
+
+fn check_weights(shape: ConvShape, seed: u64, with_min: bool) {
     let mut rng = Rng::new(seed);
-    let (input, zp, w) = random_case(&mut rng, &shape);
+    let (input, zp, w) = random_case(&mut rng, &shape, with_min);
     let want = conv_reference_i32(&shape, &input, zp, &w);
     let packed = PackedWeights::pack(&w, shape.cout, shape.cin, shape.kernel).unwrap();
-    let mut paths = Path::available();
-    assert!(paths.contains(&Path::Scalar));
-    paths.dedup();
-    for path in paths {
+    assert_eq!(packed.has_min, w.contains(&-128));
+    for path in paths() {
         for threads in [1, 2] {
             let got = conv_i32(path, &shape, &input, zp, &packed, threads).unwrap();
             assert_eq!(got.len(), want.len());
             if let Some(i) = (0..want.len()).find(|&i| got[i] != want[i]) {
                 panic!(
-                    "{} threads {threads}: {shape:?}: first mismatch at m {} n {}: {} vs {}",
+                    "{} threads {threads} weights with -128 {with_min}: {shape:?}: first mismatch \
+                     at m {} n {}: {} vs {}",
                     path.name(),
                     i / shape.cout,
                     i % shape.cout,
@@ -62,13 +83,52 @@ fn check(shape: ConvShape, seed: u64) {
 
 #[test]
 fn paths_reported() {
-    let paths = Path::available();
+    let paths = paths();
+    let best = Path::best();
     eprintln!(
         "available int8 paths: {:?}; best {}",
         paths.iter().map(|p| p.name()).collect::<Vec<_>>(),
-        Path::best().name()
+        best.name()
     );
-    assert!(paths.contains(&Path::Scalar));
+    assert!(
+        paths.contains(&best),
+        "best path {} not available",
+        best.name()
+    );
+    // A forced path the CPU has must be the one chosen; otherwise the widest one.
+    let forced = std::env::var("GOUSM_QUANT_PATH")
+        .ok()
+        .and_then(|s| Path::parse(&s))
+        .filter(|p| p.is_available());
+    assert_eq!(best, forced.unwrap_or(*paths.last().unwrap()));
+    for p in Path::ALL {
+        assert_eq!(Path::parse(p.name()), Some(p));
+    }
+    // Detection agrees with the CPU's flags.
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(
+        Path::Avx2.is_available(),
+        std::arch::is_x86_feature_detected!("avx2")
+    );
+    // Every path reported available runs and is exact on a small conv (with the sign and the
+    // split weights).
+    let shape = ConvShape::conv2d(1, 5, 19, 6, 7, 3, 1, 1, 1);
+    for with_min in [false, true] {
+        let mut rng = Rng::new(5);
+        let (input, zp, w) = random_case(&mut rng, &shape, with_min);
+        let want = conv_reference_i32(&shape, &input, zp, &w);
+        let packed = PackedWeights::pack(&w, shape.cout, shape.cin, shape.kernel).unwrap();
+        for &p in &paths {
+            let got = conv_i32(p, &shape, &input, zp, &packed, 1).unwrap();
+            assert_eq!(got, want, "{} weights with -128 {with_min}", p.name());
+        }
+    }
+    // A path the CPU lacks is refused, not run.
+    for p in Path::ALL.into_iter().filter(|p| !p.is_available()) {
+        let packed = PackedWeights::pack(&[1; 5 * 19 * 9], 19, 5, shape.kernel).unwrap();
+        let input = vec![0u8; shape.input_len()];
+        assert!(conv_i32(p, &shape, &input, 0, &packed, 1).is_err());
+    }
 }
 
 #[test]
@@ -163,7 +223,7 @@ fn multi_thread_large_m_matches_single() {
     // Enough tiles for the 2-thread split to engage (>= 128 tiles).
     let shape = ConvShape::conv2d(1, 32, 32, 24, 60, 3, 1, 1, 1);
     let mut rng = Rng::new(9);
-    let (input, zp, w) = random_case(&mut rng, &shape);
+    let (input, zp, w) = random_case(&mut rng, &shape, false);
     let packed = PackedWeights::pack(&w, 32, 32, shape.kernel).unwrap();
     let p = Path::best();
     let a = conv_i32(p, &shape, &input, zp, &packed, 1).unwrap();

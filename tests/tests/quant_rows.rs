@@ -1,19 +1,30 @@
 //! The AVX-512 row kernels (`Path::Avx512Rows`): i32 accumulators bit-identical to the direct
 //! definition on wide rows (every tile width and tail of the pixel-packed kernels: 1, 4, 8 and
 //! 16+ output channels, strides, dilations, 2-D and 3-D). The fused epilogue is tested against
-//! the scalar path's in `model/src/quant/tests.rs`. Skipped (passing) without AVX-512 VNNI.
+//! the scalar path's in `model/src/quant/tests.rs`. Without AVX-512 VNNI the row kernels are
+//! reported as skipped (one line on stderr) and the same wide-row shapes run on every path the
+//! CPU has instead (the AVX2 kernels and the scalar one), so that the file tests something on
+//! every CPU.
 
 use gousm_model::quant::kernel::{
     ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, rows_supported,
 };
 use gousm_model::rng::Rng;
 
-fn available() -> bool {
-    let ok = Path::Avx512Rows.is_available();
-    if !ok {
-        eprintln!("avx512-rows not available: skipped");
+/// The paths the wide-row shapes run on: the row kernels, else every available path.
+fn paths() -> Vec<Path> {
+    if Path::Avx512Rows.is_available() {
+        return vec![Path::Avx512Rows];
     }
-    ok
+    eprintln!(
+        "int8 path avx512-rows skipped: the CPU lacks AVX-512 F/BW/VL/VNNI; running the wide-row \
+         shapes on {:?} instead",
+        Path::available()
+            .iter()
+            .map(|p| p.name())
+            .collect::<Vec<_>>()
+    );
+    Path::available()
 }
 
 fn check(shape: ConvShape, seed: u64) {
@@ -44,26 +55,26 @@ fn check(shape: ConvShape, seed: u64) {
         .collect();
     let want = conv_reference_i32(&shape, &input, zp, &w);
     let packed = PackedWeights::pack(&w, shape.cout, shape.cin, shape.kernel).unwrap();
-    for threads in [1, 2] {
-        let got = conv_i32(Path::Avx512Rows, &shape, &input, zp, &packed, threads).unwrap();
-        if let Some(i) = (0..want.len()).find(|&i| got[i] != want[i]) {
-            panic!(
-                "threads {threads}: {shape:?} (rows kernel: {}): first mismatch at m {} n {}: {} vs {}",
-                rows_supported(&shape),
-                i / shape.cout,
-                i % shape.cout,
-                got[i],
-                want[i]
-            );
+    for path in paths() {
+        for threads in [1, 2] {
+            let got = conv_i32(path, &shape, &input, zp, &packed, threads).unwrap();
+            if let Some(i) = (0..want.len()).find(|&i| got[i] != want[i]) {
+                panic!(
+                    "{} threads {threads}: {shape:?} (rows kernel: {}): first mismatch at m {} n {}: {} vs {}",
+                    path.name(),
+                    rows_supported(&shape),
+                    i / shape.cout,
+                    i % shape.cout,
+                    got[i],
+                    want[i]
+                );
+            }
         }
     }
 }
 
 #[test]
 fn wide_rows_every_packing() {
-    if !available() {
-        return;
-    }
     let mut seed = 1;
     // (cin, cout): the pixel-packed widths (1, 4, 8 lanes per pixel) and 16+ channels.
     for (cin, cout) in [
@@ -94,9 +105,6 @@ fn wide_rows_every_packing() {
 
 #[test]
 fn rows_3d_and_5x5() {
-    if !available() {
-        return;
-    }
     let cases = [
         ConvShape::conv3d(1, 4, 8, 4, 3, 70, 3, 1, 1, 1),
         ConvShape::conv3d(1, 8, 1, 3, 3, 150, 3, 1, 1, 1),

@@ -26,10 +26,25 @@
 //! * [`Path::Avx512Vnni`]: `vpdpbusd` on zmm, tile 8 rows x 32 columns (16 accumulators); for at
 //!   most 8 output channels the ymm form (AVX-512VL), 8 rows x 8 columns, halving the padding waste.
 //! * [`Path::AvxVnni`]: `vpdpbusd` VEX 256-bit, tile 6 rows x 16 columns.
-//! * [`Path::Avx2`]: `vpmaddubsw` saturates when two u8*i8 products add beyond i16. The activation
-//!   is split into its low 7 bits and its top bit, `a = (a & 0x7f) + (a & 0x80)`: each half-product
-//!   pair is at most 127*127*2 = 32258 resp. lies in [-32768, 32512], so neither saturates, and
-//!   both are widened with `vpmaddwd` by 1. Exact, about 6 instructions per 32 MACs.
+//! * [`Path::Avx2`] (no VNNI: AMD Zen 2/3, older Intel): `vpmaddubsw` (u8 x s8 pairs summed into
+//!   i16) saturates when two products add beyond i16: 2 x 255 x 127 does not fit. Two exact
+//!   kernels, chosen per layer by its weights:
+//!   - the **sign kernel** (weights in -127..=127, which is what the symmetric weight
+//!     quantisation of `quant::ops` produces): the activation is moved to the signed range,
+//!     `s = a - 128` (one `vpxor` of the top bit), and its sign moved onto the weight:
+//!     `vpmaddubsw(|s|, sign(w, s))` (`vpabsb`, `vpsignb`) multiplies `|s| <= 128` by
+//!     `|w| <= 127`, so a pair is at most 2 x 128 x 127 = 32512 and never saturates; `vpmaddwd`
+//!     by 1 widens to i32. It sums `(a - 128) * w`; the compensation `128 * sum(w)` folds into
+//!     the zero-point correction (`zp - 128` instead of `zp` times the weight sums). Per 4-byte
+//!     activation broadcast and 16 output channels: 3 + 2 x 4 instructions for 64 MACs, two
+//!     multiplies per 32 MACs (the f32 FMA path does one per 8).
+//!   - the **split kernel** (a weight is -128, where `vpsignb` cannot negate): the activation
+//!     is split into its low 7 bits and its top bit, `a = (a & 0x7f) + (a & 0x80)`; each
+//!     half-product pair is at most 127*127*2 = 32258 resp. lies in [-32768, 32512], so neither
+//!     saturates, and both are widened with `vpmaddwd` by 1. 2 + 2 x 6 instructions per 64 MACs.
+//!
+//!   Chosen over exact widening to i16 (`vpmovzxbw` + `vpmaddwd`: 16 MACs per multiply) and
+//!   over 7-bit activations (one bit of the activation's precision lost in every layer).
 //! * [`Path::Scalar`]: portable, same indirection and packing.
 //!
 //! Every path yields bit-identical i32 accumulators (tested against a direct definition in
@@ -332,6 +347,9 @@ pub struct PackedWeights {
     pub data: Vec<i8>,
     /// Sum of each output channel's weights (length `ceil(cout/16) * 16`, zero padded).
     pub wsum: Vec<i32>,
+    /// Whether some weight is -128: the AVX2 sign kernel cannot negate it, so such weights
+    /// take the AVX2 split kernel (see the module doc). Symmetric quantisation gives -127..=127.
+    pub has_min: bool,
 }
 
 impl PackedWeights {
@@ -365,6 +383,7 @@ impl PackedWeights {
             kernel,
             data,
             wsum,
+            has_min: w.contains(&i8::MIN),
         })
     }
 
@@ -581,7 +600,9 @@ impl<'a> Ctx<'a> {
         let narrow = self.w.cout <= NARROW;
         let mut ptrs = vec![std::ptr::null::<u8>(); taps * mr];
         let mut acc = [0i32; ACC_TILE];
-        let zp = self.zp as i32;
+        // The AVX2 sign kernel sums (a - 128) * w: correct with zp - 128 instead of zp.
+        let sign = self.path == Path::Avx2 && !self.w.has_min;
+        let zp = self.zp as i32 - if sign { 128 } else { 0 };
         let mut m0 = mb;
         while m0 < me {
             let rows = mr.min(me - m0);
@@ -594,7 +615,7 @@ impl<'a> Ctx<'a> {
                 // `wp` holds `nbs` panels, `acc` holds mr x 32 values; the path is available.
                 unsafe {
                     micro(
-                        self.path, &ptrs, mr, taps, cg, wp, panel, nbs, narrow, &mut acc,
+                        self.path, &ptrs, mr, taps, cg, wp, panel, nbs, narrow, sign, &mut acc,
                     );
                 }
                 let n0 = nb0 * 16;
@@ -612,7 +633,8 @@ impl<'a> Ctx<'a> {
     }
 }
 
-/// Dispatches one tile to the path's micro-kernel.
+/// Dispatches one tile to the path's micro-kernel. `sign`: on [`Path::Avx2`], the sign kernel
+/// (weights without -128; it sums `(a - 128) * w`), else the split kernel.
 ///
 /// # Safety
 /// Pointers in `ptrs` (`mr * taps`, row-major) must each address `4 * cg` readable bytes; `w` must hold
@@ -628,6 +650,7 @@ unsafe fn micro(
     panel: usize,
     nbs: usize,
     narrow: bool,
+    sign: bool,
     acc: &mut [i32; ACC_TILE],
 ) {
     debug_assert!(mr <= MR_MAX && ptrs.len() >= taps * mr && w.len() >= nbs * panel);
@@ -648,7 +671,11 @@ unsafe fn micro(
         },
         #[cfg(target_arch = "x86_64")]
         Path::Avx2 => unsafe {
-            x86::avx2::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+            if sign {
+                x86::avx2_sign::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+            } else {
+                x86::avx2::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+            }
         },
         _ => scalar_micro(ptrs, mr, taps, cg, w, panel, nbs, acc),
     }
@@ -800,6 +827,54 @@ mod x86 {
                         let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
                         acc[r][0] = _mm256_dpbusd_avx_epi32(acc[r][0], a, w0);
                         acc[r][1] = _mm256_dpbusd_avx_epi32(acc[r][1], a, w1);
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (j, v) in row.iter().enumerate() {
+                    _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
+                }
+            }
+        }
+    }
+
+    /// AVX2 with `vpmaddubsw` made exact by moving the activation to the signed range and the
+    /// sign onto the weights (see the module doc): `vpmaddubsw(|a - 128|, sign(w, a - 128))`,
+    /// pairs at most 2 x 128 x 127 = 32512, widened by `vpmaddwd` by 1. Sums `(a - 128) * w`.
+    /// `MR` rows x 16 channels.
+    ///
+    /// # Safety
+    /// See [`super::micro`]; needs avx2; no weight may be -128.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn avx2_sign<const MR: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let flip = _mm256_set1_epi8(0x80u8 as i8);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(r * taps + t);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
+                    let w1 = _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i);
+                    for r in 0..MR {
+                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
+                        // a - 128 as i8 (the top bit flipped), and its magnitude 0..=128 as u8.
+                        let s = _mm256_xor_si256(a, flip);
+                        let u = _mm256_abs_epi8(s);
+                        for (h, wv) in [w0, w1].into_iter().enumerate() {
+                            let pr = _mm256_maddubs_epi16(u, _mm256_sign_epi8(wv, s));
+                            acc[r][h] = _mm256_add_epi32(acc[r][h], _mm256_madd_epi16(pr, ones));
+                        }
                     }
                 }
             }
