@@ -483,6 +483,8 @@ fn implicit_input(x: &[f32], g: &ConvGeom, buf: &mut Vec<f32>) -> Implicit {
 
 thread_local! {
     static SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The backward's output gradient on the forward's flat columns.
+    static SCRATCH_G: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 fn forward<T: Float>(
@@ -528,6 +530,22 @@ fn forward<T: Float>(
         epilogue(&mut out, n, bias, act);
     }
     out
+}
+
+/// Sum of a row with 8 partial sums (the additions of one long chain wait on each other).
+fn row_sum<T: Float>(row: &[T]) -> T {
+    let mut acc = [T::ZERO; 8];
+    let mut it = row.chunks_exact(8);
+    for c in &mut it {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += *v;
+        }
+    }
+    let mut s = T::ZERO;
+    for v in it.remainder() {
+        s += *v;
+    }
+    acc.into_iter().fold(s, |a, v| a + v)
 }
 
 /// The custom op: (x, w, bias) -> act(conv(x, w) + bias).
@@ -644,15 +662,9 @@ impl ConvOp {
                 .for_each(|(gi, yi)| *gi *= act.grad_from_out(*yi));
         }
         let mut db = vec![T::ZERO; g.co];
-        for b in 0..g.b {
-            for (o, dbo) in db.iter_mut().enumerate() {
-                let row = &gv[(b * g.co + o) * n..(b * g.co + o + 1) * n];
-                let mut s = T::ZERO;
-                for v in row {
-                    s += *v;
-                }
-                *dbo += s;
-            }
+        let sums: Vec<T> = gv.par_chunks(n.max(1)).map(row_sum).collect();
+        for (i, v) in sums.into_iter().enumerate() {
+            db[i % g.co] += v;
         }
         let mut dw = vec![T::ZERO; g.co * kd];
         let mut dx = vec![T::ZERO; g.b * nin];
@@ -675,8 +687,9 @@ impl ConvOp {
             None => None,
         };
         let mut dcols = Vec::new();
-        let mut fbuf = Vec::new();
-        let mut gflat = Vec::new();
+        // Scratch kept per thread between calls (no page faults per layer).
+        let mut fbuf = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
+        let mut gflat = SCRATCH_G.with(|c| std::mem::take(&mut *c.borrow_mut()));
         let mut dwb = vec![T::ZERO; g.co * kd];
         for b in 0..g.b {
             let gb = &gv[b * g.co * n..(b + 1) * g.co * n];
@@ -741,6 +754,8 @@ impl ConvOp {
             }
             col2im(&dcols, g, dxb);
         }
+        SCRATCH.with(|c| *c.borrow_mut() = fbuf);
+        SCRATCH_G.with(|c| *c.borrow_mut() = gflat);
         let dev = x.device();
         Ok([
             Tensor::from_vec(dx, x.shape(), dev)?,
