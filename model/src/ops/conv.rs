@@ -15,6 +15,13 @@
 //! `dW = g · colsᵀ` through `gemm`, split over the threads along the long reduction.
 //!
 //! A 2-D convolution is the 3-D one with depth 1.
+//!
+//! Figures per path: see the `gemm` module. Training (`cargo bench -p gousm-benches --bench
+//! train -- edge quick`, 512x256, 2026-12-16 16:06 UTC, Xeon with load average 9-10, one run
+//! each): step 6248 ms with `GOUSM_F32_PATH=im2col` (what a CPU without AVX-512 ran before the
+//! AVX2 kernel), 3978 ms with `avx2`, 3838 ms with `avx512`; backward 4316 / 2558 / 2077 ms.
+//! A profile of the avx2 run puts the convolution kernels at under 2 % of the step; most of it
+//! is candle's elementwise ops and its thread pool waiting (spinning) on the loaded machine.
 
 use super::float::{Float, as_f32, as_f32_mut, contiguous, to_vec};
 use super::gemm::{self, F32Path, NR};

@@ -20,6 +20,37 @@
 //! `GOUSM_F32_PATH=avx512|avx2|portable|im2col` forces one the CPU can run (so an AVX-512
 //! machine measures its AVX2 path), else AVX-512, else AVX2 + FMA, else [`F32Path::Im2col`]
 //! (explicit im2col + `gemm`, whose own kernels cover SSE and NEON).
+//!
+//! # Measured
+//! `cargo bench -p gousm-benches --bench ops`, once with `GOUSM_F32_PATH=avx512` and once with
+//! `GOUSM_F32_PATH=avx2`, 2026-12-16 16:21-16:25 UTC, 2-core Intel Xeon (AVX-512 VNNI, KVM),
+//! **machine loaded** (load average 8.6-9.1 from other builds and a training run: absolute
+//! figures are low and noisy, compare within a row). Criterion medians in GFLOP/s (2 x MACs);
+//! candle's matmul is `Tensor::matmul` on the im2col GEMM shape, im2col not counted, on its own
+//! AVX-512 kernels in both runs (it cannot be forced to AVX2), so "avx2 / matmul" understates
+//! the AVX2 path against an AVX2 candle. Forward + backward counts 3 x the forward's FLOPs.
+//!
+//! | shape | ours avx512 | matmul (avx512 run) | ours avx2 | matmul (avx2 run) | avx2 / matmul | fwd+bwd avx512 | fwd+bwd avx2 | candle conv2d fwd+bwd |
+//! |---|---|---|---|---|---|---|---|---|
+//! | 3x3 32->32 156x48 | 94.4 | 68.0 | 38.5 | 41.3 | 93 % | 19.9 | 18.2 | 4.1 |
+//! | 3x3 16->16 156x48 | 54.2 | 42.7 | 42.0 | 59.1 | 71 % | 12.7 | 14.2 | 2.0 |
+//! | 5x5/2 3->8 1248x384 | 33.7 | 8.3 | 21.8 | 15.0 | 145 % | 2.7 | 3.5 | 1.0 |
+//! | 3x3 4->4 1248x384 | 24.0 | 4.2 | 26.2 | 5.5 | 476 % | 4.5 | 5.8 | 0.4 |
+//! | 3x3x3 8->8 24x48x156 | 47.0 | 7.6 | 32.3 | 9.8 | 329 % | 16.0 | 16.8 | - |
+//! | 3x3x3 32->32 24x48x156 | 42.8 | 28.0 | 36.2 | 31.1 | 116 % | - | - | - |
+//!
+//! Whole edge network, f32, 1248x384, trained weights (`GOUSM_WEIGHTS=<edge.safetensors>
+//! cargo bench -p gousm-benches --bench quant -- forward edge`, p50 of each run, the two paths
+//! alternated three times, 2026-12-16 16:29-16:30 UTC, same Xeon, load average 7.1-7.9):
+//! `GOUSM_F32_PATH=avx512` 100.1 / 242.3 / 130.5 ms (median 130.5), `GOUSM_F32_PATH=avx2`
+//! 300.4 / 174.1 / 159.0 ms (median 174.1): the AVX2 kernel at about 0.75x the AVX-512 one on
+//! the same machine. Machine-wide load moved single runs by 2-3x; compare on an idle machine.
+//!
+//! An earlier run of the same pair (16:08-16:11 UTC, load 9-10) gave avx2 / matmul 89-615 %
+//! (3x3 16->16: 89 %). Tuned for 4-32 output channels (balanced row tiles) and any input
+//! channel count; nothing in the kernel assumes a channel count. The fwd+bwd figures of the
+//! 1248x384 shapes are bound by the bench's own `sum_all` backward (a broadcast gradient that
+//! candle copies element by element) more than by the kernels.
 
 use super::conv::Act;
 use super::float::{Float, SendPtr};

@@ -104,6 +104,22 @@
 //! figure the network sees. Small problems (< 0.1 GMAC) are dominated by the fill and the
 //! thread hand-off; 2 threads sometimes lose to 1 there. Figures move by +-20 % between runs on
 //! this shared machine.
+//!
+//! ## AVX2 sign kernel vs split kernel
+//! `GOUSM_QUANT_PATH=avx2 GOUSM_F32_PATH=avx2 cargo bench -p gousm-benches --bench quant --
+//! quick "3D 3x3x3 32->32" "@1/8" "edge 3D"`, 2026-12-16 16:28 UTC, same Xeon, **machine loaded**
+//! (load average 8.4-9.0: 2 threads lose to 1 on most rows), GOP/s (1 MAC = 2 ops), medians:
+//!
+//! | shape | avx2 sign 1T | avx2 sign 2T | avx2 split 2T | candle f32 matmul 2T | sign 2T / matmul |
+//! |---|---|---|---|---|---|
+//! | paper res 3x3 32->32 @1/8 | 83 | 56 | 55 | 68 | 0.8x |
+//! | paper 3D 3x3x3 32->32 | 55 | 47 | 31 | 26 | 1.8x |
+//! | edge 3D 3x3x3 4->8 | 24 | 14 | 11 | 6 | 2.3x |
+//! | edge 3D 3x3x3 8->8 | 14 | 15 | 13 | 6 | 2.5x |
+//!
+//! candle's matmul ran on its AVX-512 kernels; on an AVX2-only CPU it has half the lanes. The
+//! tile kernels (indirection table, scalar epilogue) rather than the multiplies bound the narrow
+//! layers: there the project's f32 AVX2 convolution (`ops`) is faster than this int8 path.
 
 use std::sync::OnceLock;
 
