@@ -687,7 +687,9 @@ unsafe fn micro(
         },
         #[cfg(target_arch = "x86_64")]
         Path::Avx2 => unsafe {
-            if sign {
+            if sign && narrow {
+                x86::avx2_sign_n8::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
+            } else if sign {
                 x86::avx2_sign::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
             } else {
                 x86::avx2::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
@@ -898,6 +900,45 @@ mod x86 {
                 for (j, v) in row.iter().enumerate() {
                     _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
                 }
+            }
+        }
+    }
+
+    /// [`avx2_sign`] for at most 8 output channels: `MR` rows x 8 columns (one ymm per row, the
+    /// first half of each packed 16-column group), half the work of the 16-column tile there.
+    ///
+    /// # Safety
+    /// See [`super::micro`]; needs avx2; no weight may be -128.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn avx2_sign_n8<const MR: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let flip = _mm256_set1_epi8(0x80u8 as i8);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [_mm256_setzero_si256(); MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(r * taps + t);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
+                    for r in 0..MR {
+                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
+                        let s = _mm256_xor_si256(a, flip);
+                        let pr = _mm256_maddubs_epi16(_mm256_abs_epi8(s), _mm256_sign_epi8(w0, s));
+                        acc[r] = _mm256_add_epi32(acc[r], _mm256_madd_epi16(pr, ones));
+                    }
+                }
+            }
+            for (r, v) in acc.iter().enumerate() {
+                _mm256_storeu_si256(acc_out.add(r * 32) as *mut __m256i, *v);
             }
         }
     }
