@@ -6,7 +6,7 @@
 //! CPU lacks is named as skipped on stderr.
 
 use gousm_model::quant::kernel::{
-    ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, round_up4,
+    ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, report_skip, round_up4,
 };
 use gousm_model::rng::Rng;
 
@@ -42,7 +42,10 @@ fn random_case(rng: &mut Rng, shape: &ConvShape, with_min: bool) -> (Vec<u8>, u8
 fn paths() -> Vec<Path> {
     for p in Path::ALL {
         if !p.is_available() {
-            eprintln!("int8 path {} skipped: not supported by this CPU", p.name());
+            report_skip(&format!(
+                "int8 path {} skipped: not supported by this CPU",
+                p.name()
+            ));
         }
     }
     let paths = Path::available();

@@ -7,7 +7,7 @@
 //! every CPU.
 
 use gousm_model::quant::kernel::{
-    ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, rows_supported,
+    ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, report_skip, rows_supported,
 };
 use gousm_model::rng::Rng;
 
@@ -16,14 +16,14 @@ fn paths() -> Vec<Path> {
     if Path::Avx512Rows.is_available() {
         return vec![Path::Avx512Rows];
     }
-    eprintln!(
+    report_skip(&format!(
         "int8 path avx512-rows skipped: the CPU lacks AVX-512 F/BW/VL/VNNI; running the wide-row \
          shapes on {:?} instead",
         Path::available()
             .iter()
             .map(|p| p.name())
             .collect::<Vec<_>>()
-    );
+    ));
     Path::available()
 }
 

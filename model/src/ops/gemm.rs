@@ -235,7 +235,9 @@ impl F32Path {
     pub fn available_noting_skips() -> Vec<F32Path> {
         for p in F32Path::ALL {
             if let Some(why) = p.missing() {
-                eprintln!("f32 path {} skipped: {why}", p.name());
+                // Written directly (not eprintln!): the test harness would capture it.
+                use std::io::Write;
+                let _ = writeln!(std::io::stderr(), "f32 path {} skipped: {why}", p.name());
             }
         }
         F32Path::available()

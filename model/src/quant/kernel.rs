@@ -123,6 +123,13 @@
 
 use std::sync::OnceLock;
 
+/// Writes one line to the process's stderr directly, bypassing the test harness's capture, so
+/// that a test which skips a kernel path the CPU lacks says so in `cargo test`'s output.
+pub fn report_skip(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "{line}");
+}
+
 /// Which instruction set a kernel uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Path {

@@ -298,6 +298,14 @@ fn fused_epilogue_equals_scalar_epilogue() {
     }
 }
 
+/// `forward_parts` runs on the AVX-512 row kernels only (`None` elsewhere): say so.
+fn skipped_parts() {
+    crate::quant::kernel::report_skip(&format!(
+        "forward_parts skipped: the avx512-rows kernels do not run here (int8 path {})",
+        crate::quant::kernel::Path::best().name()
+    ));
+}
+
 #[test]
 fn forward_parts_equals_forward_on_the_concatenation() {
     use crate::quant::ops::Part;
@@ -326,10 +334,10 @@ fn forward_parts_equals_forward_on_the_concatenation() {
             add: 0.0,
         },
     ];
-    let got = conv
-        .forward_parts(&parts, true, OutKind::F32)
-        .unwrap()
-        .unwrap();
+    let Some(got) = conv.forward_parts(&parts, true, OutKind::F32).unwrap() else {
+        skipped_parts();
+        return;
+    };
     assert_eq!(bits(&want), bits(&got));
     // Along the channels: an affine f32 part, a u8 part with a second (unused) batch item,
     // a plain f32 part; equal up to one quantisation step of a few inputs.
@@ -448,10 +456,10 @@ fn gwc_part_equals_conv_of_the_f32_volume() {
         groups,
         levels,
     }];
-    let got = conv
-        .forward_parts(&parts, false, conv.out)
-        .unwrap()
-        .unwrap();
+    let Some(got) = conv.forward_parts(&parts, false, conv.out).unwrap() else {
+        skipped_parts();
+        return;
+    };
     assert_eq!(want.dims(), got.dims());
     assert_eq!(bits(&want), bits(&got));
 }
