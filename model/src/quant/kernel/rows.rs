@@ -1,0 +1,917 @@
+//! The row kernels ([`Path::Avx512Rows`]): the zero-point-padded input (built, quantised or
+//! assembled from parts on the worker threads), the rayon threading by chunks of output rows,
+//! and the AVX-512 VNNI micro-kernels with their fused vector epilogue.
+
+use super::*;
+
+// ---------------------------------------------------------------------------------------------
+// Row kernels ([`Path::Avx512Rows`]): AVX-512 VNNI over a zero-point-padded copy of the input,
+// output pixels packed into the 16 lanes when there are fewer than 16 output channels, and a
+// vectorised epilogue fused into the kernel.
+
+/// Output lanes per pixel of the row kernels: one 16-lane vector holds `16 / cb` pixels.
+pub fn row_cb(cout: usize) -> usize {
+    match cout {
+        1 => 1,
+        2..=4 => 4,
+        5..=8 => 8,
+        _ => 16,
+    }
+}
+
+/// Whether [`Path::Avx512Rows`] runs `shape` with its row kernels (else with the tile kernels
+/// of [`Path::Avx512Vnni`]).
+pub fn rows_supported(shape: &ConvShape) -> bool {
+    if shape.validate().is_err() {
+        return false;
+    }
+    let cp = shape.cin_pad();
+    let cb = row_cb(shape.cout);
+    let step = shape.stride[2] * cp;
+    match cb {
+        // The P pixels' bytes of one tap must lie in one 64-byte load.
+        4 | 8 => (16 / cb - 1) * step + cp <= 64,
+        _ => true,
+    }
+}
+
+/// Residual operand of the fused epilogue.
+#[derive(Clone, Copy)]
+pub(crate) enum RowRes<'a> {
+    None,
+    /// u8 channels-last `[m][round_up4(cout)]`, real = scale * (q - zp).
+    U8 {
+        data: &'a [u8],
+        scale: f32,
+        zp: u8,
+    },
+    /// f32 channels-first `[b][cout][s]`.
+    F32(&'a [f32]),
+}
+
+/// Destination of the fused epilogue.
+#[derive(Clone, Copy)]
+pub(crate) enum RowOut {
+    /// The corrected i32 accumulators, dense `[m][cout]` (tests, benches; no epilogue).
+    I32(SyncPtr<i32>),
+    /// u8 channels-last `[m][round_up4(cout)]`, q = clamp(v / scale + zp + 0.5) truncated.
+    U8 {
+        ptr: SyncPtr<u8>,
+        scale: f32,
+        zp: u8,
+    },
+    /// f32 channels-first `[b][cout][s]`.
+    F32(SyncPtr<f32>),
+}
+
+/// The epilogue of the row kernels: `post(act(acc * mult[n] + bias[n]) + residual)`, where an
+/// activation is the slope applied to negative values (`Some(0.0)` = ReLU, `None` = identity).
+pub(crate) struct RowEpi<'a> {
+    pub mult: &'a [f32],
+    pub bias: &'a [f32],
+    pub act: Option<f32>,
+    pub post: Option<f32>,
+    pub residual: RowRes<'a>,
+    pub out: RowOut,
+    /// Output positions per batch item (`od * oh * ow`).
+    pub spatial: usize,
+}
+
+/// Input of [`conv_rows`].
+#[derive(Clone, Copy)]
+pub(crate) enum RowInput<'a> {
+    /// u8 channels-last `N D H W cin_pad`.
+    U8(&'a [u8]),
+    /// f32 channels-first `N C D H W`, quantised (scale, the call's zero point) while padding.
+    F32 { data: &'a [f32], scale: f32 },
+    /// Assembled from parts (batch items / channel ranges) while quantising and padding: no
+    /// concatenated tensor is made. Every (batch item, channel) must be covered once.
+    Parts(&'a [Src<'a>]),
+}
+
+/// Values of one [`Src`].
+#[derive(Clone, Copy)]
+pub(crate) enum SrcData<'a> {
+    /// f32 channels-first `(c, D, H, W)` of one batch item.
+    F32(&'a [f32]),
+    /// u8 channels-last `(D, H, W, cp)` of one batch item, value = q - zp.
+    U8 { data: &'a [u8], cp: usize, zp: u8 },
+    /// The group-wise correlation volume of left / right f32 features `(C, H, W)` of one batch
+    /// item, computed here (as `crate::ops::gwc_volume`): channel `g`, depth `d`:
+    /// `mean over the channels c of group g of left[c, y, x] * right[c, y, x - d]`, 0 for
+    /// `x < d`. The conv's depth is the number of levels.
+    Gwc {
+        left: &'a [f32],
+        right: &'a [f32],
+        channels: usize,
+    },
+}
+
+/// Channels `c0..c0 + c` of batch item `b` of a conv input: `q = clamp(x * mul + add)`
+/// truncated, `x` the f32 value (or u8 minus its zero point); `mul`, `add` include the target
+/// quantisation (`add` its zero point + 0.5).
+#[derive(Clone, Copy)]
+pub(crate) struct Src<'a> {
+    pub b: usize,
+    pub c0: usize,
+    pub c: usize,
+    pub data: SrcData<'a>,
+    pub mul: f32,
+    pub add: f32,
+}
+
+/// Weights of the row kernels: for `cout <= 8`, `[taps][cin_pad/4][16 lanes][4]` with lane
+/// `p * cb + j` holding output channel `j` (replicated over the packed pixels `p`); for more
+/// channels the tile packing itself.
+fn row_weights(w: &PackedWeights) -> Vec<i8> {
+    let cb = row_cb(w.cout);
+    if cb == 16 {
+        return Vec::new();
+    }
+    let (taps, cg) = (w.taps(), w.groups());
+    let mut r = vec![0i8; taps * cg * 64];
+    for tg in 0..taps * cg {
+        for lane in 0..16 {
+            let j = lane % cb;
+            r[tg * 64 + lane * 4..tg * 64 + lane * 4 + 4]
+                .copy_from_slice(&w.data[tg * 64 + j * 4..tg * 64 + j * 4 + 4]);
+        }
+    }
+    r
+}
+
+/// The row-kernel convolution of a u8 channels-last input (unpadded; `N D H W cin_pad`):
+/// runs the fused epilogue `epi` on every output vector. Needs [`Path::Avx512Rows`] available
+/// and [`rows_supported`].
+pub(crate) fn conv_rows(
+    shape: &ConvShape,
+    input: RowInput,
+    zp: u8,
+    w: &PackedWeights,
+    threads: usize,
+    epi: &RowEpi,
+) -> Result<(), String> {
+    shape.validate()?;
+    if !Path::Avx512Rows.is_available() {
+        return Err("kernel path avx512-rows not available on this CPU".into());
+    }
+    if !rows_supported(shape) {
+        return Err(format!("row kernels do not support {shape:?}"));
+    }
+    if w.cout != shape.cout || w.cin != shape.cin || w.kernel != shape.kernel {
+        return Err(format!(
+            "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
+            w.cin, w.cout, w.kernel
+        ));
+    }
+    let m = shape.m();
+    let cout = shape.cout;
+    let cp_out = round_up4(cout);
+    match epi.residual {
+        RowRes::U8 { data, .. } if data.len() != m * cp_out => {
+            return Err("residual size differs from output".into());
+        }
+        RowRes::F32(d) if d.len() != m * cout => {
+            return Err("residual size differs from output".into());
+        }
+        _ => {}
+    }
+    if !matches!(epi.out, RowOut::I32(_)) && (epi.mult.len() != cout || epi.bias.len() != cout) {
+        return Err("epilogue: mult/bias length differs from cout".into());
+    }
+    if epi.spatial * shape.batch != m {
+        return Err("epilogue: spatial size differs from the output".into());
+    }
+    let rw = row_weights(w);
+    let o = shape.output();
+    let rows = shape.batch * o[0] * o[1];
+    #[cfg(target_arch = "x86_64")]
+    let conv = |g: PadGeom, r0: usize, r1: usize| {
+        // SAFETY: the path is available (checked above); the padded buffer is filled (first
+        // phase) and has the slack the tiles over-read; outputs are written at disjoint
+        // positions per row.
+        unsafe { x86rows::run_rows(shape, g, zp, w, &rw, epi, r0, r1) }
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let conv = |_: PadGeom, _: usize, _: usize| {};
+    let then: Then = Some((rows, &conv));
+    let _padded = match input {
+        RowInput::U8(input) => {
+            if input.len() != shape.input_len() {
+                return Err(format!(
+                    "input has {} bytes, {shape:?} needs {}",
+                    input.len(),
+                    shape.input_len()
+                ));
+            }
+            pad_input(shape, input, zp, threads, then)
+        }
+        RowInput::F32 { data, scale } => {
+            if data.len() * shape.cin_pad() != shape.input_len() * shape.cin {
+                return Err(format!(
+                    "input has {} values, {shape:?} needs {}",
+                    data.len(),
+                    shape.input_len() / shape.cin_pad() * shape.cin
+                ));
+            }
+            quantize_padded(shape, data, scale, zp, threads, then)
+        }
+        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp, threads, then)?,
+    };
+    #[cfg(target_arch = "x86_64")]
+    {
+        Ok(())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (padded, rw, threads, epi);
+        Err("row kernels need x86-64".into())
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(super) mod x86rows {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// Lane-replicated per-block epilogue constants.
+    struct Lanes {
+        zpw: Vec<[i32; 16]>,
+        mult: Vec<[f32; 16]>,
+        bias: Vec<[f32; 16]>,
+        /// Lanes whose channel is < cout (per block).
+        chmask: Vec<u16>,
+        /// Lanes whose channel is < round_up4(cout) (per block).
+        cpmask: Vec<u16>,
+        /// Lane (p, j) -> (n0 + j) * S + p (channels-first f32 operands), per block.
+        cf_idx: Vec<[i32; 16]>,
+        /// Lane (p, j) -> p * cout + j (dense i32 output).
+        i32_idx: [i32; 16],
+        /// Lane p -> p * round_up4(cout) (one-channel u8 operands).
+        u8_idx: [i32; 16],
+        /// u8 output: 1 / scale and zp + 0.5.
+        inv_out: f32,
+        zpf_out: f32,
+    }
+
+    fn lanes(w: &PackedWeights, zp: u8, epi: &RowEpi) -> Lanes {
+        let cb = row_cb(w.cout);
+        let nblk = w.cout.div_ceil(16);
+        let cp = round_up4(w.cout);
+        let mut l = Lanes {
+            zpw: vec![[0; 16]; nblk],
+            mult: vec![[0.0; 16]; nblk],
+            bias: vec![[0.0; 16]; nblk],
+            chmask: vec![0; nblk],
+            cpmask: vec![0; nblk],
+            cf_idx: (0..nblk)
+                .map(|b| {
+                    std::array::from_fn(|lane| {
+                        ((b * 16 + lane % cb) * epi.spatial + lane / cb) as i32
+                    })
+                })
+                .collect(),
+            i32_idx: std::array::from_fn(|lane| ((lane / cb) * w.cout + lane % cb) as i32),
+            u8_idx: std::array::from_fn(|lane| (lane * cp) as i32),
+            inv_out: 1.0,
+            zpf_out: 0.5,
+        };
+        if let RowOut::U8 { scale, zp, .. } = epi.out {
+            l.inv_out = 1.0 / scale;
+            l.zpf_out = zp as f32 + 0.5;
+        }
+        let has_epi = !matches!(epi.out, RowOut::I32(_));
+        for b in 0..nblk {
+            for lane in 0..16 {
+                let n = b * 16 + lane % cb;
+                if n < w.cout {
+                    l.zpw[b][lane] = zp as i32 * w.wsum[n];
+                    if has_epi {
+                        l.mult[b][lane] = epi.mult[n];
+                        l.bias[b][lane] = epi.bias[n];
+                    }
+                    l.chmask[b] |= 1 << lane;
+                }
+                if n < cp {
+                    l.cpmask[b] |= 1 << lane;
+                }
+            }
+        }
+        l
+    }
+
+    /// One row of [`super::quantize_padded`]: 16 pixels at a time, 4 channels packed into
+    /// each dword, stored with a dword scatter (`cp` bytes per pixel).
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `row.len() == src(0).len() * cp`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(crate) unsafe fn quantize_row<'s>(
+        row: &mut [u8],
+        cp: usize,
+        c: usize,
+        src: &dyn Fn(usize) -> &'s [f32],
+        inv: f32,
+        zpf: f32,
+    ) {
+        let w = row.len() / cp;
+        let srcs: Vec<&[f32]> = (0..c).map(src).collect();
+        unsafe {
+            let vinv = _mm512_set1_ps(inv);
+            let vzp = _mm512_set1_ps(zpf);
+            let zero = _mm512_setzero_ps();
+            let top = _mm512_set1_ps(255.0);
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let mut x0 = 0;
+            while x0 < w {
+                let n = (w - x0).min(16);
+                let k: u16 = if n == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << n) - 1) as u16
+                };
+                for g in 0..cp / 4 {
+                    let mut d = _mm512_setzero_si512();
+                    for q in 0..4 {
+                        let ci = g * 4 + q;
+                        if ci >= c {
+                            break;
+                        }
+                        let v = _mm512_maskz_loadu_ps(k, srcs[ci].as_ptr().add(x0));
+                        let t = _mm512_add_ps(_mm512_mul_ps(v, vinv), vzp);
+                        let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                        let qv = _mm512_cvttps_epi32(t);
+                        // 0..=255: the four bytes do not overlap.
+                        d = _mm512_or_si512(
+                            d,
+                            _mm512_sll_epi32(qv, _mm_cvtsi32_si128(q as i32 * 8)),
+                        );
+                    }
+                    let base = row.as_mut_ptr().add(x0 * cp + g * 4);
+                    if cp == 4 {
+                        _mm512_mask_storeu_epi32(base as *mut i32, k, d);
+                    } else {
+                        _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
+                    }
+                }
+                x0 += 16;
+            }
+        }
+    }
+
+    /// `dst[i] = clamp(src[i] * mul + add, 0, 255)` truncated.
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `dst.len() == src.len()`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(crate) unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32) {
+        unsafe {
+            let (vm, va) = (_mm512_set1_ps(mul), _mm512_set1_ps(add));
+            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+            let n = dst.len().min(src.len());
+            let mut i = 0;
+            while i < n {
+                let c = (n - i).min(16);
+                let k: u16 = if c == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << c) - 1) as u16
+                };
+                let v = _mm512_maskz_loadu_ps(k, src.as_ptr().add(i));
+                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
+                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
+                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, k, q);
+                i += 16;
+            }
+        }
+    }
+
+    /// `dst[px] = clamp((src[px * scp + k] - z0) * mul + add)` truncated, 16 pixels at a time
+    /// (a dword gather, the byte shifted out).
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `src.len() == dst.len() * scp`, `k < scp`, `scp % 4 == 0`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(crate) unsafe fn requantize_channel(
+        dst: &mut [u8],
+        src: &[u8],
+        scp: usize,
+        k: usize,
+        z0: f32,
+        mul: f32,
+        add: f32,
+    ) {
+        unsafe {
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * scp + (k & !3)) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let sh = _mm_cvtsi32_si128(8 * (k & 3) as i32);
+            let ff = _mm512_set1_epi32(0xff);
+            let (vz, vm, va) = (_mm512_set1_ps(z0), _mm512_set1_ps(mul), _mm512_set1_ps(add));
+            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+            let n = dst.len();
+            let mut i = 0;
+            while i < n {
+                let c = (n - i).min(16);
+                let km: u16 = if c == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << c) - 1) as u16
+                };
+                let g = _mm512_mask_i32gather_epi32::<1>(
+                    _mm512_setzero_si512(),
+                    km,
+                    idx,
+                    src.as_ptr().add(i * scp) as *const i32,
+                );
+                let b = _mm512_and_si512(_mm512_srl_epi32(g, sh), ff);
+                let v = _mm512_sub_ps(_mm512_cvtepi32_ps(b), vz);
+                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
+                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
+                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, km, q);
+                i += 16;
+            }
+        }
+    }
+
+    /// `row[px * cp + ci] = tmp[ci * w + px]`, 16 pixels and 4 channels (a dword) at a time.
+    ///
+    /// # Safety
+    /// AVX-512 F/BW available; `row.len() == tmp.len() == cp * w`, `cp % 4 == 0`.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub(crate) unsafe fn interleave(row: &mut [u8], tmp: &[u8], cp: usize, w: usize) {
+        debug_assert!(row.len() == cp * w && tmp.len() == cp * w);
+        unsafe {
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let mut x0 = 0;
+            while x0 < w {
+                let n = (w - x0).min(16);
+                let k: u16 = if n == 16 {
+                    0xffff
+                } else {
+                    ((1u32 << n) - 1) as u16
+                };
+                for g in 0..cp / 4 {
+                    let mut d = _mm512_setzero_si512();
+                    for q in 0..4 {
+                        let b = _mm_maskz_loadu_epi8(
+                            k,
+                            tmp.as_ptr().add((g * 4 + q) * w + x0) as *const i8,
+                        );
+                        let v = _mm512_cvtepu8_epi32(b);
+                        d = _mm512_or_si512(
+                            d,
+                            _mm512_sll_epi32(v, _mm_cvtsi32_si128(q as i32 * 8)),
+                        );
+                    }
+                    let base = row.as_mut_ptr().add(x0 * cp + g * 4);
+                    if cp == 4 {
+                        _mm512_mask_storeu_epi32(base as *mut i32, k, d);
+                    } else {
+                        _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
+                    }
+                }
+                x0 += 16;
+            }
+        }
+    }
+
+    /// # Safety
+    /// AVX-512 F/BW/VL/VNNI available; `padded` made by `pad_input` for `shape`; rows
+    /// `r0..r1` of the output (row = (b, z, y)).
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
+    pub(super) unsafe fn run_rows(
+        shape: &ConvShape,
+        p: PadGeom,
+        zp: u8,
+        w: &PackedWeights,
+        rw: &[i8],
+        epi: &RowEpi,
+        r0: usize,
+        r1: usize,
+    ) {
+        let [od, oh, ow] = shape.output();
+        let cp = shape.cin_pad();
+        let cb = row_cb(shape.cout);
+        let np = 16 / cb;
+        let step = shape.stride[2] * cp;
+        let cg = cp / 4;
+        let [kd, kh, kw] = shape.kernel;
+        let mut tap_off = Vec::with_capacity(kd * kh * kw);
+        for td in 0..kd {
+            for ty in 0..kh {
+                for tx in 0..kw {
+                    let o = ((td * shape.dilation[0] * p.hp + ty * shape.dilation[1]) * p.wp
+                        + tx * shape.dilation[2])
+                        * cp;
+                    tap_off.push(o as isize);
+                }
+            }
+        }
+        let lanes = lanes(w, zp, epi);
+        let e = Epi {
+            epi,
+            l: &lanes,
+            cout: shape.cout,
+            cb,
+        };
+        let nblk = shape.cout.div_ceil(16);
+        let panel = w.panel();
+        let base = p.base.0 as *const u8;
+        // Gather / permute indices.
+        let lane_px: [i32; 16] = std::array::from_fn(|l| ((l / cb) * step / 4) as i32);
+        let idx = unsafe { _mm512_loadu_si512(lane_px.as_ptr() as *const __m512i) };
+        let gidx: [i32; 16] = std::array::from_fn(|l| (l * step) as i32);
+        let gidx = unsafe { _mm512_loadu_si512(gidx.as_ptr() as *const __m512i) };
+        // Bytes of one tap that the P pixels of a vector read (pixel-packed kernels).
+        let span = (np - 1) * step + cp;
+        let mode1 = if cg == 1 && step == 4 {
+            0
+        } else if step == 8 && cg <= 2 {
+            1
+        } else {
+            2
+        };
+        for r in r0..r1 {
+            let y = r % oh;
+            let z = (r / oh) % od;
+            let b = r / (oh * od);
+            let row_off =
+                (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
+            let m_row = r * ow;
+            let mut x0 = 0;
+            const T: usize = 8;
+            while x0 < ow {
+                let big = x0 + T * np <= ow;
+                // SAFETY (all tiles): reads stay inside the padded buffer thanks to the slack.
+                let a = unsafe { base.add(row_off + x0 * step) };
+                unsafe {
+                    match cb {
+                        16 => {
+                            let mut nb0 = 0;
+                            while nb0 < nblk {
+                                let wp = w.data.as_ptr().add(nb0 * panel);
+                                if nblk - nb0 >= 2 {
+                                    if big {
+                                        let acc = tile16::<T, 2>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<T, 2>(&acc, m_row + x0, nb0, ow - x0);
+                                    } else {
+                                        let acc = tile16::<1, 2>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<1, 2>(&acc, m_row + x0, nb0, 1);
+                                    }
+                                    nb0 += 2;
+                                } else {
+                                    if big {
+                                        let acc = tile16::<T, 1>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<T, 1>(&acc, m_row + x0, nb0, ow - x0);
+                                    } else {
+                                        let acc = tile16::<1, 1>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<1, 1>(&acc, m_row + x0, nb0, 1);
+                                    }
+                                    nb0 += 1;
+                                }
+                            }
+                        }
+                        1 => {
+                            let wv = rw.as_ptr();
+                            if big {
+                                let acc = match mode1 {
+                                    0 => tile1::<T, 0>(a, &tap_off, cg, step, wv, gidx),
+                                    1 => tile1::<T, 1>(a, &tap_off, cg, step, wv, gidx),
+                                    _ => tile1::<T, 2>(a, &tap_off, cg, step, wv, gidx),
+                                };
+                                e.store_packed::<T>(&acc, m_row + x0, ow - x0);
+                            } else {
+                                let acc = match mode1 {
+                                    0 => tile1::<1, 0>(a, &tap_off, cg, step, wv, gidx),
+                                    1 => tile1::<1, 1>(a, &tap_off, cg, step, wv, gidx),
+                                    _ => tile1::<1, 2>(a, &tap_off, cg, step, wv, gidx),
+                                };
+                                e.store_packed::<1>(&acc, m_row + x0, ow - x0);
+                            }
+                        }
+                        _ => {
+                            let wv = rw.as_ptr();
+                            let vs = step * np;
+                            macro_rules! perm {
+                                ($t:expr, $w:expr) => {
+                                    tile_perm::<$t, $w>(a, &tap_off, cg, vs, wv, idx)
+                                };
+                            }
+                            if big {
+                                let acc = match span {
+                                    0..=16 => perm!(T, 16),
+                                    17..=32 => perm!(T, 32),
+                                    _ => perm!(T, 64),
+                                };
+                                e.store_packed::<T>(&acc, m_row + x0, ow - x0);
+                            } else {
+                                let acc = match span {
+                                    0..=16 => perm!(1, 16),
+                                    17..=32 => perm!(1, 32),
+                                    _ => perm!(1, 64),
+                                };
+                                e.store_packed::<1>(&acc, m_row + x0, ow - x0);
+                            }
+                        }
+                    }
+                }
+                x0 += if big { T * np } else { np };
+            }
+        }
+    }
+
+    /// 16 output channels per vector (`NB` blocks), one pixel per accumulator row: `T`
+    /// consecutive pixels `step` bytes apart, activations broadcast 4 bytes at a time.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile16<const T: usize, const NB: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        step: usize,
+        w: *const i8,
+        panel: usize,
+    ) -> [[__m512i; NB]; T] {
+        unsafe {
+            let mut acc = [[_mm512_setzero_si512(); NB]; T];
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let w0 = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    let w1 = if NB == 2 {
+                        _mm512_loadu_si512(wt.add(panel + g * 64) as *const __m512i)
+                    } else {
+                        w0
+                    };
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let v = (at.add(i * step + g * 4) as *const i32).read_unaligned();
+                        let av = _mm512_set1_epi32(v);
+                        acc_i[0] = _mm512_dpbusd_epi32(acc_i[0], av, w0);
+                        if NB == 2 {
+                            acc_i[1] = _mm512_dpbusd_epi32(acc_i[1], av, w1);
+                        }
+                    }
+                }
+            }
+            acc
+        }
+    }
+
+    /// 4 or 8 output channels: `16 / cb` pixels per vector, their bytes loaded at once and
+    /// spread over the lanes by `vpermd` (`idx`: lane -> dword of its pixel's group 0).
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile_perm<const T: usize, const W: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        vstep: usize,
+        w: *const i8,
+        idx: __m512i,
+    ) -> [__m512i; T] {
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); T];
+            let one = _mm512_set1_epi32(1);
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                let mut ig = idx;
+                for g in 0..cg {
+                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        // Only the first W bytes are indexed: a narrower load splits fewer lines.
+                        let p = at.add(i * vstep);
+                        let v = match W {
+                            16 => _mm512_zextsi128_si512(_mm_loadu_si128(p as *const __m128i)),
+                            32 => _mm512_zextsi256_si512(_mm256_loadu_si256(p as *const __m256i)),
+                            _ => _mm512_loadu_si512(p as *const __m512i),
+                        };
+                        let av = _mm512_permutexvar_epi32(ig, v);
+                        *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
+                    }
+                    ig = _mm512_add_epi32(ig, one);
+                }
+            }
+            acc
+        }
+    }
+
+    /// One output channel: 16 pixels per vector, lane = pixel. MODE 0: 4-byte pixels (one
+    /// load); 1: 8-byte steps (two loads and `vpermt2d`); 2: gather.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile1<const T: usize, const MODE: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        step: usize,
+        w: *const i8,
+        gidx: __m512i,
+    ) -> [__m512i; T] {
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); T];
+            let even: [i32; 16] = std::array::from_fn(|l| 2 * l as i32);
+            let even = _mm512_loadu_si512(even.as_ptr() as *const __m512i);
+            let one = _mm512_set1_epi32(1);
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                let mut ig = even;
+                for g in 0..cg {
+                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let ai = at.add(i * 16 * step);
+                        let av = match MODE {
+                            0 => _mm512_loadu_si512(ai as *const __m512i),
+                            1 => {
+                                let lo = _mm512_loadu_si512(ai as *const __m512i);
+                                let hi = _mm512_loadu_si512(ai.add(64) as *const __m512i);
+                                _mm512_permutex2var_epi32(lo, ig, hi)
+                            }
+                            _ => _mm512_i32gather_epi32::<1>(gidx, ai.add(g * 4) as *const i32),
+                        };
+                        *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
+                    }
+                    ig = _mm512_add_epi32(ig, one);
+                }
+            }
+            acc
+        }
+    }
+
+    struct Epi<'a> {
+        epi: &'a RowEpi<'a>,
+        l: &'a Lanes,
+        cout: usize,
+        cb: usize,
+    }
+
+    impl Epi<'_> {
+        /// Stores `T` vectors of 16 channels (pixels m0.., blocks nb0..nb0 + NB); `avail`
+        /// pixels remain in the row (at least T).
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+        unsafe fn store16<const T: usize, const NB: usize>(
+            &self,
+            acc: &[[__m512i; NB]; T],
+            m0: usize,
+            nb0: usize,
+            avail: usize,
+        ) {
+            debug_assert!(avail >= T);
+            for (i, row) in acc.iter().enumerate() {
+                for (k, v) in row.iter().enumerate() {
+                    unsafe { self.vec(*v, m0 + i, nb0 + k, 1) };
+                }
+            }
+        }
+
+        /// Stores `T` vectors of `16 / cb` pixels each (pixels m0..), `avail` pixels left in
+        /// the row.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+        unsafe fn store_packed<const T: usize>(&self, acc: &[__m512i; T], m0: usize, avail: usize) {
+            let np = 16 / self.cb;
+            for (i, v) in acc.iter().enumerate() {
+                let px = i * np;
+                if px >= avail {
+                    break;
+                }
+                unsafe { self.vec(*v, m0 + px, 0, np.min(avail - px)) };
+            }
+        }
+
+        /// The epilogue of one vector: pixels `m..m + nv` (lane `p * cb + j`), block `blk`.
+        #[inline]
+        #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+        unsafe fn vec(&self, acc: __m512i, m: usize, blk: usize, nv: usize) {
+            unsafe {
+                let l = self.l;
+                let cb = self.cb;
+                let pix: u16 = if nv * cb >= 16 {
+                    0xffff
+                } else {
+                    ((1u32 << (nv * cb)) - 1) as u16
+                };
+                let zpw = _mm512_loadu_si512(l.zpw.get_unchecked(blk).as_ptr() as *const __m512i);
+                let c = _mm512_sub_epi32(acc, zpw);
+                let n0 = blk * 16;
+                let e = self.epi;
+                let cp = round_up4(self.cout);
+                if let RowOut::I32(out) = e.out {
+                    let k = pix & l.chmask[blk];
+                    let dst = out.0.add(m * self.cout + n0);
+                    if cb == 16 || cb == self.cout {
+                        // Lane = offset: (p, j) -> p * cout + j with cout = cb, or j alone.
+                        _mm512_mask_storeu_epi32(dst, k, c);
+                    } else {
+                        let idx = _mm512_loadu_si512(l.i32_idx.as_ptr() as *const __m512i);
+                        _mm512_mask_i32scatter_epi32::<4>(dst as *mut _, k, idx, c);
+                    }
+                    return;
+                }
+                let mut v = _mm512_cvtepi32_ps(c);
+                v = _mm512_mul_ps(v, _mm512_loadu_ps(l.mult.get_unchecked(blk).as_ptr()));
+                v = _mm512_add_ps(v, _mm512_loadu_ps(l.bias.get_unchecked(blk).as_ptr()));
+                let zero = _mm512_setzero_ps();
+                if let Some(sl) = e.act {
+                    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, zero);
+                    v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(sl));
+                }
+                match e.residual {
+                    RowRes::None => {}
+                    RowRes::U8 { data, scale, zp } => {
+                        let r = if cb == 1 {
+                            let idx = _mm512_loadu_si512(l.u8_idx.as_ptr() as *const __m512i);
+                            let g = _mm512_mask_i32gather_epi32::<1>(
+                                _mm512_setzero_si512(),
+                                pix,
+                                idx,
+                                data.as_ptr().add(m * cp) as *const i32,
+                            );
+                            _mm512_and_si512(g, _mm512_set1_epi32(0xff))
+                        } else {
+                            let k = if cb == 16 { l.cpmask[blk] } else { pix };
+                            let bytes = _mm_maskz_loadu_epi8(
+                                k,
+                                data.as_ptr().add(m * cp + n0) as *const i8,
+                            );
+                            _mm512_cvtepu8_epi32(bytes)
+                        };
+                        let rf = _mm512_sub_ps(_mm512_cvtepi32_ps(r), _mm512_set1_ps(zp as f32));
+                        v = _mm512_add_ps(v, _mm512_mul_ps(_mm512_set1_ps(scale), rf));
+                    }
+                    RowRes::F32(data) => {
+                        let (b, s) = (m / e.spatial, m % e.spatial);
+                        let ptr = data.as_ptr().add(b * self.cout * e.spatial + s);
+                        let r = if cb == 1 {
+                            _mm512_maskz_loadu_ps(pix, ptr)
+                        } else {
+                            let idx = _mm512_loadu_si512(l.cf_idx[blk].as_ptr() as *const __m512i);
+                            // The block offset n0 is in the index.
+                            _mm512_mask_i32gather_ps::<4>(zero, pix & l.chmask[blk], idx, ptr)
+                        };
+                        v = _mm512_add_ps(v, r);
+                    }
+                }
+                if let Some(sl) = e.post {
+                    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, zero);
+                    v = _mm512_mask_mul_ps(v, neg, v, _mm512_set1_ps(sl));
+                }
+                match e.out {
+                    RowOut::U8 { ptr, .. } => {
+                        let t = _mm512_add_ps(
+                            _mm512_mul_ps(v, _mm512_set1_ps(l.inv_out)),
+                            _mm512_set1_ps(l.zpf_out),
+                        );
+                        let t = _mm512_min_ps(_mm512_max_ps(t, zero), _mm512_set1_ps(255.0));
+                        let q = _mm512_cvttps_epi32(t);
+                        if cb == 1 {
+                            let idx = _mm512_loadu_si512(l.u8_idx.as_ptr() as *const __m512i);
+                            // Read-modify-write of the dword holding each pixel's byte 0.
+                            let base = ptr.0.add(m * cp) as *mut i32;
+                            let old = _mm512_mask_i32gather_epi32::<1>(
+                                _mm512_setzero_si512(),
+                                pix,
+                                idx,
+                                base as *const i32,
+                            );
+                            let new = _mm512_or_si512(
+                                _mm512_andnot_si512(_mm512_set1_epi32(0xff), old),
+                                q,
+                            );
+                            _mm512_mask_i32scatter_epi32::<1>(base, pix, idx, new);
+                        } else {
+                            let k = if cb == 16 { l.cpmask[blk] } else { pix };
+                            let bytes = _mm512_cvtepi32_epi8(q);
+                            _mm_mask_storeu_epi8(ptr.0.add(m * cp + n0) as *mut i8, k, bytes);
+                        }
+                    }
+                    RowOut::F32(ptr) => {
+                        let (b, s) = (m / e.spatial, m % e.spatial);
+                        let base = ptr.0.add(b * self.cout * e.spatial + s);
+                        if cb == 1 {
+                            _mm512_mask_storeu_ps(base, pix, v);
+                        } else {
+                            let idx = _mm512_loadu_si512(l.cf_idx[blk].as_ptr() as *const __m512i);
+                            _mm512_mask_i32scatter_ps::<4>(
+                                base as *mut _,
+                                pix & l.chmask[blk],
+                                idx,
+                                v,
+                            );
+                        }
+                    }
+                    RowOut::I32(_) => {}
+                }
+            }
+        }
+    }
+}
