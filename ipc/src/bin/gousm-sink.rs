@@ -29,11 +29,13 @@ struct Args {
     /// Stop once a frame from this source frame id (or later) has arrived.
     #[arg(long)]
     until_id: Option<u64>,
-    /// Save colourised disparity PNGs here (disp_ID.png).
+    /// Save disparity pictures here (disp_ID.png: magma colour map over 0..--max-disp px, legend
+    /// below).
     #[arg(long)]
     save: Option<PathBuf>,
-    /// Disparity mapped to the top of the colour scale when saving.
-    #[arg(long, default_value_t = 128.0)]
+    /// Disparity at the near (bright) end of the colour scale when saving; the range is fixed so
+    /// that one colour means one disparity in every picture (default: the presets' max_disp).
+    #[arg(long, default_value_t = 192.0)]
     max_disp: f32,
     #[arg(long, default_value = "")]
     service_prefix: String,

@@ -246,53 +246,13 @@ pub fn write_pfm(path: impl AsRef<Path>, disp: &DisparityMap) -> Result<()> {
         .map_err(|e| ModelError::io(path, e))
 }
 
-/// The KITTI development kit's disparity colour map: (weight, r, g, b) breakpoints.
-const KITTI_MAP: [[f32; 4]; 8] = [
-    [0.0, 0.0, 0.0, 114.0],
-    [0.0, 0.0, 1.0, 185.0],
-    [1.0, 0.0, 0.0, 114.0],
-    [1.0, 0.0, 1.0, 174.0],
-    [0.0, 1.0, 0.0, 114.0],
-    [0.0, 1.0, 1.0, 185.0],
-    [1.0, 1.0, 0.0, 114.0],
-    [1.0, 1.0, 1.0, 0.0],
-];
-
-/// Colour of a normalised value `v` in [0, 1] (0 = far, black; 1 = near, white).
-pub fn kitti_color(v: f32) -> [u8; 3] {
-    let v = v.clamp(0.0, 1.0);
-    let total: f32 = KITTI_MAP[..7].iter().map(|r| r[3]).sum();
-    let mut bins = [0f32; 8];
-    let mut acc = 0.0;
-    for i in 0..7 {
-        acc += KITTI_MAP[i][3] / total;
-        bins[i + 1] = acc;
-    }
-    let mut i = 0;
-    while i < 6 && v > bins[i + 1] {
-        i += 1;
-    }
-    let w = ((v - bins[i]) / (bins[i + 1] - bins[i]).max(1e-9)).clamp(0.0, 1.0);
-    let c = |k: usize| ((1.0 - w) * KITTI_MAP[i][k] + w * KITTI_MAP[i + 1][k]) * 255.0;
-    [c(0) as u8, c(1) as u8, c(2) as u8]
-}
-
-/// Colourised disparity; pixels with no value are black.
-pub fn colorize_disparity(disp: &DisparityMap, max_disp: f32) -> RgbImage {
-    let max = if max_disp > 0.0 { max_disp } else { 1.0 };
-    let mut img = RgbImage::new(disp.width as u32, disp.height as u32);
-    for (px, &d) in img.pixels_mut().zip(&disp.data) {
-        px.0 = if d.is_finite() && d > 0.0 {
-            kitti_color(d / max)
-        } else {
-            [0, 0, 0]
-        };
-    }
-    img
-}
-
+/// Writes the disparity map as a picture: the monotone perceptual colour map of [`colormap`]
+/// (magma) over the fixed range `0..max_disp` px, with its legend below the map when the map is
+/// wide enough ([`colormap::LEGEND_MIN_WIDTH`]). The picture `gousm infer --color`, the demo's and
+/// `gousm-sink --save`'s snapshots share.
 pub fn write_color_png(path: impl AsRef<Path>, disp: &DisparityMap, max_disp: f32) -> Result<()> {
-    write_rgb(path, &colorize_disparity(disp, max_disp))
+    let range = colormap::DisparityRange::up_to(if max_disp > 0.0 { max_disp } else { 1.0 })?;
+    write_rgb(path, &colormap::disparity_picture(disp, &range, true))
 }
 
 #[cfg(test)]
@@ -385,14 +345,18 @@ mod tests {
     }
 
     #[test]
-    fn colour_map_ends_and_invalid_black() {
-        assert_eq!(kitti_color(0.0), [0, 0, 0]);
-        assert_eq!(kitti_color(114.0 / 1000.0), [0, 0, 255]);
-        assert_eq!(kitti_color(1.0), [255, 255, 255]);
-        let mut d = DisparityMap::new(2, 1);
+    fn colour_png_is_the_magma_picture_over_the_fixed_range() {
+        let mut d = DisparityMap::new(200, 3);
         d.data[1] = 10.0;
-        let c = colorize_disparity(&d, 10.0);
-        assert_eq!(c.get_pixel(0, 0).0, [0, 0, 0]);
-        assert_eq!(c.get_pixel(1, 0).0, [255, 255, 255]);
+        d.data[2] = 50.0; // beyond the range: the near end
+        let p = tmp("colour.png");
+        write_color_png(&p, &d, 20.0).unwrap();
+        let img = image::open(&p).unwrap().to_rgb8();
+        let range = colormap::DisparityRange::up_to(20.0).unwrap();
+        assert_eq!(img, colormap::disparity_picture(&d, &range, true));
+        assert!(img.height() > 3, "no legend");
+        assert_eq!(img.get_pixel(0, 0).0, colormap::NO_VALUE);
+        assert_eq!(img.get_pixel(1, 0).0, colormap::magma(0.5));
+        assert_eq!(img.get_pixel(2, 0).0, colormap::magma(1.0));
     }
 }

@@ -1,6 +1,7 @@
 //! `gousm demo`: camera + runtime + sink as three processes over iceoryx2, for a few seconds,
-//! then a latency table, and a few colourised disparity / occlusion PNGs beside their input
-//! frames.
+//! then a latency table, and a few snapshots beside their input frames: the disparity in the
+//! magma colour map over the fixed range 0..[`SNAPSHOT_MAX_DISP`] px with its legend, the
+//! occlusion mask, and the mask as an overlay on the left image.
 //!
 //! The demo process starts `gousm-camera` (synthetic drive, rendered once before publishing into
 //! a ring of frames published in a loop, so the camera costs about what a real one costs; its
@@ -25,6 +26,10 @@ use gousm_runtime::affinity::CoreLayout;
 use gousm_runtime::clock::{cpu_seconds_of, now_ns, us_between};
 use gousm_runtime::signals;
 use gousm_runtime::stats::{LatencyRecorder, Summary};
+
+/// The near end of the snapshots' colour scale: the presets' largest disparity, the same in every
+/// snapshot so that one colour means one disparity.
+pub const SNAPSHOT_MAX_DISP: f32 = 192.0;
 
 #[derive(clap::Args, Debug, Clone)]
 #[command(
@@ -242,17 +247,18 @@ fn watch_loop(
                     let base = out.join(format!("frame{:06}", p.frame_id));
                     let left = image::RgbImage::from_raw(p.width as u32, p.height as u32, p.left)
                         .context("left image size")?;
-                    let max_d = disp_map.data.iter().cloned().fold(1.0f32, f32::max);
                     gousm_model::io::write_rgb(base.with_extension("left.png"), &left)?;
                     gousm_model::io::write_color_png(
                         base.with_extension("disparity.png"),
                         &disp_map,
-                        max_d,
+                        SNAPSHOT_MAX_DISP,
                     )?;
                     gousm_model::io::write_mask_png(base.with_extension("occlusion.png"), &mask)?;
+                    let overlay = gousm_model::io::colormap::occlusion_overlay(&left, &mask)?;
+                    gousm_model::io::write_rgb(base.with_extension("overlay.png"), &overlay)?;
                     if let Ok(mut v) = saved.lock() {
                         v.push(format!(
-                            "{}.{{left,disparity,occlusion}}.png (stage {})",
+                            "{}.{{left,disparity,occlusion,overlay}}.png (stage {})",
                             base.display(),
                             h.anytime_stage
                         ));
