@@ -34,7 +34,10 @@ impl NetModel {
         let cfg = match weights.saved_config()? {
             Some(c) => c,
             None => GousmConfig::preset(preset).ok_or_else(|| {
-                RuntimeError::Invalid(format!("--preset {preset}: unknown (edge, paper, tiny)"))
+                RuntimeError::Invalid(format!(
+                    "--preset {preset}: unknown ({})",
+                    GousmConfig::PRESETS.join(", ")
+                ))
             })?,
         };
         let (net, what) = calib::load_net(precision, weights, &cfg, size)?;

@@ -133,7 +133,10 @@ impl GousmConfig {
         }
     }
 
-    /// A preset by name.
+    /// The names [`Self::preset`] knows, for help texts and errors.
+    pub const PRESETS: [&'static str; 4] = ["edge", "wide", "paper", "tiny"];
+
+    /// A preset by name (one of [`Self::PRESETS`]).
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "paper" => Some(Self::paper()),

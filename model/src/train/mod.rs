@@ -176,8 +176,9 @@ impl TrainConfig {
             Some(n) => Ok(n.clone()),
             None => GousmConfig::preset(&self.preset).ok_or_else(|| {
                 ModelError::Invalid(format!(
-                    "preset = \"{}\" is not one of edge, wide, paper, tiny",
-                    self.preset
+                    "preset = \"{}\" is not one of {}",
+                    self.preset,
+                    GousmConfig::PRESETS.join(", ")
                 ))
             }),
         }

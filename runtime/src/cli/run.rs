@@ -30,7 +30,8 @@ pub struct Args {
     #[arg(long, conflicts_with = "weights")]
     pub random_weights: bool,
     /// Network preset for --random-weights (and for weights without a config beside them).
-    #[arg(long, default_value = "edge")]
+    #[arg(long, default_value = "edge",
+          value_parser = clap::builder::PossibleValuesParser::new(gousm_model::net::GousmConfig::PRESETS))]
     pub preset: String,
     /// Arithmetic of the forward pass: int8 (post-training quantised; uses
     /// `W.int8.safetensors` beside the weights when present, else calibrates on synthetic pairs
