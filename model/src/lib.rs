@@ -8,13 +8,14 @@
 //! | Sec 4.2, Tables 4-5: network | [`net`] (ops it needs in [`ops`]) |
 //! | Sec 4.3, Eq 9-13: unsupervised losses | [`loss`] |
 //! | Alg 1: GOAT training | [`train`] |
-//! | Sec 5.1: metrics | [`metrics`] |
+//! | Sec 5.1: metrics | [`metrics`] (confidence and its sparsification: [`confidence`]) |
 //!
 //! Supporting modules: [`plane`] (dense 2-D buffers), [`io`] (file formats and dataset readers),
 //! [`synth`] (synthetic stereo world with exact ground truth), [`quant`] (int8 inference),
 //! [`rng`] (deterministic random numbers), [`rectify`] (calibration files and remap tables for
 //! cameras that are not rectified yet).
 
+pub mod confidence;
 pub mod error;
 pub mod goapp;
 pub mod io;

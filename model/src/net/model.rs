@@ -214,6 +214,32 @@ impl Gousm {
         last_stage: usize,
         train: bool,
     ) -> Result<Vec<Tensor>> {
+        Ok(self.forward_inner(left, right, last_stage, train, None)?.0)
+    }
+
+    /// [`Self::forward`] in inference mode, and the confidence of the first stage's soft-argmax
+    /// distribution (see [`crate::quant::StereoNet::infer_with_confidence`]): computed by the
+    /// fused soft-argmax of the int8 network over the same score volume (no gradient).
+    pub fn forward_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: ops::ConfidenceKind,
+    ) -> Result<(Vec<Tensor>, Tensor)> {
+        let (out, conf) = self.forward_inner(left, right, last_stage, false, Some(kind))?;
+        let conf = conf.ok_or_else(|| candle_core::Error::Msg("no confidence".into()))?;
+        Ok((out, conf))
+    }
+
+    fn forward_inner(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        train: bool,
+        kind: Option<ops::ConfidenceKind>,
+    ) -> Result<(Vec<Tensor>, Option<Tensor>)> {
         if last_stage >= STAGES {
             candle_core::bail!("last_stage {last_stage} > 3");
         }
@@ -254,12 +280,17 @@ impl Gousm {
         let cost = ops::gwc_volume(&f.eighth_left, &f.eighth_right, self.cfg.groups, levels)?;
         let score = self.agg.forward_t(&cost, train)?.squeeze(1)?;
         let mut disp = ops::soft_argmax(&score, 8.0)?;
+        let conf = match kind {
+            Some(k) => ops::soft_argmax_confidence(&score.detach(), 8.0, Some(k))?.1,
+            None => None,
+        };
 
         let crop = |d: &Tensor, s: usize| -> Result<Tensor> {
             let fct = stage_factor(s);
             d.narrow(2, 0, h.div_ceil(fct))?
                 .narrow(3, 0, w.div_ceil(fct))
         };
+        let conf = conf.map(|c| crop(&c, 0)).transpose()?;
         let mut out = Vec::with_capacity(last_stage + 1);
         out.push(crop(&disp, 0)?);
         let inv_max = 1.0 / self.cfg.max_disp as f64;
@@ -278,6 +309,6 @@ impl Gousm {
             disp = ops::add_relu(&up, &res)?;
             out.push(crop(&disp, s)?);
         }
-        Ok(out)
+        Ok((out, conf))
     }
 }

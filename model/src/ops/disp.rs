@@ -2,7 +2,194 @@
 //! the expected disparity under a softmax, differentiable through `candle_nn::ops::softmax`
 //! (not `softmax_last_dim`, which drops gradients).
 
+//!
+//! [`soft_argmax_confidence`] is the inference-only twin: the same expectation in one fused pass
+//! over a raw `f32` volume (no softmax tensor), plus a per-pixel confidence in [0, 1] from the
+//! sharpness of the same distribution ([`ConfidenceKind`]).
+
 use candle_core::{Result, Tensor};
+
+use crate::loss::asw::exp_neg;
+
+/// How sharp the soft-argmax distribution `p` over the `D` disparity levels is, as a confidence
+/// in [0, 1] (0: uniform, 1: all mass on one level).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ConfidenceKind {
+    /// The largest probability, rescaled: `(max p - 1/D) / (1 - 1/D)`.
+    Peak,
+    /// One minus the normalised entropy: `1 - H(p) / ln D`.
+    Entropy,
+    /// The probability mass on the three levels nearest the expectation: `sum p_k` over
+    /// `|k - round(E[k])| <= 1` (a unimodal, sharp distribution puts it all there).
+    #[default]
+    Mass,
+}
+
+impl std::str::FromStr for ConfidenceKind {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "peak" => Ok(Self::Peak),
+            "entropy" => Ok(Self::Entropy),
+            "mass" => Ok(Self::Mass),
+            _ => Err(format!("confidence '{s}': expected peak, entropy or mass")),
+        }
+    }
+}
+
+/// The fused soft-argmax over one image's raw volume `s` (`d` levels of `hw` pixels each, level
+/// major): writes `disp[i] = scale * E[k]` under `softmax(s[.., i])` and, when `conf` is given,
+/// the confidence of `kind` into it. `mx` and `sum` are scratch of `hw` values, `acc` too when
+/// `kind` is [`ConfidenceKind::Entropy`] and `conf` is given (else it may be empty). Allocates
+/// nothing. `exp` is [`exp_neg`] (relative error below 1e-5).
+#[allow(clippy::too_many_arguments)]
+pub fn soft_argmax_raw(
+    s: &[f32],
+    d: usize,
+    hw: usize,
+    scale: f32,
+    disp: &mut [f32],
+    mut conf: Option<(&mut [f32], ConfidenceKind)>,
+    mx: &mut [f32],
+    sum: &mut [f32],
+    acc: &mut [f32],
+) {
+    assert!(d >= 1 && s.len() == d * hw && disp.len() == hw && mx.len() == hw && sum.len() == hw);
+    mx.copy_from_slice(&s[..hw]);
+    for k in 1..d {
+        for (m, &x) in mx.iter_mut().zip(&s[k * hw..(k + 1) * hw]) {
+            *m = m.max(x);
+        }
+    }
+    sum.fill(0.0);
+    disp.fill(0.0);
+    let entropy = matches!(conf, Some((_, ConfidenceKind::Entropy)));
+    if entropy {
+        assert_eq!(acc.len(), hw);
+        acc.fill(0.0);
+    }
+    for k in 0..d {
+        let dk = k as f32 * scale;
+        let sk = &s[k * hw..(k + 1) * hw];
+        if entropy {
+            // acc = sum_k e_k (x_k - m): H = ln S - acc / S.
+            for (((sm, oo), a), (&x, &m)) in sum
+                .iter_mut()
+                .zip(disp.iter_mut())
+                .zip(acc.iter_mut())
+                .zip(sk.iter().zip(mx.iter()))
+            {
+                let e = exp_neg(m - x);
+                *sm += e;
+                *oo += e * dk;
+                *a += e * (x - m);
+            }
+        } else {
+            for ((sm, oo), (&x, &m)) in sum
+                .iter_mut()
+                .zip(disp.iter_mut())
+                .zip(sk.iter().zip(mx.iter()))
+            {
+                let e = exp_neg(m - x);
+                *sm += e;
+                *oo += e * dk;
+            }
+        }
+    }
+    for (oo, sm) in disp.iter_mut().zip(sum.iter()) {
+        *oo /= sm;
+    }
+    let Some((c, kind)) = conf.as_mut() else {
+        return;
+    };
+    assert_eq!(c.len(), hw);
+    if d == 1 {
+        c.fill(1.0);
+        return;
+    }
+    let df = d as f32;
+    match kind {
+        ConfidenceKind::Peak => {
+            // max p = e^0 / S.
+            let lo = 1.0 / df;
+            for (cc, sm) in c.iter_mut().zip(sum.iter()) {
+                *cc = ((1.0 / sm - lo) / (1.0 - lo)).clamp(0.0, 1.0);
+            }
+        }
+        ConfidenceKind::Entropy => {
+            let inv_ln_d = 1.0 / df.ln();
+            for ((cc, sm), a) in c.iter_mut().zip(sum.iter()).zip(acc.iter()) {
+                let h = sm.ln() - a / sm;
+                *cc = (1.0 - h * inv_ln_d).clamp(0.0, 1.0);
+            }
+        }
+        ConfidenceKind::Mass => {
+            let inv_scale = if scale != 0.0 { 1.0 / scale } else { 0.0 };
+            for i in 0..hw {
+                let centre = (disp[i] * inv_scale).round().clamp(0.0, df - 1.0) as usize;
+                let (a, b) = (centre.saturating_sub(1), (centre + 1).min(d - 1));
+                let mut m = 0.0;
+                for k in a..=b {
+                    m += exp_neg(mx[i] - s[k * hw + i]);
+                }
+                c[i] = (m / sum[i]).clamp(0.0, 1.0);
+            }
+        }
+    }
+}
+
+/// [`soft_argmax_raw`] over a `(B, D, H, W)` volume: the disparity `(B, 1, H, W)` (equal, to
+/// rounding, to [`soft_argmax`]'s) and, when `kind` is given, the confidence `(B, 1, H, W)`.
+/// Inference only (no gradient). Allocates the two outputs and `2-3` scratch rows of `H*W`.
+pub fn soft_argmax_confidence(
+    score: &Tensor,
+    scale: f32,
+    kind: Option<ConfidenceKind>,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let (b, d, h, w) = score.dims4()?;
+    if d == 0 {
+        candle_core::bail!("soft-argmax over zero disparity levels");
+    }
+    let hw = h * w;
+    let v: Vec<f32> = score
+        .to_dtype(candle_core::DType::F32)?
+        .contiguous()?
+        .flatten_all()?
+        .to_vec1()?;
+    let mut out = vec![0f32; b * hw];
+    let mut conf = vec![0f32; if kind.is_some() { b * hw } else { 0 }];
+    let mut mx = vec![0f32; hw];
+    let mut sum = vec![0f32; hw];
+    let mut acc = vec![
+        0f32;
+        if kind == Some(ConfidenceKind::Entropy) {
+            hw
+        } else {
+            0
+        }
+    ];
+    for bi in 0..b {
+        let c = kind.map(|k| (&mut conf[bi * hw..(bi + 1) * hw], k));
+        soft_argmax_raw(
+            &v[bi * d * hw..(bi + 1) * d * hw],
+            d,
+            hw,
+            scale,
+            &mut out[bi * hw..(bi + 1) * hw],
+            c,
+            &mut mx,
+            &mut sum,
+            &mut acc,
+        );
+    }
+    let dev = score.device();
+    let disp = Tensor::from_vec(out, (b, 1, h, w), dev)?;
+    let conf = match kind {
+        Some(_) => Some(Tensor::from_vec(conf, (b, 1, h, w), dev)?),
+        None => None,
+    };
+    Ok((disp, conf))
+}
 
 /// `sum_d d * scale * softmax(score)_d` over dim 1 of `score` (B, Dl, H, W) -> (B, 1, H, W).
 /// Use for a *similarity* volume (higher = better match).
@@ -56,6 +243,90 @@ mod tests {
             .to_vec1::<f64>()
             .unwrap()[0];
         assert_close(&[v], &[0.25], 1e-12, "soft-argmin two levels");
+    }
+
+    /// Brute force in f64 from the softmax: (disparity, peak, entropy, mass) of one pixel.
+    fn brute(x: &[f64], scale: f64) -> (f64, f64, f64, f64) {
+        let d = x.len() as f64;
+        let m = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let e: Vec<f64> = x.iter().map(|v| (v - m).exp()).collect();
+        let s: f64 = e.iter().sum();
+        let p: Vec<f64> = e.iter().map(|v| v / s).collect();
+        let ek: f64 = p.iter().enumerate().map(|(k, v)| k as f64 * v).sum();
+        let peak = (p.iter().cloned().fold(0.0, f64::max) - 1.0 / d) / (1.0 - 1.0 / d);
+        let h: f64 = -p
+            .iter()
+            .filter(|v| **v > 0.0)
+            .map(|v| v * v.ln())
+            .sum::<f64>();
+        let c = ek.round() as i64;
+        let mass: f64 = (0..x.len())
+            .filter(|k| (*k as i64 - c).abs() <= 1)
+            .map(|k| p[k])
+            .sum();
+        (ek * scale, peak, 1.0 - h / d.ln(), mass)
+    }
+
+    #[test]
+    fn confidence_kinds_match_brute_force() {
+        let dev = candle_core::Device::Cpu;
+        let (b, d, h, w) = (2, 7, 3, 5);
+        let t = (rand_tensor(&[b, d, h, w], 3, DType::F32) * 4.0).unwrap();
+        // one pixel sharp at level 2, one uniform
+        let mut v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        for k in 0..d {
+            v[k * h * w] = if k == 2 { 60.0 } else { 0.0 };
+            v[k * h * w + 1] = 1.5;
+        }
+        let t = Tensor::from_vec(v.clone(), (b, d, h, w), &dev).unwrap();
+        let reference = soft_argmax(&t, 8.0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        for (ki, kind) in [
+            ConfidenceKind::Peak,
+            ConfidenceKind::Entropy,
+            ConfidenceKind::Mass,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let (disp, conf) = soft_argmax_confidence(&t, 8.0, Some(kind)).unwrap();
+            let disp: Vec<f32> = disp.flatten_all().unwrap().to_vec1().unwrap();
+            let conf: Vec<f32> = conf.unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            for bi in 0..b {
+                for i in 0..h * w {
+                    let x: Vec<f64> = (0..d).map(|k| v[(bi * d + k) * h * w + i] as f64).collect();
+                    let (bd, peak, ent, mass) = brute(&x, 8.0);
+                    let want = [peak, ent, mass][ki];
+                    let j = bi * h * w + i;
+                    assert!((disp[j] as f64 - bd).abs() < 1e-3, "disparity {j}");
+                    assert!((disp[j] - reference[j]).abs() < 1e-3, "vs soft_argmax {j}");
+                    assert!(
+                        (conf[j] as f64 - want).abs() < 1e-4,
+                        "{kind:?} {j}: {} vs {want}",
+                        conf[j]
+                    );
+                }
+            }
+            // the sharp pixel is fully confident, the uniform one not at all (mass: 3 of 7 levels)
+            assert!(conf[0] > 0.999, "{kind:?} sharp {}", conf[0]);
+            let uniform = [0.0, 0.0, 3.0 / 7.0][ki];
+            assert!(
+                (conf[1] - uniform).abs() < 1e-5,
+                "{kind:?} uniform {}",
+                conf[1]
+            );
+        }
+        let (_, none) = soft_argmax_confidence(&t, 8.0, None).unwrap();
+        assert!(none.is_none());
+        assert_eq!(
+            "entropy".parse::<ConfidenceKind>(),
+            Ok(ConfidenceKind::Entropy)
+        );
+        assert!("sharp".parse::<ConfidenceKind>().is_err());
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
 //! - [`add`] / [`add_relu`]: residual sums on rayon's pool (see [`add`] for why).
 //! - [`soft_argmin`] / [`soft_argmax`]: expected disparity under a softmax over the disparity axis
-//!   (through `candle_nn::ops::softmax`, which keeps gradients).
+//!   (through `candle_nn::ops::softmax`, which keeps gradients); [`soft_argmax_confidence`], its
+//!   fused inference twin, also gives a per-pixel confidence from the same distribution.
 
 mod conv;
 mod disp;
@@ -21,7 +22,7 @@ mod resize;
 pub(crate) mod testutil;
 
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, ConvGeom, conv2d, conv2d_act, conv3d, conv3d_act};
-pub use disp::{soft_argmax, soft_argmin};
+pub use disp::{ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmin};
 pub use elementwise::{add, add_relu};
 pub use gemm::fast_path_available;
 pub use gwc::gwc_volume;

@@ -309,6 +309,21 @@ pub trait StereoNet: Send + Sync {
         right: &Tensor,
         last_stage: usize,
     ) -> candle_core::Result<Vec<Tensor>>;
+
+    /// [`Self::infer`] and a per-pixel confidence in [0, 1] of the first stage: the sharpness
+    /// (`kind`) of the soft-argmax distribution over the disparity levels of the 1/8 cost
+    /// volume, `(B, 1, ceil(H/8), ceil(W/8))` (the first stage's size; bring it to full
+    /// resolution with [`crate::confidence::confidence_map`]). The disparities equal
+    /// [`Self::infer`]'s. Extra cost: one pass over the 1/8 score volume that the forward has
+    /// already made (f32: the fused soft-argmax of the int8 pass, about 0.3 ms at 1248x384; int8:
+    /// a few operations per pixel inside its fused soft-argmax) and one 1/8-sized output.
+    fn infer_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: fops::ConfidenceKind,
+    ) -> candle_core::Result<(Vec<Tensor>, Tensor)>;
 }
 
 impl StereoNet for crate::net::Gousm {
@@ -320,6 +335,16 @@ impl StereoNet for crate::net::Gousm {
     ) -> candle_core::Result<Vec<Tensor>> {
         self.forward(left, right, last_stage, false)
     }
+
+    fn infer_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: fops::ConfidenceKind,
+    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
+        self.forward_with_confidence(left, right, last_stage, kind)
+    }
 }
 
 impl StereoNet for QuantGousm {
@@ -330,6 +355,16 @@ impl StereoNet for QuantGousm {
         last_stage: usize,
     ) -> candle_core::Result<Vec<Tensor>> {
         self.forward(left, right, last_stage, false)
+    }
+
+    fn infer_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: fops::ConfidenceKind,
+    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
+        self.forward_with_confidence(left, right, last_stage, kind)
     }
 }
 
@@ -709,7 +744,24 @@ impl QuantGousm {
         if !self.is_quantized() {
             candle_core::bail!("QuantGousm: not calibrated");
         }
-        self.run_ref(left, right, last_stage, Mode::Int8)
+        Ok(self.run_ref(left, right, last_stage, Mode::Int8, None)?.0)
+    }
+
+    /// [`Self::forward`] (inference) and the confidence of the 1/8 soft-argmax distribution
+    /// (see [`crate::quant::StereoNet::infer_with_confidence`]).
+    pub fn forward_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: fops::ConfidenceKind,
+    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
+        if !self.is_quantized() {
+            candle_core::bail!("QuantGousm: not calibrated");
+        }
+        let (out, conf) = self.run_ref(left, right, last_stage, Mode::Int8, Some(kind))?;
+        let conf = conf.ok_or_else(|| candle_core::Error::Msg("no confidence".into()))?;
+        Ok((out, conf))
     }
 
     /// The same graph in f32 (folded BN): equals `Gousm::forward(.., train = false)`.
@@ -724,7 +776,7 @@ impl QuantGousm {
                 "QuantGousm: f32 weights not present (loaded from a quantised file)"
             );
         }
-        self.run_ref(left, right, last_stage, Mode::F32)
+        Ok(self.run_ref(left, right, last_stage, Mode::F32, None)?.0)
     }
 
     fn run_ref(
@@ -733,15 +785,16 @@ impl QuantGousm {
         right: &Tensor,
         last_stage: usize,
         mode: Mode,
-    ) -> candle_core::Result<Vec<Tensor>> {
+        conf: Option<fops::ConfidenceKind>,
+    ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         // Calibrate is the only mode that writes; the graph code is shared through `Graph`.
         let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
-        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage)
+        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage, conf)
     }
 
     fn run(&mut self, left: &Tensor, right: &Tensor, last_stage: usize, mode: Mode) -> Result<()> {
         let mut g = Graph::new(LayersRef::Mut(&mut self.layers), mode);
-        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage)?;
+        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage, None)?;
         Ok(())
     }
 
@@ -1000,7 +1053,7 @@ impl QuantGousm {
                 g.all_int8 = all;
                 g.prof = (k < 2).then(Vec::new);
                 let t0 = std::time::Instant::now();
-                graph_forward(&self.cfg, &self.plan, &mut g, left, right, STAGES - 1)?;
+                graph_forward(&self.cfg, &self.plan, &mut g, left, right, STAGES - 1, None)?;
                 let ms = t0.elapsed().as_secs_f64() * 1e3;
                 if r == 0 {
                     continue; // warm-up
@@ -1350,40 +1403,14 @@ impl<'a> Graph<'a> {
 
 /// `fops::soft_argmax` (expected level x `scale` under a softmax over dim 1 of `(B, D, H, W)`)
 /// in one vectorisable pass, for the int8 forward: candle's softmax over a non-last dim costs
-/// 8 ms at 1/8 of 1248x384 on this machine, this about 0.3 ms. `exp` is
-/// [`crate::loss::asw::exp_neg`] (relative error below 1e-5).
-pub(crate) fn soft_argmax_fused(score: &Tensor, scale: f32) -> candle_core::Result<Tensor> {
-    use crate::loss::asw::exp_neg;
-    let (b, d, h, w) = score.dims4()?;
-    let hw = h * w;
-    let v: Vec<f32> = score.contiguous()?.flatten_all()?.to_vec1()?;
-    let mut out = vec![0f32; b * hw];
-    let mut mx = vec![0f32; hw];
-    let mut sum = vec![0f32; hw];
-    for bi in 0..b {
-        let s = &v[bi * d * hw..(bi + 1) * d * hw];
-        mx.copy_from_slice(&s[..hw]);
-        for k in 1..d {
-            for (m, &x) in mx.iter_mut().zip(&s[k * hw..(k + 1) * hw]) {
-                *m = m.max(x);
-            }
-        }
-        sum.fill(0.0);
-        let o = &mut out[bi * hw..(bi + 1) * hw];
-        for k in 0..d {
-            let dk = k as f32 * scale;
-            let sk = &s[k * hw..(k + 1) * hw];
-            for ((sm, oo), (&x, &m)) in sum.iter_mut().zip(o.iter_mut()).zip(sk.iter().zip(&mx)) {
-                let e = exp_neg(m - x);
-                *sm += e;
-                *oo += e * dk;
-            }
-        }
-        for (oo, sm) in o.iter_mut().zip(&sum) {
-            *oo /= sm;
-        }
-    }
-    Tensor::from_vec(out, (b, 1, h, w), score.device())
+/// 8 ms at 1/8 of 1248x384 on this machine, this about 0.3 ms. With `kind`, also the confidence
+/// of the same distribution (see [`fops::soft_argmax_confidence`], which this is).
+pub(crate) fn soft_argmax_fused(
+    score: &Tensor,
+    scale: f32,
+    kind: Option<fops::ConfidenceKind>,
+) -> candle_core::Result<(Tensor, Option<Tensor>)> {
+    fops::soft_argmax_confidence(score, scale, kind)
 }
 
 /// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode).
@@ -1394,7 +1421,8 @@ fn graph_forward(
     left: &Tensor,
     right: &Tensor,
     last_stage: usize,
-) -> candle_core::Result<Vec<Tensor>> {
+    conf: Option<fops::ConfidenceKind>,
+) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
     if last_stage >= STAGES {
         candle_core::bail!("last_stage {last_stage} > 3");
     }
@@ -1497,10 +1525,14 @@ fn graph_forward(
         hagg = g.conv(i, &hagg, None)?;
     }
     let score = hagg.f32()?.squeeze(1)?;
-    let mut disp = if g.mode == Mode::Int8 {
-        soft_argmax_fused(&score, 8.0)?
+    let (mut disp, conf) = if g.mode == Mode::Int8 {
+        soft_argmax_fused(&score, 8.0, conf)?
     } else {
-        fops::soft_argmax(&score, 8.0)?
+        let c = match conf {
+            Some(k) => fops::soft_argmax_confidence(&score, 8.0, Some(k))?.1,
+            None => None,
+        };
+        (fops::soft_argmax(&score, 8.0)?, c)
     };
     g.tick("soft-argmax");
     let crop = |d: &Tensor, s: usize| -> candle_core::Result<Tensor> {
@@ -1508,6 +1540,7 @@ fn graph_forward(
         d.narrow(2, 0, h.div_ceil(fct))?
             .narrow(3, 0, w.div_ceil(fct))
     };
+    let conf = conf.map(|c| crop(&c, 0)).transpose()?;
     let mut out = Vec::with_capacity(last_stage + 1);
     out.push(crop(&disp, 0)?);
     let inv_max = 1.0 / cfg.max_disp as f64;
@@ -1580,5 +1613,5 @@ fn graph_forward(
         g.tick("crop");
     }
     let _ = Device::Cpu;
-    Ok(out)
+    Ok((out, conf))
 }

@@ -382,7 +382,7 @@ fn fused_soft_argmax_matches_ops() {
     let dev = Device::Cpu;
     let s = Tensor::randn(0f32, 3.0, (2, 24, 5, 7), &dev).unwrap();
     let want = crate::ops::soft_argmax(&s, 8.0).unwrap();
-    let got = super::model::soft_argmax_fused(&s, 8.0).unwrap();
+    let got = super::model::soft_argmax_fused(&s, 8.0, None).unwrap().0;
     assert_eq!(want.dims(), got.dims());
     assert!(max_abs_diff(&want, &got) < 1e-3);
 }

@@ -1,0 +1,406 @@
+//! Per-pixel confidence of a predicted disparity, and how to tell whether it means something.
+//!
+//! The network's confidence is the sharpness of the soft-argmax distribution over the disparity
+//! levels of the 1/8 cost volume ([`ConfidenceKind`], computed inside the forward pass by
+//! [`crate::quant::StereoNet::infer_with_confidence`]); [`confidence_map`] brings it to full
+//! resolution (bilinear, on the grid the disparity is upsampled on), optionally lowered on the
+//! pixels that the predicted disparity marks occluded or left-exclusive (paper Eq 7-8).
+//!
+//! Sparsification (Ilg et al. 2018, "Uncertainty estimates and multi-hypotheses networks for
+//! optical flow"): remove the pixels in order of increasing confidence and track a metric (D1 or
+//! EPE) of the rest; the oracle removes them in order of decreasing true error. AUSE is the area
+//! between the two curves over the removed fraction; a confidence that orders pixels as the
+//! error does has AUSE 0, one that says nothing has about the AUSE of a random order.
+
+use image::GrayImage;
+
+use crate::error::{ModelError, Result};
+use crate::occlusion::{OcclusionParams, occlusion_mask};
+use crate::plane::{DisparityMap, Mask, Plane};
+use crate::quant::StereoNet;
+use crate::rng::Rng;
+
+pub use crate::ops::ConfidenceKind;
+
+/// Full-resolution confidence in [0, 1], one value per pixel.
+pub type ConfidenceMap = Plane<f32>;
+
+/// How [`confidence_map`] turns the network's 1/8 confidence into the published one.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ConfidenceParams {
+    /// Sharpness measure of the soft-argmax distribution.
+    pub kind: ConfidenceKind,
+    /// Factor on the confidence of the pixels that the predicted disparity marks occluded or
+    /// left-exclusive (1: the mask is not used; the mask costs one pass over the disparity).
+    pub occluded_factor: f32,
+}
+
+impl Default for ConfidenceParams {
+    /// The choice measured best on held-out synthetic scenes with the default weights (see the
+    /// README's Confidence table).
+    fn default() -> Self {
+        Self {
+            kind: ConfidenceKind::default(),
+            occluded_factor: 1.0,
+        }
+    }
+}
+
+/// The first batch item of the network's confidence `conf` (`(B, 1, ceil(H/8), ceil(W/8))`)
+/// at `width` x `height`, bilinear like the disparity, clamped to [0, 1]; pixels of `disp` (the
+/// full-resolution prediction, when given) that it marks occluded or left-exclusive are multiplied
+/// by `params.occluded_factor`.
+pub fn confidence_map(
+    conf: &candle_core::Tensor,
+    width: usize,
+    height: usize,
+    disp: Option<&DisparityMap>,
+    params: &ConfidenceParams,
+) -> Result<ConfidenceMap> {
+    let full = crate::loss::stage_to_full(&conf.narrow(0, 0, 1)?, height, width)?;
+    let v: Vec<f32> = full.flatten_all()?.to_vec1()?;
+    let mut map = Plane::from_vec(width, height, v)
+        .ok_or_else(|| ModelError::Shape(format!("confidence map {width}x{height}")))?;
+    for c in map.data.iter_mut() {
+        *c = if c.is_finite() {
+            c.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+    }
+    if let Some(d) = disp
+        && params.occluded_factor != 1.0
+    {
+        if !d.same_size(&map) {
+            return Err(ModelError::Shape(format!(
+                "confidence {width}x{height}, disparity {}x{}",
+                d.width, d.height
+            )));
+        }
+        let mut m = Mask::new(width, height);
+        occlusion_mask(d, &OcclusionParams::default(), &mut m);
+        let f = params.occluded_factor.clamp(0.0, 1.0);
+        for (c, &o) in map.data.iter_mut().zip(&m.data) {
+            if o != 0 {
+                *c *= f;
+            }
+        }
+    }
+    Ok(map)
+}
+
+/// The 8-bit picture of a confidence map: `round(255 * c)`, 255 = most confident.
+pub fn confidence_to_gray(conf: &ConfidenceMap) -> GrayImage {
+    let v = conf
+        .data
+        .iter()
+        .map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
+        .collect();
+    GrayImage::from_raw(conf.width as u32, conf.height as u32, v)
+        .expect("a plane's data has width x height values")
+}
+
+/// One metric's sparsification: the metric of the pixels left after removing the fraction
+/// `fractions[k]`, in three orders, and the areas between them.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct MetricCurves {
+    pub fractions: Vec<f64>,
+    /// Removing the least confident first.
+    pub model: Vec<f64>,
+    /// Removing the largest true error first.
+    pub oracle: Vec<f64>,
+    /// Removing in a (seeded) random order.
+    pub random: Vec<f64>,
+    /// Area between `model` and `oracle` (trapezoids over `fractions`).
+    pub ause: f64,
+    /// Area between `random` and `oracle`.
+    pub ause_random: f64,
+}
+
+/// Sparsification of D1 and EPE over the pixels gathered by a [`Sparsification`].
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct SparsificationReport {
+    pub n: u64,
+    pub d1: MetricCurves,
+    pub epe: MetricCurves,
+    /// D1 (share) of all pixels, after removing the least confident 10 %, and after removing a
+    /// random 10 %.
+    pub d1_all: f64,
+    pub d1_drop10_confidence: f64,
+    pub d1_drop10_random: f64,
+}
+
+/// Pixels (confidence, absolute error, D1 outlier) gathered over one or many images.
+#[derive(Clone, Debug, Default)]
+pub struct Sparsification {
+    conf: Vec<f32>,
+    err: Vec<f32>,
+    d1: Vec<bool>,
+}
+
+/// Trapezoidal area of `a - b` over `x`.
+fn area_between(x: &[f64], a: &[f64], b: &[f64]) -> f64 {
+    (1..x.len())
+        .map(|k| (x[k] - x[k - 1]) * ((a[k] - b[k]) + (a[k - 1] - b[k - 1])) / 2.0)
+        .sum()
+}
+
+impl Sparsification {
+    /// Adds the valid pixels (ground truth finite and > 0) of one prediction; a non-finite
+    /// prediction counts as disparity 0 and a non-finite confidence as 0, as in
+    /// [`crate::metrics`].
+    pub fn add(
+        &mut self,
+        pred: &DisparityMap,
+        gt: &DisparityMap,
+        conf: &ConfidenceMap,
+    ) -> Result<()> {
+        if !pred.same_size(gt) || !conf.same_size(gt) {
+            return Err(ModelError::Shape(format!(
+                "prediction {}x{}, ground truth {}x{}, confidence {}x{}",
+                pred.width, pred.height, gt.width, gt.height, conf.width, conf.height
+            )));
+        }
+        for ((&p, &g), &c) in pred.data.iter().zip(&gt.data).zip(&conf.data) {
+            if !(g.is_finite() && g > 0.0) {
+                continue;
+            }
+            let p = if p.is_finite() { p } else { 0.0 };
+            let e = (p - g).abs();
+            self.conf.push(if c.is_finite() { c } else { 0.0 });
+            self.err.push(e);
+            self.d1.push(e > 3.0 && e > 0.05 * g);
+        }
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.err.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.err.is_empty()
+    }
+
+    /// Mean of `v` over the pixels left after removing the first `fraction` of `order`.
+    fn remaining_mean(v: &[f64], order: &[usize], fraction: f64) -> f64 {
+        let skip = ((fraction * order.len() as f64).round() as usize).min(order.len());
+        let rest = &order[skip..];
+        if rest.is_empty() {
+            return 0.0;
+        }
+        rest.iter().map(|&i| v[i]).sum::<f64>() / rest.len() as f64
+    }
+
+    fn curves(v: &[f64], orders: [&[usize]; 3], fractions: &[f64]) -> MetricCurves {
+        let curve = |o: &[usize]| -> Vec<f64> {
+            // suffix sums: one pass per order
+            let mut suffix = vec![0.0; o.len() + 1];
+            for k in (0..o.len()).rev() {
+                suffix[k] = suffix[k + 1] + v[o[k]];
+            }
+            fractions
+                .iter()
+                .map(|f| {
+                    let skip = ((f * o.len() as f64).round() as usize).min(o.len());
+                    let left = o.len() - skip;
+                    if left == 0 {
+                        0.0
+                    } else {
+                        suffix[skip] / left as f64
+                    }
+                })
+                .collect()
+        };
+        let (model, oracle, random) = (curve(orders[0]), curve(orders[1]), curve(orders[2]));
+        MetricCurves {
+            fractions: fractions.to_vec(),
+            ause: area_between(fractions, &model, &oracle),
+            ause_random: area_between(fractions, &random, &oracle),
+            model,
+            oracle,
+            random,
+        }
+    }
+
+    /// The curves at the removed fractions `k / steps`, `k = 0..steps` (0 to `1 - 1/steps`),
+    /// the random order drawn from `seed`. Ties in confidence keep the pixels' order of addition;
+    /// the oracle breaks ties in D1 by the absolute error.
+    pub fn report(&self, steps: usize, seed: u64) -> SparsificationReport {
+        let n = self.len();
+        let steps = steps.max(1);
+        let fractions: Vec<f64> = (0..steps).map(|k| k as f64 / steps as f64).collect();
+        let mut by_conf: Vec<usize> = (0..n).collect();
+        by_conf.sort_by(|&a, &b| self.conf[a].total_cmp(&self.conf[b]));
+        let mut by_err: Vec<usize> = (0..n).collect();
+        by_err.sort_by(|&a, &b| self.err[b].total_cmp(&self.err[a]));
+        let mut by_d1 = by_err.clone();
+        by_d1.sort_by_key(|&i| !self.d1[i]); // stable: outliers first, larger error first
+        let mut random: Vec<usize> = (0..n).collect();
+        let mut rng = Rng::new(seed);
+        for i in (1..n).rev() {
+            random.swap(i, rng.below(i + 1));
+        }
+        let err: Vec<f64> = self.err.iter().map(|&e| e as f64).collect();
+        let d1: Vec<f64> = self.d1.iter().map(|&o| f64::from(u8::from(o))).collect();
+        SparsificationReport {
+            n: n as u64,
+            d1: Self::curves(&d1, [&by_conf, &by_d1, &random], &fractions),
+            epe: Self::curves(&err, [&by_conf, &by_err, &random], &fractions),
+            d1_all: Self::remaining_mean(&d1, &by_conf, 0.0),
+            d1_drop10_confidence: Self::remaining_mean(&d1, &by_conf, 0.1),
+            d1_drop10_random: Self::remaining_mean(&d1, &random, 0.1),
+        }
+    }
+}
+
+/// Gathers the sparsification of `net`'s full-resolution prediction (stage `last_stage`) and
+/// its confidence ([`confidence_map`] with `params`) over stereo pairs with ground truth.
+pub fn sparsify<'a>(
+    net: &dyn StereoNet,
+    last_stage: usize,
+    params: &ConfidenceParams,
+    pairs: impl IntoIterator<Item = (&'a image::RgbImage, &'a image::RgbImage, &'a DisparityMap)>,
+) -> Result<Sparsification> {
+    let dev = candle_core::Device::Cpu;
+    let mut s = Sparsification::default();
+    for (left, right, gt) in pairs {
+        let l = crate::net::rgb_to_tensor(left, &dev)?;
+        let r = crate::net::rgb_to_tensor(right, &dev)?;
+        let (w, h) = (left.width() as usize, left.height() as usize);
+        let (stages, conf) = net.infer_with_confidence(&l, &r, last_stage, params.kind)?;
+        let last = stages
+            .last()
+            .ok_or_else(|| ModelError::Invalid("the network returned no stage".into()))?;
+        let d = crate::loss::stage_to_full(last, h, w)?;
+        let d = crate::net::tensor_to_disparity(&d)?;
+        let c = confidence_map(&conf, w, h, Some(&d), params)?;
+        s.add(&d, gt, &c)?;
+    }
+    Ok(s)
+}
+
+impl SparsificationReport {
+    /// One markdown table row: `| label | n | AUSE D1 (model / random) | AUSE EPE (...) | D1 all
+    /// | D1 -10 % least confident | D1 -10 % random |`, shares in %.
+    pub fn markdown_row(&self, label: &str) -> String {
+        format!(
+            "| {label} | {} | {:.2} / {:.2} | {:.3} / {:.3} | {:.2} | {:.2} | {:.2} |",
+            self.n,
+            100.0 * self.d1.ause,
+            100.0 * self.d1.ause_random,
+            self.epe.ause,
+            self.epe.ause_random,
+            100.0 * self.d1_all,
+            100.0 * self.d1_drop10_confidence,
+            100.0 * self.d1_drop10_random
+        )
+    }
+
+    pub const MARKDOWN_HEADER: &'static str = "| confidence | pixels | AUSE D1 % (conf / random) | AUSE EPE px (conf / random) | D1 % | D1 % without the least confident 10 % | D1 % without a random 10 % |\n|---|---|---|---|---|---|---|";
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plane(v: &[f32]) -> Plane<f32> {
+        Plane::from_vec(v.len(), 1, v.to_vec()).unwrap()
+    }
+
+    #[test]
+    fn sparsification_by_hand() {
+        // gt 10 everywhere; errors 4, 0, 2, 1 (only the 4 is a D1 outlier: > 3 px and > 0.5 px).
+        let pred = plane(&[14.0, 10.0, 8.0, 11.0, 3.0]);
+        let conf = plane(&[0.1, 0.9, 0.5, 0.2, 0.7]);
+        let mut s = Sparsification::default();
+        // the last pixel has no ground truth
+        let gt5 = plane(&[10.0, 10.0, 10.0, 10.0, 0.0]);
+        s.add(&pred, &gt5, &conf).unwrap();
+        assert_eq!(s.len(), 4);
+        let r = s.report(4, 1);
+        assert_eq!(r.epe.fractions, vec![0.0, 0.25, 0.5, 0.75]);
+        // removal by confidence: errors 4, 1, 2, 0; oracle: 4, 2, 1, 0.
+        assert_eq!(r.epe.model, vec![7.0 / 4.0, 1.0, 1.0, 0.0]);
+        assert_eq!(r.epe.oracle, vec![7.0 / 4.0, 1.0, 0.5, 0.0]);
+        // differences 0, 0, 0.5, 0 over steps of 0.25: two triangles of 0.25 * 0.5 / 2
+        assert!((r.epe.ause - 0.125).abs() < 1e-12);
+        // D1: the one outlier goes first in both orders -> zero area.
+        assert_eq!(r.d1.model, vec![0.25, 0.0, 0.0, 0.0]);
+        assert_eq!(r.d1.oracle, r.d1.model);
+        assert_eq!(r.d1.ause, 0.0);
+        assert_eq!(r.d1_all, 0.25);
+        // 10 % of 4 pixels rounds to none removed
+        assert_eq!(r.d1_drop10_confidence, 0.25);
+        // an inverted confidence is worse than the model's
+        let inv = plane(&[0.9, 0.1, 0.5, 0.8, 0.0]);
+        let mut si = Sparsification::default();
+        si.add(&pred, &gt5, &inv).unwrap();
+        let ri = si.report(4, 1);
+        // removal by errors 0, 2, 1, 4 -> remaining means 7/4, 7/3, 5/2, 4
+        assert_eq!(ri.epe.model, vec![7.0 / 4.0, 7.0 / 3.0, 2.5, 4.0]);
+        // differences to the oracle: 0, 4/3, 2, 4
+        let want = 0.25 * ((0.0 + 4.0 / 3.0) + (4.0 / 3.0 + 2.0) + (2.0 + 4.0)) / 2.0;
+        assert!(
+            (ri.epe.ause - want).abs() < 1e-12,
+            "{} vs {want}",
+            ri.epe.ause
+        );
+        assert!(s.add(&pred, &plane(&[1.0]), &conf).is_err());
+    }
+
+    #[test]
+    fn random_curve_is_a_permutation_and_ten_percent_is_removed() {
+        // 100 pixels, errors i / 10, confidence decreasing with the error: the model is the oracle.
+        let n = 100;
+        let gt = Plane::filled(n, 1, 50.0f32);
+        let pred = Plane::from_vec(n, 1, (0..n).map(|i| 50.0 + i as f32 / 10.0).collect()).unwrap();
+        let conf =
+            Plane::from_vec(n, 1, (0..n).map(|i| 1.0 - i as f32 / n as f32).collect()).unwrap();
+        let mut s = Sparsification::default();
+        s.add(&pred, &gt, &conf).unwrap();
+        let r = s.report(10, 7);
+        assert!(r.epe.ause.abs() < 1e-12);
+        assert!(r.epe.ause_random > 0.0);
+        // at fraction 0 all three agree (the mean of everything)
+        assert_eq!(r.epe.random[0], r.epe.model[0]);
+        // errors above 3 px and 5 % of 50 (2.5 px): i >= 31 -> 69 outliers; the 10 least
+        // confident are outliers.
+        assert!((r.d1_all - 0.69).abs() < 1e-12);
+        assert!((r.d1_drop10_confidence - 59.0 / 90.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn confidence_map_upsamples_clamps_and_lowers_occluded_pixels() {
+        let dev = candle_core::Device::Cpu;
+        let c = candle_core::Tensor::from_vec(vec![0.5f32, 1.5, 0.25, -1.0], (1, 1, 2, 2), &dev)
+            .unwrap();
+        let m = confidence_map(&c, 13, 9, None, &ConfidenceParams::default()).unwrap();
+        assert_eq!((m.width, m.height), (13, 9));
+        assert!(m.data.iter().all(|v| (0.0..=1.0).contains(v)));
+        // Disparity with a step: the far side next to it is occluded in the right view.
+        let mut d = Plane::filled(13, 9, 2.0f32);
+        for y in 0..9 {
+            for x in 6..13 {
+                d.set(x, y, 6.0);
+            }
+        }
+        let p = ConfidenceParams {
+            occluded_factor: 0.0,
+            ..Default::default()
+        };
+        let ones = candle_core::Tensor::ones((1, 1, 2, 2), candle_core::DType::F32, &dev).unwrap();
+        let mo = confidence_map(&ones, 13, 9, Some(&d), &p).unwrap();
+        let mut mask = Mask::new(13, 9);
+        occlusion_mask(&d, &OcclusionParams::default(), &mut mask);
+        assert!(mask.data.iter().any(|&o| o != 0));
+        for (v, &o) in mo.data.iter().zip(&mask.data) {
+            assert_eq!(*v, if o != 0 { 0.0 } else { 1.0 });
+        }
+        let g = confidence_to_gray(&mo);
+        assert_eq!(
+            g.get_pixel(0, 0).0[0],
+            if mask.get(0, 0) != 0 { 0 } else { 255 }
+        );
+    }
+}
