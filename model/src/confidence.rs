@@ -31,32 +31,51 @@ pub struct ConfidenceParams {
     /// Sharpness measure of the soft-argmax distribution.
     pub kind: ConfidenceKind,
     /// Factor on the confidence of the pixels that the predicted disparity marks occluded or
-    /// left-exclusive (1: the mask is not used; the mask costs one pass over the disparity).
+    /// left-exclusive (1: the mask is not used; else it costs one pass over the disparity).
     pub occluded_factor: f32,
+    /// With `Some(tau)`, the confidence is also multiplied by `exp(-|d - d0| / tau)`, `d` the
+    /// prediction and `d0` the first stage's upsampled (px): where the refinement had to move
+    /// the disparity far, the cost volume's answer was wrong (one bilinear upsample and one `exp`
+    /// per pixel).
+    pub refine_tau_px: Option<f32>,
 }
 
 impl Default for ConfidenceParams {
-    /// The choice measured best on held-out synthetic scenes with the default weights (see the
-    /// README's Confidence table).
+    /// The choice measured best (lowest AUSE of D1) on held-out synthetic scenes with the default
+    /// weights, selected on other scenes than those of the README's Confidence table.
     fn default() -> Self {
         Self {
             kind: ConfidenceKind::default(),
-            occluded_factor: 1.0,
+            occluded_factor: 0.5,
+            refine_tau_px: Some(16.0),
         }
     }
 }
 
-/// The first batch item of the network's confidence `conf` (`(B, 1, ceil(H/8), ceil(W/8))`)
-/// at `width` x `height`, bilinear like the disparity, clamped to [0, 1]; pixels of `disp` (the
-/// full-resolution prediction, when given) that it marks occluded or left-exclusive are multiplied
-/// by `params.occluded_factor`.
+impl ConfidenceParams {
+    /// Only the network's confidence, upsampled (no occlusion mask, no refinement term).
+    pub fn network_only(kind: ConfidenceKind) -> Self {
+        Self {
+            kind,
+            occluded_factor: 1.0,
+            refine_tau_px: None,
+        }
+    }
+}
+
+/// The full-resolution confidence of the prediction `disp` (the last stage at full resolution):
+/// the first batch item of the network's confidence `conf` (`(B, 1, ceil(H/8), ceil(W/8))`, from
+/// [`StereoNet::infer_with_confidence`]) upsampled bilinearly like the disparity, clamped to
+/// [0, 1], then lowered as `params` says; `stages` are the disparities the same call returned
+/// (the first one is the cost volume's, for [`ConfidenceParams::refine_tau_px`]). A library
+/// function for every consumer of the network (`gousm infer`, the runtime's pipeline).
 pub fn confidence_map(
     conf: &candle_core::Tensor,
-    width: usize,
-    height: usize,
-    disp: Option<&DisparityMap>,
+    stages: &[candle_core::Tensor],
+    disp: &DisparityMap,
     params: &ConfidenceParams,
 ) -> Result<ConfidenceMap> {
+    let (width, height) = (disp.width, disp.height);
     let full = crate::loss::stage_to_full(&conf.narrow(0, 0, 1)?, height, width)?;
     let v: Vec<f32> = full.flatten_all()?.to_vec1()?;
     let mut map = Plane::from_vec(width, height, v)
@@ -68,22 +87,30 @@ pub fn confidence_map(
             0.0
         };
     }
-    if let Some(d) = disp
-        && params.occluded_factor != 1.0
-    {
-        if !d.same_size(&map) {
-            return Err(ModelError::Shape(format!(
-                "confidence {width}x{height}, disparity {}x{}",
-                d.width, d.height
-            )));
-        }
+    if params.occluded_factor != 1.0 {
         let mut m = Mask::new(width, height);
-        occlusion_mask(d, &OcclusionParams::default(), &mut m);
+        occlusion_mask(disp, &OcclusionParams::default(), &mut m);
         let f = params.occluded_factor.clamp(0.0, 1.0);
         for (c, &o) in map.data.iter_mut().zip(&m.data) {
             if o != 0 {
                 *c *= f;
             }
+        }
+    }
+    if let (Some(tau), Some(first)) = (params.refine_tau_px, stages.first())
+        && tau > 0.0
+        && stages.len() > 1
+    {
+        let d0 = crate::loss::stage_to_full(&first.narrow(0, 0, 1)?, height, width)?;
+        let d0: Vec<f32> = d0.flatten_all()?.to_vec1()?;
+        let inv = 1.0 / tau;
+        for ((c, &d), &d0) in map.data.iter_mut().zip(&disp.data).zip(&d0) {
+            let change = (d - d0).abs();
+            *c *= if change.is_finite() {
+                crate::loss::asw::exp_neg(change * inv)
+            } else {
+                0.0
+            };
         }
     }
     Ok(map)
@@ -262,22 +289,34 @@ pub fn sparsify<'a>(
     params: &ConfidenceParams,
     pairs: impl IntoIterator<Item = (&'a image::RgbImage, &'a image::RgbImage, &'a DisparityMap)>,
 ) -> Result<Sparsification> {
-    let dev = candle_core::Device::Cpu;
     let mut s = Sparsification::default();
     for (left, right, gt) in pairs {
-        let l = crate::net::rgb_to_tensor(left, &dev)?;
-        let r = crate::net::rgb_to_tensor(right, &dev)?;
-        let (w, h) = (left.width() as usize, left.height() as usize);
-        let (stages, conf) = net.infer_with_confidence(&l, &r, last_stage, params.kind)?;
-        let last = stages
-            .last()
-            .ok_or_else(|| ModelError::Invalid("the network returned no stage".into()))?;
-        let d = crate::loss::stage_to_full(last, h, w)?;
-        let d = crate::net::tensor_to_disparity(&d)?;
-        let c = confidence_map(&conf, w, h, Some(&d), params)?;
+        let (d, c) = predict_with_confidence(net, last_stage, params, left, right)?;
         s.add(&d, gt, &c)?;
     }
     Ok(s)
+}
+
+/// The full-resolution disparity of stage `last_stage` and its confidence ([`confidence_map`]).
+pub fn predict_with_confidence(
+    net: &dyn StereoNet,
+    last_stage: usize,
+    params: &ConfidenceParams,
+    left: &image::RgbImage,
+    right: &image::RgbImage,
+) -> Result<(DisparityMap, ConfidenceMap)> {
+    let dev = candle_core::Device::Cpu;
+    let l = crate::net::rgb_to_tensor(left, &dev)?;
+    let r = crate::net::rgb_to_tensor(right, &dev)?;
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    let (stages, conf) = net.infer_with_confidence(&l, &r, last_stage, params.kind)?;
+    let last = stages
+        .last()
+        .ok_or_else(|| ModelError::Invalid("the network returned no stage".into()))?;
+    let d = crate::loss::stage_to_full(last, h, w)?;
+    let d = crate::net::tensor_to_disparity(&d)?;
+    let c = confidence_map(&conf, &stages, &d, params)?;
+    Ok((d, c))
 }
 
 impl SparsificationReport {
@@ -371,11 +410,15 @@ mod tests {
     }
 
     #[test]
-    fn confidence_map_upsamples_clamps_and_lowers_occluded_pixels() {
+    fn confidence_map_upsamples_clamps_and_lowers_occluded_and_refined_pixels() {
         let dev = candle_core::Device::Cpu;
-        let c = candle_core::Tensor::from_vec(vec![0.5f32, 1.5, 0.25, -1.0], (1, 1, 2, 2), &dev)
-            .unwrap();
-        let m = confidence_map(&c, 13, 9, None, &ConfidenceParams::default()).unwrap();
+        let t = |v: Vec<f32>, h: usize, w: usize| {
+            candle_core::Tensor::from_vec(v, (1, 1, h, w), &dev).unwrap()
+        };
+        let c = t(vec![0.5f32, 1.5, 0.25, -1.0], 2, 2);
+        let flat = Plane::filled(13, 9, 2.0f32);
+        let plain = ConfidenceParams::network_only(ConfidenceKind::Mass);
+        let m = confidence_map(&c, &[], &flat, &plain).unwrap();
         assert_eq!((m.width, m.height), (13, 9));
         assert!(m.data.iter().all(|v| (0.0..=1.0).contains(v)));
         // Disparity with a step: the far side next to it is occluded in the right view.
@@ -387,10 +430,10 @@ mod tests {
         }
         let p = ConfidenceParams {
             occluded_factor: 0.0,
-            ..Default::default()
+            ..plain
         };
-        let ones = candle_core::Tensor::ones((1, 1, 2, 2), candle_core::DType::F32, &dev).unwrap();
-        let mo = confidence_map(&ones, 13, 9, Some(&d), &p).unwrap();
+        let ones = t(vec![1.0; 4], 2, 2);
+        let mo = confidence_map(&ones, &[], &d, &p).unwrap();
         let mut mask = Mask::new(13, 9);
         occlusion_mask(&d, &OcclusionParams::default(), &mut mask);
         assert!(mask.data.iter().any(|&o| o != 0));
@@ -402,5 +445,20 @@ mod tests {
             g.get_pixel(0, 0).0[0],
             if mask.get(0, 0) != 0 { 0 } else { 255 }
         );
+        // Refinement term: the first stage said 2 px everywhere, the prediction 2 or 6 px.
+        let stage0 = t(vec![2.0; 4], 2, 2);
+        let pr = ConfidenceParams {
+            refine_tau_px: Some(4.0),
+            ..plain
+        };
+        let mr = confidence_map(&ones, &[stage0.clone(), stage0], &d, &pr).unwrap();
+        for (v, &dd) in mr.data.iter().zip(&d.data) {
+            let want = (-(dd - 2.0f32).abs() / 4.0).exp();
+            assert!((v - want).abs() < 1e-5, "{v} vs {want}");
+        }
+        // a size mismatch between confidence and disparity is impossible: the map takes the
+        // disparity's size; a single stage (no refinement) leaves the term out
+        let single = confidence_map(&ones, &[t(vec![9.0; 4], 2, 2)], &d, &pr).unwrap();
+        assert!(single.data.iter().all(|v| *v == 1.0));
     }
 }

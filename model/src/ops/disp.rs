@@ -17,11 +17,12 @@ use crate::loss::asw::exp_neg;
 pub enum ConfidenceKind {
     /// The largest probability, rescaled: `(max p - 1/D) / (1 - 1/D)`.
     Peak,
-    /// One minus the normalised entropy: `1 - H(p) / ln D`.
+    /// One minus the normalised entropy: `1 - H(p) / ln D` (the default: the lowest AUSE of the
+    /// three on held-out synthetic scenes with the default weights).
+    #[default]
     Entropy,
     /// The probability mass on the three levels nearest the expectation: `sum p_k` over
     /// `|k - round(E[k])| <= 1` (a unimodal, sharp distribution puts it all there).
-    #[default]
     Mass,
 }
 

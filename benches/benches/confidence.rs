@@ -1,0 +1,161 @@
+//! Does the per-pixel confidence mean something, and what does it cost? Prints:
+//! 1. the sparsification table (AUSE of D1 and EPE against the oracle and against a random
+//!    order, D1 after removing the least confident 10 % vs a random 10 %) of the default weights
+//!    (`$GOUSM_WEIGHTS`, else embedded) on held-out synthetic scenes (640x192, seeds from
+//!    1,000,100, never used by training), for every confidence kind, with and without the
+//!    occlusion mask, f32 and int8;
+//! 2. the forward pass with and without the confidence at 1248x384 (median of 7 after a warm-up).
+//!
+//! `cargo bench -p gousm-benches --bench confidence` (`-- quick`: 8 scenes and no timing;
+//! `GOUSM_CONFIDENCE_SCENES=N` for another count).
+
+use std::time::Instant;
+
+use candle_core::Device;
+use gousm_model::confidence::{
+    ConfidenceKind, ConfidenceParams, Sparsification, SparsificationReport, confidence_map,
+};
+use gousm_model::loss::stage_to_full;
+use gousm_model::net::rgb_to_tensor;
+use gousm_model::net::tensor_to_disparity;
+use gousm_model::quant::{Precision, StereoNet, calib::load_net};
+use gousm_model::synth::{SynthConfig, render_pair};
+
+/// Scenes of the table; the default [`ConfidenceParams`] were chosen on seeds 1,000,000..1,000,008.
+const FIRST_SEED: u64 = 1_000_100;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn main() {
+    let quick = std::env::args().any(|a| a == "quick");
+    let scenes: usize = std::env::var("GOUSM_CONFIDENCE_SCENES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(if quick { 8 } else { 24 });
+    let source = gousm_runtime::model::default_weights();
+    let cfg = source
+        .saved_config()
+        .expect("reading the weights' config")
+        .unwrap_or_else(gousm_model::net::GousmConfig::edge);
+    let sc = SynthConfig::default();
+    let samples: Vec<_> = (0..scenes as u64)
+        .map(|i| render_pair(&sc, FIRST_SEED + i))
+        .collect();
+    println!(
+        "weights: {}, {} scenes {}x{} (seeds {}..{}), full-resolution stage, 20 sparsification steps",
+        source.describe(),
+        scenes,
+        sc.width,
+        sc.height,
+        FIRST_SEED,
+        FIRST_SEED + scenes as u64
+    );
+    println!("{}", SparsificationReport::MARKDOWN_HEADER);
+    // (kind, occluded factor, refinement tau): the network's measures alone, then each term
+    // added to the chosen one, then the default
+    let variants = |k: ConfidenceKind| -> Vec<ConfidenceParams> {
+        let plain = ConfidenceParams::network_only(k);
+        vec![
+            plain,
+            ConfidenceParams {
+                occluded_factor: 0.5,
+                ..plain
+            },
+            ConfidenceParams {
+                refine_tau_px: Some(16.0),
+                ..plain
+            },
+            ConfidenceParams {
+                occluded_factor: 0.5,
+                refine_tau_px: Some(16.0),
+                ..plain
+            },
+        ]
+    };
+    let default = ConfidenceParams::default();
+    for precision in [Precision::F32, Precision::Int8] {
+        let (net, _) = load_net(precision, &source, &cfg, (sc.width, sc.height)).expect("loading");
+        for kind in [
+            ConfidenceKind::Peak,
+            ConfidenceKind::Entropy,
+            ConfidenceKind::Mass,
+        ] {
+            // one forward per scene and kind; every variant is derived from it
+            let vs = variants(kind);
+            let mut acc = vec![Sparsification::default(); vs.len()];
+            for p in &samples {
+                let l = rgb_to_tensor(&p.left, &Device::Cpu).unwrap();
+                let r = rgb_to_tensor(&p.right, &Device::Cpu).unwrap();
+                let (w, h) = (sc.width, sc.height);
+                let (stages, conf) = net.infer_with_confidence(&l, &r, 3, kind).unwrap();
+                let d = tensor_to_disparity(&stage_to_full(&stages[3], h, w).unwrap()).unwrap();
+                for (v, a) in vs.iter().zip(acc.iter_mut()) {
+                    let c = confidence_map(&conf, &stages, &d, v).unwrap();
+                    a.add(&d, &p.disparity, &c).unwrap();
+                }
+            }
+            for (v, a) in vs.iter().zip(&acc) {
+                let mut label = format!("{precision:?} {kind:?}");
+                if v.occluded_factor != 1.0 {
+                    label += &format!(", x {} if occluded", v.occluded_factor);
+                }
+                if let Some(t) = v.refine_tau_px {
+                    label += &format!(", x exp(-|d - d0| / {t} px)");
+                }
+                if *v == default {
+                    label += " (default)";
+                }
+                println!("{}", a.report(20, 1).markdown_row(&label));
+            }
+        }
+    }
+    if quick {
+        return;
+    }
+    let big = SynthConfig {
+        width: 1248,
+        height: 384,
+        focal_px: 721.0,
+        ..SynthConfig::default()
+    };
+    let p = render_pair(&big, FIRST_SEED);
+    let dev = Device::Cpu;
+    let (l, r) = (
+        rgb_to_tensor(&p.left, &dev).unwrap(),
+        rgb_to_tensor(&p.right, &dev).unwrap(),
+    );
+    println!(
+        "\nforward at 1248x384, median of 3 medians of 7 (ms): plain | with confidence (default kind) | + full-resolution map (default params)"
+    );
+    for precision in [Precision::F32, Precision::Int8] {
+        let (net, _) = load_net(precision, &source, &cfg, (1248, 384)).expect("loading");
+        let time = |f: &dyn Fn()| -> f64 {
+            f();
+            median(
+                (0..7)
+                    .map(|_| {
+                        let t = Instant::now();
+                        f();
+                        t.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect(),
+            )
+        };
+        // interleave the two so that drift in machine load hits both alike
+        let net: &dyn StereoNet = net.as_ref();
+        let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..3 {
+            a.push(time(&|| {
+                net.infer(&l, &r, 3).unwrap();
+            }));
+            b.push(time(&|| {
+                net.infer_with_confidence(&l, &r, 3, ConfidenceKind::Mass)
+                    .unwrap();
+            }));
+        }
+        println!("{precision:?}: {:.1} | {:.1}", median(a), median(b));
+    }
+}
