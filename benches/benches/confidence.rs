@@ -7,7 +7,7 @@
 //! 2. the forward pass with and without the confidence at 1248x384 (median of 7 after a warm-up).
 //!
 //! `cargo bench -p gousm-benches --bench confidence` (`-- quick`: 8 scenes and no timing;
-//! `GOUSM_CONFIDENCE_SCENES=N` for another count).
+//! `-- timing`: the timing only; `GOUSM_CONFIDENCE_SCENES=N` for another count).
 
 use std::time::Instant;
 
@@ -31,6 +31,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "quick");
+    let timing_only = std::env::args().any(|a| a == "timing");
     let scenes: usize = std::env::var("GOUSM_CONFIDENCE_SCENES")
         .ok()
         .and_then(|v| v.parse().ok())
@@ -41,6 +42,7 @@ fn main() {
         .expect("reading the weights' config")
         .unwrap_or_else(gousm_model::net::GousmConfig::edge);
     let sc = SynthConfig::default();
+    let scenes = if timing_only { 0 } else { scenes };
     let samples: Vec<_> = (0..scenes as u64)
         .map(|i| render_pair(&sc, FIRST_SEED + i))
         .collect();
@@ -76,7 +78,12 @@ fn main() {
         ]
     };
     let default = ConfidenceParams::default();
-    for precision in [Precision::F32, Precision::Int8] {
+    let table = if timing_only {
+        &[][..]
+    } else {
+        &[Precision::F32, Precision::Int8][..]
+    };
+    for &precision in table {
         let (net, _) = load_net(precision, &source, &cfg, (sc.width, sc.height)).expect("loading");
         for kind in [
             ConfidenceKind::Peak,
@@ -144,7 +151,7 @@ fn main() {
                     .collect(),
             )
         };
-        // interleave the two so that drift in machine load hits both alike
+        // interleave the three so that drift in machine load hits them alike
         let net: &dyn StereoNet = net.as_ref();
         let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..3 {
@@ -152,10 +159,19 @@ fn main() {
                 net.infer(&l, &r, 3).unwrap();
             }));
             b.push(time(&|| {
-                net.infer_with_confidence(&l, &r, 3, ConfidenceKind::Mass)
-                    .unwrap();
+                net.infer_with_confidence(&l, &r, 3, default.kind).unwrap();
+            }));
+            c.push(time(&|| {
+                let (st, conf) = net.infer_with_confidence(&l, &r, 3, default.kind).unwrap();
+                let d = tensor_to_disparity(&st[3]).unwrap();
+                confidence_map(&conf, &st, &d, &default).unwrap();
             }));
         }
-        println!("{precision:?}: {:.1} | {:.1}", median(a), median(b));
+        println!(
+            "{precision:?}: {:.1} | {:.1} | {:.1}",
+            median(a),
+            median(b),
+            median(c)
+        );
     }
 }

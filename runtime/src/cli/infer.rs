@@ -19,13 +19,18 @@
 //!   y down, z forward), coloured from the left image; the rig from `--rig FILE` (the JSON that
 //!   `gousm rectify` or `gousm synth` writes) and/or `--focal --baseline --cx --cy`, defaulting to
 //!   the synthetic world's rig (370 px of focal length per 640 px of width, 0.54 m, principal point
-//!   at the image centre). The network has no confidence output, so there is no `--min-confidence`;
-//!   `--max-depth` (default 100 m) drops the far points that tiny disparities give.
+//!   at the image centre). `--max-depth` (default 100 m) drops the far points that tiny
+//!   disparities give, `--min-confidence X` the points whose confidence is below X.
+//! - `--confidence C.png`: the per-pixel confidence as an 8-bit grey PNG at the input's size,
+//!   255 = most confident (see `gousm_model::confidence`: the sharpness of the network's
+//!   soft-argmax distribution over the 1/8 cost volume, lowered on predicted occlusions and where
+//!   the refinement moved the disparity far).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
+use gousm_model::confidence;
 use gousm_model::io;
 use gousm_model::io::colormap::{self, DisparityRange};
 use gousm_model::io::ply::{self, StereoRig};
@@ -92,6 +97,12 @@ pub struct Args {
     /// Points farther than this (metres) are left out of --cloud.
     #[arg(long, default_value_t = 100.0)]
     pub max_depth: f32,
+    /// Also write the per-pixel confidence (8-bit grey PNG, 255 = most confident).
+    #[arg(long)]
+    pub confidence: Option<PathBuf>,
+    /// Points whose confidence (0..1) is below this are left out of --cloud.
+    #[arg(long, requires = "cloud")]
+    pub min_confidence: Option<f32>,
     /// Largest disparity in pixels (default: the configuration's, 192).
     #[arg(long)]
     pub max_disp: Option<usize>,
@@ -228,6 +239,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.max_depth.is_nan() || args.max_depth <= 0.0 {
         bail!("--max-depth {}: must be > 0 metres", args.max_depth);
     }
+    if let Some(m) = args.min_confidence
+        && !(0.0..=1.0).contains(&m)
+    {
+        bail!("--min-confidence {m}: must be between 0 and 1");
+    }
     let dev = Device::Cpu;
     let size = (w, h);
     let (model, _what) = gousm_model::quant::calib::load_net(args.precision, &weights, &cfg, size)
@@ -236,12 +252,36 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let r = net::rgb_to_tensor(&right, &dev)?;
     let stage = args.stage as usize;
     let t0 = std::time::Instant::now();
-    let out = model.infer(&l, &r, stage).context("running the network")?;
+    let want_conf = args.confidence.is_some() || args.min_confidence.is_some();
+    let params = confidence::ConfidenceParams::default();
+    let (out, conf) = if want_conf {
+        let (out, c) = model
+            .infer_with_confidence(&l, &r, stage, params.kind)
+            .context("running the network")?;
+        (out, Some(c))
+    } else {
+        (
+            model.infer(&l, &r, stage).context("running the network")?,
+            None,
+        )
+    };
     let elapsed = t0.elapsed();
     let last = out.last().context("the network returned no stage")?;
     // Values are already in full-resolution pixels; a coarse stage only needs resampling.
     let full = gousm_model::ops::resize_bilinear(last, h, w)?;
     let disp = net::tensor_to_disparity(&full)?;
+    let conf = match &conf {
+        Some(c) => Some(
+            confidence::confidence_map(c, &out, &disp, &params)
+                .context("computing the confidence")?,
+        ),
+        None => None,
+    };
+    if let (Some(p), Some(c)) = (&args.confidence, &conf) {
+        confidence::confidence_to_gray(c)
+            .save(p)
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
     io::write_disparity_png(&args.out, &disp)
         .with_context(|| format!("writing {}", args.out.display()))?;
     if let Some(c) = &args.color {
@@ -255,7 +295,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         io::write_rgb(o, &picture).with_context(|| format!("writing {}", o.display()))?;
     }
     if let (Some(p), Some(rig)) = (&args.cloud, &rig) {
-        let points = ply::cloud(&disp, &left, rig, args.max_depth)?;
+        let mut points = Vec::new();
+        let min = args.min_confidence.unwrap_or(0.0);
+        ply::cloud_into(
+            &disp,
+            &left,
+            rig,
+            args.max_depth,
+            |u, v| conf.as_ref().is_none_or(|c| c.get(u, v) >= min),
+            &mut points,
+        )?;
         ply::write_ply(p, &points).with_context(|| format!("writing {}", p.display()))?;
         eprintln!(
             "gousm infer: {} points (focal {} px, baseline {} m, principal point ({}, {})) -> {}",
