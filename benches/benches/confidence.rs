@@ -14,6 +14,7 @@ use std::time::Instant;
 use candle_core::Device;
 use gousm_model::confidence::{
     ConfidenceKind, ConfidenceParams, Sparsification, SparsificationReport, confidence_map,
+    soft_argmax_confidence,
 };
 use gousm_model::loss::stage_to_full;
 use gousm_model::net::rgb_to_tensor;
@@ -134,6 +135,48 @@ fn main() {
         rgb_to_tensor(&p.left, &dev).unwrap(),
         rgb_to_tensor(&p.right, &dev).unwrap(),
     );
+    // The parts on their own (the whole forward is too noisy on a shared machine to show them):
+    // the fused soft-argmax over the 1/8 score volume without and with the confidence, and the
+    // full-resolution map from the network's outputs.
+    let levels = cfg.levels();
+    let score = candle_core::Tensor::randn(0f32, 3.0, (1, levels, 48, 156), &dev).unwrap();
+    let reps = |n: usize, f: &dyn Fn()| -> f64 {
+        f();
+        median(
+            (0..n)
+                .map(|_| {
+                    let t = Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect(),
+        )
+    };
+    let sa = reps(201, &|| {
+        soft_argmax_confidence(&score, 8.0, None).unwrap();
+    });
+    let sc_ = reps(201, &|| {
+        soft_argmax_confidence(&score, 8.0, Some(default.kind)).unwrap();
+    });
+    println!(
+        "\nfused soft-argmax over (1, {levels}, 48, 156), median of 201 (ms): {sa:.3} without, {sc_:.3} with the {:?} confidence",
+        default.kind
+    );
+    {
+        let (net, _) = load_net(Precision::F32, &source, &cfg, (1248, 384)).expect("loading");
+        let (st, conf) = net.infer_with_confidence(&l, &r, 3, default.kind).unwrap();
+        let d = tensor_to_disparity(&st[3]).unwrap();
+        let plain = ConfidenceParams::network_only(default.kind);
+        let up = reps(51, &|| {
+            confidence_map(&conf, &st, &d, &plain).unwrap();
+        });
+        let full = reps(51, &|| {
+            confidence_map(&conf, &st, &d, &default).unwrap();
+        });
+        println!(
+            "confidence_map at 1248x384, median of 51 (ms): {up:.2} upsampling only, {full:.2} with the default occlusion and refinement terms"
+        );
+    }
     println!(
         "\nforward at 1248x384, median of 3 medians of 7 (ms): plain | with confidence (default kind) | + full-resolution map (default params)"
     );

@@ -20,7 +20,7 @@ use crate::plane::{DisparityMap, Mask, Plane};
 use crate::quant::StereoNet;
 use crate::rng::Rng;
 
-pub use crate::ops::ConfidenceKind;
+pub use crate::ops::{ConfidenceKind, soft_argmax_confidence};
 
 /// Full-resolution confidence in [0, 1], one value per pixel.
 pub type ConfidenceMap = Plane<f32>;
