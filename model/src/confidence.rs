@@ -69,6 +69,11 @@ impl ConfidenceParams {
 /// [0, 1], then lowered as `params` says; `stages` are the disparities the same call returned
 /// (the first one is the cost volume's, for [`ConfidenceParams::refine_tau_px`]). A library
 /// function for every consumer of the network (`gousm infer`, the runtime's pipeline).
+///
+/// Allocates per call: the returned map, the upsampled tensors, and with the terms an occlusion
+/// mask and the first stage's upsampled disparity. About 3 ms at 1248x384 for the upsampling alone,
+/// 8 ms with both default terms (2-core Xeon, loaded; `cargo bench -p gousm-benches --bench
+/// confidence -- timing`).
 pub fn confidence_map(
     conf: &candle_core::Tensor,
     stages: &[candle_core::Tensor],
