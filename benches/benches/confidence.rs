@@ -14,7 +14,7 @@ use std::time::Instant;
 use candle_core::Device;
 use gousm_model::confidence::{
     ConfidenceKind, ConfidenceParams, Sparsification, SparsificationReport, confidence_map,
-    soft_argmax_confidence,
+    confidence_map_with_mask, soft_argmax_confidence,
 };
 use gousm_model::loss::stage_to_full;
 use gousm_model::net::rgb_to_tensor;
@@ -173,8 +173,13 @@ fn main() {
         let full = reps(51, &|| {
             confidence_map(&conf, &st, &d, &default).unwrap();
         });
+        let mut mask = gousm_model::Mask::new(d.width, d.height);
+        gousm_model::occlusion::occlusion_mask(&d, &Default::default(), &mut mask);
+        let given = reps(51, &|| {
+            confidence_map_with_mask(&conf, &st, &d, Some(&mask), &default).unwrap();
+        });
         println!(
-            "confidence_map at 1248x384, median of 51 (ms): {up:.2} upsampling only, {full:.2} with the default occlusion and refinement terms"
+            "confidence_map at 1248x384, median of 51 (ms): {up:.2} upsampling only, {full:.2} with the default occlusion and refinement terms, {given:.2} with the occlusion mask given"
         );
     }
     println!(

@@ -63,6 +63,67 @@ impl ConfidenceParams {
     }
 }
 
+/// Taps `(i0, i1, f)` of 1-D linear resampling from `n_in` to `n_out` values with half-pixel
+/// centres: `out[o] = (1 - f) in[i0] + f in[i1]` (the weights of
+/// [`crate::loss::stage_to_full`]'s resize matrix).
+fn taps(n_out: usize, n_in: usize) -> impl Iterator<Item = (usize, usize, f32)> {
+    let scale = n_in as f32 / n_out as f32;
+    (0..n_out).map(move |o| {
+        let s = ((o as f32 + 0.5) * scale - 0.5).clamp(0.0, (n_in - 1) as f32);
+        let i0 = (s.floor() as usize).min(n_in - 1);
+        (i0, (i0 + 1).min(n_in - 1), s - i0 as f32)
+    })
+}
+
+/// The first item of a stage `(B, 1, ceil(H/f), ceil(W/f))` at `width` x `height`, as
+/// [`crate::loss::stage_to_full`] (resized by exactly `f` and cropped) but separable, two taps
+/// per axis, into `out` (0.23 ms at 1248x384 against 3.2 ms for the dense resize matrices).
+fn stage_to_full_plane(
+    t: &candle_core::Tensor,
+    width: usize,
+    height: usize,
+    out: &mut Vec<f32>,
+) -> Result<()> {
+    let (_, c, hs, ws) = t.dims4()?;
+    let f = [1usize, 2, 4, 8, 16, 32]
+        .into_iter()
+        .find(|&f| height.div_ceil(f) == hs && width.div_ceil(f) == ws);
+    let (Some(f), 1) = (f, c) else {
+        return Err(ModelError::Shape(format!(
+            "stage {c}x{hs}x{ws} for a {width}x{height} map"
+        )));
+    };
+    let src: Vec<f32> = t
+        .narrow(0, 0, 1)?
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1()?;
+    // horizontal pass on every source row, then two rows per output row
+    let tx: Vec<_> = taps(ws * f, ws).take(width).collect();
+    let mut rows = vec![0f32; hs * width];
+    for (y, row) in rows.chunks_exact_mut(width).enumerate() {
+        let s = &src[y * ws..(y + 1) * ws];
+        for (o, &(i0, i1, a)) in row.iter_mut().zip(&tx) {
+            *o = (1.0 - a) * s[i0] + a * s[i1];
+        }
+    }
+    out.clear();
+    out.resize(width * height, 0.0);
+    for ((i0, i1, a), o) in taps(hs * f, hs)
+        .take(height)
+        .zip(out.chunks_exact_mut(width))
+    {
+        let (r0, r1) = (
+            &rows[i0 * width..(i0 + 1) * width],
+            &rows[i1 * width..(i1 + 1) * width],
+        );
+        for ((o, &p), &q) in o.iter_mut().zip(r0).zip(r1) {
+            *o = (1.0 - a) * p + a * q;
+        }
+    }
+    Ok(())
+}
+
 /// The full-resolution confidence of the prediction `disp` (the last stage at full resolution):
 /// the first batch item of the network's confidence `conf` (`(B, 1, ceil(H/8), ceil(W/8))`, from
 /// [`StereoNet::infer_with_confidence`]) upsampled bilinearly like the disparity, clamped to
@@ -70,19 +131,30 @@ impl ConfidenceParams {
 /// (the first one is the cost volume's, for [`ConfidenceParams::refine_tau_px`]). A library
 /// function for every consumer of the network (`gousm infer`, the runtime's pipeline).
 ///
-/// Allocates per call: the returned map, the upsampled tensors, and with the terms an occlusion
-/// mask and the first stage's upsampled disparity. About 3 ms at 1248x384 for the upsampling alone,
-/// 8 ms with both default terms (2-core Xeon, loaded; `cargo bench -p gousm-benches --bench
-/// confidence -- timing`).
+/// Allocates per call: the returned map and one row buffer per upsampling, and with the terms an
+/// occlusion mask and the first stage's upsampled disparity (see the README's Confidence section
+/// for the cost).
 pub fn confidence_map(
     conf: &candle_core::Tensor,
     stages: &[candle_core::Tensor],
     disp: &DisparityMap,
     params: &ConfidenceParams,
 ) -> Result<ConfidenceMap> {
+    confidence_map_with_mask(conf, stages, disp, None, params)
+}
+
+/// [`confidence_map`] with the occlusion mask of `disp` given by a caller that has it already
+/// (the runtime computes it for GOAPP and publishing): it is most of the cost of the terms.
+pub fn confidence_map_with_mask(
+    conf: &candle_core::Tensor,
+    stages: &[candle_core::Tensor],
+    disp: &DisparityMap,
+    occlusion: Option<&Mask>,
+    params: &ConfidenceParams,
+) -> Result<ConfidenceMap> {
     let (width, height) = (disp.width, disp.height);
-    let full = crate::loss::stage_to_full(&conf.narrow(0, 0, 1)?, height, width)?;
-    let v: Vec<f32> = full.flatten_all()?.to_vec1()?;
+    let mut v = Vec::new();
+    stage_to_full_plane(conf, width, height, &mut v)?;
     let mut map = Plane::from_vec(width, height, v)
         .ok_or_else(|| ModelError::Shape(format!("confidence map {width}x{height}")))?;
     for c in map.data.iter_mut() {
@@ -93,8 +165,22 @@ pub fn confidence_map(
         };
     }
     if params.occluded_factor != 1.0 {
-        let mut m = Mask::new(width, height);
-        occlusion_mask(disp, &OcclusionParams::default(), &mut m);
+        let own;
+        let m = match occlusion {
+            Some(m) if m.same_size(disp) => m,
+            Some(m) => {
+                return Err(ModelError::Shape(format!(
+                    "occlusion mask {}x{}, disparity {width}x{height}",
+                    m.width, m.height
+                )));
+            }
+            None => {
+                let mut m = Mask::new(width, height);
+                occlusion_mask(disp, &OcclusionParams::default(), &mut m);
+                own = m;
+                &own
+            }
+        };
         let f = params.occluded_factor.clamp(0.0, 1.0);
         for (c, &o) in map.data.iter_mut().zip(&m.data) {
             if o != 0 {
@@ -106,16 +192,12 @@ pub fn confidence_map(
         && tau > 0.0
         && stages.len() > 1
     {
-        let d0 = crate::loss::stage_to_full(&first.narrow(0, 0, 1)?, height, width)?;
-        let d0: Vec<f32> = d0.flatten_all()?.to_vec1()?;
+        let mut d0 = Vec::new();
+        stage_to_full_plane(first, width, height, &mut d0)?;
         let inv = 1.0 / tau;
         for ((c, &d), &d0) in map.data.iter_mut().zip(&disp.data).zip(&d0) {
-            let change = (d - d0).abs();
-            *c *= if change.is_finite() {
-                crate::loss::asw::exp_neg(change * inv)
-            } else {
-                0.0
-            };
+            // `min` maps NaN and infinity to 100 (exp(-100) is 0 in f32): branch-free, vectorises
+            *c *= crate::loss::asw::exp_neg(((d - d0).abs() * inv).min(100.0));
         }
     }
     Ok(map)
@@ -415,6 +497,36 @@ mod tests {
     }
 
     #[test]
+    fn separable_upsampling_equals_stage_to_full() {
+        let dev = candle_core::Device::Cpu;
+        for (w, h) in [(13usize, 9usize), (40, 16), (1, 1), (70, 37), (8, 3)] {
+            for f in [1usize, 2, 8] {
+                let (hs, ws) = (h.div_ceil(f), w.div_ceil(f));
+                let v: Vec<f32> = (0..2 * hs * ws)
+                    .map(|i| ((i * 37) % 11) as f32 * 0.3)
+                    .collect();
+                let t = candle_core::Tensor::from_vec(v, (2, 1, hs, ws), &dev).unwrap();
+                let want: Vec<f32> = crate::loss::stage_to_full(&t, h, w)
+                    .unwrap()
+                    .narrow(0, 0, 1)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                let mut got = vec![7.0; 3];
+                stage_to_full_plane(&t, w, h, &mut got).unwrap();
+                assert_eq!(got.len(), want.len());
+                for (a, b) in got.iter().zip(&want) {
+                    assert!((a - b).abs() < 1e-5, "{w}x{h} f {f}: {a} vs {b}");
+                }
+            }
+        }
+        let t = candle_core::Tensor::zeros((1, 1, 3, 3), candle_core::DType::F32, &dev).unwrap();
+        assert!(stage_to_full_plane(&t, 50, 50, &mut Vec::new()).is_err());
+    }
+
+    #[test]
     fn confidence_map_upsamples_clamps_and_lowers_occluded_and_refined_pixels() {
         let dev = candle_core::Device::Cpu;
         let t = |v: Vec<f32>, h: usize, w: usize| {
@@ -445,6 +557,11 @@ mod tests {
         for (v, &o) in mo.data.iter().zip(&mask.data) {
             assert_eq!(*v, if o != 0 { 0.0 } else { 1.0 });
         }
+        assert_eq!(
+            confidence_map_with_mask(&ones, &[], &d, Some(&mask), &p).unwrap(),
+            mo
+        );
+        assert!(confidence_map_with_mask(&ones, &[], &d, Some(&Mask::new(2, 2)), &p).is_err());
         let g = confidence_to_gray(&mo);
         assert_eq!(
             g.get_pixel(0, 0).0[0],
