@@ -51,8 +51,9 @@ pub struct Args {
     /// names the preset). Default: $GOUSM_WEIGHTS when set, else the embedded default weights.
     #[arg(long)]
     pub weights: Option<PathBuf>,
-    /// Network configuration: edge (runtime default) or paper (Tables 4-5).
-    #[arg(long, value_parser = ["edge", "paper"])]
+    /// Network configuration for weights without a config beside them: edge (runtime default),
+    /// wide, paper (Tables 4-5) or tiny.
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(gousm_model::net::GousmConfig::PRESETS))]
     pub preset: Option<String>,
     /// Also write a colour picture of the disparity here (PNG): the magma map, dark = far,
     /// bright = near, over the fixed range --color-min..--color-max, with a legend strip below
