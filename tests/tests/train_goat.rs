@@ -141,6 +141,13 @@ fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The sum of the last three values is below the sum of the first three.
+fn assert_falls(values: &[f32], what: &str) {
+    let first = values[..3].iter().sum::<f32>();
+    let last = values[values.len() - 3..].iter().sum::<f32>();
+    assert!(last < first, "{what} did not decrease: {values:?}");
+}
+
 /// 12 RMSProp steps on one whole scene, no augmentation, no masks, no validation.
 fn fixed_scene_cfg() -> TrainConfig {
     let mut c = tiny_cfg();
@@ -168,9 +175,7 @@ fn loss_decreases_on_a_fixed_pair() {
         }
     })
     .unwrap();
-    let first = losses[..3].iter().sum::<f32>();
-    let last = losses[losses.len() - 3..].iter().sum::<f32>();
-    assert!(last < first, "{losses:?}");
+    assert_falls(&losses, "unsupervised loss");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -196,9 +201,7 @@ fn combined_mode_adds_the_supervised_term_and_fits_the_ground_truth() {
     };
     let sup = run(true);
     assert!(sup.iter().all(|s| s.is_finite() && *s > 0.0), "{sup:?}");
-    let first = sup[..3].iter().sum::<f32>();
-    let last = sup[sup.len() - 3..].iter().sum::<f32>();
-    assert!(last < first, "supervised L1 did not decrease: {sup:?}");
+    assert_falls(&sup, "supervised L1");
     assert!(run(false).iter().all(|s| *s == 0.0));
 }
 
@@ -258,9 +261,7 @@ fn supervised_pretraining_fits_the_ground_truth() {
         }
     })
     .unwrap();
-    let first = sup[..3].iter().sum::<f32>();
-    let last = sup[sup.len() - 3..].iter().sum::<f32>();
-    assert!(last < first, "supervised term did not decrease: {sup:?}");
+    assert_falls(&sup, "supervised term");
     std::fs::remove_dir_all(&dir).ok();
 }
 
