@@ -111,9 +111,11 @@ fn unrectify(
 #[test]
 fn d1_after_an_unrectified_camera_matches_the_rendered_pairs() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/weights");
-    let cfg = net::load_config(&root.join("edge.json")).unwrap();
+    let stem = net::embedded::FILE_STEM;
+    let cfg = net::load_config(&root.join(format!("{stem}.json"))).unwrap();
     let dev = gousm_model::train::Device::Cpu;
-    let (model, _) = net::load_weights(&root.join("edge.safetensors"), &cfg, &dev).unwrap();
+    let (model, _) =
+        net::load_weights(&root.join(format!("{stem}.safetensors")), &cfg, &dev).unwrap();
     let sc = SynthConfig::default();
     assert_eq!((sc.width, sc.height), (W, H));
     let cal = calib(&sc);

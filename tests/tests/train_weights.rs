@@ -1,6 +1,6 @@
-//! The committed default weights (model/weights/edge.*) are the current `edge` preset, load, and
-//! give finite, non-negative disparities whose error on a synthetic scene beats a constant guess
-//! by a wide margin.
+//! The committed default weights (`model/weights/STEM.*`, `net::embedded::FILE_STEM`) are the
+//! current version of their preset, load, and give finite, non-negative disparities whose error on
+//! a synthetic scene beats a constant guess by a wide margin.
 
 use std::path::Path;
 
@@ -10,46 +10,47 @@ use gousm_model::synth::{SynthConfig, render_pair};
 use gousm_model::train::predict;
 
 #[test]
-fn default_edge_weights_load_and_predict() {
+fn default_weights_load_and_predict() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/weights");
-    let w = root.join("edge.safetensors");
-    let cfg = net::load_config(&root.join("edge.json")).unwrap();
+    let stem = net::embedded::FILE_STEM;
+    let w = root.join(format!("{stem}.safetensors"));
+    let cfg = net::load_config(&root.join(format!("{stem}.json"))).unwrap();
     // Retrain (model/weights/README.md) when the preset changes: the runtime's default weights
-    // must be the preset the rest of the code and the benchmarks mean by `edge`.
+    // must be the preset the rest of the code and the benchmarks mean by that name.
     assert_eq!(
-        cfg,
-        net::GousmConfig::edge(),
-        "default weights vs the edge preset"
+        Some(&cfg),
+        net::GousmConfig::preset(&cfg.name).as_ref(),
+        "default weights vs the {} preset",
+        cfg.name
     );
     let dev = gousm_model::train::Device::Cpu;
     let (model, _) = net::load_weights(&w, &cfg, &dev).unwrap();
-    let sc = SynthConfig {
-        width: 320,
-        height: 96,
-        focal_px: 185.0,
-        ..SynthConfig::default()
-    };
-    let s = render_pair(&sc, 424_242);
-    let d = predict(&model, 3, &s.left, &s.right, &dev).unwrap();
-    assert!(d.data.iter().all(|v| v.is_finite() && *v >= 0.0));
-    let r = evaluate(&d, &s.disparity, &s.occlusion, None).unwrap();
-    // constant prediction at the GT mean as the reference
-    let valid: Vec<f32> = s
-        .disparity
-        .data
-        .iter()
-        .copied()
-        .filter(|v| *v > 0.0)
-        .collect();
-    let mean = valid.iter().sum::<f32>() / valid.len() as f32;
-    let c = gousm_model::plane::Plane::filled(d.width, d.height, mean);
-    let rc = evaluate(&c, &s.disparity, &s.occlusion, None).unwrap();
-    eprintln!("trained EPE {} vs constant {}", r.all.epe, rc.all.epe);
+    // four held-out scenes of the default rig (640x192), pixel-weighted over the four
+    let sc = SynthConfig::default();
+    let (mut net_err, mut const_err) = (0.0, 0.0);
+    for seed in 424_242..424_246 {
+        let s = render_pair(&sc, seed);
+        let d = predict(&model, 3, &s.left, &s.right, &dev).unwrap();
+        assert!(d.data.iter().all(|v| v.is_finite() && *v >= 0.0));
+        let r = evaluate(&d, &s.disparity, &s.occlusion, None).unwrap();
+        // constant prediction at the GT mean as the reference
+        let valid: Vec<f32> = s
+            .disparity
+            .data
+            .iter()
+            .copied()
+            .filter(|v| *v > 0.0)
+            .collect();
+        let mean = valid.iter().sum::<f32>() / valid.len() as f32;
+        let c = gousm_model::plane::Plane::filled(d.width, d.height, mean);
+        let rc = evaluate(&c, &s.disparity, &s.occlusion, None).unwrap();
+        net_err += r.all.epe * r.all.n as f64;
+        const_err += rc.all.epe * rc.all.n as f64;
+    }
+    eprintln!("trained EPE sum {net_err} vs constant {const_err}");
     assert!(
-        r.all.epe < 0.5 * rc.all.epe,
-        "trained EPE {} vs constant {}",
-        r.all.epe,
-        rc.all.epe
+        net_err < 0.5 * const_err,
+        "trained EPE sum {net_err} vs constant {const_err}"
     );
 }
 

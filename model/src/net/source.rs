@@ -19,17 +19,20 @@ use crate::error::Result;
 pub mod embedded {
     use super::*;
 
-    /// `model/weights/edge.safetensors` as it was when this binary was built.
-    pub const SAFETENSORS: &[u8] = include_bytes!("../../weights/edge.safetensors");
-    /// `model/weights/edge.json`: the configuration the default weights were trained with.
-    pub const CONFIG_JSON: &str = include_str!("../../weights/edge.json");
+    /// The file stem of the default weights in `model/weights/` (`STEM.safetensors`,
+    /// `STEM.json`, `STEM.int8.safetensors`).
+    pub const FILE_STEM: &str = "wide";
+    /// `model/weights/wide.safetensors` as it was when this binary was built.
+    pub const SAFETENSORS: &[u8] = include_bytes!("../../weights/wide.safetensors");
+    /// `model/weights/wide.json`: the configuration the default weights were trained with.
+    pub const CONFIG_JSON: &str = include_str!("../../weights/wide.json");
     /// How errors and logs name the embedded weights.
-    pub const ORIGIN: &str = "<embedded default weights model/weights/edge.safetensors>";
-    /// `model/weights/edge.int8.safetensors`: the same weights quantised, with the calibrated
+    pub const ORIGIN: &str = "<embedded default weights model/weights/wide.safetensors>";
+    /// `model/weights/wide.int8.safetensors`: the same weights quantised, with the calibrated
     /// activation ranges (`gousm-train quantize`), so int8 needs no calibration at start-up.
-    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/edge.int8.safetensors");
+    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/wide.int8.safetensors");
     /// How errors and logs name the embedded int8 weights.
-    pub const INT8_ORIGIN: &str = "<embedded default weights model/weights/edge.int8.safetensors>";
+    pub const INT8_ORIGIN: &str = "<embedded default weights model/weights/wide.int8.safetensors>";
 
     /// The configuration of the default weights.
     pub fn config() -> Result<GousmConfig> {
@@ -104,7 +107,8 @@ mod tests {
         let cfg = WeightsSource::Embedded.saved_config().unwrap().unwrap();
         let (_net, vm) = WeightsSource::Embedded.load(&cfg, &Device::Cpu).unwrap();
         // Byte-for-byte the committed file: same tensors as loading it from disk.
-        let disk = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/edge.safetensors");
+        let disk = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(format!("weights/{}.safetensors", embedded::FILE_STEM));
         let (_n2, vm2) = WeightsSource::File(disk).load(&cfg, &Device::Cpu).unwrap();
         let (a, b) = (vm.data().lock().unwrap(), vm2.data().lock().unwrap());
         assert_eq!(a.len(), b.len());
