@@ -111,10 +111,11 @@ pub enum ModelChoice {
     },
 }
 
-/// The runtime's default arithmetic: int8, because on the `edge` network it is both faster and
-/// accurate enough (issue 5's rule; figures in `gousm_model::quant::model`'s doc and the README:
-/// 1248x384 forward 14.7 ms int8 vs 69.8 ms f32 on 2 cores with the default weights, int8 - f32
-/// D1-all +0.25 points, EPE +0.012 px on 16 held-out synthetic pairs). `--precision f32`
+/// The runtime's default arithmetic: int8, because it is both faster and within 0.3 D1 points of
+/// f32 (figures in `gousm_model::quant::model`'s doc and the README: `edge` at 1248x384 forward
+/// 14.7 ms int8 vs 69.8 ms f32 on the 2-core AVX-512 Xeon, int8 - f32 D1-all +0.25 points, EPE
+/// +0.012 px on 16 held-out synthetic pairs; the `wide` default weights: int8 - f32 +0.30 points
+/// on 40 held-out scenes). `--precision f32`
 /// restores the f32 network.
 pub const DEFAULT_PRECISION: Precision = Precision::Int8;
 

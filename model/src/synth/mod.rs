@@ -1,4 +1,4 @@
-//! Synthetic stereo world with exact ground truth (issue 2, items 5-6; paper Sec 3.1 and Table 1).
+//! Synthetic stereo world with exact ground truth (paper Sec 3.1 and Table 1).
 //!
 //! A driving-like world (road with lane markings and verges, street lamps and sign posts as
 //! thin poles, trees, parked / oncoming / leading vehicles as boxes, buildings, slanted
