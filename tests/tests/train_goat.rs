@@ -141,6 +141,21 @@ fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The loss parts of every step of a run of `cfg` in a fresh folder `name`.
+fn step_parts(cfg: TrainConfig, name: &str) -> Vec<gousm_model::loss::LossParts> {
+    let dir = tmp(name);
+    let mut t = Trainer::new(cfg, &dir).unwrap();
+    let mut parts = Vec::new();
+    t.run(&mut |e| {
+        if let Event::Step { parts: p, .. } = e {
+            parts.push(*p)
+        }
+    })
+    .unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+    parts
+}
+
 /// The sum of the last three values is below the sum of the first three.
 fn assert_falls(values: &[f32], what: &str) {
     let first = values[..3].iter().sum::<f32>();
@@ -166,17 +181,11 @@ fn fixed_scene_cfg() -> TrainConfig {
 #[test]
 fn loss_decreases_on_a_fixed_pair() {
     // 12 RMSProp steps on one scene (no augmentation): the unsupervised loss must go down.
-    let dir = tmp("fit");
-    let mut t = Trainer::new(fixed_scene_cfg(), &dir).unwrap();
-    let mut losses = Vec::new();
-    t.run(&mut |e| {
-        if let Event::Step { parts, .. } = e {
-            losses.push(parts.total)
-        }
-    })
-    .unwrap();
+    let losses: Vec<f32> = step_parts(fixed_scene_cfg(), "fit")
+        .iter()
+        .map(|p| p.total)
+        .collect();
     assert_falls(&losses, "unsupervised loss");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -185,19 +194,13 @@ fn combined_mode_adds_the_supervised_term_and_fits_the_ground_truth() {
     // and on one fixed scene that term (the mean |d - gt| of the stages) goes down. Without it,
     // the term is 0 on the same data.
     let run = |supervised: bool| {
-        let dir = tmp(if supervised { "combined" } else { "goat-only" });
         let mut c = fixed_scene_cfg();
         c.supervised = supervised;
-        let mut t = Trainer::new(c, &dir).unwrap();
-        let mut sup = Vec::new();
-        t.run(&mut |e| {
-            if let Event::Step { parts, .. } = e {
-                sup.push(parts.supervised)
-            }
-        })
-        .unwrap();
-        std::fs::remove_dir_all(&dir).ok();
-        sup
+        let name = if supervised { "combined" } else { "goat-only" };
+        step_parts(c, name)
+            .iter()
+            .map(|p| p.supervised)
+            .collect::<Vec<f32>>()
     };
     let sup = run(true);
     assert!(sup.iter().all(|s| s.is_finite() && *s > 0.0), "{sup:?}");
@@ -250,19 +253,13 @@ fn supervised_pretraining_then_goat_schedule() {
 
 #[test]
 fn supervised_pretraining_fits_the_ground_truth() {
-    let dir = tmp("pretrain-fit");
     let mut c = fixed_scene_cfg();
     c.supervised_epochs = 1;
-    let mut t = Trainer::new(c, &dir).unwrap();
-    let mut sup = Vec::new();
-    t.run(&mut |e| {
-        if let Event::Step { parts, .. } = e {
-            sup.push(parts.supervised)
-        }
-    })
-    .unwrap();
+    let sup: Vec<f32> = step_parts(c, "pretrain-fit")
+        .iter()
+        .map(|p| p.supervised)
+        .collect();
     assert_falls(&sup, "supervised term");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

@@ -659,8 +659,8 @@ impl Trainer {
                 masks.push(m);
             }
         }
-        // supervised term only when every image of the batch has GT (batch 1 in the paper)
-        let gt = if self.cfg.supervised && gts.iter().all(Option::is_some) {
+        // the batch's ground truth, when every image has some (batch 1 in the paper)
+        let gt = if gts.iter().all(Option::is_some) {
             let ts: Vec<Tensor> = gts
                 .iter()
                 .flatten()
@@ -671,29 +671,20 @@ impl Trainer {
             None
         };
         let (total, parts) = if pretraining {
-            let g = match &gt {
-                Some(g) => g.clone(),
-                None => Tensor::cat(
-                    &gts.iter()
-                        .map(|g| match g {
-                            Some(g) => crate::loss::plane_to_tensor(g, &self.device),
-                            None => Err(ModelError::Invalid(format!(
-                                "supervised pretraining: sample of {idx:?} has no ground truth"
-                            ))),
-                        })
-                        .collect::<Result<Vec<_>>>()?,
-                    0,
-                )?,
-            };
-            match self.loss.supervised_only(&stages, &g)? {
+            let g = gt.as_ref().ok_or_else(|| {
+                ModelError::Invalid(format!(
+                    "supervised pretraining: a sample of {idx:?} has no ground truth"
+                ))
+            })?;
+            match self.loss.supervised_only(&stages, g)? {
                 Some(r) => r,
                 // no pixel with a value (all sky): nothing to learn from this step
                 None => return Ok(LossParts::default()),
             }
         } else {
             let masks_opt = (!masks.is_empty()).then_some(masks.as_slice());
-            self.loss
-                .compute(&left, &right, &stages, masks_opt, gt.as_ref())?
+            let sup = gt.as_ref().filter(|_| self.cfg.supervised);
+            self.loss.compute(&left, &right, &stages, masks_opt, sup)?
         };
         if !parts.total.is_finite() {
             return Err(ModelError::Invalid(format!(
