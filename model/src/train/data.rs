@@ -24,6 +24,23 @@ use crate::plane::{DisparityMap, Mask, Plane};
 use crate::rng::Rng;
 use crate::synth::{self, SynthConfig};
 
+/// Training and validation target for the synthetic world's sky. The sky is at infinity (true
+/// disparity 0), but the world writes 0, which KITTI's convention and our loss read as "no value":
+/// with no target there, the network learned nothing about the sky and put near obstacles in it.
+/// 1e-3 px passes the loss's `gt > 0` validity rule and is 0 under every metric threshold; its depth
+/// is the metrics' 80 m cap. Real datasets keep 0 as "no value".
+pub const SKY_DISPARITY_PX: f32 = 1e-3;
+
+/// The synthetic ground truth with the sky (the only 0 the world writes) given its far target.
+fn sky_as_far(mut gt: DisparityMap) -> DisparityMap {
+    for d in &mut gt.data {
+        if *d == 0.0 {
+            *d = SKY_DISPARITY_PX;
+        }
+    }
+    gt
+}
+
 /// One stereo sample in memory.
 #[derive(Clone, Debug)]
 pub struct Sample {
@@ -258,7 +275,7 @@ impl Dataset {
                 Ok(Sample {
                     left: s.left,
                     right: s.right,
-                    gt: Some(s.disparity),
+                    gt: Some(sky_as_far(s.disparity)),
                     occ: Some(s.occlusion),
                     calib: Some((s.focal_px, s.baseline_m)),
                 })
@@ -660,6 +677,28 @@ mod tests {
             assert!((f - cfg.focal_px * w as f32 / 64.0).abs() < 1e-3, "{f}");
         }
         assert!(Dataset::synthetic_rigs(cfg, &[[0, 24]], 9, 4, false).is_err());
+    }
+
+    #[test]
+    fn synthetic_sky_gets_the_far_target_and_everything_else_its_exact_disparity() {
+        let cfg = SynthConfig {
+            width: 64,
+            height: 32,
+            clutter: 2,
+            ..Default::default()
+        };
+        let d = Dataset::synthetic_rigs(cfg.clone(), &[], 5, 8, false).unwrap();
+        let mut sky = 0;
+        for i in 0..8 {
+            let gt = d.get(i).unwrap().gt.unwrap();
+            let exact = synth::render_pair(&cfg, 5 + i as u64).disparity;
+            sky += exact.data.iter().filter(|&&v| v == 0.0).count();
+            for (g, e) in gt.data.iter().zip(&exact.data) {
+                let want = if *e == 0.0 { SKY_DISPARITY_PX } else { *e };
+                assert_eq!(*g, want);
+            }
+        }
+        assert!(sky > 0, "some of the scenes should show sky");
     }
 
     #[test]
