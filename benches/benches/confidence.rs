@@ -16,9 +16,9 @@ use gousm_model::confidence::{
     ConfidenceKind, ConfidenceParams, Sparsification, SparsificationReport, confidence_map,
     confidence_map_with_mask, soft_argmax_confidence,
 };
-use gousm_model::loss::stage_to_full;
 use gousm_model::net::rgb_to_tensor;
 use gousm_model::net::tensor_to_disparity;
+use gousm_model::ops::stage_to_full;
 use gousm_model::quant::{Precision, StereoNet, calib::load_net};
 use gousm_model::synth::{SynthConfig, render_pair};
 

@@ -8,13 +8,14 @@
 
 use std::time::Instant;
 
-use gousm_model::loss::{LossConfig, UnsupervisedLoss, rgb_to_tensor};
+use gousm_model::net::rgb_to_tensor;
 use gousm_model::net::{self, GousmConfig};
 use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
 use gousm_model::plane::Mask;
 use gousm_model::synth::{SynthConfig, render_pair};
-use gousm_model::train::optim::{OptimConfig, Optimizer};
-use gousm_model::train::predict;
+use gousm_train::loss::{LossConfig, UnsupervisedLoss};
+use gousm_train::optim::{OptimConfig, Optimizer};
+use gousm_train::predict;
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

@@ -10,8 +10,8 @@ use std::path::PathBuf;
 use std::thread::JoinHandle;
 
 use crossbeam::channel::{Receiver, Sender, bounded};
-use gousm_model::io::datasets::StereoPairPaths;
-use gousm_model::synth::{Drive, SynthConfig};
+use gousm_geom::io::datasets::StereoPairPaths;
+use gousm_geom::synth::{Drive, SynthConfig};
 
 /// One decoded stereo pair, RGB8, tightly packed rows.
 #[derive(Clone, Debug, Default)]
@@ -30,7 +30,7 @@ pub struct StereoImages {
 /// What the loader thread produces.
 #[derive(Clone, Debug)]
 pub enum SourceKind {
-    /// `gousm_model::synth::Drive` with this config and seed (endless).
+    /// `gousm_geom::synth::Drive` with this config and seed (endless).
     Synthetic { config: SynthConfig, seed: u64 },
     /// Stereo pairs from files; each is centre-cropped to `width x height` (`None`: the first
     /// image's size, later images must match).
@@ -75,8 +75,8 @@ fn load_pair(
     size: &mut Option<(u32, u32)>,
     buf: &mut StereoImages,
 ) -> Result<(), String> {
-    let left = gousm_model::io::read_rgb(&p.left).map_err(|e| e.to_string())?;
-    let right = gousm_model::io::read_rgb(&p.right).map_err(|e| e.to_string())?;
+    let left = gousm_geom::io::read_rgb(&p.left).map_err(|e| e.to_string())?;
+    let right = gousm_geom::io::read_rgb(&p.right).map_err(|e| e.to_string())?;
     let (w, h) = *size.get_or_insert(left.dimensions());
     for (img, path, out) in [
         (&left, &p.left, &mut buf.left),
@@ -307,7 +307,7 @@ fn lower_thread_priority(nice: i32) {
 /// Paths of the pairs in `dir`: a KITTI raw drive (`image_02/data`), a KITTI training folder or
 /// a plain `left/` + `right/` folder.
 pub fn pairs_in(dir: &std::path::Path) -> Result<Vec<StereoPairPaths>, String> {
-    gousm_model::io::datasets::detect(dir).map_err(|e| e.to_string())
+    gousm_geom::io::datasets::detect(dir).map_err(|e| e.to_string())
 }
 
 /// `PathBuf` helper for the CLI.

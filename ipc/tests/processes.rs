@@ -752,12 +752,12 @@ fn synthetic_drive_is_rendered_once_into_a_ring_and_published_in_a_loop() {
         assert_eq!(sums(&r, id), sums(&l, id), "frame {id}");
     }
     // ... and match the drive rendered here.
-    let cfg = gousm_model::synth::SynthConfig {
+    let cfg = gousm_geom::synth::SynthConfig {
         width: 64,
         height: 32,
         ..Default::default()
     };
-    let f0 = gousm_model::synth::Drive::new(cfg, 0).frame(0);
+    let f0 = gousm_geom::synth::Drive::new(cfg, 0).frame(0);
     assert_eq!(
         r[&0]["left"],
         format!("{:016x}", gousm_ipc::checksum(f0.left.as_raw()))

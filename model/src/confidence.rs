@@ -65,7 +65,7 @@ impl ConfidenceParams {
 
 /// Taps `(i0, i1, f)` of 1-D linear resampling from `n_in` to `n_out` values with half-pixel
 /// centres: `out[o] = (1 - f) in[i0] + f in[i1]` (the weights of
-/// [`crate::loss::stage_to_full`]'s resize matrix).
+/// [`crate::ops::stage_to_full`]'s resize matrix).
 fn taps(n_out: usize, n_in: usize) -> impl Iterator<Item = (usize, usize, f32)> {
     let scale = n_in as f32 / n_out as f32;
     (0..n_out).map(move |o| {
@@ -76,7 +76,7 @@ fn taps(n_out: usize, n_in: usize) -> impl Iterator<Item = (usize, usize, f32)> 
 }
 
 /// The first item of a stage `(B, 1, ceil(H/f), ceil(W/f))` at `width` x `height`, as
-/// [`crate::loss::stage_to_full`] (resized by exactly `f` and cropped) but separable, two taps
+/// [`crate::ops::stage_to_full`] (resized by exactly `f` and cropped) but separable, two taps
 /// per axis, into `out` (0.23 ms at 1248x384 against 3.2 ms for the dense resize matrices).
 fn stage_to_full_plane(
     t: &candle_core::Tensor,
@@ -197,7 +197,7 @@ pub fn confidence_map_with_mask(
         let inv = 1.0 / tau;
         for ((c, &d), &d0) in map.data.iter_mut().zip(&disp.data).zip(&d0) {
             // `min` maps NaN and infinity to 100 (exp(-100) is 0 in f32): branch-free, vectorises
-            *c *= crate::loss::asw::exp_neg(((d - d0).abs() * inv).min(100.0));
+            *c *= crate::ops::exp_neg(((d - d0).abs() * inv).min(100.0));
         }
     }
     Ok(map)
@@ -400,7 +400,7 @@ pub fn predict_with_confidence(
     let last = stages
         .last()
         .ok_or_else(|| ModelError::Invalid("the network returned no stage".into()))?;
-    let d = crate::loss::stage_to_full(last, h, w)?;
+    let d = crate::ops::stage_to_full(last, h, w)?;
     let d = crate::net::tensor_to_disparity(&d)?;
     let c = confidence_map(&conf, &stages, &d, params)?;
     Ok((d, c))
@@ -506,7 +506,7 @@ mod tests {
                     .map(|i| ((i * 37) % 11) as f32 * 0.3)
                     .collect();
                 let t = candle_core::Tensor::from_vec(v, (2, 1, hs, ws), &dev).unwrap();
-                let want: Vec<f32> = crate::loss::stage_to_full(&t, h, w)
+                let want: Vec<f32> = crate::ops::stage_to_full(&t, h, w)
                     .unwrap()
                     .narrow(0, 0, 1)
                     .unwrap()

@@ -1,4 +1,5 @@
-//! Typed errors of the model crate. Every variant names the file or value at fault.
+//! Typed errors of the network crate. Every variant names the file or value at fault; errors of the
+//! geometric core (file formats, images) pass through unchanged.
 
 use std::path::PathBuf;
 
@@ -18,6 +19,8 @@ pub enum ModelError {
     Shape(String),
     #[error("invalid value: {0}")]
     Invalid(String),
+    #[error(transparent)]
+    Geom(#[from] gousm_geom::GeomError),
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
 }

@@ -159,7 +159,7 @@ impl FrameSlot {
             std::mem::swap(&mut self.stage_disp, &mut self.disparity.data);
             return;
         }
-        upsample_bilinear(
+        gousm_model::ops::resize_plane(
             &self.stage_disp[..sw * sh],
             sw,
             sh,
@@ -210,33 +210,6 @@ pub fn rgb8_to_planar(src: &[u8], dst: &mut [f32], n: usize) {
     }
 }
 
-/// Bilinear resize, half-pixel centres (`align_corners = false`), edges clamped.
-pub fn upsample_bilinear(src: &[f32], sw: usize, sh: usize, dst: &mut [f32], w: usize, h: usize) {
-    if sw == w && sh == h {
-        dst[..w * h].copy_from_slice(&src[..w * h]);
-        return;
-    }
-    let sx = sw as f32 / w as f32;
-    let sy = sh as f32 / h as f32;
-    for y in 0..h {
-        let fy = ((y as f32 + 0.5) * sy - 0.5).max(0.0);
-        let y0 = (fy as usize).min(sh - 1);
-        let y1 = (y0 + 1).min(sh - 1);
-        let wy = fy - y0 as f32;
-        let (r0, r1) = (&src[y0 * sw..(y0 + 1) * sw], &src[y1 * sw..(y1 + 1) * sw]);
-        let out = &mut dst[y * w..(y + 1) * w];
-        for (x, o) in out.iter_mut().enumerate() {
-            let fx = ((x as f32 + 0.5) * sx - 0.5).max(0.0);
-            let x0 = (fx as usize).min(sw - 1);
-            let x1 = (x0 + 1).min(sw - 1);
-            let wx = fx - x0 as f32;
-            let top = r0[x0] + (r0[x1] - r0[x0]) * wx;
-            let bot = r1[x0] + (r1[x1] - r1[x0]) * wx;
-            *o = top + (bot - top) * wy;
-        }
-    }
-}
-
 /// Size of anytime stage `stage`'s output for a `w x h` input: ceil(w / 2^(3 - stage)).
 pub fn stage_size(stage: usize, w: usize, h: usize) -> (usize, usize) {
     let f = 1usize << (MAX_STAGES - 1 - stage.min(MAX_STAGES - 1));
@@ -257,27 +230,6 @@ mod tests {
             dst.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
             "{dst:?}"
         );
-    }
-
-    #[test]
-    fn upsample_constant_and_linear_ramp() {
-        let src = [3.0f32; 6];
-        let mut dst = [0.0f32; 24];
-        upsample_bilinear(&src, 3, 2, &mut dst, 6, 4);
-        assert!(dst.iter().all(|&v| (v - 3.0).abs() < 1e-6));
-        // A ramp 0, 2 along x, doubled: half-pixel centres give 0, 0.5, 1.5, 2.
-        let src = [0.0f32, 2.0];
-        let mut dst = [0.0f32; 4];
-        upsample_bilinear(&src, 2, 1, &mut dst, 4, 1);
-        assert_eq!(dst, [0.0, 0.5, 1.5, 2.0]);
-    }
-
-    #[test]
-    fn upsample_identity_copies() {
-        let src: Vec<f32> = (0..12).map(|v| v as f32).collect();
-        let mut dst = vec![0.0; 12];
-        upsample_bilinear(&src, 4, 3, &mut dst, 4, 3);
-        assert_eq!(src, dst);
     }
 
     #[test]

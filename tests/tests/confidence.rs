@@ -77,9 +77,8 @@ fn int8_confidence_is_close_to_f32() {
             .sum::<f64>();
         n += cf.data.len();
         // the network's own measure (no occlusion or refinement terms) at 1/8, too
-        let l = gousm_model::net::rgb_to_tensor(&p.left, &gousm_model::train::Device::Cpu).unwrap();
-        let r =
-            gousm_model::net::rgb_to_tensor(&p.right, &gousm_model::train::Device::Cpu).unwrap();
+        let l = gousm_model::net::rgb_to_tensor(&p.left, &gousm_train::Device::Cpu).unwrap();
+        let r = gousm_model::net::rgb_to_tensor(&p.right, &gousm_train::Device::Cpu).unwrap();
         let (_, a) = f.infer_with_confidence(&l, &r, 0, params.kind).unwrap();
         let (_, b) = q.infer_with_confidence(&l, &r, 0, params.kind).unwrap();
         assert_eq!(a.dims(), b.dims());

@@ -9,7 +9,7 @@ use gousm_model::metrics::evaluate;
 use gousm_model::net;
 use gousm_model::rectify::{Camera, Distortion, Rectification, Rectifier, StereoCalib};
 use gousm_model::synth::{SynthConfig, render_pair};
-use gousm_model::train::predict;
+use gousm_train::predict;
 use image::RgbImage;
 
 const W: usize = 640;
@@ -113,7 +113,7 @@ fn d1_after_an_unrectified_camera_matches_the_rendered_pairs() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../model/weights");
     let stem = net::embedded::FILE_STEM;
     let cfg = net::load_config(&root.join(format!("{stem}.json"))).unwrap();
-    let dev = gousm_model::train::Device::Cpu;
+    let dev = gousm_train::Device::Cpu;
     let (model, _) =
         net::load_weights(&root.join(format!("{stem}.safetensors")), &cfg, &dev).unwrap();
     let sc = SynthConfig::default();

@@ -5,8 +5,8 @@
 use std::path::PathBuf;
 
 use gousm_model::synth::SynthConfig;
-use gousm_model::train::goat::MaskMode;
-use gousm_model::train::{Event, TrainConfig, Trainer, find_checkpoint};
+use gousm_train::goat::MaskMode;
+use gousm_train::{Event, TrainConfig, Trainer, find_checkpoint};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("gousm-train-{}-{name}", std::process::id()));
@@ -142,7 +142,7 @@ fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
 }
 
 /// The loss parts of every step of a run of `cfg` in a fresh folder `name`.
-fn step_parts(cfg: TrainConfig, name: &str) -> Vec<gousm_model::loss::LossParts> {
+fn step_parts(cfg: TrainConfig, name: &str) -> Vec<gousm_train::loss::LossParts> {
     let dir = tmp(name);
     let mut t = Trainer::new(cfg, &dir).unwrap();
     let mut parts = Vec::new();
@@ -217,7 +217,7 @@ fn supervised_pretraining_then_goat_schedule() {
     c.epochs = 3;
     c.supervised_epochs = 2;
     c.supervised = true;
-    c.loss.supervised_kind = gousm_model::loss::SupervisedKind::SmoothL1;
+    c.loss.supervised_kind = gousm_train::loss::SupervisedKind::SmoothL1;
     let mut t = Trainer::new(c, &dir).unwrap();
     let mut epoch = 0;
     let mut steps: Vec<(usize, f32, f32)> = Vec::new();

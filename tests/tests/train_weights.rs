@@ -7,7 +7,7 @@ use std::path::Path;
 use gousm_model::metrics::evaluate;
 use gousm_model::net;
 use gousm_model::synth::{SynthConfig, render_pair};
-use gousm_model::train::predict;
+use gousm_train::predict;
 
 #[test]
 fn default_weights_load_and_predict() {
@@ -23,7 +23,7 @@ fn default_weights_load_and_predict() {
         "default weights vs the {} preset",
         cfg.name
     );
-    let dev = gousm_model::train::Device::Cpu;
+    let dev = gousm_train::Device::Cpu;
     let (model, _) = net::load_weights(&w, &cfg, &dev).unwrap();
     // four held-out scenes of the default rig (640x192), pixel-weighted over the four
     let sc = SynthConfig::default();
@@ -71,7 +71,7 @@ fn shipped_int8_default_matches_the_f32_default() {
         ..SynthConfig::default()
     };
     let s = render_pair(&sc, 515_151);
-    let dev = gousm_model::train::Device::Cpu;
+    let dev = gousm_train::Device::Cpu;
     let di = predict(q.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
     let df = predict(f.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
     let ri = evaluate(&di, &s.disparity, &s.occlusion, None).unwrap();

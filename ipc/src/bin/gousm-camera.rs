@@ -1,6 +1,6 @@
 //! `gousm-camera`: publishes stereo frames on the iceoryx2 stereo-frame service at a steady rate,
 //! stamping each with its capture time (CLOCK_MONOTONIC). Sources: the synthetic drive
-//! (`gousm_model::synth::Drive`), a folder of left/right PNGs, a KITTI raw drive or KITTI
+//! (`gousm_geom::synth::Drive`), a folder of left/right PNGs, a KITTI raw drive or KITTI
 //! training folder, or a cheap test pattern. The synthetic drive is rendered once, in the
 //! background, into a ring of frames published in a loop (`--ring`; 0 renders every frame on a
 //! loader thread);
@@ -12,9 +12,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
+use gousm_geom::synth::SynthConfig;
 use gousm_ipc::source::{Loader, Ring, SourceKind, StereoImages, pairs_in, pattern_fill};
 use gousm_ipc::{FrameGeometry, FrameHeader, FramePublisher, ServiceNames, checksum, create_node};
-use gousm_model::synth::SynthConfig;
 
 #[derive(Parser, Debug)]
 #[command(

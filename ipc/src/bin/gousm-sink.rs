@@ -1,18 +1,18 @@
 //! `gousm-sink`: subscribes to the disparity service, prints per-frame latency (capture time to
 //! receipt, both CLOCK_MONOTONIC), drops and a p50/p99/max summary, and can save colourised
-//! disparity PNGs (`gousm_model::io::write_color_png`).
+//! disparity PNGs (`gousm_geom::io::write_color_png`).
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
+use gousm_geom::DisparityMap;
 use gousm_ipc::stats::summarize;
 use gousm_ipc::tool::{self, WaitArgs};
 use gousm_ipc::{
     DisparitySample, DisparitySubscriber, ReceiveStats, ServiceNames, checksum, create_node,
     monotonic_ns, stage,
 };
-use gousm_model::DisparityMap;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -87,7 +87,7 @@ impl Sink {
             }
             s.disparity_into(&mut self.map.data)?;
             let path = dir.join(format!("disp_{:06}.png", h.source_frame_id));
-            gousm_model::io::write_color_png(&path, &self.map, self.args.max_disp)
+            gousm_geom::io::write_color_png(&path, &self.map, self.args.max_disp)
                 .with_context(|| format!("writing {}", path.display()))?;
         }
         if (self.args.frames > 0 && self.received >= self.args.frames)

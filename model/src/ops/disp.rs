@@ -9,7 +9,7 @@
 
 use candle_core::{Result, Tensor};
 
-use crate::loss::asw::exp_neg;
+use super::float::exp_neg;
 
 /// How sharp the soft-argmax distribution `p` over the `D` disparity levels is, as a confidence
 /// in [0, 1] (0: uniform, 1: all mass on one level).

@@ -112,3 +112,38 @@ pub(crate) fn as_f32_mut<T: Float>(s: &mut [T]) -> Option<&mut [f32]> {
         None
     }
 }
+
+/// `exp(-x)` for `x >= 0` (and saturating to 0 beyond `x > 87`), vectorisable.
+#[inline(always)]
+pub fn exp_neg(x: f32) -> f32 {
+    // 2^t with t = -x * log2(e), split into integer n and fraction f in [-0.5, 0.5).
+    let t = (-x * std::f32::consts::LOG2_E).max(-126.0);
+    // round to nearest by the 1.5 * 2^23 trick (no libm call, vectorises without SSE4.1)
+    const MAGIC: f32 = 12_582_912.0;
+    let n = (t + MAGIC) - MAGIC;
+    let f = t - n;
+    // 2^f on [-0.5, 0.5): Taylor polynomial of degree 6 (truncation error < 2e-7).
+    let p = 1.0
+        + f * (std::f32::consts::LN_2
+            + f * (0.240_226_5
+                + f * (0.055_504_11
+                    + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+    let bits = (((n as i32) + 127) as u32) << 23;
+    f32::from_bits(bits) * p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_neg_matches_std() {
+        for i in 0..20000 {
+            let x = i as f32 * 0.005;
+            let (a, b) = (exp_neg(x), (-x).exp());
+            assert!((a - b).abs() <= 1e-5 * b + 1e-37, "{x} {a} {b}");
+        }
+        assert_eq!(exp_neg(1000.0), exp_neg(1000.0).max(0.0));
+        assert!(exp_neg(1000.0) < 1e-37);
+    }
+}

@@ -25,6 +25,7 @@ pub(crate) mod testutil;
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, ConvGeom, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use disp::{ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmin};
 pub use elementwise::{add, add_relu};
+pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
-pub use resize::{resize_bilinear, resize_to};
+pub use resize::{resize_bilinear, resize_plane, resize_to, stage_to_full};

@@ -9,18 +9,49 @@ use super::float::{Float, SendPtr, contiguous};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+/// The two input taps of output index `o` on one axis and their weights: `(i0, i1, w0, w1)`.
+/// The one definition of the resampling grid, for the tensor op and for [`resize_plane`].
+#[inline]
+fn tap(o: usize, inp: usize, out: usize) -> (usize, usize, f64, f64) {
+    let scale = inp as f64 / out as f64;
+    let s = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (inp - 1) as f64);
+    let i0 = s.floor() as usize;
+    let i1 = (i0 + 1).min(inp - 1);
+    let w1 = s - i0 as f64;
+    (i0, i1, 1.0 - w1, w1)
+}
+
 /// Interpolation taps for one axis: (i0, i1, w0, w1) per output index.
 fn taps(inp: usize, out: usize) -> Vec<(usize, usize, f64, f64)> {
-    let scale = inp as f64 / out as f64;
-    (0..out)
-        .map(|o| {
-            let s = ((o as f64 + 0.5) * scale - 0.5).clamp(0.0, (inp - 1) as f64);
-            let i0 = s.floor() as usize;
-            let i1 = (i0 + 1).min(inp - 1);
-            let w1 = s - i0 as f64;
-            (i0, i1, 1.0 - w1, w1)
-        })
-        .collect()
+    (0..out).map(|o| tap(o, inp, out)).collect()
+}
+
+/// Bilinear resize of one row-major plane `src` (`sw x sh`) into `dst` (`w x h`), the same grid as
+/// [`resize_bilinear`], without allocating (the runtime's per-frame upsampling of an anytime stage).
+/// Equal sizes copy.
+///
+/// # Panics
+/// If a size is 0 or a buffer is shorter than its size.
+pub fn resize_plane(src: &[f32], sw: usize, sh: usize, dst: &mut [f32], w: usize, h: usize) {
+    assert!(
+        sw > 0 && sh > 0 && w > 0 && h > 0,
+        "resize_plane: empty size"
+    );
+    let (src, dst) = (&src[..sw * sh], &mut dst[..w * h]);
+    if (sw, sh) == (w, h) {
+        dst.copy_from_slice(src);
+        return;
+    }
+    for (y, out) in dst.chunks_exact_mut(w).enumerate() {
+        let (y0, y1, wy0, wy1) = tap(y, sh, h);
+        let (wy0, wy1) = (wy0 as f32, wy1 as f32);
+        let (r0, r1) = (&src[y0 * sw..(y0 + 1) * sw], &src[y1 * sw..(y1 + 1) * sw]);
+        for (x, v) in out.iter_mut().enumerate() {
+            let (x0, x1, wx0, wx1) = tap(x, sw, w);
+            let (wx0, wx1) = (wx0 as f32, wx1 as f32);
+            *v = wy0 * (wx0 * r0[x0] + wx1 * r0[x1]) + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
+        }
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -135,6 +166,24 @@ pub fn resize_to(x: &Tensor, like: &Tensor) -> Result<Tensor> {
     resize_bilinear(x, h, w)
 }
 
+/// Upsamples an anytime stage `(B,1,h_s,w_s)` to `(B,1,H,W)`. The network's stage `s` is the
+/// top-left `ceil(H/f) x ceil(W/f)` of a grid with factor `f` (inputs padded to a multiple of 8), so
+/// the stage is resized by exactly `f` and cropped; sizes that fit no power-of-two factor are
+/// resized directly. Values are unchanged: every stage is in full-resolution pixels.
+pub fn stage_to_full(d: &Tensor, height: usize, width: usize) -> Result<Tensor> {
+    let (_, _, hs, ws) = d.dims4()?;
+    for f in [1usize, 2, 4, 8, 16, 32] {
+        if height.div_ceil(f) == hs && width.div_ceil(f) == ws {
+            if f == 1 {
+                return Ok(d.clone());
+            }
+            let up = resize_bilinear(d, hs * f, ws * f)?;
+            return up.narrow(2, 0, height)?.narrow(3, 0, width);
+        }
+    }
+    resize_bilinear(d, height, width)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,6 +210,31 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn resize_plane_matches_naive_without_allocating() {
+        for (ih, iw, oh, ow) in [
+            (3, 5, 6, 10),
+            (4, 4, 7, 3),
+            (5, 7, 5, 14),
+            (8, 6, 1, 1),
+            (2, 3, 2, 3),
+        ] {
+            let x = rand_tensor(&[1, 1, ih, iw], 9, DType::F64);
+            let xv: Vec<f64> = x.flatten_all().unwrap().to_vec1().unwrap();
+            let src: Vec<f32> = xv.iter().map(|&v| v as f32).collect();
+            // The output buffer may be longer than the plane (a slot sized for the largest frame).
+            let mut dst = vec![f32::NAN; oh * ow + 3];
+            resize_plane(&src, iw, ih, &mut dst, ow, oh);
+            let want = naive(&xv, 1, ih, iw, oh, ow);
+            let got: Vec<f64> = dst[..oh * ow].iter().map(|&v| v as f64).collect();
+            assert_close(&got, &want, 1e-5, "resize_plane");
+            assert!(
+                dst[oh * ow..].iter().all(|v| v.is_nan()),
+                "wrote past the plane"
+            );
+        }
     }
 
     #[test]

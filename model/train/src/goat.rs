@@ -2,7 +2,7 @@
 //!
 //! Epoch 1 trains on all pixels. Before every later epoch the occlusion masks of all training
 //! samples are recomputed offline from the current model's full-size predictions
-//! ([`crate::occlusion::occlusion_mask`], Eq 7-8) and kept in a [`MaskStore`] that is written with
+//! ([`gousm_model::occlusion::occlusion_mask`], Eq 7-8) and kept in a [`MaskStore`] that is written with
 //! every checkpoint; the loss then excludes the masked pixels (Eq 13). When flips are enabled the
 //! store also holds a mask for the swapped-and-mirrored orientation of each sample, predicted from
 //! that flipped pair (the mirrored left mask would be wrong: the new left view is the old right one).
@@ -16,8 +16,8 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, Result};
-use crate::plane::Mask;
+use gousm_model::error::{ModelError, Result};
+use gousm_model::plane::Mask;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -69,7 +69,7 @@ impl MaskStore {
         let s: f64 = self
             .masks
             .values()
-            .map(crate::occlusion::occluded_fraction)
+            .map(gousm_model::occlusion::occluded_fraction)
             .sum();
         s / self.masks.len() as f64
     }

@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
-use gousm_model::train::{Event, TrainConfig, Trainer, ablation, goat::MaskMode};
+use gousm_train::{Event, TrainConfig, Trainer, ablation, goat::MaskMode};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser, Debug)]
@@ -640,7 +640,7 @@ fn run_ablation(a: AblationArgs) -> Result<()> {
 fn run_validate(a: ValidateArgs) -> Result<()> {
     use gousm_model::net;
     let cfg = load_config(&a.common)?;
-    let (_, val) = gousm_model::train::datasets(&cfg).context("building the validation set")?;
+    let (_, val) = gousm_train::datasets(&cfg).context("building the validation set")?;
     let val = val.context("the config has no validation set (data.val is empty)")?;
     if !val.has_gt() {
         bail!("{}: no ground truth to validate against", val.name);
@@ -648,7 +648,7 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     let cp = net::config_path(&a.weights);
     let net_cfg = net::load_config(&cp)
         .with_context(|| format!("reading the config beside the weights ({})", cp.display()))?;
-    let dev = gousm_model::train::Device::Cpu;
+    let dev = gousm_train::Device::Cpu;
     let precision: gousm_model::quant::Precision = a
         .precision
         .parse()
@@ -664,7 +664,7 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     .with_context(|| format!("loading {}", a.weights.display()))?;
     eprintln!("{loaded}");
     let model = model.as_ref();
-    let v = gousm_model::train::validate(
+    let v = gousm_train::validate(
         model,
         cfg.last_stage,
         &val,
@@ -692,7 +692,7 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     ];
     if a.stages {
         for stage in 0..=cfg.last_stage {
-            let s = gousm_model::train::validate(
+            let s = gousm_train::validate(
                 model,
                 stage,
                 &val,

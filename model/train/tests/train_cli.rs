@@ -4,7 +4,7 @@
 use std::process::Command;
 
 use gousm_model::net::{self, GousmConfig};
-use gousm_model::train::{self, TrainConfig};
+use gousm_train::{self as train, TrainConfig};
 
 const SMALL: [&str; 10] = [
     "--set",

@@ -1,6 +1,6 @@
 //! Training and validation data: the synthetic world (rendered on demand, deterministic per index),
 //! KITTI 2012/2015 training folders, KITTI raw drives and plain folders of pairs
-//! ([`crate::io::datasets`]), plus stereo-safe augmentation and random crops.
+//! ([`gousm_model::io::datasets`]), plus stereo-safe augmentation and random crops.
 //!
 //! Stereo-safe augmentation:
 //! * photometric jitter (gamma, brightness, contrast, per-channel gain) drawn once and applied to
@@ -18,11 +18,11 @@ use std::sync::Mutex;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, Result};
-use crate::io::{self, datasets::StereoPairPaths};
-use crate::plane::{DisparityMap, Mask, Plane};
-use crate::rng::Rng;
-use crate::synth::{self, SynthConfig};
+use gousm_model::error::{ModelError, Result};
+use gousm_model::io::{self, datasets::StereoPairPaths};
+use gousm_model::plane::{DisparityMap, Mask, Plane};
+use gousm_model::rng::Rng;
+use gousm_model::synth::{self, SynthConfig};
 
 /// Training and validation target for the synthetic world's sky. The sky is at infinity (true
 /// disparity 0), but the world writes 0, which KITTI's convention and our loss read as "no value":
@@ -361,7 +361,7 @@ fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
     } else {
         gt.as_ref().map(|g| {
             let mut m = Mask::new(w, h);
-            crate::occlusion::occlusion_mask(g, &Default::default(), &mut m);
+            gousm_model::occlusion::occlusion_mask(g, &Default::default(), &mut m);
             m
         })
     };

@@ -56,7 +56,7 @@ pub use table1::{Table1, table1, warp_right_to_left};
 pub use texture::{Material, Pattern};
 pub use world::{Ground, Lane, Lighting, Object, Scene};
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 use crate::plane::{DisparityMap, Mask};
 use crate::rng::Rng;
 
@@ -135,7 +135,7 @@ impl SynthConfig {
 
     /// Checks every field; the error names the field and value.
     pub fn validate(&self) -> Result<()> {
-        let bad = |what: &str, v: String| Err(ModelError::Invalid(format!("synth: {what} = {v}")));
+        let bad = |what: &str, v: String| Err(GeomError::Invalid(format!("synth: {what} = {v}")));
         if self.width == 0 || self.width > 16384 {
             return bad("width (1..=16384)", self.width.to_string());
         }

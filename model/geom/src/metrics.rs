@@ -14,7 +14,7 @@
 
 use serde::Serialize;
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 use crate::plane::{DisparityMap, Mask};
 
 pub const MAX_DEPTH: f64 = 80.0;
@@ -149,7 +149,7 @@ impl Evaluator {
         calib: Option<(f32, f32)>,
     ) -> Result<()> {
         if !pred.same_size(gt) || !occ.same_size(gt) {
-            return Err(ModelError::Shape(format!(
+            return Err(GeomError::Shape(format!(
                 "prediction {}x{}, ground truth {}x{}, occlusion mask {}x{}",
                 pred.width, pred.height, gt.width, gt.height, occ.width, occ.height
             )));

@@ -29,7 +29,7 @@ use glam::DQuat;
 pub use glam::{DMat3, DVec3};
 use rayon::join;
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 use crate::io::ply::StereoRig;
 
 /// Radial-tangential distortion of OpenCV and Bouguet's toolbox.
@@ -174,7 +174,7 @@ impl StereoCalib {
     /// Checks an image size against the calibrated one; the error names the file and the field.
     pub fn check_image_size(&self, what: &str, width: usize, height: usize) -> Result<()> {
         match self.image_size {
-            Some((w, h)) if (w, h) != (width, height) => Err(ModelError::format(
+            Some((w, h)) if (w, h) != (width, height) => Err(GeomError::format(
                 &self.source,
                 format!(
                     "{}: calibrated for {w}x{h} images, but {what} is {width}x{height}",
@@ -190,7 +190,7 @@ impl StereoCalib {
         if let Some(r) = self.rectification {
             return Ok(r);
         }
-        let bad = |msg: String| ModelError::format(&self.source, msg);
+        let bad = |msg: String| GeomError::format(&self.source, msg);
         let Some((r, t)) = self.extrinsics else {
             return Err(bad(
                 "R, T: missing (and no rectification R1, R2, P1, P2 either)".into(),
@@ -346,13 +346,13 @@ impl RemapTable {
     ) -> Result<Self> {
         let (sw, sh) = src;
         if sw < 2 || sh < 2 || dst.0 == 0 || dst.1 == 0 {
-            return Err(ModelError::Shape(format!(
+            return Err(GeomError::Shape(format!(
                 "remap: source {sw}x{sh} (at least 2x2), destination {}x{}",
                 dst.0, dst.1
             )));
         }
         if sw.saturating_mul(sh) > u32::MAX as usize {
-            return Err(ModelError::Shape(format!(
+            return Err(GeomError::Shape(format!(
                 "remap: source {sw}x{sh} too large"
             )));
         }
@@ -383,7 +383,7 @@ impl RemapTable {
         let (sn, dn) = (self.src.0 * self.src.1, self.dst.0 * self.dst.1);
         if !(1..=4).contains(&channels) || src.len() != sn * channels || dst.len() != dn * channels
         {
-            return Err(ModelError::Shape(format!(
+            return Err(GeomError::Shape(format!(
                 "remap: {channels} channels, source {} bytes (want {}), destination {} bytes (want {})",
                 src.len(),
                 sn * channels,

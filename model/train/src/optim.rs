@@ -19,7 +19,7 @@ use candle_core::{DType, Tensor, Var, backprop::GradStore};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, Result};
+use gousm_model::error::{ModelError, Result};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]

@@ -18,7 +18,7 @@
 
 use image::RgbImage;
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 use crate::plane::{DisparityMap, Mask};
 
 /// Magma's published table at entries 0, 8, 16, ..., 248 and 255, as 8-bit sRGB.
@@ -119,7 +119,7 @@ impl DisparityRange {
     /// `0 <= min < max`, both finite.
     pub fn new(min: f32, max: f32) -> Result<Self> {
         if !(min.is_finite() && max.is_finite() && min >= 0.0 && max > min) {
-            return Err(ModelError::Invalid(format!(
+            return Err(GeomError::Invalid(format!(
                 "disparity range {min}..{max}: needs finite 0 <= min < max"
             )));
         }
@@ -175,7 +175,7 @@ pub fn disparity_picture(disp: &DisparityMap, range: &DisparityRange, legend: bo
 /// The left image with occluded pixels (mask != 0) blended half-and-half with [`OVERLAY_COLOR`].
 pub fn occlusion_overlay(left: &RgbImage, mask: &Mask) -> Result<RgbImage> {
     if (left.width() as usize, left.height() as usize) != (mask.width, mask.height) {
-        return Err(ModelError::Shape(format!(
+        return Err(GeomError::Shape(format!(
             "occlusion overlay: image {}x{}, mask {}x{}",
             left.width(),
             left.height(),

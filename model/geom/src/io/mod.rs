@@ -20,7 +20,7 @@ use std::path::Path;
 
 use image::{DynamicImage, ImageBuffer, Luma, RgbImage};
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 use crate::plane::{DisparityMap, Mask};
 
 /// Largest disparity a KITTI 16-bit PNG can hold.
@@ -28,17 +28,17 @@ pub const KITTI_PNG_MAX_DISP: f32 = 65535.0 / 256.0;
 
 fn open_image(path: &Path) -> Result<DynamicImage> {
     if !path.exists() {
-        return Err(ModelError::io(
+        return Err(GeomError::io(
             path,
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
         ));
     }
     image::ImageReader::open(path)
-        .map_err(|e| ModelError::io(path, e))?
+        .map_err(|e| GeomError::io(path, e))?
         .with_guessed_format()
-        .map_err(|e| ModelError::io(path, e))?
+        .map_err(|e| GeomError::io(path, e))?
         .decode()
-        .map_err(|e| ModelError::Image {
+        .map_err(|e| GeomError::Image {
             path: path.into(),
             msg: e.to_string(),
         })
@@ -74,7 +74,7 @@ pub fn read_disparity(path: impl AsRef<Path>) -> Result<DisparityMap> {
                 data,
             })
         }
-        other => Err(ModelError::format(
+        other => Err(GeomError::format(
             path,
             format!(
                 "not a disparity map: expected a 16-bit grey PNG (KITTI, value = d*256) or PFM, found {}",
@@ -101,13 +101,13 @@ pub fn write_disparity_png(path: impl AsRef<Path>, disp: &DisparityMap) -> Resul
         .collect();
     let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
         ImageBuffer::from_raw(disp.width as u32, disp.height as u32, raw)
-            .ok_or_else(|| ModelError::Shape(format!("{}: buffer size", path.display())))?;
+            .ok_or_else(|| GeomError::Shape(format!("{}: buffer size", path.display())))?;
     save(path, DynamicImage::ImageLuma16(buf))
 }
 
 fn save(path: &Path, img: DynamicImage) -> Result<()> {
     img.save_with_format(path, image::ImageFormat::Png)
-        .map_err(|e| ModelError::format(path, format!("cannot write PNG: {e}")))
+        .map_err(|e| GeomError::format(path, format!("cannot write PNG: {e}")))
 }
 
 /// Reads an 8-bit grey mask PNG (255 = occluded); any value >= 128 counts as occluded.
@@ -127,7 +127,7 @@ pub fn read_mask_png(path: impl AsRef<Path>) -> Result<Mask> {
                 data,
             })
         }
-        other => Err(ModelError::format(
+        other => Err(GeomError::format(
             path,
             format!(
                 "not an occlusion mask: expected an 8-bit grey PNG (255 = occluded), found {}",
@@ -147,7 +147,7 @@ pub fn write_mask_png(path: impl AsRef<Path>, mask: &Mask) -> Result<()> {
         .collect();
     let buf: ImageBuffer<Luma<u8>, Vec<u8>> =
         ImageBuffer::from_raw(mask.width as u32, mask.height as u32, raw)
-            .ok_or_else(|| ModelError::Shape(format!("{}: buffer size", path.display())))?;
+            .ok_or_else(|| GeomError::Shape(format!("{}: buffer size", path.display())))?;
     save(path, DynamicImage::ImageLuma8(buf))
 }
 
@@ -160,7 +160,7 @@ pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
         DynamicImage::ImageLuma8(_)
         | DynamicImage::ImageRgba8(_)
         | DynamicImage::ImageLumaA8(_) => Ok(img.to_rgb8()),
-        other => Err(ModelError::format(
+        other => Err(GeomError::format(
             path,
             format!(
                 "expected an 8-bit RGB or grey image, found {}",
@@ -173,22 +173,20 @@ pub fn read_rgb(path: impl AsRef<Path>) -> Result<RgbImage> {
 pub fn write_rgb(path: impl AsRef<Path>, img: &RgbImage) -> Result<()> {
     let path = path.as_ref();
     img.save_with_format(path, image::ImageFormat::Png)
-        .map_err(|e| ModelError::format(path, format!("cannot write PNG: {e}")))
+        .map_err(|e| GeomError::format(path, format!("cannot write PNG: {e}")))
 }
 
 /// Reads a single-channel PFM (`Pf`). Rows are stored bottom to top; a negative scale means little
 /// endian. Non-finite and non-positive values become 0.0 (no value).
 pub fn read_pfm(path: impl AsRef<Path>) -> Result<DisparityMap> {
     let path = path.as_ref();
-    let file = fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
+    let file = fs::File::open(path).map_err(|e| GeomError::io(path, e))?;
     let mut r = BufReader::new(file);
-    let bad = |msg: &str| ModelError::format(path, format!("not a valid PFM: {msg}"));
+    let bad = |msg: &str| GeomError::format(path, format!("not a valid PFM: {msg}"));
     let mut tokens = Vec::new();
     while tokens.len() < 4 {
         let mut line = String::new();
-        let n = r
-            .read_line(&mut line)
-            .map_err(|e| ModelError::io(path, e))?;
+        let n = r.read_line(&mut line).map_err(|e| GeomError::io(path, e))?;
         if n == 0 {
             return Err(bad("truncated header"));
         }
@@ -243,7 +241,7 @@ pub fn write_pfm(path: impl AsRef<Path>, disp: &DisparityMap) -> Result<()> {
     }
     fs::File::create(path)
         .and_then(|mut f| f.write_all(&out))
-        .map_err(|e| ModelError::io(path, e))
+        .map_err(|e| GeomError::io(path, e))
 }
 
 /// Writes the disparity map as a picture: the monotone perceptual colour map of [`colormap`]

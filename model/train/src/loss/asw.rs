@@ -21,28 +21,10 @@
 //!   adjoint weights `g = A^T o` ([`AswAggregator::adjoint`]), computed once per image and shared by
 //!   all anytime stages, and the differentiable part is a weighted sum `sum g * C^r` with exact
 //!   gradients. This is an exact rewrite (no separable or integral-image approximation).
-//! * `exp` is a vectorisable polynomial approximation (relative error below 1e-5, dominated by the rounding of `x log2 e`).
+//! * `exp` is [`exp_neg`], a vectorisable polynomial approximation (relative error below 1e-5, dominated by the rounding of `x log2 e`).
 
-use crate::plane::Plane;
-
-/// `exp(-x)` for `x >= 0` (and saturating to 0 beyond `x > 87`), vectorisable.
-#[inline(always)]
-pub fn exp_neg(x: f32) -> f32 {
-    // 2^t with t = -x * log2(e), split into integer n and fraction f in [-0.5, 0.5).
-    let t = (-x * std::f32::consts::LOG2_E).max(-126.0);
-    // round to nearest by the 1.5 * 2^23 trick (no libm call, vectorises without SSE4.1)
-    const MAGIC: f32 = 12_582_912.0;
-    let n = (t + MAGIC) - MAGIC;
-    let f = t - n;
-    // 2^f on [-0.5, 0.5): Taylor polynomial of degree 6 (truncation error < 2e-7).
-    let p = 1.0
-        + f * (std::f32::consts::LN_2
-            + f * (0.240_226_5
-                + f * (0.055_504_11
-                    + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
-    let bits = (((n as i32) + 127) as u32) << 23;
-    f32::from_bits(bits) * p
-}
+use gousm_model::ops::exp_neg;
+use gousm_model::plane::Plane;
 
 /// Reusable scratch for Eq 10 on one image size (no allocation per call once sized).
 #[derive(Debug, Clone)]
@@ -254,7 +236,7 @@ fn window_rows_generic(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::rng::Rng;
+    use gousm_model::rng::Rng;
 
     fn random_plane(w: usize, h: usize, lo: f32, hi: f32, rng: &mut Rng) -> Plane<f32> {
         Plane::from_vec(w, h, (0..w * h).map(|_| rng.range(lo, hi)).collect()).unwrap()
@@ -294,17 +276,6 @@ mod tests {
             }
         }
         out
-    }
-
-    #[test]
-    fn exp_neg_matches_std() {
-        for i in 0..20000 {
-            let x = i as f32 * 0.005;
-            let (a, b) = (exp_neg(x), (-x).exp());
-            assert!((a - b).abs() <= 1e-5 * b + 1e-37, "{x} {a} {b}");
-        }
-        assert_eq!(exp_neg(1000.0), exp_neg(1000.0).max(0.0));
-        assert!(exp_neg(1000.0) < 1e-37);
     }
 
     #[test]

@@ -16,7 +16,7 @@ use std::path::Path;
 
 use image::RgbImage;
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 use crate::plane::DisparityMap;
 
 /// Intrinsics and baseline of a rectified stereo rig.
@@ -57,7 +57,7 @@ impl StereoRig {
         if ok {
             Ok(())
         } else {
-            Err(ModelError::Invalid(format!(
+            Err(GeomError::Invalid(format!(
                 "stereo rig: focal {} px, baseline {} m, principal point ({}, {}): focal and \
                  baseline must be > 0, all finite",
                 self.focal_px, self.baseline_m, self.cx, self.cy
@@ -96,7 +96,7 @@ pub fn cloud_into(
 ) -> Result<()> {
     rig.validate()?;
     if (color.width() as usize, color.height() as usize) != (disp.width, disp.height) {
-        return Err(ModelError::Shape(format!(
+        return Err(GeomError::Shape(format!(
             "point cloud: disparity {}x{}, colour image {}x{}",
             disp.width,
             disp.height,
@@ -168,8 +168,8 @@ pub fn write_ply_to(mut w: impl Write, points: &[CloudPoint]) -> std::io::Result
 /// Writes the cloud as a binary little-endian PLY file.
 pub fn write_ply(path: impl AsRef<Path>, points: &[CloudPoint]) -> Result<()> {
     let path = path.as_ref();
-    let file = fs::File::create(path).map_err(|e| ModelError::io(path, e))?;
-    write_ply_to(BufWriter::new(file), points).map_err(|e| ModelError::io(path, e))
+    let file = fs::File::create(path).map_err(|e| GeomError::io(path, e))?;
+    write_ply_to(BufWriter::new(file), points).map_err(|e| GeomError::io(path, e))
 }
 
 #[cfg(test)]

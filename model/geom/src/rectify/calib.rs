@@ -24,7 +24,7 @@ use std::path::{Path, PathBuf};
 use glam::{DMat3, DVec3};
 
 use super::{Camera, Distortion, Rectification, StereoCalib, projection_matrix3};
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 
 /// Which file format a calibration is in.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -46,7 +46,7 @@ pub fn detect_format(text: &str) -> CalibFormat {
 /// OpenCV files).
 pub fn read_calib(path: impl AsRef<Path>, kitti_pair: Option<(u8, u8)>) -> Result<StereoCalib> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+    let text = std::fs::read_to_string(path).map_err(|e| GeomError::io(path, e))?;
     match detect_format(&text) {
         CalibFormat::OpenCv => parse_opencv(&text, path),
         CalibFormat::Kitti => parse_kitti(&text, path, kitti_pair),
@@ -71,7 +71,7 @@ fn p34(v: &[f64]) -> [[f64; 4]; 3] {
 
 /// Checks a camera matrix: finite, positive focal lengths, last row `0 0 1`.
 fn camera(path: &Path, field: &str, k: &[f64], d: &[f64], dfield: &str) -> Result<Camera> {
-    let bad = |f: &str, msg: String| ModelError::format(path, format!("{f}: {msg}"));
+    let bad = |f: &str, msg: String| GeomError::format(path, format!("{f}: {msg}"));
     let ok = k.iter().all(|v| v.is_finite())
         && k[0] > 0.0
         && k[4] > 0.0
@@ -96,7 +96,7 @@ fn check_finite(path: &Path, field: &str, v: &[f64]) -> Result<()> {
     if v.iter().all(|x| x.is_finite()) {
         Ok(())
     } else {
-        Err(ModelError::format(
+        Err(GeomError::format(
             path,
             format!("{field}: non-finite value"),
         ))
@@ -108,7 +108,7 @@ fn size_of(path: &Path, field: &str, v: &[f64]) -> Result<(usize, usize)> {
     if v.len() == 2 && ok(v[0]) && ok(v[1]) {
         Ok((v[0] as usize, v[1] as usize))
     } else {
-        Err(ModelError::format(
+        Err(GeomError::format(
             path,
             format!("{field}: expected an image size (two whole numbers 2..65536), found {v:?}"),
         ))
@@ -131,7 +131,7 @@ impl<'a> KittiFile<'a> {
         let Some(text) = self.fields.get(key) else {
             return Ok(None);
         };
-        let bad = |msg: String| ModelError::format(self.path, format!("{key}: {msg}"));
+        let bad = |msg: String| GeomError::format(self.path, format!("{key}: {msg}"));
         let v = text
             .split_whitespace()
             .map(|t| {
@@ -147,7 +147,7 @@ impl<'a> KittiFile<'a> {
 
     fn need(&self, key: &str, n: usize) -> Result<Vec<f64>> {
         self.numbers(key, n)?
-            .ok_or_else(|| ModelError::format(self.path, format!("{key}: missing")))
+            .ok_or_else(|| GeomError::format(self.path, format!("{key}: missing")))
     }
 }
 
@@ -171,13 +171,13 @@ pub fn parse_kitti(text: &str, path: &Path, pair: Option<(u8, u8)>) -> Result<St
         None => (0, 1),
     };
     if a > 3 || b > 3 || a == b {
-        return Err(ModelError::Invalid(format!(
+        return Err(GeomError::Invalid(format!(
             "KITTI cameras {a}, {b}: two different cameras of 0..3"
         )));
     }
     let key = |name: &str, c: u8| format!("{name}_0{c}");
     if !f.has(&key("K", a)) && !f.has(&key("K", b)) && !f.has("K_00") {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             path,
             "not a KITTI calib_cam_to_cam.txt or OpenCV YAML file (no K_00 and no %YAML header)",
         ));
@@ -186,7 +186,7 @@ pub fn parse_kitti(text: &str, path: &Path, pair: Option<(u8, u8)>) -> Result<St
     let size_a = size_of(path, &sa, &f.need(&sa, 2)?)?;
     let size_b = size_of(path, &sb, &f.need(&sb, 2)?)?;
     if size_a != size_b {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             path,
             format!(
                 "{sb}: {}x{} differs from {sa}: {}x{}",
@@ -257,7 +257,7 @@ pub fn parse_kitti(text: &str, path: &Path, pair: Option<(u8, u8)>) -> Result<St
 fn check_projection(path: &Path, field: &str, p: &[[f64; 4]; 3]) -> Result<()> {
     let k = projection_matrix3(p);
     if k.determinant().abs() < 1e-9 || p[0][0] <= 0.0 || p[1][1] <= 0.0 {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             path,
             format!("{field}: not a projection [f 0 cx tx; 0 f cy 0; 0 0 1 0] with f > 0"),
         ));
@@ -277,10 +277,10 @@ fn kitti_line(out: &mut String, key: &str, v: &[f64]) {
 /// `01` (right); the rectification too when it has one. Reads back exactly with pair `(0, 1)`.
 pub fn write_kitti(calib: &StereoCalib) -> Result<String> {
     let size = calib.image_size.ok_or_else(|| {
-        ModelError::Invalid("KITTI calibration needs the image size (S_0i)".into())
+        GeomError::Invalid("KITTI calibration needs the image size (S_0i)".into())
     })?;
     let (r, t) = calib.extrinsics.ok_or_else(|| {
-        ModelError::Invalid("KITTI calibration needs the pose R, T of the right camera".into())
+        GeomError::Invalid("KITTI calibration needs the pose R, T of the right camera".into())
     })?;
     let mut out = String::from("calib_time: written by gousm\n");
     let s = [size.0 as f64, size.1 as f64];
@@ -335,7 +335,7 @@ fn parse_numbers(path: &Path, key: &str, text: &str) -> Result<Vec<f64>> {
         .filter(|t| !t.is_empty())
         .map(|t| {
             t.parse::<f64>()
-                .map_err(|_| ModelError::format(path, format!("{key}: {t:?} is not a number")))
+                .map_err(|_| GeomError::format(path, format!("{key}: {t:?} is not a number")))
         })
         .collect()
 }
@@ -356,7 +356,7 @@ fn bracketed<'a>(
                 text.push_str(l.trim());
             }
             None => {
-                return Err(ModelError::format(
+                return Err(GeomError::format(
                     path,
                     format!("{key}: list without closing ]"),
                 ));
@@ -380,7 +380,7 @@ fn parse_yaml(text: &str, path: &Path) -> Result<HashMap<String, Node>> {
             continue;
         }
         let Some((key, rest)) = t.split_once(':') else {
-            return Err(ModelError::format(
+            return Err(GeomError::format(
                 path,
                 format!("line {}: expected `key: value`, found {t:?}", n + 1),
             ));
@@ -400,7 +400,7 @@ fn parse_yaml(text: &str, path: &Path) -> Result<HashMap<String, Node>> {
                 match k.trim() {
                     "rows" | "cols" => {
                         let x = v.trim().parse::<usize>().map_err(|_| {
-                            ModelError::format(path, format!("{field}: not a whole number"))
+                            GeomError::format(path, format!("{field}: not a whole number"))
                         })?;
                         if k.trim() == "rows" {
                             rows = Some(x);
@@ -412,14 +412,14 @@ fn parse_yaml(text: &str, path: &Path) -> Result<HashMap<String, Node>> {
                     _ => {}
                 }
             }
-            let missing = |f: &str| ModelError::format(path, format!("{key}.{f}: missing"));
+            let missing = |f: &str| GeomError::format(path, format!("{key}.{f}: missing"));
             let (rows, cols) = (
                 rows.ok_or_else(|| missing("rows"))?,
                 cols.ok_or_else(|| missing("cols"))?,
             );
             let data = data.ok_or_else(|| missing("data"))?;
             if data.len() != rows * cols {
-                return Err(ModelError::format(
+                return Err(GeomError::format(
                     path,
                     format!(
                         "{key}.data: {} numbers for a {rows}x{cols} matrix",
@@ -453,7 +453,7 @@ impl YamlFile<'_> {
         else {
             return Ok(None);
         };
-        let bad = |msg: String| ModelError::format(self.path, format!("{name}: {msg}"));
+        let bad = |msg: String| GeomError::format(self.path, format!("{name}: {msg}"));
         let (r, c, data) = match node {
             Node::Matrix { rows, cols, data } => (*rows, *cols, data.clone()),
             Node::Numbers(v) => (1, v.len(), v.clone()),
@@ -486,16 +486,16 @@ impl YamlFile<'_> {
 
     fn need(&self, names: &[&str], shapes: &[(usize, usize)]) -> Result<Vec<f64>> {
         self.matrix(names, shapes)?
-            .ok_or_else(|| ModelError::format(self.path, format!("{}: missing", names[0])))
+            .ok_or_else(|| GeomError::format(self.path, format!("{}: missing", names[0])))
     }
 
     fn scalar(&self, name: &str) -> Result<Option<f64>> {
         match self.nodes.get(name) {
             None => Ok(None),
             Some(Node::Scalar(s)) => s.parse::<f64>().map(Some).map_err(|_| {
-                ModelError::format(self.path, format!("{name}: {s:?} is not a number"))
+                GeomError::format(self.path, format!("{name}: {s:?} is not a number"))
             }),
-            Some(_) => Err(ModelError::format(
+            Some(_) => Err(GeomError::format(
                 self.path,
                 format!("{name}: expected a number"),
             )),
@@ -524,9 +524,9 @@ pub fn read_opencv_files(paths: &[&Path]) -> Result<StereoCalib> {
         .into();
     let mut nodes = HashMap::new();
     for &path in paths {
-        let text = std::fs::read_to_string(path).map_err(|e| ModelError::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|e| GeomError::io(path, e))?;
         if detect_format(&text) != CalibFormat::OpenCv {
-            return Err(ModelError::format(
+            return Err(GeomError::format(
                 path,
                 "not an OpenCV YAML file (several --calib files must all be OpenCV YAML)",
             ));
@@ -535,7 +535,7 @@ pub fn read_opencv_files(paths: &[&Path]) -> Result<StereoCalib> {
         file.sort_by(|a, b| a.0.cmp(&b.0));
         for (k, v) in file {
             if nodes.insert(k.clone(), v).is_some() {
-                return Err(ModelError::format(
+                return Err(GeomError::format(
                     &joined,
                     format!("{k}: in more than one file"),
                 ));
@@ -570,8 +570,8 @@ fn from_yaml(f: YamlFile<'_>) -> Result<StereoCalib> {
     let t = f.matrix(&["T"], &[(3, 1), (1, 3)])?;
     let extrinsics = match (r, t) {
         (Some(r), Some(t)) => Some((rm3(&r), DVec3::new(t[0], t[1], t[2]))),
-        (Some(_), None) => return Err(ModelError::format(path, "T: missing (R is present)")),
-        (None, Some(_)) => return Err(ModelError::format(path, "R: missing (T is present)")),
+        (Some(_), None) => return Err(GeomError::format(path, "T: missing (R is present)")),
+        (None, Some(_)) => return Err(GeomError::format(path, "R: missing (T is present)")),
         (None, None) => None,
     };
     let rect_names = ["R1", "R2", "P1", "P2"];
@@ -592,7 +592,7 @@ fn from_yaml(f: YamlFile<'_>) -> Result<StereoCalib> {
         })
     } else if let Some(i) = present.iter().position(|&p| p) {
         let missing = rect_names[present.iter().position(|&p| !p).unwrap_or(0)];
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             path,
             format!(
                 "{missing}: missing ({} is present: R1, R2, P1, P2 go together)",
@@ -603,7 +603,7 @@ fn from_yaml(f: YamlFile<'_>) -> Result<StereoCalib> {
         None
     };
     if extrinsics.is_none() && rectification.is_none() {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             path,
             "R, T: missing (and no rectification R1, R2, P1, P2 either)",
         ));
@@ -613,8 +613,8 @@ fn from_yaml(f: YamlFile<'_>) -> Result<StereoCalib> {
             Some(size_of(path, "image_width, image_height", &[w, h])?),
             "image_width, image_height",
         ),
-        (Some(_), None) => return Err(ModelError::format(path, "image_height: missing")),
-        (None, Some(_)) => return Err(ModelError::format(path, "image_width: missing")),
+        (Some(_), None) => return Err(GeomError::format(path, "image_height: missing")),
+        (None, Some(_)) => return Err(GeomError::format(path, "image_width: missing")),
         (None, None) => match ["imageSize", "image_size"]
             .iter()
             .find(|n| f.nodes.contains_key(**n))

@@ -13,10 +13,10 @@
 
 use std::path::Path;
 
-use crate::error::{ModelError, Result};
-use crate::metrics::Report;
-use crate::train::goat::MaskMode;
-use crate::train::{Event, TrainConfig, Trainer};
+use crate::goat::MaskMode;
+use crate::{Event, TrainConfig, Trainer};
+use gousm_model::error::{ModelError, Result};
+use gousm_model::metrics::Report;
 
 /// One row of the table.
 pub struct Row {

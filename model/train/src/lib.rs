@@ -1,4 +1,4 @@
-//! Training: GOAT (paper Alg 1) with the unsupervised losses of Sec 4.3 ([`crate::loss`]), the
+//! gousm-train: offline training of the GOUSM network. GOAT (paper Alg 1) with the unsupervised losses of Sec 4.3 ([`crate::loss`]), the
 //! combined supervised + GOAT mode of Sec 5.5, validation with the Sec 5.1 metrics, atomic
 //! checkpoints, and the Table 6 ablation ([`ablation`]).
 //!
@@ -11,9 +11,8 @@
 //! * Checkpoints (`<out>/checkpoint/`: `weights.safetensors` + `weights.json`, `optim.safetensors`,
 //!   `masks.safetensors`, `state.json`) are written to a temporary folder and renamed into place,
 //!   so a kill during a save leaves the previous checkpoint (or `checkpoint.old`) intact.
-//! * Non-finite loss or gradient stops training with [`ModelError::NonFinite`]-style messages
-//!   (an `Invalid` error naming the epoch, step and sample) without overwriting the last good
-//!   checkpoint.
+//! * Non-finite loss or gradient stops training with an `Invalid` error naming the epoch, step and
+//!   sample, without overwriting the last good checkpoint.
 //!
 //! Schedule: `supervised_epochs` epochs of supervised pretraining on the samples with ground truth
 //! (synthetic scenes: exact disparity), then GOAT epochs (Alg 1) with the unsupervised loss, plus
@@ -31,6 +30,7 @@
 pub mod ablation;
 pub mod data;
 pub mod goat;
+pub mod loss;
 pub mod optim;
 
 use std::path::{Path, PathBuf};
@@ -42,18 +42,19 @@ use candle_core::{DType, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, Result};
-use crate::goapp::Goapp;
-use crate::loss::{LossConfig, LossParts, UnsupervisedLoss, rgb_to_tensor, stage_to_full};
-use crate::metrics::{Evaluator, Report};
-use crate::net::{self, Gousm, GousmConfig};
-use crate::occlusion::{OcclusionParams, occlusion_mask};
-use crate::plane::{DisparityMap, Mask};
-use crate::quant::StereoNet;
-use crate::rng::Rng;
-use crate::synth::SynthConfig;
+use crate::loss::{LossConfig, LossParts, UnsupervisedLoss};
 use data::{AugmentConfig, Dataset, crop_plane, flip_pair};
 use goat::{MaskMode, MaskStore};
+use gousm_model::error::{ModelError, Result};
+use gousm_model::goapp::Goapp;
+use gousm_model::metrics::{Evaluator, Report};
+use gousm_model::net::{self, Gousm, GousmConfig, rgb_to_tensor};
+use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
+use gousm_model::ops::stage_to_full;
+use gousm_model::plane::{DisparityMap, Mask};
+use gousm_model::quant::StereoNet;
+use gousm_model::rng::Rng;
+use gousm_model::synth::SynthConfig;
 use optim::{OptimConfig, Optimizer};
 
 /// Data section of the training config.

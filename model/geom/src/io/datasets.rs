@@ -11,7 +11,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::error::{ModelError, Result};
+use crate::error::{GeomError, Result};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct StereoPairPaths {
@@ -26,7 +26,7 @@ pub struct StereoPairPaths {
 }
 
 fn sorted_pngs(dir: &Path, suffix: &str) -> Result<Vec<PathBuf>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
+    let rd = std::fs::read_dir(dir).map_err(|e| GeomError::io(dir, e))?;
     let mut out: Vec<PathBuf> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
@@ -54,7 +54,7 @@ fn pair_by_name(
 ) -> Result<Vec<StereoPairPaths>> {
     let lefts = sorted_pngs(left_dir, suffix)?;
     if lefts.is_empty() {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             left_dir,
             format!("no '*{suffix}' images found"),
         ));
@@ -65,7 +65,7 @@ fn pair_by_name(
             let name = left.file_name().map(PathBuf::from).unwrap_or_default();
             let right = right_dir.join(&name);
             if !right.exists() {
-                return Err(ModelError::format(
+                return Err(GeomError::format(
                     &right,
                     format!("right image missing for {}", left.display()),
                 ));
@@ -89,7 +89,7 @@ pub fn kitti_training(dir: impl AsRef<Path>) -> Result<Vec<StereoPairPaths>> {
     } else if dir.join("colored_0").is_dir() {
         ("colored_0", "colored_1", "disp_occ", "disp_noc")
     } else {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             dir,
             "not a KITTI 2012/2015 training folder (no image_2/ or colored_0/)",
         ));
@@ -111,7 +111,7 @@ pub fn kitti_raw_drive(dir: impl AsRef<Path>) -> Result<Vec<StereoPairPaths>> {
     let dir = dir.as_ref();
     let left = dir.join("image_02").join("data");
     if !left.is_dir() {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             dir,
             "not a KITTI raw drive folder (no image_02/data/)",
         ));
@@ -130,7 +130,7 @@ pub fn kitti_raw_drive(dir: impl AsRef<Path>) -> Result<Vec<StereoPairPaths>> {
 pub fn folder_pairs(dir: impl AsRef<Path>) -> Result<Vec<StereoPairPaths>> {
     let dir = dir.as_ref();
     if !dir.join("left").is_dir() || !dir.join("right").is_dir() {
-        return Err(ModelError::format(
+        return Err(GeomError::format(
             dir,
             "not a stereo folder (expected left/ and right/ sub-folders of PNGs)",
         ));
@@ -151,7 +151,7 @@ pub fn folder_pairs(dir: impl AsRef<Path>) -> Result<Vec<StereoPairPaths>> {
 pub fn detect(dir: impl AsRef<Path>) -> Result<Vec<StereoPairPaths>> {
     let dir = dir.as_ref();
     if !dir.is_dir() {
-        return Err(ModelError::io(
+        return Err(GeomError::io(
             dir,
             std::io::Error::new(std::io::ErrorKind::NotFound, "no such folder"),
         ));

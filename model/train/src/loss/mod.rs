@@ -19,7 +19,7 @@
 //!   because on pixel units `w2 = 0.15` would dominate the photometric term.
 //! * Total (Eq 12-13): `C = w1 C^ar + w2 C^s` averaged over the pixels the keep-mask keeps, per image,
 //!   then averaged over the batch. Paper: `w1 = 0.85`, `w2 = 0.15`, `alpha = 0.8`, `k = 16`.
-//! * Anytime stages: every stage is bilinearly upsampled to full size ([`stage_to_full`]: a
+//! * Anytime stages: every stage is bilinearly upsampled to full size ([`gousm_model::ops::stage_to_full`]: a
 //!   differentiable pair of matmuls with fixed interpolation matrices, half-pixel centres, by the
 //!   stage's power-of-two factor, then cropped) and gets the full loss; the
 //!   stage losses are summed with `stage_weights` (default all 1; the paper does not give them).
@@ -37,9 +37,10 @@ pub mod asw;
 use candle_core::{D, DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, Result};
-use crate::plane::{Mask, Plane};
 use asw::AswAggregator;
+use gousm_model::error::{ModelError, Result};
+use gousm_model::ops::stage_to_full;
+use gousm_model::plane::{Mask, Plane};
 
 /// How the disparity is normalised in the smoothness term (Eq 11).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -256,55 +257,6 @@ pub fn smoothness_cost(
     term(3, w)? + term(2, h)?
 }
 
-/// Interpolation matrix `(n_out, n_in)` of 1-D linear resampling with half-pixel centres.
-fn resize_matrix(n_out: usize, n_in: usize) -> Vec<f32> {
-    let mut m = vec![0f32; n_out * n_in];
-    let scale = n_in as f32 / n_out as f32;
-    for o in 0..n_out {
-        let s = ((o as f32 + 0.5) * scale - 0.5).clamp(0.0, (n_in - 1) as f32);
-        let i0 = (s.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let f = s - i0 as f32;
-        m[o * n_in + i0] += 1.0 - f;
-        m[o * n_in + i1] += f;
-    }
-    m
-}
-
-/// Bilinear resize of `(B,C,h,w)` to `(B,C,H,W)` as `Ry x Rx^T` (differentiable; values unchanged,
-/// disparities are already in full-resolution pixels).
-pub fn upsample_bilinear(x: &Tensor, height: usize, width: usize) -> candle_core::Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    if (h, w) == (height, width) {
-        return Ok(x.clone());
-    }
-    let dev = x.device();
-    let ry = Tensor::from_vec(resize_matrix(height, h), (height, h), dev)?;
-    let rxt = Tensor::from_vec(resize_matrix(width, w), (width, w), dev)?
-        .t()?
-        .contiguous()?;
-    let t = x.contiguous()?.broadcast_matmul(&rxt)?;
-    ry.broadcast_matmul(&t)
-}
-
-/// Upsamples an anytime stage `(B,1,h_s,w_s)` to `(B,1,H,W)`. The network's stage `s` is the
-/// top-left `ceil(H/f) x ceil(W/f)` of a grid with factor `f` (inputs padded to a multiple of 8), so
-/// the stage is resized by exactly `f` and cropped; sizes that fit no power-of-two factor are
-/// resized directly.
-pub fn stage_to_full(d: &Tensor, height: usize, width: usize) -> candle_core::Result<Tensor> {
-    let (_, _, hs, ws) = d.dims4()?;
-    for f in [1usize, 2, 4, 8, 16, 32] {
-        if height.div_ceil(f) == hs && width.div_ceil(f) == ws {
-            if f == 1 {
-                return Ok(d.clone());
-            }
-            let up = upsample_bilinear(d, hs * f, ws * f)?;
-            return up.narrow(2, 0, height)?.narrow(3, 0, width);
-        }
-    }
-    upsample_bilinear(d, height, width)
-}
-
 /// Rec. 601 luma of image `b` of `(B,3,H,W)` on the 0..255 scale (the ASW intensity).
 pub fn luma255(left: &Tensor, b: usize) -> Result<Plane<f32>> {
     let (_, c, h, w) = left.dims4()?;
@@ -499,19 +451,6 @@ impl UnsupervisedLoss {
     }
 }
 
-/// Converts an `image::RgbImage` to a `(1,3,H,W)` f32 tensor in [0, 1].
-pub fn rgb_to_tensor(img: &image::RgbImage, dev: &Device) -> Result<Tensor> {
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let raw = img.as_raw();
-    let mut data = vec![0f32; 3 * w * h];
-    for i in 0..w * h {
-        for c in 0..3 {
-            data[c * w * h + i] = raw[3 * i + c] as f32 / 255.0;
-        }
-    }
-    Ok(Tensor::from_vec(data, (1, 3, h, w), dev)?)
-}
-
 /// Converts a disparity plane to a `(1,1,H,W)` tensor.
 pub fn plane_to_tensor(p: &Plane<f32>, dev: &Device) -> Result<Tensor> {
     Ok(Tensor::from_vec(
@@ -550,7 +489,7 @@ mod tests {
     }
 
     use super::*;
-    use crate::rng::Rng;
+    use gousm_model::rng::Rng;
 
     fn rand_t(shape: (usize, usize, usize, usize), lo: f32, hi: f32, rng: &mut Rng) -> Tensor {
         let n = shape.0 * shape.1 * shape.2 * shape.3;
@@ -712,20 +651,6 @@ mod tests {
             "{} vs {e}",
             s[py * w + px]
         );
-    }
-
-    #[test]
-    fn upsample_is_linear_and_keeps_constants() {
-        let t = Tensor::full(3.5f32, (1, 1, 2, 3), &Device::Cpu).unwrap();
-        let u = vec4(&upsample_bilinear(&t, 8, 12).unwrap());
-        assert!(u.iter().all(|v| (v - 3.5).abs() < 1e-6));
-        // 1-D ramp 0,1 -> 4 samples with half-pixel centres: 0, .25, .75, 1
-        let t = Tensor::from_vec(vec![0f32, 1.0], (1, 1, 1, 2), &Device::Cpu).unwrap();
-        let u = vec4(&upsample_bilinear(&t, 1, 4).unwrap());
-        let e = [0.0, 0.25, 0.75, 1.0];
-        for (a, b) in u.iter().zip(e) {
-            assert!((a - b).abs() < 1e-6, "{u:?}");
-        }
     }
 
     fn small_cfg(k: usize) -> LossConfig {
