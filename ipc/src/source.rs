@@ -70,25 +70,36 @@ fn crop_into(img: &image::RgbImage, w: u32, h: u32, out: &mut Vec<u8>) -> Option
     Some(())
 }
 
+/// Why a source could not give a frame. Each names the file at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// A missing or unreadable image, or a folder that holds no pairs.
+    #[error(transparent)]
+    File(#[from] gousm_geom::GeomError),
+    #[error("{}: image is {}x{}, smaller than the stream's {}x{}", path.display(), got.0, got.1, want.0, want.1)]
+    TooSmall {
+        path: PathBuf,
+        got: (u32, u32),
+        want: (u32, u32),
+    },
+}
+
 fn load_pair(
     p: &StereoPairPaths,
     size: &mut Option<(u32, u32)>,
     buf: &mut StereoImages,
-) -> Result<(), String> {
-    let left = gousm_geom::io::read_rgb(&p.left).map_err(|e| e.to_string())?;
-    let right = gousm_geom::io::read_rgb(&p.right).map_err(|e| e.to_string())?;
+) -> Result<(), SourceError> {
+    let left = gousm_geom::io::read_rgb(&p.left)?;
+    let right = gousm_geom::io::read_rgb(&p.right)?;
     let (w, h) = *size.get_or_insert(left.dimensions());
     for (img, path, out) in [
         (&left, &p.left, &mut buf.left),
         (&right, &p.right, &mut buf.right),
     ] {
-        crop_into(img, w, h, out).ok_or_else(|| {
-            format!(
-                "{}: image is {}x{}, smaller than the stream's {w}x{h}",
-                path.display(),
-                img.width(),
-                img.height()
-            )
+        crop_into(img, w, h, out).ok_or_else(|| SourceError::TooSmall {
+            path: path.clone(),
+            got: img.dimensions(),
+            want: (w, h),
         })?;
     }
     buf.width = w;
@@ -98,7 +109,7 @@ fn load_pair(
 
 /// A loader thread reading ahead `depth` pairs.
 pub struct Loader {
-    rx: Receiver<Result<StereoImages, String>>,
+    rx: Receiver<Result<StereoImages, SourceError>>,
     recycle: Sender<StereoImages>,
     handle: Option<JoinHandle<()>>,
 }
@@ -107,7 +118,7 @@ impl Loader {
     /// Starts the thread. `start` skips that many source frames.
     pub fn spawn(kind: SourceKind, start: u64, depth: usize) -> Self {
         let depth = depth.max(1);
-        let (tx, rx) = bounded::<Result<StereoImages, String>>(depth);
+        let (tx, rx) = bounded::<Result<StereoImages, SourceError>>(depth);
         let (recycle, spare) = bounded::<StereoImages>(depth + 2);
         let handle = std::thread::Builder::new()
             .name("gousm-camera-loader".into())
@@ -166,7 +177,7 @@ impl Loader {
     }
 
     /// The next pair, blocking; `None` at the end of a finite source.
-    pub fn next(&self) -> Option<Result<StereoImages, String>> {
+    pub fn next(&self) -> Option<Result<StereoImages, SourceError>> {
         self.rx.recv().ok()
     }
 
@@ -306,8 +317,8 @@ fn lower_thread_priority(nice: i32) {
 
 /// Paths of the pairs in `dir`: a KITTI raw drive (`image_02/data`), a KITTI training folder or
 /// a plain `left/` + `right/` folder.
-pub fn pairs_in(dir: &std::path::Path) -> Result<Vec<StereoPairPaths>, String> {
-    gousm_geom::io::datasets::detect(dir).map_err(|e| e.to_string())
+pub fn pairs_in(dir: &std::path::Path) -> Result<Vec<StereoPairPaths>, SourceError> {
+    Ok(gousm_geom::io::datasets::detect(dir)?)
 }
 
 /// `PathBuf` helper for the CLI.

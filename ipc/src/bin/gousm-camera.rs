@@ -155,7 +155,7 @@ fn run(a: Args) -> anyhow::Result<()> {
                 a.source
             );
         }
-        let pairs = pairs_in(dir).map_err(anyhow::Error::msg)?;
+        let pairs = pairs_in(dir)?;
         let size = match (a.width, a.height) {
             (Some(w), Some(h)) => Some((w, h)),
             (None, None) => None,
@@ -193,7 +193,7 @@ fn run(a: Args) -> anyhow::Result<()> {
         None => FrameGeometry::rgb(a.width.unwrap_or(640), a.height.unwrap_or(192)),
         Some(l) => {
             let first = match l.next() {
-                Some(r) => r.map_err(anyhow::Error::msg)?,
+                Some(r) => r?,
                 None => bail!("--source {}: no frames", a.source),
             };
             let mut g = FrameGeometry::rgb(first.width, first.height);
@@ -254,7 +254,7 @@ fn run(a: Args) -> anyhow::Result<()> {
                         late += 1;
                     }
                     match l.next() {
-                        Some(r) => Some(r.map_err(anyhow::Error::msg)?),
+                        Some(r) => Some(r?),
                         None => break, // end of a finite source
                     }
                 }

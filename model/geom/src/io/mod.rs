@@ -181,15 +181,18 @@ pub fn write_rgb(path: impl AsRef<Path>, img: &RgbImage) -> Result<()> {
 pub fn read_pfm(path: impl AsRef<Path>) -> Result<DisparityMap> {
     let path = path.as_ref();
     let file = fs::File::open(path).map_err(|e| GeomError::io(path, e))?;
+    let file_len = file.metadata().map_err(|e| GeomError::io(path, e))?.len();
     let mut r = BufReader::new(file);
     let bad = |msg: &str| GeomError::format(path, format!("not a valid PFM: {msg}"));
     let mut tokens = Vec::new();
+    let mut header_len = 0u64;
     while tokens.len() < 4 {
         let mut line = String::new();
         let n = r.read_line(&mut line).map_err(|e| GeomError::io(path, e))?;
         if n == 0 {
             return Err(bad("truncated header"));
         }
+        header_len += n as u64;
         tokens.extend(line.split_whitespace().map(str::to_owned));
     }
     match tokens[0].as_str() {
@@ -206,6 +209,15 @@ pub fn read_pfm(path: impl AsRef<Path>) -> Result<DisparityMap> {
     let scale: f32 = tokens[3].parse().map_err(|_| bad("bad scale"))?;
     if width == 0 || height == 0 || width.saturating_mul(height) > (1 << 28) {
         return Err(bad("implausible size"));
+    }
+    // The header's size is checked against the file before allocating: a corrupt header must not
+    // make the reader allocate up to 1 GiB.
+    let need = (width * height * 4) as u64;
+    let have = file_len.saturating_sub(header_len);
+    if have < need {
+        return Err(bad(&format!(
+            "{have} bytes of pixel data, {width}x{height} floats need {need}"
+        )));
     }
     let mut bytes = vec![0u8; width * height * 4];
     r.read_exact(&mut bytes)
@@ -306,6 +318,28 @@ mod tests {
         fs::write(&p, bytes).unwrap();
         let d = read_pfm(&p).unwrap();
         assert_eq!(d.data, vec![3.5, 0.0]);
+    }
+
+    #[test]
+    fn pfm_header_larger_than_the_file_is_refused_before_reading() {
+        // 16384 x 16384 floats (1 GiB) claimed by a file of a few bytes.
+        let p = tmp("huge.pfm");
+        let mut bytes = b"Pf\n16384 16384\n-1\n".to_vec();
+        bytes.extend_from_slice(&1.0f32.to_le_bytes());
+        fs::write(&p, bytes).unwrap();
+        let e = read_pfm(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("huge.pfm") && e.contains("4 bytes of pixel data"),
+            "{e}"
+        );
+        // One float short of a 2x1 map is refused the same way; the exact size is read.
+        let mut bytes = b"Pf\n2 1\n-1\n".to_vec();
+        bytes.extend_from_slice(&1.0f32.to_le_bytes());
+        fs::write(&p, &bytes).unwrap();
+        assert!(read_pfm(&p).is_err());
+        bytes.extend_from_slice(&2.0f32.to_le_bytes());
+        fs::write(&p, &bytes).unwrap();
+        assert_eq!(read_pfm(&p).unwrap().data, vec![1.0, 2.0]);
     }
 
     #[test]
