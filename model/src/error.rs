@@ -1,41 +1,32 @@
-//! Typed errors of the network crate. Every variant names the file or value at fault; errors of the
-//! geometric core (file formats, images) pass through unchanged.
+//! Typed errors of the network crate. Errors of files and formats are the geometric core's
+//! [`GeomError`] (one definition of "this file is unreadable / malformed"), passed through unchanged;
+//! what is the network's own is a size mismatch, an invalid value, or candle.
 
 use std::path::PathBuf;
+
+use gousm_geom::GeomError;
 
 pub type Result<T, E = ModelError> = std::result::Result<T, E>;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
-    /// The OS error is part of the message, not a `source()`: a reporter that prints the chain
-    /// (anyhow's `{:#}`) would otherwise print it twice.
-    #[error("{}: {err}", path.display())]
-    Io { path: PathBuf, err: std::io::Error },
-    #[error("{}: not a readable image ({msg})", path.display())]
-    Image { path: PathBuf, msg: String },
-    #[error("{}: {msg}", path.display())]
-    Format { path: PathBuf, msg: String },
+    #[error(transparent)]
+    Geom(#[from] GeomError),
     #[error("size mismatch: {0}")]
     Shape(String),
     #[error("invalid value: {0}")]
     Invalid(String),
-    #[error(transparent)]
-    Geom(#[from] gousm_geom::GeomError),
     #[error("candle: {0}")]
     Candle(#[from] candle_core::Error),
 }
 
 impl ModelError {
+    /// An OS error on `path` (see [`GeomError::io`]).
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Self::Io {
-            path: path.into(),
-            err: source,
-        }
+        Self::Geom(GeomError::io(path, source))
     }
+    /// A malformed file (see [`GeomError::format`]).
     pub fn format(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
-        Self::Format {
-            path: path.into(),
-            msg: msg.into(),
-        }
+        Self::Geom(GeomError::format(path, msg))
     }
 }
