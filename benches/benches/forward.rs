@@ -46,23 +46,29 @@ fn child(preset: &str, w: usize, h: usize, iters: usize) {
     let (model, _vm) = net::build(&cfg, 0, &dev).expect("build");
     let l = Tensor::rand(0f32, 1.0, (1, 3, h, w), &dev).unwrap();
     let r = Tensor::rand(0f32, 1.0, (1, 3, h, w), &dev).unwrap();
-    let mut line = Vec::new();
-    let mut cpu_full = 0.0;
+    // Every stage warmed up first, then the stages interleaved in each repetition, so that the
+    // order does not favour the later ones (warm caches and allocator).
     for s in 0..4 {
-        model.forward(&l, &r, s, false).unwrap(); // warm-up
-        let mut t = Vec::with_capacity(iters);
-        let c0 = cpu_s();
-        for _ in 0..iters {
+        model.forward(&l, &r, s, false).unwrap();
+    }
+    let mut t: Vec<Vec<f64>> = (0..4).map(|_| Vec::with_capacity(iters)).collect();
+    let mut cpu_full = 0.0;
+    for _ in 0..iters {
+        for (s, ts) in t.iter_mut().enumerate() {
+            let c0 = cpu_s();
             let t0 = Instant::now();
             let out = model.forward(&l, &r, s, false).unwrap();
             std::hint::black_box(&out);
-            t.push(t0.elapsed().as_secs_f64() * 1e3);
+            ts.push(t0.elapsed().as_secs_f64() * 1e3);
+            if s == 3 {
+                cpu_full += (cpu_s() - c0) * 1e3 / iters as f64;
+            }
         }
-        if s == 3 {
-            cpu_full = (cpu_s() - c0) * 1e3 / iters as f64;
-        }
-        line.push(format!("{:.1}/{:.1}", pct(&mut t, 0.5), pct(&mut t, 0.99)));
     }
+    let line: Vec<String> = t
+        .iter_mut()
+        .map(|ts| format!("{:.1}/{:.1}", pct(ts, 0.5), pct(ts, 0.99)))
+        .collect();
     let m = net::macs(&cfg, h, w);
     println!(
         "| {preset} | {w}x{h} | {} | {} | {cpu_full:.0} | {:.2} | {:.0} |",

@@ -1,8 +1,8 @@
 //! The model behind the forward stage, as a small trait so the pipeline can be tested and
 //! benchmarked without the network (a stub), and the network plugged in unchanged.
 
+use gousm_model::net::Precision;
 use gousm_model::net::WeightsSource;
-use gousm_model::quant::Precision;
 
 use crate::error::Result;
 use crate::frame::stage_size;

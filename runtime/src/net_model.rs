@@ -9,8 +9,8 @@
 //! memory stays flat all the same (the soak test): the allocator reuses the same blocks.
 
 use candle_core::{Device, Tensor};
-use gousm_model::net::{GousmConfig, WeightsSource};
-use gousm_model::quant::{Precision, StereoNet, calib};
+use gousm_model::net::{GousmConfig, Precision, StereoNet, WeightsSource};
+use gousm_model::quant::calib;
 
 use crate::error::{Result, RuntimeError};
 use crate::model::DepthModel;

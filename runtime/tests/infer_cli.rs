@@ -197,7 +197,18 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
         .map(|(x, y)| (x - y).abs())
         .sum::<f32>()
         / a.data.len() as f32;
-    assert!(epe < 1.0, "int8 vs f32 mean difference {epe} px");
+    // Against the f32 output's own spread (mean |f32 - mean f32|): a constant output (even the
+    // right mean) or one shifted by the spread fails; the f32 output must not be flat itself.
+    let mean = a.data.iter().sum::<f32>() / a.data.len() as f32;
+    let spread = a.data.iter().map(|x| (x - mean).abs()).sum::<f32>() / a.data.len() as f32;
+    assert!(
+        spread > 0.05,
+        "f32 output is flat (spread {spread} px): the test proves nothing"
+    );
+    assert!(
+        epe < 0.5 * spread,
+        "int8 vs f32 mean difference {epe} px, f32 spread {spread} px"
+    );
     let x = d.join("x.png");
     let out = infer(&[
         "--left",

@@ -1,14 +1,10 @@
-//! Building blocks: convolution + batch norm + leaky ReLU (2-D and 3-D), residual blocks.
+//! The f32 layer of the network (paper Sec 4.2): convolution + batch norm + activation, 2-D and
+//! 3-D, built from its [`ConvSpec`].
 
+use super::spec::{ConvSpec, Dims, Norm};
 use crate::ops::{self, Act, Conv2dCfg, Conv3dCfg};
 use candle_core::{Result, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
-
-#[derive(Clone, Copy, Debug)]
-pub(crate) enum Geometry {
-    D2(Conv2dCfg),
-    D3(Conv3dCfg),
-}
 
 /// `act(bn(conv(x)))`, or `act(conv(x) + bias)` without batch norm.
 ///
@@ -23,7 +19,13 @@ pub(crate) struct ConvBn {
     bn: Option<BatchNorm>,
     geom: Geometry,
     act: Act,
-    pub(crate) out_channels: usize,
+    out_channels: usize,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Geometry {
+    D2(Conv2dCfg),
+    D3(Conv3dCfg),
 }
 
 fn kaiming(fan_in: usize) -> Init {
@@ -34,40 +36,48 @@ fn kaiming(fan_in: usize) -> Init {
 }
 
 impl ConvBn {
-    /// `k`: kernel size per axis (2 values for 2-D, 3 for 3-D).
-    pub(crate) fn new(
-        vb: VarBuilder,
-        cin: usize,
-        cout: usize,
-        k: &[usize],
-        geom: Geometry,
-        bn: bool,
-        act: Act,
-    ) -> Result<Self> {
-        let mut shape = vec![cout, cin];
-        shape.extend_from_slice(k);
+    /// The layer `spec` describes, its tensors under `vb` (`vb` at the root: the spec's name
+    /// is the full prefix).
+    pub(crate) fn new(vb: VarBuilder, spec: &ConvSpec) -> Result<Self> {
+        let vb = vb.pp(&spec.name);
+        let (cin, cout) = (spec.cin, spec.cout);
+        let k = spec.kernel_dims();
         let fan_in = cin * k.iter().product::<usize>();
-        let weight = vb.get_with_hints(shape, "weight", kaiming(fan_in))?;
-        let (bias, bn) = if bn {
-            let cfg = BatchNormConfig {
-                eps: 1e-5,
-                remove_mean: true,
-                affine: true,
-                momentum: 0.1,
-            };
-            (None, Some(candle_nn::batch_norm(cout, cfg, vb.pp("bn"))?))
-        } else {
-            (
+        let weight = vb.get_with_hints(spec.weight_shape(), "weight", kaiming(fan_in))?;
+        let (bias, bn) = match spec.norm {
+            Norm::BatchNorm => {
+                let cfg = BatchNormConfig {
+                    eps: 1e-5,
+                    remove_mean: true,
+                    affine: true,
+                    momentum: 0.1,
+                };
+                (None, Some(candle_nn::batch_norm(cout, cfg, vb.pp("bn"))?))
+            }
+            Norm::Bias => (
                 Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?),
                 None,
-            )
+            ),
+        };
+        let (s, p, d) = (spec.stride, spec.padding(), spec.dilation);
+        let geom = match spec.dims {
+            Dims::D2 => Geometry::D2(Conv2dCfg {
+                stride: (s, s),
+                padding: (p, p),
+                dilation: (d, d),
+            }),
+            Dims::D3 => Geometry::D3(Conv3dCfg {
+                stride: [s; 3],
+                padding: [p; 3],
+                dilation: [d; 3],
+            }),
         };
         Ok(Self {
             weight,
             bias,
             bn,
             geom,
-            act,
+            act: spec.act,
             out_channels: cout,
         })
     }
@@ -125,43 +135,5 @@ impl ConvBn {
             }
             (None, _) => self.conv(x, &self.weight, self.bias.as_ref(), self.act),
         }
-    }
-}
-
-/// Residual block of the feature extractor: `x + cbr(cbr(x))`, 3x3 convolutions.
-#[derive(Clone, Debug)]
-pub(crate) struct ResBlock {
-    a: ConvBn,
-    b: ConvBn,
-}
-
-impl ResBlock {
-    pub(crate) fn new(vb: VarBuilder, c: usize, slope: f32) -> Result<Self> {
-        let g = Geometry::D2(Conv2dCfg::same(3, 1, 1));
-        Ok(Self {
-            a: ConvBn::new(vb.pp("conv1"), c, c, &[3, 3], g, true, Act::Leaky(slope))?,
-            b: ConvBn::new(vb.pp("conv2"), c, c, &[3, 3], g, true, Act::Leaky(slope))?,
-        })
-    }
-    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        ops::add(x, &self.b.forward_t(&self.a.forward_t(x, train)?, train)?)
-    }
-}
-
-/// Atrous residual block of the refinement (Table 5): `x + cbr_dilated(x)`, one 3x3 convolution.
-#[derive(Clone, Debug)]
-pub(crate) struct AtrousBlock {
-    conv: ConvBn,
-}
-
-impl AtrousBlock {
-    pub(crate) fn new(vb: VarBuilder, c: usize, dilation: usize, slope: f32) -> Result<Self> {
-        let g = Geometry::D2(Conv2dCfg::same(3, 1, dilation));
-        Ok(Self {
-            conv: ConvBn::new(vb.pp("conv"), c, c, &[3, 3], g, true, Act::Leaky(slope))?,
-        })
-    }
-    pub(crate) fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        ops::add(x, &self.conv.forward_t(x, train)?)
     }
 }

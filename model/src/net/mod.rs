@@ -81,12 +81,16 @@ mod convert;
 mod layers;
 mod model;
 mod source;
+pub mod spec;
+mod stereo;
 mod weights;
 
 pub use config::{GousmConfig, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
 pub use model::{Gousm, STAGES, stage_factor};
 pub use source::{WeightsSource, embedded};
+pub use spec::NetSpec;
+pub use stereo::{Precision, StereoNet};
 pub use weights::{
     MacCount, build, config_path, load_config, load_weights, load_weights_bytes, macs,
     parse_config, save, tensor_names, trainable_vars,

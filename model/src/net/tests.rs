@@ -249,3 +249,61 @@ fn presets_are_valid_and_serialise() {
     }
     assert!(GousmConfig::preset("nope").is_none());
 }
+
+#[test]
+fn spec_names_and_shapes_are_the_built_network_s_variables() {
+    for cfg in [
+        GousmConfig::tiny(),
+        GousmConfig::edge(),
+        GousmConfig::wide(),
+        GousmConfig::paper(),
+    ] {
+        let (_, vm) = build(&cfg, 0, &Device::Cpu).unwrap();
+        let data = vm.data().lock().unwrap();
+        let mut built: Vec<(String, Vec<usize>)> = data
+            .iter()
+            .map(|(n, v)| (n.clone(), v.dims().to_vec()))
+            .collect();
+        built.sort();
+        assert_eq!(tensor_names(&cfg).unwrap(), built, "{}", cfg.name);
+    }
+}
+
+#[test]
+fn mac_counts_per_part_are_pinned() {
+    // Values of the per-part formula the count had before it was derived from NetSpec
+    // (features both views, correlation, aggregation, refinement 1/4, 1/2, full) at 1248x384.
+    let want = [
+        (
+            "edge",
+            603832320,
+            2875392,
+            194088960,
+            [114296832, 250159104, 155271168],
+        ),
+        (
+            "wide",
+            1493286912,
+            5750784,
+            698720256,
+            [366612480, 250159104, 155271168],
+        ),
+        (
+            "paper",
+            4286251008,
+            5750784,
+            20029980672,
+            [1975394304, 7901577216, 27189706752],
+        ),
+    ];
+    for (name, features, cost_volume, aggregation, refine) in want {
+        let m = macs(&GousmConfig::preset(name).unwrap(), 384, 1248);
+        let pinned = MacCount {
+            features,
+            cost_volume,
+            aggregation,
+            refine,
+        };
+        assert_eq!(m, pinned, "{name}");
+    }
+}

@@ -2,7 +2,8 @@
 //! and the multiply-accumulate count per configuration.
 
 use super::config::GousmConfig;
-use super::model::{Gousm, stage_factor};
+use super::model::Gousm;
+use super::spec::{ConvSpec, NetSpec};
 use crate::error::{ModelError, Result};
 use crate::rng::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -48,13 +49,16 @@ pub fn trainable_vars(vm: &VarMap) -> Vec<Var> {
         .collect()
 }
 
-/// Names and shapes of every tensor of a configuration, sorted by name.
+/// Names and shapes of every tensor of a configuration (from [`NetSpec`]), sorted by name.
 pub fn tensor_names(cfg: &GousmConfig) -> Result<Vec<(String, Vec<usize>)>> {
-    let (_, vm) = build_uninit(cfg, &Device::Cpu)?;
-    Ok(sorted_vars(&vm)
+    cfg.validate().map_err(ModelError::Invalid)?;
+    let mut v: Vec<_> = NetSpec::new(cfg)
+        .layers()
         .into_iter()
-        .map(|(n, v)| (n, v.dims().to_vec()))
-        .collect())
+        .flat_map(ConvSpec::tensors)
+        .collect();
+    v.sort();
+    Ok(v)
 }
 
 fn build_uninit(cfg: &GousmConfig, device: &Device) -> Result<(Gousm, VarMap)> {
@@ -201,42 +205,23 @@ impl MacCount {
 }
 
 /// MAC count of the convolutions and the correlation of `cfg` at input size `h` x `w` (padded to a
-/// multiple of 8 as the forward pass does). Element-wise work (batch norm, activations, resizes) is
-/// not counted.
+/// multiple of 8 as the forward pass does), from the layers of [`NetSpec`]. Element-wise work
+/// (batch norm, activations, resizes) is not counted.
 pub fn macs(cfg: &GousmConfig, h: usize, w: usize) -> MacCount {
     let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
-    let px = |f: usize| ((hp / f) * (wp / f)) as u64;
-    let k2 = (cfg.feat_kernel * cfg.feat_kernel) as u64;
-    let c = cfg.feat_channels.map(|v| v as u64);
-    let mut feat = px(2) * k2 * 3 * c[0] + px(4) * k2 * c[0] * c[1] + px(8) * k2 * c[1] * c[2];
-    feat += cfg.res_blocks as u64 * 2 * px(8) * 9 * c[2] * c[2];
-    feat += px(8) * 9 * c[2] * cfg.feat_out as u64;
-    let levels = cfg.levels() as u64;
-    let vox = px(8) * levels;
-    let cost = vox * cfg.feat_out as u64;
-    let mut agg = 0;
-    let mut cin = cfg.groups as u64;
-    for &co in &cfg.agg_channels {
-        agg += vox * 27 * cin * co as u64;
-        cin = co as u64;
-    }
-    agg += vox * 27 * cin;
-    let mut refine = [0u64; 3];
-    for s in 1..=3 {
-        let r = &cfg.refine[s - 1];
-        let feat_c = match s {
-            1 => c[1],
-            2 => c[0],
-            _ => 0,
-        };
-        let ch = r.channels as u64;
-        let p = px(stage_factor(s));
-        refine[s - 1] = p * 9 * ((1 + feat_c + 3) * ch + r.dilations.len() as u64 * ch * ch + ch);
-    }
+    let levels = cfg.levels();
+    let spec = NetSpec::new(cfg);
+    let sum =
+        |layers: Vec<&ConvSpec>| -> u64 { layers.iter().map(|c| c.macs(hp, wp, levels)).sum() };
+    let [feat, agg, r1, r2, r3]: [Vec<&ConvSpec>; 5] = spec
+        .chains()
+        .try_into()
+        .unwrap_or_else(|_| unreachable!("five chains: features, aggregation, 3 refinements"));
     MacCount {
-        features: 2 * feat,
-        cost_volume: cost,
-        aggregation: agg,
-        refine,
+        // Both views.
+        features: 2 * sum(feat),
+        cost_volume: ((hp / 8) * (wp / 8) * levels * cfg.feat_out) as u64,
+        aggregation: sum(agg),
+        refine: [sum(r1), sum(r2), sum(r3)],
     }
 }

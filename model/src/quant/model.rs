@@ -101,10 +101,12 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::ops::{Act, OutKind, Part, QAct, QConv, QParams, Residual};
+use super::ops::{OutKind, Part, QAct, QConv, QParams, Residual as QResidual};
 use crate::error::{ModelError, Result};
+use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual};
 use crate::net::{GousmConfig, STAGES, stage_factor};
-use crate::ops::{self as fops, Conv2dCfg, Conv3dCfg};
+pub use crate::net::{Precision, StereoNet};
+use crate::ops::{self as fops, Act, Conv2dCfg, Conv3dCfg};
 
 const INPUT_MEAN: f64 = 0.5;
 const INPUT_STD: f64 = 0.25;
@@ -139,15 +141,8 @@ enum Input {
 
 #[derive(Clone, Debug)]
 struct Layer {
-    name: String,
-    cin: usize,
-    cout: usize,
-    kernel: Vec<usize>,
-    stride: usize,
-    pad: usize,
-    dilation: usize,
-    act: Act,
-    post: Act,
+    /// The convolution, as the network's description has it.
+    spec: ConvSpec,
     input: Input,
     /// Whether the int8 version outputs u8 (else f32).
     out_u8: bool,
@@ -157,15 +152,56 @@ struct Layer {
     range_in: (f32, f32),
     range_out: (f32, f32),
     q: Option<QConv>,
-    /// Runs in f32 inside the int8 forward (see the module doc for the measured choice).
+    /// Runs in f32 inside the int8 forward (all int8 unless [`QuantGousm::set_f32_layers`]
+    /// named it; see the module doc for the measured choice).
     keep_f32: bool,
     /// Layers that read this layer's output (as input or residual).
     consumers: Vec<usize>,
 }
 
 impl Layer {
+    /// Conv `spec` with its folded f32 weights from `tensors` (None: loaded from an int8 file).
+    /// Its input and output precisions and consumers are set by [`build_layers`].
+    fn new(spec: &ConvSpec, tensors: Option<&HashMap<String, Tensor>>) -> Result<Self> {
+        let wf = match tensors {
+            Some(t) => {
+                let (w, b) = folded(t, &spec.name, spec.norm == Norm::BatchNorm)?;
+                let want = spec.weight_shape();
+                if w.dims() != want.as_slice() {
+                    return Err(ModelError::Shape(format!(
+                        "{}.weight is {:?}, the config needs {want:?}",
+                        spec.name,
+                        w.dims()
+                    )));
+                }
+                Some((w, b))
+            }
+            None => None,
+        };
+        Ok(Self {
+            spec: spec.clone(),
+            input: Input::U8,
+            out_u8: true,
+            wf,
+            range_in: (0.0, 0.0),
+            range_out: (0.0, 0.0),
+            q: None,
+            keep_f32: false,
+            consumers: Vec::new(),
+        })
+    }
     fn is3d(&self) -> bool {
-        self.kernel.len() == 3
+        self.spec.dims == Dims::D3
+    }
+    fn kernel(&self) -> Vec<usize> {
+        self.spec.kernel_dims()
+    }
+    /// Applied after the residual addition: the ReLU of `relu(up + residual)`.
+    fn post(&self) -> Act {
+        match self.spec.residual {
+            Residual::DisparityRelu => Act::Relu,
+            Residual::None | Residual::BlockInput => Act::None,
+        }
     }
     /// Widens `r` to the range of `t`, its extreme `calib_clip()` fractions on either side left
     /// out (clipped at run time): a few outliers would otherwise coarsen the step of all values.
@@ -226,49 +262,9 @@ enum Mode {
     Int8,
 }
 
-/// Layer indices of the graph, in forward order.
-#[derive(Clone, Debug)]
-struct Plan {
-    down: [usize; 3],
-    res: Vec<(usize, usize)>,
-    conv4: usize,
-    agg: Vec<usize>,
-    agg_out: usize,
-    refine: Vec<(usize, Vec<usize>, usize)>,
-}
-
-impl Plan {
-    /// (producer, consumer) pairs of conv layers (input or residual operand), as in
-    /// [`graph_forward`].
-    fn edges(&self) -> Vec<(usize, usize)> {
-        let mut e = vec![(self.down[0], self.down[1]), (self.down[1], self.down[2])];
-        let mut f = self.down[2];
-        for &(a, b) in &self.res {
-            e.extend([(f, a), (f, b), (a, b)]);
-            f = b;
-        }
-        e.push((f, self.conv4));
-        let mut h = None;
-        for &i in &self.agg {
-            if let Some(p) = h {
-                e.push((p, i));
-            }
-            h = Some(i);
-        }
-        if let Some(p) = h {
-            e.push((p, self.agg_out));
-        }
-        for (ci, blocks, co) in &self.refine {
-            let mut h = *ci;
-            for &bi in blocks {
-                e.push((h, bi));
-                h = bi;
-            }
-            e.push((h, *co));
-        }
-        e
-    }
-}
+/// Layer indices of the graph (into `QuantGousm::layers`), laid out as the network's
+/// description ([`NetSpec`]).
+type Plan = Layout<usize>;
 
 /// The quantised GOUSM network (same inputs and outputs as [`crate::net::Gousm::forward`]).
 #[derive(Clone, Debug)]
@@ -280,72 +276,6 @@ pub struct QuantGousm {
 
 /// A layer's calibrated activation ranges: (name, input (min, max), output (min, max)).
 pub type LayerRange = (String, (f32, f32), (f32, f32));
-
-/// Precision of a forward pass.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum Precision {
-    #[default]
-    F32,
-    Int8,
-}
-
-impl std::str::FromStr for Precision {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "int8" => Ok(Precision::Int8),
-            _ => Err(format!("precision '{s}': expected f32 or int8")),
-        }
-    }
-}
-
-/// A stereo network the runtime can run: `Gousm` (f32) or `QuantGousm` (int8).
-pub trait StereoNet: Send + Sync {
-    /// Disparities of stages `0..=last_stage` (see [`crate::net::Gousm::forward`]), inference only.
-    fn infer(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-    ) -> candle_core::Result<Vec<Tensor>>;
-
-    /// [`Self::infer`] and a per-pixel confidence in [0, 1] of the first stage: the sharpness
-    /// (`kind`) of the soft-argmax distribution over the disparity levels of the 1/8 cost
-    /// volume, `(B, 1, ceil(H/8), ceil(W/8))` (the first stage's size; bring it to full
-    /// resolution with [`crate::confidence::confidence_map`]). The disparities equal
-    /// [`Self::infer`]'s. Extra cost: one pass over the 1/8 score volume that the forward has
-    /// already made (f32: the fused soft-argmax of the int8 pass, about 0.3 ms at 1248x384; int8:
-    /// a few operations per pixel inside its fused soft-argmax) and one 1/8-sized output.
-    fn infer_with_confidence(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-        kind: fops::ConfidenceKind,
-    ) -> candle_core::Result<(Vec<Tensor>, Tensor)>;
-}
-
-impl StereoNet for crate::net::Gousm {
-    fn infer(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-    ) -> candle_core::Result<Vec<Tensor>> {
-        self.forward(left, right, last_stage, false)
-    }
-
-    fn infer_with_confidence(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-        kind: fops::ConfidenceKind,
-    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
-        self.forward_with_confidence(left, right, last_stage, kind)
-    }
-}
 
 impl StereoNet for QuantGousm {
     fn infer(
@@ -393,260 +323,34 @@ fn folded(t: &HashMap<String, Tensor>, name: &str, bn: bool) -> Result<(Tensor, 
     Ok((wf, bf))
 }
 
-struct Builder<'a> {
-    layers: Vec<Layer>,
-    tensors: Option<&'a HashMap<String, Tensor>>,
-}
-
-impl Builder<'_> {
-    #[allow(clippy::too_many_arguments)]
-    fn add(
-        &mut self,
-        name: String,
-        cin: usize,
-        cout: usize,
-        kernel: Vec<usize>,
-        stride: usize,
-        dilation: usize,
-        bn: bool,
-        act: Act,
-        post: Act,
-        input: Input,
-        out_u8: bool,
-    ) -> Result<usize> {
-        let k = kernel[0];
-        let pad = dilation * (k - 1) / 2;
-        let wf = match self.tensors {
-            Some(t) => {
-                let (w, b) = folded(t, &name, bn)?;
-                let mut want = vec![cout, cin];
-                want.extend_from_slice(&kernel);
-                if w.dims() != want.as_slice() {
-                    return Err(ModelError::Shape(format!(
-                        "{name}.weight is {:?}, the config needs {want:?}",
-                        w.dims()
-                    )));
-                }
-                Some((w, b))
-            }
-            None => None,
-        };
-        self.layers.push(Layer {
-            name,
-            cin,
-            cout,
-            kernel,
-            stride,
-            pad,
-            dilation,
-            act,
-            post,
-            input,
-            out_u8,
-            wf,
-            range_in: (0.0, 0.0),
-            range_out: (0.0, 0.0),
-            q: None,
-            keep_f32: false,
-            consumers: Vec::new(),
-        });
-        Ok(self.layers.len() - 1)
-    }
-}
-
-/// Builds the layer list of `cfg` in forward order.
+/// Builds the layer list of `cfg` in forward order, from its description ([`NetSpec`]).
 fn build_layers(
     cfg: &GousmConfig,
     tensors: Option<&HashMap<String, Tensor>>,
 ) -> Result<(Vec<Layer>, Plan)> {
     cfg.validate().map_err(ModelError::Invalid)?;
-    let mut b = Builder {
-        layers: Vec::new(),
-        tensors,
-    };
-    let leaky = Act::Leaky(cfg.leaky_slope);
-    let k = cfg.feat_kernel;
-    let c = cfg.feat_channels;
-    let kk = |k: usize| vec![k, k];
-    let d0 = b.add(
-        "feature.conv1".into(),
-        3,
-        c[0],
-        kk(k),
-        2,
-        1,
-        true,
-        leaky,
-        Act::None,
-        Input::F32,
-        true,
-    )?;
-    let d1 = b.add(
-        "feature.conv2".into(),
-        c[0],
-        c[1],
-        kk(k),
-        2,
-        1,
-        true,
-        leaky,
-        Act::None,
-        Input::U8,
-        true,
-    )?;
-    let d2 = b.add(
-        "feature.conv3".into(),
-        c[1],
-        c[2],
-        kk(k),
-        2,
-        1,
-        true,
-        leaky,
-        Act::None,
-        Input::U8,
-        true,
-    )?;
-    let mut res = Vec::new();
-    for i in 0..cfg.res_blocks {
-        let p = format!("feature.res{}", i + 1);
-        let a = b.add(
-            format!("{p}.conv1"),
-            c[2],
-            c[2],
-            kk(3),
-            1,
-            1,
-            true,
-            leaky,
-            Act::None,
-            Input::U8,
-            true,
-        )?;
-        let bb = b.add(
-            format!("{p}.conv2"),
-            c[2],
-            c[2],
-            kk(3),
-            1,
-            1,
-            true,
-            leaky,
-            Act::None,
-            Input::U8,
-            true,
-        )?;
-        res.push((a, bb));
-    }
-    let conv4 = b.add(
-        "feature.conv4".into(),
-        c[2],
-        cfg.feat_out,
-        kk(3),
-        1,
-        1,
-        false,
-        Act::None,
-        Act::None,
-        Input::U8,
-        false,
-    )?;
-    let mut agg = Vec::new();
-    let mut cin = cfg.groups;
-    for (i, &co) in cfg.agg_channels.iter().enumerate() {
-        let input = if i == 0 { Input::F32 } else { Input::U8 };
-        agg.push(b.add(
-            format!("aggregation.conv{}", i + 1),
-            cin,
-            co,
-            vec![3, 3, 3],
-            1,
-            1,
-            true,
-            leaky,
-            Act::None,
-            input,
-            true,
-        )?);
-        cin = co;
-    }
-    let in_agg_out = if agg.is_empty() {
-        Input::F32
-    } else {
-        Input::U8
-    };
-    let agg_out = b.add(
-        "aggregation.out".into(),
-        cin,
-        1,
-        vec![3, 3, 3],
-        1,
-        1,
-        false,
-        Act::None,
-        Act::None,
-        in_agg_out,
-        false,
-    )?;
-    let mut refine = Vec::new();
-    let rin = [1 + c[1] + 3, 1 + c[0] + 3, 1 + 3];
-    for (s, (r, &cin_r)) in cfg.refine.iter().zip(&rin).enumerate() {
-        let p = format!("refine{}", s + 1);
-        let ci = b.add(
-            format!("{p}.conv_in"),
-            cin_r,
-            r.channels,
-            kk(3),
-            1,
-            1,
-            true,
-            leaky,
-            Act::None,
-            Input::F32,
-            true,
-        )?;
-        let mut blocks = Vec::new();
-        for (i, &d) in r.dilations.iter().enumerate() {
-            blocks.push(b.add(
-                format!("{p}.atrous{}.conv", i + 1),
-                r.channels,
-                r.channels,
-                kk(3),
-                1,
-                d,
-                true,
-                leaky,
-                Act::None,
-                Input::U8,
-                true,
-            )?);
+    let mut layers = Vec::new();
+    let plan = NetSpec::new(cfg).try_map(|spec| -> Result<usize> {
+        layers.push(Layer::new(spec, tensors)?);
+        Ok(layers.len() - 1)
+    })?;
+    // Each chain's first layer reads f32 (the images, the cost volume, the refinement's parts),
+    // its last one writes f32 (to the correlation, the soft-argmax, the disparity); inside a
+    // chain each layer reads its predecessor.
+    for chain in plan.chains() {
+        if let (Some(&&first), Some(&&last)) = (chain.first(), chain.last()) {
+            layers[first].input = Input::F32;
+            layers[last].out_u8 = false;
         }
-        let co = b.add(
-            format!("{p}.conv_out"),
-            r.channels,
-            1,
-            kk(3),
-            1,
-            1,
-            false,
-            Act::None,
-            Act::Relu,
-            Input::U8,
-            false,
-        )?;
-        refine.push((ci, blocks, co));
+        for w in chain.windows(2) {
+            layers[*w[0]].consumers.push(*w[1]);
+        }
     }
-    let plan = Plan {
-        down: [d0, d1, d2],
-        res,
-        conv4,
-        agg,
-        agg_out,
-        refine,
-    };
-    let mut layers = b.layers;
-    for (from, to) in plan.edges() {
-        layers[from].consumers.push(to);
+    // A feature residual block's input is also its second conv's residual operand.
+    let mut block_in = plan.features.down[2];
+    for &[_, second] in &plan.features.res {
+        layers[block_in].consumers.push(second);
+        block_in = second;
     }
     Ok((layers, plan))
 }
@@ -709,9 +413,10 @@ impl QuantGousm {
 
     fn quantize_layers(&mut self) -> Result<()> {
         for l in &mut self.layers {
-            let (w, b) =
-                l.wf.as_ref()
-                    .ok_or_else(|| ModelError::Invalid(format!("{}: no f32 weights", l.name)))?;
+            let (w, b) = l
+                .wf
+                .as_ref()
+                .ok_or_else(|| ModelError::Invalid(format!("{}: no f32 weights", l.spec.name)))?;
             // Quantises an f32 input (the first layers, or a producer kept in f32); a u8 input
             // brings its producer's parameters.
             let input_q = QParams::from_range(l.range_in.0, l.range_in.1);
@@ -720,12 +425,24 @@ impl QuantGousm {
             } else {
                 OutKind::F32
             };
-            let mut q =
-                QConv::from_f32(w, Some(b), l.stride, l.pad, l.dilation, input_q, l.act, out)?;
-            q.post_act = l.post;
+            let mut q = QConv::from_f32(
+                w,
+                Some(b),
+                l.spec.stride,
+                l.spec.padding(),
+                l.spec.dilation,
+                input_q,
+                l.spec.act,
+                out,
+            )?;
+            q.post_act = l.post();
             l.q = Some(q);
         }
-        self.apply_precision_rule();
+        // Every layer int8 by default (the measured choice, see the module doc);
+        // `set_f32_layers` overrides.
+        for l in &mut self.layers {
+            l.keep_f32 = false;
+        }
         Ok(())
     }
 
@@ -748,7 +465,7 @@ impl QuantGousm {
     }
 
     /// [`Self::forward`] (inference) and the confidence of the 1/8 soft-argmax distribution
-    /// (see [`crate::quant::StereoNet::infer_with_confidence`]).
+    /// (see [`crate::net::StereoNet::infer_with_confidence`]).
     pub fn forward_with_confidence(
         &self,
         left: &Tensor,
@@ -807,29 +524,29 @@ impl QuantGousm {
             let q =
                 l.q.as_ref()
                     .ok_or_else(|| ModelError::Invalid("save: model not calibrated".into()))?;
-            let mut shape = vec![l.cout, l.cin];
-            shape.extend_from_slice(&l.kernel);
+            let mut shape = vec![l.spec.cout, l.spec.cin];
+            shape.extend_from_slice(&l.kernel());
             let wq = unpack_i8(q);
             bufs.push((
-                format!("{}.weight_q", l.name),
+                format!("{}.weight_q", l.spec.name),
                 Dtype::I8,
                 shape,
                 wq.iter().map(|&v| v as u8).collect(),
             ));
             bufs.push((
-                format!("{}.weight_scale", l.name),
+                format!("{}.weight_scale", l.spec.name),
                 Dtype::F32,
-                vec![l.cout],
+                vec![l.spec.cout],
                 f32_bytes(&q.w_scale),
             ));
             bufs.push((
-                format!("{}.bias", l.name),
+                format!("{}.bias", l.spec.name),
                 Dtype::F32,
-                vec![l.cout],
+                vec![l.spec.cout],
                 f32_bytes(&q.bias),
             ));
             metas.push(LayerMeta {
-                name: l.name.clone(),
+                name: l.spec.name.clone(),
                 input: Some((q.input_q.scale, q.input_q.zp)),
                 output: match q.out {
                     OutKind::U8(p) => Some((p.scale, p.zp)),
@@ -839,11 +556,11 @@ impl QuantGousm {
             });
             if l.keep_f32 {
                 let (w, _) = l.wf.as_ref().ok_or_else(|| {
-                    ModelError::Invalid(format!("save: {} has no f32 weights", l.name))
+                    ModelError::Invalid(format!("save: {} has no f32 weights", l.spec.name))
                 })?;
                 let wv: Vec<f32> = w.flatten_all()?.to_vec1()?;
                 bufs.push((
-                    format!("{}.weight_f32", l.name),
+                    format!("{}.weight_f32", l.spec.name),
                     Dtype::F32,
                     w.dims().to_vec(),
                     f32_bytes(&wv),
@@ -910,14 +627,14 @@ impl QuantGousm {
         }
         let mut prev_out: Option<QParams> = None;
         for (l, m) in layers.iter_mut().zip(&meta.layers) {
-            if l.name != m.name {
+            if l.spec.name != m.name {
                 return Err(ModelError::format(
                     path,
-                    format!("layer {} where {} was expected", m.name, l.name),
+                    format!("layer {} where {} was expected", m.name, l.spec.name),
                 ));
             }
             let tensor = |suffix: &str, dt: Dtype, len: usize| -> Result<Vec<u8>> {
-                let n = format!("{}.{suffix}", l.name);
+                let n = format!("{}.{suffix}", l.spec.name);
                 let t = st
                     .tensor(&n)
                     .map_err(|e| ModelError::format(path, format!("{n}: {e}")))?;
@@ -929,20 +646,20 @@ impl QuantGousm {
                 }
                 Ok(t.data().to_vec())
             };
-            let taps: usize = l.kernel.iter().product();
-            let wq: Vec<i8> = tensor("weight_q", Dtype::I8, l.cout * l.cin * taps)?
+            let taps: usize = l.kernel().iter().product();
+            let wq: Vec<i8> = tensor("weight_q", Dtype::I8, l.spec.cout * l.spec.cin * taps)?
                 .into_iter()
                 .map(|v| v as i8)
                 .collect();
-            let ws = bytes_f32(&tensor("weight_scale", Dtype::F32, l.cout)?);
-            let bias = bytes_f32(&tensor("bias", Dtype::F32, l.cout)?);
+            let ws = bytes_f32(&tensor("weight_scale", Dtype::F32, l.spec.cout)?);
+            let bias = bytes_f32(&tensor("bias", Dtype::F32, l.spec.cout)?);
             let input_q = match (l.input, m.input) {
                 (_, Some((scale, zp))) => QParams { scale, zp },
                 (Input::U8, None) => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
                 (Input::F32, None) => {
                     return Err(ModelError::format(
                         path,
-                        format!("{}: no input range", l.name),
+                        format!("{}: no input range", l.spec.name),
                     ));
                 }
             };
@@ -952,37 +669,38 @@ impl QuantGousm {
                 (true, None) => {
                     return Err(ModelError::format(
                         path,
-                        format!("{}: no output range", l.name),
+                        format!("{}: no output range", l.spec.name),
                     ));
                 }
             };
-            let kernel = if l.is3d() {
-                [l.kernel[0], l.kernel[1], l.kernel[2]]
-            } else {
-                [1, l.kernel[0], l.kernel[1]]
-            };
+            let k = l.spec.kernel;
+            let kernel = if l.is3d() { [k; 3] } else { [1, k, k] };
             let mut q = QConv::from_quantized(
                 &wq,
                 ws,
                 bias,
-                l.cin,
-                l.cout,
+                l.spec.cin,
+                l.spec.cout,
                 kernel,
                 l.is3d(),
-                l.stride,
-                l.pad,
-                l.dilation,
+                l.spec.stride,
+                l.spec.padding(),
+                l.spec.dilation,
                 input_q,
-                l.act,
+                l.spec.act,
                 out,
             )?;
-            q.post_act = l.post;
+            q.post_act = l.post();
             if m.f32 {
-                let mut shape = vec![l.cout, l.cin];
-                shape.extend_from_slice(&l.kernel);
-                let wv = bytes_f32(&tensor("weight_f32", Dtype::F32, l.cout * l.cin * taps)?);
+                let mut shape = vec![l.spec.cout, l.spec.cin];
+                shape.extend_from_slice(&l.kernel());
+                let wv = bytes_f32(&tensor(
+                    "weight_f32",
+                    Dtype::F32,
+                    l.spec.cout * l.spec.cin * taps,
+                )?);
                 let w = Tensor::from_vec(wv, shape, &Device::Cpu)?;
-                let b = Tensor::from_vec(q.bias.clone(), l.cout, &Device::Cpu)?;
+                let b = Tensor::from_vec(q.bias.clone(), l.spec.cout, &Device::Cpu)?;
                 l.wf = Some((w, b));
                 l.keep_f32 = true;
             }
@@ -1004,7 +722,7 @@ impl QuantGousm {
         self.layers
             .iter()
             .filter(|l| l.keep_f32)
-            .map(|l| l.name.clone())
+            .map(|l| l.spec.name.clone())
             .collect()
     }
 
@@ -1016,23 +734,16 @@ impl QuantGousm {
             let l = self
                 .layers
                 .iter()
-                .find(|l| l.name == *n)
+                .find(|l| l.spec.name == *n)
                 .ok_or_else(|| ModelError::Invalid(format!("no layer named {n}")))?;
             if l.wf.is_none() {
                 return Err(ModelError::Invalid(format!("{n}: no f32 weights")));
             }
         }
         for l in &mut self.layers {
-            l.keep_f32 = names.contains(&l.name.as_str());
+            l.keep_f32 = names.contains(&l.spec.name.as_str());
         }
         Ok(())
-    }
-
-    /// The default per-layer precision (see the module doc): applied after calibration.
-    fn apply_precision_rule(&mut self) {
-        for l in &mut self.layers {
-            l.keep_f32 = l.wf.is_some() && keep_f32_rule(l);
-        }
     }
 
     /// Times every conv layer in f32 and in int8 (all layers int8, whatever the choice) over
@@ -1051,7 +762,7 @@ impl QuantGousm {
             {
                 let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
                 g.all_int8 = all;
-                g.prof = (k < 2).then(Vec::new);
+                g.prof = Profiler::new(k < 2);
                 let t0 = std::time::Instant::now();
                 graph_forward(&self.cfg, &self.plan, &mut g, left, right, STAGES - 1, None)?;
                 let ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -1062,7 +773,7 @@ impl QuantGousm {
                 if k < 2 {
                     // Sum per label over this pass.
                     let mut sums: Vec<(&'static str, f64)> = Vec::new();
-                    for &(label, t) in &g.segs {
+                    for &(label, t) in &g.prof.sections {
                         match sums.iter_mut().find(|(l, _)| *l == label) {
                             Some(e) => e.1 += t,
                             None => sums.push((label, t)),
@@ -1079,7 +790,7 @@ impl QuantGousm {
                         }
                     }
                 }
-                for (i, t) in g.prof.unwrap_or_default() {
+                for &(i, t) in &g.prof.convs {
                     per[i][k].push(t);
                 }
             }
@@ -1089,11 +800,11 @@ impl QuantGousm {
             .iter()
             .zip(&per)
             .map(|(l, [f, q])| LayerTiming {
-                name: l.name.clone(),
-                cin: l.cin,
-                cout: l.cout,
-                kernel: l.kernel.clone(),
-                dilation: l.dilation,
+                name: l.spec.name.clone(),
+                cin: l.spec.cin,
+                cout: l.spec.cout,
+                kernel: l.kernel(),
+                dilation: l.spec.dilation,
                 f32_ms: median(f),
                 int8_ms: median(q),
                 keep_f32: l.keep_f32,
@@ -1124,7 +835,7 @@ impl QuantGousm {
     pub fn ranges(&self) -> Vec<LayerRange> {
         self.layers
             .iter()
-            .map(|l| (l.name.clone(), l.range_in, l.range_out))
+            .map(|l| (l.spec.name.clone(), l.range_in, l.range_out))
             .collect()
     }
 }
@@ -1178,11 +889,6 @@ fn calib_clip() -> f64 {
 /// Default of `calib_clip` (measured, see the module doc).
 pub const CALIB_CLIP: f64 = 1e-4;
 
-/// The default precision rule (measured, see the module doc): which layers stay f32.
-fn keep_f32_rule(_l: &Layer) -> bool {
-    false
-}
-
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -1215,16 +921,58 @@ enum LayersRef<'a> {
     Mut(&'a mut [Layer]),
 }
 
+/// Timings of one pass when enabled ([`QuantGousm::profile`]); a no-op otherwise.
+#[derive(Default)]
+struct Profiler {
+    on: bool,
+    /// (layer, milliseconds) of every conv call.
+    convs: Vec<(usize, f64)>,
+    /// (section, milliseconds) of the code between the convs.
+    sections: Vec<(&'static str, f64)>,
+}
+
+impl Profiler {
+    fn new(on: bool) -> Self {
+        Self {
+            on,
+            ..Self::default()
+        }
+    }
+
+    /// Runs `f`, charging its time to `label`.
+    fn section<T>(
+        &mut self,
+        label: &'static str,
+        f: impl FnOnce() -> candle_core::Result<T>,
+    ) -> candle_core::Result<T> {
+        if !self.on {
+            return f();
+        }
+        let t0 = std::time::Instant::now();
+        let y = f();
+        self.sections
+            .push((label, t0.elapsed().as_secs_f64() * 1e3));
+        y
+    }
+
+    /// The start of a conv call (when enabled), for [`Self::conv_done`].
+    fn start(&self) -> Option<std::time::Instant> {
+        self.on.then(std::time::Instant::now)
+    }
+
+    fn conv_done(&mut self, layer: usize, t0: Option<std::time::Instant>) {
+        if let Some(t0) = t0 {
+            self.convs.push((layer, t0.elapsed().as_secs_f64() * 1e3));
+        }
+    }
+}
+
 struct Graph<'a> {
     layers: LayersRef<'a>,
     mode: Mode,
     /// In `Mode::Int8`: ignore `keep_f32` (every layer int8; profiling).
     all_int8: bool,
-    /// When set, (layer, milliseconds) of every conv call.
-    prof: Option<Vec<(usize, f64)>>,
-    /// When profiling: (segment, milliseconds) of the code between convs, and its clock.
-    segs: Vec<(&'static str, f64)>,
-    clock: Option<std::time::Instant>,
+    prof: Profiler,
 }
 
 impl<'a> Graph<'a> {
@@ -1233,20 +981,7 @@ impl<'a> Graph<'a> {
             layers,
             mode,
             all_int8: false,
-            prof: None,
-            segs: Vec::new(),
-            clock: None,
-        }
-    }
-
-    /// When profiling, charges the time since the last conv or tick to `label`.
-    fn tick(&mut self, label: &'static str) {
-        if self.prof.is_some() {
-            let now = std::time::Instant::now();
-            if let Some(c) = self.clock {
-                self.segs.push((label, (now - c).as_secs_f64() * 1e3));
-            }
-            self.clock = Some(now);
+            prof: Profiler::default(),
         }
     }
 
@@ -1273,12 +1008,12 @@ impl<'a> Graph<'a> {
         if !self.is_int8(i) {
             return Ok(None);
         }
-        self.tick("between convs");
-        let t0 = self.prof.is_some().then(std::time::Instant::now);
+        let t0 = self.prof.start();
         let l = self.layer(i);
-        let q =
-            l.q.as_ref()
-                .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.name)))?;
+        let q = l
+            .q
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.spec.name)))?;
         let out = match q.out {
             OutKind::U8(p) if l.consumers.iter().any(|&c| self.is_int8(c)) => OutKind::U8(p),
             _ => OutKind::F32,
@@ -1290,60 +1025,50 @@ impl<'a> Graph<'a> {
             OutKind::U8(p) => V::Q(QAct {
                 t: y,
                 q: p,
-                c: l.cout,
+                c: l.spec.cout,
             }),
             OutKind::F32 => V::F(y),
         };
-        if let (Some(t0), Some(p)) = (t0, self.prof.as_mut()) {
-            p.push((i, t0.elapsed().as_secs_f64() * 1e3));
-            self.clock = Some(std::time::Instant::now());
-        }
+        self.prof.conv_done(i, t0);
         Ok(Some(v))
     }
 
     /// Layer `i` on `x`, adding `res` (f32 or quantised) before the layer's post activation.
     fn conv(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
-        self.tick("between convs");
-        let t0 = self.prof.is_some().then(std::time::Instant::now);
+        let t0 = self.prof.start();
         let y = if self.is_int8(i) {
             self.conv_int8(i, x, res)?
         } else {
             self.conv_f32(i, x, res)?
         };
-        if let (Some(t0), Some(p)) = (t0, self.prof.as_mut()) {
-            p.push((i, t0.elapsed().as_secs_f64() * 1e3));
-            self.clock = Some(std::time::Instant::now());
-        }
+        self.prof.conv_done(i, t0);
         Ok(y)
     }
 
     fn conv_f32(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
         let l = self.layer(i);
-        let (w, b) =
-            l.wf.as_ref()
-                .ok_or_else(|| candle_core::Error::Msg(format!("{}: no f32 weights", l.name)))?;
+        let (w, b) = l
+            .wf
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: no f32 weights", l.spec.name)))?;
         let xf = x.f32()?;
-        let act = match l.act {
-            Act::None => fops::Act::None,
-            Act::Relu => fops::Act::Relu,
-            Act::Leaky(s) => fops::Act::Leaky(s),
-        };
+        let act = l.spec.act;
         let mut y = if l.is3d() {
             let cfg = Conv3dCfg {
-                stride: [l.stride; 3],
-                padding: [l.pad; 3],
-                dilation: [l.dilation; 3],
+                stride: [l.spec.stride; 3],
+                padding: [l.spec.padding(); 3],
+                dilation: [l.spec.dilation; 3],
             };
             fops::conv3d_act(&xf, w, Some(b), cfg, act)?
         } else {
             let cfg = Conv2dCfg {
-                stride: (l.stride, l.stride),
-                padding: (l.pad, l.pad),
-                dilation: (l.dilation, l.dilation),
+                stride: (l.spec.stride, l.spec.stride),
+                padding: (l.spec.padding(), l.spec.padding()),
+                dilation: (l.spec.dilation, l.spec.dilation),
             };
             fops::conv2d_act(&xf, w, Some(b), cfg, act)?
         };
-        let mut post = l.post;
+        let mut post = l.post();
         if let Some(r) = res {
             let r = r.f32()?;
             y = if post == Act::Relu {
@@ -1368,13 +1093,14 @@ impl<'a> Graph<'a> {
 
     fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
         let l = self.layer(i);
-        let q =
-            l.q.as_ref()
-                .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.name)))?;
+        let q = l
+            .q
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.spec.name)))?;
         let residual = match res {
             None => None,
-            Some(V::F(t)) => Some(Residual::F32(t.clone())),
-            Some(V::Q(a)) => Some(Residual::U8(a.clone())),
+            Some(V::F(t)) => Some(QResidual::F32(t.clone())),
+            Some(V::Q(a)) => Some(QResidual::U8(a.clone())),
         };
         // u8 out only when some consumer reads int8 (else straight to f32, no round trip).
         let out = match q.out {
@@ -1384,8 +1110,13 @@ impl<'a> Graph<'a> {
         let y = match x {
             V::F(t) => q.forward_ex(t, q.input_q, residual.as_ref(), out)?,
             V::Q(a) => {
-                if a.c != l.cin {
-                    candle_core::bail!("{}: input has {} channels, want {}", l.name, a.c, l.cin);
+                if a.c != l.spec.cin {
+                    candle_core::bail!(
+                        "{}: input has {} channels, want {}",
+                        l.spec.name,
+                        a.c,
+                        l.spec.cin
+                    );
                 }
                 q.forward_ex(&a.t, a.q, residual.as_ref(), out)?
             }
@@ -1394,7 +1125,7 @@ impl<'a> Graph<'a> {
             OutKind::U8(p) => V::Q(QAct {
                 t: y,
                 q: p,
-                c: l.cout,
+                c: l.spec.cout,
             }),
             OutKind::F32 => V::F(y),
         })
@@ -1413,7 +1144,10 @@ pub(crate) fn soft_argmax_fused(
     fops::soft_argmax_confidence(score, scale, kind)
 }
 
-/// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode).
+/// Label of the refinement's input preparation in [`QuantGousm::profile`].
+const REFINE_INPUTS: &str = "refine inputs (resize, dequantise, cat)";
+
+/// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode) over the layers of `plan`.
 fn graph_forward(
     cfg: &GousmConfig,
     plan: &Plan,
@@ -1421,7 +1155,7 @@ fn graph_forward(
     left: &Tensor,
     right: &Tensor,
     last_stage: usize,
-    conf: Option<fops::ConfidenceKind>,
+    conf_kind: Option<fops::ConfidenceKind>,
 ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
     if last_stage >= STAGES {
         candle_core::bail!("last_stage {last_stage} > 3");
@@ -1456,14 +1190,20 @@ fn graph_forward(
             Ok(x)
         }
     };
-    g.tick("start");
     let (nm, na) = ((1.0 / INPUT_STD) as f32, (-INPUT_MEAN / INPUT_STD) as f32);
     let fused = g.mode == Mode::Int8;
-    let (lraw, rraw) = if fused {
-        (pad(left)?, pad(right)?)
-    } else {
-        (left.clone(), right.clone())
-    };
+    let fe = &plan.features;
+
+    // Features. conv1 reads both raw images (int8: normalised inside its quantisation), else
+    // their normalised, padded concatenation.
+    let input = "input normalisation + cat";
+    let (lraw, rraw) = g.prof.section(input, || {
+        Ok(if fused {
+            (pad(left)?, pad(right)?)
+        } else {
+            (left.clone(), right.clone())
+        })
+    })?;
     let parts = [
         Part::F32 {
             t: &lraw,
@@ -1476,65 +1216,73 @@ fn graph_forward(
             add: na,
         },
     ];
-    let f1 = match g.conv_parts(plan.down[0], &parts, true)? {
+    let f1 = match g.conv_parts(fe.down[0], &parts, true)? {
         Some(v) => v,
         None => {
-            let (l, r) = if fused {
-                (norm(&lraw)?, norm(&rraw)?)
-            } else {
-                (pad(&norm(left)?)?, pad(&norm(right)?)?)
-            };
-            let both = V::F(Tensor::cat(&[&l, &r], 0)?);
-            g.tick("input normalisation + cat");
-            g.conv(plan.down[0], &both, None)?
+            let both = g.prof.section(input, || {
+                let (l, r) = if fused {
+                    (norm(&lraw)?, norm(&rraw)?)
+                } else {
+                    (pad(&norm(left)?)?, pad(&norm(right)?)?)
+                };
+                Ok(V::F(Tensor::cat(&[&l, &r], 0)?))
+            })?;
+            g.conv(fe.down[0], &both, None)?
         }
     };
     // The normalised left image (f32 modes; the int8 pass resizes the raw one).
-    let l = if fused {
-        None
-    } else {
-        Some(pad(&norm(left)?)?)
-    };
-    let f2 = g.conv(plan.down[1], &f1, None)?;
-    let mut f = g.conv(plan.down[2], &f2, None)?;
-    for &(a, bb) in &plan.res {
-        let y = g.conv(a, &f, None)?;
-        f = g.conv(bb, &y, Some(&f))?;
+    let l = g
+        .prof
+        .section(input, || (!fused).then(|| pad(&norm(left)?)).transpose())?;
+    let f2 = g.conv(fe.down[1], &f1, None)?;
+    let f3 = g.conv(fe.down[2], &f2, None)?;
+    let down = [f1, f2, f3];
+    let mut f = down[2].clone();
+    for &[c1, c2] in &fe.res {
+        let y = g.conv(c1, &f, None)?;
+        f = g.conv(c2, &y, Some(&f))?;
     }
-    let f = g.conv(plan.conv4, &f, None)?.f32()?;
-    let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
-    g.tick("features to f32");
-    // The 3-D convs; the first one (int8, row kernels) computes the correlation volume itself
-    // while quantising it, else the volume is made in f32 first.
-    let convs3d: Vec<usize> = plan.agg.iter().copied().chain([plan.agg_out]).collect();
+    let f = g.conv(fe.out, &f, None)?;
+    let (fl, fr) = g.prof.section("features to f32", || {
+        let f = f.f32()?;
+        Ok((f.narrow(0, 0, b)?, f.narrow(0, b, b)?))
+    })?;
+
+    // Cost volume and aggregation. The first 3-D conv (int8, row kernels) computes the
+    // correlation volume itself while quantising it, else the volume is made in f32 first.
+    let ag = &plan.aggregation;
+    let convs3d: Vec<usize> = ag.layers.iter().copied().chain([ag.out]).collect();
+    let (groups, levels) = (cfg.groups, cfg.levels());
     let gwc = [Part::Gwc {
         left: &fl,
         right: &fr,
-        groups: cfg.groups,
-        levels: cfg.levels(),
+        groups,
+        levels,
     }];
     let mut hagg = match g.conv_parts(convs3d[0], &gwc, false)? {
         Some(v) => v,
         None => {
-            let cost = V::F(fops::gwc_volume(&fl, &fr, cfg.groups, cfg.levels())?);
-            g.tick("cost volume");
+            let cost = g.prof.section("cost volume", || {
+                Ok(V::F(fops::gwc_volume(&fl, &fr, groups, levels)?))
+            })?;
             g.conv(convs3d[0], &cost, None)?
         }
     };
     for &i in &convs3d[1..] {
         hagg = g.conv(i, &hagg, None)?;
     }
-    let score = hagg.f32()?.squeeze(1)?;
-    let (mut disp, conf) = if g.mode == Mode::Int8 {
-        soft_argmax_fused(&score, 8.0, conf)?
-    } else {
-        let c = match conf {
-            Some(k) => fops::soft_argmax_confidence(&score, 8.0, Some(k))?.1,
-            None => None,
-        };
-        (fops::soft_argmax(&score, 8.0)?, c)
-    };
-    g.tick("soft-argmax");
+    let (mut disp, conf) = g.prof.section("soft-argmax", || {
+        let score = hagg.f32()?.squeeze(1)?;
+        if fused {
+            soft_argmax_fused(&score, 8.0, conf_kind)
+        } else {
+            let c = match conf_kind {
+                Some(k) => fops::soft_argmax_confidence(&score, 8.0, Some(k))?.1,
+                None => None,
+            };
+            Ok((fops::soft_argmax(&score, 8.0)?, c))
+        }
+    })?;
     let crop = |d: &Tensor, s: usize| -> candle_core::Result<Tensor> {
         let fct = stage_factor(s);
         d.narrow(2, 0, h.div_ceil(fct))?
@@ -1543,30 +1291,24 @@ fn graph_forward(
     let conf = conf.map(|c| crop(&c, 0)).transpose()?;
     let mut out = Vec::with_capacity(last_stage + 1);
     out.push(crop(&disp, 0)?);
+
+    // Refinement stages.
     let inv_max = 1.0 / cfg.max_disp as f64;
     for s in 1..=last_stage {
+        let r = &plan.refine[s - 1];
         let fct = stage_factor(s);
         let (hs, ws) = (hp / fct, wp / fct);
-        let up = fops::resize_bilinear(&disp, hs, ws)?;
-        let (ci, blocks, co) = &plan.refine[s - 1];
-        let feat = match s {
-            1 => Some(&f2),
-            2 => Some(&f1),
-            _ => None,
-        };
-        let hh;
-        if let Some(l) = &l {
-            let img = fops::resize_bilinear(l, hs, ws)?;
-            let d_in = (&up * inv_max)?;
-            let x = match feat {
-                Some(f) => Tensor::cat(&[&d_in, &f.narrow_batch(0, b)?.f32()?, &img], 1)?,
-                None => Tensor::cat(&[&d_in, &img], 1)?,
+        let feat = r.tap.map(|t| &down[t]);
+        let (up, img) = g.prof.section(REFINE_INPUTS, || {
+            let up = fops::resize_bilinear(&disp, hs, ws)?;
+            let img = match &l {
+                Some(l) => fops::resize_bilinear(l, hs, ws)?,
+                None => fops::resize_bilinear(&lraw.narrow(0, 0, b)?, hs, ws)?,
             };
-            g.tick("refine inputs (resize, dequantise, cat)");
-            hh = Some(g.conv(*ci, &V::F(x), None)?);
-        } else {
-            // int8: the parts go straight into conv_in's quantisation.
-            let img = fops::resize_bilinear(&lraw.narrow(0, 0, b)?, hs, ws)?;
+            Ok((up, img))
+        })?;
+        // int8: the parts go straight into conv_in's quantisation.
+        let direct = if fused {
             let mut parts = vec![Part::F32 {
                 t: &up,
                 mul: inv_max as f32,
@@ -1586,32 +1328,32 @@ fn graph_forward(
                 mul: nm,
                 add: na,
             });
-            g.tick("refine inputs (resize, dequantise, cat)");
-            if let Some(v) = g.conv_parts(*ci, &parts, false)? {
-                hh = Some(v);
-            } else {
-                let d_in = (&up * inv_max)?;
-                let img = norm(&img)?;
-                let x = match feat {
-                    Some(f) => Tensor::cat(&[&d_in, &f.narrow_batch(0, b)?.f32()?, &img], 1)?,
-                    None => Tensor::cat(&[&d_in, &img], 1)?,
-                };
-                g.tick("refine inputs (resize, dequantise, cat)");
-                hh = Some(g.conv(*ci, &V::F(x), None)?);
-            }
-        }
-        let Some(mut hh) = hh else {
-            candle_core::bail!("refine input");
+            g.conv_parts(r.conv_in, &parts, false)?
+        } else {
+            None
         };
-        g.tick("refine inputs (resize, dequantise, cat)");
-
-        for &bi in blocks {
+        let mut hh = match direct {
+            Some(v) => v,
+            None => {
+                let x = g.prof.section(REFINE_INPUTS, || {
+                    let d_in = (&up * inv_max)?;
+                    let img = if fused { norm(&img)? } else { img.clone() };
+                    match feat {
+                        Some(f) => Tensor::cat(&[&d_in, &f.narrow_batch(0, b)?.f32()?, &img], 1),
+                        None => Tensor::cat(&[&d_in, &img], 1),
+                    }
+                })?;
+                g.conv(r.conv_in, &V::F(x), None)?
+            }
+        };
+        for &bi in &r.blocks {
             hh = g.conv(bi, &hh, Some(&hh.clone()))?;
         }
-        disp = g.conv(*co, &hh, Some(&V::F(up)))?.f32()?;
-        out.push(crop(&disp, s)?);
-        g.tick("crop");
+        disp = g.conv(r.conv_out, &hh, Some(&V::F(up)))?.f32()?;
+        g.prof.section("crop", || {
+            out.push(crop(&disp, s)?);
+            Ok(())
+        })?;
     }
-    let _ = Device::Cpu;
     Ok((out, conf))
 }

@@ -33,30 +33,8 @@ fn contiguous<'a, T>(data: &'a [T], l: &Layout, what: &str) -> candle_core::Resu
     }
 }
 
-/// Element-wise activation.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Act {
-    None,
-    Relu,
-    Leaky(f32),
-}
-
-impl Act {
-    #[inline(always)]
-    pub fn apply(self, v: f32) -> f32 {
-        match self {
-            Act::None => v,
-            Act::Relu => v.max(0.0),
-            Act::Leaky(a) => {
-                if v >= 0.0 {
-                    v
-                } else {
-                    v * a
-                }
-            }
-        }
-    }
-}
+/// The activation fused into the conv epilogues (one enum with the f32 ops).
+pub use crate::ops::Act;
 
 /// Per-tensor affine u8 quantisation: real = scale * (q - zp).
 #[derive(Clone, Copy, Debug, PartialEq)]

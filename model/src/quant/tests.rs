@@ -463,3 +463,82 @@ fn gwc_part_equals_conv_of_the_f32_volume() {
     assert_eq!(want.dims(), got.dims());
     assert_eq!(bits(&want), bits(&got));
 }
+
+/// Outputs of the default weight files (`model/weights/{wide,edge}.*`, f32 and int8) on one
+/// synthetic pair, pinned to the values the network gave before its description was rewritten
+/// as one layer list: the tensor names, the int8 file format and the graph must keep them.
+/// Sum, sum of squares (f64) and FNV-1a of the bits (printed; this machine only: a kernel path
+/// of another CPU may round differently) of stages 0 and 3 at 96x64.
+#[test]
+fn default_weight_files_give_the_pinned_outputs() {
+    use crate::net::{load_weights_bytes, parse_config};
+    use std::path::Path;
+    fn stats(t: &Tensor) -> (f64, f64, u64) {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let s: f64 = v.iter().map(|&x| x as f64).sum();
+        let s2: f64 = v.iter().map(|&x| (x as f64) * (x as f64)).sum();
+        let mut h = 0xcbf29ce484222325u64;
+        for x in &v {
+            h = (h ^ x.to_bits() as u64).wrapping_mul(0x100000001b3);
+        }
+        (s, s2, h)
+    }
+    let files: [(&str, &[u8], &str, &[u8]); 2] = [
+        (
+            "wide",
+            include_bytes!("../../weights/wide.safetensors"),
+            include_str!("../../weights/wide.json"),
+            include_bytes!("../../weights/wide.int8.safetensors"),
+        ),
+        (
+            "edge",
+            include_bytes!("../../weights/edge.safetensors"),
+            include_str!("../../weights/edge.json"),
+            include_bytes!("../../weights/edge.int8.safetensors"),
+        ),
+    ];
+    let data = pairs(1, 77, 96, 64);
+    let (l, r) = &data[0];
+    let mut got = Vec::new();
+    for (name, f32_bytes, json, int8_bytes) in files {
+        let cfg = parse_config(json, Path::new(name)).unwrap();
+        let (net, _) = load_weights_bytes(f32_bytes, Path::new(name), &cfg, &Device::Cpu).unwrap();
+        let q = QuantGousm::load_bytes(int8_bytes, Path::new(name)).unwrap();
+        let f = net.forward(l, r, 3, false).unwrap();
+        let i = q.forward(l, r, 3, false).unwrap();
+        for (p, out) in [("f32", &f), ("int8", &i)] {
+            for s in [0, 3] {
+                let (a, b, h) = stats(&out[s]);
+                println!("{name} {p} stage {s}: sum {a:.6} sumsq {b:.6} fnv {h:#018x}");
+                got.push((name, p, s, a, b));
+            }
+        }
+    }
+    // Printed by this test on the code before the rewrite (2-core Xeon, AVX-512 VNNI), with
+    // the FNV-1a of the bits it printed there and here (identical).
+    let want: [(&str, &str, usize, f64, f64); 8] = [
+        ("wide", "f32", 0, 1953.727622, 46650.695361), // 0x1b5dfc82dc0643b2
+        ("wide", "f32", 3, 132933.596676, 3225401.099103), // 0x573417abfa5e2a0e
+        ("wide", "int8", 0, 1964.690362, 47323.363404), // 0x1d352eb5de45929d
+        ("wide", "int8", 3, 133659.181865, 3268874.979436), // 0x13ad7c09f21b454c
+        ("edge", "f32", 0, 1900.901405, 43046.533209), // 0x013b375fba973302
+        ("edge", "f32", 3, 123339.178305, 2807394.758949), // 0xdce08eb0a4ae1c76
+        ("edge", "int8", 0, 1902.949900, 43063.709107), // 0x847f9616b7ad8145
+        ("edge", "int8", 3, 123433.135990, 2805982.166198), // 0x9e807f65bea49994
+    ];
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!((g.0, g.1, g.2), (w.0, w.1, w.2));
+        let tol = |x: f64| 1e-4 * x.abs().max(1.0);
+        assert!(
+            (g.3 - w.3).abs() <= tol(w.3) && (g.4 - w.4).abs() <= tol(w.4),
+            "{} {} stage {}: sum {} sumsq {}, pinned {} {}",
+            g.0,
+            g.1,
+            g.2,
+            g.3,
+            g.4,
+            w.3,
+            w.4
+        );
+    }
+}

@@ -63,7 +63,7 @@ pub struct Args {
     pub weights: Option<PathBuf>,
     /// Arithmetic of the runtime's forward pass: int8 or f32 (default: the runtime's, int8).
     #[arg(long)]
-    pub precision: Option<gousm_model::quant::Precision>,
+    pub precision: Option<gousm_model::net::Precision>,
     /// Latency budget for `gousm run` (ms).
     #[arg(long)]
     pub budget_ms: Option<f64>,
@@ -311,8 +311,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(p) = args.precision.filter(|_| !args.stub_model) {
         let p = match p {
-            gousm_model::quant::Precision::F32 => "f32",
-            gousm_model::quant::Precision::Int8 => "int8",
+            gousm_model::net::Precision::F32 => "f32",
+            gousm_model::net::Precision::Int8 => "int8",
         };
         model_flags.extend(["--precision".into(), p.into()]);
     }

@@ -116,11 +116,11 @@ pub struct Args {
     /// Last anytime stage to compute (0: 1/8, 1: 1/4, 2: 1/2, 3: full); coarser stages are upsampled.
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(0..=3))]
     pub stage: u8,
-    /// Arithmetic of the forward pass: f32, or int8 (post-training quantised: loads
-    /// `W.int8.safetensors` beside the weights when present, else quantises after calibrating on
-    /// synthetic pairs).
-    #[arg(long, default_value = "f32")]
-    pub precision: gousm_model::quant::Precision,
+    /// Arithmetic of the forward pass: int8 (the default, as `gousm run`: post-training
+    /// quantised, loads `W.int8.safetensors` beside the weights when present, else quantises
+    /// after calibrating on synthetic pairs), or f32.
+    #[arg(long, default_value = "int8")]
+    pub precision: gousm_model::net::Precision,
 }
 
 fn choose_config(args: &Args, weights: &WeightsSource) -> anyhow::Result<GousmConfig> {

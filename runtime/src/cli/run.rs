@@ -37,7 +37,7 @@ pub struct Args {
     /// `W.int8.safetensors` beside the weights when present, else calibrates on synthetic pairs
     /// of the stream's size at start-up) or f32.
     #[arg(long, default_value = "int8")]
-    pub precision: gousm_model::quant::Precision,
+    pub precision: gousm_model::net::Precision,
     /// No network at all: a constant-disparity stub (tests of the process plumbing).
     #[arg(long, hide = true, conflicts_with_all = ["weights", "random_weights"])]
     pub stub_model: bool,

@@ -1,0 +1,332 @@
+//! The one description of the network (paper Sec 4.2, Tables 4-5; departures in [`crate::net`]):
+//! every convolution of a [`GousmConfig`] with its tensor name, geometry, normalisation,
+//! activation and residual, grouped as the forward pass uses them ([`Layout`]).
+//!
+//! Everything else follows from [`NetSpec::new`]: the f32 modules ([`super::Gousm`] maps each
+//! [`ConvSpec`] to a conv-BN layer), the int8 layer list and graph ([`crate::quant::QuantGousm`]
+//! maps it to layer indices), the MAC count ([`super::macs`]) and the tensor names
+//! ([`super::tensor_names`], [`ConvSpec::tensors`]). A width changed in a preset therefore
+//! changes all of them; a new layer is one entry here plus its use in each forward pass.
+
+use super::config::GousmConfig;
+use crate::ops::Act;
+
+/// 2-D convolution over an image, or 3-D over the (levels, H, W) cost volume.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dims {
+    D2,
+    D3,
+}
+
+/// What follows the convolution before the activation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Norm {
+    /// Batch norm (`NAME.bn.{weight,bias,running_mean,running_var}`), no conv bias.
+    BatchNorm,
+    /// A conv bias (`NAME.bias`), no batch norm.
+    Bias,
+}
+
+/// What the layer's output is added to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Residual {
+    /// Nothing.
+    None,
+    /// The input of its residual block, after the activation (`x + block(x)`, no
+    /// post-activation): the second conv of a feature residual block, an atrous block's conv.
+    BlockInput,
+    /// The upsampled disparity, then ReLU (`relu(up + residual)`): a refinement's conv_out.
+    DisparityRelu,
+}
+
+/// One convolution.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConvSpec {
+    /// Tensor prefix: `NAME.weight`, `NAME.bias` or `NAME.bn.*` (f32), `NAME.weight_q` ... (int8).
+    pub name: String,
+    pub dims: Dims,
+    pub cin: usize,
+    pub cout: usize,
+    /// Kernel size along every axis (odd).
+    pub kernel: usize,
+    pub stride: usize,
+    pub dilation: usize,
+    pub norm: Norm,
+    pub act: Act,
+    pub residual: Residual,
+    /// Resolution of the output, 1/`factor` of the padded input (the 3-D layers: 1/8, times the
+    /// cost volume's levels).
+    pub factor: usize,
+}
+
+impl ConvSpec {
+    fn d2(name: String, cin: usize, cout: usize, kernel: usize, factor: usize) -> Self {
+        Self {
+            name,
+            dims: Dims::D2,
+            cin,
+            cout,
+            kernel,
+            stride: 1,
+            dilation: 1,
+            norm: Norm::BatchNorm,
+            act: Act::None,
+            residual: Residual::None,
+            factor,
+        }
+    }
+
+    fn leaky(mut self, slope: f32) -> Self {
+        self.act = Act::Leaky(slope);
+        self
+    }
+
+    /// The last conv of a part: a conv bias, no batch norm, no activation.
+    fn head(mut self) -> Self {
+        self.norm = Norm::Bias;
+        self.act = Act::None;
+        self
+    }
+
+    fn residual(mut self, r: Residual) -> Self {
+        self.residual = r;
+        self
+    }
+
+    /// "Same" padding: `dilation * (kernel - 1) / 2` on every side.
+    pub fn padding(&self) -> usize {
+        self.dilation * (self.kernel - 1) / 2
+    }
+
+    /// The kernel's size per axis (2 values for 2-D, 3 for 3-D).
+    pub fn kernel_dims(&self) -> Vec<usize> {
+        match self.dims {
+            Dims::D2 => vec![self.kernel; 2],
+            Dims::D3 => vec![self.kernel; 3],
+        }
+    }
+
+    /// Shape of `NAME.weight`: (cout, cin, kernel...).
+    pub fn weight_shape(&self) -> Vec<usize> {
+        let mut s = vec![self.cout, self.cin];
+        s.extend(self.kernel_dims());
+        s
+    }
+
+    /// The f32 tensors of this layer (names and shapes), as saved in a safetensors file.
+    pub fn tensors(&self) -> Vec<(String, Vec<usize>)> {
+        let n = &self.name;
+        let mut v = vec![(format!("{n}.weight"), self.weight_shape())];
+        match self.norm {
+            Norm::Bias => v.push((format!("{n}.bias"), vec![self.cout])),
+            Norm::BatchNorm => {
+                for t in ["weight", "bias", "running_mean", "running_var"] {
+                    v.push((format!("{n}.bn.{t}"), vec![self.cout]));
+                }
+            }
+        }
+        v
+    }
+
+    /// Multiply-accumulates for one image (batch 1) padded to `hp` x `wp`, `levels` disparity
+    /// levels in the cost volume.
+    pub fn macs(&self, hp: usize, wp: usize, levels: usize) -> u64 {
+        let px = ((hp / self.factor) * (wp / self.factor)) as u64;
+        let (taps, depth) = match self.dims {
+            Dims::D2 => (self.kernel * self.kernel, 1),
+            Dims::D3 => (self.kernel.pow(3), levels),
+        };
+        px * depth as u64 * taps as u64 * (self.cin * self.cout) as u64
+    }
+}
+
+/// Siamese feature extractor (Table 4, conv1..conv4), run on both views in one batch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Features<L> {
+    /// conv1..conv3, 5x5 stride 2: outputs at 1/2, 1/4, 1/8.
+    pub down: [L; 3],
+    /// Residual blocks at 1/8, `x + conv2(conv1(x))`.
+    pub res: Vec<[L; 2]>,
+    /// conv4: the features the cost volume correlates.
+    pub out: L,
+}
+
+/// 3-D aggregation of the cost volume down to one channel (Table 4, 3dconv1..5).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Aggregation<L> {
+    pub layers: Vec<L>,
+    pub out: L,
+}
+
+/// One refinement stage (Table 4 bilinear/concat/atrous rows, Table 5).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Refine<L> {
+    /// The conv of [`Features::down`] whose left-view output joins this stage's input (conv2 at
+    /// 1/4, conv1 at 1/2, none at full resolution).
+    pub tap: Option<usize>,
+    /// Reads the concatenation (disparity / max_disp, the tapped features, the left image).
+    pub conv_in: L,
+    /// Atrous blocks, `x + conv_dilated(x)`.
+    pub blocks: Vec<L>,
+    /// The 1-channel residual added to the upsampled disparity.
+    pub conv_out: L,
+}
+
+/// The network's parts, each layer an `L`: [`ConvSpec`] for the description ([`NetSpec`]), the
+/// f32 conv layers in [`super::Gousm`], layer indices in the int8 graph.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Layout<L> {
+    pub features: Features<L>,
+    pub aggregation: Aggregation<L>,
+    /// At 1/4, 1/2 and full resolution (stages 1, 2, 3).
+    pub refine: [Refine<L>; 3],
+}
+
+/// The description of a configuration.
+pub type NetSpec = Layout<ConvSpec>;
+
+/// Input channels of a refinement stage: the upsampled disparity (1), the features tapped from
+/// the extractor (`tap_channels`), the left image (3).
+pub fn refine_input_channels(tap_channels: usize) -> usize {
+    1 + tap_channels + 3
+}
+
+impl NetSpec {
+    /// The layers of `cfg` (assumed valid, see [`GousmConfig::validate`]).
+    pub fn new(cfg: &GousmConfig) -> Self {
+        let slope = cfg.leaky_slope;
+        let (k, c) = (cfg.feat_kernel, cfg.feat_channels);
+        let down_in = [3, c[0], c[1]];
+        let down = std::array::from_fn(|i| {
+            let mut s = ConvSpec::d2(
+                format!("feature.conv{}", i + 1),
+                down_in[i],
+                c[i],
+                k,
+                2 << i,
+            )
+            .leaky(slope);
+            s.stride = 2;
+            s
+        });
+        let res = (1..=cfg.res_blocks)
+            .map(|i| {
+                let conv = |j: usize| {
+                    ConvSpec::d2(format!("feature.res{i}.conv{j}"), c[2], c[2], 3, 8).leaky(slope)
+                };
+                [conv(1), conv(2).residual(Residual::BlockInput)]
+            })
+            .collect();
+        let out = ConvSpec::d2("feature.conv4".into(), c[2], cfg.feat_out, 3, 8).head();
+        let features = Features { down, res, out };
+
+        let vol = |name: String, cin: usize, cout: usize| ConvSpec {
+            dims: Dims::D3,
+            ..ConvSpec::d2(name, cin, cout, 3, 8)
+        };
+        let mut cin = cfg.groups;
+        let mut layers = Vec::new();
+        for (i, &co) in cfg.agg_channels.iter().enumerate() {
+            layers.push(vol(format!("aggregation.conv{}", i + 1), cin, co).leaky(slope));
+            cin = co;
+        }
+        let out = vol("aggregation.out".into(), cin, 1).head();
+        let aggregation = Aggregation { layers, out };
+
+        let taps = [Some(1), Some(0), None];
+        let refine = std::array::from_fn(|i| {
+            let (r, tap) = (&cfg.refine[i], taps[i]);
+            let (p, f, w) = (format!("refine{}", i + 1), 4 >> i, r.channels);
+            let cin = refine_input_channels(tap.map_or(0, |t| c[t]));
+            let blocks = r
+                .dilations
+                .iter()
+                .enumerate()
+                .map(|(j, &d)| {
+                    let mut s = ConvSpec::d2(format!("{p}.atrous{}.conv", j + 1), w, w, 3, f)
+                        .leaky(slope)
+                        .residual(Residual::BlockInput);
+                    s.dilation = d;
+                    s
+                })
+                .collect();
+            Refine {
+                tap,
+                conv_in: ConvSpec::d2(format!("{p}.conv_in"), cin, w, 3, f).leaky(slope),
+                blocks,
+                conv_out: ConvSpec::d2(format!("{p}.conv_out"), w, 1, 3, f)
+                    .head()
+                    .residual(Residual::DisparityRelu),
+            }
+        });
+        Self {
+            features,
+            aggregation,
+            refine,
+        }
+    }
+}
+
+impl<L> Layout<L> {
+    /// The same layout with every layer mapped by `f`, called in forward order.
+    pub fn try_map<M, E>(&self, mut f: impl FnMut(&L) -> Result<M, E>) -> Result<Layout<M>, E> {
+        let fe = &self.features;
+        let [d0, d1, d2] = &fe.down;
+        let down = [f(d0)?, f(d1)?, f(d2)?];
+        let mut res = Vec::with_capacity(fe.res.len());
+        for [a, b] in &fe.res {
+            res.push([f(a)?, f(b)?]);
+        }
+        let features = Features {
+            down,
+            res,
+            out: f(&fe.out)?,
+        };
+        let ag = &self.aggregation;
+        let aggregation = Aggregation {
+            layers: ag.layers.iter().map(&mut f).collect::<Result<_, E>>()?,
+            out: f(&ag.out)?,
+        };
+        let mut stage = |r: &Refine<L>| -> Result<Refine<M>, E> {
+            Ok(Refine {
+                tap: r.tap,
+                conv_in: f(&r.conv_in)?,
+                blocks: r.blocks.iter().map(&mut f).collect::<Result<_, E>>()?,
+                conv_out: f(&r.conv_out)?,
+            })
+        };
+        let [r1, r2, r3] = &self.refine;
+        let refine = [stage(r1)?, stage(r2)?, stage(r3)?];
+        Ok(Layout {
+            features,
+            aggregation,
+            refine,
+        })
+    }
+
+    /// The chains of layers that feed each other in order (each layer's input is the previous
+    /// one's output): the feature extractor, the aggregation, each refinement stage. The first
+    /// layer of a chain reads f32 (images, the cost volume, the refinement's concatenation) and
+    /// the last one writes f32 (features to correlate, the score volume, the disparity residual).
+    pub fn chains(&self) -> Vec<Vec<&L>> {
+        let fe = &self.features;
+        let mut feat: Vec<&L> = fe.down.iter().collect();
+        feat.extend(fe.res.iter().flatten());
+        feat.push(&fe.out);
+        let mut agg: Vec<&L> = self.aggregation.layers.iter().collect();
+        agg.push(&self.aggregation.out);
+        let mut v = vec![feat, agg];
+        for r in &self.refine {
+            let mut c = vec![&r.conv_in];
+            c.extend(&r.blocks);
+            c.push(&r.conv_out);
+            v.push(c);
+        }
+        v
+    }
+
+    /// Every layer in forward order.
+    pub fn layers(&self) -> Vec<&L> {
+        self.chains().into_iter().flatten().collect()
+    }
+}

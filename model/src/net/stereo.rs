@@ -1,0 +1,73 @@
+//! The stereo network as the runtime, the trainer's evaluation and the tools see it (paper
+//! Sec 4.2): [`StereoNet`], implemented by the f32 [`Gousm`] and the int8
+//! [`crate::quant::QuantGousm`], and the [`Precision`] that picks one.
+
+use super::model::Gousm;
+use crate::ops::ConfidenceKind;
+use candle_core::Tensor;
+
+/// Precision of a forward pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Precision {
+    #[default]
+    F32,
+    Int8,
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "int8" => Ok(Precision::Int8),
+            _ => Err(format!("precision '{s}': expected f32 or int8")),
+        }
+    }
+}
+
+/// A stereo network the runtime can run: `Gousm` (f32) or `QuantGousm` (int8).
+pub trait StereoNet: Send + Sync {
+    /// Disparities of stages `0..=last_stage` (see [`Gousm::forward`]), inference only.
+    fn infer(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+    ) -> candle_core::Result<Vec<Tensor>>;
+
+    /// [`Self::infer`] and a per-pixel confidence in [0, 1] of the first stage: the sharpness
+    /// (`kind`) of the soft-argmax distribution over the disparity levels of the 1/8 cost
+    /// volume, `(B, 1, ceil(H/8), ceil(W/8))` (the first stage's size; bring it to full
+    /// resolution with [`crate::confidence::confidence_map`]). The disparities equal
+    /// [`Self::infer`]'s. Extra cost: one pass over the 1/8 score volume that the forward has
+    /// already made (f32: the fused soft-argmax of the int8 pass, about 0.3 ms at 1248x384; int8:
+    /// a few operations per pixel inside its fused soft-argmax) and one 1/8-sized output.
+    fn infer_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: ConfidenceKind,
+    ) -> candle_core::Result<(Vec<Tensor>, Tensor)>;
+}
+
+impl StereoNet for Gousm {
+    fn infer(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+    ) -> candle_core::Result<Vec<Tensor>> {
+        self.forward(left, right, last_stage, false)
+    }
+
+    fn infer_with_confidence(
+        &self,
+        left: &Tensor,
+        right: &Tensor,
+        last_stage: usize,
+        kind: ConfidenceKind,
+    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
+        self.forward_with_confidence(left, right, last_stage, kind)
+    }
+}
