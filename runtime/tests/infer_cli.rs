@@ -168,28 +168,27 @@ fn writes_full_resolution_kitti_png() {
 
 #[test]
 fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
+    // A synthetic scene (real disparities) and the default trained weights: their f32 output
+    // varies across the image, so that closeness to it means something.
     let d = tmp("int8");
     let (l, r) = (d.join("l.png"), d.join("r.png"));
-    png(&l, 64, 32, 3);
-    png(&r, 64, 32, 4);
-    let cfg = gousm_model::net::GousmConfig::tiny();
-    let (_, vm) = gousm_model::net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
-    let w = d.join("tiny.safetensors");
-    gousm_model::net::save(&w, &vm, &cfg).unwrap();
+    let scfg = gousm_model::synth::SynthConfig {
+        width: 160,
+        height: 64,
+        ..gousm_model::synth::SynthConfig::default()
+    };
+    let s = gousm_model::synth::render_pair(&scfg, 11);
+    s.left.save(&l).unwrap();
+    s.right.save(&r).unwrap();
     let (of, oq) = (d.join("f32.png"), d.join("int8.png"));
     for (p, o) in [("f32", &of), ("int8", &oq)] {
-        infer_ok(
-            &l,
-            &r,
-            o,
-            &["--weights", w.to_str().unwrap(), "--precision", p],
-        );
+        infer_ok(&l, &r, o, &["--precision", p]);
     }
     let (a, b) = (
         gousm_model::io::read_disparity(&of).unwrap(),
         gousm_model::io::read_disparity(&oq).unwrap(),
     );
-    assert_eq!((b.width, b.height), (64, 32));
+    assert_eq!((b.width, b.height), (160, 64));
     let epe: f32 = a
         .data
         .iter()
@@ -201,12 +200,13 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
     // right mean) or one shifted by the spread fails; the f32 output must not be flat itself.
     let mean = a.data.iter().sum::<f32>() / a.data.len() as f32;
     let spread = a.data.iter().map(|x| (x - mean).abs()).sum::<f32>() / a.data.len() as f32;
+    eprintln!("int8 vs f32 {epe} px, f32 spread {spread} px");
     assert!(
-        spread > 0.05,
+        spread > 1.0,
         "f32 output is flat (spread {spread} px): the test proves nothing"
     );
     assert!(
-        epe < 0.5 * spread,
+        epe < 0.1 * spread,
         "int8 vs f32 mean difference {epe} px, f32 spread {spread} px"
     );
     let x = d.join("x.png");

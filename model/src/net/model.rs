@@ -15,21 +15,28 @@ pub fn stage_factor(s: usize) -> usize {
     8 >> s.min(3)
 }
 
-/// Left-view outputs of conv1..conv3 (the refinement's taps) and both views' features at 1/8.
+/// Left-view outputs of the convs of [`Features::down`] that a refinement stage taps (None for
+/// the others: not kept alive), and both views' features at 1/8.
 struct FeatureMaps {
-    down_left: Vec<Tensor>,
+    down_left: Vec<Option<Tensor>>,
     eighth_left: Tensor,
     eighth_right: Tensor,
 }
 
 /// Siamese feature extractor (Table 4, conv1..conv4). `x`: left and right stacked along the
-/// batch (2B, 3, H, W).
-fn features(f: &Features<ConvBn>, x: &Tensor, b: usize, train: bool) -> Result<FeatureMaps> {
+/// batch (2B, 3, H, W); `tapped(i)`: whether the left output of `down[i]` is needed.
+fn features(
+    f: &Features<ConvBn>,
+    x: &Tensor,
+    b: usize,
+    tapped: impl Fn(usize) -> bool,
+    train: bool,
+) -> Result<FeatureMaps> {
     let mut h = x.clone();
     let mut down_left = Vec::with_capacity(f.down.len());
-    for l in &f.down {
+    for (i, l) in f.down.iter().enumerate() {
         h = l.forward_t(&h, train)?;
-        down_left.push(h.narrow(0, 0, b)?);
+        down_left.push(tapped(i).then(|| h.narrow(0, 0, b)).transpose()?);
     }
     for [c1, c2] in &f.res {
         h = ops::add(&h, &c2.forward_t(&c1.forward_t(&h, train)?, train)?)?;
@@ -159,7 +166,9 @@ impl Gousm {
         };
         let (l, r) = (prep(left)?, prep(right)?);
         let both = Tensor::cat(&[&l, &r], 0)?;
-        let f = features(&self.layers.features, &both, b, train)?;
+        let stages = &self.layers.refine;
+        let tapped = |i| stages.iter().any(|r| r.tap == Some(i));
+        let f = features(&self.layers.features, &both, b, tapped, train)?;
 
         let levels = self.cfg.levels();
         let cost = ops::gwc_volume(&f.eighth_left, &f.eighth_right, self.cfg.groups, levels)?;
@@ -187,7 +196,12 @@ impl Gousm {
             let d_in = (&up * inv_max)?;
             let r = &self.layers.refine[s - 1];
             let x = match r.tap {
-                Some(t) => Tensor::cat(&[&d_in, &f.down_left[t], &img], 1)?,
+                Some(t) => {
+                    let tap = f.down_left[t]
+                        .as_ref()
+                        .ok_or_else(|| candle_core::Error::Msg("untapped features".into()))?;
+                    Tensor::cat(&[&d_in, tap, &img], 1)?
+                }
                 None => Tensor::cat(&[&d_in, &img], 1)?,
             };
             let res = refine(r, &x, train)?;

@@ -1236,8 +1236,14 @@ fn graph_forward(
         .section(input, || (!fused).then(|| pad(&norm(left)?)).transpose())?;
     let f2 = g.conv(fe.down[1], &f1, None)?;
     let f3 = g.conv(fe.down[2], &f2, None)?;
-    let down = [f1, f2, f3];
-    let mut f = down[2].clone();
+    let mut f = f3.clone();
+    // The outputs a refinement stage taps, kept to the end; the others dropped now.
+    let tapped = |i| plan.refine.iter().any(|r| r.tap == Some(i));
+    let down: Vec<Option<V>> = [f1, f2, f3]
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| tapped(i).then_some(v))
+        .collect();
     for &[c1, c2] in &fe.res {
         let y = g.conv(c1, &f, None)?;
         f = g.conv(c2, &y, Some(&f))?;
@@ -1298,7 +1304,7 @@ fn graph_forward(
         let r = &plan.refine[s - 1];
         let fct = stage_factor(s);
         let (hs, ws) = (hp / fct, wp / fct);
-        let feat = r.tap.map(|t| &down[t]);
+        let feat = r.tap.and_then(|t| down[t].as_ref());
         let (up, img) = g.prof.section(REFINE_INPUTS, || {
             let up = fops::resize_bilinear(&disp, hs, ws)?;
             let img = match &l {
