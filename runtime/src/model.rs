@@ -1,5 +1,11 @@
 //! The model behind the forward stage, as a small trait so the pipeline can be tested and
 //! benchmarked without the network (a stub), and the network plugged in unchanged.
+//!
+//! This is the forward stage's port, not a second description of a stereo network: the one
+//! network trait is `gousm_model::net::StereoNet` (tensors in, anytime stages out), which
+//! [`crate::net_model::NetModel`] adapts to this port. What the port adds is the runtime's
+//! contract: planar slices borrowed from the frame slot, the disparity written into the slot's
+//! preallocated buffer, a size check before a stream is accepted, and a stub without candle.
 
 use gousm_model::net::Precision;
 use gousm_model::net::WeightsSource;

@@ -61,12 +61,13 @@ fn infer_writes_confidence_and_filters_the_cloud() {
     run(&["--confidence", s(&c), "--cloud", s(&p_all)]);
     run(&["--cloud", s(&p_conf), "--min-confidence", "0.5"]);
 
-    // The picture is the library's map of the same network, 255 = most confident.
+    // The picture is the library's map of the same network (int8, infer's default), 255 = most
+    // confident.
     let pic = image::open(&c).unwrap().to_luma8();
     assert_eq!(pic.dimensions(), (320, 96));
     let src = WeightsSource::Embedded;
     let cfg = src.saved_config().unwrap().unwrap();
-    let (net, _) = load_net(Precision::F32, &src, &cfg, (320, 96)).unwrap();
+    let (net, _) = load_net(Precision::Int8, &src, &cfg, (320, 96)).unwrap();
     let params = ConfidenceParams::default();
     let (disp, conf) =
         predict_with_confidence(net.as_ref(), 3, &params, &pair.left, &pair.right).unwrap();
