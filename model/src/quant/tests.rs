@@ -465,8 +465,10 @@ fn gwc_part_equals_conv_of_the_f32_volume() {
 }
 
 /// Outputs of the default weight files (`model/weights/{wide,edge}.*`, f32 and int8) on one
-/// synthetic pair, pinned to the values the network gave before its description was rewritten
-/// as one layer list: the tensor names, the int8 file format and the graph must keep them.
+/// synthetic pair, pinned: a change of the code (tensor names, the int8 file format, the graph,
+/// a kernel) must keep them. The values were printed by the code before the network's
+/// description was rewritten as one layer list, and the rewrite reproduced them bit for bit; a new
+/// set of weights updates its rows in the same commit (`-- --nocapture` prints them).
 /// Sum, sum of squares (f64) and FNV-1a of the bits (printed; this machine only: a kernel path
 /// of another CPU may round differently) of stages 0 and 3 at 96x64.
 #[test]
@@ -514,13 +516,13 @@ fn default_weight_files_give_the_pinned_outputs() {
             }
         }
     }
-    // Printed by this test on the code before the rewrite (2-core Xeon, AVX-512 VNNI), with
-    // the FNV-1a of the bits it printed there and here (identical).
+    // Printed by this test on a 2-core Xeon (AVX-512 VNNI), with the FNV-1a of the bits; the
+    // `wide` rows are those of the weights after the default recipe's GOAT epochs (2026-12-16).
     let want: [(&str, &str, usize, f64, f64); 8] = [
-        ("wide", "f32", 0, 1953.727622, 46650.695361), // 0x1b5dfc82dc0643b2
-        ("wide", "f32", 3, 132933.596676, 3225401.099103), // 0x573417abfa5e2a0e
-        ("wide", "int8", 0, 1964.690362, 47323.363404), // 0x1d352eb5de45929d
-        ("wide", "int8", 3, 133659.181865, 3268874.979436), // 0x13ad7c09f21b454c
+        ("wide", "f32", 0, 1659.044662, 35216.547018), // 0xd45fc2769a5233b4
+        ("wide", "f32", 3, 81698.176908, 1723692.866287), // 0x60dc707e2af4e10f
+        ("wide", "int8", 0, 1593.561007, 32398.650866), // 0xe3c5c27572925789
+        ("wide", "int8", 3, 78259.244629, 1583631.070556), // 0xd1a443c64b43750c
         ("edge", "f32", 0, 1900.901405, 43046.533209), // 0x013b375fba973302
         ("edge", "f32", 3, 123339.178305, 2807394.758949), // 0xdce08eb0a4ae1c76
         ("edge", "int8", 0, 1902.949900, 43063.709107), // 0x847f9616b7ad8145
