@@ -1,4 +1,4 @@
-//! End-to-end latency of the on-vehicle pipeline on this machine (issue 7's benchmark).
+//! End-to-end latency of the on-vehicle pipeline on this machine.
 //!
 //! For each frame size (1248x384 and 640x192) and thread layout, one child process (candle fixes
 //! its thread count at first use, so every layout needs a fresh process) runs, in-process but

@@ -1,4 +1,4 @@
-//! Training throughput (issue 4): pairs/s at 512x256 crops on this machine for the `edge` and
+//! Training throughput: pairs/s at 512x256 crops on this machine for the `edge` and
 //! `paper` presets, batch 1, every anytime stage supervised, and the time per step split into
 //! forward, loss (Eq 9-13 incl. the ASW adjoint), backward, optimiser (RMSProp) and the per-sample
 //! GOAT mask update (full-size inference forward + occlusion mask).

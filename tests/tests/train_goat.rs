@@ -1,4 +1,4 @@
-//! GOAT training end to end on tiny synthetic data (issue 4): a two-epoch run updates the occlusion
+//! GOAT training end to end on tiny synthetic data: a two-epoch run updates the occlusion
 //! masks before epoch 2, writes an atomic checkpoint that resumes to the same weights as an
 //! uninterrupted run, the NaN guard keeps the last good checkpoint, and the loss falls.
 
