@@ -31,6 +31,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
+    println!("{}", gousm_benches::where_run());
     let quick = std::env::args().any(|a| a == "quick");
     let timing_only = std::env::args().any(|a| a == "timing");
     let scenes: usize = std::env::var("GOUSM_CONFIDENCE_SCENES")

@@ -81,6 +81,9 @@ fn child(preset: &str, w: usize, h: usize, iters: usize) {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) != Some("child") {
+        println!("{}", gousm_benches::where_run());
+    }
     if args.len() >= 6 && args[1] == "child" {
         let p = |i: usize| args[i].parse::<usize>().expect("number");
         child(&args[2], p(3), p(4), p(5));

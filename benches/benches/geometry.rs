@@ -5,7 +5,7 @@
 //! path and on its portable path. The occlusion mask runs on every path the CPU has (AVX-512,
 //! AVX2, scalar), and once more together with GOAPP as the runtime's post stage runs them.
 
-use criterion::{Criterion, black_box, criterion_group, criterion_main};
+use criterion::{Criterion, black_box, criterion_group};
 use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
 use gousm_model::occlusion::{OcclusionDetector, OcclusionParams, OcclusionPath};
 use gousm_model::rng::Rng;
@@ -159,4 +159,8 @@ criterion_group! {
     config = Criterion::default().sample_size(50).measurement_time(std::time::Duration::from_secs(3));
     targets = bench, cpu_table
 }
-criterion_main!(benches);
+fn main() {
+    println!("{}", gousm_benches::where_run());
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

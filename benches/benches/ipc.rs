@@ -134,6 +134,9 @@ fn case(big: bool, mode: WakeMode, n: usize) -> R<(u64, u64, u64)> {
 }
 
 fn main() -> R<()> {
+    if std::env::var("GOUSM_IPC_BENCH_CHILD").is_err() {
+        println!("{}", gousm_benches::where_run());
+    }
     let n: usize = std::env::var("GOUSM_IPC_BENCH_N")
         .ok()
         .and_then(|v| v.parse().ok())

@@ -5,7 +5,7 @@
 //!
 //! `cargo bench -p gousm-benches --bench rectify`
 
-use criterion::{Criterion, black_box, criterion_group, criterion_main};
+use criterion::{Criterion, black_box, criterion_group};
 use gousm_model::rectify::{Camera, DMat3, DVec3, Distortion, Rectifier, StereoCalib};
 
 const W: usize = 1248;
@@ -78,4 +78,8 @@ criterion_group! {
     config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(3));
     targets = bench
 }
-criterion_main!(benches);
+fn main() {
+    println!("{}", gousm_benches::where_run());
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

@@ -315,6 +315,7 @@ fn main() {
     if std::env::args().any(|a| a == "--list") {
         return;
     }
+    println!("{}", gousm_benches::where_run());
     let frames = env("GOUSM_BENCH_FRAMES", "100");
     let layouts = env("GOUSM_BENCH_LAYOUTS", "shared,light-on-core1,split");
     let sizes = env("GOUSM_BENCH_SIZES", "1248x384,640x192");

@@ -23,6 +23,7 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() {
+    println!("{}", gousm_benches::where_run());
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "quick");
     let only: Option<&str> = args
