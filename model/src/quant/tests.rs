@@ -517,12 +517,12 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
     }
     // Printed by this test on a 2-core Xeon (AVX-512 VNNI), with the FNV-1a of the bits; the
-    // `wide` rows are those of the weights after the default recipe's GOAT epochs (2026-12-16).
+    // `wide` rows are those of the weights after the default recipe's three GOAT epochs (2026-12-16).
     let want: [(&str, &str, usize, f64, f64); 8] = [
-        ("wide", "f32", 0, 1659.044662, 35216.547018), // 0xd45fc2769a5233b4
-        ("wide", "f32", 3, 81698.176908, 1723692.866287), // 0x60dc707e2af4e10f
-        ("wide", "int8", 0, 1593.561007, 32398.650866), // 0xe3c5c27572925789
-        ("wide", "int8", 3, 78259.244629, 1583631.070556), // 0xd1a443c64b43750c
+        ("wide", "f32", 0, 1933.606508, 47518.374261), // 0x5d671dfe2f0ce3f9
+        ("wide", "f32", 3, 119384.200785, 2801817.731510), // 0x5dc486b5b856f693
+        ("wide", "int8", 0, 1907.334522, 46284.578157), // 0x9dd3fd6cdb08d563
+        ("wide", "int8", 3, 118188.729192, 2734596.671931), // 0x33e132b8c0c5fadb
         ("edge", "f32", 0, 1900.901405, 43046.533209), // 0x013b375fba973302
         ("edge", "f32", 3, 123339.178305, 2807394.758949), // 0xdce08eb0a4ae1c76
         ("edge", "int8", 0, 1902.949900, 43063.709107), // 0x847f9616b7ad8145
