@@ -8,10 +8,12 @@
 //! shared-memory sample; the pattern is written in place. The closing line reports the camera's
 //! own CPU use while publishing (`cpu_share`, in cores).
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Parser;
+use gousm_geom::rectify::{Rectifier, calib};
 use gousm_geom::synth::SynthConfig;
 use gousm_ipc::source::{Loader, Ring, SourceKind, StereoImages, pairs_in, pattern_fill};
 use gousm_ipc::{FrameGeometry, FrameHeader, FramePublisher, ServiceNames, checksum, create_node};
@@ -53,6 +55,17 @@ struct Args {
     /// Baseline in metres for folder sources.
     #[arg(long, default_value_t = 0.54)]
     baseline: f32,
+    /// Folder sources from a calibrated, unrectified camera: rectify every pair before
+    /// publishing (remap tables computed once from this calibration; the published focal
+    /// length, baseline and principal point are the rectified rig's). KITTI
+    /// calib_cam_to_cam.txt or OpenCV stereo calibration YAML; give it twice for OpenCV files
+    /// that split it (intrinsics.yml, extrinsics.yml). Excludes --width/--height.
+    #[arg(long, value_name = "FILE")]
+    calib: Vec<PathBuf>,
+    /// KITTI cameras of the pair with --calib, left,right [default: 2,3 when the file has
+    /// them, else 0,1].
+    #[arg(long, value_name = "A,B", value_parser = calib::parse_camera_pair)]
+    calib_cameras: Option<(u8, u8)>,
     /// Repeat a folder source from the start when it ends.
     #[arg(long = "loop")]
     repeat: bool,
@@ -107,6 +120,17 @@ fn run(a: Args) -> anyhow::Result<()> {
     }
     if a.width == Some(0) || a.height == Some(0) {
         bail!("--width/--height must be positive");
+    }
+    if !a.calib.is_empty() {
+        if !std::path::Path::new(&a.source).is_dir() {
+            bail!(
+                "--calib needs a folder source (--source DIR): synthetic and pattern frames are \
+                 rectified already"
+            );
+        }
+        if a.width.is_some() || a.height.is_some() {
+            bail!("--calib excludes --width/--height (a crop would not match the calibration)");
+        }
     }
     let names = ServiceNames::new(&a.service_prefix)
         .with_context(|| format!("--service-prefix {:?}", a.service_prefix))?;
@@ -177,8 +201,9 @@ fn run(a: Args) -> anyhow::Result<()> {
         ))
     };
 
-    // The first pair fixes the geometry.
+    // The first pair fixes the geometry (and, with --calib, the remap tables).
     let mut pending: Option<StereoImages> = None;
+    let mut rect: Option<Rectifier> = None;
     let geometry = match &loader {
         None if ring.is_some() => {
             let first = ring
@@ -199,6 +224,11 @@ fn run(a: Args) -> anyhow::Result<()> {
             let mut g = FrameGeometry::rgb(first.width, first.height);
             g.focal_px = first.focal_px.unwrap_or(a.focal);
             g.baseline_m = first.baseline_m.unwrap_or(a.baseline);
+            if !a.calib.is_empty() {
+                let (r, rectified) = rectifier(&a, &first)?;
+                g = rectified;
+                rect = Some(r);
+            }
             pending = Some(first);
             g
         }
@@ -275,10 +305,18 @@ fn run(a: Args) -> anyhow::Result<()> {
         let bad = a.corrupt_every > 0 && id % a.corrupt_every == 1;
         let mut sums = (0, 0);
         let from_ring = ring.as_mut().map(|r| r.frame(published, period.is_none()));
+        if let (Some(r), Some(img)) = (&rect, &images) {
+            check_calibrated_size(r, img, &a.source)?;
+        }
+        let mut remapped = Ok(());
         publisher.publish_with(|h, left, right| {
-            match images.as_ref().or(from_ring) {
-                None => pattern_fill(a.seed, h.frame_id, left, right),
-                Some(img) => {
+            match (images.as_ref().or(from_ring), &rect) {
+                (None, _) => pattern_fill(a.seed, h.frame_id, left, right),
+                // The sizes were checked above; an error here still stops the camera.
+                (Some(img), Some(r)) => {
+                    remapped = r.rectify_pair(&img.left, &img.right, 3, left, right);
+                }
+                (Some(img), None) => {
                     left.copy_from_slice(&img.left);
                     right.copy_from_slice(&img.right);
                 }
@@ -290,6 +328,7 @@ fn run(a: Args) -> anyhow::Result<()> {
                 corrupt(h, id / a.corrupt_every);
             }
         })?;
+        remapped.with_context(|| format!("rectifying frame {id}"))?;
         if let (Some(l), Some(img)) = (&loader, images) {
             l.recycle(img);
         }
@@ -311,6 +350,64 @@ fn run(a: Args) -> anyhow::Result<()> {
         per_s(cpu_s),
         ring.as_ref().map_or(0, Ring::rendered)
     );
+    Ok(())
+}
+
+/// The remap tables for pairs of the first pair's size, and the geometry of the frames they
+/// give: the rectified size, focal length, baseline and principal point.
+fn rectifier(a: &Args, first: &StereoImages) -> anyhow::Result<(Rectifier, FrameGeometry)> {
+    let files = || {
+        a.calib
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" + ")
+    };
+    let cal = calib::read_calib_files(&a.calib, a.calib_cameras)?;
+    let size = (first.width as usize, first.height as usize);
+    let t = Instant::now();
+    let r = Rectifier::new(&cal, size).with_context(|| format!("--calib {}", files()))?;
+    let rig = *r.rig();
+    // The frame header carries one principal point: the runtime's depth f B / d assumes the
+    // rectified cameras share it (Bouguet's rectification and KITTI's P_rect do).
+    if (rig.cx - rig.cx_right).abs() > 1e-3 {
+        bail!(
+            "--calib {}: the rectified principal points differ ({:.3} vs {:.3} px); the frame \
+             layout carries one (use a rectification with a shared principal point)",
+            files(),
+            rig.cx,
+            rig.cx_right
+        );
+    }
+    let mut g = FrameGeometry::rgb(rig.width as u32, rig.height as u32);
+    g.focal_px = rig.focal_px as f32;
+    g.baseline_m = rig.baseline_m as f32;
+    g.cx = rig.cx as f32;
+    g.cy = rig.cy as f32;
+    eprintln!(
+        "gousm-camera: rectifying {}x{} -> {}x{} (tables {:.1} ms), focal {:.2} px, baseline {:.4} m",
+        size.0,
+        size.1,
+        rig.width,
+        rig.height,
+        t.elapsed().as_secs_f64() * 1e3,
+        rig.focal_px,
+        rig.baseline_m
+    );
+    Ok((r, g))
+}
+
+/// Every pair of a calibrated source must have the calibrated size.
+fn check_calibrated_size(r: &Rectifier, img: &StereoImages, source: &str) -> anyhow::Result<()> {
+    let (w, h) = r.tables().0.source_size();
+    if (img.width as usize, img.height as usize) != (w, h) {
+        bail!(
+            "--source {source}: pair {} is {}x{}, but the calibrated camera's pairs are {w}x{h}",
+            img.index,
+            img.width,
+            img.height
+        );
+    }
     Ok(())
 }
 

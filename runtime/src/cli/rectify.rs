@@ -45,28 +45,12 @@ pub struct Args {
     pub out: PathBuf,
     /// KITTI cameras of the pair, left,right [default: 2,3 (colour) when the file has them, else
     /// 0,1].
-    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    #[arg(long, value_name = "A,B", value_parser = calib::parse_camera_pair)]
     pub cameras: Option<(u8, u8)>,
 }
 
-fn parse_pair(s: &str) -> Result<(u8, u8), String> {
-    let bad = || format!("{s:?}: expected two camera numbers 0..3 such as 2,3");
-    let (a, b) = s.split_once(',').ok_or_else(bad)?;
-    let a: u8 = a.trim().parse().map_err(|_| bad())?;
-    let b: u8 = b.trim().parse().map_err(|_| bad())?;
-    if a > 3 || b > 3 || a == b {
-        return Err(bad());
-    }
-    Ok((a, b))
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let cal = match args.calib.as_slice() {
-        [one] => calib::read_calib(one, args.cameras)?,
-        several => {
-            calib::read_opencv_files(&several.iter().map(PathBuf::as_path).collect::<Vec<_>>())?
-        }
-    };
+    let cal = calib::read_calib_files(&args.calib, args.cameras)?;
     let left = io::read_rgb(&args.left).context("reading the left image")?;
     let right = io::read_rgb(&args.right).context("reading the right image")?;
     if left.dimensions() != right.dimensions() {

@@ -503,6 +503,32 @@ impl YamlFile<'_> {
     }
 }
 
+/// Reads the calibration a command was given: one file of either format ([`read_calib`]), or
+/// several OpenCV YAML files that together hold one ([`read_opencv_files`]).
+pub fn read_calib_files(
+    paths: &[impl AsRef<Path>],
+    kitti_pair: Option<(u8, u8)>,
+) -> Result<StereoCalib> {
+    match paths {
+        [] => Err(GeomError::Invalid("no calibration file given".into())),
+        [one] => read_calib(one, kitti_pair),
+        several => read_opencv_files(&several.iter().map(AsRef::as_ref).collect::<Vec<_>>()),
+    }
+}
+
+/// Parses a KITTI camera pair given on a command line, `A,B` (left, right; two different
+/// cameras of `0..=3`), such as `2,3`.
+pub fn parse_camera_pair(s: &str) -> std::result::Result<(u8, u8), String> {
+    let bad = || format!("{s:?}: expected two camera numbers 0..3 such as 2,3");
+    let (a, b) = s.split_once(',').ok_or_else(bad)?;
+    let a: u8 = a.trim().parse().map_err(|_| bad())?;
+    let b: u8 = b.trim().parse().map_err(|_| bad())?;
+    if a > 3 || b > 3 || a == b {
+        return Err(bad());
+    }
+    Ok((a, b))
+}
+
 /// Parses OpenCV's stereo calibration YAML (see the module doc for the keys).
 pub fn parse_opencv(text: &str, path: &Path) -> Result<StereoCalib> {
     from_yaml(YamlFile {
