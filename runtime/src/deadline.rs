@@ -15,9 +15,88 @@
 //! (another process on the cores, thermal throttling) is believed at once and a speed-up only
 //! after it persists: the policy errs towards lower stages, not late frames. A fixed margin
 //! (default 10 %) covers the spread between frames.
+//!
+//! # The default budget: the camera's period
+//! A runtime that takes longer per frame than the camera's period falls behind: frames are
+//! superseded and the latency grows by a period at each step. So unless a fixed budget is given,
+//! the budget is the camera period ([`Budget::CameraPeriod`]), measured from the frames'
+//! capture stamps per frame id (`Δt / Δid`, so frames the runtime skipped do not lengthen it),
+//! smoothed over frames. This deadline is soft: when not even stage 0 fits, the frame still
+//! runs stage 0 (the freshest frame at the cheapest stage) instead of being dropped, so a slow
+//! CPU degrades the resolution, never the frame rate to zero. A fixed budget
+//! ([`Budget::Fixed`], `--budget-ms`) is hard: a frame that cannot make it is dropped.
 
 /// The anytime stages of the network (0: 1/8, 1: 1/4, 2: 1/2, 3: full resolution).
 pub const MAX_STAGES: usize = 4;
+
+/// The capture-to-publish budget a frame is held to.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Budget {
+    /// No deadline: every frame runs the last allowed stage.
+    None,
+    /// A hard budget (us): frames that cannot make it even at stage 0 are dropped.
+    Fixed(u64),
+    /// The camera's measured period, as a soft budget (see the module doc).
+    CameraPeriod,
+}
+
+impl std::str::FromStr for Budget {
+    type Err = String;
+
+    /// `camera` (the camera period), `none`, or a budget in milliseconds.
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim() {
+            "camera" => Ok(Budget::CameraPeriod),
+            "none" => Ok(Budget::None),
+            ms => match ms.parse::<f64>() {
+                Ok(v) if v.is_finite() && v > 0.0 => Ok(Budget::Fixed((v * 1000.0).round() as u64)),
+                _ => Err(format!(
+                    "{s:?}: expected `camera`, `none` or milliseconds > 0"
+                )),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for Budget {
+    /// The form [`Budget::from_str`] reads.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Budget::None => write!(f, "none"),
+            Budget::CameraPeriod => write!(f, "camera"),
+            Budget::Fixed(us) => write!(f, "{}", *us as f64 / 1000.0),
+        }
+    }
+}
+
+/// The camera period from capture stamps and frame ids.
+#[derive(Clone, Copy, Debug, Default)]
+struct PeriodEstimate {
+    last: Option<(u64, u64)>,
+    period_us: Option<f64>,
+}
+
+impl PeriodEstimate {
+    /// Longest plausible period (us); a longer gap is an outage, not the camera's rate.
+    const MAX_US: f64 = 2e6;
+
+    fn observe(&mut self, frame_id: u64, capture_ns: u64) {
+        if let Some((id, t)) = self.last
+            && frame_id > id
+            && capture_ns > t
+        {
+            let p = (capture_ns - t) as f64 / 1e3 / (frame_id - id) as f64;
+            if p <= Self::MAX_US {
+                self.period_us = Some(match self.period_us {
+                    None => p,
+                    Some(old) => 0.9 * old + 0.1 * p,
+                });
+            }
+        }
+        // A restarted camera (ids going back) starts a new pair of stamps.
+        self.last = Some((frame_id, capture_ns));
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Decision {
@@ -29,7 +108,8 @@ pub enum Decision {
 
 #[derive(Clone, Debug)]
 pub struct DeadlinePolicy {
-    budget_us: Option<u64>,
+    budget: Budget,
+    period: PeriodEstimate,
     max_stage: usize,
     calib_us: [f64; MAX_STAGES],
     drift: f64,
@@ -38,11 +118,12 @@ pub struct DeadlinePolicy {
 }
 
 impl DeadlinePolicy {
-    /// `budget_us`: capture-to-publish budget (`None`: no deadline, always `max_stage`).
-    /// `calib_us[k]`: measured time of a forward pass ending at stage `k`.
-    pub fn new(budget_us: Option<u64>, max_stage: usize, calib_us: [f64; MAX_STAGES]) -> Self {
+    /// `budget`: the capture-to-publish budget. `calib_us[k]`: measured time of a forward pass
+    /// ending at stage `k`.
+    pub fn new(budget: Budget, max_stage: usize, calib_us: [f64; MAX_STAGES]) -> Self {
         Self {
-            budget_us,
+            budget,
+            period: PeriodEstimate::default(),
             max_stage: max_stage.min(MAX_STAGES - 1),
             calib_us,
             drift: 1.0,
@@ -56,8 +137,20 @@ impl DeadlinePolicy {
         self
     }
 
+    /// The budget now (us): the fixed one, or the camera period measured so far (`None` before
+    /// two frames, or without a deadline).
     pub fn budget_us(&self) -> Option<u64> {
-        self.budget_us
+        match self.budget {
+            Budget::None => None,
+            Budget::Fixed(us) => Some(us),
+            Budget::CameraPeriod => self.period.period_us.map(|p| p as u64),
+        }
+    }
+
+    /// A frame reached the forward stage (its camera frame id and capture stamp): feeds the
+    /// camera-period estimate.
+    pub fn observe_frame(&mut self, frame_id: u64, capture_ns: u64) {
+        self.period.observe(frame_id, capture_ns);
     }
 
     pub fn max_stage(&self) -> usize {
@@ -71,14 +164,19 @@ impl DeadlinePolicy {
 
     /// Decision for a frame that is `age_us` old when the forward stage takes it.
     pub fn choose(&self, age_us: u64) -> Decision {
-        let Some(budget) = self.budget_us else {
+        let Some(budget) = self.budget_us() else {
             return Decision::Run(self.max_stage);
         };
         let left = budget as f64 - age_us as f64 - self.post_us * self.margin;
-        (0..=self.max_stage)
+        let fits = (0..=self.max_stage)
             .rev()
-            .find(|&k| self.predict_forward_us(k) <= left)
-            .map_or(Decision::Drop, Decision::Run)
+            .find(|&k| self.predict_forward_us(k) <= left);
+        match (fits, self.budget) {
+            (Some(k), _) => Decision::Run(k),
+            // Soft: serve the freshest frame at the cheapest stage rather than none.
+            (None, Budget::CameraPeriod) => Decision::Run(0),
+            (None, _) => Decision::Drop,
+        }
     }
 
     /// A forward pass ending at `stage` took `us`.
@@ -118,16 +216,16 @@ mod tests {
 
     #[test]
     fn no_budget_runs_the_last_stage() {
-        let p = DeadlinePolicy::new(None, 3, CAL);
+        let p = DeadlinePolicy::new(Budget::None, 3, CAL);
         assert_eq!(p.choose(1_000_000), Decision::Run(3));
-        let p = DeadlinePolicy::new(None, 1, CAL);
+        let p = DeadlinePolicy::new(Budget::None, 1, CAL);
         assert_eq!(p.choose(0), Decision::Run(1));
     }
 
     #[test]
     fn picks_the_largest_stage_that_fits() {
         // margin 1.0 for hand values: budget 100 ms.
-        let p = DeadlinePolicy::new(Some(100_000), 3, CAL).with_margin(1.0);
+        let p = DeadlinePolicy::new(Budget::Fixed(100_000), 3, CAL).with_margin(1.0);
         assert_eq!(p.choose(0), Decision::Run(3)); // 0 + 80 <= 100
         assert_eq!(p.choose(20_000), Decision::Run(3)); // 20 + 80 <= 100
         assert_eq!(p.choose(20_001), Decision::Run(2)); // 20.001 + 80 > 100
@@ -138,7 +236,7 @@ mod tests {
 
     #[test]
     fn margin_and_max_stage_apply() {
-        let p = DeadlinePolicy::new(Some(100_000), 2, CAL); // margin 1.1
+        let p = DeadlinePolicy::new(Budget::Fixed(100_000), 2, CAL); // margin 1.1
         assert_eq!(p.choose(0), Decision::Run(2)); // stage 3 is not allowed
         assert_eq!(p.choose(56_000), Decision::Run(2)); // 56 + 44 = 100
         assert_eq!(p.choose(57_000), Decision::Run(1)); // 57 + 44 > 100, 57 + 22 fits
@@ -146,7 +244,7 @@ mod tests {
 
     #[test]
     fn slowdown_is_believed_fast_speedup_slowly() {
-        let mut p = DeadlinePolicy::new(Some(100_000), 3, CAL).with_margin(1.0);
+        let mut p = DeadlinePolicy::new(Budget::Fixed(100_000), 3, CAL).with_margin(1.0);
         p.observe_forward(3, 160_000); // twice as slow as calibrated
         assert!((p.drift() - 1.5).abs() < 1e-12);
         assert_eq!(p.choose(0), Decision::Run(2)); // 80 * 1.5 = 120 > 100; 40 * 1.5 = 60
@@ -155,8 +253,33 @@ mod tests {
     }
 
     #[test]
+    fn camera_period_budget_is_measured_per_frame_id_and_soft() {
+        let mut p = DeadlinePolicy::new(Budget::CameraPeriod, 3, CAL).with_margin(1.0);
+        // No period yet: no deadline.
+        assert_eq!(p.budget_us(), None);
+        assert_eq!(p.choose(1_000_000), Decision::Run(3));
+        // A 10 Hz camera; the runtime sees frames 0, 1, then 3 and 6 (it skipped some): the
+        // period stays 100 ms.
+        for (id, t_ms) in [(0u64, 0u64), (1, 100), (3, 300), (6, 600)] {
+            p.observe_frame(id, t_ms * 1_000_000);
+        }
+        assert_eq!(p.budget_us(), Some(100_000));
+        assert_eq!(p.choose(20_000), Decision::Run(3)); // 20 + 80 <= 100
+        assert_eq!(p.choose(60_000), Decision::Run(2)); // 60 + 40 <= 100
+        // Nothing fits: stage 0 anyway (a fixed budget would drop).
+        assert_eq!(p.choose(95_000), Decision::Run(0));
+        // A faster camera (20 Hz) lowers the budget smoothly, by a tenth of the gap per frame.
+        p.observe_frame(7, 650_000_000);
+        assert_eq!(p.budget_us(), Some(95_000));
+        // A restart (ids back to 0) and an outage (a 5 s gap) do not count as periods.
+        p.observe_frame(0, 700_000_000);
+        p.observe_frame(1, 5_700_000_000);
+        assert_eq!(p.budget_us(), Some(95_000));
+    }
+
+    #[test]
     fn post_time_is_reserved() {
-        let mut p = DeadlinePolicy::new(Some(100_000), 3, CAL).with_margin(1.0);
+        let mut p = DeadlinePolicy::new(Budget::Fixed(100_000), 3, CAL).with_margin(1.0);
         p.observe_post(30_000); // estimate 15 ms after one observation
         assert_eq!(p.choose(0), Decision::Run(3)); // 0 + 80 + 15 <= 100
         assert_eq!(p.choose(10_000), Decision::Run(2)); // 10 + 80 + 15 > 100

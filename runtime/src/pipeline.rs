@@ -44,7 +44,7 @@ use crossbeam::sync::Parker;
 use gousm_ipc::RejectCounts;
 
 use crate::affinity::{CoreLayout, pin_current_thread};
-use crate::deadline::{DeadlinePolicy, MAX_STAGES};
+use crate::deadline::{Budget, DeadlinePolicy, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::DepthModel;
@@ -106,8 +106,9 @@ pub struct PipelineConfig {
     pub format: FrameFormat,
     /// Frame slots in circulation (one per stage plus the queues; 6 never starves the receive).
     pub slots: usize,
-    /// Capture-to-publish budget; `None`: always run `max_stage`.
-    pub budget: Option<Duration>,
+    /// Capture-to-publish budget (see [`crate::deadline`]); [`Budget::None`]: always run
+    /// `max_stage`.
+    pub budget: Budget,
     /// Highest anytime stage to run (3 = full resolution).
     pub max_stage: usize,
     /// Watchdog: no frame for this long stops the pipeline with [`RuntimeError::NoCamera`]
@@ -127,7 +128,7 @@ impl PipelineConfig {
         Self {
             format,
             slots: 6,
-            budget: None,
+            budget: Budget::None,
             max_stage: MAX_STAGES - 1,
             camera_timeout: Some(Duration::from_secs(10)),
             poll: Duration::from_millis(20),
@@ -409,11 +410,10 @@ fn stages(
     calib_us: [f64; MAX_STAGES],
 ) -> (Preprocess, Forward, Post) {
     let rec = || LatencyRecorder::new(cfg.stats_ring);
-    let budget_us = cfg.budget.map(|b| b.as_micros() as u64);
     let forward = Forward {
         model,
-        policy: DeadlinePolicy::new(budget_us, max_stage, calib_us),
-        budget_us,
+        policy: DeadlinePolicy::new(cfg.budget, max_stage, calib_us),
+        budget: cfg.budget,
         max_stage,
         calib_reps: cfg.calib_reps,
         current: cfg.format,

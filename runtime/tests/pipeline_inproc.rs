@@ -7,11 +7,13 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use gousm_runtime::RuntimeError;
+use gousm_runtime::deadline::Budget;
 use gousm_runtime::frame::{FrameFormat, FrameSlot};
 use gousm_runtime::inproc::{PacedSource, RecordingSink};
 use gousm_runtime::model::StubModel;
 use gousm_runtime::pipeline::{
-    FrameSink, FrameSource, Pipeline, PipelineConfig, Receive, SinkFactory, SourceFactory,
+    CounterSnapshot, FrameSink, FrameSource, Pipeline, PipelineConfig, Receive, SinkFactory,
+    SourceFactory,
 };
 use gousm_runtime::post::NoRefine;
 
@@ -120,7 +122,7 @@ fn deadline_that_nothing_meets_drops_every_frame() {
         Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
     let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
     let mut c = cfg();
-    c.budget = Some(Duration::from_micros(1)); // a 1 us budget: not even stage 0 fits
+    c.budget = Budget::Fixed(1); // a 1 us budget: not even stage 0 fits
     let model = StubModel {
         spin_us: [200, 400, 800, 1600],
         min_size: 0,
@@ -196,7 +198,7 @@ fn budget_stops_the_forward_at_a_stage_that_fits() {
         Box::new(move || Ok(Box::new(PacedSource::new(F, 200.0, Some(n))) as _));
     let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
     let mut c = cfg();
-    c.budget = Some(Duration::from_millis(20));
+    c.budget = Budget::Fixed(20_000);
     let model = StubModel {
         spin_us: [0, 0, 0, 50_000],
         min_size: 0,
@@ -212,6 +214,50 @@ fn budget_stops_the_forward_at_a_stage_that_fits() {
     for p in log.lock().unwrap().iter() {
         assert!(p.stage < 3, "frame {} ran stage {}", p.frame_id, p.stage);
     }
+}
+
+/// Runs `n` frames of a 50 Hz camera (20 ms period) through the stub with per-stage busy work
+/// `spin_us`, under the camera-period budget; returns the counters and the published stages.
+fn run_under_camera_period(spin_us: [u64; 4], n: u64) -> (CounterSnapshot, Vec<u8>) {
+    let sink = RecordingSink::new(100, (0, 0));
+    let log = sink.log.clone();
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::new(F, 50.0, Some(n))) as _));
+    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let mut c = cfg();
+    c.budget = Budget::CameraPeriod;
+    let model = StubModel {
+        spin_us,
+        min_size: 0,
+    };
+    let p = Pipeline::start(c, Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
+    wait_for(&p, n);
+    let r = p.stop();
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let stages = log.lock().unwrap().iter().map(|p| p.stage).collect();
+    (r.counters, stages)
+}
+
+#[test]
+fn camera_period_budget_picks_a_stage_that_keeps_up() {
+    // Stage 3 costs 60 ms, three camera periods; stages 0-2 almost nothing. Once the period
+    // is measured (two frames), no frame runs stage 3, and none is dropped for the deadline.
+    let (c, stages) = run_under_camera_period([0, 0, 0, 60_000], 20);
+    assert_eq!(c.accounted(), c.received, "{c:?}");
+    assert_eq!(c.dropped_deadline, 0, "{c:?}");
+    assert!(stages.len() >= 5, "{stages:?}");
+    assert!(stages[2..].iter().all(|&k| k < 3), "{stages:?}");
+}
+
+#[test]
+fn camera_period_budget_is_soft_when_nothing_fits() {
+    // Every stage costs more than the 20 ms period: frames still come out, at stage 0, where a
+    // fixed budget would drop every one of them.
+    let (c, stages) = run_under_camera_period([30_000, 40_000, 50_000, 60_000], 20);
+    assert_eq!(c.accounted(), c.received, "{c:?}");
+    assert_eq!(c.dropped_deadline, 0, "{c:?}");
+    assert!(stages.len() >= 3, "{stages:?}");
+    assert!(stages[2..].iter().all(|&k| k == 0), "{stages:?}");
 }
 
 /// A camera that sends `plan` frames: (count, format) runs one after the other, ids on.

@@ -24,6 +24,7 @@ use gousm_ipc::{
 };
 use gousm_runtime::affinity::CoreLayout;
 use gousm_runtime::clock::{cpu_seconds_of, now_ns, us_between};
+use gousm_runtime::deadline::Budget;
 use gousm_runtime::signals;
 use gousm_runtime::stats::{LatencyRecorder, Summary};
 
@@ -64,9 +65,9 @@ pub struct Args {
     /// Arithmetic of the runtime's forward pass: int8 or f32 (default: the runtime's, int8).
     #[arg(long)]
     pub precision: Option<gousm_model::net::Precision>,
-    /// Latency budget for `gousm run` (ms).
-    #[arg(long)]
-    pub budget_ms: Option<f64>,
+    /// Latency budget for `gousm run`: `camera` (its period, the default), `none`, or ms.
+    #[arg(long, value_name = "camera|none|MS", default_value = "camera")]
+    pub budget_ms: String,
     /// Thread layout for `gousm run`.
     #[arg(long, value_enum, default_value = "shared")]
     pub layout: CoreLayout,
@@ -287,6 +288,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let seconds = positive("seconds", args.seconds)?;
     let rate = positive("rate", args.rate)?;
     let startup = positive("startup-timeout", args.startup_timeout)?;
+    // Checked here, so that a bad value is one line from the demo, not from its child.
+    args.budget_ms
+        .parse::<Budget>()
+        .map_err(|e| anyhow::anyhow!("--budget-ms {e}"))?;
     if args.width < 16 || args.height < 16 {
         bail!(
             "--width/--height {}x{}: at least 16x16",
@@ -328,9 +333,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .args(["--camera-timeout", &format!("{}", startup.max(30.0))])
         .args(["--layout", layout_name(args.layout)])
         .args(&model_flags);
-    if let Some(b) = args.budget_ms {
-        run_cmd.args(["--budget-ms", &b.to_string()]);
-    }
+    run_cmd.args(["--budget-ms", &args.budget_ms]);
     kids.spawn("gousm run", &mut run_cmd, &out.join("run.log"))?;
     kids.spawn(
         "gousm-sink",

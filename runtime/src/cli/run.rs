@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use gousm_runtime::affinity::CoreLayout;
+use gousm_runtime::deadline::Budget;
 use gousm_runtime::ipc_io::{IpcDisparitySink, IpcFrameSource};
 use gousm_runtime::model::ModelChoice;
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
@@ -44,10 +45,12 @@ pub struct Args {
     /// Service name prefix (the camera and the consumers must use the same one).
     #[arg(long, default_value = "")]
     pub service_prefix: String,
-    /// Capture-to-publish latency budget in ms; the forward pass stops at the last anytime stage
-    /// that fits, frames that cannot make it are dropped (default: no budget, full resolution).
-    #[arg(long)]
-    pub budget_ms: Option<f64>,
+    /// Capture-to-publish latency budget: the forward pass stops at the last anytime stage that
+    /// fits. `camera` (default): the camera's measured period, soft (when nothing fits, stage 0
+    /// runs: the frame rate holds, the resolution gives); MS: a hard budget in milliseconds
+    /// (frames that cannot make it are dropped); `none`: always --max-stage.
+    #[arg(long, value_name = "camera|none|MS", default_value = "camera")]
+    pub budget_ms: String,
     /// Highest anytime stage (0: 1/8, 1: 1/4, 2: 1/2, 3: full resolution).
     #[arg(long, default_value_t = 3)]
     pub max_stage: usize,
@@ -93,10 +96,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     gousm_model::quant::tune_allocator();
     signals::install();
     let camera_timeout = Duration::from_secs_f64(positive("camera-timeout", args.camera_timeout)?);
-    let budget = args
+    let budget: Budget = args
         .budget_ms
-        .map(|b| positive("budget-ms", b).map(|b| Duration::from_secs_f64(b / 1000.0)))
-        .transpose()?;
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--budget-ms {e}"))?;
     let seconds = args.seconds.map(|s| positive("seconds", s)).transpose()?;
     if args.max_stage > 3 {
         bail!(
@@ -196,10 +199,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     log(format!(
         "running (layout {:?}, budget {}, calibrated forward ms per stage {:?})",
         args.layout,
-        budget.map_or("none".into(), |b| format!(
-            "{:.1} ms",
-            b.as_secs_f64() * 1e3
-        )),
+        match budget {
+            Budget::Fixed(us) => format!("{:.1} ms", us as f64 / 1e3),
+            Budget::CameraPeriod => "the camera period".into(),
+            Budget::None => "none".into(),
+        },
         pipeline.calib_us().map(|v| (v / 100.0).round() / 10.0)
     ));
 

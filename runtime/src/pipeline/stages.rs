@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use super::{FrameSink, Shared, SinkFactory, StageStats};
 use crate::clock::{now_ns, us_between};
-use crate::deadline::{DeadlinePolicy, Decision, MAX_STAGES};
+use crate::deadline::{Budget, DeadlinePolicy, Decision, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::DepthModel;
@@ -55,7 +55,7 @@ impl Stage for Preprocess {
 pub(super) struct Forward {
     pub model: Box<dyn DepthModel>,
     pub policy: DeadlinePolicy,
-    pub budget_us: Option<u64>,
+    pub budget: Budget,
     pub max_stage: usize,
     pub calib_reps: usize,
     pub current: FrameFormat,
@@ -73,7 +73,7 @@ impl Forward {
     fn follow(&mut self, new: FrameFormat, shared: &Shared) -> bool {
         match reconfigure_forward(self.model.as_mut(), new, self.max_stage, self.calib_reps) {
             Ok(calib) => {
-                self.policy = DeadlinePolicy::new(self.budget_us, self.max_stage, calib);
+                self.policy = DeadlinePolicy::new(self.budget, self.max_stage, calib);
                 if let Ok(mut g) = shared.calib_us.lock() {
                     *g = calib;
                 }
@@ -117,6 +117,8 @@ impl Stage for Forward {
         if post > 0 {
             self.policy.observe_post(post);
         }
+        self.policy
+            .observe_frame(slot.meta.frame_id, slot.meta.capture_ns);
         let stage = match self.policy.choose(us_between(slot.meta.capture_ns, start)) {
             Decision::Run(k) => k,
             Decision::Drop => {
