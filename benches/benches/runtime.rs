@@ -127,10 +127,12 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
             if let Some(c) = layout.forward_cpus() {
                 pin_current_thread(c);
             }
-            let mut out = vec![0.0f32; w * h];
+            let mut out = gousm_runtime::model::ForwardBuffers::new(w, h);
             for i in 0..reference_frames + 2 {
                 let t = Instant::now();
-                model.forward(&lp, &rp, w, h, 3, &mut out).expect("forward");
+                model
+                    .forward(&lp, &rp, w, h, 3, out.out())
+                    .expect("forward");
                 if i >= 2 {
                     fwd_alone.record_us(t.elapsed().as_micros() as u64);
                 }

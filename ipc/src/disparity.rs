@@ -1,6 +1,7 @@
 //! The disparity service: [`DisparityPublisher`] (the runtime) and [`DisparitySubscriber`]
 //! (planner, `gousm-sink`, recorders). Payload layout in [`crate::layout`]: f16 disparity bits,
-//! u8 occlusion mask, optional f32 depth, each section 64-byte aligned, read in place.
+//! u8 occlusion mask, u8 confidence, optional f32 depth, each section 64-byte aligned, read in
+//! place.
 
 use std::time::Duration;
 
@@ -12,8 +13,9 @@ use iceoryx2::sample_mut::SampleMut;
 
 use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
 use crate::layout::{
-    Bytes64, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC, DisparityHeader,
-    DisparityLayout, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, as_bytes, as_bytes_mut, stage,
+    Bytes64, DISPARITY_HAS_CONFIDENCE, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC,
+    DisparityHeader, DisparityLayout, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, as_bytes,
+    as_bytes_mut, stage,
 };
 use crate::service::{IpcError, Qos, Result, ServiceNames, monotonic_ns};
 
@@ -52,6 +54,9 @@ pub struct DisparityMeta {
     pub anytime_stage: u32,
     pub focal_px: f32,
     pub baseline_m: f32,
+    /// Principal point of the left view (pixels), for consumers that back-project (point clouds).
+    pub cx: f32,
+    pub cy: f32,
 }
 
 /// Sections of a loaned disparity sample, all in shared memory.
@@ -60,6 +65,8 @@ pub struct DisparitySections<'a> {
     pub disparity: &'a mut [u16],
     /// 1 = occluded, `width * height`.
     pub mask: &'a mut [u8],
+    /// `round(255 c)`, 255 = most confident, `width * height`.
+    pub confidence: &'a mut [u8],
     /// Metres, present when the publisher was created with depth.
     pub depth: Option<&'a mut [f32]>,
 }
@@ -89,12 +96,13 @@ impl LoanedDisparity<'_> {
         let l = self.layout;
         let payload = as_bytes_mut(self.sample.payload_mut());
         let (disp, rest) = payload.split_at_mut(l.mask_offset);
-        let (mask, rest) = rest.split_at_mut(l.pixels);
+        let (mask, rest) = rest.split_at_mut(l.confidence_offset - l.mask_offset);
+        let (confidence, rest) = rest.split_at_mut(l.pixels);
         let disparity = cast_mut::<u16>(&mut disp[..2 * l.pixels])
             .ok_or_else(|| IpcError::Shape("disparity section is not 2-byte aligned".into()))?;
         let depth = match l.depth_offset {
             Some(off) => {
-                let start = off - l.mask_offset - l.pixels;
+                let start = off - l.confidence_offset - l.pixels;
                 Some(
                     cast_mut::<f32>(&mut rest[start..start + 4 * l.pixels]).ok_or_else(|| {
                         IpcError::Shape("depth section is not 4-byte aligned".into())
@@ -105,7 +113,8 @@ impl LoanedDisparity<'_> {
         };
         Ok(DisparitySections {
             disparity,
-            mask,
+            mask: &mut mask[..l.pixels],
+            confidence,
             depth,
         })
     }
@@ -186,6 +195,8 @@ impl DisparityPublisher {
             },
             focal_px: meta.focal_px,
             baseline_m: meta.baseline_m,
+            cx: meta.cx,
+            cy: meta.cy,
         };
         Ok(LoanedDisparity {
             sample,
@@ -194,40 +205,47 @@ impl DisparityPublisher {
         })
     }
 
-    /// Converts `disparity` (pixels, `width * height`) to f16 in place in shared memory, copies
-    /// `mask` (or zeros it when `None`), computes depth `focal * baseline / d` (0 where `d <= 0`
-    /// or not finite) when enabled, and publishes. No allocation.
+    /// [`DisparityPublisher::publish_outputs`] without a confidence (its section zero, its flag
+    /// clear).
     pub fn publish(
         &mut self,
         meta: &DisparityMeta,
         disparity: &[f32],
         mask: Option<&[u8]>,
     ) -> Result<()> {
-        let n = self.layout.pixels;
-        if disparity.len() != n || mask.is_some_and(|m| m.len() != n) {
-            return Err(IpcError::Shape(format!(
-                "disparity {} / mask {:?} values for a {}x{} publisher",
-                disparity.len(),
-                mask.map(|m| m.len()),
-                self.width,
-                self.height
-            )));
-        }
+        self.publish_outputs(
+            meta,
+            &DisparityOutputs {
+                disparity,
+                mask,
+                confidence: None,
+            },
+        )
+    }
+
+    /// Converts the disparity (pixels, `width * height`) to f16 in place in shared memory,
+    /// copies the mask and the confidence (each zeroed when `None`, its flag set when given),
+    /// computes depth `focal * baseline / d` (0 where `d <= 0` or not finite) when enabled, and
+    /// publishes. No allocation.
+    pub fn publish_outputs(&mut self, meta: &DisparityMeta, out: &DisparityOutputs) -> Result<()> {
+        self.check_outputs(out)?;
         let fb = meta.focal_px * meta.baseline_m;
         let mut loaned = self.loan(meta)?;
-        if mask.is_some() {
-            loaned.header_mut().flags |= DISPARITY_HAS_MASK;
+        let flags = &mut loaned.header_mut().flags;
+        if out.mask.is_some() {
+            *flags |= DISPARITY_HAS_MASK;
+        }
+        if out.confidence.is_some() {
+            *flags |= DISPARITY_HAS_CONFIDENCE;
         }
         let s = loaned.sections_mut()?;
         s.disparity
             .reinterpret_cast_mut::<f16>()
-            .convert_from_f32_slice(disparity);
-        match mask {
-            Some(m) => s.mask.copy_from_slice(m),
-            None => s.mask.fill(0),
-        }
+            .convert_from_f32_slice(out.disparity);
+        copy_or_zero(s.mask, out.mask);
+        copy_or_zero(s.confidence, out.confidence);
         if let Some(depth) = s.depth {
-            for (z, &d) in depth.iter_mut().zip(disparity) {
+            for (z, &d) in depth.iter_mut().zip(out.disparity) {
                 *z = if d > 0.0 && d.is_finite() {
                     fb / d
                 } else {
@@ -236,6 +254,45 @@ impl DisparityPublisher {
             }
         }
         loaned.publish()
+    }
+
+    /// Every given section has `width * height` values.
+    fn check_outputs(&self, out: &DisparityOutputs) -> Result<()> {
+        let n = self.layout.pixels;
+        let len = |v: Option<&[u8]>| v.map(<[u8]>::len);
+        if out.disparity.len() != n
+            || len(out.mask).is_some_and(|l| l != n)
+            || len(out.confidence).is_some_and(|l| l != n)
+        {
+            return Err(IpcError::Shape(format!(
+                "disparity {} / mask {:?} / confidence {:?} values for a {}x{} publisher",
+                out.disparity.len(),
+                len(out.mask),
+                len(out.confidence),
+                self.width,
+                self.height
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The per-pixel outputs [`DisparityPublisher::publish_outputs`] publishes, `width * height`
+/// values each.
+#[derive(Clone, Copy, Debug)]
+pub struct DisparityOutputs<'a> {
+    /// Pixels (f32; published as f16).
+    pub disparity: &'a [f32],
+    /// 1 = occluded; `None`: no mask computed.
+    pub mask: Option<&'a [u8]>,
+    /// `round(255 c)`, 255 = most confident; `None`: no confidence computed.
+    pub confidence: Option<&'a [u8]>,
+}
+
+fn copy_or_zero(dst: &mut [u8], src: Option<&[u8]>) {
+    match src {
+        Some(v) => dst.copy_from_slice(v),
+        None => dst.fill(0),
     }
 }
 
@@ -284,6 +341,15 @@ impl DisparitySample {
     pub fn mask(&self) -> &[u8] {
         let o = self.layout.mask_offset;
         &as_bytes(self.sample.payload())[o..o + self.layout.pixels]
+    }
+    /// Confidence, `round(255 c)` with 255 = most confident and 0 = none, in place; `None` when
+    /// the publisher computed no confidence (flag `DISPARITY_HAS_CONFIDENCE` clear).
+    pub fn confidence(&self) -> Option<&[u8]> {
+        if self.header().flags & DISPARITY_HAS_CONFIDENCE == 0 {
+            return None;
+        }
+        let o = self.layout.confidence_offset;
+        Some(&as_bytes(self.sample.payload())[o..o + self.layout.pixels])
     }
     /// Depth in metres, when present.
     pub fn depth(&self) -> Option<&[f32]> {

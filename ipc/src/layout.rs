@@ -19,15 +19,29 @@
 //! # Disparity payload (`[u8]`)
 //! With `n = width * height` and `align(x) = x rounded up to a multiple of 64`:
 //! ```text
-//! offset 0                      : disparity, n x u16 = IEEE half-float bits (half::f16), little endian,
-//!                                 left-view pixels, 0 = no value
-//! offset mask = align(2n)       : occlusion mask, n x u8, 1 = occluded or left-exclusive, 0 = visible
-//! offset depth = align(mask+n)  : only when flags has DISPARITY_HAS_DEPTH: n x f32 metres,
-//!                                 depth = focal_px * baseline_m / disparity, 0 = no value
-//! payload length = mask + n (no depth) or depth + 4n (with depth), rounded up to 64
+//! offset 0                            : disparity, n x u16 = IEEE half-float bits (half::f16), little
+//!                                       endian, left-view pixels, 0 = no value
+//! offset mask = align(2n)             : occlusion mask, n x u8, 1 = occluded or left-exclusive,
+//!                                       0 = visible (all 0 unless flags has DISPARITY_HAS_MASK)
+//! offset confidence = align(mask + n) : confidence, n x u8, round(255 c) for c in [0, 1],
+//!                                       255 = most confident, 0 = no confidence
+//!                                       (all 0 unless flags has DISPARITY_HAS_CONFIDENCE)
+//! offset depth = align(confidence + n): only when flags has DISPARITY_HAS_DEPTH: n x f32 metres,
+//!                                       depth = focal_px * baseline_m / disparity, 0 = no value
+//! payload length = confidence + n (no depth) or depth + 4n (with depth), rounded up to 64
 //! ```
 //! The payload starts on a 64-byte boundary, so every section is aligned for its element type
 //! (and for SIMD loads). Consumers read the sections in place (see `DisparitySample`).
+//!
+//! The confidence section is always there, like the mask: a consumer finds every u8 section at
+//! an offset that depends on the size alone, and only the optional f32 depth moves nothing
+//! before it. A publisher that computes no confidence leaves it zero (no pixel is trusted) and
+//! the flag clear.
+//!
+//! Layout version 2 added the confidence section and the principal point (`cx`, `cy`) in the
+//! header; version 1 subscribers and publishers never meet version 2 ones (the version is in the
+//! service names), and a version-1 header on a version-2 service is rejected as
+//! [`Malformed::Version`].
 
 use iceoryx2::prelude::*;
 
@@ -35,8 +49,9 @@ use iceoryx2::prelude::*;
 pub const FRAME_MAGIC: u32 = u32::from_le_bytes(*b"GSF1");
 /// `b"GSD1"` read as a little-endian u32: marks a disparity header.
 pub const DISPARITY_MAGIC: u32 = u32::from_le_bytes(*b"GSD1");
-/// Version of both layouts in this file. Bump together with the `v1` in the service names.
-pub const LAYOUT_VERSION: u32 = 1;
+/// Version of both layouts in this file; the service names carry it (`gousm/v2/...`, see
+/// `ServiceNames`), so a bump keeps processes of different versions apart.
+pub const LAYOUT_VERSION: u32 = 2;
 /// Alignment of every payload (bytes); sections inside the disparity payload are aligned to it.
 /// Payloads are slices of [`Bytes64`], so their length is the layout's length rounded up to a
 /// multiple of 64 (the tail is padding).
@@ -90,6 +105,9 @@ pub const DISPARITY_HAS_DEPTH: u32 = 1;
 /// Flag in [`DisparityHeader::flags`]: the occlusion mask section holds a computed mask (when
 /// clear, the mask section exists but is all zero).
 pub const DISPARITY_HAS_MASK: u32 = 2;
+/// Flag in [`DisparityHeader::flags`]: the confidence section holds a computed confidence (when
+/// clear, the section exists but is all zero).
+pub const DISPARITY_HAS_CONFIDENCE: u32 = 4;
 
 /// Pixel formats of the stereo-frame payload.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -426,7 +444,7 @@ impl FrameHeader {
 /// User header of every disparity sample.
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("gousm::DisparityHeader::v1")]
+#[type_name("gousm::DisparityHeader::v2")]
 pub struct DisparityHeader {
     /// [`DISPARITY_MAGIC`].
     pub magic: u32,
@@ -447,6 +465,10 @@ pub struct DisparityHeader {
     pub flags: u32,
     pub focal_px: f32,
     pub baseline_m: f32,
+    /// Principal point x of the left view (pixels, as in [`FrameHeader::cx`]).
+    pub cx: f32,
+    /// Principal point y (pixels).
+    pub cy: f32,
 }
 
 /// Byte offsets of the sections of a disparity payload (see the module docs).
@@ -455,6 +477,7 @@ pub struct DisparityLayout {
     pub pixels: usize,
     pub disparity_offset: usize,
     pub mask_offset: usize,
+    pub confidence_offset: usize,
     pub depth_offset: Option<usize>,
     pub payload_bytes: usize,
 }
@@ -467,16 +490,18 @@ impl DisparityLayout {
     pub fn new(width: u32, height: u32, with_depth: bool) -> Self {
         let n = width as usize * height as usize;
         let mask_offset = align_up(2 * n);
+        let confidence_offset = align_up(mask_offset + n);
         let (depth_offset, payload_bytes) = if with_depth {
-            let d = align_up(mask_offset + n);
+            let d = align_up(confidence_offset + n);
             (Some(d), d + 4 * n)
         } else {
-            (None, mask_offset + n)
+            (None, confidence_offset + n)
         };
         Self {
             pixels: n,
             disparity_offset: 0,
             mask_offset,
+            confidence_offset,
             depth_offset,
             payload_bytes,
         }
@@ -521,20 +546,23 @@ mod tests {
     fn header_sizes_have_no_padding() {
         // 4+4 + 8+8+8 + 4*4 + 4*4 = 64: every field accounted for, no padding.
         assert_eq!(std::mem::size_of::<FrameHeader>(), 64);
-        // 4+4 + 8+8 + 8*8 + 4*4 + 4*2 = 112.
-        assert_eq!(std::mem::size_of::<DisparityHeader>(), 112);
+        // 4+4 + 8+8 + 8*8 + 4*4 + 4*4 = 120.
+        assert_eq!(std::mem::size_of::<DisparityHeader>(), 120);
         assert_eq!(std::mem::align_of::<DisparityHeader>(), 8);
     }
 
     #[test]
     fn disparity_layout_by_hand() {
-        // 10x3: n = 30; disparity 60 bytes -> mask at 64; mask ends 94 -> depth at 128, ends 248.
+        // 10x3: n = 30; disparity 60 bytes -> mask at 64; mask ends 94 -> confidence at 128;
+        // confidence ends 158 -> depth at 192, ends 312.
         let l = DisparityLayout::new(10, 3, true);
         assert_eq!(l.mask_offset, 64);
-        assert_eq!(l.depth_offset, Some(128));
-        assert_eq!(l.payload_bytes, 248);
+        assert_eq!(l.confidence_offset, 128);
+        assert_eq!(l.depth_offset, Some(192));
+        assert_eq!(l.payload_bytes, 312);
         let l = DisparityLayout::new(10, 3, false);
-        assert_eq!(l.payload_bytes, 94);
+        assert_eq!(l.confidence_offset, 128);
+        assert_eq!(l.payload_bytes, 158);
         assert_eq!(l.depth_offset, None);
     }
 
@@ -549,8 +577,8 @@ mod tests {
         b.magic = 0;
         assert!(matches!(b.validate(n), Err(Malformed::Magic(0))));
         let mut b = h;
-        b.layout_version = 2;
-        assert!(matches!(b.validate(n), Err(Malformed::Version(2))));
+        b.layout_version = 1;
+        assert!(matches!(b.validate(n), Err(Malformed::Version(1))));
         let mut b = h;
         b.width = 9; // 9 x 3 bytes do not fit the 24-byte stride
         assert!(matches!(b.validate(n), Err(Malformed::Stride(_))));
@@ -645,11 +673,17 @@ mod tests {
             flags: DISPARITY_HAS_DEPTH,
             ..Default::default()
         };
-        assert!(h.validate(256).is_ok()); // 248 rounded up to 64
-        assert!(h.validate(248).is_err());
-        assert!(h.validate(128).is_err());
+        assert!(h.validate(320).is_ok()); // 312 rounded up to 64
+        assert!(h.validate(312).is_err());
+        // the version-1 length (no confidence section: 248 rounded up to 256)
+        assert!(matches!(h.validate(256), Err(Malformed::Truncated(_))));
         let mut b = h;
         b.magic = FRAME_MAGIC;
-        assert!(b.validate(256).is_err());
+        assert!(b.validate(320).is_err());
+        // a version-1 header is rejected by its version, before its sizes are looked at
+        let mut b = h;
+        b.layout_version = 1;
+        assert_eq!(b.validate(256), Err(Malformed::Version(1)));
+        assert_eq!(b.validate(256).unwrap_err().cause(), RejectCause::Version);
     }
 }

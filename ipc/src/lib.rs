@@ -5,12 +5,14 @@
 //! (ARCHITECTURE.md, "Data flow on the vehicle").
 //!
 //! # Services
-//! Names come from [`ServiceNames::new`]`(prefix)`: `{prefix}/gousm/v1/stereo` (+ `/event`) and
-//! `{prefix}/gousm/v1/disparity` (+ `/event`). Use a unique prefix per test or deployment.
+//! Names come from [`ServiceNames::new`]`(prefix)`: `{prefix}/gousm/v2/stereo` (+ `/event`) and
+//! `{prefix}/gousm/v2/disparity` (+ `/event`), `v2` being [`LAYOUT_VERSION`]. Use a unique prefix
+//! per test or deployment.
 //! - **Stereo frames**: user header [`FrameHeader`] (`#[repr(C)]`, `#[type_name]`), payload `[u8]`
 //!   = left image then right image, written in place by the camera into the loaned sample.
 //! - **Disparity**: user header [`DisparityHeader`], payload `[u8]` = f16 disparity bits, u8
-//!   occlusion mask, optional f32 depth (byte layout and alignment in [`layout`]).
+//!   occlusion mask, u8 confidence (255 = most confident), optional f32 depth (byte layout and
+//!   alignment in [`layout`]).
 //! - Buffer counts and the shared memory they reserve: [`Qos`] (formula in its docs; the frame
 //!   service reserves ~25 MB for KITTI-sized RGB pairs).
 //!
@@ -96,14 +98,14 @@ pub mod tool;
 
 pub use channel::{ReceiveStats, RejectLog, Wait, WakeMode};
 pub use disparity::{
-    DisparityMeta, DisparityPublisher, DisparitySample, DisparitySections, DisparitySubscriber,
-    LoanedDisparity,
+    DisparityMeta, DisparityOutputs, DisparityPublisher, DisparitySample, DisparitySections,
+    DisparitySubscriber, LoanedDisparity,
 };
 pub use frame::{FramePublisher, FrameSubscriber, LoanedFrame, StereoFrame};
 pub use layout::{
-    DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DisparityHeader, DisparityLayout, FrameGeometry,
-    FrameHeader, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, PixelFormat, RejectCause,
-    RejectCounts, stage,
+    DISPARITY_HAS_CONFIDENCE, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DisparityHeader,
+    DisparityLayout, FrameGeometry, FrameHeader, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed,
+    PixelFormat, RejectCause, RejectCounts, stage,
 };
 pub use service::{IpcError, Qos, Result, ServiceNames, create_node, dead_node_pids, monotonic_ns};
 

@@ -43,9 +43,10 @@ pub(crate) fn service_err(
 /// The versioned service names of one deployment, all under one prefix so that parallel runs
 /// (tests, two vehicles' worth of processes on one machine) never meet.
 ///
-/// With prefix `P` the names are `P/gousm/v1/stereo`, `P/gousm/v1/stereo/event`,
-/// `P/gousm/v1/disparity` and `P/gousm/v1/disparity/event`; with an empty prefix they start at
-/// `gousm/`.
+/// With prefix `P` the names are `P/gousm/v2/stereo`, `P/gousm/v2/stereo/event`,
+/// `P/gousm/v2/disparity` and `P/gousm/v2/disparity/event`; with an empty prefix they start at
+/// `gousm/`. The `v2` is [`crate::layout::LAYOUT_VERSION`]: processes built with different
+/// layouts use different services and never meet.
 #[derive(Clone, Debug)]
 pub struct ServiceNames {
     pub stereo: ServiceName,
@@ -57,10 +58,11 @@ pub struct ServiceNames {
 impl ServiceNames {
     pub fn new(prefix: &str) -> Result<Self> {
         let prefix = prefix.trim_end_matches('/');
+        let v = crate::layout::LAYOUT_VERSION;
         let base = if prefix.is_empty() {
-            "gousm/v1".to_string()
+            format!("gousm/v{v}")
         } else {
-            format!("{prefix}/gousm/v1")
+            format!("{prefix}/gousm/v{v}")
         };
         let make = |s: String| {
             ServiceName::new(&s).map_err(|e| IpcError::ServiceName {
@@ -232,13 +234,13 @@ mod tests {
     #[test]
     fn names_are_prefixed_and_versioned() {
         let n = ServiceNames::new("test/42/").unwrap();
-        assert_eq!(n.stereo.as_str(), "test/42/gousm/v1/stereo");
+        assert_eq!(n.stereo.as_str(), "test/42/gousm/v2/stereo");
         assert_eq!(
             n.disparity_event.as_str(),
-            "test/42/gousm/v1/disparity/event"
+            "test/42/gousm/v2/disparity/event"
         );
         let n = ServiceNames::new("").unwrap();
-        assert_eq!(n.stereo.as_str(), "gousm/v1/stereo");
+        assert_eq!(n.stereo.as_str(), "gousm/v2/stereo");
         assert!(ServiceNames::new(&"x".repeat(300)).is_err());
     }
 

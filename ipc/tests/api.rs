@@ -99,11 +99,13 @@ fn malformed_headers_are_rejected_counted_and_skipped() {
     let n = names("malformed");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
-    // Ten kinds of malformed frame, as a camera outside the project might send them.
+    // Eleven kinds of malformed frame, as a camera outside the project might send them (one
+    // built against layout version 1).
     type Fault = fn(&mut FrameHeader);
-    let faults: [(Fault, RejectCause); 10] = [
+    let faults: [(Fault, RejectCause); 11] = [
         (|h| h.magic = 0xdead_beef, RejectCause::Magic),
         (|h| h.layout_version = 99, RejectCause::Version),
+        (|h| h.layout_version = 1, RejectCause::Version),
         (|h| h.width += 1, RejectCause::Stride),
         (|h| h.pixel_format = 42, RejectCause::PixelFormat),
         (|h| h.image_bytes += 3, RejectCause::Size),
@@ -144,7 +146,7 @@ fn malformed_headers_are_rejected_counted_and_skipped() {
         .receive_latest()
         .unwrap()
         .expect("valid frame after bad ones");
-    assert_eq!(f.frame_id(), 10);
+    assert_eq!(f.frame_id(), 11);
     // The rejected frames' ids are not counted as lost.
     assert_eq!(sub.stats().lost, 0);
     assert_eq!(f.left(), &[9u8; 24][..]);
@@ -172,31 +174,47 @@ fn restarted_publisher_is_rejoined() {
 }
 
 #[test]
-fn disparity_f16_mask_and_depth_round_trip() {
+fn disparity_f16_mask_confidence_and_depth_round_trip() {
     let (node, _) = create_node("api-disparity").unwrap();
     let n = names("disparity");
     let mut sub = DisparitySubscriber::new(&node, &n).unwrap();
     let (w, h) = (10u32, 3u32);
     let mut publ = DisparityPublisher::new(&node, &n, w, h, true).unwrap();
-    assert_eq!(publ.layout().payload_bytes, 248);
+    assert_eq!(publ.layout().payload_bytes, 312);
     let disp: Vec<f32> = (0..30).map(|i| i as f32 * 1.5).collect();
     let mask: Vec<u8> = (0..30).map(|i| (i % 3 == 0) as u8).collect();
+    let conf: Vec<u8> = (0..30).map(|i| 255 - 8 * i as u8).collect();
     let meta = DisparityMeta {
         source_frame_id: 41,
         capture_time_ns: 7,
         anytime_stage: 2,
         focal_px: 100.0,
         baseline_m: 0.5,
+        cx: 4.5,
+        cy: 1.0,
         ..Default::default()
     };
-    publ.publish(&meta, &disp, Some(&mask)).unwrap();
+    let out = DisparityOutputs {
+        disparity: &disp,
+        mask: Some(&mask),
+        confidence: Some(&conf),
+    };
+    publ.publish_outputs(&meta, &out).unwrap();
     let s = sub.receive_latest().unwrap().unwrap();
     let hd = s.header();
     assert_eq!(
         (hd.source_frame_id, hd.capture_time_ns, hd.anytime_stage),
         (41, 7, 2)
     );
-    assert_eq!(hd.flags, DISPARITY_HAS_DEPTH | DISPARITY_HAS_MASK);
+    assert_eq!((hd.cx, hd.cy), (4.5, 1.0));
+    assert_eq!(
+        hd.flags,
+        DISPARITY_HAS_DEPTH | DISPARITY_HAS_MASK | DISPARITY_HAS_CONFIDENCE
+    );
+    // in place, at the offset the layout documents
+    assert_eq!(s.layout().confidence_offset, 128);
+    assert_eq!(s.confidence(), Some(&conf[..]));
+    assert_eq!(&s.payload()[128..158], &conf[..]);
     assert!(hd.stage_done_ns[stage::PUBLISHED] > 0);
     let mut back = vec![0f32; 30];
     s.disparity_into(&mut back).unwrap();
@@ -207,7 +225,58 @@ fn disparity_f16_mask_and_depth_round_trip() {
     let depth = s.depth().unwrap();
     assert_eq!(depth[0], 0.0);
     assert_eq!(depth[2], 50.0 / 3.0);
+    drop(s);
     assert!(publ.publish(&meta, &disp[..29], None).is_err());
+    let short = DisparityOutputs {
+        confidence: Some(&conf[..29]),
+        ..out
+    };
+    assert!(publ.publish_outputs(&meta, &short).is_err());
+    // Without a confidence the section is zero and the sample says there is none.
+    publ.publish(&meta, &disp, Some(&mask)).unwrap();
+    let s = sub.receive_latest().unwrap().unwrap();
+    assert_eq!(s.header().flags & DISPARITY_HAS_CONFIDENCE, 0);
+    assert_eq!(s.confidence(), None);
+    assert!(s.payload()[128..158].iter().all(|&b| b == 0));
+}
+
+#[test]
+fn disparity_of_an_old_layout_is_rejected_and_counted() {
+    let (node, _) = create_node("api-disparity-v1").unwrap();
+    let n = names("disparity-v1");
+    let mut sub = DisparitySubscriber::new(&node, &n).unwrap();
+    let mut publ = DisparityPublisher::new(&node, &n, 10, 3, false).unwrap();
+    let meta = DisparityMeta {
+        source_frame_id: 1,
+        ..Default::default()
+    };
+    // A publisher built against layout version 1, and one that truncates the confidence away.
+    type Fault = fn(&mut DisparityHeader);
+    let faults: [(Fault, RejectCause); 3] = [
+        (|h| h.layout_version = 1, RejectCause::Version),
+        (|h| h.magic = 0, RejectCause::Magic),
+        (|h| h.height += 1, RejectCause::Truncated),
+    ];
+    let mut expected = RejectCounts::default();
+    for (k, (fault, cause)) in faults.iter().enumerate() {
+        let mut loaned = publ.loan(&meta).unwrap();
+        fault(loaned.header_mut());
+        loaned.publish().unwrap();
+        assert!(
+            sub.receive_latest().unwrap().is_none(),
+            "fault {k} accepted"
+        );
+        expected.add(*cause);
+        assert_eq!(sub.stats().rejected_by, expected, "fault {k}");
+    }
+    assert_eq!(sub.stats().rejected_by.get(RejectCause::Version), 1);
+    let disp = [2.0f32; 30];
+    publ.publish(&meta, &disp, None).unwrap();
+    let s = sub
+        .receive_latest()
+        .unwrap()
+        .expect("a valid sample after bad ones");
+    assert_eq!(s.header().layout_version, LAYOUT_VERSION);
 }
 
 #[test]

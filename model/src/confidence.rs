@@ -77,13 +77,20 @@ fn taps(n_out: usize, n_in: usize) -> impl Iterator<Item = (usize, usize, f32)> 
 
 /// The first item of a stage `(B, 1, ceil(H/f), ceil(W/f))` at `width` x `height`, as
 /// [`crate::ops::stage_to_full`] (resized by exactly `f` and cropped) but separable, two taps
-/// per axis, into `out` (0.23 ms at 1248x384 against 3.2 ms for the dense resize matrices).
+/// per axis, into `out` (`width * height`; 0.23 ms at 1248x384 against 3.2 ms for the dense
+/// resize matrices). Allocates the stage's values and one row buffer.
 fn stage_to_full_plane(
     t: &candle_core::Tensor,
     width: usize,
     height: usize,
-    out: &mut Vec<f32>,
+    out: &mut [f32],
 ) -> Result<()> {
+    if out.len() != width * height {
+        return Err(ModelError::Shape(format!(
+            "{} values for a {width}x{height} map",
+            out.len()
+        )));
+    }
     let (_, c, hs, ws) = t.dims4()?;
     let f = [1usize, 2, 4, 8, 16, 32]
         .into_iter()
@@ -107,8 +114,6 @@ fn stage_to_full_plane(
             *o = (1.0 - a) * s[i0] + a * s[i1];
         }
     }
-    out.clear();
-    out.resize(width * height, 0.0);
     for ((i0, i1, a), o) in taps(hs * f, hs)
         .take(height)
         .zip(out.chunks_exact_mut(width))
@@ -145,6 +150,7 @@ pub fn confidence_map(
 
 /// [`confidence_map`] with the occlusion mask of `disp` given by a caller that has it already
 /// (the runtime computes it for GOAPP and publishing): it is most of the cost of the terms.
+/// [`network_confidence_into`] then [`lower_occluded`], into a new map.
 pub fn confidence_map_with_mask(
     conf: &candle_core::Tensor,
     stages: &[candle_core::Tensor],
@@ -153,17 +159,8 @@ pub fn confidence_map_with_mask(
     params: &ConfidenceParams,
 ) -> Result<ConfidenceMap> {
     let (width, height) = (disp.width, disp.height);
-    let mut v = Vec::new();
-    stage_to_full_plane(conf, width, height, &mut v)?;
-    let mut map = Plane::from_vec(width, height, v)
-        .ok_or_else(|| ModelError::Shape(format!("confidence map {width}x{height}")))?;
-    for c in map.data.iter_mut() {
-        *c = if c.is_finite() {
-            c.clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-    }
+    let mut map = ConfidenceMap::new(width, height);
+    network_confidence_into(conf, stages, disp, params, &mut map.data)?;
     if params.occluded_factor != 1.0 {
         let own;
         let m = match occlusion {
@@ -181,35 +178,96 @@ pub fn confidence_map_with_mask(
                 &own
             }
         };
-        let f = params.occluded_factor.clamp(0.0, 1.0);
-        for (c, &o) in map.data.iter_mut().zip(&m.data) {
-            if o != 0 {
-                *c *= f;
-            }
-        }
+        lower_occluded(&mut map.data, &m.data, params.occluded_factor)?;
+    }
+    Ok(map)
+}
+
+/// The part of [`confidence_map_with_mask`] that needs the network's tensors, into `out`
+/// (`disp.width * disp.height`): the network's confidence upsampled, clamped to [0, 1] (0 where
+/// not finite) and, with [`ConfidenceParams::refine_tau_px`], lowered where the refinement moved
+/// the disparity far from the first stage's. The occlusion term is [`lower_occluded`], apart
+/// because a pipeline computes the mask in a later stage than the forward pass.
+///
+/// Allocates the upsampling's scratch (the stage's values, one row buffer, and with the
+/// refinement term the first stage at full resolution), as the forward pass around it does.
+pub fn network_confidence_into(
+    conf: &candle_core::Tensor,
+    stages: &[candle_core::Tensor],
+    disp: &DisparityMap,
+    params: &ConfidenceParams,
+    out: &mut [f32],
+) -> Result<()> {
+    let (width, height) = (disp.width, disp.height);
+    stage_to_full_plane(conf, width, height, out)?;
+    for c in out.iter_mut() {
+        *c = if c.is_finite() {
+            c.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
     }
     if let (Some(tau), Some(first)) = (params.refine_tau_px, stages.first())
         && tau > 0.0
         && stages.len() > 1
     {
-        let mut d0 = Vec::new();
+        let mut d0 = vec![0f32; width * height];
         stage_to_full_plane(first, width, height, &mut d0)?;
         let inv = 1.0 / tau;
-        for ((c, &d), &d0) in map.data.iter_mut().zip(&disp.data).zip(&d0) {
+        for ((c, &d), &d0) in out.iter_mut().zip(&disp.data).zip(&d0) {
             // `min` maps NaN and infinity to 100 (exp(-100) is 0 in f32): branch-free, vectorises
             *c *= crate::ops::exp_neg(((d - d0).abs() * inv).min(100.0));
         }
     }
-    Ok(map)
+    Ok(())
+}
+
+/// Multiplies the confidence of the pixels `mask` marks occluded or left-exclusive (non-zero) by
+/// `occluded_factor` (clamped to [0, 1]; [`ConfidenceParams::occluded_factor`]): the occlusion
+/// term of [`confidence_map_with_mask`], in place, no allocation.
+pub fn lower_occluded(conf: &mut [f32], mask: &[u8], occluded_factor: f32) -> Result<()> {
+    if conf.len() != mask.len() {
+        return Err(ModelError::Shape(format!(
+            "confidence of {} pixels, occlusion mask of {}",
+            conf.len(),
+            mask.len()
+        )));
+    }
+    let f = occluded_factor.clamp(0.0, 1.0);
+    for (c, &o) in conf.iter_mut().zip(mask) {
+        if o != 0 {
+            *c *= f;
+        }
+    }
+    Ok(())
+}
+
+/// A confidence in [0, 1] as 8 bits: `round(255 c)` (clamped; 0 where not finite), 255 = most
+/// confident; the form of [`confidence_to_gray`] and of the runtime's published confidence.
+#[inline]
+pub fn confidence_to_u8(c: f32) -> u8 {
+    // a NaN clamps to NaN and casts to 0
+    (c.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+/// [`confidence_to_u8`] of every value of `conf` into `out` (same length), no allocation.
+pub fn confidence_to_u8_into(conf: &[f32], out: &mut [u8]) -> Result<()> {
+    if conf.len() != out.len() {
+        return Err(ModelError::Shape(format!(
+            "confidence of {} pixels into {} bytes",
+            conf.len(),
+            out.len()
+        )));
+    }
+    for (o, &c) in out.iter_mut().zip(conf) {
+        *o = confidence_to_u8(c);
+    }
+    Ok(())
 }
 
 /// The 8-bit picture of a confidence map: `round(255 * c)`, 255 = most confident.
 pub fn confidence_to_gray(conf: &ConfidenceMap) -> GrayImage {
-    let v = conf
-        .data
-        .iter()
-        .map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
-        .collect();
+    let v = conf.data.iter().map(|&c| confidence_to_u8(c)).collect();
     GrayImage::from_raw(conf.width as u32, conf.height as u32, v)
         .expect("a plane's data has width x height values")
 }
@@ -514,7 +572,7 @@ mod tests {
                     .unwrap()
                     .to_vec1()
                     .unwrap();
-                let mut got = vec![7.0; 3];
+                let mut got = vec![7.0; w * h];
                 stage_to_full_plane(&t, w, h, &mut got).unwrap();
                 assert_eq!(got.len(), want.len());
                 for (a, b) in got.iter().zip(&want) {
@@ -523,7 +581,8 @@ mod tests {
             }
         }
         let t = candle_core::Tensor::zeros((1, 1, 3, 3), candle_core::DType::F32, &dev).unwrap();
-        assert!(stage_to_full_plane(&t, 50, 50, &mut Vec::new()).is_err());
+        assert!(stage_to_full_plane(&t, 50, 50, &mut vec![0.0; 2500]).is_err());
+        assert!(stage_to_full_plane(&t, 24, 24, &mut [0.0; 3]).is_err());
     }
 
     #[test]
@@ -582,5 +641,37 @@ mod tests {
         // disparity's size; a single stage (no refinement) leaves the term out
         let single = confidence_map(&ones, &[t(vec![9.0; 4], 2, 2)], &d, &pr).unwrap();
         assert!(single.data.iter().all(|v| *v == 1.0));
+    }
+
+    #[test]
+    fn the_two_parts_into_caller_buffers_equal_the_map() {
+        let dev = candle_core::Device::Cpu;
+        let t = |v: Vec<f32>| candle_core::Tensor::from_vec(v, (1, 1, 2, 2), &dev).unwrap();
+        let mut d = Plane::filled(13, 9, 2.0f32);
+        for y in 0..9 {
+            for x in 6..13 {
+                d.set(x, y, 6.0);
+            }
+        }
+        let (conf, stage0) = (t(vec![0.9, 0.3, f32::NAN, 1.7]), t(vec![2.0; 4]));
+        let stages = [stage0.clone(), stage0];
+        let p = ConfidenceParams::default();
+        let want = confidence_map(&conf, &stages, &d, &p).unwrap();
+        let mut mask = Mask::new(13, 9);
+        occlusion_mask(&d, &OcclusionParams::default(), &mut mask);
+        let mut got = vec![9.0f32; 13 * 9];
+        network_confidence_into(&conf, &stages, &d, &p, &mut got).unwrap();
+        lower_occluded(&mut got, &mask.data, p.occluded_factor).unwrap();
+        assert_eq!(got, want.data);
+        assert!(lower_occluded(&mut got, &mask.data[1..], 0.5).is_err());
+        assert!(network_confidence_into(&conf, &stages, &d, &p, &mut got[1..]).is_err());
+        let mut bytes = vec![0u8; got.len()];
+        confidence_to_u8_into(&got, &mut bytes).unwrap();
+        assert_eq!(bytes, confidence_to_gray(&want).into_raw());
+        assert_eq!(
+            [0.0, 0.5, 1.0, 2.0, -1.0, f32::NAN].map(confidence_to_u8),
+            [0, 128, 255, 255, 0, 0]
+        );
+        assert!(confidence_to_u8_into(&got, &mut bytes[1..]).is_err());
     }
 }

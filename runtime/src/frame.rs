@@ -64,6 +64,9 @@ pub struct FrameMeta {
     pub capture_ns: u64,
     pub focal_px: f32,
     pub baseline_m: f32,
+    /// Principal point of the left view (pixels), from the camera.
+    pub cx: f32,
+    pub cy: f32,
     pub t_receive_start: u64,
     pub t_received: u64,
     pub t_preprocessed: u64,
@@ -79,11 +82,11 @@ pub struct FrameMeta {
 }
 
 impl FrameMeta {
-    pub fn rig(&self, width: usize, height: usize) -> StereoRig {
+    pub fn rig(&self) -> StereoRig {
         StereoRig {
             focal_px: self.focal_px,
             baseline_m: self.baseline_m,
-            principal: Vec2::new(width as f32 * 0.5, height as f32 * 0.5),
+            principal: Vec2::new(self.cx, self.cy),
         }
     }
 }
@@ -105,9 +108,14 @@ pub struct FrameSlot {
     pub disparity: gousm_model::DisparityMap,
     /// Occlusion mask of `disparity` before GOAPP (1 = occluded / left-exclusive).
     pub mask: gousm_model::Mask,
-    /// Published forms: disparity as f16 bits, depth (m) as f32 (0 = no value).
+    /// Per-pixel confidence in [0, 1], full resolution: the network's (forward stage), then
+    /// lowered on the masked pixels (post stage).
+    pub confidence: Vec<f32>,
+    /// Published forms: disparity as f16 bits, depth (m) as f32 (0 = no value), confidence as
+    /// `round(255 c)`.
     pub disparity_f16: Vec<u16>,
     pub depth: Vec<f32>,
+    pub confidence_u8: Vec<u8>,
 }
 
 impl FrameSlot {
@@ -123,8 +131,10 @@ impl FrameSlot {
             stage_disp: vec![0.0; n],
             disparity: gousm_model::Plane::new(format.width, format.height),
             mask: gousm_model::Plane::new(format.width, format.height),
+            confidence: vec![0.0; n],
             disparity_f16: vec![0; n],
             depth: vec![0.0; n],
+            confidence_u8: vec![0; n],
         }
     }
 
@@ -171,7 +181,7 @@ impl FrameSlot {
 
     /// Depth (m) and f16 disparity from `disparity` with this frame's focal length and baseline.
     pub fn finish_outputs(&mut self) {
-        let rig = self.meta.rig(self.format.width, self.format.height);
+        let rig = self.meta.rig();
         // f16 in bulk (F16C / NEON when the CPU has it, detected at run time).
         self.disparity_f16
             .as_mut_slice()
@@ -182,9 +192,19 @@ impl FrameSlot {
         }
     }
 
+    /// The published confidence from the network's and the occlusion mask: the masked pixels'
+    /// confidence times `occluded_factor` (`gousm_model::confidence::lower_occluded`, as
+    /// `confidence_map_with_mask` does), then 8 bits. No allocation.
+    pub fn finish_confidence(&mut self, occluded_factor: f32) -> crate::error::Result<()> {
+        use gousm_model::confidence::{confidence_to_u8_into, lower_occluded};
+        lower_occluded(&mut self.confidence, &self.mask.data, occluded_factor)?;
+        confidence_to_u8_into(&self.confidence, &mut self.confidence_u8)?;
+        Ok(())
+    }
+
     /// The scalar form of [`FrameSlot::finish_outputs`] (reference for its test).
     pub fn finish_outputs_scalar(&mut self) {
-        let rig = self.meta.rig(self.format.width, self.format.height);
+        let rig = self.meta.rig();
         for ((d, z), h) in self
             .disparity
             .data

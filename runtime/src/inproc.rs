@@ -10,8 +10,9 @@ use crate::frame::{FrameFormat, FrameSlot};
 use crate::pipeline::{FrameSink, FrameSource, Receive};
 
 /// A camera in the same process: frame `i` is ready at `start + i / rate` and carries
-/// `frame_id = i`, the capture stamp of that moment, and `i % 256` in the red byte of the
-/// left image's first pixel (see [`crate::model::StubModel`]). The images are `left`/`right`
+/// `frame_id = i`, the capture stamp of that moment, the principal point at the image centre,
+/// and `i % 256` in the red byte of the left image's first pixel (see
+/// [`crate::model::StubModel`]). The images are `left`/`right`
 /// (fixed, copied into the slot per frame like a real receive) or a grey ramp.
 /// When the source falls behind the schedule, it skips to the newest due frame (newest wins).
 pub struct PacedSource {
@@ -114,6 +115,8 @@ impl FrameSource for PacedSource {
         };
         slot.meta.focal_px = self.focal_px;
         slot.meta.baseline_m = self.baseline_m;
+        slot.meta.cx = self.format.width as f32 * 0.5;
+        slot.meta.cy = self.format.height as f32 * 0.5;
         Ok(Receive::Frame { superseded })
     }
 }
@@ -123,10 +126,11 @@ impl FrameSource for PacedSource {
 pub struct Published {
     pub frame_id: u64,
     pub stage: u8,
-    /// Disparity, mask and depth at pixel (`probe`), as published.
+    /// Disparity, mask, depth and confidence at pixel (`probe`), as published.
     pub disparity: f32,
     pub mask: u8,
     pub depth: f32,
+    pub confidence: u8,
     pub latency_us: u64,
 }
 
@@ -157,6 +161,7 @@ impl FrameSink for RecordingSink {
             disparity: half::f16::from_bits(slot.disparity_f16[i]).to_f32(),
             mask: slot.mask.data[i],
             depth: slot.depth[i],
+            confidence: slot.confidence_u8[i],
             latency_us: crate::clock::us_between(slot.meta.capture_ns, slot.meta.t_published),
         };
         if let Ok(mut log) = self.log.lock()

@@ -3,7 +3,8 @@
 //! Each end creates its own node and port inside the thread that uses it (iceoryx2 `ipc::Service`
 //! ports are not `Send`). The receive end copies the newest frame out of shared memory into the
 //! slot row by row (the sample is released at once, so the camera never waits on the network);
-//! the publish end loans a disparity sample and writes f16 disparity, mask and depth into it.
+//! the publish end loans a disparity sample and writes f16 disparity, mask, confidence and depth
+//! into it.
 //! When the stream's size changes, the receive end resizes the slot to it and the publish end
 //! replaces its disparity publisher with one of the new size (subscribers see a new publisher).
 
@@ -22,7 +23,7 @@ fn ipc_err(what: &str, e: impl std::fmt::Display) -> RuntimeError {
     RuntimeError::io(what, e)
 }
 
-/// Stereo frames from the `{prefix}/gousm/v1/stereo` service.
+/// Stereo frames from the `{prefix}/gousm/v2/stereo` service.
 pub struct IpcFrameSource {
     _node: Box<dyn std::any::Any>,
     sub: FrameSubscriber,
@@ -126,6 +127,7 @@ impl FrameSource for IpcFrameSource {
         m.capture_ns = hdr.capture_time_ns;
         m.focal_px = hdr.focal_px;
         m.baseline_m = hdr.baseline_m;
+        (m.cx, m.cy) = (hdr.cx, hdr.cy);
         Ok(Receive::Frame { superseded })
     }
 
@@ -134,7 +136,7 @@ impl FrameSource for IpcFrameSource {
     }
 }
 
-/// Disparity, occlusion mask and depth to the `{prefix}/gousm/v1/disparity` service.
+/// Disparity, occlusion mask, confidence and depth to the `{prefix}/gousm/v2/disparity` service.
 pub struct IpcDisparitySink {
     // Declared before the node: dropped first.
     publisher: Option<DisparityPublisher>,
@@ -196,16 +198,20 @@ impl FrameSink for IpcDisparitySink {
             anytime_stage: m.stage as u32,
             focal_px: m.focal_px,
             baseline_m: m.baseline_m,
+            cx: m.cx,
+            cy: m.cy,
         };
         let mut loaned = publisher
             .loan(&meta)
             .map_err(|e| ipc_err("disparity loan", e))?;
-        loaned.header_mut().flags |= gousm_ipc::DISPARITY_HAS_MASK;
+        loaned.header_mut().flags |=
+            gousm_ipc::DISPARITY_HAS_MASK | gousm_ipc::DISPARITY_HAS_CONFIDENCE;
         let s = loaned
             .sections_mut()
             .map_err(|e| ipc_err("disparity sample", e))?;
         s.disparity.copy_from_slice(&slot.disparity_f16);
         s.mask.copy_from_slice(&slot.mask.data);
+        s.confidence.copy_from_slice(&slot.confidence_u8);
         if let Some(depth) = s.depth {
             depth.copy_from_slice(&slot.depth);
         }

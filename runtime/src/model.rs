@@ -4,8 +4,9 @@
 //! This is the forward stage's port, not a second description of a stereo network: the one
 //! network trait is `gousm_model::net::StereoNet` (tensors in, anytime stages out), which
 //! [`crate::net_model::NetModel`] adapts to this port. What the port adds is the runtime's
-//! contract: planar slices borrowed from the frame slot, the disparity written into the slot's
-//! preallocated buffer, a size check before a stream is accepted, and a stub without candle.
+//! contract: planar slices borrowed from the frame slot, the disparity and the confidence written
+//! into the slot's preallocated buffers ([`ForwardOut`]), a size check before a stream is
+//! accepted, and a stub without candle.
 
 use gousm_model::net::Precision;
 use gousm_model::net::WeightsSource;
@@ -13,11 +14,47 @@ use gousm_model::net::WeightsSource;
 use crate::error::Result;
 use crate::frame::stage_size;
 
+/// Where a forward pass writes: buffers of the frame slot, preallocated for `w x h` frames.
+pub struct ForwardOut<'a> {
+    /// The disparity (full-resolution pixels) of the stage run, at that stage's size
+    /// (capacity `w * h`).
+    pub disparity: &'a mut [f32],
+    /// The network's per-pixel confidence in [0, 1] at full resolution (`w * h`), before the
+    /// occlusion term that the post stage applies once it has the mask
+    /// (`gousm_model::confidence::network_confidence_into`).
+    pub confidence: &'a mut [f32],
+}
+
+/// Owned buffers for [`DepthModel::forward`] outside a frame slot (calibration, tests, benches).
+#[derive(Clone, Debug, Default)]
+pub struct ForwardBuffers {
+    pub disparity: Vec<f32>,
+    pub confidence: Vec<f32>,
+}
+
+impl ForwardBuffers {
+    /// Buffers for `w x h` frames.
+    pub fn new(w: usize, h: usize) -> Self {
+        Self {
+            disparity: vec![0.0; w * h],
+            confidence: vec![0.0; w * h],
+        }
+    }
+
+    /// Both buffers as a forward pass's output.
+    pub fn out(&mut self) -> ForwardOut<'_> {
+        ForwardOut {
+            disparity: &mut self.disparity,
+            confidence: &mut self.confidence,
+        }
+    }
+}
+
 /// A stereo network with anytime stages.
 ///
 /// `forward` reads planar CHW f32 images in [0, 1] (`3 * w * h` each) and writes the disparity
-/// (full-resolution pixels) of stage `last_stage` into `out` (capacity `w * h`), returning that
-/// stage's size. The model lives in the forward thread (`Send`).
+/// of stage `last_stage` and the full-resolution confidence into `out`, returning that stage's
+/// size. The model lives in the forward thread (`Send`).
 pub trait DepthModel: Send {
     /// Number of anytime stages (the last one is full resolution).
     fn num_stages(&self) -> usize;
@@ -32,7 +69,7 @@ pub trait DepthModel: Send {
         w: usize,
         h: usize,
         last_stage: usize,
-        out: &mut [f32],
+        out: ForwardOut<'_>,
     ) -> Result<(usize, usize)>;
 
     /// Human-readable name for logs and reports.
@@ -43,8 +80,11 @@ pub trait DepthModel: Send {
 ///
 /// Its disparity at every pixel of every stage is `1 + left[0] * 255 / 8` (the red value of the
 /// left image's first pixel, scaled), so a source that writes a frame counter into that pixel can
-/// check that outputs belong to their frame. `spin_us[k]`: busy work per forward pass ending at
-/// stage `k`, standing in for the network's cost (0 in tests).
+/// check that outputs belong to their frame. Its confidence is a ramp along the row, the same
+/// for every frame and stage: [`StubModel::confidence_at`]`(x, w)` = `x / (w - 1)` (0 at the
+/// left edge, 1 at the right one), so the published confidence shows whether the post stage's
+/// occlusion term and the 8-bit conversion ran. `spin_us[k]`: busy work per forward pass ending
+/// at stage `k`, standing in for the network's cost (0 in tests).
 #[derive(Clone, Debug, Default)]
 pub struct StubModel {
     pub spin_us: [u64; 4],
@@ -55,6 +95,11 @@ impl StubModel {
     /// The disparity the stub outputs for a frame whose first red byte is `r`.
     pub fn disparity_for(r: u8) -> f32 {
         1.0 + r as f32 / 8.0
+    }
+
+    /// The confidence the stub outputs in column `x` of a `w`-wide frame.
+    pub fn confidence_at(x: usize, w: usize) -> f32 {
+        x as f32 / w.saturating_sub(1).max(1) as f32
     }
 }
 
@@ -82,7 +127,7 @@ impl DepthModel for StubModel {
         w: usize,
         h: usize,
         last_stage: usize,
-        out: &mut [f32],
+        out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
         let stage = last_stage.min(3);
         let spin = self.spin_us[stage];
@@ -94,12 +139,17 @@ impl DepthModel for StubModel {
         }
         let (sw, sh) = stage_size(stage, w, h);
         let r = (left[0] * 255.0).round().clamp(0.0, 255.0) as u8;
-        out[..sw * sh].fill(Self::disparity_for(r));
+        out.disparity[..sw * sh].fill(Self::disparity_for(r));
+        for row in out.confidence[..w * h].chunks_exact_mut(w) {
+            for (x, c) in row.iter_mut().enumerate() {
+                *c = Self::confidence_at(x, w);
+            }
+        }
         Ok((sw, sh))
     }
 
     fn describe(&self) -> String {
-        "stub model (constant disparity, no network)".into()
+        "stub model (constant disparity, confidence ramp, no network)".into()
     }
 }
 

@@ -7,18 +7,30 @@
 //! about 1,440 allocations and 159 MB per frame at 1248x384, 1,450 and 41 MB at 640x192
 //! (`cargo bench -p gousm-benches --bench runtime`, 2 cores, 2026-12-13 23:56 UTC). Resident
 //! memory stays flat all the same (the soak test): the allocator reuses the same blocks.
+//!
+//! Confidence: every pass is `StereoNet::infer_with_confidence` (f32 and int8 alike: both
+//! compute the sharpness of the 1/8 soft-argmax inside their forward pass), brought to full
+//! resolution with the refinement term by `gousm_model::confidence::network_confidence_into`
+//! with [`ConfidenceParams::default`]; the post stage applies the occlusion term. The
+//! refinement term compares with the prediction at full resolution upsampled as the post stage
+//! upsamples it (`ops::resize_plane`), so it sees the disparity that is published.
 
 use candle_core::{Device, Tensor};
+use gousm_model::DisparityMap;
+use gousm_model::confidence::{ConfidenceParams, network_confidence_into};
 use gousm_model::net::{GousmConfig, Precision, StereoNet, WeightsSource};
 use gousm_model::quant::calib;
 
 use crate::error::{Result, RuntimeError};
-use crate::model::DepthModel;
+use crate::model::{DepthModel, ForwardOut};
 
 pub struct NetModel {
     net: Box<dyn StereoNet>,
     device: Device,
     what: String,
+    confidence: ConfidenceParams,
+    /// The last stage at full resolution, for the confidence's refinement term.
+    full: DisparityMap,
 }
 
 impl NetModel {
@@ -50,7 +62,22 @@ impl NetModel {
             net,
             device: Device::Cpu,
             what: format!("GOUSM {what}{warning}"),
+            confidence: ConfidenceParams::default(),
+            full: DisparityMap::new(size.0, size.1),
         })
+    }
+
+    /// The last stage's values `v` (`sw x sh`) at `w x h` in `self.full`: moved in when the stage
+    /// is full resolution, upsampled as the post stage does otherwise.
+    fn full_resolution(&mut self, v: Vec<f32>, (sw, sh): (usize, usize), w: usize, h: usize) {
+        if (self.full.width, self.full.height) != (w, h) {
+            self.full = DisparityMap::new(w, h);
+        }
+        if (sw, sh) == (w, h) {
+            self.full.data = v;
+        } else {
+            gousm_model::ops::resize_plane(&v, sw, sh, &mut self.full.data, w, h);
+        }
     }
 }
 
@@ -79,22 +106,33 @@ impl DepthModel for NetModel {
         w: usize,
         h: usize,
         last_stage: usize,
-        out: &mut [f32],
+        out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
         let l = Tensor::from_slice(&left[..3 * w * h], (1, 3, h, w), &self.device)?;
         let r = Tensor::from_slice(&right[..3 * w * h], (1, 3, h, w), &self.device)?;
-        let outs = self.net.infer(&l, &r, last_stage)?;
+        let (outs, conf) =
+            self.net
+                .infer_with_confidence(&l, &r, last_stage, self.confidence.kind)?;
         let d = outs
             .last()
             .ok_or_else(|| RuntimeError::Model("the network returned no stage".into()))?;
         let (_, _, sh, sw) = d.dims4()?;
         let v = d.flatten_all()?.to_vec1::<f32>()?;
-        if v.len() > out.len() {
+        if v.len() > out.disparity.len() || out.confidence.len() < w * h {
             return Err(RuntimeError::Model(format!(
-                "stage {last_stage} output {sw}x{sh} is larger than the frame {w}x{h}"
+                "stage {last_stage} output {sw}x{sh} (or the confidence) is larger than the \
+                 frame {w}x{h}"
             )));
         }
-        out[..v.len()].copy_from_slice(&v);
+        out.disparity[..v.len()].copy_from_slice(&v);
+        self.full_resolution(v, (sw, sh), w, h);
+        network_confidence_into(
+            &conf,
+            &outs,
+            &self.full,
+            &self.confidence,
+            &mut out.confidence[..w * h],
+        )?;
         Ok((sw, sh))
     }
 

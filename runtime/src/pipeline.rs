@@ -1,4 +1,6 @@
 //! The on-vehicle pipeline: receive -> preprocess -> forward -> post (occlusion + GOAPP) -> publish.
+//! The forward stage also writes the network's confidence; the post stage lowers it on the
+//! masked pixels and converts it to the published 8 bits.
 //!
 //! One thread per stage, joined by bounded lock-free queues (`crossbeam::queue::ArrayQueue`).
 //! Every frame buffer lives in a [`FrameSlot`], allocated once in [`Pipeline::start`]; a slot has
@@ -81,7 +83,7 @@ pub trait FrameSource {
     /// Names the source in messages.
     fn name(&self) -> String;
     /// Waits up to `timeout` for the newest frame and writes it into the slot: `left_rgb`,
-    /// `right_rgb`, and in `meta` `frame_id`, `capture_ns`, `focal_px`, `baseline_m`,
+    /// `right_rgb`, and in `meta` `frame_id`, `capture_ns`, `focal_px`, `baseline_m`, `cx`, `cy`,
     /// `t_receive_start` (when it saw the frame). A frame of another size than the slot's is
     /// written after [`FrameSlot::reformat`]. No allocation otherwise.
     fn receive(&mut self, slot: &mut FrameSlot, timeout: Duration) -> Result<Receive>;
@@ -94,7 +96,8 @@ pub trait FrameSource {
 
 /// Where results go. Created inside the publish thread.
 pub trait FrameSink {
-    /// Publishes the slot's outputs (`disparity_f16`, `mask`, `depth`, `meta`). No allocation.
+    /// Publishes the slot's outputs (`disparity_f16`, `mask`, `confidence_u8`, `depth`, `meta`).
+    /// No allocation.
     fn publish(&mut self, slot: &FrameSlot) -> Result<()>;
 }
 
@@ -120,6 +123,9 @@ pub struct PipelineConfig {
     pub stats_ring: usize,
     /// Forward passes per stage at start-up to calibrate the deadline policy (after one warm-up).
     pub calib_reps: usize,
+    /// Factor on the confidence of the pixels the occlusion mask marks (the post stage's part of
+    /// the confidence; default `ConfidenceParams::default().occluded_factor`, as `gousm infer`).
+    pub occluded_factor: f32,
 }
 
 impl PipelineConfig {
@@ -134,6 +140,7 @@ impl PipelineConfig {
             layout: CoreLayout::Shared,
             stats_ring: crate::stats::DEFAULT_RING,
             calib_reps: 2,
+            occluded_factor: gousm_model::confidence::ConfidenceParams::default().occluded_factor,
         }
     }
 }
@@ -425,6 +432,7 @@ fn stages(
     };
     let post = Post {
         refine,
+        occluded_factor: cfg.occluded_factor,
         post: rec(),
         occ: rec(),
         goapp: rec(),

@@ -1,12 +1,22 @@
 //! The network behind the forward stage: weights saved by the model crate load through the
 //! runtime's model choice, every anytime stage has the size the contract gives, and the values
-//! equal the network's own forward pass.
+//! equal the network's own forward pass; in both precisions the pipeline publishes the
+//! confidence the model crate computes offline for the same frame and weights.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use candle_core::{Device, Tensor};
-use gousm_model::net::{self, GousmConfig};
+use gousm_model::confidence::{ConfidenceParams, confidence_map_with_mask, confidence_to_gray};
+use gousm_model::net::{self, GousmConfig, WeightsSource};
+use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
 use gousm_model::quant::Precision;
-use gousm_runtime::frame::FrameFormat;
-use gousm_runtime::model::ModelChoice;
+use gousm_model::{DisparityMap, Mask};
+use gousm_runtime::frame::{FrameFormat, FrameSlot, rgb8_to_planar};
+use gousm_runtime::inproc::PacedSource;
+use gousm_runtime::model::{ForwardBuffers, ModelChoice};
+use gousm_runtime::pipeline::{FrameSink, Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::post::GousmRefine;
 
 /// A deterministic planar CHW pair in [0, 1] (the right view a shifted pattern of the left).
 fn planar_pair(w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
@@ -38,15 +48,21 @@ fn saved_weights_load_and_match_the_network() {
         .unwrap();
     assert!(model.describe().contains("tiny"), "{}", model.describe());
     let (left, right) = planar_pair(w, h);
-    let mut out = vec![0.0f32; w * h];
+    let mut out = ForwardBuffers::new(w, h);
     let l = Tensor::from_slice(&left, (1, 3, h, w), &Device::Cpu).unwrap();
     let r = Tensor::from_slice(&right, (1, 3, h, w), &Device::Cpu).unwrap();
     let want = reference.forward(&l, &r, 3, false).unwrap();
     for (stage, f) in [(0usize, 8usize), (1, 4), (2, 2), (3, 1)] {
-        let (sw, sh) = model.forward(&left, &right, w, h, stage, &mut out).unwrap();
+        let (sw, sh) = model
+            .forward(&left, &right, w, h, stage, out.out())
+            .unwrap();
         assert_eq!((sw, sh), (w.div_ceil(f), h.div_ceil(f)), "stage {stage}");
         let v = want[stage].flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert_eq!(&out[..sw * sh], &v[..], "stage {stage}");
+        assert_eq!(&out.disparity[..sw * sh], &v[..], "stage {stage}");
+        assert!(
+            out.confidence.iter().all(|c| (0.0..=1.0).contains(c)),
+            "stage {stage}: confidence outside [0, 1]"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -92,10 +108,13 @@ fn the_embedded_default_weights_run_without_any_file() {
     let left: Vec<f32> = (0..3 * w * h)
         .map(|i| ((i * 13) % 29) as f32 / 28.0)
         .collect();
-    let mut out = vec![f32::NAN; w * h];
-    let (sw, sh) = model.forward(&left, &left, w, h, 3, &mut out).unwrap();
+    let mut out = ForwardBuffers::new(w, h);
+    out.disparity.fill(f32::NAN);
+    out.confidence.fill(f32::NAN);
+    let (sw, sh) = model.forward(&left, &left, w, h, 3, out.out()).unwrap();
     assert_eq!((sw, sh), (w, h));
-    assert!(out.iter().all(|d| d.is_finite() && *d >= 0.0));
+    assert!(out.disparity.iter().all(|d| d.is_finite() && *d >= 0.0));
+    assert!(out.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
 }
 
 #[test]
@@ -115,11 +134,20 @@ fn int8_precision_reaches_the_forward_stage() {
     let (mut f32m, mut int8m) = (load(Precision::F32), load(Precision::Int8));
     assert!(int8m.describe().contains("int8"), "{}", int8m.describe());
     let (left, right) = planar_pair(w, h);
-    let (mut a, mut b) = (vec![0.0f32; w * h], vec![0.0f32; w * h]);
+    let (mut fa, mut fb) = (ForwardBuffers::new(w, h), ForwardBuffers::new(w, h));
     for stage in 0..4 {
-        let sa = f32m.forward(&left, &right, w, h, stage, &mut a).unwrap();
-        let sb = int8m.forward(&left, &right, w, h, stage, &mut b).unwrap();
+        let sa = f32m.forward(&left, &right, w, h, stage, fa.out()).unwrap();
+        let sb = int8m.forward(&left, &right, w, h, stage, fb.out()).unwrap();
         assert_eq!(sa, sb, "stage {stage}");
+        // both precisions give a confidence, and not a constant one
+        for c in [&fa.confidence, &fb.confidence] {
+            assert!(c.iter().all(|v| (0.0..=1.0).contains(v)), "stage {stage}");
+            assert!(
+                c.iter().any(|v| *v != c[0]),
+                "stage {stage}: constant confidence"
+            );
+        }
+        let (a, b) = (&fa.disparity, &fb.disparity);
         let n = sa.0 * sa.1;
         let mean_abs = a[..n]
             .iter()
@@ -132,5 +160,129 @@ fn int8_precision_reaches_the_forward_stage() {
             mean_abs <= 0.1 * scale.max(1.0),
             "stage {stage}: {mean_abs} vs {scale}"
         );
+    }
+}
+
+/// Keeps (frame id, published confidence, mask) of the first frames.
+type Seen = Arc<Mutex<Vec<(u64, Vec<u8>, Vec<u8>)>>>;
+
+struct Keep(Seen);
+
+impl FrameSink for Keep {
+    fn publish(&mut self, s: &FrameSlot) -> gousm_runtime::Result<()> {
+        let mut v = self.0.lock().unwrap();
+        if v.len() < 3 {
+            v.push((
+                s.meta.frame_id,
+                s.confidence_u8.clone(),
+                s.mask.data.clone(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The confidence `gousm infer` would write for this frame, computed offline with the model
+/// crate alone: the network's own forward pass, the occlusion mask of its full-resolution
+/// disparity, `confidence_map_with_mask` with the default parameters, 8 bits.
+fn offline_confidence(
+    net: &dyn net::StereoNet,
+    left: &[f32],
+    right: &[f32],
+    (w, h): (usize, usize),
+) -> (Vec<u8>, Vec<u8>) {
+    let dev = Device::Cpu;
+    let l = Tensor::from_slice(left, (1, 3, h, w), &dev).unwrap();
+    let r = Tensor::from_slice(right, (1, 3, h, w), &dev).unwrap();
+    let params = ConfidenceParams::default();
+    let (stages, conf) = net.infer_with_confidence(&l, &r, 3, params.kind).unwrap();
+    let d = stages[3].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let disp = DisparityMap::from_vec(w, h, d).unwrap();
+    let mut mask = Mask::new(w, h);
+    occlusion_mask(&disp, &OcclusionParams::default(), &mut mask);
+    let c = confidence_map_with_mask(&conf, &stages, &disp, Some(&mask), &params).unwrap();
+    (confidence_to_gray(&c).into_raw(), mask.data)
+}
+
+/// Runs the real pipeline (network, occlusion mask, GOAPP) over three frames of the pair.
+fn pipeline_outputs(
+    precision: Precision,
+    f: FrameFormat,
+    (l, r): (Vec<u8>, Vec<u8>),
+) -> Vec<(u64, Vec<u8>, Vec<u8>)> {
+    let choice = ModelChoice::Net {
+        weights: WeightsSource::Embedded,
+        preset: "edge".into(), // ignored: the embedded weights carry their config
+        precision,
+    };
+    let model = choice.load(f).unwrap();
+    let seen: Seen = Arc::new(Mutex::new(Vec::new()));
+    let keep = Keep(seen.clone());
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(PacedSource::with_images(f, l, r, 0.0, Some(3))) as _));
+    let sink: SinkFactory = Box::new(move || Ok(Box::new(keep) as _));
+    let mut pc = PipelineConfig::new(f);
+    pc.poll = Duration::from_millis(5);
+    pc.stats_ring = 64;
+    pc.calib_reps = 1;
+    let refine = GousmRefine::new(f.width, OcclusionParams::default(), 10);
+    let p = Pipeline::start(pc, model, Box::new(refine), source, sink).unwrap();
+    for _ in 0..60_000 {
+        if p.counters().accounted() >= 3 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let rep = p.stop();
+    assert!(rep.error.is_none(), "{:?}", rep.error);
+    seen.lock().unwrap().clone()
+}
+
+#[test]
+fn published_confidence_equals_the_library_in_both_precisions() {
+    let scene = gousm_model::synth::SynthConfig {
+        width: 64,
+        height: 40,
+        ..Default::default()
+    };
+    let sample = gousm_model::synth::render_pair(&scene, 5);
+    let (w, h) = (scene.width, scene.height);
+    let f = FrameFormat {
+        width: w,
+        height: h,
+    };
+    let (l, r) = (sample.left.into_raw(), sample.right.into_raw());
+    for precision in [Precision::F32, Precision::Int8] {
+        // the same trained network as the pipeline's (random weights are not confident anywhere)
+        let weights = WeightsSource::Embedded;
+        let cfg = weights.saved_config().unwrap().unwrap();
+        let (reference, _) =
+            gousm_model::quant::calib::load_net(precision, &weights, &cfg, (w, h)).unwrap();
+        let seen = pipeline_outputs(precision, f, (l.clone(), r.clone()));
+        assert!(!seen.is_empty(), "{precision:?}: nothing published");
+        for (id, conf, mask) in &seen {
+            // the frame as the source sent it: its id in the first red byte
+            let mut left_rgb = l.clone();
+            left_rgb[0] = (id % 256) as u8;
+            let (mut lp, mut rp) = (vec![0.0; 3 * w * h], vec![0.0; 3 * w * h]);
+            rgb8_to_planar(&left_rgb, &mut lp, w * h);
+            rgb8_to_planar(&r, &mut rp, w * h);
+            let (want, want_mask) = offline_confidence(reference.as_ref(), &lp, &rp, (w, h));
+            assert_eq!(mask, &want_mask, "{precision:?} frame {id}: mask");
+            assert!(
+                want.iter().any(|&c| c != want[0]),
+                "{precision:?}: the reference confidence is constant"
+            );
+            let worst = conf
+                .iter()
+                .zip(&want)
+                .map(|(&a, &b)| a.abs_diff(b))
+                .max()
+                .unwrap();
+            assert!(
+                worst <= 1,
+                "{precision:?} frame {id}: published confidence differs by {worst} / 255"
+            );
+        }
     }
 }

@@ -1,6 +1,6 @@
 //! The pipeline end to end in one process: stub model, in-process camera, recording sink.
 //! Checks that every frame is published or counted as dropped, that outputs belong to their
-//! frame, that lower stages are upsampled, that a change of frame size is followed, and the
+//! frame (disparity and confidence), that lower stages are upsampled, that a change of frame size is followed, and the
 //! error paths (size, watchdog).
 
 use std::sync::{Arc, Mutex};
@@ -65,11 +65,17 @@ fn every_frame_published_or_dropped_and_outputs_match_their_frame() {
     assert_eq!(log.len() as u64, c.published);
     assert!(c.published > 0);
     let mut prev = None;
+    let conf_at_probe =
+        gousm_model::confidence::confidence_to_u8(StubModel::confidence_at(40, F.width));
+    assert_eq!(conf_at_probe, 162); // round(255 * 40 / 63)
     for p in log.iter() {
         // the stub's disparity encodes the frame id; f16 keeps 1 + k/8 exactly
         let want = StubModel::disparity_for((p.frame_id % 256) as u8);
         assert_eq!(p.disparity, want, "frame {}", p.frame_id);
         assert_eq!(p.stage, 3);
+        // the stub's confidence ramp, unlowered (no mask), in 8 bits
+        assert_eq!(p.mask, 0);
+        assert_eq!(p.confidence, conf_at_probe, "frame {}", p.frame_id);
         assert!((p.depth - 720.0 * 0.54 / want).abs() < 1e-3);
         assert!(
             prev.is_none_or(|q| p.frame_id > q),

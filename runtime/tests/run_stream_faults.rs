@@ -4,7 +4,8 @@
 //! its log, counts it by cause in its summary and its stats JSON, and publishes only the valid
 //! frames, none of whose ids are counted as lost. And a camera that changes its frame size
 //! mid-stream: the runtime follows it (buffers, calibration, disparity publisher of the new size)
-//! and says so in its log.
+//! and says so in its log; every sample carries the stub's confidence, lowered where the mask
+//! says, and the camera's principal point.
 
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -78,6 +79,27 @@ fn until_running(cam: &mut FramePublisher, out: &mut DisparitySubscriber) -> u64
 }
 
 type Fault = fn(&mut FrameHeader);
+
+/// The stub's confidence ramp in every pixel of a sample, halved (the default occlusion factor)
+/// where the sample's mask is set, in 8 bits; the principal point the camera sent.
+fn check_confidence(d: &gousm_ipc::DisparitySample) {
+    use gousm_model::confidence::{ConfidenceParams, confidence_to_u8};
+    let (w, h) = (d.width(), d.height());
+    let id = d.header().source_frame_id;
+    assert_eq!(
+        (d.header().cx, d.header().cy),
+        (w as f32 / 2.0, h as f32 / 2.0)
+    );
+    let conf = d
+        .confidence()
+        .unwrap_or_else(|| panic!("frame {id}: no confidence"));
+    let factor = ConfidenceParams::default().occluded_factor;
+    for (i, (&c, &m)) in conf.iter().zip(d.mask()).enumerate() {
+        let ramp = StubModel::confidence_at(i % w, w);
+        let want = confidence_to_u8(if m != 0 { ramp * factor } else { ramp });
+        assert_eq!(c, want, "frame {id}: confidence at pixel {i}");
+    }
+}
 
 #[test]
 fn malformed_frames_are_rejected_by_cause_and_not_counted_as_lost() {
@@ -192,6 +214,7 @@ fn a_camera_that_changes_resolution_mid_stream_is_followed() {
             if let Wait::Sample(d) = out.wait_latest(Duration::from_millis(5)).unwrap() {
                 let v = d.disparity_f16()[d.width() + 3].to_f32();
                 seen.push((d.header().source_frame_id, d.width(), d.height(), v));
+                check_confidence(&d);
             }
         }
     };

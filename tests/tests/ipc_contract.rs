@@ -31,7 +31,7 @@ fn frame_header_layout_is_pinned() {
 
 #[test]
 fn disparity_header_layout_is_pinned() {
-    assert_eq!(size_of::<DisparityHeader>(), 112);
+    assert_eq!(size_of::<DisparityHeader>(), 120);
     let offsets = [
         offset_of!(DisparityHeader, magic),
         offset_of!(DisparityHeader, layout_version),
@@ -44,23 +44,42 @@ fn disparity_header_layout_is_pinned() {
         offset_of!(DisparityHeader, flags),
         offset_of!(DisparityHeader, focal_px),
         offset_of!(DisparityHeader, baseline_m),
+        offset_of!(DisparityHeader, cx),
+        offset_of!(DisparityHeader, cy),
     ];
-    assert_eq!(offsets, [0, 4, 8, 16, 24, 88, 92, 96, 100, 104, 108]);
+    assert_eq!(
+        offsets,
+        [0, 4, 8, 16, 24, 88, 92, 96, 100, 104, 108, 112, 116]
+    );
     assert_eq!(MAX_STAGE_STAMPS, 8);
-    // KITTI size: disparity 931500 B, mask at 931520 (64-aligned), depth at 1397312.
+    assert_eq!(
+        (
+            DISPARITY_HAS_DEPTH,
+            DISPARITY_HAS_MASK,
+            DISPARITY_HAS_CONFIDENCE
+        ),
+        (1, 2, 4)
+    );
+    // KITTI size: disparity 931500 B, mask at 931520 (64-aligned), confidence at 1397312,
+    // depth at 1863104.
     let l = DisparityLayout::new(1242, 375, true);
     assert_eq!(
-        (l.mask_offset, l.depth_offset, l.payload_bytes),
-        (931_520, Some(1_397_312), 1_397_312 + 4 * 465_750)
+        (
+            l.mask_offset,
+            l.confidence_offset,
+            l.depth_offset,
+            l.payload_bytes
+        ),
+        (931_520, 1_397_312, Some(1_863_104), 1_863_104 + 4 * 465_750)
     );
 }
 
 #[test]
 fn service_names_are_versioned_under_the_prefix() {
     let n = ServiceNames::new("car7").unwrap();
-    assert_eq!(n.stereo.as_str(), "car7/gousm/v1/stereo");
-    assert_eq!(n.disparity.as_str(), "car7/gousm/v1/disparity");
-    assert_eq!(LAYOUT_VERSION, 1);
+    assert_eq!(n.stereo.as_str(), "car7/gousm/v2/stereo");
+    assert_eq!(n.disparity.as_str(), "car7/gousm/v2/disparity");
+    assert_eq!(LAYOUT_VERSION, 2);
 }
 
 #[test]

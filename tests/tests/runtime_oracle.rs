@@ -15,7 +15,7 @@ use gousm_model::synth::{SynthConfig, render_pair};
 use gousm_model::{DisparityMap, Mask};
 use gousm_runtime::frame::{FrameFormat, FrameSlot};
 use gousm_runtime::inproc::PacedSource;
-use gousm_runtime::model::DepthModel;
+use gousm_runtime::model::{DepthModel, ForwardOut};
 use gousm_runtime::pipeline::{FrameSink, Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 
@@ -35,9 +35,11 @@ impl DepthModel for Oracle {
         w: usize,
         h: usize,
         _stage: usize,
-        out: &mut [f32],
+        out: ForwardOut<'_>,
     ) -> gousm_runtime::Result<(usize, usize)> {
-        out[..w * h].copy_from_slice(&self.0.data);
+        out.disparity[..w * h].copy_from_slice(&self.0.data);
+        // certain everywhere: the published confidence is then the occlusion term alone
+        out.confidence[..w * h].fill(1.0);
         Ok((w, h))
     }
     fn describe(&self) -> String {
@@ -45,7 +47,7 @@ impl DepthModel for Oracle {
     }
 }
 
-type Seen = Arc<Mutex<Vec<(u64, Vec<f32>, Vec<u8>, Vec<f32>)>>>;
+type Seen = Arc<Mutex<Vec<(u64, Vec<f32>, Vec<u8>, Vec<f32>, Vec<u8>)>>>;
 
 struct Keep(Seen);
 
@@ -58,6 +60,7 @@ impl FrameSink for Keep {
                 s.disparity.data.clone(),
                 s.mask.data.clone(),
                 s.depth.clone(),
+                s.confidence_u8.clone(),
             ));
         }
         Ok(())
@@ -125,8 +128,14 @@ fn published_outputs_equal_the_library_on_ground_truth() {
     assert!(rep.error.is_none(), "{:?}", rep.error);
     let seen = seen.lock().unwrap();
     assert!(!seen.is_empty());
-    for (id, disp, mask, depth) in seen.iter() {
+    // a confident oracle's published confidence: 255, times the occlusion factor where masked
+    let factor = gousm_model::confidence::ConfidenceParams::default().occluded_factor;
+    let low = gousm_model::confidence::confidence_to_u8(factor);
+    for (id, disp, mask, depth, conf) in seen.iter() {
         assert_eq!(mask, &mask_ref.data, "frame {id}: mask");
+        for (&c, &m) in conf.iter().zip(&mask_ref.data) {
+            assert_eq!(c, if m != 0 { low } else { 255 }, "frame {id}: confidence");
+        }
         assert_eq!(disp, &disp_ref.data, "frame {id}: GOAPP-filled disparity");
         for (&z, &d) in depth.iter().zip(&disp_ref.data) {
             let want = if d > 0.0 { fb / d } else { 0.0 };

@@ -11,7 +11,7 @@ use crate::clock::{now_ns, us_between};
 use crate::deadline::{DeadlinePolicy, Decision, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
-use crate::model::DepthModel;
+use crate::model::{DepthModel, ForwardBuffers, ForwardOut};
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
 
@@ -126,10 +126,11 @@ impl Stage for Forward {
         };
         let s = &mut *slot;
         let (w, h) = (s.format.width, s.format.height);
-        match self
-            .model
-            .forward(&s.left, &s.right, w, h, stage, &mut s.stage_disp)
-        {
+        let out = ForwardOut {
+            disparity: &mut s.stage_disp,
+            confidence: &mut s.confidence,
+        };
+        match self.model.forward(&s.left, &s.right, w, h, stage, out) {
             Ok((sw, sh)) => {
                 s.meta.stage = stage as u8;
                 s.meta.stage_width = sw as u32;
@@ -157,16 +158,19 @@ impl Stage for Forward {
     }
 }
 
-/// Upsampling, occlusion mask, GOAPP and the published forms (f16, depth).
+/// Upsampling, occlusion mask, GOAPP and the published forms (f16, depth, 8-bit confidence
+/// lowered on the masked pixels).
 pub(super) struct Post {
     pub refine: Box<dyn Refine>,
+    /// Factor on the confidence of masked pixels (`ConfidenceParams::occluded_factor`).
+    pub occluded_factor: f32,
     pub post: LatencyRecorder,
     pub occ: LatencyRecorder,
     pub goapp: LatencyRecorder,
 }
 
 impl Stage for Post {
-    fn process(&mut self, mut slot: Box<FrameSlot>, _: &Shared) -> Outcome {
+    fn process(&mut self, mut slot: Box<FrameSlot>, shared: &Shared) -> Outcome {
         let s = &mut *slot;
         let start = now_ns();
         s.upsample();
@@ -176,6 +180,11 @@ impl Stage for Post {
         self.refine.fill(&mut s.disparity, &s.mask);
         let t2 = now_ns();
         s.finish_outputs();
+        if let Err(e) = s.finish_confidence(self.occluded_factor) {
+            shared.counters.dropped_error.fetch_add(1, Ordering::AcqRel);
+            shared.fail(e);
+            return Outcome::Done(slot);
+        }
         s.meta.t_post_done = now_ns();
         self.occ.record_ns(t0, t1);
         self.goapp.record_ns(t1, t2);
@@ -257,13 +266,13 @@ pub fn calibrate(
 ) -> Result<[f64; MAX_STAGES]> {
     let n = format.pixels();
     let img = vec![0.5f32; 3 * n];
-    let mut out = vec![0.0f32; n];
+    let mut out = ForwardBuffers::new(format.width, format.height);
     let mut calib = [0.0f64; MAX_STAGES];
     let stages = max_stage
         .min(model.num_stages().saturating_sub(1))
         .min(MAX_STAGES - 1);
     model
-        .forward(&img, &img, format.width, format.height, stages, &mut out)
+        .forward(&img, &img, format.width, format.height, stages, out.out())
         .map_err(|e| match e {
             RuntimeError::Model(m) => RuntimeError::FrameSize {
                 width: format.width,
@@ -277,7 +286,7 @@ pub fn calibrate(
             .map(|_| {
                 let s = Instant::now();
                 model
-                    .forward(&img, &img, format.width, format.height, k, &mut out)
+                    .forward(&img, &img, format.width, format.height, k, out.out())
                     .map(|_| s.elapsed().as_secs_f64() * 1e6)
             })
             .collect::<Result<_>>()?;
