@@ -1,5 +1,6 @@
 //! `gousm run`: the on-vehicle runtime. Stereo frames in over iceoryx2, disparity (f16),
-//! occlusion mask and depth out, through the staged pipeline of `gousm_runtime::pipeline`.
+//! occlusion mask, confidence (u8) and depth out, through the staged pipeline of
+//! `gousm_runtime::pipeline`.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -14,10 +15,11 @@ use gousm_runtime::signals;
 
 #[derive(clap::Args, Debug, Clone)]
 #[command(
-    about = "The on-vehicle runtime: frames from gousm-camera in, disparity/occlusion/depth out",
+    about = "The on-vehicle runtime: frames from gousm-camera in, disparity/occlusion/confidence/depth out",
     long_about = "Subscribes to the stereo frame service, runs receive -> preprocess -> forward -> \
 occlusion mask + GOAPP -> publish as pipelined threads, and publishes f16 disparity, the occlusion \
-mask and depth in metres on the disparity service. Stops on Ctrl-C / SIGTERM, after --frames or \
+mask, the per-pixel confidence (8 bits, 255 = most confident; lowered on occluded pixels) and depth \
+in metres on the disparity service. Stops on Ctrl-C / SIGTERM, after --frames or \
 --seconds, and prints per-stage latency. Without --weights it runs the trained default weights \
 compiled into the binary (or the file $GOUSM_WEIGHTS)."
 )]
@@ -38,7 +40,8 @@ pub struct Args {
     /// of the stream's size at start-up) or f32.
     #[arg(long, default_value = "int8")]
     pub precision: gousm_model::net::Precision,
-    /// No network at all: a constant-disparity stub (tests of the process plumbing).
+    /// No network at all: a stub with a constant disparity and a confidence ramp along each row
+    /// (tests of the process plumbing).
     #[arg(long, hide = true, conflicts_with_all = ["weights", "random_weights"])]
     pub stub_model: bool,
     /// Service name prefix (the camera and the consumers must use the same one).
