@@ -7,7 +7,6 @@
 //! and says so in its log; every sample carries the stub's confidence, lowered where the mask
 //! says, and the camera's principal point.
 
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gousm_ipc::{
@@ -16,74 +15,14 @@ use gousm_ipc::{
 };
 use gousm_runtime::model::StubModel;
 
-struct Run {
-    child: Child,
-    prefix: String,
-    dir: std::path::PathBuf,
-}
-
-impl Run {
-    fn start(tag: &str) -> Run {
-        let prefix = format!("gousm-test-{tag}-{}", std::process::id());
-        let dir = std::env::temp_dir().join(&prefix);
-        std::fs::create_dir_all(&dir).unwrap();
-        let child = Command::new(env!("CARGO_BIN_EXE_gousm"))
-            .args(["run", "--stub-model", "--quiet", "--camera-timeout", "30"])
-            .args(["--service-prefix", &prefix])
-            .args(["--stats-json", dir.join("stats.json").to_str().unwrap()])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        Run { child, prefix, dir }
-    }
-
-    /// SIGINT, wait, and return (stats JSON, stdout, stderr).
-    fn finish(self) -> (serde_json::Value, String, String) {
-        // SAFETY: kill(2) on our child's pid.
-        unsafe {
-            libc::kill(self.child.id() as libc::pid_t, libc::SIGINT);
-        }
-        let out = self.child.wait_with_output().unwrap();
-        let (stdout, stderr) = (
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
-        );
-        assert!(out.status.success(), "gousm run failed: {stderr}");
-        let stats =
-            serde_json::from_str(&std::fs::read_to_string(self.dir.join("stats.json")).unwrap())
-                .unwrap();
-        let _ = std::fs::remove_dir_all(&self.dir);
-        (stats, stdout, stderr)
-    }
-}
-
-/// Sends valid frames until the runtime publishes a disparity (its pipeline is then receiving;
-/// frames before that may have gone to its start-up probe). Returns the frames sent.
-fn until_running(cam: &mut FramePublisher, out: &mut DisparitySubscriber) -> u64 {
-    out.set_watchdog(Duration::from_secs(3600));
-    let t = Instant::now();
-    let mut sent = 0;
-    loop {
-        assert!(
-            t.elapsed() < Duration::from_secs(60),
-            "gousm run never published"
-        );
-        cam.publish_with(|h, l, _| l[0] = (h.frame_id % 256) as u8)
-            .unwrap();
-        sent += 1;
-        if let Wait::Sample(_) = out.wait_latest(Duration::from_millis(20)).unwrap() {
-            return sent;
-        }
-    }
-}
+mod common;
+use common::{Run, stub_confidence, until_running};
 
 type Fault = fn(&mut FrameHeader);
 
 /// The stub's confidence ramp in every pixel of a sample, halved (the default occlusion factor)
 /// where the sample's mask is set, in 8 bits; the principal point the camera sent.
 fn check_confidence(d: &gousm_ipc::DisparitySample) {
-    use gousm_model::confidence::{ConfidenceParams, confidence_to_u8};
     let (w, h) = (d.width(), d.height());
     let id = d.header().source_frame_id;
     assert_eq!(
@@ -93,10 +32,8 @@ fn check_confidence(d: &gousm_ipc::DisparitySample) {
     let conf = d
         .confidence()
         .unwrap_or_else(|| panic!("frame {id}: no confidence"));
-    let factor = ConfidenceParams::default().occluded_factor;
     for (i, (&c, &m)) in conf.iter().zip(d.mask()).enumerate() {
-        let ramp = StubModel::confidence_at(i % w, w);
-        let want = confidence_to_u8(if m != 0 { ramp * factor } else { ramp });
+        let want = stub_confidence(i % w, w, m != 0);
         assert_eq!(c, want, "frame {id}: confidence at pixel {i}");
     }
 }
