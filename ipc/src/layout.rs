@@ -5,7 +5,9 @@
 //! every field is 4 or 8 bytes wide and the 8-byte fields come first), and derive `ZeroCopySend`
 //! with a fixed `#[type_name]` so that separately built binaries agree on the type identity. The
 //! `magic` and `layout_version` fields are checked by the subscribers on every sample; a change
-//! of layout bumps [`LAYOUT_VERSION`] and the `v1` in the service names.
+//! of layout bumps [`LAYOUT_VERSION`], which the service names carry (`gousm/v2/...`). A type
+//! name's own `::vN` is the version of that header struct: the frame header is unchanged since
+//! layout 1 and keeps `::v1`, the disparity header is `::v2`.
 //!
 //! # Stereo frame payload (`[u8]`)
 //! ```text
