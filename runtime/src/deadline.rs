@@ -21,7 +21,7 @@
 //! superseded and the latency grows by a period at each step. So unless a fixed budget is given,
 //! the budget is the camera period ([`Budget::CameraPeriod`]), measured from the frames'
 //! capture stamps per frame id (`Δt / Δid`, so frames the runtime skipped do not lengthen it),
-//! smoothed over frames. This deadline is soft: when not even stage 0 fits, the frame still
+//! the median over the last frames (a stalled sender does not lengthen it either). This deadline is soft: when not even stage 0 fits, the frame still
 //! runs stage 0 (the freshest frame at the cheapest stage) instead of being dropped, so a slow
 //! CPU degrades the resolution, never the frame rate to zero. A fixed budget
 //! ([`Budget::Fixed`], `--budget-ms`) is hard: a frame that cannot make it is dropped.
@@ -69,14 +69,20 @@ impl std::fmt::Display for Budget {
     }
 }
 
-/// The camera period from capture stamps and frame ids.
+/// The camera period from capture stamps and frame ids: the median of the last
+/// [`PeriodEstimate::WINDOW`] per-id intervals, so that one stall of the camera's sender (a
+/// long interval) or a burst (a short one) does not move it; a lasting change of rate does
+/// within half a window.
 #[derive(Clone, Copy, Debug, Default)]
 struct PeriodEstimate {
     last: Option<(u64, u64)>,
-    period_us: Option<f64>,
+    intervals_us: [f64; Self::WINDOW],
+    filled: usize,
+    next: usize,
 }
 
 impl PeriodEstimate {
+    const WINDOW: usize = 15;
     /// Longest plausible period (us); a longer gap is an outage, not the camera's rate.
     const MAX_US: f64 = 2e6;
 
@@ -87,14 +93,24 @@ impl PeriodEstimate {
         {
             let p = (capture_ns - t) as f64 / 1e3 / (frame_id - id) as f64;
             if p <= Self::MAX_US {
-                self.period_us = Some(match self.period_us {
-                    None => p,
-                    Some(old) => 0.9 * old + 0.1 * p,
-                });
+                self.intervals_us[self.next] = p;
+                self.next = (self.next + 1) % Self::WINDOW;
+                self.filled = (self.filled + 1).min(Self::WINDOW);
             }
         }
         // A restarted camera (ids going back) starts a new pair of stamps.
         self.last = Some((frame_id, capture_ns));
+    }
+
+    /// The median interval (`None` before the first).
+    fn period_us(&self) -> Option<f64> {
+        if self.filled == 0 {
+            return None;
+        }
+        let mut v = self.intervals_us;
+        let v = &mut v[..self.filled];
+        v.sort_by(f64::total_cmp);
+        Some(v[self.filled / 2])
     }
 }
 
@@ -143,7 +159,7 @@ impl DeadlinePolicy {
         match self.budget {
             Budget::None => None,
             Budget::Fixed(us) => Some(us),
-            Budget::CameraPeriod => self.period.period_us.map(|p| p as u64),
+            Budget::CameraPeriod => self.period.period_us().map(|p| p as u64),
         }
     }
 
@@ -268,13 +284,18 @@ mod tests {
         assert_eq!(p.choose(60_000), Decision::Run(2)); // 60 + 40 <= 100
         // Nothing fits: stage 0 anyway (a fixed budget would drop).
         assert_eq!(p.choose(95_000), Decision::Run(0));
-        // A faster camera (20 Hz) lowers the budget smoothly, by a tenth of the gap per frame.
-        p.observe_frame(7, 650_000_000);
-        assert_eq!(p.budget_us(), Some(95_000));
+        // One stalled interval (the sender paused 900 ms) does not move the median.
+        p.observe_frame(7, 1_500_000_000);
+        assert_eq!(p.budget_us(), Some(100_000));
         // A restart (ids back to 0) and an outage (a 5 s gap) do not count as periods.
-        p.observe_frame(0, 700_000_000);
-        p.observe_frame(1, 5_700_000_000);
-        assert_eq!(p.budget_us(), Some(95_000));
+        p.observe_frame(0, 1_600_000_000);
+        p.observe_frame(1, 6_600_000_000);
+        assert_eq!(p.budget_us(), Some(100_000));
+        // A lasting change to 20 Hz is followed within half the window.
+        for i in 2..12u64 {
+            p.observe_frame(i, 6_600_000_000 + (i - 1) * 50_000_000);
+        }
+        assert_eq!(p.budget_us(), Some(50_000));
     }
 
     #[test]
