@@ -30,10 +30,13 @@ fn cfg() -> PipelineConfig {
     c
 }
 
+/// Waits until every one of the first `frames` frames of a paced source is accounted for:
+/// published, dropped in the pipeline, or skipped at the source (a loaded machine makes the
+/// source fall behind its schedule and skip overdue frames, which never reach a slot).
 fn wait_for(p: &Pipeline, frames: u64) {
     for _ in 0..20_000 {
         let c = p.counters();
-        if c.accounted() >= frames || p.stopping() {
+        if c.accounted() + c.skipped_at_source >= frames || p.stopping() {
             return;
         }
         std::thread::sleep(Duration::from_millis(1));
