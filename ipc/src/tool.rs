@@ -1,4 +1,4 @@
-//! What the receiving tools (`gousm-echo`, `gousm-sink`) share: their `--wake` / `--timeout-s`
+//! What the receiving tools (`gousm-sink`, the process tests' `gousm-echo`) share: their `--wake` / `--timeout-s`
 //! flags and the receive loop over either subscriber, in either wake mode, that stops on a
 //! termination request (Ctrl-C, SIGTERM), on a missing publisher when a timeout is set, on the
 //! first handler error, or when the handler says it is done.

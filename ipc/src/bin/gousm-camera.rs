@@ -14,7 +14,7 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use gousm_geom::synth::SynthConfig;
 use gousm_ipc::source::{Loader, Ring, SourceKind, StereoImages, pairs_in, pattern_fill};
-use gousm_ipc::{FrameGeometry, FrameHeader, FramePublisher, ServiceNames, checksum, create_node};
+use gousm_ipc::{FrameGeometry, FramePublisher, ServiceNames, checksum, create_node};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -77,21 +77,9 @@ struct Args {
     wait_subscribers: usize,
     #[arg(long, default_value_t = 10.0)]
     wait_timeout_s: f64,
-    /// TEST ONLY: frames with id % K == 1 get a malformed header (cycling bad magic, bad
-    /// version, width not matching the payload).
-    #[arg(long, default_value_t = 0)]
-    corrupt_every: u64,
-    /// Print one line per frame: `sent id=ID left=CHECKSUM right=CHECKSUM corrupt=0|1`.
+    /// Print one line per frame: `sent id=ID left=CHECKSUM right=CHECKSUM`.
     #[arg(long)]
     print_checksums: bool,
-}
-
-fn corrupt(h: &mut FrameHeader, k: u64) {
-    match k % 3 {
-        0 => h.magic ^= 0xffff,
-        1 => h.layout_version += 1,
-        _ => h.width += 1,
-    }
 }
 
 fn main() {
@@ -239,7 +227,7 @@ fn run(a: Args) -> anyhow::Result<()> {
     let start = Instant::now();
     let cpu_start = process_cpu_seconds();
     let mut next_tick = start;
-    let (mut published, mut late, mut corrupted) = (0u64, 0u64, 0u64);
+    let (mut published, mut late) = (0u64, 0u64);
     loop {
         if a.frames > 0 && published >= a.frames {
             break;
@@ -272,7 +260,6 @@ fn run(a: Args) -> anyhow::Result<()> {
             next_tick += p;
         }
         let id = publisher.next_frame_id();
-        let bad = a.corrupt_every > 0 && id % a.corrupt_every == 1;
         let mut sums = (0, 0);
         let from_ring = ring.as_mut().map(|r| r.frame(published, period.is_none()));
         publisher.publish_with(|h, left, right| {
@@ -286,27 +273,20 @@ fn run(a: Args) -> anyhow::Result<()> {
             if a.print_checksums {
                 sums = (checksum(left), checksum(right));
             }
-            if bad {
-                corrupt(h, id / a.corrupt_every);
-            }
         })?;
         if let (Some(l), Some(img)) = (&loader, images) {
             l.recycle(img);
         }
         published += 1;
-        corrupted += bad as u64;
         if a.print_checksums {
-            println!(
-                "sent id={id} left={:016x} right={:016x} corrupt={}",
-                sums.0, sums.1, bad as u8
-            );
+            println!("sent id={id} left={:016x} right={:016x}", sums.0, sums.1);
         }
     }
     let secs = start.elapsed().as_secs_f64();
     let cpu_s = process_cpu_seconds() - cpu_start;
     let per_s = |v: f64| if secs > 0.0 { v / secs } else { 0.0 };
     println!(
-        "camera published={published} late={late} corrupted={corrupted} seconds={secs:.3} rate_hz={:.1} cpu_s={cpu_s:.3} cpu_share={:.4} ring_rendered={}",
+        "camera published={published} late={late} seconds={secs:.3} rate_hz={:.1} cpu_s={cpu_s:.3} cpu_share={:.4} ring_rendered={}",
         per_s(published as f64),
         per_s(cpu_s),
         ring.as_ref().map_or(0, Ring::rendered)

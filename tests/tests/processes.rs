@@ -1,6 +1,8 @@
 //! Separate processes over real shared memory: `gousm-camera` -> `gousm-echo` (runtime stand-in)
 //! -> `gousm-sink`. Every test uses its own service prefix (pid + test name), so the tests run
 //! in parallel without meeting. Timeouts below only stop a hung test; nothing asserts a time.
+//! Malformed frames come from a camera written here (this test process), as no shipped binary
+//! sends them.
 
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, Read};
@@ -9,9 +11,10 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-const CAMERA: &str = env!("CARGO_BIN_EXE_gousm-camera");
+// The camera and the sink as shipped, built from their sources by this package (Cargo.toml).
+const CAMERA: &str = env!("CARGO_BIN_EXE_tested-gousm-camera");
 const ECHO: &str = env!("CARGO_BIN_EXE_gousm-echo");
-const SINK: &str = env!("CARGO_BIN_EXE_gousm-sink");
+const SINK: &str = env!("CARGO_BIN_EXE_tested-gousm-sink");
 const HANG: Duration = Duration::from_secs(120);
 
 fn prefix(test: &str) -> String {
@@ -415,30 +418,7 @@ fn malformed_headers_are_rejected_and_the_stream_goes_on() {
         ],
     );
     echo.wait_line(|l| l == "ready");
-    let camera = Proc::spawn(
-        "camera",
-        CAMERA,
-        &[
-            "--source",
-            "pattern",
-            "--rate",
-            "100",
-            "--frames",
-            "30",
-            "--width",
-            "32",
-            "--height",
-            "16",
-            "--service-prefix",
-            &p,
-            "--wait-subscribers",
-            "1",
-            "--corrupt-every",
-            "3",
-        ],
-    );
-    let cam = camera.finish_ok();
-    assert_eq!(num(&fields(&cam, "camera"), "corrupted"), 10);
+    assert_eq!(publish_pattern_with_malformed_headers(&p, 30, 3), 10);
     let (status, out, err) = echo.finish();
     assert!(status.success(), "{err}");
     let s = fields(&out, "summary");
@@ -454,6 +434,42 @@ fn malformed_headers_are_rejected_and_the_stream_goes_on() {
     } else {
         assert!(total <= 30 && total + num(&s, "first") >= 30, "{s:?}");
     }
+}
+
+/// Publishes `frames` frames of the camera's test pattern (seed 0, 32x16) at 100 Hz, once the echo
+/// subscribes, giving every frame with id % `every` == 1 a malformed header (cycling bad magic,
+/// bad version, a width that does not match the payload). Returns the number of malformed frames.
+fn publish_pattern_with_malformed_headers(prefix: &str, frames: u64, every: u64) -> u64 {
+    let (node, _) = gousm_ipc::create_node("malformed-camera").unwrap();
+    let names = gousm_ipc::ServiceNames::new(prefix).unwrap();
+    let mut publisher =
+        gousm_ipc::FramePublisher::new(&node, &names, gousm_ipc::FrameGeometry::rgb(32, 16))
+            .unwrap();
+    let t = Instant::now();
+    while publisher.subscriber_count() < 1 {
+        assert!(t.elapsed() < HANG, "the echo never subscribed");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let mut malformed = 0;
+    for _ in 0..frames {
+        std::thread::sleep(Duration::from_millis(10));
+        let id = publisher.next_frame_id();
+        let bad = id % every == 1;
+        publisher
+            .publish_with(|h, left, right| {
+                gousm_ipc::source::pattern_fill(0, h.frame_id, left, right);
+                if bad {
+                    match (id / every) % 3 {
+                        0 => h.magic ^= 0xffff,
+                        1 => h.layout_version += 1,
+                        _ => h.width += 1,
+                    }
+                }
+            })
+            .unwrap();
+        malformed += bad as u64;
+    }
+    malformed
 }
 
 #[test]

@@ -1,4 +1,4 @@
-//! `gousm-echo`: a stand-in for the runtime in tests and demos. Subscribes to stereo frames,
+//! `gousm-echo`: a stand-in for the runtime in the process tests. Subscribes to stereo frames,
 //! checks them (checksums, optionally the camera's test pattern), and publishes a dummy
 //! disparity per frame (green channel / 4 as disparity, red > 127 as the mask), so the whole
 //! camera -> frames -> disparity -> sink path runs end to end without the network.
