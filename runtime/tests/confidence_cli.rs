@@ -2,31 +2,15 @@
 //! weights on a synthetic scene: the picture is the library's confidence map, the cloud keeps
 //! exactly the confident points, and bad values get one line.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
 
 use gousm_model::confidence::{ConfidenceParams, confidence_to_gray, predict_with_confidence};
 use gousm_model::net::WeightsSource;
 use gousm_model::quant::{Precision, calib::load_net};
 use gousm_model::synth::{SynthConfig, render_pair};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gousm-conf-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn gousm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_gousm"))
-        .args(args)
-        .env_remove("GOUSM_WEIGHTS")
-        .output()
-        .unwrap()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{gousm, infer_args, s, tmp};
 
 fn vertices(path: &Path) -> usize {
     let bytes = std::fs::read(path).unwrap();
@@ -52,7 +36,7 @@ fn infer_writes_confidence_and_filters_the_cloud() {
     let (c, p_all, p_conf) = (d.join("c.png"), d.join("all.ply"), d.join("conf.ply"));
     pair.left.save(&l).unwrap();
     pair.right.save(&r).unwrap();
-    let base = ["infer", "--left", s(&l), "--right", s(&r), "--out", s(&o)];
+    let base = infer_args(&l, &r, &o);
     let run = |extra: &[&str]| {
         let out = gousm(&[&base[..], extra].concat());
         let err = String::from_utf8_lossy(&out.stderr).to_string();

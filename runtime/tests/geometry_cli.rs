@@ -1,28 +1,12 @@
 //! `gousm occlusion | goapp | eval`: results equal the library's, bad input gets one line and exit 1.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
 use gousm_model::{DisparityMap, Mask, io};
 
-fn gousm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_gousm"))
-        .args(args)
-        .output()
-        .expect("run gousm")
-}
-
-fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gousm-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{gousm, ok, s, tmp};
 
 /// Background at 8 px with a 4 px wide box at 20 px: an occluded band and a left-exclusive band.
 fn scene() -> DisparityMap {
@@ -47,21 +31,11 @@ fn assert_user_error(out: &Output, needles: &[&str]) {
 
 #[test]
 fn occlusion_cli_equals_library() {
-    let d = dir("occ");
+    let d = tmp("occ");
     let disp = scene();
     io::write_disparity_png(d.join("d.png"), &disp).unwrap();
-    let out = gousm(&[
-        "occlusion",
-        "--disp",
-        s(&d.join("d.png")),
-        "--out",
-        s(&d.join("m.png")),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let (dp, mp) = (d.join("d.png"), d.join("m.png"));
+    ok(&gousm(&["occlusion", "--disp", s(&dp), "--out", s(&mp)]));
     let mut expected = Mask::new(64, 6);
     occlusion_mask(&disp, &OcclusionParams::default(), &mut expected);
     assert_eq!(io::read_mask_png(d.join("m.png")).unwrap(), expected);
@@ -71,7 +45,7 @@ fn occlusion_cli_equals_library() {
 
 #[test]
 fn goapp_cli_fills_the_band_with_background() {
-    let d = dir("goapp");
+    let d = tmp("goapp");
     let mut disp = scene();
     // Corrupt the occluded band (28..32) as a network would: values between fore- and background.
     for y in 0..6 {
@@ -83,20 +57,16 @@ fn goapp_cli_fills_the_band_with_background() {
     let mut m = Mask::new(64, 6);
     occlusion_mask(&scene(), &OcclusionParams::default(), &mut m);
     io::write_mask_png(d.join("m.png"), &m).unwrap();
-    let out = gousm(&[
+    let (dp, mp, op) = (d.join("d.png"), d.join("m.png"), d.join("o.png"));
+    ok(&gousm(&[
         "goapp",
         "--disp",
-        s(&d.join("d.png")),
+        s(&dp),
         "--occ",
-        s(&d.join("m.png")),
+        s(&mp),
         "--out",
-        s(&d.join("o.png")),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+        s(&op),
+    ]));
     let o = io::read_disparity(d.join("o.png")).unwrap();
     assert_eq!(o.get(30, 3), 8.0);
     assert_eq!(o.get(41, 3), 20.0);
@@ -109,29 +79,22 @@ fn goapp_cli_fills_the_band_with_background() {
 
 #[test]
 fn eval_json_has_every_key_and_hand_values() {
-    let d = dir("eval");
+    let d = tmp("eval");
     let gt = scene();
     let mut pred = gt.clone();
     pred.set(10, 0, 12.0); // error 4 > 3 px and > 5 % of 8: one D1 outlier among 384 pixels
     io::write_disparity_png(d.join("gt.png"), &gt).unwrap();
     io::write_disparity_png(d.join("p.png"), &pred).unwrap();
-    let out = gousm(&[
-        "eval",
-        "--pred",
-        s(&d.join("p.png")),
-        "--gt",
-        s(&d.join("gt.png")),
-        "--focal",
-        "700",
-        "--baseline",
-        "0.5",
-        "--json",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let (pp, gp) = (d.join("p.png"), d.join("gt.png"));
+    let eval = ["eval", "--pred", s(&pp), "--gt", s(&gp)];
+    let out = gousm(
+        &[
+            &eval[..],
+            &["--focal", "700", "--baseline", "0.5", "--json"],
+        ]
+        .concat(),
     );
+    ok(&out);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for region in ["all", "noc", "occ"] {
         for key in [
@@ -144,19 +107,13 @@ fn eval_json_has_every_key_and_hand_values() {
     assert_eq!(v["all"]["n"], 384);
     assert!((v["all"]["d1"].as_f64().unwrap() - 1.0 / 384.0).abs() < 1e-12);
     assert!((v["all"]["epe"].as_f64().unwrap() - 4.0 / 384.0).abs() < 1e-9);
-    let table = gousm(&[
-        "eval",
-        "--pred",
-        s(&d.join("p.png")),
-        "--gt",
-        s(&d.join("gt.png")),
-    ]);
+    let table = gousm(&eval);
     assert!(String::from_utf8_lossy(&table.stdout).contains("| noc |"));
 }
 
 #[test]
 fn bad_input_gets_one_line_naming_the_file() {
-    let d = dir("bad");
+    let d = tmp("bad");
     io::write_disparity_png(d.join("gt.png"), &scene()).unwrap();
     io::write_disparity_png(d.join("small.png"), &DisparityMap::filled(10, 6, 1.0)).unwrap();
     io::write_rgb(d.join("rgb.png"), &image::RgbImage::new(64, 6)).unwrap();

@@ -1,77 +1,32 @@
 //! `gousm infer`: the error paths (one line, non-zero exit, no panic) and two successful runs.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gousm-infer-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn png(path: &Path, w: u32, h: u32, seed: u32) {
-    let img = image::RgbImage::from_fn(w, h, |x, y| {
-        let v = ((x * 7 + y * 13 + seed * 31) % 251) as u8;
-        image::Rgb([v, v.wrapping_mul(3), 255 - v])
-    });
-    img.save(path).unwrap();
-}
+mod common;
+use common::{fails_with, gousm, infer_args, pair, picture, tmp};
 
 fn infer(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_gousm"))
-        .arg("infer")
-        .args(args)
-        .env_remove("GOUSM_WEIGHTS")
-        .output()
-        .unwrap()
+    gousm(&[&["infer"], args].concat())
 }
 
 /// `gousm infer --left l --right r --out o EXTRA...`, which must succeed; returns its stderr.
 fn infer_ok(l: &Path, r: &Path, o: &Path, extra: &[&str]) -> String {
-    let mut args = vec![
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        o.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    let out = infer(&args);
+    let out = gousm(&[&infer_args(l, r, o)[..], extra].concat());
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(out.status.success(), "{extra:?}: {err}");
     err
-}
-
-fn fails_with(out: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "expected failure, stderr: {err}");
-    assert!(
-        err.contains(needle),
-        "stderr does not mention {needle:?}: {err}"
-    );
-    assert!(!err.contains("panicked"), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "one line expected: {err}");
 }
 
 #[test]
 fn a_missing_gousm_weights_file_is_named() {
     // $GOUSM_WEIGHTS names a file that is not there: the error names it and the way out.
     let d = tmp("noweights");
-    let (l, r) = (d.join("l.png"), d.join("r.png"));
-    png(&l, 32, 16, 1);
-    png(&r, 32, 16, 2);
+    let (l, r) = pair(&d, 32, 16, 1);
     let o = d.join("o.png");
     let missing = d.join("no-such-weights.safetensors");
     let out = Command::new(env!("CARGO_BIN_EXE_gousm"))
-        .arg("infer")
-        .args([
-            "--left",
-            l.to_str().unwrap(),
-            "--right",
-            r.to_str().unwrap(),
-        ])
-        .args(["--out", o.to_str().unwrap()])
+        .args(infer_args(&l, &r, &o))
         .env("GOUSM_WEIGHTS", &missing)
         .output()
         .unwrap();
@@ -84,10 +39,8 @@ fn a_missing_gousm_weights_file_is_named() {
 #[test]
 fn bad_inputs_get_one_clear_line() {
     let d = tmp("bad");
-    let (l, r, small) = (d.join("l.png"), d.join("r.png"), d.join("small.png"));
-    png(&l, 32, 16, 1);
-    png(&r, 32, 16, 2);
-    png(&small, 24, 16, 3);
+    let (l, r) = pair(&d, 32, 16, 1);
+    let small = picture(&d, "small.png", 24, 16, 3);
     let junk = d.join("junk.png");
     std::fs::write(&junk, b"not a png").unwrap();
     let o = d.join("o.png");
@@ -128,9 +81,7 @@ fn bad_inputs_get_one_clear_line() {
 #[test]
 fn writes_full_resolution_kitti_png() {
     let d = tmp("ok");
-    let (l, r) = (d.join("l.png"), d.join("r.png"));
-    png(&l, 45, 21, 1);
-    png(&r, 45, 21, 2);
+    let (l, r) = pair(&d, 45, 21, 1);
     let (o, c) = (d.join("o.png"), d.join("c.png"));
     infer_ok(
         &l,
@@ -210,16 +161,7 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
         "int8 vs f32 mean difference {epe} px, f32 spread {spread} px"
     );
     let x = d.join("x.png");
-    let out = infer(&[
-        "--left",
-        l.to_str().unwrap(),
-        "--right",
-        r.to_str().unwrap(),
-        "--out",
-        x.to_str().unwrap(),
-        "--precision",
-        "fp4",
-    ]);
+    let out = gousm(&[&infer_args(&l, &r, &x)[..], &["--precision", "fp4"]].concat());
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("fp4"));
 }
@@ -227,9 +169,8 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
 #[test]
 fn default_trained_weights_load_without_flags() {
     let d = tmp("default");
-    let (l, r, o) = (d.join("l.png"), d.join("r.png"), d.join("o.png"));
-    png(&l, 64, 32, 7);
-    png(&r, 64, 32, 8);
+    let (l, r) = pair(&d, 64, 32, 7);
+    let o = d.join("o.png");
     infer_ok(&l, &r, &o, &[]);
     let disp = gousm_model::io::read_disparity(&o).unwrap();
     assert_eq!((disp.width, disp.height), (64, 32));

@@ -1,55 +1,26 @@
 //! `gousm infer --color --overlay --cloud` and `gousm rectify`: what they write, and one clear
 //! line for bad input.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Output;
 
 use glam::{DMat3, DVec3, EulerRot};
 use gousm_model::io::colormap::LEGEND_HEIGHT;
 use gousm_model::rectify::calib::{write_kitti, write_opencv};
 use gousm_model::rectify::{Camera, Distortion, Rectifier, StereoCalib};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gousm-outputs-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+mod common;
+use common::{fails_with, gousm, infer_args, ok, pair, picture, s, tmp};
 
-fn png(path: &Path, w: u32, h: u32, seed: u32) {
-    let img = image::RgbImage::from_fn(w, h, |x, y| {
-        let v = ((x * 7 + y * 13 + seed * 31) % 251) as u8;
-        image::Rgb([v, v.wrapping_mul(3), 255 - v])
-    });
-    img.save(path).unwrap();
-}
-
-fn gousm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_gousm"))
-        .args(args)
-        .env_remove("GOUSM_WEIGHTS")
-        .output()
-        .unwrap()
-}
-
-fn ok(out: &Output) -> String {
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(out.status.success(), "{err}");
-    err
-}
-
-fn fails_with(out: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "expected failure, stderr: {err}");
-    assert!(
-        err.contains(needle),
-        "stderr does not mention {needle:?}: {err}"
-    );
-    assert!(!err.contains("panicked"), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "one line expected: {err}");
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
+/// `gousm rectify --calib C... --left l --right r --out o EXTRA...`.
+fn rectify(calibs: &[&Path], l: &Path, r: &Path, o: &Path, extra: &[&str]) -> Output {
+    let mut a = vec!["rectify"];
+    for c in calibs {
+        a.extend(["--calib", s(c)]);
+    }
+    a.extend(["--left", s(l), "--right", s(r), "--out", s(o)]);
+    a.extend_from_slice(extra);
+    gousm(&a)
 }
 
 /// (vertex count, records) of a PLY file as `gousm infer` writes it.
@@ -78,28 +49,14 @@ fn read_ply(path: &Path) -> Vec<([f32; 3], [u8; 3])> {
 #[test]
 fn infer_writes_picture_overlay_and_cloud() {
     let d = tmp("infer");
-    let (l, r, o) = (d.join("l.png"), d.join("r.png"), d.join("o.png"));
+    let (l, r) = pair(&d, 200, 40, 1);
+    let o = d.join("o.png");
     let (c, ov, p) = (d.join("c.png"), d.join("ov.png"), d.join("p.ply"));
-    png(&l, 200, 40, 1);
-    png(&r, 200, 40, 2);
-    let err = ok(&gousm(&[
-        "infer",
-        "--left",
-        s(&l),
-        "--right",
-        s(&r),
-        "--out",
-        s(&o),
-        "--random-weights",
-        "--max-disp",
-        "64",
-        "--color",
-        s(&c),
-        "--overlay",
-        s(&ov),
-        "--cloud",
-        s(&p),
-    ]));
+    let flags = ["--random-weights", "--max-disp", "64", "--color", s(&c)];
+    let outputs = ["--overlay", s(&ov), "--cloud", s(&p)];
+    let err = ok(&gousm(
+        &[&infer_args(&l, &r, &o)[..], &flags, &outputs].concat(),
+    ));
     // Default rig: the synthetic one at 200 px width, 370 * 200 / 640 = 115.625 px.
     assert!(
         err.contains("focal 115.625 px, baseline 0.54 m, principal point (99.5, 19.5)"),
@@ -171,35 +128,16 @@ fn infer_writes_picture_overlay_and_cloud() {
 #[test]
 fn infer_rig_file_and_flags_set_the_cloud_geometry() {
     let d = tmp("rig");
-    let (l, r, o, p) = (
-        d.join("l.png"),
-        d.join("r.png"),
-        d.join("o.png"),
-        d.join("p.ply"),
-    );
-    png(&l, 64, 32, 3);
-    png(&r, 64, 32, 4);
+    let (l, r) = pair(&d, 64, 32, 3);
+    let (o, p) = (d.join("o.png"), d.join("p.ply"));
     let rig = d.join("rig.json");
     std::fs::write(
         &rig,
         r#"{"focal_px": 100.0, "baseline_m": 0.25, "cx": 30.0, "cy": 15.0}"#,
     )
     .unwrap();
-    let base = [
-        "infer",
-        "--left",
-        s(&l),
-        "--right",
-        s(&r),
-        "--out",
-        s(&o),
-        "--random-weights",
-    ];
-    let with = |extra: &[&str]| {
-        let mut a = base.to_vec();
-        a.extend_from_slice(extra);
-        gousm(&a)
-    };
+    let base = [&infer_args(&l, &r, &o)[..], &["--random-weights"]].concat();
+    let with = |extra: &[&str]| gousm(&[&base[..], extra].concat());
     let err = ok(&with(&["--cloud", s(&p), "--rig", s(&rig), "--cy", "16"]));
     assert!(
         err.contains("focal 100 px, baseline 0.25 m, principal point (30, 16)"),
@@ -257,9 +195,7 @@ fn calib() -> StereoCalib {
 #[test]
 fn rectify_writes_the_pair_and_the_rig_for_both_formats() {
     let d = tmp("rectify");
-    let (l, r) = (d.join("l.png"), d.join("r.png"));
-    png(&l, 160, 80, 5);
-    png(&r, 160, 80, 6);
+    let (l, r) = pair(&d, 160, 80, 5);
     let c = calib();
     let expected = Rectifier::new(&c, (160, 80)).unwrap();
     let (el, er) = expected
@@ -276,17 +212,7 @@ fn rectify_writes_the_pair_and_the_rig_for_both_formats() {
         let file = d.join(name);
         std::fs::write(&file, text).unwrap();
         let out = d.join(format!("out-{name}"));
-        let err = ok(&gousm(&[
-            "rectify",
-            "--calib",
-            s(&file),
-            "--left",
-            s(&l),
-            "--right",
-            s(&r),
-            "--out",
-            s(&out),
-        ]));
+        let err = ok(&rectify(&[&file], &l, &r, &out, &[]));
         assert!(err.contains("160x80 -> 160x80"), "{err}");
         assert_eq!(
             image::open(out.join("left.png")).unwrap().to_rgb8(),
@@ -309,24 +235,10 @@ fn rectify_writes_the_pair_and_the_rig_for_both_formats() {
 #[test]
 fn rectify_bad_calibration_gets_one_line_naming_file_and_field() {
     let d = tmp("rectify-bad");
-    let (l, r, small) = (d.join("l.png"), d.join("r.png"), d.join("small.png"));
-    png(&l, 160, 80, 5);
-    png(&r, 160, 80, 6);
-    png(&small, 100, 50, 7);
+    let (l, r) = pair(&d, 160, 80, 5);
+    let small = picture(&d, "small.png", 100, 50, 7);
     let out = d.join("out");
-    let run = |calib: &Path, left: &Path, right: &Path| {
-        gousm(&[
-            "rectify",
-            "--calib",
-            s(calib),
-            "--left",
-            s(left),
-            "--right",
-            s(right),
-            "--out",
-            s(&out),
-        ])
-    };
+    let run = |calib: &Path, left: &Path, right: &Path| rectify(&[calib], left, right, &out, &[]);
     let yml = d.join("stereo.yml");
     std::fs::write(&yml, write_opencv(&calib())).unwrap();
     let kitti = d.join("calib_cam_to_cam.txt");
@@ -376,50 +288,14 @@ fn rectify_bad_calibration_gets_one_line_naming_file_and_field() {
     std::fs::write(&intr, &text[..at]).unwrap();
     std::fs::write(&extr, format!("%YAML:1.0\n---\n{}", &text[at..])).unwrap();
     let two = d.join("two");
-    ok(&gousm(&[
-        "rectify",
-        "--calib",
-        s(&intr),
-        "--calib",
-        s(&extr),
-        "--left",
-        s(&l),
-        "--right",
-        s(&r),
-        "--out",
-        s(&two),
-    ]));
+    ok(&rectify(&[&intr, &extr], &l, &r, &two, &[]));
     assert!(two.join("rig.json").exists());
     fails_with(
-        &gousm(&[
-            "rectify",
-            "--calib",
-            s(&intr),
-            "--calib",
-            s(&kitti),
-            "--left",
-            s(&l),
-            "--right",
-            s(&r),
-            "--out",
-            s(&two),
-        ]),
+        &rectify(&[&intr, &kitti], &l, &r, &two, &[]),
         "calib_cam_to_cam.txt: not an OpenCV YAML file",
     );
     fails_with(&run(&d.join("none.yml"), &l, &r), "none.yml");
-    let out = gousm(&[
-        "rectify",
-        "--calib",
-        s(&kitti),
-        "--left",
-        s(&l),
-        "--right",
-        s(&r),
-        "--out",
-        s(&d),
-        "--cameras",
-        "2,2",
-    ]);
+    let out = rectify(&[&kitti], &l, &r, &d, &["--cameras", "2,2"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("2,2"));
     assert!(!d.join("out").exists());

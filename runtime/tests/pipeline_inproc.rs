@@ -8,10 +8,11 @@ use std::time::Duration;
 
 use gousm_runtime::RuntimeError;
 use gousm_runtime::frame::{FrameFormat, FrameSlot};
-use gousm_runtime::inproc::{PacedSource, RecordingSink};
+use gousm_runtime::inproc::{PacedSource, Published, RecordingSink};
 use gousm_runtime::model::StubModel;
 use gousm_runtime::pipeline::{
-    FrameSink, FrameSource, Pipeline, PipelineConfig, Receive, SinkFactory, SourceFactory,
+    FrameSink, FrameSource, Pipeline, PipelineConfig, PipelineReport, Receive, SinkFactory,
+    SourceFactory,
 };
 use gousm_runtime::post::NoRefine;
 
@@ -38,24 +39,48 @@ fn wait_for(p: &Pipeline, frames: u64) {
     }
 }
 
+/// A camera of `n` frames of [`F`] at `rate` Hz (0: as fast as the pipeline takes them).
+fn paced(rate: f64, n: u64) -> SourceFactory {
+    Box::new(move || Ok(Box::new(PacedSource::new(F, rate, Some(n))) as _))
+}
+
+type RecordingLog = Arc<Mutex<Vec<Published>>>;
+
+/// A sink that records up to `capacity` frames (and the pixel `probe` of each), and its log.
+fn recording(capacity: usize, probe: (usize, usize)) -> (RecordingSink, RecordingLog) {
+    let sink = RecordingSink::new(capacity, probe);
+    let log = sink.log.clone();
+    (sink, log)
+}
+
+fn sink_factory<S: FrameSink + Send + 'static>(sink: S) -> SinkFactory {
+    Box::new(move || Ok(Box::new(sink) as _))
+}
+
+/// Runs the pipeline (no refinement) until `n` frames are accounted for or it stops by itself.
+fn run(
+    c: PipelineConfig,
+    model: StubModel,
+    source: SourceFactory,
+    sink: SinkFactory,
+    n: u64,
+) -> PipelineReport {
+    let p = Pipeline::start(c, Box::new(model), Box::new(NoRefine), source, sink).unwrap();
+    wait_for(&p, n);
+    p.stop()
+}
+
 #[test]
 fn every_frame_published_or_dropped_and_outputs_match_their_frame() {
     let n = 40;
-    let sink = RecordingSink::new(1000, (40, 10));
-    let log = sink.log.clone();
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
-    let p = Pipeline::start(
+    let (sink, log) = recording(1000, (40, 10));
+    let r = run(
         cfg(),
-        Box::new(StubModel::default()),
-        Box::new(NoRefine),
-        source,
-        sink_f,
-    )
-    .unwrap();
-    wait_for(&p, n);
-    let r = p.stop();
+        StubModel::default(),
+        paced(0.0, n),
+        sink_factory(sink),
+        n,
+    );
     assert!(r.error.is_none(), "{:?}", r.error);
     let c = r.counters;
     assert_eq!(c.received, n);
@@ -83,23 +108,16 @@ fn every_frame_published_or_dropped_and_outputs_match_their_frame() {
 #[test]
 fn lower_stage_is_upsampled_to_full_resolution() {
     let n = 10;
-    let sink = RecordingSink::new(100, (63, 31));
-    let log = sink.log.clone();
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let (sink, log) = recording(100, (63, 31));
     let mut c = cfg();
     c.max_stage = 0;
-    let p = Pipeline::start(
+    let r = run(
         c,
-        Box::new(StubModel::default()),
-        Box::new(NoRefine),
-        source,
-        sink_f,
-    )
-    .unwrap();
-    wait_for(&p, n);
-    let r = p.stop();
+        StubModel::default(),
+        paced(0.0, n),
+        sink_factory(sink),
+        n,
+    );
     assert!(r.error.is_none(), "{:?}", r.error);
     assert_eq!(r.counters.per_stage[0], r.counters.published);
     for p in log.lock().unwrap().iter() {
@@ -116,18 +134,13 @@ fn lower_stage_is_upsampled_to_full_resolution() {
 fn deadline_that_nothing_meets_drops_every_frame() {
     let n = 12;
     let sink = RecordingSink::new(100, (0, 0));
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(n))) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
     let mut c = cfg();
     c.budget = Some(Duration::from_micros(1)); // a 1 us budget: not even stage 0 fits
     let model = StubModel {
         spin_us: [200, 400, 800, 1600],
         min_size: 0,
     };
-    let p = Pipeline::start(c, Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
-    wait_for(&p, n);
-    let r = p.stop();
+    let r = run(c, model, paced(0.0, n), sink_factory(sink), n);
     let c = r.counters;
     assert_eq!(c.published, 0);
     assert_eq!(c.received, n);
@@ -136,16 +149,20 @@ fn deadline_that_nothing_meets_drops_every_frame() {
 
 #[test]
 fn frame_size_the_model_cannot_take_is_a_clear_error() {
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(1))) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(gousm_runtime::inproc::NullSink) as _));
+    let sink_f = sink_factory(gousm_runtime::inproc::NullSink);
     let model = StubModel {
         spin_us: [0; 4],
         min_size: 100,
     };
-    let e = Pipeline::start(cfg(), Box::new(model), Box::new(NoRefine), source, sink_f)
-        .err()
-        .unwrap();
+    let e = Pipeline::start(
+        cfg(),
+        Box::new(model),
+        Box::new(NoRefine),
+        paced(0.0, 1),
+        sink_f,
+    )
+    .err()
+    .unwrap();
     assert!(
         matches!(
             e,
@@ -163,9 +180,8 @@ fn frame_size_the_model_cannot_take_is_a_clear_error() {
 #[test]
 fn watchdog_reports_no_camera() {
     // a source that never delivers
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(F, 0.0, Some(0))) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(gousm_runtime::inproc::NullSink) as _));
+    let source = paced(0.0, 0);
+    let sink_f = sink_factory(gousm_runtime::inproc::NullSink);
     let mut c = cfg();
     c.camera_timeout = Some(Duration::from_millis(50));
     let p = Pipeline::start(
@@ -190,20 +206,14 @@ fn budget_stops_the_forward_at_a_stage_that_fits() {
     // Stage 3 costs at least 50 ms (busy work), stages 0-2 almost nothing; with a 20 ms budget
     // the policy can never pick stage 3, whatever the machine's speed.
     let n = 15;
-    let sink = RecordingSink::new(100, (0, 0));
-    let log = sink.log.clone();
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(F, 200.0, Some(n))) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let (sink, log) = recording(100, (0, 0));
     let mut c = cfg();
     c.budget = Some(Duration::from_millis(20));
     let model = StubModel {
         spin_us: [0, 0, 0, 50_000],
         min_size: 0,
     };
-    let p = Pipeline::start(c, Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
-    wait_for(&p, n);
-    let r = p.stop();
+    let r = run(c, model, paced(200.0, n), sink_factory(sink), n);
     assert!(r.error.is_none(), "{:?}", r.error);
     assert!(r.calib_us[3] >= 50_000.0, "{:?}", r.calib_us);
     let c = r.counters;
@@ -289,7 +299,7 @@ fn resolution_changes_are_followed_and_refused_sizes_counted() {
     let sink = SizeSink(log.clone());
     let source: SourceFactory =
         Box::new(move || Ok(Box::new(ResizingSource { plan, next: 0 }) as _));
-    let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
+    let sink_f = sink_factory(sink);
     let model = StubModel {
         min_size: 16,
         ..Default::default()
