@@ -108,16 +108,44 @@ impl Proc {
     }
 }
 
+/// Spawns `bin` on the services of `prefix` with the space-separated `flags`, then `more` (values
+/// that may hold a space, such as paths).
+fn spawn(name: &'static str, bin: &str, prefix: &str, flags: &str, more: &[&str]) -> Proc {
+    let mut args = vec!["--service-prefix", prefix];
+    args.extend(flags.split_whitespace());
+    args.extend_from_slice(more);
+    Proc::spawn(name, bin, &args)
+}
+
+/// The echo on `prefix` with `flags` (and a 60 s timeout), once it has subscribed.
+fn echo(prefix: &str, flags: &str, more: &[&str]) -> Proc {
+    let flags = format!("{flags} --timeout-s 60");
+    let e = spawn("echo", ECHO, prefix, &flags, more);
+    e.wait_line(|l| l == "ready");
+    e
+}
+
+/// The camera on `prefix` with `flags`, publishing once one subscriber is there.
+fn camera(prefix: &str, flags: &str, more: &[&str]) -> Proc {
+    let flags = format!("--wait-subscribers 1 {flags}");
+    spawn("camera", CAMERA, prefix, &flags, more)
+}
+
+/// The `key=value` fields of a line.
+fn kv(line: &str) -> HashMap<String, String> {
+    line.split_whitespace()
+        .filter_map(|kv| kv.split_once('='))
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
+}
+
 /// `key=value` fields of the first line starting with `tag`.
 fn fields(lines: &[String], tag: &str) -> HashMap<String, String> {
     let line = lines
         .iter()
         .find(|l| l.starts_with(tag))
         .unwrap_or_else(|| panic!("no {tag:?} line in {lines:?}"));
-    line.split_whitespace()
-        .filter_map(|kv| kv.split_once('='))
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .collect()
+    kv(line)
 }
 
 fn num(f: &HashMap<String, String>, k: &str) -> i64 {
@@ -130,11 +158,7 @@ fn per_id(lines: &[String], tag: &str) -> HashMap<u64, HashMap<String, String>> 
         .iter()
         .filter(|l| l.starts_with(tag))
         .map(|l| {
-            let f: HashMap<String, String> = l
-                .split_whitespace()
-                .filter_map(|kv| kv.split_once('='))
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .collect();
+            let f = kv(l);
             (f["id"].parse().unwrap(), f)
         })
         .collect()
@@ -144,61 +168,23 @@ fn per_id(lines: &[String], tag: &str) -> HashMap<u64, HashMap<String, String>> 
 fn round_trip_with_checksums_camera_echo_sink() {
     let p = prefix("roundtrip");
     let save = temp_dir("roundtrip-save");
-    let sink = Proc::spawn(
+    let sink = spawn(
         "sink",
         SINK,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "29",
-            "--timeout-s",
-            "60",
-            "--save",
-            save.to_str().unwrap(),
-        ],
+        &p,
+        "--until-id 29 --timeout-s 60",
+        &["--save", save.to_str().unwrap()],
     );
     sink.wait_line(|l| l == "ready");
-    let echo = Proc::spawn(
-        "echo",
-        ECHO,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "29",
-            "--print",
-            "--verify-pattern",
-            "7",
-            "--timeout-s",
-            "60",
-            "--wake",
-            "waitset",
-        ],
+    let echo = echo(
+        &p,
+        "--until-id 29 --print --verify-pattern 7 --wake waitset",
+        &[],
     );
-    echo.wait_line(|l| l == "ready");
-    let camera = Proc::spawn(
-        "camera",
-        CAMERA,
-        &[
-            "--source",
-            "pattern",
-            "--seed",
-            "7",
-            "--rate",
-            "100",
-            "--frames",
-            "30",
-            "--width",
-            "48",
-            "--height",
-            "24",
-            "--service-prefix",
-            &p,
-            "--wait-subscribers",
-            "1",
-            "--print-checksums",
-        ],
+    let camera = camera(
+        &p,
+        "--source pattern --seed 7 --rate 100 --frames 30 --width 48 --height 24 --print-checksums",
+        &[],
     );
     let cam = camera.finish_ok();
     let echo_out = echo.finish_ok();
@@ -253,39 +239,11 @@ fn round_trip_with_checksums_camera_echo_sink() {
 #[test]
 fn thousand_frames_at_high_rate_all_accounted_for() {
     let p = prefix("thousand");
-    let echo = Proc::spawn(
-        "echo",
-        ECHO,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "999",
-            "--no-publish",
-            "--timeout-s",
-            "60",
-        ],
-    );
-    echo.wait_line(|l| l == "ready");
-    let camera = Proc::spawn(
-        "camera",
-        CAMERA,
-        &[
-            "--source",
-            "pattern",
-            "--rate",
-            "2000",
-            "--frames",
-            "1000",
-            "--width",
-            "32",
-            "--height",
-            "16",
-            "--service-prefix",
-            &p,
-            "--wait-subscribers",
-            "1",
-        ],
+    let echo = echo(&p, "--until-id 999 --no-publish", &[]);
+    let camera = camera(
+        &p,
+        "--source pattern --rate 2000 --frames 1000 --width 32 --height 16",
+        &[],
     );
     let cam = camera.finish_ok();
     assert_eq!(num(&fields(&cam, "camera"), "published"), 1000);
@@ -305,43 +263,17 @@ fn thousand_frames_at_high_rate_all_accounted_for() {
 #[test]
 fn camera_killed_with_sigkill_and_restarted_is_rejoined() {
     let p = prefix("kill9");
-    let echo = Proc::spawn(
-        "echo",
-        ECHO,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "1019",
-            "--print",
-            "--verify-pattern",
-            "3",
-            "--no-publish",
-            "--timeout-s",
-            "60",
-        ],
+    let echo = echo(
+        &p,
+        "--until-id 1019 --print --verify-pattern 3 --no-publish",
+        &[],
     );
-    echo.wait_line(|l| l == "ready");
-    let a = Proc::spawn(
+    let a = spawn(
         "camera A",
         CAMERA,
-        &[
-            "--source",
-            "pattern",
-            "--seed",
-            "3",
-            "--rate",
-            "100",
-            "--width",
-            "32",
-            "--height",
-            "16",
-            "--service-prefix",
-            &p,
-            "--wait-subscribers",
-            "1",
-            "--print-checksums",
-        ],
+        &p,
+        "--source pattern --seed 3 --rate 100 --width 32 --height 16 --wait-subscribers 1 --print-checksums",
+        &[],
     );
     // Some frames of camera A arrived (any id >= 5: a given id may have been dropped).
     echo.wait_line(|l| {
@@ -352,28 +284,12 @@ fn camera_killed_with_sigkill_and_restarted_is_rejoined() {
     });
     let a_pid = a.child.id() as i32;
     let a_out = a.kill9();
-    let b = Proc::spawn(
+    let b = spawn(
         "camera B",
         CAMERA,
-        &[
-            "--source",
-            "pattern",
-            "--seed",
-            "3",
-            "--rate",
-            "100",
-            "--frames",
-            "20",
-            "--width",
-            "32",
-            "--height",
-            "16",
-            "--service-prefix",
-            &p,
-            "--start-id",
-            "1000",
-            "--print-checksums",
-        ],
+        &p,
+        "--source pattern --seed 3 --rate 100 --frames 20 --width 32 --height 16 --start-id 1000 --print-checksums",
+        &[],
     );
     let (status, b_out, b_err) = b.finish();
     assert!(status.success(), "camera B: {b_err}");
@@ -402,22 +318,7 @@ fn camera_killed_with_sigkill_and_restarted_is_rejoined() {
 #[test]
 fn malformed_headers_are_rejected_and_the_stream_goes_on() {
     let p = prefix("malformed");
-    let echo = Proc::spawn(
-        "echo",
-        ECHO,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "29",
-            "--verify-pattern",
-            "0",
-            "--no-publish",
-            "--timeout-s",
-            "60",
-        ],
-    );
-    echo.wait_line(|l| l == "ready");
+    let echo = echo(&p, "--until-id 29 --verify-pattern 0 --no-publish", &[]);
     assert_eq!(publish_pattern_with_malformed_headers(&p, 30, 3), 10);
     let (status, out, err) = echo.finish();
     assert!(status.success(), "{err}");
@@ -478,51 +379,13 @@ fn two_pipelines_in_parallel_under_different_prefixes_never_meet() {
         vec![(prefix("parallel-a"), "11"), (prefix("parallel-b"), "12")];
     let echos: Vec<Proc> = runs
         .iter()
-        .map(|(p, seed)| {
-            let e = Proc::spawn(
-                "echo",
-                ECHO,
-                &[
-                    "--service-prefix",
-                    p,
-                    "--until-id",
-                    "19",
-                    "--verify-pattern",
-                    seed,
-                    "--no-publish",
-                    "--timeout-s",
-                    "60",
-                ],
-            );
-            e.wait_line(|l| l == "ready");
-            e
-        })
+        .map(|(p, seed)| echo(p, "--until-id 19 --no-publish", &["--verify-pattern", seed]))
         .collect();
     let cams: Vec<Proc> = runs
         .iter()
         .map(|(p, seed)| {
-            Proc::spawn(
-                "camera",
-                CAMERA,
-                &[
-                    "--source",
-                    "pattern",
-                    "--seed",
-                    seed,
-                    "--rate",
-                    "200",
-                    "--frames",
-                    "20",
-                    "--width",
-                    "32",
-                    "--height",
-                    "16",
-                    "--service-prefix",
-                    p,
-                    "--wait-subscribers",
-                    "1",
-                ],
-            )
+            let flags = "--source pattern --rate 200 --frames 20 --width 32 --height 16";
+            camera(p, flags, &["--seed", seed])
         })
         .collect();
     for c in cams {
@@ -568,35 +431,8 @@ fn folder_source_round_trip(layout: (&str, &str), test: &str) {
         .map(|i| write_pair(&dir, layout.0, layout.1, i))
         .collect();
     let p = prefix(test);
-    let echo = Proc::spawn(
-        "echo",
-        ECHO,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "2",
-            "--print",
-            "--no-publish",
-            "--timeout-s",
-            "60",
-        ],
-    );
-    echo.wait_line(|l| l == "ready");
-    let camera = Proc::spawn(
-        "camera",
-        CAMERA,
-        &[
-            "--source",
-            dir.to_str().unwrap(),
-            "--rate",
-            "20",
-            "--service-prefix",
-            &p,
-            "--wait-subscribers",
-            "1",
-        ],
-    );
+    let echo = echo(&p, "--until-id 2 --print --no-publish", &[]);
+    let camera = camera(&p, "--rate 20", &["--source", dir.to_str().unwrap()]);
     let cam = camera.finish_ok();
     assert_eq!(num(&fields(&cam, "camera"), "published"), 3);
     let recv = per_id(&echo.finish_ok(), "recv ");
@@ -622,40 +458,9 @@ fn kitti_raw_drive_layout_is_published_unchanged() {
 #[test]
 fn synthetic_drive_frames_are_published() {
     let p = prefix("synthetic");
-    let echo = Proc::spawn(
-        "echo",
-        ECHO,
-        &[
-            "--service-prefix",
-            &p,
-            "--until-id",
-            "2",
-            "--no-publish",
-            "--timeout-s",
-            "60",
-        ],
-    );
-    echo.wait_line(|l| l == "ready");
-    let camera = Proc::spawn(
-        "camera",
-        CAMERA,
-        &[
-            "--source",
-            "synthetic",
-            "--width",
-            "64",
-            "--height",
-            "32",
-            "--frames",
-            "3",
-            "--rate",
-            "20",
-            "--service-prefix",
-            &p,
-            "--wait-subscribers",
-            "1",
-        ],
-    );
+    let echo = echo(&p, "--until-id 2 --no-publish", &[]);
+    let flags = "--source synthetic --width 64 --height 32 --frames 3 --rate 20";
+    let camera = camera(&p, flags, &[]);
     camera.finish_ok();
     let s = fields(&echo.finish_ok(), "summary");
     assert_eq!(num(&s, "last"), 2);
@@ -683,19 +488,7 @@ fn user_mistakes_get_one_line_and_a_non_zero_exit() {
 #[test]
 fn sink_reports_a_missing_publisher_instead_of_waiting_silently() {
     let p = prefix("missing");
-    let (status, out, err) = Proc::spawn(
-        "sink",
-        SINK,
-        &[
-            "--service-prefix",
-            &p,
-            "--timeout-s",
-            "0.3",
-            "--frames",
-            "5",
-        ],
-    )
-    .finish();
+    let (status, out, err) = spawn("sink", SINK, &p, "--timeout-s 0.3 --frames 5", &[]).finish();
     assert!(!status.success());
     assert!(err.contains("no disparity for"), "{err}");
     assert_eq!(num(&fields(&out, "summary"), "frames"), 0);
@@ -706,11 +499,7 @@ fn sink_stopped_with_sigint_exits_cleanly_with_its_summary() {
     // Ctrl-C while the sink sleeps on its listener: exit 0 and the summary, not an error.
     for wake in ["event", "waitset"] {
         let p = prefix(&format!("sigint-{wake}"));
-        let sink = Proc::spawn(
-            "sink",
-            SINK,
-            &["--service-prefix", &p, "--frames", "5", "--wake", wake],
-        );
+        let sink = spawn("sink", SINK, &p, "--frames 5", &["--wake", wake]);
         sink.wait_line(|l| l == "ready");
         std::thread::sleep(Duration::from_millis(200));
         // SAFETY: sending a signal to our own child process.
@@ -729,26 +518,12 @@ fn sink_stopped_with_sigint_exits_cleanly_with_its_summary() {
 fn synthetic_drive_is_rendered_once_into_a_ring_and_published_in_a_loop() {
     let p = prefix("synthetic-ring");
     let args = |ring: &'static str| {
-        Proc::spawn(
+        spawn(
             "camera",
             CAMERA,
-            &[
-                "--source",
-                "synthetic",
-                "--width",
-                "64",
-                "--height",
-                "32",
-                "--frames",
-                "7",
-                "--rate",
-                "0",
-                "--ring",
-                ring,
-                "--print-checksums",
-                "--service-prefix",
-                &p,
-            ],
+            &p,
+            "--source synthetic --width 64 --height 32 --frames 7 --rate 0 --print-checksums",
+            &["--ring", ring],
         )
         .finish_ok()
     };
