@@ -88,6 +88,7 @@ mod weights;
 pub use config::{GousmConfig, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
 pub use model::{Gousm, STAGES, stage_factor};
+pub(crate) use model::{check_inputs, crop_to_stage};
 pub use source::{WeightsSource, embedded};
 pub use spec::NetSpec;
 pub use stereo::{Precision, StereoNet};

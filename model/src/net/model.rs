@@ -10,6 +10,40 @@ use candle_nn::VarBuilder;
 /// Number of anytime stages (1/8, 1/4, 1/2, full).
 pub const STAGES: usize = 4;
 
+/// (batch, height, width) of a forward pass's inputs, or the error that names what is wrong with
+/// them (the f32 and the int8 network accept the same inputs).
+pub(crate) fn check_inputs(
+    left: &Tensor,
+    right: &Tensor,
+    last_stage: usize,
+) -> Result<(usize, usize, usize)> {
+    if last_stage >= STAGES {
+        candle_core::bail!("last_stage {last_stage} > 3");
+    }
+    let (b, c, h, w) = left.dims4()?;
+    if c != 3 {
+        candle_core::bail!("left image has {c} channels, expected 3 (RGB)");
+    }
+    if right.dims() != left.dims() {
+        candle_core::bail!(
+            "left {:?} and right {:?} differ in size",
+            left.dims(),
+            right.dims()
+        );
+    }
+    if h == 0 || w == 0 {
+        candle_core::bail!("empty image {h}x{w}");
+    }
+    Ok((b, h, w))
+}
+
+/// `d`, computed on the padded input, cropped to stage `s`'s share of an `h` x `w` image.
+pub(crate) fn crop_to_stage(d: &Tensor, s: usize, h: usize, w: usize) -> Result<Tensor> {
+    let fct = stage_factor(s);
+    d.narrow(2, 0, h.div_ceil(fct))?
+        .narrow(3, 0, w.div_ceil(fct))
+}
+
 /// Down-sampling factor of stage `s` (8, 4, 2, 1).
 pub fn stage_factor(s: usize) -> usize {
     8 >> s.min(3)
@@ -132,23 +166,7 @@ impl Gousm {
         train: bool,
         kind: Option<ops::ConfidenceKind>,
     ) -> Result<(Vec<Tensor>, Option<Tensor>)> {
-        if last_stage >= STAGES {
-            candle_core::bail!("last_stage {last_stage} > 3");
-        }
-        let (b, c, h, w) = left.dims4()?;
-        if c != 3 {
-            candle_core::bail!("left image has {c} channels, expected 3 (RGB)");
-        }
-        if right.dims() != left.dims() {
-            candle_core::bail!(
-                "left {:?} and right {:?} differ in size",
-                left.dims(),
-                right.dims()
-            );
-        }
-        if h == 0 || w == 0 {
-            candle_core::bail!("empty image {h}x{w}");
-        }
+        let (b, h, w) = check_inputs(left, right, last_stage)?;
         // Pad (replicating the border) to a multiple of 8.
         let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
         let prep = |x: &Tensor| -> Result<Tensor> {
@@ -179,11 +197,7 @@ impl Gousm {
             None => None,
         };
 
-        let crop = |d: &Tensor, s: usize| -> Result<Tensor> {
-            let fct = stage_factor(s);
-            d.narrow(2, 0, h.div_ceil(fct))?
-                .narrow(3, 0, w.div_ceil(fct))
-        };
+        let crop = |d: &Tensor, s: usize| crop_to_stage(d, s, h, w);
         let conf = conf.map(|c| crop(&c, 0)).transpose()?;
         let mut out = Vec::with_capacity(last_stage + 1);
         out.push(crop(&disp, 0)?);

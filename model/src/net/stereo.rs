@@ -51,23 +51,30 @@ pub trait StereoNet: Send + Sync {
     ) -> candle_core::Result<(Vec<Tensor>, Tensor)>;
 }
 
-impl StereoNet for Gousm {
-    fn infer(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-    ) -> candle_core::Result<Vec<Tensor>> {
-        self.forward(left, right, last_stage, false)
-    }
-
-    fn infer_with_confidence(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-        kind: ConfidenceKind,
-    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
-        self.forward_with_confidence(left, right, last_stage, kind)
-    }
+/// [`StereoNet`] by the inherent `forward` (in inference mode) and `forward_with_confidence`,
+/// which the f32 and the int8 network both have, with the same contract.
+macro_rules! stereo_net_by_forward {
+    ($net:ty) => {
+        impl StereoNet for $net {
+            fn infer(
+                &self,
+                l: &Tensor,
+                r: &Tensor,
+                last: usize,
+            ) -> candle_core::Result<Vec<Tensor>> {
+                self.forward(l, r, last, false)
+            }
+            fn infer_with_confidence(
+                &self,
+                l: &Tensor,
+                r: &Tensor,
+                last: usize,
+                kind: ConfidenceKind,
+            ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
+                self.forward_with_confidence(l, r, last, kind)
+            }
+        }
+    };
 }
+stereo_net_by_forward!(Gousm);
+stereo_net_by_forward!(crate::quant::QuantGousm);

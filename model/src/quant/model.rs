@@ -277,27 +277,6 @@ pub struct QuantGousm {
 /// A layer's calibrated activation ranges: (name, input (min, max), output (min, max)).
 pub type LayerRange = (String, (f32, f32), (f32, f32));
 
-impl StereoNet for QuantGousm {
-    fn infer(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-    ) -> candle_core::Result<Vec<Tensor>> {
-        self.forward(left, right, last_stage, false)
-    }
-
-    fn infer_with_confidence(
-        &self,
-        left: &Tensor,
-        right: &Tensor,
-        last_stage: usize,
-        kind: fops::ConfidenceKind,
-    ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
-        self.forward_with_confidence(left, right, last_stage, kind)
-    }
-}
-
 fn get<'a>(t: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tensor> {
     t.get(name)
         .ok_or_else(|| ModelError::Invalid(format!("weights: missing tensor {name}")))
@@ -1157,23 +1136,7 @@ fn graph_forward(
     last_stage: usize,
     conf_kind: Option<fops::ConfidenceKind>,
 ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
-    if last_stage >= STAGES {
-        candle_core::bail!("last_stage {last_stage} > 3");
-    }
-    let (b, c, h, w) = left.dims4()?;
-    if c != 3 {
-        candle_core::bail!("left image has {c} channels, expected 3 (RGB)");
-    }
-    if right.dims() != left.dims() {
-        candle_core::bail!(
-            "left {:?} and right {:?} differ in size",
-            left.dims(),
-            right.dims()
-        );
-    }
-    if h == 0 || w == 0 {
-        candle_core::bail!("empty image {h}x{w}");
-    }
+    let (b, h, w) = crate::net::check_inputs(left, right, last_stage)?;
     let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
     // Replicate padding commutes with the (element-wise affine) normalisation: the int8 pass
     // pads the raw images and folds the normalisation into the first conv's quantisation.
@@ -1289,11 +1252,7 @@ fn graph_forward(
             Ok((fops::soft_argmax(&score, 8.0)?, c))
         }
     })?;
-    let crop = |d: &Tensor, s: usize| -> candle_core::Result<Tensor> {
-        let fct = stage_factor(s);
-        d.narrow(2, 0, h.div_ceil(fct))?
-            .narrow(3, 0, w.div_ceil(fct))
-    };
+    let crop = |d: &Tensor, s: usize| crate::net::crop_to_stage(d, s, h, w);
     let conf = conf.map(|c| crop(&c, 0)).transpose()?;
     let mut out = Vec::with_capacity(last_stage + 1);
     out.push(crop(&disp, 0)?);
