@@ -83,14 +83,8 @@ fn int8_confidence_is_close_to_f32() {
         let (_, b) = q.infer_with_confidence(&l, &r, 0, params.kind).unwrap();
         assert_eq!(a.dims(), b.dims());
         assert_eq!(a.dims(), &[1, 1, 12, 40]);
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .mean_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let mean_abs_diff = || (&a - &b)?.abs()?.mean_all()?.to_scalar::<f32>();
+        let diff = mean_abs_diff().unwrap();
         assert!(diff < 0.05, "mean |int8 - f32| at 1/8 = {diff}");
     }
     let mean = sum / n as f64;

@@ -8,18 +8,20 @@ use crate::quant::ops::{Act, OutKind, QAct, QConv, QParams, Residual, quantize_w
 use crate::quant::{QuantGousm, StereoNet};
 use crate::synth::{SynthConfig, render_pair};
 use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+
+fn max_abs(t: &Tensor) -> f32 {
+    let m = || t.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>();
+    m().unwrap()
+}
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
+    max_abs(&(a - b).unwrap())
+}
+
+fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let m = || (a - b)?.abs()?.mean_all()?.to_scalar::<f32>();
+    m().unwrap()
 }
 
 /// Worst-case error of a quantised conv output against f32: per output channel
@@ -29,15 +31,7 @@ fn error_bound(w: &Tensor, x: &Tensor, q: QParams) -> f32 {
     let wv: Vec<f32> = w.flatten_all().unwrap().to_vec1().unwrap();
     let per = wv.len() / cout;
     let (_, scales) = quantize_weights(&wv, cout);
-    let xmax = x
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let xmax = max_abs(x);
     (0..cout)
         .map(|n| {
             let sw: f32 = wv[n * per..(n + 1) * per].iter().map(|v| v.abs()).sum();
@@ -172,14 +166,7 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     let got = q.infer(l, r, 3).unwrap();
     for (s, (a, b)) in want.iter().zip(&got).enumerate() {
         assert_eq!(a.dims(), b.dims());
-        let mean_err = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .mean_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let mean_err = mean_abs_diff(a, b);
         // Disparities here span 0..32 px; int8 must stay within a fraction of a pixel on average.
         assert!(mean_err < 0.5, "stage {s}: mean |int8 - f32| = {mean_err}");
     }
@@ -187,13 +174,23 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     assert_eq!(q.infer(l, r, 1).unwrap().len(), 2);
 }
 
+/// The tiny network with weights of `seed`, quantised, calibrated on two 48x24 pairs of
+/// `pairs_seed`; with its config, its f32 weights and the pairs.
+fn calibrated_tiny(
+    seed: u64,
+    pairs_seed: u64,
+) -> (GousmConfig, VarMap, QuantGousm, Vec<(Tensor, Tensor)>) {
+    let cfg = GousmConfig::tiny();
+    let (_, vm) = build(&cfg, seed, &Device::Cpu).unwrap();
+    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    let data = pairs(2, pairs_seed, 48, 24);
+    q.calibrate(&data).unwrap();
+    (cfg, vm, q, data)
+}
+
 #[test]
 fn save_load_round_trip_without_f32() {
-    let cfg = GousmConfig::tiny();
-    let (_, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
-    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
-    let data = pairs(2, 20, 48, 24);
-    q.calibrate(&data).unwrap();
+    let (cfg, vm, q, data) = calibrated_tiny(5, 20);
     let dir = std::env::temp_dir().join(format!("gousm-quant-{}", std::process::id()));
     let path = dir.join("tiny.int8.safetensors");
     q.save(&path).unwrap();
@@ -397,11 +394,7 @@ fn fused_soft_argmax_matches_ops() {
 
 #[test]
 fn layers_kept_f32_are_saved_and_loaded() {
-    let cfg = GousmConfig::tiny();
-    let (_, vm) = build(&cfg, 6, &Device::Cpu).unwrap();
-    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
-    let data = pairs(2, 21, 48, 24);
-    q.calibrate(&data).unwrap();
+    let (_, _, mut q, data) = calibrated_tiny(6, 21);
     let (l, r) = &data[0];
     let all_int8 = q.forward(l, r, 3, false).unwrap();
     let keep = ["feature.conv1", "aggregation.out", "refine1.atrous1.conv"];
@@ -412,14 +405,7 @@ fn layers_kept_f32_are_saved_and_loaded() {
     let mixed = q.forward(l, r, 3, false).unwrap();
     // Mixed precision is a different computation, close to all-int8 and to f32.
     let f32 = q.forward_f32(l, r, 3).unwrap();
-    let scale = f32[3]
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        + 1.0;
+    let scale = max_abs(&f32[3]) + 1.0;
     assert!(max_abs_diff(&mixed[3], &f32[3]) < 0.5 * scale);
     assert!(max_abs_diff(&mixed[3], &all_int8[3]) > 0.0);
     let dir = std::env::temp_dir().join(format!("gousm-quant-mixed-{}", std::process::id()));
