@@ -47,6 +47,43 @@ impl AswAggregator {
         }
     }
 
+    /// What [`Self::aggregate`] and [`Self::adjoint`] begin with: checks the sizes, sizes the
+    /// scratch, and returns `(k, 1 / gamma)`; or, with `k = 0` (the identity map), copies `input`
+    /// to `out` and returns `None`.
+    fn start(
+        &mut self,
+        intensity: &Plane<f32>,
+        input: &Plane<f32>,
+        out: &mut Plane<f32>,
+    ) -> Option<(isize, f32)> {
+        let (w, h) = (intensity.width, intensity.height);
+        assert!(input.same_size(intensity) && out.same_size(intensity));
+        if self.k == 0 {
+            out.data.copy_from_slice(&input.data);
+            return None;
+        }
+        self.den.resize(w * h, 0.0);
+        self.tmp.resize(w * h, 0.0);
+        Some((self.k as isize, 1.0 / self.gamma))
+    }
+
+    /// The denominators `W_ij = sum w s` into `den` (overwrites `tmp` without a support plane).
+    fn denominators(
+        &mut self,
+        intensity: &Plane<f32>,
+        support: Option<&Plane<f32>>,
+        k: isize,
+        inv_gamma: f32,
+    ) {
+        match support {
+            Some(s) => window_sum(intensity, &s.data, -k, k - 1, inv_gamma, &mut self.den),
+            None => {
+                self.tmp.fill(1.0);
+                window_sum(intensity, &self.tmp, -k, k - 1, inv_gamma, &mut self.den);
+            }
+        }
+    }
+
     /// Forward Eq 10: `out = A c` (with support plane `support`, `None` = all ones).
     pub fn aggregate(
         &mut self,
@@ -55,28 +92,15 @@ impl AswAggregator {
         support: Option<&Plane<f32>>,
         out: &mut Plane<f32>,
     ) {
-        let (w, h) = (intensity.width, intensity.height);
-        assert!(cost.same_size(intensity) && out.same_size(intensity));
-        if self.k == 0 {
-            out.data.copy_from_slice(&cost.data);
+        let Some((k, inv_gamma)) = self.start(intensity, cost, out) else {
             return;
-        }
-        let k = self.k as isize;
-        let inv_gamma = 1.0 / self.gamma;
-        self.den.resize(w * h, 0.0);
-        self.tmp.resize(w * h, 0.0);
+        };
         // numerator values s * c, denominator values s
         for (i, t) in self.tmp.iter_mut().enumerate() {
             *t = support.map_or(1.0, |s| s.data[i]) * cost.data[i];
         }
         window_sum(intensity, &self.tmp, -k, k - 1, inv_gamma, &mut out.data);
-        match support {
-            Some(s) => window_sum(intensity, &s.data, -k, k - 1, inv_gamma, &mut self.den),
-            None => {
-                self.tmp.fill(1.0);
-                window_sum(intensity, &self.tmp, -k, k - 1, inv_gamma, &mut self.den);
-            }
-        }
+        self.denominators(intensity, support, k, inv_gamma);
         for (o, d) in out.data.iter_mut().zip(&self.den) {
             *o = if *d > 0.0 { *o / *d } else { 0.0 };
         }
@@ -91,24 +115,11 @@ impl AswAggregator {
         support: Option<&Plane<f32>>,
         out: &mut Plane<f32>,
     ) {
-        let (w, h) = (intensity.width, intensity.height);
-        assert!(outer.same_size(intensity) && out.same_size(intensity));
-        if self.k == 0 {
-            out.data.copy_from_slice(&outer.data);
+        let Some((k, inv_gamma)) = self.start(intensity, outer, out) else {
             return;
-        }
-        let k = self.k as isize;
-        let inv_gamma = 1.0 / self.gamma;
-        self.den.resize(w * h, 0.0);
-        self.tmp.resize(w * h, 0.0);
+        };
         // pass 1: denominators W_ij
-        match support {
-            Some(s) => window_sum(intensity, &s.data, -k, k - 1, inv_gamma, &mut self.den),
-            None => {
-                self.tmp.fill(1.0);
-                window_sum(intensity, &self.tmp, -k, k - 1, inv_gamma, &mut self.den);
-            }
-        }
+        self.denominators(intensity, support, k, inv_gamma);
         // q_ij = o_ij / W_ij
         for ((t, o), d) in self.tmp.iter_mut().zip(&outer.data).zip(&self.den) {
             *t = if *d > 0.0 { *o / *d } else { 0.0 };
