@@ -105,7 +105,9 @@ pub use layout::{
     FrameHeader, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, PixelFormat, RejectCause,
     RejectCounts, stage,
 };
-pub use service::{IpcError, Qos, Result, ServiceNames, create_node, dead_node_pids, monotonic_ns};
+pub use service::{
+    IpcError, Qos, Result, ServiceNames, clock_ns, create_node, dead_node_pids, monotonic_ns,
+};
 
 /// FNV-1a 64-bit checksum (content checks across processes in tests and tools).
 pub fn checksum(bytes: &[u8]) -> u64 {

@@ -4,17 +4,11 @@
 //! compared across processes, so they must come from the same system-wide monotonic clock
 //! (`std::time::Instant` is that clock on Linux, but its value is opaque).
 
-/// Nanoseconds of `CLOCK_MONOTONIC` (system-wide, not affected by wall-clock jumps).
+/// Nanoseconds of `CLOCK_MONOTONIC` (system-wide, not affected by wall-clock jumps): the clock
+/// of the IPC headers' stamps.
+#[inline]
 pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe {
-        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
-    }
-    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
+    gousm_ipc::monotonic_ns()
 }
 
 /// Microseconds from `from_ns` to `to_ns` (0 when `to_ns` is earlier).
@@ -25,15 +19,7 @@ pub fn us_between(from_ns: u64, to_ns: u64) -> u64 {
 /// CPU time of the calling thread in nanoseconds (`CLOCK_THREAD_CPUTIME_ID`): time the thread
 /// ran, not counting time it waited for a core (benchmarks on a shared machine).
 pub fn thread_cpu_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; the clock exists on Linux.
-    unsafe {
-        libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts);
-    }
-    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
+    gousm_ipc::clock_ns(libc::CLOCK_THREAD_CPUTIME_ID)
 }
 
 /// Process CPU time (user + system) in seconds, all threads.
