@@ -26,7 +26,7 @@
 //!   soft-argmax distribution over the 1/8 cost volume, lowered on predicted occlusions and where
 //!   the refinement moved the disparity far).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
@@ -209,26 +209,10 @@ fn color_range(args: &Args, cfg: &GousmConfig) -> anyhow::Result<DisparityRange>
         .with_context(|| format!("--color-min {} --color-max {max}", args.color_min))
 }
 
-fn read(path: &Path, what: &str) -> anyhow::Result<image::RgbImage> {
-    io::read_rgb(path).with_context(|| format!("reading the {what} image"))
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
     let weights = choose_weights(&args)?;
     let cfg = choose_config(&args, &weights)?;
-    let left = read(&args.left, "left")?;
-    let right = read(&args.right, "right")?;
-    if left.dimensions() != right.dimensions() {
-        bail!(
-            "{} is {}x{} but {} is {}x{}: a rectified pair must have one size",
-            args.left.display(),
-            left.width(),
-            left.height(),
-            args.right.display(),
-            right.width(),
-            right.height()
-        );
-    }
+    let (left, right) = super::read_pair(&args.left, &args.right, "rectified")?;
     let (h, w) = (left.height() as usize, left.width() as usize);
     // Check every option before the forward pass.
     let range = color_range(&args, &cfg)?;

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use gousm_model::io;
 use gousm_model::rectify::{Rectifier, calib};
 
@@ -67,19 +67,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             calib::read_opencv_files(&several.iter().map(PathBuf::as_path).collect::<Vec<_>>())?
         }
     };
-    let left = io::read_rgb(&args.left).context("reading the left image")?;
-    let right = io::read_rgb(&args.right).context("reading the right image")?;
-    if left.dimensions() != right.dimensions() {
-        bail!(
-            "{} is {}x{} but {} is {}x{}: a stereo pair must have one size",
-            args.left.display(),
-            left.width(),
-            left.height(),
-            args.right.display(),
-            right.width(),
-            right.height()
-        );
-    }
+    let (left, right) = super::read_pair(&args.left, &args.right, "stereo")?;
     let size = (left.width() as usize, left.height() as usize);
     cal.check_image_size(&args.left.display().to_string(), size.0, size.1)?;
     let t0 = std::time::Instant::now();

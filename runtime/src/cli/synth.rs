@@ -102,24 +102,12 @@ fn config_from(args: &Args) -> anyhow::Result<SynthConfig> {
         }
         cfg.width = v;
     }
-    if let Some(v) = args.height {
-        cfg.height = v;
-    }
-    if let Some(v) = args.focal {
-        cfg.focal_px = v;
-    }
-    if let Some(v) = args.baseline {
-        cfg.baseline_m = v;
-    }
-    if let Some(v) = args.max_disp {
-        cfg.max_disp = v;
-    }
-    if let Some(v) = args.supersample {
-        cfg.supersample = v;
-    }
-    if let Some(v) = args.speed {
-        cfg.drive_speed_m = v;
-    }
+    cfg.height = args.height.unwrap_or(cfg.height);
+    cfg.focal_px = args.focal.unwrap_or(cfg.focal_px);
+    cfg.baseline_m = args.baseline.unwrap_or(cfg.baseline_m);
+    cfg.max_disp = args.max_disp.unwrap_or(cfg.max_disp);
+    cfg.supersample = args.supersample.unwrap_or(cfg.supersample);
+    cfg.drive_speed_m = args.speed.unwrap_or(cfg.drive_speed_m);
     if args.clean {
         cfg = cfg.without_nuisance();
     }

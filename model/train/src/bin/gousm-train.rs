@@ -275,15 +275,9 @@ fn load_config(c: &Common) -> Result<TrainConfig> {
         cfg.preset = p.clone();
         cfg.net = None;
     }
-    if let Some(e) = c.epochs {
-        cfg.epochs = e;
-    }
-    if let Some(s) = c.steps_per_epoch {
-        cfg.steps_per_epoch = s;
-    }
-    if let Some(b) = c.batch {
-        cfg.batch = b;
-    }
+    cfg.epochs = c.epochs.unwrap_or(cfg.epochs);
+    cfg.steps_per_epoch = c.steps_per_epoch.unwrap_or(cfg.steps_per_epoch);
+    cfg.batch = c.batch.unwrap_or(cfg.batch);
     if let Some(cr) = &c.crop {
         let Some((w, h)) = cr.split_once('x') else {
             bail!("--crop {cr}: expected WxH, e.g. 512x256");
@@ -296,15 +290,9 @@ fn load_config(c: &Common) -> Result<TrainConfig> {
             .with_context(|| format!("--crop {cr}: bad height"))?;
         cfg.crop = [w, h];
     }
-    if let Some(lr) = c.lr {
-        cfg.optim.lr = lr;
-    }
-    if let Some(s) = c.seed {
-        cfg.seed = s;
-    }
-    if let Some(t) = c.time_limit {
-        cfg.time_limit_s = t;
-    }
+    cfg.optim.lr = c.lr.unwrap_or(cfg.optim.lr);
+    cfg.seed = c.seed.unwrap_or(cfg.seed);
+    cfg.time_limit_s = c.time_limit.unwrap_or(cfg.time_limit_s);
     Ok(cfg)
 }
 
@@ -454,9 +442,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
         if a.supervised {
             cfg.supervised = true;
         }
-        if let Some(n) = a.supervised_epochs {
-            cfg.supervised_epochs = n;
-        }
+        cfg.supervised_epochs = a.supervised_epochs.unwrap_or(cfg.supervised_epochs);
         if let Some(w) = &a.init {
             cfg.init = Some(w.clone());
         }
