@@ -59,49 +59,56 @@ pub fn read_disparity(path: impl AsRef<Path>) -> Result<DisparityMap> {
     if is_pfm {
         return read_pfm(path);
     }
-    let img = open_image(path)?;
-    match img {
-        DynamicImage::ImageLuma16(buf) => {
-            let (w, h) = buf.dimensions();
-            let data = buf
-                .into_raw()
-                .into_iter()
-                .map(|v| v as f32 / 256.0)
-                .collect();
-            Ok(DisparityMap {
-                width: w as usize,
-                height: h as usize,
-                data,
-            })
-        }
-        other => Err(GeomError::format(
+    match open_image(path)? {
+        DynamicImage::ImageLuma16(buf) => Ok(grey_to_plane(buf, |v| v as f32 / 256.0)),
+        other => Err(wrong_picture(
             path,
-            format!(
-                "not a disparity map: expected a 16-bit grey PNG (KITTI, value = d*256) or PFM, found {}",
-                color_name(&other)
-            ),
+            "not a disparity map: expected a 16-bit grey PNG (KITTI, value = d*256) or PFM",
+            &other,
         )),
     }
+}
+
+/// The plane of a grey picture's values mapped by `f`.
+fn grey_to_plane<P: image::Primitive, T>(
+    buf: ImageBuffer<Luma<P>, Vec<P>>,
+    f: impl Fn(P) -> T,
+) -> crate::plane::Plane<T> {
+    let (w, h) = buf.dimensions();
+    crate::plane::Plane {
+        width: w as usize,
+        height: h as usize,
+        data: buf.into_raw().into_iter().map(f).collect(),
+    }
+}
+
+/// The grey picture of a plane's values mapped by `f`.
+fn plane_to_grey<P: image::Primitive, T: Copy>(
+    path: &Path,
+    plane: &crate::plane::Plane<T>,
+    f: impl Fn(T) -> P,
+) -> Result<ImageBuffer<Luma<P>, Vec<P>>> {
+    let raw = plane.data.iter().map(|&v| f(v)).collect();
+    ImageBuffer::from_raw(plane.width as u32, plane.height as u32, raw)
+        .ok_or_else(|| GeomError::Shape(format!("{}: buffer size", path.display())))
+}
+
+/// The error for a picture that is not what `path` must hold: "`not_what`, found COLOUR TYPE".
+fn wrong_picture(path: &Path, not_what: &str, found: &DynamicImage) -> GeomError {
+    GeomError::format(path, format!("{not_what}, found {}", color_name(found)))
 }
 
 /// Writes a KITTI 16-bit PNG; non-finite or non-positive values become 0 (no value), values above
 /// [`KITTI_PNG_MAX_DISP`] saturate.
 pub fn write_disparity_png(path: impl AsRef<Path>, disp: &DisparityMap) -> Result<()> {
     let path = path.as_ref();
-    let raw: Vec<u16> = disp
-        .data
-        .iter()
-        .map(|&d| {
-            if d.is_finite() && d > 0.0 {
-                (d * 256.0).round().clamp(1.0, 65535.0) as u16
-            } else {
-                0
-            }
-        })
-        .collect();
-    let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
-        ImageBuffer::from_raw(disp.width as u32, disp.height as u32, raw)
-            .ok_or_else(|| GeomError::Shape(format!("{}: buffer size", path.display())))?;
+    let buf = plane_to_grey(path, disp, |d| {
+        if d.is_finite() && d > 0.0 {
+            (d * 256.0).round().clamp(1.0, 65535.0) as u16
+        } else {
+            0
+        }
+    })?;
     save(path, DynamicImage::ImageLuma16(buf))
 }
 
@@ -114,25 +121,11 @@ fn save(path: &Path, img: DynamicImage) -> Result<()> {
 pub fn read_mask_png(path: impl AsRef<Path>) -> Result<Mask> {
     let path = path.as_ref();
     match open_image(path)? {
-        DynamicImage::ImageLuma8(buf) => {
-            let (w, h) = buf.dimensions();
-            let data = buf
-                .into_raw()
-                .into_iter()
-                .map(|v| u8::from(v >= 128))
-                .collect();
-            Ok(Mask {
-                width: w as usize,
-                height: h as usize,
-                data,
-            })
-        }
-        other => Err(GeomError::format(
+        DynamicImage::ImageLuma8(buf) => Ok(grey_to_plane(buf, |v| u8::from(v >= 128))),
+        other => Err(wrong_picture(
             path,
-            format!(
-                "not an occlusion mask: expected an 8-bit grey PNG (255 = occluded), found {}",
-                color_name(&other)
-            ),
+            "not an occlusion mask: expected an 8-bit grey PNG (255 = occluded)",
+            &other,
         )),
     }
 }
@@ -140,14 +133,7 @@ pub fn read_mask_png(path: impl AsRef<Path>) -> Result<Mask> {
 /// Writes a mask as 8-bit grey PNG, 255 where the mask is non-zero.
 pub fn write_mask_png(path: impl AsRef<Path>, mask: &Mask) -> Result<()> {
     let path = path.as_ref();
-    let raw: Vec<u8> = mask
-        .data
-        .iter()
-        .map(|&m| if m != 0 { 255 } else { 0 })
-        .collect();
-    let buf: ImageBuffer<Luma<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(mask.width as u32, mask.height as u32, raw)
-            .ok_or_else(|| GeomError::Shape(format!("{}: buffer size", path.display())))?;
+    let buf = plane_to_grey(path, mask, |m| if m != 0 { 255u8 } else { 0 })?;
     save(path, DynamicImage::ImageLuma8(buf))
 }
 
