@@ -369,20 +369,12 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
                     )?;
                 }
                 let ri = ei.report();
-                println!(
-                    "| {} | {:+.2} pt | {:+.2} pt | {:+.2} pt | {:+.3} | {:+.3} | {:+.3} |",
-                    if set.is_empty() {
-                        "none".to_string()
-                    } else {
-                        set.join(",")
-                    },
-                    (ri.all.d1 - rf.all.d1) * 100.0,
-                    (ri.noc.d1 - rf.noc.d1) * 100.0,
-                    (ri.occ.d1 - rf.occ.d1) * 100.0,
-                    ri.all.epe - rf.all.epe,
-                    ri.noc.epe - rf.noc.epe,
-                    ri.occ.epe - rf.occ.epe
-                );
+                let label = if set.is_empty() {
+                    "none".to_string()
+                } else {
+                    set.join(",")
+                };
+                println!("{}", delta_row(&label, &ri, &rf));
             }
             continue;
         }
@@ -495,15 +487,25 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
                 rep.occ.epe
             );
         }
-        println!(
-            "| int8 - f32 | {:+.2} pt | {:+.2} pt | {:+.2} pt | {:+.3} | {:+.3} | {:+.3} |",
-            (ri.all.d1 - rf.all.d1) * 100.0,
-            (ri.noc.d1 - rf.noc.d1) * 100.0,
-            (ri.occ.d1 - rf.occ.d1) * 100.0,
-            ri.all.epe - rf.all.epe,
-            ri.noc.epe - rf.noc.epe,
-            ri.occ.epe - rf.occ.epe
-        );
+        println!("{}", delta_row("int8 - f32", &ri, &rf));
     }
     Ok(())
+}
+
+/// A table row of the differences `ri - rf` (int8 - f32): D1 in points, EPE in px, over all,
+/// non-occluded and occluded pixels.
+fn delta_row(
+    label: &str,
+    ri: &gousm_model::metrics::Report,
+    rf: &gousm_model::metrics::Report,
+) -> String {
+    format!(
+        "| {label} | {:+.2} pt | {:+.2} pt | {:+.2} pt | {:+.3} | {:+.3} | {:+.3} |",
+        (ri.all.d1 - rf.all.d1) * 100.0,
+        (ri.noc.d1 - rf.noc.d1) * 100.0,
+        (ri.occ.d1 - rf.occ.d1) * 100.0,
+        ri.all.epe - rf.all.epe,
+        ri.noc.epe - rf.noc.epe,
+        ri.occ.epe - rf.occ.epe
+    )
 }

@@ -105,6 +105,26 @@ fn model_choice() -> ModelChoice {
     }
 }
 
+/// A thread on the light cores of `layout` that makes its own iceoryx2 node `name` on the
+/// services of `prefix` (iceoryx2 ports are not `Send`: they live in the thread that uses them)
+/// and runs `f` with it.
+fn light_ipc_thread<T: Send + 'static>(
+    layout: CoreLayout,
+    prefix: &str,
+    name: &'static str,
+    f: impl FnOnce(&gousm_ipc::service::IpcNode, &ServiceNames) -> T + Send + 'static,
+) -> std::thread::JoinHandle<T> {
+    let prefix = prefix.to_string();
+    std::thread::spawn(move || {
+        if let Some(c) = layout.light_cpus() {
+            pin_current_thread(c);
+        }
+        let names = ServiceNames::new(&prefix).unwrap();
+        let (node, _) = create_node(name).unwrap();
+        f(&node, &names)
+    })
+}
+
 fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     let f = FrameFormat {
         width: w,
@@ -148,14 +168,9 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     // Consumer: capture -> consumer latency.
     let got = Arc::new(AtomicU64::new(0));
     let consumer = {
-        let (prefix, stop, got) = (prefix.clone(), stop.clone(), got.clone());
-        std::thread::spawn(move || {
-            if let Some(c) = layout.light_cpus() {
-                pin_current_thread(c);
-            }
-            let names = ServiceNames::new(&prefix).unwrap();
-            let (node, _) = create_node("bench-consumer").unwrap();
-            let mut sub = DisparitySubscriber::new(&node, &names).unwrap();
+        let (stop, got) = (stop.clone(), got.clone());
+        light_ipc_thread(layout, &prefix, "bench-consumer", move |node, names| {
+            let mut sub = DisparitySubscriber::new(node, names).unwrap();
             sub.set_watchdog(Duration::from_secs(3600));
             let mut rec = LatencyRecorder::new(1 << 16);
             while !stop.load(Ordering::Acquire) {
@@ -174,15 +189,10 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     // steady camera at 70 % of the reference forward rate instead.
     let paced = std::env::var("GOUSM_BENCH_PACED").is_ok_and(|v| v == "1");
     let camera = {
-        let (prefix, stop, got) = (prefix.clone(), stop.clone(), got.clone());
-        std::thread::spawn(move || {
-            if let Some(c) = layout.light_cpus() {
-                pin_current_thread(c);
-            }
-            let names = ServiceNames::new(&prefix).unwrap();
-            let (node, _) = create_node("bench-camera").unwrap();
+        let (stop, got) = (stop.clone(), got.clone());
+        light_ipc_thread(layout, &prefix, "bench-camera", move |node, names| {
             let mut cam =
-                FramePublisher::new(&node, &names, FrameGeometry::rgb(w as u32, h as u32)).unwrap();
+                FramePublisher::new(node, names, FrameGeometry::rgb(w as u32, h as u32)).unwrap();
             while cam.subscriber_count() < 1 && !stop.load(Ordering::Acquire) {
                 std::thread::sleep(Duration::from_millis(5));
             }
