@@ -11,6 +11,15 @@ pub struct RefineCfg {
     pub dilations: Vec<usize>,
 }
 
+impl RefineCfg {
+    pub fn new(channels: usize, dilations: &[usize]) -> Self {
+        Self {
+            channels,
+            dilations: dilations.to_vec(),
+        }
+    }
+}
+
 /// Hyper-parameters of the GOUSM network. Serialised beside the weights (JSON).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GousmConfig {
@@ -40,10 +49,7 @@ pub struct GousmConfig {
 impl GousmConfig {
     /// Table 4 / Table 5 as written (departures listed in the module doc of [`crate::net`]).
     pub fn paper() -> Self {
-        let r = RefineCfg {
-            channels: 32,
-            dilations: vec![1, 2, 4, 8, 1, 1],
-        };
+        let r = RefineCfg::new(32, &[1, 2, 4, 8, 1, 1]);
         Self {
             name: "paper".into(),
             max_disp: 192,
@@ -71,18 +77,9 @@ impl GousmConfig {
             groups: 4,
             agg_channels: vec![8],
             refine: [
-                RefineCfg {
-                    channels: 8,
-                    dilations: vec![1, 2, 4, 1],
-                },
-                RefineCfg {
-                    channels: 8,
-                    dilations: vec![1, 2],
-                },
-                RefineCfg {
-                    channels: 4,
-                    dilations: vec![1],
-                },
+                RefineCfg::new(8, &[1, 2, 4, 1]),
+                RefineCfg::new(8, &[1, 2]),
+                RefineCfg::new(4, &[1]),
             ],
             leaky_slope: 0.2,
         }
@@ -116,18 +113,9 @@ impl GousmConfig {
             groups: 2,
             agg_channels: vec![2],
             refine: [
-                RefineCfg {
-                    channels: 4,
-                    dilations: vec![1, 2],
-                },
-                RefineCfg {
-                    channels: 4,
-                    dilations: vec![1],
-                },
-                RefineCfg {
-                    channels: 2,
-                    dilations: vec![1],
-                },
+                RefineCfg::new(4, &[1, 2]),
+                RefineCfg::new(4, &[1]),
+                RefineCfg::new(2, &[1]),
             ],
             leaky_slope: 0.2,
         }

@@ -8,6 +8,16 @@ fn pair(h: usize, w: usize, seed: u64) -> (Tensor, Tensor) {
     (l, r)
 }
 
+/// The values of stage `stage`, the last one run, of an inference pass.
+fn last_stage_values(net: &Gousm, l: &Tensor, r: &Tensor, stage: usize) -> Vec<f32> {
+    let v = || {
+        net.forward(l, r, stage, false)?[stage]
+            .flatten_all()?
+            .to_vec1()
+    };
+    v().unwrap()
+}
+
 #[test]
 fn stages_have_the_contract_shapes_for_odd_sizes() {
     let (net, _vm) = build(&GousmConfig::tiny(), 1, &Device::Cpu).unwrap();
@@ -55,11 +65,7 @@ fn stage0_is_within_the_disparity_range() {
     let cfg = GousmConfig::tiny();
     let (net, _vm) = build(&cfg, 2, &Device::Cpu).unwrap();
     let (l, r) = pair(16, 24, 5);
-    let d0: Vec<f32> = net.forward(&l, &r, 0, false).unwrap()[0]
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let d0 = last_stage_values(&net, &l, &r, 0);
     let top = (8 * (cfg.levels() - 1)) as f32;
     assert!(d0.iter().all(|v| *v >= 0.0 && *v <= top + 1e-3));
 }
@@ -105,16 +111,8 @@ fn save_load_round_trip_and_wrong_preset_is_refused() {
     assert_eq!(load_config(&config_path(&path)).unwrap(), cfg);
     let (net2, _) = load_weights(&path, &cfg, &Device::Cpu).unwrap();
     let (l, r) = pair(9, 17, 9);
-    let a: Vec<f32> = net.forward(&l, &r, 3, false).unwrap()[3]
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let b: Vec<f32> = net2.forward(&l, &r, 3, false).unwrap()[3]
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let a = last_stage_values(&net, &l, &r, 3);
+    let b = last_stage_values(&net2, &l, &r, 3);
     assert_eq!(a, b);
     let err = load_weights(&path, &GousmConfig::edge(), &Device::Cpu)
         .err()
@@ -143,11 +141,7 @@ fn batch_norm_train_uses_batch_stats_and_eval_uses_running_stats() {
             .unwrap()
     };
     let before = get(&vm);
-    let e1: Vec<f32> = net.forward(&l, &r, 1, false).unwrap()[1]
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let e1 = last_stage_values(&net, &l, &r, 1);
     assert_eq!(get(&vm), before, "eval must not touch running statistics");
     let t: Vec<f32> = net.forward(&l, &r, 1, true).unwrap()[1]
         .flatten_all()
@@ -159,16 +153,8 @@ fn batch_norm_train_uses_batch_stats_and_eval_uses_running_stats() {
         t, e1,
         "train (batch statistics) and eval (running statistics) should differ"
     );
-    let e2: Vec<f32> = net.forward(&l, &r, 1, false).unwrap()[1]
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
-    let e3: Vec<f32> = net.forward(&l, &r, 1, false).unwrap()[1]
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let e2 = last_stage_values(&net, &l, &r, 1);
+    let e3 = last_stage_values(&net, &l, &r, 1);
     assert_eq!(e2, e3, "eval is deterministic");
 }
 

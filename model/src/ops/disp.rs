@@ -214,35 +214,26 @@ mod tests {
     use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
     use candle_core::DType;
 
+    /// The soft-argmin of a (1, D, 1, 1) cost volume: its one value.
+    fn soft_argmin_at_one_pixel(c: &Tensor, scale: f64) -> f64 {
+        let v = || soft_argmin(c, scale)?.flatten_all()?.to_vec1::<f64>();
+        v().unwrap()[0]
+    }
+
     #[test]
     fn soft_argmin_hand_values_and_peaks() {
         let dev = candle_core::Device::Cpu;
         // Uniform cost: expectation is the mean level, (0+1+2+3)/4 * scale.
         let c = Tensor::zeros((1, 4, 1, 1), DType::F64, &dev).unwrap();
-        let v: f64 = soft_argmin(&c, 8.0)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap()[0];
+        let v = soft_argmin_at_one_pixel(&c, 8.0);
         assert!((v - 12.0).abs() < 1e-12);
         // A sharp minimum at level 2 gives 2 * scale.
         let c = Tensor::from_vec(vec![50.0f64, 50.0, 0.0, 50.0], (1, 4, 1, 1), &dev).unwrap();
-        let v: f64 = soft_argmin(&c, 8.0)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap()[0];
+        let v = soft_argmin_at_one_pixel(&c, 8.0);
         assert!((v - 16.0).abs() < 1e-9);
         // Two levels, costs 0 and ln 3 -> p = (3/4, 1/4) -> 0.25.
         let c = Tensor::from_vec(vec![0.0f64, 3f64.ln()], (1, 2, 1, 1), &dev).unwrap();
-        let v: f64 = soft_argmin(&c, 1.0)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f64>()
-            .unwrap()[0];
+        let v = soft_argmin_at_one_pixel(&c, 1.0);
         assert_close(&[v], &[0.25], 1e-12, "soft-argmin two levels");
     }
 

@@ -88,6 +88,18 @@ pub fn quantize_file(
 /// Calibration pairs used when int8 weights must be made on the fly (no `W.int8.safetensors`).
 pub const ONLINE_CALIB_PAIRS: usize = 4;
 
+/// The error for int8 weights at `origin` made for another configuration than `cfg`.
+fn other_config(origin: &Path, q: &QuantGousm, cfg: &GousmConfig) -> ModelError {
+    ModelError::format(
+        origin,
+        format!(
+            "int8 weights are for the '{}' configuration, not '{}'",
+            q.config().name,
+            cfg.name
+        ),
+    )
+}
+
 /// The network for a precision, for `gousm infer` / the runtime (configuration `cfg`):
 /// * `F32`: the weights of `source`;
 /// * `Int8`: the embedded quantised default weights for [`WeightsSource::Embedded`]; a quantised
@@ -115,14 +127,7 @@ pub fn load_net(
         let origin = Path::new(embedded::INT8_ORIGIN);
         let q = QuantGousm::load_bytes(embedded::INT8_SAFETENSORS, origin)?;
         if q.config() != cfg {
-            return Err(ModelError::format(
-                origin,
-                format!(
-                    "int8 weights are for the '{}' configuration, not '{}'",
-                    q.config().name,
-                    cfg.name
-                ),
-            ));
+            return Err(other_config(origin, &q, cfg));
         }
         return Ok((
             Box::new(q),
@@ -142,14 +147,7 @@ pub fn load_net(
         if let Some(qp) = q_path {
             let q = QuantGousm::load(&qp)?;
             if q.config().name != cfg.name {
-                return Err(ModelError::format(
-                    &qp,
-                    format!(
-                        "int8 weights are for the '{}' configuration, not '{}'",
-                        q.config().name,
-                        cfg.name
-                    ),
-                ));
+                return Err(other_config(&qp, &q, cfg));
             }
             return Ok((
                 Box::new(q),
