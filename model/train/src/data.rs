@@ -315,31 +315,22 @@ fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
         ));
     }
     let (w, h) = (left.width() as usize, left.height() as usize);
-    let check = |d: &DisparityMap, path: &PathBuf| -> Result<()> {
+    // A ground-truth disparity map, when the pair has one, of the images' size.
+    let read_gt = |path: &Option<PathBuf>| -> Result<Option<DisparityMap>> {
+        let Some(path) = path else {
+            return Ok(None);
+        };
+        let d = io::read_disparity(path)?;
         if d.width != w || d.height != h {
             return Err(ModelError::format(
                 path,
                 format!("disparity is {}x{}, the images {w}x{h}", d.width, d.height),
             ));
         }
-        Ok(())
+        Ok(Some(d))
     };
-    let gt = match &p.gt {
-        Some(g) => {
-            let d = io::read_disparity(g)?;
-            check(&d, g)?;
-            Some(d)
-        }
-        None => None,
-    };
-    let noc = match &p.gt_noc {
-        Some(g) => {
-            let d = io::read_disparity(g)?;
-            check(&d, g)?;
-            Some(d)
-        }
-        None => None,
-    };
+    let gt = read_gt(&p.gt)?;
+    let noc = read_gt(&p.gt_noc)?;
     let occ = if let Some(o) = &p.occ {
         let m = io::read_mask_png(o)?;
         if m.width != w || m.height != h {

@@ -1,7 +1,7 @@
 //! `gousm-train validate`: the table it prints is the library's validation of the same weights on
 //! the same held-out scenes, and a missing file is one line with a non-zero exit.
 
-use std::process::Command;
+use std::process::{Command, Output};
 
 use gousm_model::net::{self, GousmConfig};
 use gousm_train::{self as train, TrainConfig};
@@ -19,6 +19,16 @@ const SMALL: [&str; 10] = [
     "data.synth.focal_px=40.0",
 ];
 
+/// The stdout of a run that must have succeeded (else its stderr is the failure message).
+fn succeeded(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 #[test]
 fn validate_prints_the_library_validation() {
     let dir = std::env::temp_dir().join(format!("gousm-train-cli-{}", std::process::id()));
@@ -34,12 +44,7 @@ fn validate_prints_the_library_validation() {
         .args(["--weights", w.to_str().unwrap()])
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = succeeded(&out);
 
     // The same validation through the library, with the same config.
     let mut tc = TrainConfig::default();
@@ -193,11 +198,7 @@ fn resume_continues_the_same_run_folder_after_kills() {
         .args(["--resume", run.to_str().unwrap(), "--no-progress"])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     assert_eq!(global_step(&run), Some(300));
     let state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap())
@@ -295,12 +296,7 @@ fn ablation_over_seeds_reports_each_seed_and_the_spread() {
         .args(["--out", dir.to_str().unwrap()])
         .output()
         .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = succeeded(&out);
     assert!(stdout.contains("over 2 seeds"), "{stdout}");
     assert!(
         stdout.contains("### Seed 4") && stdout.contains("### Seed 5"),

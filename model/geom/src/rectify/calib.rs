@@ -552,20 +552,14 @@ fn from_yaml(f: YamlFile<'_>) -> Result<StereoCalib> {
     let path = f.path;
     const K1: [&str; 3] = ["K1", "M1", "cameraMatrix1"];
     const K2: [&str; 3] = ["K2", "M2", "cameraMatrix2"];
-    let left = camera(
-        path,
-        K1[0],
-        &f.need(&K1, &[(3, 3)])?,
-        &f.need(&["D1", "distCoeffs1"], &[(1, 0)])?,
-        "D1",
-    )?;
-    let right = camera(
-        path,
-        K2[0],
-        &f.need(&K2, &[(3, 3)])?,
-        &f.need(&["D2", "distCoeffs2"], &[(1, 0)])?,
-        "D2",
-    )?;
+    // A camera from its matrix and its distortion, each under any of its names in OpenCV's files.
+    let yaml_camera = |k_names: &[&str], d_names: &[&str]| -> Result<Camera> {
+        let k = f.need(k_names, &[(3, 3)])?;
+        let d = f.need(d_names, &[(1, 0)])?;
+        camera(path, k_names[0], &k, &d, d_names[0])
+    };
+    let left = yaml_camera(&K1, &["D1", "distCoeffs1"])?;
+    let right = yaml_camera(&K2, &["D2", "distCoeffs2"])?;
     let r = f.matrix(&["R"], &[(3, 3)])?;
     let t = f.matrix(&["T"], &[(3, 1), (1, 3)])?;
     let extrinsics = match (r, t) {
