@@ -194,12 +194,17 @@ impl Loader {
 
 impl Drop for Loader {
     fn drop(&mut self) {
-        // Unblock the thread (its send fails once the receiver is gone) and let it finish.
-        let (_, dead_rx) = bounded(0);
-        self.rx = dead_rx;
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+        stop_worker(&mut self.rx, &mut self.handle);
+    }
+}
+
+/// Unblocks a worker thread that sends into `rx` (its send fails once the receiver is gone) and
+/// waits until it has finished what it was doing (the frame it was loading or rendering).
+fn stop_worker<T>(rx: &mut Receiver<T>, handle: &mut Option<JoinHandle<()>>) {
+    let (_, dead_rx) = bounded(0);
+    *rx = dead_rx;
+    if let Some(h) = handle.take() {
+        let _ = h.join();
     }
 }
 
@@ -295,13 +300,7 @@ impl Ring {
 
 impl Drop for Ring {
     fn drop(&mut self) {
-        // Unblock the renderer (its send fails once the receiver is gone) and let it finish
-        // the frame it is on.
-        let (_, dead_rx) = bounded(0);
-        self.rx = dead_rx;
-        if let Some(h) = self.handle.take() {
-            let _ = h.join();
-        }
+        stop_worker(&mut self.rx, &mut self.handle);
     }
 }
 

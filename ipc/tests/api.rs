@@ -18,10 +18,24 @@ fn pattern(id: u64, left: &mut [u8], right: &mut [u8]) {
     }
 }
 
+/// This test's iceoryx2 node (`api-TEST`) and service names.
+fn node_and_names(test: &str) -> (service::IpcNode, ServiceNames) {
+    let (node, _) = create_node(&format!("api-{test}")).unwrap();
+    (node, names(test))
+}
+
+/// Publishes a frame whose left image is all `left` and right image all `right`; its id.
+fn fill_and_publish(publ: &mut FramePublisher, left: u8, right: u8) -> u64 {
+    publ.publish_with(|_, l, r| {
+        l.fill(left);
+        r.fill(right);
+    })
+    .unwrap()
+}
+
 #[test]
 fn frames_round_trip_in_place_with_checksums() {
-    let (node, _) = create_node("api-roundtrip").unwrap();
-    let n = names("roundtrip");
+    let (node, n) = node_and_names("roundtrip");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     let geometry = FrameGeometry::rgb(16, 8);
     let mut publ = FramePublisher::new(&node, &n, geometry).unwrap();
@@ -55,17 +69,12 @@ fn frames_round_trip_in_place_with_checksums() {
 
 #[test]
 fn latest_wins_and_gaps_are_counted() {
-    let (node, _) = create_node("api-latest").unwrap();
-    let n = names("latest");
+    let (node, n) = node_and_names("latest");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
     // 7 frames before the subscriber looks: the queue (2) keeps the newest two.
     for _ in 0..7 {
-        publ.publish_with(|_, l, r| {
-            l.fill(1);
-            r.fill(2);
-        })
-        .unwrap();
+        fill_and_publish(&mut publ, 1, 2);
     }
     let f = sub.receive_latest().unwrap().unwrap();
     assert_eq!(f.frame_id(), 6);
@@ -79,11 +88,7 @@ fn latest_wins_and_gaps_are_counted() {
     drop(f);
     // A gap inside the stream: frames 7..=9 overwritten, 10 and 11 queued.
     for _ in 0..5 {
-        publ.publish_with(|_, l, r| {
-            l.fill(0);
-            r.fill(0);
-        })
-        .unwrap();
+        fill_and_publish(&mut publ, 0, 0);
     }
     let f = sub.receive_latest().unwrap().unwrap();
     assert_eq!(f.frame_id(), 11);
@@ -95,8 +100,7 @@ fn latest_wins_and_gaps_are_counted() {
 
 #[test]
 fn malformed_headers_are_rejected_counted_and_skipped() {
-    let (node, _) = create_node("api-malformed").unwrap();
-    let n = names("malformed");
+    let (node, n) = node_and_names("malformed");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
     // Ten kinds of malformed frame, as a camera outside the project might send them.
@@ -135,11 +139,7 @@ fn malformed_headers_are_rejected_counted_and_skipped() {
         assert_eq!(sub.stats().rejected, k as u64 + 1);
         assert_eq!(sub.stats().rejected_by, expected, "fault {k}");
     }
-    publ.publish_with(|_, l, r| {
-        l.fill(9);
-        r.fill(9);
-    })
-    .unwrap();
+    fill_and_publish(&mut publ, 9, 9);
     let f = sub
         .receive_latest()
         .unwrap()
@@ -152,17 +152,12 @@ fn malformed_headers_are_rejected_counted_and_skipped() {
 
 #[test]
 fn restarted_publisher_is_rejoined() {
-    let (node, _) = create_node("api-restart").unwrap();
-    let n = names("restart");
+    let (node, n) = node_and_names("restart");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     for round in 0..2 {
         let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
         for _ in 0..3 {
-            publ.publish_with(|_, l, r| {
-                l.fill(round);
-                r.fill(round);
-            })
-            .unwrap();
+            fill_and_publish(&mut publ, round, round);
             let f = sub.receive_latest().unwrap().unwrap();
             assert_eq!(f.left()[0], round);
         }
@@ -173,8 +168,7 @@ fn restarted_publisher_is_rejoined() {
 
 #[test]
 fn disparity_f16_mask_and_depth_round_trip() {
-    let (node, _) = create_node("api-disparity").unwrap();
-    let n = names("disparity");
+    let (node, n) = node_and_names("disparity");
     let mut sub = DisparitySubscriber::new(&node, &n).unwrap();
     let (w, h) = (10u32, 3u32);
     let mut publ = DisparityPublisher::new(&node, &n, w, h, true).unwrap();
@@ -212,8 +206,7 @@ fn disparity_f16_mask_and_depth_round_trip() {
 
 #[test]
 fn event_wait_times_out_and_watchdog_reports_missing_publisher() {
-    let (node, _) = create_node("api-watchdog").unwrap();
-    let n = names("watchdog");
+    let (node, n) = node_and_names("watchdog");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     sub.set_watchdog(Duration::from_millis(30));
     assert!(matches!(
@@ -234,18 +227,10 @@ fn event_wait_times_out_and_watchdog_reports_missing_publisher() {
     assert_eq!(missing, 1);
     assert_eq!(sub.stats().watchdog_reports, 1);
     let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
-    publ.publish_with(|_, l, r| {
-        l.fill(1);
-        r.fill(1);
-    })
-    .unwrap();
+    fill_and_publish(&mut publ, 1, 1);
     for mode in [WakeMode::Event, WakeMode::BusyPoll] {
         sub.set_wake_mode(mode);
-        publ.publish_with(|_, l, r| {
-            l.fill(2);
-            r.fill(2);
-        })
-        .unwrap();
+        fill_and_publish(&mut publ, 2, 2);
         match sub.wait_latest(Duration::from_secs(5)).unwrap() {
             Wait::Sample(f) => assert_eq!(f.left()[0], 2),
             other => panic!("expected a frame, got {other:?}"),
@@ -255,8 +240,7 @@ fn event_wait_times_out_and_watchdog_reports_missing_publisher() {
 
 #[test]
 fn waitset_loop_delivers_and_stops() {
-    let (node, _) = create_node("api-waitset").unwrap();
-    let n = names("waitset");
+    let (node, n) = node_and_names("waitset");
     let mut sub = DisparitySubscriber::new(&node, &n).unwrap();
     let mut publ = DisparityPublisher::new(&node, &n, 2, 2, false).unwrap();
     let meta = DisparityMeta::default();
@@ -279,17 +263,10 @@ fn waitset_loop_delivers_and_stops() {
 
 #[test]
 fn holding_a_frame_while_draining_still_yields_the_newest() {
-    let (node, _) = create_node("api-holding").unwrap();
-    let n = names("holding");
+    let (node, n) = node_and_names("holding");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     let mut publ = FramePublisher::new(&node, &n, FrameGeometry::rgb(4, 2)).unwrap();
-    let send = |p: &mut FramePublisher| {
-        p.publish_with(|_, l, r| {
-            l.fill(0);
-            r.fill(0);
-        })
-        .unwrap()
-    };
+    let send = |p: &mut FramePublisher| fill_and_publish(p, 0, 0);
     send(&mut publ);
     let held = sub.receive_latest().unwrap().unwrap(); // one borrow held by the caller
     send(&mut publ);

@@ -7,21 +7,14 @@
 use glam::{DMat3, DVec3};
 use gousm_model::metrics::evaluate;
 use gousm_model::net;
-use gousm_model::rectify::{Camera, Distortion, Rectification, Rectifier, StereoCalib};
+use gousm_model::rectify::{Camera, Rectification, Rectifier, StereoCalib};
 use gousm_model::synth::{SynthConfig, render_pair};
+use gousm_tests::camera;
 use gousm_train::predict;
 use image::RgbImage;
 
 const W: usize = 640;
 const H: usize = 192;
-
-fn k(fx: f64, fy: f64, cx: f64, cy: f64) -> DMat3 {
-    DMat3::from_cols(
-        DVec3::new(fx, 0.0, 0.0),
-        DVec3::new(0.0, fy, 0.0),
-        DVec3::new(cx, cy, 1.0),
-    )
-}
 
 const D_LEFT: [f64; 5] = [-0.12, 0.03, 5e-4, -3e-4, 0.0];
 const D_RIGHT: [f64; 5] = [-0.10, 0.02, -4e-4, 2e-4, 0.0];
@@ -30,7 +23,6 @@ const D_RIGHT: [f64; 5] = [-0.10, 0.02, -4e-4, 2e-4, 0.0];
 /// rectification whose rectified rig is the renderer's: f = 370 px, centre principal point,
 /// B = 0.54 m.
 fn calib(sc: &SynthConfig) -> StereoCalib {
-    let d = |c: &[f64; 5]| Distortion::from_coefficients(c).unwrap();
     let (f, b) = (sc.focal_px as f64, sc.baseline_m as f64);
     let (cx, cy) = ((W as f64 - 1.0) / 2.0, (H as f64 - 1.0) / 2.0);
     let p = |tx: f64| [[f, 0.0, cx, tx], [0.0, f, cy, 0.0], [0.0, 0.0, 1.0, 0.0]];
@@ -38,14 +30,8 @@ fn calib(sc: &SynthConfig) -> StereoCalib {
         DMat3::from_rotation_z(z) * DMat3::from_rotation_y(y) * DMat3::from_rotation_x(x)
     };
     StereoCalib {
-        left: Camera {
-            k: k(335.0, 336.0, 322.0, 93.0),
-            dist: d(&D_LEFT),
-        },
-        right: Camera {
-            k: k(338.0, 337.0, 316.0, 98.0),
-            dist: d(&D_RIGHT),
-        },
+        left: camera(335.0, 336.0, 322.0, 93.0, &D_LEFT),
+        right: camera(338.0, 337.0, 316.0, 98.0, &D_RIGHT),
         extrinsics: None,
         image_size: Some((W, H)),
         rectified_size: None,

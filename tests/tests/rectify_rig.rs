@@ -9,21 +9,14 @@ use std::path::Path;
 
 use glam::{DMat3, DVec3, EulerRot};
 use gousm_model::rectify::calib::{parse_kitti, parse_opencv, write_kitti, write_opencv};
-use gousm_model::rectify::{Camera, Distortion, Rectifier, StereoCalib};
+use gousm_model::rectify::{Rectifier, StereoCalib};
+use gousm_tests::camera;
 
 const W: usize = 480;
 const H: usize = 240;
 const BACKGROUND: f64 = 20.0;
 const AMPLITUDE: f64 = 220.0;
 const SIGMA: f64 = 1.5;
-
-fn k(fx: f64, fy: f64, cx: f64, cy: f64) -> DMat3 {
-    DMat3::from_cols(
-        DVec3::new(fx, 0.0, 0.0),
-        DVec3::new(0.0, fy, 0.0),
-        DVec3::new(cx, cy, 1.0),
-    )
-}
 
 const D_LEFT: [f64; 5] = [-0.28, 0.09, 8e-4, -5e-4, -0.01];
 const D_RIGHT: [f64; 5] = [-0.25, 0.07, -6e-4, 4e-4, 0.0];
@@ -38,16 +31,9 @@ fn translation() -> DVec3 {
 }
 
 fn rig() -> StereoCalib {
-    let d = |c: &[f64; 5]| Distortion::from_coefficients(c).unwrap();
     StereoCalib {
-        left: Camera {
-            k: k(400.0, 401.5, 243.2, 117.6),
-            dist: d(&D_LEFT),
-        },
-        right: Camera {
-            k: k(404.0, 403.0, 236.9, 122.3),
-            dist: d(&D_RIGHT),
-        },
+        left: camera(400.0, 401.5, 243.2, 117.6, &D_LEFT),
+        right: camera(404.0, 403.0, 236.9, 122.3, &D_RIGHT),
         extrinsics: Some((rotation(), translation())),
         image_size: Some((W, H)),
         rectified_size: None,

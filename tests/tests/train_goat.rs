@@ -38,6 +38,15 @@ fn tiny_cfg() -> TrainConfig {
     c
 }
 
+/// [`tiny_cfg`] for `epochs` epochs, the first `supervised_epochs` of them supervised pretraining.
+fn pretraining_cfg(epochs: usize, supervised_epochs: usize) -> TrainConfig {
+    let mut c = tiny_cfg();
+    c.epochs = epochs;
+    c.supervised_epochs = supervised_epochs;
+    c.supervised = true;
+    c
+}
+
 fn weights(t: &Trainer) -> Vec<(String, Vec<f32>)> {
     let data = t.varmap.data().lock().unwrap();
     let mut v: Vec<(String, Vec<f32>)> = data
@@ -213,10 +222,7 @@ fn supervised_pretraining_then_goat_schedule() {
     // Two pretraining epochs (supervised term only, no photometric term, no masks), then one GOAT
     // epoch whose masks come from the pretrained model (Alg 1 line 4 at the first GOAT epoch).
     let dir = tmp("pretrain");
-    let mut c = tiny_cfg();
-    c.epochs = 3;
-    c.supervised_epochs = 2;
-    c.supervised = true;
+    let mut c = pretraining_cfg(3, 2);
     c.loss.supervised_kind = gousm_train::loss::SupervisedKind::SmoothL1;
     let mut t = Trainer::new(c, &dir).unwrap();
     let mut epoch = 0;
@@ -289,10 +295,7 @@ fn a_resumed_run_can_change_its_schedule_but_not_its_data() {
     // is supervised only, epoch 3 a GOAT epoch, and the new schedule is what the next checkpoint
     // records.
     let dir = tmp("reconfigure");
-    let mut c = tiny_cfg();
-    c.epochs = 1;
-    c.supervised_epochs = 1;
-    c.supervised = true;
+    let c = pretraining_cfg(1, 1);
     let mut a = Trainer::new(c, &dir).unwrap();
     a.run(&mut |_| {}).unwrap();
     let mut b = Trainer::resume(&dir, None, Some(3)).unwrap();
