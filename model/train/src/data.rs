@@ -542,14 +542,19 @@ mod tests {
         }
     }
 
+    /// Augmentation without photometric jitter, flipping with probability `flip`.
+    fn no_photometric(flip: f32) -> AugmentConfig {
+        AugmentConfig {
+            flip,
+            photometric: false,
+            ..Default::default()
+        }
+    }
+
     #[test]
     fn flip_swaps_and_mirrors_and_drops_gt() {
         let s = pair(10, 4);
-        let aug = AugmentConfig {
-            flip: 1.0,
-            photometric: false,
-            ..Default::default()
-        };
+        let aug = no_photometric(1.0);
         let p = prepare(&s, None, &aug, &mut Rng::new(1));
         assert!(p.flipped && p.gt.is_none());
         for y in 0..4 {
@@ -563,11 +568,7 @@ mod tests {
     #[test]
     fn crop_is_the_same_window_in_both_views_and_gt() {
         let s = pair(20, 9);
-        let aug = AugmentConfig {
-            flip: 0.0,
-            photometric: false,
-            ..Default::default()
-        };
+        let aug = no_photometric(0.0);
         let p = prepare(&s, Some((8, 5)), &aug, &mut Rng::new(3));
         let (x0, y0, w, h) = p.window;
         assert_eq!((w, h), (8, 5));
@@ -608,10 +609,8 @@ mod tests {
     fn grey_turns_both_views_into_the_same_luma() {
         let s = pair(12, 5);
         let aug = AugmentConfig {
-            flip: 0.0,
-            photometric: false,
             grey: 1.0,
-            ..Default::default()
+            ..no_photometric(0.0)
         };
         let p = prepare(&s, None, &aug, &mut Rng::new(2));
         for (a, b) in [(&p.left, &s.left), (&p.right, &s.right)] {
