@@ -15,8 +15,8 @@ use gousm_ipc::{
 };
 use gousm_runtime::model::StubModel;
 
-mod common;
-use common::{Run, stub_confidence, until_running};
+mod gousm_run;
+use gousm_run::{Run, stub_confidence, until_running};
 
 const CONSUMER: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),

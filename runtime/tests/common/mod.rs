@@ -1,79 +1,79 @@
-//! What the tests that run `gousm run` as a separate process share: the process with its stub
-//! model and stats file, and the wait until its pipeline publishes.
+//! What the command-line tests share: a fresh folder, test pictures, running `gousm` and reading
+//! its outcome. Every test binary includes this module and uses a part of it.
+#![allow(dead_code)]
 
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 
-use gousm_ipc::{DisparitySubscriber, FramePublisher, Wait};
-use gousm_model::confidence::{ConfidenceParams, confidence_to_u8};
-use gousm_runtime::model::StubModel;
-
-/// The confidence `gousm run --stub-model` publishes in column `x` of a `w`-wide frame: the
-/// stub's ramp, times the default occlusion factor where the mask is set, in 8 bits.
-pub fn stub_confidence(x: usize, w: usize, masked: bool) -> u8 {
-    let ramp = StubModel::confidence_at(x, w);
-    let factor = ConfidenceParams::default().occluded_factor;
-    confidence_to_u8(if masked { ramp * factor } else { ramp })
+/// An empty folder of its own for test `name` of this test binary.
+pub fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "gousm-{}-{}-{name}",
+        env!("CARGO_CRATE_NAME"),
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
 }
 
-pub struct Run {
-    child: Child,
-    pub prefix: String,
-    dir: std::path::PathBuf,
+/// A deterministic RGB picture at `path`.
+pub fn png(path: &Path, w: u32, h: u32, seed: u32) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        let v = ((x * 7 + y * 13 + seed * 31) % 251) as u8;
+        image::Rgb([v, v.wrapping_mul(3), 255 - v])
+    });
+    img.save(path).unwrap();
 }
 
-impl Run {
-    pub fn start(tag: &str) -> Run {
-        let prefix = format!("gousm-test-{tag}-{}", std::process::id());
-        let dir = std::env::temp_dir().join(&prefix);
-        std::fs::create_dir_all(&dir).unwrap();
-        let child = Command::new(env!("CARGO_BIN_EXE_gousm"))
-            .args(["run", "--stub-model", "--quiet", "--camera-timeout", "30"])
-            .args(["--service-prefix", &prefix])
-            .args(["--stats-json", dir.join("stats.json").to_str().unwrap()])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        Run { child, prefix, dir }
-    }
-
-    /// SIGINT, wait, and return (stats JSON, stdout, stderr).
-    pub fn finish(self) -> (serde_json::Value, String, String) {
-        // SAFETY: kill(2) on our child's pid.
-        unsafe {
-            libc::kill(self.child.id() as libc::pid_t, libc::SIGINT);
-        }
-        let out = self.child.wait_with_output().unwrap();
-        let (stdout, stderr) = (
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
-        );
-        assert!(out.status.success(), "gousm run failed: {stderr}");
-        let stats =
-            serde_json::from_str(&std::fs::read_to_string(self.dir.join("stats.json")).unwrap())
-                .unwrap();
-        let _ = std::fs::remove_dir_all(&self.dir);
-        (stats, stdout, stderr)
-    }
+/// [`png`] `d/name`.
+pub fn picture(d: &Path, name: &str, w: u32, h: u32, seed: u32) -> PathBuf {
+    let p = d.join(name);
+    png(&p, w, h, seed);
+    p
 }
 
-/// Sends valid frames until the runtime publishes a disparity (its pipeline is then receiving;
-/// frames before that may have gone to its start-up probe). Returns the frames sent.
-pub fn until_running(cam: &mut FramePublisher, out: &mut DisparitySubscriber) -> u64 {
-    out.set_watchdog(Duration::from_secs(3600));
-    let t = Instant::now();
-    let mut sent = 0;
-    loop {
-        assert!(
-            t.elapsed() < Duration::from_secs(60),
-            "gousm run never published"
-        );
-        cam.publish_with(|h, l, _| l[0] = (h.frame_id % 256) as u8)
-            .unwrap();
-        sent += 1;
-        if let Wait::Sample(_) = out.wait_latest(Duration::from_millis(20)).unwrap() {
-            return sent;
-        }
-    }
+/// `d/l.png` and `d/r.png`, `w` x `h`, pictures `seed` and `seed + 1`.
+pub fn pair(d: &Path, w: u32, h: u32, seed: u32) -> (PathBuf, PathBuf) {
+    (
+        picture(d, "l.png", w, h, seed),
+        picture(d, "r.png", w, h, seed + 1),
+    )
+}
+
+/// Runs `gousm ARGS` without `$GOUSM_WEIGHTS` (a developer's setting must not change a test).
+pub fn gousm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gousm"))
+        .args(args)
+        .env_remove("GOUSM_WEIGHTS")
+        .output()
+        .unwrap()
+}
+
+/// `infer --left l --right r --out o`, to extend with the flags of a test.
+pub fn infer_args<'a>(l: &'a Path, r: &'a Path, o: &'a Path) -> Vec<&'a str> {
+    vec!["infer", "--left", s(l), "--right", s(r), "--out", s(o)]
+}
+
+/// The stderr of a run that must have succeeded.
+pub fn ok(out: &Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "{err}");
+    err
+}
+
+/// A run that failed with one line naming `needle`, and no panic.
+pub fn fails_with(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "expected failure, stderr: {err}");
+    assert!(
+        err.contains(needle),
+        "stderr does not mention {needle:?}: {err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "one line expected: {err}");
+}
+
+pub fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
 }
