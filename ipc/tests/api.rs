@@ -278,12 +278,17 @@ fn event_wait_times_out_and_watchdog_reports_missing_publisher() {
     let (node, n) = node_and_names("watchdog");
     let mut sub = FrameSubscriber::new(&node, &n).unwrap();
     sub.set_watchdog(Duration::from_millis(30));
-    assert!(matches!(
-        sub.wait_latest(Duration::from_millis(1)).unwrap(),
-        Wait::Timeout
-    ));
+    // A short wait times out; on a loaded machine the 30 ms may already have passed since the
+    // subscriber was made, and then this first wait is the watchdog's report.
+    let mut missing = match sub.wait_latest(Duration::from_millis(1)).unwrap() {
+        Wait::Timeout => 0,
+        Wait::Missing { since_last } => {
+            assert!(since_last >= Duration::from_millis(30));
+            1
+        }
+        Wait::Sample(_) => panic!("a frame without a publisher"),
+    };
     // Keep waiting: the watchdog fires once per outage.
-    let mut missing = 0;
     for _ in 0..100 {
         if let Wait::Missing { since_last } = sub.wait_latest(Duration::from_millis(20)).unwrap() {
             assert!(since_last >= Duration::from_millis(30));
