@@ -239,11 +239,30 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
         .args(["--out", dir.join("run").to_str().unwrap()])
         .args(["--epochs", "2", "--steps-per-epoch", "2", "--crop", "64x32"])
         .args(["--set", "loss.k=2", "--no-progress"])
+        // Two replayed scenes of the default world, at this test's small size.
+        .args(["--replay", "2", "--set", "data.synth_rigs=[]"])
+        .args([
+            "--set",
+            "data.synth.width=96",
+            "--set",
+            "data.synth.height=48",
+        ])
+        .args([
+            "--set",
+            "data.synth.focal_px=60.0",
+            "--set",
+            "data.synth.max_disp=16.0",
+        ])
         .args(["--export", adapted.to_str().unwrap()])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
+    // The synthetic world is replayed beside the pairs (2 scenes, the 2 pairs once each).
+    assert!(
+        err.contains("synthetic 2 scenes") && err.contains("(2 pairs) (4 samples)"),
+        "no replay in the training set: {err}"
+    );
     assert!(
         err.contains("GOAT masks"),
         "no GOAT mask update in epoch 2: {err}"

@@ -154,6 +154,11 @@ struct FinetuneArgs {
     /// Folder of unlabelled pairs (left/ + right/ PNGs, or a KITTI raw drive).
     #[arg(long)]
     data: PathBuf,
+    /// Synthetic scenes of the default recipe's world trained beside your pairs, with their
+    /// ground truth (the combined loss), so that adapting to your camera does not unlearn
+    /// matching; your pairs are repeated to as many samples. 0: your pairs alone (GOAT only).
+    #[arg(long, default_value_t = 200)]
+    replay: usize,
     /// Run folder.
     #[arg(long, default_value = "runs/finetune")]
     out: PathBuf,
@@ -239,7 +244,7 @@ fn override_config(cfg: &TrainConfig, set: &[String]) -> Result<TrainConfig> {
 }
 
 fn load_config(c: &Common) -> Result<TrainConfig> {
-    let mut table = match &c.config {
+    let table = match &c.config {
         Some(p) => {
             let s = std::fs::read_to_string(p)
                 .with_context(|| format!("{}: cannot read", p.display()))?;
@@ -248,6 +253,11 @@ fn load_config(c: &Common) -> Result<TrainConfig> {
         }
         None => toml::Table::new(),
     };
+    load_config_over(table, c)
+}
+
+/// [`load_config`] starting from `table` instead of a file: `--set` and the flags go on top.
+fn load_config_over(mut table: toml::Table, c: &Common) -> Result<TrainConfig> {
     for kv in &c.set {
         let Some((k, v)) = kv.split_once('=') else {
             bail!("--set {kv}: expected KEY=VALUE");
@@ -540,10 +550,15 @@ fn train_and_export(run: Result<()>, trainer: &Trainer, export: Option<&Path>) -
 /// `gousm-train finetune`: GOAT from `--from` on the unlabelled pairs of `--data`, in the network
 /// of those weights.
 fn run_finetune(a: FinetuneArgs) -> Result<()> {
+    let base = if a.replay > 0 {
+        replay_base(&a.data, a.replay)?
+    } else {
+        toml::Table::new()
+    };
     let common = Common {
         config: None,
         set: a.set.clone(),
-        data: Some(a.data.display().to_string()),
+        data: (a.replay == 0).then(|| a.data.display().to_string()),
         val: Some(a.val.clone()),
         preset: None,
         epochs: Some(a.epochs),
@@ -555,7 +570,7 @@ fn run_finetune(a: FinetuneArgs) -> Result<()> {
         time_limit: a.time_limit,
         no_progress: a.no_progress,
     };
-    let mut cfg = load_config(&common)?;
+    let mut cfg = load_config_over(base, &common)?;
     let src = if a.from == "default" {
         gousm_model::net::WeightsSource::Embedded
     } else {
@@ -580,6 +595,44 @@ fn run_finetune(a: FinetuneArgs) -> Result<()> {
         &trainer,
         a.export.as_deref(),
     )
+}
+
+/// The recipe of the default weights, whose synthetic world a finetune replays.
+const DEFAULT_RECIPE: &str = include_str!("../../../weights/default.recipe.toml");
+
+/// The finetune's data when it replays the synthetic world: `replay` scenes of the default
+/// recipe's world (its rigs, objects, textures and augmentation) with the combined loss, and
+/// the user's pairs of `dir`, repeated to about as many samples, with the unsupervised loss
+/// (they have no ground truth). Measured on a synthetic domain the default weights never saw:
+/// GOAT on the new pairs alone made D1 worse, with the replay it improved (model/weights/README.md).
+fn replay_base(dir: &std::path::Path, replay: usize) -> Result<toml::Table> {
+    let recipe: toml::Table = toml::from_str(DEFAULT_RECIPE).context("the default recipe")?;
+    let pairs = gousm_model::io::datasets::detect(dir)
+        .with_context(|| format!("--data {}", dir.display()))?
+        .len();
+    if pairs == 0 {
+        bail!("--data {}: no stereo pairs found", dir.display());
+    }
+    let mut data = recipe
+        .get("data")
+        .and_then(toml::Value::as_table)
+        .cloned()
+        .context("the default recipe has no [data]")?;
+    data.insert("train".into(), "synthetic".into());
+    data.insert("synth_train".into(), (replay as i64).into());
+    let folder = toml::Value::String(dir.display().to_string());
+    data.insert("extra_train".into(), toml::Value::Array(vec![folder]));
+    data.insert(
+        "extra_repeat".into(),
+        (replay.div_ceil(pairs) as i64).into(),
+    );
+    let mut base = toml::Table::new();
+    base.insert("data".into(), data.into());
+    if let Some(aug) = recipe.get("augment") {
+        base.insert("augment".into(), aug.clone());
+    }
+    base.insert("supervised".into(), true.into());
+    Ok(base)
 }
 
 fn run_ablation(a: AblationArgs) -> Result<()> {
