@@ -29,16 +29,83 @@ use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use crate::layout::{Bytes64, Malformed, RejectCause, RejectCounts, as_bytes, blocks_for};
-use crate::service::{Qos, Result, service_err};
+use crate::service::{Qos, Result, ServiceNames, service_err};
 
-/// A header type that travels in a service of this crate.
-pub(crate) trait WireHeader: Debug + Default + Copy + ZeroCopySend + 'static {
+mod sealed {
+    /// Only this crate's two headers travel in its services.
+    pub trait Sealed {}
+}
+pub(crate) use sealed::Sealed;
+
+/// A header type that travels in a service of this crate ([`crate::layout::FrameHeader`],
+/// [`crate::layout::DisparityHeader`]); sealed.
+pub trait WireHeader: Sealed + Debug + Default + Copy + ZeroCopySend + 'static {
     /// What validation extracts (geometry or layout).
     type Valid: Copy + Debug;
+    /// A received, validated sample as the subscriber hands it out.
+    type View;
     fn check(&self, payload_len: usize) -> Result<Self::Valid, Malformed>;
     /// Frame id (frames) or source frame id (disparity).
     fn sequence(&self) -> u64;
+    /// The sample with what its validation extracted, as the typed view.
+    fn view(sample: SampleOf<Self>, valid: Self::Valid) -> Self::View;
+    /// The publish-subscribe and the event service of this header.
+    fn services(names: &ServiceNames) -> (&ServiceName, &ServiceName);
+    /// The buffer counts every process opening the service uses by default.
+    fn default_qos() -> Qos;
 }
+
+/// The plumbing of one service, the same for both: `$header` is validated (its `validate`) into
+/// `$valid`, sequenced by its field `$seq`, handed out as `$view { sample, $field }` (whose
+/// `Debug` shows the header), and lives on `names.$service` / `names.$event` with
+/// `Qos::$qos()` by default.
+macro_rules! wire_service {
+    (
+        $header:ty => $view:ident { $field:ident: $valid:ty },
+        sequence: $seq:ident,
+        services: ($service:ident, $event:ident),
+        qos: $qos:ident $(,)?
+    ) => {
+        impl $crate::channel::Sealed for $header {}
+
+        impl $crate::channel::WireHeader for $header {
+            type Valid = $valid;
+            type View = $view;
+            fn check(
+                &self,
+                payload_len: usize,
+            ) -> $crate::service::Result<$valid, $crate::layout::Malformed> {
+                self.validate(payload_len)
+            }
+            fn sequence(&self) -> u64 {
+                self.$seq
+            }
+            fn view(sample: $crate::channel::SampleOf<Self>, $field: $valid) -> $view {
+                $view { sample, $field }
+            }
+            fn services(
+                names: &$crate::service::ServiceNames,
+            ) -> (
+                &iceoryx2::prelude::ServiceName,
+                &iceoryx2::prelude::ServiceName,
+            ) {
+                (&names.$service, &names.$event)
+            }
+            fn default_qos() -> $crate::service::Qos {
+                $crate::service::Qos::$qos()
+            }
+        }
+
+        impl std::fmt::Debug for $view {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.debug_struct(stringify!($view))
+                    .field("header", self.header())
+                    .finish_non_exhaustive()
+            }
+        }
+    };
+}
+pub(crate) use wire_service;
 
 /// How a subscriber waits for the next sample.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -278,7 +345,7 @@ fn log_rejection(name: &ServiceName, state: &mut RecvState, why: &Malformed) {
     }
 }
 
-type SampleOf<H> = Sample<ipc::Service, [Bytes64], H>;
+pub(crate) type SampleOf<H> = Sample<ipc::Service, [Bytes64], H>;
 
 fn drain_latest<H: WireHeader>(
     name: &ServiceName,
@@ -522,6 +589,74 @@ impl<H: WireHeader> Receiver<H> {
                 return Ok(());
             }
         }
+    }
+}
+
+/// Subscribes to one service of this crate ([`crate::FrameSubscriber`],
+/// [`crate::DisparitySubscriber`]): latest sample wins, drops and malformed headers counted. It
+/// may start before the publisher and survives publisher restarts.
+pub struct ServiceSubscriber<H: WireHeader> {
+    rx: Receiver<H>,
+}
+
+impl<H: WireHeader> ServiceSubscriber<H> {
+    /// Opens (or creates) the service of `H` under `names` with its default [`Qos`]
+    /// ([`Qos::frames`], [`Qos::disparity`]).
+    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
+        Self::with_qos(node, names, &H::default_qos())
+    }
+
+    pub fn with_qos(node: &Node<ipc::Service>, names: &ServiceNames, qos: &Qos) -> Result<Self> {
+        let (service, event) = H::services(names);
+        Ok(Self {
+            rx: Receiver::new(node, service, event, qos)?,
+        })
+    }
+
+    /// Wake-up mode of [`Self::wait_latest`] (default [`WakeMode::Event`]).
+    pub fn set_wake_mode(&mut self, mode: WakeMode) {
+        self.rx.mode = mode;
+    }
+
+    /// Watchdog deadline: a wait that sees no valid sample for this long reports
+    /// [`Wait::Missing`] once per outage (default 1 s).
+    pub fn set_watchdog(&mut self, deadline: Duration) {
+        self.rx.watchdog = deadline;
+    }
+
+    pub fn stats(&self) -> ReceiveStats {
+        self.rx.stats()
+    }
+
+    /// Time since the last valid sample (or since creation).
+    pub(crate) fn since_last(&self) -> Duration {
+        self.rx.since_last()
+    }
+
+    /// Publishers currently connected.
+    pub fn publisher_count(&self) -> usize {
+        self.rx.publisher_count()
+    }
+
+    /// Non-blocking: the newest valid sample queued now (older ones counted as superseded,
+    /// malformed ones rejected and logged).
+    pub fn receive_latest(&mut self) -> Result<Option<H::View>> {
+        Ok(self.rx.receive_latest()?.map(|(s, v)| H::view(s, v)))
+    }
+
+    /// Waits up to `timeout` for the newest valid sample.
+    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<H::View>> {
+        Ok(self.rx.wait_latest(timeout)?.map(|(s, v)| H::view(s, v)))
+    }
+
+    /// Event loop on an iceoryx2 WaitSet with the watchdog as the listener's deadline; `f`
+    /// returns `false` to stop. See `Receiver::run_waitset`.
+    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
+    where
+        F: FnMut(Wait<H::View>, &ReceiveStats) -> bool,
+    {
+        self.rx
+            .run_waitset(fallback, |w, stats| f(w.map(|(s, v)| H::view(s, v)), stats))
     }
 }
 

@@ -3,31 +3,25 @@
 //! u8 occlusion mask, u8 confidence, optional f32 depth, each section 64-byte aligned, read in
 //! place.
 
-use std::time::Duration;
-
 use half::f16;
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 use iceoryx2::prelude::*;
-use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 
-use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
+use crate::channel::{SampleOf, Sender, ServiceSubscriber, wire_service};
 use crate::layout::{
     Bytes64, DISPARITY_HAS_CONFIDENCE, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC,
-    DisparityHeader, DisparityLayout, LAYOUT_VERSION, MAX_STAGE_STAMPS, Malformed, as_bytes,
-    as_bytes_mut, stage,
+    DisparityHeader, DisparityLayout, LAYOUT_VERSION, MAX_STAGE_STAMPS, as_bytes, as_bytes_mut,
+    stage,
 };
 use crate::service::{IpcError, Qos, Result, ServiceNames, monotonic_ns};
 
-impl WireHeader for DisparityHeader {
-    type Valid = DisparityLayout;
-    fn check(&self, payload_len: usize) -> Result<DisparityLayout, Malformed> {
-        self.validate(payload_len)
-    }
-    fn sequence(&self) -> u64 {
-        self.source_frame_id
-    }
-}
+wire_service!(
+    DisparityHeader => DisparitySample { layout: DisparityLayout },
+    sequence: source_frame_id,
+    services: (disparity, disparity_event),
+    qos: disparity,
+);
 
 /// Reinterprets a 64-byte aligned byte section as `T` (`u16` or `f32`: every bit pattern valid).
 fn cast<T: Copy>(bytes: &[u8]) -> Option<&[T]> {
@@ -298,7 +292,7 @@ fn copy_or_zero(dst: &mut [u8], src: Option<&[u8]>) {
 
 /// A received, validated disparity sample, read in place.
 pub struct DisparitySample {
-    sample: Sample<ipc::Service, [Bytes64], DisparityHeader>,
+    sample: SampleOf<DisparityHeader>,
     layout: DisparityLayout,
 }
 
@@ -363,68 +357,4 @@ impl DisparitySample {
 }
 
 /// Subscribes to disparity: latest wins, drops and malformed headers counted.
-pub struct DisparitySubscriber {
-    rx: Receiver<DisparityHeader>,
-}
-
-impl DisparitySubscriber {
-    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
-        Self::with_qos(node, names, &Qos::disparity())
-    }
-
-    pub fn with_qos(node: &Node<ipc::Service>, names: &ServiceNames, qos: &Qos) -> Result<Self> {
-        Ok(Self {
-            rx: Receiver::new(node, &names.disparity, &names.disparity_event, qos)?,
-        })
-    }
-
-    pub fn set_wake_mode(&mut self, mode: WakeMode) {
-        self.rx.mode = mode;
-    }
-
-    pub fn set_watchdog(&mut self, deadline: Duration) {
-        self.rx.watchdog = deadline;
-    }
-
-    pub fn stats(&self) -> ReceiveStats {
-        self.rx.stats()
-    }
-
-    pub fn publisher_count(&self) -> usize {
-        self.rx.publisher_count()
-    }
-
-    pub fn receive_latest(&mut self) -> Result<Option<DisparitySample>> {
-        Ok(self
-            .rx
-            .receive_latest()?
-            .map(|(sample, layout)| DisparitySample { sample, layout }))
-    }
-
-    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<DisparitySample>> {
-        Ok(self
-            .rx
-            .wait_latest(timeout)?
-            .map(|(sample, layout)| DisparitySample { sample, layout }))
-    }
-
-    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
-    where
-        F: FnMut(Wait<DisparitySample>, &ReceiveStats) -> bool,
-    {
-        self.rx.run_waitset(fallback, |w, stats| {
-            f(
-                w.map(|(sample, layout)| DisparitySample { sample, layout }),
-                stats,
-            )
-        })
-    }
-}
-
-impl std::fmt::Debug for DisparitySample {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("DisparitySample")
-            .field("header", self.header())
-            .finish_non_exhaustive()
-    }
-}
+pub type DisparitySubscriber = ServiceSubscriber<DisparityHeader>;

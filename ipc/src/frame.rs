@@ -5,22 +5,18 @@
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 
-use crate::channel::{ReceiveStats, Receiver, Sender, Wait, WakeMode, WireHeader};
-use crate::layout::{Bytes64, FrameGeometry, FrameHeader, Malformed, as_bytes, as_bytes_mut};
+use crate::channel::{SampleOf, Sender, ServiceSubscriber, wire_service};
+use crate::layout::{Bytes64, FrameGeometry, FrameHeader, as_bytes, as_bytes_mut};
 use crate::service::{Qos, Result, ServiceNames, monotonic_ns};
 
-impl WireHeader for FrameHeader {
-    type Valid = FrameGeometry;
-    fn check(&self, payload_len: usize) -> Result<FrameGeometry, Malformed> {
-        self.validate(payload_len)
-    }
-    fn sequence(&self) -> u64 {
-        self.frame_id
-    }
-}
+wire_service!(
+    FrameHeader => StereoFrame { geometry: FrameGeometry },
+    sequence: frame_id,
+    services: (stereo, stereo_event),
+    qos: frames,
+);
 
 /// Publishes stereo frames of one fixed geometry.
 pub struct FramePublisher {
@@ -142,7 +138,7 @@ impl FramePublisher {
 /// A received, validated stereo frame, read in place from shared memory. Holding it keeps the
 /// buffer borrowed (at most [`Qos::subscriber_borrowed`] at once); drop it when done.
 pub struct StereoFrame {
-    sample: Sample<ipc::Service, [Bytes64], FrameHeader>,
+    sample: SampleOf<FrameHeader>,
     geometry: FrameGeometry,
 }
 
@@ -183,84 +179,11 @@ impl StereoFrame {
 }
 
 /// Subscribes to stereo frames: latest frame wins, drops and malformed headers counted.
-pub struct FrameSubscriber {
-    rx: Receiver<FrameHeader>,
-}
+pub type FrameSubscriber = ServiceSubscriber<FrameHeader>;
 
 impl FrameSubscriber {
-    /// Opens (or creates) the stereo-frame service under `names` with [`Qos::frames`]. The
-    /// subscriber may start before the camera and survives camera restarts.
-    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
-        Self::with_qos(node, names, &Qos::frames())
-    }
-
-    pub fn with_qos(node: &Node<ipc::Service>, names: &ServiceNames, qos: &Qos) -> Result<Self> {
-        Ok(Self {
-            rx: Receiver::new(node, &names.stereo, &names.stereo_event, qos)?,
-        })
-    }
-
-    /// Wake-up mode of [`Self::wait_latest`] (default [`WakeMode::Event`]).
-    pub fn set_wake_mode(&mut self, mode: WakeMode) {
-        self.rx.mode = mode;
-    }
-
-    /// Watchdog deadline: a wait that sees no valid frame for this long reports
-    /// [`Wait::Missing`] once per outage (default 1 s).
-    pub fn set_watchdog(&mut self, deadline: Duration) {
-        self.rx.watchdog = deadline;
-    }
-
-    pub fn stats(&self) -> ReceiveStats {
-        self.rx.stats()
-    }
-
     /// Time since the last valid frame (or since creation).
     pub fn since_last_frame(&self) -> Duration {
-        self.rx.since_last()
-    }
-
-    /// Cameras currently connected.
-    pub fn publisher_count(&self) -> usize {
-        self.rx.publisher_count()
-    }
-
-    /// Non-blocking: the newest valid frame queued now (older ones counted as superseded,
-    /// malformed ones rejected and logged).
-    pub fn receive_latest(&mut self) -> Result<Option<StereoFrame>> {
-        Ok(self
-            .rx
-            .receive_latest()?
-            .map(|(sample, geometry)| StereoFrame { sample, geometry }))
-    }
-
-    /// Waits up to `timeout` for the newest valid frame.
-    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<StereoFrame>> {
-        Ok(self
-            .rx
-            .wait_latest(timeout)?
-            .map(|(sample, geometry)| StereoFrame { sample, geometry }))
-    }
-
-    /// Event loop on an iceoryx2 WaitSet with the watchdog as the listener's deadline; `f`
-    /// returns `false` to stop. See `Receiver::run_waitset`.
-    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
-    where
-        F: FnMut(Wait<StereoFrame>, &ReceiveStats) -> bool,
-    {
-        self.rx.run_waitset(fallback, |w, stats| {
-            f(
-                w.map(|(sample, geometry)| StereoFrame { sample, geometry }),
-                stats,
-            )
-        })
-    }
-}
-
-impl std::fmt::Debug for StereoFrame {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("StereoFrame")
-            .field("header", self.header())
-            .finish_non_exhaustive()
+        self.since_last()
     }
 }

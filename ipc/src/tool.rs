@@ -7,10 +7,8 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 
-use crate::channel::{ReceiveStats, Wait, WakeMode};
-use crate::disparity::{DisparitySample, DisparitySubscriber};
-use crate::frame::{FrameSubscriber, StereoFrame};
-use crate::service::{IpcError, Result};
+use crate::channel::{ReceiveStats, ServiceSubscriber, Wait, WakeMode, WireHeader};
+use crate::service::IpcError;
 
 /// The wait flags of a receiving tool.
 #[derive(clap::Args, Debug, Clone)]
@@ -58,48 +56,8 @@ impl WaitArgs {
     }
 }
 
-/// A subscriber the receive loop can drive.
-pub trait Subscription {
-    type Item;
-    fn set_wake_mode(&mut self, mode: WakeMode);
-    fn set_watchdog(&mut self, deadline: Duration);
-    fn stats(&self) -> ReceiveStats;
-    fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<Self::Item>>;
-    fn run_waitset<F>(&mut self, fallback: Duration, f: F) -> Result<()>
-    where
-        F: FnMut(Wait<Self::Item>, &ReceiveStats) -> bool;
-}
-
-macro_rules! subscription {
-    ($sub:ty, $item:ty) => {
-        impl Subscription for $sub {
-            type Item = $item;
-            fn set_wake_mode(&mut self, mode: WakeMode) {
-                <$sub>::set_wake_mode(self, mode)
-            }
-            fn set_watchdog(&mut self, deadline: Duration) {
-                <$sub>::set_watchdog(self, deadline)
-            }
-            fn stats(&self) -> ReceiveStats {
-                <$sub>::stats(self)
-            }
-            fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<$item>> {
-                <$sub>::wait_latest(self, timeout)
-            }
-            fn run_waitset<F>(&mut self, fallback: Duration, f: F) -> Result<()>
-            where
-                F: FnMut(Wait<$item>, &ReceiveStats) -> bool,
-            {
-                <$sub>::run_waitset(self, fallback, f)
-            }
-        }
-    };
-}
-subscription!(FrameSubscriber, StereoFrame);
-subscription!(DisparitySubscriber, DisparitySample);
-
 /// Sets `sub` up for `plan` (the watchdog reports after the timeout, or 2 s without one).
-pub fn configure<S: Subscription>(sub: &mut S, plan: &WaitPlan) {
+pub fn configure<H: WireHeader>(sub: &mut ServiceSubscriber<H>, plan: &WaitPlan) {
     sub.set_wake_mode(plan.mode);
     sub.set_watchdog(plan.timeout.unwrap_or(Duration::from_secs(2)));
 }
@@ -107,19 +65,19 @@ pub fn configure<S: Subscription>(sub: &mut S, plan: &WaitPlan) {
 /// Receives until `handle` returns `Ok(false)` (done) or an error, a termination request
 /// arrives, or (with a timeout) the publisher goes missing: then `missing(since_last)` is the
 /// error. `handle` gets every newest valid sample and the subscriber's statistics.
-pub fn receive_loop<S, E>(
+pub fn receive_loop<H, E>(
     node: &Node<ipc::Service>,
-    sub: &mut S,
+    sub: &mut ServiceSubscriber<H>,
     plan: &WaitPlan,
-    mut handle: impl FnMut(S::Item, &ReceiveStats) -> std::result::Result<bool, E>,
+    mut handle: impl FnMut(H::View, &ReceiveStats) -> std::result::Result<bool, E>,
     missing: impl Fn(Duration) -> E,
 ) -> std::result::Result<(), E>
 where
-    S: Subscription,
+    H: WireHeader,
     E: From<IpcError>,
 {
     let mut failure: Option<E> = None;
-    let mut on_wait = |w: Wait<S::Item>, stats: &ReceiveStats| -> bool {
+    let mut on_wait = |w: Wait<H::View>, stats: &ReceiveStats| -> bool {
         match w {
             Wait::Sample(s) => match handle(s, stats) {
                 Ok(go_on) => go_on,
