@@ -119,18 +119,14 @@ pub enum WakeMode {
     BusyPoll,
 }
 
-impl std::str::FromStr for WakeMode {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "event" => Ok(WakeMode::Event),
-            "poll" | "busy-poll" | "busy" => Ok(WakeMode::BusyPoll),
-            other => Err(format!(
-                "unknown wake mode {other:?} (expected event or poll)"
-            )),
-        }
+gousm_geom::from_str_by_name!(
+    WakeMode,
+    |s| format!("unknown wake mode {s:?} (expected event or poll)"),
+    {
+        "event" => WakeMode::Event,
+        "poll" | "busy-poll" | "busy" => WakeMode::BusyPoll,
     }
-}
+);
 
 /// Counters of a subscriber (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

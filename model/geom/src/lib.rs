@@ -25,3 +25,22 @@ pub mod synth;
 
 pub use error::{GeomError, Result};
 pub use plane::{DisparityMap, Mask, Plane};
+
+/// `FromStr` (error: `String`) for a small enum of named choices: the names (patterns, so
+/// aliases as `"a" | "b"`), the value each names, and the message for any other string, which
+/// may use the string through the identifier given as `|s|`. The command-line enums of the
+/// workspace all parse this way.
+#[macro_export]
+macro_rules! from_str_by_name {
+    ($ty:ty, |$s:ident| $err:expr, { $($name:pat => $value:expr),+ $(,)? }) => {
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str($s: &str) -> std::result::Result<Self, String> {
+                match $s {
+                    $($name => Ok($value),)+
+                    _ => Err($err),
+                }
+            }
+        }
+    };
+}

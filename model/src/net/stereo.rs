@@ -14,16 +14,10 @@ pub enum Precision {
     Int8,
 }
 
-impl std::str::FromStr for Precision {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "int8" => Ok(Precision::Int8),
-            _ => Err(format!("precision '{s}': expected f32 or int8")),
-        }
-    }
-}
+gousm_geom::from_str_by_name!(Precision, |s| format!("precision '{s}': expected f32 or int8"), {
+    "f32" => Precision::F32,
+    "int8" => Precision::Int8,
+});
 
 /// A stereo network the runtime can run: `Gousm` (f32) or `QuantGousm` (int8).
 pub trait StereoNet: Send + Sync {

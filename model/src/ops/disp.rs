@@ -26,17 +26,15 @@ pub enum ConfidenceKind {
     Mass,
 }
 
-impl std::str::FromStr for ConfidenceKind {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "peak" => Ok(Self::Peak),
-            "entropy" => Ok(Self::Entropy),
-            "mass" => Ok(Self::Mass),
-            _ => Err(format!("confidence '{s}': expected peak, entropy or mass")),
-        }
+gousm_geom::from_str_by_name!(
+    ConfidenceKind,
+    |s| format!("confidence '{s}': expected peak, entropy or mass"),
+    {
+        "peak" => ConfidenceKind::Peak,
+        "entropy" => ConfidenceKind::Entropy,
+        "mass" => ConfidenceKind::Mass,
     }
-}
+);
 
 /// The fused soft-argmax over one image's raw volume `s` (`d` levels of `hw` pixels each, level
 /// major): writes `disp[i] = scale * E[k]` under `softmax(s[.., i])` and, when `conf` is given,
