@@ -27,9 +27,9 @@ use gousm_ipc::{
 use gousm_runtime::affinity::{CoreLayout, pin_current_thread};
 use gousm_runtime::clock::{now_ns, us_between};
 use gousm_runtime::frame::FrameFormat;
-use gousm_runtime::ipc_io::{IpcDisparitySink, IpcFrameSource};
+use gousm_runtime::ipc_io::ipc_ends;
 use gousm_runtime::model::{DepthModel, ModelChoice, default_weights};
-use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::pipeline::{Pipeline, PipelineConfig};
 use gousm_runtime::post::GousmRefine;
 use gousm_runtime::stats::LatencyRecorder;
 
@@ -229,17 +229,13 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     };
     let mut cfg = PipelineConfig::new(f);
     cfg.layout = layout;
-    let p1 = prefix.clone();
-    let source: SourceFactory = Box::new(move || {
-        Ok(Box::new(IpcFrameSource::new(
-            &p1,
-            "bench-rx",
-            gousm_ipc::WakeMode::Event,
-        )?) as _)
-    });
-    let p2 = prefix.clone();
-    let sink: SinkFactory =
-        Box::new(move || Ok(Box::new(IpcDisparitySink::new(&p2, "bench-tx", f)?) as _));
+    let (source, sink) = ipc_ends(
+        &prefix,
+        "bench-rx".into(),
+        "bench-tx".into(),
+        gousm_ipc::WakeMode::Event,
+        f,
+    );
     let refine = Box::new(GousmRefine::new(w, Default::default(), 10));
     let pipeline = Pipeline::start(cfg, model, refine, source, sink).expect("pipeline");
     let warm = 5;

@@ -10,6 +10,7 @@
 
 use std::time::Duration;
 
+use gousm_ipc::service::IpcNode;
 use gousm_ipc::{
     DisparityMeta, DisparityPublisher, FrameSubscriber, PixelFormat, ServiceNames, Wait, WakeMode,
     create_node, stage,
@@ -17,10 +18,35 @@ use gousm_ipc::{
 
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
-use crate::pipeline::{FrameSink, FrameSource, Receive};
+use crate::pipeline::{FrameSink, FrameSource, Receive, SinkFactory, SourceFactory};
 
 fn ipc_err(what: &str, e: impl std::fmt::Display) -> RuntimeError {
     RuntimeError::io(what, e)
+}
+
+/// The service names under `prefix` and a new node named `node_name` to open them on.
+fn open_node(prefix: &str, node_name: &str) -> Result<(ServiceNames, IpcNode)> {
+    let names = ServiceNames::new(prefix).map_err(|e| ipc_err("service prefix", e))?;
+    let (node, _) = create_node(node_name).map_err(|e| ipc_err("iceoryx2 node", e))?;
+    Ok((names, node))
+}
+
+/// Both ends of a pipeline on the services under `prefix`, as the factories
+/// [`crate::pipeline::Pipeline::start`] calls in the threads that use them: frames received by
+/// node `rx_node` in `wake` mode, disparity of `format` published by node `tx_node`.
+pub fn ipc_ends(
+    prefix: &str,
+    rx_node: String,
+    tx_node: String,
+    wake: WakeMode,
+    format: FrameFormat,
+) -> (SourceFactory, SinkFactory) {
+    let (rx_prefix, tx_prefix) = (prefix.to_string(), prefix.to_string());
+    let source: SourceFactory =
+        Box::new(move || Ok(Box::new(IpcFrameSource::new(&rx_prefix, &rx_node, wake)?) as _));
+    let sink: SinkFactory =
+        Box::new(move || Ok(Box::new(IpcDisparitySink::new(&tx_prefix, &tx_node, format)?) as _));
+    (source, sink)
 }
 
 /// Stereo frames from the `{prefix}/gousm/v2/stereo` service.
@@ -33,8 +59,7 @@ pub struct IpcFrameSource {
 
 impl IpcFrameSource {
     pub fn new(prefix: &str, node_name: &str, wake: WakeMode) -> Result<Self> {
-        let names = ServiceNames::new(prefix).map_err(|e| ipc_err("service prefix", e))?;
-        let (node, _) = create_node(node_name).map_err(|e| ipc_err("iceoryx2 node", e))?;
+        let (names, node) = open_node(prefix, node_name)?;
         let mut sub =
             FrameSubscriber::new(&node, &names).map_err(|e| ipc_err("stereo frame service", e))?;
         sub.set_wake_mode(wake);
@@ -140,15 +165,14 @@ impl FrameSource for IpcFrameSource {
 pub struct IpcDisparitySink {
     // Declared before the node: dropped first.
     publisher: Option<DisparityPublisher>,
-    node: gousm_ipc::service::IpcNode,
+    node: IpcNode,
     names: ServiceNames,
     format: FrameFormat,
 }
 
 impl IpcDisparitySink {
     pub fn new(prefix: &str, node_name: &str, format: FrameFormat) -> Result<Self> {
-        let names = ServiceNames::new(prefix).map_err(|e| ipc_err("service prefix", e))?;
-        let (node, _) = create_node(node_name).map_err(|e| ipc_err("iceoryx2 node", e))?;
+        let (names, node) = open_node(prefix, node_name)?;
         let mut sink = Self {
             publisher: None,
             node,

@@ -6,6 +6,8 @@
 //! iceoryx2 receive and loan/publish paths, the queues. One allocation per frame remains, inside
 //! iceoryx2's loan (see the last assertion).
 
+mod stub_pipeline;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::Arc;
@@ -16,10 +18,7 @@ use gousm_ipc::{
     DisparitySubscriber, FrameGeometry, FramePublisher, ServiceNames, WakeMode, create_node,
 };
 use gousm_runtime::frame::FrameFormat;
-use gousm_runtime::ipc_io::{IpcDisparitySink, IpcFrameSource};
-use gousm_runtime::model::StubModel;
-use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
-use gousm_runtime::post::GousmRefine;
+use gousm_runtime::ipc_io::ipc_ends;
 
 struct Counting;
 
@@ -145,28 +144,14 @@ fn steady_state_allocates_nothing_at_the_iceoryx2_ends() {
     let stop = Arc::new(AtomicBool::new(false));
     let got = Arc::new(AtomicU64::new(0));
     let consumer = consumer(prefix.clone(), stop.clone(), got.clone());
-    let (src_prefix, sink_prefix) = (prefix.clone(), prefix.clone());
-    let source: SourceFactory = Box::new(move || {
-        Ok(Box::new(IpcFrameSource::new(
-            &src_prefix,
-            "alloc-source",
-            WakeMode::Event,
-        )?) as _)
-    });
-    let sink: SinkFactory =
-        Box::new(move || Ok(Box::new(IpcDisparitySink::new(&sink_prefix, "alloc-sink", f)?) as _));
-    let mut cfg = PipelineConfig::new(f);
-    cfg.stats_ring = 4096;
-    cfg.poll = Duration::from_millis(2);
-    cfg.calib_reps = 1;
-    let p = Pipeline::start(
-        cfg,
-        Box::new(StubModel::default()),
-        Box::new(GousmRefine::new(f.width, Default::default(), 10)),
-        source,
-        sink,
-    )
-    .unwrap();
+    let (source, sink) = ipc_ends(
+        &prefix,
+        "alloc-source".into(),
+        "alloc-sink".into(),
+        WakeMode::Event,
+        f,
+    );
+    let p = stub_pipeline::start(f, source, sink);
     let camera = camera(prefix, stop.clone());
     let (warm, measured) = (50u64, 300u64);
     let published = || p.counters().published;

@@ -6,15 +6,15 @@
 //! stages and every queue. The real network allocates candle tensors in each forward pass; that
 //! is measured and reported by the runtime bench (`allocations per frame`), not asserted here.
 
+mod stub_pipeline;
+
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use gousm_runtime::frame::FrameFormat;
 use gousm_runtime::inproc::{PacedSource, RecordingSink};
-use gousm_runtime::model::StubModel;
-use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
-use gousm_runtime::post::GousmRefine;
+use gousm_runtime::pipeline::{SinkFactory, SourceFactory};
 
 struct Counting;
 
@@ -53,18 +53,7 @@ fn steady_state_allocates_nothing() {
     let source: SourceFactory =
         Box::new(move || Ok(Box::new(PacedSource::new(f, 0.0, Some(warm + measured + 1000))) as _));
     let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
-    let mut cfg = PipelineConfig::new(f);
-    cfg.stats_ring = 4096;
-    cfg.poll = Duration::from_millis(2);
-    cfg.calib_reps = 1;
-    let p = Pipeline::start(
-        cfg,
-        Box::new(StubModel::default()),
-        Box::new(GousmRefine::new(f.width, Default::default(), 10)),
-        source,
-        sink_f,
-    )
-    .unwrap();
+    let p = stub_pipeline::start(f, source, sink_f);
     // Frames published or dropped (superseded: the source runs as fast as it can, so the
     // newest-wins path is exercised too).
     let done = || p.counters().accounted();

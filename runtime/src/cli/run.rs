@@ -8,9 +8,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use gousm_runtime::affinity::CoreLayout;
 use gousm_runtime::deadline::Budget;
-use gousm_runtime::ipc_io::{IpcDisparitySink, IpcFrameSource};
+use gousm_runtime::ipc_io::{IpcFrameSource, ipc_ends};
 use gousm_runtime::model::ModelChoice;
-use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::pipeline::{Pipeline, PipelineConfig};
 use gousm_runtime::post::{GousmRefine, NoRefine, Refine};
 use gousm_runtime::signals;
 
@@ -181,22 +181,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.max_stage = args.max_stage;
     cfg.layout = args.layout;
     cfg.camera_timeout = Some(camera_timeout);
-    let (p1, p2) = (prefix.clone(), prefix.clone());
     let pid = std::process::id();
-    let source: SourceFactory = Box::new(move || {
-        Ok(Box::new(IpcFrameSource::new(
-            &p1,
-            &format!("gousm-run-rx-{pid}"),
-            wake,
-        )?) as _)
-    });
-    let sink: SinkFactory = Box::new(move || {
-        Ok(Box::new(IpcDisparitySink::new(
-            &p2,
-            &format!("gousm-run-tx-{pid}"),
-            format,
-        )?) as _)
-    });
+    let (source, sink) = ipc_ends(
+        &prefix,
+        format!("gousm-run-rx-{pid}"),
+        format!("gousm-run-tx-{pid}"),
+        wake,
+        format,
+    );
     let pipeline =
         Pipeline::start(cfg, model, refine, source, sink).context("starting the pipeline")?;
     log(format!(
