@@ -182,38 +182,51 @@ impl<T> Wait<T> {
 }
 
 pub(crate) struct Sender<H: WireHeader> {
-    pub name: ServiceName,
-    _service: PubSubFactory<ipc::Service, [Bytes64], H>,
-    _event: EventFactory<ipc::Service>,
+    services: Services<H>,
     pub publisher: Publisher<ipc::Service, [Bytes64], H>,
     pub notifier: Notifier<ipc::Service>,
     pub payload_bytes: usize,
 }
 
-fn open_pubsub<H: WireHeader>(
-    node: &Node<ipc::Service>,
-    name: &ServiceName,
-    qos: &Qos,
-) -> Result<PubSubFactory<ipc::Service, [Bytes64], H>> {
-    node.service_builder(name)
-        .publish_subscribe::<[Bytes64]>()
-        .user_header::<H>()
-        .enable_safe_overflow(true)
-        .history_size(qos.history)
-        .subscriber_max_buffer_size(qos.subscriber_buffer)
-        .subscriber_max_borrowed_samples(qos.subscriber_borrowed)
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .max_nodes(qos.max_nodes)
-        .open_or_create()
-        .map_err(|e| service_err(name, "open or create the publish-subscribe service", e))
+/// The publish-subscribe service and its event service, as either end opens them; held for as
+/// long as the end's ports.
+struct Services<H: WireHeader> {
+    name: ServiceName,
+    pubsub: PubSubFactory<ipc::Service, [Bytes64], H>,
+    event: EventFactory<ipc::Service>,
 }
 
-fn open_event(node: &Node<ipc::Service>, name: &ServiceName) -> Result<EventFactory<ipc::Service>> {
-    node.service_builder(name)
-        .event()
-        .open_or_create()
-        .map_err(|e| service_err(name, "open or create the event service", e))
+impl<H: WireHeader> Services<H> {
+    fn open(
+        node: &Node<ipc::Service>,
+        name: &ServiceName,
+        event_name: &ServiceName,
+        qos: &Qos,
+    ) -> Result<Self> {
+        let pubsub = node
+            .service_builder(name)
+            .publish_subscribe::<[Bytes64]>()
+            .user_header::<H>()
+            .enable_safe_overflow(true)
+            .history_size(qos.history)
+            .subscriber_max_buffer_size(qos.subscriber_buffer)
+            .subscriber_max_borrowed_samples(qos.subscriber_borrowed)
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .max_nodes(qos.max_nodes)
+            .open_or_create()
+            .map_err(|e| service_err(name, "open or create the publish-subscribe service", e))?;
+        let event = node
+            .service_builder(event_name)
+            .event()
+            .open_or_create()
+            .map_err(|e| service_err(event_name, "open or create the event service", e))?;
+        Ok(Self {
+            name: *name,
+            pubsub,
+            event,
+        })
+    }
 }
 
 impl<H: WireHeader> Sender<H> {
@@ -224,23 +237,22 @@ impl<H: WireHeader> Sender<H> {
         qos: &Qos,
         payload_bytes: usize,
     ) -> Result<Self> {
-        let service = open_pubsub::<H>(node, name, qos)?;
-        let publisher = service
+        let services = Services::open(node, name, event_name, qos)?;
+        let publisher = services
+            .pubsub
             .publisher_builder()
             .initial_max_slice_len(blocks_for(payload_bytes))
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(qos.publisher_loaned)
             .create()
             .map_err(|e| service_err(name, "create a publisher", e))?;
-        let event = open_event(node, event_name)?;
-        let notifier = event
+        let notifier = services
+            .event
             .notifier_builder()
             .create()
             .map_err(|e| service_err(event_name, "create a notifier", e))?;
         Ok(Self {
-            name: *name,
-            _service: service,
-            _event: event,
+            services,
             publisher,
             notifier,
             payload_bytes,
@@ -253,7 +265,7 @@ impl<H: WireHeader> Sender<H> {
         let sample = self
             .publisher
             .loan_slice_uninit(blocks_for(self.payload_bytes))
-            .map_err(|e| service_err(&self.name, "loan a sample", e))?;
+            .map_err(|e| service_err(&self.services.name, "loan a sample", e))?;
         // SAFETY: the payload lives in a POSIX shared-memory data segment that the OS zero-fills
         // when it is created, and that is only ever written with initialised bytes (this crate
         // writes `u8`/`u16`/`f32` values into it). Every byte of the loaned slice therefore holds
@@ -265,21 +277,22 @@ impl<H: WireHeader> Sender<H> {
     pub fn send(&self, sample: SampleMut<ipc::Service, [Bytes64], H>) -> Result<usize> {
         let n = sample
             .send()
-            .map_err(|e| service_err(&self.name, "send a sample", e))?;
+            .map_err(|e| service_err(&self.services.name, "send a sample", e))?;
         // A failed notification only costs the subscribers a timeout-fallback wake-up.
         let _ = self.notifier.notify();
         Ok(n)
     }
 
     pub fn subscriber_count(&self) -> usize {
-        self._service.dynamic_config().number_of_subscribers()
+        self.services
+            .pubsub
+            .dynamic_config()
+            .number_of_subscribers()
     }
 }
 
 pub(crate) struct Receiver<H: WireHeader> {
-    pub name: ServiceName,
-    _service: PubSubFactory<ipc::Service, [Bytes64], H>,
-    _event: EventFactory<ipc::Service>,
+    services: Services<H>,
     subscriber: Subscriber<ipc::Service, [Bytes64], H>,
     listener: Listener<ipc::Service>,
     state: RecvState,
@@ -408,21 +421,22 @@ impl<H: WireHeader> Receiver<H> {
         event_name: &ServiceName,
         qos: &Qos,
     ) -> Result<Self> {
-        let service = open_pubsub::<H>(node, name, qos)?;
-        let subscriber = service
+        // The steps of `Sender::new`, on iceoryx2's subscriber and listener builders: other
+        // types than the publisher and notifier ones, with no trait in common.
+        let services = Services::open(node, name, event_name, qos)?;
+        let subscriber = services
+            .pubsub
             .subscriber_builder()
             .buffer_size(qos.subscriber_buffer)
             .create()
             .map_err(|e| service_err(name, "create a subscriber", e))?;
-        let event = open_event(node, event_name)?;
-        let listener = event
+        let listener = services
+            .event
             .listener_builder()
             .create()
             .map_err(|e| service_err(event_name, "create a listener", e))?;
         Ok(Self {
-            name: *name,
-            _service: service,
-            _event: event,
+            services,
             subscriber,
             listener,
             state: RecvState {
@@ -447,7 +461,7 @@ impl<H: WireHeader> Receiver<H> {
     }
 
     pub fn publisher_count(&self) -> usize {
-        self._service.dynamic_config().number_of_publishers()
+        self.services.pubsub.dynamic_config().number_of_publishers()
     }
 
     fn drain_listener(&self) {
@@ -457,7 +471,7 @@ impl<H: WireHeader> Receiver<H> {
 
     /// Non-blocking: the newest valid sample queued now, if any.
     pub fn receive_latest(&mut self) -> Result<Option<(SampleOf<H>, H::Valid)>> {
-        drain_latest(&self.name, &self.subscriber, &mut self.state)
+        drain_latest(&self.services.name, &self.subscriber, &mut self.state)
     }
 
     fn check_watchdog(&mut self) -> Option<Duration> {
@@ -467,7 +481,7 @@ impl<H: WireHeader> Receiver<H> {
             self.state.stats.watchdog_reports += 1;
             eprintln!(
                 "gousm-ipc: {}: watchdog: no valid sample for {:.2} s (publisher missing?)",
-                self.name.as_str(),
+                self.services.name.as_str(),
                 since.as_secs_f64()
             );
             return Some(since);
@@ -515,7 +529,9 @@ impl<H: WireHeader> Receiver<H> {
                         // caller's loop sees the termination request (`Node::wait`) and stops
                         // cleanly, with its summary.
                         Err(ListenerWaitError::InterruptSignal) => return Ok(Wait::Timeout),
-                        Err(e) => return Err(service_err(&self.name, "wait on the listener", e)),
+                        Err(e) => {
+                            return Err(service_err(&self.services.name, "wait on the listener", e));
+                        }
                     }
                 }
             }
@@ -532,9 +548,9 @@ impl<H: WireHeader> Receiver<H> {
     {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
-            .map_err(|e| service_err(&self.name, "create a WaitSet", e))?;
+            .map_err(|e| service_err(&self.services.name, "create a WaitSet", e))?;
         let Self {
-            name,
+            services: Services { name, .. },
             subscriber,
             listener,
             state,

@@ -401,17 +401,23 @@ impl std::fmt::Display for RejectCounts {
     }
 }
 
+/// The first two checks of both headers: the service's magic, then this crate's layout version.
+fn check_magic_version(magic: u32, expected: u32, version: u32) -> Result<(), Malformed> {
+    if magic != expected {
+        return Err(Malformed::Magic(magic));
+    }
+    if version != LAYOUT_VERSION {
+        return Err(Malformed::Version(version));
+    }
+    Ok(())
+}
+
 impl FrameHeader {
     /// Checks, in this order, magic, version, pixel format, sizes and stride, that the payload is
     /// `payload_len` bytes long as the header says, and the intrinsics. Returns the geometry on
     /// success; the error's [`Malformed::cause`] names the first check that failed.
     pub fn validate(&self, payload_len: usize) -> Result<FrameGeometry, Malformed> {
-        if self.magic != FRAME_MAGIC {
-            return Err(Malformed::Magic(self.magic));
-        }
-        if self.layout_version != LAYOUT_VERSION {
-            return Err(Malformed::Version(self.layout_version));
-        }
+        check_magic_version(self.magic, FRAME_MAGIC, self.layout_version)?;
         let pixel_format = PixelFormat::from_u32(self.pixel_format)
             .ok_or(Malformed::PixelFormat(self.pixel_format))?;
         let geometry = FrameGeometry {
@@ -513,12 +519,7 @@ impl DisparityLayout {
 impl DisparityHeader {
     /// Checks magic, version and that the sizes match a payload of `payload_len` bytes.
     pub fn validate(&self, payload_len: usize) -> Result<DisparityLayout, Malformed> {
-        if self.magic != DISPARITY_MAGIC {
-            return Err(Malformed::Magic(self.magic));
-        }
-        if self.layout_version != LAYOUT_VERSION {
-            return Err(Malformed::Version(self.layout_version));
-        }
+        check_magic_version(self.magic, DISPARITY_MAGIC, self.layout_version)?;
         if self.width == 0 || self.height == 0 {
             return Err(Malformed::Size(format!(
                 "zero-sized disparity {}x{}",
