@@ -530,7 +530,11 @@ impl<H: WireHeader> Receiver<H> {
                         // cleanly, with its summary.
                         Err(ListenerWaitError::InterruptSignal) => return Ok(Wait::Timeout),
                         Err(e) => {
-                            return Err(service_err(&self.services.name, "wait on the listener", e));
+                            return Err(service_err(
+                                &self.services.name,
+                                "wait on the listener",
+                                e,
+                            ));
                         }
                     }
                 }

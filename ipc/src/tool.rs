@@ -1,5 +1,6 @@
-//! What the receiving tools (`gousm-sink`, the process tests' `gousm-echo`) share: their `--wake` / `--timeout-s`
-//! flags and the receive loop over either subscriber, in either wake mode, that stops on a
+//! What the command-line tools share: how their `main` reports an error ([`exit_on_error`]), and
+//! for the receiving ones (`gousm-sink`, the process tests' `gousm-echo`) their `--wake` /
+//! `--timeout-s` flags and the receive loop over either subscriber, in either wake mode, that stops on a
 //! termination request (Ctrl-C, SIGTERM), on a missing publisher when a timeout is set, on the
 //! first handler error, or when the handler says it is done.
 
@@ -9,6 +10,15 @@ use iceoryx2::prelude::*;
 
 use crate::channel::{ReceiveStats, ServiceSubscriber, Wait, WakeMode, WireHeader};
 use crate::service::IpcError;
+
+/// The end of a tool's `main`: on an error, prints `tool: error` (with its causes, `{:#}`) to
+/// stderr and exits with status 1.
+pub fn exit_on_error<E: std::fmt::Display>(tool: &str, result: std::result::Result<(), E>) {
+    if let Err(e) = result {
+        eprintln!("{tool}: {e:#}");
+        std::process::exit(1);
+    }
+}
 
 /// The wait flags of a receiving tool.
 #[derive(clap::Args, Debug, Clone)]

@@ -16,7 +16,7 @@ use clap::Parser;
 use gousm_geom::rectify::{Rectifier, calib};
 use gousm_geom::synth::SynthConfig;
 use gousm_ipc::source::{Loader, Ring, SourceKind, StereoImages, pairs_in, pattern_fill};
-use gousm_ipc::{FrameGeometry, FramePublisher, ServiceNames, checksum, create_node};
+use gousm_ipc::{FrameGeometry, FramePublisher, ServiceNames, checksum, create_node, tool};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -96,10 +96,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("gousm-camera: {e:#}");
-        std::process::exit(1);
-    }
+    tool::exit_on_error("gousm-camera", run(Args::parse()));
 }
 
 fn run(a: Args) -> anyhow::Result<()> {

@@ -45,10 +45,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("gousm-record: {e:#}");
-        std::process::exit(1);
-    }
+    tool::exit_on_error("gousm-record", run(Args::parse()));
 }
 
 /// The recording's state: the geometry of its first frame (a recording has one), counts.

@@ -213,10 +213,7 @@ impl Saver {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("gousm-sink: {e:#}");
-        std::process::exit(1);
-    }
+    tool::exit_on_error("gousm-sink", run(Args::parse()));
 }
 
 fn run(args: Args) -> anyhow::Result<()> {

@@ -168,10 +168,7 @@ fn summary(s: &ReceiveStats, e: &Echo) {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("gousm-echo: {e:#}");
-        std::process::exit(1);
-    }
+    tool::exit_on_error("gousm-echo", run(Args::parse()));
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
