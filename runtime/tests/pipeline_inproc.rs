@@ -250,26 +250,36 @@ fn run_under_camera_period(spin_us: [u64; 4], n: u64) -> (CounterSnapshot, Vec<u
     (r.counters, stages)
 }
 
+/// Every frame of a camera-period run came out, none dropped for the deadline, at least
+/// `min_frames` were published, and from the third on each ran a stage that `stage_ok` accepts
+/// (the first two measure the period).
+fn assert_period_kept(
+    (c, stages): (CounterSnapshot, Vec<u8>),
+    min_frames: usize,
+    stage_ok: fn(u8) -> bool,
+) {
+    assert_eq!(c.accounted(), c.received, "{c:?}");
+    assert_eq!(c.dropped_deadline, 0, "{c:?}");
+    assert!(stages.len() >= min_frames, "{stages:?}");
+    assert!(stages[2..].iter().all(|&k| stage_ok(k)), "{stages:?}");
+}
+
 #[test]
 fn camera_period_budget_picks_a_stage_that_keeps_up() {
     // Stage 3 costs 60 ms, three camera periods; stages 0-2 almost nothing. Once the period
     // is measured (two frames), no frame runs stage 3, and none is dropped for the deadline.
-    let (c, stages) = run_under_camera_period([0, 0, 0, 60_000], 20);
-    assert_eq!(c.accounted(), c.received, "{c:?}");
-    assert_eq!(c.dropped_deadline, 0, "{c:?}");
-    assert!(stages.len() >= 5, "{stages:?}");
-    assert!(stages[2..].iter().all(|&k| k < 3), "{stages:?}");
+    assert_period_kept(run_under_camera_period([0, 0, 0, 60_000], 20), 5, |k| k < 3);
 }
 
 #[test]
 fn camera_period_budget_is_soft_when_nothing_fits() {
     // Every stage costs more than the 20 ms period: frames still come out, at stage 0, where a
     // fixed budget would drop every one of them.
-    let (c, stages) = run_under_camera_period([30_000, 40_000, 50_000, 60_000], 20);
-    assert_eq!(c.accounted(), c.received, "{c:?}");
-    assert_eq!(c.dropped_deadline, 0, "{c:?}");
-    assert!(stages.len() >= 3, "{stages:?}");
-    assert!(stages[2..].iter().all(|&k| k == 0), "{stages:?}");
+    assert_period_kept(
+        run_under_camera_period([30_000, 40_000, 50_000, 60_000], 20),
+        3,
+        |k| k == 0,
+    );
 }
 
 /// A camera that sends `plan` frames: (count, format) runs one after the other, ids on.

@@ -150,19 +150,23 @@ fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The loss parts of every step of a run of `cfg` in a fresh folder `name`.
-fn step_parts(cfg: TrainConfig, name: &str) -> Vec<gousm_train::loss::LossParts> {
+/// One loss part (`part` picks it) of every step of a run of `cfg` in a fresh folder `name`.
+fn step_values(
+    cfg: TrainConfig,
+    name: &str,
+    part: fn(&gousm_train::loss::LossParts) -> f32,
+) -> Vec<f32> {
     let dir = tmp(name);
     let mut t = Trainer::new(cfg, &dir).unwrap();
-    let mut parts = Vec::new();
+    let mut values = Vec::new();
     t.run(&mut |e| {
         if let Event::Step { parts: p, .. } = e {
-            parts.push(*p)
+            values.push(part(p))
         }
     })
     .unwrap();
     std::fs::remove_dir_all(&dir).ok();
-    parts
+    values
 }
 
 /// The sum of the last three values is below the sum of the first three.
@@ -190,10 +194,7 @@ fn fixed_scene_cfg() -> TrainConfig {
 #[test]
 fn loss_decreases_on_a_fixed_pair() {
     // 12 RMSProp steps on one scene (no augmentation): the unsupervised loss must go down.
-    let losses: Vec<f32> = step_parts(fixed_scene_cfg(), "fit")
-        .iter()
-        .map(|p| p.total)
-        .collect();
+    let losses = step_values(fixed_scene_cfg(), "fit", |p| p.total);
     assert_falls(&losses, "unsupervised loss");
 }
 
@@ -206,10 +207,7 @@ fn combined_mode_adds_the_supervised_term_and_fits_the_ground_truth() {
         let mut c = fixed_scene_cfg();
         c.supervised = supervised;
         let name = if supervised { "combined" } else { "goat-only" };
-        step_parts(c, name)
-            .iter()
-            .map(|p| p.supervised)
-            .collect::<Vec<f32>>()
+        step_values(c, name, |p| p.supervised)
     };
     let sup = run(true);
     assert!(sup.iter().all(|s| s.is_finite() && *s > 0.0), "{sup:?}");
@@ -261,10 +259,7 @@ fn supervised_pretraining_then_goat_schedule() {
 fn supervised_pretraining_fits_the_ground_truth() {
     let mut c = fixed_scene_cfg();
     c.supervised_epochs = 1;
-    let sup: Vec<f32> = step_parts(c, "pretrain-fit")
-        .iter()
-        .map(|p| p.supervised)
-        .collect();
+    let sup = step_values(c, "pretrain-fit", |p| p.supervised);
     assert_falls(&sup, "supervised term");
 }
 
