@@ -2,9 +2,10 @@
 //! and the PLY file reads back (header and binary data parsed here, independently of the writer).
 
 use glam::{Mat3, Vec3};
-use gousm_model::io::ply::{self, CloudPoint, StereoRig};
+use gousm_model::io::ply::{self, StereoRig};
 use gousm_model::rng::Rng;
 use gousm_model::synth::{Ground, Object, Scene, Shape, SynthConfig, render_scene, world};
+use gousm_tests::read_ply;
 
 const W: usize = 320;
 const H: usize = 96;
@@ -111,53 +112,6 @@ fn the_road_comes_out_at_the_camera_height_in_a_drive() {
             }
         }
     }
-}
-
-/// Parses a binary little-endian PLY of x y z float, red green blue uchar vertices.
-fn read_ply(bytes: &[u8]) -> Vec<CloudPoint> {
-    let end = b"end_header\n";
-    let at = bytes
-        .windows(end.len())
-        .position(|w| w == end)
-        .expect("no end_header");
-    let header = std::str::from_utf8(&bytes[..at]).unwrap();
-    let mut lines = header.lines();
-    assert_eq!(lines.next(), Some("ply"));
-    assert_eq!(lines.next(), Some("format binary_little_endian 1.0"));
-    let mut count = None;
-    let mut props = Vec::new();
-    for l in lines {
-        let t: Vec<&str> = l.split_whitespace().collect();
-        match t.as_slice() {
-            ["comment", ..] => {}
-            ["element", "vertex", n] => count = Some(n.parse::<usize>().unwrap()),
-            ["property", ty, name] => props.push(format!("{ty} {name}")),
-            other => panic!("unexpected header line {other:?}"),
-        }
-    }
-    assert_eq!(
-        props,
-        [
-            "float x",
-            "float y",
-            "float z",
-            "uchar red",
-            "uchar green",
-            "uchar blue"
-        ]
-    );
-    let n = count.expect("no vertex count");
-    let data = &bytes[at + end.len()..];
-    assert_eq!(data.len(), n * 15, "data size");
-    data.chunks_exact(15)
-        .map(|r| {
-            let f = |i: usize| f32::from_le_bytes(r[i..i + 4].try_into().unwrap());
-            CloudPoint {
-                xyz: [f(0), f(4), f(8)],
-                rgb: [r[12], r[13], r[14]],
-            }
-        })
-        .collect()
 }
 
 #[test]

@@ -10,8 +10,9 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use gousm_ipc::*;
+use gousm_tests::read_ply;
 
-const SINK: &str = env!("CARGO_BIN_EXE_gousm-sink");
+const SINK: &str = env!("CARGO_BIN_EXE_tested-gousm-sink");
 const HANG: Duration = Duration::from_secs(60);
 const W: usize = 16;
 const H: usize = 8;
@@ -91,31 +92,6 @@ fn disparity() -> Vec<f32> {
         .collect()
 }
 
-/// (point count, first point's xyz) of a binary little-endian PLY with 15-byte records.
-fn read_ply(path: &Path) -> (usize, [f32; 3]) {
-    let bytes = std::fs::read(path).unwrap();
-    let end = b"end_header\n";
-    let at = bytes
-        .windows(end.len())
-        .position(|w| w == end)
-        .expect("no end_header");
-    let head = std::str::from_utf8(&bytes[..at]).unwrap();
-    assert!(
-        head.starts_with("ply\nformat binary_little_endian 1.0\n"),
-        "{head}"
-    );
-    let n: usize = head
-        .lines()
-        .find_map(|l| l.strip_prefix("element vertex "))
-        .expect("no vertex count")
-        .parse()
-        .unwrap();
-    let body = &bytes[at + end.len()..];
-    assert_eq!(body.len(), 15 * n, "{n} points in {} bytes", body.len());
-    let f = |k: usize| f32::from_le_bytes(body[4 * k..4 * k + 4].try_into().unwrap());
-    (n, [f(0), f(1), f(2)])
-}
-
 #[test]
 fn save_writes_confidence_png_and_a_filtered_cloud() {
     let prefix = format!("gousmtest/{}/sink-save", std::process::id());
@@ -139,10 +115,10 @@ fn save_writes_confidence_png_and_a_filtered_cloud() {
     // Kept: a disparity (not every fifth pixel) and confidence >= 0.5 (byte >= 128: i >= 64);
     // every depth is 50 m / d <= 50 m, within the default 100 m. 64 pixels minus the 13
     // multiples of 5 among 64..128.
-    let (n, first) = read_ply(&save.join("cloud_000007.ply"));
-    assert_eq!(n, 51);
+    let points = read_ply(&std::fs::read(save.join("cloud_000007.ply")).unwrap());
+    assert_eq!(points.len(), 51);
     // pixel 64 = (0, 4): d = 1 + 64 % 7 = 2 px, z = 100 * 0.5 / 2 = 25 m, x = (0 - 8) * 25 / 100
-    assert_eq!(first, [-2.0, 0.0, 25.0]);
+    assert_eq!(points[0].xyz, [-2.0, 0.0, 25.0]);
     let _ = std::fs::remove_dir_all(&save);
 }
 
