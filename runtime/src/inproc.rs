@@ -174,6 +174,36 @@ impl FrameSink for RecordingSink {
     }
 }
 
+/// Keeps what `take` copies out of each of the first `n` published frames, for tests that compare
+/// whole outputs with an offline computation; shared with the test through `Arc`. Unlike
+/// [`RecordingSink`] it allocates for every frame it keeps.
+pub struct FirstFrames<T, F> {
+    pub kept: Arc<std::sync::Mutex<Vec<T>>>,
+    n: usize,
+    take: F,
+}
+
+impl<T, F: FnMut(&FrameSlot) -> T> FirstFrames<T, F> {
+    pub fn new(n: usize, take: F) -> Self {
+        Self {
+            kept: Arc::new(std::sync::Mutex::new(Vec::with_capacity(n))),
+            n,
+            take,
+        }
+    }
+}
+
+impl<T, F: FnMut(&FrameSlot) -> T> FrameSink for FirstFrames<T, F> {
+    fn publish(&mut self, slot: &FrameSlot) -> Result<()> {
+        if let Ok(mut kept) = self.kept.lock()
+            && kept.len() < self.n
+        {
+            kept.push((self.take)(slot));
+        }
+        Ok(())
+    }
+}
+
 /// Publishes nowhere (measures the pipeline alone).
 pub struct NullSink;
 

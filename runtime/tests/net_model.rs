@@ -3,7 +3,6 @@
 //! equal the network's own forward pass; in both precisions the pipeline publishes the
 //! confidence the model crate computes offline for the same frame and weights.
 
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
@@ -13,9 +12,9 @@ use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
 use gousm_model::quant::Precision;
 use gousm_model::{DisparityMap, Mask};
 use gousm_runtime::frame::{FrameFormat, FrameSlot, rgb8_to_planar};
-use gousm_runtime::inproc::PacedSource;
+use gousm_runtime::inproc::{FirstFrames, PacedSource};
 use gousm_runtime::model::{ForwardBuffers, ModelChoice};
-use gousm_runtime::pipeline::{FrameSink, Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 
 /// A deterministic planar CHW pair in [0, 1] (the right view a shifted pattern of the left).
@@ -163,25 +162,6 @@ fn int8_precision_reaches_the_forward_stage() {
     }
 }
 
-/// Keeps (frame id, published confidence, mask) of the first frames.
-type Seen = Arc<Mutex<Vec<(u64, Vec<u8>, Vec<u8>)>>>;
-
-struct Keep(Seen);
-
-impl FrameSink for Keep {
-    fn publish(&mut self, s: &FrameSlot) -> gousm_runtime::Result<()> {
-        let mut v = self.0.lock().unwrap();
-        if v.len() < 3 {
-            v.push((
-                s.meta.frame_id,
-                s.confidence_u8.clone(),
-                s.mask.data.clone(),
-            ));
-        }
-        Ok(())
-    }
-}
-
 /// The confidence `gousm infer` would write for this frame, computed offline with the model
 /// crate alone: the network's own forward pass, the occlusion mask of its full-resolution
 /// disparity, `confidence_map_with_mask` with the default parameters, 8 bits.
@@ -216,8 +196,15 @@ fn pipeline_outputs(
         precision,
     };
     let model = choice.load(f).unwrap();
-    let seen: Seen = Arc::new(Mutex::new(Vec::new()));
-    let keep = Keep(seen.clone());
+    // (frame id, published confidence, mask) of the first frames.
+    let keep = FirstFrames::new(3, |s: &FrameSlot| {
+        (
+            s.meta.frame_id,
+            s.confidence_u8.clone(),
+            s.mask.data.clone(),
+        )
+    });
+    let seen = keep.kept.clone();
     let source: SourceFactory =
         Box::new(move || Ok(Box::new(PacedSource::with_images(f, l, r, 0.0, Some(3))) as _));
     let sink: SinkFactory = Box::new(move || Ok(Box::new(keep) as _));

@@ -6,7 +6,6 @@
 //! model crate. This checks the stage wiring (buffers, order of mask and fill, no mixing of
 //! frames), not the algorithms themselves (their own tests do that).
 
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use gousm_model::goapp::Goapp;
@@ -14,9 +13,9 @@ use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
 use gousm_model::synth::{SynthConfig, render_pair};
 use gousm_model::{DisparityMap, Mask};
 use gousm_runtime::frame::{FrameFormat, FrameSlot};
-use gousm_runtime::inproc::PacedSource;
+use gousm_runtime::inproc::{FirstFrames, PacedSource};
 use gousm_runtime::model::{DepthModel, ForwardOut};
-use gousm_runtime::pipeline::{FrameSink, Pipeline, PipelineConfig, SinkFactory, SourceFactory};
+use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 
 struct Oracle(DisparityMap);
@@ -47,26 +46,6 @@ impl DepthModel for Oracle {
     }
 }
 
-type Seen = Arc<Mutex<Vec<(u64, Vec<f32>, Vec<u8>, Vec<f32>, Vec<u8>)>>>;
-
-struct Keep(Seen);
-
-impl FrameSink for Keep {
-    fn publish(&mut self, s: &FrameSlot) -> gousm_runtime::Result<()> {
-        let mut v = self.0.lock().unwrap();
-        if v.len() < 3 {
-            v.push((
-                s.meta.frame_id,
-                s.disparity.data.clone(),
-                s.mask.data.clone(),
-                s.depth.clone(),
-                s.confidence_u8.clone(),
-            ));
-        }
-        Ok(())
-    }
-}
-
 #[test]
 fn published_outputs_equal_the_library_on_ground_truth() {
     let cfg = SynthConfig {
@@ -92,8 +71,16 @@ fn published_outputs_equal_the_library_on_ground_truth() {
     assert!(Goapp::new(f.width, 10).apply(&mut disp_ref, &mask_ref));
     let fb = sample.focal_px * sample.baseline_m;
 
-    let seen: Seen = Arc::new(Mutex::new(Vec::new()));
-    let keep = Keep(seen.clone());
+    let keep = FirstFrames::new(3, |s: &FrameSlot| {
+        (
+            s.meta.frame_id,
+            s.disparity.data.clone(),
+            s.mask.data.clone(),
+            s.depth.clone(),
+            s.confidence_u8.clone(),
+        )
+    });
+    let seen = keep.kept.clone();
     let (l, r) = (
         sample.left.clone().into_raw(),
         sample.right.clone().into_raw(),
