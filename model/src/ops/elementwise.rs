@@ -4,8 +4,8 @@
 //! pool; next to the convolutions (rayon) that is a second set of busy threads on the same two
 //! cores, and profiles of the forward pass showed a sixth of the time spent spinning in it.
 
-use super::float::{Float, contiguous, to_vec};
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use super::float::{Float, FloatOp2, Grads2, Op2, to_vec};
+use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 const CHUNK: usize = 16 * 1024;
@@ -15,8 +15,19 @@ struct Add {
     relu: bool,
 }
 
-impl Add {
-    fn run<T: Float>(&self, a: &[T], b: &[T]) -> Vec<T> {
+impl FloatOp2 for Add {
+    const NAME: &'static str = "gousm-add";
+    const SHORT: &'static str = "add";
+    type Dims = ();
+
+    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<((), Shape)> {
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("add: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
+        }
+        Ok(((), l1.shape().clone()))
+    }
+
+    fn forward<T: Float>(&self, a: &[T], b: &[T], _: ()) -> Vec<T> {
         let mut out = vec![T::ZERO; a.len()];
         let relu = self.relu;
         out.par_chunks_mut(CHUNK)
@@ -29,44 +40,8 @@ impl Add {
             });
         out
     }
-}
 
-impl CustomOp2 for Add {
-    fn name(&self) -> &'static str {
-        "gousm-add"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        if l1.shape() != l2.shape() {
-            candle_core::bail!("add: shapes {:?} and {:?} differ", l1.shape(), l2.shape());
-        }
-        let st = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(self.run(
-                contiguous::<f32>(s1, l1, "add")?,
-                contiguous::<f32>(s2, l2, "add")?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(self.run(
-                contiguous::<f64>(s1, l1, "add")?,
-                contiguous::<f64>(s2, l2, "add")?,
-            )),
-            _ => candle_core::bail!("add: unsupported dtype"),
-        };
-        Ok((st, l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        _a: &Tensor,
-        _b: &Tensor,
-        y: &Tensor,
-        g: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn backward(&self, _: (&Tensor, &Tensor), y: &Tensor, g: &Tensor) -> Grads2 {
         let g = if self.relu {
             match g.dtype() {
                 candle_core::DType::F32 => mask::<f32>(y, g)?,
@@ -93,13 +68,13 @@ fn mask<T: Float>(y: &Tensor, g: &Tensor) -> Result<Tensor> {
 /// `a + b` (same shape). Differentiable.
 pub fn add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?
-        .apply_op2(&b.contiguous()?, Add { relu: false })
+        .apply_op2(&b.contiguous()?, Op2(Add { relu: false }))
 }
 
 /// `relu(a + b)` (same shape). Differentiable.
 pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?
-        .apply_op2(&b.contiguous()?, Add { relu: true })
+        .apply_op2(&b.contiguous()?, Op2(Add { relu: true }))
 }
 
 #[cfg(test)]

@@ -1,7 +1,7 @@
 //! The element types the custom ops run on (f32 for the network, f64 for gradient checks), and
 //! access to candle's CPU storage as typed slices.
 
-use candle_core::{CpuStorage, Layout, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use std::ops::{Add, AddAssign, Mul, MulAssign, Sub};
 
 /// f32 or f64.
@@ -62,6 +62,68 @@ pub(crate) fn contiguous<'a, T: Float>(
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&v[a..b]),
         None => candle_core::bail!("{op}: input is not contiguous"),
+    }
+}
+
+/// The gradients of a two-input op with respect to its inputs.
+pub(crate) type Grads2 = Result<(Option<Tensor>, Option<Tensor>)>;
+
+/// A two-input custom op of this crate on f32 or f64: the output shape from the checked input
+/// layouts, the forward pass on contiguous typed slices and the backward pass. [`Op2`] makes it
+/// candle's `CustomOp2`, so the storage plumbing is written once for all of them.
+pub(crate) trait FloatOp2: Send + Sync {
+    /// candle's name of the op.
+    const NAME: &'static str;
+    /// What the forward pass's errors call the op.
+    const SHORT: &'static str;
+    /// What the forward pass needs of the input shape.
+    type Dims: Copy;
+    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)>;
+    fn forward<T: Float>(&self, a: &[T], b: &[T], dims: Self::Dims) -> Vec<T>;
+    fn backward(&self, inputs: (&Tensor, &Tensor), y: &Tensor, g: &Tensor) -> Grads2;
+}
+
+/// A [`FloatOp2`] as candle's `CustomOp2`.
+pub(crate) struct Op2<O>(pub O);
+
+impl<O: FloatOp2> Op2<O> {
+    fn typed<T: Float>(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        dims: O::Dims,
+    ) -> Result<CpuStorage> {
+        let a = contiguous::<T>(s1, l1, O::SHORT)?;
+        let b = contiguous::<T>(s2, l2, O::SHORT)?;
+        Ok(T::storage(self.0.forward(a, b, dims)))
+    }
+}
+
+impl<O: FloatOp2> CustomOp2 for Op2<O> {
+    fn name(&self) -> &'static str {
+        O::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (dims, shape) = self.0.shape(l1, l2)?;
+        let st = match s1 {
+            CpuStorage::F32(_) => self.typed::<f32>(s1, l1, s2, l2, dims)?,
+            CpuStorage::F64(_) => self.typed::<f64>(s1, l1, s2, l2, dims)?,
+            _ => candle_core::bail!("{}: unsupported dtype", O::SHORT),
+        };
+        Ok((st, shape))
+    }
+
+    fn bwd(&self, a: &Tensor, b: &Tensor, y: &Tensor, g: &Tensor) -> Grads2 {
+        self.0.backward((a, b), y, g)
     }
 }
 

@@ -4,8 +4,8 @@
 //! for `x >= d`, and 0 where `x - d` falls outside the right image. Channels are split into `groups`
 //! consecutive blocks. Custom op with an exact backward.
 
-use super::float::{Float, SendPtr, contiguous, to_vec};
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, to_vec};
+use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 #[derive(Clone, Copy)]
@@ -85,18 +85,13 @@ impl Gwc {
     }
 }
 
-impl CustomOp2 for Gwc {
-    fn name(&self) -> &'static str {
-        "gousm-gwc-volume"
-    }
+impl FloatOp2 for Gwc {
+    const NAME: &'static str = "gousm-gwc-volume";
+    const SHORT: &'static str = "gwc";
+    /// `(b, c, h, w)` of either input.
+    type Dims = (usize, usize, usize, usize);
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
+    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)> {
         let (b, c, h, w) = l1.shape().dims4()?;
         if l2.shape().dims() != l1.shape().dims() {
             candle_core::bail!(
@@ -105,35 +100,17 @@ impl CustomOp2 for Gwc {
                 l2.shape()
             );
         }
-        let st = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(self.fwd(
-                contiguous::<f32>(s1, l1, "gwc")?,
-                contiguous::<f32>(s2, l2, "gwc")?,
-                b,
-                c,
-                h,
-                w,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(self.fwd(
-                contiguous::<f64>(s1, l1, "gwc")?,
-                contiguous::<f64>(s2, l2, "gwc")?,
-                b,
-                c,
-                h,
-                w,
-            )),
-            _ => candle_core::bail!("gwc: unsupported dtype"),
-        };
-        Ok((st, Shape::from((b, self.groups, self.levels, h, w))))
+        Ok((
+            (b, c, h, w),
+            Shape::from((b, self.groups, self.levels, h, w)),
+        ))
     }
 
-    fn bwd(
-        &self,
-        l: &Tensor,
-        r: &Tensor,
-        _y: &Tensor,
-        g: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn forward<T: Float>(&self, l: &[T], r: &[T], (b, c, h, w): Self::Dims) -> Vec<T> {
+        self.fwd(l, r, b, c, h, w)
+    }
+
+    fn backward(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
         let (a, b) = match l.dtype() {
             candle_core::DType::F32 => self.bwd_t::<f32>(l, r, g)?,
             candle_core::DType::F64 => self.bwd_t::<f64>(l, r, g)?,
@@ -151,7 +128,7 @@ pub fn gwc_volume(left: &Tensor, right: &Tensor, groups: usize, levels: usize) -
         candle_core::bail!("gwc: {c} channels cannot form {groups} groups (levels {levels})");
     }
     left.contiguous()?
-        .apply_op2(&right.contiguous()?, Gwc { groups, levels })
+        .apply_op2(&right.contiguous()?, Op2(Gwc { groups, levels }))
 }
 
 #[cfg(test)]
