@@ -1,7 +1,7 @@
 //! The bounded lock-free queue between two stages, with its consumer's parker.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use crossbeam::queue::ArrayQueue;
@@ -36,11 +36,7 @@ impl Link {
         free: &ArrayQueue<Box<FrameSlot>>,
         c: &Counters,
     ) {
-        if let Err(slot) = self.queue.push(slot) {
-            c.dropped_error.fetch_add(1, Ordering::AcqRel);
-            let _ = free.push(slot);
-        }
-        self.wake.unpark();
+        self.recycle_and_wake(self.queue.push(slot).err(), free, &c.dropped_error);
     }
 
     /// Newest-wins push: a waiting frame is replaced and recycled.
@@ -50,9 +46,20 @@ impl Link {
         free: &ArrayQueue<Box<FrameSlot>>,
         c: &Counters,
     ) {
-        if let Some(old) = self.queue.force_push(slot) {
-            c.dropped_superseded.fetch_add(1, Ordering::AcqRel);
-            let _ = free.push(old);
+        self.recycle_and_wake(self.queue.force_push(slot), free, &c.dropped_superseded);
+    }
+
+    /// After a push: a slot that did not stay queued (`left_out`) is counted in `dropped` and
+    /// goes back to the free list; either way the consumer is woken.
+    fn recycle_and_wake(
+        &self,
+        left_out: Option<Box<FrameSlot>>,
+        free: &ArrayQueue<Box<FrameSlot>>,
+        dropped: &AtomicU64,
+    ) {
+        if let Some(slot) = left_out {
+            dropped.fetch_add(1, Ordering::AcqRel);
+            let _ = free.push(slot);
         }
         self.wake.unpark();
     }
