@@ -25,12 +25,7 @@ fn vertices(path: &Path) -> usize {
 #[test]
 fn infer_writes_confidence_and_filters_the_cloud() {
     let d = tmp("infer");
-    let sc = SynthConfig {
-        width: 320,
-        height: 96,
-        focal_px: 185.0,
-        ..SynthConfig::default()
-    };
+    let sc = SynthConfig::sized(320, 96);
     let pair = render_pair(&sc, 1_000_500);
     let (l, r, o) = (d.join("l.png"), d.join("r.png"), d.join("o.png"));
     let (c, p_all, p_conf) = (d.join("c.png"), d.join("all.ply"), d.join("conf.ply"));

@@ -11,12 +11,7 @@ use gousm_model::quant::{Precision, StereoNet, calib::load_net};
 use gousm_model::synth::{StereoSample, SynthConfig, render_pair};
 
 fn scenes() -> Vec<StereoSample> {
-    let sc = SynthConfig {
-        width: 320,
-        height: 96,
-        focal_px: 185.0,
-        ..SynthConfig::default()
-    };
+    let sc = SynthConfig::sized(320, 96);
     (0..3).map(|i| render_pair(&sc, 1_000_200 + i)).collect()
 }
 

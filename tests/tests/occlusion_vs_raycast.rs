@@ -36,11 +36,8 @@ impl Confusion {
 
 fn test_rig() -> SynthConfig {
     SynthConfig {
-        width: 320,
-        height: 96,
-        focal_px: 185.0,
         max_disp: 64.0,
-        ..SynthConfig::default().without_nuisance()
+        ..SynthConfig::sized(320, 96).without_nuisance()
     }
 }
 

@@ -64,12 +64,7 @@ fn shipped_int8_default_matches_the_f32_default() {
     let (q, what) = load_net(Precision::Int8, &src, &cfg, (320, 96)).unwrap();
     assert!(what.contains("shipped"), "{what}");
     let (f, _) = load_net(Precision::F32, &src, &cfg, (320, 96)).unwrap();
-    let sc = SynthConfig {
-        width: 320,
-        height: 96,
-        focal_px: 185.0,
-        ..SynthConfig::default()
-    };
+    let sc = SynthConfig::sized(320, 96);
     let s = render_pair(&sc, 515_151);
     let dev = gousm_train::Device::Cpu;
     let di = predict(q.as_ref(), 3, &s.left, &s.right, &dev).unwrap();

@@ -120,6 +120,18 @@ impl Default for SynthConfig {
 }
 
 impl SynthConfig {
+    /// The default rig's field of view at another image size: the focal length scales with the
+    /// width (370 px per 640 px); every other field keeps its default, `max_disp` included.
+    pub fn sized(width: usize, height: usize) -> Self {
+        let d = Self::default();
+        Self {
+            width,
+            height,
+            focal_px: d.focal_px * width as f32 / d.width as f32,
+            ..d
+        }
+    }
+
     /// The smallest depth that can appear: `f B / max_disp`.
     pub fn min_depth_m(&self) -> f32 {
         self.focal_px * self.baseline_m / self.max_disp
