@@ -96,20 +96,9 @@ fn qconv3d_leaky_residual_requantised() {
     let y = conv3d(&x, &wt, None, cfg).unwrap();
     let want = (candle_nn::ops::leaky_relu(&y, 0.2).unwrap() + &x).unwrap();
     let qi = QParams::from_range(-1.0, 1.0);
-    let lo = want
-        .flatten_all()
-        .unwrap()
-        .min(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    let hi = want
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let all = want.flatten_all().unwrap();
+    let lo = all.min(0).unwrap().to_scalar::<f32>().unwrap();
+    let hi = all.max(0).unwrap().to_scalar::<f32>().unwrap();
     let qo = QParams::from_range(lo, hi);
     let conv = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::Leaky(0.2), OutKind::U8(qo)).unwrap();
     let xq = QAct::quantize(&x, qi).unwrap();
@@ -236,12 +225,19 @@ fn bits(t: &Tensor) -> Vec<u32> {
     }
 }
 
+/// The device of the tests of the avx512-rows kernels, where they run; elsewhere `None`, and
+/// the test has nothing to compare.
+fn avx512_rows_device() -> Option<Device> {
+    crate::quant::Path::Avx512Rows
+        .is_available()
+        .then_some(Device::Cpu)
+}
+
 #[test]
 fn fused_epilogue_equals_scalar_epilogue() {
-    if !crate::quant::Path::Avx512Rows.is_available() {
+    let Some(dev) = avx512_rows_device() else {
         return;
-    }
-    let dev = Device::Cpu;
+    };
     let q_in = QParams::from_range(-1.0, 2.0);
     let q_out = QParams::from_range(-0.5, 3.0);
     for (i, (cin, cout, w, dil)) in [
@@ -306,10 +302,9 @@ fn skipped_parts() {
 #[test]
 fn forward_parts_equals_forward_on_the_concatenation() {
     use crate::quant::ops::Part;
-    if !crate::quant::Path::Avx512Rows.is_available() {
+    let Some(dev) = avx512_rows_device() else {
         return;
-    }
-    let dev = Device::Cpu;
+    };
     let q_in = QParams::from_range(-2.0, 3.0);
     // Along the batch: identical maps, so bit-identical to quantising the cat.
     let a = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
@@ -423,10 +418,9 @@ fn layers_kept_f32_are_saved_and_loaded() {
 #[test]
 fn gwc_part_equals_conv_of_the_f32_volume() {
     use crate::quant::ops::Part;
-    if !crate::quant::Path::Avx512Rows.is_available() {
+    let Some(dev) = avx512_rows_device() else {
         return;
-    }
-    let dev = Device::Cpu;
+    };
     let fl = Tensor::randn(0f32, 1.0, (1, 8, 6, 23), &dev).unwrap();
     let fr = Tensor::randn(0f32, 1.0, (1, 8, 6, 23), &dev).unwrap();
     let (groups, levels) = (4, 5);
