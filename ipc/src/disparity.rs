@@ -73,7 +73,8 @@ pub struct DisparityPublisher {
     layout: DisparityLayout,
 }
 
-/// A loaned, not yet published disparity sample.
+/// A loaned, not yet published disparity sample. The shape of [`crate::LoanedFrame`] (the
+/// sample, the sender it goes back through, what the payload holds): the payloads differ.
 pub struct LoanedDisparity<'a> {
     sample: SampleMut<ipc::Service, [Bytes64], DisparityHeader>,
     sender: &'a Sender<DisparityHeader>,

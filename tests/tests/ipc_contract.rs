@@ -7,6 +7,7 @@ use std::mem::{offset_of, size_of};
 
 use gousm_ipc::*;
 
+// Both headers are pinned field by field on purpose: each list is the wire layout a peer reads.
 #[test]
 fn frame_header_layout_is_pinned() {
     assert_eq!(size_of::<FrameHeader>(), 64);

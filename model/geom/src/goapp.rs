@@ -262,7 +262,8 @@ mod simd {
     }
 
     /// Columns `0..8 * (w / 8)` of a full block of rows into `rows` / `occluded`; returns how
-    /// many columns it did (the caller does the rest).
+    /// many columns it did (the caller does the rest). The safe entry restates the signature of
+    /// the `#[target_feature]` kernel it checks and calls.
     pub fn interleave(
         disp: &[f32],
         mask: &[u8],

@@ -496,6 +496,8 @@ mod simd {
             assert!(colbits.len() >= w);
             let zps: [*mut f32; G] = std::array::from_fn(|g| zbuf[g * L * w * s..].as_mut_ptr());
             let dps: [*const f32; G] = std::array::from_fn(|g| disp[g * L * w..].as_ptr());
+            // The AVX2 scan's steps in AVX-512 intrinsics, one loop per ISA on purpose: sharing
+            // them would put a layer between the lanes and the arithmetic of the per-frame scan.
             // SAFETY: see the comment in the loop.
             unsafe {
                 for u in (0..w).rev() {

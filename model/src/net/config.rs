@@ -101,7 +101,8 @@ impl GousmConfig {
         c
     }
 
-    /// A very small configuration for tests.
+    /// A very small configuration for tests. Every field spelled out, as in `paper` and `edge`:
+    /// a preset reads as the table of widths it stands for.
     pub fn tiny() -> Self {
         Self {
             name: "tiny".into(),
