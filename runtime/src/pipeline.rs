@@ -320,6 +320,19 @@ impl Pipeline {
         self.shared.counters.snapshot()
     }
 
+    /// Waits until `frames` frames are accounted for (published or dropped), checking every
+    /// millisecond for at most `limit`; whether they were.
+    pub fn wait_accounted(&self, frames: u64, limit: Duration) -> bool {
+        let t = Instant::now();
+        while self.counters().accounted() < frames {
+            if t.elapsed() >= limit {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        true
+    }
+
     /// True once a stage has failed or the watchdog fired (the pipeline is draining).
     pub fn stopping(&self) -> bool {
         self.shared.stop.load(Ordering::Acquire)

@@ -214,12 +214,7 @@ fn pipeline_outputs(
     pc.calib_reps = 1;
     let refine = GousmRefine::new(f.width, OcclusionParams::default(), 10);
     let p = Pipeline::start(pc, model, Box::new(refine), source, sink).unwrap();
-    for _ in 0..60_000 {
-        if p.counters().accounted() >= 3 {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    p.wait_accounted(3, Duration::from_secs(60));
     let rep = p.stop();
     assert!(rep.error.is_none(), "{:?}", rep.error);
     seen.lock().unwrap().clone()

@@ -105,12 +105,7 @@ fn published_outputs_equal_the_library_on_ground_truth() {
         sink,
     )
     .unwrap();
-    for _ in 0..10_000 {
-        if p.counters().accounted() >= 5 {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
+    p.wait_accounted(5, Duration::from_secs(10));
     let rep = p.stop();
     assert!(rep.error.is_none(), "{:?}", rep.error);
     let seen = seen.lock().unwrap();
