@@ -1,6 +1,7 @@
 //! The generic part of both services: a publish-subscribe service of byte payloads (`[Bytes64]`) with a
 //! typed user header, plus an event service for wake-ups. Used by [`crate::frame`] and
-//! [`crate::disparity`]; not public.
+//! [`crate::disparity`]; of the generic part only [`ServiceSubscriber`] is public, as
+//! [`crate::FrameSubscriber`] and [`crate::DisparitySubscriber`].
 //!
 //! Receiving: [`Receiver::receive_latest`] drains everything queued, validates every header,
 //! keeps the newest valid sample ("latest wins") and counts the rest:
