@@ -1,6 +1,7 @@
 //! The generic part of both services: a publish-subscribe service of byte payloads (`[Bytes64]`) with a
 //! typed user header, plus an event service for wake-ups. Used by [`crate::frame`] and
-//! [`crate::disparity`]; not public.
+//! [`crate::disparity`]; of the generic part only [`ServiceSubscriber`] is public, as
+//! [`crate::FrameSubscriber`] and [`crate::DisparitySubscriber`].
 //!
 //! Receiving: [`Receiver::receive_latest`] drains everything queued, validates every header,
 //! keeps the newest valid sample ("latest wins") and counts the rest:
@@ -29,16 +30,83 @@ use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use crate::layout::{Bytes64, Malformed, RejectCause, RejectCounts, as_bytes, blocks_for};
-use crate::service::{Qos, Result, service_err};
+use crate::service::{Qos, Result, ServiceNames, service_err};
 
-/// A header type that travels in a service of this crate.
-pub(crate) trait WireHeader: Debug + Default + Copy + ZeroCopySend + 'static {
+mod sealed {
+    /// Only this crate's two headers travel in its services.
+    pub trait Sealed {}
+}
+pub(crate) use sealed::Sealed;
+
+/// A header type that travels in a service of this crate ([`crate::layout::FrameHeader`],
+/// [`crate::layout::DisparityHeader`]); sealed.
+pub trait WireHeader: Sealed + Debug + Default + Copy + ZeroCopySend + 'static {
     /// What validation extracts (geometry or layout).
     type Valid: Copy + Debug;
+    /// A received, validated sample as the subscriber hands it out.
+    type View;
     fn check(&self, payload_len: usize) -> Result<Self::Valid, Malformed>;
     /// Frame id (frames) or source frame id (disparity).
     fn sequence(&self) -> u64;
+    /// The sample with what its validation extracted, as the typed view.
+    fn view(sample: SampleOf<Self>, valid: Self::Valid) -> Self::View;
+    /// The publish-subscribe and the event service of this header.
+    fn services(names: &ServiceNames) -> (&ServiceName, &ServiceName);
+    /// The buffer counts every process opening the service uses by default.
+    fn default_qos() -> Qos;
 }
+
+/// The plumbing of one service, the same for both: `$header` is validated (its `validate`) into
+/// `$valid`, sequenced by its field `$seq`, handed out as `$view { sample, $field }` (whose
+/// `Debug` shows the header), and lives on `names.$service` / `names.$event` with
+/// `Qos::$qos()` by default.
+macro_rules! wire_service {
+    (
+        $header:ty => $view:ident { $field:ident: $valid:ty },
+        sequence: $seq:ident,
+        services: ($service:ident, $event:ident),
+        qos: $qos:ident $(,)?
+    ) => {
+        impl $crate::channel::Sealed for $header {}
+
+        impl $crate::channel::WireHeader for $header {
+            type Valid = $valid;
+            type View = $view;
+            fn check(
+                &self,
+                payload_len: usize,
+            ) -> $crate::service::Result<$valid, $crate::layout::Malformed> {
+                self.validate(payload_len)
+            }
+            fn sequence(&self) -> u64 {
+                self.$seq
+            }
+            fn view(sample: $crate::channel::SampleOf<Self>, $field: $valid) -> $view {
+                $view { sample, $field }
+            }
+            fn services(
+                names: &$crate::service::ServiceNames,
+            ) -> (
+                &iceoryx2::prelude::ServiceName,
+                &iceoryx2::prelude::ServiceName,
+            ) {
+                (&names.$service, &names.$event)
+            }
+            fn default_qos() -> $crate::service::Qos {
+                $crate::service::Qos::$qos()
+            }
+        }
+
+        impl std::fmt::Debug for $view {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.debug_struct(stringify!($view))
+                    .field("header", self.header())
+                    .finish_non_exhaustive()
+            }
+        }
+    };
+}
+pub(crate) use wire_service;
 
 /// How a subscriber waits for the next sample.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -52,18 +120,14 @@ pub enum WakeMode {
     BusyPoll,
 }
 
-impl std::str::FromStr for WakeMode {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "event" => Ok(WakeMode::Event),
-            "poll" | "busy-poll" | "busy" => Ok(WakeMode::BusyPoll),
-            other => Err(format!(
-                "unknown wake mode {other:?} (expected event or poll)"
-            )),
-        }
+gousm_geom::from_str_by_name!(
+    WakeMode,
+    |s| format!("unknown wake mode {s:?} (expected event or poll)"),
+    {
+        "event" => WakeMode::Event,
+        "poll" | "busy-poll" | "busy" => WakeMode::BusyPoll,
     }
-}
+);
 
 /// Counters of a subscriber (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -119,38 +183,51 @@ impl<T> Wait<T> {
 }
 
 pub(crate) struct Sender<H: WireHeader> {
-    pub name: ServiceName,
-    _service: PubSubFactory<ipc::Service, [Bytes64], H>,
-    _event: EventFactory<ipc::Service>,
+    services: Services<H>,
     pub publisher: Publisher<ipc::Service, [Bytes64], H>,
     pub notifier: Notifier<ipc::Service>,
     pub payload_bytes: usize,
 }
 
-fn open_pubsub<H: WireHeader>(
-    node: &Node<ipc::Service>,
-    name: &ServiceName,
-    qos: &Qos,
-) -> Result<PubSubFactory<ipc::Service, [Bytes64], H>> {
-    node.service_builder(name)
-        .publish_subscribe::<[Bytes64]>()
-        .user_header::<H>()
-        .enable_safe_overflow(true)
-        .history_size(qos.history)
-        .subscriber_max_buffer_size(qos.subscriber_buffer)
-        .subscriber_max_borrowed_samples(qos.subscriber_borrowed)
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .max_nodes(qos.max_nodes)
-        .open_or_create()
-        .map_err(|e| service_err(name, "open or create the publish-subscribe service", e))
+/// The publish-subscribe service and its event service, as either end opens them; held for as
+/// long as the end's ports.
+struct Services<H: WireHeader> {
+    name: ServiceName,
+    pubsub: PubSubFactory<ipc::Service, [Bytes64], H>,
+    event: EventFactory<ipc::Service>,
 }
 
-fn open_event(node: &Node<ipc::Service>, name: &ServiceName) -> Result<EventFactory<ipc::Service>> {
-    node.service_builder(name)
-        .event()
-        .open_or_create()
-        .map_err(|e| service_err(name, "open or create the event service", e))
+impl<H: WireHeader> Services<H> {
+    fn open(
+        node: &Node<ipc::Service>,
+        name: &ServiceName,
+        event_name: &ServiceName,
+        qos: &Qos,
+    ) -> Result<Self> {
+        let pubsub = node
+            .service_builder(name)
+            .publish_subscribe::<[Bytes64]>()
+            .user_header::<H>()
+            .enable_safe_overflow(true)
+            .history_size(qos.history)
+            .subscriber_max_buffer_size(qos.subscriber_buffer)
+            .subscriber_max_borrowed_samples(qos.subscriber_borrowed)
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .max_nodes(qos.max_nodes)
+            .open_or_create()
+            .map_err(|e| service_err(name, "open or create the publish-subscribe service", e))?;
+        let event = node
+            .service_builder(event_name)
+            .event()
+            .open_or_create()
+            .map_err(|e| service_err(event_name, "open or create the event service", e))?;
+        Ok(Self {
+            name: *name,
+            pubsub,
+            event,
+        })
+    }
 }
 
 impl<H: WireHeader> Sender<H> {
@@ -161,23 +238,22 @@ impl<H: WireHeader> Sender<H> {
         qos: &Qos,
         payload_bytes: usize,
     ) -> Result<Self> {
-        let service = open_pubsub::<H>(node, name, qos)?;
-        let publisher = service
+        let services = Services::open(node, name, event_name, qos)?;
+        let publisher = services
+            .pubsub
             .publisher_builder()
             .initial_max_slice_len(blocks_for(payload_bytes))
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(qos.publisher_loaned)
             .create()
             .map_err(|e| service_err(name, "create a publisher", e))?;
-        let event = open_event(node, event_name)?;
-        let notifier = event
+        let notifier = services
+            .event
             .notifier_builder()
             .create()
             .map_err(|e| service_err(event_name, "create a notifier", e))?;
         Ok(Self {
-            name: *name,
-            _service: service,
-            _event: event,
+            services,
             publisher,
             notifier,
             payload_bytes,
@@ -190,7 +266,7 @@ impl<H: WireHeader> Sender<H> {
         let sample = self
             .publisher
             .loan_slice_uninit(blocks_for(self.payload_bytes))
-            .map_err(|e| service_err(&self.name, "loan a sample", e))?;
+            .map_err(|e| service_err(&self.services.name, "loan a sample", e))?;
         // SAFETY: the payload lives in a POSIX shared-memory data segment that the OS zero-fills
         // when it is created, and that is only ever written with initialised bytes (this crate
         // writes `u8`/`u16`/`f32` values into it). Every byte of the loaned slice therefore holds
@@ -202,21 +278,22 @@ impl<H: WireHeader> Sender<H> {
     pub fn send(&self, sample: SampleMut<ipc::Service, [Bytes64], H>) -> Result<usize> {
         let n = sample
             .send()
-            .map_err(|e| service_err(&self.name, "send a sample", e))?;
+            .map_err(|e| service_err(&self.services.name, "send a sample", e))?;
         // A failed notification only costs the subscribers a timeout-fallback wake-up.
         let _ = self.notifier.notify();
         Ok(n)
     }
 
     pub fn subscriber_count(&self) -> usize {
-        self._service.dynamic_config().number_of_subscribers()
+        self.services
+            .pubsub
+            .dynamic_config()
+            .number_of_subscribers()
     }
 }
 
 pub(crate) struct Receiver<H: WireHeader> {
-    pub name: ServiceName,
-    _service: PubSubFactory<ipc::Service, [Bytes64], H>,
-    _event: EventFactory<ipc::Service>,
+    services: Services<H>,
     subscriber: Subscriber<ipc::Service, [Bytes64], H>,
     listener: Listener<ipc::Service>,
     state: RecvState,
@@ -278,7 +355,7 @@ fn log_rejection(name: &ServiceName, state: &mut RecvState, why: &Malformed) {
     }
 }
 
-type SampleOf<H> = Sample<ipc::Service, [Bytes64], H>;
+pub(crate) type SampleOf<H> = Sample<ipc::Service, [Bytes64], H>;
 
 fn drain_latest<H: WireHeader>(
     name: &ServiceName,
@@ -345,21 +422,22 @@ impl<H: WireHeader> Receiver<H> {
         event_name: &ServiceName,
         qos: &Qos,
     ) -> Result<Self> {
-        let service = open_pubsub::<H>(node, name, qos)?;
-        let subscriber = service
+        // The steps of `Sender::new`, on iceoryx2's subscriber and listener builders: other
+        // types than the publisher and notifier ones, with no trait in common.
+        let services = Services::open(node, name, event_name, qos)?;
+        let subscriber = services
+            .pubsub
             .subscriber_builder()
             .buffer_size(qos.subscriber_buffer)
             .create()
             .map_err(|e| service_err(name, "create a subscriber", e))?;
-        let event = open_event(node, event_name)?;
-        let listener = event
+        let listener = services
+            .event
             .listener_builder()
             .create()
             .map_err(|e| service_err(event_name, "create a listener", e))?;
         Ok(Self {
-            name: *name,
-            _service: service,
-            _event: event,
+            services,
             subscriber,
             listener,
             state: RecvState {
@@ -384,7 +462,7 @@ impl<H: WireHeader> Receiver<H> {
     }
 
     pub fn publisher_count(&self) -> usize {
-        self._service.dynamic_config().number_of_publishers()
+        self.services.pubsub.dynamic_config().number_of_publishers()
     }
 
     fn drain_listener(&self) {
@@ -394,7 +472,7 @@ impl<H: WireHeader> Receiver<H> {
 
     /// Non-blocking: the newest valid sample queued now, if any.
     pub fn receive_latest(&mut self) -> Result<Option<(SampleOf<H>, H::Valid)>> {
-        drain_latest(&self.name, &self.subscriber, &mut self.state)
+        drain_latest(&self.services.name, &self.subscriber, &mut self.state)
     }
 
     fn check_watchdog(&mut self) -> Option<Duration> {
@@ -404,7 +482,7 @@ impl<H: WireHeader> Receiver<H> {
             self.state.stats.watchdog_reports += 1;
             eprintln!(
                 "gousm-ipc: {}: watchdog: no valid sample for {:.2} s (publisher missing?)",
-                self.name.as_str(),
+                self.services.name.as_str(),
                 since.as_secs_f64()
             );
             return Some(since);
@@ -452,7 +530,13 @@ impl<H: WireHeader> Receiver<H> {
                         // caller's loop sees the termination request (`Node::wait`) and stops
                         // cleanly, with its summary.
                         Err(ListenerWaitError::InterruptSignal) => return Ok(Wait::Timeout),
-                        Err(e) => return Err(service_err(&self.name, "wait on the listener", e)),
+                        Err(e) => {
+                            return Err(service_err(
+                                &self.services.name,
+                                "wait on the listener",
+                                e,
+                            ));
+                        }
                     }
                 }
             }
@@ -469,9 +553,9 @@ impl<H: WireHeader> Receiver<H> {
     {
         let waitset = WaitSetBuilder::new()
             .create::<ipc::Service>()
-            .map_err(|e| service_err(&self.name, "create a WaitSet", e))?;
+            .map_err(|e| service_err(&self.services.name, "create a WaitSet", e))?;
         let Self {
-            name,
+            services: Services { name, .. },
             subscriber,
             listener,
             state,
@@ -522,6 +606,74 @@ impl<H: WireHeader> Receiver<H> {
                 return Ok(());
             }
         }
+    }
+}
+
+/// Subscribes to one service of this crate ([`crate::FrameSubscriber`],
+/// [`crate::DisparitySubscriber`]): latest sample wins, drops and malformed headers counted. It
+/// may start before the publisher and survives publisher restarts.
+pub struct ServiceSubscriber<H: WireHeader> {
+    rx: Receiver<H>,
+}
+
+impl<H: WireHeader> ServiceSubscriber<H> {
+    /// Opens (or creates) the service of `H` under `names` with its default [`Qos`]
+    /// ([`Qos::frames`], [`Qos::disparity`]).
+    pub fn new(node: &Node<ipc::Service>, names: &ServiceNames) -> Result<Self> {
+        Self::with_qos(node, names, &H::default_qos())
+    }
+
+    pub fn with_qos(node: &Node<ipc::Service>, names: &ServiceNames, qos: &Qos) -> Result<Self> {
+        let (service, event) = H::services(names);
+        Ok(Self {
+            rx: Receiver::new(node, service, event, qos)?,
+        })
+    }
+
+    /// Wake-up mode of [`Self::wait_latest`] (default [`WakeMode::Event`]).
+    pub fn set_wake_mode(&mut self, mode: WakeMode) {
+        self.rx.mode = mode;
+    }
+
+    /// Watchdog deadline: a wait that sees no valid sample for this long reports
+    /// [`Wait::Missing`] once per outage (default 1 s).
+    pub fn set_watchdog(&mut self, deadline: Duration) {
+        self.rx.watchdog = deadline;
+    }
+
+    pub fn stats(&self) -> ReceiveStats {
+        self.rx.stats()
+    }
+
+    /// Time since the last valid sample (or since creation).
+    pub(crate) fn since_last(&self) -> Duration {
+        self.rx.since_last()
+    }
+
+    /// Publishers currently connected.
+    pub fn publisher_count(&self) -> usize {
+        self.rx.publisher_count()
+    }
+
+    /// Non-blocking: the newest valid sample queued now (older ones counted as superseded,
+    /// malformed ones rejected and logged).
+    pub fn receive_latest(&mut self) -> Result<Option<H::View>> {
+        Ok(self.rx.receive_latest()?.map(|(s, v)| H::view(s, v)))
+    }
+
+    /// Waits up to `timeout` for the newest valid sample.
+    pub fn wait_latest(&mut self, timeout: Duration) -> Result<Wait<H::View>> {
+        Ok(self.rx.wait_latest(timeout)?.map(|(s, v)| H::view(s, v)))
+    }
+
+    /// Event loop on an iceoryx2 WaitSet with the watchdog as the listener's deadline; `f`
+    /// returns `false` to stop. See `Receiver::run_waitset`.
+    pub fn run_waitset<F>(&mut self, fallback: Duration, mut f: F) -> Result<()>
+    where
+        F: FnMut(Wait<H::View>, &ReceiveStats) -> bool,
+    {
+        self.rx
+            .run_waitset(fallback, |w, stats| f(w.map(|(s, v)| H::view(s, v)), stats))
     }
 }
 
