@@ -181,8 +181,9 @@ fn steady_state_allocates_nothing_at_the_iceoryx2_ends() {
     consumer.join().unwrap();
     let r = p.stop();
     assert!(r.error.is_none(), "{:?}", r.error);
+    // Every published frame came from the camera (it may have sent nothing after the window).
     assert!(
-        sent > f1,
+        sent >= f1,
         "the camera sent {sent} frames, {f1} were published"
     );
     assert!(g1 > g0, "the consumer received nothing in the window");
