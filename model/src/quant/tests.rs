@@ -497,12 +497,12 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
     }
     // Printed by this test on a 2-core Xeon (AVX-512 VNNI), with the FNV-1a of the bits; the
-    // `wide` rows are those of the weights after the default recipe's three GOAT epochs (2026-12-16).
+    // `wide` rows are those of the default recipe's run after GOAT epoch 13 (2026-12-16).
     let want: [(&str, &str, usize, f64, f64); 8] = [
-        ("wide", "f32", 0, 1933.606508, 47518.374261), // 0x5d671dfe2f0ce3f9
-        ("wide", "f32", 3, 119384.200785, 2801817.731510), // 0x5dc486b5b856f693
-        ("wide", "int8", 0, 1907.334522, 46284.578157), // 0x9dd3fd6cdb08d563
-        ("wide", "int8", 3, 118188.729192, 2734596.671931), // 0x33e132b8c0c5fadb
+        ("wide", "f32", 0, 2186.231905, 58144.286884), // 0xa40b5ad510833933
+        ("wide", "f32", 3, 141136.111002, 3671850.741045), // 0x82fbc11ab6f03d54
+        ("wide", "int8", 0, 2190.242390, 58745.009889), // 0x9fe33df32c6b1caf
+        ("wide", "int8", 3, 141357.456741, 3691801.727244), // 0x7747f091a69a6c41
         ("edge", "f32", 0, 1900.901405, 43046.533209), // 0x013b375fba973302
         ("edge", "f32", 3, 123339.178305, 2807394.758949), // 0xdce08eb0a4ae1c76
         ("edge", "int8", 0, 1902.949900, 43063.709107), // 0x847f9616b7ad8145
