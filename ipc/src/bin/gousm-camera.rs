@@ -22,7 +22,7 @@ use gousm_ipc::{FrameGeometry, FramePublisher, ServiceNames, checksum, create_no
 #[command(
     name = "gousm-camera",
     about = "Publish stereo frames (zero-copy, iceoryx2) at a steady rate",
-    long_about = "Publishes stereo frames on the service {prefix}/gousm/v1/stereo at a steady rate.\n\
+    long_about = "Publishes stereo frames on the service {prefix}/gousm/v2/stereo at a steady rate.\n\
                   SOURCE is `synthetic` (the synthetic drive), `pattern` (a cheap deterministic test \
                   pattern), or a folder: a KITTI raw drive (image_02/data, image_03/data), a KITTI \
                   training folder, or left/ + right/ PNGs."

@@ -23,7 +23,7 @@ use gousm_ipc::{
 #[command(
     name = "gousm-record",
     about = "Record the live stereo stream (iceoryx2) into left/ + right/ PNG pairs for finetuning",
-    long_about = "Subscribes to {prefix}/gousm/v1/stereo and writes every --every-th frame as \
+    long_about = "Subscribes to {prefix}/gousm/v2/stereo and writes every --every-th frame as \
                   DIR/left/ID.png and DIR/right/ID.png, and the stream's rig (size, focal \
                   length, principal point, baseline) as DIR/rig.json. `gousm-train finetune \
                   --data DIR` trains on such a folder; `gousm-camera --source DIR` replays it."
