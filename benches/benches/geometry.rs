@@ -4,6 +4,8 @@
 //! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times, on its SIMD
 //! path and on its portable path. The occlusion mask runs on every path the CPU has (AVX-512,
 //! AVX2, scalar), and once more together with GOAPP as the runtime's post stage runs them.
+//! `upsample`: the post stage's upsampling of the 1/8 and 1/4 anytime stages to 1248x384, taps
+//! computed per pixel (`resize_plane`) and once per slot (`PlaneResize`, what the runtime uses).
 
 use criterion::{Criterion, black_box, criterion_group};
 use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
@@ -154,10 +156,25 @@ fn cpu_table(_: &mut Criterion) {
     );
 }
 
+fn upsample(c: &mut Criterion) {
+    let (w, h) = (1248, 384);
+    for (name, (sw, sh)) in [("1/8", (156, 48)), ("1/4", (312, 96))] {
+        let src: Vec<f32> = (0..sw * sh).map(|i| (i % 97) as f32 * 0.5).collect();
+        let mut dst = vec![0.0f32; w * h];
+        c.bench_function(&format!("upsample {name} -> 1248x384, resize_plane"), |b| {
+            b.iter(|| gousm_model::ops::resize_plane(black_box(&src), sw, sh, &mut dst, w, h))
+        });
+        let r = gousm_model::ops::PlaneResize::new((sw, sh), (w, h)).expect("sizes");
+        c.bench_function(&format!("upsample {name} -> 1248x384, PlaneResize"), |b| {
+            b.iter(|| r.apply(black_box(&src), &mut dst))
+        });
+    }
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(50).measurement_time(std::time::Duration::from_secs(3));
-    targets = bench, cpu_table
+    targets = bench, cpu_table, upsample
 }
 fn main() {
     println!("{}", gousm_benches::where_run());

@@ -116,6 +116,8 @@ pub struct FrameSlot {
     pub disparity_f16: Vec<u16>,
     pub depth: Vec<f32>,
     pub confidence_u8: Vec<u8>,
+    /// Upsampling of the lower anytime stages to the frame size, taps computed once per slot.
+    pub stage_resize: Vec<gousm_model::ops::PlaneResize>,
 }
 
 impl FrameSlot {
@@ -135,6 +137,12 @@ impl FrameSlot {
             disparity_f16: vec![0; n],
             depth: vec![0.0; n],
             confidence_u8: vec![0; n],
+            stage_resize: (0..MAX_STAGES - 1)
+                .filter_map(|k| {
+                    let to = (format.width, format.height);
+                    gousm_model::ops::PlaneResize::new(stage_size(k, to.0, to.1), to)
+                })
+                .collect(),
         }
     }
 
@@ -169,14 +177,17 @@ impl FrameSlot {
             std::mem::swap(&mut self.stage_disp, &mut self.disparity.data);
             return;
         }
-        gousm_model::ops::resize_plane(
-            &self.stage_disp[..sw * sh],
-            sw,
-            sh,
-            &mut self.disparity.data,
-            self.format.width,
-            self.format.height,
-        );
+        let (w, h) = (self.format.width, self.format.height);
+        let src = &self.stage_disp[..sw * sh];
+        match self
+            .stage_resize
+            .iter()
+            .find(|r| r.sizes() == ((sw, sh), (w, h)))
+        {
+            Some(r) => r.apply(src, &mut self.disparity.data),
+            // A stage size the slot did not foresee: the same result, taps computed as it goes.
+            None => gousm_model::ops::resize_plane(src, sw, sh, &mut self.disparity.data, w, h),
+        }
     }
 
     /// Depth (m) and f16 disparity from `disparity` with this frame's focal length and baseline.
@@ -272,6 +283,34 @@ mod tests {
         assert_eq!(stage_size(0, 1248, 384), (156, 48));
         assert_eq!(stage_size(3, 1248, 384), (1248, 384));
         assert_eq!(stage_size(1, 1242, 375), (311, 94));
+    }
+
+    #[test]
+    fn upsampling_every_stage_equals_the_plane_resize() {
+        let (w, h) = (1242, 375);
+        let mut s = FrameSlot::new(FrameFormat {
+            width: w,
+            height: h,
+        });
+        for k in 0..MAX_STAGES {
+            let (sw, sh) = stage_size(k, w, h);
+            let src: Vec<f32> = (0..sw * sh).map(|i| (i % 89) as f32 * 0.25).collect();
+            s.stage_disp[..sw * sh].copy_from_slice(&src);
+            (s.meta.stage_width, s.meta.stage_height) = (sw as u32, sh as u32);
+            s.upsample();
+            let mut want = vec![0.0; w * h];
+            gousm_model::ops::resize_plane(&src, sw, sh, &mut want, w, h);
+            assert!(
+                s.disparity
+                    .data
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "stage {k}"
+            );
+        }
+        // The three lower stages have their taps ready.
+        assert_eq!(s.stage_resize.len(), MAX_STAGES - 1);
     }
 
     #[test]

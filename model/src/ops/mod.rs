@@ -28,4 +28,4 @@ pub use elementwise::{add, add_relu};
 pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
-pub use resize::{resize_bilinear, resize_plane, resize_to, stage_to_full};
+pub use resize::{PlaneResize, resize_bilinear, resize_plane, resize_to, stage_to_full};

@@ -27,8 +27,8 @@ fn taps(inp: usize, out: usize) -> Vec<(usize, usize, f64, f64)> {
 }
 
 /// Bilinear resize of one row-major plane `src` (`sw x sh`) into `dst` (`w x h`), the same grid as
-/// [`resize_bilinear`], without allocating (the runtime's per-frame upsampling of an anytime stage).
-/// Equal sizes copy.
+/// [`resize_bilinear`], without allocating. Equal sizes copy. It computes the taps as it goes;
+/// [`PlaneResize`] computes them once for a pair of sizes that recurs (the runtime's frames).
 ///
 /// # Panics
 /// If a size is 0 or a buffer is shorter than its size.
@@ -37,20 +37,91 @@ pub fn resize_plane(src: &[f32], sw: usize, sh: usize, dst: &mut [f32], w: usize
         sw > 0 && sh > 0 && w > 0 && h > 0,
         "resize_plane: empty size"
     );
+    resize_rows(
+        src,
+        (sw, sh),
+        dst,
+        (w, h),
+        |y| tap32(tap(y, sh, h)),
+        |x| tap32(tap(x, sw, w)),
+    );
+}
+
+/// A tap with f32 weights (what the plane resizes compute with).
+type Tap32 = (usize, usize, f32, f32);
+
+fn tap32((i0, i1, w0, w1): (usize, usize, f64, f64)) -> Tap32 {
+    (i0, i1, w0 as f32, w1 as f32)
+}
+
+/// The plane resize given its taps per output row and column (inlined into both callers).
+#[inline(always)]
+fn resize_rows(
+    src: &[f32],
+    (sw, sh): (usize, usize),
+    dst: &mut [f32],
+    (w, h): (usize, usize),
+    row_tap: impl Fn(usize) -> Tap32,
+    col_tap: impl Fn(usize) -> Tap32,
+) {
     let (src, dst) = (&src[..sw * sh], &mut dst[..w * h]);
     if (sw, sh) == (w, h) {
         dst.copy_from_slice(src);
         return;
     }
     for (y, out) in dst.chunks_exact_mut(w).enumerate() {
-        let (y0, y1, wy0, wy1) = tap(y, sh, h);
-        let (wy0, wy1) = (wy0 as f32, wy1 as f32);
+        let (y0, y1, wy0, wy1) = row_tap(y);
         let (r0, r1) = (&src[y0 * sw..(y0 + 1) * sw], &src[y1 * sw..(y1 + 1) * sw]);
         for (x, v) in out.iter_mut().enumerate() {
-            let (x0, x1, wx0, wx1) = tap(x, sw, w);
-            let (wx0, wx1) = (wx0 as f32, wx1 as f32);
+            let (x0, x1, wx0, wx1) = col_tap(x);
             *v = wy0 * (wx0 * r0[x0] + wx1 * r0[x1]) + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
         }
+    }
+}
+
+/// [`resize_plane`] for one pair of sizes, its taps computed once: built when the sizes are
+/// known (the runtime: one per anytime stage when a frame slot is made), applied to every
+/// frame without allocating. Gives exactly what [`resize_plane`] gives.
+#[derive(Clone, Debug)]
+pub struct PlaneResize {
+    from: (usize, usize),
+    to: (usize, usize),
+    rows: Vec<Tap32>,
+    cols: Vec<Tap32>,
+}
+
+impl PlaneResize {
+    /// `None` when a size is 0 (nothing to resize).
+    pub fn new(from: (usize, usize), to: (usize, usize)) -> Option<Self> {
+        if from.0 == 0 || from.1 == 0 || to.0 == 0 || to.1 == 0 {
+            return None;
+        }
+        Some(Self {
+            from,
+            to,
+            rows: (0..to.1).map(|y| tap32(tap(y, from.1, to.1))).collect(),
+            cols: (0..to.0).map(|x| tap32(tap(x, from.0, to.0))).collect(),
+        })
+    }
+
+    /// (source size, destination size), `(width, height)` each.
+    pub fn sizes(&self) -> ((usize, usize), (usize, usize)) {
+        (self.from, self.to)
+    }
+
+    /// Resizes `src` (the source size) into `dst` (the destination size).
+    ///
+    /// # Panics
+    /// If a buffer is shorter than its size.
+    pub fn apply(&self, src: &[f32], dst: &mut [f32]) {
+        resize_rows(
+            src,
+            self.from,
+            dst,
+            self.to,
+            |y| self.rows[y],
+            |x| self.cols[x],
+        );
     }
 }
 
@@ -234,7 +305,19 @@ mod tests {
                 dst[oh * ow..].iter().all(|v| v.is_nan()),
                 "wrote past the plane"
             );
+            // The same sizes with their taps computed once: the same values, bit for bit.
+            let r = PlaneResize::new((iw, ih), (ow, oh)).unwrap();
+            assert_eq!(r.sizes(), ((iw, ih), (ow, oh)));
+            let mut once = vec![f32::NAN; oh * ow + 3];
+            r.apply(&src, &mut once);
+            assert!(
+                once.iter()
+                    .zip(&dst)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "PlaneResize differs from resize_plane at {ih}x{iw} -> {oh}x{ow}"
+            );
         }
+        assert!(PlaneResize::new((0, 3), (4, 4)).is_none());
     }
 
     #[test]
