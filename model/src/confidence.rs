@@ -208,8 +208,7 @@ pub fn network_confidence_into(
         };
     }
     if let (Some(tau), Some(first)) = (params.refine_tau_px, stages.first())
-        && tau > 0.0
-        && stages.len() > 1
+        && uses_refinement_term(params, stages.len())
     {
         let mut d0 = vec![0f32; width * height];
         stage_to_full_plane(first, width, height, &mut d0)?;
@@ -220,6 +219,13 @@ pub fn network_confidence_into(
         }
     }
     Ok(())
+}
+
+/// Whether [`network_confidence_into`] reads the full-resolution prediction `disp` for its
+/// refinement term: with `refine_tau_px` set and more than one anytime stage run (with only the
+/// first there is nothing the refinement moved). Otherwise only `disp`'s size is used.
+pub fn uses_refinement_term(params: &ConfidenceParams, stages_run: usize) -> bool {
+    params.refine_tau_px.is_some_and(|tau| tau > 0.0) && stages_run > 1
 }
 
 /// Multiplies the confidence of the pixels `mask` marks occluded or left-exclusive (non-zero) by

@@ -91,6 +91,52 @@ impl FrameMeta {
     }
 }
 
+/// Bilinear upsampling of the anytime stages of one frame size to full resolution, with the
+/// taps of every lower stage computed once (`gousm_model::ops::PlaneResize`): the post stage's
+/// upsampling of the disparity and the forward stage's of the prediction its confidence
+/// compares with. A stage size it did not foresee gives the same values through
+/// `resize_plane`, which computes the taps as it goes.
+#[derive(Clone, Debug)]
+pub struct StageUpsampler {
+    to: (usize, usize),
+    resizers: Vec<gousm_model::ops::PlaneResize>,
+}
+
+impl StageUpsampler {
+    pub fn new(format: FrameFormat) -> Self {
+        let to = (format.width, format.height);
+        Self {
+            to,
+            resizers: (0..MAX_STAGES - 1)
+                .filter_map(|k| gousm_model::ops::PlaneResize::new(stage_size(k, to.0, to.1), to))
+                .collect(),
+        }
+    }
+
+    /// The frame size it upsamples to.
+    pub fn size(&self) -> (usize, usize) {
+        self.to
+    }
+
+    /// Stage sizes whose taps are ready.
+    pub fn prepared(&self) -> usize {
+        self.resizers.len()
+    }
+
+    /// `src` (`sw x sh`) upsampled into `dst` (the frame size); equal sizes copy. No allocation.
+    pub fn upsample(&self, src: &[f32], (sw, sh): (usize, usize), dst: &mut [f32]) {
+        let (w, h) = self.to;
+        match self
+            .resizers
+            .iter()
+            .find(|r| r.sizes() == ((sw, sh), (w, h)))
+        {
+            Some(r) => r.apply(src, dst),
+            None => gousm_model::ops::resize_plane(src, sw, sh, dst, w, h),
+        }
+    }
+}
+
 /// Every buffer of one frame, preallocated for one [`FrameFormat`].
 #[derive(Debug)]
 pub struct FrameSlot {
@@ -117,7 +163,7 @@ pub struct FrameSlot {
     pub depth: Vec<f32>,
     pub confidence_u8: Vec<u8>,
     /// Upsampling of the lower anytime stages to the frame size, taps computed once per slot.
-    pub stage_resize: Vec<gousm_model::ops::PlaneResize>,
+    pub upsampler: StageUpsampler,
 }
 
 impl FrameSlot {
@@ -137,12 +183,7 @@ impl FrameSlot {
             disparity_f16: vec![0; n],
             depth: vec![0.0; n],
             confidence_u8: vec![0; n],
-            stage_resize: (0..MAX_STAGES - 1)
-                .filter_map(|k| {
-                    let to = (format.width, format.height);
-                    gousm_model::ops::PlaneResize::new(stage_size(k, to.0, to.1), to)
-                })
-                .collect(),
+            upsampler: StageUpsampler::new(format),
         }
     }
 
@@ -177,17 +218,11 @@ impl FrameSlot {
             std::mem::swap(&mut self.stage_disp, &mut self.disparity.data);
             return;
         }
-        let (w, h) = (self.format.width, self.format.height);
-        let src = &self.stage_disp[..sw * sh];
-        match self
-            .stage_resize
-            .iter()
-            .find(|r| r.sizes() == ((sw, sh), (w, h)))
-        {
-            Some(r) => r.apply(src, &mut self.disparity.data),
-            // A stage size the slot did not foresee: the same result, taps computed as it goes.
-            None => gousm_model::ops::resize_plane(src, sw, sh, &mut self.disparity.data, w, h),
-        }
+        self.upsampler.upsample(
+            &self.stage_disp[..sw * sh],
+            (sw, sh),
+            &mut self.disparity.data,
+        );
     }
 
     /// Depth (m) and f16 disparity from `disparity` with this frame's focal length and baseline.
@@ -310,7 +345,7 @@ mod tests {
             );
         }
         // The three lower stages have their taps ready.
-        assert_eq!(s.stage_resize.len(), MAX_STAGES - 1);
+        assert_eq!(s.upsampler.prepared(), MAX_STAGES - 1);
     }
 
     #[test]

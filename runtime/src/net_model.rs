@@ -13,15 +13,17 @@
 //! resolution with the refinement term by `gousm_model::confidence::network_confidence_into`
 //! with [`ConfidenceParams::default`]; the post stage applies the occlusion term. The
 //! refinement term compares with the prediction at full resolution upsampled as the post stage
-//! upsamples it (`ops::resize_plane`), so it sees the disparity that is published.
+//! upsamples it (the same [`StageUpsampler`]), so it sees the disparity that is published; a
+//! pass that stops at the first stage has no refinement term and upsamples nothing.
 
 use candle_core::{Device, Tensor};
 use gousm_model::DisparityMap;
-use gousm_model::confidence::{ConfidenceParams, network_confidence_into};
+use gousm_model::confidence::{ConfidenceParams, network_confidence_into, uses_refinement_term};
 use gousm_model::net::{GousmConfig, Precision, StereoNet, WeightsSource};
 use gousm_model::quant::calib;
 
 use crate::error::{Result, RuntimeError};
+use crate::frame::{FrameFormat, StageUpsampler};
 use crate::model::{DepthModel, ForwardOut};
 
 pub struct NetModel {
@@ -31,6 +33,7 @@ pub struct NetModel {
     confidence: ConfidenceParams,
     /// The last stage at full resolution, for the confidence's refinement term.
     full: DisparityMap,
+    upsampler: StageUpsampler,
 }
 
 impl NetModel {
@@ -64,19 +67,31 @@ impl NetModel {
             what: format!("GOUSM {what}{warning}"),
             confidence: ConfidenceParams::default(),
             full: DisparityMap::new(size.0, size.1),
+            upsampler: StageUpsampler::new(FrameFormat {
+                width: size.0,
+                height: size.1,
+            }),
         })
     }
 
-    /// The last stage's values `v` (`sw x sh`) at `w x h` in `self.full`: moved in when the stage
-    /// is full resolution, upsampled as the post stage does otherwise.
-    fn full_resolution(&mut self, v: Vec<f32>, (sw, sh): (usize, usize), w: usize, h: usize) {
+    /// The buffers of the confidence's refinement term follow a change of frame size.
+    fn follow_size(&mut self, w: usize, h: usize) {
         if (self.full.width, self.full.height) != (w, h) {
             self.full = DisparityMap::new(w, h);
+            self.upsampler = StageUpsampler::new(FrameFormat {
+                width: w,
+                height: h,
+            });
         }
-        if (sw, sh) == (w, h) {
+    }
+
+    /// The last stage's values `v` (`sw x sh`) at full resolution in `self.full`: moved in when
+    /// the stage is full resolution, upsampled as the post stage does otherwise.
+    fn full_resolution(&mut self, v: Vec<f32>, (sw, sh): (usize, usize)) {
+        if (sw, sh) == (self.full.width, self.full.height) {
             self.full.data = v;
         } else {
-            gousm_model::ops::resize_plane(&v, sw, sh, &mut self.full.data, w, h);
+            self.upsampler.upsample(&v, (sw, sh), &mut self.full.data);
         }
     }
 }
@@ -125,7 +140,10 @@ impl DepthModel for NetModel {
             )));
         }
         out.disparity[..v.len()].copy_from_slice(&v);
-        self.full_resolution(v, (sw, sh), w, h);
+        self.follow_size(w, h);
+        if uses_refinement_term(&self.confidence, outs.len()) {
+            self.full_resolution(v, (sw, sh));
+        }
         network_confidence_into(
             &conf,
             &outs,
