@@ -114,10 +114,16 @@ fn bad_flags_fail_with_one_line() {
         err.starts_with("gousm-record: --out: creating /proc/no-such-dir/rec/left"),
         "{err}"
     );
+    // --every is checked before the output folder is made.
+    let never_made =
+        std::env::temp_dir().join(format!("gousm-record-never-{}", std::process::id()));
     let out = Command::new(RECORD)
-        .args(["--out", "/tmp/x", "--every", "0"])
+        .arg("--out")
+        .arg(&never_made)
+        .args(["--every", "0"])
         .output()
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--every 0"));
+    assert!(!never_made.exists(), "a bad flag left a folder behind");
 }
