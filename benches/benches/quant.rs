@@ -12,7 +12,7 @@
 //! and the ratio int8 (best path, 2 threads) / candle f32 matmul.
 //! Peak of the VNNI units: 665 GOP/s per core at 2.6 GHz, 1.33 TOP/s for 2 cores.
 //!
-//! `cargo bench -p gousm-benches --bench quant -- forward [edge|paper] [quick]`: the whole network
+//! `cargo bench -p gousm-benches --bench quant -- forward [edge|wide|paper|tiny] [quick]`: the whole network
 //! at 1248x384, f32 (`Gousm::forward`) vs int8 (`QuantGousm::forward`), all 4 stages, p50 latency,
 //! and accuracy on held-out synthetic pairs (D1 / EPE, all / noc / occ) of both and of int8 against
 //! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its preset) if set, else random (seed 7).
@@ -278,12 +278,17 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
             gousm_model::quant::tune_allocator()
         );
     }
-    let presets: Vec<&str> = ["edge", "paper"]
+    // The presets named on the command line, else edge and paper (the default `wide` and
+    // `tiny` when named).
+    let named: Vec<&str> = GousmConfig::PRESETS
         .into_iter()
-        .filter(|p| {
-            !args.iter().any(|a| a == "edge" || a == "paper") || args.iter().any(|a| a == p)
-        })
+        .filter(|p| args.iter().any(|a| a == p))
         .collect();
+    let presets = if named.is_empty() {
+        vec!["edge", "paper"]
+    } else {
+        named
+    };
     let (w, h) = (1248, 384);
     let (n_calib, mut n_eval) = if quick { (2, 2) } else { (4, 4) };
     // GOUSM_EVAL_PAIRS: more held-out pairs for the accuracy comparison.

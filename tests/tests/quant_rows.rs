@@ -1,33 +1,48 @@
-//! The AVX-512 row kernels (`Path::Avx512Rows`): i32 accumulators bit-identical to the direct
-//! definition on wide rows (every tile width and tail of the pixel-packed kernels: 1, 4, 8 and
-//! 16+ output channels, strides, dilations, 2-D and 3-D). The fused epilogue is tested against
-//! the scalar path's in `model/src/quant/tests.rs`. Without AVX-512 VNNI the row kernels are
-//! reported as skipped (one line on stderr) and the same wide-row shapes run on every path the
-//! CPU has instead (the AVX2 kernels and the scalar one), so that the file tests something on
-//! every CPU.
+//! The row kernels (`Path::Avx512Rows`, `Path::Avx2Rows`): i32 accumulators bit-identical to
+//! the direct definition on wide rows (every tile width and tail of the pixel-packed kernels: 1,
+//! 4, 8 and 16+ output channels, strides, dilations, 2-D and 3-D), with weights in -127..=127
+//! (what the quantisation makes; both row paths run) and with -128 weights (the AVX2 rows then
+//! fall back to their split-kernel tiles, which run the same shapes). The fused epilogue is
+//! tested against the scalar path's in `model/src/quant/tests.rs`. A row path the CPU lacks is
+//! reported as skipped (one line on stderr), and the same shapes then run on every path the CPU
+//! has instead, so that the file tests something on every CPU.
 
 use gousm_model::quant::kernel::{
-    ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, report_skip, rows_supported,
+    ConvShape, PackedWeights, Path, conv_i32, conv_reference_i32, report_skip, uses_rows,
 };
 use gousm_model::rng::Rng;
 
-/// The paths the wide-row shapes run on: the row kernels, else every available path.
+/// The paths the wide-row shapes run on: the row paths this CPU has, else every available path.
 fn paths() -> Vec<Path> {
-    if Path::Avx512Rows.is_available() {
-        return vec![Path::Avx512Rows];
+    let (have, lack): (Vec<Path>, Vec<Path>) = [Path::Avx2Rows, Path::Avx512Rows]
+        .into_iter()
+        .partition(|p| p.is_available());
+    for p in &lack {
+        report_skip(&format!(
+            "int8 path {} skipped: this CPU lacks its instructions",
+            p.name()
+        ));
     }
-    report_skip(&format!(
-        "int8 path avx512-rows skipped: the CPU lacks AVX-512 F/BW/VL/VNNI; running the wide-row \
-         shapes on {:?} instead",
-        Path::available()
-            .iter()
-            .map(|p| p.name())
-            .collect::<Vec<_>>()
-    ));
-    Path::available()
+    if have.is_empty() {
+        report_skip(&format!(
+            "no row path here; running the wide-row shapes on {:?} instead",
+            Path::available()
+                .iter()
+                .map(|p| p.name())
+                .collect::<Vec<_>>()
+        ));
+        return Path::available();
+    }
+    have
 }
 
+/// Every case with weights in -127..=127 and with -128 weights.
 fn check(shape: ConvShape, seed: u64) {
+    check_weights(shape, seed, false);
+    check_weights(shape, seed, true);
+}
+
+fn check_weights(shape: ConvShape, seed: u64, with_min: bool) {
     let mut rng = Rng::new(seed);
     let cp = shape.cin_pad();
     let input: Vec<u8> = (0..shape.input_len())
@@ -46,7 +61,7 @@ fn check(shape: ConvShape, seed: u64) {
     let zp = rng.below(256) as u8;
     let w: Vec<i8> = (0..shape.cout * shape.k())
         .map(|_| {
-            if rng.bool(0.1) {
+            if with_min && rng.bool(0.1) {
                 -128
             } else {
                 (rng.below(255) as i32 - 127) as i8
@@ -62,7 +77,7 @@ fn check(shape: ConvShape, seed: u64) {
                 panic!(
                     "{} threads {threads}: {shape:?} (rows kernel: {}): first mismatch at m {} n {}: {} vs {}",
                     path.name(),
-                    rows_supported(&shape),
+                    uses_rows(path, &shape, &packed),
                     i / shape.cout,
                     i % shape.cout,
                     got[i],

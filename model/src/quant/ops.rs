@@ -457,7 +457,7 @@ impl QConv {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (input, shape) = self.input_data(st, l)?;
         shape.validate().map_err(err)?;
-        let rows = self.path == Path::Avx512Rows && kernel::rows_supported(&shape);
+        let rows = kernel::uses_rows(self.path, &shape, &self.w);
         let tmp: Vec<u8>;
         let input = match input {
             kernel::RowInput::F32 { data, .. } if rows => kernel::RowInput::F32 {
@@ -649,7 +649,7 @@ impl QConv {
         }
         let shape = self.shape_for(batch, &sp);
         shape.validate().map_err(err)?;
-        if !(self.path == Path::Avx512Rows && kernel::rows_supported(&shape)) {
+        if !kernel::uses_rows(self.path, &shape, &self.w) {
             return Ok(None);
         }
         let plane: usize = sp.iter().product();
@@ -828,7 +828,8 @@ impl QConv {
                 let n = m * self.cout;
                 let mut out: Vec<f32> = Vec::with_capacity(n);
                 epi.out = kernel::RowOut::F32(SyncPtr(out.as_mut_ptr()));
-                kernel::conv_rows(shape, input, zp, &self.w, self.threads, &epi).map_err(err)?;
+                kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
+                    .map_err(err)?;
                 // SAFETY: conv_rows succeeded, so all n values are initialised.
                 unsafe { out.set_len(n) };
                 let mut dims = vec![shape.batch, self.cout];
@@ -851,7 +852,8 @@ impl QConv {
                     scale: q.scale,
                     zp: q.zp,
                 };
-                kernel::conv_rows(shape, input, zp, &self.w, self.threads, &epi).map_err(err)?;
+                kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
+                    .map_err(err)?;
                 if full {
                     // SAFETY: conv_rows succeeded and wrote all n bytes (see above).
                     unsafe { out.set_len(n) };

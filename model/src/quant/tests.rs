@@ -225,19 +225,31 @@ fn bits(t: &Tensor) -> Vec<u32> {
     }
 }
 
-/// The device of the tests of the avx512-rows kernels, where they run; elsewhere `None`, and
-/// the test has nothing to compare.
-fn avx512_rows_device() -> Option<Device> {
-    crate::quant::Path::Avx512Rows
-        .is_available()
-        .then_some(Device::Cpu)
+/// The row-kernel paths this CPU has (each test of the row kernels runs on all of them); a
+/// line on stderr names the ones skipped.
+fn row_paths(test: &str) -> Vec<crate::quant::Path> {
+    use crate::quant::Path;
+    let (have, lack): (Vec<Path>, Vec<Path>) = [Path::Avx2Rows, Path::Avx512Rows]
+        .into_iter()
+        .partition(|p| p.is_available());
+    for p in lack {
+        crate::quant::kernel::report_skip(&format!(
+            "{test}: int8 path {} skipped, this CPU lacks its instructions",
+            p.name()
+        ));
+    }
+    have
 }
 
 #[test]
 fn fused_epilogue_equals_scalar_epilogue() {
-    let Some(dev) = avx512_rows_device() else {
-        return;
-    };
+    for path in row_paths("fused_epilogue_equals_scalar_epilogue") {
+        fused_epilogue_case(path);
+    }
+}
+
+fn fused_epilogue_case(path: crate::quant::Path) {
+    let dev = Device::Cpu;
     let q_in = QParams::from_range(-1.0, 2.0);
     let q_out = QParams::from_range(-0.5, 3.0);
     for (i, (cin, cout, w, dil)) in [
@@ -271,15 +283,16 @@ fn fused_epilogue_equals_scalar_epilogue() {
                     // u8 input, and f32 input quantised inside the op.
                     let want = conv.forward_q(&xq, res.as_ref()).unwrap();
                     let want_f = conv.forward(&x, res.as_ref()).unwrap();
-                    conv.path = crate::quant::Path::Avx512Rows;
+                    conv.path = path;
                     let got = conv.forward_q(&xq, res.as_ref()).unwrap();
                     let got_f = conv.forward(&x, res.as_ref()).unwrap();
-                    assert_eq!(bits(&want_f), bits(&got_f), "f32 input {cin}->{cout}");
+                    let p = path.name();
+                    assert_eq!(bits(&want_f), bits(&got_f), "{p}: f32 input {cin}->{cout}");
                     assert_eq!(want.dims(), got.dims());
                     let (a, g) = (bits(&want), bits(&got));
                     if let Some(k) = (0..a.len()).find(|&k| a[k] != g[k]) {
                         panic!(
-                            "{cin}->{cout} w {w} {act:?} {out:?} residual {}: element {k}: {} vs {}",
+                            "{p}: {cin}->{cout} w {w} {act:?} {out:?} residual {}: element {k}: {} vs {}",
                             res.is_some(),
                             a[k],
                             g[k]
@@ -291,26 +304,25 @@ fn fused_epilogue_equals_scalar_epilogue() {
     }
 }
 
-/// `forward_parts` runs on the AVX-512 row kernels only (`None` elsewhere): say so.
-fn skipped_parts() {
-    crate::quant::kernel::report_skip(&format!(
-        "forward_parts skipped: the avx512-rows kernels do not run here (int8 path {})",
-        crate::quant::kernel::Path::best().name()
-    ));
-}
-
 #[test]
 fn forward_parts_equals_forward_on_the_concatenation() {
+    for path in row_paths("forward_parts_equals_forward_on_the_concatenation") {
+        forward_parts_case(path);
+    }
+}
+
+/// `forward_parts` runs on the row kernels (`None` on a tile path).
+fn forward_parts_case(path: crate::quant::Path) {
     use crate::quant::ops::Part;
-    let Some(dev) = avx512_rows_device() else {
-        return;
-    };
+    let dev = Device::Cpu;
     let q_in = QParams::from_range(-2.0, 3.0);
     // Along the batch: identical maps, so bit-identical to quantising the cat.
     let a = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
     let b = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
     let wt = Tensor::randn(0f32, 0.2, (8, 3, 5, 5), &dev).unwrap();
-    let conv = QConv::from_f32(&wt, None, 2, 2, 1, q_in, Act::Leaky(0.2), OutKind::F32).unwrap();
+    let mut conv =
+        QConv::from_f32(&wt, None, 2, 2, 1, q_in, Act::Leaky(0.2), OutKind::F32).unwrap();
+    conv.path = path;
     let want = conv
         .forward(&Tensor::cat(&[&a, &b], 0).unwrap(), None)
         .unwrap();
@@ -326,10 +338,10 @@ fn forward_parts_equals_forward_on_the_concatenation() {
             add: 0.0,
         },
     ];
-    let Some(got) = conv.forward_parts(&parts, true, OutKind::F32).unwrap() else {
-        skipped_parts();
-        return;
-    };
+    let got = conv
+        .forward_parts(&parts, true, OutKind::F32)
+        .unwrap()
+        .expect("a row path runs forward_parts");
     assert_eq!(bits(&want), bits(&got));
     // Along the channels: an affine f32 part, a u8 part with a second (unused) batch item,
     // a plain f32 part; equal up to one quantisation step of a few inputs.
@@ -338,7 +350,8 @@ fn forward_parts_equals_forward_on_the_concatenation() {
     let fq = QAct::quantize(&f, QParams::from_range(-1.0, 2.0)).unwrap();
     let x3 = Tensor::rand(-1f32, 1.0, (1, 3, 6, 40), &dev).unwrap();
     let wt = Tensor::randn(0f32, 0.2, (8, 10, 3, 3), &dev).unwrap();
-    let conv = QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::None, OutKind::F32).unwrap();
+    let mut conv = QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::None, OutKind::F32).unwrap();
+    conv.path = path;
     let cat = Tensor::cat(
         &[
             &((&x1 * 2.0).unwrap() - 1.0).unwrap(),
@@ -417,17 +430,23 @@ fn layers_kept_f32_are_saved_and_loaded() {
 
 #[test]
 fn gwc_part_equals_conv_of_the_f32_volume() {
+    for path in row_paths("gwc_part_equals_conv_of_the_f32_volume") {
+        gwc_part_case(path);
+    }
+}
+
+/// `forward_parts` runs on the row kernels (`None` on a tile path).
+fn gwc_part_case(path: crate::quant::Path) {
     use crate::quant::ops::Part;
-    let Some(dev) = avx512_rows_device() else {
-        return;
-    };
+    let dev = Device::Cpu;
     let fl = Tensor::randn(0f32, 1.0, (1, 8, 6, 23), &dev).unwrap();
     let fr = Tensor::randn(0f32, 1.0, (1, 8, 6, 23), &dev).unwrap();
     let (groups, levels) = (4, 5);
     let q_in = QParams::from_range(-1.5, 2.5);
     let wt = Tensor::randn(0f32, 0.2, (8, groups, 3, 3, 3), &dev).unwrap();
-    let conv =
+    let mut conv =
         QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::Leaky(0.2), OutKind::U8(q_in)).unwrap();
+    conv.path = path;
     let vol = crate::ops::gwc_volume(&fl, &fr, groups, levels).unwrap();
     let want = conv.forward(&vol, None).unwrap();
     let parts = [Part::Gwc {
@@ -436,10 +455,10 @@ fn gwc_part_equals_conv_of_the_f32_volume() {
         groups,
         levels,
     }];
-    let Some(got) = conv.forward_parts(&parts, false, conv.out).unwrap() else {
-        skipped_parts();
-        return;
-    };
+    let got = conv
+        .forward_parts(&parts, false, conv.out)
+        .unwrap()
+        .expect("a row path runs forward_parts");
     assert_eq!(want.dims(), got.dims());
     assert_eq!(bits(&want), bits(&got));
 }

@@ -132,6 +132,8 @@ use std::sync::OnceLock;
 mod padding;
 mod reference;
 mod rows;
+#[cfg(target_arch = "x86_64")]
+mod rows_avx2;
 mod shapes;
 mod threads;
 mod tiles;
@@ -141,7 +143,7 @@ use threads::*;
 
 pub use reference::conv_reference_i32;
 pub(crate) use rows::{RowEpi, RowInput, RowOut, RowRes, Src, SrcData, conv_rows};
-pub use rows::{row_cb, rows_supported};
+pub use rows::{row_cb, rows_supported, uses_rows};
 pub use shapes::{ConvShape, PackedWeights, round_up4};
 pub use tiles::conv_run;
 
@@ -159,16 +161,22 @@ pub enum Path {
     Avx2,
     AvxVnni,
     Avx512Vnni,
+    /// AVX2 row kernels (`rows_avx2`): the row kernels with the sign kernel's multiply; shapes
+    /// they do not cover, and weights holding -128, fall back to the [`Path::Avx2`] tiles.
+    Avx2Rows,
     /// AVX-512 VNNI row kernels (see the module doc); shapes they do not cover fall back to
     /// the [`Path::Avx512Vnni`] tiles.
     Avx512Rows,
 }
 
 impl Path {
-    pub const ALL: [Path; 5] = [
+    /// Every path, slowest first (as measured where each could be measured; the AVX-VNNI tiles
+    /// against the AVX2 rows were not: no CPU with AVX-VNNI and without AVX-512 was at hand).
+    pub const ALL: [Path; 6] = [
         Path::Scalar,
         Path::Avx2,
         Path::AvxVnni,
+        Path::Avx2Rows,
         Path::Avx512Vnni,
         Path::Avx512Rows,
     ];
@@ -177,6 +185,7 @@ impl Path {
         match self {
             Path::Scalar => "scalar",
             Path::Avx2 => "avx2",
+            Path::Avx2Rows => "avx2-rows",
             Path::AvxVnni => "avx-vnni",
             Path::Avx512Vnni => "avx512-vnni",
             Path::Avx512Rows => "avx512-rows",
@@ -193,6 +202,11 @@ impl Path {
             Path::Scalar => true,
             #[cfg(target_arch = "x86_64")]
             Path::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            #[cfg(target_arch = "x86_64")]
+            Path::Avx2Rows => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
             #[cfg(target_arch = "x86_64")]
             Path::AvxVnni => {
                 std::arch::is_x86_feature_detected!("avx2")
@@ -215,7 +229,8 @@ impl Path {
         Path::ALL.into_iter().filter(|p| p.is_available()).collect()
     }
 
-    /// The fastest available path; `GOUSM_QUANT_PATH=scalar|avx2|avx-vnni|avx512-vnni` forces one
+    /// The fastest available path; `GOUSM_QUANT_PATH=scalar|avx2|avx-vnni|avx2-rows|avx512-vnni|
+    /// avx512-rows` forces one
     /// (ignored when that path is not available).
     pub fn best() -> Path {
         static BEST: OnceLock<Path> = OnceLock::new();
@@ -236,7 +251,7 @@ impl Path {
         match self {
             Path::Avx512Vnni | Path::Avx512Rows => 8,
             Path::AvxVnni => 6,
-            Path::Avx2 => 4,
+            Path::Avx2 | Path::Avx2Rows => 4,
             Path::Scalar => 4,
         }
     }
@@ -298,7 +313,7 @@ pub fn conv_i32(
     threads: usize,
 ) -> Result<Vec<i32>, String> {
     let mut out = vec![0i32; shape.m() * shape.cout];
-    if path == Path::Avx512Rows && rows_supported(shape) {
+    if uses_rows(path, shape, w) {
         let epi = RowEpi {
             mult: &[],
             bias: &[],
@@ -308,7 +323,7 @@ pub fn conv_i32(
             out: RowOut::I32(SyncPtr(out.as_mut_ptr())),
             spatial: shape.output().iter().product(),
         };
-        conv_rows(shape, RowInput::U8(input), zp, w, threads, &epi)?;
+        conv_rows(path, shape, RowInput::U8(input), zp, w, threads, &epi)?;
         return Ok(out);
     }
     let sink = I32Sink {

@@ -127,6 +127,7 @@ pub(super) fn fill_padded(
     zp: u8,
     threads: usize,
     then: Then,
+    avx512: bool,
 ) -> Result<Padded, String> {
     let [id, ih, iw] = shape.input;
     let cp = shape.cin_pad();
@@ -159,7 +160,9 @@ pub(super) fn fill_padded(
         return Err("conv input parts do not cover every channel once".into());
     }
     #[cfg(target_arch = "x86_64")]
-    let simd = Path::Avx512Rows.is_available();
+    let simd = avx512 && Path::Avx512Rows.is_available();
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx512;
     let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
         // One input row of every channel, as u8, then interleaved into `row`.
         let mut tmp = vec![0u8; cp * iw];
@@ -260,16 +263,21 @@ pub(super) fn quantize_padded(
     zp: u8,
     threads: usize,
     then: Then,
+    avx512: bool,
 ) -> Padded {
     let [id, ih, iw] = shape.input;
     let (c, cp) = (shape.cin, shape.cin_pad());
+    #[cfg(target_arch = "x86_64")]
+    let avx512 = avx512 && Path::Avx512Rows.is_available();
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx512;
     let inv = 1.0 / scale;
     let zpf = zp as f32 + 0.5;
     let plane = id * ih * iw;
     let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
         let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
         #[cfg(target_arch = "x86_64")]
-        if Path::Avx512Rows.is_available() {
+        if avx512 {
             // SAFETY: AVX-512 available; `row` holds iw * cp bytes.
             unsafe { x86rows::quantize_row(row, cp, c, &src, inv, zpf) };
             return;

@@ -19,8 +19,17 @@ pub fn row_cb(cout: usize) -> usize {
     }
 }
 
-/// Whether [`Path::Avx512Rows`] runs `shape` with its row kernels (else with the tile kernels
-/// of [`Path::Avx512Vnni`]).
+/// Whether `path` runs `shape` with weights `w` by the row kernels (else by its tile
+/// fallback): a row path, a shape they cover, and for [`Path::Avx2Rows`] no -128 weight.
+pub fn uses_rows(path: Path, shape: &ConvShape, w: &PackedWeights) -> bool {
+    match path {
+        Path::Avx512Rows => rows_supported(shape),
+        Path::Avx2Rows => rows_supported(shape) && !w.has_min,
+        _ => false,
+    }
+}
+
+/// Whether the row kernels cover `shape` (else a row path runs it on its tiles).
 pub fn rows_supported(shape: &ConvShape) -> bool {
     if shape.validate().is_err() {
         return false;
@@ -141,9 +150,10 @@ fn row_weights(w: &PackedWeights) -> Vec<i8> {
 }
 
 /// The row-kernel convolution of a u8 channels-last input (unpadded; `N D H W cin_pad`):
-/// runs the fused epilogue `epi` on every output vector. Needs [`Path::Avx512Rows`] available
-/// and [`rows_supported`].
+/// runs the fused epilogue `epi` on every output vector. Needs `path` available and
+/// [`uses_rows`].
 pub(crate) fn conv_rows(
+    path: Path,
     shape: &ConvShape,
     input: RowInput,
     zp: u8,
@@ -152,11 +162,17 @@ pub(crate) fn conv_rows(
     epi: &RowEpi,
 ) -> Result<(), String> {
     shape.validate()?;
-    if !Path::Avx512Rows.is_available() {
-        return Err("kernel path avx512-rows not available on this CPU".into());
+    if !path.is_available() {
+        return Err(format!(
+            "kernel path {} not available on this CPU",
+            path.name()
+        ));
     }
-    if !rows_supported(shape) {
-        return Err(format!("row kernels do not support {shape:?}"));
+    if !uses_rows(path, shape, w) {
+        return Err(format!(
+            "row kernels of path {} do not support {shape:?}",
+            path.name()
+        ));
     }
     if w.cout != shape.cout || w.cin != shape.cin || w.kernel != shape.kernel {
         return Err(format!(
@@ -183,14 +199,23 @@ pub(crate) fn conv_rows(
         return Err("epilogue: spatial size differs from the output".into());
     }
     let rw = row_weights(w);
+    // The padded fill's AVX-512 helpers follow the path, so that a forced AVX2 path measures
+    // AVX2 code only.
+    let avx512 = path == Path::Avx512Rows;
     let o = shape.output();
     let rows = shape.batch * o[0] * o[1];
     #[cfg(target_arch = "x86_64")]
     let conv = |g: PadGeom, r0: usize, r1: usize| {
         // SAFETY: the path is available (checked above); the padded buffer is filled (first
         // phase) and has the slack the tiles over-read; outputs are written at disjoint
-        // positions per row.
-        unsafe { x86rows::run_rows(shape, g, zp, w, &rw, epi, r0, r1) }
+        // positions per row; the AVX2 rows only run without -128 weights (uses_rows).
+        unsafe {
+            if path == Path::Avx512Rows {
+                x86rows::run_rows(shape, g, zp, w, &rw, epi, r0, r1)
+            } else {
+                super::rows_avx2::run_rows(shape, g, zp, w, &rw, epi, r0, r1)
+            }
+        }
     };
     #[cfg(not(target_arch = "x86_64"))]
     let conv = |_: PadGeom, _: usize, _: usize| {};
@@ -214,9 +239,9 @@ pub(crate) fn conv_rows(
                     shape.input_len() / shape.cin_pad() * shape.cin
                 ));
             }
-            quantize_padded(shape, data, scale, zp, threads, then)
+            quantize_padded(shape, data, scale, zp, threads, then, avx512)
         }
-        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp, threads, then)?,
+        RowInput::Parts(srcs) => fill_padded(shape, srcs, zp, threads, then, avx512)?,
     };
     #[cfg(target_arch = "x86_64")]
     {
@@ -235,7 +260,7 @@ pub(super) mod x86rows {
     use std::arch::x86_64::*;
 
     /// Lane-replicated per-block epilogue constants.
-    struct Lanes {
+    pub(in crate::quant::kernel) struct Lanes {
         zpw: Vec<[i32; 16]>,
         mult: Vec<[f32; 16]>,
         bias: Vec<[f32; 16]>,
@@ -254,7 +279,9 @@ pub(super) mod x86rows {
         zpf_out: f32,
     }
 
-    fn lanes(w: &PackedWeights, zp: u8, epi: &RowEpi) -> Lanes {
+    /// The epilogue constants; `zp_corr` is the zero point the accumulators are corrected with
+    /// (`zp`, or `zp - 128` for the AVX2 sign kernel, which sums `(a - 128) * w`).
+    pub(in crate::quant::kernel) fn lanes(w: &PackedWeights, zp_corr: i32, epi: &RowEpi) -> Lanes {
         let cb = row_cb(w.cout);
         let nblk = w.cout.div_ceil(16);
         let cp = round_up4(w.cout);
@@ -285,7 +312,7 @@ pub(super) mod x86rows {
             for lane in 0..16 {
                 let n = b * 16 + lane % cb;
                 if n < w.cout {
-                    l.zpw[b][lane] = zp as i32 * w.wsum[n];
+                    l.zpw[b][lane] = zp_corr * w.wsum[n];
                     if has_epi {
                         l.mult[b][lane] = epi.mult[n];
                         l.bias[b][lane] = epi.bias[n];
@@ -480,6 +507,24 @@ pub(super) mod x86rows {
         }
     }
 
+    /// Byte offset of every tap (kernel order) from tap (0, 0, 0) in the padded input.
+    pub(in crate::quant::kernel) fn tap_offsets(shape: &ConvShape, p: &PadGeom) -> Vec<isize> {
+        let cp = shape.cin_pad();
+        let [kd, kh, kw] = shape.kernel;
+        let mut tap_off = Vec::with_capacity(kd * kh * kw);
+        for td in 0..kd {
+            for ty in 0..kh {
+                for tx in 0..kw {
+                    let o = ((td * shape.dilation[0] * p.hp + ty * shape.dilation[1]) * p.wp
+                        + tx * shape.dilation[2])
+                        * cp;
+                    tap_off.push(o as isize);
+                }
+            }
+        }
+        tap_off
+    }
+
     /// # Safety
     /// AVX-512 F/BW/VL/VNNI available; `padded` made by `pad_input` for `shape`; rows
     /// `r0..r1` of the output (row = (b, z, y)).
@@ -501,25 +546,9 @@ pub(super) mod x86rows {
         let np = 16 / cb;
         let step = shape.stride[2] * cp;
         let cg = cp / 4;
-        let [kd, kh, kw] = shape.kernel;
-        let mut tap_off = Vec::with_capacity(kd * kh * kw);
-        for td in 0..kd {
-            for ty in 0..kh {
-                for tx in 0..kw {
-                    let o = ((td * shape.dilation[0] * p.hp + ty * shape.dilation[1]) * p.wp
-                        + tx * shape.dilation[2])
-                        * cp;
-                    tap_off.push(o as isize);
-                }
-            }
-        }
-        let lanes = lanes(w, zp, epi);
-        let e = Epi {
-            epi,
-            l: &lanes,
-            cout: shape.cout,
-            cb,
-        };
+        let tap_off = tap_offsets(shape, &p);
+        let lanes = lanes(w, zp as i32, epi);
+        let e = Epi::new(epi, &lanes, shape.cout, cb);
         let nblk = shape.cout.div_ceil(16);
         let panel = w.panel();
         let base = p.base.0 as *const u8;
@@ -746,14 +775,273 @@ pub(super) mod x86rows {
         }
     }
 
-    struct Epi<'a> {
+    /// The fused epilogue of one call: what to do with each vector of corrected accumulators.
+    pub(in crate::quant::kernel) struct Epi<'a> {
         epi: &'a RowEpi<'a>,
         l: &'a Lanes,
         cout: usize,
         cb: usize,
     }
 
-    impl Epi<'_> {
+    impl<'a> Epi<'a> {
+        pub(in crate::quant::kernel) fn new(
+            epi: &'a RowEpi<'a>,
+            l: &'a Lanes,
+            cout: usize,
+            cb: usize,
+        ) -> Self {
+            Self { epi, l, cout, cb }
+        }
+
+        /// [`Self::vec`] over 16 plain lanes (the AVX2 row kernels): the same operations in
+        /// the same order, so bit-identical. Pixels `m..m + nv` (lane `p * cb + j`), block
+        /// `blk`.
+        ///
+        /// # Safety
+        /// As [`Self::vec`]: the pixels and channels addressed lie inside the output, the
+        /// residual and the row written by this thread.
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        pub(in crate::quant::kernel) unsafe fn lanes16(
+            &self,
+            acc: &[i32; 16],
+            m: usize,
+            blk: usize,
+            nv: usize,
+        ) {
+            let (l, cb, e) = (self.l, self.cb, self.epi);
+            let used = (nv * cb).min(16);
+            // Every lane a real output channel (not 6 of 8, nor the tail of a 16-block).
+            let full = used == 16 && l.chmask[blk] == 0xffff;
+            if full && !matches!(e.out, RowOut::I32(_)) {
+                // SAFETY: a full vector: all 16 lanes are output elements (see the caller).
+                unsafe { self.full16(acc, m, blk) };
+                return;
+            }
+            let chan = |lane: usize| l.chmask[blk] >> lane & 1 == 1;
+            let n0 = blk * 16;
+            let cp = round_up4(self.cout);
+            let mut c = [0i32; 16];
+            for lane in 0..16 {
+                c[lane] = acc[lane].wrapping_sub(l.zpw[blk][lane]);
+            }
+            if let RowOut::I32(out) = e.out {
+                for lane in (0..used).filter(|&k| chan(k)) {
+                    // SAFETY: (pixel, channel) of the lane lies in the dense m x cout output.
+                    unsafe {
+                        *out.0
+                            .add(m * self.cout + n0)
+                            .offset(l.i32_idx[lane] as isize) = c[lane];
+                    }
+                }
+                return;
+            }
+            let slope = |v: f32, s: Option<f32>| match s {
+                Some(sl) if v < 0.0 => v * sl,
+                _ => v,
+            };
+            let mut v = [0f32; 16];
+            for lane in 0..16 {
+                v[lane] = slope(
+                    c[lane] as f32 * l.mult[blk][lane] + l.bias[blk][lane],
+                    e.act,
+                );
+            }
+            match e.residual {
+                RowRes::None => {}
+                RowRes::U8 { data, scale, zp } => {
+                    for lane in 0..used {
+                        // One channel: pixel `lane`'s byte 0; else the lane's byte of pixel m
+                        // (with 16 channels, the channels below round_up4(cout)).
+                        let r = if cb == 1 {
+                            data[(m + lane) * cp]
+                        } else if cb < 16 || l.cpmask[blk] >> lane & 1 == 1 {
+                            data[m * cp + n0 + lane]
+                        } else {
+                            0
+                        };
+                        v[lane] += scale * (r as f32 - zp as f32);
+                    }
+                }
+                RowRes::F32(data) => {
+                    let (b, s) = (m / e.spatial, m % e.spatial);
+                    let base = b * self.cout * e.spatial + s;
+                    for lane in 0..used {
+                        let r = if cb == 1 {
+                            data[base + lane]
+                        } else if chan(lane) {
+                            data[base + l.cf_idx[blk][lane] as usize]
+                        } else {
+                            0.0
+                        };
+                        v[lane] += r;
+                    }
+                }
+            }
+            for x in v.iter_mut() {
+                *x = slope(*x, e.post);
+            }
+            match e.out {
+                RowOut::U8 { ptr, .. } => {
+                    for (lane, x) in v.iter().enumerate().take(used) {
+                        let t = x * l.inv_out + l.zpf_out;
+                        // max / min as vmaxps / vminps: a NaN becomes 0.
+                        let t = if t > 0.0 { t } else { 0.0 };
+                        let t = if t < 255.0 { t } else { 255.0 };
+                        let q = t as i32 as u8;
+                        let at = if cb == 1 {
+                            (m + lane) * cp
+                        } else if cb < 16 || l.cpmask[blk] >> lane & 1 == 1 {
+                            m * cp + n0 + lane
+                        } else {
+                            continue;
+                        };
+                        // SAFETY: the byte lies in the m x cp output, in this thread's row.
+                        unsafe { *ptr.0.add(at) = q };
+                    }
+                }
+                RowOut::F32(ptr) => {
+                    let (b, s) = (m / e.spatial, m % e.spatial);
+                    let base = b * self.cout * e.spatial + s;
+                    for (lane, x) in v.iter().enumerate().take(used) {
+                        let at = if cb == 1 {
+                            base + lane
+                        } else if chan(lane) {
+                            base + l.cf_idx[blk][lane] as usize
+                        } else {
+                            continue;
+                        };
+                        // SAFETY: (b, channel, s + pixel) lies in the output.
+                        unsafe { *ptr.0.add(at) = *x };
+                    }
+                }
+                RowOut::I32(_) => {}
+            }
+        }
+
+        /// [`Self::lanes16`] for a vector whose 16 lanes are all output elements (16 pixels of
+        /// one channel, 4 x 4, 2 x 8, or 16 channels below `cout`), in AVX2 + FMA intrinsics
+        /// (no FMA is used: the products and sums round as in [`Self::vec`]).
+        ///
+        /// # Safety
+        /// As [`Self::lanes16`], and all 16 lanes valid.
+        #[inline]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn full16(&self, acc: &[i32; 16], m: usize, blk: usize) {
+            unsafe {
+                let (l, cb, e) = (self.l, self.cb, self.epi);
+                let n0 = blk * 16;
+                let cp = round_up4(self.cout);
+                let ld_i = |p: *const i32| _mm256_loadu_si256(p as *const __m256i);
+                let zero = _mm256_setzero_ps();
+                let slope = |v: __m256, s: Option<f32>| match s {
+                    // v < 0 (ordered, as _CMP_LT_OQ): v * sl.
+                    Some(sl) => {
+                        let neg = _mm256_cmp_ps::<_CMP_LT_OQ>(v, zero);
+                        _mm256_blendv_ps(v, _mm256_mul_ps(v, _mm256_set1_ps(sl)), neg)
+                    }
+                    None => v,
+                };
+                let mut v = [zero; 2];
+                for (h, vh) in v.iter_mut().enumerate() {
+                    let c = _mm256_sub_epi32(
+                        ld_i(acc.as_ptr().add(8 * h)),
+                        ld_i(l.zpw.get_unchecked(blk).as_ptr().add(8 * h)),
+                    );
+                    let x = _mm256_mul_ps(
+                        _mm256_cvtepi32_ps(c),
+                        _mm256_loadu_ps(l.mult.get_unchecked(blk).as_ptr().add(8 * h)),
+                    );
+                    let x = _mm256_add_ps(
+                        x,
+                        _mm256_loadu_ps(l.bias.get_unchecked(blk).as_ptr().add(8 * h)),
+                    );
+                    *vh = slope(x, e.act);
+                }
+                match e.residual {
+                    RowRes::None => {}
+                    RowRes::U8 { data, scale, zp } => {
+                        let (vs, vz) = (_mm256_set1_ps(scale), _mm256_set1_ps(zp as f32));
+                        for (h, vh) in v.iter_mut().enumerate() {
+                            let r = if cb == 1 {
+                                // Byte 0 of pixels m + 8h.. (4 bytes per pixel).
+                                let d = ld_i(data.as_ptr().add((m + 8 * h) * cp) as *const i32);
+                                _mm256_and_si256(d, _mm256_set1_epi32(0xff))
+                            } else {
+                                let p = data.as_ptr().add(m * cp + n0 + 8 * h);
+                                _mm256_cvtepu8_epi32(_mm_loadl_epi64(p as *const __m128i))
+                            };
+                            let rf = _mm256_sub_ps(_mm256_cvtepi32_ps(r), vz);
+                            *vh = _mm256_add_ps(*vh, _mm256_mul_ps(vs, rf));
+                        }
+                    }
+                    RowRes::F32(data) => {
+                        let (b, s) = (m / e.spatial, m % e.spatial);
+                        let ptr = data.as_ptr().add(b * self.cout * e.spatial + s);
+                        for (h, vh) in v.iter_mut().enumerate() {
+                            let r = if cb == 1 {
+                                _mm256_loadu_ps(ptr.add(8 * h))
+                            } else {
+                                let idx = ld_i(l.cf_idx.get_unchecked(blk).as_ptr().add(8 * h));
+                                _mm256_i32gather_ps::<4>(ptr, idx)
+                            };
+                            *vh = _mm256_add_ps(*vh, r);
+                        }
+                    }
+                }
+                for vh in v.iter_mut() {
+                    *vh = slope(*vh, e.post);
+                }
+                match e.out {
+                    RowOut::U8 { ptr, .. } => {
+                        let (vi, vz) = (_mm256_set1_ps(l.inv_out), _mm256_set1_ps(l.zpf_out));
+                        let top = _mm256_set1_ps(255.0);
+                        let q = v.map(|vh| {
+                            let t = _mm256_add_ps(_mm256_mul_ps(vh, vi), vz);
+                            // Operand order as vmaxps / vminps in Self::vec: a NaN becomes 0.
+                            _mm256_cvttps_epi32(_mm256_min_ps(_mm256_max_ps(t, zero), top))
+                        });
+                        if cb == 1 {
+                            // Read-modify-write of the dword holding each pixel's byte 0.
+                            for (h, qh) in q.iter().enumerate() {
+                                let at = ptr.0.add((m + 8 * h) * cp) as *mut __m256i;
+                                let old = _mm256_loadu_si256(at);
+                                let keep = _mm256_andnot_si256(_mm256_set1_epi32(0xff), old);
+                                _mm256_storeu_si256(at, _mm256_or_si256(keep, *qh));
+                            }
+                        } else {
+                            // 0..=255 in every lane: the packs do not saturate.
+                            let w16 =
+                                _mm256_permute4x64_epi64::<0xD8>(_mm256_packus_epi32(q[0], q[1]));
+                            let bytes = _mm_packus_epi16(
+                                _mm256_castsi256_si128(w16),
+                                _mm256_extracti128_si256::<1>(w16),
+                            );
+                            _mm_storeu_si128(ptr.0.add(m * cp + n0) as *mut __m128i, bytes);
+                        }
+                    }
+                    RowOut::F32(ptr) => {
+                        let (b, s) = (m / e.spatial, m % e.spatial);
+                        let base = ptr.0.add(b * self.cout * e.spatial + s);
+                        if cb == 1 {
+                            _mm256_storeu_ps(base, v[0]);
+                            _mm256_storeu_ps(base.add(8), v[1]);
+                        } else {
+                            let mut x = [0f32; 16];
+                            _mm256_storeu_ps(x.as_mut_ptr(), v[0]);
+                            _mm256_storeu_ps(x.as_mut_ptr().add(8), v[1]);
+                            for (lane, xv) in x.iter().enumerate() {
+                                *base.offset(
+                                    *l.cf_idx.get_unchecked(blk).get_unchecked(lane) as isize
+                                ) = *xv;
+                            }
+                        }
+                    }
+                    RowOut::I32(_) => {}
+                }
+            }
+        }
+
         /// Stores `T` vectors of 16 channels (pixels m0.., blocks nb0..nb0 + NB); `avail`
         /// pixels remain in the row (at least T).
         #[inline]

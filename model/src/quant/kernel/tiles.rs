@@ -36,10 +36,10 @@ pub fn conv_run(
         ));
     }
     // The row path's tile fallback.
-    let path = if path == Path::Avx512Rows {
-        Path::Avx512Vnni
-    } else {
-        path
+    let path = match path {
+        Path::Avx512Rows => Path::Avx512Vnni,
+        Path::Avx2Rows => Path::Avx2,
+        p => p,
     };
     let mr = path.mr();
     let m = shape.m();

@@ -1,0 +1,207 @@
+//! The AVX2 row kernels ([`Path::Avx2Rows`]): the row kernels of [`Path::Avx512Rows`] (same
+//! zero-point-padded input, same weight packing, same 16-lane layout of output pixels and
+//! channels, same threading) for CPUs without AVX-512 or VNNI, such as AMD Zen 2/3.
+//!
+//! * One 16-lane vector of the AVX-512 kernels is two `ymm` halves here (lanes 0-7 and 8-15),
+//!   so the weight packing and the epilogue constants are shared, and the pixel-packed widths
+//!   (1, 4, 8 output channels) keep their lanes.
+//! * The multiply is the **sign kernel** of the AVX2 tiles (see the module doc of `kernel`):
+//!   `vpmaddubsw(|a - 128|, sign(w, a - 128))`, exact for weights in -127..=127, widened by
+//!   `vpmaddwd` by 1; it sums `(a - 128) * w`, so the zero-point correction uses `zp - 128`.
+//!   A layer with a -128 weight (which the symmetric quantisation never produces) runs on the
+//!   AVX2 tiles' split kernel instead ([`uses_rows`]).
+//! * The activations of a half come from one dword broadcast (16 channels: one pixel per
+//!   vector, both halves; 8 channels: one pixel per half), two broadcasts (4 channels: two
+//!   pixels per half) or a plain load / dword gather (1 channel: eight pixels per half).
+//! * The epilogue is the AVX-512 one written over 16 plain lanes ([`Epi::lanes16`]): the same
+//!   operations in the same order, so the outputs are bit-identical (tested); LLVM vectorises
+//!   the lane loops for AVX2.
+
+use super::rows::x86rows::{Epi, lanes, tap_offsets};
+use super::*;
+use std::arch::x86_64::*;
+
+/// Logical 16-lane vectors per tile (8 ymm accumulators of 16 registers).
+const T: usize = 4;
+
+/// # Safety
+/// AVX2 available; `p` made by the padded fill for `shape`; rows `r0..r1` of the output (row =
+/// (b, z, y)); no weight of `w` is -128.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn run_rows(
+    shape: &ConvShape,
+    p: PadGeom,
+    zp: u8,
+    w: &PackedWeights,
+    rw: &[i8],
+    epi: &RowEpi,
+    r0: usize,
+    r1: usize,
+) {
+    let [od, oh, ow] = shape.output();
+    let cp = shape.cin_pad();
+    let cb = row_cb(shape.cout);
+    let np = 16 / cb;
+    let step = shape.stride[2] * cp;
+    let cg = cp / 4;
+    let tap_off = tap_offsets(shape, &p);
+    // The sign kernel sums (a - 128) * w.
+    let lanes = lanes(w, zp as i32 - 128, epi);
+    let e = Epi::new(epi, &lanes, shape.cout, cb);
+    let nblk = shape.cout.div_ceil(16);
+    let panel = w.panel();
+    let base = p.base.0 as *const u8;
+    let gidx: [i32; 8] = std::array::from_fn(|l| (l * step) as i32);
+    let gidx = unsafe { _mm256_loadu_si256(gidx.as_ptr() as *const __m256i) };
+    let mode = match cb {
+        16 => Mode::Channels16,
+        8 => Mode::Channels8,
+        4 => Mode::Channels4,
+        _ if step == 4 => Mode::Pixels1Dense,
+        _ => Mode::Pixels1Gather,
+    };
+    for r in r0..r1 {
+        let y = r % oh;
+        let z = (r / oh) % od;
+        let b = r / (oh * od);
+        let row_off = (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
+        let m_row = r * ow;
+        let mut x0 = 0;
+        while x0 < ow {
+            let big = x0 + T * np <= ow;
+            // SAFETY (all tiles): reads stay inside the padded buffer thanks to its slack.
+            let a = unsafe { base.add(row_off + x0 * step) };
+            let k = Kernel {
+                a,
+                tap_off: &tap_off,
+                cg,
+                step,
+                gidx,
+            };
+            for nb0 in 0..nblk {
+                let wp = if cb == 16 {
+                    unsafe { w.data.as_ptr().add(nb0 * panel) }
+                } else {
+                    rw.as_ptr()
+                };
+                unsafe {
+                    if big {
+                        let acc = k.tile::<T>(mode, wp);
+                        for (i, v) in acc.iter().enumerate() {
+                            e.lanes16(v, m_row + x0 + i * np, nb0, np);
+                        }
+                    } else {
+                        let acc = k.tile::<1>(mode, wp);
+                        e.lanes16(&acc[0], m_row + x0, nb0, np.min(ow - x0));
+                    }
+                }
+            }
+            x0 += if big { T * np } else { np };
+        }
+    }
+}
+
+/// How the activations of one 16-lane vector are formed (see the module doc).
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// 16+ output channels: one pixel per vector, its dword broadcast to both halves.
+    Channels16,
+    /// 5-8 output channels: two pixels per vector, one per half.
+    Channels8,
+    /// 2-4 output channels: four pixels per vector, two per half.
+    Channels4,
+    /// One output channel, 4-byte pixels: sixteen pixels per vector, one plain load per half.
+    Pixels1Dense,
+    /// One output channel, wider pixels: sixteen pixels per vector, a dword gather per half.
+    Pixels1Gather,
+}
+
+/// The operands of one tile: the tap (0, 0, 0) of its first pixel in the padded input.
+struct Kernel<'a> {
+    a: *const u8,
+    tap_off: &'a [isize],
+    cg: usize,
+    step: usize,
+    /// Lane -> byte offset of its pixel (`lane * step`), for the gather.
+    gidx: __m256i,
+}
+
+impl Kernel<'_> {
+    /// The corrected-later accumulators `sum((a - 128) * w)` of `V` consecutive vectors;
+    /// `w` is the block's weight panel (16 channels) or the lane-replicated row weights.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn tile<const V: usize>(&self, mode: Mode, w: *const i8) -> [[i32; 16]; V] {
+        unsafe {
+            let flip = _mm256_set1_epi8(0x80u8 as i8);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [[_mm256_setzero_si256(); 2]; V];
+            let np = match mode {
+                Mode::Channels16 => 1,
+                Mode::Channels8 => 2,
+                Mode::Channels4 => 4,
+                _ => 16,
+            };
+            let dword = |p: *const u8| (p as *const i32).read_unaligned();
+            for (t, &off) in self.tap_off.iter().enumerate() {
+                let at = self.a.offset(off);
+                let wt = w.add(t * self.cg * 64);
+                for g in 0..self.cg {
+                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
+                    // Lanes 8-15 carry other channels only with 16 channels per pixel; the
+                    // pixel-packed weights repeat lanes 0-7.
+                    let w1 = if mode == Mode::Channels16 {
+                        _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i)
+                    } else {
+                        w0
+                    };
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        let px = at.add(i * np * self.step + g * 4);
+                        let pixel = |k: usize| px.add(k * self.step);
+                        let (lo, hi) = match mode {
+                            Mode::Channels16 => {
+                                let v = _mm256_set1_epi32(dword(px));
+                                (v, v)
+                            }
+                            Mode::Channels8 => (
+                                _mm256_set1_epi32(dword(pixel(0))),
+                                _mm256_set1_epi32(dword(pixel(1))),
+                            ),
+                            Mode::Channels4 => {
+                                let two = |k: usize| {
+                                    _mm256_set_m128i(
+                                        _mm_set1_epi32(dword(pixel(k + 1))),
+                                        _mm_set1_epi32(dword(pixel(k))),
+                                    )
+                                };
+                                (two(0), two(2))
+                            }
+                            Mode::Pixels1Dense => (
+                                _mm256_loadu_si256(px as *const __m256i),
+                                _mm256_loadu_si256(pixel(8) as *const __m256i),
+                            ),
+                            Mode::Pixels1Gather => (
+                                _mm256_i32gather_epi32::<1>(px as *const i32, self.gidx),
+                                _mm256_i32gather_epi32::<1>(pixel(8) as *const i32, self.gidx),
+                            ),
+                        };
+                        for (h, (av, wv)) in [(lo, w0), (hi, w1)].into_iter().enumerate() {
+                            // a - 128 as i8 (the top bit flipped) and its magnitude 0..=128.
+                            let s = _mm256_xor_si256(av, flip);
+                            let pr =
+                                _mm256_maddubs_epi16(_mm256_abs_epi8(s), _mm256_sign_epi8(wv, s));
+                            acc_i[h] = _mm256_add_epi32(acc_i[h], _mm256_madd_epi16(pr, ones));
+                        }
+                    }
+                }
+            }
+            let mut out = [[0i32; 16]; V];
+            for (o, a) in out.iter_mut().zip(&acc) {
+                _mm256_storeu_si256(o.as_mut_ptr() as *mut __m256i, a[0]);
+                _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, a[1]);
+            }
+            out
+        }
+    }
+}
