@@ -159,29 +159,310 @@ pub(super) fn fill_padded(
     if covered.iter().any(|&n| n != 1) {
         return Err("conv input parts do not cover every channel once".into());
     }
-    #[cfg(target_arch = "x86_64")]
-    let simd = avx512 && Path::Avx512Rows.is_available();
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = avx512;
+    let parts = PartsRow {
+        srcs,
+        ih,
+        iw,
+        plane,
+        cp,
+    };
+    let isa = Isa::detect(avx512);
+    let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| isa.fill_parts(&parts, b, z, y, row);
+    Ok(padded_rows(shape, zp, threads, &fill, then))
+}
+
+/// Quantises f32 channels-first `N C D H W` into the padded u8 channels-last layout of
+/// [`pad_input`] in one pass: `q = clamp(v / scale + zp + 0.5)` truncated, as
+/// `QParams::quantize`; the padding channels hold 0.
+pub(super) fn quantize_padded(
+    shape: &ConvShape,
+    x: &[f32],
+    scale: f32,
+    zp: u8,
+    threads: usize,
+    then: Then,
+    avx512: bool,
+) -> Padded {
+    let [id, ih, iw] = shape.input;
+    let (c, cp) = (shape.cin, shape.cin_pad());
+    let inv = 1.0 / scale;
+    let zpf = zp as f32 + 0.5;
+    let plane = id * ih * iw;
+    let isa = Isa::detect(avx512);
     let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
-        // One input row of every channel, as u8, then interleaved into `row`.
+        let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
+        isa.quantize_row(row, cp, c, &src, inv, zpf);
+    };
+    padded_rows(shape, zp, threads, &fill, then)
+}
+
+pub(super) fn pad_input(
+    shape: &ConvShape,
+    input: &[u8],
+    zp: u8,
+    threads: usize,
+    then: Then,
+) -> Padded {
+    let [id, ih, iw] = shape.input;
+    let row = iw * shape.cin_pad();
+    let fill = |b: usize, z: usize, y: usize, dst: &mut [u8]| {
+        let src = ((b * id + z) * ih + y) * row;
+        dst.copy_from_slice(&input[src..src + row]);
+    };
+    padded_rows(shape, zp, threads, &fill, then)
+}
+
+/// The instruction set the padded fill's per-row work is compiled for: the AVX-512 intrinsics
+/// (row path [`Path::Avx512Rows`]), or the portable loops of [`Portable`] compiled for AVX2 + FMA
+/// (so that LLVM vectorises them 8 lanes wide) or for the baseline. Every instance computes the
+/// same bytes (the operations and their order are the same; tested through the row kernels).
+#[derive(Clone, Copy)]
+enum Isa {
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    Base,
+}
+
+impl Isa {
+    /// AVX-512 if the row path is the AVX-512 one (and the CPU has it), else AVX2 if present.
+    fn detect(avx512: bool) -> Isa {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if avx512 && Path::Avx512Rows.is_available() {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Isa::Avx2;
+            }
+        }
+        let _ = avx512;
+        Isa::Base
+    }
+
+    fn fill_parts(self, p: &PartsRow, b: usize, z: usize, y: usize, row: &mut [u8]) {
+        match self {
+            // SAFETY: the instruction sets were detected in `detect`.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { fill_parts_avx512(p, b, z, y, row) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { fill_parts_avx2(p, b, z, y, row) },
+            // SAFETY: the portable operations need nothing.
+            Isa::Base => unsafe { p.fill::<Portable>(b, z, y, row) },
+        }
+    }
+
+    fn quantize_row<'s>(
+        self,
+        row: &mut [u8],
+        cp: usize,
+        c: usize,
+        src: &dyn Fn(usize) -> &'s [f32],
+        inv: f32,
+        zpf: f32,
+    ) {
+        match self {
+            // SAFETY: AVX-512 detected; `row` holds `src(0).len() * cp` bytes.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86rows::quantize_row(row, cp, c, src, inv, zpf) },
+            // SAFETY: AVX2 + FMA detected.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { quantize_row_avx2(row, cp, c, src, inv, zpf) },
+            Isa::Base => Portable::quantize_row(row, cp, c, src, inv, zpf),
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+unsafe fn fill_parts_avx512(p: &PartsRow, b: usize, z: usize, y: usize, row: &mut [u8]) {
+    // SAFETY: AVX-512 F/BW/VL enabled here.
+    unsafe { p.fill::<Avx512Ops>(b, z, y, row) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fill_parts_avx2(p: &PartsRow, b: usize, z: usize, y: usize, row: &mut [u8]) {
+    // SAFETY: the portable operations need nothing; compiled here for AVX2 + FMA.
+    unsafe { p.fill::<Portable>(b, z, y, row) }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn quantize_row_avx2<'s>(
+    row: &mut [u8],
+    cp: usize,
+    c: usize,
+    src: &dyn Fn(usize) -> &'s [f32],
+    inv: f32,
+    zpf: f32,
+) {
+    Portable::quantize_row(row, cp, c, src, inv, zpf)
+}
+
+/// The per-row operations of the padded fill.
+trait RowOps {
+    /// `dst[i] = clamp(src[i] * mul + add, 0, 255)` truncated.
+    ///
+    /// # Safety
+    /// The instruction set of the implementation is available.
+    unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32);
+    /// `dst[px] = clamp((src[px * scp + k] - z0) * mul + add)` truncated.
+    ///
+    /// # Safety
+    /// As [`Self::quantize_plain`]; `src.len() == dst.len() * scp`, `k < scp`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn requantize_channel(
+        dst: &mut [u8],
+        src: &[u8],
+        scp: usize,
+        k: usize,
+        z0: f32,
+        mul: f32,
+        add: f32,
+    );
+    /// `row[px * cp + ci] = tmp[ci * w + px]`.
+    ///
+    /// # Safety
+    /// As [`Self::quantize_plain`]; `row.len() == tmp.len() == cp * w`, `cp % 4 == 0`.
+    unsafe fn interleave(row: &mut [u8], tmp: &[u8], cp: usize, w: usize);
+}
+
+/// Plain loops: the definition of every operation, vectorised by LLVM where the caller is
+/// compiled for AVX2.
+struct Portable;
+
+impl Portable {
+    #[inline(always)]
+    fn quantize_row<'s>(
+        row: &mut [u8],
+        cp: usize,
+        c: usize,
+        src: &dyn Fn(usize) -> &'s [f32],
+        inv: f32,
+        zpf: f32,
+    ) {
+        let iw = row.len() / cp;
+        for ci in 0..cp {
+            if ci >= c {
+                for px in 0..iw {
+                    row[px * cp + ci] = 0;
+                }
+                continue;
+            }
+            for (px, v) in src(ci).iter().enumerate() {
+                row[px * cp + ci] = (v * inv + zpf).clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+}
+
+impl RowOps for Portable {
+    #[inline(always)]
+    unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32) {
+        for (q, v) in dst.iter_mut().zip(src) {
+            *q = (v * mul + add).clamp(0.0, 255.0) as u8;
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn requantize_channel(
+        dst: &mut [u8],
+        src: &[u8],
+        scp: usize,
+        k: usize,
+        z0: f32,
+        mul: f32,
+        add: f32,
+    ) {
+        for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
+            let v = px[k] as f32 - z0;
+            *q = (v * mul + add).clamp(0.0, 255.0) as u8;
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn interleave(row: &mut [u8], tmp: &[u8], cp: usize, w: usize) {
+        if cp == 4 {
+            // One dword per pixel, its four channels from the four planes.
+            let (t0, rest) = tmp.split_at(w);
+            let (t1, rest) = rest.split_at(w);
+            let (t2, t3) = rest.split_at(w);
+            for (px, d) in row.chunks_exact_mut(4).enumerate() {
+                d.copy_from_slice(&[t0[px], t1[px], t2[px], t3[px]]);
+            }
+            return;
+        }
+        for ci in 0..cp {
+            for px in 0..w {
+                row[px * cp + ci] = tmp[ci * w + px];
+            }
+        }
+    }
+}
+
+/// The AVX-512 intrinsics of the row kernels' module.
+#[cfg(target_arch = "x86_64")]
+struct Avx512Ops;
+
+#[cfg(target_arch = "x86_64")]
+impl RowOps for Avx512Ops {
+    #[inline(always)]
+    unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32) {
+        // SAFETY: AVX-512 available (the caller's contract); equal lengths.
+        unsafe { x86rows::quantize_plain(dst, src, mul, add) }
+    }
+
+    #[inline(always)]
+    unsafe fn requantize_channel(
+        dst: &mut [u8],
+        src: &[u8],
+        scp: usize,
+        k: usize,
+        z0: f32,
+        mul: f32,
+        add: f32,
+    ) {
+        // SAFETY: as above; src holds dst.len() pixels of scp bytes.
+        unsafe { x86rows::requantize_channel(dst, src, scp, k, z0, mul, add) }
+    }
+
+    #[inline(always)]
+    unsafe fn interleave(row: &mut [u8], tmp: &[u8], cp: usize, w: usize) {
+        // SAFETY: as above; tmp is cp x w, row w x cp.
+        unsafe { x86rows::interleave(row, tmp, cp, w) }
+    }
+}
+
+/// One input row of [`fill_padded`]: every part's channels of row (b, z, y), as u8, then
+/// interleaved into the channels-last padded row.
+struct PartsRow<'a> {
+    srcs: &'a [Src<'a>],
+    ih: usize,
+    iw: usize,
+    plane: usize,
+    cp: usize,
+}
+
+impl PartsRow<'_> {
+    /// # Safety
+    /// The instruction set of `O` is available.
+    #[inline(always)]
+    unsafe fn fill<O: RowOps>(&self, b: usize, z: usize, y: usize, row: &mut [u8]) {
+        let (ih, iw, plane, cp) = (self.ih, self.iw, self.plane, self.cp);
         let mut tmp = vec![0u8; cp * iw];
         let off = (z * ih + y) * iw;
-        for s in srcs.iter().filter(|s| s.b == b) {
+        for s in self.srcs.iter().filter(|s| s.b == b) {
             for k in 0..s.c {
                 let dst = &mut tmp[(s.c0 + k) * iw..(s.c0 + k + 1) * iw];
                 match s.data {
                     SrcData::F32(d) => {
                         let src = &d[k * plane + off..][..iw];
-                        #[cfg(target_arch = "x86_64")]
-                        if simd {
-                            // SAFETY: AVX-512 available; equal lengths.
-                            unsafe { x86rows::quantize_plain(dst, src, s.mul, s.add) };
-                            continue;
-                        }
-                        for (q, v) in dst.iter_mut().zip(src) {
-                            *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
-                        }
+                        // SAFETY: the caller's contract; equal lengths.
+                        unsafe { O::quantize_plain(dst, src, s.mul, s.add) };
                     }
                     SrcData::U8 {
                         data: u,
@@ -189,19 +470,10 @@ pub(super) fn fill_padded(
                         zp: szp,
                     } => {
                         let src = &u[off * scp..(off + iw) * scp];
-                        let z0 = szp as f32;
-                        #[cfg(target_arch = "x86_64")]
-                        if simd {
-                            // SAFETY: AVX-512 available; src holds iw pixels of scp bytes.
-                            unsafe {
-                                x86rows::requantize_channel(dst, src, scp, k, z0, s.mul, s.add)
-                            };
-                            continue;
-                        }
-                        for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
-                            let v = px[k] as f32 - z0;
-                            *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
-                        }
+                        // SAFETY: the caller's contract; src holds iw pixels of scp bytes.
+                        unsafe {
+                            O::requantize_channel(dst, src, scp, k, szp as f32, s.mul, s.add)
+                        };
                     }
                     SrcData::Gwc {
                         left,
@@ -225,90 +497,13 @@ pub(super) fn fill_padded(
                         for v in acc.iter_mut() {
                             *v *= inv;
                         }
-                        #[cfg(target_arch = "x86_64")]
-                        if simd {
-                            // SAFETY: AVX-512 available; equal lengths.
-                            unsafe { x86rows::quantize_plain(dst, &acc, s.mul, s.add) };
-                            continue;
-                        }
-                        for (q, v) in dst.iter_mut().zip(&acc) {
-                            *q = (v * s.mul + s.add).clamp(0.0, 255.0) as u8;
-                        }
+                        // SAFETY: the caller's contract; equal lengths.
+                        unsafe { O::quantize_plain(dst, &acc, s.mul, s.add) };
                     }
                 }
             }
         }
-        #[cfg(target_arch = "x86_64")]
-        if simd {
-            // SAFETY: AVX-512 available; tmp is cp x iw, row iw x cp.
-            unsafe { x86rows::interleave(row, &tmp, cp, iw) };
-            return;
-        }
-        for ci in 0..cp {
-            for px in 0..iw {
-                row[px * cp + ci] = tmp[ci * iw + px];
-            }
-        }
-    };
-    Ok(padded_rows(shape, zp, threads, &fill, then))
-}
-
-/// Quantises f32 channels-first `N C D H W` into the padded u8 channels-last layout of
-/// [`pad_input`] in one pass: `q = clamp(v / scale + zp + 0.5)` truncated, as
-/// `QParams::quantize`; the padding channels hold 0.
-pub(super) fn quantize_padded(
-    shape: &ConvShape,
-    x: &[f32],
-    scale: f32,
-    zp: u8,
-    threads: usize,
-    then: Then,
-    avx512: bool,
-) -> Padded {
-    let [id, ih, iw] = shape.input;
-    let (c, cp) = (shape.cin, shape.cin_pad());
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = avx512 && Path::Avx512Rows.is_available();
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = avx512;
-    let inv = 1.0 / scale;
-    let zpf = zp as f32 + 0.5;
-    let plane = id * ih * iw;
-    let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
-        let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
-        #[cfg(target_arch = "x86_64")]
-        if avx512 {
-            // SAFETY: AVX-512 available; `row` holds iw * cp bytes.
-            unsafe { x86rows::quantize_row(row, cp, c, &src, inv, zpf) };
-            return;
-        }
-        for ci in 0..cp {
-            if ci >= c {
-                for px in 0..iw {
-                    row[px * cp + ci] = 0;
-                }
-                continue;
-            }
-            for (px, v) in src(ci).iter().enumerate() {
-                row[px * cp + ci] = (v * inv + zpf).clamp(0.0, 255.0) as u8;
-            }
-        }
-    };
-    padded_rows(shape, zp, threads, &fill, then)
-}
-
-pub(super) fn pad_input(
-    shape: &ConvShape,
-    input: &[u8],
-    zp: u8,
-    threads: usize,
-    then: Then,
-) -> Padded {
-    let [id, ih, iw] = shape.input;
-    let row = iw * shape.cin_pad();
-    let fill = |b: usize, z: usize, y: usize, dst: &mut [u8]| {
-        let src = ((b * id + z) * ih + y) * row;
-        dst.copy_from_slice(&input[src..src + row]);
-    };
-    padded_rows(shape, zp, threads, &fill, then)
+        // SAFETY: the caller's contract; tmp is cp x iw, row iw x cp.
+        unsafe { O::interleave(row, &tmp, cp, iw) };
+    }
 }
