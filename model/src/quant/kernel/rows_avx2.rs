@@ -12,7 +12,8 @@
 //!   AVX2 tiles' split kernel instead ([`uses_rows`]).
 //! * The activations of a half come from one dword broadcast (16 channels: one pixel per
 //!   vector, both halves; 8 channels: one pixel per half), two broadcasts (4 channels: two
-//!   pixels per half) or a plain load / dword gather (1 channel: eight pixels per half).
+//!   pixels per half) or plain loads (1 channel, 4- or 8-byte pixels: eight pixels per half)
+//!   and a dword gather for wider pixels.
 //! * The epilogue is the AVX-512 one written over 16 plain lanes ([`Epi::lanes16`]): the same
 //!   operations in the same order, so the outputs are bit-identical (tested); LLVM vectorises
 //!   the lane loops for AVX2.
@@ -59,6 +60,7 @@ pub(super) unsafe fn run_rows(
         8 => Mode::Channels8,
         4 => Mode::Channels4,
         _ if step == 4 => Mode::Pixels1Dense,
+        _ if step == 8 => Mode::Pixels1Pairs,
         _ => Mode::Pixels1Gather,
     };
     for r in r0..r1 {
@@ -113,6 +115,9 @@ enum Mode {
     Channels4,
     /// One output channel, 4-byte pixels: sixteen pixels per vector, one plain load per half.
     Pixels1Dense,
+    /// One output channel, 8-byte pixel steps: sixteen pixels per vector, per half two loads
+    /// and a dword permutation each (no gather).
+    Pixels1Pairs,
     /// One output channel, wider pixels: sixteen pixels per vector, a dword gather per half.
     Pixels1Gather,
 }
@@ -136,6 +141,8 @@ impl Kernel<'_> {
         unsafe {
             let flip = _mm256_set1_epi8(0x80u8 as i8);
             let ones = _mm256_set1_epi16(1);
+            // Lanes 0-3 take dwords 0, 2, 4, 6 of the first load, lanes 4-7 of the second.
+            let pairs = _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6);
             let mut acc = [[_mm256_setzero_si256(); 2]; V];
             let np = match mode {
                 Mode::Channels16 => 1,
@@ -148,6 +155,8 @@ impl Kernel<'_> {
                 let at = self.a.offset(off);
                 let wt = w.add(t * self.cg * 64);
                 for g in 0..self.cg {
+                    // Pixels1Pairs: dword 2p + g of the 8 pixels in two 32-byte loads.
+                    let pick = _mm256_add_epi32(pairs, _mm256_set1_epi32(g as i32));
                     let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
                     // Lanes 8-15 carry other channels only with 16 channels per pixel; the
                     // pixel-packed weights repeat lanes 0-7.
@@ -181,6 +190,18 @@ impl Kernel<'_> {
                                 _mm256_loadu_si256(px as *const __m256i),
                                 _mm256_loadu_si256(pixel(8) as *const __m256i),
                             ),
+                            Mode::Pixels1Pairs => {
+                                let eight = |p: *const u8| {
+                                    let p = p.sub(g * 4);
+                                    let a = _mm256_loadu_si256(p as *const __m256i);
+                                    let b = _mm256_loadu_si256(p.add(32) as *const __m256i);
+                                    _mm256_blend_epi32::<0xF0>(
+                                        _mm256_permutevar8x32_epi32(a, pick),
+                                        _mm256_permutevar8x32_epi32(b, pick),
+                                    )
+                                };
+                                (eight(px), eight(pixel(8)))
+                            }
                             Mode::Pixels1Gather => (
                                 _mm256_i32gather_epi32::<1>(px as *const i32, self.gidx),
                                 _mm256_i32gather_epi32::<1>(pixel(8) as *const i32, self.gidx),
