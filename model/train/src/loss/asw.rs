@@ -137,6 +137,13 @@ impl AswAggregator {
 /// `out[y][x] = sum_{dy, dx in [lo, hi]} exp(-|I[y][x] - I[y+dy][x+dx]| / gamma) * v[y+dy][x+dx]`,
 /// offsets outside the image skipped. Rows are split over the available cores (threads only above
 /// 64k pixels, at most `RAYON_NUM_THREADS` when set).
+///
+/// The weight of a pair of pixels is symmetric, so for the offsets `d` whose opposite `-d` is in
+/// the window too (`|dy|, |dx| <= m`, `m = min(-lo, hi)`) each pair is weighted once and adds to
+/// both ends ([`pair_rows`]): 559 instead of 1,024 exponentials per pixel for the paper's
+/// `k = 16`. The rest (the row `dy = 0` and the window's one-sided border) is summed directly.
+/// A thread owns the pairs whose upper row lies in its rows; what they add to the `m` rows
+/// below its last one goes to a spill buffer, added after the threads end.
 fn window_sum(
     intensity: &Plane<f32>,
     v: &[f32],
@@ -146,100 +153,185 @@ fn window_sum(
     out: &mut [f32],
 ) {
     let (w, h) = (intensity.width, intensity.height);
+    // A training run on one thread (`RAYON_NUM_THREADS=1`) leaves the other cores alone.
+    let limit = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or(4);
     let threads = if w * h >= 65_536 {
         std::thread::available_parallelism()
             .map_or(1, |n| n.get())
             .min(4)
+            .min(limit)
     } else {
         1
     };
+    let win = Window {
+        intensity,
+        v,
+        lo,
+        hi,
+        m: (-lo).min(hi).max(0),
+        inv_gamma,
+    };
     let rows_per = h.div_ceil(threads).max(1);
-    if threads == 1 {
-        window_rows(intensity, v, lo, hi, inv_gamma, 0, out);
-        return;
-    }
-    std::thread::scope(|sc| {
-        for (ci, chunk) in out.chunks_mut(rows_per * w).enumerate() {
-            sc.spawn(move || window_rows(intensity, v, lo, hi, inv_gamma, ci * rows_per, chunk));
-        }
-    });
-}
-
-fn window_rows(
-    intensity: &Plane<f32>,
-    v: &[f32],
-    lo: isize,
-    hi: isize,
-    inv_gamma: f32,
-    y0: usize,
-    out: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            unsafe { window_rows_avx2(intensity, v, lo, hi, inv_gamma, y0, out) };
-            return;
-        }
-    }
-    window_rows_generic(intensity, v, lo, hi, inv_gamma, y0, out);
-}
-
-/// The same loop compiled with AVX2 + FMA (8 lanes) for CPUs that have them.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn window_rows_avx2(
-    intensity: &Plane<f32>,
-    v: &[f32],
-    lo: isize,
-    hi: isize,
-    inv_gamma: f32,
-    y0: usize,
-    out: &mut [f32],
-) {
-    window_rows_generic(intensity, v, lo, hi, inv_gamma, y0, out);
-}
-
-#[inline(always)]
-fn window_rows_generic(
-    intensity: &Plane<f32>,
-    v: &[f32],
-    lo: isize,
-    hi: isize,
-    inv_gamma: f32,
-    y0: usize,
-    out: &mut [f32],
-) {
-    let (w, h) = (intensity.width as isize, intensity.height as isize);
-    let img = &intensity.data;
-    for (r, orow) in out.chunks_mut(w as usize).enumerate() {
-        orow.fill(0.0);
-        let y = (y0 + r) as isize;
-        let crow = &img[(y * w) as usize..((y + 1) * w) as usize];
-        for dy in lo..=hi {
-            let yy = y + dy;
-            if yy < 0 || yy >= h {
-                continue;
+    // One spill per chunk (a stride of at least 1 keeps the chunks when m = 0).
+    let spill_len = win.m as usize * w;
+    let stride = spill_len.max(1);
+    let mut spills = vec![0f32; threads * stride];
+    let mut chunks: Vec<(usize, &mut [f32], &mut [f32])> = out
+        .chunks_mut(rows_per * w)
+        .zip(spills.chunks_mut(stride))
+        .enumerate()
+        .map(|(ci, (chunk, spill))| (ci * rows_per, chunk, &mut spill[..spill_len]))
+        .collect();
+    if chunks.len() == 1 {
+        let (y0, chunk, spill) = chunks.pop().expect("one chunk");
+        win.rows(y0, chunk, spill);
+    } else {
+        std::thread::scope(|sc| {
+            for (y0, chunk, spill) in chunks.iter_mut() {
+                let win = &win;
+                sc.spawn(move || win.rows(*y0, chunk, spill));
             }
-            let nrow = &img[(yy * w) as usize..((yy + 1) * w) as usize];
-            let vrow = &v[(yy * w) as usize..((yy + 1) * w) as usize];
-            for dx in lo..=hi {
-                let x_lo = (-dx).max(0);
-                let x_hi = (w - dx).min(w);
-                if x_lo >= x_hi {
+        });
+    }
+    // Each chunk's spill holds what its pairs add to the m rows below it.
+    for ci in 0..h.div_ceil(rows_per) {
+        let first = ((ci + 1) * rows_per).min(h);
+        let last = (first + win.m as usize).min(h);
+        let spill = &spills[ci * stride..][..(last - first) * w];
+        for (o, s) in out[first * w..last * w].iter_mut().zip(spill) {
+            *o += *s;
+        }
+    }
+}
+
+/// The operands of one [`window_sum`].
+struct Window<'a> {
+    intensity: &'a Plane<f32>,
+    v: &'a [f32],
+    lo: isize,
+    hi: isize,
+    /// Half width of the symmetric part of the window.
+    m: isize,
+    inv_gamma: f32,
+}
+
+impl Window<'_> {
+    /// Rows `y0..` of the output (`out`, whole rows) and the spill rows below them.
+    fn rows(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU supports the features the function is compiled for.
+                unsafe { self.rows_avx2(y0, out, spill) };
+                return;
+            }
+        }
+        self.rows_generic(y0, out, spill);
+    }
+
+    /// The same loops compiled with AVX2 + FMA (8 lanes) for CPUs that have them.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_avx2(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+        self.rows_generic(y0, out, spill);
+    }
+
+    #[inline(always)]
+    fn rows_generic(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+        let w = self.intensity.width;
+        let h = self.intensity.height as isize;
+        let (img, v, ig, m) = (&self.intensity.data, self.v, self.inv_gamma, self.m);
+        fn row(p: &[f32], w: usize, y: isize) -> &[f32] {
+            let y = y as usize;
+            &p[y * w..(y + 1) * w]
+        }
+        let n = out.len() / w;
+        out.fill(0.0);
+        spill.fill(0.0);
+        for r in 0..n {
+            let y = (y0 + r) as isize;
+            let (crow, vy) = (row(img, w, y), row(v, w, y));
+            // One-sided offsets: the row dy = 0 and the border outside the symmetric part.
+            for dy in self.lo..=self.hi {
+                let yy = y + dy;
+                if yy < 0 || yy >= h {
                     continue;
                 }
-                let (a, b) = (x_lo as usize, x_hi as usize);
-                let (na, nb) = ((x_lo + dx) as usize, (x_hi + dx) as usize);
-                let o = &mut orow[a..b];
-                let c = &crow[a..b];
-                let n = &nrow[na..nb];
-                let vv = &vrow[na..nb];
-                for i in 0..o.len() {
-                    o[i] += exp_neg((c[i] - n[i]).abs() * inv_gamma) * vv[i];
+                let (nrow, vrow) = (row(img, w, yy), row(v, w, yy));
+                let orow = &mut out[r * w..(r + 1) * w];
+                for dx in self.lo..=self.hi {
+                    if dy != 0 && dy.abs() <= m && dx.abs() <= m {
+                        continue;
+                    }
+                    let Some((a, b, na)) = span(w, dx) else {
+                        continue;
+                    };
+                    let (o, c) = (&mut orow[a..b], &crow[a..b]);
+                    let (nn, vv) = (&nrow[na..na + (b - a)], &vrow[na..na + (b - a)]);
+                    for i in 0..o.len() {
+                        o[i] += exp_neg((c[i] - nn[i]).abs() * ig) * vv[i];
+                    }
                 }
             }
+            // Pairs (y, x) - (y + dy, x + dx), dy in 1..=m: one weight, both ends.
+            for dy in 1..=m {
+                let yy = y + dy;
+                if yy >= h {
+                    break;
+                }
+                let (nrow, vrow) = (row(img, w, yy), row(v, w, yy));
+                let below = r + dy as usize;
+                let (orow, orow2) = if below < n {
+                    let (top, bottom) = out.split_at_mut(below * w);
+                    (&mut top[r * w..(r + 1) * w], &mut bottom[..w])
+                } else {
+                    let s = (below - n) * w;
+                    (&mut out[r * w..(r + 1) * w], &mut spill[s..s + w])
+                };
+                pair_rows(crow, vy, nrow, vrow, m, ig, orow, orow2);
+            }
+        }
+    }
+}
+
+/// The columns `a..b` of a row whose neighbours at `dx` are inside the row (they start at `na`).
+fn span(w: usize, dx: isize) -> Option<(usize, usize, usize)> {
+    let w = w as isize;
+    let (a, b) = ((-dx).max(0), (w - dx).min(w));
+    (a < b).then(|| (a as usize, b as usize, (a + dx) as usize))
+}
+
+/// For `dx` in `-m..=m`: `wgt = exp(-|c[x] - n[x + dx]| / gamma)`, `o[x] += wgt * vn[x + dx]`
+/// and `o2[x + dx] += wgt * vc[x]` (`o2` the output row of `n`).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn pair_rows(
+    c: &[f32],
+    vc: &[f32],
+    n: &[f32],
+    vn: &[f32],
+    m: isize,
+    ig: f32,
+    o: &mut [f32],
+    o2: &mut [f32],
+) {
+    for dx in -m..=m {
+        let Some((a, b, na)) = span(c.len(), dx) else {
+            continue;
+        };
+        let len = b - a;
+        let (o, cc, vcc) = (&mut o[a..b], &c[a..b], &vc[a..b]);
+        let (o2, nn, vnn) = (&mut o2[na..na + len], &n[na..na + len], &vn[na..na + len]);
+        for i in 0..len {
+            let wgt = exp_neg((cc[i] - nn[i]).abs() * ig);
+            o[i] += wgt * vnn[i];
+            o2[i] += wgt * vcc[i];
         }
     }
 }
@@ -338,6 +430,26 @@ mod tests {
                     .map(|(a, b)| (a * b) as f64)
                     .sum();
                 assert!((lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0), "{lhs} {rhs}");
+            }
+        }
+    }
+
+    #[test]
+    fn threaded_pairs_and_spills_match_brute_force() {
+        // Above 64k pixels the rows split over threads, and the pairs of a chunk's last rows
+        // add to the next chunk through its spill: every pixel equals the literal Eq 10.
+        let mut rng = Rng::new(11);
+        let (w, h, k) = (257usize, 260usize, 3usize);
+        let img = random_plane(w, h, 0.0, 30.0, &mut rng);
+        let c = random_plane(w, h, 0.0, 1.0, &mut rng);
+        let s = Plane::from_vec(w, h, (0..w * h).map(|_| rng.below(2) as f32).collect()).unwrap();
+        let mut agg = AswAggregator::new(k, 2.0);
+        for sup in [None, Some(&s)] {
+            let mut out = Plane::new(w, h);
+            agg.aggregate(&img, &c, sup, &mut out);
+            let r = brute(&img, &c, sup, k as isize, 2.0);
+            for (i, (a, b)) in out.data.iter().zip(&r.data).enumerate() {
+                assert!((a - b).abs() < 1e-5, "pixel {i}: {a} vs {b}");
             }
         }
     }
