@@ -515,13 +515,14 @@ fn default_weight_files_give_the_pinned_outputs() {
             }
         }
     }
-    // Printed by this test on a 2-core Xeon (AVX-512 VNNI), with the FNV-1a of the bits; the
-    // `wide` rows are those of the default recipe's run after GOAT epoch 13 (2026-12-16).
+    // Printed by this test with the FNV-1a of the bits: the `edge` rows on a 2-core Xeon
+    // (AVX-512 VNNI; an AMD EPYC Zen 4 prints the same bits), the `wide` rows, those of the
+    // default recipe's run after GOAT epoch 16, on the AMD EPYC (2026-12-20).
     let want: [(&str, &str, usize, f64, f64); 8] = [
-        ("wide", "f32", 0, 2186.231905, 58144.286884), // 0xa40b5ad510833933
-        ("wide", "f32", 3, 141136.111002, 3671850.741045), // 0x82fbc11ab6f03d54
-        ("wide", "int8", 0, 2190.242390, 58745.009889), // 0x9fe33df32c6b1caf
-        ("wide", "int8", 3, 141357.456741, 3691801.727244), // 0x7747f091a69a6c41
+        ("wide", "f32", 0, 2390.003327, 65185.882365), // 0x398f3ed41afc54a2
+        ("wide", "f32", 3, 160819.921774, 4468251.577733), // 0x2ba112371f1c617a
+        ("wide", "int8", 0, 2379.851387, 64674.838200), // 0xb5464d37a2093d8e
+        ("wide", "int8", 3, 160157.985056, 4434831.867851), // 0xc3be641e809eeac3
         ("edge", "f32", 0, 1900.901405, 43046.533209), // 0x013b375fba973302
         ("edge", "f32", 3, 123339.178305, 2807394.758949), // 0xdce08eb0a4ae1c76
         ("edge", "int8", 0, 1902.949900, 43063.709107), // 0x847f9616b7ad8145

@@ -51,6 +51,9 @@
 //!
 //!   Chosen over exact widening to i16 (`vpmovzxbw` + `vpmaddwd`: 16 MACs per multiply) and
 //!   over 7-bit activations (one bit of the activation's precision lost in every layer).
+//! * [`Path::Avx2Rows`] (the default on AVX2 without AVX-512 VNNI): the row kernels below on
+//!   AVX2, with the sign kernel's multiply (module `rows_avx2`); shapes they do not cover, and
+//!   layers with a -128 weight, run on the [`Path::Avx2`] tiles.
 //! * [`Path::Scalar`]: portable, same indirection and packing.
 //!
 //! Every path yields bit-identical i32 accumulators (tested against a direct definition in
@@ -126,6 +129,24 @@
 //! candle's matmul ran on its AVX-512 kernels; on an AVX2-only CPU it has half the lanes. The
 //! tile kernels (indirection table, scalar epilogue) rather than the multiplies bound the narrow
 //! layers: there the project's f32 AVX2 convolution (`ops`) is faster than this int8 path.
+//!
+//! ## AVX2 row kernels
+//! Whole `edge` network, int8, 1248x384, trained weights, p50 (`GOUSM_QUANT_PATH=P
+//! GOUSM_F32_PATH=F GOUSM_WEIGHTS=model/weights/edge.safetensors cargo bench -p gousm-benches
+//! --bench quant -- forward edge`), 2-core AMD EPYC (Zen 4, family 25 model 17: AVX-512 F/BW/VL/
+//! VNNI, no AVX-VNNI; the AVX2 paths forced), 2026-12-20 19:06-19:08 UTC, otherwise idle, the
+//! three paths alternated three times, median of the three p50s:
+//!
+//! | int8 path | forward | stage 0 only |
+//! |---|---|---|
+//! | `avx2` (tiles) | 209.1 ms | 90.7 ms |
+//! | `avx2-rows` | 73.5 ms | 33.4 ms |
+//! | `avx512-rows` | 34.4 ms | 14.7 ms |
+//!
+//! The AVX2 rows are 2.8x the AVX2 tiles and 0.47x the AVX-512 VNNI rows on the same cores: the
+//! sign kernel spends 6 instructions (xor, abs, sign, multiply-add, widen, add) where `vpdpbusd`
+//! spends one, and the remaining gap is that. Not measured on an AVX2-only CPU (none was at hand
+//! that day); a Zen 3 runs AVX2 at the same width, so expect the `avx2-rows` row there.
 
 use std::sync::OnceLock;
 
