@@ -40,87 +40,129 @@ pub(super) unsafe fn run_rows(
     r0: usize,
     r1: usize,
 ) {
-    let [od, oh, ow] = shape.output();
     let cp = shape.cin_pad();
     let cb = row_cb(shape.cout);
-    let np = 16 / cb;
     let step = shape.stride[2] * cp;
-    let cg = cp / 4;
     let tap_off = tap_offsets(shape, &p);
     // The sign kernel sums (a - 128) * w.
     let lanes = lanes(w, zp as i32 - 128, epi);
     let e = Epi::new(epi, &lanes, shape.cout, cb);
-    let nblk = shape.cout.div_ceil(16);
-    let panel = w.panel();
-    let base = p.base.0 as *const u8;
     let gidx: [i32; 8] = std::array::from_fn(|l| (l * step) as i32);
     let gidx = unsafe { _mm256_loadu_si256(gidx.as_ptr() as *const __m256i) };
     let mode = match cb {
-        16 => Mode::Channels16,
-        8 => Mode::Channels8,
-        4 => Mode::Channels4,
-        _ if step == 4 => Mode::Pixels1Dense,
-        _ if step == 8 => Mode::Pixels1Pairs,
-        _ => Mode::Pixels1Gather,
+        16 => CHANNELS16,
+        8 => CHANNELS8,
+        4 => CHANNELS4,
+        _ if step == 4 => PIXELS1_DENSE,
+        _ if step == 8 => PIXELS1_PAIRS,
+        _ => PIXELS1_GATHER,
     };
-    for r in r0..r1 {
-        let y = r % oh;
-        let z = (r / oh) % od;
-        let b = r / (oh * od);
-        let row_off = (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
-        let m_row = r * ow;
-        let mut x0 = 0;
-        while x0 < ow {
-            let big = x0 + T * np <= ow;
-            // SAFETY (all tiles): reads stay inside the padded buffer thanks to its slack.
-            let a = unsafe { base.add(row_off + x0 * step) };
-            let k = Kernel {
-                a,
-                tap_off: &tap_off,
-                cg,
-                step,
-                gidx,
-            };
-            for nb0 in 0..nblk {
-                let wp = if cb == 16 {
-                    unsafe { w.data.as_ptr().add(nb0 * panel) }
-                } else {
-                    rw.as_ptr()
-                };
-                unsafe {
-                    if big {
-                        let acc = k.tile::<T>(mode, wp);
-                        for (i, v) in acc.iter().enumerate() {
-                            e.lanes16(v, m_row + x0 + i * np, nb0, np);
-                        }
-                    } else {
-                        let acc = k.tile::<1>(mode, wp);
-                        e.lanes16(&acc[0], m_row + x0, nb0, np.min(ow - x0));
-                    }
-                }
-            }
-            x0 += if big { T * np } else { np };
+    let rows = Rows {
+        shape,
+        p: &p,
+        w,
+        rw,
+        e: &e,
+        tap_off: &tap_off,
+        gidx,
+    };
+    // SAFETY: the caller's contract.
+    unsafe {
+        match mode {
+            CHANNELS16 => rows.run::<CHANNELS16>(r0, r1),
+            CHANNELS8 => rows.run::<CHANNELS8>(r0, r1),
+            CHANNELS4 => rows.run::<CHANNELS4>(r0, r1),
+            PIXELS1_DENSE => rows.run::<PIXELS1_DENSE>(r0, r1),
+            PIXELS1_PAIRS => rows.run::<PIXELS1_PAIRS>(r0, r1),
+            _ => rows.run::<PIXELS1_GATHER>(r0, r1),
         }
     }
 }
 
-/// How the activations of one 16-lane vector are formed (see the module doc).
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Mode {
-    /// 16+ output channels: one pixel per vector, its dword broadcast to both halves.
-    Channels16,
-    /// 5-8 output channels: two pixels per vector, one per half.
-    Channels8,
-    /// 2-4 output channels: four pixels per vector, two per half.
-    Channels4,
-    /// One output channel, 4-byte pixels: sixteen pixels per vector, one plain load per half.
-    Pixels1Dense,
-    /// One output channel, 8-byte pixel steps: sixteen pixels per vector, per half two loads
-    /// and a dword permutation each (no gather).
-    Pixels1Pairs,
-    /// One output channel, wider pixels: sixteen pixels per vector, a dword gather per half.
-    Pixels1Gather,
+/// What every output row of one call shares.
+struct Rows<'a> {
+    shape: &'a ConvShape,
+    p: &'a PadGeom,
+    w: &'a PackedWeights,
+    rw: &'a [i8],
+    e: &'a Epi<'a>,
+    tap_off: &'a [isize],
+    gidx: __m256i,
 }
+
+impl Rows<'_> {
+    /// Output rows `r0..r1` with the activation form `M`.
+    ///
+    /// # Safety
+    /// As [`run_rows`].
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run<const M: u8>(&self, r0: usize, r1: usize) {
+        let (shape, p) = (self.shape, self.p);
+        let [od, oh, ow] = shape.output();
+        let cp = shape.cin_pad();
+        let cb = row_cb(shape.cout);
+        let np = 16 / cb;
+        let step = shape.stride[2] * cp;
+        let nblk = shape.cout.div_ceil(16);
+        let panel = self.w.panel();
+        let base = p.base.0 as *const u8;
+        for r in r0..r1 {
+            let y = r % oh;
+            let z = (r / oh) % od;
+            let b = r / (oh * od);
+            let row_off =
+                (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
+            let m_row = r * ow;
+            let mut x0 = 0;
+            while x0 < ow {
+                let big = x0 + T * np <= ow;
+                let k = Kernel {
+                    // SAFETY (all tiles): reads stay inside the padded buffer (its slack).
+                    a: unsafe { base.add(row_off + x0 * step) },
+                    tap_off: self.tap_off,
+                    cg: cp / 4,
+                    step,
+                    gidx: self.gidx,
+                };
+                for nb0 in 0..nblk {
+                    let wp = if cb == 16 {
+                        unsafe { self.w.data.as_ptr().add(nb0 * panel) }
+                    } else {
+                        self.rw.as_ptr()
+                    };
+                    unsafe {
+                        if big {
+                            let acc = k.tile::<T, M>(wp);
+                            for (i, v) in acc.iter().enumerate() {
+                                self.e.lanes16(v, m_row + x0 + i * np, nb0, np);
+                            }
+                        } else {
+                            let acc = k.tile::<1, M>(wp);
+                            self.e.lanes16(&acc[0], m_row + x0, nb0, np.min(ow - x0));
+                        }
+                    }
+                }
+                x0 += if big { T * np } else { np };
+            }
+        }
+    }
+}
+
+// How the activations of one 16-lane vector are formed (see the module doc): a const generic
+// of the tile kernel, so that each form is its own loop with its accumulators in registers.
+/// 16+ output channels: one pixel per vector, its dword broadcast to both halves.
+const CHANNELS16: u8 = 0;
+/// 5-8 output channels: two pixels per vector, one per half.
+const CHANNELS8: u8 = 1;
+/// 2-4 output channels: four pixels per vector, two per half.
+const CHANNELS4: u8 = 2;
+/// One output channel, 4-byte pixels: sixteen pixels per vector, one plain load per half.
+const PIXELS1_DENSE: u8 = 3;
+/// One output channel, 8-byte pixel steps: sixteen pixels per vector, per half two loads and a
+/// dword permutation each (no gather).
+const PIXELS1_PAIRS: u8 = 4;
+/// One output channel, wider pixels: sixteen pixels per vector, a dword gather per half.
+const PIXELS1_GATHER: u8 = 5;
 
 /// The operands of one tile: the tap (0, 0, 0) of its first pixel in the padded input.
 struct Kernel<'a> {
@@ -137,17 +179,17 @@ impl Kernel<'_> {
     /// `w` is the block's weight panel (16 channels) or the lane-replicated row weights.
     #[inline]
     #[target_feature(enable = "avx2")]
-    unsafe fn tile<const V: usize>(&self, mode: Mode, w: *const i8) -> [[i32; 16]; V] {
+    unsafe fn tile<const V: usize, const M: u8>(&self, w: *const i8) -> [[i32; 16]; V] {
         unsafe {
             let flip = _mm256_set1_epi8(0x80u8 as i8);
             let ones = _mm256_set1_epi16(1);
             // Lanes 0-3 take dwords 0, 2, 4, 6 of the first load, lanes 4-7 of the second.
             let pairs = _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6);
             let mut acc = [[_mm256_setzero_si256(); 2]; V];
-            let np = match mode {
-                Mode::Channels16 => 1,
-                Mode::Channels8 => 2,
-                Mode::Channels4 => 4,
+            let np = match M {
+                CHANNELS16 => 1,
+                CHANNELS8 => 2,
+                CHANNELS4 => 4,
                 _ => 16,
             };
             let dword = |p: *const u8| (p as *const i32).read_unaligned();
@@ -155,12 +197,12 @@ impl Kernel<'_> {
                 let at = self.a.offset(off);
                 let wt = w.add(t * self.cg * 64);
                 for g in 0..self.cg {
-                    // Pixels1Pairs: dword 2p + g of the 8 pixels in two 32-byte loads.
+                    // PIXELS1_PAIRS: dword 2p + g of the 8 pixels in two 32-byte loads.
                     let pick = _mm256_add_epi32(pairs, _mm256_set1_epi32(g as i32));
                     let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
                     // Lanes 8-15 carry other channels only with 16 channels per pixel; the
                     // pixel-packed weights repeat lanes 0-7.
-                    let w1 = if mode == Mode::Channels16 {
+                    let w1 = if M == CHANNELS16 {
                         _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i)
                     } else {
                         w0
@@ -168,16 +210,16 @@ impl Kernel<'_> {
                     for (i, acc_i) in acc.iter_mut().enumerate() {
                         let px = at.add(i * np * self.step + g * 4);
                         let pixel = |k: usize| px.add(k * self.step);
-                        let (lo, hi) = match mode {
-                            Mode::Channels16 => {
+                        let (lo, hi) = match M {
+                            CHANNELS16 => {
                                 let v = _mm256_set1_epi32(dword(px));
                                 (v, v)
                             }
-                            Mode::Channels8 => (
+                            CHANNELS8 => (
                                 _mm256_set1_epi32(dword(pixel(0))),
                                 _mm256_set1_epi32(dword(pixel(1))),
                             ),
-                            Mode::Channels4 => {
+                            CHANNELS4 => {
                                 let two = |k: usize| {
                                     _mm256_set_m128i(
                                         _mm_set1_epi32(dword(pixel(k + 1))),
@@ -186,11 +228,11 @@ impl Kernel<'_> {
                                 };
                                 (two(0), two(2))
                             }
-                            Mode::Pixels1Dense => (
+                            PIXELS1_DENSE => (
                                 _mm256_loadu_si256(px as *const __m256i),
                                 _mm256_loadu_si256(pixel(8) as *const __m256i),
                             ),
-                            Mode::Pixels1Pairs => {
+                            PIXELS1_PAIRS => {
                                 let eight = |p: *const u8| {
                                     let p = p.sub(g * 4);
                                     let a = _mm256_loadu_si256(p as *const __m256i);
@@ -202,7 +244,7 @@ impl Kernel<'_> {
                                 };
                                 (eight(px), eight(pixel(8)))
                             }
-                            Mode::Pixels1Gather => (
+                            _ => (
                                 _mm256_i32gather_epi32::<1>(px as *const i32, self.gidx),
                                 _mm256_i32gather_epi32::<1>(pixel(8) as *const i32, self.gidx),
                             ),
