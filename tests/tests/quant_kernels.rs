@@ -40,14 +40,18 @@ fn random_case(rng: &mut Rng, shape: &ConvShape, with_min: bool) -> (Vec<u8>, u8
 
 /// The paths this CPU has; one stderr line per path it lacks.
 fn paths() -> Vec<Path> {
-    for p in Path::ALL {
-        if !p.is_available() {
-            report_skip(&format!(
-                "int8 path {} skipped: not supported by this CPU",
-                p.name()
-            ));
+    // One line per skipped path for the whole test binary, not one per case.
+    static REPORTED: std::sync::Once = std::sync::Once::new();
+    REPORTED.call_once(|| {
+        for p in Path::ALL {
+            if !p.is_available() {
+                report_skip(&format!(
+                    "int8 path {} skipped: not supported by this CPU",
+                    p.name()
+                ));
+            }
         }
-    }
+    });
     let paths = Path::available();
     assert!(paths.contains(&Path::Scalar));
     paths

@@ -4,7 +4,8 @@
 //!
 //! # Modules
 //! `shapes` (geometry, weight packing), `tiles` (indirection tiles, their per-ISA
-//! micro-kernels and threads), `rows` (the AVX-512 row kernels and their epilogue), `padding`
+//! micro-kernels and threads), `rows` (the AVX-512 row kernels and the row epilogue),
+//! `rows_avx2` (the AVX2 row micro-kernels), `padding`
 //! (the padded input of the row kernels), `threads` (the row kernels' work sharing),
 //! `reference` (the scalar definition every path is tested against).
 //!

@@ -1,6 +1,8 @@
-//! The row kernels ([`Path::Avx512Rows`]): the zero-point-padded input (built, quantised or
-//! assembled from parts on the worker threads), the rayon threading by chunks of output rows,
-//! and the AVX-512 VNNI micro-kernels with their fused vector epilogue.
+//! The row kernels ([`Path::Avx512Rows`], [`Path::Avx2Rows`]): the zero-point-padded input
+//! (built, quantised or assembled from parts on the worker threads), the rayon threading by
+//! chunks of output rows, the AVX-512 VNNI micro-kernels, and the fused epilogue of both paths
+//! (AVX-512, and the 16-lane AVX2 form [`x86rows::Epi::lanes16`]); the AVX2 micro-kernels are in
+//! `rows_avx2`.
 
 use super::*;
 
