@@ -20,7 +20,7 @@
 //! one layer at a time kept in f32, `tuned-malloc` to call `quant::tune_allocator` first.
 //!
 //! The first line printed names the CPU, the SIMD found and the paths used;
-//! `GOUSM_QUANT_PATH=avx2|avx-vnni|avx512-vnni|avx512-rows|scalar` forces the int8 path of the
+//! `GOUSM_QUANT_PATH=avx2|avx2-rows|avx-vnni|avx512-vnni|avx512-rows|scalar` forces the int8 path of the
 //! network (`QConv`) and `GOUSM_F32_PATH=avx512|avx2|portable|im2col` the f32 one, so that an
 //! AVX-512 machine measures its AVX2 paths too (candle's matmul keeps its own kernels).
 
