@@ -144,7 +144,12 @@
 //! | `avx2-rows` | 73.5 ms | 33.4 ms |
 //! | `avx512-rows` | 34.4 ms | 14.7 ms |
 //!
-//! The AVX2 rows are 2.8x the AVX2 tiles and 0.47x the AVX-512 VNNI rows on the same cores: the
+//! Again at 20:24-20:26 UTC, after the activation form became a const generic (no jump table or
+//! spilled accumulators in the hot loop), the host faster than at 19:06 (the same AVX-512 rows:
+//! 20.7 instead of 34.4 ms), same command and alternation: `avx2` 180.4 ms, `avx2-rows` 52.4 ms,
+//! `avx512-rows` 20.7 ms (stage 0 only: 78.4 / 21.7 / 10.8 ms).
+//!
+//! The AVX2 rows are 2.8-3.4x the AVX2 tiles and 0.40-0.47x the AVX-512 VNNI rows on the same cores: the
 //! sign kernel spends 6 instructions (xor, abs, sign, multiply-add, widen, add) where `vpdpbusd`
 //! spends one, and the remaining gap is that. Not measured on an AVX2-only CPU (none was at hand
 //! that day); a Zen 3 runs AVX2 at the same width, so expect the `avx2-rows` row there.
