@@ -437,6 +437,13 @@ impl RowOps for Avx512Ops {
     }
 }
 
+thread_local! {
+    /// The row buffers of [`PartsRow::fill`] on this thread (one u8 row of every channel, one
+    /// f32 row of a correlation group), kept between rows and calls: no allocation per row.
+    static PARTS_SCRATCH: std::cell::RefCell<(Vec<u8>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
 /// One input row of [`fill_padded`]: every part's channels of row (b, z, y), as u8, then
 /// interleaved into the channels-last padded row.
 struct PartsRow<'a> {
@@ -453,7 +460,11 @@ impl PartsRow<'_> {
     #[inline(always)]
     unsafe fn fill<O: RowOps>(&self, b: usize, z: usize, y: usize, row: &mut [u8]) {
         let (ih, iw, plane, cp) = (self.ih, self.iw, self.plane, self.cp);
-        let mut tmp = vec![0u8; cp * iw];
+        // This thread's row buffers, taken out of the thread-local (not borrowed in a closure,
+        // which would not inherit the caller's target features) and put back at the end.
+        let (mut tmp, mut acc) = PARTS_SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
+        tmp.clear();
+        tmp.resize(cp * iw, 0);
         let off = (z * ih + y) * iw;
         for s in self.srcs.iter().filter(|s| s.b == b) {
             for k in 0..s.c {
@@ -484,7 +495,8 @@ impl PartsRow<'_> {
                         let cg = channels / s.c;
                         let inv = 1.0 / cg as f32;
                         let (d, hw) = (z, ih * iw);
-                        let mut acc = vec![0f32; iw];
+                        acc.clear();
+                        acc.resize(iw, 0.0);
                         if d < iw {
                             for cc in k * cg..(k + 1) * cg {
                                 let lr = &left[cc * hw + y * iw + d..cc * hw + (y + 1) * iw];
@@ -505,5 +517,6 @@ impl PartsRow<'_> {
         }
         // SAFETY: the caller's contract; tmp is cp x iw, row iw x cp.
         unsafe { O::interleave(row, &tmp, cp, iw) };
+        PARTS_SCRATCH.with(|c| *c.borrow_mut() = (tmp, acc));
     }
 }

@@ -186,9 +186,8 @@ fn window_sum(
         .enumerate()
         .map(|(ci, (chunk, spill))| (ci * rows_per, chunk, &mut spill[..spill_len]))
         .collect();
-    if chunks.len() == 1 {
-        let (y0, chunk, spill) = chunks.pop().expect("one chunk");
-        win.rows(y0, chunk, spill);
+    if let [(y0, chunk, spill)] = chunks.as_mut_slice() {
+        win.rows(*y0, chunk, spill);
     } else {
         std::thread::scope(|sc| {
             for (y0, chunk, spill) in chunks.iter_mut() {
