@@ -32,6 +32,12 @@
 //! * **Nuisance** on the right view only: global gain and per-channel tint jitter, vignetting
 //!   `1 - k r^2` (r = 1 at the image corners), additive Gaussian noise (0-255 units).
 //!
+//! * **Rooms** ([`SynthConfig::indoor`]): a share of the [`render_pair`] scenes are the inside of
+//!   a room instead of a street: floor, ceiling and three walls (rectangles, most walls and
+//!   ceilings textureless) around the rig, a few pieces of furniture, no sky. Real indoor pairs
+//!   showed why: a network trained on streets alone reads a large textureless bright region as
+//!   the sky, at infinity, and answers "no value" on white walls.
+//!
 //! [`render_pair`] draws an independent street scene plus clutter at many depths per seed;
 //! [`Drive`] moves the rig forward along one endless street generated in 20 m chunks from the
 //! seed, so [`Drive::frame`] of any index is rendered directly.
@@ -94,6 +100,11 @@ pub struct SynthConfig {
     /// Probability that an object's material is replaced by a natural-statistics texture
     /// (dead leaves or multi-scale colour noise, same palette and scale); 0 = the classic world.
     pub natural_textures: f32,
+    /// Probability that a [`render_pair`] scene is the inside of a room (textureless walls and
+    /// ceiling at finite depths, furniture at 1-18 m) instead of a street; 0 = the classic world.
+    pub indoor: f32,
+    /// Probability that a wall of such a room is textureless.
+    pub plain_walls: f32,
 }
 
 impl Default for SynthConfig {
@@ -115,6 +126,8 @@ impl Default for SynthConfig {
             right_vignetting: 0.15,
             drive_speed_m: 1.0,
             natural_textures: 0.0,
+            indoor: 0.0,
+            plain_walls: 0.6,
         }
     }
 }
@@ -177,11 +190,15 @@ impl SynthConfig {
                 return bad(&format!("{name} (must be >= 0)"), v.to_string());
             }
         }
-        if !(0.0..=1.0).contains(&self.natural_textures) {
-            return bad(
-                "natural_textures (probability, 0..=1)",
-                self.natural_textures.to_string(),
-            );
+        let probabilities = [
+            ("natural_textures", self.natural_textures),
+            ("indoor", self.indoor),
+            ("plain_walls", self.plain_walls),
+        ];
+        for (name, p) in probabilities {
+            if !(0.0..=1.0).contains(&p) {
+                return bad(&format!("{name} (probability, 0..=1)"), p.to_string());
+            }
         }
         if !(self.right_gain.is_finite() && (0.0..0.9).contains(&self.right_gain)) {
             return bad("right_gain (0 <= g < 0.9)", self.right_gain.to_string());
@@ -219,8 +236,13 @@ fn lighting_for(seed: u64) -> (world::Lighting, u32) {
     (world::Lighting::random(&mut r), (r.next_u64() >> 32) as u32)
 }
 
-/// The independent random scene that [`render_pair`] renders for `seed`.
+/// The independent random scene that [`render_pair`] renders for `seed`: a street, or with
+/// probability [`SynthConfig::indoor`] a room. The choice has its own random stream, so the
+/// street scenes of a world with rooms are those of the same seeds without them.
 pub fn scene_for_seed(cfg: &SynthConfig, seed: u64) -> Scene {
+    if cfg.indoor > 0.0 && Rng::new(seed).fork(0x1D00).bool(cfg.indoor) {
+        return room_for_seed(cfg, seed);
+    }
     let base = Rng::new(seed);
     let (light, sky_seed) = lighting_for(seed);
     let h = cfg.camera_height_m;
@@ -256,6 +278,35 @@ pub fn scene_for_seed(cfg: &SynthConfig, seed: u64) -> Scene {
             z_offset: gr.range(0.0, 2000.0) as f64,
             seed: (gr.next_u64() >> 32) as u32,
         }),
+        light,
+        sky_seed,
+    }
+}
+
+/// A room around the rig ([`world::Room`]) from the near plane `f B / max_disp` on, with
+/// furniture ([`world::clutter_object`], up to a third of [`SynthConfig::clutter`] pieces, those
+/// whose centre lies inside the room; more would hide the walls) on its floor. No sky and no road: every pixel has a finite depth.
+fn room_for_seed(cfg: &SynthConfig, seed: u64) -> Scene {
+    let base = Rng::new(seed).fork(0x1D01);
+    let (light, sky_seed) = lighting_for(seed);
+    let z_near = cfg.min_depth_m();
+    let mut r = base.fork(1);
+    let room = world::Room::random(&mut r, z_near);
+    let half_fov = (cfg.width as f32 * 0.5) / cfg.focal_px;
+    let mut r2 = base.fork(2);
+    let mut objects: Vec<Object> = (0..cfg.clutter.div_ceil(3))
+        .map(|_| world::clutter_object(&mut r2, z_near, room.back, room.floor, half_fov))
+        .filter(|o| {
+            let bb = o.shape.aabb();
+            room.contains(0.5 * (bb.min + bb.max)) && bb.min.z >= z_near
+        })
+        .collect();
+    // Furniture may get natural textures; the walls keep theirs (plain ones stay plain).
+    naturalise(&mut objects, cfg.natural_textures, &mut base.fork(3));
+    room.surfaces(&mut r, cfg.plain_walls, &mut objects);
+    Scene {
+        objects,
+        ground: None,
         light,
         sky_seed,
     }

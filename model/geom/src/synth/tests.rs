@@ -385,3 +385,71 @@ fn objects_nearer_than_max_disp_are_clipped_at_the_near_plane() {
     }
     assert!(cut > 100, "{cut}");
 }
+
+/// Rooms: every pixel has a finite depth inside the room (no sky), large textureless regions
+/// exist at finite depth, the exact mask agrees with the right-ray test, the GT warp is
+/// photometrically consistent where visible, and the street scenes of a world with rooms are
+/// those of the same seeds without them.
+#[test]
+fn rooms_have_finite_depth_everywhere_plain_walls_and_exact_ground_truth() {
+    let cfg = SynthConfig {
+        indoor: 0.5,
+        plain_walls: 1.0,
+        ..small()
+    };
+    let street = SynthConfig {
+        indoor: 0.0,
+        ..cfg.clone()
+    };
+    let (mut rooms, mut streets) = (0, 0);
+    let (mut checked, mut disagree, mut plain) = (0usize, 0usize, 0usize);
+    for seed in 0..16 {
+        let scene = scene_for_seed(&cfg, seed);
+        if scene.ground.is_some() {
+            streets += 1;
+            assert_eq!(scene, scene_for_seed(&street, seed));
+            continue;
+        }
+        rooms += 1;
+        let s = render_scene(&cfg.clone().without_nuisance(), &scene, seed);
+        let rig = Rig::new(&cfg, &scene);
+        let far = cfg.focal_px * cfg.baseline_m / 40.0; // no room is deeper than 19 m + near
+        for v in 0..cfg.height {
+            for u in 0..cfg.width {
+                let d = s.disparity.get(u, v);
+                assert!(d >= far && d <= cfg.max_disp + 1e-3, "({u},{v}) d = {d}");
+                // textureless: the 3x3 neighbourhood has one colour
+                if u > 0 && v > 0 && u + 1 < cfg.width && v + 1 < cfg.height {
+                    let c = s.left.get_pixel(u as u32, v as u32);
+                    plain += (0..9)
+                        .all(|k| {
+                            let (x, y) = (u + k % 3 - 1, v + k / 3 - 1);
+                            s.left.get_pixel(x as u32, y as u32) == c
+                        })
+                        .then_some(1)
+                        .unwrap_or(0);
+                }
+                if (u as f32) - d >= 0.0 {
+                    checked += 1;
+                    let reference = occlusion_by_right_ray(&rig, u, v, d);
+                    disagree += (reference != s.occlusion.get(u, v)) as usize;
+                }
+            }
+        }
+    }
+    assert!(
+        rooms >= 4 && streets >= 4,
+        "{rooms} rooms, {streets} streets"
+    );
+    assert!(checked > 20000);
+    assert!(disagree * 10000 <= checked, "{disagree} of {checked}");
+    // plain walls and ceilings show as large uniform regions
+    let pixels = rooms * cfg.width * cfg.height;
+    assert!(
+        plain * 10 > pixels,
+        "{plain} of {pixels} pixels in uniform 3x3 blocks"
+    );
+    // GT warp: consistent where visible, not where occluded
+    let t = table1(&cfg.clone().without_nuisance(), 0, 16);
+    assert!(t.non_occluded.mean() < 3.0, "{}", t.non_occluded.mean());
+}

@@ -401,3 +401,114 @@ pub fn clutter_object(rng: &mut Rng, z_near: f32, z_far: f32, h: f32, half_fov_x
     };
     Object { shape, material }
 }
+
+/// The inside of a room around the rig, in the camera frame: walls at `x = left` and
+/// `x = right`, the floor `y = floor`, the ceiling `y = ceiling` (y down, so `ceiling < 0 <
+/// floor`), the back wall at `z = back`. Everything nearer than `z_near` is left open (the rig
+/// sees nothing there).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Room {
+    pub left: f32,
+    pub right: f32,
+    pub floor: f32,
+    pub ceiling: f32,
+    pub z_near: f32,
+    pub back: f32,
+}
+
+impl Room {
+    /// A random room: 2.4-10 m wide, 2.3-3.4 m high, the back wall 3-18 m away, the rig
+    /// 0.6-1.7 m above the floor and anywhere across the room.
+    pub fn random(rng: &mut Rng, z_near: f32) -> Self {
+        let width = rng.range(2.4, 10.0);
+        let left = -rng.range(0.2, 0.8) * width;
+        let floor = rng.range(0.6, 1.7);
+        Self {
+            left,
+            right: left + width,
+            floor,
+            ceiling: floor - rng.range(2.3, 3.4),
+            z_near,
+            back: z_near + rng.range(3.0, 18.0),
+        }
+    }
+
+    /// Whether a point lies inside the room (walls excluded).
+    pub fn contains(&self, p: Vec3) -> bool {
+        p.x > self.left
+            && p.x < self.right
+            && p.y > self.ceiling
+            && p.y < self.floor
+            && p.z > self.z_near
+            && p.z < self.back
+    }
+
+    /// Floor, ceiling and the three walls as rectangles, each a little larger than the room so
+    /// that no seam shows what is behind. Walls are textureless (one pale albedo) with
+    /// probability `p_plain`, the ceiling almost always, the floor rarely: real rooms' large
+    /// uniform regions are walls and ceilings at a finite depth, which the sky of the street
+    /// world (textureless, at infinity) must not teach the network to confuse.
+    pub fn surfaces(&self, rng: &mut Rng, p_plain: f32, out: &mut Vec<Object>) {
+        const SEAM: f32 = 0.05;
+        let (xc, hx) = (
+            0.5 * (self.left + self.right),
+            0.5 * (self.right - self.left),
+        );
+        let (yc, hy) = (
+            0.5 * (self.floor + self.ceiling),
+            0.5 * (self.floor - self.ceiling),
+        );
+        let (zc, hz) = (
+            0.5 * (self.z_near + self.back),
+            0.5 * (self.back - self.z_near),
+        );
+        let rect = |centre: Vec3, a: Vec3, b: Vec3, ha: f32, hb: f32| Shape::Rect {
+            centre,
+            a,
+            b,
+            ha: ha + SEAM,
+            hb: hb + SEAM,
+        };
+        let walls = [
+            (
+                rect(Vec3::new(xc, yc, self.back), Vec3::X, Vec3::Y, hx, hy),
+                p_plain,
+            ),
+            (
+                rect(Vec3::new(self.left, yc, zc), Vec3::Z, Vec3::Y, hz, hy),
+                p_plain,
+            ),
+            (
+                rect(Vec3::new(self.right, yc, zc), Vec3::Z, Vec3::Y, hz, hy),
+                p_plain,
+            ),
+            (
+                rect(Vec3::new(xc, self.ceiling, zc), Vec3::X, Vec3::Z, hx, hz),
+                0.9,
+            ),
+            (
+                rect(Vec3::new(xc, self.floor, zc), Vec3::X, Vec3::Z, hx, hz),
+                0.15,
+            ),
+        ];
+        for (shape, plain) in walls {
+            let material = if rng.bool(plain) {
+                plain_material(rng)
+            } else {
+                random_material(rng)
+            };
+            out.push(Object { shape, material });
+        }
+    }
+}
+
+/// A textureless surface: one pale, slightly tinted albedo, no detail noise.
+fn plain_material(rng: &mut Rng) -> Material {
+    let grey = rng.range(0.55, 0.95);
+    let tint = Vec3::new(
+        rng.range(0.9, 1.05),
+        rng.range(0.9, 1.05),
+        rng.range(0.85, 1.05),
+    );
+    Material::flat((tint * grey).min(Vec3::ONE))
+}
