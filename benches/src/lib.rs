@@ -68,3 +68,20 @@ pub fn where_run() -> String {
 fn names(it: impl Iterator<Item = &'static str>) -> String {
     it.collect::<Vec<_>>().join(",")
 }
+
+/// Median thread CPU time (ms) of `reps` calls of `f`, after one warm-up call: on a machine
+/// shared with other work, wall-clock figures include time spent waiting for a core; this does
+/// not.
+pub fn cpu_median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    use gousm_runtime::clock::thread_cpu_ns;
+    f();
+    let mut v: Vec<u64> = (0..reps.max(1))
+        .map(|_| {
+            let t = thread_cpu_ns();
+            f();
+            thread_cpu_ns() - t
+        })
+        .collect();
+    v.sort_unstable();
+    v[v.len() / 2] as f64 / 1e6
+}

@@ -240,10 +240,9 @@ pub fn lower_occluded(conf: &mut [f32], mask: &[u8], occluded_factor: f32) -> Re
         )));
     }
     let f = occluded_factor.clamp(0.0, 1.0);
+    // A select, not a branch: the loop vectorises (and costs the same whatever the mask).
     for (c, &o) in conf.iter_mut().zip(mask) {
-        if o != 0 {
-            *c *= f;
-        }
+        *c *= if o != 0 { f } else { 1.0 };
     }
     Ok(())
 }
@@ -252,8 +251,14 @@ pub fn lower_occluded(conf: &mut [f32], mask: &[u8], occluded_factor: f32) -> Re
 /// confident; the form of [`confidence_to_gray`] and of the runtime's published confidence.
 #[inline]
 pub fn confidence_to_u8(c: f32) -> u8 {
-    // a NaN clamps to NaN and casts to 0
-    (c.clamp(0.0, 1.0) * 255.0).round() as u8
+    // `round` is a libm call on baseline x86-64 and a saturating `as` is per lane, which kept
+    // the per-frame loop scalar. For v in [0, 255] rounding is the truncation plus one when the
+    // (exact) fraction is at least 1/2. A NaN clamps to NaN, and the comparison makes it 0.
+    let v = c.clamp(0.0, 1.0) * 255.0;
+    let v = if v >= 0.0 { v } else { 0.0 };
+    // SAFETY: v is finite and in [0, 255], so it fits an i32.
+    let t = unsafe { v.to_int_unchecked::<i32>() };
+    (t + i32::from(v - t as f32 >= 0.5)) as u8
 }
 
 /// [`confidence_to_u8`] of every value of `conf` into `out` (same length), no allocation.
@@ -679,5 +684,28 @@ mod tests {
             [0, 128, 255, 255, 0, 0]
         );
         assert!(confidence_to_u8_into(&got, &mut bytes[1..]).is_err());
+    }
+
+    /// The 8-bit conversion without `round` equals `round(255 clamp(c))` everywhere: a dense
+    /// sweep of [0, 1] (every f32 near each half step), values outside it and non-values.
+    #[test]
+    fn u8_conversion_equals_rounding_the_clamped_value() {
+        let reference = |c: f32| (c.clamp(0.0, 1.0) * 255.0).round() as u8;
+        let mut values = vec![f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 1e-30, 7.0];
+        for k in 0..=510u32 {
+            // around every half step k / 510: the nearest floats on both sides
+            let x = k as f32 / 510.0;
+            let mut lo = x;
+            let mut hi = x;
+            for _ in 0..8 {
+                values.extend([lo, hi]);
+                lo = f32::from_bits(lo.to_bits().saturating_sub(1));
+                hi = f32::from_bits(hi.to_bits() + 1);
+            }
+        }
+        values.extend((0..100_000).map(|i| i as f32 / 100_000.0));
+        for c in values {
+            assert_eq!(confidence_to_u8(c), reference(c), "c = {c:e}");
+        }
     }
 }

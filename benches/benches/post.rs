@@ -1,0 +1,55 @@
+//! The post stage's own work after occlusion and GOAPP, at 1248x384 on one thread: the
+//! published forms (f16 disparity and depth; the confidence lowered on masked pixels and turned
+//! into 8 bits). Thread CPU time, median of 200 (`cargo bench -p gousm-benches --bench post`).
+//! The occlusion mask and GOAPP are timed by the geometry bench.
+
+use gousm_benches::{cpu_median_ms, where_run};
+use gousm_model::rng::Rng;
+use gousm_runtime::frame::{FrameFormat, FrameSlot};
+
+fn slot(w: usize, h: usize) -> FrameSlot {
+    let mut s = FrameSlot::new(FrameFormat {
+        width: w,
+        height: h,
+    });
+    let mut rng = Rng::new(4);
+    for (i, d) in s.disparity.data.iter_mut().enumerate() {
+        // a ground-like ramp with some holes and non-values
+        let y = i / w;
+        *d = match rng.below(50) {
+            0 => 0.0,
+            1 => f32::NAN,
+            _ => 1.0 + 90.0 * (y as f32 / h as f32).powi(2) + rng.range(-0.5, 0.5),
+        };
+    }
+    for c in &mut s.confidence {
+        *c = rng.f32();
+    }
+    for m in &mut s.mask.data {
+        *m = u8::from(rng.bool(0.15));
+    }
+    s.meta.focal_px = 721.0;
+    s.meta.baseline_m = 0.54;
+    s
+}
+
+fn main() {
+    println!("{}", where_run());
+    let (w, h) = (1248, 384);
+    let mut s = slot(w, h);
+    let conf = s.confidence.clone();
+    println!("\n| {w}x{h}, thread CPU time, median of 200 | ms |\n|---|---|");
+    let outputs = cpu_median_ms(200, || s.finish_outputs());
+    println!("| f16 disparity + depth (`finish_outputs`) | {outputs:.3} |");
+    let scalar = cpu_median_ms(200, || s.finish_outputs_scalar());
+    println!("| the same, scalar reference | {scalar:.3} |");
+    let confidence = cpu_median_ms(200, || {
+        s.confidence.copy_from_slice(&conf);
+        s.finish_confidence(0.5).expect("sizes")
+    });
+    let copy = cpu_median_ms(200, || s.confidence.copy_from_slice(&conf));
+    println!(
+        "| confidence lowered on the mask + 8 bits (`finish_confidence`, copy subtracted) | {:.3} |",
+        confidence - copy
+    );
+}
