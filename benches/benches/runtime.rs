@@ -255,6 +255,9 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
         ALLOC_BYTES.load(Ordering::SeqCst),
         pipeline.counters().published,
     );
+    // Resident memory after warm-up and at the end of the run: the process holds the camera and
+    // consumer threads and the iceoryx2 services too, as `gousm run` does.
+    let rss_mb = gousm_runtime::clock::rss_bytes() as f64 / 1e6;
     let nf = (f1 - f0).max(1) as f64;
     let (allocs_per_frame, mb_per_frame) = ((a1 - a0) as f64 / nf, (b1 - b0) as f64 / nf / 1e6);
     let report = pipeline.stop();
@@ -274,7 +277,7 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
         "### {w}x{h}, layout {layout:?} (candle threads {}), {}\n\ncamera {}, {} frames sent\n\n{}\n{}\
          e2e (capture->consumer) p99 / forward p99 = {ratio:.3} (goal <= 1.05); capture->publish p99 / forward p99 = {:.3}\n\
          allocations per frame in steady state (all from the forward pass's candle tensors): \
-         {allocs_per_frame:.0} ({mb_per_frame:.1} MB)\n",
+         {allocs_per_frame:.0} ({mb_per_frame:.1} MB); resident after the run {rss_mb:.1} MB (goal <= 120)\n",
         layout.candle_threads(),
         choice_name(),
         if paced {
@@ -297,6 +300,7 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     j["e2e_p99_over_forward_p99"] = ratio.into();
     j["allocations_per_frame"] = allocs_per_frame.into();
     j["allocated_mb_per_frame"] = mb_per_frame.into();
+    j["rss_mb"] = rss_mb.into();
     format!("{md}\u{1}{j}")
 }
 

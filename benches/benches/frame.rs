@@ -1,7 +1,8 @@
-//! The post stage's own work after occlusion and GOAPP, at 1248x384 on one thread: the
-//! published forms (f16 disparity and depth; the confidence lowered on masked pixels and turned
-//! into 8 bits). Thread CPU time, median of 200 (`cargo bench -p gousm-benches --bench post`).
-//! The occlusion mask and GOAPP are timed by the geometry bench.
+//! The per-frame work around the forward pass, at 1248x384 on one thread: the preprocessing of
+//! the received images (interleaved RGB8 to planar f32) and the post stage's own work after
+//! occlusion and GOAPP, the published forms (f16 disparity and depth; the confidence lowered on
+//! masked pixels and turned into 8 bits). Thread CPU time, median of 200 (`cargo bench -p
+//! gousm-benches --bench frame`). The occlusion mask and GOAPP are timed by the geometry bench.
 
 use gousm_benches::{cpu_median_ms, where_run};
 use gousm_model::rng::Rng;
@@ -39,6 +40,12 @@ fn main() {
     let mut s = slot(w, h);
     let conf = s.confidence.clone();
     println!("\n| {w}x{h}, thread CPU time, median of 200 | ms |\n|---|---|");
+    let mut rng = Rng::new(5);
+    for b in s.left_rgb.iter_mut().chain(s.right_rgb.iter_mut()) {
+        *b = rng.below(256) as u8;
+    }
+    let pre = cpu_median_ms(200, || s.preprocess());
+    println!("| preprocess, both views (`FrameSlot::preprocess`) | {pre:.3} |");
     let outputs = cpu_median_ms(200, || s.finish_outputs());
     println!("| f16 disparity + depth (`finish_outputs`) | {outputs:.3} |");
     let scalar = cpu_median_ms(200, || s.finish_outputs_scalar());
