@@ -21,7 +21,16 @@
 //!   adjoint weights `g = A^T o` ([`AswAggregator::adjoint`]), computed once per image and shared by
 //!   all anytime stages, and the differentiable part is a weighted sum `sum g * C^r` with exact
 //!   gradients. This is an exact rewrite (no separable or integral-image approximation).
-//! * `exp` is [`exp_neg`], a vectorisable polynomial approximation (relative error below 1e-5, dominated by the rounding of `x log2 e`).
+//! * No exponential per pair: with per-pixel factors `e-(p) = exp(-(I_p - c) / gamma)` and
+//!   `e+(p) = exp((I_p - c) / gamma)` (`c` the middle of the image's intensity range),
+//!   `exp(-|I_a - I_b| / gamma) = min(e-(a) e+(b), e+(a) e-(b))`: one product is the weight, the
+//!   other its inverse. Two products and a minimum per pair instead of a polynomial; the factors
+//!   (2 exponentials per pixel) are exact to f32 rounding, so the weights are closer to `exp` than
+//!   the polynomial [`exp_neg`] they replace (relative error about 1e-7 instead of 1e-5). The
+//!   factors must stay finite: when half the intensity range over `gamma` exceeds 80 (never for
+//!   0..255 images and the paper's gamma = 2, where it is 64) the pairs take [`exp_neg`] instead.
+//!   Weights below f32's normal range (`|I_a - I_b| > 87 gamma`) are flushed to 0, with the
+//!   CPU's flush-to-zero mode set for the loops on x86-64, so that they cost no denormal assists.
 
 use gousm_model::ops::exp_neg;
 use gousm_model::plane::Plane;
@@ -167,8 +176,10 @@ fn window_sum(
     } else {
         1
     };
+    let factors = Factors::of(intensity, inv_gamma);
     let win = Window {
         intensity,
+        factors: factors.as_ref(),
         v,
         lo,
         hi,
@@ -207,9 +218,76 @@ fn window_sum(
     }
 }
 
+/// The per-pixel factors `e-` and `e+` of the weights (module doc), or `None` when the
+/// intensity range is too wide for them to stay finite.
+struct Factors {
+    minus: Vec<f32>,
+    plus: Vec<f32>,
+}
+
+impl Factors {
+    /// Largest `|I - c| / gamma` for which the factors are used (e^80 < f32::MAX = e^88.7).
+    const MAX_EXPONENT: f32 = 80.0;
+
+    fn of(intensity: &Plane<f32>, inv_gamma: f32) -> Option<Self> {
+        let (lo, hi) = intensity
+            .data
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        let half = 0.5 * (hi - lo) * inv_gamma;
+        if !(half.is_finite() && half <= Self::MAX_EXPONENT) {
+            return None;
+        }
+        let c = 0.5 * (lo + hi);
+        let t = |v: f32| (v - c) * inv_gamma;
+        Some(Self {
+            minus: intensity.data.iter().map(|&v| (-t(v)).exp()).collect(),
+            plus: intensity.data.iter().map(|&v| t(v).exp()).collect(),
+        })
+    }
+}
+
+/// Sets the x86-64 flush-to-zero and denormals-are-zero modes for as long as it lives (the
+/// weights of very different intensities underflow; denormal results would cost assists).
+struct FlushDenormals {
+    #[cfg(target_arch = "x86_64")]
+    saved: u32,
+}
+
+impl FlushDenormals {
+    #[allow(deprecated)] // _mm_getcsr / _mm_setcsr: the documented way to reach MXCSR
+    fn new() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_getcsr, _mm_setcsr};
+            // SAFETY: MXCSR is this thread's; FTZ (bit 15) and DAZ (bit 6) change only how
+            // denormals are treated, and `drop` restores the caller's mode.
+            let saved = unsafe { _mm_getcsr() };
+            unsafe { _mm_setcsr(saved | 0x8040) };
+            Self { saved }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Self {}
+    }
+}
+
+impl Drop for FlushDenormals {
+    #[allow(deprecated)]
+    fn drop(&mut self) {
+        // SAFETY: restores the mode saved in `new` on the same thread.
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            std::arch::x86_64::_mm_setcsr(self.saved)
+        };
+    }
+}
+
 /// The operands of one [`window_sum`].
 struct Window<'a> {
     intensity: &'a Plane<f32>,
+    factors: Option<&'a Factors>,
     v: &'a [f32],
     lo: isize,
     hi: isize,
@@ -221,31 +299,65 @@ struct Window<'a> {
 impl Window<'_> {
     /// Rows `y0..` of the output (`out`, whole rows) and the spill rows below them.
     fn rows(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+        let _ftz = FlushDenormals::new();
+        match self.factors {
+            Some(f) => self.rows_on::<true>(y0, out, spill, &f.minus, &f.plus),
+            None => {
+                let i = &self.intensity.data;
+                self.rows_on::<false>(y0, out, spill, i, i)
+            }
+        }
+    }
+
+    /// [`Self::rows_generic`], compiled with AVX2 + FMA (8 lanes) where the CPU has them.
+    fn rows_on<const FACTORS: bool>(
+        &self,
+        y0: usize,
+        out: &mut [f32],
+        spill: &mut [f32],
+        a: &[f32],
+        b: &[f32],
+    ) {
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 // SAFETY: the CPU supports the features the function is compiled for.
-                unsafe { self.rows_avx2(y0, out, spill) };
+                unsafe { self.rows_avx2::<FACTORS>(y0, out, spill, a, b) };
                 return;
             }
         }
-        self.rows_generic(y0, out, spill);
+        self.rows_generic::<FACTORS>(y0, out, spill, a, b);
     }
 
-    /// The same loops compiled with AVX2 + FMA (8 lanes) for CPUs that have them.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows_avx2(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
-        self.rows_generic(y0, out, spill);
+    unsafe fn rows_avx2<const FACTORS: bool>(
+        &self,
+        y0: usize,
+        out: &mut [f32],
+        spill: &mut [f32],
+        a: &[f32],
+        b: &[f32],
+    ) {
+        self.rows_generic::<FACTORS>(y0, out, spill, a, b);
     }
 
+    /// The rows' sums, with the pair weights from the factors `a = e-`, `b = e+` (`FACTORS`)
+    /// or from the intensities (`a = b = I`, through [`exp_neg`]).
     #[inline(always)]
-    fn rows_generic(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+    fn rows_generic<const FACTORS: bool>(
+        &self,
+        y0: usize,
+        out: &mut [f32],
+        spill: &mut [f32],
+        a: &[f32],
+        b: &[f32],
+    ) {
         let w = self.intensity.width;
         let h = self.intensity.height as isize;
-        let (img, v, ig, m) = (&self.intensity.data, self.v, self.inv_gamma, self.m);
+        let (v, ig, m) = (self.v, self.inv_gamma, self.m);
         fn row(p: &[f32], w: usize, y: isize) -> &[f32] {
             let y = y as usize;
             &p[y * w..(y + 1) * w]
@@ -255,26 +367,28 @@ impl Window<'_> {
         spill.fill(0.0);
         for r in 0..n {
             let y = (y0 + r) as isize;
-            let (crow, vy) = (row(img, w, y), row(v, w, y));
+            let (ca, cb, vy) = (row(a, w, y), row(b, w, y), row(v, w, y));
             // One-sided offsets: the row dy = 0 and the border outside the symmetric part.
             for dy in self.lo..=self.hi {
                 let yy = y + dy;
                 if yy < 0 || yy >= h {
                     continue;
                 }
-                let (nrow, vrow) = (row(img, w, yy), row(v, w, yy));
+                let (na_row, nb_row, vrow) = (row(a, w, yy), row(b, w, yy), row(v, w, yy));
                 let orow = &mut out[r * w..(r + 1) * w];
                 for dx in self.lo..=self.hi {
                     if dy != 0 && dy.abs() <= m && dx.abs() <= m {
                         continue;
                     }
-                    let Some((a, b, na)) = span(w, dx) else {
+                    let Some((x0, x1, nx0)) = span(w, dx) else {
                         continue;
                     };
-                    let (o, c) = (&mut orow[a..b], &crow[a..b]);
-                    let (nn, vv) = (&nrow[na..na + (b - a)], &vrow[na..na + (b - a)]);
-                    for i in 0..o.len() {
-                        o[i] += exp_neg((c[i] - nn[i]).abs() * ig) * vv[i];
+                    let len = x1 - x0;
+                    let (o, c_a, c_b) = (&mut orow[x0..x1], &ca[x0..x1], &cb[x0..x1]);
+                    let (n_a, n_b) = (&na_row[nx0..nx0 + len], &nb_row[nx0..nx0 + len]);
+                    let vv = &vrow[nx0..nx0 + len];
+                    for i in 0..len {
+                        o[i] += weight::<FACTORS>(c_a[i], c_b[i], n_a[i], n_b[i], ig) * vv[i];
                     }
                 }
             }
@@ -284,7 +398,7 @@ impl Window<'_> {
                 if yy >= h {
                     break;
                 }
-                let (nrow, vrow) = (row(img, w, yy), row(v, w, yy));
+                let (na_row, nb_row, vrow) = (row(a, w, yy), row(b, w, yy), row(v, w, yy));
                 let below = r + dy as usize;
                 let (orow, orow2) = if below < n {
                     let (top, bottom) = out.split_at_mut(below * w);
@@ -293,7 +407,8 @@ impl Window<'_> {
                     let s = (below - n) * w;
                     (&mut out[r * w..(r + 1) * w], &mut spill[s..s + w])
                 };
-                pair_rows(crow, vy, nrow, vrow, m, ig, orow, orow2);
+                let (c, n) = ([ca, cb, vy], [na_row, nb_row, vrow]);
+                pair_rows::<FACTORS>(c, n, m, ig, orow, orow2);
             }
         }
     }
@@ -306,31 +421,41 @@ fn span(w: usize, dx: isize) -> Option<(usize, usize, usize)> {
     (a < b).then(|| (a as usize, b as usize, (a + dx) as usize))
 }
 
-/// For `dx` in `-m..=m`: `wgt = exp(-|c[x] - n[x + dx]| / gamma)`, `o[x] += wgt * vn[x + dx]`
-/// and `o2[x + dx] += wgt * vc[x]` (`o2` the output row of `n`).
-#[allow(clippy::too_many_arguments)]
+/// The weight of a pair from its two pixels' operands (see [`Window::rows_generic`]).
 #[inline(always)]
-fn pair_rows(
-    c: &[f32],
-    vc: &[f32],
-    n: &[f32],
-    vn: &[f32],
+fn weight<const FACTORS: bool>(c_a: f32, c_b: f32, n_a: f32, n_b: f32, ig: f32) -> f32 {
+    if FACTORS {
+        (c_a * n_b).min(c_b * n_a)
+    } else {
+        exp_neg((c_a - n_a).abs() * ig)
+    }
+}
+
+/// For `dx` in `-m..=m`: `wgt` = the weight of `c[x]` and `n[x + dx]`, `o[x] += wgt * vn[x + dx]`
+/// and `o2[x + dx] += wgt * vc[x]` (`o2` the output row of `n`). `c` and `n` are the two rows'
+/// `[a, b, v]`.
+#[inline(always)]
+fn pair_rows<const FACTORS: bool>(
+    c: [&[f32]; 3],
+    n: [&[f32]; 3],
     m: isize,
     ig: f32,
     o: &mut [f32],
     o2: &mut [f32],
 ) {
+    let w = c[0].len();
     for dx in -m..=m {
-        let Some((a, b, na)) = span(c.len(), dx) else {
+        let Some((x0, x1, nx0)) = span(w, dx) else {
             continue;
         };
-        let len = b - a;
-        let (o, cc, vcc) = (&mut o[a..b], &c[a..b], &vc[a..b]);
-        let (o2, nn, vnn) = (&mut o2[na..na + len], &n[na..na + len], &vn[na..na + len]);
+        let len = x1 - x0;
+        let [c_a, c_b, vc] = c.map(|r| &r[x0..x1]);
+        let [n_a, n_b, vn] = n.map(|r| &r[nx0..nx0 + len]);
+        let (o, o2) = (&mut o[x0..x1], &mut o2[nx0..nx0 + len]);
         for i in 0..len {
-            let wgt = exp_neg((cc[i] - nn[i]).abs() * ig);
-            o[i] += wgt * vnn[i];
-            o2[i] += wgt * vcc[i];
+            let wgt = weight::<FACTORS>(c_a[i], c_b[i], n_a[i], n_b[i], ig);
+            o[i] += wgt * vn[i];
+            o2[i] += wgt * vc[i];
         }
     }
 }
@@ -396,6 +521,28 @@ mod tests {
                 for (a, b) in out.data.iter().zip(&r.data) {
                     assert!((a - b).abs() < 1e-5, "{w}x{h} k{k}: {a} vs {b}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn both_weight_forms_match_brute_force_over_the_full_intensity_range() {
+        // 0..255 intensities: gamma 2 takes the factors (half range / gamma = 64), gamma 0.5
+        // the polynomial exp (256 > 80); both give Eq 10, extreme pairs' weights included.
+        let mut rng = Rng::new(21);
+        let (w, h, k) = (23usize, 17usize, 4usize);
+        let mut img = random_plane(w, h, 0.0, 255.0, &mut rng);
+        img.data[5] = 0.0;
+        img.data[6] = 255.0;
+        let c = random_plane(w, h, 0.0, 1.0, &mut rng);
+        for gamma in [2.0f32, 0.5] {
+            let uses_factors = Factors::of(&img, 1.0 / gamma).is_some();
+            assert_eq!(uses_factors, gamma == 2.0);
+            let mut out = Plane::new(w, h);
+            AswAggregator::new(k, gamma).aggregate(&img, &c, None, &mut out);
+            let r = brute(&img, &c, None, k as isize, gamma);
+            for (i, (a, b)) in out.data.iter().zip(&r.data).enumerate() {
+                assert!((a - b).abs() < 1e-5, "gamma {gamma} pixel {i}: {a} vs {b}");
             }
         }
     }
