@@ -7,8 +7,12 @@
 //! * weights symmetric int8 per output channel; activations u8 with one scale / zero point per
 //!   tensor, from the range of a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
 //!   the graph ([`QuantGousm::forward_f32`], which equals `Gousm::forward` in eval up to float
-//!   rounding), leaving out the extreme [`CALIB_CLIP`] = 1e-4 of each tensor's values on either
-//!   side (clipped at run time). Measured with the current `edge` preset (checkpoint of the
+//!   rounding), leaving out the extreme [`CALIB_CLIP`] = 3e-3 of each tensor's values on either
+//!   side (clipped at run time). With the `wide` preset (16 calibration pairs at 1248x384, the
+//!   40 synthetic scenes of the selection set of `model/weights/README.md`, int8 - f32 D1-all,
+//!   2026-12-20): GOAT epoch 18 +0.45 / +0.21 / +0.11 points for a clip of 1e-4 / 1e-3 / 3e-3;
+//!   the rooms run's epoch 2 (selection set with rooms) +0.51 / +0.04 / -0.37 points, and -0.68
+//!   at 1e-2. Before, with the `edge` preset (checkpoint of the
 //!   running training, 01:40 UTC), 4 calibration / 16 held-out synthetic pairs at 1248x384:
 //!   int8 - f32 EPE all / noc / occ +0.090 / +0.092 / +0.067 px, D1-all +0.28 pt with plain
 //!   min/max; +0.037 / +0.042 / -0.031 px, +0.14 pt with 1e-4 (3e-5 and 3e-4 were worse on 4
@@ -866,7 +870,7 @@ fn calib_clip() -> f64 {
 }
 
 /// Default of `calib_clip` (measured, see the module doc).
-pub const CALIB_CLIP: f64 = 1e-4;
+pub const CALIB_CLIP: f64 = 3e-3;
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
