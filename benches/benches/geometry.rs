@@ -2,8 +2,9 @@
 //!
 //! `cargo bench -p gousm-benches --bench geometry`. GOAPP is run on two masks of very different
 //! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times, on its SIMD
-//! path and on its portable path. The occlusion mask runs on every path the CPU has (AVX-512,
-//! AVX2, scalar), and once more together with GOAPP as the runtime's post stage runs them.
+//! path and on its portable path. The occlusion mask runs on every path the CPU has
+//! (`OcclusionPath::ALL`; the others are printed as skipped), and once more together with
+//! GOAPP as the runtime's post stage runs them.
 //! `upsample`: the post stage's upsampling of the 1/8 and 1/4 anytime stages to 1248x384, taps
 //! computed per pixel (`resize_plane`) and once per slot (`PlaneResize`, what the runtime uses).
 
@@ -40,16 +41,14 @@ fn disparity() -> DisparityMap {
 fn bench(c: &mut Criterion) {
     let disp = disparity();
     let mut mask = Mask::new(W, H);
-    // Every occlusion path this CPU has, side by side: the scalar one is the portable fallback
-    // (and the implementation before the SIMD paths), the first one the runtime's.
+    // Every occlusion path this CPU has, side by side (the ones it lacks are named as skipped):
+    // the order-free passes (AVX-512, AVX2, portable), the rows-in-lanes passes they replace,
+    // and the ordered scan (the reference, and the path for parameters where order matters).
     let det = OcclusionDetector::new(W, OcclusionParams::default());
     let runtime_path = det.path();
-    for path in [
-        OcclusionPath::Avx512,
-        OcclusionPath::Avx2,
-        OcclusionPath::Scalar,
-    ] {
+    for path in OcclusionPath::ALL {
         if !path.is_available() {
+            println!("occlusion_mask {path:?}: skipped, not on this CPU");
             continue;
         }
         let mut d = det.clone().with_path(path);
@@ -120,15 +119,13 @@ fn cpu_table(_: &mut Criterion) {
     let mut mask = Mask::new(W, H);
     let det = OcclusionDetector::new(W, OcclusionParams::default());
     println!("\n| 1242x375, thread CPU time, median of 200 | ms |\n|---|---|");
-    for path in [
-        OcclusionPath::Avx512,
-        OcclusionPath::Avx2,
-        OcclusionPath::Scalar,
-    ] {
+    for path in OcclusionPath::ALL {
         if path.is_available() {
             let mut d = det.clone().with_path(path);
             let ms = cpu_median_ms(200, || d.detect(black_box(&disp), &mut mask));
             println!("| occlusion mask, {path:?} | {ms:.3} |");
+        } else {
+            println!("| occlusion mask, {path:?} | skipped, not on this CPU |");
         }
     }
     let mut d = det.clone();

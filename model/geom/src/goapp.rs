@@ -43,8 +43,9 @@ use crate::plane::{DisparityMap, Mask};
 pub const DEFAULT_NEIGHBOURS: usize = 10;
 
 /// Rows processed together: independent rows run in SIMD lanes, which hides the serial
-/// dependency of a filled value on the previous ones (see "Fixed latency" above).
-const LANES: usize = 16;
+/// dependency of a filled value on the previous ones (see "Fixed latency" above). Four chains
+/// of eight AVX2 lanes: the divider and the shuffles of the transposes have the throughput.
+const LANES: usize = 32;
 type Lanes = [f32; LANES];
 /// Per-lane mask word: all ones = occluded, 0 = visible (the layout AVX2 blends read).
 type MaskLanes = [u32; LANES];
@@ -55,19 +56,26 @@ pub struct Goapp {
     neighbours: usize,
     /// `LANES` rows, column-interleaved: `rows[j][r]` is column `j` of row `r` of the block.
     rows: Vec<Lanes>,
-    /// The block's occlusion mask, interleaved the same way.
+    /// The block's occlusion mask, interleaved the same way (portable path).
     occluded: Vec<MaskLanes>,
+    /// The last columns of pass 2 (AVX2 path): a power of two, more than `neighbours`, >= 8.
+    ring: Vec<Lanes>,
+    /// A short last block of rows, padded to `LANES` rows (disparities, mask).
+    pad: (Vec<f32>, Vec<u8>),
     /// Run the AVX2 passes (detected once, in `new`).
     avx2: bool,
 }
 
 impl Goapp {
     pub fn new(width: usize, neighbours: usize) -> Self {
+        let neighbours = neighbours.max(1);
         Self {
-            neighbours: neighbours.max(1),
+            neighbours,
             rows: vec![[0.0; LANES]; width],
             occluded: vec![[0; LANES]; width],
-            avx2: simd::available(),
+            ring: vec![[0.0; LANES]; (neighbours + 1).next_power_of_two().max(8)],
+            pad: (vec![0.0; LANES * width], vec![0; LANES * width]),
+            avx2: simd_available(),
         }
     }
 
@@ -103,65 +111,104 @@ impl Goapp {
     }
 
     /// Up to `LANES` consecutive rows of width `w` (`disp.len() == mask.len() == rows * w`).
+    /// Fewer rows go through the padded block (the lanes past the image are visible zeros,
+    /// computed and thrown away), so that every block runs the same code.
     fn apply_rows(&mut self, disp: &mut [f32], mask: &[u8], w: usize) {
         if self.rows.len() < w {
             // Only when called with a wider row than promised; the steady state never gets here.
             self.rows.resize(w, [0.0; LANES]);
             self.occluded.resize(w, [0; LANES]);
         }
-        let lanes = disp.len() / w.max(1);
-        let (rows, occluded) = (&mut self.rows[..w], &mut self.occluded[..w]);
-        // Each row's first visible pixel (w: none, the row stays as it is); lanes past the image
-        // are visible zeros, computed and thrown away.
+        let (pad_d, pad_m) = &mut self.pad;
+        if pad_d.len() < LANES * w {
+            pad_d.resize(LANES * w, 0.0);
+            pad_m.resize(LANES * w, 0);
+        }
+        let n = disp.len();
+        if n == LANES * w {
+            self.apply_block(disp, mask, w);
+        } else {
+            let (mut pd, mut pm) = std::mem::take(&mut self.pad);
+            pd[..n].copy_from_slice(disp);
+            pd[n..LANES * w].fill(0.0);
+            pm[..n].copy_from_slice(mask);
+            pm[n..LANES * w].fill(0);
+            self.apply_block(&mut pd[..LANES * w], &pm[..LANES * w], w);
+            disp.copy_from_slice(&pd[..n]);
+            self.pad = (pd, pm);
+        }
+    }
+
+    /// A full block of `LANES` rows, in place.
+    fn apply_block(&mut self, disp: &mut [f32], mask: &[u8], w: usize) {
+        let n = self.neighbours;
+        let rows = &mut self.rows[..w];
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            let b = fused::Block { disp, mask, w };
+            // SAFETY: `avx2` is only set when the CPU has AVX2; the block holds LANES rows of
+            // `w`, `rows` `w` columns, the ring a power of two > n, >= 8 columns (`new`).
+            unsafe {
+                let first_visible = fused::pass1(b, rows, n);
+                fused::pass2(rows, &mut self.ring, disp, w, &first_visible, n);
+            }
+            return;
+        }
         let mut first_visible = [0i32; LANES];
-        for (r, fv) in first_visible.iter_mut().enumerate().take(lanes) {
+        for (r, fv) in first_visible.iter_mut().enumerate() {
             *fv = first_visible_of(&mask[r * w..(r + 1) * w]);
         }
-        // Interleave (the SIMD path transposes 8x8 tiles of full blocks; the rest is scalar).
-        let done = if self.avx2 && lanes == LANES {
-            simd::interleave(disp, mask, w, rows, occluded)
-        } else {
-            0
-        };
+        let occluded = &mut self.occluded[..w];
         for r in 0..LANES {
-            for j in done..w {
-                let (d, m) = if r < lanes {
-                    (disp[r * w + j], mask[r * w + j])
-                } else {
-                    (0.0, 0)
-                };
-                rows[j][r] = d;
-                occluded[j][r] = u32::from(m != 0).wrapping_neg();
+            for j in 0..w {
+                rows[j][r] = disp[r * w + j];
+                occluded[j][r] = u32::from(mask[r * w + j] != 0).wrapping_neg();
             }
         }
-        if self.avx2 {
-            simd::fill_after_first_visible(rows, occluded, &first_visible, self.neighbours);
-            simd::fill_leading_runs(rows, &first_visible, self.neighbours);
-        } else {
-            fill_after_first_visible(rows, occluded, &first_visible, self.neighbours);
-            fill_leading_runs(rows, &first_visible, self.neighbours);
-        }
-        let done = if self.avx2 && lanes == LANES {
-            simd::deinterleave(rows, disp, w)
-        } else {
-            0
-        };
-        for r in 0..lanes {
-            for j in done..w {
+        fill_after_first_visible(rows, occluded, &first_visible, n);
+        fill_leading_runs(rows, &first_visible, n);
+        for r in 0..LANES {
+            for j in 0..w {
                 disp[r * w + j] = rows[j][r];
             }
         }
     }
 }
 
+/// Whether the AVX2 passes can run.
+fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod fused;
+
 /// Index of the first visible pixel of a mask row (its length when there is none), as a min over
 /// every pixel rather than an early exit: the mask is data, its pattern must not steer the cost.
+/// Eight mask bytes per step: in `(v - 0x01..01) & !v & 0x80..80` the lowest set bit marks the
+/// first zero byte of the little-endian word `v` (bits above it may be false positives).
 fn first_visible_of(mask_row: &[u8]) -> i32 {
+    const ONES: u64 = 0x0101_0101_0101_0101;
     let w = mask_row.len() as i32;
-    mask_row
-        .iter()
-        .zip(0..w)
-        .fold(w, |acc, (&m, j)| acc.min(if m != 0 { w } else { j }))
+    let words = mask_row.chunks_exact(8);
+    let tail = words.remainder();
+    let first = words.zip((0..w).step_by(8)).fold(w, |acc, (b, j)| {
+        let v = u64::from_le_bytes(b.try_into().expect("8 bytes"));
+        let zero = v.wrapping_sub(ONES) & !v & (ONES << 7);
+        let at = j + (zero.trailing_zeros() / 8) as i32;
+        acc.min(if zero != 0 { at } else { w })
+    });
+    let j0 = w - tail.len() as i32;
+    tail.iter()
+        .zip(j0..w)
+        .fold(first, |acc, (&m, j)| acc.min(if m != 0 { w } else { j }))
 }
 
 /// `if c { a } else { b }` as bit operations: the result always depends on both inputs, so the
@@ -227,313 +274,6 @@ fn fill_leading_runs(rows: &mut [Lanes], first_visible: &[i32; LANES], n: usize)
             }
         }
         count = (count + 1.0).min(n as f32);
-    }
-}
-
-/// The two passes in AVX2: the portable passes above, operation for operation (same order of
-/// adds, subtracts and divisions, no FMA), on two interleaved 8-lane halves of the block.
-mod simd {
-    use super::{LANES, Lanes, MaskLanes};
-
-    pub fn available() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx2")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    }
-
-    pub fn fill_after_first_visible(
-        rows: &mut [Lanes],
-        occluded: &[MaskLanes],
-        first_visible: &[i32; LANES],
-        n: usize,
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: called only when `available()` (AVX2 detected at run time).
-        unsafe {
-            x86::fill_after_first_visible(rows, occluded, first_visible, n)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        super::fill_after_first_visible(rows, occluded, first_visible, n)
-    }
-
-    /// Columns `0..8 * (w / 8)` of a full block of rows into `rows` / `occluded`; returns how
-    /// many columns it did (the caller does the rest). The safe entry restates the signature of
-    /// the `#[target_feature]` kernel it checks and calls.
-    pub fn interleave(
-        disp: &[f32],
-        mask: &[u8],
-        w: usize,
-        rows: &mut [Lanes],
-        occluded: &mut [MaskLanes],
-    ) -> usize {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: called only when `available()`; the slices hold LANES rows of `w`.
-        unsafe {
-            x86::interleave(disp, mask, w, rows, occluded)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        0
-    }
-
-    /// The inverse of [`interleave`] for the disparities; returns the columns done.
-    pub fn deinterleave(rows: &[Lanes], disp: &mut [f32], w: usize) -> usize {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: called only when `available()`; `disp` holds LANES rows of `w`.
-        unsafe {
-            x86::deinterleave(rows, disp, w)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        0
-    }
-
-    pub fn fill_leading_runs(rows: &mut [Lanes], first_visible: &[i32; LANES], n: usize) {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: called only when `available()` (AVX2 detected at run time).
-        unsafe {
-            x86::fill_leading_runs(rows, first_visible, n)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        super::fill_leading_runs(rows, first_visible, n)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    mod x86 {
-        use super::{LANES, Lanes, MaskLanes};
-        use std::arch::x86_64::*;
-
-        const _: () = assert!(LANES == 16);
-
-        /// Lanes 0..8 and 8..16 of a 16-lane array.
-        #[inline(always)]
-        unsafe fn load2(p: &[f32; LANES]) -> [__m256; 2] {
-            unsafe {
-                [
-                    _mm256_loadu_ps(p.as_ptr()),
-                    _mm256_loadu_ps(p.as_ptr().add(8)),
-                ]
-            }
-        }
-
-        #[inline(always)]
-        unsafe fn store2(p: &mut [f32; LANES], v: [__m256; 2]) {
-            unsafe {
-                _mm256_storeu_ps(p.as_mut_ptr(), v[0]);
-                _mm256_storeu_ps(p.as_mut_ptr().add(8), v[1]);
-            }
-        }
-
-        #[inline(always)]
-        unsafe fn load2i(p: &[i32; LANES]) -> [__m256i; 2] {
-            unsafe {
-                [
-                    _mm256_loadu_si256(p.as_ptr().cast()),
-                    _mm256_loadu_si256(p.as_ptr().add(8).cast()),
-                ]
-            }
-        }
-
-        #[inline(always)]
-        unsafe fn load2m(p: &MaskLanes) -> [__m256; 2] {
-            unsafe {
-                [
-                    _mm256_loadu_ps(p.as_ptr().cast()),
-                    _mm256_loadu_ps(p.as_ptr().add(8).cast()),
-                ]
-            }
-        }
-
-        /// 8x8 transpose: `r[i]` = row i of a tile in, column i of it out.
-        #[inline(always)]
-        unsafe fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
-            unsafe {
-                let t0 = _mm256_unpacklo_ps(r[0], r[1]);
-                let t1 = _mm256_unpackhi_ps(r[0], r[1]);
-                let t2 = _mm256_unpacklo_ps(r[2], r[3]);
-                let t3 = _mm256_unpackhi_ps(r[2], r[3]);
-                let t4 = _mm256_unpacklo_ps(r[4], r[5]);
-                let t5 = _mm256_unpackhi_ps(r[4], r[5]);
-                let t6 = _mm256_unpacklo_ps(r[6], r[7]);
-                let t7 = _mm256_unpackhi_ps(r[6], r[7]);
-                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
-                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
-                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
-                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
-                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
-                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
-                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
-                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
-                [
-                    _mm256_permute2f128_ps::<0x20>(u0, u4),
-                    _mm256_permute2f128_ps::<0x20>(u1, u5),
-                    _mm256_permute2f128_ps::<0x20>(u2, u6),
-                    _mm256_permute2f128_ps::<0x20>(u3, u7),
-                    _mm256_permute2f128_ps::<0x31>(u0, u4),
-                    _mm256_permute2f128_ps::<0x31>(u1, u5),
-                    _mm256_permute2f128_ps::<0x31>(u2, u6),
-                    _mm256_permute2f128_ps::<0x31>(u3, u7),
-                ]
-            }
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub unsafe fn interleave(
-            disp: &[f32],
-            mask: &[u8],
-            w: usize,
-            rows: &mut [Lanes],
-            occluded: &mut [MaskLanes],
-        ) -> usize {
-            let tiles = w / 8;
-            assert!(disp.len() >= LANES * w && mask.len() >= LANES * w);
-            assert!(rows.len() >= w && occluded.len() >= w);
-            let zero = _mm256_setzero_si256();
-            for half in 0..2 {
-                for t in 0..tiles {
-                    let j0 = 8 * t;
-                    let mut d = [_mm256_setzero_ps(); 8];
-                    let mut m = [_mm256_setzero_ps(); 8];
-                    for i in 0..8 {
-                        let at = (8 * half + i) * w + j0;
-                        // SAFETY: at + 8 <= LANES * w (asserted above).
-                        unsafe {
-                            d[i] = _mm256_loadu_ps(disp.as_ptr().add(at));
-                            let bytes = _mm_loadl_epi64(mask.as_ptr().add(at).cast());
-                            let visible = _mm256_cmpeq_epi32(_mm256_cvtepu8_epi32(bytes), zero);
-                            // all ones where occluded (m != 0)
-                            m[i] = _mm256_castsi256_ps(_mm256_xor_si256(
-                                visible,
-                                _mm256_cmpeq_epi32(zero, zero),
-                            ));
-                        }
-                    }
-                    let (dc, mc) = unsafe { (transpose8(d), transpose8(m)) };
-                    for k in 0..8 {
-                        // SAFETY: j0 + k < w <= rows.len(); lanes 8*half..8*half+8 of 16.
-                        unsafe {
-                            _mm256_storeu_ps(rows[j0 + k].as_mut_ptr().add(8 * half), dc[k]);
-                            _mm256_storeu_ps(
-                                occluded[j0 + k].as_mut_ptr().add(8 * half).cast(),
-                                mc[k],
-                            );
-                        }
-                    }
-                }
-            }
-            8 * tiles
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub unsafe fn deinterleave(rows: &[Lanes], disp: &mut [f32], w: usize) -> usize {
-            let tiles = w / 8;
-            assert!(disp.len() >= LANES * w && rows.len() >= w);
-            for half in 0..2 {
-                for t in 0..tiles {
-                    let j0 = 8 * t;
-                    let mut c = [_mm256_setzero_ps(); 8];
-                    for (k, ck) in c.iter_mut().enumerate() {
-                        // SAFETY: j0 + k < w <= rows.len().
-                        *ck = unsafe { _mm256_loadu_ps(rows[j0 + k].as_ptr().add(8 * half)) };
-                    }
-                    let r = unsafe { transpose8(c) };
-                    for (i, ri) in r.iter().enumerate() {
-                        // SAFETY: (8 * half + i) * w + j0 + 8 <= LANES * w (asserted above).
-                        unsafe {
-                            _mm256_storeu_ps(disp.as_mut_ptr().add((8 * half + i) * w + j0), *ri)
-                        };
-                    }
-                }
-            }
-            8 * tiles
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub unsafe fn fill_after_first_visible(
-            rows: &mut [Lanes],
-            occluded: &[MaskLanes],
-            first_visible: &[i32; LANES],
-            n: usize,
-        ) {
-            let fv = unsafe { load2i(first_visible) };
-            let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
-            let mut sum = [zero; 2];
-            let mut count = [zero; 2];
-            for j in 0..rows.len().min(occluded.len()) {
-                let jv = _mm256_set1_epi32(j as i32);
-                let col = unsafe { load2(&rows[j]) };
-                let occ = unsafe { load2m(&occluded[j]) };
-                let leaving = if j >= n {
-                    Some((
-                        unsafe { load2(&rows[j - n]) },
-                        _mm256_set1_epi32((j - n) as i32),
-                    ))
-                } else {
-                    None
-                };
-                let mut out = col;
-                for h in 0..2 {
-                    // before = first_visible > j: not yet in the window (all-ones lanes).
-                    let before = _mm256_castsi256_ps(_mm256_cmpgt_epi32(fv[h], jv));
-                    let fill = _mm256_div_ps(sum[h], _mm256_max_ps(count[h], one));
-                    let v = _mm256_blendv_ps(col[h], fill, _mm256_andnot_ps(before, occ[h]));
-                    out[h] = v;
-                    sum[h] = _mm256_add_ps(sum[h], _mm256_andnot_ps(before, v));
-                    count[h] = _mm256_add_ps(count[h], _mm256_andnot_ps(before, one));
-                    if let Some((old, kv)) = leaving {
-                        let kept = _mm256_castsi256_ps(_mm256_cmpgt_epi32(fv[h], kv));
-                        sum[h] = _mm256_sub_ps(sum[h], _mm256_andnot_ps(kept, old[h]));
-                        count[h] = _mm256_sub_ps(count[h], _mm256_andnot_ps(kept, one));
-                    }
-                }
-                unsafe { store2(&mut rows[j], out) };
-            }
-        }
-
-        #[target_feature(enable = "avx2")]
-        pub unsafe fn fill_leading_runs(
-            rows: &mut [Lanes],
-            first_visible: &[i32; LANES],
-            n: usize,
-        ) {
-            let w = rows.len();
-            let fv = unsafe { load2i(first_visible) };
-            let wv = _mm256_set1_epi32(w as i32);
-            // Rows with no visible pixel (first_visible == w) are left unchanged.
-            let has_visible = [0, 1].map(|h| _mm256_cmpgt_epi32(wv, fv[h]));
-            let mut sum = [_mm256_setzero_ps(); 2];
-            let mut count = 0.0f32;
-            for j in (0..w).rev() {
-                let jv = _mm256_set1_epi32(j as i32);
-                let col = unsafe { load2(&rows[j]) };
-                let fill_div = _mm256_set1_ps(count.max(1.0));
-                let mut out = col;
-                for h in 0..2 {
-                    let in_run = _mm256_castsi256_ps(_mm256_and_si256(
-                        _mm256_cmpgt_epi32(fv[h], jv),
-                        has_visible[h],
-                    ));
-                    let fill = _mm256_div_ps(sum[h], fill_div);
-                    out[h] = _mm256_blendv_ps(col[h], fill, in_run);
-                }
-                unsafe { store2(&mut rows[j], out) };
-                let leaving = if j + n < w {
-                    Some(unsafe { load2(&rows[j + n]) })
-                } else {
-                    None
-                };
-                for h in 0..2 {
-                    sum[h] = _mm256_add_ps(sum[h], out[h]);
-                    if let Some(old) = leaving {
-                        sum[h] = _mm256_sub_ps(sum[h], old[h]);
-                    }
-                }
-                count = (count + 1.0).min(n as f32);
-            }
-        }
     }
 }
 
@@ -686,6 +426,25 @@ mod tests {
             Goapp::new(w, n).portable().apply(&mut b, &mask);
             let bits = |d: &DisparityMap| d.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&a), bits(&b), "{w}x{h} n {n}");
+        }
+    }
+
+    #[test]
+    fn first_visible_of_equals_the_first_zero() {
+        let mut rng = Rng::new(41);
+        for _ in 0..2000 {
+            let w = rng.below(40);
+            let m: Vec<u8> = (0..w)
+                .map(|_| {
+                    if rng.bool(0.9) {
+                        1 + rng.below(255) as u8
+                    } else {
+                        0
+                    }
+                })
+                .collect();
+            let want = m.iter().position(|&v| v == 0).unwrap_or(w) as i32;
+            assert_eq!(first_visible_of(&m), want, "{m:?}");
         }
     }
 

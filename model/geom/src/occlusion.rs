@@ -58,6 +58,8 @@
 
 use crate::plane::{DisparityMap, Mask};
 
+mod free;
+
 /// Mask value for occluded or left-exclusive pixels (files store 255).
 pub const OCCLUDED: u8 = 1;
 
@@ -83,20 +85,27 @@ impl Default for OcclusionParams {
 const ROWS: usize = 4;
 
 /// Which implementation of the pass [`OcclusionDetector::detect`] uses (chosen once, at run
-/// time, from what the CPU has; every one gives the same mask bit for bit).
+/// time, from what the CPU has and the parameters; every one gives the same mask bit for bit).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OcclusionPath {
+    /// Order-free pass, footprints and queries in AVX-512F vectors along the row.
+    Avx512,
+    /// Order-free pass, footprints and queries in AVX2 vectors along the row.
+    Avx2,
+    /// Order-free pass, portable.
+    Scalar,
     /// 16 rows in the lanes of AVX-512 registers (gathers and scatters into an interleaved
     /// z-buffer), two such groups in one pass.
-    Avx512,
+    Avx512Lanes,
     /// 8 rows in the lanes of AVX2 registers (gathers; the z-buffer stores are per lane).
-    Avx2,
-    /// Portable: `ROWS` rows interleaved in scalar code.
-    Scalar,
+    Avx2Lanes,
+    /// The ordered right-to-left scan, `ROWS` rows interleaved in scalar code: the reference,
+    /// and the path for parameters where the order-free pass is not exact.
+    Ordered,
 }
 
 impl OcclusionPath {
-    /// The fastest path this CPU runs.
+    /// The fastest path this CPU runs (for parameters that allow the order-free pass).
     pub fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
@@ -110,26 +119,66 @@ impl OcclusionPath {
         OcclusionPath::Scalar
     }
 
+    /// Every path, fastest first.
+    pub const ALL: [OcclusionPath; 6] = [
+        OcclusionPath::Avx512,
+        OcclusionPath::Avx2,
+        OcclusionPath::Scalar,
+        OcclusionPath::Avx512Lanes,
+        OcclusionPath::Avx2Lanes,
+        OcclusionPath::Ordered,
+    ];
+
     /// Whether this CPU can run the path.
     pub fn is_available(self) -> bool {
         match self {
-            OcclusionPath::Scalar => true,
+            OcclusionPath::Scalar | OcclusionPath::Ordered => true,
             #[cfg(target_arch = "x86_64")]
-            OcclusionPath::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            OcclusionPath::Avx512 | OcclusionPath::Avx512Lanes => {
+                std::arch::is_x86_feature_detected!("avx512f")
+            }
             #[cfg(target_arch = "x86_64")]
-            OcclusionPath::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            OcclusionPath::Avx2 | OcclusionPath::Avx2Lanes => {
+                std::arch::is_x86_feature_detected!("avx2")
+            }
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
     }
 
-    /// Rows scanned together (the SIMD lane count).
+    /// Whether the path is one of the order-free pass (see the module doc).
+    pub fn is_order_free(self) -> bool {
+        matches!(
+            self,
+            OcclusionPath::Avx512 | OcclusionPath::Avx2 | OcclusionPath::Scalar
+        )
+    }
+
+    /// Whether the path scans rows in SIMD lanes.
+    fn lanes_path(self) -> bool {
+        matches!(self, OcclusionPath::Avx512Lanes | OcclusionPath::Avx2Lanes)
+    }
+
+    /// Rows scanned together (the SIMD lane count of the rows-in-lanes paths).
     fn lanes(self) -> usize {
         match self {
-            OcclusionPath::Avx512 => 16 * simd::AVX512_GROUPS,
-            OcclusionPath::Avx2 => 8,
-            OcclusionPath::Scalar => ROWS,
+            OcclusionPath::Avx512Lanes => 16 * simd::AVX512_GROUPS,
+            OcclusionPath::Avx2Lanes => 8,
+            _ => ROWS,
         }
+    }
+}
+
+impl OcclusionParams {
+    /// Whether the order-free pass gives the ordered scan's mask for rows of width `w`: a pixel
+    /// never hides itself (`margin >= 0`) and no pixel hides one to its right, which needs
+    /// `margin + 1/2 - 1/(2s) > 0` with room for the f32 rounding of values up to `w` (see the
+    /// module doc); and the cell indices must be exact in f32 (`w * s < 2^22`, as in `simd`).
+    pub fn order_free(&self, w: usize) -> bool {
+        let (s, m) = (self.subcells.max(1) as f64, self.margin as f64);
+        // Eight times a bound of the rounding error of the steps in the argument.
+        let rounding = (w as f64 + m.abs() + 2.0) * (-18f64).exp2();
+        m.is_finite() && m >= 0.0 && m + 0.5 - 0.5 / s > rounding && w * self.subcells < 1 << 22
     }
 }
 
@@ -137,11 +186,15 @@ impl OcclusionPath {
 #[derive(Clone, Debug)]
 pub struct OcclusionDetector {
     params: OcclusionParams,
+    /// The width promised to [`Self::new`] (the path was chosen for it).
+    width: usize,
     /// `ROWS` z-buffers of `width * subcells` cells, one after the other (scalar path), or the
     /// interleaved z-buffers of the SIMD path (cell-major: cell `c` of lane `r` at `c * L + r`).
     zbuf: Vec<f32>,
     /// Per-column mask bits of the AVX-512 path.
     colbits: simd::ColBits,
+    /// Scratch of the order-free pass.
+    free: free::Scratch,
     path: OcclusionPath,
 }
 
@@ -151,23 +204,35 @@ impl OcclusionDetector {
             subcells: params.subcells.max(1),
             ..params
         };
-        let path = OcclusionPath::detect();
-        Self {
+        let det = Self {
             params,
-            zbuf: vec![0.0; path.lanes().max(ROWS) * width * params.subcells],
-            colbits: vec![[0; simd::AVX512_GROUPS]; width],
-            path,
-        }
+            width,
+            zbuf: Vec::new(),
+            colbits: Vec::new(),
+            free: free::Scratch::default(),
+            path: OcclusionPath::Ordered,
+        };
+        det.with_path(OcclusionPath::detect())
     }
 
-    /// The same detector on another path (for comparing paths in tests and benches); a path
-    /// this CPU cannot run falls back to [`OcclusionPath::Scalar`].
+    /// The same detector on another path (for comparing paths in tests and benches). A path
+    /// this CPU cannot run falls back to the portable one; an order-free path falls back to
+    /// [`OcclusionPath::Ordered`] where the parameters do not allow it.
     pub fn with_path(mut self, path: OcclusionPath) -> Self {
-        self.path = if path.is_available() {
-            path
-        } else {
-            OcclusionPath::Scalar
+        let free = self.params.order_free(self.width);
+        let path = match path {
+            p if !p.is_available() && free => OcclusionPath::Scalar,
+            p if !p.is_available() => OcclusionPath::Ordered,
+            p if p.is_order_free() && !free => OcclusionPath::Ordered,
+            p => p,
         };
+        self.path = path;
+        let (w, s) = (self.width, self.params.subcells);
+        if path.is_order_free() {
+            self.free.fit(&free::Layout::new(w, s));
+        }
+        self.zbuf.resize(path.lanes().max(ROWS) * w * s, 0.0);
+        self.colbits.resize(w, [0; simd::AVX512_GROUPS]);
         self
     }
 
@@ -218,12 +283,16 @@ impl OcclusionDetector {
             return;
         }
         let (s, margin) = (self.params.subcells, self.params.margin);
+        if self.path.is_order_free() && self.params.order_free(w) {
+            self.detect_order_free(disp, mask);
+            return;
+        }
         // The SIMD paths take groups of their lane count; the rows left go the scalar way.
         let lanes = self.path.lanes();
         // Rows wider than 2^22 sub-cells go the scalar way: below that, every cell index of a
         // valid pixel is computed exactly in f32, which the SIMD paths' reuse of the footprint
         // gathers for the query relies on (see `simd`).
-        let simd_rows = if self.path == OcclusionPath::Scalar || w * s >= 1 << 22 {
+        let simd_rows = if !self.path.lanes_path() || w * s >= 1 << 22 {
             0
         } else {
             disp.height / lanes * lanes
@@ -267,6 +336,28 @@ impl OcclusionDetector {
         for y in simd_rows + groups * ROWS..disp.height {
             let row = &disp.data[y * w..(y + 1) * w];
             self.detect_row(row, mask.row_mut(y));
+        }
+    }
+}
+
+impl OcclusionDetector {
+    /// [`Self::detect`] on an order-free path: rows in pairs (see `free`).
+    fn detect_order_free(&mut self, disp: &DisparityMap, mask: &mut Mask) {
+        let w = disp.width;
+        let l = free::Layout::new(w, self.params.subcells);
+        // Allocates only for an image wider than promised; the steady state never resizes.
+        self.free.fit(&l);
+        let (sc, margin) = (&mut self.free, self.params.margin);
+        for (d, m) in disp.data.chunks(2 * w).zip(mask.data.chunks_mut(2 * w)) {
+            match self.path {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the path is only set when the CPU has AVX-512F (`with_path`).
+                OcclusionPath::Avx512 => unsafe { free::x86::rows_avx512(d, m, sc, margin, &l) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: as above, with AVX2.
+                OcclusionPath::Avx2 => unsafe { free::x86::rows_avx2(d, m, sc, margin, &l) },
+                _ => free::rows::<free::Portable>(d, m, sc, margin, &l),
+            }
         }
     }
 }
@@ -374,12 +465,12 @@ mod simd {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the detector only takes this path when the CPU has AVX-512F
             // (`OcclusionPath::is_available`); the sizes are checked above.
-            OcclusionPath::Avx512 => unsafe {
+            OcclusionPath::Avx512Lanes => unsafe {
                 x86::scan16::<AVX512_GROUPS>(zbuf, disp, out, colbits, w, s, margin)
             },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, with AVX2.
-            OcclusionPath::Avx2 => unsafe { x86::scan8(zbuf, disp, out, w, s, margin) },
+            OcclusionPath::Avx2Lanes => unsafe { x86::scan8(zbuf, disp, out, w, s, margin) },
             _ => unreachable!("the scalar path does not come here"),
         }
     }
@@ -690,16 +781,19 @@ mod tests {
     }
 
     #[test]
-    fn every_simd_path_equals_the_scalar_path_and_brute_force_bit_for_bit() {
-        let paths = [
-            OcclusionPath::Avx512,
-            OcclusionPath::Avx2,
-            OcclusionPath::Scalar,
-        ];
-        let available: Vec<_> = paths.into_iter().filter(|p| p.is_available()).collect();
-        eprintln!("occlusion paths on this CPU: {available:?}");
+    fn every_path_equals_the_ordered_scan_and_brute_force_bit_for_bit() {
+        let available: Vec<_> = OcclusionPath::ALL
+            .into_iter()
+            .filter(|p| p.is_available())
+            .collect();
+        let skipped: Vec<_> = OcclusionPath::ALL
+            .into_iter()
+            .filter(|p| !p.is_available())
+            .collect();
+        eprintln!("occlusion paths tested: {available:?}; skipped (not on this CPU): {skipped:?}");
         let mut rng = Rng::new(23);
-        // Heights around the rows each path scans together (4, 8, 32) and their sums, odd widths.
+        // Heights around the rows each path scans together (2, 4, 8, 32) and their sums, odd
+        // widths (SIMD tails).
         let sizes = [
             (1, 17),
             (2, 16),
@@ -712,16 +806,22 @@ mod tests {
             (20, 64),
             (3, 71),
         ];
-        for (trial, &(w, h)) in sizes.iter().cycle().take(60).enumerate() {
+        for (trial, &(w, h)) in sizes.iter().cycle().take(80).enumerate() {
+            // Margins at and just above the order-free bound of every sub-cell count.
             let params = OcclusionParams {
                 subcells: 1 + trial % 4,
-                margin: [0.0, 0.5, 1.0, 2.0][trial % 4],
+                margin: [0.0, 0.5, 1.0, 2.0, 0.01][trial % 5],
             };
             let d = random_image(&mut rng, w, h);
             let mut masks = Vec::new();
             for &path in &available {
                 let mut det = OcclusionDetector::new(w, params).with_path(path);
-                assert_eq!(det.path(), path);
+                let expected = if path.is_order_free() && !params.order_free(w) {
+                    OcclusionPath::Ordered
+                } else {
+                    path
+                };
+                assert_eq!(det.path(), expected);
                 let mut m = Mask::new(w, h);
                 m.data.fill(7);
                 // Twice: the z-buffers are cleared between calls.
@@ -729,16 +829,16 @@ mod tests {
                 det.detect(&d, &mut m);
                 masks.push((path, m));
             }
-            let scalar = &masks.last().expect("scalar path").1;
+            let ordered = &masks.last().expect("ordered path").1;
             for (path, m) in &masks {
                 assert_eq!(
-                    m.data, scalar.data,
-                    "{path:?} vs scalar, {w}x{h} {params:?}"
+                    m.data, ordered.data,
+                    "{path:?} vs ordered, {w}x{h} {params:?}"
                 );
             }
             for y in 0..h {
                 assert_eq!(
-                    scalar.row(y),
+                    ordered.row(y),
                     &brute_force_row(d.row(y), params)[..],
                     "{w}x{h} {params:?} row {y} vs brute force"
                 );
@@ -747,10 +847,71 @@ mod tests {
     }
 
     #[test]
-    fn a_path_the_cpu_lacks_falls_back_to_scalar() {
+    fn order_free_paths_on_wide_images_with_slants_equal_brute_force() {
+        // Rows the width of the runtime's, with slanted surfaces (many pixels sharing footprint
+        // cells, the case the order-free argument is about) and depth jumps.
+        let mut rng = Rng::new(29);
+        let (w, h) = (1242, 7);
+        let mut d = DisparityMap::new(w, h);
+        for y in 0..h {
+            let (mut level, mut slope) = (20.0f32, 0.0f32);
+            for u in 0..w {
+                if rng.bool(0.02) {
+                    level = rng.range(1.0, 200.0);
+                    slope = [0.0, 0.3, 0.7, 1.0, -0.6][rng.below(5)];
+                }
+                level = (level + slope).max(0.5);
+                d.set(u, y, level);
+            }
+        }
+        for params in [
+            OcclusionParams::default(),
+            OcclusionParams {
+                subcells: 4,
+                margin: 0.0,
+            },
+            OcclusionParams {
+                subcells: 1,
+                margin: 0.05,
+            },
+        ] {
+            assert!(params.order_free(w));
+            let mut want = Mask::new(w, h);
+            OcclusionDetector::new(w, params)
+                .with_path(OcclusionPath::Ordered)
+                .detect(&d, &mut want);
+            for y in 0..h {
+                assert_eq!(want.row(y), &brute_force_row(d.row(y), params)[..]);
+            }
+            for path in OcclusionPath::ALL.into_iter().filter(|p| p.is_available()) {
+                let mut m = Mask::new(w, h);
+                OcclusionDetector::new(w, params)
+                    .with_path(path)
+                    .detect(&d, &mut m);
+                assert_eq!(m.data, want.data, "{path:?} {params:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn order_free_bound() {
+        let p = |subcells, margin| OcclusionParams { subcells, margin };
+        assert!(p(2, 1.0).order_free(1242));
+        assert!(p(2, 0.0).order_free(1242));
+        assert!(p(1, 0.01).order_free(1242));
+        // The argument needs margin + 1/2 - 1/(2s) > 0 and margin >= 0.
+        assert!(!p(1, 0.0).order_free(1242));
+        assert!(!p(2, -0.1).order_free(1242));
+        assert!(!p(2, f32::NAN).order_free(1242));
+        // Too wide for exact cell indices.
+        assert!(!p(2, 1.0).order_free(1 << 21));
+    }
+
+    #[test]
+    fn a_path_the_cpu_lacks_falls_back_to_the_portable_one() {
         let det = OcclusionDetector::new(8, OcclusionParams::default());
         assert!(det.path().is_available());
-        for p in [OcclusionPath::Avx512, OcclusionPath::Avx2] {
+        for p in OcclusionPath::ALL {
             let got = det.clone().with_path(p).path();
             assert_eq!(
                 got,

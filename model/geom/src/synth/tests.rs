@@ -421,13 +421,10 @@ fn rooms_have_finite_depth_everywhere_plain_walls_and_exact_ground_truth() {
                 // textureless: the 3x3 neighbourhood has one colour
                 if u > 0 && v > 0 && u + 1 < cfg.width && v + 1 < cfg.height {
                     let c = s.left.get_pixel(u as u32, v as u32);
-                    plain += (0..9)
-                        .all(|k| {
-                            let (x, y) = (u + k % 3 - 1, v + k / 3 - 1);
-                            s.left.get_pixel(x as u32, y as u32) == c
-                        })
-                        .then_some(1)
-                        .unwrap_or(0);
+                    plain += usize::from((0..9).all(|k| {
+                        let (x, y) = (u + k % 3 - 1, v + k / 3 - 1);
+                        s.left.get_pixel(x as u32, y as u32) == c
+                    }));
                 }
                 if (u as f32) - d >= 0.0 {
                     checked += 1;
