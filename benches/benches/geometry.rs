@@ -42,8 +42,8 @@ fn bench(c: &mut Criterion) {
     let disp = disparity();
     let mut mask = Mask::new(W, H);
     // Every occlusion path this CPU has, side by side (the ones it lacks are named as skipped):
-    // the order-free passes (AVX-512, AVX2, portable), the rows-in-lanes passes they replace,
-    // and the ordered scan (the reference, and the path for parameters where order matters).
+    // the order-free passes (AVX-512, AVX2, portable) and the ordered scan (the reference, and
+    // the path for parameters where the order matters).
     let det = OcclusionDetector::new(W, OcclusionParams::default());
     let runtime_path = det.path();
     for path in OcclusionPath::ALL {

@@ -30,12 +30,36 @@
 //! every row (the right-to-left pass that fills the leading run is not cut short at its end), the
 //! window means are running sums (one add and one subtract per pixel), and whether a pixel is
 //! kept or filled is a select, not a branch. A filled value depends on the previous ones, a
-//! serial chain of a division and two adds per pixel; sixteen rows are processed together in SIMD
-//! lanes (rows are independent), as two interleaved chains of eight lanes, so that chain is paid
-//! once per sixteen pixels. On x86-64 with AVX2 the two passes are explicit AVX2 code (blends
-//! from the mask, no branch on data); elsewhere a portable version of the same arithmetic runs,
-//! and the two give bit-identical results (tested). The benchmark (`benches/benches/geometry.rs`)
-//! times an unoccluded and a 40 %-occluded image side by side.
+//! serial chain of a division and two adds per pixel; 32 rows are processed together in SIMD
+//! lanes (rows are independent), as four interleaved chains of eight lanes, so that chain is
+//! paid once per 32 pixels. A short last block of rows is padded with visible zeros to 32 rows,
+//! so every block runs the same code. On x86-64 with AVX2 the two passes are explicit AVX2 code
+//! (blends from the mask, no branch on data); elsewhere a portable version of the same
+//! arithmetic runs, and the two give bit-identical results (tested). The benchmark
+//! (`benches/benches/geometry.rs`) times an unoccluded and a 40 %-occluded image side by side.
+//!
+//! # Speed
+//! The AVX2 passes (module `fused`) transpose the block's rows into columns tile by tile
+//! (8 columns) inside pass 1, just before they are needed, and back inside pass 2: the
+//! transposes are throughput work and the passes a latency chain, so the core overlaps them,
+//! and the block makes one trip through memory instead of three. Pass 1 also finds each row's
+//! first visible pixel (a count of the columns before it, from the staged mask) instead of a
+//! scan of its own. No output is a blend of a value loaded from the address it is stored to:
+//! LLVM turns that pattern into a masked store (`vmaskmovps`), which on AMD CPUs is slow and
+//! defeats store-to-load forwarding; it was most of the old pass 2's time.
+//! Measured, kept: 32 rows in four chains instead of 16 in two (16: two to three times slower in alternated runs,
+//! 48: no clear gain under the noise of a shared machine). Not done: multiplying by a reciprocal
+//! of the count (it would change the rounding, hence the definition) and an AVX-512 version.
+//!
+//! Thread CPU time, 1242x375, `N` = 10 (`cargo bench -p gousm-benches --bench geometry --
+//! zzz_none`, its `cpu_table`), AMD EPYC (Zen 4), 2 cores under KVM, 2026-12-20, a training job
+//! running on the other core (load average about 2.7: above the idle figures), range of the
+//! medians (of 200) of three runs alternated with the bench binary of the previous code:
+//!
+//! | 1242x375, ms | before (16 rows, separate transposes) | after |
+//! |---|---|---|
+//! | GOAPP on the occlusion mask (input copy subtracted) | 1.06-1.10 | 0.66-0.79 |
+//! | occlusion mask (AVX-512) + GOAPP | 3.96-4.76 | 1.45-1.71 |
 
 use crate::plane::{DisparityMap, Mask};
 
@@ -409,6 +433,9 @@ mod tests {
             (130, 40, 10),
             (9, 33, 1),
             (64, 16, 30),
+            // Several full blocks and a padded one, a tile tail (1242 % 8 = 2), a long window.
+            (1242, 75, 10),
+            (37, 65, 40),
         ] {
             let mut disp = DisparityMap::new(w, h);
             let mut mask = Mask::new(w, h);

@@ -46,15 +46,53 @@
 //!
 //! Departure from the paper: none in the definition; the paper does not say how to discretise Eq 7.
 //!
-//! # Speed: rows in SIMD lanes
-//! The rows are independent, so [`OcclusionDetector::detect`] scans 32 rows at once in the
-//! lanes of AVX-512 registers (two groups of 16) or 8 in AVX2 registers, each lane with its own
-//! z-buffer interleaved cell-major; the path is picked at run time ([`OcclusionPath`]), the
-//! scalar pass (4 rows interleaved) is the portable fallback and the reference: every path gives
-//! the same mask bit for bit (tested). Thread CPU time at 1242x375 (`cargo bench -p gousm-benches
-//! --bench geometry`, Intel Xeon, Sapphire Rapids class, 2 cores under KVM, 2026-12-16, machine
-//! shared with a training job and builds): scalar 3.14 ms, AVX2 1.40 ms, AVX-512 1.00 ms; with
-//! GOAPP (0.78 ms) the post stage's mask + fill take 1.82 ms, short of a 1 ms goal.
+//! # Order-free pass
+//! The ordered scan lets a pixel see only the footprints of the pixels to its right. Where
+//! `margin >= 0` and `margin + 1/2 - 1/(2s) > 0` the order does not matter, so a row can splat
+//! every footprint first and query every pixel's own cell after (module `free`):
+//! - a pixel never hides itself: its own splat is `d`, and hiding takes more than `d + margin >= d`;
+//! - a pixel `u2 <= u - 1` to the left whose footprint covers `u`'s own cell projects at
+//!   `x2 > x - 1/2 - 1/(2s)` (a footprint ends half a pixel and half a sub-cell past its centre's
+//!   cell), so `d2 = u2 - x2 < d - 1/2 + 1/(2s) <= d + margin`: it never hides `u`.
+//!
+//! With f32 rounding the inequality needs room: [`OcclusionParams::order_free`] asks for a gap
+//! larger than `2^-18 (w + |margin| + 2)`, eight times a bound of the rounding error of the steps
+//! above for values up to the row width `w`, and for `w * s < 2^22` (exact cell indices). The
+//! defaults have a gap of 1.25 px; `s = 1, margin = 0` (no gap) or a negative margin take the
+//! ordered scan ([`OcclusionPath::Ordered`]), which stays the reference: every path gives its
+//! mask bit for bit (tested against it and against a brute force, on every path the CPU has).
+//!
+//! Per row the pass computes each pixel's footprint start, own cell and threshold in SIMD
+//! vectors along the row (AVX-512F or AVX2, or portable code), splats with one scalar
+//! read-modify-write per pixel into the start cell of a one-row buffer (10 KB at 1242 px,
+//! L1-resident; two rows interleaved so that their store-to-load chains overlap), takes the
+//! running max over `s` cells (the z-buffer the ordered scan ends with) and queries with scalar
+//! loads: on Zen 4 they beat both gathers and the old rows-in-lanes z-buffers (8 to 32 rows
+//! interleaved, 40-80 KB, gathers and scatters), which this pass replaced. No step branches on
+//! the data; a row's cost moves only with store-to-load forwarding in the splat when
+//! consecutive pixels start at the same cell (surfaces slanted by more than about 1/(2s) px of
+//! disparity per pixel).
+//!
+//! # Speed
+//! Thread CPU time, median of 200, 1242x375 (`cargo bench -p gousm-benches --bench geometry --
+//! zzz_none`, its `cpu_table`), AMD EPYC (Zen 4, AVX-512), 2 cores under KVM, 2026-12-20, a
+//! training job running on the other core (load average about 2.7, so the figures are above
+//! the idle ones); "before" is the bench binary of the code before the order-free pass, run
+//! alternately with this one:
+//!
+//! | 1242x375, thread CPU time (ms), range of three runs' medians | before | after |
+//! |---|---|---|
+//! | occlusion mask, `Avx512` (before: 32 rows in lanes, gathers + scatters) | 2.25-3.76 | 0.93-0.97 |
+//! | occlusion mask, `Avx2` (before: 8 rows in lanes, gathers + per-lane stores) | 2.42-2.66 | 0.82-1.04 |
+//! | occlusion mask, `Scalar` (before: ordered scan; after: order-free, portable) | 4.74-4.90 | 3.91-5.67 |
+//! | occlusion mask, `Ordered` (the ordered scan, 4 rows interleaved) | - | 4.86-5.00 |
+//! | GOAPP (see [`crate::goapp`]) | 1.06-1.10 | 0.66-0.79 |
+//! | mask (`Avx512`) + GOAPP, the runtime's post stage | 3.96-4.76 | 1.45-1.71 |
+//!
+//! On the idle machine the code before measured 3.3-3.6 ms (AVX-512), 2.7-3.2 ms (AVX2), 5.4
+//! ms (scalar), GOAPP 1.18-1.25 ms, the two together 3.6 ms. The 1 ms goal for the two together
+//! is not reached. The order-free AVX2 and AVX-512 kernels are equally fast here: the splat and the
+//! query are scalar loops, the vectors only compute indices.
 
 use crate::plane::{DisparityMap, Mask};
 
@@ -94,11 +132,6 @@ pub enum OcclusionPath {
     Avx2,
     /// Order-free pass, portable.
     Scalar,
-    /// 16 rows in the lanes of AVX-512 registers (gathers and scatters into an interleaved
-    /// z-buffer), two such groups in one pass.
-    Avx512Lanes,
-    /// 8 rows in the lanes of AVX2 registers (gathers; the z-buffer stores are per lane).
-    Avx2Lanes,
     /// The ordered right-to-left scan, `ROWS` rows interleaved in scalar code: the reference,
     /// and the path for parameters where the order-free pass is not exact.
     Ordered,
@@ -120,12 +153,10 @@ impl OcclusionPath {
     }
 
     /// Every path, fastest first.
-    pub const ALL: [OcclusionPath; 6] = [
+    pub const ALL: [OcclusionPath; 4] = [
         OcclusionPath::Avx512,
         OcclusionPath::Avx2,
         OcclusionPath::Scalar,
-        OcclusionPath::Avx512Lanes,
-        OcclusionPath::Avx2Lanes,
         OcclusionPath::Ordered,
     ];
 
@@ -134,13 +165,9 @@ impl OcclusionPath {
         match self {
             OcclusionPath::Scalar | OcclusionPath::Ordered => true,
             #[cfg(target_arch = "x86_64")]
-            OcclusionPath::Avx512 | OcclusionPath::Avx512Lanes => {
-                std::arch::is_x86_feature_detected!("avx512f")
-            }
+            OcclusionPath::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
             #[cfg(target_arch = "x86_64")]
-            OcclusionPath::Avx2 | OcclusionPath::Avx2Lanes => {
-                std::arch::is_x86_feature_detected!("avx2")
-            }
+            OcclusionPath::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
         }
@@ -152,20 +179,6 @@ impl OcclusionPath {
             self,
             OcclusionPath::Avx512 | OcclusionPath::Avx2 | OcclusionPath::Scalar
         )
-    }
-
-    /// Whether the path scans rows in SIMD lanes.
-    fn lanes_path(self) -> bool {
-        matches!(self, OcclusionPath::Avx512Lanes | OcclusionPath::Avx2Lanes)
-    }
-
-    /// Rows scanned together (the SIMD lane count of the rows-in-lanes paths).
-    fn lanes(self) -> usize {
-        match self {
-            OcclusionPath::Avx512Lanes => 16 * simd::AVX512_GROUPS,
-            OcclusionPath::Avx2Lanes => 8,
-            _ => ROWS,
-        }
     }
 }
 
@@ -188,11 +201,8 @@ pub struct OcclusionDetector {
     params: OcclusionParams,
     /// The width promised to [`Self::new`] (the path was chosen for it).
     width: usize,
-    /// `ROWS` z-buffers of `width * subcells` cells, one after the other (scalar path), or the
-    /// interleaved z-buffers of the SIMD path (cell-major: cell `c` of lane `r` at `c * L + r`).
+    /// `ROWS` z-buffers of `width * subcells` cells, one after the other (ordered scan).
     zbuf: Vec<f32>,
-    /// Per-column mask bits of the AVX-512 path.
-    colbits: simd::ColBits,
     /// Scratch of the order-free pass.
     free: free::Scratch,
     path: OcclusionPath,
@@ -208,7 +218,6 @@ impl OcclusionDetector {
             params,
             width,
             zbuf: Vec::new(),
-            colbits: Vec::new(),
             free: free::Scratch::default(),
             path: OcclusionPath::Ordered,
         };
@@ -231,8 +240,7 @@ impl OcclusionDetector {
         if path.is_order_free() {
             self.free.fit(&free::Layout::new(w, s));
         }
-        self.zbuf.resize(path.lanes().max(ROWS) * w * s, 0.0);
-        self.colbits.resize(w, [0; simd::AVX512_GROUPS]);
+        self.zbuf.resize(ROWS * w * s, 0.0);
         self
     }
 
@@ -287,42 +295,13 @@ impl OcclusionDetector {
             self.detect_order_free(disp, mask);
             return;
         }
-        // The SIMD paths take groups of their lane count; the rows left go the scalar way.
-        let lanes = self.path.lanes();
-        // Rows wider than 2^22 sub-cells go the scalar way: below that, every cell index of a
-        // valid pixel is computed exactly in f32, which the SIMD paths' reuse of the footprint
-        // gathers for the query relies on (see `simd`).
-        let simd_rows = if !self.path.lanes_path() || w * s >= 1 << 22 {
-            0
-        } else {
-            disp.height / lanes * lanes
-        };
-        if simd_rows > 0 {
-            let cells = lanes * w * s;
-            if self.zbuf.len() < cells {
-                self.zbuf.resize(cells, 0.0);
-            }
-            let zbuf = &mut self.zbuf[..cells];
-            let block = lanes * w;
-            for (d, m) in disp
-                .data
-                .chunks_exact(block)
-                .zip(mask.data.chunks_exact_mut(block))
-                .take(simd_rows / lanes)
-            {
-                zbuf.fill(0.0);
-                simd::scan(self.path, zbuf, d, m, &mut self.colbits, w, s, margin);
-            }
-        }
-        let rest = simd_rows * w;
-        let (rest_d, rest_m) = (&disp.data[rest..], &mut mask.data[rest..]);
-        let rest_h = disp.height - simd_rows;
-        let groups = rest_h / ROWS;
+        // The ordered scan, `ROWS` rows at a time; the rows left one by one.
+        let groups = disp.height / ROWS;
         let block = ROWS * w;
-        for (d, m) in rest_d
+        for (d, m) in disp
+            .data
             .chunks_exact(block)
-            .zip(rest_m.chunks_exact_mut(block))
-            .take(groups)
+            .zip(mask.data.chunks_exact_mut(block))
         {
             let zbuf = self.zbufs(w, ROWS);
             let rows: [&[f32]; ROWS] = std::array::from_fn(|r| &d[r * w..(r + 1) * w]);
@@ -333,7 +312,7 @@ impl OcclusionDetector {
                 _ => scan_rows::<ROWS>(zbuf, rows, outs, margin, s),
             }
         }
-        for y in simd_rows + groups * ROWS..disp.height {
+        for y in groups * ROWS..disp.height {
             let row = &disp.data[y * w..(y + 1) * w];
             self.detect_row(row, mask.row_mut(y));
         }
@@ -420,226 +399,6 @@ fn scan_pixel(zbuf: &mut [f32], d: f32, u: usize, margin: f32, s: usize) -> u8 {
         *z = z.max(splat);
     }
     u8::from(valid & (exclusive | hidden))
-}
-
-/// The pass with rows in SIMD lanes: [`scan_pixel`], operation for operation (the same float
-/// operations in the same order, no FMA; truncating conversions and unsigned minimums that give
-/// the cell indices of `cells` and its clamps), for `L` rows at once, one per lane. Each lane
-/// has its own z-buffer, interleaved cell-major (`zbuf[c * L + r]`), so a lane's footprint is a
-/// read-modify-write of `s` gathered cells; the AVX-512 path stores them back with scatters, the
-/// AVX2 path (which has none) lane by lane. The own cell always lies in the footprint
-/// (`own - first` is in `0..s`, clamps included: for a valid pixel `0 <= x < w`, and with
-/// `w * s < 2^22` the f32 steps of `cells` are exact), so the query takes its value from the
-/// footprint's gathers, before the splat, as the scalar pass reads it. An invalid pixel's query
-/// is not used and its splat (0) leaves every cell as it was.
-mod simd {
-    use super::OcclusionPath;
-
-    /// Masks `L` rows (`disp` and `out` hold `L * w` values) with the zeroed interleaved z-buffer
-    /// `zbuf` (`L * w * s` cells), `L` = the path's lane count. The scalar path is not for here.
-    /// Groups of 16 rows the AVX-512 path scans together.
-    pub const AVX512_GROUPS: usize = 2;
-
-    /// Mask bits per column and group, scratch of the AVX-512 path (`w` entries).
-    pub type ColBits = Vec<[u16; AVX512_GROUPS]>;
-
-    #[allow(clippy::too_many_arguments)]
-    pub fn scan(
-        path: OcclusionPath,
-        zbuf: &mut [f32],
-        disp: &[f32],
-        out: &mut [u8],
-        colbits: &mut ColBits,
-        w: usize,
-        s: usize,
-        margin: f32,
-    ) {
-        if colbits.len() < w {
-            colbits.resize(w, [0; AVX512_GROUPS]);
-        }
-        let lanes = path.lanes();
-        assert!(disp.len() >= lanes * w && out.len() >= lanes * w && zbuf.len() >= lanes * w * s);
-        // Lane offsets and cell indices are i32 in the registers.
-        assert!(lanes * w * s < i32::MAX as usize);
-        match path {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: the detector only takes this path when the CPU has AVX-512F
-            // (`OcclusionPath::is_available`); the sizes are checked above.
-            OcclusionPath::Avx512Lanes => unsafe {
-                x86::scan16::<AVX512_GROUPS>(zbuf, disp, out, colbits, w, s, margin)
-            },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above, with AVX2.
-            OcclusionPath::Avx2Lanes => unsafe { x86::scan8(zbuf, disp, out, w, s, margin) },
-            _ => unreachable!("the scalar path does not come here"),
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    mod x86 {
-        use std::arch::x86_64::*;
-
-        /// AVX2, 8 rows. See the module doc; callers guarantee the sizes.
-        #[target_feature(enable = "avx2")]
-        pub unsafe fn scan8(
-            zbuf: &mut [f32],
-            disp: &[f32],
-            out: &mut [u8],
-            w: usize,
-            s: usize,
-            margin: f32,
-        ) {
-            const L: usize = 8;
-            let cells = (w * s) as i32;
-            let zp = zbuf.as_mut_ptr();
-            let dp = disp.as_ptr();
-            let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-            let row_offsets = _mm256_mullo_epi32(lane, _mm256_set1_epi32(w as i32));
-            let (zero, half) = (_mm256_setzero_ps(), _mm256_set1_ps(0.5));
-            let sf = _mm256_set1_ps(s as f32);
-            let half_s = _mm256_set1_ps(0.5 * s as f32);
-            let vmargin = _mm256_set1_ps(margin);
-            let inf = _mm256_set1_ps(f32::INFINITY);
-            let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
-            let last_cell = _mm256_set1_epi32(cells - 1);
-            let last_first = _mm256_set1_epi32(cells - s as i32);
-            let l8 = _mm256_set1_epi32(L as i32);
-            let mut idx = [0i32; L];
-            let mut val = [0f32; L];
-            // SAFETY: see the comment in the loop.
-            unsafe {
-                for u in (0..w).rev() {
-                    // SAFETY (all pointer reads and writes below): row offsets + u < L * w = the
-                    // length of `disp`; cell indices are clamped to [0, cells - 1] (own) and
-                    // [0, cells - s] (footprint start), so `c * L + lane < L * w * s`.
-                    let d = _mm256_i32gather_ps::<4>(dp.add(u), row_offsets);
-                    let valid = _mm256_and_ps(
-                        _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(d, abs_mask), inf),
-                        _mm256_cmp_ps::<_CMP_GT_OQ>(d, zero),
-                    );
-                    let x = _mm256_sub_ps(_mm256_set1_ps(u as f32), d);
-                    let exclusive = _mm256_cmp_ps::<_CMP_LT_OQ>(x, zero);
-                    // max(x, 0) with 0 for NaN, as f32::max
-                    let xm = _mm256_max_ps(x, zero);
-                    let xs = _mm256_mul_ps(_mm256_add_ps(xm, half), sf);
-                    let own = _mm256_min_epu32(_mm256_cvttps_epi32(xs), last_cell);
-                    let first = _mm256_min_epu32(
-                        _mm256_cvttps_epi32(_mm256_add_ps(_mm256_sub_ps(xs, half_s), half)),
-                        last_first,
-                    );
-                    // As in `scan16`: the own cell's value comes from the footprint's gathers.
-                    let own_k = _mm256_sub_epi32(own, first);
-                    let splat = _mm256_and_ps(_mm256_andnot_ps(exclusive, valid), d);
-                    let mut zown = zero;
-                    let mut at = _mm256_add_epi32(_mm256_mullo_epi32(first, l8), lane);
-                    for k in 0..s {
-                        let old = _mm256_i32gather_ps::<4>(zp, at);
-                        let is_own = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
-                            own_k,
-                            _mm256_set1_epi32(k as i32),
-                        ));
-                        zown = _mm256_blendv_ps(zown, old, is_own);
-                        let z = _mm256_max_ps(old, splat);
-                        _mm256_storeu_si256(idx.as_mut_ptr().cast(), at);
-                        _mm256_storeu_ps(val.as_mut_ptr(), z);
-                        for r in 0..L {
-                            *zp.add(idx[r] as usize) = val[r];
-                        }
-                        at = _mm256_add_epi32(at, l8);
-                    }
-                    let hidden = _mm256_cmp_ps::<_CMP_GT_OQ>(zown, _mm256_add_ps(d, vmargin));
-                    let bits =
-                        _mm256_movemask_ps(_mm256_and_ps(valid, _mm256_or_ps(exclusive, hidden)));
-                    for r in 0..L {
-                        *out.get_unchecked_mut(r * w + u) = ((bits >> r) & 1) as u8;
-                    }
-                }
-            }
-        }
-
-        /// AVX-512F, 16 rows per group, `G` groups (`16 * G` rows) in one pass: the groups'
-        /// gathers and scatters are independent, so the core overlaps one group's z-buffer
-        /// round trips with the other's. The mask bits of a column go to `colbits` first and
-        /// are spread into the rows after the pass. See the module doc; callers guarantee the
-        /// sizes (`G` z-buffers of `16 * w * s` cells one after the other, `16 * G` rows).
-        #[target_feature(enable = "avx512f")]
-        pub unsafe fn scan16<const G: usize>(
-            zbuf: &mut [f32],
-            disp: &[f32],
-            out: &mut [u8],
-            colbits: &mut [[u16; G]],
-            w: usize,
-            s: usize,
-            margin: f32,
-        ) {
-            const L: usize = 16;
-            let cells = (w * s) as i32;
-            let lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-            let row_offsets = _mm512_mullo_epi32(lane, _mm512_set1_epi32(w as i32));
-            let (zero, half) = (_mm512_setzero_ps(), _mm512_set1_ps(0.5));
-            let sf = _mm512_set1_ps(s as f32);
-            let half_s = _mm512_set1_ps(0.5 * s as f32);
-            let vmargin = _mm512_set1_ps(margin);
-            let inf = _mm512_set1_ps(f32::INFINITY);
-            let last_cell = _mm512_set1_epi32(cells - 1);
-            let last_first = _mm512_set1_epi32(cells - s as i32);
-            let l16 = _mm512_set1_epi32(L as i32);
-            assert!(colbits.len() >= w);
-            let zps: [*mut f32; G] = std::array::from_fn(|g| zbuf[g * L * w * s..].as_mut_ptr());
-            let dps: [*const f32; G] = std::array::from_fn(|g| disp[g * L * w..].as_ptr());
-            // The AVX2 scan's steps in AVX-512 intrinsics, one loop per ISA on purpose: sharing
-            // them would put a layer between the lanes and the arithmetic of the per-frame scan.
-            // SAFETY: see the comment in the loop.
-            unsafe {
-                for u in (0..w).rev() {
-                    let mut bits = [0u16; G];
-                    for g in 0..G {
-                        let (zp, dp) = (zps[g], dps[g]);
-                        // SAFETY: as in `scan8`, per group.
-                        let d = _mm512_i32gather_ps::<4>(row_offsets, dp.add(u));
-                        let valid = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(_mm512_abs_ps(d), inf)
-                            & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(d, zero);
-                        let x = _mm512_sub_ps(_mm512_set1_ps(u as f32), d);
-                        let exclusive = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, zero);
-                        let xm = _mm512_max_ps(x, zero);
-                        let xs = _mm512_mul_ps(_mm512_add_ps(xm, half), sf);
-                        let own = _mm512_min_epu32(_mm512_cvttps_epi32(xs), last_cell);
-                        let first = _mm512_min_epu32(
-                            _mm512_cvttps_epi32(_mm512_add_ps(_mm512_sub_ps(xs, half_s), half)),
-                            last_first,
-                        );
-                        // The own cell is one of the footprint's (`own - first` in 0..s):
-                        // its value before the splat comes from the footprint's gathers.
-                        let own_k = _mm512_sub_epi32(own, first);
-                        let splat = _mm512_maskz_mov_ps(valid & !exclusive, d);
-                        let mut zown = zero;
-                        let mut at = _mm512_add_epi32(_mm512_mullo_epi32(first, l16), lane);
-                        for k in 0..s {
-                            let old = _mm512_i32gather_ps::<4>(at, zp);
-                            let is_own =
-                                _mm512_cmpeq_epi32_mask(own_k, _mm512_set1_epi32(k as i32));
-                            zown = _mm512_mask_mov_ps(zown, is_own, old);
-                            _mm512_i32scatter_ps::<4>(zp, at, _mm512_max_ps(old, splat));
-                            at = _mm512_add_epi32(at, l16);
-                        }
-                        let hidden =
-                            _mm512_cmp_ps_mask::<_CMP_GT_OQ>(zown, _mm512_add_ps(d, vmargin));
-                        bits[g] = valid & (exclusive | hidden);
-                    }
-                    *colbits.get_unchecked_mut(u) = bits;
-                }
-            }
-            // Spread the column bits into the rows (plain loops over contiguous memory).
-            for g in 0..G {
-                for r in 0..L {
-                    let row = &mut out[(g * L + r) * w..(g * L + r + 1) * w];
-                    for (o, b) in row.iter_mut().zip(colbits.iter()) {
-                        *o = ((b[g] >> r) & 1) as u8;
-                    }
-                }
-            }
-        }
-    }
 }
 
 /// Convenience for offline use (allocates a detector); the runtime keeps an [`OcclusionDetector`].

@@ -111,6 +111,11 @@ pub(super) unsafe trait Kernel {
     fn pixels(d: &[f32], out: PxRow, margin: f32, l: &Layout);
     /// Lane-wise max of two chunks without NaN.
     fn max(a: &[f32; CHUNK], b: &[f32; CHUNK]) -> [f32; CHUNK];
+    /// Step 4, [`query`] compiled for this ISA. Safety: as [`query`].
+    unsafe fn query(own: &[u32], thr: &[f32], z: &[f32], out: &mut [u8]) {
+        // SAFETY: the caller's guarantee.
+        unsafe { query(own, thr, z, out) }
+    }
 }
 
 /// The portable kernel: the per-pixel definition in a plain loop.
@@ -181,7 +186,7 @@ fn window_max<K: Kernel, const S: usize>(z: &mut [f32], l: &Layout) {
 /// Step 4: scalar loads (on Zen 4 a vector gather of the same cells costs more than the 16
 /// loads). Safety: every `own` is below `z.len()`.
 #[inline(always)]
-unsafe fn query(own: &[u32], thr: &[f32], z: &[f32], out: &mut [u8]) {
+pub(super) unsafe fn query(own: &[u32], thr: &[f32], z: &[f32], out: &mut [u8]) {
     for ((o, &c), &t) in out.iter_mut().zip(own).zip(thr) {
         // SAFETY: the caller's guarantee.
         *o = u8::from(unsafe { *z.get_unchecked(c as usize) } > t);
@@ -257,7 +262,7 @@ pub(super) fn rows<K: Kernel>(
         let span = r * w..(r + 1) * w;
         let zr = &z[r * l.len..(r + 1) * l.len];
         unsafe {
-            query(
+            K::query(
                 &sc.own[span.clone()],
                 &sc.thr[span.clone()],
                 zr,
@@ -279,6 +284,15 @@ pub(super) mod x86 {
 
     // SAFETY: `pixels16` clamps like `px` (unsigned minimums), its tail is `px`.
     unsafe impl Kernel for Avx512 {
+        /// The AVX2 build of the query: with AVX-512 enabled LLVM vectorises it into gathers,
+        /// slower on Zen 4 than the scalar loads and packs it makes for AVX2. Called through
+        /// an opaque pointer, once per row: LLVM inlines even an `inline(never)` AVX2 function
+        /// into this AVX-512 one, and compiles it for AVX-512 again.
+        unsafe fn query(own: &[u32], thr: &[f32], z: &[f32], out: &mut [u8]) {
+            let f: QueryFn = query_avx2;
+            // SAFETY: the caller's guarantee; a CPU with AVX-512F here has AVX2.
+            unsafe { std::hint::black_box(f)(own, thr, z, out) }
+        }
         #[inline(always)]
         fn pixels(d: &[f32], out: PxRow, margin: f32, l: &Layout) {
             // SAFETY: only reached through `rows_avx512`, whose callers checked AVX-512F.
@@ -330,6 +344,16 @@ pub(super) mod x86 {
         l: &Layout,
     ) {
         super::rows::<Avx512>(disp, out, sc, margin, l)
+    }
+
+    /// The signature of step 4.
+    type QueryFn = unsafe fn(&[u32], &[f32], &[f32], &mut [u8]);
+
+    /// [`super::query`] compiled for AVX2. Safety: the CPU has AVX2; as `query`.
+    #[target_feature(enable = "avx2")]
+    unsafe fn query_avx2(own: &[u32], thr: &[f32], z: &[f32], out: &mut [u8]) {
+        // SAFETY: the caller's guarantee.
+        unsafe { super::query(own, thr, z, out) }
     }
 
     /// [`super::rows`] compiled for AVX2. Safety: the CPU has AVX2.
