@@ -89,7 +89,8 @@
 //! | GOAPP (see [`crate::goapp`]) | 1.06-1.10 | 0.66-0.79 |
 //! | mask (`Avx512`) + GOAPP, the runtime's post stage | 3.96-4.76 | 1.45-1.71 |
 //!
-//! On the idle machine the code before measured 3.3-3.6 ms (AVX-512), 2.7-3.2 ms (AVX2), 5.4
+//! A second set of alternated runs ten minutes later, on a busier machine: mask + GOAPP
+//! 3.61-4.65 ms before, 2.00-2.05 ms after. On the idle machine the code before measured 3.3-3.6 ms (AVX-512), 2.7-3.2 ms (AVX2), 5.4
 //! ms (scalar), GOAPP 1.18-1.25 ms, the two together 3.6 ms. The 1 ms goal for the two together
 //! is not reached. The order-free AVX2 and AVX-512 kernels are equally fast here: the splat and the
 //! query are scalar loops, the vectors only compute indices.
