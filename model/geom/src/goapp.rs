@@ -44,7 +44,9 @@
 //! transposes are throughput work and the passes a latency chain, so the core overlaps them,
 //! and the block makes one trip through memory instead of three. Pass 1 also finds each row's
 //! first visible pixel (a count of the columns before it, from the staged mask) instead of a
-//! scan of its own. No output is a blend of a value loaded from the address it is stored to:
+//! scan of its own, and derives the window's count from it rather than carrying one: with four
+//! groups of lanes the carried counts had pushed the sums out of the registers, onto the stack
+//! and into the chain (about 10 % of GOAPP's time, alternated runs). No output is a blend of a value loaded from the address it is stored to:
 //! LLVM turns that pattern into a masked store (`vmaskmovps`), which on AMD CPUs is slow and
 //! defeats store-to-load forwarding; it was most of the old pass 2's time.
 //! Measured, kept: 32 rows in four chains instead of 16 in two (16: two to three times slower in alternated runs,
@@ -60,6 +62,13 @@
 //! |---|---|---|
 //! | GOAPP on the occlusion mask (input copy subtracted) | 1.06-1.10 | 0.66-0.79 |
 //! | occlusion mask (AVX-512) + GOAPP | 3.96-4.76 | 1.45-1.71 |
+//!
+//! On a busier machine later (three alternated runs, the code before taking 5.66-6.15 ms for
+//! mask + GOAPP instead of 3.6 idle) mask + GOAPP took 2.32-2.88 ms, but GOAPP alone showed no
+//! clear gain (before 1.01-1.43, after 1.29-1.87 ms; the figure subtracts a separately timed,
+//! memory-bound copy of the input, which varies as much under such load). Those runs include the
+//! count derived in pass 1, which in alternated runs of a small timing loop (six each, 1242x375,
+//! same machine) took GOAPP from 0.50-0.65 to 0.43-0.64 ms (medians 0.51 and 0.46).
 
 use crate::plane::{DisparityMap, Mask};
 

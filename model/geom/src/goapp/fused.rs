@@ -134,13 +134,15 @@ pub unsafe fn pass1(b: Block, rows: &mut [Lanes], n: usize) -> [i32; LANES] {
     assert!(b.disp.len() >= LANES * w && b.mask.len() >= LANES * w && rows.len() >= w);
     let mut tile = [[0f32; LANES]; 8];
     let mut occ = [[0u32; LANES]; 8];
-    let (zero, one) = (_mm256_setzero_ps(), _mm256_set1_ps(1.0));
-    // Columns before the first visible one so far (`c`), and whether one was seen (all ones).
+    let one = _mm256_set1_ps(1.0);
+    let nv = _mm256_set1_epi32(n as i32);
+    // `c`: the columns so far that lie before the first visible one. It is all the state
+    // besides the sums (the registers do not hold more: four groups of sum, count and
+    // first-visible state spilled to the stack, on the chain): the window's count is
+    // `min(j - c, n)` (exact small integers, so the same floats as the running count of
+    // `super::fill_after_first_visible`), and `c` grows while every column so far is occluded.
     let mut unseen = [_mm256_setzero_si256(); GROUPS];
-    let mut seen = [_mm256_setzero_si256(); GROUPS];
-    let ones = _mm256_set1_epi32(1);
-    let mut sum = [zero; GROUPS];
-    let mut count = [zero; GROUPS];
+    let mut sum = [_mm256_setzero_ps(); GROUPS];
     for j in 0..w {
         let k = j % 8;
         if k == 0 {
@@ -158,17 +160,18 @@ pub unsafe fn pass1(b: Block, rows: &mut [Lanes], n: usize) -> [i32; LANES] {
             unsafe {
                 let col = load(&tile[k], g);
                 let occluded = load_mask(&occ[k], g);
-                // before = first_visible > j: not yet in the window (all-ones lanes).
-                seen[g] = _mm256_or_si256(
-                    seen[g],
-                    _mm256_xor_si256(
-                        _mm256_castps_si256(occluded),
-                        _mm256_cmpeq_epi32(ones, ones),
-                    ),
+                // The window's count before column j, from c = min(first_visible, j).
+                let count =
+                    _mm256_cvtepi32_ps(_mm256_min_epi32(_mm256_sub_epi32(jv, unseen[g]), nv));
+                let fill = _mm256_div_ps(sum[g], _mm256_max_ps(count, one));
+                // c = min(first_visible, j + 1): one more where all of 0..=j is occluded.
+                let still = _mm256_and_si256(
+                    _mm256_cmpeq_epi32(unseen[g], jv),
+                    _mm256_castps_si256(occluded),
                 );
-                unseen[g] = _mm256_add_epi32(unseen[g], _mm256_andnot_si256(seen[g], ones));
+                unseen[g] = _mm256_sub_epi32(unseen[g], still);
+                // before = first_visible > j: not yet in the window (all-ones lanes).
                 let before = _mm256_castsi256_ps(_mm256_cmpgt_epi32(unseen[g], jv));
-                let fill = _mm256_div_ps(sum[g], _mm256_max_ps(count[g], one));
                 let sel = _mm256_andnot_ps(before, occluded);
                 let v = _mm256_blendv_ps(col, fill, sel);
                 store(&mut rows[j], g, v);
@@ -176,12 +179,10 @@ pub unsafe fn pass1(b: Block, rows: &mut [Lanes], n: usize) -> [i32; LANES] {
                 // `before`, `sel` is 0 and picks the masked `col` (0).
                 let added = _mm256_blendv_ps(_mm256_andnot_ps(before, col), fill, sel);
                 sum[g] = _mm256_add_ps(sum[g], added);
-                count[g] = _mm256_add_ps(count[g], _mm256_andnot_ps(before, one));
                 if let Some((l, lv)) = leaving {
                     let kept = _mm256_castsi256_ps(_mm256_cmpgt_epi32(unseen[g], lv));
                     let old = load(&rows[l], g);
                     sum[g] = _mm256_sub_ps(sum[g], _mm256_andnot_ps(kept, old));
-                    count[g] = _mm256_sub_ps(count[g], _mm256_andnot_ps(kept, one));
                 }
             }
         }
