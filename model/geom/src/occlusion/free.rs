@@ -2,21 +2,23 @@
 //! (see "Order-free pass" in the parent module doc for why the order does not matter and when).
 //!
 //! Per row of width `w`, `cells = w * s`:
-//! 1. *footprints* (SIMD along the row): pixel `u`'s footprint start `first` as in `cells`,
-//!    stored as a z-buffer index; a pixel that splats nothing (no value, left-exclusive) gets the
-//!    index of a dummy cell instead, which nothing reads;
+//! 1. *pixels* (SIMD along the row, [`Kernel`]): per pixel its footprint start `first` as in
+//!    `cells`, stored as a z-buffer index (a pixel that splats nothing, no value or
+//!    left-exclusive, gets the index of a dummy cell instead, which nothing reads), its own cell,
+//!    and its threshold ([`Px`]);
 //! 2. *splat* (scalar, two rows interleaved so that one row's store-to-load chains overlap the
 //!    other's): `y[first] = max(y[first], d)`: one read-modify-write per pixel, not `s`;
 //! 3. *window max* (in place, along the cells): `z[c] = max(y[c - s + 1 ..= c])`, the max over
 //!    the footprints that cover cell `c`, i.e. the z-buffer the ordered scan ends with;
-//! 4. *query* (SIMD along the row, one gather per vector from the L1-resident row buffer):
-//!    `hidden = z[own] > d + margin`, the mask as `scan_pixel` computes it.
+//! 4. *query* (scalar loads from the L1-resident row buffer): `z[own] > thr`, which is
+//!    `scan_pixel`'s bit.
 //!
-//! Steps 1 and 4 are the same float operations as `scan_pixel`, in the same order (no FMA), so
-//! the cell indices are the same integers; the ISA kernels and the portable per-pixel functions
-//! below are the one definition, tested against each other and the ordered scan bit for bit.
-//! No step branches on the data; a row's cost varies only through the splat's store-to-load
-//! forwarding when consecutive pixels start at the same cell (strongly slanted surfaces).
+//! Step 1 is the float operations of `scan_pixel`, in the same order (no FMA), so the cell
+//! indices are the same integers; the ISA kernels and the portable per-pixel function [`px`]
+//! are the one definition, tested against each other and the ordered scan bit for bit. On Zen
+//! 4 scalar loads beat vector gathers for step 4 (measured). No step branches on the data; a
+//! row's cost varies only through the splat's store-to-load forwarding when consecutive pixels
+//! start at the same cell (strongly slanted surfaces).
 
 use super::cells;
 
