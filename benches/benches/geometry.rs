@@ -9,6 +9,7 @@
 //! computed per pixel (`resize_plane`) and once per slot (`PlaneResize`, what the runtime uses).
 
 use criterion::{Criterion, black_box, criterion_group};
+use gousm_benches::cpu_median_ms;
 use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
 use gousm_model::occlusion::{OcclusionDetector, OcclusionParams, OcclusionPath};
 use gousm_model::rng::Rng;
@@ -95,22 +96,6 @@ fn bench(c: &mut Criterion) {
     c.bench_function("copy only 1242x375 (subtract from goapp)", |b| {
         b.iter(|| work.data.copy_from_slice(black_box(&disp.data)))
     });
-}
-
-/// Median thread CPU time (ms) of `reps` calls of `f`: on a machine shared with other work the
-/// wall-clock figures above include time spent waiting for a core; this does not.
-fn cpu_median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
-    use gousm_runtime::clock::thread_cpu_ns;
-    f();
-    let mut v: Vec<u64> = (0..reps)
-        .map(|_| {
-            let t = thread_cpu_ns();
-            f();
-            thread_cpu_ns() - t
-        })
-        .collect();
-    v.sort_unstable();
-    v[v.len() / 2] as f64 / 1e6
 }
 
 /// The same figures as thread CPU time, one table, printed after criterion's.
