@@ -9,7 +9,8 @@ use gousm_model::synth::{self, Drive, StereoSample, SynthConfig};
 
 const AFTER_HELP: &str = "\
 The world: a ray-cast street (road, poles, vehicles, buildings, slanted planes, spheres, sky) \
-with exact left ground truth.
+with exact left ground truth; with \"indoor\": P in a --config file, a share P of the pairs are \
+rooms instead (textureless walls and ceilings at finite depth, furniture, no sky).
 
 Writes, for pair NNNNNN = 000000, 000001, ...:
   DIR/left/NNNNNN.png   left RGB
