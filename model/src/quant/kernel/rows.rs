@@ -509,6 +509,15 @@ pub(super) mod x86rows {
         }
     }
 
+    /// Byte offset in the padded input of output row `r` (row = (b, z, y)) at its first pixel's
+    /// tap (0, 0, 0).
+    #[inline(always)]
+    pub(in crate::quant::kernel) fn row_offset(shape: &ConvShape, p: &PadGeom, r: usize) -> usize {
+        let [od, oh, _] = shape.output();
+        let (y, z, b) = (r % oh, (r / oh) % od, r / (oh * od));
+        (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * shape.cin_pad()
+    }
+
     /// Byte offset of every tap (kernel order) from tap (0, 0, 0) in the padded input.
     pub(in crate::quant::kernel) fn tap_offsets(shape: &ConvShape, p: &PadGeom) -> Vec<isize> {
         let cp = shape.cin_pad();
@@ -542,7 +551,7 @@ pub(super) mod x86rows {
         r0: usize,
         r1: usize,
     ) {
-        let [od, oh, ow] = shape.output();
+        let [_, _, ow] = shape.output();
         let cp = shape.cin_pad();
         let cb = row_cb(shape.cout);
         let np = 16 / cb;
@@ -569,11 +578,7 @@ pub(super) mod x86rows {
             2
         };
         for r in r0..r1 {
-            let y = r % oh;
-            let z = (r / oh) % od;
-            let b = r / (oh * od);
-            let row_off =
-                (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
+            let row_off = row_offset(shape, &p, r);
             let m_row = r * ow;
             let mut x0 = 0;
             const T: usize = 8;

@@ -18,7 +18,7 @@
 //!   operations in the same order, so the outputs are bit-identical (tested); LLVM vectorises
 //!   the lane loops for AVX2.
 
-use super::rows::x86rows::{Epi, lanes, tap_offsets};
+use super::rows::x86rows::{Epi, lanes, row_offset, tap_offsets};
 use super::*;
 use std::arch::x86_64::*;
 
@@ -98,7 +98,7 @@ impl Rows<'_> {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run<const M: u8>(&self, r0: usize, r1: usize) {
         let (shape, p) = (self.shape, self.p);
-        let [od, oh, ow] = shape.output();
+        let [_, _, ow] = shape.output();
         let cp = shape.cin_pad();
         let cb = row_cb(shape.cout);
         let np = 16 / cb;
@@ -107,11 +107,7 @@ impl Rows<'_> {
         let panel = self.w.panel();
         let base = p.base.0 as *const u8;
         for r in r0..r1 {
-            let y = r % oh;
-            let z = (r / oh) % od;
-            let b = r / (oh * od);
-            let row_off =
-                (((b * p.dp + z * shape.stride[0]) * p.hp + y * shape.stride[1]) * p.wp) * cp;
+            let row_off = row_offset(shape, p, r);
             let m_row = r * ow;
             let mut x0 = 0;
             while x0 < ow {

@@ -44,6 +44,9 @@ pub struct AswAggregator {
     pub gamma: f32,
     den: Vec<f32>,
     tmp: Vec<f32>,
+    /// The weight factors of the current intensity image (set by `start`, shared by the call's
+    /// window sums); `None` when its range is too wide for them.
+    factors: Option<Factors>,
 }
 
 impl AswAggregator {
@@ -53,12 +56,14 @@ impl AswAggregator {
             gamma,
             den: Vec::new(),
             tmp: Vec::new(),
+            factors: None,
         }
     }
 
     /// What [`Self::aggregate`] and [`Self::adjoint`] begin with: checks the sizes, sizes the
-    /// scratch, and returns `(k, 1 / gamma)`; or, with `k = 0` (the identity map), copies `input`
-    /// to `out` and returns `None`.
+    /// scratch and the weight factors of `intensity` (once per call, for both window sums), and
+    /// returns `(k, 1 / gamma)`; or, with `k = 0` (the identity map), copies `input` to `out` and
+    /// returns `None`.
     fn start(
         &mut self,
         intensity: &Plane<f32>,
@@ -73,7 +78,9 @@ impl AswAggregator {
         }
         self.den.resize(w * h, 0.0);
         self.tmp.resize(w * h, 0.0);
-        Some((self.k as isize, 1.0 / self.gamma))
+        let inv_gamma = 1.0 / self.gamma;
+        Factors::update(&mut self.factors, intensity, inv_gamma);
+        Some((self.k as isize, inv_gamma))
     }
 
     /// The denominators `W_ij = sum w s` into `den` (overwrites `tmp` without a support plane).
@@ -85,10 +92,25 @@ impl AswAggregator {
         inv_gamma: f32,
     ) {
         match support {
-            Some(s) => window_sum(intensity, &s.data, -k, k - 1, inv_gamma, &mut self.den),
+            Some(s) => window_sum(
+                intensity,
+                self.factors.as_ref(),
+                &s.data,
+                (-k, k - 1),
+                inv_gamma,
+                &mut self.den,
+            ),
             None => {
                 self.tmp.fill(1.0);
-                window_sum(intensity, &self.tmp, -k, k - 1, inv_gamma, &mut self.den);
+                let f = self.factors.as_ref();
+                window_sum(
+                    intensity,
+                    f,
+                    &self.tmp,
+                    (-k, k - 1),
+                    inv_gamma,
+                    &mut self.den,
+                );
             }
         }
     }
@@ -108,7 +130,15 @@ impl AswAggregator {
         for (i, t) in self.tmp.iter_mut().enumerate() {
             *t = support.map_or(1.0, |s| s.data[i]) * cost.data[i];
         }
-        window_sum(intensity, &self.tmp, -k, k - 1, inv_gamma, &mut out.data);
+        let f = self.factors.as_ref();
+        window_sum(
+            intensity,
+            f,
+            &self.tmp,
+            (-k, k - 1),
+            inv_gamma,
+            &mut out.data,
+        );
         self.denominators(intensity, support, k, inv_gamma);
         for (o, d) in out.data.iter_mut().zip(&self.den) {
             *o = if *d > 0.0 { *o / *d } else { 0.0 };
@@ -134,7 +164,15 @@ impl AswAggregator {
             *t = if *d > 0.0 { *o / *d } else { 0.0 };
         }
         // pass 2: g_xy = s_xy sum_{ij : xy in win(ij)} w q_ij ; i - x in [-(k-1), k]
-        window_sum(intensity, &self.tmp, -(k - 1), k, inv_gamma, &mut out.data);
+        let f = self.factors.as_ref();
+        window_sum(
+            intensity,
+            f,
+            &self.tmp,
+            (-(k - 1), k),
+            inv_gamma,
+            &mut out.data,
+        );
         if let Some(s) = support {
             for (o, s) in out.data.iter_mut().zip(&s.data) {
                 *o *= *s;
@@ -153,11 +191,12 @@ impl AswAggregator {
 /// `k = 16`. The rest (the row `dy = 0` and the window's one-sided border) is summed directly.
 /// A thread owns the pairs whose upper row lies in its rows; what they add to the `m` rows
 /// below its last one goes to a spill buffer, added after the threads end.
+/// `factors` are those of `intensity` ([`Factors::update`]), or `None` for the polynomial.
 fn window_sum(
     intensity: &Plane<f32>,
+    factors: Option<&Factors>,
     v: &[f32],
-    lo: isize,
-    hi: isize,
+    (lo, hi): (isize, isize),
     inv_gamma: f32,
     out: &mut [f32],
 ) {
@@ -176,10 +215,9 @@ fn window_sum(
     } else {
         1
     };
-    let factors = Factors::of(intensity, inv_gamma);
     let win = Window {
         intensity,
-        factors: factors.as_ref(),
+        factors,
         v,
         lo,
         hi,
@@ -220,6 +258,7 @@ fn window_sum(
 
 /// The per-pixel factors `e-` and `e+` of the weights (module doc), or `None` when the
 /// intensity range is too wide for them to stay finite.
+#[derive(Debug, Clone)]
 struct Factors {
     minus: Vec<f32>,
     plus: Vec<f32>,
@@ -229,7 +268,9 @@ impl Factors {
     /// Largest `|I - c| / gamma` for which the factors are used (e^80 < f32::MAX = e^88.7).
     const MAX_EXPONENT: f32 = 80.0;
 
-    fn of(intensity: &Plane<f32>, inv_gamma: f32) -> Option<Self> {
+    /// The factors of `intensity` into `slot` (its buffers reused), or `None` there when the
+    /// range is too wide.
+    fn update(slot: &mut Option<Self>, intensity: &Plane<f32>, inv_gamma: f32) {
         let (lo, hi) = intensity
             .data
             .iter()
@@ -238,14 +279,20 @@ impl Factors {
             });
         let half = 0.5 * (hi - lo) * inv_gamma;
         if !(half.is_finite() && half <= Self::MAX_EXPONENT) {
-            return None;
+            *slot = None;
+            return;
         }
         let c = 0.5 * (lo + hi);
         let t = |v: f32| (v - c) * inv_gamma;
-        Some(Self {
-            minus: intensity.data.iter().map(|&v| (-t(v)).exp()).collect(),
-            plus: intensity.data.iter().map(|&v| t(v).exp()).collect(),
-        })
+        let f = slot.get_or_insert_with(|| Self {
+            minus: Vec::new(),
+            plus: Vec::new(),
+        });
+        f.minus.clear();
+        f.minus
+            .extend(intensity.data.iter().map(|&v| (-t(v)).exp()));
+        f.plus.clear();
+        f.plus.extend(intensity.data.iter().map(|&v| t(v).exp()));
     }
 }
 
@@ -536,7 +583,9 @@ mod tests {
         img.data[6] = 255.0;
         let c = random_plane(w, h, 0.0, 1.0, &mut rng);
         for gamma in [2.0f32, 0.5] {
-            let uses_factors = Factors::of(&img, 1.0 / gamma).is_some();
+            let mut factors = None;
+            Factors::update(&mut factors, &img, 1.0 / gamma);
+            let uses_factors = factors.is_some();
             assert_eq!(uses_factors, gamma == 2.0);
             let mut out = Plane::new(w, h);
             AswAggregator::new(k, gamma).aggregate(&img, &c, None, &mut out);
