@@ -9,6 +9,16 @@ pub struct RefineCfg {
     pub channels: usize,
     /// Dilation of each atrous residual block, in order (Table 5: 1, 2, 4, 8, 1, 1).
     pub dilations: Vec<usize>,
+    /// Not in the paper: with `r > 0` the stage also reads the correlation of the left and right
+    /// features of its scale at `2r + 1` offsets around the upsampled disparity
+    /// ([`crate::ops::warp_correlation`]), so that it can correct matching errors and not only
+    /// smooth them. 0 (the paper, and files written before the field existed): none.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub corr_radius: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 impl RefineCfg {
@@ -16,6 +26,22 @@ impl RefineCfg {
         Self {
             channels,
             dilations: dilations.to_vec(),
+            corr_radius: 0,
+        }
+    }
+
+    /// The same stage reading the local correlation at `2 radius + 1` offsets.
+    pub fn with_corr(mut self, radius: usize) -> Self {
+        self.corr_radius = radius;
+        self
+    }
+
+    /// Channels of the local correlation this stage reads (0 without it).
+    pub fn corr_channels(&self) -> usize {
+        if self.corr_radius == 0 {
+            0
+        } else {
+            2 * self.corr_radius + 1
         }
     }
 }
@@ -101,6 +127,19 @@ impl GousmConfig {
         c
     }
 
+    /// `wide` whose refinement stages also see the right view: each reads the correlation of
+    /// the left and right features of its scale (conv2's at 1/4, conv1's at 1/2, the images at
+    /// full resolution) at 5 offsets around the upsampled disparity. The paper's refinement sees
+    /// the left view only, so it can sharpen the 1/8 estimate but not correct a wrong match.
+    pub fn wide_corr() -> Self {
+        let mut c = Self::wide();
+        c.name = "wide-corr".into();
+        for r in &mut c.refine {
+            r.corr_radius = 2;
+        }
+        c
+    }
+
     /// A very small configuration for tests. Every field spelled out, as in `paper` and `edge`:
     /// a preset reads as the table of widths it stands for.
     pub fn tiny() -> Self {
@@ -123,7 +162,7 @@ impl GousmConfig {
     }
 
     /// The names [`Self::preset`] knows, for help texts and errors.
-    pub const PRESETS: [&'static str; 4] = ["edge", "wide", "paper", "tiny"];
+    pub const PRESETS: [&'static str; 5] = ["edge", "wide", "wide-corr", "paper", "tiny"];
 
     /// A preset by name (one of [`Self::PRESETS`]).
     pub fn preset(name: &str) -> Option<Self> {
@@ -131,9 +170,24 @@ impl GousmConfig {
             "paper" => Some(Self::paper()),
             "edge" => Some(Self::edge()),
             "wide" => Some(Self::wide()),
+            "wide-corr" => Some(Self::wide_corr()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }
+    }
+
+    /// Whether `bigger` is this configuration with a local correlation added to refinement
+    /// stages that had none (any name): weights of this one then initialise it exactly (see
+    /// `crate::net::load_weights_grown`).
+    pub fn grows_into(&self, bigger: &GousmConfig) -> bool {
+        let mut c = self.clone();
+        c.name.clone_from(&bigger.name);
+        for (a, b) in c.refine.iter_mut().zip(&bigger.refine) {
+            if a.corr_radius == 0 {
+                a.corr_radius = b.corr_radius;
+            }
+        }
+        c == *bigger
     }
 
     /// Disparity levels of the 1/8 cost volume.

@@ -42,6 +42,15 @@
 //!   soft-argmin over a cost; the two differ only by the sign the last 3D convolution learns.
 //! - **Input normalisation** `(x - 0.5) / 0.25` inside the network; inputs stay RGB in [0, 1].
 //! - **Padding**: inputs are border-replicated to a multiple of 8 and every output cropped back.
+//! - **Local correlation in the refinement** (optional, `RefineCfg::corr_radius`; the
+//!   `wide-corr` preset): the paper's refinement sees the left image, the left features and the
+//!   upsampled disparity only, so it can sharpen edges but cannot tell a wrong match from a right
+//!   one. With `corr_radius = r` a stage also reads `2r + 1` channels: the correlation of the
+//!   left and right features of its scale (the same taps; the images at full resolution) with
+//!   the right view sampled at the upsampled disparity plus offsets `-r..=r` pixels of that
+//!   scale ([`crate::ops::warp_correlation`]), appended last to its concatenation.
+//!   [`load_weights_grown`] starts such a network from one without it (the new input channels
+//!   at zero weight: the same outputs until training gives them a use).
 //!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms
@@ -70,7 +79,8 @@
 //!
 //! # Weights
 //! [`build`] (deterministic init), [`save`] (safetensors + `W.json` config beside it),
-//! [`load_weights`] (exact name/shape check against the configuration), [`trainable_vars`]
+//! [`load_weights`] (exact name/shape check against the configuration), [`load_weights_grown`]
+//! (a configuration with a local correlation added, see above), [`trainable_vars`]
 //! (everything but BN running statistics). Tensor names are stable: `feature.conv1.weight`,
 //! `feature.conv1.bn.{weight,bias,running_mean,running_var}`, `feature.res1.conv1.*`,
 //! `feature.conv4.{weight,bias}`, `aggregation.conv1.*`, `aggregation.out.*`,
@@ -88,13 +98,13 @@ mod weights;
 pub use config::{GousmConfig, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
 pub use model::{Gousm, STAGES, stage_factor};
-pub(crate) use model::{check_inputs, crop_to_stage};
+pub(crate) use model::{check_inputs, crop_to_stage, stage_correlation};
 pub use source::{WeightsSource, embedded};
 pub use spec::NetSpec;
 pub use stereo::{Precision, StereoNet};
 pub use weights::{
-    MacCount, build, config_path, load_config, load_weights, load_weights_bytes, macs,
-    parse_config, save, tensor_names, trainable_vars,
+    MacCount, build, config_path, load_config, load_weights, load_weights_bytes,
+    load_weights_grown, macs, parse_config, save, tensor_names, trainable_vars,
 };
 
 #[cfg(test)]

@@ -49,12 +49,26 @@ pub fn stage_factor(s: usize) -> usize {
     8 >> s.min(3)
 }
 
-/// Left-view outputs of the convs of [`Features::down`] that a refinement stage taps (None for
-/// the others: not kept alive), and both views' features at 1/8.
+/// Outputs of the convs of [`Features::down`] that a refinement stage taps, both views stacked
+/// along the batch (None for the others: not kept alive), and both views' features at 1/8.
 struct FeatureMaps {
-    down_left: Vec<Option<Tensor>>,
+    down: Vec<Option<Tensor>>,
     eighth_left: Tensor,
     eighth_right: Tensor,
+}
+
+/// The local correlation a refinement stage at stage `s` reads (see
+/// [`crate::ops::warp_correlation`]): `left`/`right` are the stage's features, `up` the upsampled
+/// disparity in full-resolution pixels, converted here to the stage's own pixels.
+pub(crate) fn stage_correlation(
+    left: &Tensor,
+    right: &Tensor,
+    up: &Tensor,
+    s: usize,
+    radius: usize,
+) -> Result<Tensor> {
+    let d = (up * (1.0 / stage_factor(s) as f64))?;
+    ops::warp_correlation(left, right, &d, radius)
 }
 
 /// Siamese feature extractor (Table 4, conv1..conv4). `x`: left and right stacked along the
@@ -67,17 +81,17 @@ fn features(
     train: bool,
 ) -> Result<FeatureMaps> {
     let mut h = x.clone();
-    let mut down_left = Vec::with_capacity(f.down.len());
+    let mut down = Vec::with_capacity(f.down.len());
     for (i, l) in f.down.iter().enumerate() {
         h = l.forward_t(&h, train)?;
-        down_left.push(tapped(i).then(|| h.narrow(0, 0, b)).transpose()?);
+        down.push(tapped(i).then(|| h.clone()));
     }
     for [c1, c2] in &f.res {
         h = ops::add(&h, &c2.forward_t(&c1.forward_t(&h, train)?, train)?)?;
     }
     let h = f.out.forward_t(&h, train)?;
     Ok(FeatureMaps {
-        down_left,
+        down,
         eighth_left: h.narrow(0, 0, b)?,
         eighth_right: h.narrow(0, b, b)?,
     })
@@ -182,8 +196,8 @@ impl Gousm {
                 Ok(x)
             }
         };
-        let (l, r) = (prep(left)?, prep(right)?);
-        let both = Tensor::cat(&[&l, &r], 0)?;
+        let (l, r_img) = (prep(left)?, prep(right)?);
+        let both = Tensor::cat(&[&l, &r_img], 0)?;
         let stages = &self.layers.refine;
         let tapped = |i| stages.iter().any(|r| r.tap == Some(i));
         let f = features(&self.layers.features, &both, b, tapped, train)?;
@@ -209,15 +223,31 @@ impl Gousm {
             let img = ops::resize_bilinear(&l, hs, ws)?;
             let d_in = (&up * inv_max)?;
             let r = &self.layers.refine[s - 1];
-            let x = match r.tap {
-                Some(t) => {
-                    let tap = f.down_left[t]
+            let tap = match r.tap {
+                Some(t) => Some(
+                    f.down[t]
                         .as_ref()
-                        .ok_or_else(|| candle_core::Error::Msg("untapped features".into()))?;
-                    Tensor::cat(&[&d_in, tap, &img], 1)?
-                }
-                None => Tensor::cat(&[&d_in, &img], 1)?,
+                        .ok_or_else(|| candle_core::Error::Msg("untapped features".into()))?,
+                ),
+                None => None,
             };
+            let mut parts = vec![d_in];
+            if let Some(t) = tap {
+                parts.push(t.narrow(0, 0, b)?);
+            }
+            parts.push(img);
+            if r.corr_radius > 0 {
+                // The stage's matching features: the tapped ones, or the images themselves.
+                let (fl, fr) = match tap {
+                    Some(t) => (t.narrow(0, 0, b)?, t.narrow(0, b, b)?),
+                    None => (
+                        ops::resize_bilinear(&l, hs, ws)?,
+                        ops::resize_bilinear(&r_img, hs, ws)?,
+                    ),
+                };
+                parts.push(stage_correlation(&fl, &fr, &up, s, r.corr_radius)?);
+            }
+            let x = Tensor::cat(&parts, 1)?;
             let res = refine(r, &x, train)?;
             disp = ops::add_relu(&up, &res)?;
             out.push(crop(&disp, s)?);

@@ -12,7 +12,9 @@ use candle_nn::VarMap;
 
 use super::config::GousmConfig;
 use super::model::Gousm;
-use super::weights::{build, config_path, load_config, load_weights, load_weights_bytes};
+use super::weights::{
+    build, config_path, load_config, load_weights, load_weights_bytes, load_weights_grown,
+};
 use crate::error::Result;
 
 /// The trained default weights of the `edge` network and their configuration.
@@ -79,6 +81,22 @@ impl WeightsSource {
                 device,
             ),
             Self::File(w) => load_weights(w, cfg, device),
+            Self::Random(seed) => build(cfg, *seed, device),
+        }
+    }
+
+    /// Builds the network of `cfg` from weights of a configuration that grows into it
+    /// ([`GousmConfig::grows_into`]; the new input channels start at zero, see
+    /// [`load_weights_grown`]).
+    pub fn load_grown(&self, cfg: &GousmConfig, device: &Device) -> Result<(Gousm, VarMap)> {
+        match self {
+            Self::Embedded => load_weights_grown(
+                Path::new(embedded::ORIGIN),
+                Some(embedded::SAFETENSORS),
+                cfg,
+                device,
+            ),
+            Self::File(w) => load_weights_grown(w, None, cfg, device),
             Self::Random(seed) => build(cfg, *seed, device),
         }
     }

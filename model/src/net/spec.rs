@@ -164,7 +164,11 @@ pub struct Refine<L> {
     /// The conv of [`Features::down`] whose left-view output joins this stage's input (conv2 at
     /// 1/4, conv1 at 1/2, none at full resolution).
     pub tap: Option<usize>,
-    /// Reads the concatenation (disparity / max_disp, the tapped features, the left image).
+    /// Offsets of the local correlation on either side (0: none): of the tapped features of
+    /// both views, or of the images at full resolution ([`crate::ops::warp_correlation`]).
+    pub corr_radius: usize,
+    /// Reads the concatenation (disparity / max_disp, the tapped features, the left image, the
+    /// local correlation).
     pub conv_in: L,
     /// Atrous blocks, `x + conv_dilated(x)`.
     pub blocks: Vec<L>,
@@ -186,9 +190,10 @@ pub struct Layout<L> {
 pub type NetSpec = Layout<ConvSpec>;
 
 /// Input channels of a refinement stage: the upsampled disparity (1), the features tapped from
-/// the extractor (`tap_channels`), the left image (3).
-pub fn refine_input_channels(tap_channels: usize) -> usize {
-    1 + tap_channels + 3
+/// the extractor (`tap_channels`), the left image (3), then the local correlation
+/// (`corr_channels`, last: a network grown from one without it keeps the meaning of the others).
+pub fn refine_input_channels(tap_channels: usize, corr_channels: usize) -> usize {
+    1 + tap_channels + 3 + corr_channels
 }
 
 impl NetSpec {
@@ -237,7 +242,7 @@ impl NetSpec {
         let refine = std::array::from_fn(|i| {
             let (r, tap) = (&cfg.refine[i], taps[i]);
             let (p, f, w) = (format!("refine{}", i + 1), 4 >> i, r.channels);
-            let cin = refine_input_channels(tap.map_or(0, |t| c[t]));
+            let cin = refine_input_channels(tap.map_or(0, |t| c[t]), r.corr_channels());
             let blocks = r
                 .dilations
                 .iter()
@@ -252,6 +257,7 @@ impl NetSpec {
                 .collect();
             Refine {
                 tap,
+                corr_radius: r.corr_radius,
                 conv_in: ConvSpec::d2(format!("{p}.conv_in"), cin, w, 3, f).leaky(slope),
                 blocks,
                 conv_out: ConvSpec::d2(format!("{p}.conv_out"), w, 1, 3, f)
@@ -290,6 +296,7 @@ impl<L> Layout<L> {
         let mut stage = |r: &Refine<L>| -> Result<Refine<M>, E> {
             Ok(Refine {
                 tap: r.tap,
+                corr_radius: r.corr_radius,
                 conv_in: f(&r.conv_in)?,
                 blocks: r.blocks.iter().map(&mut f).collect::<Result<_, E>>()?,
                 conv_out: f(&r.conv_out)?,

@@ -8,6 +8,16 @@ fn pair(h: usize, w: usize, seed: u64) -> (Tensor, Tensor) {
     (l, r)
 }
 
+/// `tiny` whose refinement stages read a local correlation (radius 1).
+fn tiny_corr() -> GousmConfig {
+    let mut c = GousmConfig::tiny();
+    c.name = "tiny-corr".into();
+    for r in &mut c.refine {
+        r.corr_radius = 1;
+    }
+    c
+}
+
 /// The values of stage `stage`, the last one run, of an inference pass.
 fn last_stage_values(net: &Gousm, l: &Tensor, r: &Tensor, stage: usize) -> Vec<f32> {
     let v = || {
@@ -20,7 +30,13 @@ fn last_stage_values(net: &Gousm, l: &Tensor, r: &Tensor, stage: usize) -> Vec<f
 
 #[test]
 fn stages_have_the_contract_shapes_for_odd_sizes() {
-    let (net, _vm) = build(&GousmConfig::tiny(), 1, &Device::Cpu).unwrap();
+    for cfg in [GousmConfig::tiny(), tiny_corr()] {
+        stages_have_the_contract_shapes(&cfg);
+    }
+}
+
+fn stages_have_the_contract_shapes(cfg: &GousmConfig) {
+    let (net, _vm) = build(cfg, 1, &Device::Cpu).unwrap();
     for (h, w) in [(13, 21), (8, 16), (17, 9)] {
         let (l, r) = pair(h, w, 3);
         let out = net.forward(&l, &r, 3, false).unwrap();
@@ -72,7 +88,13 @@ fn stage0_is_within_the_disparity_range() {
 
 #[test]
 fn gradients_reach_every_trainable_parameter() {
-    let (net, vm) = build(&GousmConfig::tiny(), 3, &Device::Cpu).unwrap();
+    for cfg in [GousmConfig::tiny(), tiny_corr()] {
+        gradients_reach_every_parameter_of(&cfg);
+    }
+}
+
+fn gradients_reach_every_parameter_of(cfg: &GousmConfig) {
+    let (net, vm) = build(cfg, 3, &Device::Cpu).unwrap();
     let (l, r) = pair(16, 24, 7);
     for train in [true, false] {
         let out = net.forward(&l, &r, 3, train).unwrap();
@@ -83,7 +105,7 @@ fn gradients_reach_every_trainable_parameter() {
         let grads = loss.backward().unwrap();
         let vars = trainable_vars(&vm);
         assert!(!vars.is_empty());
-        let names = tensor_names(&GousmConfig::tiny()).unwrap();
+        let names = tensor_names(cfg).unwrap();
         let trainable: Vec<&String> = names
             .iter()
             .map(|(n, _)| n)
@@ -96,6 +118,12 @@ fn gradients_reach_every_trainable_parameter() {
                 .unwrap_or_else(|| panic!("no gradient for {name} (train {train})"));
             let n: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
             assert!(n.is_finite(), "{name}: non-finite gradient");
+            if name == "aggregation.out.bias" {
+                // The soft-argmax is invariant to a constant added to every score: this bias
+                // has no effect on any output, its exact gradient is 0 (rounding aside).
+                assert!(n < 1e-10, "{name}: gradient {n}, expected 0");
+                continue;
+            }
             assert!(n > 0.0, "{name}: zero gradient (train {train})");
         }
     }
@@ -126,6 +154,59 @@ fn save_load_round_trip_and_wrong_preset_is_refused() {
         .unwrap()
         .to_string();
     assert!(err.contains("junk.safetensors"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
+    let dir = std::env::temp_dir().join(format!("gousm-grow-test-{}", std::process::id()));
+    let path = dir.join("w.safetensors");
+    let (small, big) = (GousmConfig::tiny(), tiny_corr());
+    assert!(small.grows_into(&big));
+    assert!(!big.grows_into(&small));
+    assert!(!GousmConfig::edge().grows_into(&big));
+    assert!(GousmConfig::wide().grows_into(&GousmConfig::wide_corr()));
+    let (net, vm) = build(&small, 6, &Device::Cpu).unwrap();
+    save(&path, &vm, &small).unwrap();
+    // Exact loading refuses the wider conv_in; growing accepts it.
+    let err = load_weights(&path, &big, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("conv_in.weight has shape"), "{err}");
+    let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
+    let (l, r) = pair(13, 27, 21);
+    let want = net.forward(&l, &r, 3, false).unwrap();
+    let got = grown.forward(&l, &r, 3, false).unwrap();
+    for (s, (a, b)) in want.iter().zip(&got).enumerate() {
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b, "stage {s}");
+    }
+    // The appended (correlation) input channels start at zero and get a gradient.
+    let out = grown.forward(&l, &r, 3, true).unwrap();
+    let loss = out[3].mean_all().unwrap();
+    let grads = loss.backward().unwrap();
+    let data = gvm.data().lock().unwrap();
+    for (s, rc) in big.refine.iter().enumerate() {
+        let w = &data[&format!("refine{}.conv_in.weight", s + 1)];
+        let cin = w.dims()[1];
+        let new = w
+            .narrow(1, cin - rc.corr_channels(), rc.corr_channels())
+            .unwrap();
+        let abs: f32 = new.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert_eq!(abs, 0.0, "stage {}", s + 1);
+        let g = grads.get(w.as_tensor()).unwrap();
+        let g = g
+            .narrow(1, cin - rc.corr_channels(), rc.corr_channels())
+            .unwrap();
+        let n: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert!(
+            n > 0.0,
+            "no gradient into stage {}'s correlation inputs",
+            s + 1
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -213,6 +294,18 @@ fn mac_counts_are_consistent() {
     // Paper aggregation: 4 layers 32->32 and one 32->1, 27 taps.
     assert_eq!(p.aggregation, 48 * 156 * 24 * 27 * (4 * 32 * 32 + 32));
     assert_eq!(e.through_stage(3), e.total());
+    // The local correlation: 5 offsets x (16 channels at 1/4, 8 at 1/2, 3 images at full
+    // resolution) per pixel, plus conv_in's 5 more input channels at each stage.
+    let (w, wc) = (
+        macs(&GousmConfig::wide(), 384, 1248),
+        macs(&GousmConfig::wide_corr(), 384, 1248),
+    );
+    let px = |f: usize| ((384 / f) * (1248 / f)) as u64;
+    let conv_in = |f: usize, cout: u64| px(f) * 9 * 5 * cout;
+    assert_eq!(wc.refine[0] - w.refine[0], px(4) * 5 * 16 + conv_in(4, 16));
+    assert_eq!(wc.refine[1] - w.refine[1], px(2) * 5 * 8 + conv_in(2, 8));
+    assert_eq!(wc.refine[2] - w.refine[2], px(1) * 5 * 3 + conv_in(1, 4));
+    assert_eq!(wc.through_stage(0), w.through_stage(0));
     // Padding: 375x1242 costs the same as 376x1248.
     assert_eq!(
         macs(&GousmConfig::edge(), 375, 1242),
@@ -225,6 +318,8 @@ fn presets_are_valid_and_serialise() {
     for c in [
         GousmConfig::paper(),
         GousmConfig::edge(),
+        GousmConfig::wide(),
+        GousmConfig::wide_corr(),
         GousmConfig::tiny(),
     ] {
         c.validate().unwrap();
@@ -242,7 +337,9 @@ fn spec_names_and_shapes_are_the_built_network_s_variables() {
         GousmConfig::tiny(),
         GousmConfig::edge(),
         GousmConfig::wide(),
+        GousmConfig::wide_corr(),
         GousmConfig::paper(),
+        tiny_corr(),
     ] {
         let (_, vm) = build(&cfg, 0, &Device::Cpu).unwrap();
         let data = vm.data().lock().unwrap();

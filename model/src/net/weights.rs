@@ -3,11 +3,12 @@
 
 use super::config::GousmConfig;
 use super::model::Gousm;
-use super::spec::{ConvSpec, NetSpec};
+use super::spec::{ConvSpec, NetSpec, Refine};
 use crate::error::{ModelError, Result};
 use crate::rng::Rng;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// A network with freshly initialised weights, deterministic in `seed`: Kaiming-normal
@@ -105,15 +106,33 @@ pub fn parse_config(json: &str, origin: &Path) -> Result<GousmConfig> {
 /// in the file with the same shape, and the file must hold nothing else; otherwise the error names
 /// the first differences (weights of another preset fail here).
 pub fn load_weights(path: &Path, cfg: &GousmConfig, device: &Device) -> Result<(Gousm, VarMap)> {
+    fill_from(
+        &read_safetensors(path, device)?,
+        path,
+        cfg,
+        Fit::Exact,
+        device,
+    )
+}
+
+fn read_safetensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
     if !path.exists() {
         return Err(ModelError::io(
             path,
             std::io::Error::new(std::io::ErrorKind::NotFound, "weights file not found"),
         ));
     }
-    let file = candle_core::safetensors::load(path, device)
-        .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))?;
-    fill_from(&file, path, cfg, device)
+    candle_core::safetensors::load(path, device)
+        .map_err(|e| ModelError::format(path, format!("not a safetensors file: {e}")))
+}
+
+fn parse_safetensors(
+    bytes: &[u8],
+    origin: &Path,
+    device: &Device,
+) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load_buffer(bytes, device)
+        .map_err(|e| ModelError::format(origin, format!("not safetensors data: {e}")))
 }
 
 /// [`load_weights`] from safetensors bytes in memory; `origin` names them in errors.
@@ -123,31 +142,85 @@ pub fn load_weights_bytes(
     cfg: &GousmConfig,
     device: &Device,
 ) -> Result<(Gousm, VarMap)> {
-    let file = candle_core::safetensors::load_buffer(bytes, device)
-        .map_err(|e| ModelError::format(origin, format!("not safetensors data: {e}")))?;
-    fill_from(&file, origin, cfg, device)
+    let file = parse_safetensors(bytes, origin, device)?;
+    fill_from(&file, origin, cfg, Fit::Exact, device)
+}
+
+/// Weights of a configuration that [grows into](GousmConfig::grows_into) `cfg`, in the network
+/// of `cfg`: every tensor as saved, and the input channels `cfg` appends to a refinement stage
+/// (its local correlation) with zero weights, so the grown network computes exactly what the
+/// saved one did until training gives the new channels a use. `bytes` (else the file `path`).
+pub fn load_weights_grown(
+    path: &Path,
+    bytes: Option<&[u8]>,
+    cfg: &GousmConfig,
+    device: &Device,
+) -> Result<(Gousm, VarMap)> {
+    let file = match bytes {
+        Some(b) => parse_safetensors(b, path, device)?,
+        None => read_safetensors(path, device)?,
+    };
+    fill_from(&file, path, cfg, Fit::GrowInputs, device)
+}
+
+/// How the saved tensors must fit the configuration's.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Fit {
+    /// Same names, same shapes.
+    Exact,
+    /// Same names; a tensor may have fewer input channels (dim 1) than the configuration's,
+    /// the missing ones are zero.
+    GrowInputs,
+}
+
+/// `saved`, zero-extended along dim 1 to `want` when `fit` allows it and the other dims agree.
+fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Option<Tensor> {
+    let have = saved.dims();
+    if have == want {
+        return Some(saved.clone());
+    }
+    let grows = fit == Fit::GrowInputs
+        && have.len() == want.len()
+        && have.len() >= 2
+        && have[1] < want[1]
+        && have
+            .iter()
+            .zip(want)
+            .enumerate()
+            .all(|(i, (a, b))| i == 1 || a == b);
+    if !grows {
+        return None;
+    }
+    let mut zeros = want.to_vec();
+    zeros[1] = want[1] - have[1];
+    let z = Tensor::zeros(zeros, saved.dtype(), saved.device()).ok()?;
+    Tensor::cat(&[saved, &z], 1).ok()
 }
 
 /// Builds the network for `cfg` and sets every variable from `file` (read from `origin`), after
-/// checking that names and shapes match exactly.
+/// checking that names match and shapes fit (`fit`).
 fn fill_from(
-    file: &std::collections::HashMap<String, Tensor>,
+    file: &HashMap<String, Tensor>,
     origin: &Path,
     cfg: &GousmConfig,
+    fit: Fit,
     device: &Device,
 ) -> Result<(Gousm, VarMap)> {
     let (net, vm) = build_uninit(cfg, device)?;
     let vars = sorted_vars(&vm);
     let mut problems = Vec::new();
+    let mut values = Vec::with_capacity(vars.len());
     for (name, var) in &vars {
         match file.get(name) {
             None => problems.push(format!("missing {name}")),
-            Some(t) if t.dims() != var.dims() => problems.push(format!(
-                "{name} has shape {:?}, the config needs {:?}",
-                t.dims(),
-                var.dims()
-            )),
-            Some(_) => {}
+            Some(t) => match fitted(t, var.dims(), fit) {
+                Some(v) => values.push(v),
+                None => problems.push(format!(
+                    "{name} has shape {:?}, the config needs {:?}",
+                    t.dims(),
+                    var.dims()
+                )),
+            },
         }
     }
     let mut extra: Vec<&String> = file
@@ -171,8 +244,7 @@ fn fill_from(
             ),
         ));
     }
-    for (name, var) in &vars {
-        let t = &file[name];
+    for ((_, var), t) in vars.iter().zip(&values) {
         var.set(&t.to_dtype(DType::F32)?)?;
     }
     Ok((net, vm))
@@ -217,11 +289,26 @@ pub fn macs(cfg: &GousmConfig, h: usize, w: usize) -> MacCount {
         .chains()
         .try_into()
         .unwrap_or_else(|_| unreachable!("five chains: features, aggregation, 3 refinements"));
-    MacCount {
+    let mut count = MacCount {
         // Both views.
         features: 2 * sum(feat),
         cost_volume: ((hp / 8) * (wp / 8) * levels * cfg.feat_out) as u64,
         aggregation: sum(agg),
         refine: [sum(r1), sum(r2), sum(r3)],
+    };
+    for (m, r) in count.refine.iter_mut().zip(&spec.refine) {
+        *m += local_correlation_macs(cfg, r, hp, wp);
     }
+    count
+}
+
+/// The local correlation of refinement stage `r` (padded input `hp` x `wp`): per pixel and
+/// offset, one product per feature channel (two for the linear sampling's taps, counted as one).
+fn local_correlation_macs(cfg: &GousmConfig, r: &Refine<ConvSpec>, hp: usize, wp: usize) -> u64 {
+    if r.corr_radius == 0 {
+        return 0;
+    }
+    let f = r.conv_in.factor;
+    let channels = r.tap.map_or(3, |t| cfg.feat_channels[t]);
+    ((hp / f) * (wp / f) * (2 * r.corr_radius + 1) * channels) as u64
 }

@@ -7,6 +7,8 @@
 //!   else (f64, other CPUs).
 //! - [`resize_bilinear`]: bilinear resize with a backward (candle's `upsample_bilinear2d` has none).
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
+//! - [`warp_correlation`]: left features against the right ones warped by a disparity, for a
+//!   few offsets (a refinement stage's matching evidence).
 //! - [`add`] / [`add_relu`]: residual sums on rayon's pool (see [`add`] for why).
 //! - [`soft_argmin`] / [`soft_argmax`]: expected disparity under a softmax over the disparity axis
 //!   (through `candle_nn::ops::softmax`, which keeps gradients); [`soft_argmax_confidence`], its
@@ -21,6 +23,7 @@ mod gwc;
 mod resize;
 #[cfg(test)]
 pub(crate) mod testutil;
+mod warp;
 
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, ConvGeom, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use disp::{ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmin};
@@ -29,3 +32,4 @@ pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use resize::{PlaneResize, resize_bilinear, resize_plane, resize_to, stage_to_full};
+pub use warp::warp_correlation;

@@ -1129,6 +1129,8 @@ pub(crate) fn soft_argmax_fused(
 
 /// Label of the refinement's input preparation in [`QuantGousm::profile`].
 const REFINE_INPUTS: &str = "refine inputs (resize, dequantise, cat)";
+/// Label of the refinement's local correlation in [`QuantGousm::profile`].
+const REFINE_CORR: &str = "refine local correlation";
 
 /// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode) over the layers of `plan`.
 fn graph_forward(
@@ -1197,10 +1199,20 @@ fn graph_forward(
             g.conv(fe.down[0], &both, None)?
         }
     };
-    // The normalised left image (f32 modes; the int8 pass resizes the raw one).
+    // The normalised left image (f32 modes; the int8 pass resizes the raw one), and the right
+    // one where a full-resolution stage correlates the images.
     let l = g
         .prof
         .section(input, || (!fused).then(|| pad(&norm(left)?)).transpose())?;
+    let image_corr = plan
+        .refine
+        .iter()
+        .any(|r| r.tap.is_none() && r.corr_radius > 0);
+    let rn = g.prof.section(input, || {
+        (!fused && image_corr)
+            .then(|| pad(&norm(right)?))
+            .transpose()
+    })?;
     let f2 = g.conv(fe.down[1], &f1, None)?;
     let f3 = g.conv(fe.down[2], &f2, None)?;
     let mut f = f3.clone();
@@ -1276,6 +1288,28 @@ fn graph_forward(
             };
             Ok((up, img))
         })?;
+        // The local correlation (f32), from the tapped features of both views or the images.
+        let corr = if r.corr_radius > 0 {
+            Some(g.prof.section(REFINE_CORR, || {
+                let (fl, fr) = match feat {
+                    Some(f) => {
+                        let f = f.f32()?;
+                        (f.narrow(0, 0, b)?, f.narrow(0, b, b)?)
+                    }
+                    None => {
+                        let rimg = match &rn {
+                            Some(rn) => fops::resize_bilinear(rn, hs, ws)?,
+                            None => norm(&fops::resize_bilinear(&rraw, hs, ws)?)?,
+                        };
+                        let limg = if fused { norm(&img)? } else { img.clone() };
+                        (limg, rimg)
+                    }
+                };
+                crate::net::stage_correlation(&fl, &fr, &up, s, r.corr_radius)
+            })?)
+        } else {
+            None
+        };
         // int8: the parts go straight into conv_in's quantisation.
         let direct = if fused {
             let mut parts = vec![Part::F32 {
@@ -1297,6 +1331,13 @@ fn graph_forward(
                 mul: nm,
                 add: na,
             });
+            if let Some(c) = &corr {
+                parts.push(Part::F32 {
+                    t: c,
+                    mul: 1.0,
+                    add: 0.0,
+                });
+            }
             g.conv_parts(r.conv_in, &parts, false)?
         } else {
             None
@@ -1305,12 +1346,13 @@ fn graph_forward(
             Some(v) => v,
             None => {
                 let x = g.prof.section(REFINE_INPUTS, || {
-                    let d_in = (&up * inv_max)?;
-                    let img = if fused { norm(&img)? } else { img.clone() };
-                    match feat {
-                        Some(f) => Tensor::cat(&[&d_in, &f.narrow_batch(0, b)?.f32()?, &img], 1),
-                        None => Tensor::cat(&[&d_in, &img], 1),
+                    let mut x = vec![(&up * inv_max)?];
+                    if let Some(f) = feat {
+                        x.push(f.narrow_batch(0, b)?.f32()?);
                     }
+                    x.push(if fused { norm(&img)? } else { img.clone() });
+                    x.extend(corr.clone());
+                    Tensor::cat(&x, 1)
                 })?;
                 g.conv(r.conv_in, &V::F(x), None)?
             }

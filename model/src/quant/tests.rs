@@ -138,9 +138,18 @@ fn pairs(n: usize, seed: u64, w: usize, h: usize) -> Vec<(Tensor, Tensor)> {
 
 #[test]
 fn mirror_graph_equals_gousm_and_int8_is_close() {
-    let cfg = GousmConfig::tiny();
-    let (net, vm) = build(&cfg, 3, &Device::Cpu).unwrap();
-    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    let mut with_corr = GousmConfig::tiny();
+    for r in &mut with_corr.refine {
+        r.corr_radius = 1;
+    }
+    for cfg in [GousmConfig::tiny(), with_corr] {
+        mirror_graph_equals_gousm_and_int8_is_close_for(&cfg);
+    }
+}
+
+fn mirror_graph_equals_gousm_and_int8_is_close_for(cfg: &GousmConfig) {
+    let (net, vm) = build(cfg, 3, &Device::Cpu).unwrap();
+    let mut q = QuantGousm::from_varmap(cfg, &vm).unwrap();
     let data = pairs(3, 10, 70, 37);
     let (l, r) = &data[2];
     let want = net.forward(l, r, 3, false).unwrap();

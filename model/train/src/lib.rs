@@ -813,17 +813,18 @@ fn load_init(w: &str, cfg: &GousmConfig, dev: &Device) -> Result<(Gousm, VarMap)
     } else {
         net::WeightsSource::File(PathBuf::from(w))
     };
-    if let Some(c) = src.saved_config()?
-        && c != *cfg
-    {
-        return Err(ModelError::Invalid(format!(
+    match src.saved_config()? {
+        Some(c) if c == *cfg => src.load(cfg, dev),
+        // A local correlation added to the saved network: its new inputs start at zero.
+        Some(c) if c.grows_into(cfg) => src.load_grown(cfg, dev),
+        Some(c) => Err(ModelError::Invalid(format!(
             "init = \"{w}\": {} holds the {} network, the run's network is {} (set preset or net to match)",
             src.describe(),
             c.name,
             cfg.name
-        )));
+        ))),
+        None => src.load(cfg, dev),
     }
-    src.load(cfg, dev)
 }
 
 /// Full-size prediction of stage `last_stage` (inference mode).

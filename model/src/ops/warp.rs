@@ -1,0 +1,298 @@
+//! Local correlation around a disparity: the left features against the right features warped
+//! by the current estimate, for a few offsets (the matching evidence a refinement stage gets
+//! when the configuration asks for it, see `RefineCfg::corr_radius`).
+//!
+//! `corr[b, k, y, x] = mean over c of left[b, c, y, x] * R(b, c, y, x - disp[b, 0, y, x] + k - r)`
+//! for `k = 0..2r+1`, where `R` interpolates the right features linearly along the row and holds
+//! the border value outside it (positions clamped to `[0, w - 1]`). `disp` is in pixels of the
+//! features' own resolution. Custom op with an exact backward for the features; the disparity
+//! is a constant of the op (no gradient through the sampling positions: the estimate gets its
+//! gradient through the residual it is added to, as RAFT's iterations detach theirs).
+
+use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, to_vec};
+use candle_core::{Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// The two taps and weights of one sampling position along a row of width `w`.
+#[inline(always)]
+fn taps<T: Float>(pos: f64, w: usize) -> (usize, usize, T, T) {
+    let p = pos.clamp(0.0, (w - 1) as f64);
+    let i0 = (p.floor() as usize).min(w - 1);
+    let i1 = (i0 + 1).min(w - 1);
+    let f = p - i0 as f64;
+    (i0, i1, T::of(1.0 - f), T::of(f))
+}
+
+struct WarpCorr {
+    /// The disparity (B, 1, H, W) as f64, row-major.
+    disp: Vec<f64>,
+    radius: usize,
+}
+
+impl WarpCorr {
+    fn offsets(&self) -> usize {
+        2 * self.radius + 1
+    }
+
+    /// Sampling position of offset `k` at pixel `x` with disparity `d`.
+    fn pos(&self, x: usize, d: f64, k: usize) -> f64 {
+        x as f64 - d + k as f64 - self.radius as f64
+    }
+
+    fn fwd<T: Float>(
+        &self,
+        l: &[T],
+        r: &[T],
+        (b, c, h, w): (usize, usize, usize, usize),
+    ) -> Vec<T> {
+        let n = self.offsets();
+        let hw = h * w;
+        let inv = T::of(1.0 / c as f64);
+        let mut out = vec![T::ZERO; b * n * hw];
+        let po = SendPtr(out.as_mut_ptr());
+        (0..b * h).into_par_iter().for_each(|by| {
+            let (bi, y) = (by / h, by % h);
+            for x in 0..w {
+                let d = self.disp[bi * hw + y * w + x];
+                for k in 0..n {
+                    let (i0, i1, w0, w1) = taps::<T>(self.pos(x, d, k), w);
+                    let mut s = T::ZERO;
+                    for cc in 0..c {
+                        let row = (bi * c + cc) * hw + y * w;
+                        s += l[row + x] * (r[row + i0] * w0 + r[row + i1] * w1);
+                    }
+                    // SAFETY: each (b, y) writes only its own row of every offset plane.
+                    unsafe { *po.add((bi * n + k) * hw + y * w + x) = s * inv };
+                }
+            }
+        });
+        out
+    }
+
+    fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, c, h, w) = l.dims4()?;
+        let n = self.offsets();
+        let hw = h * w;
+        let inv = T::of(1.0 / c as f64);
+        let (lv, rv, gv) = (to_vec::<T>(l)?, to_vec::<T>(r)?, to_vec::<T>(gy)?);
+        let mut dl = vec![T::ZERO; b * c * hw];
+        let mut dr = vec![T::ZERO; b * c * hw];
+        let (pl, pr) = (SendPtr(dl.as_mut_ptr()), SendPtr(dr.as_mut_ptr()));
+        // A right pixel receives from pixels of its own row only: one task per (b, y) row.
+        (0..b * h).into_par_iter().for_each(|by| {
+            let (bi, y) = (by / h, by % h);
+            for x in 0..w {
+                let d = self.disp[bi * hw + y * w + x];
+                for k in 0..n {
+                    let g = gv[(bi * n + k) * hw + y * w + x] * inv;
+                    let (i0, i1, w0, w1) = taps::<T>(self.pos(x, d, k), w);
+                    for cc in 0..c {
+                        let row = (bi * c + cc) * hw + y * w;
+                        // SAFETY: row `row` of plane (b, c) belongs to this task alone.
+                        unsafe {
+                            *pl.add(row + x) += g * (rv[row + i0] * w0 + rv[row + i1] * w1);
+                            *pr.add(row + i0) += g * lv[row + x] * w0;
+                            *pr.add(row + i1) += g * lv[row + x] * w1;
+                        }
+                    }
+                }
+            }
+        });
+        let dev = l.device();
+        Ok((
+            Tensor::from_vec(dl, l.shape(), dev)?,
+            Tensor::from_vec(dr, r.shape(), dev)?,
+        ))
+    }
+}
+
+impl FloatOp2 for WarpCorr {
+    const NAME: &'static str = "gousm-warp-correlation";
+    const SHORT: &'static str = "warp correlation";
+    type Dims = (usize, usize, usize, usize);
+
+    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)> {
+        let (b, c, h, w) = l1.shape().dims4()?;
+        if l2.shape().dims() != l1.shape().dims() {
+            candle_core::bail!(
+                "warp correlation: left {:?} and right {:?} differ",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        if self.disp.len() != b * h * w {
+            candle_core::bail!(
+                "warp correlation: disparity has {} values, features {b}x{h}x{w}",
+                self.disp.len()
+            );
+        }
+        Ok(((b, c, h, w), Shape::from((b, self.offsets(), h, w))))
+    }
+
+    fn forward<T: Float>(&self, l: &[T], r: &[T], dims: Self::Dims) -> Vec<T> {
+        self.fwd(l, r, dims)
+    }
+
+    fn backward(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
+        let (a, b) = match l.dtype() {
+            candle_core::DType::F32 => self.bwd_t::<f32>(l, r, g)?,
+            candle_core::DType::F64 => self.bwd_t::<f64>(l, r, g)?,
+            d => candle_core::bail!("warp correlation backward: unsupported dtype {d:?}"),
+        };
+        Ok((Some(a), Some(b)))
+    }
+}
+
+/// Correlation `(B, 2 radius + 1, H, W)` of left features `(B, C, H, W)` with the right ones
+/// sampled at `x - disp + offset` for offsets `-radius..=radius`; `disp` `(B, 1, H, W)` in pixels
+/// of this resolution (see the module doc). Gradients flow to both features, not to `disp`.
+pub fn warp_correlation(
+    left: &Tensor,
+    right: &Tensor,
+    disp: &Tensor,
+    radius: usize,
+) -> Result<Tensor> {
+    let (b, c, h, w) = left.dims4()?;
+    if c == 0 || w == 0 {
+        candle_core::bail!("warp correlation: empty features {:?}", left.dims());
+    }
+    if disp.dims() != [b, 1, h, w] {
+        candle_core::bail!(
+            "warp correlation: disparity {:?} for features {:?}",
+            disp.dims(),
+            left.dims()
+        );
+    }
+    let disp: Vec<f64> = disp
+        .detach()
+        .to_dtype(candle_core::DType::F64)?
+        .flatten_all()?
+        .to_vec1()?;
+    left.contiguous()?
+        .apply_op2(&right.contiguous()?, Op2(WarpCorr { disp, radius }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
+    use candle_core::{DType, Device};
+
+    /// Disparities in 0..span, fractional, with some beyond the borders.
+    fn disp(b: usize, h: usize, w: usize, span: f64, dtype: DType) -> Tensor {
+        let t = rand_tensor(&[b, 1, h, w], 7, DType::F64);
+        ((t + 1.0).unwrap() * (span / 2.0))
+            .unwrap()
+            .to_dtype(dtype)
+            .unwrap()
+    }
+
+    #[test]
+    fn warp_correlation_matches_naive() {
+        let (b, c, h, w, r) = (2, 3, 4, 9, 2);
+        let l = rand_tensor(&[b, c, h, w], 1, DType::F64);
+        let rt = rand_tensor(&[b, c, h, w], 2, DType::F64);
+        let d = disp(b, h, w, 12.0, DType::F64);
+        let got: Vec<f64> = warp_correlation(&l, &rt, &d, r)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let lv: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
+        let rv: Vec<f64> = rt.flatten_all().unwrap().to_vec1().unwrap();
+        let dv: Vec<f64> = d.flatten_all().unwrap().to_vec1().unwrap();
+        // The right row as a function: linear between pixels, constant beyond the ends.
+        let sample = |bi: usize, cc: usize, y: usize, p: f64| -> f64 {
+            let at = |i: usize| rv[((bi * c + cc) * h + y) * w + i];
+            if p <= 0.0 {
+                return at(0);
+            }
+            if p >= (w - 1) as f64 {
+                return at(w - 1);
+            }
+            let i = p.floor() as usize;
+            at(i) + (at(i + 1) - at(i)) * (p - i as f64)
+        };
+        let mut want = vec![0.0; b * (2 * r + 1) * h * w];
+        for bi in 0..b {
+            for y in 0..h {
+                for x in 0..w {
+                    let dd = dv[(bi * h + y) * w + x];
+                    for k in 0..2 * r + 1 {
+                        let p = x as f64 - dd + k as f64 - r as f64;
+                        let s: f64 = (0..c)
+                            .map(|cc| lv[((bi * c + cc) * h + y) * w + x] * sample(bi, cc, y, p))
+                            .sum();
+                        want[((bi * (2 * r + 1) + k) * h + y) * w + x] = s / c as f64;
+                    }
+                }
+            }
+        }
+        assert_close(&got, &want, 1e-12, "warp correlation");
+    }
+
+    #[test]
+    fn warp_correlation_at_true_disparity_peaks_at_offset_zero() {
+        // Right features are the left ones shifted by an integer disparity 3: correlation at
+        // offset 0 is the mean square, larger than at the neighbouring offsets.
+        let (c, h, w, shift) = (4, 2, 16, 3usize);
+        let lv: Vec<f32> = (0..c * h * w)
+            .map(|i| ((i * 7919) % 13) as f32 / 6.0 - 1.0)
+            .collect();
+        let mut rv = vec![0f32; c * h * w];
+        for cc in 0..c {
+            for y in 0..h {
+                for x in 0..w {
+                    let xs = (x + shift).min(w - 1);
+                    rv[(cc * h + y) * w + x] = lv[(cc * h + y) * w + xs];
+                }
+            }
+        }
+        let dev = Device::Cpu;
+        let l = Tensor::from_vec(lv.clone(), (1, c, h, w), &dev).unwrap();
+        let r = Tensor::from_vec(rv, (1, c, h, w), &dev).unwrap();
+        let d = Tensor::full(shift as f32, (1, 1, h, w), &dev).unwrap();
+        let corr: Vec<f32> = warp_correlation(&l, &r, &d, 1)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for y in 0..h {
+            for x in shift..w {
+                let mean_sq: f32 = (0..c)
+                    .map(|cc| lv[(cc * h + y) * w + x].powi(2))
+                    .sum::<f32>()
+                    / c as f32;
+                let at = |k: usize| corr[(k * h + y) * w + x];
+                assert!((at(1) - mean_sq).abs() < 1e-5, "({y}, {x})");
+            }
+        }
+    }
+
+    #[test]
+    fn warp_correlation_gradient_matches_finite_differences() {
+        let (b, c, h, w) = (1, 3, 2, 7);
+        let l = rand_tensor(&[b, c, h, w], 3, DType::F64);
+        let r = rand_tensor(&[b, c, h, w], 4, DType::F64);
+        // Positions kept off the integer grid, where the sampling is not differentiable.
+        let d = (disp(b, h, w, 8.0, DType::F64) + 0.01).unwrap();
+        fd_check(
+            &[l, r],
+            |t| warp_correlation(&t[0], &t[1], &d, 2),
+            1e-7,
+            "warp corr",
+        );
+    }
+
+    #[test]
+    fn warp_correlation_rejects_mismatched_shapes() {
+        let l = rand_tensor(&[1, 2, 3, 4], 1, DType::F32);
+        let d = rand_tensor(&[1, 1, 3, 5], 2, DType::F32);
+        assert!(warp_correlation(&l, &l, &d, 1).is_err());
+        let r = rand_tensor(&[1, 2, 3, 5], 3, DType::F32);
+        let d = rand_tensor(&[1, 1, 3, 4], 2, DType::F32);
+        assert!(warp_correlation(&l, &r, &d, 1).is_err());
+    }
+}
