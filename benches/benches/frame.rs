@@ -1,12 +1,12 @@
-//! The per-frame work around the forward pass, at 1248x384 on one thread: the preprocessing of
-//! the received images (interleaved RGB8 to planar f32) and the post stage's own work after
+//! The per-frame work around the forward pass, at 1248x384 on one thread: the received rows
+//! into the network input (interleaved RGB8 to planar f32, the receive stage's work) and the post stage's own work after
 //! occlusion and GOAPP, the published forms (f16 disparity and depth; the confidence lowered on
 //! masked pixels and turned into 8 bits). Thread CPU time, median of 200 (`cargo bench -p
 //! gousm-benches --bench frame`). The occlusion mask and GOAPP are timed by the geometry bench.
 
 use gousm_benches::{cpu_median_ms, where_run};
 use gousm_model::rng::Rng;
-use gousm_runtime::frame::{FrameFormat, FrameSlot};
+use gousm_runtime::frame::{FrameFormat, FrameSlot, RowPixels};
 
 fn slot(w: usize, h: usize) -> FrameSlot {
     let mut s = FrameSlot::new(FrameFormat {
@@ -41,11 +41,18 @@ fn main() {
     let conf = s.confidence.clone();
     println!("\n| {w}x{h}, thread CPU time, median of 200 | ms |\n|---|---|");
     let mut rng = Rng::new(5);
-    for b in s.left_rgb.iter_mut().chain(s.right_rgb.iter_mut()) {
-        *b = rng.below(256) as u8;
-    }
-    let pre = cpu_median_ms(200, || s.preprocess());
-    println!("| preprocess, both views (`FrameSlot::preprocess`) | {pre:.3} |");
+    let rgb: Vec<u8> = (0..6 * w * h).map(|_| rng.below(256) as u8).collect();
+    let (left, right) = rgb.split_at(3 * w * h);
+    let row = 3 * w;
+    let rows = cpu_median_ms(200, || {
+        for y in 0..h {
+            let span = row * y..row * (y + 1);
+            s.write_row(y, &left[span.clone()], &right[span], RowPixels::Rgb8);
+        }
+    });
+    println!(
+        "| received RGB8 rows into the network input, both views (`FrameSlot::write_row`) | {rows:.3} |"
+    );
     let outputs = cpu_median_ms(200, || s.finish_outputs());
     println!("| f16 disparity + depth (`finish_outputs`) | {outputs:.3} |");
     let scalar = cpu_median_ms(200, || s.finish_outputs_scalar());

@@ -3,7 +3,7 @@
 //! For each frame size (1248x384 and 640x192) and thread layout, one child process (candle fixes
 //! its thread count at first use, so every layout needs a fresh process) runs, in-process but
 //! over real iceoryx2 services: a camera thread publishing stereo frames, the pipeline
-//! (IpcFrameSource -> preprocess -> forward (edge preset) -> occlusion + GOAPP -> IpcDisparitySink),
+//! (IpcFrameSource, straight into the network input -> forward (edge preset) -> occlusion + GOAPP -> IpcDisparitySink),
 //! and a consumer thread measuring capture-to-consumer latency. Before the pipeline it measures
 //! the forward pass alone (same thread layout) as the reference.
 //!

@@ -4,8 +4,9 @@
 //! before its first candle call also places candle's worker pool (created lazily on first use).
 //!
 //! # The 2-core configuration
-//! Five stage threads: receive, preprocess, forward, post (occlusion mask + GOAPP), publish. Only
-//! the forward is heavy (about 95 % of a frame's CPU time in the bench below); the other four sleep on their queues
+//! Four stage threads: receive (straight into the network input), forward, post (occlusion mask +
+//! GOAPP), publish. Only the forward is heavy (about 95 % of a frame's CPU time in the bench
+//! below, measured when a fifth thread converted the images); the other three sleep on their queues
 //! and wake for a few milliseconds per frame. So the forward gets both cores (candle and the net's
 //! rayon ops with 2 threads), and the light stages run wherever the scheduler finds room: the
 //! [`CoreLayout::Shared`] default. The alternatives, kept as `gousm run --layout`:

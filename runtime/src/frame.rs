@@ -142,10 +142,8 @@ impl StageUpsampler {
 pub struct FrameSlot {
     pub format: FrameFormat,
     pub meta: FrameMeta,
-    /// Received images, interleaved RGB8, `3 * width * height` each.
-    pub left_rgb: Vec<u8>,
-    pub right_rgb: Vec<u8>,
-    /// Network input, planar CHW f32 in [0, 1], `3 * width * height` each.
+    /// Network input, planar CHW f32 in [0, 1], `3 * width * height` each: a source writes the
+    /// received rows straight into it ([`Self::write_row`]), there is no copy of the images.
     pub left: Vec<f32>,
     pub right: Vec<f32>,
     /// Raw output of the last stage run, `stage_width * stage_height` used (capacity: full size).
@@ -172,8 +170,6 @@ impl FrameSlot {
         Self {
             format,
             meta: FrameMeta::default(),
-            left_rgb: vec![0; 3 * n],
-            right_rgb: vec![0; 3 * n],
             left: vec![0.0; 3 * n],
             right: vec![0.0; 3 * n],
             stage_disp: vec![0.0; n],
@@ -200,10 +196,21 @@ impl FrameSlot {
         true
     }
 
-    /// Interleaved RGB8 (HWC) to planar CHW f32 in [0, 1], both views.
-    pub fn preprocess(&mut self) {
-        rgb8_to_planar(&self.left_rgb, &mut self.left, self.format.pixels());
-        rgb8_to_planar(&self.right_rgb, &mut self.right, self.format.pixels());
+    /// Row `y` of both views, as the source holds them (`width` pixels of interleaved RGB8 or
+    /// grey), converted straight into the network's planar f32 input: the one pass from the
+    /// received bytes to the input. A source calls it on the rows where they lie (the loaned
+    /// shared-memory sample, which stays valid while held).
+    pub fn write_row(&mut self, y: usize, left: &[u8], right: &[u8], px: RowPixels) {
+        let (w, n) = (self.format.width, self.format.pixels());
+        row_to_planar(left, px, &mut self.left, n, y * w, w);
+        row_to_planar(right, px, &mut self.right, n, y * w, w);
+    }
+
+    /// Both views whole, interleaved RGB8 (`3 * width * height` each), into the input.
+    pub fn write_rgb8(&mut self, left: &[u8], right: &[u8]) {
+        let n = self.format.pixels();
+        row_to_planar(left, RowPixels::Rgb8, &mut self.left, n, 0, n);
+        row_to_planar(right, RowPixels::Rgb8, &mut self.right, n, 0, n);
     }
 
     /// Bilinear upsampling of `stage_disp` (stage size in `meta`) into `disparity`.
@@ -264,15 +271,46 @@ impl FrameSlot {
     }
 }
 
+/// How the pixels of a received row are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RowPixels {
+    /// Interleaved R, G, B bytes.
+    Rgb8,
+    /// One grey byte, the same in all three input channels.
+    Gray8,
+}
+
 /// Interleaved RGB8 (`3 * n`) to planar f32 (`3 * n`), scaled to [0, 1].
 pub fn rgb8_to_planar(src: &[u8], dst: &mut [f32], n: usize) {
+    row_to_planar(src, RowPixels::Rgb8, dst, n, 0, n);
+}
+
+/// `len` pixels of `src` (stored as `px`) into the three planes of `dst` (each `n` long) at
+/// pixel offset `at`, scaled to [0, 1].
+fn row_to_planar(src: &[u8], px: RowPixels, dst: &mut [f32], n: usize, at: usize, len: usize) {
     let (r, gb) = dst[..3 * n].split_at_mut(n);
     let (g, b) = gb.split_at_mut(n);
+    let (r, g, b) = (
+        &mut r[at..at + len],
+        &mut g[at..at + len],
+        &mut b[at..at + len],
+    );
     const S: f32 = 1.0 / 255.0;
-    for (i, px) in src[..3 * n].chunks_exact(3).enumerate() {
-        r[i] = px[0] as f32 * S;
-        g[i] = px[1] as f32 * S;
-        b[i] = px[2] as f32 * S;
+    match px {
+        RowPixels::Rgb8 => {
+            let src = &src[..3 * len];
+            for (i, p) in src.chunks_exact(3).enumerate() {
+                r[i] = p[0] as f32 * S;
+                g[i] = p[1] as f32 * S;
+                b[i] = p[2] as f32 * S;
+            }
+        }
+        RowPixels::Gray8 => {
+            for (i, &v) in src[..len].iter().enumerate() {
+                let v = v as f32 * S;
+                (r[i], g[i], b[i]) = (v, v, v);
+            }
+        }
     }
 }
 
@@ -285,6 +323,43 @@ pub fn stage_size(stage: usize, w: usize, h: usize) -> (usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rows_written_one_by_one_equal_the_whole_image_and_grey_fills_every_channel() {
+        let f = FrameFormat {
+            width: 5,
+            height: 3,
+        };
+        let n = f.pixels();
+        let l: Vec<u8> = (0..3 * n).map(|i| (i * 37 % 256) as u8).collect();
+        let r: Vec<u8> = (0..3 * n).map(|i| (i * 11 % 256) as u8).collect();
+        let mut whole = FrameSlot::new(f);
+        whole.write_rgb8(&l, &r);
+        let mut rows = FrameSlot::new(f);
+        for y in 0..f.height {
+            let span = 3 * f.width * y..3 * f.width * (y + 1);
+            rows.write_row(y, &l[span.clone()], &r[span], RowPixels::Rgb8);
+        }
+        assert_eq!(whole.left, rows.left);
+        assert_eq!(whole.right, rows.right);
+        let mut want = vec![0.0; 3 * n];
+        rgb8_to_planar(&l, &mut want, n);
+        assert_eq!(whole.left, want);
+        // Grey: row y, pixel x of every channel is the byte scaled as the RGB path scales it.
+        let grey: Vec<u8> = (0..n).map(|i| (i * 53 % 256) as u8).collect();
+        let mut g = FrameSlot::new(f);
+        for y in 0..f.height {
+            let span = f.width * y..f.width * (y + 1);
+            g.write_row(y, &grey[span.clone()], &grey[span], RowPixels::Gray8);
+        }
+        for c in 0..3 {
+            for (i, &v) in grey.iter().enumerate() {
+                let want = v as f32 * (1.0 / 255.0);
+                assert_eq!(g.left[c * n + i], want);
+                assert_eq!(g.right[c * n + i], want);
+            }
+        }
+    }
 
     #[test]
     fn planar_conversion_by_hand() {

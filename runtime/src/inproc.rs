@@ -104,9 +104,9 @@ impl FrameSource for PacedSource {
         self.next += 1;
         slot.reformat(self.format);
         slot.meta.t_receive_start = now_ns();
-        slot.left_rgb.copy_from_slice(&self.left);
-        slot.right_rgb.copy_from_slice(&self.right);
-        slot.left_rgb[0] = (i % 256) as u8;
+        slot.write_rgb8(&self.left, &self.right);
+        // Every frame differs (the first red value carries the frame number).
+        slot.left[0] = (i % 256) as f32 / 255.0;
         slot.meta.frame_id = i;
         slot.meta.capture_ns = if self.period.is_zero() {
             slot.meta.t_receive_start

@@ -17,7 +17,7 @@ use gousm_ipc::{
 };
 
 use crate::error::{Result, RuntimeError};
-use crate::frame::{FrameFormat, FrameSlot};
+use crate::frame::{FrameFormat, FrameSlot, RowPixels};
 use crate::pipeline::{FrameSink, FrameSource, Receive, SinkFactory, SourceFactory};
 
 fn ipc_err(what: &str, e: impl std::fmt::Display) -> RuntimeError {
@@ -129,22 +129,13 @@ impl FrameSource for IpcFrameSource {
             height: h,
         });
         let hdr = *frame.header();
+        // Straight from the loaned sample into the network's input: no copy of the images.
+        let px = match g.pixel_format {
+            PixelFormat::Rgb8 => RowPixels::Rgb8,
+            PixelFormat::Gray8 => RowPixels::Gray8,
+        };
         for y in 0..h {
-            let (l, r) = (frame.left_row(y), frame.right_row(y));
-            let dst = 3 * w * y..3 * w * (y + 1);
-            match g.pixel_format {
-                PixelFormat::Rgb8 => {
-                    slot.left_rgb[dst.clone()].copy_from_slice(l);
-                    slot.right_rgb[dst].copy_from_slice(r);
-                }
-                PixelFormat::Gray8 => {
-                    for (x, (&a, &b)) in l.iter().zip(r).enumerate() {
-                        let i = 3 * w * y + 3 * x;
-                        slot.left_rgb[i..i + 3].fill(a);
-                        slot.right_rgb[i..i + 3].fill(b);
-                    }
-                }
-            }
+            slot.write_row(y, frame.left_row(y), frame.right_row(y), px);
         }
         drop(frame);
         let m = &mut slot.meta;

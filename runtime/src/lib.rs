@@ -1,10 +1,10 @@
-//! gousm-runtime: the on-vehicle pipeline (receive -> preprocess -> forward -> occlusion + GOAPP
-//! -> publish), joined by bounded lock-free queues with preallocated, recycled buffers.
+//! gousm-runtime: the on-vehicle pipeline (receive into the network input -> forward -> occlusion
+//! + GOAPP -> publish), joined by bounded lock-free queues with preallocated, recycled buffers.
 //!
 //! - [`pipeline`]: the stages (one `Stage` each, run by one generic stage-thread spawner), the
 //!   queues between them, drop accounting, start/stop ([`pipeline::Pipeline`]).
-//! - [`frame`]: the per-frame buffers ([`frame::FrameSlot`]) and the per-pixel work (preprocess,
-//!   upsampling of lower anytime stages, depth from focal length and baseline with glam).
+//! - [`frame`]: the per-frame buffers ([`frame::FrameSlot`]) and the per-pixel work (the received rows
+//!   into the network input, upsampling of lower anytime stages, depth from focal length and baseline with glam).
 //! - [`deadline`]: which anytime stage fits a frame's latency budget.
 //! - [`model`]: the forward stage's model trait, a stub for tests; [`post`]: occlusion + GOAPP.
 //! - [`stats`]: allocation-free latency recording; [`clock`]: the cross-process monotonic clock.

@@ -1,4 +1,4 @@
-//! The on-vehicle pipeline: receive -> preprocess -> forward -> post (occlusion + GOAPP) -> publish.
+//! The on-vehicle pipeline: receive -> forward -> post (occlusion + GOAPP) -> publish.
 //! The forward stage also writes the network's confidence; the post stage lowers it on the
 //! masked pixels and converts it to the published 8 bits.
 //!
@@ -8,8 +8,14 @@
 //! stages park (`crossbeam::sync::Parker`) and are unparked by their producer, so an idle stage
 //! costs no CPU, which matters on 2 cores where the forward pass wants both.
 //!
+//! The receive stage writes each frame's rows straight from the source (the loaned
+//! shared-memory sample) into the slot's planar f32 network input ([`FrameSlot::write_row`]):
+//! there is no copy of the images and no separate preprocessing stage. One copy remains, inside
+//! the forward stage: candle's input tensors are made from the slot's planes (candle tensors
+//! own their storage), 2 x 5.8 MB at 1248x384.
+//!
 //! This file holds the wiring and the drop accounting. The stages are in submodules: the
-//! receive loop (`receive`), and preprocess, forward, post and publish as `stages::Stage`s
+//! receive loop (`receive`), and forward, post and publish as `stages::Stage`s
 //! (one slot in, an outcome out: on to the next queue, or back to the free list), each run in
 //! its thread by one generic spawner (`Wiring::spawn_stage`) that owns the queue handling,
 //! the shutdown and the hand-over of the stage's latency recorders. Counters and the report are
@@ -30,7 +36,7 @@
 //! Frames already in flight at the old size finish at the old size. A size the model refuses is
 //! dropped and counted as `wrong_size`, logged once per size.
 //!
-//! Allocation: the receive, preprocess, post and publish stages and the queues allocate nothing
+//! Allocation: the receive, post and publish stages and the queues allocate nothing
 //! per frame (a test counts allocations with a counting global allocator). The forward stage
 //! allocates what the model allocates: candle creates tensors per call. That is measured and
 //! reported (`alloc` test with the real model, bench), not hidden.
@@ -64,7 +70,7 @@ use link::Link;
 use receive::{ReceiveState, receive_loop};
 pub use report::{PipelineReport, StageStats};
 pub use stages::calibrate;
-use stages::{Forward, Outcome, Post, Preprocess, Publish, Stage};
+use stages::{Forward, Outcome, Post, Publish, Stage};
 
 /// What a source delivered into a slot.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -82,8 +88,9 @@ pub enum Receive {
 pub trait FrameSource {
     /// Names the source in messages.
     fn name(&self) -> String;
-    /// Waits up to `timeout` for the newest frame and writes it into the slot: `left_rgb`,
-    /// `right_rgb`, and in `meta` `frame_id`, `capture_ns`, `focal_px`, `baseline_m`, `cx`, `cy`,
+    /// Waits up to `timeout` for the newest frame and writes it into the slot: both views into
+    /// the network input (`left`, `right`, through [`FrameSlot::write_row`] or
+    /// [`FrameSlot::write_rgb8`]), and in `meta` `frame_id`, `capture_ns`, `focal_px`, `baseline_m`, `cx`, `cy`,
     /// `t_receive_start` (when it saw the frame). A frame of another size than the slot's is
     /// written after [`FrameSlot::reformat`]. No allocation otherwise.
     fn receive(&mut self, slot: &mut FrameSlot, timeout: Duration) -> Result<Receive>;
@@ -181,14 +188,6 @@ pub struct Pipeline {
     slots: usize,
 }
 
-/// How a stage hands a slot to the next one.
-#[derive(Clone, Copy)]
-enum Hand {
-    Fifo,
-    /// Newest wins: a waiting slot is replaced (superseded, counted) and recycled.
-    Replace,
-}
-
 /// What every stage thread shares.
 #[derive(Clone)]
 struct Wiring {
@@ -208,7 +207,7 @@ impl Wiring {
         cpus: Option<&'static [usize]>,
         make: M,
         input: (Arc<Link>, Parker),
-        output: Option<(Arc<Link>, Hand)>,
+        output: Option<Arc<Link>>,
     ) -> Result<(&'static str, JoinHandle<StageResult>)>
     where
         S: Stage,
@@ -221,14 +220,13 @@ impl Wiring {
             let c = &w.shared.counters;
             while let Some(slot) = inp.next(&park, w.poll) {
                 match (stage.process(slot, &w.shared), &output) {
-                    (Outcome::Next(s), Some((out, Hand::Fifo))) => out.push(s, &w.free, c),
-                    (Outcome::Next(s), Some((out, Hand::Replace))) => out.replace(s, &w.free, c),
+                    (Outcome::Next(s), Some(out)) => out.push(s, &w.free, c),
                     (Outcome::Next(s) | Outcome::Done(s), _) => {
                         let _ = w.free.push(s);
                     }
                 }
             }
-            if let Some((out, _)) = &output {
+            if let Some(out) = &output {
                 out.close();
             }
             let mut stats = w.stats.lock().unwrap_or_else(|p| p.into_inner());
@@ -240,7 +238,7 @@ impl Wiring {
 
 impl Pipeline {
     /// Checks the frame size against the model, calibrates the deadline policy, allocates every
-    /// slot, and starts the five stage threads.
+    /// slot, and starts the four stage threads.
     pub fn start(
         cfg: PipelineConfig,
         mut model: Box<dyn DepthModel>,
@@ -266,35 +264,27 @@ impl Pipeline {
             stats: Arc::new(Mutex::new(StageStats::new(cfg.stats_ring))),
             poll: cfg.poll,
         };
-        let (to_pre, pre_in) = Link::new(cfg.slots);
         let (to_fwd, fwd_in) = Link::new(1);
         let (to_post, post_in) = Link::new(cfg.slots);
         let (to_pub, pub_in) = Link::new(cfg.slots);
         let (light, ring) = (cfg.layout.light_cpus(), cfg.stats_ring);
-        let (preprocess, forward, post) = stages(&cfg, model, refine, max_stage, calib_us);
+        let (forward, post) = stages(&cfg, model, refine, max_stage, calib_us);
         let w = &wiring;
         let threads = vec![
-            spawn_receive(w, &cfg, source, to_pre.clone())?,
-            w.spawn_stage(
-                "preprocess",
-                light,
-                move |_| preprocess,
-                (to_pre, pre_in),
-                Some((to_fwd.clone(), Hand::Replace)),
-            )?,
+            spawn_receive(w, &cfg, source, to_fwd.clone())?,
             w.spawn_stage(
                 "forward",
                 cfg.layout.forward_cpus(),
                 move |_| forward,
                 (to_fwd, fwd_in),
-                Some((to_post.clone(), Hand::Fifo)),
+                Some(to_post.clone()),
             )?,
             w.spawn_stage(
                 "post",
                 light,
                 move |_| post,
                 (to_post, post_in),
-                Some((to_pub.clone(), Hand::Fifo)),
+                Some(to_pub.clone()),
             )?,
             w.spawn_stage(
                 "publish",
@@ -421,14 +411,14 @@ fn check_and_calibrate(
     Ok((max_stage, calib_us))
 }
 
-/// The preprocess, forward and post stages with their recorders.
+/// The forward and post stages with their recorders.
 fn stages(
     cfg: &PipelineConfig,
     model: Box<dyn DepthModel>,
     refine: Box<dyn Refine>,
     max_stage: usize,
     calib_us: [f64; MAX_STAGES],
-) -> (Preprocess, Forward, Post) {
+) -> (Forward, Post) {
     let rec = || LatencyRecorder::new(cfg.stats_ring);
     let forward = Forward {
         model,
@@ -450,7 +440,7 @@ fn stages(
         occ: rec(),
         goapp: rec(),
     };
-    (Preprocess { rec: rec() }, forward, post)
+    (forward, post)
 }
 
 fn spawn<F>(name: &str, cpus: Option<&'static [usize]>, f: F) -> Result<JoinHandle<StageResult>>

@@ -191,7 +191,8 @@ fn steady_state_allocates_nothing_at_the_iceoryx2_ends() {
         a0.0 > 0 && a0.1 > 0,
         "the counting allocator counts nothing"
     );
-    // Receive (iceoryx2 sample in, copied into the slot), preprocess, forward, post: nothing.
+    // Receive (iceoryx2 sample in, its rows converted into the slot's input), forward, post:
+    // nothing.
     assert_eq!(
         a1.1 - a0.1,
         0,

@@ -2,7 +2,7 @@
 //! in the process while the pipeline runs frames after a warm-up.
 //!
 //! The post stage runs the real occlusion mask and GOAPP. The model here is the stub (it writes into the slot's preallocated output), so the count
-//! covers the receive, preprocess, forward-stage bookkeeping, post (upsampling, outputs), publish
+//! covers the receive (into the network input), forward-stage bookkeeping, post (upsampling, outputs), publish
 //! stages and every queue. The real network allocates candle tensors in each forward pass; that
 //! is measured and reported by the runtime bench (`allocations per frame`), not asserted here.
 

@@ -503,7 +503,6 @@ fn print_table(
         [
             "capture->receive",
             "receive",
-            "preprocess",
             "queue",
             "forward",
             "post",

@@ -17,8 +17,8 @@ use gousm_runtime::signals;
 #[derive(clap::Args, Debug, Clone)]
 #[command(
     about = "The on-vehicle runtime: frames from gousm-camera in, disparity/occlusion/confidence/depth out",
-    long_about = "Subscribes to the stereo frame service, runs receive -> preprocess -> forward -> \
-occlusion mask + GOAPP -> publish as pipelined threads, and publishes f16 disparity, the occlusion \
+    long_about = "Subscribes to the stereo frame service, runs receive (straight into the network's \
+input) -> forward -> occlusion mask + GOAPP -> publish as pipelined threads, and publishes f16 disparity, the occlusion \
 mask, the per-pixel confidence (8 bits, 255 = most confident; lowered on occluded pixels) and depth \
 in metres on the disparity service. Stops on Ctrl-C / SIGTERM, after --frames or \
 --seconds, and prints per-stage latency. Without --weights it runs the trained default weights \

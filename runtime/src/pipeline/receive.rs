@@ -54,6 +54,8 @@ impl ReceiveState {
         self.last_frame = Instant::now();
         let m = &mut s.meta;
         m.t_received = now;
+        // The source wrote the network's input itself: the frame is ready for the forward.
+        m.t_preprocessed = now;
         if m.t_receive_start == 0 {
             m.t_receive_start = now;
         }
@@ -123,7 +125,8 @@ pub(super) fn receive_loop(
         match received {
             Ok(Receive::Frame { superseded }) => {
                 rx.frame(&mut s, superseded, c);
-                out.push(s, &w.free, c);
+                // Newest wins in front of the forward stage.
+                out.replace(s, &w.free, c);
             }
             Ok(Receive::WrongSize { .. }) => {
                 c.wrong_size.fetch_add(1, Ordering::AcqRel);

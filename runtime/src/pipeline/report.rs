@@ -8,11 +8,10 @@ use crate::stats::{LatencyRecorder, Summary};
 /// Latency recorders of all stages, returned when the pipeline stops.
 #[derive(Clone, Debug)]
 pub struct StageStats {
-    /// Capture stamp to the frame being in a slot (IPC transport + copy out).
+    /// Capture stamp to the frame being in a slot (IPC transport + conversion into the input).
     pub capture_to_receive: LatencyRecorder,
-    /// Copy out of the source into the slot.
+    /// The source's rows converted into the slot's network input (no copy of the images).
     pub receive: LatencyRecorder,
-    pub preprocess: LatencyRecorder,
     /// Waiting in front of the forward stage.
     pub queue: LatencyRecorder,
     /// Forward pass, all stages together.
@@ -36,7 +35,6 @@ impl StageStats {
         Self {
             capture_to_receive: r(),
             receive: r(),
-            preprocess: r(),
             queue: r(),
             forward: r(),
             forward_by_stage: (0..MAX_STAGES).map(|_| r()).collect(),
@@ -55,8 +53,7 @@ impl StageStats {
                 "capture->receive".to_string(),
                 self.capture_to_receive.summary(),
             ),
-            ("receive (copy)".into(), self.receive.summary()),
-            ("preprocess".into(), self.preprocess.summary()),
+            ("receive (into the input)".into(), self.receive.summary()),
             ("queue".into(), self.queue.summary()),
             ("forward".into(), self.forward.summary()),
         ];

@@ -31,25 +31,6 @@ pub(super) trait Stage {
     fn finish(self, stats: &mut StageStats) -> Result<()>;
 }
 
-/// Interleaved RGB8 to the network's planar f32 input.
-pub(super) struct Preprocess {
-    pub rec: LatencyRecorder,
-}
-
-impl Stage for Preprocess {
-    fn process(&mut self, mut slot: Box<FrameSlot>, _: &Shared) -> Outcome {
-        slot.preprocess();
-        slot.meta.t_preprocessed = now_ns();
-        self.rec
-            .record_ns(slot.meta.t_received, slot.meta.t_preprocessed);
-        Outcome::Next(slot)
-    }
-    fn finish(self, stats: &mut StageStats) -> Result<()> {
-        stats.preprocess = self.rec;
-        Ok(())
-    }
-}
-
 /// The forward pass, up to the anytime stage the deadline policy picks; follows a change of
 /// frame size (check, recalibration, a new policy).
 pub(super) struct Forward {
