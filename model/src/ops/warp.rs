@@ -13,14 +13,52 @@ use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, to_vec};
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-/// The two taps and weights of one sampling position along a row of width `w`.
-#[inline(always)]
-fn taps<T: Float>(pos: f64, w: usize) -> (usize, usize, T, T) {
-    let p = pos.clamp(0.0, (w - 1) as f64);
-    let i0 = (p.floor() as usize).min(w - 1);
-    let i1 = (i0 + 1).min(w - 1);
-    let f = p - i0 as f64;
-    (i0, i1, T::of(1.0 - f), T::of(f))
+/// The sampling of one row: pixel `x` of offset `k` interpolates the right row between
+/// `base[x] + k` and `base[x] + k + 1` with weights `1 - frac[x]`, `frac[x]` (indices clamped to
+/// the row: beyond an end both taps are the end pixel, which is the clamped position's value).
+/// One table serves every offset: the offsets shift the position by whole pixels.
+struct RowTaps<T> {
+    base: Vec<isize>,
+    w0: Vec<T>,
+    w1: Vec<T>,
+}
+
+impl<T: Float> RowTaps<T> {
+    fn new(w: usize) -> Self {
+        Self {
+            base: vec![0; w],
+            w0: vec![T::ZERO; w],
+            w1: vec![T::ZERO; w],
+        }
+    }
+
+    /// The table for positions `x - disp[x] - radius` (offset 0).
+    fn fill(&mut self, disp: &[f64], radius: usize) {
+        for (x, &d) in disp.iter().enumerate() {
+            let p = x as f64 - d - radius as f64;
+            // floor without a libm call (far beyond the row every tap is clamped anyway)
+            let p = p.clamp(-1e9, 1e9);
+            let t = p as isize;
+            let fl = if (t as f64) > p { t - 1 } else { t };
+            let f = p - fl as f64;
+            self.base[x] = fl;
+            (self.w0[x], self.w1[x]) = (T::of(1.0 - f), T::of(f));
+        }
+    }
+
+    /// The two taps of pixel `x`, offset `k`, in a row of width `w`.
+    #[inline(always)]
+    fn taps(&self, x: usize, k: usize, w: usize) -> (usize, usize) {
+        let last = w as isize - 1;
+        let i = self.base[x] + k as isize;
+        (i.clamp(0, last) as usize, (i + 1).clamp(0, last) as usize)
+    }
+
+    /// Whether every tap of pixel `x` for `n` offsets lies inside the row (no clamping).
+    #[inline(always)]
+    fn inside(&self, x: usize, n: usize, w: usize) -> bool {
+        self.base[x] >= 0 && self.base[x] + (n as isize) < w as isize
+    }
 }
 
 struct WarpCorr {
@@ -34,11 +72,8 @@ impl WarpCorr {
         2 * self.radius + 1
     }
 
-    /// Sampling position of offset `k` at pixel `x` with disparity `d`.
-    fn pos(&self, x: usize, d: f64, k: usize) -> f64 {
-        x as f64 - d + k as f64 - self.radius as f64
-    }
-
+    /// One task per row (b, y): the row's taps once, then per channel one pass along the row
+    /// that reads `n + 1` consecutive right pixels per left pixel and adds its `n` products.
     fn fwd<T: Float>(
         &self,
         l: &[T],
@@ -50,22 +85,46 @@ impl WarpCorr {
         let inv = T::of(1.0 / c as f64);
         let mut out = vec![T::ZERO; b * n * hw];
         let po = SendPtr(out.as_mut_ptr());
-        (0..b * h).into_par_iter().for_each(|by| {
-            let (bi, y) = (by / h, by % h);
-            for x in 0..w {
-                let d = self.disp[bi * hw + y * w + x];
-                for k in 0..n {
-                    let (i0, i1, w0, w1) = taps::<T>(self.pos(x, d, k), w);
-                    let mut s = T::ZERO;
-                    for cc in 0..c {
-                        let row = (bi * c + cc) * hw + y * w;
-                        s += l[row + x] * (r[row + i0] * w0 + r[row + i1] * w1);
+        (0..b * h).into_par_iter().for_each_init(
+            || (RowTaps::<T>::new(w), vec![T::ZERO; n * w]),
+            |(taps, acc), by| {
+                let (bi, y) = (by / h, by % h);
+                taps.fill(
+                    &self.disp[bi * hw + y * w..bi * hw + (y + 1) * w],
+                    self.radius,
+                );
+                acc.fill(T::ZERO);
+                for cc in 0..c {
+                    let row = (bi * c + cc) * hw + y * w;
+                    let (lr, rr) = (&l[row..row + w], &r[row..row + w]);
+                    // `acc` is pixel-major (`n` sums per pixel, side by side): the sums of one
+                    // pixel share a cache line and no two updates in a row hit the same one.
+                    for (x, a) in acc.chunks_exact_mut(n).enumerate() {
+                        let (lv, w0, w1) = (lr[x], taps.w0[x], taps.w1[x]);
+                        if taps.inside(x, n, w) {
+                            let win = &rr[taps.base[x] as usize..taps.base[x] as usize + n + 1];
+                            for (k, a) in a.iter_mut().enumerate() {
+                                *a += lv * (win[k] * w0 + win[k + 1] * w1);
+                            }
+                        } else {
+                            for (k, a) in a.iter_mut().enumerate() {
+                                let (i0, i1) = taps.taps(x, k, w);
+                                *a += lv * (rr[i0] * w0 + rr[i1] * w1);
+                            }
+                        }
                     }
-                    // SAFETY: each (b, y) writes only its own row of every offset plane.
-                    unsafe { *po.add((bi * n + k) * hw + y * w + x) = s * inv };
                 }
-            }
-        });
+                for k in 0..n {
+                    // SAFETY: each (b, y) writes only its own row of every offset plane.
+                    let o = unsafe {
+                        std::slice::from_raw_parts_mut(po.add((bi * n + k) * hw + y * w), w)
+                    };
+                    for (x, o) in o.iter_mut().enumerate() {
+                        *o = acc[x * n + k] * inv;
+                    }
+                }
+            },
+        );
         out
     }
 
@@ -79,25 +138,38 @@ impl WarpCorr {
         let mut dr = vec![T::ZERO; b * c * hw];
         let (pl, pr) = (SendPtr(dl.as_mut_ptr()), SendPtr(dr.as_mut_ptr()));
         // A right pixel receives from pixels of its own row only: one task per (b, y) row.
-        (0..b * h).into_par_iter().for_each(|by| {
-            let (bi, y) = (by / h, by % h);
-            for x in 0..w {
-                let d = self.disp[bi * hw + y * w + x];
-                for k in 0..n {
-                    let g = gv[(bi * n + k) * hw + y * w + x] * inv;
-                    let (i0, i1, w0, w1) = taps::<T>(self.pos(x, d, k), w);
-                    for cc in 0..c {
-                        let row = (bi * c + cc) * hw + y * w;
-                        // SAFETY: row `row` of plane (b, c) belongs to this task alone.
-                        unsafe {
-                            *pl.add(row + x) += g * (rv[row + i0] * w0 + rv[row + i1] * w1);
-                            *pr.add(row + i0) += g * lv[row + x] * w0;
-                            *pr.add(row + i1) += g * lv[row + x] * w1;
+        (0..b * h).into_par_iter().for_each_init(
+            || RowTaps::<T>::new(w),
+            |taps, by| {
+                let (bi, y) = (by / h, by % h);
+                taps.fill(
+                    &self.disp[bi * hw + y * w..bi * hw + (y + 1) * w],
+                    self.radius,
+                );
+                for cc in 0..c {
+                    let row = (bi * c + cc) * hw + y * w;
+                    let (lr, rr) = (&lv[row..row + w], &rv[row..row + w]);
+                    // SAFETY: row `row` of plane (b, c) belongs to this task alone.
+                    let (dlr, drr) = unsafe {
+                        (
+                            std::slice::from_raw_parts_mut(pl.add(row), w),
+                            std::slice::from_raw_parts_mut(pr.add(row), w),
+                        )
+                    };
+                    for k in 0..n {
+                        let g = &gv[(bi * n + k) * hw + y * w..(bi * n + k) * hw + (y + 1) * w];
+                        for x in 0..w {
+                            let gg = g[x] * inv;
+                            let (i0, i1) = taps.taps(x, k, w);
+                            let (w0, w1) = (taps.w0[x], taps.w1[x]);
+                            dlr[x] += gg * (rr[i0] * w0 + rr[i1] * w1);
+                            drr[i0] += gg * lr[x] * w0;
+                            drr[i1] += gg * lr[x] * w1;
                         }
                     }
                 }
-            }
-        });
+            },
+        );
         let dev = l.device();
         Ok((
             Tensor::from_vec(dl, l.shape(), dev)?,
