@@ -114,7 +114,8 @@ pub type SinkFactory = Box<dyn FnOnce() -> Result<Box<dyn FrameSink>> + Send>;
 #[derive(Clone, Debug)]
 pub struct PipelineConfig {
     pub format: FrameFormat,
-    /// Frame slots in circulation (one per stage plus the queues; 6 never starves the receive).
+    /// Frame slots in circulation: one per stage (receive, forward, post, publish) plus the
+    /// one-frame queue in front of the forward stage, so that 5 never starves the receive.
     pub slots: usize,
     /// Capture-to-publish budget (see [`crate::deadline`]); [`Budget::None`]: always run
     /// `max_stage`.
@@ -140,7 +141,7 @@ impl PipelineConfig {
     pub fn new(format: FrameFormat) -> Self {
         Self {
             format,
-            slots: 6,
+            slots: 5,
             budget: Budget::None,
             max_stage: MAX_STAGES - 1,
             camera_timeout: Some(Duration::from_secs(10)),

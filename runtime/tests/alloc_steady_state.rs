@@ -63,6 +63,12 @@ fn steady_state_allocates_nothing() {
         }
     };
     wait(warm);
+    // Steady state: every stage has handled frames (with a source this fast most accounted
+    // frames are superseded in front of the forward stage, so the warm-up also waits for
+    // published ones: the post and publish stages size their scratch on their first frames).
+    while count.load(Ordering::SeqCst) < 20 && !p.stopping() {
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let a0 = ALLOCS.load(Ordering::SeqCst);
     let f0 = done();
     let p0 = count.load(Ordering::SeqCst);

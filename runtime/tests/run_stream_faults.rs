@@ -206,7 +206,7 @@ fn a_camera_that_changes_resolution_mid_stream_is_followed() {
         "too few outputs after the change: {seen:?}"
     );
     // Frames sent after the runtime came up: all accounted; at most the frames in flight at
-    // the change (the pipeline's 6 slots) dropped.
+    // the change (the pipeline's 5 slots) dropped.
     let received = g("received");
     let dropped = g("skipped_at_source") + g("lost_upstream") + g("dropped_superseded");
     assert_eq!(
