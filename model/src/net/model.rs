@@ -72,7 +72,7 @@ pub(crate) fn stage_correlation(
 }
 
 /// Siamese feature extractor (Table 4, conv1..conv4). `x`: left and right stacked along the
-/// batch (2B, 3, H, W); `tapped(i)`: whether the left output of `down[i]` is needed.
+/// batch (2B, 3, H, W); `tapped(i)`: whether the output of `down[i]` is needed.
 fn features(
     f: &Features<ConvBn>,
     x: &Tensor,
