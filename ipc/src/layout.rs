@@ -92,7 +92,8 @@ pub const MAX_STAGE_STAMPS: usize = 8;
 pub mod stage {
     /// The frame was taken from the stereo-frame service.
     pub const RECEIVED: usize = 0;
-    /// Preprocessing (conversion to the network's input) finished.
+    /// The frame is in the network's input format (the runtime converts while receiving, so
+    /// this equals [`RECEIVED`]).
     pub const PREPROCESSED: usize = 1;
     /// The network's forward pass (up to the anytime stage used) finished.
     pub const FORWARD: usize = 2;
