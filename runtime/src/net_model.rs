@@ -154,6 +154,10 @@ impl DepthModel for NetModel {
         Ok((sw, sh))
     }
 
+    fn set_threads(&mut self, threads: usize) -> bool {
+        self.net.set_threads(threads)
+    }
+
     fn describe(&self) -> String {
         self.what.clone()
     }
