@@ -5,8 +5,7 @@
 //!   queues between them, drop accounting, start/stop ([`pipeline::Pipeline`]).
 //! - [`frame`]: the per-frame buffers ([`frame::FrameSlot`]) and the per-pixel work (the received rows
 //!   into the network input, upsampling of lower anytime stages, depth from focal length and baseline with glam).
-//! - [`deadline`]: which anytime stage fits a frame's latency budget; [`threads`]: how many
-//!   threads the forward pass's int8 convolutions use when another process takes a core.
+//! - [`deadline`]: which anytime stage fits a frame's latency budget.
 //! - [`model`]: the forward stage's model trait, a stub for tests; [`post`]: occlusion + GOAPP.
 //! - [`stats`]: allocation-free latency recording; [`clock`]: the cross-process monotonic clock.
 //! - [`affinity`]: the 2-core thread layouts.
@@ -28,6 +27,5 @@ pub mod pipeline;
 pub mod post;
 pub mod signals;
 pub mod stats;
-pub mod threads;
 
 pub use error::{Result, RuntimeError};

@@ -74,12 +74,6 @@ pub trait DepthModel: Send {
 
     /// Human-readable name for logs and reports.
     fn describe(&self) -> String;
-
-    /// Runs later forward passes with `threads` worker threads where the model can change its
-    /// thread count at run time (see [`crate::threads`]); false (the default) where it cannot.
-    fn set_threads(&mut self, _threads: usize) -> bool {
-        false
-    }
 }
 
 /// A model without a network, for tests and for measuring the pipeline's own overhead.

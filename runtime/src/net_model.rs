@@ -154,10 +154,6 @@ impl DepthModel for NetModel {
         Ok((sw, sh))
     }
 
-    fn set_threads(&mut self, threads: usize) -> bool {
-        self.net.set_threads(threads)
-    }
-
     fn describe(&self) -> String {
         self.what.clone()
     }

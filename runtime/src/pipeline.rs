@@ -58,7 +58,6 @@ use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::DepthModel;
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
-use crate::threads::ThreadPolicy;
 
 mod counters;
 mod link;
@@ -416,19 +415,12 @@ fn check_and_calibrate(
 /// The forward and post stages with their recorders.
 fn stages(
     cfg: &PipelineConfig,
-    mut model: Box<dyn DepthModel>,
+    model: Box<dyn DepthModel>,
     refine: Box<dyn Refine>,
     max_stage: usize,
     calib_us: [f64; MAX_STAGES],
 ) -> (Forward, Post) {
     let rec = || LatencyRecorder::new(cfg.stats_ring);
-    // The int8 convolutions' threads: at most the layout's share of the cores.
-    let max_threads = gousm_model::quant::ops::default_threads().min(cfg.layout.candle_threads());
-    let running_threads = if model.set_threads(max_threads) {
-        max_threads
-    } else {
-        0
-    };
     let forward = Forward {
         model,
         policy: DeadlinePolicy::new(cfg.budget, max_stage, calib_us),
@@ -440,8 +432,6 @@ fn stages(
         queue: rec(),
         fwd: rec(),
         by_stage: (0..MAX_STAGES).map(|_| rec()).collect(),
-        threads: ThreadPolicy::new(max_threads, calib_us),
-        running_threads,
         result: Ok(()),
     };
     let post = Post {

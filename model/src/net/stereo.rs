@@ -43,18 +43,12 @@ pub trait StereoNet: Send + Sync {
         last_stage: usize,
         kind: ConfidenceKind,
     ) -> candle_core::Result<(Vec<Tensor>, Tensor)>;
-
-    /// Runs later passes' own kernels with `threads` worker threads; false (the default) where
-    /// the network has no such setting (the f32 network: candle and rayon fix theirs at start).
-    fn set_threads(&mut self, _threads: usize) -> bool {
-        false
-    }
 }
 
 /// [`StereoNet`] by the inherent `forward` (in inference mode) and `forward_with_confidence`,
 /// which the f32 and the int8 network both have, with the same contract.
 macro_rules! stereo_net_by_forward {
-    ($net:ty $(, $set_threads:item)?) => {
+    ($net:ty) => {
         impl StereoNet for $net {
             fn infer(
                 &self,
@@ -73,15 +67,8 @@ macro_rules! stereo_net_by_forward {
             ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
                 self.forward_with_confidence(l, r, last, kind)
             }
-            $($set_threads)?
         }
     };
 }
 stereo_net_by_forward!(Gousm);
-stereo_net_by_forward!(
-    crate::quant::QuantGousm,
-    fn set_threads(&mut self, threads: usize) -> bool {
-        crate::quant::QuantGousm::set_threads(self, threads);
-        true
-    }
-);
+stereo_net_by_forward!(crate::quant::QuantGousm);

@@ -14,7 +14,6 @@ use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::{DepthModel, ForwardBuffers, ForwardOut};
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
-use crate::threads::ThreadPolicy;
 
 /// What a stage did with a slot.
 pub(super) enum Outcome {
@@ -45,10 +44,6 @@ pub(super) struct Forward {
     pub queue: LatencyRecorder,
     pub fwd: LatencyRecorder,
     pub by_stage: Vec<LatencyRecorder>,
-    /// The int8 convolutions' thread count under load (inert for a model that cannot change it).
-    pub threads: ThreadPolicy,
-    /// The thread count the model runs with now (0: the model cannot change it).
-    pub running_threads: usize,
     pub result: Result<()>,
 }
 
@@ -60,7 +55,6 @@ impl Forward {
         match reconfigure_forward(self.model.as_mut(), new, self.max_stage, self.calib_reps) {
             Ok(calib) => {
                 self.policy = DeadlinePolicy::new(self.budget, self.max_stage, calib);
-                self.threads = ThreadPolicy::new(self.threads.max(), calib);
                 if let Ok(mut g) = shared.calib_us.lock() {
                     *g = calib;
                 }
@@ -87,31 +81,6 @@ impl Forward {
                 c.received.fetch_sub(1, Ordering::AcqRel);
                 false
             }
-        }
-    }
-}
-
-impl Forward {
-    /// Gives the model the thread count the [`ThreadPolicy`] asks for after this pass, and
-    /// says so when it switches between the full and the reduced setting.
-    fn follow_load(&mut self, stage: usize, us: f64) {
-        if self.running_threads == 0 {
-            return;
-        }
-        let was = self.threads.is_reduced();
-        self.threads.observe(stage, us);
-        let want = self.threads.threads();
-        if want != self.running_threads && self.model.set_threads(want) {
-            self.running_threads = want;
-        }
-        if self.threads.is_reduced() != was {
-            eprintln!(
-                "gousm run: forward convolutions on {} thread(s) from now on (the last pass took \
-                 {:.1} ms at stage {stage}, calibrated idle {:.1} ms)",
-                if was { self.threads.max() } else { 1 },
-                us / 1e3,
-                self.threads.calibrated_us(stage) / 1e3,
-            );
         }
     }
 }
@@ -154,7 +123,6 @@ impl Stage for Forward {
                 self.policy.observe_forward(stage, us);
                 self.fwd.record_us(us);
                 self.by_stage[stage].record_us(us);
-                self.follow_load(stage, us as f64);
                 Outcome::Next(slot)
             }
             Err(e) => {
