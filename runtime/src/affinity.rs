@@ -70,7 +70,8 @@ impl CoreLayout {
         }
     }
 
-    /// Sets candle's thread count through its environment variables. Call before any candle
+    /// Sets candle's thread count (and the int8 convolutions', where `GOUSM_THREADS` does not
+    /// already) through their environment variables. Call before any candle
     /// operation and before other threads exist (the variables are read once, on first use).
     ///
     /// # Safety
@@ -81,6 +82,13 @@ impl CoreLayout {
         unsafe {
             std::env::set_var("CANDLE_NUM_THREADS", &n);
             std::env::set_var("RAYON_NUM_THREADS", &n);
+            // The int8 convolutions' own workers (`quant::ops::default_threads`), no more than
+            // the cores, unless the user chose them.
+            if std::env::var_os("GOUSM_THREADS").is_none() {
+                let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+                let q = self.candle_threads().min(cores).to_string();
+                std::env::set_var("GOUSM_THREADS", q);
+            }
         }
     }
 }
