@@ -173,11 +173,12 @@ enum Fit {
     GrowInputs,
 }
 
-/// `saved`, zero-extended along dim 1 to `want` when `fit` allows it and the other dims agree.
-fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Option<Tensor> {
+/// `saved`, zero-extended along dim 1 to `want` when `fit` allows it and the other dims agree;
+/// `None` when it does not fit.
+fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Result<Option<Tensor>> {
     let have = saved.dims();
     if have == want {
-        return Some(saved.clone());
+        return Ok(Some(saved.clone()));
     }
     let grows = fit == Fit::GrowInputs
         && have.len() == want.len()
@@ -189,12 +190,12 @@ fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Option<Tensor> {
             .enumerate()
             .all(|(i, (a, b))| i == 1 || a == b);
     if !grows {
-        return None;
+        return Ok(None);
     }
     let mut zeros = want.to_vec();
     zeros[1] = want[1] - have[1];
-    let z = Tensor::zeros(zeros, saved.dtype(), saved.device()).ok()?;
-    Tensor::cat(&[saved, &z], 1).ok()
+    let z = Tensor::zeros(zeros, saved.dtype(), saved.device())?;
+    Ok(Some(Tensor::cat(&[saved, &z], 1)?))
 }
 
 /// Builds the network for `cfg` and sets every variable from `file` (read from `origin`), after
@@ -213,7 +214,7 @@ fn fill_from(
     for (name, var) in &vars {
         match file.get(name) {
             None => problems.push(format!("missing {name}")),
-            Some(t) => match fitted(t, var.dims(), fit) {
+            Some(t) => match fitted(t, var.dims(), fit)? {
                 Some(v) => values.push(v),
                 None => problems.push(format!(
                     "{name} has shape {:?}, the config needs {:?}",

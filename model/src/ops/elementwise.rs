@@ -41,13 +41,9 @@ impl FloatOp2 for Add {
         out
     }
 
-    fn backward(&self, _: (&Tensor, &Tensor), y: &Tensor, g: &Tensor) -> Grads2 {
+    fn backward<T: Float>(&self, _: (&Tensor, &Tensor), y: &Tensor, g: &Tensor) -> Grads2 {
         let g = if self.relu {
-            match g.dtype() {
-                candle_core::DType::F32 => mask::<f32>(y, g)?,
-                candle_core::DType::F64 => mask::<f64>(y, g)?,
-                d => candle_core::bail!("add backward: unsupported dtype {d:?}"),
-            }
+            mask::<T>(y, g)?
         } else {
             g.clone()
         };

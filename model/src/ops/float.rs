@@ -80,7 +80,8 @@ pub(crate) trait FloatOp2: Send + Sync {
     type Dims: Copy;
     fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)>;
     fn forward<T: Float>(&self, a: &[T], b: &[T], dims: Self::Dims) -> Vec<T>;
-    fn backward(&self, inputs: (&Tensor, &Tensor), y: &Tensor, g: &Tensor) -> Grads2;
+    /// The backward pass in `T`, the dtype of the output gradient `g` ([`Op2`] dispatches).
+    fn backward<T: Float>(&self, inputs: (&Tensor, &Tensor), y: &Tensor, g: &Tensor) -> Grads2;
 }
 
 /// A [`FloatOp2`] as candle's `CustomOp2`.
@@ -123,7 +124,11 @@ impl<O: FloatOp2> CustomOp2 for Op2<O> {
     }
 
     fn bwd(&self, a: &Tensor, b: &Tensor, y: &Tensor, g: &Tensor) -> Grads2 {
-        self.0.backward((a, b), y, g)
+        match g.dtype() {
+            candle_core::DType::F32 => self.0.backward::<f32>((a, b), y, g),
+            candle_core::DType::F64 => self.0.backward::<f64>((a, b), y, g),
+            d => candle_core::bail!("{} backward: unsupported dtype {d:?}", O::SHORT),
+        }
     }
 }
 

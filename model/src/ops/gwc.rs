@@ -110,12 +110,8 @@ impl FloatOp2 for Gwc {
         self.fwd(l, r, b, c, h, w)
     }
 
-    fn backward(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
-        let (a, b) = match l.dtype() {
-            candle_core::DType::F32 => self.bwd_t::<f32>(l, r, g)?,
-            candle_core::DType::F64 => self.bwd_t::<f64>(l, r, g)?,
-            d => candle_core::bail!("gwc backward: unsupported dtype {d:?}"),
-        };
+    fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
+        let (a, b) = self.bwd_t::<T>(l, r, g)?;
         Ok((Some(a), Some(b)))
     }
 }

@@ -205,12 +205,8 @@ impl FloatOp2 for WarpCorr {
         self.fwd(l, r, dims)
     }
 
-    fn backward(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
-        let (a, b) = match l.dtype() {
-            candle_core::DType::F32 => self.bwd_t::<f32>(l, r, g)?,
-            candle_core::DType::F64 => self.bwd_t::<f64>(l, r, g)?,
-            d => candle_core::bail!("warp correlation backward: unsupported dtype {d:?}"),
-        };
+    fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
+        let (a, b) = self.bwd_t::<T>(l, r, g)?;
         Ok((Some(a), Some(b)))
     }
 }
@@ -348,7 +344,7 @@ mod tests {
         let (b, c, h, w) = (1, 3, 2, 7);
         let l = rand_tensor(&[b, c, h, w], 3, DType::F64);
         let r = rand_tensor(&[b, c, h, w], 4, DType::F64);
-        // Positions kept off the integer grid, where the sampling is not differentiable.
+        // The op is bilinear in the features (the disparity is a constant of it).
         let d = (disp(b, h, w, 8.0, DType::F64) + 0.01).unwrap();
         fd_check(
             &[l, r],

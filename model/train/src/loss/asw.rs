@@ -91,28 +91,21 @@ impl AswAggregator {
         k: isize,
         inv_gamma: f32,
     ) {
-        match support {
-            Some(s) => window_sum(
-                intensity,
-                self.factors.as_ref(),
-                &s.data,
-                (-k, k - 1),
-                inv_gamma,
-                &mut self.den,
-            ),
+        let values = match support {
+            Some(s) => &s.data,
             None => {
                 self.tmp.fill(1.0);
-                let f = self.factors.as_ref();
-                window_sum(
-                    intensity,
-                    f,
-                    &self.tmp,
-                    (-k, k - 1),
-                    inv_gamma,
-                    &mut self.den,
-                );
+                &self.tmp
             }
-        }
+        };
+        window_sum(
+            intensity,
+            self.factors.as_ref(),
+            values,
+            (-k, k - 1),
+            inv_gamma,
+            &mut self.den,
+        );
     }
 
     /// Forward Eq 10: `out = A c` (with support plane `support`, `None` = all ones).
