@@ -21,6 +21,10 @@ fn is_zero(v: &usize) -> bool {
     *v == 0
 }
 
+fn is_false(v: &bool) -> bool {
+    !*v
+}
+
 impl RefineCfg {
     pub fn new(channels: usize, dilations: &[usize]) -> Self {
         Self {
@@ -70,6 +74,12 @@ pub struct GousmConfig {
     pub refine: [RefineCfg; 3],
     /// Negative slope of every leaky ReLU.
     pub leaky_slope: f32,
+    /// Not in the paper: semi-global aggregation of the score volume after the 3-D
+    /// convolutions ([`crate::ops::semi_global`]; learned gain and penalties), the long-range
+    /// context that two 3-D layers at 1/8 lack. False (the paper, and files written before the
+    /// field existed): none.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub semi_global: bool,
 }
 
 impl GousmConfig {
@@ -87,6 +97,7 @@ impl GousmConfig {
             agg_channels: vec![32, 32, 32, 32],
             refine: [r.clone(), r.clone(), r],
             leaky_slope: 0.2,
+            semi_global: false,
         }
     }
 
@@ -108,6 +119,7 @@ impl GousmConfig {
                 RefineCfg::new(4, &[1]),
             ],
             leaky_slope: 0.2,
+            semi_global: false,
         }
     }
 
@@ -140,6 +152,16 @@ impl GousmConfig {
         c
     }
 
+    /// `wide` with semi-global aggregation of its score volume ([`crate::ops::semi_global`]):
+    /// four SGM paths over the 1/8 volume carry the evidence of the whole row and column into
+    /// every pixel (textureless walls, road, occlusions), at about 0.02 GMAC-equivalent.
+    pub fn wide_sgm() -> Self {
+        let mut c = Self::wide();
+        c.name = "wide-sgm".into();
+        c.semi_global = true;
+        c
+    }
+
     /// A very small configuration for tests. Every field spelled out, as in `paper` and `edge`:
     /// a preset reads as the table of widths it stands for.
     pub fn tiny() -> Self {
@@ -158,11 +180,13 @@ impl GousmConfig {
                 RefineCfg::new(2, &[1]),
             ],
             leaky_slope: 0.2,
+            semi_global: false,
         }
     }
 
     /// The names [`Self::preset`] knows, for help texts and errors.
-    pub const PRESETS: [&'static str; 5] = ["edge", "wide", "wide-corr", "paper", "tiny"];
+    pub const PRESETS: [&'static str; 6] =
+        ["edge", "wide", "wide-corr", "wide-sgm", "paper", "tiny"];
 
     /// A preset by name (one of [`Self::PRESETS`]).
     pub fn preset(name: &str) -> Option<Self> {
@@ -171,17 +195,19 @@ impl GousmConfig {
             "edge" => Some(Self::edge()),
             "wide" => Some(Self::wide()),
             "wide-corr" => Some(Self::wide_corr()),
+            "wide-sgm" => Some(Self::wide_sgm()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }
     }
 
     /// Whether `bigger` is this configuration with a local correlation added to refinement
-    /// stages that had none (any name): weights of this one then initialise it exactly (see
-    /// `crate::net::load_weights_grown`).
+    /// stages that had none and/or the semi-global aggregation added (any name): weights of
+    /// this one then initialise it exactly (see `crate::net::load_weights_grown`).
     pub fn grows_into(&self, bigger: &GousmConfig) -> bool {
         let mut c = self.clone();
         c.name.clone_from(&bigger.name);
+        c.semi_global |= bigger.semi_global;
         for (a, b) in c.refine.iter_mut().zip(&bigger.refine) {
             if a.corr_radius == 0 {
                 a.corr_radius = b.corr_radius;

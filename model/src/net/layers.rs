@@ -1,7 +1,7 @@
-//! The f32 layer of the network (paper Sec 4.2): convolution + batch norm + activation, 2-D and
-//! 3-D, built from its [`ConvSpec`].
+//! The f32 layers of the network (paper Sec 4.2): convolution + batch norm + activation, 2-D and
+//! 3-D, built from its [`ConvSpec`]; the semi-global aggregation's scalars.
 
-use super::spec::{ConvSpec, Dims, Norm};
+use super::spec::{ConvSpec, Dims, Norm, SemiGlobalParams};
 use crate::ops::{self, Act, Conv2dCfg, Conv3dCfg};
 use candle_core::{Result, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
@@ -135,5 +135,34 @@ impl ConvBn {
             }
             (None, _) => self.conv(x, &self.weight, self.bias.as_ref(), self.act),
         }
+    }
+}
+
+/// The semi-global aggregation of the score volume with its learned scalars (see
+/// [`SemiGlobalParams`] for how they are stored).
+#[derive(Clone, Debug)]
+pub(crate) struct SemiGlobal {
+    gain: Tensor,
+    penalties: Tensor,
+}
+
+impl SemiGlobal {
+    /// The tensors under `vb` (at the root). A fresh network's values are set by
+    /// `crate::net::build` ([`SemiGlobalParams::INITIAL`]).
+    pub(crate) fn new(vb: VarBuilder) -> Result<Self> {
+        let [(gain, gs), (pen, ps)] = SemiGlobalParams::tensors();
+        Ok(Self {
+            gain: vb.get_with_hints(gs, &gain, Init::Const(0.0))?,
+            penalties: vb.get_with_hints(ps, &pen, Init::Const(0.0))?,
+        })
+    }
+
+    /// `score + gain * A(score; P1, P2)` for a score volume (B, D, H, W); differentiable in the
+    /// scores and the three scalars.
+    pub(crate) fn forward(&self, score: &Tensor) -> Result<Tensor> {
+        let k = SemiGlobalParams::SCALE;
+        let penalties = (&self.penalties * k)?.relu()?;
+        let a = ops::semi_global(score, &penalties)?;
+        score + a.broadcast_mul(&(&self.gain * k)?)?
     }
 }

@@ -7,7 +7,8 @@
 //!     res1..resN  (x + cbr(cbr(x)), 3x3)             1/8
 //!     conv4 3x3, no BN, no activation                1/8, feat_out channels
 //!   group-wise correlation (GwcNet) over max_disp/8 levels: (B, groups, levels, H/8, W/8)
-//!   3D conv-BN-leaky ReLU x len(agg_channels), 3D conv -> 1 channel
+//!   3D conv-BN-leaky ReLU x len(agg_channels), 3D conv -> 1 channel: the score volume
+//!   [optional: s + gain * semi-global aggregation of s]
 //!   soft-argmax over the levels, x8 (full-resolution pixels)     -> stage 0 (1/8)
 //!   3 x refinement (1/4, 1/2, full):
 //!     up = bilinear(disp); x = concat(up / max_disp, left features of that scale, left image resized)
@@ -52,6 +53,15 @@
 //!   [`load_weights_grown`] starts such a network from one without it (the new input channels
 //!   at zero weight: the same outputs until training gives them a use).
 //!
+//! - **Semi-global aggregation of the score volume** (optional, `GousmConfig::semi_global`;
+//!   the `wide-sgm` preset): Table 4's five 32-channel 3-D layers see a few levels and pixels
+//!   around each cell, the presets' one or two layers fewer still, so on a textureless wall or
+//!   road, and in occlusions, the scores carry no evidence. SGM's path recursion
+//!   (Hirschmüller 2008, [`crate::ops::semi_global`], four paths) brings the evidence of the
+//!   whole row and column: the scores become `s + gain * A(s; P1, P2)` before the soft-argmax,
+//!   the three scalars learned ([`spec::SemiGlobalParams`]). At gain 0 the network is the one
+//!   without it, so [`load_weights_grown`] starts it from such weights exactly.
+//!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms
 //! at 640x192, f32, 2 cores):
@@ -84,7 +94,7 @@
 //! (everything but BN running statistics). Tensor names are stable: `feature.conv1.weight`,
 //! `feature.conv1.bn.{weight,bias,running_mean,running_var}`, `feature.res1.conv1.*`,
 //! `feature.conv4.{weight,bias}`, `aggregation.conv1.*`, `aggregation.out.*`,
-//! `refine{1,2,3}.{conv_in,atrous1..,conv_out}.*`.
+//! `refine{1,2,3}.{conv_in,atrous1..,conv_out}.*`, `aggregation.semi_global.{gain,penalties}`.
 
 mod config;
 mod convert;
@@ -108,4 +118,4 @@ pub use weights::{
 };
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -1,7 +1,7 @@
 //! The GOUSM network: feature extractor, cost volume, aggregation, anytime refinement.
 
 use super::config::GousmConfig;
-use super::layers::ConvBn;
+use super::layers::{ConvBn, SemiGlobal};
 use super::spec::{Aggregation, Features, Layout, NetSpec, Refine};
 use crate::ops;
 use candle_core::{Result, Tensor};
@@ -120,6 +120,7 @@ fn refine(r: &Refine<ConvBn>, x: &Tensor, train: bool) -> Result<Tensor> {
 pub struct Gousm {
     cfg: GousmConfig,
     layers: Layout<ConvBn>,
+    semi_global: Option<SemiGlobal>,
 }
 
 /// Input normalisation: RGB in [0, 1] is mapped to `(x - 0.5) / 0.25`.
@@ -131,9 +132,11 @@ impl Gousm {
         cfg.validate()
             .map_err(|e| candle_core::Error::Msg(format!("invalid GousmConfig: {e}")))?;
         let layers = NetSpec::new(cfg).try_map(|s| ConvBn::new(vb.clone(), s))?;
+        let semi_global = cfg.semi_global.then(|| SemiGlobal::new(vb)).transpose()?;
         Ok(Self {
             cfg: cfg.clone(),
             layers,
+            semi_global,
         })
     }
 
@@ -204,7 +207,10 @@ impl Gousm {
 
         let levels = self.cfg.levels();
         let cost = ops::gwc_volume(&f.eighth_left, &f.eighth_right, self.cfg.groups, levels)?;
-        let score = aggregation(&self.layers.aggregation, &cost, train)?.squeeze(1)?;
+        let mut score = aggregation(&self.layers.aggregation, &cost, train)?.squeeze(1)?;
+        if let Some(sg) = &self.semi_global {
+            score = sg.forward(&score)?;
+        }
         let mut disp = ops::soft_argmax(&score, 8.0)?;
         let conf = match kind {
             Some(k) => ops::soft_argmax_confidence(&score.detach(), 8.0, Some(k))?.1,

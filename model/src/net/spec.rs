@@ -156,6 +156,67 @@ pub struct Features<L> {
 pub struct Aggregation<L> {
     pub layers: Vec<L>,
     pub out: L,
+    /// Whether the score volume then goes through the semi-global aggregation (its tensors:
+    /// [`SemiGlobalParams`]).
+    pub semi_global: bool,
+}
+
+/// The learned scalars of the semi-global aggregation (not in the paper, see [`crate::net`];
+/// the op: [`crate::ops::semi_global`]): the scores become `s + gain * A(s; P1, P2)`.
+///
+/// Stored as `1 / SCALE` of the values used (the penalties also clamped at 0), so that an
+/// optimiser's steps, about the learning rate each for RMSprop, move these three scalars
+/// `SCALE` times faster than a weight: a fine-tuning run of a few thousand steps can take
+/// them to their scale.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SemiGlobalParams {
+    pub gain: f32,
+    pub penalties: [f32; 2],
+}
+
+impl SemiGlobalParams {
+    /// Tensor of the gain, shape [1].
+    pub const GAIN: &'static str = "aggregation.semi_global.gain";
+    /// Tensor of the penalties [P1, P2], shape [2].
+    pub const PENALTIES: &'static str = "aggregation.semi_global.penalties";
+    /// Stored value x SCALE = value used.
+    pub const SCALE: f64 = 32.0;
+    /// Where a network starts (values used): gain 0, so the scores pass unchanged and a
+    /// network grown from one without the aggregation computes what it did; P1 2 and P2 8
+    /// in score units (with gain 1 the best of a small grid on the default weights' selection
+    /// scenes, see `model/weights/README.md`).
+    pub const INITIAL: Self = Self {
+        gain: 0.0,
+        penalties: [2.0, 8.0],
+    };
+
+    /// Names and shapes of the tensors.
+    pub fn tensors() -> [(String, Vec<usize>); 2] {
+        [
+            (Self::GAIN.to_string(), vec![1]),
+            (Self::PENALTIES.to_string(), vec![2]),
+        ]
+    }
+
+    /// The stored values of tensor `name` at [`Self::INITIAL`] (None: not one of them).
+    pub fn initial_stored(name: &str) -> Option<Vec<f32>> {
+        let i = Self::INITIAL;
+        let v = match name {
+            Self::GAIN => vec![i.gain],
+            Self::PENALTIES => i.penalties.to_vec(),
+            _ => return None,
+        };
+        Some(v.into_iter().map(|x| x / Self::SCALE as f32).collect())
+    }
+
+    /// The values used, from the stored ones.
+    pub fn from_stored(gain: f32, penalties: [f32; 2]) -> Self {
+        let k = Self::SCALE as f32;
+        Self {
+            gain: gain * k,
+            penalties: penalties.map(|p| (p * k).max(0.0)),
+        }
+    }
 }
 
 /// One refinement stage (Table 4 bilinear/concat/atrous rows, Table 5).
@@ -236,7 +297,11 @@ impl NetSpec {
             cin = co;
         }
         let out = vol("aggregation.out".into(), cin, 1).head();
-        let aggregation = Aggregation { layers, out };
+        let aggregation = Aggregation {
+            layers,
+            out,
+            semi_global: cfg.semi_global,
+        };
 
         let taps = [Some(1), Some(0), None];
         let refine = std::array::from_fn(|i| {
@@ -292,6 +357,7 @@ impl<L> Layout<L> {
         let aggregation = Aggregation {
             layers: ag.layers.iter().map(&mut f).collect::<Result<_, E>>()?,
             out: f(&ag.out)?,
+            semi_global: ag.semi_global,
         };
         let mut stage = |r: &Refine<L>| -> Result<Refine<M>, E> {
             Ok(Refine {

@@ -18,6 +18,31 @@ fn tiny_corr() -> GousmConfig {
     c
 }
 
+/// `tiny` with the semi-global aggregation.
+fn tiny_sgm() -> GousmConfig {
+    let mut c = GousmConfig::tiny();
+    c.name = "tiny-sgm".into();
+    c.semi_global = true;
+    c
+}
+
+/// Sets the semi-global aggregation's gain (the value used) of a built network.
+pub(crate) fn set_semi_global_gain(vm: &candle_nn::VarMap, gain: f32) {
+    set_semi_global_scalar(vm, spec::SemiGlobalParams::GAIN, &[gain]);
+}
+
+/// Sets tensor `name` of a built network to the stored form of the values used, `v`.
+pub(crate) fn set_semi_global_scalar(vm: &candle_nn::VarMap, name: &str, v: &[f32]) {
+    let data = vm.data().lock().unwrap();
+    let stored: Vec<f32> = v
+        .iter()
+        .map(|x| x / spec::SemiGlobalParams::SCALE as f32)
+        .collect();
+    data[name]
+        .set(&Tensor::new(stored.as_slice(), &Device::Cpu).unwrap())
+        .unwrap();
+}
+
 /// The values of stage `stage`, the last one run, of an inference pass.
 fn last_stage_values(net: &Gousm, l: &Tensor, r: &Tensor, stage: usize) -> Vec<f32> {
     let v = || {
@@ -30,7 +55,7 @@ fn last_stage_values(net: &Gousm, l: &Tensor, r: &Tensor, stage: usize) -> Vec<f
 
 #[test]
 fn stages_have_the_contract_shapes_for_odd_sizes() {
-    for cfg in [GousmConfig::tiny(), tiny_corr()] {
+    for cfg in [GousmConfig::tiny(), tiny_corr(), tiny_sgm()] {
         stages_have_the_contract_shapes(&cfg);
     }
 }
@@ -88,13 +113,20 @@ fn stage0_is_within_the_disparity_range() {
 
 #[test]
 fn gradients_reach_every_trainable_parameter() {
-    for cfg in [GousmConfig::tiny(), tiny_corr()] {
+    for cfg in [GousmConfig::tiny(), tiny_corr(), tiny_sgm()] {
         gradients_reach_every_parameter_of(&cfg);
     }
 }
 
 fn gradients_reach_every_parameter_of(cfg: &GousmConfig) {
     let (net, vm) = build(cfg, 3, &Device::Cpu).unwrap();
+    if cfg.semi_global {
+        // At its initial gain 0 the penalties have no effect (and no gradient), and the
+        // random network's scores differ by less than the initial penalties between levels,
+        // so that no path would take a penalised branch.
+        set_semi_global_gain(&vm, 0.5);
+        set_semi_global_scalar(&vm, spec::SemiGlobalParams::PENALTIES, &[1e-4, 3e-4]);
+    }
     let (l, r) = pair(16, 24, 7);
     for train in [true, false] {
         let out = net.forward(&l, &r, 3, train).unwrap();
@@ -207,6 +239,46 @@ fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
             s + 1
         );
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn network_grown_with_semi_global_aggregation_starts_unchanged_and_learns_its_gain() {
+    let dir = std::env::temp_dir().join(format!("gousm-grow-sgm-{}", std::process::id()));
+    let path = dir.join("w.safetensors");
+    let (small, big) = (GousmConfig::tiny(), tiny_sgm());
+    assert!(small.grows_into(&big) && !big.grows_into(&small));
+    assert!(GousmConfig::wide().grows_into(&GousmConfig::wide_sgm()));
+    let (net, vm) = build(&small, 8, &Device::Cpu).unwrap();
+    save(&path, &vm, &small).unwrap();
+    let err = load_weights(&path, &big, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("missing aggregation.semi_global"), "{err}");
+    let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
+    let (l, r) = pair(21, 35, 4);
+    let want = net.forward(&l, &r, 3, false).unwrap();
+    let got = grown.forward(&l, &r, 3, false).unwrap();
+    for (s, (a, b)) in want.iter().zip(&got).enumerate() {
+        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(a, b, "stage {s}");
+    }
+    let gain = gvm.data().lock().unwrap()[spec::SemiGlobalParams::GAIN].clone();
+    let loss = grown.forward(&l, &r, 0, true).unwrap()[0]
+        .mean_all()
+        .unwrap();
+    let g = loss.backward().unwrap();
+    let g: Vec<f32> = g.get(gain.as_tensor()).unwrap().to_vec1().unwrap();
+    assert!(g[0] != 0.0, "no gradient into the gain");
+    // With a gain the aggregation changes the answer.
+    set_semi_global_gain(&gvm, 2.0);
+    let changed = grown.forward(&l, &r, 0, false).unwrap();
+    assert!(
+        crate::ops::testutil::max_abs(&(&changed[0] - &want[0]).unwrap()) > 1e-3,
+        "a gain of 2 left stage 0 unchanged"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -338,8 +410,10 @@ fn spec_names_and_shapes_are_the_built_network_s_variables() {
         GousmConfig::edge(),
         GousmConfig::wide(),
         GousmConfig::wide_corr(),
+        GousmConfig::wide_sgm(),
         GousmConfig::paper(),
         tiny_corr(),
+        tiny_sgm(),
     ] {
         let (_, vm) = build(&cfg, 0, &Device::Cpu).unwrap();
         let data = vm.data().lock().unwrap();

@@ -3,7 +3,7 @@
 
 use super::config::GousmConfig;
 use super::model::Gousm;
-use super::spec::{ConvSpec, NetSpec, Refine};
+use super::spec::{ConvSpec, NetSpec, Refine, SemiGlobalParams};
 use crate::error::{ModelError, Result};
 use crate::rng::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -21,6 +21,10 @@ pub fn build(cfg: &GousmConfig, seed: u64, device: &Device) -> Result<(Gousm, Va
     let mut rng = Rng::new(seed);
     for (name, var) in sorted_vars(&vm) {
         let dims = var.dims().to_vec();
+        if let Some(v) = SemiGlobalParams::initial_stored(&name) {
+            var.set(&Tensor::from_vec(v, dims, device)?)?;
+            continue;
+        }
         if name.ends_with(".weight") && dims.len() >= 3 {
             let fan_in: usize = dims[1..].iter().product();
             let mut std = (2.0 / fan_in as f64).sqrt() as f32;
@@ -58,6 +62,9 @@ pub fn tensor_names(cfg: &GousmConfig) -> Result<Vec<(String, Vec<usize>)>> {
         .into_iter()
         .flat_map(ConvSpec::tensors)
         .collect();
+    if cfg.semi_global {
+        v.extend(SemiGlobalParams::tensors());
+    }
     v.sort();
     Ok(v)
 }
@@ -147,9 +154,10 @@ pub fn load_weights_bytes(
 }
 
 /// Weights of a configuration that [grows into](GousmConfig::grows_into) `cfg`, in the network
-/// of `cfg`: every tensor as saved, and the input channels `cfg` appends to a refinement stage
-/// (its local correlation) with zero weights, so the grown network computes exactly what the
-/// saved one did until training gives the new channels a use. `bytes` (else the file `path`).
+/// of `cfg`: every tensor as saved, the input channels `cfg` appends to a refinement stage (its
+/// local correlation) with zero weights and the semi-global aggregation, if `cfg` adds it, at
+/// gain 0 ([`SemiGlobalParams::INITIAL`]), so the grown network computes exactly what the saved
+/// one did until training gives the new parts a use. `bytes` (else the file `path`).
 pub fn load_weights_grown(
     path: &Path,
     bytes: Option<&[u8]>,
@@ -168,8 +176,9 @@ pub fn load_weights_grown(
 enum Fit {
     /// Same names, same shapes.
     Exact,
-    /// Same names; a tensor may have fewer input channels (dim 1) than the configuration's,
-    /// the missing ones are zero.
+    /// Same names, except the semi-global aggregation's, which may be missing (then initial);
+    /// a tensor may have fewer input channels (dim 1) than the configuration's, the missing
+    /// ones are zero.
     GrowInputs,
 }
 
@@ -212,7 +221,14 @@ fn fill_from(
     let mut problems = Vec::new();
     let mut values = Vec::with_capacity(vars.len());
     for (name, var) in &vars {
+        let grown = match SemiGlobalParams::initial_stored(name) {
+            Some(v) if fit == Fit::GrowInputs && !file.contains_key(name) => {
+                Some(Tensor::from_vec(v, var.dims(), device)?)
+            }
+            _ => None,
+        };
         match file.get(name) {
+            None if grown.is_some() => values.extend(grown),
             None => problems.push(format!("missing {name}")),
             Some(t) => match fitted(t, var.dims(), fit)? {
                 Some(v) => values.push(v),

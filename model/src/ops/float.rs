@@ -2,7 +2,7 @@
 //! access to candle's CPU storage as typed slices.
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
-use std::ops::{Add, AddAssign, Mul, MulAssign, Sub};
+use std::ops::{Add, AddAssign, Mul, MulAssign, Sub, SubAssign};
 
 /// f32 or f64.
 pub(crate) trait Float:
@@ -16,6 +16,7 @@ pub(crate) trait Float:
     + Sub<Output = Self>
     + Mul<Output = Self>
     + AddAssign
+    + SubAssign
     + MulAssign
     + 'static
 {

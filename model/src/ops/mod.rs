@@ -9,6 +9,8 @@
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
 //! - [`warp_correlation`]: left features against the right ones warped by a disparity, for a
 //!   few offsets (a refinement stage's matching evidence).
+//! - [`semi_global`]: semi-global matching's path recursion over the score volume, with a
+//!   backward for the scores and the penalties ([`semi_global_raw`]: the int8 network's twin).
 //! - [`add`] / [`add_relu`]: residual sums on rayon's pool (see [`add`] for why).
 //! - [`soft_argmin`] / [`soft_argmax`]: expected disparity under a softmax over the disparity axis
 //!   (through `candle_nn::ops::softmax`, which keeps gradients); [`soft_argmax_confidence`], its
@@ -21,6 +23,7 @@ mod float;
 mod gemm;
 mod gwc;
 mod resize;
+mod semi_global;
 #[cfg(test)]
 pub(crate) mod testutil;
 mod warp;
@@ -32,4 +35,5 @@ pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use resize::{PlaneResize, resize_bilinear, resize_plane, resize_to, stage_to_full};
+pub use semi_global::{semi_global, semi_global_raw};
 pub use warp::warp_correlation;

@@ -74,3 +74,17 @@ pub(crate) fn fd_check(
         }
     }
 }
+
+/// The largest absolute value of a tensor.
+pub(crate) fn max_abs(t: &Tensor) -> f32 {
+    t.abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_dtype(DType::F32)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}

@@ -107,7 +107,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ops::{OutKind, Part, QAct, QConv, QParams, Residual as QResidual};
 use crate::error::{ModelError, Result};
-use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual};
+use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
 use crate::net::{GousmConfig, STAGES, stage_factor};
 pub use crate::net::{Precision, StereoNet};
 use crate::ops::{self as fops, Act, Conv2dCfg, Conv3dCfg};
@@ -133,6 +133,9 @@ struct LayerMeta {
 struct FileMeta {
     config: GousmConfig,
     layers: Vec<LayerMeta>,
+    /// The semi-global aggregation's values (used, not stored), when the config has it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    semi_global: Option<SemiGlobalParams>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -276,6 +279,8 @@ pub struct QuantGousm {
     cfg: GousmConfig,
     layers: Vec<Layer>,
     plan: Plan,
+    /// The semi-global aggregation's values, when the config has it (run in f32).
+    pub(crate) semi_global: Option<SemiGlobalParams>,
 }
 
 /// A layer's calibrated activation ranges: (name, input (min, max), output (min, max)).
@@ -343,10 +348,30 @@ impl QuantGousm {
     /// Not usable in int8 until [`Self::calibrate`] has run.
     pub fn from_f32(cfg: &GousmConfig, tensors: &HashMap<String, Tensor>) -> Result<Self> {
         let (layers, plan) = build_layers(cfg, Some(tensors))?;
+        let semi_global = if cfg.semi_global {
+            let scalars = |name: &str| -> Result<Vec<f32>> {
+                Ok(get(tensors, name)?.to_dtype(DType::F32)?.to_vec1::<f32>()?)
+            };
+            let (g, p) = (
+                scalars(SemiGlobalParams::GAIN)?,
+                scalars(SemiGlobalParams::PENALTIES)?,
+            );
+            match (g.as_slice(), p.as_slice()) {
+                (&[g], &[p1, p2]) => Some(SemiGlobalParams::from_stored(g, [p1, p2])),
+                _ => {
+                    return Err(ModelError::Invalid(
+                        "semi-global aggregation: gain [1] and penalties [2] expected".into(),
+                    ));
+                }
+            }
+        } else {
+            None
+        };
         Ok(Self {
             cfg: cfg.clone(),
             layers,
             plan,
+            semi_global,
         })
     }
 
@@ -489,12 +514,28 @@ impl QuantGousm {
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         // Calibrate is the only mode that writes; the graph code is shared through `Graph`.
         let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
-        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage, conf)
+        graph_forward(
+            &self.cfg,
+            &self.plan,
+            self.semi_global,
+            &mut g,
+            (left, right),
+            last_stage,
+            conf,
+        )
     }
 
     fn run(&mut self, left: &Tensor, right: &Tensor, last_stage: usize, mode: Mode) -> Result<()> {
         let mut g = Graph::new(LayersRef::Mut(&mut self.layers), mode);
-        graph_forward(&self.cfg, &self.plan, &mut g, left, right, last_stage, None)?;
+        graph_forward(
+            &self.cfg,
+            &self.plan,
+            self.semi_global,
+            &mut g,
+            (left, right),
+            last_stage,
+            None,
+        )?;
         Ok(())
     }
 
@@ -553,6 +594,7 @@ impl QuantGousm {
         let meta = FileMeta {
             config: self.cfg.clone(),
             layers: metas,
+            semi_global: self.semi_global,
         };
         let meta_json = serde_json::to_string(&meta)
             .map_err(|e| ModelError::Invalid(format!("quant metadata: {e}")))?;
@@ -693,10 +735,17 @@ impl QuantGousm {
             };
             l.q = Some(q);
         }
+        if meta.config.semi_global != meta.semi_global.is_some() {
+            return Err(ModelError::format(
+                path,
+                "the config and the semi-global aggregation's values disagree",
+            ));
+        }
         Ok(Self {
             cfg: meta.config,
             layers,
             plan,
+            semi_global: meta.semi_global,
         })
     }
 
@@ -747,7 +796,15 @@ impl QuantGousm {
                 g.all_int8 = all;
                 g.prof = Profiler::new(k < 2);
                 let t0 = std::time::Instant::now();
-                graph_forward(&self.cfg, &self.plan, &mut g, left, right, STAGES - 1, None)?;
+                graph_forward(
+                    &self.cfg,
+                    &self.plan,
+                    self.semi_global,
+                    &mut g,
+                    (left, right),
+                    STAGES - 1,
+                    None,
+                )?;
                 let ms = t0.elapsed().as_secs_f64() * 1e3;
                 if r == 0 {
                     continue; // warm-up
@@ -1127,6 +1184,19 @@ pub(crate) fn soft_argmax_fused(
     fops::soft_argmax_confidence(score, scale, kind)
 }
 
+/// Label of the semi-global aggregation in [`QuantGousm::profile`].
+const SEMI_GLOBAL: &str = "semi-global aggregation";
+
+/// `score + gain * A(score)` ([`fops::semi_global_raw`]) of a contiguous f32 score volume.
+fn semi_global_scores(score: &Tensor, sg: SemiGlobalParams) -> candle_core::Result<Tensor> {
+    let dims = score.dims4()?;
+    let s = score.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = vec![0f32; s.len()];
+    let [p1, p2] = sg.penalties;
+    fops::semi_global_raw(&s, dims, p1, p2, sg.gain, &mut out);
+    Tensor::from_vec(out, dims, score.device())
+}
+
 /// Label of the refinement's input preparation in [`QuantGousm::profile`].
 const REFINE_INPUTS: &str = "refine inputs (resize, dequantise, cat)";
 /// Label of the refinement's local correlation in [`QuantGousm::profile`].
@@ -1136,9 +1206,9 @@ const REFINE_CORR: &str = "refine local correlation";
 fn graph_forward(
     cfg: &GousmConfig,
     plan: &Plan,
+    semi_global: Option<SemiGlobalParams>,
     g: &mut Graph,
-    left: &Tensor,
-    right: &Tensor,
+    (left, right): (&Tensor, &Tensor),
     last_stage: usize,
     conf_kind: Option<fops::ConfidenceKind>,
 ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
@@ -1256,8 +1326,13 @@ fn graph_forward(
     for &i in &convs3d[1..] {
         hagg = g.conv(i, &hagg, None)?;
     }
+    let mut score = hagg.f32()?.squeeze(1)?;
+    if let Some(sg) = semi_global {
+        score = g
+            .prof
+            .section(SEMI_GLOBAL, || semi_global_scores(&score, sg))?;
+    }
     let (mut disp, conf) = g.prof.section("soft-argmax", || {
-        let score = hagg.f32()?.squeeze(1)?;
         if fused {
             soft_argmax_fused(&score, 8.0, conf_kind)
         } else {

@@ -142,13 +142,26 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     for r in &mut with_corr.refine {
         r.corr_radius = 1;
     }
-    for cfg in [GousmConfig::tiny(), with_corr] {
+    let mut with_sgm = GousmConfig::tiny();
+    with_sgm.semi_global = true;
+    for cfg in [GousmConfig::tiny(), with_corr, with_sgm] {
         mirror_graph_equals_gousm_and_int8_is_close_for(&cfg);
     }
 }
 
 fn mirror_graph_equals_gousm_and_int8_is_close_for(cfg: &GousmConfig) {
     let (net, vm) = build(cfg, 3, &Device::Cpu).unwrap();
+    if cfg.semi_global {
+        // Penalties of the order of the random network's score differences (about 0.1), as a
+        // trained network's are of its own: far larger ones make every path sum the scores,
+        // and with them the quantisation errors, over the whole row.
+        crate::net::tests::set_semi_global_gain(&vm, 1.5);
+        crate::net::tests::set_semi_global_scalar(
+            &vm,
+            crate::net::spec::SemiGlobalParams::PENALTIES,
+            &[0.05, 0.2],
+        );
+    }
     let mut q = QuantGousm::from_varmap(cfg, &vm).unwrap();
     let data = pairs(3, 10, 70, 37);
     let (l, r) = &data[2];
@@ -209,6 +222,33 @@ fn save_load_round_trip_without_f32() {
         e.contains("f32.safetensors") && e.contains("gousm_quant"),
         "{e}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn semi_global_values_are_saved_with_the_int8_model() {
+    let mut cfg = GousmConfig::tiny();
+    cfg.semi_global = true;
+    let (_, vm) = build(&cfg, 2, &Device::Cpu).unwrap();
+    crate::net::tests::set_semi_global_gain(&vm, 3.0);
+    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    let data = pairs(2, 40, 48, 24);
+    q.calibrate(&data).unwrap();
+    let dir = std::env::temp_dir().join(format!("gousm-quant-sgm-{}", std::process::id()));
+    let path = dir.join("sgm.int8.safetensors");
+    q.save(&path).unwrap();
+    let loaded = QuantGousm::load(&path).unwrap();
+    let (l, r) = &data[0];
+    let a = q.forward(l, r, 3, false).unwrap();
+    let b = loaded.forward(l, r, 3, false).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(max_abs_diff(x, y), 0.0);
+    }
+    // Without its aggregation the same int8 layers answer differently.
+    let mut plain = q.clone();
+    plain.semi_global = None;
+    let c = plain.forward(l, r, 0, false).unwrap();
+    assert!(max_abs_diff(&a[0], &c[0]) > 1e-3);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

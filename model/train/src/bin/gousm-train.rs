@@ -74,7 +74,7 @@ struct Common {
     /// Validation data: "synthetic" (held-out scenes), a folder, or "none".
     #[arg(long)]
     val: Option<String>,
-    /// Network preset: edge, wide, wide-corr, paper or tiny.
+    /// Network preset: edge, wide, wide-corr, wide-sgm, paper or tiny.
     #[arg(long)]
     preset: Option<String>,
     #[arg(long)]
