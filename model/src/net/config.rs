@@ -203,7 +203,7 @@ impl GousmConfig {
 
     /// Whether `bigger` is this configuration with a local correlation added to refinement
     /// stages that had none and/or the semi-global aggregation added (any name): weights of
-    /// this one then initialise it exactly (see `crate::net::load_weights_grown`).
+    /// this one then initialise it (see `crate::net::load_weights_grown`).
     pub fn grows_into(&self, bigger: &GousmConfig) -> bool {
         let mut c = self.clone();
         c.name.clone_from(&bigger.name);

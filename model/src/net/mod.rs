@@ -60,7 +60,8 @@
 //!   (Hirschmüller 2008, [`crate::ops::semi_global`], four paths) brings the evidence of the
 //!   whole row and column: the scores become `s + gain * A(s; P1, P2)` before the soft-argmax,
 //!   the three scalars learned ([`spec::SemiGlobalParams`]). At gain 0 the network is the one
-//!   without it, so [`load_weights_grown`] starts it from such weights exactly.
+//!   without it; [`load_weights_grown`] starts it from such weights at the initial gain 1,
+//!   which untrained already lowered D1 on the selection scenes.
 //!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms

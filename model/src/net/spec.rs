@@ -181,12 +181,12 @@ impl SemiGlobalParams {
     pub const PENALTIES: &'static str = "aggregation.semi_global.penalties";
     /// Stored value x SCALE = value used.
     pub const SCALE: f64 = 32.0;
-    /// Where a network starts (values used): gain 0, so the scores pass unchanged and a
-    /// network grown from one without the aggregation computes what it did; P1 2 and P2 8
-    /// in score units (with gain 1 the best of a small grid on the default weights' selection
-    /// scenes, see `model/weights/README.md`).
+    /// Where a network starts (values used): gain 1, P1 2 and P2 8 in score units, the best
+    /// of a small grid on the default weights' selection scenes, where it lowered D1 untrained
+    /// (see `model/weights/README.md`; from gain 0, which leaves the scores unchanged, the
+    /// gain took 500 steps to reach 0.14).
     pub const INITIAL: Self = Self {
-        gain: 0.0,
+        gain: 1.0,
         penalties: [2.0, 8.0],
     };
 

@@ -121,9 +121,9 @@ fn gradients_reach_every_trainable_parameter() {
 fn gradients_reach_every_parameter_of(cfg: &GousmConfig) {
     let (net, vm) = build(cfg, 3, &Device::Cpu).unwrap();
     if cfg.semi_global {
-        // At its initial gain 0 the penalties have no effect (and no gradient), and the
-        // random network's scores differ by less than the initial penalties between levels,
-        // so that no path would take a penalised branch.
+        // The random network's scores differ by less than the initial penalties between
+        // levels, so that no path would take a penalised branch (and the penalties would get
+        // no gradient).
         set_semi_global_gain(&vm, 0.5);
         set_semi_global_scalar(&vm, spec::SemiGlobalParams::PENALTIES, &[1e-4, 3e-4]);
     }
@@ -243,7 +243,7 @@ fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
 }
 
 #[test]
-fn network_grown_with_semi_global_aggregation_starts_unchanged_and_learns_its_gain() {
+fn network_grown_with_semi_global_aggregation_starts_at_its_initial_values_and_learns() {
     let dir = std::env::temp_dir().join(format!("gousm-grow-sgm-{}", std::process::id()));
     let path = dir.join("w.safetensors");
     let (small, big) = (GousmConfig::tiny(), tiny_sgm());
@@ -257,6 +257,19 @@ fn network_grown_with_semi_global_aggregation_starts_unchanged_and_learns_its_ga
         .to_string();
     assert!(err.contains("missing aggregation.semi_global"), "{err}");
     let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
+    {
+        let data = gvm.data().lock().unwrap();
+        let stored = |n: &str| data[n].as_tensor().to_vec1::<f32>().unwrap();
+        let i = spec::SemiGlobalParams::INITIAL;
+        let k = spec::SemiGlobalParams::SCALE as f32;
+        assert_eq!(stored(spec::SemiGlobalParams::GAIN), [i.gain / k]);
+        assert_eq!(
+            stored(spec::SemiGlobalParams::PENALTIES),
+            i.penalties.map(|p| p / k)
+        );
+    }
+    // At gain 0 it computes what the saved network did, bit for bit.
+    set_semi_global_gain(&gvm, 0.0);
     let (l, r) = pair(21, 35, 4);
     let want = net.forward(&l, &r, 3, false).unwrap();
     let got = grown.forward(&l, &r, 3, false).unwrap();

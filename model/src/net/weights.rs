@@ -155,9 +155,9 @@ pub fn load_weights_bytes(
 
 /// Weights of a configuration that [grows into](GousmConfig::grows_into) `cfg`, in the network
 /// of `cfg`: every tensor as saved, the input channels `cfg` appends to a refinement stage (its
-/// local correlation) with zero weights and the semi-global aggregation, if `cfg` adds it, at
-/// gain 0 ([`SemiGlobalParams::INITIAL`]), so the grown network computes exactly what the saved
-/// one did until training gives the new parts a use. `bytes` (else the file `path`).
+/// local correlation) with zero weights, so that they change nothing until training gives them
+/// a use, and the semi-global aggregation, if `cfg` adds it, at its initial values
+/// ([`SemiGlobalParams::INITIAL`]). `bytes` (else the file `path`).
 pub fn load_weights_grown(
     path: &Path,
     bytes: Option<&[u8]>,

@@ -46,42 +46,78 @@ impl Line {
     }
 }
 
-/// The lines of direction `dir` (0..PATHS) through every image of a volume.
-fn lines((b, d, h, w): VolDims, dir: usize) -> impl IndexedParallelIterator<Item = Line> {
-    let plane = h * w;
+/// Memory order of a volume: level planes (B, D, H, W), as candle holds it, or pixel-major
+/// (B, H, W, D), where a pixel's levels are contiguous.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Order {
+    Planes,
+    Pixels,
+}
+
+/// The lines of direction `dir` (0..PATHS) through every image of a volume in `order`.
+fn lines(
+    (b, d, h, w): VolDims,
+    dir: usize,
+    order: Order,
+) -> impl IndexedParallelIterator<Item = Line> {
+    // Elements from a pixel to the next one along the row, and between level planes.
+    let (px, plane) = match order {
+        Order::Planes => (1, h * w),
+        Order::Pixels => (d, 1),
+    };
+    let at = move |img: usize, y: usize, x: usize| img * d * h * w + (y * w + x) * px;
     let count = if dir < 2 { b * h } else { b * w };
     (0..count)
         .into_par_iter()
         .map(move |j| {
-            let img = (j / if dir < 2 { h } else { w }) * d * plane;
-            match dir {
-                0 => Line {
-                    start: img + (j % h) * w,
-                    step: 1,
-                    n: w,
-                    plane,
-                },
-                1 => Line {
-                    start: img + (j % h) * w + w - 1,
-                    step: -1,
-                    n: w,
-                    plane,
-                },
-                2 => Line {
-                    start: img + j % w,
-                    step: w as isize,
-                    n: h,
-                    plane,
-                },
-                _ => Line {
-                    start: img + (h - 1) * w + j % w,
-                    step: -(w as isize),
-                    n: h,
-                    plane,
-                },
+            let (row, col) = (dir < 2, dir >= 2);
+            let img = j / if row { h } else { w };
+            let (along, n) = if col {
+                ((w * px) as isize, h)
+            } else {
+                (px as isize, w)
+            };
+            let (start, step) = match dir {
+                0 => (at(img, j % h, 0), along),
+                1 => (at(img, j % h, w - 1), -along),
+                2 => (at(img, 0, j % w), along),
+                _ => (at(img, h - 1, j % w), -along),
+            };
+            Line {
+                start,
+                step,
+                n,
+                plane,
             }
         })
         .with_min_len(4)
+}
+
+/// The larger of two values (either when equal: the value is the same).
+#[inline(always)]
+fn fmax<T: Float>(a: T, b: T) -> T {
+    if a > b { a } else { b }
+}
+
+/// The recursion's step at one pixel: `cur = s + max(prev, prev±1 - P1, M - P2) - M` over the
+/// levels, without branches (so the level loop vectorises). The same values as
+/// [`forward_line`]'s step bit for bit: a max is exact, and `max(a, b) - p = max(a - p, b - p)`
+/// because rounding is monotonic.
+#[inline(always)]
+fn step<T: Float>(prev: &[T], s: &[T], p1: T, p2: T, cur: &mut [T]) {
+    let d = prev.len();
+    let m = prev.iter().copied().fold(prev[0], fmax);
+    let jump = m - p2;
+    if d == 1 {
+        cur[0] = s[0] + fmax(prev[0], jump) - m;
+        return;
+    }
+    cur[0] = s[0] + fmax(fmax(prev[0], prev[1] - p1), jump) - m;
+    for k in 1..d - 1 {
+        let near = fmax(prev[k - 1], prev[k + 1]) - p1;
+        cur[k] = s[k] + fmax(fmax(prev[k], near), jump) - m;
+    }
+    cur[d - 1] = s[d - 1] + fmax(fmax(prev[d - 1], prev[d - 2] - p1), jump) - m;
 }
 
 /// The larger value and its first index.
@@ -166,29 +202,58 @@ fn gather<T: Float>(v: &[T], ln: Line, d: usize, buf: &mut [T]) {
     }
 }
 
-/// Adds `(L - s) / PATHS` of every line of every direction into `out`.
-fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T, out: &mut [T]) {
+/// `v` (B, D, H, W) in pixel-major order (B, H, W, D), or back with `back`.
+fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool) -> Vec<T> {
+    let hw = h * w;
+    let mut out = vec![T::ZERO; v.len()];
+    out.par_chunks_mut(d * hw).enumerate().for_each(|(bi, o)| {
+        let v = &v[bi * d * hw..(bi + 1) * d * hw];
+        for p in 0..hw {
+            for k in 0..d {
+                let (pixels, planes) = (p * d + k, k * hw + p);
+                if back {
+                    o[planes] = v[pixels];
+                } else {
+                    o[pixels] = v[planes];
+                }
+            }
+        }
+    });
+    out
+}
+
+/// The mean path evidence `A` of every pixel and level (see the module doc): the volume is
+/// made pixel-major once, so that every direction's recursion reads and writes contiguous
+/// levels, and each line keeps only its previous pixel's `L`.
+fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T) -> Vec<T> {
     let d = dims.1;
-    let po = SendPtr(out.as_mut_ptr());
+    let t = transpose(s, dims, false);
+    let mut acc = vec![T::ZERO; s.len()];
+    let pa = SendPtr(acc.as_mut_ptr());
     let inv = T::of(1.0 / PATHS as f64);
-    let n = dims.2.max(dims.3) * d;
     for dir in 0..PATHS {
-        lines(dims, dir).for_each_init(
-            || (vec![T::ZERO; n], vec![T::ZERO; n]),
-            |(sl, l), ln| {
-                let len = ln.n * d;
-                gather(s, ln, d, &mut sl[..len]);
-                forward_line(&sl[..len], d, p1, p2, &mut l[..len]);
-                for i in 0..ln.n {
-                    for k in 0..d {
-                        let j = i * d + k;
-                        // SAFETY: the lines of one direction cover disjoint pixels.
-                        unsafe { *po.add(ln.at(i, k)) += (l[j] - sl[j]) * inv };
+        lines(dims, dir, Order::Pixels).for_each_init(
+            || (vec![T::ZERO; d], vec![T::ZERO; d]),
+            |(prev, cur), ln| {
+                // The first pixel's L is its score: it adds nothing.
+                let first = ln.at(0, 0);
+                prev.copy_from_slice(&t[first..first + d]);
+                for i in 1..ln.n {
+                    let o = ln.at(i, 0);
+                    let si = &t[o..o + d];
+                    step(prev, si, p1, p2, cur);
+                    // SAFETY: the lines of one direction cover disjoint pixels, and a pixel's
+                    // levels are `d` contiguous elements from `o`.
+                    let a = unsafe { std::slice::from_raw_parts_mut(pa.add(o), d) };
+                    for ((a, &l), &x) in a.iter_mut().zip(cur.iter()).zip(si) {
+                        *a += (l - x) * inv;
                     }
+                    std::mem::swap(prev, cur);
                 }
             },
         );
     }
+    transpose(&acc, dims, true)
 }
 
 struct SemiGlobal;
@@ -210,9 +275,7 @@ impl FloatOp2 for SemiGlobal {
     }
 
     fn forward<T: Float>(&self, s: &[T], p: &[T], dims: Self::Dims) -> Vec<T> {
-        let mut out = vec![T::ZERO; s.len()];
-        accumulate(s, dims, p[0], p[1], &mut out);
-        out
+        accumulate(s, dims, p[0], p[1])
     }
 
     fn backward<T: Float>(&self, (s, p): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
@@ -226,7 +289,7 @@ impl FloatOp2 for SemiGlobal {
         let n = dims.2.max(dims.3) * d;
         let mut gp = [T::ZERO; 2];
         for dir in 0..PATHS {
-            let part = lines(dims, dir)
+            let part = lines(dims, dir, Order::Planes)
                 .map_init(
                     || (vec![T::ZERO; n], vec![T::ZERO; n], vec![T::ZERO; n]),
                     |(sl, l, gl), ln| {
@@ -282,10 +345,9 @@ pub fn semi_global(score: &Tensor, penalties: &Tensor) -> Result<Tensor> {
 pub fn semi_global_raw(s: &[f32], dims: VolDims, p1: f32, p2: f32, gain: f32, out: &mut [f32]) {
     assert_eq!(s.len(), dims.0 * dims.1 * dims.2 * dims.3);
     assert_eq!(out.len(), s.len());
-    out.fill(0.0);
-    accumulate(s, dims, p1, p2, out);
-    for (o, &x) in out.iter_mut().zip(s) {
-        *o = x + gain * *o;
+    let a = accumulate(s, dims, p1, p2);
+    for ((o, &x), &a) in out.iter_mut().zip(s).zip(&a) {
+        *o = x + gain * a;
     }
 }
 
