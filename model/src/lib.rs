@@ -13,10 +13,12 @@
 //! | Alg 1: GOAT training | `gousm_train::goat` |
 //! | Sec 5.1: metrics | [`metrics`] (gousm-geom; confidence and its sparsification: [`confidence`]) |
 //!
-//! Also here: [`quant`] (int8 inference). From the core: [`plane`] (dense 2-D buffers), [`io`]
+//! Also here: [`quant`] (int8 inference), [`classical`] (a census + semi-global matching
+//! baseline without learning, the yardstick for the synthetic world). From the core: [`plane`] (dense 2-D buffers), [`io`]
 //! (file formats and dataset readers), [`synth`] (synthetic stereo world with exact ground truth),
 //! [`rng`] (deterministic random numbers), [`rectify`] (calibration files and remap tables).
 
+pub mod classical;
 pub mod confidence;
 pub mod error;
 pub mod net;

@@ -853,6 +853,18 @@ pub fn validate(
     neighbours: usize,
     dev: &Device,
 ) -> Result<Validation> {
+    validate_with(set, max, neighbours, |l, r| {
+        predict(net, last_stage, l, r, dev)
+    })
+}
+
+/// [`validate`] of any matcher: `predict(left, right)` gives the full-resolution disparity.
+pub fn validate_with(
+    set: &Dataset,
+    max: usize,
+    neighbours: usize,
+    mut predict: impl FnMut(&image::RgbImage, &image::RgbImage) -> Result<DisparityMap>,
+) -> Result<Validation> {
     let n = if max > 0 {
         max.min(set.len())
     } else {
@@ -872,7 +884,7 @@ pub fn validate(
                 m
             }
         };
-        let mut d = predict(net, last_stage, &s.left, &s.right, dev)?;
+        let mut d = predict(&s.left, &s.right)?;
         plain.add(&d, gt, &occ, s.calib)?;
         let mut m = Mask::new(d.width, d.height);
         occlusion_mask(&d, &params, &mut m);

@@ -196,15 +196,26 @@ struct ValidateArgs {
     #[command(flatten)]
     common: Common,
     /// Weights to validate (safetensors; the config beside them, `W.json`, names the network).
-    #[arg(long)]
-    weights: PathBuf,
+    #[arg(long, required_unless_present = "classical")]
+    weights: Option<PathBuf>,
+    /// Validate the classical baseline instead of a network: census + semi-global matching,
+    /// no training (`gousm_model::classical`), over the config's `data.synth.max_disp` levels.
+    #[arg(long, conflicts_with_all = ["weights", "stages", "precision"])]
+    classical: bool,
+    /// Also write the first N samples' left image, ground truth and prediction (colour,
+    /// 0..max_disp, `i.left.png`, `i.gt.png`, `i.pred.png`) into this folder.
+    #[arg(long, value_name = "DIR")]
+    dump: Option<PathBuf>,
+    /// How many samples --dump writes.
+    #[arg(long, value_name = "N", default_value_t = 8)]
+    dump_count: usize,
     /// Also print one row per anytime stage (0 = 1/8 ... 3 = full resolution), without GOAPP.
     #[arg(long)]
     stages: bool,
     /// Arithmetic: f32, or int8 (W.int8.safetensors beside W if present, else quantised now
     /// with a calibration at the first validation sample's size).
-    #[arg(long, default_value = "f32")]
-    precision: String,
+    #[arg(long)]
+    precision: Option<String>,
 }
 
 fn set_path(table: &mut toml::Table, key: &str, value: &str) -> Result<()> {
@@ -684,25 +695,63 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     if !val.has_gt() {
         bail!("{}: no ground truth to validate against", val.name);
     }
-    let cp = net::config_path(&a.weights);
+    if a.classical {
+        let p = gousm_model::classical::CensusSgmParams {
+            max_disp: cfg.data.synth.max_disp.ceil() as usize,
+            ..Default::default()
+        };
+        let predict = |l: &image::RgbImage, r: &image::RgbImage| {
+            Ok(gousm_model::classical::census_sgm(l, r, &p))
+        };
+        if let Some(dir) = &a.dump {
+            dump_samples(&val, a.dump_count, dir, cfg.data.synth.max_disp, predict)?;
+        }
+        let v = gousm_train::validate_with(&val, cfg.data.val_max, cfg.goapp_neighbours, predict)
+            .context("validation failed")?;
+        println!(
+            "classical census + SGM ({p:?}) on {} (GOAPP N = {}):\n",
+            val.name, cfg.goapp_neighbours
+        );
+        let rows = [
+            ablation::Row {
+                name: "census + SGM".into(),
+                report: v.plain,
+            },
+            ablation::Row {
+                name: "+ GOAPP".into(),
+                report: v.goapp,
+            },
+        ];
+        print!("{}", ablation::markdown(&rows));
+        return Ok(());
+    }
+    let weights = a
+        .weights
+        .context("--weights is required (or --classical)")?;
+    let cp = net::config_path(&weights);
     let net_cfg = net::load_config(&cp)
         .with_context(|| format!("reading the config beside the weights ({})", cp.display()))?;
     let dev = gousm_train::Device::Cpu;
-    let precision: gousm_model::quant::Precision = a
-        .precision
+    let precision = a.precision.as_deref().unwrap_or("f32");
+    let precision: gousm_model::quant::Precision = precision
         .parse()
-        .map_err(|e| anyhow::anyhow!("--precision {}: {e}", a.precision))?;
+        .map_err(|e| anyhow::anyhow!("--precision {precision}: {e}"))?;
     let first = val.get(0).context("reading the first validation sample")?;
     let size = (first.left.width() as usize, first.left.height() as usize);
     let (model, loaded) = gousm_model::quant::calib::load_net(
         precision,
-        &net::WeightsSource::File(a.weights.clone()),
+        &net::WeightsSource::File(weights.clone()),
         &net_cfg,
         size,
     )
-    .with_context(|| format!("loading {}", a.weights.display()))?;
+    .with_context(|| format!("loading {}", weights.display()))?;
     eprintln!("{loaded}");
     let model = model.as_ref();
+    if let Some(dir) = &a.dump {
+        dump_samples(&val, a.dump_count, dir, cfg.data.synth.max_disp, |l, r| {
+            gousm_train::predict(model, cfg.last_stage, l, r, &dev)
+        })?;
+    }
     let v = gousm_train::validate(
         model,
         cfg.last_stage,
@@ -714,7 +763,7 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
     .context("validation failed")?;
     println!(
         "{} on {} (stage {}, GOAPP N = {}):\n",
-        a.weights.display(),
+        weights.display(),
         val.name,
         cfg.last_stage,
         cfg.goapp_neighbours
@@ -747,6 +796,39 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
         }
     }
     print!("{}", ablation::markdown(&rows));
+    Ok(())
+}
+
+/// Writes the first `n` samples of `set` with ground truth: left image, ground truth and
+/// `predict`'s disparity in colour over `0..max_disp` (`i.left.png`, `i.gt.png`, `i.pred.png`).
+fn dump_samples(
+    set: &gousm_train::data::Dataset,
+    n: usize,
+    dir: &Path,
+    max_disp: f32,
+    mut predict: impl FnMut(
+        &image::RgbImage,
+        &image::RgbImage,
+    ) -> gousm_model::Result<gousm_model::DisparityMap>,
+) -> Result<()> {
+    use gousm_model::io::colormap::{DisparityRange, colorize};
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let range = DisparityRange::up_to(max_disp)?;
+    for i in 0..n.min(set.len()) {
+        let s = set.get(i).with_context(|| format!("reading sample {i}"))?;
+        let Some(gt) = &s.gt else { continue };
+        let d = predict(&s.left, &s.right).with_context(|| format!("predicting sample {i}"))?;
+        for (name, img) in [
+            ("left", s.left.clone()),
+            ("gt", colorize(gt, &range)),
+            ("pred", colorize(&d, &range)),
+        ] {
+            let p = dir.join(format!("{i}.{name}.png"));
+            img.save(&p)
+                .with_context(|| format!("{}: cannot write", p.display()))?;
+        }
+    }
+    eprintln!("wrote {} samples to {}", n.min(set.len()), dir.display());
     Ok(())
 }
 

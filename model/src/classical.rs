@@ -1,0 +1,224 @@
+//! A classical stereo baseline, no training: census transform, Hamming matching cost,
+//! semi-global aggregation over four paths (the recursion the network's optional aggregation
+//! uses, [`crate::ops::semi_global_raw`]; Hirschmüller 2008), winner-take-all and a parabola
+//! through the best level and its neighbours for sub-pixel disparity.
+//!
+//! It is the yardstick for the synthetic world: what matching without learning achieves on
+//! the same held-out scenes (`gousm-train validate --classical`), in the family of the
+//! semi-global matcher users otherwise pick. Dense output (no left-right check, no
+//! interpolation), so every pixel with ground truth counts, as for the network. Not part of
+//! the paper, and not a copy of any library's matcher (OpenCV's SGBM uses a
+//! Birchfield-Tomasi cost on block sums and five or eight paths).
+
+use crate::plane::DisparityMap;
+use image::RgbImage;
+
+/// Parameters of [`census_sgm`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CensusSgmParams {
+    /// Census window radius: a (2r+1)^2 window, `(2r+1)^2 - 1` bits (r <= 3: at most 48).
+    pub radius: usize,
+    /// Disparities searched: `0..max_disp`.
+    pub max_disp: usize,
+    /// Penalty of a one-level change along a path, in Hamming distance units.
+    pub p1: f32,
+    /// Penalty of a larger jump.
+    pub p2: f32,
+}
+
+impl Default for CensusSgmParams {
+    /// 7x7 census (48 bits), 192 levels (the presets' range), P1 7 and P2 84, penalties of
+    /// the usual magnitude for a census cost of this many bits (not tuned on any benchmark).
+    fn default() -> Self {
+        Self {
+            radius: 3,
+            max_disp: 192,
+            p1: 7.0,
+            p2: 84.0,
+        }
+    }
+}
+
+/// BT.601 luma of every pixel.
+fn luma(img: &RgbImage) -> Vec<f32> {
+    img.pixels()
+        .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
+        .collect()
+}
+
+/// The census signature of every pixel: bit `i` set where the `i`-th window pixel (row-major,
+/// the centre skipped) is darker than the centre; the window clamped at the image border.
+pub fn census(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<u64> {
+    assert!(
+        radius <= 3,
+        "census radius {radius} > 3 does not fit 64 bits"
+    );
+    assert_eq!(grey.len(), w * h);
+    let r = radius as isize;
+    let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
+    let mut out = vec![0u64; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let c = grey[y * w + x];
+            let mut bits = 0u64;
+            for dy in -r..=r {
+                let row = clamp(y as isize + dy, h) * w;
+                for dx in -r..=r {
+                    if dy == 0 && dx == 0 {
+                        continue;
+                    }
+                    let v = grey[row + clamp(x as isize + dx, w)];
+                    bits = (bits << 1) | u64::from(v < c);
+                }
+            }
+            out[y * w + x] = bits;
+        }
+    }
+    out
+}
+
+/// The disparity of every left pixel (full resolution, pixels) by census + SGM; `left` and
+/// `right` must have the same size.
+pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> DisparityMap {
+    assert_eq!(
+        left.dimensions(),
+        right.dimensions(),
+        "left and right sizes differ"
+    );
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    let d = p.max_disp.max(1);
+    let cl = census(&luma(left), w, h, p.radius);
+    let cr = census(&luma(right), w, h, p.radius);
+    // Scores (higher is better): minus the Hamming distance; a level that would match outside
+    // the right image gets the worst distance there is.
+    let bits = ((2 * p.radius + 1).pow(2) - 1) as f32;
+    let hw = h * w;
+    let mut score = vec![-bits; d * hw];
+    for (k, plane) in score.chunks_mut(hw).enumerate() {
+        for y in 0..h {
+            let (l, r, s) = (
+                &cl[y * w..(y + 1) * w],
+                &cr[y * w..(y + 1) * w],
+                &mut plane[y * w..(y + 1) * w],
+            );
+            for x in k..w {
+                s[x] = -((l[x] ^ r[x - k]).count_ones() as f32);
+            }
+        }
+    }
+    let mut agg = vec![0f32; score.len()];
+    crate::ops::semi_global_raw(&score, (1, d, h, w), p.p1, p.p2, 1.0, &mut agg);
+    drop(score);
+    let mut out = DisparityMap::new(w, h);
+    for (i, o) in out.data.iter_mut().enumerate() {
+        let at = |k: usize| agg[k * hw + i];
+        let mut best = 0;
+        for k in 1..d {
+            if at(k) > at(best) {
+                best = k;
+            }
+        }
+        *o = best as f32 + subpixel(best, d, at);
+    }
+    out
+}
+
+/// The offset in (-1/2, 1/2) of the vertex of the parabola through the best level and its two
+/// neighbours (0 at either end of the range, or where the three are not a peak).
+fn subpixel(best: usize, d: usize, at: impl Fn(usize) -> f32) -> f32 {
+    if best == 0 || best + 1 >= d {
+        return 0.0;
+    }
+    let (a, b, c) = (at(best - 1), at(best), at(best + 1));
+    let curv = a - 2.0 * b + c;
+    if curv >= 0.0 {
+        return 0.0;
+    }
+    (0.5 * (a - c) / curv).clamp(-0.5, 0.5)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{SynthConfig, render_pair};
+
+    #[test]
+    fn census_bits_are_the_darker_window_pixels() {
+        // 3x3 window on a 3x3 image: the centre 5 against 1..9 without itself.
+        let grey: Vec<f32> = (1..=9).map(|v| v as f32).collect();
+        let c = census(&grey, 3, 3, 1);
+        // Window order 1 2 3 4 6 7 8 9: darker than 5 are 1 2 3 4.
+        assert_eq!(c[4], 0b1111_0000);
+        // The corner (value 1) with its window clamped: nothing is darker.
+        assert_eq!(c[0], 0);
+    }
+
+    #[test]
+    fn parabola_vertex_is_found() {
+        // Samples of -(x - 4.3)^2 at 3, 4, 5: the vertex is 0.3 past level 4.
+        let f = |k: usize| -((k as f32 - 4.3).powi(2));
+        assert!((subpixel(4, 10, f) - 0.3).abs() < 1e-5);
+        assert_eq!(subpixel(0, 10, f), 0.0);
+        assert_eq!(subpixel(9, 10, f), 0.0);
+    }
+
+    #[test]
+    fn recovers_a_fronto_parallel_shift_exactly() {
+        // A textured image and itself shifted by 7 px: every pixel with a full window and a
+        // match inside the image gets disparity 7 (exact integer shift, no sub-pixel offset).
+        let cfg = SynthConfig {
+            width: 96,
+            height: 32,
+            ..SynthConfig::default()
+        };
+        let tex = render_pair(&cfg, 3).left;
+        let (w, h) = tex.dimensions();
+        let shift = 7;
+        let right = RgbImage::from_fn(w, h, |x, y| *tex.get_pixel((x + shift).min(w - 1), y));
+        let p = CensusSgmParams {
+            max_disp: 16,
+            ..CensusSgmParams::default()
+        };
+        let d = census_sgm(&tex, &right, &p);
+        let mut wrong = 0;
+        for y in 3..h as usize - 3 {
+            for x in 3 + shift as usize..w as usize - 3 - shift as usize {
+                if (d.get(x, y) - shift as f32).abs() > 0.5 {
+                    wrong += 1;
+                }
+            }
+        }
+        assert_eq!(wrong, 0, "{wrong} pixels away from the shift");
+    }
+
+    #[test]
+    fn is_close_to_the_ground_truth_of_synthetic_scenes() {
+        // On the synthetic world's exact ground truth, the matcher is mostly right: this pins
+        // that cost, aggregation and winner are wired correctly (a wrong sign or axis gives
+        // most pixels wrong).
+        let cfg = SynthConfig {
+            width: 160,
+            height: 64,
+            max_disp: 24.0,
+            ..SynthConfig::default()
+        };
+        let s = render_pair(&cfg, 11);
+        let p = CensusSgmParams {
+            max_disp: 32,
+            ..CensusSgmParams::default()
+        };
+        let d = census_sgm(&s.left, &s.right, &p);
+        let (mut bad, mut n) = (0, 0);
+        for (i, (&g, &o)) in s.disparity.data.iter().zip(&d.data).enumerate() {
+            if g > 0.0 && s.occlusion.data[i] == 0 {
+                n += 1;
+                bad += usize::from((o - g).abs() > 3.0);
+            }
+        }
+        assert!(n > 1000);
+        assert!(
+            (bad as f64) < 0.2 * n as f64,
+            "{bad} of {n} non-occluded pixels off by > 3 px"
+        );
+    }
+}
