@@ -105,6 +105,12 @@ pub struct SynthConfig {
     pub indoor: f32,
     /// Probability that a wall of such a room is textureless.
     pub plain_walls: f32,
+    /// Amplitude of a fine surface detail laid over every object and the ground: fractal
+    /// noise from 0.5 m down to the pixel footprint (ten octaves, each 0.75 of the previous
+    /// one's amplitude, band-limited), the albedo scaled by `1 + a (2 n - 1)` with `a` this
+    /// value times 0.3-1 per surface ([`texture::fine_detail`]). Real surfaces have texture at
+    /// the pixel scale; the patterns above fade to flat colour there. 0 = the classic world.
+    pub fine_detail: f32,
 }
 
 impl Default for SynthConfig {
@@ -128,6 +134,7 @@ impl Default for SynthConfig {
             natural_textures: 0.0,
             indoor: 0.0,
             plain_walls: 0.6,
+            fine_detail: 0.0,
         }
     }
 }
@@ -185,6 +192,9 @@ impl SynthConfig {
             ("right_vignetting", self.right_vignetting),
             ("drive_speed_m", self.drive_speed_m),
         ];
+        if !(self.fine_detail.is_finite() && (0.0..1.0).contains(&self.fine_detail)) {
+            return bad("fine_detail (0 <= a < 1)", self.fine_detail.to_string());
+        }
         for (name, v) in nonneg {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(&format!("{name} (must be >= 0)"), v.to_string());

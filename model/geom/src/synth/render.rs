@@ -17,7 +17,7 @@ use glam::Vec3;
 use image::{Rgb, RgbImage};
 
 use super::geometry::Shape;
-use super::texture::{road_albedo, sky};
+use super::texture::{fine_detail, road_albedo, sky};
 use super::world::Scene;
 use super::{StereoSample, SynthConfig};
 use crate::plane::{DisparityMap, Mask};
@@ -51,6 +51,7 @@ pub(super) struct Rig<'a> {
     cy: f32,
     z_clip: f32,
     mid: Vec3,
+    fine_detail: f32,
 }
 
 impl<'a> Rig<'a> {
@@ -101,6 +102,7 @@ impl<'a> Rig<'a> {
             cy,
             z_clip,
             mid: Vec3::new(0.5 * b, 0.0, 0.0),
+            fine_detail: cfg.fine_detail,
         }
     }
 
@@ -183,17 +185,29 @@ impl<'a> Rig<'a> {
         // both views, so a surface point gets the same colour in both.
         let cos = h.normal.dot((self.mid - p).normalize()).abs().max(0.02);
         let fp = h.t / (self.f * cos);
-        let albedo = if h.id == GROUND {
+        let (albedo, detail) = if h.id == GROUND {
             let g = self.scene.ground.as_ref();
             let (zo, seed) = g.map_or((0.0, 0), |g| (g.z_offset, g.seed));
-            let zw = ((zo + p.z as f64).rem_euclid(4096.0)) as f32;
-            road_albedo(Vec3::new(p.x, p.y, zw), fp, seed)
+            let q = Vec3::new(p.x, p.y, ((zo + p.z as f64).rem_euclid(4096.0)) as f32);
+            let a = self.fine_detail;
+            (
+                road_albedo(q, fp, seed),
+                fine_detail(q, fp, a, seed ^ 0xF1E),
+            )
         } else {
             let ob = &self.objs[h.id as usize];
             let m = &self.scene.objects[ob.index].material;
-            m.albedo(p - ob.anchor, fp)
+            let q = p - ob.anchor;
+            // 0.3-1 of the configured amplitude per surface, from its material's seed; the
+            // textureless surfaces (no detail noise: plain walls) stay textureless.
+            let a = if m.detail > 0.0 {
+                self.fine_detail * (0.3 + 0.7 * (m.seed % 1024) as f32 / 1023.0)
+            } else {
+                0.0
+            };
+            (m.albedo(q, fp), fine_detail(q, fp, a, m.seed ^ 0xF1E))
         };
-        albedo * self.scene.light.shade(h.normal)
+        albedo * detail * self.scene.light.shade(h.normal)
     }
 
     /// Exact visibility of the left-view surface point of `hit` (at left column `u`) from the

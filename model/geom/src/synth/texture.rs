@@ -82,6 +82,32 @@ pub fn fbm(p: Vec3, scale: f32, octaves: u32, fp: f32, seed: u32) -> f32 {
     sum / norm
 }
 
+/// The fine detail factor of [`SynthConfig::fine_detail`](super::SynthConfig::fine_detail) at
+/// surface point `p` (footprint `fp`): `1 + amp (2 n - 1)`, `n` fractal noise in [0, 1] from
+/// wavelength 0.5 m down over ten octaves (each 0.75 of the previous amplitude), octaves finer
+/// than the footprint left out (band-limited: no aliasing, and the same value in both views).
+pub fn fine_detail(p: Vec3, fp: f32, amp: f32, seed: u32) -> f32 {
+    if amp <= 0.0 {
+        return 1.0;
+    }
+    let (mut sum, mut norm, mut a, mut lambda) = (0.0, 0.0, 1.0, 0.5f32);
+    for k in 0..10u32 {
+        let w = band_weight(lambda, fp);
+        if w <= 0.0 {
+            // every finer octave is left out too; their mean (0.5) keeps the normalisation
+            norm += a * (1.0 - 0.75f32.powi((10 - k) as i32)) / 0.25;
+            sum += 0.5 * a * (1.0 - 0.75f32.powi((10 - k) as i32)) / 0.25;
+            break;
+        }
+        let n = value_noise(p * (1.0 / lambda), seed.wrapping_add(k * 104_729));
+        sum += a * (0.5 + w * (n - 0.5));
+        norm += a;
+        a *= 0.75;
+        lambda *= 0.5;
+    }
+    1.0 + amp * (2.0 * sum / norm - 1.0)
+}
+
 /// Smooth square wave in [-1, 1] with period `2*size`, edges widened to about the footprint.
 #[inline]
 fn soft_sign(t: f32, size: f32, fp: f32) -> f32 {
@@ -301,6 +327,22 @@ mod tests {
             let v = value_noise(p, 9);
             assert!((0.0..=1.0).contains(&v));
         }
+    }
+
+    #[test]
+    fn fine_detail_is_bounded_band_limited_and_off_at_zero() {
+        let mut r = crate::rng::Rng::new(4);
+        let mut spread = (f32::MAX, f32::MIN);
+        for _ in 0..2000 {
+            let p = Vec3::new(r.range(-5.0, 5.0), r.range(-5.0, 5.0), r.range(-5.0, 5.0));
+            let v = fine_detail(p, 0.002, 0.4, 9);
+            assert!((0.6..=1.4).contains(&v), "{v}");
+            spread = (spread.0.min(v), spread.1.max(v));
+            assert_eq!(fine_detail(p, 0.002, 0.0, 9), 1.0);
+            // A footprint wider than every octave sees only their mean.
+            assert_eq!(fine_detail(p, 10.0, 0.4, 9), 1.0);
+        }
+        assert!(spread.1 - spread.0 > 0.2, "no contrast: {spread:?}");
     }
 
     #[test]
