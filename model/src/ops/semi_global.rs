@@ -30,8 +30,8 @@ const PATHS: usize = 4;
 /// (batch, levels, height, width) of a score volume.
 type VolDims = (usize, usize, usize, usize);
 
-/// One path line through a (levels, height, width) image: `n` pixels from `start`, `step`
-/// elements apart (negative: against the memory order); level planes `plane` elements apart.
+/// One path line through an image of a volume: `n` pixels from `start`, `step` elements apart
+/// (negative: against the memory order); a pixel's levels `plane` elements apart.
 #[derive(Clone, Copy)]
 struct Line {
     start: usize,
@@ -66,16 +66,17 @@ fn lines(
         Order::Pixels => (d, 1),
     };
     let at = move |img: usize, y: usize, x: usize| img * d * h * w + (y * w + x) * px;
-    let count = if dir < 2 { b * h } else { b * w };
-    (0..count)
+    // Directions 0 and 1 run along rows (one line per row), 2 and 3 along columns.
+    let along_rows = dir < 2;
+    let per_image = if along_rows { h } else { w };
+    (0..b * per_image)
         .into_par_iter()
         .map(move |j| {
-            let (row, col) = (dir < 2, dir >= 2);
-            let img = j / if row { h } else { w };
-            let (along, n) = if col {
-                ((w * px) as isize, h)
-            } else {
+            let img = j / per_image;
+            let (along, n) = if along_rows {
                 (px as isize, w)
+            } else {
+                ((w * px) as isize, h)
             };
             let (start, step) = match dir {
                 0 => (at(img, j % h, 0), along),
