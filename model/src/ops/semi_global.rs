@@ -54,43 +54,46 @@ enum Order {
     Pixels,
 }
 
-/// The lines of direction `dir` (0..PATHS) through every image of a volume in `order`.
-fn lines(
-    (b, d, h, w): VolDims,
-    dir: usize,
-    order: Order,
-) -> impl IndexedParallelIterator<Item = Line> {
+/// How many lines direction `dir` (0..PATHS) has through a volume: one per row of every image
+/// for directions 0 and 1, one per column for 2 and 3.
+fn line_count((b, _, h, w): VolDims, dir: usize) -> usize {
+    if dir < 2 { b * h } else { b * w }
+}
+
+/// Line `j` of direction `dir` through a volume in `order`.
+fn line_at((_, d, h, w): VolDims, dir: usize, order: Order, j: usize) -> Line {
     // Elements from a pixel to the next one along the row, and between level planes.
     let (px, plane) = match order {
         Order::Planes => (1, h * w),
         Order::Pixels => (d, 1),
     };
-    let at = move |img: usize, y: usize, x: usize| img * d * h * w + (y * w + x) * px;
-    // Directions 0 and 1 run along rows (one line per row), 2 and 3 along columns.
+    let at = |img: usize, y: usize, x: usize| img * d * h * w + (y * w + x) * px;
     let along_rows = dir < 2;
-    let per_image = if along_rows { h } else { w };
-    (0..b * per_image)
+    let img = j / if along_rows { h } else { w };
+    let (along, n) = if along_rows {
+        (px as isize, w)
+    } else {
+        ((w * px) as isize, h)
+    };
+    let (start, step) = match dir {
+        0 => (at(img, j % h, 0), along),
+        1 => (at(img, j % h, w - 1), -along),
+        2 => (at(img, 0, j % w), along),
+        _ => (at(img, h - 1, j % w), -along),
+    };
+    Line {
+        start,
+        step,
+        n,
+        plane,
+    }
+}
+
+/// The lines of direction `dir` through every image of a volume in `order`, on rayon's pool.
+fn lines(dims: VolDims, dir: usize, order: Order) -> impl IndexedParallelIterator<Item = Line> {
+    (0..line_count(dims, dir))
         .into_par_iter()
-        .map(move |j| {
-            let img = j / per_image;
-            let (along, n) = if along_rows {
-                (px as isize, w)
-            } else {
-                ((w * px) as isize, h)
-            };
-            let (start, step) = match dir {
-                0 => (at(img, j % h, 0), along),
-                1 => (at(img, j % h, w - 1), -along),
-                2 => (at(img, 0, j % w), along),
-                _ => (at(img, h - 1, j % w), -along),
-            };
-            Line {
-                start,
-                step,
-                n,
-                plane,
-            }
-        })
+        .map(move |j| line_at(dims, dir, order, j))
         .with_min_len(4)
 }
 
@@ -203,11 +206,12 @@ fn gather<T: Float>(v: &[T], ln: Line, d: usize, buf: &mut [T]) {
     }
 }
 
-/// `v` (B, D, H, W) in pixel-major order (B, H, W, D), or back with `back`.
-fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool) -> Vec<T> {
+/// `v` (B, D, H, W) in pixel-major order (B, H, W, D), or back with `back`; one image per
+/// task on rayon's pool when `pool`, else on the calling thread.
+fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool) -> Vec<T> {
     let hw = h * w;
     let mut out = vec![T::ZERO; v.len()];
-    out.par_chunks_mut(d * hw).enumerate().for_each(|(bi, o)| {
+    let image = |(bi, o): (usize, &mut [T])| {
         let v = &v[bi * d * hw..(bi + 1) * d * hw];
         for p in 0..hw {
             for k in 0..d {
@@ -219,42 +223,56 @@ fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool) -> Vec<T> {
                 }
             }
         }
-    });
+    };
+    if pool {
+        out.par_chunks_mut(d * hw).enumerate().for_each(image);
+    } else {
+        out.chunks_mut(d * hw).enumerate().for_each(image);
+    }
     out
 }
 
 /// The mean path evidence `A` of every pixel and level (see the module doc): the volume is
 /// made pixel-major once, so that every direction's recursion reads and writes contiguous
-/// levels, and each line keeps only its previous pixel's `L`.
-fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T) -> Vec<T> {
+/// levels, and each line keeps only its previous pixel's `L`. The lines of a direction run on
+/// rayon's pool when `pool`, else on the calling thread (the runtime's int8 forward: its own
+/// threads are busy with the convolutions, and a pool woken for 1.5 ms of work keeps spinning
+/// into them).
+fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec<T> {
     let d = dims.1;
-    let t = transpose(s, dims, false);
+    let t = transpose(s, dims, false, pool);
     let mut acc = vec![T::ZERO; s.len()];
     let pa = SendPtr(acc.as_mut_ptr());
     let inv = T::of(1.0 / PATHS as f64);
+    let run = |(prev, cur): &mut (Vec<T>, Vec<T>), ln: Line| {
+        // The first pixel's L is its score: it adds nothing.
+        let first = ln.at(0, 0);
+        prev.copy_from_slice(&t[first..first + d]);
+        for i in 1..ln.n {
+            let o = ln.at(i, 0);
+            let si = &t[o..o + d];
+            step(prev, si, p1, p2, cur);
+            // SAFETY: the lines of one direction cover disjoint pixels, and a pixel's levels
+            // are `d` contiguous elements from `o`.
+            let a = unsafe { std::slice::from_raw_parts_mut(pa.add(o), d) };
+            for ((a, &l), &x) in a.iter_mut().zip(cur.iter()).zip(si) {
+                *a += (l - x) * inv;
+            }
+            std::mem::swap(prev, cur);
+        }
+    };
+    let scratch = || (vec![T::ZERO; d], vec![T::ZERO; d]);
     for dir in 0..PATHS {
-        lines(dims, dir, Order::Pixels).for_each_init(
-            || (vec![T::ZERO; d], vec![T::ZERO; d]),
-            |(prev, cur), ln| {
-                // The first pixel's L is its score: it adds nothing.
-                let first = ln.at(0, 0);
-                prev.copy_from_slice(&t[first..first + d]);
-                for i in 1..ln.n {
-                    let o = ln.at(i, 0);
-                    let si = &t[o..o + d];
-                    step(prev, si, p1, p2, cur);
-                    // SAFETY: the lines of one direction cover disjoint pixels, and a pixel's
-                    // levels are `d` contiguous elements from `o`.
-                    let a = unsafe { std::slice::from_raw_parts_mut(pa.add(o), d) };
-                    for ((a, &l), &x) in a.iter_mut().zip(cur.iter()).zip(si) {
-                        *a += (l - x) * inv;
-                    }
-                    std::mem::swap(prev, cur);
-                }
-            },
-        );
+        if pool {
+            lines(dims, dir, Order::Pixels).for_each_init(scratch, run);
+        } else {
+            let mut buf = scratch();
+            for j in 0..line_count(dims, dir) {
+                run(&mut buf, line_at(dims, dir, Order::Pixels, j));
+            }
+        }
     }
-    transpose(&acc, dims, true)
+    transpose(&acc, dims, true, pool)
 }
 
 struct SemiGlobal;
@@ -276,7 +294,7 @@ impl FloatOp2 for SemiGlobal {
     }
 
     fn forward<T: Float>(&self, s: &[T], p: &[T], dims: Self::Dims) -> Vec<T> {
-        accumulate(s, dims, p[0], p[1])
+        accumulate(s, dims, p[0], p[1], true)
     }
 
     fn backward<T: Float>(&self, (s, p): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
@@ -342,11 +360,11 @@ pub fn semi_global(score: &Tensor, penalties: &Tensor) -> Result<Tensor> {
 }
 
 /// `out = s + gain * A(s)` for a raw `f32` volume `s` of `dims` (B, D, H, W) (the int8
-/// network's scores); `out` must have the volume's length.
+/// network's scores), on the calling thread; `out` must have the volume's length.
 pub fn semi_global_raw(s: &[f32], dims: VolDims, p1: f32, p2: f32, gain: f32, out: &mut [f32]) {
     assert_eq!(s.len(), dims.0 * dims.1 * dims.2 * dims.3);
     assert_eq!(out.len(), s.len());
-    let a = accumulate(s, dims, p1, p2);
+    let a = accumulate(s, dims, p1, p2, false);
     for ((o, &x), &a) in out.iter_mut().zip(s).zip(&a) {
         *o = x + gain * a;
     }
