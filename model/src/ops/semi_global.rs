@@ -236,8 +236,8 @@ fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool) -
 /// made pixel-major once, so that every direction's recursion reads and writes contiguous
 /// levels, and each line keeps only its previous pixel's `L`. The lines of a direction run on
 /// rayon's pool when `pool`, else on the calling thread (the runtime's int8 forward: its own
-/// threads are busy with the convolutions, and a pool woken for 1.5 ms of work keeps spinning
-/// into them).
+/// threads are busy with the convolutions, and rayon's workers, woken for 1.5 ms of work,
+/// spin for a while after it, on the cores the convolutions need next).
 fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec<T> {
     let d = dims.1;
     let t = transpose(s, dims, false, pool);
