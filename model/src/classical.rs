@@ -10,6 +10,7 @@
 //! the paper, and not a copy of any library's matcher (OpenCV's SGBM uses a
 //! Birchfield-Tomasi cost on block sums and five or eight paths).
 
+use crate::error::{ModelError, Result};
 use crate::plane::DisparityMap;
 use image::RgbImage;
 
@@ -46,14 +47,10 @@ fn luma(img: &RgbImage) -> Vec<f32> {
         .collect()
 }
 
-/// The census signature of every pixel: bit `i` set where the `i`-th window pixel (row-major,
-/// the centre skipped) is darker than the centre; the window clamped at the image border.
-pub fn census(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<u64> {
-    assert!(
-        radius <= 3,
-        "census radius {radius} > 3 does not fit 64 bits"
-    );
-    assert_eq!(grey.len(), w * h);
+/// The census signature of every pixel of a `w` x `h` grey image (`radius` <= 3, checked by
+/// [`census_sgm`]): bit `i` set where the `i`-th window pixel (row-major, the centre skipped)
+/// is darker than the centre; the window clamped at the image border.
+fn census(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<u64> {
     let r = radius as isize;
     let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
     let mut out = vec![0u64; w * h];
@@ -77,14 +74,25 @@ pub fn census(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<u64> {
     out
 }
 
-/// The disparity of every left pixel (full resolution, pixels) by census + SGM; `left` and
-/// `right` must have the same size.
-pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> DisparityMap {
-    assert_eq!(
-        left.dimensions(),
-        right.dimensions(),
-        "left and right sizes differ"
-    );
+/// The disparity of every left pixel (full resolution, pixels) by census + SGM. Errors: images
+/// of different or zero size, a census radius above 3 (more than 64 bits).
+pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Result<DisparityMap> {
+    if left.dimensions() != right.dimensions() {
+        return Err(ModelError::Invalid(format!(
+            "census + SGM: left {:?} and right {:?} differ in size",
+            left.dimensions(),
+            right.dimensions()
+        )));
+    }
+    if left.width() == 0 || left.height() == 0 {
+        return Err(ModelError::Invalid("census + SGM: empty images".into()));
+    }
+    if p.radius > 3 {
+        return Err(ModelError::Invalid(format!(
+            "census + SGM: radius {} > 3 does not fit 64 bits",
+            p.radius
+        )));
+    }
     let (w, h) = (left.width() as usize, left.height() as usize);
     let d = p.max_disp.max(1);
     let cl = census(&luma(left), w, h, p.radius);
@@ -120,7 +128,7 @@ pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Dis
         }
         *o = best as f32 + subpixel(best, d, at);
     }
-    out
+    Ok(out)
 }
 
 /// The offset in (-1/2, 1/2) of the vertex of the parabola through the best level and its two
@@ -154,6 +162,22 @@ mod tests {
     }
 
     #[test]
+    fn bad_inputs_are_errors() {
+        let (a, b) = (RgbImage::new(8, 4), RgbImage::new(9, 4));
+        let p = CensusSgmParams::default();
+        let e = census_sgm(&a, &b, &p).unwrap_err().to_string();
+        assert!(e.contains("differ in size"), "{e}");
+        assert!(census_sgm(&RgbImage::new(0, 0), &RgbImage::new(0, 0), &p).is_err());
+        let wide = CensusSgmParams { radius: 4, ..p };
+        assert!(
+            census_sgm(&a, &a, &wide)
+                .unwrap_err()
+                .to_string()
+                .contains("64 bits")
+        );
+    }
+
+    #[test]
     fn parabola_vertex_is_found() {
         // Samples of -(x - 4.3)^2 at 3, 4, 5: the vertex is 0.3 past level 4.
         let f = |k: usize| -((k as f32 - 4.3).powi(2));
@@ -179,7 +203,7 @@ mod tests {
             max_disp: 16,
             ..CensusSgmParams::default()
         };
-        let d = census_sgm(&tex, &right, &p);
+        let d = census_sgm(&tex, &right, &p).unwrap();
         let mut wrong = 0;
         for y in 3..h as usize - 3 {
             for x in 3 + shift as usize..w as usize - 3 - shift as usize {
@@ -207,7 +231,7 @@ mod tests {
             max_disp: 32,
             ..CensusSgmParams::default()
         };
-        let d = census_sgm(&s.left, &s.right, &p);
+        let d = census_sgm(&s.left, &s.right, &p).unwrap();
         let (mut bad, mut n) = (0, 0);
         for (i, (&g, &o)) in s.disparity.data.iter().zip(&d.data).enumerate() {
             if g > 0.0 && s.occlusion.data[i] == 0 {

@@ -700,9 +700,8 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
             max_disp: cfg.data.synth.max_disp.ceil() as usize,
             ..Default::default()
         };
-        let predict = |l: &image::RgbImage, r: &image::RgbImage| {
-            Ok(gousm_model::classical::census_sgm(l, r, &p))
-        };
+        let predict =
+            |l: &image::RgbImage, r: &image::RgbImage| gousm_model::classical::census_sgm(l, r, &p);
         if let Some(dir) = &a.dump {
             dump_samples(&val, a.dump_count, dir, cfg.data.synth.max_disp, predict)?;
         }
