@@ -43,6 +43,18 @@ pub(crate) fn set_semi_global_scalar(vm: &candle_nn::VarMap, name: &str, v: &[f3
         .unwrap();
 }
 
+/// Asserts that `a` and `b` give every stage of an inference pass bit for bit; `a`'s stages.
+fn assert_same_stages(a: &Gousm, b: &Gousm, l: &Tensor, r: &Tensor) -> Vec<Tensor> {
+    let want = a.forward(l, r, 3, false).unwrap();
+    let got = b.forward(l, r, 3, false).unwrap();
+    for (s, (x, y)) in want.iter().zip(&got).enumerate() {
+        let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(x, y, "stage {s}");
+    }
+    want
+}
+
 /// The values of stage `stage`, the last one run, of an inference pass.
 fn last_stage_values(net: &Gousm, l: &Tensor, r: &Tensor, stage: usize) -> Vec<f32> {
     let v = || {
@@ -208,13 +220,7 @@ fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
     assert!(err.contains("conv_in.weight has shape"), "{err}");
     let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
     let (l, r) = pair(13, 27, 21);
-    let want = net.forward(&l, &r, 3, false).unwrap();
-    let got = grown.forward(&l, &r, 3, false).unwrap();
-    for (s, (a, b)) in want.iter().zip(&got).enumerate() {
-        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(a, b, "stage {s}");
-    }
+    assert_same_stages(&net, &grown, &l, &r);
     // The appended (correlation) input channels start at zero and get a gradient.
     let out = grown.forward(&l, &r, 3, true).unwrap();
     let loss = out[3].mean_all().unwrap();
@@ -271,13 +277,7 @@ fn network_grown_with_semi_global_aggregation_starts_at_its_initial_values_and_l
     // At gain 0 it computes what the saved network did, bit for bit.
     set_semi_global_gain(&gvm, 0.0);
     let (l, r) = pair(21, 35, 4);
-    let want = net.forward(&l, &r, 3, false).unwrap();
-    let got = grown.forward(&l, &r, 3, false).unwrap();
-    for (s, (a, b)) in want.iter().zip(&got).enumerate() {
-        let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
-        let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(a, b, "stage {s}");
-    }
+    let want = assert_same_stages(&net, &grown, &l, &r);
     let gain = gvm.data().lock().unwrap()[spec::SemiGlobalParams::GAIN].clone();
     let loss = grown.forward(&l, &r, 0, true).unwrap()[0]
         .mean_all()

@@ -221,15 +221,13 @@ fn fill_from(
     let mut problems = Vec::new();
     let mut values = Vec::with_capacity(vars.len());
     for (name, var) in &vars {
-        let grown = match SemiGlobalParams::initial_stored(name) {
-            Some(v) if fit == Fit::GrowInputs && !file.contains_key(name) => {
-                Some(Tensor::from_vec(v, var.dims(), device)?)
-            }
-            _ => None,
-        };
         match file.get(name) {
-            None if grown.is_some() => values.extend(grown),
-            None => problems.push(format!("missing {name}")),
+            None => match SemiGlobalParams::initial_stored(name) {
+                Some(v) if fit == Fit::GrowInputs => {
+                    values.push(Tensor::from_vec(v, var.dims(), device)?)
+                }
+                _ => problems.push(format!("missing {name}")),
+            },
             Some(t) => match fitted(t, var.dims(), fit)? {
                 Some(v) => values.push(v),
                 None => problems.push(format!(

@@ -232,16 +232,15 @@ fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool) -
     out
 }
 
-/// The mean path evidence `A` of every pixel and level (see the module doc): the volume is
-/// made pixel-major once, so that every direction's recursion reads and writes contiguous
-/// levels, and each line keeps only its previous pixel's `L`. The lines of a direction run on
-/// rayon's pool when `pool`, else on the calling thread (the runtime's int8 forward: its own
-/// threads are busy with the convolutions, and rayon's workers, woken for 1.5 ms of work,
-/// spin for a while after it, on the cores the convolutions need next).
-fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec<T> {
+/// The mean path evidence `A` of every pixel and level (see the module doc), pixel-major
+/// (B, H, W, D), from the pixel-major volume `t`: every direction's recursion reads and writes
+/// contiguous levels, and each line keeps only its previous pixel's `L`. The lines of a
+/// direction run on rayon's pool when `pool`, else on the calling thread (the runtime's int8
+/// forward: its own threads are busy with the convolutions, and rayon's workers, woken for
+/// 1.5 ms of work, spin for a while after it, on the cores the convolutions need next).
+fn accumulate<T: Float>(t: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec<T> {
     let d = dims.1;
-    let t = transpose(s, dims, false, pool);
-    let mut acc = vec![T::ZERO; s.len()];
+    let mut acc = vec![T::ZERO; t.len()];
     let pa = SendPtr(acc.as_mut_ptr());
     let inv = T::of(1.0 / PATHS as f64);
     let run = |(prev, cur): &mut (Vec<T>, Vec<T>), ln: Line| {
@@ -272,7 +271,7 @@ fn accumulate<T: Float>(s: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec
             }
         }
     }
-    transpose(&acc, dims, true, pool)
+    acc
 }
 
 struct SemiGlobal;
@@ -294,7 +293,8 @@ impl FloatOp2 for SemiGlobal {
     }
 
     fn forward<T: Float>(&self, s: &[T], p: &[T], dims: Self::Dims) -> Vec<T> {
-        accumulate(s, dims, p[0], p[1], true)
+        let a = accumulate(&transpose(s, dims, false, true), dims, p[0], p[1], true);
+        transpose(&a, dims, true, true)
     }
 
     fn backward<T: Float>(&self, (s, p): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
@@ -364,9 +364,20 @@ pub fn semi_global(score: &Tensor, penalties: &Tensor) -> Result<Tensor> {
 pub fn semi_global_raw(s: &[f32], dims: VolDims, p1: f32, p2: f32, gain: f32, out: &mut [f32]) {
     assert_eq!(s.len(), dims.0 * dims.1 * dims.2 * dims.3);
     assert_eq!(out.len(), s.len());
-    let a = accumulate(s, dims, p1, p2, false);
-    for ((o, &x), &a) in out.iter_mut().zip(s).zip(&a) {
-        *o = x + gain * a;
+    let (_, d, h, w) = dims;
+    let hw = h * w;
+    let a = accumulate(&transpose(s, dims, false, false), dims, p1, p2, false);
+    // Back to level planes in the same pass that adds the scores.
+    for ((o, s), a) in out
+        .chunks_mut(d * hw)
+        .zip(s.chunks(d * hw))
+        .zip(a.chunks(d * hw))
+    {
+        for p in 0..hw {
+            for k in 0..d {
+                o[k * hw + p] = s[k * hw + p] + gain * a[p * d + k];
+            }
+        }
     }
 }
 

@@ -276,8 +276,15 @@ type Plan = Layout<usize>;
 /// The quantised GOUSM network (same inputs and outputs as [`crate::net::Gousm::forward`]).
 #[derive(Clone, Debug)]
 pub struct QuantGousm {
-    cfg: GousmConfig,
+    pub(crate) net: Net,
     layers: Vec<Layer>,
+}
+
+/// What the graph is, apart from its layers' weights: the configuration, the layer indices and
+/// the semi-global aggregation's values, which [`graph_forward`] reads beside the layers.
+#[derive(Clone, Debug)]
+pub(crate) struct Net {
+    cfg: GousmConfig,
     plan: Plan,
     /// The semi-global aggregation's values, when the config has it (run in f32).
     pub(crate) semi_global: Option<SemiGlobalParams>,
@@ -368,10 +375,12 @@ impl QuantGousm {
             None
         };
         Ok(Self {
-            cfg: cfg.clone(),
+            net: Net {
+                cfg: cfg.clone(),
+                plan,
+                semi_global,
+            },
             layers,
-            plan,
-            semi_global,
         })
     }
 
@@ -387,7 +396,7 @@ impl QuantGousm {
     }
 
     pub fn config(&self) -> &GousmConfig {
-        &self.cfg
+        &self.net.cfg
     }
 
     /// Whether the int8 layers exist (calibrated or loaded).
@@ -514,28 +523,12 @@ impl QuantGousm {
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         // Calibrate is the only mode that writes; the graph code is shared through `Graph`.
         let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
-        graph_forward(
-            &self.cfg,
-            &self.plan,
-            self.semi_global,
-            &mut g,
-            (left, right),
-            last_stage,
-            conf,
-        )
+        graph_forward(&self.net, &mut g, left, right, last_stage, conf)
     }
 
     fn run(&mut self, left: &Tensor, right: &Tensor, last_stage: usize, mode: Mode) -> Result<()> {
         let mut g = Graph::new(LayersRef::Mut(&mut self.layers), mode);
-        graph_forward(
-            &self.cfg,
-            &self.plan,
-            self.semi_global,
-            &mut g,
-            (left, right),
-            last_stage,
-            None,
-        )?;
+        graph_forward(&self.net, &mut g, left, right, last_stage, None)?;
         Ok(())
     }
 
@@ -592,9 +585,9 @@ impl QuantGousm {
             }
         }
         let meta = FileMeta {
-            config: self.cfg.clone(),
+            config: self.net.cfg.clone(),
             layers: metas,
-            semi_global: self.semi_global,
+            semi_global: self.net.semi_global,
         };
         let meta_json = serde_json::to_string(&meta)
             .map_err(|e| ModelError::Invalid(format!("quant metadata: {e}")))?;
@@ -742,10 +735,12 @@ impl QuantGousm {
             ));
         }
         Ok(Self {
-            cfg: meta.config,
+            net: Net {
+                cfg: meta.config,
+                plan,
+                semi_global: meta.semi_global,
+            },
             layers,
-            plan,
-            semi_global: meta.semi_global,
         })
     }
 
@@ -796,15 +791,7 @@ impl QuantGousm {
                 g.all_int8 = all;
                 g.prof = Profiler::new(k < 2);
                 let t0 = std::time::Instant::now();
-                graph_forward(
-                    &self.cfg,
-                    &self.plan,
-                    self.semi_global,
-                    &mut g,
-                    (left, right),
-                    STAGES - 1,
-                    None,
-                )?;
+                graph_forward(&self.net, &mut g, left, right, STAGES - 1, None)?;
                 let ms = t0.elapsed().as_secs_f64() * 1e3;
                 if r == 0 {
                     continue; // warm-up
@@ -1204,14 +1191,14 @@ const REFINE_CORR: &str = "refine local correlation";
 
 /// The GOUSM graph (mirrors `crate::net::Gousm::forward`, eval mode) over the layers of `plan`.
 fn graph_forward(
-    cfg: &GousmConfig,
-    plan: &Plan,
-    semi_global: Option<SemiGlobalParams>,
+    net: &Net,
     g: &mut Graph,
-    (left, right): (&Tensor, &Tensor),
+    left: &Tensor,
+    right: &Tensor,
     last_stage: usize,
     conf_kind: Option<fops::ConfidenceKind>,
 ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
+    let (cfg, plan) = (&net.cfg, &net.plan);
     let (b, h, w) = crate::net::check_inputs(left, right, last_stage)?;
     let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
     // Replicate padding commutes with the (element-wise affine) normalisation: the int8 pass
@@ -1327,7 +1314,7 @@ fn graph_forward(
         hagg = g.conv(i, &hagg, None)?;
     }
     let mut score = hagg.f32()?.squeeze(1)?;
-    if let Some(sg) = semi_global {
+    if let Some(sg) = net.semi_global {
         score = g
             .prof
             .section(SEMI_GLOBAL, || semi_global_scores(&score, sg))?;

@@ -246,7 +246,7 @@ fn semi_global_values_are_saved_with_the_int8_model() {
     }
     // Without its aggregation the same int8 layers answer differently.
     let mut plain = q.clone();
-    plain.semi_global = None;
+    plain.net.semi_global = None;
     let c = plain.forward(l, r, 0, false).unwrap();
     assert!(max_abs_diff(&a[0], &c[0]) > 1e-3);
     let _ = std::fs::remove_dir_all(&dir);

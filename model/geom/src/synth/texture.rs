@@ -94,9 +94,11 @@ pub fn fine_detail(p: Vec3, fp: f32, amp: f32, seed: u32) -> f32 {
     for k in 0..10u32 {
         let w = band_weight(lambda, fp);
         if w <= 0.0 {
-            // every finer octave is left out too; their mean (0.5) keeps the normalisation
-            norm += a * (1.0 - 0.75f32.powi((10 - k) as i32)) / 0.25;
-            sum += 0.5 * a * (1.0 - 0.75f32.powi((10 - k) as i32)) / 0.25;
+            // Every finer octave is left out too: their amplitudes (a geometric series) count
+            // at their mean, 0.5, as in `fbm`.
+            let rest = a * (1.0 - 0.75f32.powi((10 - k) as i32)) / 0.25;
+            norm += rest;
+            sum += 0.5 * rest;
             break;
         }
         let n = value_noise(p * (1.0 / lambda), seed.wrapping_add(k * 104_729));
