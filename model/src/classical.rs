@@ -74,9 +74,8 @@ fn census(grey: &[f32], w: usize, h: usize, radius: usize) -> Vec<u64> {
     out
 }
 
-/// The disparity of every left pixel (full resolution, pixels) by census + SGM. Errors: images
-/// of different or zero size, a census radius above 3 (more than 64 bits).
-pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Result<DisparityMap> {
+/// Images of one non-zero size and a census that fits 64 bits.
+fn check_inputs(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Result<()> {
     if left.dimensions() != right.dimensions() {
         return Err(ModelError::Invalid(format!(
             "census + SGM: left {:?} and right {:?} differ in size",
@@ -93,12 +92,31 @@ pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Res
             p.radius
         )));
     }
+    Ok(())
+}
+
+/// The disparity of every left pixel (full resolution, pixels) by census + SGM. Errors: images
+/// of different or zero size, a census radius above 3 (more than 64 bits).
+pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Result<DisparityMap> {
+    check_inputs(left, right, p)?;
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    let agg = aggregated_scores(left, right, p);
+    let mut out = DisparityMap::new(w, h);
+    for (i, o) in out.data.iter_mut().enumerate() {
+        *o = winner(&agg, p.max_disp.max(1), w * h, i).disparity;
+    }
+    Ok(out)
+}
+
+/// The aggregated scores (higher is better), level-major: `agg[k * h * w + y * w + x]` for
+/// disparity `k` of left pixel (x, y). Sizes are checked by the callers.
+fn aggregated_scores(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Vec<f32> {
     let (w, h) = (left.width() as usize, left.height() as usize);
     let d = p.max_disp.max(1);
     let cl = census(&luma(left), w, h, p.radius);
     let cr = census(&luma(right), w, h, p.radius);
-    // Scores (higher is better): minus the Hamming distance; a level that would match outside
-    // the right image gets the worst distance there is.
+    // Scores: minus the Hamming distance; a level that would match outside the right image
+    // gets the worst distance there is.
     let bits = ((2 * p.radius + 1).pow(2) - 1) as f32;
     let hw = h * w;
     let mut score = vec![-bits; d * hw];
@@ -116,19 +134,140 @@ pub fn census_sgm(left: &RgbImage, right: &RgbImage, p: &CensusSgmParams) -> Res
     }
     let mut agg = vec![0f32; score.len()];
     crate::ops::semi_global_raw(&score, (1, d, h, w), p.p1, p.p2, 1.0, &mut agg);
-    drop(score);
-    let mut out = DisparityMap::new(w, h);
-    for (i, o) in out.data.iter_mut().enumerate() {
-        let at = |k: usize| agg[k * hw + i];
-        let mut best = 0;
-        for k in 1..d {
-            if at(k) > at(best) {
-                best = k;
+    agg
+}
+
+/// The winning level of pixel `i` with its sub-pixel offset, and by how much it beats the best
+/// level that is not its neighbour (the uniqueness margin, in score units; infinite with no
+/// such level).
+struct Winner {
+    disparity: f32,
+    margin: f32,
+}
+
+fn winner(agg: &[f32], d: usize, hw: usize, i: usize) -> Winner {
+    let at = |k: usize| agg[k * hw + i];
+    let mut best = 0;
+    for k in 1..d {
+        if at(k) > at(best) {
+            best = k;
+        }
+    }
+    let rival = (0..d)
+        .filter(|k| k.abs_diff(best) > 1)
+        .map(at)
+        .fold(f32::NEG_INFINITY, f32::max);
+    Winner {
+        disparity: best as f32 + subpixel(best, d, at),
+        margin: at(best) - rival,
+    }
+}
+
+/// What [`left_right_checked`] keeps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProxyFilter {
+    /// Left-right agreement asked of a kept disparity, px.
+    pub tolerance: f32,
+    /// Least lead of the winning level over every level that is not its neighbour, in units of
+    /// P1: a winner by less is ambiguous (repetitive or flat texture).
+    pub uniqueness: f32,
+    /// Kept regions (4-connected, neighbours within 1 px) smaller than this many pixels are
+    /// dropped: isolated agreements of noise, the speckles of a textureless wall.
+    pub min_region: usize,
+}
+
+impl Default for ProxyFilter {
+    /// 1 px agreement, a lead of 2 P1, regions of at least 100 pixels (the usual magnitudes of
+    /// a semi-global matcher's post-filter, not tuned on any benchmark).
+    fn default() -> Self {
+        Self {
+            tolerance: 1.0,
+            uniqueness: 2.0,
+            min_region: 100,
+        }
+    }
+}
+
+/// Census + SGM disparities of the left view kept only where they are trustworthy: the winner
+/// is unique (`filter.uniqueness`), the right view's own disparities (the matcher run on the
+/// swapped, mirrored pair, which is again a rectified pair with positive disparities) agree
+/// within `filter.tolerance` px at the pixel the left disparity points to, and the pixel lies
+/// in a region of such pixels at least `filter.min_region` large. Rejected pixels (occlusions,
+/// mismatches, flat or repetitive texture, matches outside the right image, disparity 0) are
+/// 0, "no value". These are the proxy labels of real unlabelled pairs in training: sparse, but
+/// right where a classical matcher is right. Errors as [`census_sgm`].
+pub fn left_right_checked(
+    left: &RgbImage,
+    right: &RgbImage,
+    p: &CensusSgmParams,
+    filter: &ProxyFilter,
+) -> Result<DisparityMap> {
+    let flip = image::imageops::flip_horizontal;
+    let (w, h) = (left.width() as usize, left.height() as usize);
+    check_inputs(left, right, p)?;
+    let d = p.max_disp.max(1);
+    let agg = aggregated_scores(left, right, p);
+    let mut dl = DisparityMap::new(w, h);
+    for (i, o) in dl.data.iter_mut().enumerate() {
+        let win = winner(&agg, d, w * h, i);
+        if win.margin >= filter.uniqueness * p.p1 {
+            *o = win.disparity;
+        }
+    }
+    drop(agg);
+    let dr_mirrored = census_sgm(&flip(right), &flip(left), p)?;
+    for (y, row) in dl.data.chunks_mut(w).enumerate() {
+        let r_row = &dr_mirrored.data[y * w..(y + 1) * w];
+        for (x, d) in row.iter_mut().enumerate() {
+            let xr = (x as f32 - *d).round();
+            // The right pixel xr is column w-1-xr of the mirrored right disparity.
+            let agrees = *d > 0.0
+                && xr >= 0.0
+                && (r_row[w - 1 - xr as usize] - *d).abs() <= filter.tolerance;
+            if !agrees {
+                *d = 0.0;
             }
         }
-        *o = best as f32 + subpixel(best, d, at);
     }
-    Ok(out)
+    drop_small_regions(&mut dl, filter.min_region);
+    Ok(dl)
+}
+
+/// Sets to 0 every 4-connected region of values (> 0, neighbours within 1 px of each other)
+/// smaller than `min_region` pixels.
+fn drop_small_regions(d: &mut DisparityMap, min_region: usize) {
+    let (w, n) = (d.width, d.data.len());
+    let mut seen = vec![false; n];
+    let (mut region, mut stack) = (Vec::new(), Vec::new());
+    for start in 0..n {
+        if seen[start] || d.data[start] <= 0.0 {
+            continue;
+        }
+        region.clear();
+        seen[start] = true;
+        stack.push(start);
+        while let Some(i) = stack.pop() {
+            region.push(i);
+            let (x, v) = (i % w, d.data[i]);
+            let neighbours = [
+                (x > 0).then(|| i - 1),
+                (x + 1 < w).then(|| i + 1),
+                i.checked_sub(w),
+                (i + w < n).then_some(i + w),
+            ];
+            for j in neighbours.into_iter().flatten() {
+                if !seen[j] && d.data[j] > 0.0 && (d.data[j] - v).abs() <= 1.0 {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+        if region.len() < min_region {
+            for &i in &region {
+                d.data[i] = 0.0;
+            }
+        }
+    }
 }
 
 /// The offset in (-1/2, 1/2) of the vertex of the parabola through the best level and its two
@@ -244,5 +383,73 @@ mod tests {
             (bad as f64) < 0.2 * n as f64,
             "{bad} of {n} non-occluded pixels off by > 3 px"
         );
+    }
+
+    #[test]
+    fn small_regions_are_dropped_and_large_ones_kept() {
+        // Row-major 6x3: a 2-pixel island of 5s, a 9-pixel region of 9..10 (steps <= 1 px)
+        // beside a jump of 3 px that splits off a 1-pixel region of 13.
+        let mut d = DisparityMap::new(6, 3);
+        let v = [
+            5.0, 5.0, 0.0, 9.0, 9.5, 13.0, //
+            0.0, 0.0, 0.0, 9.0, 10.0, 10.0, //
+            0.0, 0.0, 9.0, 9.0, 9.5, 10.0,
+        ];
+        d.data.copy_from_slice(&v);
+        drop_small_regions(&mut d, 3);
+        let want = [
+            0.0, 0.0, 0.0, 9.0, 9.5, 0.0, //
+            0.0, 0.0, 0.0, 9.0, 10.0, 10.0, //
+            0.0, 0.0, 9.0, 9.0, 9.5, 10.0,
+        ];
+        assert_eq!(d.data, want);
+    }
+
+    #[test]
+    fn left_right_check_keeps_the_matched_and_drops_the_occluded() {
+        // A synthetic scene: the kept pixels are mostly right, and the exact occlusions are
+        // mostly dropped (a left pixel seen by no right pixel has no consistent match).
+        let cfg = SynthConfig {
+            width: 160,
+            height: 64,
+            max_disp: 24.0,
+            ..SynthConfig::default()
+        };
+        let s = render_pair(&cfg, 11);
+        let p = CensusSgmParams {
+            max_disp: 32,
+            ..CensusSgmParams::default()
+        };
+        let dense = census_sgm(&s.left, &s.right, &p).unwrap();
+        let kept = left_right_checked(&s.left, &s.right, &p, &ProxyFilter::default()).unwrap();
+        let (mut n_kept, mut bad_kept, mut occ, mut occ_kept) = (0, 0, 0, 0);
+        for (i, (&g, &k)) in s.disparity.data.iter().zip(&kept.data).enumerate() {
+            assert!(
+                k == 0.0 || k == dense.data[i],
+                "a kept value is the dense one"
+            );
+            if g <= 0.0 {
+                continue;
+            }
+            if s.occlusion.data[i] != 0 {
+                occ += 1;
+                occ_kept += usize::from(k > 0.0);
+            } else if k > 0.0 {
+                n_kept += 1;
+                bad_kept += usize::from((k - g).abs() > 3.0);
+            }
+        }
+        assert!(n_kept > 1000, "{n_kept} pixels kept");
+        assert!(
+            (bad_kept as f64) < 0.05 * n_kept as f64,
+            "{bad_kept} of {n_kept} kept pixels off by > 3 px"
+        );
+        assert!(
+            occ > 50 && occ_kept * 2 < occ,
+            "{occ_kept} of {occ} occluded kept"
+        );
+        // On an identical pair every disparity is 0 and 0 is "no value": nothing is kept.
+        let none = left_right_checked(&s.left, &s.left, &p, &ProxyFilter::default()).unwrap();
+        assert!(none.data.iter().filter(|&&d| d > 0.0).count() * 20 < none.data.len());
     }
 }

@@ -18,6 +18,7 @@ use std::sync::Mutex;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
+use gousm_model::classical::{self, CensusSgmParams, ProxyFilter};
 use gousm_model::error::{ModelError, Result};
 use gousm_model::io::{self, datasets::StereoPairPaths};
 use gousm_model::plane::{DisparityMap, Mask, Plane};
@@ -78,11 +79,21 @@ pub enum Source {
     },
 }
 
+/// How [`Dataset::with_proxy_labels`] labels unlabelled pairs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ProxyLabels {
+    pub matcher: CensusSgmParams,
+    pub filter: ProxyFilter,
+}
+
 /// A list of samples with an optional in-memory cache of decoded/rendered samples.
 #[derive(Debug)]
 pub struct Dataset {
     pub name: String,
     source: Source,
+    /// Label pairs on disk that have no ground truth with the classical matcher's
+    /// left-right-checked disparities ([`Dataset::with_proxy_labels`]).
+    proxy: Option<ProxyLabels>,
     cache: Vec<Mutex<Option<Sample>>>,
     cache_enabled: bool,
 }
@@ -187,8 +198,34 @@ impl Dataset {
         Self {
             name,
             source,
+            proxy: None,
             cache: (0..n).map(|_| Mutex::new(None)).collect(),
             cache_enabled: true,
+        }
+    }
+
+    /// Pairs on disk without ground truth get proxy labels: the disparities of the classical
+    /// matcher ([`gousm_model::classical::left_right_checked`]) where its left and right views
+    /// agree, 0 ("no value") elsewhere. Not ground truth, and not the paper: a departure that
+    /// gives the supervised term of the combined mode something to hold on to in real images,
+    /// where a classical matcher is right on most textured pixels (the proxy supervision of
+    /// unsupervised adaptation, Tonioni et al. 2017). Computed once per pair when the
+    /// dataset caches; synthetic scenes keep their exact ground truth.
+    pub fn with_proxy_labels(mut self, proxy: ProxyLabels) -> Self {
+        self.set_proxy_labels(proxy);
+        self
+    }
+
+    fn set_proxy_labels(&mut self, proxy: ProxyLabels) {
+        match &mut self.source {
+            Source::Concat { parts, .. } => {
+                parts.iter_mut().for_each(|p| p.set_proxy_labels(proxy))
+            }
+            Source::Files(_) => {
+                self.name.push_str(" with proxy labels");
+                self.proxy = Some(proxy);
+            }
+            Source::Synthetic { .. } => {}
         }
     }
 
@@ -212,7 +249,7 @@ impl Dataset {
     pub fn has_gt(&self) -> bool {
         match &self.source {
             Source::Synthetic { .. } => true,
-            Source::Files(p) => p.iter().any(|p| p.gt.is_some()),
+            Source::Files(p) => self.proxy.is_some() || p.iter().any(|p| p.gt.is_some()),
             Source::Concat { parts, .. } => parts.iter().any(Dataset::has_gt),
         }
     }
@@ -221,7 +258,7 @@ impl Dataset {
     pub fn may_have_gt(&self, i: usize) -> bool {
         match &self.source {
             Source::Synthetic { .. } => true,
-            Source::Files(p) => p[i].gt.is_some() || p[i].gt_noc.is_some(),
+            Source::Files(p) => self.proxy.is_some() || p[i].gt.is_some() || p[i].gt_noc.is_some(),
             Source::Concat { parts, index } => {
                 let (k, j) = index[i];
                 parts[k].may_have_gt(j)
@@ -280,7 +317,21 @@ impl Dataset {
                     calib: Some((s.focal_px, s.baseline_m)),
                 })
             }
-            Source::Files(pairs) => load_pair(&pairs[i]),
+            Source::Files(pairs) => {
+                let mut s = load_pair(&pairs[i])?;
+                if let (None, Some(p)) = (&s.gt, &self.proxy) {
+                    s.gt = Some(
+                        classical::left_right_checked(&s.left, &s.right, &p.matcher, &p.filter)
+                            .map_err(|e| {
+                                ModelError::Invalid(format!(
+                                    "{}: proxy labels: {e}",
+                                    pairs[i].left.display()
+                                ))
+                            })?,
+                    );
+                }
+                Ok(s)
+            }
             Source::Concat { parts, index } => {
                 let (k, j) = index[i];
                 parts[k].get(j)
@@ -647,6 +698,45 @@ mod tests {
         let direct = synth::render_pair(&synth, 6);
         assert_eq!(c.get(1).unwrap().left, direct.left);
         assert!(c.get(4).unwrap().gt.is_none());
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn proxy_labels_are_the_classical_matchers_checked_disparities() {
+        // A synthetic pair written as an unlabelled folder, inside a concat: with proxy labels
+        // its sample gets exactly the classical matcher's left-right-checked map, and the
+        // synthetic part keeps its exact ground truth.
+        let synth = SynthConfig {
+            width: 96,
+            height: 48,
+            max_disp: 16.0,
+            ..Default::default()
+        };
+        let scene = synth::render_pair(&synth, 21);
+        let d = std::env::temp_dir().join(format!("gousm-proxy-{}", std::process::id()));
+        for (side, img) in [("left", &scene.left), ("right", &scene.right)] {
+            std::fs::create_dir_all(d.join(side)).unwrap();
+            img.save(d.join(side).join("a.png")).unwrap();
+        }
+        let proxy = ProxyLabels {
+            matcher: CensusSgmParams {
+                max_disp: 24,
+                ..Default::default()
+            },
+            filter: ProxyFilter::default(),
+        };
+        let a = Dataset::synthetic(synth.clone(), 5, 1, false).unwrap();
+        let c = Dataset::concat(vec![(a, 1), (Dataset::folder(&d).unwrap(), 2)])
+            .with_proxy_labels(proxy);
+        assert!((0..3).all(|i| c.may_have_gt(i)));
+        let want =
+            classical::left_right_checked(&scene.left, &scene.right, &proxy.matcher, &proxy.filter)
+                .unwrap();
+        let got = c.get(2).unwrap().gt.expect("proxy labels");
+        assert_eq!(got.data, want.data);
+        assert!(got.data.iter().any(|&v| v > 0.0), "some pixels labelled");
+        let exact = sky_as_far(synth::render_pair(&synth, 5).disparity);
+        assert_eq!(c.get(0).unwrap().gt.unwrap().data, exact.data);
         std::fs::remove_dir_all(&d).ok();
     }
 

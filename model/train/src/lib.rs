@@ -87,6 +87,10 @@ pub struct DataConfig {
     /// How often each `extra_train` sample appears per pass (a dozen real pairs among a thousand
     /// synthetic scenes would otherwise be seen once an epoch).
     pub extra_repeat: usize,
+    /// Give the `extra_train` pairs (and a folder `val` set) that have no ground truth proxy
+    /// labels: the classical matcher's left-right-checked disparities over `synth.max_disp`
+    /// levels ([`data::Dataset::with_proxy_labels`]), which the supervised term then trains on.
+    pub proxy_labels: bool,
 }
 
 impl Default for DataConfig {
@@ -104,6 +108,7 @@ impl Default for DataConfig {
             synth_rigs: Vec::new(),
             extra_train: Vec::new(),
             extra_repeat: 1,
+            proxy_labels: false,
         }
     }
 }
@@ -322,6 +327,18 @@ pub struct Trainer {
 /// Builds the datasets named by the config.
 pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
     let d = &cfg.data;
+    let with_proxy = |set: Dataset| {
+        if !d.proxy_labels {
+            return set;
+        }
+        set.with_proxy_labels(data::ProxyLabels {
+            matcher: gousm_model::classical::CensusSgmParams {
+                max_disp: d.synth.max_disp.ceil() as usize,
+                ..Default::default()
+            },
+            filter: Default::default(),
+        })
+    };
     let synthetic = |seed: u64, count: usize| {
         Dataset::synthetic_rigs(
             d.synth.clone(),
@@ -341,7 +358,10 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
     } else {
         let mut parts = vec![(main, 1)];
         for f in &d.extra_train {
-            parts.push((Dataset::folder(Path::new(f))?, d.extra_repeat.max(1)));
+            parts.push((
+                with_proxy(Dataset::folder(Path::new(f))?),
+                d.extra_repeat.max(1),
+            ));
         }
         Dataset::concat(parts)
     };
@@ -352,7 +372,7 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
             cfg.seed.wrapping_mul(7919).wrapping_add(d.synth_val_seed),
             d.synth_val,
         )?),
-        p => Some(Dataset::folder(Path::new(p))?),
+        p => Some(with_proxy(Dataset::folder(Path::new(p))?)),
     };
     Ok((train, val))
 }
