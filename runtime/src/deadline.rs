@@ -173,6 +173,11 @@ impl DeadlinePolicy {
         self.max_stage
     }
 
+    /// The start-up calibration of a forward pass ending at `stage` (us).
+    pub fn calibrated_us(&self, stage: usize) -> f64 {
+        self.calib_us[stage.min(MAX_STAGES - 1)]
+    }
+
     /// Predicted time (us) of a forward pass ending at `stage`, margin included.
     pub fn predict_forward_us(&self, stage: usize) -> f64 {
         self.calib_us[stage.min(MAX_STAGES - 1)] * self.drift * self.margin

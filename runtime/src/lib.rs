@@ -27,5 +27,6 @@ pub mod pipeline;
 pub mod post;
 pub mod signals;
 pub mod stats;
+pub mod threads;
 
 pub use error::{Result, RuntimeError};

@@ -74,6 +74,17 @@ pub trait DepthModel: Send {
 
     /// Human-readable name for logs and reports.
     fn describe(&self) -> String;
+
+    /// The worker threads of a pass, where they can change between passes (`None`: fixed, and
+    /// the forward stage does not tune them; see [`crate::threads`]).
+    fn threads(&self) -> Option<usize> {
+        None
+    }
+
+    /// Sets the worker threads of the next passes; false where the count is fixed.
+    fn set_threads(&mut self, _threads: usize) -> bool {
+        false
+    }
 }
 
 /// A model without a network, for tests and for measuring the pipeline's own overhead.
@@ -89,6 +100,36 @@ pub trait DepthModel: Send {
 pub struct StubModel {
     pub spin_us: [u64; 4],
     pub min_size: usize,
+    /// A thread count the pipeline may tune, and a load that sets in (`None`: fixed count).
+    pub threads: Option<StubThreads>,
+}
+
+/// For the thread tuner's tests: the stub reports `threads` threads and, from pass
+/// `load_after` on, spins `slow_at_max` times its `spin_us` with all `max` threads and
+/// `slow_below` times with fewer (another process on a core, where one thread is faster).
+#[derive(Clone, Debug, Default)]
+pub struct StubThreads {
+    pub max: usize,
+    pub threads: usize,
+    pub load_after: u64,
+    pub slow_at_max: f64,
+    pub slow_below: f64,
+    /// Passes so far.
+    pub passes: u64,
+}
+
+impl StubThreads {
+    /// The spin factor of the next pass (and counts it).
+    fn next_factor(&mut self) -> f64 {
+        self.passes += 1;
+        if self.passes <= self.load_after {
+            1.0
+        } else if self.threads >= self.max {
+            self.slow_at_max
+        } else {
+            self.slow_below
+        }
+    }
 }
 
 impl StubModel {
@@ -130,7 +171,8 @@ impl DepthModel for StubModel {
         out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
         let stage = last_stage.min(3);
-        let spin = self.spin_us[stage];
+        let factor = self.threads.as_mut().map_or(1.0, StubThreads::next_factor);
+        let spin = (self.spin_us[stage] as f64 * factor) as u64;
         if spin > 0 {
             let t = std::time::Instant::now();
             while t.elapsed().as_micros() < spin as u128 {
@@ -150,6 +192,20 @@ impl DepthModel for StubModel {
 
     fn describe(&self) -> String {
         "stub model (constant disparity, confidence ramp, no network)".into()
+    }
+
+    fn threads(&self) -> Option<usize> {
+        self.threads.as_ref().map(|t| t.threads)
+    }
+
+    fn set_threads(&mut self, threads: usize) -> bool {
+        match &mut self.threads {
+            Some(t) => {
+                t.threads = threads;
+                true
+            }
+            None => false,
+        }
     }
 }
 

@@ -157,4 +157,12 @@ impl DepthModel for NetModel {
     fn describe(&self) -> String {
         self.what.clone()
     }
+
+    fn threads(&self) -> Option<usize> {
+        self.net.threads()
+    }
+
+    fn set_threads(&mut self, threads: usize) -> bool {
+        self.net.set_threads(threads)
+    }
 }

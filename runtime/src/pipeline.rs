@@ -58,6 +58,7 @@ use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::DepthModel;
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
+use crate::threads::{ThreadTuner, TunerParams};
 
 mod counters;
 mod link;
@@ -70,7 +71,7 @@ use link::Link;
 use receive::{ReceiveState, receive_loop};
 pub use report::{PipelineReport, StageStats};
 pub use stages::calibrate;
-use stages::{Forward, Outcome, Post, Publish, Stage};
+use stages::{Forward, Outcome, Post, Publish, Stage, start_threads};
 
 /// What a source delivered into a slot.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -135,6 +136,9 @@ pub struct PipelineConfig {
     /// Factor on the confidence of the pixels the occlusion mask marks (the post stage's part of
     /// the confidence; default `ConfidenceParams::default().occluded_factor`, as `gousm infer`).
     pub occluded_factor: f32,
+    /// Tune the forward pass's thread count from its timings where the model allows it
+    /// (the int8 network; see [`crate::threads`]). Off by default (measured there).
+    pub adapt_threads: bool,
 }
 
 impl PipelineConfig {
@@ -150,6 +154,7 @@ impl PipelineConfig {
             stats_ring: crate::stats::DEFAULT_RING,
             calib_reps: 2,
             occluded_factor: gousm_model::confidence::ConfidenceParams::default().occluded_factor,
+            adapt_threads: false,
         }
     }
 }
@@ -248,7 +253,11 @@ impl Pipeline {
         sink: SinkFactory,
     ) -> Result<Pipeline> {
         let f = cfg.format;
-        let (max_stage, calib_us) = check_and_calibrate(&cfg, model.as_mut())?;
+        let Calibration {
+            max_stage,
+            calib_us,
+            start_threads,
+        } = check_and_calibrate(&cfg, model.as_mut())?;
         let free = Arc::new(ArrayQueue::new(cfg.slots));
         for _ in 0..cfg.slots {
             let _ = free.push(Box::new(FrameSlot::new(f)));
@@ -269,7 +278,7 @@ impl Pipeline {
         let (to_post, post_in) = Link::new(cfg.slots);
         let (to_pub, pub_in) = Link::new(cfg.slots);
         let (light, ring) = (cfg.layout.light_cpus(), cfg.stats_ring);
-        let (forward, post) = stages(&cfg, model, refine, max_stage, calib_us);
+        let (forward, post) = stages(&cfg, model, refine, max_stage, calib_us, start_threads);
         let w = &wiring;
         let threads = vec![
             spawn_receive(w, &cfg, source, to_fwd.clone())?,
@@ -381,10 +390,15 @@ impl Pipeline {
 
 /// Checks the configuration and the frame size against the model, and calibrates the forward
 /// pass per anytime stage; returns the highest stage to run and the calibration.
-fn check_and_calibrate(
-    cfg: &PipelineConfig,
-    model: &mut dyn DepthModel,
-) -> Result<(usize, [f64; MAX_STAGES])> {
+/// What [`check_and_calibrate`] found: the highest stage to run, the forward time per stage,
+/// and for a model whose thread count can change, (every thread, the count to start with).
+struct Calibration {
+    max_stage: usize,
+    calib_us: [f64; MAX_STAGES],
+    start_threads: Option<(usize, usize)>,
+}
+
+fn check_and_calibrate(cfg: &PipelineConfig, model: &mut dyn DepthModel) -> Result<Calibration> {
     let f = cfg.format;
     model.check_size(f.width, f.height)?;
     if cfg.slots < 4 {
@@ -404,12 +418,23 @@ fn check_and_calibrate(
             if let Some(c) = cfg.layout.forward_cpus() {
                 pin_current_thread(c);
             }
-            calibrate(model, f, max_stage, cfg.calib_reps)
+            let calib = calibrate(model, f, max_stage, cfg.calib_reps)?;
+            let threads = if cfg.adapt_threads {
+                start_threads(model, f, max_stage, cfg.calib_reps, calib[max_stage])?
+            } else {
+                None
+            };
+            Ok::<_, RuntimeError>((calib, threads))
         })
         .join()
         .map_err(|_| RuntimeError::Thread("calibration".into()))?
     })?;
-    Ok((max_stage, calib_us))
+    let (calib_us, start_threads) = calib_us;
+    Ok(Calibration {
+        max_stage,
+        calib_us,
+        start_threads,
+    })
 }
 
 /// The forward and post stages with their recorders.
@@ -419,8 +444,12 @@ fn stages(
     refine: Box<dyn Refine>,
     max_stage: usize,
     calib_us: [f64; MAX_STAGES],
+    start_threads: Option<(usize, usize)>,
 ) -> (Forward, Post) {
     let rec = || LatencyRecorder::new(cfg.stats_ring);
+    // The tuner starts where the start-up timing left the model: `(every thread, start)`.
+    let tuner =
+        start_threads.map(|(max, n)| ThreadTuner::new(max, TunerParams::default()).starting_at(n));
     let forward = Forward {
         model,
         policy: DeadlinePolicy::new(cfg.budget, max_stage, calib_us),
@@ -432,6 +461,7 @@ fn stages(
         queue: rec(),
         fwd: rec(),
         by_stage: (0..MAX_STAGES).map(|_| rec()).collect(),
+        tuner,
         result: Ok(()),
     };
     let post = Post {

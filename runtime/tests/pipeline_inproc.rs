@@ -10,7 +10,7 @@ use gousm_runtime::RuntimeError;
 use gousm_runtime::deadline::Budget;
 use gousm_runtime::frame::{FrameFormat, FrameSlot};
 use gousm_runtime::inproc::{PacedSource, Published, RecordingSink};
-use gousm_runtime::model::StubModel;
+use gousm_runtime::model::{StubModel, StubThreads};
 use gousm_runtime::pipeline::{
     CounterSnapshot, FrameSink, FrameSource, Pipeline, PipelineConfig, PipelineReport, Receive,
     SinkFactory, SourceFactory,
@@ -149,6 +149,7 @@ fn deadline_that_nothing_meets_drops_every_frame() {
     let model = StubModel {
         spin_us: [200, 400, 800, 1600],
         min_size: 0,
+        threads: None,
     };
     let r = run(c, model, paced(0.0, n), sink_factory(sink), n);
     let c = r.counters;
@@ -163,6 +164,7 @@ fn frame_size_the_model_cannot_take_is_a_clear_error() {
     let model = StubModel {
         spin_us: [0; 4],
         min_size: 100,
+        threads: None,
     };
     let e = Pipeline::start(
         cfg(),
@@ -222,6 +224,7 @@ fn budget_stops_the_forward_at_a_stage_that_fits() {
     let model = StubModel {
         spin_us: [0, 0, 0, 50_000],
         min_size: 0,
+        threads: None,
     };
     let r = run(c, model, paced(200.0, n), sink_factory(sink), n);
     assert!(r.error.is_none(), "{:?}", r.error);
@@ -243,6 +246,7 @@ fn run_under_camera_period(spin_us: [u64; 4], n: u64) -> (CounterSnapshot, Vec<u
     let model = StubModel {
         spin_us,
         min_size: 0,
+        threads: None,
     };
     let r = run(c, model, paced(50.0, n), sink_factory(sink), n);
     assert!(r.error.is_none(), "{:?}", r.error);
@@ -360,6 +364,7 @@ fn resolution_changes_are_followed_and_refused_sizes_counted() {
     let sink_f = sink_factory(sink);
     let model = StubModel {
         min_size: 16,
+        threads: None,
         ..Default::default()
     };
     let p = Pipeline::start(cfg(), Box::new(model), Box::new(NoRefine), source, sink_f).unwrap();
@@ -387,4 +392,92 @@ fn resolution_changes_are_followed_and_refused_sizes_counted() {
     }
     // The frames of the new size are published, not only received.
     assert!(log.iter().filter(|l| l.0 >= 15).count() >= 8, "{log:?}");
+}
+
+/// The stub with stage 3 costing 3 ms, reporting two tunable threads, under a load from its
+/// 11th pass on that makes two threads 2x slower than calibrated and one thread 1.3x.
+/// [`cfg`] with the thread tuner on, calibrating with medians of three passes.
+fn adapting() -> PipelineConfig {
+    let mut c = cfg();
+    c.adapt_threads = true;
+    c.calib_reps = 3;
+    c
+}
+
+fn loaded_stub() -> StubModel {
+    loaded_stub_after(10)
+}
+
+fn loaded_stub_after(load_after: u64) -> StubModel {
+    StubModel {
+        spin_us: [0, 0, 0, 3_000],
+        min_size: 0,
+        threads: Some(StubThreads {
+            max: 2,
+            threads: 2,
+            load_after,
+            slow_at_max: 2.0,
+            slow_below: 1.3,
+            passes: 0,
+        }),
+    }
+}
+
+#[test]
+fn a_slowed_forward_pass_gets_fewer_threads_and_the_report_counts_them() {
+    // A 100 Hz camera: a 6 ms pass keeps up, so (nearly) every frame runs a pass.
+    let n = 80;
+    let sink = RecordingSink::new(100, (0, 0));
+    let r = run(
+        adapting(),
+        loaded_stub(),
+        paced(100.0, n),
+        sink_factory(sink),
+        n,
+    );
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let st = &r.stats;
+    assert_eq!(
+        st.forward_threads.len(),
+        gousm_runtime::threads::MAX_THREADS
+    );
+    let passes: u64 = st.forward_threads.iter().sum();
+    assert_eq!(passes, st.forward.count() as u64);
+    // One thread ran for at least a window: in a trial once the load came (and kept unless
+    // the machine's own noise hid the difference), or from the start where the start-up
+    // timing already saw one thread faster.
+    assert!(st.forward_threads[0] >= 6, "{:?}", st.forward_threads);
+    assert!(
+        r.markdown().contains("forward threads: 2 x "),
+        "{}",
+        r.markdown()
+    );
+    // With the tuning off (the default), the count stays and nothing is reported.
+    let c = cfg();
+    assert!(!c.adapt_threads);
+    let sink = RecordingSink::new(100, (0, 0));
+    let r = run(c, loaded_stub(), paced(100.0, n), sink_factory(sink), n);
+    assert!(r.stats.forward_threads.is_empty() && r.stats.thread_changes == 0);
+    assert!(!r.markdown().contains("forward threads"));
+}
+
+#[test]
+fn a_load_present_at_start_up_starts_with_fewer_threads() {
+    // Loaded from the first pass: the calibration ran slow with two threads, the start-up
+    // timing with one is faster, so the passes start with one thread and
+    // stay there until the first probe, `probe_every` passes later.
+    let n = 80;
+    let c = adapting();
+    let sink = RecordingSink::new(100, (0, 0));
+    let r = run(
+        c,
+        loaded_stub_after(0),
+        paced(100.0, n),
+        sink_factory(sink),
+        n,
+    );
+    assert!(r.error.is_none(), "{:?}", r.error);
+    let t = &r.stats.forward_threads;
+    let probe_every = gousm_runtime::threads::TunerParams::default().probe_every as u64;
+    assert!(t[0] >= probe_every.min(t[0] + t[1]), "{t:?}");
 }

@@ -43,12 +43,25 @@ pub trait StereoNet: Send + Sync {
         last_stage: usize,
         kind: ConfidenceKind,
     ) -> candle_core::Result<(Vec<Tensor>, Tensor)>;
+
+    /// The worker threads a pass uses, where the network can change them between passes
+    /// (the int8 network's convolutions); `None` where the count is fixed for the process
+    /// (the f32 network: candle's pool).
+    fn threads(&self) -> Option<usize> {
+        None
+    }
+
+    /// Sets the worker threads of the next passes; false (nothing changed) where the count is
+    /// fixed.
+    fn set_threads(&mut self, _threads: usize) -> bool {
+        false
+    }
 }
 
 /// [`StereoNet`] by the inherent `forward` (in inference mode) and `forward_with_confidence`,
 /// which the f32 and the int8 network both have, with the same contract.
 macro_rules! stereo_net_by_forward {
-    ($net:ty) => {
+    ($net:ty $(, threads: $get:ident, $set:ident)?) => {
         impl StereoNet for $net {
             fn infer(
                 &self,
@@ -67,8 +80,17 @@ macro_rules! stereo_net_by_forward {
             ) -> candle_core::Result<(Vec<Tensor>, Tensor)> {
                 self.forward_with_confidence(l, r, last, kind)
             }
+            $(
+                fn threads(&self) -> Option<usize> {
+                    Some(self.$get())
+                }
+                fn set_threads(&mut self, threads: usize) -> bool {
+                    self.$set(threads);
+                    true
+                }
+            )?
         }
     };
 }
 stereo_net_by_forward!(Gousm);
-stereo_net_by_forward!(crate::quant::QuantGousm);
+stereo_net_by_forward!(crate::quant::QuantGousm, threads: threads, set_threads);

@@ -849,6 +849,15 @@ impl QuantGousm {
         })
     }
 
+    /// The worker threads of the int8 layers (the first one's: [`Self::set_threads`] sets them
+    /// all alike; 1 without int8 layers).
+    pub fn threads(&self) -> usize {
+        self.layers
+            .iter()
+            .find_map(|l| l.q.as_ref().map(|q| q.threads))
+            .unwrap_or(1)
+    }
+
     /// Sets the worker threads of every int8 layer.
     pub fn set_threads(&mut self, threads: usize) {
         for l in &mut self.layers {

@@ -71,6 +71,9 @@ pub struct Args {
     /// Thread layout for `gousm run`.
     #[arg(long, value_enum, default_value = "shared")]
     pub layout: CoreLayout,
+    /// `gousm run --adapt-threads`: tune the forward pass's thread count at run time.
+    #[arg(long)]
+    pub adapt_threads: bool,
     /// Run the runtime with the stub model (no network): plumbing tests.
     #[arg(long, hide = true)]
     pub stub_model: bool,
@@ -334,6 +337,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .args(["--layout", layout_name(args.layout)])
         .args(&model_flags);
     run_cmd.args(["--budget-ms", &args.budget_ms]);
+    if args.adapt_threads {
+        run_cmd.arg("--adapt-threads");
+    }
     kids.spawn("gousm run", &mut run_cmd, &out.join("run.log"))?;
     kids.spawn(
         "gousm-sink",
@@ -556,6 +562,14 @@ fn print_table(
         j["cpu_cores"].as_f64().unwrap_or(0.0),
         j["goapp_p99_over_p50"].as_f64().unwrap_or(0.0)
     );
+    if let Some(t) = j["forward_threads"].as_object().filter(|t| !t.is_empty()) {
+        let used: Vec<String> = t.iter().rev().map(|(n, k)| format!("{n} x {k}")).collect();
+        println!(
+            "forward threads (tuned): {} passes, {} changes",
+            used.join(", "),
+            j["thread_changes"]
+        );
+    }
     if let Ok(v) = saved.lock() {
         for s in v.iter() {
             println!("snapshot: {s}");

@@ -60,6 +60,12 @@ pub struct Args {
     /// Thread layout on the cores (see `gousm_runtime::affinity`).
     #[arg(long, value_enum, default_value = "shared")]
     pub layout: CoreLayout,
+    /// Tune the int8 network's thread count at run time: fewer threads while the passes run
+    /// slower than calibrated and fewer measure faster (another process on a core), back when
+    /// they no longer do (`gousm_runtime::threads`). Off by default: on the 2-core machines
+    /// measured so far it gained nothing beyond the noise and its trials cost p99.
+    #[arg(long)]
+    pub adapt_threads: bool,
     /// GOAPP neighbours N (paper default 10); 0 disables occlusion mask and GOAPP.
     #[arg(long, default_value_t = 10)]
     pub neighbours: usize,
@@ -180,6 +186,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.budget = budget;
     cfg.max_stage = args.max_stage;
     cfg.layout = args.layout;
+    cfg.adapt_threads = args.adapt_threads;
     cfg.camera_timeout = Some(camera_timeout);
     let pid = std::process::id();
     let (source, sink) = ipc_ends(

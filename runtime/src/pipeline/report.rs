@@ -27,6 +27,10 @@ pub struct StageStats {
     pub publish: LatencyRecorder,
     /// Capture to published (what the pipeline adds end to end; the sink adds the last hop).
     pub end_to_end: LatencyRecorder,
+    /// Forward passes run with `i + 1` threads, where the count is tuned (empty: fixed).
+    pub forward_threads: Vec<u64>,
+    /// How often the tuner changed the forward pass's thread count.
+    pub thread_changes: u64,
 }
 
 impl StageStats {
@@ -43,6 +47,8 @@ impl StageStats {
             goapp: r(),
             publish: r(),
             end_to_end: r(),
+            forward_threads: Vec::new(),
+            thread_changes: 0,
         }
     }
 
@@ -121,6 +127,11 @@ impl PipelineReport {
             "throughput_hz": self.throughput_hz(),
             "calib_ms": self.calib_us.map(|v| v / 1000.0),
             "goapp_p99_over_p50": self.stats.goapp.summary().p99_over_p50(),
+            "forward_threads": self.stats.forward_threads.iter().enumerate()
+                .filter(|(_, n)| **n > 0)
+                .map(|(i, n)| ((i + 1).to_string(), serde_json::json!(n)))
+                .collect::<serde_json::Map<_, _>>(),
+            "thread_changes": self.stats.thread_changes,
             "error": self.error,
         })
     }
@@ -151,6 +162,27 @@ impl PipelineReport {
             self.cpu_cores(),
             self.stats.goapp.summary().p99_over_p50(),
         ));
+        if let Some(t) = self.threads_line() {
+            s.push_str(&t);
+            s.push('\n');
+        }
         s
+    }
+
+    /// "forward threads: 2 x 140, 1 x 12 passes (3 changes)", where the count was tuned.
+    fn threads_line(&self) -> Option<String> {
+        let st = &self.stats;
+        let used: Vec<String> = (1..=st.forward_threads.len())
+            .rev()
+            .filter(|&n| st.forward_threads[n - 1] > 0)
+            .map(|n| format!("{n} x {}", st.forward_threads[n - 1]))
+            .collect();
+        (!used.is_empty()).then(|| {
+            format!(
+                "forward threads: {} passes ({} changes)",
+                used.join(", "),
+                st.thread_changes
+            )
+        })
     }
 }

@@ -14,6 +14,7 @@ use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::{DepthModel, ForwardBuffers, ForwardOut};
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
+use crate::threads::{MAX_THREADS, ThreadTuner};
 
 /// What a stage did with a slot.
 pub(super) enum Outcome {
@@ -44,6 +45,8 @@ pub(super) struct Forward {
     pub queue: LatencyRecorder,
     pub fwd: LatencyRecorder,
     pub by_stage: Vec<LatencyRecorder>,
+    /// The forward pass's thread count, tuned from its timings (`None`: fixed).
+    pub tuner: Option<ThreadTuner>,
     pub result: Result<()>,
 }
 
@@ -52,6 +55,11 @@ impl Forward {
     /// it (frames queued meanwhile are superseded and counted, as always). False when the
     /// model refuses the size (the frame is dropped as `wrong_size`, logged once per size).
     fn follow(&mut self, new: FrameFormat, shared: &Shared) -> bool {
+        // Calibrate with every thread, as at start-up: the tuner's ratios are against it.
+        if let Some(t) = &mut self.tuner {
+            t.restart();
+            self.model.set_threads(t.threads());
+        }
         match reconfigure_forward(self.model.as_mut(), new, self.max_stage, self.calib_reps) {
             Ok(calib) => {
                 self.policy = DeadlinePolicy::new(self.budget, self.max_stage, calib);
@@ -121,6 +129,11 @@ impl Stage for Forward {
                 s.meta.t_forward_done = now_ns();
                 let us = us_between(start, s.meta.t_forward_done);
                 self.policy.observe_forward(stage, us);
+                if let Some(t) = &mut self.tuner
+                    && let Some(n) = t.observe(us as f64 / self.policy.calibrated_us(stage))
+                {
+                    self.model.set_threads(n);
+                }
                 self.fwd.record_us(us);
                 self.by_stage[stage].record_us(us);
                 Outcome::Next(slot)
@@ -137,6 +150,10 @@ impl Stage for Forward {
         stats.queue = self.queue;
         stats.forward = self.fwd;
         stats.forward_by_stage = self.by_stage;
+        if let Some(t) = &self.tuner {
+            stats.forward_threads = (1..=MAX_THREADS).map(|n| t.passes_with(n)).collect();
+            stats.thread_changes = t.changes();
+        }
         self.result
     }
 }
@@ -265,18 +282,58 @@ pub fn calibrate(
             e => e,
         })?;
     for (k, c) in calib.iter_mut().enumerate().take(stages + 1) {
-        let mut t: Vec<f64> = (0..reps.max(1))
-            .map(|_| {
-                let s = Instant::now();
-                model
-                    .forward(&img, &img, format.width, format.height, k, out.out())
-                    .map(|_| s.elapsed().as_secs_f64() * 1e6)
-            })
-            .collect::<Result<_>>()?;
-        t.sort_by(f64::total_cmp);
-        *c = t[t.len() / 2];
+        *c = median_pass_us(model, &img, format, k, reps, &mut out)?;
     }
     Ok(calib)
+}
+
+/// The median time (us) of `reps` passes ending at `stage` on the blank frame `img`.
+fn median_pass_us(
+    model: &mut dyn DepthModel,
+    img: &[f32],
+    format: FrameFormat,
+    stage: usize,
+    reps: usize,
+    out: &mut ForwardBuffers,
+) -> Result<f64> {
+    let mut t: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let s = Instant::now();
+            model
+                .forward(img, img, format.width, format.height, stage, out.out())
+                .map(|_| s.elapsed().as_secs_f64() * 1e6)
+        })
+        .collect::<Result<_>>()?;
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+/// The thread count to start with, for a model whose count can change: one less than now
+/// where a pass ending at `stage` is faster with it than `calib_us` (its time with every
+/// thread) by more than 3 %, which means a load on the cores already (see
+/// [`crate::threads`]); else the count it has. Returns (the count it had, the count to start
+/// with), `None` for a fixed count or a single thread. Leaves the model at the second.
+pub(super) fn start_threads(
+    model: &mut dyn DepthModel,
+    format: FrameFormat,
+    stage: usize,
+    reps: usize,
+    calib_us: f64,
+) -> Result<Option<(usize, usize)>> {
+    let Some(max) = model.threads().filter(|&n| n > 1) else {
+        return Ok(None);
+    };
+    model.set_threads(max - 1);
+    let img = vec![0.5f32; 3 * format.pixels()];
+    let mut out = ForwardBuffers::new(format.width, format.height);
+    let fewer = median_pass_us(model, &img, format, stage, reps, &mut out)?;
+    let n = if fewer < 0.97 * calib_us {
+        max - 1
+    } else {
+        max
+    };
+    model.set_threads(n);
+    Ok(Some((max, n)))
 }
 
 /// Checks that the model takes frames of `format` and calibrates the deadline policy for it;
