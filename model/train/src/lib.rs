@@ -87,7 +87,7 @@ pub struct DataConfig {
     /// How often each `extra_train` sample appears per pass (a dozen real pairs among a thousand
     /// synthetic scenes would otherwise be seen once an epoch).
     pub extra_repeat: usize,
-    /// Give the `extra_train` pairs (and a folder `val` set) that have no ground truth proxy
+    /// Give the pairs of folders (`train`, `extra_train`, `val`) that have no ground truth proxy
     /// labels: the classical matcher's left-right-checked disparities over `synth.max_disp`
     /// levels ([`data::Dataset::with_proxy_labels`]), which the supervised term then trains on.
     pub proxy_labels: bool,
@@ -351,7 +351,7 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
     let main = if d.train == "synthetic" {
         synthetic(cfg.seed.wrapping_mul(7919), d.synth_train)?
     } else {
-        Dataset::folder(Path::new(&d.train))?
+        with_proxy(Dataset::folder(Path::new(&d.train))?)
     };
     let mut train = if d.extra_train.is_empty() {
         main

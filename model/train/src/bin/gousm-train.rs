@@ -180,6 +180,12 @@ struct FinetuneArgs {
     /// Stop (after checkpointing) once training has run this many seconds.
     #[arg(long)]
     time_limit: Option<u64>,
+    /// Label your pairs with the classical matcher's left-right-checked disparities (proxy
+    /// labels, `data.proxy_labels`), which the default weights' last training step used on
+    /// real pairs. Off by default: the before/after table of the weights' README was measured
+    /// without them.
+    #[arg(long)]
+    proxy_labels: bool,
     /// Override any config field (repeatable), e.g. --set augment.grey=0.5.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
@@ -562,7 +568,7 @@ fn train_and_export(run: Result<()>, trainer: &Trainer, export: Option<&Path>) -
 /// of those weights.
 fn run_finetune(a: FinetuneArgs) -> Result<()> {
     let base = if a.replay > 0 {
-        replay_base(&a.data, a.replay)?
+        replay_base(&a.data, a.replay, a.proxy_labels)?
     } else {
         toml::Table::new()
     };
@@ -582,6 +588,7 @@ fn run_finetune(a: FinetuneArgs) -> Result<()> {
         no_progress: a.no_progress,
     };
     let mut cfg = load_config_over(base, &common)?;
+    cfg.data.proxy_labels |= a.proxy_labels;
     let src = if a.from == "default" {
         gousm_model::net::WeightsSource::Embedded
     } else {
@@ -616,7 +623,7 @@ const DEFAULT_RECIPE: &str = include_str!("../../../weights/default.recipe.toml"
 /// the user's pairs of `dir`, repeated to about as many samples, with the unsupervised loss
 /// (they have no ground truth). Measured on a synthetic domain the default weights never saw:
 /// GOAT on the new pairs alone made D1 worse, with the replay it improved (model/weights/README.md).
-fn replay_base(dir: &std::path::Path, replay: usize) -> Result<toml::Table> {
+fn replay_base(dir: &std::path::Path, replay: usize, proxy_labels: bool) -> Result<toml::Table> {
     let recipe: toml::Table = toml::from_str(DEFAULT_RECIPE).context("the default recipe")?;
     let pairs = gousm_model::io::datasets::detect(dir)
         .with_context(|| format!("--data {}", dir.display()))?
@@ -637,6 +644,7 @@ fn replay_base(dir: &std::path::Path, replay: usize) -> Result<toml::Table> {
         "extra_repeat".into(),
         (replay.div_ceil(pairs) as i64).into(),
     );
+    data.insert("proxy_labels".into(), proxy_labels.into());
     let mut base = toml::Table::new();
     base.insert("data".into(), data.into());
     if let Some(aug) = recipe.get("augment") {

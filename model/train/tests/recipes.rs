@@ -1,0 +1,29 @@
+//! Every recipe that ships beside the weights is a valid training config: it parses (unknown
+//! keys are errors), passes the config's checks and names a network that exists.
+
+use gousm_train::TrainConfig;
+
+#[test]
+fn shipped_recipes_parse_and_validate() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if !p.to_string_lossy().ends_with(".recipe.toml") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&p).unwrap();
+        let cfg: TrainConfig =
+            toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        cfg.validate()
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        cfg.net_config()
+            .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        n += 1;
+    }
+    assert!(n >= 3, "{n} recipes found in {}", dir.display());
+    // The default recipe trains on real pairs with proxy labels.
+    let text = std::fs::read_to_string(dir.join("default.recipe.toml")).unwrap();
+    let cfg: TrainConfig = toml::from_str(&text).unwrap();
+    assert!(cfg.data.proxy_labels && !cfg.data.extra_train.is_empty());
+}
