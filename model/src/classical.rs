@@ -354,22 +354,27 @@ mod tests {
         assert_eq!(wrong, 0, "{wrong} pixels away from the shift");
     }
 
-    #[test]
-    fn is_close_to_the_ground_truth_of_synthetic_scenes() {
-        // On the synthetic world's exact ground truth, the matcher is mostly right: this pins
-        // that cost, aggregation and winner are wired correctly (a wrong sign or axis gives
-        // most pixels wrong).
+    /// A 160x64 synthetic scene (disparities up to 24 px) and the matcher over 32 levels.
+    fn small_scene() -> (crate::synth::StereoSample, CensusSgmParams) {
         let cfg = SynthConfig {
             width: 160,
             height: 64,
             max_disp: 24.0,
             ..SynthConfig::default()
         };
-        let s = render_pair(&cfg, 11);
         let p = CensusSgmParams {
             max_disp: 32,
             ..CensusSgmParams::default()
         };
+        (render_pair(&cfg, 11), p)
+    }
+
+    #[test]
+    fn is_close_to_the_ground_truth_of_synthetic_scenes() {
+        // On the synthetic world's exact ground truth, the matcher is mostly right: this pins
+        // that cost, aggregation and winner are wired correctly (a wrong sign or axis gives
+        // most pixels wrong).
+        let (s, p) = small_scene();
         let d = census_sgm(&s.left, &s.right, &p).unwrap();
         let (mut bad, mut n) = (0, 0);
         for (i, (&g, &o)) in s.disparity.data.iter().zip(&d.data).enumerate() {
@@ -409,17 +414,7 @@ mod tests {
     fn left_right_check_keeps_the_matched_and_drops_the_occluded() {
         // A synthetic scene: the kept pixels are mostly right, and the exact occlusions are
         // mostly dropped (a left pixel seen by no right pixel has no consistent match).
-        let cfg = SynthConfig {
-            width: 160,
-            height: 64,
-            max_disp: 24.0,
-            ..SynthConfig::default()
-        };
-        let s = render_pair(&cfg, 11);
-        let p = CensusSgmParams {
-            max_disp: 32,
-            ..CensusSgmParams::default()
-        };
+        let (s, p) = small_scene();
         let dense = census_sgm(&s.left, &s.right, &p).unwrap();
         let kept = left_right_checked(&s.left, &s.right, &p, &ProxyFilter::default()).unwrap();
         let (mut n_kept, mut bad_kept, mut occ, mut occ_kept) = (0, 0, 0, 0);

@@ -26,6 +26,8 @@
 //! CPU degrades the resolution, never the frame rate to zero. A fixed budget
 //! ([`Budget::Fixed`], `--budget-ms`) is hard: a frame that cannot make it is dropped.
 
+use crate::stats::MedianWindow;
+
 /// The anytime stages of the network (0: 1/8, 1: 1/4, 2: 1/2, 3: full resolution).
 pub const MAX_STAGES: usize = 4;
 
@@ -76,13 +78,14 @@ impl std::fmt::Display for Budget {
 #[derive(Clone, Copy, Debug, Default)]
 struct PeriodEstimate {
     last: Option<(u64, u64)>,
-    intervals_us: [f64; Self::WINDOW],
-    filled: usize,
-    next: usize,
+    intervals_us: MedianWindow<PERIOD_WINDOW>,
 }
 
+/// Intervals in the camera-period median.
+const PERIOD_WINDOW: usize = 15;
+
 impl PeriodEstimate {
-    const WINDOW: usize = 15;
+    const WINDOW: usize = PERIOD_WINDOW;
     /// Longest plausible period (us); a longer gap is an outage, not the camera's rate.
     const MAX_US: f64 = 2e6;
 
@@ -93,9 +96,7 @@ impl PeriodEstimate {
         {
             let p = (capture_ns - t) as f64 / 1e3 / (frame_id - id) as f64;
             if p <= Self::MAX_US {
-                self.intervals_us[self.next] = p;
-                self.next = (self.next + 1) % Self::WINDOW;
-                self.filled = (self.filled + 1).min(Self::WINDOW);
+                self.intervals_us.push(p, Self::WINDOW);
             }
         }
         // A restarted camera (ids going back) starts a new pair of stamps.
@@ -104,13 +105,7 @@ impl PeriodEstimate {
 
     /// The median interval (`None` before the first).
     fn period_us(&self) -> Option<f64> {
-        if self.filled == 0 {
-            return None;
-        }
-        let mut v = self.intervals_us;
-        let v = &mut v[..self.filled];
-        v.sort_by(f64::total_cmp);
-        Some(v[self.filled / 2])
+        self.intervals_us.median()
     }
 }
 

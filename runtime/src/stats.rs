@@ -6,6 +6,58 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The last `len` (at most `N`) values of a series in a fixed array, and their median: the
+/// frame path's robust estimates (the camera period, the thread tuner's windows) without
+/// allocation.
+#[derive(Clone, Copy, Debug)]
+pub struct MedianWindow<const N: usize> {
+    values: [f64; N],
+    len: usize,
+    next: usize,
+}
+
+impl<const N: usize> Default for MedianWindow<N> {
+    fn default() -> Self {
+        Self::EMPTY
+    }
+}
+
+impl<const N: usize> MedianWindow<N> {
+    pub const EMPTY: Self = Self {
+        values: [0.0; N],
+        len: 0,
+        next: 0,
+    };
+
+    /// Adds `v`, overwriting the oldest once `cap` (clamped to 1..=N) values are held.
+    pub fn push(&mut self, v: f64, cap: usize) {
+        let cap = cap.clamp(1, N);
+        self.values[self.next % cap] = v;
+        self.next = (self.next % cap + 1) % cap;
+        self.len = (self.len + 1).min(cap);
+    }
+
+    /// Values held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The median (the upper one of an even count), `None` when empty.
+    pub fn median(&self) -> Option<f64> {
+        if self.len == 0 {
+            return None;
+        }
+        let mut v = self.values;
+        let v = &mut v[..self.len];
+        v.sort_by(f64::total_cmp);
+        Some(v[self.len / 2])
+    }
+}
+
 /// Samples kept for percentiles: the last 65,536 frames (256 KiB per stage).
 pub const DEFAULT_RING: usize = 1 << 16;
 
@@ -129,6 +181,27 @@ pub fn markdown_table(rows: &[(String, Summary)]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn median_window_keeps_the_last_values() {
+        let mut w = MedianWindow::<4>::EMPTY;
+        assert_eq!(w.median(), None);
+        for v in [5.0, 1.0, 3.0] {
+            w.push(v, 3);
+        }
+        assert_eq!((w.len(), w.median()), (3, Some(3.0)));
+        // The oldest (5) goes: 1, 3, 9 -> 3; then 3, 9, 10 -> 9.
+        w.push(9.0, 3);
+        assert_eq!(w.median(), Some(3.0));
+        w.push(10.0, 3);
+        assert_eq!((w.len(), w.median()), (3, Some(9.0)));
+        // An even count gives the upper median; a cap above N is N.
+        let mut w = MedianWindow::<2>::default();
+        for v in [4.0, 2.0, 8.0] {
+            w.push(v, 10);
+        }
+        assert_eq!((w.len(), w.median()), (2, Some(8.0)));
+    }
 
     #[test]
     fn percentiles_by_hand() {

@@ -40,6 +40,8 @@
 //! tuner's trials (a noisy machine trips the slowdown rule) cost p99. So it stays an option for
 //! CPUs where oversubscription costs more; the default keeps every thread.
 
+use crate::stats::MedianWindow;
+
 /// When the [`ThreadTuner`] tries another thread count.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TunerParams {
@@ -69,37 +71,8 @@ impl Default for TunerParams {
     }
 }
 
-/// Ratios of the last `n` passes, oldest overwritten first.
-#[derive(Clone, Copy, Debug)]
-struct Window {
-    ratios: [f64; MAX_WINDOW],
-    len: usize,
-    next: usize,
-}
-
-impl Window {
-    const EMPTY: Self = Self {
-        ratios: [0.0; MAX_WINDOW],
-        len: 0,
-        next: 0,
-    };
-
-    fn push(&mut self, ratio: f64, cap: usize) {
-        self.ratios[self.next] = ratio;
-        self.next = (self.next + 1) % cap;
-        self.len = (self.len + 1).min(cap);
-    }
-
-    fn median(&self) -> Option<f64> {
-        if self.len == 0 {
-            return None;
-        }
-        let mut v = self.ratios;
-        let v = &mut v[..self.len];
-        v.sort_by(f64::total_cmp);
-        Some(v[self.len / 2])
-    }
-}
+/// Ratios of the last passes.
+type Window = MedianWindow<MAX_WINDOW>;
 
 #[derive(Clone, Copy, Debug)]
 enum Phase {
@@ -210,7 +183,7 @@ impl ThreadTuner {
                 *since += 1;
                 let since = *since;
                 self.window.push(ratio, p.window);
-                if self.window.len < p.window {
+                if self.window.len() < p.window {
                     return None;
                 }
                 let median = self.window.median()?;
@@ -247,7 +220,7 @@ impl ThreadTuner {
                 } else {
                     at_settled.push(ratio, p.window);
                 }
-                let done = at_settled.len >= p.window && at_other.len >= p.window;
+                let done = at_settled.len() >= p.window && at_other.len() >= p.window;
                 if !done {
                     // Alternate, so that a load that changes during the trial weighs on both.
                     if ran == other { settled } else { other }

@@ -674,6 +674,16 @@ mod tests {
         }
     }
 
+    /// A temporary `left/` + `right/` folder holding one pair, `a.png`.
+    fn pair_folder(tag: &str, left: &RgbImage, right: &RgbImage) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("gousm-{tag}-{}", std::process::id()));
+        for (side, img) in [("left", left), ("right", right)] {
+            std::fs::create_dir_all(d.join(side)).unwrap();
+            img.save(d.join(side).join("a.png")).unwrap();
+        }
+        d
+    }
+
     #[test]
     fn concat_repeats_parts_and_reports_gt_per_sample() {
         let synth = SynthConfig {
@@ -683,13 +693,8 @@ mod tests {
             ..Default::default()
         };
         let a = Dataset::synthetic(synth.clone(), 5, 2, false).unwrap();
-        let d = std::env::temp_dir().join(format!("gousm-concat-{}", std::process::id()));
-        for side in ["left", "right"] {
-            std::fs::create_dir_all(d.join(side)).unwrap();
-            RgbImage::new(32, 16)
-                .save(d.join(side).join("a.png"))
-                .unwrap();
-        }
+        let black = RgbImage::new(32, 16);
+        let d = pair_folder("concat", &black, &black);
         let b = Dataset::folder(&d).unwrap();
         let c = Dataset::concat(vec![(a, 1), (b, 3)]);
         assert_eq!(c.len(), 5);
@@ -713,11 +718,7 @@ mod tests {
             ..Default::default()
         };
         let scene = synth::render_pair(&synth, 21);
-        let d = std::env::temp_dir().join(format!("gousm-proxy-{}", std::process::id()));
-        for (side, img) in [("left", &scene.left), ("right", &scene.right)] {
-            std::fs::create_dir_all(d.join(side)).unwrap();
-            img.save(d.join(side).join("a.png")).unwrap();
-        }
+        let d = pair_folder("proxy", &scene.left, &scene.right);
         let proxy = ProxyLabels {
             matcher: CensusSgmParams {
                 max_disp: 24,
