@@ -4,7 +4,8 @@
 //! content (no occlusion, 40 % occluded) so its fixed latency shows as equal times, on its SIMD
 //! path and on its portable path. The occlusion mask runs on every path the CPU has
 //! (`OcclusionPath::ALL`; the others are printed as skipped), and once more together with
-//! GOAPP as the runtime's post stage runs them.
+//! GOAPP as the runtime's post stage runs them, and as the runtime's `GousmRefine` runs them in
+//! one band and in two bands on two threads (wall time: the latency the post stage adds).
 //! `upsample`: the post stage's upsampling of the 1/8 and 1/4 anytime stages to 1248x384, taps
 //! computed per pixel (`resize_plane`) and once per slot (`PlaneResize`, what the runtime uses).
 
@@ -14,6 +15,7 @@ use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
 use gousm_model::occlusion::{OcclusionDetector, OcclusionParams, OcclusionPath};
 use gousm_model::rng::Rng;
 use gousm_model::{DisparityMap, Mask};
+use gousm_runtime::post::{GousmRefine, Refine};
 
 const W: usize = 1242;
 const H: usize = 375;
@@ -136,6 +138,50 @@ fn cpu_table(_: &mut Criterion) {
         det.path(),
         both - copy
     );
+    // The runtime's Refine, one band and two (alternated, wall time, copy subtracted).
+    let mut one = GousmRefine::new(W, OcclusionParams::default(), DEFAULT_NEIGHBOURS);
+    let mut two = GousmRefine::new(W, OcclusionParams::default(), DEFAULT_NEIGHBOURS).banded(true);
+    let copy_wall = wall_median_ms(200, || work.data.copy_from_slice(black_box(&disp.data)));
+    let mut times = [Vec::new(), Vec::new(), Vec::new()];
+    for _ in 0..5 {
+        for (k, r) in [&mut one, &mut two].into_iter().enumerate() {
+            times[k].push(wall_median_ms(40, || {
+                work.data.copy_from_slice(&disp.data);
+                r.mask(black_box(&work), &mut mask);
+                r.fill(black_box(&mut work), &mask);
+            }));
+        }
+        times[2].push(wall_median_ms(40, || {
+            work.data.copy_from_slice(&disp.data);
+            two.refine(black_box(&mut work), &mut mask);
+        }));
+    }
+    let names = [
+        "one band",
+        "two bands on two threads",
+        "two bands, mask and GOAPP of a band on one thread (refine)",
+    ];
+    for (k, name) in names.iter().enumerate() {
+        times[k].sort_by(f64::total_cmp);
+        println!(
+            "| runtime post (GousmRefine, {name}), wall time, median of 5 alternated medians of 40 (copy subtracted) | {:.3} |",
+            times[k][2] - copy_wall
+        );
+    }
+}
+
+/// Median wall time (ms) of `reps` calls of `f`, after one warm-up call.
+fn wall_median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut v: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t = std::time::Instant::now();
+            f();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn upsample(c: &mut Criterion) {

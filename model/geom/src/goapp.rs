@@ -72,6 +72,10 @@
 
 use crate::plane::{DisparityMap, Mask};
 
+/// Rows processed together (see "Fixed latency"): a band of rows that starts at a multiple of
+/// this is processed exactly as inside the whole image.
+pub const BAND_ROWS: usize = LANES;
+
 /// Default neighbourhood size `N` (paper: 10).
 pub const DEFAULT_NEIGHBOURS: usize = 10;
 
@@ -128,13 +132,23 @@ impl Goapp {
         if !disp.same_size(mask) {
             return false;
         }
-        let w = disp.width;
-        for y0 in (0..disp.height).step_by(LANES) {
-            let lanes = LANES.min(disp.height - y0);
-            let span = y0 * w..(y0 + lanes) * w;
-            self.apply_rows(&mut disp.data[span.clone()], &mask.data[span], w);
-        }
+        self.apply_band(&mut disp.data, &mask.data, disp.width);
         true
+    }
+
+    /// [`Self::apply`] on consecutive rows of width `w` (`disp` and `mask` hold the same whole
+    /// number of rows): a band of an image. Bands that start at a multiple of [`BAND_ROWS`]
+    /// rows give, together, exactly the whole image's result (the same blocks of rows).
+    pub fn apply_band(&mut self, disp: &mut [f32], mask: &[u8], w: usize) {
+        if w == 0 {
+            return;
+        }
+        let height = disp.len().min(mask.len()) / w;
+        for y0 in (0..height).step_by(LANES) {
+            let lanes = LANES.min(height - y0);
+            let span = y0 * w..(y0 + lanes) * w;
+            self.apply_rows(&mut disp[span.clone()], &mask[span], w);
+        }
     }
 
     /// One row, in place. `disp.len() == mask.len()`.

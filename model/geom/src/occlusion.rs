@@ -287,23 +287,27 @@ impl OcclusionDetector {
         if !mask.same_size(disp) {
             *mask = Mask::new(disp.width, disp.height);
         }
-        let w = disp.width;
+        self.detect_rows(&disp.data, &mut mask.data, disp.width);
+    }
+
+    /// [`Self::detect`] on consecutive rows of width `w` (`disp` and `mask` hold the same
+    /// whole number of rows; extra values are left alone): a band of an image, so that bands
+    /// can run on several threads with the same result.
+    pub fn detect_rows(&mut self, disp: &[f32], mask: &mut [u8], w: usize) {
         if w == 0 {
             return;
         }
+        let height = disp.len().min(mask.len()) / w;
+        let (disp, mask) = (&disp[..height * w], &mut mask[..height * w]);
         let (s, margin) = (self.params.subcells, self.params.margin);
         if self.path.is_order_free() && self.params.order_free(w) {
-            self.detect_order_free(disp, mask);
+            self.detect_order_free(disp, mask, w);
             return;
         }
         // The ordered scan, `ROWS` rows at a time; the rows left one by one.
-        let groups = disp.height / ROWS;
+        let groups = height / ROWS;
         let block = ROWS * w;
-        for (d, m) in disp
-            .data
-            .chunks_exact(block)
-            .zip(mask.data.chunks_exact_mut(block))
-        {
+        for (d, m) in disp.chunks_exact(block).zip(mask.chunks_exact_mut(block)) {
             let zbuf = self.zbufs(w, ROWS);
             let rows: [&[f32]; ROWS] = std::array::from_fn(|r| &d[r * w..(r + 1) * w]);
             let mut outs = m.chunks_exact_mut(w);
@@ -313,22 +317,21 @@ impl OcclusionDetector {
                 _ => scan_rows::<ROWS>(zbuf, rows, outs, margin, s),
             }
         }
-        for y in groups * ROWS..disp.height {
-            let row = &disp.data[y * w..(y + 1) * w];
-            self.detect_row(row, mask.row_mut(y));
+        for y in groups * ROWS..height {
+            let row = &disp[y * w..(y + 1) * w];
+            self.detect_row(row, &mut mask[y * w..(y + 1) * w]);
         }
     }
 }
 
 impl OcclusionDetector {
     /// [`Self::detect`] on an order-free path: rows in pairs (see `free`).
-    fn detect_order_free(&mut self, disp: &DisparityMap, mask: &mut Mask) {
-        let w = disp.width;
+    fn detect_order_free(&mut self, disp: &[f32], mask: &mut [u8], w: usize) {
         let l = free::Layout::new(w, self.params.subcells);
         // Allocates only for an image wider than promised; the steady state never resizes.
         self.free.fit(&l);
         let (sc, margin) = (&mut self.free, self.params.margin);
-        for (d, m) in disp.data.chunks(2 * w).zip(mask.data.chunks_mut(2 * w)) {
+        for (d, m) in disp.chunks(2 * w).zip(mask.chunks_mut(2 * w)) {
             match self.path {
                 #[cfg(target_arch = "x86_64")]
                 // SAFETY: the path is only set when the CPU has AVX-512F (`with_path`).

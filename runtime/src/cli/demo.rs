@@ -74,6 +74,9 @@ pub struct Args {
     /// `gousm run --adapt-threads`: tune the forward pass's thread count at run time.
     #[arg(long)]
     pub adapt_threads: bool,
+    /// `gousm run --post-threads N`: threads of the occlusion mask + GOAPP (1 or 2).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub post_threads: u8,
     /// Run the runtime with the stub model (no network): plumbing tests.
     #[arg(long, hide = true)]
     pub stub_model: bool,
@@ -340,6 +343,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.adapt_threads {
         run_cmd.arg("--adapt-threads");
     }
+    run_cmd.args(["--post-threads", &args.post_threads.to_string()]);
     kids.spawn("gousm run", &mut run_cmd, &out.join("run.log"))?;
     kids.spawn(
         "gousm-sink",

@@ -66,6 +66,10 @@ pub struct Args {
     /// measured so far it gained nothing beyond the noise and its trials cost p99.
     #[arg(long)]
     pub adapt_threads: bool,
+    /// Threads of the occlusion mask + GOAPP: 1 (the calling thread), or 2 (two bands of rows
+    /// at once, the second on the forward pass's pool, idle between passes).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub post_threads: u8,
     /// GOAPP neighbours N (paper default 10); 0 disables occlusion mask and GOAPP.
     #[arg(long, default_value_t = 10)]
     pub neighbours: usize,
@@ -175,11 +179,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let refine: Box<dyn Refine> = if args.neighbours == 0 {
         Box::new(NoRefine)
     } else {
-        Box::new(GousmRefine::new(
-            format.width,
-            Default::default(),
-            args.neighbours,
-        ))
+        Box::new(
+            GousmRefine::new(format.width, Default::default(), args.neighbours)
+                .banded(args.post_threads == 2),
+        )
     };
 
     let mut cfg = PipelineConfig::new(format);

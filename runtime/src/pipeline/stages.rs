@@ -175,10 +175,10 @@ impl Stage for Post {
         let start = now_ns();
         s.upsample();
         let t0 = now_ns();
-        self.refine.mask(&s.disparity, &mut s.mask);
-        let t1 = now_ns();
-        self.refine.fill(&mut s.disparity, &s.mask);
-        let t2 = now_ns();
+        // The mask's time as the refine measured it (the first band's, with two bands); GOAPP
+        // is the rest of the call.
+        let t1 = t0 + self.refine.refine(&mut s.disparity, &mut s.mask);
+        let t2 = now_ns().max(t1);
         s.finish_outputs();
         if let Err(e) = s.finish_confidence(self.occluded_factor) {
             shared.counters.dropped_error.fetch_add(1, Ordering::AcqRel);
