@@ -533,7 +533,13 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
         (s, s2, h)
     }
-    let files: [(&str, &[u8], &str, &[u8]); 3] = [
+    let files: [(&str, &[u8], &str, &[u8]); 4] = [
+        (
+            "wide-proxy",
+            include_bytes!("../../weights/wide-proxy.safetensors"),
+            include_str!("../../weights/wide-proxy.json"),
+            include_bytes!("../../weights/wide-proxy.int8.safetensors"),
+        ),
         (
             "wide-sgm",
             include_bytes!("../../weights/wide-sgm.safetensors"),
@@ -570,24 +576,29 @@ fn default_weight_files_give_the_pinned_outputs() {
             }
         }
     }
-    // Printed by this test with the FNV-1a of the bits: the `wide-sgm` rows (the default
-    // weights since 2026-12-21) on the AMD EPYC (Zen 4); the `edge` rows on a 2-core Xeon
+    // Printed by this test with the FNV-1a of the bits: the `wide-proxy` rows (the default
+    // weights since 2026-12-21 07:20 UTC) and the `wide-sgm` rows (the default before) on
+    // the AMD EPYC (Zen 4); the `edge` rows on a 2-core Xeon
     // (AVX-512 VNNI; an AMD EPYC Zen 4 prints the same bits), the `wide` rows, those of the
     // default recipe's run after GOAT epoch 18, on the AMD EPYC (2026-12-20; the int8 rows
     // with the 3e-3 calibration clip, the same bits on avx2-rows and avx512-rows).
-    let want: [(&str, &str, usize, f64, f64); 12] = [
-        ("wide-sgm", "f32", 0, 2122.732840, 50033.230277), // 0x39fb18492119a1ba
+    let want: [(&str, &str, usize, f64, f64); 16] = [
+        ("wide-proxy", "f32", 0, 2321.284712, 59989.011760), // 0x9edc3789a2f9ce31
+        ("wide-proxy", "f32", 3, 159550.025871, 4317150.791384), // 0x1c9ab1306333a630
+        ("wide-proxy", "int8", 0, 2312.691810, 59594.587980), // 0x05bfab7529ce346f
+        ("wide-proxy", "int8", 3, 158343.151774, 4258015.150944), // 0x9ed8f3e81c81a5ca
+        ("wide-sgm", "f32", 0, 2122.732840, 50033.230277),   // 0x39fb18492119a1ba
         ("wide-sgm", "f32", 3, 144770.548273, 3571019.013807), // 0x45d21fc623ac226b
-        ("wide-sgm", "int8", 0, 2089.024712, 48628.971310), // 0x679f0957684151e4
+        ("wide-sgm", "int8", 0, 2089.024712, 48628.971310),  // 0x679f0957684151e4
         ("wide-sgm", "int8", 3, 142407.359549, 3468906.310324), // 0xd2813525673109a6
-        ("wide", "f32", 0, 1965.761029, 44158.667925),     // 0x386de7cf42d0f9e5
-        ("wide", "f32", 3, 129726.138944, 2941399.915559), // 0x4f4d9545ec558e78
-        ("wide", "int8", 0, 1999.594202, 46276.732764),    // 0x7db000364ed9cc5b
-        ("wide", "int8", 3, 132018.340373, 3077939.937347), // 0xcf131b557a858674
-        ("edge", "f32", 0, 1900.901405, 43046.533209),     // 0x013b375fba973302
-        ("edge", "f32", 3, 123339.178305, 2807394.758949), // 0xdce08eb0a4ae1c76
-        ("edge", "int8", 0, 1902.949900, 43063.709107),    // 0x847f9616b7ad8145
-        ("edge", "int8", 3, 123433.135990, 2805982.166198), // 0x9e807f65bea49994
+        ("wide", "f32", 0, 1965.761029, 44158.667925),       // 0x386de7cf42d0f9e5
+        ("wide", "f32", 3, 129726.138944, 2941399.915559),   // 0x4f4d9545ec558e78
+        ("wide", "int8", 0, 1999.594202, 46276.732764),      // 0x7db000364ed9cc5b
+        ("wide", "int8", 3, 132018.340373, 3077939.937347),  // 0xcf131b557a858674
+        ("edge", "f32", 0, 1900.901405, 43046.533209),       // 0x013b375fba973302
+        ("edge", "f32", 3, 123339.178305, 2807394.758949),   // 0xdce08eb0a4ae1c76
+        ("edge", "int8", 0, 1902.949900, 43063.709107),      // 0x847f9616b7ad8145
+        ("edge", "int8", 3, 123433.135990, 2805982.166198),  // 0x9e807f65bea49994
     ];
     for (g, w) in got.iter().zip(&want) {
         assert_eq!((g.0, g.1, g.2), (w.0, w.1, w.2));
