@@ -863,6 +863,45 @@ pub fn predict(
     Ok(net::tensor_to_disparity(&d)?)
 }
 
+/// Re-estimates the batch norms' running statistics of `net` on `crops` crops of `crop` size
+/// (cycling over `set`, no flip, no photometric change): forward passes in training mode, no
+/// gradient step, so only the statistics move. The batch norms average with momentum 0.1, so
+/// the last 20 or so crops decide.
+///
+/// Why: batch-1 training leaves the statistics to the last few crops of an epoch, and they
+/// switch the network between domains. The default weights' statistics re-estimated on 9 real
+/// pairs took the disagreement with the classical matcher on 3 held-out pairs of the same
+/// camera from 24.1 % to 15.7 % (and the previous default's from 62.1 % to 26.3 %), while the
+/// synthetic D1 went the other way (`model/weights/README.md`, "Batch-norm statistics"): the
+/// statistics belong to the camera. Not in the paper.
+pub fn adapt_batch_norms(
+    net: &Gousm,
+    set: &Dataset,
+    crops: usize,
+    crop: (usize, usize),
+    seed: u64,
+    device: &Device,
+) -> Result<()> {
+    if set.is_empty() {
+        return Err(ModelError::Invalid(format!("{}: no pairs", set.name)));
+    }
+    let aug = data::AugmentConfig {
+        flip: 0.0,
+        photometric: false,
+        grey: 0.0,
+        ..Default::default()
+    };
+    let mut rng = gousm_model::rng::Rng::new(seed);
+    for k in 0..crops {
+        let s = set.get(k % set.len())?;
+        let p = data::prepare(&s, Some(crop), &aug, &mut rng);
+        let l = rgb_to_tensor(&p.left, device)?;
+        let r = rgb_to_tensor(&p.right, device)?;
+        net.forward(&l, &r, net::STAGES - 1, true)?;
+    }
+    Ok(())
+}
+
 /// D1 / EPE / depth metrics on all, non-occluded and occluded pixels, without and with GOAPP
 /// (the GOAPP mask comes from the prediction itself, as at run time).
 pub fn validate(

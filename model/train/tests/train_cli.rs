@@ -292,6 +292,71 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
 }
 
 #[test]
+fn adapt_bn_moves_only_the_batch_norm_statistics() {
+    let dir = std::env::temp_dir().join(format!("gousm-train-adapt-bn-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let synth = gousm_model::synth::SynthConfig {
+        width: 96,
+        height: 48,
+        focal_px: 60.0,
+        max_disp: 16.0,
+        ..Default::default()
+    };
+    let s = gousm_model::synth::render_pair(&synth, 41);
+    for (side, img) in [("left", &s.left), ("right", &s.right)] {
+        std::fs::create_dir_all(dir.join("pairs").join(side)).unwrap();
+        img.save(dir.join("pairs").join(side).join("0.png"))
+            .unwrap();
+    }
+    let cfg = GousmConfig::tiny();
+    let (_, vm) = net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
+    let w = dir.join("from.safetensors");
+    net::save(&w, &vm, &cfg).unwrap();
+    let adapted = dir.join("adapted.safetensors");
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(["adapt-bn", "--from", w.to_str().unwrap()])
+        .args(["--data", dir.join("pairs").to_str().unwrap()])
+        .args(["--crops", "3", "--crop", "64x32"])
+        .args(["--out", adapted.to_str().unwrap()])
+        .output()
+        .unwrap();
+    succeeded(&out);
+    assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), cfg);
+    let a = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).unwrap();
+    let b = candle_core::safetensors::load(&adapted, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(a.len(), b.len());
+    let (mut stats, mut moved) = (0, 0);
+    for (k, t) in &a {
+        let d = (t - &b[k]).unwrap().abs().unwrap().sum_all().unwrap();
+        let d = d.to_scalar::<f32>().unwrap();
+        if k.ends_with("running_mean") || k.ends_with("running_var") {
+            stats += 1;
+            moved += usize::from(d > 0.0);
+        } else {
+            assert_eq!(d, 0.0, "{k} changed");
+        }
+    }
+    assert!(
+        stats > 0 && moved == stats,
+        "{moved} of {stats} statistics moved"
+    );
+    // a bad crop is one line
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(["adapt-bn", "--from", w.to_str().unwrap()])
+        .args(["--data", dir.join("pairs").to_str().unwrap()])
+        .args(["--crop", "64by32", "--out", adapted.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("--crop 64by32") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn ablation_over_seeds_reports_each_seed_and_the_spread() {
     let dir = std::env::temp_dir().join(format!("gousm-train-ablation-{}", std::process::id()));
     let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))

@@ -42,6 +42,28 @@ enum Cmd {
     /// Post-training int8 quantisation: writes W.int8.safetensors beside W (calibration on
     /// synthetic pairs), which `gousm run` / `gousm infer --precision int8` then load directly.
     Quantize(QuantizeArgs),
+    /// Re-estimate the batch norms' statistics on your own unlabelled pairs (seconds, no
+    /// training): the statistics belong to the camera (model/weights/README.md).
+    AdaptBn(AdaptBnArgs),
+}
+
+#[derive(Args, Debug, Clone)]
+struct AdaptBnArgs {
+    /// Weights to start from: "default" (the embedded default weights) or W.safetensors.
+    #[arg(long, default_value = "default")]
+    from: String,
+    /// Folder of unlabelled pairs from the camera (left/ + right/ PNGs, or a KITTI raw drive).
+    #[arg(long)]
+    data: PathBuf,
+    /// Crops passed through the network (cycling over the pairs); the last 20 or so decide.
+    #[arg(long, default_value_t = 40)]
+    crops: usize,
+    /// Crop WxH (smaller images are used whole).
+    #[arg(long, default_value = "512x256")]
+    crop: String,
+    /// Where to write the adapted weights (safetensors, with its JSON beside).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -306,15 +328,7 @@ fn load_config_over(mut table: toml::Table, c: &Common) -> Result<TrainConfig> {
     cfg.steps_per_epoch = c.steps_per_epoch.unwrap_or(cfg.steps_per_epoch);
     cfg.batch = c.batch.unwrap_or(cfg.batch);
     if let Some(cr) = &c.crop {
-        let Some((w, h)) = cr.split_once('x') else {
-            bail!("--crop {cr}: expected WxH, e.g. 512x256");
-        };
-        let w: usize = w
-            .parse()
-            .with_context(|| format!("--crop {cr}: bad width"))?;
-        let h: usize = h
-            .parse()
-            .with_context(|| format!("--crop {cr}: bad height"))?;
+        let (w, h) = parse_size(cr).with_context(|| format!("--crop {cr}"))?;
         cfg.crop = [w, h];
     }
     cfg.optim.lr = c.lr.unwrap_or(cfg.optim.lr);
@@ -839,14 +853,46 @@ fn dump_samples(
     Ok(())
 }
 
-fn run_quantize(a: QuantizeArgs) -> Result<()> {
-    let Some((w, h)) = a
-        .size
-        .split_once('x')
-        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
-    else {
-        bail!("--size {}: expected WxH, e.g. 1248x384", a.size);
+fn run_adapt_bn(a: AdaptBnArgs) -> Result<()> {
+    let crop = parse_size(&a.crop).with_context(|| format!("--crop {}", a.crop))?;
+    let src = if a.from == "default" {
+        gousm_model::net::WeightsSource::Embedded
+    } else {
+        gousm_model::net::WeightsSource::File(PathBuf::from(&a.from))
     };
+    let cfg = src
+        .saved_config()
+        .with_context(|| format!("--from {}", a.from))?
+        .with_context(|| format!("--from {}: no W.json beside it", a.from))?;
+    let dev = gousm_train::Device::Cpu;
+    let (net, vm) = src
+        .load(&cfg, &dev)
+        .with_context(|| format!("--from {}", a.from))?;
+    let set = gousm_train::data::Dataset::folder(&a.data)
+        .with_context(|| format!("--data {}", a.data.display()))?;
+    gousm_train::adapt_batch_norms(&net, &set, a.crops, crop, 1, &dev)
+        .with_context(|| format!("adapting on {}", a.data.display()))?;
+    gousm_model::net::save(&a.out, &vm, &cfg)
+        .with_context(|| format!("{}: cannot write", a.out.display()))?;
+    eprintln!(
+        "batch-norm statistics of {} re-estimated on {} crops of {} written to {}",
+        a.from,
+        a.crops,
+        set.name,
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// `WxH` as (width, height).
+fn parse_size(s: &str) -> Result<(usize, usize)> {
+    s.split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+        .with_context(|| format!("{s:?}: expected WxH, e.g. 512x256"))
+}
+
+fn run_quantize(a: QuantizeArgs) -> Result<()> {
+    let (w, h) = parse_size(&a.size).with_context(|| format!("--size {}", a.size))?;
     let out = gousm_model::quant::calib::quantize_file(&a.weights, a.out.as_deref(), a.pairs, w, h)
         .with_context(|| format!("quantising {}", a.weights.display()))?;
     eprintln!(
@@ -864,6 +910,7 @@ fn main() -> std::process::ExitCode {
         Some(Cmd::Validate(a)) => run_validate(a),
         Some(Cmd::Finetune(a)) => run_finetune(a),
         Some(Cmd::Quantize(a)) => run_quantize(a),
+        Some(Cmd::AdaptBn(a)) => run_adapt_bn(a),
         None => run_train(cli.train),
     };
     match r {
