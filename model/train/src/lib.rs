@@ -871,7 +871,7 @@ pub fn predict(
 /// Why: batch-1 training leaves the statistics to the last few crops of an epoch, and they
 /// switch the network between domains. The default weights' statistics re-estimated on 9 real
 /// pairs took the disagreement with the classical matcher on 3 held-out pairs of the same
-/// camera from 24.1 % to 15.7 % (and the previous default's from 62.1 % to 26.3 %), while the
+/// camera from 24.1 % to 15.4 % (and the previous default's from 62.1 % to 26.3 %), while the
 /// synthetic D1 went the other way (`model/weights/README.md`, "Batch-norm statistics"): the
 /// statistics belong to the camera. Not in the paper.
 pub fn adapt_batch_norms(
