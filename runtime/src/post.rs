@@ -112,39 +112,13 @@ impl GousmRefine {
 }
 
 impl Refine for GousmRefine {
+    /// The whole image on the calling thread (the pipeline calls [`Refine::refine`], which
+    /// runs the bands).
     fn mask(&mut self, disparity: &DisparityMap, mask: &mut Mask) {
-        let cut = self.cut(disparity.height);
-        let [a, b] = &mut self.bands;
-        match cut {
-            Some(cut) if mask.same_size(disparity) => {
-                let w = disparity.width;
-                let (d0, d1) = disparity.data.split_at(cut * w);
-                let (m0, m1) = mask.data.split_at_mut(cut * w);
-                rayon::join(
-                    || a.detector.detect_rows(d0, m0, w),
-                    || b.detector.detect_rows(d1, m1, w),
-                );
-            }
-            _ => a.detector.detect(disparity, mask),
-        }
+        self.bands[0].detector.detect(disparity, mask);
     }
     fn fill(&mut self, disparity: &mut DisparityMap, mask: &Mask) {
-        let cut = self.cut(disparity.height);
-        let [a, b] = &mut self.bands;
-        match cut {
-            Some(cut) if mask.same_size(disparity) => {
-                let w = disparity.width;
-                let (d0, d1) = disparity.data.split_at_mut(cut * w);
-                let (m0, m1) = mask.data.split_at(cut * w);
-                rayon::join(
-                    || a.goapp.apply_band(d0, m0, w),
-                    || b.goapp.apply_band(d1, m1, w),
-                );
-            }
-            _ => {
-                a.goapp.apply(disparity, mask);
-            }
-        }
+        self.bands[0].goapp.apply(disparity, mask);
     }
     /// Each band makes its mask and fills it on its own thread: one join instead of two, and
     /// a band's rows are still in that core's cache when GOAPP reads them.

@@ -208,10 +208,8 @@ fn resume_continues_the_same_run_folder_after_kills() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-#[test]
-fn finetune_adapts_given_weights_on_unlabelled_pairs() {
-    let dir = std::env::temp_dir().join(format!("gousm-train-finetune-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+/// `n` small synthetic pairs (96x48, seeds 40..) as an unlabelled `left/` + `right/` folder.
+fn write_pairs(dir: &std::path::Path, n: u64) {
     let synth = gousm_model::synth::SynthConfig {
         width: 96,
         height: 48,
@@ -220,14 +218,20 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
         clutter: 3,
         ..Default::default()
     };
-    for i in 0..2 {
+    for i in 0..n {
         let s = gousm_model::synth::render_pair(&synth, 40 + i);
         for (side, img) in [("left", &s.left), ("right", &s.right)] {
-            std::fs::create_dir_all(dir.join("pairs").join(side)).unwrap();
-            img.save(dir.join("pairs").join(side).join(format!("{i}.png")))
-                .unwrap();
+            std::fs::create_dir_all(dir.join(side)).unwrap();
+            img.save(dir.join(side).join(format!("{i}.png"))).unwrap();
         }
     }
+}
+
+#[test]
+fn finetune_adapts_given_weights_on_unlabelled_pairs() {
+    let dir = std::env::temp_dir().join(format!("gousm-train-finetune-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    write_pairs(&dir.join("pairs"), 2);
     let cfg = GousmConfig::tiny();
     let (_, vm) = net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
     let w = dir.join("from.safetensors");
@@ -295,19 +299,7 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
 fn adapt_bn_moves_only_the_batch_norm_statistics() {
     let dir = std::env::temp_dir().join(format!("gousm-train-adapt-bn-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let synth = gousm_model::synth::SynthConfig {
-        width: 96,
-        height: 48,
-        focal_px: 60.0,
-        max_disp: 16.0,
-        ..Default::default()
-    };
-    let s = gousm_model::synth::render_pair(&synth, 41);
-    for (side, img) in [("left", &s.left), ("right", &s.right)] {
-        std::fs::create_dir_all(dir.join("pairs").join(side)).unwrap();
-        img.save(dir.join("pairs").join(side).join("0.png"))
-            .unwrap();
-    }
+    write_pairs(&dir.join("pairs"), 1);
     let cfg = GousmConfig::tiny();
     let (_, vm) = net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
     let w = dir.join("from.safetensors");

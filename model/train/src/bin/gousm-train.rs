@@ -603,11 +603,7 @@ fn run_finetune(a: FinetuneArgs) -> Result<()> {
     };
     let mut cfg = load_config_over(base, &common)?;
     cfg.data.proxy_labels |= a.proxy_labels;
-    let src = if a.from == "default" {
-        gousm_model::net::WeightsSource::Embedded
-    } else {
-        gousm_model::net::WeightsSource::File(PathBuf::from(&a.from))
-    };
+    let src = weights_source(&a.from);
     let net = src
         .saved_config()
         .with_context(|| format!("--from {}", a.from))?
@@ -855,11 +851,7 @@ fn dump_samples(
 
 fn run_adapt_bn(a: AdaptBnArgs) -> Result<()> {
     let crop = parse_size(&a.crop).with_context(|| format!("--crop {}", a.crop))?;
-    let src = if a.from == "default" {
-        gousm_model::net::WeightsSource::Embedded
-    } else {
-        gousm_model::net::WeightsSource::File(PathBuf::from(&a.from))
-    };
+    let src = weights_source(&a.from);
     let cfg = src
         .saved_config()
         .with_context(|| format!("--from {}", a.from))?
@@ -882,6 +874,15 @@ fn run_adapt_bn(a: AdaptBnArgs) -> Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// `--from`: "default" (the embedded default weights) or a weights file.
+fn weights_source(from: &str) -> gousm_model::net::WeightsSource {
+    if from == "default" {
+        gousm_model::net::WeightsSource::Embedded
+    } else {
+        gousm_model::net::WeightsSource::File(PathBuf::from(from))
+    }
 }
 
 /// `WxH` as (width, height).
