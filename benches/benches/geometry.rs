@@ -142,24 +142,18 @@ fn cpu_table(_: &mut Criterion) {
     let mut one = GousmRefine::new(W, OcclusionParams::default(), DEFAULT_NEIGHBOURS);
     let mut two = GousmRefine::new(W, OcclusionParams::default(), DEFAULT_NEIGHBOURS).banded(true);
     let copy_wall = wall_median_ms(200, || work.data.copy_from_slice(black_box(&disp.data)));
-    let mut times = [Vec::new(), Vec::new(), Vec::new()];
+    let mut times = [Vec::new(), Vec::new()];
     for _ in 0..5 {
         for (k, r) in [&mut one, &mut two].into_iter().enumerate() {
             times[k].push(wall_median_ms(40, || {
                 work.data.copy_from_slice(&disp.data);
-                r.mask(black_box(&work), &mut mask);
-                r.fill(black_box(&mut work), &mask);
+                r.refine(black_box(&mut work), &mut mask);
             }));
         }
-        times[2].push(wall_median_ms(40, || {
-            work.data.copy_from_slice(&disp.data);
-            two.refine(black_box(&mut work), &mut mask);
-        }));
     }
     let names = [
         "one band",
-        "two bands on two threads",
-        "two bands, mask and GOAPP of a band on one thread (refine)",
+        "two bands on two threads, mask and GOAPP of a band on one thread",
     ];
     for (k, name) in names.iter().enumerate() {
         times[k].sort_by(f64::total_cmp);
