@@ -17,6 +17,35 @@ pub struct RefineCfg {
     pub corr_radius: usize,
 }
 
+/// Where each batch norm takes its mean and variance at inference.
+///
+/// Not in the paper, which uses batch norm as usual (running statistics at inference). Every
+/// recipe here trains with one sample per step, so in training each batch norm normalises by the
+/// statistics of one stereo pair (both views in the feature extractor). The running statistics
+/// are an average over everything trained on, synthetic and real: measured on 3 held-out real
+/// pairs (`model/weights/README.md`), they made the real-image figures swing by 24-52 % from
+/// epoch to epoch, and a camera's own statistics (`gousm-train adapt-bn`) traded the real
+/// figures against the synthetic ones. With the pair's own statistics, as in training, the
+/// default weights lowered D1 against the classical matcher on those pairs from 24.1 to 19.6 %
+/// and kept synthetic held-out D1 (29.73 -> 29.79 %), with no adaptation to the camera.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NormStats {
+    /// The running statistics gathered in training (the paper; weights files written before
+    /// the field existed).
+    #[default]
+    Running,
+    /// The statistics of the batch being run, as in training: at batch 1 (the runtime, `infer`,
+    /// `validate`) each frame's own, over both views in the feature extractor.
+    Batch,
+}
+
+impl NormStats {
+    fn is_running(&self) -> bool {
+        *self == Self::Running
+    }
+}
+
 fn is_zero(v: &usize) -> bool {
     *v == 0
 }
@@ -80,6 +109,10 @@ pub struct GousmConfig {
     /// field existed): none.
     #[serde(default, skip_serializing_if = "is_false")]
     pub semi_global: bool,
+    /// Batch norm statistics at inference ([`NormStats`]; not in the paper). Every preset
+    /// uses the batch's own; files written before the field existed keep the running ones.
+    #[serde(default, skip_serializing_if = "NormStats::is_running")]
+    pub norm_stats: NormStats,
 }
 
 impl GousmConfig {
@@ -98,6 +131,7 @@ impl GousmConfig {
             refine: [r.clone(), r.clone(), r],
             leaky_slope: 0.2,
             semi_global: false,
+            norm_stats: NormStats::Batch,
         }
     }
 
@@ -120,6 +154,7 @@ impl GousmConfig {
             ],
             leaky_slope: 0.2,
             semi_global: false,
+            norm_stats: NormStats::Batch,
         }
     }
 
@@ -181,6 +216,7 @@ impl GousmConfig {
             ],
             leaky_slope: 0.2,
             semi_global: false,
+            norm_stats: NormStats::Batch,
         }
     }
 
@@ -202,12 +238,13 @@ impl GousmConfig {
     }
 
     /// Whether `bigger` is this configuration with a local correlation added to refinement
-    /// stages that had none and/or the semi-global aggregation added (any name): weights of
-    /// this one then initialise it (see `crate::net::load_weights_grown`).
+    /// stages that had none and/or the semi-global aggregation added (any name, any
+    /// [`NormStats`]: the tensors are the same): weights of this one then initialise it (see `crate::net::load_weights_grown`).
     pub fn grows_into(&self, bigger: &GousmConfig) -> bool {
         let mut c = self.clone();
         c.name.clone_from(&bigger.name);
         c.semi_global |= bigger.semi_global;
+        c.norm_stats = bigger.norm_stats;
         for (a, b) in c.refine.iter_mut().zip(&bigger.refine) {
             if a.corr_radius == 0 {
                 a.corr_radius = b.corr_radius;

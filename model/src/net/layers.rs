@@ -1,6 +1,7 @@
 //! The f32 layers of the network (paper Sec 4.2): convolution + batch norm + activation, 2-D and
 //! 3-D, built from its [`ConvSpec`]; the semi-global aggregation's scalars.
 
+use super::config::NormStats;
 use super::spec::{ConvSpec, Dims, Norm, SemiGlobalParams};
 use crate::ops::{self, Act, Conv2dCfg, Conv3dCfg};
 use candle_core::{Result, Tensor};
@@ -9,14 +10,18 @@ use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
 /// `act(bn(conv(x)))`, or `act(conv(x) + bias)` without batch norm.
 ///
 /// Training (`train = true`): the convolution, candle's `BatchNorm::forward_t` (batch statistics,
-/// running statistics updated) and the activation as separate differentiable ops. Evaluation:
-/// the batch norm (running statistics, detached) is folded into the convolution's weights and bias,
-/// and the activation fused, so the whole layer is one pass (still differentiable in the weights).
+/// running statistics updated) and the activation as separate differentiable ops. Evaluation
+/// with [`NormStats::Running`]: the batch norm (running statistics, detached) is folded into the
+/// convolution's weights and bias, and the activation fused, so the whole layer is one pass
+/// (still differentiable in the weights). With [`NormStats::Batch`]: the convolution, then
+/// [`ops::batch_norm_act`] (the batch's statistics, as in training; no gradient).
 #[derive(Clone, Debug)]
 pub(crate) struct ConvBn {
     weight: Tensor,
     bias: Option<Tensor>,
     bn: Option<BatchNorm>,
+    /// Where the batch norm takes its statistics in evaluation.
+    stats: NormStats,
     geom: Geometry,
     act: Act,
     out_channels: usize,
@@ -44,19 +49,21 @@ impl ConvBn {
         let k = spec.kernel_dims();
         let fan_in = cin * k.iter().product::<usize>();
         let weight = vb.get_with_hints(spec.weight_shape(), "weight", kaiming(fan_in))?;
-        let (bias, bn) = match spec.norm {
-            Norm::BatchNorm => {
+        let (bias, bn, stats) = match spec.norm {
+            Norm::BatchNorm(stats) => {
                 let cfg = BatchNormConfig {
                     eps: 1e-5,
                     remove_mean: true,
                     affine: true,
                     momentum: 0.1,
                 };
-                (None, Some(candle_nn::batch_norm(cout, cfg, vb.pp("bn"))?))
+                let bn = candle_nn::batch_norm(cout, cfg, vb.pp("bn"))?;
+                (None, Some(bn), stats)
             }
             Norm::Bias => (
                 Some(vb.get_with_hints(cout, "bias", Init::Const(0.0))?),
                 None,
+                NormStats::Running,
             ),
         };
         let (s, p, d) = (spec.stride, spec.padding(), spec.dilation);
@@ -76,6 +83,7 @@ impl ConvBn {
             weight,
             bias,
             bn,
+            stats,
             geom,
             act: spec.act,
             out_channels: cout,
@@ -128,6 +136,13 @@ impl ConvBn {
                     Act::Relu => y.relu(),
                     Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64),
                 }
+            }
+            (Some(bn), false) if self.stats == NormStats::Batch => {
+                let y = self.conv(x, &self.weight, None, Act::None)?;
+                let (g, b) = bn.weight_and_bias().ok_or_else(|| {
+                    candle_core::Error::Msg("batch norm without affine parameters".into())
+                })?;
+                ops::batch_norm_act(y, &g.detach(), &b.detach(), bn.eps(), self.act)
             }
             (Some(_), false) => {
                 let (w, b) = self.folded()?;

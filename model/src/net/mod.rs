@@ -62,6 +62,12 @@
 //!   the three scalars learned ([`spec::SemiGlobalParams`]). At gain 0 the network is the one
 //!   without it; [`load_weights_grown`] starts it from such weights at the initial gain 1,
 //!   which untrained already lowered D1 on the selection scenes.
+//! - **Batch norm statistics at inference** (`GousmConfig::norm_stats`, every preset): each batch
+//!   norm normalises by the statistics of the batch being run, as in training, instead of the
+//!   running ones ([`NormStats`] says why: training runs one pair per step, and the running
+//!   average over synthetic and real pairs fits neither). Inference at batch 1 then normalises
+//!   each frame by its own statistics (the feature extractor over both views, as in training).
+//!   Weights files written before the field existed keep the running statistics.
 //!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms
@@ -106,7 +112,7 @@ pub mod spec;
 mod stereo;
 mod weights;
 
-pub use config::{GousmConfig, RefineCfg};
+pub use config::{GousmConfig, NormStats, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
 pub use model::{Gousm, STAGES, stage_factor};
 pub(crate) use model::{check_inputs, crop_to_stage, stage_correlation};

@@ -8,7 +8,7 @@
 //! ([`super::tensor_names`], [`ConvSpec::tensors`]). A width changed in a preset therefore
 //! changes all of them; a new layer is one entry here plus its use in each forward pass.
 
-use super::config::GousmConfig;
+use super::config::{GousmConfig, NormStats};
 use crate::ops::Act;
 
 /// 2-D convolution over an image, or 3-D over the (levels, H, W) cost volume.
@@ -21,8 +21,9 @@ pub enum Dims {
 /// What follows the convolution before the activation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Norm {
-    /// Batch norm (`NAME.bn.{weight,bias,running_mean,running_var}`), no conv bias.
-    BatchNorm,
+    /// Batch norm (`NAME.bn.{weight,bias,running_mean,running_var}`), no conv bias; at
+    /// inference with these statistics.
+    BatchNorm(NormStats),
     /// A conv bias (`NAME.bias`), no batch norm.
     Bias,
 }
@@ -69,7 +70,7 @@ impl ConvSpec {
             kernel,
             stride: 1,
             dilation: 1,
-            norm: Norm::BatchNorm,
+            norm: Norm::BatchNorm(NormStats::Running),
             act: Act::None,
             residual: Residual::None,
             factor,
@@ -119,7 +120,7 @@ impl ConvSpec {
         let mut v = vec![(format!("{n}.weight"), self.weight_shape())];
         match self.norm {
             Norm::Bias => v.push((format!("{n}.bias"), vec![self.cout])),
-            Norm::BatchNorm => {
+            Norm::BatchNorm(_) => {
                 for t in ["weight", "bias", "running_mean", "running_var"] {
                     v.push((format!("{n}.bn.{t}"), vec![self.cout]));
                 }
@@ -330,11 +331,19 @@ impl NetSpec {
                     .residual(Residual::DisparityRelu),
             }
         });
-        Self {
+        let spec = Self {
             features,
             aggregation,
             refine,
-        }
+        };
+        // Every batch norm takes the configuration's statistics at inference.
+        spec.map(|s| {
+            let mut s = s.clone();
+            if let Norm::BatchNorm(_) = s.norm {
+                s.norm = Norm::BatchNorm(cfg.norm_stats);
+            }
+            s
+        })
     }
 }
 
@@ -375,6 +384,12 @@ impl<L> Layout<L> {
             aggregation,
             refine,
         })
+    }
+
+    /// The same layout with every layer mapped by `f`, called in forward order.
+    pub fn map<M>(&self, mut f: impl FnMut(&L) -> M) -> Layout<M> {
+        self.try_map(|l| Ok::<M, std::convert::Infallible>(f(l)))
+            .unwrap_or_else(|e| match e {})
     }
 
     /// The chains of layers that feed each other in order (each layer's input is the previous

@@ -125,7 +125,11 @@ fn stage0_is_within_the_disparity_range() {
 
 #[test]
 fn gradients_reach_every_trainable_parameter() {
-    for cfg in [GousmConfig::tiny(), tiny_corr(), tiny_sgm()] {
+    let running = GousmConfig {
+        norm_stats: NormStats::Running,
+        ..GousmConfig::tiny()
+    };
+    for cfg in [GousmConfig::tiny(), running, tiny_corr(), tiny_sgm()] {
         gradients_reach_every_parameter_of(&cfg);
     }
 }
@@ -140,7 +144,12 @@ fn gradients_reach_every_parameter_of(cfg: &GousmConfig) {
         set_semi_global_scalar(&vm, spec::SemiGlobalParams::PENALTIES, &[1e-4, 3e-4]);
     }
     let (l, r) = pair(16, 24, 7);
-    for train in [true, false] {
+    // Evaluation is differentiable with the running statistics only (the batch's statistics
+    // at inference have no backward: training runs candle's batch norm).
+    let evals = [false]
+        .into_iter()
+        .filter(|_| cfg.norm_stats == NormStats::Running);
+    for train in [true].into_iter().chain(evals) {
         let out = net.forward(&l, &r, 3, train).unwrap();
         let mut loss = out[0].mean_all().unwrap();
         for o in &out[1..] {
@@ -297,7 +306,11 @@ fn network_grown_with_semi_global_aggregation_starts_at_its_initial_values_and_l
 
 #[test]
 fn batch_norm_train_uses_batch_stats_and_eval_uses_running_stats() {
-    let (net, vm) = build(&GousmConfig::tiny(), 5, &Device::Cpu).unwrap();
+    let cfg = GousmConfig {
+        norm_stats: NormStats::Running,
+        ..GousmConfig::tiny()
+    };
+    let (net, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
     let (l, r) = pair(16, 16, 11);
     let key = "feature.conv1.bn.running_mean";
     let get = |vm: &candle_nn::VarMap| -> Vec<f32> {
@@ -322,6 +335,61 @@ fn batch_norm_train_uses_batch_stats_and_eval_uses_running_stats() {
     let e2 = last_stage_values(&net, &l, &r, 1);
     let e3 = last_stage_values(&net, &l, &r, 1);
     assert_eq!(e2, e3, "eval is deterministic");
+}
+
+#[test]
+fn eval_with_batch_statistics_is_the_training_forward_without_its_side_effect() {
+    let cfg = GousmConfig::tiny();
+    assert_eq!(cfg.norm_stats, NormStats::Batch, "the presets' choice");
+    let (net, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
+    let (l, r) = pair(24, 32, 12);
+    let means = |vm: &candle_nn::VarMap| -> Vec<Vec<f32>> {
+        let data = vm.data().lock().unwrap();
+        let mut keys: Vec<&String> = data
+            .keys()
+            .filter(|k| k.ends_with("running_mean"))
+            .collect();
+        keys.sort();
+        keys.iter()
+            .map(|k| data[*k].as_tensor().to_vec1().unwrap())
+            .collect()
+    };
+    let before = means(&vm);
+    let eval = net.forward(&l, &r, 3, false).unwrap();
+    assert_eq!(means(&vm), before, "eval must not touch running statistics");
+    let train = net.forward(&l, &r, 3, true).unwrap();
+    assert_ne!(means(&vm), before, "train updates them");
+    for (s, (e, t)) in eval.iter().zip(&train).enumerate() {
+        let (e, t): (Vec<f32>, Vec<f32>) = (
+            e.flatten_all().unwrap().to_vec1().unwrap(),
+            t.flatten_all().unwrap().to_vec1().unwrap(),
+        );
+        let worst = e
+            .iter()
+            .zip(&t)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-3, "stage {s}: eval and train differ by {worst}");
+    }
+    // The running statistics are not read: changing them changes nothing.
+    let after = net.forward(&l, &r, 3, false).unwrap();
+    let (a, e): (Vec<f32>, Vec<f32>) = (
+        after[3].flatten_all().unwrap().to_vec1().unwrap(),
+        eval[3].flatten_all().unwrap().to_vec1().unwrap(),
+    );
+    assert_eq!(a, e);
+    // And the running ones give another answer (the test has teeth).
+    let running = GousmConfig {
+        norm_stats: NormStats::Running,
+        ..cfg
+    };
+    let (net_r, _) = build(&running, 5, &Device::Cpu).unwrap();
+    let r3: Vec<f32> = net_r.forward(&l, &r, 3, false).unwrap()[3]
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_ne!(r3, e);
 }
 
 #[test]

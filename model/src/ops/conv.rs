@@ -39,8 +39,21 @@ pub enum Act {
 }
 
 impl Act {
+    /// The activation as `v.max(slope * v)`, a form without a branch that loops vectorise:
+    /// 1 for none, 0 for ReLU, the slope of a leaky ReLU (slopes in (0, 1), which
+    /// `GousmConfig::validate` checks; above 1 the form would be wrong).
+    pub(crate) fn lower_slope(self) -> f32 {
+        match self {
+            Act::None => 1.0,
+            Act::Relu => 0.0,
+            Act::Leaky(s) => {
+                debug_assert!((0.0..=1.0).contains(&s), "leaky slope {s} outside [0, 1]");
+                s
+            }
+        }
+    }
     #[inline]
-    fn apply<T: Float>(self, v: T) -> T {
+    pub(crate) fn apply<T: Float>(self, v: T) -> T {
         match self {
             Act::None => v,
             Act::Relu => {

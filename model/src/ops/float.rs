@@ -24,6 +24,7 @@ pub(crate) trait Float:
     const ONE: Self;
     fn of(v: f64) -> Self;
     fn slice(s: &CpuStorage) -> Option<&[Self]>;
+    fn slice_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
     fn storage(v: Vec<Self>) -> CpuStorage;
 }
 
@@ -42,6 +43,12 @@ macro_rules! float {
                     _ => None,
                 }
             }
+            fn slice_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
+                match s {
+                    CpuStorage::$variant(v) => Some(v),
+                    _ => None,
+                }
+            }
             fn storage(v: Vec<Self>) -> CpuStorage {
                 CpuStorage::$variant(v)
             }
@@ -50,6 +57,21 @@ macro_rules! float {
 }
 float!(f32, F32);
 float!(f64, F64);
+
+/// The contiguous part of a storage a layout points at, writable (in-place ops).
+pub(crate) fn contiguous_mut<'a, T: Float>(
+    s: &'a mut CpuStorage,
+    l: &Layout,
+    op: &'static str,
+) -> Result<&'a mut [T]> {
+    let v = T::slice_mut(s).ok_or_else(|| {
+        candle_core::Error::Msg(format!("{op}: unsupported dtype (f32, f64 only)"))
+    })?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&mut v[a..b]),
+        None => candle_core::bail!("{op}: input is not contiguous"),
+    }
+}
 
 /// The contiguous part of a storage a layout points at.
 pub(crate) fn contiguous<'a, T: Float>(

@@ -1,5 +1,6 @@
 //! Operations the network (paper Sec 4.2, Tables 4-5) needs that candle 0.11 lacks or runs slowly
-//! on a CPU (see /work/shared/notes/candle-0.11.md), all differentiable:
+//! on a CPU (its convolutions are im2col + gemm, its element-wise ops single-threaded; the
+//! benches measure both), all differentiable but [`batch_norm_act`]:
 //! - [`conv2d`] / [`conv3d`] (+ fused bias and activation, [`conv2d_act`] / [`conv3d_act`]):
 //!   stride, padding and dilation per axis; one custom op with a backward pass; an f32
 //!   micro-kernel with implicit im2col (no buffer the size of the im2col matrix), one source
@@ -11,6 +12,8 @@
 //!   few offsets (a refinement stage's matching evidence).
 //! - [`semi_global`]: semi-global matching's path recursion over the score volume, with a
 //!   backward for the scores and the penalties ([`semi_global_raw`]: the int8 network's twin).
+//! - [`batch_norm_act`]: batch norm by the batch's own statistics, then the activation, for
+//!   inference (not differentiable: training runs candle's batch norm).
 //! - [`add`] / [`add_relu`]: residual sums on rayon's pool (see [`add`] for why).
 //! - [`soft_argmin`] / [`soft_argmax`]: expected disparity under a softmax over the disparity axis
 //!   (through `candle_nn::ops::softmax`, which keeps gradients); [`soft_argmax_confidence`], its
@@ -22,6 +25,7 @@ mod elementwise;
 mod float;
 mod gemm;
 mod gwc;
+pub(crate) mod norm;
 mod resize;
 mod semi_global;
 #[cfg(test)]
@@ -34,6 +38,7 @@ pub use elementwise::{add, add_relu};
 pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
+pub use norm::batch_norm_act;
 pub use resize::{PlaneResize, resize_bilinear, resize_plane, resize_to, stage_to_full};
 pub use semi_global::{semi_global, semi_global_raw};
 pub use warp::warp_correlation;

@@ -3,7 +3,13 @@
 //! Same graph as [`crate::net`] (its module doc lists the architecture), rebuilt from the f32
 //! tensors by their stable names so that every convolution can run through [`QConv`]:
 //!
-//! * batch norm folded into each convolution (running statistics, eps 1e-5, as `Gousm` in eval);
+//! * batch norm folded into each convolution (running statistics, eps 1e-5, as `Gousm` in eval),
+//!   or, with [`NormStats::Batch`], applied after it by the batch's own statistics (as `Gousm`
+//!   in eval): inside the int8 convolution ([`BatchStatsNorm`]), which writes its f32 values to
+//!   a scratch, takes their statistics, then normalises, adds the residual and requantises to
+//!   u8 in one pass, so that the consumers still read u8 (on a 2-core AMD EPYC, Zen 3, AVX2, the
+//!   normalisation costs about 8 % of the int8 convolutions' time at 1248x384; the first
+//!   version, normalising in f32 and leaving the consumers f32 inputs, cost 65-80 %);
 //! * weights symmetric int8 per output channel; activations u8 with one scale / zero point per
 //!   tensor, from the range of a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
 //!   the graph ([`QuantGousm::forward_f32`], which equals `Gousm::forward` in eval up to float
@@ -105,10 +111,10 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::ops::{OutKind, Part, QAct, QConv, QParams, Residual as QResidual};
+use super::ops::{BatchStatsNorm, OutKind, Part, QAct, QConv, QParams, Residual as QResidual};
 use crate::error::{ModelError, Result};
 use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
-use crate::net::{GousmConfig, STAGES, stage_factor};
+use crate::net::{GousmConfig, NormStats, STAGES, stage_factor};
 pub use crate::net::{Precision, StereoNet};
 use crate::ops::{self as fops, Act, Conv2dCfg, Conv3dCfg};
 
@@ -153,8 +159,12 @@ struct Layer {
     input: Input,
     /// Whether the int8 version outputs u8 (else f32).
     out_u8: bool,
-    /// Folded f32 weight and bias (absent when loaded from a quantised file).
+    /// Folded f32 weight and bias (absent when loaded from a quantised file); with
+    /// `batch_norm`, the convolution's own weight and a zero bias.
     wf: Option<(Tensor, Tensor)>,
+    /// The batch norm's (gamma, beta) when it normalises by the batch's statistics
+    /// ([`NormStats::Batch`]): applied in f32 after the convolution, which then writes f32.
+    batch_norm: Option<(Tensor, Tensor)>,
     /// Observed ranges (min, max) of the input and of the output.
     range_in: (f32, f32),
     range_out: (f32, f32),
@@ -170,9 +180,16 @@ impl Layer {
     /// Conv `spec` with its folded f32 weights from `tensors` (None: loaded from an int8 file).
     /// Its input and output precisions and consumers are set by [`build_layers`].
     fn new(spec: &ConvSpec, tensors: Option<&HashMap<String, Tensor>>) -> Result<Self> {
+        let batch_stats = spec.norm == Norm::BatchNorm(NormStats::Batch);
+        let mut batch_norm = None;
         let wf = match tensors {
             Some(t) => {
-                let (w, b) = folded(t, &spec.name, spec.norm == Norm::BatchNorm)?;
+                let (w, b) = if batch_stats {
+                    batch_norm = Some(affine(t, &spec.name)?);
+                    unnormalised(t, &spec.name)?
+                } else {
+                    folded(t, &spec.name, matches!(spec.norm, Norm::BatchNorm(_)))?
+                };
                 let want = spec.weight_shape();
                 if w.dims() != want.as_slice() {
                     return Err(ModelError::Shape(format!(
@@ -190,6 +207,7 @@ impl Layer {
             input: Input::U8,
             out_u8: true,
             wf,
+            batch_norm,
             range_in: (0.0, 0.0),
             range_out: (0.0, 0.0),
             q: None,
@@ -202,6 +220,44 @@ impl Layer {
     }
     fn kernel(&self) -> Vec<usize> {
         self.spec.kernel_dims()
+    }
+    /// The activation fused into the convolution: none when a batch norm by the batch's
+    /// statistics follows it (the activation comes after the normalisation).
+    fn conv_act(&self) -> Act {
+        if self.uses_batch_stats() {
+            Act::None
+        } else {
+            self.spec.act
+        }
+    }
+    fn uses_batch_stats(&self) -> bool {
+        self.spec.norm == Norm::BatchNorm(NormStats::Batch)
+    }
+    /// The normalisation by the batch's statistics that follows the int8 convolution
+    /// ([`NormStats::Batch`]), with the layer's activation and post activation.
+    fn int8_norm(&self) -> candle_core::Result<Option<std::sync::Arc<BatchStatsNorm>>> {
+        let Some((g, b)) = &self.batch_norm else {
+            return Ok(None);
+        };
+        let vec = |t: &Tensor| -> candle_core::Result<Vec<f64>> {
+            t.to_dtype(DType::F64)?.flatten_all()?.to_vec1()
+        };
+        Ok(Some(std::sync::Arc::new(BatchStatsNorm {
+            gamma: vec(g)?,
+            beta: vec(b)?,
+            eps: BN_EPS,
+            act: self.spec.act,
+            post: self.post(),
+        })))
+    }
+    /// The post activation fused into the int8 convolution: none when a normalisation follows
+    /// it (the norm applies it).
+    fn conv_post(&self) -> Act {
+        if self.uses_batch_stats() {
+            Act::None
+        } else {
+            self.post()
+        }
     }
     /// Applied after the residual addition: the ReLU of `relu(up + residual)`.
     fn post(&self) -> Act {
@@ -316,6 +372,20 @@ fn folded(t: &HashMap<String, Tensor>, name: &str, bn: bool) -> Result<(Tensor, 
     let wf = w.broadcast_mul(&s.reshape(shape)?)?;
     let bf = (beta - (mean * &s)?)?;
     Ok((wf, bf))
+}
+
+/// The conv weight of `name` as trained and a zero bias (the batch norm applied after it).
+fn unnormalised(t: &HashMap<String, Tensor>, name: &str) -> Result<(Tensor, Tensor)> {
+    let w = get(t, &format!("{name}.weight"))?.to_dtype(DType::F32)?;
+    let b = Tensor::zeros(w.dim(0)?, DType::F32, w.device())?;
+    Ok((w, b))
+}
+
+/// The batch norm's (gamma, beta) of conv `name`.
+fn affine(t: &HashMap<String, Tensor>, name: &str) -> Result<(Tensor, Tensor)> {
+    let g = get(t, &format!("{name}.bn.weight"))?.to_dtype(DType::F32)?;
+    let b = get(t, &format!("{name}.bn.bias"))?.to_dtype(DType::F32)?;
+    Ok((g, b))
 }
 
 /// Builds the layer list of `cfg` in forward order, from its description ([`NetSpec`]).
@@ -449,10 +519,11 @@ impl QuantGousm {
                 l.spec.padding(),
                 l.spec.dilation,
                 input_q,
-                l.spec.act,
+                l.conv_act(),
                 out,
             )?;
-            q.post_act = l.post();
+            q.post_act = l.conv_post();
+            q.norm = l.int8_norm()?;
             l.q = Some(q);
         }
         // Every layer int8 by default (the measured choice, see the module doc);
@@ -562,6 +633,16 @@ impl QuantGousm {
                 vec![l.spec.cout],
                 f32_bytes(&q.bias),
             ));
+            if let Some((g, b)) = &l.batch_norm {
+                for (suffix, t) in [("bn.weight", g), ("bn.bias", b)] {
+                    bufs.push((
+                        format!("{}.{suffix}", l.spec.name),
+                        Dtype::F32,
+                        vec![l.spec.cout],
+                        f32_bytes(&t.to_vec1::<f32>()?),
+                    ));
+                }
+            }
             metas.push(LayerMeta {
                 name: l.spec.name.clone(),
                 input: Some((q.input_q.scale, q.input_q.zp)),
@@ -671,6 +752,13 @@ impl QuantGousm {
                 .collect();
             let ws = bytes_f32(&tensor("weight_scale", Dtype::F32, l.spec.cout)?);
             let bias = bytes_f32(&tensor("bias", Dtype::F32, l.spec.cout)?);
+            if l.uses_batch_stats() {
+                let affine = |suffix: &str| -> Result<Tensor> {
+                    let v = bytes_f32(&tensor(suffix, Dtype::F32, l.spec.cout)?);
+                    Ok(Tensor::from_vec(v, l.spec.cout, &Device::Cpu)?)
+                };
+                l.batch_norm = Some((affine("bn.weight")?, affine("bn.bias")?));
+            }
             let input_q = match (l.input, m.input) {
                 (_, Some((scale, zp))) => QParams { scale, zp },
                 (Input::U8, None) => prev_out.unwrap_or(QParams { scale: 1.0, zp: 0 }),
@@ -705,10 +793,11 @@ impl QuantGousm {
                 l.spec.padding(),
                 l.spec.dilation,
                 input_q,
-                l.spec.act,
+                l.conv_act(),
                 out,
             )?;
-            q.post_act = l.post();
+            q.post_act = l.conv_post();
+            q.norm = l.int8_norm()?;
             if m.f32 {
                 let mut shape = vec![l.spec.cout, l.spec.cin];
                 shape.extend_from_slice(&l.kernel());
@@ -1088,7 +1177,7 @@ impl<'a> Graph<'a> {
             .as_ref()
             .ok_or_else(|| candle_core::Error::Msg(format!("{}: no f32 weights", l.spec.name)))?;
         let xf = x.f32()?;
-        let act = l.spec.act;
+        let act = l.conv_act();
         let mut y = if l.is3d() {
             let cfg = Conv3dCfg {
                 stride: [l.spec.stride; 3],
@@ -1104,21 +1193,10 @@ impl<'a> Graph<'a> {
             };
             fops::conv2d_act(&xf, w, Some(b), cfg, act)?
         };
-        let mut post = l.post();
-        if let Some(r) = res {
-            let r = r.f32()?;
-            y = if post == Act::Relu {
-                post = Act::None;
-                fops::add_relu(&y, &r)?
-            } else {
-                fops::add(&y, &r)?
-            };
+        if let Some((g, b)) = &l.batch_norm {
+            y = fops::batch_norm_act(y, g, b, BN_EPS, l.spec.act)?;
         }
-        y = match post {
-            Act::None => y,
-            Act::Relu => y.relu()?,
-            Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64)?,
-        };
+        let y = add_residual(y, res, l.post())?;
         if let LayersRef::Mut(ls) = &mut self.layers {
             let l = &mut ls[i];
             Layer::observe(&mut l.range_in, &xf)?;
@@ -1133,15 +1211,15 @@ impl<'a> Graph<'a> {
             .q
             .as_ref()
             .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.spec.name)))?;
-        let residual = match res {
-            None => None,
-            Some(V::F(t)) => Some(QResidual::F32(t.clone())),
-            Some(V::Q(a)) => Some(QResidual::U8(a.clone())),
-        };
         // u8 out only when some consumer reads int8 (else straight to f32, no round trip).
         let out = match q.out {
             OutKind::U8(p) if l.consumers.iter().any(|&c| self.is_int8(c)) => OutKind::U8(p),
             _ => OutKind::F32,
+        };
+        let residual = match res {
+            None => None,
+            Some(V::F(t)) => Some(QResidual::F32(t.clone())),
+            Some(V::Q(a)) => Some(QResidual::U8(a.clone())),
         };
         let y = match x {
             V::F(t) => q.forward_ex(t, q.input_q, residual.as_ref(), out)?,
@@ -1165,6 +1243,24 @@ impl<'a> Graph<'a> {
             }),
             OutKind::F32 => V::F(y),
         })
+    }
+}
+
+/// `post(y + res)` in f32 (`y` without a residual).
+fn add_residual(mut y: Tensor, res: Option<&V>, mut post: Act) -> candle_core::Result<Tensor> {
+    if let Some(r) = res {
+        let r = r.f32()?;
+        y = if post == Act::Relu {
+            post = Act::None;
+            fops::add_relu(&y, &r)?
+        } else {
+            fops::add(&y, &r)?
+        };
+    }
+    match post {
+        Act::None => Ok(y),
+        Act::Relu => y.relu(),
+        Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64),
     }
 }
 

@@ -107,6 +107,251 @@ pub fn quantize_cf_to_cl(x: &[f32], b: usize, c: usize, s: usize, q: QParams) ->
     out
 }
 
+/// The output of a convolution followed by `norm`: `conv` writes the `b x c x spatial` f32
+/// channels-first values (no bias, no activation) at the pointer it is given; then the
+/// statistics, then one pass that normalises, adds `residual`, applies the activations and
+/// writes `out` (u8 channels-last, or f32 channels-first).
+fn normalised(
+    norm: &BatchStatsNorm,
+    b: usize,
+    c: usize,
+    spatial: &[usize],
+    residual: ResView,
+    out: OutKind,
+    conv: impl FnOnce(*mut f32) -> candle_core::Result<()>,
+) -> candle_core::Result<(CpuStorage, Shape)> {
+    if norm.gamma.len() != c || norm.beta.len() != c {
+        return Err(err(format!(
+            "qconv batch norm: {c} channels, gamma has {}, beta {}",
+            norm.gamma.len(),
+            norm.beta.len()
+        )));
+    }
+    let s: usize = spatial.iter().product();
+    let n = b * c * s;
+    match out {
+        OutKind::F32 => {
+            let mut y: Vec<f32> = Vec::with_capacity(n);
+            conv(y.as_mut_ptr())?;
+            // SAFETY: the convolution wrote all n values.
+            unsafe { y.set_len(n) };
+            let affine =
+                crate::ops::norm::channel_affine(&y, b, c, &norm.gamma, &norm.beta, norm.eps);
+            let pass = NormPass::new(norm, &affine, residual, c, s);
+            pass.in_place(&mut y, b);
+            let mut dims = vec![b, c];
+            dims.extend_from_slice(spatial);
+            Ok((CpuStorage::F32(y), Shape::from(dims)))
+        }
+        OutKind::U8(q) => NORM_SCRATCH.with(|scratch| {
+            let mut y = scratch.borrow_mut();
+            y.clear();
+            y.reserve(n);
+            conv(y.as_mut_ptr())?;
+            // SAFETY: the convolution wrote all n values.
+            unsafe { y.set_len(n) };
+            let affine =
+                crate::ops::norm::channel_affine(&y, b, c, &norm.gamma, &norm.beta, norm.eps);
+            let pass = NormPass::new(norm, &affine, residual, c, s);
+            let cp = round_up4(c);
+            let data = pass.to_u8(&y, b, cp, q);
+            let mut dims = vec![b];
+            dims.extend_from_slice(spatial);
+            dims.push(cp);
+            Ok((CpuStorage::U8(data), Shape::from(dims)))
+        }),
+    }
+}
+
+thread_local! {
+    /// The f32 output of the last normalised convolution on this thread, kept for the next.
+    static NORM_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Positions per block of a normalisation pass (a block's channels sit in a scratch of
+/// `NORM_TMP` bytes).
+const NORM_TMP: usize = 8192;
+
+/// The pass of [`normalised`] after the statistics.
+struct NormPass<'a> {
+    affine: &'a [(f32, f32)],
+    /// The activations as `max(v, slope * v)` (branchless; see [`Act::lower_slope`]).
+    slope: f32,
+    post_slope: f32,
+    res: ResView<'a>,
+    c: usize,
+    s: usize,
+}
+
+impl<'a> NormPass<'a> {
+    fn new(
+        norm: &BatchStatsNorm,
+        affine: &'a [(f32, f32)],
+        res: ResView<'a>,
+        c: usize,
+        s: usize,
+    ) -> Self {
+        Self {
+            affine,
+            slope: norm.act.lower_slope(),
+            post_slope: norm.post.lower_slope(),
+            res,
+            c,
+            s,
+        }
+    }
+
+    /// f32 channels-first, in place.
+    fn in_place(&self, y: &mut [f32], b: usize) {
+        use rayon::prelude::*;
+        let s = self.s;
+        y.par_chunks_mut(s).enumerate().for_each(|(row, plane)| {
+            let (bi, ci) = (row / self.c, row % self.c);
+            for (k, chunk) in plane.chunks_mut(NORM_TMP).enumerate() {
+                let s0 = k * NORM_TMP;
+                self.values_dispatch(bi, ci, s0, chunk);
+            }
+        });
+        debug_assert_eq!(y.len(), b * self.c * s);
+    }
+
+    /// u8 channels-last with `cp` channels stored (padding channels at the zero point).
+    fn to_u8(&self, y: &[f32], b: usize, cp: usize, q: QParams) -> Vec<u8> {
+        use rayon::prelude::*;
+        let s = self.s;
+        let n = b * s * cp;
+        let mut out: Vec<u8> = Vec::with_capacity(n);
+        let blk = NORM_TMP / cp;
+        let blocks = s.div_ceil(blk);
+        let dst = SyncPtr(out.as_mut_ptr());
+        (0..b * blocks).into_par_iter().for_each(|k| {
+            let (bi, s0) = (k / blocks, (k % blocks) * blk);
+            let s1 = (s0 + blk).min(s);
+            // SAFETY: positions s0..s1 of image bi are this block's alone, inside the
+            // b x s x cp output; `block_u8` writes every byte of them.
+            let d = unsafe {
+                std::slice::from_raw_parts_mut(dst.get().add((bi * s + s0) * cp), (s1 - s0) * cp)
+            };
+            self.block_u8_dispatch(y, bi, s0, cp, q, d);
+        });
+        // SAFETY: the blocks cover every position of every image, each writing all cp bytes.
+        unsafe { out.set_len(n) };
+        out
+    }
+
+    fn values_dispatch(&self, bi: usize, ci: usize, s0: usize, v: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::ops::norm::avx2_fma_available() {
+            // SAFETY: AVX2 and FMA detected.
+            return unsafe { self.values_avx2(bi, ci, s0, v) };
+        }
+        self.values(bi, ci, s0, v)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn values_avx2(&self, bi: usize, ci: usize, s0: usize, v: &mut [f32]) {
+        self.values(bi, ci, s0, v)
+    }
+
+    /// `v` (the convolution's values of channel `ci` of image `bi` at positions `s0..`) becomes
+    /// `post(act(a * v + t) + residual)`.
+    #[inline(always)]
+    fn values(&self, bi: usize, ci: usize, s0: usize, v: &mut [f32]) {
+        let (a, t) = self.affine[ci];
+        let (slope, post) = (self.slope, self.post_slope);
+        for o in v.iter_mut() {
+            let y = *o * a + t;
+            *o = y.max(y * slope);
+        }
+        let s1 = s0 + v.len();
+        match self.res {
+            ResView::None => {}
+            ResView::F32(r) => {
+                let row = (bi * self.c + ci) * self.s;
+                for (o, &r) in v.iter_mut().zip(&r[row + s0..row + s1]) {
+                    *o += r;
+                }
+            }
+            ResView::U8(r, rcp, rq) => {
+                let r = &r[(bi * self.s + s0) * rcp..(bi * self.s + s1) * rcp];
+                for (o, r) in v.iter_mut().zip(r.chunks_exact(rcp)) {
+                    *o += rq.dequantize(r[ci]);
+                }
+            }
+        }
+        if post != 1.0 {
+            for o in v.iter_mut() {
+                *o = o.max(*o * post);
+            }
+        }
+    }
+
+    fn block_u8_dispatch(
+        &self,
+        y: &[f32],
+        bi: usize,
+        s0: usize,
+        cp: usize,
+        q: QParams,
+        d: &mut [u8],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::ops::norm::avx2_fma_available() {
+            // SAFETY: AVX2 and FMA detected.
+            return unsafe { self.block_u8_avx2(y, bi, s0, cp, q, d) };
+        }
+        self.block_u8(y, bi, s0, cp, q, d)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block_u8_avx2(
+        &self,
+        y: &[f32],
+        bi: usize,
+        s0: usize,
+        cp: usize,
+        q: QParams,
+        d: &mut [u8],
+    ) {
+        self.block_u8(y, bi, s0, cp, q, d)
+    }
+
+    /// The positions `s0..s0 + d.len() / cp` of image `bi` into `d` (u8 channels-last): each
+    /// channel's values computed and quantised in vectorisable loops into a channels-first
+    /// scratch, then transposed four channels a word.
+    #[inline(always)]
+    fn block_u8(&self, y: &[f32], bi: usize, s0: usize, cp: usize, q: QParams, d: &mut [u8]) {
+        let n = d.len() / cp;
+        let (inv, zpf) = (1.0 / q.scale, q.zp as f32 + 0.5);
+        let mut tmp = [0u8; NORM_TMP];
+        let mut v = [0f32; NORM_TMP];
+        let v = &mut v[..n];
+        for ci in 0..self.c {
+            let row = (bi * self.c + ci) * self.s;
+            v.copy_from_slice(&y[row + s0..row + s0 + n]);
+            self.values(bi, ci, s0, v);
+            for (q, &y) in tmp[ci * n..(ci + 1) * n].iter_mut().zip(v.iter()) {
+                // max / min (not clamp) return the number for a NaN, so the value is in
+                // [0, 255] and the unchecked conversion vectorises (`as u8` does not).
+                #[allow(clippy::manual_clamp)]
+                let x = (y * inv + zpf).max(0.0).min(255.0);
+                // SAFETY: x is finite and in [0, 255].
+                *q = unsafe { x.to_int_unchecked::<i32>() } as u8;
+            }
+        }
+        tmp[self.c * n..cp * n].fill(q.zp);
+        for g in 0..cp / 4 {
+            let row = |k: usize| &tmp[(4 * g + k) * n..(4 * g + k + 1) * n];
+            let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
+            for (i, d) in d.chunks_exact_mut(cp).enumerate() {
+                d[4 * g..4 * g + 4].copy_from_slice(&[r0[i], r1[i], r2[i], r3[i]]);
+            }
+        }
+    }
+}
+
 /// u8 channels-last (`cp` channels stored) -> f32 channels-first with `c` channels.
 pub fn dequantize_cl_to_cf(
     x: &[u8],
@@ -232,6 +477,25 @@ pub struct QConv {
     pub out: OutKind,
     pub threads: usize,
     pub path: Path,
+    /// A batch norm by the output's own statistics after the convolution
+    /// ([`crate::net::NormStats::Batch`]): `act` and `post_act` are then none and the norm's own
+    /// activation, residual and post activation follow the normalisation.
+    pub norm: Option<Arc<BatchStatsNorm>>,
+}
+
+/// A batch norm by the statistics of the batch being run, with what follows it:
+/// `post(act(gamma * (y - mean) / sqrt(var + eps) + beta) + residual)` per channel, the mean and
+/// the biased variance over the batch and every position (what `candle_nn::BatchNorm` computes
+/// in training mode). The statistics need the whole output, so the convolution writes f32 into
+/// a scratch kept between calls (a fresh buffer the size of conv1's output costs more in page
+/// faults than the arithmetic), and one more pass normalises and quantises.
+#[derive(Clone, Debug)]
+pub struct BatchStatsNorm {
+    pub gamma: Vec<f64>,
+    pub beta: Vec<f64>,
+    pub eps: f64,
+    pub act: Act,
+    pub post: Act,
 }
 
 /// Symmetric per-output-channel int8 quantisation of f32 weights `[cout][...]`:
@@ -325,6 +589,7 @@ impl QConv {
             out,
             threads: default_threads(),
             path: Path::best(),
+            norm: None,
         })
     }
 
@@ -504,6 +769,42 @@ impl QConv {
                 );
             }
         };
+        if let Some(norm) = &self.norm {
+            let run = |out: *mut f32| {
+                let epi = Epi {
+                    mult: &mult,
+                    bias: &self.bias,
+                    act: Act::None,
+                    post: Act::None,
+                    residual: ResView::None,
+                    spatial: s,
+                    cout: self.cout,
+                };
+                let sink = F32Sink {
+                    epi,
+                    out: SyncPtr(out),
+                };
+                kernel::conv_run(
+                    self.path,
+                    &shape,
+                    input,
+                    input_q.zp,
+                    &self.w,
+                    self.threads,
+                    &sink,
+                )
+                .map_err(err)
+            };
+            return normalised(
+                norm,
+                shape.batch,
+                self.cout,
+                &spatial,
+                residual,
+                out_kind,
+                run,
+            );
+        }
         let epi = Epi {
             mult: &mult,
             bias: &self.bias,
@@ -802,6 +1103,30 @@ impl QConv {
             Act::Relu => Some(0.0),
             Act::Leaky(s) => Some(s),
         };
+        if let Some(norm) = &self.norm {
+            let run = |out: *mut f32| {
+                let epi = kernel::RowEpi {
+                    mult,
+                    bias: &self.bias,
+                    act: None,
+                    post: None,
+                    residual: kernel::RowRes::None,
+                    out: kernel::RowOut::F32(SyncPtr(out)),
+                    spatial: spatial.iter().product(),
+                };
+                kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
+                    .map_err(err)
+            };
+            return normalised(
+                norm,
+                shape.batch,
+                self.cout,
+                spatial,
+                residual,
+                out_kind,
+                run,
+            );
+        }
         let residual = match residual {
             ResView::None => kernel::RowRes::None,
             ResView::F32(r) => kernel::RowRes::F32(r),

@@ -144,7 +144,10 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     }
     let mut with_sgm = GousmConfig::tiny();
     with_sgm.semi_global = true;
-    for cfg in [GousmConfig::tiny(), with_corr, with_sgm] {
+    // Both kinds of batch norm statistics: folded running ones, the batch's own after the conv.
+    let mut running = GousmConfig::tiny();
+    running.norm_stats = crate::net::NormStats::Running;
+    for cfg in [GousmConfig::tiny(), with_corr, with_sgm, running] {
         mirror_graph_equals_gousm_and_int8_is_close_for(&cfg);
     }
 }
@@ -191,7 +194,14 @@ fn calibrated_tiny(
     seed: u64,
     pairs_seed: u64,
 ) -> (GousmConfig, VarMap, QuantGousm, Vec<(Tensor, Tensor)>) {
-    let cfg = GousmConfig::tiny();
+    calibrated(GousmConfig::tiny(), seed, pairs_seed)
+}
+
+fn calibrated(
+    cfg: GousmConfig,
+    seed: u64,
+    pairs_seed: u64,
+) -> (GousmConfig, VarMap, QuantGousm, Vec<(Tensor, Tensor)>) {
     let (_, vm) = build(&cfg, seed, &Device::Cpu).unwrap();
     let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
     let data = pairs(2, pairs_seed, 48, 24);
@@ -201,6 +211,22 @@ fn calibrated_tiny(
 
 #[test]
 fn save_load_round_trip_without_f32() {
+    let mut running = GousmConfig::tiny();
+    running.norm_stats = crate::net::NormStats::Running;
+    let (cfg, _, q, data) = calibrated(running, 5, 20);
+    let dir = std::env::temp_dir().join(format!("gousm-quant-r{}", std::process::id()));
+    let path = dir.join("tiny.int8.safetensors");
+    q.save(&path).unwrap();
+    let loaded = QuantGousm::load(&path).unwrap();
+    assert_eq!(loaded.config(), &cfg);
+    let (l, r) = &data[0];
+    let a = q.forward(l, r, 3, false).unwrap();
+    let b = loaded.forward(l, r, 3, false).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(max_abs_diff(x, y), 0.0);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+
     let (cfg, vm, q, data) = calibrated_tiny(5, 20);
     let dir = std::env::temp_dir().join(format!("gousm-quant-{}", std::process::id()));
     let path = dir.join("tiny.int8.safetensors");
@@ -614,5 +640,112 @@ fn default_weight_files_give_the_pinned_outputs() {
             w.3,
             w.4
         );
+    }
+}
+
+/// Every int8 path, reporting those this CPU lacks.
+fn all_paths(test: &str) -> Vec<crate::quant::Path> {
+    use crate::quant::Path;
+    let (have, lack): (Vec<Path>, Vec<Path>) =
+        Path::ALL.into_iter().partition(|p| p.is_available());
+    for p in lack {
+        crate::quant::kernel::report_skip(&format!(
+            "{test}: int8 path {} skipped, this CPU lacks its instructions",
+            p.name()
+        ));
+    }
+    have
+}
+
+#[test]
+fn batch_statistics_norm_in_the_conv_equals_the_f32_route() {
+    for path in all_paths("batch_statistics_norm_in_the_conv_equals_the_f32_route") {
+        for is3d in [false, true] {
+            batch_statistics_norm_case(path, is3d);
+        }
+    }
+}
+
+/// A convolution with its batch norm by the output's statistics (`QConv::norm`) against the
+/// same convolution writing f32, then `ops::batch_norm_act`, the residual sum and the post
+/// activation in f32: equal up to float rounding in f32, within half a step in u8.
+fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool) {
+    use crate::ops::batch_norm_act;
+    use crate::quant::ops::BatchStatsNorm;
+    use std::sync::Arc;
+    let dev = Device::Cpu;
+    let (cin, cout) = (5, 6);
+    let (x, wt) = if is3d {
+        (
+            Tensor::rand(-1f32, 2.0, (2, cin, 4, 9, 11), &dev).unwrap(),
+            Tensor::randn(0f32, 0.2, (cout, cin, 3, 3, 3), &dev).unwrap(),
+        )
+    } else {
+        (
+            Tensor::rand(-1f32, 2.0, (2, cin, 13, 300), &dev).unwrap(),
+            Tensor::randn(0f32, 0.2, (cout, cin, 3, 3), &dev).unwrap(),
+        )
+    };
+    let qi = QParams::from_range(-1.0, 2.0);
+    let gamma = Tensor::rand(0.5f32, 1.5, cout, &dev).unwrap();
+    let beta = Tensor::rand(-0.5f32, 0.5, cout, &dev).unwrap();
+    let (act, post) = (Act::Leaky(0.2), Act::Relu);
+    let mut plain = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::None, OutKind::F32).unwrap();
+    plain.path = path;
+    let xq = QAct::quantize(&x, qi).unwrap();
+    let y = plain.forward_q(&xq, None).unwrap();
+    let normed = batch_norm_act(y.copy().unwrap(), &gamma, &beta, 1e-5, act).unwrap();
+    // Residuals: none, f32 channels-first, u8 channels-last.
+    let r = Tensor::rand(-1f32, 1.0, y.dims(), &dev).unwrap();
+    let qr = QParams::from_range(-1.0, 1.0);
+    let rq = QAct::quantize(&r, qr).unwrap();
+    let residuals = [
+        None,
+        Some((Residual::F32(r.clone()), r.clone())),
+        Some((Residual::U8(rq.clone()), rq.dequantize().unwrap())),
+    ];
+    let to_f64 = |t: &Tensor| -> Vec<f64> {
+        t.to_dtype(candle_core::DType::F64)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    for res in &residuals {
+        let want = match res {
+            None => normed.clone(),
+            Some((_, rf)) => (&normed + rf).unwrap(),
+        }
+        .relu()
+        .unwrap();
+        let qo = QParams::from_range(0.0, max_abs(&want));
+        for out in [OutKind::F32, OutKind::U8(qo)] {
+            let mut conv = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::None, out).unwrap();
+            conv.path = path;
+            conv.norm = Some(Arc::new(BatchStatsNorm {
+                gamma: to_f64(&gamma),
+                beta: to_f64(&beta),
+                eps: 1e-5,
+                act,
+                post,
+            }));
+            let got = conv.forward_q(&xq, res.as_ref().map(|(r, _)| r)).unwrap();
+            let (got, tol) = match out {
+                OutKind::F32 => (got, 1e-4),
+                OutKind::U8(q) => (
+                    QAct { t: got, q, c: cout }.dequantize().unwrap(),
+                    q.scale * 0.5 + 1e-4,
+                ),
+            };
+            let err = max_abs_diff(&got, &want);
+            assert!(
+                err <= tol,
+                "{} {}d residual {} out {out:?}: err {err} > {tol}",
+                path.name(),
+                if is3d { 3 } else { 2 },
+                res.is_some()
+            );
+        }
     }
 }

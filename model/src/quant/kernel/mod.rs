@@ -317,6 +317,13 @@ pub(crate) struct SyncPtr<T>(pub *mut T);
 unsafe impl<T> Send for SyncPtr<T> {}
 unsafe impl<T> Sync for SyncPtr<T> {}
 
+impl<T> SyncPtr<T> {
+    /// The pointer (a method, so that a closure captures the whole `Sync` wrapper).
+    pub(crate) fn get(&self) -> *mut T {
+        self.0
+    }
+}
+
 impl TileSink for I32Sink {
     fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
         for r in 0..rows {
