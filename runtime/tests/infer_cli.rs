@@ -120,12 +120,15 @@ fn writes_full_resolution_kitti_png() {
 #[test]
 fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
     // A synthetic scene (real disparities) and the default trained weights: their f32 output
-    // varies across the image, so that closeness to it means something.
+    // varies across the image, so that closeness to it means something. 320x96, not smaller:
+    // the default normalises each frame by its own statistics, and at 160x64 (160 positions per
+    // view at 1/8 resolution) they stray from the calibration's (int8 vs f32 0.84 px there,
+    // 0.21-0.25 px from 320x96 to 1248x384; with running statistics 0.26-0.70 px).
     let d = tmp("int8");
     let (l, r) = (d.join("l.png"), d.join("r.png"));
     let scfg = gousm_model::synth::SynthConfig {
-        width: 160,
-        height: 64,
+        width: 320,
+        height: 96,
         ..gousm_model::synth::SynthConfig::default()
     };
     let s = gousm_model::synth::render_pair(&scfg, 11);
@@ -139,7 +142,7 @@ fn int8_precision_agrees_with_f32_and_bad_precision_is_refused() {
         gousm_model::io::read_disparity(&of).unwrap(),
         gousm_model::io::read_disparity(&oq).unwrap(),
     );
-    assert_eq!((b.width, b.height), (160, 64));
+    assert_eq!((b.width, b.height), (320, 96));
     let epe: f32 = a
         .data
         .iter()

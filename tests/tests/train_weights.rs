@@ -65,27 +65,32 @@ fn shipped_int8_default_matches_the_f32_default() {
     assert!(what.contains("shipped"), "{what}");
     let (f, _) = load_net(Precision::F32, &src, &cfg, (320, 96)).unwrap();
     let sc = SynthConfig::sized(320, 96);
-    let s = render_pair(&sc, 515_151);
     let dev = gousm_train::Device::Cpu;
-    let di = predict(q.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
-    let df = predict(f.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
-    let ri = evaluate(&di, &s.disparity, &s.occlusion, None).unwrap();
-    let rf = evaluate(&df, &s.disparity, &s.occlusion, None).unwrap();
-    // int8 against f32, pixel by pixel
-    let diff = di
-        .data
-        .iter()
-        .zip(&df.data)
-        .map(|(a, b)| (a - b).abs() as f64)
-        .sum::<f64>()
-        / di.data.len() as f64;
-    eprintln!(
-        "EPE int8 {} f32 {}, mean |int8 - f32| {diff}",
-        ri.all.epe, rf.all.epe
-    );
+    // Three scenes: one scene's figure moves by a factor of three from scene to scene (int8 vs
+    // f32 0.16-0.59 px on these, the default's batch norm by each frame's statistics).
+    let (mut diff, mut epe_i, mut epe_f, mut n) = (0f64, 0f64, 0f64, 0f64);
+    for seed in 515_151..515_154 {
+        let s = render_pair(&sc, seed);
+        let di = predict(q.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
+        let df = predict(f.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
+        let ri = evaluate(&di, &s.disparity, &s.occlusion, None).unwrap();
+        let rf = evaluate(&df, &s.disparity, &s.occlusion, None).unwrap();
+        // int8 against f32, pixel by pixel
+        diff += di
+            .data
+            .iter()
+            .zip(&df.data)
+            .map(|(a, b)| (a - b).abs() as f64)
+            .sum::<f64>();
+        n += di.data.len() as f64;
+        epe_i += ri.all.epe / 3.0;
+        epe_f += rf.all.epe / 3.0;
+    }
+    let diff = diff / n;
+    eprintln!("EPE int8 {epe_i} f32 {epe_f}, mean |int8 - f32| {diff}");
     assert!(
-        diff < 0.1 * rf.all.epe.max(1.0),
-        "int8 departs from f32 by {diff} px"
+        diff < 0.1 * epe_f.max(1.0),
+        "int8 departs from f32 by {diff} px (f32 EPE {epe_f})"
     );
-    assert!((ri.all.epe - rf.all.epe).abs() < 0.1 * rf.all.epe.max(1.0));
+    assert!((epe_i - epe_f).abs() < 0.1 * epe_f.max(1.0));
 }

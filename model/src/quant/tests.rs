@@ -603,16 +603,18 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
     }
     // Printed by this test with the FNV-1a of the bits: the `wide-proxy` rows (the default
-    // weights since 2026-12-21 07:20 UTC) and the `wide-sgm` rows (the default before) on
-    // the AMD EPYC (Zen 4); the `edge` rows on a 2-core Xeon
+    // weights since 2026-12-21 07:20 UTC; these rows since 2026-12-23, batch norm by the
+    // batch's statistics, int8 calibrated with the 1e-3 clip, on an AMD EPYC Zen 3, AVX2,
+    // `avx2-rows`) and the `wide-sgm` rows (the default before) on the AMD EPYC (Zen 4; the
+    // Zen 3 prints the same bits); the `edge` rows on a 2-core Xeon
     // (AVX-512 VNNI; an AMD EPYC Zen 4 prints the same bits), the `wide` rows, those of the
     // default recipe's run after GOAT epoch 18, on the AMD EPYC (2026-12-20; the int8 rows
     // with the 3e-3 calibration clip, the same bits on avx2-rows and avx512-rows).
     let want: [(&str, &str, usize, f64, f64); 16] = [
-        ("wide-proxy", "f32", 0, 2321.284712, 59989.011760), // 0x9edc3789a2f9ce31
-        ("wide-proxy", "f32", 3, 159550.025871, 4317150.791384), // 0x1c9ab1306333a630
-        ("wide-proxy", "int8", 0, 2312.691810, 59594.587980), // 0x05bfab7529ce346f
-        ("wide-proxy", "int8", 3, 158343.151774, 4258015.150944), // 0x9ed8f3e81c81a5ca
+        ("wide-proxy", "f32", 0, 2323.967586, 61516.942286), // 0x1e15cf24842b3cf6
+        ("wide-proxy", "f32", 3, 141868.489985, 3457334.343491), // 0xa3893b98c67e7945
+        ("wide-proxy", "int8", 0, 2344.208691, 62858.813300), // 0x1797e311926e6d32
+        ("wide-proxy", "int8", 3, 142953.405716, 3519258.716649), // 0x0549239f3b247f5b
         ("wide-sgm", "f32", 0, 2122.732840, 50033.230277),   // 0x39fb18492119a1ba
         ("wide-sgm", "f32", 3, 144770.548273, 3571019.013807), // 0x45d21fc623ac226b
         ("wide-sgm", "int8", 0, 2089.024712, 48628.971310),  // 0x679f0957684151e4

@@ -313,7 +313,13 @@ fn adapt_bn_moves_only_the_batch_norm_statistics() {
         .output()
         .unwrap();
     succeeded(&out);
-    assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), cfg);
+    // The output normalises by the statistics it re-estimated (the input by each frame's own).
+    assert_eq!(cfg.norm_stats, net::NormStats::Batch);
+    let want = GousmConfig {
+        norm_stats: net::NormStats::Running,
+        ..cfg.clone()
+    };
+    assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), want);
     let a = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).unwrap();
     let b = candle_core::safetensors::load(&adapted, &candle_core::Device::Cpu).unwrap();
     assert_eq!(a.len(), b.len());

@@ -43,7 +43,8 @@ enum Cmd {
     /// synthetic pairs), which `gousm run` / `gousm infer --precision int8` then load directly.
     Quantize(QuantizeArgs),
     /// Re-estimate the batch norms' statistics on your own unlabelled pairs (seconds, no
-    /// training): the statistics belong to the camera (model/weights/README.md).
+    /// training) and write weights that normalise by them; the default weights normalise each
+    /// frame by its own statistics and need none of this (model/weights/README.md).
     AdaptBn(AdaptBnArgs),
 }
 
@@ -864,7 +865,20 @@ fn run_adapt_bn(a: AdaptBnArgs) -> Result<()> {
         .with_context(|| format!("--data {}", a.data.display()))?;
     gousm_train::adapt_batch_norms(&net, &set, a.crops, crop, 1, &dev)
         .with_context(|| format!("adapting on {}", a.data.display()))?;
-    gousm_model::net::save(&a.out, &vm, &cfg)
+    // The re-estimated statistics are what the output is for: it normalises by them even where
+    // the input normalised each frame by its own.
+    let out_cfg = gousm_model::net::GousmConfig {
+        norm_stats: gousm_model::net::NormStats::Running,
+        ..cfg.clone()
+    };
+    if cfg.norm_stats != out_cfg.norm_stats {
+        eprintln!(
+            "note: {} normalises each frame by its own statistics; {} uses the re-estimated ones",
+            a.from,
+            a.out.display()
+        );
+    }
+    gousm_model::net::save(&a.out, &vm, &out_cfg)
         .with_context(|| format!("{}: cannot write", a.out.display()))?;
     eprintln!(
         "batch-norm statistics of {} re-estimated on {} crops of {} written to {}",
