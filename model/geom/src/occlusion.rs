@@ -553,7 +553,13 @@ mod tests {
             .into_iter()
             .filter(|p| !p.is_available())
             .collect();
-        eprintln!("occlusion paths tested: {available:?}; skipped (not on this CPU): {skipped:?}");
+        // Written to stderr directly (not eprintln!, which the test harness captures), so that
+        // a skipped path shows in every test run.
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "occlusion paths tested: {available:?}; skipped (not on this CPU): {skipped:?}"
+        );
         let mut rng = Rng::new(23);
         // Heights around the rows each path scans together (2, 4, 8, 32) and their sums, odd
         // widths (SIMD tails).
