@@ -53,7 +53,7 @@ impl Act {
         }
     }
     #[inline]
-    pub(crate) fn apply<T: Float>(self, v: T) -> T {
+    fn apply<T: Float>(self, v: T) -> T {
         match self {
             Act::None => v,
             Act::Relu => {

@@ -75,7 +75,9 @@ impl InplaceOp1 for BatchNormAct {
     }
 }
 
-/// Lanes of the partial sums: independent accumulators that the compiler vectorises.
+/// Lanes of the partial sums: independent accumulators, so that the order of the additions
+/// does not depend on the length (the compiler leaves this loop scalar on x86-64, seen in
+/// `perf annotate`; an AVX2 version of the same lanes gave no measurable gain).
 const LANES: usize = 16;
 /// Elements summed in the lanes (type `T`) before they are added into f64 totals.
 const BLOCK: usize = 4096;
@@ -167,24 +169,16 @@ unsafe fn sums_avx2<T: Float>(p: &[T], shift: T) -> (f64, f64) {
     sums(p, shift)
 }
 
-/// `p = act(p * s + t)`, one loop per activation (a select, no branch: the loops vectorise).
+/// `p = act(p * s + t)`, the activation as `max(v, slope * v)` ([`Act::lower_slope`]): a
+/// select, no branch, so the loop vectorises.
 #[inline(always)]
 fn apply<T: Float>(p: &mut [T], s: T, t: T, act: Act) {
-    match act {
-        Act::None => p.iter_mut().for_each(|y| *y = *y * s + t),
-        Act::Relu => p.iter_mut().for_each(|y| {
-            let v = *y * s + t;
-            *y = if v > T::ZERO { v } else { T::ZERO };
-        }),
-        Act::Leaky(slope) => {
-            let slope = T::of(slope as f64);
-            p.iter_mut().for_each(|y| {
-                let v = *y * s + t;
-                let w = v * slope;
-                *y = if v > w { v } else { w };
-            })
-        }
-    }
+    let slope = T::of(act.lower_slope() as f64);
+    p.iter_mut().for_each(|y| {
+        let v = *y * s + t;
+        let w = v * slope;
+        *y = if v > w { v } else { w };
+    })
 }
 
 /// (sum of `x - shift`, sum of its squares) over `p`, in lanes of `T` within blocks, f64 across.
@@ -194,19 +188,13 @@ fn sums<T: Float>(p: &[T], shift: T) -> (f64, f64) {
     for block in p.chunks(BLOCK) {
         let (mut ls, mut lq) = ([T::ZERO; LANES], [T::ZERO; LANES]);
         let mut chunks = block.chunks_exact(LANES);
-        for ch in &mut chunks {
-            // A fixed-size view: the lanes loop then vectorises (with a slice it stays scalar).
-            let ch: &[T; LANES] = ch.try_into().expect("chunks_exact gives LANES");
-            for k in 0..LANES {
-                let d = ch[k] - shift;
+        let rest = chunks.remainder();
+        for ch in (&mut chunks).chain([rest]) {
+            for (k, &x) in ch.iter().enumerate() {
+                let d = x - shift;
                 ls[k] += d;
                 lq[k] += d * d;
             }
-        }
-        for (k, &x) in chunks.remainder().iter().enumerate() {
-            let d = x - shift;
-            ls[k] += d;
-            lq[k] += d * d;
         }
         s += ls.iter().map(|v| v.to_f64()).sum::<f64>();
         q += lq.iter().map(|v| v.to_f64()).sum::<f64>();
@@ -217,7 +205,7 @@ fn sums<T: Float>(p: &[T], shift: T) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, rand_tensor};
+    use crate::ops::testutil::{assert_close, rand_tensor, values_f64};
     use candle_core::Device;
     use candle_nn::{BatchNormConfig, ModuleT, VarBuilder, VarMap};
 
@@ -242,12 +230,7 @@ mod tests {
             Act::Relu => y.relu().unwrap(),
             Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64).unwrap(),
         };
-        y.to_dtype(DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
+        values_f64(&y)
     }
 
     #[test]
@@ -262,22 +245,10 @@ mod tests {
             let g = rand_tensor(&[c], 2, DType::F64);
             let b = rand_tensor(&[c], 3, DType::F64);
             let want = candle_train_mode(&x, &g, &b, act);
-            let got: Vec<f64> = batch_norm_act(x.copy().unwrap(), &g, &b, 1e-5, act)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
+            let got = values_f64(&batch_norm_act(x.copy().unwrap(), &g, &b, 1e-5, act).unwrap());
             assert_close(&got, &want, 1e-9, "batch_norm_act f64");
             let xf = x.to_dtype(DType::F32).unwrap();
-            let got: Vec<f64> = batch_norm_act(xf, &g, &b, 1e-5, act)
-                .unwrap()
-                .to_dtype(DType::F64)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1()
-                .unwrap();
+            let got = values_f64(&batch_norm_act(xf, &g, &b, 1e-5, act).unwrap());
             assert_close(&got, &want, 1e-4, "batch_norm_act f32");
         }
     }
@@ -291,12 +262,7 @@ mod tests {
             .unwrap();
         let g = Tensor::new(&[2f64], &Device::Cpu).unwrap();
         let b = Tensor::new(&[-1f64], &Device::Cpu).unwrap();
-        let got: Vec<f64> = batch_norm_act(x.copy().unwrap(), &g, &b, 0.0, Act::None)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let got = values_f64(&batch_norm_act(x.copy().unwrap(), &g, &b, 0.0, Act::None).unwrap());
         let s = 2.0 / 1.25f64.sqrt();
         let want: Vec<f64> = [1.0, 2.0, 3.0, 4.0]
             .iter()

@@ -88,3 +88,9 @@ pub(crate) fn max_abs(t: &Tensor) -> f32 {
         .to_scalar()
         .unwrap()
 }
+
+/// Every value of `t`, as f64.
+pub(crate) fn values_f64(t: &Tensor) -> Vec<f64> {
+    let v = || t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>();
+    v().unwrap()
+}

@@ -7,9 +7,10 @@
 //!   or, with [`NormStats::Batch`], applied after it by the batch's own statistics (as `Gousm`
 //!   in eval): inside the int8 convolution ([`BatchStatsNorm`]), which writes its f32 values to
 //!   a scratch, takes their statistics, then normalises, adds the residual and requantises to
-//!   u8 in one pass, so that the consumers still read u8 (on a 2-core AMD EPYC, Zen 3, AVX2, the
-//!   normalisation costs about 8 % of the int8 convolutions' time at 1248x384; the first
-//!   version, normalising in f32 and leaving the consumers f32 inputs, cost 65-80 %);
+//!   u8 in one pass, so that the consumers still read u8 (on a 2-core AMD EPYC, Zen 3, AVX2, at
+//!   1248x384: the int8 convolutions summed per layer 74.6 -> 80.8 ms, the whole int8 forward
+//!   59-63 -> 77-88 ms in alternated runs on a noisy machine; the first version, normalising in
+//!   f32 and leaving the consumers f32 inputs, made the whole forward 1.65-1.8x slower);
 //! * weights symmetric int8 per output channel; activations u8 with one scale / zero point per
 //!   tensor, from the range of a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
 //!   the graph ([`QuantGousm::forward_f32`], which equals `Gousm::forward` in eval up to float
@@ -163,7 +164,8 @@ struct Layer {
     /// `batch_norm`, the convolution's own weight and a zero bias.
     wf: Option<(Tensor, Tensor)>,
     /// The batch norm's (gamma, beta) when it normalises by the batch's statistics
-    /// ([`NormStats::Batch`]): applied in f32 after the convolution, which then writes f32.
+    /// ([`NormStats::Batch`]): in f32 after the convolution ([`Graph::conv_f32`]), inside the
+    /// int8 convolution ([`Layer::int8_norm`]).
     batch_norm: Option<(Tensor, Tensor)>,
     /// Observed ranges (min, max) of the input and of the output.
     range_in: (f32, f32),

@@ -129,32 +129,36 @@ fn normalised(
     }
     let s: usize = spatial.iter().product();
     let n = b * c * s;
+    // The convolution into `y` (its capacity reused), then the statistics.
+    let convolve = |y: &mut Vec<f32>| -> candle_core::Result<Vec<(f32, f32)>> {
+        y.clear();
+        y.reserve(n);
+        conv(y.as_mut_ptr())?;
+        // SAFETY: the convolution wrote all n values.
+        unsafe { y.set_len(n) };
+        Ok(crate::ops::norm::channel_affine(
+            y,
+            b,
+            c,
+            &norm.gamma,
+            &norm.beta,
+            norm.eps,
+        ))
+    };
     match out {
         OutKind::F32 => {
-            let mut y: Vec<f32> = Vec::with_capacity(n);
-            conv(y.as_mut_ptr())?;
-            // SAFETY: the convolution wrote all n values.
-            unsafe { y.set_len(n) };
-            let affine =
-                crate::ops::norm::channel_affine(&y, b, c, &norm.gamma, &norm.beta, norm.eps);
-            let pass = NormPass::new(norm, &affine, residual, c, s);
-            pass.in_place(&mut y, b);
+            let mut y = Vec::new();
+            let affine = convolve(&mut y)?;
+            NormPass::new(norm, &affine, residual, c, s).in_place(&mut y);
             let mut dims = vec![b, c];
             dims.extend_from_slice(spatial);
             Ok((CpuStorage::F32(y), Shape::from(dims)))
         }
         OutKind::U8(q) => NORM_SCRATCH.with(|scratch| {
             let mut y = scratch.borrow_mut();
-            y.clear();
-            y.reserve(n);
-            conv(y.as_mut_ptr())?;
-            // SAFETY: the convolution wrote all n values.
-            unsafe { y.set_len(n) };
-            let affine =
-                crate::ops::norm::channel_affine(&y, b, c, &norm.gamma, &norm.beta, norm.eps);
-            let pass = NormPass::new(norm, &affine, residual, c, s);
+            let affine = convolve(&mut y)?;
             let cp = round_up4(c);
-            let data = pass.to_u8(&y, b, cp, q);
+            let data = NormPass::new(norm, &affine, residual, c, s).to_u8(&y, b, cp, q);
             let mut dims = vec![b];
             dims.extend_from_slice(spatial);
             dims.push(cp);
@@ -202,17 +206,16 @@ impl<'a> NormPass<'a> {
     }
 
     /// f32 channels-first, in place.
-    fn in_place(&self, y: &mut [f32], b: usize) {
+    fn in_place(&self, y: &mut [f32]) {
         use rayon::prelude::*;
-        let s = self.s;
-        y.par_chunks_mut(s).enumerate().for_each(|(row, plane)| {
-            let (bi, ci) = (row / self.c, row % self.c);
-            for (k, chunk) in plane.chunks_mut(NORM_TMP).enumerate() {
-                let s0 = k * NORM_TMP;
-                self.values_dispatch(bi, ci, s0, chunk);
-            }
-        });
-        debug_assert_eq!(y.len(), b * self.c * s);
+        y.par_chunks_mut(self.s)
+            .enumerate()
+            .for_each(|(row, plane)| {
+                let (bi, ci) = (row / self.c, row % self.c);
+                for (k, chunk) in plane.chunks_mut(NORM_TMP).enumerate() {
+                    self.values_dispatch(bi, ci, k * NORM_TMP, chunk);
+                }
+            });
     }
 
     /// u8 channels-last with `cp` channels stored (padding channels at the zero point).
@@ -326,7 +329,8 @@ impl<'a> NormPass<'a> {
         let n = d.len() / cp;
         let (inv, zpf) = (1.0 / q.scale, q.zp as f32 + 0.5);
         let mut tmp = [0u8; NORM_TMP];
-        let mut v = [0f32; NORM_TMP];
+        // n = NORM_TMP / cp positions, cp >= 4.
+        let mut v = [0f32; NORM_TMP / 4];
         let v = &mut v[..n];
         for ci in 0..self.c {
             let row = (bi * self.c + ci) * self.s;
@@ -784,16 +788,7 @@ impl QConv {
                     epi,
                     out: SyncPtr(out),
                 };
-                kernel::conv_run(
-                    self.path,
-                    &shape,
-                    input,
-                    input_q.zp,
-                    &self.w,
-                    self.threads,
-                    &sink,
-                )
-                .map_err(err)
+                self.run_tiles(&shape, input, input_q.zp, &sink)
             };
             return normalised(
                 norm,
@@ -821,16 +816,7 @@ impl QConv {
                     epi,
                     out: SyncPtr(out.as_mut_ptr()),
                 };
-                kernel::conv_run(
-                    self.path,
-                    &shape,
-                    input,
-                    input_q.zp,
-                    &self.w,
-                    self.threads,
-                    &sink,
-                )
-                .map_err(err)?;
+                self.run_tiles(&shape, input, input_q.zp, &sink)?;
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(&spatial);
                 Ok((CpuStorage::F32(out), Shape::from(dims)))
@@ -844,16 +830,7 @@ impl QConv {
                     cp,
                     q,
                 };
-                kernel::conv_run(
-                    self.path,
-                    &shape,
-                    input,
-                    input_q.zp,
-                    &self.w,
-                    self.threads,
-                    &sink,
-                )
-                .map_err(err)?;
+                self.run_tiles(&shape, input, input_q.zp, &sink)?;
                 let mut dims = vec![shape.batch];
                 dims.extend_from_slice(&spatial);
                 dims.push(cp);
@@ -1084,6 +1061,17 @@ impl QConv {
             _ => return Err(err("qconv parts: unexpected output")),
         };
         Ok(Some(t))
+    }
+
+    /// The tile kernels of this conv's path and threads into `sink`.
+    fn run_tiles(
+        &self,
+        shape: &ConvShape,
+        input: &[u8],
+        zp: u8,
+        sink: &impl TileSink,
+    ) -> candle_core::Result<()> {
+        kernel::conv_run(self.path, shape, input, zp, &self.w, self.threads, sink).map_err(err)
     }
 
     /// [`Self::run`] by the row kernels with their fused epilogue.

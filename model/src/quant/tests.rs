@@ -209,36 +209,41 @@ fn calibrated(
     (cfg, vm, q, data)
 }
 
+/// Saves `q` into `dir`, loads it back and checks that the loaded model gives the same outputs
+/// bit for bit on `data[0]`; returns it.
+fn saved_and_loaded(
+    q: &QuantGousm,
+    cfg: &GousmConfig,
+    data: &[(Tensor, Tensor)],
+    dir: &std::path::Path,
+) -> QuantGousm {
+    let path = dir.join("tiny.int8.safetensors");
+    q.save(&path).unwrap();
+    let loaded = QuantGousm::load(&path).unwrap();
+    assert_eq!(loaded.config(), cfg);
+    let (l, r) = &data[0];
+    let a = q.forward(l, r, 3, false).unwrap();
+    let b = loaded.forward(l, r, 3, false).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(max_abs_diff(x, y), 0.0);
+    }
+    loaded
+}
+
 #[test]
 fn save_load_round_trip_without_f32() {
+    // Both kinds of batch norm statistics: folded running ones, the batch's own after the conv.
     let mut running = GousmConfig::tiny();
     running.norm_stats = crate::net::NormStats::Running;
     let (cfg, _, q, data) = calibrated(running, 5, 20);
     let dir = std::env::temp_dir().join(format!("gousm-quant-r{}", std::process::id()));
-    let path = dir.join("tiny.int8.safetensors");
-    q.save(&path).unwrap();
-    let loaded = QuantGousm::load(&path).unwrap();
-    assert_eq!(loaded.config(), &cfg);
-    let (l, r) = &data[0];
-    let a = q.forward(l, r, 3, false).unwrap();
-    let b = loaded.forward(l, r, 3, false).unwrap();
-    for (x, y) in a.iter().zip(&b) {
-        assert_eq!(max_abs_diff(x, y), 0.0);
-    }
+    saved_and_loaded(&q, &cfg, &data, &dir);
     let _ = std::fs::remove_dir_all(&dir);
 
     let (cfg, vm, q, data) = calibrated_tiny(5, 20);
     let dir = std::env::temp_dir().join(format!("gousm-quant-{}", std::process::id()));
-    let path = dir.join("tiny.int8.safetensors");
-    q.save(&path).unwrap();
-    let loaded = QuantGousm::load(&path).unwrap();
-    assert_eq!(loaded.config(), &cfg);
+    let loaded = saved_and_loaded(&q, &cfg, &data, &dir);
     let (l, r) = &data[0];
-    let a = q.forward(l, r, 3, false).unwrap();
-    let b = loaded.forward(l, r, 3, false).unwrap();
-    for (x, y) in a.iter().zip(&b) {
-        assert_eq!(max_abs_diff(x, y), 0.0);
-    }
     assert!(loaded.forward_f32(l, r, 3).is_err());
     // An f32 weights file is refused with a message naming it.
     let f32_path = dir.join("f32.safetensors");
@@ -716,14 +721,7 @@ fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool) {
         Some((Residual::F32(r.clone()), r.clone())),
         Some((Residual::U8(rq.clone()), rq.dequantize().unwrap())),
     ];
-    let to_f64 = |t: &Tensor| -> Vec<f64> {
-        t.to_dtype(candle_core::DType::F64)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
-    };
+    let to_f64 = crate::ops::testutil::values_f64;
     for res in &residuals {
         let want = match res {
             None => normed.clone(),
