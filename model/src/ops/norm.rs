@@ -107,8 +107,8 @@ impl BatchNormAct {
 
 /// Per channel of `v` (N, C, ...) contiguous, the `(scale, shift)` that batch norm by `v`'s own
 /// statistics applies: `gamma / sqrt(var + eps)` and `beta - mean * scale`, with the mean and the
-/// biased variance over N and the remaining axes. Channels in parallel. Shared with the int8
-/// forward, which applies it while quantising.
+/// biased variance over N and the remaining axes. Channels in parallel. (The int8 forward's
+/// twin, on its channels-last scratch, is `crate::quant::norm`.)
 pub(crate) fn channel_affine<T: Float>(
     v: &[T],
     n: usize,

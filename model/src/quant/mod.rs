@@ -14,6 +14,7 @@
 pub mod calib;
 pub mod kernel;
 pub mod model;
+mod norm;
 pub mod ops;
 
 pub use kernel::{ConvShape, PackedWeights, Path};

@@ -5,12 +5,18 @@
 //!
 //! * batch norm folded into each convolution (running statistics, eps 1e-5, as `Gousm` in eval),
 //!   or, with [`NormStats::Batch`], applied after it by the batch's own statistics (as `Gousm`
-//!   in eval): inside the int8 convolution ([`BatchStatsNorm`]), which writes its f32 values to
-//!   a scratch, takes their statistics, then normalises, adds the residual and requantises to
-//!   u8 in one pass, so that the consumers still read u8 (on a 2-core AMD EPYC, Zen 3, AVX2, at
-//!   1248x384: the int8 convolutions summed per layer 74.6 -> 80.8 ms, the whole int8 forward
-//!   59-63 -> 77-88 ms in alternated runs on a noisy machine; the first version, normalising in
-//!   f32 and leaving the consumers f32 inputs, made the whole forward 1.65-1.8x slower);
+//!   in eval): inside the int8 convolution ([`BatchStatsNorm`], `super::norm`), which writes
+//!   its f32 values channels-last to a scratch, takes their statistics, then normalises, adds
+//!   the residual and requantises to u8 in one pass, so that the consumers still read u8. Cost,
+//!   `wide-real` at 1248x384 on 2 cores, whole int8 forward (`forward wide-sgm quick profile`,
+//!   "mixed"), the same weights with running statistics beside it in the same run:
+//!   - 2026-12-24, AMD EPYC Zen 5 (AVX-512 VNNI), `avx512-rows`: running 15.4 ms; batch
+//!     statistics 23.2 ms with a channels-first scratch (a scatter per stored vector, the sums
+//!     and a transposition to u8), 16.4-17.0 ms with the channels-last one;
+//!   - 2026-12-23, AMD EPYC Zen 3 (AVX2 only), `avx2-rows`, channels-first scratch: 59-63 ->
+//!     77-88 ms in alternated runs on a noisy machine (the channels-last scratch not measured
+//!     there yet). The first version, normalising in f32 and leaving the consumers f32 inputs,
+//!     made the whole forward 1.65-1.8x slower;
 //! * weights symmetric int8 per output channel; activations u8 with one scale / zero point per
 //!   tensor, from the range of a calibration run ([`QuantGousm::calibrate`]) of the f32 mirror of
 //!   the graph ([`QuantGousm::forward_f32`], which equals `Gousm::forward` in eval up to float

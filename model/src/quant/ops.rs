@@ -21,6 +21,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor};
 
 use super::kernel::{self, ConvShape, PackedWeights, Path, SyncPtr, TileSink, round_up4};
+use super::norm::normalised;
 
 fn err(msg: impl Into<String>) -> candle_core::Error {
     candle_core::Error::Msg(msg.into())
@@ -105,255 +106,6 @@ pub fn quantize_cf_to_cl(x: &[f32], b: usize, c: usize, s: usize, q: QParams) ->
         }
     }
     out
-}
-
-/// The output of a convolution followed by `norm`: `conv` writes the `b x c x spatial` f32
-/// channels-first values (no bias, no activation) at the pointer it is given; then the
-/// statistics, then one pass that normalises, adds `residual`, applies the activations and
-/// writes `out` (u8 channels-last, or f32 channels-first).
-fn normalised(
-    norm: &BatchStatsNorm,
-    b: usize,
-    c: usize,
-    spatial: &[usize],
-    residual: ResView,
-    out: OutKind,
-    conv: impl FnOnce(*mut f32) -> candle_core::Result<()>,
-) -> candle_core::Result<(CpuStorage, Shape)> {
-    if norm.gamma.len() != c || norm.beta.len() != c {
-        return Err(err(format!(
-            "qconv batch norm: {c} channels, gamma has {}, beta {}",
-            norm.gamma.len(),
-            norm.beta.len()
-        )));
-    }
-    let s: usize = spatial.iter().product();
-    let n = b * c * s;
-    // The convolution into `y` (its capacity reused), then the statistics.
-    let convolve = |y: &mut Vec<f32>| -> candle_core::Result<Vec<(f32, f32)>> {
-        y.clear();
-        y.reserve(n);
-        conv(y.as_mut_ptr())?;
-        // SAFETY: the convolution wrote all n values.
-        unsafe { y.set_len(n) };
-        Ok(crate::ops::norm::channel_affine(
-            y,
-            b,
-            c,
-            &norm.gamma,
-            &norm.beta,
-            norm.eps,
-        ))
-    };
-    match out {
-        OutKind::F32 => {
-            let mut y = Vec::new();
-            let affine = convolve(&mut y)?;
-            NormPass::new(norm, &affine, residual, c, s).in_place(&mut y);
-            let mut dims = vec![b, c];
-            dims.extend_from_slice(spatial);
-            Ok((CpuStorage::F32(y), Shape::from(dims)))
-        }
-        OutKind::U8(q) => NORM_SCRATCH.with(|scratch| {
-            let mut y = scratch.borrow_mut();
-            let affine = convolve(&mut y)?;
-            let cp = round_up4(c);
-            let data = NormPass::new(norm, &affine, residual, c, s).to_u8(&y, b, cp, q);
-            let mut dims = vec![b];
-            dims.extend_from_slice(spatial);
-            dims.push(cp);
-            Ok((CpuStorage::U8(data), Shape::from(dims)))
-        }),
-    }
-}
-
-thread_local! {
-    /// The f32 output of the last normalised convolution on this thread, kept for the next.
-    static NORM_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// Positions per block of a normalisation pass (a block's channels sit in a scratch of
-/// `NORM_TMP` bytes).
-const NORM_TMP: usize = 8192;
-
-/// The pass of [`normalised`] after the statistics.
-struct NormPass<'a> {
-    affine: &'a [(f32, f32)],
-    /// The activations as `max(v, slope * v)` (branchless; see [`Act::lower_slope`]).
-    slope: f32,
-    post_slope: f32,
-    res: ResView<'a>,
-    c: usize,
-    s: usize,
-}
-
-impl<'a> NormPass<'a> {
-    fn new(
-        norm: &BatchStatsNorm,
-        affine: &'a [(f32, f32)],
-        res: ResView<'a>,
-        c: usize,
-        s: usize,
-    ) -> Self {
-        Self {
-            affine,
-            slope: norm.act.lower_slope(),
-            post_slope: norm.post.lower_slope(),
-            res,
-            c,
-            s,
-        }
-    }
-
-    /// f32 channels-first, in place.
-    fn in_place(&self, y: &mut [f32]) {
-        use rayon::prelude::*;
-        y.par_chunks_mut(self.s)
-            .enumerate()
-            .for_each(|(row, plane)| {
-                let (bi, ci) = (row / self.c, row % self.c);
-                for (k, chunk) in plane.chunks_mut(NORM_TMP).enumerate() {
-                    self.values_dispatch(bi, ci, k * NORM_TMP, chunk);
-                }
-            });
-    }
-
-    /// u8 channels-last with `cp` channels stored (padding channels at the zero point).
-    fn to_u8(&self, y: &[f32], b: usize, cp: usize, q: QParams) -> Vec<u8> {
-        use rayon::prelude::*;
-        let s = self.s;
-        let n = b * s * cp;
-        let mut out: Vec<u8> = Vec::with_capacity(n);
-        let blk = NORM_TMP / cp;
-        let blocks = s.div_ceil(blk);
-        let dst = SyncPtr(out.as_mut_ptr());
-        (0..b * blocks).into_par_iter().for_each(|k| {
-            let (bi, s0) = (k / blocks, (k % blocks) * blk);
-            let s1 = (s0 + blk).min(s);
-            // SAFETY: positions s0..s1 of image bi are this block's alone, inside the
-            // b x s x cp output; `block_u8` writes every byte of them.
-            let d = unsafe {
-                std::slice::from_raw_parts_mut(dst.get().add((bi * s + s0) * cp), (s1 - s0) * cp)
-            };
-            self.block_u8_dispatch(y, bi, s0, cp, q, d);
-        });
-        // SAFETY: the blocks cover every position of every image, each writing all cp bytes.
-        unsafe { out.set_len(n) };
-        out
-    }
-
-    fn values_dispatch(&self, bi: usize, ci: usize, s0: usize, v: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::ops::norm::avx2_fma_available() {
-            // SAFETY: AVX2 and FMA detected.
-            return unsafe { self.values_avx2(bi, ci, s0, v) };
-        }
-        self.values(bi, ci, s0, v)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn values_avx2(&self, bi: usize, ci: usize, s0: usize, v: &mut [f32]) {
-        self.values(bi, ci, s0, v)
-    }
-
-    /// `v` (the convolution's values of channel `ci` of image `bi` at positions `s0..`) becomes
-    /// `post(act(a * v + t) + residual)`.
-    #[inline(always)]
-    fn values(&self, bi: usize, ci: usize, s0: usize, v: &mut [f32]) {
-        let (a, t) = self.affine[ci];
-        let (slope, post) = (self.slope, self.post_slope);
-        for o in v.iter_mut() {
-            let y = *o * a + t;
-            *o = y.max(y * slope);
-        }
-        let s1 = s0 + v.len();
-        match self.res {
-            ResView::None => {}
-            ResView::F32(r) => {
-                let row = (bi * self.c + ci) * self.s;
-                for (o, &r) in v.iter_mut().zip(&r[row + s0..row + s1]) {
-                    *o += r;
-                }
-            }
-            ResView::U8(r, rcp, rq) => {
-                let r = &r[(bi * self.s + s0) * rcp..(bi * self.s + s1) * rcp];
-                for (o, r) in v.iter_mut().zip(r.chunks_exact(rcp)) {
-                    *o += rq.dequantize(r[ci]);
-                }
-            }
-        }
-        if post != 1.0 {
-            for o in v.iter_mut() {
-                *o = o.max(*o * post);
-            }
-        }
-    }
-
-    fn block_u8_dispatch(
-        &self,
-        y: &[f32],
-        bi: usize,
-        s0: usize,
-        cp: usize,
-        q: QParams,
-        d: &mut [u8],
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::ops::norm::avx2_fma_available() {
-            // SAFETY: AVX2 and FMA detected.
-            return unsafe { self.block_u8_avx2(y, bi, s0, cp, q, d) };
-        }
-        self.block_u8(y, bi, s0, cp, q, d)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn block_u8_avx2(
-        &self,
-        y: &[f32],
-        bi: usize,
-        s0: usize,
-        cp: usize,
-        q: QParams,
-        d: &mut [u8],
-    ) {
-        self.block_u8(y, bi, s0, cp, q, d)
-    }
-
-    /// The positions `s0..s0 + d.len() / cp` of image `bi` into `d` (u8 channels-last): each
-    /// channel's values computed and quantised in vectorisable loops into a channels-first
-    /// scratch, then transposed four channels a word.
-    #[inline(always)]
-    fn block_u8(&self, y: &[f32], bi: usize, s0: usize, cp: usize, q: QParams, d: &mut [u8]) {
-        let n = d.len() / cp;
-        let (inv, zpf) = (1.0 / q.scale, q.zp as f32 + 0.5);
-        let mut tmp = [0u8; NORM_TMP];
-        // n = NORM_TMP / cp positions, cp >= 4.
-        let mut v = [0f32; NORM_TMP / 4];
-        let v = &mut v[..n];
-        for ci in 0..self.c {
-            let row = (bi * self.c + ci) * self.s;
-            v.copy_from_slice(&y[row + s0..row + s0 + n]);
-            self.values(bi, ci, s0, v);
-            for (q, &y) in tmp[ci * n..(ci + 1) * n].iter_mut().zip(v.iter()) {
-                // max / min (not clamp) return the number for a NaN, so the value is in
-                // [0, 255] and the unchecked conversion vectorises (`as u8` does not).
-                #[allow(clippy::manual_clamp)]
-                let x = (y * inv + zpf).max(0.0).min(255.0);
-                // SAFETY: x is finite and in [0, 255].
-                *q = unsafe { x.to_int_unchecked::<i32>() } as u8;
-            }
-        }
-        tmp[self.c * n..cp * n].fill(q.zp);
-        for g in 0..cp / 4 {
-            let row = |k: usize| &tmp[(4 * g + k) * n..(4 * g + k + 1) * n];
-            let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-            for (i, d) in d.chunks_exact_mut(cp).enumerate() {
-                d[4 * g..4 * g + 4].copy_from_slice(&[r0[i], r1[i], r2[i], r3[i]]);
-            }
-        }
-    }
 }
 
 /// u8 channels-last (`cp` channels stored) -> f32 channels-first with `c` channels.
@@ -784,9 +536,10 @@ impl QConv {
                     spatial: s,
                     cout: self.cout,
                 };
-                let sink = F32Sink {
+                let sink = F32ClSink {
                     epi,
                     out: SyncPtr(out),
+                    ld: kernel::cl_stride(self.cout),
                 };
                 self.run_tiles(&shape, input, input_q.zp, &sink)
             };
@@ -1099,7 +852,7 @@ impl QConv {
                     act: None,
                     post: None,
                     residual: kernel::RowRes::None,
-                    out: kernel::RowOut::F32(SyncPtr(out)),
+                    out: kernel::RowOut::F32Cl(SyncPtr(out)),
                     spatial: spatial.iter().product(),
                 };
                 kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
@@ -1206,7 +959,7 @@ enum ResData<'a> {
 }
 
 #[derive(Clone, Copy)]
-enum ResView<'a> {
+pub(super) enum ResView<'a> {
     None,
     /// channels-first, `[b][cout][s]`.
     F32(&'a [f32]),
@@ -1242,6 +995,36 @@ impl TileSink for F32Sink<'_> {
                 // SAFETY: index inside the b x cout x s output; tiles write disjoint (m, n).
                 unsafe { *self.out.0.add((b * e.cout + n0 + j) * e.spatial + s) = *v };
             }
+        }
+    }
+}
+
+/// The f32 values channels-last with `ld` values a position, the padding channels
+/// `cout..ld` as 0 (the batch-statistics norm's scratch, [`super::norm`]).
+struct F32ClSink<'a> {
+    epi: Epi<'a>,
+    out: SyncPtr<f32>,
+    ld: usize,
+}
+
+impl TileSink for F32ClSink<'_> {
+    fn write(&self, m0: usize, rows: usize, n0: usize, ncols: usize, acc: &[i32], ld: usize) {
+        let e = &self.epi;
+        let pad = if n0 + ncols == e.cout {
+            self.ld - e.cout
+        } else {
+            0
+        };
+        for r in 0..rows {
+            let m = m0 + r;
+            // SAFETY: (m, n0..n0 + ncols + pad) lies inside the m x ld output; tiles write
+            // disjoint (m, n), and only the tile of the last channels writes the padding.
+            let out = unsafe {
+                std::slice::from_raw_parts_mut(self.out.0.add(m * self.ld + n0), ncols + pad)
+            };
+            let (vals, padding) = out.split_at_mut(ncols);
+            e.row(m, n0, &acc[r * ld..r * ld + ncols], vals);
+            padding.fill(0.0);
         }
     }
 }

@@ -616,7 +616,9 @@ fn default_weight_files_give_the_pinned_outputs() {
     // Printed by this test with the FNV-1a of the bits: the `wide-real` rows (the default
     // weights since 2026-12-23) and the `wide-proxy` rows (the default before; these rows since
     // 2026-12-23, batch norm by the batch's statistics), both int8 calibrated with the 1e-3
-    // clip, on an AMD EPYC Zen 3, AVX2, `avx2-rows` (the same bits on `avx2` and `scalar`); and the `wide-sgm` rows (the default before) on the AMD EPYC (Zen 4; the
+    // clip; their int8 rows since 2026-12-24 (the int8 norm's statistics summed channels-last),
+    // on an AMD EPYC Zen 5 with each of the six int8 paths forced by `GOUSM_QUANT_PATH` (the
+    // same bits on all); and the `wide-sgm` rows (the default before) on the AMD EPYC (Zen 4; the
     // Zen 3 prints the same bits); the `edge` rows on a 2-core Xeon
     // (AVX-512 VNNI; an AMD EPYC Zen 4 prints the same bits), the `wide` rows, those of the
     // default recipe's run after GOAT epoch 18, on the AMD EPYC (2026-12-20; the int8 rows
@@ -624,12 +626,12 @@ fn default_weight_files_give_the_pinned_outputs() {
     let want: [(&str, &str, usize, f64, f64); 20] = [
         ("wide-real", "f32", 0, 2308.856037, 61094.852633), // 0xdbeb5d68185429f9
         ("wide-real", "f32", 3, 143252.770460, 3524612.409603), // 0xd44a11c6d06b756b
-        ("wide-real", "int8", 0, 2337.961486, 62800.604615), // 0xd2b10620d5ec22a8
-        ("wide-real", "int8", 3, 145050.039855, 3622951.039782), // 0x05e2b5e8b222e729
+        ("wide-real", "int8", 0, 2337.958009, 62800.412059), // 0xa284dd239909e739
+        ("wide-real", "int8", 3, 145049.456033, 3622916.247101), // 0x273b6fead9e36a6f
         ("wide-proxy", "f32", 0, 2323.967586, 61516.942286), // 0x1e15cf24842b3cf6
         ("wide-proxy", "f32", 3, 141868.489985, 3457334.343491), // 0xa3893b98c67e7945
-        ("wide-proxy", "int8", 0, 2344.208691, 62858.813300), // 0x1797e311926e6d32
-        ("wide-proxy", "int8", 3, 142953.405716, 3519258.716649), // 0x0549239f3b247f5b
+        ("wide-proxy", "int8", 0, 2347.123801, 63064.689748), // 0x4f78d2c86fecbde6
+        ("wide-proxy", "int8", 3, 143175.628578, 3532618.831943), // 0x2827329b0b8b83bf
         ("wide-sgm", "f32", 0, 2122.732840, 50033.230277),  // 0x39fb18492119a1ba
         ("wide-sgm", "f32", 3, 144770.548273, 3571019.013807), // 0x45d21fc623ac226b
         ("wide-sgm", "int8", 0, 2089.024712, 48628.971310), // 0x679f0957684151e4
@@ -678,7 +680,11 @@ fn all_paths(test: &str) -> Vec<crate::quant::Path> {
 fn batch_statistics_norm_in_the_conv_equals_the_f32_route() {
     for path in all_paths("batch_statistics_norm_in_the_conv_equals_the_f32_route") {
         for is3d in [false, true] {
-            batch_statistics_norm_case(path, is3d);
+            // One channel (one pixel a lane), 4 and 6 (pixels packed in the lanes, padding
+            // lanes), 16 and 20 (16-channel blocks, a partial one).
+            for cout in [1, 4, 6, 16, 20] {
+                batch_statistics_norm_case(path, is3d, cout);
+            }
         }
     }
 }
@@ -686,12 +692,12 @@ fn batch_statistics_norm_in_the_conv_equals_the_f32_route() {
 /// A convolution with its batch norm by the output's statistics (`QConv::norm`) against the
 /// same convolution writing f32, then `ops::batch_norm_act`, the residual sum and the post
 /// activation in f32: equal up to float rounding in f32, within half a step in u8.
-fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool) {
+fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool, cout: usize) {
     use crate::ops::batch_norm_act;
     use crate::quant::ops::BatchStatsNorm;
     use std::sync::Arc;
     let dev = Device::Cpu;
-    let (cin, cout) = (5, 6);
+    let cin = 5;
     let (x, wt) = if is3d {
         (
             Tensor::rand(-1f32, 2.0, (2, cin, 4, 9, 11), &dev).unwrap(),
@@ -751,7 +757,7 @@ fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool) {
             let err = max_abs_diff(&got, &want);
             assert!(
                 err <= tol,
-                "{} {}d residual {} out {out:?}: err {err} > {tol}",
+                "{} {}d {cout} channels, residual {} out {out:?}: err {err} > {tol}",
                 path.name(),
                 if is3d { 3 } else { 2 },
                 res.is_some()

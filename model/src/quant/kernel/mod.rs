@@ -169,7 +169,7 @@ use padding::*;
 use threads::*;
 
 pub use reference::conv_reference_i32;
-pub(crate) use rows::{RowEpi, RowInput, RowOut, RowRes, Src, SrcData, conv_rows};
+pub(crate) use rows::{RowEpi, RowInput, RowOut, RowRes, Src, SrcData, cl_stride, conv_rows};
 pub use rows::{row_cb, rows_supported, uses_rows};
 pub use shapes::{ConvShape, PackedWeights, round_up4};
 pub use tiles::conv_run;

@@ -73,6 +73,16 @@ pub(crate) enum RowOut {
     },
     /// f32 channels-first `[b][cout][s]`.
     F32(SyncPtr<f32>),
+    /// f32 channels-last `[m][cl_stride(cout)]`: the lanes' own order, so every store is one
+    /// contiguous (masked) vector, where channels-first scatters (slow on AMD's AVX-512 and
+    /// scalar on AVX2). The batch-statistics norm reads it (`crate::quant::ops`).
+    F32Cl(SyncPtr<f32>),
+}
+
+/// Stride in f32 values between the positions of [`RowOut::F32Cl`]: the stored channels of the
+/// u8 output (`round_up4(cout)`), or 1 for a single channel (16 pixels a vector).
+pub(crate) fn cl_stride(cout: usize) -> usize {
+    if cout == 1 { 1 } else { round_up4(cout) }
 }
 
 /// The epilogue of the row kernels: `post(act(acc * mult[n] + bias[n]) + residual)`, where an
@@ -922,6 +932,20 @@ pub(super) mod x86rows {
                         unsafe { *ptr.0.add(at) = *x };
                     }
                 }
+                RowOut::F32Cl(ptr) => {
+                    for (lane, x) in v.iter().enumerate().take(used) {
+                        let at = if cb == 1 {
+                            m + lane
+                        } else if cb < 16 || l.cpmask[blk] >> lane & 1 == 1 {
+                            m * cp + n0 + lane
+                        } else {
+                            continue;
+                        };
+                        // SAFETY: (pixel, channel) lies in the m x cl_stride output, this
+                        // thread's row.
+                        unsafe { *ptr.0.add(at) = *x };
+                    }
+                }
                 RowOut::I32(_) => {}
             }
         }
@@ -1043,6 +1067,17 @@ pub(super) mod x86rows {
                                 ) = *xv;
                             }
                         }
+                    }
+                    RowOut::F32Cl(ptr) => {
+                        // All 16 lanes are output elements: 16 pixels of one channel, or the
+                        // pixels' channels side by side, as in the u8 layout.
+                        let at = if cb == 1 {
+                            ptr.0.add(m)
+                        } else {
+                            ptr.0.add(m * cp + n0)
+                        };
+                        _mm256_storeu_ps(at, v[0]);
+                        _mm256_storeu_ps(at.add(8), v[1]);
                     }
                     RowOut::I32(_) => {}
                 }
@@ -1202,6 +1237,14 @@ pub(super) mod x86rows {
                                 idx,
                                 v,
                             );
+                        }
+                    }
+                    RowOut::F32Cl(ptr) => {
+                        if cb == 1 {
+                            _mm512_mask_storeu_ps(ptr.0.add(m), pix, v);
+                        } else {
+                            let k = if cb == 16 { l.cpmask[blk] } else { pix };
+                            _mm512_mask_storeu_ps(ptr.0.add(m * cp + n0), k, v);
                         }
                     }
                     RowOut::I32(_) => {}
