@@ -117,6 +117,9 @@ pub enum Decision {
     Drop,
 }
 
+/// The shortest calibrated forward pass (us) whose observed time updates the drift.
+pub const MIN_OBSERVED_US: f64 = 1000.0;
+
 #[derive(Clone, Debug)]
 pub struct DeadlinePolicy {
     budget: Budget,
@@ -195,10 +198,13 @@ impl DeadlinePolicy {
         }
     }
 
-    /// A forward pass ending at `stage` took `us`.
+    /// A forward pass ending at `stage` took `us`. Stages calibrated below
+    /// [`MIN_OBSERVED_US`] do not move the drift: their ratio is timer and scheduling noise
+    /// (a 5 us stage seen at 1 us is no sign that a 50 ms stage got 5x faster, yet one drift
+    /// factor scales every stage).
     pub fn observe_forward(&mut self, stage: usize, us: u64) {
         let calib = self.calib_us[stage.min(MAX_STAGES - 1)];
-        if calib <= 0.0 {
+        if calib < MIN_OBSERVED_US {
             return;
         }
         let ratio = us as f64 / calib;
@@ -266,6 +272,21 @@ mod tests {
         assert_eq!(p.choose(0), Decision::Run(2)); // 80 * 1.5 = 120 > 100; 40 * 1.5 = 60
         p.observe_forward(2, 40_000); // back to normal: ratio 1
         assert!((p.drift() - 1.45).abs() < 1e-12);
+    }
+
+    #[test]
+    fn near_free_stages_do_not_move_the_drift() {
+        // Stages 0-2 calibrated at a few us (noise), stage 3 at 50 ms: stage 2 seen 5x
+        // faster, many times, must not make stage 3 look like it fits a 20 ms budget.
+        let mut p = DeadlinePolicy::new(Budget::Fixed(20_000), 3, [3.0, 4.0, 5.0, 50_000.0]);
+        for _ in 0..100 {
+            p.observe_forward(2, 1);
+        }
+        assert_eq!(p.drift(), 1.0);
+        assert_eq!(p.choose(0), Decision::Run(2));
+        // A stage that costs something still does.
+        p.observe_forward(3, 100_000);
+        assert!(p.drift() > 1.0);
     }
 
     #[test]
