@@ -54,7 +54,7 @@ fn main() {
         "| received RGB8 rows into the network input, both views (`FrameSlot::write_row`) | {rows:.3} |"
     );
     let outputs = cpu_median_ms(200, || s.finish_outputs());
-    println!("| f16 disparity + depth (`finish_outputs`) | {outputs:.3} |");
+    println!("| f16 disparity (`finish_outputs`) | {outputs:.3} |");
     let scalar = cpu_median_ms(200, || s.finish_outputs_scalar());
     println!("| the same, scalar reference | {scalar:.3} |");
     let confidence = cpu_median_ms(200, || {

@@ -136,7 +136,7 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
     let mut model: Box<dyn DepthModel> = choice.load(f).expect("model");
     let (l, r) = pattern(w, h);
     let planar = |src: &[u8]| {
-        let mut v = vec![0.0f32; 3 * w * h];
+        let mut v = vec![0u8; 3 * w * h];
         gousm_runtime::frame::rgb8_to_planar(src, &mut v, w * h);
         v
     };

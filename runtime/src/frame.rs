@@ -142,10 +142,13 @@ impl StageUpsampler {
 pub struct FrameSlot {
     pub format: FrameFormat,
     pub meta: FrameMeta,
-    /// Network input, planar CHW f32 in [0, 1], `3 * width * height` each: a source writes the
-    /// received rows straight into it ([`Self::write_row`]), there is no copy of the images.
-    pub left: Vec<f32>,
-    pub right: Vec<f32>,
+    /// Network input, planar CHW 8-bit (the value / 255 is the network's [0, 1] input),
+    /// `3 * width * height` each: a source writes the received rows straight into it
+    /// ([`Self::write_row`]). 8 bits, as the cameras send them: a quarter of the f32 planes
+    /// (at 1248x384, 2.9 MB a slot instead of 11.5 MB); the forward stage converts them once,
+    /// into its input tensors ([`crate::model::DepthModel::forward`]).
+    pub left: Vec<u8>,
+    pub right: Vec<u8>,
     /// Raw output of the last stage run, `stage_width * stage_height` used (capacity: full size).
     pub stage_disp: Vec<f32>,
     /// Full-resolution disparity (px) after upsampling and GOAPP.
@@ -155,10 +158,10 @@ pub struct FrameSlot {
     /// Per-pixel confidence in [0, 1], full resolution: the network's (forward stage), then
     /// lowered on the masked pixels (post stage).
     pub confidence: Vec<f32>,
-    /// Published forms: disparity as f16 bits, depth (m) as f32 (0 = no value), confidence as
-    /// `round(255 c)`.
+    /// Published forms: disparity as f16 bits, confidence as `round(255 c)`. The depth has no
+    /// buffer here: the sink computes it straight into the published sample
+    /// ([`Self::depth_into`]), which spares a 1.9 MB plane per slot at 1248x384 and a copy.
     pub disparity_f16: Vec<u16>,
-    pub depth: Vec<f32>,
     pub confidence_u8: Vec<u8>,
     /// Upsampling of the lower anytime stages to the frame size, taps computed once per slot.
     pub upsampler: StageUpsampler,
@@ -170,14 +173,13 @@ impl FrameSlot {
         Self {
             format,
             meta: FrameMeta::default(),
-            left: vec![0.0; 3 * n],
-            right: vec![0.0; 3 * n],
+            left: vec![0; 3 * n],
+            right: vec![0; 3 * n],
             stage_disp: vec![0.0; n],
             disparity: gousm_model::Plane::new(format.width, format.height),
             mask: gousm_model::Plane::new(format.width, format.height),
             confidence: vec![0.0; n],
             disparity_f16: vec![0; n],
-            depth: vec![0.0; n],
             confidence_u8: vec![0; n],
             upsampler: StageUpsampler::new(format),
         }
@@ -197,7 +199,7 @@ impl FrameSlot {
     }
 
     /// Row `y` of both views, as the source holds them (`width` pixels of interleaved RGB8 or
-    /// grey), converted straight into the network's planar f32 input: the one pass from the
+    /// grey), converted straight into the network's planar 8-bit input: the one pass from the
     /// received bytes to the input. A source calls it on the rows where they lie (the loaned
     /// shared-memory sample, which stays valid while held).
     pub fn write_row(&mut self, y: usize, left: &[u8], right: &[u8], px: RowPixels) {
@@ -232,15 +234,20 @@ impl FrameSlot {
         );
     }
 
-    /// Depth (m) and f16 disparity from `disparity` with this frame's focal length and baseline.
+    /// The f16 disparity from `disparity`.
     pub fn finish_outputs(&mut self) {
-        let rig = self.meta.rig();
-        // f16 in bulk (F16C / NEON when the CPU has it, detected at run time).
+        // In bulk (F16C / NEON when the CPU has it, detected at run time).
         self.disparity_f16
             .as_mut_slice()
             .reinterpret_cast_mut::<f16>()
             .convert_from_f32_slice(&self.disparity.data);
-        for (d, z) in self.disparity.data.iter().zip(self.depth.iter_mut()) {
+    }
+
+    /// Depth (m, 0 = no value) of `disparity` with this frame's focal length and baseline, into
+    /// `out` (`width * height`, a published sample's depth section).
+    pub fn depth_into(&self, out: &mut [f32]) {
+        let rig = self.meta.rig();
+        for (d, z) in self.disparity.data.iter().zip(out.iter_mut()) {
             *z = rig.depth(*d);
         }
     }
@@ -257,15 +264,12 @@ impl FrameSlot {
 
     /// The scalar form of [`FrameSlot::finish_outputs`] (reference for its test).
     pub fn finish_outputs_scalar(&mut self) {
-        let rig = self.meta.rig();
-        for ((d, z), h) in self
+        for (d, h) in self
             .disparity
             .data
             .iter()
-            .zip(self.depth.iter_mut())
             .zip(self.disparity_f16.iter_mut())
         {
-            *z = rig.depth(*d);
             *h = f16::from_f32(*d).to_bits();
         }
     }
@@ -280,14 +284,14 @@ pub enum RowPixels {
     Gray8,
 }
 
-/// Interleaved RGB8 (`3 * n`) to planar f32 (`3 * n`), scaled to [0, 1].
-pub fn rgb8_to_planar(src: &[u8], dst: &mut [f32], n: usize) {
+/// Interleaved RGB8 (`3 * n`) to planar 8-bit (`3 * n`), the slot's input layout.
+pub fn rgb8_to_planar(src: &[u8], dst: &mut [u8], n: usize) {
     row_to_planar(src, RowPixels::Rgb8, dst, n, 0, n);
 }
 
 /// `len` pixels of `src` (stored as `px`) into the three planes of `dst` (each `n` long) at
-/// pixel offset `at`, scaled to [0, 1].
-fn row_to_planar(src: &[u8], px: RowPixels, dst: &mut [f32], n: usize, at: usize, len: usize) {
+/// pixel offset `at`.
+fn row_to_planar(src: &[u8], px: RowPixels, dst: &mut [u8], n: usize, at: usize, len: usize) {
     let (r, gb) = dst[..3 * n].split_at_mut(n);
     let (g, b) = gb.split_at_mut(n);
     let (r, g, b) = (
@@ -295,21 +299,18 @@ fn row_to_planar(src: &[u8], px: RowPixels, dst: &mut [f32], n: usize, at: usize
         &mut g[at..at + len],
         &mut b[at..at + len],
     );
-    const S: f32 = 1.0 / 255.0;
     match px {
         RowPixels::Rgb8 => {
             let src = &src[..3 * len];
             for (i, p) in src.chunks_exact(3).enumerate() {
-                r[i] = p[0] as f32 * S;
-                g[i] = p[1] as f32 * S;
-                b[i] = p[2] as f32 * S;
+                (r[i], g[i], b[i]) = (p[0], p[1], p[2]);
             }
         }
         RowPixels::Gray8 => {
-            for (i, &v) in src[..len].iter().enumerate() {
-                let v = v as f32 * S;
-                (r[i], g[i], b[i]) = (v, v, v);
-            }
+            let src = &src[..len];
+            r.copy_from_slice(src);
+            g.copy_from_slice(src);
+            b.copy_from_slice(src);
         }
     }
 }
@@ -342,10 +343,10 @@ mod tests {
         }
         assert_eq!(whole.left, rows.left);
         assert_eq!(whole.right, rows.right);
-        let mut want = vec![0.0; 3 * n];
+        let mut want = vec![0; 3 * n];
         rgb8_to_planar(&l, &mut want, n);
         assert_eq!(whole.left, want);
-        // Grey: row y, pixel x of every channel is the byte scaled as the RGB path scales it.
+        // Grey: row y, pixel x of every channel is the byte.
         let grey: Vec<u8> = (0..n).map(|i| (i * 53 % 256) as u8).collect();
         let mut g = FrameSlot::new(f);
         for y in 0..f.height {
@@ -354,23 +355,19 @@ mod tests {
         }
         for c in 0..3 {
             for (i, &v) in grey.iter().enumerate() {
-                let want = v as f32 * (1.0 / 255.0);
-                assert_eq!(g.left[c * n + i], want);
-                assert_eq!(g.right[c * n + i], want);
+                assert_eq!(g.left[c * n + i], v);
+                assert_eq!(g.right[c * n + i], v);
             }
         }
     }
 
     #[test]
     fn planar_conversion_by_hand() {
+        // Pixels (0, 255, 51) and (255, 0, 102): planes R, G, B.
         let src = [0u8, 255, 51, 255, 0, 102];
-        let mut dst = [9.0f32; 6];
+        let mut dst = [9u8; 6];
         rgb8_to_planar(&src, &mut dst, 2);
-        let want = [0.0, 1.0, 1.0, 0.0, 0.2, 0.4];
-        assert!(
-            dst.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
-            "{dst:?}"
-        );
+        assert_eq!(dst, [0, 255, 255, 0, 51, 102]);
     }
 
     #[test]
@@ -433,7 +430,9 @@ mod tests {
         s.meta.baseline_m = 0.5;
         s.disparity.data = vec![10.0, 0.0];
         s.finish_outputs();
-        assert_eq!(s.depth, vec![5.0, 0.0]);
+        let mut depth = vec![9.0; 2];
+        s.depth_into(&mut depth);
+        assert_eq!(depth, vec![5.0, 0.0]);
         assert_eq!(f16::from_bits(s.disparity_f16[0]).to_f32(), 10.0);
         // bulk f16 conversion equals the scalar one, rounding included
         let mut s = FrameSlot::new(FrameFormat {
@@ -446,9 +445,8 @@ mod tests {
             *d = i as f32 * 0.731 - 3.0;
         }
         s.finish_outputs();
-        let (f, z) = (s.disparity_f16.clone(), s.depth.clone());
+        let f = s.disparity_f16.clone();
         s.finish_outputs_scalar();
         assert_eq!(f, s.disparity_f16);
-        assert_eq!(z, s.depth);
     }
 }

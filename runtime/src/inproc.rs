@@ -106,7 +106,7 @@ impl FrameSource for PacedSource {
         slot.meta.t_receive_start = now_ns();
         slot.write_rgb8(&self.left, &self.right);
         // Every frame differs (the first red value carries the frame number).
-        slot.left[0] = (i % 256) as f32 / 255.0;
+        slot.left[0] = (i % 256) as u8;
         slot.meta.frame_id = i;
         slot.meta.capture_ns = if self.period.is_zero() {
             slot.meta.t_receive_start
@@ -160,7 +160,7 @@ impl FrameSink for RecordingSink {
             stage: slot.meta.stage,
             disparity: half::f16::from_bits(slot.disparity_f16[i]).to_f32(),
             mask: slot.mask.data[i],
-            depth: slot.depth[i],
+            depth: slot.meta.rig().depth(slot.disparity.data[i]),
             confidence: slot.confidence_u8[i],
             latency_us: crate::clock::us_between(slot.meta.capture_ns, slot.meta.t_published),
         };

@@ -228,7 +228,7 @@ impl FrameSink for IpcDisparitySink {
         s.mask.copy_from_slice(&slot.mask.data);
         s.confidence.copy_from_slice(&slot.confidence_u8);
         if let Some(depth) = s.depth {
-            depth.copy_from_slice(&slot.depth);
+            slot.depth_into(depth);
         }
         loaned
             .publish()

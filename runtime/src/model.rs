@@ -52,7 +52,8 @@ impl ForwardBuffers {
 
 /// A stereo network with anytime stages.
 ///
-/// `forward` reads planar CHW f32 images in [0, 1] (`3 * w * h` each) and writes the disparity
+/// `forward` reads planar CHW 8-bit images (`3 * w * h` each; the network's input is the value
+/// / 255) and writes the disparity
 /// of stage `last_stage` and the full-resolution confidence into `out`, returning that stage's
 /// size. The model lives in the forward thread (`Send`).
 pub trait DepthModel: Send {
@@ -64,8 +65,8 @@ pub trait DepthModel: Send {
 
     fn forward(
         &mut self,
-        left: &[f32],
-        right: &[f32],
+        left: &[u8],
+        right: &[u8],
         w: usize,
         h: usize,
         last_stage: usize,
@@ -163,8 +164,8 @@ impl DepthModel for StubModel {
 
     fn forward(
         &mut self,
-        left: &[f32],
-        _right: &[f32],
+        left: &[u8],
+        _right: &[u8],
         w: usize,
         h: usize,
         last_stage: usize,
@@ -180,8 +181,7 @@ impl DepthModel for StubModel {
             }
         }
         let (sw, sh) = stage_size(stage, w, h);
-        let r = (left[0] * 255.0).round().clamp(0.0, 255.0) as u8;
-        out.disparity[..sw * sh].fill(Self::disparity_for(r));
+        out.disparity[..sw * sh].fill(Self::disparity_for(left[0]));
         for row in out.confidence[..w * h].chunks_exact_mut(w) {
             for (x, c) in row.iter_mut().enumerate() {
                 *c = Self::confidence_at(x, w);

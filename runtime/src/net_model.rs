@@ -1,8 +1,9 @@
 //! The GOUSM network (`gousm_model::net`, paper Sec 4.2) behind the forward stage's
 //! [`DepthModel`] trait.
 //!
-//! Allocation: candle creates the input tensors (a copy of the slot's planar images) and every
-//! intermediate tensor per call, and the output is copied out into the slot. This is the one
+//! Allocation: candle creates the input tensors (the slot's planar 8-bit images converted to
+//! f32, the one conversion) and every intermediate tensor per call, and the output is copied
+//! out into the slot. This is the one
 //! stage that allocates per frame; the runtime bench reports how much: with the edge preset,
 //! about 1,440 allocations and 159 MB per frame at 1248x384, 1,450 and 41 MB at 640x192
 //! (`cargo bench -p gousm-benches --bench runtime`, 2 cores, 2026-12-13 23:56 UTC). Resident
@@ -74,6 +75,15 @@ impl NetModel {
         })
     }
 
+    /// A view's planar 8-bit values as the network's `(1, 3, h, w)` f32 input in [0, 1]: the
+    /// one conversion, into the tensor candle needs anyway (`v as f32 * (1 / 255)`, the
+    /// values `gousm_model::net::rgb_to_tensor` gives).
+    fn input_tensor(&self, v: &[u8], w: usize, h: usize) -> Result<Tensor> {
+        const S: f32 = 1.0 / 255.0;
+        let f: Vec<f32> = v.iter().map(|&x| x as f32 * S).collect();
+        Ok(Tensor::from_vec(f, (1, 3, h, w), &self.device)?)
+    }
+
     /// The buffers of the confidence's refinement term follow a change of frame size.
     fn follow_size(&mut self, w: usize, h: usize) {
         if (self.full.width, self.full.height) != (w, h) {
@@ -116,15 +126,15 @@ impl DepthModel for NetModel {
 
     fn forward(
         &mut self,
-        left: &[f32],
-        right: &[f32],
+        left: &[u8],
+        right: &[u8],
         w: usize,
         h: usize,
         last_stage: usize,
         out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
-        let l = Tensor::from_slice(&left[..3 * w * h], (1, 3, h, w), &self.device)?;
-        let r = Tensor::from_slice(&right[..3 * w * h], (1, 3, h, w), &self.device)?;
+        let l = self.input_tensor(&left[..3 * w * h], w, h)?;
+        let r = self.input_tensor(&right[..3 * w * h], w, h)?;
         let (outs, conf) =
             self.net
                 .infer_with_confidence(&l, &r, last_stage, self.confidence.kind)?;

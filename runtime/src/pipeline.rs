@@ -104,7 +104,8 @@ pub trait FrameSource {
 
 /// Where results go. Created inside the publish thread.
 pub trait FrameSink {
-    /// Publishes the slot's outputs (`disparity_f16`, `mask`, `confidence_u8`, `depth`, `meta`).
+    /// Publishes the slot's outputs (`disparity_f16`, `mask`, `confidence_u8`, the depth of
+    /// `disparity` by [`FrameSlot::depth_into`], `meta`).
     /// No allocation.
     fn publish(&mut self, slot: &FrameSlot) -> Result<()>;
 }

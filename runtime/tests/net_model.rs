@@ -17,14 +17,21 @@ use gousm_runtime::model::{ForwardBuffers, ModelChoice};
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 
-/// A deterministic planar CHW pair in [0, 1] (the right view a shifted pattern of the left).
-fn planar_pair(w: usize, h: usize) -> (Vec<f32>, Vec<f32>) {
-    let pattern = |shift: usize| -> Vec<f32> {
+/// A deterministic planar CHW 8-bit pair (the right view a shifted pattern of the left).
+fn planar_pair(w: usize, h: usize) -> (Vec<u8>, Vec<u8>) {
+    let pattern = |shift: usize| -> Vec<u8> {
         (0..3 * w * h)
-            .map(|i| ((i * 37 + shift) % 101) as f32 / 100.0)
+            .map(|i| ((i * 37 + shift) % 101 * 2) as u8)
             .collect()
     };
     (pattern(0), pattern(3))
+}
+
+/// The network's `(1, 3, h, w)` input of planar 8-bit values: `v / 255`, as
+/// `gousm_model::net::rgb_to_tensor` scales them.
+fn input_tensor(v: &[u8], w: usize, h: usize) -> Tensor {
+    let f: Vec<f32> = v.iter().map(|&x| x as f32 * (1.0 / 255.0)).collect();
+    Tensor::from_vec(f, (1, 3, h, w), &Device::Cpu).unwrap()
 }
 
 #[test]
@@ -48,8 +55,7 @@ fn saved_weights_load_and_match_the_network() {
     assert!(model.describe().contains("tiny"), "{}", model.describe());
     let (left, right) = planar_pair(w, h);
     let mut out = ForwardBuffers::new(w, h);
-    let l = Tensor::from_slice(&left, (1, 3, h, w), &Device::Cpu).unwrap();
-    let r = Tensor::from_slice(&right, (1, 3, h, w), &Device::Cpu).unwrap();
+    let (l, r) = (input_tensor(&left, w, h), input_tensor(&right, w, h));
     let want = reference.forward(&l, &r, 3, false).unwrap();
     for (stage, f) in [(0usize, 8usize), (1, 4), (2, 2), (3, 1)] {
         let (sw, sh) = model
@@ -104,9 +110,7 @@ fn the_embedded_default_weights_run_without_any_file() {
         "{}",
         model.describe()
     );
-    let left: Vec<f32> = (0..3 * w * h)
-        .map(|i| ((i * 13) % 29) as f32 / 28.0)
-        .collect();
+    let left: Vec<u8> = (0..3 * w * h).map(|i| ((i * 13) % 29 * 9) as u8).collect();
     let mut out = ForwardBuffers::new(w, h);
     out.disparity.fill(f32::NAN);
     out.confidence.fill(f32::NAN);
@@ -167,13 +171,11 @@ fn int8_precision_reaches_the_forward_stage() {
 /// disparity, `confidence_map_with_mask` with the default parameters, 8 bits.
 fn offline_confidence(
     net: &dyn net::StereoNet,
-    left: &[f32],
-    right: &[f32],
+    left: &[u8],
+    right: &[u8],
     (w, h): (usize, usize),
 ) -> (Vec<u8>, Vec<u8>) {
-    let dev = Device::Cpu;
-    let l = Tensor::from_slice(left, (1, 3, h, w), &dev).unwrap();
-    let r = Tensor::from_slice(right, (1, 3, h, w), &dev).unwrap();
+    let (l, r) = (input_tensor(left, w, h), input_tensor(right, w, h));
     let params = ConfidenceParams::default();
     let (stages, conf) = net.infer_with_confidence(&l, &r, 3, params.kind).unwrap();
     let d = stages[3].flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -246,7 +248,7 @@ fn published_confidence_equals_the_library_in_both_precisions() {
             // the frame as the source sent it: its id in the first red byte
             let mut left_rgb = l.clone();
             left_rgb[0] = (id % 256) as u8;
-            let (mut lp, mut rp) = (vec![0.0; 3 * w * h], vec![0.0; 3 * w * h]);
+            let (mut lp, mut rp) = (vec![0; 3 * w * h], vec![0; 3 * w * h]);
             rgb8_to_planar(&left_rgb, &mut lp, w * h);
             rgb8_to_planar(&r, &mut rp, w * h);
             let (want, want_mask) = offline_confidence(reference.as_ref(), &lp, &rp, (w, h));

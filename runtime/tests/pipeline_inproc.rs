@@ -313,9 +313,9 @@ impl FrameSource for ResizingSource {
         // One frame at a time, spaced so that none is superseded.
         std::thread::sleep(Duration::from_millis(3));
         slot.reformat(format);
-        slot.left.fill(0.0);
-        slot.right.fill(0.0);
-        slot.left[0] = (self.next % 256) as f32 / 255.0;
+        slot.left.fill(0);
+        slot.right.fill(0);
+        slot.left[0] = (self.next % 256) as u8;
         slot.meta.frame_id = self.next;
         slot.meta.focal_px = 700.0;
         slot.meta.baseline_m = 0.5;

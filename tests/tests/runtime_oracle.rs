@@ -29,8 +29,8 @@ impl DepthModel for Oracle {
     }
     fn forward(
         &mut self,
-        _l: &[f32],
-        _r: &[f32],
+        _l: &[u8],
+        _r: &[u8],
         w: usize,
         h: usize,
         _stage: usize,
@@ -76,7 +76,12 @@ fn published_outputs_equal_the_library_on_ground_truth() {
             s.meta.frame_id,
             s.disparity.data.clone(),
             s.mask.data.clone(),
-            s.depth.clone(),
+            {
+                // as the IPC sink writes it into the published sample
+                let mut depth = vec![0.0; s.disparity.data.len()];
+                s.depth_into(&mut depth);
+                depth
+            },
             s.confidence_u8.clone(),
         )
     });

@@ -24,6 +24,11 @@ pub use model::{LayerTiming, Precision, Profile, QuantGousm, StereoNet};
 /// mmap threshold 128 MiB, trim threshold 512 MiB), so that the multi-megabyte activations a
 /// forward pass allocates and frees are not page-faulted in again on every frame. Measured on
 /// the 2-core machine (see [`model`]'s doc): both the f32 and the int8 forward get faster.
+/// And one malloc arena for all threads (`M_ARENA_MAX` 1): with a heap that is never trimmed,
+/// every thread's own arena keeps its own peak, and the runtime's stage and worker threads
+/// each held one (`gousm run`, 1248x384, runtime bench on a 2-core AMD EPYC Zen 5,
+/// 2026-12-24: 295 MB resident with the default arenas, 188 MB with one, 239 MB with two;
+/// the forward's p50 no slower).
 /// Process-wide: for the runtime binary to call once at start-up; the library never calls it.
 /// Returns whether the allocator accepted the settings (false off glibc).
 pub fn tune_allocator() -> bool {
@@ -34,9 +39,12 @@ pub fn tune_allocator() -> bool {
         }
         const M_TRIM_THRESHOLD: i32 = -1;
         const M_MMAP_THRESHOLD: i32 = -3;
+        const M_ARENA_MAX: i32 = -8;
         // SAFETY: mallopt only changes allocator tunables; valid parameters and values.
         unsafe {
-            mallopt(M_MMAP_THRESHOLD, 128 << 20) == 1 && mallopt(M_TRIM_THRESHOLD, 512 << 20) == 1
+            mallopt(M_MMAP_THRESHOLD, 128 << 20) == 1
+                && mallopt(M_TRIM_THRESHOLD, 512 << 20) == 1
+                && mallopt(M_ARENA_MAX, 1) == 1
         }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]

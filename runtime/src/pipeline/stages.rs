@@ -265,7 +265,7 @@ pub fn calibrate(
     reps: usize,
 ) -> Result<[f64; MAX_STAGES]> {
     let n = format.pixels();
-    let img = vec![0.5f32; 3 * n];
+    let img = vec![128u8; 3 * n];
     let mut out = ForwardBuffers::new(format.width, format.height);
     let mut calib = [0.0f64; MAX_STAGES];
     let stages = max_stage
@@ -290,7 +290,7 @@ pub fn calibrate(
 /// The median time (us) of `reps` passes ending at `stage` on the blank frame `img`.
 fn median_pass_us(
     model: &mut dyn DepthModel,
-    img: &[f32],
+    img: &[u8],
     format: FrameFormat,
     stage: usize,
     reps: usize,
@@ -324,7 +324,7 @@ pub(super) fn start_threads(
         return Ok(None);
     };
     model.set_threads(max - 1);
-    let img = vec![0.5f32; 3 * format.pixels()];
+    let img = vec![128u8; 3 * format.pixels()];
     let mut out = ForwardBuffers::new(format.width, format.height);
     let fewer = median_pass_us(model, &img, format, stage, reps, &mut out)?;
     let n = if fewer < 0.97 * calib_us {
