@@ -300,12 +300,7 @@ fn row_to_planar(src: &[u8], px: RowPixels, dst: &mut [u8], n: usize, at: usize,
         &mut b[at..at + len],
     );
     match px {
-        RowPixels::Rgb8 => {
-            let src = &src[..3 * len];
-            for (i, p) in src.chunks_exact(3).enumerate() {
-                (r[i], g[i], b[i]) = (p[0], p[1], p[2]);
-            }
-        }
+        RowPixels::Rgb8 => deinterleave_rgb8(&src[..3 * len], r, g, b),
         RowPixels::Gray8 => {
             let src = &src[..len];
             r.copy_from_slice(src);
@@ -313,6 +308,87 @@ fn row_to_planar(src: &[u8], px: RowPixels, dst: &mut [u8], n: usize, at: usize,
             b.copy_from_slice(src);
         }
     }
+}
+
+/// Interleaved RGB8 `src` (`3 * r.len()` bytes) into the planes `r`, `g`, `b`: 16 pixels a
+/// step by byte shuffles where the CPU has SSSE3 (every x86-64 CPU a vehicle carries today;
+/// the rest scalar), else [`deinterleave_rgb8_scalar`].
+fn deinterleave_rgb8(src: &[u8], r: &mut [u8], g: &mut [u8], b: &mut [u8]) {
+    let n = r.len();
+    assert!(src.len() >= 3 * n && g.len() == n && b.len() == n);
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("ssse3") {
+        // SAFETY: SSSE3 detected; the lengths were checked above.
+        done = unsafe { deinterleave_rgb8_ssse3(src, r, g, b) };
+    }
+    deinterleave_rgb8_scalar(
+        &src[3 * done..],
+        &mut r[done..],
+        &mut g[done..],
+        &mut b[done..],
+    );
+}
+
+/// The reference: pixel `i` is `src[3i..3i + 3]`.
+fn deinterleave_rgb8_scalar(src: &[u8], r: &mut [u8], g: &mut [u8], b: &mut [u8]) {
+    for (i, p) in src.chunks_exact(3).take(r.len()).enumerate() {
+        (r[i], g[i], b[i]) = (p[0], p[1], p[2]);
+    }
+}
+
+/// The whole blocks of 16 pixels (48 bytes: three loads, each channel gathered from them by
+/// one shuffle per load and two ORs); returns the pixels done.
+///
+/// # Safety
+/// The CPU has SSSE3; `src` holds `3 * r.len()` bytes and `g`, `b` are `r.len()` long.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "ssse3")]
+unsafe fn deinterleave_rgb8_ssse3(src: &[u8], r: &mut [u8], g: &mut [u8], b: &mut [u8]) -> usize {
+    use std::arch::x86_64::*;
+    // Byte k of a channel's 16 comes from byte 3k + c of the 48: in load 0 for 3k + c < 16,
+    // load 1 below 32, load 2 above; -1 (high bit set) writes 0 for the other loads.
+    const fn mask(c: usize, part: usize) -> [i8; 16] {
+        let mut m = [-1i8; 16];
+        let mut k = 0;
+        while k < 16 {
+            let at = 3 * k + c;
+            if at / 16 == part {
+                m[k] = (at % 16) as i8;
+            }
+            k += 1;
+        }
+        m
+    }
+    const MASKS: [[[i8; 16]; 3]; 3] = [
+        [mask(0, 0), mask(0, 1), mask(0, 2)],
+        [mask(1, 0), mask(1, 1), mask(1, 2)],
+        [mask(2, 0), mask(2, 1), mask(2, 2)],
+    ];
+    let blocks = r.len() / 16;
+    unsafe {
+        let m: [[__m128i; 3]; 3] =
+            MASKS.map(|c| c.map(|p| _mm_loadu_si128(p.as_ptr() as *const __m128i)));
+        for k in 0..blocks {
+            let s = src.as_ptr().add(48 * k);
+            let v = [
+                _mm_loadu_si128(s as *const __m128i),
+                _mm_loadu_si128(s.add(16) as *const __m128i),
+                _mm_loadu_si128(s.add(32) as *const __m128i),
+            ];
+            for (c, plane) in [&mut *r, &mut *g, &mut *b].into_iter().enumerate() {
+                let x = _mm_or_si128(
+                    _mm_or_si128(
+                        _mm_shuffle_epi8(v[0], m[c][0]),
+                        _mm_shuffle_epi8(v[1], m[c][1]),
+                    ),
+                    _mm_shuffle_epi8(v[2], m[c][2]),
+                );
+                _mm_storeu_si128(plane.as_mut_ptr().add(16 * k) as *mut __m128i, x);
+            }
+        }
+    }
+    16 * blocks
 }
 
 /// Size of anytime stage `stage`'s output for a `w x h` input: ceil(w / 2^(3 - stage)).
@@ -358,6 +434,25 @@ mod tests {
                 assert_eq!(g.left[c * n + i], v);
                 assert_eq!(g.right[c * n + i], v);
             }
+        }
+    }
+
+    #[test]
+    fn deinterleave_equals_the_scalar_reference_at_every_length() {
+        // Lengths around the 16-pixel blocks; pixel values that differ per channel.
+        for n in [0, 1, 15, 16, 17, 31, 32, 33, 100, 1248] {
+            let src: Vec<u8> = (0..3 * n).map(|i| (i * 7 + i / 3) as u8).collect();
+            let mut got = vec![vec![0xAAu8; n]; 3];
+            let mut want = vec![vec![0x55u8; n]; 3];
+            let [r, g, b] = &mut got[..] else {
+                unreachable!()
+            };
+            deinterleave_rgb8(&src, r, g, b);
+            let [r, g, b] = &mut want[..] else {
+                unreachable!()
+            };
+            deinterleave_rgb8_scalar(&src, r, g, b);
+            assert_eq!(got, want, "{n} pixels");
         }
     }
 
