@@ -118,7 +118,9 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::ops::{BatchStatsNorm, OutKind, Part, QAct, QConv, QParams, Residual as QResidual};
+use super::ops::{
+    BatchStatsNorm, OutKind, Part, QAct, QConv, QParams, Residual as QResidual, quantize_weights,
+};
 use crate::error::{ModelError, Result};
 use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
 use crate::net::{GousmConfig, NormStats, STAGES, stage_factor};
@@ -231,6 +233,38 @@ impl Layer {
     }
     /// The activation fused into the convolution: none when a batch norm by the batch's
     /// statistics follows it (the activation comes after the normalisation).
+    /// The layer's int8 convolution: weights `wq` (symmetric int8 per output channel, scales
+    /// `scales`) and `bias`, the spec's geometry and activations, its batch-statistics norm.
+    fn int8_conv(
+        &self,
+        wq: &[i8],
+        scales: Vec<f32>,
+        bias: Vec<f32>,
+        input_q: QParams,
+        out: OutKind,
+    ) -> candle_core::Result<QConv> {
+        let k = self.spec.kernel;
+        let kernel = if self.is3d() { [k; 3] } else { [1, k, k] };
+        let mut q = QConv::from_quantized(
+            wq,
+            scales,
+            bias,
+            self.spec.cin,
+            self.spec.cout,
+            kernel,
+            self.is3d(),
+            self.spec.stride,
+            self.spec.padding(),
+            self.spec.dilation,
+            input_q,
+            self.conv_act(),
+            out,
+        )?;
+        q.post_act = self.conv_post();
+        q.norm = self.int8_norm()?;
+        Ok(q)
+    }
+
     fn conv_act(&self) -> Act {
         if self.uses_batch_stats() {
             Act::None
@@ -520,19 +554,10 @@ impl QuantGousm {
             } else {
                 OutKind::F32
             };
-            let mut q = QConv::from_f32(
-                w,
-                Some(b),
-                l.spec.stride,
-                l.spec.padding(),
-                l.spec.dilation,
-                input_q,
-                l.conv_act(),
-                out,
-            )?;
-            q.post_act = l.conv_post();
-            q.norm = l.int8_norm()?;
-            l.q = Some(q);
+            let wf: Vec<f32> = w.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+            let (wq, scales) = quantize_weights(&wf, l.spec.cout);
+            let bias = b.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+            l.q = Some(l.int8_conv(&wq, scales, bias, input_q, out)?);
         }
         // Every layer int8 by default (the measured choice, see the module doc);
         // `set_f32_layers` overrides.
@@ -787,25 +812,7 @@ impl QuantGousm {
                     ));
                 }
             };
-            let k = l.spec.kernel;
-            let kernel = if l.is3d() { [k; 3] } else { [1, k, k] };
-            let mut q = QConv::from_quantized(
-                &wq,
-                ws,
-                bias,
-                l.spec.cin,
-                l.spec.cout,
-                kernel,
-                l.is3d(),
-                l.spec.stride,
-                l.spec.padding(),
-                l.spec.dilation,
-                input_q,
-                l.conv_act(),
-                out,
-            )?;
-            q.post_act = l.conv_post();
-            q.norm = l.int8_norm()?;
+            let q = l.int8_conv(&wq, ws, bias, input_q, out)?;
             if m.f32 {
                 let mut shape = vec![l.spec.cout, l.spec.cin];
                 shape.extend_from_slice(&l.kernel());
@@ -1142,15 +1149,7 @@ impl<'a> Graph<'a> {
             return Ok(None);
         }
         let t0 = self.prof.start();
-        let l = self.layer(i);
-        let q = l
-            .q
-            .as_ref()
-            .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.spec.name)))?;
-        let out = match q.out {
-            OutKind::U8(p) if l.consumers.iter().any(|&c| self.is_int8(c)) => OutKind::U8(p),
-            _ => OutKind::F32,
-        };
+        let (q, out) = self.int8_conv_of(i)?;
         let Some(y) = q.forward_parts(parts, along_batch, out)? else {
             return Ok(None);
         };
@@ -1158,7 +1157,7 @@ impl<'a> Graph<'a> {
             OutKind::U8(p) => V::Q(QAct {
                 t: y,
                 q: p,
-                c: l.spec.cout,
+                c: q.cout,
             }),
             OutKind::F32 => V::F(y),
         };
@@ -1213,17 +1212,23 @@ impl<'a> Graph<'a> {
         Ok(V::F(y))
     }
 
-    fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+    /// Layer `i`'s int8 convolution and what it should write: u8 only when some consumer reads
+    /// int8 (else straight to f32, no round trip).
+    fn int8_conv_of(&self, i: usize) -> candle_core::Result<(&QConv, OutKind)> {
         let l = self.layer(i);
         let q = l
             .q
             .as_ref()
             .ok_or_else(|| candle_core::Error::Msg(format!("{}: not quantised", l.spec.name)))?;
-        // u8 out only when some consumer reads int8 (else straight to f32, no round trip).
         let out = match q.out {
             OutKind::U8(p) if l.consumers.iter().any(|&c| self.is_int8(c)) => OutKind::U8(p),
             _ => OutKind::F32,
         };
+        Ok((q, out))
+    }
+
+    fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        let (q, out) = self.int8_conv_of(i)?;
         let residual = match res {
             None => None,
             Some(V::F(t)) => Some(QResidual::F32(t.clone())),
@@ -1232,12 +1237,12 @@ impl<'a> Graph<'a> {
         let y = match x {
             V::F(t) => q.forward_ex(t, q.input_q, residual.as_ref(), out)?,
             V::Q(a) => {
-                if a.c != l.spec.cin {
+                if a.c != q.cin {
                     candle_core::bail!(
                         "{}: input has {} channels, want {}",
-                        l.spec.name,
+                        self.layer(i).spec.name,
                         a.c,
-                        l.spec.cin
+                        q.cin
                     );
                 }
                 q.forward_ex(&a.t, a.q, residual.as_ref(), out)?
@@ -1247,7 +1252,7 @@ impl<'a> Graph<'a> {
             OutKind::U8(p) => V::Q(QAct {
                 t: y,
                 q: p,
-                c: l.spec.cout,
+                c: q.cout,
             }),
             OutKind::F32 => V::F(y),
         })
