@@ -317,9 +317,203 @@ fn scalar_micro(
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    //! The tile micro-kernels: one body ([`tile`]), generic over the instruction set's
+    //! u8 x i8 dot product ([`Dot`]), instantiated once per instruction set by a thin
+    //! `#[target_feature]` wrapper, so that the trait's `#[inline(always)]` intrinsics inline
+    //! into code compiled for that set.
     use std::arch::x86_64::*;
 
-    /// AVX-512 VNNI: `MR` rows x `NB` blocks of 16 channels, accumulators in zmm registers.
+    /// One instruction set's u8 x i8 dot product into i32 lanes: `dot(acc, a, w)` adds to each
+    /// i32 lane the sum of the 4 products of `a`'s 4 activation bytes (the same in every lane)
+    /// with the lane's 4 weight bytes.
+    trait Dot {
+        type V: Copy;
+        /// The broadcast activation as the dot product wants it.
+        type A: Copy;
+        /// i32 lanes of a vector.
+        const LANES: usize;
+        unsafe fn zero() -> Self::V;
+        unsafe fn load(p: *const i8) -> Self::V;
+        unsafe fn store(p: *mut i32, v: Self::V);
+        unsafe fn prepare(a4: i32) -> Self::A;
+        unsafe fn dot(acc: Self::V, a: Self::A, w: Self::V) -> Self::V;
+    }
+
+    /// The tile: `MR` rows x `NV` vectors of [`Dot::LANES`] columns, vector `v` of a group's
+    /// weights at byte `woff[v]` from the group's start, its accumulators stored at column
+    /// `v * LANES` of rows 32 apart.
+    ///
+    /// # Safety
+    /// See [`super::micro`]; the CPU has `D`'s instructions (the caller is compiled for them).
+    #[inline(always)]
+    unsafe fn tile<D: Dot, const MR: usize, const NV: usize>(
+        ptrs: *const *const u8,
+        taps: usize,
+        cg: usize,
+        w: *const i8,
+        woff: [usize; NV],
+        acc_out: *mut i32,
+    ) {
+        unsafe {
+            let mut acc = [[D::zero(); NV]; MR];
+            for t in 0..taps {
+                let mut p = [std::ptr::null::<u8>(); MR];
+                for (r, pr) in p.iter_mut().enumerate() {
+                    *pr = *ptrs.add(r * taps + t);
+                }
+                let wt = w.add(t * cg * 64);
+                for g in 0..cg {
+                    let wv = woff.map(|o| D::load(wt.add(g * 64 + o)));
+                    for r in 0..MR {
+                        let a = D::prepare((p[r].add(g * 4) as *const i32).read_unaligned());
+                        for v in 0..NV {
+                            acc[r][v] = D::dot(acc[r][v], a, wv[v]);
+                        }
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                for (v, x) in row.iter().enumerate() {
+                    D::store(acc_out.add(r * 32 + v * D::LANES), *x);
+                }
+            }
+        }
+    }
+
+    /// AVX-512 VNNI, zmm: 16 columns a vector.
+    struct Vnni512;
+    impl Dot for Vnni512 {
+        type V = __m512i;
+        type A = __m512i;
+        const LANES: usize = 16;
+        #[inline(always)]
+        unsafe fn zero() -> __m512i {
+            unsafe { _mm512_setzero_si512() }
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const i8) -> __m512i {
+            unsafe { _mm512_loadu_si512(p as *const __m512i) }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut i32, v: __m512i) {
+            unsafe { _mm512_storeu_si512(p as *mut __m512i, v) }
+        }
+        #[inline(always)]
+        unsafe fn prepare(a4: i32) -> __m512i {
+            unsafe { _mm512_set1_epi32(a4) }
+        }
+        #[inline(always)]
+        unsafe fn dot(acc: __m512i, a: __m512i, w: __m512i) -> __m512i {
+            unsafe { _mm512_dpbusd_epi32(acc, a, w) }
+        }
+    }
+
+    /// AVX-512 VNNI on ymm (AVX-512VL): 8 columns a vector.
+    struct Vnni512Ymm;
+    /// AVX-VNNI (VEX, 256-bit): 8 columns a vector.
+    struct AvxVnni;
+    /// AVX2, `vpmaddubsw` made exact by moving the activation to the signed range and the sign
+    /// onto the weights (see the module doc): `vpmaddubsw(|a - 128|, sign(w, a - 128))`, pairs
+    /// at most 2 x 128 x 127 = 32512, widened by `vpmaddwd` by 1. Sums `(a - 128) * w`; no
+    /// weight may be -128.
+    struct Avx2Sign;
+    /// AVX2, `vpmaddubsw` made exact by splitting each activation byte into its low 7 bits and
+    /// its top bit (see the module doc).
+    struct Avx2Split;
+
+    /// The ymm loads, stores and zero of the 8-column instruction sets.
+    macro_rules! ymm_io {
+        () => {
+            type V = __m256i;
+            const LANES: usize = 8;
+            #[inline(always)]
+            unsafe fn zero() -> __m256i {
+                unsafe { _mm256_setzero_si256() }
+            }
+            #[inline(always)]
+            unsafe fn load(p: *const i8) -> __m256i {
+                unsafe { _mm256_loadu_si256(p as *const __m256i) }
+            }
+            #[inline(always)]
+            unsafe fn store(p: *mut i32, v: __m256i) {
+                unsafe { _mm256_storeu_si256(p as *mut __m256i, v) }
+            }
+        };
+    }
+
+    impl Dot for Vnni512Ymm {
+        ymm_io!();
+        type A = __m256i;
+        #[inline(always)]
+        unsafe fn prepare(a4: i32) -> __m256i {
+            unsafe { _mm256_set1_epi32(a4) }
+        }
+        #[inline(always)]
+        unsafe fn dot(acc: __m256i, a: __m256i, w: __m256i) -> __m256i {
+            unsafe { _mm256_dpbusd_epi32(acc, a, w) }
+        }
+    }
+
+    impl Dot for AvxVnni {
+        ymm_io!();
+        type A = __m256i;
+        #[inline(always)]
+        unsafe fn prepare(a4: i32) -> __m256i {
+            unsafe { _mm256_set1_epi32(a4) }
+        }
+        #[inline(always)]
+        unsafe fn dot(acc: __m256i, a: __m256i, w: __m256i) -> __m256i {
+            unsafe { _mm256_dpbusd_avx_epi32(acc, a, w) }
+        }
+    }
+
+    impl Dot for Avx2Sign {
+        ymm_io!();
+        /// `a - 128` as i8 (the top bit flipped) and its magnitude 0..=128 as u8.
+        type A = (__m256i, __m256i);
+        #[inline(always)]
+        unsafe fn prepare(a4: i32) -> (__m256i, __m256i) {
+            unsafe {
+                let s = _mm256_xor_si256(_mm256_set1_epi32(a4), _mm256_set1_epi8(0x80u8 as i8));
+                (s, _mm256_abs_epi8(s))
+            }
+        }
+        #[inline(always)]
+        unsafe fn dot(acc: __m256i, (s, u): (__m256i, __m256i), w: __m256i) -> __m256i {
+            unsafe {
+                let pr = _mm256_maddubs_epi16(u, _mm256_sign_epi8(w, s));
+                _mm256_add_epi32(acc, _mm256_madd_epi16(pr, _mm256_set1_epi16(1)))
+            }
+        }
+    }
+
+    impl Dot for Avx2Split {
+        ymm_io!();
+        /// The low 7 bits and the top bit of each activation byte.
+        type A = (__m256i, __m256i);
+        #[inline(always)]
+        unsafe fn prepare(a4: i32) -> (__m256i, __m256i) {
+            unsafe {
+                let a = _mm256_set1_epi32(a4);
+                (
+                    _mm256_and_si256(a, _mm256_set1_epi8(0x7f)),
+                    _mm256_and_si256(a, _mm256_set1_epi8(0x80u8 as i8)),
+                )
+            }
+        }
+        #[inline(always)]
+        unsafe fn dot(acc: __m256i, (lo, hi): (__m256i, __m256i), w: __m256i) -> __m256i {
+            unsafe {
+                let ones = _mm256_set1_epi16(1);
+                let pl = _mm256_madd_epi16(_mm256_maddubs_epi16(lo, w), ones);
+                let ph = _mm256_madd_epi16(_mm256_maddubs_epi16(hi, w), ones);
+                _mm256_add_epi32(acc, _mm256_add_epi32(pl, ph))
+            }
+        }
+    }
+
+    /// AVX-512 VNNI: `MR` rows x `NB` blocks of 16 channels (the second block's weights one
+    /// `panel` further).
     ///
     /// # Safety
     /// See [`super::micro`]; needs avx512f, avx512bw, avx512vnni.
@@ -332,246 +526,52 @@ mod x86 {
         panel: usize,
         acc_out: *mut i32,
     ) {
-        unsafe {
-            let mut acc = [[_mm512_setzero_si512(); NB]; MR];
-            for t in 0..taps {
-                let mut p = [std::ptr::null::<u8>(); MR];
-                for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(r * taps + t);
-                }
-                let wt = w.add(t * cg * 64);
-                for g in 0..cg {
-                    let w0 = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
-                    let w1 = if NB == 2 {
-                        _mm512_loadu_si512(wt.add(panel + g * 64) as *const __m512i)
-                    } else {
-                        w0
-                    };
-                    for r in 0..MR {
-                        let a = _mm512_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
-                        acc[r][0] = _mm512_dpbusd_epi32(acc[r][0], a, w0);
-                        if NB == 2 {
-                            acc[r][1] = _mm512_dpbusd_epi32(acc[r][1], a, w1);
-                        }
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                for (j, v) in row.iter().enumerate() {
-                    _mm512_storeu_si512(acc_out.add(r * 32 + j * 16) as *mut __m512i, *v);
-                }
-            }
-        }
+        let woff = std::array::from_fn(|v| v * panel);
+        unsafe { tile::<Vnni512, MR, NB>(ptrs, taps, cg, w, woff, acc_out) }
     }
 
-    /// AVX-512 VNNI on ymm (AVX-512VL) for at most 8 output channels: `MR` rows x 8 columns, the
-    /// first half of each packed 16-column group.
-    ///
-    /// # Safety
-    /// See [`super::micro`]; needs avx512f, avx512vl, avx512vnni.
-    #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
-    pub unsafe fn avx512_n8<const MR: usize>(
-        ptrs: *const *const u8,
-        taps: usize,
-        cg: usize,
-        w: *const i8,
-        acc_out: *mut i32,
-    ) {
-        unsafe {
-            let mut acc = [_mm256_setzero_si256(); MR];
-            for t in 0..taps {
-                let mut p = [std::ptr::null::<u8>(); MR];
-                for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(r * taps + t);
-                }
-                let wt = w.add(t * cg * 64);
-                for g in 0..cg {
-                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
-                    for r in 0..MR {
-                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
-                        acc[r] = _mm256_dpbusd_epi32(acc[r], a, w0);
-                    }
-                }
+    /// The `#[target_feature]` instantiations of [`tile`] with a fixed weight layout: `MR` rows
+    /// x `NV` vectors, the group's vectors at the byte offsets given.
+    macro_rules! instantiate {
+        ($(#[$doc:meta])* $name:ident, $features:literal, $dot:ty, $nv:literal, $woff:expr) => {
+            $(#[$doc])*
+            ///
+            /// # Safety
+            /// See [`super::micro`]; the CPU has the instructions enabled here.
+            #[target_feature(enable = $features)]
+            pub unsafe fn $name<const MR: usize>(
+                ptrs: *const *const u8,
+                taps: usize,
+                cg: usize,
+                w: *const i8,
+                acc_out: *mut i32,
+            ) {
+                unsafe { tile::<$dot, MR, $nv>(ptrs, taps, cg, w, $woff, acc_out) }
             }
-            for (r, v) in acc.iter().enumerate() {
-                _mm256_storeu_si256(acc_out.add(r * 32) as *mut __m256i, *v);
-            }
-        }
+        };
     }
 
-    /// AVX-VNNI (VEX, 256-bit): `MR` rows x 16 channels (two ymm per row).
-    ///
-    /// # Safety
-    /// See [`super::micro`]; needs avx2, avxvnni.
-    #[target_feature(enable = "avx2,avxvnni")]
-    pub unsafe fn avxvnni<const MR: usize>(
-        ptrs: *const *const u8,
-        taps: usize,
-        cg: usize,
-        w: *const i8,
-        acc_out: *mut i32,
-    ) {
-        unsafe {
-            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-            for t in 0..taps {
-                let mut p = [std::ptr::null::<u8>(); MR];
-                for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(r * taps + t);
-                }
-                let wt = w.add(t * cg * 64);
-                for g in 0..cg {
-                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
-                    let w1 = _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i);
-                    for r in 0..MR {
-                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
-                        acc[r][0] = _mm256_dpbusd_avx_epi32(acc[r][0], a, w0);
-                        acc[r][1] = _mm256_dpbusd_avx_epi32(acc[r][1], a, w1);
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                for (j, v) in row.iter().enumerate() {
-                    _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
-                }
-            }
-        }
-    }
-
-    /// AVX2 with `vpmaddubsw` made exact by moving the activation to the signed range and the
-    /// sign onto the weights (see the module doc): `vpmaddubsw(|a - 128|, sign(w, a - 128))`,
-    /// pairs at most 2 x 128 x 127 = 32512, widened by `vpmaddwd` by 1. Sums `(a - 128) * w`.
-    /// `MR` rows x 16 channels.
-    ///
-    /// # Safety
-    /// See [`super::micro`]; needs avx2; no weight may be -128.
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn avx2_sign<const MR: usize>(
-        ptrs: *const *const u8,
-        taps: usize,
-        cg: usize,
-        w: *const i8,
-        acc_out: *mut i32,
-    ) {
-        unsafe {
-            let flip = _mm256_set1_epi8(0x80u8 as i8);
-            let ones = _mm256_set1_epi16(1);
-            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-            for t in 0..taps {
-                let mut p = [std::ptr::null::<u8>(); MR];
-                for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(r * taps + t);
-                }
-                let wt = w.add(t * cg * 64);
-                for g in 0..cg {
-                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
-                    let w1 = _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i);
-                    for r in 0..MR {
-                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
-                        // a - 128 as i8 (the top bit flipped), and its magnitude 0..=128 as u8.
-                        let s = _mm256_xor_si256(a, flip);
-                        let u = _mm256_abs_epi8(s);
-                        for (h, wv) in [w0, w1].into_iter().enumerate() {
-                            let pr = _mm256_maddubs_epi16(u, _mm256_sign_epi8(wv, s));
-                            acc[r][h] = _mm256_add_epi32(acc[r][h], _mm256_madd_epi16(pr, ones));
-                        }
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                for (j, v) in row.iter().enumerate() {
-                    _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
-                }
-            }
-        }
-    }
-
-    /// [`avx2_sign`] for at most 8 output channels: `MR` rows x 8 columns (one ymm per row, the
-    /// first half of each packed 16-column group), half the work of the 16-column tile there.
-    ///
-    /// # Safety
-    /// See [`super::micro`]; needs avx2; no weight may be -128.
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn avx2_sign_n8<const MR: usize>(
-        ptrs: *const *const u8,
-        taps: usize,
-        cg: usize,
-        w: *const i8,
-        acc_out: *mut i32,
-    ) {
-        unsafe {
-            let flip = _mm256_set1_epi8(0x80u8 as i8);
-            let ones = _mm256_set1_epi16(1);
-            let mut acc = [_mm256_setzero_si256(); MR];
-            for t in 0..taps {
-                let mut p = [std::ptr::null::<u8>(); MR];
-                for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(r * taps + t);
-                }
-                let wt = w.add(t * cg * 64);
-                for g in 0..cg {
-                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
-                    for r in 0..MR {
-                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
-                        let s = _mm256_xor_si256(a, flip);
-                        let pr = _mm256_maddubs_epi16(_mm256_abs_epi8(s), _mm256_sign_epi8(w0, s));
-                        acc[r] = _mm256_add_epi32(acc[r], _mm256_madd_epi16(pr, ones));
-                    }
-                }
-            }
-            for (r, v) in acc.iter().enumerate() {
-                _mm256_storeu_si256(acc_out.add(r * 32) as *mut __m256i, *v);
-            }
-        }
-    }
-
-    /// AVX2 with `vpmaddubsw` made exact by splitting each activation byte into its low 7 bits
-    /// and its top bit (see the module doc): `MR` rows x 16 channels.
-    ///
-    /// # Safety
-    /// See [`super::micro`]; needs avx2.
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn avx2<const MR: usize>(
-        ptrs: *const *const u8,
-        taps: usize,
-        cg: usize,
-        w: *const i8,
-        acc_out: *mut i32,
-    ) {
-        unsafe {
-            let lo_mask = _mm256_set1_epi8(0x7f);
-            let hi_mask = _mm256_set1_epi8(0x80u8 as i8);
-            let ones = _mm256_set1_epi16(1);
-            let mut acc = [[_mm256_setzero_si256(); 2]; MR];
-            for t in 0..taps {
-                let mut p = [std::ptr::null::<u8>(); MR];
-                for (r, pr) in p.iter_mut().enumerate() {
-                    *pr = *ptrs.add(r * taps + t);
-                }
-                let wt = w.add(t * cg * 64);
-                for g in 0..cg {
-                    let w0 = _mm256_loadu_si256(wt.add(g * 64) as *const __m256i);
-                    let w1 = _mm256_loadu_si256(wt.add(g * 64 + 32) as *const __m256i);
-                    for r in 0..MR {
-                        let a = _mm256_set1_epi32((p[r].add(g * 4) as *const i32).read_unaligned());
-                        let lo = _mm256_and_si256(a, lo_mask);
-                        let hi = _mm256_and_si256(a, hi_mask);
-                        for (h, wv) in [w0, w1].into_iter().enumerate() {
-                            let pl = _mm256_maddubs_epi16(lo, wv);
-                            let ph = _mm256_maddubs_epi16(hi, wv);
-                            let s = _mm256_add_epi32(
-                                _mm256_madd_epi16(pl, ones),
-                                _mm256_madd_epi16(ph, ones),
-                            );
-                            acc[r][h] = _mm256_add_epi32(acc[r][h], s);
-                        }
-                    }
-                }
-            }
-            for (r, row) in acc.iter().enumerate() {
-                for (j, v) in row.iter().enumerate() {
-                    _mm256_storeu_si256(acc_out.add(r * 32 + j * 8) as *mut __m256i, *v);
-                }
-            }
-        }
-    }
+    instantiate!(
+        /// AVX-512 VNNI on ymm for at most 8 output channels: `MR` rows x 8 columns, the first
+        /// half of each packed 16-column group.
+        avx512_n8, "avx512f,avx512bw,avx512vl,avx512vnni", Vnni512Ymm, 1, [0]
+    );
+    instantiate!(
+        /// AVX-VNNI: `MR` rows x 16 channels (two ymm per row).
+        avxvnni, "avx2,avxvnni", AvxVnni, 2, [0, 32]
+    );
+    instantiate!(
+        /// AVX2, the sign form ([`Avx2Sign`]; no weight may be -128): `MR` rows x 16 channels.
+        avx2_sign, "avx2", Avx2Sign, 2, [0, 32]
+    );
+    instantiate!(
+        /// [`avx2_sign`] for at most 8 output channels: `MR` rows x 8 columns (one ymm per row,
+        /// the first half of each packed 16-column group), half the work of the 16-column tile
+        /// there.
+        avx2_sign_n8, "avx2", Avx2Sign, 1, [0]
+    );
+    instantiate!(
+        /// AVX2, the split form ([`Avx2Split`]): `MR` rows x 16 channels.
+        avx2, "avx2", Avx2Split, 2, [0, 32]
+    );
 }
