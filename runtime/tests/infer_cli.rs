@@ -4,7 +4,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 mod common;
-use common::{fails_with, gousm, infer_args, pair, picture, tmp};
+use common::{fails_with, gousm, infer_args, pair, picture, tiny_weights, tmp};
 
 fn infer(args: &[&str]) -> Output {
     gousm(&[&["infer"], args].concat())
@@ -64,10 +64,8 @@ fn bad_inputs_get_one_clear_line() {
     a.extend(["--max-disp".into(), "3".into()]);
     fails_with(&run(a), "--max-disp 3");
     // Weights of another configuration.
-    let cfg = gousm_model::net::GousmConfig::tiny();
-    let (_, vm) = gousm_model::net::build(&cfg, 1, &candle_core::Device::Cpu).unwrap();
     let w = d.join("tiny.safetensors");
-    gousm_model::net::save(&w, &vm, &cfg).unwrap();
+    tiny_weights(&w, 1);
     let mut a = base(&l, &r);
     a.pop();
     a.extend(["--weights".into(), s(&w), "--preset".into(), "edge".into()]);
@@ -102,10 +100,8 @@ fn writes_full_resolution_kitti_png() {
     assert_eq!((col.width(), col.height()), (45, 21));
 
     // Weights with their config beside them: the config is taken from W.json.
-    let cfg = gousm_model::net::GousmConfig::tiny();
-    let (_, vm) = gousm_model::net::build(&cfg, 2, &candle_core::Device::Cpu).unwrap();
     let w = d.join("tiny.safetensors");
-    gousm_model::net::save(&w, &vm, &cfg).unwrap();
+    tiny_weights(&w, 2);
     let err = infer_ok(
         &l,
         &r,

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use gousm_model::confidence::{ConfidenceParams, confidence_map_with_mask, confidence_to_gray};
-use gousm_model::net::{self, GousmConfig, WeightsSource};
+use gousm_model::net::{self, WeightsSource};
 use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
 use gousm_model::quant::Precision;
 use gousm_model::{DisparityMap, Mask};
@@ -16,6 +16,8 @@ use gousm_runtime::inproc::{FirstFrames, PacedSource};
 use gousm_runtime::model::{ForwardBuffers, ModelChoice};
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
+
+mod common;
 
 /// A deterministic planar CHW 8-bit pair (the right view a shifted pattern of the left).
 fn planar_pair(w: usize, h: usize) -> (Vec<u8>, Vec<u8>) {
@@ -39,9 +41,7 @@ fn saved_weights_load_and_match_the_network() {
     let dir = std::env::temp_dir().join(format!("gousm-runtime-net-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("tiny.safetensors");
-    let cfg = GousmConfig::tiny();
-    let (reference, vm) = net::build(&cfg, 5, &Device::Cpu).unwrap();
-    net::save(&path, &vm, &cfg).unwrap();
+    let reference = common::tiny_weights(&path, 5);
 
     let (w, h) = (40usize, 24usize);
     let choice =

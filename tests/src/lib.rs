@@ -64,3 +64,8 @@ pub fn read_ply(bytes: &[u8]) -> Vec<CloudPoint> {
         })
         .collect()
 }
+
+/// The sum of `|a - b|` over the pairs of values of `a` and `b` (in f64).
+pub fn abs_diff_sum(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).abs() as f64).sum()
+}

@@ -9,6 +9,7 @@ use gousm_model::confidence::{
 use gousm_model::net::WeightsSource;
 use gousm_model::quant::{Precision, StereoNet, calib::load_net};
 use gousm_model::synth::{StereoSample, SynthConfig, render_pair};
+use gousm_tests::abs_diff_sum;
 
 fn scenes() -> Vec<StereoSample> {
     let sc = SynthConfig::sized(320, 96);
@@ -64,12 +65,7 @@ fn int8_confidence_is_close_to_f32() {
         let (_, cf) = predict_with_confidence(f.as_ref(), 3, &params, &p.left, &p.right).unwrap();
         let (_, cq) = predict_with_confidence(q.as_ref(), 3, &params, &p.left, &p.right).unwrap();
         assert!(cq.data.iter().all(|v| (0.0..=1.0).contains(v)));
-        sum += cf
-            .data
-            .iter()
-            .zip(&cq.data)
-            .map(|(a, b)| (a - b).abs() as f64)
-            .sum::<f64>();
+        sum += abs_diff_sum(&cf.data, &cq.data);
         n += cf.data.len();
         // the network's own measure (no occlusion or refinement terms) at 1/8, too
         let l = gousm_model::net::rgb_to_tensor(&p.left, &gousm_train::Device::Cpu).unwrap();

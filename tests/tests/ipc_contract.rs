@@ -7,25 +7,21 @@ use std::mem::{offset_of, size_of};
 
 use gousm_ipc::*;
 
+/// The byte offsets of the named fields of `T`, in the order given.
+macro_rules! offsets_of {
+    ($t:ty: $($field:ident),+ $(,)?) => {
+        [$(offset_of!($t, $field)),+]
+    };
+}
+
 // Both headers are pinned field by field on purpose: each list is the wire layout a peer reads.
 #[test]
 fn frame_header_layout_is_pinned() {
     assert_eq!(size_of::<FrameHeader>(), 64);
-    let offsets = [
-        offset_of!(FrameHeader, magic),
-        offset_of!(FrameHeader, layout_version),
-        offset_of!(FrameHeader, frame_id),
-        offset_of!(FrameHeader, capture_time_ns),
-        offset_of!(FrameHeader, image_bytes),
-        offset_of!(FrameHeader, width),
-        offset_of!(FrameHeader, height),
-        offset_of!(FrameHeader, pixel_format),
-        offset_of!(FrameHeader, row_stride),
-        offset_of!(FrameHeader, focal_px),
-        offset_of!(FrameHeader, baseline_m),
-        offset_of!(FrameHeader, cx),
-        offset_of!(FrameHeader, cy),
-    ];
+    let offsets = offsets_of!(
+        FrameHeader: magic, layout_version, frame_id, capture_time_ns, image_bytes, width, height,
+        pixel_format, row_stride, focal_px, baseline_m, cx, cy
+    );
     assert_eq!(offsets, [0, 4, 8, 16, 24, 32, 36, 40, 44, 48, 52, 56, 60]);
     assert_eq!(gousm_ipc::layout::FRAME_MAGIC.to_le_bytes(), *b"GSF1");
 }
@@ -33,21 +29,10 @@ fn frame_header_layout_is_pinned() {
 #[test]
 fn disparity_header_layout_is_pinned() {
     assert_eq!(size_of::<DisparityHeader>(), 120);
-    let offsets = [
-        offset_of!(DisparityHeader, magic),
-        offset_of!(DisparityHeader, layout_version),
-        offset_of!(DisparityHeader, source_frame_id),
-        offset_of!(DisparityHeader, capture_time_ns),
-        offset_of!(DisparityHeader, stage_done_ns),
-        offset_of!(DisparityHeader, anytime_stage),
-        offset_of!(DisparityHeader, width),
-        offset_of!(DisparityHeader, height),
-        offset_of!(DisparityHeader, flags),
-        offset_of!(DisparityHeader, focal_px),
-        offset_of!(DisparityHeader, baseline_m),
-        offset_of!(DisparityHeader, cx),
-        offset_of!(DisparityHeader, cy),
-    ];
+    let offsets = offsets_of!(
+        DisparityHeader: magic, layout_version, source_frame_id, capture_time_ns, stage_done_ns,
+        anytime_stage, width, height, flags, focal_px, baseline_m, cx, cy
+    );
     assert_eq!(
         offsets,
         [0, 4, 8, 16, 24, 88, 92, 96, 100, 104, 108, 112, 116]

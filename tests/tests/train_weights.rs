@@ -7,6 +7,7 @@ use std::path::Path;
 use gousm_model::metrics::evaluate;
 use gousm_model::net;
 use gousm_model::synth::{SynthConfig, render_pair};
+use gousm_tests::abs_diff_sum;
 use gousm_train::predict;
 
 #[test]
@@ -76,12 +77,7 @@ fn shipped_int8_default_matches_the_f32_default() {
         let ri = evaluate(&di, &s.disparity, &s.occlusion, None).unwrap();
         let rf = evaluate(&df, &s.disparity, &s.occlusion, None).unwrap();
         // int8 against f32, pixel by pixel
-        diff += di
-            .data
-            .iter()
-            .zip(&df.data)
-            .map(|(a, b)| (a - b).abs() as f64)
-            .sum::<f64>();
+        diff += abs_diff_sum(&di.data, &df.data);
         n += di.data.len() as f64;
         epe_i += ri.all.epe / 3.0;
         epe_f += rf.all.epe / 3.0;

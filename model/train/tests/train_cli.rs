@@ -1,6 +1,7 @@
 //! `gousm-train validate`: the table it prints is the library's validation of the same weights on
 //! the same held-out scenes, and a missing file is one line with a non-zero exit.
 
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use gousm_model::net::{self, GousmConfig};
@@ -29,14 +30,38 @@ fn succeeded(out: &Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// An empty folder `gousm-train-{tag}-PID` in the temp folder (what an earlier run left removed).
+fn fresh_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("gousm-train-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Random tiny-preset weights of `seed` saved at `w` (with their config beside them).
+fn save_tiny(w: &Path, seed: u64) -> (net::Gousm, GousmConfig) {
+    let cfg = GousmConfig::tiny();
+    let (model, vm) = net::build(&cfg, seed, &candle_core::Device::Cpu).unwrap();
+    net::save(w, &vm, &cfg).unwrap();
+    (model, cfg)
+}
+
+/// The tensors of a safetensors file, by name.
+fn tensors(w: &Path) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(w, &candle_core::Device::Cpu).unwrap()
+}
+
+/// The sum of `|a - b|` over all elements.
+fn abs_diff_sum(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    let d = (a - b).unwrap().abs().unwrap().sum_all().unwrap();
+    d.to_scalar::<f32>().unwrap()
+}
+
 #[test]
 fn validate_prints_the_library_validation() {
-    let dir = std::env::temp_dir().join(format!("gousm-train-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("cli");
     let w = dir.join("tiny.safetensors");
-    let cfg = GousmConfig::tiny();
-    let (model, vm) = net::build(&cfg, 3, &candle_core::Device::Cpu).unwrap();
-    net::save(&w, &vm, &cfg).unwrap();
+    let (model, _) = save_tiny(&w, 3);
 
     let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
         .arg("validate")
@@ -105,7 +130,7 @@ fn validate_without_weights_is_one_line() {
 }
 
 /// A small training run's arguments: tiny network on 96x48 scenes, a checkpoint every 3 steps.
-fn small_run_args(out: &std::path::Path, steps: usize) -> Vec<String> {
+fn small_run_args(out: &Path, steps: usize) -> Vec<String> {
     let mut a: Vec<String> = [
         "--preset",
         "tiny",
@@ -139,7 +164,7 @@ fn small_run_args(out: &std::path::Path, steps: usize) -> Vec<String> {
     a
 }
 
-fn global_step(run: &std::path::Path) -> Option<u64> {
+fn global_step(run: &Path) -> Option<u64> {
     let s = std::fs::read_to_string(run.join("checkpoint").join("state.json")).ok()?;
     let v: serde_json::Value = serde_json::from_str(&s).ok()?;
     v["global_step"].as_u64()
@@ -147,7 +172,7 @@ fn global_step(run: &std::path::Path) -> Option<u64> {
 
 /// Starts `cmd`, waits until the run's checkpoint is past `after` steps (or the process ends),
 /// then kills it with SIGKILL. Returns the step of the checkpoint it left.
-fn run_and_kill(mut cmd: Command, run: &std::path::Path, after: u64) -> u64 {
+fn run_and_kill(mut cmd: Command, run: &Path, after: u64) -> u64 {
     let mut child = cmd
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
@@ -175,9 +200,7 @@ fn resume_continues_the_same_run_folder_after_kills() {
     // A run killed mid-epoch, then resumed twice by its folder alone (no --out), each resume
     // killed again: every resume must continue from the checkpoint the previous one left, in the
     // same folder, and the last one finishes the run. Nothing is written to ./runs/train.
-    let dir = std::env::temp_dir().join(format!("gousm-train-resume-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("resume");
     let run = dir.join("run");
     let bin = env!("CARGO_BIN_EXE_gousm-train");
     let mut first = Command::new(bin);
@@ -209,7 +232,7 @@ fn resume_continues_the_same_run_folder_after_kills() {
 }
 
 /// `n` small synthetic pairs (96x48, seeds 40..) as an unlabelled `left/` + `right/` folder.
-fn write_pairs(dir: &std::path::Path, n: u64) {
+fn write_pairs(dir: &Path, n: u64) {
     let synth = gousm_model::synth::SynthConfig {
         width: 96,
         height: 48,
@@ -227,19 +250,30 @@ fn write_pairs(dir: &std::path::Path, n: u64) {
     }
 }
 
+/// A fresh folder `gousm-train-{tag}-PID` with `n` pairs in `pairs/` and random tiny weights
+/// (seed 5) in `from.safetensors`: what `finetune` and `adapt-bn` start from. Returns the folder,
+/// the weights' config and their path.
+fn pairs_and_tiny_weights(tag: &str, n: u64) -> (PathBuf, GousmConfig, PathBuf) {
+    let dir = fresh_dir(tag);
+    write_pairs(&dir.join("pairs"), n);
+    let w = dir.join("from.safetensors");
+    let (_, cfg) = save_tiny(&w, 5);
+    (dir, cfg, w)
+}
+
+/// `gousm-train SUB --from W --data DIR/pairs`, to extend with the flags of a test.
+fn from_weights_on_pairs(sub: &str, w: &Path, dir: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_gousm-train"));
+    cmd.args([sub, "--from", w.to_str().unwrap()])
+        .args(["--data", dir.join("pairs").to_str().unwrap()]);
+    cmd
+}
+
 #[test]
 fn finetune_adapts_given_weights_on_unlabelled_pairs() {
-    let dir = std::env::temp_dir().join(format!("gousm-train-finetune-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    write_pairs(&dir.join("pairs"), 2);
-    let cfg = GousmConfig::tiny();
-    let (_, vm) = net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
-    let w = dir.join("from.safetensors");
-    net::save(&w, &vm, &cfg).unwrap();
+    let (dir, cfg, w) = pairs_and_tiny_weights("finetune", 2);
     let adapted = dir.join("adapted.safetensors");
-    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
-        .args(["finetune", "--from", w.to_str().unwrap()])
-        .args(["--data", dir.join("pairs").to_str().unwrap()])
+    let out = from_weights_on_pairs("finetune", &w, &dir)
         .args(["--out", dir.join("run").to_str().unwrap()])
         .args(["--epochs", "2", "--steps-per-epoch", "2", "--crop", "64x32"])
         .args(["--set", "loss.k=2", "--no-progress"])
@@ -272,12 +306,8 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
         "no GOAT mask update in epoch 2: {err}"
     );
     assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), cfg);
-    let a = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).unwrap();
-    let b = candle_core::safetensors::load(&adapted, &candle_core::Device::Cpu).unwrap();
-    let changed = a.iter().any(|(k, t)| {
-        let d = (t - &b[k]).unwrap().abs().unwrap().sum_all().unwrap();
-        d.to_scalar::<f32>().unwrap() > 0.0
-    });
+    let (a, b) = (tensors(&w), tensors(&adapted));
+    let changed = a.iter().any(|(k, t)| abs_diff_sum(t, &b[k]) > 0.0);
     assert!(changed, "finetuning left the weights unchanged");
 
     // a folder without pairs is one line naming it
@@ -297,17 +327,9 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
 
 #[test]
 fn adapt_bn_moves_only_the_batch_norm_statistics() {
-    let dir = std::env::temp_dir().join(format!("gousm-train-adapt-bn-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    write_pairs(&dir.join("pairs"), 1);
-    let cfg = GousmConfig::tiny();
-    let (_, vm) = net::build(&cfg, 5, &candle_core::Device::Cpu).unwrap();
-    let w = dir.join("from.safetensors");
-    net::save(&w, &vm, &cfg).unwrap();
+    let (dir, cfg, w) = pairs_and_tiny_weights("adapt-bn", 1);
     let adapted = dir.join("adapted.safetensors");
-    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
-        .args(["adapt-bn", "--from", w.to_str().unwrap()])
-        .args(["--data", dir.join("pairs").to_str().unwrap()])
+    let out = from_weights_on_pairs("adapt-bn", &w, &dir)
         .args(["--crops", "3", "--crop", "64x32"])
         .args(["--out", adapted.to_str().unwrap()])
         .output()
@@ -320,13 +342,11 @@ fn adapt_bn_moves_only_the_batch_norm_statistics() {
         ..cfg.clone()
     };
     assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), want);
-    let a = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).unwrap();
-    let b = candle_core::safetensors::load(&adapted, &candle_core::Device::Cpu).unwrap();
+    let (a, b) = (tensors(&w), tensors(&adapted));
     assert_eq!(a.len(), b.len());
     let (mut stats, mut moved) = (0, 0);
     for (k, t) in &a {
-        let d = (t - &b[k]).unwrap().abs().unwrap().sum_all().unwrap();
-        let d = d.to_scalar::<f32>().unwrap();
+        let d = abs_diff_sum(t, &b[k]);
         if k.ends_with("running_mean") || k.ends_with("running_var") {
             stats += 1;
             moved += usize::from(d > 0.0);
@@ -339,9 +359,7 @@ fn adapt_bn_moves_only_the_batch_norm_statistics() {
         "{moved} of {stats} statistics moved"
     );
     // a bad crop is one line
-    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
-        .args(["adapt-bn", "--from", w.to_str().unwrap()])
-        .args(["--data", dir.join("pairs").to_str().unwrap()])
+    let out = from_weights_on_pairs("adapt-bn", &w, &dir)
         .args(["--crop", "64by32", "--out", adapted.to_str().unwrap()])
         .output()
         .unwrap();

@@ -262,6 +262,26 @@ mod tests {
         s
     }
 
+    /// [`err_line`] of one pair into `out` from the rig config `config`.
+    fn config_err_line(out: &str, config: &Path) -> String {
+        err_line(&[
+            "--out",
+            out,
+            "--count",
+            "1",
+            "--config",
+            config.to_str().unwrap(),
+        ])
+    }
+
+    /// The `calib.json` that a run wrote into `d`, and the rig config it holds.
+    fn read_calib(d: &Path) -> (serde_json::Value, SynthConfig) {
+        let calib: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("calib.json")).unwrap()).unwrap();
+        let cfg = serde_json::from_value(calib["config"].clone()).unwrap();
+        (calib, cfg)
+    }
+
     #[test]
     fn help_is_consistent() {
         Cli::command().debug_assert();
@@ -277,12 +297,10 @@ mod tests {
             "--out", ds, "--count", "2", "--width", "64", "--height", "32", "--seed", "4",
         ]))
         .unwrap();
-        let calib: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(d.join("calib.json")).unwrap()).unwrap();
+        let (calib, cfg) = read_calib(&d);
         // Width 64 of 640: the default focal length scales with it (same field of view).
         assert_eq!(calib["focal_px"].as_f64(), Some(37.0));
         assert_eq!(calib["width"].as_u64(), Some(64));
-        let cfg: SynthConfig = serde_json::from_value(calib["config"].clone()).unwrap();
         for i in 0..2u64 {
             let s = synth::render_pair(&cfg, 4 + i);
             let name = format!("{i:06}.png");
@@ -331,9 +349,7 @@ mod tests {
         let mut full = vec!["--out", d.to_str().unwrap()];
         full.extend(a);
         run(parse(&full)).unwrap();
-        let calib: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(d.join("calib.json")).unwrap()).unwrap();
-        let cfg: SynthConfig = serde_json::from_value(calib["config"].clone()).unwrap();
+        let (_, cfg) = read_calib(&d);
         assert_eq!(
             (cfg.width, cfg.focal_px, cfg.right_noise),
             (48, 370.0 * 48.0 / 640.0, 0.0)
@@ -381,23 +397,9 @@ mod tests {
             e.contains("plain-file") && e.contains("cannot create"),
             "{e}"
         );
-        let e = err_line(&[
-            "--out",
-            ds,
-            "--count",
-            "1",
-            "--config",
-            file.to_str().unwrap(),
-        ]);
+        let e = config_err_line(ds, &file);
         assert!(e.contains("not a synth config"), "{e}");
-        let e = err_line(&[
-            "--out",
-            ds,
-            "--count",
-            "1",
-            "--config",
-            d.join("missing.json").to_str().unwrap(),
-        ]);
+        let e = config_err_line(ds, &d.join("missing.json"));
         assert!(e.contains("missing.json"), "{e}");
         // Missing --out (without --table1) is a clap usage error, not a panic.
         assert!(Cli::try_parse_from(["synth", "--count", "1"]).is_err());

@@ -1,5 +1,5 @@
-//! What the command-line tests share: a fresh folder, test pictures, running `gousm` and reading
-//! its outcome. Every test binary includes this module and uses a part of it.
+//! What the command-line tests share: a fresh folder, test pictures, random tiny weights, running
+//! `gousm` and reading its outcome. Every test binary includes this module and uses a part of it.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -39,6 +39,16 @@ pub fn pair(d: &Path, w: u32, h: u32, seed: u32) -> (PathBuf, PathBuf) {
         picture(d, "l.png", w, h, seed),
         picture(d, "r.png", w, h, seed + 1),
     )
+}
+
+/// Random tiny-preset weights of `seed` saved at `w` (with their config beside them); returns
+/// the network they hold.
+pub fn tiny_weights(w: &Path, seed: u64) -> gousm_model::net::Gousm {
+    use gousm_model::net;
+    let cfg = net::GousmConfig::tiny();
+    let (model, vm) = net::build(&cfg, seed, &candle_core::Device::Cpu).unwrap();
+    net::save(w, &vm, &cfg).unwrap();
+    model
 }
 
 /// Runs `gousm ARGS` without `$GOUSM_WEIGHTS` (a developer's setting must not change a test).
