@@ -13,7 +13,7 @@
 //! Peak of the VNNI units: 665 GOP/s per core at 2.6 GHz, 1.33 TOP/s for 2 cores.
 //!
 //! `cargo bench -p gousm-benches --bench quant -- forward [edge|wide|paper|tiny] [quick]`: the whole network
-//! at 1248x384, f32 (`Gousm::forward`) vs int8 (`QuantGousm::forward`), all 4 stages, p50 latency,
+//! at 1248x384 (`GOUSM_BENCH_SIZE=WxH` for another size; the header gives the preset's MACs), f32 (`Gousm::forward`) vs int8 (`QuantGousm::forward`), all 4 stages, p50 latency,
 //! and accuracy on held-out synthetic pairs (D1 / EPE, all / noc / occ) of both and of int8 against
 //! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its preset) if set, else random (seed 7).
 //! Add `profile` for the per-layer f32 / int8 table, `sensitivity` for the int8 accuracy with
@@ -289,7 +289,14 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
     } else {
         named
     };
-    let (w, h) = (1248, 384);
+    // GOUSM_BENCH_SIZE=WxH: another frame size (default the 1248x384 rig).
+    let (w, h) = std::env::var("GOUSM_BENCH_SIZE")
+        .ok()
+        .and_then(|s| {
+            let (a, b) = s.split_once('x')?;
+            Some((a.parse().ok()?, b.parse().ok()?))
+        })
+        .unwrap_or((1248, 384));
     let (n_calib, mut n_eval) = if quick { (2, 2) } else { (4, 4) };
     // GOUSM_EVAL_PAIRS: more held-out pairs for the accuracy comparison.
     if let Some(n) = std::env::var("GOUSM_EVAL_PAIRS")
@@ -436,7 +443,8 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
             std::hint::black_box(net.forward(l, r, 0, false).unwrap());
         });
         println!(
-            "## {preset} ({src}), {w}x{h}, candle threads {}, calibration {n_calib} pairs in {t_cal:.1} s",
+            "## {preset} ({src}), {w}x{h}, {:.2} GMAC, candle threads {}, calibration {n_calib} pairs in {t_cal:.1} s",
+            net::macs(&cfg, h, w).through_stage(3) as f64 / 1e9,
             candle_core::utils::get_num_threads()
         );
         println!("| precision | forward p50, stages 0-3 | stage 0 only |");
