@@ -50,8 +50,10 @@ fn steady_state_allocates_nothing() {
     let (warm, measured) = (50u64, 300u64);
     let sink = RecordingSink::new(1000, (5, 5));
     let count = sink.count.clone();
-    let source: SourceFactory =
-        Box::new(move || Ok(Box::new(PacedSource::new(f, 0.0, Some(warm + measured + 1000))) as _));
+    // An endless source: a bounded one can run dry before the pipeline has published the
+    // frames the warm-up waits for (on a fast CPU the stub pipeline published 1 frame of 1,350,
+    // the rest superseded, and the camera watchdog then stopped it).
+    let source: SourceFactory = Box::new(move || Ok(Box::new(PacedSource::new(f, 0.0, None)) as _));
     let sink_f: SinkFactory = Box::new(move || Ok(Box::new(sink) as _));
     let p = stub_pipeline::start(f, source, sink_f);
     // Frames published or dropped (superseded: the source runs as fast as it can, so the
@@ -73,6 +75,10 @@ fn steady_state_allocates_nothing() {
     let f0 = done();
     let p0 = count.load(Ordering::SeqCst);
     wait(f0 + measured);
+    // And published frames in the window too, however fast the source outruns the forward.
+    while count.load(Ordering::SeqCst) < p0 + 10 && !p.stopping() {
+        std::thread::sleep(Duration::from_millis(1));
+    }
     let a1 = ALLOCS.load(Ordering::SeqCst);
     let f1 = done();
     let p1 = count.load(Ordering::SeqCst);
