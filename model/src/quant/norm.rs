@@ -53,6 +53,11 @@ pub(super) fn normalised(
     }
     let s: usize = spatial.iter().product();
     let ld = cl_stride(c);
+    if ld > MAX_LANES {
+        return Err(err(format!(
+            "qconv batch norm: {c} channels, at most {MAX_LANES} supported"
+        )));
+    }
     let n = b * s * ld;
     NORM_SCRATCH.with(|scratch| {
         let mut y = scratch.borrow_mut();
@@ -99,12 +104,15 @@ fn cl_affine(
     // Lanes: a multiple of ld (64 when ld divides it), lane k holding channel k % ld.
     let lanes = if 64 % ld == 0 { 64 } else { ld };
     let shift: Vec<f32> = (0..lanes).map(|k| y[k % ld]).collect();
-    let partial: Vec<(Vec<f64>, Vec<f64>)> = y
-        .par_chunks(STAT_CHUNK * ld)
-        .map(|chunk| sums_dispatch(chunk, &shift))
-        .collect();
+    // Each chunk's lane sums and squares side by side in one buffer (no allocation per chunk),
+    // added up in chunk order.
+    let mut partial = vec![0f64; y.len().div_ceil(STAT_CHUNK * ld) * 2 * lanes];
+    y.par_chunks(STAT_CHUNK * ld)
+        .zip(partial.par_chunks_mut(2 * lanes))
+        .for_each(|(chunk, out)| sums_dispatch(chunk, &shift, out));
     let (mut s, mut q) = (vec![0f64; ld], vec![0f64; ld]);
-    for (ps, pq) in &partial {
+    for out in partial.chunks_exact(2 * lanes) {
+        let (ps, pq) = out.split_at(lanes);
         for k in 0..lanes {
             s[k % ld] += ps[k];
             q[k % ld] += pq[k];
@@ -125,59 +133,57 @@ fn cl_affine(
         .collect()
 }
 
-fn sums_dispatch(chunk: &[f32], shift: &[f32]) -> (Vec<f64>, Vec<f64>) {
+fn sums_dispatch(chunk: &[f32], shift: &[f32], out: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
     if crate::ops::norm::avx2_fma_available() {
         // SAFETY: AVX2 and FMA detected.
-        return unsafe { sums_avx2(chunk, shift) };
+        return unsafe { sums_avx2(chunk, shift, out) };
     }
-    sums(chunk, shift)
+    sums(chunk, shift, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn sums_avx2(chunk: &[f32], shift: &[f32]) -> (Vec<f64>, Vec<f64>) {
-    sums(chunk, shift)
+unsafe fn sums_avx2(chunk: &[f32], shift: &[f32], out: &mut [f64]) {
+    sums(chunk, shift, out)
 }
 
+/// The most lanes of [`sums`]: `cl_stride` of up to 256 channels.
+const MAX_LANES: usize = 256;
+
 /// Per lane (`shift.len()` lanes, lane `k` the values at flat indices `k mod lanes`), the sum
-/// of `x - shift[k]` and of its square: f32 lanes over rows of the chunk, added into f64 every
-/// 256 rows. The loop over the lanes of a row is a plain zip (vectorised).
+/// of `x - shift[k]` into `out[k]` and of its square into `out[lanes + k]`: f32 lanes over rows
+/// of the chunk (on the stack), added into f64 every 256 rows. The loop over the lanes of a
+/// row is a plain zip (vectorised).
 #[inline(always)]
-fn sums(chunk: &[f32], shift: &[f32]) -> (Vec<f64>, Vec<f64>) {
+fn sums(chunk: &[f32], shift: &[f32], out: &mut [f64]) {
     let lanes = shift.len();
-    let (mut s, mut q) = (vec![0f64; lanes], vec![0f64; lanes]);
-    let (mut ls, mut lq) = (vec![0f32; lanes], vec![0f32; lanes]);
-    let flush = |ls: &mut [f32], lq: &mut [f32], s: &mut [f64], q: &mut [f64]| {
+    let (s, q) = out.split_at_mut(lanes);
+    let (mut ls, mut lq) = ([0f32; MAX_LANES], [0f32; MAX_LANES]);
+    let (ls, lq) = (&mut ls[..lanes], &mut lq[..lanes]);
+    for rows in chunk.chunks(256 * lanes) {
+        let mut it = rows.chunks_exact(lanes);
+        for row in &mut it {
+            add_row(ls, lq, row, shift);
+        }
+        // The tail starts at a row boundary: its index k is lane k.
+        add_row(ls, lq, it.remainder(), shift);
         for k in 0..lanes {
             s[k] += ls[k] as f64;
             q[k] += lq[k] as f64;
             (ls[k], lq[k]) = (0.0, 0.0);
         }
-    };
-    for rows in chunk.chunks(256 * lanes) {
-        let mut it = rows.chunks_exact(lanes);
-        for row in &mut it {
-            for (((a, b), &x), &h) in ls.iter_mut().zip(lq.iter_mut()).zip(row).zip(shift) {
-                let d = x - h;
-                *a += d;
-                *b += d * d;
-            }
-        }
-        // The tail starts at a row boundary: its index k is lane k.
-        for (((a, b), &x), &h) in ls
-            .iter_mut()
-            .zip(lq.iter_mut())
-            .zip(it.remainder())
-            .zip(shift)
-        {
-            let d = x - h;
-            *a += d;
-            *b += d * d;
-        }
-        flush(&mut ls, &mut lq, &mut s, &mut q);
     }
-    (s, q)
+}
+
+/// One row of [`sums`] (or the chunk's shorter tail) into the lanes.
+#[inline(always)]
+fn add_row(ls: &mut [f32], lq: &mut [f32], row: &[f32], shift: &[f32]) {
+    for (((a, b), &x), &h) in ls.iter_mut().zip(lq.iter_mut()).zip(row).zip(shift) {
+        let d = x - h;
+        *a += d;
+        *b += d * d;
+    }
 }
 
 /// The pass after the statistics: per value `post(act(a * y + t) + residual)`.

@@ -441,31 +441,26 @@ mod x86 {
         };
     }
 
-    impl Dot for Vnni512Ymm {
-        ymm_io!();
-        type A = __m256i;
-        #[inline(always)]
-        unsafe fn prepare(a4: i32) -> __m256i {
-            unsafe { _mm256_set1_epi32(a4) }
-        }
-        #[inline(always)]
-        unsafe fn dot(acc: __m256i, a: __m256i, w: __m256i) -> __m256i {
-            unsafe { _mm256_dpbusd_epi32(acc, a, w) }
-        }
+    /// The ymm instruction sets with a native u8 x i8 dot product instruction `$dot`.
+    macro_rules! ymm_vnni {
+        ($isa:ty, $dot:ident) => {
+            impl Dot for $isa {
+                ymm_io!();
+                type A = __m256i;
+                #[inline(always)]
+                unsafe fn prepare(a4: i32) -> __m256i {
+                    unsafe { _mm256_set1_epi32(a4) }
+                }
+                #[inline(always)]
+                unsafe fn dot(acc: __m256i, a: __m256i, w: __m256i) -> __m256i {
+                    unsafe { $dot(acc, a, w) }
+                }
+            }
+        };
     }
 
-    impl Dot for AvxVnni {
-        ymm_io!();
-        type A = __m256i;
-        #[inline(always)]
-        unsafe fn prepare(a4: i32) -> __m256i {
-            unsafe { _mm256_set1_epi32(a4) }
-        }
-        #[inline(always)]
-        unsafe fn dot(acc: __m256i, a: __m256i, w: __m256i) -> __m256i {
-            unsafe { _mm256_dpbusd_avx_epi32(acc, a, w) }
-        }
-    }
+    ymm_vnni!(Vnni512Ymm, _mm256_dpbusd_epi32);
+    ymm_vnni!(AvxVnni, _mm256_dpbusd_avx_epi32);
 
     impl Dot for Avx2Sign {
         ymm_io!();
