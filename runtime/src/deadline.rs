@@ -61,7 +61,7 @@ impl std::str::FromStr for Budget {
 }
 
 impl std::fmt::Display for Budget {
-    /// The form [`Budget::from_str`] reads.
+    /// The form `Budget::from_str` ([`std::str::FromStr`]) reads.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Budget::None => write!(f, "none"),

@@ -9,10 +9,10 @@
 //! costs no CPU, which matters on 2 cores where the forward pass wants both.
 //!
 //! The receive stage writes each frame's rows straight from the source (the loaned
-//! shared-memory sample) into the slot's planar f32 network input ([`FrameSlot::write_row`]):
-//! there is no copy of the images and no separate preprocessing stage. One copy remains, inside
-//! the forward stage: candle's input tensors are made from the slot's planes (candle tensors
-//! own their storage), 2 x 5.8 MB at 1248x384.
+//! shared-memory sample) into the slot's planar 8-bit images ([`FrameSlot::write_row`]):
+//! there is no other copy of the images and no separate preprocessing stage. One conversion
+//! remains, inside the forward stage: candle's input tensors are made from the slot's planes
+//! as f32 (candle tensors own their storage), 2 x 5.8 MB at 1248x384.
 //!
 //! This file holds the wiring and the drop accounting. The stages are in submodules: the
 //! receive loop (`receive`), and forward, post and publish as `stages::Stage`s
@@ -24,9 +24,9 @@
 //! Newest frame wins: the queue in front of the forward stage holds one frame; a newer frame
 //! replaces a waiting one (`force_push`), which goes back to the free list and is counted as
 //! superseded. The receive stage drains what the source has buffered and keeps only the newest.
-//! The forward stage asks the [`DeadlinePolicy`] which anytime stage fits the frame's remaining
+//! The forward stage asks the [`DeadlinePolicy`](crate::deadline::DeadlinePolicy) which anytime stage fits the frame's remaining
 //! budget, or drops the frame (counted). Every frame the receive stage takes is, at the end,
-//! either published or counted in exactly one drop counter ([`Counters::accounted`]).
+//! either published or counted in exactly one drop counter ([`CounterSnapshot::accounted`]).
 //!
 //! Resolution changes: a source writes a frame of a new size into the slot after resizing it
 //! ([`FrameSlot::reformat`], which allocates the slot's buffers anew: the only allocation after
@@ -52,13 +52,11 @@ use crossbeam::sync::Parker;
 use gousm_ipc::RejectCounts;
 
 use crate::affinity::{CoreLayout, pin_current_thread};
-use crate::deadline::{Budget, DeadlinePolicy, MAX_STAGES};
+use crate::deadline::{Budget, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::DepthModel;
 use crate::post::Refine;
-use crate::stats::LatencyRecorder;
-use crate::threads::{ThreadTuner, TunerParams};
 
 mod counters;
 mod link;
@@ -71,7 +69,7 @@ use link::Link;
 use receive::{ReceiveState, receive_loop};
 pub use report::{PipelineReport, StageStats};
 pub use stages::calibrate;
-use stages::{Forward, Outcome, Post, Publish, Stage, start_threads};
+use stages::{Calibration, Outcome, Publish, Stage, check_and_calibrate, stages};
 
 /// What a source delivered into a slot.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -387,92 +385,6 @@ impl Pipeline {
             error,
         }
     }
-}
-
-/// Checks the configuration and the frame size against the model, and calibrates the forward
-/// pass per anytime stage; returns the highest stage to run and the calibration.
-/// What [`check_and_calibrate`] found: the highest stage to run, the forward time per stage,
-/// and for a model whose thread count can change, (every thread, the count to start with).
-struct Calibration {
-    max_stage: usize,
-    calib_us: [f64; MAX_STAGES],
-    start_threads: Option<(usize, usize)>,
-}
-
-fn check_and_calibrate(cfg: &PipelineConfig, model: &mut dyn DepthModel) -> Result<Calibration> {
-    let f = cfg.format;
-    model.check_size(f.width, f.height)?;
-    if cfg.slots < 4 {
-        return Err(RuntimeError::Invalid(format!(
-            "slots = {} (the pipeline needs at least 4)",
-            cfg.slots
-        )));
-    }
-    let max_stage = cfg
-        .max_stage
-        .min(model.num_stages().saturating_sub(1))
-        .min(MAX_STAGES - 1);
-    // Pin this thread like the forward thread while calibrating, so that candle's pool
-    // (created on first use) inherits the forward layout.
-    let calib_us = std::thread::scope(|s| {
-        s.spawn(|| {
-            if let Some(c) = cfg.layout.forward_cpus() {
-                pin_current_thread(c);
-            }
-            let calib = calibrate(model, f, max_stage, cfg.calib_reps)?;
-            let threads = if cfg.adapt_threads {
-                start_threads(model, f, max_stage, cfg.calib_reps, calib[max_stage])?
-            } else {
-                None
-            };
-            Ok::<_, RuntimeError>((calib, threads))
-        })
-        .join()
-        .map_err(|_| RuntimeError::Thread("calibration".into()))?
-    })?;
-    let (calib_us, start_threads) = calib_us;
-    Ok(Calibration {
-        max_stage,
-        calib_us,
-        start_threads,
-    })
-}
-
-/// The forward and post stages with their recorders.
-fn stages(
-    cfg: &PipelineConfig,
-    model: Box<dyn DepthModel>,
-    refine: Box<dyn Refine>,
-    max_stage: usize,
-    calib_us: [f64; MAX_STAGES],
-    start_threads: Option<(usize, usize)>,
-) -> (Forward, Post) {
-    let rec = || LatencyRecorder::new(cfg.stats_ring);
-    // The tuner starts where the start-up timing left the model: `(every thread, start)`.
-    let tuner =
-        start_threads.map(|(max, n)| ThreadTuner::new(max, TunerParams::default()).starting_at(n));
-    let forward = Forward {
-        model,
-        policy: DeadlinePolicy::new(cfg.budget, max_stage, calib_us),
-        budget: cfg.budget,
-        max_stage,
-        calib_reps: cfg.calib_reps,
-        current: cfg.format,
-        refused: None,
-        queue: rec(),
-        fwd: rec(),
-        by_stage: (0..MAX_STAGES).map(|_| rec()).collect(),
-        tuner,
-        result: Ok(()),
-    };
-    let post = Post {
-        refine,
-        occluded_factor: cfg.occluded_factor,
-        post: rec(),
-        occ: rec(),
-        goapp: rec(),
-    };
-    (forward, post)
 }
 
 fn spawn<F>(name: &str, cpus: Option<&'static [usize]>, f: F) -> Result<JoinHandle<StageResult>>

@@ -6,7 +6,8 @@
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
-use super::{FrameSink, Shared, SinkFactory, StageStats};
+use super::{FrameSink, PipelineConfig, Shared, SinkFactory, StageStats};
+use crate::affinity::pin_current_thread;
 use crate::clock::{now_ns, us_between};
 use crate::deadline::{Budget, DeadlinePolicy, Decision, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
@@ -14,7 +15,7 @@ use crate::frame::{FrameFormat, FrameSlot};
 use crate::model::{DepthModel, ForwardBuffers, ForwardOut};
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
-use crate::threads::{MAX_THREADS, ThreadTuner};
+use crate::threads::{MAX_THREADS, ThreadTuner, TunerParams};
 
 /// What a stage did with a slot.
 pub(super) enum Outcome {
@@ -346,4 +347,93 @@ pub(super) fn reconfigure_forward(
 ) -> Result<[f64; MAX_STAGES]> {
     model.check_size(format.width, format.height)?;
     calibrate(model, format, max_stage, reps)
+}
+
+/// What [`check_and_calibrate`] found: the highest stage to run, the forward time per stage,
+/// and for a model whose thread count can change, (every thread, the count to start with).
+pub(super) struct Calibration {
+    pub(super) max_stage: usize,
+    pub(super) calib_us: [f64; MAX_STAGES],
+    pub(super) start_threads: Option<(usize, usize)>,
+}
+
+/// Checks the configuration and the frame size against the model, and calibrates the forward
+/// pass per anytime stage; returns the highest stage to run and the calibration.
+pub(super) fn check_and_calibrate(
+    cfg: &PipelineConfig,
+    model: &mut dyn DepthModel,
+) -> Result<Calibration> {
+    let f = cfg.format;
+    model.check_size(f.width, f.height)?;
+    if cfg.slots < 4 {
+        return Err(RuntimeError::Invalid(format!(
+            "slots = {} (the pipeline needs at least 4)",
+            cfg.slots
+        )));
+    }
+    let max_stage = cfg
+        .max_stage
+        .min(model.num_stages().saturating_sub(1))
+        .min(MAX_STAGES - 1);
+    // Pin this thread like the forward thread while calibrating, so that candle's pool
+    // (created on first use) inherits the forward layout.
+    let calib_us = std::thread::scope(|s| {
+        s.spawn(|| {
+            if let Some(c) = cfg.layout.forward_cpus() {
+                pin_current_thread(c);
+            }
+            let calib = calibrate(model, f, max_stage, cfg.calib_reps)?;
+            let threads = if cfg.adapt_threads {
+                start_threads(model, f, max_stage, cfg.calib_reps, calib[max_stage])?
+            } else {
+                None
+            };
+            Ok::<_, RuntimeError>((calib, threads))
+        })
+        .join()
+        .map_err(|_| RuntimeError::Thread("calibration".into()))?
+    })?;
+    let (calib_us, start_threads) = calib_us;
+    Ok(Calibration {
+        max_stage,
+        calib_us,
+        start_threads,
+    })
+}
+
+/// The forward and post stages with their recorders.
+pub(super) fn stages(
+    cfg: &PipelineConfig,
+    model: Box<dyn DepthModel>,
+    refine: Box<dyn Refine>,
+    max_stage: usize,
+    calib_us: [f64; MAX_STAGES],
+    start_threads: Option<(usize, usize)>,
+) -> (Forward, Post) {
+    let rec = || LatencyRecorder::new(cfg.stats_ring);
+    // The tuner starts where the start-up timing left the model: `(every thread, start)`.
+    let tuner =
+        start_threads.map(|(max, n)| ThreadTuner::new(max, TunerParams::default()).starting_at(n));
+    let forward = Forward {
+        model,
+        policy: DeadlinePolicy::new(cfg.budget, max_stage, calib_us),
+        budget: cfg.budget,
+        max_stage,
+        calib_reps: cfg.calib_reps,
+        current: cfg.format,
+        refused: None,
+        queue: rec(),
+        fwd: rec(),
+        by_stage: (0..MAX_STAGES).map(|_| rec()).collect(),
+        tuner,
+        result: Ok(()),
+    };
+    let post = Post {
+        refine,
+        occluded_factor: cfg.occluded_factor,
+        post: rec(),
+        occ: rec(),
+        goapp: rec(),
+    };
+    (forward, post)
 }
