@@ -2,12 +2,16 @@
 //! [`DepthModel`] trait.
 //!
 //! Allocation: candle creates the input tensors (the slot's planar 8-bit images converted to
-//! f32, the one conversion) and every intermediate tensor per call, and the output is copied
-//! out into the slot. This is the one
-//! stage that allocates per frame; the runtime bench reports how much: with the edge preset,
-//! about 1,440 allocations and 159 MB per frame at 1248x384, 1,450 and 41 MB at 640x192
-//! (`cargo bench -p gousm-benches --bench runtime`, 2 cores, 2026-12-13 23:56 UTC). Resident
-//! memory stays flat all the same (the soak test): the allocator reuses the same blocks.
+//! f32, the one conversion, 2 x 5.8 MB at 1248x384) and every intermediate tensor per call, and
+//! the output is copied out into the slot. This is the one stage that allocates per frame; the
+//! runtime bench reports how much (`cargo bench -p gousm-benches --bench runtime`). With the
+//! default weights, int8, at 1248x384: about 3,400 allocations and 49 MB per frame (2-core AMD
+//! EPYC Zen 5, 2026-12-24). Of these, the 35 blocks of 64 KiB or more come to 31 MB: the int8
+//! convolutions' outputs (the u8 activations, written inside candle custom ops, which own the
+//! storage they return), the refinement's resized inputs and the semi-global aggregation's and
+//! soft-argmax's volumes; the input conversion adds 11.5 MB. Running the int8 graph on buffers
+//! the model owns between frames would remove most of it. Resident memory stays flat all the same
+//! (the soak test): the allocator reuses the same blocks.
 //!
 //! Confidence: every pass is `StereoNet::infer_with_confidence` (f32 and int8 alike: both
 //! compute the sharpness of the 1/8 soft-argmax inside their forward pass), brought to full
