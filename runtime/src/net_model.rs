@@ -36,6 +36,9 @@ pub struct NetModel {
     device: Device,
     what: String,
     confidence: ConfidenceParams,
+    /// The network's input tensors `(1, 3, h, w)`, left and right, written in place each frame
+    /// (made again when the frame size changes).
+    inputs: Option<(Tensor, Tensor)>,
     /// The last stage at full resolution, for the confidence's refinement term.
     full: DisparityMap,
     upsampler: StageUpsampler,
@@ -71,6 +74,7 @@ impl NetModel {
             device: Device::Cpu,
             what: format!("GOUSM {what}{warning}"),
             confidence: ConfidenceParams::default(),
+            inputs: None,
             full: DisparityMap::new(size.0, size.1),
             upsampler: StageUpsampler::new(FrameFormat {
                 width: size.0,
@@ -79,13 +83,22 @@ impl NetModel {
         })
     }
 
-    /// A view's planar 8-bit values as the network's `(1, 3, h, w)` f32 input in [0, 1]: the
-    /// one conversion, into the tensor candle needs anyway (`v as f32 * (1 / 255)`, the
-    /// values `gousm_model::net::rgb_to_tensor` gives).
-    fn input_tensor(&self, v: &[u8], w: usize, h: usize) -> Result<Tensor> {
-        const S: f32 = 1.0 / 255.0;
-        let f: Vec<f32> = v.iter().map(|&x| x as f32 * S).collect();
-        Ok(Tensor::from_vec(f, (1, 3, h, w), &self.device)?)
+    /// The views' planar 8-bit values as the network's `(1, 3, h, w)` f32 inputs in [0, 1]
+    /// (`v as f32 * (1 / 255)`, the values `gousm_model::net::rgb_to_tensor` gives): the one
+    /// conversion, into the tensors of the previous frame when the size is unchanged (the
+    /// network keeps no reference to its inputs between calls), else into new ones.
+    fn input_tensors(&mut self, left: &[u8], right: &[u8], w: usize, h: usize) -> Result<()> {
+        let n = 3 * w * h;
+        let fits = |t: &Tensor| t.dims() == [1, 3, h, w];
+        if !self.inputs.as_ref().is_some_and(|(l, _)| fits(l)) {
+            let zeros = || Tensor::zeros((1, 3, h, w), candle_core::DType::F32, &self.device);
+            self.inputs = Some((zeros()?, zeros()?));
+        }
+        if let Some((l, r)) = &self.inputs {
+            l.inplace_op1(&FromU8(&left[..n]))?;
+            r.inplace_op1(&FromU8(&right[..n]))?;
+        }
+        Ok(())
     }
 
     /// The buffers of the confidence's refinement term follow a change of frame size.
@@ -137,11 +150,14 @@ impl DepthModel for NetModel {
         last_stage: usize,
         out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
-        let l = self.input_tensor(&left[..3 * w * h], w, h)?;
-        let r = self.input_tensor(&right[..3 * w * h], w, h)?;
+        self.input_tensors(left, right, w, h)?;
+        let (l, r) = self
+            .inputs
+            .as_ref()
+            .ok_or_else(|| RuntimeError::Model("no input tensors".into()))?;
         let (outs, conf) =
             self.net
-                .infer_with_confidence(&l, &r, last_stage, self.confidence.kind)?;
+                .infer_with_confidence(l, r, last_stage, self.confidence.kind)?;
         let d = outs
             .last()
             .ok_or_else(|| RuntimeError::Model("the network returned no stage".into()))?;
@@ -178,5 +194,37 @@ impl DepthModel for NetModel {
 
     fn set_threads(&mut self, threads: usize) -> bool {
         self.net.set_threads(threads)
+    }
+}
+
+/// Writes 8-bit values scaled to [0, 1] into an f32 tensor of as many values, in place.
+struct FromU8<'a>(&'a [u8]);
+
+impl candle_core::InplaceOp1 for FromU8<'_> {
+    fn name(&self) -> &'static str {
+        "gousm-input-from-u8"
+    }
+
+    fn cpu_fwd(
+        &self,
+        st: &mut candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        const S: f32 = 1.0 / 255.0;
+        let candle_core::CpuStorage::F32(v) = st else {
+            candle_core::bail!("input tensor: f32 only");
+        };
+        let dst = match l.contiguous_offsets() {
+            Some((a, b)) if b - a == self.0.len() => &mut v[a..b],
+            _ => candle_core::bail!(
+                "input tensor: {:?} values, not contiguous or not {}",
+                l.shape(),
+                self.0.len()
+            ),
+        };
+        for (d, &s) in dst.iter_mut().zip(self.0) {
+            *d = s as f32 * S;
+        }
+        Ok(())
     }
 }

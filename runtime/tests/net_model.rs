@@ -73,6 +73,42 @@ fn saved_weights_load_and_match_the_network() {
 }
 
 #[test]
+fn consecutive_frames_of_other_content_and_size_match_the_network() {
+    // The model converts each frame into the input tensors of the previous one, in place:
+    // frames of other content and of another size give the network's own outputs. (The int8
+    // model's activations kept between frames are tested in the model crate.)
+    let dir = std::env::temp_dir().join(format!("gousm-runtime-seq-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("tiny.safetensors");
+    let reference = common::tiny_weights(&path, 6);
+    let choice =
+        ModelChoice::from_flags(Some(path.clone()), false, "edge", false, Precision::F32).unwrap();
+    let mut model = choice
+        .load(FrameFormat {
+            width: 40,
+            height: 24,
+        })
+        .unwrap();
+    let shifted = |(l, r): (Vec<u8>, Vec<u8>)| (r, l);
+    let frames = [
+        (40usize, 24usize, planar_pair(40, 24)),
+        (40, 24, shifted(planar_pair(40, 24))),
+        (48, 32, planar_pair(48, 32)),
+        (40, 24, planar_pair(40, 24)),
+    ];
+    for (k, (w, h, (left, right))) in frames.iter().enumerate() {
+        let (w, h) = (*w, *h);
+        let mut out = ForwardBuffers::new(w, h);
+        let (sw, sh) = model.forward(left, right, w, h, 3, out.out()).unwrap();
+        let (l, r) = (input_tensor(left, w, h), input_tensor(right, w, h));
+        let want = reference.forward(&l, &r, 3, false).unwrap();
+        let v = want[3].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(&out.disparity[..sw * sh], &v[..], "frame {k} ({w}x{h})");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn unreadable_weights_are_a_clear_error() {
     let dir = std::env::temp_dir().join(format!("gousm-runtime-net-bad-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -119,7 +119,8 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::ops::{
-    BatchStatsNorm, OutKind, Part, QAct, QConv, QParams, Residual as QResidual, quantize_weights,
+    BatchStatsNorm, OutKind, OutSlot, Part, QAct, QConv, QParams, Residual as QResidual,
+    quantize_weights,
 };
 use crate::error::{ModelError, Result};
 use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
@@ -376,6 +377,27 @@ type Plan = Layout<usize>;
 pub struct QuantGousm {
     pub(crate) net: Net,
     layers: Vec<Layer>,
+    /// Each layer's u8 output, kept from one int8 inference to the next and written in place
+    /// (no allocation per frame for the activations).
+    slots: ActSlots,
+}
+
+/// One [`OutSlot`] per layer, held by one inference at a time: a call that finds them taken
+/// (another thread's inference in progress) allocates its outputs instead of waiting. A clone
+/// starts with empty slots.
+#[derive(Default)]
+struct ActSlots(std::sync::Mutex<Vec<OutSlot>>);
+
+impl Clone for ActSlots {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for ActSlots {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ActSlots")
+    }
 }
 
 /// What the graph is, apart from its layers' weights: the configuration, the layer indices and
@@ -493,6 +515,7 @@ impl QuantGousm {
                 semi_global,
             },
             layers,
+            slots: ActSlots::default(),
         })
     }
 
@@ -627,6 +650,11 @@ impl QuantGousm {
     ) -> candle_core::Result<(Vec<Tensor>, Option<Tensor>)> {
         // Calibrate is the only mode that writes; the graph code is shared through `Graph`.
         let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
+        let mut slots = self.slots.0.try_lock().ok();
+        if let Some(s) = slots.as_deref_mut() {
+            s.resize(self.layers.len(), None);
+            g.slots = Some(s);
+        }
         graph_forward(&self.net, &mut g, left, right, last_stage, conf)
     }
 
@@ -845,6 +873,7 @@ impl QuantGousm {
                 semi_global: meta.semi_global,
             },
             layers,
+            slots: ActSlots::default(),
         })
     }
 
@@ -969,6 +998,26 @@ impl QuantGousm {
                 q.threads = threads.max(1);
             }
         }
+    }
+
+    /// Runs every int8 layer on kernel path `path` (tests compare the paths on one model; the
+    /// default is the best path of this CPU, or `GOUSM_QUANT_PATH`).
+    #[cfg(test)]
+    pub(crate) fn set_path(&mut self, path: crate::quant::Path) {
+        for l in &mut self.layers {
+            if let Some(q) = &mut l.q {
+                q.path = path;
+            }
+        }
+    }
+
+    /// How many layers hold a kept u8 output ([`OutSlot`]).
+    #[cfg(test)]
+    pub(crate) fn kept_outputs(&self) -> usize {
+        self.slots
+            .0
+            .lock()
+            .map_or(0, |s| s.iter().flatten().count())
     }
 
     /// Activation ranges observed in calibration: (layer, input (min, max), output (min, max)).
@@ -1113,6 +1162,8 @@ struct Graph<'a> {
     /// In `Mode::Int8`: ignore `keep_f32` (every layer int8; profiling).
     all_int8: bool,
     prof: Profiler,
+    /// The layers' u8 outputs of the previous pass, written in place when present.
+    slots: Option<&'a mut [OutSlot]>,
 }
 
 impl<'a> Graph<'a> {
@@ -1122,6 +1173,7 @@ impl<'a> Graph<'a> {
             mode,
             all_int8: false,
             prof: Profiler::default(),
+            slots: None,
         }
     }
 
@@ -1149,15 +1201,19 @@ impl<'a> Graph<'a> {
             return Ok(None);
         }
         let t0 = self.prof.start();
+        let mut slot = self.take_slot(i);
         let (q, out) = self.int8_conv_of(i)?;
-        let Some(y) = q.forward_parts(parts, along_batch, out)? else {
+        let cout = q.cout;
+        let y = q.forward_parts_in(parts, along_batch, out, slot.as_mut());
+        self.put_slot(i, slot);
+        let Some(y) = y? else {
             return Ok(None);
         };
         let v = match out {
             OutKind::U8(p) => V::Q(QAct {
                 t: y,
                 q: p,
-                c: q.cout,
+                c: cout,
             }),
             OutKind::F32 => V::F(y),
         };
@@ -1227,7 +1283,31 @@ impl<'a> Graph<'a> {
         Ok((q, out))
     }
 
+    /// Layer `i`'s output slot, taken out of the graph while the layer runs.
+    fn take_slot(&mut self, i: usize) -> Option<OutSlot> {
+        self.slots.as_deref_mut().map(|s| std::mem::take(&mut s[i]))
+    }
+
+    fn put_slot(&mut self, i: usize, slot: Option<OutSlot>) {
+        if let (Some(s), Some(v)) = (self.slots.as_deref_mut(), slot) {
+            s[i] = v;
+        }
+    }
+
     fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        let mut slot = self.take_slot(i);
+        let y = self.conv_int8_in(i, x, res, slot.as_mut());
+        self.put_slot(i, slot);
+        y
+    }
+
+    fn conv_int8_in(
+        &self,
+        i: usize,
+        x: &V,
+        res: Option<&V>,
+        slot: Option<&mut OutSlot>,
+    ) -> candle_core::Result<V> {
         let (q, out) = self.int8_conv_of(i)?;
         let residual = match res {
             None => None,
@@ -1235,7 +1315,7 @@ impl<'a> Graph<'a> {
             Some(V::Q(a)) => Some(QResidual::U8(a.clone())),
         };
         let y = match x {
-            V::F(t) => q.forward_ex(t, q.input_q, residual.as_ref(), out)?,
+            V::F(t) => q.forward_ex_in(t, q.input_q, residual.as_ref(), out, slot)?,
             V::Q(a) => {
                 if a.c != q.cin {
                     candle_core::bail!(
@@ -1245,7 +1325,7 @@ impl<'a> Graph<'a> {
                         q.cin
                     );
                 }
-                q.forward_ex(&a.t, a.q, residual.as_ref(), out)?
+                q.forward_ex_in(&a.t, a.q, residual.as_ref(), out, slot)?
             }
         };
         Ok(match out {

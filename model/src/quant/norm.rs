@@ -34,7 +34,9 @@ thread_local! {
 
 /// The output of a convolution followed by `norm`: `conv` writes the `b x spatial` positions'
 /// f32 values channels-last with stride [`cl_stride`]`(c)` at the pointer it is given (the
-/// padding channels as 0); then the statistics, then the pass that writes `out`.
+/// padding channels as 0); then the statistics, then the pass that writes `out`: a u8 output
+/// into `dest` when given (then no storage is returned), else into a fresh buffer.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn normalised(
     norm: &BatchStatsNorm,
     b: usize,
@@ -42,8 +44,9 @@ pub(super) fn normalised(
     spatial: &[usize],
     residual: ResView,
     out: OutKind,
+    dest: Option<&mut [u8]>,
     conv: impl FnOnce(*mut f32) -> candle_core::Result<()>,
-) -> candle_core::Result<(CpuStorage, Shape)> {
+) -> candle_core::Result<(Option<CpuStorage>, Shape)> {
     if norm.gamma.len() != c || norm.beta.len() != c {
         return Err(err(format!(
             "qconv batch norm: {c} channels, gamma has {}, beta {}",
@@ -72,13 +75,14 @@ pub(super) fn normalised(
             OutKind::F32 => {
                 let mut dims = vec![b, c];
                 dims.extend_from_slice(spatial);
-                (CpuStorage::F32(pass.to_f32_cf(&y)), Shape::from(dims))
+                (Some(CpuStorage::F32(pass.to_f32_cf(&y))), Shape::from(dims))
             }
             OutKind::U8(q) => {
                 let mut dims = vec![b];
                 dims.extend_from_slice(spatial);
                 dims.push(round_up4(c));
-                (CpuStorage::U8(pass.to_u8(&y, q)), Shape::from(dims))
+                let st = pass.to_u8(&y, q, dest)?.map(CpuStorage::U8);
+                (st, Shape::from(dims))
             }
         })
     })
@@ -229,12 +233,31 @@ impl<'a> NormPass<'a> {
     }
 
     /// u8 channels-last, `round_up4(c)` stored channels (padding channels at the zero point).
-    fn to_u8(&self, y: &[f32], q: QParams) -> Vec<u8> {
+    /// u8 channels-last into `dest` when given (`None` returned), else into a fresh buffer.
+    fn to_u8(
+        &self,
+        y: &[f32],
+        q: QParams,
+        dest: Option<&mut [u8]>,
+    ) -> candle_core::Result<Option<Vec<u8>>> {
         let cp = round_up4(self.c);
         let m = y.len() / self.ld;
         let n = m * cp;
-        let mut out: Vec<u8> = Vec::with_capacity(n);
-        let dst = SyncPtr(out.as_mut_ptr());
+        let mut out: Vec<u8> = Vec::new();
+        let fresh = dest.is_none();
+        let dst = match dest {
+            Some(d) if d.len() == n => SyncPtr(d.as_mut_ptr()),
+            Some(d) => {
+                return Err(err(format!(
+                    "qconv batch norm: output buffer of {} bytes, want {n}",
+                    d.len()
+                )));
+            }
+            None => {
+                out.reserve_exact(n);
+                SyncPtr(out.as_mut_ptr())
+            }
+        };
         let blk = self.positions_per_block();
         (0..m.div_ceil(blk)).into_par_iter().for_each(|k| {
             let (p0, p1) = (k * blk, ((k + 1) * blk).min(m));
@@ -244,9 +267,12 @@ impl<'a> NormPass<'a> {
                 unsafe { std::slice::from_raw_parts_mut(dst.get().add(p0 * cp), (p1 - p0) * cp) };
             self.block_dispatch(y, p0, p1, Out::U8(d, q));
         });
+        if !fresh {
+            return Ok(None);
+        }
         // SAFETY: the blocks cover every position, each writing all cp bytes.
         unsafe { out.set_len(n) };
-        out
+        Ok(Some(out))
     }
 
     /// f32 channels-first `(b, c, spatial)`.

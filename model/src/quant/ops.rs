@@ -371,7 +371,7 @@ impl QConv {
     /// u8 channels-last tensor quantised with `input_q`; optionally adds `residual` before
     /// `post_act`.
     pub fn forward(&self, x: &Tensor, residual: Option<&Residual>) -> candle_core::Result<Tensor> {
-        self.call(x, self.input_q, residual, self.out)
+        self.call(x, self.input_q, residual, self.out, None)
     }
 
     /// As [`Self::forward`] / [`Self::forward_q`] with the input parameters and the output kind
@@ -383,7 +383,20 @@ impl QConv {
         residual: Option<&Residual>,
         out: OutKind,
     ) -> candle_core::Result<Tensor> {
-        self.call(x, input_q, residual, out)
+        self.call(x, input_q, residual, out, None)
+    }
+
+    /// [`Self::forward_ex`], a u8 output written into the tensor of `slot` when it has the
+    /// output's dims (see [`OutSlot`]).
+    pub fn forward_ex_in(
+        &self,
+        x: &Tensor,
+        input_q: QParams,
+        residual: Option<&Residual>,
+        out: OutKind,
+        slot: Option<&mut OutSlot>,
+    ) -> candle_core::Result<Tensor> {
+        self.call(x, input_q, residual, out, slot)
     }
 
     /// Runs the conv on a quantised activation (its own parameters are used).
@@ -394,7 +407,7 @@ impl QConv {
                 x.c, self.cin
             )));
         }
-        self.call(&x.t, x.q, residual, self.out)
+        self.call(&x.t, x.q, residual, self.out, None)
     }
 
     fn call(
@@ -403,8 +416,12 @@ impl QConv {
         input_q: QParams,
         residual: Option<&Residual>,
         out: OutKind,
+        slot: Option<&mut OutSlot>,
     ) -> candle_core::Result<Tensor> {
         let x = x.contiguous()?;
+        if let Some(slot) = slot.filter(|_| is_u8(out)) {
+            return self.call_in(&x, input_q, residual, out, slot);
+        }
         let mut op = ConvCall {
             conv: self,
             input_q,
@@ -419,6 +436,44 @@ impl QConv {
                 x.apply_op2_no_bwd(&r.t.contiguous()?, &op)
             }
         }
+    }
+
+    /// [`Self::call`] with a u8 output kept in `slot`.
+    fn call_in(
+        &self,
+        x: &Tensor,
+        input_q: QParams,
+        residual: Option<&Residual>,
+        out: OutKind,
+        slot: &mut OutSlot,
+    ) -> candle_core::Result<Tensor> {
+        let (res, rq) = match residual {
+            None => (None, None),
+            Some(Residual::F32(r)) => (Some(r.contiguous()?), None),
+            Some(Residual::U8(r)) => (Some(r.t.contiguous()?), Some(r.q)),
+        };
+        let (xs, xl) = x.storage_and_layout();
+        let candle_core::Storage::Cpu(xs) = &*xs else {
+            return Err(err("qconv: CPU tensors only"));
+        };
+        let rg = res.as_ref().map(|r| r.storage_and_layout());
+        let res = match &rg {
+            None => None,
+            Some((st, l)) => match &**st {
+                candle_core::Storage::Cpu(st) => Some((st, *l)),
+                _ => return Err(err("qconv residual: CPU tensors only")),
+            },
+        };
+        let (_, shape) = self.input_data(xs, xl)?;
+        let o = shape.output();
+        let spatial = if self.is3d { &o[..] } else { &o[1..] };
+        let dims = self.u8_dims(shape.batch, spatial);
+        output_in(Some(slot), &dims, |dest| {
+            let res = res
+                .map(|(st, l)| res_data(st, l).map(|r| (r, rq)))
+                .transpose()?;
+            self.run(input_q, xs, xl, res, out, dest)
+        })
     }
 
     /// The input (u8 channels-last, or f32 channels-first) and the conv shape.
@@ -468,6 +523,9 @@ impl QConv {
         }
     }
 
+    /// The conv of the input in `st` / `l`; a u8 output into `dest` when given (then no storage
+    /// is returned), else into a fresh buffer.
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         input_q: QParams,
@@ -475,7 +533,8 @@ impl QConv {
         l: &Layout,
         res: Option<(ResData, Option<QParams>)>,
         out_kind: OutKind,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        dest: Option<&mut [u8]>,
+    ) -> candle_core::Result<(Option<CpuStorage>, Shape)> {
         let (input, shape) = self.input_data(st, l)?;
         shape.validate().map_err(err)?;
         let rows = kernel::uses_rows(self.path, &shape, &self.w);
@@ -521,7 +580,7 @@ impl QConv {
             kernel::RowInput::U8(x) if !rows => x,
             _ => {
                 return self.run_rows(
-                    &shape, input, input_q.zp, &mult, residual, out_kind, &spatial,
+                    &shape, input, input_q.zp, &mult, residual, out_kind, &spatial, dest,
                 );
             }
         };
@@ -550,6 +609,7 @@ impl QConv {
                 &spatial,
                 residual,
                 out_kind,
+                dest,
                 run,
             );
         }
@@ -572,11 +632,22 @@ impl QConv {
                 self.run_tiles(&shape, input, input_q.zp, &sink)?;
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(&spatial);
-                Ok((CpuStorage::F32(out), Shape::from(dims)))
+                Ok((Some(CpuStorage::F32(out)), Shape::from(dims)))
             }
             OutKind::U8(q) => {
                 let cp = round_up4(self.cout);
-                let mut out = vec![q.zp; m * cp];
+                let mut fresh = Vec::new();
+                let out = match dest {
+                    Some(d) => {
+                        check_len(d, m * cp)?;
+                        d.fill(q.zp);
+                        d
+                    }
+                    None => {
+                        fresh = vec![q.zp; m * cp];
+                        &mut fresh[..]
+                    }
+                };
                 let sink = U8Sink {
                     epi,
                     out: SyncPtr(out.as_mut_ptr()),
@@ -587,7 +658,8 @@ impl QConv {
                 let mut dims = vec![shape.batch];
                 dims.extend_from_slice(&spatial);
                 dims.push(cp);
-                Ok((CpuStorage::U8(out), Shape::from(dims)))
+                let st = (!fresh.is_empty()).then_some(CpuStorage::U8(fresh));
+                Ok((st, Shape::from(dims)))
             }
         }
     }
@@ -645,6 +717,18 @@ impl QConv {
         parts: &[Part],
         along_batch: bool,
         out_kind: OutKind,
+    ) -> candle_core::Result<Option<Tensor>> {
+        self.forward_parts_in(parts, along_batch, out_kind, None)
+    }
+
+    /// [`Self::forward_parts`], a u8 output written into the tensor of `slot` when it has the
+    /// output's dims (see [`OutSlot`]).
+    pub fn forward_parts_in(
+        &self,
+        parts: &[Part],
+        along_batch: bool,
+        out_kind: OutKind,
+        slot: Option<&mut OutSlot>,
     ) -> candle_core::Result<Option<Tensor>> {
         let Some(first) = parts.first() else {
             return Err(err("qconv: no input parts"));
@@ -797,23 +881,29 @@ impl QConv {
             .iter()
             .map(|w| w * self.input_q.scale)
             .collect();
-        let (st, dims) = self.run_rows(
-            &shape,
-            kernel::RowInput::Parts(&srcs),
-            self.input_q.zp,
-            &mult,
-            ResView::None,
-            out_kind,
-            &spatial,
-        )?;
-        drop(guards);
-        drop(guards2);
-        let t = match st {
-            CpuStorage::F32(v) => Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?,
-            CpuStorage::U8(v) => Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?,
-            _ => return Err(err("qconv parts: unexpected output")),
+        let run = |dest: Option<&mut [u8]>| {
+            self.run_rows(
+                &shape,
+                kernel::RowInput::Parts(&srcs),
+                self.input_q.zp,
+                &mult,
+                ResView::None,
+                out_kind,
+                &spatial,
+                dest,
+            )
         };
-        Ok(Some(t))
+        let dims = self.u8_dims(shape.batch, &spatial);
+        output_in(slot.filter(|_| is_u8(out_kind)), &dims, run).map(Some)
+    }
+
+    /// The dims of this conv's u8 output: `(batch, spatial.., Cp)`.
+    fn u8_dims(&self, batch: usize, spatial: &[usize]) -> Vec<usize> {
+        let mut d = Vec::with_capacity(spatial.len() + 2);
+        d.push(batch);
+        d.extend_from_slice(spatial);
+        d.push(round_up4(self.cout));
+        d
     }
 
     /// The tile kernels of this conv's path and threads into `sink`.
@@ -838,7 +928,8 @@ impl QConv {
         residual: ResView,
         out_kind: OutKind,
         spatial: &[usize],
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        dest: Option<&mut [u8]>,
+    ) -> candle_core::Result<(Option<CpuStorage>, Shape)> {
         let slope = |a: Act| match a {
             Act::None => None,
             Act::Relu => Some(0.0),
@@ -865,6 +956,7 @@ impl QConv {
                 spatial,
                 residual,
                 out_kind,
+                dest,
                 run,
             );
         }
@@ -900,7 +992,7 @@ impl QConv {
                 unsafe { out.set_len(n) };
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(spatial);
-                Ok((CpuStorage::F32(out), Shape::from(dims)))
+                Ok((Some(CpuStorage::F32(out)), Shape::from(dims)))
             }
             OutKind::U8(q) => {
                 let cp = round_up4(self.cout);
@@ -908,26 +1000,40 @@ impl QConv {
                 // With 4+ output channels every stored byte (padding channels included) is
                 // written by the kernels: no memset first. One channel writes byte 0 of 4.
                 let full = kernel::row_cb(self.cout) > 1;
-                let mut out: Vec<u8> = if full {
-                    Vec::with_capacity(n)
-                } else {
-                    vec![q.zp; n]
+                let mut out: Vec<u8> = Vec::new();
+                let fresh = dest.is_none();
+                let ptr = match dest {
+                    Some(d) => {
+                        check_len(d, n)?;
+                        if !full {
+                            d.fill(q.zp);
+                        }
+                        d.as_mut_ptr()
+                    }
+                    None if full => {
+                        out.reserve_exact(n);
+                        out.as_mut_ptr()
+                    }
+                    None => {
+                        out = vec![q.zp; n];
+                        out.as_mut_ptr()
+                    }
                 };
                 epi.out = kernel::RowOut::U8 {
-                    ptr: SyncPtr(out.as_mut_ptr()),
+                    ptr: SyncPtr(ptr),
                     scale: q.scale,
                     zp: q.zp,
                 };
                 kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
                     .map_err(err)?;
-                if full {
+                if fresh && full {
                     // SAFETY: conv_rows succeeded and wrote all n bytes (see above).
                     unsafe { out.set_len(n) };
                 }
                 let mut dims = vec![shape.batch];
                 dims.extend_from_slice(spatial);
                 dims.push(cp);
-                Ok((CpuStorage::U8(out), Shape::from(dims)))
+                Ok((fresh.then_some(CpuStorage::U8(out)), Shape::from(dims)))
             }
         }
     }
@@ -1109,7 +1215,7 @@ impl CustomOp1 for ConvCall<'_> {
         "gousm-qconv"
     }
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        self.conv.run(self.input_q, st, l, None, self.out)
+        fresh(self.conv.run(self.input_q, st, l, None, self.out, None)?)
     }
 }
 
@@ -1124,12 +1230,96 @@ impl CustomOp2 for ConvCall<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let res = match s2 {
-            CpuStorage::F32(d) => ResData::F32(contiguous(d, l2, "qconv residual")?),
-            CpuStorage::U8(d) => ResData::U8(contiguous(d, l2, "qconv residual")?),
-            _ => return Err(err("qconv residual: f32 or u8")),
+        let res = res_data(s2, l2)?;
+        fresh(
+            self.conv
+                .run(self.input_q, s1, l1, Some((res, self.rq)), self.out, None)?,
+        )
+    }
+}
+
+/// The residual operand's values (f32 channels-first or u8 channels-last).
+fn res_data<'a>(st: &'a CpuStorage, l: &Layout) -> candle_core::Result<ResData<'a>> {
+    match st {
+        CpuStorage::F32(d) => Ok(ResData::F32(contiguous(d, l, "qconv residual")?)),
+        CpuStorage::U8(d) => Ok(ResData::U8(contiguous(d, l, "qconv residual")?)),
+        _ => Err(err("qconv residual: f32 or u8")),
+    }
+}
+
+/// A layer's u8 output kept from one call to the next: the next call of the same layer writes
+/// into it in place when its dims are unchanged, instead of allocating. Only for outputs that
+/// are dead by the next call (a graph's activations, never a value returned to a caller).
+pub type OutSlot = Option<Tensor>;
+
+fn is_u8(out: OutKind) -> bool {
+    matches!(out, OutKind::U8(_))
+}
+
+/// `run`'s output in the tensor of `slot` when it has `dims` (written in place), else in a
+/// fresh tensor, which `slot` then keeps for the next call.
+fn output_in(
+    slot: Option<&mut OutSlot>,
+    dims: &[usize],
+    run: impl Fn(Option<&mut [u8]>) -> candle_core::Result<(Option<CpuStorage>, Shape)>,
+) -> candle_core::Result<Tensor> {
+    if let Some(Some(t)) = slot.as_deref()
+        && t.dims() == dims
+    {
+        write_u8_into(t, |d| run(Some(d)).map(|_| ()))?;
+        return Ok(t.clone());
+    }
+    let t = match fresh(run(None)?)? {
+        (CpuStorage::F32(v), sh) => Tensor::from_vec(v, sh, &candle_core::Device::Cpu)?,
+        (CpuStorage::U8(v), sh) => Tensor::from_vec(v, sh, &candle_core::Device::Cpu)?,
+        _ => return Err(err("qconv: unexpected output")),
+    };
+    if let Some(slot) = slot {
+        *slot = Some(t.clone());
+    }
+    Ok(t)
+}
+
+/// The storage of a conv run into a fresh buffer.
+fn fresh((st, shape): (Option<CpuStorage>, Shape)) -> candle_core::Result<(CpuStorage, Shape)> {
+    Ok((st.ok_or_else(|| err("qconv: no fresh output"))?, shape))
+}
+
+/// `Ok` when an output buffer given by the caller has the conv's `n` bytes.
+fn check_len(d: &[u8], n: usize) -> candle_core::Result<()> {
+    if d.len() == n {
+        Ok(())
+    } else {
+        Err(err(format!(
+            "qconv: output buffer of {} bytes, want {n}",
+            d.len()
+        )))
+    }
+}
+
+/// Runs `write` on the u8 values of `dst` in place (candle's in-place op: a write lock on
+/// `dst`'s storage alone, so `write` may read other tensors).
+fn write_u8_into(
+    dst: &Tensor,
+    write: impl FnOnce(&mut [u8]) -> candle_core::Result<()>,
+) -> candle_core::Result<()> {
+    dst.inplace_op1(&WriteU8(std::cell::RefCell::new(Some(write))))
+}
+
+struct WriteU8<F>(std::cell::RefCell<Option<F>>);
+
+impl<F: FnOnce(&mut [u8]) -> candle_core::Result<()>> candle_core::InplaceOp1 for WriteU8<F> {
+    fn name(&self) -> &'static str {
+        "gousm-qconv-into"
+    }
+    fn cpu_fwd(&self, st: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+        let CpuStorage::U8(v) = st else {
+            return Err(err("qconv into: u8 destination only"));
         };
-        self.conv
-            .run(self.input_q, s1, l1, Some((res, self.rq)), self.out)
+        let Some((a, b)) = l.contiguous_offsets() else {
+            return Err(err("qconv into: destination not contiguous"));
+        };
+        let write = self.0.borrow_mut().take();
+        write.ok_or_else(|| err("qconv into: run twice"))?(&mut v[a..b])
     }
 }

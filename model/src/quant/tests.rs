@@ -674,6 +674,48 @@ fn default_weight_files_give_the_pinned_outputs() {
     }
 }
 
+#[test]
+fn repeated_inferences_reuse_the_activations_exactly() {
+    // The int8 model keeps each layer's u8 output and writes the next frame's into it in place.
+    // On every path: a model that ran other frames before (other content, another size) gives
+    // the same bits as a fresh model, and a frame twice in a row gives the same bits twice.
+    let cfg = crate::net::GousmConfig::wide_sgm();
+    let (_, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
+    let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
+    q.calibrate(&pairs(2, 11, 96, 64)).unwrap();
+    let (a, b, c) = (
+        pairs(1, 21, 96, 64),
+        pairs(1, 22, 96, 64),
+        pairs(1, 23, 64, 48),
+    );
+    let run = |m: &QuantGousm, d: &[(Tensor, Tensor)]| -> Vec<Vec<u32>> {
+        let out = m.forward(&d[0].0, &d[0].1, 3, false).unwrap();
+        out.iter().map(bits).collect()
+    };
+    for path in all_paths("repeated_inferences_reuse_the_activations_exactly") {
+        let mut warm = q.clone();
+        warm.set_path(path);
+        let fresh = |d: &[(Tensor, Tensor)]| {
+            let mut m = q.clone();
+            m.set_path(path);
+            run(&m, d)
+        };
+        let first = run(&warm, &a);
+        assert_eq!(first, fresh(&a), "{}: first frame", path.name());
+        // Every int8 layer with a u8 output keeps it (the reuse below is exercised).
+        assert!(
+            warm.kept_outputs() >= 10,
+            "{}: {} kept",
+            path.name(),
+            warm.kept_outputs()
+        );
+        assert_eq!(run(&warm, &b), fresh(&b), "{}: second frame", path.name());
+        assert_eq!(run(&warm, &c), fresh(&c), "{}: smaller frame", path.name());
+        assert_eq!(run(&warm, &a), first, "{}: first frame again", path.name());
+        assert_eq!(run(&warm, &a), first, "{}: twice in a row", path.name());
+    }
+}
+
 /// Every int8 path, reporting those this CPU lacks.
 fn all_paths(test: &str) -> Vec<crate::quant::Path> {
     use crate::quant::Path;
