@@ -1,17 +1,17 @@
 //! The GOUSM network (`gousm_model::net`, paper Sec 4.2) behind the forward stage's
 //! [`DepthModel`] trait.
 //!
-//! Allocation: candle creates the input tensors (the slot's planar 8-bit images converted to
-//! f32, the one conversion, 2 x 5.8 MB at 1248x384) and every intermediate tensor per call, and
-//! the output is copied out into the slot. This is the one stage that allocates per frame; the
-//! runtime bench reports how much (`cargo bench -p gousm-benches --bench runtime`). With the
-//! default weights, int8, at 1248x384: about 3,400 allocations and 49 MB per frame (2-core AMD
-//! EPYC Zen 5, 2026-12-24). Of these, the 35 blocks of 64 KiB or more come to 31 MB: the int8
-//! convolutions' outputs (the u8 activations, written inside candle custom ops, which own the
-//! storage they return), the refinement's resized inputs and the semi-global aggregation's and
-//! soft-argmax's volumes; the input conversion adds 11.5 MB. Running the int8 graph on buffers
-//! the model owns between frames would remove most of it. Resident memory stays flat all the same
-//! (the soak test): the allocator reuses the same blocks.
+//! Allocation: the slot's planar 8-bit images are converted into the input tensors of the
+//! previous frame, in place, and the last stage is copied straight out of its tensor into the
+//! slot. The int8 network keeps its activations from one frame to the next and writes them in
+//! place (`gousm_model::quant::QuantGousm`); what it still allocates per frame is the f32
+//! values it returns and a few f32 intermediates candle makes (the runtime bench reports it:
+//! `cargo bench -p gousm-benches --bench runtime`). With the default weights, int8, at
+//! 1248x384, on a 2-core AMD EPYC Zen 5 (2026-12-24): 9.8 MB in about 3,300 allocations per
+//! frame, against 48.7 MB before the activations were kept; the kept values cost about 16 MB
+//! of resident memory (145.8 against 129.4 MB in the same bench run). The f32 network
+//! allocates every intermediate tensor per call. Resident memory stays flat all the same (the
+//! soak test): the allocator reuses the same blocks.
 //!
 //! Confidence: every pass is `StereoNet::infer_with_confidence` (f32 and int8 alike: both
 //! compute the sharpness of the 1/8 soft-argmax inside their forward pass), brought to full
@@ -112,13 +112,13 @@ impl NetModel {
         }
     }
 
-    /// The last stage's values `v` (`sw x sh`) at full resolution in `self.full`: moved in when
+    /// The last stage's values `v` (`sw x sh`) at full resolution in `self.full`: copied when
     /// the stage is full resolution, upsampled as the post stage does otherwise.
-    fn full_resolution(&mut self, v: Vec<f32>, (sw, sh): (usize, usize)) {
+    fn full_resolution(&mut self, v: &[f32], (sw, sh): (usize, usize)) {
         if (sw, sh) == (self.full.width, self.full.height) {
-            self.full.data = v;
+            self.full.data.copy_from_slice(v);
         } else {
-            self.upsampler.upsample(&v, (sw, sh), &mut self.full.data);
+            self.upsampler.upsample(v, (sw, sh), &mut self.full.data);
         }
     }
 }
@@ -162,14 +162,14 @@ impl DepthModel for NetModel {
             .last()
             .ok_or_else(|| RuntimeError::Model("the network returned no stage".into()))?;
         let (_, _, sh, sw) = d.dims4()?;
-        let v = d.flatten_all()?.to_vec1::<f32>()?;
-        if v.len() > out.disparity.len() || out.confidence.len() < w * h {
+        if sw * sh > out.disparity.len() || out.confidence.len() < w * h {
             return Err(RuntimeError::Model(format!(
                 "stage {last_stage} output {sw}x{sh} (or the confidence) is larger than the \
                  frame {w}x{h}"
             )));
         }
-        out.disparity[..v.len()].copy_from_slice(&v);
+        let v = &mut out.disparity[..sw * sh];
+        copy_values(d, v)?;
         self.follow_size(w, h);
         if uses_refinement_term(&self.confidence, outs.len()) {
             self.full_resolution(v, (sw, sh));
@@ -227,4 +227,40 @@ impl candle_core::InplaceOp1 for FromU8<'_> {
         }
         Ok(())
     }
+}
+
+/// Copies the f32 values of `t` (the network's last stage: a view of its padded output, so
+/// maybe strided) into `dst`, of exactly as many values, without a temporary.
+fn copy_values(t: &Tensor, dst: &mut [f32]) -> Result<()> {
+    if t.elem_count() != dst.len() {
+        return Err(RuntimeError::Model(format!(
+            "stage output of {} values for {}",
+            t.elem_count(),
+            dst.len()
+        )));
+    }
+    let (st, l) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(candle_core::CpuStorage::F32(src)) = &*st else {
+        return Err(RuntimeError::Model(
+            "stage output: f32 CPU tensor expected".into(),
+        ));
+    };
+    let (dims, stride, o) = (l.dims(), l.stride(), l.start_offset());
+    if dims.len() != 4 || stride[3] != 1 {
+        return Err(RuntimeError::Model(format!(
+            "stage output: dims {dims:?} strides {stride:?}, want rows of contiguous values"
+        )));
+    }
+    let mut rows = dst.chunks_exact_mut(dims[3].max(1));
+    for b in 0..dims[0] {
+        for c in 0..dims[1] {
+            for y in 0..dims[2] {
+                let a = o + b * stride[0] + c * stride[1] + y * stride[2];
+                if let Some(row) = rows.next() {
+                    row.copy_from_slice(&src[a..a + dims[3]]);
+                }
+            }
+        }
+    }
+    Ok(())
 }

@@ -94,6 +94,8 @@ fn consecutive_frames_of_other_content_and_size_match_the_network() {
         (40usize, 24usize, planar_pair(40, 24)),
         (40, 24, shifted(planar_pair(40, 24))),
         (48, 32, planar_pair(48, 32)),
+        // not a multiple of 8: the network pads, and its outputs are views of padded ones
+        (44, 26, planar_pair(44, 26)),
         (40, 24, planar_pair(40, 24)),
     ];
     for (k, (w, h, (left, right))) in frames.iter().enumerate() {

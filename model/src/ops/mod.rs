@@ -39,6 +39,8 @@ pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use norm::batch_norm_act;
-pub use resize::{PlaneResize, resize_bilinear, resize_plane, resize_to, stage_to_full};
-pub use semi_global::{semi_global, semi_global_raw};
+pub use resize::{
+    PlaneResize, resize_bilinear, resize_bilinear_into, resize_plane, resize_to, stage_to_full,
+};
+pub use semi_global::{SemiGlobalScratch, semi_global, semi_global_raw, semi_global_raw_with};
 pub use warp::warp_correlation;

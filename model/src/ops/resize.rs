@@ -231,6 +231,29 @@ pub fn resize_bilinear(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
     })
 }
 
+/// [`resize_bilinear`]'s values of `x` (B, C, H, W) at `oh x ow`, written into `dst`
+/// (B * C * oh * ow values, planes in order) instead of a new tensor: the same taps and
+/// arithmetic ([`PlaneResize`]), so the same bits.
+pub fn resize_bilinear_into(x: &Tensor, oh: usize, ow: usize, dst: &mut [f32]) -> Result<()> {
+    let (b, c, h, w) = x.dims4()?;
+    let Some(plane) = PlaneResize::new((w, h), (ow, oh)) else {
+        candle_core::bail!("resize: empty size {h}x{w} -> {oh}x{ow}");
+    };
+    if dst.len() != b * c * oh * ow {
+        candle_core::bail!("resize: {} values for {b}x{c}x{oh}x{ow}", dst.len());
+    }
+    let x = x.contiguous()?;
+    let (st, l) = x.storage_and_layout();
+    let candle_core::Storage::Cpu(st) = &*st else {
+        candle_core::bail!("resize into: CPU tensors only");
+    };
+    let src = contiguous::<f32>(st, l, "resize")?;
+    dst.par_chunks_mut(oh * ow)
+        .zip(src.par_chunks(h * w))
+        .for_each(|(d, s)| plane.apply(s, d));
+    Ok(())
+}
+
 /// Resize `x` to the spatial size of `like`.
 pub fn resize_to(x: &Tensor, like: &Tensor) -> Result<Tensor> {
     let (_, _, h, w) = like.dims4()?;
@@ -281,6 +304,28 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn resize_into_gives_the_bits_of_resize_bilinear() {
+        let x = Tensor::rand(0f32, 1.0, (2, 3, 7, 10), &candle_core::Device::Cpu).unwrap();
+        for (oh, ow) in [(14, 20), (28, 40), (7, 10), (3, 5), (9, 13)] {
+            let want = resize_bilinear(&x, oh, ow).unwrap();
+            let want: Vec<u32> = want
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect();
+            let mut got = vec![f32::NAN; 2 * 3 * oh * ow];
+            resize_bilinear_into(&x, oh, ow, &mut got).unwrap();
+            let got: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
+            assert_eq!(got, want, "{oh}x{ow}");
+        }
+        let mut short = vec![0f32; 5];
+        assert!(resize_bilinear_into(&x, 14, 20, &mut short).is_err());
     }
 
     #[test]

@@ -208,9 +208,15 @@ fn gather<T: Float>(v: &[T], ln: Line, d: usize, buf: &mut [T]) {
 
 /// `v` (B, D, H, W) in pixel-major order (B, H, W, D), or back with `back`; one image per
 /// task on rayon's pool when `pool`, else on the calling thread.
-fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool) -> Vec<T> {
-    let hw = h * w;
+fn transpose<T: Float>(v: &[T], dims: VolDims, back: bool, pool: bool) -> Vec<T> {
     let mut out = vec![T::ZERO; v.len()];
+    transpose_into(v, dims, back, pool, &mut out);
+    out
+}
+
+/// [`transpose`] into `out` (as long as `v`).
+fn transpose_into<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool, out: &mut [T]) {
+    let hw = h * w;
     let image = |(bi, o): (usize, &mut [T])| {
         let v = &v[bi * d * hw..(bi + 1) * d * hw];
         for p in 0..hw {
@@ -229,7 +235,6 @@ fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool) -
     } else {
         out.chunks_mut(d * hw).enumerate().for_each(image);
     }
-    out
 }
 
 /// The mean path evidence `A` of every pixel and level (see the module doc), pixel-major
@@ -239,8 +244,14 @@ fn transpose<T: Float>(v: &[T], (_, d, h, w): VolDims, back: bool, pool: bool) -
 /// forward: its own threads are busy with the convolutions, and rayon's workers, woken for
 /// 1.5 ms of work, spin for a while after it, on the cores the convolutions need next).
 fn accumulate<T: Float>(t: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec<T> {
-    let d = dims.1;
     let mut acc = vec![T::ZERO; t.len()];
+    accumulate_into(t, dims, p1, p2, pool, &mut acc);
+    acc
+}
+
+/// [`accumulate`] into `acc` (as long as `t`, zero on entry).
+fn accumulate_into<T: Float>(t: &[T], dims: VolDims, p1: T, p2: T, pool: bool, acc: &mut [T]) {
+    let d = dims.1;
     let pa = SendPtr(acc.as_mut_ptr());
     let inv = T::of(1.0 / PATHS as f64);
     let run = |(prev, cur): &mut (Vec<T>, Vec<T>), ln: Line| {
@@ -271,7 +282,6 @@ fn accumulate<T: Float>(t: &[T], dims: VolDims, p1: T, p2: T, pool: bool) -> Vec
             }
         }
     }
-    acc
 }
 
 struct SemiGlobal;
@@ -362,11 +372,37 @@ pub fn semi_global(score: &Tensor, penalties: &Tensor) -> Result<Tensor> {
 /// `out = s + gain * A(s)` for a raw `f32` volume `s` of `dims` (B, D, H, W) (the int8
 /// network's scores), on the calling thread; `out` must have the volume's length.
 pub fn semi_global_raw(s: &[f32], dims: VolDims, p1: f32, p2: f32, gain: f32, out: &mut [f32]) {
+    let mut scratch = SemiGlobalScratch::default();
+    semi_global_raw_with(s, dims, [p1, p2, gain], out, &mut scratch);
+}
+
+/// The two volume-sized buffers of [`semi_global_raw_with`], kept by a caller that runs it
+/// every frame (no allocation once they have the volume's size).
+#[derive(Clone, Debug, Default)]
+pub struct SemiGlobalScratch {
+    pixels: Vec<f32>,
+    acc: Vec<f32>,
+}
+
+/// [`semi_global_raw`] (`[p1, p2, gain]`) with its buffers in `scratch`: the same values.
+pub fn semi_global_raw_with(
+    s: &[f32],
+    dims: VolDims,
+    [p1, p2, gain]: [f32; 3],
+    out: &mut [f32],
+    scratch: &mut SemiGlobalScratch,
+) {
     assert_eq!(s.len(), dims.0 * dims.1 * dims.2 * dims.3);
     assert_eq!(out.len(), s.len());
     let (_, d, h, w) = dims;
     let hw = h * w;
-    let a = accumulate(&transpose(s, dims, false, false), dims, p1, p2, false);
+    let SemiGlobalScratch { pixels, acc } = scratch;
+    pixels.resize(s.len(), 0.0);
+    transpose_into(s, dims, false, false, pixels);
+    acc.clear();
+    acc.resize(s.len(), 0.0);
+    accumulate_into(pixels, dims, p1, p2, false, acc);
+    let a = &acc[..];
     // Back to level planes in the same pass that adds the scores.
     for ((o, s), a) in out
         .chunks_mut(d * hw)
@@ -386,6 +422,27 @@ mod tests {
     use super::*;
     use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
     use candle_core::{DType, Device};
+
+    #[test]
+    fn raw_with_kept_scratch_equals_raw() {
+        // The scratch kept from a larger volume, then a smaller one, then the first again.
+        let vol = |b: usize, d: usize, h: usize, w: usize, seed: u64| -> (Vec<f32>, VolDims) {
+            let t = rand_tensor(&[b, d, h, w], seed, DType::F32);
+            (
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                (b, d, h, w),
+            )
+        };
+        let mut scratch = SemiGlobalScratch::default();
+        for (s, dims) in [vol(1, 6, 5, 7, 1), vol(2, 4, 3, 5, 2), vol(1, 6, 5, 7, 3)] {
+            let mut want = vec![0f32; s.len()];
+            semi_global_raw(&s, dims, 0.5, 2.0, 0.7, &mut want);
+            let mut got = vec![f32::NAN; s.len()];
+            semi_global_raw_with(&s, dims, [0.5, 2.0, 0.7], &mut got, &mut scratch);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "{dims:?}");
+        }
+    }
 
     /// The recursion written out over the whole volume, per direction, with explicit
     /// coordinates: the reference for the line-based version.

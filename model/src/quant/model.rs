@@ -120,7 +120,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ops::{
     BatchStatsNorm, OutKind, OutSlot, Part, QAct, QConv, QParams, Residual as QResidual,
-    quantize_weights,
+    dequantize_cl_to_cf_into, kept_tensor, quantize_weights, with_values,
 };
 use crate::error::{ModelError, Result};
 use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
@@ -382,11 +382,48 @@ pub struct QuantGousm {
     slots: ActSlots,
 }
 
-/// One [`OutSlot`] per layer, held by one inference at a time: a call that finds them taken
-/// (another thread's inference in progress) allocates its outputs instead of waiting. A clone
-/// starts with empty slots.
+/// The values an int8 inference keeps for the next one ([`Kept`]), held by one inference at a
+/// time: a call that finds them taken (another thread's inference in progress) allocates its
+/// values instead of waiting. A clone starts with none.
 #[derive(Default)]
-struct ActSlots(std::sync::Mutex<Vec<OutSlot>>);
+struct ActSlots(std::sync::Mutex<KeptValues>);
+
+#[derive(Default)]
+struct KeptValues {
+    /// Each layer's u8 output.
+    layers: Vec<OutSlot>,
+    /// The f32 values of [`Kept`].
+    values: [OutSlot; Kept::COUNT],
+    /// The semi-global aggregation's buffers.
+    semi_global: fops::SemiGlobalScratch,
+}
+
+/// The f32 values of an int8 pass kept for the next pass and written in place: none of them
+/// leaves the pass (the outputs it returns are new tensors).
+#[derive(Clone, Copy)]
+enum Kept {
+    /// Refinement stage `s`'s upsampled disparity (1..=3).
+    Up(usize),
+    /// Refinement stage `s`'s resized left image (1..=3).
+    Image(usize),
+    /// The score volume after the semi-global aggregation.
+    SemiGlobal,
+    /// The 1/8 features of both views, dequantised for the cost volume.
+    Features,
+}
+
+impl Kept {
+    const COUNT: usize = 8;
+
+    fn index(self) -> usize {
+        match self {
+            Kept::Up(s) => s - 1,
+            Kept::Image(s) => 2 + s,
+            Kept::SemiGlobal => 6,
+            Kept::Features => 7,
+        }
+    }
+}
 
 impl Clone for ActSlots {
     fn clone(&self) -> Self {
@@ -652,7 +689,7 @@ impl QuantGousm {
         let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
         let mut slots = self.slots.0.try_lock().ok();
         if let Some(s) = slots.as_deref_mut() {
-            s.resize(self.layers.len(), None);
+            s.layers.resize(self.layers.len(), None);
             g.slots = Some(s);
         }
         graph_forward(&self.net, &mut g, left, right, last_stage, conf)
@@ -1017,7 +1054,7 @@ impl QuantGousm {
         self.slots
             .0
             .lock()
-            .map_or(0, |s| s.iter().flatten().count())
+            .map_or(0, |s| s.layers.iter().flatten().count())
     }
 
     /// Activation ranges observed in calibration: (layer, input (min, max), output (min, max)).
@@ -1162,8 +1199,8 @@ struct Graph<'a> {
     /// In `Mode::Int8`: ignore `keep_f32` (every layer int8; profiling).
     all_int8: bool,
     prof: Profiler,
-    /// The layers' u8 outputs of the previous pass, written in place when present.
-    slots: Option<&'a mut [OutSlot]>,
+    /// The values of the previous pass, written in place when present ([`KeptValues`]).
+    slots: Option<&'a mut KeptValues>,
 }
 
 impl<'a> Graph<'a> {
@@ -1285,13 +1322,82 @@ impl<'a> Graph<'a> {
 
     /// Layer `i`'s output slot, taken out of the graph while the layer runs.
     fn take_slot(&mut self, i: usize) -> Option<OutSlot> {
-        self.slots.as_deref_mut().map(|s| std::mem::take(&mut s[i]))
+        self.slots
+            .as_deref_mut()
+            .map(|s| std::mem::take(&mut s.layers[i]))
     }
 
     fn put_slot(&mut self, i: usize, slot: Option<OutSlot>) {
         if let (Some(s), Some(v)) = (self.slots.as_deref_mut(), slot) {
-            s[i] = v;
+            s.layers[i] = v;
         }
+    }
+
+    /// An f32 tensor of `dims` that `fill` writes, kept for the next pass as `key`; its time
+    /// charged to `label`.
+    fn kept_f32(
+        &mut self,
+        label: &'static str,
+        key: Kept,
+        dims: &[usize],
+        fill: impl FnOnce(&mut [f32]) -> candle_core::Result<()>,
+    ) -> candle_core::Result<Tensor> {
+        let mut slot = self
+            .slots
+            .as_deref_mut()
+            .map(|s| std::mem::take(&mut s.values[key.index()]));
+        let t = self
+            .prof
+            .section(label, || kept_tensor(slot.as_mut(), dims, fill));
+        if let (Some(s), Some(v)) = (self.slots.as_deref_mut(), slot) {
+            s.values[key.index()] = v;
+        }
+        t
+    }
+
+    /// `x` (B, C, H, W) resized to `oh x ow` as `fops::resize_bilinear` does, kept as `key`
+    /// (`x` itself at its own size).
+    fn resized(
+        &mut self,
+        label: &'static str,
+        key: Kept,
+        x: &Tensor,
+        oh: usize,
+        ow: usize,
+    ) -> candle_core::Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        if (h, w) == (oh, ow) {
+            return Ok(x.clone());
+        }
+        self.kept_f32(label, key, &[b, c, oh, ow], |d| {
+            fops::resize_bilinear_into(x, oh, ow, d)
+        })
+    }
+
+    /// `v` as f32 channels-first: an f32 value as it is, a quantised one dequantised into the
+    /// tensor kept as `key`.
+    fn dequantized(
+        &mut self,
+        label: &'static str,
+        key: Kept,
+        v: &V,
+    ) -> candle_core::Result<Tensor> {
+        let a = match v {
+            V::F(t) => return Ok(t.clone()),
+            V::Q(a) => a,
+        };
+        let d = a.t.dims();
+        let (b, cp) = (d[0], d[d.len() - 1]);
+        let sp = &d[1..d.len() - 1];
+        let mut dims = vec![b, a.c];
+        dims.extend_from_slice(sp);
+        let s: usize = sp.iter().product();
+        self.kept_f32(label, key, &dims, |out| {
+            with_values(&a.t, |x: &[u8]| {
+                dequantize_cl_to_cf_into(x, b, a.c, cp, s, a.q, out);
+                Ok(())
+            })
+        })
     }
 
     fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
@@ -1371,16 +1477,6 @@ pub(crate) fn soft_argmax_fused(
 
 /// Label of the semi-global aggregation in [`QuantGousm::profile`].
 const SEMI_GLOBAL: &str = "semi-global aggregation";
-
-/// `score + gain * A(score)` ([`fops::semi_global_raw`]) of a contiguous f32 score volume.
-fn semi_global_scores(score: &Tensor, sg: SemiGlobalParams) -> candle_core::Result<Tensor> {
-    let dims = score.dims4()?;
-    let s = score.flatten_all()?.to_vec1::<f32>()?;
-    let mut out = vec![0f32; s.len()];
-    let [p1, p2] = sg.penalties;
-    fops::semi_global_raw(&s, dims, p1, p2, sg.gain, &mut out);
-    Tensor::from_vec(out, dims, score.device())
-}
 
 /// Label of the refinement's input preparation in [`QuantGousm::profile`].
 const REFINE_INPUTS: &str = "refine inputs (resize, dequantise, cat)";
@@ -1483,10 +1579,8 @@ fn graph_forward(
         f = g.conv(c2, &y, Some(&f))?;
     }
     let f = g.conv(fe.out, &f, None)?;
-    let (fl, fr) = g.prof.section("features to f32", || {
-        let f = f.f32()?;
-        Ok((f.narrow(0, 0, b)?, f.narrow(0, b, b)?))
-    })?;
+    let f = g.dequantized("features to f32", Kept::Features, &f)?;
+    let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
 
     // Cost volume and aggregation. The first 3-D conv (int8, row kernels) computes the
     // correlation volume itself while quantising it, else the volume is made in f32 first.
@@ -1513,9 +1607,24 @@ fn graph_forward(
     }
     let mut score = hagg.f32()?.squeeze(1)?;
     if let Some(sg) = net.semi_global {
-        score = g
-            .prof
-            .section(SEMI_GLOBAL, || semi_global_scores(&score, sg))?;
+        // `score + gain * A(score)` ([`fops::semi_global_raw`]), read from the score volume.
+        let dims = score.dims4()?;
+        let [p1, p2] = sg.penalties;
+        let s = score.contiguous()?;
+        let mut scratch = g
+            .slots
+            .as_deref_mut()
+            .map(|k| std::mem::take(&mut k.semi_global))
+            .unwrap_or_default();
+        score = g.kept_f32(SEMI_GLOBAL, Kept::SemiGlobal, s.dims(), |out| {
+            with_values(&s, |v: &[f32]| {
+                fops::semi_global_raw_with(v, dims, [p1, p2, sg.gain], out, &mut scratch);
+                Ok(())
+            })
+        })?;
+        if let Some(k) = g.slots.as_deref_mut() {
+            k.semi_global = scratch;
+        }
     }
     let (mut disp, conf) = g.prof.section("soft-argmax", || {
         if fused {
@@ -1540,14 +1649,12 @@ fn graph_forward(
         let fct = stage_factor(s);
         let (hs, ws) = (hp / fct, wp / fct);
         let feat = r.tap.and_then(|t| down[t].as_ref());
-        let (up, img) = g.prof.section(REFINE_INPUTS, || {
-            let up = fops::resize_bilinear(&disp, hs, ws)?;
-            let img = match &l {
-                Some(l) => fops::resize_bilinear(l, hs, ws)?,
-                None => fops::resize_bilinear(&lraw.narrow(0, 0, b)?, hs, ws)?,
-            };
-            Ok((up, img))
-        })?;
+        let up = g.resized(REFINE_INPUTS, Kept::Up(s), &disp, hs, ws)?;
+        let left_image = match &l {
+            Some(l) => l.clone(),
+            None => lraw.narrow(0, 0, b)?,
+        };
+        let img = g.resized(REFINE_INPUTS, Kept::Image(s), &left_image, hs, ws)?;
         // The local correlation (f32), from the tapped features of both views or the images.
         let corr = if r.corr_radius > 0 {
             Some(g.prof.section(REFINE_CORR, || {

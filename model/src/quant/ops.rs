@@ -118,6 +118,20 @@ pub fn dequantize_cl_to_cf(
     q: QParams,
 ) -> Vec<f32> {
     let mut out = vec![0f32; b * c * s];
+    dequantize_cl_to_cf_into(x, b, c, cp, s, q, &mut out);
+    out
+}
+
+/// [`dequantize_cl_to_cf`] into `out` (`b * c * s` values).
+pub fn dequantize_cl_to_cf_into(
+    x: &[u8],
+    b: usize,
+    c: usize,
+    cp: usize,
+    s: usize,
+    q: QParams,
+    out: &mut [f32],
+) {
     for bi in 0..b {
         for ci in 0..c {
             let dst = &mut out[(bi * c + ci) * s..(bi * c + ci + 1) * s];
@@ -126,7 +140,6 @@ pub fn dequantize_cl_to_cf(
             }
         }
     }
-    out
 }
 
 /// f32 `(B, C, [D,] H, W)` -> u8 `(B, [D,] H, W, Cp)`.
@@ -1266,7 +1279,7 @@ fn output_in(
     if let Some(Some(t)) = slot.as_deref()
         && t.dims() == dims
     {
-        write_u8_into(t, |d| run(Some(d)).map(|_| ()))?;
+        write_into(t, |d: &mut [u8]| run(Some(d)).map(|_| ()))?;
         return Ok(t.clone());
     }
     let t = match fresh(run(None)?)? {
@@ -1297,29 +1310,108 @@ fn check_len(d: &[u8], n: usize) -> candle_core::Result<()> {
     }
 }
 
-/// Runs `write` on the u8 values of `dst` in place (candle's in-place op: a write lock on
-/// `dst`'s storage alone, so `write` may read other tensors).
-fn write_u8_into(
+/// Runs `write` on the values of `dst` in place (candle's in-place op: a write lock on `dst`'s
+/// storage alone, so `write` may read other tensors).
+fn write_into<T: Elem>(
     dst: &Tensor,
-    write: impl FnOnce(&mut [u8]) -> candle_core::Result<()>,
+    write: impl FnOnce(&mut [T]) -> candle_core::Result<()>,
 ) -> candle_core::Result<()> {
-    dst.inplace_op1(&WriteU8(std::cell::RefCell::new(Some(write))))
+    dst.inplace_op1(&WriteInto(
+        std::cell::RefCell::new(Some(write)),
+        std::marker::PhantomData,
+    ))
 }
 
-struct WriteU8<F>(std::cell::RefCell<Option<F>>);
+/// The element types of the tensors [`write_into`] writes and [`with_values`] reads.
+pub(crate) trait Elem: candle_core::WithDType {
+    fn values(st: &mut CpuStorage) -> Option<&mut [Self]>;
+    fn values_ref(st: &CpuStorage) -> Option<&[Self]>;
+}
 
-impl<F: FnOnce(&mut [u8]) -> candle_core::Result<()>> candle_core::InplaceOp1 for WriteU8<F> {
+impl Elem for u8 {
+    fn values(st: &mut CpuStorage) -> Option<&mut [Self]> {
+        match st {
+            CpuStorage::U8(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn values_ref(st: &CpuStorage) -> Option<&[Self]> {
+        match st {
+            CpuStorage::U8(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+impl Elem for f32 {
+    fn values(st: &mut CpuStorage) -> Option<&mut [Self]> {
+        match st {
+            CpuStorage::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn values_ref(st: &CpuStorage) -> Option<&[Self]> {
+        match st {
+            CpuStorage::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+/// `read` on the values of the contiguous CPU tensor `t`, without copying them.
+pub(crate) fn with_values<T: Elem, R>(
+    t: &Tensor,
+    read: impl FnOnce(&[T]) -> candle_core::Result<R>,
+) -> candle_core::Result<R> {
+    let (st, l) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(st) = &*st else {
+        return Err(err("values: CPU tensors only"));
+    };
+    let v = T::values_ref(st).ok_or_else(|| err("values: another dtype"))?;
+    let Some((a, b)) = l.contiguous_offsets() else {
+        return Err(err("values: not contiguous"));
+    };
+    read(&v[a..b])
+}
+
+struct WriteInto<T, F>(std::cell::RefCell<Option<F>>, std::marker::PhantomData<T>);
+
+impl<T: Elem, F: FnOnce(&mut [T]) -> candle_core::Result<()>> candle_core::InplaceOp1
+    for WriteInto<T, F>
+{
     fn name(&self) -> &'static str {
-        "gousm-qconv-into"
+        "gousm-write-in-place"
     }
     fn cpu_fwd(&self, st: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
-        let CpuStorage::U8(v) = st else {
-            return Err(err("qconv into: u8 destination only"));
-        };
+        let v = T::values(st).ok_or_else(|| err("in place: destination of another dtype"))?;
         let Some((a, b)) = l.contiguous_offsets() else {
-            return Err(err("qconv into: destination not contiguous"));
+            return Err(err("in place: destination not contiguous"));
         };
         let write = self.0.borrow_mut().take();
-        write.ok_or_else(|| err("qconv into: run twice"))?(&mut v[a..b])
+        write.ok_or_else(|| err("in place: run twice"))?(&mut v[a..b])
     }
+}
+
+/// A tensor of `dims` whose values `fill` writes: into the tensor of `slot` in place when it
+/// has `dims`, else into a new one that `slot` keeps for the next call (see [`OutSlot`]; no
+/// slot: a new tensor, not kept).
+pub(crate) fn kept_tensor<T: Elem>(
+    slot: Option<&mut OutSlot>,
+    dims: &[usize],
+    fill: impl FnOnce(&mut [T]) -> candle_core::Result<()>,
+) -> candle_core::Result<Tensor> {
+    if let Some(Some(t)) = slot.as_deref()
+        && t.dims() == dims
+        && t.dtype() == T::DTYPE
+    {
+        write_into(t, fill)?;
+        return Ok(t.clone());
+    }
+    let mut v = vec![T::from_f64(0.0); dims.iter().product()];
+    fill(&mut v)?;
+    let t = Tensor::from_vec(v, dims, &candle_core::Device::Cpu)?;
+    if let Some(slot) = slot {
+        *slot = Some(t.clone());
+    }
+    Ok(t)
 }
