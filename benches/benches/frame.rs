@@ -53,17 +53,20 @@ fn main() {
     println!(
         "| received RGB8 rows into the network input, both views (`FrameSlot::write_row`) | {rows:.3} |"
     );
-    let outputs = cpu_median_ms(200, || s.finish_outputs());
-    println!("| f16 disparity (`finish_outputs`) | {outputs:.3} |");
-    let scalar = cpu_median_ms(200, || s.finish_outputs_scalar());
+    let mut f16_out = vec![0u16; w * h];
+    let outputs = cpu_median_ms(200, || s.disparity_f16_into(&mut f16_out));
+    println!("| f16 disparity (`disparity_f16_into`) | {outputs:.3} |");
+    let scalar = cpu_median_ms(200, || s.disparity_f16_into_scalar(&mut f16_out));
     println!("| the same, scalar reference | {scalar:.3} |");
+    let mut u8_out = vec![0u8; w * h];
     let confidence = cpu_median_ms(200, || {
         s.confidence.copy_from_slice(&conf);
-        s.finish_confidence(0.5).expect("sizes")
+        s.finish_confidence(0.5).expect("sizes");
+        s.confidence_u8_into(&mut u8_out).expect("sizes")
     });
     let copy = cpu_median_ms(200, || s.confidence.copy_from_slice(&conf));
     println!(
-        "| confidence lowered on the mask + 8 bits (`finish_confidence`, copy subtracted) | {:.3} |",
+        "| confidence lowered on the mask + 8 bits (`finish_confidence`, `confidence_u8_into`, copy subtracted) | {:.3} |",
         confidence - copy
     );
 }

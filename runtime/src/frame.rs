@@ -158,11 +158,10 @@ pub struct FrameSlot {
     /// Per-pixel confidence in [0, 1], full resolution: the network's (forward stage), then
     /// lowered on the masked pixels (post stage).
     pub confidence: Vec<f32>,
-    /// Published forms: disparity as f16 bits, confidence as `round(255 c)`. The depth has no
-    /// buffer here: the sink computes it straight into the published sample
-    /// ([`Self::depth_into`]), which spares a 1.9 MB plane per slot at 1248x384 and a copy.
-    pub disparity_f16: Vec<u16>,
-    pub confidence_u8: Vec<u8>,
+    // The published forms (disparity as f16 bits, confidence in 8 bits, depth) have no buffer
+    // here: the sink computes them straight into the published sample
+    // ([`Self::disparity_f16_into`], [`Self::confidence_u8_into`], [`Self::depth_into`]),
+    // which spares 1.4 MB per slot at 1248x384 and a copy.
     /// Upsampling of the lower anytime stages to the frame size, taps computed once per slot.
     pub upsampler: StageUpsampler,
 }
@@ -179,8 +178,6 @@ impl FrameSlot {
             disparity: gousm_model::Plane::new(format.width, format.height),
             mask: gousm_model::Plane::new(format.width, format.height),
             confidence: vec![0.0; n],
-            disparity_f16: vec![0; n],
-            confidence_u8: vec![0; n],
             upsampler: StageUpsampler::new(format),
         }
     }
@@ -234,12 +231,11 @@ impl FrameSlot {
         );
     }
 
-    /// The f16 disparity from `disparity`.
-    pub fn finish_outputs(&mut self) {
+    /// The published f16 disparity (bits) of `disparity`, into `out` (`width * height`, a
+    /// published sample's disparity section).
+    pub fn disparity_f16_into(&self, out: &mut [u16]) {
         // In bulk (F16C / NEON when the CPU has it, detected at run time).
-        self.disparity_f16
-            .as_mut_slice()
-            .reinterpret_cast_mut::<f16>()
+        out.reinterpret_cast_mut::<f16>()
             .convert_from_f32_slice(&self.disparity.data);
     }
 
@@ -252,24 +248,28 @@ impl FrameSlot {
         }
     }
 
-    /// The published confidence from the network's and the occlusion mask: the masked pixels'
-    /// confidence times `occluded_factor` (`gousm_model::confidence::lower_occluded`, as
-    /// `confidence_map_with_mask` does), then 8 bits. No allocation.
+    /// The confidence to publish from the network's and the occlusion mask: the masked
+    /// pixels' confidence times `occluded_factor` (`gousm_model::confidence::lower_occluded`,
+    /// as `confidence_map_with_mask` does). No allocation.
     pub fn finish_confidence(&mut self, occluded_factor: f32) -> crate::error::Result<()> {
-        use gousm_model::confidence::{confidence_to_u8_into, lower_occluded};
-        lower_occluded(&mut self.confidence, &self.mask.data, occluded_factor)?;
-        confidence_to_u8_into(&self.confidence, &mut self.confidence_u8)?;
+        gousm_model::confidence::lower_occluded(
+            &mut self.confidence,
+            &self.mask.data,
+            occluded_factor,
+        )?;
         Ok(())
     }
 
-    /// The scalar form of [`FrameSlot::finish_outputs`] (reference for its test).
-    pub fn finish_outputs_scalar(&mut self) {
-        for (d, h) in self
-            .disparity
-            .data
-            .iter()
-            .zip(self.disparity_f16.iter_mut())
-        {
+    /// The published 8-bit confidence (`round(255 c)`) into `out` (`width * height`, a
+    /// published sample's confidence section).
+    pub fn confidence_u8_into(&self, out: &mut [u8]) -> crate::error::Result<()> {
+        gousm_model::confidence::confidence_to_u8_into(&self.confidence, out)?;
+        Ok(())
+    }
+
+    /// The scalar form of [`FrameSlot::disparity_f16_into`] (reference for its test).
+    pub fn disparity_f16_into_scalar(&self, out: &mut [u16]) {
+        for (d, h) in self.disparity.data.iter().zip(out.iter_mut()) {
             *h = f16::from_f32(*d).to_bits();
         }
     }
@@ -524,11 +524,12 @@ mod tests {
         s.meta.focal_px = 100.0;
         s.meta.baseline_m = 0.5;
         s.disparity.data = vec![10.0, 0.0];
-        s.finish_outputs();
+        let mut f = vec![0u16; 2];
+        s.disparity_f16_into(&mut f);
         let mut depth = vec![9.0; 2];
         s.depth_into(&mut depth);
         assert_eq!(depth, vec![5.0, 0.0]);
-        assert_eq!(f16::from_bits(s.disparity_f16[0]).to_f32(), 10.0);
+        assert_eq!(f16::from_bits(f[0]).to_f32(), 10.0);
         // bulk f16 conversion equals the scalar one, rounding included
         let mut s = FrameSlot::new(FrameFormat {
             width: 64,
@@ -539,9 +540,9 @@ mod tests {
         for (i, d) in s.disparity.data.iter_mut().enumerate() {
             *d = i as f32 * 0.731 - 3.0;
         }
-        s.finish_outputs();
-        let f = s.disparity_f16.clone();
-        s.finish_outputs_scalar();
-        assert_eq!(f, s.disparity_f16);
+        let (mut f, mut g) = (vec![0u16; 64 * 3], vec![1u16; 64 * 3]);
+        s.disparity_f16_into(&mut f);
+        s.disparity_f16_into_scalar(&mut g);
+        assert_eq!(f, g);
     }
 }

@@ -158,10 +158,15 @@ impl FrameSink for RecordingSink {
         let p = Published {
             frame_id: slot.meta.frame_id,
             stage: slot.meta.stage,
-            disparity: half::f16::from_bits(slot.disparity_f16[i]).to_f32(),
+            // as the IPC sink publishes them
+            disparity: half::f16::from_f32(slot.disparity.data[i]).to_f32(),
             mask: slot.mask.data[i],
             depth: slot.meta.rig().depth(slot.disparity.data[i]),
-            confidence: slot.confidence_u8[i],
+            confidence: {
+                let mut c = [0u8];
+                gousm_model::confidence::confidence_to_u8_into(&slot.confidence[i..=i], &mut c)?;
+                c[0]
+            },
             latency_us: crate::clock::us_between(slot.meta.capture_ns, slot.meta.t_published),
         };
         if let Ok(mut log) = self.log.lock()

@@ -224,9 +224,9 @@ impl FrameSink for IpcDisparitySink {
         let s = loaned
             .sections_mut()
             .map_err(|e| ipc_err("disparity sample", e))?;
-        s.disparity.copy_from_slice(&slot.disparity_f16);
+        slot.disparity_f16_into(s.disparity);
         s.mask.copy_from_slice(&slot.mask.data);
-        s.confidence.copy_from_slice(&slot.confidence_u8);
+        slot.confidence_u8_into(s.confidence)?;
         if let Some(depth) = s.depth {
             slot.depth_into(depth);
         }

@@ -240,7 +240,12 @@ fn pipeline_outputs(
     let keep = FirstFrames::new(3, |s: &FrameSlot| {
         (
             s.meta.frame_id,
-            s.confidence_u8.clone(),
+            {
+                // as the IPC sink publishes it
+                let mut c = vec![0u8; s.confidence.len()];
+                s.confidence_u8_into(&mut c).unwrap();
+                c
+            },
             s.mask.data.clone(),
         )
     });

@@ -333,9 +333,12 @@ struct SizeSink(Arc<Mutex<Vec<Sized>>>);
 impl FrameSink for SizeSink {
     fn publish(&mut self, slot: &FrameSlot) -> gousm_runtime::Result<()> {
         let f = slot.format;
-        assert_eq!(slot.disparity_f16.len(), f.pixels());
+        assert_eq!(slot.disparity.data.len(), f.pixels());
         assert_eq!(slot.mask.data.len(), f.pixels());
-        let d = half::f16::from_bits(slot.disparity_f16[3 * f.width + 3]).to_f32();
+        // the published f16 disparity, as the IPC sink writes it
+        let mut f16 = vec![0u16; f.pixels()];
+        slot.disparity_f16_into(&mut f16);
+        let d = half::f16::from_bits(f16[3 * f.width + 3]).to_f32();
         self.0
             .lock()
             .unwrap()

@@ -82,7 +82,12 @@ fn published_outputs_equal_the_library_on_ground_truth() {
                 s.depth_into(&mut depth);
                 depth
             },
-            s.confidence_u8.clone(),
+            {
+                // as the IPC sink writes it into the published sample
+                let mut c = vec![0u8; s.confidence.len()];
+                s.confidence_u8_into(&mut c).unwrap();
+                c
+            },
         )
     });
     let seen = keep.kept.clone();

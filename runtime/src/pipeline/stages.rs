@@ -180,7 +180,6 @@ impl Stage for Post {
         // is the rest of the call.
         let t1 = t0 + self.refine.refine(&mut s.disparity, &mut s.mask);
         let t2 = now_ns().max(t1);
-        s.finish_outputs();
         if let Err(e) = s.finish_confidence(self.occluded_factor) {
             shared.counters.dropped_error.fetch_add(1, Ordering::AcqRel);
             shared.fail(e);
