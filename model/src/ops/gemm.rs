@@ -90,14 +90,57 @@ pub(crate) fn matmul<T: Float>(
         }
         return;
     }
-    // Bounds: the largest element each operand touches.
-    assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
-    assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
     let par = if threads() > 1 && m * n * k > 32 * 1024 {
         gemm::Parallelism::Rayon(threads())
     } else {
         gemm::Parallelism::None
     };
+    product(m, n, k, a, a_rs, a_cs, b, b_rs, b_cs, dst, accumulate, par);
+}
+
+/// `dst (m x n) = A · B` on the calling thread only (callers parallelise around it).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn matmul_serial<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[T],
+    b_rs: usize,
+    b_cs: usize,
+    dst: &mut [T],
+) {
+    assert!(dst.len() >= m * n);
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    let serial = gemm::Parallelism::None;
+    product(m, n, k, a, a_rs, a_cs, b, b_rs, b_cs, dst, false, serial);
+}
+
+/// The `gemm` crate's `dst (+)= A · B` for [`matmul`] and [`matmul_serial`], `m`, `n`, `k` > 0
+/// and `dst` at least `m x n` (checked by them).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn product<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[T],
+    b_rs: usize,
+    b_cs: usize,
+    dst: &mut [T],
+    accumulate: bool,
+    par: gemm::Parallelism,
+) {
+    // Bounds: the largest element each operand touches.
+    assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
+    assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
     // SAFETY: the asserts above keep every access of gemm inside the three slices.
     unsafe {
         gemm::gemm(
@@ -120,52 +163,6 @@ pub(crate) fn matmul<T: Float>(
             false,
             false,
             par,
-        )
-    }
-}
-
-/// `dst (m x n) = A · B` on the calling thread only (callers parallelise around it).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn matmul_serial<T: Float>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[T],
-    a_rs: usize,
-    a_cs: usize,
-    b: &[T],
-    b_rs: usize,
-    b_cs: usize,
-    dst: &mut [T],
-) {
-    assert!(dst.len() >= m * n);
-    if m == 0 || n == 0 || k == 0 {
-        return;
-    }
-    assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
-    assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
-    // SAFETY: the asserts above keep every access of gemm inside the three slices.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            a_cs as isize,
-            a_rs as isize,
-            b.as_ptr(),
-            b_cs as isize,
-            b_rs as isize,
-            T::ONE,
-            T::ONE,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
         )
     }
 }
@@ -912,85 +909,67 @@ mod x86 {
     use super::Lanes;
     use std::arch::x86_64::*;
 
-    /// 8 lanes in a ymm register (AVX + FMA).
-    pub(super) struct Avx2;
+    /// [`Lanes`] for `$name`: `$w` lanes of `$v`, each method the one intrinsic named.
+    macro_rules! lanes {
+        (
+            $(#[$doc:meta])* $name:ident, $w:literal, $v:ty,
+            $zero:ident, $splat:ident, $load:ident, $store:ident,
+            $fmadd:ident, $add:ident, $mul:ident, $max:ident
+        ) => {
+            $(#[$doc])*
+            pub(super) struct $name;
 
-    impl Lanes for Avx2 {
-        const W: usize = 8;
-        type V = __m256;
-        #[inline(always)]
-        unsafe fn zero() -> __m256 {
-            unsafe { _mm256_setzero_ps() }
-        }
-        #[inline(always)]
-        unsafe fn splat(v: f32) -> __m256 {
-            unsafe { _mm256_set1_ps(v) }
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> __m256 {
-            unsafe { _mm256_loadu_ps(p) }
-        }
-        #[inline(always)]
-        unsafe fn store(p: *mut f32, v: __m256) {
-            unsafe { _mm256_storeu_ps(p, v) }
-        }
-        #[inline(always)]
-        unsafe fn fmadd(a: __m256, b: __m256, c: __m256) -> __m256 {
-            unsafe { _mm256_fmadd_ps(a, b, c) }
-        }
-        #[inline(always)]
-        unsafe fn add(a: __m256, b: __m256) -> __m256 {
-            unsafe { _mm256_add_ps(a, b) }
-        }
-        #[inline(always)]
-        unsafe fn mul(a: __m256, b: __m256) -> __m256 {
-            unsafe { _mm256_mul_ps(a, b) }
-        }
-        #[inline(always)]
-        unsafe fn max(a: __m256, b: __m256) -> __m256 {
-            unsafe { _mm256_max_ps(a, b) }
-        }
+            impl Lanes for $name {
+                const W: usize = $w;
+                type V = $v;
+                #[inline(always)]
+                unsafe fn zero() -> $v {
+                    unsafe { $zero() }
+                }
+                #[inline(always)]
+                unsafe fn splat(v: f32) -> $v {
+                    unsafe { $splat(v) }
+                }
+                #[inline(always)]
+                unsafe fn load(p: *const f32) -> $v {
+                    unsafe { $load(p) }
+                }
+                #[inline(always)]
+                unsafe fn store(p: *mut f32, v: $v) {
+                    unsafe { $store(p, v) }
+                }
+                #[inline(always)]
+                unsafe fn fmadd(a: $v, b: $v, c: $v) -> $v {
+                    unsafe { $fmadd(a, b, c) }
+                }
+                #[inline(always)]
+                unsafe fn add(a: $v, b: $v) -> $v {
+                    unsafe { $add(a, b) }
+                }
+                #[inline(always)]
+                unsafe fn mul(a: $v, b: $v) -> $v {
+                    unsafe { $mul(a, b) }
+                }
+                #[inline(always)]
+                unsafe fn max(a: $v, b: $v) -> $v {
+                    unsafe { $max(a, b) }
+                }
+            }
+        };
     }
 
-    /// 16 lanes in a zmm register (AVX-512F).
-    pub(super) struct Avx512;
-
-    impl Lanes for Avx512 {
-        const W: usize = 16;
-        type V = __m512;
-        #[inline(always)]
-        unsafe fn zero() -> __m512 {
-            unsafe { _mm512_setzero_ps() }
-        }
-        #[inline(always)]
-        unsafe fn splat(v: f32) -> __m512 {
-            unsafe { _mm512_set1_ps(v) }
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const f32) -> __m512 {
-            unsafe { _mm512_loadu_ps(p) }
-        }
-        #[inline(always)]
-        unsafe fn store(p: *mut f32, v: __m512) {
-            unsafe { _mm512_storeu_ps(p, v) }
-        }
-        #[inline(always)]
-        unsafe fn fmadd(a: __m512, b: __m512, c: __m512) -> __m512 {
-            unsafe { _mm512_fmadd_ps(a, b, c) }
-        }
-        #[inline(always)]
-        unsafe fn add(a: __m512, b: __m512) -> __m512 {
-            unsafe { _mm512_add_ps(a, b) }
-        }
-        #[inline(always)]
-        unsafe fn mul(a: __m512, b: __m512) -> __m512 {
-            unsafe { _mm512_mul_ps(a, b) }
-        }
-        #[inline(always)]
-        unsafe fn max(a: __m512, b: __m512) -> __m512 {
-            unsafe { _mm512_max_ps(a, b) }
-        }
-    }
+    lanes!(
+        /// 8 lanes in a ymm register (AVX + FMA).
+        Avx2, 8, __m256,
+        _mm256_setzero_ps, _mm256_set1_ps, _mm256_loadu_ps, _mm256_storeu_ps,
+        _mm256_fmadd_ps, _mm256_add_ps, _mm256_mul_ps, _mm256_max_ps
+    );
+    lanes!(
+        /// 16 lanes in a zmm register (AVX-512F).
+        Avx512, 16, __m512,
+        _mm512_setzero_ps, _mm512_set1_ps, _mm512_loadu_ps, _mm512_storeu_ps,
+        _mm512_fmadd_ps, _mm512_add_ps, _mm512_mul_ps, _mm512_max_ps
+    );
 }
 
 #[cfg(test)]
