@@ -235,36 +235,43 @@ pub(crate) fn im2col<T: Float>(x: &[T], g: &ConvGeom, cols: &mut [T]) {
                     }
                     let rowp = &xc[(iz as usize * ih + iy as usize) * iw..][..iw];
                     let x0 = (t2 * g.dil[2]) as isize - g.pad[2] as isize;
-                    let s = g.stride[2] as isize;
-                    // Output columns whose input column is inside the row: [lo, hi).
-                    let lo = if x0 >= 0 {
-                        0
-                    } else {
-                        ((-x0 + s - 1) / s) as usize
-                    }
-                    .min(ow);
-                    let hi = if x0 >= iw as isize {
-                        0
-                    } else {
-                        ((iw as isize - 1 - x0) / s + 1) as usize
-                    }
-                    .clamp(lo, ow);
-                    o[..lo].fill(T::ZERO);
-                    o[hi..].fill(T::ZERO);
-                    if hi > lo {
-                        let first = (x0 + lo as isize * s) as usize;
-                        if s == 1 {
-                            o[lo..hi].copy_from_slice(&rowp[first..first + hi - lo]);
-                        } else {
-                            let su = s as usize;
-                            for (k, v) in o[lo..hi].iter_mut().enumerate() {
-                                *v = rowp[first + k * su];
-                            }
-                        }
-                    }
+                    gather_row(o, rowp, x0, g.stride[2] as isize);
                 }
             }
         });
+}
+
+/// `o[k] = src[x0 + k s]` (`s >= 1`), 0 where that column is outside `src`: one output row of
+/// [`im2col`] and of the phase-split input of [`implicit_input`].
+#[inline(always)]
+fn gather_row<T: Float>(o: &mut [T], src: &[T], x0: isize, s: isize) {
+    let (n, iw) = (o.len(), src.len());
+    // Output columns whose input column is inside the row: [lo, hi).
+    let lo = if x0 >= 0 {
+        0
+    } else {
+        ((-x0 + s - 1) / s) as usize
+    }
+    .min(n);
+    let hi = if x0 >= iw as isize {
+        0
+    } else {
+        ((iw as isize - 1 - x0) / s + 1) as usize
+    }
+    .clamp(lo, n);
+    o[..lo].fill(T::ZERO);
+    o[hi..].fill(T::ZERO);
+    if hi > lo {
+        let first = (x0 + lo as isize * s) as usize;
+        if s == 1 {
+            o[lo..hi].copy_from_slice(&src[first..first + hi - lo]);
+        } else {
+            let su = s as usize;
+            for (k, v) in o[lo..hi].iter_mut().enumerate() {
+                *v = src[first + k * su];
+            }
+        }
+    }
 }
 
 /// Adjoint of [`im2col`]: `dx[c][..] = sum over taps of the shifted rows of dcols`.
@@ -461,33 +468,7 @@ fn implicit_input(x: &[f32], g: &ConvGeom, buf: &mut Vec<f32>) -> Implicit {
                 }
                 let src = &plane[iy as usize * iw..][..iw];
                 // X with 0 <= X*sx + px - pad < iw.
-                let x0 = px as isize - g.pad[2] as isize;
-                let sx = s[2] as isize;
-                let lo = if x0 >= 0 {
-                    0
-                } else {
-                    ((-x0 + sx - 1) / sx) as usize
-                }
-                .min(row_len);
-                let hi = if x0 >= iw as isize {
-                    0
-                } else {
-                    ((iw as isize - 1 - x0) / sx + 1) as usize
-                }
-                .clamp(lo, row_len);
-                row[..lo].fill(0.0);
-                row[hi..].fill(0.0);
-                if hi > lo {
-                    let first = (x0 + lo as isize * sx) as usize;
-                    if sx == 1 {
-                        row[lo..hi].copy_from_slice(&src[first..first + hi - lo]);
-                    } else {
-                        let su = s[2];
-                        for (k, v) in row[lo..hi].iter_mut().enumerate() {
-                            *v = src[first + k * su];
-                        }
-                    }
-                }
+                gather_row(row, src, px as isize - g.pad[2] as isize, s[2] as isize);
             }
         });
     let map = gemm::OutMap {
@@ -836,6 +817,82 @@ fn bias_or_zeros(bias: Option<&Tensor>, co: usize, like: &Tensor) -> Result<Tens
     }
 }
 
+/// A convolution's configuration as the 3-D one it is (a 2-D convolution is a 3-D one of depth
+/// 1), and its tensors' dimensions in that form.
+pub(crate) trait ConvCfg: Copy {
+    /// What the shape errors call the convolution.
+    const NAME: &'static str;
+    fn as_3d(self) -> Conv3dCfg;
+    /// `t`'s dimensions, depth 1 inserted before the last two for a 2-D convolution.
+    fn dims5(t: &Tensor) -> Result<[usize; 5]>;
+}
+
+impl ConvCfg for Conv2dCfg {
+    const NAME: &'static str = "conv2d";
+    fn as_3d(self) -> Conv3dCfg {
+        Conv3dCfg {
+            stride: [1, self.stride.0, self.stride.1],
+            padding: [0, self.padding.0, self.padding.1],
+            dilation: [1, self.dilation.0, self.dilation.1],
+        }
+    }
+    fn dims5(t: &Tensor) -> Result<[usize; 5]> {
+        let (a, b, h, w) = t.dims4()?;
+        Ok([a, b, 1, h, w])
+    }
+}
+
+impl ConvCfg for Conv3dCfg {
+    const NAME: &'static str = "conv3d";
+    fn as_3d(self) -> Conv3dCfg {
+        self
+    }
+    fn dims5(t: &Tensor) -> Result<[usize; 5]> {
+        let (a, b, d, h, w) = t.dims5()?;
+        Ok([a, b, d, h, w])
+    }
+}
+
+/// [`conv2d_act`] or [`conv3d_act`] on a given f32 path (tests run every path the CPU has). The
+/// output has the input's rank: (B, Co, OH, OW) for 2-D, (B, Co, OD, OH, OW) for 3-D.
+pub(crate) fn conv_act_on<C: ConvCfg>(
+    path: F32Path,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: C,
+    act: Act,
+) -> Result<Tensor> {
+    let [b, c, d, h, wd] = C::dims5(x)?;
+    let [co, ci, k0, k1, k2] = C::dims5(w)?;
+    if ci != c {
+        candle_core::bail!("{}: input has {c} channels, weight expects {ci}", C::NAME);
+    }
+    let cfg = cfg.as_3d();
+    let g = ConvGeom {
+        b,
+        c,
+        co,
+        dims: [d, h, wd],
+        k: [k0, k1, k2],
+        stride: cfg.stride,
+        pad: cfg.padding,
+        dil: cfg.dilation,
+    };
+    g.check()?;
+    let spatial = x.rank() - 2;
+    let mut out_shape = vec![g.b, g.co];
+    out_shape.extend_from_slice(&g.out_dims()[3 - spatial..]);
+    let bias = bias_or_zeros(bias, g.co, x)?;
+    let op = ConvOp {
+        g,
+        act,
+        path,
+        out_shape,
+    };
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+}
+
 /// `act(conv2d(x, w) + bias)`; x (B, C, H, W), w (Co, C, kh, kw), bias (Co).
 pub fn conv2d_act(
     x: &Tensor,
@@ -844,43 +901,7 @@ pub fn conv2d_act(
     cfg: Conv2dCfg,
     act: Act,
 ) -> Result<Tensor> {
-    conv2d_act_on(F32Path::selected(), x, w, bias, cfg, act)
-}
-
-/// [`conv2d_act`] on a given f32 path (tests run every path the CPU has).
-pub(crate) fn conv2d_act_on(
-    path: F32Path,
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    cfg: Conv2dCfg,
-    act: Act,
-) -> Result<Tensor> {
-    let (b, c, h, wd) = x.dims4()?;
-    let (co, ci, kh, kw) = w.dims4()?;
-    if ci != c {
-        candle_core::bail!("conv2d: input has {c} channels, weight expects {ci}");
-    }
-    let g = ConvGeom {
-        b,
-        c,
-        co,
-        dims: [1, h, wd],
-        k: [1, kh, kw],
-        stride: [1, cfg.stride.0, cfg.stride.1],
-        pad: [0, cfg.padding.0, cfg.padding.1],
-        dil: [1, cfg.dilation.0, cfg.dilation.1],
-    };
-    g.check()?;
-    let [_, oh, ow] = g.out_dims();
-    let bias = bias_or_zeros(bias, co, x)?;
-    let op = ConvOp {
-        g,
-        act,
-        path,
-        out_shape: vec![b, co, oh, ow],
-    };
-    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+    conv_act_on(F32Path::selected(), x, w, bias, cfg, act)
 }
 
 /// `conv2d(x, w) + bias`.
@@ -896,43 +917,7 @@ pub fn conv3d_act(
     cfg: Conv3dCfg,
     act: Act,
 ) -> Result<Tensor> {
-    conv3d_act_on(F32Path::selected(), x, w, bias, cfg, act)
-}
-
-/// [`conv3d_act`] on a given f32 path (tests run every path the CPU has).
-pub(crate) fn conv3d_act_on(
-    path: F32Path,
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    cfg: Conv3dCfg,
-    act: Act,
-) -> Result<Tensor> {
-    let (b, c, d, h, wd) = x.dims5()?;
-    let (co, ci, k0, k1, k2) = w.dims5()?;
-    if ci != c {
-        candle_core::bail!("conv3d: input has {c} channels, weight expects {ci}");
-    }
-    let g = ConvGeom {
-        b,
-        c,
-        co,
-        dims: [d, h, wd],
-        k: [k0, k1, k2],
-        stride: cfg.stride,
-        pad: cfg.padding,
-        dil: cfg.dilation,
-    };
-    g.check()?;
-    let [od, oh, ow] = g.out_dims();
-    let bias = bias_or_zeros(bias, co, x)?;
-    let op = ConvOp {
-        g,
-        act,
-        path,
-        out_shape: vec![b, co, od, oh, ow],
-    };
-    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+    conv_act_on(F32Path::selected(), x, w, bias, cfg, act)
 }
 
 /// `conv3d(x, w) + bias`.
@@ -1065,7 +1050,7 @@ mod tests {
             );
             for &path in &paths {
                 for act in [Act::None, Act::Leaky(0.1)] {
-                    let got32 = conv2d_act_on(path, &x32, &w32, Some(&b32), cfg, act).unwrap();
+                    let got32 = conv_act_on(path, &x32, &w32, Some(&b32), cfg, act).unwrap();
                     let got32: Vec<f64> = to_vec::<f32>(&got32)
                         .unwrap()
                         .iter()
@@ -1157,7 +1142,7 @@ mod tests {
             let got = conv3d(&x, &wt, Some(&bias), cfg).unwrap();
             assert_close(&to_vec::<f64>(&got).unwrap(), &want, 1e-10, "conv3d f64");
             for &path in &f32_paths() {
-                let got32 = conv3d_act_on(
+                let got32 = conv_act_on(
                     path,
                     &x.to_dtype(DType::F32).unwrap(),
                     &wt.to_dtype(DType::F32).unwrap(),
@@ -1239,6 +1224,25 @@ mod tests {
         (f(xv.as_tensor()), f(wv.as_tensor()))
     }
 
+    /// The gradients of `sum(r * conv(x, w))` on each f32 path against im2col in f64 (case `i`,
+    /// its path after `prefix` in the messages).
+    fn f32_grads_match_f64<C: ConvCfg>(
+        paths: &[F32Path],
+        [x, wt, r]: [&Tensor; 3],
+        cfg: C,
+        act: Act,
+        (prefix, i): (&str, usize),
+    ) {
+        let conv = |p: F32Path, x: &Tensor, w: &Tensor| conv_act_on(p, x, w, None, cfg, act);
+        let (dx64, dw64) = grads_on(F32Path::Im2col, DType::F64, x, wt, r, &conv);
+        for &path in paths {
+            let (dx32, dw32) = grads_on(path, DType::F32, x, wt, r, &conv);
+            let what = format!("{prefix}{} case {i}", path.name());
+            assert_close(&dx32, &dx64, 1e-4, &format!("dx f32 vs f64, {what}"));
+            assert_close(&dw32, &dw64, 1e-4, &format!("dw f32 vs f64, {what}"));
+        }
+    }
+
     #[test]
     fn f32_backward_matches_f64_backward_on_every_path() {
         // f64 always takes im2col + gemm; f32 takes the micro-kernel of each path for dx (as a
@@ -1263,16 +1267,7 @@ mod tests {
             let x = rand_tensor(&[b, c, h, w], 200 + i as u64, DType::F64);
             let wt = rand_tensor(&[co, c, k, k], 210 + i as u64, DType::F64);
             let r = rand_tensor(&[b, co, h + 8, w + 8], 220, DType::F64);
-            let conv = |p: F32Path, x: &Tensor, w: &Tensor| {
-                conv2d_act_on(p, x, w, None, cfg, Act::Leaky(0.1))
-            };
-            let (dx64, dw64) = grads_on(F32Path::Im2col, DType::F64, &x, &wt, &r, &conv);
-            for &path in &paths {
-                let (dx32, dw32) = grads_on(path, DType::F32, &x, &wt, &r, &conv);
-                let what = format!("{} case {i}", path.name());
-                assert_close(&dx32, &dx64, 1e-4, &format!("dx f32 vs f64, {what}"));
-                assert_close(&dw32, &dw64, 1e-4, &format!("dw f32 vs f64, {what}"));
-            }
+            f32_grads_match_f64(&paths, [&x, &wt, &r], cfg, Act::Leaky(0.1), ("", i));
         }
         let cases3 = [
             (1, 5, 6, [5, 6, 19], [3, 3, 3], Conv3dCfg::same(3)),
@@ -1305,15 +1300,7 @@ mod tests {
             let x = rand_tensor(&[b, c, d[0], d[1], d[2]], 300 + i as u64, DType::F64);
             let wt = rand_tensor(&[co, c, k[0], k[1], k[2]], 310 + i as u64, DType::F64);
             let r = rand_tensor(&[b, co, d[0] + 4, d[1] + 4, d[2] + 4], 320, DType::F64);
-            let conv =
-                |p: F32Path, x: &Tensor, w: &Tensor| conv3d_act_on(p, x, w, None, cfg, Act::Relu);
-            let (dx64, dw64) = grads_on(F32Path::Im2col, DType::F64, &x, &wt, &r, &conv);
-            for &path in &paths {
-                let (dx32, dw32) = grads_on(path, DType::F32, &x, &wt, &r, &conv);
-                let what = format!("3-D {} case {i}", path.name());
-                assert_close(&dx32, &dx64, 1e-4, &format!("dx f32 vs f64, {what}"));
-                assert_close(&dw32, &dw64, 1e-4, &format!("dw f32 vs f64, {what}"));
-            }
+            f32_grads_match_f64(&paths, [&x, &wt, &r], cfg, Act::Relu, ("3-D ", i));
         }
     }
 
