@@ -91,6 +91,32 @@ pub(crate) fn contiguous<'a, T: Float>(
 /// The gradients of a two-input op with respect to its inputs.
 pub(crate) type Grads2 = Result<(Option<Tensor>, Option<Tensor>)>;
 
+/// The `(b, c, h, w)` of two 4-D inputs that must have one shape (left and right features).
+pub(crate) fn same_dims4(
+    l1: &Layout,
+    l2: &Layout,
+    op: &str,
+) -> Result<(usize, usize, usize, usize)> {
+    let dims = l1.shape().dims4()?;
+    if l2.shape().dims() != l1.shape().dims() {
+        candle_core::bail!(
+            "{op}: left {:?} and right {:?} differ",
+            l1.shape(),
+            l2.shape()
+        );
+    }
+    Ok(dims)
+}
+
+/// The gradients `dl`, `dr` of a two-input op as tensors shaped like its inputs `l`, `r`.
+pub(crate) fn grads_like<T: Float>((l, r): (&Tensor, &Tensor), dl: Vec<T>, dr: Vec<T>) -> Grads2 {
+    let dev = l.device();
+    Ok((
+        Some(Tensor::from_vec(dl, l.shape(), dev)?),
+        Some(Tensor::from_vec(dr, r.shape(), dev)?),
+    ))
+}
+
 /// A two-input custom op of this crate on f32 or f64: the output shape from the checked input
 /// layouts, the forward pass on contiguous typed slices and the backward pass. [`Op2`] makes it
 /// candle's `CustomOp2`, so the storage plumbing is written once for all of them.

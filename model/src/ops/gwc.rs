@@ -4,7 +4,7 @@
 //! for `x >= d`, and 0 where `x - d` falls outside the right image. Channels are split into `groups`
 //! consecutive blocks. Custom op with an exact backward.
 
-use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, to_vec};
+use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, grads_like, same_dims4, to_vec};
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -48,7 +48,7 @@ impl Gwc {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Result<(Tensor, Tensor)> {
+    fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Grads2 {
         let (b, c, h, w) = l.dims4()?;
         let (g, dl) = (self.groups, self.levels);
         let cg = c / g;
@@ -77,11 +77,7 @@ impl Gwc {
                 }
             }
         });
-        let dev = l.device();
-        Ok((
-            Tensor::from_vec(dlv, l.shape(), dev)?,
-            Tensor::from_vec(drv, r.shape(), dev)?,
-        ))
+        grads_like((l, r), dlv, drv)
     }
 }
 
@@ -92,14 +88,7 @@ impl FloatOp2 for Gwc {
     type Dims = (usize, usize, usize, usize);
 
     fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)> {
-        let (b, c, h, w) = l1.shape().dims4()?;
-        if l2.shape().dims() != l1.shape().dims() {
-            candle_core::bail!(
-                "gwc: left {:?} and right {:?} differ",
-                l1.shape(),
-                l2.shape()
-            );
-        }
+        let (b, c, h, w) = same_dims4(l1, l2, Self::SHORT)?;
         Ok((
             (b, c, h, w),
             Shape::from((b, self.groups, self.levels, h, w)),
@@ -111,8 +100,7 @@ impl FloatOp2 for Gwc {
     }
 
     fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
-        let (a, b) = self.bwd_t::<T>(l, r, g)?;
-        Ok((Some(a), Some(b)))
+        self.bwd_t::<T>(l, r, g)
     }
 }
 

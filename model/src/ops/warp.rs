@@ -9,7 +9,7 @@
 //! is a constant of the op (no gradient through the sampling positions: the estimate gets its
 //! gradient through the residual it is added to, as RAFT's iterations detach theirs).
 
-use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, to_vec};
+use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, grads_like, same_dims4, to_vec};
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -128,7 +128,7 @@ impl WarpCorr {
         out
     }
 
-    fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Result<(Tensor, Tensor)> {
+    fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Grads2 {
         let (b, c, h, w) = l.dims4()?;
         let n = self.offsets();
         let hw = h * w;
@@ -170,11 +170,7 @@ impl WarpCorr {
                 }
             },
         );
-        let dev = l.device();
-        Ok((
-            Tensor::from_vec(dl, l.shape(), dev)?,
-            Tensor::from_vec(dr, r.shape(), dev)?,
-        ))
+        grads_like((l, r), dl, dr)
     }
 }
 
@@ -184,14 +180,7 @@ impl FloatOp2 for WarpCorr {
     type Dims = (usize, usize, usize, usize);
 
     fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)> {
-        let (b, c, h, w) = l1.shape().dims4()?;
-        if l2.shape().dims() != l1.shape().dims() {
-            candle_core::bail!(
-                "warp correlation: left {:?} and right {:?} differ",
-                l1.shape(),
-                l2.shape()
-            );
-        }
+        let (b, c, h, w) = same_dims4(l1, l2, Self::SHORT)?;
         if self.disp.len() != b * h * w {
             candle_core::bail!(
                 "warp correlation: disparity has {} values, features {b}x{h}x{w}",
@@ -206,8 +195,7 @@ impl FloatOp2 for WarpCorr {
     }
 
     fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
-        let (a, b) = self.bwd_t::<T>(l, r, g)?;
-        Ok((Some(a), Some(b)))
+        self.bwd_t::<T>(l, r, g)
     }
 }
 
