@@ -693,16 +693,31 @@ mod tests {
         }
     }
 
+    /// The mask of one row with the default parameters.
+    fn default_mask(row: &[f32]) -> Vec<u8> {
+        let mut out = vec![0; row.len()];
+        OcclusionDetector::new(row.len(), OcclusionParams::default()).detect_row(row, &mut out);
+        out
+    }
+
+    /// The columns from `first` on that [`default_mask`] marks in a row of `w` pixels at
+    /// disparity `background`, with `near` over `cols`.
+    fn marked_behind(
+        w: usize,
+        background: f32,
+        (cols, near): (std::ops::Range<usize>, f32),
+        first: usize,
+    ) -> Vec<usize> {
+        let mut row = vec![background; w];
+        row[cols].fill(near);
+        let out = default_mask(&row);
+        (first..w).filter(|&u| out[u] == 1).collect()
+    }
+
     #[test]
     fn thin_pole_hides_a_band_as_wide_as_the_pole_not_the_jump() {
         // Background at d = 10, a pole 3 px wide at d = 30 at columns 60..63.
-        let mut row = vec![10f32; 100];
-        for v in &mut row[60..63] {
-            *v = 30.0;
-        }
-        let mut out = vec![0; 100];
-        OcclusionDetector::new(100, OcclusionParams::default()).detect_row(&row, &mut out);
-        let marked: Vec<usize> = (0..100).filter(|&u| out[u] == 1).collect();
+        let marked = marked_behind(100, 10.0, (60..63, 30.0), 0);
         // Left-exclusive: u - 10 < 0 -> u < 10.
         let exclusive: Vec<usize> = (0..10).collect();
         // Hidden band: background u with u - 10 in the pole's right-view span [60-30-0.5, 62-30+0.5].
@@ -712,13 +727,7 @@ mod tests {
 
     #[test]
     fn wide_occluder_hides_a_band_as_wide_as_the_jump() {
-        let mut row = vec![5f32; 120];
-        for v in &mut row[50..100] {
-            *v = 13.0;
-        }
-        let mut out = vec![0; 120];
-        OcclusionDetector::new(120, OcclusionParams::default()).detect_row(&row, &mut out);
-        let marked: Vec<usize> = (5..120).filter(|&u| out[u] == 1).collect();
+        let marked = marked_behind(120, 5.0, (50..100, 13.0), 5);
         assert_eq!(marked, (42..50).collect::<Vec<_>>());
     }
 
@@ -726,8 +735,7 @@ mod tests {
     fn slanted_plane_does_not_occlude_itself() {
         // d rising 0.4 px per pixel: compressed in the right view but fully visible.
         let row: Vec<f32> = (0..200).map(|u| 20.0 + 0.4 * u as f32).collect();
-        let mut out = vec![0; 200];
-        OcclusionDetector::new(200, OcclusionParams::default()).detect_row(&row, &mut out);
+        let out = default_mask(&row);
         assert!(
             out.iter()
                 .enumerate()

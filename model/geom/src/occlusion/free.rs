@@ -103,6 +103,18 @@ pub(super) struct PxRow<'a> {
     pub thr: &'a mut [f32],
 }
 
+impl PxRow<'_> {
+    /// How many pixels of `d` every array has room for (what a SIMD kernel may store).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn fits(&self, d: &[f32]) -> usize {
+        d.len()
+            .min(self.at.len())
+            .min(self.own.len())
+            .min(self.thr.len())
+    }
+}
+
 /// Step 1 for one ISA.
 ///
 /// # Safety
@@ -383,11 +395,7 @@ pub(super) mod x86 {
     /// value converts to 0x8000_0000, which the minimum clamps, as `as usize` saturates).
     #[target_feature(enable = "avx512f")]
     unsafe fn pixels16(d: &[f32], out: PxRow, margin: f32, l: &Layout) {
-        let n = d
-            .len()
-            .min(out.at.len())
-            .min(out.own.len())
-            .min(out.thr.len());
+        let n = out.fits(d);
         let zero = _mm512_setzero_ps();
         let (half, sf) = (_mm512_set1_ps(0.5), _mm512_set1_ps(l.s as f32));
         let half_s = _mm512_set1_ps(0.5 * l.s as f32);
@@ -435,11 +443,7 @@ pub(super) mod x86 {
     /// [`pixels16`] in AVX2, 8 pixels per vector (lane masks as all-ones words).
     #[target_feature(enable = "avx2")]
     unsafe fn pixels8(d: &[f32], out: PxRow, margin: f32, l: &Layout) {
-        let n = d
-            .len()
-            .min(out.at.len())
-            .min(out.own.len())
-            .min(out.thr.len());
+        let n = out.fits(d);
         let zero = _mm256_setzero_ps();
         let (half, sf) = (_mm256_set1_ps(0.5), _mm256_set1_ps(l.s as f32));
         let half_s = _mm256_set1_ps(0.5 * l.s as f32);
