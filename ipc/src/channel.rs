@@ -189,6 +189,33 @@ pub(crate) struct Sender<H: WireHeader> {
     pub payload_bytes: usize,
 }
 
+/// A loaned, not yet published sample of a wire service: the sample, the sender it goes back
+/// through, and `P`, what the payload holds ([`crate::LoanedFrame`]: the bytes of one image,
+/// [`crate::LoanedDisparity`]: the section layout). Written in place, then published.
+pub struct Loan<'a, H: WireHeader, P> {
+    pub(crate) sample: SampleMut<ipc::Service, [Bytes64], H>,
+    sender: &'a Sender<H>,
+    pub(crate) payload: P,
+}
+
+impl<H: WireHeader, P> Loan<'_, H, P> {
+    /// The header as the publisher's `loan` prefilled it. Anything may be changed (tests write
+    /// malformed headers on purpose).
+    pub fn header_mut(&mut self) -> &mut H {
+        self.sample.user_header_mut()
+    }
+
+    pub fn header(&self) -> &H {
+        self.sample.user_header()
+    }
+
+    /// Sends the sample and notifies the subscribers.
+    pub(crate) fn send(self) -> Result<()> {
+        self.sender.send(self.sample)?;
+        Ok(())
+    }
+}
+
 /// The publish-subscribe service and its event service, as either end opens them; held for as
 /// long as the end's ports.
 struct Services<H: WireHeader> {
@@ -261,8 +288,8 @@ impl<H: WireHeader> Sender<H> {
     }
 
     /// Loans a sample of `payload_bytes` (rounded up to 64-byte blocks), header defaulted
-    /// (invalid until filled in).
-    pub fn loan(&self) -> Result<SampleMut<ipc::Service, [Bytes64], H>> {
+    /// (invalid until filled in), `payload` describing what it holds.
+    pub fn loan<P>(&self, payload: P) -> Result<Loan<'_, H, P>> {
         let sample = self
             .publisher
             .loan_slice_uninit(blocks_for(self.payload_bytes))
@@ -271,7 +298,12 @@ impl<H: WireHeader> Sender<H> {
         // when it is created, and that is only ever written with initialised bytes (this crate
         // writes `u8`/`u16`/`f32` values into it). Every byte of the loaned slice therefore holds
         // an initialised byte (`Bytes64` is plain bytes); skipping `write_from_fn` avoids touching 2.8 MB per frame twice.
-        Ok(unsafe { sample.assume_init() })
+        let sample = unsafe { sample.assume_init() };
+        Ok(Loan {
+            sample,
+            sender: self,
+            payload,
+        })
     }
 
     /// Sends and notifies the listeners. Returns the number of subscribers reached.

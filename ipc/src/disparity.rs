@@ -6,11 +6,10 @@
 use half::f16;
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 use iceoryx2::prelude::*;
-use iceoryx2::sample_mut::SampleMut;
 
-use crate::channel::{SampleOf, Sender, ServiceSubscriber, wire_service};
+use crate::channel::{Loan, SampleOf, Sender, ServiceSubscriber, wire_service};
 use crate::layout::{
-    Bytes64, DISPARITY_HAS_CONFIDENCE, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC,
+    DISPARITY_HAS_CONFIDENCE, DISPARITY_HAS_DEPTH, DISPARITY_HAS_MASK, DISPARITY_MAGIC,
     DisparityHeader, DisparityLayout, LAYOUT_VERSION, MAX_STAGE_STAMPS, as_bytes, as_bytes_mut,
     stage,
 };
@@ -73,22 +72,13 @@ pub struct DisparityPublisher {
     layout: DisparityLayout,
 }
 
-/// A loaned, not yet published disparity sample. The shape of [`crate::LoanedFrame`] (the
-/// sample, the sender it goes back through, what the payload holds): the payloads differ.
-pub struct LoanedDisparity<'a> {
-    sample: SampleMut<ipc::Service, [Bytes64], DisparityHeader>,
-    sender: &'a Sender<DisparityHeader>,
-    layout: DisparityLayout,
-}
+/// A loaned, not yet published disparity sample; `P`, the section layout. The header comes
+/// prefilled with magic, version, sizes and flags (mask flag clear).
+pub type LoanedDisparity<'a> = Loan<'a, DisparityHeader, DisparityLayout>;
 
 impl LoanedDisparity<'_> {
-    /// Header prefilled with magic, version, sizes and flags (mask flag clear).
-    pub fn header_mut(&mut self) -> &mut DisparityHeader {
-        self.sample.user_header_mut()
-    }
-
     pub fn sections_mut(&mut self) -> Result<DisparitySections<'_>> {
-        let l = self.layout;
+        let l = self.payload;
         let payload = as_bytes_mut(self.sample.payload_mut());
         let (disp, rest) = payload.split_at_mut(l.mask_offset);
         let (mask, rest) = rest.split_at_mut(l.confidence_offset - l.mask_offset);
@@ -116,9 +106,8 @@ impl LoanedDisparity<'_> {
 
     /// Stamps `stage::PUBLISHED`, sends, notifies.
     pub fn publish(mut self) -> Result<()> {
-        self.sample.user_header_mut().stage_done_ns[stage::PUBLISHED] = monotonic_ns();
-        self.sender.send(self.sample)?;
-        Ok(())
+        self.header_mut().stage_done_ns[stage::PUBLISHED] = monotonic_ns();
+        self.send()
     }
 }
 
@@ -173,8 +162,8 @@ impl DisparityPublisher {
 
     /// Loans a sample; header prefilled from `meta` and the sizes.
     pub fn loan(&mut self, meta: &DisparityMeta) -> Result<LoanedDisparity<'_>> {
-        let mut sample = self.sender.loan()?;
-        *sample.user_header_mut() = DisparityHeader {
+        let mut loan = self.sender.loan(self.layout)?;
+        *loan.header_mut() = DisparityHeader {
             magic: DISPARITY_MAGIC,
             layout_version: LAYOUT_VERSION,
             source_frame_id: meta.source_frame_id,
@@ -193,11 +182,7 @@ impl DisparityPublisher {
             cx: meta.cx,
             cy: meta.cy,
         };
-        Ok(LoanedDisparity {
-            sample,
-            sender: &self.sender,
-            layout: self.layout,
-        })
+        Ok(loan)
     }
 
     /// [`DisparityPublisher::publish_outputs`] without a confidence (its section zero, its flag

@@ -5,10 +5,9 @@
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use iceoryx2::sample_mut::SampleMut;
 
-use crate::channel::{SampleOf, Sender, ServiceSubscriber, wire_service};
-use crate::layout::{Bytes64, FrameGeometry, FrameHeader, as_bytes, as_bytes_mut};
+use crate::channel::{Loan, SampleOf, Sender, ServiceSubscriber, wire_service};
+use crate::layout::{FrameGeometry, FrameHeader, as_bytes, as_bytes_mut};
 use crate::service::{Qos, Result, ServiceNames, monotonic_ns};
 
 wire_service!(
@@ -26,34 +25,22 @@ pub struct FramePublisher {
 }
 
 /// A loaned, not yet published frame: write the images in place, adjust the header, publish.
-pub struct LoanedFrame<'a> {
-    sample: SampleMut<ipc::Service, [Bytes64], FrameHeader>,
-    sender: &'a Sender<FrameHeader>,
-    image_bytes: usize,
-}
+/// The header comes prefilled from the geometry with the next frame id and the loan time as
+/// capture time. The payload holds two images of `P` = [`FrameGeometry::image_bytes`] bytes.
+pub type LoanedFrame<'a> = Loan<'a, FrameHeader, usize>;
 
 impl LoanedFrame<'_> {
-    /// The header, prefilled from the geometry with the next frame id and the loan time as
-    /// capture time. Anything may be changed (tests write malformed headers on purpose).
-    pub fn header_mut(&mut self) -> &mut FrameHeader {
-        self.sample.user_header_mut()
-    }
-
-    pub fn header(&self) -> &FrameHeader {
-        self.sample.user_header()
-    }
-
     /// Left and right image bytes in shared memory. Contents are whatever the previous user of
     /// the buffer left: write every byte.
     pub fn images_mut(&mut self) -> (&mut [u8], &mut [u8]) {
-        let n = self.image_bytes;
+        let n = self.payload;
         as_bytes_mut(self.sample.payload_mut())[..2 * n].split_at_mut(n)
     }
 
     /// Sends the frame and notifies the subscribers; returns its frame id.
     pub fn publish(self) -> Result<u64> {
-        let id = self.sample.user_header().frame_id;
-        self.sender.send(self.sample)?;
+        let id = self.header().frame_id;
+        self.send()?;
         Ok(id)
     }
 }
@@ -109,14 +96,10 @@ impl FramePublisher {
 
     /// Loans the next frame (header prefilled, capture time = now).
     pub fn loan(&mut self) -> Result<LoanedFrame<'_>> {
-        let mut sample = self.sender.loan()?;
-        *sample.user_header_mut() = self.geometry.header(self.next_id, monotonic_ns());
+        let mut frame = self.sender.loan(self.geometry.image_bytes())?;
+        *frame.header_mut() = self.geometry.header(self.next_id, monotonic_ns());
         self.next_id += 1;
-        Ok(LoanedFrame {
-            sample,
-            sender: &self.sender,
-            image_bytes: self.geometry.image_bytes(),
-        })
+        Ok(frame)
     }
 
     /// Loans a frame, lets `fill(header, left, right)` write it in place, publishes it.

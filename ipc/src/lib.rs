@@ -96,7 +96,7 @@ pub mod source;
 pub mod stats;
 pub mod tool;
 
-pub use channel::{ReceiveStats, RejectLog, ServiceSubscriber, Wait, WakeMode, WireHeader};
+pub use channel::{Loan, ReceiveStats, RejectLog, ServiceSubscriber, Wait, WakeMode, WireHeader};
 pub use disparity::{
     DisparityMeta, DisparityOutputs, DisparityPublisher, DisparitySample, DisparitySections,
     DisparitySubscriber, LoanedDisparity,
