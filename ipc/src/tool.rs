@@ -1,15 +1,18 @@
 //! What the command-line tools share: how their `main` reports an error ([`exit_on_error`]), and
-//! for the receiving ones (`gousm-sink`, the process tests' `gousm-echo`) their `--wake` /
-//! `--timeout-s` flags and the receive loop over either subscriber, in either wake mode, that stops on a
-//! termination request (Ctrl-C, SIGTERM), on a missing publisher when a timeout is set, on the
-//! first handler error, or when the handler says it is done.
+//! for the receiving ones (`gousm-sink`, `gousm-record`, the process tests' `gousm-echo`) the
+//! check of their `--service-prefix`, `--wake` and `--timeout-s` flags ([`checked_flags`]) and
+//! the receive loop over either subscriber, in either wake mode, that stops on a termination
+//! request (Ctrl-C, SIGTERM), on a missing publisher when a timeout is set, on the first handler
+//! error, or when the handler says it is done.
 
 use std::time::Duration;
+
+use anyhow::Context;
 
 use iceoryx2::prelude::*;
 
 use crate::channel::{ReceiveStats, ServiceSubscriber, Wait, WakeMode, WireHeader};
-use crate::service::IpcError;
+use crate::service::{IpcError, ServiceNames};
 
 /// The end of a tool's `main`: on an error, prints `tool: error` (with its causes, `{:#}`) to
 /// stderr and exits with status 1.
@@ -64,6 +67,18 @@ impl WaitArgs {
             timeout,
         })
     }
+}
+
+/// A receiving tool's `--service-prefix` as service names and its wait flags as a plan, checked
+/// (each error names its flag).
+pub fn checked_flags(
+    service_prefix: &str,
+    wait: &WaitArgs,
+) -> anyhow::Result<(ServiceNames, WaitPlan)> {
+    let names = ServiceNames::new(service_prefix)
+        .with_context(|| format!("--service-prefix {service_prefix:?}"))?;
+    let plan = wait.plan().map_err(anyhow::Error::msg)?;
+    Ok((names, plan))
 }
 
 /// Sets `sub` up for `plan` (the watchdog reports after the timeout, or 2 s without one).

@@ -15,9 +15,7 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use gousm_geom::rectify::RectifiedRig;
 use gousm_ipc::tool::{self, WaitArgs};
-use gousm_ipc::{
-    FrameGeometry, FrameSubscriber, PixelFormat, ServiceNames, StereoFrame, create_node,
-};
+use gousm_ipc::{FrameGeometry, FrameSubscriber, PixelFormat, StereoFrame, create_node};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -132,9 +130,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     if args.every == 0 {
         bail!("--every 0: keep every K-th frame, K >= 1");
     }
-    let names = ServiceNames::new(&args.service_prefix)
-        .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
-    let plan = args.wait.plan().map_err(anyhow::Error::msg)?;
+    let (names, plan) = tool::checked_flags(&args.service_prefix, &args.wait)?;
     for side in ["left", "right"] {
         let d = args.out.join(side);
         std::fs::create_dir_all(&d).with_context(|| format!("--out: creating {}", d.display()))?;

@@ -23,8 +23,8 @@ use gousm_geom::io::ply::{self, CloudPoint, StereoRig};
 use gousm_ipc::stats::summarize;
 use gousm_ipc::tool::{self, WaitArgs};
 use gousm_ipc::{
-    DisparityHeader, DisparitySample, DisparitySubscriber, ReceiveStats, ServiceNames, checksum,
-    create_node, monotonic_ns, stage,
+    DisparityHeader, DisparitySample, DisparitySubscriber, ReceiveStats, checksum, create_node,
+    monotonic_ns, stage,
 };
 
 #[derive(Parser, Debug)]
@@ -217,9 +217,7 @@ fn main() {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let names = ServiceNames::new(&args.service_prefix)
-        .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
-    let plan = args.wait.plan().map_err(anyhow::Error::msg)?;
+    let (names, plan) = tool::checked_flags(&args.service_prefix, &args.wait)?;
     let saver = match &args.save {
         Some(dir) => Some(Saver::new(dir, &args)?),
         None => None,

@@ -172,9 +172,7 @@ fn main() {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let names = ServiceNames::new(&args.service_prefix)
-        .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
-    let plan = args.wait.plan().map_err(anyhow::Error::msg)?;
+    let (names, plan) = tool::checked_flags(&args.service_prefix, &args.wait)?;
     let (node, _) = create_node("gousm-echo")?;
     let mut frames = FrameSubscriber::new(&node, &names)?;
     tool::configure(&mut frames, &plan);
