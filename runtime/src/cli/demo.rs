@@ -22,7 +22,6 @@ use anyhow::{Context, bail};
 use gousm_ipc::{
     DisparitySubscriber, FrameSubscriber, PixelFormat, ServiceNames, Wait, create_node,
 };
-use gousm_runtime::affinity::CoreLayout;
 use gousm_runtime::clock::{cpu_seconds_of, now_ns, us_between};
 use gousm_runtime::deadline::Budget;
 use gousm_runtime::signals;
@@ -65,18 +64,9 @@ pub struct Args {
     /// Arithmetic of the runtime's forward pass: int8 or f32 (default: the runtime's, int8).
     #[arg(long)]
     pub precision: Option<gousm_model::net::Precision>,
-    /// Latency budget for `gousm run`: `camera` (its period, the default), `none`, or ms.
-    #[arg(long, value_name = "camera|none|MS", default_value = "camera")]
-    pub budget_ms: String,
-    /// Thread layout for `gousm run`.
-    #[arg(long, value_enum, default_value = "shared")]
-    pub layout: CoreLayout,
-    /// `gousm run --adapt-threads`: tune the forward pass's thread count at run time.
-    #[arg(long)]
-    pub adapt_threads: bool,
-    /// `gousm run --post-threads N`: threads of the occlusion mask + GOAPP (1 or 2).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
-    pub post_threads: u8,
+    // `gousm run`'s latency and thread options, passed on to it.
+    #[command(flatten)]
+    pub run: super::run::Tuning,
     /// Run the runtime with the stub model (no network): plumbing tests.
     #[arg(long, hide = true)]
     pub stub_model: bool,
@@ -295,7 +285,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let rate = positive("rate", args.rate)?;
     let startup = positive("startup-timeout", args.startup_timeout)?;
     // Checked here, so that a bad value is one line from the demo, not from its child.
-    args.budget_ms
+    args.run
+        .budget_ms
         .parse::<Budget>()
         .map_err(|e| anyhow::anyhow!("--budget-ms {e}"))?;
     if args.width < 16 || args.height < 16 {
@@ -337,13 +328,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .args(["--service-prefix", &prefix])
         .args(["--stats-json", &run_stats.display().to_string()])
         .args(["--camera-timeout", &format!("{}", startup.max(30.0))])
-        .args(["--layout", layout_name(args.layout)])
+        .args(args.run.flags())
         .args(&model_flags);
-    run_cmd.args(["--budget-ms", &args.budget_ms]);
-    if args.adapt_threads {
-        run_cmd.arg("--adapt-threads");
-    }
-    run_cmd.args(["--post-threads", &args.post_threads.to_string()]);
     kids.spawn("gousm run", &mut run_cmd, &out.join("run.log"))?;
     kids.spawn(
         "gousm-sink",
@@ -478,14 +464,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-fn layout_name(l: CoreLayout) -> &'static str {
-    match l {
-        CoreLayout::Shared => "shared",
-        CoreLayout::LightOnCore1 => "light-on-core1",
-        CoreLayout::Split => "split",
-    }
 }
 
 fn print_table(

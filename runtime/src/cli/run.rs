@@ -48,28 +48,11 @@ pub struct Args {
     /// Service name prefix (the camera and the consumers must use the same one).
     #[arg(long, default_value = "")]
     pub service_prefix: String,
-    /// Capture-to-publish latency budget: the forward pass stops at the last anytime stage that
-    /// fits. `camera` (default): the camera's measured period, soft (when nothing fits, stage 0
-    /// runs: the frame rate holds, the resolution gives); MS: a hard budget in milliseconds
-    /// (frames that cannot make it are dropped); `none`: always --max-stage.
-    #[arg(long, value_name = "camera|none|MS", default_value = "camera")]
-    pub budget_ms: String,
+    #[command(flatten)]
+    pub tuning: Tuning,
     /// Highest anytime stage (0: 1/8, 1: 1/4, 2: 1/2, 3: full resolution).
     #[arg(long, default_value_t = 3)]
     pub max_stage: usize,
-    /// Thread layout on the cores (see `gousm_runtime::affinity`).
-    #[arg(long, value_enum, default_value = "shared")]
-    pub layout: CoreLayout,
-    /// Tune the int8 network's thread count at run time: fewer threads while the passes run
-    /// slower than calibrated and fewer measure faster (another process on a core), back when
-    /// they no longer do (`gousm_runtime::threads`). Off by default: on the 2-core machines
-    /// measured so far it gained nothing beyond the noise and its trials cost p99.
-    #[arg(long)]
-    pub adapt_threads: bool,
-    /// Threads of the occlusion mask + GOAPP: 1 (the calling thread), or 2 (two bands of rows
-    /// at once, the second on the forward pass's pool, idle between passes).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
-    pub post_threads: u8,
     /// GOAPP neighbours N (paper default 10); 0 disables occlusion mask and GOAPP.
     #[arg(long, default_value_t = 10)]
     pub neighbours: usize,
@@ -93,6 +76,49 @@ pub struct Args {
     pub quiet: bool,
 }
 
+/// The latency and thread options of `gousm run`, which `gousm demo` takes too and passes on.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Tuning {
+    /// Capture-to-publish latency budget: the forward pass stops at the last anytime stage that
+    /// fits. `camera` (default): the camera's measured period, soft (when nothing fits, stage 0
+    /// runs: the frame rate holds, the resolution gives); MS: a hard budget in milliseconds
+    /// (frames that cannot make it are dropped); `none`: always --max-stage.
+    #[arg(long, value_name = "camera|none|MS", default_value = "camera")]
+    pub budget_ms: String,
+    /// Thread layout on the cores (see `gousm_runtime::affinity`).
+    #[arg(long, value_enum, default_value = "shared")]
+    pub layout: CoreLayout,
+    /// Tune the int8 network's thread count at run time: fewer threads while the passes run
+    /// slower than calibrated and fewer measure faster (another process on a core), back when
+    /// they no longer do (`gousm_runtime::threads`). Off by default: on the 2-core machines
+    /// measured so far it gained nothing beyond the noise and its trials cost p99.
+    #[arg(long)]
+    pub adapt_threads: bool,
+    /// Threads of the occlusion mask + GOAPP: 1 (the calling thread), or 2 (two bands of rows
+    /// at once, the second on the forward pass's pool, idle between passes).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub post_threads: u8,
+}
+
+impl Tuning {
+    /// These options as `gousm run` flags.
+    pub fn flags(&self) -> Vec<String> {
+        let layout = match self.layout {
+            CoreLayout::Shared => "shared",
+            CoreLayout::LightOnCore1 => "light-on-core1",
+            CoreLayout::Split => "split",
+        };
+        let mut f: Vec<String> = ["--layout", layout, "--budget-ms", &self.budget_ms]
+            .map(String::from)
+            .into();
+        if self.adapt_threads {
+            f.push("--adapt-threads".into());
+        }
+        f.extend(["--post-threads".into(), self.post_threads.to_string()]);
+        f
+    }
+}
+
 fn positive(name: &str, v: f64) -> anyhow::Result<f64> {
     if !(v.is_finite() && v > 0.0) {
         bail!("--{name} {v}: must be a positive number");
@@ -103,13 +129,14 @@ fn positive(name: &str, v: f64) -> anyhow::Result<f64> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     // Before any other thread exists: candle reads its thread count once, on first use.
     // SAFETY: single-threaded at this point (clap parsing only).
-    unsafe { args.layout.export_candle_threads() };
+    unsafe { args.tuning.layout.export_candle_threads() };
     // Keep the forward pass's multi-megabyte activations in the process between frames instead
     // of page-faulting them in again every frame (measured: both precisions get faster).
     gousm_model::quant::tune_allocator();
     signals::install();
     let camera_timeout = Duration::from_secs_f64(positive("camera-timeout", args.camera_timeout)?);
     let budget: Budget = args
+        .tuning
         .budget_ms
         .parse()
         .map_err(|e| anyhow::anyhow!("--budget-ms {e}"))?;
@@ -181,15 +208,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         Box::new(
             GousmRefine::new(format.width, Default::default(), args.neighbours)
-                .banded(args.post_threads == 2),
+                .banded(args.tuning.post_threads == 2),
         )
     };
 
     let mut cfg = PipelineConfig::new(format);
     cfg.budget = budget;
     cfg.max_stage = args.max_stage;
-    cfg.layout = args.layout;
-    cfg.adapt_threads = args.adapt_threads;
+    cfg.layout = args.tuning.layout;
+    cfg.adapt_threads = args.tuning.adapt_threads;
     cfg.camera_timeout = Some(camera_timeout);
     let pid = std::process::id();
     let (source, sink) = ipc_ends(
@@ -203,7 +230,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Pipeline::start(cfg, model, refine, source, sink).context("starting the pipeline")?;
     log(format!(
         "running (layout {:?}, budget {}, calibrated forward ms per stage {:?})",
-        args.layout,
+        args.tuning.layout,
         match budget {
             Budget::Fixed(us) => format!("{:.1} ms", us as f64 / 1e3),
             Budget::CameraPeriod => "the camera period".into(),
@@ -252,4 +279,36 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("{e}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(clap::Parser)]
+    struct RunFlags {
+        #[command(flatten)]
+        tuning: Tuning,
+    }
+
+    #[test]
+    fn tuning_flags_parse_back_to_the_same_options() {
+        // What `gousm demo` passes on is what `gousm run` then reads.
+        for (layout, adapt_threads, post_threads, budget_ms) in [
+            (CoreLayout::Shared, false, 1, "camera"),
+            (CoreLayout::LightOnCore1, true, 2, "none"),
+            (CoreLayout::Split, false, 2, "12.5"),
+        ] {
+            let t = Tuning {
+                budget_ms: budget_ms.into(),
+                layout,
+                adapt_threads,
+                post_threads,
+            };
+            let args = std::iter::once("gousm-run".to_string()).chain(t.flags());
+            let back = RunFlags::try_parse_from(args).unwrap().tuning;
+            assert_eq!(format!("{back:?}"), format!("{t:?}"));
+        }
+    }
 }
