@@ -822,14 +822,14 @@ fn bias_or_zeros(bias: Option<&Tensor>, co: usize, like: &Tensor) -> Result<Tens
 pub(crate) trait ConvCfg: Copy {
     /// What the shape errors call the convolution.
     const NAME: &'static str;
-    fn as_3d(self) -> Conv3dCfg;
+    fn into_3d(self) -> Conv3dCfg;
     /// `t`'s dimensions, depth 1 inserted before the last two for a 2-D convolution.
     fn dims5(t: &Tensor) -> Result<[usize; 5]>;
 }
 
 impl ConvCfg for Conv2dCfg {
     const NAME: &'static str = "conv2d";
-    fn as_3d(self) -> Conv3dCfg {
+    fn into_3d(self) -> Conv3dCfg {
         Conv3dCfg {
             stride: [1, self.stride.0, self.stride.1],
             padding: [0, self.padding.0, self.padding.1],
@@ -844,7 +844,7 @@ impl ConvCfg for Conv2dCfg {
 
 impl ConvCfg for Conv3dCfg {
     const NAME: &'static str = "conv3d";
-    fn as_3d(self) -> Conv3dCfg {
+    fn into_3d(self) -> Conv3dCfg {
         self
     }
     fn dims5(t: &Tensor) -> Result<[usize; 5]> {
@@ -868,7 +868,7 @@ pub(crate) fn conv_act_on<C: ConvCfg>(
     if ci != c {
         candle_core::bail!("{}: input has {c} channels, weight expects {ci}", C::NAME);
     }
-    let cfg = cfg.as_3d();
+    let cfg = cfg.into_3d();
     let g = ConvGeom {
         b,
         c,
