@@ -24,7 +24,7 @@
 //! is candle's elementwise ops and its thread pool waiting (spinning) on the loaded machine.
 
 use super::float::{Float, as_f32, as_f32_mut, contiguous, to_vec};
-use super::gemm::{self, F32Path, NR};
+use super::gemm::{self, F32Path, NR, Threading};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
@@ -331,7 +331,20 @@ fn forward_generic<T: Float>(x: &[T], w: &[T], g: &ConvGeom, out: &mut [T], cols
     let kd = g.kdim();
     cols.resize(kd * n, T::ZERO);
     im2col(x, g, cols);
-    gemm::matmul(g.co, n, kd, w, kd, 1, cols, n, 1, out, false);
+    gemm::matmul(
+        g.co,
+        n,
+        kd,
+        w,
+        kd,
+        1,
+        cols,
+        n,
+        1,
+        out,
+        false,
+        Threading::Pool,
+    );
 }
 
 /// The implicit im2col of one batch item: the micro-kernel reads `buf[off[k] + n]` for flat
@@ -591,7 +604,7 @@ impl ConvOp {
                 let (lo, hi) = (p * step, ((p + 1) * step).min(n));
                 let mut d = vec![T::ZERO; g.co * kd];
                 if hi > lo {
-                    gemm::matmul_serial(
+                    gemm::matmul(
                         g.co,
                         kd,
                         hi - lo,
@@ -602,6 +615,8 @@ impl ConvOp {
                         1,
                         n,
                         &mut d,
+                        false,
+                        Threading::Caller,
                     );
                 }
                 d
@@ -751,7 +766,20 @@ impl ConvOp {
                 _ => false,
             };
             if !fast {
-                gemm::matmul(kd, n, g.co, &wv, 1, kd, gb, n, 1, &mut dcols, false);
+                gemm::matmul(
+                    kd,
+                    n,
+                    g.co,
+                    &wv,
+                    1,
+                    kd,
+                    gb,
+                    n,
+                    1,
+                    &mut dcols,
+                    false,
+                    Threading::Pool,
+                );
             }
             col2im(&dcols, g, dxb);
         }

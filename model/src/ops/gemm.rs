@@ -65,6 +65,15 @@ pub(crate) fn threads() -> usize {
     rayon::current_num_threads().max(1)
 }
 
+/// Where a [`matmul`] runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Threading {
+    /// On rayon's pool, for products large enough to pay for it.
+    Pool,
+    /// On the calling thread only (callers parallelise around it).
+    Caller,
+}
+
 /// `dst (m x n, row-major, contiguous) (+)= A · B` with A and B given by element strides.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn matmul<T: Float>(
@@ -79,6 +88,7 @@ pub(crate) fn matmul<T: Float>(
     b_cs: usize,
     dst: &mut [T],
     accumulate: bool,
+    threading: Threading,
 ) {
     assert!(dst.len() >= m * n);
     if m == 0 || n == 0 {
@@ -90,57 +100,14 @@ pub(crate) fn matmul<T: Float>(
         }
         return;
     }
-    let par = if threads() > 1 && m * n * k > 32 * 1024 {
+    // Bounds: the largest element each operand touches.
+    assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
+    assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
+    let par = if threading == Threading::Pool && threads() > 1 && m * n * k > 32 * 1024 {
         gemm::Parallelism::Rayon(threads())
     } else {
         gemm::Parallelism::None
     };
-    product(m, n, k, a, a_rs, a_cs, b, b_rs, b_cs, dst, accumulate, par);
-}
-
-/// `dst (m x n) = A · B` on the calling thread only (callers parallelise around it).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn matmul_serial<T: Float>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[T],
-    a_rs: usize,
-    a_cs: usize,
-    b: &[T],
-    b_rs: usize,
-    b_cs: usize,
-    dst: &mut [T],
-) {
-    assert!(dst.len() >= m * n);
-    if m == 0 || n == 0 || k == 0 {
-        return;
-    }
-    let serial = gemm::Parallelism::None;
-    product(m, n, k, a, a_rs, a_cs, b, b_rs, b_cs, dst, false, serial);
-}
-
-/// The `gemm` crate's `dst (+)= A · B` for [`matmul`] and [`matmul_serial`], `m`, `n`, `k` > 0
-/// and `dst` at least `m x n` (checked by them).
-#[allow(clippy::too_many_arguments)]
-#[inline(always)]
-fn product<T: Float>(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[T],
-    a_rs: usize,
-    a_cs: usize,
-    b: &[T],
-    b_rs: usize,
-    b_cs: usize,
-    dst: &mut [T],
-    accumulate: bool,
-    par: gemm::Parallelism,
-) {
-    // Bounds: the largest element each operand touches.
-    assert!(a.len() > (m - 1) * a_rs + (k - 1) * a_cs);
-    assert!(b.len() > (k - 1) * b_rs + (n - 1) * b_cs);
     // SAFETY: the asserts above keep every access of gemm inside the three slices.
     unsafe {
         gemm::gemm(
@@ -1003,7 +970,7 @@ mod tests {
                 .collect();
             let off: Vec<usize> = (0..k).map(|kk| kk * n).collect();
             let mut r = vec![0f32; m * n];
-            matmul(m, n, k, &a, k, 1, &b, n, 1, &mut r, false);
+            matmul(m, n, k, &a, k, 1, &b, n, 1, &mut r, false, Threading::Pool);
             for &path in &paths {
                 let mut d = vec![f32::NAN; m * n];
                 assert!(offset_gemm_f32(path, &a, m, k, &b, &off, n, &mut d));
