@@ -3,7 +3,6 @@
 //! disparity per frame (green channel / 4 as disparity, red > 127 as the mask), so the whole
 //! camera -> frames -> disparity -> sink path runs end to end without the network.
 
-use anyhow::Context;
 use clap::Parser;
 use gousm_ipc::source::pattern_fill;
 use gousm_ipc::tool::{self, WaitArgs};
