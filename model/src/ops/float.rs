@@ -91,23 +91,6 @@ pub(crate) fn contiguous<'a, T: Float>(
 /// The gradients of a two-input op with respect to its inputs.
 pub(crate) type Grads2 = Result<(Option<Tensor>, Option<Tensor>)>;
 
-/// The `(b, c, h, w)` of two 4-D inputs that must have one shape (left and right features).
-pub(crate) fn same_dims4(
-    l1: &Layout,
-    l2: &Layout,
-    op: &str,
-) -> Result<(usize, usize, usize, usize)> {
-    let dims = l1.shape().dims4()?;
-    if l2.shape().dims() != l1.shape().dims() {
-        candle_core::bail!(
-            "{op}: left {:?} and right {:?} differ",
-            l1.shape(),
-            l2.shape()
-        );
-    }
-    Ok(dims)
-}
-
 /// The gradients `dl`, `dr` of a two-input op as tensors shaped like its inputs `l`, `r`.
 pub(crate) fn grads_like<T: Float>((l, r): (&Tensor, &Tensor), dl: Vec<T>, dr: Vec<T>) -> Grads2 {
     let dev = l.device();
@@ -178,6 +161,53 @@ impl<O: FloatOp2> CustomOp2 for Op2<O> {
             candle_core::DType::F64 => self.0.backward::<f64>((a, b), y, g),
             d => candle_core::bail!("{} backward: unsupported dtype {d:?}", O::SHORT),
         }
+    }
+}
+
+/// `(b, c, h, w)` of a 4-D tensor.
+pub(crate) type Dims4 = (usize, usize, usize, usize);
+
+/// A two-input op on a left and a right feature map of one `(B, C, H, W)` shape: [`Pair`]
+/// makes it a [`FloatOp2`], with the check that the two shapes agree written once.
+pub(crate) trait PairOp: Send + Sync {
+    /// candle's name of the op.
+    const NAME: &'static str;
+    /// What the forward pass's errors call the op.
+    const SHORT: &'static str;
+    /// The output shape for features of `dims`, or why the op cannot run on them.
+    fn out_shape(&self, dims: Dims4) -> Result<Shape>;
+    fn fwd<T: Float>(&self, l: &[T], r: &[T], dims: Dims4) -> Vec<T>;
+    /// The gradients with respect to `l` and `r` of the output gradient `gy`, in `T`.
+    fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Grads2;
+}
+
+/// A [`PairOp`] as a [`FloatOp2`] (and, in [`Op2`], candle's `CustomOp2`).
+pub(crate) struct Pair<O>(pub O);
+
+impl<O: PairOp> FloatOp2 for Pair<O> {
+    const NAME: &'static str = O::NAME;
+    const SHORT: &'static str = O::SHORT;
+    type Dims = Dims4;
+
+    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Dims4, Shape)> {
+        let dims = l1.shape().dims4()?;
+        if l2.shape().dims() != l1.shape().dims() {
+            candle_core::bail!(
+                "{}: left {:?} and right {:?} differ",
+                O::SHORT,
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        Ok((dims, self.0.out_shape(dims)?))
+    }
+
+    fn forward<T: Float>(&self, l: &[T], r: &[T], dims: Dims4) -> Vec<T> {
+        self.0.fwd(l, r, dims)
+    }
+
+    fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
+        self.0.bwd_t::<T>(l, r, g)
     }
 }
 

@@ -4,8 +4,8 @@
 //! for `x >= d`, and 0 where `x - d` falls outside the right image. Channels are split into `groups`
 //! consecutive blocks. Custom op with an exact backward.
 
-use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, grads_like, same_dims4, to_vec};
-use candle_core::{Layout, Result, Shape, Tensor};
+use super::float::{Dims4, Float, Grads2, Op2, Pair, PairOp, SendPtr, grads_like, to_vec};
+use candle_core::{Result, Shape, Tensor};
 use rayon::prelude::*;
 
 #[derive(Clone, Copy)]
@@ -14,8 +14,15 @@ struct Gwc {
     levels: usize,
 }
 
-impl Gwc {
-    fn fwd<T: Float>(&self, l: &[T], r: &[T], b: usize, c: usize, h: usize, w: usize) -> Vec<T> {
+impl PairOp for Gwc {
+    const NAME: &'static str = "gousm-gwc-volume";
+    const SHORT: &'static str = "gwc";
+
+    fn out_shape(&self, (b, _, h, w): Dims4) -> Result<Shape> {
+        Ok(Shape::from((b, self.groups, self.levels, h, w)))
+    }
+
+    fn fwd<T: Float>(&self, l: &[T], r: &[T], (b, c, h, w): Dims4) -> Vec<T> {
         let (g, dl) = (self.groups, self.levels);
         let cg = c / g;
         let inv = T::of(1.0 / cg as f64);
@@ -47,7 +54,6 @@ impl Gwc {
         out
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn bwd_t<T: Float>(&self, l: &Tensor, r: &Tensor, gy: &Tensor) -> Grads2 {
         let (b, c, h, w) = l.dims4()?;
         let (g, dl) = (self.groups, self.levels);
@@ -81,29 +87,6 @@ impl Gwc {
     }
 }
 
-impl FloatOp2 for Gwc {
-    const NAME: &'static str = "gousm-gwc-volume";
-    const SHORT: &'static str = "gwc";
-    /// `(b, c, h, w)` of either input.
-    type Dims = (usize, usize, usize, usize);
-
-    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)> {
-        let (b, c, h, w) = same_dims4(l1, l2, Self::SHORT)?;
-        Ok((
-            (b, c, h, w),
-            Shape::from((b, self.groups, self.levels, h, w)),
-        ))
-    }
-
-    fn forward<T: Float>(&self, l: &[T], r: &[T], (b, c, h, w): Self::Dims) -> Vec<T> {
-        self.fwd(l, r, b, c, h, w)
-    }
-
-    fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
-        self.bwd_t::<T>(l, r, g)
-    }
-}
-
 /// Group-wise correlation volume (B, groups, levels, H, W) of left/right features (B, C, H, W);
 /// `C` must be a multiple of `groups`. Level `d` compares left pixel x with right pixel x - d.
 pub fn gwc_volume(left: &Tensor, right: &Tensor, groups: usize, levels: usize) -> Result<Tensor> {
@@ -112,13 +95,13 @@ pub fn gwc_volume(left: &Tensor, right: &Tensor, groups: usize, levels: usize) -
         candle_core::bail!("gwc: {c} channels cannot form {groups} groups (levels {levels})");
     }
     left.contiguous()?
-        .apply_op2(&right.contiguous()?, Op2(Gwc { groups, levels }))
+        .apply_op2(&right.contiguous()?, Op2(Pair(Gwc { groups, levels })))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
+    use crate::ops::testutil::{assert_close, fd_check, rand_tensor, values_f64};
     use candle_core::DType;
 
     #[test]
@@ -126,14 +109,8 @@ mod tests {
         let (b, c, h, w, g, dl) = (2, 6, 3, 7, 3, 9);
         let l = rand_tensor(&[b, c, h, w], 1, DType::F64);
         let r = rand_tensor(&[b, c, h, w], 2, DType::F64);
-        let got: Vec<f64> = gwc_volume(&l, &r, g, dl)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let lv: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
-        let rv: Vec<f64> = r.flatten_all().unwrap().to_vec1().unwrap();
+        let got = values_f64(&gwc_volume(&l, &r, g, dl).unwrap());
+        let (lv, rv) = (values_f64(&l), values_f64(&r));
         let mut want = vec![0.0; b * g * dl * h * w];
         for bi in 0..b {
             for gi in 0..g {

@@ -9,8 +9,8 @@
 //! is a constant of the op (no gradient through the sampling positions: the estimate gets its
 //! gradient through the residual it is added to, as RAFT's iterations detach theirs).
 
-use super::float::{Float, FloatOp2, Grads2, Op2, SendPtr, grads_like, same_dims4, to_vec};
-use candle_core::{Layout, Result, Shape, Tensor};
+use super::float::{Dims4, Float, Grads2, Op2, Pair, PairOp, SendPtr, grads_like, to_vec};
+use candle_core::{Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// The sampling of one row: pixel `x` of offset `k` interpolates the right row between
@@ -71,15 +71,25 @@ impl WarpCorr {
     fn offsets(&self) -> usize {
         2 * self.radius + 1
     }
+}
+
+impl PairOp for WarpCorr {
+    const NAME: &'static str = "gousm-warp-correlation";
+    const SHORT: &'static str = "warp correlation";
+
+    fn out_shape(&self, (b, _, h, w): Dims4) -> Result<Shape> {
+        if self.disp.len() != b * h * w {
+            candle_core::bail!(
+                "warp correlation: disparity has {} values, features {b}x{h}x{w}",
+                self.disp.len()
+            );
+        }
+        Ok(Shape::from((b, self.offsets(), h, w)))
+    }
 
     /// One task per row (b, y): the row's taps once, then per channel one pass along the row
     /// that reads `n + 1` consecutive right pixels per left pixel and adds its `n` products.
-    fn fwd<T: Float>(
-        &self,
-        l: &[T],
-        r: &[T],
-        (b, c, h, w): (usize, usize, usize, usize),
-    ) -> Vec<T> {
+    fn fwd<T: Float>(&self, l: &[T], r: &[T], (b, c, h, w): Dims4) -> Vec<T> {
         let n = self.offsets();
         let hw = h * w;
         let inv = T::of(1.0 / c as f64);
@@ -174,31 +184,6 @@ impl WarpCorr {
     }
 }
 
-impl FloatOp2 for WarpCorr {
-    const NAME: &'static str = "gousm-warp-correlation";
-    const SHORT: &'static str = "warp correlation";
-    type Dims = (usize, usize, usize, usize);
-
-    fn shape(&self, l1: &Layout, l2: &Layout) -> Result<(Self::Dims, Shape)> {
-        let (b, c, h, w) = same_dims4(l1, l2, Self::SHORT)?;
-        if self.disp.len() != b * h * w {
-            candle_core::bail!(
-                "warp correlation: disparity has {} values, features {b}x{h}x{w}",
-                self.disp.len()
-            );
-        }
-        Ok(((b, c, h, w), Shape::from((b, self.offsets(), h, w))))
-    }
-
-    fn forward<T: Float>(&self, l: &[T], r: &[T], dims: Self::Dims) -> Vec<T> {
-        self.fwd(l, r, dims)
-    }
-
-    fn backward<T: Float>(&self, (l, r): (&Tensor, &Tensor), _y: &Tensor, g: &Tensor) -> Grads2 {
-        self.bwd_t::<T>(l, r, g)
-    }
-}
-
 /// Correlation `(B, 2 radius + 1, H, W)` of left features `(B, C, H, W)` with the right ones
 /// sampled at `x - disp + offset` for offsets `-radius..=radius`; `disp` `(B, 1, H, W)` in pixels
 /// of this resolution (see the module doc). Gradients flow to both features, not to `disp`.
@@ -225,13 +210,13 @@ pub fn warp_correlation(
         .flatten_all()?
         .to_vec1()?;
     left.contiguous()?
-        .apply_op2(&right.contiguous()?, Op2(WarpCorr { disp, radius }))
+        .apply_op2(&right.contiguous()?, Op2(Pair(WarpCorr { disp, radius })))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, fd_check, rand_tensor};
+    use crate::ops::testutil::{assert_close, fd_check, rand_tensor, values_f64};
     use candle_core::{DType, Device};
 
     /// Disparities in 0..span, fractional, with some beyond the borders.
@@ -249,15 +234,8 @@ mod tests {
         let l = rand_tensor(&[b, c, h, w], 1, DType::F64);
         let rt = rand_tensor(&[b, c, h, w], 2, DType::F64);
         let d = disp(b, h, w, 12.0, DType::F64);
-        let got: Vec<f64> = warp_correlation(&l, &rt, &d, r)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
-        let lv: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
-        let rv: Vec<f64> = rt.flatten_all().unwrap().to_vec1().unwrap();
-        let dv: Vec<f64> = d.flatten_all().unwrap().to_vec1().unwrap();
+        let got = values_f64(&warp_correlation(&l, &rt, &d, r).unwrap());
+        let (lv, rv, dv) = (values_f64(&l), values_f64(&rt), values_f64(&d));
         // The right row as a function: linear between pixels, constant beyond the ends.
         let sample = |bi: usize, cc: usize, y: usize, p: f64| -> f64 {
             let at = |i: usize| rv[((bi * c + cc) * h + y) * w + i];
