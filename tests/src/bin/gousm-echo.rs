@@ -3,7 +3,6 @@
 //! disparity per frame (green channel / 4 as disparity, red > 127 as the mask), so the whole
 //! camera -> frames -> disparity -> sink path runs end to end without the network.
 
-use anyhow::Context;
 use clap::Parser;
 use gousm_ipc::source::pattern_fill;
 use gousm_ipc::tool::{self, WaitArgs};
@@ -172,9 +171,7 @@ fn main() {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let names = ServiceNames::new(&args.service_prefix)
-        .with_context(|| format!("--service-prefix {:?}", args.service_prefix))?;
-    let plan = args.wait.plan().map_err(anyhow::Error::msg)?;
+    let (names, plan) = tool::checked_flags(&args.service_prefix, &args.wait)?;
     let (node, _) = create_node("gousm-echo")?;
     let mut frames = FrameSubscriber::new(&node, &names)?;
     tool::configure(&mut frames, &plan);
