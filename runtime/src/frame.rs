@@ -149,7 +149,9 @@ pub struct FrameSlot {
     /// into its input tensors ([`crate::model::DepthModel::forward`]).
     pub left: Vec<u8>,
     pub right: Vec<u8>,
-    /// Raw output of the last stage run, `stage_width * stage_height` used (capacity: full size).
+    /// Raw output of the last stage run when it is a lower-resolution stage,
+    /// `stage_width * stage_height` used (capacity: the half-resolution stage's); a
+    /// full-resolution stage writes straight into `disparity` ([`Self::stage_out`]).
     pub stage_disp: Vec<f32>,
     /// Full-resolution disparity (px) after upsampling and GOAPP.
     pub disparity: gousm_model::DisparityMap,
@@ -174,7 +176,10 @@ impl FrameSlot {
             meta: FrameMeta::default(),
             left: vec![0; 3 * n],
             right: vec![0; 3 * n],
-            stage_disp: vec![0.0; n],
+            stage_disp: {
+                let (sw, sh) = stage_size(MAX_STAGES - 2, format.width, format.height);
+                vec![0.0; sw * sh]
+            },
             disparity: gousm_model::Plane::new(format.width, format.height),
             mask: gousm_model::Plane::new(format.width, format.height),
             confidence: vec![0.0; n],
@@ -212,16 +217,34 @@ impl FrameSlot {
         row_to_planar(right, RowPixels::Rgb8, &mut self.right, n, 0, n);
     }
 
+    /// Whether anytime stage `stage` has the frame's size (then it is written straight into
+    /// `disparity`).
+    pub fn is_full_resolution(&self, stage: usize) -> bool {
+        let (w, h) = (self.format.width, self.format.height);
+        stage_size(stage, w, h) == (w, h)
+    }
+
+    /// Where the forward pass writes anytime stage `stage`: `disparity` itself at full
+    /// resolution, else `stage_disp` (which [`Self::upsample`] then brings to full resolution).
+    /// (The forward stage writes the same choice out field by field, to lend the inputs
+    /// beside it.)
+    pub fn stage_out(&mut self, stage: usize) -> &mut [f32] {
+        if self.is_full_resolution(stage) {
+            &mut self.disparity.data
+        } else {
+            &mut self.stage_disp
+        }
+    }
+
     /// Bilinear upsampling of `stage_disp` (stage size in `meta`) into `disparity`.
     /// Values stay as they are: the network gives every stage in full-resolution pixels.
-    /// A full-resolution stage costs nothing: the two buffers (same length) swap owners.
+    /// A full-resolution stage costs nothing: the forward pass wrote it into `disparity`.
     pub fn upsample(&mut self) {
         let (sw, sh) = (
             self.meta.stage_width as usize,
             self.meta.stage_height as usize,
         );
-        if sw == self.format.width && sh == self.format.height {
-            std::mem::swap(&mut self.stage_disp, &mut self.disparity.data);
+        if self.is_full_resolution(self.meta.stage as usize) {
             return;
         }
         self.upsampler.upsample(
@@ -497,8 +520,9 @@ mod tests {
         for k in 0..MAX_STAGES {
             let (sw, sh) = stage_size(k, w, h);
             let src: Vec<f32> = (0..sw * sh).map(|i| (i % 89) as f32 * 0.25).collect();
-            s.stage_disp[..sw * sh].copy_from_slice(&src);
+            s.stage_out(k)[..sw * sh].copy_from_slice(&src);
             (s.meta.stage_width, s.meta.stage_height) = (sw as u32, sh as u32);
+            s.meta.stage = k as u8;
             s.upsample();
             let mut want = vec![0.0; w * h];
             gousm_model::ops::resize_plane(&src, sw, sh, &mut want, w, h);

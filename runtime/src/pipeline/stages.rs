@@ -119,7 +119,11 @@ impl Stage for Forward {
         let s = &mut *slot;
         let (w, h) = (s.format.width, s.format.height);
         let out = ForwardOut {
-            disparity: &mut s.stage_disp,
+            disparity: if s.is_full_resolution(stage) {
+                &mut s.disparity.data
+            } else {
+                &mut s.stage_disp
+            },
             confidence: &mut s.confidence,
         };
         match self.model.forward(&s.left, &s.right, w, h, stage, out) {
