@@ -11,8 +11,9 @@
 //! The receive stage writes each frame's rows straight from the source (the loaned
 //! shared-memory sample) into the slot's planar 8-bit images ([`FrameSlot::write_row`]):
 //! there is no other copy of the images and no separate preprocessing stage. One conversion
-//! remains, inside the forward stage: candle's input tensors are made from the slot's planes
-//! as f32 (candle tensors own their storage), 2 x 5.8 MB at 1248x384.
+//! remains, inside the forward stage: the slot's planes into the network's f32 input tensors
+//! (2 x 5.8 MB at 1248x384; candle tensors own their storage), written in place into the
+//! tensors of the previous frame.
 //!
 //! This file holds the wiring and the drop accounting. The stages are in submodules: the
 //! receive loop (`receive`), and forward, post and publish as `stages::Stage`s
