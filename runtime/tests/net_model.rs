@@ -36,22 +36,36 @@ fn input_tensor(v: &[u8], w: usize, h: usize) -> Tensor {
     Tensor::from_vec(f, (1, 3, h, w), &Device::Cpu).unwrap()
 }
 
-#[test]
-fn saved_weights_load_and_match_the_network() {
-    let dir = std::env::temp_dir().join(format!("gousm-runtime-net-{}", std::process::id()));
+/// Tiny random weights saved in a fresh folder `tag` (seed `seed`), the network itself, and
+/// the runtime's f32 model of that file for `w x h` frames; the caller removes the folder.
+fn tiny_saved(
+    tag: &str,
+    seed: u64,
+    (w, h): (usize, usize),
+) -> (
+    std::path::PathBuf,
+    gousm_model::net::Gousm,
+    Box<dyn gousm_runtime::model::DepthModel>,
+) {
+    let dir = std::env::temp_dir().join(format!("gousm-runtime-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("tiny.safetensors");
-    let reference = common::tiny_weights(&path, 5);
-
-    let (w, h) = (40usize, 24usize);
+    let reference = common::tiny_weights(&path, seed);
     let choice =
         ModelChoice::from_flags(Some(path.clone()), false, "edge", false, Precision::F32).unwrap();
-    let mut model = choice
+    let model = choice
         .load(FrameFormat {
             width: w,
             height: h,
         })
         .unwrap();
+    (dir, reference, model)
+}
+
+#[test]
+fn saved_weights_load_and_match_the_network() {
+    let (w, h) = (40usize, 24usize);
+    let (dir, reference, mut model) = tiny_saved("net", 5, (w, h));
     assert!(model.describe().contains("tiny"), "{}", model.describe());
     let (left, right) = planar_pair(w, h);
     let mut out = ForwardBuffers::new(w, h);
@@ -77,18 +91,7 @@ fn consecutive_frames_of_other_content_and_size_match_the_network() {
     // The model converts each frame into the input tensors of the previous one, in place:
     // frames of other content and of another size give the network's own outputs. (The int8
     // model's activations kept between frames are tested in the model crate.)
-    let dir = std::env::temp_dir().join(format!("gousm-runtime-seq-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("tiny.safetensors");
-    let reference = common::tiny_weights(&path, 6);
-    let choice =
-        ModelChoice::from_flags(Some(path.clone()), false, "edge", false, Precision::F32).unwrap();
-    let mut model = choice
-        .load(FrameFormat {
-            width: 40,
-            height: 24,
-        })
-        .unwrap();
+    let (dir, reference, mut model) = tiny_saved("seq", 6, (40, 24));
     let shifted = |(l, r): (Vec<u8>, Vec<u8>)| (r, l);
     let frames = [
         (40usize, 24usize, planar_pair(40, 24)),

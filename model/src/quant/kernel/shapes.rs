@@ -32,16 +32,10 @@ impl ConvShape {
         pad: usize,
         dilation: usize,
     ) -> Self {
-        Self {
-            batch,
-            cin,
-            cout,
-            input: [1, h, w],
-            kernel: [1, k, k],
-            stride: [1, stride, stride],
-            pad: [0, pad, pad],
-            dilation: [1, dilation, dilation],
-        }
+        // A 3-D shape of depth 1 whose depth axis is the identity.
+        let mut s = Self::conv3d(batch, cin, cout, 1, h, w, k, stride, pad, dilation);
+        (s.kernel[0], s.stride[0], s.pad[0], s.dilation[0]) = (1, 1, 0, 1);
+        s
     }
 
     #[allow(clippy::too_many_arguments)]
