@@ -1238,7 +1238,9 @@ impl<'a> Graph<'a> {
             return Ok(None);
         }
         let t0 = self.prof.start();
-        let mut slot = self.take_slot(i);
+        // Only a u8 output is surely the pass's own (see `conv_internal`).
+        let keep = matches!(self.int8_conv_of(i)?.1, OutKind::U8(_));
+        let mut slot = if keep { self.take_slot(i) } else { None };
         let (q, out) = self.int8_conv_of(i)?;
         let cout = q.cout;
         let y = q.forward_parts_in(parts, along_batch, out, slot.as_mut());
@@ -1260,9 +1262,26 @@ impl<'a> Graph<'a> {
 
     /// Layer `i` on `x`, adding `res` (f32 or quantised) before the layer's post activation.
     fn conv(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        self.conv_keeping(i, x, res, false)
+    }
+
+    /// [`Self::conv`] of a layer whose output stays inside the pass even when it is f32 (the
+    /// features the cost volume reads, the score volume): kept for the next pass like the u8
+    /// activations. Never for a value the pass returns.
+    fn conv_internal(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
+        self.conv_keeping(i, x, res, true)
+    }
+
+    fn conv_keeping(
+        &mut self,
+        i: usize,
+        x: &V,
+        res: Option<&V>,
+        keep_f32: bool,
+    ) -> candle_core::Result<V> {
         let t0 = self.prof.start();
         let y = if self.is_int8(i) {
-            self.conv_int8(i, x, res)?
+            self.conv_int8(i, x, res, keep_f32)?
         } else {
             self.conv_f32(i, x, res)?
         };
@@ -1400,8 +1419,16 @@ impl<'a> Graph<'a> {
         })
     }
 
-    fn conv_int8(&mut self, i: usize, x: &V, res: Option<&V>) -> candle_core::Result<V> {
-        let mut slot = self.take_slot(i);
+    fn conv_int8(
+        &mut self,
+        i: usize,
+        x: &V,
+        res: Option<&V>,
+        keep_f32: bool,
+    ) -> candle_core::Result<V> {
+        // u8 outputs are always the pass's own; an f32 one only where the caller says so.
+        let keep = keep_f32 || matches!(self.int8_conv_of(i)?.1, OutKind::U8(_));
+        let mut slot = if keep { self.take_slot(i) } else { None };
         let y = self.conv_int8_in(i, x, res, slot.as_mut());
         self.put_slot(i, slot);
         y
@@ -1578,7 +1605,7 @@ fn graph_forward(
         let y = g.conv(c1, &f, None)?;
         f = g.conv(c2, &y, Some(&f))?;
     }
-    let f = g.conv(fe.out, &f, None)?;
+    let f = g.conv_internal(fe.out, &f, None)?;
     let f = g.dequantized("features to f32", Kept::Features, &f)?;
     let (fl, fr) = (f.narrow(0, 0, b)?, f.narrow(0, b, b)?);
 
@@ -1603,7 +1630,7 @@ fn graph_forward(
         }
     };
     for &i in &convs3d[1..] {
-        hagg = g.conv(i, &hagg, None)?;
+        hagg = g.conv_internal(i, &hagg, None)?;
     }
     let mut score = hagg.f32()?.squeeze(1)?;
     if let Some(sg) = net.semi_global {

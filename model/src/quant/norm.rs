@@ -13,7 +13,7 @@
 //! kernel path or the number of threads (the pinned outputs check that).
 
 use super::kernel::{SyncPtr, cl_stride, round_up4};
-use super::ops::{BatchStatsNorm, OutKind, QParams, ResView};
+use super::ops::{BatchStatsNorm, Dest, OutKind, QParams, ResView};
 use candle_core::{CpuStorage, Shape};
 use rayon::prelude::*;
 
@@ -34,8 +34,8 @@ thread_local! {
 
 /// The output of a convolution followed by `norm`: `conv` writes the `b x spatial` positions'
 /// f32 values channels-last with stride [`cl_stride`]`(c)` at the pointer it is given (the
-/// padding channels as 0); then the statistics, then the pass that writes `out`: a u8 output
-/// into `dest` when given (then no storage is returned), else into a fresh buffer.
+/// padding channels as 0); then the statistics, then the pass that writes `out`: into `dest`
+/// when it is a buffer (then no storage is returned), else into a fresh one.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn normalised(
     norm: &BatchStatsNorm,
@@ -44,7 +44,7 @@ pub(super) fn normalised(
     spatial: &[usize],
     residual: ResView,
     out: OutKind,
-    dest: Option<&mut [u8]>,
+    dest: Dest,
     conv: impl FnOnce(*mut f32) -> candle_core::Result<()>,
 ) -> candle_core::Result<(Option<CpuStorage>, Shape)> {
     if norm.gamma.len() != c || norm.beta.len() != c {
@@ -75,13 +75,14 @@ pub(super) fn normalised(
             OutKind::F32 => {
                 let mut dims = vec![b, c];
                 dims.extend_from_slice(spatial);
-                (Some(CpuStorage::F32(pass.to_f32_cf(&y))), Shape::from(dims))
+                let st = pass.to_f32_cf(&y, dest.f32()?)?.map(CpuStorage::F32);
+                (st, Shape::from(dims))
             }
             OutKind::U8(q) => {
                 let mut dims = vec![b];
                 dims.extend_from_slice(spatial);
                 dims.push(round_up4(c));
-                let st = pass.to_u8(&y, q, dest)?.map(CpuStorage::U8);
+                let st = pass.to_u8(&y, q, dest.u8()?)?.map(CpuStorage::U8);
                 (st, Shape::from(dims))
             }
         })
@@ -275,20 +276,41 @@ impl<'a> NormPass<'a> {
         Ok(Some(out))
     }
 
-    /// f32 channels-first `(b, c, spatial)`.
-    fn to_f32_cf(&self, y: &[f32]) -> Vec<f32> {
+    /// f32 channels-first `(b, c, spatial)` into `dest` when given (`None` returned), else
+    /// into a fresh buffer.
+    fn to_f32_cf(
+        &self,
+        y: &[f32],
+        dest: Option<&mut [f32]>,
+    ) -> candle_core::Result<Option<Vec<f32>>> {
         let m = y.len() / self.ld;
         let n = m * self.c;
-        let mut out: Vec<f32> = Vec::with_capacity(n);
-        let dst = SyncPtr(out.as_mut_ptr());
+        let mut out: Vec<f32> = Vec::new();
+        let fresh = dest.is_none();
+        let dst = match dest {
+            Some(d) if d.len() == n => SyncPtr(d.as_mut_ptr()),
+            Some(d) => {
+                return Err(err(format!(
+                    "qconv batch norm: output buffer of {} values, want {n}",
+                    d.len()
+                )));
+            }
+            None => {
+                out.reserve_exact(n);
+                SyncPtr(out.as_mut_ptr())
+            }
+        };
         let blk = self.positions_per_block();
         (0..m.div_ceil(blk)).into_par_iter().for_each(|k| {
             let (p0, p1) = (k * blk, ((k + 1) * blk).min(m));
             self.block_dispatch(y, p0, p1, Out::F32Cf(dst, n));
         });
+        if !fresh {
+            return Ok(None);
+        }
         // SAFETY: the blocks cover every position, each writing its c values.
         unsafe { out.set_len(n) };
-        out
+        Ok(Some(out))
     }
 
     fn block_dispatch(&self, y: &[f32], p0: usize, p1: usize, out: Out) {

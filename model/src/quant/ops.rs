@@ -432,7 +432,7 @@ impl QConv {
         slot: Option<&mut OutSlot>,
     ) -> candle_core::Result<Tensor> {
         let x = x.contiguous()?;
-        if let Some(slot) = slot.filter(|_| is_u8(out)) {
+        if let Some(slot) = slot {
             return self.call_in(&x, input_q, residual, out, slot);
         }
         let mut op = ConvCall {
@@ -480,8 +480,8 @@ impl QConv {
         let (_, shape) = self.input_data(xs, xl)?;
         let o = shape.output();
         let spatial = if self.is3d { &o[..] } else { &o[1..] };
-        let dims = self.u8_dims(shape.batch, spatial);
-        output_in(Some(slot), &dims, |dest| {
+        let (dims, dtype) = self.out_dims(out, shape.batch, spatial);
+        output_in(Some(slot), &dims, dtype, |dest| {
             let res = res
                 .map(|(st, l)| res_data(st, l).map(|r| (r, rq)))
                 .transpose()?;
@@ -546,7 +546,7 @@ impl QConv {
         l: &Layout,
         res: Option<(ResData, Option<QParams>)>,
         out_kind: OutKind,
-        dest: Option<&mut [u8]>,
+        dest: Dest,
     ) -> candle_core::Result<(Option<CpuStorage>, Shape)> {
         let (input, shape) = self.input_data(st, l)?;
         shape.validate().map_err(err)?;
@@ -637,7 +637,18 @@ impl QConv {
         };
         match out_kind {
             OutKind::F32 => {
-                let mut out = vec![0f32; m * self.cout];
+                let mut fresh = Vec::new();
+                let out = match dest.f32()? {
+                    Some(d) => {
+                        check_len(d, m * self.cout)?;
+                        d.fill(0.0);
+                        d
+                    }
+                    None => {
+                        fresh = vec![0f32; m * self.cout];
+                        &mut fresh[..]
+                    }
+                };
                 let sink = F32Sink {
                     epi,
                     out: SyncPtr(out.as_mut_ptr()),
@@ -645,12 +656,13 @@ impl QConv {
                 self.run_tiles(&shape, input, input_q.zp, &sink)?;
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(&spatial);
-                Ok((Some(CpuStorage::F32(out)), Shape::from(dims)))
+                let st = (!fresh.is_empty()).then_some(CpuStorage::F32(fresh));
+                Ok((st, Shape::from(dims)))
             }
             OutKind::U8(q) => {
                 let cp = round_up4(self.cout);
                 let mut fresh = Vec::new();
-                let out = match dest {
+                let out = match dest.u8()? {
                     Some(d) => {
                         check_len(d, m * cp)?;
                         d.fill(q.zp);
@@ -894,7 +906,7 @@ impl QConv {
             .iter()
             .map(|w| w * self.input_q.scale)
             .collect();
-        let run = |dest: Option<&mut [u8]>| {
+        let run = |dest: Dest| {
             self.run_rows(
                 &shape,
                 kernel::RowInput::Parts(&srcs),
@@ -906,17 +918,27 @@ impl QConv {
                 dest,
             )
         };
-        let dims = self.u8_dims(shape.batch, &spatial);
-        output_in(slot.filter(|_| is_u8(out_kind)), &dims, run).map(Some)
+        let (dims, dtype) = self.out_dims(out_kind, shape.batch, &spatial);
+        output_in(slot, &dims, dtype, run).map(Some)
     }
 
-    /// The dims of this conv's u8 output: `(batch, spatial.., Cp)`.
-    fn u8_dims(&self, batch: usize, spatial: &[usize]) -> Vec<usize> {
+    /// The dims and type of this conv's output: u8 `(batch, spatial.., Cp)` or f32
+    /// `(batch, cout, spatial..)`.
+    fn out_dims(&self, out: OutKind, batch: usize, spatial: &[usize]) -> (Vec<usize>, DType) {
         let mut d = Vec::with_capacity(spatial.len() + 2);
         d.push(batch);
-        d.extend_from_slice(spatial);
-        d.push(round_up4(self.cout));
-        d
+        match out {
+            OutKind::U8(_) => {
+                d.extend_from_slice(spatial);
+                d.push(round_up4(self.cout));
+                (d, DType::U8)
+            }
+            OutKind::F32 => {
+                d.push(self.cout);
+                d.extend_from_slice(spatial);
+                (d, DType::F32)
+            }
+        }
     }
 
     /// The tile kernels of this conv's path and threads into `sink`.
@@ -941,7 +963,7 @@ impl QConv {
         residual: ResView,
         out_kind: OutKind,
         spatial: &[usize],
-        dest: Option<&mut [u8]>,
+        dest: Dest,
     ) -> candle_core::Result<(Option<CpuStorage>, Shape)> {
         let slope = |a: Act| match a {
             Act::None => None,
@@ -997,14 +1019,29 @@ impl QConv {
             OutKind::F32 => {
                 // Every (b, n < cout, s) is written by the kernels: no memset first.
                 let n = m * self.cout;
-                let mut out: Vec<f32> = Vec::with_capacity(n);
-                epi.out = kernel::RowOut::F32(SyncPtr(out.as_mut_ptr()));
+                let mut out: Vec<f32> = Vec::new();
+                let dest = dest.f32()?;
+                let fresh = dest.is_none();
+                let ptr = match dest {
+                    Some(d) => {
+                        check_len(d, n)?;
+                        d.as_mut_ptr()
+                    }
+                    None => {
+                        out.reserve_exact(n);
+                        out.as_mut_ptr()
+                    }
+                };
+                epi.out = kernel::RowOut::F32(SyncPtr(ptr));
                 kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
                     .map_err(err)?;
-                // SAFETY: conv_rows succeeded, so all n values are initialised.
-                unsafe { out.set_len(n) };
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(spatial);
+                if !fresh {
+                    return Ok((None, Shape::from(dims)));
+                }
+                // SAFETY: conv_rows succeeded, so all n values are initialised.
+                unsafe { out.set_len(n) };
                 Ok((Some(CpuStorage::F32(out)), Shape::from(dims)))
             }
             OutKind::U8(q) => {
@@ -1014,6 +1051,7 @@ impl QConv {
                 // written by the kernels: no memset first. One channel writes byte 0 of 4.
                 let full = kernel::row_cb(self.cout) > 1;
                 let mut out: Vec<u8> = Vec::new();
+                let dest = dest.u8()?;
                 let fresh = dest.is_none();
                 let ptr = match dest {
                     Some(d) => {
@@ -1228,7 +1266,10 @@ impl CustomOp1 for ConvCall<'_> {
         "gousm-qconv"
     }
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        fresh(self.conv.run(self.input_q, st, l, None, self.out, None)?)
+        fresh(
+            self.conv
+                .run(self.input_q, st, l, None, self.out, Dest::Fresh)?,
+        )
     }
 }
 
@@ -1244,10 +1285,14 @@ impl CustomOp2 for ConvCall<'_> {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let res = res_data(s2, l2)?;
-        fresh(
-            self.conv
-                .run(self.input_q, s1, l1, Some((res, self.rq)), self.out, None)?,
-        )
+        fresh(self.conv.run(
+            self.input_q,
+            s1,
+            l1,
+            Some((res, self.rq)),
+            self.out,
+            Dest::Fresh,
+        )?)
     }
 }
 
@@ -1265,24 +1310,25 @@ fn res_data<'a>(st: &'a CpuStorage, l: &Layout) -> candle_core::Result<ResData<'
 /// are dead by the next call (a graph's activations, never a value returned to a caller).
 pub type OutSlot = Option<Tensor>;
 
-fn is_u8(out: OutKind) -> bool {
-    matches!(out, OutKind::U8(_))
-}
-
 /// `run`'s output in the tensor of `slot` when it has `dims` (written in place), else in a
 /// fresh tensor, which `slot` then keeps for the next call.
 fn output_in(
     slot: Option<&mut OutSlot>,
     dims: &[usize],
-    run: impl Fn(Option<&mut [u8]>) -> candle_core::Result<(Option<CpuStorage>, Shape)>,
+    dtype: DType,
+    run: impl Fn(Dest) -> candle_core::Result<(Option<CpuStorage>, Shape)>,
 ) -> candle_core::Result<Tensor> {
     if let Some(Some(t)) = slot.as_deref()
         && t.dims() == dims
+        && t.dtype() == dtype
     {
-        write_into(t, |d: &mut [u8]| run(Some(d)).map(|_| ()))?;
+        match dtype {
+            DType::U8 => write_into(t, |d: &mut [u8]| run(Dest::U8(d)).map(|_| ()))?,
+            _ => write_into(t, |d: &mut [f32]| run(Dest::F32(d)).map(|_| ()))?,
+        }
         return Ok(t.clone());
     }
-    let t = match fresh(run(None)?)? {
+    let t = match fresh(run(Dest::Fresh)?)? {
         (CpuStorage::F32(v), sh) => Tensor::from_vec(v, sh, &candle_core::Device::Cpu)?,
         (CpuStorage::U8(v), sh) => Tensor::from_vec(v, sh, &candle_core::Device::Cpu)?,
         _ => return Err(err("qconv: unexpected output")),
@@ -1293,18 +1339,46 @@ fn output_in(
     Ok(t)
 }
 
+/// Where a conv writes its output: a fresh buffer, or one the caller keeps (of the output's
+/// type and length).
+pub(super) enum Dest<'a> {
+    Fresh,
+    U8(&'a mut [u8]),
+    F32(&'a mut [f32]),
+}
+
+impl<'a> Dest<'a> {
+    /// The u8 buffer (`None`: fresh); an f32 one is an error.
+    pub(super) fn u8(self) -> candle_core::Result<Option<&'a mut [u8]>> {
+        match self {
+            Dest::Fresh => Ok(None),
+            Dest::U8(d) => Ok(Some(d)),
+            Dest::F32(_) => Err(err("qconv: an f32 buffer for a u8 output")),
+        }
+    }
+
+    /// The f32 buffer (`None`: fresh); a u8 one is an error.
+    pub(super) fn f32(self) -> candle_core::Result<Option<&'a mut [f32]>> {
+        match self {
+            Dest::Fresh => Ok(None),
+            Dest::F32(d) => Ok(Some(d)),
+            Dest::U8(_) => Err(err("qconv: a u8 buffer for an f32 output")),
+        }
+    }
+}
+
 /// The storage of a conv run into a fresh buffer.
 fn fresh((st, shape): (Option<CpuStorage>, Shape)) -> candle_core::Result<(CpuStorage, Shape)> {
     Ok((st.ok_or_else(|| err("qconv: no fresh output"))?, shape))
 }
 
-/// `Ok` when an output buffer given by the caller has the conv's `n` bytes.
-fn check_len(d: &[u8], n: usize) -> candle_core::Result<()> {
+/// `Ok` when an output buffer given by the caller has the conv's `n` values.
+fn check_len<T>(d: &[T], n: usize) -> candle_core::Result<()> {
     if d.len() == n {
         Ok(())
     } else {
         Err(err(format!(
-            "qconv: output buffer of {} bytes, want {n}",
+            "qconv: output buffer of {} values, want {n}",
             d.len()
         )))
     }
