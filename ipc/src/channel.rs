@@ -3,7 +3,7 @@
 //! [`crate::disparity`]; of the generic part only [`ServiceSubscriber`] is public, as
 //! [`crate::FrameSubscriber`] and [`crate::DisparitySubscriber`].
 //!
-//! Receiving: [`Receiver::receive_latest`] drains everything queued, validates every header,
+//! Receiving: `Receiver::receive_latest` drains everything queued, validates every header,
 //! keeps the newest valid sample ("latest wins") and counts the rest:
 //! - `superseded`: received but replaced by a newer sample in the same drain,
 //! - `lost`: sequence-number gaps between consecutive valid samples that are not explained by

@@ -176,9 +176,9 @@ pub struct SemiGlobalParams {
 }
 
 impl SemiGlobalParams {
-    /// Tensor of the gain, shape [1].
+    /// Tensor of the gain, shape `[1]`.
     pub const GAIN: &'static str = "aggregation.semi_global.gain";
-    /// Tensor of the penalties [P1, P2], shape [2].
+    /// Tensor of the penalties `[P1, P2]`, shape `[2]`.
     pub const PENALTIES: &'static str = "aggregation.semi_global.penalties";
     /// Stored value x SCALE = value used.
     pub const SCALE: f64 = 32.0;

@@ -43,6 +43,15 @@
 //!   left image) and quantises them into its padded input ([`QConv::forward_parts`]): no
 //!   dequantised copy of the features and no concatenation. Layers whose consumers all run f32
 //!   write f32 directly (no u8 round trip).
+//! * **buffers kept between frames**: an inference keeps each layer's u8 output, the f32
+//!   outputs that stay inside the pass (the features the cost volume reads, the score volume),
+//!   the resized refinement inputs and the semi-global aggregation's buffers, and the next
+//!   inference of the same size writes them in place (candle's in-place custom op; `OutSlot`,
+//!   `Kept`); only what the pass returns is allocated anew. Runtime bench, default weights,
+//!   1248x384, 2-core AMD EPYC Zen 5, 2026-12-24: 48.7 -> 7.1 MB allocated per frame, for about
+//!   16 MB of resident memory. A second thread's inference on the same model while one is
+//!   running allocates instead of waiting. Tested: repeated inferences (other content, another
+//!   size, the same frame twice) give the bits of a fresh model on every int8 path.
 //! * **per-layer precision**: every 2-D and 3-D convolution runs int8 by default (a measured
 //!   choice: with the row kernels of [`super::kernel`] each layer is faster in int8 than the
 //!   project's f32 conv, table below, and keeping any single layer in f32 did not bring int8

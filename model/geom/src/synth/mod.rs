@@ -41,7 +41,7 @@
 //! [`render_pair`] draws an independent street scene plus clutter at many depths per seed;
 //! [`Drive`] moves the rig forward along one endless street generated in 20 m chunks from the
 //! seed, so [`Drive::frame`] of any index is rendered directly.
-//! [`table1`] reproduces the paper's Table 1 statistics on such pairs.
+//! [`table1()`] reproduces the paper's Table 1 statistics on such pairs.
 //!
 //! Departures: the paper measures Table 1 on SceneFlow; we use this world (no SceneFlow here).
 //! Rendering is single-threaded plain loops (no extra thread crate).
