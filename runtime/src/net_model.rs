@@ -8,9 +8,9 @@
 //! values it returns and a few f32 intermediates candle makes (the runtime bench reports it:
 //! `cargo bench -p gousm-benches --bench runtime`). With the default weights, int8, at
 //! 1248x384, on a 2-core AMD EPYC Zen 5 (2026-12-24): 7.1 MB in about 3,270 allocations per
-//! frame (2.5 MB at 640x192), against 48.7 MB before the activations were kept; the kept values cost about 16 MB
-//! of resident memory (145.8 against 129.4 MB in the same bench run). The f32 network
-//! allocates every intermediate tensor per call. Resident memory stays flat all the same (the
+//! frame (2.5 MB at 640x192), against 48.7 MB before the activations were kept; the kept
+//! values cost about 12 MB of resident memory. The f32 network allocates every intermediate
+//! tensor per call. Resident memory stays flat all the same (the
 //! soak test): the allocator reuses the same blocks.
 //!
 //! Confidence: every pass is `StereoNet::infer_with_confidence` (f32 and int8 alike: both

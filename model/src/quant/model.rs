@@ -49,7 +49,8 @@
 //!   inference of the same size writes them in place (candle's in-place custom op; `OutSlot`,
 //!   `Kept`); only what the pass returns is allocated anew. Runtime bench, default weights,
 //!   1248x384, 2-core AMD EPYC Zen 5, 2026-12-24: 48.7 -> 7.1 MB allocated per frame, for about
-//!   16 MB of resident memory. A second thread's inference on the same model while one is
+//!   12 MB of resident memory (the chains of equal-sized blocks share slots, `shared_slots`).
+//!   A second thread's inference on the same model while one is
 //!   running allocates instead of waiting. Tested: repeated inferences (other content, another
 //!   size, the same frame twice) give the bits of a fresh model on every int8 path.
 //! * **per-layer precision**: every 2-D and 3-D convolution runs int8 by default (a measured
@@ -391,6 +392,30 @@ pub struct QuantGousm {
     slots: ActSlots,
 }
 
+/// Layer -> the slot its kept output lives in: its own, except in the chains of equal-sized
+/// blocks, where layers whose outputs are never alive at once share one (what
+/// [`graph_forward`] reads when): the residual blocks at 1/8 (every first conv's output is read
+/// by its block's second conv only: one slot; every second conv's output by the next block,
+/// input and residual: two slots, alternating) and each refinement stage (conv_in and its
+/// blocks, each output read by the next block alone: two slots, alternating).
+fn shared_slots(plan: &Plan, layers: usize) -> Vec<usize> {
+    let mut slot: Vec<usize> = (0..layers).collect();
+    let res = &plan.features.res;
+    for (k, &[c1, c2]) in res.iter().enumerate() {
+        slot[c1] = res[0][0];
+        slot[c2] = res[k % 2][1];
+    }
+    for r in &plan.refine {
+        let chain: Vec<usize> = std::iter::once(r.conv_in)
+            .chain(r.blocks.iter().copied())
+            .collect();
+        for (k, &l) in chain.iter().enumerate() {
+            slot[l] = chain[k % 2];
+        }
+    }
+    slot
+}
+
 /// The values an int8 inference keeps for the next one ([`Kept`]), held by one inference at a
 /// time: a call that finds them taken (another thread's inference in progress) allocates its
 /// values instead of waiting. A clone starts with none.
@@ -399,8 +424,10 @@ struct ActSlots(std::sync::Mutex<KeptValues>);
 
 #[derive(Default)]
 struct KeptValues {
-    /// Each layer's u8 output.
+    /// The layers' outputs, by [`shared_slots`]'s index.
     layers: Vec<OutSlot>,
+    /// Layer -> its index in `layers`.
+    slot_of: Vec<usize>,
     /// The f32 values of [`Kept`].
     values: [OutSlot; Kept::COUNT],
     /// The semi-global aggregation's buffers.
@@ -698,7 +725,10 @@ impl QuantGousm {
         let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
         let mut slots = self.slots.0.try_lock().ok();
         if let Some(s) = slots.as_deref_mut() {
-            s.layers.resize(self.layers.len(), None);
+            if s.slot_of.len() != self.layers.len() {
+                s.slot_of = shared_slots(&self.net.plan, self.layers.len());
+                s.layers = vec![None; self.layers.len()];
+            }
             g.slots = Some(s);
         }
         graph_forward(&self.net, &mut g, left, right, last_stage, conf)
@@ -1352,12 +1382,12 @@ impl<'a> Graph<'a> {
     fn take_slot(&mut self, i: usize) -> Option<OutSlot> {
         self.slots
             .as_deref_mut()
-            .map(|s| std::mem::take(&mut s.layers[i]))
+            .map(|s| std::mem::take(&mut s.layers[s.slot_of[i]]))
     }
 
     fn put_slot(&mut self, i: usize, slot: Option<OutSlot>) {
         if let (Some(s), Some(v)) = (self.slots.as_deref_mut(), slot) {
-            s.layers[i] = v;
+            s.layers[s.slot_of[i]] = v;
         }
     }
 

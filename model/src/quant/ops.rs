@@ -460,7 +460,7 @@ impl QConv {
         out: OutKind,
         slot: &mut OutSlot,
     ) -> candle_core::Result<Tensor> {
-        let (res, rq) = match residual {
+        let (res_t, rq) = match residual {
             None => (None, None),
             Some(Residual::F32(r)) => (Some(r.contiguous()?), None),
             Some(Residual::U8(r)) => (Some(r.t.contiguous()?), Some(r.q)),
@@ -469,7 +469,7 @@ impl QConv {
         let candle_core::Storage::Cpu(xs) = &*xs else {
             return Err(err("qconv: CPU tensors only"));
         };
-        let rg = res.as_ref().map(|r| r.storage_and_layout());
+        let rg = res_t.as_ref().map(|r| r.storage_and_layout());
         let res = match &rg {
             None => None,
             Some((st, l)) => match &**st {
@@ -481,7 +481,9 @@ impl QConv {
         let o = shape.output();
         let spatial = if self.is3d { &o[..] } else { &o[1..] };
         let (dims, dtype) = self.out_dims(out, shape.batch, spatial);
-        output_in(Some(slot), &dims, dtype, |dest| {
+        let mut inputs = vec![x];
+        inputs.extend(res_t.as_ref());
+        output_in(Some(slot), &dims, dtype, &inputs, |dest| {
             let res = res
                 .map(|(st, l)| res_data(st, l).map(|r| (r, rq)))
                 .transpose()?;
@@ -919,7 +921,9 @@ impl QConv {
             )
         };
         let (dims, dtype) = self.out_dims(out_kind, shape.batch, &spatial);
-        output_in(slot, &dims, dtype, run).map(Some)
+        let mut inputs: Vec<&Tensor> = conts.iter().collect();
+        inputs.extend(conts2.iter().flatten());
+        output_in(slot, &dims, dtype, &inputs, run).map(Some)
     }
 
     /// The dims and type of this conv's output: u8 `(batch, spatial.., Cp)` or f32
@@ -1316,11 +1320,21 @@ fn output_in(
     slot: Option<&mut OutSlot>,
     dims: &[usize],
     dtype: DType,
+    inputs: &[&Tensor],
     run: impl Fn(Dest) -> candle_core::Result<(Option<CpuStorage>, Shape)>,
 ) -> candle_core::Result<Tensor> {
+    // The kept tensor must not be one the conv reads (a slot shared by layers whose values are
+    // alive at once): writing it would need the lock its reader holds. A graph bug; in release
+    // builds the conv then writes a fresh tensor, correct at the cost of an allocation.
+    let aliased = |t: &Tensor| inputs.iter().any(|x| x.id() == t.id());
     if let Some(Some(t)) = slot.as_deref()
         && t.dims() == dims
         && t.dtype() == dtype
+        && !{
+            let a = aliased(t);
+            debug_assert!(!a, "qconv: the kept output is also an input");
+            a
+        }
     {
         match dtype {
             DType::U8 => write_into(t, |d: &mut [u8]| run(Dest::U8(d)).map(|_| ()))?,
