@@ -10,6 +10,7 @@ use half::f16;
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
 use crate::deadline::MAX_STAGES;
+use crate::model::ForwardOut;
 
 /// Size of the stereo stream. The pipeline starts with one and follows the stream when it
 /// changes (see `pipeline`'s module docs).
@@ -151,7 +152,7 @@ pub struct FrameSlot {
     pub right: Vec<u8>,
     /// Raw output of the last stage run when it is a lower-resolution stage,
     /// `stage_width * stage_height` used (capacity: the half-resolution stage's); a
-    /// full-resolution stage writes straight into `disparity` ([`Self::stage_out`]).
+    /// full-resolution stage writes straight into `disparity` ([`Self::forward_io`]).
     pub stage_disp: Vec<f32>,
     /// Full-resolution disparity (px) after upsampling and GOAPP.
     pub disparity: gousm_model::DisparityMap,
@@ -224,16 +225,20 @@ impl FrameSlot {
         stage_size(stage, w, h) == (w, h)
     }
 
-    /// Where the forward pass writes anytime stage `stage`: `disparity` itself at full
-    /// resolution, else `stage_disp` (which [`Self::upsample`] then brings to full resolution).
-    /// (The forward stage writes the same choice out field by field, to lend the inputs
-    /// beside it.)
-    pub fn stage_out(&mut self, stage: usize) -> &mut [f32] {
-        if self.is_full_resolution(stage) {
-            &mut self.disparity.data
-        } else {
-            &mut self.stage_disp
-        }
+    /// What the forward pass of anytime stage `stage` reads (both views) and writes: the
+    /// disparity into `disparity` itself at full resolution, else into `stage_disp` (which
+    /// [`Self::upsample`] then brings to full resolution), and the confidence.
+    pub fn forward_io(&mut self, stage: usize) -> (&[u8], &[u8], ForwardOut<'_>) {
+        let full = self.is_full_resolution(stage);
+        let out = ForwardOut {
+            disparity: if full {
+                &mut self.disparity.data
+            } else {
+                &mut self.stage_disp
+            },
+            confidence: &mut self.confidence,
+        };
+        (&self.left, &self.right, out)
     }
 
     /// Bilinear upsampling of `stage_disp` (stage size in `meta`) into `disparity`.
@@ -520,7 +525,7 @@ mod tests {
         for k in 0..MAX_STAGES {
             let (sw, sh) = stage_size(k, w, h);
             let src: Vec<f32> = (0..sw * sh).map(|i| (i % 89) as f32 * 0.25).collect();
-            s.stage_out(k)[..sw * sh].copy_from_slice(&src);
+            s.forward_io(k).2.disparity[..sw * sh].copy_from_slice(&src);
             (s.meta.stage_width, s.meta.stage_height) = (sw as u32, sh as u32);
             s.meta.stage = k as u8;
             s.upsample();

@@ -1277,9 +1277,7 @@ impl<'a> Graph<'a> {
             return Ok(None);
         }
         let t0 = self.prof.start();
-        // Only a u8 output is surely the pass's own (see `conv_internal`).
-        let keep = matches!(self.int8_conv_of(i)?.1, OutKind::U8(_));
-        let mut slot = if keep { self.take_slot(i) } else { None };
+        let mut slot = self.take_slot(i, false)?;
         let (q, out) = self.int8_conv_of(i)?;
         let cout = q.cout;
         let y = q.forward_parts_in(parts, along_batch, out, slot.as_mut());
@@ -1320,7 +1318,10 @@ impl<'a> Graph<'a> {
     ) -> candle_core::Result<V> {
         let t0 = self.prof.start();
         let y = if self.is_int8(i) {
-            self.conv_int8(i, x, res, keep_f32)?
+            let mut slot = self.take_slot(i, keep_f32)?;
+            let y = self.conv_int8_in(i, x, res, slot.as_mut());
+            self.put_slot(i, slot);
+            y?
         } else {
             self.conv_f32(i, x, res)?
         };
@@ -1378,11 +1379,15 @@ impl<'a> Graph<'a> {
         Ok((q, out))
     }
 
-    /// Layer `i`'s output slot, taken out of the graph while the layer runs.
-    fn take_slot(&mut self, i: usize) -> Option<OutSlot> {
-        self.slots
+    /// Layer `i`'s output slot, taken out of the graph while the layer runs: for a u8 output
+    /// (always the pass's own), and for an f32 one only with `keep_f32` (see `conv_internal`).
+    fn take_slot(&mut self, i: usize, keep_f32: bool) -> candle_core::Result<Option<OutSlot>> {
+        let keep = keep_f32 || matches!(self.int8_conv_of(i)?.1, OutKind::U8(_));
+        Ok(self
+            .slots
             .as_deref_mut()
-            .map(|s| std::mem::take(&mut s.layers[s.slot_of[i]]))
+            .filter(|_| keep)
+            .map(|s| std::mem::take(&mut s.layers[s.slot_of[i]])))
     }
 
     fn put_slot(&mut self, i: usize, slot: Option<OutSlot>) {
@@ -1456,21 +1461,6 @@ impl<'a> Graph<'a> {
                 Ok(())
             })
         })
-    }
-
-    fn conv_int8(
-        &mut self,
-        i: usize,
-        x: &V,
-        res: Option<&V>,
-        keep_f32: bool,
-    ) -> candle_core::Result<V> {
-        // u8 outputs are always the pass's own; an f32 one only where the caller says so.
-        let keep = keep_f32 || matches!(self.int8_conv_of(i)?.1, OutKind::U8(_));
-        let mut slot = if keep { self.take_slot(i) } else { None };
-        let y = self.conv_int8_in(i, x, res, slot.as_mut());
-        self.put_slot(i, slot);
-        y
     }
 
     fn conv_int8_in(

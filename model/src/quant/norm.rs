@@ -13,7 +13,7 @@
 //! kernel path or the number of threads (the pinned outputs check that).
 
 use super::kernel::{SyncPtr, cl_stride, round_up4};
-use super::ops::{BatchStatsNorm, Dest, OutKind, QParams, ResView};
+use super::ops::{BatchStatsNorm, Dest, OutKind, QParams, ResView, out_ptr};
 use candle_core::{CpuStorage, Shape};
 use rayon::prelude::*;
 
@@ -246,19 +246,7 @@ impl<'a> NormPass<'a> {
         let n = m * cp;
         let mut out: Vec<u8> = Vec::new();
         let fresh = dest.is_none();
-        let dst = match dest {
-            Some(d) if d.len() == n => SyncPtr(d.as_mut_ptr()),
-            Some(d) => {
-                return Err(err(format!(
-                    "qconv batch norm: output buffer of {} bytes, want {n}",
-                    d.len()
-                )));
-            }
-            None => {
-                out.reserve_exact(n);
-                SyncPtr(out.as_mut_ptr())
-            }
-        };
+        let dst = SyncPtr(out_ptr(dest, n, &mut out)?);
         let blk = self.positions_per_block();
         (0..m.div_ceil(blk)).into_par_iter().for_each(|k| {
             let (p0, p1) = (k * blk, ((k + 1) * blk).min(m));
@@ -287,19 +275,7 @@ impl<'a> NormPass<'a> {
         let n = m * self.c;
         let mut out: Vec<f32> = Vec::new();
         let fresh = dest.is_none();
-        let dst = match dest {
-            Some(d) if d.len() == n => SyncPtr(d.as_mut_ptr()),
-            Some(d) => {
-                return Err(err(format!(
-                    "qconv batch norm: output buffer of {} values, want {n}",
-                    d.len()
-                )));
-            }
-            None => {
-                out.reserve_exact(n);
-                SyncPtr(out.as_mut_ptr())
-            }
-        };
+        let dst = SyncPtr(out_ptr(dest, n, &mut out)?);
         let blk = self.positions_per_block();
         (0..m.div_ceil(blk)).into_par_iter().for_each(|k| {
             let (p0, p1) = (k * blk, ((k + 1) * blk).min(m));

@@ -399,8 +399,8 @@ impl QConv {
         self.call(x, input_q, residual, out, None)
     }
 
-    /// [`Self::forward_ex`], a u8 output written into the tensor of `slot` when it has the
-    /// output's dims (see [`OutSlot`]).
+    /// [`Self::forward_ex`], the output written into the tensor of `slot` when it has the
+    /// output's dims and type (see [`OutSlot`]).
     pub fn forward_ex_in(
         &self,
         x: &Tensor,
@@ -748,8 +748,8 @@ impl QConv {
         self.forward_parts_in(parts, along_batch, out_kind, None)
     }
 
-    /// [`Self::forward_parts`], a u8 output written into the tensor of `slot` when it has the
-    /// output's dims (see [`OutSlot`]).
+    /// [`Self::forward_parts`], the output written into the tensor of `slot` when it has the
+    /// output's dims and type (see [`OutSlot`]).
     pub fn forward_parts_in(
         &self,
         parts: &[Part],
@@ -1026,17 +1026,7 @@ impl QConv {
                 let mut out: Vec<f32> = Vec::new();
                 let dest = dest.f32()?;
                 let fresh = dest.is_none();
-                let ptr = match dest {
-                    Some(d) => {
-                        check_len(d, n)?;
-                        d.as_mut_ptr()
-                    }
-                    None => {
-                        out.reserve_exact(n);
-                        out.as_mut_ptr()
-                    }
-                };
-                epi.out = kernel::RowOut::F32(SyncPtr(ptr));
+                epi.out = kernel::RowOut::F32(SyncPtr(out_ptr(dest, n, &mut out)?));
                 kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
                     .map_err(err)?;
                 let mut dims = vec![shape.batch, self.cout];
@@ -1309,9 +1299,10 @@ fn res_data<'a>(st: &'a CpuStorage, l: &Layout) -> candle_core::Result<ResData<'
     }
 }
 
-/// A layer's u8 output kept from one call to the next: the next call of the same layer writes
-/// into it in place when its dims are unchanged, instead of allocating. Only for outputs that
-/// are dead by the next call (a graph's activations, never a value returned to a caller).
+/// A layer's output (u8, or f32 inside a pass) kept from one call to the next: the next call
+/// of the same layer writes into it in place when its dims and type are unchanged, instead of
+/// allocating. Only for outputs that are dead by the next call (a graph's activations, never a
+/// value returned to a caller).
 pub type OutSlot = Option<Tensor>;
 
 /// `run`'s output in the tensor of `slot` when it has `dims` (written in place), else in a
@@ -1326,15 +1317,13 @@ fn output_in(
     // The kept tensor must not be one the conv reads (a slot shared by layers whose values are
     // alive at once): writing it would need the lock its reader holds. A graph bug; in release
     // builds the conv then writes a fresh tensor, correct at the cost of an allocation.
-    let aliased = |t: &Tensor| inputs.iter().any(|x| x.id() == t.id());
+    let reusable = |t: &Tensor| {
+        let aliased = inputs.iter().any(|x| x.id() == t.id());
+        debug_assert!(!aliased, "qconv: the kept output is also an input");
+        t.dims() == dims && t.dtype() == dtype && !aliased
+    };
     if let Some(Some(t)) = slot.as_deref()
-        && t.dims() == dims
-        && t.dtype() == dtype
-        && !{
-            let a = aliased(t);
-            debug_assert!(!a, "qconv: the kept output is also an input");
-            a
-        }
+        && reusable(t)
     {
         match dtype {
             DType::U8 => write_into(t, |d: &mut [u8]| run(Dest::U8(d)).map(|_| ()))?,
@@ -1386,6 +1375,26 @@ fn fresh((st, shape): (Option<CpuStorage>, Shape)) -> candle_core::Result<(CpuSt
     Ok((st.ok_or_else(|| err("qconv: no fresh output"))?, shape))
 }
 
+/// The pointer a conv writes its `n` output values through: `dest`'s when given (its length
+/// checked), else `fresh`'s, with room reserved for them (the caller sets its length once they
+/// are written).
+pub(super) fn out_ptr<T>(
+    dest: Option<&mut [T]>,
+    n: usize,
+    fresh: &mut Vec<T>,
+) -> candle_core::Result<*mut T> {
+    match dest {
+        Some(d) => {
+            check_len(d, n)?;
+            Ok(d.as_mut_ptr())
+        }
+        None => {
+            fresh.reserve_exact(n);
+            Ok(fresh.as_mut_ptr())
+        }
+    }
+}
+
 /// `Ok` when an output buffer given by the caller has the conv's `n` values.
 fn check_len<T>(d: &[T], n: usize) -> candle_core::Result<()> {
     if d.len() == n {
@@ -1410,41 +1419,26 @@ fn write_into<T: Elem>(
     ))
 }
 
-/// The element types of the tensors [`write_into`] writes and [`with_values`] reads.
+/// The element types of the tensors [`write_into`] writes (candle's `CpuStorage::as_slice`
+/// gives the shared view; it has no mutable one).
 pub(crate) trait Elem: candle_core::WithDType {
     fn values(st: &mut CpuStorage) -> Option<&mut [Self]>;
-    fn values_ref(st: &CpuStorage) -> Option<&[Self]>;
 }
 
-impl Elem for u8 {
-    fn values(st: &mut CpuStorage) -> Option<&mut [Self]> {
-        match st {
-            CpuStorage::U8(v) => Some(v),
-            _ => None,
+macro_rules! elem {
+    ($t:ty, $variant:ident) => {
+        impl Elem for $t {
+            fn values(st: &mut CpuStorage) -> Option<&mut [Self]> {
+                match st {
+                    CpuStorage::$variant(v) => Some(v),
+                    _ => None,
+                }
+            }
         }
-    }
-    fn values_ref(st: &CpuStorage) -> Option<&[Self]> {
-        match st {
-            CpuStorage::U8(v) => Some(v),
-            _ => None,
-        }
-    }
+    };
 }
-
-impl Elem for f32 {
-    fn values(st: &mut CpuStorage) -> Option<&mut [Self]> {
-        match st {
-            CpuStorage::F32(v) => Some(v),
-            _ => None,
-        }
-    }
-    fn values_ref(st: &CpuStorage) -> Option<&[Self]> {
-        match st {
-            CpuStorage::F32(v) => Some(v),
-            _ => None,
-        }
-    }
-}
+elem!(u8, U8);
+elem!(f32, F32);
 
 /// `read` on the values of the contiguous CPU tensor `t`, without copying them.
 pub(crate) fn with_values<T: Elem, R>(
@@ -1455,7 +1449,7 @@ pub(crate) fn with_values<T: Elem, R>(
     let candle_core::Storage::Cpu(st) = &*st else {
         return Err(err("values: CPU tensors only"));
     };
-    let v = T::values_ref(st).ok_or_else(|| err("values: another dtype"))?;
+    let v = st.as_slice::<T>()?;
     let Some((a, b)) = l.contiguous_offsets() else {
         return Err(err("values: not contiguous"));
     };

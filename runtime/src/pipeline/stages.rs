@@ -12,7 +12,7 @@ use crate::clock::{now_ns, us_between};
 use crate::deadline::{Budget, DeadlinePolicy, Decision, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
-use crate::model::{DepthModel, ForwardBuffers, ForwardOut};
+use crate::model::{DepthModel, ForwardBuffers};
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
 use crate::threads::{MAX_THREADS, ThreadTuner, TunerParams};
@@ -118,15 +118,8 @@ impl Stage for Forward {
         };
         let s = &mut *slot;
         let (w, h) = (s.format.width, s.format.height);
-        let out = ForwardOut {
-            disparity: if s.is_full_resolution(stage) {
-                &mut s.disparity.data
-            } else {
-                &mut s.stage_disp
-            },
-            confidence: &mut s.confidence,
-        };
-        match self.model.forward(&s.left, &s.right, w, h, stage, out) {
+        let (left, right, out) = s.forward_io(stage);
+        match self.model.forward(left, right, w, h, stage, out) {
             Ok((sw, sh)) => {
                 s.meta.stage = stage as u8;
                 s.meta.stage_width = sw as u32;
