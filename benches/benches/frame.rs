@@ -69,4 +69,10 @@ fn main() {
         "| confidence lowered on the mask + 8 bits (`finish_confidence`, `confidence_u8_into`, copy subtracted) | {:.3} |",
         confidence - copy
     );
+    let mut depth_out = vec![0f32; w * h];
+    let depth = cpu_median_ms(200, || s.depth_into(&mut depth_out));
+    println!("| depth (`depth_into`) | {depth:.3} |");
+    let mut mask_out = vec![0u8; w * h];
+    let mask = cpu_median_ms(200, || mask_out.copy_from_slice(&s.mask.data));
+    println!("| mask copy | {mask:.3} |");
 }

@@ -14,7 +14,8 @@
 //! Run: `cargo bench -p gousm-benches --bench runtime` (env: GOUSM_BENCH_FRAMES, default 100;
 //! GOUSM_BENCH_LAYOUTS, default `shared,light-on-core1,split`; GOUSM_BENCH_SIZES, default
 //! `1248x384,640x192`; GOUSM_WEIGHTS for other trained weights, else the embedded default weights;
-//! GOUSM_BENCH_PRECISION=f32|int8, default the runtime's, int8).
+//! GOUSM_BENCH_PRECISION=f32|int8, default the runtime's, int8; GOUSM_BENCH_POST_THREADS=2 for
+//! the post stage in two bands, as `gousm run --post-threads 2`).
 //! Writes `target/runtime-bench.{md,json}` and prints the markdown.
 
 use std::sync::Arc;
@@ -236,7 +237,9 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
         gousm_ipc::WakeMode::Event,
         f,
     );
-    let refine = Box::new(GousmRefine::new(w, Default::default(), 10));
+    // GOUSM_BENCH_POST_THREADS=2: the post stage in two bands of rows (`gousm run --post-threads 2`).
+    let banded = env("GOUSM_BENCH_POST_THREADS", "1") == "2";
+    let refine = Box::new(GousmRefine::new(w, Default::default(), 10).banded(banded));
     let pipeline = Pipeline::start(cfg, model, refine, source, sink).expect("pipeline");
     let warm = 5;
     while got.load(Ordering::Acquire) < warm && !pipeline.stopping() {

@@ -91,6 +91,8 @@ pub struct DataConfig {
     /// labels: the classical matcher's left-right-checked disparities over `synth.max_disp`
     /// levels ([`data::Dataset::with_proxy_labels`]), which the supervised term then trains on.
     pub proxy_labels: bool,
+    /// What of the classical matcher's disparities become proxy labels.
+    pub proxy_filter: gousm_model::classical::ProxyFilter,
 }
 
 impl Default for DataConfig {
@@ -109,6 +111,7 @@ impl Default for DataConfig {
             extra_train: Vec::new(),
             extra_repeat: 1,
             proxy_labels: false,
+            proxy_filter: Default::default(),
         }
     }
 }
@@ -336,7 +339,7 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
                 max_disp: d.synth.max_disp.ceil() as usize,
                 ..Default::default()
             },
-            filter: Default::default(),
+            filter: d.proxy_filter,
         })
     };
     let synthetic = |seed: u64, count: usize| {
