@@ -223,6 +223,18 @@ impl Path {
         Path::ALL.into_iter().find(|p| p.name() == s)
     }
 
+    /// `Err` naming the path when this CPU cannot run it.
+    fn check_available(self) -> Result<(), String> {
+        if self.is_available() {
+            Ok(())
+        } else {
+            Err(format!(
+                "kernel path {} not available on this CPU",
+                self.name()
+            ))
+        }
+    }
+
     /// Whether this CPU can run the path.
     pub fn is_available(self) -> bool {
         match self {

@@ -174,24 +174,14 @@ pub(crate) fn conv_rows(
     epi: &RowEpi,
 ) -> Result<(), String> {
     shape.validate()?;
-    if !path.is_available() {
-        return Err(format!(
-            "kernel path {} not available on this CPU",
-            path.name()
-        ));
-    }
+    path.check_available()?;
     if !uses_rows(path, shape, w) {
         return Err(format!(
             "row kernels of path {} do not support {shape:?}",
             path.name()
         ));
     }
-    if w.cout != shape.cout || w.cin != shape.cin || w.kernel != shape.kernel {
-        return Err(format!(
-            "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
-            w.cin, w.cout, w.kernel
-        ));
-    }
+    w.check_fits(shape)?;
     let m = shape.m();
     let cout = shape.cout;
     let cp_out = round_up4(cout);

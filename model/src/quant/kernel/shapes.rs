@@ -135,6 +135,17 @@ pub struct PackedWeights {
 }
 
 impl PackedWeights {
+    /// `Err` when these weights were packed for other channels or another kernel than `shape`.
+    pub(super) fn check_fits(&self, shape: &ConvShape) -> Result<(), String> {
+        if self.cout != shape.cout || self.cin != shape.cin || self.kernel != shape.kernel {
+            return Err(format!(
+                "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
+                self.cin, self.cout, self.kernel
+            ));
+        }
+        Ok(())
+    }
+
     /// Packs weights given in the PyTorch/candle order `[cout][cin][kd][kh][kw]`.
     pub fn pack(w: &[i8], cout: usize, cin: usize, kernel: [usize; 3]) -> Result<Self, String> {
         let taps: usize = kernel.iter().product();

@@ -1,6 +1,8 @@
 //! Threading of the row kernels: chunks taken from a shared counter by the caller and rayon's
 //! workers, so that a worker slowed by other processes takes fewer chunks.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+
 /// Runs `f(begin, end)` over `0..n` in chunks claimed by `threads` workers (the caller and
 /// rayon's pool) from a shared counter, so that a worker slowed down by other processes on
 /// the machine takes fewer chunks instead of delaying the whole call (about 8 chunks per
@@ -11,24 +13,9 @@ pub(super) fn par_chunks(n: usize, threads: usize, f: &(dyn Fn(usize, usize) + S
         f(0, n);
         return;
     }
-    let chunk = n.div_ceil(threads * 8).max(1);
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let work = || {
-        loop {
-            let b = next.fetch_add(chunk, std::sync::atomic::Ordering::Relaxed);
-            if b >= n {
-                break;
-            }
-            f(b, (b + chunk).min(n));
-        }
-    };
-    let work = &work;
-    rayon::scope(|s| {
-        for _ in 1..threads {
-            s.spawn(move |_| work());
-        }
-        work();
-    });
+    let chunk = chunk_len(n, threads);
+    let next = AtomicUsize::new(0);
+    on_workers(threads, &|| claim_chunks(&next, chunk, n, f));
 }
 
 /// [`par_chunks`] over `0..na` with `fa`, then over `0..nb` with `fb`, in one parallel region
@@ -40,30 +27,24 @@ pub(super) fn par_two(
     fb: &(dyn Fn(usize, usize) + Sync),
     threads: usize,
 ) {
-    use std::sync::atomic::{AtomicUsize, Ordering};
     let threads = threads.clamp(1, 16).min(na.max(nb)).max(1);
     if threads == 1 {
         fa(0, na);
         fb(0, nb);
         return;
     }
-    let ca = na.div_ceil(threads * 8).max(1);
-    let cb = nb.div_ceil(threads * 8).max(1);
+    let ca = chunk_len(na, threads);
+    let cb = chunk_len(nb, threads);
     let (next_a, done_a, next_b) = (
         AtomicUsize::new(0),
         AtomicUsize::new(0),
         AtomicUsize::new(0),
     );
-    let work = || {
-        loop {
-            let b = next_a.fetch_add(ca, Ordering::Relaxed);
-            if b >= na {
-                break;
-            }
-            let e = (b + ca).min(na);
+    on_workers(threads, &|| {
+        claim_chunks(&next_a, ca, na, |b, e| {
             fa(b, e);
             done_a.fetch_add(e - b, Ordering::Release);
-        }
+        });
         let mut spins = 0u32;
         while done_a.load(Ordering::Acquire) < na {
             spins += 1;
@@ -73,15 +54,29 @@ pub(super) fn par_two(
                 std::thread::yield_now();
             }
         }
-        loop {
-            let b = next_b.fetch_add(cb, Ordering::Relaxed);
-            if b >= nb {
-                break;
-            }
-            fb(b, (b + cb).min(nb));
+        claim_chunks(&next_b, cb, nb, fb);
+    });
+}
+
+/// About 8 chunks of `0..n` per worker, at least one item each.
+fn chunk_len(n: usize, threads: usize) -> usize {
+    n.div_ceil(threads * 8).max(1)
+}
+
+/// Claims chunks of `chunk` items of `0..n` from `next` and runs `f(begin, end)` on each,
+/// until none is left.
+fn claim_chunks(next: &AtomicUsize, chunk: usize, n: usize, f: impl Fn(usize, usize)) {
+    loop {
+        let b = next.fetch_add(chunk, Ordering::Relaxed);
+        if b >= n {
+            break;
         }
-    };
-    let work = &work;
+        f(b, (b + chunk).min(n));
+    }
+}
+
+/// Runs `work` on `threads` workers: `threads - 1` spawned on rayon's pool and the caller.
+fn on_workers(threads: usize, work: &(dyn Fn() + Sync)) {
     rayon::scope(|s| {
         for _ in 1..threads {
             s.spawn(move |_| work());

@@ -16,18 +16,8 @@ pub fn conv_run(
     sink: &dyn TileSink,
 ) -> Result<(), String> {
     shape.validate()?;
-    if !path.is_available() {
-        return Err(format!(
-            "kernel path {} not available on this CPU",
-            path.name()
-        ));
-    }
-    if w.cout != shape.cout || w.cin != shape.cin || w.kernel != shape.kernel {
-        return Err(format!(
-            "packed weights ({} -> {}, {:?}) do not fit {shape:?}",
-            w.cin, w.cout, w.kernel
-        ));
-    }
+    path.check_available()?;
+    w.check_fits(shape)?;
     if input.len() != shape.input_len() {
         return Err(format!(
             "input has {} bytes, {shape:?} needs {}",
@@ -208,13 +198,18 @@ impl<'a> Ctx<'a> {
             while nb0 < nblk {
                 let nbs = nbmax.min(nblk - nb0);
                 let wp = &self.w.data[nb0 * panel..];
+                let tile = TileOperands {
+                    ptrs: &ptrs,
+                    mr,
+                    taps,
+                    cg,
+                    w: wp,
+                    panel,
+                    nbs,
+                };
                 // SAFETY: every pointer in `ptrs` addresses `cin_pad` readable bytes (input or zrow),
                 // `wp` holds `nbs` panels, `acc` holds mr x 32 values; the path is available.
-                unsafe {
-                    micro(
-                        self.path, &ptrs, mr, taps, cg, wp, panel, nbs, narrow, sign, &mut acc,
-                    );
-                }
+                unsafe { micro(self.path, tile, narrow, sign, &mut acc) };
                 let n0 = nb0 * 16;
                 let ncols = (nbs * 16).min(self.w.cout - n0);
                 for r in 0..rows {
@@ -230,26 +225,41 @@ impl<'a> Ctx<'a> {
     }
 }
 
+/// One tile's operands: `mr` rows of `taps` input pointers (row-major), each addressing `4 * cg`
+/// bytes (`cg` groups of 4 channels), and `nbs` panels of `panel` bytes of packed weights.
+#[derive(Clone, Copy)]
+struct TileOperands<'a> {
+    ptrs: &'a [*const u8],
+    mr: usize,
+    taps: usize,
+    cg: usize,
+    w: &'a [i8],
+    panel: usize,
+    nbs: usize,
+}
+
 /// Dispatches one tile to the path's micro-kernel. `sign`: on [`Path::Avx2`], the sign kernel
 /// (weights without -128; it sums `(a - 128) * w`), else the split kernel.
 ///
 /// # Safety
-/// Pointers in `ptrs` (`mr * taps`, row-major) must each address `4 * cg` readable bytes; `w` must hold
-/// `nbs` panels of `panel` bytes; `path` must be available on this CPU.
-#[allow(clippy::too_many_arguments)]
+/// Every pointer in `tile.ptrs` must address `4 * cg` readable bytes; `path` must be available
+/// on this CPU.
 unsafe fn micro(
     path: Path,
-    ptrs: &[*const u8],
-    mr: usize,
-    taps: usize,
-    cg: usize,
-    w: &[i8],
-    panel: usize,
-    nbs: usize,
+    tile: TileOperands,
     narrow: bool,
     sign: bool,
     acc: &mut [i32; ACC_TILE],
 ) {
+    let TileOperands {
+        ptrs,
+        mr,
+        taps,
+        cg,
+        w,
+        panel,
+        nbs,
+    } = tile;
     debug_assert!(mr <= MR_MAX && ptrs.len() >= taps * mr && w.len() >= nbs * panel);
     match path {
         #[cfg(target_arch = "x86_64")]
@@ -276,28 +286,21 @@ unsafe fn micro(
                 x86::avx2::<4>(ptrs.as_ptr(), taps, cg, w.as_ptr(), acc.as_mut_ptr())
             }
         },
-        _ => scalar_micro(ptrs, mr, taps, cg, w, panel, nbs, acc),
+        _ => scalar_micro(tile, acc),
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn scalar_micro(
-    ptrs: &[*const u8],
-    mr: usize,
-    taps: usize,
-    cg: usize,
-    w: &[i8],
-    panel: usize,
-    nbs: usize,
-    acc: &mut [i32; ACC_TILE],
-) {
-    for r in 0..mr {
-        for nb in 0..nbs {
+/// The portable micro-kernel, for the scalar path.
+fn scalar_micro(tile: TileOperands, acc: &mut [i32; ACC_TILE]) {
+    let TileOperands { ptrs, w, .. } = tile;
+    let (taps, cg) = (tile.taps, tile.cg);
+    for r in 0..tile.mr {
+        for nb in 0..tile.nbs {
             let mut a32 = [0i32; 16];
             for t in 0..taps {
                 // SAFETY: the caller guarantees each pointer addresses 4 * cg bytes.
                 let a = unsafe { std::slice::from_raw_parts(ptrs[r * taps + t], 4 * cg) };
-                let wt = &w[nb * panel + t * cg * 64..][..cg * 64];
+                let wt = &w[nb * tile.panel + t * cg * 64..][..cg * 64];
                 for g in 0..cg {
                     let a4 = &a[g * 4..g * 4 + 4];
                     let w64 = &wt[g * 64..g * 64 + 64];
@@ -382,32 +385,6 @@ mod x86 {
 
     /// AVX-512 VNNI, zmm: 16 columns a vector.
     struct Vnni512;
-    impl Dot for Vnni512 {
-        type V = __m512i;
-        type A = __m512i;
-        const LANES: usize = 16;
-        #[inline(always)]
-        unsafe fn zero() -> __m512i {
-            unsafe { _mm512_setzero_si512() }
-        }
-        #[inline(always)]
-        unsafe fn load(p: *const i8) -> __m512i {
-            unsafe { _mm512_loadu_si512(p as *const __m512i) }
-        }
-        #[inline(always)]
-        unsafe fn store(p: *mut i32, v: __m512i) {
-            unsafe { _mm512_storeu_si512(p as *mut __m512i, v) }
-        }
-        #[inline(always)]
-        unsafe fn prepare(a4: i32) -> __m512i {
-            unsafe { _mm512_set1_epi32(a4) }
-        }
-        #[inline(always)]
-        unsafe fn dot(acc: __m512i, a: __m512i, w: __m512i) -> __m512i {
-            unsafe { _mm512_dpbusd_epi32(acc, a, w) }
-        }
-    }
-
     /// AVX-512 VNNI on ymm (AVX-512VL): 8 columns a vector.
     struct Vnni512Ymm;
     /// AVX-VNNI (VEX, 256-bit): 8 columns a vector.
@@ -421,51 +398,93 @@ mod x86 {
     /// its top bit (see the module doc).
     struct Avx2Split;
 
-    /// The ymm loads, stores and zero of the 8-column instruction sets.
-    macro_rules! ymm_io {
-        () => {
-            type V = __m256i;
-            const LANES: usize = 8;
+    /// The types, loads, stores and zero of a register `$v` of `$lanes` i32 columns (each
+    /// the one intrinsic named), the broadcast activation of type `$a`.
+    macro_rules! vector_io {
+        ($v:ty, $a:ty, $lanes:literal, $zero:ident, $load:ident, $store:ident) => {
+            type V = $v;
+            type A = $a;
+            const LANES: usize = $lanes;
             #[inline(always)]
-            unsafe fn zero() -> __m256i {
-                unsafe { _mm256_setzero_si256() }
+            unsafe fn zero() -> $v {
+                unsafe { $zero() }
             }
             #[inline(always)]
-            unsafe fn load(p: *const i8) -> __m256i {
-                unsafe { _mm256_loadu_si256(p as *const __m256i) }
+            unsafe fn load(p: *const i8) -> $v {
+                unsafe { $load(p as *const $v) }
             }
             #[inline(always)]
-            unsafe fn store(p: *mut i32, v: __m256i) {
-                unsafe { _mm256_storeu_si256(p as *mut __m256i, v) }
+            unsafe fn store(p: *mut i32, v: $v) {
+                unsafe { $store(p as *mut $v, v) }
             }
         };
     }
 
-    /// The ymm instruction sets with a native u8 x i8 dot product instruction `$dot`.
-    macro_rules! ymm_vnni {
-        ($isa:ty, $dot:ident) => {
+    /// The ymm types, loads, stores and zero of the 8-column instruction sets, the broadcast
+    /// activation of type `$a`.
+    macro_rules! ymm_io {
+        ($a:ty) => {
+            vector_io!(
+                __m256i,
+                $a,
+                8,
+                _mm256_setzero_si256,
+                _mm256_loadu_si256,
+                _mm256_storeu_si256
+            );
+        };
+    }
+
+    /// The instruction sets with a native u8 x i8 dot product instruction `$dot` on `$v`
+    /// (activations broadcast by `$splat`), their loads and stores given by `$io`.
+    macro_rules! native_dot {
+        ($isa:ty, $v:ty, $splat:ident, $dot:ident, { $($io:tt)* }) => {
             impl Dot for $isa {
-                ymm_io!();
-                type A = __m256i;
+                $($io)*
                 #[inline(always)]
-                unsafe fn prepare(a4: i32) -> __m256i {
-                    unsafe { _mm256_set1_epi32(a4) }
+                unsafe fn prepare(a4: i32) -> $v {
+                    unsafe { $splat(a4) }
                 }
                 #[inline(always)]
-                unsafe fn dot(acc: __m256i, a: __m256i, w: __m256i) -> __m256i {
+                unsafe fn dot(acc: $v, a: $v, w: $v) -> $v {
                     unsafe { $dot(acc, a, w) }
                 }
             }
         };
     }
 
-    ymm_vnni!(Vnni512Ymm, _mm256_dpbusd_epi32);
-    ymm_vnni!(AvxVnni, _mm256_dpbusd_avx_epi32);
+    native_dot!(Vnni512, __m512i, _mm512_set1_epi32, _mm512_dpbusd_epi32, {
+        vector_io!(
+            __m512i,
+            __m512i,
+            16,
+            _mm512_setzero_si512,
+            _mm512_loadu_si512,
+            _mm512_storeu_si512
+        );
+    });
+    native_dot!(
+        Vnni512Ymm,
+        __m256i,
+        _mm256_set1_epi32,
+        _mm256_dpbusd_epi32,
+        {
+            ymm_io!(__m256i);
+        }
+    );
+    native_dot!(
+        AvxVnni,
+        __m256i,
+        _mm256_set1_epi32,
+        _mm256_dpbusd_avx_epi32,
+        {
+            ymm_io!(__m256i);
+        }
+    );
 
     impl Dot for Avx2Sign {
-        ymm_io!();
-        /// `a - 128` as i8 (the top bit flipped) and its magnitude 0..=128 as u8.
-        type A = (__m256i, __m256i);
+        // The activation: `a - 128` as i8 (the top bit flipped) and its magnitude 0..=128 as u8.
+        ymm_io!((__m256i, __m256i));
         #[inline(always)]
         unsafe fn prepare(a4: i32) -> (__m256i, __m256i) {
             unsafe {
@@ -483,9 +502,8 @@ mod x86 {
     }
 
     impl Dot for Avx2Split {
-        ymm_io!();
-        /// The low 7 bits and the top bit of each activation byte.
-        type A = (__m256i, __m256i);
+        // The activation: the low 7 bits and the top bit of each activation byte.
+        ymm_io!((__m256i, __m256i));
         #[inline(always)]
         unsafe fn prepare(a4: i32) -> (__m256i, __m256i) {
             unsafe {
