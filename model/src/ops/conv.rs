@@ -573,18 +573,11 @@ struct ConvOp {
 }
 
 impl ConvOp {
-    fn fwd_t<T: Float>(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<CpuStorage> {
-        let x = contiguous::<T>(s1, l1, "conv")?;
-        let w = contiguous::<T>(s2, l2, "conv")?;
-        let b = contiguous::<T>(s3, l3, "conv")?;
+    /// The forward pass on the op's three inputs (x, w, bias) in `T`.
+    fn fwd_t<T: Float>(&self, [x, w, b]: [(&CpuStorage, &Layout); 3]) -> Result<CpuStorage> {
+        let x = contiguous::<T>(x.0, x.1, "conv")?;
+        let w = contiguous::<T>(w.0, w.1, "conv")?;
+        let b = contiguous::<T>(b.0, b.1, "conv")?;
         Ok(T::storage(forward(self.path, x, w, b, &self.g, self.act)))
     }
 
@@ -808,9 +801,10 @@ impl CustomOp3 for ConvOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
+        let inputs = [(s1, l1), (s2, l2), (s3, l3)];
         let s = match s1 {
-            CpuStorage::F32(_) => self.fwd_t::<f32>(s1, l1, s2, l2, s3, l3)?,
-            CpuStorage::F64(_) => self.fwd_t::<f64>(s1, l1, s2, l2, s3, l3)?,
+            CpuStorage::F32(_) => self.fwd_t::<f32>(inputs)?,
+            CpuStorage::F64(_) => self.fwd_t::<f64>(inputs)?,
             _ => candle_core::bail!("conv: unsupported dtype (f32, f64 only)"),
         };
         Ok((s, Shape::from(self.out_shape.clone())))
@@ -921,37 +915,42 @@ pub(crate) fn conv_act_on<C: ConvCfg>(
     x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
 }
 
-/// `act(conv2d(x, w) + bias)`; x (B, C, H, W), w (Co, C, kh, kw), bias (Co).
-pub fn conv2d_act(
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    cfg: Conv2dCfg,
-    act: Act,
-) -> Result<Tensor> {
-    conv_act_on(F32Path::selected(), x, w, bias, cfg, act)
+/// The public entry points of one convolution dimension, on the selected path: `$act` with
+/// an activation and `$plain` without. The dimension is in the config type `$cfg`.
+macro_rules! conv_entry_points {
+    ($(#[$act_doc:meta])* $act:ident, $(#[$plain_doc:meta])* $plain:ident, $cfg:ty) => {
+        $(#[$act_doc])*
+        pub fn $act(
+            x: &Tensor,
+            w: &Tensor,
+            bias: Option<&Tensor>,
+            cfg: $cfg,
+            act: Act,
+        ) -> Result<Tensor> {
+            conv_act_on(F32Path::selected(), x, w, bias, cfg, act)
+        }
+
+        $(#[$plain_doc])*
+        pub fn $plain(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: $cfg) -> Result<Tensor> {
+            $act(x, w, bias, cfg, Act::None)
+        }
+    };
 }
 
-/// `conv2d(x, w) + bias`.
-pub fn conv2d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv2dCfg) -> Result<Tensor> {
-    conv2d_act(x, w, bias, cfg, Act::None)
-}
-
-/// `act(conv3d(x, w) + bias)`; x (B, C, D, H, W), w (Co, C, kd, kh, kw), bias (Co).
-pub fn conv3d_act(
-    x: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    cfg: Conv3dCfg,
-    act: Act,
-) -> Result<Tensor> {
-    conv_act_on(F32Path::selected(), x, w, bias, cfg, act)
-}
-
-/// `conv3d(x, w) + bias`.
-pub fn conv3d(x: &Tensor, w: &Tensor, bias: Option<&Tensor>, cfg: Conv3dCfg) -> Result<Tensor> {
-    conv3d_act(x, w, bias, cfg, Act::None)
-}
+conv_entry_points!(
+    /// `act(conv2d(x, w) + bias)`; x (B, C, H, W), w (Co, C, kh, kw), bias (Co).
+    conv2d_act,
+    /// `conv2d(x, w) + bias`.
+    conv2d,
+    Conv2dCfg
+);
+conv_entry_points!(
+    /// `act(conv3d(x, w) + bias)`; x (B, C, D, H, W), w (Co, C, kd, kh, kw), bias (Co).
+    conv3d_act,
+    /// `conv3d(x, w) + bias`.
+    conv3d,
+    Conv3dCfg
+);
 
 #[cfg(test)]
 mod tests {
@@ -960,7 +959,11 @@ mod tests {
     use candle_core::{DType, Device};
 
     /// Direct loops over the definition (reference).
-    fn naive3d(x: &[f64], w: &[f64], bias: &[f64], g: &ConvGeom) -> Vec<f64> {
+    /// The direct 3-D convolution of f64 tensors (a 2-D one is `d = kd = 1`), the reference.
+    fn naive3d(x: &Tensor, w: &Tensor, bias: &Tensor, g: &ConvGeom) -> Vec<f64> {
+        let x = to_vec::<f64>(x).unwrap();
+        let w = to_vec::<f64>(w).unwrap();
+        let bias = to_vec::<f64>(bias).unwrap();
         let [od, oh, ow] = g.out_dims();
         let [id, ih, iw] = g.dims;
         let mut out = vec![0.0; g.b * g.co * od * oh * ow];
@@ -1058,12 +1061,7 @@ mod tests {
                 pad: [0, cfg.padding.0, cfg.padding.1],
                 dil: [1, cfg.dilation.0, cfg.dilation.1],
             };
-            let want = naive3d(
-                &to_vec::<f64>(&x).unwrap(),
-                &to_vec::<f64>(&wt).unwrap(),
-                &to_vec::<f64>(&bias).unwrap(),
-                &g,
-            );
+            let want = naive3d(&x, &wt, &bias, &g);
             let got64 = conv2d(&x, &wt, Some(&bias), cfg).unwrap();
             assert_close(
                 &to_vec::<f64>(&got64).unwrap(),
@@ -1079,11 +1077,7 @@ mod tests {
             for &path in &paths {
                 for act in [Act::None, Act::Leaky(0.1)] {
                     let got32 = conv_act_on(path, &x32, &w32, Some(&b32), cfg, act).unwrap();
-                    let got32: Vec<f64> = to_vec::<f32>(&got32)
-                        .unwrap()
-                        .iter()
-                        .map(|v| *v as f64)
-                        .collect();
+                    let got32 = f32_values(&got32);
                     let want_act: Vec<f64> = want.iter().map(|v| act.apply(*v)).collect();
                     let what = format!("conv2d f32 {} case {i} {act:?} vs naive", path.name());
                     assert_close(&got32, &want_act, 1e-4, &what);
@@ -1098,11 +1092,7 @@ mod tests {
                             .unwrap()
                             .broadcast_add(&b32.reshape((1, co, 1, 1)).unwrap())
                             .unwrap();
-                        let c_ref: Vec<f64> = to_vec::<f32>(&c_ref)
-                            .unwrap()
-                            .iter()
-                            .map(|v| *v as f64)
-                            .collect();
+                        let c_ref = f32_values(&c_ref);
                         let what = format!("conv2d f32 {} case {i} vs candle", path.name());
                         assert_close(&got32, &c_ref, 1e-4, &what);
                     }
@@ -1161,12 +1151,7 @@ mod tests {
                 pad: cfg.padding,
                 dil: cfg.dilation,
             };
-            let want = naive3d(
-                &to_vec::<f64>(&x).unwrap(),
-                &to_vec::<f64>(&wt).unwrap(),
-                &to_vec::<f64>(&bias).unwrap(),
-                &g,
-            );
+            let want = naive3d(&x, &wt, &bias, &g);
             let got = conv3d(&x, &wt, Some(&bias), cfg).unwrap();
             assert_close(&to_vec::<f64>(&got).unwrap(), &want, 1e-10, "conv3d f64");
             for &path in &f32_paths() {
@@ -1179,11 +1164,7 @@ mod tests {
                     Act::None,
                 )
                 .unwrap();
-                let got32: Vec<f64> = to_vec::<f32>(&got32)
-                    .unwrap()
-                    .iter()
-                    .map(|v| *v as f64)
-                    .collect();
+                let got32 = f32_values(&got32);
                 let what = format!("conv3d f32 {} case {i}", path.name());
                 assert_close(&got32, &want, 1e-4, &what);
             }
@@ -1219,6 +1200,15 @@ mod tests {
             1e-6,
             "conv3d",
         );
+    }
+
+    /// The values of an f32 tensor, as f64 (exact) to compare with the f64 references.
+    fn f32_values(t: &Tensor) -> Vec<f64> {
+        to_vec::<f32>(t)
+            .unwrap()
+            .iter()
+            .map(|v| *v as f64)
+            .collect()
     }
 
     /// `(dx, dw)` of `sum(conv(x, w) * r)` in `dt` on `path`, as f64.

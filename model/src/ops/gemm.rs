@@ -274,39 +274,11 @@ impl OutMap {
     }
 }
 
-/// `dst[i][n] = sum_k a[i][k] * src[off[k] + n]` for `i < m`, `n < npad` (`npad` a multiple of
-/// [`NR`]); `dst` is `m x npad`. `src` must hold `max(off) + npad` values. Returns false (and does
-/// nothing) when `path` has no micro-kernel or cannot run here.
-#[cfg(test)]
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn offset_gemm_f32(
-    path: F32Path,
-    a: &[f32],
-    m: usize,
-    k: usize,
-    src: &[f32],
-    off: &[usize],
-    npad: usize,
-    dst: &mut [f32],
-) -> bool {
-    let map = OutMap::matrix(npad);
-    offset_conv_f32(
-        path,
-        a,
-        m,
-        k,
-        src,
-        off,
-        npad,
-        &vec![0.0; m],
-        Act::None,
-        map,
-        dst,
-    )
-}
-
-/// The convolution form: like [`offset_gemm_f32`], with bias and activation applied in registers
-/// and the columns scattered straight into the output through `map` (no intermediate matrix).
+/// `out[i][..] = act(bias[i] + sum_k a[i][k] * src[off[k] + n])` for `i < m`, `n < npad`
+/// (`npad` a multiple of [`NR`]; `src` must hold `max(off) + npad` values): bias and activation
+/// applied in registers and the columns scattered straight into the output through `map` (no
+/// intermediate matrix). Returns false (and does nothing) when `path` has no micro-kernel or
+/// cannot run here.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn offset_conv_f32(
     path: F32Path,
@@ -593,48 +565,40 @@ unsafe fn dw_body<L: Lanes, const MR: usize, const NJ: usize>(
     }
 }
 
-/// # Safety
-/// As [`dw_body`].
-unsafe fn dw_portable<const MR: usize, const NJ: usize>(
-    rows: &[*const f32; DW_MR_MAX],
-    src: *const f32,
-    offs: *const usize,
-    len: usize,
-    out: *mut f32,
-    ld: usize,
-) {
-    unsafe { dw_body::<Portable, MR, NJ>(rows, src, offs, len, out, ld) }
+/// The instances of a kernel body that [`F32Path`]'s kernels run: `$portable` on [`Portable`],
+/// and the `#[target_feature]` wrappers `$avx2` (AVX2 + FMA) and `$avx512` (AVX-512F), into
+/// which the `#[inline(always)]` body is inlined and compiled for that instruction set.
+macro_rules! instances {
+    (
+        $body:ident<$($c:ident),+> as $portable:ident, $avx2:ident, $avx512:ident;
+        ($($arg:ident: $ty:ty),+ $(,)?)
+    ) => {
+        #[doc = concat!("# Safety\nAs [`", stringify!($body), "`].")]
+        unsafe fn $portable<$(const $c: usize),+>($($arg: $ty),+) {
+            unsafe { $body::<Portable, $($c),+>($($arg),+) }
+        }
+
+        #[doc = concat!("# Safety\nAs [`", stringify!($body), "`], on a CPU with AVX2 and FMA.")]
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $avx2<$(const $c: usize),+>($($arg: $ty),+) {
+            unsafe { $body::<x86::Avx2, $($c),+>($($arg),+) }
+        }
+
+        #[doc = concat!("# Safety\nAs [`", stringify!($body), "`], on a CPU with AVX-512F.")]
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn $avx512<$(const $c: usize),+>($($arg: $ty),+) {
+            unsafe { $body::<x86::Avx512, $($c),+>($($arg),+) }
+        }
+    };
 }
 
-/// # Safety
-/// As [`dw_body`], on a CPU with AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dw_avx2<const MR: usize, const NJ: usize>(
-    rows: &[*const f32; DW_MR_MAX],
-    src: *const f32,
-    offs: *const usize,
-    len: usize,
-    out: *mut f32,
-    ld: usize,
-) {
-    unsafe { dw_body::<x86::Avx2, MR, NJ>(rows, src, offs, len, out, ld) }
-}
-
-/// # Safety
-/// As [`dw_body`], on a CPU with AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn dw_avx512<const MR: usize, const NJ: usize>(
-    rows: &[*const f32; DW_MR_MAX],
-    src: *const f32,
-    offs: *const usize,
-    len: usize,
-    out: *mut f32,
-    ld: usize,
-) {
-    unsafe { dw_body::<x86::Avx512, MR, NJ>(rows, src, offs, len, out, ld) }
-}
+instances!(
+    dw_body<MR, NJ> as dw_portable, dw_avx2, dw_avx512;
+    (rows: &[*const f32; DW_MR_MAX], src: *const f32, offs: *const usize, len: usize,
+     out: *mut f32, ld: usize)
+);
 
 /// Epilogue of a micro-tile: bias, activation (0 none, 1 ReLU, 2 leaky with `slope`), and the
 /// runs of kept columns with their output indices.
@@ -828,48 +792,10 @@ impl Lanes for Portable {
     }
 }
 
-/// # Safety
-/// As [`tile_body`].
-unsafe fn tile_portable<const MR: usize>(
-    a: &[f32],
-    k: usize,
-    src: &[f32],
-    off: &[usize],
-    n: usize,
-    e: &Epi,
-) {
-    unsafe { tile_body::<Portable, MR>(a, k, src, off, n, e) }
-}
-
-/// # Safety
-/// As [`tile_body`], on a CPU with AVX2 and FMA.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2<const MR: usize>(
-    a: &[f32],
-    k: usize,
-    src: &[f32],
-    off: &[usize],
-    n: usize,
-    e: &Epi,
-) {
-    unsafe { tile_body::<x86::Avx2, MR>(a, k, src, off, n, e) }
-}
-
-/// # Safety
-/// As [`tile_body`], on a CPU with AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn tile_avx512<const MR: usize>(
-    a: &[f32],
-    k: usize,
-    src: &[f32],
-    off: &[usize],
-    n: usize,
-    e: &Epi,
-) {
-    unsafe { tile_body::<x86::Avx512, MR>(a, k, src, off, n, e) }
-}
+instances!(
+    tile_body<MR> as tile_portable, tile_avx2, tile_avx512;
+    (a: &[f32], k: usize, src: &[f32], off: &[usize], n: usize, e: &Epi)
+);
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
@@ -968,18 +894,39 @@ mod tests {
             let b: Vec<f32> = (0..k * n + NR)
                 .map(|i| ((i * 3) % 7) as f32 * 0.5)
                 .collect();
-            let off: Vec<usize> = (0..k).map(|kk| kk * n).collect();
             let mut r = vec![0f32; m * n];
             matmul(m, n, k, &a, k, 1, &b, n, 1, &mut r, false, Threading::Pool);
             for &path in &paths {
-                let mut d = vec![f32::NAN; m * n];
-                assert!(offset_gemm_f32(path, &a, m, k, &b, &off, n, &mut d));
+                let d = offset_product(path, &a, &b, [m, k, n]).expect("a path with a kernel");
                 for (i, (x, y)) in d.iter().zip(&r).enumerate() {
                     // Small integers and halves: every path is exact.
                     assert_eq!(x, y, "{} m {m} k {k} n {n} at {i}", path.name());
                 }
             }
         }
+    }
+
+    /// `a` (m x k) times `b` (k x n, row stride n, `NR` values of slack) by `path`'s offset
+    /// micro-kernel, the offsets those of the rows of `b`; `None` when the path has no kernel.
+    fn offset_product(path: F32Path, a: &[f32], b: &[f32], mkn: [usize; 3]) -> Option<Vec<f32>> {
+        let [m, k, n] = mkn;
+        let off: Vec<usize> = (0..k).map(|kk| kk * n).collect();
+        let mut d = vec![f32::NAN; m * n];
+        let bias = vec![0.0; m];
+        offset_conv_f32(
+            path,
+            a,
+            m,
+            k,
+            b,
+            &off,
+            n,
+            &bias,
+            Act::None,
+            OutMap::matrix(n),
+            &mut d,
+        )
+        .then_some(d)
     }
 
     #[test]
@@ -1016,17 +963,7 @@ mod tests {
 
     #[test]
     fn im2col_path_has_no_kernel() {
-        let mut d = vec![0f32; 32];
-        assert!(!offset_gemm_f32(
-            F32Path::Im2col,
-            &[1.0],
-            1,
-            1,
-            &[0.0; 64],
-            &[0],
-            32,
-            &mut d
-        ));
+        assert!(offset_product(F32Path::Im2col, &[1.0], &[0.0; 64], [1, 1, 32]).is_none());
         assert!(F32Path::Im2col.is_available() && F32Path::Portable.is_available());
         for p in F32Path::ALL {
             assert_eq!(F32Path::parse(p.name()), Some(p));
