@@ -243,25 +243,13 @@ impl<'a> NormPass<'a> {
     ) -> candle_core::Result<Option<Vec<u8>>> {
         let cp = round_up4(self.c);
         let m = y.len() / self.ld;
-        let n = m * cp;
-        let mut out: Vec<u8> = Vec::new();
-        let fresh = dest.is_none();
-        let dst = SyncPtr(out_ptr(dest, n, &mut out)?);
-        let blk = self.positions_per_block();
-        (0..m.div_ceil(blk)).into_par_iter().for_each(|k| {
-            let (p0, p1) = (k * blk, ((k + 1) * blk).min(m));
+        self.write_blocks(m, m * cp, dest, |p0, p1, dst| {
             // SAFETY: positions p0..p1 are this block's alone, inside the m x cp output;
             // `block_u8` writes every byte of them.
             let d =
                 unsafe { std::slice::from_raw_parts_mut(dst.get().add(p0 * cp), (p1 - p0) * cp) };
             self.block_dispatch(y, p0, p1, Out::U8(d, q));
-        });
-        if !fresh {
-            return Ok(None);
-        }
-        // SAFETY: the blocks cover every position, each writing all cp bytes.
-        unsafe { out.set_len(n) };
-        Ok(Some(out))
+        })
     }
 
     /// f32 channels-first `(b, c, spatial)` into `dest` when given (`None` returned), else
@@ -273,18 +261,32 @@ impl<'a> NormPass<'a> {
     ) -> candle_core::Result<Option<Vec<f32>>> {
         let m = y.len() / self.ld;
         let n = m * self.c;
-        let mut out: Vec<f32> = Vec::new();
+        self.write_blocks(m, n, dest, |p0, p1, dst| {
+            self.block_dispatch(y, p0, p1, Out::F32Cf(dst, n));
+        })
+    }
+
+    /// The output pass over `m` positions in parallel blocks: `fill(p0, p1, dst)` writes every
+    /// value of positions `p0..p1` of the `n` values at `dst`, which are `dest` when given
+    /// (`None` returned), else a fresh buffer.
+    fn write_blocks<T: Copy>(
+        &self,
+        m: usize,
+        n: usize,
+        dest: Option<&mut [T]>,
+        fill: impl Fn(usize, usize, SyncPtr<T>) + Sync,
+    ) -> candle_core::Result<Option<Vec<T>>> {
+        let mut out: Vec<T> = Vec::new();
         let fresh = dest.is_none();
         let dst = SyncPtr(out_ptr(dest, n, &mut out)?);
         let blk = self.positions_per_block();
         (0..m.div_ceil(blk)).into_par_iter().for_each(|k| {
-            let (p0, p1) = (k * blk, ((k + 1) * blk).min(m));
-            self.block_dispatch(y, p0, p1, Out::F32Cf(dst, n));
+            fill(k * blk, ((k + 1) * blk).min(m), dst);
         });
         if !fresh {
             return Ok(None);
         }
-        // SAFETY: the blocks cover every position, each writing its c values.
+        // SAFETY: the blocks cover every position, each writing all its values.
         unsafe { out.set_len(n) };
         Ok(Some(out))
     }

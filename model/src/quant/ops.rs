@@ -34,6 +34,19 @@ fn contiguous<'a, T>(data: &'a [T], l: &Layout, what: &str) -> candle_core::Resu
     }
 }
 
+/// The one input of a custom op as contiguous `T` values, or an error naming `what` and the
+/// element type it expects.
+fn op_input<'a, T: candle_core::WithDType>(
+    st: &'a CpuStorage,
+    l: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [T]> {
+    let data = st
+        .as_slice::<T>()
+        .map_err(|_| err(format!("{what}: expected {}", T::DTYPE.as_str())))?;
+    contiguous(data, l, what)
+}
+
 /// The activation fused into the conv epilogues (one enum with the f32 ops).
 pub use crate::ops::Act;
 
@@ -151,10 +164,7 @@ impl CustomOp1 for QuantizeOp {
         "gousm-quantize"
     }
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = st else {
-            return Err(err("quantize: expected f32"));
-        };
-        let x = contiguous(data, l, "quantize")?;
+        let x = op_input::<f32>(st, l, "quantize")?;
         let (b, c, sp) = cf_dims(l.dims(), "quantize")?;
         let s: usize = sp.iter().product();
         let out = quantize_cf_to_cl(x, b, c, s, self.0);
@@ -177,10 +187,7 @@ impl CustomOp1 for DequantizeOp {
         "gousm-dequantize"
     }
     fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let CpuStorage::U8(data) = st else {
-            return Err(err("dequantize: expected u8"));
-        };
-        let x = contiguous(data, l, "dequantize")?;
+        let x = op_input::<u8>(st, l, "dequantize")?;
         let dims = l.dims();
         if dims.len() < 4 || dims[dims.len() - 1] < self.c {
             return Err(err(format!(

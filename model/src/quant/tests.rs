@@ -321,11 +321,16 @@ fn row_paths(test: &str) -> Vec<crate::quant::Path> {
     have
 }
 
+/// Runs `case` on every row path this CPU has ([`row_paths`]).
+fn on_row_paths(test: &str, case: fn(crate::quant::Path)) {
+    for path in row_paths(test) {
+        case(path);
+    }
+}
+
 #[test]
 fn fused_epilogue_equals_scalar_epilogue() {
-    for path in row_paths("fused_epilogue_equals_scalar_epilogue") {
-        fused_epilogue_case(path);
-    }
+    on_row_paths("fused_epilogue_equals_scalar_epilogue", fused_epilogue_case);
 }
 
 fn fused_epilogue_case(path: crate::quant::Path) {
@@ -386,8 +391,18 @@ fn fused_epilogue_case(path: crate::quant::Path) {
 
 #[test]
 fn forward_parts_equals_forward_on_the_concatenation() {
-    for path in row_paths("forward_parts_equals_forward_on_the_concatenation") {
-        forward_parts_case(path);
+    on_row_paths(
+        "forward_parts_equals_forward_on_the_concatenation",
+        forward_parts_case,
+    );
+}
+
+/// An f32 part taken as it is (no affine map).
+fn plain_part(t: &Tensor) -> crate::quant::ops::Part<'_> {
+    crate::quant::ops::Part::F32 {
+        t,
+        mul: 1.0,
+        add: 0.0,
     }
 }
 
@@ -406,18 +421,7 @@ fn forward_parts_case(path: crate::quant::Path) {
     let want = conv
         .forward(&Tensor::cat(&[&a, &b], 0).unwrap(), None)
         .unwrap();
-    let parts = [
-        Part::F32 {
-            t: &a,
-            mul: 1.0,
-            add: 0.0,
-        },
-        Part::F32 {
-            t: &b,
-            mul: 1.0,
-            add: 0.0,
-        },
-    ];
+    let parts = [plain_part(&a), plain_part(&b)];
     let got = conv
         .forward_parts(&parts, true, OutKind::F32)
         .unwrap()
@@ -449,11 +453,7 @@ fn forward_parts_case(path: crate::quant::Path) {
             add: -1.0,
         },
         Part::U8(&fq),
-        Part::F32 {
-            t: &x3,
-            mul: 1.0,
-            add: 0.0,
-        },
+        plain_part(&x3),
     ];
     let got = conv
         .forward_parts(&parts, false, OutKind::F32)
@@ -510,9 +510,7 @@ fn layers_kept_f32_are_saved_and_loaded() {
 
 #[test]
 fn gwc_part_equals_conv_of_the_f32_volume() {
-    for path in row_paths("gwc_part_equals_conv_of_the_f32_volume") {
-        gwc_part_case(path);
-    }
+    on_row_paths("gwc_part_equals_conv_of_the_f32_volume", gwc_part_case);
 }
 
 /// `forward_parts` runs on the row kernels (`None` on a tile path).
