@@ -26,6 +26,28 @@ fn tiny_sgm() -> GousmConfig {
     c
 }
 
+/// A temporary folder named after `test` and this process, and the weight file to save in it.
+fn weights_in_temp_dir(test: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("{test}-{}", std::process::id()));
+    let path = dir.join("w.safetensors");
+    (dir, path)
+}
+
+/// A network of `cfg` built with `seed`, its weights saved at `path`.
+fn built_and_saved(cfg: &GousmConfig, seed: u64, path: &std::path::Path) -> Gousm {
+    let (net, vm) = build(cfg, seed, &Device::Cpu).unwrap();
+    save(path, &vm, cfg).unwrap();
+    net
+}
+
+/// The message of the error of loading the weights at `path` exactly into `cfg`.
+fn load_error(path: &std::path::Path, cfg: &GousmConfig) -> String {
+    load_weights(path, cfg, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string()
+}
+
 /// Sets the semi-global aggregation's gain (the value used) of a built network.
 pub(crate) fn set_semi_global_gain(vm: &candle_nn::VarMap, gain: f32) {
     set_semi_global_scalar(vm, spec::SemiGlobalParams::GAIN, &[gain]);
@@ -184,48 +206,35 @@ fn gradients_reach_every_parameter_of(cfg: &GousmConfig) {
 
 #[test]
 fn save_load_round_trip_and_wrong_preset_is_refused() {
-    let dir = std::env::temp_dir().join(format!("gousm-net-test-{}", std::process::id()));
-    let path = dir.join("w.safetensors");
+    let (dir, path) = weights_in_temp_dir("gousm-net-test");
     let cfg = GousmConfig::tiny();
-    let (net, vm) = build(&cfg, 4, &Device::Cpu).unwrap();
-    save(&path, &vm, &cfg).unwrap();
+    let net = built_and_saved(&cfg, 4, &path);
     assert_eq!(load_config(&config_path(&path)).unwrap(), cfg);
     let (net2, _) = load_weights(&path, &cfg, &Device::Cpu).unwrap();
     let (l, r) = pair(9, 17, 9);
     let a = last_stage_values(&net, &l, &r, 3);
     let b = last_stage_values(&net2, &l, &r, 3);
     assert_eq!(a, b);
-    let err = load_weights(&path, &GousmConfig::edge(), &Device::Cpu)
-        .err()
-        .unwrap()
-        .to_string();
+    let err = load_error(&path, &GousmConfig::edge());
     assert!(err.contains("do not fit the 'edge'"), "{err}");
     assert!(load_weights(&dir.join("none.safetensors"), &cfg, &Device::Cpu).is_err());
     std::fs::write(dir.join("junk.safetensors"), b"not a file").unwrap();
-    let err = load_weights(&dir.join("junk.safetensors"), &cfg, &Device::Cpu)
-        .err()
-        .unwrap()
-        .to_string();
+    let err = load_error(&dir.join("junk.safetensors"), &cfg);
     assert!(err.contains("junk.safetensors"), "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
-    let dir = std::env::temp_dir().join(format!("gousm-grow-test-{}", std::process::id()));
-    let path = dir.join("w.safetensors");
+    let (dir, path) = weights_in_temp_dir("gousm-grow-test");
     let (small, big) = (GousmConfig::tiny(), tiny_corr());
     assert!(small.grows_into(&big));
     assert!(!big.grows_into(&small));
     assert!(!GousmConfig::edge().grows_into(&big));
     assert!(GousmConfig::wide().grows_into(&GousmConfig::wide_corr()));
-    let (net, vm) = build(&small, 6, &Device::Cpu).unwrap();
-    save(&path, &vm, &small).unwrap();
+    let net = built_and_saved(&small, 6, &path);
     // Exact loading refuses the wider conv_in; growing accepts it.
-    let err = load_weights(&path, &big, &Device::Cpu)
-        .err()
-        .unwrap()
-        .to_string();
+    let err = load_error(&path, &big);
     assert!(err.contains("conv_in.weight has shape"), "{err}");
     let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
     let (l, r) = pair(13, 27, 21);
@@ -259,17 +268,12 @@ fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
 
 #[test]
 fn network_grown_with_semi_global_aggregation_starts_at_its_initial_values_and_learns() {
-    let dir = std::env::temp_dir().join(format!("gousm-grow-sgm-{}", std::process::id()));
-    let path = dir.join("w.safetensors");
+    let (dir, path) = weights_in_temp_dir("gousm-grow-sgm");
     let (small, big) = (GousmConfig::tiny(), tiny_sgm());
     assert!(small.grows_into(&big) && !big.grows_into(&small));
     assert!(GousmConfig::wide().grows_into(&GousmConfig::wide_sgm()));
-    let (net, vm) = build(&small, 8, &Device::Cpu).unwrap();
-    save(&path, &vm, &small).unwrap();
-    let err = load_weights(&path, &big, &Device::Cpu)
-        .err()
-        .unwrap()
-        .to_string();
+    let net = built_and_saved(&small, 8, &path);
+    let err = load_error(&path, &big);
     assert!(err.contains("missing aggregation.semi_global"), "{err}");
     let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
     {
