@@ -340,61 +340,49 @@ impl Window<'_> {
     /// Rows `y0..` of the output (`out`, whole rows) and the spill rows below them.
     fn rows(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
         let _ftz = FlushDenormals::new();
+        if self.factors.is_some() {
+            self.rows_on::<true>(y0, out, spill)
+        } else {
+            self.rows_on::<false>(y0, out, spill)
+        }
+    }
+
+    /// The planes the pair weights come from: the factors `a = e-`, `b = e+` (`FACTORS`, which
+    /// [`Self::rows`] sets only when there are factors) or the intensities (`a = b = I`).
+    #[inline(always)]
+    fn weight_planes<const FACTORS: bool>(&self) -> (&[f32], &[f32]) {
         match self.factors {
-            Some(f) => self.rows_on::<true>(y0, out, spill, &f.minus, &f.plus),
-            None => {
-                let i = &self.intensity.data;
-                self.rows_on::<false>(y0, out, spill, i, i)
-            }
+            Some(f) if FACTORS => (&f.minus, &f.plus),
+            _ => (&self.intensity.data, &self.intensity.data),
         }
     }
 
     /// [`Self::rows_generic`], compiled with AVX2 + FMA (8 lanes) where the CPU has them.
-    fn rows_on<const FACTORS: bool>(
-        &self,
-        y0: usize,
-        out: &mut [f32],
-        spill: &mut [f32],
-        a: &[f32],
-        b: &[f32],
-    ) {
+    fn rows_on<const FACTORS: bool>(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         {
             if std::arch::is_x86_feature_detected!("avx2")
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 // SAFETY: the CPU supports the features the function is compiled for.
-                unsafe { self.rows_avx2::<FACTORS>(y0, out, spill, a, b) };
+                unsafe { self.rows_avx2::<FACTORS>(y0, out, spill) };
                 return;
             }
         }
-        self.rows_generic::<FACTORS>(y0, out, spill, a, b);
+        self.rows_generic::<FACTORS>(y0, out, spill);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn rows_avx2<const FACTORS: bool>(
-        &self,
-        y0: usize,
-        out: &mut [f32],
-        spill: &mut [f32],
-        a: &[f32],
-        b: &[f32],
-    ) {
-        self.rows_generic::<FACTORS>(y0, out, spill, a, b);
+    unsafe fn rows_avx2<const FACTORS: bool>(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+        self.rows_generic::<FACTORS>(y0, out, spill);
     }
 
-    /// The rows' sums, with the pair weights from the factors `a = e-`, `b = e+` (`FACTORS`)
-    /// or from the intensities (`a = b = I`, through [`exp_neg`]).
+    /// The rows' sums, with the pair weights from the factors (`FACTORS`) or from the
+    /// intensities (through [`exp_neg`]); see [`Self::weight_planes`].
     #[inline(always)]
-    fn rows_generic<const FACTORS: bool>(
-        &self,
-        y0: usize,
-        out: &mut [f32],
-        spill: &mut [f32],
-        a: &[f32],
-        b: &[f32],
-    ) {
+    fn rows_generic<const FACTORS: bool>(&self, y0: usize, out: &mut [f32], spill: &mut [f32]) {
+        let (a, b) = self.weight_planes::<FACTORS>();
         let w = self.intensity.width;
         let h = self.intensity.height as isize;
         let (v, ig, m) = (self.v, self.inv_gamma, self.m);
@@ -509,6 +497,52 @@ mod tests {
         Plane::from_vec(w, h, (0..w * h).map(|_| rng.range(lo, hi)).collect()).unwrap()
     }
 
+    /// `<a, b>`, summed in f64.
+    fn dot(a: &Plane<f32>, b: &Plane<f32>) -> f64 {
+        a.data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (x * y) as f64)
+            .sum()
+    }
+
+    /// A support plane of random zeros and ones.
+    fn random_support(w: usize, h: usize, rng: &mut Rng) -> Plane<f32> {
+        Plane::from_vec(w, h, (0..w * h).map(|_| rng.below(2) as f32).collect()).unwrap()
+    }
+
+    /// On a random `w x h` image (intensities `0..intensity_hi`), cost and support plane, the
+    /// aggregation (gamma 2) equals the literal Eq 10 ([`brute`]), without and with the support.
+    fn assert_random_scene_is_brute(
+        rng: &mut Rng,
+        (w, h, k): (usize, usize, usize),
+        intensity_hi: f32,
+    ) {
+        let img = random_plane(w, h, 0.0, intensity_hi, rng);
+        let c = random_plane(w, h, 0.0, 1.0, rng);
+        let s = random_support(w, h, rng);
+        let mut agg = AswAggregator::new(k, 2.0);
+        for sup in [None, Some(&s)] {
+            let mut out = Plane::new(w, h);
+            agg.aggregate(&img, &c, sup, &mut out);
+            let r = brute(&img, &c, sup, k as isize, 2.0);
+            for (i, (a, b)) in out.data.iter().zip(&r.data).enumerate() {
+                assert!((a - b).abs() < 1e-5, "{w}x{h} k{k} pixel {i}: {a} vs {b}");
+            }
+        }
+    }
+
+    /// The plain mean of `c` over the `2k x 2k` window of pixel `(x, y)` (inside the image).
+    fn box_mean(c: &Plane<f32>, x: usize, y: usize, k: usize) -> f32 {
+        let mut s = 0.0;
+        for yy in y - k..y + k {
+            for xx in x - k..x + k {
+                s += c.get(xx, yy);
+            }
+        }
+        s / (4 * k * k) as f32
+    }
+
     /// Literal Eq 10 (with |.| and support plane), straight from the formula.
     fn brute(
         i: &Plane<f32>,
@@ -549,19 +583,7 @@ mod tests {
     fn aggregate_matches_brute_force() {
         let mut rng = Rng::new(3);
         for &(w, h, k) in &[(13usize, 9usize, 2usize), (7, 11, 3), (20, 6, 4), (5, 5, 1)] {
-            let img = random_plane(w, h, 0.0, 40.0, &mut rng);
-            let c = random_plane(w, h, 0.0, 1.0, &mut rng);
-            let s =
-                Plane::from_vec(w, h, (0..w * h).map(|_| rng.below(2) as f32).collect()).unwrap();
-            let mut agg = AswAggregator::new(k, 2.0);
-            for sup in [None, Some(&s)] {
-                let mut out = Plane::new(w, h);
-                agg.aggregate(&img, &c, sup, &mut out);
-                let r = brute(&img, &c, sup, k as isize, 2.0);
-                for (a, b) in out.data.iter().zip(&r.data) {
-                    assert!((a - b).abs() < 1e-5, "{w}x{h} k{k}: {a} vs {b}");
-                }
-            }
+            assert_random_scene_is_brute(&mut rng, (w, h, k), 40.0);
         }
     }
 
@@ -597,26 +619,14 @@ mod tests {
             let img = random_plane(w, h, 0.0, 30.0, &mut rng);
             let c = random_plane(w, h, 0.0, 1.0, &mut rng);
             let o = random_plane(w, h, 0.0, 1.0, &mut rng);
-            let s =
-                Plane::from_vec(w, h, (0..w * h).map(|_| rng.below(2) as f32).collect()).unwrap();
+            let s = random_support(w, h, &mut rng);
             let mut agg = AswAggregator::new(k, 2.0);
             for sup in [None, Some(&s)] {
                 let mut ac = Plane::new(w, h);
                 agg.aggregate(&img, &c, sup, &mut ac);
                 let mut ato = Plane::new(w, h);
                 agg.adjoint(&img, &o, sup, &mut ato);
-                let lhs: f64 = ac
-                    .data
-                    .iter()
-                    .zip(&o.data)
-                    .map(|(a, b)| (a * b) as f64)
-                    .sum();
-                let rhs: f64 = c
-                    .data
-                    .iter()
-                    .zip(&ato.data)
-                    .map(|(a, b)| (a * b) as f64)
-                    .sum();
+                let (lhs, rhs) = (dot(&ac, &o), dot(&c, &ato));
                 assert!((lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0), "{lhs} {rhs}");
             }
         }
@@ -628,18 +638,7 @@ mod tests {
         // add to the next chunk through its spill: every pixel equals the literal Eq 10.
         let mut rng = Rng::new(11);
         let (w, h, k) = (257usize, 260usize, 3usize);
-        let img = random_plane(w, h, 0.0, 30.0, &mut rng);
-        let c = random_plane(w, h, 0.0, 1.0, &mut rng);
-        let s = Plane::from_vec(w, h, (0..w * h).map(|_| rng.below(2) as f32).collect()).unwrap();
-        let mut agg = AswAggregator::new(k, 2.0);
-        for sup in [None, Some(&s)] {
-            let mut out = Plane::new(w, h);
-            agg.aggregate(&img, &c, sup, &mut out);
-            let r = brute(&img, &c, sup, k as isize, 2.0);
-            for (i, (a, b)) in out.data.iter().zip(&r.data).enumerate() {
-                assert!((a - b).abs() < 1e-5, "pixel {i}: {a} vs {b}");
-            }
-        }
+        assert_random_scene_is_brute(&mut rng, (w, h, k), 30.0);
     }
 
     #[test]
@@ -652,21 +651,9 @@ mod tests {
         let mut out = Plane::new(w, h);
         AswAggregator::new(k, 2.0).aggregate(&img, &c, None, &mut out);
         let (x, y) = (100usize, 50usize);
-        let mut s = 0.0;
-        for yy in y - k..y + k {
-            for xx in x - k..x + k {
-                s += c.get(xx, yy);
-            }
-        }
-        assert!((out.get(x, y) - s / 16.0).abs() < 1e-5);
+        assert!((out.get(x, y) - box_mean(&c, x, y, k)).abs() < 1e-5);
         // row at the threads' chunk boundary equals the brute force as well
         let yb = h.div_ceil(2);
-        let mut s = 0.0;
-        for yy in yb - k..yb + k {
-            for xx in x - k..x + k {
-                s += c.get(xx, yy);
-            }
-        }
-        assert!((out.get(x, yb) - s / 16.0).abs() < 1e-5);
+        assert!((out.get(x, yb) - box_mean(&c, x, yb, k)).abs() < 1e-5);
     }
 }
