@@ -27,3 +27,17 @@ fn shipped_recipes_parse_and_validate() {
     let cfg: TrainConfig = toml::from_str(&text).unwrap();
     assert!(cfg.data.proxy_labels && !cfg.data.extra_train.is_empty());
 }
+
+#[test]
+fn the_proxy_filter_is_a_recipe_table() {
+    // A partial table overrides what it names and keeps the defaults of the rest; a misspelt
+    // key is an error, not a silently ignored setting.
+    let cfg: TrainConfig = toml::from_str("[data.proxy_filter]\nuniqueness = 2.0\n").unwrap();
+    let default = gousm_model::classical::ProxyFilter::default();
+    assert_eq!(cfg.data.proxy_filter.uniqueness, 2.0);
+    assert_eq!(cfg.data.proxy_filter.min_region, default.min_region);
+    assert_eq!(cfg.data.proxy_filter.tolerance, default.tolerance);
+    let none: TrainConfig = toml::from_str("").unwrap();
+    assert_eq!(none.data.proxy_filter, default);
+    assert!(toml::from_str::<TrainConfig>("[data.proxy_filter]\nuniqeness = 2.0\n").is_err());
+}
