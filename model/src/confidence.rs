@@ -231,6 +231,7 @@ pub fn uses_refinement_term(params: &ConfidenceParams, stages_run: usize) -> boo
 /// Multiplies the confidence of the pixels `mask` marks occluded or left-exclusive (non-zero) by
 /// `occluded_factor` (clamped to [0, 1]; [`ConfidenceParams::occluded_factor`]): the occlusion
 /// term of [`confidence_map_with_mask`], in place, no allocation.
+#[inline]
 pub fn lower_occluded(conf: &mut [f32], mask: &[u8], occluded_factor: f32) -> Result<()> {
     if conf.len() != mask.len() {
         return Err(ModelError::Shape(format!(
@@ -262,6 +263,7 @@ pub fn confidence_to_u8(c: f32) -> u8 {
 }
 
 /// [`confidence_to_u8`] of every value of `conf` into `out` (same length), no allocation.
+#[inline]
 pub fn confidence_to_u8_into(conf: &[f32], out: &mut [u8]) -> Result<()> {
     if conf.len() != out.len() {
         return Err(ModelError::Shape(format!(

@@ -270,6 +270,8 @@ impl FrameSlot {
     /// Depth (m, 0 = no value) of `disparity` with this frame's focal length and baseline, into
     /// `out` (`width * height`, a published sample's depth section).
     pub fn depth_into(&self, out: &mut [f32]) {
+        // Not through `on_wide_lanes`: compiled for AVX2 this loop ran 5x slower (0.15 -> 0.8
+        // ms at 1248x384, frame bench, AMD EPYC Zen 5).
         let rig = self.meta.rig();
         for (d, z) in self.disparity.data.iter().zip(out.iter_mut()) {
             *z = rig.depth(*d);
@@ -280,18 +282,17 @@ impl FrameSlot {
     /// pixels' confidence times `occluded_factor` (`gousm_model::confidence::lower_occluded`,
     /// as `confidence_map_with_mask` does). No allocation.
     pub fn finish_confidence(&mut self, occluded_factor: f32) -> crate::error::Result<()> {
-        gousm_model::confidence::lower_occluded(
-            &mut self.confidence,
-            &self.mask.data,
-            occluded_factor,
-        )?;
+        let (confidence, mask) = (&mut self.confidence, &self.mask.data);
+        on_wide_lanes(|| {
+            gousm_model::confidence::lower_occluded(confidence, mask, occluded_factor)
+        })?;
         Ok(())
     }
 
     /// The published 8-bit confidence (`round(255 c)`) into `out` (`width * height`, a
     /// published sample's confidence section).
     pub fn confidence_u8_into(&self, out: &mut [u8]) -> crate::error::Result<()> {
-        gousm_model::confidence::confidence_to_u8_into(&self.confidence, out)?;
+        on_wide_lanes(|| gousm_model::confidence::confidence_to_u8_into(&self.confidence, out))?;
         Ok(())
     }
 
@@ -301,6 +302,24 @@ impl FrameSlot {
             *h = f16::from_f32(*d).to_bits();
         }
     }
+}
+
+/// Runs `f` compiled for AVX2 where the CPU has it, else as the crate is built. The per-pixel
+/// loops of the published confidence vectorise, but for baseline x86-64 only 4
+/// lanes wide (SSE2); inlined into this wrapper they are 8 lanes wide. The same operations in
+/// the same order, so the values are those of the baseline build (tested).
+#[inline(always)]
+fn on_wide_lanes<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "avx2")]
+        unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        // SAFETY: the CPU has AVX2.
+        return unsafe { avx2(f) };
+    }
+    f()
 }
 
 /// How the pixels of a received row are stored.
@@ -462,6 +481,63 @@ mod tests {
                 assert_eq!(g.left[c * n + i], v);
                 assert_eq!(g.right[c * n + i], v);
             }
+        }
+    }
+
+    #[test]
+    fn published_forms_equal_the_per_pixel_reference() {
+        // Depth and 8-bit confidence through the wide-lane loops, against the per-pixel
+        // functions, bit for bit; with the values that take the other branches (no value,
+        // NaN, infinities, negatives, tiny and huge disparities, confidences out of [0, 1]).
+        let f = FrameFormat {
+            width: 37,
+            height: 3,
+        };
+        let mut s = FrameSlot::new(f);
+        let special = [
+            0.0,
+            -0.0,
+            -3.0,
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-30,
+            1e30,
+        ];
+        for (i, d) in s.disparity.data.iter_mut().enumerate() {
+            *d = special.get(i).copied().unwrap_or(0.37 * i as f32);
+        }
+        let conf_in: Vec<f32> = (0..f.pixels())
+            .map(|i| special.get(i).copied().unwrap_or(i as f32 / 90.0 - 0.1))
+            .collect();
+        s.confidence.copy_from_slice(&conf_in);
+        for (i, m) in s.mask.data.iter_mut().enumerate() {
+            *m = u8::from(i % 3 == 0);
+        }
+        s.meta.focal_px = 721.5;
+        s.meta.baseline_m = 0.54;
+        let mut depth = vec![0f32; f.pixels()];
+        s.depth_into(&mut depth);
+        let rig = s.meta.rig();
+        for (i, (&z, &d)) in depth.iter().zip(&s.disparity.data).enumerate() {
+            assert_eq!(
+                z.to_bits(),
+                rig.depth(d).to_bits(),
+                "depth of pixel {i} ({d})"
+            );
+        }
+        s.finish_confidence(0.5).unwrap();
+        let mut u8s = vec![0u8; f.pixels()];
+        s.confidence_u8_into(&mut u8s).unwrap();
+        for (i, (&c, &m)) in conf_in.iter().zip(&s.mask.data).enumerate() {
+            let lowered = c * if m != 0 { 0.5 } else { 1.0 };
+            assert_eq!(
+                s.confidence[i].to_bits(),
+                lowered.to_bits(),
+                "confidence {i}"
+            );
+            let want = gousm_model::confidence::confidence_to_u8(lowered);
+            assert_eq!(u8s[i], want, "8-bit confidence {i} ({lowered})");
         }
     }
 
