@@ -221,8 +221,11 @@ impl Dataset {
             Source::Concat { parts, .. } => {
                 parts.iter_mut().for_each(|p| p.set_proxy_labels(proxy))
             }
-            Source::Files(_) => {
-                self.name.push_str(" with proxy labels");
+            Source::Files(pairs) => {
+                // Only pairs without ground truth get proxy labels (`Dataset::get`).
+                if pairs.iter().any(|p| p.gt.is_none()) {
+                    self.name.push_str(" with proxy labels");
+                }
                 self.proxy = Some(proxy);
             }
             Source::Synthetic { .. } => {}
@@ -739,6 +742,43 @@ mod tests {
         let exact = sky_as_far(synth::render_pair(&synth, 5).disparity);
         assert_eq!(c.get(0).unwrap().gt.unwrap().data, exact.data);
         std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn only_folders_without_ground_truth_are_named_proxy_labelled() {
+        // A KITTI-style folder carries its own disparities: proxy labels leave it alone, and
+        // its name says nothing of them; an unlabelled folder's name does.
+        let img = RgbImage::from_pixel(8, 4, image::Rgb([90, 120, 150]));
+        let unlabelled = pair_folder("proxy-name", &img, &img);
+        let kitti =
+            std::env::temp_dir().join(format!("gousm-labelled-kitti-{}", std::process::id()));
+        for (sub, kind) in [("image_2", 0), ("image_3", 0), ("disp_occ_0", 1)] {
+            std::fs::create_dir_all(kitti.join(sub)).unwrap();
+            let path = kitti.join(sub).join("000000_10.png");
+            if kind == 0 {
+                img.save(path).unwrap();
+            } else {
+                image::ImageBuffer::<image::Luma<u16>, _>::from_pixel(8, 4, image::Luma([512]))
+                    .save(path)
+                    .unwrap();
+            }
+        }
+        let proxy = ProxyLabels {
+            matcher: CensusSgmParams {
+                max_disp: 4,
+                ..Default::default()
+            },
+            filter: ProxyFilter::default(),
+        };
+        let named = |d: &std::path::Path| Dataset::folder(d).unwrap().with_proxy_labels(proxy).name;
+        assert!(named(&unlabelled).ends_with(" with proxy labels"));
+        assert!(
+            !named(&kitti).ends_with(" with proxy labels"),
+            "{}",
+            named(&kitti)
+        );
+        std::fs::remove_dir_all(&unlabelled).ok();
+        std::fs::remove_dir_all(&kitti).ok();
     }
 
     #[test]
