@@ -261,6 +261,45 @@ pub(super) mod x86rows {
     use super::*;
     use std::arch::x86_64::*;
 
+    /// The mask of the first `n` of 16 lanes (all 16 for `n >= 16`): the tail of a row.
+    #[inline(always)]
+    const fn first_lanes(n: usize) -> u16 {
+        if n >= 16 {
+            0xffff
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    }
+
+    /// `d` with the bytes of `v` (one per dword lane, each 0..=255) at byte `q` of each dword:
+    /// four channels packed into one dword a pixel.
+    ///
+    /// # Safety
+    /// AVX-512 F available.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn with_byte(d: __m512i, v: __m512i, q: usize) -> __m512i {
+        _mm512_or_si512(d, _mm512_sll_epi32(v, _mm_cvtsi32_si128(q as i32 * 8)))
+    }
+
+    /// The pixel dwords `d` (lanes `k`) stored `cp` bytes apart from `base`: one masked store
+    /// where the pixels are contiguous (`cp == 4`), a scatter by `idx` (lane l -> l * cp / 4
+    /// dwords) otherwise.
+    ///
+    /// # Safety
+    /// AVX-512 F available; every lane of `k` lies inside the buffer at `base`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    unsafe fn store_pixel_dwords(base: *mut u8, cp: usize, k: u16, idx: __m512i, d: __m512i) {
+        unsafe {
+            if cp == 4 {
+                _mm512_mask_storeu_epi32(base as *mut i32, k, d);
+            } else {
+                _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
+            }
+        }
+    }
+
     /// Lane-replicated per-block epilogue constants.
     pub(in crate::quant::kernel) struct Lanes {
         zpw: Vec<[i32; 16]>,
@@ -355,11 +394,7 @@ pub(super) mod x86rows {
             let mut x0 = 0;
             while x0 < w {
                 let n = (w - x0).min(16);
-                let k: u16 = if n == 16 {
-                    0xffff
-                } else {
-                    ((1u32 << n) - 1) as u16
-                };
+                let k = first_lanes(n);
                 for g in 0..cp / 4 {
                     let mut d = _mm512_setzero_si512();
                     for q in 0..4 {
@@ -370,19 +405,10 @@ pub(super) mod x86rows {
                         let v = _mm512_maskz_loadu_ps(k, srcs[ci].as_ptr().add(x0));
                         let t = _mm512_add_ps(_mm512_mul_ps(v, vinv), vzp);
                         let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
-                        let qv = _mm512_cvttps_epi32(t);
                         // 0..=255: the four bytes do not overlap.
-                        d = _mm512_or_si512(
-                            d,
-                            _mm512_sll_epi32(qv, _mm_cvtsi32_si128(q as i32 * 8)),
-                        );
+                        d = with_byte(d, _mm512_cvttps_epi32(t), q);
                     }
-                    let base = row.as_mut_ptr().add(x0 * cp + g * 4);
-                    if cp == 4 {
-                        _mm512_mask_storeu_epi32(base as *mut i32, k, d);
-                    } else {
-                        _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
-                    }
+                    store_pixel_dwords(row.as_mut_ptr().add(x0 * cp + g * 4), cp, k, idx, d);
                 }
                 x0 += 16;
             }
@@ -402,11 +428,7 @@ pub(super) mod x86rows {
             let mut i = 0;
             while i < n {
                 let c = (n - i).min(16);
-                let k: u16 = if c == 16 {
-                    0xffff
-                } else {
-                    ((1u32 << c) - 1) as u16
-                };
+                let k = first_lanes(c);
                 let v = _mm512_maskz_loadu_ps(k, src.as_ptr().add(i));
                 let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
                 let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
@@ -444,11 +466,7 @@ pub(super) mod x86rows {
             let mut i = 0;
             while i < n {
                 let c = (n - i).min(16);
-                let km: u16 = if c == 16 {
-                    0xffff
-                } else {
-                    ((1u32 << c) - 1) as u16
-                };
+                let km = first_lanes(c);
                 let g = _mm512_mask_i32gather_epi32::<1>(
                     _mm512_setzero_si512(),
                     km,
@@ -479,11 +497,7 @@ pub(super) mod x86rows {
             let mut x0 = 0;
             while x0 < w {
                 let n = (w - x0).min(16);
-                let k: u16 = if n == 16 {
-                    0xffff
-                } else {
-                    ((1u32 << n) - 1) as u16
-                };
+                let k = first_lanes(n);
                 for g in 0..cp / 4 {
                     let mut d = _mm512_setzero_si512();
                     for q in 0..4 {
@@ -491,18 +505,9 @@ pub(super) mod x86rows {
                             k,
                             tmp.as_ptr().add((g * 4 + q) * w + x0) as *const i8,
                         );
-                        let v = _mm512_cvtepu8_epi32(b);
-                        d = _mm512_or_si512(
-                            d,
-                            _mm512_sll_epi32(v, _mm_cvtsi32_si128(q as i32 * 8)),
-                        );
+                        d = with_byte(d, _mm512_cvtepu8_epi32(b), q);
                     }
-                    let base = row.as_mut_ptr().add(x0 * cp + g * 4);
-                    if cp == 4 {
-                        _mm512_mask_storeu_epi32(base as *mut i32, k, d);
-                    } else {
-                        _mm512_mask_i32scatter_epi32::<4>(base as *mut i32, k, idx, d);
-                    }
+                    store_pixel_dwords(row.as_mut_ptr().add(x0 * cp + g * 4), cp, k, idx, d);
                 }
                 x0 += 16;
             }
@@ -1115,11 +1120,7 @@ pub(super) mod x86rows {
             unsafe {
                 let l = self.l;
                 let cb = self.cb;
-                let pix: u16 = if nv * cb >= 16 {
-                    0xffff
-                } else {
-                    ((1u32 << (nv * cb)) - 1) as u16
-                };
+                let pix = first_lanes(nv * cb);
                 let zpw = _mm512_loadu_si512(l.zpw.get_unchecked(blk).as_ptr() as *const __m512i);
                 let c = _mm512_sub_epi32(acc, zpw);
                 let n0 = blk * 16;
