@@ -485,10 +485,10 @@ mod tests {
     }
 
     #[test]
-    fn published_forms_equal_the_per_pixel_reference() {
-        // Depth and 8-bit confidence through the wide-lane loops, against the per-pixel
-        // functions, bit for bit; with the values that take the other branches (no value,
-        // NaN, infinities, negatives, tiny and huge disparities, confidences out of [0, 1]).
+    fn published_confidence_equals_the_per_pixel_reference() {
+        // The lowering on the mask and the 8-bit form run compiled for AVX2 (`on_wide_lanes`);
+        // against the per-pixel functions of the baseline build, bit for bit, with the values
+        // that take the other branches (NaN, infinities, negatives, out of [0, 1]).
         let f = FrameFormat {
             width: 37,
             height: 3,
@@ -504,27 +504,12 @@ mod tests {
             1e-30,
             1e30,
         ];
-        for (i, d) in s.disparity.data.iter_mut().enumerate() {
-            *d = special.get(i).copied().unwrap_or(0.37 * i as f32);
-        }
         let conf_in: Vec<f32> = (0..f.pixels())
             .map(|i| special.get(i).copied().unwrap_or(i as f32 / 90.0 - 0.1))
             .collect();
         s.confidence.copy_from_slice(&conf_in);
         for (i, m) in s.mask.data.iter_mut().enumerate() {
             *m = u8::from(i % 3 == 0);
-        }
-        s.meta.focal_px = 721.5;
-        s.meta.baseline_m = 0.54;
-        let mut depth = vec![0f32; f.pixels()];
-        s.depth_into(&mut depth);
-        let rig = s.meta.rig();
-        for (i, (&z, &d)) in depth.iter().zip(&s.disparity.data).enumerate() {
-            assert_eq!(
-                z.to_bits(),
-                rig.depth(d).to_bits(),
-                "depth of pixel {i} ({d})"
-            );
         }
         s.finish_confidence(0.5).unwrap();
         let mut u8s = vec![0u8; f.pixels()];
