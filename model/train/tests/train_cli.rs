@@ -410,3 +410,49 @@ fn ablation_over_seeds_reports_each_seed_and_the_spread() {
     assert!(dir.join("seed-4/goat/checkpoint/state.json").is_file());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn preset_may_be_a_network_json() {
+    // A network that is no preset (tiny with a wider conv3), given as the JSON written beside
+    // weights: the run trains exactly that network; a JSON that is not a network is one line.
+    let dir = fresh_dir("preset-json");
+    let mut cfg = GousmConfig::tiny();
+    cfg.name = "tiny-wider".into();
+    cfg.feat_channels[2] = 6;
+    let json = dir.join("tiny-wider.json");
+    std::fs::write(&json, serde_json::to_string(&cfg).unwrap()).unwrap();
+    let run = dir.join("run");
+    let mut args = small_run_args(&run, 2);
+    let at = args.iter().position(|a| a == "tiny").unwrap();
+    args[at] = json.display().to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(&args)
+        .output()
+        .unwrap();
+    succeeded(&out);
+    let trained = net::load_config(&run.join("checkpoint/weights.json")).unwrap();
+    assert_eq!(trained, cfg);
+    let w = tensors(&run.join("checkpoint/weights.safetensors"));
+    let conv3 = w
+        .iter()
+        .find(|(n, t)| n.ends_with(".weight") && t.dims().first() == Some(&6))
+        .map(|(n, _)| n.clone());
+    assert!(
+        conv3.is_some(),
+        "no 6-channel convolution in the trained weights"
+    );
+
+    let bad = dir.join("bad.json");
+    std::fs::write(&bad, "{\"name\": \"x\"}").unwrap();
+    let mut args = small_run_args(&dir.join("run2"), 2);
+    args[at] = bad.display().to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
+        .args(&args)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("bad.json"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -97,7 +97,8 @@ struct Common {
     /// Validation data: "synthetic" (held-out scenes), a folder, or "none".
     #[arg(long)]
     val: Option<String>,
-    /// Network preset: edge, wide, wide-corr, wide-sgm, paper or tiny.
+    /// Network preset: edge, wide, wide-corr, wide-sgm, paper or tiny; or a network JSON as
+    /// written beside weights (NAME.json), to train a network that is no preset.
     #[arg(long)]
     preset: Option<String>,
     #[arg(long)]
@@ -322,8 +323,7 @@ fn load_config_over(mut table: toml::Table, c: &Common) -> Result<TrainConfig> {
         };
     }
     if let Some(p) = &c.preset {
-        cfg.preset = p.clone();
-        cfg.net = None;
+        apply_preset(&mut cfg, p)?;
     }
     cfg.epochs = c.epochs.unwrap_or(cfg.epochs);
     cfg.steps_per_epoch = c.steps_per_epoch.unwrap_or(cfg.steps_per_epoch);
@@ -336,6 +336,19 @@ fn load_config_over(mut table: toml::Table, c: &Common) -> Result<TrainConfig> {
     cfg.seed = c.seed.unwrap_or(cfg.seed);
     cfg.time_limit_s = c.time_limit.unwrap_or(cfg.time_limit_s);
     Ok(cfg)
+}
+
+/// `--preset P`: a preset name, or a path ending in `.json` holding a network configuration.
+fn apply_preset(cfg: &mut TrainConfig, p: &str) -> Result<()> {
+    if !p.ends_with(".json") {
+        cfg.preset = p.to_string();
+        cfg.net = None;
+        return Ok(());
+    }
+    let net = gousm_model::net::load_config(Path::new(p)).context("--preset")?;
+    cfg.preset.clone_from(&net.name);
+    cfg.net = Some(net);
+    Ok(())
 }
 
 fn fmt_opt(v: Option<f64>) -> String {
