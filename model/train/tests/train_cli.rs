@@ -30,6 +30,15 @@ fn succeeded(out: &Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// A run that must have failed with exit code 1 and one line on stderr that names `needle`.
+fn fails_in_one_line(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains(needle), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
+
 /// An empty folder `gousm-train-{tag}-PID` in the temp folder (what an earlier run left removed).
 fn fresh_dir(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("gousm-train-{tag}-{}", std::process::id()));
@@ -122,11 +131,7 @@ fn validate_without_weights_is_one_line() {
         .args(["validate", "--weights", "/nonexistent/w.safetensors"])
         .output()
         .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(err.contains("/nonexistent/w.json"), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "{err}");
-    assert!(!err.contains("panicked"), "{err}");
+    fails_in_one_line(&out, "/nonexistent/w.json");
 }
 
 /// A small training run's arguments: tiny network on 96x48 scenes, a checkpoint every 3 steps.
@@ -318,10 +323,7 @@ fn finetune_adapts_given_weights_on_unlabelled_pairs() {
         .args(["--out", dir.join("run2").to_str().unwrap()])
         .output()
         .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(err.contains("empty") && !err.contains("panicked"), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    fails_in_one_line(&out, "empty");
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -450,9 +452,6 @@ fn preset_may_be_a_network_json() {
         .args(&args)
         .output()
         .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(err.contains("bad.json"), "{err}");
-    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    fails_in_one_line(&out, "bad.json");
     std::fs::remove_dir_all(&dir).ok();
 }
