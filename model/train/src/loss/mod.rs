@@ -4,11 +4,13 @@
 //! disparities `(B, 1, H_s, W_s)` in full-resolution pixels (the network contract).
 //!
 //! * Reconstruction (Eq 9): the right image is warped to the left view with the predicted left
-//!   disparity by horizontal linear sampling ([`warp_horizontal`]: floor + gather + lerp; gradients
+//!   disparity by horizontal linear sampling ([`warp_horizontal`]: floor and lerp; gradients
 //!   to the image and to the disparity; samples beyond the border take the border column).
 //!   `C^r = alpha (1 - SSIM) / 2 + (1 - alpha) |I - I~|`, SSIM over 3x3 windows (box filter by
 //!   shifted sums, replicate padding, constants `C1 = 0.01^2`, `C2 = 0.03^2` as in Godard et al.),
-//!   both terms averaged over the 3 colour channels.
+//!   both terms averaged over the 3 colour channels. The warp and the cost are one candle op each
+//!   with its own backward pass ([`fused`]: the composed form cost most of a training step in
+//!   allocations).
 //! * ASW aggregation (Eq 10): see [`asw`] for the exact window, the intensity scale (0..255 luma,
 //!   gamma 2) and the exact adjoint rewrite that makes it cheap; weights carry no gradient.
 //! * Smoothness (Eq 11): `|dx d| exp(-|dx I|) + |dy d| exp(-|dy I|)` with forward differences, the
@@ -33,6 +35,9 @@
 //!   ground truth first is cheaper per step and converges much faster than the photometric loss).
 
 pub mod asw;
+mod fused;
+
+pub use fused::{reconstruction_cost, warp_horizontal};
 
 use candle_core::{D, DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -157,71 +162,6 @@ impl LossConfig {
         }
         Ok(())
     }
-}
-
-/// Horizontal linear sampling: `out[b,c,y,x] = img[b,c,y, x - disp[b,0,y,x]]`, linear between the
-/// two neighbouring columns, clamped to the border. Gradients flow to `img` (through gather) and to
-/// `disp` (through the interpolation weight). `img` `(B,C,H,W)`, `disp` `(B,1,H,W)`, `W >= 2`.
-pub fn warp_horizontal(img: &Tensor, disp: &Tensor) -> candle_core::Result<Tensor> {
-    let (b, c, h, w) = img.dims4()?;
-    let (db, dc, dh, dw) = disp.dims4()?;
-    if (db, dc, dh, dw) != (b, 1, h, w) || w < 2 {
-        candle_core::bail!(
-            "warp_horizontal: image {:?} and disparity {:?} do not match (need W >= 2)",
-            img.dims(),
-            disp.dims()
-        );
-    }
-    let xs = Tensor::arange(0f32, w as f32, img.device())?.reshape((1, 1, 1, w))?;
-    let src = xs.broadcast_sub(disp)?.clamp(0f32, (w - 1) as f32)?;
-    let x0 = src.detach().floor()?.minimum((w - 2) as f32)?;
-    let frac = src.sub(&x0)?;
-    let i0 = x0.to_dtype(DType::U32)?;
-    let i1 = (&x0 + 1.0)?.to_dtype(DType::U32)?;
-    let i0 = i0.broadcast_as((b, c, h, w))?.contiguous()?;
-    let i1 = i1.broadcast_as((b, c, h, w))?.contiguous()?;
-    let img = img.contiguous()?;
-    let r0 = img.gather(&i0, 3)?;
-    let r1 = img.gather(&i1, 3)?;
-    r0.add(&r1.sub(&r0)?.broadcast_mul(&frac)?)
-}
-
-/// 3x3 box mean with replicate padding, by shifted sums (differentiable).
-fn box3(x: &Tensor) -> candle_core::Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    let p = x.pad_with_same(3, 1, 1)?;
-    let sx = (p.narrow(3, 0, w)? + p.narrow(3, 1, w)?)?.add(&p.narrow(3, 2, w)?)?;
-    let p = sx.pad_with_same(2, 1, 1)?;
-    let s = (p.narrow(2, 0, h)? + p.narrow(2, 1, h)?)?.add(&p.narrow(2, 2, h)?)?;
-    s.affine(1.0 / 9.0, 0.0)
-}
-
-/// SSIM over 3x3 windows, per pixel and channel, `(B,C,H,W)` in [-1, 1] (1 for identical images).
-pub fn ssim3(x: &Tensor, y: &Tensor) -> candle_core::Result<Tensor> {
-    const C1: f64 = 0.01 * 0.01;
-    const C2: f64 = 0.03 * 0.03;
-    let mx = box3(x)?;
-    let my = box3(y)?;
-    let sxx = box3(&x.sqr()?)?.sub(&mx.sqr()?)?;
-    let syy = box3(&y.sqr()?)?.sub(&my.sqr()?)?;
-    let sxy = box3(&x.mul(y)?)?.sub(&mx.mul(&my)?)?;
-    let num = (mx.mul(&my)?.affine(2.0, C1)?).mul(&sxy.affine(2.0, C2)?)?;
-    let den = (mx.sqr()? + my.sqr()?)?
-        .affine(1.0, C1)?
-        .mul(&(sxx + syy)?.affine(1.0, C2)?)?;
-    num.div(&den)
-}
-
-/// Eq 9 per pixel: `alpha (1 - SSIM)/2 + (1 - alpha) |I - I~|`, channel mean, `(B,1,H,W)`.
-pub fn reconstruction_cost(
-    left: &Tensor,
-    recon: &Tensor,
-    alpha: f32,
-) -> candle_core::Result<Tensor> {
-    let ssim = ssim3(left, recon)?.mean_keepdim(1)?;
-    let l1 = left.sub(recon)?.abs()?.mean_keepdim(1)?;
-    let s = ssim.affine(-0.5 * alpha as f64, 0.5 * alpha as f64)?;
-    s.add(&l1.affine((1.0 - alpha) as f64, 0.0)?)
 }
 
 /// Eq 11 per pixel, `(B,1,H,W)`; `disp` `(B,1,H,W)` at image size.
@@ -460,6 +400,78 @@ pub fn plane_to_tensor(p: &Plane<f32>, dev: &Device) -> Result<Tensor> {
     )?)
 }
 
+/// The photometric terms written with candle's element-wise ops, as they were before [`fused`]:
+/// the reference its ops are tested against (values, and gradients from candle's autograd).
+#[cfg(test)]
+pub(crate) mod composed {
+    use candle_core::{DType, Tensor};
+
+    /// Horizontal linear sampling: `out[b,c,y,x] = img[b,c,y, x - disp[b,0,y,x]]`, linear between the
+    /// two neighbouring columns, clamped to the border. Gradients flow to `img` (through gather) and to
+    /// `disp` (through the interpolation weight). `img` `(B,C,H,W)`, `disp` `(B,1,H,W)`, `W >= 2`.
+    pub(super) fn warp_horizontal(img: &Tensor, disp: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, c, h, w) = img.dims4()?;
+        let (db, dc, dh, dw) = disp.dims4()?;
+        if (db, dc, dh, dw) != (b, 1, h, w) || w < 2 {
+            candle_core::bail!(
+                "warp_horizontal: image {:?} and disparity {:?} do not match (need W >= 2)",
+                img.dims(),
+                disp.dims()
+            );
+        }
+        let xs = Tensor::arange(0f32, w as f32, img.device())?.reshape((1, 1, 1, w))?;
+        let src = xs.broadcast_sub(disp)?.clamp(0f32, (w - 1) as f32)?;
+        let x0 = src.detach().floor()?.minimum((w - 2) as f32)?;
+        let frac = src.sub(&x0)?;
+        let i0 = x0.to_dtype(DType::U32)?;
+        let i1 = (&x0 + 1.0)?.to_dtype(DType::U32)?;
+        let i0 = i0.broadcast_as((b, c, h, w))?.contiguous()?;
+        let i1 = i1.broadcast_as((b, c, h, w))?.contiguous()?;
+        let img = img.contiguous()?;
+        let r0 = img.gather(&i0, 3)?;
+        let r1 = img.gather(&i1, 3)?;
+        r0.add(&r1.sub(&r0)?.broadcast_mul(&frac)?)
+    }
+
+    /// 3x3 box mean with replicate padding, by shifted sums (differentiable).
+    pub(super) fn box3(x: &Tensor) -> candle_core::Result<Tensor> {
+        let (_, _, h, w) = x.dims4()?;
+        let p = x.pad_with_same(3, 1, 1)?;
+        let sx = (p.narrow(3, 0, w)? + p.narrow(3, 1, w)?)?.add(&p.narrow(3, 2, w)?)?;
+        let p = sx.pad_with_same(2, 1, 1)?;
+        let s = (p.narrow(2, 0, h)? + p.narrow(2, 1, h)?)?.add(&p.narrow(2, 2, h)?)?;
+        s.affine(1.0 / 9.0, 0.0)
+    }
+
+    /// SSIM over 3x3 windows, per pixel and channel, `(B,C,H,W)` in [-1, 1] (1 for identical images).
+    pub(super) fn ssim3(x: &Tensor, y: &Tensor) -> candle_core::Result<Tensor> {
+        const C1: f64 = 0.01 * 0.01;
+        const C2: f64 = 0.03 * 0.03;
+        let mx = box3(x)?;
+        let my = box3(y)?;
+        let sxx = box3(&x.sqr()?)?.sub(&mx.sqr()?)?;
+        let syy = box3(&y.sqr()?)?.sub(&my.sqr()?)?;
+        let sxy = box3(&x.mul(y)?)?.sub(&mx.mul(&my)?)?;
+        let num = (mx.mul(&my)?.affine(2.0, C1)?).mul(&sxy.affine(2.0, C2)?)?;
+        let den = (mx.sqr()? + my.sqr()?)?
+            .affine(1.0, C1)?
+            .mul(&(sxx + syy)?.affine(1.0, C2)?)?;
+        num.div(&den)
+    }
+
+    /// Eq 9 per pixel: `alpha (1 - SSIM)/2 + (1 - alpha) |I - I~|`, channel mean, `(B,1,H,W)`.
+    pub(super) fn reconstruction_cost(
+        left: &Tensor,
+        recon: &Tensor,
+        alpha: f32,
+    ) -> candle_core::Result<Tensor> {
+        let ssim = ssim3(left, recon)?.mean_keepdim(1)?;
+        let l1 = left.sub(recon)?.abs()?.mean_keepdim(1)?;
+        let s = ssim.affine(-0.5 * alpha as f64, 0.5 * alpha as f64)?;
+        s.add(&l1.affine((1.0 - alpha) as f64, 0.0)?)
+    }
+}
+
 #[cfg(test)]
 mod tests {
 
@@ -488,6 +500,7 @@ mod tests {
         }
     }
 
+    use super::composed::ssim3;
     use super::*;
     use gousm_model::rng::Rng;
 
