@@ -332,9 +332,121 @@ pub fn warp_horizontal(img: &Tensor, disp: &Tensor) -> Result<Tensor> {
         .apply_op2(&disp.contiguous()?, WarpHorizontal)
 }
 
+/// The edge-aware disparity gradients of Eq 11 on a normalised `(B, 1, H, W)` disparity and the
+/// `(B, C, H, W)` left image: `|dx d| exp(-|dx I|) + |dy d| exp(-|dy I|)`, forward differences,
+/// the image's averaged over channels, zero in the last column / row. The image weights carry no
+/// gradient (as `detach` in the composed form), so only the disparity gets one.
+struct SmoothnessTerms;
+
+/// `exp(-mean_c |I(next) - I(here)|)` for each pixel `i` of plane `n` whose neighbour is `i + step`.
+fn image_weight(img: &[f32], c: usize, n: usize, i: usize, step: usize) -> f32 {
+    let s: f32 = (0..c)
+        .map(|ci| (img[ci * n + i + step] - img[ci * n + i]).abs())
+        .sum();
+    (-s / c as f32).exp()
+}
+
+/// Visits every forward difference of one `h` x `w` plane: `(i, j, weight)` with `j` the right
+/// or lower neighbour of pixel `i` and the image weight of that pair.
+fn for_each_difference(
+    img: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    mut f: impl FnMut(usize, usize, f32),
+) {
+    let n = h * w;
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if x + 1 < w {
+                f(i, i + 1, image_weight(img, c, n, i, 1));
+            }
+            if y + 1 < h {
+                f(i, i + w, image_weight(img, c, n, i, w));
+            }
+        }
+    }
+}
+
+impl CustomOp2 for SmoothnessTerms {
+    fn name(&self) -> &'static str {
+        "gousm-smoothness"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, one, h, w) = l1.shape().dims4()?;
+        let (ib, c, ih, iw) = l2.shape().dims4()?;
+        if one != 1 || (ib, ih, iw) != (b, h, w) {
+            candle_core::bail!(
+                "smoothness: disparity {:?} and image {:?} do not match",
+                l1.shape(),
+                l2.shape()
+            );
+        }
+        let (d, img) = (
+            f32_slice(s1, l1, "smoothness")?,
+            f32_slice(s2, l2, "smoothness")?,
+        );
+        let n = h * w;
+        let mut out = vec![0f32; b * n];
+        for bi in 0..b {
+            let (d, o) = (&d[bi * n..][..n], &mut out[bi * n..][..n]);
+            for_each_difference(&img[bi * c * n..][..c * n], c, h, w, |i, j, e| {
+                o[i] += (d[j] - d[i]).abs() * e;
+            });
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        disp: &Tensor,
+        img: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, _, h, w) = disp.dims4()?;
+        let c = img.dim(1)?;
+        let (dv, iv, gv) = (f32_vec(disp)?, f32_vec(img)?, f32_vec(grad)?);
+        let n = h * w;
+        let mut dd = vec![0f32; dv.len()];
+        for bi in 0..b {
+            let (d, g) = (&dv[bi * n..][..n], &gv[bi * n..][..n]);
+            let o = &mut dd[bi * n..][..n];
+            for_each_difference(&iv[bi * c * n..][..c * n], c, h, w, |i, j, e| {
+                // d|t|/dt = 1 at 0, as candle's abs.
+                let s = if d[j] - d[i] >= 0.0 {
+                    g[i] * e
+                } else {
+                    -g[i] * e
+                };
+                o[j] += s;
+                o[i] -= s;
+            });
+        }
+        Ok((
+            Some(Tensor::from_vec(dd, disp.shape(), disp.device())?),
+            None,
+        ))
+    }
+}
+
+/// Eq 11's per-pixel terms on an already normalised disparity (see [`SmoothnessTerms`]).
+pub fn smoothness_terms(disp: &Tensor, left: &Tensor) -> Result<Tensor> {
+    disp.contiguous()?
+        .apply_op2(&left.contiguous()?, SmoothnessTerms)
+}
+
 #[cfg(test)]
 mod tests {
-    use super::super::composed;
+    use super::super::{SmoothNorm, composed};
     use super::*;
     use candle_core::{Device, Var};
     use gousm_model::rng::Rng;
@@ -357,19 +469,19 @@ mod tests {
         }
     }
 
-    /// The value of `f(x, y)` weighted by `r` and summed, and its gradients with respect to `x`
-    /// and `y` by candle's backward pass.
+    /// `f(x, y)`, and the gradients of its sum weighted by `r` with respect to `x` and (where it
+    /// has one) `y`, by candle's backward pass.
     fn value_and_grads(
         f: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
         x: &Tensor,
         y: &Tensor,
         r: &Tensor,
-    ) -> (Tensor, Tensor, Tensor) {
+    ) -> (Tensor, Tensor, Option<Tensor>) {
         let (vx, vy) = (Var::from_tensor(x).unwrap(), Var::from_tensor(y).unwrap());
         let out = f(vx.as_tensor(), vy.as_tensor()).unwrap();
         let g = out.mul(r).unwrap().sum_all().unwrap().backward().unwrap();
         let gx = g.get(vx.as_tensor()).unwrap().clone();
-        let gy = g.get(vy.as_tensor()).unwrap().clone();
+        let gy = g.get(vy.as_tensor()).cloned();
         (out, gx, gy)
     }
 
@@ -398,7 +510,12 @@ mod tests {
                 let what = format!("{b}x{c}x{h}x{w} alpha {alpha}");
                 assert_close(&got.0, &want.0, 1e-5, &format!("{what} value"));
                 assert_close(&got.1, &want.1, 1e-4, &format!("{what} d/dleft"));
-                assert_close(&got.2, &want.2, 1e-4, &format!("{what} d/drecon"));
+                assert_close(
+                    got.2.as_ref().unwrap(),
+                    want.2.as_ref().unwrap(),
+                    1e-4,
+                    &format!("{what} d/drecon"),
+                );
             }
         }
     }
@@ -426,7 +543,48 @@ mod tests {
         let got = value_and_grads(warp_horizontal, &img, &disp, &r);
         assert_close(&got.0, &want.0, 1e-6, "value");
         assert_close(&got.1, &want.1, 1e-5, "d/dimage");
-        assert_close(&got.2, &want.2, 1e-5, "d/ddisparity");
+        assert_close(
+            got.2.as_ref().unwrap(),
+            want.2.as_ref().unwrap(),
+            1e-5,
+            "d/ddisparity",
+        );
+    }
+
+    #[test]
+    fn smoothness_and_its_gradient_equal_the_composed_ops() {
+        // Flat steps of the disparity (the |.| kink), thin planes, every normalisation.
+        let mut rng = Rng::new(13);
+        for (b, h, w) in [(2, 5, 7), (1, 1, 6), (1, 4, 1), (1, 2, 2)] {
+            let img = rand_t((b, 3, h, w), 0.0, 1.0, &mut rng);
+            let mut dv = f32_vec(&rand_t((b, 1, h, w), 0.5, 9.0, &mut rng)).unwrap();
+            for i in (1..dv.len()).step_by(3) {
+                dv[i] = dv[i - 1];
+            }
+            let disp = Tensor::from_vec(dv, (b, 1, h, w), &Device::Cpu).unwrap();
+            let r = rand_t((b, 1, h, w), -1.0, 1.0, &mut rng);
+            for norm in [SmoothNorm::Width, SmoothNorm::Pixels, SmoothNorm::Mean] {
+                let want = value_and_grads(
+                    |d, i| composed::smoothness_cost(d, &i.detach(), norm),
+                    &disp,
+                    &img,
+                    &r,
+                );
+                let got = value_and_grads(
+                    |d, i| super::super::smoothness_cost(d, &i.detach(), norm),
+                    &disp,
+                    &img,
+                    &r,
+                );
+                let what = format!("{b}x{h}x{w} {norm:?}");
+                assert_close(&got.0, &want.0, 1e-5, &format!("{what} value"));
+                assert_close(&got.1, &want.1, 1e-4, &format!("{what} d/ddisparity"));
+                assert!(
+                    got.2.is_none() && want.2.is_none(),
+                    "{what}: the image got a gradient"
+                );
+            }
+        }
     }
 
     #[test]

@@ -170,7 +170,7 @@ pub fn smoothness_cost(
     left: &Tensor,
     norm: SmoothNorm,
 ) -> candle_core::Result<Tensor> {
-    let (_, _, h, w) = disp.dims4()?;
+    let w = disp.dim(3)?;
     let d = match norm {
         SmoothNorm::Pixels => disp.clone(),
         SmoothNorm::Width => disp.affine(1.0 / w as f64, 0.0)?,
@@ -182,19 +182,7 @@ pub fn smoothness_cost(
             disp.broadcast_div(&m)?
         }
     };
-    let grad = |t: &Tensor, dim: usize, n: usize| -> candle_core::Result<Tensor> {
-        t.narrow(dim, 1, n - 1)?.sub(&t.narrow(dim, 0, n - 1)?)
-    };
-    let term = |dim: usize, n: usize| -> candle_core::Result<Tensor> {
-        if n < 2 {
-            return d.zeros_like();
-        }
-        let dd = grad(&d, dim, n)?.abs()?;
-        let di = grad(left, dim, n)?.abs()?.mean_keepdim(1)?;
-        let e = di.neg()?.exp()?.detach();
-        dd.mul(&e)?.pad_with_zeros(dim, 0, 1)
-    };
-    term(3, w)? + term(2, h)?
+    fused::smoothness_terms(&d, left)
 }
 
 /// Rec. 601 luma of image `b` of `(B,3,H,W)` on the 0..255 scale (the ASW intensity).
@@ -404,7 +392,41 @@ pub fn plane_to_tensor(p: &Plane<f32>, dev: &Device) -> Result<Tensor> {
 /// the reference its ops are tested against (values, and gradients from candle's autograd).
 #[cfg(test)]
 pub(crate) mod composed {
-    use candle_core::{DType, Tensor};
+    use super::SmoothNorm;
+    use candle_core::{D, DType, Tensor};
+
+    /// Eq 11 per pixel, `(B,1,H,W)`; `disp` `(B,1,H,W)` at image size.
+    pub(super) fn smoothness_cost(
+        disp: &Tensor,
+        left: &Tensor,
+        norm: SmoothNorm,
+    ) -> candle_core::Result<Tensor> {
+        let (_, _, h, w) = disp.dims4()?;
+        let d = match norm {
+            SmoothNorm::Pixels => disp.clone(),
+            SmoothNorm::Width => disp.affine(1.0 / w as f64, 0.0)?,
+            SmoothNorm::Mean => {
+                let m = disp
+                    .mean_keepdim(D::Minus1)?
+                    .mean_keepdim(2)?
+                    .affine(1.0, 1e-3)?;
+                disp.broadcast_div(&m)?
+            }
+        };
+        let grad = |t: &Tensor, dim: usize, n: usize| -> candle_core::Result<Tensor> {
+            t.narrow(dim, 1, n - 1)?.sub(&t.narrow(dim, 0, n - 1)?)
+        };
+        let term = |dim: usize, n: usize| -> candle_core::Result<Tensor> {
+            if n < 2 {
+                return d.zeros_like();
+            }
+            let dd = grad(&d, dim, n)?.abs()?;
+            let di = grad(left, dim, n)?.abs()?.mean_keepdim(1)?;
+            let e = di.neg()?.exp()?.detach();
+            dd.mul(&e)?.pad_with_zeros(dim, 0, 1)
+        };
+        term(3, w)? + term(2, h)?
+    }
 
     /// Horizontal linear sampling: `out[b,c,y,x] = img[b,c,y, x - disp[b,0,y,x]]`, linear between the
     /// two neighbouring columns, clamped to the border. Gradients flow to `img` (through gather) and to
