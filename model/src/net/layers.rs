@@ -5,12 +5,13 @@ use super::config::NormStats;
 use super::spec::{ConvSpec, Dims, Norm, SemiGlobalParams};
 use crate::ops::{self, Act, Conv2dCfg, Conv3dCfg};
 use candle_core::{Result, Tensor};
-use candle_nn::{BatchNorm, BatchNormConfig, Init, ModuleT, VarBuilder};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, VarBuilder};
 
 /// `act(bn(conv(x)))`, or `act(conv(x) + bias)` without batch norm.
 ///
-/// Training (`train = true`): the convolution, candle's `BatchNorm::forward_t` (batch statistics,
-/// running statistics updated) and the activation as separate differentiable ops. Evaluation
+/// Training (`train = true`): the convolution, then batch norm by the batch's statistics and the
+/// activation as one differentiable op ([`ops::batch_norm_act_train`]; the running statistics
+/// updated as candle's `BatchNorm::forward_t` updates them). Evaluation
 /// with [`NormStats::Running`]: the batch norm (running statistics, detached) is folded into the
 /// convolution's weights and bias, and the activation fused, so the whole layer is one pass
 /// (still differentiable in the weights). With [`NormStats::Batch`]: the convolution, then
@@ -130,18 +131,15 @@ impl ConvBn {
         match (&self.bn, train) {
             (Some(bn), true) => {
                 let y = self.conv(x, &self.weight, None, Act::None)?;
-                let y = bn.forward_t(&y, true)?;
-                match self.act {
-                    Act::None => Ok(y),
-                    Act::Relu => y.relu(),
-                    Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64),
-                }
+                let (g, b) = affine(bn)?;
+                let (y, stats) = ops::batch_norm_act_train(&y, g, b, bn.eps(), self.act)?;
+                let count = y.elem_count() / self.out_channels.max(1);
+                update_running_stats(bn, &stats, count)?;
+                Ok(y)
             }
             (Some(bn), false) if self.stats == NormStats::Batch => {
                 let y = self.conv(x, &self.weight, None, Act::None)?;
-                let (g, b) = bn.weight_and_bias().ok_or_else(|| {
-                    candle_core::Error::Msg("batch norm without affine parameters".into())
-                })?;
+                let (g, b) = affine(bn)?;
                 ops::batch_norm_act(y, &g.detach(), &b.detach(), bn.eps(), self.act)
             }
             (Some(_), false) => {
@@ -151,6 +149,40 @@ impl ConvBn {
             (None, _) => self.conv(x, &self.weight, self.bias.as_ref(), self.act),
         }
     }
+}
+
+/// The batch norm's `(gamma, beta)` (every batch norm here is affine).
+fn affine(bn: &BatchNorm) -> Result<(&Tensor, &Tensor)> {
+    bn.weight_and_bias()
+        .ok_or_else(|| candle_core::Error::Msg("batch norm without affine parameters".into()))
+}
+
+/// The running statistics after a training step, as `candle_nn::BatchNorm` updates them:
+/// `(1 - momentum) running + momentum batch`, the variance unbiased over the `count` values of
+/// each channel.
+fn update_running_stats(bn: &BatchNorm, stats: &[(f64, f64)], count: usize) -> Result<()> {
+    let m = bn.momentum();
+    let unbias = if count > 1 {
+        count as f64 / (count as f64 - 1.0)
+    } else {
+        1.0
+    };
+    for (running, batch) in [
+        (
+            bn.running_mean(),
+            stats.iter().map(|s| s.0).collect::<Vec<_>>(),
+        ),
+        (
+            bn.running_var(),
+            stats.iter().map(|s| s.1 * unbias).collect(),
+        ),
+    ] {
+        let batch = Tensor::new(batch, running.device())?.to_dtype(running.dtype())?;
+        let next = ((running.detach() * (1.0 - m))? + (batch * m)?)?;
+        // The running values are candle variables: this writes the batch norm's own storage.
+        candle_core::Var::from_tensor(running)?.set(&next)?;
+    }
+    Ok(())
 }
 
 /// The semi-global aggregation of the score volume with its learned scalars (see
@@ -179,5 +211,112 @@ impl SemiGlobal {
         let penalties = (&self.penalties * k)?.relu()?;
         let a = ops::semi_global(score, &penalties)?;
         score + a.broadcast_mul(&(&self.gain * k)?)?
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::{GousmConfig, NetSpec};
+    use crate::ops::testutil::{assert_close, rand_tensor, values_f64};
+    use candle_core::{DType, Device};
+    use candle_nn::{ModuleT, VarMap};
+
+    #[test]
+    fn training_forward_is_candle_batch_norm_then_the_activation() {
+        // A 2-D layer (leaky ReLU) and a 3-D one (leaky ReLU) of a tiny network: the values, the
+        // weight gradient and the running statistics after two steps equal the composed form
+        // (convolution, candle_nn's BatchNorm::forward_t in training mode, candle's leaky ReLU).
+        let net = NetSpec::new(&GousmConfig::tiny());
+        let chains = net.chains();
+        for (spec, shape) in [
+            (chains[0][0], vec![2, 3, 9, 10]),
+            (chains[1][0], vec![1, 2, 4, 5, 6]),
+        ] {
+            let vm = VarMap::new();
+            let layer =
+                ConvBn::new(VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu), spec).unwrap();
+            let bn_ref = candle_nn::batch_norm(
+                spec.cout,
+                BatchNormConfig {
+                    eps: 1e-5,
+                    remove_mean: true,
+                    affine: true,
+                    momentum: 0.1,
+                },
+                VarBuilder::from_varmap(&VarMap::new(), DType::F64, &Device::Cpu),
+            )
+            .unwrap();
+            let (g, b) = affine(layer.bn.as_ref().unwrap()).unwrap();
+            let (g_ref, b_ref) = affine(&bn_ref).unwrap();
+            candle_core::Var::from_tensor(g_ref)
+                .unwrap()
+                .set(&rand_tensor(&[spec.cout], 3, DType::F64))
+                .unwrap();
+            candle_core::Var::from_tensor(b_ref)
+                .unwrap()
+                .set(&rand_tensor(&[spec.cout], 4, DType::F64))
+                .unwrap();
+            candle_core::Var::from_tensor(g)
+                .unwrap()
+                .set(g_ref)
+                .unwrap();
+            candle_core::Var::from_tensor(b)
+                .unwrap()
+                .set(b_ref)
+                .unwrap();
+            let Act::Leaky(slope) = spec.act else {
+                panic!("{}: not leaky", spec.name)
+            };
+            for step in 0..2 {
+                let x = rand_tensor(&shape, 10 + step, DType::F64);
+                let got = layer.forward_t(&x, true).unwrap();
+                let conv = layer.conv(&x, &layer.weight, None, Act::None).unwrap();
+                let want = candle_nn::ops::leaky_relu(
+                    &bn_ref.forward_t(&conv, true).unwrap(),
+                    slope as f64,
+                )
+                .unwrap();
+                let what = format!("{} step {step}", spec.name);
+                assert_close(
+                    &values_f64(&got),
+                    &values_f64(&want),
+                    1e-9,
+                    &format!("{what} values"),
+                );
+                let r = rand_tensor(got.dims(), 20 + step, DType::F64);
+                let gw = |y: &Tensor| {
+                    values_f64(
+                        y.mul(&r)
+                            .unwrap()
+                            .sum_all()
+                            .unwrap()
+                            .backward()
+                            .unwrap()
+                            .get(&layer.weight)
+                            .unwrap(),
+                    )
+                };
+                assert_close(
+                    &gw(&got),
+                    &gw(&want),
+                    1e-8,
+                    &format!("{what} weight gradient"),
+                );
+                let bn = layer.bn.as_ref().unwrap();
+                assert_close(
+                    &values_f64(bn.running_mean()),
+                    &values_f64(bn_ref.running_mean()),
+                    1e-12,
+                    &format!("{what} running mean"),
+                );
+                assert_close(
+                    &values_f64(bn.running_var()),
+                    &values_f64(bn_ref.running_var()),
+                    1e-12,
+                    &format!("{what} running variance"),
+                );
+            }
+        }
     }
 }

@@ -26,6 +26,7 @@ mod float;
 mod gemm;
 mod gwc;
 pub(crate) mod norm;
+mod norm_train;
 mod resize;
 mod semi_global;
 #[cfg(test)]
@@ -39,6 +40,7 @@ pub use float::exp_neg;
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use norm::batch_norm_act;
+pub use norm_train::batch_norm_act_train;
 pub use resize::{
     PlaneResize, resize_bilinear, resize_bilinear_into, resize_plane, resize_to, stage_to_full,
 };

@@ -1,8 +1,8 @@
 //! Batch norm by the statistics of the batch being run, then the activation, for inference
 //! ([`crate::net::NormStats::Batch`]): what `candle_nn::BatchNorm` computes in training mode
 //! (per channel, over the batch and every spatial position, the biased variance), without
-//! touching the running statistics and without a backward pass (training goes through candle's
-//! batch norm; this is its inference twin).
+//! touching the running statistics and without a backward pass (training's differentiable twin
+//! is [`super::batch_norm_act_train`]).
 //!
 //! In place, in two passes over each channel (the sums, then the affine and the activation),
 //! channels in parallel on rayon's pool (see [`super::add`] for why not candle's element-wise
@@ -107,8 +107,8 @@ impl BatchNormAct {
 
 /// Per channel of `v` (N, C, ...) contiguous, the `(scale, shift)` that batch norm by `v`'s own
 /// statistics applies: `gamma / sqrt(var + eps)` and `beta - mean * scale`, with the mean and the
-/// biased variance over N and the remaining axes. Channels in parallel. (The int8 forward's
-/// twin, on its channels-last scratch, is `crate::quant::norm`.)
+/// biased variance of [`channel_stats`]. (The int8 forward's twin, on its channels-last scratch,
+/// is `crate::quant::norm`.)
 pub(crate) fn channel_affine<T: Float>(
     v: &[T],
     n: usize,
@@ -120,6 +120,19 @@ pub(crate) fn channel_affine<T: Float>(
     if n == 0 || c == 0 || v.is_empty() {
         return vec![(T::ZERO, T::ZERO); c];
     }
+    channel_stats(v, n, c)
+        .into_iter()
+        .enumerate()
+        .map(|(ch, (mean, var))| {
+            let scale = gamma[ch] / (var + eps).sqrt();
+            (T::of(scale), T::of(beta[ch] - mean * scale))
+        })
+        .collect()
+}
+
+/// Per channel of `v` (N, C, ...) contiguous, non-empty: the mean and the biased variance over
+/// N and the remaining axes. Channels in parallel.
+pub(crate) fn channel_stats<T: Float>(v: &[T], n: usize, c: usize) -> Vec<(f64, f64)> {
     let plane = v.len() / (n * c);
     let count = (n * plane) as f64;
     (0..c)
@@ -135,9 +148,7 @@ pub(crate) fn channel_affine<T: Float>(
                 q += pq;
             }
             let (m, var) = (s / count, (q / count - (s / count).powi(2)).max(0.0));
-            let mean = m + shift.to_f64();
-            let scale = gamma[ch] / (var + eps).sqrt();
-            (T::of(scale), T::of(beta[ch] - mean * scale))
+            (m + shift.to_f64(), var)
         })
         .collect()
 }
