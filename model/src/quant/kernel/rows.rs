@@ -161,6 +161,18 @@ fn row_weights(w: &PackedWeights) -> Vec<i8> {
     r
 }
 
+/// What the row kernels of one call read, on every thread: the shape, the padded input and its
+/// zero point, the weights (tile packing `w`, row packing `rw` of [`row_weights`]) and the
+/// epilogue.
+pub(super) struct RowCall<'a> {
+    pub(super) shape: &'a ConvShape,
+    pub(super) p: PadGeom,
+    pub(super) zp: u8,
+    pub(super) w: &'a PackedWeights,
+    pub(super) rw: &'a [i8],
+    pub(super) epi: &'a RowEpi<'a>,
+}
+
 /// The row-kernel convolution of a u8 channels-last input (unpadded; `N D H W cin_pad`):
 /// runs the fused epilogue `epi` on every output vector. Needs `path` available and
 /// [`uses_rows`].
@@ -208,14 +220,22 @@ pub(crate) fn conv_rows(
     let rows = shape.batch * o[0] * o[1];
     #[cfg(target_arch = "x86_64")]
     let conv = |g: PadGeom, r0: usize, r1: usize| {
+        let call = RowCall {
+            shape,
+            p: g,
+            zp,
+            w,
+            rw: &rw,
+            epi,
+        };
         // SAFETY: the path is available (checked above); the padded buffer is filled (first
         // phase) and has the slack the tiles over-read; outputs are written at disjoint
         // positions per row; the AVX2 rows only run without -128 weights (uses_rows).
         unsafe {
             if path == Path::Avx512Rows {
-                x86rows::run_rows(shape, g, zp, w, &rw, epi, r0, r1)
+                x86rows::run_rows(&call, r0, r1)
             } else {
-                super::rows_avx2::run_rows(shape, g, zp, w, &rw, epi, r0, r1)
+                super::rows_avx2::run_rows(&call, r0, r1)
             }
         }
     };
@@ -542,20 +562,11 @@ pub(super) mod x86rows {
     }
 
     /// # Safety
-    /// AVX-512 F/BW/VL/VNNI available; `padded` made by `pad_input` for `shape`; rows
+    /// AVX-512 F/BW/VL/VNNI available; `c.p` made by the padded fill for `c.shape`; rows
     /// `r0..r1` of the output (row = (b, z, y)).
-    #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
-    pub(super) unsafe fn run_rows(
-        shape: &ConvShape,
-        p: PadGeom,
-        zp: u8,
-        w: &PackedWeights,
-        rw: &[i8],
-        epi: &RowEpi,
-        r0: usize,
-        r1: usize,
-    ) {
+    pub(super) unsafe fn run_rows(c: &RowCall, r0: usize, r1: usize) {
+        let (shape, p, w, rw, epi) = (c.shape, c.p, c.w, c.rw, c.epi);
         let [_, _, ow] = shape.output();
         let cp = shape.cin_pad();
         let cb = row_cb(shape.cout);
@@ -563,7 +574,7 @@ pub(super) mod x86rows {
         let step = shape.stride[2] * cp;
         let cg = cp / 4;
         let tap_off = tap_offsets(shape, &p);
-        let lanes = lanes(w, zp as i32, epi);
+        let lanes = lanes(w, c.zp as i32, epi);
         let e = Epi::new(epi, &lanes, shape.cout, cb);
         let nblk = shape.cout.div_ceil(16);
         let panel = w.panel();

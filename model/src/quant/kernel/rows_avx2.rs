@@ -18,6 +18,7 @@
 //!   operations in the same order, so the outputs are bit-identical (tested); LLVM vectorises
 //!   the lane loops for AVX2.
 
+use super::rows::RowCall;
 use super::rows::x86rows::{Epi, lanes, row_offset, tap_offsets};
 use super::*;
 use std::arch::x86_64::*;
@@ -26,26 +27,17 @@ use std::arch::x86_64::*;
 const T: usize = 4;
 
 /// # Safety
-/// AVX2 available; `p` made by the padded fill for `shape`; rows `r0..r1` of the output (row =
-/// (b, z, y)); no weight of `w` is -128.
-#[allow(clippy::too_many_arguments)]
+/// AVX2 available; `c.p` made by the padded fill for `c.shape`; rows `r0..r1` of the output
+/// (row = (b, z, y)); no weight of `c.w` is -128.
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn run_rows(
-    shape: &ConvShape,
-    p: PadGeom,
-    zp: u8,
-    w: &PackedWeights,
-    rw: &[i8],
-    epi: &RowEpi,
-    r0: usize,
-    r1: usize,
-) {
+pub(super) unsafe fn run_rows(c: &RowCall, r0: usize, r1: usize) {
+    let (shape, p, w, rw, epi) = (c.shape, c.p, c.w, c.rw, c.epi);
     let cp = shape.cin_pad();
     let cb = row_cb(shape.cout);
     let step = shape.stride[2] * cp;
     let tap_off = tap_offsets(shape, &p);
     // The sign kernel sums (a - 128) * w.
-    let lanes = lanes(w, zp as i32 - 128, epi);
+    let lanes = lanes(w, c.zp as i32 - 128, epi);
     let e = Epi::new(epi, &lanes, shape.cout, cb);
     let gidx: [i32; 8] = std::array::from_fn(|l| (l * step) as i32);
     let gidx = unsafe { _mm256_loadu_si256(gidx.as_ptr() as *const __m256i) };
