@@ -49,6 +49,27 @@ pub(super) type Then<'a> = Option<(usize, &'a (dyn Fn(PadGeom, usize, usize) + S
 /// Fills one input row: `(b, z, y, row)`.
 pub(super) type RowFill<'a> = dyn Fn(usize, usize, usize, &mut [u8]) + Sync + 'a;
 
+/// The f32 channels of one input row and their quantisation into its channels-last padded row
+/// of `cp` bytes a pixel: channel `ci < c` is `src(ci)` (a value a pixel), quantised as
+/// `clamp(v * inv + zpf)` truncated; channels `c..cp` hold 0.
+#[derive(Clone, Copy)]
+pub(super) struct F32Row<'a, 's> {
+    pub(super) cp: usize,
+    pub(super) c: usize,
+    pub(super) src: &'a dyn Fn(usize) -> &'s [f32],
+    pub(super) inv: f32,
+    pub(super) zpf: f32,
+}
+
+/// Channel `k` of u8 pixels of `cp` bytes, as the values `data[px * cp + k] - z0`.
+#[derive(Clone, Copy)]
+pub(super) struct U8Channel<'a> {
+    pub(super) data: &'a [u8],
+    pub(super) cp: usize,
+    pub(super) k: usize,
+    pub(super) z0: f32,
+}
+
 /// A padded buffer filled with the zero point, and `f(b, z, y, row)` run for every input row
 /// (its `W x cin_pad` bytes inside the padding), the rows split over `threads`.
 pub(super) fn padded_rows(
@@ -191,7 +212,14 @@ pub(super) fn quantize_padded(
     let isa = Isa::detect(avx512);
     let fill = |b: usize, z: usize, y: usize, row: &mut [u8]| {
         let src = |ci: usize| &x[(b * c + ci) * plane + (z * ih + y) * iw..][..iw];
-        isa.quantize_row(row, cp, c, &src, inv, zpf);
+        let r = F32Row {
+            cp,
+            c,
+            src: &src,
+            inv,
+            zpf,
+        };
+        isa.quantize_row(row, &r);
     };
     padded_rows(shape, zp, threads, &fill, then)
 }
@@ -255,23 +283,15 @@ impl Isa {
         }
     }
 
-    fn quantize_row<'s>(
-        self,
-        row: &mut [u8],
-        cp: usize,
-        c: usize,
-        src: &dyn Fn(usize) -> &'s [f32],
-        inv: f32,
-        zpf: f32,
-    ) {
+    fn quantize_row(self, row: &mut [u8], r: &F32Row) {
         match self {
-            // SAFETY: AVX-512 detected; `row` holds `src(0).len() * cp` bytes.
+            // SAFETY: AVX-512 detected; `row` holds `(r.src)(0).len() * r.cp` bytes.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { x86rows::quantize_row(row, cp, c, src, inv, zpf) },
+            Isa::Avx512 => unsafe { x86rows::quantize_row(row, r) },
             // SAFETY: AVX2 + FMA detected.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { quantize_row_avx2(row, cp, c, src, inv, zpf) },
-            Isa::Base => Portable::quantize_row(row, cp, c, src, inv, zpf),
+            Isa::Avx2 => unsafe { quantize_row_avx2(row, r) },
+            Isa::Base => Portable::quantize_row(row, r),
         }
     }
 }
@@ -292,15 +312,8 @@ unsafe fn fill_parts_avx2(p: &PartsRow, b: usize, z: usize, y: usize, row: &mut 
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn quantize_row_avx2<'s>(
-    row: &mut [u8],
-    cp: usize,
-    c: usize,
-    src: &dyn Fn(usize) -> &'s [f32],
-    inv: f32,
-    zpf: f32,
-) {
-    Portable::quantize_row(row, cp, c, src, inv, zpf)
+unsafe fn quantize_row_avx2(row: &mut [u8], r: &F32Row) {
+    Portable::quantize_row(row, r)
 }
 
 /// The per-row operations of the padded fill.
@@ -310,20 +323,11 @@ trait RowOps {
     /// # Safety
     /// The instruction set of the implementation is available.
     unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32);
-    /// `dst[px] = clamp((src[px * scp + k] - z0) * mul + add)` truncated.
+    /// `dst[px] = clamp((src.data[px * src.cp + src.k] - src.z0) * mul + add)` truncated.
     ///
     /// # Safety
-    /// As [`Self::quantize_plain`]; `src.len() == dst.len() * scp`, `k < scp`.
-    #[allow(clippy::too_many_arguments)]
-    unsafe fn requantize_channel(
-        dst: &mut [u8],
-        src: &[u8],
-        scp: usize,
-        k: usize,
-        z0: f32,
-        mul: f32,
-        add: f32,
-    );
+    /// As [`Self::quantize_plain`]; `src.data.len() == dst.len() * src.cp`, `src.k < src.cp`.
+    unsafe fn requantize_channel(dst: &mut [u8], src: U8Channel, mul: f32, add: f32);
     /// `row[px * cp + ci] = tmp[ci * w + px]`.
     ///
     /// # Safety
@@ -337,14 +341,8 @@ struct Portable;
 
 impl Portable {
     #[inline(always)]
-    fn quantize_row<'s>(
-        row: &mut [u8],
-        cp: usize,
-        c: usize,
-        src: &dyn Fn(usize) -> &'s [f32],
-        inv: f32,
-        zpf: f32,
-    ) {
+    fn quantize_row(row: &mut [u8], r: &F32Row) {
+        let (cp, c, src, inv, zpf) = (r.cp, r.c, r.src, r.inv, r.zpf);
         let iw = row.len() / cp;
         for ci in 0..cp {
             if ci >= c {
@@ -369,17 +367,9 @@ impl RowOps for Portable {
     }
 
     #[inline(always)]
-    unsafe fn requantize_channel(
-        dst: &mut [u8],
-        src: &[u8],
-        scp: usize,
-        k: usize,
-        z0: f32,
-        mul: f32,
-        add: f32,
-    ) {
-        for (q, px) in dst.iter_mut().zip(src.chunks_exact(scp)) {
-            let v = px[k] as f32 - z0;
+    unsafe fn requantize_channel(dst: &mut [u8], src: U8Channel, mul: f32, add: f32) {
+        for (q, px) in dst.iter_mut().zip(src.data.chunks_exact(src.cp)) {
+            let v = px[src.k] as f32 - src.z0;
             *q = (v * mul + add).clamp(0.0, 255.0) as u8;
         }
     }
@@ -417,17 +407,9 @@ impl RowOps for Avx512Ops {
     }
 
     #[inline(always)]
-    unsafe fn requantize_channel(
-        dst: &mut [u8],
-        src: &[u8],
-        scp: usize,
-        k: usize,
-        z0: f32,
-        mul: f32,
-        add: f32,
-    ) {
-        // SAFETY: as above; src holds dst.len() pixels of scp bytes.
-        unsafe { x86rows::requantize_channel(dst, src, scp, k, z0, mul, add) }
+    unsafe fn requantize_channel(dst: &mut [u8], src: U8Channel, mul: f32, add: f32) {
+        // SAFETY: as above; src holds dst.len() pixels of src.cp bytes.
+        unsafe { x86rows::requantize_channel(dst, src, mul, add) }
     }
 
     #[inline(always)]
@@ -480,11 +462,14 @@ impl PartsRow<'_> {
                         cp: scp,
                         zp: szp,
                     } => {
-                        let src = &u[off * scp..(off + iw) * scp];
-                        // SAFETY: the caller's contract; src holds iw pixels of scp bytes.
-                        unsafe {
-                            O::requantize_channel(dst, src, scp, k, szp as f32, s.mul, s.add)
+                        let src = U8Channel {
+                            data: &u[off * scp..(off + iw) * scp],
+                            cp: scp,
+                            k,
+                            z0: szp as f32,
                         };
+                        // SAFETY: the caller's contract; src holds iw pixels of scp bytes.
+                        unsafe { O::requantize_channel(dst, src, s.mul, s.add) };
                     }
                     SrcData::Gwc {
                         left,

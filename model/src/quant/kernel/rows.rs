@@ -392,18 +392,12 @@ pub(super) mod x86rows {
     /// each dword, stored with a dword scatter (`cp` bytes per pixel).
     ///
     /// # Safety
-    /// AVX-512 F/BW available; `row.len() == src(0).len() * cp`.
+    /// AVX-512 F/BW available; `row.len() == (r.src)(0).len() * r.cp`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub(crate) unsafe fn quantize_row<'s>(
-        row: &mut [u8],
-        cp: usize,
-        c: usize,
-        src: &dyn Fn(usize) -> &'s [f32],
-        inv: f32,
-        zpf: f32,
-    ) {
+    pub(crate) unsafe fn quantize_row(row: &mut [u8], r: &F32Row) {
+        let (cp, c, inv, zpf) = (r.cp, r.c, r.inv, r.zpf);
         let w = row.len() / cp;
-        let srcs: Vec<&[f32]> = (0..c).map(src).collect();
+        let srcs: Vec<&[f32]> = (0..c).map(r.src).collect();
         unsafe {
             let vinv = _mm512_set1_ps(inv);
             let vzp = _mm512_set1_ps(zpf);
@@ -459,22 +453,16 @@ pub(super) mod x86rows {
         }
     }
 
-    /// `dst[px] = clamp((src[px * scp + k] - z0) * mul + add)` truncated, 16 pixels at a time
-    /// (a dword gather, the byte shifted out).
+    /// `dst[px] = clamp((src.data[px * src.cp + src.k] - src.z0) * mul + add)` truncated, 16
+    /// pixels at a time (a dword gather, the byte shifted out).
     ///
     /// # Safety
-    /// AVX-512 F/BW available; `src.len() == dst.len() * scp`, `k < scp`, `scp % 4 == 0`.
-    #[allow(clippy::too_many_arguments)]
+    /// AVX-512 F/BW available; `src.data.len() == dst.len() * src.cp`, `src.k < src.cp`,
+    /// `src.cp % 4 == 0`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
-    pub(crate) unsafe fn requantize_channel(
-        dst: &mut [u8],
-        src: &[u8],
-        scp: usize,
-        k: usize,
-        z0: f32,
-        mul: f32,
-        add: f32,
-    ) {
+    pub(crate) unsafe fn requantize_channel(dst: &mut [u8], src: U8Channel, mul: f32, add: f32) {
+        let (scp, k, z0) = (src.cp, src.k, src.z0);
+        let src = src.data;
         unsafe {
             let idx: [i32; 16] = std::array::from_fn(|l| (l * scp + (k & !3)) as i32);
             let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
