@@ -320,6 +320,65 @@ pub(super) mod x86rows {
         }
     }
 
+    /// `dst[i] = clamp(v[i] * mul + add, 0, 255)` truncated, 16 values at a time: `value(i, k)`
+    /// gives the values `v[i..]` in lanes `k` (the lanes inside `dst`).
+    ///
+    /// # Safety
+    /// AVX-512 F/BW/VL available.
+    #[inline(always)]
+    unsafe fn quantize_lanes(
+        dst: &mut [u8],
+        mul: f32,
+        add: f32,
+        mut value: impl FnMut(usize, u16) -> __m512,
+    ) {
+        unsafe {
+            let (vm, va) = (_mm512_set1_ps(mul), _mm512_set1_ps(add));
+            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
+            let n = dst.len();
+            let mut i = 0;
+            while i < n {
+                let c = (n - i).min(16);
+                let k = first_lanes(c);
+                let v = value(i, k);
+                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
+                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
+                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, k, q);
+                i += 16;
+            }
+        }
+    }
+
+    /// A channels-last row of `w` pixels of `cp` bytes, 16 pixels at a time: `group(x0, k, g)`
+    /// gives the pixel dwords (channels `4g..4g + 4`) of the pixels `x0..` in lanes `k`, stored
+    /// by [`store_pixel_dwords`].
+    ///
+    /// # Safety
+    /// AVX-512 F available; `row.len() == w * cp`, `cp % 4 == 0`.
+    #[inline(always)]
+    unsafe fn pixel_dword_row(
+        row: &mut [u8],
+        cp: usize,
+        w: usize,
+        mut group: impl FnMut(usize, u16, usize) -> __m512i,
+    ) {
+        unsafe {
+            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
+            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
+            let mut x0 = 0;
+            while x0 < w {
+                let n = (w - x0).min(16);
+                let k = first_lanes(n);
+                for g in 0..cp / 4 {
+                    let d = group(x0, k, g);
+                    store_pixel_dwords(row.as_mut_ptr().add(x0 * cp + g * 4), cp, k, idx, d);
+                }
+                x0 += 16;
+            }
+        }
+    }
+
     /// Lane-replicated per-block epilogue constants.
     pub(in crate::quant::kernel) struct Lanes {
         zpw: Vec<[i32; 16]>,
@@ -403,29 +462,21 @@ pub(super) mod x86rows {
             let vzp = _mm512_set1_ps(zpf);
             let zero = _mm512_setzero_ps();
             let top = _mm512_set1_ps(255.0);
-            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
-            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
-            let mut x0 = 0;
-            while x0 < w {
-                let n = (w - x0).min(16);
-                let k = first_lanes(n);
-                for g in 0..cp / 4 {
-                    let mut d = _mm512_setzero_si512();
-                    for q in 0..4 {
-                        let ci = g * 4 + q;
-                        if ci >= c {
-                            break;
-                        }
-                        let v = _mm512_maskz_loadu_ps(k, srcs[ci].as_ptr().add(x0));
-                        let t = _mm512_add_ps(_mm512_mul_ps(v, vinv), vzp);
-                        let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
-                        // 0..=255: the four bytes do not overlap.
-                        d = with_byte(d, _mm512_cvttps_epi32(t), q);
+            pixel_dword_row(row, cp, w, |x0, k, g| {
+                let mut d = _mm512_setzero_si512();
+                for q in 0..4 {
+                    let ci = g * 4 + q;
+                    if ci >= c {
+                        break;
                     }
-                    store_pixel_dwords(row.as_mut_ptr().add(x0 * cp + g * 4), cp, k, idx, d);
+                    let v = _mm512_maskz_loadu_ps(k, srcs[ci].as_ptr().add(x0));
+                    let t = _mm512_add_ps(_mm512_mul_ps(v, vinv), vzp);
+                    let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
+                    // 0..=255: the four bytes do not overlap.
+                    d = with_byte(d, _mm512_cvttps_epi32(t), q);
                 }
-                x0 += 16;
-            }
+                d
+            });
         }
     }
 
@@ -435,21 +486,11 @@ pub(super) mod x86rows {
     /// AVX-512 F/BW available; `dst.len() == src.len()`.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     pub(crate) unsafe fn quantize_plain(dst: &mut [u8], src: &[f32], mul: f32, add: f32) {
+        let n = dst.len().min(src.len());
         unsafe {
-            let (vm, va) = (_mm512_set1_ps(mul), _mm512_set1_ps(add));
-            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
-            let n = dst.len().min(src.len());
-            let mut i = 0;
-            while i < n {
-                let c = (n - i).min(16);
-                let k = first_lanes(c);
-                let v = _mm512_maskz_loadu_ps(k, src.as_ptr().add(i));
-                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
-                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
-                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
-                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, k, q);
-                i += 16;
-            }
+            quantize_lanes(&mut dst[..n], mul, add, |i, k| {
+                _mm512_maskz_loadu_ps(k, src.as_ptr().add(i))
+            });
         }
     }
 
@@ -468,13 +509,8 @@ pub(super) mod x86rows {
             let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
             let sh = _mm_cvtsi32_si128(8 * (k & 3) as i32);
             let ff = _mm512_set1_epi32(0xff);
-            let (vz, vm, va) = (_mm512_set1_ps(z0), _mm512_set1_ps(mul), _mm512_set1_ps(add));
-            let (zero, top) = (_mm512_setzero_ps(), _mm512_set1_ps(255.0));
-            let n = dst.len();
-            let mut i = 0;
-            while i < n {
-                let c = (n - i).min(16);
-                let km = first_lanes(c);
+            let vz = _mm512_set1_ps(z0);
+            quantize_lanes(dst, mul, add, |i, km| {
                 let g = _mm512_mask_i32gather_epi32::<1>(
                     _mm512_setzero_si512(),
                     km,
@@ -482,13 +518,8 @@ pub(super) mod x86rows {
                     src.as_ptr().add(i * scp) as *const i32,
                 );
                 let b = _mm512_and_si512(_mm512_srl_epi32(g, sh), ff);
-                let v = _mm512_sub_ps(_mm512_cvtepi32_ps(b), vz);
-                let t = _mm512_add_ps(_mm512_mul_ps(v, vm), va);
-                let t = _mm512_min_ps(_mm512_max_ps(t, zero), top);
-                let q = _mm512_cvtepi32_epi8(_mm512_cvttps_epi32(t));
-                _mm_mask_storeu_epi8(dst.as_mut_ptr().add(i) as *mut i8, km, q);
-                i += 16;
-            }
+                _mm512_sub_ps(_mm512_cvtepi32_ps(b), vz)
+            });
         }
     }
 
@@ -500,25 +531,15 @@ pub(super) mod x86rows {
     pub(crate) unsafe fn interleave(row: &mut [u8], tmp: &[u8], cp: usize, w: usize) {
         debug_assert!(row.len() == cp * w && tmp.len() == cp * w);
         unsafe {
-            let idx: [i32; 16] = std::array::from_fn(|l| (l * cp / 4) as i32);
-            let idx = _mm512_loadu_si512(idx.as_ptr() as *const __m512i);
-            let mut x0 = 0;
-            while x0 < w {
-                let n = (w - x0).min(16);
-                let k = first_lanes(n);
-                for g in 0..cp / 4 {
-                    let mut d = _mm512_setzero_si512();
-                    for q in 0..4 {
-                        let b = _mm_maskz_loadu_epi8(
-                            k,
-                            tmp.as_ptr().add((g * 4 + q) * w + x0) as *const i8,
-                        );
-                        d = with_byte(d, _mm512_cvtepu8_epi32(b), q);
-                    }
-                    store_pixel_dwords(row.as_mut_ptr().add(x0 * cp + g * 4), cp, k, idx, d);
+            pixel_dword_row(row, cp, w, |x0, k, g| {
+                let mut d = _mm512_setzero_si512();
+                for q in 0..4 {
+                    let p = tmp.as_ptr().add((g * 4 + q) * w + x0);
+                    let b = _mm_maskz_loadu_epi8(k, p as *const i8);
+                    d = with_byte(d, _mm512_cvtepu8_epi32(b), q);
                 }
-                x0 += 16;
-            }
+                d
+            });
         }
     }
 
@@ -596,68 +617,52 @@ pub(super) mod x86rows {
                             let mut nb0 = 0;
                             while nb0 < nblk {
                                 let wp = w.data.as_ptr().add(nb0 * panel);
-                                if nblk - nb0 >= 2 {
-                                    if big {
-                                        let acc = tile16::<T, 2>(a, &tap_off, cg, step, wp, panel);
-                                        e.store16::<T, 2>(&acc, m_row + x0, nb0, ow - x0);
-                                    } else {
-                                        let acc = tile16::<1, 2>(a, &tap_off, cg, step, wp, panel);
-                                        e.store16::<1, 2>(&acc, m_row + x0, nb0, 1);
-                                    }
-                                    nb0 += 2;
-                                } else {
-                                    if big {
-                                        let acc = tile16::<T, 1>(a, &tap_off, cg, step, wp, panel);
-                                        e.store16::<T, 1>(&acc, m_row + x0, nb0, ow - x0);
-                                    } else {
-                                        let acc = tile16::<1, 1>(a, &tap_off, cg, step, wp, panel);
-                                        e.store16::<1, 1>(&acc, m_row + x0, nb0, 1);
-                                    }
-                                    nb0 += 1;
+                                // `$t` pixels of `$nb` blocks, `$nv` pixels of them stored.
+                                macro_rules! blocks {
+                                    ($t:expr, $nb:expr, $nv:expr) => {{
+                                        let acc =
+                                            tile16::<$t, $nb>(a, &tap_off, cg, step, wp, panel);
+                                        e.store16::<$t, $nb>(&acc, m_row + x0, nb0, $nv);
+                                        nb0 += $nb;
+                                    }};
                                 }
-                            }
-                        }
-                        1 => {
-                            let wv = rw.as_ptr();
-                            if big {
-                                let acc = match mode1 {
-                                    0 => tile1::<T, 0>(a, &tap_off, cg, step, wv, gidx),
-                                    1 => tile1::<T, 1>(a, &tap_off, cg, step, wv, gidx),
-                                    _ => tile1::<T, 2>(a, &tap_off, cg, step, wv, gidx),
-                                };
-                                e.store_packed::<T>(&acc, m_row + x0, ow - x0);
-                            } else {
-                                let acc = match mode1 {
-                                    0 => tile1::<1, 0>(a, &tap_off, cg, step, wv, gidx),
-                                    1 => tile1::<1, 1>(a, &tap_off, cg, step, wv, gidx),
-                                    _ => tile1::<1, 2>(a, &tap_off, cg, step, wv, gidx),
-                                };
-                                e.store_packed::<1>(&acc, m_row + x0, ow - x0);
+                                match (nblk - nb0 >= 2, big) {
+                                    (true, true) => blocks!(T, 2, ow - x0),
+                                    (true, false) => blocks!(1, 2, 1),
+                                    (false, true) => blocks!(T, 1, ow - x0),
+                                    (false, false) => blocks!(1, 1, 1),
+                                }
                             }
                         }
                         _ => {
                             let wv = rw.as_ptr();
                             let vs = step * np;
+                            macro_rules! one {
+                                ($t:expr, $m:expr) => {
+                                    tile1::<$t, $m>(a, &tap_off, cg, step, wv, gidx)
+                                };
+                            }
                             macro_rules! perm {
                                 ($t:expr, $w:expr) => {
                                     tile_perm::<$t, $w>(a, &tap_off, cg, vs, wv, idx)
                                 };
                             }
-                            if big {
-                                let acc = match span {
-                                    0..=16 => perm!(T, 16),
-                                    17..=32 => perm!(T, 32),
-                                    _ => perm!(T, 64),
-                                };
-                                e.store_packed::<T>(&acc, m_row + x0, ow - x0);
-                            } else {
-                                let acc = match span {
-                                    0..=16 => perm!(1, 16),
-                                    17..=32 => perm!(1, 32),
-                                    _ => perm!(1, 64),
-                                };
-                                e.store_packed::<1>(&acc, m_row + x0, ow - x0);
+                            // `$t` vectors of pixel-packed lanes: one channel (`tile1` by its
+                            // load form), or 4 / 8 channels (`tile_perm` by its load width).
+                            macro_rules! packed {
+                                ($t:expr) => {{
+                                    let acc = match (cb, mode1, span) {
+                                        (1, 0, _) => one!($t, 0),
+                                        (1, 1, _) => one!($t, 1),
+                                        (1, _, _) => one!($t, 2),
+                                        (_, _, 0..=16) => perm!($t, 16),
+                                        (_, _, 17..=32) => perm!($t, 32),
+                                        _ => perm!($t, 64),
+                                    };
+                                    e.store_packed::<$t>(&acc, m_row + x0, ow - x0);
+                                }};
                             }
+                            if big { packed!(T) } else { packed!(1) }
                         }
                     }
                 }
@@ -704,6 +709,40 @@ pub(super) mod x86rows {
         }
     }
 
+    /// The accumulation of the pixel-packed kernels ([`tile_perm`], [`tile1`]): over every tap
+    /// and 4-channel group `g`, `acc[i] += dpbusd(act(i, at, g, ig), weights of (tap, g))`, `at`
+    /// the tap's input, `ig` the index vector `ig0` plus `g` in every lane.
+    ///
+    /// # Safety
+    /// AVX-512 F/BW/VNNI available; as the kernels that call it.
+    #[inline(always)]
+    unsafe fn packed_taps<const T: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        cg: usize,
+        w: *const i8,
+        ig0: __m512i,
+        act: impl Fn(usize, *const u8, usize, __m512i) -> __m512i,
+    ) -> [__m512i; T] {
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); T];
+            let one = _mm512_set1_epi32(1);
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wt = w.add(t * cg * 64);
+                let mut ig = ig0;
+                for g in 0..cg {
+                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
+                    for (i, acc_i) in acc.iter_mut().enumerate() {
+                        *acc_i = _mm512_dpbusd_epi32(*acc_i, act(i, at, g, ig), wv);
+                    }
+                    ig = _mm512_add_epi32(ig, one);
+                }
+            }
+            acc
+        }
+    }
+
     /// 4 or 8 output channels: `16 / cb` pixels per vector, their bytes loaded at once and
     /// spread over the lanes by `vpermd` (`idx`: lane -> dword of its pixel's group 0).
     #[inline]
@@ -717,29 +756,16 @@ pub(super) mod x86rows {
         idx: __m512i,
     ) -> [__m512i; T] {
         unsafe {
-            let mut acc = [_mm512_setzero_si512(); T];
-            let one = _mm512_set1_epi32(1);
-            for (t, &off) in tap_off.iter().enumerate() {
-                let at = a.offset(off);
-                let wt = w.add(t * cg * 64);
-                let mut ig = idx;
-                for g in 0..cg {
-                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
-                    for (i, acc_i) in acc.iter_mut().enumerate() {
-                        // Only the first W bytes are indexed: a narrower load splits fewer lines.
-                        let p = at.add(i * vstep);
-                        let v = match W {
-                            16 => _mm512_zextsi128_si512(_mm_loadu_si128(p as *const __m128i)),
-                            32 => _mm512_zextsi256_si512(_mm256_loadu_si256(p as *const __m256i)),
-                            _ => _mm512_loadu_si512(p as *const __m512i),
-                        };
-                        let av = _mm512_permutexvar_epi32(ig, v);
-                        *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
-                    }
-                    ig = _mm512_add_epi32(ig, one);
-                }
-            }
-            acc
+            packed_taps::<T>(a, tap_off, cg, w, idx, |i, at, _, ig| {
+                // Only the first W bytes are indexed: a narrower load splits fewer lines.
+                let p = at.add(i * vstep);
+                let v = match W {
+                    16 => _mm512_zextsi128_si512(_mm_loadu_si128(p as *const __m128i)),
+                    32 => _mm512_zextsi256_si512(_mm256_loadu_si256(p as *const __m256i)),
+                    _ => _mm512_loadu_si512(p as *const __m512i),
+                };
+                _mm512_permutexvar_epi32(ig, v)
+            })
         }
     }
 
@@ -756,33 +782,20 @@ pub(super) mod x86rows {
         gidx: __m512i,
     ) -> [__m512i; T] {
         unsafe {
-            let mut acc = [_mm512_setzero_si512(); T];
             let even: [i32; 16] = std::array::from_fn(|l| 2 * l as i32);
             let even = _mm512_loadu_si512(even.as_ptr() as *const __m512i);
-            let one = _mm512_set1_epi32(1);
-            for (t, &off) in tap_off.iter().enumerate() {
-                let at = a.offset(off);
-                let wt = w.add(t * cg * 64);
-                let mut ig = even;
-                for g in 0..cg {
-                    let wv = _mm512_loadu_si512(wt.add(g * 64) as *const __m512i);
-                    for (i, acc_i) in acc.iter_mut().enumerate() {
-                        let ai = at.add(i * 16 * step);
-                        let av = match MODE {
-                            0 => _mm512_loadu_si512(ai as *const __m512i),
-                            1 => {
-                                let lo = _mm512_loadu_si512(ai as *const __m512i);
-                                let hi = _mm512_loadu_si512(ai.add(64) as *const __m512i);
-                                _mm512_permutex2var_epi32(lo, ig, hi)
-                            }
-                            _ => _mm512_i32gather_epi32::<1>(gidx, ai.add(g * 4) as *const i32),
-                        };
-                        *acc_i = _mm512_dpbusd_epi32(*acc_i, av, wv);
+            packed_taps::<T>(a, tap_off, cg, w, even, |i, at, g, ig| {
+                let ai = at.add(i * 16 * step);
+                match MODE {
+                    0 => _mm512_loadu_si512(ai as *const __m512i),
+                    1 => {
+                        let lo = _mm512_loadu_si512(ai as *const __m512i);
+                        let hi = _mm512_loadu_si512(ai.add(64) as *const __m512i);
+                        _mm512_permutex2var_epi32(lo, ig, hi)
                     }
-                    ig = _mm512_add_epi32(ig, one);
+                    _ => _mm512_i32gather_epi32::<1>(gidx, ai.add(g * 4) as *const i32),
                 }
-            }
-            acc
+            })
         }
     }
 
