@@ -23,9 +23,9 @@
 //! A profile of the avx2 run puts the convolution kernels at under 2 % of the step; most of it
 //! is candle's elementwise ops and its thread pool waiting (spinning) on the loaded machine.
 
-use super::float::{Float, as_f32, as_f32_mut, contiguous, to_vec};
+use super::float::{Float, FloatOp3, Op3, as_f32, as_f32_mut, contiguous, to_vec};
 use super::gemm::{self, F32Path, NR, Threading};
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Activation fused after the bias.
@@ -787,43 +787,25 @@ impl ConvOp {
     }
 }
 
-impl CustomOp3 for ConvOp {
-    fn name(&self) -> &'static str {
-        "gousm-conv"
+impl FloatOp3 for ConvOp {
+    const NAME: &'static str = "gousm-conv";
+    const SHORT: &'static str = "conv";
+
+    fn out_shape(&self, _x: &Layout) -> Shape {
+        Shape::from(self.out_shape.clone())
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let inputs = [(s1, l1), (s2, l2), (s3, l3)];
-        let s = match s1 {
-            CpuStorage::F32(_) => self.fwd_t::<f32>(inputs)?,
-            CpuStorage::F64(_) => self.fwd_t::<f64>(inputs)?,
-            _ => candle_core::bail!("conv: unsupported dtype (f32, f64 only)"),
-        };
-        Ok((s, Shape::from(self.out_shape.clone())))
+    fn forward<T: Float>(&self, inputs: [(&CpuStorage, &Layout); 3]) -> Result<CpuStorage> {
+        self.fwd_t::<T>(inputs)
     }
 
-    fn bwd(
+    fn backward<T: Float>(
         &self,
-        x: &Tensor,
-        w: &Tensor,
-        _b: &Tensor,
+        [x, w, _b]: [&Tensor; 3],
         y: &Tensor,
         gy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let [dx, dw, db] = match x.dtype() {
-            candle_core::DType::F32 => self.bwd_t::<f32>(x, w, y, gy)?,
-            candle_core::DType::F64 => self.bwd_t::<f64>(x, w, y, gy)?,
-            d => candle_core::bail!("conv backward: unsupported dtype {d:?}"),
-        };
-        Ok((Some(dx), Some(dw), Some(db)))
+    ) -> Result<[Tensor; 3]> {
+        self.bwd_t::<T>(x, w, y, gy)
     }
 }
 
@@ -912,7 +894,7 @@ pub(crate) fn conv_act_on<C: ConvCfg>(
         path,
         out_shape,
     };
-    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, op)
+    x.contiguous()?.apply_op3(&w.contiguous()?, &bias, Op3(op))
 }
 
 /// The public entry points of one convolution dimension, on the selected path: `$act` with

@@ -164,6 +164,68 @@ impl<O: FloatOp2> CustomOp2 for Op2<O> {
     }
 }
 
+/// A three-input custom op of this crate on f32 or f64 (the convolution, the training batch
+/// norm): its output shape, its forward pass on the inputs' storages and its backward pass in the
+/// output gradient's dtype. [`Op3`] makes it candle's `CustomOp3`, the dtype dispatch written once.
+pub(crate) trait FloatOp3: Send + Sync {
+    /// candle's name of the op.
+    const NAME: &'static str;
+    /// What errors call the op.
+    const SHORT: &'static str;
+    fn out_shape(&self, first: &Layout) -> Shape;
+    fn forward<T: Float>(&self, inputs: [(&CpuStorage, &Layout); 3]) -> Result<CpuStorage>;
+    /// The gradients of the three inputs.
+    fn backward<T: Float>(
+        &self,
+        inputs: [&Tensor; 3],
+        y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<[Tensor; 3]>;
+}
+
+/// A [`FloatOp3`] as candle's `CustomOp3`.
+pub(crate) struct Op3<O>(pub O);
+
+impl<O: FloatOp3> candle_core::CustomOp3 for Op3<O> {
+    fn name(&self) -> &'static str {
+        O::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let inputs = [(s1, l1), (s2, l2), (s3, l3)];
+        let st = match s1 {
+            CpuStorage::F32(_) => self.0.forward::<f32>(inputs)?,
+            CpuStorage::F64(_) => self.0.forward::<f64>(inputs)?,
+            _ => candle_core::bail!("{}: unsupported dtype (f32, f64 only)", O::SHORT),
+        };
+        Ok((st, self.0.out_shape(l1)))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        c: &Tensor,
+        y: &Tensor,
+        gy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [ga, gb, gc] = match gy.dtype() {
+            candle_core::DType::F32 => self.0.backward::<f32>([a, b, c], y, gy)?,
+            candle_core::DType::F64 => self.0.backward::<f64>([a, b, c], y, gy)?,
+            d => candle_core::bail!("{} backward: unsupported dtype {d:?}", O::SHORT),
+        };
+        Ok((Some(ga), Some(gb), Some(gc)))
+    }
+}
+
 /// `(b, c, h, w)` of a 4-D tensor.
 pub(crate) type Dims4 = (usize, usize, usize, usize);
 

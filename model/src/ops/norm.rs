@@ -216,32 +216,12 @@ fn sums<T: Float>(p: &[T], shift: T) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, rand_tensor, values_f64};
+    use crate::ops::testutil::{assert_close, candle_bn_train, rand_tensor, values_f64};
     use candle_core::Device;
-    use candle_nn::{BatchNormConfig, ModuleT, VarBuilder, VarMap};
 
     /// The reference: candle's batch norm in training mode (what training runs), then the act.
     fn candle_train_mode(x: &Tensor, g: &Tensor, b: &Tensor, act: Act) -> Vec<f64> {
-        let c = x.dim(1).unwrap();
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, x.dtype(), &Device::Cpu);
-        let cfg = BatchNormConfig {
-            eps: 1e-5,
-            remove_mean: true,
-            affine: true,
-            momentum: 0.1,
-        };
-        let bn = candle_nn::batch_norm(c, cfg, vb.pp("bn")).unwrap();
-        for (name, t) in [("bn.weight", g), ("bn.bias", b)] {
-            vm.data().lock().unwrap()[name].set(t).unwrap();
-        }
-        let y = bn.forward_t(x, true).unwrap();
-        let y = match act {
-            Act::None => y,
-            Act::Relu => y.relu().unwrap(),
-            Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64).unwrap(),
-        };
-        values_f64(&y)
+        values_f64(&candle_bn_train(x, g, b, act).0)
     }
 
     #[test]

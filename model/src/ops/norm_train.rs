@@ -13,9 +13,9 @@
 //! variance, and the caller updates the running values as candle's batch norm does.
 
 use super::Act;
-use super::float::{Float, contiguous, to_vec};
+use super::float::{Float, FloatOp3, Op3, contiguous, to_vec};
 use super::norm::channel_stats;
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// The op: `act(gamma (x - mean) / sqrt(var + eps) + beta)`.
@@ -41,7 +41,7 @@ fn act_slope<T: Float>(z: T, slope: T) -> T {
 }
 
 impl BatchNormActTrain {
-    fn forward<T: Float>(
+    fn normalise<T: Float>(
         &self,
         x: &[T],
         g: &[T],
@@ -68,7 +68,7 @@ impl BatchNormActTrain {
         y
     }
 
-    fn backward<T: Float>(
+    fn gradients<T: Float>(
         &self,
         x: &Tensor,
         gamma: &Tensor,
@@ -132,15 +132,22 @@ impl BatchNormActTrain {
             Tensor::from_vec(g_beta, beta.shape(), dev)?,
         ])
     }
+}
 
-    fn typed<T: Float>(
+impl FloatOp3 for BatchNormActTrain {
+    const NAME: &'static str = "gousm-batch-norm-act-train";
+    const SHORT: &'static str = "batch norm";
+
+    fn out_shape(&self, x: &Layout) -> Shape {
+        x.shape().clone()
+    }
+
+    fn forward<T: Float>(
         &self,
-        (s1, l1): (&CpuStorage, &Layout),
-        (s2, l2): (&CpuStorage, &Layout),
-        (s3, l3): (&CpuStorage, &Layout),
+        [(s1, l1), (s2, l2), (s3, l3)]: [(&CpuStorage, &Layout); 3],
     ) -> Result<CpuStorage> {
         let dims = ncp(l1.shape())?;
-        let what = "batch norm";
+        let what = Self::SHORT;
         let x = contiguous::<T>(s1, l1, what)?;
         let (g, b) = (
             contiguous::<T>(s2, l2, what)?,
@@ -157,46 +164,16 @@ impl BatchNormActTrain {
         if x.is_empty() {
             return Ok(T::storage(Vec::new()));
         }
-        Ok(T::storage(self.forward(x, g, b, dims)))
-    }
-}
-
-impl CustomOp3 for BatchNormActTrain {
-    fn name(&self) -> &'static str {
-        "gousm-batch-norm-act-train"
+        Ok(T::storage(self.normalise(x, g, b, dims)))
     }
 
-    fn cpu_fwd(
+    fn backward<T: Float>(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let st = match s1 {
-            CpuStorage::F32(_) => self.typed::<f32>((s1, l1), (s2, l2), (s3, l3))?,
-            CpuStorage::F64(_) => self.typed::<f64>((s1, l1), (s2, l2), (s3, l3))?,
-            _ => candle_core::bail!("batch norm: unsupported dtype (f32, f64 only)"),
-        };
-        Ok((st, l1.shape().clone()))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        gamma: &Tensor,
-        beta: &Tensor,
+        [x, gamma, beta]: [&Tensor; 3],
         _y: &Tensor,
         gy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let [gx, gg, gb] = match gy.dtype() {
-            candle_core::DType::F32 => self.backward::<f32>(x, gamma, beta, gy)?,
-            candle_core::DType::F64 => self.backward::<f64>(x, gamma, beta, gy)?,
-            d => candle_core::bail!("batch norm backward: unsupported dtype {d:?}"),
-        };
-        Ok((Some(gx), Some(gg), Some(gb)))
+    ) -> Result<[Tensor; 3]> {
+        self.gradients::<T>(x, gamma, beta, gy)
     }
 }
 
@@ -215,7 +192,7 @@ pub fn batch_norm_act_train(
     let y = x.apply_op3(
         &gamma.contiguous()?,
         &beta.contiguous()?,
-        BatchNormActTrain { eps, act },
+        Op3(BatchNormActTrain { eps, act }),
     )?;
     let stats = if x.elem_count() == 0 {
         vec![(0.0, 0.0); c]
@@ -231,9 +208,8 @@ pub fn batch_norm_act_train(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, fd_check, rand_tensor, values_f64};
-    use candle_core::{DType, Device, Var};
-    use candle_nn::{BatchNormConfig, ModuleT, VarBuilder, VarMap};
+    use crate::ops::testutil::{assert_close, candle_bn_train, fd_check, rand_tensor, values_f64};
+    use candle_core::{DType, Var};
 
     /// candle's batch norm in training mode then the activation: the values, the gradients of
     /// `sum(y * r)` for x, gamma, beta, and the batch norm's running mean and variance after it.
@@ -244,36 +220,13 @@ mod tests {
         r: &Tensor,
         act: Act,
     ) -> (Vec<f64>, [Vec<f64>; 3], [Vec<f64>; 2]) {
-        let c = x.dim(1).unwrap();
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, x.dtype(), &Device::Cpu);
-        let cfg = BatchNormConfig {
-            eps: 1e-5,
-            remove_mean: true,
-            affine: true,
-            momentum: 0.1,
-        };
-        let bn = candle_nn::batch_norm(c, cfg, vb.pp("bn")).unwrap();
-        for (name, t) in [("bn.weight", g), ("bn.bias", b)] {
-            vm.data().lock().unwrap()[name].set(t).unwrap();
-        }
         let xv = Var::from_tensor(x).unwrap();
-        let y = bn.forward_t(xv.as_tensor(), true).unwrap();
-        let y = match act {
-            Act::None => y,
-            Act::Relu => y.relu().unwrap(),
-            Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64).unwrap(),
-        };
+        let (y, bn, [gv, bv]) = candle_bn_train(xv.as_tensor(), g, b, act);
         let grads = y.mul(r).unwrap().sum_all().unwrap().backward().unwrap();
-        let data = vm.data().lock().unwrap();
-        let grad = |t: &Tensor| values_f64(grads.get(t).unwrap());
+        let grad = |v: &Var| values_f64(grads.get(v.as_tensor()).unwrap());
         (
             values_f64(&y),
-            [
-                grad(xv.as_tensor()),
-                grad(data["bn.weight"].as_tensor()),
-                grad(data["bn.bias"].as_tensor()),
-            ],
+            [grad(&xv), grad(&gv), grad(&bv)],
             [values_f64(bn.running_mean()), values_f64(bn.running_var())],
         )
     }

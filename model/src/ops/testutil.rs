@@ -94,3 +94,35 @@ pub(crate) fn values_f64(t: &Tensor) -> Vec<f64> {
     let v = || t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>();
     v().unwrap()
 }
+
+/// The reference for the batch norms of this crate: candle_nn's `BatchNorm` in training mode
+/// (eps 1e-5, momentum 0.1, starting from running mean 0 and variance 1) with `gamma` and `beta`,
+/// then the activation. Returns the output, the batch norm (its running statistics now updated)
+/// and the variables holding `bn.weight` and `bn.bias`.
+pub(crate) fn candle_bn_train(
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    act: super::Act,
+) -> (Tensor, candle_nn::BatchNorm, [Var; 2]) {
+    use candle_nn::{BatchNormConfig, ModuleT, VarBuilder, VarMap};
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, x.dtype(), &Device::Cpu);
+    let cfg = BatchNormConfig {
+        eps: 1e-5,
+        remove_mean: true,
+        affine: true,
+        momentum: 0.1,
+    };
+    let bn = candle_nn::batch_norm(x.dim(1).unwrap(), cfg, vb.pp("bn")).unwrap();
+    let vars = ["bn.weight", "bn.bias"].map(|name| vm.data().lock().unwrap()[name].clone());
+    vars[0].set(gamma).unwrap();
+    vars[1].set(beta).unwrap();
+    let y = bn.forward_t(x, true).unwrap();
+    let y = match act {
+        super::Act::None => y,
+        super::Act::Relu => y.relu().unwrap(),
+        super::Act::Leaky(s) => candle_nn::ops::leaky_relu(&y, s as f64).unwrap(),
+    };
+    (y, bn, vars)
+}

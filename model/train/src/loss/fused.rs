@@ -19,6 +19,69 @@ use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 const C1: f32 = 0.01 * 0.01;
 const C2: f32 = 0.03 * 0.03;
 
+/// `(b, c, h, w)` of an input.
+type Dims4 = (usize, usize, usize, usize);
+
+/// The gradients of an op's two inputs; `None`: the second gets none.
+type Grads = (Vec<f32>, Option<Vec<f32>>);
+
+/// One op of this module on two f32 4-D tensors: its output shape, its forward pass on the
+/// inputs' data, its backward pass on the inputs' and the output gradient's data. [`Fused`]
+/// makes it candle's `CustomOp2`, so the storage plumbing is written once.
+trait PixelOp: Send + Sync {
+    const NAME: &'static str;
+    /// The output shape, or why the inputs do not fit together.
+    fn out_shape(&self, a: &Shape, b: &Shape) -> Result<Shape>;
+    fn forward(&self, a: &[f32], b: &[f32], da: Dims4, db: Dims4) -> Vec<f32>;
+    fn backward(&self, a: &[f32], b: &[f32], g: &[f32], da: Dims4, db: Dims4) -> Grads;
+}
+
+/// A [`PixelOp`] as candle's `CustomOp2`.
+struct Fused<O>(O);
+
+impl<O: PixelOp> CustomOp2 for Fused<O> {
+    fn name(&self) -> &'static str {
+        O::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let shape = self.0.out_shape(l1.shape(), l2.shape())?;
+        let (a, b) = (f32_slice(s1, l1, O::NAME)?, f32_slice(s2, l2, O::NAME)?);
+        let out = self
+            .0
+            .forward(a, b, l1.shape().dims4()?, l2.shape().dims4()?);
+        Ok((CpuStorage::F32(out), shape))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (av, bv, gv) = (f32_vec(a)?, f32_vec(b)?, f32_vec(g)?);
+        let (ga, gb) = self.0.backward(&av, &bv, &gv, a.dims4()?, b.dims4()?);
+        let dev = a.device();
+        Ok((
+            Some(Tensor::from_vec(ga, a.shape(), dev)?),
+            gb.map(|v| Tensor::from_vec(v, b.shape(), dev))
+                .transpose()?,
+        ))
+    }
+}
+
+/// `op` on `a` and `b` (made contiguous).
+fn apply<O: PixelOp + 'static>(a: &Tensor, b: &Tensor, op: O) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&b.contiguous()?, Fused(op))
+}
+
 /// The contiguous f32 data a layout points at.
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
@@ -119,36 +182,18 @@ struct ReconstructionCost {
     alpha: f32,
 }
 
-impl ReconstructionCost {
-    fn dims(l: &Layout) -> Result<(usize, usize, usize, usize)> {
-        l.shape().dims4()
-    }
-}
+impl PixelOp for ReconstructionCost {
+    const NAME: &'static str = "gousm-reconstruction-cost";
 
-impl CustomOp2 for ReconstructionCost {
-    fn name(&self) -> &'static str {
-        "gousm-reconstruction-cost"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = Self::dims(l1)?;
-        if l2.shape() != l1.shape() {
-            candle_core::bail!(
-                "reconstruction cost: images {:?} and {:?} differ",
-                l1.shape(),
-                l2.shape()
-            );
+    fn out_shape(&self, left: &Shape, recon: &Shape) -> Result<Shape> {
+        if left != recon {
+            candle_core::bail!("reconstruction cost: images {left:?} and {recon:?} differ");
         }
-        let (xs, ys) = (
-            f32_slice(s1, l1, "reconstruction cost")?,
-            f32_slice(s2, l2, "reconstruction cost")?,
-        );
+        let (b, _, h, w) = left.dims4()?;
+        Ok(Shape::from((b, 1, h, w)))
+    }
+
+    fn forward(&self, xs: &[f32], ys: &[f32], (b, c, h, w): Dims4, _: Dims4) -> Vec<f32> {
         let n = h * w;
         let mut out = vec![0f32; b * n];
         let mut tmp = vec![0f32; n];
@@ -166,18 +211,10 @@ impl CustomOp2 for ReconstructionCost {
                 }
             }
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, 1, h, w))))
+        out
     }
 
-    fn bwd(
-        &self,
-        left: &Tensor,
-        recon: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, c, h, w) = left.dims4()?;
-        let (xs, ys, gs) = (f32_vec(left)?, f32_vec(recon)?, f32_vec(grad)?);
+    fn backward(&self, xs: &[f32], ys: &[f32], gs: &[f32], (b, c, h, w): Dims4, _: Dims4) -> Grads {
         let n = h * w;
         let (ws, wl) = (self.alpha / (2.0 * c as f32), (1.0 - self.alpha) / c as f32);
         let mut dx = vec![0f32; xs.len()];
@@ -220,19 +257,14 @@ impl CustomOp2 for ReconstructionCost {
                 }
             }
         }
-        let dev = left.device();
-        Ok((
-            Some(Tensor::from_vec(dx, left.shape(), dev)?),
-            Some(Tensor::from_vec(dy, recon.shape(), dev)?),
-        ))
+        (dx, Some(dy))
     }
 }
 
 /// Eq 9 per pixel: `alpha (1 - SSIM)/2 + (1 - alpha) |I - I~|`, channel mean, `(B,1,H,W)`, for
 /// `(B,C,H,W)` images in `[0, 1]`. One op forward, one backward (gradients to both images).
 pub fn reconstruction_cost(left: &Tensor, recon: &Tensor, alpha: f32) -> Result<Tensor> {
-    left.contiguous()?
-        .apply_op2(&recon.contiguous()?, ReconstructionCost { alpha })
+    apply(left, recon, ReconstructionCost { alpha })
 }
 
 /// Horizontal linear sampling of `(B, C, H, W)` images by a `(B, 1, H, W)` disparity.
@@ -247,20 +279,14 @@ fn sample_at(x: usize, d: f32, w: usize) -> (usize, f32, bool) {
     (x0 as usize, src - x0, (0.0..=(w - 1) as f32).contains(&raw))
 }
 
-impl CustomOp2 for WarpHorizontal {
-    fn name(&self) -> &'static str {
-        "gousm-warp-horizontal"
+impl PixelOp for WarpHorizontal {
+    const NAME: &'static str = "gousm-warp-horizontal";
+
+    fn out_shape(&self, img: &Shape, _disp: &Shape) -> Result<Shape> {
+        Ok(img.clone())
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = l1.shape().dims4()?;
-        let (img, disp) = (f32_slice(s1, l1, "warp")?, f32_slice(s2, l2, "warp")?);
+    fn forward(&self, img: &[f32], disp: &[f32], (b, c, h, w): Dims4, _: Dims4) -> Vec<f32> {
         let mut out = vec![0f32; img.len()];
         for bi in 0..b {
             for y in 0..h {
@@ -275,18 +301,10 @@ impl CustomOp2 for WarpHorizontal {
                 }
             }
         }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        out
     }
 
-    fn bwd(
-        &self,
-        img: &Tensor,
-        disp: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, c, h, w) = img.dims4()?;
-        let (iv, dv, gv) = (f32_vec(img)?, f32_vec(disp)?, f32_vec(grad)?);
+    fn backward(&self, iv: &[f32], dv: &[f32], gv: &[f32], (b, c, h, w): Dims4, _: Dims4) -> Grads {
         let mut di = vec![0f32; iv.len()];
         let mut dd = vec![0f32; dv.len()];
         for bi in 0..b {
@@ -307,11 +325,7 @@ impl CustomOp2 for WarpHorizontal {
                 }
             }
         }
-        let dev = img.device();
-        Ok((
-            Some(Tensor::from_vec(di, img.shape(), dev)?),
-            Some(Tensor::from_vec(dd, disp.shape(), dev)?),
-        ))
+        (di, Some(dd))
     }
 }
 
@@ -328,8 +342,7 @@ pub fn warp_horizontal(img: &Tensor, disp: &Tensor) -> Result<Tensor> {
             disp.dims()
         );
     }
-    img.contiguous()?
-        .apply_op2(&disp.contiguous()?, WarpHorizontal)
+    apply(img, disp, WarpHorizontal)
 }
 
 /// The edge-aware disparity gradients of Eq 11 on a normalised `(B, 1, H, W)` disparity and the
@@ -369,31 +382,25 @@ fn for_each_difference(
     }
 }
 
-impl CustomOp2 for SmoothnessTerms {
-    fn name(&self) -> &'static str {
-        "gousm-smoothness"
+impl PixelOp for SmoothnessTerms {
+    const NAME: &'static str = "gousm-smoothness";
+
+    fn out_shape(&self, disp: &Shape, img: &Shape) -> Result<Shape> {
+        let (b, one, h, w) = disp.dims4()?;
+        let (ib, _, ih, iw) = img.dims4()?;
+        if one != 1 || (ib, ih, iw) != (b, h, w) {
+            candle_core::bail!("smoothness: disparity {disp:?} and image {img:?} do not match");
+        }
+        Ok(disp.clone())
     }
 
-    fn cpu_fwd(
+    fn forward(
         &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (b, one, h, w) = l1.shape().dims4()?;
-        let (ib, c, ih, iw) = l2.shape().dims4()?;
-        if one != 1 || (ib, ih, iw) != (b, h, w) {
-            candle_core::bail!(
-                "smoothness: disparity {:?} and image {:?} do not match",
-                l1.shape(),
-                l2.shape()
-            );
-        }
-        let (d, img) = (
-            f32_slice(s1, l1, "smoothness")?,
-            f32_slice(s2, l2, "smoothness")?,
-        );
+        d: &[f32],
+        img: &[f32],
+        (b, _, h, w): Dims4,
+        (_, c, _, _): Dims4,
+    ) -> Vec<f32> {
         let n = h * w;
         let mut out = vec![0f32; b * n];
         for bi in 0..b {
@@ -402,19 +409,17 @@ impl CustomOp2 for SmoothnessTerms {
                 o[i] += (d[j] - d[i]).abs() * e;
             });
         }
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        out
     }
 
-    fn bwd(
+    fn backward(
         &self,
-        disp: &Tensor,
-        img: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (b, _, h, w) = disp.dims4()?;
-        let c = img.dim(1)?;
-        let (dv, iv, gv) = (f32_vec(disp)?, f32_vec(img)?, f32_vec(grad)?);
+        dv: &[f32],
+        iv: &[f32],
+        gv: &[f32],
+        (b, _, h, w): Dims4,
+        (_, c, _, _): Dims4,
+    ) -> Grads {
         let n = h * w;
         let mut dd = vec![0f32; dv.len()];
         for bi in 0..b {
@@ -431,17 +436,13 @@ impl CustomOp2 for SmoothnessTerms {
                 o[i] -= s;
             });
         }
-        Ok((
-            Some(Tensor::from_vec(dd, disp.shape(), disp.device())?),
-            None,
-        ))
+        (dd, None)
     }
 }
 
 /// Eq 11's per-pixel terms on an already normalised disparity (see [`SmoothnessTerms`]).
 pub fn smoothness_terms(disp: &Tensor, left: &Tensor) -> Result<Tensor> {
-    disp.contiguous()?
-        .apply_op2(&left.contiguous()?, SmoothnessTerms)
+    apply(disp, left, SmoothnessTerms)
 }
 
 #[cfg(test)]

@@ -170,19 +170,22 @@ pub fn smoothness_cost(
     left: &Tensor,
     norm: SmoothNorm,
 ) -> candle_core::Result<Tensor> {
-    let w = disp.dim(3)?;
-    let d = match norm {
-        SmoothNorm::Pixels => disp.clone(),
-        SmoothNorm::Width => disp.affine(1.0 / w as f64, 0.0)?,
+    fused::smoothness_terms(&normalised(disp, norm)?, left)
+}
+
+/// The disparity as Eq 11 differentiates it ([`SmoothNorm`]).
+fn normalised(disp: &Tensor, norm: SmoothNorm) -> candle_core::Result<Tensor> {
+    match norm {
+        SmoothNorm::Pixels => Ok(disp.clone()),
+        SmoothNorm::Width => disp.affine(1.0 / disp.dim(3)? as f64, 0.0),
         SmoothNorm::Mean => {
             let m = disp
                 .mean_keepdim(D::Minus1)?
                 .mean_keepdim(2)?
                 .affine(1.0, 1e-3)?;
-            disp.broadcast_div(&m)?
+            disp.broadcast_div(&m)
         }
-    };
-    fused::smoothness_terms(&d, left)
+    }
 }
 
 /// Rec. 601 luma of image `b` of `(B,3,H,W)` on the 0..255 scale (the ASW intensity).
@@ -393,7 +396,7 @@ pub fn plane_to_tensor(p: &Plane<f32>, dev: &Device) -> Result<Tensor> {
 #[cfg(test)]
 pub(crate) mod composed {
     use super::SmoothNorm;
-    use candle_core::{D, DType, Tensor};
+    use candle_core::{DType, Tensor};
 
     /// Eq 11 per pixel, `(B,1,H,W)`; `disp` `(B,1,H,W)` at image size.
     pub(super) fn smoothness_cost(
@@ -402,17 +405,7 @@ pub(crate) mod composed {
         norm: SmoothNorm,
     ) -> candle_core::Result<Tensor> {
         let (_, _, h, w) = disp.dims4()?;
-        let d = match norm {
-            SmoothNorm::Pixels => disp.clone(),
-            SmoothNorm::Width => disp.affine(1.0 / w as f64, 0.0)?,
-            SmoothNorm::Mean => {
-                let m = disp
-                    .mean_keepdim(D::Minus1)?
-                    .mean_keepdim(2)?
-                    .affine(1.0, 1e-3)?;
-                disp.broadcast_div(&m)?
-            }
-        };
+        let d = super::normalised(disp, norm)?;
         let grad = |t: &Tensor, dim: usize, n: usize| -> candle_core::Result<Tensor> {
             t.narrow(dim, 1, n - 1)?.sub(&t.narrow(dim, 0, n - 1)?)
         };
