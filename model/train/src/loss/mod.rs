@@ -9,7 +9,7 @@
 //!   `C^r = alpha (1 - SSIM) / 2 + (1 - alpha) |I - I~|`, SSIM over 3x3 windows (box filter by
 //!   shifted sums, replicate padding, constants `C1 = 0.01^2`, `C2 = 0.03^2` as in Godard et al.),
 //!   both terms averaged over the 3 colour channels. The warp and the cost are one candle op each
-//!   with its own backward pass ([`fused`]: the composed form cost most of a training step in
+//!   with its own backward pass (module `fused`: the composed form cost most of a training step in
 //!   allocations).
 //! * ASW aggregation (Eq 10): see [`asw`] for the exact window, the intensity scale (0..255 luma,
 //!   gamma 2) and the exact adjoint rewrite that makes it cheap; weights carry no gradient.
