@@ -4,7 +4,7 @@
 //! GOAT mask update (full-size inference forward + occlusion mask).
 //!
 //! `cargo bench -p gousm-benches --bench train` (add `-- quick` for 2 steps per preset, or
-//! `-- edge` / `-- paper` for one preset). Medians over the measured steps after one warm-up step.
+//! `-- P` for preset P, e.g. `-- edge wide-sgm`; default `edge` and `paper`). Medians over the measured steps after one warm-up step.
 
 use std::time::Instant;
 
@@ -26,10 +26,15 @@ fn main() {
     println!("{}", gousm_benches::where_run());
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "quick");
-    let only: Option<&str> = args
+    // Presets named on the command line (any of GousmConfig::PRESETS), else edge and paper.
+    let mut presets: Vec<&str> = args
         .iter()
         .map(String::as_str)
-        .find(|a| *a == "edge" || *a == "paper");
+        .filter(|a| GousmConfig::PRESETS.contains(a))
+        .collect();
+    if presets.is_empty() {
+        presets = vec!["edge", "paper"];
+    }
     let (w, h) = (512usize, 256usize);
     let dev = candle_core::Device::Cpu;
     let sc = SynthConfig {
@@ -44,17 +49,14 @@ fn main() {
         "| preset | step ms | pairs/s | forward ms | loss ms | backward ms | optimiser ms | mask update ms/sample |"
     );
     println!("|---|---|---|---|---|---|---|---|");
-    for preset in ["edge", "paper"] {
-        if only.is_some_and(|o| o != preset) {
-            continue;
-        }
+    for preset in presets {
         let cfg = GousmConfig::preset(preset).unwrap();
         let (model, vm) = net::build(&cfg, 0, &dev).unwrap();
         let mut opt = Optimizer::new(OptimConfig::default(), &vm).unwrap();
         let mut loss = UnsupervisedLoss::new(LossConfig::default()).unwrap();
         let steps = if quick {
             2
-        } else if preset == "edge" {
+        } else if preset != "paper" {
             6
         } else {
             3
