@@ -345,87 +345,98 @@ pub fn warp_horizontal(img: &Tensor, disp: &Tensor) -> Result<Tensor> {
     apply(img, disp, WarpHorizontal)
 }
 
-/// The edge-aware disparity gradients of Eq 11 on a normalised `(B, 1, H, W)` disparity and the
-/// `(B, C, H, W)` left image: `|dx d| exp(-|dx I|) + |dy d| exp(-|dy I|)`, forward differences,
-/// the image's averaged over channels, zero in the last column / row. The image weights carry no
-/// gradient (as `detach` in the composed form), so only the disparity gets one.
+/// The edge-aware disparity gradients of Eq 11 on a normalised `(B, 1, H, W)` disparity, with the
+/// image weights of [`smoothness_weights`]: `|dx d| w_x + |dy d| w_y`, forward differences, zero
+/// in the last column / row. The weights carry no gradient (as `detach` in the composed form).
 struct SmoothnessTerms;
 
-/// `exp(-mean_c |I(next) - I(here)|)` for each pixel `i` of plane `n` whose neighbour is `i + step`.
-fn image_weight(img: &[f32], c: usize, n: usize, i: usize, step: usize) -> f32 {
-    let s: f32 = (0..c)
-        .map(|ci| (img[ci * n + i + step] - img[ci * n + i]).abs())
-        .sum();
-    (-s / c as f32).exp()
-}
-
 /// Visits every forward difference of one `h` x `w` plane: `(i, j, weight)` with `j` the right
-/// or lower neighbour of pixel `i` and the image weight of that pair.
+/// (`wx`) or lower (`wy`) neighbour of pixel `i`.
 fn for_each_difference(
-    img: &[f32],
-    c: usize,
+    wx: &[f32],
+    wy: &[f32],
     h: usize,
     w: usize,
     mut f: impl FnMut(usize, usize, f32),
 ) {
-    let n = h * w;
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
             if x + 1 < w {
-                f(i, i + 1, image_weight(img, c, n, i, 1));
+                f(i, i + 1, wx[i]);
             }
             if y + 1 < h {
-                f(i, i + w, image_weight(img, c, n, i, w));
+                f(i, i + w, wy[i]);
             }
         }
     }
+}
+
+/// The image weights of Eq 11 for the `(B, C, H, W)` left image, `(B, 2, H, W)`: channel 0
+/// `exp(-mean_c |I(x+1) - I(x)|)`, channel 1 the same downwards, 0 where there is no
+/// neighbour. A constant of the loss (no gradient): computed once per image, shared by the
+/// anytime stages.
+pub fn smoothness_weights(left: &Tensor) -> Result<Tensor> {
+    let (b, c, h, w) = left.dims4()?;
+    let img = f32_vec(left)?;
+    let n = h * w;
+    let mut out = vec![0f32; b * 2 * n];
+    let weight = |p: &[f32], i: usize, j: usize| -> f32 {
+        let s: f32 = (0..c).map(|ci| (p[ci * n + j] - p[ci * n + i]).abs()).sum();
+        (-s / c as f32).exp()
+    };
+    for bi in 0..b {
+        let p = &img[bi * c * n..][..c * n];
+        let (wx, wy) = out[bi * 2 * n..][..2 * n].split_at_mut(n);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if x + 1 < w {
+                    wx[i] = weight(p, i, i + 1);
+                }
+                if y + 1 < h {
+                    wy[i] = weight(p, i, i + w);
+                }
+            }
+        }
+    }
+    Tensor::from_vec(out, (b, 2, h, w), left.device())
 }
 
 impl PixelOp for SmoothnessTerms {
     const NAME: &'static str = "gousm-smoothness";
 
-    fn out_shape(&self, disp: &Shape, img: &Shape) -> Result<Shape> {
+    fn out_shape(&self, disp: &Shape, weights: &Shape) -> Result<Shape> {
         let (b, one, h, w) = disp.dims4()?;
-        let (ib, _, ih, iw) = img.dims4()?;
-        if one != 1 || (ib, ih, iw) != (b, h, w) {
-            candle_core::bail!("smoothness: disparity {disp:?} and image {img:?} do not match");
+        if one != 1 || weights.dims4()? != (b, 2, h, w) {
+            candle_core::bail!(
+                "smoothness: disparity {disp:?} and weights {weights:?} do not match"
+            );
         }
         Ok(disp.clone())
     }
 
-    fn forward(
-        &self,
-        d: &[f32],
-        img: &[f32],
-        (b, _, h, w): Dims4,
-        (_, c, _, _): Dims4,
-    ) -> Vec<f32> {
+    fn forward(&self, d: &[f32], weights: &[f32], (b, _, h, w): Dims4, _: Dims4) -> Vec<f32> {
         let n = h * w;
         let mut out = vec![0f32; b * n];
         for bi in 0..b {
             let (d, o) = (&d[bi * n..][..n], &mut out[bi * n..][..n]);
-            for_each_difference(&img[bi * c * n..][..c * n], c, h, w, |i, j, e| {
+            let (wx, wy) = weights[bi * 2 * n..][..2 * n].split_at(n);
+            for_each_difference(wx, wy, h, w, |i, j, e| {
                 o[i] += (d[j] - d[i]).abs() * e;
             });
         }
         out
     }
 
-    fn backward(
-        &self,
-        dv: &[f32],
-        iv: &[f32],
-        gv: &[f32],
-        (b, _, h, w): Dims4,
-        (_, c, _, _): Dims4,
-    ) -> Grads {
+    fn backward(&self, dv: &[f32], wv: &[f32], gv: &[f32], (b, _, h, w): Dims4, _: Dims4) -> Grads {
         let n = h * w;
         let mut dd = vec![0f32; dv.len()];
         for bi in 0..b {
             let (d, g) = (&dv[bi * n..][..n], &gv[bi * n..][..n]);
             let o = &mut dd[bi * n..][..n];
-            for_each_difference(&iv[bi * c * n..][..c * n], c, h, w, |i, j, e| {
+            let (wx, wy) = wv[bi * 2 * n..][..2 * n].split_at(n);
+            for_each_difference(wx, wy, h, w, |i, j, e| {
                 // d|t|/dt = 1 at 0, as candle's abs.
                 let s = if d[j] - d[i] >= 0.0 {
                     g[i] * e
@@ -440,9 +451,10 @@ impl PixelOp for SmoothnessTerms {
     }
 }
 
-/// Eq 11's per-pixel terms on an already normalised disparity (see [`SmoothnessTerms`]).
-pub fn smoothness_terms(disp: &Tensor, left: &Tensor) -> Result<Tensor> {
-    apply(disp, left, SmoothnessTerms)
+/// Eq 11's per-pixel terms on an already normalised disparity with the image's
+/// [`smoothness_weights`] (see [`SmoothnessTerms`]).
+pub fn smoothness_terms(disp: &Tensor, weights: &Tensor) -> Result<Tensor> {
+    apply(disp, weights, SmoothnessTerms)
 }
 
 #[cfg(test)]
@@ -572,7 +584,7 @@ mod tests {
                     &r,
                 );
                 let got = value_and_grads(
-                    |d, i| super::super::smoothness_cost(d, &i.detach(), norm),
+                    |d, i| super::super::smoothness_cost(d, &smoothness_weights(i)?, norm),
                     &disp,
                     &img,
                     &r,

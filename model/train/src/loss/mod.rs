@@ -37,7 +37,7 @@
 pub mod asw;
 mod fused;
 
-pub use fused::{reconstruction_cost, warp_horizontal};
+pub use fused::{reconstruction_cost, smoothness_weights, warp_horizontal};
 
 use candle_core::{D, DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -164,13 +164,14 @@ impl LossConfig {
     }
 }
 
-/// Eq 11 per pixel, `(B,1,H,W)`; `disp` `(B,1,H,W)` at image size.
+/// Eq 11 per pixel, `(B,1,H,W)`; `disp` `(B,1,H,W)` at image size, `weights` the left image's
+/// [`smoothness_weights`].
 pub fn smoothness_cost(
     disp: &Tensor,
-    left: &Tensor,
+    weights: &Tensor,
     norm: SmoothNorm,
 ) -> candle_core::Result<Tensor> {
-    fused::smoothness_terms(&normalised(disp, norm)?, left)
+    fused::smoothness_terms(&normalised(disp, norm)?, weights)
 }
 
 /// The disparity as Eq 11 differentiates it ([`SmoothNorm`]).
@@ -332,6 +333,7 @@ impl UnsupervisedLoss {
             return Err(ModelError::Invalid("loss over zero anytime stages".into()));
         }
         let pw = self.pixel_weights(left, occluded)?;
+        let smooth_weights = smoothness_weights(left)?;
         let dev = left.device();
         let mut recon = Tensor::zeros((), DType::F32, dev)?;
         let mut smooth = Tensor::zeros((), DType::F32, dev)?;
@@ -353,7 +355,7 @@ impl UnsupervisedLoss {
             let warped = warp_horizontal(right, &d)?;
             let cr = reconstruction_cost(left, &warped, self.cfg.alpha)?;
             recon = (recon + cr.mul(&pw.recon)?.sum_all()?.affine(lw, 0.0)?)?;
-            let cs = smoothness_cost(&d, left, self.cfg.smooth_norm)?;
+            let cs = smoothness_cost(&d, &smooth_weights, self.cfg.smooth_norm)?;
             smooth = (smooth + cs.mul(&pw.smooth)?.sum_all()?.affine(lw, 0.0)?)?;
             if let Some((g, valid, n)) = &gt_valid {
                 let l1 = self
