@@ -15,7 +15,7 @@
 //! `cargo bench -p gousm-benches --bench quant -- forward [edge|wide|paper|tiny] [quick]`: the whole network
 //! at 1248x384 (`GOUSM_BENCH_SIZE=WxH` for another size; the header gives the preset's MACs), f32 (`Gousm::forward`) vs int8 (`QuantGousm::forward`), all 4 stages, p50 latency,
 //! and accuracy on held-out synthetic pairs (D1 / EPE, all / noc / occ) of both and of int8 against
-//! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its preset) if set, else random (seed 7).
+//! f32. Weights: `GOUSM_WEIGHTS=W.safetensors` (its network, a preset or not, in place of the named presets) if set, else random (seed 7).
 //! Add `profile` for the per-layer f32 / int8 table, `sensitivity` for the int8 accuracy with
 //! one layer at a time kept in f32, `tuned-malloc` to call `quant::tune_allocator` first.
 //!
@@ -284,10 +284,16 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
         .into_iter()
         .filter(|p| args.iter().any(|a| a == p))
         .collect();
-    let presets = if named.is_empty() {
-        vec!["edge", "paper"]
-    } else {
-        named
+    // With GOUSM_WEIGHTS, the network of those weights (whatever its name: a preset or a
+    // network JSON of its own).
+    let weights_net = match std::env::var("GOUSM_WEIGHTS") {
+        Ok(p) => Some(net::load_config(&net::config_path(std::path::Path::new(&p)))?.name),
+        Err(_) => None,
+    };
+    let presets: Vec<&str> = match &weights_net {
+        Some(name) => vec![name.as_str()],
+        None if named.is_empty() => vec!["edge", "paper"],
+        None => named,
     };
     // GOUSM_BENCH_SIZE=WxH: another frame size (default the 1248x384 rig).
     let (w, h) = std::env::var("GOUSM_BENCH_SIZE")
@@ -311,9 +317,6 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
             Ok(p) => {
                 let p = std::path::PathBuf::from(p);
                 let cfg = net::load_config(&net::config_path(&p))?;
-                if cfg.name != preset {
-                    continue;
-                }
                 let (n, vm) = net::load_weights(&p, &cfg, &dev)?;
                 (cfg, n, vm, p.display().to_string())
             }
