@@ -187,17 +187,7 @@ impl Gousm {
         // Pad (replicating the border) to a multiple of 8.
         let (hp, wp) = (h.div_ceil(8) * 8, w.div_ceil(8) * 8);
         let prep = |x: &Tensor| -> Result<Tensor> {
-            let x = ((x - INPUT_MEAN)? * (1.0 / INPUT_STD))?;
-            let x = if hp > h {
-                x.pad_with_same(2, 0, hp - h)?
-            } else {
-                x
-            };
-            if wp > w {
-                x.pad_with_same(3, 0, wp - w)
-            } else {
-                Ok(x)
-            }
+            ops::pad_replicate(&((x - INPUT_MEAN)? * (1.0 / INPUT_STD))?, hp, wp)
         };
         let (l, r_img) = (prep(left)?, prep(right)?);
         let both = Tensor::cat(&[&l, &r_img], 0)?;

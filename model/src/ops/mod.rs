@@ -7,6 +7,8 @@
 //!   instantiated for AVX-512F and AVX2 + FMA ([`F32Path`]), and the `gemm` crate everywhere
 //!   else (f64, other CPUs).
 //! - [`resize_bilinear`]: bilinear resize with a backward (candle's `upsample_bilinear2d` has none).
+//! - [`pad_replicate`] / [`pad_to_multiple`]: replicate padding to the strides' multiple in one
+//!   pass (candle's `pad_with_same` copies the tensor once per padded line).
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
 //! - [`warp_correlation`]: left features against the right ones warped by a disparity, for a
 //!   few offsets (a refinement stage's matching evidence).
@@ -27,6 +29,7 @@ mod gemm;
 mod gwc;
 pub(crate) mod norm;
 mod norm_train;
+mod pad;
 mod resize;
 mod semi_global;
 #[cfg(test)]
@@ -41,6 +44,7 @@ pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use norm::batch_norm_act;
 pub use norm_train::batch_norm_act_train;
+pub use pad::{pad_replicate, pad_to_multiple};
 pub use resize::{
     PlaneResize, resize_bilinear, resize_bilinear_into, resize_plane, resize_to, stage_to_full,
 };

@@ -1554,18 +1554,7 @@ fn graph_forward(
     // Replicate padding commutes with the (element-wise affine) normalisation: the int8 pass
     // pads the raw images and folds the normalisation into the first conv's quantisation.
     let norm = |x: &Tensor| (x - INPUT_MEAN)? * (1.0 / INPUT_STD);
-    let pad = |x: &Tensor| -> candle_core::Result<Tensor> {
-        let x = if hp > h {
-            x.pad_with_same(2, 0, hp - h)?
-        } else {
-            x.clone()
-        };
-        if wp > w {
-            x.pad_with_same(3, 0, wp - w)
-        } else {
-            Ok(x)
-        }
-    };
+    let pad = |x: &Tensor| crate::ops::pad_replicate(x, hp, wp);
     let (nm, na) = ((1.0 / INPUT_STD) as f32, (-INPUT_MEAN / INPUT_STD) as f32);
     let fused = g.mode == Mode::Int8;
     let fe = &plan.features;
