@@ -285,6 +285,36 @@ fn init_starts_from_the_given_weights_and_refuses_another_network() {
 }
 
 #[test]
+fn frozen_parts_keep_their_weights_while_the_rest_trains() {
+    let dir = tmp("freeze");
+    let mut c = tiny_cfg();
+    c.epochs = 1;
+    c.optim.freeze = vec!["feature.".into(), "aggregation.".into()];
+    let mut t = Trainer::new(c, &dir).unwrap();
+    let before = weights(&t);
+    t.run(&mut |_| {}).unwrap();
+    let after = weights(&t);
+    let trained = |n: &str| !n.ends_with("running_mean") && !n.ends_with("running_var");
+    let mut moved = 0;
+    for ((n, a), (_, b)) in before.iter().zip(&after) {
+        if n.starts_with("feature.") || n.starts_with("aggregation.") {
+            if trained(n) {
+                assert_eq!(a, b, "{n} is frozen but changed");
+            }
+        } else if a != b {
+            moved += 1;
+        }
+    }
+    assert!(moved > 0, "no refinement weight was trained");
+    // A prefix that names nothing is refused.
+    let mut c = tiny_cfg();
+    c.optim.freeze = vec!["features.".into()];
+    let e = Trainer::new(c, &dir).err().unwrap().to_string();
+    assert!(e.contains("\"features.\""), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn a_resumed_run_can_change_its_schedule_but_not_its_data() {
     // one pretraining epoch, then resumed to 3 epochs with pretraining lengthened to 2: epoch 2
     // is supervised only, epoch 3 a GOAT epoch, and the new schedule is what the next checkpoint

@@ -52,6 +52,11 @@ pub struct OptimConfig {
     pub weight_decay: f64,
     /// Clip the global gradient norm to this value; 0 = off.
     pub clip_grad_norm: f64,
+    /// Variables whose name starts with one of these prefixes are not trained, for example
+    /// `["feature.", "aggregation."]` to adapt only the refinement stages to new images while
+    /// the matching learned before stays as it is. Gradients still flow through them. Every
+    /// prefix must name at least one variable (a typo is an error, not a silent no-op).
+    pub freeze: Vec<String>,
 }
 
 impl Default for OptimConfig {
@@ -69,6 +74,7 @@ impl Default for OptimConfig {
             beta2: 0.999,
             weight_decay: 0.0,
             clip_grad_norm: 0.0,
+            freeze: Vec::new(),
         }
     }
 }
@@ -107,7 +113,8 @@ pub struct Optimizer {
 
 impl Optimizer {
     /// Every variable whose name does not end in `running_mean` / `running_var` (BatchNorm
-    /// statistics live in the VarMap but are not trained by gradients).
+    /// statistics live in the VarMap but are not trained by gradients) and does not start with
+    /// a prefix of `cfg.freeze`.
     pub fn new(cfg: OptimConfig, varmap: &VarMap) -> Result<Self> {
         let map = varmap
             .data()
@@ -122,6 +129,7 @@ impl Optimizer {
             .collect();
         drop(map);
         vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let vars = unfrozen(vars, &cfg.freeze)?;
         Self::from_vars(cfg, vars)
     }
 
@@ -312,6 +320,29 @@ impl Optimizer {
     }
 }
 
+/// `vars` without those whose name starts with a prefix of `freeze`; an error when a prefix
+/// names no variable or nothing is left to train.
+fn unfrozen(vars: Vec<(String, Var)>, freeze: &[String]) -> Result<Vec<(String, Var)>> {
+    if let Some(p) = freeze
+        .iter()
+        .find(|p| !vars.iter().any(|(n, _)| n.starts_with(p.as_str())))
+    {
+        return Err(ModelError::Invalid(format!(
+            "optim.freeze: no variable of the network starts with \"{p}\""
+        )));
+    }
+    let left: Vec<_> = vars
+        .into_iter()
+        .filter(|(n, _)| !freeze.iter().any(|p| n.starts_with(p.as_str())))
+        .collect();
+    if left.is_empty() {
+        return Err(ModelError::Invalid(
+            "optim.freeze: every variable is frozen, nothing to train".into(),
+        ));
+    }
+    Ok(left)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -406,6 +437,32 @@ mod tests {
         opt.step(&grads(&v)).unwrap();
         let w = v.as_tensor().to_vec1::<f32>().unwrap();
         assert!((w[0] as f64 - exp[0]).abs() < 1e-5 && (w[1] as f64 - exp[1]).abs() < 1e-5);
+    }
+
+    #[test]
+    fn frozen_variables_are_not_trained() {
+        let vm = VarMap::new();
+        let dev = Device::Cpu;
+        let vb = candle_nn::VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let a = vb
+            .get_with_hints(2, "feature.w", candle_nn::Init::Const(1.0))
+            .unwrap();
+        let b = vb
+            .get_with_hints(2, "refine1.w", candle_nn::Init::Const(1.0))
+            .unwrap();
+        let cfg = |freeze: &[&str]| OptimConfig {
+            freeze: freeze.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        };
+        let mut opt = Optimizer::new(cfg(&["feature."]), &vm).unwrap();
+        let loss =
+            (a.sqr().unwrap().sum_all().unwrap() + b.sqr().unwrap().sum_all().unwrap()).unwrap();
+        opt.step(&loss.backward().unwrap()).unwrap();
+        assert_eq!(a.to_vec1::<f32>().unwrap(), [1.0, 1.0]);
+        assert!(b.to_vec1::<f32>().unwrap().iter().all(|&x| x < 1.0));
+        let err = |f: &[&str]| Optimizer::new(cfg(f), &vm).err().unwrap().to_string();
+        assert!(err(&["featrue."]).contains("no variable of the network starts with \"featrue.\""));
+        assert!(err(&["feature.", "refine"]).contains("nothing to train"));
     }
 
     #[test]
