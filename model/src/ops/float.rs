@@ -1,7 +1,7 @@
 //! The element types the custom ops run on (f32 for the network, f64 for gradient checks), and
 //! access to candle's CPU storage as typed slices.
 
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use std::ops::{Add, AddAssign, Mul, MulAssign, Sub, SubAssign};
 
 /// f32 or f64.
@@ -98,6 +98,79 @@ pub(crate) fn grads_like<T: Float>((l, r): (&Tensor, &Tensor), dl: Vec<T>, dr: V
         Some(Tensor::from_vec(dl, l.shape(), dev)?),
         Some(Tensor::from_vec(dr, r.shape(), dev)?),
     ))
+}
+
+/// A linear map between (B, C, H, W) tensors of two spatial sizes, `small` and `large`, on f32
+/// or f64 planes (the bilinear resize, the replicate padding), with its adjoint. [`Linear`] makes
+/// it candle's `CustomOp1` whose backward is the adjoint, so each map writes only its two loops.
+pub(crate) trait PlaneMap: Copy + Send + Sync + 'static {
+    /// candle's name of the op.
+    const NAME: &'static str;
+    /// What errors call the op.
+    const SHORT: &'static str;
+    /// (H, W) of the map's input and of its output.
+    fn sizes(&self) -> ((usize, usize), (usize, usize));
+    /// The map on `planes` contiguous planes of the small size.
+    fn forward<T: Float>(&self, x: &[T], planes: usize) -> Vec<T>;
+    /// Its adjoint on `planes` planes of the large size.
+    fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T>;
+}
+
+/// A [`PlaneMap`] (`adjoint` false) or its adjoint as candle's `CustomOp1`; the backward of
+/// each is the other.
+#[derive(Clone, Copy)]
+pub(crate) struct Linear<M> {
+    pub map: M,
+    pub adjoint: bool,
+}
+
+impl<M: PlaneMap> Linear<M> {
+    fn typed<T: Float>(&self, s: &CpuStorage, l: &Layout, planes: usize) -> Result<CpuStorage> {
+        let x = contiguous::<T>(s, l, M::SHORT)?;
+        Ok(T::storage(if self.adjoint {
+            self.map.adjoint(x, planes)
+        } else {
+            self.map.forward(x, planes)
+        }))
+    }
+}
+
+impl<M: PlaneMap> CustomOp1 for Linear<M> {
+    fn name(&self) -> &'static str {
+        M::NAME
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = l.shape().dims4()?;
+        let (input, output) = self.map.sizes();
+        let (from, to) = if self.adjoint {
+            (output, input)
+        } else {
+            (input, output)
+        };
+        if (h, w) != from {
+            candle_core::bail!(
+                "{}: input {h}x{w}, expected {}x{}",
+                M::SHORT,
+                from.0,
+                from.1
+            );
+        }
+        let st = match s {
+            CpuStorage::F32(_) => self.typed::<f32>(s, l, b * c)?,
+            CpuStorage::F64(_) => self.typed::<f64>(s, l, b * c)?,
+            _ => candle_core::bail!("{}: unsupported dtype", M::SHORT),
+        };
+        Ok((st, Shape::from((b, c, to.0, to.1))))
+    }
+
+    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let op = Self {
+            adjoint: !self.adjoint,
+            ..*self
+        };
+        Ok(Some(g.contiguous()?.apply_op1(op)?))
+    }
 }
 
 /// A two-input custom op of this crate on f32 or f64: the output shape from the checked input

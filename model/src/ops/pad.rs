@@ -7,20 +7,26 @@
 //! one pass writes each output row once. The backward is the adjoint: the gradient of every
 //! replicated cell folded back onto the border cell it copies.
 
-use super::float::{Float, contiguous};
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use super::float::{Float, Linear, PlaneMap};
+use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
-/// Replicate padding from `small` (H, W) to `large`; `adjoint` folds `large` back to `small`.
+/// Replicate padding from `small` (H, W) to `large`.
 #[derive(Clone, Copy)]
 struct PadReplicate {
     small: (usize, usize),
     large: (usize, usize),
-    adjoint: bool,
 }
 
-impl PadReplicate {
-    fn pad<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
+impl PlaneMap for PadReplicate {
+    const NAME: &'static str = "gousm-pad-replicate";
+    const SHORT: &'static str = "pad";
+
+    fn sizes(&self) -> ((usize, usize), (usize, usize)) {
+        (self.small, self.large)
+    }
+
+    fn forward<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
         let ((h, w), (hp, wp)) = (self.small, self.large);
         let mut out = vec![T::ZERO; planes * hp * wp];
         out.par_chunks_mut(hp * wp)
@@ -35,16 +41,8 @@ impl PadReplicate {
         out
     }
 
-    fn apply<T: Float>(&self, s: &CpuStorage, l: &Layout, planes: usize) -> Result<CpuStorage> {
-        let x = contiguous::<T>(s, l, "pad")?;
-        Ok(T::storage(if self.adjoint {
-            self.fold(x, planes)
-        } else {
-            self.pad(x, planes)
-        }))
-    }
-
-    fn fold<T: Float>(&self, g: &[T], planes: usize) -> Vec<T> {
+    /// Every replicated cell's gradient folded back onto the border cell it copies.
+    fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T> {
         let ((h, w), (hp, wp)) = (self.small, self.large);
         let mut out = vec![T::ZERO; planes * h * w];
         out.par_chunks_mut(h * w)
@@ -63,36 +61,6 @@ impl PadReplicate {
     }
 }
 
-impl CustomOp1 for PadReplicate {
-    fn name(&self) -> &'static str {
-        "gousm-pad-replicate"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = l.shape().dims4()?;
-        let (from, to) = if self.adjoint {
-            (self.large, self.small)
-        } else {
-            (self.small, self.large)
-        };
-        if (h, w) != from {
-            candle_core::bail!("pad: input {h}x{w}, expected {}x{}", from.0, from.1);
-        }
-        let st = match s {
-            CpuStorage::F32(_) => self.apply::<f32>(s, l, b * c)?,
-            CpuStorage::F64(_) => self.apply::<f64>(s, l, b * c)?,
-            _ => candle_core::bail!("pad: unsupported dtype"),
-        };
-        Ok((st, Shape::from((b, c, to.0, to.1))))
-    }
-
-    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let mut op = *self;
-        op.adjoint = !op.adjoint;
-        Ok(Some(g.contiguous()?.apply_op1(op)?))
-    }
-}
-
 /// `x` (B, C, H, W) padded to (B, C, hp, wp) by replicating its last row and last column, as
 /// `x.pad_with_same(2, 0, hp - h)?.pad_with_same(3, 0, wp - w)` (the same values) in one pass.
 /// Differentiable; `x` itself when nothing is padded.
@@ -104,9 +72,11 @@ pub fn pad_replicate(x: &Tensor, hp: usize, wp: usize) -> Result<Tensor> {
     if (h, w) == (hp, wp) {
         return Ok(x.clone());
     }
-    x.contiguous()?.apply_op1(PadReplicate {
-        small: (h, w),
-        large: (hp, wp),
+    x.contiguous()?.apply_op1(Linear {
+        map: PadReplicate {
+            small: (h, w),
+            large: (hp, wp),
+        },
         adjoint: false,
     })
 }

@@ -5,8 +5,8 @@
 //! clamped to the border. Separable, two taps per axis, so a x2 upsampling costs 4 reads per output.
 //! Forward and its exact adjoint are custom ops whose backward is each other.
 
-use super::float::{Float, SendPtr, contiguous};
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use super::float::{Float, Linear, PlaneMap, SendPtr, contiguous};
+use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 /// The two input taps of output index `o` on one axis and their weights: `(i0, i1, w0, w1)`.
@@ -125,93 +125,73 @@ impl PlaneResize {
     }
 }
 
+/// Bilinear resize from `small` (H, W) to `large` (names of the roles: either may be the
+/// larger size).
 #[derive(Clone, Copy)]
 struct Resize {
-    /// (H, W) of the op's input and output; `adjoint` swaps the roles.
     small: (usize, usize),
     large: (usize, usize),
-    adjoint: bool,
 }
 
 impl Resize {
-    fn run<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
+    /// Both axes' taps in `T`.
+    fn taps<T: Float>(&self) -> [Vec<(usize, usize, T, T)>; 2] {
         let ((ih, iw), (oh, ow)) = (self.small, self.large);
-        let ty: Vec<(usize, usize, T, T)> = taps(ih, oh)
-            .into_iter()
-            .map(|(a, b, c, d)| (a, b, T::of(c), T::of(d)))
-            .collect();
-        let tx: Vec<(usize, usize, T, T)> = taps(iw, ow)
-            .into_iter()
-            .map(|(a, b, c, d)| (a, b, T::of(c), T::of(d)))
-            .collect();
-        if !self.adjoint {
-            let mut out = vec![T::ZERO; planes * oh * ow];
-            out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
-                let xp = &x[p * ih * iw..(p + 1) * ih * iw];
-                for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
-                    let r0 = &xp[y0 * iw..(y0 + 1) * iw];
-                    let r1 = &xp[y1 * iw..(y1 + 1) * iw];
-                    for (v, &(x0, x1, wx0, wx1)) in o[oy * ow..(oy + 1) * ow].iter_mut().zip(&tx) {
-                        *v = wy0 * (wx0 * r0[x0] + wx1 * r0[x1])
-                            + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
-                    }
-                }
-            });
-            out
-        } else {
-            // x is the gradient at the large size; scatter back to the small one.
-            let mut out = vec![T::ZERO; planes * ih * iw];
-            let optr = SendPtr(out.as_mut_ptr());
-            (0..planes).into_par_iter().for_each(|p| {
-                let gp = &x[p * oh * ow..(p + 1) * oh * ow];
-                // SAFETY: each plane p writes only its own ih*iw block.
-                let o = unsafe { std::slice::from_raw_parts_mut(optr.add(p * ih * iw), ih * iw) };
-                for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
-                    for (gx, &(x0, x1, wx0, wx1)) in gp[oy * ow..(oy + 1) * ow].iter().zip(&tx) {
-                        let g = *gx;
-                        o[y0 * iw + x0] += g * wy0 * wx0;
-                        o[y0 * iw + x1] += g * wy0 * wx1;
-                        o[y1 * iw + x0] += g * wy1 * wx0;
-                        o[y1 * iw + x1] += g * wy1 * wx1;
-                    }
-                }
-            });
-            out
-        }
+        [(ih, oh), (iw, ow)].map(|(i, o)| {
+            taps(i, o)
+                .into_iter()
+                .map(|(a, b, c, d)| (a, b, T::of(c), T::of(d)))
+                .collect()
+        })
     }
 }
 
-impl CustomOp1 for Resize {
-    fn name(&self) -> &'static str {
-        "gousm-resize-bilinear"
+impl PlaneMap for Resize {
+    const NAME: &'static str = "gousm-resize-bilinear";
+    const SHORT: &'static str = "resize";
+
+    fn sizes(&self) -> ((usize, usize), (usize, usize)) {
+        (self.small, self.large)
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, c, h, w) = l.shape().dims4()?;
-        let (from, to) = if self.adjoint {
-            (self.large, self.small)
-        } else {
-            (self.small, self.large)
-        };
-        if (h, w) != from {
-            candle_core::bail!("resize: input {h}x{w}, expected {}x{}", from.0, from.1);
-        }
-        let st = match s {
-            CpuStorage::F32(_) => {
-                CpuStorage::F32(self.run(contiguous::<f32>(s, l, "resize")?, b * c))
+    fn forward<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
+        let ((ih, iw), (oh, ow)) = (self.small, self.large);
+        let [ty, tx] = self.taps::<T>();
+        let mut out = vec![T::ZERO; planes * oh * ow];
+        out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
+            let xp = &x[p * ih * iw..(p + 1) * ih * iw];
+            for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                let r0 = &xp[y0 * iw..(y0 + 1) * iw];
+                let r1 = &xp[y1 * iw..(y1 + 1) * iw];
+                for (v, &(x0, x1, wx0, wx1)) in o[oy * ow..(oy + 1) * ow].iter_mut().zip(&tx) {
+                    *v = wy0 * (wx0 * r0[x0] + wx1 * r0[x1]) + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
+                }
             }
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(self.run(contiguous::<f64>(s, l, "resize")?, b * c))
-            }
-            _ => candle_core::bail!("resize: unsupported dtype"),
-        };
-        Ok((st, Shape::from((b, c, to.0, to.1))))
+        });
+        out
     }
 
-    fn bwd(&self, _x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let mut op = *self;
-        op.adjoint = !op.adjoint;
-        Ok(Some(g.contiguous()?.apply_op1(op)?))
+    /// The gradient at the large size scattered back to the small one.
+    fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T> {
+        let ((ih, iw), (oh, ow)) = (self.small, self.large);
+        let [ty, tx] = self.taps::<T>();
+        let mut out = vec![T::ZERO; planes * ih * iw];
+        let optr = SendPtr(out.as_mut_ptr());
+        (0..planes).into_par_iter().for_each(|p| {
+            let gp = &g[p * oh * ow..(p + 1) * oh * ow];
+            // SAFETY: each plane p writes only its own ih*iw block.
+            let o = unsafe { std::slice::from_raw_parts_mut(optr.add(p * ih * iw), ih * iw) };
+            for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
+                for (gx, &(x0, x1, wx0, wx1)) in gp[oy * ow..(oy + 1) * ow].iter().zip(&tx) {
+                    let g = *gx;
+                    o[y0 * iw + x0] += g * wy0 * wx0;
+                    o[y0 * iw + x1] += g * wy0 * wx1;
+                    o[y1 * iw + x0] += g * wy1 * wx0;
+                    o[y1 * iw + x1] += g * wy1 * wx1;
+                }
+            }
+        });
+        out
     }
 }
 
@@ -224,9 +204,11 @@ pub fn resize_bilinear(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
     if (h, w) == (oh, ow) {
         return Ok(x.clone());
     }
-    x.contiguous()?.apply_op1(Resize {
-        small: (h, w),
-        large: (oh, ow),
+    x.contiguous()?.apply_op1(Linear {
+        map: Resize {
+            small: (h, w),
+            large: (oh, ow),
+        },
         adjoint: false,
     })
 }
