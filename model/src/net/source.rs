@@ -17,29 +17,29 @@ use super::weights::{
 };
 use crate::error::Result;
 
-/// The trained default weights (the `wide-sgm` network, file stem `wide-dense`: trained on with
-/// proxy labels on 23 real pairs, denser since `wide-rooms2`, and a world with rooms, the
-/// full-resolution stages weighted more, batch norm by each frame's own statistics) and their
+/// The trained default weights (the `wide-sgm` network, file stem `wide-long`: long supervised
+/// pretraining on the synthetic world's exact ground truth, then GOAT with proxy labels on 23
+/// real pairs and a world with rooms, batch norm by each frame's own statistics) and their
 /// configuration.
 pub mod embedded {
     use super::*;
 
     /// The file stem of the default weights in `model/weights/` (`STEM.safetensors`,
     /// `STEM.json`, `STEM.int8.safetensors`).
-    pub const FILE_STEM: &str = "wide-dense";
-    /// `model/weights/wide-dense.safetensors` as it was when this binary was built.
-    pub const SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-dense.safetensors");
-    /// `model/weights/wide-dense.json`: the configuration the default weights were trained with.
-    pub const CONFIG_JSON: &str = include_str!("../../weights/wide-dense.json");
+    pub const FILE_STEM: &str = "wide-long";
+    /// `model/weights/wide-long.safetensors` as it was when this binary was built.
+    pub const SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-long.safetensors");
+    /// `model/weights/wide-long.json`: the configuration the default weights were trained with.
+    pub const CONFIG_JSON: &str = include_str!("../../weights/wide-long.json");
     /// How errors and logs name the embedded weights.
-    pub const ORIGIN: &str = "<embedded default weights model/weights/wide-dense.safetensors>";
-    /// `model/weights/wide-dense.int8.safetensors`: the same weights quantised, with the
+    pub const ORIGIN: &str = "<embedded default weights model/weights/wide-long.safetensors>";
+    /// `model/weights/wide-long.int8.safetensors`: the same weights quantised, with the
     /// calibrated activation ranges (`gousm-train quantize`), so int8 needs no calibration at
     /// start-up.
-    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-dense.int8.safetensors");
+    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-long.int8.safetensors");
     /// How errors and logs name the embedded int8 weights.
     pub const INT8_ORIGIN: &str =
-        "<embedded default weights model/weights/wide-dense.int8.safetensors>";
+        "<embedded default weights model/weights/wide-long.int8.safetensors>";
 
     /// The configuration of the default weights.
     pub fn config() -> Result<GousmConfig> {
