@@ -100,9 +100,9 @@ pub(crate) fn grads_like<T: Float>((l, r): (&Tensor, &Tensor), dl: Vec<T>, dr: V
     ))
 }
 
-/// A linear map between (B, C, H, W) tensors of two spatial sizes, `small` and `large`, on f32
-/// or f64 planes (the bilinear resize, the replicate padding), with its adjoint. [`Linear`] makes
-/// it candle's `CustomOp1` whose backward is the adjoint, so each map writes only its two loops.
+/// A linear map from (B, C, H, W) tensors of one spatial size to another, on f32 or f64 planes
+/// (the bilinear resize, the replicate padding), with its adjoint. [`Linear`] makes it candle's
+/// `CustomOp1` whose backward is the adjoint, so each map writes only its two loops.
 pub(crate) trait PlaneMap: Copy + Send + Sync + 'static {
     /// candle's name of the op.
     const NAME: &'static str;
@@ -110,9 +110,9 @@ pub(crate) trait PlaneMap: Copy + Send + Sync + 'static {
     const SHORT: &'static str;
     /// (H, W) of the map's input and of its output.
     fn sizes(&self) -> ((usize, usize), (usize, usize));
-    /// The map on `planes` contiguous planes of the small size.
+    /// The map on `planes` contiguous planes of the input size.
     fn forward<T: Float>(&self, x: &[T], planes: usize) -> Vec<T>;
-    /// Its adjoint on `planes` planes of the large size.
+    /// Its adjoint on `planes` planes of the output size.
     fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T>;
 }
 

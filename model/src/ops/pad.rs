@@ -3,9 +3,15 @@
 //!
 //! candle's `pad_with_same` concatenates one narrowed row or column per padded line, a copy of
 //! the tensor per padded line in the worst case: at 450x375 its two calls on the two input
-//! images took 2.6 ms of a 12-19 ms int8 forward (`--bench quant -- forward profile`). Here
-//! one pass writes each output row once. The backward is the adjoint: the gradient of every
-//! replicated cell folded back onto the border cell it copies.
+//! images took 2.0-3.4 ms of a 15-20 ms int8 forward, this op 0.5-1.8 ms (`--bench quant --
+//! forward profile`, three alternated runs, AMD EPYC Zen 5). Here one pass writes each output
+//! row once. The backward is the adjoint: the gradient of every replicated cell folded back
+//! onto the border cell it copies.
+//!
+//! The result is a new tensor on every call: at a frame size that is no multiple of 8 (KITTI's
+//! 1242x375, say) the int8 forward allocates its two padded input images per frame (about 11 MB
+//! at 1248x376), outside the activations it keeps between frames; the runtime's 1248x384 and
+//! 640x192 rigs need no padding.
 
 use super::float::{Float, Linear, PlaneMap};
 use candle_core::{Result, Tensor};
