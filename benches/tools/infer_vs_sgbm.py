@@ -27,8 +27,11 @@ def main():
     ap.add_argument("right")
     ap.add_argument("--gousm", default="target/release/gousm")
     ap.add_argument("--rounds", type=int, default=10)
-    ap.add_argument("extra", nargs="*", help="more `gousm infer` flags, after --")
-    a = ap.parse_args()
+    # Everything after `--` goes to `gousm infer` (a `nargs="*"` positional would reject it).
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    a = ap.parse_args(argv[:argv.index("--")] if "--" in argv else argv)
+    a.extra = extra
     cv2.setNumThreads(2)
     left, right = cv2.imread(a.left), cv2.imread(a.right)
     if left is None or right is None:
@@ -46,12 +49,16 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [a.gousm, "infer", "--left", a.left, "--right", a.right, "--out", f"{tmp}/d.png"]
         for _ in range(a.rounds):
+            # OpenCV's worker threads spin for a while after a parallel call; let them settle so
+            # that neither tool is timed while the other's threads still hold the cores.
+            time.sleep(0.3)
             p = subprocess.run(cmd + a.extra, capture_output=True, text=True)
             found = re.search(r"forward ([\d.]+) ms", p.stdout + p.stderr)
             if p.returncode != 0 or not found:
                 sys.exit(f"gousm infer failed: {p.stderr.strip()}")
             times["gousm infer"].append(float(found.group(1)))
             for n in (64, 128, 192):
+                time.sleep(0.3)
                 times[f"SGBM {n}"].append(sgbm(n))
     base = st.median(times["gousm infer"])
     for k, v in times.items():
