@@ -15,6 +15,17 @@ pub struct RefineCfg {
     /// smooth them. 0 (the paper, and files written before the field existed): none.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub corr_radius: usize,
+    /// Not in the paper: the stage's convolutions (`conv_in`, the atrous blocks) carry a bias
+    /// where the paper has a batch norm, so that the stage computes the same function in
+    /// training and at inference, whatever the frame's statistics. With the batch's own
+    /// statistics ([`NormStats::Batch`]) a refinement normalises its disparity input by the
+    /// frame's spread and draws residuals that are biased on frames unlike the synthetic ones
+    /// (`model/weights/README.md`, "A refinement without batch norm"). Weights trained with
+    /// the batch norm load into such a stage with their running statistics folded into the
+    /// weights and bias (`crate::net::load_weights_grown`). False (the paper, and files
+    /// written before the field existed): batch norm.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub no_batch_norm: bool,
 }
 
 /// Where each batch norm takes its mean and variance at inference.
@@ -60,7 +71,15 @@ impl RefineCfg {
             channels,
             dilations: dilations.to_vec(),
             corr_radius: 0,
+            no_batch_norm: false,
         }
+    }
+
+    /// The same stage with a conv bias in place of every batch norm (see
+    /// [`Self::no_batch_norm`]).
+    pub fn without_batch_norm(mut self) -> Self {
+        self.no_batch_norm = true;
+        self
     }
 
     /// The same stage reading the local correlation at `2 radius + 1` offsets.
@@ -238,8 +257,9 @@ impl GousmConfig {
     }
 
     /// Whether `bigger` is this configuration with a local correlation added to refinement
-    /// stages that had none and/or the semi-global aggregation added (any name, any
-    /// [`NormStats`]: the tensors are the same): weights of this one then initialise it (see `crate::net::load_weights_grown`).
+    /// stages that had none, refinement stages without batch norm ([`RefineCfg::no_batch_norm`])
+    /// and/or the semi-global aggregation added (any name, any [`NormStats`]): weights of this
+    /// one then initialise it (see `crate::net::load_weights_grown`).
     pub fn grows_into(&self, bigger: &GousmConfig) -> bool {
         let mut c = self.clone();
         c.name.clone_from(&bigger.name);
@@ -249,6 +269,8 @@ impl GousmConfig {
             if a.corr_radius == 0 {
                 a.corr_radius = b.corr_radius;
             }
+            // A batch norm folds into a conv bias (`load_weights_grown`).
+            a.no_batch_norm |= b.no_batch_norm;
         }
         c == *bigger
     }

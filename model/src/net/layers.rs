@@ -53,7 +53,7 @@ impl ConvBn {
         let (bias, bn, stats) = match spec.norm {
             Norm::BatchNorm(stats) => {
                 let cfg = BatchNormConfig {
-                    eps: 1e-5,
+                    eps: BN_EPS,
                     remove_mean: true,
                     affine: true,
                     momentum: 0.1,
@@ -111,18 +111,9 @@ impl ConvBn {
                 },
             )),
             Some(bn) => {
-                let mean = bn.running_mean().detach();
-                let var = bn.running_var().detach();
-                let s = (var + bn.eps())?.sqrt()?.recip()?;
-                let (s, beta) = match bn.weight_and_bias() {
-                    Some((g, b)) => (s.mul(g)?, b.clone()),
-                    None => (s, mean.zeros_like()?),
-                };
-                let mut wshape = vec![self.out_channels];
-                wshape.resize(self.weight.rank(), 1);
-                let w = self.weight.broadcast_mul(&s.reshape(wshape)?)?;
-                let b = (beta - mean.mul(&s)?)?;
-                Ok((w, b))
+                let (g, b) = affine(bn)?;
+                let (mean, var) = (bn.running_mean().detach(), bn.running_var().detach());
+                fold_batch_norm(&self.weight, g, b, &mean, &var, bn.eps())
             }
         }
     }
@@ -149,6 +140,28 @@ impl ConvBn {
             (None, _) => self.conv(x, &self.weight, self.bias.as_ref(), self.act),
         }
     }
+}
+
+/// The epsilon of every batch norm (candle's and PyTorch's default).
+pub(crate) const BN_EPS: f64 = 1e-5;
+
+/// `w` and a bias with an affine batch norm of fixed statistics folded in (`gamma`, `beta`,
+/// `mean`, `var` per output channel): the convolution by them equals the batch norm (eval mode)
+/// of the convolution by `w`.
+pub(crate) fn fold_batch_norm(
+    w: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    mean: &Tensor,
+    var: &Tensor,
+    eps: f64,
+) -> Result<(Tensor, Tensor)> {
+    let s = (var + eps)?.sqrt()?.recip()?.mul(gamma)?;
+    let mut shape = vec![w.dim(0)?];
+    shape.resize(w.rank(), 1);
+    let wf = w.broadcast_mul(&s.reshape(shape)?)?;
+    let bf = (beta - mean.mul(&s)?)?;
+    Ok((wf, bf))
 }
 
 /// The batch norm's `(gamma, beta)` (every batch norm here is affine).
@@ -239,7 +252,7 @@ mod tests {
             let bn_ref = candle_nn::batch_norm(
                 spec.cout,
                 BatchNormConfig {
-                    eps: 1e-5,
+                    eps: BN_EPS,
                     remove_mean: true,
                     affine: true,
                     momentum: 0.1,

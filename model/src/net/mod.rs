@@ -68,6 +68,15 @@
 //!   average over synthetic and real pairs fits neither). Inference at batch 1 then normalises
 //!   each frame by its own statistics (the feature extractor over both views, as in training).
 //!   Weights files written before the field existed keep the running statistics.
+//! - **Refinement without batch norm** (optional, `RefineCfg::no_batch_norm`): a stage's
+//!   `conv_in` and atrous convolutions carry a bias in place of the batch norm. Normalised by
+//!   the frame's own statistics, the refinement reads its disparity input relative to the
+//!   frame's spread and, on real frames unlike the synthetic ones, draws biased residuals (on
+//!   held-out real pairs the first refinement stage cost 5 points of D1 against stage 0; the
+//!   same weights with the refinement's batch norms frozen at their running statistics, 2).
+//!   Without batch norm the stage computes the same function in training and at inference.
+//!   [`load_weights_grown`] starts it from weights with the batch norms, folded by their
+//!   running statistics.
 //!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms
@@ -97,7 +106,8 @@
 //! # Weights
 //! [`build`] (deterministic init), [`save`] (safetensors + `W.json` config beside it),
 //! [`load_weights`] (exact name/shape check against the configuration), [`load_weights_grown`]
-//! (a configuration with a local correlation added, see above), [`trainable_vars`]
+//! (a configuration with a local correlation, the semi-global aggregation or a refinement without
+//! batch norm added, see above), [`trainable_vars`]
 //! (everything but BN running statistics). Tensor names are stable: `feature.conv1.weight`,
 //! `feature.conv1.bn.{weight,bias,running_mean,running_var}`, `feature.res1.conv1.*`,
 //! `feature.conv4.{weight,bias}`, `aggregation.conv1.*`, `aggregation.out.*`,
@@ -114,6 +124,7 @@ mod weights;
 
 pub use config::{GousmConfig, NormStats, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
+pub(crate) use layers::{BN_EPS, fold_batch_norm};
 pub use model::{Gousm, STAGES, stage_factor};
 pub(crate) use model::{check_inputs, crop_to_stage, stage_correlation};
 pub use source::{WeightsSource, embedded};

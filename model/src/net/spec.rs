@@ -89,6 +89,14 @@ impl ConvSpec {
         self
     }
 
+    /// A conv bias in place of the batch norm when `yes`.
+    fn biased_if(mut self, yes: bool) -> Self {
+        if yes {
+            self.norm = Norm::Bias;
+        }
+        self
+    }
+
     fn residual(mut self, r: Residual) -> Self {
         self.residual = r;
         self
@@ -316,6 +324,7 @@ impl NetSpec {
                 .map(|(j, &d)| {
                     let mut s = ConvSpec::d2(format!("{p}.atrous{}.conv", j + 1), w, w, 3, f)
                         .leaky(slope)
+                        .biased_if(r.no_batch_norm)
                         .residual(Residual::BlockInput);
                     s.dilation = d;
                     s
@@ -324,7 +333,9 @@ impl NetSpec {
             Refine {
                 tap,
                 corr_radius: r.corr_radius,
-                conv_in: ConvSpec::d2(format!("{p}.conv_in"), cin, w, 3, f).leaky(slope),
+                conv_in: ConvSpec::d2(format!("{p}.conv_in"), cin, w, 3, f)
+                    .leaky(slope)
+                    .biased_if(r.no_batch_norm),
                 blocks,
                 conv_out: ConvSpec::d2(format!("{p}.conv_out"), w, 1, 3, f)
                     .head()

@@ -18,6 +18,14 @@ fn tiny_corr() -> GousmConfig {
     c
 }
 
+/// `tiny` whose refinement stages carry conv biases, no batch norms.
+pub(crate) fn tiny_plain() -> GousmConfig {
+    let mut c = GousmConfig::tiny();
+    c.name = "tiny-plain".into();
+    c.refine = c.refine.map(|r| r.without_batch_norm());
+    c
+}
+
 /// `tiny` with the semi-global aggregation.
 fn tiny_sgm() -> GousmConfig {
     let mut c = GousmConfig::tiny();
@@ -151,7 +159,13 @@ fn gradients_reach_every_trainable_parameter() {
         norm_stats: NormStats::Running,
         ..GousmConfig::tiny()
     };
-    for cfg in [GousmConfig::tiny(), running, tiny_corr(), tiny_sgm()] {
+    for cfg in [
+        GousmConfig::tiny(),
+        running,
+        tiny_corr(),
+        tiny_sgm(),
+        tiny_plain(),
+    ] {
         gradients_reach_every_parameter_of(&cfg);
     }
 }
@@ -261,6 +275,76 @@ fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
             n > 0.0,
             "no gradient into stage {}'s correlation inputs",
             s + 1
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn refinement_without_batch_norm_loads_batch_norm_weights_folded_by_their_running_statistics() {
+    let (dir, path) = weights_in_temp_dir("gousm-fold-test");
+    // The source evaluates its batch norms by the running statistics: what the folded convs
+    // compute. Its running statistics are made unlike the initial (0, 1), so that a fold that
+    // dropped them would fail.
+    let src = GousmConfig {
+        norm_stats: NormStats::Running,
+        ..GousmConfig::tiny()
+    };
+    let (net, vm) = build(&src, 8, &Device::Cpu).unwrap();
+    {
+        let data = vm.data().lock().unwrap();
+        let mut vars: Vec<_> = data.iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(b.0));
+        for (i, (name, var)) in vars.into_iter().enumerate() {
+            let k = i as f32;
+            let v = if name.ends_with("running_mean") {
+                0.1 * (k % 5.0) - 0.2
+            } else if name.ends_with("running_var") {
+                0.5 + 0.3 * (k % 4.0)
+            } else {
+                continue;
+            };
+            var.set(&(var.ones_like().unwrap() * v as f64).unwrap())
+                .unwrap();
+        }
+    }
+    save(&path, &vm, &src).unwrap();
+    let plain = GousmConfig {
+        norm_stats: NormStats::Running,
+        ..tiny_plain()
+    };
+    assert!(src.grows_into(&plain));
+    let names = tensor_names(&plain).unwrap();
+    assert!(names.iter().any(|(n, _)| n == "refine1.conv_in.bias"));
+    assert!(
+        !names
+            .iter()
+            .any(|(n, _)| n.starts_with("refine1.conv_in.bn"))
+    );
+    assert!(
+        names
+            .iter()
+            .any(|(n, _)| n == "feature.conv1.bn.running_var")
+    );
+    let err = load_error(&path, &plain);
+    assert!(err.contains("missing refine"), "{err}");
+    let (folded, _) = load_weights_grown(&path, None, &plain, &Device::Cpu).unwrap();
+    let (l, r) = pair(13, 27, 22);
+    let want = net.forward(&l, &r, 3, false).unwrap();
+    let got = folded.forward(&l, &r, 3, false).unwrap();
+    for (s, (x, y)) in want.iter().zip(&got).enumerate() {
+        let d: f32 = (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        let m: f32 = x.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        assert!(
+            d <= 1e-4 * m.max(1.0),
+            "stage {s}: differs by {d} (values up to {m})"
         );
     }
     let _ = std::fs::remove_dir_all(&dir);

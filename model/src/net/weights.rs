@@ -3,7 +3,7 @@
 
 use super::config::GousmConfig;
 use super::model::Gousm;
-use super::spec::{ConvSpec, NetSpec, Refine, SemiGlobalParams};
+use super::spec::{ConvSpec, NetSpec, Norm, Refine, SemiGlobalParams};
 use crate::error::{ModelError, Result};
 use crate::rng::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -207,6 +207,45 @@ fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Result<Option<Tensor>> {
     Ok(Some(Tensor::cat(&[saved, &z], 1)?))
 }
 
+/// `file` with each batch norm that `cfg` replaces by a conv bias ([`Norm::Bias`] where the file
+/// has `NAME.bn.*` and no `NAME.bias`) folded into the conv's weight and bias, by its running
+/// statistics: the layer then computes what the batch norm computed in eval mode.
+fn fold_where_biased(
+    file: &HashMap<String, Tensor>,
+    cfg: &GousmConfig,
+) -> Result<HashMap<String, Tensor>> {
+    let mut out = file.clone();
+    for spec in NetSpec::new(cfg).layers() {
+        let n = &spec.name;
+        let bn = |part: &str| format!("{n}.bn.{part}");
+        if spec.norm != Norm::Bias
+            || file.contains_key(&format!("{n}.bias"))
+            || !file.contains_key(&bn("weight"))
+        {
+            continue;
+        }
+        let mut take = |key: String| {
+            out.remove(&key)
+                .ok_or_else(|| ModelError::Shape(format!("{key} missing beside {n}.bn.weight")))
+        };
+        let (g, beta) = (take(bn("weight"))?, take(bn("bias"))?);
+        let (mean, var) = (take(bn("running_mean"))?, take(bn("running_var"))?);
+        let w = take(format!("{n}.weight"))?;
+        let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+        let (wf, bf) = super::layers::fold_batch_norm(
+            &f32(&w)?,
+            &f32(&g)?,
+            &f32(&beta)?,
+            &f32(&mean)?,
+            &f32(&var)?,
+            super::layers::BN_EPS,
+        )?;
+        out.insert(format!("{n}.weight"), wf);
+        out.insert(format!("{n}.bias"), bf);
+    }
+    Ok(out)
+}
+
 /// Builds the network for `cfg` and sets every variable from `file` (read from `origin`), after
 /// checking that names match and shapes fit (`fit`).
 fn fill_from(
@@ -216,6 +255,13 @@ fn fill_from(
     fit: Fit,
     device: &Device,
 ) -> Result<(Gousm, VarMap)> {
+    let converted;
+    let file = if fit == Fit::GrowInputs {
+        converted = fold_where_biased(file, cfg)?;
+        &converted
+    } else {
+        file
+    };
     let (net, vm) = build_uninit(cfg, device)?;
     let vars = sorted_vars(&vm);
     let mut problems = Vec::new();

@@ -134,13 +134,12 @@ use super::ops::{
 };
 use crate::error::{ModelError, Result};
 use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
-use crate::net::{GousmConfig, NormStats, STAGES, stage_factor};
+use crate::net::{BN_EPS, GousmConfig, NormStats, STAGES, stage_factor};
 pub use crate::net::{Precision, StereoNet};
 use crate::ops::{self as fops, Act, Conv2dCfg, Conv3dCfg};
 
 const INPUT_MEAN: f64 = 0.5;
 const INPUT_STD: f64 = 0.25;
-const BN_EPS: f64 = 1e-5;
 
 /// Metadata of one layer as saved.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -494,21 +493,18 @@ fn get<'a>(t: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tensor> {
 /// Folded (weight, bias) of conv `name` (with `name.bn.*` when `bn`).
 fn folded(t: &HashMap<String, Tensor>, name: &str, bn: bool) -> Result<(Tensor, Tensor)> {
     let w = get(t, &format!("{name}.weight"))?.to_dtype(DType::F32)?;
-    let cout = w.dim(0)?;
     if !bn {
         let b = get(t, &format!("{name}.bias"))?.to_dtype(DType::F32)?;
         return Ok((w, b));
     }
-    let g = get(t, &format!("{name}.bn.weight"))?.to_dtype(DType::F32)?;
-    let beta = get(t, &format!("{name}.bn.bias"))?.to_dtype(DType::F32)?;
-    let mean = get(t, &format!("{name}.bn.running_mean"))?.to_dtype(DType::F32)?;
-    let var = get(t, &format!("{name}.bn.running_var"))?.to_dtype(DType::F32)?;
-    let s = ((var + BN_EPS)?.sqrt()?.recip()? * g)?;
-    let mut shape = vec![cout];
-    shape.resize(w.rank(), 1);
-    let wf = w.broadcast_mul(&s.reshape(shape)?)?;
-    let bf = (beta - (mean * &s)?)?;
-    Ok((wf, bf))
+    let bn = |part: &str| -> Result<Tensor> {
+        Ok(get(t, &format!("{name}.bn.{part}"))?.to_dtype(DType::F32)?)
+    };
+    let (g, beta) = (bn("weight")?, bn("bias")?);
+    let (mean, var) = (bn("running_mean")?, bn("running_var")?);
+    Ok(crate::net::fold_batch_norm(
+        &w, &g, &beta, &mean, &var, BN_EPS,
+    )?)
 }
 
 /// The conv weight of `name` as trained and a zero bias (the batch norm applied after it).

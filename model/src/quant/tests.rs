@@ -147,7 +147,9 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     // Both kinds of batch norm statistics: folded running ones, the batch's own after the conv.
     let mut running = GousmConfig::tiny();
     running.norm_stats = crate::net::NormStats::Running;
-    for cfg in [GousmConfig::tiny(), with_corr, with_sgm, running] {
+    // Refinement convs with biases in place of batch norms.
+    let plain = crate::net::tests::tiny_plain();
+    for cfg in [GousmConfig::tiny(), with_corr, with_sgm, running, plain] {
         mirror_graph_equals_gousm_and_int8_is_close_for(&cfg);
     }
 }
