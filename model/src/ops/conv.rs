@@ -23,7 +23,8 @@
 //! A profile of the avx2 run puts the convolution kernels at under 2 % of the step; most of it
 //! is candle's elementwise ops and its thread pool waiting (spinning) on the loaded machine.
 
-use super::float::{Float, FloatOp3, Op3, as_f32, as_f32_mut, contiguous, to_vec};
+use super::ConvShape;
+use super::float::{Float, FloatOp3, Op3, as_f32, as_f32_mut, op_input, to_vec};
 use super::gemm::{self, F32Path, NR, Threading};
 use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -154,87 +155,50 @@ impl Conv3dCfg {
     }
 }
 
-/// Geometry of one convolution: input (b, c, d, h, w), weight (co, c, k0, k1, k2).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ConvGeom {
-    pub b: usize,
-    pub c: usize,
-    pub co: usize,
-    pub dims: [usize; 3],
-    pub k: [usize; 3],
-    pub stride: [usize; 3],
-    pub pad: [usize; 3],
-    pub dil: [usize; 3],
-}
-
-impl ConvGeom {
-    pub fn out_dims(&self) -> [usize; 3] {
-        std::array::from_fn(|i| {
-            let span = self.dil[i] * (self.k[i] - 1) + 1;
-            (self.dims[i] + 2 * self.pad[i]).saturating_sub(span) / self.stride[i] + 1
-        })
-    }
-    pub fn taps(&self) -> usize {
-        self.k[0] * self.k[1] * self.k[2]
-    }
-    /// Rows of the im2col matrix (c * taps).
-    pub fn kdim(&self) -> usize {
-        self.c * self.taps()
-    }
-    pub fn n_in(&self) -> usize {
-        self.dims[0] * self.dims[1] * self.dims[2]
-    }
-    pub fn n_out(&self) -> usize {
-        let o = self.out_dims();
-        o[0] * o[1] * o[2]
-    }
-    /// Multiply-accumulates of the forward pass.
-    pub fn macs(&self) -> u64 {
-        (self.b * self.co * self.n_out() * self.kdim()) as u64
-    }
-    fn check(&self) -> Result<()> {
-        for i in 0..3 {
-            let span = self.dil[i] * (self.k[i] - 1) + 1;
-            if self.k[i] == 0 || self.stride[i] == 0 || self.dil[i] == 0 {
-                candle_core::bail!("conv: zero kernel, stride or dilation in {self:?}");
-            }
-            if self.dims[i] + 2 * self.pad[i] < span {
-                candle_core::bail!(
-                    "conv: input {:?} smaller than the kernel span in {self:?}",
-                    self.dims
-                );
-            }
+/// The f32 op's check of a geometry: positive kernel, stride and dilation, and an input no
+/// smaller than the kernel's span (empty batches and channels give empty outputs).
+fn check(g: &ConvShape) -> Result<()> {
+    for i in 0..3 {
+        let span = g.dilation[i] * (g.kernel[i] - 1) + 1;
+        if g.kernel[i] == 0 || g.stride[i] == 0 || g.dilation[i] == 0 {
+            candle_core::bail!("conv: zero kernel, stride or dilation in {g:?}");
         }
-        Ok(())
+        if g.input[i] + 2 * g.pad[i] < span {
+            candle_core::bail!(
+                "conv: input {:?} smaller than the kernel span in {g:?}",
+                g.input
+            );
+        }
     }
+    Ok(())
 }
 
 /// im2col of one batch item: `cols[k][n]`, k = (c, t0, t1, t2), n = (z, y, x) of the output.
-/// `cols` has `kdim * n_out` (+ any slack) values.
-pub(crate) fn im2col<T: Float>(x: &[T], g: &ConvGeom, cols: &mut [T]) {
-    let [od, oh, ow] = g.out_dims();
+/// `cols` has `k() * n_out()` (+ any slack) values.
+pub(crate) fn im2col<T: Float>(x: &[T], g: &ConvShape, cols: &mut [T]) {
+    let [od, oh, ow] = g.output();
     let n = od * oh * ow;
-    let [id, ih, iw] = g.dims;
+    let [id, ih, iw] = g.input;
     let taps = g.taps();
-    cols[..g.kdim() * n]
+    cols[..g.k() * n]
         .par_chunks_mut(n)
         .enumerate()
         .for_each(|(row, out)| {
             let c = row / taps;
             let t = row % taps;
-            let (t0, t1, t2) = (t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]);
+            let (t0, t1, t2) = (t / (g.kernel[1] * g.kernel[2]), (t / g.kernel[2]) % g.kernel[1], t % g.kernel[2]);
             let xc = &x[c * id * ih * iw..(c + 1) * id * ih * iw];
             for z in 0..od {
-                let iz = (z * g.stride[0] + t0 * g.dil[0]) as isize - g.pad[0] as isize;
+                let iz = (z * g.stride[0] + t0 * g.dilation[0]) as isize - g.pad[0] as isize;
                 for y in 0..oh {
                     let o = &mut out[(z * oh + y) * ow..(z * oh + y + 1) * ow];
-                    let iy = (y * g.stride[1] + t1 * g.dil[1]) as isize - g.pad[1] as isize;
+                    let iy = (y * g.stride[1] + t1 * g.dilation[1]) as isize - g.pad[1] as isize;
                     if iz < 0 || iz >= id as isize || iy < 0 || iy >= ih as isize {
                         o.fill(T::ZERO);
                         continue;
                     }
                     let rowp = &xc[(iz as usize * ih + iy as usize) * iw..][..iw];
-                    let x0 = (t2 * g.dil[2]) as isize - g.pad[2] as isize;
+                    let x0 = (t2 * g.dilation[2]) as isize - g.pad[2] as isize;
                     gather_row(o, rowp, x0, g.stride[2] as isize);
                 }
             }
@@ -275,32 +239,32 @@ fn gather_row<T: Float>(o: &mut [T], src: &[T], x0: isize, s: isize) {
 }
 
 /// Adjoint of [`im2col`]: `dx[c][..] = sum over taps of the shifted rows of dcols`.
-pub(crate) fn col2im<T: Float>(dcols: &[T], g: &ConvGeom, dx: &mut [T]) {
-    let [od, oh, ow] = g.out_dims();
+pub(crate) fn col2im<T: Float>(dcols: &[T], g: &ConvShape, dx: &mut [T]) {
+    let [od, oh, ow] = g.output();
     let n = od * oh * ow;
-    let [id, ih, iw] = g.dims;
+    let [id, ih, iw] = g.input;
     let taps = g.taps();
-    dx[..g.c * id * ih * iw]
+    dx[..g.cin * id * ih * iw]
         .par_chunks_mut(id * ih * iw)
         .enumerate()
         .for_each(|(c, xc)| {
             xc.fill(T::ZERO);
             for t in 0..taps {
-                let (t0, t1, t2) = (t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]);
+                let (t0, t1, t2) = (t / (g.kernel[1] * g.kernel[2]), (t / g.kernel[2]) % g.kernel[1], t % g.kernel[2]);
                 let src = &dcols[(c * taps + t) * n..(c * taps + t + 1) * n];
                 for z in 0..od {
-                    let iz = (z * g.stride[0] + t0 * g.dil[0]) as isize - g.pad[0] as isize;
+                    let iz = (z * g.stride[0] + t0 * g.dilation[0]) as isize - g.pad[0] as isize;
                     if iz < 0 || iz >= id as isize {
                         continue;
                     }
                     for y in 0..oh {
-                        let iy = (y * g.stride[1] + t1 * g.dil[1]) as isize - g.pad[1] as isize;
+                        let iy = (y * g.stride[1] + t1 * g.dilation[1]) as isize - g.pad[1] as isize;
                         if iy < 0 || iy >= ih as isize {
                             continue;
                         }
                         let s = &src[(z * oh + y) * ow..(z * oh + y + 1) * ow];
                         let rowp = &mut xc[(iz as usize * ih + iy as usize) * iw..][..iw];
-                        let x0 = (t2 * g.dil[2]) as isize - g.pad[2] as isize;
+                        let x0 = (t2 * g.dilation[2]) as isize - g.pad[2] as isize;
                         for (xo, v) in s.iter().enumerate() {
                             let ix = x0 + (xo * g.stride[2]) as isize;
                             if ix >= 0 && ix < iw as isize {
@@ -326,13 +290,13 @@ fn epilogue<T: Float>(out: &mut [T], n: usize, bias: &[T], act: Act) {
 }
 
 /// Forward of one batch item through im2col + gemm (any dtype).
-fn forward_generic<T: Float>(x: &[T], w: &[T], g: &ConvGeom, out: &mut [T], cols: &mut Vec<T>) {
+fn forward_generic<T: Float>(x: &[T], w: &[T], g: &ConvShape, out: &mut [T], cols: &mut Vec<T>) {
     let n = g.n_out();
-    let kd = g.kdim();
+    let kd = g.k();
     cols.resize(kd * n, T::ZERO);
     im2col(x, g, cols);
     gemm::matmul(
-        g.co,
+        g.cout,
         n,
         kd,
         w,
@@ -363,19 +327,19 @@ fn forward_fast(
     w: &[f32],
     bias: &[f32],
     act: Act,
-    g: &ConvGeom,
+    g: &ConvShape,
     out: &mut [f32],
     buf: &mut Vec<f32>,
 ) -> bool {
-    if !path.has_kernel() || !path.is_available() || bias.len() != g.co {
+    if !path.has_kernel() || !path.is_available() || bias.len() != g.cout {
         return false;
     }
     let im = implicit_input(x, g, buf);
     gemm::offset_conv_f32(
         path,
         w,
-        g.co,
-        g.kdim(),
+        g.cout,
+        g.k(),
         buf,
         &im.off,
         im.npad,
@@ -386,7 +350,7 @@ fn forward_fast(
     )
 }
 
-/// Weight gradient of one batch item on the micro-kernel of `path` (`dw` (co x kdim) is
+/// Weight gradient of one batch item on the micro-kernel of `path` (`dw` (co x k()) is
 /// overwritten): the output gradient `gy` (co x n_out) is spread onto the forward's flat
 /// columns (zeros where the forward discards) and reduced against the same padded input and
 /// offsets. Returns false if the path has none.
@@ -394,7 +358,7 @@ fn dw_fast(
     path: F32Path,
     x: &[f32],
     gy: &[f32],
-    g: &ConvGeom,
+    g: &ConvShape,
     dw: &mut [f32],
     buf: &mut Vec<f32>,
     gflat: &mut Vec<f32>,
@@ -405,7 +369,7 @@ fn dw_fast(
     let im = implicit_input(x, g, buf);
     let (npad, m) = (im.npad, im.map);
     gflat.clear();
-    gflat.resize(g.co * npad, 0.0);
+    gflat.resize(g.cout * npad, 0.0);
     let n = g.n_out();
     gflat
         .par_chunks_mut(npad)
@@ -417,14 +381,14 @@ fn dw_fast(
                 dst[d..d + m.ow].copy_from_slice(&src[zy * m.ow..(zy + 1) * m.ow]);
             }
         });
-    gemm::offset_dw_f32(path, gflat, g.co, npad, buf, &im.off, dw)
+    gemm::offset_dw_f32(path, gflat, g.cout, npad, buf, &im.off, dw)
 }
 
 /// Copies one batch item's input into `buf` in the implicit-im2col layout (below) and returns
 /// the offsets and the output map.
-fn implicit_input(x: &[f32], g: &ConvGeom, buf: &mut Vec<f32>) -> Implicit {
-    let [od, oh, ow] = g.out_dims();
-    let kd = g.kdim();
+fn implicit_input(x: &[f32], g: &ConvShape, buf: &mut Vec<f32>) -> Implicit {
+    let [od, oh, ow] = g.output();
+    let kd = g.k();
     let taps = g.taps();
     // Implicit im2col for any stride: the zero-padded input is split into stride phases per axis
     // (space-to-depth), `buf[c][phase z][phase y][phase x][Z][Y][X] = padded[c][Z*sz+pz][Y*sy+py][X*sx+px]`,
@@ -432,16 +396,16 @@ fn implicit_input(x: &[f32], g: &ConvGeom, buf: &mut Vec<f32>) -> Implicit {
     // q % s at shift q / s. For stride 1 this is just the padded input. Output flat column
     // n = (z * PLy + y) * PLx + x; columns with y >= oh or x >= ow are computed and discarded.
     let s = g.stride;
-    let lp: [usize; 3] = std::array::from_fn(|i| g.dims[i] + 2 * g.pad[i]);
+    let lp: [usize; 3] = std::array::from_fn(|i| g.input[i] + 2 * g.pad[i]);
     let pl: [usize; 3] = std::array::from_fn(|i| lp[i].div_ceil(s[i]));
     let phases = s[0] * s[1] * s[2];
     let pvol = pl[0] * pl[1] * pl[2];
     let cstride = phases * pvol;
     let mut off = Vec::with_capacity(kd);
-    for c in 0..g.c {
+    for c in 0..g.cin {
         for t in 0..taps {
-            let tt = [t / (g.k[1] * g.k[2]), (t / g.k[2]) % g.k[1], t % g.k[2]];
-            let q: [usize; 3] = std::array::from_fn(|i| tt[i] * g.dil[i]);
+            let tt = [t / (g.kernel[1] * g.kernel[2]), (t / g.kernel[2]) % g.kernel[1], t % g.kernel[2]];
+            let q: [usize; 3] = std::array::from_fn(|i| tt[i] * g.dilation[i]);
             let phase = ((q[0] % s[0]) * s[1] + q[1] % s[1]) * s[2] + q[2] % s[2];
             let shift = ((q[0] / s[0]) * pl[1] + q[1] / s[1]) * pl[2] + q[2] / s[2];
             off.push(c * cstride + phase * pvol + shift);
@@ -450,13 +414,13 @@ fn implicit_input(x: &[f32], g: &ConvGeom, buf: &mut Vec<f32>) -> Implicit {
     let nflat = ((od - 1) * pl[1] + (oh - 1)) * pl[2] + ow;
     let npad = nflat.div_ceil(NR) * NR;
     let max_off = off.iter().copied().max().unwrap_or(0);
-    let total = g.c * cstride;
+    let total = g.cin * cstride;
     let len = total.max(max_off + npad);
     if buf.len() < len {
         buf.resize(len, 0.0);
     }
     buf[total..len].fill(0.0);
-    let [id, ih, iw] = g.dims;
+    let [id, ih, iw] = g.input;
     let row_len = pl[2];
     // One task per (c, phase, Z) slab of PLy x PLx values.
     buf[..total]
@@ -506,19 +470,19 @@ fn forward<T: Float>(
     x: &[T],
     w: &[T],
     bias: &[T],
-    g: &ConvGeom,
+    g: &ConvShape,
     act: Act,
 ) -> Vec<T> {
     let n = g.n_out();
-    let nin = g.c * g.n_in();
-    let mut out = vec![T::ZERO; g.b * g.co * n];
+    let nin = g.cin * g.n_in();
+    let mut out = vec![T::ZERO; g.batch * g.cout * n];
     let mut cols: Vec<T> = Vec::new();
     // Scratch of the fast path, kept per thread between calls (no page faults per layer).
     let mut fbuf = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
     let mut all_fast = true;
-    for b in 0..g.b {
+    for b in 0..g.batch {
         let xb = &x[b * nin..(b + 1) * nin];
-        let ob = &mut out[b * g.co * n..(b + 1) * g.co * n];
+        let ob = &mut out[b * g.cout * n..(b + 1) * g.cout * n];
         let done = match (as_f32(xb), as_f32(w), as_f32_mut(ob)) {
             (Some(xf), Some(wf), Some(of)) => forward_fast(
                 path,
@@ -564,7 +528,7 @@ fn row_sum<T: Float>(row: &[T]) -> T {
 
 /// The custom op: (x, w, bias) -> act(conv(x, w) + bias).
 struct ConvOp {
-    g: ConvGeom,
+    g: ConvShape,
     act: Act,
     /// The f32 engine (f64 always takes im2col + `gemm`).
     path: F32Path,
@@ -575,9 +539,9 @@ struct ConvOp {
 impl ConvOp {
     /// The forward pass on the op's three inputs (x, w, bias) in `T`.
     fn fwd_t<T: Float>(&self, [x, w, b]: [(&CpuStorage, &Layout); 3]) -> Result<CpuStorage> {
-        let x = contiguous::<T>(x.0, x.1, "conv")?;
-        let w = contiguous::<T>(w.0, w.1, "conv")?;
-        let b = contiguous::<T>(b.0, b.1, "conv")?;
+        let x = op_input::<T>(x.0, x.1, "conv")?;
+        let w = op_input::<T>(w.0, w.1, "conv")?;
+        let b = op_input::<T>(b.0, b.1, "conv")?;
         Ok(T::storage(forward(self.path, x, w, b, &self.g, self.act)))
     }
 
@@ -586,7 +550,7 @@ impl ConvOp {
     /// the tiny co x kd output only).
     fn dw_im2col<T: Float>(&self, x: &[T], gb: &[T], cols: &mut Vec<T>, dw: &mut [T]) {
         let g = &self.g;
-        let (n, kd) = (g.n_out(), g.kdim());
+        let (n, kd) = (g.n_out(), g.k());
         cols.resize(kd * n, T::ZERO);
         im2col(x, g, cols);
         let parts = gemm::threads().min(n.div_ceil(4096)).max(1);
@@ -595,10 +559,10 @@ impl ConvOp {
             .into_par_iter()
             .map(|p| {
                 let (lo, hi) = (p * step, ((p + 1) * step).min(n));
-                let mut d = vec![T::ZERO; g.co * kd];
+                let mut d = vec![T::ZERO; g.cout * kd];
                 if hi > lo {
                     gemm::matmul(
-                        g.co,
+                        g.cout,
                         kd,
                         hi - lo,
                         &gb[lo..],
@@ -627,25 +591,25 @@ impl ConvOp {
     /// and padding at most the kernel span on every axis: the output gradient (co channels) is
     /// convolved with the weights flipped on every axis and transposed (c output channels),
     /// padded by `dil * (k - 1) - pad`. Returns that geometry (one batch item).
-    fn dx_as_conv(&self) -> Option<ConvGeom> {
+    fn dx_as_conv(&self) -> Option<ConvShape> {
         let g = &self.g;
         let ok = self.path.has_kernel()
             && self.path.is_available()
-            && (0..3).all(|i| g.stride[i] == 1 && g.pad[i] <= g.dil[i] * (g.k[i] - 1));
+            && (0..3).all(|i| g.stride[i] == 1 && g.pad[i] <= g.dilation[i] * (g.kernel[i] - 1));
         if !ok {
             return None;
         }
-        let g2 = ConvGeom {
-            b: 1,
-            c: g.co,
-            co: g.c,
-            dims: g.out_dims(),
-            k: g.k,
+        let g2 = ConvShape {
+            batch: 1,
+            cin: g.cout,
+            cout: g.cin,
+            input: g.output(),
+            kernel: g.kernel,
             stride: [1; 3],
-            pad: std::array::from_fn(|i| g.dil[i] * (g.k[i] - 1) - g.pad[i]),
-            dil: g.dil,
+            pad: std::array::from_fn(|i| g.dilation[i] * (g.kernel[i] - 1) - g.pad[i]),
+            dilation: g.dilation,
         };
-        debug_assert_eq!(g2.out_dims(), g.dims);
+        debug_assert_eq!(g2.output(), g.input);
         Some(g2)
     }
 
@@ -658,8 +622,8 @@ impl ConvOp {
     ) -> Result<[Tensor; 3]> {
         let g = &self.g;
         let n = g.n_out();
-        let kd = g.kdim();
-        let nin = g.c * g.n_in();
+        let kd = g.k();
+        let nin = g.cin * g.n_in();
         let xv = to_vec::<T>(x)?;
         let wv = to_vec::<T>(w)?;
         let yv = to_vec::<T>(y)?;
@@ -670,24 +634,24 @@ impl ConvOp {
                 .zip(yv.par_iter())
                 .for_each(|(gi, yi)| *gi *= act.grad_from_out(*yi));
         }
-        let mut db = vec![T::ZERO; g.co];
+        let mut db = vec![T::ZERO; g.cout];
         let sums: Vec<T> = gv.par_chunks(n.max(1)).map(row_sum).collect();
         for (i, v) in sums.into_iter().enumerate() {
-            db[i % g.co] += v;
+            db[i % g.cout] += v;
         }
-        let mut dw = vec![T::ZERO; g.co * kd];
-        let mut dx = vec![T::ZERO; g.b * nin];
+        let mut dw = vec![T::ZERO; g.cout * kd];
+        let mut dx = vec![T::ZERO; g.batch * nin];
         let mut cols = Vec::new();
         // The input gradient as a forward convolution (see the module doc), when it applies.
         let dx_conv = match as_f32(&wv) {
             Some(wf) => self.dx_as_conv().map(|g2| {
                 let taps = g.taps();
                 let mut wflip = vec![0f32; wf.len()];
-                for o in 0..g.co {
-                    for c in 0..g.c {
+                for o in 0..g.cout {
+                    for c in 0..g.cin {
                         for t in 0..taps {
-                            wflip[(c * g.co + o) * taps + t] =
-                                wf[(o * g.c + c) * taps + taps - 1 - t];
+                            wflip[(c * g.cout + o) * taps + t] =
+                                wf[(o * g.cin + c) * taps + taps - 1 - t];
                         }
                     }
                 }
@@ -699,9 +663,9 @@ impl ConvOp {
         // Scratch kept per thread between calls (no page faults per layer).
         let mut fbuf = SCRATCH.with(|c| std::mem::take(&mut *c.borrow_mut()));
         let mut gflat = SCRATCH_G.with(|c| std::mem::take(&mut *c.borrow_mut()));
-        let mut dwb = vec![T::ZERO; g.co * kd];
-        for b in 0..g.b {
-            let gb = &gv[b * g.co * n..(b + 1) * g.co * n];
+        let mut dwb = vec![T::ZERO; g.cout * kd];
+        for b in 0..g.batch {
+            let gb = &gv[b * g.cout * n..(b + 1) * g.cout * n];
             let xb = &xv[b * nin..(b + 1) * nin];
             let dw_done = match (as_f32(xb), as_f32(gb), as_f32_mut(&mut dwb)) {
                 (Some(xf), Some(gf), Some(df)) => {
@@ -719,7 +683,7 @@ impl ConvOp {
             if let Some((g2, wflip)) = &dx_conv {
                 let done = match (as_f32(gb), as_f32_mut(dxb)) {
                     (Some(gf), Some(df)) => {
-                        let zero = vec![0f32; g.c];
+                        let zero = vec![0f32; g.cin];
                         forward_fast(self.path, gf, wflip, &zero, Act::None, g2, df, &mut fbuf)
                     }
                     _ => false,
@@ -732,21 +696,21 @@ impl ConvOp {
             // dcols (kd x n) = Wᵀ (kd x co) · g (co x n): the micro-kernel when it can run.
             let fast = match (as_f32(&wv), as_f32(gb), as_f32_mut(&mut dcols)) {
                 (Some(wf), Some(gf), Some(df)) if self.path.has_kernel() => {
-                    let mut wt = vec![0f32; kd * g.co];
-                    for o in 0..g.co {
+                    let mut wt = vec![0f32; kd * g.cout];
+                    for o in 0..g.cout {
                         for k in 0..kd {
-                            wt[k * g.co + o] = wf[o * kd + k];
+                            wt[k * g.cout + o] = wf[o * kd + k];
                         }
                     }
                     let npad = n.div_ceil(NR) * NR;
-                    let mut gpad = vec![0f32; g.co * n + NR];
-                    gpad[..g.co * n].copy_from_slice(gf);
-                    let off: Vec<usize> = (0..g.co).map(|o| o * n).collect();
+                    let mut gpad = vec![0f32; g.cout * n + NR];
+                    gpad[..g.cout * n].copy_from_slice(gf);
+                    let off: Vec<usize> = (0..g.cout).map(|o| o * n).collect();
                     gemm::offset_conv_f32(
                         self.path,
                         &wt,
                         kd,
-                        g.co,
+                        g.cout,
                         &gpad,
                         &off,
                         npad,
@@ -762,7 +726,7 @@ impl ConvOp {
                 gemm::matmul(
                     kd,
                     n,
-                    g.co,
+                    g.cout,
                     &wv,
                     1,
                     kd,
@@ -782,7 +746,7 @@ impl ConvOp {
         Ok([
             Tensor::from_vec(dx, x.shape(), dev)?,
             Tensor::from_vec(dw, w.shape(), dev)?,
-            Tensor::from_vec(db, g.co, dev)?,
+            Tensor::from_vec(db, g.cout, dev)?,
         ])
     }
 }
@@ -873,21 +837,21 @@ pub(crate) fn conv_act_on<C: ConvCfg>(
         candle_core::bail!("{}: input has {c} channels, weight expects {ci}", C::NAME);
     }
     let cfg = cfg.into_3d();
-    let g = ConvGeom {
-        b,
-        c,
-        co,
-        dims: [d, h, wd],
-        k: [k0, k1, k2],
+    let g = ConvShape {
+        batch: b,
+        cin: c,
+        cout: co,
+        input: [d, h, wd],
+        kernel: [k0, k1, k2],
         stride: cfg.stride,
         pad: cfg.padding,
-        dil: cfg.dilation,
+        dilation: cfg.dilation,
     };
-    g.check()?;
+    check(&g)?;
     let spatial = x.rank() - 2;
-    let mut out_shape = vec![g.b, g.co];
-    out_shape.extend_from_slice(&g.out_dims()[3 - spatial..]);
-    let bias = bias_or_zeros(bias, g.co, x)?;
+    let mut out_shape = vec![g.batch, g.cout];
+    out_shape.extend_from_slice(&g.output()[3 - spatial..]);
+    let bias = bias_or_zeros(bias, g.cout, x)?;
     let op = ConvOp {
         g,
         act,
@@ -942,28 +906,28 @@ mod tests {
 
     /// Direct loops over the definition (reference).
     /// The direct 3-D convolution of f64 tensors (a 2-D one is `d = kd = 1`), the reference.
-    fn naive3d(x: &Tensor, w: &Tensor, bias: &Tensor, g: &ConvGeom) -> Vec<f64> {
+    fn naive3d(x: &Tensor, w: &Tensor, bias: &Tensor, g: &ConvShape) -> Vec<f64> {
         let x = to_vec::<f64>(x).unwrap();
         let w = to_vec::<f64>(w).unwrap();
         let bias = to_vec::<f64>(bias).unwrap();
-        let [od, oh, ow] = g.out_dims();
-        let [id, ih, iw] = g.dims;
-        let mut out = vec![0.0; g.b * g.co * od * oh * ow];
-        for b in 0..g.b {
-            for o in 0..g.co {
+        let [od, oh, ow] = g.output();
+        let [id, ih, iw] = g.input;
+        let mut out = vec![0.0; g.batch * g.cout * od * oh * ow];
+        for b in 0..g.batch {
+            for o in 0..g.cout {
                 for z in 0..od {
                     for y in 0..oh {
                         for xx in 0..ow {
                             let mut s = bias[o];
-                            for c in 0..g.c {
-                                for a in 0..g.k[0] {
-                                    for p in 0..g.k[1] {
-                                        for q in 0..g.k[2] {
-                                            let iz = (z * g.stride[0] + a * g.dil[0]) as isize
+                            for c in 0..g.cin {
+                                for a in 0..g.kernel[0] {
+                                    for p in 0..g.kernel[1] {
+                                        for q in 0..g.kernel[2] {
+                                            let iz = (z * g.stride[0] + a * g.dilation[0]) as isize
                                                 - g.pad[0] as isize;
-                                            let iy = (y * g.stride[1] + p * g.dil[1]) as isize
+                                            let iy = (y * g.stride[1] + p * g.dilation[1]) as isize
                                                 - g.pad[1] as isize;
-                                            let ix = (xx * g.stride[2] + q * g.dil[2]) as isize
+                                            let ix = (xx * g.stride[2] + q * g.dilation[2]) as isize
                                                 - g.pad[2] as isize;
                                             if iz < 0
                                                 || iy < 0
@@ -974,19 +938,19 @@ mod tests {
                                             {
                                                 continue;
                                             }
-                                            let xi = (((b * g.c + c) * id + iz as usize) * ih
+                                            let xi = (((b * g.cin + c) * id + iz as usize) * ih
                                                 + iy as usize)
                                                 * iw
                                                 + ix as usize;
-                                            let wi = (((o * g.c + c) * g.k[0] + a) * g.k[1] + p)
-                                                * g.k[2]
+                                            let wi = (((o * g.cin + c) * g.kernel[0] + a) * g.kernel[1] + p)
+                                                * g.kernel[2]
                                                 + q;
                                             s += x[xi] * w[wi];
                                         }
                                     }
                                 }
                             }
-                            out[(((b * g.co + o) * od + z) * oh + y) * ow + xx] = s;
+                            out[(((b * g.cout + o) * od + z) * oh + y) * ow + xx] = s;
                         }
                     }
                 }
@@ -1033,15 +997,15 @@ mod tests {
             let x = rand_tensor(&[b, c, h, w], 10 + i as u64, DType::F64);
             let wt = rand_tensor(&[co, c, k, k], 20 + i as u64, DType::F64);
             let bias = rand_tensor(&[co], 30 + i as u64, DType::F64);
-            let g = ConvGeom {
-                b,
-                c,
-                co,
-                dims: [1, h, w],
-                k: [1, k, k],
+            let g = ConvShape {
+                batch: b,
+                cin: c,
+                cout: co,
+                input: [1, h, w],
+                kernel: [1, k, k],
                 stride: [1, cfg.stride.0, cfg.stride.1],
                 pad: [0, cfg.padding.0, cfg.padding.1],
-                dil: [1, cfg.dilation.0, cfg.dilation.1],
+                dilation: [1, cfg.dilation.0, cfg.dilation.1],
             };
             let want = naive3d(&x, &wt, &bias, &g);
             let got64 = conv2d(&x, &wt, Some(&bias), cfg).unwrap();
@@ -1123,15 +1087,15 @@ mod tests {
             );
             let wt = rand_tensor(&[co, c, k, k, k], 50 + i as u64, DType::F64);
             let bias = rand_tensor(&[co], 60 + i as u64, DType::F64);
-            let g = ConvGeom {
-                b,
-                c,
-                co,
-                dims,
-                k: [k; 3],
+            let g = ConvShape {
+                batch: b,
+                cin: c,
+                cout: co,
+                input: dims,
+                kernel: [k; 3],
                 stride: cfg.stride,
                 pad: cfg.padding,
-                dil: cfg.dilation,
+                dilation: cfg.dilation,
             };
             let want = naive3d(&x, &wt, &bias, &g);
             let got = conv3d(&x, &wt, Some(&bias), cfg).unwrap();

@@ -2,7 +2,7 @@
 //! access to candle's CPU storage as typed slices.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use std::ops::{Add, AddAssign, Mul, MulAssign, Sub, SubAssign};
+use std::ops::{Add, AddAssign, Mul, MulAssign, Range, Sub, SubAssign};
 
 /// f32 or f64.
 pub(crate) trait Float:
@@ -23,7 +23,6 @@ pub(crate) trait Float:
     const ZERO: Self;
     const ONE: Self;
     fn of(v: f64) -> Self;
-    fn slice(s: &CpuStorage) -> Option<&[Self]>;
     fn slice_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
     fn storage(v: Vec<Self>) -> CpuStorage;
 }
@@ -36,12 +35,6 @@ macro_rules! float {
             const ONE: Self = 1.0;
             fn of(v: f64) -> Self {
                 v as $t
-            }
-            fn slice(s: &CpuStorage) -> Option<&[Self]> {
-                match s {
-                    CpuStorage::$variant(v) => Some(v),
-                    _ => None,
-                }
             }
             fn slice_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
                 match s {
@@ -58,6 +51,15 @@ macro_rules! float {
 float!(f32, F32);
 float!(f64, F64);
 
+/// The range of its storage's values that `l` points at, or an error naming `op` when the
+/// layout is not contiguous. Every custom op's input access goes through it.
+pub(crate) fn contiguous_range(l: &Layout, op: &str) -> Result<Range<usize>> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(a..b),
+        None => candle_core::bail!("{op}: input is not contiguous"),
+    }
+}
+
 /// The contiguous part of a storage a layout points at, writable (in-place ops).
 pub(crate) fn contiguous_mut<'a, T: Float>(
     s: &'a mut CpuStorage,
@@ -67,25 +69,21 @@ pub(crate) fn contiguous_mut<'a, T: Float>(
     let v = T::slice_mut(s).ok_or_else(|| {
         candle_core::Error::Msg(format!("{op}: unsupported dtype (f32, f64 only)"))
     })?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&mut v[a..b]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
+    Ok(&mut v[contiguous_range(l, op)?])
 }
 
-/// The contiguous part of a storage a layout points at.
-pub(crate) fn contiguous<'a, T: Float>(
+/// The one input of a custom op as the contiguous `T` values its layout points at, or an error
+/// naming `op` and the element type it expects. The custom ops of this crate (f32/f64 and
+/// int8) and of the training loss read their inputs through it.
+pub fn op_input<'a, T: candle_core::WithDType>(
     s: &'a CpuStorage,
     l: &Layout,
-    op: &'static str,
+    op: &str,
 ) -> Result<&'a [T]> {
-    let v = T::slice(s).ok_or_else(|| {
-        candle_core::Error::Msg(format!("{op}: unsupported dtype (f32, f64 only)"))
-    })?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
+    let v = s
+        .as_slice::<T>()
+        .map_err(|_| candle_core::Error::Msg(format!("{op}: expected {}", T::DTYPE.as_str())))?;
+    Ok(&v[contiguous_range(l, op)?])
 }
 
 /// The gradients of a two-input op with respect to its inputs.
@@ -126,7 +124,7 @@ pub(crate) struct Linear<M> {
 
 impl<M: PlaneMap> Linear<M> {
     fn typed<T: Float>(&self, s: &CpuStorage, l: &Layout, planes: usize) -> Result<CpuStorage> {
-        let x = contiguous::<T>(s, l, M::SHORT)?;
+        let x = op_input::<T>(s, l, M::SHORT)?;
         Ok(T::storage(if self.adjoint {
             self.map.adjoint(x, planes)
         } else {
@@ -201,8 +199,8 @@ impl<O: FloatOp2> Op2<O> {
         l2: &Layout,
         dims: O::Dims,
     ) -> Result<CpuStorage> {
-        let a = contiguous::<T>(s1, l1, O::SHORT)?;
-        let b = contiguous::<T>(s2, l2, O::SHORT)?;
+        let a = op_input::<T>(s1, l1, O::SHORT)?;
+        let b = op_input::<T>(s2, l2, O::SHORT)?;
         Ok(T::storage(self.0.forward(a, b, dims)))
     }
 }

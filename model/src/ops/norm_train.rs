@@ -13,7 +13,7 @@
 //! variance, and the caller updates the running values as candle's batch norm does.
 
 use super::Act;
-use super::float::{Float, FloatOp3, Op3, contiguous, to_vec};
+use super::float::{Float, FloatOp3, Op3, op_input, to_vec};
 use super::norm::channel_stats;
 use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -148,10 +148,10 @@ impl FloatOp3 for BatchNormActTrain {
     ) -> Result<CpuStorage> {
         let dims = ncp(l1.shape())?;
         let what = Self::SHORT;
-        let x = contiguous::<T>(s1, l1, what)?;
+        let x = op_input::<T>(s1, l1, what)?;
         let (g, b) = (
-            contiguous::<T>(s2, l2, what)?,
-            contiguous::<T>(s3, l3, what)?,
+            op_input::<T>(s2, l2, what)?,
+            op_input::<T>(s3, l3, what)?,
         );
         if g.len() != dims.1 || b.len() != dims.1 {
             candle_core::bail!(

@@ -5,7 +5,7 @@
 //! clamped to the border. Separable, two taps per axis, so a x2 upsampling costs 4 reads per output.
 //! Forward and its exact adjoint are custom ops whose backward is each other.
 
-use super::float::{Float, Linear, PlaneMap, SendPtr, contiguous};
+use super::float::{Float, Linear, PlaneMap, SendPtr, op_input};
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
@@ -229,7 +229,7 @@ pub fn resize_bilinear_into(x: &Tensor, oh: usize, ow: usize, dst: &mut [f32]) -
     let candle_core::Storage::Cpu(st) = &*st else {
         candle_core::bail!("resize into: CPU tensors only");
     };
-    let src = contiguous::<f32>(st, l, "resize")?;
+    let src = op_input::<f32>(st, l, "resize")?;
     dst.par_chunks_mut(oh * ow)
         .zip(src.par_chunks(h * w))
         .for_each(|(d, s)| plane.apply(s, d));

@@ -22,29 +22,10 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor
 
 use super::kernel::{self, ConvShape, PackedWeights, Path, SyncPtr, TileSink, round_up4};
 use super::norm::normalised;
+use crate::ops::{contiguous_range, op_input};
 
 fn err(msg: impl Into<String>) -> candle_core::Error {
     candle_core::Error::Msg(msg.into())
-}
-
-fn contiguous<'a, T>(data: &'a [T], l: &Layout, what: &str) -> candle_core::Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => Err(err(format!("{what}: input must be contiguous"))),
-    }
-}
-
-/// The one input of a custom op as contiguous `T` values, or an error naming `what` and the
-/// element type it expects.
-fn op_input<'a, T: candle_core::WithDType>(
-    st: &'a CpuStorage,
-    l: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [T]> {
-    let data = st
-        .as_slice::<T>()
-        .map_err(|_| err(format!("{what}: expected {}", T::DTYPE.as_str())))?;
-    contiguous(data, l, what)
 }
 
 /// The activation fused into the conv epilogues (one enum with the f32 ops).
@@ -514,7 +495,7 @@ impl QConv {
         }
         match st {
             CpuStorage::F32(d) => {
-                let x = contiguous(d, l, "qconv")?;
+                let x = &d[contiguous_range(l, "qconv")?];
                 if dims[1] != self.cin {
                     return Err(err(format!(
                         "qconv: {} input channels, want {}",
@@ -528,7 +509,7 @@ impl QConv {
                 Ok((input, self.shape_for(dims[0], &dims[2..])))
             }
             CpuStorage::U8(d) => {
-                let x = contiguous(d, l, "qconv")?;
+                let x = &d[contiguous_range(l, "qconv")?];
                 if dims[rank - 1] != round_up4(self.cin) {
                     return Err(err(format!(
                         "qconv: {} stored input channels, want {}",
@@ -1300,8 +1281,8 @@ impl CustomOp2 for ConvCall<'_> {
 /// The residual operand's values (f32 channels-first or u8 channels-last).
 fn res_data<'a>(st: &'a CpuStorage, l: &Layout) -> candle_core::Result<ResData<'a>> {
     match st {
-        CpuStorage::F32(d) => Ok(ResData::F32(contiguous(d, l, "qconv residual")?)),
-        CpuStorage::U8(d) => Ok(ResData::U8(contiguous(d, l, "qconv residual")?)),
+        CpuStorage::F32(d) => Ok(ResData::F32(&d[contiguous_range(l, "qconv residual")?])),
+        CpuStorage::U8(d) => Ok(ResData::U8(&d[contiguous_range(l, "qconv residual")?])),
         _ => Err(err("qconv residual: f32 or u8")),
     }
 }

@@ -3,7 +3,7 @@
 //! dilation (a GEMM is the 1x1x1 case).
 //!
 //! # Modules
-//! `shapes` (geometry, weight packing), `tiles` (indirection tiles, their per-ISA
+//! `shapes` (the padded buffer layout of [`ConvShape`], weight packing), `tiles` (indirection tiles, their per-ISA
 //! micro-kernels and threads), `rows` (the AVX-512 row kernels and the row epilogue),
 //! `rows_avx2` (the AVX2 row micro-kernels), `padding`
 //! (the padded input of the row kernels), `threads` (the row kernels' work sharing),
@@ -171,7 +171,8 @@ use threads::*;
 pub use reference::conv_reference_i32;
 pub(crate) use rows::{RowEpi, RowInput, RowOut, RowRes, Src, SrcData, cl_stride, conv_rows};
 pub use rows::{row_cb, rows_supported, uses_rows};
-pub use shapes::{ConvShape, PackedWeights, round_up4};
+pub use crate::ops::ConvShape;
+pub use shapes::{PackedWeights, round_up4};
 pub use tiles::conv_run;
 
 /// Writes one line to the process's stderr directly, bypassing the test harness's capture, so

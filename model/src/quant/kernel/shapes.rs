@@ -1,121 +1,24 @@
-//! Convolution geometry and the packing of the i8 weights for the micro-kernels.
+//! The kernels' padded layout of a convolution's buffers ([`ConvShape`] itself is the one
+//! geometry, shared with the f32 convolution) and the packing of the i8 weights for the
+//! micro-kernels.
+
+use crate::ops::ConvShape;
 
 pub fn round_up4(c: usize) -> usize {
     c.div_ceil(4) * 4
 }
 
-/// Geometry of one convolution (2-D convs have `d = 1`, `kd = 1`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ConvShape {
-    pub batch: usize,
-    pub cin: usize,
-    pub cout: usize,
-    /// Input (d, h, w).
-    pub input: [usize; 3],
-    /// Kernel (kd, kh, kw).
-    pub kernel: [usize; 3],
-    pub stride: [usize; 3],
-    pub pad: [usize; 3],
-    pub dilation: [usize; 3],
-}
-
+/// The layout of the kernels' buffers: channels rounded up to a multiple of 4.
 impl ConvShape {
-    #[allow(clippy::too_many_arguments)]
-    pub fn conv2d(
-        batch: usize,
-        cin: usize,
-        cout: usize,
-        h: usize,
-        w: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-        dilation: usize,
-    ) -> Self {
-        // A 3-D shape of depth 1 whose depth axis is the identity.
-        let mut s = Self::conv3d(batch, cin, cout, 1, h, w, k, stride, pad, dilation);
-        (s.kernel[0], s.stride[0], s.pad[0], s.dilation[0]) = (1, 1, 0, 1);
-        s
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    pub fn conv3d(
-        batch: usize,
-        cin: usize,
-        cout: usize,
-        d: usize,
-        h: usize,
-        w: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-        dilation: usize,
-    ) -> Self {
-        Self {
-            batch,
-            cin,
-            cout,
-            input: [d, h, w],
-            kernel: [k, k, k],
-            stride: [stride; 3],
-            pad: [pad; 3],
-            dilation: [dilation; 3],
-        }
-    }
-
-    /// Checks that every size is positive and the output is not empty.
-    pub fn validate(&self) -> Result<(), String> {
-        let ok = self.batch > 0
-            && self.cin > 0
-            && self.cout > 0
-            && (0..3).all(|i| {
-                self.input[i] > 0
-                    && self.kernel[i] > 0
-                    && self.stride[i] > 0
-                    && self.dilation[i] > 0
-                    && self.input[i] + 2 * self.pad[i] > self.dilation[i] * (self.kernel[i] - 1)
-            });
-        if ok {
-            Ok(())
-        } else {
-            Err(format!("invalid or empty convolution {self:?}"))
-        }
-    }
-
-    /// Output (d, h, w).
-    pub fn output(&self) -> [usize; 3] {
-        let mut o = [0; 3];
-        for (i, oi) in o.iter_mut().enumerate() {
-            let span = self.dilation[i] * (self.kernel[i] - 1) + 1;
-            *oi = (self.input[i] + 2 * self.pad[i]).saturating_sub(span) / self.stride[i] + 1;
-        }
-        o
-    }
-
-    pub fn taps(&self) -> usize {
-        self.kernel.iter().product()
-    }
     pub fn cin_pad(&self) -> usize {
         round_up4(self.cin)
     }
     pub fn cout_pad(&self) -> usize {
         round_up4(self.cout)
     }
-    /// Output positions (GEMM M).
-    pub fn m(&self) -> usize {
-        self.batch * self.output().iter().product::<usize>()
-    }
-    /// Reduction length (GEMM K, unpadded).
-    pub fn k(&self) -> usize {
-        self.cin * self.taps()
-    }
-    /// Multiply-accumulates of the convolution.
-    pub fn macs(&self) -> usize {
-        self.m() * self.k() * self.cout
-    }
     /// Length of the u8 input buffer (`N D H W cin_pad`).
     pub fn input_len(&self) -> usize {
-        self.batch * self.input.iter().product::<usize>() * self.cin_pad()
+        self.batch * self.n_in() * self.cin_pad()
     }
 }
 

@@ -15,6 +15,7 @@
 //! disparity's gradient is zero where the clamp holds (`x - d` outside `[0, W - 1]`).
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use gousm_model::ops::op_input;
 
 const C1: f32 = 0.01 * 0.01;
 const C2: f32 = 0.03 * 0.03;
@@ -52,7 +53,7 @@ impl<O: PixelOp> CustomOp2 for Fused<O> {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let shape = self.0.out_shape(l1.shape(), l2.shape())?;
-        let (a, b) = (f32_slice(s1, l1, O::NAME)?, f32_slice(s2, l2, O::NAME)?);
+        let (a, b) = (op_input(s1, l1, O::NAME)?, op_input(s2, l2, O::NAME)?);
         let out = self
             .0
             .forward(a, b, l1.shape().dims4()?, l2.shape().dims4()?);
@@ -80,17 +81,6 @@ impl<O: PixelOp> CustomOp2 for Fused<O> {
 /// `op` on `a` and `b` (made contiguous).
 fn apply<O: PixelOp + 'static>(a: &Tensor, b: &Tensor, op: O) -> Result<Tensor> {
     a.contiguous()?.apply_op2(&b.contiguous()?, Fused(op))
-}
-
-/// The contiguous f32 data a layout points at.
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("{op}: f32 only");
-    };
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
 }
 
 /// The data of a tensor as a contiguous f32 vector.
