@@ -2,6 +2,7 @@
 //! access to candle's CPU storage as typed slices.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 use std::ops::{Add, AddAssign, Mul, MulAssign, Range, Sub, SubAssign};
 
 /// f32 or f64.
@@ -114,6 +115,22 @@ pub(crate) trait PlaneMap: Copy + Send + Sync + 'static {
     fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T>;
 }
 
+/// The loop of every [`PlaneMap`]: `planes` output planes of `out_len` values, each written by
+/// `f(out_plane, src_plane)` from the matching plane of `src` (`in_len` values), the planes in
+/// parallel.
+pub(crate) fn map_planes<T: Float>(
+    src: &[T],
+    planes: usize,
+    (in_len, out_len): (usize, usize),
+    f: impl Fn(&mut [T], &[T]) + Send + Sync,
+) -> Vec<T> {
+    let mut out = vec![T::ZERO; planes * out_len];
+    out.par_chunks_mut(out_len)
+        .zip(src.par_chunks(in_len))
+        .for_each(|(o, s)| f(o, s));
+    out
+}
+
 /// A [`PlaneMap`] (`adjoint` false) or its adjoint as candle's `CustomOp1`; the backward of
 /// each is the other.
 #[derive(Clone, Copy)]
@@ -123,6 +140,19 @@ pub(crate) struct Linear<M> {
 }
 
 impl<M: PlaneMap> Linear<M> {
+    /// `map` on `x` (B, C, H, W) as a differentiable op, or `x` itself where the map keeps the
+    /// size.
+    pub(crate) fn apply(x: &Tensor, map: M) -> Result<Tensor> {
+        let (input, output) = map.sizes();
+        if input == output {
+            return Ok(x.clone());
+        }
+        x.contiguous()?.apply_op1(Self {
+            map,
+            adjoint: false,
+        })
+    }
+
     fn typed<T: Float>(&self, s: &CpuStorage, l: &Layout, planes: usize) -> Result<CpuStorage> {
         let x = op_input::<T>(s, l, M::SHORT)?;
         Ok(T::storage(if self.adjoint {

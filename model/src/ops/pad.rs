@@ -13,9 +13,8 @@
 //! at 1248x376), outside the activations it keeps between frames; the runtime's 1248x384 and
 //! 640x192 rigs need no padding.
 
-use super::float::{Float, Linear, PlaneMap};
+use super::float::{Float, Linear, PlaneMap, map_planes};
 use candle_core::{Result, Tensor};
-use rayon::prelude::*;
 
 /// Replicate padding from `small` (H, W) to `large`.
 #[derive(Clone, Copy)]
@@ -34,36 +33,28 @@ impl PlaneMap for PadReplicate {
 
     fn forward<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
         let ((h, w), (hp, wp)) = (self.small, self.large);
-        let mut out = vec![T::ZERO; planes * hp * wp];
-        out.par_chunks_mut(hp * wp)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(o, xp)| {
-                for (y, row) in o.chunks_exact_mut(wp).enumerate() {
-                    let src = &xp[y.min(h - 1) * w..][..w];
-                    row[..w].copy_from_slice(src);
-                    row[w..].fill(src[w - 1]);
-                }
-            });
-        out
+        map_planes(x, planes, (h * w, hp * wp), |o, xp| {
+            for (y, row) in o.chunks_exact_mut(wp).enumerate() {
+                let src = &xp[y.min(h - 1) * w..][..w];
+                row[..w].copy_from_slice(src);
+                row[w..].fill(src[w - 1]);
+            }
+        })
     }
 
     /// Every replicated cell's gradient folded back onto the border cell it copies.
     fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T> {
         let ((h, w), (hp, wp)) = (self.small, self.large);
-        let mut out = vec![T::ZERO; planes * h * w];
-        out.par_chunks_mut(h * w)
-            .zip(g.par_chunks(hp * wp))
-            .for_each(|(o, gp)| {
-                for (y, grow) in gp.chunks_exact(wp).enumerate() {
-                    let orow = &mut o[y.min(h - 1) * w..][..w];
-                    for (v, &gv) in orow.iter_mut().zip(&grow[..w]) {
-                        *v += gv;
-                    }
-                    let tail = grow[w..].iter().fold(T::ZERO, |a, &b| a + b);
-                    orow[w - 1] += tail;
+        map_planes(g, planes, (hp * wp, h * w), |o, gp| {
+            for (y, grow) in gp.chunks_exact(wp).enumerate() {
+                let orow = &mut o[y.min(h - 1) * w..][..w];
+                for (v, &gv) in orow.iter_mut().zip(&grow[..w]) {
+                    *v += gv;
                 }
-            });
-        out
+                let tail = grow[w..].iter().fold(T::ZERO, |a, &b| a + b);
+                orow[w - 1] += tail;
+            }
+        })
     }
 }
 
@@ -75,16 +66,13 @@ pub fn pad_replicate(x: &Tensor, hp: usize, wp: usize) -> Result<Tensor> {
     if h == 0 || w == 0 || hp < h || wp < w {
         candle_core::bail!("pad: {h}x{w} cannot be padded to {hp}x{wp}");
     }
-    if (h, w) == (hp, wp) {
-        return Ok(x.clone());
-    }
-    x.contiguous()?.apply_op1(Linear {
-        map: PadReplicate {
+    Linear::apply(
+        x,
+        PadReplicate {
             small: (h, w),
             large: (hp, wp),
         },
-        adjoint: false,
-    })
+    )
 }
 
 /// [`pad_replicate`] to the next multiple of `m` in both axes.

@@ -5,7 +5,7 @@
 //! clamped to the border. Separable, two taps per axis, so a x2 upsampling costs 4 reads per output.
 //! Forward and its exact adjoint are custom ops whose backward is each other.
 
-use super::float::{Float, Linear, PlaneMap, SendPtr, op_input};
+use super::float::{Float, Linear, PlaneMap, map_planes, op_input};
 use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
@@ -157,9 +157,7 @@ impl PlaneMap for Resize {
     fn forward<T: Float>(&self, x: &[T], planes: usize) -> Vec<T> {
         let ((ih, iw), (oh, ow)) = (self.small, self.large);
         let [ty, tx] = self.taps::<T>();
-        let mut out = vec![T::ZERO; planes * oh * ow];
-        out.par_chunks_mut(oh * ow).enumerate().for_each(|(p, o)| {
-            let xp = &x[p * ih * iw..(p + 1) * ih * iw];
+        map_planes(x, planes, (ih * iw, oh * ow), |o, xp| {
             for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
                 let r0 = &xp[y0 * iw..(y0 + 1) * iw];
                 let r1 = &xp[y1 * iw..(y1 + 1) * iw];
@@ -167,20 +165,14 @@ impl PlaneMap for Resize {
                     *v = wy0 * (wx0 * r0[x0] + wx1 * r0[x1]) + wy1 * (wx0 * r1[x0] + wx1 * r1[x1]);
                 }
             }
-        });
-        out
+        })
     }
 
     /// The gradient at the large size scattered back to the small one.
     fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T> {
         let ((ih, iw), (oh, ow)) = (self.small, self.large);
         let [ty, tx] = self.taps::<T>();
-        let mut out = vec![T::ZERO; planes * ih * iw];
-        let optr = SendPtr(out.as_mut_ptr());
-        (0..planes).into_par_iter().for_each(|p| {
-            let gp = &g[p * oh * ow..(p + 1) * oh * ow];
-            // SAFETY: each plane p writes only its own ih*iw block.
-            let o = unsafe { std::slice::from_raw_parts_mut(optr.add(p * ih * iw), ih * iw) };
+        map_planes(g, planes, (oh * ow, ih * iw), |o, gp| {
             for (oy, &(y0, y1, wy0, wy1)) in ty.iter().enumerate() {
                 for (gx, &(x0, x1, wx0, wx1)) in gp[oy * ow..(oy + 1) * ow].iter().zip(&tx) {
                     let g = *gx;
@@ -190,8 +182,7 @@ impl PlaneMap for Resize {
                     o[y1 * iw + x1] += g * wy1 * wx1;
                 }
             }
-        });
-        out
+        })
     }
 }
 
@@ -201,16 +192,13 @@ pub fn resize_bilinear(x: &Tensor, oh: usize, ow: usize) -> Result<Tensor> {
     if h == 0 || w == 0 || oh == 0 || ow == 0 {
         candle_core::bail!("resize: empty size {h}x{w} -> {oh}x{ow}");
     }
-    if (h, w) == (oh, ow) {
-        return Ok(x.clone());
-    }
-    x.contiguous()?.apply_op1(Linear {
-        map: Resize {
+    Linear::apply(
+        x,
+        Resize {
             small: (h, w),
             large: (oh, ow),
         },
-        adjoint: false,
-    })
+    )
 }
 
 /// [`resize_bilinear`]'s values of `x` (B, C, H, W) at `oh x ow`, written into `dst`
