@@ -38,6 +38,14 @@ fn tiny_cfg() -> TrainConfig {
     c
 }
 
+/// [`tiny_cfg`] for one epoch.
+fn one_epoch_cfg() -> TrainConfig {
+    TrainConfig {
+        epochs: 1,
+        ..tiny_cfg()
+    }
+}
+
 /// [`tiny_cfg`] for `epochs` epochs, the first `supervised_epochs` of them supervised pretraining.
 fn pretraining_cfg(epochs: usize, supervised_epochs: usize) -> TrainConfig {
     let mut c = tiny_cfg();
@@ -110,8 +118,7 @@ fn two_epoch_goat_run_updates_masks_checkpoints_and_resumes() {
     // resume from the epoch-1 state: a fresh run stopped after epoch 1 then resumed to epoch 2
     // must end with the same weights (deterministic by seed).
     let dir2 = tmp("goat-resume");
-    let mut c1 = tiny_cfg();
-    c1.epochs = 1;
+    let c1 = one_epoch_cfg();
     let mut a = Trainer::new(c1, &dir2).unwrap();
     a.run(&mut |_| {}).unwrap();
     let mut b = Trainer::resume(&dir2, None, Some(2)).unwrap();
@@ -131,8 +138,7 @@ fn two_epoch_goat_run_updates_masks_checkpoints_and_resumes() {
 #[test]
 fn non_finite_loss_stops_and_keeps_the_last_good_checkpoint() {
     let dir = tmp("nan");
-    let mut c = tiny_cfg();
-    c.epochs = 1;
+    let mut c = one_epoch_cfg();
     c.mask_mode = MaskMode::None;
     c.data.val = String::new();
     let mut t = Trainer::new(c, &dir).unwrap();
@@ -178,8 +184,7 @@ fn assert_falls(values: &[f32], what: &str) {
 
 /// 12 RMSProp steps on one whole scene, no augmentation, no masks, no validation.
 fn fixed_scene_cfg() -> TrainConfig {
-    let mut c = tiny_cfg();
-    c.epochs = 1;
+    let mut c = one_epoch_cfg();
     c.steps_per_epoch = 12;
     c.data.synth_train = 1;
     c.data.val = String::new();
@@ -266,8 +271,7 @@ fn supervised_pretraining_fits_the_ground_truth() {
 #[test]
 fn init_starts_from_the_given_weights_and_refuses_another_network() {
     let dir = tmp("init");
-    let mut c = tiny_cfg();
-    c.epochs = 1;
+    let c = one_epoch_cfg();
     let a = Trainer::new(c.clone(), &dir).unwrap();
     let w = dir.join("w.safetensors");
     gousm_model::net::save(&w, &a.varmap, &a.net_cfg).unwrap();
@@ -287,8 +291,7 @@ fn init_starts_from_the_given_weights_and_refuses_another_network() {
 #[test]
 fn frozen_parts_keep_their_weights_while_the_rest_trains() {
     let dir = tmp("freeze");
-    let mut c = tiny_cfg();
-    c.epochs = 1;
+    let mut c = one_epoch_cfg();
     c.optim.freeze = vec!["feature.".into(), "aggregation.".into()];
     let mut t = Trainer::new(c, &dir).unwrap();
     let before = weights(&t);

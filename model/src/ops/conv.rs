@@ -186,7 +186,7 @@ pub(crate) fn im2col<T: Float>(x: &[T], g: &ConvShape, cols: &mut [T]) {
         .for_each(|(row, out)| {
             let c = row / taps;
             let t = row % taps;
-            let (t0, t1, t2) = (t / (g.kernel[1] * g.kernel[2]), (t / g.kernel[2]) % g.kernel[1], t % g.kernel[2]);
+            let [t0, t1, t2] = g.tap(t);
             let xc = &x[c * id * ih * iw..(c + 1) * id * ih * iw];
             for z in 0..od {
                 let iz = (z * g.stride[0] + t0 * g.dilation[0]) as isize - g.pad[0] as isize;
@@ -250,7 +250,7 @@ pub(crate) fn col2im<T: Float>(dcols: &[T], g: &ConvShape, dx: &mut [T]) {
         .for_each(|(c, xc)| {
             xc.fill(T::ZERO);
             for t in 0..taps {
-                let (t0, t1, t2) = (t / (g.kernel[1] * g.kernel[2]), (t / g.kernel[2]) % g.kernel[1], t % g.kernel[2]);
+                let [t0, t1, t2] = g.tap(t);
                 let src = &dcols[(c * taps + t) * n..(c * taps + t + 1) * n];
                 for z in 0..od {
                     let iz = (z * g.stride[0] + t0 * g.dilation[0]) as isize - g.pad[0] as isize;
@@ -258,7 +258,8 @@ pub(crate) fn col2im<T: Float>(dcols: &[T], g: &ConvShape, dx: &mut [T]) {
                         continue;
                     }
                     for y in 0..oh {
-                        let iy = (y * g.stride[1] + t1 * g.dilation[1]) as isize - g.pad[1] as isize;
+                        let iy =
+                            (y * g.stride[1] + t1 * g.dilation[1]) as isize - g.pad[1] as isize;
                         if iy < 0 || iy >= ih as isize {
                             continue;
                         }
@@ -404,7 +405,7 @@ fn implicit_input(x: &[f32], g: &ConvShape, buf: &mut Vec<f32>) -> Implicit {
     let mut off = Vec::with_capacity(kd);
     for c in 0..g.cin {
         for t in 0..taps {
-            let tt = [t / (g.kernel[1] * g.kernel[2]), (t / g.kernel[2]) % g.kernel[1], t % g.kernel[2]];
+            let tt = g.tap(t);
             let q: [usize; 3] = std::array::from_fn(|i| tt[i] * g.dilation[i]);
             let phase = ((q[0] % s[0]) * s[1] + q[1] % s[1]) * s[2] + q[2] % s[2];
             let shift = ((q[0] / s[0]) * pl[1] + q[1] / s[1]) * pl[2] + q[2] / s[2];
@@ -927,7 +928,8 @@ mod tests {
                                                 - g.pad[0] as isize;
                                             let iy = (y * g.stride[1] + p * g.dilation[1]) as isize
                                                 - g.pad[1] as isize;
-                                            let ix = (xx * g.stride[2] + q * g.dilation[2]) as isize
+                                            let ix = (xx * g.stride[2] + q * g.dilation[2])
+                                                as isize
                                                 - g.pad[2] as isize;
                                             if iz < 0
                                                 || iy < 0
@@ -942,7 +944,9 @@ mod tests {
                                                 + iy as usize)
                                                 * iw
                                                 + ix as usize;
-                                            let wi = (((o * g.cin + c) * g.kernel[0] + a) * g.kernel[1] + p)
+                                            let wi = (((o * g.cin + c) * g.kernel[0] + a)
+                                                * g.kernel[1]
+                                                + p)
                                                 * g.kernel[2]
                                                 + q;
                                             s += x[xi] * w[wi];

@@ -96,6 +96,12 @@ impl ConvShape {
     pub fn taps(&self) -> usize {
         self.kernel.iter().product()
     }
+    /// The kernel position (d, h, w) of tap `t`, the taps in row-major order.
+    #[inline]
+    pub fn tap(&self, t: usize) -> [usize; 3] {
+        let [_, kh, kw] = self.kernel;
+        [t / (kh * kw), (t / kw) % kh, t % kw]
+    }
     /// Input positions of one channel of one batch item (d * h * w).
     pub fn n_in(&self) -> usize {
         self.input.iter().product()

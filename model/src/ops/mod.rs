@@ -41,8 +41,8 @@ pub use conv::{Act, Conv2dCfg, Conv3dCfg, conv2d, conv2d_act, conv3d, conv3d_act
 pub use conv_shape::ConvShape;
 pub use disp::{ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmin};
 pub use elementwise::{add, add_relu};
-pub use float::{exp_neg, op_input};
 pub(crate) use float::contiguous_range;
+pub use float::{exp_neg, op_input};
 pub use gemm::F32Path;
 pub use gwc::gwc_volume;
 pub use norm::batch_norm_act;

@@ -216,7 +216,7 @@ fn sums<T: Float>(p: &[T], shift: T) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, candle_bn_train, rand_tensor, values_f64};
+    use crate::ops::testutil::{assert_close, bn_cases, bn_inputs, candle_bn_train, values_f64};
     use candle_core::Device;
 
     /// The reference: candle's batch norm in training mode (what training runs), then the act.
@@ -226,15 +226,8 @@ mod tests {
 
     #[test]
     fn equals_candle_batch_norm_in_training_mode() {
-        for (shape, act) in [
-            (vec![2, 3, 5, 7], Act::Leaky(0.2)),
-            (vec![1, 4, 3, 2, 6], Act::None),
-            (vec![3, 2, 9, 4], Act::Relu),
-        ] {
-            let c = shape[1];
-            let x = ((rand_tensor(&shape, 1, DType::F64) * 3.0).unwrap() + 0.7).unwrap();
-            let g = rand_tensor(&[c], 2, DType::F64);
-            let b = rand_tensor(&[c], 3, DType::F64);
+        for (shape, act) in bn_cases() {
+            let [x, g, b] = bn_inputs(&shape, 1);
             let want = candle_train_mode(&x, &g, &b, act);
             let got = values_f64(&batch_norm_act(x.copy().unwrap(), &g, &b, 1e-5, act).unwrap());
             assert_close(&got, &want, 1e-9, "batch_norm_act f64");

@@ -149,10 +149,7 @@ impl FloatOp3 for BatchNormActTrain {
         let dims = ncp(l1.shape())?;
         let what = Self::SHORT;
         let x = op_input::<T>(s1, l1, what)?;
-        let (g, b) = (
-            op_input::<T>(s2, l2, what)?,
-            op_input::<T>(s3, l3, what)?,
-        );
+        let (g, b) = (op_input::<T>(s2, l2, what)?, op_input::<T>(s3, l3, what)?);
         if g.len() != dims.1 || b.len() != dims.1 {
             candle_core::bail!(
                 "batch norm: {} channels, gamma has {}, beta {}",
@@ -208,7 +205,9 @@ pub fn batch_norm_act_train(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::testutil::{assert_close, candle_bn_train, fd_check, rand_tensor, values_f64};
+    use crate::ops::testutil::{
+        assert_close, bn_cases, bn_inputs, candle_bn_train, fd_check, rand_tensor, values_f64,
+    };
     use candle_core::{DType, Var};
 
     /// candle's batch norm in training mode then the activation: the values, the gradients of
@@ -233,16 +232,12 @@ mod tests {
 
     #[test]
     fn values_and_gradients_equal_candle_batch_norm_in_training_mode() {
-        for (shape, act) in [
-            (vec![2, 3, 5, 7], Act::Leaky(0.2)),
-            (vec![1, 4, 3, 2, 6], Act::None),
-            (vec![3, 2, 9, 4], Act::Relu),
-            (vec![1, 2, 1, 1], Act::Leaky(0.1)),
-        ] {
-            let c = shape[1];
-            let x = ((rand_tensor(&shape, 1, DType::F64) * 3.0).unwrap() + 0.7).unwrap();
-            let g = rand_tensor(&[c], 2, DType::F64);
-            let b = rand_tensor(&[c], 3, DType::F64);
+        // Also one value per channel (a zero variance).
+        for (shape, act) in bn_cases()
+            .into_iter()
+            .chain([(vec![1, 2, 1, 1], Act::Leaky(0.1))])
+        {
+            let [x, g, b] = bn_inputs(&shape, 1);
             let r = rand_tensor(&shape, 4, DType::F64);
             let (want, want_g, _) = candle_reference(&x, &g, &b, &r, act);
             let (gx, gg, gb) = (
@@ -283,9 +278,7 @@ mod tests {
     #[test]
     fn returns_the_batch_statistics_candle_updates_its_running_values_with() {
         let shape = [2, 3, 5, 7];
-        let x = ((rand_tensor(&shape, 11, DType::F64) * 3.0).unwrap() + 0.7).unwrap();
-        let g = rand_tensor(&[3], 12, DType::F64);
-        let b = rand_tensor(&[3], 13, DType::F64);
+        let [x, g, b] = bn_inputs(&shape, 11);
         let r = rand_tensor(&shape, 14, DType::F64);
         let (_, _, [rm, rv]) = candle_reference(&x, &g, &b, &r, Act::None);
         let (_, stats) = batch_norm_act_train(&x, &g, &b, 1e-5, Act::None).unwrap();
@@ -302,10 +295,7 @@ mod tests {
 
     #[test]
     fn f32_equals_f64() {
-        let shape = [1, 4, 6, 9];
-        let x = ((rand_tensor(&shape, 21, DType::F64) * 3.0).unwrap() + 0.7).unwrap();
-        let g = rand_tensor(&[4], 22, DType::F64);
-        let b = rand_tensor(&[4], 23, DType::F64);
+        let [x, g, b] = bn_inputs(&[1, 4, 6, 9], 21);
         let want = values_f64(
             &batch_norm_act_train(&x, &g, &b, 1e-5, Act::Leaky(0.2))
                 .unwrap()

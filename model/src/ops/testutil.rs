@@ -126,3 +126,25 @@ pub(crate) fn candle_bn_train(
     };
     (y, bn, vars)
 }
+
+/// The shapes and activations the batch norms are checked against [`candle_bn_train`] on: 2-D
+/// and 3-D activations, every kind of activation.
+pub(crate) fn bn_cases() -> [(Vec<usize>, super::Act); 3] {
+    [
+        (vec![2, 3, 5, 7], super::Act::Leaky(0.2)),
+        (vec![1, 4, 3, 2, 6], super::Act::None),
+        (vec![3, 2, 9, 4], super::Act::Relu),
+    ]
+}
+
+/// Batch norm inputs for an f64 activation of `shape` (B, C, ...): `[x, gamma, beta]`, x
+/// uniform in [-2.3, 3.7] and gamma, beta per channel in [-1, 1], from the seeds `seed`,
+/// `seed + 1` and `seed + 2`.
+pub(crate) fn bn_inputs(shape: &[usize], seed: u64) -> [Tensor; 3] {
+    let c = shape[1];
+    [
+        ((rand_tensor(shape, seed, DType::F64) * 3.0).unwrap() + 0.7).unwrap(),
+        rand_tensor(&[c], seed + 1, DType::F64),
+        rand_tensor(&[c], seed + 2, DType::F64),
+    ]
+}

@@ -168,10 +168,10 @@ mod tiles;
 use padding::*;
 use threads::*;
 
+pub use crate::ops::ConvShape;
 pub use reference::conv_reference_i32;
 pub(crate) use rows::{RowEpi, RowInput, RowOut, RowRes, Src, SrcData, cl_stride, conv_rows};
 pub use rows::{row_cb, rows_supported, uses_rows};
-pub use crate::ops::ConvShape;
 pub use shapes::{PackedWeights, round_up4};
 pub use tiles::conv_run;
 
