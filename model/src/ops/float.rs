@@ -2,7 +2,8 @@
 //! access to candle's CPU storage as typed slices.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use std::ops::{Add, AddAssign, Mul, MulAssign, Sub, SubAssign};
+use rayon::prelude::*;
+use std::ops::{Add, AddAssign, Mul, MulAssign, Range, Sub, SubAssign};
 
 /// f32 or f64.
 pub(crate) trait Float:
@@ -23,7 +24,6 @@ pub(crate) trait Float:
     const ZERO: Self;
     const ONE: Self;
     fn of(v: f64) -> Self;
-    fn slice(s: &CpuStorage) -> Option<&[Self]>;
     fn slice_mut(s: &mut CpuStorage) -> Option<&mut [Self]>;
     fn storage(v: Vec<Self>) -> CpuStorage;
 }
@@ -36,12 +36,6 @@ macro_rules! float {
             const ONE: Self = 1.0;
             fn of(v: f64) -> Self {
                 v as $t
-            }
-            fn slice(s: &CpuStorage) -> Option<&[Self]> {
-                match s {
-                    CpuStorage::$variant(v) => Some(v),
-                    _ => None,
-                }
             }
             fn slice_mut(s: &mut CpuStorage) -> Option<&mut [Self]> {
                 match s {
@@ -58,6 +52,15 @@ macro_rules! float {
 float!(f32, F32);
 float!(f64, F64);
 
+/// The range of its storage's values that `l` points at, or an error naming `op` when the
+/// layout is not contiguous. Every custom op's input access goes through it.
+pub(crate) fn contiguous_range(l: &Layout, op: &str) -> Result<Range<usize>> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(a..b),
+        None => candle_core::bail!("{op}: input is not contiguous"),
+    }
+}
+
 /// The contiguous part of a storage a layout points at, writable (in-place ops).
 pub(crate) fn contiguous_mut<'a, T: Float>(
     s: &'a mut CpuStorage,
@@ -67,25 +70,21 @@ pub(crate) fn contiguous_mut<'a, T: Float>(
     let v = T::slice_mut(s).ok_or_else(|| {
         candle_core::Error::Msg(format!("{op}: unsupported dtype (f32, f64 only)"))
     })?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&mut v[a..b]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
+    Ok(&mut v[contiguous_range(l, op)?])
 }
 
-/// The contiguous part of a storage a layout points at.
-pub(crate) fn contiguous<'a, T: Float>(
+/// The one input of a custom op as the contiguous `T` values its layout points at, or an error
+/// naming `op` and the element type it expects. The custom ops of this crate (f32/f64 and
+/// int8) and of the training loss read their inputs through it.
+pub fn op_input<'a, T: candle_core::WithDType>(
     s: &'a CpuStorage,
     l: &Layout,
-    op: &'static str,
+    op: &str,
 ) -> Result<&'a [T]> {
-    let v = T::slice(s).ok_or_else(|| {
-        candle_core::Error::Msg(format!("{op}: unsupported dtype (f32, f64 only)"))
-    })?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
+    let v = s
+        .as_slice::<T>()
+        .map_err(|_| candle_core::Error::Msg(format!("{op}: expected {}", T::DTYPE.as_str())))?;
+    Ok(&v[contiguous_range(l, op)?])
 }
 
 /// The gradients of a two-input op with respect to its inputs.
@@ -116,6 +115,22 @@ pub(crate) trait PlaneMap: Copy + Send + Sync + 'static {
     fn adjoint<T: Float>(&self, g: &[T], planes: usize) -> Vec<T>;
 }
 
+/// The loop of every [`PlaneMap`]: `planes` output planes of `out_len` values, each written by
+/// `f(out_plane, src_plane)` from the matching plane of `src` (`in_len` values), the planes in
+/// parallel.
+pub(crate) fn map_planes<T: Float>(
+    src: &[T],
+    planes: usize,
+    (in_len, out_len): (usize, usize),
+    f: impl Fn(&mut [T], &[T]) + Send + Sync,
+) -> Vec<T> {
+    let mut out = vec![T::ZERO; planes * out_len];
+    out.par_chunks_mut(out_len)
+        .zip(src.par_chunks(in_len))
+        .for_each(|(o, s)| f(o, s));
+    out
+}
+
 /// A [`PlaneMap`] (`adjoint` false) or its adjoint as candle's `CustomOp1`; the backward of
 /// each is the other.
 #[derive(Clone, Copy)]
@@ -125,8 +140,21 @@ pub(crate) struct Linear<M> {
 }
 
 impl<M: PlaneMap> Linear<M> {
+    /// `map` on `x` (B, C, H, W) as a differentiable op, or `x` itself where the map keeps the
+    /// size.
+    pub(crate) fn apply(x: &Tensor, map: M) -> Result<Tensor> {
+        let (input, output) = map.sizes();
+        if input == output {
+            return Ok(x.clone());
+        }
+        x.contiguous()?.apply_op1(Self {
+            map,
+            adjoint: false,
+        })
+    }
+
     fn typed<T: Float>(&self, s: &CpuStorage, l: &Layout, planes: usize) -> Result<CpuStorage> {
-        let x = contiguous::<T>(s, l, M::SHORT)?;
+        let x = op_input::<T>(s, l, M::SHORT)?;
         Ok(T::storage(if self.adjoint {
             self.map.adjoint(x, planes)
         } else {
@@ -201,8 +229,8 @@ impl<O: FloatOp2> Op2<O> {
         l2: &Layout,
         dims: O::Dims,
     ) -> Result<CpuStorage> {
-        let a = contiguous::<T>(s1, l1, O::SHORT)?;
-        let b = contiguous::<T>(s2, l2, O::SHORT)?;
+        let a = op_input::<T>(s1, l1, O::SHORT)?;
+        let b = op_input::<T>(s2, l2, O::SHORT)?;
         Ok(T::storage(self.0.forward(a, b, dims)))
     }
 }
