@@ -2,9 +2,11 @@
 """`gousm infer` against OpenCV's SGBM on one stereo pair, side by side, alternated rounds.
 
 Each round runs `gousm infer` once (a fresh process, one cold forward pass, the way a user runs
-it; its own printed forward time is taken) and then OpenCV's SGBM 3-way (block 5, 2 threads) on
-the same pair at 64, 128 and 192 disparities (the network's range is 192 px). Prints medians
-and ranges. Needs opencv-contrib-python-headless (or opencv-python-headless) from PyPI.
+it; its own printed forward time is taken), then OpenCV's SGBM 3-way (block 5, 2 threads) on
+the same pair at 64, 128 and 192 disparities (the network's range is 192 px) in this process
+(warm: its buffers and threads exist after the first round), and SGBM at 64 disparities cold:
+the first call of a fresh process, as `gousm infer` is timed. Prints medians and ranges. Needs
+opencv-contrib-python-headless (or opencv-python-headless) from PyPI.
 
     target/release/gousm synth --out runs/p450 --count 1 --width 450 --height 375 --seed 424242
     python3 benches/tools/infer_vs_sgbm.py runs/p450/left/000000.png runs/p450/right/000000.png \
@@ -45,7 +47,18 @@ def main():
         m.compute(left, right)
         return (time.perf_counter() - t) * 1e3
 
-    times = {"gousm infer": [], "SGBM 64": [], "SGBM 128": [], "SGBM 192": []}
+    def sgbm_cold(n):
+        code = (
+            "import cv2,time,sys;cv2.setNumThreads(2);l=cv2.imread(sys.argv[1]);r=cv2.imread(sys.argv[2]);"
+            f"m=cv2.StereoSGBM_create(minDisparity=0,numDisparities={n},blockSize=5,P1=600,P2=2400,"
+            "mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY);t=time.perf_counter();m.compute(l,r);"
+            "print((time.perf_counter()-t)*1e3)")
+        p = subprocess.run([sys.executable, "-c", code, a.left, a.right], capture_output=True,
+                           text=True, check=True)
+        return float(p.stdout.strip())
+
+    times = {"gousm infer": [], "SGBM 64": [], "SGBM 128": [], "SGBM 192": [],
+             "SGBM 64 cold": []}
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [a.gousm, "infer", "--left", a.left, "--right", a.right, "--out", f"{tmp}/d.png"]
         for _ in range(a.rounds):
@@ -60,6 +73,8 @@ def main():
             for n in (64, 128, 192):
                 time.sleep(0.3)
                 times[f"SGBM {n}"].append(sgbm(n))
+            time.sleep(0.3)
+            times["SGBM 64 cold"].append(sgbm_cold(64))
     base = st.median(times["gousm infer"])
     for k, v in times.items():
         m = st.median(v)
