@@ -333,15 +333,8 @@ fn refinement_without_batch_norm_loads_batch_norm_weights_folded_by_their_runnin
     let want = net.forward(&l, &r, 3, false).unwrap();
     let got = folded.forward(&l, &r, 3, false).unwrap();
     for (s, (x, y)) in want.iter().zip(&got).enumerate() {
-        let d: f32 = (x - y)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
-        let m: f32 = x.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        let d = crate::ops::testutil::max_abs(&(x - y).unwrap());
+        let m = crate::ops::testutil::max_abs(x);
         assert!(
             d <= 1e-4 * m.max(1.0),
             "stage {s}: differs by {d} (values up to {m})"
