@@ -564,7 +564,13 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
         (s, s2, h)
     }
-    let files: [(&str, &[u8], &str, &[u8]); 11] = [
+    let files: [(&str, &[u8], &str, &[u8]); 12] = [
+        (
+            "wide-plain",
+            include_bytes!("../../weights/wide-plain.safetensors"),
+            include_str!("../../weights/wide-plain.json"),
+            include_bytes!("../../weights/wide-plain.int8.safetensors"),
+        ),
         (
             "wide-long5",
             include_bytes!("../../weights/wide-long5.safetensors"),
@@ -650,13 +656,17 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
     }
     // Printed by this test, with the FNV-1a of the bits in the comments. Every int8 row was
-    // calibrated with the 1e-3 clip except `wide` (3e-3). The rows from `wide-long5` to
+    // calibrated with the 1e-3 clip except `wide` (3e-3). The rows from `wide-plain` to
     // `wide-proxy` (the defaults from 2026-12-21 to now, newest first; since 2026-12-23 with
     // batch norm by the batch's statistics) were printed on an AMD EPYC Zen 5 with each of the
     // six int8 paths forced by `GOUSM_QUANT_PATH`, the same bits on all; `wide-sgm` on an AMD
     // EPYC Zen 4 (a Zen 3 prints the same bits); `wide` on the AMD EPYC (avx2-rows and
     // avx512-rows the same); `edge` on a 2-core Xeon with AVX-512 VNNI (a Zen 4 the same).
-    let want: [(&str, &str, usize, f64, f64); 44] = [
+    let want: [(&str, &str, usize, f64, f64); 48] = [
+        ("wide-plain", "f32", 0, 2330.209311, 59785.331989), // 0x2653ede7bc6f78d4
+        ("wide-plain", "f32", 3, 149811.411900, 3845567.001672), // 0xe4992ba2120fbf48
+        ("wide-plain", "int8", 0, 2285.917194, 57638.574415), // 0x8809374367fcc6ea
+        ("wide-plain", "int8", 3, 146850.910523, 3702173.250476), // 0xd2f30ad14b0074ca
         ("wide-long5", "f32", 0, 2130.062832, 51039.911811), // 0x3edfb9d78d0bbc92
         ("wide-long5", "f32", 3, 138326.367141, 3327199.900117), // 0x8ba5a5d8bea625d0
         ("wide-long5", "int8", 0, 2111.261134, 50229.366526), // 0x112b2484998302c3
