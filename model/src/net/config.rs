@@ -216,6 +216,15 @@ impl GousmConfig {
         c
     }
 
+    /// `wide-sgm` whose refinement stages carry conv biases and no batch norms
+    /// ([`RefineCfg::no_batch_norm`]): the same widths and MACs; the default weights' network.
+    pub fn wide_plain() -> Self {
+        let mut c = Self::wide_sgm();
+        c.name = "wide-plain".into();
+        c.refine = c.refine.map(RefineCfg::without_batch_norm);
+        c
+    }
+
     /// A very small configuration for tests. Every field spelled out, as in `paper` and `edge`:
     /// a preset reads as the table of widths it stands for.
     pub fn tiny() -> Self {
@@ -240,8 +249,15 @@ impl GousmConfig {
     }
 
     /// The names [`Self::preset`] knows, for help texts and errors.
-    pub const PRESETS: [&'static str; 6] =
-        ["edge", "wide", "wide-corr", "wide-sgm", "paper", "tiny"];
+    pub const PRESETS: [&'static str; 7] = [
+        "edge",
+        "wide",
+        "wide-corr",
+        "wide-sgm",
+        "wide-plain",
+        "paper",
+        "tiny",
+    ];
 
     /// A preset by name (one of [`Self::PRESETS`]).
     pub fn preset(name: &str) -> Option<Self> {
@@ -251,6 +267,7 @@ impl GousmConfig {
             "wide" => Some(Self::wide()),
             "wide-corr" => Some(Self::wide_corr()),
             "wide-sgm" => Some(Self::wide_sgm()),
+            "wide-plain" => Some(Self::wide_plain()),
             "tiny" => Some(Self::tiny()),
             _ => None,
         }

@@ -549,19 +549,19 @@ fn mac_counts_are_consistent() {
 
 #[test]
 fn presets_are_valid_and_serialise() {
-    for c in [
-        GousmConfig::paper(),
-        GousmConfig::edge(),
-        GousmConfig::wide(),
-        GousmConfig::wide_corr(),
-        GousmConfig::tiny(),
-    ] {
+    for name in GousmConfig::PRESETS {
+        let c = GousmConfig::preset(name).unwrap();
+        assert_eq!(c.name, name);
         c.validate().unwrap();
         let s = serde_json::to_string(&c).unwrap();
         let back: GousmConfig = serde_json::from_str(&s).unwrap();
         assert_eq!(back, c);
-        assert_eq!(GousmConfig::preset(&c.name), Some(c.clone()));
     }
+    // The default weights' network: wide-sgm's tensors but conv biases in its refinement.
+    let (plain, sgm) = (GousmConfig::wide_plain(), GousmConfig::wide_sgm());
+    assert!(plain.refine.iter().all(|r| r.no_batch_norm));
+    assert_eq!(macs(&plain, 384, 1248), macs(&sgm, 384, 1248));
+    assert!(sgm.grows_into(&plain));
     assert!(GousmConfig::preset("nope").is_none());
 }
 

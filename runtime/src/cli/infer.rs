@@ -53,7 +53,8 @@ pub struct Args {
     pub weights: Option<PathBuf>,
     /// Network configuration for weights without a config beside them: edge (runtime default),
     /// wide, wide-corr (wide with a local correlation in the refinement), wide-sgm (wide with
-    /// semi-global aggregation of its cost volume), paper (Tables 4-5) or tiny.
+    /// semi-global aggregation of its cost volume), wide-plain (wide-sgm with refinement stages
+    /// without batch norm: the default weights' network), paper (Tables 4-5) or tiny.
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(gousm_model::net::GousmConfig::PRESETS))]
     pub preset: Option<String>,
     /// Also write a colour picture of the disparity here (PNG): the magma map, dark = far,

@@ -97,8 +97,8 @@ struct Common {
     /// Validation data: "synthetic" (held-out scenes), a folder, or "none".
     #[arg(long)]
     val: Option<String>,
-    /// Network preset: edge, wide, wide-corr, wide-sgm, paper or tiny; or a network JSON as
-    /// written beside weights (NAME.json), to train a network that is no preset.
+    /// Network preset: edge, wide, wide-corr, wide-sgm, wide-plain, paper or tiny; or a network
+    /// JSON as written beside weights (NAME.json), to train a network that is no preset.
     #[arg(long)]
     preset: Option<String>,
     #[arg(long)]
