@@ -39,9 +39,12 @@ def main():
     if left is None or right is None:
         sys.exit(f"cannot read {a.left} or {a.right}")
 
+    # OpenCV's suggested penalties for 3 channels and block 5; both timings use the same matcher.
+    p1, p2 = 8 * 3 * 25, 32 * 3 * 25
+
     def sgbm(n):
         m = cv2.StereoSGBM_create(
-            minDisparity=0, numDisparities=n, blockSize=5, P1=8 * 3 * 25, P2=32 * 3 * 25,
+            minDisparity=0, numDisparities=n, blockSize=5, P1=p1, P2=p2,
             mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
         t = time.perf_counter()
         m.compute(left, right)
@@ -50,7 +53,7 @@ def main():
     def sgbm_cold(n):
         code = (
             "import cv2,time,sys;cv2.setNumThreads(2);l=cv2.imread(sys.argv[1]);r=cv2.imread(sys.argv[2]);"
-            f"m=cv2.StereoSGBM_create(minDisparity=0,numDisparities={n},blockSize=5,P1=600,P2=2400,"
+            f"m=cv2.StereoSGBM_create(minDisparity=0,numDisparities={n},blockSize=5,P1={p1},P2={p2},"
             "mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY);t=time.perf_counter();m.compute(l,r);"
             "print((time.perf_counter()-t)*1e3)")
         p = subprocess.run([sys.executable, "-c", code, a.left, a.right], capture_output=True,

@@ -72,8 +72,8 @@
 //!   `conv_in` and atrous convolutions carry a bias in place of the batch norm. Normalised by
 //!   the frame's own statistics, the refinement reads its disparity input relative to the
 //!   frame's spread and, on real frames unlike the synthetic ones, draws biased residuals (on
-//!   held-out real pairs the first refinement stage cost 5 points of D1 against stage 0; the
-//!   same weights with the refinement's batch norms frozen at their running statistics, 2).
+//!   held-out real pairs the first refinement stage cost 5.4 points of D1 against stage 0; the
+//!   same weights with the refinement's batch norms frozen at their running statistics, 2.7).
 //!   Without batch norm the stage computes the same function in training and at inference.
 //!   [`load_weights_grown`] starts it from weights with the batch norms, folded by their
 //!   running statistics.
@@ -124,12 +124,13 @@ mod weights;
 
 pub use config::{GousmConfig, NormStats, RefineCfg};
 pub use convert::{rgb_to_tensor, tensor_to_disparity};
-pub(crate) use layers::{BN_EPS, fold_batch_norm};
+pub(crate) use layers::BN_EPS;
 pub use model::{Gousm, STAGES, stage_factor};
 pub(crate) use model::{check_inputs, crop_to_stage, stage_correlation};
 pub use source::{WeightsSource, embedded};
 pub use spec::NetSpec;
 pub use stereo::{Precision, StereoNet};
+pub(crate) use weights::folded_batch_norm;
 pub use weights::{
     MacCount, build, config_path, load_config, load_weights, load_weights_bytes,
     load_weights_grown, macs, parse_config, save, tensor_names, trainable_vars,

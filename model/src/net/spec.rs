@@ -40,6 +40,9 @@ pub enum Residual {
     DisparityRelu,
 }
 
+/// The tensors of a batch norm, `NAME.bn.{..}`: gamma, beta and the running statistics.
+pub const BN_TENSORS: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
+
 /// One convolution.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ConvSpec {
@@ -129,7 +132,7 @@ impl ConvSpec {
         match self.norm {
             Norm::Bias => v.push((format!("{n}.bias"), vec![self.cout])),
             Norm::BatchNorm(_) => {
-                for t in ["weight", "bias", "running_mean", "running_var"] {
+                for t in BN_TENSORS {
                     v.push((format!("{n}.bn.{t}"), vec![self.cout]));
                 }
             }

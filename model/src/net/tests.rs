@@ -22,7 +22,7 @@ fn tiny_corr() -> GousmConfig {
 pub(crate) fn tiny_plain() -> GousmConfig {
     let mut c = GousmConfig::tiny();
     c.name = "tiny-plain".into();
-    c.refine = c.refine.map(|r| r.without_batch_norm());
+    c.refine = c.refine.map(RefineCfg::without_batch_norm);
     c
 }
 

@@ -3,7 +3,7 @@
 
 use super::config::GousmConfig;
 use super::model::Gousm;
-use super::spec::{ConvSpec, NetSpec, Norm, Refine, SemiGlobalParams};
+use super::spec::{BN_TENSORS, ConvSpec, NetSpec, Norm, Refine, SemiGlobalParams};
 use crate::error::{ModelError, Result};
 use crate::rng::Rng;
 use candle_core::{DType, Device, Tensor, Var};
@@ -207,9 +207,34 @@ fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Result<Option<Tensor>> {
     Ok(Some(Tensor::cat(&[saved, &z], 1)?))
 }
 
+/// The weight and bias of conv `name` in the tensors of a weights file, with its batch norm
+/// (`name.bn.*`) folded in by the running statistics: what the layer computes in eval mode.
+pub(crate) fn folded_batch_norm(
+    t: &HashMap<String, Tensor>,
+    name: &str,
+) -> Result<(Tensor, Tensor)> {
+    let get = |key: String| -> Result<Tensor> {
+        let v = t
+            .get(&key)
+            .ok_or_else(|| ModelError::Invalid(format!("weights: missing tensor {key}")))?;
+        Ok(v.to_dtype(DType::F32)?)
+    };
+    let bn = |part: &str| get(format!("{name}.bn.{part}"));
+    let (w, g, beta) = (get(format!("{name}.weight"))?, bn("weight")?, bn("bias")?);
+    let (mean, var) = (bn("running_mean")?, bn("running_var")?);
+    Ok(super::layers::fold_batch_norm(
+        &w,
+        &g,
+        &beta,
+        &mean,
+        &var,
+        super::layers::BN_EPS,
+    )?)
+}
+
 /// `file` with each batch norm that `cfg` replaces by a conv bias ([`Norm::Bias`] where the file
-/// has `NAME.bn.*` and no `NAME.bias`) folded into the conv's weight and bias, by its running
-/// statistics: the layer then computes what the batch norm computed in eval mode.
+/// has `NAME.bn.*` and no `NAME.bias`) folded into the conv's weight and bias
+/// ([`folded_batch_norm`]): the layer then computes what the batch norm computed in eval mode.
 fn fold_where_biased(
     file: &HashMap<String, Tensor>,
     cfg: &GousmConfig,
@@ -217,31 +242,18 @@ fn fold_where_biased(
     let mut out = file.clone();
     for spec in NetSpec::new(cfg).layers() {
         let n = &spec.name;
-        let bn = |part: &str| format!("{n}.bn.{part}");
         if spec.norm != Norm::Bias
             || file.contains_key(&format!("{n}.bias"))
-            || !file.contains_key(&bn("weight"))
+            || !file.contains_key(&format!("{n}.bn.weight"))
         {
             continue;
         }
-        let mut take = |key: String| {
-            out.remove(&key)
-                .ok_or_else(|| ModelError::Shape(format!("{key} missing beside {n}.bn.weight")))
-        };
-        let (g, beta) = (take(bn("weight"))?, take(bn("bias"))?);
-        let (mean, var) = (take(bn("running_mean"))?, take(bn("running_var"))?);
-        let w = take(format!("{n}.weight"))?;
-        let f32 = |t: &Tensor| t.to_dtype(DType::F32);
-        let (wf, bf) = super::layers::fold_batch_norm(
-            &f32(&w)?,
-            &f32(&g)?,
-            &f32(&beta)?,
-            &f32(&mean)?,
-            &f32(&var)?,
-            super::layers::BN_EPS,
-        )?;
-        out.insert(format!("{n}.weight"), wf);
-        out.insert(format!("{n}.bias"), bf);
+        let (w, b) = folded_batch_norm(file, n)?;
+        for part in BN_TENSORS {
+            out.remove(&format!("{n}.bn.{part}"));
+        }
+        out.insert(format!("{n}.weight"), w);
+        out.insert(format!("{n}.bias"), b);
     }
     Ok(out)
 }

@@ -492,19 +492,12 @@ fn get<'a>(t: &'a HashMap<String, Tensor>, name: &str) -> Result<&'a Tensor> {
 
 /// Folded (weight, bias) of conv `name` (with `name.bn.*` when `bn`).
 fn folded(t: &HashMap<String, Tensor>, name: &str, bn: bool) -> Result<(Tensor, Tensor)> {
-    let w = get(t, &format!("{name}.weight"))?.to_dtype(DType::F32)?;
-    if !bn {
-        let b = get(t, &format!("{name}.bias"))?.to_dtype(DType::F32)?;
-        return Ok((w, b));
+    if bn {
+        return crate::net::folded_batch_norm(t, name);
     }
-    let bn = |part: &str| -> Result<Tensor> {
-        Ok(get(t, &format!("{name}.bn.{part}"))?.to_dtype(DType::F32)?)
-    };
-    let (g, beta) = (bn("weight")?, bn("bias")?);
-    let (mean, var) = (bn("running_mean")?, bn("running_var")?);
-    Ok(crate::net::fold_batch_norm(
-        &w, &g, &beta, &mean, &var, BN_EPS,
-    )?)
+    let w = get(t, &format!("{name}.weight"))?.to_dtype(DType::F32)?;
+    let b = get(t, &format!("{name}.bias"))?.to_dtype(DType::F32)?;
+    Ok((w, b))
 }
 
 /// The conv weight of `name` as trained and a zero bias (the batch norm applied after it).
