@@ -70,6 +70,11 @@ fn cases() -> Vec<Case> {
             name: "paper refine3 atrous d2 32->32 @1/1 384x1248",
             shape: c2(1, 32, 32, 384, 1248, 3, 1, 2, 2),
         },
+        // wide-sgm presets (the default's network): the 3-D output layer
+        Case {
+            name: "wide 3D 3x3x3 16->1 24x48x156",
+            shape: c3(1, 16, 1, 24, 48, 156, 3, 1, 1, 1),
+        },
         // edge preset
         Case {
             name: "edge conv1 5x5/2 3->8 2x384x1248",

@@ -75,6 +75,13 @@
 //!   for `16 / cb` pixels is one 16/32/64-byte load spread over the lanes by `vpermd` (for one
 //!   channel: one load, `vpermt2d` over two, or a gather), the weights replicated over the pixels
 //!   at packing time; 8 vectors (8 x 16/cb pixels) per tile;
+//! * for one output channel of 16, 32 or 64 input channels at stride 1 (the 3-D output layer,
+//!   the refinement's `conv_out`), put the input channels in the lanes instead: a plain 64-byte
+//!   load holds `64 / cin_pad` whole pixels, `vpdpbusd` with the tap's weights repeated per
+//!   pixel leaves a pixel's sum over `cin_pad / 4` lanes, and pairwise lane sums after the taps
+//!   bring it to one lane a pixel (`channels_in_lanes`; the AVX2 rows do the same with 32-byte
+//!   loads for 16 or 32 channels). It replaces a gather per channel group and tap, which made
+//!   the 16->1 3-D layer slower in int8 than in f32;
 //! * apply the epilogue on the accumulator vectors (AVX-512: zero-point correction, `* s_in *
 //!   s_w[n] + bias`, activation, residual (u8 or f32), second activation, requantisation to u8
 //!   or f32 channels-first) with masked stores, instead of a scalar per-element callback; it is

@@ -141,15 +141,43 @@ pub(crate) struct Src<'a> {
     pub add: f32,
 }
 
+/// Whether a one-channel layer runs with its input channels in the lanes (`tile_lanes` of the
+/// AVX-512 rows, `CHANNEL_LANES` of the AVX2 rows): stride 1 along the row, and pixels of 16 or
+/// more channel bytes that tile a load of `vector_bytes` (64 for AVX-512, 32 for AVX2), so that
+/// one plain load holds whole consecutive pixels. Otherwise such a layer gathers one dword of
+/// every pixel per channel group, which on the 16-channel 3-D output layer cost more than its
+/// f32 form.
+pub(super) fn channels_in_lanes(shape: &ConvShape, vector_bytes: usize) -> bool {
+    let cp = shape.cin_pad();
+    shape.cout == 1
+        && shape.stride[2] == 1
+        && (16..=vector_bytes).contains(&cp)
+        && vector_bytes.is_multiple_of(cp)
+}
+
 /// Weights of the row kernels: for `cout <= 8`, `[taps][cin_pad/4][16 lanes][4]` with lane
-/// `p * cb + j` holding output channel `j` (replicated over the packed pixels `p`); for more
+/// `p * cb + j` holding output channel `j` (replicated over the packed pixels `p`); with
+/// `lanes` ([`channels_in_lanes`]) `[taps][64]`, byte `b` the weight of input channel
+/// `b % cin_pad` (the tap's weights repeated for every pixel of a 64-byte load); for 16+
 /// channels the tile packing itself.
-fn row_weights(w: &PackedWeights) -> Vec<i8> {
+fn row_weights(w: &PackedWeights, lanes: bool) -> Vec<i8> {
     let cb = row_cb(w.cout);
     if cb == 16 {
         return Vec::new();
     }
     let (taps, cg) = (w.taps(), w.groups());
+    if lanes {
+        let cp = cg * 4;
+        let mut r = vec![0i8; taps * 64];
+        for t in 0..taps {
+            for b in 0..64 {
+                let ch = b % cp;
+                // Channel 0's weights sit in lane 0 of the tile packing.
+                r[t * 64 + b] = w.data[(t * cg + ch / 4) * 64 + ch % 4];
+            }
+        }
+        return r;
+    }
     let mut r = vec![0i8; taps * cg * 64];
     for tg in 0..taps * cg {
         for lane in 0..16 {
@@ -212,10 +240,10 @@ pub(crate) fn conv_rows(
     if epi.spatial * shape.batch != m {
         return Err("epilogue: spatial size differs from the output".into());
     }
-    let rw = row_weights(w);
     // The padded fill's AVX-512 helpers follow the path, so that a forced AVX2 path measures
     // AVX2 code only.
     let avx512 = path == Path::Avx512Rows;
+    let rw = row_weights(w, channels_in_lanes(shape, if avx512 { 64 } else { 32 }));
     let o = shape.output();
     let rows = shape.batch * o[0] * o[1];
     #[cfg(target_arch = "x86_64")]
@@ -602,13 +630,16 @@ pub(super) mod x86rows {
         } else {
             2
         };
+        const T: usize = 8;
+        let lanes_mode = channels_in_lanes(shape, 64);
+        // Pixels of a full tile: `T` vectors, or for the channel lanes 16 loads per tap.
+        let big_px = if lanes_mode { 1024 / cp } else { T * np };
         for r in r0..r1 {
             let row_off = row_offset(shape, &p, r);
             let m_row = r * ow;
             let mut x0 = 0;
-            const T: usize = 8;
             while x0 < ow {
-                let big = x0 + T * np <= ow;
+                let big = x0 + big_px <= ow;
                 // SAFETY (all tiles): reads stay inside the padded buffer thanks to the slack.
                 let a = unsafe { base.add(row_off + x0 * step) };
                 unsafe {
@@ -632,6 +663,24 @@ pub(super) mod x86rows {
                                     (false, true) => blocks!(T, 1, ow - x0),
                                     (false, false) => blocks!(1, 1, 1),
                                 }
+                            }
+                        }
+                        1 if lanes_mode => {
+                            let wv = rw.as_ptr();
+                            macro_rules! lanes {
+                                ($t:expr, $nv:expr) => {{
+                                    let acc = tile_lanes::<$t, $nv>(a, &tap_off, wv);
+                                    e.store_packed::<$t>(&acc, m_row + x0, ow - x0);
+                                }};
+                            }
+                            // (cin_pad, full tile): `$t` vectors of 16 pixels from `$nv`
+                            // loads per tap of 64 / cin_pad pixels each.
+                            match (cp, big) {
+                                (16, true) => lanes!(4, 16),
+                                (16, false) => lanes!(1, 4),
+                                (32, true) => lanes!(2, 16),
+                                (32, false) => lanes!(1, 8),
+                                _ => lanes!(1, 16),
                             }
                         }
                         _ => {
@@ -666,7 +715,7 @@ pub(super) mod x86rows {
                         }
                     }
                 }
-                x0 += if big { T * np } else { np };
+                x0 += if big { big_px } else { np };
             }
         }
     }
@@ -796,6 +845,49 @@ pub(super) mod x86rows {
                     _ => _mm512_i32gather_epi32::<1>(gidx, ai.add(g * 4) as *const i32),
                 }
             })
+        }
+    }
+
+    /// One output channel of 16, 32 or 64 input channels at stride 1 ([`channels_in_lanes`]):
+    /// the input channels in the lanes. At every tap, `NV` plain 64-byte loads hold `NV * 64 /
+    /// cp` consecutive pixels whole; `vpdpbusd` with the tap's weights repeated per pixel
+    /// (`w`: `[taps][64]`) leaves each pixel's sum spread over its `cp / 4` lanes. After the
+    /// taps, pairwise sums of neighbouring lanes (`vpermt2d` of even and odd lanes of two
+    /// vectors) halve the lanes per pixel until each of the `T` vectors holds 16 pixels, one
+    /// lane each, in order. Exact: the same i32 sums in another order (wrapping addition is
+    /// associative). `NV = T * cp / 4`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    unsafe fn tile_lanes<const T: usize, const NV: usize>(
+        a: *const u8,
+        tap_off: &[isize],
+        w: *const i8,
+    ) -> [__m512i; T] {
+        unsafe {
+            let mut acc = [_mm512_setzero_si512(); NV];
+            for (t, &off) in tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wv = _mm512_loadu_si512(w.add(t * 64) as *const __m512i);
+                for (i, acc_i) in acc.iter_mut().enumerate() {
+                    let v = _mm512_loadu_si512(at.add(i * 64) as *const __m512i);
+                    *acc_i = _mm512_dpbusd_epi32(*acc_i, v, wv);
+                }
+            }
+            let even: [i32; 16] = std::array::from_fn(|l| 2 * l as i32);
+            let even = _mm512_loadu_si512(even.as_ptr() as *const __m512i);
+            let odd = _mm512_add_epi32(even, _mm512_set1_epi32(1));
+            let mut n = NV;
+            while n > T {
+                for i in 0..n / 2 {
+                    let (x, y) = (acc[2 * i], acc[2 * i + 1]);
+                    acc[i] = _mm512_add_epi32(
+                        _mm512_permutex2var_epi32(x, even, y),
+                        _mm512_permutex2var_epi32(x, odd, y),
+                    );
+                }
+                n /= 2;
+            }
+            std::array::from_fn(|i| acc[i])
         }
     }
 

@@ -12,8 +12,9 @@
 //!   AVX2 tiles' split kernel instead ([`uses_rows`]).
 //! * The activations of a half come from one dword broadcast (16 channels: one pixel per
 //!   vector, both halves; 8 channels: one pixel per half), two broadcasts (4 channels: two
-//!   pixels per half) or plain loads (1 channel, 4- or 8-byte pixels: eight pixels per half)
-//!   and a dword gather for wider pixels.
+//!   pixels per half) or plain loads (1 channel, 4- or 8-byte pixels: eight pixels per half),
+//!   for 1 channel of 16 or 32 input channels at stride 1 plain loads of whole pixels with
+//!   the channels in the lanes (`CHANNEL_LANES`), and a dword gather for other wide pixels.
 //! * The epilogue is the AVX-512 one written over 16 plain lanes ([`Epi::lanes16`]): the same
 //!   operations in the same order, so the outputs are bit-identical (tested); LLVM vectorises
 //!   the lane loops for AVX2.
@@ -45,6 +46,7 @@ pub(super) unsafe fn run_rows(c: &RowCall, r0: usize, r1: usize) {
         16 => CHANNELS16,
         8 => CHANNELS8,
         4 => CHANNELS4,
+        _ if super::rows::channels_in_lanes(shape, 32) => CHANNEL_LANES,
         _ if step == 4 => PIXELS1_DENSE,
         _ if step == 8 => PIXELS1_PAIRS,
         _ => PIXELS1_GATHER,
@@ -66,6 +68,7 @@ pub(super) unsafe fn run_rows(c: &RowCall, r0: usize, r1: usize) {
             CHANNELS4 => rows.run::<CHANNELS4>(r0, r1),
             PIXELS1_DENSE => rows.run::<PIXELS1_DENSE>(r0, r1),
             PIXELS1_PAIRS => rows.run::<PIXELS1_PAIRS>(r0, r1),
+            CHANNEL_LANES => rows.run::<CHANNEL_LANES>(r0, r1),
             _ => rows.run::<PIXELS1_GATHER>(r0, r1),
         }
     }
@@ -151,6 +154,9 @@ const PIXELS1_DENSE: u8 = 3;
 const PIXELS1_PAIRS: u8 = 4;
 /// One output channel, wider pixels: sixteen pixels per vector, a dword gather per half.
 const PIXELS1_GATHER: u8 = 5;
+/// One output channel of 16 or 32 input channels at stride 1: the input channels in the lanes
+/// ([`Kernel::channel_lanes`]), plain loads instead of the gather.
+const CHANNEL_LANES: u8 = 6;
 
 /// The operands of one tile: the tap (0, 0, 0) of its first pixel in the padded input.
 struct Kernel<'a> {
@@ -168,6 +174,15 @@ impl Kernel<'_> {
     #[inline]
     #[target_feature(enable = "avx2")]
     unsafe fn tile<const V: usize, const M: u8>(&self, w: *const i8) -> [[i32; 16]; V] {
+        if M == CHANNEL_LANES {
+            // SAFETY: as this function.
+            return std::array::from_fn(|i| unsafe {
+                match self.cg {
+                    4 => self.channel_lanes::<8>(w, i * 16),
+                    _ => self.channel_lanes::<16>(w, i * 16),
+                }
+            });
+        }
         unsafe {
             let flip = _mm256_set1_epi8(0x80u8 as i8);
             let ones = _mm256_set1_epi16(1);
@@ -253,6 +268,46 @@ impl Kernel<'_> {
                 _mm256_storeu_si256(o.as_mut_ptr().add(8) as *mut __m256i, a[1]);
             }
             out
+        }
+    }
+
+    /// The 16 pixels from `px0` of a one-channel layer with the input channels in the lanes
+    /// (the AVX-512 `tile_lanes`): at every tap `NV` 32-byte loads hold the pixels whole (`32 /
+    /// cp` each), multiplied by the tap's weights repeated per pixel (`w`: `[taps][64]`, the
+    /// first 32 bytes used) with the sign kernel; each pixel's sum is then spread over its `cp
+    /// / 4` lanes, added up after the taps. `NV = cp / 2`.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    unsafe fn channel_lanes<const NV: usize>(&self, w: *const i8, px0: usize) -> [i32; 16] {
+        unsafe {
+            let flip = _mm256_set1_epi8(0x80u8 as i8);
+            let ones = _mm256_set1_epi16(1);
+            let mut acc = [_mm256_setzero_si256(); NV];
+            let a = self.a.add(px0 * self.step);
+            for (t, &off) in self.tap_off.iter().enumerate() {
+                let at = a.offset(off);
+                let wv = _mm256_loadu_si256(w.add(t * 64) as *const __m256i);
+                for (i, acc_i) in acc.iter_mut().enumerate() {
+                    let s = _mm256_xor_si256(
+                        _mm256_loadu_si256(at.add(i * 32) as *const __m256i),
+                        flip,
+                    );
+                    let pr = _mm256_maddubs_epi16(_mm256_abs_epi8(s), _mm256_sign_epi8(wv, s));
+                    *acc_i = _mm256_add_epi32(*acc_i, _mm256_madd_epi16(pr, ones));
+                }
+            }
+            // Lane l of load i is lane i * 8 + l of the pixels' run: pixel p owns `NV / 2`.
+            let mut flat = [[0i32; 8]; NV];
+            for (f, a) in flat.iter_mut().zip(&acc) {
+                _mm256_storeu_si256(f.as_mut_ptr() as *mut __m256i, *a);
+            }
+            let flat = flat.as_flattened();
+            let per = NV / 2;
+            std::array::from_fn(|p| {
+                flat[p * per..(p + 1) * per]
+                    .iter()
+                    .fold(0i32, |s, &v| s.wrapping_add(v))
+            })
         }
     }
 }
