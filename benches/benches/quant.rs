@@ -29,7 +29,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use gousm_model::ops::{Conv2dCfg, Conv3dCfg};
 use gousm_model::quant::kernel::{ConvShape, PackedWeights, Path, conv_i32};
-use gousm_model::quant::ops::{Act, OutKind, QAct, QConv, QParams};
+use gousm_model::quant::ops::{Act, OutKind, QAct, QConv, QParams, QuantizedWeights};
 use gousm_model::rng::Rng;
 
 struct Case {
@@ -193,9 +193,8 @@ fn main() -> candle_core::Result<()> {
         };
         let wf = Tensor::randn(0f32, 0.05, wdims, &dev)?;
         let q = QParams::from_range(-1.0, 3.0);
-        let mut conv = QConv::from_f32(
-            &wf,
-            None,
+        let mut conv = QConv::new(
+            QuantizedWeights::from_f32(&wf, None)?,
             s.stride[1],
             s.pad[1],
             s.dilation[1],

@@ -129,8 +129,8 @@ use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::ops::{
-    BatchStatsNorm, OutKind, OutSlot, Part, QAct, QConv, QParams, Residual as QResidual,
-    dequantize_cl_to_cf_into, kept_tensor, quantize_weights, with_values,
+    BatchStatsNorm, ChannelsLast, OutKind, OutSlot, Part, QAct, QConv, QParams, QuantizedWeights,
+    Residual as QResidual, dequantize_cl_to_cf_into, kept_tensor, with_values,
 };
 use crate::error::{ModelError, Result};
 use crate::net::spec::{ConvSpec, Dims, Layout, NetSpec, Norm, Residual, SemiGlobalParams};
@@ -241,28 +241,31 @@ impl Layer {
     fn kernel(&self) -> Vec<usize> {
         self.spec.kernel_dims()
     }
-    /// The activation fused into the convolution: none when a batch norm by the batch's
-    /// statistics follows it (the activation comes after the normalisation).
-    /// The layer's int8 convolution: weights `wq` (symmetric int8 per output channel, scales
-    /// `scales`) and `bias`, the spec's geometry and activations, its batch-statistics norm.
-    fn int8_conv(
-        &self,
-        wq: &[i8],
-        scales: Vec<f32>,
-        bias: Vec<f32>,
-        input_q: QParams,
-        out: OutKind,
-    ) -> candle_core::Result<QConv> {
+    /// Int8 weights `wq` (symmetric per output channel, scales `scales`) and `bias` as loaded
+    /// from an int8 file, for the spec's sizes.
+    fn loaded_weights(&self, wq: Vec<i8>, scales: Vec<f32>, bias: Vec<f32>) -> QuantizedWeights {
         let k = self.spec.kernel;
-        let kernel = if self.is3d() { [k; 3] } else { [1, k, k] };
-        let mut q = QConv::from_quantized(
+        QuantizedWeights {
             wq,
             scales,
             bias,
-            self.spec.cin,
-            self.spec.cout,
-            kernel,
-            self.is3d(),
+            cin: self.spec.cin,
+            cout: self.spec.cout,
+            kernel: if self.is3d() { [k; 3] } else { [1, k, k] },
+            is3d: self.is3d(),
+        }
+    }
+
+    /// The layer's int8 convolution of `weights`: the spec's geometry and activations, its
+    /// batch-statistics norm.
+    fn int8_conv(
+        &self,
+        weights: QuantizedWeights,
+        input_q: QParams,
+        out: OutKind,
+    ) -> candle_core::Result<QConv> {
+        let mut q = QConv::new(
+            weights,
             self.spec.stride,
             self.spec.padding(),
             self.spec.dilation,
@@ -275,6 +278,8 @@ impl Layer {
         Ok(q)
     }
 
+    /// The activation fused into the convolution: none when a batch norm by the batch's
+    /// statistics follows it (the activation comes after the normalisation).
     fn conv_act(&self) -> Act {
         if self.uses_batch_stats() {
             Act::None
@@ -639,10 +644,7 @@ impl QuantGousm {
             } else {
                 OutKind::F32
             };
-            let wf: Vec<f32> = w.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-            let (wq, scales) = quantize_weights(&wf, l.spec.cout);
-            let bias = b.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-            l.q = Some(l.int8_conv(&wq, scales, bias, input_q, out)?);
+            l.q = Some(l.int8_conv(QuantizedWeights::from_f32(w, Some(b))?, input_q, out)?);
         }
         // Every layer int8 by default (the measured choice, see the module doc);
         // `set_f32_layers` overrides.
@@ -905,7 +907,7 @@ impl QuantGousm {
                     ));
                 }
             };
-            let q = l.int8_conv(&wq, ws, bias, input_q, out)?;
+            let q = l.int8_conv(l.loaded_weights(wq, ws, bias), input_q, out)?;
             if m.f32 {
                 let mut shape = vec![l.spec.cout, l.spec.cin];
                 shape.extend_from_slice(&l.kernel());
@@ -1438,15 +1440,10 @@ impl<'a> Graph<'a> {
             V::F(t) => return Ok(t.clone()),
             V::Q(a) => a,
         };
-        let d = a.t.dims();
-        let (b, cp) = (d[0], d[d.len() - 1]);
-        let sp = &d[1..d.len() - 1];
-        let mut dims = vec![b, a.c];
-        dims.extend_from_slice(sp);
-        let s: usize = sp.iter().product();
-        self.kept_f32(label, key, &dims, |out| {
+        let cl = ChannelsLast::of(a.t.dims(), a.c);
+        self.kept_f32(label, key, &cl.cf_dims, |out| {
             with_values(&a.t, |x: &[u8]| {
-                dequantize_cl_to_cf_into(x, b, a.c, cp, s, a.q, out);
+                dequantize_cl_to_cf_into(x, &cl, a.q, out);
                 Ok(())
             })
         })

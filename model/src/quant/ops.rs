@@ -102,30 +102,51 @@ pub fn quantize_cf_to_cl(x: &[f32], b: usize, c: usize, s: usize, q: QParams) ->
     out
 }
 
-/// u8 channels-last (`cp` channels stored) -> f32 channels-first with `c` channels.
-pub fn dequantize_cl_to_cf(
-    x: &[u8],
-    b: usize,
-    c: usize,
-    cp: usize,
-    s: usize,
-    q: QParams,
-) -> Vec<f32> {
-    let mut out = vec![0f32; b * c * s];
-    dequantize_cl_to_cf_into(x, b, c, cp, s, q, &mut out);
+/// A u8 channels-last activation's layout, `(B, [D,] H, W, Cp)` holding `c` real channels, and
+/// the channels-first shape `(B, C, [D,] H, W)` it dequantises to: read once from the tensor's
+/// dims for the dequantising op and for the int8 graph's kept f32 tensors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChannelsLast {
+    /// Batch items.
+    pub b: usize,
+    /// Real channels.
+    pub c: usize,
+    /// Channels stored per position (`c` rounded up to a multiple of 4).
+    pub cp: usize,
+    /// Positions per batch item.
+    pub s: usize,
+    /// The channels-first dims.
+    pub cf_dims: Vec<usize>,
+}
+
+impl ChannelsLast {
+    /// The layout of a u8 channels-last tensor of `dims` (batch, spatial dims, stored channels)
+    /// with `c` real channels.
+    pub fn of(dims: &[usize], c: usize) -> Self {
+        let (b, cp) = (dims[0], dims[dims.len() - 1]);
+        let spatial = &dims[1..dims.len() - 1];
+        let mut cf_dims = vec![b, c];
+        cf_dims.extend_from_slice(spatial);
+        Self {
+            b,
+            c,
+            cp,
+            s: spatial.iter().product(),
+            cf_dims,
+        }
+    }
+}
+
+/// u8 channels-last -> f32 channels-first with the real channels of `l`.
+pub fn dequantize_cl_to_cf(x: &[u8], l: &ChannelsLast, q: QParams) -> Vec<f32> {
+    let mut out = vec![0f32; l.b * l.c * l.s];
+    dequantize_cl_to_cf_into(x, l, q, &mut out);
     out
 }
 
 /// [`dequantize_cl_to_cf`] into `out` (`b * c * s` values).
-pub fn dequantize_cl_to_cf_into(
-    x: &[u8],
-    b: usize,
-    c: usize,
-    cp: usize,
-    s: usize,
-    q: QParams,
-    out: &mut [f32],
-) {
+pub fn dequantize_cl_to_cf_into(x: &[u8], l: &ChannelsLast, q: QParams, out: &mut [f32]) {
+    let (b, c, cp, s) = (l.b, l.c, l.cp, l.s);
     for bi in 0..b {
         for ci in 0..c {
             let dst = &mut out[(bi * c + ci) * s..(bi * c + ci + 1) * s];
@@ -176,14 +197,9 @@ impl CustomOp1 for DequantizeOp {
                 self.c
             )));
         }
-        let cp = dims[dims.len() - 1];
-        let b = dims[0];
-        let sp = &dims[1..dims.len() - 1];
-        let s: usize = sp.iter().product();
-        let out = dequantize_cl_to_cf(x, b, self.c, cp, s, self.q);
-        let mut od = vec![b, self.c];
-        od.extend_from_slice(sp);
-        Ok((CpuStorage::F32(out), Shape::from(od)))
+        let cl = ChannelsLast::of(dims, self.c);
+        let out = dequantize_cl_to_cf(x, &cl, self.q);
+        Ok((CpuStorage::F32(out), Shape::from(cl.cf_dims)))
     }
 }
 
@@ -273,19 +289,25 @@ pub fn quantize_weights(w: &[f32], cout: usize) -> (Vec<i8>, Vec<f32>) {
     (q, scales)
 }
 
-impl QConv {
-    /// Builds from f32 weights `(cout, cin, [kd,] kh, kw)` (BN already folded) and bias.
-    #[allow(clippy::too_many_arguments)]
-    pub fn from_f32(
-        weight: &Tensor,
-        bias: Option<&Tensor>,
-        stride: usize,
-        pad: usize,
-        dilation: usize,
-        input_q: QParams,
-        act: Act,
-        out: OutKind,
-    ) -> candle_core::Result<Self> {
+/// The int8 weights of one convolution: symmetric per-output-channel values
+/// `(cout, cin, [kd,] kh, kw)` with their scales, the f32 bias (BN already folded) and the sizes
+/// they are for. From f32 weights ([`Self::from_f32`]) or as loaded from an int8 file.
+#[derive(Clone, Debug)]
+pub struct QuantizedWeights {
+    pub wq: Vec<i8>,
+    /// Per-channel weight scales.
+    pub scales: Vec<f32>,
+    pub bias: Vec<f32>,
+    pub cin: usize,
+    pub cout: usize,
+    /// (kd, kh, kw); kd = 1 for a 2-D conv.
+    pub kernel: [usize; 3],
+    pub is3d: bool,
+}
+
+impl QuantizedWeights {
+    /// Quantises f32 weights `(cout, cin, [kd,] kh, kw)` and takes the bias (zeros when absent).
+    pub fn from_f32(weight: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Self> {
         let dims = weight.dims().to_vec();
         let (cout, cin, kernel, is3d) = match dims.len() {
             4 => (dims[0], dims[1], [1, dims[2], dims[3]], false),
@@ -293,26 +315,28 @@ impl QConv {
             _ => return Err(err(format!("qconv: weight shape {dims:?}"))),
         };
         let wf: Vec<f32> = weight.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-        let (wq, w_scale) = quantize_weights(&wf, cout);
+        let (wq, scales) = quantize_weights(&wf, cout);
         let bias = match bias {
             Some(b) => b.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?,
             None => vec![0.0; cout],
         };
-        Self::from_quantized(
-            &wq, w_scale, bias, cin, cout, kernel, is3d, stride, pad, dilation, input_q, act, out,
-        )
+        Ok(Self {
+            wq,
+            scales,
+            bias,
+            cin,
+            cout,
+            kernel,
+            is3d,
+        })
     }
+}
 
-    /// Builds from already quantised weights (e.g. loaded from safetensors).
-    #[allow(clippy::too_many_arguments)]
-    pub fn from_quantized(
-        wq: &[i8],
-        w_scale: Vec<f32>,
-        bias: Vec<f32>,
-        cin: usize,
-        cout: usize,
-        kernel: [usize; 3],
-        is3d: bool,
+impl QConv {
+    /// The convolution of `weights` with the same stride, padding and dilation on every spatial
+    /// axis (a 2-D conv's depth axis is the identity), packing the weights once.
+    pub fn new(
+        weights: QuantizedWeights,
         stride: usize,
         pad: usize,
         dilation: usize,
@@ -320,10 +344,19 @@ impl QConv {
         act: Act,
         out: OutKind,
     ) -> candle_core::Result<Self> {
+        let QuantizedWeights {
+            wq,
+            scales: w_scale,
+            bias,
+            cin,
+            cout,
+            kernel,
+            is3d,
+        } = weights;
         if w_scale.len() != cout || bias.len() != cout {
             return Err(err("qconv: scale/bias length differs from cout"));
         }
-        let w = PackedWeights::pack(wq, cout, cin, kernel).map_err(err)?;
+        let w = PackedWeights::pack(&wq, cout, cin, kernel).map_err(err)?;
         let (s3, p3, d3) = if is3d {
             ([stride; 3], [pad; 3], [dilation; 3])
         } else {
@@ -372,32 +405,7 @@ impl QConv {
     /// u8 channels-last tensor quantised with `input_q`; optionally adds `residual` before
     /// `post_act`.
     pub fn forward(&self, x: &Tensor, residual: Option<&Residual>) -> candle_core::Result<Tensor> {
-        self.call(x, self.input_q, residual, self.out, None)
-    }
-
-    /// As [`Self::forward`] / [`Self::forward_q`] with the input parameters and the output kind
-    /// given here (`input_q` describes a u8 input, or quantises an f32 one).
-    pub fn forward_ex(
-        &self,
-        x: &Tensor,
-        input_q: QParams,
-        residual: Option<&Residual>,
-        out: OutKind,
-    ) -> candle_core::Result<Tensor> {
-        self.call(x, input_q, residual, out, None)
-    }
-
-    /// [`Self::forward_ex`], the output written into the tensor of `slot` when it has the
-    /// output's dims and type (see [`OutSlot`]).
-    pub fn forward_ex_in(
-        &self,
-        x: &Tensor,
-        input_q: QParams,
-        residual: Option<&Residual>,
-        out: OutKind,
-        slot: Option<&mut OutSlot>,
-    ) -> candle_core::Result<Tensor> {
-        self.call(x, input_q, residual, out, slot)
+        self.forward_ex_in(x, self.input_q, residual, self.out, None)
     }
 
     /// Runs the conv on a quantised activation (its own parameters are used).
@@ -408,10 +416,13 @@ impl QConv {
                 x.c, self.cin
             )));
         }
-        self.call(&x.t, x.q, residual, self.out, None)
+        self.forward_ex_in(&x.t, x.q, residual, self.out, None)
     }
 
-    fn call(
+    /// As [`Self::forward`] / [`Self::forward_q`] with the input parameters and the output kind
+    /// given here (`input_q` describes a u8 input, or quantises an f32 one), the output written
+    /// into the tensor of `slot` when it has the output's dims and type (see [`OutSlot`]).
+    pub fn forward_ex_in(
         &self,
         x: &Tensor,
         input_q: QParams,
@@ -439,7 +450,7 @@ impl QConv {
         }
     }
 
-    /// [`Self::call`] with a u8 output kept in `slot`.
+    /// [`Self::forward_ex_in`] with a u8 output kept in `slot`.
     fn call_in(
         &self,
         x: &Tensor,

@@ -4,7 +4,9 @@
 
 use crate::net::{GousmConfig, build, rgb_to_tensor};
 use crate::ops::{Conv2dCfg, Conv3dCfg, conv2d, conv3d};
-use crate::quant::ops::{Act, OutKind, QAct, QConv, QParams, Residual, quantize_weights};
+use crate::quant::ops::{
+    Act, OutKind, QAct, QConv, QParams, QuantizedWeights, Residual, quantize_weights,
+};
 use crate::quant::{QuantGousm, StereoNet};
 use crate::synth::{SynthConfig, render_pair};
 use candle_core::{Device, Tensor};
@@ -22,6 +24,19 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     let m = || (a - b)?.abs()?.mean_all()?.to_scalar::<f32>();
     m().unwrap()
+}
+
+/// The int8 convolution of f32 weights `wt` and bias `b` with `[stride, padding, dilation]`.
+fn qconv(
+    wt: &Tensor,
+    b: Option<&Tensor>,
+    [stride, pad, dilation]: [usize; 3],
+    input_q: QParams,
+    act: Act,
+    out: OutKind,
+) -> QConv {
+    let weights = QuantizedWeights::from_f32(wt, b).unwrap();
+    QConv::new(weights, stride, pad, dilation, input_q, act, out).unwrap()
 }
 
 /// Worst-case error of a quantised conv output against f32: per output channel
@@ -58,8 +73,14 @@ fn qconv2d_within_quantisation_error() {
         };
         let want = conv2d(&x, &wt, Some(&b), cfg).unwrap();
         let q = QParams::from_range(-1.0, 2.0);
-        let conv =
-            QConv::from_f32(&wt, Some(&b), stride, pad, dil, q, Act::None, OutKind::F32).unwrap();
+        let conv = qconv(
+            &wt,
+            Some(&b),
+            [stride, pad, dil],
+            q,
+            Act::None,
+            OutKind::F32,
+        );
         // f32 input quantised inside the op, and a pre-quantised u8 input: the same result.
         let got = conv.forward(&x, None).unwrap();
         let xq = QAct::quantize(&x, q).unwrap();
@@ -100,7 +121,7 @@ fn qconv3d_leaky_residual_requantised() {
     let lo = all.min(0).unwrap().to_scalar::<f32>().unwrap();
     let hi = all.max(0).unwrap().to_scalar::<f32>().unwrap();
     let qo = QParams::from_range(lo, hi);
-    let conv = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::Leaky(0.2), OutKind::U8(qo)).unwrap();
+    let conv = qconv(&wt, None, [1, 1, 1], qi, Act::Leaky(0.2), OutKind::U8(qo));
     let xq = QAct::quantize(&x, qi).unwrap();
     let out = conv
         .forward_q(&xq, Some(&Residual::U8(xq.clone())))
@@ -363,8 +384,7 @@ fn fused_epilogue_case(path: crate::quant::Path) {
                     Some(Residual::F32(res_f.clone())),
                     Some(Residual::U8(res_q.clone())),
                 ] {
-                    let mut conv =
-                        QConv::from_f32(&wt, Some(&b), 1, dil, dil, q_in, act, out).unwrap();
+                    let mut conv = qconv(&wt, Some(&b), [1, dil, dil], q_in, act, out);
                     conv.post_act = if i % 2 == 0 { Act::Relu } else { Act::None };
                     conv.path = crate::quant::Path::Scalar;
                     // u8 input, and f32 input quantised inside the op.
@@ -417,8 +437,7 @@ fn forward_parts_case(path: crate::quant::Path) {
     let a = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
     let b = Tensor::rand(-1f32, 2.0, (1, 3, 7, 37), &dev).unwrap();
     let wt = Tensor::randn(0f32, 0.2, (8, 3, 5, 5), &dev).unwrap();
-    let mut conv =
-        QConv::from_f32(&wt, None, 2, 2, 1, q_in, Act::Leaky(0.2), OutKind::F32).unwrap();
+    let mut conv = qconv(&wt, None, [2, 2, 1], q_in, Act::Leaky(0.2), OutKind::F32);
     conv.path = path;
     let want = conv
         .forward(&Tensor::cat(&[&a, &b], 0).unwrap(), None)
@@ -436,7 +455,7 @@ fn forward_parts_case(path: crate::quant::Path) {
     let fq = QAct::quantize(&f, QParams::from_range(-1.0, 2.0)).unwrap();
     let x3 = Tensor::rand(-1f32, 1.0, (1, 3, 6, 40), &dev).unwrap();
     let wt = Tensor::randn(0f32, 0.2, (8, 10, 3, 3), &dev).unwrap();
-    let mut conv = QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::None, OutKind::F32).unwrap();
+    let mut conv = qconv(&wt, None, [1, 1, 1], q_in, Act::None, OutKind::F32);
     conv.path = path;
     let cat = Tensor::cat(
         &[
@@ -524,8 +543,14 @@ fn gwc_part_case(path: crate::quant::Path) {
     let (groups, levels) = (4, 5);
     let q_in = QParams::from_range(-1.5, 2.5);
     let wt = Tensor::randn(0f32, 0.2, (8, groups, 3, 3, 3), &dev).unwrap();
-    let mut conv =
-        QConv::from_f32(&wt, None, 1, 1, 1, q_in, Act::Leaky(0.2), OutKind::U8(q_in)).unwrap();
+    let mut conv = qconv(
+        &wt,
+        None,
+        [1, 1, 1],
+        q_in,
+        Act::Leaky(0.2),
+        OutKind::U8(q_in),
+    );
     conv.path = path;
     let vol = crate::ops::gwc_volume(&fl, &fr, groups, levels).unwrap();
     let want = conv.forward(&vol, None).unwrap();
@@ -822,7 +847,7 @@ fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool, cout: usize)
     let gamma = Tensor::rand(0.5f32, 1.5, cout, &dev).unwrap();
     let beta = Tensor::rand(-0.5f32, 0.5, cout, &dev).unwrap();
     let (act, post) = (Act::Leaky(0.2), Act::Relu);
-    let mut plain = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::None, OutKind::F32).unwrap();
+    let mut plain = qconv(&wt, None, [1, 1, 1], qi, Act::None, OutKind::F32);
     plain.path = path;
     let xq = QAct::quantize(&x, qi).unwrap();
     let y = plain.forward_q(&xq, None).unwrap();
@@ -846,7 +871,7 @@ fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool, cout: usize)
         .unwrap();
         let qo = QParams::from_range(0.0, max_abs(&want));
         for out in [OutKind::F32, OutKind::U8(qo)] {
-            let mut conv = QConv::from_f32(&wt, None, 1, 1, 1, qi, Act::None, out).unwrap();
+            let mut conv = qconv(&wt, None, [1, 1, 1], qi, Act::None, out);
             conv.path = path;
             conv.norm = Some(Arc::new(BatchStatsNorm {
                 gamma: to_f64(&gamma),
