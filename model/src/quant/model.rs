@@ -975,7 +975,8 @@ impl QuantGousm {
 
     /// Times every conv layer in f32 and in int8 (all layers int8, whatever the choice) over
     /// `reps` forward passes (all stages) and returns the medians, plus the medians of the whole
-    /// forward in f32, all-int8 and the chosen mix.
+    /// forward in f32, all-int8 and the chosen mix. The three kinds of pass alternate, each
+    /// timed pass right after an untimed one of its own kind.
     pub fn profile(&self, left: &Tensor, right: &Tensor, reps: usize) -> Result<Profile> {
         let reps = reps.max(1);
         let n = self.layers.len();
@@ -987,12 +988,19 @@ impl QuantGousm {
                 .into_iter()
                 .enumerate()
             {
-                let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
-                g.all_int8 = all;
-                g.prof = Profiler::new(k < 2);
-                let t0 = std::time::Instant::now();
-                graph_forward(&self.net, &mut g, left, right, STAGES - 1, None)?;
-                let ms = t0.elapsed().as_secs_f64() * 1e3;
+                let pass = || -> Result<(Graph, f64)> {
+                    let mut g = Graph::new(LayersRef::Shared(&self.layers), mode);
+                    g.all_int8 = all;
+                    g.prof = Profiler::new(k < 2);
+                    let t0 = std::time::Instant::now();
+                    graph_forward(&self.net, &mut g, left, right, STAGES - 1, None)?;
+                    Ok((g, t0.elapsed().as_secs_f64() * 1e3))
+                };
+                // An untimed pass of the same mode first: the timed one then finds its
+                // threads, caches and allocator as a stream of frames leaves them, not as
+                // the previous mode's pass did (which had charged the first layer for it).
+                pass()?;
+                let (g, ms) = pass()?;
                 if r == 0 {
                     continue; // warm-up
                 }
