@@ -1,7 +1,7 @@
 //! `gousm demo`: camera + runtime + sink as three processes over iceoryx2, for a few seconds,
 //! then a latency table, and a few snapshots beside their input frames: the disparity in the
-//! magma colour map over the fixed range 0..[`SNAPSHOT_MAX_DISP`] px with its legend, the
-//! occlusion mask, and the mask as an overlay on the left image.
+//! magma colour map with its legend over one range for all snapshots ([`snapshot_range`] of the
+//! first one), the occlusion mask, and the mask as an overlay on the left image.
 //!
 //! The demo process starts `gousm-camera` (synthetic drive, rendered once before publishing into
 //! a ring of frames published in a loop, so the camera costs about what a real one costs; its
@@ -27,9 +27,27 @@ use gousm_runtime::deadline::Budget;
 use gousm_runtime::signals;
 use gousm_runtime::stats::{LatencyRecorder, Summary};
 
-/// The near end of the snapshots' colour scale: the presets' largest disparity, the same in every
-/// snapshot so that one colour means one disparity.
+/// The presets' largest disparity: the snapshots' colour scale never reaches beyond it.
 pub const SNAPSHOT_MAX_DISP: f32 = 192.0;
+
+/// The near end of the snapshots' colour scale, from the first snapshot and then the same in
+/// every one, so that one colour means one disparity: the 99th percentile of its disparities
+/// (0 = no value left out), rounded up to a multiple of 16 px, within 16..=[`SNAPSHOT_MAX_DISP`].
+/// The presets' full 192 px left a street at 1248x384 dark (its road reaches about 64 px), so
+/// outlines could not be told there.
+pub fn snapshot_range(disparity: &[f32]) -> f32 {
+    let mut v: Vec<f32> = disparity
+        .iter()
+        .copied()
+        .filter(|d| d.is_finite() && *d > 0.0)
+        .collect();
+    if v.is_empty() {
+        return SNAPSHOT_MAX_DISP;
+    }
+    let k = (v.len() - 1) * 99 / 100;
+    let (_, p99, _) = v.select_nth_unstable_by(k, f32::total_cmp);
+    ((*p99 / 16.0).ceil() * 16.0).clamp(16.0, SNAPSHOT_MAX_DISP)
+}
 
 #[derive(clap::Args, Debug, Clone)]
 #[command(
@@ -188,6 +206,7 @@ fn watch_loop(
     disp.set_watchdog(Duration::from_secs(3600));
     frames.set_watchdog(Duration::from_secs(3600));
     let mut pending: Option<Snapshot> = None;
+    let mut range = None::<f32>;
     let mut next_snap = None::<Instant>;
     let mut done = 0usize;
     while !stop.load(Ordering::Acquire) {
@@ -245,17 +264,18 @@ fn watch_loop(
                     let left = image::RgbImage::from_raw(p.width as u32, p.height as u32, p.left)
                         .context("left image size")?;
                     gousm_model::io::write_rgb(base.with_extension("left.png"), &left)?;
+                    let max = *range.get_or_insert_with(|| snapshot_range(&disp_map.data));
                     gousm_model::io::write_color_png(
                         base.with_extension("disparity.png"),
                         &disp_map,
-                        SNAPSHOT_MAX_DISP,
+                        max,
                     )?;
                     gousm_model::io::write_mask_png(base.with_extension("occlusion.png"), &mask)?;
                     let overlay = gousm_model::io::colormap::occlusion_overlay(&left, &mask)?;
                     gousm_model::io::write_rgb(base.with_extension("overlay.png"), &overlay)?;
                     if let Ok(mut v) = saved.lock() {
                         v.push(format!(
-                            "{}.{{left,disparity,occlusion,overlay}}.png (stage {})",
+                            "{}.{{left,disparity,occlusion,overlay}}.png (stage {}, colours over 0..{max} px)",
                             base.display(),
                             h.anytime_stage
                         ));
@@ -558,4 +578,23 @@ fn print_table(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn snapshot_range_is_the_rounded_99th_percentile_within_bounds() {
+        // 1000 values 0.1 .. 100.0 px and no-value zeros: the 99th percentile of the valid ones
+        // is the 990th value, 99.0 px, rounded up to 112.
+        let mut d: Vec<f32> = (1..=1000).map(|i| i as f32 * 0.1).collect();
+        d.extend([0.0; 500]);
+        assert_eq!(snapshot_range(&d), 112.0);
+        // A near-empty scene keeps the smallest scale, a very near one the presets' largest.
+        assert_eq!(snapshot_range(&[1.0, 2.0, 0.0]), 16.0);
+        assert_eq!(snapshot_range(&[500.0; 10]), SNAPSHOT_MAX_DISP);
+        // Nothing valid (sky, NaN): the presets' scale.
+        assert_eq!(snapshot_range(&[0.0, f32::NAN, -1.0]), SNAPSHOT_MAX_DISP);
+    }
 }
