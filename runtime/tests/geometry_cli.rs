@@ -118,6 +118,7 @@ fn bad_input_gets_one_line_naming_the_file() {
     io::write_disparity_png(d.join("small.png"), &DisparityMap::filled(10, 6, 1.0)).unwrap();
     io::write_rgb(d.join("rgb.png"), &image::RgbImage::new(64, 6)).unwrap();
     std::fs::write(d.join("junk.png"), b"not an image").unwrap();
+    io::write_mask_png(d.join("small_mask.png"), &Mask::new(10, 6)).unwrap();
     let out = s(&d.join("o.png")).to_string();
     let gt = s(&d.join("gt.png")).to_string();
 
@@ -148,6 +149,20 @@ fn bad_input_gets_one_line_naming_the_file() {
             s(&d.join("small.png")),
         ]),
         &["small.png"],
+    );
+    // A mask of another size than the map it belongs to: the same one line in both commands.
+    let small_mask = s(&d.join("small_mask.png")).to_string();
+    assert_user_error(
+        &gousm(&["eval", "--pred", &gt, "--gt", &gt, "--occ", &small_mask]),
+        &[
+            "small_mask.png",
+            "occlusion mask is 10x6",
+            "the ground truth is 64x6",
+        ],
+    );
+    assert_user_error(
+        &gousm(&["goapp", "--disp", &gt, "--occ", &small_mask, "--out", &out]),
+        &["small_mask.png", "occlusion mask is 10x6", "gt.png is 64x6"],
     );
     assert_user_error(
         &gousm(&["goapp", "--disp", &gt, "--out", "/nonexistent/dir/o.png"]),

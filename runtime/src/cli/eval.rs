@@ -4,8 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use gousm_model::occlusion::{OcclusionDetector, OcclusionParams};
-use gousm_model::{Mask, io, metrics};
+use gousm_model::{io, metrics};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -57,18 +56,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         gt.width,
         gt.height,
     )?;
-    let occ = match &args.occ {
-        Some(p) => {
-            let m = io::read_mask_png(p)?;
-            check_size(p, "occlusion mask", m.width, m.height, gt.width, gt.height)?;
-            m
-        }
-        None => {
-            let mut m = Mask::new(gt.width, gt.height);
-            OcclusionDetector::new(gt.width, OcclusionParams::default()).detect(&gt, &mut m);
-            m
-        }
-    };
+    let occ = super::read_or_derive_mask(args.occ.as_deref(), &gt, "the ground truth")?;
     let calib = match (args.focal, args.baseline) {
         (Some(f), Some(b)) if f > 0.0 && b > 0.0 && f.is_finite() && b.is_finite() => Some((f, b)),
         (Some(_), Some(_)) => anyhow::bail!("--focal and --baseline must be positive"),

@@ -4,8 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use gousm_model::goapp::{DEFAULT_NEIGHBOURS, Goapp};
-use gousm_model::occlusion::{OcclusionDetector, OcclusionParams};
-use gousm_model::{Mask, io};
+use gousm_model::io;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -28,28 +27,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         anyhow::bail!("--neighbours must be at least 1");
     }
     let mut disp = io::read_disparity(&args.disp)?;
-    let mask = match &args.occ {
-        Some(p) => {
-            let m = io::read_mask_png(p)?;
-            if !m.same_size(&disp) {
-                anyhow::bail!(
-                    "{}: mask is {}x{} but {} is {}x{}",
-                    p.display(),
-                    m.width,
-                    m.height,
-                    args.disp.display(),
-                    disp.width,
-                    disp.height
-                );
-            }
-            m
-        }
-        None => {
-            let mut m = Mask::new(disp.width, disp.height);
-            OcclusionDetector::new(disp.width, OcclusionParams::default()).detect(&disp, &mut m);
-            m
-        }
-    };
+    let mask =
+        super::read_or_derive_mask(args.occ.as_deref(), &disp, &args.disp.display().to_string())?;
     Goapp::new(disp.width, args.neighbours).apply(&mut disp, &mask);
     io::write_disparity_png(&args.out, &disp).context("writing the post-processed disparity")?;
     println!(

@@ -34,3 +34,31 @@ fn read_pair(
     }
     Ok((l, r))
 }
+
+/// The occlusion mask of `disp`: read from `occ` (8-bit PNG, 255 = occluded), which must have
+/// the size of `disp` (`disp_name` names it in the error), or, without a file, derived from
+/// `disp` itself with the default parameters (paper Eq 7-8).
+fn read_or_derive_mask(
+    occ: Option<&Path>,
+    disp: &gousm_model::DisparityMap,
+    disp_name: &str,
+) -> anyhow::Result<gousm_model::Mask> {
+    use gousm_model::occlusion::{OcclusionDetector, OcclusionParams};
+    let Some(p) = occ else {
+        let mut m = gousm_model::Mask::new(disp.width, disp.height);
+        OcclusionDetector::new(disp.width, OcclusionParams::default()).detect(disp, &mut m);
+        return Ok(m);
+    };
+    let m = gousm_model::io::read_mask_png(p)?;
+    if !m.same_size(disp) {
+        anyhow::bail!(
+            "{}: occlusion mask is {}x{} but {disp_name} is {}x{}",
+            p.display(),
+            m.width,
+            m.height,
+            disp.width,
+            disp.height
+        );
+    }
+    Ok(m)
+}
