@@ -221,6 +221,21 @@ fn resume_continues_the_same_run_folder_after_kills() {
         g2 > g1,
         "the resumed run did not advance its own checkpoint: {g1} -> {g2}"
     );
+    // A time limit the run has already used up is refused before any work, the checkpoint
+    // untouched (the limit counts the whole run's training time; 100 s are written in).
+    let state_path = run.join("checkpoint/state.json");
+    let mut state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    state["train_seconds"] = 100.0.into();
+    std::fs::write(&state_path, serde_json::to_string(&state).unwrap()).unwrap();
+    let out = Command::new(bin)
+        .current_dir(&dir)
+        .args(["--resume", run.to_str().unwrap(), "--no-progress"])
+        .args(["--time-limit", "60"])
+        .output()
+        .unwrap();
+    fails_in_one_line(&out, "has trained 100 s already");
+    assert_eq!(global_step(&run), Some(g2));
     let out = Command::new(bin)
         .current_dir(&dir)
         .args(["--resume", run.to_str().unwrap(), "--no-progress"])

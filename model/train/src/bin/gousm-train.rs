@@ -469,6 +469,16 @@ fn run_train(a: TrainArgs) -> Result<()> {
             .with_context(|| format!("cannot resume from {}", r.display()))?;
         if let Some(limit) = a.common.time_limit {
             // A run stopped by its time limit continues only with a new one (0 = none).
+            // The limit counts the whole run's training time: one at or below what the run has
+            // trained already would stop it after a single step (and its GOAT masks).
+            let done = t.state.train_seconds;
+            if limit > 0 && limit as f64 <= done {
+                bail!(
+                    "--time-limit {limit}: {} has trained {done:.0} s already, and the limit \
+                     counts the whole run's training time; give more than {done:.0}",
+                    r.display()
+                );
+            }
             t.cfg.time_limit_s = limit;
         }
         if !a.common.set.is_empty() {
