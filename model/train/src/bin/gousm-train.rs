@@ -116,7 +116,8 @@ struct Common {
     lr: Option<f64>,
     #[arg(long)]
     seed: Option<u64>,
-    /// Stop (after checkpointing) once training has run this many seconds.
+    /// Stop (after checkpointing) once training has run this many seconds: the run's whole
+    /// training time, GOAT masks included, so a resumed run needs more than it has had.
     #[arg(long)]
     time_limit: Option<u64>,
     /// No progress bar (log lines only).
@@ -201,7 +202,8 @@ struct FinetuneArgs {
     /// Learning rate (smaller than from scratch: the weights are already trained).
     #[arg(long, default_value_t = 2e-4)]
     lr: f64,
-    /// Stop (after checkpointing) once training has run this many seconds.
+    /// Stop (after checkpointing) once training has run this many seconds: the run's whole
+    /// training time, GOAT masks included, so a resumed run needs more than it has had.
     #[arg(long)]
     time_limit: Option<u64>,
     /// Label your pairs with the classical matcher's left-right-checked disparities (proxy
