@@ -983,7 +983,7 @@ impl QuantGousm {
         let mut per: Vec<[Vec<f64>; 2]> = vec![[Vec::new(), Vec::new()]; n];
         let mut totals: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
         let mut segs: Vec<(&'static str, [Vec<f64>; 2])> = Vec::new();
-        for r in 0..=reps {
+        for _ in 0..reps {
             for (k, (mode, all)) in [(Mode::F32, false), (Mode::Int8, true), (Mode::Int8, false)]
                 .into_iter()
                 .enumerate()
@@ -996,14 +996,11 @@ impl QuantGousm {
                     graph_forward(&self.net, &mut g, left, right, STAGES - 1, None)?;
                     Ok((g, t0.elapsed().as_secs_f64() * 1e3))
                 };
-                // An untimed pass of the same mode first: the timed one then finds its
-                // threads, caches and allocator as a stream of frames leaves them, not as
-                // the previous mode's pass did (which had charged the first layer for it).
+                // An untimed pass of the same mode first (the warm-up): the timed one then
+                // finds its threads, caches and allocator as a stream of frames leaves them,
+                // not as the previous mode's pass did (which had charged the first layer).
                 pass()?;
                 let (g, ms) = pass()?;
-                if r == 0 {
-                    continue; // warm-up
-                }
                 totals[k].push(ms);
                 if k < 2 {
                     // Sum per label over this pass.
