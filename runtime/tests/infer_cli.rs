@@ -1,4 +1,5 @@
-//! `gousm infer`: the error paths (one line, non-zero exit, no panic) and two successful runs.
+//! `gousm infer`: the error paths (one line, non-zero exit, no panic), successful runs and the
+//! post-processing.
 
 use std::path::Path;
 use std::process::{Command, Output};
@@ -173,4 +174,57 @@ fn default_trained_weights_load_without_flags() {
     infer_ok(&l, &r, &o, &[]);
     let disp = gousm_model::io::read_disparity(&o).unwrap();
     assert_eq!((disp.width, disp.height), (64, 32));
+}
+
+#[test]
+fn the_disparity_is_post_processed_as_the_runtime_publishes_it() {
+    // Default: the network's disparity with its own occlusions refilled by GOAPP, which is
+    // `gousm goapp` applied to the `--neighbours 0` output (up to the PNG's 1/256 px rounding of
+    // the values GOAPP averages); visible pixels are untouched.
+    let d = tmp("goapp");
+    let (l, r) = pair(&d, 96, 48, 11);
+    let (raw, post, reference) = (d.join("raw.png"), d.join("post.png"), d.join("ref.png"));
+    let quiet = infer_ok(&l, &r, &raw, &["--neighbours", "0"]);
+    assert!(quiet.contains("no GOAPP"), "{quiet}");
+    let said = infer_ok(&l, &r, &post, &[]);
+    let filled: usize = said
+        .split(", GOAPP (N = 10) ")
+        .nth(1)
+        .and_then(|s| s.split(" ms, ").nth(1))
+        .and_then(|s| s.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no refilled count in: {said}"));
+    let out = gousm(&[
+        "goapp",
+        "--disp",
+        raw.to_str().unwrap(),
+        "--out",
+        reference.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let read = |p: &Path| gousm_model::io::read_disparity(p).unwrap().data;
+    let (raw, post, reference) = (read(&raw), read(&post), read(&reference));
+    let changed = raw.iter().zip(&post).filter(|(a, b)| a != b).count();
+    assert!(
+        changed > 0,
+        "GOAPP changed nothing ({filled} pixels masked)"
+    );
+    assert!(
+        changed <= filled,
+        "{changed} pixels changed, {filled} masked"
+    );
+    let off = post
+        .iter()
+        .zip(&reference)
+        .filter(|(a, b)| (*a - *b).abs() > 1.5 / 256.0)
+        .count();
+    assert!(
+        off * 100 <= post.len(),
+        "{off} of {} pixels differ from gousm goapp's",
+        post.len()
+    );
 }

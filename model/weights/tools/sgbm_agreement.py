@@ -38,7 +38,8 @@ def network(weights, precision, left, right, stage, out):
     """`gousm infer` at one anytime stage; the disparity PNG (px * 256)."""
     subprocess.run(
         ["target/release/gousm", "infer", "--left", left, "--right", right, "--out", out,
-         "--weights", weights, "--stage", str(stage), "--precision", precision],
+         "--weights", weights, "--stage", str(stage), "--precision", precision,
+         "--neighbours", "0"],
         check=True, capture_output=True)
     return cv2.imread(out, cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
 

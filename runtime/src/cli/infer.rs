@@ -2,6 +2,12 @@
 //! full-resolution disparity as a KITTI 16-bit PNG (value = round(d * 256)), optionally a colour
 //! picture, an occlusion overlay and a point cloud.
 //!
+//! The disparity is post-processed as `gousm run` publishes it: the pixels that the network's
+//! own disparity marks occluded or left-exclusive (paper Eq 7-8) are refilled by GOAPP (Alg 2,
+//! `--neighbours N`, default 10); `--neighbours 0` writes the network's disparity as it is. The
+//! same stage as the runtime's ([`gousm_runtime::post::GousmRefine`]), so one pair gives the
+//! same answer through either.
+//!
 //! Weights: `--weights`, else the file `$GOUSM_WEIGHTS` when set, else the trained default weights
 //! embedded in the binary; `--random-weights` for an untrained network (testing only).
 //! Configuration: `--preset` if given, else the config saved with the weights (embedded, or
@@ -35,6 +41,7 @@ use gousm_model::io;
 use gousm_model::io::colormap::{self, DisparityRange};
 use gousm_model::io::ply::{self, StereoRig};
 use gousm_model::net::{self, GousmConfig, WeightsSource};
+use gousm_runtime::post::{GousmRefine, Refine};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -123,6 +130,11 @@ pub struct Args {
     /// after calibrating on synthetic pairs), or f32.
     #[arg(long, default_value = "int8")]
     pub precision: gousm_model::net::Precision,
+    /// GOAPP neighbours N (paper default 10), as `gousm run`: the occluded and left-exclusive
+    /// pixels of the network's disparity are refilled from N visible neighbours; 0 writes the
+    /// network's disparity as it is.
+    #[arg(long, default_value_t = gousm_model::goapp::DEFAULT_NEIGHBOURS)]
+    pub neighbours: usize,
 }
 
 fn choose_config(args: &Args, weights: &WeightsSource) -> anyhow::Result<GousmConfig> {
@@ -256,7 +268,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let last = out.last().context("the network returned no stage")?;
     // Values are already in full-resolution pixels; a coarse stage only needs resampling.
     let full = gousm_model::ops::resize_bilinear(last, h, w)?;
-    let disp = net::tensor_to_disparity(&full)?;
+    let mut disp = net::tensor_to_disparity(&full)?;
     let conf = match &conf {
         Some(c) => Some(
             confidence::confidence_map(c, &out, &disp, &params)
@@ -269,6 +281,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .save(p)
             .with_context(|| format!("writing {}", p.display()))?;
     }
+    // The mask of the network's own disparity: the overlay shows it, GOAPP refills it.
+    let mut mask = gousm_model::Mask::new(w, h);
+    let post = if args.neighbours > 0 {
+        let t = std::time::Instant::now();
+        GousmRefine::new(w, Default::default(), args.neighbours).refine(&mut disp, &mut mask);
+        let filled = mask.data.iter().filter(|&&m| m != 0).count();
+        format!(
+            ", GOAPP (N = {}) {:.1} ms, {filled} pixels refilled",
+            args.neighbours,
+            t.elapsed().as_secs_f64() * 1e3
+        )
+    } else {
+        if args.overlay.is_some() {
+            gousm_model::occlusion::occlusion_mask(&disp, &Default::default(), &mut mask);
+        }
+        ", no GOAPP".to_string()
+    };
     io::write_disparity_png(&args.out, &disp)
         .with_context(|| format!("writing {}", args.out.display()))?;
     if let Some(c) = &args.color {
@@ -276,8 +305,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         io::write_rgb(c, &picture).with_context(|| format!("writing {}", c.display()))?;
     }
     if let Some(o) = &args.overlay {
-        let mut mask = gousm_model::Mask::new(w, h);
-        gousm_model::occlusion::occlusion_mask(&disp, &Default::default(), &mut mask);
         let picture = colormap::occlusion_overlay(&left, &mask)?;
         io::write_rgb(o, &picture).with_context(|| format!("writing {}", o.display()))?;
     }
@@ -304,7 +331,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     eprintln!(
-        "gousm infer: {w}x{h}, preset {}, {:?}, stage {stage}, forward {:.1} ms -> {}",
+        "gousm infer: {w}x{h}, preset {}, {:?}, stage {stage}, forward {:.1} ms{post} -> {}",
         cfg.name,
         args.precision,
         elapsed.as_secs_f64() * 1e3,
