@@ -379,7 +379,7 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
                 q.set_f32_layers(&refs)?;
                 let mut ei = Evaluator::default();
                 for (s, (lt, rt)) in samples.iter().zip(&inputs) {
-                    let pi = tensor_to_disparity(&q.forward(lt, rt, 3, false)?[3])?;
+                    let pi = tensor_to_disparity(&q.forward(lt, rt, 3)?[3])?;
                     ei.add(
                         &pi,
                         &s.disparity,
@@ -441,10 +441,10 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
             std::hint::black_box(net.forward(l, r, 3, false).unwrap());
         });
         let ms_i8 = median_ms(reps, || {
-            std::hint::black_box(q.forward(l, r, 3, false).unwrap());
+            std::hint::black_box(q.forward(l, r, 3).unwrap());
         });
         let ms_i8_s0 = median_ms(reps, || {
-            std::hint::black_box(q.forward(l, r, 0, false).unwrap());
+            std::hint::black_box(q.forward(l, r, 0).unwrap());
         });
         let ms_f32_s0 = median_ms(reps, || {
             std::hint::black_box(net.forward(l, r, 0, false).unwrap());
@@ -480,7 +480,7 @@ fn forward(args: &[String]) -> Result<(), Box<dyn std::error::Error>> {
             let lt = net::rgb_to_tensor(&s.left, &dev)?;
             let rt = net::rgb_to_tensor(&s.right, &dev)?;
             let pf = tensor_to_disparity(&net.forward(&lt, &rt, 3, false)?[3])?;
-            let pi = tensor_to_disparity(&q.forward(&lt, &rt, 3, false)?[3])?;
+            let pi = tensor_to_disparity(&q.forward(&lt, &rt, 3)?[3])?;
             let calib = Some((s.focal_px, s.baseline_m));
             ef.add(&pf, &s.disparity, &s.occlusion, calib)?;
             ei.add(&pi, &s.disparity, &s.occlusion, calib)?;

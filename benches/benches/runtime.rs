@@ -29,7 +29,7 @@ use gousm_runtime::affinity::{CoreLayout, pin_current_thread};
 use gousm_runtime::clock::{now_ns, us_between};
 use gousm_runtime::frame::FrameFormat;
 use gousm_runtime::ipc_io::ipc_ends;
-use gousm_runtime::model::{DepthModel, ModelChoice, default_weights};
+use gousm_runtime::model::{DepthModel, ModelChoice, StereoInput, default_weights};
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig};
 use gousm_runtime::post::GousmRefine;
 use gousm_runtime::stats::LatencyRecorder;
@@ -152,7 +152,11 @@ fn child(layout: CoreLayout, w: usize, h: usize, frames: u64) -> String {
             for i in 0..reference_frames + 2 {
                 let t = Instant::now();
                 model
-                    .forward(&lp, &rp, w, h, 3, out.out())
+                    .forward(
+                        StereoInput::new(&lp, &rp, w, h).expect("input"),
+                        3,
+                        out.out(),
+                    )
                     .expect("forward");
                 if i >= 2 {
                     fwd_alone.record_us(t.elapsed().as_micros() as u64);

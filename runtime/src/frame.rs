@@ -10,7 +10,7 @@ use half::f16;
 use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
 
 use crate::deadline::MAX_STAGES;
-use crate::model::ForwardOut;
+use crate::model::{ForwardOut, StereoInput};
 
 /// Size of the stereo stream. The pipeline starts with one and follows the stream when it
 /// changes (see `pipeline`'s module docs).
@@ -228,8 +228,12 @@ impl FrameSlot {
     /// What the forward pass of anytime stage `stage` reads (both views) and writes: the
     /// disparity into `disparity` itself at full resolution, else into `stage_disp` (which
     /// [`Self::upsample`] then brings to full resolution), and the confidence.
-    pub fn forward_io(&mut self, stage: usize) -> (&[u8], &[u8], ForwardOut<'_>) {
+    pub fn forward_io(
+        &mut self,
+        stage: usize,
+    ) -> crate::error::Result<(StereoInput<'_>, ForwardOut<'_>)> {
         let full = self.is_full_resolution(stage);
+        let (w, h) = (self.format.width, self.format.height);
         let out = ForwardOut {
             disparity: if full {
                 &mut self.disparity.data
@@ -238,7 +242,7 @@ impl FrameSlot {
             },
             confidence: &mut self.confidence,
         };
-        (&self.left, &self.right, out)
+        Ok((StereoInput::new(&self.left, &self.right, w, h)?, out))
     }
 
     /// Bilinear upsampling of `stage_disp` (stage size in `meta`) into `disparity`.
@@ -586,7 +590,7 @@ mod tests {
         for k in 0..MAX_STAGES {
             let (sw, sh) = stage_size(k, w, h);
             let src: Vec<f32> = (0..sw * sh).map(|i| (i % 89) as f32 * 0.25).collect();
-            s.forward_io(k).2.disparity[..sw * sh].copy_from_slice(&src);
+            s.forward_io(k).unwrap().1.disparity[..sw * sh].copy_from_slice(&src);
             (s.meta.stage_width, s.meta.stage_height) = (sw as u32, sh as u32);
             s.meta.stage = k as u8;
             s.upsample();

@@ -14,6 +14,57 @@ use gousm_model::net::WeightsSource;
 use crate::error::Result;
 use crate::frame::stage_size;
 
+/// What a forward pass reads: both views of one `width x height` frame as planar CHW 8-bit
+/// images (`3 * width * height` values each; the network's input is the value / 255), borrowed
+/// from the frame slot. [`Self::new`] checks the lengths, so no model indexes past a view.
+#[derive(Clone, Copy, Debug)]
+pub struct StereoInput<'a> {
+    left: &'a [u8],
+    right: &'a [u8],
+    width: usize,
+    height: usize,
+}
+
+impl<'a> StereoInput<'a> {
+    /// The two views, or the error that names which one is too short for the size.
+    pub fn new(left: &'a [u8], right: &'a [u8], width: usize, height: usize) -> Result<Self> {
+        let n = 3 * width * height;
+        for (view, v) in [("left", left), ("right", right)] {
+            if v.len() < n {
+                return Err(crate::error::RuntimeError::FrameSize {
+                    width,
+                    height,
+                    reason: format!(
+                        "the {view} view has {} values, not 3 x {width} x {height}",
+                        v.len()
+                    ),
+                });
+            }
+        }
+        Ok(Self {
+            left: &left[..n],
+            right: &right[..n],
+            width,
+            height,
+        })
+    }
+
+    /// The left view, `3 * width * height` values.
+    pub fn left(&self) -> &'a [u8] {
+        self.left
+    }
+
+    /// The right view, `3 * width * height` values.
+    pub fn right(&self) -> &'a [u8] {
+        self.right
+    }
+
+    /// `(width, height)` of the frame.
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+}
+
 /// Where a forward pass writes: buffers of the frame slot, preallocated for `w x h` frames.
 pub struct ForwardOut<'a> {
     /// The disparity (full-resolution pixels) of the stage run, at that stage's size
@@ -52,23 +103,31 @@ impl ForwardBuffers {
 
 /// A stereo network with anytime stages.
 ///
-/// `forward` reads planar CHW 8-bit images (`3 * w * h` each; the network's input is the value
-/// / 255) and writes the disparity
-/// of stage `last_stage` and the full-resolution confidence into `out`, returning that stage's
-/// size. The model lives in the forward thread (`Send`).
+/// `forward` reads one frame ([`StereoInput`]) and writes the disparity of stage `last_stage`
+/// and the full-resolution confidence into `out`, returning that stage's size. The model lives in the forward thread (`Send`).
 pub trait DepthModel: Send {
     /// Number of anytime stages (the last one is full resolution).
     fn num_stages(&self) -> usize;
 
+    /// The smallest width and height (pixels) the model takes.
+    fn min_size(&self) -> usize;
+
     /// Ok when the model can take `w x h` frames; the error names the size and why not.
-    fn check_size(&self, w: usize, h: usize) -> Result<()>;
+    fn check_size(&self, w: usize, h: usize) -> Result<()> {
+        let min = self.min_size();
+        if w < min || h < min {
+            return Err(crate::error::RuntimeError::FrameSize {
+                width: w,
+                height: h,
+                reason: format!("{} needs at least {min}x{min} pixels", self.describe()),
+            });
+        }
+        Ok(())
+    }
 
     fn forward(
         &mut self,
-        left: &[u8],
-        right: &[u8],
-        w: usize,
-        h: usize,
+        input: StereoInput<'_>,
         last_stage: usize,
         out: ForwardOut<'_>,
     ) -> Result<(usize, usize)>;
@@ -150,27 +209,17 @@ impl DepthModel for StubModel {
         4
     }
 
-    fn check_size(&self, w: usize, h: usize) -> Result<()> {
-        let min = self.min_size.max(8);
-        if w < min || h < min {
-            return Err(crate::error::RuntimeError::FrameSize {
-                width: w,
-                height: h,
-                reason: format!("smaller than {min}x{min}"),
-            });
-        }
-        Ok(())
+    fn min_size(&self) -> usize {
+        self.min_size.max(8)
     }
 
     fn forward(
         &mut self,
-        left: &[u8],
-        _right: &[u8],
-        w: usize,
-        h: usize,
+        input: StereoInput<'_>,
         last_stage: usize,
         out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
+        let (w, h) = input.size();
         let stage = last_stage.min(3);
         let factor = self.threads.as_mut().map_or(1.0, StubThreads::next_factor);
         let spin = (self.spin_us[stage] as f64 * factor) as u64;
@@ -181,7 +230,7 @@ impl DepthModel for StubModel {
             }
         }
         let (sw, sh) = stage_size(stage, w, h);
-        out.disparity[..sw * sh].fill(Self::disparity_for(left[0]));
+        out.disparity[..sw * sh].fill(Self::disparity_for(input.left()[0]));
         for row in out.confidence[..w * h].chunks_exact_mut(w) {
             for (x, c) in row.iter_mut().enumerate() {
                 *c = Self::confidence_at(x, w);
@@ -308,6 +357,29 @@ impl ModelChoice {
             Self::Net {
                 weights, precision, ..
             } => format!("{} ({precision:?})", weights.describe()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_view_too_short_for_the_frame_is_refused_by_name() {
+        let (w, h) = (4, 2);
+        let (whole, short) = (vec![7u8; 3 * w * h + 5], vec![7u8; 3 * w * h - 1]);
+        let ok = StereoInput::new(&whole, &whole, w, h).unwrap();
+        assert_eq!(
+            (ok.left().len(), ok.right().len(), ok.size()),
+            (24, 24, (4, 2))
+        );
+        for (l, r, view) in [(&whole, &short, "right"), (&short, &whole, "left")] {
+            let e = StereoInput::new(l, r, w, h).unwrap_err().to_string();
+            assert_eq!(
+                e,
+                format!("frame size 4x2: the {view} view has 23 values, not 3 x 4 x 2")
+            );
         }
     }
 }

@@ -29,7 +29,7 @@ use gousm_model::quant::calib;
 
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, StageUpsampler};
-use crate::model::{DepthModel, ForwardOut};
+use crate::model::{DepthModel, ForwardOut, StereoInput};
 
 pub struct NetModel {
     net: Box<dyn StereoNet>,
@@ -87,16 +87,16 @@ impl NetModel {
     /// (`v as f32 * (1 / 255)`, the values `gousm_model::net::rgb_to_tensor` gives): the one
     /// conversion, into the tensors of the previous frame when the size is unchanged (the
     /// network keeps no reference to its inputs between calls), else into new ones.
-    fn input_tensors(&mut self, left: &[u8], right: &[u8], w: usize, h: usize) -> Result<()> {
-        let n = 3 * w * h;
+    fn input_tensors(&mut self, input: StereoInput<'_>) -> Result<()> {
+        let (w, h) = input.size();
         let fits = |t: &Tensor| t.dims() == [1, 3, h, w];
         if !self.inputs.as_ref().is_some_and(|(l, _)| fits(l)) {
             let zeros = || Tensor::zeros((1, 3, h, w), candle_core::DType::F32, &self.device);
             self.inputs = Some((zeros()?, zeros()?));
         }
         if let Some((l, r)) = &self.inputs {
-            l.inplace_op1(&FromU8(&left[..n]))?;
-            r.inplace_op1(&FromU8(&right[..n]))?;
+            l.inplace_op1(&FromU8(input.left()))?;
+            r.inplace_op1(&FromU8(input.right()))?;
         }
         Ok(())
     }
@@ -128,29 +128,20 @@ impl DepthModel for NetModel {
         4
     }
 
-    fn check_size(&self, w: usize, h: usize) -> Result<()> {
-        // The network pads to its stride itself; below one cell of the 1/8 grid there is nothing
-        // to match.
-        if w < 16 || h < 16 {
-            return Err(RuntimeError::FrameSize {
-                width: w,
-                height: h,
-                reason: "the network needs at least 16x16 pixels".into(),
-            });
-        }
-        Ok(())
+    fn min_size(&self) -> usize {
+        // The network pads to its stride itself; below two cells of the 1/8 grid there is
+        // nothing to match.
+        16
     }
 
     fn forward(
         &mut self,
-        left: &[u8],
-        right: &[u8],
-        w: usize,
-        h: usize,
+        input: StereoInput<'_>,
         last_stage: usize,
         out: ForwardOut<'_>,
     ) -> Result<(usize, usize)> {
-        self.input_tensors(left, right, w, h)?;
+        let (w, h) = input.size();
+        self.input_tensors(input)?;
         let (l, r) = self
             .inputs
             .as_ref()

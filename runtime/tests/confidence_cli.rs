@@ -8,6 +8,7 @@ use gousm_model::confidence::{ConfidenceParams, confidence_to_gray, predict_with
 use gousm_model::net::WeightsSource;
 use gousm_model::quant::{Precision, calib::load_net};
 use gousm_model::synth::{SynthConfig, render_pair};
+use gousm_runtime::post::{GousmRefine, Refine};
 
 mod common;
 use common::{gousm, infer_args, s, tmp};
@@ -51,6 +52,10 @@ fn infer_writes_confidence_and_filters_the_cloud() {
     let (disp, conf) =
         predict_with_confidence(net.as_ref(), 3, &params, &pair.left, &pair.right).unwrap();
     let want = confidence_to_gray(&conf);
+    // The cloud is made of the disparity infer writes: GOAPP's refill of its occlusions.
+    let mut disp = disp;
+    let mut mask = gousm_model::Mask::new(320, 96);
+    GousmRefine::new(320, Default::default(), 10).refine(&mut disp, &mut mask);
     let differ = want
         .pixels()
         .zip(pic.pixels())

@@ -13,7 +13,7 @@ use gousm_model::quant::Precision;
 use gousm_model::{DisparityMap, Mask};
 use gousm_runtime::frame::{FrameFormat, FrameSlot, rgb8_to_planar};
 use gousm_runtime::inproc::{FirstFrames, PacedSource};
-use gousm_runtime::model::{ForwardBuffers, ModelChoice};
+use gousm_runtime::model::{ForwardBuffers, ModelChoice, StereoInput};
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 
@@ -73,7 +73,11 @@ fn saved_weights_load_and_match_the_network() {
     let want = reference.forward(&l, &r, 3, false).unwrap();
     for (stage, f) in [(0usize, 8usize), (1, 4), (2, 2), (3, 1)] {
         let (sw, sh) = model
-            .forward(&left, &right, w, h, stage, out.out())
+            .forward(
+                StereoInput::new(&left, &right, w, h).unwrap(),
+                stage,
+                out.out(),
+            )
             .unwrap();
         assert_eq!((sw, sh), (w.div_ceil(f), h.div_ceil(f)), "stage {stage}");
         let v = want[stage].flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -104,7 +108,9 @@ fn consecutive_frames_of_other_content_and_size_match_the_network() {
     for (k, (w, h, (left, right))) in frames.iter().enumerate() {
         let (w, h) = (*w, *h);
         let mut out = ForwardBuffers::new(w, h);
-        let (sw, sh) = model.forward(left, right, w, h, 3, out.out()).unwrap();
+        let (sw, sh) = model
+            .forward(StereoInput::new(left, right, w, h).unwrap(), 3, out.out())
+            .unwrap();
         let (l, r) = (input_tensor(left, w, h), input_tensor(right, w, h));
         let want = reference.forward(&l, &r, 3, false).unwrap();
         let v = want[3].flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -155,7 +161,9 @@ fn the_embedded_default_weights_run_without_any_file() {
     let mut out = ForwardBuffers::new(w, h);
     out.disparity.fill(f32::NAN);
     out.confidence.fill(f32::NAN);
-    let (sw, sh) = model.forward(&left, &left, w, h, 3, out.out()).unwrap();
+    let (sw, sh) = model
+        .forward(StereoInput::new(&left, &left, w, h).unwrap(), 3, out.out())
+        .unwrap();
     assert_eq!((sw, sh), (w, h));
     assert!(out.disparity.iter().all(|d| d.is_finite() && *d >= 0.0));
     assert!(out.confidence.iter().all(|c| (0.0..=1.0).contains(c)));
@@ -180,8 +188,9 @@ fn int8_precision_reaches_the_forward_stage() {
     let (left, right) = planar_pair(w, h);
     let (mut fa, mut fb) = (ForwardBuffers::new(w, h), ForwardBuffers::new(w, h));
     for stage in 0..4 {
-        let sa = f32m.forward(&left, &right, w, h, stage, fa.out()).unwrap();
-        let sb = int8m.forward(&left, &right, w, h, stage, fb.out()).unwrap();
+        let input = StereoInput::new(&left, &right, w, h).unwrap();
+        let sa = f32m.forward(input, stage, fa.out()).unwrap();
+        let sb = int8m.forward(input, stage, fb.out()).unwrap();
         assert_eq!(sa, sb, "stage {stage}");
         // both precisions give a confidence, and not a constant one
         for c in [&fa.confidence, &fb.confidence] {

@@ -14,7 +14,7 @@ use gousm_model::synth::{SynthConfig, render_pair};
 use gousm_model::{DisparityMap, Mask};
 use gousm_runtime::frame::{FrameFormat, FrameSlot};
 use gousm_runtime::inproc::{FirstFrames, PacedSource};
-use gousm_runtime::model::{DepthModel, ForwardOut};
+use gousm_runtime::model::{DepthModel, ForwardOut, StereoInput};
 use gousm_runtime::pipeline::{Pipeline, PipelineConfig, SinkFactory, SourceFactory};
 use gousm_runtime::post::GousmRefine;
 
@@ -24,18 +24,16 @@ impl DepthModel for Oracle {
     fn num_stages(&self) -> usize {
         4
     }
-    fn check_size(&self, _w: usize, _h: usize) -> gousm_runtime::Result<()> {
-        Ok(())
+    fn min_size(&self) -> usize {
+        1
     }
     fn forward(
         &mut self,
-        _l: &[u8],
-        _r: &[u8],
-        w: usize,
-        h: usize,
+        input: StereoInput<'_>,
         _stage: usize,
         out: ForwardOut<'_>,
     ) -> gousm_runtime::Result<(usize, usize)> {
+        let (w, h) = input.size();
         out.disparity[..w * h].copy_from_slice(&self.0.data);
         // certain everywhere: the published confidence is then the occlusion term alone
         out.confidence[..w * h].fill(1.0);

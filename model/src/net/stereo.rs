@@ -58,10 +58,11 @@ pub trait StereoNet: Send + Sync {
     }
 }
 
-/// [`StereoNet`] by the inherent `forward` (in inference mode) and `forward_with_confidence`,
-/// which the f32 and the int8 network both have, with the same contract.
+/// [`StereoNet`] by the inherent `forward` (in inference mode: the f32 network's takes
+/// `train = false` after the stage) and `forward_with_confidence`, which the f32 and the int8
+/// network both have, with the same contract.
 macro_rules! stereo_net_by_forward {
-    ($net:ty $(, threads: $get:ident, $set:ident)?) => {
+    ($net:ty $(, train: $train:expr)? $(, threads: $get:ident, $set:ident)?) => {
         impl StereoNet for $net {
             fn infer(
                 &self,
@@ -69,7 +70,7 @@ macro_rules! stereo_net_by_forward {
                 r: &Tensor,
                 last: usize,
             ) -> candle_core::Result<Vec<Tensor>> {
-                self.forward(l, r, last, false)
+                self.forward(l, r, last $(, $train)?)
             }
             fn infer_with_confidence(
                 &self,
@@ -92,5 +93,5 @@ macro_rules! stereo_net_by_forward {
         }
     };
 }
-stereo_net_by_forward!(Gousm);
+stereo_net_by_forward!(Gousm, train: false);
 stereo_net_by_forward!(crate::quant::QuantGousm, threads: threads, set_threads);

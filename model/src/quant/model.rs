@@ -654,18 +654,14 @@ impl QuantGousm {
         Ok(())
     }
 
-    /// The int8 forward pass; same contract as [`crate::net::Gousm::forward`] (`train` must be
-    /// false: no training through quantised ops).
+    /// The int8 forward pass; the contract of [`crate::net::Gousm::forward`] in inference (there
+    /// is no training through quantised ops).
     pub fn forward(
         &self,
         left: &Tensor,
         right: &Tensor,
         last_stage: usize,
-        train: bool,
     ) -> candle_core::Result<Vec<Tensor>> {
-        if train {
-            candle_core::bail!("QuantGousm is inference only (train = true)");
-        }
         if !self.is_quantized() {
             candle_core::bail!("QuantGousm: not calibrated");
         }

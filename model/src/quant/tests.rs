@@ -198,7 +198,7 @@ fn mirror_graph_equals_gousm_and_int8_is_close_for(cfg: &GousmConfig) {
         assert_eq!(a.dims(), b.dims());
         assert!(max_abs_diff(a, b) < 1e-3, "{}", max_abs_diff(a, b));
     }
-    assert!(q.forward(l, r, 3, false).is_err(), "uncalibrated must fail");
+    assert!(q.forward(l, r, 3).is_err(), "uncalibrated must fail");
     q.calibrate(&data[..2]).unwrap();
     let got = q.infer(l, r, 3).unwrap();
     for (s, (a, b)) in want.iter().zip(&got).enumerate() {
@@ -245,8 +245,8 @@ fn saved_and_loaded(
     let loaded = QuantGousm::load(&path).unwrap();
     assert_eq!(loaded.config(), cfg);
     let (l, r) = &data[0];
-    let a = q.forward(l, r, 3, false).unwrap();
-    let b = loaded.forward(l, r, 3, false).unwrap();
+    let a = q.forward(l, r, 3).unwrap();
+    let b = loaded.forward(l, r, 3).unwrap();
     for (x, y) in a.iter().zip(&b) {
         assert_eq!(max_abs_diff(x, y), 0.0);
     }
@@ -293,15 +293,15 @@ fn semi_global_values_are_saved_with_the_int8_model() {
     q.save(&path).unwrap();
     let loaded = QuantGousm::load(&path).unwrap();
     let (l, r) = &data[0];
-    let a = q.forward(l, r, 3, false).unwrap();
-    let b = loaded.forward(l, r, 3, false).unwrap();
+    let a = q.forward(l, r, 3).unwrap();
+    let b = loaded.forward(l, r, 3).unwrap();
     for (x, y) in a.iter().zip(&b) {
         assert_eq!(max_abs_diff(x, y), 0.0);
     }
     // Without its aggregation the same int8 layers answer differently.
     let mut plain = q.clone();
     plain.net.semi_global = None;
-    let c = plain.forward(l, r, 0, false).unwrap();
+    let c = plain.forward(l, r, 0).unwrap();
     assert!(max_abs_diff(&a[0], &c[0]) > 1e-3);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -505,13 +505,13 @@ fn fused_soft_argmax_matches_ops() {
 fn layers_kept_f32_are_saved_and_loaded() {
     let (_, _, mut q, data) = calibrated_tiny(6, 21);
     let (l, r) = &data[0];
-    let all_int8 = q.forward(l, r, 3, false).unwrap();
+    let all_int8 = q.forward(l, r, 3).unwrap();
     let keep = ["feature.conv1", "aggregation.out", "refine1.atrous1.conv"];
     q.set_f32_layers(&keep).unwrap();
     assert_eq!(q.f32_layers(), keep.map(String::from).to_vec());
     assert!(q.set_f32_layers(&["no.such.layer"]).is_err());
     q.set_f32_layers(&keep).unwrap();
-    let mixed = q.forward(l, r, 3, false).unwrap();
+    let mixed = q.forward(l, r, 3).unwrap();
     // Mixed precision is a different computation, close to all-int8 and to f32.
     let f32 = q.forward_f32(l, r, 3).unwrap();
     let scale = max_abs(&f32[3]) + 1.0;
@@ -522,7 +522,7 @@ fn layers_kept_f32_are_saved_and_loaded() {
     q.save(&path).unwrap();
     let loaded = QuantGousm::load(&path).unwrap();
     assert_eq!(loaded.f32_layers(), q.f32_layers());
-    let b = loaded.forward(l, r, 3, false).unwrap();
+    let b = loaded.forward(l, r, 3).unwrap();
     for (x, y) in mixed.iter().zip(&b) {
         assert_eq!(max_abs_diff(x, y), 0.0);
     }
@@ -677,7 +677,7 @@ fn default_weight_files_give_the_pinned_outputs() {
         let (net, _) = load_weights_bytes(f32_bytes, Path::new(name), &cfg, &Device::Cpu).unwrap();
         let q = QuantGousm::load_bytes(int8_bytes, Path::new(name)).unwrap();
         let f = net.forward(l, r, 3, false).unwrap();
-        let i = q.forward(l, r, 3, false).unwrap();
+        let i = q.forward(l, r, 3).unwrap();
         for (p, out) in [("f32", &f), ("int8", &i)] {
             for s in [0, 3] {
                 let (a, b, h) = stats(&out[s]);
@@ -779,7 +779,7 @@ fn repeated_inferences_reuse_the_activations_exactly() {
         pairs(1, 23, 64, 48),
     );
     let run = |m: &QuantGousm, d: &[(Tensor, Tensor)]| -> Vec<Vec<u32>> {
-        let out = m.forward(&d[0].0, &d[0].1, 3, false).unwrap();
+        let out = m.forward(&d[0].0, &d[0].1, 3).unwrap();
         out.iter().map(bits).collect()
     };
     for path in all_paths("repeated_inferences_reuse_the_activations_exactly") {

@@ -12,7 +12,7 @@ use crate::clock::{now_ns, us_between};
 use crate::deadline::{Budget, DeadlinePolicy, Decision, MAX_STAGES};
 use crate::error::{Result, RuntimeError};
 use crate::frame::{FrameFormat, FrameSlot};
-use crate::model::{DepthModel, ForwardBuffers};
+use crate::model::{DepthModel, ForwardBuffers, StereoInput};
 use crate::post::Refine;
 use crate::stats::LatencyRecorder;
 use crate::threads::{MAX_THREADS, ThreadTuner, TunerParams};
@@ -117,9 +117,10 @@ impl Stage for Forward {
             }
         };
         let s = &mut *slot;
-        let (w, h) = (s.format.width, s.format.height);
-        let (left, right, out) = s.forward_io(stage);
-        match self.model.forward(left, right, w, h, stage, out) {
+        let run = s
+            .forward_io(stage)
+            .and_then(|(input, out)| self.model.forward(input, stage, out));
+        match run {
             Ok((sw, sh)) => {
                 s.meta.stage = stage as u8;
                 s.meta.stage_width = sw as u32;
@@ -269,7 +270,7 @@ pub fn calibrate(
         .min(model.num_stages().saturating_sub(1))
         .min(MAX_STAGES - 1);
     model
-        .forward(&img, &img, format.width, format.height, stages, out.out())
+        .forward(blank(&img, format)?, stages, out.out())
         .map_err(|e| match e {
             RuntimeError::Model(m) => RuntimeError::FrameSize {
                 width: format.width,
@@ -282,6 +283,11 @@ pub fn calibrate(
         *c = median_pass_us(model, &img, format, k, reps, &mut out)?;
     }
     Ok(calib)
+}
+
+/// The blank frame `img` (both views) of `format` as a forward pass's input.
+fn blank(img: &[u8], format: FrameFormat) -> Result<StereoInput<'_>> {
+    StereoInput::new(img, img, format.width, format.height)
 }
 
 /// The median time (us) of `reps` passes ending at `stage` on the blank frame `img`.
@@ -297,7 +303,7 @@ fn median_pass_us(
         .map(|_| {
             let s = Instant::now();
             model
-                .forward(img, img, format.width, format.height, stage, out.out())
+                .forward(blank(img, format)?, stage, out.out())
                 .map(|_| s.elapsed().as_secs_f64() * 1e6)
         })
         .collect::<Result<_>>()?;
