@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use image::RgbImage;
+use image::imageops::FilterType;
 use serde::{Deserialize, Serialize};
 
 use gousm_model::classical::{self, CensusSgmParams, ProxyFilter};
@@ -94,6 +95,8 @@ pub struct Dataset {
     /// Label pairs on disk that have no ground truth with the classical matcher's
     /// left-right-checked disparities ([`Dataset::with_proxy_labels`]).
     proxy: Option<ProxyLabels>,
+    /// Pairs on disk are resized by this factor as they load ([`Dataset::scaled`]).
+    scale: f32,
     cache: Vec<Mutex<Option<Sample>>>,
     cache_enabled: bool,
 }
@@ -199,6 +202,7 @@ impl Dataset {
             name,
             source,
             proxy: None,
+            scale: 1.0,
             cache: (0..n).map(|_| Mutex::new(None)).collect(),
             cache_enabled: true,
         }
@@ -230,6 +234,32 @@ impl Dataset {
             }
             Source::Synthetic { .. } => {}
         }
+    }
+
+    /// The pairs of this folder resized by `factor` as they load: both views (bilinear), their
+    /// ground truth and occlusion mask (nearest neighbour, disparities times `factor`) and
+    /// focal length; proxy labels are computed on the resized pair. Not in the paper: real
+    /// pairs at the disparities of larger images, so that a dozen pairs of one camera do not
+    /// teach the network one range of disparities (a stereo-consistent scale augmentation,
+    /// done once per pair rather than per step). Only for folders.
+    pub fn scaled(mut self, factor: f32) -> Result<Self> {
+        if !(factor.is_finite() && (0.25..=4.0).contains(&factor)) {
+            return Err(ModelError::Invalid(format!(
+                "{}: scale {factor}: must be between 0.25 and 4",
+                self.name
+            )));
+        }
+        if !matches!(self.source, Source::Files(_)) {
+            return Err(ModelError::Invalid(format!(
+                "{}: only folders of pairs can be scaled",
+                self.name
+            )));
+        }
+        if factor != 1.0 {
+            self.scale = factor;
+            self.name.push_str(&format!(" at x{factor}"));
+        }
+        Ok(self)
     }
 
     /// Keep decoded samples in memory (default on; turn off for large folders).
@@ -322,6 +352,9 @@ impl Dataset {
             }
             Source::Files(pairs) => {
                 let mut s = load_pair(&pairs[i])?;
+                if self.scale != 1.0 {
+                    s = resize_sample(&s, self.scale);
+                }
                 if let (None, Some(p)) = (&s.gt, &self.proxy) {
                     s.gt = Some(
                         classical::left_right_checked(&s.left, &s.right, &p.matcher, &p.filter)
@@ -350,6 +383,46 @@ fn rig(cfg: &SynthConfig, (w, h): (usize, usize)) -> SynthConfig {
     c.width = w;
     c.height = h;
     c
+}
+
+/// `s` with both views resized by `factor` (bilinear), its ground truth and occlusion mask by
+/// nearest neighbour (a disparity with no value stays without one), disparities and focal length
+/// times `factor`.
+fn resize_sample(s: &Sample, factor: f32) -> Sample {
+    let (w, h) = (s.left.width(), s.left.height());
+    let (sw, sh) = (
+        ((w as f32 * factor).round() as u32).max(1),
+        ((h as f32 * factor).round() as u32).max(1),
+    );
+    let view = |v: &RgbImage| image::imageops::resize(v, sw, sh, FilterType::Triangle);
+    let (sw, sh) = (sw as usize, sh as usize);
+    Sample {
+        left: view(&s.left),
+        right: view(&s.right),
+        gt: s
+            .gt
+            .as_ref()
+            .map(|g| nearest_resized(g, sw, sh, |d| d * factor)),
+        occ: s.occ.as_ref().map(|m| nearest_resized(m, sw, sh, |o| o)),
+        calib: s.calib.map(|(f, b)| (f * factor, b)),
+    }
+}
+
+/// `p` resampled to `w` x `h` by nearest neighbour (pixel centres), each value through `map`.
+fn nearest_resized<T: Copy>(p: &Plane<T>, w: usize, h: usize, map: impl Fn(T) -> T) -> Plane<T> {
+    let source = |x: usize, n: usize, of: usize| {
+        (((x as f64 + 0.5) * of as f64 / n as f64) as usize).min(of - 1)
+    };
+    let mut data = Vec::with_capacity(w * h);
+    for y in 0..h {
+        let row = p.row(source(y, h, p.height));
+        data.extend((0..w).map(|x| map(row[source(x, w, p.width)])));
+    }
+    Plane {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
@@ -778,6 +851,91 @@ mod tests {
             named(&kitti)
         );
         std::fs::remove_dir_all(&unlabelled).ok();
+        std::fs::remove_dir_all(&kitti).ok();
+    }
+
+    #[test]
+    fn a_scaled_folder_resizes_views_labels_and_disparities() {
+        // A KITTI-style pair with a disparity map, loaded at x2: views of twice the size (the
+        // image crate's bilinear resize), every disparity doubled and repeated over its 2x2
+        // block, "no value" kept; an unlabelled pair's proxy labels are the classical matcher's
+        // on the resized views.
+        let (w, h) = (24u32, 12u32);
+        let left = RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 10) as u8, (y * 20) as u8, 7]));
+        let right = RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 9) as u8, (y * 21) as u8, 9]));
+        let kitti = std::env::temp_dir().join(format!("gousm-scaled-kitti-{}", std::process::id()));
+        for sub in ["image_2", "image_3", "disp_occ_0"] {
+            std::fs::create_dir_all(kitti.join(sub)).unwrap();
+        }
+        left.save(kitti.join("image_2/000000_10.png")).unwrap();
+        right.save(kitti.join("image_3/000000_10.png")).unwrap();
+        let gt = Plane::from_vec(
+            w as usize,
+            h as usize,
+            (0..w * h)
+                .map(|i| {
+                    if i % 5 == 0 {
+                        0.0
+                    } else {
+                        (i % 7) as f32 + 0.5
+                    }
+                })
+                .collect(),
+        )
+        .unwrap();
+        io::write_disparity_png(&kitti.join("disp_occ_0/000000_10.png"), &gt).unwrap();
+        let s = Dataset::folder(&kitti).unwrap().scaled(2.0).unwrap();
+        assert!(s.name.ends_with(" at x2"), "{}", s.name);
+        let got = s.get(0).unwrap();
+        assert_eq!(got.left.dimensions(), (2 * w, 2 * h));
+        assert_eq!(
+            got.left,
+            image::imageops::resize(&left, 2 * w, 2 * h, FilterType::Triangle)
+        );
+        assert_eq!(
+            got.right,
+            image::imageops::resize(&right, 2 * w, 2 * h, FilterType::Triangle)
+        );
+        let g = got.gt.unwrap();
+        for (y, x) in (0..2 * h as usize).flat_map(|y| (0..2 * w as usize).map(move |x| (y, x))) {
+            assert_eq!(g.get(x, y), 2.0 * gt.get(x / 2, y / 2), "({x}, {y})");
+        }
+        assert_eq!(got.occ.unwrap().width, 2 * w as usize);
+
+        let d = pair_folder("scaled", &left, &right);
+        let proxy = ProxyLabels {
+            matcher: CensusSgmParams {
+                max_disp: 16,
+                ..Default::default()
+            },
+            filter: ProxyFilter::default(),
+        };
+        let s = Dataset::folder(&d)
+            .unwrap()
+            .scaled(1.5)
+            .unwrap()
+            .with_proxy_labels(proxy);
+        let got = s.get(0).unwrap();
+        assert_eq!(got.left.dimensions(), (36, 18));
+        let want =
+            classical::left_right_checked(&got.left, &got.right, &proxy.matcher, &proxy.filter)
+                .unwrap();
+        assert_eq!(got.gt.unwrap().data, want.data);
+
+        // Out of range, or not a folder: one error naming the set.
+        let e = Dataset::folder(&d)
+            .unwrap()
+            .scaled(0.1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("scale 0.1"), "{e}");
+        let synth = SynthConfig::sized(32, 16);
+        let e = Dataset::synthetic(synth, 1, 1, false)
+            .unwrap()
+            .scaled(2.0)
+            .unwrap_err();
+        assert!(e.to_string().contains("only folders"), "{e}");
+        std::fs::remove_dir_all(&d).ok();
         std::fs::remove_dir_all(&kitti).ok();
     }
 

@@ -87,6 +87,10 @@ pub struct DataConfig {
     /// How often each `extra_train` sample appears per pass (a dozen real pairs among a thousand
     /// synthetic scenes would otherwise be seen once an epoch).
     pub extra_repeat: usize,
+    /// Each `extra_train` folder is added once per factor, its pairs resized by it as they load
+    /// (views, ground truth, proxy labels: [`data::Dataset::scaled`]), each `extra_repeat`
+    /// times: real pairs at the disparities of larger (or smaller) images. `[1.0]`: as they are.
+    pub extra_scales: Vec<f32>,
     /// Give the pairs of folders (`train`, `extra_train`, `val`) that have no ground truth proxy
     /// labels: the classical matcher's left-right-checked disparities over `synth.max_disp`
     /// levels ([`data::Dataset::with_proxy_labels`]), which the supervised term then trains on.
@@ -110,6 +114,7 @@ impl Default for DataConfig {
             synth_rigs: Vec::new(),
             extra_train: Vec::new(),
             extra_repeat: 1,
+            extra_scales: vec![1.0],
             proxy_labels: false,
             proxy_filter: Default::default(),
         }
@@ -359,12 +364,19 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
     let mut train = if d.extra_train.is_empty() {
         main
     } else {
+        if d.extra_scales.is_empty() {
+            return Err(ModelError::Invalid(
+                "data.extra_scales is empty: give at least one factor ([1.0]: as they are)".into(),
+            ));
+        }
         let mut parts = vec![(main, 1)];
         for f in &d.extra_train {
-            parts.push((
-                with_proxy(Dataset::folder(Path::new(f))?),
-                d.extra_repeat.max(1),
-            ));
+            for &s in &d.extra_scales {
+                parts.push((
+                    with_proxy(Dataset::folder(Path::new(f))?.scaled(s)?),
+                    d.extra_repeat.max(1),
+                ));
+            }
         }
         Dataset::concat(parts)
     };

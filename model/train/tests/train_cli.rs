@@ -470,3 +470,37 @@ fn preset_may_be_a_network_json() {
     fails_in_one_line(&out, "bad.json");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn extra_scales_add_each_real_folder_once_per_factor() {
+    // Two synthetic scenes, then the one-pair folder at x1 and x2, each 3 times per pass.
+    let dir = fresh_dir("scales");
+    let img = image::RgbImage::from_fn(20, 10, |x, y| {
+        image::Rgb([(x * 12) as u8, (y * 25) as u8, 3])
+    });
+    for side in ["left", "right"] {
+        std::fs::create_dir_all(dir.join(side)).unwrap();
+        img.save(dir.join(side).join("a.png")).unwrap();
+    }
+    let mut tc = TrainConfig::default();
+    tc.data.synth_train = 2;
+    tc.data.synth.width = 32;
+    tc.data.synth.height = 16;
+    tc.data.synth.max_disp = 8.0;
+    tc.data.val = String::new();
+    tc.data.extra_train = vec![dir.to_str().unwrap().to_string()];
+    tc.data.extra_repeat = 3;
+    tc.data.extra_scales = vec![1.0, 2.0];
+    let (set, _) = train::datasets(&tc).unwrap();
+    assert_eq!(set.len(), 2 + 2 * 3);
+    assert!(set.name.contains(" at x2 x3"), "{}", set.name);
+    let size = |i: usize| set.get(i).unwrap().left.dimensions();
+    assert_eq!(
+        [size(2), size(4), size(5), size(7)],
+        [(20, 10), (20, 10), (40, 20), (40, 20)]
+    );
+    tc.data.extra_scales.clear();
+    let e = train::datasets(&tc).unwrap_err().to_string();
+    assert!(e.contains("data.extra_scales"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
