@@ -299,6 +299,22 @@ impl Dataset {
         }
     }
 
+    /// The first index of the sample that index `i` repeats: `i` itself, except in a
+    /// [`Dataset::concat`] whose parts repeat (every repetition of a pair is its own index, with
+    /// its own augmentation, but the same images and so the same prediction and GOAT mask).
+    pub fn first_of(&self, i: usize) -> usize {
+        match &self.source {
+            Source::Concat { parts, index } => {
+                let (k, j) = index[i];
+                let j = parts[k].first_of(j);
+                // repetitions of part k follow each other in blocks of parts[k].len()
+                let start = index.iter().position(|&(kk, _)| kk == k).unwrap_or(0);
+                start + j
+            }
+            _ => i,
+        }
+    }
+
     /// Sample `i` (rendered or read; cached when enabled).
     pub fn get(&self, i: usize) -> Result<Sample> {
         if self.cache_enabled
@@ -776,6 +792,19 @@ mod tests {
         assert_eq!(c.len(), 5);
         let gt: Vec<bool> = (0..5).map(|i| c.may_have_gt(i)).collect();
         assert_eq!(gt, [true, true, false, false, false]);
+        // the repetitions of the folder's one pair all lead back to its first index
+        let first: Vec<usize> = (0..5).map(|i| c.first_of(i)).collect();
+        assert_eq!(first, [0, 1, 2, 2, 2]);
+        let nested = Dataset::concat(vec![
+            (Dataset::synthetic(synth.clone(), 5, 1, false).unwrap(), 2),
+            (c, 2),
+        ]);
+        let first: Vec<usize> = (0..12).map(|i| nested.first_of(i)).collect();
+        assert_eq!(first, [0, 0, 2, 3, 4, 4, 4, 2, 3, 4, 4, 4]);
+        let c = Dataset::concat(vec![
+            (Dataset::synthetic(synth.clone(), 5, 2, false).unwrap(), 1),
+            (Dataset::folder(&d).unwrap(), 3),
+        ]);
         let direct = synth::render_pair(&synth, 6);
         assert_eq!(c.get(1).unwrap().left, direct.left);
         assert!(c.get(4).unwrap().gt.is_none());
@@ -883,7 +912,7 @@ mod tests {
                 .collect(),
         )
         .unwrap();
-        io::write_disparity_png(&kitti.join("disp_occ_0/000000_10.png"), &gt).unwrap();
+        io::write_disparity_png(kitti.join("disp_occ_0/000000_10.png"), &gt).unwrap();
         let s = Dataset::folder(&kitti).unwrap().scaled(2.0).unwrap();
         assert!(s.name.ends_with(" at x2"), "{}", s.name);
         let got = s.get(0).unwrap();

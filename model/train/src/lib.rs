@@ -33,6 +33,7 @@ pub mod goat;
 pub mod loss;
 pub mod optim;
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -607,7 +608,9 @@ impl Trainer {
     }
 
     /// Alg 1, line 4, for the samples `samples` that the epoch trains on (the others would be
-    /// computed and never read when an epoch is shorter than the training set).
+    /// computed and never read when an epoch is shorter than the training set). A pair repeated
+    /// in the training set (`data.extra_repeat`) is predicted once per orientation and its mask
+    /// stored for each of its repetitions: the same images give the same mask.
     pub fn update_masks_of(&mut self, epoch: usize, samples: &[usize]) -> Result<(usize, f64)> {
         let t0 = Instant::now();
         self.masks.clear();
@@ -615,14 +618,20 @@ impl Trainer {
         let mut todo = samples.to_vec();
         todo.sort_unstable();
         todo.dedup();
+        let flips: &[bool] = if self.cfg.augment.flip > 0.0 {
+            &[false, true]
+        } else {
+            &[false]
+        };
+        let mut made: HashMap<(usize, bool), Mask> = HashMap::new();
         for i in todo {
-            let s = self.train.get(i)?;
-            let flips: &[bool] = if self.cfg.augment.flip > 0.0 {
-                &[false, true]
-            } else {
-                &[false]
-            };
+            let first = self.train.first_of(i);
             for &f in flips {
+                if let Some(m) = made.get(&(first, f)) {
+                    self.masks.insert(i, f, m.clone());
+                    continue;
+                }
+                let s = self.train.get(i)?;
                 let (l, r) = if f {
                     flip_pair(&s.left, &s.right)
                 } else {
@@ -631,6 +640,7 @@ impl Trainer {
                 let d = self.predict(&l, &r)?;
                 let mut m = Mask::new(d.width, d.height);
                 occlusion_mask(&d, &params, &mut m);
+                made.insert((first, f), m.clone());
                 self.masks.insert(i, f, m);
             }
         }

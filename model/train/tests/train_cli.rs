@@ -504,3 +504,52 @@ fn extra_scales_add_each_real_folder_once_per_factor() {
     assert!(e.contains("data.extra_scales"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn goat_masks_of_a_repeated_pair_are_its_own_prediction_in_every_repetition() {
+    // Two synthetic scenes and one real-style pair repeated 3 times: every repetition's stored
+    // mask (both orientations) is the occlusion mask of the network's prediction of that pair.
+    use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
+    let dir = fresh_dir("masks");
+    let sc = gousm_model::synth::SynthConfig::sized(48, 24);
+    let scene = gousm_model::synth::render_pair(&sc, 77);
+    for (side, img) in [("left", &scene.left), ("right", &scene.right)] {
+        std::fs::create_dir_all(dir.join(side)).unwrap();
+        img.save(dir.join(side).join("a.png")).unwrap();
+    }
+    let mut tc = TrainConfig {
+        preset: "tiny".into(),
+        ..Default::default()
+    };
+    tc.data.synth_train = 2;
+    tc.data.synth.width = 32;
+    tc.data.synth.height = 16;
+    tc.data.synth.max_disp = 8.0;
+    tc.data.val = String::new();
+    tc.data.extra_train = vec![
+        dir.join("left")
+            .parent()
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .to_string(),
+    ];
+    tc.data.extra_repeat = 3;
+    let mut t = train::Trainer::new(tc, &dir.join("run")).unwrap();
+    t.update_masks(1).unwrap();
+    for flipped in [false, true] {
+        let (l, r) = if flipped {
+            gousm_train::data::flip_pair(&scene.left, &scene.right)
+        } else {
+            (scene.left.clone(), scene.right.clone())
+        };
+        let d = t.predict(&l, &r).unwrap();
+        let mut want = gousm_model::Mask::new(d.width, d.height);
+        occlusion_mask(&d, &OcclusionParams::default(), &mut want);
+        for i in 2..5 {
+            let got = t.masks.get(i, flipped).unwrap();
+            assert_eq!(got.data, want.data, "repetition {i}, flipped {flipped}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
