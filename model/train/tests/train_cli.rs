@@ -471,6 +471,31 @@ fn preset_may_be_a_network_json() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `dir/left/a.png` and `dir/right/a.png`: a folder of one pair.
+fn one_pair_folder(dir: &Path, left: &image::RgbImage, right: &image::RgbImage) {
+    for (side, img) in [("left", left), ("right", right)] {
+        std::fs::create_dir_all(dir.join(side)).unwrap();
+        img.save(dir.join(side).join("a.png")).unwrap();
+    }
+}
+
+/// A `preset` run on two 32x16 synthetic scenes and the pairs of `folder`, each `repeat` times
+/// per pass, without validation.
+fn two_scenes_and(folder: &Path, repeat: usize, preset: &str) -> TrainConfig {
+    let mut tc = TrainConfig {
+        preset: preset.into(),
+        ..Default::default()
+    };
+    tc.data.synth_train = 2;
+    tc.data.synth.width = 32;
+    tc.data.synth.height = 16;
+    tc.data.synth.max_disp = 8.0;
+    tc.data.val = String::new();
+    tc.data.extra_train = vec![folder.to_str().unwrap().to_string()];
+    tc.data.extra_repeat = repeat;
+    tc
+}
+
 #[test]
 fn extra_scales_add_each_real_folder_once_per_factor() {
     // Two synthetic scenes, then the one-pair folder at x1 and x2, each 3 times per pass.
@@ -478,18 +503,8 @@ fn extra_scales_add_each_real_folder_once_per_factor() {
     let img = image::RgbImage::from_fn(20, 10, |x, y| {
         image::Rgb([(x * 12) as u8, (y * 25) as u8, 3])
     });
-    for side in ["left", "right"] {
-        std::fs::create_dir_all(dir.join(side)).unwrap();
-        img.save(dir.join(side).join("a.png")).unwrap();
-    }
-    let mut tc = TrainConfig::default();
-    tc.data.synth_train = 2;
-    tc.data.synth.width = 32;
-    tc.data.synth.height = 16;
-    tc.data.synth.max_disp = 8.0;
-    tc.data.val = String::new();
-    tc.data.extra_train = vec![dir.to_str().unwrap().to_string()];
-    tc.data.extra_repeat = 3;
+    one_pair_folder(&dir, &img, &img);
+    let mut tc = two_scenes_and(&dir, 3, "edge");
     tc.data.extra_scales = vec![1.0, 2.0];
     let (set, _) = train::datasets(&tc).unwrap();
     assert_eq!(set.len(), 2 + 2 * 3);
@@ -511,31 +526,10 @@ fn goat_masks_of_a_repeated_pair_are_its_own_prediction_in_every_repetition() {
     // mask (both orientations) is the occlusion mask of the network's prediction of that pair.
     use gousm_model::occlusion::{OcclusionParams, occlusion_mask};
     let dir = fresh_dir("masks");
-    let sc = gousm_model::synth::SynthConfig::sized(48, 24);
-    let scene = gousm_model::synth::render_pair(&sc, 77);
-    for (side, img) in [("left", &scene.left), ("right", &scene.right)] {
-        std::fs::create_dir_all(dir.join(side)).unwrap();
-        img.save(dir.join(side).join("a.png")).unwrap();
-    }
-    let mut tc = TrainConfig {
-        preset: "tiny".into(),
-        ..Default::default()
-    };
-    tc.data.synth_train = 2;
-    tc.data.synth.width = 32;
-    tc.data.synth.height = 16;
-    tc.data.synth.max_disp = 8.0;
-    tc.data.val = String::new();
-    tc.data.extra_train = vec![
-        dir.join("left")
-            .parent()
-            .unwrap()
-            .to_str()
-            .unwrap()
-            .to_string(),
-    ];
-    tc.data.extra_repeat = 3;
-    let mut t = train::Trainer::new(tc, &dir.join("run")).unwrap();
+    let scene =
+        gousm_model::synth::render_pair(&gousm_model::synth::SynthConfig::sized(48, 24), 77);
+    one_pair_folder(&dir, &scene.left, &scene.right);
+    let mut t = train::Trainer::new(two_scenes_and(&dir, 3, "tiny"), &dir.join("run")).unwrap();
     t.update_masks(1).unwrap();
     for flipped in [false, true] {
         let (l, r) = if flipped {

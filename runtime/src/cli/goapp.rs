@@ -8,9 +8,8 @@ use gousm_model::io;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Left disparity map: KITTI 16-bit PNG or PFM.
-    #[arg(long)]
-    pub disp: PathBuf,
+    #[command(flatten)]
+    pub input: super::DisparityIn,
     /// Output disparity map (KITTI 16-bit PNG).
     #[arg(long)]
     pub out: PathBuf,
@@ -26,9 +25,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.neighbours == 0 {
         anyhow::bail!("--neighbours must be at least 1");
     }
-    let mut disp = io::read_disparity(&args.disp)?;
-    let mask =
-        super::read_or_derive_mask(args.occ.as_deref(), &disp, &args.disp.display().to_string())?;
+    let mut disp = args.input.read()?;
+    let mask = super::read_or_derive_mask(args.occ.as_deref(), &disp, &args.input.name())?;
     Goapp::new(disp.width, args.neighbours).apply(&mut disp, &mask);
     io::write_disparity_png(&args.out, &disp).context("writing the post-processed disparity")?;
     println!(

@@ -9,7 +9,26 @@ pub mod rectify;
 pub mod run;
 pub mod synth;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// The `--disp` input of the commands that post-process one disparity map.
+#[derive(clap::Args)]
+pub struct DisparityIn {
+    /// Left disparity map: KITTI 16-bit PNG (value = d * 256) or PFM.
+    #[arg(long)]
+    pub disp: PathBuf,
+}
+
+impl DisparityIn {
+    pub fn read(&self) -> anyhow::Result<gousm_model::DisparityMap> {
+        Ok(gousm_model::io::read_disparity(&self.disp)?)
+    }
+
+    /// The file's name, for messages about it.
+    pub fn name(&self) -> String {
+        self.disp.display().to_string()
+    }
+}
 
 /// The `left` and `right` images of a stereo pair, which must have one size (`kind` names the
 /// pair the command expects in the error: "rectified", "stereo").

@@ -8,9 +8,8 @@ use gousm_model::{Mask, io};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Left disparity map: KITTI 16-bit PNG (value = d*256) or PFM.
-    #[arg(long)]
-    pub disp: PathBuf,
+    #[command(flatten)]
+    pub input: super::DisparityIn,
     /// Output mask: 8-bit PNG, 255 = occluded or left-exclusive.
     #[arg(long)]
     pub out: PathBuf,
@@ -23,7 +22,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let disp = io::read_disparity(&args.disp)?;
+    let disp = args.input.read()?;
     let params = OcclusionParams {
         subcells: args.subcells,
         margin: args.margin,
