@@ -50,6 +50,10 @@ pub struct Sample {
     pub right: RgbImage,
     /// Left-view GT disparity (0 = no value), if known.
     pub gt: Option<DisparityMap>,
+    /// The ground truth of the swap-and-mirror flipped pair ([`flip_pair`]: its left view is
+    /// the mirrored right one), if known: proxy labels of that pair when
+    /// [`ProxyLabels::flipped`]; the synthetic world renders no right-view disparity.
+    pub gt_flipped: Option<DisparityMap>,
     /// Exact or GT-derived occlusion mask (1 = occluded), for the occ/noc split of the metrics.
     pub occ: Option<Mask>,
     /// (focal px, baseline m) for the depth metrics, if known.
@@ -85,6 +89,10 @@ pub enum Source {
 pub struct ProxyLabels {
     pub matcher: CensusSgmParams,
     pub filter: ProxyFilter,
+    /// Also label the flipped pair, so that a flipped sample keeps a supervised term (a flip
+    /// drops the ground truth of its sample otherwise: the synthetic world has no right-view
+    /// disparity, but the classical matcher runs on the flipped pair as on any other).
+    pub flipped: bool,
 }
 
 /// A list of samples with an optional in-memory cache of decoded/rendered samples.
@@ -362,6 +370,7 @@ impl Dataset {
                     left: s.left,
                     right: s.right,
                     gt: Some(sky_as_far(s.disparity)),
+                    gt_flipped: None,
                     occ: Some(s.occlusion),
                     calib: Some((s.focal_px, s.baseline_m)),
                 })
@@ -372,15 +381,19 @@ impl Dataset {
                     s = resize_sample(&s, self.scale);
                 }
                 if let (None, Some(p)) = (&s.gt, &self.proxy) {
-                    s.gt = Some(
-                        classical::left_right_checked(&s.left, &s.right, &p.matcher, &p.filter)
-                            .map_err(|e| {
-                                ModelError::Invalid(format!(
-                                    "{}: proxy labels: {e}",
-                                    pairs[i].left.display()
-                                ))
-                            })?,
-                    );
+                    let label = |l: &RgbImage, r: &RgbImage| {
+                        classical::left_right_checked(l, r, &p.matcher, &p.filter).map_err(|e| {
+                            ModelError::Invalid(format!(
+                                "{}: proxy labels: {e}",
+                                pairs[i].left.display()
+                            ))
+                        })
+                    };
+                    s.gt = Some(label(&s.left, &s.right)?);
+                    if p.flipped {
+                        let (l, r) = flip_pair(&s.left, &s.right);
+                        s.gt_flipped = Some(label(&l, &r)?);
+                    }
                 }
                 Ok(s)
             }
@@ -417,6 +430,10 @@ fn resize_sample(s: &Sample, factor: f32) -> Sample {
         right: view(&s.right),
         gt: s
             .gt
+            .as_ref()
+            .map(|g| nearest_resized(g, sw, sh, |d| d * factor)),
+        gt_flipped: s
+            .gt_flipped
             .as_ref()
             .map(|g| nearest_resized(g, sw, sh, |d| d * factor)),
         occ: s.occ.as_ref().map(|m| nearest_resized(m, sw, sh, |o| o)),
@@ -504,6 +521,7 @@ fn load_pair(p: &StereoPairPaths) -> Result<Sample> {
         left,
         right,
         gt,
+        gt_flipped: None,
         occ,
         calib: None,
     })
@@ -612,7 +630,11 @@ pub fn prepare(
     } else {
         (s.left.clone(), s.right.clone())
     };
-    let gt = if flipped { None } else { s.gt.clone() };
+    let gt = if flipped {
+        s.gt_flipped.clone()
+    } else {
+        s.gt.clone()
+    };
     let (w, h) = (left.width() as usize, left.height() as usize);
     let (cw, ch) = crop.map_or((w, h), |(cw, ch)| (cw.min(w), ch.min(h)));
     let x0 = rng.below(w - cw + 1);
@@ -680,6 +702,7 @@ mod tests {
             left,
             right,
             gt,
+            gt_flipped: None,
             occ: None,
             calib: None,
         }
@@ -695,7 +718,7 @@ mod tests {
     }
 
     #[test]
-    fn flip_swaps_and_mirrors_and_drops_gt() {
+    fn flip_swaps_and_mirrors_and_takes_the_flipped_pairs_labels() {
         let s = pair(10, 4);
         let aug = no_photometric(1.0);
         let p = prepare(&s, None, &aug, &mut Rng::new(1));
@@ -706,6 +729,16 @@ mod tests {
                 assert_eq!(p.right.get_pixel(x, y), s.left.get_pixel(9 - x, y));
             }
         }
+        // With labels of the flipped pair, the flipped sample carries them, cropped with it.
+        let mut s = s;
+        let flipped_gt = Plane::from_vec(10, 4, (0..40).map(|i| (i % 9) as f32).collect());
+        s.gt_flipped = flipped_gt.clone();
+        let p = prepare(&s, Some((6, 3)), &aug, &mut Rng::new(1));
+        assert!(p.flipped);
+        assert_eq!(
+            p.gt.unwrap().data,
+            crop_plane(&flipped_gt.unwrap(), p.window).data
+        );
     }
 
     #[test]
@@ -830,6 +863,7 @@ mod tests {
                 ..Default::default()
             },
             filter: ProxyFilter::default(),
+            flipped: false,
         };
         let a = Dataset::synthetic(synth.clone(), 5, 1, false).unwrap();
         let c = Dataset::concat(vec![(a, 1), (Dataset::folder(&d).unwrap(), 2)])
@@ -838,9 +872,30 @@ mod tests {
         let want =
             classical::left_right_checked(&scene.left, &scene.right, &proxy.matcher, &proxy.filter)
                 .unwrap();
-        let got = c.get(2).unwrap().gt.expect("proxy labels");
+        let sample = c.get(2).unwrap();
+        assert!(
+            sample.gt_flipped.is_none(),
+            "the flipped pair labelled unasked"
+        );
+        let got = sample.gt.expect("proxy labels");
         assert_eq!(got.data, want.data);
         assert!(got.data.iter().any(|&v| v > 0.0), "some pixels labelled");
+        // Asked to, the flipped pair gets the matcher's labels of that pair.
+        let both = ProxyLabels {
+            flipped: true,
+            ..proxy
+        };
+        let f = Dataset::folder(&d)
+            .unwrap()
+            .with_proxy_labels(both)
+            .get(0)
+            .unwrap();
+        let (fl, fr) = flip_pair(&scene.left, &scene.right);
+        let want_flipped =
+            classical::left_right_checked(&fl, &fr, &proxy.matcher, &proxy.filter).unwrap();
+        assert_eq!(f.gt.unwrap().data, want.data);
+        assert_eq!(f.gt_flipped.unwrap().data, want_flipped.data);
+        assert_ne!(want_flipped.data, want.data);
         let exact = sky_as_far(synth::render_pair(&synth, 5).disparity);
         assert_eq!(c.get(0).unwrap().gt.unwrap().data, exact.data);
         std::fs::remove_dir_all(&d).ok();
@@ -871,6 +926,7 @@ mod tests {
                 ..Default::default()
             },
             filter: ProxyFilter::default(),
+            flipped: false,
         };
         let named = |d: &std::path::Path| Dataset::folder(d).unwrap().with_proxy_labels(proxy).name;
         assert!(named(&unlabelled).ends_with(" with proxy labels"));
@@ -938,6 +994,7 @@ mod tests {
                 ..Default::default()
             },
             filter: ProxyFilter::default(),
+            flipped: false,
         };
         let s = Dataset::folder(&d)
             .unwrap()

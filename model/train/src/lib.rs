@@ -98,6 +98,10 @@ pub struct DataConfig {
     pub proxy_labels: bool,
     /// What of the classical matcher's disparities become proxy labels.
     pub proxy_filter: gousm_model::classical::ProxyFilter,
+    /// Also give the swap-and-mirror flipped pairs proxy labels (the classical matcher on the
+    /// flipped pair), so that a flipped real sample keeps its supervised term; without it a
+    /// flip (`augment.flip`, half the samples) drops the sample's labels.
+    pub proxy_labels_flipped: bool,
 }
 
 impl Default for DataConfig {
@@ -118,6 +122,7 @@ impl Default for DataConfig {
             extra_scales: vec![1.0],
             proxy_labels: false,
             proxy_filter: Default::default(),
+            proxy_labels_flipped: false,
         }
     }
 }
@@ -346,6 +351,7 @@ pub fn datasets(cfg: &TrainConfig) -> Result<(Dataset, Option<Dataset>)> {
                 ..Default::default()
             },
             filter: d.proxy_filter,
+            flipped: d.proxy_labels_flipped,
         })
     };
     let synthetic = |seed: u64, count: usize| {
