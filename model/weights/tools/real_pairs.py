@@ -16,7 +16,9 @@ Usage (needs pip's opencv-python-headless and numpy for the opencv set, apt-get 
 Debian packages):
     python3 model/weights/tools/real_pairs.py runs/data
 writes runs/data/{oakd-train,oakd-val,opencv-train,mrpt-train}/{left,right}/NAME.png and prints
-the vertical misalignment left after rectification (the median |dy| of matched features).
+the vertical misalignment left after rectification (the median |dy| of matched features); also
+runs/data/oakd-val-x1.5, the held-out pairs resized by 1.5 (bilinear): a check of the weights at
+larger disparities than the OAK-D camera gives (never trained on).
 """
 import glob
 import os
@@ -139,6 +141,22 @@ def main():
         oakd(root, work)
         opencv_chessboards(root, work)
         mrpt_office(root, work)
+    resized(root, "oakd-val", 1.5)
+
+
+def resized(root, name, factor):
+    """`root/name` resized by `factor` (OpenCV's bilinear filter) into `root/name-xFACTOR`."""
+    import cv2
+    out = os.path.join(root, f"{name}-x{factor}")
+    for side in ("left", "right"):
+        os.makedirs(os.path.join(out, side), exist_ok=True)
+        for f in sorted(os.listdir(os.path.join(root, name, side))):
+            img = cv2.imread(os.path.join(root, name, side, f))
+            h, w = img.shape[:2]
+            size = (int(round(w * factor)), int(round(h * factor)))
+            cv2.imwrite(os.path.join(out, side, f),
+                        cv2.resize(img, size, interpolation=cv2.INTER_LINEAR))
+    print(f"{out}: {name} resized by {factor}")
 
 
 if __name__ == "__main__":
