@@ -178,53 +178,46 @@ fn default_trained_weights_load_without_flags() {
 
 #[test]
 fn the_disparity_is_post_processed_as_the_runtime_publishes_it() {
-    // Default: the network's disparity with its own occlusions refilled by GOAPP, which is
-    // `gousm goapp` applied to the `--neighbours 0` output (up to the PNG's 1/256 px rounding of
-    // the values GOAPP averages); visible pixels are untouched.
+    // Default: the network's disparity with its own occlusions refilled by the runtime's post
+    // stage (occlusion mask + GOAPP, N = 10); `--neighbours 0`: the network's disparity as it
+    // is. Both equal, bit for bit after the PNG's rounding, the library's prediction of the
+    // same weights (embedded, int8) without and with that stage.
+    use gousm_model::confidence::{ConfidenceParams, predict_with_confidence};
+    use gousm_model::net::WeightsSource;
+    use gousm_model::quant::{Precision, calib::load_net};
+    use gousm_runtime::post::{GousmRefine, Refine};
     let d = tmp("goapp");
-    let (l, r) = pair(&d, 96, 48, 11);
-    let (raw, post, reference) = (d.join("raw.png"), d.join("post.png"), d.join("ref.png"));
+    let (w, h) = (96usize, 48usize);
+    let (l, r) = pair(&d, w as u32, h as u32, 11);
+    let (raw, post) = (d.join("raw.png"), d.join("post.png"));
     let quiet = infer_ok(&l, &r, &raw, &["--neighbours", "0"]);
     assert!(quiet.contains("no GOAPP"), "{quiet}");
     let said = infer_ok(&l, &r, &post, &[]);
-    let filled: usize = said
-        .split(", GOAPP (N = 10) ")
-        .nth(1)
-        .and_then(|s| s.split(" ms, ").nth(1))
-        .and_then(|s| s.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no refilled count in: {said}"));
-    let out = gousm(&[
-        "goapp",
-        "--disp",
-        raw.to_str().unwrap(),
-        "--out",
-        reference.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(said.contains("GOAPP (N = 10)"), "{said}");
+
+    let src = WeightsSource::Embedded;
+    let cfg = src.saved_config().unwrap().unwrap();
+    let (net, _) = load_net(Precision::Int8, &src, &cfg, (w, h)).unwrap();
+    let rgb = |p: &Path| image::open(p).unwrap().to_rgb8();
+    let params = ConfidenceParams::default();
+    let (mut disp, _) =
+        predict_with_confidence(net.as_ref(), 3, &params, &rgb(&l), &rgb(&r)).unwrap();
+    // What the PNG keeps of a disparity map.
+    let png = |m: &gousm_model::DisparityMap, name: &str| {
+        let p = d.join(name);
+        gousm_model::io::write_disparity_png(&p, m).unwrap();
+        gousm_model::io::read_disparity(&p).unwrap().data
+    };
     let read = |p: &Path| gousm_model::io::read_disparity(p).unwrap().data;
-    let (raw, post, reference) = (read(&raw), read(&post), read(&reference));
-    let changed = raw.iter().zip(&post).filter(|(a, b)| a != b).count();
+    assert_eq!(read(&raw), png(&disp, "want-raw.png"), "--neighbours 0");
+    let mut mask = gousm_model::Mask::new(w, h);
+    GousmRefine::new(w, Default::default(), 10).refine(&mut disp, &mut mask);
+    let filled = mask.data.iter().filter(|&&m| m != 0).count();
+    assert!(filled > 0, "no occlusion to refill: the test shows nothing");
     assert!(
-        changed > 0,
-        "GOAPP changed nothing ({filled} pixels masked)"
+        said.contains(&format!("{filled} pixels refilled")),
+        "{said}"
     );
-    assert!(
-        changed <= filled,
-        "{changed} pixels changed, {filled} masked"
-    );
-    let off = post
-        .iter()
-        .zip(&reference)
-        .filter(|(a, b)| (*a - *b).abs() > 1.5 / 256.0)
-        .count();
-    assert!(
-        off * 100 <= post.len(),
-        "{off} of {} pixels differ from gousm goapp's",
-        post.len()
-    );
+    assert_eq!(read(&post), png(&disp, "want-post.png"), "default");
+    assert_ne!(read(&post), read(&raw), "GOAPP changed nothing");
 }
