@@ -37,8 +37,7 @@ pub mod embedded {
     /// `model/weights/wide-flip3.int8.safetensors`: the same weights quantised, with the
     /// calibrated activation ranges (`gousm-train quantize`), so int8 needs no calibration at
     /// start-up.
-    pub const INT8_SAFETENSORS: &[u8] =
-        include_bytes!("../../weights/wide-flip3.int8.safetensors");
+    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-flip3.int8.safetensors");
     /// How errors and logs name the embedded int8 weights.
     pub const INT8_ORIGIN: &str =
         "<embedded default weights model/weights/wide-flip3.int8.safetensors>";
