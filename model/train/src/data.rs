@@ -800,6 +800,19 @@ mod tests {
     }
 
     /// A temporary `left/` + `right/` folder holding one pair, `a.png`.
+    /// Proxy labels of the classical matcher over `0..max_disp`, the default filter, one
+    /// orientation.
+    fn proxy_up_to(max_disp: usize) -> ProxyLabels {
+        ProxyLabels {
+            matcher: CensusSgmParams {
+                max_disp,
+                ..Default::default()
+            },
+            filter: ProxyFilter::default(),
+            flipped: false,
+        }
+    }
+
     fn pair_folder(tag: &str, left: &RgbImage, right: &RgbImage) -> PathBuf {
         let d = std::env::temp_dir().join(format!("gousm-{tag}-{}", std::process::id()));
         for (side, img) in [("left", left), ("right", right)] {
@@ -857,14 +870,7 @@ mod tests {
         };
         let scene = synth::render_pair(&synth, 21);
         let d = pair_folder("proxy", &scene.left, &scene.right);
-        let proxy = ProxyLabels {
-            matcher: CensusSgmParams {
-                max_disp: 24,
-                ..Default::default()
-            },
-            filter: ProxyFilter::default(),
-            flipped: false,
-        };
+        let proxy = proxy_up_to(24);
         let a = Dataset::synthetic(synth.clone(), 5, 1, false).unwrap();
         let c = Dataset::concat(vec![(a, 1), (Dataset::folder(&d).unwrap(), 2)])
             .with_proxy_labels(proxy);
@@ -920,14 +926,7 @@ mod tests {
                     .unwrap();
             }
         }
-        let proxy = ProxyLabels {
-            matcher: CensusSgmParams {
-                max_disp: 4,
-                ..Default::default()
-            },
-            filter: ProxyFilter::default(),
-            flipped: false,
-        };
+        let proxy = proxy_up_to(4);
         let named = |d: &std::path::Path| Dataset::folder(d).unwrap().with_proxy_labels(proxy).name;
         assert!(named(&unlabelled).ends_with(" with proxy labels"));
         assert!(
@@ -988,14 +987,7 @@ mod tests {
         assert_eq!(got.occ.unwrap().width, 2 * w as usize);
 
         let d = pair_folder("scaled", &left, &right);
-        let proxy = ProxyLabels {
-            matcher: CensusSgmParams {
-                max_disp: 16,
-                ..Default::default()
-            },
-            filter: ProxyFilter::default(),
-            flipped: false,
-        };
+        let proxy = proxy_up_to(16);
         let s = Dataset::folder(&d)
             .unwrap()
             .scaled(1.5)
