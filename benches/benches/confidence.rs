@@ -154,10 +154,10 @@ fn main() {
         )
     };
     let sa = reps(201, &|| {
-        soft_argmax_confidence(&score, 8.0, None).unwrap();
+        soft_argmax_confidence(&score, 8.0, None, None).unwrap();
     });
     let sc_ = reps(201, &|| {
-        soft_argmax_confidence(&score, 8.0, Some(default.kind)).unwrap();
+        soft_argmax_confidence(&score, 8.0, Some(default.kind), None).unwrap();
     });
     println!(
         "\nfused soft-argmax over (1, {levels}, 48, 156), median of 201 (ms): {sa:.3} without, {sc_:.3} with the {:?} confidence",

@@ -132,6 +132,13 @@ pub struct GousmConfig {
     /// uses the batch's own; files written before the field existed keep the running ones.
     #[serde(default, skip_serializing_if = "NormStats::is_running")]
     pub norm_stats: NormStats,
+    /// Not in the paper: the first stage's soft-argmax runs over the levels within this many
+    /// of each pixel's best level only ([`crate::ops::soft_argmax_window`]: at a depth edge the
+    /// full expectation lands between the two surfaces). An inference choice with no weights
+    /// of its own. `None` (every preset, and files written before the field existed): all
+    /// levels, as the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub soft_argmax_radius: Option<usize>,
 }
 
 impl GousmConfig {
@@ -151,6 +158,7 @@ impl GousmConfig {
             leaky_slope: 0.2,
             semi_global: false,
             norm_stats: NormStats::Batch,
+            soft_argmax_radius: None,
         }
     }
 
@@ -174,6 +182,7 @@ impl GousmConfig {
             leaky_slope: 0.2,
             semi_global: false,
             norm_stats: NormStats::Batch,
+            soft_argmax_radius: None,
         }
     }
 
@@ -245,6 +254,7 @@ impl GousmConfig {
             leaky_slope: 0.2,
             semi_global: false,
             norm_stats: NormStats::Batch,
+            soft_argmax_radius: None,
         }
     }
 
@@ -282,6 +292,7 @@ impl GousmConfig {
         c.name.clone_from(&bigger.name);
         c.semi_global |= bigger.semi_global;
         c.norm_stats = bigger.norm_stats;
+        c.soft_argmax_radius = bigger.soft_argmax_radius;
         for (a, b) in c.refine.iter_mut().zip(&bigger.refine) {
             if a.corr_radius == 0 {
                 a.corr_radius = b.corr_radius;

@@ -201,9 +201,10 @@ impl Gousm {
         if let Some(sg) = &self.semi_global {
             score = sg.forward(&score)?;
         }
-        let mut disp = ops::soft_argmax(&score, 8.0)?;
+        let radius = self.cfg.soft_argmax_radius;
+        let mut disp = ops::soft_argmax_window(&score, 8.0, radius)?;
         let conf = match kind {
-            Some(k) => ops::soft_argmax_confidence(&score.detach(), 8.0, Some(k))?.1,
+            Some(k) => ops::soft_argmax_confidence(&score.detach(), 8.0, Some(k), radius)?.1,
             None => None,
         };
 

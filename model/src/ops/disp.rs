@@ -6,6 +6,16 @@
 //! [`soft_argmax_confidence`] is the inference-only twin: the same expectation in one fused pass
 //! over a raw `f32` volume (no softmax tensor), plus a per-pixel confidence in [0, 1] from the
 //! sharpness of the same distribution ([`ConfidenceKind`]).
+//!
+//! Not in the paper: a **window** ([`soft_argmax_window`], [`window_expectation_raw`]): the
+//! expectation over the levels within `radius` of each pixel's best level only (the top-k
+//! regression of later stereo networks). Why: at a 1/8-resolution cell that straddles a depth
+//! edge the distribution has two modes, and the full expectation lands between them, on
+//! neither surface; the window keeps the stronger mode. With the default weights, radius 1 took
+//! held-out synthetic D1-all from 21.62 to 20.76 % without retraining (stage 0: 24.07 to
+//! 22.55 %), and left the held-out real pairs as they were (`model/weights/README.md`). The
+//! gradient flows through the window's levels; the choice of window is piecewise constant. The
+//! confidence stays that of the whole distribution: a two-mode cell is still unsure.
 
 use candle_core::{Result, Tensor};
 
@@ -137,13 +147,47 @@ pub fn soft_argmax_raw(
     }
 }
 
+/// The lowest level of pixel `i` of a level-major volume `s` whose score is `m` (its maximum).
+fn first_max_level(s: &[f32], hw: usize, i: usize, m: f32) -> usize {
+    s[i..].iter().step_by(hw).position(|&x| x == m).unwrap_or(0)
+}
+
+/// Overwrites `disp` (`hw` values) with `scale * E[k]` under the softmax of each pixel's scores
+/// restricted to the levels within `radius` of its best level (the lowest of equal maxima), the
+/// window of the module doc. `s` is one image's level-major volume of `d` levels, `mx` its
+/// per-pixel maxima (as [`soft_argmax_raw`] leaves them). Allocates nothing.
+pub fn window_expectation_raw(
+    s: &[f32],
+    d: usize,
+    hw: usize,
+    scale: f32,
+    radius: usize,
+    mx: &[f32],
+    disp: &mut [f32],
+) {
+    assert!(d >= 1 && s.len() == d * hw && disp.len() == hw && mx.len() == hw);
+    for (i, (o, &m)) in disp.iter_mut().zip(mx).enumerate() {
+        let best = first_max_level(s, hw, i, m);
+        let (lo, hi) = (best.saturating_sub(radius), (best + radius).min(d - 1));
+        let (mut num, mut den) = (0.0f32, 0.0f32);
+        for k in lo..=hi {
+            let e = exp_neg(m - s[k * hw + i]);
+            num += e * k as f32;
+            den += e;
+        }
+        *o = scale * num / den;
+    }
+}
+
 /// [`soft_argmax_raw`] over a `(B, D, H, W)` volume: the disparity `(B, 1, H, W)` (equal, to
-/// rounding, to [`soft_argmax`]'s) and, when `kind` is given, the confidence `(B, 1, H, W)`.
-/// Inference only (no gradient). Allocates the two outputs and `2-3` scratch rows of `H*W`.
+/// rounding, to [`soft_argmax_window`]'s with the same `radius`) and, when `kind` is given, the
+/// confidence `(B, 1, H, W)` of the whole distribution. Inference only (no gradient). Allocates
+/// the two outputs and `2-3` scratch rows of `H*W`.
 pub fn soft_argmax_confidence(
     score: &Tensor,
     scale: f32,
     kind: Option<ConfidenceKind>,
+    radius: Option<usize>,
 ) -> Result<(Tensor, Option<Tensor>)> {
     let (b, d, h, w) = score.dims4()?;
     if d == 0 {
@@ -169,17 +213,14 @@ pub fn soft_argmax_confidence(
     ];
     for bi in 0..b {
         let c = kind.map(|k| (&mut conf[bi * hw..(bi + 1) * hw], k));
-        soft_argmax_raw(
+        let (vol, disp) = (
             &v[bi * d * hw..(bi + 1) * d * hw],
-            d,
-            hw,
-            scale,
             &mut out[bi * hw..(bi + 1) * hw],
-            c,
-            &mut mx,
-            &mut sum,
-            &mut acc,
         );
+        soft_argmax_raw(vol, d, hw, scale, disp, c, &mut mx, &mut sum, &mut acc);
+        if let Some(r) = radius {
+            window_expectation_raw(vol, d, hw, scale, r, &mx, disp);
+        }
     }
     let dev = score.device();
     let disp = Tensor::from_vec(out, (b, 1, h, w), dev)?;
@@ -198,6 +239,43 @@ pub fn soft_argmax(score: &Tensor, scale: f64) -> Result<Tensor> {
     let d = (Tensor::arange(0u32, dl as u32, score.device())?.to_dtype(score.dtype())? * scale)?
         .reshape((1, dl, 1, 1))?;
     p.broadcast_mul(&d)?.sum_keepdim(1)
+}
+
+/// Added to the scores outside the window: `exp` of it is 0 in f32 and f64.
+const OUTSIDE_WINDOW: f64 = -1e9;
+
+/// [`soft_argmax`] over the levels within `radius` of each pixel's best level (the lowest of
+/// equal maxima; `None`: all levels), the window of the module doc. Differentiable in the
+/// scores of the window's levels (the others get no gradient).
+pub fn soft_argmax_window(score: &Tensor, scale: f64, radius: Option<usize>) -> Result<Tensor> {
+    let Some(r) = radius else {
+        return soft_argmax(score, scale);
+    };
+    let (b, d, h, w) = score.dims4()?;
+    let hw = h * w;
+    let v: Vec<f32> = score
+        .detach()
+        .to_dtype(candle_core::DType::F32)?
+        .contiguous()?
+        .flatten_all()?
+        .to_vec1()?;
+    let mut bias = vec![0f32; v.len()];
+    for bi in 0..b {
+        let vol = &v[bi * d * hw..(bi + 1) * d * hw];
+        let out = &mut bias[bi * d * hw..(bi + 1) * d * hw];
+        for i in 0..hw {
+            let m = vol[i..]
+                .iter()
+                .step_by(hw)
+                .fold(f32::NEG_INFINITY, |a, &x| a.max(x));
+            let best = first_max_level(vol, hw, i, m);
+            for k in (0..d).filter(|k| k.abs_diff(best) > r) {
+                out[k * hw + i] = OUTSIDE_WINDOW as f32;
+            }
+        }
+    }
+    let bias = Tensor::from_vec(bias, (b, d, h, w), score.device())?.to_dtype(score.dtype())?;
+    soft_argmax(&(score + bias)?, scale)
 }
 
 /// `sum_d d * scale * softmax(-cost)_d` over dim 1 of `cost` (B, Dl, H, W) -> (B, 1, H, W).
@@ -283,7 +361,7 @@ mod tests {
         .into_iter()
         .enumerate()
         {
-            let (disp, conf) = soft_argmax_confidence(&t, 8.0, Some(kind)).unwrap();
+            let (disp, conf) = soft_argmax_confidence(&t, 8.0, Some(kind), None).unwrap();
             let disp: Vec<f32> = disp.flatten_all().unwrap().to_vec1().unwrap();
             let conf: Vec<f32> = conf.unwrap().flatten_all().unwrap().to_vec1().unwrap();
             for bi in 0..b {
@@ -310,13 +388,137 @@ mod tests {
                 conf[1]
             );
         }
-        let (_, none) = soft_argmax_confidence(&t, 8.0, None).unwrap();
+        let (_, none) = soft_argmax_confidence(&t, 8.0, None, None).unwrap();
         assert!(none.is_none());
         assert_eq!(
             "entropy".parse::<ConfidenceKind>(),
             Ok(ConfidenceKind::Entropy)
         );
         assert!("sharp".parse::<ConfidenceKind>().is_err());
+    }
+
+    /// Brute force in f64: the expectation over the levels within `r` of the first maximum.
+    fn brute_window(x: &[f64], scale: f64, r: usize) -> f64 {
+        let m = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let best = x.iter().position(|&v| v == m).unwrap();
+        let ks: Vec<usize> = (0..x.len()).filter(|k| k.abs_diff(best) <= r).collect();
+        let e: Vec<f64> = ks.iter().map(|&k| (x[k] - m).exp()).collect();
+        let s: f64 = e.iter().sum();
+        scale * ks.iter().zip(&e).map(|(&k, e)| k as f64 * e).sum::<f64>() / s
+    }
+
+    #[test]
+    fn window_keeps_the_stronger_mode() {
+        let dev = candle_core::Device::Cpu;
+        // Two modes: level 1 (score 5) and level 6 (score 4.5) of 8. The full expectation lies
+        // between them, the window of radius 1 on the stronger one.
+        let mut x = vec![0.0f32; 8];
+        x[1] = 5.0;
+        x[6] = 4.5;
+        let t = Tensor::from_vec(x.clone(), (1, 8, 1, 1), &dev).unwrap();
+        let full = soft_argmax(&t, 8.0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let win = soft_argmax_window(&t, 8.0, Some(1))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let x64: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        assert!(full[0] > 20.0 && full[0] < 40.0, "full {}", full[0]);
+        assert!((win[0] as f64 - brute_window(&x64, 8.0, 1)).abs() < 1e-4);
+        assert!((win[0] - 8.0).abs() < 0.2, "window {}", win[0]);
+        // Ties: the lowest level wins.
+        let t =
+            Tensor::from_vec(vec![0.0f32, 3.0, 0.0, 0.0, 3.0, 0.0], (1, 6, 1, 1), &dev).unwrap();
+        let (d, _) = soft_argmax_confidence(&t, 1.0, None, Some(0)).unwrap();
+        assert_eq!(
+            d.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0]
+        );
+        let d = soft_argmax_window(&t, 1.0, Some(0)).unwrap();
+        assert_eq!(
+            d.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0]
+        );
+    }
+
+    #[test]
+    fn window_paths_match_brute_force_and_each_other() {
+        let (b, d, h, w) = (2, 9, 3, 4);
+        let t = (rand_tensor(&[b, d, h, w], 5, DType::F32) * 3.0).unwrap();
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        for r in [0usize, 1, 2, 8] {
+            let fused =
+                soft_argmax_confidence(&t, 8.0, Some(ConfidenceKind::Entropy), Some(r)).unwrap();
+            let (fd, fc) = (fused.0.flatten_all().unwrap(), fused.1.unwrap());
+            let fd: Vec<f32> = fd.to_vec1().unwrap();
+            let tensor: Vec<f32> = soft_argmax_window(&t, 8.0, Some(r))
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            // The confidence is the whole distribution's, whatever the window.
+            let (_, whole) =
+                soft_argmax_confidence(&t, 8.0, Some(ConfidenceKind::Entropy), None).unwrap();
+            let same: Vec<f32> = fc.flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(
+                same,
+                whole
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            );
+            for bi in 0..b {
+                for i in 0..h * w {
+                    let x: Vec<f64> = (0..d).map(|k| v[(bi * d + k) * h * w + i] as f64).collect();
+                    let want = brute_window(&x, 8.0, r);
+                    let j = bi * h * w + i;
+                    assert!((fd[j] as f64 - want).abs() < 1e-3, "fused r {r} px {j}");
+                    assert!(
+                        (tensor[j] as f64 - want).abs() < 1e-3,
+                        "tensor r {r} px {j}"
+                    );
+                }
+            }
+        }
+        // A window that covers every level is the plain soft-argmax.
+        let plain: Vec<f32> = soft_argmax(&t, 8.0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let wide: Vec<f32> = soft_argmax_window(&t, 8.0, Some(d))
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_close(
+            &plain.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            &wide.iter().map(|&x| x as f64).collect::<Vec<_>>(),
+            1e-5,
+            "window over all levels",
+        );
+    }
+
+    #[test]
+    fn window_gradient_matches_finite_differences() {
+        let c = (rand_tensor(&[2, 6, 2, 3], 9, DType::F64) * 3.0).unwrap();
+        fd_check(
+            &[c],
+            |t| soft_argmax_window(&t[0], 2.0, Some(1)),
+            1e-7,
+            "window",
+        );
     }
 
     #[test]

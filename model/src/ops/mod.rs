@@ -39,7 +39,10 @@ mod warp;
 
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use conv_shape::ConvShape;
-pub use disp::{ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmin};
+pub use disp::{
+    ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmax_window,
+    soft_argmin, window_expectation_raw,
+};
 pub use elementwise::{add, add_relu};
 pub(crate) use float::contiguous_range;
 pub use float::{exp_neg, op_input};

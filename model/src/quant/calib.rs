@@ -90,14 +90,20 @@ pub const ONLINE_CALIB_PAIRS: usize = 4;
 
 /// The error for int8 weights at `origin` made for another configuration than `cfg`.
 fn other_config(origin: &Path, q: &QuantGousm, cfg: &GousmConfig) -> ModelError {
-    ModelError::format(
-        origin,
+    let why = if q.config().name == cfg.name {
+        format!(
+            "int8 weights were quantised for another '{}' configuration than the one given \
+             (re-quantise them: gousm-train quantize --weights W)",
+            cfg.name
+        )
+    } else {
         format!(
             "int8 weights are for the '{}' configuration, not '{}'",
             q.config().name,
             cfg.name
-        ),
-    )
+        )
+    };
+    ModelError::format(origin, why)
 }
 
 /// The network for a precision, for `gousm infer` / the runtime (configuration `cfg`):
@@ -146,7 +152,7 @@ pub fn load_net(
         };
         if let Some(qp) = q_path {
             let q = QuantGousm::load(&qp)?;
-            if q.config().name != cfg.name {
+            if q.config() != cfg {
                 return Err(other_config(&qp, &q, cfg));
             }
             return Ok((

@@ -1514,8 +1514,9 @@ pub(crate) fn soft_argmax_fused(
     score: &Tensor,
     scale: f32,
     kind: Option<fops::ConfidenceKind>,
+    radius: Option<usize>,
 ) -> candle_core::Result<(Tensor, Option<Tensor>)> {
-    fops::soft_argmax_confidence(score, scale, kind)
+    fops::soft_argmax_confidence(score, scale, kind, radius)
 }
 
 /// Label of the semi-global aggregation in [`QuantGousm::profile`].
@@ -1659,14 +1660,15 @@ fn graph_forward(
         }
     }
     let (mut disp, conf) = g.prof.section("soft-argmax", || {
+        let radius = cfg.soft_argmax_radius;
         if fused {
-            soft_argmax_fused(&score, 8.0, conf_kind)
+            soft_argmax_fused(&score, 8.0, conf_kind, radius)
         } else {
             let c = match conf_kind {
-                Some(k) => fops::soft_argmax_confidence(&score, 8.0, Some(k))?.1,
+                Some(k) => fops::soft_argmax_confidence(&score, 8.0, Some(k), radius)?.1,
                 None => None,
             };
-            Ok((fops::soft_argmax(&score, 8.0)?, c))
+            Ok((fops::soft_argmax_window(&score, 8.0, radius)?, c))
         }
     })?;
     let crop = |d: &Tensor, s: usize| crate::net::crop_to_stage(d, s, h, w);

@@ -27,6 +27,13 @@ fn mean_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 }
 
 /// The int8 convolution of f32 weights `wt` and bias `b` with `[stride, padding, dilation]`.
+fn median_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap();
+    let mut v: Vec<f32> = d.to_vec1().unwrap();
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
 fn qconv(
     wt: &Tensor,
     b: Option<&Tensor>,
@@ -170,7 +177,17 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     running.norm_stats = crate::net::NormStats::Running;
     // Refinement convs with biases in place of batch norms.
     let plain = crate::net::tests::tiny_plain();
-    for cfg in [GousmConfig::tiny(), with_corr, with_sgm, running, plain] {
+    // The first stage's soft-argmax over a window of levels.
+    let mut window = GousmConfig::tiny();
+    window.soft_argmax_radius = Some(1);
+    for cfg in [
+        GousmConfig::tiny(),
+        with_corr,
+        with_sgm,
+        running,
+        plain,
+        window,
+    ] {
         mirror_graph_equals_gousm_and_int8_is_close_for(&cfg);
     }
 }
@@ -203,6 +220,13 @@ fn mirror_graph_equals_gousm_and_int8_is_close_for(cfg: &GousmConfig) {
     let got = q.infer(l, r, 3).unwrap();
     for (s, (a, b)) in want.iter().zip(&got).enumerate() {
         assert_eq!(a.dims(), b.dims());
+        if cfg.soft_argmax_radius.is_some() {
+            // A random network's scores are nearly flat, so the quantisation error moves the
+            // best level, and the window with it, at some pixels: most must agree closely.
+            let med = median_abs_diff(a, b);
+            assert!(med < 0.25, "stage {s}: median |int8 - f32| = {med}");
+            continue;
+        }
         let mean_err = mean_abs_diff(a, b);
         // Disparities here span 0..32 px; int8 must stay within a fraction of a pixel on average.
         assert!(mean_err < 0.5, "stage {s}: mean |int8 - f32| = {mean_err}");
@@ -274,6 +298,30 @@ fn save_load_round_trip_without_f32() {
     let e = QuantGousm::load(&f32_path).unwrap_err().to_string();
     assert!(
         e.contains("f32.safetensors") && e.contains("gousm_quant"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn int8_file_of_another_configuration_is_refused() {
+    use crate::net::WeightsSource;
+    use crate::quant::{Precision, calib::load_net};
+    let (cfg, _, q, _) = calibrated_tiny(6, 30);
+    let dir = std::env::temp_dir().join(format!("gousm-quant-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    q.save(&dir.join("w.int8.safetensors")).unwrap();
+    let src = WeightsSource::File(dir.join("w.safetensors"));
+    assert!(load_net(Precision::Int8, &src, &cfg, (48, 24)).is_ok());
+    // The same name, another inference rule: the int8 file would silently run the old one.
+    let mut other = cfg.clone();
+    other.soft_argmax_radius = Some(1);
+    let e = load_net(Precision::Int8, &src, &other, (48, 24))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("w.int8.safetensors") && e.contains("re-quantise"),
         "{e}"
     );
     let _ = std::fs::remove_dir_all(&dir);
@@ -496,7 +544,9 @@ fn fused_soft_argmax_matches_ops() {
     let dev = Device::Cpu;
     let s = Tensor::randn(0f32, 3.0, (2, 24, 5, 7), &dev).unwrap();
     let want = crate::ops::soft_argmax(&s, 8.0).unwrap();
-    let got = super::model::soft_argmax_fused(&s, 8.0, None).unwrap().0;
+    let got = super::model::soft_argmax_fused(&s, 8.0, None, None)
+        .unwrap()
+        .0;
     assert_eq!(want.dims(), got.dims());
     assert!(max_abs_diff(&want, &got) < 1e-3);
 }

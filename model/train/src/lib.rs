@@ -32,6 +32,7 @@ pub mod data;
 pub mod goat;
 pub mod loss;
 pub mod optim;
+pub mod regions;
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -948,6 +949,41 @@ pub fn validate(
     })
 }
 
+/// Where `predict`'s D1 outliers lie on `set` ([`regions`]): by kind of pixel and by disparity,
+/// without GOAPP. The occlusion mask is the sample's own, or the one its ground truth implies.
+pub fn regions_with(
+    set: &Dataset,
+    max: usize,
+    mut predict: impl FnMut(&image::RgbImage, &image::RgbImage) -> Result<DisparityMap>,
+) -> Result<regions::RegionBreakdown> {
+    let n = if max > 0 {
+        max.min(set.len())
+    } else {
+        set.len()
+    };
+    let mut b = regions::RegionBreakdown::default();
+    for i in 0..n {
+        let s = set.get(i)?;
+        let Some(gt) = &s.gt else { continue };
+        let occ = sample_occlusion(&s, gt);
+        let d = predict(&s.left, &s.right)?;
+        b.add(&d, gt, &occ, &s.left)?;
+    }
+    Ok(b)
+}
+
+/// The sample's occlusion mask, or the one `occlusion_mask` derives from its ground truth.
+fn sample_occlusion(s: &data::Sample, gt: &DisparityMap) -> Mask {
+    match &s.occ {
+        Some(o) => o.clone(),
+        None => {
+            let mut m = Mask::new(gt.width, gt.height);
+            occlusion_mask(gt, &OcclusionParams::default(), &mut m);
+            m
+        }
+    }
+}
+
 /// [`validate`] of any matcher: `predict(left, right)` gives the full-resolution disparity.
 pub fn validate_with(
     set: &Dataset,
@@ -966,14 +1002,7 @@ pub fn validate_with(
     for i in 0..n {
         let s = set.get(i)?;
         let Some(gt) = &s.gt else { continue };
-        let occ = match &s.occ {
-            Some(o) => o.clone(),
-            None => {
-                let mut m = Mask::new(gt.width, gt.height);
-                occlusion_mask(gt, &params, &mut m);
-                m
-            }
-        };
+        let occ = sample_occlusion(&s, gt);
         let mut d = predict(&s.left, &s.right)?;
         plain.add(&d, gt, &occ, s.calib)?;
         let mut m = Mask::new(d.width, d.height);

@@ -244,6 +244,10 @@ struct ValidateArgs {
     /// Also print one row per anytime stage (0 = 1/8 ... 3 = full resolution), without GOAPP.
     #[arg(long)]
     stages: bool,
+    /// Also print where the D1 outliers lie (`gousm_train::regions`): out of view, occluded,
+    /// beside a depth edge, textureless, elsewhere, and by ground-truth disparity; without GOAPP.
+    #[arg(long)]
+    regions: bool,
     /// Arithmetic: f32, or int8 (W.int8.safetensors beside W if present, else quantised now
     /// with a calibration at the first validation sample's size).
     #[arg(long)]
@@ -766,6 +770,9 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
             },
         ];
         print!("{}", ablation::markdown(&rows));
+        if a.regions {
+            print_regions(&val, cfg.data.val_max, "census + SGM", predict)?;
+        }
         return Ok(());
     }
     let weights = a
@@ -839,6 +846,30 @@ fn run_validate(a: ValidateArgs) -> Result<()> {
         }
     }
     print!("{}", ablation::markdown(&rows));
+    if a.regions {
+        print_regions(
+            &val,
+            cfg.data.val_max,
+            &format!("stage {}", cfg.last_stage),
+            |l, r| gousm_train::predict(model, cfg.last_stage, l, r, &dev),
+        )?;
+    }
+    Ok(())
+}
+
+/// Prints where `predict`'s D1 outliers lie on `set` (`--regions`).
+fn print_regions(
+    set: &gousm_train::data::Dataset,
+    max: usize,
+    what: &str,
+    predict: impl FnMut(
+        &image::RgbImage,
+        &image::RgbImage,
+    ) -> gousm_model::Result<gousm_model::DisparityMap>,
+) -> Result<()> {
+    let b = gousm_train::regions_with(set, max, predict).context("region breakdown failed")?;
+    println!("\nwhere the D1 outliers lie ({what}, without GOAPP):\n");
+    print!("{}", b.markdown());
     Ok(())
 }
 
@@ -894,6 +925,7 @@ fn run_adapt_bn(a: AdaptBnArgs) -> Result<()> {
     // the input normalised each frame by its own.
     let out_cfg = gousm_model::net::GousmConfig {
         norm_stats: gousm_model::net::NormStats::Running,
+        soft_argmax_radius: None,
         ..cfg.clone()
     };
     if cfg.norm_stats != out_cfg.norm_stats {
