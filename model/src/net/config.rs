@@ -26,6 +26,14 @@ pub struct RefineCfg {
     /// written before the field existed): batch norm.
     #[serde(default, skip_serializing_if = "is_false")]
     pub no_batch_norm: bool,
+    /// Not in the paper: the stage's last convolution also gives a gate and 9 logits over the
+    /// coarse neighbours of every pixel, so that at a depth edge a pixel can take the coarse
+    /// value of its own side instead of the bilinear blend ([`crate::ops::convex_refine`]).
+    /// Weights of a stage without it grow into one with it, the new outputs zero: the same
+    /// function until trained. False (the paper, and files written before the field
+    /// existed): bilinear upsampling plus the residual.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub convex_upsample: bool,
 }
 
 /// Where each batch norm takes its mean and variance at inference.
@@ -72,6 +80,7 @@ impl RefineCfg {
             dilations: dilations.to_vec(),
             corr_radius: 0,
             no_batch_norm: false,
+            convex_upsample: false,
         }
     }
 
@@ -299,6 +308,8 @@ impl GousmConfig {
             }
             // A batch norm folds into a conv bias (`load_weights_grown`).
             a.no_batch_norm |= b.no_batch_norm;
+            // The gate and logits grow as zero outputs of conv_out.
+            a.convex_upsample |= b.convex_upsample;
         }
         c == *bigger
     }

@@ -246,7 +246,11 @@ impl Gousm {
             }
             let x = Tensor::cat(&parts, 1)?;
             let res = refine(r, &x, train)?;
-            disp = ops::add_relu(&up, &res)?;
+            disp = if r.convex {
+                ops::convex_refine(&up, &disp, &res)?
+            } else {
+                ops::add_relu(&up, &res)?
+            };
             out.push(crop(&disp, s)?);
         }
         Ok((out, conf))

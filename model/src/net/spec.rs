@@ -245,7 +245,11 @@ pub struct Refine<L> {
     pub conv_in: L,
     /// Atrous blocks, `x + conv_dilated(x)`.
     pub blocks: Vec<L>,
-    /// The 1-channel residual added to the upsampled disparity.
+    /// Convex upsampling ([`crate::ops::convex_refine`]): `conv_out` gives the residual, a gate
+    /// and 9 neighbour logits, no residual sum of its own.
+    pub convex: bool,
+    /// The 1-channel residual added to the upsampled disparity (convex: the
+    /// [`crate::ops::CONVEX_CHANNELS`] of [`crate::ops::convex_refine`]).
     pub conv_out: L,
 }
 
@@ -340,9 +344,21 @@ impl NetSpec {
                     .leaky(slope)
                     .biased_if(r.no_batch_norm),
                 blocks,
-                conv_out: ConvSpec::d2(format!("{p}.conv_out"), w, 1, 3, f)
+                convex: r.convex_upsample,
+                conv_out: if r.convex_upsample {
+                    ConvSpec::d2(
+                        format!("{p}.conv_out"),
+                        w,
+                        crate::ops::CONVEX_CHANNELS,
+                        3,
+                        f,
+                    )
                     .head()
-                    .residual(Residual::DisparityRelu),
+                } else {
+                    ConvSpec::d2(format!("{p}.conv_out"), w, 1, 3, f)
+                        .head()
+                        .residual(Residual::DisparityRelu)
+                },
             }
         });
         let spec = Self {
@@ -386,6 +402,7 @@ impl<L> Layout<L> {
             Ok(Refine {
                 tap: r.tap,
                 corr_radius: r.corr_radius,
+                convex: r.convex,
                 conv_in: f(&r.conv_in)?,
                 blocks: r.blocks.iter().map(&mut f).collect::<Result<_, E>>()?,
                 conv_out: f(&r.conv_out)?,

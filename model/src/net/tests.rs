@@ -282,6 +282,43 @@ fn grown_network_computes_what_its_source_did_and_learns_its_new_inputs() {
 }
 
 #[test]
+fn convex_stages_grow_from_bilinear_ones_computing_the_same_and_their_gates_learn() {
+    let (dir, path) = weights_in_temp_dir("gousm-convex-test");
+    let small = GousmConfig::tiny();
+    let mut big = small.clone();
+    for r in &mut big.refine {
+        r.convex_upsample = true;
+    }
+    assert!(small.grows_into(&big) && !big.grows_into(&small));
+    let net = built_and_saved(&small, 9, &path);
+    let err = load_error(&path, &big);
+    assert!(err.contains("conv_out.weight has shape"), "{err}");
+    let (grown, gvm) = load_weights_grown(&path, None, &big, &Device::Cpu).unwrap();
+    let (l, r) = pair(19, 34, 4);
+    assert_same_stages(&net, &grown, &l, &r);
+    // The gate and logits start at zero; the gate gets a gradient at every stage.
+    let out = grown.forward(&l, &r, 3, true).unwrap();
+    let loss = out[1..]
+        .iter()
+        .map(|o| o.mean_all().unwrap())
+        .reduce(|a, b| (a + b).unwrap())
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    let data = gvm.data().lock().unwrap();
+    for s in 1..=3 {
+        let w = &data[&format!("refine{s}.conv_out.weight")];
+        assert_eq!(w.dims()[0], crate::ops::CONVEX_CHANNELS);
+        let new = w.narrow(0, 1, crate::ops::CONVEX_CHANNELS - 1).unwrap();
+        let abs: f32 = new.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert_eq!(abs, 0.0, "stage {s}");
+        let g = grads.get(w.as_tensor()).unwrap().narrow(0, 1, 1).unwrap();
+        let n: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert!(n > 0.0, "no gradient into stage {s}'s gate");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn refinement_without_batch_norm_loads_batch_norm_weights_folded_by_their_running_statistics() {
     let (dir, path) = weights_in_temp_dir("gousm-fold-test");
     // The source evaluates its batch norms by the running statistics: what the folded convs

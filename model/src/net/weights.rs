@@ -155,8 +155,9 @@ pub fn load_weights_bytes(
 
 /// Weights of a configuration that [grows into](GousmConfig::grows_into) `cfg`, in the network
 /// of `cfg`: every tensor as saved, the input channels `cfg` appends to a refinement stage (its
-/// local correlation) with zero weights, so that they change nothing until training gives them
-/// a use, and the semi-global aggregation, if `cfg` adds it, at its initial values
+/// local correlation) and the output channels it appends to a stage's `conv_out` (a convex
+/// stage's gate and logits) with zero weights, so that they change nothing until training
+/// gives them a use, and the semi-global aggregation, if `cfg` adds it, at its initial values
 /// ([`SemiGlobalParams::INITIAL`]). `bytes` (else the file `path`).
 pub fn load_weights_grown(
     path: &Path,
@@ -177,8 +178,8 @@ enum Fit {
     /// Same names, same shapes.
     Exact,
     /// Same names, except the semi-global aggregation's, which may be missing (then initial);
-    /// a tensor may have fewer input channels (dim 1) than the configuration's, the missing
-    /// ones are zero.
+    /// a tensor may have fewer input channels (dim 1) or outputs (dim 0) than the
+    /// configuration's, the missing ones are zero.
     GrowInputs,
 }
 
@@ -189,22 +190,26 @@ fn fitted(saved: &Tensor, want: &[usize], fit: Fit) -> Result<Option<Tensor>> {
     if have == want {
         return Ok(Some(saved.clone()));
     }
-    let grows = fit == Fit::GrowInputs
-        && have.len() == want.len()
-        && have.len() >= 2
-        && have[1] < want[1]
-        && have
-            .iter()
-            .zip(want)
-            .enumerate()
-            .all(|(i, (a, b))| i == 1 || a == b);
-    if !grows {
+    // One dim may grow: the inputs (dim 1: a local correlation appended to a refinement
+    // stage's input) or the outputs (dim 0: a convex stage's gate and logits after its residual).
+    let grows_along = |dim: usize| {
+        fit == Fit::GrowInputs
+            && have.len() == want.len()
+            && have.len() > dim
+            && have[dim] < want[dim]
+            && have
+                .iter()
+                .zip(want)
+                .enumerate()
+                .all(|(i, (a, b))| i == dim || a == b)
+    };
+    let Some(dim) = [1, 0].into_iter().find(|&d| grows_along(d)) else {
         return Ok(None);
-    }
+    };
     let mut zeros = want.to_vec();
-    zeros[1] = want[1] - have[1];
+    zeros[dim] = want[dim] - have[dim];
     let z = Tensor::zeros(zeros, saved.dtype(), saved.device())?;
-    Ok(Some(Tensor::cat(&[saved, &z], 1)?))
+    Ok(Some(Tensor::cat(&[saved, &z], dim)?))
 }
 
 /// The weight and bias of conv `name` in the tensors of a weights file, with its batch norm

@@ -7,6 +7,7 @@
 //!   instantiated for AVX-512F and AVX2 + FMA ([`F32Path`]), and the `gemm` crate everywhere
 //!   else (f64, other CPUs).
 //! - [`resize_bilinear`]: bilinear resize with a backward (candle's `upsample_bilinear2d` has none).
+//! - [`convex_refine`]: a refinement stage's convex upsampling (RAFT's, gated; not in the paper).
 //! - [`pad_replicate`] / [`pad_to_multiple`]: replicate padding to the strides' multiple in one
 //!   pass (candle's `pad_with_same` copies the tensor once per padded line).
 //! - [`gwc_volume`]: the group-wise correlation cost volume of GwcNet.
@@ -23,6 +24,7 @@
 
 mod conv;
 mod conv_shape;
+mod convex;
 mod disp;
 mod elementwise;
 mod float;
@@ -39,6 +41,7 @@ mod warp;
 
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use conv_shape::ConvShape;
+pub use convex::{CONVEX_CHANNELS, coarse_neighbours, convex_refine, neighbour_index};
 pub use disp::{
     ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmax_window,
     soft_argmin, window_expectation_raw,

@@ -1524,6 +1524,8 @@ const SEMI_GLOBAL: &str = "semi-global aggregation";
 
 /// Label of the refinement's input preparation in [`QuantGousm::profile`].
 const REFINE_INPUTS: &str = "refine inputs (resize, dequantise, cat)";
+/// Label of a convex stage's upsampling in [`QuantGousm::profile`].
+const CONVEX: &str = "refine convex upsampling";
 /// Label of the refinement's local correlation in [`QuantGousm::profile`].
 const REFINE_CORR: &str = "refine local correlation";
 
@@ -1761,7 +1763,13 @@ fn graph_forward(
         for &bi in &r.blocks {
             hh = g.conv(bi, &hh, Some(&hh.clone()))?;
         }
-        disp = g.conv(r.conv_out, &hh, Some(&V::F(up)))?.f32()?;
+        disp = if r.convex {
+            let o = g.conv(r.conv_out, &hh, None)?.f32()?;
+            g.prof
+                .section(CONVEX, || fops::convex_refine(&up, &disp, &o))?
+        } else {
+            g.conv(r.conv_out, &hh, Some(&V::F(up)))?.f32()?
+        };
         g.prof.section("crop", || {
             out.push(crop(&disp, s)?);
             Ok(())

@@ -180,6 +180,11 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
     // The first stage's soft-argmax over a window of levels.
     let mut window = GousmConfig::tiny();
     window.soft_argmax_radius = Some(1);
+    // Convex upsampling in every refinement stage.
+    let mut convex = GousmConfig::tiny();
+    for r in &mut convex.refine {
+        r.convex_upsample = true;
+    }
     for cfg in [
         GousmConfig::tiny(),
         with_corr,
@@ -187,6 +192,7 @@ fn mirror_graph_equals_gousm_and_int8_is_close() {
         running,
         plain,
         window,
+        convex,
     ] {
         mirror_graph_equals_gousm_and_int8_is_close_for(&cfg);
     }
