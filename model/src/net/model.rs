@@ -246,8 +246,10 @@ impl Gousm {
             }
             let x = Tensor::cat(&parts, 1)?;
             let res = refine(r, &x, train)?;
-            disp = if r.convex {
+            disp = if r.convex && train {
                 ops::convex_refine(&up, &disp, &res)?
+            } else if r.convex {
+                ops::convex_refine_infer(&up, &disp, &res)?
             } else {
                 ops::add_relu(&up, &res)?
             };

@@ -18,6 +18,8 @@
 
 use candle_core::{Result, Tensor};
 
+use super::float::exp_neg;
+
 /// Channels of a convex stage's last convolution: the residual, the gate, 9 neighbour logits.
 pub const CONVEX_CHANNELS: usize = 11;
 
@@ -74,6 +76,59 @@ pub fn convex_refine(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tenso
     let pick = (p * nb)?.sum_keepdim(1)?;
     let y = ((up + res)? + (gate * (pick - up)?)?)?;
     y.relu()
+}
+
+/// [`convex_refine`] for inference (f32, no gradient), in one pass over the fine pixels on
+/// rayon's pool: no (B, 9, H, W) tensors. Equal to [`convex_refine`] to rounding (the softmax
+/// by [`exp_neg`]).
+pub fn convex_refine_infer(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tensor> {
+    use rayon::prelude::*;
+    let (b, _, h, w) = up.dims4()?;
+    let (_, _, hc, wc) = coarse.dims4()?;
+    if out.dims4()?.1 != CONVEX_CHANNELS || coarse.dims4()?.0 != b || (2 * hc, 2 * wc) != (h, w) {
+        candle_core::bail!(
+            "convex refine: up {:?}, coarse {:?}, out {:?}",
+            up.dims(),
+            coarse.dims(),
+            out.dims()
+        );
+    }
+    let vals = |t: &Tensor| -> Result<Vec<f32>> {
+        t.to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1()
+    };
+    let (u, c, o) = (vals(up)?, vals(coarse)?, vals(out)?);
+    let hw = h * w;
+    let mut y = vec![0f32; b * hw];
+    y.par_chunks_mut(w).enumerate().for_each(|(row, dst)| {
+        let (bi, yy) = (row / h, row % h);
+        let cy = yy / 2;
+        let cm = &c[bi * hc * wc..(bi + 1) * hc * wc];
+        let om = &o[bi * CONVEX_CHANNELS * hw..(bi + 1) * CONVEX_CHANNELS * hw];
+        let ch = |k: usize, x: usize| om[k * hw + yy * w + x];
+        let rows = [cy.saturating_sub(1), cy, (cy + 1).min(hc - 1)];
+        for (x, d) in dst.iter_mut().enumerate() {
+            let cx = x / 2;
+            let cols = [cx.saturating_sub(1), cx, (cx + 1).min(wc - 1)];
+            let mut m = f32::NEG_INFINITY;
+            for k in 0..9 {
+                m = m.max(ch(2 + k, x));
+            }
+            let (mut num, mut den) = (0f32, 0f32);
+            for (i, &ry) in rows.iter().enumerate() {
+                for (j, &rx) in cols.iter().enumerate() {
+                    let e = exp_neg(m - ch(2 + i * 3 + j, x));
+                    num += e * cm[ry * wc + rx];
+                    den += e;
+                }
+            }
+            let up = u[row * w + x];
+            let v = up + ch(0, x) + ch(1, x) * (num / den - up);
+            *d = v.max(0.0);
+        }
+    });
+    Tensor::from_vec(y, (b, 1, h, w), up.device())
 }
 
 /// Index of the neighbour `(dy, dx)` in (-1..=1)^2 in [`coarse_neighbours`]' channel order.
@@ -158,6 +213,28 @@ mod tests {
             for x in 0..8 {
                 let (cy, cx) = (y / 2, (x / 2 + 1).min(3));
                 assert!((got[y * 8 + x] - c[cy * 4 + cx]).abs() < 1e-9, "({y}, {x})");
+            }
+        }
+    }
+
+    #[test]
+    fn inference_pass_equals_the_differentiable_one() {
+        for (b, hc, wc, seed) in [(1, 3, 4, 1), (2, 5, 2, 7), (1, 1, 1, 3)] {
+            let coarse = rand_tensor(&[b, 1, hc, wc], seed, DType::F32)
+                .affine(30.0, 30.0)
+                .unwrap();
+            let up = crate::ops::resize_bilinear(&coarse, 2 * hc, 2 * wc).unwrap();
+            let out = (rand_tensor(&[b, CONVEX_CHANNELS, 2 * hc, 2 * wc], seed + 1, DType::F32)
+                * 4.0)
+                .unwrap();
+            let a = vals(&convex_refine(&up, &coarse, &out).unwrap());
+            let f = vals(&convex_refine_infer(&up, &coarse, &out).unwrap());
+            assert_eq!(a.len(), f.len());
+            for (i, (x, y)) in a.iter().zip(&f).enumerate() {
+                assert!(
+                    (x - y).abs() < 1e-3 * (1.0 + x.abs()),
+                    "{b}x{hc}x{wc} px {i}: {x} vs {y}"
+                );
             }
         }
     }

@@ -41,7 +41,9 @@ mod warp;
 
 pub use conv::{Act, Conv2dCfg, Conv3dCfg, conv2d, conv2d_act, conv3d, conv3d_act};
 pub use conv_shape::ConvShape;
-pub use convex::{CONVEX_CHANNELS, coarse_neighbours, convex_refine, neighbour_index};
+pub use convex::{
+    CONVEX_CHANNELS, coarse_neighbours, convex_refine, convex_refine_infer, neighbour_index,
+};
 pub use disp::{
     ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmax_window,
     soft_argmin, window_expectation_raw,

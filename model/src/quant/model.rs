@@ -1766,7 +1766,7 @@ fn graph_forward(
         disp = if r.convex {
             let o = g.conv(r.conv_out, &hh, None)?.f32()?;
             g.prof
-                .section(CONVEX, || fops::convex_refine(&up, &disp, &o))?
+                .section(CONVEX, || fops::convex_refine_infer(&up, &disp, &o))?
         } else {
             g.conv(r.conv_out, &hh, Some(&V::F(up)))?.f32()?
         };
