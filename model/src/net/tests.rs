@@ -157,7 +157,6 @@ fn stage0_is_within_the_disparity_range() {
 fn gradients_reach_every_trainable_parameter() {
     let running = GousmConfig {
         norm_stats: NormStats::Running,
-        soft_argmax_radius: None,
         ..GousmConfig::tiny()
     };
     for cfg in [
@@ -326,7 +325,6 @@ fn refinement_without_batch_norm_loads_batch_norm_weights_folded_by_their_runnin
     // dropped them would fail.
     let src = GousmConfig {
         norm_stats: NormStats::Running,
-        soft_argmax_radius: None,
         ..GousmConfig::tiny()
     };
     let (net, vm) = build(&src, 8, &Device::Cpu).unwrap();
@@ -350,7 +348,6 @@ fn refinement_without_batch_norm_loads_batch_norm_weights_folded_by_their_runnin
     save(&path, &vm, &src).unwrap();
     let plain = GousmConfig {
         norm_stats: NormStats::Running,
-        soft_argmax_radius: None,
         ..tiny_plain()
     };
     assert!(src.grows_into(&plain));
@@ -429,7 +426,6 @@ fn network_grown_with_semi_global_aggregation_starts_at_its_initial_values_and_l
 fn batch_norm_train_uses_batch_stats_and_eval_uses_running_stats() {
     let cfg = GousmConfig {
         norm_stats: NormStats::Running,
-        soft_argmax_radius: None,
         ..GousmConfig::tiny()
     };
     let (net, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
@@ -503,7 +499,6 @@ fn eval_with_batch_statistics_is_the_training_forward_without_its_side_effect() 
     // And the running ones give another answer (the test has teeth).
     let running = GousmConfig {
         norm_stats: NormStats::Running,
-        soft_argmax_radius: None,
         ..cfg
     };
     let (net_r, _) = build(&running, 5, &Device::Cpu).unwrap();

@@ -356,7 +356,6 @@ fn adapt_bn_moves_only_the_batch_norm_statistics() {
     assert_eq!(cfg.norm_stats, net::NormStats::Batch);
     let want = GousmConfig {
         norm_stats: net::NormStats::Running,
-        soft_argmax_radius: None,
         ..cfg.clone()
     };
     assert_eq!(net::load_config(&net::config_path(&adapted)).unwrap(), want);

@@ -925,7 +925,6 @@ fn run_adapt_bn(a: AdaptBnArgs) -> Result<()> {
     // the input normalised each frame by its own.
     let out_cfg = gousm_model::net::GousmConfig {
         norm_stats: gousm_model::net::NormStats::Running,
-        soft_argmax_radius: None,
         ..cfg.clone()
     };
     if cfg.norm_stats != out_cfg.norm_stats {
