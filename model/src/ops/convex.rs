@@ -9,6 +9,7 @@
 //!
 //! `relu(up + res + g * (sum_k softmax(logits)_k * coarse_k - up))`
 //!
+//! (`g` and the logits are [`CONVEX_SCALE`] times the conv's outputs)
 //! so a pixel can take the value of the neighbour on its own side of the edge. With `g = 0`
 //! (the zero-initialised channels of weights grown from a bilinear stage) it is the paper's
 //! `relu(up + res)` exactly. Measured first as an oracle on held-out synthetic scenes: giving
@@ -22,6 +23,12 @@ use super::float::exp_neg;
 
 /// Channels of a convex stage's last convolution: the residual, the gate, 9 neighbour logits.
 pub const CONVEX_CHANNELS: usize = 11;
+
+/// The gate and the logits are this many times the conv's outputs: an optimiser's steps, about
+/// the learning rate each for RMSprop, then move them as fast as a weight of their scale would
+/// move. Grown from zero at the fine-tuning rate (1e-4), unscaled gates had reached only 0.2 %
+/// of their weights' scale after 500 steps, and the stage was still the bilinear one.
+pub const CONVEX_SCALE: f64 = 16.0;
 
 /// `x` (B, C, H, W) with its border replicated one pixel on every side.
 fn pad1_replicate(x: &Tensor) -> Result<Tensor> {
@@ -71,8 +78,8 @@ pub fn convex_refine(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tenso
     }
     let nb = coarse_neighbours(coarse)?;
     let res = out.narrow(1, 0, 1)?;
-    let gate = out.narrow(1, 1, 1)?;
-    let p = candle_nn::ops::softmax(&out.narrow(1, 2, 9)?, 1)?;
+    let gate = (out.narrow(1, 1, 1)? * CONVEX_SCALE)?;
+    let p = candle_nn::ops::softmax(&(out.narrow(1, 2, 9)? * CONVEX_SCALE)?, 1)?;
     let pick = (p * nb)?.sum_keepdim(1)?;
     let y = ((up + res)? + (gate * (pick - up)?)?)?;
     y.relu()
@@ -107,6 +114,7 @@ pub fn convex_refine_infer(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result
         let cm = &c[bi * hc * wc..(bi + 1) * hc * wc];
         let om = &o[bi * CONVEX_CHANNELS * hw..(bi + 1) * CONVEX_CHANNELS * hw];
         let ch = |k: usize, x: usize| om[k * hw + yy * w + x];
+        let scale = CONVEX_SCALE as f32;
         let rows = [cy.saturating_sub(1), cy, (cy + 1).min(hc - 1)];
         for (x, d) in dst.iter_mut().enumerate() {
             let cx = x / 2;
@@ -118,13 +126,13 @@ pub fn convex_refine_infer(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result
             let (mut num, mut den) = (0f32, 0f32);
             for (i, &ry) in rows.iter().enumerate() {
                 for (j, &rx) in cols.iter().enumerate() {
-                    let e = exp_neg(m - ch(2 + i * 3 + j, x));
+                    let e = exp_neg(scale * (m - ch(2 + i * 3 + j, x)));
                     num += e * cm[ry * wc + rx];
                     den += e;
                 }
             }
             let up = u[row * w + x];
-            let v = up + ch(0, x) + ch(1, x) * (num / den - up);
+            let v = up + ch(0, x) + scale * ch(1, x) * (num / den - up);
             *d = v.max(0.0);
         }
     });
@@ -192,7 +200,7 @@ mod tests {
         let got = vals(&convex_refine(&up, &coarse, &o).unwrap());
         let want = vals(&(&up + &res).unwrap().relu().unwrap());
         assert_eq!(got, want);
-        // Gate 1, no residual, logit 50 on the (0, +1) neighbour: the right-hand coarse cell.
+        // Gate 1 (its output 1 / CONVEX_SCALE), no residual, logit 50 on the (0, +1) neighbour: the right-hand coarse cell.
         let mut logits = vec![0.0f64; 9 * 48];
         let k = neighbour_index(0, 1);
         for i in 0..48 {
@@ -201,7 +209,7 @@ mod tests {
         let o = Tensor::cat(
             &[
                 Tensor::zeros((1, 1, 6, 8), DType::F64, &dev).unwrap(),
-                Tensor::ones((1, 1, 6, 8), DType::F64, &dev).unwrap(),
+                Tensor::full(1.0 / CONVEX_SCALE, (1, 1, 6, 8), &dev).unwrap(),
                 Tensor::from_vec(logits, (1, 9, 6, 8), &dev).unwrap(),
             ],
             1,

@@ -211,6 +211,19 @@ fn mirror_graph_equals_gousm_and_int8_is_close_for(cfg: &GousmConfig) {
             &[0.05, 0.2],
         );
     }
+    if cfg.refine.iter().any(|r| r.convex_upsample) {
+        // Gates and logits of a random layer's scale, as trained ones are: times CONVEX_SCALE,
+        // random weights would make every gate extrapolate far beyond its neighbours.
+        let data = vm.data().lock().unwrap();
+        for s in 1..=3 {
+            let v = &data[&format!("refine{s}.conv_out.weight")];
+            let t = v.as_tensor();
+            let n = crate::ops::CONVEX_CHANNELS - 1;
+            let rest = (t.narrow(0, 1, n).unwrap() / crate::ops::CONVEX_SCALE).unwrap();
+            v.set(&Tensor::cat(&[&t.narrow(0, 0, 1).unwrap(), &rest], 0).unwrap())
+                .unwrap();
+        }
+    }
     let mut q = QuantGousm::from_varmap(cfg, &vm).unwrap();
     let data = pairs(3, 10, 70, 37);
     let (l, r) = &data[2];
