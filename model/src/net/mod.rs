@@ -9,11 +9,13 @@
 //!   group-wise correlation (GwcNet) over max_disp/8 levels: (B, groups, levels, H/8, W/8)
 //!   3D conv-BN-leaky ReLU x len(agg_channels), 3D conv -> 1 channel: the score volume
 //!   [optional: s + gain * semi-global aggregation of s]
-//!   soft-argmax over the levels, x8 (full-resolution pixels)     -> stage 0 (1/8)
+//!   soft-argmax over the levels [optional: those near the best], x8  -> stage 0 (1/8)
 //!   3 x refinement (1/4, 1/2, full):
 //!     up = bilinear(disp); x = concat(up / max_disp, left features of that scale, left image resized)
 //!     conv_in 3x3 (cbr) -> atrous blocks (x + cbr_dilated(x)) -> conv_out 3x3 -> 1 channel
 //!     disp = relu(up + residual)                                   -> stages 1, 2, 3
+//!     [optional, convex: conv_out -> 11 channels, disp = relu(up + residual
+//!      + gate * (softmax-weighted 3x3 coarse neighbours - up))]
 //! ```
 //! Every stage's disparity is in full-resolution pixels at its own resolution, cropped to
 //! `ceil(H/f) x ceil(W/f)` (f = 8, 4, 2, 1). [`Gousm::forward`] stops after `last_stage`.
@@ -77,6 +79,19 @@
 //!   Without batch norm the stage computes the same function in training and at inference.
 //!   [`load_weights_grown`] starts it from weights with the batch norms, folded by their
 //!   running statistics.
+//! - **A window for the soft-argmax** (optional, `GousmConfig::soft_argmax_radius`): the
+//!   expectation over the levels within `r` of each pixel's best level only
+//!   ([`crate::ops::soft_argmax_window`]). A 1/8 cell across a depth edge scores both
+//!   surfaces; the full expectation lands between them, on neither. An inference rule with no
+//!   weights of its own, so any weights can take it (with radius 1 the default's held-out
+//!   synthetic D1-all fell by 0.9 points untrained); training with it keeps the gradient
+//!   within the window.
+//! - **Convex upsampling in a refinement stage** (optional, `RefineCfg::convex_upsample`):
+//!   bilinear upsampling blends the two sides of a depth edge over a coarse cell, and a
+//!   residual of a few pixels cannot undo a blend of tens. The stage's `conv_out` also gives a
+//!   gate and 9 logits over the coarse neighbours, so a pixel can take the value of its own
+//!   side ([`crate::ops::convex_refine`], RAFT's upsampling, gated). [`load_weights_grown`]
+//!   starts it from a bilinear stage (the new outputs zero: the same function until trained).
 //!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms
@@ -106,8 +121,8 @@
 //! # Weights
 //! [`build`] (deterministic init), [`save`] (safetensors + `W.json` config beside it),
 //! [`load_weights`] (exact name/shape check against the configuration), [`load_weights_grown`]
-//! (a configuration with a local correlation, the semi-global aggregation or a refinement without
-//! batch norm added, see above), [`trainable_vars`]
+//! (a configuration with a local correlation, the semi-global aggregation, a refinement without
+//! batch norm or convex upsampling added, see above), [`trainable_vars`]
 //! (everything but BN running statistics). Tensor names are stable: `feature.conv1.weight`,
 //! `feature.conv1.bn.{weight,bias,running_mean,running_var}`, `feature.res1.conv1.*`,
 //! `feature.conv4.{weight,bias}`, `aggregation.conv1.*`, `aggregation.out.*`,
