@@ -75,7 +75,7 @@ fn validate_prints_the_library_validation() {
     let out = Command::new(env!("CARGO_BIN_EXE_gousm-train"))
         .arg("validate")
         .args(SMALL)
-        .args(["--weights", w.to_str().unwrap()])
+        .args(["--weights", w.to_str().unwrap(), "--regions"])
         .output()
         .unwrap();
     let stdout = succeeded(&out);
@@ -120,6 +120,21 @@ fn validate_prints_the_library_validation() {
     );
     assert!(
         (cell("+ GOAPP", 11) - v.goapp.occ.epe).abs() < 1e-3,
+        "{stdout}"
+    );
+    // --regions splits the same outliers: its regions' points add up to the same D1-all.
+    let region_points: f64 = [
+        "out of view",
+        "occluded",
+        "depth edge",
+        "textureless",
+        "interior",
+    ]
+    .iter()
+    .map(|r| cell(r, 3))
+    .sum();
+    assert!(
+        (region_points - v.plain.all.d1 * 100.0).abs() < 0.03,
         "{stdout}"
     );
     std::fs::remove_dir_all(&dir).ok();
