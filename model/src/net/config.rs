@@ -144,8 +144,8 @@ pub struct GousmConfig {
     /// Not in the paper: the first stage's soft-argmax runs over the levels within this many
     /// of each pixel's best level only ([`crate::ops::soft_argmax_window`]: at a depth edge the
     /// full expectation lands between the two surfaces). An inference choice with no weights
-    /// of its own. `None` (every preset, and files written before the field existed): all
-    /// levels, as the paper.
+    /// of its own. `None` (every preset but `wide-plain`, and files written before the field
+    /// existed): all levels, as the paper.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub soft_argmax_radius: Option<usize>,
 }
@@ -240,6 +240,9 @@ impl GousmConfig {
         let mut c = Self::wide_sgm();
         c.name = "wide-plain".into();
         c.refine = c.refine.map(RefineCfg::without_batch_norm);
+        // The default weights' rule since `wide-win7` (trained with it: the real pairs gained
+        // 1.3 points over the same run without it, `model/weights/README.md`).
+        c.soft_argmax_radius = Some(1);
         c
     }
 
