@@ -83,9 +83,9 @@
 //!   expectation over the levels within `r` of each pixel's best level only
 //!   ([`crate::ops::soft_argmax_window`]). A 1/8 cell across a depth edge scores both
 //!   surfaces; the full expectation lands between them, on neither. An inference rule with no
-//!   weights of its own, so any weights can take it (with radius 1 the default's held-out
+//!   weights of its own, so any weights can take it (with radius 1 `wide-flip3`'s held-out
 //!   synthetic D1-all fell by 0.9 points untrained); training with it keeps the gradient
-//!   within the window.
+//!   within the window, and the default weights `wide-win7` were trained so.
 //! - **Convex upsampling in a refinement stage** (optional, `RefineCfg::convex_upsample`):
 //!   bilinear upsampling blends the two sides of a depth edge over a coarse cell, and a
 //!   residual of a few pixels cannot undo a blend of tens. The stage's `conv_out` also gives a

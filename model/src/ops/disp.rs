@@ -11,8 +11,8 @@
 //! expectation over the levels within `radius` of each pixel's best level only (the top-k
 //! regression of later stereo networks). Why: at a 1/8-resolution cell that straddles a depth
 //! edge the distribution has two modes, and the full expectation lands between them, on
-//! neither surface; the window keeps the stronger mode. With the default weights, radius 1 took
-//! held-out synthetic D1-all from 21.62 to 20.76 % without retraining (stage 0: 24.07 to
+//! neither surface; the window keeps the stronger mode. With `wide-flip3`'s weights, radius 1
+//! took held-out synthetic D1-all from 21.62 to 20.76 % without retraining (stage 0: 24.07 to
 //! 22.55 %), and left the held-out real pairs as they were (`model/weights/README.md`). The
 //! gradient flows through the window's levels; the choice of window is piecewise constant. The
 //! confidence stays that of the whole distribution: a two-mode cell is still unsure.

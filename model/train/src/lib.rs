@@ -956,11 +956,7 @@ pub fn regions_with(
     max: usize,
     mut predict: impl FnMut(&image::RgbImage, &image::RgbImage) -> Result<DisparityMap>,
 ) -> Result<regions::RegionBreakdown> {
-    let n = if max > 0 {
-        max.min(set.len())
-    } else {
-        set.len()
-    };
+    let n = samples_to_use(set, max);
     let mut b = regions::RegionBreakdown::default();
     for i in 0..n {
         let s = set.get(i)?;
@@ -970,6 +966,15 @@ pub fn regions_with(
         b.add(&d, gt, &occ, &s.left)?;
     }
     Ok(b)
+}
+
+/// How many of `set`'s samples a validation with `max` (0: all) reads.
+fn samples_to_use(set: &Dataset, max: usize) -> usize {
+    if max > 0 {
+        max.min(set.len())
+    } else {
+        set.len()
+    }
 }
 
 /// The sample's occlusion mask, or the one `occlusion_mask` derives from its ground truth.
@@ -991,11 +996,7 @@ pub fn validate_with(
     neighbours: usize,
     mut predict: impl FnMut(&image::RgbImage, &image::RgbImage) -> Result<DisparityMap>,
 ) -> Result<Validation> {
-    let n = if max > 0 {
-        max.min(set.len())
-    } else {
-        set.len()
-    };
+    let n = samples_to_use(set, max);
     let mut plain = Evaluator::default();
     let mut post = Evaluator::default();
     let params = OcclusionParams::default();
