@@ -241,7 +241,7 @@ impl GousmConfig {
         c.name = "wide-plain".into();
         c.refine = c.refine.map(RefineCfg::without_batch_norm);
         // The default weights' rule since `wide-win7` (trained with it: the real pairs gained
-        // 1.3 points over the same run without it, `model/weights/README.md`).
+        // about 1 point over the same run without it, `model/weights/README.md`).
         c.soft_argmax_radius = Some(1);
         c
     }

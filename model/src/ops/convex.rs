@@ -19,7 +19,7 @@
 
 use candle_core::{Result, Tensor};
 
-use super::float::exp_neg;
+use super::float::{exp_neg, op_input};
 
 /// Channels of a convex stage's last convolution: the residual, the gate, 9 neighbour logits.
 pub const CONVEX_CHANNELS: usize = 11;
@@ -62,6 +62,23 @@ pub fn coarse_neighbours(coarse: &Tensor) -> Result<Tensor> {
 /// The module doc's output from `up` (B, 1, H, W), the bilinear upsampling of `coarse`
 /// (B, 1, H/2, W/2), and `out` (B, [`CONVEX_CHANNELS`], H, W): residual, gate, logits.
 pub fn convex_refine(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tensor> {
+    check_shapes(up, coarse, out)?;
+    let nb = coarse_neighbours(coarse)?;
+    let res = out.narrow(1, 0, 1)?;
+    let gate = (out.narrow(1, 1, 1)? * CONVEX_SCALE)?;
+    let p = candle_nn::ops::softmax(&(out.narrow(1, 2, 9)? * CONVEX_SCALE)?, 1)?;
+    let pick = (p * nb)?.sum_keepdim(1)?;
+    let y = ((up + res)? + (gate * (pick - up)?)?)?;
+    y.relu()
+}
+
+/// The shapes [`convex_refine`] needs: `up` (B, 1, H, W), `coarse` (B, 1, H/2, W/2), `out`
+/// (B, [`CONVEX_CHANNELS`], H, W). Returns (B, H, W, H/2, W/2).
+fn check_shapes(
+    up: &Tensor,
+    coarse: &Tensor,
+    out: &Tensor,
+) -> Result<(usize, usize, usize, usize, usize)> {
     let (b, c, h, w) = up.dims4()?;
     let (bc, cc, hc, wc) = coarse.dims4()?;
     let (bo, co, ho, wo) = out.dims4()?;
@@ -76,67 +93,85 @@ pub fn convex_refine(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tenso
     if co != CONVEX_CHANNELS {
         candle_core::bail!("convex refine: {co} channels, expected {CONVEX_CHANNELS}");
     }
-    let nb = coarse_neighbours(coarse)?;
-    let res = out.narrow(1, 0, 1)?;
-    let gate = (out.narrow(1, 1, 1)? * CONVEX_SCALE)?;
-    let p = candle_nn::ops::softmax(&(out.narrow(1, 2, 9)? * CONVEX_SCALE)?, 1)?;
-    let pick = (p * nb)?.sum_keepdim(1)?;
-    let y = ((up + res)? + (gate * (pick - up)?)?)?;
-    y.relu()
+    Ok((b, h, w, hc, wc))
 }
 
 /// [`convex_refine`] for inference (f32, no gradient), in one pass over the fine pixels on
-/// rayon's pool: no (B, 9, H, W) tensors. Equal to [`convex_refine`] to rounding (the softmax
-/// by [`exp_neg`]).
+/// rayon's pool: no (B, 9, H, W) tensors, and the inputs read where they are (a custom op).
+/// Equal to [`convex_refine`] to rounding (the softmax by [`exp_neg`]).
 pub fn convex_refine_infer(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tensor> {
-    use rayon::prelude::*;
-    let (b, _, h, w) = up.dims4()?;
-    let (_, _, hc, wc) = coarse.dims4()?;
-    if out.dims4()?.1 != CONVEX_CHANNELS || coarse.dims4()?.0 != b || (2 * hc, 2 * wc) != (h, w) {
-        candle_core::bail!(
-            "convex refine: up {:?}, coarse {:?}, out {:?}",
-            up.dims(),
-            coarse.dims(),
-            out.dims()
-        );
+    let (b, h, w, hc, wc) = check_shapes(up, coarse, out)?;
+    let f32c = |t: &Tensor| t.to_dtype(candle_core::DType::F32)?.contiguous();
+    f32c(up)?.apply_op3_no_bwd(
+        &f32c(coarse)?,
+        &f32c(out)?,
+        &ConvexInfer { b, h, w, hc, wc },
+    )
+}
+
+/// The op of [`convex_refine_infer`] over checked shapes.
+struct ConvexInfer {
+    b: usize,
+    h: usize,
+    w: usize,
+    hc: usize,
+    wc: usize,
+}
+
+impl candle_core::CustomOp3 for ConvexInfer {
+    fn name(&self) -> &'static str {
+        "gousm-convex-refine"
     }
-    let vals = |t: &Tensor| -> Result<Vec<f32>> {
-        t.to_dtype(candle_core::DType::F32)?
-            .flatten_all()?
-            .to_vec1()
-    };
-    let (u, c, o) = (vals(up)?, vals(coarse)?, vals(out)?);
-    let hw = h * w;
-    let mut y = vec![0f32; b * hw];
-    y.par_chunks_mut(w).enumerate().for_each(|(row, dst)| {
-        let (bi, yy) = (row / h, row % h);
-        let cy = yy / 2;
-        let cm = &c[bi * hc * wc..(bi + 1) * hc * wc];
-        let om = &o[bi * CONVEX_CHANNELS * hw..(bi + 1) * CONVEX_CHANNELS * hw];
-        let ch = |k: usize, x: usize| om[k * hw + yy * w + x];
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        const OP: &str = "convex refine";
+        let (u, c, o) = (
+            op_input::<f32>(s1, l1, OP)?,
+            op_input::<f32>(s2, l2, OP)?,
+            op_input::<f32>(s3, l3, OP)?,
+        );
+        let Self { b, h, w, hc, wc } = *self;
+        let hw = h * w;
         let scale = CONVEX_SCALE as f32;
-        let rows = [cy.saturating_sub(1), cy, (cy + 1).min(hc - 1)];
-        for (x, d) in dst.iter_mut().enumerate() {
-            let cx = x / 2;
-            let cols = [cx.saturating_sub(1), cx, (cx + 1).min(wc - 1)];
-            let mut m = f32::NEG_INFINITY;
-            for k in 0..9 {
-                m = m.max(ch(2 + k, x));
-            }
-            let (mut num, mut den) = (0f32, 0f32);
-            for (i, &ry) in rows.iter().enumerate() {
-                for (j, &rx) in cols.iter().enumerate() {
-                    let e = exp_neg(scale * (m - ch(2 + i * 3 + j, x)));
-                    num += e * cm[ry * wc + rx];
-                    den += e;
+        let mut y = vec![0f32; b * hw];
+        y.par_chunks_mut(w).enumerate().for_each(|(row, dst)| {
+            let (bi, yy) = (row / h, row % h);
+            let cy = yy / 2;
+            let cm = &c[bi * hc * wc..(bi + 1) * hc * wc];
+            let om = &o[bi * CONVEX_CHANNELS * hw..(bi + 1) * CONVEX_CHANNELS * hw];
+            let ch = |k: usize, x: usize| om[k * hw + yy * w + x];
+            let rows = [cy.saturating_sub(1), cy, (cy + 1).min(hc - 1)];
+            for (x, d) in dst.iter_mut().enumerate() {
+                let cx = x / 2;
+                let cols = [cx.saturating_sub(1), cx, (cx + 1).min(wc - 1)];
+                let mut m = f32::NEG_INFINITY;
+                for k in 0..9 {
+                    m = m.max(ch(2 + k, x));
                 }
+                let (mut num, mut den) = (0f32, 0f32);
+                for (i, &ry) in rows.iter().enumerate() {
+                    for (j, &rx) in cols.iter().enumerate() {
+                        let e = exp_neg(scale * (m - ch(2 + i * 3 + j, x)));
+                        num += e * cm[ry * wc + rx];
+                        den += e;
+                    }
+                }
+                let up = u[row * w + x];
+                let v = up + ch(0, x) + scale * ch(1, x) * (num / den - up);
+                *d = v.max(0.0);
             }
-            let up = u[row * w + x];
-            let v = up + ch(0, x) + scale * ch(1, x) * (num / den - up);
-            *d = v.max(0.0);
-        }
-    });
-    Tensor::from_vec(y, (b, 1, h, w), up.device())
+        });
+        Ok((candle_core::CpuStorage::F32(y), (b, 1, h, w).into()))
+    }
 }
 
 /// Index of the neighbour `(dy, dx)` in (-1..=1)^2 in [`coarse_neighbours`]' channel order.
