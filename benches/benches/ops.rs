@@ -8,6 +8,9 @@
 //! Shapes: the 1/8 residual conv of `paper` (3x3 32->32 at 156x48, the target shape) and
 //! of `edge` (16->16), edge's conv1 (5x5/2 3->8 at 1248x384), edge's full-resolution refinement
 //! (3x3 4->4 at 1248x384), a 3D aggregation layer of each preset (3x3x3 at 24x48x156).
+//! Group `convex`: a refinement stage's convex upsampling for inference
+//! (`ops::convex_refine_infer`) at each refinement stage's resolution of 1248x384 (the fine
+//! size given; "elem/s" = fine pixels per second), on the path `GOUSM_F32_PATH` selects.
 
 use candle_core::{DType, Device, Tensor, Var};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group};
@@ -154,7 +157,24 @@ fn conv3d_cases(cr: &mut Criterion) {
     let _ = DType::F32;
 }
 
-criterion_group!(benches, conv2d_cases, conv3d_cases);
+fn convex_cases(cr: &mut Criterion) {
+    let mut g = cr.benchmark_group("convex");
+    g.sample_size(20)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3));
+    for (h, w) in [(96, 312), (192, 624), (384, 1248)] {
+        let coarse = t(&[1, 1, h / 2, w / 2]).affine(10.0, 30.0).unwrap();
+        let up = ops::resize_bilinear(&coarse, h, w).unwrap();
+        let out = t(&[1, ops::CONVEX_CHANNELS, h, w]);
+        g.throughput(Throughput::Elements((h * w) as u64));
+        g.bench_function(BenchmarkId::new("infer", format!("{w}x{h}")), |b| {
+            b.iter(|| ops::convex_refine_infer(&up, &coarse, &out).unwrap())
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, conv2d_cases, conv3d_cases, convex_cases);
 
 fn main() {
     println!("{}", gousm_benches::where_run());

@@ -16,9 +16,22 @@
 //! each pixel the best of its 3x3 coarse neighbours at 1/8 took D1-all from 22.6 % (bilinear) to
 //! 10.8 %, and D1 beside depth edges from 54 to 19 % (`cargo run --release -p gousm-train
 //! --example upsample_oracle -- CONFIG WEIGHTS`; `model/weights/README.md`).
+//!
+//! # Inference pass
+//! [`convex_refine_infer`] runs a row at a time in blocks of 64 pixels, each coarse row
+//! expanded to the fine grid once per block, so that its loops vectorise (on the f32
+//! convolutions' SIMD path, [`F32Path`]); per pixel it computes what the pixel-by-pixel formula
+//! does, in the same order (the tests compare bit for bit on every path). Measured with
+//! `RAYON_NUM_THREADS=1 cargo bench -p gousm-benches --bench ops -- convex`, 2026-12-25 08:30
+//! UTC, 2-core AMD EPYC (Zen 5), one training on the other core, medians: at 1248x384 the
+//! pixel-by-pixel pass took 34.1 ms, the blocked one 7.5 ms portable (SSE2), 4.4 ms on AVX2 and
+//! on AVX-512 (7.7x); at 624x192 7.27 -> 0.95-1.18 ms, at 312x96 1.75 -> 0.25-0.27 ms. Most of
+//! the gain is [`exp_neg`]'s exponent taken from the float's bits: its float-to-int conversion
+//! had compiled to scalar code inside the vector loop.
 
 use candle_core::{Result, Tensor};
 
+use super::F32Path;
 use super::float::{exp_neg, op_input};
 
 /// Channels of a convex stage's last convolution: the residual, the gate, 9 neighbour logits.
@@ -97,15 +110,39 @@ fn check_shapes(
 }
 
 /// [`convex_refine`] for inference (f32, no gradient), in one pass over the fine pixels on
-/// rayon's pool: no (B, 9, H, W) tensors, and the inputs read where they are (a custom op).
-/// Equal to [`convex_refine`] to rounding (the softmax by [`exp_neg`]).
+/// rayon's pool, on the SIMD path of the f32 convolutions ([`F32Path::selected`]): no
+/// (B, 9, H, W) tensors, and the inputs read where they are (a custom op). Equal to
+/// [`convex_refine`] to rounding (the softmax by [`exp_neg`]).
 pub fn convex_refine_infer(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result<Tensor> {
+    convex_refine_infer_on(F32Path::selected(), up, coarse, out)
+}
+
+/// [`convex_refine_infer`] on a given path (one the CPU can run; another falls back to the
+/// portable loops).
+fn convex_refine_infer_on(
+    path: F32Path,
+    up: &Tensor,
+    coarse: &Tensor,
+    out: &Tensor,
+) -> Result<Tensor> {
     let (b, h, w, hc, wc) = check_shapes(up, coarse, out)?;
     let f32c = |t: &Tensor| t.to_dtype(candle_core::DType::F32)?.contiguous();
+    let path = if path.is_available() {
+        path
+    } else {
+        F32Path::Portable
+    };
     f32c(up)?.apply_op3_no_bwd(
         &f32c(coarse)?,
         &f32c(out)?,
-        &ConvexInfer { b, h, w, hc, wc },
+        &ConvexInfer {
+            b,
+            h,
+            w,
+            hc,
+            wc,
+            path,
+        },
     )
 }
 
@@ -116,6 +153,7 @@ struct ConvexInfer {
     w: usize,
     hc: usize,
     wc: usize,
+    path: F32Path,
 }
 
 impl candle_core::CustomOp3 for ConvexInfer {
@@ -139,38 +177,133 @@ impl candle_core::CustomOp3 for ConvexInfer {
             op_input::<f32>(s2, l2, OP)?,
             op_input::<f32>(s3, l3, OP)?,
         );
-        let Self { b, h, w, hc, wc } = *self;
+        let Self {
+            b,
+            h,
+            w,
+            hc,
+            wc,
+            path,
+        } = *self;
         let hw = h * w;
-        let scale = CONVEX_SCALE as f32;
         let mut y = vec![0f32; b * hw];
         y.par_chunks_mut(w).enumerate().for_each(|(row, dst)| {
             let (bi, yy) = (row / h, row % h);
             let cy = yy / 2;
-            let cm = &c[bi * hc * wc..(bi + 1) * hc * wc];
-            let om = &o[bi * CONVEX_CHANNELS * hw..(bi + 1) * CONVEX_CHANNELS * hw];
-            let ch = |k: usize, x: usize| om[k * hw + yy * w + x];
-            let rows = [cy.saturating_sub(1), cy, (cy + 1).min(hc - 1)];
-            for (x, d) in dst.iter_mut().enumerate() {
-                let cx = x / 2;
-                let cols = [cx.saturating_sub(1), cx, (cx + 1).min(wc - 1)];
-                let mut m = f32::NEG_INFINITY;
-                for k in 0..9 {
-                    m = m.max(ch(2 + k, x));
-                }
-                let (mut num, mut den) = (0f32, 0f32);
-                for (i, &ry) in rows.iter().enumerate() {
-                    for (j, &rx) in cols.iter().enumerate() {
-                        let e = exp_neg(scale * (m - ch(2 + i * 3 + j, x)));
-                        num += e * cm[ry * wc + rx];
-                        den += e;
-                    }
-                }
-                let up = u[row * w + x];
-                let v = up + ch(0, x) + scale * ch(1, x) * (num / den - up);
-                *d = v.max(0.0);
-            }
+            let crow = |r: usize| &c[(bi * hc + r) * wc..][..wc];
+            let coarse = [
+                crow(cy.saturating_sub(1)),
+                crow(cy),
+                crow((cy + 1).min(hc - 1)),
+            ];
+            let chans: [&[f32]; CONVEX_CHANNELS] =
+                std::array::from_fn(|k| &o[(bi * CONVEX_CHANNELS + k) * hw + yy * w..][..w]);
+            let up = &u[row * w..][..w];
+            convex_row_on(path, dst, up, &chans, &coarse);
         });
         Ok((candle_core::CpuStorage::F32(y), (b, 1, h, w).into()))
+    }
+}
+
+/// [`convex_row`] compiled for `path`'s instruction set (the crate's baseline is SSE2).
+fn convex_row_on(
+    path: F32Path,
+    dst: &mut [f32],
+    up: &[f32],
+    chans: &[&[f32]; CONVEX_CHANNELS],
+    coarse: &[&[f32]; 3],
+) {
+    #[cfg(target_arch = "x86_64")]
+    match path {
+        // SAFETY: the op runs a path only where `is_available` says the CPU has it.
+        F32Path::Avx512 => return unsafe { convex_row_avx512(dst, up, chans, coarse) },
+        F32Path::Avx2 => return unsafe { convex_row_avx2(dst, up, chans, coarse) },
+        F32Path::Im2col | F32Path::Portable => {}
+    }
+    let _ = path;
+    convex_row(dst, up, chans, coarse)
+}
+
+/// # Safety
+/// On a CPU with AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn convex_row_avx2(
+    dst: &mut [f32],
+    up: &[f32],
+    chans: &[&[f32]; CONVEX_CHANNELS],
+    coarse: &[&[f32]; 3],
+) {
+    convex_row(dst, up, chans, coarse)
+}
+
+/// # Safety
+/// On a CPU with AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn convex_row_avx512(
+    dst: &mut [f32],
+    up: &[f32],
+    chans: &[&[f32]; CONVEX_CHANNELS],
+    coarse: &[&[f32]; 3],
+) {
+    convex_row(dst, up, chans, coarse)
+}
+
+/// Fine pixels per block of [`convex_row`]: its per-pixel arrays stay in L1, its inner loops
+/// are long enough to vectorise.
+const BLOCK: usize = 64;
+
+/// One fine row of the module doc's output: `dst[x]` from the bilinear `up[x]`, the conv's
+/// [`CONVEX_CHANNELS`] rows `chans` (residual, gate, 9 logits) and the coarse rows above, at
+/// and below the row's coarse row (`coarse`, replicated at the border). Per pixel the
+/// arithmetic is the brute-force formula's, in its order (the tests compare bit for bit);
+/// written as loops over blocks of pixels so that they vectorise, with each coarse row
+/// expanded to the fine grid once per block: the neighbour `dx` of fine pixel `x` is the
+/// expanded row's entry at `x + 2 dx`.
+#[inline(always)]
+fn convex_row(
+    dst: &mut [f32],
+    up: &[f32],
+    chans: &[&[f32]; CONVEX_CHANNELS],
+    coarse: &[&[f32]; 3],
+) {
+    let scale = CONVEX_SCALE as f32;
+    let wc = coarse[0].len();
+    for x0 in (0..dst.len()).step_by(BLOCK) {
+        let n = BLOCK.min(dst.len() - x0);
+        // ext[r][j]: coarse row r at fine position x0 + j - 2 (x0 is even).
+        let mut ext = [[0f32; BLOCK + 4]; 3];
+        for (e, row) in ext.iter_mut().zip(coarse) {
+            for (j, v) in e[..n + 4].iter_mut().enumerate() {
+                *v = row[((x0 + j) / 2).saturating_sub(1).min(wc - 1)];
+            }
+        }
+        let logit = |k: usize| &chans[2 + k][x0..x0 + n];
+        let mut m = [f32::NEG_INFINITY; BLOCK];
+        for k in 0..9 {
+            for (m, &l) in m[..n].iter_mut().zip(logit(k)) {
+                *m = m.max(l);
+            }
+        }
+        let (mut num, mut den) = ([0f32; BLOCK], [0f32; BLOCK]);
+        for (r, e) in ext.iter().enumerate() {
+            for dx in 0..3 {
+                let nb = &e[2 * dx..2 * dx + n];
+                let l = logit(r * 3 + dx);
+                for i in 0..n {
+                    let p = exp_neg(scale * (m[i] - l[i]));
+                    num[i] += p * nb[i];
+                    den[i] += p;
+                }
+            }
+        }
+        let (res, gate) = (&chans[0][x0..x0 + n], &chans[1][x0..x0 + n]);
+        let (u, d) = (&up[x0..x0 + n], &mut dst[x0..x0 + n]);
+        for i in 0..n {
+            let v = u[i] + res[i] + scale * gate[i] * (num[i] / den[i] - u[i]);
+            d[i] = v.max(0.0);
+        }
     }
 }
 
@@ -260,9 +393,56 @@ mod tests {
         }
     }
 
+    /// The inference pass's formula pixel by pixel, as first written: the reference of the
+    /// blocked, vectorised rows.
+    fn brute_force_infer(up: &[f32], coarse: &[f32], out: &[f32], dims: [usize; 5]) -> Vec<f32> {
+        let [b, h, w, hc, wc] = dims;
+        let (hw, scale) = (h * w, CONVEX_SCALE as f32);
+        let mut y = vec![0f32; b * hw];
+        for bi in 0..b {
+            let ch =
+                |k: usize, yy: usize, x: usize| out[(bi * CONVEX_CHANNELS + k) * hw + yy * w + x];
+            for yy in 0..h {
+                let cy = yy / 2;
+                let rows = [cy.saturating_sub(1), cy, (cy + 1).min(hc - 1)];
+                for x in 0..w {
+                    let cx = x / 2;
+                    let cols = [cx.saturating_sub(1), cx, (cx + 1).min(wc - 1)];
+                    let mut m = f32::NEG_INFINITY;
+                    for k in 0..9 {
+                        m = m.max(ch(2 + k, yy, x));
+                    }
+                    let (mut num, mut den) = (0f32, 0f32);
+                    for (i, &ry) in rows.iter().enumerate() {
+                        for (j, &rx) in cols.iter().enumerate() {
+                            let e = exp_neg(scale * (m - ch(2 + i * 3 + j, yy, x)));
+                            num += e * coarse[(bi * hc + ry) * wc + rx];
+                            den += e;
+                        }
+                    }
+                    let u = up[(bi * h + yy) * w + x];
+                    let v = u + ch(0, yy, x) + scale * ch(1, yy, x) * (num / den - u);
+                    y[(bi * h + yy) * w + x] = v.max(0.0);
+                }
+            }
+        }
+        y
+    }
+
+    fn f32s(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1().unwrap()
+    }
+
     #[test]
-    fn inference_pass_equals_the_differentiable_one() {
-        for (b, hc, wc, seed) in [(1, 3, 4, 1), (2, 5, 2, 7), (1, 1, 1, 3)] {
+    fn inference_pass_equals_brute_force_on_every_path_and_the_differentiable_pass_to_rounding() {
+        // Widths below, at and across the 64-pixel blocks, odd coarse sizes, a batch of two.
+        for (b, hc, wc, seed) in [
+            (1, 3, 4, 1),
+            (2, 5, 2, 7),
+            (1, 1, 1, 3),
+            (1, 4, 32, 9),
+            (2, 3, 45, 11),
+        ] {
             let coarse = rand_tensor(&[b, 1, hc, wc], seed, DType::F32)
                 .affine(30.0, 30.0)
                 .unwrap();
@@ -270,10 +450,20 @@ mod tests {
             let out = (rand_tensor(&[b, CONVEX_CHANNELS, 2 * hc, 2 * wc], seed + 1, DType::F32)
                 * 4.0)
                 .unwrap();
+            let want = brute_force_infer(
+                &f32s(&up),
+                &f32s(&coarse),
+                &f32s(&out),
+                [b, 2 * hc, 2 * wc, hc, wc],
+            );
+            for path in F32Path::available_noting_skips() {
+                let got = f32s(&convex_refine_infer_on(path, &up, &coarse, &out).unwrap());
+                assert_eq!(got, want, "{} {b}x{hc}x{wc}", path.name());
+            }
             let a = vals(&convex_refine(&up, &coarse, &out).unwrap());
-            let f = vals(&convex_refine_infer(&up, &coarse, &out).unwrap());
-            assert_eq!(a.len(), f.len());
-            for (i, (x, y)) in a.iter().zip(&f).enumerate() {
+            assert_eq!(a.len(), want.len());
+            for (i, (x, &y)) in a.iter().zip(&want).enumerate() {
+                let y = y as f64;
                 assert!(
                     (x - y).abs() < 1e-3 * (1.0 + x.abs()),
                     "{b}x{hc}x{wc} px {i}: {x} vs {y}"

@@ -427,13 +427,58 @@ pub fn exp_neg(x: f32) -> f32 {
             + f * (0.240_226_5
                 + f * (0.055_504_11
                     + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
-    let bits = (((n as i32) + 127) as u32) << 23;
+    // 2^n from the bits of t + MAGIC, which are MAGIC's plus n (its ulp is 1): integer lanes,
+    // where `n as i32`'s saturating conversion compiles to scalar code and branches.
+    let n_int = (t + MAGIC).to_bits().wrapping_sub(MAGIC.to_bits());
+    let bits = n_int.wrapping_add(127) << 23;
     f32::from_bits(bits) * p
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `exp_neg` as first written: 2^n by a float-to-int conversion of the rounded exponent.
+    fn exp_neg_by_conversion(x: f32) -> f32 {
+        let t = (-x * std::f32::consts::LOG2_E).max(-126.0);
+        const MAGIC: f32 = 12_582_912.0;
+        let n = (t + MAGIC) - MAGIC;
+        let f = t - n;
+        let p = 1.0
+            + f * (std::f32::consts::LN_2
+                + f * (0.240_226_5
+                    + f * (0.055_504_11
+                        + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
+        f32::from_bits((((n as i32) + 127) as u32) << 23) * p
+    }
+
+    #[test]
+    fn exp_neg_takes_its_exponent_from_the_bits_as_the_conversion_would() {
+        for i in 0..480_000 {
+            let x = i as f32 * 2.5e-4;
+            assert_eq!(
+                exp_neg(x).to_bits(),
+                exp_neg_by_conversion(x).to_bits(),
+                "x {x}"
+            );
+        }
+        for x in [
+            0.0,
+            f32::MIN_POSITIVE,
+            87.0,
+            87.5,
+            88.0,
+            1e3,
+            1e30,
+            f32::MAX,
+        ] {
+            assert_eq!(
+                exp_neg(x).to_bits(),
+                exp_neg_by_conversion(x).to_bits(),
+                "x {x}"
+            );
+        }
+    }
 
     #[test]
     fn exp_neg_matches_std() {
