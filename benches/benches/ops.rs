@@ -10,7 +10,8 @@
 //! (3x3 4->4 at 1248x384), a 3D aggregation layer of each preset (3x3x3 at 24x48x156).
 //! Group `convex`: a refinement stage's convex upsampling for inference
 //! (`ops::convex_refine_infer`) at each refinement stage's resolution of 1248x384 (the fine
-//! size given; "elem/s" = fine pixels per second), on the path `GOUSM_F32_PATH` selects.
+//! size given; "elem/s" = fine pixels per second), its output channels-first and channels-last
+//! (12 values a pixel, as an int8 conv writes it), on the path `GOUSM_F32_PATH` selects.
 
 use candle_core::{DType, Device, Tensor, Var};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group};
@@ -170,6 +171,18 @@ fn convex_cases(cr: &mut Criterion) {
         g.bench_function(BenchmarkId::new("infer", format!("{w}x{h}")), |b| {
             b.iter(|| ops::convex_refine_infer(&up, &coarse, &out).unwrap())
         });
+        // The layout an int8 conv writes: 12 values a pixel.
+        let pad = Tensor::zeros((1, 1, h, w), DType::F32, &Device::Cpu).unwrap();
+        let last = Tensor::cat(&[&out, &pad], 1)
+            .unwrap()
+            .permute((0, 2, 3, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        g.bench_function(
+            BenchmarkId::new("infer_channels_last", format!("{w}x{h}")),
+            |b| b.iter(|| ops::convex_refine_infer_channels_last(&up, &coarse, &last).unwrap()),
+        );
     }
     g.finish();
 }

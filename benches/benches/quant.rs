@@ -19,6 +19,12 @@
 //! Add `profile` for the per-layer f32 / int8 table, `sensitivity` for the int8 accuracy with
 //! one layer at a time kept in f32, `tuned-malloc` to call `quant::tune_allocator` first.
 //!
+//! `GOUSM_WEIGHTS=A.safetensors GOUSM_WEIGHTS_VS=B.safetensors cargo bench -p gousm-benches
+//! --bench quant -- forward vs`: the int8 forward (all stages) of two networks alternated pass
+//! by pass in one process (`GOUSM_VS_PAIRS` pairs, default 40, the order swapped every pair),
+//! with medians, p90s and the median of the per-pair ratios B / A: a comparison that a shared,
+//! noisy machine moves far less than two separate runs.
+//!
 //! The first line printed names the CPU, the SIMD found and the paths used;
 //! `GOUSM_QUANT_PATH=avx2|avx2-rows|avx-vnni|avx512-vnni|avx512-rows|scalar` forces the int8 path of the
 //! network (`QConv`) and `GOUSM_F32_PATH=avx512|avx2|portable|im2col` the f32 one, so that an
@@ -123,7 +129,12 @@ fn main() -> candle_core::Result<()> {
         .collect();
     println!("{}", gousm_benches::where_run());
     if args.iter().any(|a| a == "forward") {
-        return forward(&args).map_err(|e| candle_core::Error::Msg(e.to_string()));
+        let run = if args.iter().any(|a| a == "vs") {
+            forward_vs()
+        } else {
+            forward(&args)
+        };
+        return run.map_err(|e| candle_core::Error::Msg(e.to_string()));
     }
     let quick = args.iter().any(|a| a == "quick");
     let filter: Vec<&String> = args.iter().filter(|a| *a != "quick").collect();
@@ -267,6 +278,67 @@ fn main() -> candle_core::Result<()> {
         row += &format!(" {:.1}x | {:.1}x |", mm / best2, mm / ms);
         println!("{row}");
     }
+    Ok(())
+}
+
+/// The `forward vs` comparison of the module doc.
+fn forward_vs() -> Result<(), Box<dyn std::error::Error>> {
+    use gousm_model::net;
+    use gousm_model::quant::calib::{self, CALIB_SEED};
+    let var = |k: &str| std::env::var(k).map_err(|_| format!("forward vs needs {k}"));
+    let paths = [var("GOUSM_WEIGHTS")?, var("GOUSM_WEIGHTS_VS")?];
+    let n: usize = std::env::var("GOUSM_VS_PAIRS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(40);
+    let (w, h) = (1248, 384);
+    let dev = Device::Cpu;
+    let mut nets = Vec::new();
+    for p in &paths {
+        let p = std::path::Path::new(p);
+        let cfg = net::load_config(&net::config_path(p))?;
+        let (_, vm) = net::load_weights(p, &cfg, &dev)?;
+        nets.push((calib::quantize_net(&cfg, &vm, 2, w, h)?, cfg.max_disp));
+    }
+    let pairs = calib::synthetic_pairs(1, w, h, nets[0].1 as f32, CALIB_SEED + 999)?;
+    let (l, r) = &pairs[0];
+    let time = |k: usize| -> Result<f64, Box<dyn std::error::Error>> {
+        let t0 = Instant::now();
+        std::hint::black_box(nets[k].0.forward(l, r, 3)?);
+        Ok(t0.elapsed().as_secs_f64() * 1e3)
+    };
+    for k in [0, 1, 0, 1] {
+        time(k)?;
+    }
+    let (mut ta, mut tb, mut ratio) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..n {
+        let (a, b) = if i % 2 == 0 {
+            let a = time(0)?;
+            (a, time(1)?)
+        } else {
+            let b = time(1)?;
+            (time(0)?, b)
+        };
+        ta.push(a);
+        tb.push(b);
+        ratio.push(b / a);
+    }
+    let q = |v: &mut Vec<f64>, f: f64| {
+        v.sort_by(f64::total_cmp);
+        v[((v.len() - 1) as f64 * f).round() as usize]
+    };
+    println!("## int8 forward, all stages, {w}x{h}, {n} alternated pairs");
+    println!("| weights | p50 | p90 |");
+    println!("|---|---|---|");
+    for (p, t) in paths.iter().zip([&mut ta, &mut tb]) {
+        println!("| {p} | {:.1} ms | {:.1} ms |", q(t, 0.5), q(t, 0.9));
+    }
+    println!(
+        "| B / A, per pair | median {:.3} | p10 {:.3}, p90 {:.3} |",
+        q(&mut ratio, 0.5),
+        q(&mut ratio, 0.1),
+        q(&mut ratio, 0.9)
+    );
     Ok(())
 }
 

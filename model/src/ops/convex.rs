@@ -28,6 +28,15 @@
 //! on AVX-512 (7.7x); at 624x192 7.27 -> 0.95-1.18 ms, at 312x96 1.75 -> 0.25-0.27 ms. Most of
 //! the gain is [`exp_neg`]'s exponent taken from the float's bits: its float-to-int conversion
 //! had compiled to scalar code inside the vector loop.
+//!
+//! The int8 network gives the pass its conv's output channels-last
+//! ([`convex_refine_infer_channels_last`], 12 values a pixel, transposed here a block at a
+//! time): the int8 conv then stores a pixel's channels as one vector instead of scattering
+//! them to 11 planes. Measured with `cargo bench -p gousm-benches --bench quant -- forward vs`
+//! (200 alternated pairs, 1248x384, int8, 2 threads, the training paused), 2026-12-25 08:45
+//! UTC, AMD EPYC Zen 5: a network with convex upsampling in its first two refinement stages
+//! against the same without (`wide-win7`), per-pair median ratio 1.081-1.091 channels-last,
+//! 1.101-1.112 channels-first (two runs each).
 
 use candle_core::{Result, Tensor};
 
@@ -117,6 +126,17 @@ pub fn convex_refine_infer(up: &Tensor, coarse: &Tensor, out: &Tensor) -> Result
     convex_refine_infer_on(F32Path::selected(), up, coarse, out)
 }
 
+/// [`convex_refine_infer`] with the conv's output channels-last, `out` (B, H, W, ld) with
+/// `ld >= `[`CONVEX_CHANNELS`] (the first ones used): the layout an int8 conv writes without
+/// scattering a pixel's channels (`crate::quant::OutKind::F32Cl`). The same values.
+pub fn convex_refine_infer_channels_last(
+    up: &Tensor,
+    coarse: &Tensor,
+    out: &Tensor,
+) -> Result<Tensor> {
+    convex_refine_infer_cl_on(F32Path::selected(), up, coarse, out)
+}
+
 /// [`convex_refine_infer`] on a given path (one the CPU can run; another falls back to the
 /// portable loops).
 fn convex_refine_infer_on(
@@ -125,7 +145,35 @@ fn convex_refine_infer_on(
     coarse: &Tensor,
     out: &Tensor,
 ) -> Result<Tensor> {
-    let (b, h, w, hc, wc) = check_shapes(up, coarse, out)?;
+    let dims = check_shapes(up, coarse, out)?;
+    run_convex_infer(path, dims, Channels::First, up, coarse, out)
+}
+
+/// [`convex_refine_infer_channels_last`] on a given path.
+fn convex_refine_infer_cl_on(
+    path: F32Path,
+    up: &Tensor,
+    coarse: &Tensor,
+    out: &Tensor,
+) -> Result<Tensor> {
+    let ld = out.dims4()?.3;
+    if ld < CONVEX_CHANNELS {
+        candle_core::bail!("convex refine: {ld} channels last, expected {CONVEX_CHANNELS}+");
+    }
+    // The channels-first pass's shape check, on a view of the used channels.
+    let view = out.narrow(3, 0, CONVEX_CHANNELS)?.permute((0, 3, 1, 2))?;
+    let dims = check_shapes(up, coarse, &view)?;
+    run_convex_infer(path, dims, Channels::Last { ld }, up, coarse, out)
+}
+
+fn run_convex_infer(
+    path: F32Path,
+    (b, h, w, hc, wc): (usize, usize, usize, usize, usize),
+    channels: Channels,
+    up: &Tensor,
+    coarse: &Tensor,
+    out: &Tensor,
+) -> Result<Tensor> {
     let f32c = |t: &Tensor| t.to_dtype(candle_core::DType::F32)?.contiguous();
     let path = if path.is_available() {
         path
@@ -142,8 +190,18 @@ fn convex_refine_infer_on(
             hc,
             wc,
             path,
+            channels,
         },
     )
+}
+
+/// The layout of the conv's output that the inference pass reads.
+#[derive(Clone, Copy)]
+enum Channels {
+    /// (B, [`CONVEX_CHANNELS`], H, W).
+    First,
+    /// (B, H, W, ld).
+    Last { ld: usize },
 }
 
 /// The op of [`convex_refine_infer`] over checked shapes.
@@ -154,6 +212,16 @@ struct ConvexInfer {
     hc: usize,
     wc: usize,
     path: F32Path,
+    channels: Channels,
+}
+
+/// One fine row of the conv's output, as [`convex_row`] reads it.
+#[derive(Clone, Copy)]
+enum ChannelRows<'a> {
+    /// Each channel's row.
+    First(&'a [&'a [f32]; CONVEX_CHANNELS]),
+    /// The row's pixels, `ld` values each.
+    Last { row: &'a [f32], ld: usize },
 }
 
 impl candle_core::CustomOp3 for ConvexInfer {
@@ -184,6 +252,7 @@ impl candle_core::CustomOp3 for ConvexInfer {
             hc,
             wc,
             path,
+            channels,
         } = *self;
         let hw = h * w;
         let mut y = vec![0f32; b * hw];
@@ -196,10 +265,19 @@ impl candle_core::CustomOp3 for ConvexInfer {
                 crow(cy),
                 crow((cy + 1).min(hc - 1)),
             ];
-            let chans: [&[f32]; CONVEX_CHANNELS] =
-                std::array::from_fn(|k| &o[(bi * CONVEX_CHANNELS + k) * hw + yy * w..][..w]);
             let up = &u[row * w..][..w];
-            convex_row_on(path, dst, up, &chans, &coarse);
+            match channels {
+                Channels::First => {
+                    let rows: [&[f32]; CONVEX_CHANNELS] = std::array::from_fn(|k| {
+                        &o[(bi * CONVEX_CHANNELS + k) * hw + yy * w..][..w]
+                    });
+                    convex_row_on(path, dst, up, ChannelRows::First(&rows), &coarse);
+                }
+                Channels::Last { ld } => {
+                    let row = &o[row * w * ld..][..w * ld];
+                    convex_row_on(path, dst, up, ChannelRows::Last { row, ld }, &coarse);
+                }
+            }
         });
         Ok((candle_core::CpuStorage::F32(y), (b, 1, h, w).into()))
     }
@@ -210,7 +288,7 @@ fn convex_row_on(
     path: F32Path,
     dst: &mut [f32],
     up: &[f32],
-    chans: &[&[f32]; CONVEX_CHANNELS],
+    chans: ChannelRows,
     coarse: &[&[f32]; 3],
 ) {
     #[cfg(target_arch = "x86_64")]
@@ -228,12 +306,7 @@ fn convex_row_on(
 /// On a CPU with AVX2 and FMA.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn convex_row_avx2(
-    dst: &mut [f32],
-    up: &[f32],
-    chans: &[&[f32]; CONVEX_CHANNELS],
-    coarse: &[&[f32]; 3],
-) {
+unsafe fn convex_row_avx2(dst: &mut [f32], up: &[f32], chans: ChannelRows, coarse: &[&[f32]; 3]) {
     convex_row(dst, up, chans, coarse)
 }
 
@@ -241,12 +314,7 @@ unsafe fn convex_row_avx2(
 /// On a CPU with AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn convex_row_avx512(
-    dst: &mut [f32],
-    up: &[f32],
-    chans: &[&[f32]; CONVEX_CHANNELS],
-    coarse: &[&[f32]; 3],
-) {
+unsafe fn convex_row_avx512(dst: &mut [f32], up: &[f32], chans: ChannelRows, coarse: &[&[f32]; 3]) {
     convex_row(dst, up, chans, coarse)
 }
 
@@ -255,19 +323,15 @@ unsafe fn convex_row_avx512(
 const BLOCK: usize = 64;
 
 /// One fine row of the module doc's output: `dst[x]` from the bilinear `up[x]`, the conv's
-/// [`CONVEX_CHANNELS`] rows `chans` (residual, gate, 9 logits) and the coarse rows above, at
-/// and below the row's coarse row (`coarse`, replicated at the border). Per pixel the
+/// [`CONVEX_CHANNELS`] channels `chans` (residual, gate, 9 logits; channels-last ones are
+/// transposed a block at a time) and the coarse rows above, at and below the row's coarse row
+/// (`coarse`, replicated at the border). Per pixel the
 /// arithmetic is the brute-force formula's, in its order (the tests compare bit for bit);
 /// written as loops over blocks of pixels so that they vectorise, with each coarse row
 /// expanded to the fine grid once per block: the neighbour `dx` of fine pixel `x` is the
 /// expanded row's entry at `x + 2 dx`.
 #[inline(always)]
-fn convex_row(
-    dst: &mut [f32],
-    up: &[f32],
-    chans: &[&[f32]; CONVEX_CHANNELS],
-    coarse: &[&[f32]; 3],
-) {
+fn convex_row(dst: &mut [f32], up: &[f32], chans: ChannelRows, coarse: &[&[f32]; 3]) {
     let scale = CONVEX_SCALE as f32;
     let wc = coarse[0].len();
     for x0 in (0..dst.len()).step_by(BLOCK) {
@@ -279,7 +343,27 @@ fn convex_row(
                 *v = row[((x0 + j) / 2).saturating_sub(1).min(wc - 1)];
             }
         }
-        let logit = |k: usize| &chans[2 + k][x0..x0 + n];
+        // The block's channels copied into one stack array (transposed when channels-last):
+        // the loops below then read fixed-size arrays of their own, which the compiler
+        // vectorises without the alias checks between the output and slices of unknown origin
+        // that had sent them to scalar code.
+        let mut ch = [[0f32; BLOCK]; CONVEX_CHANNELS];
+        match chans {
+            ChannelRows::First(rows) => {
+                for (c, row) in ch.iter_mut().zip(rows) {
+                    c[..n].copy_from_slice(&row[x0..x0 + n]);
+                }
+            }
+            ChannelRows::Last { row, ld } => {
+                let px = &row[x0 * ld..(x0 + n) * ld];
+                for (k, c) in ch.iter_mut().enumerate() {
+                    for (c, &v) in c.iter_mut().zip(px[k..].iter().step_by(ld)) {
+                        *c = v;
+                    }
+                }
+            }
+        }
+        let logit = |k: usize| &ch[2 + k][..n];
         let mut m = [f32::NEG_INFINITY; BLOCK];
         for k in 0..9 {
             for (m, &l) in m[..n].iter_mut().zip(logit(k)) {
@@ -298,7 +382,7 @@ fn convex_row(
                 }
             }
         }
-        let (res, gate) = (&chans[0][x0..x0 + n], &chans[1][x0..x0 + n]);
+        let (res, gate) = (&ch[0][..n], &ch[1][..n]);
         let (u, d) = (&up[x0..x0 + n], &mut dst[x0..x0 + n]);
         for i in 0..n {
             let v = u[i] + res[i] + scale * gate[i] * (num[i] / den[i] - u[i]);
@@ -456,9 +540,17 @@ mod tests {
                 &f32s(&out),
                 [b, 2 * hc, 2 * wc, hc, wc],
             );
+            // Channels last with 11 values a pixel, and padded to 12 (an int8 conv's layout).
+            let last = out.permute((0, 2, 3, 1)).unwrap().contiguous().unwrap();
+            let pad = Tensor::full(7f32, (b, 2 * hc, 2 * wc, 1), &Device::Cpu).unwrap();
+            let padded = Tensor::cat(&[&last, &pad], 3).unwrap();
             for path in F32Path::available_noting_skips() {
                 let got = f32s(&convex_refine_infer_on(path, &up, &coarse, &out).unwrap());
                 assert_eq!(got, want, "{} {b}x{hc}x{wc}", path.name());
+                for cl in [&last, &padded] {
+                    let got = f32s(&convex_refine_infer_cl_on(path, &up, &coarse, cl).unwrap());
+                    assert_eq!(got, want, "{} {b}x{hc}x{wc} channels last", path.name());
+                }
             }
             let a = vals(&convex_refine(&up, &coarse, &out).unwrap());
             assert_eq!(a.len(), want.len());
@@ -500,5 +592,14 @@ mod tests {
         assert!(convex_refine(&up, &coarse, &out).is_ok());
         assert!(convex_refine(&up, &bad, &out).is_err());
         assert!(convex_refine(&up, &coarse, &short).is_err());
+        assert!(convex_refine_infer(&up, &bad, &out).is_err());
+        assert!(convex_refine_infer(&up, &coarse, &short).is_err());
+        let last = Tensor::zeros((1, 6, 8, 12), DType::F32, &dev).unwrap();
+        let narrow = Tensor::zeros((1, 6, 8, 10), DType::F32, &dev).unwrap();
+        let tall = Tensor::zeros((1, 8, 8, 12), DType::F32, &dev).unwrap();
+        assert!(convex_refine_infer_channels_last(&up, &coarse, &last).is_ok());
+        assert!(convex_refine_infer_channels_last(&up, &coarse, &narrow).is_err());
+        assert!(convex_refine_infer_channels_last(&up, &coarse, &tall).is_err());
+        assert!(convex_refine_infer_channels_last(&up, &bad, &last).is_err());
     }
 }

@@ -43,7 +43,7 @@ pub use conv::{Act, Conv2dCfg, Conv3dCfg, conv2d, conv2d_act, conv3d, conv3d_act
 pub use conv_shape::ConvShape;
 pub use convex::{
     CONVEX_CHANNELS, CONVEX_SCALE, coarse_neighbours, convex_refine, convex_refine_infer,
-    neighbour_index,
+    convex_refine_infer_channels_last, neighbour_index,
 };
 pub use disp::{
     ConfidenceKind, soft_argmax, soft_argmax_confidence, soft_argmax_raw, soft_argmax_window,

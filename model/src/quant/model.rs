@@ -772,7 +772,7 @@ impl QuantGousm {
                 input: Some((q.input_q.scale, q.input_q.zp)),
                 output: match q.out {
                     OutKind::U8(p) => Some((p.scale, p.zp)),
-                    OutKind::F32 => None,
+                    OutKind::F32 | OutKind::F32Cl => None,
                 },
                 f32: l.keep_f32,
             });
@@ -919,7 +919,7 @@ impl QuantGousm {
             }
             prev_out = match out {
                 OutKind::U8(p) => Some(p),
-                OutKind::F32 => None,
+                OutKind::F32 | OutKind::F32Cl => None,
             };
             l.q = Some(q);
         }
@@ -1277,14 +1277,7 @@ impl<'a> Graph<'a> {
         let Some(y) = y? else {
             return Ok(None);
         };
-        let v = match out {
-            OutKind::U8(p) => V::Q(QAct {
-                t: y,
-                q: p,
-                c: cout,
-            }),
-            OutKind::F32 => V::F(y),
-        };
+        let v = graph_value(y, out, cout)?;
         self.prof.conv_done(i, t0);
         Ok(Some(v))
     }
@@ -1463,28 +1456,60 @@ impl<'a> Graph<'a> {
             Some(V::F(t)) => Some(QResidual::F32(t.clone())),
             Some(V::Q(a)) => Some(QResidual::U8(a.clone())),
         };
-        let y = match x {
-            V::F(t) => q.forward_ex_in(t, q.input_q, residual.as_ref(), out, slot)?,
-            V::Q(a) => {
-                if a.c != q.cin {
-                    candle_core::bail!(
-                        "{}: input has {} channels, want {}",
-                        self.layer(i).spec.name,
-                        a.c,
-                        q.cin
-                    );
-                }
-                q.forward_ex_in(&a.t, a.q, residual.as_ref(), out, slot)?
-            }
+        let (x, input_q) = self.int8_input(i, q, x)?;
+        let y = q.forward_ex_in(x, input_q, residual.as_ref(), out, slot)?;
+        graph_value(y, out, q.cout)
+    }
+
+    /// Layer `i`'s int8 input: an f32 tensor (quantised by the conv with its own parameters)
+    /// or a u8 activation with the channels the conv reads.
+    fn int8_input<'x>(
+        &self,
+        i: usize,
+        q: &QConv,
+        x: &'x V,
+    ) -> candle_core::Result<(&'x Tensor, QParams)> {
+        match x {
+            V::F(t) => Ok((t, q.input_q)),
+            V::Q(a) if a.c != q.cin => candle_core::bail!(
+                "{}: input has {} channels, want {}",
+                self.layer(i).spec.name,
+                a.c,
+                q.cin
+            ),
+            V::Q(a) => Ok((&a.t, a.q)),
+        }
+    }
+
+    /// Layer `i` (no residual) as f32 channels-last `(B, H, W, ld)`, `ld >= cout`: what the
+    /// convex upsampling reads. Its int8 conv stores a position's channels as one vector where
+    /// channels-first scatters them (at 11 channels the scatter was most of the layer's time);
+    /// a layer kept in f32 is transposed.
+    fn conv_channels_last(&mut self, i: usize, x: &V) -> candle_core::Result<Tensor> {
+        let t0 = self.prof.start();
+        let y = if self.is_int8(i) {
+            let (q, _) = self.int8_conv_of(i)?;
+            let (x, input_q) = self.int8_input(i, q, x)?;
+            q.forward_ex_in(x, input_q, None, OutKind::F32Cl, None)?
+        } else {
+            self.conv_f32(i, x, None)?
+                .f32()?
+                .permute((0, 2, 3, 1))?
+                .contiguous()?
         };
-        Ok(match out {
-            OutKind::U8(p) => V::Q(QAct {
-                t: y,
-                q: p,
-                c: q.cout,
-            }),
-            OutKind::F32 => V::F(y),
-        })
+        self.prof.conv_done(i, t0);
+        Ok(y)
+    }
+}
+
+/// A conv's output as a graph value: u8 channels-last with its parameters, or f32
+/// channels-first (a channels-last f32 output is no graph value, see
+/// [`Graph::conv_channels_last`]).
+fn graph_value(y: Tensor, out: OutKind, cout: usize) -> candle_core::Result<V> {
+    match out {
+        OutKind::U8(q) => Ok(V::Q(QAct { t: y, q, c: cout })),
+        OutKind::F32 => Ok(V::F(y)),
+        OutKind::F32Cl => candle_core::bail!("a channels-last f32 output is not a graph value"),
     }
 }
 
@@ -1764,9 +1789,10 @@ fn graph_forward(
             hh = g.conv(bi, &hh, Some(&hh.clone()))?;
         }
         disp = if r.convex {
-            let o = g.conv(r.conv_out, &hh, None)?.f32()?;
-            g.prof
-                .section(CONVEX, || fops::convex_refine_infer(&up, &disp, &o))?
+            let o = g.conv_channels_last(r.conv_out, &hh)?;
+            g.prof.section(CONVEX, || {
+                fops::convex_refine_infer_channels_last(&up, &disp, &o)
+            })?
         } else {
             g.conv(r.conv_out, &hh, Some(&V::F(up)))?.f32()?
         };

@@ -85,6 +85,12 @@ pub(super) fn normalised(
                 let st = pass.to_u8(&y, q, dest.u8()?)?.map(CpuStorage::U8);
                 (st, Shape::from(dims))
             }
+            // No network asks for it: the convex upsampling's conv has no batch norm.
+            OutKind::F32Cl => {
+                return Err(err(
+                    "qconv batch norm: no channels-last f32 output (ask for channels-first f32)",
+                ));
+            }
         })
     })
 }

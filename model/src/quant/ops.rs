@@ -225,6 +225,11 @@ impl QAct {
 pub enum OutKind {
     /// f32 channels-first.
     F32,
+    /// f32 channels-last, `(B, [D,] H, W, cl_stride(cout))`: a position's channels side by side
+    /// (padded as the u8 layout, [`kernel::cl_stride`]), one vector store a position where
+    /// channels-first scatters them; for a consumer that reads positions, such as the convex
+    /// upsampling ([`crate::ops::convex_refine_infer_channels_last`]). Not with batch norm.
+    F32Cl,
     /// u8 channels-last with these parameters.
     U8(QParams),
 }
@@ -660,6 +665,31 @@ impl QConv {
                 let st = (!fresh.is_empty()).then_some(CpuStorage::F32(fresh));
                 Ok((st, Shape::from(dims)))
             }
+            OutKind::F32Cl => {
+                let ld = kernel::cl_stride(self.cout);
+                let mut fresh = Vec::new();
+                let out = match dest.f32()? {
+                    Some(d) => {
+                        check_len(d, m * ld)?;
+                        d
+                    }
+                    None => {
+                        fresh = vec![0f32; m * ld];
+                        &mut fresh[..]
+                    }
+                };
+                let sink = F32ClSink {
+                    epi,
+                    out: SyncPtr(out.as_mut_ptr()),
+                    ld,
+                };
+                self.run_tiles(&shape, input, input_q.zp, &sink)?;
+                let mut dims = vec![shape.batch];
+                dims.extend_from_slice(&spatial);
+                dims.push(ld);
+                let st = (!fresh.is_empty()).then_some(CpuStorage::F32(fresh));
+                Ok((st, Shape::from(dims)))
+            }
             OutKind::U8(q) => {
                 let cp = round_up4(self.cout);
                 let mut fresh = Vec::new();
@@ -941,6 +971,11 @@ impl QConv {
                 d.extend_from_slice(spatial);
                 (d, DType::F32)
             }
+            OutKind::F32Cl => {
+                d.extend_from_slice(spatial);
+                d.push(kernel::cl_stride(self.cout));
+                (d, DType::F32)
+            }
         }
     }
 
@@ -1030,6 +1065,26 @@ impl QConv {
                     .map_err(err)?;
                 let mut dims = vec![shape.batch, self.cout];
                 dims.extend_from_slice(spatial);
+                if !fresh {
+                    return Ok((None, Shape::from(dims)));
+                }
+                // SAFETY: conv_rows succeeded, so all n values are initialised.
+                unsafe { out.set_len(n) };
+                Ok((Some(CpuStorage::F32(out)), Shape::from(dims)))
+            }
+            OutKind::F32Cl => {
+                // Every position's cl_stride values (padding channels included) are written.
+                let ld = kernel::cl_stride(self.cout);
+                let n = m * ld;
+                let mut out: Vec<f32> = Vec::new();
+                let dest = dest.f32()?;
+                let fresh = dest.is_none();
+                epi.out = kernel::RowOut::F32Cl(SyncPtr(out_ptr(dest, n, &mut out)?));
+                kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
+                    .map_err(err)?;
+                let mut dims = vec![shape.batch];
+                dims.extend_from_slice(spatial);
+                dims.push(ld);
                 if !fresh {
                     return Ok((None, Shape::from(dims)));
                 }

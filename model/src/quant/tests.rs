@@ -986,6 +986,7 @@ fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool, cout: usize)
                     QAct { t: got, q, c: cout }.dequantize().unwrap(),
                     q.scale * 0.5 + 1e-4,
                 ),
+                OutKind::F32Cl => unreachable!("not among the cases"),
             };
             let err = max_abs_diff(&got, &want);
             assert!(
@@ -995,6 +996,51 @@ fn batch_statistics_norm_case(path: crate::quant::Path, is3d: bool, cout: usize)
                 if is3d { 3 } else { 2 },
                 res.is_some()
             );
+        }
+    }
+}
+
+#[test]
+fn channels_last_f32_output_is_the_channels_first_one_transposed() {
+    let dev = Device::Cpu;
+    let q_in = QParams::from_range(-1.0, 2.0);
+    for path in all_paths("channels_last_f32_output_is_the_channels_first_one_transposed") {
+        // The convex upsampling's widths (11 channels from 4, 8, 16), one channel, a u8-padded
+        // odd count, a whole vector; widths across tiles and rows' tails.
+        for (cin, cout, w) in [
+            (4, 11, 150),
+            (8, 11, 37),
+            (16, 11, 40),
+            (8, 1, 140),
+            (3, 6, 33),
+            (16, 16, 40),
+        ] {
+            let x = Tensor::rand(-1f32, 2.0, (2, cin, 5, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 0.2, (cout, cin, 3, 3), &dev).unwrap();
+            let b = Tensor::randn(0f32, 0.1, cout, &dev).unwrap();
+            let res = Tensor::randn(0f32, 1.0, (2, cout, 5, w), &dev).unwrap();
+            for residual in [None, Some(Residual::F32(res))] {
+                let run = |out: OutKind| {
+                    let mut conv = qconv(&wt, Some(&b), [1, 1, 1], q_in, Act::Leaky(0.2), out);
+                    conv.path = path;
+                    conv.forward(&x, residual.as_ref()).unwrap()
+                };
+                let (cf, cl) = (run(OutKind::F32), run(OutKind::F32Cl));
+                let ld = crate::quant::kernel::cl_stride(cout);
+                let p = path.name();
+                assert_eq!(cl.dims(), &[2, 5, w, ld], "{p} {cin}->{cout}");
+                let want = cf.permute((0, 2, 3, 1)).unwrap();
+                let got = cl.narrow(3, 0, cout).unwrap();
+                assert_eq!(bits(&want), bits(&got), "{p} {cin}->{cout} w {w}");
+                if ld > cout {
+                    // The padding channels hold zeros, as the u8 layout's.
+                    let pad = cl.narrow(3, cout, ld - cout).unwrap();
+                    assert!(
+                        bits(&pad).iter().all(|&v| v == 0),
+                        "{p} {cin}->{cout} padding"
+                    );
+                }
+            }
         }
     }
 }
