@@ -67,10 +67,14 @@ fn shipped_int8_default_matches_the_f32_default() {
     let (f, _) = load_net(Precision::F32, &src, &cfg, (320, 96)).unwrap();
     let sc = SynthConfig::sized(320, 96);
     let dev = gousm_train::Device::Cpu;
-    // Three scenes: one scene's figure moves by a factor of three from scene to scene (int8 vs
-    // f32 0.16-0.59 px on these, the default's batch norm by each frame's statistics).
+    // Eight scenes: the figure moves by up to ten times from scene to scene (int8 vs f32
+    // 0.08-0.92 px a scene with `wide-convex6` calibrated on 16 pairs, whose convex
+    // upsampling's choice of neighbour at a depth edge flips where int8 moves two logits;
+    // 0.10-0.47 px with `wide-win7`), so that three scenes measured the calibration's luck on
+    // one of them.
+    const SCENES: u64 = 8;
     let (mut diff, mut epe_i, mut epe_f, mut n) = (0f64, 0f64, 0f64, 0f64);
-    for seed in 515_151..515_154 {
+    for seed in 515_151..515_151 + SCENES {
         let s = render_pair(&sc, seed);
         let di = predict(q.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
         let df = predict(f.as_ref(), 3, &s.left, &s.right, &dev).unwrap();
@@ -79,8 +83,8 @@ fn shipped_int8_default_matches_the_f32_default() {
         // int8 against f32, pixel by pixel
         diff += abs_diff_sum(&di.data, &df.data);
         n += di.data.len() as f64;
-        epe_i += ri.all.epe / 3.0;
-        epe_f += rf.all.epe / 3.0;
+        epe_i += ri.all.epe / SCENES as f64;
+        epe_f += rf.all.epe / SCENES as f64;
     }
     let diff = diff / n;
     eprintln!("EPE int8 {epe_i} f32 {epe_f}, mean |int8 - f32| {diff}");

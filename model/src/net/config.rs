@@ -235,7 +235,8 @@ impl GousmConfig {
     }
 
     /// `wide-sgm` whose refinement stages carry conv biases and no batch norms
-    /// ([`RefineCfg::no_batch_norm`]): the same widths and MACs; the default weights' network.
+    /// ([`RefineCfg::no_batch_norm`]), the first stage's soft-argmax over a window and convex
+    /// upsampling in the first two refinement stages: the default weights' network.
     pub fn wide_plain() -> Self {
         let mut c = Self::wide_sgm();
         c.name = "wide-plain".into();
@@ -243,6 +244,10 @@ impl GousmConfig {
         // The default weights' rule since `wide-win7` (trained with it: the real pairs gained
         // about 1 point over the same run without it, `model/weights/README.md`).
         c.soft_argmax_radius = Some(1);
+        // Since `wide-convex6`: trained in all three stages, the full-resolution one's pass cut
+        // afterwards (it cost 5.5 ms of int8 forward at 1248x384 for no measurable gain).
+        c.refine[0].convex_upsample = true;
+        c.refine[1].convex_upsample = true;
         c
     }
 

@@ -85,13 +85,17 @@
 //!   surfaces; the full expectation lands between them, on neither. An inference rule with no
 //!   weights of its own, so any weights can take it (with radius 1 `wide-flip3`'s held-out
 //!   synthetic D1-all fell by 0.9 points untrained); training with it keeps the gradient
-//!   within the window, and the default weights `wide-win7` were trained so.
+//!   within the window, and the default weights since `wide-win7` were trained so.
 //! - **Convex upsampling in a refinement stage** (optional, `RefineCfg::convex_upsample`):
 //!   bilinear upsampling blends the two sides of a depth edge over a coarse cell, and a
 //!   residual of a few pixels cannot undo a blend of tens. The stage's `conv_out` also gives a
 //!   gate and 9 logits over the coarse neighbours, so a pixel can take the value of its own
 //!   side ([`crate::ops::convex_refine`], RAFT's upsampling, gated). [`load_weights_grown`]
 //!   starts it from a bilinear stage (the new outputs zero: the same function until trained).
+//!   The default weights `wide-convex6` carry it in their first two stages: trained in all
+//!   three, the full-resolution stage's pass was cut afterwards
+//!   (`model/weights/tools/drop_convex.py`), as it cost 5.5 ms of int8 forward at 1248x384 for
+//!   no measurable gain.
 //!
 //! # The `edge` preset (runtime default)
 //! Same architecture, lighter, chosen for the latency budget (<= 100 ms at 1248x384 and <= 30 ms

@@ -18,30 +18,31 @@ use super::weights::{
 use crate::error::Result;
 
 /// The trained default weights (the `wide-sgm` network with refinement stages without batch norm,
-/// file stem `wide-win7`: long supervised pretraining on the synthetic world's exact ground
+/// file stem `wide-convex6`: long supervised pretraining on the synthetic world's exact ground
 /// truth, then GOAT with proxy labels on 23 real pairs (the flipped pairs labelled too) and a
 /// world with rooms, the first stage's soft-argmax over a window of 3 levels (trained with it),
-/// batch norm by each frame's own statistics in the feature extractor and the aggregation) and
-/// their configuration.
+/// convex upsampling in the first two refinement stages, batch norm by each frame's own
+/// statistics in the feature extractor and the aggregation) and their configuration.
 pub mod embedded {
     use super::*;
 
     /// The file stem of the default weights in `model/weights/` (`STEM.safetensors`,
     /// `STEM.json`, `STEM.int8.safetensors`).
-    pub const FILE_STEM: &str = "wide-win7";
-    /// `model/weights/wide-win7.safetensors` as it was when this binary was built.
-    pub const SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-win7.safetensors");
-    /// `model/weights/wide-win7.json`: the configuration the default weights were trained with.
-    pub const CONFIG_JSON: &str = include_str!("../../weights/wide-win7.json");
+    pub const FILE_STEM: &str = "wide-convex6";
+    /// `model/weights/wide-convex6.safetensors` as it was when this binary was built.
+    pub const SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-convex6.safetensors");
+    /// `model/weights/wide-convex6.json`: the configuration the default weights were trained with.
+    pub const CONFIG_JSON: &str = include_str!("../../weights/wide-convex6.json");
     /// How errors and logs name the embedded weights.
-    pub const ORIGIN: &str = "<embedded default weights model/weights/wide-win7.safetensors>";
-    /// `model/weights/wide-win7.int8.safetensors`: the same weights quantised, with the
+    pub const ORIGIN: &str = "<embedded default weights model/weights/wide-convex6.safetensors>";
+    /// `model/weights/wide-convex6.int8.safetensors`: the same weights quantised, with the
     /// calibrated activation ranges (`gousm-train quantize`), so int8 needs no calibration at
     /// start-up.
-    pub const INT8_SAFETENSORS: &[u8] = include_bytes!("../../weights/wide-win7.int8.safetensors");
+    pub const INT8_SAFETENSORS: &[u8] =
+        include_bytes!("../../weights/wide-convex6.int8.safetensors");
     /// How errors and logs name the embedded int8 weights.
     pub const INT8_ORIGIN: &str =
-        "<embedded default weights model/weights/wide-win7.int8.safetensors>";
+        "<embedded default weights model/weights/wide-convex6.int8.safetensors>";
 
     /// The configuration of the default weights.
     pub fn config() -> Result<GousmConfig> {

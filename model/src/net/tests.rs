@@ -594,10 +594,16 @@ fn presets_are_valid_and_serialise() {
         let back: GousmConfig = serde_json::from_str(&s).unwrap();
         assert_eq!(back, c);
     }
-    // The default weights' network: wide-sgm's tensors but conv biases in its refinement.
+    // The default weights' network: wide-sgm's tensors but conv biases in its refinement, and
+    // 10 more outputs of the last 3x3 conv of the two convex stages (16 and 8 channels in, at
+    // 1/4 and 1/2 of 1248x384).
     let (plain, sgm) = (GousmConfig::wide_plain(), GousmConfig::wide_sgm());
     assert!(plain.refine.iter().all(|r| r.no_batch_norm));
-    assert_eq!(macs(&plain, 384, 1248), macs(&sgm, 384, 1248));
+    let convex: u64 = 10 * 9 * (16 * 96 * 312 + 8 * 192 * 624);
+    assert_eq!(
+        macs(&plain, 384, 1248).total(),
+        macs(&sgm, 384, 1248).total() + convex
+    );
     assert!(sgm.grows_into(&plain));
     assert!(GousmConfig::preset("nope").is_none());
 }

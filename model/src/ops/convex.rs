@@ -325,11 +325,10 @@ const BLOCK: usize = 64;
 /// One fine row of the module doc's output: `dst[x]` from the bilinear `up[x]`, the conv's
 /// [`CONVEX_CHANNELS`] channels `chans` (residual, gate, 9 logits; channels-last ones are
 /// transposed a block at a time) and the coarse rows above, at and below the row's coarse row
-/// (`coarse`, replicated at the border). Per pixel the
-/// arithmetic is the brute-force formula's, in its order (the tests compare bit for bit);
-/// written as loops over blocks of pixels so that they vectorise, with each coarse row
-/// expanded to the fine grid once per block: the neighbour `dx` of fine pixel `x` is the
-/// expanded row's entry at `x + 2 dx`.
+/// (`coarse`, replicated at the border). Per pixel the arithmetic is the brute-force formula's,
+/// in its order (the tests compare bit for bit); written as loops over blocks of pixels so
+/// that they vectorise, with each coarse row expanded to the fine grid once per block: the
+/// neighbour `dx` of fine pixel `x` is the expanded row's entry at `x + 2 dx`.
 #[inline(always)]
 fn convex_row(dst: &mut [f32], up: &[f32], chans: ChannelRows, coarse: &[&[f32]; 3]) {
     let scale = CONVEX_SCALE as f32;

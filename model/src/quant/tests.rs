@@ -658,7 +658,13 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
         (s, s2, h)
     }
-    let files: [(&str, &[u8], &str, &[u8]); 15] = [
+    let files: [(&str, &[u8], &str, &[u8]); 16] = [
+        (
+            "wide-convex6",
+            include_bytes!("../../weights/wide-convex6.safetensors"),
+            include_str!("../../weights/wide-convex6.json"),
+            include_bytes!("../../weights/wide-convex6.int8.safetensors"),
+        ),
         (
             "wide-win7",
             include_bytes!("../../weights/wide-win7.safetensors"),
@@ -768,73 +774,78 @@ fn default_weight_files_give_the_pinned_outputs() {
         }
     }
     // Printed by this test, with the FNV-1a of the bits in the comments. Every int8 row was
-    // calibrated with the 1e-3 clip except `wide` (3e-3). The rows from `wide-win7` to
+    // calibrated with the 1e-3 clip except `wide` (3e-3), on 16 pairs except `wide-convex6`
+    // (48). The rows from `wide-convex6` to
     // `wide-proxy` (the defaults from 2026-12-21 to now, newest first; since 2026-12-23 with
     // batch norm by the batch's statistics) were printed on an AMD EPYC Zen 5 with each of the
     // six int8 paths forced by `GOUSM_QUANT_PATH`, the same bits on all; `wide-sgm` on an AMD
     // EPYC Zen 4 (a Zen 3 prints the same bits); `wide` on the AMD EPYC (avx2-rows and
     // avx512-rows the same); `edge` on a 2-core Xeon with AVX-512 VNNI (a Zen 4 the same).
-    let want: [(&str, &str, usize, f64, f64); 60] = [
-        ("wide-win7", "f32", 0, 2359.344035, 61484.489112), // 0x38f565b5f0b1bb47
+    let want: [(&str, &str, usize, f64, f64); 64] = [
+        ("wide-convex6", "f32", 0, 2392.092569, 62854.968280), // 0x7967e6ca28443004
+        ("wide-convex6", "f32", 3, 156145.470089, 4123860.503486), // 0xd657ff68886c9650
+        ("wide-convex6", "int8", 0, 2414.767689, 63809.958667), // 0xd303f1a111b27c5a
+        ("wide-convex6", "int8", 3, 157668.794487, 4185582.701796), // 0xb1118f5be33b1cc4
+        ("wide-win7", "f32", 0, 2359.344035, 61484.489112),    // 0x38f565b5f0b1bb47
         ("wide-win7", "f32", 3, 153684.175192, 4018935.674980), // 0x73aeb0cc65f43219
-        ("wide-win7", "int8", 0, 2369.159153, 61777.188343), // 0xf14db0d3c61b5cda
+        ("wide-win7", "int8", 0, 2369.159153, 61777.188343),   // 0xf14db0d3c61b5cda
         ("wide-win7", "int8", 3, 154249.842733, 4038602.244213), // 0x618e53fffa6446dc
-        ("wide-flip3", "f32", 0, 2578.598604, 74683.088937), // 0xceaa5f1a1adf0782
+        ("wide-flip3", "f32", 0, 2578.598604, 74683.088937),   // 0xceaa5f1a1adf0782
         ("wide-flip3", "f32", 3, 166386.404118, 4834678.416652), // 0x32d52029956f1368
-        ("wide-flip3", "int8", 0, 2575.345042, 74538.148126), // 0x95973686fc6d080d
+        ("wide-flip3", "int8", 0, 2575.345042, 74538.148126),  // 0x95973686fc6d080d
         ("wide-flip3", "int8", 3, 166345.607818, 4831354.611470), // 0x34f332b74046d580
-        ("wide-plain7", "f32", 0, 2544.959891, 72210.981837), // 0x63b70dfd4c8dbbb3
+        ("wide-plain7", "f32", 0, 2544.959891, 72210.981837),  // 0x63b70dfd4c8dbbb3
         ("wide-plain7", "f32", 3, 166501.245225, 4792583.438310), // 0x800501fcac314c8a
         ("wide-plain7", "int8", 0, 2530.040661, 71367.427351), // 0xaa7112dad98f05d8
         ("wide-plain7", "int8", 3, 165587.833670, 4739458.273886), // 0xc67666ff81459acd
-        ("wide-plain", "f32", 0, 2330.209311, 59785.331989), // 0x2653ede7bc6f78d4
+        ("wide-plain", "f32", 0, 2330.209311, 59785.331989),   // 0x2653ede7bc6f78d4
         ("wide-plain", "f32", 3, 149811.411900, 3845567.001672), // 0xe4992ba2120fbf48
-        ("wide-plain", "int8", 0, 2285.917194, 57638.574415), // 0x8809374367fcc6ea
+        ("wide-plain", "int8", 0, 2285.917194, 57638.574415),  // 0x8809374367fcc6ea
         ("wide-plain", "int8", 3, 146850.910523, 3702173.250476), // 0xd2f30ad14b0074ca
-        ("wide-long5", "f32", 0, 2130.062832, 51039.911811), // 0x3edfb9d78d0bbc92
+        ("wide-long5", "f32", 0, 2130.062832, 51039.911811),   // 0x3edfb9d78d0bbc92
         ("wide-long5", "f32", 3, 138326.367141, 3327199.900117), // 0x8ba5a5d8bea625d0
-        ("wide-long5", "int8", 0, 2111.261134, 50229.366526), // 0x112b2484998302c3
+        ("wide-long5", "int8", 0, 2111.261134, 50229.366526),  // 0x112b2484998302c3
         ("wide-long5", "int8", 3, 137034.467874, 3273326.170873), // 0xcf630dd4a2aad181
-        ("wide-long", "f32", 0, 2312.151350, 59141.987496), // 0xa30992b39bb3d6b3
+        ("wide-long", "f32", 0, 2312.151350, 59141.987496),    // 0xa30992b39bb3d6b3
         ("wide-long", "f32", 3, 150594.067513, 3879473.731103), // 0xec046c14a845908e
-        ("wide-long", "int8", 0, 2328.606350, 60092.059160), // 0x8533d8c47da5898b
+        ("wide-long", "int8", 0, 2328.606350, 60092.059160),   // 0x8533d8c47da5898b
         ("wide-long", "int8", 3, 151590.863417, 3936953.330786), // 0x5060426e5e0ccbde
-        ("wide-dense", "f32", 0, 2355.919629, 61855.759295), // 0xc208a2cb8528b157
+        ("wide-dense", "f32", 0, 2355.919629, 61855.759295),   // 0xc208a2cb8528b157
         ("wide-dense", "f32", 3, 148081.721750, 3729815.700100), // 0x731f57554071b3a6
-        ("wide-dense", "int8", 0, 2389.711434, 63848.661510), // 0xeffa41bd9ffb408d
+        ("wide-dense", "int8", 0, 2389.711434, 63848.661510),  // 0xeffa41bd9ffb408d
         ("wide-dense", "int8", 3, 150158.996148, 3846823.163165), // 0x02f79c1a1a85ed70
-        ("wide-rooms2", "f32", 0, 2378.983583, 62487.989316), // 0xc9d0a7030125f095
+        ("wide-rooms2", "f32", 0, 2378.983583, 62487.989316),  // 0xc9d0a7030125f095
         ("wide-rooms2", "f32", 3, 148448.914630, 3720222.483951), // 0x3c8b2920787d555c
         ("wide-rooms2", "int8", 0, 2412.931336, 64433.017885), // 0xa0b3c504ad987507
         ("wide-rooms2", "int8", 3, 150596.259905, 3836375.171533), // 0x9e77faf56edcf7d9
-        ("wide-pairs", "f32", 0, 2411.560570, 64718.859449), // 0xba4a7b776c098c46
+        ("wide-pairs", "f32", 0, 2411.560570, 64718.859449),   // 0xba4a7b776c098c46
         ("wide-pairs", "f32", 3, 149972.344237, 3820757.673404), // 0xef406b99e746e579
-        ("wide-pairs", "int8", 0, 2419.227062, 65168.566096), // 0xc8590994f90c0eee
+        ("wide-pairs", "int8", 0, 2419.227062, 65168.566096),  // 0xc8590994f90c0eee
         ("wide-pairs", "int8", 3, 150434.190918, 3849381.463735), // 0xf6ed7a4433966eba
-        ("wide-refine", "f32", 0, 2346.135408, 62039.989211), // 0x5e3cdde41a86de7e
+        ("wide-refine", "f32", 0, 2346.135408, 62039.989211),  // 0x5e3cdde41a86de7e
         ("wide-refine", "f32", 3, 145728.570807, 3620690.863145), // 0xfb9e4d607a0549b3
         ("wide-refine", "int8", 0, 2399.300300, 65340.032977), // 0x2f156b50bd2fbd5a
         ("wide-refine", "int8", 3, 149037.217631, 3808621.766022), // 0x034cd25a41ea7621
-        ("wide-real", "f32", 0, 2308.856037, 61094.852633), // 0xdbeb5d68185429f9
+        ("wide-real", "f32", 0, 2308.856037, 61094.852633),    // 0xdbeb5d68185429f9
         ("wide-real", "f32", 3, 143252.770460, 3524612.409603), // 0xd44a11c6d06b756b
-        ("wide-real", "int8", 0, 2337.958009, 62800.412059), // 0xa284dd239909e739
+        ("wide-real", "int8", 0, 2337.958009, 62800.412059),   // 0xa284dd239909e739
         ("wide-real", "int8", 3, 145049.456033, 3622916.247101), // 0x273b6fead9e36a6f
-        ("wide-proxy", "f32", 0, 2323.967586, 61516.942286), // 0x1e15cf24842b3cf6
+        ("wide-proxy", "f32", 0, 2323.967586, 61516.942286),   // 0x1e15cf24842b3cf6
         ("wide-proxy", "f32", 3, 141868.489985, 3457334.343491), // 0xa3893b98c67e7945
-        ("wide-proxy", "int8", 0, 2347.123801, 63064.689748), // 0x4f78d2c86fecbde6
+        ("wide-proxy", "int8", 0, 2347.123801, 63064.689748),  // 0x4f78d2c86fecbde6
         ("wide-proxy", "int8", 3, 143175.628578, 3532618.831943), // 0x2827329b0b8b83bf
-        ("wide-sgm", "f32", 0, 2122.732840, 50033.230277),  // 0x39fb18492119a1ba
+        ("wide-sgm", "f32", 0, 2122.732840, 50033.230277),     // 0x39fb18492119a1ba
         ("wide-sgm", "f32", 3, 144770.548273, 3571019.013807), // 0x45d21fc623ac226b
-        ("wide-sgm", "int8", 0, 2089.024712, 48628.971310), // 0x679f0957684151e4
+        ("wide-sgm", "int8", 0, 2089.024712, 48628.971310),    // 0x679f0957684151e4
         ("wide-sgm", "int8", 3, 142407.359549, 3468906.310324), // 0xd2813525673109a6
-        ("wide", "f32", 0, 1965.761029, 44158.667925),      // 0x386de7cf42d0f9e5
-        ("wide", "f32", 3, 129726.138944, 2941399.915559),  // 0x4f4d9545ec558e78
-        ("wide", "int8", 0, 1999.594202, 46276.732764),     // 0x7db000364ed9cc5b
-        ("wide", "int8", 3, 132018.340373, 3077939.937347), // 0xcf131b557a858674
-        ("edge", "f32", 0, 1900.901405, 43046.533209),      // 0x013b375fba973302
-        ("edge", "f32", 3, 123339.178305, 2807394.758949),  // 0xdce08eb0a4ae1c76
-        ("edge", "int8", 0, 1902.949900, 43063.709107),     // 0x847f9616b7ad8145
-        ("edge", "int8", 3, 123433.135990, 2805982.166198), // 0x9e807f65bea49994
+        ("wide", "f32", 0, 1965.761029, 44158.667925),         // 0x386de7cf42d0f9e5
+        ("wide", "f32", 3, 129726.138944, 2941399.915559),     // 0x4f4d9545ec558e78
+        ("wide", "int8", 0, 1999.594202, 46276.732764),        // 0x7db000364ed9cc5b
+        ("wide", "int8", 3, 132018.340373, 3077939.937347),    // 0xcf131b557a858674
+        ("edge", "f32", 0, 1900.901405, 43046.533209),         // 0x013b375fba973302
+        ("edge", "f32", 3, 123339.178305, 2807394.758949),     // 0xdce08eb0a4ae1c76
+        ("edge", "int8", 0, 1902.949900, 43063.709107),        // 0x847f9616b7ad8145
+        ("edge", "int8", 3, 123433.135990, 2805982.166198),    // 0x9e807f65bea49994
     ];
     for (g, w) in got.iter().zip(&want) {
         assert_eq!((g.0, g.1, g.2), (w.0, w.1, w.2));
