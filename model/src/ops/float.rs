@@ -420,18 +420,21 @@ pub fn exp_neg(x: f32) -> f32 {
     // round to nearest by the 1.5 * 2^23 trick (no libm call, vectorises without SSE4.1)
     const MAGIC: f32 = 12_582_912.0;
     let n = (t + MAGIC) - MAGIC;
-    let f = t - n;
-    // 2^f on [-0.5, 0.5): Taylor polynomial of degree 6 (truncation error < 2e-7).
-    let p = 1.0
-        + f * (std::f32::consts::LN_2
-            + f * (0.240_226_5
-                + f * (0.055_504_11
-                    + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
     // 2^n from the bits of t + MAGIC, which are MAGIC's plus n (its ulp is 1): integer lanes,
     // where `n as i32`'s saturating conversion compiles to scalar code and branches.
     let n_int = (t + MAGIC).to_bits().wrapping_sub(MAGIC.to_bits());
     let bits = n_int.wrapping_add(127) << 23;
-    f32::from_bits(bits) * p
+    f32::from_bits(bits) * exp2_fraction(t - n)
+}
+
+/// 2^f on [-0.5, 0.5): Taylor polynomial of degree 6 (truncation error < 2e-7).
+#[inline(always)]
+fn exp2_fraction(f: f32) -> f32 {
+    1.0 + f
+        * (std::f32::consts::LN_2
+            + f * (0.240_226_5
+                + f * (0.055_504_11
+                    + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))))
 }
 
 #[cfg(test)]
@@ -443,13 +446,7 @@ mod tests {
         let t = (-x * std::f32::consts::LOG2_E).max(-126.0);
         const MAGIC: f32 = 12_582_912.0;
         let n = (t + MAGIC) - MAGIC;
-        let f = t - n;
-        let p = 1.0
-            + f * (std::f32::consts::LN_2
-                + f * (0.240_226_5
-                    + f * (0.055_504_11
-                        + f * (0.009_618_129 + f * (0.001_333_355_8 + f * 0.000_154_035_3)))));
-        f32::from_bits((((n as i32) + 127) as u32) << 23) * p
+        f32::from_bits((((n as i32) + 127) as u32) << 23) * exp2_fraction(t - n)
     }
 
     #[test]

@@ -226,7 +226,7 @@ pub enum OutKind {
     /// f32 channels-first.
     F32,
     /// f32 channels-last, `(B, [D,] H, W, cl_stride(cout))`: a position's channels side by side
-    /// (padded as the u8 layout, [`kernel::cl_stride`]), one vector store a position where
+    /// (padded as the u8 layout, `kernel::cl_stride`), one vector store a position where
     /// channels-first scatters them; for a consumer that reads positions, such as the convex
     /// upsampling ([`crate::ops::convex_refine_infer_channels_last`]). Not with batch norm.
     F32Cl,
@@ -641,82 +641,51 @@ impl QConv {
             spatial: s,
             cout: self.cout,
         };
+        let (dims, _) = self.out_dims(out_kind, shape.batch, &spatial);
+        let n: usize = dims.iter().product();
         match out_kind {
-            OutKind::F32 => {
+            OutKind::F32 | OutKind::F32Cl => {
                 let mut fresh = Vec::new();
-                let out = match dest.f32()? {
-                    Some(d) => {
-                        check_len(d, m * self.cout)?;
-                        d.fill(0.0);
-                        d
-                    }
-                    None => {
-                        fresh = vec![0f32; m * self.cout];
-                        &mut fresh[..]
-                    }
-                };
-                let sink = F32Sink {
-                    epi,
-                    out: SyncPtr(out.as_mut_ptr()),
-                };
-                self.run_tiles(&shape, input, input_q.zp, &sink)?;
-                let mut dims = vec![shape.batch, self.cout];
-                dims.extend_from_slice(&spatial);
-                let st = (!fresh.is_empty()).then_some(CpuStorage::F32(fresh));
-                Ok((st, Shape::from(dims)))
-            }
-            OutKind::F32Cl => {
-                let ld = kernel::cl_stride(self.cout);
-                let mut fresh = Vec::new();
-                let out = match dest.f32()? {
-                    Some(d) => {
-                        check_len(d, m * ld)?;
-                        d
-                    }
-                    None => {
-                        fresh = vec![0f32; m * ld];
-                        &mut fresh[..]
-                    }
-                };
-                let sink = F32ClSink {
-                    epi,
-                    out: SyncPtr(out.as_mut_ptr()),
-                    ld,
-                };
-                self.run_tiles(&shape, input, input_q.zp, &sink)?;
-                let mut dims = vec![shape.batch];
-                dims.extend_from_slice(&spatial);
-                dims.push(ld);
+                let out = SyncPtr(filled_dest(dest.f32()?, n, 0.0, &mut fresh)?.as_mut_ptr());
+                if out_kind == OutKind::F32 {
+                    self.run_tiles(&shape, input, input_q.zp, &F32Sink { epi, out })?;
+                } else {
+                    let ld = kernel::cl_stride(self.cout);
+                    self.run_tiles(&shape, input, input_q.zp, &F32ClSink { epi, out, ld })?;
+                }
                 let st = (!fresh.is_empty()).then_some(CpuStorage::F32(fresh));
                 Ok((st, Shape::from(dims)))
             }
             OutKind::U8(q) => {
                 let cp = round_up4(self.cout);
                 let mut fresh = Vec::new();
-                let out = match dest.u8()? {
-                    Some(d) => {
-                        check_len(d, m * cp)?;
-                        d.fill(q.zp);
-                        d
-                    }
-                    None => {
-                        fresh = vec![q.zp; m * cp];
-                        &mut fresh[..]
-                    }
-                };
-                let sink = U8Sink {
-                    epi,
-                    out: SyncPtr(out.as_mut_ptr()),
-                    cp,
-                    q,
-                };
+                let out = SyncPtr(filled_dest(dest.u8()?, n, q.zp, &mut fresh)?.as_mut_ptr());
+                let sink = U8Sink { epi, out, cp, q };
                 self.run_tiles(&shape, input, input_q.zp, &sink)?;
-                let mut dims = vec![shape.batch];
-                dims.extend_from_slice(&spatial);
-                dims.push(cp);
                 let st = (!fresh.is_empty()).then_some(CpuStorage::U8(fresh));
                 Ok((st, Shape::from(dims)))
             }
+        }
+    }
+}
+
+/// `dest` (checked to hold `n` values) or else `fresh`, grown to `n`, all set to `fill`: the
+/// output of the tile kernels, which write only the values they compute.
+fn filled_dest<'a, T: Copy>(
+    dest: Option<&'a mut [T]>,
+    n: usize,
+    fill: T,
+    fresh: &'a mut Vec<T>,
+) -> candle_core::Result<&'a mut [T]> {
+    match dest {
+        Some(d) => {
+            check_len(d, n)?;
+            d.fill(fill);
+            Ok(d)
+        }
+        None => {
+            *fresh = vec![fill; n];
+            Ok(&mut fresh[..])
         }
     }
 }
@@ -1054,37 +1023,22 @@ impl QConv {
             spatial: s,
         };
         match out_kind {
-            OutKind::F32 => {
-                // Every (b, n < cout, s) is written by the kernels: no memset first.
-                let n = m * self.cout;
+            OutKind::F32 | OutKind::F32Cl => {
+                // Every value (channels-last: padding channels included) is written by the
+                // kernels: no memset first.
+                let (dims, _) = self.out_dims(out_kind, shape.batch, spatial);
+                let n: usize = dims.iter().product();
                 let mut out: Vec<f32> = Vec::new();
                 let dest = dest.f32()?;
                 let fresh = dest.is_none();
-                epi.out = kernel::RowOut::F32(SyncPtr(out_ptr(dest, n, &mut out)?));
+                let ptr = SyncPtr(out_ptr(dest, n, &mut out)?);
+                epi.out = if out_kind == OutKind::F32 {
+                    kernel::RowOut::F32(ptr)
+                } else {
+                    kernel::RowOut::F32Cl(ptr)
+                };
                 kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
                     .map_err(err)?;
-                let mut dims = vec![shape.batch, self.cout];
-                dims.extend_from_slice(spatial);
-                if !fresh {
-                    return Ok((None, Shape::from(dims)));
-                }
-                // SAFETY: conv_rows succeeded, so all n values are initialised.
-                unsafe { out.set_len(n) };
-                Ok((Some(CpuStorage::F32(out)), Shape::from(dims)))
-            }
-            OutKind::F32Cl => {
-                // Every position's cl_stride values (padding channels included) are written.
-                let ld = kernel::cl_stride(self.cout);
-                let n = m * ld;
-                let mut out: Vec<f32> = Vec::new();
-                let dest = dest.f32()?;
-                let fresh = dest.is_none();
-                epi.out = kernel::RowOut::F32Cl(SyncPtr(out_ptr(dest, n, &mut out)?));
-                kernel::conv_rows(self.path, shape, input, zp, &self.w, self.threads, &epi)
-                    .map_err(err)?;
-                let mut dims = vec![shape.batch];
-                dims.extend_from_slice(spatial);
-                dims.push(ld);
                 if !fresh {
                     return Ok((None, Shape::from(dims)));
                 }
