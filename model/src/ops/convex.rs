@@ -21,24 +21,31 @@
 //! [`convex_refine_infer`] runs a row at a time in blocks of 64 pixels, each coarse row
 //! expanded to the fine grid once per block, so that its loops vectorise (on the f32
 //! convolutions' SIMD path, [`F32Path`]); per pixel it computes what the pixel-by-pixel formula
-//! does, in the same order (the tests compare bit for bit on every path). Measured with
-//! `RAYON_NUM_THREADS=1 cargo bench -p gousm-benches --bench ops -- convex`, 2026-12-25 08:30
-//! UTC, 2-core AMD EPYC (Zen 5), one training on the other core, medians: at 1248x384 the
-//! pixel-by-pixel pass took 34.1 ms, the blocked one 7.5 ms portable (SSE2), 4.4 ms on AVX2 and
-//! on AVX-512 (7.7x); at 624x192 7.27 -> 0.95-1.18 ms, at 312x96 1.75 -> 0.25-0.27 ms. Most of
-//! the gain is [`exp_neg`]'s exponent taken from the float's bits: its float-to-int conversion
-//! had compiled to scalar code inside the vector loop.
+//! does, in the same order (the tests compare bit for bit on every path). Most of the gain over
+//! the first, pixel-by-pixel pass is [`exp_neg`]'s exponent taken from the float's bits: its
+//! float-to-int conversion had compiled to scalar code inside the vector loop.
 //!
 //! The int8 network gives the pass its conv's output channels-last
 //! ([`convex_refine_infer_channels_last`], 12 values a pixel, transposed here a block at a
 //! time): the int8 conv then stores a pixel's channels as one vector instead of scattering
-//! them to 11 planes. Measured with `cargo bench -p gousm-benches --bench quant -- forward vs`
-//! (200 alternated pairs, 1248x384, int8, 2 threads, the training paused), 2026-12-25 08:45
-//! UTC, AMD EPYC Zen 5: a network with convex upsampling in its first two refinement stages
-//! against the same without (`wide-win7`), per-pair median ratio 1.081-1.091 channels-last,
-//! 1.101-1.112 channels-first (two runs each).
-
-use candle_core::{Result, Tensor};
+//! them to 11 planes, which costs more than the transposition here.
+//!
+//! Measured with `RAYON_NUM_THREADS=1 cargo bench -p gousm-benches --bench ops -- convex`,
+//! 2026-12-25 09:52 UTC, 2-core AMD EPYC (Zen 5), idle, medians, pixel-by-pixel pass / this pass
+//! on AVX-512 / on AVX2 (`GOUSM_F32_PATH=avx2`), channels-first, then channels-last:
+//!
+//! | fine size | pixel by pixel | AVX-512 | AVX2 | AVX-512, channels last | AVX2, channels last |
+//! |---|---|---|---|---|---|
+//! | 312x96 | 1.86 ms | 0.32 | 0.35 | 0.43 | 0.45 |
+//! | 624x192 | 8.71 | 1.15 | 1.37 | 1.86 | 1.80 |
+//! | 1248x384 | 30.7 | 5.6 | 7.5 | 8.4 | 10.1 |
+//!
+//! The whole int8 forward at 1248x384 of a network with convex upsampling in its first two
+//! refinement stages against the same without (`wide-convex6` against `wide-win7`; `cargo bench
+//! -p gousm-benches --bench quant -- forward vs`, 200 alternated pairs, 2 threads, the same
+//! machine): per-pair median ratio 1.081-1.093 in three runs (1.101-1.112 with the conv's output
+//! channels-first), 1.108-1.113 with the AVX2 paths forced (`GOUSM_QUANT_PATH=avx2-rows
+//! GOUSM_F32_PATH=avx2`).
 
 use super::F32Path;
 use super::float::{exp_neg, op_input};
