@@ -47,6 +47,8 @@
 //! channels-first), 1.108-1.113 with the AVX2 paths forced (`GOUSM_QUANT_PATH=avx2-rows
 //! GOUSM_F32_PATH=avx2`).
 
+use candle_core::{Result, Tensor};
+
 use super::F32Path;
 use super::float::{exp_neg, op_input};
 
