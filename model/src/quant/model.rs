@@ -1488,9 +1488,12 @@ impl<'a> Graph<'a> {
     fn conv_channels_last(&mut self, i: usize, x: &V) -> candle_core::Result<Tensor> {
         let t0 = self.prof.start();
         let y = if self.is_int8(i) {
-            let (q, _) = self.int8_conv_of(i)?;
-            let (x, input_q) = self.int8_input(i, q, x)?;
-            q.forward_ex_in(x, input_q, None, OutKind::F32Cl, None)?
+            // Kept for the next pass in the layer's own slot (no allocation per frame): the
+            // convex pass reads it and drops it within the stage.
+            let mut slot = self.take_slot(i, true)?;
+            let y = self.int8_channels_last(i, x, slot.as_mut());
+            self.put_slot(i, slot);
+            y?
         } else {
             self.conv_f32(i, x, None)?
                 .f32()?
@@ -1499,6 +1502,18 @@ impl<'a> Graph<'a> {
         };
         self.prof.conv_done(i, t0);
         Ok(y)
+    }
+
+    /// Layer `i`'s int8 conv (no residual) with a channels-last f32 output, in `slot` if given.
+    fn int8_channels_last(
+        &self,
+        i: usize,
+        x: &V,
+        slot: Option<&mut OutSlot>,
+    ) -> candle_core::Result<Tensor> {
+        let (q, _) = self.int8_conv_of(i)?;
+        let (x, input_q) = self.int8_input(i, q, x)?;
+        q.forward_ex_in(x, input_q, None, OutKind::F32Cl, slot)
     }
 }
 

@@ -868,8 +868,9 @@ fn default_weight_files_give_the_pinned_outputs() {
 fn repeated_inferences_reuse_the_activations_exactly() {
     // The int8 model keeps each layer's u8 output and writes the next frame's into it in place.
     // On every path: a model that ran other frames before (other content, another size) gives
-    // the same bits as a fresh model, and a frame twice in a row gives the same bits twice.
-    let cfg = crate::net::GousmConfig::wide_sgm();
+    // the same bits as a fresh model, and a frame twice in a row gives the same bits twice. The
+    // default weights' network: its convex stages keep their convs' channels-last f32 outputs.
+    let cfg = crate::net::GousmConfig::wide_plain();
     let (_, vm) = build(&cfg, 5, &Device::Cpu).unwrap();
     let mut q = QuantGousm::from_varmap(&cfg, &vm).unwrap();
     q.calibrate(&pairs(2, 11, 96, 64)).unwrap();
@@ -904,6 +905,20 @@ fn repeated_inferences_reuse_the_activations_exactly() {
         assert_eq!(run(&warm, &a), first, "{}: first frame again", path.name());
         assert_eq!(run(&warm, &a), first, "{}: twice in a row", path.name());
     }
+    // The convex stages' convs keep their outputs too: two more than the same network with
+    // bilinear stages.
+    let mut bilinear = cfg.clone();
+    for r in &mut bilinear.refine {
+        r.convex_upsample = false;
+    }
+    let kept = |cfg: &crate::net::GousmConfig| {
+        let (_, vm) = build(cfg, 5, &Device::Cpu).unwrap();
+        let mut m = QuantGousm::from_varmap(cfg, &vm).unwrap();
+        m.calibrate(&pairs(1, 11, 96, 64)).unwrap();
+        run(&m, &a);
+        m.kept_outputs()
+    };
+    assert_eq!(kept(&cfg), kept(&bilinear) + 2);
 }
 
 /// Every int8 path, reporting those this CPU lacks.
