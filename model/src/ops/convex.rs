@@ -44,8 +44,8 @@
 //! refinement stages against the same without (`wide-convex6` against `wide-win7`; `cargo bench
 //! -p gousm-benches --bench quant -- forward vs`, 200 alternated pairs, 2 threads, the same
 //! machine): per-pair median ratio 1.081-1.093 in three runs (1.101-1.112 with the conv's output
-//! channels-first), 1.108-1.113 with the AVX2 paths forced (`GOUSM_QUANT_PATH=avx2-rows
-//! GOUSM_F32_PATH=avx2`).
+//! channels-first), 1.104-1.113 in three runs with the AVX2 paths forced
+//! (`GOUSM_QUANT_PATH=avx2-rows GOUSM_F32_PATH=avx2`).
 
 use candle_core::{Result, Tensor};
 
