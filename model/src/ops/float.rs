@@ -451,15 +451,8 @@ mod tests {
 
     #[test]
     fn exp_neg_takes_its_exponent_from_the_bits_as_the_conversion_would() {
-        for i in 0..480_000 {
-            let x = i as f32 * 2.5e-4;
-            assert_eq!(
-                exp_neg(x).to_bits(),
-                exp_neg_by_conversion(x).to_bits(),
-                "x {x}"
-            );
-        }
-        for x in [
+        let sweep = (0..480_000).map(|i| i as f32 * 2.5e-4);
+        let edges = [
             0.0,
             f32::MIN_POSITIVE,
             87.0,
@@ -468,7 +461,8 @@ mod tests {
             1e3,
             1e30,
             f32::MAX,
-        ] {
+        ];
+        for x in sweep.chain(edges) {
             assert_eq!(
                 exp_neg(x).to_bits(),
                 exp_neg_by_conversion(x).to_bits(),
